@@ -1,0 +1,3 @@
+from encmc_cli.cli import main
+
+main()

@@ -1,0 +1,180 @@
+"""ElGamal over the QR subgroup of a safe prime, on whole arrays of ciphertexts at once.
+
+Enc(m; r) = (g^r, m h^r), Dec(c1, c2) = c2 c1^(-s), and ⊗ is the component-wise product mod p, which
+multiplies plaintexts (the paper's section 2.1). Every value is encoded first (:mod:`encoding`), so a
+:class:`CipherArray` carries, per element, the gain it was encoded with and a bound on the size of its integer
+plaintext: ⊗ multiplies both and refuses a product that could leave the plaintext space.
+
+Why by hand: the Python ElGamal packages either work in the whole of Z_p^* (leaking the Legendre symbol), use
+pure-Python integers (three orders of magnitude slower than gmpy2) or have no array operations.
+
+One API shape serves scalars, vectors and matrices: a CipherArray has a NumPy-style shape and ⊗ broadcasts as
+NumPy does, so Enc(Φ) (8x11) ⊗ Enc(ξ) (11,) is the 8x11 matrix of products Enc(Φ_ij ξ_j).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import gmpy2
+import numpy as np
+from gmpy2 import mpz
+
+from encmc_cli.crypto.encoding import decode, encode, integer_bound_bits
+from encmc_cli.crypto.groups import Group
+from encmc_cli.crypto.keys import PublicKey, SecretKey
+from encmc_cli.errors import CiphertextError, PlaintextOverflowError
+
+
+@dataclass(frozen=True, eq=False)
+class CipherArray:
+    """An array of ElGamal ciphertexts (c1, c2), flat in C order, with per-element gain and magnitude bound.
+
+    ``gain`` is γ for each element (products: the product of the factors' gains); ``magnitude_bits`` is
+    log2 of a public upper bound on |k|, the signed integer the element's plaintext encodes.
+    """
+
+    group: Group
+    c1: list[mpz]
+    c2: list[mpz]
+    shape: tuple[int, ...]
+    gain: np.ndarray
+    magnitude_bits: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = int(np.prod(self.shape, dtype=np.int64))
+        if len(self.c1) != n or len(self.c2) != n:
+            raise ValueError(f"{len(self.c1)} ciphertexts do not fill shape {self.shape}")
+        object.__setattr__(self, "gain", np.broadcast_to(np.asarray(self.gain, dtype=float), self.shape))
+        object.__setattr__(self, "magnitude_bits", np.broadcast_to(np.asarray(self.magnitude_bits, float), self.shape))
+
+    @property
+    def size(self) -> int:
+        return len(self.c1)
+
+    @property
+    def headroom_bits(self) -> float:
+        """log2(q) minus the largest element's magnitude bound: how many bits a further ⊗ may add."""
+        return self.group.log2_q - float(np.max(self.magnitude_bits)) if self.size else self.group.log2_q
+
+    def __mul__(self, other: CipherArray) -> CipherArray:
+        return multiply(self, other)
+
+    def __getitem__(self, key: object) -> CipherArray:
+        """NumPy indexing (ints, slices, index arrays) on the ciphertext array; gains and bounds follow."""
+        index = np.arange(self.size).reshape(self.shape)[key]
+        flat = np.atleast_1d(index).ravel().tolist()
+        return CipherArray(
+            self.group,
+            [self.c1[i] for i in flat],
+            [self.c2[i] for i in flat],
+            np.shape(index),
+            self.gain[key],
+            self.magnitude_bits[key],
+        )
+
+
+def encrypt(
+    pk: PublicKey,
+    values: np.ndarray | float,
+    gain: np.ndarray | float,
+    bound: np.ndarray | float | None = None,
+) -> CipherArray:
+    """Enc(γ x) for every element of ``values``: encode (eq. (1)), then ElGamal with fresh randomness each.
+
+    ``bound`` is the public magnitude bound the product checks rely on (declared physical bounds for
+    signals, max |Φ| for parameters). Without it the values' own maximum is used, which makes that maximum
+    public: pass a declared bound whenever the array leaves the plant side.
+    """
+    x = np.asarray(values, dtype=float)
+    gains = np.broadcast_to(np.asarray(gain, dtype=float), x.shape)
+    if np.any(~np.isfinite(gains)) or np.any(gains <= 0):
+        raise PlaintextOverflowError("a gain must be a positive finite number", "check the gain settings")
+    limit = np.max(np.abs(x)) if bound is None and x.size else bound if bound is not None else 0.0
+    limit = np.broadcast_to(np.asarray(limit, dtype=float), x.shape)
+    if np.any(np.abs(x) > limit):
+        raise PlaintextOverflowError("a value exceeds its declared bound", "raise the bound or check the signal")
+    c1, c2 = pk.encrypt_elements(encode(x, gains, pk.group))
+    return CipherArray(pk.group, c1, c2, x.shape, gains, integer_bound_bits(gains, limit))
+
+
+@lru_cache(maxsize=64)
+def _broadcast_index(shape_a: tuple[int, ...], shape_b: tuple[int, ...]) -> tuple[tuple[int, ...], list, list]:
+    ia, ib = np.broadcast_arrays(np.arange(int(np.prod(shape_a))).reshape(shape_a),
+                                 np.arange(int(np.prod(shape_b))).reshape(shape_b))
+    return ia.shape, ia.ravel().tolist(), ib.ravel().tolist()
+
+
+def multiply(a: CipherArray, b: CipherArray) -> CipherArray:
+    """a ⊗ b: component-wise product mod p, broadcasting as NumPy; Dec(a ⊗ b) = Dec(a) Dec(b) mod p.
+
+    Refuses (PlaintextOverflowError) when the product's magnitude bound reaches q, where decoding would fail.
+    """
+    if a.group.p != b.group.p:
+        raise CiphertextError("cannot multiply ciphertexts of different groups", "use one key for both")
+    try:
+        shape, ia, ib = _broadcast_index(a.shape, b.shape)
+    except ValueError:
+        raise ValueError(f"shapes {a.shape} and {b.shape} do not broadcast") from None
+    bits = a.magnitude_bits + b.magnitude_bits
+    if bits.size and float(np.max(bits)) >= a.group.log2_q:
+        raise PlaintextOverflowError(
+            f"the product needs up to {float(np.max(bits)):.1f} bits but the plaintext space has "
+            f"{a.group.log2_q:.1f}",
+            "lower the gains or the bounds, or use a larger key",
+        )
+    p = a.group.p
+    a1, a2, b1, b2 = a.c1, a.c2, b.c1, b.c2
+    return CipherArray(
+        a.group,
+        [a1[i] * b1[j] % p for i, j in zip(ia, ib)],
+        [a2[i] * b2[j] % p for i, j in zip(ia, ib)],
+        shape,
+        a.gain * b.gain,
+        bits,
+    )
+
+
+def concatenate(arrays: list[CipherArray]) -> CipherArray:
+    """Join 1-d CipherArrays end to end (e.g. ξ = [x; v] from parts with different gains)."""
+    if not arrays or any(len(a.shape) != 1 or a.group.p != arrays[0].group.p for a in arrays):
+        raise ValueError("concatenate takes a non-empty list of 1-d CipherArrays of one group")
+    return CipherArray(
+        arrays[0].group,
+        [c for a in arrays for c in a.c1],
+        [c for a in arrays for c in a.c2],
+        (sum(a.size for a in arrays),),
+        np.concatenate([a.gain for a in arrays]),
+        np.concatenate([a.magnitude_bits for a in arrays]),
+    )
+
+
+def check_ciphertexts(group: Group, c1: list[mpz], c2: list[mpz]) -> None:
+    """Reject ciphertexts from outside that are not pairs of elements of G (0 < c < p, Jacobi symbol 1)."""
+    p, jacobi = group.p, gmpy2.jacobi
+    for n, (a, b) in enumerate(zip(c1, c2)):
+        if not (0 < a < p and 0 < b < p):
+            raise CiphertextError(f"ciphertext {n} is out of range (not 0 < c < p)", "the data is corrupt")
+        if jacobi(a, p) != 1 or jacobi(b, p) != 1:
+            raise CiphertextError(f"ciphertext {n} is not in the quadratic-residue subgroup", "the data is corrupt")
+
+
+def _require_secret(sk: object) -> SecretKey:
+    if not isinstance(sk, SecretKey):
+        raise TypeError("decryption needs a SecretKey; a public key cannot decrypt")
+    return sk
+
+
+def decrypt(sk: SecretKey, ct: CipherArray) -> np.ndarray:
+    """Dec then decode (eq. (2)), each element with its own gain; returns floats of ``ct.shape``."""
+    key = _require_secret(sk)
+    if ct.group.p != key.public.group.p:
+        raise CiphertextError("the ciphertexts belong to another key's group", "use the matching secret key")
+    return decode(key.decrypt_elements(ct.c1, ct.c2), ct.gain, ct.group, ct.shape)
+
+
+def dec_plus(sk: SecretKey, products: CipherArray) -> np.ndarray:
+    """Dec+ = f+ ∘ Dec (the paper's eq. (10)): decrypt and decode every product with its own gain, then sum
+    each row. For Enc(Φ) ⊗ Enc(ξ) this is Φ ξ, whatever gains the columns of ξ carry."""
+    return decrypt(sk, products).sum(axis=-1)

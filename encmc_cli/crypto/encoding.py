@@ -1,0 +1,73 @@
+"""Fixed-point encoding of real numbers onto G (the paper's eq. (1) and (2)).
+
+Encoder: k = round(γ x); m = k mod p (negatives become p - |k|); then the nearest element of G, because only
+subgroup elements may be encrypted. Decoder: m' = m if m <= q else m - p; x~ = m' / γ.
+
+The nearest-element step moves k by a few units, so the round trip errs by a few units of 1/γ (not 1/(2γ)).
+Products of encodings carry the product of the gains; they decode correctly only while |k_a k_b| < q, which is
+why every encoded array is given a magnitude bound and :func:`headroom_bits` reports what is left.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import gmpy2
+import numpy as np
+from gmpy2 import mpz
+
+from encmc_cli.crypto.groups import Group
+from encmc_cli.errors import PlaintextOverflowError
+
+#: How far the nearest-element search may walk from k. A run of this many consecutive non-residues has
+#: probability about 2^-256, so reaching it means something is badly wrong (e.g. p is not prime).
+MAX_SHIFT = 256
+
+
+def _nearest_element(m: mpz, p: mpz) -> mpz:
+    """The element of G closest to m (mod p), trying m, m+1, m-1, m+2, ... in that order."""
+    jacobi = gmpy2.jacobi
+    for d in range(MAX_SHIFT + 1):
+        for cand in ((m + d) % p, (m - d) % p) if d else (m,):
+            if jacobi(cand, p) == 1:
+                return cand
+    raise PlaintextOverflowError(f"no subgroup element within {MAX_SHIFT} of {m}", "the group is not a safe prime")
+
+
+def integer_bound_bits(gain: np.ndarray, bound: np.ndarray) -> np.ndarray:
+    """log2 of an upper bound on |k| for values |x| <= bound encoded with ``gain`` (rounding and search included)."""
+    return np.log2(np.abs(gain) * np.abs(bound) + (MAX_SHIFT + 1))
+
+
+def encode(values: np.ndarray, gain: np.ndarray, group: Group) -> list[mpz]:
+    """Eq. (1): real values (any shape) to elements of G, flat in C order; ``gain`` broadcasts against values."""
+    x = np.asarray(values, dtype=float)
+    scaled = np.broadcast_to(np.asarray(gain, dtype=float), x.shape) * x
+    if not np.all(np.isfinite(scaled)):
+        raise PlaintextOverflowError("cannot encode a value that is NaN or infinite", "check the input signal")
+    largest = float(np.max(np.abs(scaled))) if scaled.size else 0.0
+    if int(largest) >= group.q // 2:
+        raise PlaintextOverflowError(
+            f"a value times its gain ({largest:.3g}) does not fit in the plaintext space "
+            f"(|k| < q/2 ~ 2^{group.log2_q - 1:.0f})",
+            "lower the gain or use a larger key",
+        )
+    p = group.p
+    return [_nearest_element(mpz(int(k)) % p, p) for k in np.rint(scaled).ravel().tolist()]
+
+
+def decode(elements: Iterable[mpz], gain: np.ndarray, group: Group, shape: tuple[int, ...]) -> np.ndarray:
+    """Eq. (2): elements of Z_p back to reals, each divided by its own gain (``gain`` broadcasts to ``shape``)."""
+    p, q = group.p, group.q
+    k = np.array([float(m) if m <= q else float(m - p) for m in elements], dtype=float).reshape(shape)
+    return k / np.broadcast_to(np.asarray(gain, dtype=float), shape)
+
+
+def headroom_bits(group: Group, factors: Iterable[tuple[float, float]]) -> float:
+    """Bits left in the plaintext space for a product of encodings, each factor given as (gain, bound).
+
+    A product decodes correctly while |k_1 k_2 ...| < q; the result is log2(q) - Σ log2(bound on |k_i|).
+    Negative means the product can overflow and must be refused.
+    """
+    used = sum(float(integer_bound_bits(np.float64(g), np.float64(b))) for g, b in factors)
+    return group.log2_q - used

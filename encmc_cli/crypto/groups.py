@@ -1,0 +1,184 @@
+"""Safe-prime groups: the RFC 7919 named groups and fresh safe primes.
+
+All arithmetic happens in G, the subgroup of quadratic residues modulo a safe prime p = 2q + 1 (order q, prime).
+Restricting plaintexts and ciphertexts to G is what makes ElGamal semantically secure here: an element outside G
+would leak its Legendre symbol.
+
+Fresh safe primes are searched with a sieve on q and 2q + 1 together (both must be free of small factors), then
+confirmed with gmpy2's Miller-Rabin tests; this makes a fresh 1024-bit prime a matter of seconds. No existing
+package offers this for the QR-subgroup setting with validation, which is why it is written here.
+"""
+
+from __future__ import annotations
+
+import math
+import secrets
+from dataclasses import dataclass
+
+import gmpy2
+import numpy as np
+from gmpy2 import mpz
+
+from encmc_cli.errors import EncmcError
+
+#: RFC 7919 appendix A primes, as printed there (and as OpenSSL ships them). tests/test_groups.py re-derives
+#: each from its defining formula p = 2^b - 2^(b-64) + (floor(2^(b-130) e) + X) 2^64 - 1.
+_RFC7919_HEX: dict[str, tuple[str, ...]] = {
+    "ffdhe2048": (
+        "FFFFFFFFFFFFFFFFADF85458A2BB4A9AAFDC5620273D3CF1D8B9C583CE2D3695"
+        "A9E13641146433FBCC939DCE249B3EF97D2FE363630C75D8F681B202AEC4617A"
+        "D3DF1ED5D5FD65612433F51F5F066ED0856365553DED1AF3B557135E7F57C935"
+        "984F0C70E0E68B77E2A689DAF3EFE8721DF158A136ADE73530ACCA4F483A797A"
+        "BC0AB182B324FB61D108A94BB2C8E3FBB96ADAB760D7F4681D4F42A3DE394DF4"
+        "AE56EDE76372BB190B07A7C8EE0A6D709E02FCE1CDF7E2ECC03404CD28342F61"
+        "9172FE9CE98583FF8E4F1232EEF28183C3FE3B1B4C6FAD733BB5FCBC2EC22005"
+        "C58EF1837D1683B2C6F34A26C1B2EFFA886B423861285C97FFFFFFFFFFFFFFFF"
+    ),
+    "ffdhe3072": (
+        "FFFFFFFFFFFFFFFFADF85458A2BB4A9AAFDC5620273D3CF1D8B9C583CE2D3695"
+        "A9E13641146433FBCC939DCE249B3EF97D2FE363630C75D8F681B202AEC4617A"
+        "D3DF1ED5D5FD65612433F51F5F066ED0856365553DED1AF3B557135E7F57C935"
+        "984F0C70E0E68B77E2A689DAF3EFE8721DF158A136ADE73530ACCA4F483A797A"
+        "BC0AB182B324FB61D108A94BB2C8E3FBB96ADAB760D7F4681D4F42A3DE394DF4"
+        "AE56EDE76372BB190B07A7C8EE0A6D709E02FCE1CDF7E2ECC03404CD28342F61"
+        "9172FE9CE98583FF8E4F1232EEF28183C3FE3B1B4C6FAD733BB5FCBC2EC22005"
+        "C58EF1837D1683B2C6F34A26C1B2EFFA886B4238611FCFDCDE355B3B6519035B"
+        "BC34F4DEF99C023861B46FC9D6E6C9077AD91D2691F7F7EE598CB0FAC186D91C"
+        "AEFE130985139270B4130C93BC437944F4FD4452E2D74DD364F2E21E71F54BFF"
+        "5CAE82AB9C9DF69EE86D2BC522363A0DABC521979B0DEADA1DBF9A42D5C4484E"
+        "0ABCD06BFA53DDEF3C1B20EE3FD59D7C25E41D2B66C62E37FFFFFFFFFFFFFFFF"
+    ),
+    "ffdhe4096": (
+        "FFFFFFFFFFFFFFFFADF85458A2BB4A9AAFDC5620273D3CF1D8B9C583CE2D3695"
+        "A9E13641146433FBCC939DCE249B3EF97D2FE363630C75D8F681B202AEC4617A"
+        "D3DF1ED5D5FD65612433F51F5F066ED0856365553DED1AF3B557135E7F57C935"
+        "984F0C70E0E68B77E2A689DAF3EFE8721DF158A136ADE73530ACCA4F483A797A"
+        "BC0AB182B324FB61D108A94BB2C8E3FBB96ADAB760D7F4681D4F42A3DE394DF4"
+        "AE56EDE76372BB190B07A7C8EE0A6D709E02FCE1CDF7E2ECC03404CD28342F61"
+        "9172FE9CE98583FF8E4F1232EEF28183C3FE3B1B4C6FAD733BB5FCBC2EC22005"
+        "C58EF1837D1683B2C6F34A26C1B2EFFA886B4238611FCFDCDE355B3B6519035B"
+        "BC34F4DEF99C023861B46FC9D6E6C9077AD91D2691F7F7EE598CB0FAC186D91C"
+        "AEFE130985139270B4130C93BC437944F4FD4452E2D74DD364F2E21E71F54BFF"
+        "5CAE82AB9C9DF69EE86D2BC522363A0DABC521979B0DEADA1DBF9A42D5C4484E"
+        "0ABCD06BFA53DDEF3C1B20EE3FD59D7C25E41D2B669E1EF16E6F52C3164DF4FB"
+        "7930E9E4E58857B6AC7D5F42D69F6D187763CF1D5503400487F55BA57E31CC7A"
+        "7135C886EFB4318AED6A1E012D9E6832A907600A918130C46DC778F971AD0038"
+        "092999A333CB8B7A1A1DB93D7140003C2A4ECEA9F98D0ACC0A8291CDCEC97DCF"
+        "8EC9B55A7F88A46B4DB5A851F44182E1C68A007E5E655F6AFFFFFFFFFFFFFFFF"
+    ),
+}
+
+NAMED_GROUPS: tuple[str, ...] = tuple(_RFC7919_HEX)
+
+#: Miller-Rabin rounds for accepting a prime we did not take from a standard.
+_MR_ROUNDS = 40
+
+#: Primes below this bound are sieved out of q and 2q + 1 before any Miller-Rabin test.
+_SIEVE_BOUND = 1 << 16
+
+#: Smallest modulus we generate; below this the plaintext space cannot hold a useful product.
+MIN_FRESH_BITS = 64
+
+
+@dataclass(frozen=True)
+class Group:
+    """The QR subgroup G of Z_p^* for a safe prime p = 2q + 1, with generator g of G."""
+
+    name: str
+    p: mpz
+    q: mpz
+    g: mpz
+
+    @property
+    def bits(self) -> int:
+        """Bit length of p (the "key size")."""
+        return int(self.p.bit_length())
+
+    @property
+    def log2_q(self) -> float:
+        """log2(q): the plaintext space's size in bits, for headroom arithmetic (exact for big q, unlike float)."""
+        return math.log2(int(self.q))
+
+    def contains(self, x: int) -> bool:
+        """Membership in G: 0 < x < p and Legendre symbol (x/p) = 1 (a Jacobi symbol, not an exponentiation)."""
+        return 0 < x < self.p and gmpy2.jacobi(x, self.p) == 1
+
+
+def _named_prime(name: str) -> mpz:
+    return mpz("".join(_RFC7919_HEX[name]), 16)
+
+
+def named_group(name: str) -> Group:
+    """The RFC 7919 group ``name`` (ffdhe2048, ffdhe3072, ffdhe4096) with g = 2.
+
+    These primes are = 7 (mod 8), so 2 is a quadratic residue and generates G (q is prime).
+    """
+    if name not in _RFC7919_HEX:
+        raise EncmcError(f"unknown group '{name}'", f"use one of {', '.join(NAMED_GROUPS)} or 'fresh'")
+    p = _named_prime(name)
+    return Group(name=name, p=p, q=(p - 1) // 2, g=mpz(2))
+
+
+def _small_primes(bound: int) -> np.ndarray:
+    sieve = np.ones(bound, dtype=bool)
+    sieve[:2] = False
+    for i in range(2, int(bound**0.5) + 1):
+        if sieve[i]:
+            sieve[i * i :: i] = False
+    return np.flatnonzero(sieve)[1:]  # odd primes only: q is odd by construction
+
+
+_SMALL_PRIMES = _small_primes(_SIEVE_BOUND)
+
+
+def _sieve_window(q0: int, width: int) -> np.ndarray:
+    """Offsets i in [0, width) for which neither q0 + 2i nor 2(q0 + 2i) + 1 has an odd prime factor < bound.
+
+    q0 + 2i = 0 (mod r)  <=>  i = -q0 / 2 (mod r);  2(q0 + 2i) + 1 = 0 (mod r)  <=>  i = -(2 q0 + 1) / 4 (mod r).
+    """
+    alive = np.ones(width, dtype=bool)
+    for r in _SMALL_PRIMES.tolist():
+        q_mod = q0 % r
+        inv2 = (r + 1) // 2
+        inv4 = inv2 * inv2 % r
+        alive[(-q_mod * inv2) % r :: r] = False
+        alive[(-(2 * q_mod + 1) * inv4) % r :: r] = False
+    return np.flatnonzero(alive)
+
+
+def fresh_group(bits: int) -> Group:
+    """A new safe prime p of exactly ``bits`` bits and its QR subgroup, generator g = 4 (a square, != 1)."""
+    if bits < MIN_FRESH_BITS:
+        raise EncmcError(f"a fresh group needs at least {MIN_FRESH_BITS} bits, got {bits}", "use --bits 64 or more")
+    width = 1 << 16
+    while True:
+        # q has bits-1 bits with its top bit set, so p = 2q + 1 has exactly `bits` bits; q odd.
+        q0 = secrets.randbits(bits - 1) | (1 << (bits - 2)) | 1
+        for i in _sieve_window(q0, width).tolist():
+            q = mpz(q0 + 2 * i)
+            if q.bit_length() != bits - 1:
+                break
+            p = 2 * q + 1
+            # One cheap round on each first; the expensive confirmation only on the rare survivor.
+            if gmpy2.is_prime(q, 1) and gmpy2.is_prime(p, 1):
+                if gmpy2.is_prime(q, _MR_ROUNDS) and gmpy2.is_prime(p, _MR_ROUNDS):
+                    return Group(name="fresh", p=p, q=q, g=mpz(4))
+
+
+def group_from_integers(name: str, p: int, g: int) -> Group:
+    """Validate (name, p, g) as they come from a file: p a safe prime (by table for named groups), g in G."""
+    p = mpz(p)
+    if name in _RFC7919_HEX:
+        if p != _named_prime(name):
+            raise EncmcError(f"p is not the prime of group {name}", "the file was altered or names the wrong group")
+    elif name == "fresh":
+        if p.bit_length() < MIN_FRESH_BITS or not gmpy2.is_prime(p, _MR_ROUNDS):
+            raise EncmcError("p is not a prime of at least 64 bits", "regenerate the key with 'encmc keygen'")
+        if not gmpy2.is_prime((p - 1) // 2, _MR_ROUNDS):
+            raise EncmcError("p is not a safe prime ((p-1)/2 is not prime)", "regenerate the key with 'encmc keygen'")
+    else:
+        raise EncmcError(f"unknown group '{name}'", f"expected one of {', '.join(NAMED_GROUPS)} or 'fresh'")
+    group = Group(name=name, p=p, q=(p - 1) // 2, g=mpz(g))
+    if not group.contains(group.g) or group.g == 1:
+        raise EncmcError("g is not a generator of the quadratic-residue subgroup", "the file is corrupt")
+    return group

@@ -1,0 +1,278 @@
+"""ElGamal key pairs and their files.
+
+A :class:`PublicKey` can encrypt and nothing more; only a :class:`SecretKey` can decrypt. The controller and
+memory sides of encmc are given public keys (or nothing at all: ⊗ needs only p), so they cannot reach s.
+
+Key files are JSON (format ``encmc-key``, version 1); integers are hex strings "0x...". The secret file is
+written with mode 0600 and never contains anything the public file lacks except ``s``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import secrets
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gmpy2
+from gmpy2 import mpz
+
+from encmc_cli.crypto.groups import Group, fresh_group, group_from_integers, named_group
+from encmc_cli.errors import EncmcError, KeyFileError
+
+KEY_FORMAT = "encmc-key"
+KEY_VERSION = 1
+#: Below this modulus size a key is for reproducing the paper only (NIST SP 800-57: 2048 bits = 112-bit security).
+SECURE_BITS = 2048
+
+#: NIST SP 800-57 part 1, table 2: finite-field modulus size -> security level in bits.
+_SECURITY_LEVELS = ((15360, 256), (7680, 192), (3072, 128), (2048, 112), (1024, 80))
+
+
+def security_level(bits: int) -> int:
+    """Security level (bits) of a safe-prime group of modulus size ``bits``; 0 below 1024 bits."""
+    for size, level in _SECURITY_LEVELS:
+        if bits >= size:
+            return level
+    return 0
+
+
+def short_exponent_bits(group: Group) -> int:
+    """Exponent length for s and r: twice the security level (NIST SP 800-56A rev. 3, safe-prime groups).
+
+    Below 1024 bits there is no security level to speak of and the full length of q is used.
+    """
+    level = security_level(group.bits)
+    full = int(group.q.bit_length())
+    return min(full, 2 * level) if level else full
+
+
+@dataclass(frozen=True)
+class PublicKey:
+    """(G, g, h = g^s) and the exponent length used for the encryption randomness r."""
+
+    group: Group
+    h: mpz
+    exponent_bits: int
+
+    @property
+    def fingerprint(self) -> str:
+        """SHA-256 over the canonical encoding of (p, g, h), hex: what archives and secret keys are matched by."""
+        digest = hashlib.sha256(b"encmc-public-key-v1")
+        for x in (self.group.p, self.group.g, self.h):
+            raw = int(x).to_bytes((int(x).bit_length() + 7) // 8, "big")
+            digest.update(len(raw).to_bytes(4, "big") + raw)
+        return digest.hexdigest()
+
+    def random_exponent(self) -> mpz:
+        """Fresh encryption randomness r in [1, 2^exponent_bits) (or [1, q) for full-length exponents)."""
+        if self.exponent_bits >= self.group.q.bit_length():
+            return mpz(secrets.randbelow(int(self.group.q) - 1) + 1)
+        return mpz(secrets.randbits(self.exponent_bits) | 1)
+
+    def encrypt_elements(self, elements: list[mpz]) -> tuple[list[mpz], list[mpz]]:
+        """Enc(m; r) = (g^r, m h^r) for each element m of G, each with fresh randomness r."""
+        p, g, h = self.group.p, self.group.g, self.h
+        powmod = gmpy2.powmod
+        c1: list[mpz] = []
+        c2: list[mpz] = []
+        for m in elements:
+            r = self.random_exponent()
+            c1.append(powmod(g, r, p))
+            c2.append(m * powmod(h, r, p) % p)
+        return c1, c2
+
+
+@dataclass(frozen=True)
+class SecretKey:
+    """The secret exponent s with its public key. Only this type has :meth:`decrypt_elements`."""
+
+    public: PublicKey
+    s: mpz = field(repr=False)
+
+    def __repr__(self) -> str:  # never print s, not even by accident in a log
+        return f"SecretKey(fingerprint={self.public.fingerprint[:16]}…)"
+
+    def decrypt_elements(self, c1: list[mpz], c2: list[mpz]) -> list[mpz]:
+        """Dec(c1, c2) = c2 · c1^(-s) mod p for each pair; returns group elements (not yet decoded)."""
+        p, s = self.public.group.p, self.s
+        powmod, invert = gmpy2.powmod, gmpy2.invert
+        # c1^(-s) = (c1^s)^(-1): with a short s this costs far less than c1^(q - s).
+        return [b * invert(powmod(a, s, p), p) % p for a, b in zip(c1, c2)]
+
+
+def generate(bits: int, group_name: str | None = None, short_exponents: bool = True) -> SecretKey:
+    """Gen(λ): a key pair over ``group_name`` (default: named group for >= 2048 bits, fresh below)."""
+    if group_name is None:
+        group_name = f"ffdhe{bits}" if bits in (2048, 3072, 4096) else "fresh"
+    group = fresh_group(bits) if group_name == "fresh" else named_group(group_name)
+    if group.bits != bits:
+        raise KeyFileError(f"group {group_name} has {group.bits} bits, not {bits}", "drop --bits or --group")
+    exponent_bits = short_exponent_bits(group) if short_exponents else int(group.q.bit_length())
+    while True:
+        s = mpz(secrets.randbits(exponent_bits))
+        if 1 < s < group.q:
+            break
+    h = gmpy2.powmod(group.g, s, group.p)
+    return SecretKey(PublicKey(group, h, exponent_bits), s)
+
+
+# ---------------------------------------------------------------------------------------------- key files
+
+
+def key_paths(prefix: str | os.PathLike[str]) -> tuple[Path, Path]:
+    """``PREFIX.pub`` and ``PREFIX.key``; a prefix given with either suffix is accepted."""
+    prefix = Path(prefix)
+    if prefix.suffix in (".pub", ".key"):
+        prefix = prefix.with_suffix("")
+    return prefix.with_name(prefix.name + ".pub"), prefix.with_name(prefix.name + ".key")
+
+
+def resolve_key_file(path: str | os.PathLike[str], suffix: str) -> Path:
+    """A key file as the user named it: the path itself if it exists, else ``PATH + suffix`` (a PREFIX)."""
+    path = Path(path)
+    with_suffix = path.with_name(path.name + suffix)
+    return with_suffix if not path.exists() and with_suffix.exists() else path
+
+
+def _public_fields(pk: PublicKey, kind: str) -> dict[str, Any]:
+    g = pk.group
+    return {
+        "format": KEY_FORMAT,
+        "version": KEY_VERSION,
+        "kind": kind,
+        "group": g.name,
+        "bits": g.bits,
+        "p": hex(g.p),
+        "q": hex(g.q),
+        "g": hex(g.g),
+        "h": hex(pk.h),
+        "exponent_bits": pk.exponent_bits,
+        "fingerprint": pk.fingerprint,
+    }
+
+
+def _write_atomic(path: Path, text: str, mode: int, force: bool) -> None:
+    """Write via a temporary file in the same folder (created with ``mode``), then move it into place."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(fd, mode)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        if force:
+            os.replace(tmp, path)
+        else:
+            os.link(tmp, path)  # fails if path exists: no window in which another file is clobbered
+            os.unlink(tmp)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = False) -> tuple[Path, Path]:
+    """Write ``PREFIX.pub`` (0644) and ``PREFIX.key`` (0600). Refuses to overwrite unless ``force``."""
+    pub_path, key_path = key_paths(prefix)
+    if not pub_path.parent.is_dir():
+        raise KeyFileError(f"folder {pub_path.parent} does not exist", "create it or choose another --out")
+    if not force:
+        for path in (pub_path, key_path):
+            if path.exists():
+                raise KeyFileError(f"{path} already exists", "use --force to overwrite it or choose another --out")
+    secret_fields = _public_fields(sk.public, "secret")
+    secret_fields["s"] = hex(sk.s)
+    try:
+        _write_atomic(key_path, json.dumps(secret_fields, indent=2) + "\n", 0o600, force)
+        _write_atomic(pub_path, json.dumps(_public_fields(sk.public, "public"), indent=2) + "\n", 0o644, force)
+    except FileExistsError as exc:
+        raise KeyFileError(f"{exc.filename or key_path} already exists", "use --force to overwrite it") from None
+    except OSError as exc:
+        raise KeyFileError(f"cannot write key files at {prefix}: {exc.strerror}", "check the folder") from None
+    return pub_path, key_path
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise KeyFileError(f"key file {path} does not exist", "check the path or run 'encmc keygen'") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise KeyFileError(f"cannot read key file {path}: {exc}", "check the path and its permissions") from None
+    try:
+        data = json.loads(text)
+    except (json.JSONDecodeError, RecursionError):
+        raise KeyFileError(f"{path} is not a JSON key file", "pass a file written by 'encmc keygen'") from None
+    if not isinstance(data, dict) or data.get("format") != KEY_FORMAT:
+        raise KeyFileError(f"{path} is not an encmc key file", "pass a file written by 'encmc keygen'")
+    if data.get("version") != KEY_VERSION:
+        raise KeyFileError(
+            f"{path} has key format version {data.get('version')!r}; this encmc reads version {KEY_VERSION}",
+            "upgrade encmc or regenerate the key",
+        )
+    return data
+
+
+def _hex_field(data: dict[str, Any], name: str, path: Path) -> mpz:
+    value = data.get(name)
+    if not isinstance(value, str) or not value.startswith("0x"):
+        raise KeyFileError(f"{path}: field '{name}' is missing or not a hex string \"0x...\"", "the file is corrupt")
+    try:
+        return mpz(value[2:], 16)
+    except ValueError:
+        raise KeyFileError(f"{path}: field '{name}' is not valid hex", "the file is corrupt") from None
+
+
+def _parse_public(data: dict[str, Any], path: Path) -> PublicKey:
+    p, q, g, h = (_hex_field(data, n, path) for n in ("p", "q", "g", "h"))
+    name = data.get("group")
+    if not isinstance(name, str):
+        raise KeyFileError(f"{path}: field 'group' is missing", "the file is corrupt")
+    try:
+        group = group_from_integers(name, p, g)
+    except EncmcError as exc:  # say which file is wrong
+        raise KeyFileError(f"{path}: {exc.what}", exc.fix) from None
+    if q != group.q:
+        raise KeyFileError(f"{path}: q is not (p - 1) / 2", "the file is corrupt")
+    if not group.contains(h) or h == 1:
+        raise KeyFileError(f"{path}: h is not in the quadratic-residue subgroup", "the file is corrupt")
+    exponent_bits = data.get("exponent_bits")
+    if not isinstance(exponent_bits, int) or isinstance(exponent_bits, bool) or not (
+        short_exponent_bits(group) <= exponent_bits <= q.bit_length()
+    ):
+        raise KeyFileError(f"{path}: field 'exponent_bits' is missing or out of range", "the file is corrupt")
+    pk = PublicKey(group, h, exponent_bits)
+    if data.get("fingerprint") != pk.fingerprint:
+        raise KeyFileError(f"{path}: the fingerprint does not match the key", "the file is corrupt or was edited")
+    return pk
+
+
+def load_public_key(path: str | os.PathLike[str]) -> PublicKey:
+    """Read and validate a public key; a secret key file is accepted too (its public part is used)."""
+    path = Path(path)
+    data = _read_json(path)
+    if data.get("kind") not in ("public", "secret"):
+        raise KeyFileError(f"{path}: field 'kind' must be 'public' or 'secret'", "the file is corrupt")
+    return _parse_public(data, path)
+
+
+def load_secret_key(path: str | os.PathLike[str]) -> SecretKey:
+    """Read and validate a secret key: its public part as in :func:`load_public_key`, and h = g^s."""
+    path = Path(path)
+    data = _read_json(path)
+    if data.get("kind") == "public":
+        raise KeyFileError(f"{path} is a public key; this needs the secret key", "pass the .key file")
+    if data.get("kind") != "secret":
+        raise KeyFileError(f"{path}: field 'kind' must be 'secret'", "the file is corrupt")
+    pk = _parse_public(data, path)
+    s = _hex_field(data, "s", path)
+    if not (1 < s < pk.group.q) or s.bit_length() > pk.exponent_bits:
+        raise KeyFileError(f"{path}: s is out of range", "the file is corrupt")
+    if gmpy2.powmod(pk.group.g, s, pk.group.p) != pk.h:
+        raise KeyFileError(f"{path}: s does not match h (h != g^s)", "the file is corrupt or mixes two keys")
+    return SecretKey(pk, s)

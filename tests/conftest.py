@@ -1,0 +1,56 @@
+"""Shared fixtures: real keys, generated at test time (no key material is committed)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, settings
+
+from encmc_cli.crypto import keys
+
+settings.register_profile(
+    "ci", max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+settings.register_profile("dev", max_examples=60, deadline=None,
+                          suppress_health_check=[HealthCheck.function_scoped_fixture])
+settings.load_profile("ci" if os.environ.get("CI") else "dev")
+
+
+@pytest.fixture(scope="session")
+def sk128() -> keys.SecretKey:
+    """A fresh 128-bit key: the paper's setting."""
+    return keys.generate(128)
+
+
+@pytest.fixture(scope="session")
+def sk2048() -> keys.SecretKey:
+    """An ffdhe2048 key with short exponents: the secure default."""
+    return keys.generate(2048)
+
+
+@pytest.fixture(params=[128, 2048], ids=["128bit", "2048bit"])
+def sk(request: pytest.FixtureRequest, sk128: keys.SecretKey, sk2048: keys.SecretKey) -> keys.SecretKey:
+    return sk128 if request.param == 128 else sk2048
+
+
+def run_encmc(*args: str, cwd: Path | None = None, env: dict[str, str] | None = None,
+              timeout: float = 600) -> subprocess.CompletedProcess[str]:
+    """Run the installed console command as a user would (a real process, real files)."""
+    exe = Path(sys.executable).with_name("encmc")
+    command = [str(exe)] if exe.exists() else [sys.executable, "-m", "encmc_cli"]
+    return subprocess.run([*command, *args], cwd=cwd, env={**os.environ, **(env or {})}, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess[str], *needles: str) -> None:
+    """A user error: non-zero exit, no traceback, one 'error:' line that says what is wrong."""
+    assert proc.returncode != 0, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1, proc.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]

@@ -1,0 +1,66 @@
+"""`encmc keygen`, `encmc selfcheck`, `--version` and `--help`, run as a user runs them."""
+
+from __future__ import annotations
+
+import json
+import stat
+from pathlib import Path
+
+from conftest import assert_one_line_error, run_encmc
+
+from encmc_cli import __version__
+from encmc_cli.crypto import keys
+
+
+def test_version_and_help() -> None:
+    assert run_encmc("--version").stdout.strip() == f"encmc {__version__}"
+    proc = run_encmc("--help")
+    assert proc.returncode == 0 and "keygen" in proc.stdout
+
+
+def test_keygen_paper_setting_warns_and_writes_0600(tmp_path: Path) -> None:
+    proc = run_encmc("keygen", "--bits", "128", "--out", str(tmp_path / "paper"))
+    assert proc.returncode == 0, proc.stderr
+    assert "warning" in proc.stderr and "reproducing the paper only" in proc.stderr
+    sk = keys.load_secret_key(tmp_path / "paper.key")
+    assert sk.public.group.bits == 128 and sk.public.group.name == "fresh"
+    assert sk.public.fingerprint in proc.stdout
+    assert stat.S_IMODE((tmp_path / "paper.key").stat().st_mode) == 0o600
+    assert hex(sk.s) not in proc.stdout + proc.stderr
+
+
+def test_keygen_default_is_named_group_without_warning(tmp_path: Path) -> None:
+    proc = run_encmc("keygen", "--out", str(tmp_path / "k"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["group"] == "ffdhe2048" and result["bits"] == 2048 and "warning" not in proc.stderr
+    assert result["fingerprint"] == keys.load_public_key(tmp_path / "k.pub").fingerprint
+
+
+def test_keygen_refuses_to_overwrite(tmp_path: Path) -> None:
+    assert run_encmc("keygen", "--bits", "128", "--out", str(tmp_path / "k")).returncode == 0
+    before = (tmp_path / "k.key").read_bytes()
+    assert_one_line_error(run_encmc("keygen", "--bits", "128", "--out", str(tmp_path / "k")),
+                          "already exists", "--force")
+    assert (tmp_path / "k.key").read_bytes() == before
+    assert run_encmc("keygen", "--bits", "128", "--out", str(tmp_path / "k"), "--force").returncode == 0
+    assert (tmp_path / "k.key").read_bytes() != before
+
+
+def test_keygen_bad_arguments(tmp_path: Path) -> None:
+    assert_one_line_error(run_encmc("keygen", "--bits", "16", "--out", str(tmp_path / "k")), "--bits 16")
+    assert_one_line_error(run_encmc("keygen", "--bits", "3072", "--group", "ffdhe2048", "--out",
+                                    str(tmp_path / "k")), "2048 bits, not 3072")
+    assert_one_line_error(run_encmc("keygen", "--out", str(tmp_path / "missing" / "k")), "does not exist")
+    assert not list(tmp_path.iterdir())
+    assert run_encmc("keygen", "--group", "nonsense").returncode == 2
+
+
+def test_selfcheck_passes_on_a_good_key_and_refuses_a_bad_one(tmp_path: Path) -> None:
+    assert run_encmc("keygen", "--bits", "128", "--out", str(tmp_path / "k")).returncode == 0
+    proc = run_encmc("selfcheck", "--key", str(tmp_path / "k.key"), "--json", "--trials", "3")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["ok"] is True
+    assert_one_line_error(run_encmc("selfcheck", "--key", str(tmp_path / "k.pub")), "is a public key")
+    (tmp_path / "bad.key").write_text("{}")
+    assert_one_line_error(run_encmc("selfcheck", "--key", str(tmp_path / "bad.key")), "not an encmc key file")

@@ -1,0 +1,149 @@
+"""ElGamal over the QR subgroup: Enc/Dec, ⊗, Dec+, ciphertext checks, and overflow refusal."""
+
+from __future__ import annotations
+
+import gmpy2
+import numpy as np
+import pytest
+from gmpy2 import mpz
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from encmc_cli.crypto import elgamal
+from encmc_cli.crypto.elgamal import CipherArray, check_ciphertexts, concatenate, dec_plus, decrypt, encrypt
+from encmc_cli.errors import CiphertextError, PlaintextOverflowError
+
+SHIFT = 16.5  # rounding plus nearest-element shift, in units of 1/γ (see test_encoding)
+
+
+def _element(sk, x: int) -> mpz:
+    p = sk.public.group.p
+    return gmpy2.powmod(mpz(x) % (p - 2) + 2, 2, p)  # a square: in G
+
+
+@given(x=st.integers(min_value=0, max_value=2**4000))
+def test_dec_enc_is_identity_on_subgroup_elements(sk, x: int) -> None:
+    m = _element(sk, x)
+    c1, c2 = sk.public.encrypt_elements([m])
+    assert sk.decrypt_elements(c1, c2) == [m]
+
+
+@given(x=st.integers(min_value=0, max_value=2**4000), y=st.integers(min_value=0, max_value=2**4000))
+def test_product_of_ciphertexts_decrypts_to_product(sk, x: int, y: int) -> None:
+    p = sk.public.group.p
+    a, b = _element(sk, x), _element(sk, y)
+    ca, cb = sk.public.encrypt_elements([a]), sk.public.encrypt_elements([b])
+    c1, c2 = [ca[0][0] * cb[0][0] % p], [ca[1][0] * cb[1][0] % p]
+    assert sk.decrypt_elements(c1, c2) == [a * b % p]
+
+
+@given(values=arrays(np.float64, st.tuples(st.integers(1, 4), st.integers(1, 5)),
+                     elements=st.floats(-1e3, 1e3)))
+def test_decrypt_encrypt_round_trip_for_matrices(sk, values: np.ndarray) -> None:
+    ct = encrypt(sk.public, values, 1e6)
+    assert ct.shape == values.shape
+    assert np.all(np.abs(decrypt(sk, ct) - values) <= SHIFT / 1e6)
+    check_ciphertexts(ct.group, ct.c1, ct.c2)  # every component in G
+
+
+def test_scalar_vector_matrix_share_one_api(sk128) -> None:
+    for values in (np.float64(2.5), np.array([1.0, -2.0]), np.ones((2, 3, 2))):
+        ct = encrypt(sk128.public, values, 1e3)
+        assert ct.shape == np.shape(values)
+        assert np.allclose(decrypt(sk128, ct), values, atol=SHIFT / 1e3)
+
+
+def _decplus_bound(phi: np.ndarray, xi: np.ndarray, g_phi: float, g_xi) -> np.ndarray:
+    """|Φ̃ ξ̃ - Φ ξ| per row, from |δΦ| <= SHIFT/γΦ and |δξ| <= SHIFT/γξ (each product, then summed)."""
+    d_phi, d_xi = SHIFT / g_phi, SHIFT / np.asarray(g_xi)
+    return (np.abs(phi) * d_xi + np.abs(xi) * d_phi + d_phi * d_xi).sum(axis=-1)
+
+
+@given(seed=st.integers(0, 2**32 - 1))
+def test_dec_plus_of_phi_times_xi_is_phi_xi(sk, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    phi = rng.uniform(-60, 60, size=(8, 11)) * (rng.random((8, 11)) < 0.6)
+    xi = rng.uniform(-5, 5, size=11)
+    products = encrypt(sk.public, phi, 1e6, bound=60.0) * encrypt(sk.public, xi, 1e6, bound=5.0)
+    assert products.shape == (8, 11)
+    assert np.all(products.gain == 1e12)
+    psi = dec_plus(sk, products)
+    assert psi.shape == (8,)
+    assert np.all(np.abs(psi - phi @ xi) <= _decplus_bound(phi, xi, 1e6, 1e6))
+
+
+def test_dec_plus_mixes_columns_with_different_gains(sk128) -> None:
+    rng = np.random.default_rng(1)
+    phi = rng.uniform(-50, 50, size=(8, 11))
+    xi = rng.uniform(-3, 3, size=11)
+    gains = np.array([1e6] * 6 + [1e9] * 5)  # e.g. five columns that came from a scaled archive
+    enc_xi = concatenate([encrypt(sk128.public, xi[:6], 1e6), encrypt(sk128.public, xi[6:], 1e9)])
+    assert np.array_equal(enc_xi.gain, gains)
+    psi = dec_plus(sk128, encrypt(sk128.public, phi, 1e6) * enc_xi)
+    assert np.all(np.abs(psi - phi @ xi) <= _decplus_bound(phi, xi, 1e6, gains))
+
+
+def test_two_encryptions_of_one_value_differ(sk) -> None:
+    a, b = encrypt(sk.public, np.array([1.0, 1.0]), 1e6), encrypt(sk.public, np.array([1.0]), 1e6)
+    assert len({a.c1[0], a.c1[1], b.c1[0]}) == 3 and len({a.c2[0], a.c2[1], b.c2[0]}) == 3
+
+
+def test_product_that_could_overflow_is_refused(sk128) -> None:
+    big = encrypt(sk128.public, np.array([1e3]), 1e15)  # |k| <= 2^59.8
+    with pytest.raises(PlaintextOverflowError, match="plaintext space"):
+        big * big * big  # 2^179 > q ~ 2^127
+    assert (big * big).headroom_bits > 0
+
+
+def test_declared_bounds_are_enforced_and_used(sk128) -> None:
+    with pytest.raises(PlaintextOverflowError, match="declared bound"):
+        encrypt(sk128.public, np.array([2.0]), 1e6, bound=1.0)
+    ct = encrypt(sk128.public, np.array([0.5]), 1e6, bound=100.0)
+    assert ct.magnitude_bits[0] == pytest.approx(np.log2(1e8 + 257))
+
+
+def test_bad_gains_are_refused(sk128) -> None:
+    for gain in (0.0, -1.0, np.nan, np.inf):
+        with pytest.raises(PlaintextOverflowError, match="gain"):
+            encrypt(sk128.public, np.array([1.0]), gain)
+
+
+def test_check_ciphertexts_rejects_out_of_range_and_non_members(sk128) -> None:
+    group = sk128.public.group
+    ct = encrypt(sk128.public, np.array([1.0, 2.0]), 1e6)
+    check_ciphertexts(group, ct.c1, ct.c2)
+    for c1 in ([ct.c1[0], mpz(0)], [ct.c1[0], group.p], [ct.c1[0], group.p + ct.c1[1]]):
+        with pytest.raises(CiphertextError, match="ciphertext 1 is out of range"):
+            check_ciphertexts(group, c1, ct.c2)
+    with pytest.raises(CiphertextError, match="ciphertext 0 is not in the quadratic-residue subgroup"):
+        check_ciphertexts(group, [group.p - ct.c1[0]], ct.c2[:1])  # -c1 is a non-residue
+
+
+def test_a_public_key_cannot_decrypt(sk128) -> None:
+    ct = encrypt(sk128.public, np.array([1.0]), 1e6)
+    assert not hasattr(sk128.public, "decrypt_elements") and not hasattr(sk128.public, "s")
+    with pytest.raises(TypeError, match="SecretKey"):
+        decrypt(sk128.public, ct)  # type: ignore[arg-type]
+    assert "s=" not in repr(sk128) and hex(sk128.s)[2:] not in repr(sk128)
+
+
+def test_mixing_groups_is_refused(sk128, sk2048) -> None:
+    a = encrypt(sk128.public, np.array([1.0]), 1e3)
+    b = encrypt(sk2048.public, np.array([1.0]), 1e3)
+    with pytest.raises(CiphertextError, match="different groups"):
+        a * b
+    with pytest.raises(CiphertextError, match="another key"):
+        decrypt(sk2048, a)
+
+
+def test_indexing_and_concatenation_keep_gains(sk128) -> None:
+    ct = encrypt(sk128.public, np.arange(12.0).reshape(3, 4), np.array([1.0, 10.0, 100.0, 1000.0]))
+    col = ct[:, 2]
+    assert isinstance(col, CipherArray) and col.shape == (3,) and np.all(col.gain == 100.0)
+    assert np.allclose(decrypt(sk128, col), [2.0, 6.0, 10.0], atol=SHIFT / 100)
+    joined = concatenate([ct[0], ct[2]])
+    assert joined.shape == (8,)
+    assert np.allclose(decrypt(sk128, joined), [0, 1, 2, 3, 8, 9, 10, 11], atol=SHIFT)
+    with pytest.raises(ValueError, match="broadcast"):
+        elgamal.multiply(ct, ct[:, :3])

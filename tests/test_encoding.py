@@ -1,0 +1,82 @@
+"""The encoder and decoder of eq. (1)-(2), and the headroom arithmetic."""
+
+from __future__ import annotations
+
+import math
+
+import gmpy2
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from encmc_cli.crypto.encoding import decode, encode, headroom_bits, integer_bound_bits
+from encmc_cli.crypto.groups import fresh_group, named_group
+from encmc_cli.errors import PlaintextOverflowError
+
+G128 = fresh_group(128)
+G2048 = named_group("ffdhe2048")
+GROUPS = st.sampled_from([G128, G2048])
+REALS = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
+GAINS = st.sampled_from([1.0, 10.0, 1e3, 1e6])
+
+
+def _signed(m: int, group) -> int:
+    return int(m) if m <= group.q else int(m - group.p)
+
+
+@given(group=GROUPS, x=REALS, gain=GAINS)
+def test_encoding_is_the_nearest_subgroup_element(group, x: float, gain: float) -> None:
+    (m,) = encode(np.array([x]), gain, group)
+    assert group.contains(m)
+    k = int(np.rint(gain * x))
+    shift = _signed(m, group) - k
+    # No element of G is strictly closer to k than the one chosen.
+    for d in range(-abs(shift) + 1, abs(shift)):
+        assert gmpy2.jacobi((k + d) % group.p, group.p) != 1
+
+
+@given(group=GROUPS, values=arrays(np.float64, st.integers(1, 20), elements=REALS), gain=GAINS)
+def test_round_trip_within_a_few_units_signs_included(group, values: np.ndarray, gain: float) -> None:
+    decoded = decode(encode(values, gain, group), gain, group, values.shape)
+    # rounding (1/2) plus the nearest-element shift (a run of 2d non-residues has probability ~2^-2d)
+    assert np.all(np.abs(decoded - values) <= 16.5 / gain)
+    big = np.abs(values) * gain > 20
+    assert np.all(np.sign(decoded[big]) == np.sign(values[big]))
+
+
+def test_negatives_map_to_p_minus_k() -> None:
+    (m,) = encode(np.array([-1000.0]), 1.0, G128)
+    assert m > G128.q and abs(int(G128.p - m) - 1000) <= 16
+
+
+def test_per_element_gains_broadcast() -> None:
+    values = np.array([[1.5, -2.25], [3.0, 4.0]])
+    gain = np.array([1e3, 1e6])
+    decoded = decode(encode(values, gain, G2048), gain, G2048, values.shape)
+    assert np.all(np.abs(decoded - values) <= 16.5 / gain)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_values_are_refused(bad: float) -> None:
+    with pytest.raises(PlaintextOverflowError, match="NaN or infinite"):
+        encode(np.array([1.0, bad]), 1e6, G128)
+
+
+def test_values_that_do_not_fit_are_refused() -> None:
+    with pytest.raises(PlaintextOverflowError, match="does not fit"):
+        encode(np.array([1e33]), 1e6, G128)  # 1e39 > q/2 ~ 2^126 ~ 8.5e37
+    encode(np.array([1e30]), 1e6, G128)  # 1e36 fits
+
+
+def test_headroom_bits() -> None:
+    log2q = math.log2(int(G128.q))
+    assert headroom_bits(G128, []) == pytest.approx(log2q)
+    one = float(integer_bound_bits(np.float64(1e6), np.float64(50.0)))
+    assert one == pytest.approx(math.log2(5e7 + 257))
+    assert headroom_bits(G128, [(1e6, 50.0), (1e6, 10.0)]) == pytest.approx(log2q - one - math.log2(1e7 + 257))
+    # 1e24 * 1e9 = 2^109.6 fits below q ~ 2^127; one more factor of 1e9 (2^139.5) does not.
+    assert headroom_bits(G128, [(1e12, 1e12), (1e6, 1e3)]) == pytest.approx(log2q - math.log2(1e24 * 1e9), abs=1e-6)
+    assert headroom_bits(G128, [(1e12, 1e12), (1e6, 1e3), (1e6, 1e3)]) < 0
+    assert headroom_bits(G2048, [(1e12, 1e12)] * 20) > 0

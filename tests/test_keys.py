@@ -1,0 +1,163 @@
+"""Key pairs and key files: round trip, permissions, refusal to overwrite, and clear errors for bad files."""
+
+from __future__ import annotations
+
+import json
+import stat
+from pathlib import Path
+
+import gmpy2
+import pytest
+
+from encmc_cli.crypto import keys
+from encmc_cli.errors import KeyFileError
+
+
+@pytest.fixture
+def saved(tmp_path: Path, sk128: keys.SecretKey) -> tuple[Path, Path]:
+    return keys.save_key_pair(sk128, tmp_path / "k")
+
+
+def test_round_trip_and_permissions(saved, sk128) -> None:
+    pub_path, key_path = saved
+    assert stat.S_IMODE(key_path.stat().st_mode) == 0o600
+    pk = keys.load_public_key(pub_path)
+    sk = keys.load_secret_key(key_path)
+    assert pk == sk128.public and sk.s == sk128.s
+    assert pk.fingerprint == json.loads(pub_path.read_text())["fingerprint"]
+    public = json.loads(pub_path.read_text())
+    assert "s" not in public and public["kind"] == "public"
+    assert {"format", "version", "group", "p", "q", "g", "h", "fingerprint"} <= set(public)
+    assert all(public[n].startswith("0x") for n in ("p", "q", "g", "h"))
+    assert json.loads(key_path.read_text())["s"] == hex(sk128.s)
+
+
+def test_named_group_key_round_trip(tmp_path: Path, sk2048) -> None:
+    _, key_path = keys.save_key_pair(sk2048, tmp_path / "k")
+    sk = keys.load_secret_key(key_path)
+    assert sk.public.group.name == "ffdhe2048" and sk.public.exponent_bits == 224
+    assert sk.s.bit_length() <= 224
+
+
+def test_refuses_to_overwrite_without_force(saved, tmp_path: Path, sk128) -> None:
+    pub_path, key_path = saved
+    before = key_path.read_bytes()
+    other = keys.generate(128)
+    with pytest.raises(KeyFileError, match="already exists"):
+        keys.save_key_pair(other, tmp_path / "k")
+    assert key_path.read_bytes() == before
+    keys.save_key_pair(other, tmp_path / "k", force=True)
+    assert keys.load_secret_key(key_path).s == other.s
+    assert stat.S_IMODE(key_path.stat().st_mode) == 0o600
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_fingerprint_depends_on_every_public_integer(sk128) -> None:
+    pk = sk128.public
+    altered = keys.PublicKey(pk.group, pk.h * 4 % pk.group.p, pk.exponent_bits)
+    assert altered.fingerprint != pk.fingerprint and len(pk.fingerprint) == 64
+
+
+def _rewrite(path: Path, **changes) -> None:
+    data = json.loads(path.read_text())
+    for name, value in changes.items():
+        if value is None:
+            data.pop(name, None)
+        else:
+            data[name] = value
+    path.write_text(json.dumps(data))
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"format": "other"}, "not an encmc key file"),
+        ({"version": 2}, "version 2"),
+        ({"h": None}, "field 'h' is missing"),
+        ({"g": "12"}, "field 'g' is missing or not a hex string"),
+        ({"p": "0xzz"}, "field 'p' is not valid hex"),
+        ({"group": "ffdhe2048"}, "not the prime of group ffdhe2048"),
+        ({"group": None}, "field 'group' is missing"),
+        ({"q": "0x5"}, "q is not (p - 1) / 2"),
+        ({"fingerprint": "0" * 64}, "fingerprint does not match"),
+        ({"exponent_bits": 3}, "exponent_bits"),
+        ({"kind": "other"}, "field 'kind'"),
+    ],
+)
+def test_bad_public_fields_fail_clearly(saved, changes, message) -> None:
+    pub_path, _ = saved
+    _rewrite(pub_path, **changes)
+    with pytest.raises(KeyFileError) as info:
+        keys.load_public_key(pub_path)
+    assert message in str(info.value) and str(pub_path) in str(info.value)
+
+
+def test_h_outside_subgroup_fails(saved, sk128) -> None:
+    pub_path, _ = saved
+    p = sk128.public.group.p
+    _rewrite(pub_path, h=hex(p - sk128.public.h))  # -h: a non-residue
+    with pytest.raises(KeyFileError, match="h is not in the quadratic-residue subgroup"):
+        keys.load_public_key(pub_path)
+
+
+def test_non_safe_prime_fails(saved) -> None:
+    pub_path, _ = saved
+    _rewrite(pub_path, p=hex(2**127 - 1), q=hex((2**127 - 2) // 2))
+    with pytest.raises(KeyFileError, match="safe prime"):
+        keys.load_public_key(pub_path)
+
+
+def test_secret_that_does_not_match_h_fails(saved, sk128) -> None:
+    _, key_path = saved
+    _rewrite(key_path, s=hex(sk128.s + 1))
+    with pytest.raises(KeyFileError, match="h != g\\^s"):
+        keys.load_secret_key(key_path)
+    _rewrite(key_path, s=hex(sk128.public.group.q + 5))
+    with pytest.raises(KeyFileError, match="s is out of range"):
+        keys.load_secret_key(key_path)
+
+
+def test_public_key_where_secret_is_needed(saved) -> None:
+    pub_path, _ = saved
+    with pytest.raises(KeyFileError, match="is a public key"):
+        keys.load_secret_key(pub_path)
+
+
+@pytest.mark.parametrize("content", [b"", b"not json", b"\xff\xfe", b"[1, 2]", b'{"format": "encmc-key"'])
+def test_garbage_files_fail_clearly(tmp_path: Path, content: bytes) -> None:
+    path = tmp_path / "x.key"
+    path.write_bytes(content)
+    with pytest.raises(KeyFileError) as info:
+        keys.load_secret_key(path)
+    assert str(path) in str(info.value)
+
+
+def test_missing_file_and_folder(tmp_path: Path, sk128) -> None:
+    with pytest.raises(KeyFileError, match="does not exist"):
+        keys.load_public_key(tmp_path / "none.pub")
+    with pytest.raises(KeyFileError, match="does not exist"):
+        keys.save_key_pair(sk128, tmp_path / "no" / "such" / "k")
+
+
+def test_key_paths_accepts_either_suffix(tmp_path: Path) -> None:
+    expected = (tmp_path / "a.pub", tmp_path / "a.key")
+    assert keys.key_paths(tmp_path / "a") == expected
+    assert keys.key_paths(tmp_path / "a.key") == expected
+    assert keys.key_paths(tmp_path / "a.pub") == expected
+
+
+def test_short_exponent_choice_follows_security_level(sk128) -> None:
+    assert keys.short_exponent_bits(sk128.public.group) == sk128.public.group.q.bit_length()
+    for name, bits in (("ffdhe2048", 224), ("ffdhe3072", 256), ("ffdhe4096", 256)):
+        assert keys.generate(int(name[5:]), name).public.exponent_bits == bits
+    full = keys.generate(2048, short_exponents=False)
+    assert full.public.exponent_bits == 2047
+    assert gmpy2.powmod(full.public.group.g, full.s, full.public.group.p) == full.public.h
+
+
+def test_resolve_key_file_takes_a_path_or_a_prefix(saved) -> None:
+    pub_path, key_path = saved
+    prefix = key_path.with_suffix("")
+    assert keys.resolve_key_file(prefix, ".key") == key_path
+    assert keys.resolve_key_file(pub_path, ".key") == pub_path  # named explicitly: loading then says why not
+    assert keys.resolve_key_file(prefix.with_name("nothing"), ".key") == prefix.with_name("nothing")
