@@ -1,0 +1,188 @@
+"""The simulated bilateral session: plaintext and encrypted saving loops, tracking, determinism, roles."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from encmc_cli.control import design, stability
+from encmc_cli.control.encrypted import ControllerSide, PlantSide
+from encmc_cli.crypto import elgamal
+from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.keys import SecretKey
+from encmc_cli.errors import EncmcError, PlaintextOverflowError
+from encmc_cli.scenarios import SCENARIOS, Scenario, get_scenario
+from encmc_cli.session import run_saving, saving_steps, tracking_metrics
+
+# Thresholds (justification):
+# - position: the leader and follower are coupled by a PD loop at 50 rad/s sampled at 20 ms; a 0.25 Hz motion of
+#   ~1 rad then lags by a few mrad. We require max |θl - θf| < 2 % and RMS < 0.5 % of the motion's range.
+#   In contact, the impact and the force channel's residual add to that (see the test).
+# - contact: the follower must stop at the block (within 10 mrad: the block's compliance gives ~4 mrad at the
+#   contact torques here) and the force channel must make τ̂e_l ≈ -τ̂e_f: RMS of the sum < 5 % of the mean
+#   contact torque while pressing.
+POSITION_MAX, POSITION_RMS = 0.02, 0.005
+
+
+@pytest.fixture(scope="module")
+def plain_runs():
+    return {name: run_saving(scenario) for name, scenario in SCENARIOS.items()}
+
+
+@pytest.mark.parametrize("name", list(SCENARIOS))
+def test_scenarios_run_to_the_end_bounded_and_tracking(plain_runs, name: str) -> None:
+    trace = plain_runs[name]
+    scenario = SCENARIOS[name]
+    assert len(trace["t"]) == scenario.steps
+    for signal in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"):
+        assert np.all(np.isfinite(trace[signal]))
+    assert np.max(np.abs(trace["current_l"])) < scenario.bounds.current
+    m = tracking_metrics(trace)
+    assert m["motion_range"] > 0.4
+    # At impact the block stops the follower within milliseconds while the leader needs about two periods to be
+    # told: allow the impact speed times 2 Ts on top.
+    impact = 0.0
+    if scenario.environment.block_angle is not None:
+        k = int(np.argmax(trace["tau_f"] > 0))
+        impact = 2 * scenario.Ts * float(np.max(np.abs(trace["omega_l"][max(k - 5, 0) : k + 5])))
+    assert m["max_position_error"] < POSITION_MAX * m["motion_range"] + impact, m
+    # In contact the position channel balances whatever force-sum error is left: an offset of about
+    # (τ̂e_l + τ̂e_f) / (J̄ Kp / 2) comes on top.
+    offset = 0.0
+    if scenario.environment.block_angle is not None:
+        offset = m["rms_force_sum"] / (scenario.controller.J_nom * scenario.controller.Kp / 2)
+    assert m["rms_position_error"] < POSITION_RMS * m["motion_range"] + offset, m
+
+
+def test_free_and_paper_lengths() -> None:
+    assert SCENARIOS["free"].steps == 750 and SCENARIOS["free"].Ts == 0.02
+
+
+def test_free_motion_has_no_contact_and_a_small_force_sum(plain_runs) -> None:
+    trace = plain_runs["free"]
+    assert np.all(trace["tau_f"] == 0.0)
+    # the follower's observer sees nothing but friction-model error; the leader's sees the operator
+    assert np.sqrt(np.mean(trace["tau_hat_f"] ** 2)) < 0.2 * np.sqrt(np.mean(trace["tau_hat_l"] ** 2))
+
+
+@pytest.mark.parametrize("name, contact_time", [("contact", 5.0), ("scaling-contact", 2.0)])
+def test_contact_begins_on_time_and_forces_balance(plain_runs, name: str, contact_time: float) -> None:
+    trace = plain_runs[name]
+    block = SCENARIOS[name].environment.block_angle
+    t = trace["t"]
+    first = t[np.argmax(trace["tau_f"] > 0)]
+    assert abs(first - contact_time) < 0.5, first
+    pressing = t > contact_time + 1.0
+    assert np.all(trace["tau_f"][pressing] > 0)
+    assert np.max(np.abs(trace["theta_f"][pressing] - block)) < 0.01  # the follower stopped at the block
+    contact_force = np.mean(trace["tau_f"][pressing])
+    assert contact_force > 0.005
+    force_sum = trace["tau_hat_l"][pressing] + trace["tau_hat_f"][pressing]
+    assert np.sqrt(np.mean(force_sum**2)) < 0.05 * contact_force
+    # the observer estimates the true contact torque
+    assert np.sqrt(np.mean((trace["tau_hat_f"][pressing] - trace["tau_f"][pressing]) ** 2)) < 0.05 * contact_force
+
+
+def test_plaintext_runs_are_deterministic(plain_runs) -> None:
+    again = run_saving(SCENARIOS["contact"])
+    for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f"):
+        assert np.array_equal(again[name], plain_runs["contact"][name])
+    other_seed = run_saving(SCENARIOS["free"].override({"trajectory.seed": 7}))
+    assert not np.allclose(other_seed["theta_l"], plain_runs["free"]["theta_l"])
+
+
+def _deviation_bound(scenario: Scenario, plain) -> float:
+    """Bound from the gains (stability.quantization_deviation_bound), with the plaintext run's |ξ| maxima."""
+    # 16.5 units: rounding plus a nearest-element shift; a shift of more than 16 has probability ~2^-31.
+    return stability.quantization_deviation_bound(scenario, plain.xi_abs_max, shift_units=16.5)
+
+
+def _assert_matches_plaintext(sk: SecretKey, scenario: Scenario) -> None:
+    plain = run_saving(scenario)
+    enc = run_saving(scenario, sk, keep_ciphertexts=True)
+    bound = _deviation_bound(scenario, plain)
+    deviation = max(np.max(np.abs(enc["theta_l"] - plain["theta_l"])),
+                    np.max(np.abs(enc["theta_f"] - plain["theta_f"])))
+    assert 0 < deviation <= bound, (deviation, bound)  # > 0: it really ran on quantized, encrypted data
+    assert bound < 0.1 * tracking_metrics(plain)["motion_range"]  # and the bound itself is not vacuous
+    # Enc(θ_l) and Enc(τ̂e_l) as they entered the leader's controller
+    assert len(enc.enc_theta_l) == scenario.steps
+    theta = np.array([elgamal.decrypt(sk, c) for c in enc.enc_theta_l])
+    tau = np.array([elgamal.decrypt(sk, c) for c in enc.enc_tau_l])
+    assert np.all(np.abs(theta - enc["theta_l"]) <= 16.5 / scenario.gains.xi)
+    assert np.all(np.abs(tau[1:] - enc["tau_hat_l"][:-1]) <= 16.5 / scenario.gains.xi)  # τ̂e from step k-1
+    assert tau[0] == pytest.approx(0.0, abs=16.5 / scenario.gains.xi)
+
+
+def test_encrypted_run_at_128_bits_matches_plaintext_whole_scenario(sk128) -> None:
+    _assert_matches_plaintext(sk128, SCENARIOS["contact"])
+
+
+def test_encrypted_run_at_2048_bits_matches_plaintext_short(sk2048) -> None:
+    _assert_matches_plaintext(sk2048, SCENARIOS["free"].override({"duration": 0.8}))
+
+
+def test_encrypted_runs_are_deterministic_for_one_key(sk128) -> None:
+    scenario = SCENARIOS["free"].override({"duration": 2.0})
+    a, b = run_saving(scenario, sk128, True), run_saving(scenario, sk128, True)
+    assert np.array_equal(a["theta_f"], b["theta_f"]) and np.array_equal(a["tau_hat_l"], b["tau_hat_l"])
+    assert a.enc_theta_l[5].c1 != b.enc_theta_l[5].c1  # fresh randomness every time
+
+
+def _holds_secret(obj, seen=None) -> bool:
+    seen = set() if seen is None else seen
+    if id(obj) in seen:
+        return False
+    seen.add(id(obj))
+    if isinstance(obj, SecretKey):
+        return True
+    if isinstance(obj, dict):
+        return any(_holds_secret(v, seen) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return any(_holds_secret(v, seen) for v in obj)
+    if hasattr(obj, "__dict__"):
+        return any(_holds_secret(v, seen) for v in vars(obj).values())
+    if dataclasses.is_dataclass(obj):
+        return any(_holds_secret(getattr(obj, f.name), seen) for f in dataclasses.fields(obj))
+    return False
+
+
+def test_controller_side_holds_only_ciphertexts(sk128) -> None:
+    plant = PlantSide(sk128, 1e6, SCENARIOS["free"].bounds.own(design.ControllerParameters()))
+    ctrl = ControllerSide(plant.parameters(design.controller_matrix(), 1e6))
+    assert isinstance(ctrl.phi, CipherArray) and not _holds_secret(ctrl)
+    assert _holds_secret(plant)
+    own = plant.send(np.zeros(9))
+    products = ctrl.products(own, own[[5, 7]])
+    assert isinstance(products, CipherArray) and products.shape == (8, 11)
+    assert not _holds_secret(products)
+
+
+def test_a_signal_beyond_its_declared_bound_is_refused_by_name() -> None:
+    tight = SCENARIOS["free"].override({"bounds.theta": 0.1})
+    with pytest.raises(PlaintextOverflowError, match="signal 'theta' = .* exceeds its declared bound"):
+        for _ in saving_steps(tight):
+            pass
+
+
+def test_encoder_quantization_option_still_tracks() -> None:
+    coarse = SCENARIOS["free"].override({"arm.encoder_counts": 4096})
+    m = tracking_metrics(run_saving(coarse))
+    assert m["max_position_error"] < POSITION_MAX * m["motion_range"]
+
+
+def test_scenarios_are_data() -> None:
+    scenario = get_scenario("contact")
+    again = Scenario.from_dict(scenario.to_dict())
+    assert again == scenario
+    changed = scenario.override({"duration": 3.0, "arm.J": 5e-5, "environment.block_angle": 0.3})
+    assert changed.steps == 150 and changed.arm.J == 5e-5 and changed.environment.block_angle == 0.3
+    with pytest.raises(EncmcError, match="unknown scenario parameter 'arm.X'"):
+        scenario.override({"arm.X": 1})
+    with pytest.raises(EncmcError, match="unknown scenario 'nope'"):
+        get_scenario("nope")
+    for bad in (0.0, -1.0, float("nan"), 1e9):
+        with pytest.raises(EncmcError, match="duration"):
+            scenario.override({"duration": bad})
