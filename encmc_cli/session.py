@@ -132,19 +132,33 @@ class Trace:
         return self.signals[name]
 
 
-def collect(steps: Iterator[Step], scenario: Scenario, keep_ciphertexts: bool = False) -> Trace:
-    rows = {name: [] for name in TRACE_FIELDS}
-    trace = Trace(scenario, {})
-    for step in steps:
+class TraceBuilder:
+    """Accumulates steps into a :class:`Trace`: floats only, plus ciphertexts when asked (tests, small runs)."""
+
+    def __init__(self, scenario: Scenario, keep_ciphertexts: bool = False) -> None:
+        self.trace = Trace(scenario, {})
+        self.keep_ciphertexts = keep_ciphertexts
+        self._rows: dict[str, list[float]] = {name: [] for name in TRACE_FIELDS}
+
+    def add(self, step: Step) -> None:
         for name in TRACE_FIELDS:
-            rows[name].append(getattr(step, name))
-        np.maximum(trace.own_abs_max, np.abs(step.own_l), out=trace.own_abs_max)
-        np.maximum(trace.own_abs_max, np.abs(step.own_f), out=trace.own_abs_max)
-        if keep_ciphertexts and step.enc_theta_l is not None:
-            trace.enc_theta_l.append(step.enc_theta_l)
-            trace.enc_tau_l.append(step.enc_tau_l)
-    trace.signals = {name: np.asarray(values, dtype=float) for name, values in rows.items()}
-    return trace
+            self._rows[name].append(getattr(step, name))
+        for own in (step.own_l, step.own_f):
+            np.maximum(self.trace.own_abs_max, np.abs(own), out=self.trace.own_abs_max)
+        if self.keep_ciphertexts and step.enc_theta_l is not None:
+            self.trace.enc_theta_l.append(step.enc_theta_l)
+            self.trace.enc_tau_l.append(step.enc_tau_l)
+
+    def finish(self) -> Trace:
+        self.trace.signals = {name: np.asarray(values, dtype=float) for name, values in self._rows.items()}
+        return self.trace
+
+
+def collect(steps: Iterator[Step], scenario: Scenario, keep_ciphertexts: bool = False) -> Trace:
+    builder = TraceBuilder(scenario, keep_ciphertexts)
+    for step in steps:
+        builder.add(step)
+    return builder.finish()
 
 
 def tracking_metrics(trace: Trace) -> dict[str, float]:

@@ -21,8 +21,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from functools import lru_cache
+
 import numpy as np
-from scipy.signal import cont2discrete
 
 # Column indices of ξ = [x; v] and row indices of ψ = [x_next; u].
 E, E_DOT, Q, Z, I_PREV = range(5)
@@ -57,8 +58,11 @@ class ControllerParameters:
         return asdict(self)
 
 
+@lru_cache(maxsize=32)
 def observer_filter(g: float, Ts: float) -> tuple[float, float, float, float]:
     """Tustin discretization (a, b, c, d) of the low-pass g/(s+g): q' = a q + b w, y = c q + d w."""
+    from scipy.signal import cont2discrete  # scipy.signal takes half a second to import: only when needed
+
     ad, bd, cd, dd, _ = cont2discrete((np.array([[-g]]), np.array([[g]]), np.array([[1.0]]), np.array([[0.0]])),
                                       Ts, method="bilinear")
     return float(ad[0, 0]), float(bd[0, 0]), float(cd[0, 0]), float(dd[0, 0])

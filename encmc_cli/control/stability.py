@@ -11,7 +11,6 @@ import dataclasses
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.signal import cont2discrete
 
 from encmc_cli.control import design as d
 from encmc_cli.control.plant import ArmParameters
@@ -22,6 +21,8 @@ if TYPE_CHECKING:
 
 def _arm_zoh(arm: ArmParameters, stiffness: float, damping: float, Ts: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact ZOH discretization of J θ̈ = K i - (a1 + k) θ - (c + b) ω with the spring/damper (k, b) attached."""
+    from scipy.signal import cont2discrete  # slow to import: only when an analysis runs
+
     f_theta, f_omega = arm.friction_slope()
     a = np.array([[0.0, 1.0], [-(f_theta + stiffness) / arm.J, -(f_omega + damping) / arm.J]])
     b = np.array([[0.0], [arm.K / arm.J]])

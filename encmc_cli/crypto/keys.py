@@ -13,14 +13,15 @@ import hashlib
 import json
 import os
 import secrets
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import gmpy2
+import numpy as np
 from gmpy2 import mpz
 
+from encmc_cli.atomic import atomic_output, check_writable
 from encmc_cli.crypto.groups import Group, fresh_group, group_from_integers, named_group
 from encmc_cli.errors import EncmcError, KeyFileError
 
@@ -139,12 +140,10 @@ def resolve_key_file(path: str | os.PathLike[str], suffix: str) -> Path:
     return with_suffix if not path.exists() and with_suffix.exists() else path
 
 
-def _public_fields(pk: PublicKey, kind: str) -> dict[str, Any]:
+def public_fields(pk: PublicKey) -> dict[str, Any]:
+    """The public key as the fields :func:`public_key_from_fields` reads (integers as hex strings)."""
     g = pk.group
     return {
-        "format": KEY_FORMAT,
-        "version": KEY_VERSION,
-        "kind": kind,
         "group": g.name,
         "bits": g.bits,
         "p": hex(g.p),
@@ -156,42 +155,28 @@ def _public_fields(pk: PublicKey, kind: str) -> dict[str, Any]:
     }
 
 
-def _write_atomic(path: Path, text: str, mode: int, force: bool) -> None:
-    """Write via a temporary file in the same folder (created with ``mode``), then move it into place."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, mode)
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        if force:
-            os.replace(tmp, path)
-        else:
-            os.link(tmp, path)  # fails if path exists: no window in which another file is clobbered
-            os.unlink(tmp)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def _key_file_fields(pk: PublicKey, kind: str) -> dict[str, Any]:
+    return {"format": KEY_FORMAT, "version": KEY_VERSION, "kind": kind, **public_fields(pk)}
+
+
+def _write_text(path: Path, text: str, mode: int, force: bool) -> None:
+    with atomic_output(path, force=force, mode=mode) as tmp:
+        tmp.write_text(text, encoding="utf-8")
 
 
 def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = False) -> tuple[Path, Path]:
     """Write ``PREFIX.pub`` (0644) and ``PREFIX.key`` (0600). Refuses to overwrite unless ``force``."""
     pub_path, key_path = key_paths(prefix)
-    if not pub_path.parent.is_dir():
-        raise KeyFileError(f"folder {pub_path.parent} does not exist", "create it or choose another --out")
-    if not force:
-        for path in (pub_path, key_path):
-            if path.exists():
-                raise KeyFileError(f"{path} already exists", "use --force to overwrite it or choose another --out")
-    secret_fields = _public_fields(sk.public, "secret")
+    for path in (pub_path, key_path):  # both checked before either is written
+        try:
+            check_writable(path, force)
+        except EncmcError as exc:
+            raise KeyFileError(exc.what, exc.fix) from None
+    secret_fields = _key_file_fields(sk.public, "secret")
     secret_fields["s"] = hex(sk.s)
     try:
-        _write_atomic(key_path, json.dumps(secret_fields, indent=2) + "\n", 0o600, force)
-        _write_atomic(pub_path, json.dumps(_public_fields(sk.public, "public"), indent=2) + "\n", 0o644, force)
-    except FileExistsError as exc:
-        raise KeyFileError(f"{exc.filename or key_path} already exists", "use --force to overwrite it") from None
+        _write_text(key_path, json.dumps(secret_fields, indent=2) + "\n", 0o600, force)
+        _write_text(pub_path, json.dumps(_key_file_fields(sk.public, "public"), indent=2) + "\n", 0o644, force)
     except OSError as exc:
         raise KeyFileError(f"cannot write key files at {prefix}: {exc.strerror}", "check the folder") from None
     return pub_path, key_path
@@ -228,7 +213,9 @@ def _hex_field(data: dict[str, Any], name: str, path: Path) -> mpz:
         raise KeyFileError(f"{path}: field '{name}' is not valid hex", "the file is corrupt") from None
 
 
-def _parse_public(data: dict[str, Any], path: Path) -> PublicKey:
+def public_key_from_fields(data: dict[str, Any], path: Path | str) -> PublicKey:
+    """Validate and build a public key from its fields (p, q, g, h as \"0x...\", group, exponent_bits,
+    fingerprint), as found in a key file or an archive; ``path`` names the source in error messages."""
     p, q, g, h = (_hex_field(data, n, path) for n in ("p", "q", "g", "h"))
     name = data.get("group")
     if not isinstance(name, str):
@@ -242,11 +229,13 @@ def _parse_public(data: dict[str, Any], path: Path) -> PublicKey:
     if not group.contains(h) or h == 1:
         raise KeyFileError(f"{path}: h is not in the quadratic-residue subgroup", "the file is corrupt")
     exponent_bits = data.get("exponent_bits")
+    if isinstance(exponent_bits, np.integer):
+        exponent_bits = int(exponent_bits)
     if not isinstance(exponent_bits, int) or isinstance(exponent_bits, bool) or not (
         short_exponent_bits(group) <= exponent_bits <= q.bit_length()
     ):
         raise KeyFileError(f"{path}: field 'exponent_bits' is missing or out of range", "the file is corrupt")
-    pk = PublicKey(group, h, exponent_bits)
+    pk = PublicKey(group, h, int(exponent_bits))
     if data.get("fingerprint") != pk.fingerprint:
         raise KeyFileError(f"{path}: the fingerprint does not match the key", "the file is corrupt or was edited")
     return pk
@@ -258,7 +247,7 @@ def load_public_key(path: str | os.PathLike[str]) -> PublicKey:
     data = _read_json(path)
     if data.get("kind") not in ("public", "secret"):
         raise KeyFileError(f"{path}: field 'kind' must be 'public' or 'secret'", "the file is corrupt")
-    return _parse_public(data, path)
+    return public_key_from_fields(data, path)
 
 
 def load_secret_key(path: str | os.PathLike[str]) -> SecretKey:
@@ -269,7 +258,7 @@ def load_secret_key(path: str | os.PathLike[str]) -> SecretKey:
         raise KeyFileError(f"{path} is a public key; this needs the secret key", "pass the .key file")
     if data.get("kind") != "secret":
         raise KeyFileError(f"{path}: field 'kind' must be 'secret'", "the file is corrupt")
-    pk = _parse_public(data, path)
+    pk = public_key_from_fields(data, path)
     s = _hex_field(data, "s", path)
     if not (1 < s < pk.group.q) or s.bit_length() > pk.exponent_bits:
         raise KeyFileError(f"{path}: s is out of range", "the file is corrupt")

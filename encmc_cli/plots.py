@@ -1,0 +1,90 @@
+"""The paper's figures: panels (a)-(d) of the saving phase, (e)-(h) of the loading phase, as PNG (and PDF).
+
+Ciphertext panels show the integer value of each ciphertext's second component c2 = m h^r over time, as the paper
+does; above 1000 bits such integers do not fit a float and the panel shows c2 / p instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from encmc_cli.atomic import atomic_output  # noqa: E402
+
+LEADER, FOLLOWER = "tab:red", "tab:blue"
+
+
+@dataclass(frozen=True)
+class Series:
+    t: np.ndarray
+    y: np.ndarray
+    label: str
+    color: str
+    style: str = "-"
+
+
+@dataclass(frozen=True)
+class Panel:
+    letter: str
+    title: str
+    ylabel: str
+    series: tuple[Series, ...]
+
+
+def ciphertext_values(c2: list[int], p: int) -> tuple[np.ndarray, str]:
+    """Plottable values of ciphertext components: the integers themselves, or c2 / p above 1000 bits."""
+    if int(p).bit_length() <= 1000:
+        return np.array([float(c) for c in c2]), "value"
+    return np.array([c / int(p) for c in c2]), "value / p"
+
+
+def figure(panels: list[Panel], title: str, columns: int = 4):
+    rows = (len(panels) + columns - 1) // columns
+    fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.2 * rows), squeeze=False)
+    for ax, panel in zip(axes.ravel(), panels):
+        for s in panel.series:
+            ax.plot(s.t, s.y, s.style, color=s.color, label=s.label, linewidth=1.2)
+        ax.set_title(f"({panel.letter}) {panel.title}", fontsize=10)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel(panel.ylabel)
+        ax.grid(alpha=0.3)
+        if len(panel.series) > 1:
+            ax.legend(fontsize=8)
+    for ax in axes.ravel()[len(panels):]:
+        ax.remove()
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def save(fig, path: Path, pdf: bool = False, force: bool = True) -> list[Path]:
+    """Save as PNG (and PDF), each atomically; returns the paths written."""
+    written = []
+    for suffix in (".png", ".pdf") if pdf else (".png",):
+        target = path.with_suffix(suffix)
+        with atomic_output(target, force=force) as tmp:
+            fig.savefig(tmp, format=suffix[1:], dpi=110)
+        written.append(target)
+    plt.close(fig)
+    return written
+
+
+def saving_panels(t: np.ndarray, theta_l: np.ndarray, theta_f: np.ndarray, tau_l: np.ndarray, tau_f: np.ndarray,
+                  enc_theta: list[int], enc_tau: list[int], p: int) -> list[Panel]:
+    """Panels (a)-(d): θ_l and θ_f, τ̂e_l and τ̂e_f, Enc(θ_l), Enc(τ̂e_l) (saving phase)."""
+    enc_theta_y, unit = ciphertext_values(enc_theta, p)
+    enc_tau_y, _ = ciphertext_values(enc_tau, p)
+    return [
+        Panel("a", "rotation angle", "angle [rad]",
+              (Series(t, theta_l, "leader", LEADER), Series(t, theta_f, "follower", FOLLOWER, "--"))),
+        Panel("b", "estimated reaction torque", "torque [N m]",
+              (Series(t, tau_l, "leader", LEADER), Series(t, tau_f, "follower", FOLLOWER, "--"))),
+        Panel("c", "encrypted angle Enc(θ_l)", f"c2 {unit}", (Series(t, enc_theta_y, "Enc(θ_l)", LEADER, "."),)),
+        Panel("d", "encrypted torque Enc(τ̂e_l)", f"c2 {unit}", (Series(t, enc_tau_y, "Enc(τ̂e_l)", LEADER, "."),)),
+    ]

@@ -1,0 +1,106 @@
+"""Recording: the encrypted saving loop streamed into the secure motion memory (paper sec. 3.2, eq. (11)).
+
+The archive receives Enc(θ_l) and Enc(τ̂e_l) exactly as they entered the leader's controller, step by step;
+nothing else of the motion. Memory stays bounded whatever the duration: ciphertexts go to disk in chunks and only
+floats for the summary (and, on request, the plot) are kept.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from encmc_cli.archive import HistoryEntry, Rows, SignalSpec, utc_now, write_archive
+from encmc_cli.control.design import controller_matrix
+from encmc_cli.crypto.encoding import integer_bound_bits
+from encmc_cli.crypto.keys import SecretKey
+from encmc_cli.scenarios import Scenario
+from encmc_cli.session import Trace, TraceBuilder, saving_steps, tracking_metrics
+from encmc_cli import __version__
+
+#: The two stored signals and how they are described in the archive.
+STORED = (
+    ("theta", "rad", "leader angle θ_l as it entered the leader's controller"),
+    ("tau_ext", "N m", "leader reaction-force estimate τ̂e_l as it entered the leader's controller"),
+)
+
+
+def signal_specs(scenario: Scenario) -> list[SignalSpec]:
+    """The stored signals with their gain γ_ξ and declared bounds (public design data)."""
+    bounds = {"theta": scenario.bounds.theta, "tau_ext": scenario.bounds.tau_ext}
+    gain = scenario.gains.xi
+    return [SignalSpec(name, n, unit, text, gain, bounds[name],
+                       float(integer_bound_bits(np.float64(gain), np.float64(bounds[name]))))
+            for n, (name, unit, text) in enumerate(STORED)]
+
+
+def session_attributes(scenario: Scenario) -> dict[str, Any]:
+    """What the archive says about the session: timing and public design data, nothing that reveals the motion
+    (no trajectory, seed or environment geometry: those would let anyone re-simulate it)."""
+    phi = controller_matrix(scenario.controller)
+    return {
+        "scenario": scenario.name,
+        "Ts": scenario.Ts,
+        "duration": scenario.steps * scenario.Ts,
+        "steps": scenario.steps,
+        "gain_phi": scenario.gains.phi,
+        "phi_magnitude_bits": float(integer_bound_bits(np.float64(scenario.gains.phi),
+                                                       np.float64(np.max(np.abs(phi))))),
+        "recorded_utc": utc_now(),
+    }
+
+
+@dataclass
+class Recording:
+    summary: dict[str, Any]
+    trace: Trace
+    enc_theta_c2: list[int] = field(default_factory=list)  # the c2 components, for the paper's panels (c)-(d)
+    enc_tau_c2: list[int] = field(default_factory=list)
+
+
+def record_session(
+    scenario: Scenario,
+    secret_key: SecretKey,
+    out: Path,
+    force: bool = False,
+    on_step: Callable[[int], None] | None = None,
+    keep_ciphertext_values: bool = False,
+) -> Recording:
+    """Run the encrypted saving loop of ``scenario`` and write its archive to ``out`` (atomically)."""
+    builder = TraceBuilder(scenario)
+    recording = Recording({}, builder.trace)
+
+    def blocks() -> Iterator[Rows]:
+        for step in saving_steps(scenario, secret_key):
+            builder.add(step)
+            if keep_ciphertext_values:
+                recording.enc_theta_c2.append(int(step.enc_theta_l.c2[0]))
+                recording.enc_tau_c2.append(int(step.enc_tau_l.c2[0]))
+            if on_step:
+                on_step(step.k)
+            yield {"theta": (step.enc_theta_l.c1, step.enc_theta_l.c2),
+                   "tau_ext": (step.enc_tau_l.c1, step.enc_tau_l.c2)}
+
+    history = [HistoryEntry({"operation": "record", "utc": utc_now(), "encmc": __version__,
+                             "scenario": scenario.name})]
+    written = write_archive(out, secret_key.public, session_attributes(scenario), signal_specs(scenario),
+                            history, blocks(), force=force)
+    recording.trace = builder.finish()
+    metrics = tracking_metrics(recording.trace)
+    wall = recording.trace["wall"]
+    recording.summary = {
+        "archive": written["path"],
+        "scenario": scenario.name,
+        "steps": written["steps"],
+        "Ts": scenario.Ts,
+        "bits": secret_key.public.group.bits,
+        "fingerprint": secret_key.public.fingerprint,
+        "content_digest": written["content_digest"],
+        "loop_seconds": float(np.sum(wall)),
+        **metrics,
+    }
+    return recording

@@ -1,0 +1,21 @@
+"""Regenerate tests/data/reference-v1.h5: a 1-second free-motion archive of format version 1.
+
+Run once per format version (python tests/data/make_reference_archive.py) and commit the result. The secret key
+is generated in memory and discarded: the archive carries only the public key, as every archive does.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from encmc_cli.crypto import keys
+from encmc_cli.recording import record_session
+from encmc_cli.scenarios import get_scenario
+
+HERE = Path(__file__).resolve().parent
+TARGET = HERE / "reference-v1.h5"
+
+if __name__ == "__main__":
+    secret = keys.generate(128)
+    result = record_session(get_scenario("free").override({"duration": 1.0}), secret, TARGET, force=True)
+    print(result.summary["archive"], result.summary["steps"], result.summary["content_digest"])

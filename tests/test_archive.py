@@ -1,0 +1,205 @@
+"""The secure motion memory: writing, reading, validation, atomicity, bounded memory, and what it never holds."""
+
+from __future__ import annotations
+
+import shutil
+import tracemalloc
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from encmc_cli import archive as A
+from encmc_cli.crypto import elgamal, keys
+from encmc_cli.errors import ArchiveError
+from encmc_cli.export import decrypt_signals
+from encmc_cli.recording import record_session
+from encmc_cli.scenarios import get_scenario
+
+REFERENCE = Path(__file__).parent / "data" / "reference-v1.h5"
+SHORT = get_scenario("contact").override({"duration": 1.0})
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory, sk128):
+    path = tmp_path_factory.mktemp("rec") / "contact.h5"
+    result = record_session(SHORT, sk128, path)
+    return path, result
+
+
+@pytest.fixture
+def copy(recorded, tmp_path: Path) -> Path:
+    target = tmp_path / "copy.h5"
+    shutil.copy(recorded[0], target)
+    return target
+
+
+def test_record_then_export_reproduces_the_leaders_signals(recorded, sk128) -> None:
+    path, result = recorded
+    with A.open_archive(path) as archive:
+        data = decrypt_signals(archive, sk128)
+    trace = result.trace
+    tol = 16.5 / SHORT.gains.xi  # rounding plus nearest-element shift
+    assert np.all(np.abs(data["theta"] - trace["theta_l"]) <= tol)
+    assert np.all(np.abs(data["tau_ext"][1:] - trace["tau_hat_l"][:-1]) <= tol)  # row k holds τ̂e_l,k-1
+    assert np.allclose(data["t"], np.arange(SHORT.steps) * SHORT.Ts)
+
+
+def test_archive_is_self_describing(recorded, sk128) -> None:
+    path, result = recorded
+    with A.open_archive(path) as archive:
+        assert archive.steps == SHORT.steps == result.summary["steps"]
+        assert archive.public_key == sk128.public
+        assert archive.session["scenario"] == "contact" and archive.session["Ts"] == 0.02
+        assert list(archive.signals) == ["theta", "tau_ext"]
+        theta = archive.signals["theta"]
+        assert theta.unit == "rad" and theta.gain == 1e6 and theta.bound == pytest.approx(np.pi)
+        assert archive.signals["tau_ext"].unit == "N m"
+        assert archive.history[0]["operation"] == "record"
+        assert [c.name for c in archive.checks] == ["format", "complete", "structure", "public key",
+                                                    "checksum filter", "ciphertexts", "content digest"]
+        assert all(c.ok for c in archive.checks)
+    with h5py.File(path) as f:
+        ds = f["signals/theta/ciphertext"]
+        assert ds.dtype == np.uint8 and ds.shape == (SHORT.steps, 2, 16)
+        assert ds.fletcher32 and ds.chunks == (A.CHUNK_ROWS, 2, 16) and ds.compression is None
+
+
+def test_archive_holds_no_secret_no_randomness_no_plaintext(recorded, sk128) -> None:
+    path, result = recorded
+    raw = path.read_bytes()
+    s = int(sk128.s)
+    for encoding in (s.to_bytes(16, "big"), s.to_bytes(16, "little"), hex(s).encode(), hex(s)[2:].encode()):
+        assert encoding not in raw
+    floats = []
+    with h5py.File(path) as f:
+        f.visititems(lambda name, obj: floats.append(name) if isinstance(obj, h5py.Dataset)
+                     and obj.dtype != np.uint8 else None)
+        attrs = {k for _, obj in f.items() for k in obj.attrs} | set(f.attrs)
+    assert floats == []  # only ciphertext rows
+    assert not {"s", "seed", "trajectory", "block_angle", "alpha"} & attrs
+    # the leader's angles as float64 bytes appear nowhere
+    for value in result.trace["theta_l"][10:20]:
+        assert np.float64(value).tobytes() not in raw
+
+
+def test_reference_archive_of_version_1_still_reads() -> None:
+    with A.open_archive(REFERENCE) as archive:
+        assert archive._f.attrs["format_version"] == 1
+        assert archive.steps == 50 and archive.public_key.group.bits == 128
+        assert [s.name for s in archive.signals.values()] == ["theta", "tau_ext"]
+        blocks = list(archive.chunks("theta"))
+        assert len(blocks[0][1]) == 50
+
+
+def _fails(path: Path, *needles: str) -> ArchiveError:
+    with pytest.raises(ArchiveError) as info:
+        A.open_archive(path).close()
+    for needle in needles:
+        assert needle in str(info.value), str(info.value)
+    assert str(path) in str(info.value)
+    return info.value
+
+
+def test_truncated_file(copy: Path) -> None:
+    data = copy.read_bytes()
+    copy.write_bytes(data[: len(data) // 2])
+    _fails(copy, "truncated")
+
+
+def test_not_hdf5(tmp_path: Path) -> None:
+    path = tmp_path / "x.h5"
+    path.write_text("hello")
+    _fails(path, "not an HDF5 file")
+    empty = tmp_path / "empty.h5"
+    empty.write_bytes(b"")
+    _fails(empty)
+    _fails(tmp_path / "missing.h5", "does not exist")
+
+
+def test_flipped_ciphertext_byte_fails_the_checksum(copy: Path) -> None:
+    with h5py.File(copy) as f:
+        offset = f["signals/theta/ciphertext"].id.get_chunk_info(0).byte_offset
+    data = bytearray(copy.read_bytes())
+    data[offset + 40] ^= 0x01
+    copy.write_bytes(bytes(data))
+    _fails(copy, "fletcher32", "corrupt")
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda f: f.attrs.__setitem__("format_version", 2), "version 2 is newer"),
+        (lambda f: f.attrs.__setitem__("format", "other"), "not an encmc motion archive"),
+        (lambda f: f.attrs.__setitem__("complete", False), "incomplete"),
+        (lambda f: f.__delitem__("signals/theta/ciphertext"), "dataset /signals/theta/ciphertext is missing"),
+        (lambda f: f["signals/theta"].attrs.__delitem__("gain"), "attribute 'gain' of /signals/theta"),
+        (lambda f: f["session"].attrs.__delitem__("Ts"), "attribute 'Ts' of /session"),
+        (lambda f: f["signals/theta"].attrs.__setitem__("gain", 2e6), "content digest does not match"),
+        (lambda f: f["session"].attrs.__setitem__("scenario", "free"), "content digest does not match"),
+        (lambda f: f["key"].attrs.__setitem__("fingerprint", "0" * 64), "fingerprint does not match"),
+        (lambda f: f["key"].attrs.__setitem__("scheme", "rsa"), "unknown scheme"),
+        (lambda f: f["signals/theta"].attrs.__setitem__("gain", -1.0), "invalid attributes"),
+    ],
+)
+def test_damaged_metadata_is_named(copy: Path, edit, message: str) -> None:
+    with h5py.File(copy, "r+") as f:
+        edit(f)
+    _fails(copy, message)
+
+
+def test_ciphertext_outside_the_subgroup_is_rejected(copy: Path, sk128) -> None:
+    p = int(sk128.public.group.p)
+    with h5py.File(copy, "r+") as f:
+        ds = f["signals/tau_ext/ciphertext"]
+        c1, c2 = A.from_rows(ds[3:4])
+        ds[3:4] = A.to_rows([p - c1[0]], c2, 16)  # -c1: a non-residue, same checksum-valid write
+    _fails(copy, "step 3 is not a valid ciphertext")
+    with h5py.File(copy, "r+") as f:
+        f["signals/tau_ext/ciphertext"][3:4] = A.to_rows([p + 1], c2, 16)  # c1 >= p
+    _fails(copy, "step 3 is not a valid ciphertext")
+
+
+def test_interrupted_record_leaves_nothing(tmp_path: Path, sk128) -> None:
+    target = tmp_path / "never.h5"
+
+    def boom(k: int) -> None:
+        if k == 20:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        record_session(SHORT, sk128, target, on_step=boom)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_existing_archive_is_not_overwritten_without_force(recorded, sk128) -> None:
+    path, _ = recorded
+    before = path.read_bytes()
+    with pytest.raises(Exception, match="already exists"):
+        record_session(SHORT, sk128, path)
+    assert path.read_bytes() == before
+
+
+def _rows(pk: keys.PublicKey, n: int):
+    one = elgamal.encrypt(pk, np.array([0.5]), 1e6)
+    block = {"theta": (one.c1 * 500, one.c2 * 500), "tau_ext": (one.c1 * 500, one.c2 * 500)}
+    for _ in range(n // 500):
+        yield block
+
+
+def _peak_write(tmp_path: Path, sk, n: int) -> int:
+    specs = [A.SignalSpec("theta", 0, "rad", "", 1e6, 1.0, 20.0), A.SignalSpec("tau_ext", 1, "N m", "", 1e6, 1.0, 20.0)]
+    tracemalloc.start()
+    A.write_archive(tmp_path / f"big{n}.h5", sk.public, {"scenario": "x", "Ts": 0.02, "steps": n}, specs,
+                    [], _rows(sk.public, n))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return peak
+
+
+def test_writer_memory_does_not_grow_with_length(tmp_path: Path, sk128) -> None:
+    small, large = _peak_write(tmp_path, sk128, 5_000), _peak_write(tmp_path, sk128, 100_000)
+    assert large < 1.5 * small + 2**20, (small, large)
+    with A.open_archive(tmp_path / "big100000.h5") as archive:
+        assert archive.steps == 100_000
