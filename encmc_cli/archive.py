@@ -357,22 +357,35 @@ class Archive:
         self._pass("checksum filter", "fletcher32 on every ciphertext dataset")
 
     def _check_content(self) -> None:
-        """One streaming pass: fletcher32 (by reading), subgroup membership, and the content digest."""
+        for _ in self.stream(check_members=True):
+            pass
+
+    def stream(self, chunk_rows: int = CHUNK_ROWS, check_members: bool = True) -> Iterator[tuple[int, Rows]]:
+        """All signals in lockstep, (first step, {signal: (c1, c2)}) per block, verified as they are read.
+
+        fletcher32 is verified by HDF5 on every read, subgroup membership per block (``check_members``), and
+        the content digest once the last block has been read: a consumer that writes its output atomically
+        (scale) therefore never publishes anything derived from a damaged archive.
+        """
         group = self.public_key.group
-        known = {}
-        for name in self.signals:
-            digest = hashlib.sha256()
-            ds = self._f[f"signals/{name}/ciphertext"]
-            for start in range(0, ds.shape[0], CHUNK_ROWS):
-                rows = self._read(ds, start, start + CHUNK_ROWS, name)
-                digest.update(np.ascontiguousarray(rows).tobytes())
+        hashers = {name: hashlib.sha256() for name in self.signals}
+        datasets = {name: self._f[f"signals/{name}/ciphertext"] for name in self.signals}
+        for start in range(0, self.steps, chunk_rows):
+            block: Rows = {}
+            for name, ds in datasets.items():
+                rows = self._read(ds, start, start + chunk_rows, name)
+                hashers[name].update(np.ascontiguousarray(rows).tobytes())
                 c1, c2 = from_rows(rows)
-                bad = _first_non_member(group, c1, c2)
-                if bad is not None:
-                    self._fail("ciphertexts", f"/signals/{name} step {start + bad} is not a valid ciphertext "
-                               "(outside 0 < c < p or the quadratic-residue subgroup)", "the file is damaged")
-            known[f"/signals/{name}/ciphertext"] = digest.hexdigest()
-        self._pass("ciphertexts", f"{self.steps * len(self.signals)} ciphertexts in the subgroup")
+                if check_members:
+                    bad = _first_non_member(group, c1, c2)
+                    if bad is not None:
+                        self._fail("ciphertexts", f"/signals/{name} step {start + bad} is not a valid ciphertext "
+                                   "(outside 0 < c < p or the quadratic-residue subgroup)", "the file is damaged")
+                block[name] = (c1, c2)
+            yield start, block
+        if check_members:
+            self._pass("ciphertexts", f"{self.steps * len(self.signals)} ciphertexts in the subgroup")
+        known = {f"/signals/{name}/ciphertext": h.hexdigest() for name, h in hashers.items()}
         try:
             actual = content_digest(self._f, known)
         except OSError:

@@ -7,7 +7,9 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from enum import Enum
+from types import ModuleType
 from pathlib import Path
 from typing import Optional
 
@@ -25,7 +27,9 @@ from encmc_cli.console import emit_json, err, fail, out, reports_errors, warn
 from encmc_cli.crypto import elgamal, keys
 from encmc_cli.crypto.groups import NAMED_GROUPS
 from encmc_cli.errors import EncmcError
-from encmc_cli.export import export_archive
+from encmc_cli.editing import DEFAULT_ALPHA_BOUND, DEFAULT_GAIN_ALPHA, parse_alpha, scale_archive
+from encmc_cli.export import export_archive, write_table
+from encmc_cli.replay import replay_archive
 from encmc_cli.recording import record_session
 from encmc_cli.scenarios import SCENARIOS, get_scenario
 
@@ -53,6 +57,13 @@ def _root(
     """Encrypted motion-copying (Takanashi, Teranishi, Kogiso: Secure Motion-Copying via Homomorphic Encryption)."""
 
 
+def _check_bits(bits: int) -> None:
+    """A key size a user asked for: in range, and loudly marked when it is for reproduction only."""
+    if bits < 64 or bits > 16384:
+        raise fail(f"--bits {bits} is out of range", "choose 64 to 16384 (2048 or more for real use)")
+    _warn_if_weak(bits)
+
+
 def _warn_if_weak(bits: int) -> None:
     if bits < keys.SECURE_BITS:
         warn(
@@ -76,9 +87,7 @@ def keygen(
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
 ) -> None:
     """Generate an ElGamal key pair over a safe-prime group."""
-    if bits < 64 or bits > 16384:
-        raise fail(f"--bits {bits} is out of range", "choose 64 to 16384 (2048 or more for real use)")
-    _warn_if_weak(bits)
+    _check_bits(bits)
     started = time.perf_counter()
     with err.status(f"searching a {bits}-bit safe prime…" if (group is None and bits not in (2048, 3072, 4096))
                     or (group is not None and group.value == "fresh") else "generating the key…"):
@@ -171,7 +180,8 @@ def _scenario(name: str, duration: Optional[float], seed: Optional[int], overrid
     return get_scenario(name).override(changes)
 
 
-def _progress(total: int, description: str) -> Progress:
+def _progress(description: str = "{task.description}") -> Progress:
+    """A progress bar on stderr, shown only on a terminal (pipes and CI logs stay clean)."""
     return Progress(TextColumn(description), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                     console=err, transient=True, disable=not err.is_terminal)
 
@@ -184,6 +194,25 @@ def _print_summary(title: str, rows: list[tuple[str, str | Text]]) -> None:
     for name, value in rows:
         table.add_row(Text(name), Text(value) if isinstance(value, str) else value)
     out.print(table)
+
+
+def _figure_target(plot: Optional[Path], stem: str, force: bool) -> Optional[Path]:
+    """Where --plot DIR puts a figure, checked before any work starts."""
+    if plot is None:
+        return None
+    if not plot.is_dir():
+        raise EncmcError(f"plot folder {plot} does not exist", "create it first")
+    path = plot / f"{stem}.png"
+    check_writable(path, force)
+    return path
+
+
+def _write_figure(panels: Callable[[ModuleType], list], title: str, path: Path, pdf: bool, force: bool) -> list[str]:
+    """Build the panels (given the plots module, imported only now: matplotlib is slow) and save them."""
+    from encmc_cli import plots
+
+    fig = plots.figure(panels(plots), title)
+    return [str(p) for p in plots.save(fig, path, pdf=pdf, force=force)]
 
 
 def _default_archive(scenario: str) -> Path:
@@ -211,25 +240,18 @@ def record(
     sk = _load_secret(key)
     target = out_file or _default_archive(chosen.name)
     check_writable(target, force)
-    figure_path = None
-    if plot is not None:
-        if not plot.is_dir():
-            raise EncmcError(f"plot folder {plot} does not exist", "create it first")
-        figure_path = plot / f"{target.stem}-saving.png"
-        check_writable(figure_path, force)
-    with _progress(chosen.steps, f"recording {chosen.name}") as progress:
+    figure_path = _figure_target(plot, f"{target.stem}-saving", force)
+    with _progress(f"recording {chosen.name}") as progress:
         task = progress.add_task("record", total=chosen.steps)
         result = record_session(chosen, sk, target, force=force, keep_ciphertext_values=plot is not None,
                                 on_step=lambda k: progress.update(task, completed=k + 1))
     summary = dict(result.summary)
     if figure_path is not None:
-        from encmc_cli import plots  # matplotlib: imported only when figures are asked for
-
         tr = result.trace
-        panels = plots.saving_panels(tr["t"], tr["theta_l"], tr["theta_f"], tr["tau_hat_l"], tr["tau_hat_f"],
-                               result.enc_theta_c2, result.enc_tau_c2, int(sk.public.group.p))
-        fig = plots.figure(panels, f"saving phase: {chosen.description}")
-        summary["figures"] = [str(p) for p in plots.save(fig, figure_path, pdf=pdf, force=force)]
+        summary["figures"] = _write_figure(
+            lambda plots: plots.saving_panels(tr["t"], tr["theta_l"], tr["theta_f"], tr["tau_hat_l"], tr["tau_hat_f"],
+                                              result.enc_theta_c2, result.enc_tau_c2, int(sk.public.group.p)),
+            f"saving phase: {chosen.description}", figure_path, pdf, force)
     if as_json:
         emit_json(summary)
         return
@@ -331,6 +353,151 @@ def export(
     else:
         out.print(f"wrote {result['path']}: {result['steps']} steps, columns "
                   + ", ".join(f"{c} [{result['units'][c]}]" for c in result["columns"]))
+
+
+@app.command()
+@reports_errors
+def scale(
+    file: Path = typer.Argument(..., help="Archive to scale (only its public key is used)."),
+    alpha: str = typer.Option(..., "--alpha", help="AX,AY: factors for θ_l and τ̂e_l (one number: both)."),
+    gain: float = typer.Option(DEFAULT_GAIN_ALPHA, "--gain", help="Quantization gain γ_α of α."),
+    alpha_bound: Optional[float] = typer.Option(
+        None, "--alpha-bound", help=f"Declared public bound on |α| [default: {DEFAULT_ALPHA_BOUND:g}]."),
+    out_file: Optional[Path] = typer.Option(None, "--out", help="Write the scaled archive here."),
+    in_place: bool = typer.Option(False, "--in-place", help="Replace FILE by its scaled version (atomically)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
+) -> None:
+    """Scale an archive's motion homomorphically (Enc(θ)⊗Enc(α_x), Enc(τ̂e)⊗Enc(α_y)), without any secret key."""
+    factors = parse_alpha(alpha)
+    if in_place == (out_file is not None):
+        raise EncmcError("give exactly one of --out FILE and --in-place", "e.g. --out scaled.h5")
+    target = file if in_place else out_file
+    if not in_place:
+        if target.resolve() == file.resolve():
+            raise EncmcError("--out names the source archive", "use --in-place to replace it")
+        check_writable(target, force)
+    with open_archive(file, content=False) as archive:
+        plan_total = archive.steps
+        with _progress("scaling") as progress:
+            task = progress.add_task("scale", total=plan_total)
+            started = time.perf_counter()
+            result = scale_archive(archive, factors, target, gain=gain, alpha_bound=alpha_bound,
+                                   force=force or in_place,
+                                   on_block=lambda n: progress.update(task, completed=n))
+            seconds = time.perf_counter() - started
+    result["seconds"] = seconds
+    result["ciphertexts_per_second"] = 2 * result["steps"] / seconds if seconds > 0 else None
+    if as_json:
+        emit_json(result)
+        return
+    rows = [("source", str(file)), ("steps", str(result["steps"])),
+            ("γ_α, α bound", f"{gain:g}, {result['alpha_bound']:g} (α itself is stored only encrypted)")]
+    for name, info in result["signals"].items():
+        rows.append((f"signal {name}", f"gain {info['gain']:.6g}, headroom {info['headroom_after_controller_bits']:.1f}"
+                                       " bits after the controller's ⊗"))
+    rows.append(("time", f"{seconds:.2f} s"))
+    _print_summary(f"scaled into {result['path']}", rows)
+
+
+@app.command()
+@reports_errors
+def replay(
+    file: Path = typer.Argument(..., help="Archive (scaled or not) to reproduce."),
+    key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key (the follower plant side's)."),
+    scenario: Optional[str] = typer.Option(None, "--scenario", help="Environment and arm [default: recorded]."),
+    overrides: list[str] = typer.Option([], "--set", help="Override a scenario parameter, e.g. arm.J=4.5e-5."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write the loading-phase panels (e)-(h) into DIR."),
+    pdf: bool = typer.Option(False, "--pdf", help="With --plot, also write PDF."),
+    out_file: Optional[Path] = typer.Option(None, "--out", help="Write the follower's motion to RESULT.csv|.npz."),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
+    as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
+) -> None:
+    """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
+    sk = _load_secret(key)
+    if out_file is not None:
+        if out_file.suffix.lower() not in (".csv", ".npz"):
+            raise EncmcError(f"cannot write the result to '{out_file.name}'", "name it .csv or .npz")
+        check_writable(out_file, force)
+    figure_path = _figure_target(plot, f"{file.stem}-loading", force)
+    with open_archive(file, content=False) as archive:
+        chosen = get_scenario(scenario or str(archive.session["scenario"]))
+        chosen = chosen.override({"duration": archive.steps * chosen.Ts, **_parse_overrides(overrides)})
+        with _progress("replaying") as progress:
+            task = progress.add_task("replay", total=archive.steps)
+            result = replay_archive(chosen, sk, archive, keep_ciphertext_values=plot is not None,
+                                    on_step=lambda k: progress.update(task, completed=k + 1))
+    metrics = {"archive": str(file), "scenario": chosen.name, "steps": len(result.t), **result.metrics()}
+    if out_file is not None:
+        columns = {"t": result.t, "theta_f": result.theta_f, "tau_ext_f": result.tau_hat_f,
+                   "target_theta": result.target_theta, "target_tau_ext": result.target_tau}
+        write_table(out_file, columns, force=force)
+        metrics["result"] = str(out_file)
+    if figure_path is not None:
+        metrics["figures"] = _write_figure(
+            lambda plots: plots.loading_panels(result.t, result.theta_f, result.target_theta, result.tau_hat_f,
+                                               result.target_tau, result.enc_theta_c2, result.enc_tau_c2,
+                                               int(sk.public.group.p)),
+            f"loading phase: {file.name} on {chosen.name}", figure_path, pdf, force)
+    if as_json:
+        emit_json(metrics)
+        return
+    _print_summary(f"replayed {file}", [
+        ("scenario", f"{chosen.name}: {chosen.description}"),
+        ("steps", str(metrics["steps"])),
+        ("RMS |θf - αx θl|", f"{metrics['rms_reproduction_error']:.3g} rad "
+                              f"(max {metrics['max_reproduction_error']:.3g}, range {metrics['target_range']:.3g})"),
+        ("RMS |τ̂e_f + αy τ̂e_l|", f"{metrics['rms_force_reproduction_error']:.3g} N m in contact "
+                                    f"({metrics['contact_steps']} steps, mean contact {metrics['mean_contact_torque']:.3g} N m)"),
+        ("step latency", f"median {metrics['step_median_ms']:.3f} ms, p99 {metrics['step_p99_ms']:.3f} ms"),
+        *([("result", metrics["result"])] if "result" in metrics else []),
+        *([("figures", ", ".join(metrics["figures"]))] if "figures" in metrics else []),
+    ])
+
+
+@app.command()
+@reports_errors
+def demo(
+    out_dir: Path = typer.Option(Path("archives/demo"), "--out", help="Folder for the key, archives and figures."),
+    bits: int = typer.Option(2048, "--bits", help="Key size (the paper used 128)."),
+    quick: bool = typer.Option(False, "--quick", help="Short runs (a few seconds each), e.g. for tests."),
+    force: bool = typer.Option(False, "--force", help="Overwrite the outputs of an earlier demo in --out."),
+    as_json: bool = typer.Option(False, "--json", help="Print the table as JSON on stdout."),
+) -> None:
+    """Run the paper's four experiments end to end: record, scale without keys, replay; table and figures."""
+    from encmc_cli.demo import run_demo
+
+    _check_bits(bits)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with _progress() as progress:
+        task = progress.add_task("demo", total=1)
+
+        def report(what: str, done: int, total: int) -> None:
+            progress.update(task, description=what, completed=done, total=total)
+
+        result = run_demo(out_dir, bits, quick, force, on_progress=report)
+    if as_json:
+        emit_json(result)
+        return
+    table = Table(title=f"encmc demo: the paper's experiments with a {bits}-bit key"
+                        + (" (quick)" if quick else ""), title_justify="left")
+    for column in ("experiment", "α", "save Δθ", "save Στ", "replay Δθ", "replay Δτ", "θ ×", "τ ×",
+                   "ms/step", "s"):
+        table.add_column(Text(column), justify="right", no_wrap=True)
+    for r in result["experiments"]:
+        ratio = r["contact_torque_ratio"]
+        table.add_row(r["experiment"], Text(f"({r['alpha'][0]:g},{r['alpha'][1]:g})"),
+                      f"{1e3 * r['saving_max_position_error']:.2f}", f"{1e3 * r['saving_rms_force_sum']:.2f}",
+                      f"{1e3 * r['replay_rms_reproduction_error']:.2f}", f"{1e3 * r['replay_rms_force_error']:.2f}",
+                      f"{r['angle_ratio']:.2f}", "-" if ratio is None else f"{ratio:.2f}",
+                      f"{r['record_step_median_ms']:.2f}/{r['replay_step_median_ms']:.2f}", f"{r['seconds']:.1f}")
+    out.print(table)
+    out.print("save Δθ: max |θl - θf| while saving [mrad]; save Στ: RMS |τ̂e_l + τ̂e_f| [mN m]; replay Δθ: RMS "
+              "|θf - αx θl| [mrad]; replay Δτ: RMS |τ̂e_f + αy τ̂e_l| in contact [mN m]; θ ×, τ ×: reproduced "
+              "angle range and contact torque over the recorded ones; ms/step: record / replay medians; s: wall.",
+              markup=False)
+    out.print(f"key: {result['key']} · archives and figures in {result['out']}/ · figures: "
+              + ", ".join(Path(f).name for f in result["figures"]))
 
 
 def main() -> None:

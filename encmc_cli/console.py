@@ -16,7 +16,8 @@ from rich.markup import escape
 from encmc_cli.errors import EncmcError
 
 err = Console(stderr=True, highlight=False, soft_wrap=True)
-out = Console(highlight=False, soft_wrap=True)
+# Piped output gets a generous width, so tables are not squeezed into 80 columns for a file or another program.
+out = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else 132)
 
 F = TypeVar("F", bound=Callable[..., Any])
 

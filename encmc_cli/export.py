@@ -40,17 +40,22 @@ def decrypt_signals(archive: Archive, secret_key: SecretKey) -> dict[str, np.nda
 
 def export_archive(archive: Archive, secret_key: SecretKey, out: Path, force: bool = False) -> dict[str, Any]:
     """Write the decrypted signals to ``out`` (.csv or .npz), atomically."""
-    suffix = out.suffix.lower()
-    if suffix not in (".csv", ".npz"):
-        raise EncmcError(f"cannot export to '{out.name}'", "name the output .csv or .npz")
     data = decrypt_signals(archive, secret_key)
     units = {"t": "s", **{name: spec.unit for name, spec in archive.signals.items()}}
+    write_table(out, data, units, force)
+    return {"path": str(out), "steps": archive.steps, "columns": list(data), "units": units}
+
+
+def write_table(out: Path, columns: dict[str, np.ndarray], units: dict[str, str] | None = None,
+                force: bool = False) -> None:
+    """Equal-length columns to .csv (header row) or .npz (plus a 'units' array), atomically."""
+    suffix = out.suffix.lower()
+    if suffix not in (".csv", ".npz"):
+        raise EncmcError(f"cannot write '{out.name}'", "name the output .csv or .npz")
     with atomic_output(out, force=force) as tmp:
         if suffix == ".csv":
-            header = ",".join(data)
-            np.savetxt(tmp, np.column_stack(list(data.values())), delimiter=",", header=header, comments="",
-                       fmt="%.9g")
+            np.savetxt(tmp, np.column_stack(list(columns.values())), delimiter=",", header=",".join(columns),
+                       comments="", fmt="%.9g")
         else:
             with open(tmp, "wb") as f:
-                np.savez(f, **data, units=np.array([f"{k}:{v}" for k, v in units.items()]))
-    return {"path": str(out), "steps": archive.steps, "columns": list(data), "units": units}
+                np.savez(f, **columns, units=np.array([f"{k}:{v}" for k, v in (units or {}).items()]))

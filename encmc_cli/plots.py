@@ -88,3 +88,21 @@ def saving_panels(t: np.ndarray, theta_l: np.ndarray, theta_f: np.ndarray, tau_l
         Panel("c", "encrypted angle Enc(θ_l)", f"c2 {unit}", (Series(t, enc_theta_y, "Enc(θ_l)", LEADER, "."),)),
         Panel("d", "encrypted torque Enc(τ̂e_l)", f"c2 {unit}", (Series(t, enc_tau_y, "Enc(τ̂e_l)", LEADER, "."),)),
     ]
+
+
+def loading_panels(t: np.ndarray, theta_f: np.ndarray, target_theta: np.ndarray, tau_f: np.ndarray,
+                   target_tau: np.ndarray, enc_theta: list[int], enc_tau: list[int], p: int) -> list[Panel]:
+    """Panels (e)-(h): θ_f with the recorded (scaled) θ_l, τ̂e_f with the recorded τ̂e_l, and the loaded
+    ciphertexts Enc(α_x θ_l), Enc(α_y τ̂e_l) (loading phase)."""
+    enc_theta_y, unit = ciphertext_values(enc_theta, p)
+    enc_tau_y, _ = ciphertext_values(enc_tau, p)
+    return [
+        Panel("e", "rotation angle", "angle [rad]",
+              (Series(t, target_theta, "recorded leader (scaled)", LEADER),
+               Series(t, theta_f, "follower", FOLLOWER, "--"))),
+        Panel("f", "estimated reaction torque", "torque [N m]",
+              (Series(t, target_tau, "recorded leader (scaled)", LEADER),
+               Series(t, tau_f, "follower", FOLLOWER, "--"))),
+        Panel("g", "loaded Enc(α_x θ_l)", f"c2 {unit}", (Series(t, enc_theta_y, "loaded", LEADER, "."),)),
+        Panel("h", "loaded Enc(α_y τ̂e_l)", f"c2 {unit}", (Series(t, enc_tau_y, "loaded", LEADER, "."),)),
+    ]

@@ -1,0 +1,109 @@
+"""The motion-loading system (paper fig. 5(b)): the follower's encrypted loop driven by the archive.
+
+The follower controller side receives the archive's ciphertexts Enc(α_x θ_l,k) and Enc(α_y τ̂e_l,k) in place
+of the leader's live signals, next to the follower plant side's own fresh ciphertexts; the plant side decodes
+every product with its own gain (γ_Φ γ_ξ for its own columns, γ_Φ γ_ξ γ_α for the archive's) and sums (Dec+).
+Nothing of the motion is decrypted in the loop; the plant side decrypts the archive only afterwards, to report
+how well the motion was reproduced.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from encmc_cli.archive import Archive
+from encmc_cli.control import design as d
+from encmc_cli.control.encrypted import ControllerSide, PlantSide
+from encmc_cli.control.plant import ExternalTorque
+from encmc_cli.crypto import elgamal
+from encmc_cli.crypto.keys import SecretKey
+from encmc_cli.errors import EncmcError
+from encmc_cli.export import decrypt_signals, require_matching_key
+from encmc_cli.scenarios import Scenario
+from encmc_cli.session import ArmSide
+
+
+@dataclass
+class Replay:
+    """The follower's reproduction next to the (scaled) recorded motion it was given."""
+
+    t: np.ndarray
+    theta_f: np.ndarray
+    tau_hat_f: np.ndarray
+    tau_f: np.ndarray  # true contact torque
+    target_theta: np.ndarray  # α_x θ_l (decrypted from the archive after the loop)
+    target_tau: np.ndarray  # α_y τ̂e_l
+    wall: np.ndarray
+    enc_theta_c2: list[int] = field(default_factory=list)
+    enc_tau_c2: list[int] = field(default_factory=list)
+
+    def metrics(self) -> dict[str, float]:
+        rms = lambda x: float(np.sqrt(np.mean(np.square(x)))) if x.size else 0.0  # noqa: E731
+        position = self.theta_f - self.target_theta
+        # τ̂e_l at row k is the leader's estimate from step k-1: compare the follower's at step k-1.
+        force = self.tau_hat_f[:-1] + self.target_tau[1:]
+        contact = self.tau_f[:-1] > 0
+        return {
+            "rms_reproduction_error": rms(position),
+            "max_reproduction_error": float(np.max(np.abs(position))) if position.size else 0.0,
+            "target_range": float(np.ptp(self.target_theta)) if position.size else 0.0,
+            "rms_force_reproduction_error": rms(force[contact]),
+            "mean_contact_torque": float(np.mean(self.tau_f[:-1][contact])) if contact.any() else 0.0,
+            "contact_steps": int(contact.sum()),
+            "step_median_ms": float(np.median(self.wall) * 1e3) if self.wall.size else 0.0,
+            "step_p99_ms": float(np.percentile(self.wall, 99) * 1e3) if self.wall.size else 0.0,
+        }
+
+
+def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive) -> Iterator[tuple[int, float, ArmSide, np.ndarray, Any]]:
+    """Run the follower's encrypted loop over the archive; per step yields (k, wall seconds, the follower, ψ_f,
+    the loaded ciphertexts), before the follower is advanced (so its θ is the one measured at t_k)."""
+    params = scenario.controller
+    if abs(float(archive.session["Ts"]) - params.Ts) > 1e-12:
+        raise EncmcError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
+                         f"{params.Ts} s", "replay with the controller the motion was recorded with")
+    follower = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, scenario.bounds.own(params)),
+                       ExternalTorque(environment=scenario.environment))
+    ctrl = ControllerSide(follower.plant.parameters(d.controller_matrix(params), scenario.gains.phi))
+    for start, block in archive.stream(check_members=True):
+        loaded = [archive.cipher_array(name, *block[name]) for name in ("theta", "tau_ext")]
+        for j in range(len(loaded[0].c1)):
+            started = time.perf_counter()
+            other = elgamal.concatenate([loaded[0][j : j + 1], loaded[1][j : j + 1]])
+            own = follower.plant.send(follower.own())
+            psi = follower.plant.receive(ctrl.products(own, other))
+            wall = time.perf_counter() - started
+            k = start + j
+            yield k, wall, follower, psi, other
+            follower.tau_true = follower.arm.advance(follower.apply(psi), params.Ts, follower.external)
+
+
+def replay_archive(
+    scenario: Scenario,
+    secret_key: SecretKey,
+    archive: Archive,
+    on_step: Callable[[int], None] | None = None,
+    keep_ciphertext_values: bool = False,
+) -> Replay:
+    """Reproduce the archive's motion on the follower of ``scenario`` and compare it with the target."""
+    require_matching_key(archive, secret_key)
+    n = archive.steps
+    theta_f, tau_hat_f, tau_f, wall = (np.zeros(n) for _ in range(4))
+    c2_theta: list[int] = []
+    c2_tau: list[int] = []
+    for k, seconds, follower, psi, other in loading_steps(scenario, secret_key, archive):
+        theta_f[k], tau_f[k], wall[k] = follower.arm.theta, follower.tau_true, seconds
+        tau_hat_f[k] = psi[d.TAU_EXT_OUT]
+        if keep_ciphertext_values:
+            c2_theta.append(int(other.c2[0]))
+            c2_tau.append(int(other.c2[1]))
+        if on_step:
+            on_step(k)
+    targets = decrypt_signals(archive, secret_key)
+    return Replay(targets["t"], theta_f, tau_hat_f, tau_f, targets["theta"], targets["tau_ext"], wall,
+                  c2_theta, c2_tau)

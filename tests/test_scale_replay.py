@@ -1,0 +1,245 @@
+"""Homomorphic scaling without keys, replay through the follower's encrypted loop, and the demo."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import struct
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_encmc
+
+from encmc_cli.archive import open_archive
+from encmc_cli.crypto import elgamal, keys
+from encmc_cli.export import decrypt_signals
+from encmc_cli.recording import record_session
+from encmc_cli.replay import replay_archive
+from encmc_cli.scenarios import get_scenario
+
+SHIFT = 16.5  # rounding plus nearest-element shift, units of 1/γ
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory, sk128):
+    """A plant-side folder with the key and four recorded archives; the memory folder gets copies only."""
+    plant = tmp_path_factory.mktemp("plant")
+    keys.save_key_pair(sk128, plant / "k")
+    records = {}
+    for name in ("free", "contact", "scaling-free", "scaling-contact"):
+        records[name] = record_session(get_scenario(name), sk128, plant / f"{name}.h5")
+    return plant, records
+
+
+@pytest.fixture
+def memory(tmp_path: Path, lab) -> Path:
+    """A folder on 'the memory server': archives, and no key of any kind."""
+    plant, _ = lab
+    for archive in plant.glob("*.h5"):
+        shutil.copy(archive, tmp_path / archive.name)
+    return tmp_path
+
+
+def _scale(memory: Path, *args: str):
+    proc = run_encmc("scale", *args, "--json", cwd=memory, env={"HOME": str(memory)})
+    assert not list(memory.glob("*.key")) and not list(memory.glob("*.pub"))
+    return proc
+
+
+def test_scale_has_no_secret_key_option() -> None:
+    help_text = run_encmc("scale", "--help").stdout
+    assert "--key" not in help_text and "secret" not in help_text.lower().replace("without any secret key", "")
+
+
+def test_decrypt_of_scaled_is_alpha_times_decrypt(memory: Path, sk128) -> None:
+    proc = _scale(memory, "free.h5", "--alpha", "2,-0.5", "--out", "free2.h5")
+    assert proc.returncode == 0, proc.stderr
+    with open_archive(memory / "free.h5") as a, open_archive(memory / "free2.h5") as b:
+        before, after = decrypt_signals(a, sk128), decrypt_signals(b, sk128)
+        assert b.signals["theta"].gain == 1e12 and b.history[-1]["operation"] == "scale"
+    for name, alpha in (("theta", 2.0), ("tau_ext", -0.5)):
+        bound = abs(alpha) * SHIFT / 1e6 + np.abs(before[name]) * SHIFT / 1e6 + SHIFT**2 / 1e12
+        assert np.all(np.abs(after[name] - alpha * before[name]) <= bound + SHIFT / 1e6 * abs(alpha))
+
+
+def test_history_holds_encrypted_alpha_never_alpha(memory: Path, sk128) -> None:
+    assert _scale(memory, "free.h5", "--alpha", "2.75,1.25", "--out", "s.h5").returncode == 0
+    numbers = []
+    with h5py.File(memory / "s.h5") as f:
+        f.visititems(lambda name, obj: numbers.extend(v for v in obj.attrs.values() if isinstance(v, (float,
+                                                                                                      np.floating))))
+        numbers.extend(v for v in f.attrs.values() if isinstance(v, (float, np.floating)))
+        entry = f["history/0001"]
+        assert set(entry) == {"alpha_theta", "alpha_tau_ext"}
+        assert entry.attrs["gain_alpha"] == 1e6 and entry.attrs["alpha_bound"] == 10.0
+    assert 2.75 not in numbers and 1.25 not in numbers
+    raw = (memory / "s.h5").read_bytes()
+    for value in (2.75, 1.25):
+        assert struct.pack("<d", value) not in raw and struct.pack(">d", value) not in raw
+    with open_archive(memory / "s.h5") as archive:
+        stored = archive.history_ciphertexts(1)
+        group = archive.public_key.group
+        for name, alpha in (("alpha_theta", 2.75), ("alpha_tau_ext", 1.25)):
+            c1, c2 = stored[name]
+            value = elgamal.decrypt(sk128, elgamal.CipherArray(group, c1, c2, (1,), 1e6, 30.0))[0]
+            assert abs(value - alpha) <= SHIFT / 1e6
+
+
+def test_scaling_twice_composes_and_in_place_is_atomic(memory: Path, sk128) -> None:
+    original = (memory / "contact.h5").read_bytes()
+    assert _scale(memory, "contact.h5", "--alpha", "2,1", "--out", "c.h5").returncode == 0
+    assert _scale(memory, "c.h5", "--alpha", "1.5,3", "--in-place").returncode == 0
+    assert not [p for p in memory.iterdir() if p.name.startswith(".")]
+    assert (memory / "contact.h5").read_bytes() == original  # the source of the first scaling is untouched
+    with open_archive(memory / "contact.h5") as a, open_archive(memory / "c.h5") as b:
+        before, after = decrypt_signals(a, sk128), decrypt_signals(b, sk128)
+        assert b.signals["theta"].gain == pytest.approx(1e18) and len(b.history) == 3
+    assert np.allclose(after["theta"], 3.0 * before["theta"], atol=1e-4)
+    assert np.allclose(after["tau_ext"], 3.0 * before["tau_ext"], atol=1e-4)
+
+
+@pytest.mark.parametrize("alpha, message", [
+    ("0,1", "zero"), ("-0.0,1", "zero"), ("nan,1", "not finite"), ("inf,1", "not finite"),
+    ("1,-inf", "not finite"), ("abc,1", "not a number"), ("1,2,3", "not AX,AY"), ("1e300,1", "exceeds the declared"),
+    ("20,1", "exceeds the declared"),
+])
+def test_bad_alpha_is_refused_and_nothing_written(memory: Path, alpha: str, message: str) -> None:
+    before = (memory / "free.h5").read_bytes()
+    assert_one_line_error(_scale(memory, "free.h5", "--alpha", alpha, "--out", "x.h5"), message)
+    assert not (memory / "x.h5").exists() and (memory / "free.h5").read_bytes() == before
+
+
+def test_overflow_is_refused_including_the_controllers_factor(memory: Path) -> None:
+    # 128-bit key: stored 2^21.6, controller 2^25.6; a gain of 1e20 with bound 10 adds 2^69.8 -> 117 < 127 would fit
+    # alone, but 1e24 (2^83) does not.
+    assert_one_line_error(_scale(memory, "free.h5", "--alpha", "2,1", "--gain", "1e24", "--out", "x.h5"),
+                          "plaintext space", "lower --gain")
+    assert_one_line_error(_scale(memory, "free.h5", "--alpha", "2,1", "--alpha-bound", "1e30", "--out", "x.h5"),
+                          "plaintext space")
+    assert not (memory / "x.h5").exists()
+    # Repeated scaling runs out of headroom and then says so: θ needs 21.6 + n 23.3 + 25.6 bits in replay, which
+    # fits 127 bits for n = 3 and not for n = 4.
+    for n in range(1, 6):
+        proc = _scale(memory, "free.h5", "--alpha", "2,1", "--in-place")
+        if proc.returncode != 0:
+            assert_one_line_error(proc, "plaintext space")
+            break
+    assert n == 4
+
+
+def test_scale_argument_errors(memory: Path) -> None:
+    assert_one_line_error(_scale(memory, "free.h5", "--alpha", "2,1"), "exactly one of --out")
+    assert_one_line_error(_scale(memory, "free.h5", "--alpha", "2,1", "--out", "free.h5"), "--in-place")
+    assert_one_line_error(_scale(memory, "contact.h5", "--alpha", "2,1", "--out", "free.h5"), "already exists")
+    assert_one_line_error(_scale(memory, "none.h5", "--alpha", "2,1", "--out", "y.h5"), "does not exist")
+
+
+@pytest.fixture(scope="module")
+def replays(lab, sk128, tmp_path_factory):
+    plant, records = lab
+    memory = tmp_path_factory.mktemp("memory")
+    results = {}
+    for name, alpha in (("free", "1,1"), ("contact", "1,1"), ("scaling-free", "2,1"), ("scaling-contact", "1,2")):
+        shutil.copy(plant / f"{name}.h5", memory / f"{name}.h5")
+        assert run_encmc("scale", f"{name}.h5", "--alpha", alpha, "--out", f"{name}-s.h5", cwd=memory).returncode == 0
+        with open_archive(memory / f"{name}-s.h5") as archive:
+            results[name] = replay_archive(get_scenario(name), sk128, archive)
+    return records, results
+
+
+def test_replay_reproduces_free_motion_position(replays) -> None:
+    records, results = replays
+    m = results["free"].metrics()
+    # as tight as the coupling while saving (0.5 % of the range, tests/test_session.py): the follower gets the
+    # very signals it got then
+    assert m["rms_reproduction_error"] < 0.005 * m["target_range"], m
+    assert m["max_reproduction_error"] < 0.02 * m["target_range"], m
+
+
+def test_replay_reproduces_contact_force(replays) -> None:
+    records, results = replays
+    m = results["contact"].metrics()
+    assert m["contact_steps"] > 400  # in contact from about 5 s to the end
+    assert m["rms_force_reproduction_error"] < 0.05 * m["mean_contact_torque"], m
+    saving = records["contact"].trace
+    assert m["mean_contact_torque"] == pytest.approx(np.mean(saving["tau_f"][saving["tau_f"] > 0]), rel=0.05)
+
+
+def test_alpha_x_two_doubles_the_angle(replays) -> None:
+    records, results = replays
+    replay, saved = results["scaling-free"], records["scaling-free"].trace
+    ratio = np.ptp(replay.theta_f) / np.ptp(saved["theta_l"])
+    assert ratio == pytest.approx(2.0, abs=0.05)
+    # pointwise: the follower tracks 2 θ_l within 1 % of the doubled range RMS
+    assert np.sqrt(np.mean((replay.theta_f - 2 * saved["theta_l"]) ** 2)) < 0.01 * np.ptp(2 * saved["theta_l"])
+
+
+def test_alpha_y_two_doubles_the_contact_force(replays) -> None:
+    records, results = replays
+    replay, saved = results["scaling-contact"], records["scaling-contact"].trace
+    pressing = saved["t"] > 4.0  # settled: contact from about 2 s
+    ratio = np.mean(replay.tau_f[pressing]) / np.mean(saved["tau_f"][pressing])
+    # The position channel still holds the follower near the recorded angle, which is at the block; it takes
+    # (Kp / Kf) e of the force command, a few per cent at most here.
+    assert ratio == pytest.approx(2.0, rel=0.05)
+    assert np.max(np.abs(replay.theta_f[pressing] - 0.5)) < 0.02  # still at the block, pressing harder
+
+
+def test_replay_cli_metrics_plot_and_errors(lab, memory: Path, tmp_path: Path) -> None:
+    plant, _ = lab
+    key = str(plant / "k.key")
+    figs = tmp_path / "figs"
+    figs.mkdir()
+    proc = run_encmc("replay", str(memory / "contact.h5"), "--key", key, "--plot", str(figs), "--out",
+                     str(tmp_path / "r.npz"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["scenario"] == "contact" and result["steps"] == 750
+    for name in ("rms_reproduction_error", "max_reproduction_error", "rms_force_reproduction_error",
+                 "step_median_ms", "step_p99_ms"):
+        assert np.isfinite(result[name])
+    assert (figs / "contact-loading.png").read_bytes()[:4] == b"\x89PNG"
+    assert set(np.load(tmp_path / "r.npz").files) >= {"t", "theta_f", "tau_ext_f", "target_theta"}
+    other = keys.generate(128)
+    keys.save_key_pair(other, tmp_path / "other")
+    assert_one_line_error(run_encmc("replay", str(memory / "contact.h5"), "--key", str(tmp_path / "other.key")),
+                          "is not the archive's")
+    assert_one_line_error(run_encmc("replay", str(memory / "contact.h5"), "--key", key, "--scenario", "nope"),
+                          "unknown scenario")
+    assert_one_line_error(run_encmc("replay", str(memory / "contact.h5"), "--key", key, "--out",
+                                    str(tmp_path / "r.npz")), "already exists")
+
+
+def test_replay_rejects_a_ciphertext_outside_the_subgroup(lab, memory: Path, sk128) -> None:
+    from encmc_cli import archive as A
+
+    p = int(sk128.public.group.p)
+    with h5py.File(memory / "free.h5", "r+") as f:
+        ds = f["signals/theta/ciphertext"]
+        c1, c2 = A.from_rows(ds[7:8])
+        ds[7:8] = A.to_rows([p - c1[0]], c2, 16)
+    with open_archive(memory / "free.h5", content=False) as archive:
+        with pytest.raises(Exception, match="step 7 is not a valid ciphertext"):
+            replay_archive(get_scenario("free"), sk128, archive)
+
+
+def test_demo_quick_writes_the_four_figures(tmp_path: Path) -> None:
+    proc = run_encmc("demo", "--quick", "--bits", "128", "--out", str(tmp_path / "d"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert [r["experiment"] for r in result["experiments"]] == ["free", "contact", "scaling-free",
+                                                                "scaling-contact"]
+    assert all(r["figure_axes"] == 8 for r in result["experiments"])
+    assert len(result["figures"]) == 4
+    for figure in result["figures"]:
+        header = Path(figure).read_bytes()[:24]
+        assert header[:8] == b"\x89PNG\r\n\x1a\n"
+        w, h = struct.unpack(">II", header[16:24])
+        assert (w, h) == (1848, 704)  # 4 x 2 panels at 110 dpi
+    rows = {r["experiment"]: r for r in result["experiments"]}
+    assert rows["scaling-free"]["angle_ratio"] == pytest.approx(2.0, abs=0.1)
+    assert (tmp_path / "d" / "demo.key").stat().st_mode & 0o077 == 0
+    again = run_encmc("demo", "--quick", "--bits", "128", "--out", str(tmp_path / "d"))
+    assert_one_line_error(again, "already exists", "--force")
