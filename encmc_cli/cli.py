@@ -30,7 +30,9 @@ from encmc_cli.errors import EncmcError
 from encmc_cli.editing import DEFAULT_ALPHA_BOUND, DEFAULT_GAIN_ALPHA, parse_alpha, scale_archive
 from encmc_cli.export import export_archive, write_table
 from encmc_cli.replay import replay_archive
+from encmc_cli.control.encrypted import LoopOptions
 from encmc_cli.recording import record_session
+from encmc_cli.session import RealtimeClock
 from encmc_cli.scenarios import SCENARIOS, get_scenario
 
 app = typer.Typer(
@@ -215,6 +217,25 @@ def _write_figure(panels: Callable[[ModuleType], list], title: str, path: Path, 
     return [str(p) for p in plots.save(fig, path, pdf=pdf, force=force)]
 
 
+SPARSE_HELP = "Skip Φ's zero entries (2.5x faster; reveals Φ's zero pattern to the controller side)."
+
+
+def _loop_options(sparse: bool, shared_plant: bool, realtime: bool) -> LoopOptions:
+    if sparse:
+        warn("--sparse: the controller side learns which entries of Φ are zero (the controller's structure)")
+    # On the wall clock the idle part of each period prepares the randomness; a worker process would only
+    # compete with the loop for the cores (measured: occasional stalls of tens of ms).
+    return LoopOptions(sparse=sparse, shared_plant=shared_plant, worker=False if realtime else None)
+
+
+def _realtime_rows(result: dict) -> list[tuple[str, str]]:
+    if "deadline_misses" not in result:
+        return []
+    return [("real time", f"{result['deadline_misses']} deadline misses (worst lateness "
+                          f"{result['worst_lateness_ms']:.2f} ms); latency median {result['latency_median_ms']:.3f}"
+                          f" ms, p99 {result['latency_p99_ms']:.3f} ms")]
+
+
 def _default_archive(scenario: str) -> Path:
     folder = Path("archives")
     folder.mkdir(exist_ok=True)
@@ -233,18 +254,24 @@ def record(
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write the saving-phase panels (a)-(d) into DIR."),
     pdf: bool = typer.Option(False, "--pdf", help="With --plot, also write PDF."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing archive or figure."),
+    realtime: bool = typer.Option(False, "--realtime", help="Run on the wall clock at Ts; report deadline misses."),
+    sparse: bool = typer.Option(False, "--sparse", help=SPARSE_HELP),
+    separate_plants: bool = typer.Option(
+        False, "--separate-plants", help="Leader and follower plant sides on separate computers (no shared hints)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:
     """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
     chosen = _scenario(scenario, duration, seed, overrides)
     sk = _load_secret(key)
+    options = _loop_options(sparse, not separate_plants, realtime)
     target = out_file or _default_archive(chosen.name)
     check_writable(target, force)
     figure_path = _figure_target(plot, f"{target.stem}-saving", force)
     with _progress(f"recording {chosen.name}") as progress:
         task = progress.add_task("record", total=chosen.steps)
         result = record_session(chosen, sk, target, force=force, keep_ciphertext_values=plot is not None,
-                                on_step=lambda k: progress.update(task, completed=k + 1))
+                                on_step=lambda k: progress.update(task, completed=k + 1), options=options,
+                                clock=RealtimeClock(chosen.Ts) if realtime else None)
     summary = dict(result.summary)
     if figure_path is not None:
         tr = result.trace
@@ -265,6 +292,7 @@ def record(
         ("RMS |θl - θf|", f"{summary['rms_position_error']:.3g} rad"),
         ("RMS |τ̂e_l + τ̂e_f|", f"{summary['rms_force_sum']:.3g} N m"),
         ("RMS observer error", f"{summary['rms_observer_error']:.3g} N m"),
+        *_realtime_rows(summary),
         *([("figures", ", ".join(summary["figures"]))] if "figures" in summary else []),
     ])
 
@@ -411,10 +439,13 @@ def replay(
     pdf: bool = typer.Option(False, "--pdf", help="With --plot, also write PDF."),
     out_file: Optional[Path] = typer.Option(None, "--out", help="Write the follower's motion to RESULT.csv|.npz."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
+    realtime: bool = typer.Option(False, "--realtime", help="Run on the wall clock at Ts; report deadline misses."),
+    sparse: bool = typer.Option(False, "--sparse", help=SPARSE_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
     sk = _load_secret(key)
+    options = _loop_options(sparse, True, realtime)
     if out_file is not None:
         if out_file.suffix.lower() not in (".csv", ".npz"):
             raise EncmcError(f"cannot write the result to '{out_file.name}'", "name it .csv or .npz")
@@ -425,9 +456,12 @@ def replay(
         chosen = chosen.override({"duration": archive.steps * chosen.Ts, **_parse_overrides(overrides)})
         with _progress("replaying") as progress:
             task = progress.add_task("replay", total=archive.steps)
+            clock = RealtimeClock(chosen.Ts) if realtime else None
             result = replay_archive(chosen, sk, archive, keep_ciphertext_values=plot is not None,
-                                    on_step=lambda k: progress.update(task, completed=k + 1))
-    metrics = {"archive": str(file), "scenario": chosen.name, "steps": len(result.t), **result.metrics()}
+                                    on_step=lambda k: progress.update(task, completed=k + 1), options=options,
+                                    clock=clock)
+    metrics = {"archive": str(file), "scenario": chosen.name, "steps": len(result.t), **result.metrics(),
+               **(clock.report() if clock is not None else {})}
     if out_file is not None:
         columns = {"t": result.t, "theta_f": result.theta_f, "tau_ext_f": result.tau_hat_f,
                    "target_theta": result.target_theta, "target_tau_ext": result.target_tau}
@@ -450,6 +484,7 @@ def replay(
         ("RMS |τ̂e_f + αy τ̂e_l|", f"{metrics['rms_force_reproduction_error']:.3g} N m in contact "
                                     f"({metrics['contact_steps']} steps, mean contact {metrics['mean_contact_torque']:.3g} N m)"),
         ("step latency", f"median {metrics['step_median_ms']:.3f} ms, p99 {metrics['step_p99_ms']:.3f} ms"),
+        *_realtime_rows(metrics),
         *([("result", metrics["result"])] if "result" in metrics else []),
         *([("figures", ", ".join(metrics["figures"]))] if "figures" in metrics else []),
     ])

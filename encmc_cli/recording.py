@@ -19,7 +19,8 @@ from encmc_cli.control.design import controller_matrix
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.keys import SecretKey
 from encmc_cli.scenarios import Scenario
-from encmc_cli.session import Trace, TraceBuilder, saving_steps, tracking_metrics
+from encmc_cli.control.encrypted import LoopOptions
+from encmc_cli.session import RealtimeClock, Trace, TraceBuilder, saving_steps, tracking_metrics
 from encmc_cli import __version__
 
 #: The two stored signals and how they are described in the archive.
@@ -69,13 +70,15 @@ def record_session(
     force: bool = False,
     on_step: Callable[[int], None] | None = None,
     keep_ciphertext_values: bool = False,
+    options: LoopOptions = LoopOptions(),
+    clock: RealtimeClock | None = None,
 ) -> Recording:
     """Run the encrypted saving loop of ``scenario`` and write its archive to ``out`` (atomically)."""
     builder = TraceBuilder(scenario)
     recording = Recording({}, builder.trace)
 
     def blocks() -> Iterator[Rows]:
-        for step in saving_steps(scenario, secret_key):
+        for step in saving_steps(scenario, secret_key, options, clock):
             builder.add(step)
             if keep_ciphertext_values:
                 recording.enc_theta_c2.append(int(step.enc_theta_l.c2[0]))
@@ -101,6 +104,8 @@ def record_session(
         "fingerprint": secret_key.public.fingerprint,
         "content_digest": written["content_digest"],
         "loop_seconds": float(np.sum(wall)),
+        "sparse": options.sparse,
         **metrics,
+        **(clock.report() if clock is not None else {}),
     }
     return recording

@@ -14,18 +14,20 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+import gmpy2
 import numpy as np
 
 from encmc_cli.archive import Archive
 from encmc_cli.control import design as d
-from encmc_cli.control.encrypted import ControllerSide, PlantSide
+from encmc_cli.control.encrypted import ControllerSide, LoopOptions, PlantSide
 from encmc_cli.control.plant import ExternalTorque
 from encmc_cli.crypto import elgamal
+from encmc_cli.crypto.fastpath import batch_invert
 from encmc_cli.crypto.keys import SecretKey
 from encmc_cli.errors import EncmcError
 from encmc_cli.export import decrypt_signals, require_matching_key
 from encmc_cli.scenarios import Scenario
-from encmc_cli.session import ArmSide
+from encmc_cli.session import ArmSide, RealtimeClock
 
 
 @dataclass
@@ -60,27 +62,44 @@ class Replay:
         }
 
 
-def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive) -> Iterator[tuple[int, float, ArmSide, np.ndarray, Any]]:
+def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
+                  options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None) -> Iterator[tuple[int, float, ArmSide, np.ndarray, Any]]:
     """Run the follower's encrypted loop over the archive; per step yields (k, wall seconds, the follower, ψ_f,
     the loaded ciphertexts), before the follower is advanced (so its θ is the one measured at t_k)."""
     params = scenario.controller
     if abs(float(archive.session["Ts"]) - params.Ts) > 1e-12:
         raise EncmcError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
                          f"{params.Ts} s", "replay with the controller the motion was recorded with")
-    follower = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, scenario.bounds.own(params)),
-                       ExternalTorque(environment=scenario.environment))
-    ctrl = ControllerSide(follower.plant.parameters(d.controller_matrix(params), scenario.gains.phi))
-    for start, block in archive.stream(check_members=True):
-        loaded = [archive.cipher_array(name, *block[name]) for name in ("theta", "tau_ext")]
-        for j in range(len(loaded[0].c1)):
-            started = time.perf_counter()
-            other = elgamal.concatenate([loaded[0][j : j + 1], loaded[1][j : j + 1]])
-            own = follower.plant.send(follower.own())
-            psi = follower.plant.receive(ctrl.products(own, other))
-            wall = time.perf_counter() - started
-            k = start + j
-            yield k, wall, follower, psi, other
-            follower.tau_true = follower.arm.advance(follower.apply(psi), params.Ts, follower.external)
+    plant = PlantSide(secret_key, scenario.gains.xi, scenario.bounds.own(params), options)
+    follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment))
+    if clock is not None and plant.encrypted:
+        clock.idle = lambda: plant.refill(options.pool)
+    archive_slot = plant.hints.new_slot()
+    try:
+        ctrl = ControllerSide(*plant.parameters(d.controller_matrix(params), scenario.gains.phi))
+        for start, block in archive.stream(check_members=True):
+            loaded = [archive.cipher_array(name, *block[name]) for name in ("theta", "tau_ext")]
+            if options.fast:
+                # The archive's c1^-s, ahead of the steps that use them (the plant side's privilege: it holds s);
+                # its Dec+ then needs no exponentiation per step. Counted in the total, not in the step.
+                c1 = [c for arr in loaded for c in arr.c1]
+                plant.hints.put(archive_slot, c1, batch_invert(
+                    [gmpy2.powmod(c, secret_key.s, secret_key.public.group.p) for c in c1],
+                    secret_key.public.group.p))
+            for j in range(len(loaded[0].c1)):
+                if clock is not None:
+                    clock.wait(start + j)
+                started = time.perf_counter()
+                other = elgamal.concatenate([loaded[0][j : j + 1], loaded[1][j : j + 1]])
+                own = plant.send(follower.own())
+                psi = plant.receive(ctrl.products(own, other))
+                wall = time.perf_counter() - started
+                if clock is not None:
+                    clock.done()
+                yield start + j, wall, follower, psi, other
+                follower.tau_true = follower.arm.advance(follower.apply(psi), params.Ts, follower.external)
+    finally:
+        plant.close()
 
 
 def replay_archive(
@@ -89,6 +108,8 @@ def replay_archive(
     archive: Archive,
     on_step: Callable[[int], None] | None = None,
     keep_ciphertext_values: bool = False,
+    options: LoopOptions = LoopOptions(),
+    clock: RealtimeClock | None = None,
 ) -> Replay:
     """Reproduce the archive's motion on the follower of ``scenario`` and compare it with the target."""
     require_matching_key(archive, secret_key)
@@ -96,7 +117,7 @@ def replay_archive(
     theta_f, tau_hat_f, tau_f, wall = (np.zeros(n) for _ in range(4))
     c2_theta: list[int] = []
     c2_tau: list[int] = []
-    for k, seconds, follower, psi, other in loading_steps(scenario, secret_key, archive):
+    for k, seconds, follower, psi, other in loading_steps(scenario, secret_key, archive, options, clock):
         theta_f[k], tau_f[k], wall[k] = follower.arm.theta, follower.tau_true, seconds
         tau_hat_f[k] = psi[d.TAU_EXT_OUT]
         if keep_ciphertext_values:

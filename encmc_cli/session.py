@@ -8,13 +8,13 @@ need, including Enc(θ_l) and Enc(τ̂e_l) exactly as they entered the leader's 
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from encmc_cli.control import design as d
-from encmc_cli.control.encrypted import XI_ORDER, ControllerSide, PlantSide, shared
+from encmc_cli.control.encrypted import XI_ORDER, ControllerSide, HintBook, LoopOptions, PlantSide, shared
 from encmc_cli.control.plant import Arm, ExternalTorque
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.keys import SecretKey
@@ -48,6 +48,49 @@ class Step:
     enc_tau_l: CipherArray | None = None  # Enc(τ̂e_l,k-1) likewise (the value the controller was given)
 
 
+class RealtimeClock:
+    """Runs a loop on the wall clock: step k is released at t0 + k Ts and must be done before the next release.
+
+    While waiting for a release it spends the idle time on ``idle`` (preparing encryption randomness), then
+    sleeps. It records each step's latency (release to done) and counts deadline misses (latency > Ts).
+    """
+
+    SPIN = 0.002  # s
+
+    def __init__(self, Ts: float, idle: Callable[[], None] | None = None) -> None:
+        self.Ts = Ts
+        self.idle = idle
+        self.t0: float | None = None
+        self.release = 0.0
+        self.latencies: list[float] = []
+
+    def wait(self, k: int) -> None:
+        now = time.perf_counter()
+        if self.t0 is None:
+            self.t0 = now
+        self.release = self.t0 + k * self.Ts
+        while self.idle is not None and time.perf_counter() < self.release - 0.2 * self.Ts:
+            self.idle()
+        remaining = self.release - time.perf_counter() - self.SPIN
+        if remaining > 0:
+            time.sleep(remaining)
+        while time.perf_counter() < self.release:  # spin the last moment: a sleeping core wakes up slow
+            pass
+
+    def done(self) -> None:
+        self.latencies.append(time.perf_counter() - self.release)
+
+    def report(self) -> dict[str, float]:
+        lat = np.asarray(self.latencies)
+        late = lat - self.Ts
+        return {
+            "deadline_misses": int(np.sum(late > 0)),
+            "worst_lateness_ms": float(max(0.0, late.max()) * 1e3) if lat.size else 0.0,
+            "latency_median_ms": float(np.median(lat) * 1e3) if lat.size else 0.0,
+            "latency_p99_ms": float(np.percentile(lat, 99) * 1e3) if lat.size else 0.0,
+        }
+
+
 class ArmSide:
     """One arm with its plant side: true arm, its controller state x, and the last τ̂e."""
 
@@ -72,28 +115,51 @@ class ArmSide:
         return float(psi[d.CURRENT_OUT])
 
 
-def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None) -> Iterator[Step]:
+def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
+                 options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None) -> Iterator[Step]:
     """Run the saving loop of ``scenario``; encrypted when a secret key is given (the plant sides hold it)."""
     params = scenario.controller
     bounds = scenario.bounds.own(params)
-    leader = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, bounds), ExternalTorque(scenario.operator))
-    follower = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, bounds),
+    # One plant computer for both arms shares its hints and its randomness; two computers share nothing.
+    hints = HintBook() if options.shared_plant else None
+    encryptor = options.encryptor(secret_key) if options.shared_plant else None
+    leader = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
+                     ExternalTorque(scenario.operator))
+    follower = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
                        ExternalTorque(environment=scenario.environment))
+    if clock is not None and encryptor is not None:
+        clock.idle = lambda: encryptor.refill(min(encryptor.pooled + 4, options.pool))
+    try:
+        yield from _saving_loop(scenario, leader, follower, clock)
+    finally:
+        for side in (leader, follower):
+            side.plant.close()
+        if encryptor is not None:
+            encryptor.close()
+
+
+def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
+                 clock: RealtimeClock | None) -> Iterator[Step]:
+    params = scenario.controller
     phi = d.controller_matrix(params)
     # Each controller side receives Enc(Φ) from its plant side at set-up; afterwards it never sees a key.
-    ctrl_l = ControllerSide(leader.plant.parameters(phi, scenario.gains.phi))
-    ctrl_f = ControllerSide(follower.plant.parameters(phi, scenario.gains.phi))
+    ctrl_l = ControllerSide(*leader.plant.parameters(phi, scenario.gains.phi))
+    ctrl_f = ControllerSide(*follower.plant.parameters(phi, scenario.gains.phi))
 
     Ts, substeps = scenario.Ts, scenario.arm.substeps
     grid = np.arange(scenario.steps * substeps + 1) * (Ts / substeps)
     theta_ref, omega_ref = scenario.trajectory.sample(grid)
     for k in range(scenario.steps):
+        if clock is not None:
+            clock.wait(k)
         started = time.perf_counter()
         plain_l, plain_f = leader.own(), follower.own()
         own_l, own_f = leader.plant.send(plain_l), follower.plant.send(plain_f)
         psi_l = leader.plant.receive(ctrl_l.products(own_l, shared(own_f)))
         psi_f = follower.plant.receive(ctrl_f.products(own_f, shared(own_l)))
         wall = time.perf_counter() - started
+        if clock is not None:
+            clock.done()  # the currents are ready: this is what the hardware waits for
 
         enc = isinstance(own_l, CipherArray)
         step = Step(
@@ -182,5 +248,6 @@ def tracking_metrics(trace: Trace) -> dict[str, float]:
     }
 
 
-def run_saving(scenario: Scenario, secret_key: SecretKey | None = None, keep_ciphertexts: bool = False) -> Trace:
-    return collect(saving_steps(scenario, secret_key), scenario, keep_ciphertexts)
+def run_saving(scenario: Scenario, secret_key: SecretKey | None = None, keep_ciphertexts: bool = False,
+               options: LoopOptions = LoopOptions()) -> Trace:
+    return collect(saving_steps(scenario, secret_key, options), scenario, keep_ciphertexts)

@@ -151,12 +151,12 @@ def _holds_secret(obj, seen=None) -> bool:
 
 def test_controller_side_holds_only_ciphertexts(sk128) -> None:
     plant = PlantSide(sk128, 1e6, SCENARIOS["free"].bounds.own(design.ControllerParameters()))
-    ctrl = ControllerSide(plant.parameters(design.controller_matrix(), 1e6))
+    ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
     assert isinstance(ctrl.phi, CipherArray) and not _holds_secret(ctrl)
     assert _holds_secret(plant)
     own = plant.send(np.zeros(9))
     products = ctrl.products(own, own[[5, 7]])
-    assert isinstance(products, CipherArray) and products.shape == (8, 11)
+    assert isinstance(products, CipherArray) and products.shape == (88,)
     assert not _holds_secret(products)
 
 

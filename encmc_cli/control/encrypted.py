@@ -6,20 +6,25 @@ step, and runs Dec+ on the products that come back. The **controller side** hold
 Enc(Φ) ⊗ Enc(ξ).
 
 The same two classes run the plaintext loop when the plant side has no key: Φ and ξ are then floats, the
-controller returns the matrix of products Φ_ij ξ_j and the plant side sums its rows. The loops are therefore
+controller returns the products Φ_ij ξ_j and the plant side sums them row by row. The loops are therefore
 literally the same code in both modes, which is what lets the encrypted run be compared with the plaintext one.
 """
 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import asdict, dataclass
 
+import gmpy2
 import numpy as np
+from gmpy2 import mpz
 
 from encmc_cli.control import design as d
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.encoding import decode, encode, integer_bound_bits
+from encmc_cli.crypto.fastpath import Encryptor, batch_invert
 from encmc_cli.crypto.keys import SecretKey
 from encmc_cli.errors import PlaintextOverflowError
 
@@ -33,23 +38,125 @@ assert [(OWN_NAMES + ("theta_other", "tau_ext_other"))[i] for i in XI_ORDER][5:]
 Payload = np.ndarray | CipherArray
 
 
+@dataclass(frozen=True)
+class LoopOptions:
+    """How the encrypted loop is run; none of it changes what is computed, only how fast and what is revealed.
+
+    - ``fast``: the plant side's fast paths (fixed-base tables, pooled randomness, Dec+ from decryption hints,
+      with a full decryption wherever a ciphertext is not the one expected).
+    - ``sparse``: encrypt and multiply only Φ's non-zero entries. 2.5x less work, but the controller side then
+      learns Φ's zero pattern (the structure of the controller, not its gains). Off by default.
+    - ``shared_plant``: both arms' plant sides are one trusted computer (as on a bench with both motors on one
+      PC) and share their decryption hints; otherwise each decrypts the other arm's columns in full.
+    - ``worker``: a second process computes encryption randomness ahead (on a second core).
+    - ``pool``: randomness triples to keep ready per plant side (filled in idle time in a real-time loop).
+    """
+
+    fast: bool = True
+    sparse: bool = False
+    shared_plant: bool = True
+    worker: bool | None = None  # None: when there is a second core and the key has 1024 bits or more
+    pool: int = 64
+
+    def encryptor(self, secret_key: SecretKey | None) -> Encryptor | None:
+        """The fast encryptor the plant side(s) use, or None for the reference path / plaintext."""
+        if secret_key is None or not self.fast:
+            return None
+        worker = self.worker
+        if worker is None:  # below 1024 bits, moving triples between processes costs more than making them
+            worker = (os.cpu_count() or 1) >= 2 and secret_key.public.group.bits >= 1024
+        return Encryptor(secret_key.public, worker=worker)
+
+
+class HintBook:
+    """Decryption hints c1 -> c1^(-s) = h^(-r) of the ciphertexts made this step, by plant side (slot).
+
+    A plant side's slot is replaced every step, so an old ciphertext replayed by a controller side finds no hint
+    and is decrypted in full: hints are an optimization, never a way to get a wrong plaintext.
+    """
+
+    def __init__(self) -> None:
+        self._slots: list[dict[mpz, mpz]] = []
+
+    def new_slot(self) -> int:
+        self._slots.append({})
+        return len(self._slots) - 1
+
+    def put(self, slot: int, c1: list[mpz], hints: list[mpz]) -> None:
+        self._slots[slot] = dict(zip(c1, hints))
+
+    def add(self, slot: int, c1: list[mpz], hints: list[mpz]) -> None:
+        self._slots[slot].update(zip(c1, hints))
+
+    def get(self, c1: mpz) -> mpz | None:
+        for slot in self._slots:
+            hint = slot.get(c1)
+            if hint is not None:
+                return hint
+        return None
+
+
 class PlantSide:
     """Encodes (and, with a key, encrypts) one arm's signals and decodes the controller's products (Dec+)."""
 
-    def __init__(self, secret_key: SecretKey | None, gain: float, own_bounds: np.ndarray) -> None:
+    def __init__(self, secret_key: SecretKey | None, gain: float, own_bounds: np.ndarray,
+                 options: LoopOptions = LoopOptions(), hints: HintBook | None = None,
+                 encryptor: Encryptor | None = None) -> None:
         self._secret_key = secret_key
         self.gain = gain
         self.own_bounds = np.asarray(own_bounds, dtype=float)
+        self.options = options
+        self.hints = hints if hints is not None else HintBook()
+        self._slot = self.hints.new_slot()
+        self._own_encryptor = encryptor is None
+        self._encryptor = encryptor if encryptor is not None else options.encryptor(secret_key)
+        self.rows = self.cols = np.zeros(0, dtype=int)
+        self._phi_g_inv: list[mpz] = []  # g^(-r_e) for each encrypted entry of Φ
+        self._phi_h_inv: list[mpz] = []  # h^(-r_e)
+        self.full_decryptions = 0  # entries (or columns) the fast path could not take
 
     @property
     def encrypted(self) -> bool:
         return self._secret_key is not None
 
-    def parameters(self, phi: np.ndarray, gain: float) -> Payload:
-        """Φ for the controller side: Enc(Φ) with the bound max |Φ| (its zero pattern stays hidden), or Φ."""
+    def close(self) -> None:
+        """Release what the fast path started (a randomness worker), if this side owns it."""
+        if self._encryptor is not None and self._own_encryptor:
+            self._encryptor.close()
+
+    def refill(self, target: int) -> int:
+        """Prepare randomness for later steps (idle time); returns the pool size."""
+        return self._encryptor.refill(target) if self._encryptor else 0
+
+    def _encrypt(self, values: np.ndarray, gain: float, bound: np.ndarray | float) -> tuple[CipherArray, list]:
+        """Enc with this side's fast encryptor (returning the hints h^-r) or the reference path (no hints)."""
+        pk = self._secret_key.public
+        if self._encryptor is None:
+            return elgamal.encrypt(pk, values, gain, bound=bound), []
+        x = np.asarray(values, dtype=float)
+        gains = np.broadcast_to(np.asarray(gain, dtype=float), x.shape)
+        c1, c2, hints = self._encryptor.encrypt_elements(encode(x, gains, pk.group))
+        limit = np.broadcast_to(np.asarray(bound, dtype=float), x.shape)
+        return CipherArray._raw(pk.group, c1, c2, x.shape, gains, integer_bound_bits(gains, limit)), hints
+
+    def parameters(self, phi: np.ndarray, gain: float) -> tuple[Payload, np.ndarray]:
+        """Φ for the controller side, as entries (all 88, or the non-zero ones when sparse) and their columns.
+
+        Encrypted with the bound max |Φ|, so that the magnitudes stay hidden; the plant side keeps each entry's
+        g^(-r) and h^(-r) for its fast Dec+.
+        """
+        phi = np.asarray(phi, dtype=float)
+        mask = phi != 0 if self.options.sparse else np.ones(phi.shape, dtype=bool)
+        self.rows, self.cols = (a.astype(int) for a in np.nonzero(mask))
+        self._n_rows = phi.shape[0]
+        values = phi[self.rows, self.cols]
         if self._secret_key is None:
-            return np.asarray(phi, dtype=float)
-        return elgamal.encrypt(self._secret_key.public, phi, gain, bound=float(np.max(np.abs(phi))))
+            return values, self.cols
+        enc, hints = self._encrypt(values, gain, float(np.max(np.abs(phi))))
+        if hints:
+            self._phi_g_inv = batch_invert(enc.c1, enc.group.p)
+            self._phi_h_inv = hints
+        return enc, self.cols
 
     def send(self, own: np.ndarray) -> Payload:
         """One step's own signals, checked against their declared bounds, then encrypted (or passed as floats)."""
@@ -62,13 +169,45 @@ class PlantSide:
             )
         if self._secret_key is None:
             return np.asarray(own, dtype=float)
-        return elgamal.encrypt(self._secret_key.public, own, self.gain, bound=self.own_bounds)
+        enc, hints = self._encrypt(own, self.gain, self.own_bounds)
+        if hints:
+            self.hints.put(self._slot, enc.c1, hints)
+        return enc
 
     def receive(self, products: Payload) -> np.ndarray:
-        """ψ from the products: Dec+ (decrypt, decode each with its own gain, sum rows) or the plain row sums."""
+        """ψ from the products of Φ's entries: Dec+ (each decoded with its own gain), summed row by row."""
         if self._secret_key is None:
-            return np.asarray(products).sum(axis=-1)
-        return elgamal.dec_plus(self._secret_key, products)
+            values = np.asarray(products, dtype=float)
+        elif self._phi_h_inv and products.size == len(self._phi_h_inv):
+            values = decode(self._fast_elements(products), products.gain, products.group, products.shape)
+        else:
+            values = elgamal.decrypt(self._secret_key, products)
+        return np.bincount(self.rows, weights=values, minlength=self._n_rows)
+
+    def _fast_elements(self, products: CipherArray) -> list[mpz]:
+        """Dec of each product from the hints; exact: any entry whose c1 is not g^(r_e) times its column's c1
+        (and any column without a hint) is decrypted in full."""
+        p, s = products.group.p, self._secret_key.s
+        powmod, invert = gmpy2.powmod, gmpy2.invert
+        g_inv, h_inv = self._phi_g_inv, self._phi_h_inv
+        column_c1: dict[int, mpz] = {}
+        column_y: dict[int, mpz] = {}
+        out: list[mpz] = []
+        for e, (a, b, j) in enumerate(zip(products.c1, products.c2, self.cols.tolist())):
+            c = a * g_inv[e] % p  # the c1 of Enc(ξ_j), if this entry is what it should be
+            known = column_c1.get(j)
+            if known is None:
+                y = self.hints.get(c)
+                if y is None:  # not ours (the other arm's on a separate plant, the archive's, or altered)
+                    y = invert(powmod(c, s, p), p)
+                    self.full_decryptions += 1
+                column_c1[j], column_y[j] = c, y
+            elif c != known:  # re-randomized or tampered entry: decrypt it on its own
+                out.append(b * invert(powmod(a, s, p), p) % p)
+                self.full_decryptions += 1
+                continue
+            out.append(b * h_inv[e] % p * column_y[j] % p)
+        return out
 
 
 def shared(own: Payload) -> Payload:
@@ -77,10 +216,11 @@ def shared(own: Payload) -> Payload:
 
 
 class ControllerSide:
-    """Holds Φ or Enc(Φ), nothing else; turns (own, other's θ and τ̂e) into the products Φ_ij ξ_j."""
+    """Holds Φ's entries (or their ciphertexts) and their columns, nothing else; returns the products."""
 
-    def __init__(self, phi: Payload) -> None:
+    def __init__(self, phi: Payload, cols: np.ndarray) -> None:
         self.phi = phi
+        self.cols = np.asarray(cols, dtype=int)
 
     @staticmethod
     def assemble(own: Payload, other: Payload) -> Payload:
@@ -90,8 +230,8 @@ class ControllerSide:
         return np.concatenate([own, other])[XI_ORDER]
 
     def products(self, own: Payload, other: Payload) -> Payload:
-        """f× of eq. (9): Enc(Φ) ⊗ Enc(ξ), the 8x11 matrix of Enc(Φ_ij ξ_j) (or Φ_ij ξ_j in plaintext)."""
-        return self.phi * self.assemble(own, other)
+        """f× of eq. (9): Enc(Φ_e) ⊗ Enc(ξ_col(e)) for every entry e (or Φ_e ξ_col(e) in plaintext)."""
+        return self.phi * self.assemble(own, other)[self.cols]
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ NumPy does, so Enc(Φ) (8x11) ⊗ Enc(ξ) (11,) is the 8x11 matrix of products E
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
 from functools import lru_cache
 
 import gmpy2
@@ -27,7 +27,6 @@ from encmc_cli.crypto.keys import PublicKey, SecretKey
 from encmc_cli.errors import CiphertextError, PlaintextOverflowError
 
 
-@dataclass(frozen=True, eq=False)
 class CipherArray:
     """An array of ElGamal ciphertexts (c1, c2), flat in C order, with per-element gain and magnitude bound.
 
@@ -35,19 +34,28 @@ class CipherArray:
     log2 of a public upper bound on |k|, the signed integer the element's plaintext encodes.
     """
 
-    group: Group
-    c1: list[mpz]
-    c2: list[mpz]
-    shape: tuple[int, ...]
-    gain: np.ndarray
-    magnitude_bits: np.ndarray
+    __slots__ = ("group", "c1", "c2", "shape", "gain", "magnitude_bits")
 
-    def __post_init__(self) -> None:
-        n = int(np.prod(self.shape, dtype=np.int64))
-        if len(self.c1) != n or len(self.c2) != n:
-            raise ValueError(f"{len(self.c1)} ciphertexts do not fill shape {self.shape}")
-        object.__setattr__(self, "gain", np.broadcast_to(np.asarray(self.gain, dtype=float), self.shape))
-        object.__setattr__(self, "magnitude_bits", np.broadcast_to(np.asarray(self.magnitude_bits, float), self.shape))
+    def __init__(self, group: Group, c1: list[mpz], c2: list[mpz], shape: tuple[int, ...],
+                 gain: np.ndarray | float, magnitude_bits: np.ndarray | float) -> None:
+        shape = tuple(int(n) for n in shape)
+        if len(c1) != math.prod(shape) or len(c2) != len(c1):
+            raise ValueError(f"{len(c1)} ciphertexts do not fill shape {shape}")
+        self._set(group, list(c1), list(c2), shape,
+                  np.broadcast_to(np.asarray(gain, dtype=float), shape),
+                  np.broadcast_to(np.asarray(magnitude_bits, dtype=float), shape))
+
+    def _set(self, group: Group, c1: list[mpz], c2: list[mpz], shape: tuple[int, ...], gain: np.ndarray,
+             bits: np.ndarray) -> None:
+        self.group, self.c1, self.c2, self.shape, self.gain, self.magnitude_bits = group, c1, c2, shape, gain, bits
+
+    @classmethod
+    def _raw(cls, group: Group, c1: list[mpz], c2: list[mpz], shape: tuple[int, ...], gain: np.ndarray,
+             bits: np.ndarray) -> CipherArray:
+        """Internal constructor for arrays built by this module's own operations (already consistent)."""
+        out = cls.__new__(cls)
+        out._set(group, c1, c2, shape, gain, bits)
+        return out
 
     @property
     def size(self) -> int:
@@ -63,16 +71,17 @@ class CipherArray:
 
     def __getitem__(self, key: object) -> CipherArray:
         """NumPy indexing (ints, slices, index arrays) on the ciphertext array; gains and bounds follow."""
-        index = np.arange(self.size).reshape(self.shape)[key]
-        flat = np.atleast_1d(index).ravel().tolist()
-        return CipherArray(
-            self.group,
-            [self.c1[i] for i in flat],
-            [self.c2[i] for i in flat],
-            np.shape(index),
-            self.gain[key],
-            self.magnitude_bits[key],
-        )
+        if len(self.shape) == 1 and isinstance(key, (list, np.ndarray)) and np.ndim(key) == 1:
+            flat = [int(i) for i in key]  # the hot path: gathering entries of a vector
+            index: np.ndarray | list[int] = flat
+            shape: tuple[int, ...] = (len(flat),)
+        else:
+            index = np.arange(self.size).reshape(self.shape)[key]
+            shape = np.shape(index)
+            flat = np.atleast_1d(index).ravel().tolist()
+        gain, bits = np.asarray(self.gain[key]).reshape(shape), np.asarray(self.magnitude_bits[key]).reshape(shape)
+        return CipherArray._raw(self.group, [self.c1[i] for i in flat], [self.c2[i] for i in flat], shape,
+                                gain, bits)
 
 
 def encrypt(
@@ -126,28 +135,18 @@ def multiply(a: CipherArray, b: CipherArray) -> CipherArray:
         )
     p = a.group.p
     a1, a2, b1, b2 = a.c1, a.c2, b.c1, b.c2
-    return CipherArray(
-        a.group,
-        [a1[i] * b1[j] % p for i, j in zip(ia, ib)],
-        [a2[i] * b2[j] % p for i, j in zip(ia, ib)],
-        shape,
-        a.gain * b.gain,
-        bits,
-    )
+    gain = np.broadcast_to(a.gain * b.gain, shape)
+    return CipherArray._raw(a.group, [a1[i] * b1[j] % p for i, j in zip(ia, ib)],
+                            [a2[i] * b2[j] % p for i, j in zip(ia, ib)], shape, gain, np.broadcast_to(bits, shape))
 
 
 def concatenate(arrays: list[CipherArray]) -> CipherArray:
     """Join 1-d CipherArrays end to end (e.g. ξ = [x; v] from parts with different gains)."""
     if not arrays or any(len(a.shape) != 1 or a.group.p != arrays[0].group.p for a in arrays):
         raise ValueError("concatenate takes a non-empty list of 1-d CipherArrays of one group")
-    return CipherArray(
-        arrays[0].group,
-        [c for a in arrays for c in a.c1],
-        [c for a in arrays for c in a.c2],
-        (sum(a.size for a in arrays),),
-        np.concatenate([a.gain for a in arrays]),
-        np.concatenate([a.magnitude_bits for a in arrays]),
-    )
+    return CipherArray._raw(arrays[0].group, [c for a in arrays for c in a.c1], [c for a in arrays for c in a.c2],
+                            (sum(a.size for a in arrays),), np.concatenate([a.gain for a in arrays]),
+                            np.concatenate([a.magnitude_bits for a in arrays]))
 
 
 def check_ciphertexts(group: Group, c1: list[mpz], c2: list[mpz]) -> None:

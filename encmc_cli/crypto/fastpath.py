@@ -1,0 +1,176 @@
+"""The plant side's fast paths: what it may precompute because it holds the key and made the ciphertexts.
+
+- :class:`FixedBaseTable`: g^r and h^r by w-bit windows over a table of base^(d 2^(w i)): an exponentiation
+  becomes ceil(bits / w) - 1 modular multiplications instead of ~bits squarings.
+- :class:`Encryptor`: Enc with those tables, drawing (g^r, h^r, h^-r) from a pool that can be filled ahead (in a
+  real-time loop, during the idle part of each period) and returning h^-r as a decryption hint.
+- :func:`batch_invert`: n inverses for one inversion and 3(n-1) multiplications (Montgomery's trick).
+
+Decryption with hints (used by the plant side's Dec+): a product Enc(Φ_e) ⊗ Enc(ξ_j) has c1 = g^(r_e) g^(r_j).
+The plant side stored h^(-r_e) when it encrypted Φ and gets h^(-r_j) back from its own encryption of ξ_j, so
+c1^(-s) = h^(-r_e) h^(-r_j) costs two multiplications. It checks c1 against g^(r_e) times the column's c1 first
+and decrypts in full wherever they differ (a re-randomizing or tampering controller side), so the result is
+always exactly Dec.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+import queue as queue_module
+from collections import deque
+from functools import lru_cache
+
+import gmpy2
+from gmpy2 import mpz
+
+from encmc_cli.crypto.keys import PublicKey
+
+#: Window width by modulus size, from benchmarks/ (the table's multiplications against its size and build time).
+def default_window(bits: int) -> int:
+    return 10 if bits >= 2048 else 8
+
+
+class FixedBaseTable:
+    """base^e mod p for 0 <= e < 2^bits: table[i][d] = base^(d 2^(w i)), so base^e = Π_i table[i][e_i]."""
+
+    def __init__(self, base: mpz, p: mpz, bits: int, window: int = 8) -> None:
+        self.p = p
+        self.window = window
+        self.mask = (1 << window) - 1
+        self.limbs = math.ceil(bits / window)
+        self.bits = bits
+        self.table: list[list[mpz]] = []
+        step = mpz(base)
+        for _ in range(self.limbs):
+            row = [mpz(1), step]
+            for _ in range((1 << window) - 2):
+                row.append(row[-1] * step % p)
+            self.table.append(row)
+            step = row[-1] * step % p  # base^(2^(w (i+1)))
+
+    def pow(self, e: int) -> mpz:
+        if e >> self.bits:
+            raise ValueError("exponent longer than the table")
+        p, w, mask = self.p, self.window, self.mask
+        result = mpz(1)
+        for row in self.table:
+            digit = e & mask
+            if digit:
+                result = result * row[digit] % p
+            e >>= w
+        return result
+
+
+def batch_invert(values: list[mpz], p: mpz) -> list[mpz]:
+    """[v^-1 mod p for v in values] with a single modular inversion."""
+    if not values:
+        return []
+    prefix = [values[0]]
+    for v in values[1:]:
+        prefix.append(prefix[-1] * v % p)
+    inverse = gmpy2.invert(prefix[-1], p)
+    out = [mpz(0)] * len(values)
+    for n in range(len(values) - 1, 0, -1):
+        out[n] = inverse * prefix[n - 1] % p
+        inverse = inverse * values[n] % p
+    out[0] = inverse
+    return out
+
+
+@lru_cache(maxsize=8)
+def fixed_base_tables(pk: PublicKey, window: int | None = None) -> tuple[FixedBaseTable, FixedBaseTable]:
+    """The tables for g and h of ``pk``, built once per key and window (both plant sides share them)."""
+    p = pk.group.p
+    window = window or default_window(pk.group.bits)
+    return (FixedBaseTable(pk.group.g, p, pk.exponent_bits, window),
+            FixedBaseTable(pk.h, p, pk.exponent_bits, window))
+
+
+def _triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: int) -> list[tuple[mpz, mpz, mpz]]:
+    """n fresh (g^r, h^r, h^-r) for independent random r."""
+    g_table, h_table = tables
+    rs = [pk.random_exponent() for _ in range(n)]
+    hr = [h_table.pow(r) for r in rs]
+    return list(zip([g_table.pow(r) for r in rs], hr, batch_invert(hr, pk.group.p)))
+
+
+def _produce(pk: PublicKey, window: int | None, queue: "multiprocessing.Queue", batch: int) -> None:
+    """Worker process: keep the queue full of randomness triples until the parent goes away."""
+    tables = fixed_base_tables(pk, window)
+    while True:
+        queue.put([tuple(int(x) for x in t) for t in _triples(pk, tables, batch)])
+
+
+class Encryptor:
+    """ElGamal encryption for one public key with fixed-base tables and a pool of (g^r, h^r, h^-r) triples.
+
+    With ``worker=True`` a child process (the second core) computes triples ahead while this process runs the
+    loop; whenever it falls behind, triples are computed here, so the worker only ever adds throughput. The
+    triples are plant-side secrets (h^r masks a plaintext): they stay on this machine, in a pipe between the
+    two processes of the plant side.
+    """
+
+    BATCH = 32
+
+    def __init__(self, pk: PublicKey, window: int | None = None, worker: bool = False) -> None:
+        self.pk = pk
+        self._tables = fixed_base_tables(pk, window)
+        self._pool: deque[tuple[mpz, mpz, mpz]] = deque()
+        self._queue = None
+        self._process = None
+        if worker:
+            ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods()
+                                              else "spawn")
+            self._queue = ctx.Queue(maxsize=64)
+            self._process = ctx.Process(target=_produce, args=(pk, window, self._queue, self.BATCH), daemon=True)
+            self._process.start()
+
+    def close(self) -> None:
+        """Stop the worker process, if any."""
+        if self._process is not None:
+            self._process.terminate()
+            self._process.join(timeout=5)
+            self._queue.close()
+            self._process = self._queue = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: the daemon process dies with us anyway
+            pass
+
+    def _drain(self) -> None:
+        if self._queue is None:
+            return
+        while True:
+            try:
+                batch = self._queue.get_nowait()
+            except queue_module.Empty:
+                return
+            self._pool.extend(tuple(mpz(x) for x in t) for t in batch)
+
+    def refill(self, target: int) -> int:
+        """Fill the pool up to ``target`` triples (call it when there is time to spare); returns the pool size."""
+        self._drain()
+        missing = target - len(self._pool)
+        if missing > 0:
+            self._pool.extend(_triples(self.pk, self._tables, missing))
+        return len(self._pool)
+
+    @property
+    def pooled(self) -> int:
+        return len(self._pool)
+
+    def encrypt_elements(self, elements: list[mpz]) -> tuple[list[mpz], list[mpz], list[mpz]]:
+        """(c1, c2, hints) with c1 = g^r, c2 = m h^r and hint h^-r = c1^-s for each element; each triple is
+        used once and discarded."""
+        n = len(elements)
+        if len(self._pool) < n:
+            self._drain()
+        take = min(n, len(self._pool))
+        triples = [self._pool.popleft() for _ in range(take)] + _triples(self.pk, self._tables, n - take)
+        p = self.pk.group.p
+        c1 = [t[0] for t in triples]
+        c2 = [m * t[1] % p for m, t in zip(elements, triples)]
+        return c1, c2, [t[2] for t in triples]

@@ -1,0 +1,139 @@
+"""Every fast path decrypts exactly what the reference path decrypts, including every fallback."""
+
+from __future__ import annotations
+
+import gmpy2
+import numpy as np
+import pytest
+from gmpy2 import mpz
+from hypothesis import given
+from hypothesis import strategies as st
+
+from encmc_cli.control import design
+from encmc_cli.control.encrypted import ControllerSide, HintBook, LoopOptions, PlantSide
+from encmc_cli.crypto import elgamal
+from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.fastpath import Encryptor, FixedBaseTable, batch_invert
+from encmc_cli.scenarios import get_scenario
+from encmc_cli.session import run_saving
+
+BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
+
+
+@given(e=st.integers(min_value=0, max_value=2**224 - 1), window=st.sampled_from([1, 5, 8, 10]))
+def test_fixed_base_power_is_powmod(sk2048, e: int, window: int) -> None:
+    pk = sk2048.public
+    table = FixedBaseTable(pk.h, pk.group.p, 224, window)
+    assert table.pow(e) == gmpy2.powmod(pk.h, e, pk.group.p)
+
+
+def test_fixed_base_refuses_long_exponents(sk128) -> None:
+    table = FixedBaseTable(sk128.public.group.g, sk128.public.group.p, 16, 4)
+    with pytest.raises(ValueError, match="longer"):
+        table.pow(1 << 16)
+
+
+@given(values=st.lists(st.integers(min_value=1, max_value=2**127), min_size=0, max_size=20))
+def test_batch_invert(sk128, values: list[int]) -> None:
+    p = sk128.public.group.p
+    xs = [mpz(v) % (p - 1) + 1 for v in values]
+    assert batch_invert(xs, p) == [gmpy2.invert(x, p) for x in xs]
+
+
+@pytest.mark.parametrize("worker", [False, True])
+def test_encryptor_ciphertexts_and_hints(sk, worker: bool) -> None:
+    enc = Encryptor(sk.public, worker=worker)
+    try:
+        p = sk.public.group.p
+        elements = [gmpy2.powmod(mpz(3 + n), 2, p) for n in range(40)]
+        if worker:
+            enc.refill(0)  # drain what the worker made so far
+        c1, c2, hints = enc.encrypt_elements(elements)
+        assert sk.decrypt_elements(c1, c2) == elements
+        assert hints == [gmpy2.invert(gmpy2.powmod(c, sk.s, p), p) for c in c1]
+        assert len(set(c1)) == len(c1)  # every triple used once
+        assert enc.refill(10) >= 10
+    finally:
+        enc.close()
+    assert enc._process is None
+
+
+def _loop_pair(sk, options: LoopOptions, hints: HintBook | None = None):
+    plant = PlantSide(sk, 1e6, BOUNDS, options, hints)
+    ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
+    return plant, ctrl
+
+
+def _reference(sk, products: CipherArray, plant: PlantSide) -> np.ndarray:
+    values = elgamal.decrypt(sk, products)
+    return np.bincount(plant.rows, weights=values, minlength=8)
+
+
+def _rerandomize(sk, products: CipherArray, entries: list[int]) -> CipherArray:
+    """Multiply the chosen entries by a fresh Enc(1): same plaintext, different c1 (what a re-randomizing
+    controller side would send)."""
+    p = sk.public.group.p
+    c1, c2 = list(products.c1), list(products.c2)
+    ones = sk.public.encrypt_elements([mpz(1)] * len(entries))
+    for n, e in enumerate(entries):
+        c1[e] = c1[e] * ones[0][n] % p
+        c2[e] = c2[e] * ones[1][n] % p
+    return CipherArray(products.group, c1, c2, products.shape, products.gain, products.magnitude_bits)
+
+
+@given(seed=st.integers(0, 2**32 - 1), tampered=st.lists(st.integers(0, 87), max_size=12, unique=True))
+def test_fast_dec_plus_equals_reference_even_when_c1_differs(sk, seed: int, tampered: list[int]) -> None:
+    rng = np.random.default_rng(seed)
+    plant, ctrl = _loop_pair(sk, LoopOptions())
+    own = plant.send(rng.uniform(-0.5, 0.5, 9) * np.minimum(BOUNDS, 1))
+    other = PlantSide(sk, 1e6, BOUNDS).send(rng.uniform(-0.5, 0.5, 9))[[5, 7]]  # no shared hints
+    products = _rerandomize(sk, ctrl.products(own, other), tampered)
+    before = plant.full_decryptions
+    assert np.array_equal(plant.receive(products), _reference(sk, products, plant))
+    # the other arm's two columns have no hints; each tampered entry outside a column's first is decrypted alone
+    assert plant.full_decryptions > before
+
+
+def test_hints_are_shared_on_one_plant_and_not_across_plants(sk128) -> None:
+    rng = np.random.default_rng(0)
+    book = HintBook()
+    leader, ctrl = _loop_pair(sk128, LoopOptions(), book)
+    follower = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(), book)
+    own, other = leader.send(rng.uniform(-0.1, 0.1, 9)), follower.send(rng.uniform(-0.1, 0.1, 9))[[5, 7]]
+    products = ctrl.products(own, other)
+    assert np.array_equal(leader.receive(products), _reference(sk128, products, leader))
+    assert leader.full_decryptions == 0  # every column had a hint
+    stranger, ctrl2 = _loop_pair(sk128, LoopOptions())
+    products = ctrl2.products(stranger.send(np.zeros(9)), other)
+    assert np.array_equal(stranger.receive(products), _reference(sk128, products, stranger))
+    assert stranger.full_decryptions == 2  # one exponentiation per foreign column
+
+
+def test_an_old_ciphertext_finds_no_hint(sk128) -> None:
+    plant, ctrl = _loop_pair(sk128, LoopOptions())
+    first = plant.send(np.full(9, 0.01))
+    plant.send(np.full(9, 0.02))  # the next step replaces this side's hints
+    products = ctrl.products(first, first[[5, 7]])
+    assert np.array_equal(plant.receive(products), _reference(sk128, products, plant))
+    assert plant.full_decryptions == 11
+
+
+def test_sparse_multiplies_only_nonzero_entries(sk128) -> None:
+    phi = design.controller_matrix()
+    plant, ctrl = _loop_pair(sk128, LoopOptions(sparse=True))
+    assert ctrl.phi.size == int(np.count_nonzero(phi)) == 35
+    xi_own = np.array([0.01, 0.2, 0.03, 0.01, 0.2, 0.4, 1.0, 0.005, 0.001])
+    other = np.array([0.41, -0.004])
+    psi = plant.receive(ctrl.products(plant.send(xi_own), PlantSide(sk128, 1e6, BOUNDS).send(
+        np.concatenate([np.zeros(5), [other[0], 0, other[1], 0]]))[[5, 7]]))
+    xi = np.concatenate([xi_own, other])[[0, 1, 2, 3, 4, 9, 5, 6, 10, 7, 8]]
+    assert np.allclose(psi, phi @ xi, atol=1e-3)
+
+
+def test_fast_loop_is_bitwise_the_reference_loop(sk128) -> None:
+    scenario = get_scenario("contact").override({"duration": 6.0})
+    fast = run_saving(scenario, sk128)
+    reference = run_saving(scenario, sk128, options=LoopOptions(fast=False))
+    separate = run_saving(scenario, sk128, options=LoopOptions(shared_plant=False, worker=True))
+    for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l"):
+        assert np.array_equal(fast[name], reference[name]) and np.array_equal(separate[name], reference[name])
