@@ -38,7 +38,8 @@ CHUNK_ROWS = 1024
 #: Root attributes the content digest leaves out: the digest itself and the mark written after it.
 _UNDIGESTED = ("content_digest", "complete")
 
-Rows = dict[str, tuple[list[mpz], list[mpz]]]
+#: A block of rows per signal: (c1, c2) component lists, or already-packed (n, 2, W) uint8 rows.
+Rows = dict[str, "tuple[list[mpz], list[mpz]] | np.ndarray"]
 
 
 @dataclass(frozen=True)
@@ -86,11 +87,11 @@ def to_rows(c1: list[mpz], c2: list[mpz], w: int) -> np.ndarray:
 
 def from_rows(rows: np.ndarray) -> tuple[list[mpz], list[mpz]]:
     """(n, 2, w) uint8 rows back to ciphertext components."""
-    n = rows.shape[0]
-    flat = np.ascontiguousarray(rows).reshape(n, 2, -1)
-    c1 = [mpz(flat[i, 0].tobytes().hex() or "0", 16) for i in range(n)]
-    c2 = [mpz(flat[i, 1].tobytes().hex() or "0", 16) for i in range(n)]
-    return c1, c2
+    n, _, w = rows.shape
+    raw = np.ascontiguousarray(rows).tobytes()
+    from_bytes = mpz.from_bytes
+    values = [from_bytes(raw[i : i + w], "big") for i in range(0, len(raw), w)]
+    return values[0::2], values[1::2]
 
 
 def _plain(value: Any) -> Any:
@@ -202,9 +203,10 @@ def write_archive(
                 if set(block) != set(names):
                     raise ValueError(f"row block has signals {sorted(block)}, expected {sorted(names)}")
                 for name in names:
-                    c1, c2 = block[name]
-                    pending[name].append(to_rows(c1, c2, w))
-                    counts[name] += len(c1)
+                    rows_in = block[name]
+                    packed = rows_in if isinstance(rows_in, np.ndarray) else to_rows(*rows_in, w)
+                    pending[name].append(packed)
+                    counts[name] += len(packed)
                 if min(counts.values()) - written >= chunk_rows:
                     flush(False)
             if len(set(counts.values())) != 1:
@@ -360,8 +362,10 @@ class Archive:
         for _ in self.stream(check_members=True):
             pass
 
-    def stream(self, chunk_rows: int = CHUNK_ROWS, check_members: bool = True) -> Iterator[tuple[int, Rows]]:
-        """All signals in lockstep, (first step, {signal: (c1, c2)}) per block, verified as they are read.
+    def stream(self, chunk_rows: int = CHUNK_ROWS, check_members: bool = True,
+               raw: bool = False) -> Iterator[tuple[int, Rows]]:
+        """All signals in lockstep, (first step, {signal: (c1, c2)}) per block, verified as they are read;
+        with ``raw`` the blocks are the packed uint8 rows (and membership is not checked).
 
         fletcher32 is verified by HDF5 on every read, subgroup membership per block (``check_members``), and
         the content digest once the last block has been read: a consumer that writes its output atomically
@@ -375,6 +379,9 @@ class Archive:
             for name, ds in datasets.items():
                 rows = self._read(ds, start, start + chunk_rows, name)
                 hashers[name].update(np.ascontiguousarray(rows).tobytes())
+                if raw:
+                    block[name] = rows
+                    continue
                 c1, c2 = from_rows(rows)
                 if check_members:
                     bad = _first_non_member(group, c1, c2)
@@ -383,7 +390,7 @@ class Archive:
                                    "(outside 0 < c < p or the quadratic-residue subgroup)", "the file is damaged")
                 block[name] = (c1, c2)
             yield start, block
-        if check_members:
+        if check_members and not raw:
             self._pass("ciphertexts", f"{self.steps * len(self.signals)} ciphertexts in the subgroup")
         known = {f"/signals/{name}/ciphertext": h.hexdigest() for name, h in hashers.items()}
         try:

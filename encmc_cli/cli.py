@@ -222,7 +222,7 @@ SPARSE_HELP = "Skip Φ's zero entries (2.5x faster; reveals Φ's zero pattern to
 
 def _loop_options(sparse: bool, shared_plant: bool, realtime: bool) -> LoopOptions:
     if sparse:
-        warn("--sparse: the controller side learns which entries of Φ are zero (the controller's structure)")
+        warn("--sparse: the controller side learns the zero pattern of Φ (which entries are 0: the controller's structure)")
     # On the wall clock the idle part of each period prepares the randomness; a worker process would only
     # compete with the loop for the cores (measured: occasional stalls of tens of ms).
     return LoopOptions(sparse=sparse, shared_plant=shared_plant, worker=False if realtime else None)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from gmpy2 import mpz
 
 from encmc_cli import __version__
 from encmc_cli.archive import Archive, HistoryEntry, Rows, utc_now, write_archive
@@ -80,6 +81,19 @@ def scale_plan(archive: Archive, alpha: tuple[float, float], gain: float, alpha_
     return {"specs": specs, "alpha_bound": bound, "added_bits": added}
 
 
+def _scale_rows(rows: np.ndarray, a1: mpz, a2: mpz, p: mpz) -> np.ndarray:
+    """x_k ⊗ Enc(α) for a block of packed (n, 2, W) rows: c1 a1 and c2 a2 mod p, straight from the bytes."""
+    n, _, w = rows.shape
+    out = np.empty_like(rows)
+    from_bytes = mpz.from_bytes
+    for component, factor in ((0, a1), (1, a2)):
+        raw = np.ascontiguousarray(rows[:, component, :]).tobytes()
+        scaled = b"".join((from_bytes(raw[i : i + w], "big") * factor % p).to_bytes(w, "big")
+                          for i in range(0, len(raw), w))
+        out[:, component, :] = np.frombuffer(scaled, dtype=np.uint8).reshape(n, w)
+    return out
+
+
 def scale_archive(
     archive: Archive,
     alpha: tuple[float, float],
@@ -103,13 +117,13 @@ def scale_archive(
     def blocks() -> Iterator[Rows]:
         # Membership is not re-checked here: a product with Enc(α) ∈ G stays in G exactly when the stored
         # ciphertext was, so scaling cannot create an invalid ciphertext; inspect and replay check it.
-        for start, block in archive.stream(check_members=False):
-            scaled: Rows = {}
-            for name, (c1, c2) in block.items():
-                a1, a2 = enc_alpha[name].c1[0], enc_alpha[name].c2[0]
-                scaled[name] = ([c * a1 % p for c in c1], [c * a2 % p for c in c2])
+        # (A pool of worker processes was measured and did not pay on this 2-core machine: the reading,
+        # hashing and writing process stayed the bottleneck.)
+        for start, block in archive.stream(check_members=False, raw=True):
+            scaled: Rows = {name: _scale_rows(rows, enc_alpha[name].c1[0], enc_alpha[name].c2[0], p)
+                            for name, rows in block.items()}
             if on_block:
-                on_block(start + len(c1))
+                on_block(start + len(next(iter(scaled.values()))))
             yield scaled
 
     history = [HistoryEntry(attrs, archive.history_ciphertexts(n)) for n, attrs in enumerate(archive.history)]

@@ -123,3 +123,17 @@ def test_record_bad_arguments(workdir: Path, tmp_path: Path) -> None:
     assert_one_line_error(run_encmc("record", "--key", key, "--duration", "0.1", "--out", str(tmp_path / "a.h5"),
                                     "--plot", str(tmp_path / "nofolder")), "does not exist")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_record_realtime_and_sparse_report_what_they_did(workdir: Path, tmp_path: Path) -> None:
+    proc = run_encmc("record", "--key", str(workdir / "k.key"), "--duration", "0.6", "--realtime", "--sparse",
+                     "--out", str(tmp_path / "rt.h5"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["steps"] == 30 and summary["sparse"] is True
+    assert summary["deadline_misses"] >= 0 and summary["latency_median_ms"] > 0
+    assert summary["latency_p99_ms"] >= summary["latency_median_ms"]
+    assert "zero pattern" in proc.stderr  # --sparse says what it reveals
+    replay = run_encmc("replay", str(tmp_path / "rt.h5"), "--key", str(workdir / "k.key"), "--realtime", "--json")
+    assert replay.returncode == 0, replay.stderr
+    assert "deadline_misses" in json.loads(replay.stdout)

@@ -58,6 +58,19 @@ def test_phi_follows_its_parameters() -> None:
     assert stiffer[design.CURRENT_OUT, design.THETA_OTHER] > base[design.CURRENT_OUT, design.THETA_OTHER]
 
 
+@pytest.mark.parametrize("g, Ts", [(50.0, 0.02), (120.0, 0.001), (5.0, 0.1)])
+def test_bilinear_matches_scipy(g: float, Ts: float) -> None:
+    from scipy.signal import cont2discrete
+
+    rng = np.random.default_rng(int(g))
+    a = rng.normal(size=(3, 3)) - g * np.eye(3)
+    b, c, d = rng.normal(size=(3, 2)), rng.normal(size=(1, 3)), rng.normal(size=(1, 2))
+    ours = design.bilinear(a, b, c, d, Ts)
+    theirs = cont2discrete((a, b, c, d), Ts, method="bilinear")[:4]
+    for x, y in zip(ours, theirs):
+        assert np.allclose(x, y, rtol=1e-12, atol=1e-12)
+
+
 def test_observer_discretization_is_tustin() -> None:
     a, b, c, dd = design.observer_filter(50.0, 0.02)
     assert (a, b, c, dd) == pytest.approx((1 / 3, 2 / 3, 2 / 3, 1 / 3))

@@ -11,7 +11,7 @@ v = [θ_other, θ_self, ω_self, τ̂e_other, τ̂e_self, f_self], the controlle
 - current: i = (J̄/K̄) [½(Kp e + Kd ė) - ½ Kf (τ̂e_self + τ̂e_other)] + τ̂d / K̄, with the new e and ė,
   (row 5 of A_c/B_c, which stores i for the observers, and C_c/D_c row 3).
 
-The Tustin discretization of the observers' low-pass filter is done by scipy (``cont2discrete``, bilinear);
+The observers' low-pass filter is discretized by Tustin (:func:`bilinear`, scipy's formula);
 with J̄ = 4.1e-5, K̄ = 0.5, g = 50, Ts = 0.02 the result carries every legible printed digit of the paper's
 matrices. The paper's printed current row is internally inconsistent (D_c row 3 repeats B_c row 4), so the gains
 Kp, Kd, Kf are ours; see :data:`DEFAULT_GAINS` in :class:`ControllerParameters`.
@@ -58,13 +58,25 @@ class ControllerParameters:
         return asdict(self)
 
 
+def bilinear(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, Ts: float):
+    """Tustin (bilinear) discretization of (A, B, C, D): the generalized bilinear transform with α = 1/2,
+    the same formula as ``scipy.signal.cont2discrete(..., method="bilinear")`` (tests/test_design.py checks
+    that they agree). Written out because importing scipy.signal costs ~0.6 s per command, longer than
+    recording the whole 15-s session at 128 bits; scipy still does the zero-order-hold discretization of the
+    stability analysis."""
+    n = a.shape[0]
+    ima = np.eye(n) - 0.5 * Ts * a
+    ad = np.linalg.solve(ima, np.eye(n) + 0.5 * Ts * a)
+    bd = np.linalg.solve(ima, Ts * b)
+    cd = np.linalg.solve(ima.T, c.T).T
+    dd = d + 0.5 * c @ bd
+    return ad, bd, cd, dd
+
+
 @lru_cache(maxsize=32)
 def observer_filter(g: float, Ts: float) -> tuple[float, float, float, float]:
     """Tustin discretization (a, b, c, d) of the low-pass g/(s+g): q' = a q + b w, y = c q + d w."""
-    from scipy.signal import cont2discrete  # scipy.signal takes half a second to import: only when needed
-
-    ad, bd, cd, dd, _ = cont2discrete((np.array([[-g]]), np.array([[g]]), np.array([[1.0]]), np.array([[0.0]])),
-                                      Ts, method="bilinear")
+    ad, bd, cd, dd = bilinear(np.array([[-g]]), np.array([[g]]), np.array([[1.0]]), np.array([[0.0]]), Ts)
     return float(ad[0, 0]), float(bd[0, 0]), float(cd[0, 0]), float(dd[0, 0])
 
 

@@ -1,0 +1,243 @@
+"""encmc benchmarks: medians (and p99) measured in one run, with ECLib as the peer for the crypto.
+
+Not part of the test suite. Run with `bash benchmarks/run.sh` (a venv with eclib is made on first use).
+This machine has 2 cores and is noisy: read medians and ratios, not single numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from encmc_cli import archive as A
+from encmc_cli.control import design
+from encmc_cli.control.encrypted import ControllerSide, HintBook, LoopOptions, PlantSide
+from encmc_cli.crypto import elgamal, keys
+from encmc_cli.editing import scale_archive
+from encmc_cli.recording import record_session
+from encmc_cli.replay import replay_archive
+from encmc_cli.scenarios import get_scenario
+from encmc_cli.session import run_saving, tracking_metrics
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def median_ms(samples: list[float]) -> float:
+    return 1e3 * statistics.median(samples)
+
+
+def p99_ms(samples: list[float]) -> float:
+    return 1e3 * float(np.percentile(samples, 99))
+
+
+def timed(fn, repeat: int) -> list[float]:
+    out = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def key_for(bits: int) -> keys.SecretKey:
+    return keys.generate(bits)
+
+
+def representative_xi() -> np.ndarray:
+    """ξ_l at step 300 of the free-motion plaintext run: realistic magnitudes for every entry."""
+    from encmc_cli.session import saving_steps
+
+    for step in saving_steps(get_scenario("free")):
+        if step.k == 300:
+            own, other = step.own_l, np.array([step.theta_f, step.tau_hat_f])
+            return np.concatenate([own, other])[[0, 1, 2, 3, 4, 9, 5, 6, 10, 7, 8]]
+    raise AssertionError
+
+
+def bench_controller_step(bits: int, repeat: int, eclib_repeat: int) -> dict:
+    """One 8x11 encrypted controller step: Enc(ξ) (11 values), Enc(Φ) ⊗ Enc(ξ), Dec+; same Φ, ξ, gains."""
+    sk = key_for(bits)
+    pk = sk.public
+    phi = design.controller_matrix()
+    xi = representative_xi()
+    gain = 1e6
+    result: dict = {"bits": bits}
+
+    # encmc, reference path: plain powmod encryption and full decryption of every product
+    enc_phi = elgamal.encrypt(pk, phi, gain, bound=float(np.max(np.abs(phi))))
+    result["encmc_reference_ms"] = median_ms(timed(
+        lambda: elgamal.dec_plus(sk, enc_phi * elgamal.encrypt(pk, xi, gain, bound=1e3)), repeat))
+
+    # encmc, fast path: fixed-base tables, hint-based Dec+ (both arms on one plant computer)
+    book = HintBook()
+    bounds = get_scenario("free").bounds.own(design.ControllerParameters())
+    plant = PlantSide(sk, gain, bounds, LoopOptions(worker=False), book)
+    sibling = PlantSide(sk, gain, bounds, LoopOptions(worker=False), book)
+    ctrl = ControllerSide(*plant.parameters(phi, gain))
+    own = np.array([xi[i] for i in (0, 1, 2, 3, 4, 6, 7, 9, 10)])
+    other = np.zeros(9)
+    other[[5, 7]] = xi[[5, 8]]
+
+    def fast_step():
+        mine, theirs = plant.send(own), sibling.send(other)
+        return plant.receive(ctrl.products(mine, theirs[[5, 7]]))
+
+    fast_step()
+    result["encmc_fast_ms"] = median_ms(timed(fast_step, repeat))
+    assert np.allclose(fast_step(), phi @ xi, atol=1e-3)
+
+    try:
+        from eclib import elgamal as ec
+    except ImportError:
+        result["eclib_ms"] = None
+        return result
+    params = ec.PublicParameters()
+    params.p, params.q, params.g = int(pk.group.p), int(pk.group.q), int(pk.group.g)
+    # ECLib as its users run it: its own key generation (s uniform in [1, q)) over the same group; and, to
+    # separate the key-length lever from the implementation, ECLib with encmc's short secret key.
+    for label, s in (("eclib_ms", ec.SecretKey(params).s), ("eclib_short_key_ms", int(sk.s))):
+        ec_pk, ec_sk = ec.PublicKey(), ec.SecretKey()
+        ec_sk.s = s
+        ec_pk.h = pow(params.g, s, params.p)
+        ec_phi = ec.enc(params, ec_pk, phi, 1 / gain)
+
+        def eclib_step():
+            return ec.dec_add(params, ec_sk, ec.mult(params, ec_phi, ec.enc(params, ec_pk, xi, 1 / gain)),
+                              1 / gain**2)
+
+        assert np.allclose(eclib_step(), phi @ xi, atol=1e-3)
+        result[label] = median_ms(timed(eclib_step, eclib_repeat))
+    result["eclib_repeats"] = eclib_repeat
+    result["speedup_fast_vs_eclib"] = result["eclib_ms"] / result["encmc_fast_ms"]
+    result["speedup_reference_vs_eclib"] = result["eclib_ms"] / result["encmc_reference_ms"]
+    result["speedup_fast_vs_eclib_short_key"] = result["eclib_short_key_ms"] / result["encmc_fast_ms"]
+    return result
+
+
+def bench_bilateral(bits: int, duration: float) -> dict:
+    """Full bilateral steps (both controllers and plant sides), from a saving run of the free scenario."""
+    sk = key_for(bits)
+    scenario = get_scenario("free").override({"duration": duration})
+    out = {"bits": bits, "steps": scenario.steps}
+    for name, options in (("dense", LoopOptions()), ("dense_no_worker", LoopOptions(worker=False)),
+                          ("sparse", LoopOptions(sparse=True))):
+        t = time.perf_counter()
+        trace = run_saving(scenario, sk, options=options)
+        wall = trace["wall"]
+        out[name] = {"median_ms": median_ms(list(wall)), "p99_ms": p99_ms(list(wall)),
+                     "loop_seconds": time.perf_counter() - t}
+    return out
+
+
+def bench_record_and_replay(bits: int, work: Path) -> dict:
+    """`encmc record` of the 15-s free session as a user runs it (whole command), and a replay of it."""
+    sk = key_for(bits)
+    keys.save_key_pair(sk, work / f"k{bits}", force=True)
+    exe = Path(sys.executable).with_name("encmc")
+    archive = work / f"free{bits}.h5"
+    t = time.perf_counter()
+    proc = subprocess.run([str(exe), "record", "--key", str(work / f"k{bits}.key"), "--out", str(archive),
+                           "--force", "--json"], capture_output=True, text=True, check=True)
+    command_seconds = time.perf_counter() - t
+    summary = json.loads(proc.stdout)
+    with A.open_archive(archive) as a:
+        t = time.perf_counter()
+        replay = replay_archive(get_scenario("free"), sk, a)
+        replay_seconds = time.perf_counter() - t
+    m = replay.metrics()
+    return {
+        "bits": bits,
+        "record_command_seconds": command_seconds,
+        "record_loop_seconds": summary["loop_seconds"],
+        "real_time_factor": 15.0 / command_seconds,
+        "record_step_median_ms": summary["step_median_ms"],
+        "record_step_p99_ms": summary["step_p99_ms"],
+        "replay_seconds": replay_seconds,
+        "replay_step_median_ms": m["step_median_ms"],
+        "replay_step_p99_ms": m["step_p99_ms"],
+        "replay_over_record_step": m["step_median_ms"] / summary["step_median_ms"],
+    }
+
+
+SCALE_CHILD = r"""
+import json, resource, sys, time
+from pathlib import Path
+from encmc_cli.archive import open_archive
+from encmc_cli.editing import scale_archive
+src, dst = Path(sys.argv[1]), Path(sys.argv[2])
+with open_archive(src, content=False) as a:
+    t = time.perf_counter()
+    scale_archive(a, (2.0, 1.0), dst, force=True)
+    seconds = time.perf_counter() - t
+    steps = a.steps
+print(json.dumps({"seconds": seconds, "steps": steps,
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
+    """`scale` throughput (ciphertexts/s) and the scaling process's peak memory, by archive length.
+
+    The archives repeat real ciphertexts (generating 10^6 fresh ones would dominate the run); the work of
+    scaling does not depend on their values.
+    """
+    sk = key_for(bits)
+    pk = sk.public
+    block = elgamal.encrypt(pk, np.linspace(-1, 1, 1024), 1e6, bound=3.2)
+    rows = A.to_rows(block.c1, block.c2, A.width(pk))
+    specs = [A.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.6), A.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21.0)]
+    out = []
+    for n in sizes:
+        src = work / f"scale{n}.h5"
+        session = {"scenario": "free", "Ts": 0.02, "steps": n, "phi_magnitude_bits": 25.6, "gain_phi": 1e6}
+        A.write_archive(src, pk, session, specs, [],
+                        ({"theta": rows[: min(1024, n - i)], "tau_ext": rows[: min(1024, n - i)]}
+                         for i in range(0, n, 1024)), force=True)
+        proc = subprocess.run([sys.executable, "-c", SCALE_CHILD, str(src), str(work / f"scaled{n}.h5")],
+                              capture_output=True, text=True, check=True)
+        r = json.loads(proc.stdout)
+        r["ciphertexts_per_second"] = 2 * r["steps"] / r["seconds"]
+        r["bits"] = bits
+        out.append(r)
+        for f in (src, work / f"scaled{n}.h5"):
+            f.unlink()
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="fewer repeats and smaller archives")
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results.json"))
+    args = parser.parse_args()
+    quick = args.quick
+    results: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
+    with tempfile.TemporaryDirectory(dir=ROOT / "benchmarks") as tmp:
+        work = Path(tmp)
+        results["controller_step"] = [
+            bench_controller_step(128, 200, 20),
+            bench_controller_step(2048, 30 if quick else 100, 2 if quick else 5),
+            bench_controller_step(3072, 10 if quick else 40, 1 if quick else 3),
+        ]
+        print(json.dumps(results["controller_step"], indent=1), flush=True)
+        results["bilateral_step"] = [bench_bilateral(128, 15.0), bench_bilateral(2048, 5.0 if quick else 15.0)]
+        print(json.dumps(results["bilateral_step"], indent=1), flush=True)
+        results["record_replay"] = [bench_record_and_replay(128, work), bench_record_and_replay(2048, work)]
+        print(json.dumps(results["record_replay"], indent=1), flush=True)
+        results["scale"] = bench_scale(2048, [10_000, 100_000] if quick else [10_000, 100_000, 1_000_000], work)
+        print(json.dumps(results["scale"], indent=1), flush=True)
+    Path(args.out).write_text(json.dumps(results, indent=1) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

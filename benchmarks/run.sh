@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Run every benchmark in its own virtual environment, with ECLib (PyPI `eclib`) as the peer.
+# eclib 2.x declares Python >= 3.12, but its ElGamal runs on 3.11: install it without its metadata checks.
+# Usage: bash benchmarks/run.sh [--quick]      (results: benchmarks/results.json and on stdout)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+venv=benchmarks/.venv
+if [ ! -x "$venv/bin/python" ]; then
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install -q -e .
+  "$venv/bin/pip" install -q --no-deps --ignore-requires-python eclib==2.0.2
+fi
+"$venv/bin/python" benchmarks/bench.py "$@"
