@@ -20,14 +20,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import gmpy2
 import h5py
 import numpy as np
 from gmpy2 import mpz
 
 from encmc_cli import __version__
 from encmc_cli.atomic import atomic_output
-from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.keys import PublicKey, public_fields, public_key_from_fields
 from encmc_cli.errors import ArchiveError, EncmcError
 
@@ -384,7 +383,7 @@ class Archive:
                     continue
                 c1, c2 = from_rows(rows)
                 if check_members:
-                    bad = _first_non_member(group, c1, c2)
+                    bad = first_invalid(group, c1, c2)
                     if bad is not None:
                         self._fail("ciphertexts", f"/signals/{name} step {start + bad} is not a valid ciphertext "
                                    "(outside 0 < c < p or the quadratic-residue subgroup)", "the file is damaged")
@@ -437,14 +436,6 @@ class Archive:
     def history_ciphertexts(self, index: int) -> dict[str, tuple[list[mpz], list[mpz]]]:
         group = self._f["history"][sorted(self._f["history"])[index]]
         return {name: from_rows(group[name][()]) for name in group if isinstance(group[name], h5py.Dataset)}
-
-
-def _first_non_member(group, c1: list[mpz], c2: list[mpz]) -> int | None:
-    p, jacobi = group.p, gmpy2.jacobi
-    for n, (a, b) in enumerate(zip(c1, c2)):
-        if not (0 < a < p and 0 < b < p) or jacobi(a, p) != 1 or jacobi(b, p) != 1:
-            return n
-    return None
 
 
 def open_archive(path: str | Path, verify: bool = True, content: bool = True) -> Archive:

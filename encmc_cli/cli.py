@@ -292,6 +292,7 @@ def record(
         ("RMS |θl - θf|", f"{summary['rms_position_error']:.3g} rad"),
         ("RMS |τ̂e_l + τ̂e_f|", f"{summary['rms_force_sum']:.3g} N m"),
         ("RMS observer error", f"{summary['rms_observer_error']:.3g} N m"),
+        ("vs plaintext run", f"max |Δθ| {summary['max_deviation_from_plaintext']:.3g} rad (quantization)"),
         *_realtime_rows(summary),
         *([("figures", ", ".join(summary["figures"]))] if "figures" in summary else []),
     ])

@@ -20,7 +20,7 @@ from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.keys import SecretKey
 from encmc_cli.scenarios import Scenario
 from encmc_cli.control.encrypted import LoopOptions
-from encmc_cli.session import RealtimeClock, Trace, TraceBuilder, saving_steps, tracking_metrics
+from encmc_cli.session import RealtimeClock, Trace, TraceBuilder, run_saving, saving_steps, tracking_metrics
 from encmc_cli import __version__
 
 #: The two stored signals and how they are described in the archive.
@@ -94,6 +94,10 @@ def record_session(
                             history, blocks(), force=force)
     recording.trace = builder.finish()
     metrics = tracking_metrics(recording.trace)
+    # The same session in plaintext (cheap: no crypto) shows what quantization and encryption changed.
+    plain = run_saving(scenario)
+    metrics["max_deviation_from_plaintext"] = float(max(
+        np.max(np.abs(recording.trace[name] - plain[name])) for name in ("theta_l", "theta_f")))
     wall = recording.trace["wall"]
     recording.summary = {
         "archive": written["path"],

@@ -29,9 +29,10 @@ def test_record_summary_and_figure(workdir: Path) -> None:
     summary = json.loads((workdir / "record.json").read_text())
     assert summary["steps"] == 300 and summary["scenario"] == "contact" and summary["bits"] == 128
     for name in ("loop_seconds", "step_median_ms", "step_p99_ms", "max_position_error", "rms_position_error",
-                 "rms_force_sum", "rms_observer_error"):
+                 "rms_force_sum", "rms_observer_error", "max_deviation_from_plaintext"):
         assert np.isfinite(summary[name])
     assert summary["step_p99_ms"] >= summary["step_median_ms"] > 0
+    assert 0 < summary["max_deviation_from_plaintext"] < 1e-3
     figure = Path(workdir / summary["figures"][0])
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     import matplotlib.image as mpimg

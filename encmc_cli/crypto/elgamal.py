@@ -149,14 +149,24 @@ def concatenate(arrays: list[CipherArray]) -> CipherArray:
                             np.concatenate([a.magnitude_bits for a in arrays]))
 
 
-def check_ciphertexts(group: Group, c1: list[mpz], c2: list[mpz]) -> None:
-    """Reject ciphertexts from outside that are not pairs of elements of G (0 < c < p, Jacobi symbol 1)."""
+def first_invalid(group: Group, c1: list[mpz], c2: list[mpz]) -> int | None:
+    """Index of the first pair that is not a ciphertext of G (0 < c < p and Jacobi symbol 1), or None."""
     p, jacobi = group.p, gmpy2.jacobi
     for n, (a, b) in enumerate(zip(c1, c2)):
-        if not (0 < a < p and 0 < b < p):
-            raise CiphertextError(f"ciphertext {n} is out of range (not 0 < c < p)", "the data is corrupt")
-        if jacobi(a, p) != 1 or jacobi(b, p) != 1:
-            raise CiphertextError(f"ciphertext {n} is not in the quadratic-residue subgroup", "the data is corrupt")
+        if not (0 < a < p and 0 < b < p) or jacobi(a, p) != 1 or jacobi(b, p) != 1:
+            return n
+    return None
+
+
+def check_ciphertexts(group: Group, c1: list[mpz], c2: list[mpz]) -> None:
+    """Reject ciphertexts from outside that are not pairs of elements of G (0 < c < p, Jacobi symbol 1)."""
+    n = first_invalid(group, c1, c2)
+    if n is None:
+        return
+    a, b = c1[n], c2[n]
+    if not (0 < a < group.p and 0 < b < group.p):
+        raise CiphertextError(f"ciphertext {n} is out of range (not 0 < c < p)", "the data is corrupt")
+    raise CiphertextError(f"ciphertext {n} is not in the quadratic-residue subgroup", "the data is corrupt")
 
 
 def _require_secret(sk: object) -> SecretKey:
