@@ -537,12 +537,23 @@ def demo(
 
 
 def main() -> None:
-    """Console entry point: Typer handles usage errors (exit 2); anything unexpected is one line, exit 1."""
+    """Console entry point: every failure is one line on stderr (usage errors exit 2, others 1), never a
+    traceback; ENCMC_DEBUG=1 shows the traceback of an internal error."""
     try:
-        app()
-    except KeyboardInterrupt:
-        err.print("interrupted")
+        app(standalone_mode=False)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
+        err.print("[bold red]error:[/] interrupted; nothing was written under the requested name")
         sys.exit(130)
+    except typer.TyperException as exc:  # Typer's usage errors (exit code 2) and its other failures
+        if type(exc).__name__ == "NoArgsIsHelpError":  # bare `encmc` or a bare group: show the help
+            err.print(exc.format_message(), markup=False, highlight=False)
+            sys.exit(2)
+        ctx = getattr(exc, "ctx", None)
+        where = f"; see '{ctx.command_path} --help'" if ctx is not None else ""
+        err.print(f"[bold red]error:[/] {escape(exc.format_message().rstrip('.'))}{escape(where)}")
+        sys.exit(getattr(exc, "exit_code", 1))
     except Exception as exc:  # a bug: still no traceback for the user, unless asked for
         if os.environ.get("ENCMC_DEBUG"):
             raise
