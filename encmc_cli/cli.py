@@ -540,7 +540,8 @@ def main() -> None:
     """Console entry point: every failure is one line on stderr (usage errors exit 2, others 1), never a
     traceback; ENCMC_DEBUG=1 shows the traceback of an internal error."""
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)  # without standalone mode an Exit inside a command is returned
+        sys.exit(code if isinstance(code, int) else 0)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except (typer.Abort, KeyboardInterrupt):
