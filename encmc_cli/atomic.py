@@ -23,6 +23,8 @@ def check_writable(final: Path, force: bool) -> None:
         raise EncmcError(f"{final} already exists", "use --force to overwrite it or choose another output name")
     if final.is_dir():
         raise EncmcError(f"{final} is a folder", "give a file name")
+    if final.parent.exists() and not final.parent.is_dir():
+        raise EncmcError(f"{final.parent} is a file, not a folder", "choose another output path")
     if not final.parent.is_dir():
         raise EncmcError(f"folder {final.parent} does not exist", "create it or choose another output path")
     if not os.access(final.parent, os.W_OK):

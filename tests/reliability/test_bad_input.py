@@ -1,0 +1,174 @@
+"""Bad input, command by command: one clear line, a non-zero exit, no output, inputs byte-identical.
+
+Every case runs the installed `encmc` in a folder of real files; afterwards the folder must hold exactly the
+files it held before, byte for byte (so nothing was written under any name, and nothing stored was lost).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import h5py
+import pytest
+
+from encmc_cli import archive as A
+from encmc_cli.crypto import keys
+from encmc_cli.recording import record_session
+from encmc_cli.scenarios import get_scenario
+
+from conftest import assert_one_line_error, run_encmc
+
+CASES_RUN: list[str] = []
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory, sk128) -> Path:
+    """good.h5 (recorded), k.key/k.pub (its key), other.key (another key), and every kind of bad archive."""
+    root = tmp_path_factory.mktemp("lab")
+    keys.save_key_pair(sk128, root / "k")
+    keys.save_key_pair(keys.generate(128), root / "other")
+    record_session(get_scenario("contact").override({"duration": 0.5}), sk128, root / "good.h5")
+    good = (root / "good.h5").read_bytes()
+    (root / "empty.h5").write_bytes(b"")
+    (root / "truncated.h5").write_bytes(good[: len(good) // 3])
+    (root / "text.h5").write_text("not an archive\n")
+    with h5py.File(root / "good.h5") as f:
+        offset = f["signals/theta/ciphertext"].id.get_chunk_info(0).byte_offset
+    flipped = bytearray(good)
+    flipped[offset + 5] ^= 0x20
+    (root / "flipped.h5").write_bytes(bytes(flipped))
+    p = int(sk128.public.group.p)
+    edits = {
+        "newer.h5": lambda f: f.attrs.__setitem__("format_version", 7),
+        "foreign.h5": lambda f: f.attrs.__setitem__("format", "somebody-else"),
+        "nodata.h5": lambda f: f.__delitem__("signals/tau_ext/ciphertext"),
+        "noattr.h5": lambda f: f["signals/theta"].attrs.__delitem__("unit"),
+        "toolarge.h5": lambda f: f["signals/theta/ciphertext"].__setitem__(
+            slice(2, 3), A.to_rows([p + 3], [5], 16)),
+        "nonmember.h5": lambda f: f["signals/theta/ciphertext"].__setitem__(
+            slice(2, 3), A.to_rows([p - A.from_rows(f["signals/theta/ciphertext"][2:3])[0][0]], [4], 16)),
+    }
+    for name, edit in edits.items():
+        shutil.copy(root / "good.h5", root / name)
+        with h5py.File(root / name, "r+") as f:
+            edit(f)
+    (root / "garbage.key").write_text("{not json")
+    (root / "keydir.key").mkdir()
+    (root / "existing.csv").write_text("keep me\n")
+    (root / "existing.h5").write_bytes(good)
+    return root
+
+
+def _snapshot(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _bad(lab: Path, args: list[str], *needles: str) -> None:
+    before = _snapshot(lab)
+    proc = run_encmc(*args, cwd=lab)
+    assert_one_line_error(proc, *needles)
+    assert _snapshot(lab) == before, "a file was written, changed or removed"
+    CASES_RUN.append(" ".join(args))
+
+
+BAD_ARCHIVES = {
+    "missing.h5": "does not exist",
+    "empty.h5": "not an HDF5 file",
+    "truncated.h5": "",
+    "text.h5": "not an HDF5 file",
+    "flipped.h5": "fletcher32",
+    "newer.h5": "version 7 is newer",
+    "foreign.h5": "not an encmc motion archive",
+    "nodata.h5": "dataset /signals/tau_ext/ciphertext is missing",
+    "noattr.h5": "attribute 'unit' of /signals/theta is missing",
+    "toolarge.h5": "step 2 is not a valid ciphertext",
+    "nonmember.h5": "step 2 is not a valid ciphertext",
+}
+COMMANDS = {
+    "inspect": lambda f: ["inspect", f],
+    "export": lambda f: ["export", f, "--key", "k.key", "--out", "out.csv"],
+    "scale": lambda f: ["scale", f, "--alpha", "2,1", "--out", "out.h5"],
+    "scale-in-place": lambda f: ["scale", f, "--alpha", "2,1", "--in-place"],
+    "replay": lambda f: ["replay", f, "--key", "k.key", "--out", "out.csv"],
+}
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+@pytest.mark.parametrize("archive", list(BAD_ARCHIVES))
+def test_every_command_refuses_every_bad_archive(lab: Path, command: str, archive: str) -> None:
+    needle = BAD_ARCHIVES[archive]
+    if command.startswith("scale") and archive in ("toolarge.h5", "nonmember.h5"):
+        # scale does not test subgroup membership (⊗ with Enc(α) preserves it: archives/README.md); the
+        # edit is still caught, by the content digest, before anything is published
+        needle = "content digest does not match"
+    _bad(lab, COMMANDS[command](archive), needle)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["export", "good.h5", "--key", "other.key", "--out", "out.csv"], "is not the archive's"),
+    (["replay", "good.h5", "--key", "other.key"], "is not the archive's"),
+    (["export", "good.h5", "--key", "k.pub", "--out", "out.csv"], "is a public key"),
+    (["replay", "good.h5", "--key", "k.pub"], "is a public key"),
+    (["record", "--key", "k.pub", "--out", "out.h5"], "is a public key"),
+    (["selfcheck", "--key", "k.pub"], "is a public key"),
+    (["record", "--key", "garbage.key", "--out", "out.h5"], "not a JSON key file"),
+    (["export", "good.h5", "--key", "garbage.key", "--out", "out.csv"], "not a JSON key file"),
+    (["replay", "good.h5", "--key", "garbage.key"], "not a JSON key file"),
+    (["record", "--key", "keydir.key", "--out", "out.h5"], "cannot read key file"),
+    (["record", "--key", "nokey.key", "--out", "out.h5"], "does not exist"),
+])
+def test_keys_wrong_malformed_or_unreadable(lab: Path, args: list[str], needle: str) -> None:
+    _bad(lab, args, needle)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["record", "--key", "k.key", "--out", "existing.h5", "--duration", "0.1"], "already exists"),
+    (["export", "good.h5", "--key", "k.key", "--out", "existing.csv"], "already exists"),
+    (["scale", "good.h5", "--alpha", "2,1", "--out", "existing.h5"], "already exists"),
+    (["replay", "good.h5", "--key", "k.key", "--out", "existing.csv"], "already exists"),
+    (["keygen", "--bits", "128", "--out", "k"], "already exists"),
+    (["record", "--key", "k.key", "--out", "nofolder/out.h5", "--duration", "0.1"], "does not exist"),
+    (["record", "--key", "k.key", "--out", "existing.csv/out.h5", "--duration", "0.1"], "is a file, not a folder"),
+    (["export", "good.h5", "--key", "k.key", "--out", "nofolder/out.csv"], "does not exist"),
+    (["scale", "good.h5", "--alpha", "2,1", "--out", "keydir.key"], "already exists"),
+])
+def test_outputs_that_exist_or_cannot_be_written(lab: Path, args: list[str], needle: str) -> None:
+    _bad(lab, args, needle)
+
+
+@pytest.mark.parametrize("alpha, needle", [
+    ("0,1", "zero"), ("1,-0", "zero"), ("-0.0,-0.0", "zero"), ("nan,1", "not finite"), ("1,inf", "not finite"),
+    ("1e300,1", "exceeds the declared"), ("two,1", "not a number"), ("", "not a number"), ("1,2,3", "not AX,AY"),
+])
+def test_bad_alpha(lab: Path, alpha: str, needle: str) -> None:
+    _bad(lab, ["scale", "good.h5", "--alpha", alpha, "--out", "out.h5"], needle)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["scale", "good.h5", "--alpha", "2,1", "--gain", "1e30", "--out", "out.h5"], "plaintext space"),
+    (["scale", "good.h5", "--alpha", "2,1", "--gain", "0", "--out", "out.h5"], "--gain"),
+    (["scale", "good.h5", "--alpha", "2,1", "--gain", "nan", "--out", "out.h5"], "--gain"),
+    (["record", "--key", "k.key", "--out", "out.h5", "--duration", "0.1", "--set", "gains.xi=1e30"],
+     "plaintext space"),
+    (["record", "--key", "k.key", "--out", "out.h5", "--duration", "0.1", "--set", "gains.phi=-1"], "gains"),
+    (["record", "--key", "k.key", "--out", "out.h5", "--scenario", "mars"], "unknown scenario 'mars'"),
+    (["replay", "good.h5", "--key", "k.key", "--scenario", "mars"], "unknown scenario 'mars'"),
+    (["record", "--key", "k.key", "--out", "out.h5", "--duration", "0"], "duration"),
+    (["record", "--key", "k.key", "--out", "out.h5", "--duration", "-5"], "duration"),
+    (["record", "--key", "k.key", "--out", "out.h5", "--duration", "1e9"], "duration"),
+    (["record", "--key", "k.key", "--out", "out.h5", "--duration", "inf"], "duration"),
+    (["record", "--key", "k.key", "--out", "out.h5", "--duration", "soon"], "--duration"),
+    (["record", "--key", "k.key", "--out", "out.h5", "--set", "arm.J"], "NAME=VALUE"),
+    (["keygen", "--bits", "12", "--out", "new"], "--bits 12"),
+    (["demo", "--bits", "99999", "--out", "d"], "--bits 99999"),
+])
+def test_bad_numbers_and_names(lab: Path, args: list[str], needle: str) -> None:
+    _bad(lab, args, needle)
+
+
+def test_case_count() -> None:
+    """The closing note quotes this number: every case above ran."""
+    assert len(CASES_RUN) >= 90, len(CASES_RUN)
