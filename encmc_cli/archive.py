@@ -11,6 +11,7 @@ place only when complete (:mod:`encmc_cli.atomic`). Reading validates every prop
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import json
@@ -133,6 +134,15 @@ def content_digest(f: h5py.File, known: dict[str, str] | None = None) -> str:
     return digest.hexdigest()
 
 
+def _set(obj: h5py.HLObject, name: str, value: Any) -> None:
+    """Attributes as stored: strings as fixed-length UTF-8 bytes (inside the checksummed object header, not
+    in HDF5's unchecksummed global heap, where variable-length strings would live)."""
+    if isinstance(value, str):
+        obj.attrs.create(name, np.bytes_(value.encode("utf-8")))
+    else:
+        obj.attrs[name] = value
+
+
 def write_archive(
     final: str | Path,
     public_key: PublicKey,
@@ -151,24 +161,26 @@ def write_archive(
     w = width(public_key)
     names = [s.name for s in signals]
     with atomic_output(final, force=force) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = FORMAT
-            f.attrs["format_version"] = VERSION
-            f.attrs["created_by"] = f"encmc {__version__}"
-            f.attrs["complete"] = False
+        # libver "latest": object headers and the superblock carry checksums, so damaged metadata is an
+        # error instead of whatever a damaged header makes HDF5 do (tests/reliability/test_fuzz.py found hangs)
+        with h5py.File(tmp, "w", libver="latest") as f:
+            _set(f, "format", FORMAT)
+            _set(f, "format_version", VERSION)
+            _set(f, "created_by", f"encmc {__version__}")
+            _set(f, "complete", False)
             key = f.create_group("key")
-            key.attrs["scheme"] = SCHEME
+            _set(key, "scheme", SCHEME)
             for name, value in public_fields(public_key).items():
-                key.attrs[name] = value
+                _set(key, name, value)
             sess = f.create_group("session")
             for name, value in session.items():
-                sess.attrs[name] = value
+                _set(sess, name, value)
             datasets: dict[str, h5py.Dataset] = {}
             hashers = {}
             for spec in signals:
                 group = f.create_group(f"signals/{spec.name}")
                 for name, value in asdict(spec).items():
-                    group.attrs[name] = value
+                    _set(group, name, value)
                 datasets[spec.name] = group.create_dataset(
                     "ciphertext", shape=(0, 2, w), maxshape=(None, 2, w), dtype=np.uint8,
                     chunks=(chunk_rows, 2, w), fletcher32=True,
@@ -211,17 +223,17 @@ def write_archive(
             if len(set(counts.values())) != 1:
                 raise ValueError(f"signals have different lengths: {counts}")
             flush(True)
-            sess.attrs["steps"] = written
+            _set(sess, "steps", written)
             known = {f"/signals/{name}/ciphertext": hashers[name].hexdigest() for name in names}
             digest = content_digest(f, known)
-            f.attrs["content_digest"] = digest
-            f.attrs["complete"] = True  # last: an archive without it was never finished
+            _set(f, "content_digest", digest)
+            _set(f, "complete", True)  # last: an archive without it was never finished
     return {"path": str(final), "steps": written, "content_digest": digest}
 
 
 def _write_history_entry(group: h5py.Group, entry: HistoryEntry, w: int) -> None:
     for name, value in entry.attrs.items():
-        group.attrs[name] = value
+        _set(group, name, value)
     for name, (c1, c2) in entry.ciphertexts.items():
         group.create_dataset(name, data=to_rows(c1, c2, w), fletcher32=True, chunks=(len(c1), 2, w))
 
@@ -232,6 +244,12 @@ _REQUIRED_ROOT = ("format", "format_version", "created_by", "complete", "content
 _REQUIRED_KEY = ("scheme", "group", "bits", "p", "q", "g", "h", "exponent_bits", "fingerprint")
 _REQUIRED_SESSION = ("Ts", "steps", "scenario")
 _REQUIRED_SIGNAL = tuple(SignalSpec.__dataclass_fields__)
+
+
+#: What HDF5 (through h5py) raises on damaged files, besides the OSError of a failed checksum: reading a
+#: corrupt object header or attribute can fail in any of these ways (found by tests/reliability/test_fuzz.py).
+_DAMAGE = (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError, OverflowError, UnicodeError,
+           AttributeError)
 
 
 class Archive:
@@ -273,7 +291,7 @@ class Archive:
 
     def _check_format(self) -> None:
         f = self._f
-        if f.attrs.get("format") != FORMAT:
+        if _plain(f.attrs.get("format")) != FORMAT:
             self._fail("format", "not an encmc motion archive (no 'format' attribute)",
                        "pass a file written by 'encmc record' or 'encmc scale'")
         version = _plain(f.attrs.get("format_version"))
@@ -363,6 +381,10 @@ class Archive:
 
     def stream(self, chunk_rows: int = CHUNK_ROWS, check_members: bool = True,
                raw: bool = False) -> Iterator[tuple[int, Rows]]:
+        with self._guard("content"):
+            yield from self._stream(chunk_rows, check_members, raw)
+
+    def _stream(self, chunk_rows: int, check_members: bool, raw: bool) -> Iterator[tuple[int, Rows]]:
         """All signals in lockstep, (first step, {signal: (c1, c2)}) per block, verified as they are read;
         with ``raw`` the blocks are the packed uint8 rows (and membership is not checked).
 
@@ -409,24 +431,36 @@ class Archive:
                        "(the data is corrupt)", "restore the archive from a copy")
             raise  # unreachable: _fail raises
 
+    @contextlib.contextmanager
+    def _guard(self, check: str) -> Iterator[None]:
+        """Turn whatever a damaged file makes h5py raise into one ArchiveError naming the file."""
+        try:
+            yield
+        except ArchiveError:
+            raise
+        except _DAMAGE as exc:
+            self.checks.append(Check(check, False, f"unreadable ({type(exc).__name__})"))
+            raise ArchiveError(f"{self.path} is damaged: {type(exc).__name__} while reading ({check})",
+                               "restore the archive from a copy") from None
+
     def verify(self, content: bool = True) -> None:
         """Run every check in order; raise ArchiveError at the first that fails."""
-        self._check_format()
-        self._check_complete()
-        self._check_structure()
-        self._check_key()
-        self._check_datasets()
-        if content:
-            self._check_content()
+        for name, step in (("format", self._check_format), ("complete", self._check_complete),
+                           ("structure", self._check_structure), ("public key", self._check_key),
+                           ("checksum filter", self._check_datasets),
+                           *((("content", self._check_content),) if content else ())):
+            with self._guard(name):
+                step()
 
     # -- data
 
     def chunks(self, name: str, chunk_rows: int = CHUNK_ROWS) -> Iterator[tuple[int, list[mpz], list[mpz]]]:
         """(first step, c1, c2) blocks of signal ``name``, in order, ``chunk_rows`` at a time."""
-        ds = self._f[f"signals/{name}/ciphertext"]
-        for start in range(0, self.steps, chunk_rows):
-            c1, c2 = from_rows(self._read(ds, start, start + chunk_rows, name))
-            yield start, c1, c2
+        with self._guard("content"):
+            ds = self._f[f"signals/{name}/ciphertext"]
+            for start in range(0, self.steps, chunk_rows):
+                c1, c2 = from_rows(self._read(ds, start, start + chunk_rows, name))
+                yield start, c1, c2
 
     def cipher_array(self, name: str, c1: list[mpz], c2: list[mpz]) -> CipherArray:
         """Wrap a block of signal ``name`` with its gain and magnitude bound."""
@@ -434,8 +468,9 @@ class Archive:
         return CipherArray(self.public_key.group, c1, c2, (len(c1),), spec.gain, spec.magnitude_bits)
 
     def history_ciphertexts(self, index: int) -> dict[str, tuple[list[mpz], list[mpz]]]:
-        group = self._f["history"][sorted(self._f["history"])[index]]
-        return {name: from_rows(group[name][()]) for name in group if isinstance(group[name], h5py.Dataset)}
+        with self._guard("history"):
+            group = self._f["history"][sorted(self._f["history"])[index]]
+            return {name: from_rows(group[name][()]) for name in group if isinstance(group[name], h5py.Dataset)}
 
 
 def open_archive(path: str | Path, verify: bool = True, content: bool = True) -> Archive:

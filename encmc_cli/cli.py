@@ -21,7 +21,7 @@ from rich.table import Table
 from rich.text import Text
 
 from encmc_cli import __version__
-from encmc_cli.archive import inspect_archive, open_archive
+from encmc_cli.archive import _plain, inspect_archive, open_archive
 from encmc_cli.atomic import check_writable
 from encmc_cli.console import emit_json, err, fail, out, reports_errors, warn
 from encmc_cli.crypto import elgamal, keys
@@ -303,8 +303,8 @@ def _archive_report(archive, checks) -> dict[str, object]:
                                  "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in checks]}
     if archive is None:
         return report
-    report["format"] = archive._f.attrs.get("format")
-    report["format_version"] = archive._f.attrs.get("format_version")
+    report["format"] = _plain(archive._f.attrs.get("format"))
+    report["format_version"] = _plain(archive._f.attrs.get("format_version"))
     if archive.public_key is not None:
         pk = archive.public_key
         report["key"] = {"group": pk.group.name, "bits": pk.group.bits, "fingerprint": pk.fingerprint}
