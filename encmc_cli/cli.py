@@ -43,6 +43,9 @@ app = typer.Typer(
     add_completion=False,
 )
 
+PASSPHRASE_ENV = "ENCMC_PASSPHRASE_FILE"
+PASSPHRASE_HELP = f"File holding the key's passphrase [default: ${PASSPHRASE_ENV}, else a prompt]."
+
 GroupChoice = Enum("GroupChoice", {name: name for name in (*NAMED_GROUPS, "fresh")}, type=str)  # type: ignore[misc]
 
 
@@ -86,6 +89,9 @@ def keygen(
         False, "--full-exponents", help="Use exponents as long as q instead of twice the security level."
     ),
     force: bool = typer.Option(False, "--force", help="Overwrite existing key files."),
+    protect: bool = typer.Option(False, "--passphrase", help="Seal the secret key under a passphrase (scrypt + "
+                                 "AES-GCM), asked twice on the terminal or read from --passphrase-file."),
+    passphrase_file: Optional[Path] = typer.Option(None, "--passphrase-file", help=PASSPHRASE_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
 ) -> None:
     """Generate an ElGamal key pair over a safe-prime group."""
@@ -94,7 +100,10 @@ def keygen(
     with err.status(f"searching a {bits}-bit safe prime…" if (group is None and bits not in (2048, 3072, 4096))
                     or (group is not None and group.value == "fresh") else "generating the key…"):
         sk = keys.generate(bits, group.value if group else None, short_exponents=not full_exponents)
-    pub_path, key_path = keys.save_key_pair(sk, out_prefix, force=force)
+    sealing = protect or passphrase_file is not None
+    pub_path, key_path = keys.save_key_pair(sk, out_prefix, force=force,
+                                            passphrase=_passphrase(passphrase_file, confirm=True)()
+                                            if sealing else None)
     pk = sk.public
     result = {
         "public_key": str(pub_path),
@@ -103,6 +112,7 @@ def keygen(
         "bits": pk.group.bits,
         "exponent_bits": pk.exponent_bits,
         "fingerprint": pk.fingerprint,
+        "passphrase_protected": sealing,
         "seconds": round(time.perf_counter() - started, 3),
     }
     if as_json:
@@ -119,11 +129,11 @@ def keygen(
 def selfcheck(
     key: Path = typer.Option(..., "--key", help="Secret key file PREFIX.key to check."),
     trials: int = typer.Option(20, "--trials", min=1, max=10000, help="Random 8x11 products to try."),
+    passphrase_file: Optional[Path] = typer.Option(None, "--passphrase-file", help=PASSPHRASE_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
 ) -> None:
     """Check a key end to end: Enc/Dec, ⊗, and Dec+(Enc(Φ) ⊗ Enc(ξ)) = Φξ on random data."""
-    sk = keys.load_secret_key(keys.resolve_key_file(key, ".key"))
-    _warn_if_weak(sk.public.group.bits)
+    sk = _load_secret(key, passphrase_file)
     rng = np.random.default_rng()
     gain = 1e6
     worst = 0.0
@@ -154,8 +164,32 @@ def selfcheck(
         raise fail(f"Dec+ erred by {worst:.3g} > {tolerance:.3g}", "the key or the installation is broken")
 
 
-def _load_secret(key: Path):
-    sk = keys.load_secret_key(keys.resolve_key_file(key, ".key"))
+def _passphrase(file: Optional[Path], confirm: bool = False):
+    """A lazy passphrase source: --passphrase-file, else the file named by $ENCMC_PASSPHRASE_FILE, else a prompt
+    on the terminal. Never a command-line value (it would end up in the shell history and `ps`)."""
+
+    def read() -> bytes:
+        source = file or (Path(os.environ[PASSPHRASE_ENV]) if os.environ.get(PASSPHRASE_ENV) else None)
+        if source is not None:
+            try:
+                return source.read_bytes().rstrip(b"\r\n")
+            except OSError as exc:
+                raise EncmcError(f"cannot read the passphrase file {source}: {exc.strerror}", "check the path")
+        if not sys.stdin.isatty():
+            raise EncmcError("a passphrase is needed and there is no terminal to ask on",
+                             f"give --passphrase-file FILE or set {PASSPHRASE_ENV}")
+        import getpass
+
+        first = getpass.getpass("passphrase: ").encode()
+        if confirm and getpass.getpass("again: ").encode() != first:
+            raise EncmcError("the passphrases differ", "run the command again")
+        return first
+
+    return read
+
+
+def _load_secret(key: Path, passphrase_file: Optional[Path] = None):
+    sk = keys.load_secret_key(keys.resolve_key_file(key, ".key"), passphrase=_passphrase(passphrase_file))
     _warn_if_weak(sk.public.group.bits)
     return sk
 
@@ -246,6 +280,7 @@ def _default_archive(scenario: str) -> Path:
 @reports_errors
 def record(
     key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key (the plant side's)."),
+    passphrase_file: Optional[Path] = typer.Option(None, "--passphrase-file", help=PASSPHRASE_HELP),
     scenario: str = typer.Option("free", "--scenario", help=f"One of: {', '.join(SCENARIOS)}."),
     duration: Optional[float] = typer.Option(None, "--duration", help="Seconds to record [default: scenario's]."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the operator's intended trajectory."),
@@ -262,7 +297,7 @@ def record(
 ) -> None:
     """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
     chosen = _scenario(scenario, duration, seed, overrides)
-    sk = _load_secret(key)
+    sk = _load_secret(key, passphrase_file)
     options = _loop_options(sparse, not separate_plants, realtime)
     target = out_file or _default_archive(chosen.name)
     check_writable(target, force)
@@ -366,6 +401,7 @@ def inspect(
 def export(
     file: Path = typer.Argument(..., help="Archive to decrypt."),
     key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key matching the archive."),
+    passphrase_file: Optional[Path] = typer.Option(None, "--passphrase-file", help=PASSPHRASE_HELP),
     out_file: Path = typer.Option(..., "--out", help="OUT.csv or OUT.npz."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing output."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
@@ -374,7 +410,7 @@ def export(
     if out_file.suffix.lower() not in (".csv", ".npz"):
         raise EncmcError(f"cannot export to '{out_file.name}'", "name the output .csv or .npz")
     check_writable(out_file, force)
-    sk = _load_secret(key)
+    sk = _load_secret(key, passphrase_file)
     with open_archive(file) as archive:
         result = export_archive(archive, sk, out_file, force=force)
     if as_json:
@@ -434,6 +470,7 @@ def scale(
 def replay(
     file: Path = typer.Argument(..., help="Archive (scaled or not) to reproduce."),
     key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key (the follower plant side's)."),
+    passphrase_file: Optional[Path] = typer.Option(None, "--passphrase-file", help=PASSPHRASE_HELP),
     scenario: Optional[str] = typer.Option(None, "--scenario", help="Environment and arm [default: recorded]."),
     overrides: list[str] = typer.Option([], "--set", help="Override a scenario parameter, e.g. arm.J=4.5e-5."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write the loading-phase panels (e)-(h) into DIR."),
@@ -445,7 +482,7 @@ def replay(
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
-    sk = _load_secret(key)
+    sk = _load_secret(key, passphrase_file)
     options = _loop_options(sparse, True, realtime)
     if out_file is not None:
         if out_file.suffix.lower() not in (".csv", ".npz"):

@@ -13,6 +13,8 @@ import hashlib
 import json
 import os
 import secrets
+import stat
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,6 +24,7 @@ import numpy as np
 from gmpy2 import mpz
 
 from encmc_cli.atomic import atomic_output, check_writable
+from encmc_cli.crypto import keyseal
 from encmc_cli.crypto.groups import Group, fresh_group, group_from_integers, named_group
 from encmc_cli.errors import EncmcError, KeyFileError
 
@@ -164,8 +167,10 @@ def _write_text(path: Path, text: str, mode: int, force: bool) -> None:
         tmp.write_text(text, encoding="utf-8")
 
 
-def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = False) -> tuple[Path, Path]:
-    """Write ``PREFIX.pub`` (0644) and ``PREFIX.key`` (0600). Refuses to overwrite unless ``force``."""
+def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = False,
+                  passphrase: bytes | None = None) -> tuple[Path, Path]:
+    """Write ``PREFIX.pub`` (0644) and ``PREFIX.key`` (0600, s sealed under ``passphrase`` if one is given).
+    Refuses to overwrite unless ``force``."""
     pub_path, key_path = key_paths(prefix)
     for path in (pub_path, key_path):  # both checked before either is written
         try:
@@ -173,7 +178,10 @@ def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = F
         except EncmcError as exc:
             raise KeyFileError(exc.what, exc.fix) from None
     secret_fields = _key_file_fields(sk.public, "secret")
-    secret_fields["s"] = hex(sk.s)
+    if passphrase is None:
+        secret_fields["s"] = hex(sk.s)
+    else:
+        secret_fields["s_sealed"] = keyseal.seal(int(sk.s), passphrase, sk.public.fingerprint)
     try:
         _write_text(key_path, json.dumps(secret_fields, indent=2) + "\n", 0o600, force)
         _write_text(pub_path, json.dumps(_key_file_fields(sk.public, "public"), indent=2) + "\n", 0o644, force)
@@ -250,16 +258,40 @@ def load_public_key(path: str | os.PathLike[str]) -> PublicKey:
     return public_key_from_fields(data, path)
 
 
-def load_secret_key(path: str | os.PathLike[str]) -> SecretKey:
-    """Read and validate a secret key: its public part as in :func:`load_public_key`, and h = g^s."""
+def _check_private(path: Path) -> None:
+    """Refuse a secret key file that others can read, as ssh does."""
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        raise KeyFileError(f"key file {path} does not exist", "check the path or run 'encmc keygen'") from None
+    except OSError as exc:
+        raise KeyFileError(f"cannot read key file {path}: {exc.strerror}", "check the path") from None
+    if not stat.S_ISREG(mode):
+        raise KeyFileError(f"cannot read key file {path}: not a regular file", "pass the .key file")
+    if mode & 0o077:
+        raise KeyFileError(f"{path} is readable by others (mode {stat.S_IMODE(mode):04o}): a secret key must be "
+                           "private", f"run: chmod 600 {path}")
+
+
+def load_secret_key(path: str | os.PathLike[str],
+                    passphrase: Callable[[], bytes] | None = None) -> SecretKey:
+    """Read and validate a secret key: private file mode, its public part as in :func:`load_public_key`, and
+    h = g^s. A sealed s is opened with ``passphrase()``, called only when the file needs one."""
     path = Path(path)
     data = _read_json(path)
     if data.get("kind") == "public":
         raise KeyFileError(f"{path} is a public key; this needs the secret key", "pass the .key file")
+    _check_private(path)
     if data.get("kind") != "secret":
         raise KeyFileError(f"{path}: field 'kind' must be 'secret'", "the file is corrupt")
     pk = public_key_from_fields(data, path)
-    s = _hex_field(data, "s", path)
+    if "s_sealed" in data:
+        if passphrase is None:
+            raise KeyFileError(f"{path} is protected by a passphrase",
+                               "give --passphrase-file FILE, set ENCMC_PASSPHRASE_FILE, or run in a terminal")
+        s = mpz(keyseal.unseal(data["s_sealed"], passphrase(), pk.fingerprint, str(path)))
+    else:
+        s = _hex_field(data, "s", path)
     if not (1 < s < pk.group.q) or s.bit_length() > pk.exponent_bits:
         raise KeyFileError(f"{path}: s is out of range", "the file is corrupt")
     if gmpy2.powmod(pk.group.g, s, pk.group.p) != pk.h:

@@ -1,0 +1,57 @@
+"""The secret key at rest: s sealed under a passphrase with scrypt and AES-256-GCM (pyca/cryptography).
+
+The sealed form replaces the field ``s`` of a key file by ``s_sealed`` = {kdf, salt, n, r, p, cipher, nonce,
+ciphertext}, all hex or integers. The key's fingerprint is the AEAD's associated data, so a sealed s cannot be
+moved under another public key unnoticed. scrypt's cost (n = 2^15, r = 8, p = 1: ~0.1 s and 32 MiB) is
+stored, so it can be raised later without breaking old files.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from cryptography.exceptions import InvalidTag
+from cryptography.hazmat.primitives.ciphers.aead import AESGCM
+from cryptography.hazmat.primitives.kdf.scrypt import Scrypt
+
+from encmc_cli.errors import KeyFileError
+
+SCRYPT_N, SCRYPT_R, SCRYPT_P = 2**15, 8, 1
+
+
+def _kek(passphrase: bytes, salt: bytes, n: int, r: int, p: int) -> bytes:
+    return Scrypt(salt=salt, length=32, n=n, r=r, p=p).derive(passphrase)
+
+
+def seal(secret: int, passphrase: bytes, fingerprint: str) -> dict[str, Any]:
+    """The sealed form of s (see the module docstring)."""
+    if not passphrase:
+        raise KeyFileError("the passphrase is empty", "choose a passphrase, or write the key without one")
+    salt, nonce = os.urandom(16), os.urandom(12)
+    raw = secret.to_bytes((secret.bit_length() + 7) // 8, "big")
+    box = AESGCM(_kek(passphrase, salt, SCRYPT_N, SCRYPT_R, SCRYPT_P)).encrypt(nonce, raw, fingerprint.encode())
+    return {"kdf": "scrypt", "salt": salt.hex(), "n": SCRYPT_N, "r": SCRYPT_R, "p": SCRYPT_P,
+            "cipher": "aes-256-gcm", "nonce": nonce.hex(), "ciphertext": box.hex()}
+
+
+def unseal(sealed: Any, passphrase: bytes, fingerprint: str, source: str) -> int:
+    """s from its sealed form; a wrong passphrase (or an altered file) is a KeyFileError."""
+    try:
+        if sealed["kdf"] != "scrypt" or sealed["cipher"] != "aes-256-gcm":
+            raise KeyFileError(f"{source}: unknown key protection {sealed['kdf']}/{sealed['cipher']}",
+                               "this encmc reads scrypt/aes-256-gcm")
+        n, r, p = (int(sealed[k]) for k in ("n", "r", "p"))
+        if not (2 <= n <= 2**22 and n & (n - 1) == 0 and 1 <= r <= 64 and 1 <= p <= 16):
+            raise KeyFileError(f"{source}: scrypt parameters out of range", "the file is corrupt")
+        salt, nonce, box = (bytes.fromhex(sealed[k]) for k in ("salt", "nonce", "ciphertext"))
+        kek = _kek(passphrase, salt, n, r, p)
+        raw = AESGCM(kek).decrypt(nonce, box, fingerprint.encode())
+    except KeyFileError:
+        raise
+    except InvalidTag:
+        raise KeyFileError(f"{source}: wrong passphrase (or the sealed key was altered)",
+                           "give the passphrase the key was written with") from None
+    except (KeyError, TypeError, ValueError, AttributeError):
+        raise KeyFileError(f"{source}: field 's_sealed' is malformed", "the file is corrupt") from None
+    return int.from_bytes(raw, "big")
