@@ -30,6 +30,7 @@ from encmc_cli.atomic import atomic_output
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.keys import PublicKey, public_fields, public_key_from_fields
 from encmc_cli.errors import ArchiveError, EncmcError
+from encmc_cli.provenance import Signer, seal_entry, verify_history
 
 FORMAT = "encmc-motion-archive"
 VERSION = 1
@@ -152,6 +153,7 @@ def write_archive(
     rows: Iterable[Rows],
     force: bool = False,
     chunk_rows: int = CHUNK_ROWS,
+    sign: "Signer | None" = None,
 ) -> dict[str, Any]:
     """Write an archive from an iterator of row blocks ({signal: (c1, c2)}, any length each), atomically.
 
@@ -225,6 +227,9 @@ def write_archive(
             flush(True)
             _set(sess, "steps", written)
             known = {f"/signals/{name}/ciphertext": hashers[name].hexdigest() for name in names}
+            if history:  # chain the newest edit to its predecessor and to the data; sign it if asked
+                seal_entry(hist, f"{len(history) - 1:04d}", [hashers[name].hexdigest() for name in names], sign,
+                           _set)
             digest = content_digest(f, known)
             _set(f, "content_digest", digest)
             _set(f, "complete", True)  # last: an archive without it was never finished
@@ -466,6 +471,18 @@ class Archive:
         """Wrap a block of signal ``name`` with its gain and magnitude bound."""
         spec = self.signals[name]
         return CipherArray(self.public_key.group, c1, c2, (len(c1),), spec.gain, spec.magnitude_bits)
+
+    def provenance(self, trusted: list[str]) -> list:
+        """The edit history's chain and signatures (provenance.verify_history); reads the data once."""
+        with self._guard("history"):
+            hashes = []
+            for name in self.signals:
+                ds = self._f[f"signals/{name}/ciphertext"]
+                digest = hashlib.sha256()
+                for start in range(0, ds.shape[0], CHUNK_ROWS):
+                    digest.update(np.ascontiguousarray(self._read(ds, start, start + CHUNK_ROWS, name)).tobytes())
+                hashes.append(digest.hexdigest())
+            return verify_history(self._f["history"], hashes, trusted)
 
     def history_ciphertexts(self, index: int) -> dict[str, tuple[list[mpz], list[mpz]]]:
         with self._guard("history"):

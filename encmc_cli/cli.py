@@ -26,7 +26,8 @@ from encmc_cli.atomic import check_writable
 from encmc_cli.console import emit_json, err, fail, out, reports_errors, warn
 from encmc_cli.crypto import elgamal, keys
 from encmc_cli.crypto.groups import NAMED_GROUPS
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import ArchiveError, EncmcError
+from encmc_cli.provenance import generate_signing_key, load_signer, load_trusted
 from encmc_cli.editing import DEFAULT_ALPHA_BOUND, DEFAULT_GAIN_ALPHA, parse_alpha, scale_archive
 from encmc_cli.export import export_archive, write_table
 from encmc_cli.replay import replay_archive
@@ -43,6 +44,7 @@ app = typer.Typer(
     add_completion=False,
 )
 
+SIGN_HELP = "Sign this edit with an Ed25519 key from 'encmc signkey' (PREFIX.sign)."
 PASSPHRASE_ENV = "ENCMC_PASSPHRASE_FILE"
 PASSPHRASE_HELP = f"File holding the key's passphrase [default: ${PASSPHRASE_ENV}, else a prompt]."
 
@@ -293,12 +295,14 @@ def record(
     sparse: bool = typer.Option(False, "--sparse", help=SPARSE_HELP),
     separate_plants: bool = typer.Option(
         False, "--separate-plants", help="Leader and follower plant sides on separate computers (no shared hints)."),
+    sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=SIGN_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:
     """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
     chosen = _scenario(scenario, duration, seed, overrides)
     sk = _load_secret(key, passphrase_file)
     options = _loop_options(sparse, not separate_plants, realtime)
+    signer = load_signer(sign_key) if sign_key is not None else None
     target = out_file or _default_archive(chosen.name)
     check_writable(target, force)
     figure_path = _figure_target(plot, f"{target.stem}-saving", force)
@@ -306,7 +310,7 @@ def record(
         task = progress.add_task("record", total=chosen.steps)
         result = record_session(chosen, sk, target, force=force, keep_ciphertext_values=plot is not None,
                                 on_step=lambda k: progress.update(task, completed=k + 1), options=options,
-                                clock=RealtimeClock(chosen.Ts) if realtime else None)
+                                clock=RealtimeClock(chosen.Ts) if realtime else None, sign=signer)
     summary = dict(result.summary)
     if figure_path is not None:
         tr = result.trace
@@ -360,12 +364,26 @@ def _archive_report(archive, checks) -> dict[str, object]:
 @reports_errors
 def inspect(
     file: Path = typer.Argument(..., help="Archive to inspect (no key needed)."),
+    verify: bool = typer.Option(False, "--verify", help="Check the edit history's chain and signatures."),
+    trust: list[Path] = typer.Option([], "--trust", help="A signer's PREFIX.sign.pub to trust (repeatable)."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON on stdout."),
 ) -> None:
     """Show an archive's metadata and run every integrity check, without any key."""
+    trusted = [load_trusted(path) for path in trust]
     archive, checks, failure = inspect_archive(file)
     try:
         report = _archive_report(archive, checks)
+        if verify and failure is None:
+            entries = archive.provenance(trusted)
+            report["provenance"] = [dataclasses.asdict(e) for e in entries]
+            broken = [e for e in entries if not e.chained or e.data is False or e.signature == "INVALID"]
+            if broken:
+                e = broken[0]
+                what = ("its signature is INVALID" if e.signature == "INVALID" else
+                        "its data digest does not match the data" if e.data is False else
+                        "it is not chained to the entry before it")
+                failure = ArchiveError(f"{file}: history entry {e.index} ({e.operation}): {what} (the archive "
+                                       "was altered after that edit)", "restore it from a copy")
     finally:
         if archive is not None:
             archive.close()
@@ -388,6 +406,12 @@ def inspect(
                                                   "after the controller's ⊗"))
         for n, entry in enumerate(report.get("history", [])):
             rows.append((f"history {n}", ", ".join(f"{k}={v}" for k, v in entry.items())))
+        for e in report.get("provenance", []):
+            who = ("unsigned" if e["signature"] == "unsigned" else
+                   f"signature {e['signature']} by {e['signer'][:16]}… ({'trusted' if e['trusted'] else 'not trusted'})")
+            rows.append((f"edit {e['index']} {e['operation']}",
+                         f"chain {'ok' if e['chained'] else 'BROKEN'}"
+                         + ("" if e["data"] is None else f", data {'ok' if e['data'] else 'ALTERED'}") + f"; {who}"))
         for c in checks:
             rows.append((f"check {c.name}", Text.assemble(("ok " if c.ok else "FAILED ", "green" if c.ok else
                                                             "bold red"), c.detail)))
@@ -431,6 +455,7 @@ def scale(
     out_file: Optional[Path] = typer.Option(None, "--out", help="Write the scaled archive here."),
     in_place: bool = typer.Option(False, "--in-place", help="Replace FILE by its scaled version (atomically)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
+    sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=SIGN_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
 ) -> None:
     """Scale an archive's motion homomorphically (Enc(θ)⊗Enc(α_x), Enc(τ̂e)⊗Enc(α_y)), without any secret key."""
@@ -438,6 +463,7 @@ def scale(
     if in_place == (out_file is not None):
         raise EncmcError("give exactly one of --out FILE and --in-place", "e.g. --out scaled.h5")
     target = file if in_place else out_file
+    signer = load_signer(sign_key) if sign_key is not None else None
     if not in_place:
         if target.resolve() == file.resolve():
             raise EncmcError("--out names the source archive", "use --in-place to replace it")
@@ -449,7 +475,7 @@ def scale(
             started = time.perf_counter()
             result = scale_archive(archive, factors, target, gain=gain, alpha_bound=alpha_bound,
                                    force=force or in_place,
-                                   on_block=lambda n: progress.update(task, completed=n))
+                                   on_block=lambda n: progress.update(task, completed=n), sign=signer)
             seconds = time.perf_counter() - started
     result["seconds"] = seconds
     result["ciphertexts_per_second"] = 2 * result["steps"] / seconds if seconds > 0 else None
@@ -526,6 +552,18 @@ def replay(
         *([("result", metrics["result"])] if "result" in metrics else []),
         *([("figures", ", ".join(metrics["figures"]))] if "figures" in metrics else []),
     ])
+
+
+@app.command()
+@reports_errors
+def signkey(
+    out_prefix: Path = typer.Option(Path("encmc"), "--out", help="Writes PREFIX.sign (0600) and PREFIX.sign.pub."),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing files."),
+) -> None:
+    """Generate an Ed25519 key for signing edits (record, scale --sign-key; inspect --verify --trust)."""
+    key_path, pub_path = generate_signing_key(out_prefix, force)
+    out.print(f"signing key {key_path} (mode 0600)")
+    out.print(f"public key  {pub_path}: {pub_path.read_text().strip()}")
 
 
 @app.command()

@@ -23,6 +23,7 @@ from encmc_cli.archive import Archive, HistoryEntry, Rows, utc_now, write_archiv
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.errors import EncmcError, PlaintextOverflowError
+from encmc_cli.provenance import Signer
 
 #: Default declared bound on |α|: scaling factors up to this need no option, and the archive does not reveal α.
 DEFAULT_ALPHA_BOUND = 10.0
@@ -102,6 +103,7 @@ def scale_archive(
     alpha_bound: float | None = None,
     force: bool = False,
     on_block: Callable[[int], None] | None = None,
+    sign: Signer | None = None,
 ) -> dict[str, Any]:
     """Write D(α) = {x_k ⊗ Enc(α_x)}, {y_k ⊗ Enc(α_y)} to ``out`` (atomically, streaming in chunks)."""
     plan = scale_plan(archive, alpha, gain, alpha_bound)
@@ -135,7 +137,8 @@ def scale_archive(
     history.append(HistoryEntry(entry_attrs, {f"alpha_{name}": (c.c1, c.c2) for name, c in enc_alpha.items()}))
     session = {k: v for k, v in archive.session.items() if k != "steps"}
     session["steps"] = archive.steps
-    result = write_archive(out, pk, session, list(plan["specs"].values()), history, blocks(), force=force)
+    result = write_archive(out, pk, session, list(plan["specs"].values()), history, blocks(), force=force,
+                           sign=sign)
     return {**result, "source": str(archive.path), "gain_alpha": gain, "alpha_bound": plan["alpha_bound"],
             "signals": {name: {"gain": s.gain, "magnitude_bits": s.magnitude_bits,
                                "headroom_after_controller_bits": pk.group.log2_q - s.magnitude_bits

@@ -20,6 +20,7 @@ from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.keys import SecretKey
 from encmc_cli.scenarios import Scenario
 from encmc_cli.control.encrypted import LoopOptions
+from encmc_cli.provenance import Signer
 from encmc_cli.session import RealtimeClock, Trace, TraceBuilder, run_saving, saving_steps, tracking_metrics
 from encmc_cli import __version__
 
@@ -72,6 +73,7 @@ def record_session(
     keep_ciphertext_values: bool = False,
     options: LoopOptions = LoopOptions(),
     clock: RealtimeClock | None = None,
+    sign: Signer | None = None,
 ) -> Recording:
     """Run the encrypted saving loop of ``scenario`` and write its archive to ``out`` (atomically)."""
     builder = TraceBuilder(scenario)
@@ -91,7 +93,7 @@ def record_session(
     history = [HistoryEntry({"operation": "record", "utc": utc_now(), "encmc": __version__,
                              "scenario": scenario.name})]
     written = write_archive(out, secret_key.public, session_attributes(scenario), signal_specs(scenario),
-                            history, blocks(), force=force)
+                            history, blocks(), force=force, sign=sign)
     recording.trace = builder.finish()
     metrics = tracking_metrics(recording.trace)
     # The same session in plaintext (cheap: no crypto) shows what quantization and encryption changed.

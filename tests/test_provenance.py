@@ -1,0 +1,93 @@
+"""Tamper evidence: the chained, optionally signed edit history catches what the content digest cannot."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import h5py
+import pytest
+from conftest import assert_one_line_error, run_encmc
+
+from encmc_cli import archive as A
+
+
+@pytest.fixture(scope="module")
+def signed(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("sig")
+    for args in (["keygen", "--bits", "128", "--out", "k"], ["signkey", "--out", "lab"], ["signkey", "--out", "eve"],
+                 ["record", "--key", "k.key", "--duration", "0.4", "--out", "rec.h5", "--sign-key", "lab.sign"],
+                 ["scale", "rec.h5", "--alpha", "2,1", "--out", "scaled.h5", "--sign-key", "lab.sign"],
+                 ["record", "--key", "k.key", "--duration", "0.2", "--out", "plain.h5"]):
+        proc = run_encmc(*args, cwd=root)
+        assert proc.returncode == 0, proc.stderr
+    return root
+
+
+def _verify(root: Path, name: str, *trust: str):
+    args = ["inspect", name, "--verify", "--json"]
+    for t in trust:
+        args += ["--trust", t]
+    return run_encmc(*args, cwd=root)
+
+
+def _forge(path: Path, edit) -> None:
+    """An attacker's edit that also recomputes the (unkeyed) content digest, as anyone can."""
+    with h5py.File(path, "r+") as f:
+        edit(f)
+        f.attrs["content_digest"] = A.content_digest(f)
+
+
+def test_signed_chain_verifies_and_names_its_signers(signed: Path) -> None:
+    proc = _verify(signed, "scaled.h5", "lab.sign.pub")
+    assert proc.returncode == 0, proc.stderr
+    entries = json.loads(proc.stdout)["provenance"]
+    assert [e["operation"] for e in entries] == ["record", "scale"]
+    assert all(e["chained"] and e["signature"] == "valid" and e["trusted"] for e in entries)
+    assert entries[-1]["data"] is True
+    lab = (signed / "lab.sign.pub").read_text().strip()
+    assert {e["signer"] for e in entries} == {lab}
+    untrusted = json.loads(_verify(signed, "scaled.h5", "eve.sign.pub").stdout)["provenance"]
+    assert not any(e["trusted"] for e in untrusted)
+
+
+def test_unsigned_archives_stay_valid(signed: Path) -> None:
+    proc = _verify(signed, "plain.h5")
+    assert proc.returncode == 0, proc.stderr
+    (entry,) = json.loads(proc.stdout)["provenance"]
+    assert entry["signature"] == "unsigned" and entry["chained"] and entry["data"]
+
+
+def test_altered_data_with_a_recomputed_digest_is_caught_by_the_chain(signed: Path, tmp_path: Path) -> None:
+    target = tmp_path / "t.h5"
+    shutil.copy(signed / "scaled.h5", target)
+
+    def swap_rows(f):
+        ds = f["signals/theta/ciphertext"]
+        first, second = ds[0:1], ds[1:2]
+        ds[0:1], ds[1:2] = second, first  # valid ciphertexts, wrong order: the motion is changed
+
+    _forge(target, swap_rows)
+    assert run_encmc("inspect", str(target)).returncode == 0  # malleable: the content digest alone is fooled
+    assert_one_line_error(_verify(tmp_path, "t.h5", str(signed / "lab.sign.pub")), "data digest does not match")
+
+
+def test_altered_history_is_caught(signed: Path, tmp_path: Path) -> None:
+    target = tmp_path / "h.h5"
+    shutil.copy(signed / "scaled.h5", target)
+    _forge(target, lambda f: f["history/0001"].attrs.__setitem__("gain_alpha", 1e3))
+    assert_one_line_error(_verify(tmp_path, "h.h5"), "signature is INVALID")
+    target2 = tmp_path / "h2.h5"
+    shutil.copy(signed / "scaled.h5", target2)
+    _forge(target2, lambda f: f["history/0000"].attrs.__setitem__("scenario", "contact"))
+    assert_one_line_error(_verify(tmp_path, "h2.h5"), "history entry 0")
+
+
+def test_bad_signing_and_trust_keys(signed: Path) -> None:
+    assert_one_line_error(run_encmc("scale", "rec.h5", "--alpha", "2,1", "--out", "x.h5", "--sign-key", "k.key",
+                                    cwd=signed), "not an Ed25519 signing key")
+    assert_one_line_error(run_encmc("inspect", "rec.h5", "--verify", "--trust", "k.pub", cwd=signed),
+                          "not an Ed25519 public key")
+    assert not (signed / "x.h5").exists()
+    assert (signed / "lab.sign").stat().st_mode & 0o077 == 0
