@@ -56,6 +56,7 @@ def _kill_campaign(args: list[str], cwd: Path, check, seed: int) -> dict[str, in
             outcome["finished"] += 1
         proc.wait()
         check()
+    print(f"{args[0]}: {outcome}")  # quoted in the closing note (pytest -s shows it)
     return outcome
 
 
