@@ -87,3 +87,51 @@ def test_cli_passphrase_from_file_env_or_nowhere(tmp_path: Path) -> None:
     os.chmod(tmp_path / "k.key", 0o644)
     assert_one_line_error(run_encmc("selfcheck", "--key", "k.key", "--passphrase-file", "pw", cwd=tmp_path),
                           "readable by others", "chmod 600")
+
+
+def test_passphrase_prompt_on_a_terminal(tmp_path: Path) -> None:
+    """The prompt path, through a real pseudo-terminal: keygen asks twice, selfcheck once."""
+    import pty
+    import select
+    import sys
+    import time
+
+    exe = str(Path(sys.executable).with_name("encmc"))
+
+    def converse(args: list[str], answers: list[bytes]) -> tuple[int, bytes]:
+        pid, fd = pty.fork()
+        if pid == 0:  # child: the encmc command on the terminal
+            os.chdir(tmp_path)
+            os.execv(exe, [exe, *args])
+        seen, transcript = b"", b""
+        pending = list(answers)
+        while True:
+            ready, _, _ = select.select([fd], [], [], 30)
+            if not ready:
+                break
+            try:
+                chunk = os.read(fd, 1024)
+            except OSError:
+                break
+            if not chunk:
+                break
+            seen += chunk
+            transcript += chunk
+            if pending and seen.rstrip().endswith((b"passphrase:", b"again:")):
+                time.sleep(0.2)  # let getpass turn echo off first (it flushes what was typed before)
+                os.write(fd, pending.pop(0) + b"\n")
+                seen = b""  # answer each prompt once
+        _, status = os.waitpid(pid, 0)
+        return os.waitstatus_to_exitcode(status), transcript
+
+    code, text = converse(["keygen", "--bits", "128", "--out", "t", "--passphrase"], [b"s3cret", b"s3cret"])
+    assert code == 0, text
+    assert "s_sealed" in (tmp_path / "t.key").read_text()
+    assert b"s3cret" not in text  # not echoed
+    code, text = converse(["selfcheck", "--key", "t.key", "--trials", "1"], [b"s3cret"])
+    assert code == 0, text
+    assert b"s3cret" not in text
+    code, text = converse(["selfcheck", "--key", "t.key", "--trials", "1"], [b"wrong"])
+    assert code == 1 and b"wrong passphrase" in text
+    code, text = converse(["keygen", "--bits", "128", "--out", "u", "--passphrase"], [b"one", b"two"])
+    assert code == 1 and b"passphrases differ" in text and not (tmp_path / "u.key").exists()
