@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -23,11 +22,9 @@ from encmc_cli import archive as A
 from encmc_cli.control import design
 from encmc_cli.control.encrypted import ControllerSide, HintBook, LoopOptions, PlantSide
 from encmc_cli.crypto import elgamal, keys
-from encmc_cli.editing import scale_archive
-from encmc_cli.recording import record_session
 from encmc_cli.replay import replay_archive
 from encmc_cli.scenarios import get_scenario
-from encmc_cli.session import run_saving, tracking_metrics
+from encmc_cli.session import run_saving
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -85,9 +85,6 @@ class HintBook:
     def put(self, slot: int, c1: list[mpz], hints: list[mpz]) -> None:
         self._slots[slot] = dict(zip(c1, hints))
 
-    def add(self, slot: int, c1: list[mpz], hints: list[mpz]) -> None:
-        self._slots[slot].update(zip(c1, hints))
-
     def get(self, c1: mpz) -> mpz | None:
         for slot in self._slots:
             hint = slot.get(c1)
