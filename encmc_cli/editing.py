@@ -16,12 +16,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from gmpy2 import mpz
 
 from encmc_cli import __version__
-from encmc_cli.archive import Archive, HistoryEntry, Rows, utc_now, write_archive
+from encmc_cli.archive import Archive, HistoryEntry, Rows, utc_now, width, write_archive
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.encoding import integer_bound_bits
+from encmc_cli.crypto.rowproduct import RowMultiplier
 from encmc_cli.errors import EncmcError, PlaintextOverflowError
 from encmc_cli.provenance import Signer
 
@@ -82,16 +82,21 @@ def scale_plan(archive: Archive, alpha: tuple[float, float], gain: float, alpha_
     return {"specs": specs, "alpha_bound": bound, "added_bits": added}
 
 
-def _scale_rows(rows: np.ndarray, a1: mpz, a2: mpz, p: mpz) -> np.ndarray:
-    """x_k ⊗ Enc(α) for a block of packed (n, 2, W) rows: c1 a1 and c2 a2 mod p, straight from the bytes."""
-    n, _, w = rows.shape
-    out = np.empty_like(rows)
-    from_bytes = mpz.from_bytes
-    for component, factor in ((0, a1), (1, a2)):
-        raw = np.ascontiguousarray(rows[:, component, :]).tobytes()
-        scaled = b"".join((from_bytes(raw[i : i + w], "big") * factor % p).to_bytes(w, "big")
-                          for i in range(0, len(raw), w))
-        out[:, component, :] = np.frombuffer(scaled, dtype=np.uint8).reshape(n, w)
+def _component_jobs(block: Rows, names: list[str]) -> list[tuple[int, bytes]]:
+    """A block's packed (n, 2, W) rows as jobs for :class:`RowMultiplier`: c1 and c2 of each signal in turn,
+    job 2i + c taking factor 2i + c (the c-th component of Enc(α) for signal i)."""
+    return [(2 * i + c, np.ascontiguousarray(block[name][:, c, :]).tobytes())
+            for i, name in enumerate(names) for c in (0, 1)]
+
+
+def _rows_from_jobs(block: Rows, names: list[str], results: list[bytes]) -> Rows:
+    out: Rows = {}
+    for i, name in enumerate(names):
+        rows = block[name]
+        scaled = np.empty_like(rows)
+        for c in (0, 1):
+            scaled[:, c, :] = np.frombuffer(results[2 * i + c], dtype=np.uint8).reshape(len(rows), -1)
+        out[name] = scaled
     return out
 
 
@@ -104,8 +109,12 @@ def scale_archive(
     force: bool = False,
     on_block: Callable[[int], None] | None = None,
     sign: Signer | None = None,
+    worker: bool | None = None,
 ) -> dict[str, Any]:
-    """Write D(α) = {x_k ⊗ Enc(α_x)}, {y_k ⊗ Enc(α_y)} to ``out`` (atomically, streaming in chunks)."""
+    """Write D(α) = {x_k ⊗ Enc(α_x)}, {y_k ⊗ Enc(α_y)} to ``out`` (atomically, streaming in chunks).
+
+    ``worker``: share the arithmetic with a second process (default: when a second core is available).
+    """
     plan = scale_plan(archive, alpha, gain, alpha_bound)
     pk = archive.public_key
     factors = {"theta": alpha[0], "tau_ext": alpha[1]}
@@ -114,19 +123,32 @@ def scale_archive(
                          "this encmc scales archives written by 'encmc record'")
     enc_alpha = {name: elgamal.encrypt(pk, np.array([value]), gain, bound=plan["alpha_bound"])
                  for name, value in factors.items()}
-    p = pk.group.p
+    names = list(factors)
+    multiplier_factors = [c for name in names for c in (enc_alpha[name].c1[0], enc_alpha[name].c2[0])]
 
     def blocks() -> Iterator[Rows]:
         # Membership is not re-checked here: a product with Enc(α) ∈ G stays in G exactly when the stored
         # ciphertext was, so scaling cannot create an invalid ciphertext; inspect and replay check it.
-        # (A pool of worker processes was measured and did not pay on this 2-core machine: the reading,
-        # hashing and writing process stayed the bottleneck.)
-        for start, block in archive.stream(check_members=False, raw=True):
-            scaled: Rows = {name: _scale_rows(rows, enc_alpha[name].c1[0], enc_alpha[name].c2[0], p)
-                            for name, rows in block.items()}
-            if on_block:
-                on_block(start + len(next(iter(scaled.values()))))
-            yield scaled
+        # Pipelined: the worker computes its share of block k while the writer stores block k-1.
+        with RowMultiplier(multiplier_factors, pk.group.p, width(pk), worker=worker) as multiplier:
+            stream = archive.stream(check_members=False, raw=True)
+            ready: Rows | None = None
+            current = next(stream, None)
+            if current is not None:
+                multiplier.submit(_component_jobs(current[1], names))
+            while current is not None:
+                start, block = current
+                upcoming = next(stream, None)  # read while the worker computes
+                if ready is not None:
+                    yield ready  # written while the worker computes
+                ready = _rows_from_jobs(block, names, multiplier.collect())
+                if on_block:
+                    on_block(start + len(block[names[0]]))
+                current = upcoming
+                if current is not None:
+                    multiplier.submit(_component_jobs(current[1], names))
+            if ready is not None:
+                yield ready
 
     history = [HistoryEntry(attrs, archive.history_ciphertexts(n)) for n, attrs in enumerate(archive.history)]
     entry_attrs: dict[str, Any] = {"operation": "scale", "utc": utc_now(), "encmc": __version__,

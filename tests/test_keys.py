@@ -161,3 +161,12 @@ def test_resolve_key_file_takes_a_path_or_a_prefix(saved) -> None:
     assert keys.resolve_key_file(prefix, ".key") == key_path
     assert keys.resolve_key_file(pub_path, ".key") == pub_path  # named explicitly: loading then says why not
     assert keys.resolve_key_file(prefix.with_name("nothing"), ".key") == prefix.with_name("nothing")
+
+
+def test_secret_exponent_stays_out_of_every_printed_form(sk128) -> None:
+    """repr, str and the pretty printers that hypothesis and IPython use (a failing test prints its fixtures)."""
+    from hypothesis.vendor.pretty import pretty
+
+    s = str(int(sk128.s))
+    for text in (repr(sk128), str(sk128), pretty(sk128), pretty({"key": sk128})):
+        assert s not in text and "fingerprint" in text

@@ -13,13 +13,13 @@ literally the same code in both modes, which is what lets the encrypted run be c
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import asdict, dataclass
 
 import gmpy2
 import numpy as np
 from gmpy2 import mpz
 
+from encmc_cli import workers
 from encmc_cli.control import design as d
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
@@ -64,7 +64,7 @@ class LoopOptions:
             return None
         worker = self.worker
         if worker is None:  # below 1024 bits, moving triples between processes costs more than making them
-            worker = (os.cpu_count() or 1) >= 2 and secret_key.public.group.bits >= 1024
+            worker = workers.available_cores() >= 2 and secret_key.public.group.bits >= 1024
         return Encryptor(secret_key.public, worker=worker)
 
 

@@ -24,6 +24,7 @@ from functools import lru_cache
 import gmpy2
 from gmpy2 import mpz
 
+from encmc_cli import workers
 from encmc_cli.crypto.keys import PublicKey
 
 #: Window width by modulus size, from benchmarks/ (the table's multiplications against its size and build time).
@@ -120,17 +121,13 @@ class Encryptor:
         self._queue = None
         self._process = None
         if worker:
-            ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods()
-                                              else "spawn")
-            self._queue = ctx.Queue(maxsize=64)
-            self._process = ctx.Process(target=_produce, args=(pk, window, self._queue, self.BATCH), daemon=True)
-            self._process.start()
+            self._queue = workers.context().Queue(maxsize=64)
+            self._process = workers.start(_produce, (pk, window, self._queue, self.BATCH))
 
     def close(self) -> None:
         """Stop the worker process, if any."""
         if self._process is not None:
-            self._process.terminate()
-            self._process.join(timeout=5)
+            workers.stop(self._process)
             self._queue.close()
             self._process = self._queue = None
 

@@ -101,6 +101,10 @@ class SecretKey:
     def __repr__(self) -> str:  # never print s, not even by accident in a log
         return f"SecretKey(fingerprint={self.public.fingerprint[:16]}…)"
 
+    def _repr_pretty_(self, printer: object, cycle: bool) -> None:
+        """IPython's and hypothesis's pretty printers walk a dataclass's fields unless told otherwise."""
+        printer.text(repr(self))
+
     def decrypt_elements(self, c1: list[mpz], c2: list[mpz]) -> list[mpz]:
         """Dec(c1, c2) = c2 · c1^(-s) mod p for each pair; returns group elements (not yet decoded)."""
         p, s = self.public.group.p, self.s
