@@ -55,7 +55,7 @@ class LoopOptions:
     fast: bool = True
     sparse: bool = False
     shared_plant: bool = True
-    worker: bool | None = None  # None: when there is a second core and the key has 1024 bits or more
+    worker: bool | None = None  # None: when there is a second core
     pool: int = 64
 
     def encryptor(self, secret_key: SecretKey | None) -> Encryptor | None:
@@ -63,8 +63,8 @@ class LoopOptions:
         if secret_key is None or not self.fast:
             return None
         worker = self.worker
-        if worker is None:  # below 1024 bits, moving triples between processes costs more than making them
-            worker = workers.available_cores() >= 2 and secret_key.public.group.bits >= 1024
+        if worker is None:
+            worker = workers.available_cores() >= 2
         return Encryptor(secret_key.public, worker=worker)
 
 
@@ -102,6 +102,8 @@ class PlantSide:
         self._secret_key = secret_key
         self.gain = gain
         self.own_bounds = np.asarray(own_bounds, dtype=float)
+        self._own_gains = np.full(self.own_bounds.shape, float(gain))  # constant: computed once, not per step
+        self._own_bits = integer_bound_bits(self._own_gains, self.own_bounds)
         self.options = options
         self.hints = hints if hints is not None else HintBook()
         self._slot = self.hints.new_slot()
@@ -125,16 +127,15 @@ class PlantSide:
         """Prepare randomness for later steps (idle time); returns the pool size."""
         return self._encryptor.refill(target) if self._encryptor else 0
 
-    def _encrypt(self, values: np.ndarray, gain: float, bound: np.ndarray | float) -> tuple[CipherArray, list]:
-        """Enc with this side's fast encryptor (returning the hints h^-r) or the reference path (no hints)."""
+    def _encrypt(self, values: np.ndarray, gains: np.ndarray, bound: np.ndarray,
+                 bits: np.ndarray) -> tuple[CipherArray, list]:
+        """Enc with this side's fast encryptor (returning the hints h^-r) or the reference path (no hints);
+        ``gains``, ``bound`` and ``bits`` (the magnitude bound) have the shape of ``values``."""
         pk = self._secret_key.public
         if self._encryptor is None:
-            return elgamal.encrypt(pk, values, gain, bound=bound), []
-        x = np.asarray(values, dtype=float)
-        gains = np.broadcast_to(np.asarray(gain, dtype=float), x.shape)
-        c1, c2, hints = self._encryptor.encrypt_elements(encode(x, gains, pk.group))
-        limit = np.broadcast_to(np.asarray(bound, dtype=float), x.shape)
-        return CipherArray._raw(pk.group, c1, c2, x.shape, gains, integer_bound_bits(gains, limit)), hints
+            return elgamal.encrypt(pk, values, gains, bound=bound), []
+        c1, c2, hints = self._encryptor.encrypt_elements(encode(values, gains, pk.group))
+        return CipherArray._raw(pk.group, c1, c2, values.shape, gains, bits), hints
 
     def parameters(self, phi: np.ndarray, gain: float) -> tuple[Payload, np.ndarray]:
         """Φ for the controller side, as entries (all 88, or the non-zero ones when sparse) and their columns.
@@ -146,10 +147,15 @@ class PlantSide:
         mask = phi != 0 if self.options.sparse else np.ones(phi.shape, dtype=bool)
         self.rows, self.cols = (a.astype(int) for a in np.nonzero(mask))
         self._n_rows = phi.shape[0]
+        self._col_list = self.cols.tolist()
+        self._first_entry = [-1] * phi.shape[1]  # each column's first entry (-1: no entry in it)
+        for e, j in reversed(list(enumerate(self._col_list))):
+            self._first_entry[j] = e
         values = phi[self.rows, self.cols]
         if self._secret_key is None:
             return values, self.cols
-        enc, hints = self._encrypt(values, gain, float(np.max(np.abs(phi))))
+        gains, bound = np.full(values.shape, float(gain)), np.full(values.shape, float(np.max(np.abs(phi))))
+        enc, hints = self._encrypt(values, gains, bound, integer_bound_bits(gains, bound))
         if hints:
             self._phi_g_inv = batch_invert(enc.c1, enc.group.p)
             self._phi_h_inv = hints
@@ -166,7 +172,7 @@ class PlantSide:
             )
         if self._secret_key is None:
             return np.asarray(own, dtype=float)
-        enc, hints = self._encrypt(own, self.gain, self.own_bounds)
+        enc, hints = self._encrypt(np.asarray(own, dtype=float), self._own_gains, self.own_bounds, self._own_bits)
         if hints:
             self.hints.put(self._slot, enc.c1, hints)
         return enc
@@ -183,33 +189,36 @@ class PlantSide:
 
     def _fast_elements(self, products: CipherArray) -> list[mpz]:
         """Dec of each product from the hints; exact: any entry whose c1 is not g^(r_e) times its column's c1
-        (and any column without a hint) is decrypted in full."""
+        (the column's c1 taken from its first entry) is decrypted on its own, and a column without a hint (the
+        other arm's on a separate plant, the archive's, or altered) gets its c1^-s by a full exponentiation.
+
+        Whole-list passes rather than one loop with branches: at 128 bits the interpreter, not the arithmetic,
+        is most of the cost."""
         p, s = products.group.p, self._secret_key.s
         powmod, invert = gmpy2.powmod, gmpy2.invert
-        g_inv, h_inv = self._phi_g_inv, self._phi_h_inv
-        column_c1: dict[int, mpz] = {}
-        column_y: dict[int, mpz] = {}
-        out: list[mpz] = []
-        for e, (a, b, j) in enumerate(zip(products.c1, products.c2, self.cols.tolist())):
-            c = a * g_inv[e] % p  # the c1 of Enc(ξ_j), if this entry is what it should be
-            known = column_c1.get(j)
-            if known is None:
-                y = self.hints.get(c)
-                if y is None:  # not ours (the other arm's on a separate plant, the archive's, or altered)
-                    y = invert(powmod(c, s, p), p)
-                    self.full_decryptions += 1
-                column_c1[j], column_y[j] = c, y
-            elif c != known:  # re-randomized or tampered entry: decrypt it on its own
-                out.append(b * invert(powmod(a, s, p), p) % p)
+        c1, c2 = products.c1, products.c2
+        cols, first = self._col_list, self._first_entry
+        expected = [a * g % p for a, g in zip(c1, self._phi_g_inv)]  # c1 of Enc(ξ_col(e)) if e is untouched
+        column_c1 = [expected[e] if e >= 0 else None for e in first]
+        column_y = []
+        for c in column_c1:
+            y = None if c is None else self.hints.get(c)
+            if y is None and c is not None:
+                y = invert(powmod(c, s, p), p)
                 self.full_decryptions += 1
-                continue
-            out.append(b * h_inv[e] % p * column_y[j] % p)
+            column_y.append(y)
+        out = [b * h % p * column_y[j] % p for b, h, j in zip(c2, self._phi_h_inv, cols)]
+        reference = [column_c1[j] for j in cols]
+        if expected != reference:  # one comparison of whole lists in the usual case
+            for e in [e for e, (x, r) in enumerate(zip(expected, reference)) if x != r]:
+                out[e] = c2[e] * invert(powmod(c1[e], s, p), p) % p  # re-randomized or tampered: on its own
+                self.full_decryptions += 1
         return out
 
 
 def shared(own: Payload) -> Payload:
     """What an arm shares with the other arm's controller: its θ and τ̂e (ciphertexts, or floats)."""
-    return own[[OWN_THETA, OWN_TAU_EXT]]
+    return own.take([OWN_THETA, OWN_TAU_EXT])  # CipherArray.take or ndarray.take: same result
 
 
 class ControllerSide:
@@ -218,17 +227,25 @@ class ControllerSide:
     def __init__(self, phi: Payload, cols: np.ndarray) -> None:
         self.phi = phi
         self.cols = np.asarray(cols, dtype=int)
+        self._gather = XI_ORDER[self.cols].tolist()  # entry e's factor, as a position in [own; other]
 
     @staticmethod
     def assemble(own: Payload, other: Payload) -> Payload:
         """ξ (11) from an arm's own 9 entries and the other arm's [θ, τ̂e] (eq. (8)); works on either kind."""
-        if isinstance(own, CipherArray):
-            return elgamal.concatenate([own, other])[XI_ORDER]
-        return np.concatenate([own, other])[XI_ORDER]
+        return _join(own, other)[XI_ORDER]
 
     def products(self, own: Payload, other: Payload) -> Payload:
-        """f× of eq. (9): Enc(Φ_e) ⊗ Enc(ξ_col(e)) for every entry e (or Φ_e ξ_col(e) in plaintext)."""
-        return self.phi * self.assemble(own, other)[self.cols]
+        """f× of eq. (9): Enc(Φ_e) ⊗ Enc(ξ_col(e)) for every entry e (or Φ_e ξ_col(e) in plaintext).
+
+        ξ_col(e) is gathered straight from [own; other]: ξ itself is never materialized."""
+        return self.phi * _join(own, other).take(self._gather)
+
+
+def _join(own: Payload, other: Payload) -> Payload:
+    if isinstance(own, CipherArray):
+        return elgamal.concatenate([own, other])
+    return np.concatenate([own, other])
+
 
 
 @dataclass(frozen=True)

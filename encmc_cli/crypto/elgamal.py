@@ -66,19 +66,26 @@ class CipherArray:
         """log2(q) minus the largest element's magnitude bound: how many bits a further ⊗ may add."""
         return self.group.log2_q - float(np.max(self.magnitude_bits)) if self.size else self.group.log2_q
 
+    def take(self, indices: list[int]) -> CipherArray:
+        """Entries ``indices`` of a 1-d array, as a 1-d array (ints, repeats allowed): the controller's gather
+        of ξ, without the general indexing machinery of ``[]``."""
+        if len(self.shape) != 1:
+            raise ValueError("take works on 1-d CipherArrays")
+        c1, c2 = self.c1, self.c2
+        return CipherArray._raw(self.group, [c1[i] for i in indices], [c2[i] for i in indices], (len(indices),),
+                                np.take(self.gain, indices), np.take(self.magnitude_bits, indices))
+
     def __mul__(self, other: CipherArray) -> CipherArray:
         return multiply(self, other)
 
     def __getitem__(self, key: object) -> CipherArray:
         """NumPy indexing (ints, slices, index arrays) on the ciphertext array; gains and bounds follow."""
-        if len(self.shape) == 1 and isinstance(key, (list, np.ndarray)) and np.ndim(key) == 1:
-            flat = [int(i) for i in key]  # the hot path: gathering entries of a vector
-            index: np.ndarray | list[int] = flat
-            shape: tuple[int, ...] = (len(flat),)
-        else:
-            index = np.arange(self.size).reshape(self.shape)[key]
-            shape = np.shape(index)
-            flat = np.atleast_1d(index).ravel().tolist()
+        if type(key) is int and len(self.shape) == 1:  # one entry of a vector (what the archive stores)
+            return CipherArray._raw(self.group, [self.c1[key]], [self.c2[key]], (),
+                                    np.asarray(self.gain[key]), np.asarray(self.magnitude_bits[key]))
+        index = np.arange(self.size).reshape(self.shape)[key]
+        shape = np.shape(index)
+        flat = np.atleast_1d(index).ravel().tolist()
         gain, bits = np.asarray(self.gain[key]).reshape(shape), np.asarray(self.magnitude_bits[key]).reshape(shape)
         return CipherArray._raw(self.group, [self.c1[i] for i in flat], [self.c2[i] for i in flat], shape,
                                 gain, bits)
@@ -127,17 +134,21 @@ def multiply(a: CipherArray, b: CipherArray) -> CipherArray:
     except ValueError:
         raise ValueError(f"shapes {a.shape} and {b.shape} do not broadcast") from None
     bits = a.magnitude_bits + b.magnitude_bits
-    if bits.size and float(np.max(bits)) >= a.group.log2_q:
+    if bits.size and bits.max() >= a.group.log2_q:
         raise PlaintextOverflowError(
-            f"the product needs up to {float(np.max(bits)):.1f} bits but the plaintext space has "
+            f"the product needs up to {float(bits.max()):.1f} bits but the plaintext space has "
             f"{a.group.log2_q:.1f}",
             "lower the gains or the bounds, or use a larger key",
         )
     p = a.group.p
     a1, a2, b1, b2 = a.c1, a.c2, b.c1, b.c2
-    gain = np.broadcast_to(a.gain * b.gain, shape)
+    gain = a.gain * b.gain
+    if a.shape == b.shape:  # the hot case (Enc(Φ) entries times their gathered Enc(ξ) entries): no index lists
+        return CipherArray._raw(a.group, [x * y % p for x, y in zip(a1, b1)], [x * y % p for x, y in zip(a2, b2)],
+                                shape, gain, bits)
     return CipherArray._raw(a.group, [a1[i] * b1[j] % p for i, j in zip(ia, ib)],
-                            [a2[i] * b2[j] % p for i, j in zip(ia, ib)], shape, gain, np.broadcast_to(bits, shape))
+                            [a2[i] * b2[j] % p for i, j in zip(ia, ib)], shape, np.broadcast_to(gain, shape),
+                            np.broadcast_to(bits, shape))
 
 
 def concatenate(arrays: list[CipherArray]) -> CipherArray:

@@ -52,15 +52,22 @@ def encode(values: np.ndarray, gain: np.ndarray, group: Group) -> list[mpz]:
             f"(|k| < q/2 ~ 2^{group.log2_q - 1:.0f})",
             "lower the gain or use a larger key",
         )
-    p = group.p
-    return [_nearest_element(mpz(int(k)) % p, p) for k in np.rint(scaled).ravel().tolist()]
+    p, jacobi = group.p, gmpy2.jacobi
+    out = []
+    for k in np.rint(scaled).ravel().tolist():
+        m = mpz(k) % p
+        out.append(m if jacobi(m, p) == 1 else _nearest_element(m, p))  # half of all m are in G already
+    return out
 
 
 def decode(elements: Iterable[mpz], gain: np.ndarray, group: Group, shape: tuple[int, ...]) -> np.ndarray:
     """Eq. (2): elements of Z_p back to reals, each divided by its own gain (``gain`` broadcasts to ``shape``)."""
     p, q = group.p, group.q
     k = np.array([float(m) if m <= q else float(m - p) for m in elements], dtype=float).reshape(shape)
-    return k / np.broadcast_to(np.asarray(gain, dtype=float), shape)
+    gain = np.asarray(gain, dtype=float)
+    if gain.shape != shape:
+        gain = np.broadcast_to(gain, shape)  # refuses a gain that does not fit the shape
+    return k / gain
 
 
 def headroom_bits(group: Group, factors: Iterable[tuple[float, float]]) -> float:

@@ -99,8 +99,8 @@ def _triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: in
 def _produce(pk: PublicKey, window: int | None, queue: "multiprocessing.Queue", batch: int) -> None:
     """Worker process: keep the queue full of randomness triples until the parent goes away."""
     tables = fixed_base_tables(pk, window)
-    while True:
-        queue.put([tuple(int(x) for x in t) for t in _triples(pk, tables, batch)])
+    while True:  # flat ints pickle and unpickle faster than tuples of mpz
+        queue.put([int(x) for t in _triples(pk, tables, batch) for x in t])
 
 
 class Encryptor:
@@ -145,7 +145,8 @@ class Encryptor:
                 batch = self._queue.get_nowait()
             except queue_module.Empty:
                 return
-            self._pool.extend(tuple(mpz(x) for x in t) for t in batch)
+            flat = list(map(mpz, batch))
+            self._pool.extend(zip(flat[0::3], flat[1::3], flat[2::3]))
 
     def refill(self, target: int) -> int:
         """Fill the pool up to ``target`` triples (call it when there is time to spare); returns the pool size."""
