@@ -121,18 +121,27 @@ def bench_controller_step(bits: int, repeat: int, eclib_repeat: int) -> dict:
     return result
 
 
-def bench_bilateral(bits: int, duration: float) -> dict:
-    """Full bilateral steps (both controllers and plant sides), from a saving run of the free scenario."""
+def bench_bilateral(bits: int, duration: float, repeats: int) -> dict:
+    """Full bilateral steps (both controllers and plant sides), from saving runs of the free scenario.
+
+    The configurations take turns, ``repeats`` runs each, so that a slow phase of the machine hits all of them;
+    each figure is the median over the runs of the per-run median (and p99), with the runs' range.
+    """
     sk = key_for(bits)
     scenario = get_scenario("free").override({"duration": duration})
-    out = {"bits": bits, "steps": scenario.steps}
-    for name, options in (("dense", LoopOptions()), ("dense_no_worker", LoopOptions(worker=False)),
-                          ("sparse", LoopOptions(sparse=True))):
-        t = time.perf_counter()
-        trace = run_saving(scenario, sk, options=options)
-        wall = trace["wall"]
-        out[name] = {"median_ms": median_ms(list(wall)), "p99_ms": p99_ms(list(wall)),
-                     "loop_seconds": time.perf_counter() - t}
+    out: dict = {"bits": bits, "steps": scenario.steps, "repeats": repeats}
+    configs = (("dense", LoopOptions()), ("dense_no_worker", LoopOptions(worker=False)),
+               ("sparse", LoopOptions(sparse=True)))
+    runs: dict[str, list[tuple[float, float, float]]] = {name: [] for name, _ in configs}
+    for _ in range(repeats):
+        for name, options in configs:
+            t = time.perf_counter()
+            wall = list(run_saving(scenario, sk, options=options)["wall"])
+            runs[name].append((median_ms(wall), p99_ms(wall), time.perf_counter() - t))
+    for name, results in runs.items():
+        medians, p99s, loops = zip(*results)
+        out[name] = {"median_ms": statistics.median(medians), "median_ms_range": [min(medians), max(medians)],
+                     "p99_ms": statistics.median(p99s), "loop_seconds": statistics.median(loops)}
     return out
 
 
@@ -171,14 +180,15 @@ import json, resource, sys, time
 from pathlib import Path
 from encmc_cli.archive import open_archive
 from encmc_cli.editing import scale_archive
-src, dst = Path(sys.argv[1]), Path(sys.argv[2])
+src, dst, worker = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3] == "worker"
 with open_archive(src, content=False) as a:
     t = time.perf_counter()
-    scale_archive(a, (2.0, 1.0), dst, force=True)
+    scale_archive(a, (2.0, 1.0), dst, force=True, worker=worker)
     seconds = time.perf_counter() - t
     steps = a.steps
 print(json.dumps({"seconds": seconds, "steps": steps,
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  "worker_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
 """
 
 
@@ -200,11 +210,16 @@ def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
         A.write_archive(src, pk, session, specs, [],
                         ({"theta": rows[: min(1024, n - i)], "tau_ext": rows[: min(1024, n - i)]}
                          for i in range(0, n, 1024)), force=True)
-        proc = subprocess.run([sys.executable, "-c", SCALE_CHILD, str(src), str(work / f"scaled{n}.h5")],
-                              capture_output=True, text=True, check=True)
-        r = json.loads(proc.stdout)
-        r["ciphertexts_per_second"] = 2 * r["steps"] / r["seconds"]
-        r["bits"] = bits
+        runs = {}
+        for mode in ("worker", "serial"):  # the default (a worker on the second core) and one process alone
+            proc = subprocess.run([sys.executable, "-c", SCALE_CHILD, str(src), str(work / f"scaled{n}.h5"), mode],
+                                  capture_output=True, text=True, check=True)
+            runs[mode] = json.loads(proc.stdout)
+            runs[mode]["ciphertexts_per_second"] = 2 * runs[mode]["steps"] / runs[mode]["seconds"]
+        r = {**runs["worker"], "bits": bits,
+             "serial_ciphertexts_per_second": runs["serial"]["ciphertexts_per_second"],
+             "worker_over_serial": runs["worker"]["ciphertexts_per_second"]
+             / runs["serial"]["ciphertexts_per_second"]}
         out.append(r)
         for f in (src, work / f"scaled{n}.h5"):
             f.unlink()
@@ -226,7 +241,8 @@ def main() -> None:
             bench_controller_step(3072, 10 if quick else 40, 1 if quick else 3),
         ]
         print(json.dumps(results["controller_step"], indent=1), flush=True)
-        results["bilateral_step"] = [bench_bilateral(128, 15.0), bench_bilateral(2048, 5.0 if quick else 15.0)]
+        results["bilateral_step"] = [bench_bilateral(128, 15.0, 2 if quick else 5),
+                                     bench_bilateral(2048, 5.0 if quick else 15.0, 1 if quick else 3)]
         print(json.dumps(results["bilateral_step"], indent=1), flush=True)
         results["record_replay"] = [bench_record_and_replay(128, work), bench_record_and_replay(2048, work)]
         print(json.dumps(results["record_replay"], indent=1), flush=True)
