@@ -137,10 +137,12 @@ class Encryptor:
         except Exception:  # interpreter shutdown: the daemon process dies with us anyway
             pass
 
-    def _drain(self) -> None:
+    def _drain(self, need: int) -> None:
+        """Take the worker's batches until the pool holds ``need`` triples (or the queue is empty); no more,
+        because converting a full queue (2048 triples) at once would stall the step that happens to do it."""
         if self._queue is None:
             return
-        while True:
+        while len(self._pool) < need:
             try:
                 batch = self._queue.get_nowait()
             except queue_module.Empty:
@@ -150,7 +152,7 @@ class Encryptor:
 
     def refill(self, target: int) -> int:
         """Fill the pool up to ``target`` triples (call it when there is time to spare); returns the pool size."""
-        self._drain()
+        self._drain(target)
         missing = target - len(self._pool)
         if missing > 0:
             self._pool.extend(_triples(self.pk, self._tables, missing))
@@ -165,7 +167,7 @@ class Encryptor:
         used once and discarded."""
         n = len(elements)
         if len(self._pool) < n:
-            self._drain()
+            self._drain(n + self.BATCH)
         take = min(n, len(self._pool))
         triples = [self._pool.popleft() for _ in range(take)] + _triples(self.pk, self._tables, n - take)
         p = self.pk.group.p
