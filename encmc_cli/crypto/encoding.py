@@ -10,6 +10,7 @@ why every encoded array is given a magnitude bound and :func:`headroom_bits` rep
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 
 import gmpy2
@@ -42,10 +43,12 @@ def integer_bound_bits(gain: np.ndarray, bound: np.ndarray) -> np.ndarray:
 def encode(values: np.ndarray, gain: np.ndarray, group: Group) -> list[mpz]:
     """Eq. (1): real values (any shape) to elements of G, flat in C order; ``gain`` broadcasts against values."""
     x = np.asarray(values, dtype=float)
-    scaled = np.broadcast_to(np.asarray(gain, dtype=float), x.shape) * x
-    if not np.all(np.isfinite(scaled)):
+    scaled = np.asarray(gain, dtype=float) * x
+    if scaled.shape != x.shape:
+        raise ValueError(f"gains of shape {np.shape(gain)} do not fit values of shape {x.shape}")
+    largest = float(np.max(np.abs(scaled))) if scaled.size else 0.0  # NaN or inf if any value is
+    if not math.isfinite(largest):
         raise PlaintextOverflowError("cannot encode a value that is NaN or infinite", "check the input signal")
-    largest = float(np.max(np.abs(scaled))) if scaled.size else 0.0
     if int(largest) >= group.q // 2:
         raise PlaintextOverflowError(
             f"a value times its gain ({largest:.3g}) does not fit in the plaintext space "
