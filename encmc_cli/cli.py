@@ -611,17 +611,23 @@ def demo(
               + ", ".join(Path(f).name for f in result["figures"]))
 
 
+#: Exit code of an interrupted command (128 + SIGINT, as shells report it).
+INTERRUPTED = 130
+
+
 def main() -> None:
     """Console entry point: every failure is one line on stderr (usage errors exit 2, others 1), never a
     traceback; ENCMC_DEBUG=1 shows the traceback of an internal error."""
     try:
         code = app(standalone_mode=False)  # without standalone mode an Exit inside a command is returned
+        if code == INTERRUPTED:  # Typer turns Ctrl-C (and EOF at a prompt) into a silent 130
+            raise KeyboardInterrupt
         sys.exit(code if isinstance(code, int) else 0)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except (typer.Abort, KeyboardInterrupt):
         err.print("[bold red]error:[/] interrupted; nothing was written under the requested name")
-        sys.exit(130)
+        sys.exit(INTERRUPTED)
     except typer.TyperException as exc:  # Typer's usage errors (exit code 2) and its other failures
         if type(exc).__name__ == "NoArgsIsHelpError":  # bare `encmc` or a bare group: show the help
             err.print(exc.format_message(), markup=False, highlight=False)

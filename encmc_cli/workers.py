@@ -3,13 +3,20 @@
 A worker is a daemon child of the command: it dies with it, and it ignores Ctrl-C, which the terminal sends to
 the whole process group; the parent handles the interrupt (one line, non-zero exit) and stops the worker, so the
 user never sees a second traceback from the child.
+
+"Dies with it" must hold when the parent is killed outright (SIGKILL, the OOM killer), when no exit handler
+runs: on Linux the kernel is asked to kill the worker then (PR_SET_PDEATHSIG); elsewhere, and as a second line
+of defence, the workers' loops wait with a timeout and stop once :func:`parent_alive` says the parent is gone.
+A forked worker holds copies of its parent's pipe ends and open files, so it would otherwise wait forever.
 """
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing
 import os
 import signal
+import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -28,14 +35,38 @@ def context() -> Any:
     return multiprocessing.get_context("fork" if "fork" in methods else "spawn")
 
 
-def _run(target: Callable[..., None], args: tuple) -> None:
+#: How often a waiting worker checks that its parent is still there (s).
+POLL = 0.5
+_parent: int | None = None
+
+
+def parent_alive() -> bool:
+    """In a worker: whether the process that started it is still its parent (False once it has died)."""
+    return _parent is None or os.getppid() == _parent
+
+
+def _die_with_parent() -> None:
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: SIGKILL this process when its parent dies
+        except (OSError, AttributeError):
+            pass
+
+
+def _run(target: Callable[..., None], args: tuple, parent: int) -> None:
+    global _parent
+    _parent = parent
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent()
+    if not parent_alive():  # the parent died before the kernel was told
+        return
     target(*args)
 
 
 def start(target: Callable[..., None], args: tuple) -> multiprocessing.process.BaseProcess:
-    """Start ``target(*args)`` in a daemon worker process that ignores SIGINT."""
-    process = context().Process(target=_run, args=(target, args), daemon=True)
+    """Start ``target(*args)`` in a daemon worker process that ignores SIGINT and dies with this process."""
+    process = context().Process(target=_run, args=(target, args, os.getpid()), daemon=True)
     process.start()
     return process
 

@@ -99,8 +99,15 @@ def _triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: in
 def _produce(pk: PublicKey, window: int | None, queue: "multiprocessing.Queue", batch: int) -> None:
     """Worker process: keep the queue full of randomness triples until the parent goes away."""
     tables = fixed_base_tables(pk, window)
-    while True:  # flat ints pickle and unpickle faster than tuples of mpz
-        queue.put([int(x) for t in _triples(pk, tables, batch) for x in t])
+    while workers.parent_alive():  # flat ints pickle and unpickle faster than tuples of mpz
+        triples = [int(x) for t in _triples(pk, tables, batch) for x in t]
+        while workers.parent_alive():
+            try:
+                queue.put(triples, timeout=workers.POLL)
+                break
+            except queue_module.Full:
+                continue
+    queue.cancel_join_thread()  # nobody will read what is still buffered
 
 
 class Encryptor:

@@ -46,6 +46,9 @@ def _serve(conn: object, shared: mmap.mmap, capacity: int, factors: list[int], p
     mp_factors, mp_p = [mpz(f) for f in factors], mpz(p)
     while True:
         try:
+            while not conn.poll(workers.POLL):
+                if not workers.parent_alive():
+                    return
             message = conn.recv_bytes()
         except (EOFError, OSError):
             return
@@ -57,7 +60,10 @@ def _serve(conn: object, shared: mmap.mmap, capacity: int, factors: list[int], p
             shared[capacity + offset : capacity + offset + length] = multiply_bytes(
                 shared[offset : offset + length], mp_factors[index], mp_p, width)
             offset += length
-        conn.send_bytes(struct.pack(">d", time.perf_counter() - started))
+        try:
+            conn.send_bytes(struct.pack(">d", time.perf_counter() - started))
+        except OSError:  # the parent went away
+            return
 
 
 class RowMultiplier:

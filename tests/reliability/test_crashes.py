@@ -2,7 +2,8 @@
 
 Each command is first timed once; then it is killed 20 times at moments drawn uniformly over that time (seeded).
 After every kill the final name holds nothing or an archive that passes every check; every source still
-passes every check, byte-identical to before unless the command was `scale --in-place` and it completed.
+passes every check, byte-identical to before unless the command was `scale --in-place` and it completed; and
+no worker process of the killed command is left running.
 """
 
 from __future__ import annotations
@@ -40,18 +41,44 @@ def _valid(path: Path) -> bool:
         return archive.steps > 0
 
 
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (from /proc; empty where there is no /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the process ended while we looked
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _gone(pids: list[int], timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not any(Path(f"/proc/{pid}").exists() for pid in pids):
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def _kill_campaign(args: list[str], cwd: Path, check, seed: int) -> dict[str, int]:
     started = time.perf_counter()
     assert _encmc(*args, cwd=cwd).wait() == 0
     duration = time.perf_counter() - started
     rng = random.Random(seed)
-    outcome = {"killed": 0, "finished": 0}
+    outcome = {"killed": 0, "finished": 0, "workers": 0}
     for _ in range(KILLS):
         proc = _encmc(*args, cwd=cwd)
         time.sleep(rng.uniform(0.0, duration))
         if proc.poll() is None:
+            workers = _children(proc.pid)  # the randomness or scaling worker, if it has started
             os.kill(proc.pid, signal.SIGKILL)
             outcome["killed"] += 1
+            outcome["workers"] += len(workers)
+            # a worker holds copies of its parent's pipes and files: it must not outlive a killed command
+            assert _gone(workers), f"worker processes {workers} outlived the killed {args[0]}"
         else:
             outcome["finished"] += 1
         proc.wait()
@@ -117,3 +144,30 @@ def test_scale_in_place_killed_leaves_the_old_or_the_new_archive(lab: Path) -> N
     assert outcome["killed"] >= KILLS // 2, outcome
     stray = [p for p in lab.iterdir() if p.name.startswith(".") and p.name.endswith(".tmp")]
     assert all(p.name.startswith((".inplace.h5.", ".scaled.h5.", ".rec.h5.")) for p in stray)
+
+
+@pytest.mark.parametrize("command", ["record", "scale"])
+def test_ctrl_c_is_one_line_and_leaves_nothing(lab: Path, command: str) -> None:
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) once the worker runs: one line, exit
+    130, nothing under the requested name, no temporary file, no worker left behind."""
+    target = lab / f"interrupted-{command}.h5"
+    args = (["record", "--key", "k.key", "--duration", "60", "--out", target.name] if command == "record"
+            else ["scale", "source.h5", "--alpha", "2,1", "--out", target.name])
+    exe = Path(sys.executable).with_name("encmc")
+    proc = subprocess.Popen([str(exe), *args], cwd=lab, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.monotonic() + 20
+    while not _children(proc.pid) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    workers = _children(proc.pid)
+    assert workers, "the command should have started its worker (this machine has one core?)"
+    time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130
+    lines = [line for line in err.strip().splitlines() if not line.startswith("warning: a 128-bit key")]
+    assert len(lines) == 1 and lines[0].startswith("error: interrupted"), err
+    assert "Traceback" not in err
+    assert not target.exists()
+    assert not [p for p in lab.iterdir() if p.name.startswith(f".{target.name}.")]
+    assert _gone(workers)
