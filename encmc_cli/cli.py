@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import secrets
 import sys
 import time
 from collections.abc import Callable
@@ -15,6 +16,7 @@ from typing import Optional
 
 import numpy as np
 import typer
+from gmpy2 import mpz
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
@@ -22,9 +24,10 @@ from rich.text import Text
 
 from encmc_cli import __version__
 from encmc_cli.archive import _plain, inspect_archive, open_archive
+from encmc_cli.archive import width as archive_width
 from encmc_cli.atomic import check_writable
 from encmc_cli.console import emit_json, err, fail, out, reports_errors, warn
-from encmc_cli.crypto import elgamal, keys
+from encmc_cli.crypto import elgamal, keys, rowproduct
 from encmc_cli.crypto.groups import NAMED_GROUPS
 from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.provenance import generate_signing_key, load_signer, load_trusted
@@ -149,10 +152,12 @@ def selfcheck(
     seconds = time.perf_counter() - started
     # Each product errs by at most (0.5 + shift) units of 1/γ in each factor; 11 terms of |Φ|<=50, |ξ|<=10.
     tolerance = 11 * (50 + 10) * (0.5 + 256) / gain
-    ok = worst <= tolerance
+    scale_ok = _scale_arithmetic_agrees(sk.public, trials)
+    ok = worst <= tolerance and scale_ok
     result = {"fingerprint": sk.public.fingerprint, "bits": sk.public.group.bits, "trials": trials,
               "max_error": worst, "tolerance": tolerance, "ok": ok,
-              "ms_per_trial": round(1e3 * seconds / trials, 2)}
+              "ms_per_trial": round(1e3 * seconds / trials, 2),
+              "scale_arithmetic": rowproduct.arithmetic(), "scale_arithmetic_ok": scale_ok}
     if as_json:
         emit_json(result)
     else:
@@ -162,8 +167,22 @@ def selfcheck(
         table.add_row(*(f"{result[n]:.3g}" if isinstance(result[n], float) else str(result[n])
                         for n in ("bits", "trials", "max_error", "tolerance", "ms_per_trial", "ok")))
         out.print(table)
+        out.print(f"scale arithmetic: {result['scale_arithmetic']}, {'agrees' if scale_ok else 'DISAGREES'} with gmpy2")
+    if not scale_ok:
+        raise fail("the scale arithmetic disagrees with gmpy2 for this key's modulus",
+                   "reinstall encmc (the C extension is broken); do not scale archives with this installation")
     if not ok:
         raise fail(f"Dec+ erred by {worst:.3g} > {tolerance:.3g}", "the key or the installation is broken")
+
+
+def _scale_arithmetic_agrees(pk: keys.PublicKey, trials: int) -> bool:
+    """The products ``scale`` computes (C extension or Python) against gmpy2's, on random residues mod p."""
+    p, w = pk.group.p, archive_width(pk)
+    values = [mpz(secrets.randbelow(int(p))) for _ in range(8 * trials)]
+    factor = mpz(secrets.randbelow(int(p)))
+    raw = b"".join(int(v).to_bytes(w, "big") for v in values)
+    return rowproduct.multiply_bytes(raw, factor, p, w) == b"".join(
+        int(v * factor % p).to_bytes(w, "big") for v in values)
 
 
 def _passphrase(file: Optional[Path], confirm: bool = False):

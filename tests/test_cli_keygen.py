@@ -60,7 +60,9 @@ def test_selfcheck_passes_on_a_good_key_and_refuses_a_bad_one(tmp_path: Path) ->
     assert run_encmc("keygen", "--bits", "128", "--out", str(tmp_path / "k")).returncode == 0
     proc = run_encmc("selfcheck", "--key", str(tmp_path / "k.key"), "--json", "--trials", "3")
     assert proc.returncode == 0, proc.stderr
-    assert json.loads(proc.stdout)["ok"] is True
+    result = json.loads(proc.stdout)
+    assert result["ok"] is True and result["scale_arithmetic_ok"] is True
+    assert result["scale_arithmetic"].startswith(("C extension", "Python"))
     assert_one_line_error(run_encmc("selfcheck", "--key", str(tmp_path / "k.pub")), "is a public key")
     (tmp_path / "bad.key").write_text("{}")
     assert_one_line_error(run_encmc("selfcheck", "--key", str(tmp_path / "bad.key")), "not an encmc key file")

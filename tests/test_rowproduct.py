@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from encmc_cli import archive as A
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.rowproduct import RowMultiplier, multiply_bytes
+from encmc_cli.crypto import rowproduct
+from encmc_cli.crypto.rowproduct import RowMultiplier, multiply_bytes, multiply_bytes_python
 from encmc_cli.errors import EncmcError
 
 
@@ -36,7 +37,55 @@ def test_multiply_bytes_is_the_modular_product(sk, seed: int, sizes: list[int]) 
     w = A.width(pk)
     values = _residues(pk, sum(sizes), seed)
     factor = _residues(pk, 1, seed + 1)[0]
-    assert multiply_bytes(_packed(values, w), factor, pk.group.p, w) == _expected(values, factor, pk.group.p, w)
+    for multiply in (multiply_bytes, multiply_bytes_python):
+        assert multiply(_packed(values, w), factor, pk.group.p, w) == _expected(values, factor, pk.group.p, w)
+
+
+needs_native = pytest.mark.skipif(rowproduct._rowmath is None, reason="the C extension was not built here")
+
+
+@needs_native
+@settings(max_examples=300)
+@given(data=st.data(), bits=st.sampled_from([61, 64, 127, 128, 129, 1000, 1024, 2047, 2048, 3072]),
+       odd=st.booleans(), spare=st.integers(0, 9))
+def test_native_products_equal_python_for_every_width_and_modulus(data, bits: int, odd: bool, spare: int) -> None:
+    """Montgomery's path (p odd and filling the top word of a width that is whole words) and the mpz path
+    (every other case, even moduli included) give Python's bytes, also for stored residues >= p."""
+    p = data.draw(st.integers(2 ** (bits - 1), 2**bits - 1)) | (1 if odd else 0)
+    p = max(p, 3)
+    w = (p.bit_length() + 7) // 8 + data.draw(st.sampled_from([0, 0, 1, 8, spare]))
+    residues = data.draw(st.lists(st.one_of(st.integers(0, p - 1), st.integers(0, 2 ** (8 * w) - 1),
+                                            st.sampled_from([0, 1, p - 1])), max_size=12))
+    factor = data.draw(st.integers(0, p - 1))
+    raw = b"".join(r.to_bytes(w, "big") for r in residues)
+    got = rowproduct._rowmath.multiply(raw, factor.to_bytes(w, "big"), p.to_bytes(w, "big"), w)
+    assert got == multiply_bytes_python(raw, mpz(factor), mpz(p), w)
+
+
+@needs_native
+def test_native_refuses_malformed_fields() -> None:
+    with pytest.raises(ValueError):
+        rowproduct._rowmath.multiply(b"\x01" * 15, b"\x01" * 8, b"\x07" * 8, 8)  # not whole fields
+    with pytest.raises(ValueError):
+        rowproduct._rowmath.multiply(b"\x01" * 16, b"\x01" * 4, b"\x07" * 8, 8)  # factor of another width
+    with pytest.raises(ValueError):
+        rowproduct._rowmath.multiply(b"\x01" * 16, b"\x01" * 8, bytes(8), 8)  # modulus zero
+
+
+def test_the_extension_is_built_wherever_it_can_be() -> None:
+    """A machine with a C compiler and GMP's header gets the C arithmetic (a silent fallback would hide a
+    broken build behind slower but passing tests)."""
+    import shutil
+    import sysconfig
+
+    include_dirs = ["/usr/include", "/usr/local/include", "/opt/homebrew/include",
+                    f"/usr/include/{sysconfig.get_config_var('MULTIARCH') or ''}"]
+    can_build = (shutil.which(sysconfig.get_config_var("CC").split()[0] if sysconfig.get_config_var("CC") else "cc")
+                 and any(os.path.exists(os.path.join(d, "gmp.h")) for d in include_dirs))
+    if not can_build:
+        pytest.skip("no C compiler or no gmp.h here: the Python arithmetic is expected")
+    assert rowproduct._rowmath is not None, "gmp.h and a compiler are here, but the C extension is missing"
+    assert rowproduct.arithmetic().startswith("C extension (GMP ")
 
 
 @pytest.fixture(scope="module")

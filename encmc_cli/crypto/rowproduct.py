@@ -4,8 +4,9 @@ Scaling an archive multiplies every c1 of a signal by the c1 of Enc(α) and ever
 The components arrive as packed big-endian bytes (the archive's rows), so each product is computed straight
 from and back to bytes.
 
-At 2048 bits one product costs about 2.5 µs with gmpy2, and the archive's reading, checksumming, hashing and
-writing about 2 µs per ciphertext, all in one process. :class:`RowMultiplier` therefore hands a share of every
+The products run in C (``_rowmath.c``, GMP on private temporaries) where the optional extension was built,
+else in Python with gmpy2: about 0.8 µs against 2.5 µs per product at 2048 bits, next to about 2 µs per
+ciphertext for the archive's reading, checksumming, hashing and writing. :class:`RowMultiplier` therefore hands a share of every
 block to a worker process on the second core, pipelined so that the worker computes block k while this
 process writes block k-1 and computes its own share of block k. The share is re-balanced after every block
 from the measured speeds of both processes and of this process's other work, because on a shared machine the
@@ -27,17 +28,34 @@ from gmpy2 import mpz
 from encmc_cli import workers
 from encmc_cli.errors import EncmcError
 
+try:  # built by setup.py where a C compiler and GMP's header exist; optional
+    from encmc_cli.crypto import _rowmath
+except ImportError:  # pragma: no cover - depends on the machine that installed encmc
+    _rowmath = None
+
 #: The worker's first share of a block (it does only arithmetic; this process also reads, hashes and writes).
 INITIAL_SHARE = 0.6
 #: Weight of the newest block in the smoothed speeds.
 SMOOTHING = 0.3
 
 
-def multiply_bytes(raw: bytes, factor: mpz, p: mpz, width: int) -> bytes:
+def multiply_bytes_python(raw: bytes, factor: mpz, p: mpz, width: int) -> bytes:
     """Each ``width``-byte big-endian residue c of ``raw`` replaced by c * factor mod p, in the same layout."""
     from_bytes = mpz.from_bytes
     return b"".join((from_bytes(raw[i : i + width], "big") * factor % p).to_bytes(width, "big")
                     for i in range(0, len(raw), width))
+
+
+def multiply_bytes(raw: bytes, factor: mpz, p: mpz, width: int) -> bytes:
+    """:func:`multiply_bytes_python`, in C when the optional extension was built (the same bytes, 3x faster)."""
+    if _rowmath is None:
+        return multiply_bytes_python(raw, factor, p, width)
+    return _rowmath.multiply(raw, int(factor).to_bytes(width, "big"), int(p).to_bytes(width, "big"), width)
+
+
+def arithmetic() -> str:
+    """Which implementation :func:`multiply_bytes` uses, for ``encmc selfcheck`` and the benchmarks."""
+    return f"C extension ({_rowmath.built_with()})" if _rowmath is not None else "Python (C extension not built)"
 
 
 def _serve(conn: object, shared: mmap.mmap, capacity: int, factors: list[int], p: int, width: int) -> None:
