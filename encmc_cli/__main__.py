@@ -1,3 +1,3 @@
-from encmc_cli.cli import main
+from encmc_cli.entry import main
 
 main()

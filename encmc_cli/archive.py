@@ -25,7 +25,7 @@ import h5py
 import numpy as np
 from gmpy2 import mpz
 
-from encmc_cli import __version__
+from encmc_cli import __version__, interrupts
 from encmc_cli.atomic import atomic_output
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.keys import PublicKey, public_fields, public_key_from_fields
@@ -213,6 +213,7 @@ def write_archive(
                 return written
 
             for block in rows:
+                interrupts.check()
                 if set(block) != set(names):
                     raise ValueError(f"row block has signals {sorted(block)}, expected {sorted(names)}")
                 for name in names:

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import os
 import secrets
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -22,7 +23,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 from rich.text import Text
 
-from encmc_cli import __version__
+from encmc_cli import __version__, interrupts
 from encmc_cli.archive import _plain, inspect_archive, open_archive
 from encmc_cli.archive import width as archive_width
 from encmc_cli.atomic import check_writable
@@ -637,10 +638,14 @@ INTERRUPTED = 130
 def main() -> None:
     """Console entry point: every failure is one line on stderr (usage errors exit 2, others 1), never a
     traceback; ENCMC_DEBUG=1 shows the traceback of an internal error."""
+    interrupts.install()
     try:
         code = app(standalone_mode=False)  # without standalone mode an Exit inside a command is returned
         if code == INTERRUPTED:  # Typer turns Ctrl-C (and EOF at a prompt) into a silent 130
             raise KeyboardInterrupt
+        # The work is done and published: a Ctrl-C during the interpreter's teardown must not turn a success
+        # into death by signal (it would, with no message, once the handlers below are gone).
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         sys.exit(code if isinstance(code, int) else 0)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)

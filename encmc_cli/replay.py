@@ -17,6 +17,7 @@ from typing import Any
 import gmpy2
 import numpy as np
 
+from encmc_cli import interrupts
 from encmc_cli.archive import Archive
 from encmc_cli.control import design as d
 from encmc_cli.control.encrypted import ControllerSide, LoopOptions, PlantSide
@@ -118,6 +119,7 @@ def replay_archive(
     c2_theta: list[int] = []
     c2_tau: list[int] = []
     for k, seconds, follower, psi, other in loading_steps(scenario, secret_key, archive, options, clock):
+        interrupts.check()
         theta_f[k], tau_f[k], wall[k] = follower.arm.theta, follower.tau_true, seconds
         tau_hat_f[k] = psi[d.TAU_EXT_OUT]
         if keep_ciphertext_values:

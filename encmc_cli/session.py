@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from encmc_cli import interrupts
 from encmc_cli.control import design as d
 from encmc_cli.control.encrypted import XI_ORDER, ControllerSide, HintBook, LoopOptions, PlantSide, shared
 from encmc_cli.control.plant import Arm, ExternalTorque
@@ -150,6 +151,7 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
     grid = np.arange(scenario.steps * substeps + 1) * (Ts / substeps)
     theta_ref, omega_ref = scenario.trajectory.sample(grid)
     for k in range(scenario.steps):
+        interrupts.check()
         if clock is not None:
             clock.wait(k)
         started = time.perf_counter()

@@ -54,6 +54,23 @@ def _children(pid: int) -> list[int]:
     return found
 
 
+def _workers(pid: int) -> list[int]:
+    """The children of ``pid`` that are encmc's own worker processes (forked: the same command line), not
+    helpers a library runs while it loads (e.g. `uname -p`)."""
+    try:
+        command = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return []
+    found = []
+    for child in _children(pid):
+        try:
+            if Path(f"/proc/{child}/cmdline").read_bytes() == command:
+                found.append(child)
+        except OSError:
+            continue
+    return found
+
+
 def _gone(pids: list[int], timeout: float = 5.0) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -73,7 +90,7 @@ def _kill_campaign(args: list[str], cwd: Path, check, seed: int) -> dict[str, in
         proc = _encmc(*args, cwd=cwd)
         time.sleep(rng.uniform(0.0, duration))
         if proc.poll() is None:
-            workers = _children(proc.pid)  # the randomness or scaling worker, if it has started
+            workers = _workers(proc.pid)  # the randomness or scaling worker, if it has started
             os.kill(proc.pid, signal.SIGKILL)
             outcome["killed"] += 1
             outcome["workers"] += len(workers)
@@ -151,23 +168,48 @@ def test_ctrl_c_is_one_line_and_leaves_nothing(lab: Path, command: str) -> None:
     """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) once the worker runs: one line, exit
     130, nothing under the requested name, no temporary file, no worker left behind."""
     target = lab / f"interrupted-{command}.h5"
+    if command == "scale" and not (lab / "long.h5").exists():  # long enough to be interrupted mid-work
+        with A.open_archive(lab / "source.h5") as source:
+            rows = {name: source._f[f"signals/{name}/ciphertext"][:1024] for name in source.signals}
+            session = {**source.session, "steps": 8 * source.steps}
+            A.write_archive(lab / "long.h5", source.public_key, session, list(source.signals.values()), [],
+                            (rows for _ in range(8 * source.steps // 1024)))
     args = (["record", "--key", "k.key", "--duration", "60", "--out", target.name] if command == "record"
-            else ["scale", "source.h5", "--alpha", "2,1", "--out", target.name])
+            else ["scale", "long.h5", "--alpha", "2,1", "--out", target.name])
     exe = Path(sys.executable).with_name("encmc")
     proc = subprocess.Popen([str(exe), *args], cwd=lab, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 20
-    while not _children(proc.pid) and proc.poll() is None and time.monotonic() < deadline:
+    workers: list[int] = []
+    while not workers and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
-    workers = _children(proc.pid)
-    assert workers, "the command should have started its worker (this machine has one core?)"
-    time.sleep(0.2)
+        workers = _workers(proc.pid)
+    assert workers, (f"{command} should have started its worker (this machine has one core?); "
+                     f"exit {proc.poll()}, stderr {proc.stderr.read() if proc.poll() is not None else ''}")
+    assert proc.poll() is None, "the command finished before it could be interrupted"
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=30)
-    assert proc.returncode == 130
+    assert proc.returncode == 130, err
     lines = [line for line in err.strip().splitlines() if not line.startswith("warning: a 128-bit key")]
     assert len(lines) == 1 and lines[0].startswith("error: interrupted"), err
     assert "Traceback" not in err
     assert not target.exists()
     assert not [p for p in lab.iterdir() if p.name.startswith(f".{target.name}.")]
     assert _gone(workers)
+
+
+def test_ctrl_c_while_starting_is_one_line(lab: Path) -> None:
+    """Ctrl-C while encmc is still importing numpy, h5py and gmpy2 (its first few hundred milliseconds)."""
+    exe = Path(sys.executable).with_name("encmc")
+    for delay in (0.12, 0.2, 0.3):
+        proc = subprocess.Popen([str(exe), "record", "--key", "k.key", "--duration", "60", "--out", "starting.h5"],
+                                cwd=lab, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        time.sleep(delay)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 130, (delay, proc.returncode, err)
+        lines = [line for line in err.strip().splitlines() if not line.startswith("warning: a 128-bit key")]
+        assert len(lines) == 1 and lines[0].startswith("error: interrupted"), (delay, err)
+        assert not (lab / "starting.h5").exists()
