@@ -193,7 +193,8 @@ class PlantSide:
         other arm's on a separate plant, the archive's, or altered) gets its c1^-s by a full exponentiation.
 
         Whole-list passes rather than one loop with branches: at 128 bits the interpreter, not the arithmetic,
-        is most of the cost."""
+        is most of the cost. (This pass in C, with Montgomery's reduction, measured no faster at 2048 bits: there
+        GMP's arithmetic is the cost, and packing the operands for C ate what C saved.)"""
         p, s = products.group.p, self._secret_key.s
         powmod, invert = gmpy2.powmod, gmpy2.invert
         c1, c2 = products.c1, products.c2

@@ -8,9 +8,9 @@
  * One modulus and one factor serve millions of products, so when the fields are whole 64-bit words the
  * reduction is Montgomery's (REDC, from GMP's public mpn_mul_n / mpn_addmul_1 / mpn_add_n): the factor is
  * stored as f R mod p (R = 2^(64 n)) once, and each product a (f R) R^-1 = a f mod p costs a multiplication
- * and n multiply-accumulate rows instead of mpz_mod's division (1.0 us of the 1.5 us at 2048 bits here).
- * Other widths use mpz_mul and mpz_mod. Either way the result is exactly a f mod p, which the tests compare
- * with Python's for every width.
+ * and n multiply-accumulate rows instead of mpz_mod's division (1.24 against 1.60 us per 2048-bit product
+ * here, multiplication included). Other widths use mpz_mul and mpz_mod. Either way the result is exactly
+ * a f mod p, which the tests compare with Python's for every width.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -95,6 +95,19 @@ redc(mp_limb_t *rp, mp_limb_t *up, const mp_limb_t *pp, mp_size_t n, mp_limb_t n
         mpn_sub_n(rp, rp, pp, n);
 }
 
+/* Montgomery's reduction needs p odd (p > 1) and fields of whole words: then R = 2^(64 n) > p for the n words
+ * of a field, and REDC(a x) = a x R^-1 mod p holds for every stored a < R, even a >= p. */
+static int
+montgomery_applies(const unsigned char *modulus, Py_ssize_t width)
+{
+    if (width % 8 != 0 || width / 8 > MAX_LIMBS || !(modulus[width - 1] & 1))
+        return 0;
+    for (Py_ssize_t i = 0; i < width - 1; i++)
+        if (modulus[i])
+            return 1;
+    return modulus[width - 1] > 1;
+}
+
 static void
 multiply_montgomery(unsigned char *out, const unsigned char *in, Py_ssize_t count, Py_ssize_t width,
                     const mpz_t p, const mpz_t f)
@@ -148,8 +161,7 @@ multiply(PyObject *self, PyObject *args)
             PyErr_SetString(PyExc_ValueError, "the modulus is zero");
             goto done;
         }
-        int montgomery = width % 8 == 0 && width / 8 <= MAX_LIMBS && mpz_odd_p(p) &&
-                         mpz_sizeinbase(p, 2) > (size_t)(64 * (width / 8) - 64);  /* p fills its top word */
+        int montgomery = montgomery_applies(modulus.buf, width);
         Py_BEGIN_ALLOW_THREADS
         if (montgomery) {
             multiply_montgomery(out, in, n, width, p, f);
