@@ -4,11 +4,11 @@ Scaling an archive multiplies every c1 of a signal by the c1 of Enc(α) and ever
 The components arrive as packed big-endian bytes (the archive's rows), so each product is computed straight
 from and back to bytes.
 
-The products run in C (``_rowmath.c``, GMP on private temporaries) where the optional extension was built,
-else in Python with gmpy2: about 0.8 µs against 2.5 µs per product at 2048 bits, next to about 2 µs per
-ciphertext for the archive's reading, checksumming, hashing and writing. :class:`RowMultiplier` therefore hands a share of every
-block to a worker process on the second core, pipelined so that the worker computes block k while this
-process writes block k-1 and computes its own share of block k. The share is re-balanced after every block
+The products run in C (``_rowmath.c``, GMP on private buffers) where the optional extension was built, else
+in Python with gmpy2: 1.95 against 3.7 µs per product at 2048 bits in one measurement, next to about 2 µs per
+ciphertext for the archive's reading, checksumming, hashing and writing. :class:`RowMultiplier` therefore
+hands a share of every block to a worker process on the second core, pipelined so that the worker computes
+block k while this process writes block k-1 and computes its own share of block k. The share is re-balanced after every block
 from the measured speeds of both processes and of this process's other work, because on a shared machine the
 two cores rarely run at the same speed for long. The blocks travel through a shared anonymous mapping (a pipe
 copies too slowly: ~2 ms per block, as much as the work it carries). The worker holds only public values (p
@@ -47,7 +47,8 @@ def multiply_bytes_python(raw: bytes, factor: mpz, p: mpz, width: int) -> bytes:
 
 
 def multiply_bytes(raw: bytes, factor: mpz, p: mpz, width: int) -> bytes:
-    """:func:`multiply_bytes_python`, in C when the optional extension was built (the same bytes, 3x faster)."""
+    """:func:`multiply_bytes_python`, in C when the optional extension was built: the same bytes, about 1.9x
+    faster at 2048 bits and 13x at 128 (where the conversions are most of the Python cost)."""
     if _rowmath is None:
         return multiply_bytes_python(raw, factor, p, width)
     return _rowmath.multiply(raw, int(factor).to_bytes(width, "big"), int(p).to_bytes(width, "big"), width)
