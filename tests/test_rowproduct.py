@@ -78,8 +78,8 @@ def test_the_extension_is_built_wherever_it_can_be() -> None:
     import shutil
     import sysconfig
 
-    include_dirs = ["/usr/include", "/usr/local/include", "/opt/homebrew/include",
-                    f"/usr/include/{sysconfig.get_config_var('MULTIARCH') or ''}"]
+    # the compiler's default search path, which is all setup.py gives it
+    include_dirs = ["/usr/include", "/usr/local/include", f"/usr/include/{sysconfig.get_config_var('MULTIARCH') or ''}"]
     can_build = (shutil.which(sysconfig.get_config_var("CC").split()[0] if sysconfig.get_config_var("CC") else "cc")
                  and any(os.path.exists(os.path.join(d, "gmp.h")) for d in include_dirs))
     if not can_build:
