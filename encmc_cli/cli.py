@@ -254,6 +254,20 @@ def _print_summary(title: str, rows: list[tuple[str, str | Text]]) -> None:
     out.print(table)
 
 
+def _report(result: dict, as_json: bool, title: str, rows: list[tuple[str, str | Text]]) -> None:
+    """A loop command's result: JSON on stdout, or the table, ending with the rows the loop commands share
+    (real-time figures, the result file, the figures) where the result has them."""
+    if as_json:
+        emit_json(result)
+        return
+    _print_summary(title, [
+        *rows,
+        *_realtime_rows(result),
+        *([("result", result["result"])] if "result" in result else []),
+        *([("figures", ", ".join(result["figures"]))] if "figures" in result else []),
+    ])
+
+
 def _figure_target(plot: Optional[Path], stem: str, force: bool) -> Optional[Path]:
     """Where --plot DIR puts a figure, checked before any work starts."""
     if plot is None:
@@ -338,10 +352,7 @@ def record(
             lambda plots: plots.saving_panels(tr["t"], tr["theta_l"], tr["theta_f"], tr["tau_hat_l"], tr["tau_hat_f"],
                                               result.enc_theta_c2, result.enc_tau_c2, int(sk.public.group.p)),
             f"saving phase: {chosen.description}", figure_path, pdf, force)
-    if as_json:
-        emit_json(summary)
-        return
-    _print_summary(f"recorded {summary['archive']}", [
+    _report(summary, as_json, f"recorded {summary['archive']}", [
         ("scenario", f"{chosen.name}: {chosen.description}"),
         ("steps", f"{summary['steps']} x {chosen.Ts * 1e3:g} ms"),
         ("key", f"{summary['bits']} bits, fingerprint {summary['fingerprint'][:16]}…"),
@@ -352,8 +363,6 @@ def record(
         ("RMS |τ̂e_l + τ̂e_f|", f"{summary['rms_force_sum']:.3g} N m"),
         ("RMS observer error", f"{summary['rms_observer_error']:.3g} N m"),
         ("vs plaintext run", f"max |Δθ| {summary['max_deviation_from_plaintext']:.3g} rad (quantization)"),
-        *_realtime_rows(summary),
-        *([("figures", ", ".join(summary["figures"]))] if "figures" in summary else []),
     ])
 
 
@@ -557,10 +566,7 @@ def replay(
                                                result.target_tau, result.enc_theta_c2, result.enc_tau_c2,
                                                int(sk.public.group.p)),
             f"loading phase: {file.name} on {chosen.name}", figure_path, pdf, force)
-    if as_json:
-        emit_json(metrics)
-        return
-    _print_summary(f"replayed {file}", [
+    _report(metrics, as_json, f"replayed {file}", [
         ("scenario", f"{chosen.name}: {chosen.description}"),
         ("steps", str(metrics["steps"])),
         ("RMS |θf - αx θl|", f"{metrics['rms_reproduction_error']:.3g} rad "
@@ -568,9 +574,6 @@ def replay(
         ("RMS |τ̂e_f + αy τ̂e_l|", f"{metrics['rms_force_reproduction_error']:.3g} N m in contact "
                                     f"({metrics['contact_steps']} steps, mean contact {metrics['mean_contact_torque']:.3g} N m)"),
         ("step latency", f"median {metrics['step_median_ms']:.3f} ms, p99 {metrics['step_p99_ms']:.3f} ms"),
-        *_realtime_rows(metrics),
-        *([("result", metrics["result"])] if "result" in metrics else []),
-        *([("figures", ", ".join(metrics["figures"]))] if "figures" in metrics else []),
     ])
 
 

@@ -147,3 +147,18 @@ def test_indexing_and_concatenation_keep_gains(sk128) -> None:
     assert np.allclose(decrypt(sk128, joined), [0, 1, 2, 3, 8, 9, 10, 11], atol=SHIFT)
     with pytest.raises(ValueError, match="broadcast"):
         elgamal.multiply(ct, ct[:, :3])
+
+
+def test_take_and_single_entries_agree_with_general_indexing(sk128) -> None:
+    """The hot-path gathers (take, one int) give what the general NumPy-style indexing gives."""
+    x = np.linspace(-3, 3, 11)
+    gains = np.linspace(1e5, 2e6, 11)
+    enc = elgamal.encrypt(sk128.public, x, gains, bound=5.0)
+    index = [10, 0, 3, 3, -1, 7]
+    for got, want in ((enc.take(index), enc[np.array(index)]), (enc[4], enc[np.int64(4)])):
+        assert got.shape == want.shape and got.c1 == want.c1 and got.c2 == want.c2
+        assert np.array_equal(got.gain, want.gain) and np.array_equal(got.magnitude_bits, want.magnitude_bits)
+    assert np.allclose(elgamal.decrypt(sk128, enc.take(index)), x[index], atol=1e-3)
+    assert enc[4].shape == () and np.isclose(float(elgamal.decrypt(sk128, enc[4])), x[4], atol=1e-3)
+    with pytest.raises(ValueError):
+        elgamal.encrypt(sk128.public, np.ones((2, 2)), 1e6).take([0])
