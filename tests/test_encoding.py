@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from encmc_cli.crypto.encoding import decode, encode, headroom_bits, integer_bound_bits
+from encmc_cli.crypto.encoding import RowSums, decode, encode, headroom_bits, integer_bound_bits
 from encmc_cli.crypto.groups import fresh_group, named_group
 from encmc_cli.errors import PlaintextOverflowError
 
@@ -80,3 +80,34 @@ def test_headroom_bits() -> None:
     assert headroom_bits(G128, [(1e12, 1e12), (1e6, 1e3)]) == pytest.approx(log2q - math.log2(1e24 * 1e9), abs=1e-6)
     assert headroom_bits(G128, [(1e12, 1e12), (1e6, 1e3), (1e6, 1e3)]) < 0
     assert headroom_bits(G2048, [(1e12, 1e12)] * 20) > 0
+
+
+@given(group=GROUPS, data=st.data())
+def test_row_sums_are_the_exact_sums_of_the_decoded_entries(group, data) -> None:
+    """RowSums sums integers per (row, gain) and divides once: the result is the correctly rounded value of
+    Σ k_e / γ_e where each gain's group is one division, whatever order, gaps or gain mixture the entries have."""
+    n = data.draw(st.integers(0, 40))
+    n_rows = data.draw(st.integers(1, 6))
+    rows = np.array(data.draw(st.lists(st.integers(0, n_rows - 1), min_size=n, max_size=n)), dtype=int)
+    gain = np.array(data.draw(st.lists(st.sampled_from([1e3, 1e6, 2.5e9]), min_size=n, max_size=n)))
+    k = data.draw(st.lists(st.integers(-(2**100), 2**100), min_size=n, max_size=n))
+    elements = [gmpy2.mpz(v) % group.p for v in k]
+    psi = RowSums(rows, n_rows)(elements, gain, group)
+    expected = np.zeros(n_rows)
+    for i in range(n_rows):
+        for g in sorted(set(gain[rows == i].tolist())):
+            expected[i] += float(sum(v for v, r, h in zip(k, rows, gain) if r == i and h == g)) / g
+    assert psi.shape == (n_rows,)
+    assert np.array_equal(psi, expected)
+
+
+def test_row_sums_center_each_entry_before_summing() -> None:
+    """Two entries near ±q/2: their residues sum past p, their signed values cancel (a sum mod p would not)."""
+    big = int(G128.q) // 2 - 5
+    psi = RowSums(np.array([0, 0, 1]), 2)([gmpy2.mpz(big), G128.p - big, gmpy2.mpz(7)], np.ones(3), G128)
+    assert psi.tolist() == [0.0, 7.0]
+
+
+def test_row_sums_refuse_a_wrong_number_of_elements() -> None:
+    with pytest.raises(ValueError, match="elements"):
+        RowSums(np.array([0, 1]), 2)([gmpy2.mpz(1)], np.ones(2), G128)

@@ -11,8 +11,9 @@ from hypothesis import strategies as st
 
 from encmc_cli.control import design
 from encmc_cli.control.encrypted import ControllerSide, HintBook, LoopOptions, PlantSide
-from encmc_cli.crypto import elgamal
+from encmc_cli.crypto import elgamal, native
 from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.encoding import RowSums
 from encmc_cli.crypto.fastpath import Encryptor, FixedBaseTable, batch_invert
 from encmc_cli.scenarios import get_scenario
 from encmc_cli.session import run_saving
@@ -65,8 +66,12 @@ def _loop_pair(sk, options: LoopOptions, hints: HintBook | None = None):
 
 
 def _reference(sk, products: CipherArray, plant: PlantSide) -> np.ndarray:
-    values = elgamal.decrypt(sk, products)
-    return np.bincount(plant.rows, weights=values, minlength=8)
+    """ψ by the reference decryption; asserts first that the plant side's Dec gave exactly its elements."""
+    elements = sk.decrypt_elements(products.c1, products.c2)
+    counted = plant.full_decryptions  # the tests count the fallbacks of the receive() under test, not of this
+    assert plant.decrypt_products(products) == elements
+    plant.full_decryptions = counted
+    return RowSums(plant.rows, 8)(elements, products.gain, products.group)
 
 
 def _rerandomize(sk, products: CipherArray, entries: list[int]) -> CipherArray:
@@ -92,6 +97,58 @@ def test_fast_dec_plus_equals_reference_even_when_c1_differs(sk, seed: int, tamp
     assert np.array_equal(plant.receive(products), _reference(sk, products, plant))
     # the other arm's two columns have no hints; each tampered entry outside a column's first is decrypted alone
     assert plant.full_decryptions > before
+
+
+needs_native = pytest.mark.skipif(not native.reads_mpz, reason="the C extension was not built here")
+
+
+@needs_native
+@given(seed=st.integers(0, 2**32 - 1), tampered=st.lists(st.integers(0, 87), max_size=12, unique=True),
+       scaled=st.booleans())
+def test_native_dec_plus_equals_the_python_path(sk, seed: int, tampered: list[int], scaled: bool) -> None:
+    """The C Dec+ and the Python one give the same ψ, bit for bit: tampered entries (also a column's first,
+    which moves the whole column to full decryptions), foreign columns, and columns of another gain (a
+    scaled archive's) that split a row into two groups."""
+    rng = np.random.default_rng(seed)
+    plant, ctrl = _loop_pair(sk, LoopOptions())
+    assert plant._native is not None
+    own = plant.send(rng.uniform(-0.5, 0.5, 9) * np.minimum(BOUNDS, 1))
+    other = PlantSide(sk, 1e9 if scaled else 1e6, BOUNDS).send(rng.uniform(-0.5, 0.5, 9))[[5, 7]]
+    products = _rerandomize(sk, ctrl.products(own, other), tampered)
+    fast = plant.receive(products)
+    counted = plant.full_decryptions
+    plant._native = None
+    assert np.array_equal(plant.receive(products), fast)
+    assert plant.full_decryptions == 2 * counted
+    assert np.array_equal(fast, _reference(sk, products, plant))
+
+
+@needs_native
+def test_native_dec_plus_declines_what_it_does_not_cover(sk128) -> None:
+    """Operands that are not non-negative mpz of at most p's size send Dec+ back to the Python path (None),
+    which handles any integer; a foreign layout is never bound."""
+    plant, ctrl = _loop_pair(sk128, LoopOptions())
+    products = ctrl.products(plant.send(np.full(9, 0.01)), plant.send(np.full(9, 0.02))[[5, 7]])
+    p = sk128.public.group.p
+    plan = plant._row_sums.plan(products.gain)
+    column_c1 = [products.c1[e] * plant._phi_g_inv[e] % p for e in plant._first_entry]
+    column_y = plant._column_hints(column_c1, p)
+
+    def run(c1, c2):
+        return plant._native(c1, c2, plant._cols, column_c1, column_y, plan.order, plan.ends)
+
+    assert run(products.c1, products.c2) is not None
+    for bad in (int(products.c2[3]), -products.c2[3], products.c2[3] + (p << 64)):
+        c2 = list(products.c2)
+        c2[3] = bad
+        assert run(products.c1, c2) is None
+        psi = plant.receive(CipherArray(products.group, products.c1, c2, products.shape, products.gain,
+                                        products.magnitude_bits))
+        assert np.array_equal(psi, _reference(sk128, CipherArray(products.group, products.c1, c2, products.shape,
+                                                                 products.gain, products.magnitude_bits), plant))
+    assert not native.rowmath.bind_mpz(type(mpz(0)), mpz(2**64 + 6))
+    assert not native.rowmath.bind_mpz(int, 2**64 + 5)
+    assert native.rowmath.bind_mpz(type(mpz(0)), mpz(2**64 + 5))  # still bound to the right type
 
 
 def test_hints_are_shared_on_one_plant_and_not_across_plants(sk128) -> None:

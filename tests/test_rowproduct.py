@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from encmc_cli import archive as A
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto import rowproduct
+from encmc_cli.crypto import native, rowproduct
 from encmc_cli.crypto.rowproduct import RowMultiplier, multiply_bytes, multiply_bytes_python
 from encmc_cli.errors import EncmcError
 
@@ -86,6 +86,7 @@ def test_the_extension_is_built_wherever_it_can_be() -> None:
         pytest.skip("no C compiler or no gmp.h here: the Python arithmetic is expected")
     assert rowproduct._rowmath is not None, "gmp.h and a compiler are here, but the C extension is missing"
     assert rowproduct.arithmetic().startswith("C extension (GMP ")
+    assert native.reads_mpz, "the C Dec+ found gmpy2's mpz layout other than gmpy2.h describes"
 
 
 @pytest.fixture(scope="module")

@@ -22,9 +22,9 @@ from gmpy2 import mpz
 from encmc_cli import workers
 from encmc_cli.control import design as d
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.elgamal import CipherArray
-from encmc_cli.crypto.encoding import decode, encode, integer_bound_bits
-from encmc_cli.crypto.fastpath import Encryptor, batch_invert
+from encmc_cli.crypto.elgamal import CipherArray, gatherer
+from encmc_cli.crypto.encoding import RowSums, encode, integer_bound_bits
+from encmc_cli.crypto.fastpath import Encryptor, NativeDecPlus, batch_invert
 from encmc_cli.crypto.keys import SecretKey
 from encmc_cli.errors import PlaintextOverflowError
 
@@ -112,6 +112,7 @@ class PlantSide:
         self.rows = self.cols = np.zeros(0, dtype=int)
         self._phi_g_inv: list[mpz] = []  # g^(-r_e) for each encrypted entry of Φ
         self._phi_h_inv: list[mpz] = []  # h^(-r_e)
+        self._native: NativeDecPlus | None = None  # the same Dec+ in C, where it was built
         self.full_decryptions = 0  # entries (or columns) the fast path could not take
 
     @property
@@ -147,9 +148,11 @@ class PlantSide:
         mask = phi != 0 if self.options.sparse else np.ones(phi.shape, dtype=bool)
         self.rows, self.cols = (a.astype(int) for a in np.nonzero(mask))
         self._n_rows = phi.shape[0]
-        self._col_list = self.cols.tolist()
+        self._cols = self.cols.tolist()
+        self._by_entry = gatherer(self._cols)  # a per-column list, spread out to one item per entry
+        self._row_sums = RowSums(self.rows, self._n_rows)
         self._first_entry = [-1] * phi.shape[1]  # each column's first entry (-1: no entry in it)
-        for e, j in reversed(list(enumerate(self._col_list))):
+        for e, j in reversed(list(enumerate(self.cols.tolist()))):
             self._first_entry[j] = e
         values = phi[self.rows, self.cols]
         if self._secret_key is None:
@@ -159,6 +162,8 @@ class PlantSide:
         if hints:
             self._phi_g_inv = batch_invert(enc.c1, enc.group.p)
             self._phi_h_inv = hints
+            if NativeDecPlus.applies(enc.group):
+                self._native = NativeDecPlus(enc.group, self._phi_g_inv, self._phi_h_inv)
         return enc, self.cols
 
     def send(self, own: np.ndarray) -> Payload:
@@ -180,27 +185,24 @@ class PlantSide:
     def receive(self, products: Payload) -> np.ndarray:
         """ψ from the products of Φ's entries: Dec+ (each decoded with its own gain), summed row by row."""
         if self._secret_key is None:
-            values = np.asarray(products, dtype=float)
-        elif self._phi_h_inv and products.size == len(self._phi_h_inv):
-            values = decode(self._fast_elements(products), products.gain, products.group, products.shape)
-        else:
-            values = elgamal.decrypt(self._secret_key, products)
-        return np.bincount(self.rows, weights=values, minlength=self._n_rows)
+            return np.bincount(self.rows, weights=np.asarray(products, dtype=float), minlength=self._n_rows)
+        if self._native is not None and products.size == len(self._phi_h_inv):
+            psi = self._native_receive(products)
+            if psi is not None:
+                return psi
+        return self._row_sums(self.decrypt_products(products), products.gain, products.group)
 
-    def _fast_elements(self, products: CipherArray) -> list[mpz]:
-        """Dec of each product from the hints; exact: any entry whose c1 is not g^(r_e) times its column's c1
-        (the column's c1 taken from its first entry) is decrypted on its own, and a column without a hint (the
-        other arm's on a separate plant, the archive's, or altered) gets its c1^-s by a full exponentiation.
+    def decrypt_products(self, products: CipherArray) -> list[mpz]:
+        """Dec of every product (elements of Z_p, not yet decoded): from the hints where the fast path has them,
+        otherwise the reference decryption; both give exactly the same elements."""
+        if self._phi_h_inv and products.size == len(self._phi_h_inv):
+            return self._fast_elements(products)
+        return self._secret_key.decrypt_elements(products.c1, products.c2)
 
-        Whole-list passes rather than one loop with branches: at 128 bits the interpreter, not the arithmetic,
-        is most of the cost. (This pass in C, with Montgomery's reduction, measured no faster at 2048 bits: there
-        GMP's arithmetic is the cost, and packing the operands for C ate what C saved.)"""
-        p, s = products.group.p, self._secret_key.s
-        powmod, invert = gmpy2.powmod, gmpy2.invert
-        c1, c2 = products.c1, products.c2
-        cols, first = self._col_list, self._first_entry
-        expected = [a * g % p for a, g in zip(c1, self._phi_g_inv)]  # c1 of Enc(ξ_col(e)) if e is untouched
-        column_c1 = [expected[e] if e >= 0 else None for e in first]
+    def _column_hints(self, column_c1: list[mpz | None], p: mpz) -> list[mpz | None]:
+        """c1^-s of each column's ciphertext: its hint, or a full exponentiation where there is none (the other
+        arm's column on a separate plant, the archive's, or altered)."""
+        s, powmod, invert = self._secret_key.s, gmpy2.powmod, gmpy2.invert
         column_y = []
         for c in column_c1:
             y = None if c is None else self.hints.get(c)
@@ -208,13 +210,46 @@ class PlantSide:
                 y = invert(powmod(c, s, p), p)
                 self.full_decryptions += 1
             column_y.append(y)
-        out = [b * h % p * column_y[j] % p for b, h, j in zip(c2, self._phi_h_inv, cols)]
-        reference = [column_c1[j] for j in cols]
-        if expected != reference:  # one comparison of whole lists in the usual case
+        return column_y
+
+    def _fast_elements(self, products: CipherArray) -> list[mpz]:
+        """Dec of each product from the hints; exact: any entry whose c1 is not g^(r_e) times its column's c1
+        (the column's c1 taken from its first entry) is decrypted on its own.
+
+        Whole-list passes and C-level gathers rather than one loop with branches: at 128 bits the interpreter,
+        not the arithmetic, is most of the cost."""
+        p, s = products.group.p, self._secret_key.s
+        powmod, invert = gmpy2.powmod, gmpy2.invert
+        c1, c2 = products.c1, products.c2
+        expected = [a * g % p for a, g in zip(c1, self._phi_g_inv)]  # c1 of Enc(ξ_col(e)) if e is untouched
+        column_c1 = [expected[e] if e >= 0 else None for e in self._first_entry]
+        column_y = self._column_hints(column_c1, p)
+        # one reduction for two products: b h y is at most 3 moduli long, and one long division beats two short
+        out = [b * h * y % p for b, h, y in zip(c2, self._phi_h_inv, self._by_entry(column_y))]
+        if expected != self._by_entry(column_c1):  # one comparison of whole lists in the usual case
+            reference = self._by_entry(column_c1)
             for e in [e for e, (x, r) in enumerate(zip(expected, reference)) if x != r]:
                 out[e] = c2[e] * invert(powmod(c1[e], s, p), p) % p  # re-randomized or tampered: on its own
                 self.full_decryptions += 1
         return out
+
+    def _native_receive(self, products: CipherArray) -> np.ndarray | None:
+        """:meth:`receive` by :class:`NativeDecPlus`: the same check, the same fallbacks, the same ψ."""
+        group = products.group
+        p, q, s = group.p, group.q, self._secret_key.s
+        c1, c2, g_inv = products.c1, products.c2, self._phi_g_inv
+        column_c1 = [c1[e] * g_inv[e] % p if e >= 0 else None for e in self._first_entry]
+        column_y = self._column_hints(column_c1, p)
+        plan = self._row_sums.plan(products.gain)
+        out = self._native(c1, c2, self._cols, column_c1, column_y, plan.order, plan.ends)
+        if out is None:
+            return None
+        sums, mismatched = out
+        for e in mismatched:  # re-randomized or tampered: decrypted on its own, added to its group exactly
+            m = c2[e] * gmpy2.invert(gmpy2.powmod(c1[e], s, p), p) % p
+            sums[plan.group_of[e]] += m if m <= q else m - p
+            self.full_decryptions += 1
+        return self._row_sums.finish(sums, plan)
 
 
 def shared(own: Payload) -> Payload:

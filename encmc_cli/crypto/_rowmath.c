@@ -1,4 +1,5 @@
-/* The scale arithmetic in C: packed big-endian residues times one factor, mod p (see rowproduct.py).
+/* Two loops of encmc in C: the scale arithmetic, packed big-endian residues times one factor mod p (see
+ * rowproduct.py), and the plant side's Dec+ row sums from decryption hints (see control/encrypted.py).
  *
  * Why by hand: gmpy2 offers no operation over many residues at once, so in Python every product pays for
  * two conversions and an interpreter round trip (about 2.7 us per product at 2048 bits). Here the arithmetic
@@ -183,6 +184,188 @@ done:
     return result;
 }
 
+/* ---- Dec+ from hints, summed by row ------------------------------------------------------------------------
+ *
+ * The plant side's Dec+ reads the controller's products and its own constants straight from gmpy2's mpz
+ * objects: read only, through the layout gmpy2 publishes in gmpy2.h (PyObject_HEAD, mpz_t, hash), after
+ * bind_mpz has checked that layout on known values. Nothing is ever written into a gmpy2 object and no GMP
+ * function is called on one, so it still does not matter which copy of GMP gmpy2 carries. (Packing the
+ * operands into bytes for C cost what C saved; reading them in place is what makes this pay.) */
+
+typedef struct {
+    PyObject_HEAD
+    __mpz_struct z;
+} MpzView;
+
+static PyTypeObject *mpz_type = NULL;
+
+/* The value of a non-negative mpz of at most n limbs, zero-padded to n limbs; 0 when it is not one. */
+static int
+read_mpz(mp_limb_t *rp, PyObject *obj, mp_size_t n)
+{
+    if (Py_TYPE(obj) != mpz_type)
+        return 0;
+    const __mpz_struct *z = &((MpzView *)obj)->z;
+    if (z->_mp_size < 0 || z->_mp_size > n)
+        return 0;
+    memset(rp, 0, sizeof(mp_limb_t) * (size_t)n);
+    if (z->_mp_size)
+        memcpy(rp, z->_mp_d, sizeof(mp_limb_t) * (size_t)z->_mp_size);
+    return 1;
+}
+
+static PyObject *
+bind_mpz(PyObject *self, PyObject *args)
+{
+    PyObject *type, *probe;
+    if (!PyArg_ParseTuple(args, "O!O", &PyType_Type, &type, &probe))
+        return NULL;
+    /* probe must be mpz(2**64 + 5): two limbs, 5 then 1, if the layout is the one this file assumes */
+    if (((PyTypeObject *)type)->tp_basicsize < (Py_ssize_t)sizeof(MpzView) || Py_TYPE(probe) != (PyTypeObject *)type)
+        Py_RETURN_FALSE;
+    const __mpz_struct *z = &((MpzView *)probe)->z;
+    if (z->_mp_size != 2 || z->_mp_alloc < 2 || z->_mp_d == NULL || z->_mp_d[0] != 5 || z->_mp_d[1] != 1)
+        Py_RETURN_FALSE;
+    Py_INCREF(type);
+    Py_XSETREF(mpz_type, (PyTypeObject *)type);
+    Py_RETURN_TRUE;
+}
+
+/* rp = REDC(a b) = a b R^-1 mod p, for a < R and b < p */
+static void
+montgomery_product(mp_limb_t *rp, const mp_limb_t *a, const mp_limb_t *b, const mp_limb_t *pp, mp_size_t n,
+                   mp_limb_t ninv, mp_limb_t *scratch)
+{
+    mpn_mul_n(scratch, a, b, n);
+    redc(rp, scratch, pp, n, ninv);
+}
+
+/* A signed sum of residues, kept as two non-negative (n + 1)-limb accumulators. */
+static PyObject *
+signed_sum(const mp_limb_t *plus, const mp_limb_t *minus, mp_size_t n)
+{
+    mpz_t a, b;
+    mpz_inits(a, b, NULL);
+    mpz_import(a, (size_t)n, -1, sizeof(mp_limb_t), 0, 0, plus);
+    mpz_import(b, (size_t)n, -1, sizeof(mp_limb_t), 0, 0, minus);
+    mpz_sub(a, a, b);
+    char *hex = mpz_get_str(NULL, 16, a);
+    mpz_clears(a, b, NULL);
+    if (hex == NULL)
+        return PyErr_NoMemory();
+    PyObject *out = PyLong_FromString(hex, NULL, 16);
+    void (*release)(void *, size_t);
+    mp_get_memory_functions(NULL, NULL, &release);
+    release(hex, strlen(hex) + 1);
+    return out;
+}
+
+/* dec_sums(c1, c2, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q) -> (sums, mismatched) or None
+ *
+ * For each entry e (visited in ``order``; ``ends`` closes each group of entries that are summed together):
+ * it checks c1[e] g^(-r_e) == column_c1[cols[e]] (g_mont[e] = g^(-r_e) R mod p) and, if so, adds the centred
+ * Dec = c2[e] h^(-r_e) y_col(e) mod p (h_mont[e] = h^(-r_e) R^2 mod p) to its group's sum. Entries that fail
+ * the check are left out of the sums and listed in ``mismatched``, for the caller to decrypt in full.
+ * Returns None (the caller then takes the Python path) for anything this path does not cover: a modulus that
+ * is not odd and of whole words, or an operand that is not a non-negative mpz of at most p's words. */
+static PyObject *
+dec_sums(PyObject *self, PyObject *args)
+{
+    PyObject *c1, *c2, *g_mont, *h_mont, *cols, *column_c1, *column_y, *order, *ends, *p_obj, *q_obj;
+    if (!PyArg_ParseTuple(args, "O!O!O!O!O!O!O!O!O!OO", &PyList_Type, &c1, &PyList_Type, &c2,
+                          &PyList_Type, &g_mont, &PyList_Type, &h_mont, &PyList_Type, &cols,
+                          &PyList_Type, &column_c1, &PyList_Type, &column_y, &PyList_Type, &order,
+                          &PyList_Type, &ends, &p_obj, &q_obj))
+        return NULL;
+    if (mpz_type == NULL || Py_TYPE(p_obj) != mpz_type || Py_TYPE(q_obj) != mpz_type)
+        Py_RETURN_NONE;
+    const __mpz_struct *pz = &((MpzView *)p_obj)->z;
+    mp_size_t n = pz->_mp_size;
+    Py_ssize_t entries = PyList_GET_SIZE(c1), columns = PyList_GET_SIZE(column_c1);
+    if (n < 1 || n > MAX_LIMBS || !(pz->_mp_d[0] & 1) || (n == 1 && pz->_mp_d[0] == 1) ||
+        PyList_GET_SIZE(c2) != entries || PyList_GET_SIZE(g_mont) != entries || PyList_GET_SIZE(h_mont) != entries ||
+        PyList_GET_SIZE(cols) != entries || PyList_GET_SIZE(order) != entries || PyList_GET_SIZE(column_y) != columns)
+        Py_RETURN_NONE;
+    mp_limb_t pp[MAX_LIMBS], qq[MAX_LIMBS], a[MAX_LIMBS], b[MAX_LIMBS], x[MAX_LIMBS], t[2 * MAX_LIMBS];
+    mp_limb_t plus[MAX_LIMBS + 1], minus[MAX_LIMBS + 1];
+    read_mpz(pp, p_obj, n);
+    if (!read_mpz(qq, q_obj, n))
+        Py_RETURN_NONE;
+    mp_limb_t ninv = negative_inverse(pp[0]);
+    mp_limb_t *known = PyMem_Malloc(sizeof(mp_limb_t) * (size_t)(2 * n * (columns ? columns : 1)));
+    PyObject *sums = PyList_New(0), *mismatched = PyList_New(0), *result = NULL;
+    if (known == NULL || sums == NULL || mismatched == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t j = 0; j < columns; j++) { /* [c1 | y] of each column; an empty column is never visited */
+        PyObject *cj = PyList_GET_ITEM(column_c1, j), *yj = PyList_GET_ITEM(column_y, j);
+        if (cj == Py_None)
+            continue;
+        if (!read_mpz(known + 2 * n * j, cj, n) || !read_mpz(known + 2 * n * j + n, yj, n))
+            goto fallback;
+    }
+    Py_ssize_t visited = 0;
+    for (Py_ssize_t g = 0; g < PyList_GET_SIZE(ends); g++) {
+        Py_ssize_t end = PyLong_AsSsize_t(PyList_GET_ITEM(ends, g));
+        if (end < visited || end > entries)
+            goto fallback;
+        memset(plus, 0, sizeof(mp_limb_t) * (size_t)(n + 1));
+        memset(minus, 0, sizeof(mp_limb_t) * (size_t)(n + 1));
+        for (; visited < end; visited++) {
+            Py_ssize_t e = PyLong_AsSsize_t(PyList_GET_ITEM(order, visited));
+            Py_ssize_t j = e >= 0 && e < entries ? PyLong_AsSsize_t(PyList_GET_ITEM(cols, e)) : -1;
+            if (j < 0 || j >= columns || PyList_GET_ITEM(column_c1, j) == Py_None)
+                goto fallback;
+            const mp_limb_t *cj = known + 2 * n * j, *yj = cj + n;
+            if (!read_mpz(a, PyList_GET_ITEM(c1, e), n) || !read_mpz(b, PyList_GET_ITEM(g_mont, e), n))
+                goto fallback;
+            montgomery_product(x, a, b, pp, n, ninv, t); /* c1 g^-r_e: canonical, so == is exact */
+            if (mpn_cmp(x, cj, n) != 0) {
+                PyObject *index = PyLong_FromSsize_t(e);
+                if (index == NULL || PyList_Append(mismatched, index) < 0) {
+                    Py_XDECREF(index);
+                    goto done;
+                }
+                Py_DECREF(index);
+                continue;
+            }
+            if (!read_mpz(a, PyList_GET_ITEM(c2, e), n) || !read_mpz(b, PyList_GET_ITEM(h_mont, e), n))
+                goto fallback;
+            montgomery_product(x, a, b, pp, n, ninv, t); /* c2 h^-r_e R */
+            montgomery_product(a, x, yj, pp, n, ninv, t); /* c2 h^-r_e y_j: Dec, in [0, p) */
+            if (mpn_cmp(a, qq, n) <= 0) {
+                plus[n] += mpn_add_n(plus, plus, a, n);
+            } else {
+                mpn_sub_n(x, pp, a, n); /* Dec - p < 0: add its magnitude p - Dec to the negative side */
+                minus[n] += mpn_add_n(minus, minus, x, n);
+            }
+        }
+        PyObject *sum = signed_sum(plus, minus, n + 1);
+        if (sum == NULL || PyList_Append(sums, sum) < 0) {
+            Py_XDECREF(sum);
+            goto done;
+        }
+        Py_DECREF(sum);
+    }
+    if (visited != entries)
+        goto fallback;
+    if (PyErr_Occurred())
+        goto done;
+    result = PyTuple_Pack(2, sums, mismatched);
+    goto done;
+fallback:
+    if (!PyErr_Occurred()) {
+        Py_INCREF(Py_None);
+        result = Py_None;
+    }
+done:
+    PyMem_Free(known);
+    Py_XDECREF(sums);
+    Py_XDECREF(mismatched);
+    return result;
+}
+
 static PyObject *
 built_with(PyObject *self, PyObject *unused)
 {
@@ -194,6 +377,11 @@ static PyMethodDef methods[] = {
      "multiply(residues, factor, modulus, width) -> bytes: each width-byte big-endian residue times factor "
      "mod modulus, in the same layout (factor and modulus packed in width bytes too)."},
     {"built_with", built_with, METH_NOARGS, "The GMP this module runs with, e.g. 'GMP 6.2.1'."},
+    {"bind_mpz", bind_mpz, METH_VARARGS,
+     "bind_mpz(gmpy2.mpz, mpz(2**64 + 5)) -> bool: whether dec_sums may read mpz objects (layout checked)."},
+    {"dec_sums", dec_sums, METH_VARARGS,
+     "dec_sums(c1, c2, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q) -> (sums, mismatched) "
+     "or None: the plant side's Dec+ from hints, summed per group of entries (see the source)."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_rowmath", NULL, -1, methods};

@@ -15,16 +15,30 @@ NumPy does, so Enc(Φ) (8x11) ⊗ Enc(ξ) (11,) is the 8x11 matrix of products E
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from functools import lru_cache
+from itertools import chain
+from operator import itemgetter
 
 import gmpy2
 import numpy as np
 from gmpy2 import mpz
 
-from encmc_cli.crypto.encoding import decode, encode, integer_bound_bits
+from encmc_cli.crypto.encoding import RowSums, decode, encode, integer_bound_bits
 from encmc_cli.crypto.groups import Group
 from encmc_cli.crypto.keys import PublicKey, SecretKey
 from encmc_cli.errors import CiphertextError, PlaintextOverflowError
+
+
+def gatherer(indices: list[int]) -> Callable[[list], list]:
+    """``f(items) == [items[i] for i in indices]``, gathered in C (operator.itemgetter) rather than bytecode."""
+    if len(indices) == 1:  # itemgetter of one index returns the item itself, not a tuple
+        (only,) = indices
+        return lambda items: [items[only]]
+    if not indices:
+        return lambda items: []
+    get = itemgetter(*indices)
+    return lambda items: list(get(items))
 
 
 class CipherArray:
@@ -71,8 +85,8 @@ class CipherArray:
         of ξ, without the general indexing machinery of ``[]``."""
         if len(self.shape) != 1:
             raise ValueError("take works on 1-d CipherArrays")
-        c1, c2 = self.c1, self.c2
-        return CipherArray._raw(self.group, [c1[i] for i in indices], [c2[i] for i in indices], (len(indices),),
+        gather = gatherer(indices)
+        return CipherArray._raw(self.group, gather(self.c1), gather(self.c2), (len(indices),),
                                 np.take(self.gain, indices), np.take(self.magnitude_bits, indices))
 
     def __mul__(self, other: CipherArray) -> CipherArray:
@@ -155,7 +169,8 @@ def concatenate(arrays: list[CipherArray]) -> CipherArray:
     """Join 1-d CipherArrays end to end (e.g. ξ = [x; v] from parts with different gains)."""
     if not arrays or any(len(a.shape) != 1 or a.group.p != arrays[0].group.p for a in arrays):
         raise ValueError("concatenate takes a non-empty list of 1-d CipherArrays of one group")
-    return CipherArray._raw(arrays[0].group, [c for a in arrays for c in a.c1], [c for a in arrays for c in a.c2],
+    c1, c2 = list(chain(*[a.c1 for a in arrays])), list(chain(*[a.c2 for a in arrays]))
+    return CipherArray._raw(arrays[0].group, c1, c2,
                             (sum(a.size for a in arrays),), np.concatenate([a.gain for a in arrays]),
                             np.concatenate([a.magnitude_bits for a in arrays]))
 
@@ -195,6 +210,15 @@ def decrypt(sk: SecretKey, ct: CipherArray) -> np.ndarray:
 
 
 def dec_plus(sk: SecretKey, products: CipherArray) -> np.ndarray:
-    """Dec+ = f+ ∘ Dec (the paper's eq. (10)): decrypt and decode every product with its own gain, then sum
-    each row. For Enc(Φ) ⊗ Enc(ξ) this is Φ ξ, whatever gains the columns of ξ carry."""
-    return decrypt(sk, products).sum(axis=-1)
+    """Dec+ = f+ ∘ Dec (the paper's eq. (10)): decrypt every product, decode it with its own gain and sum each
+    row (the last axis). For Enc(Φ) ⊗ Enc(ξ) this is Φ ξ, whatever gains the columns of ξ carry."""
+    key = _require_secret(sk)
+    if products.group.p != key.public.group.p:
+        raise CiphertextError("the ciphertexts belong to another key's group", "use the matching secret key")
+    if not products.shape:
+        raise ValueError("Dec+ sums rows: give it an array of at least one dimension")
+    *lead, n = products.shape
+    rows = np.repeat(np.arange(math.prod(lead)), n)
+    psi = RowSums(rows, math.prod(lead))(key.decrypt_elements(products.c1, products.c2), products.gain,
+                                         products.group)
+    return psi.reshape(lead)

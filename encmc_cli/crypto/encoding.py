@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from typing import NamedTuple
 
 import gmpy2
 import numpy as np
@@ -49,7 +50,7 @@ def encode(values: np.ndarray, gain: np.ndarray, group: Group) -> list[mpz]:
     largest = float(np.max(np.abs(scaled))) if scaled.size else 0.0  # NaN or inf if any value is
     if not math.isfinite(largest):
         raise PlaintextOverflowError("cannot encode a value that is NaN or infinite", "check the input signal")
-    if int(largest) >= group.q // 2:
+    if int(largest) >= group.half:
         raise PlaintextOverflowError(
             f"a value times its gain ({largest:.3g}) does not fit in the plaintext space "
             f"(|k| < q/2 ~ 2^{group.log2_q - 1:.0f})",
@@ -71,6 +72,74 @@ def decode(elements: Iterable[mpz], gain: np.ndarray, group: Group, shape: tuple
     if gain.shape != shape:
         gain = np.broadcast_to(gain, shape)  # refuses a gain that does not fit the shape
     return k / gain
+
+
+class RowPlan(NamedTuple):
+    """How :class:`RowSums` groups the entries for one gain vector."""
+
+    order: list[int]  # the entries, group by group
+    ends: list[int]  # where each group ends in ``order``
+    gains: list[float]  # each group's gain
+    rows: np.ndarray | None  # each group's row (None: group i is row i, for every row)
+    group_of: list[int]  # each entry's group
+    in_order: bool  # ``order`` is 0, 1, 2, ...
+
+
+class RowSums:
+    """Dec+'s decoding step (eq. (10) after eq. (2)): ψ_i = Σ_(e in row i) k_e / γ_e for decrypted elements.
+
+    Entries of one row that share a gain are summed as integers and divided once: exact where summing
+    decoded floats would round at every addition, and 11 conversions to float fewer per row. (Rows whose
+    entries carry different gains, such as a replay's archive columns, get one division per gain.) The
+    grouping is worked out once per distinct gain vector and reused.
+    """
+
+    def __init__(self, rows: np.ndarray, n_rows: int) -> None:
+        self.rows = np.asarray(rows, dtype=int)
+        self.n_rows = int(n_rows)
+        self._plans: dict[bytes, RowPlan] = {}
+
+    def plan(self, gain: np.ndarray) -> RowPlan:
+        """The grouping for entries with gains ``gain`` (flat, one per entry, or one for all)."""
+        if not (type(gain) is np.ndarray and gain.dtype == float and gain.shape == self.rows.shape):
+            gain = np.asarray(gain, dtype=float)  # flat in C order like the elements, or one gain for all
+            gain = gain.ravel() if gain.size == self.rows.size else np.broadcast_to(gain, self.rows.shape).ravel()
+        key = gain.tobytes()
+        plan = self._plans.get(key)
+        if plan is None:
+            if len(self._plans) >= 16:  # a new gain vector per call would otherwise grow this without end
+                self._plans.clear()
+            order = np.lexsort((gain, self.rows))  # by row, then by gain: each (row, gain) group is contiguous
+            r, g = self.rows[order], gain[order]
+            new_group = np.r_[True, (r[1:] != r[:-1]) | (g[1:] != g[:-1])] if r.size else np.zeros(0, bool)
+            starts = np.flatnonzero(new_group)
+            group_of = np.empty(r.size, dtype=int)
+            group_of[order] = np.cumsum(new_group) - 1
+            group_rows = r[starts]
+            direct = np.array_equal(group_rows, np.arange(self.n_rows))  # one group per row, every row present
+            plan = RowPlan(order.tolist(), np.r_[starts[1:], r.size].astype(int).tolist() if r.size else [],
+                           g[starts].tolist(), None if direct else group_rows, group_of.tolist(),
+                           bool(np.array_equal(order, np.arange(order.size))))
+            self._plans[key] = plan
+        return plan
+
+    def __call__(self, elements: list[mpz], gain: np.ndarray, group: Group) -> np.ndarray:
+        """ψ (``n_rows`` floats) from one element of Z_p per entry; ``gain`` is each entry's gain."""
+        if len(elements) != self.rows.size:
+            raise ValueError(f"{len(elements)} elements for {self.rows.size} entries")
+        plan = self.plan(gain)
+        p, q = group.p, group.q
+        k = [m if m <= q else m - p for m in elements]  # eq. (2)'s centring, still in integers
+        if not plan.in_order:
+            k = [k[e] for e in plan.order]
+        return self.finish([sum(k[a:b]) for a, b in zip([0, *plan.ends], plan.ends)], plan)
+
+    def finish(self, sums: list[int], plan: RowPlan) -> np.ndarray:
+        """ψ from each group's integer sum."""
+        values = [float(s) / g for s, g in zip(sums, plan.gains)]
+        if plan.rows is None:
+            return np.array(values, dtype=float)
+        return np.bincount(plan.rows, weights=values, minlength=self.n_rows)
 
 
 def headroom_bits(group: Group, factors: Iterable[tuple[float, float]]) -> float:

@@ -5,6 +5,7 @@
 - :class:`Encryptor`: Enc with those tables, drawing (g^r, h^r, h^-r) from a pool that can be filled ahead (in a
   real-time loop, during the idle part of each period) and returning h^-r as a decryption hint.
 - :func:`batch_invert`: n inverses for one inversion and 3(n-1) multiplications (Montgomery's trick).
+- :class:`NativeDecPlus`: Dec+ from hints in C, where the optional extension was built (see below).
 
 Decryption with hints (used by the plant side's Dec+): a product Enc(Φ_e) ⊗ Enc(ξ_j) has c1 = g^(r_e) g^(r_j).
 The plant side stored h^(-r_e) when it encrypted Φ and gets h^(-r_j) back from its own encryption of ξ_j, so
@@ -25,6 +26,8 @@ import gmpy2
 from gmpy2 import mpz
 
 from encmc_cli import workers
+from encmc_cli.crypto import native
+from encmc_cli.crypto.groups import Group
 from encmc_cli.crypto.keys import PublicKey
 
 #: Window width by modulus size, from benchmarks/ (the table's multiplications against its size and build time).
@@ -181,3 +184,35 @@ class Encryptor:
         c1 = [t[0] for t in triples]
         c2 = [m * t[1] % p for m, t in zip(elements, triples)]
         return c1, c2, [t[2] for t in triples]
+
+
+class NativeDecPlus:
+    """Dec+ from hints in C (``_rowmath.dec_sums``) for one Enc(Φ), summed per group of entries.
+
+    It runs the Python path's check and products with Montgomery's reduction, on the operands read in place;
+    for that the constants are kept in Montgomery form: g^(-r_e) R and h^(-r_e) R^2 mod p (R = 2^(64 n) for
+    p of n words), so that REDC(c1 · g^(-r_e) R) = c1 g^(-r_e) and REDC(REDC(c2 · h^(-r_e) R^2) · y) =
+    c2 h^(-r_e) y mod p exactly. Entries whose c1 fails the check come back as a list, for a full decryption.
+    A whole receive() (Python's share included) measured 2.4x faster than the Python path at 128 bits and
+    1.5x at 2048 bits (time PlantSide.receive with ``_native`` set and set to None).
+    """
+
+    def __init__(self, group: Group, g_inv: list[mpz], h_inv: list[mpz]) -> None:
+        p = group.p
+        r = (mpz(1) << (64 * ((p.bit_length() + 63) // 64))) % p
+        r2 = r * r % p
+        self.group = group
+        self.g_mont = [g * r % p for g in g_inv]
+        self.h_mont = [h * r2 % p for h in h_inv]
+
+    @staticmethod
+    def applies(group: Group) -> bool:
+        """Whether the C path can run for this group: extension built, mpz layout checked, p odd."""
+        return native.reads_mpz and group.p % 2 == 1 and group.p > 1 and group.p.bit_length() <= 64 * 256
+
+    def __call__(self, c1: list[mpz], c2: list[mpz], cols: list[int], column_c1: list[mpz | None],
+                 column_y: list[mpz | None], order: list[int], ends: list[int]) -> tuple[list[int], list[int]] | None:
+        """(each group's sum of centred Dec, the entries that failed the c1 check), or None where the C path does
+        not cover the operands (the caller then takes the Python path)."""
+        return native.rowmath.dec_sums(c1, c2, self.g_mont, self.h_mont, cols, column_c1, column_y, order, ends,
+                                       self.group.p, self.group.q)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import secrets
 from dataclasses import dataclass
+from functools import cached_property
 
 import gmpy2
 import numpy as np
@@ -94,10 +95,15 @@ class Group:
         """Bit length of p (the "key size")."""
         return int(self.p.bit_length())
 
-    @property
+    @cached_property  # every ⊗ asks for it: the conversion of q costs more than the question
     def log2_q(self) -> float:
         """log2(q): the plaintext space's size in bits, for headroom arithmetic (exact for big q, unlike float)."""
         return math.log2(int(self.q))
+
+    @cached_property
+    def half(self) -> mpz:
+        """q // 2: encodings must stay below it in magnitude."""
+        return self.q // 2
 
     def contains(self, x: int) -> bool:
         """Membership in G: 0 < x < p and Legendre symbol (x/p) = 1 (a Jacobi symbol, not an exponentiation)."""

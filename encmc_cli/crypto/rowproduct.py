@@ -28,10 +28,7 @@ from gmpy2 import mpz
 from encmc_cli import workers
 from encmc_cli.errors import EncmcError
 
-try:  # built by setup.py where a C compiler and GMP's header exist; optional
-    from encmc_cli.crypto import _rowmath
-except ImportError:  # pragma: no cover - depends on the machine that installed encmc
-    _rowmath = None
+from encmc_cli.crypto.native import rowmath as _rowmath
 
 #: The worker's first share of a block (it does only arithmetic; this process also reads, hashes and writes).
 INITIAL_SHARE = 0.6
