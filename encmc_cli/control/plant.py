@@ -95,10 +95,10 @@ class Arm:
         p = self.params
         dt = Ts / p.substeps
         theta, omega = self.theta, self.omega
-        drive = p.K * current
+        drive, J, friction = p.K * current, p.J, p.friction  # 40 sub-steps a period: look them up once
         for n in range(p.substeps):
             tau = external(n, theta, omega)
-            omega += dt * (drive - p.friction(theta, omega) - tau) / p.J
+            omega += dt * (drive - friction(theta, omega) - tau) / J
             theta += dt * omega
         self.theta, self.omega = theta, omega
         return external(p.substeps, theta, omega)
@@ -110,16 +110,17 @@ class ExternalTorque:
     def __init__(self, operator: Operator | None = None, environment: Environment | None = None) -> None:
         self.operator = operator
         self.environment = environment
-        self.theta_ref = np.zeros(1)
-        self.omega_ref = np.zeros(1)
+        self.theta_ref = [0.0]
+        self.omega_ref = [0.0]
 
     def set_reference(self, theta_ref: np.ndarray, omega_ref: np.ndarray) -> None:
         """The operator's intended trajectory on this period's sub-step grid (substeps + 1 points)."""
-        self.theta_ref, self.omega_ref = theta_ref, omega_ref
+        # floats in lists: each is read once per sub-step, and indexing an ndarray costs more than the torque
+        self.theta_ref, self.omega_ref = np.asarray(theta_ref, float).tolist(), np.asarray(omega_ref, float).tolist()
 
     def __call__(self, n: int, theta: float, omega: float) -> float:
         if self.operator is not None:
-            return self.operator.torque(theta, omega, float(self.theta_ref[n]), float(self.omega_ref[n]))
+            return self.operator.torque(theta, omega, self.theta_ref[n], self.omega_ref[n])
         if self.environment is not None:
             return self.environment.torque(theta, omega)
         return 0.0
