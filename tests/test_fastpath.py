@@ -19,6 +19,8 @@ from encmc_cli.scenarios import get_scenario
 from encmc_cli.session import run_saving
 
 BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
+needs_c = pytest.mark.skipif(native.rowmath is None, reason="the C extension was not built here")
+needs_native = pytest.mark.skipif(not native.reads_mpz, reason="the C extension was not built here")
 
 
 @given(e=st.integers(min_value=0, max_value=2**224 - 1), window=st.sampled_from([1, 5, 8, 10]))
@@ -32,6 +34,44 @@ def test_fixed_base_refuses_long_exponents(sk128) -> None:
     table = FixedBaseTable(sk128.public.group.g, sk128.public.group.p, 16, 4)
     with pytest.raises(ValueError, match="longer"):
         table.pow(1 << 16)
+    with pytest.raises(ValueError, match="longer"):
+        table.powers([3, 1 << 16])
+
+
+_TABLES: dict = {}
+
+
+def _table_pair(sk, window: int) -> tuple[FixedBaseTable, FixedBaseTable]:
+    """The same table in C and in Python (built once per key and window: hypothesis asks many times)."""
+    key = (sk.public.group.p, window)
+    if key not in _TABLES:
+        pk = sk.public
+        c_table = FixedBaseTable(pk.h, pk.group.p, pk.exponent_bits, window)
+        saved, native.rowmath = native.rowmath, None
+        try:
+            py_table = FixedBaseTable(pk.h, pk.group.p, pk.exponent_bits, window)
+        finally:
+            native.rowmath = saved
+        _TABLES[key] = (c_table, py_table)
+    return _TABLES[key]
+
+
+@needs_c
+@given(data=st.data(), window=st.sampled_from([1, 3, 8, 10]), inverses=st.booleans())
+def test_native_powers_equal_the_python_table_and_powmod(sk, data, window: int, inverses: bool) -> None:
+    """The C table (Montgomery form, batch inverses) gives the Python table's powers and gmpy2's powmod,
+    for exponents 0, 1, the largest the table takes, and anything between."""
+    pk = sk.public
+    c_table, py_table = _table_pair(sk, window)
+    assert c_table._native is not None and py_table._native is None
+    top = 2**pk.exponent_bits - 1
+    exponents = data.draw(st.lists(st.one_of(st.integers(0, top), st.sampled_from([0, 1, top])), max_size=12))
+    got = c_table.powers(exponents, inverses)
+    assert got == py_table.powers(exponents, inverses)
+    p = pk.group.p
+    assert got[:: 2 if inverses else 1] == [gmpy2.powmod(pk.h, e, p) for e in exponents]
+    if inverses:
+        assert all(x * y % p == 1 for x, y in zip(got[0::2], got[1::2]))
 
 
 @given(values=st.lists(st.integers(min_value=1, max_value=2**127), min_size=0, max_size=20))
@@ -97,9 +137,6 @@ def test_fast_dec_plus_equals_reference_even_when_c1_differs(sk, seed: int, tamp
     assert np.array_equal(plant.receive(products), _reference(sk, products, plant))
     # the other arm's two columns have no hints; each tampered entry outside a column's first is decrypted alone
     assert plant.full_decryptions > before
-
-
-needs_native = pytest.mark.skipif(not native.reads_mpz, reason="the C extension was not built here")
 
 
 @needs_native

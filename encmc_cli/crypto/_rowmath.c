@@ -366,6 +366,225 @@ done:
     return result;
 }
 
+/* ---- fixed-base exponentiation: the encryption randomness (g^r, h^r, h^-r) --------------------------------
+ *
+ * The table of fastpath.FixedBaseTable, base^(d 2^(w i)) for each w-bit digit d of row i, kept in Montgomery
+ * form (x R mod p) as packed limbs: base^e is then one REDC product per non-zero digit, and a triple costs
+ * no Python object until its three results are written out as big-endian fields. */
+
+typedef struct {
+    mp_size_t n;
+    mp_limb_t ninv;
+    mp_limb_t pp[MAX_LIMBS];
+} Modulus;
+
+/* p from a big-endian field of whole words; 0 unless p is odd, > 1 and fills n words' worth of width */
+static int
+load_modulus(Modulus *m, const Py_buffer *modulus)
+{
+    if (modulus->len % 8 != 0 || !montgomery_applies(modulus->buf, modulus->len))
+        return 0;
+    m->n = (mp_size_t)(modulus->len / 8);
+    load_limbs(m->pp, modulus->buf, m->n);
+    m->ninv = negative_inverse(m->pp[0]);
+    return 1;
+}
+
+/* rp = x R mod p for x < p given in n limbs (through mpz: only at set-up and once per batch) */
+static void
+to_montgomery(mp_limb_t *rp, const mp_limb_t *x, const Modulus *m)
+{
+    mpz_t a, p;
+    mpz_inits(a, p, NULL);
+    mpz_import(a, (size_t)m->n, -1, sizeof(mp_limb_t), 0, 0, x);
+    mpz_import(p, (size_t)m->n, -1, sizeof(mp_limb_t), 0, 0, m->pp);
+    mpz_mul_2exp(a, a, (mp_bitcnt_t)(64 * m->n));
+    mpz_mod(a, a, p);
+    memset(rp, 0, sizeof(mp_limb_t) * (size_t)m->n);
+    mpz_export(rp, NULL, -1, sizeof(mp_limb_t), 0, 0, a);
+    mpz_clears(a, p, NULL);
+}
+
+static void
+from_montgomery(mp_limb_t *rp, const mp_limb_t *x, const Modulus *m, mp_limb_t *scratch)
+{
+    memcpy(scratch, x, sizeof(mp_limb_t) * (size_t)m->n);
+    memset(scratch + m->n, 0, sizeof(mp_limb_t) * (size_t)m->n);
+    redc(rp, scratch, m->pp, m->n, m->ninv);
+}
+
+/* fixed_base_table(base, modulus, rows, window) -> bytes: rows x 2^window entries of n limbs */
+static PyObject *
+fixed_base_table(PyObject *self, PyObject *args)
+{
+    Py_buffer base, modulus;
+    Py_ssize_t rows, window;
+    PyObject *result = NULL;
+    Modulus m;
+    if (!PyArg_ParseTuple(args, "y*y*nn", &base, &modulus, &rows, &window))
+        return NULL;
+    if (!load_modulus(&m, &modulus) || base.len != modulus.len || rows < 1 || window < 1 || window > 16) {
+        PyErr_SetString(PyExc_ValueError, "fixed_base_table needs an odd modulus in whole words, a base of its "
+                                          "width, rows >= 1 and 1 <= window <= 16");
+        goto done;
+    }
+    mp_size_t n = m.n;
+    Py_ssize_t digits = (Py_ssize_t)1 << window, entry = (Py_ssize_t)n * (Py_ssize_t)sizeof(mp_limb_t);
+    if (rows > PY_SSIZE_T_MAX / digits / entry) {
+        PyErr_SetString(PyExc_OverflowError, "table too large");
+        goto done;
+    }
+    result = PyBytes_FromStringAndSize(NULL, rows * digits * entry);
+    if (result == NULL)
+        goto done;
+    mp_limb_t *table = (mp_limb_t *)PyBytes_AS_STRING(result);
+    mp_limb_t step[MAX_LIMBS], one[MAX_LIMBS], t[2 * MAX_LIMBS];
+    load_limbs(step, base.buf, n);
+    memset(one, 0, sizeof(mp_limb_t) * (size_t)n);
+    one[0] = 1;
+    Py_BEGIN_ALLOW_THREADS
+    to_montgomery(step, step, &m);
+    for (Py_ssize_t i = 0; i < rows; i++) {
+        mp_limb_t *row = table + i * digits * n;
+        to_montgomery(row, one, &m); /* digit 0: 1 (never multiplied in, but the layout is complete) */
+        memcpy(row + n, step, sizeof(mp_limb_t) * (size_t)n);
+        for (Py_ssize_t d = 2; d < digits; d++)
+            montgomery_product(row + d * n, row + (d - 1) * n, step, m.pp, n, m.ninv, t);
+        montgomery_product(step, row + (digits - 1) * n, step, m.pp, n, m.ninv, t); /* base^(2^(w (i+1))) */
+    }
+    Py_END_ALLOW_THREADS
+done:
+    PyBuffer_Release(&base);
+    PyBuffer_Release(&modulus);
+    return result;
+}
+
+/* bits [at, at + w) of a little-endian byte string (zero past its end) */
+static Py_ssize_t
+digit_at(const unsigned char *e, Py_ssize_t len, Py_ssize_t at, Py_ssize_t w)
+{
+    Py_ssize_t value = 0;
+    for (Py_ssize_t k = 0; k < w; k++) {
+        Py_ssize_t bit = at + k;
+        if (bit / 8 < len && (e[bit / 8] >> (bit % 8)) & 1)
+            value |= (Py_ssize_t)1 << k;
+    }
+    return value;
+}
+
+/* rp = base^e in Montgomery form, from the table; e little-endian, at most rows * window bits */
+static void
+table_power(mp_limb_t *rp, const mp_limb_t *table, Py_ssize_t rows, Py_ssize_t window, const unsigned char *e,
+            Py_ssize_t len, const Modulus *m, mp_limb_t *scratch)
+{
+    Py_ssize_t digits = (Py_ssize_t)1 << window;
+    int empty = 1;
+    for (Py_ssize_t i = 0; i < rows; i++) {
+        Py_ssize_t d = digit_at(e, len, i * window, window);
+        if (!d)
+            continue;
+        const mp_limb_t *entry = table + (i * digits + d) * m->n;
+        if (empty)
+            memcpy(rp, entry, sizeof(mp_limb_t) * (size_t)m->n);
+        else
+            montgomery_product(rp, rp, entry, m->pp, m->n, m->ninv, scratch);
+        empty = 0;
+    }
+    if (empty)
+        memcpy(rp, table, sizeof(mp_limb_t) * (size_t)m->n); /* row 0, digit 0: 1 */
+}
+
+/* powers(table, modulus, rows, window, exponents, exponent_width, inverses) -> bytes
+ *
+ * For each exponent r (little-endian, exponent_width bytes each, at most rows * window bits): base^r mod p
+ * and, with ``inverses``, base^-r mod p right after it, as big-endian fields of p's width. The inverses are
+ * Montgomery's batch trick: one modular inversion for the whole batch and three products per element. */
+static PyObject *
+powers(PyObject *self, PyObject *args)
+{
+    Py_buffer table, modulus, exponents;
+    Py_ssize_t rows, window, ewidth;
+    int inverses;
+    PyObject *result = NULL;
+    mp_limb_t *work = NULL;
+    Modulus m;
+    if (!PyArg_ParseTuple(args, "y*y*nny*np", &table, &modulus, &rows, &window, &exponents, &ewidth, &inverses))
+        return NULL;
+    if (!load_modulus(&m, &modulus) || window < 1 || window > 16 || rows < 1 || ewidth < 1 ||
+        exponents.len % ewidth != 0 || table.len != rows * ((Py_ssize_t)1 << window) * m.n * 8) {
+        PyErr_SetString(PyExc_ValueError, "powers: table, modulus and exponents do not agree in size");
+        goto done;
+    }
+    mp_size_t n = m.n;
+    Py_ssize_t count = exponents.len / ewidth, field = 8 * (Py_ssize_t)n, per = inverses ? 2 : 1;
+    const unsigned char *es = exponents.buf;
+    for (Py_ssize_t i = 0; i < count; i++) /* an exponent longer than the table would be cut silently */
+        for (Py_ssize_t bit = rows * window; bit < 8 * ewidth; bit++)
+            if ((es[i * ewidth + bit / 8] >> (bit % 8)) & 1) {
+                PyErr_SetString(PyExc_ValueError, "exponent longer than the table");
+                goto done;
+            }
+    result = PyBytes_FromStringAndSize(NULL, per * count * field);
+    work = PyMem_Malloc(sizeof(mp_limb_t) * (size_t)(2 * (count ? count : 1) * n));
+    if (result == NULL || work == NULL) {
+        Py_CLEAR(result);
+        PyErr_NoMemory();
+        goto done;
+    }
+    unsigned char *out = (unsigned char *)PyBytes_AS_STRING(result);
+    const mp_limb_t *tb = table.buf;
+    mp_limb_t *xs = work, *prefix = work + count * n; /* base^r and the running products, Montgomery form */
+    mp_limb_t x[MAX_LIMBS], y[MAX_LIMBS], inv[MAX_LIMBS], t[2 * MAX_LIMBS];
+    int invertible = 1;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < count; i++) {
+        table_power(xs + i * n, tb, rows, window, es + i * ewidth, ewidth, &m, t);
+        from_montgomery(y, xs + i * n, &m, t);
+        store_limbs(out + per * i * field, y, n);
+        if (!inverses)
+            continue;
+        if (i == 0)
+            memcpy(prefix, xs, sizeof(mp_limb_t) * (size_t)n);
+        else
+            montgomery_product(prefix + i * n, prefix + (i - 1) * n, xs + i * n, m.pp, n, m.ninv, t);
+    }
+    if (inverses && count > 0) {
+        /* inv = (prod base^r)^-1 R: the product's normal form, inverted by GMP, back to Montgomery form */
+        mpz_t a, p;
+        mpz_inits(a, p, NULL);
+        from_montgomery(y, prefix + (count - 1) * n, &m, t);
+        mpz_import(a, (size_t)n, -1, sizeof(mp_limb_t), 0, 0, y);
+        mpz_import(p, (size_t)n, -1, sizeof(mp_limb_t), 0, 0, m.pp);
+        invertible = mpz_invert(a, a, p); /* the base is in G: never 0 mod p, so this holds for prime p */
+        memset(inv, 0, sizeof(mp_limb_t) * (size_t)n);
+        if (invertible)
+            mpz_export(inv, NULL, -1, sizeof(mp_limb_t), 0, 0, a);
+        mpz_clears(a, p, NULL);
+        to_montgomery(inv, inv, &m);
+        for (Py_ssize_t i = count - 1; i >= 0; i--) {
+            if (i > 0)
+                montgomery_product(x, inv, prefix + (i - 1) * n, m.pp, n, m.ninv, t); /* base^-r_i */
+            else
+                memcpy(x, inv, sizeof(mp_limb_t) * (size_t)n);
+            from_montgomery(y, x, &m, t);
+            store_limbs(out + (2 * i + 1) * field, y, n);
+            if (i > 0)
+                montgomery_product(inv, inv, xs + i * n, m.pp, n, m.ninv, t);
+        }
+    }
+    Py_END_ALLOW_THREADS
+    if (!invertible) {
+        Py_CLEAR(result);
+        PyErr_SetString(PyExc_ZeroDivisionError, "powers: a power has no inverse (is the modulus prime?)");
+    }
+done:
+    PyMem_Free(work);
+    PyBuffer_Release(&table);
+    PyBuffer_Release(&modulus);
+    PyBuffer_Release(&exponents);
+    return result;
+}
+
 static PyObject *
 built_with(PyObject *self, PyObject *unused)
 {
@@ -377,6 +596,11 @@ static PyMethodDef methods[] = {
      "multiply(residues, factor, modulus, width) -> bytes: each width-byte big-endian residue times factor "
      "mod modulus, in the same layout (factor and modulus packed in width bytes too)."},
     {"built_with", built_with, METH_NOARGS, "The GMP this module runs with, e.g. 'GMP 6.2.1'."},
+    {"fixed_base_table", fixed_base_table, METH_VARARGS,
+     "fixed_base_table(base, modulus, rows, window) -> bytes: base^(d 2^(window i)) in Montgomery form."},
+    {"powers", powers, METH_VARARGS,
+     "powers(table, modulus, rows, window, exponents, exponent_width, inverses) -> bytes: base^r (and base^-r) "
+     "for each little-endian exponent r, as big-endian fields of the modulus's width."},
     {"bind_mpz", bind_mpz, METH_VARARGS,
      "bind_mpz(gmpy2.mpz, mpz(2**64 + 5)) -> bool: whether dec_sums may read mpz objects (layout checked)."},
     {"dec_sums", dec_sums, METH_VARARGS,
