@@ -1,7 +1,8 @@
 """Only the optional C part of encmc; everything else is in pyproject.toml.
 
-The scale arithmetic (encmc_cli/crypto/_rowmath.c) needs a C compiler and GMP's header (Debian: libgmp-dev).
-Where either is missing the build skips it and encmc uses the same arithmetic in Python, slower.
+encmc_cli/crypto/_rowmath.c (the scale products, the fixed-base powers of the encryption randomness and the
+plant side's Dec+) needs a C compiler and GMP's header (Debian: libgmp-dev). Where either is missing the build
+skips it and encmc runs the same arithmetic in Python, slower (`encmc selfcheck` says which one runs).
 """
 
 from setuptools import Extension, setup

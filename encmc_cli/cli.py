@@ -28,7 +28,7 @@ from encmc_cli.archive import _plain, inspect_archive, open_archive
 from encmc_cli.archive import width as archive_width
 from encmc_cli.atomic import check_writable
 from encmc_cli.console import emit_json, err, fail, out, reports_errors, warn
-from encmc_cli.crypto import elgamal, keys, rowproduct
+from encmc_cli.crypto import elgamal, keys, native, rowproduct
 from encmc_cli.crypto.groups import NAMED_GROUPS
 from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.provenance import generate_signing_key, load_signer, load_trusted
@@ -37,7 +37,7 @@ from encmc_cli.export import export_archive, write_table
 from encmc_cli.replay import replay_archive
 from encmc_cli.control.encrypted import LoopOptions
 from encmc_cli.recording import record_session
-from encmc_cli.session import RealtimeClock
+from encmc_cli.session import RealtimeClock, run_saving
 from encmc_cli.scenarios import SCENARIOS, get_scenario
 
 app = typer.Typer(
@@ -154,11 +154,13 @@ def selfcheck(
     # Each product errs by at most (0.5 + shift) units of 1/γ in each factor; 11 terms of |Φ|<=50, |ξ|<=10.
     tolerance = 11 * (50 + 10) * (0.5 + 256) / gain
     scale_ok = _scale_arithmetic_agrees(sk.public, trials)
-    ok = worst <= tolerance and scale_ok
+    loop_ok = _loop_arithmetic_agrees(sk)
+    ok = worst <= tolerance and scale_ok and loop_ok
     result = {"fingerprint": sk.public.fingerprint, "bits": sk.public.group.bits, "trials": trials,
               "max_error": worst, "tolerance": tolerance, "ok": ok,
               "ms_per_trial": round(1e3 * seconds / trials, 2),
-              "scale_arithmetic": rowproduct.arithmetic(), "scale_arithmetic_ok": scale_ok}
+              "scale_arithmetic": rowproduct.arithmetic(), "scale_arithmetic_ok": scale_ok,
+              "loop_arithmetic": native.loop_arithmetic(), "loop_arithmetic_ok": loop_ok}
     if as_json:
         emit_json(result)
     else:
@@ -169,11 +171,26 @@ def selfcheck(
                         for n in ("bits", "trials", "max_error", "tolerance", "ms_per_trial", "ok")))
         out.print(table)
         out.print(f"scale arithmetic: {result['scale_arithmetic']}, {'agrees' if scale_ok else 'DISAGREES'} with gmpy2")
+        out.print(f"loop arithmetic: {result['loop_arithmetic']}, "
+                  f"{'agrees' if loop_ok else 'DISAGREES'} with the reference path")
+    if not loop_ok:
+        raise fail("the encrypted loop's fast path disagrees with the reference path for this key",
+                   "reinstall encmc (the C extension is broken), or record with the reference path")
     if not scale_ok:
         raise fail("the scale arithmetic disagrees with gmpy2 for this key's modulus",
                    "reinstall encmc (the C extension is broken); do not scale archives with this installation")
     if not ok:
         raise fail(f"Dec+ erred by {worst:.3g} > {tolerance:.3g}", "the key or the installation is broken")
+
+
+def _loop_arithmetic_agrees(sk: keys.SecretKey) -> bool:
+    """A few steps of the contact session, fast path (C where built) against the reference path: bit for bit."""
+    scenario = get_scenario("contact")
+    scenario = scenario.override({"duration": 8 * scenario.Ts})
+    fast = run_saving(scenario, sk, options=LoopOptions(worker=False))
+    reference = run_saving(scenario, sk, options=LoopOptions(fast=False))
+    return all(np.array_equal(fast[name], reference[name])
+               for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"))
 
 
 def _scale_arithmetic_agrees(pk: keys.PublicKey, trials: int) -> bool:

@@ -17,10 +17,11 @@ always exactly Dec.
 from __future__ import annotations
 
 import math
-import multiprocessing
-import queue as queue_module
+import pickle
+import select
 from collections import deque
 from functools import lru_cache
+from multiprocessing.connection import Connection
 
 import gmpy2
 from gmpy2 import mpz
@@ -135,18 +136,28 @@ def _triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: in
     return list(zip(g_table.powers(rs), h[0::2], h[1::2]))
 
 
-def _produce(pk: PublicKey, window: int | None, queue: "multiprocessing.Queue", batch: int) -> None:
-    """Worker process: keep the queue full of randomness triples until the parent goes away."""
+def _produce(pk: PublicKey, window: int | None, conn: Connection, batch: int) -> None:
+    """Worker process: keep the pipe full of randomness triples until the parent goes away."""
     tables = fixed_base_tables(pk, window)
-    while workers.parent_alive():  # flat ints pickle and unpickle faster than tuples of mpz
-        triples = [int(x) for t in _triples(pk, tables, batch) for x in t]
-        while workers.parent_alive():
-            try:
-                queue.put(triples, timeout=workers.POLL)
-                break
-            except queue_module.Full:
-                continue
-    queue.cancel_join_thread()  # nobody will read what is still buffered
+    try:
+        while workers.parent_alive():  # flat ints pickle and unpickle faster than tuples of mpz
+            payload = pickle.dumps([int(x) for t in _triples(pk, tables, batch) for x in t], pickle.HIGHEST_PROTOCOL)
+            while workers.parent_alive():
+                if select.select([], [conn], [], workers.POLL)[1]:  # room in the pipe (else check the parent)
+                    conn.send_bytes(payload)
+                    break
+    except (BrokenPipeError, ConnectionResetError):  # the parent closed its end: nobody wants more
+        pass
+
+
+def _widen(conn: Connection, size: int = 1 << 20) -> None:
+    """Let the pipe hold ``size`` bytes (Linux; the default 64 KiB is two batches at 2048 bits), if allowed."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(conn.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), size)
+    except (ImportError, OSError):
+        pass
 
 
 class Encryptor:
@@ -155,27 +166,31 @@ class Encryptor:
     With ``worker=True`` a child process (the second core) computes triples ahead while this process runs the
     loop; whenever it falls behind, triples are computed here, so the worker only ever adds throughput. The
     triples are plant-side secrets (h^r masks a plaintext): they stay on this machine, in a pipe between the
-    two processes of the plant side.
+    two processes of the plant side. A bare pipe, not a multiprocessing.Queue: taking a batch from the queue
+    cost 140 µs on average in the 128-bit loop (its locks, and a feeder thread that is often not scheduled when
+    the loop asks), some 15 % of the step.
     """
 
-    BATCH = 32
+    BATCH = 64  # triples per message: fewer system calls per step (measured: 32 cost ~10 % at 128 bits)
 
     def __init__(self, pk: PublicKey, window: int | None = None, worker: bool = False) -> None:
         self.pk = pk
         self._tables = fixed_base_tables(pk, window)
         self._pool: deque[tuple[mpz, mpz, mpz]] = deque()
-        self._queue = None
+        self._conn: Connection | None = None
         self._process = None
         if worker:
-            self._queue = workers.context().Queue(maxsize=64)
-            self._process = workers.start(_produce, (pk, window, self._queue, self.BATCH))
+            self._conn, writer = workers.context().Pipe(duplex=False)
+            _widen(writer)
+            self._process = workers.start(_produce, (pk, window, writer, self.BATCH))
+            writer.close()  # the worker's copy is the one that writes
 
     def close(self) -> None:
         """Stop the worker process, if any."""
         if self._process is not None:
             workers.stop(self._process)
-            self._queue.close()
-            self._process = self._queue = None
+            self._conn.close()
+            self._process = self._conn = None
 
     def __del__(self) -> None:
         try:
@@ -184,17 +199,18 @@ class Encryptor:
             pass
 
     def _drain(self, need: int) -> None:
-        """Take the worker's batches until the pool holds ``need`` triples (or the queue is empty); no more,
-        because converting a full queue (2048 triples) at once would stall the step that happens to do it."""
-        if self._queue is None:
+        """Take the worker's batches until the pool holds ``need`` triples (or the pipe is empty); no more,
+        because converting a full pipe (thousands of triples) at once would stall the step that happens to do it.
+        A worker that died leaves this side computing every triple itself, nothing worse."""
+        conn = self._conn
+        if conn is None:
             return
-        while len(self._pool) < need:
-            try:
-                batch = self._queue.get_nowait()
-            except queue_module.Empty:
-                return
-            flat = list(map(mpz, batch))
-            self._pool.extend(zip(flat[0::3], flat[1::3], flat[2::3]))
+        try:
+            while len(self._pool) < need and conn.poll():
+                flat = list(map(mpz, pickle.loads(conn.recv_bytes())))
+                self._pool.extend(zip(flat[0::3], flat[1::3], flat[2::3]))
+        except (EOFError, OSError):
+            self.close()
 
     def refill(self, target: int) -> int:
         """Fill the pool up to ``target`` triples (call it when there is time to spare); returns the pool size."""

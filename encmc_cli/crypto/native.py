@@ -15,3 +15,11 @@ except ImportError:  # pragma: no cover - depends on the machine that installed 
     rowmath = None
 
 reads_mpz: bool = bool(rowmath is not None and rowmath.bind_mpz(mpz, mpz(2**64 + 5)))
+
+
+def loop_arithmetic() -> str:
+    """Which implementation the encrypted loop's plant side uses, for ``encmc selfcheck`` and the benchmarks."""
+    if rowmath is None:
+        return "Python (C extension not built)"
+    dec = "Dec+ in C" if reads_mpz else "Dec+ in Python (gmpy2's mpz layout not recognised)"
+    return f"C extension ({rowmath.built_with()}): fixed-base powers, {dec}"
