@@ -166,12 +166,13 @@ class Encryptor:
     With ``worker=True`` a child process (the second core) computes triples ahead while this process runs the
     loop; whenever it falls behind, triples are computed here, so the worker only ever adds throughput. The
     triples are plant-side secrets (h^r masks a plaintext): they stay on this machine, in a pipe between the
-    two processes of the plant side. A bare pipe, not a multiprocessing.Queue: taking a batch from the queue
-    cost 140 µs on average in the 128-bit loop (its locks, and a feeder thread that is often not scheduled when
-    the loop asks), some 15 % of the step.
+    two processes of the plant side. A bare pipe (widened where Linux allows) rather than a multiprocessing.Queue:
+    the queue's feeder thread often had not written what the worker had made, so the loop found it empty (32 of
+    64 buffered batches reached it in one test). Taking a batch still costs about 40 µs at 128 bits, half of it
+    system calls, hence batches of 64 triples (measured: 32 made the 128-bit step ~10 % slower).
     """
 
-    BATCH = 64  # triples per message: fewer system calls per step (measured: 32 cost ~10 % at 128 bits)
+    BATCH = 64
 
     def __init__(self, pk: PublicKey, window: int | None = None, worker: bool = False) -> None:
         self.pk = pk
