@@ -232,10 +232,11 @@ def main() -> None:
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results.json"))
     args = parser.parse_args()
     quick = args.quick
+    from encmc_cli.crypto.native import loop_arithmetic
     from encmc_cli.crypto.rowproduct import arithmetic
 
     results: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
-                                 "scale_arithmetic": arithmetic()}}
+                                 "scale_arithmetic": arithmetic(), "loop_arithmetic": loop_arithmetic()}}
     with tempfile.TemporaryDirectory(dir=ROOT / "benchmarks") as tmp:
         work = Path(tmp)
         results["controller_step"] = [
