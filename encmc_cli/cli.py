@@ -307,12 +307,17 @@ def _write_figure(panels: Callable[[ModuleType], list], title: str, path: Path, 
 SPARSE_HELP = "Skip Φ's zero entries (2.5x faster; reveals Φ's zero pattern to the controller side)."
 
 
-def _loop_options(sparse: bool, shared_plant: bool, realtime: bool) -> LoopOptions:
+#: Below this sampling period a real-time loop keeps the randomness worker. Above it the idle part of each period
+#: prepares the randomness and a worker would only compete with the loop for the cores (2048 bits, 50 Hz: no
+#: deadline missed without it, 1 period late in 3 runs with it); at 500 Hz every period ran late without it.
+REALTIME_WORKER_BELOW = 0.010
+
+
+def _loop_options(sparse: bool, shared_plant: bool, realtime: bool, Ts: float) -> LoopOptions:
     if sparse:
         warn("--sparse: the controller side learns the zero pattern of Φ (which entries are 0: the controller's structure)")
-    # On the wall clock the idle part of each period prepares the randomness; a worker process would only
-    # compete with the loop for the cores (measured: occasional stalls of tens of ms).
-    return LoopOptions(sparse=sparse, shared_plant=shared_plant, worker=False if realtime else None)
+    worker = False if realtime and Ts >= REALTIME_WORKER_BELOW else None
+    return LoopOptions(sparse=sparse, shared_plant=shared_plant, worker=worker)
 
 
 def _realtime_rows(result: dict) -> list[tuple[str, str]]:
@@ -352,7 +357,7 @@ def record(
     """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
     chosen = _scenario(scenario, duration, seed, overrides)
     sk = _load_secret(key, passphrase_file)
-    options = _loop_options(sparse, not separate_plants, realtime)
+    options = _loop_options(sparse, not separate_plants, realtime, chosen.Ts)
     signer = load_signer(sign_key) if sign_key is not None else None
     target = out_file or _default_archive(chosen.name)
     check_writable(target, force)
@@ -555,7 +560,6 @@ def replay(
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
     sk = _load_secret(key, passphrase_file)
-    options = _loop_options(sparse, True, realtime)
     if out_file is not None:
         if out_file.suffix.lower() not in (".csv", ".npz"):
             raise EncmcError(f"cannot write the result to '{out_file.name}'", "name it .csv or .npz")
@@ -564,6 +568,7 @@ def replay(
     with open_archive(file, content=False) as archive:
         chosen = get_scenario(scenario or str(archive.session["scenario"]))
         chosen = chosen.override({"duration": archive.steps * chosen.Ts, **_parse_overrides(overrides)})
+        options = _loop_options(sparse, True, realtime, chosen.Ts)
         with _progress("replaying") as progress:
             task = progress.add_task("replay", total=archive.steps)
             clock = RealtimeClock(chosen.Ts) if realtime else None

@@ -10,6 +10,7 @@ how well the motion was reproduced.
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -73,20 +74,35 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                          f"{params.Ts} s", "replay with the controller the motion was recorded with")
     plant = PlantSide(secret_key, scenario.gains.xi, scenario.bounds.own(params), options)
     follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment))
-    if clock is not None and plant.encrypted:
-        clock.idle = lambda: plant.refill(options.pool)
     archive_slot = plant.hints.new_slot()
+    p, s = secret_key.public.group.p, secret_key.s
+    pending: deque = deque()  # the current block's c1 still without their c1^-s, in step order
+
+    def prepare_hints(limit: int | None = None) -> None:
+        """c1^-s of the next ``limit`` (or all) pending archive ciphertexts: the plant side's privilege (it holds
+        s), so that Dec+ needs no exponentiation in the step. Ahead of each block, counted in the total, not in
+        the step; on the wall clock, two at a time in each period's idle time, because a whole block's at once
+        (about 0.5 s per 1024 steps at 2048 bits) would stall the loop for many periods."""
+        n = len(pending) if limit is None else min(limit, len(pending))
+        if n:
+            c1 = [pending.popleft() for _ in range(n)]
+            plant.hints.add(archive_slot, c1, batch_invert([gmpy2.powmod(c, s, p) for c in c1], p))
+
+    if clock is not None and plant.encrypted:
+        def idle() -> None:
+            plant.refill(min(plant.pooled + 4, options.pool))
+            prepare_hints(2)
+        clock.idle = idle
     try:
         ctrl = ControllerSide(*plant.parameters(d.controller_matrix(params), scenario.gains.phi))
         for start, block in archive.stream(check_members=True):
             loaded = [archive.cipher_array(name, *block[name]) for name in ("theta", "tau_ext")]
             if options.fast:
-                # The archive's c1^-s, ahead of the steps that use them (the plant side's privilege: it holds s);
-                # its Dec+ then needs no exponentiation per step. Counted in the total, not in the step.
-                c1 = [c for arr in loaded for c in arr.c1]
-                plant.hints.put(archive_slot, c1, batch_invert(
-                    [gmpy2.powmod(c, secret_key.s, secret_key.public.group.p) for c in c1],
-                    secret_key.public.group.p))
+                plant.hints.put(archive_slot, [], [])  # the last block's hints are of no further use
+                pending.clear()
+                pending.extend(c for pair in zip(loaded[0].c1, loaded[1].c1) for c in pair)
+                if clock is None:
+                    prepare_hints()
             for j in range(len(loaded[0].c1)):
                 if clock is not None:
                     clock.wait(start + j)

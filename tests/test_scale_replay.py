@@ -243,3 +243,20 @@ def test_demo_quick_writes_the_four_figures(tmp_path: Path) -> None:
     assert (tmp_path / "d" / "demo.key").stat().st_mode & 0o077 == 0
     again = run_encmc("demo", "--quick", "--bits", "128", "--out", str(tmp_path / "d"))
     assert_one_line_error(again, "already exists", "--force")
+
+
+def test_realtime_replay_of_several_blocks_equals_the_batch_replay(tmp_path: Path, sk128) -> None:
+    """On the wall clock the archive's hints are prepared two at a time in idle time, block after block (at
+    once they stalled the loop at every block boundary); the follower's motion is still bit for bit the batch
+    replay's, which prepares each block's hints ahead."""
+    from encmc_cli.session import RealtimeClock
+
+    scenario = get_scenario("free").override({"controller.Ts": 0.002, "duration": 2.2})  # 1100 steps: 2 blocks
+    record_session(scenario, sk128, tmp_path / "m.h5")
+    with open_archive(tmp_path / "m.h5") as archive:
+        assert archive.steps == 1100
+        batch = replay_archive(scenario, sk128, archive)
+        clock = RealtimeClock(scenario.Ts)
+        realtime = replay_archive(scenario, sk128, archive, clock=clock)
+    assert len(clock.latencies) == 1100
+    assert np.array_equal(realtime.theta_f, batch.theta_f) and np.array_equal(realtime.tau_hat_f, batch.tau_hat_f)

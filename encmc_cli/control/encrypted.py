@@ -85,6 +85,10 @@ class HintBook:
     def put(self, slot: int, c1: list[mpz], hints: list[mpz]) -> None:
         self._slots[slot] = dict(zip(c1, hints))
 
+    def add(self, slot: int, c1: list[mpz], hints: list[mpz]) -> None:
+        """Add to a slot (hints prepared a few at a time, as a real-time replay does in idle time)."""
+        self._slots[slot].update(zip(c1, hints))
+
     def get(self, c1: mpz) -> mpz | None:
         for slot in self._slots:
             hint = slot.get(c1)
@@ -127,6 +131,11 @@ class PlantSide:
     def refill(self, target: int) -> int:
         """Prepare randomness for later steps (idle time); returns the pool size."""
         return self._encryptor.refill(target) if self._encryptor else 0
+
+    @property
+    def pooled(self) -> int:
+        """Randomness triples ready for later steps."""
+        return self._encryptor.pooled if self._encryptor else 0
 
     def _encrypt(self, values: np.ndarray, gains: np.ndarray, bound: np.ndarray,
                  bits: np.ndarray) -> tuple[CipherArray, list]:
