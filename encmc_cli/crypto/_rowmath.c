@@ -1,10 +1,11 @@
-/* Two loops of encmc in C: the scale arithmetic, packed big-endian residues times one factor mod p (see
- * rowproduct.py), and the plant side's Dec+ row sums from decryption hints (see control/encrypted.py).
+/* The hot loops of encmc in C: the scale arithmetic, packed big-endian residues times one factor mod p (see
+ * rowproduct.py); the fixed-base powers of the encryption randomness (see crypto/fastpath.py); and the plant
+ * side's Dec+ row sums from decryption hints (see control/encrypted.py).
  *
  * Why by hand: gmpy2 offers no operation over many residues at once, so in Python every product pays for
- * two conversions and an interpreter round trip (about 2.7 us per product at 2048 bits). Here the arithmetic
- * is GMP's on private buffers; it never touches a gmpy2 object, so it does not matter that gmpy2's wheel
- * carries its own copy of GMP.
+ * conversions and an interpreter round trip (about 2.7 us per product at 2048 bits). Here the arithmetic is
+ * GMP's on private buffers. No GMP function is ever called on a gmpy2 object (Dec+ only reads their limbs,
+ * see there), so it does not matter that gmpy2's wheel carries its own copy of GMP.
  *
  * One modulus and one factor serve millions of products, so when the fields are whole 64-bit words the
  * reduction is Montgomery's (REDC, from GMP's public mpn_mul_n / mpn_addmul_1 / mpn_add_n): the factor is
