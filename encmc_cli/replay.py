@@ -98,7 +98,7 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         for start, block in archive.stream(check_members=True):
             loaded = [archive.cipher_array(name, *block[name]) for name in ("theta", "tau_ext")]
             if options.fast:
-                plant.hints.put(archive_slot, [], [])  # the last block's hints are of no further use
+                plant.hints.clear(archive_slot)  # the last block's hints are of no further use
                 pending.clear()
                 pending.extend(c for pair in zip(loaded[0].c1, loaded[1].c1) for c in pair)
                 if clock is None:

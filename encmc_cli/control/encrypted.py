@@ -85,6 +85,9 @@ class HintBook:
     def put(self, slot: int, c1: list[mpz], hints: list[mpz]) -> None:
         self._slots[slot] = dict(zip(c1, hints))
 
+    def clear(self, slot: int) -> None:
+        self._slots[slot] = {}
+
     def add(self, slot: int, c1: list[mpz], hints: list[mpz]) -> None:
         """Add to a slot (hints prepared a few at a time, as a real-time replay does in idle time)."""
         self._slots[slot].update(zip(c1, hints))
@@ -161,7 +164,7 @@ class PlantSide:
         self._by_entry = gatherer(self._cols)  # a per-column list, spread out to one item per entry
         self._row_sums = RowSums(self.rows, self._n_rows)
         self._first_entry = [-1] * phi.shape[1]  # each column's first entry (-1: no entry in it)
-        for e, j in reversed(list(enumerate(self.cols.tolist()))):
+        for e, j in reversed(list(enumerate(self._cols))):
             self._first_entry[j] = e
         values = phi[self.rows, self.cols]
         if self._secret_key is None:
@@ -227,25 +230,27 @@ class PlantSide:
 
         Whole-list passes and C-level gathers rather than one loop with branches: at 128 bits the interpreter,
         not the arithmetic, is most of the cost."""
-        p, s = products.group.p, self._secret_key.s
-        powmod, invert = gmpy2.powmod, gmpy2.invert
+        p = products.group.p
         c1, c2 = products.c1, products.c2
         expected = [a * g % p for a, g in zip(c1, self._phi_g_inv)]  # c1 of Enc(ξ_col(e)) if e is untouched
         column_c1 = [expected[e] if e >= 0 else None for e in self._first_entry]
         column_y = self._column_hints(column_c1, p)
         # one reduction for two products: b h y is at most 3 moduli long, and one long division beats two short
         out = [b * h * y % p for b, h, y in zip(c2, self._phi_h_inv, self._by_entry(column_y))]
-        if expected != self._by_entry(column_c1):  # one comparison of whole lists in the usual case
-            reference = self._by_entry(column_c1)
+        reference = self._by_entry(column_c1)
+        if expected != reference:  # one comparison of whole lists in the usual case
             for e in [e for e, (x, r) in enumerate(zip(expected, reference)) if x != r]:
-                out[e] = c2[e] * invert(powmod(c1[e], s, p), p) % p  # re-randomized or tampered: on its own
-                self.full_decryptions += 1
+                out[e] = self._decrypt_one(c1[e], c2[e])  # re-randomized or tampered: on its own
         return out
+
+    def _decrypt_one(self, c1: mpz, c2: mpz) -> mpz:
+        """The reference Dec of one product the hints cannot take, counted."""
+        self.full_decryptions += 1
+        return self._secret_key.decrypt_elements([c1], [c2])[0]
 
     def _native_receive(self, products: CipherArray) -> np.ndarray | None:
         """:meth:`receive` by :class:`NativeDecPlus`: the same check, the same fallbacks, the same ψ."""
-        group = products.group
-        p, q, s = group.p, group.q, self._secret_key.s
+        p, q = products.group.p, products.group.q
         c1, c2, g_inv = products.c1, products.c2, self._phi_g_inv
         column_c1 = [c1[e] * g_inv[e] % p if e >= 0 else None for e in self._first_entry]
         column_y = self._column_hints(column_c1, p)
@@ -255,9 +260,8 @@ class PlantSide:
             return None
         sums, mismatched = out
         for e in mismatched:  # re-randomized or tampered: decrypted on its own, added to its group exactly
-            m = c2[e] * gmpy2.invert(gmpy2.powmod(c1[e], s, p), p) % p
+            m = self._decrypt_one(c1[e], c2[e])
             sums[plan.group_of[e]] += m if m <= q else m - p
-            self.full_decryptions += 1
         return self._row_sums.finish(sums, plan)
 
 

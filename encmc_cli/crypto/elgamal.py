@@ -201,24 +201,25 @@ def _require_secret(sk: object) -> SecretKey:
     return sk
 
 
-def decrypt(sk: SecretKey, ct: CipherArray) -> np.ndarray:
-    """Dec then decode (eq. (2)), each element with its own gain; returns floats of ``ct.shape``."""
+def _elements(sk: SecretKey, ct: CipherArray) -> list:
+    """Dec of every element of ``ct`` (not yet decoded), after checking the key fits."""
     key = _require_secret(sk)
     if ct.group.p != key.public.group.p:
         raise CiphertextError("the ciphertexts belong to another key's group", "use the matching secret key")
-    return decode(key.decrypt_elements(ct.c1, ct.c2), ct.gain, ct.group, ct.shape)
+    return key.decrypt_elements(ct.c1, ct.c2)
+
+
+def decrypt(sk: SecretKey, ct: CipherArray) -> np.ndarray:
+    """Dec then decode (eq. (2)), each element with its own gain; returns floats of ``ct.shape``."""
+    return decode(_elements(sk, ct), ct.gain, ct.group, ct.shape)
 
 
 def dec_plus(sk: SecretKey, products: CipherArray) -> np.ndarray:
     """Dec+ = f+ ∘ Dec (the paper's eq. (10)): decrypt every product, decode it with its own gain and sum each
     row (the last axis). For Enc(Φ) ⊗ Enc(ξ) this is Φ ξ, whatever gains the columns of ξ carry."""
-    key = _require_secret(sk)
-    if products.group.p != key.public.group.p:
-        raise CiphertextError("the ciphertexts belong to another key's group", "use the matching secret key")
     if not products.shape:
         raise ValueError("Dec+ sums rows: give it an array of at least one dimension")
     *lead, n = products.shape
     rows = np.repeat(np.arange(math.prod(lead)), n)
-    psi = RowSums(rows, math.prod(lead))(key.decrypt_elements(products.c1, products.c2), products.gain,
-                                         products.group)
+    psi = RowSums(rows, math.prod(lead))(_elements(sk, products), products.gain, products.group)
     return psi.reshape(lead)

@@ -127,11 +127,10 @@ def fixed_base_tables(pk: PublicKey, window: int | None = None) -> tuple[FixedBa
             FixedBaseTable(pk.h, p, pk.exponent_bits, window))
 
 
-def _triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: int,
-             exponents: list[int] | None = None) -> list[tuple[mpz, mpz, mpz]]:
-    """n fresh (g^r, h^r, h^-r) for independent random r (or for the given ``exponents``, in tests)."""
+def _triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: int) -> list[tuple[mpz, mpz, mpz]]:
+    """n fresh (g^r, h^r, h^-r) for independent random r."""
     g_table, h_table = tables
-    rs = exponents if exponents is not None else [pk.random_exponent() for _ in range(n)]
+    rs = [pk.random_exponent() for _ in range(n)]
     h = h_table.powers(rs, inverses=True)
     return list(zip(g_table.powers(rs), h[0::2], h[1::2]))
 
