@@ -19,7 +19,7 @@ import gmpy2
 import numpy as np
 
 from encmc_cli import interrupts
-from encmc_cli.archive import Archive
+from encmc_cli.archive import CHUNK_ROWS, Archive
 from encmc_cli.control import design as d
 from encmc_cli.control.encrypted import ControllerSide, LoopOptions, PlantSide
 from encmc_cli.control.plant import ExternalTorque
@@ -30,6 +30,11 @@ from encmc_cli.errors import EncmcError
 from encmc_cli.export import decrypt_signals, require_matching_key
 from encmc_cli.scenarios import Scenario
 from encmc_cli.session import ArmSide, RealtimeClock
+
+
+#: Archive rows read at a time on the wall clock: reading and checking a block happens between two periods, and
+#: 64 rows take ~4 ms at 2048 bits (1024 rows took ~60 ms: three periods late at 50 Hz, at every block).
+REALTIME_BLOCK_ROWS = 64
 
 
 @dataclass
@@ -95,7 +100,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         clock.idle = idle
     try:
         ctrl = ControllerSide(*plant.parameters(d.controller_matrix(params), scenario.gains.phi))
-        for start, block in archive.stream(check_members=True):
+        rows = REALTIME_BLOCK_ROWS if clock is not None else CHUNK_ROWS
+        for start, block in archive.stream(rows, check_members=True):
             loaded = [archive.cipher_array(name, *block[name]) for name in ("theta", "tau_ext")]
             if options.fast:
                 plant.hints.clear(archive_slot)  # the last block's hints are of no further use
