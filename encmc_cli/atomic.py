@@ -4,12 +4,19 @@ Output goes to a temporary file in the target's own folder (same file system, so
 and is moved into place only after it has been written, flushed and synced. Without ``force`` the move refuses to
 replace an existing file (a hard link, which fails if the name exists, then unlinking the temporary name), so no
 existing file is ever lost to a race either.
+
+A writer that is killed outright (SIGKILL, the OOM killer, a power cut) cannot delete its temporary file. The
+name therefore carries the host and the writer's process id, ``.NAME.HOST.PID.XXXX.tmp``, and the next write of
+NAME removes those of this host whose process is gone: never another writer's that is still at work, never a
+file encmc did not name so.
 """
 
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
+import socket
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -31,12 +38,46 @@ def check_writable(final: Path, force: bool) -> None:
         raise EncmcError(f"folder {final.parent} is not writable", "choose another output path")
 
 
+def _host() -> str:
+    """This host's name as it may appear in a file name (no dots or separators)."""
+    return "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname()) or "host"
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs (a zombie, killed but not yet reaped by its parent, does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process, but alive
+        return True
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as stat:
+            return stat.read().rsplit(b")", 1)[-1].split()[0] != b"Z"
+    except (OSError, IndexError):  # no /proc (not Linux): trust the signal test
+        return True
+
+
+def leftovers(final: Path) -> list[Path]:
+    """Temporary files of ``final`` left by writers on this host that no longer run."""
+    prefix = f".{final.name}.{_host()}."
+    found = []
+    for path in final.parent.glob(glob.escape(prefix) + "*.tmp"):
+        pid = path.name[len(prefix):].split(".", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+            found.append(path)
+    return found
+
+
 @contextlib.contextmanager
 def atomic_output(final: str | os.PathLike[str], force: bool = False, mode: int = 0o644) -> Iterator[Path]:
     """Yield a temporary path beside ``final``; on normal exit move it to ``final``, on any exception delete it."""
     final = Path(final)
     check_writable(final, force)
-    fd, name = tempfile.mkstemp(dir=final.parent, prefix=f".{final.name}.", suffix=".tmp")
+    for stale in leftovers(final):
+        with contextlib.suppress(FileNotFoundError):  # another writer may be sweeping too
+            stale.unlink()
+    fd, name = tempfile.mkstemp(dir=final.parent, prefix=f".{final.name}.{_host()}.{os.getpid()}.", suffix=".tmp")
     tmp = Path(name)
     try:
         os.fchmod(fd, mode)

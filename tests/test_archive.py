@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
+import sys
 import tracemalloc
 from pathlib import Path
 
@@ -203,3 +206,48 @@ def test_writer_memory_does_not_grow_with_length(tmp_path: Path, sk128) -> None:
     assert large < 1.5 * small + 2**20, (small, large)
     with A.open_archive(tmp_path / "big100000.h5") as archive:
         assert archive.steps == 100_000
+
+
+def test_the_next_write_removes_what_a_killed_writer_left_and_nothing_else(tmp_path: Path) -> None:
+    """A writer killed outright leaves .NAME.HOST.PID.XXXX.tmp; the next write of NAME removes it once that
+    process is gone, and leaves alone a live writer's file, another host's, another target's and any name it
+    did not make."""
+    from encmc_cli import atomic
+
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()  # its pid no longer runs
+    host = atomic._host()
+    stale = tmp_path / f".out.bin.{host}.{gone.pid}.k3j2.tmp"
+    kept = [tmp_path / f".out.bin.{host}.{os.getppid()}.a1b2.tmp",  # a writer still at work
+            tmp_path / f".out.bin.otherhost.{gone.pid}.c3d4.tmp",  # we cannot see that host's processes
+            tmp_path / f".other.bin.{host}.{gone.pid}.e5f6.tmp",  # another target's
+            tmp_path / ".out.bin.x7y8z9.tmp"]  # no host and pid: not ours to judge
+    for path in (stale, *kept):
+        path.write_bytes(b"half-written")
+    assert atomic.leftovers(tmp_path / "out.bin") == [stale]
+    with atomic.atomic_output(tmp_path / "out.bin") as tmp:
+        assert tmp.name.startswith(f".out.bin.{host}.{os.getpid()}.")
+        tmp.write_bytes(b"complete")
+    assert (tmp_path / "out.bin").read_bytes() == b"complete"
+    assert not stale.exists() and all(p.read_bytes() == b"half-written" for p in kept)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="zombies are told apart through /proc")
+def test_a_killed_writer_not_yet_reaped_counts_as_gone() -> None:
+    """A writer killed by SIGKILL stays a zombie until its parent reaps it; its temporary file is still stale."""
+    import signal
+    import time
+
+    from encmc_cli import atomic
+
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert atomic._alive(child.pid)
+        child.send_signal(signal.SIGKILL)
+        deadline = time.monotonic() + 10
+        while atomic._alive(child.pid) and time.monotonic() < deadline:  # not reaped: a zombie
+            time.sleep(0.01)
+        assert not atomic._alive(child.pid)
+    finally:
+        child.kill()
+        child.wait()

@@ -126,9 +126,13 @@ def test_record_killed_never_leaves_a_half_archive(lab: Path) -> None:
     def check() -> None:
         assert not target.exists() or _valid(target)
 
-    outcome = _kill_campaign(["record", "--key", "k.key", "--duration", "15", "--out", "rec.h5", "--force"], lab,
-                             check, seed=1)
+    args = ["record", "--key", "k.key", "--duration", "15", "--out", "rec.h5", "--force"]
+    outcome = _kill_campaign(args, lab, check, seed=1)
     assert outcome["killed"] >= KILLS // 2, outcome
+    # the killed runs' temporary files are swept by the next run that writes rec.h5
+    assert subprocess.run([str(Path(sys.executable).with_name("encmc")), *args], cwd=lab, capture_output=True,
+                          timeout=120).returncode == 0
+    assert not [p for p in lab.iterdir() if p.name.startswith(".rec.h5.")]
 
 
 def test_scale_killed_never_alters_the_source(lab: Path) -> None:
