@@ -114,7 +114,7 @@ def _attrs_json(obj: h5py.HLObject, skip: tuple[str, ...] = ()) -> str:
 def _dataset_digest(ds: h5py.Dataset, chunk_rows: int = CHUNK_ROWS) -> str:
     digest = hashlib.sha256()
     for start in range(0, ds.shape[0], chunk_rows):
-        digest.update(np.ascontiguousarray(ds[start : start + chunk_rows]).tobytes())
+        digest.update(np.ascontiguousarray(ds[start : start + chunk_rows]))  # hashlib reads the buffer: no copy
     return digest.hexdigest()
 
 
@@ -207,7 +207,7 @@ def write_archive(
                     ds = datasets[name]
                     ds.resize(written + take, axis=0)
                     ds[written : written + take] = block[:take]
-                    hashers[name].update(np.ascontiguousarray(block[:take]).tobytes())
+                    hashers[name].update(np.ascontiguousarray(block[:take]))
                     pending[name] = [block[take:]] if take < len(block) else []
                 written += take
                 return written
@@ -405,7 +405,7 @@ class Archive:
             block: Rows = {}
             for name, ds in datasets.items():
                 rows = self._read(ds, start, start + chunk_rows, name)
-                hashers[name].update(np.ascontiguousarray(rows).tobytes())
+                hashers[name].update(np.ascontiguousarray(rows))
                 if raw:
                     block[name] = rows
                     continue
@@ -481,7 +481,7 @@ class Archive:
                 ds = self._f[f"signals/{name}/ciphertext"]
                 digest = hashlib.sha256()
                 for start in range(0, ds.shape[0], CHUNK_ROWS):
-                    digest.update(np.ascontiguousarray(self._read(ds, start, start + CHUNK_ROWS, name)).tobytes())
+                    digest.update(np.ascontiguousarray(self._read(ds, start, start + CHUNK_ROWS, name)))
                 hashes.append(digest.hexdigest())
             return verify_history(self._f["history"], hashes, trusted)
 
