@@ -186,3 +186,14 @@ def test_scenarios_are_data() -> None:
     for bad in (0.0, -1.0, float("nan"), 1e9):
         with pytest.raises(EncmcError, match="duration"):
             scenario.override({"duration": bad})
+
+
+def test_real_time_keeps_the_randomness_worker_only_for_short_periods() -> None:
+    """On the wall clock a 20-ms period prepares its randomness in idle time (no worker); a 2-ms period has no
+    idle time for it, so the worker runs there, as it does off the clock whenever there is a second core."""
+    from encmc_cli.cli import REALTIME_WORKER_BELOW, _loop_options
+
+    assert _loop_options(False, True, True, 0.02).worker is False
+    assert _loop_options(False, True, True, 0.002).worker is None
+    assert _loop_options(False, True, False, 0.02).worker is None
+    assert 0.002 < REALTIME_WORKER_BELOW <= 0.02

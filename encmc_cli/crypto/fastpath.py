@@ -150,7 +150,7 @@ def _produce(pk: PublicKey, window: int | None, conn: Connection, batch: int) ->
 
 
 def _widen(conn: Connection, size: int = 1 << 20) -> None:
-    """Let the pipe hold ``size`` bytes (Linux; the default 64 KiB is two batches at 2048 bits), if allowed."""
+    """Let the pipe hold ``size`` bytes (Linux; the default 64 KiB holds one batch at 2048 bits), if allowed."""
     try:
         import fcntl
 
