@@ -95,7 +95,7 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
 
     if clock is not None and plant.encrypted:
         def idle() -> None:
-            plant.refill(min(plant.pooled + 4, options.pool))
+            plant.top_up(options.pool)
             prepare_hints(2)
         clock.idle = idle
     try:

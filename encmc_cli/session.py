@@ -129,7 +129,7 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
     follower = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
                        ExternalTorque(environment=scenario.environment))
     if clock is not None and encryptor is not None:
-        clock.idle = lambda: encryptor.refill(min(encryptor.pooled + 4, options.pool))
+        clock.idle = lambda: encryptor.top_up(options.pool)
     try:
         yield from _saving_loop(scenario, leader, follower, clock)
     finally:

@@ -99,6 +99,12 @@ def test_encryptor_ciphertexts_and_hints(sk, worker: bool) -> None:
     assert enc._process is None
 
 
+def test_top_up_adds_a_few_triples_at_a_time_up_to_its_target(sk128) -> None:
+    """Idle-time work must stay short: four triples a call at most, never beyond the target."""
+    enc = Encryptor(sk128.public, worker=False)
+    assert [enc.top_up(6) for _ in range(3)] == [4, 6, 6]
+
+
 def _loop_pair(sk, options: LoopOptions, hints: HintBook | None = None):
     plant = PlantSide(sk, 1e6, BOUNDS, options, hints)
     ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))

@@ -131,14 +131,9 @@ class PlantSide:
         if self._encryptor is not None and self._own_encryptor:
             self._encryptor.close()
 
-    def refill(self, target: int) -> int:
-        """Prepare randomness for later steps (idle time); returns the pool size."""
-        return self._encryptor.refill(target) if self._encryptor else 0
-
-    @property
-    def pooled(self) -> int:
-        """Randomness triples ready for later steps."""
-        return self._encryptor.pooled if self._encryptor else 0
+    def top_up(self, target: int) -> int:
+        """Prepare a little randomness for later steps (idle time, see Encryptor.top_up); returns the pool size."""
+        return self._encryptor.top_up(target) if self._encryptor else 0
 
     def _encrypt(self, values: np.ndarray, gains: np.ndarray, bound: np.ndarray,
                  bits: np.ndarray) -> tuple[CipherArray, list]:

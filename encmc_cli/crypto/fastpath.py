@@ -220,9 +220,10 @@ class Encryptor:
             self._pool.extend(_triples(self.pk, self._tables, missing))
         return len(self._pool)
 
-    @property
-    def pooled(self) -> int:
-        return len(self._pool)
+    def top_up(self, target: int, step: int = 4) -> int:
+        """Idle-time work on the wall clock: at most ``step`` more triples, never beyond ``target``, so that one
+        call stays short next to a period; returns the pool size."""
+        return self.refill(min(len(self._pool) + step, target))
 
     def encrypt_elements(self, elements: list[mpz]) -> tuple[list[mpz], list[mpz], list[mpz]]:
         """(c1, c2, hints) with c1 = g^r, c2 = m h^r and hint h^-r = c1^-s for each element; each triple is
