@@ -18,13 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from encmc_cli import archive as A
-from encmc_cli.control import design
-from encmc_cli.control.encrypted import ControllerSide, HintBook, LoopOptions, PlantSide
-from encmc_cli.crypto import elgamal, keys
-from encmc_cli.replay import replay_archive
-from encmc_cli.scenarios import get_scenario
-from encmc_cli.session import run_saving
+from encmc_cli.crypto import elgamal, keyfiles, secret
+from encmc_cli.crypto.fast.decplus import HintBook
+from encmc_cli.loops.loading import replay_archive
+from encmc_cli.loops.saving import run_saving
+from encmc_cli.memory import format as fmt, reader, writer
+from encmc_cli.roles.controller import ControllerSide
+from encmc_cli.roles.plant import LoopOptions, PlantSide
+from encmc_cli.sim import design
+from encmc_cli.sim.scenarios import get_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -46,13 +48,13 @@ def timed(fn, repeat: int) -> list[float]:
     return out
 
 
-def key_for(bits: int) -> keys.SecretKey:
-    return keys.generate(bits)
+def key_for(bits: int) -> secret.SecretKey:
+    return secret.generate(bits)
 
 
 def representative_xi() -> np.ndarray:
     """ξ_l at step 300 of the free-motion plaintext run: realistic magnitudes for every entry."""
-    from encmc_cli.session import saving_steps
+    from encmc_cli.loops.saving import saving_steps
 
     for step in saving_steps(get_scenario("free")):
         if step.k == 300:
@@ -73,7 +75,7 @@ def bench_controller_step(bits: int, repeat: int, eclib_repeat: int) -> dict:
     # encmc, reference path: plain powmod encryption and full decryption of every product
     enc_phi = elgamal.encrypt(pk, phi, gain, bound=float(np.max(np.abs(phi))))
     result["encmc_reference_ms"] = median_ms(timed(
-        lambda: elgamal.dec_plus(sk, enc_phi * elgamal.encrypt(pk, xi, gain, bound=1e3)), repeat))
+        lambda: secret.dec_plus(sk, enc_phi * elgamal.encrypt(pk, xi, gain, bound=1e3)), repeat))
 
     # encmc, fast path: fixed-base tables, hint-based Dec+ (both arms on one plant computer)
     book = HintBook()
@@ -148,7 +150,7 @@ def bench_bilateral(bits: int, duration: float, repeats: int) -> dict:
 def bench_record_and_replay(bits: int, work: Path) -> dict:
     """`encmc record` of the 15-s free session as a user runs it (whole command), and a replay of it."""
     sk = key_for(bits)
-    keys.save_key_pair(sk, work / f"k{bits}", force=True)
+    keyfiles.save_key_pair(sk, work / f"k{bits}", force=True)
     exe = Path(sys.executable).with_name("encmc")
     archive = work / f"free{bits}.h5"
     t = time.perf_counter()
@@ -156,11 +158,11 @@ def bench_record_and_replay(bits: int, work: Path) -> dict:
                            "--force", "--json"], capture_output=True, text=True, check=True)
     command_seconds = time.perf_counter() - t
     summary = json.loads(proc.stdout)
-    with A.open_archive(archive) as a:
+    with reader.open_archive(archive) as a:
         t = time.perf_counter()
         replay = replay_archive(get_scenario("free"), sk, a)
         replay_seconds = time.perf_counter() - t
-    m = replay.metrics()
+    m = replay.metrics
     return {
         "bits": bits,
         "record_command_seconds": command_seconds,
@@ -178,8 +180,8 @@ def bench_record_and_replay(bits: int, work: Path) -> dict:
 SCALE_CHILD = r"""
 import json, resource, sys, time
 from pathlib import Path
-from encmc_cli.archive import open_archive
-from encmc_cli.editing import scale_archive
+from encmc_cli.memory.reader import open_archive
+from encmc_cli.memory.edits import scale_archive
 src, dst, worker = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3] == "worker"
 with open_archive(src, content=False) as a:
     t = time.perf_counter()
@@ -201,13 +203,13 @@ def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
     sk = key_for(bits)
     pk = sk.public
     block = elgamal.encrypt(pk, np.linspace(-1, 1, 1024), 1e6, bound=3.2)
-    rows = A.to_rows(block.c1, block.c2, A.width(pk))
-    specs = [A.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.6), A.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21.0)]
+    rows = fmt.to_rows(block.c1, block.c2, fmt.width(pk))
+    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.6), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21.0)]
     out = []
     for n in sizes:
         src = work / f"scale{n}.h5"
         session = {"scenario": "free", "Ts": 0.02, "steps": n, "phi_magnitude_bits": 25.6, "gain_phi": 1e6}
-        A.write_archive(src, pk, session, specs, [],
+        writer.write_archive(src, pk, session, specs, [],
                         ({"theta": rows[: min(1024, n - i)], "tau_ext": rows[: min(1024, n - i)]}
                          for i in range(0, n, 1024)), force=True)
         runs = {}
@@ -232,8 +234,8 @@ def main() -> None:
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results.json"))
     args = parser.parse_args()
     quick = args.quick
-    from encmc_cli.crypto.native import loop_arithmetic
-    from encmc_cli.crypto.rowproduct import arithmetic
+    from encmc_cli.crypto.fast.native import loop_arithmetic
+    from encmc_cli.crypto.fast.rowproduct import arithmetic
 
     results: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
                                  "scale_arithmetic": arithmetic(), "loop_arithmetic": loop_arithmetic()}}

@@ -20,24 +20,24 @@ from pathlib import Path
 
 CHILD = r"""
 import sys
-from encmc_cli.control.encrypted import LoopOptions
-from encmc_cli.crypto import keys
-from encmc_cli.scenarios import get_scenario
-from encmc_cli.session import saving_steps
+from encmc_cli.crypto import keyfiles
+from encmc_cli.loops import saving
+from encmc_cli.roles.plant import LoopOptions
+from encmc_cli.sim.scenarios import get_scenario
 
 key_file, steps, ahead = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "ahead"
-sk = keys.load_secret_key(key_file) if key_file != "-" else None
+sk = keyfiles.load_secret_key(key_file) if key_file != "-" else None
 if ahead:
-    make = LoopOptions.encryptor
+    make = saving.make_encryptor
 
-    def prefilled(self, secret_key):
-        encryptor = make(self, secret_key)
+    def prefilled(secret_key, options):
+        encryptor = make(secret_key, options)
         if encryptor is not None:
             encryptor.refill(300 * 18 + 200)  # the same amount whatever the step count
         return encryptor
 
-    LoopOptions.encryptor = prefilled
-loop = saving_steps(get_scenario("free").override({"duration": 6.0}), sk, options=LoopOptions(worker=False))
+    saving.make_encryptor = prefilled
+loop = saving.saving_steps(get_scenario("free").override({"duration": 6.0}), sk, options=LoopOptions(worker=False))
 for _ in range(steps + 1):
     next(loop)
 """
@@ -57,10 +57,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         key_file = "-"
         if args.bits:
-            from encmc_cli.crypto import keys
+            from encmc_cli.crypto import keyfiles, secret
 
             # one key file for both runs: a fresh group's prime search would make the set-ups differ
-            keys.save_key_pair(keys.generate(args.bits), Path(tmp) / "k", force=True)
+            keyfiles.save_key_pair(secret.generate(args.bits), Path(tmp) / "k", force=True)
             key_file = str(Path(tmp) / "k.key")
         per_step = (count(key_file, 250, args.randomness) - count(key_file, 50, args.randomness)) / 200
     print(f"{args.bits} bits, randomness {args.randomness}: {per_step / 1e6:.2f}M instructions per step")

@@ -1,4 +1,53 @@
 """encmc: encrypted motion-copying (Takanashi, Teranishi, Kogiso, "Secure Motion-Copying via Homomorphic
-Encryption")."""
+Encryption").
+
+The public API (see :mod:`encmc_cli.api`)::
+
+    import encmc_cli as encmc
+    key = encmc.generate_key(bits=2048)            # encmc.load_key("lab.key") for a key file
+    rec = encmc.record(key, scenario="contact", duration=5.0, seed=1, out="c.h5")
+    arc = encmc.open_archive("c.h5")               # keyless: metadata, checks, history
+    encmc.scale("c.h5", alpha=(1, 2), out="c2.h5") # keyless
+    rep = encmc.replay("c2.h5", key)
+
+The names are loaded on first use (PEP 562), so that importing one role's package, e.g. the controller side or
+the memory, loads nothing of the others: that is what keeps the secret key out of their reach.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 __version__ = "0.1.0"
+
+#: Public name -> the module that defines it.
+_API = {
+    **{name: "encmc_cli.api" for name in (
+        "generate_key", "save_key", "load_key", "load_public_key", "record", "scale", "replay", "open_archive",
+        "export", "inspect", "selfcheck", "scenarios", "build_scenario")},
+    **{name: "encmc_cli.results" for name in ("Result", "Recording", "Scaling", "Replay")},
+    **{name: "encmc_cli.errors" for name in (
+        "EncmcError", "KeyFileError", "ArchiveError", "CiphertextError", "PlaintextOverflowError",
+        "ParameterError", "EncmcWarning", "WeakKeyWarning")},
+    "Trace": "encmc_cli.loops.trace",
+    "Archive": "encmc_cli.memory.reader",
+    "Scenario": "encmc_cli.sim.scenarios",
+    "SecretKey": "encmc_cli.crypto.secret",
+    "PublicKey": "encmc_cli.crypto.public",
+}
+
+__all__ = ["__version__", *sorted(_API)]
+
+
+def __getattr__(name: str) -> Any:
+    module = _API.get(name)
+    if module is None:
+        raise AttributeError(f"module 'encmc_cli' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # the next access is a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_API))

@@ -30,3 +30,15 @@ class PlaintextOverflowError(EncmcError):
 
 class ArchiveError(EncmcError):
     """An archive is missing, corrupt, incomplete or of an unknown format."""
+
+
+class ParameterError(EncmcError):
+    """A scenario parameter or option has the wrong type or is outside its valid range."""
+
+
+class EncmcWarning(UserWarning):
+    """Something the user should know that is not an error (the CLI prints it as one 'warning:' line)."""
+
+
+class WeakKeyWarning(EncmcWarning):
+    """A key below 2048 bits: breakable, for reproducing the paper only."""

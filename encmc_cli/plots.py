@@ -1,5 +1,7 @@
-"""The paper's figures: panels (a)-(d) of the saving phase, (e)-(h) of the loading phase, as PNG (and PDF).
+"""The paper's figures: panels (a)-(d) of the saving phase, (e)-(h) of the loading phase, as matplotlib Figures.
 
+Figures are made with :class:`matplotlib.figure.Figure`, never through pyplot, so that nothing here chooses or
+changes a backend (a notebook keeps its inline figures) and no figure lingers in pyplot's global state.
 Ciphertext panels show the integer value of each ciphertext's second component c2 = m h^r over time, as the paper
 does; above 1000 bits such integers do not fit a float and the panel shows c2 / p instead.
 """
@@ -9,13 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from encmc_cli.atomic import atomic_output  # noqa: E402
+from encmc_cli.atomic import atomic_output
 
 LEADER, FOLLOWER = "tab:red", "tab:blue"
 
@@ -44,9 +43,11 @@ def ciphertext_values(c2: list[int], p: int) -> tuple[np.ndarray, str]:
     return np.array([c / int(p) for c in c2]), "value / p"
 
 
-def figure(panels: list[Panel], title: str, columns: int = 4):
+def figure(panels: list[Panel], title: str, columns: int = 4) -> Figure:
+    """The panels on a grid of ``columns``, titled with their letters."""
     rows = (len(panels) + columns - 1) // columns
-    fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.2 * rows), squeeze=False)
+    fig = Figure(figsize=(4.2 * columns, 3.2 * rows))
+    axes = fig.subplots(rows, columns, squeeze=False)
     for ax, panel in zip(axes.ravel(), panels):
         for s in panel.series:
             ax.plot(s.t, s.y, s.style, color=s.color, label=s.label, linewidth=1.2)
@@ -63,7 +64,7 @@ def figure(panels: list[Panel], title: str, columns: int = 4):
     return fig
 
 
-def save(fig, path: Path, pdf: bool = False, force: bool = True) -> list[Path]:
+def save(fig: Figure, path: Path, pdf: bool = False, force: bool = True) -> list[Path]:
     """Save as PNG (and PDF), each atomically; returns the paths written."""
     written = []
     for suffix in (".png", ".pdf") if pdf else (".png",):
@@ -71,7 +72,6 @@ def save(fig, path: Path, pdf: bool = False, force: bool = True) -> list[Path]:
         with atomic_output(target, force=force) as tmp:
             fig.savefig(tmp, format=suffix[1:], dpi=110)
         written.append(target)
-    plt.close(fig)
     return written
 
 
@@ -105,4 +105,15 @@ def loading_panels(t: np.ndarray, theta_f: np.ndarray, target_theta: np.ndarray,
                Series(t, tau_f, "follower", FOLLOWER, "--"))),
         Panel("g", "loaded Enc(α_x θ_l)", f"c2 {unit}", (Series(t, enc_theta_y, "loaded", LEADER, "."),)),
         Panel("h", "loaded Enc(α_y τ̂e_l)", f"c2 {unit}", (Series(t, enc_tau_y, "loaded", LEADER, "."),)),
+    ]
+
+
+def stored_panels(Ts: float, enc_theta: list[int], enc_tau: list[int], p: int) -> list[Panel]:
+    """What the memory holds: the stored Enc(θ_l) and Enc(τ̂e_l) over time (e.g. after a scaling)."""
+    t = np.arange(len(enc_theta)) * Ts
+    enc_theta_y, unit = ciphertext_values(enc_theta, p)
+    enc_tau_y, _ = ciphertext_values(enc_tau, p)
+    return [
+        Panel("g", "stored Enc(α_x θ_l)", f"c2 {unit}", (Series(t, enc_theta_y, "stored", LEADER, "."),)),
+        Panel("h", "stored Enc(α_y τ̂e_l)", f"c2 {unit}", (Series(t, enc_tau_y, "stored", LEADER, "."),)),
     ]

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, settings
 
-from encmc_cli.crypto import keys
+from encmc_cli.crypto import secret
 
 settings.register_profile(
     "ci", max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
@@ -21,19 +21,19 @@ settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
 
 @pytest.fixture(scope="session")
-def sk128() -> keys.SecretKey:
+def sk128() -> secret.SecretKey:
     """A fresh 128-bit key: the paper's setting."""
-    return keys.generate(128)
+    return secret.generate(128)
 
 
 @pytest.fixture(scope="session")
-def sk2048() -> keys.SecretKey:
+def sk2048() -> secret.SecretKey:
     """An ffdhe2048 key with short exponents: the secure default."""
-    return keys.generate(2048)
+    return secret.generate(2048)
 
 
 @pytest.fixture(params=[128, 2048], ids=["128bit", "2048bit"])
-def sk(request: pytest.FixtureRequest, sk128: keys.SecretKey, sk2048: keys.SecretKey) -> keys.SecretKey:
+def sk(request: pytest.FixtureRequest, sk128: secret.SecretKey, sk2048: secret.SecretKey) -> secret.SecretKey:
     return sk128 if request.param == 128 else sk2048
 
 

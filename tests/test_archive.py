@@ -13,12 +13,12 @@ import h5py
 import numpy as np
 import pytest
 
-from encmc_cli import archive as A
-from encmc_cli.crypto import elgamal, keys
+from encmc_cli.memory import format as fmt, reader, writer
+from encmc_cli.crypto import elgamal, public
 from encmc_cli.errors import ArchiveError
-from encmc_cli.export import decrypt_signals
-from encmc_cli.recording import record_session
-from encmc_cli.scenarios import get_scenario
+from encmc_cli.roles.plant import decrypt_signals
+from encmc_cli.loops.recording import record_session
+from encmc_cli.sim.scenarios import get_scenario
 
 REFERENCE = Path(__file__).parent / "data" / "reference-v1.h5"
 SHORT = get_scenario("contact").override({"duration": 1.0})
@@ -40,7 +40,7 @@ def copy(recorded, tmp_path: Path) -> Path:
 
 def test_record_then_export_reproduces_the_leaders_signals(recorded, sk128) -> None:
     path, result = recorded
-    with A.open_archive(path) as archive:
+    with reader.open_archive(path) as archive:
         data = decrypt_signals(archive, sk128)
     trace = result.trace
     tol = 16.5 / SHORT.gains.xi  # rounding plus nearest-element shift
@@ -51,8 +51,8 @@ def test_record_then_export_reproduces_the_leaders_signals(recorded, sk128) -> N
 
 def test_archive_is_self_describing(recorded, sk128) -> None:
     path, result = recorded
-    with A.open_archive(path) as archive:
-        assert archive.steps == SHORT.steps == result.summary["steps"]
+    with reader.open_archive(path) as archive:
+        assert archive.steps == SHORT.steps == result.metrics["steps"]
         assert archive.public_key == sk128.public
         assert archive.session["scenario"] == "contact" and archive.session["Ts"] == 0.02
         assert list(archive.signals) == ["theta", "tau_ext"]
@@ -66,7 +66,7 @@ def test_archive_is_self_describing(recorded, sk128) -> None:
     with h5py.File(path) as f:
         ds = f["signals/theta/ciphertext"]
         assert ds.dtype == np.uint8 and ds.shape == (SHORT.steps, 2, 16)
-        assert ds.fletcher32 and ds.chunks == (A.CHUNK_ROWS, 2, 16) and ds.compression is None
+        assert ds.fletcher32 and ds.chunks == (fmt.CHUNK_ROWS, 2, 16) and ds.compression is None
 
 
 def test_archive_holds_no_secret_no_randomness_no_plaintext(recorded, sk128) -> None:
@@ -88,7 +88,7 @@ def test_archive_holds_no_secret_no_randomness_no_plaintext(recorded, sk128) -> 
 
 
 def test_reference_archive_of_version_1_still_reads() -> None:
-    with A.open_archive(REFERENCE) as archive:
+    with reader.open_archive(REFERENCE) as archive:
         assert archive._f.attrs["format_version"] == 1
         assert archive.steps == 50 and archive.public_key.group.bits == 128
         assert [s.name for s in archive.signals.values()] == ["theta", "tau_ext"]
@@ -98,7 +98,7 @@ def test_reference_archive_of_version_1_still_reads() -> None:
 
 def _fails(path: Path, *needles: str) -> ArchiveError:
     with pytest.raises(ArchiveError) as info:
-        A.open_archive(path).close()
+        reader.open_archive(path).close()
     for needle in needles:
         assert needle in str(info.value), str(info.value)
     assert str(path) in str(info.value)
@@ -156,11 +156,11 @@ def test_ciphertext_outside_the_subgroup_is_rejected(copy: Path, sk128) -> None:
     p = int(sk128.public.group.p)
     with h5py.File(copy, "r+") as f:
         ds = f["signals/tau_ext/ciphertext"]
-        c1, c2 = A.from_rows(ds[3:4])
-        ds[3:4] = A.to_rows([p - c1[0]], c2, 16)  # -c1: a non-residue, same checksum-valid write
+        c1, c2 = fmt.from_rows(ds[3:4])
+        ds[3:4] = fmt.to_rows([p - c1[0]], c2, 16)  # -c1: a non-residue, same checksum-valid write
     _fails(copy, "step 3 is not a valid ciphertext")
     with h5py.File(copy, "r+") as f:
-        f["signals/tau_ext/ciphertext"][3:4] = A.to_rows([p + 1], c2, 16)  # c1 >= p
+        f["signals/tau_ext/ciphertext"][3:4] = fmt.to_rows([p + 1], c2, 16)  # c1 >= p
     _fails(copy, "step 3 is not a valid ciphertext")
 
 
@@ -184,7 +184,7 @@ def test_existing_archive_is_not_overwritten_without_force(recorded, sk128) -> N
     assert path.read_bytes() == before
 
 
-def _rows(pk: keys.PublicKey, n: int):
+def _rows(pk: public.PublicKey, n: int):
     one = elgamal.encrypt(pk, np.array([0.5]), 1e6)
     block = {"theta": (one.c1 * 500, one.c2 * 500), "tau_ext": (one.c1 * 500, one.c2 * 500)}
     for _ in range(n // 500):
@@ -192,9 +192,9 @@ def _rows(pk: keys.PublicKey, n: int):
 
 
 def _peak_write(tmp_path: Path, sk, n: int) -> int:
-    specs = [A.SignalSpec("theta", 0, "rad", "", 1e6, 1.0, 20.0), A.SignalSpec("tau_ext", 1, "N m", "", 1e6, 1.0, 20.0)]
+    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 1.0, 20.0), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 1.0, 20.0)]
     tracemalloc.start()
-    A.write_archive(tmp_path / f"big{n}.h5", sk.public, {"scenario": "x", "Ts": 0.02, "steps": n}, specs,
+    writer.write_archive(tmp_path / f"big{n}.h5", sk.public, {"scenario": "x", "Ts": 0.02, "steps": n}, specs,
                     [], _rows(sk.public, n))
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
@@ -204,7 +204,7 @@ def _peak_write(tmp_path: Path, sk, n: int) -> int:
 def test_writer_memory_does_not_grow_with_length(tmp_path: Path, sk128) -> None:
     small, large = _peak_write(tmp_path, sk128, 5_000), _peak_write(tmp_path, sk128, 100_000)
     assert large < 1.5 * small + 2**20, (small, large)
-    with A.open_archive(tmp_path / "big100000.h5") as archive:
+    with reader.open_archive(tmp_path / "big100000.h5") as archive:
         assert archive.steps == 100_000
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from conftest import assert_one_line_error, run_encmc
 
 from encmc_cli import __version__
-from encmc_cli.crypto import keys
+from encmc_cli.crypto import keyfiles
 
 
 def test_version_and_help() -> None:
@@ -22,7 +22,7 @@ def test_keygen_paper_setting_warns_and_writes_0600(tmp_path: Path) -> None:
     proc = run_encmc("keygen", "--bits", "128", "--out", str(tmp_path / "paper"))
     assert proc.returncode == 0, proc.stderr
     assert "warning" in proc.stderr and "reproducing the paper only" in proc.stderr
-    sk = keys.load_secret_key(tmp_path / "paper.key")
+    sk = keyfiles.load_secret_key(tmp_path / "paper.key")
     assert sk.public.group.bits == 128 and sk.public.group.name == "fresh"
     assert sk.public.fingerprint in proc.stdout
     assert stat.S_IMODE((tmp_path / "paper.key").stat().st_mode) == 0o600
@@ -34,7 +34,7 @@ def test_keygen_default_is_named_group_without_warning(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert result["group"] == "ffdhe2048" and result["bits"] == 2048 and "warning" not in proc.stderr
-    assert result["fingerprint"] == keys.load_public_key(tmp_path / "k.pub").fingerprint
+    assert result["fingerprint"] == keyfiles.load_public_key(tmp_path / "k.pub").fingerprint
 
 
 def test_keygen_refuses_to_overwrite(tmp_path: Path) -> None:

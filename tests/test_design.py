@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from encmc_cli.control import design, stability
-from encmc_cli.control.design import ControllerParameters, controller_matrix, split
-from encmc_cli.scenarios import SCENARIOS
+from encmc_cli.sim import design, stability
+from encmc_cli.sim.design import ControllerParameters, controller_matrix, split
+from encmc_cli.sim.scenarios import SCENARIOS
 
 # The paper's section 4 matrices, legible rows only (None: the entry is not legible or inconsistent).
 PAPER_A = [[0, 0, 0, 0, 0], [-50, 0, 0, 0, 0], [0, 0, 0.333333, 0, 0.333333], [0, 0, 0, 0.333333, 0.333333]]

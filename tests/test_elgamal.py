@@ -10,8 +10,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from encmc_cli.crypto import secret
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.elgamal import CipherArray, check_ciphertexts, concatenate, dec_plus, decrypt, encrypt
+from encmc_cli.crypto.elgamal import CipherArray, check_ciphertexts, concatenate, encrypt
+from encmc_cli.crypto.secret import dec_plus, decrypt
 from encmc_cli.errors import CiphertextError, PlaintextOverflowError
 
 SHIFT = 16.5  # rounding plus nearest-element shift, in units of 1/γ (see test_encoding)
@@ -158,7 +160,7 @@ def test_take_and_single_entries_agree_with_general_indexing(sk128) -> None:
     for got, want in ((enc.take(index), enc[np.array(index)]), (enc[4], enc[np.int64(4)])):
         assert got.shape == want.shape and got.c1 == want.c1 and got.c2 == want.c2
         assert np.array_equal(got.gain, want.gain) and np.array_equal(got.magnitude_bits, want.magnitude_bits)
-    assert np.allclose(elgamal.decrypt(sk128, enc.take(index)), x[index], atol=1e-3)
-    assert enc[4].shape == () and np.isclose(float(elgamal.decrypt(sk128, enc[4])), x[4], atol=1e-3)
+    assert np.allclose(secret.decrypt(sk128, enc.take(index)), x[index], atol=1e-3)
+    assert enc[4].shape == () and np.isclose(float(secret.decrypt(sk128, enc[4])), x[4], atol=1e-3)
     with pytest.raises(ValueError):
         elgamal.encrypt(sk128.public, np.ones((2, 2)), 1e6).take([0])

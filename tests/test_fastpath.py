@@ -9,14 +9,18 @@ from gmpy2 import mpz
 from hypothesis import given
 from hypothesis import strategies as st
 
-from encmc_cli.control import design
-from encmc_cli.control.encrypted import ControllerSide, HintBook, LoopOptions, PlantSide
-from encmc_cli.crypto import elgamal, native
+from encmc_cli.sim import design
+from encmc_cli.crypto.fast.decplus import HintBook
+from encmc_cli.roles.controller import ControllerSide
+from encmc_cli.roles.plant import LoopOptions, PlantSide
+
+from encmc_cli.crypto.fast import native
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.encoding import RowSums
-from encmc_cli.crypto.fastpath import Encryptor, FixedBaseTable, batch_invert
-from encmc_cli.scenarios import get_scenario
-from encmc_cli.session import run_saving
+from encmc_cli.crypto.fast.pool import Encryptor
+from encmc_cli.crypto.fast.tables import FixedBaseTable, batch_invert
+from encmc_cli.sim.scenarios import get_scenario
+from encmc_cli.loops.saving import run_saving
 
 BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
 needs_c = pytest.mark.skipif(native.rowmath is None, reason="the C extension was not built here")
@@ -116,7 +120,7 @@ def _reference(sk, products: CipherArray, plant: PlantSide) -> np.ndarray:
     elements = sk.decrypt_elements(products.c1, products.c2)
     counted = plant.full_decryptions  # the tests count the fallbacks of the receive() under test, not of this
     assert plant.decrypt_products(products) == elements
-    plant.full_decryptions = counted
+    plant.dec_plus.full_decryptions = counted
     return RowSums(plant.rows, 8)(elements, products.gain, products.group)
 
 
@@ -154,13 +158,13 @@ def test_native_dec_plus_equals_the_python_path(sk, seed: int, tampered: list[in
     scaled archive's) that split a row into two groups."""
     rng = np.random.default_rng(seed)
     plant, ctrl = _loop_pair(sk, LoopOptions())
-    assert plant._native is not None
+    assert plant.dec_plus.native is not None
     own = plant.send(rng.uniform(-0.5, 0.5, 9) * np.minimum(BOUNDS, 1))
     other = PlantSide(sk, 1e9 if scaled else 1e6, BOUNDS).send(rng.uniform(-0.5, 0.5, 9))[[5, 7]]
     products = _rerandomize(sk, ctrl.products(own, other), tampered)
     fast = plant.receive(products)
     counted = plant.full_decryptions
-    plant._native = None
+    plant.dec_plus.native = None
     assert np.array_equal(plant.receive(products), fast)
     assert plant.full_decryptions == 2 * counted
     assert np.array_equal(fast, _reference(sk, products, plant))
@@ -173,12 +177,13 @@ def test_native_dec_plus_declines_what_it_does_not_cover(sk128) -> None:
     plant, ctrl = _loop_pair(sk128, LoopOptions())
     products = ctrl.products(plant.send(np.full(9, 0.01)), plant.send(np.full(9, 0.02))[[5, 7]])
     p = sk128.public.group.p
-    plan = plant._row_sums.plan(products.gain)
-    column_c1 = [products.c1[e] * plant._phi_g_inv[e] % p for e in plant._first_entry]
-    column_y = plant._column_hints(column_c1, p)
+    dec_plus = plant.dec_plus
+    plan = dec_plus.row_sums.plan(products.gain)
+    column_c1 = [products.c1[e] * dec_plus.g_inv[e] % p for e in dec_plus.first_entry]
+    column_y = dec_plus.column_hints(column_c1)
 
     def run(c1, c2):
-        return plant._native(c1, c2, plant._cols, column_c1, column_y, plan.order, plan.ends)
+        return dec_plus.native(c1, c2, dec_plus.cols, column_c1, column_y, plan.order, plan.ends)
 
     assert run(products.c1, products.c2) is not None
     for bad in (int(products.c2[3]), -products.c2[3], products.c2[3] + (p << 64)):

@@ -9,20 +9,20 @@ from pathlib import Path
 import gmpy2
 import pytest
 
-from encmc_cli.crypto import keys
+from encmc_cli.crypto import keyfiles, public, secret
 from encmc_cli.errors import KeyFileError
 
 
 @pytest.fixture
-def saved(tmp_path: Path, sk128: keys.SecretKey) -> tuple[Path, Path]:
-    return keys.save_key_pair(sk128, tmp_path / "k")
+def saved(tmp_path: Path, sk128: secret.SecretKey) -> tuple[Path, Path]:
+    return keyfiles.save_key_pair(sk128, tmp_path / "k")
 
 
 def test_round_trip_and_permissions(saved, sk128) -> None:
     pub_path, key_path = saved
     assert stat.S_IMODE(key_path.stat().st_mode) == 0o600
-    pk = keys.load_public_key(pub_path)
-    sk = keys.load_secret_key(key_path)
+    pk = keyfiles.load_public_key(pub_path)
+    sk = keyfiles.load_secret_key(key_path)
     assert pk == sk128.public and sk.s == sk128.s
     assert pk.fingerprint == json.loads(pub_path.read_text())["fingerprint"]
     public = json.loads(pub_path.read_text())
@@ -33,8 +33,8 @@ def test_round_trip_and_permissions(saved, sk128) -> None:
 
 
 def test_named_group_key_round_trip(tmp_path: Path, sk2048) -> None:
-    _, key_path = keys.save_key_pair(sk2048, tmp_path / "k")
-    sk = keys.load_secret_key(key_path)
+    _, key_path = keyfiles.save_key_pair(sk2048, tmp_path / "k")
+    sk = keyfiles.load_secret_key(key_path)
     assert sk.public.group.name == "ffdhe2048" and sk.public.exponent_bits == 224
     assert sk.s.bit_length() <= 224
 
@@ -42,19 +42,19 @@ def test_named_group_key_round_trip(tmp_path: Path, sk2048) -> None:
 def test_refuses_to_overwrite_without_force(saved, tmp_path: Path, sk128) -> None:
     pub_path, key_path = saved
     before = key_path.read_bytes()
-    other = keys.generate(128)
+    other = secret.generate(128)
     with pytest.raises(KeyFileError, match="already exists"):
-        keys.save_key_pair(other, tmp_path / "k")
+        keyfiles.save_key_pair(other, tmp_path / "k")
     assert key_path.read_bytes() == before
-    keys.save_key_pair(other, tmp_path / "k", force=True)
-    assert keys.load_secret_key(key_path).s == other.s
+    keyfiles.save_key_pair(other, tmp_path / "k", force=True)
+    assert keyfiles.load_secret_key(key_path).s == other.s
     assert stat.S_IMODE(key_path.stat().st_mode) == 0o600
     assert not list(tmp_path.glob(".*.tmp"))
 
 
 def test_fingerprint_depends_on_every_public_integer(sk128) -> None:
     pk = sk128.public
-    altered = keys.PublicKey(pk.group, pk.h * 4 % pk.group.p, pk.exponent_bits)
+    altered = public.PublicKey(pk.group, pk.h * 4 % pk.group.p, pk.exponent_bits)
     assert altered.fingerprint != pk.fingerprint and len(pk.fingerprint) == 64
 
 
@@ -88,7 +88,7 @@ def test_bad_public_fields_fail_clearly(saved, changes, message) -> None:
     pub_path, _ = saved
     _rewrite(pub_path, **changes)
     with pytest.raises(KeyFileError) as info:
-        keys.load_public_key(pub_path)
+        keyfiles.load_public_key(pub_path)
     assert message in str(info.value) and str(pub_path) in str(info.value)
 
 
@@ -97,30 +97,30 @@ def test_h_outside_subgroup_fails(saved, sk128) -> None:
     p = sk128.public.group.p
     _rewrite(pub_path, h=hex(p - sk128.public.h))  # -h: a non-residue
     with pytest.raises(KeyFileError, match="h is not in the quadratic-residue subgroup"):
-        keys.load_public_key(pub_path)
+        keyfiles.load_public_key(pub_path)
 
 
 def test_non_safe_prime_fails(saved) -> None:
     pub_path, _ = saved
     _rewrite(pub_path, p=hex(2**127 - 1), q=hex((2**127 - 2) // 2))
     with pytest.raises(KeyFileError, match="safe prime"):
-        keys.load_public_key(pub_path)
+        keyfiles.load_public_key(pub_path)
 
 
 def test_secret_that_does_not_match_h_fails(saved, sk128) -> None:
     _, key_path = saved
     _rewrite(key_path, s=hex(sk128.s + 1))
     with pytest.raises(KeyFileError, match="h != g\\^s"):
-        keys.load_secret_key(key_path)
+        keyfiles.load_secret_key(key_path)
     _rewrite(key_path, s=hex(sk128.public.group.q + 5))
     with pytest.raises(KeyFileError, match="s is out of range"):
-        keys.load_secret_key(key_path)
+        keyfiles.load_secret_key(key_path)
 
 
 def test_public_key_where_secret_is_needed(saved) -> None:
     pub_path, _ = saved
     with pytest.raises(KeyFileError, match="is a public key"):
-        keys.load_secret_key(pub_path)
+        keyfiles.load_secret_key(pub_path)
 
 
 @pytest.mark.parametrize("content", [b"", b"not json", b"\xff\xfe", b"[1, 2]", b'{"format": "encmc-key"'])
@@ -128,29 +128,29 @@ def test_garbage_files_fail_clearly(tmp_path: Path, content: bytes) -> None:
     path = tmp_path / "x.key"
     path.write_bytes(content)
     with pytest.raises(KeyFileError) as info:
-        keys.load_secret_key(path)
+        keyfiles.load_secret_key(path)
     assert str(path) in str(info.value)
 
 
 def test_missing_file_and_folder(tmp_path: Path, sk128) -> None:
     with pytest.raises(KeyFileError, match="does not exist"):
-        keys.load_public_key(tmp_path / "none.pub")
+        keyfiles.load_public_key(tmp_path / "none.pub")
     with pytest.raises(KeyFileError, match="does not exist"):
-        keys.save_key_pair(sk128, tmp_path / "no" / "such" / "k")
+        keyfiles.save_key_pair(sk128, tmp_path / "no" / "such" / "k")
 
 
 def test_key_paths_accepts_either_suffix(tmp_path: Path) -> None:
     expected = (tmp_path / "a.pub", tmp_path / "a.key")
-    assert keys.key_paths(tmp_path / "a") == expected
-    assert keys.key_paths(tmp_path / "a.key") == expected
-    assert keys.key_paths(tmp_path / "a.pub") == expected
+    assert keyfiles.key_paths(tmp_path / "a") == expected
+    assert keyfiles.key_paths(tmp_path / "a.key") == expected
+    assert keyfiles.key_paths(tmp_path / "a.pub") == expected
 
 
 def test_short_exponent_choice_follows_security_level(sk128) -> None:
-    assert keys.short_exponent_bits(sk128.public.group) == sk128.public.group.q.bit_length()
+    assert public.short_exponent_bits(sk128.public.group) == sk128.public.group.q.bit_length()
     for name, bits in (("ffdhe2048", 224), ("ffdhe3072", 256), ("ffdhe4096", 256)):
-        assert keys.generate(int(name[5:]), name).public.exponent_bits == bits
-    full = keys.generate(2048, short_exponents=False)
+        assert secret.generate(int(name[5:]), name).public.exponent_bits == bits
+    full = secret.generate(2048, short_exponents=False)
     assert full.public.exponent_bits == 2047
     assert gmpy2.powmod(full.public.group.g, full.s, full.public.group.p) == full.public.h
 
@@ -158,9 +158,9 @@ def test_short_exponent_choice_follows_security_level(sk128) -> None:
 def test_resolve_key_file_takes_a_path_or_a_prefix(saved) -> None:
     pub_path, key_path = saved
     prefix = key_path.with_suffix("")
-    assert keys.resolve_key_file(prefix, ".key") == key_path
-    assert keys.resolve_key_file(pub_path, ".key") == pub_path  # named explicitly: loading then says why not
-    assert keys.resolve_key_file(prefix.with_name("nothing"), ".key") == prefix.with_name("nothing")
+    assert keyfiles.resolve_key_file(prefix, ".key") == key_path
+    assert keyfiles.resolve_key_file(pub_path, ".key") == pub_path  # named explicitly: loading then says why not
+    assert keyfiles.resolve_key_file(prefix.with_name("nothing"), ".key") == prefix.with_name("nothing")
 
 
 def test_secret_exponent_stays_out_of_every_printed_form(sk128) -> None:

@@ -9,13 +9,13 @@ from pathlib import Path
 import pytest
 from conftest import assert_one_line_error, run_encmc
 
-from encmc_cli.crypto import keys
+from encmc_cli.crypto import keyfiles, secret
 from encmc_cli.errors import KeyFileError
 
 
 @pytest.fixture
 def sealed(tmp_path: Path, sk128) -> Path:
-    _, key = keys.save_key_pair(sk128, tmp_path / "k", passphrase=b"correct horse")
+    _, key = keyfiles.save_key_pair(sk128, tmp_path / "k", passphrase=b"correct horse")
     return key
 
 
@@ -23,27 +23,27 @@ def test_sealed_key_round_trip_and_no_plain_s(sealed: Path, sk128) -> None:
     data = json.loads(sealed.read_text())
     assert "s" not in data and data["s_sealed"]["kdf"] == "scrypt" and data["s_sealed"]["cipher"] == "aes-256-gcm"
     assert hex(sk128.s)[2:] not in sealed.read_text()
-    assert keys.load_secret_key(sealed, passphrase=lambda: b"correct horse").s == sk128.s
-    assert keys.load_public_key(sealed) == sk128.public  # the public part needs no passphrase
+    assert keyfiles.load_secret_key(sealed, passphrase=lambda: b"correct horse").s == sk128.s
+    assert keyfiles.load_public_key(sealed) == sk128.public  # the public part needs no passphrase
 
 
 def test_wrong_missing_or_empty_passphrase(sealed: Path, sk128, tmp_path: Path) -> None:
     with pytest.raises(KeyFileError, match="wrong passphrase"):
-        keys.load_secret_key(sealed, passphrase=lambda: b"battery staple")
+        keyfiles.load_secret_key(sealed, passphrase=lambda: b"battery staple")
     with pytest.raises(KeyFileError, match="protected by a passphrase"):
-        keys.load_secret_key(sealed)
+        keyfiles.load_secret_key(sealed)
     with pytest.raises(KeyFileError, match="empty"):
-        keys.save_key_pair(sk128, tmp_path / "e", passphrase=b"")
+        keyfiles.save_key_pair(sk128, tmp_path / "e", passphrase=b"")
 
 
 def test_sealed_s_is_bound_to_its_public_key(sealed: Path, tmp_path: Path) -> None:
-    other = keys.generate(128)
-    _, other_path = keys.save_key_pair(other, tmp_path / "o", passphrase=b"correct horse")
+    other = secret.generate(128)
+    _, other_path = keyfiles.save_key_pair(other, tmp_path / "o", passphrase=b"correct horse")
     moved = json.loads(other_path.read_text())
     moved["s_sealed"] = json.loads(sealed.read_text())["s_sealed"]  # s of k under o's public key
     other_path.write_text(json.dumps(moved))
     with pytest.raises(KeyFileError, match="wrong passphrase \\(or the sealed key was altered\\)"):
-        keys.load_secret_key(other_path, passphrase=lambda: b"correct horse")
+        keyfiles.load_secret_key(other_path, passphrase=lambda: b"correct horse")
 
 
 @pytest.mark.parametrize("field, value", [("ciphertext", "00"), ("n", 3), ("salt", "zz"), ("kdf", "md5")])
@@ -52,18 +52,18 @@ def test_damaged_seal_fails_clearly(sealed: Path, field: str, value) -> None:
     data["s_sealed"][field] = value
     sealed.write_text(json.dumps(data))
     with pytest.raises(KeyFileError) as info:
-        keys.load_secret_key(sealed, passphrase=lambda: b"correct horse")
+        keyfiles.load_secret_key(sealed, passphrase=lambda: b"correct horse")
     assert str(sealed) in str(info.value)
 
 
 def test_secret_key_readable_by_others_is_refused(tmp_path: Path, sk128) -> None:
-    _, key = keys.save_key_pair(sk128, tmp_path / "k")
+    _, key = keyfiles.save_key_pair(sk128, tmp_path / "k")
     for mode in (0o640, 0o604, 0o644):
         os.chmod(key, mode)
         with pytest.raises(KeyFileError, match=f"readable by others \\(mode {mode:04o}\\).*chmod 600"):
-            keys.load_secret_key(key)
+            keyfiles.load_secret_key(key)
     os.chmod(key, 0o400)
-    assert keys.load_secret_key(key).s == sk128.s
+    assert keyfiles.load_secret_key(key).s == sk128.s
 
 
 def test_cli_passphrase_from_file_env_or_nowhere(tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ import h5py
 import pytest
 from conftest import assert_one_line_error, run_encmc
 
-from encmc_cli import archive as A
+from encmc_cli.memory import format as fmt
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +36,7 @@ def _forge(path: Path, edit) -> None:
     """An attacker's edit that also recomputes the (unkeyed) content digest, as anyone can."""
     with h5py.File(path, "r+") as f:
         edit(f)
-        f.attrs["content_digest"] = A.content_digest(f)
+        f.attrs["content_digest"] = fmt.content_digest(f)
 
 
 def test_signed_chain_verifies_and_names_its_signers(signed: Path) -> None:

@@ -11,10 +11,11 @@ from gmpy2 import mpz
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from encmc_cli import archive as A
+from encmc_cli.crypto import secret
+from encmc_cli.memory import format as fmt, reader, writer
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto import native, rowproduct
-from encmc_cli.crypto.rowproduct import RowMultiplier, multiply_bytes, multiply_bytes_python
+from encmc_cli.crypto.fast import native, rowproduct
+from encmc_cli.crypto.fast.rowproduct import RowMultiplier, multiply_bytes, multiply_bytes_python
 from encmc_cli.errors import EncmcError
 
 
@@ -34,7 +35,7 @@ def _expected(values: list[mpz], factor: mpz, p: mpz, w: int) -> bytes:
 @given(seed=st.integers(0, 2**32 - 1), sizes=st.lists(st.integers(0, 40), min_size=1, max_size=5))
 def test_multiply_bytes_is_the_modular_product(sk, seed: int, sizes: list[int]) -> None:
     pk = sk.public
-    w = A.width(pk)
+    w = fmt.width(pk)
     values = _residues(pk, sum(sizes), seed)
     factor = _residues(pk, 1, seed + 1)[0]
     for multiply in (multiply_bytes, multiply_bytes_python):
@@ -94,7 +95,7 @@ def worker_multiplier(sk2048):
     """One worker for the module's examples (starting a process per hypothesis example would dominate)."""
     pk = sk2048.public
     factors = _residues(pk, 4, 7)
-    with RowMultiplier(factors, pk.group.p, A.width(pk), worker=True) as m:
+    with RowMultiplier(factors, pk.group.p, fmt.width(pk), worker=True) as m:
         yield m
 
 
@@ -104,7 +105,7 @@ def worker_multiplier(sk2048):
 def test_worker_split_gives_the_serial_bytes(sk2048, worker_multiplier, seed: int, sizes: list[int],
                                              share: float) -> None:
     pk = sk2048.public
-    w = A.width(pk)
+    w = fmt.width(pk)
     m = worker_multiplier
     assert m.parallel
     m.share = share  # any split, including all rows on one side; the rebalancing moves it again afterwards
@@ -118,7 +119,7 @@ def test_worker_split_gives_the_serial_bytes(sk2048, worker_multiplier, seed: in
 def test_pipelined_blocks_and_blocks_larger_than_the_mapping(sk2048) -> None:
     """submit/collect in a pipeline; a block whose worker share does not fit the mapping is computed here."""
     pk = sk2048.public
-    w = A.width(pk)
+    w = fmt.width(pk)
     factors = _residues(pk, 2, 3)
     with RowMultiplier(factors, pk.group.p, w, capacity=50 * w, worker=True) as m:
         for n in (10, 200, 30, 0, 75):  # 200 rows: the worker's share is over 50 rows, so no worker this time
@@ -132,7 +133,7 @@ def test_pipelined_blocks_and_blocks_larger_than_the_mapping(sk2048) -> None:
 
 def test_a_worker_that_dies_is_one_clear_error(sk128) -> None:
     pk = sk128.public
-    w = A.width(pk)
+    w = fmt.width(pk)
     m = RowMultiplier([mpz(3)], pk.group.p, w, worker=True)
     os.kill(m._process.pid, 9)
     m._process.join(5)
@@ -144,32 +145,32 @@ def test_a_worker_that_dies_is_one_clear_error(sk128) -> None:
 
 def test_scaled_archive_is_the_same_with_and_without_the_worker(tmp_path, sk128) -> None:
     """End to end through scale_archive: the worker changes nothing in the stored ciphertexts."""
-    from encmc_cli.editing import scale_archive
+    from encmc_cli.memory.edits import scale_archive
 
     pk = sk128.public
     block = elgamal.encrypt(pk, np.linspace(-1, 1, 700), 1e6, bound=3.2)
-    rows = A.to_rows(block.c1, block.c2, A.width(pk))
-    specs = [A.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.6),
-             A.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21.0)]
+    rows = fmt.to_rows(block.c1, block.c2, fmt.width(pk))
+    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.6),
+             fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21.0)]
     n = 2500  # several blocks of 1024 and a short last one
     session = {"scenario": "free", "Ts": 0.02, "steps": n, "phi_magnitude_bits": 25.6, "gain_phi": 1e6}
     src = tmp_path / "src.h5"
-    A.write_archive(src, pk, session, specs, [],
+    writer.write_archive(src, pk, session, specs, [],
                     ({"theta": rows[: min(700, n - i)], "tau_ext": rows[::-1][: min(700, n - i)]}
                      for i in range(0, n, 700)))
     stored = {}
     for worker in (False, True):
         out = tmp_path / f"scaled-{worker}.h5"
-        with A.open_archive(src) as a:
+        with reader.open_archive(src) as a:
             scale_archive(a, (2.0, -0.5), out, worker=worker)
-        with A.open_archive(out) as a:
+        with reader.open_archive(out) as a:
             stored[worker] = {name: a._f[f"signals/{name}/ciphertext"][()] for name in a.signals}
     for name in ("theta", "tau_ext"):
-        assert stored[False][name].shape == (n, 2, A.width(pk))
+        assert stored[False][name].shape == (n, 2, fmt.width(pk))
         # the two runs draw different Enc(α), so compare what the ciphertexts decrypt to
         for worker in (False, True):
-            c1, c2 = A.from_rows(stored[worker][name])
-            values = elgamal.decrypt(sk128, elgamal.CipherArray(pk.group, c1, c2, (n,), 1e12, 40.0))
+            c1, c2 = fmt.from_rows(stored[worker][name])
+            values = secret.decrypt(sk128, elgamal.CipherArray(pk.group, c1, c2, (n,), 1e12, 40.0))
             source = np.concatenate([np.linspace(-1, 1, 700)[:: 1 if name == "theta" else -1]] * 4)[:n]
             factor = 2.0 if name == "theta" else -0.5
             assert np.allclose(values, factor * source, atol=1e-4)

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_encmc
 
-from encmc_cli.archive import open_archive
-from encmc_cli.crypto import elgamal, keys
-from encmc_cli.export import decrypt_signals
-from encmc_cli.recording import record_session
-from encmc_cli.replay import replay_archive
-from encmc_cli.scenarios import get_scenario
+from encmc_cli.memory.reader import open_archive
+from encmc_cli.crypto import elgamal, keyfiles, secret
+from encmc_cli.roles.plant import decrypt_signals
+from encmc_cli.loops.recording import record_session
+from encmc_cli.loops.loading import replay_archive
+from encmc_cli.sim.scenarios import get_scenario
 
 SHIFT = 16.5  # rounding plus nearest-element shift, units of 1/γ
 
@@ -26,7 +26,7 @@ SHIFT = 16.5  # rounding plus nearest-element shift, units of 1/γ
 def lab(tmp_path_factory, sk128):
     """A plant-side folder with the key and four recorded archives; the memory folder gets copies only."""
     plant = tmp_path_factory.mktemp("plant")
-    keys.save_key_pair(sk128, plant / "k")
+    keyfiles.save_key_pair(sk128, plant / "k")
     records = {}
     for name in ("free", "contact", "scaling-free", "scaling-contact"):
         records[name] = record_session(get_scenario(name), sk128, plant / f"{name}.h5")
@@ -83,7 +83,7 @@ def test_history_holds_encrypted_alpha_never_alpha(memory: Path, sk128) -> None:
         group = archive.public_key.group
         for name, alpha in (("alpha_theta", 2.75), ("alpha_tau_ext", 1.25)):
             c1, c2 = stored[name]
-            value = elgamal.decrypt(sk128, elgamal.CipherArray(group, c1, c2, (1,), 1e6, 30.0))[0]
+            value = secret.decrypt(sk128, elgamal.CipherArray(group, c1, c2, (1,), 1e6, 30.0))[0]
             assert abs(value - alpha) <= SHIFT / 1e6
 
 
@@ -151,7 +151,7 @@ def replays(lab, sk128, tmp_path_factory):
 
 def test_replay_reproduces_free_motion_position(replays) -> None:
     records, results = replays
-    m = results["free"].metrics()
+    m = results["free"].metrics
     # as tight as the coupling while saving (0.5 % of the range, tests/test_session.py): the follower gets the
     # very signals it got then
     assert m["rms_reproduction_error"] < 0.005 * m["target_range"], m
@@ -160,7 +160,7 @@ def test_replay_reproduces_free_motion_position(replays) -> None:
 
 def test_replay_reproduces_contact_force(replays) -> None:
     records, results = replays
-    m = results["contact"].metrics()
+    m = results["contact"].metrics
     assert m["contact_steps"] > 400  # in contact from about 5 s to the end
     assert m["rms_force_reproduction_error"] < 0.05 * m["mean_contact_torque"], m
     saving = records["contact"].trace
@@ -170,21 +170,21 @@ def test_replay_reproduces_contact_force(replays) -> None:
 def test_alpha_x_two_doubles_the_angle(replays) -> None:
     records, results = replays
     replay, saved = results["scaling-free"], records["scaling-free"].trace
-    ratio = np.ptp(replay.theta_f) / np.ptp(saved["theta_l"])
+    ratio = np.ptp(replay.trace["theta_f"]) / np.ptp(saved["theta_l"])
     assert ratio == pytest.approx(2.0, abs=0.05)
     # pointwise: the follower tracks 2 θ_l within 1 % of the doubled range RMS
-    assert np.sqrt(np.mean((replay.theta_f - 2 * saved["theta_l"]) ** 2)) < 0.01 * np.ptp(2 * saved["theta_l"])
+    assert np.sqrt(np.mean((replay.trace["theta_f"] - 2 * saved["theta_l"]) ** 2)) < 0.01 * np.ptp(2 * saved["theta_l"])
 
 
 def test_alpha_y_two_doubles_the_contact_force(replays) -> None:
     records, results = replays
     replay, saved = results["scaling-contact"], records["scaling-contact"].trace
     pressing = saved["t"] > 4.0  # settled: contact from about 2 s
-    ratio = np.mean(replay.tau_f[pressing]) / np.mean(saved["tau_f"][pressing])
+    ratio = np.mean(replay.trace["tau_f"][pressing]) / np.mean(saved["tau_f"][pressing])
     # The position channel still holds the follower near the recorded angle, which is at the block; it takes
     # (Kp / Kf) e of the force command, a few per cent at most here.
     assert ratio == pytest.approx(2.0, rel=0.05)
-    assert np.max(np.abs(replay.theta_f[pressing] - 0.5)) < 0.02  # still at the block, pressing harder
+    assert np.max(np.abs(replay.trace["theta_f"][pressing] - 0.5)) < 0.02  # still at the block, pressing harder
 
 
 def test_replay_cli_metrics_plot_and_errors(lab, memory: Path, tmp_path: Path) -> None:
@@ -202,8 +202,8 @@ def test_replay_cli_metrics_plot_and_errors(lab, memory: Path, tmp_path: Path) -
         assert np.isfinite(result[name])
     assert (figs / "contact-loading.png").read_bytes()[:4] == b"\x89PNG"
     assert set(np.load(tmp_path / "r.npz").files) >= {"t", "theta_f", "tau_ext_f", "target_theta"}
-    other = keys.generate(128)
-    keys.save_key_pair(other, tmp_path / "other")
+    other = secret.generate(128)
+    keyfiles.save_key_pair(other, tmp_path / "other")
     assert_one_line_error(run_encmc("replay", str(memory / "contact.h5"), "--key", str(tmp_path / "other.key")),
                           "is not the archive's")
     assert_one_line_error(run_encmc("replay", str(memory / "contact.h5"), "--key", key, "--scenario", "nope"),
@@ -213,13 +213,13 @@ def test_replay_cli_metrics_plot_and_errors(lab, memory: Path, tmp_path: Path) -
 
 
 def test_replay_rejects_a_ciphertext_outside_the_subgroup(lab, memory: Path, sk128) -> None:
-    from encmc_cli import archive as A
+    from encmc_cli.memory import format as fmt
 
     p = int(sk128.public.group.p)
     with h5py.File(memory / "free.h5", "r+") as f:
         ds = f["signals/theta/ciphertext"]
-        c1, c2 = A.from_rows(ds[7:8])
-        ds[7:8] = A.to_rows([p - c1[0]], c2, 16)
+        c1, c2 = fmt.from_rows(ds[7:8])
+        ds[7:8] = fmt.to_rows([p - c1[0]], c2, 16)
     with open_archive(memory / "free.h5", content=False) as archive:
         with pytest.raises(Exception, match="step 7 is not a valid ciphertext"):
             replay_archive(get_scenario("free"), sk128, archive)
@@ -249,7 +249,7 @@ def test_realtime_replay_of_several_blocks_equals_the_batch_replay(tmp_path: Pat
     """On the wall clock the archive's hints are prepared two at a time in idle time, block after block (at
     once they stalled the loop at every block boundary); the follower's motion is still bit for bit the batch
     replay's, which prepares each block's hints ahead."""
-    from encmc_cli.session import RealtimeClock
+    from encmc_cli.loops.clock import RealtimeClock
 
     scenario = get_scenario("free").override({"controller.Ts": 0.002, "duration": 2.2})  # 1100 steps: 2 blocks
     record_session(scenario, sk128, tmp_path / "m.h5")
@@ -259,4 +259,4 @@ def test_realtime_replay_of_several_blocks_equals_the_batch_replay(tmp_path: Pat
         clock = RealtimeClock(scenario.Ts)
         realtime = replay_archive(scenario, sk128, archive, clock=clock)
     assert len(clock.latencies) == 1100
-    assert np.array_equal(realtime.theta_f, batch.theta_f) and np.array_equal(realtime.tau_hat_f, batch.tau_hat_f)
+    assert np.array_equal(realtime.trace["theta_f"], batch.trace["theta_f"]) and np.array_equal(realtime.trace["tau_hat_f"], batch.trace["tau_hat_f"])

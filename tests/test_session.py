@@ -7,14 +7,18 @@ import dataclasses
 import numpy as np
 import pytest
 
-from encmc_cli.control import design, stability
-from encmc_cli.control.encrypted import ControllerSide, PlantSide
-from encmc_cli.crypto import elgamal
+from encmc_cli.crypto import secret
+from encmc_cli.sim import design, stability
+from encmc_cli.roles.controller import ControllerSide
+from encmc_cli.roles.plant import PlantSide
+
 from encmc_cli.crypto.elgamal import CipherArray
-from encmc_cli.crypto.keys import SecretKey
+from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import EncmcError, PlaintextOverflowError
-from encmc_cli.scenarios import SCENARIOS, Scenario, get_scenario
-from encmc_cli.session import run_saving, saving_steps, tracking_metrics
+from encmc_cli.sim.scenarios import SCENARIOS, Scenario, get_scenario
+from encmc_cli.loops.metrics import tracking_metrics
+from encmc_cli.loops.saving import run_saving, saving_steps
+from encmc_cli.roles.plant import LoopOptions
 
 # Thresholds (justification):
 # - position: the leader and follower are coupled by a PD loop at 50 rad/s sampled at 20 ms; a 0.25 Hz motion of
@@ -109,8 +113,8 @@ def _assert_matches_plaintext(sk: SecretKey, scenario: Scenario) -> None:
     assert bound < 0.1 * tracking_metrics(plain)["motion_range"]  # and the bound itself is not vacuous
     # Enc(θ_l) and Enc(τ̂e_l) as they entered the leader's controller
     assert len(enc.enc_theta_l) == scenario.steps
-    theta = np.array([elgamal.decrypt(sk, c) for c in enc.enc_theta_l])
-    tau = np.array([elgamal.decrypt(sk, c) for c in enc.enc_tau_l])
+    theta = np.array([secret.decrypt(sk, c) for c in enc.enc_theta_l])
+    tau = np.array([secret.decrypt(sk, c) for c in enc.enc_tau_l])
     assert np.all(np.abs(theta - enc["theta_l"]) <= 16.5 / scenario.gains.xi)
     assert np.all(np.abs(tau[1:] - enc["tau_hat_l"][:-1]) <= 16.5 / scenario.gains.xi)  # τ̂e from step k-1
     assert tau[0] == pytest.approx(0.0, abs=16.5 / scenario.gains.xi)
@@ -175,8 +179,8 @@ def test_encoder_quantization_option_still_tracks() -> None:
 
 def test_scenarios_are_data() -> None:
     scenario = get_scenario("contact")
-    again = Scenario.from_dict(scenario.to_dict())
-    assert again == scenario
+    again = Scenario(scenario.name, scenario.description).override(scenario.parameters())
+    assert again == scenario  # every parameter is in the registry, by dotted name
     changed = scenario.override({"duration": 3.0, "arm.J": 5e-5, "environment.block_angle": 0.3})
     assert changed.steps == 150 and changed.arm.J == 5e-5 and changed.environment.block_angle == 0.3
     with pytest.raises(EncmcError, match="unknown scenario parameter 'arm.X'"):
@@ -191,9 +195,12 @@ def test_scenarios_are_data() -> None:
 def test_real_time_keeps_the_randomness_worker_only_for_short_periods() -> None:
     """On the wall clock a 20-ms period prepares its randomness in idle time (no worker); a 2-ms period has no
     idle time for it, so the worker runs there, as it does off the clock whenever there is a second core."""
-    from encmc_cli.cli import REALTIME_WORKER_BELOW, _loop_options
+    from encmc_cli.api import _loop_options
+    from encmc_cli.loops.clock import REALTIME_WORKER_BELOW, realtime_options
 
-    assert _loop_options(False, True, True, 0.02).worker is False
-    assert _loop_options(False, True, True, 0.002).worker is None
-    assert _loop_options(False, True, False, 0.02).worker is None
+    assert realtime_options(LoopOptions(), 0.02).worker is False
+    assert realtime_options(LoopOptions(), 0.002).worker is None
+    assert realtime_options(LoopOptions(worker=True), 0.02).worker is True  # the caller's choice stands
+    assert _loop_options(False, False, True, 0.02).worker is False  # what record and replay use
+    assert _loop_options(False, False, False, 0.02).worker is None
     assert 0.002 < REALTIME_WORKER_BELOW <= 0.02

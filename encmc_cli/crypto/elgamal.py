@@ -24,9 +24,9 @@ import gmpy2
 import numpy as np
 from gmpy2 import mpz
 
-from encmc_cli.crypto.encoding import RowSums, decode, encode, integer_bound_bits
+from encmc_cli.crypto.encoding import encode, integer_bound_bits
 from encmc_cli.crypto.groups import Group
-from encmc_cli.crypto.keys import PublicKey, SecretKey
+from encmc_cli.crypto.public import PublicKey
 from encmc_cli.errors import CiphertextError, PlaintextOverflowError
 
 
@@ -193,33 +193,3 @@ def check_ciphertexts(group: Group, c1: list[mpz], c2: list[mpz]) -> None:
     if not (0 < a < group.p and 0 < b < group.p):
         raise CiphertextError(f"ciphertext {n} is out of range (not 0 < c < p)", "the data is corrupt")
     raise CiphertextError(f"ciphertext {n} is not in the quadratic-residue subgroup", "the data is corrupt")
-
-
-def _require_secret(sk: object) -> SecretKey:
-    if not isinstance(sk, SecretKey):
-        raise TypeError("decryption needs a SecretKey; a public key cannot decrypt")
-    return sk
-
-
-def _elements(sk: SecretKey, ct: CipherArray) -> list:
-    """Dec of every element of ``ct`` (not yet decoded), after checking the key fits."""
-    key = _require_secret(sk)
-    if ct.group.p != key.public.group.p:
-        raise CiphertextError("the ciphertexts belong to another key's group", "use the matching secret key")
-    return key.decrypt_elements(ct.c1, ct.c2)
-
-
-def decrypt(sk: SecretKey, ct: CipherArray) -> np.ndarray:
-    """Dec then decode (eq. (2)), each element with its own gain; returns floats of ``ct.shape``."""
-    return decode(_elements(sk, ct), ct.gain, ct.group, ct.shape)
-
-
-def dec_plus(sk: SecretKey, products: CipherArray) -> np.ndarray:
-    """Dec+ = f+ ∘ Dec (the paper's eq. (10)): decrypt every product, decode it with its own gain and sum each
-    row (the last axis). For Enc(Φ) ⊗ Enc(ξ) this is Φ ξ, whatever gains the columns of ξ carry."""
-    if not products.shape:
-        raise ValueError("Dec+ sums rows: give it an array of at least one dimension")
-    *lead, n = products.shape
-    rows = np.repeat(np.arange(math.prod(lead)), n)
-    psi = RowSums(rows, math.prod(lead))(_elements(sk, products), products.gain, products.group)
-    return psi.reshape(lead)

@@ -8,14 +8,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from encmc_cli.crypto import keys
-from encmc_cli.recording import record_session
-from encmc_cli.scenarios import get_scenario
+from encmc_cli.crypto.secret import generate
+from encmc_cli.loops.recording import record_session
+from encmc_cli.sim.scenarios import get_scenario
 
 HERE = Path(__file__).resolve().parent
 TARGET = HERE / "reference-v1.h5"
 
 if __name__ == "__main__":
-    secret = keys.generate(128)
-    result = record_session(get_scenario("free").override({"duration": 1.0}), secret, TARGET, force=True)
-    print(result.summary["archive"], result.summary["steps"], result.summary["content_digest"])
+    key = generate(128)
+    result = record_session(get_scenario("free").override({"duration": 1.0}), key, TARGET, force=True)
+    print(result.metrics["archive"], result.metrics["steps"], result.metrics["content_digest"])

@@ -13,10 +13,10 @@ from pathlib import Path
 import h5py
 import pytest
 
-from encmc_cli import archive as A
-from encmc_cli.crypto import keys
-from encmc_cli.recording import record_session
-from encmc_cli.scenarios import get_scenario
+from encmc_cli.memory import format as fmt
+from encmc_cli.crypto import keyfiles, secret
+from encmc_cli.loops.recording import record_session
+from encmc_cli.sim.scenarios import get_scenario
 
 from conftest import assert_one_line_error, run_encmc
 
@@ -24,8 +24,8 @@ from conftest import assert_one_line_error, run_encmc
 def lab(tmp_path_factory, sk128) -> Path:
     """good.h5 (recorded), k.key/k.pub (its key), other.key (another key), and every kind of bad archive."""
     root = tmp_path_factory.mktemp("lab")
-    keys.save_key_pair(sk128, root / "k")
-    keys.save_key_pair(keys.generate(128), root / "other")
+    keyfiles.save_key_pair(sk128, root / "k")
+    keyfiles.save_key_pair(secret.generate(128), root / "other")
     record_session(get_scenario("contact").override({"duration": 0.5}), sk128, root / "good.h5")
     good = (root / "good.h5").read_bytes()
     (root / "empty.h5").write_bytes(b"")
@@ -43,9 +43,9 @@ def lab(tmp_path_factory, sk128) -> Path:
         "nodata.h5": lambda f: f.__delitem__("signals/tau_ext/ciphertext"),
         "noattr.h5": lambda f: f["signals/theta"].attrs.__delitem__("unit"),
         "toolarge.h5": lambda f: f["signals/theta/ciphertext"].__setitem__(
-            slice(2, 3), A.to_rows([p + 3], [5], 16)),
+            slice(2, 3), fmt.to_rows([p + 3], [5], 16)),
         "nonmember.h5": lambda f: f["signals/theta/ciphertext"].__setitem__(
-            slice(2, 3), A.to_rows([p - A.from_rows(f["signals/theta/ciphertext"][2:3])[0][0]], [4], 16)),
+            slice(2, 3), fmt.to_rows([p - fmt.from_rows(f["signals/theta/ciphertext"][2:3])[0][0]], [4], 16)),
     }
     for name, edit in edits.items():
         shutil.copy(root / "good.h5", root / name)

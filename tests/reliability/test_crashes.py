@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from encmc_cli import archive as A
-from encmc_cli.crypto import elgamal, keys
+from encmc_cli.memory import format as fmt, reader, writer
+from encmc_cli.crypto import elgamal, keyfiles, secret
 
 KILLS = 20
 pytestmark = pytest.mark.slow
@@ -37,7 +37,7 @@ def _digest(path: Path) -> str:
 
 
 def _valid(path: Path) -> bool:
-    with A.open_archive(path) as archive:
+    with reader.open_archive(path) as archive:
         return archive.steps > 0
 
 
@@ -107,14 +107,14 @@ def _kill_campaign(args: list[str], cwd: Path, check, seed: int) -> dict[str, in
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("crash")
-    sk = keys.generate(128)
-    keys.save_key_pair(sk, root / "k")
+    sk = secret.generate(128)
+    keyfiles.save_key_pair(sk, root / "k")
     pk = sk.public
     block = elgamal.encrypt(pk, np.linspace(-1, 1, 1024), 1e6, bound=3.2)
-    rows = A.to_rows(block.c1, block.c2, A.width(pk))
-    specs = [A.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.6), A.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21)]
+    rows = fmt.to_rows(block.c1, block.c2, fmt.width(pk))
+    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.6), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21)]
     n = 160 * 1024  # long enough that scaling takes about a second (128-bit: checking it stays cheap)
-    A.write_archive(root / "source.h5", pk, {"scenario": "free", "Ts": 0.02, "steps": n,
+    writer.write_archive(root / "source.h5", pk, {"scenario": "free", "Ts": 0.02, "steps": n,
                                              "phi_magnitude_bits": 25.6, "gain_phi": 1e6}, specs, [],
                     ({"theta": rows, "tau_ext": rows} for _ in range(n // 1024)))
     return root
@@ -155,7 +155,7 @@ def test_scale_in_place_killed_leaves_the_old_or_the_new_archive(lab: Path) -> N
 
     def check() -> None:
         assert _valid(source)  # never gone, never half-written
-        with A.open_archive(source, content=False) as archive:
+        with reader.open_archive(source, content=False) as archive:
             assert archive.history and all(h["operation"] == "scale" for h in archive.history)
         seen.add(_digest(source))
 
@@ -173,10 +173,10 @@ def test_ctrl_c_is_one_line_and_leaves_nothing(lab: Path, command: str) -> None:
     130, nothing under the requested name, no temporary file, no worker left behind."""
     target = lab / f"interrupted-{command}.h5"
     if command == "scale" and not (lab / "long.h5").exists():  # long enough to be interrupted mid-work
-        with A.open_archive(lab / "source.h5") as source:
+        with reader.open_archive(lab / "source.h5") as source:
             rows = {name: source._f[f"signals/{name}/ciphertext"][:1024] for name in source.signals}
             session = {**source.session, "steps": 8 * source.steps}
-            A.write_archive(lab / "long.h5", source.public_key, session, list(source.signals.values()), [],
+            writer.write_archive(lab / "long.h5", source.public_key, session, list(source.signals.values()), [],
                             (rows for _ in range(8 * source.steps // 1024)))
     args = (["record", "--key", "k.key", "--duration", "60", "--out", target.name] if command == "record"
             else ["scale", "long.h5", "--alpha", "2,1", "--out", target.name])

@@ -11,11 +11,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from encmc_cli import archive as A
-from encmc_cli.crypto import keys
+from encmc_cli.memory import reader
+from encmc_cli.crypto import keyfiles
 from encmc_cli.errors import ArchiveError, KeyFileError
-from encmc_cli.recording import record_session
-from encmc_cli.scenarios import get_scenario
+from encmc_cli.loops.recording import record_session
+from encmc_cli.sim.scenarios import get_scenario
 
 CASES = int(os.environ.get("ENCMC_FUZZ_CASES", "3000"))  # per test: 6000 in all
 FUZZ = settings(max_examples=CASES, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
@@ -25,7 +25,7 @@ FUZZ = settings(max_examples=CASES, deadline=None, suppress_health_check=list(He
 def seeds(tmp_path_factory, sk128) -> dict[str, bytes]:
     root = tmp_path_factory.mktemp("fuzz")
     record_session(get_scenario("free").override({"duration": 0.2}), sk128, root / "a.h5")
-    pub, key = keys.save_key_pair(sk128, root / "k")
+    pub, key = keyfiles.save_key_pair(sk128, root / "k")
     return {"archive": (root / "a.h5").read_bytes(), "pub": pub.read_bytes(), "key": key.read_bytes()}
 
 
@@ -62,7 +62,7 @@ def test_archive_reader_raises_only_archive_errors(seeds, m) -> None:
         f.write(mutate(seeds["archive"], m))
         f.flush()
         try:
-            with A.open_archive(Path(f.name)) as archive:
+            with reader.open_archive(Path(f.name)) as archive:
                 list(archive.chunks("theta"))
         except ArchiveError as exc:
             assert f.name in str(exc)
@@ -88,7 +88,7 @@ def test_key_reader_raises_only_key_errors(seeds, which: str, field: str, value,
     with tempfile.NamedTemporaryFile(suffix=f".{which}") as f:
         f.write(raw)
         f.flush()
-        loader = keys.load_secret_key if which == "key" else keys.load_public_key
+        loader = keyfiles.load_secret_key if which == "key" else keyfiles.load_public_key
         try:
             loader(f.name)
         except KeyFileError as exc:

@@ -1,0 +1,448 @@
+"""encmc's public Python API: what ``import encmc_cli as encmc`` offers, and what the command line calls.
+
+Five lines from a key to a replay::
+
+    import encmc_cli as encmc
+    key = encmc.generate_key(bits=2048)
+    rec = encmc.record(key, scenario="contact", duration=5.0, seed=1, out="c.h5")
+    encmc.scale("c.h5", alpha=(1, 2), out="c2.h5")
+    rep = encmc.replay("c2.h5", key)
+
+``record``, ``scale`` and ``replay`` return results of one shape (:mod:`encmc_cli.results`): ``.metrics``
+(the keys of the command's ``--json``), ``.trace`` (named, time-major arrays in SI units) and ``.plot()`` (a
+matplotlib Figure). They take the options of the commands of the same name, and fail with the one-line error
+types the command line prints (:class:`~encmc_cli.errors.EncmcError` and its subclasses). Keys below 2048 bits
+and ``sparse=True`` warn with :class:`~encmc_cli.errors.EncmcWarning`.
+
+Which role runs where: ``record`` and ``replay`` run the plant sides (they need the secret key) and the
+controller sides in this process; ``open_archive`` and ``scale`` are the memory's work and take no key at all.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from encmc_cli.atomic import check_writable
+from encmc_cli.config import SCENARIO_PARAMETERS, TUNABLES
+from encmc_cli.crypto import keyfiles
+from encmc_cli.crypto.public import SECURE_BITS, PublicKey
+from encmc_cli.crypto.secret import SecretKey
+from encmc_cli.errors import EncmcError, EncmcWarning, ParameterError, WeakKeyWarning
+from encmc_cli.loops.clock import RealtimeClock, realtime_options
+from encmc_cli.loops.loading import replay_archive
+from encmc_cli.loops.recording import record_session
+from encmc_cli.memory import edits
+from encmc_cli.memory.export import check_table_path, write_table
+from encmc_cli.memory.provenance import Signer, load_signer, load_trusted
+from encmc_cli.memory.reader import Archive, inspect_archive
+from encmc_cli.memory.reader import open_archive as _open_archive
+from encmc_cli.results import Recording, Replay, Result, Scaling
+from encmc_cli.roles.plant import LoopOptions, decrypt_signals
+from encmc_cli.sim.scenarios import SCENARIOS, Scenario, get_scenario
+
+PathLike = str | os.PathLike[str]
+#: A secret key, or the path of its file (``PREFIX.key`` or ``PREFIX``).
+KeyLike = SecretKey | PathLike
+#: A passphrase, or a function that returns it (called only if the key file is sealed).
+Passphrase = bytes | Callable[[], bytes] | None
+
+#: Key sizes :func:`generate_key` accepts (bits of p).
+MIN_BITS, MAX_BITS = 64, 16384
+
+
+def _warn_if_weak(bits: int) -> None:
+    if bits < SECURE_BITS:
+        warnings.warn(f"a {bits}-bit key is breakable and is for reproducing the paper only; use --bits "
+                      f"{SECURE_BITS} or more for anything real", WeakKeyWarning, stacklevel=3)
+
+
+def check_bits(bits: int) -> None:
+    """Refuse a key size outside [MIN_BITS, MAX_BITS] before any work."""
+    if isinstance(bits, bool) or not isinstance(bits, int) or not MIN_BITS <= bits <= MAX_BITS:
+        raise ParameterError(f"--bits {bits} is out of range", f"choose {MIN_BITS} to {MAX_BITS} (2048 or more "
+                             "for real use)")
+
+
+def generate_key(bits: int = 2048, group: str | None = None, full_exponents: bool = False) -> SecretKey:
+    """Generate an ElGamal key pair over a safe-prime group (nothing is written; see :func:`save_key`).
+
+    Parameters
+    ----------
+    bits : int
+        Bit length of the safe prime p; 2048, 3072 and 4096 use the RFC 7919 groups (instant), other sizes a
+        fresh safe prime. Below 2048 bits the key is breakable and a :class:`WeakKeyWarning` says so.
+    group : str, optional
+        ``"ffdhe2048"``, ``"ffdhe3072"``, ``"ffdhe4096"`` or ``"fresh"`` (default: named where one exists).
+    full_exponents : bool
+        Exponents as long as q instead of twice the security level.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc
+    >>> key = encmc.generate_key(bits=2048)
+    >>> key.public.group.name
+    'ffdhe2048'
+    """
+    check_bits(bits)
+    _warn_if_weak(bits)
+    from encmc_cli.crypto.secret import generate
+
+    return generate(bits, group, short_exponents=not full_exponents)
+
+
+def save_key(key: SecretKey, prefix: PathLike, force: bool = False,
+             passphrase: bytes | None = None) -> tuple[Path, Path]:
+    """Write ``PREFIX.pub`` and ``PREFIX.key`` (mode 0600; s sealed under ``passphrase`` if given).
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> pub, sec = encmc.save_key(encmc.generate_key(), folder / "lab")
+    >>> oct(sec.stat().st_mode & 0o777)
+    '0o600'
+    """
+    return keyfiles.save_key_pair(key, prefix, force=force, passphrase=passphrase)
+
+
+def load_key(path: PathLike, passphrase: Passphrase = None) -> SecretKey:
+    """Read and validate a secret key file (``PREFIX.key``, or ``PREFIX``); refused if others can read it.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = encmc.save_key(encmc.generate_key(), folder / "lab")
+    >>> encmc.load_key(folder / "lab").public.group.bits
+    2048
+    """
+    source = (lambda: passphrase) if isinstance(passphrase, bytes) else passphrase
+    key = keyfiles.load_secret_key(keyfiles.resolve_key_file(path, ".key"), passphrase=source)
+    _warn_if_weak(key.public.group.bits)
+    return key
+
+
+def load_public_key(path: PathLike) -> PublicKey:
+    """Read and validate a public key file (``PREFIX.pub``; a secret key file gives its public part)."""
+    return keyfiles.load_public_key(keyfiles.resolve_key_file(path, ".pub"))
+
+
+def _secret(key: KeyLike, passphrase: Passphrase = None) -> SecretKey:
+    return key if isinstance(key, SecretKey) else load_key(key, passphrase)
+
+
+def _signer(sign_key: Signer | PathLike | None) -> Signer | None:
+    if sign_key is None or callable(sign_key):
+        return sign_key
+    return load_signer(Path(sign_key))
+
+
+def scenarios() -> dict[str, Any]:
+    """The parameter registry and the paper's scenarios (what ``encmc scenarios --json`` prints).
+
+    ``"scenarios"`` maps each name to its description, duration and the parameters it sets differently from
+    the defaults; ``"parameters"`` lists every scenario parameter (name, type, unit, default, range, help);
+    ``"tunables"`` lists encmc's own.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc
+    >>> registry = encmc.scenarios()
+    >>> sorted(registry["scenarios"])
+    ['contact', 'free', 'scaling-contact', 'scaling-free']
+    >>> [p["unit"] for p in registry["parameters"] if p["name"] == "arm.J"]
+    ['kg m^2']
+    """
+    defaults = Scenario("", "").parameters()
+    return {
+        "scenarios": {name: {"description": s.description, "duration": s.duration, "steps": s.steps,
+                             "parameters": {k: v for k, v in s.parameters().items() if v != defaults[k]}}
+                      for name, s in SCENARIOS.items()},
+        "parameters": [p.describe() for p in SCENARIO_PARAMETERS],
+        "tunables": [p.describe() for p in TUNABLES],
+    }
+
+
+def build_scenario(name: str = "free", duration: float | None = None, seed: int | None = None,
+             overrides: dict[str, Any] | None = None) -> Scenario:
+    """The paper's scenario ``name`` with changes by dotted name (checked against the registry).
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc
+    >>> encmc.build_scenario("contact", duration=2.0, overrides={"arm.J": 4.6e-5}).arm.J
+    4.6e-05
+    """
+    changes = dict(overrides or {})
+    if duration is not None:
+        changes["duration"] = duration
+    if seed is not None:
+        changes["trajectory.seed"] = seed
+    return get_scenario(name).override(changes)
+
+
+def open_archive(path: PathLike, verify: bool = True, content: bool = True) -> Archive:
+    """Open an archive, keyless, and run its checks (``content=False`` leaves the data to be checked as it is
+    read); an :class:`~encmc_cli.errors.ArchiveError` names the file and what is wrong. Use it as a context
+    manager, or call ``close()``.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> out = pathlib.Path(tempfile.mkdtemp()) / "c.h5"
+    >>> _ = encmc.record(encmc.generate_key(), scenario="free", duration=0.1, out=out)
+    >>> with encmc.open_archive(out) as archive:
+    ...     archive.steps, archive.checks[-1].name
+    (5, 'content digest')
+    """
+    return _open_archive(path, verify=verify, content=content)
+
+
+def _loop_options(sparse: bool, separate_plants: bool, realtime: bool, Ts: float) -> LoopOptions:
+    if sparse:
+        warnings.warn("sparse: the controller side learns the zero pattern of Φ (which entries are 0: the "
+                      "controller's structure)", EncmcWarning, stacklevel=3)
+    options = LoopOptions(sparse=sparse, shared_plant=not separate_plants)
+    return realtime_options(options, Ts) if realtime else options
+
+
+def _progress(on_step: Callable[[int, int], None] | None, total: int) -> Callable[[int], None] | None:
+    """A loop's per-step callback (step k) as the API's ``on_step(steps done, steps in all)``."""
+    return (lambda k: on_step(k + 1, total)) if on_step is not None else None
+
+
+def _figure_target(plot: PathLike | None, stem: str, force: bool) -> Path | None:
+    """Where ``plot=DIR`` puts a figure, checked before any work starts."""
+    if plot is None:
+        return None
+    folder = Path(plot)
+    if not folder.is_dir():
+        raise EncmcError(f"plot folder {folder} does not exist", "create it first")
+    path = folder / f"{stem}.png"
+    check_writable(path, force)
+    return path
+
+
+def _write_figures(result: Result, path: Path | None, pdf: bool, force: bool) -> None:
+    if path is not None:
+        from encmc_cli import plots
+
+        result.metrics["figures"] = [str(p) for p in plots.save(result.plot(), path, pdf=pdf, force=force)]
+
+
+def default_archive_path(scenario_name: str) -> Path:
+    """Where ``record`` writes without ``out``: ``archives/NAME-TIME.h5`` (the folder is made if needed)."""
+    folder = Path("archives")
+    folder.mkdir(exist_ok=True)
+    return folder / f"{scenario_name}-{time.strftime('%Y%m%d-%H%M%S')}.h5"
+
+
+def record(key: KeyLike, scenario: str = "free", duration: float | None = None, seed: int | None = None,
+           out: PathLike | None = None, overrides: dict[str, Any] | None = None, force: bool = False,
+           realtime: bool = False, sparse: bool = False, separate_plants: bool = False,
+           sign_key: Signer | PathLike | None = None, plot: PathLike | None = None, pdf: bool = False,
+           passphrase: Passphrase = None, on_step: Callable[[int, int], None] | None = None) -> Recording:
+    """Record a simulated bilateral session through the encrypted saving loop into an archive.
+
+    The plant sides hold ``key`` (a SecretKey or its file), the controller sides only Enc(Φ) and ciphertexts;
+    Enc(θ_l) and Enc(τ̂e_l) stream into ``out`` (default ``archives/NAME-TIME.h5``) with bounded memory.
+
+    Parameters
+    ----------
+    scenario, duration, seed, overrides
+        The paper's scenario and changes by dotted name (see :func:`scenarios`).
+    realtime : bool
+        Run on the wall clock at Ts and report deadline misses.
+    sparse : bool
+        Skip Φ's zero entries (faster; reveals Φ's zero pattern to the controller side).
+    separate_plants : bool
+        Leader and follower plant sides on separate computers (no shared decryption hints).
+    sign_key
+        An Ed25519 signing key file from ``encmc signkey`` (or a Signer) to sign the archive's history.
+    plot, pdf
+        Write panels (a)-(d) as PNG (and PDF) into the folder ``plot``.
+    on_step : callable, optional
+        Called as ``on_step(steps done, steps in all)`` after each step.
+
+    Returns
+    -------
+    Recording
+        ``.metrics`` (as ``encmc record --json``), ``.trace``, ``.archive``, ``.plot()``.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> out = pathlib.Path(tempfile.mkdtemp()) / "c.h5"
+    >>> rec = encmc.record(encmc.generate_key(), scenario="contact", duration=0.2, out=out)
+    >>> rec.metrics["steps"], rec.trace["theta_l"].shape
+    (10, (10,))
+    """
+    chosen = build_scenario(scenario, duration, seed, overrides)
+    sk = _secret(key, passphrase)
+    options = _loop_options(sparse, separate_plants, realtime, chosen.Ts)
+    signer = _signer(sign_key)
+    target = Path(out) if out is not None else default_archive_path(chosen.name)
+    check_writable(target, force)
+    figure_path = _figure_target(plot, f"{target.stem}-saving", force)
+    result = record_session(chosen, sk, target, force=force, on_step=_progress(on_step, chosen.steps), options=options,
+                            clock=RealtimeClock(chosen.Ts) if realtime else None, sign=signer)
+    _write_figures(result, figure_path, pdf, force)
+    return result
+
+
+def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: PathLike | None = None,
+          in_place: bool = False, gain: float = edits.DEFAULT_GAIN_ALPHA, alpha_bound: float | None = None,
+          force: bool = False, sign_key: Signer | PathLike | None = None,
+          on_block: Callable[[int, int], None] | None = None) -> Scaling:
+    """Scale an archive's motion without any key: Enc(θ_l) ⊗ Enc(α_x), Enc(τ̂e_l) ⊗ Enc(α_y) (paper sec. 3.1).
+
+    Only the public key inside the archive is used; Enc(α) is stored in the edit history, never α. Refused:
+    α = 0, non-finite α, |α| above the declared ``alpha_bound`` (default 10, stored instead of α), and any gain
+    that would overflow the plaintext space once replay multiplies in Enc(Φ).
+
+    Parameters
+    ----------
+    alpha : (float, float), float or "AX,AY"
+        Factors for θ_l and τ̂e_l (one number scales both).
+    out, in_place
+        Exactly one: the scaled archive's path, or replace ``archive`` atomically.
+
+    Returns
+    -------
+    Scaling
+        ``.metrics`` (as ``encmc scale --json``), ``.archive`` (the scaled one), ``.plot()``; no trace.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = encmc.record(encmc.generate_key(), scenario="free", duration=0.1, out=folder / "c.h5")
+    >>> encmc.scale(folder / "c.h5", alpha=(1, 2), out=folder / "c2.h5").metrics["steps"]
+    5
+    """
+    factors = edits.parse_alpha(alpha if isinstance(alpha, str) else
+                                ",".join(str(a) for a in (alpha if isinstance(alpha, (tuple, list)) else [alpha])))
+    source = Path(archive)
+    if in_place == (out is not None):
+        raise EncmcError("give exactly one of --out FILE and --in-place", "e.g. --out scaled.h5")
+    target = source if in_place else Path(out)
+    signer = _signer(sign_key)
+    if not in_place:
+        if target.resolve() == source.resolve():
+            raise EncmcError("--out names the source archive", "use --in-place to replace it")
+        check_writable(target, force)
+    started = time.perf_counter()
+    with _open_archive(source, content=False) as opened:
+        total = opened.steps
+        metrics = edits.scale_archive(opened, factors, target, gain=gain, alpha_bound=alpha_bound,
+                                      force=force or in_place, sign=signer,
+                                      on_block=(lambda done: on_block(done, total)) if on_block else None)
+        metrics["Ts"] = float(opened.session["Ts"])
+    seconds = time.perf_counter() - started
+    metrics["seconds"] = seconds
+    metrics["ciphertexts_per_second"] = 2 * metrics["steps"] / seconds if seconds > 0 else None
+    return Scaling(metrics, target, None, f"scaled {source.name} by α = {factors}")
+
+
+def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrides: dict[str, Any] | None = None,
+           out: PathLike | None = None, force: bool = False, realtime: bool = False, sparse: bool = False,
+           plot: PathLike | None = None, pdf: bool = False, passphrase: Passphrase = None,
+           on_step: Callable[[int, int], None] | None = None) -> Replay:
+    """Replay an archive through the follower's encrypted loop and measure how well it reproduces the motion.
+
+    The follower's controller side gets the archive's ciphertexts in place of the leader's live signals; the
+    plant side (``key``) decrypts the archive only afterwards, to compare. The environment is the recorded
+    scenario's unless ``scenario`` says otherwise.
+
+    Parameters
+    ----------
+    out : path, optional
+        Write the follower's motion and the targets to a .csv or .npz table.
+    plot, pdf
+        Write panels (e)-(h) as PNG (and PDF) into the folder ``plot``.
+    on_step : callable, optional
+        Called as ``on_step(steps done, steps in all)`` after each step.
+
+    Returns
+    -------
+    Replay
+        ``.metrics`` (as ``encmc replay --json``), ``.trace``, ``.archive``, ``.plot()``.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder, key = pathlib.Path(tempfile.mkdtemp()), encmc.generate_key()
+    >>> _ = encmc.record(key, scenario="free", duration=1.0, out=folder / "c.h5")
+    >>> rep = encmc.replay(folder / "c.h5", key)
+    >>> rep.metrics["rms_reproduction_error"] < 0.01, rep.trace["theta_f"].shape
+    (True, (50,))
+    """
+    source = Path(archive)
+    sk = _secret(key, passphrase)
+    if out is not None:
+        check_table_path(Path(out), "the result")
+        check_writable(Path(out), force)
+    figure_path = _figure_target(plot, f"{source.stem}-loading", force)
+    with _open_archive(source, content=False) as opened:
+        chosen = get_scenario(scenario or str(opened.session["scenario"]))
+        chosen = chosen.override({"duration": opened.steps * chosen.Ts, **(overrides or {})})
+        options = _loop_options(sparse, False, realtime, chosen.Ts)
+        result = replay_archive(chosen, sk, opened, on_step=_progress(on_step, opened.steps), options=options,
+                                clock=RealtimeClock(chosen.Ts) if realtime else None)
+    if out is not None:
+        tr = result.trace
+        columns = {"t": "t", "theta_f": "theta_f", "tau_ext_f": "tau_hat_f", "target_theta": "target_theta",
+                   "target_tau_ext": "target_tau"}  # file column -> trace signal
+        write_table(Path(out), {column: tr[name] for column, name in columns.items()},
+                    {column: tr.units[name] for column, name in columns.items()}, force=force)
+        result.metrics["result"] = str(out)
+    _write_figures(result, figure_path, pdf, force)
+    return result
+
+
+def export(archive: PathLike, key: KeyLike, out: PathLike, force: bool = False,
+           passphrase: Passphrase = None) -> dict[str, Any]:
+    """Decrypt an archive with the secret key to .csv or .npz (t, theta, tau_ext in SI units); the plant side's
+    privilege. Returns what was written (path, steps, columns, units)."""
+    out = Path(out)
+    check_table_path(out)
+    check_writable(out, force)
+    sk = _secret(key, passphrase)
+    with _open_archive(archive) as opened:
+        data = decrypt_signals(opened, sk)
+        units = {"t": "s", **{name: spec.unit for name, spec in opened.signals.items()}}
+        write_table(out, data, units, force)
+        return {"path": str(out), "steps": opened.steps, "columns": list(data), "units": units}
+
+
+def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] = ()) -> tuple[dict[str, Any],
+                                                                                           EncmcError | None]:
+    """Every check of an archive, keyless, without raising: (the report ``encmc inspect --json`` prints, the
+    first failure or None). ``verify`` checks the edit history's chain and signatures against ``trust``."""
+    trusted = [load_trusted(Path(path)) for path in trust]
+    opened, checks, failure = inspect_archive(archive)
+    if opened is None:
+        return {"path": None, "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in checks]}, failure
+    try:
+        report = opened.report()
+        if verify and failure is None:
+            entries = opened.provenance(trusted)
+            report["provenance"] = [dataclasses.asdict(e) for e in entries]
+            failure = opened.history_failure(entries)
+        return report, failure
+    finally:
+        opened.close()
+
+
+def selfcheck(key: KeyLike, trials: int = 20, passphrase: Passphrase = None) -> dict[str, Any]:
+    """Check a key and this installation end to end (Enc/Dec, ⊗, Dec+ on random data; the C arithmetic against
+    the reference path); ``"ok"`` says whether all agreed."""
+    from encmc_cli.selfcheck import run_selfcheck
+
+    return run_selfcheck(_secret(key, passphrase), trials)

@@ -1,0 +1,85 @@
+"""The ``encmc`` Typer app and its entry point: every failure one line on stderr, never a traceback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import warnings
+
+import typer
+from rich.markup import escape
+
+from encmc_cli import __version__, interrupts
+from encmc_cli.cli.render import err, out, warn
+from encmc_cli.errors import EncmcWarning
+
+app = typer.Typer(
+    name="encmc",
+    help="Encrypted motion-copying: record, scale and replay robot motion as ElGamal ciphertexts.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        out.print(f"encmc {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Show the version."),
+) -> None:
+    """Encrypted motion-copying (Takanashi, Teranishi, Kogiso: Secure Motion-Copying via Homomorphic Encryption)."""
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
+    """encmc's own warnings (weak keys, disclosures) as one 'warning:' line; others as Python prints them."""
+    if issubclass(category, EncmcWarning):
+        warn(str(message))
+    else:
+        _default_showwarning(message, category, filename, lineno, file, line)
+
+
+_default_showwarning = warnings.showwarning
+
+#: Exit code of an interrupted command (128 + SIGINT, as shells report it).
+INTERRUPTED = 130
+
+
+def main() -> None:
+    """Console entry point: every failure is one line on stderr (usage errors exit 2, others 1), never a
+    traceback; ENCMC_DEBUG=1 shows the traceback of an internal error."""
+    interrupts.install()
+    warnings.simplefilter("always", EncmcWarning)
+    warnings.showwarning = _show_warning
+    try:
+        code = app(standalone_mode=False)  # without standalone mode an Exit inside a command is returned
+        if code == INTERRUPTED:  # Typer turns Ctrl-C (and EOF at a prompt) into a silent 130
+            raise KeyboardInterrupt
+        # The work is done and published: a Ctrl-C during the interpreter's teardown must not turn a success
+        # into death by signal (it would, with no message, once the handlers below are gone).
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        sys.exit(code if isinstance(code, int) else 0)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
+        err.print("[bold red]error:[/] interrupted; nothing was written under the requested name")
+        sys.exit(INTERRUPTED)
+    except typer.TyperException as exc:  # Typer's usage errors (exit code 2) and its other failures
+        if type(exc).__name__ == "NoArgsIsHelpError":  # bare `encmc` or a bare group: show the help
+            err.print(exc.format_message(), markup=False, highlight=False)
+            sys.exit(2)
+        ctx = getattr(exc, "ctx", None)
+        where = f"; see '{ctx.command_path} --help'" if ctx is not None else ""
+        err.print(f"[bold red]error:[/] {escape(exc.format_message().rstrip('.'))}{escape(where)}")
+        sys.exit(getattr(exc, "exit_code", 1))
+    except Exception as exc:  # a bug: still no traceback for the user, unless asked for
+        if os.environ.get("ENCMC_DEBUG"):
+            raise
+        err.print(f"[bold red]internal error:[/] {escape(type(exc).__name__)}: {escape(str(exc))}; set "
+                  "ENCMC_DEBUG=1 for a traceback and please report it")
+        sys.exit(1)

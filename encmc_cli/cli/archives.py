@@ -1,0 +1,116 @@
+"""``encmc inspect``, ``export`` and ``scale``: the memory's commands (only ``export`` takes a key)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.text import Text
+
+from encmc_cli import api
+from encmc_cli.cli import inputs
+from encmc_cli.cli.app import app
+from encmc_cli.cli.render import emit_json, fail, out, print_summary, progress, reports_errors
+from encmc_cli.memory.edits import DEFAULT_ALPHA_BOUND, DEFAULT_GAIN_ALPHA
+
+
+def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
+    rows: list[tuple[str, str | Text]] = [("file", str(file))]
+    if report.get("format") is not None:
+        rows.append(("format", f"{report['format']} version {report['format_version']}"))
+    if "key" in report:
+        k = report["key"]
+        rows.append(("key", f"{k['group']}, {k['bits']} bits, fingerprint {k['fingerprint']}"))
+    if "session" in report:
+        sess = report["session"]
+        rows.append(("session", f"scenario {sess.get('scenario')}, Ts {sess.get('Ts')} s, {sess.get('steps')} steps"))
+    for sig in report.get("signals", []):
+        rows.append((f"signal {sig['name']}", f"[{sig['unit']}] gain {sig['gain']:.6g}, bound {sig['bound']:.4g}, "
+                                              f"headroom {sig['headroom_after_controller_bits']:.1f} bits "
+                                              "after the controller's ⊗"))
+    for n, entry in enumerate(report.get("history", [])):
+        rows.append((f"history {n}", ", ".join(f"{k}={v}" for k, v in entry.items())))
+    for e in report.get("provenance", []):
+        who = ("unsigned" if e["signature"] == "unsigned" else
+               f"signature {e['signature']} by {e['signer'][:16]}… ({'trusted' if e['trusted'] else 'not trusted'})")
+        rows.append((f"edit {e['index']} {e['operation']}",
+                     f"chain {'ok' if e['chained'] else 'BROKEN'}"
+                     + ("" if e["data"] is None else f", data {'ok' if e['data'] else 'ALTERED'}") + f"; {who}"))
+    for c in report["checks"]:
+        rows.append((f"check {c['name']}", Text.assemble(("ok " if c["ok"] else "FAILED ",
+                                                          "green" if c["ok"] else "bold red"), c["detail"])))
+    return rows
+
+
+@app.command()
+@reports_errors
+def inspect(
+    file: Path = typer.Argument(..., help="Archive to inspect (no key needed)."),
+    verify: bool = typer.Option(False, "--verify", help="Check the edit history's chain and signatures."),
+    trust: list[Path] = typer.Option([], "--trust", help="A signer's PREFIX.sign.pub to trust (repeatable)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON on stdout."),
+) -> None:
+    """Show an archive's metadata and run every integrity check, without any key."""
+    report, failure = api.inspect(file, verify=verify, trust=trust)
+    if as_json:
+        emit_json(report)
+    else:
+        print_summary(f"archive {file}", _inspect_rows(file, report))
+    if failure is not None:
+        raise fail(failure.what, failure.fix)
+
+
+@app.command()
+@reports_errors
+def export(
+    file: Path = typer.Argument(..., help="Archive to decrypt."),
+    key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key matching the archive."),
+    passphrase_file: Optional[Path] = inputs.PassphraseOption,
+    out_file: Path = typer.Option(..., "--out", help="OUT.csv or OUT.npz."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing output."),
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Decrypt an archive with the secret key to CSV or NumPy (t, theta, tau_ext in SI units)."""
+    result = api.export(file, key, out_file, force=force, passphrase=inputs.passphrase(passphrase_file))
+    if as_json:
+        emit_json(result)
+    else:
+        out.print(f"wrote {result['path']}: {result['steps']} steps, columns "
+                  + ", ".join(f"{c} [{result['units'][c]}]" for c in result["columns"]))
+
+
+@app.command()
+@reports_errors
+def scale(
+    file: Path = typer.Argument(..., help="Archive to scale (only its public key is used)."),
+    alpha: str = typer.Option(..., "--alpha", help="AX,AY: factors for θ_l and τ̂e_l (one number: both)."),
+    gain: float = typer.Option(DEFAULT_GAIN_ALPHA, "--gain", help="Quantization gain γ_α of α."),
+    alpha_bound: Optional[float] = typer.Option(
+        None, "--alpha-bound", help=f"Declared public bound on |α| [default: {DEFAULT_ALPHA_BOUND:g}]."),
+    out_file: Optional[Path] = typer.Option(None, "--out", help="Write the scaled archive here."),
+    in_place: bool = typer.Option(False, "--in-place", help="Replace FILE by its scaled version (atomically)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
+    sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Scale an archive's motion homomorphically (Enc(θ)⊗Enc(α_x), Enc(τ̂e)⊗Enc(α_y)), without any secret key."""
+    with progress("scaling") as bar:
+        task = bar.add_task("scale", total=None)
+
+        def advance(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        result = api.scale(file, alpha, out=out_file, in_place=in_place, gain=gain, alpha_bound=alpha_bound,
+                           force=force, sign_key=sign_key, on_block=advance)
+    m = result.metrics
+    if as_json:
+        emit_json(m)
+        return
+    rows = [("source", str(file)), ("steps", str(m["steps"])),
+            ("γ_α, α bound", f"{gain:g}, {m['alpha_bound']:g} (α itself is stored only encrypted)")]
+    for name, info in m["signals"].items():
+        rows.append((f"signal {name}", f"gain {info['gain']:.6g}, headroom {info['headroom_after_controller_bits']:.1f}"
+                                       " bits after the controller's ⊗"))
+    rows.append(("time", f"{m['seconds']:.2f} s"))
+    print_summary(f"scaled into {m['path']}", rows)

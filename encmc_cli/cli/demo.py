@@ -1,0 +1,55 @@
+"""``encmc demo``: the paper's four experiments end to end, as one table and four figures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.table import Table
+from rich.text import Text
+
+from encmc_cli.cli.app import app
+from encmc_cli.cli.render import emit_json, out, progress, reports_errors
+
+
+@app.command()
+@reports_errors
+def demo(
+    out_dir: Path = typer.Option(Path("archives/demo"), "--out", help="Folder for the key, archives and figures."),
+    bits: int = typer.Option(2048, "--bits", help="Key size (the paper used 128)."),
+    quick: bool = typer.Option(False, "--quick", help="Short runs (a few seconds each), e.g. for tests."),
+    force: bool = typer.Option(False, "--force", help="Overwrite the outputs of an earlier demo in --out."),
+    as_json: bool = typer.Option(False, "--json", help="Print the table as JSON on stdout."),
+) -> None:
+    """Run the paper's four experiments end to end: record, scale without keys, replay; table and figures."""
+    from encmc_cli.demo import run_demo
+
+    with progress() as bar:
+        task = bar.add_task("demo", total=1)
+
+        def report(what: str, done: int, total: int) -> None:
+            bar.update(task, description=what, completed=done, total=total)
+
+        result = run_demo(out_dir, bits, quick, force, on_progress=report)
+    if as_json:
+        emit_json(result)
+        return
+    table = Table(title=f"encmc demo: the paper's experiments with a {bits}-bit key"
+                        + (" (quick)" if quick else ""), title_justify="left")
+    for column in ("experiment", "α", "save Δθ", "save Στ", "replay Δθ", "replay Δτ", "θ ×", "τ ×",
+                   "ms/step", "s"):
+        table.add_column(Text(column), justify="right", no_wrap=True)
+    for r in result["experiments"]:
+        ratio = r["contact_torque_ratio"]
+        table.add_row(r["experiment"], Text(f"({r['alpha'][0]:g},{r['alpha'][1]:g})"),
+                      f"{1e3 * r['saving_max_position_error']:.2f}", f"{1e3 * r['saving_rms_force_sum']:.2f}",
+                      f"{1e3 * r['replay_rms_reproduction_error']:.2f}", f"{1e3 * r['replay_rms_force_error']:.2f}",
+                      f"{r['angle_ratio']:.2f}", "-" if ratio is None else f"{ratio:.2f}",
+                      f"{r['record_step_median_ms']:.2f}/{r['replay_step_median_ms']:.2f}", f"{r['seconds']:.1f}")
+    out.print(table)
+    out.print("save Δθ: max |θl - θf| while saving [mrad]; save Στ: RMS |τ̂e_l + τ̂e_f| [mN m]; replay Δθ: RMS "
+              "|θf - αx θl| [mrad]; replay Δτ: RMS |τ̂e_f + αy τ̂e_l| in contact [mN m]; θ ×, τ ×: reproduced "
+              "angle range and contact torque over the recorded ones; ms/step: record / replay medians; s: wall.",
+              markup=False)
+    out.print(f"key: {result['key']} · archives and figures in {result['out']}/ · figures: "
+              + ", ".join(Path(f).name for f in result["figures"]))

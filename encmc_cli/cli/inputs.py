@@ -1,0 +1,65 @@
+"""What the command line reads besides its options: passphrases, secret keys and ``--set`` changes."""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from encmc_cli import api
+from encmc_cli.crypto.secret import SecretKey
+from encmc_cli.errors import EncmcError, ParameterError
+
+PASSPHRASE_ENV = "ENCMC_PASSPHRASE_FILE"
+PASSPHRASE_HELP = f"File holding the key's passphrase [default: ${PASSPHRASE_ENV}, else a prompt]."
+SIGN_HELP = "Sign this edit with an Ed25519 key from 'encmc signkey' (PREFIX.sign)."
+SPARSE_HELP = "Skip Φ's zero entries (2.5x faster; reveals Φ's zero pattern to the controller side)."
+SET_HELP = "Change a scenario parameter, e.g. arm.J=4.5e-5 (see 'encmc scenarios'; repeatable)."
+
+KeyOption = typer.Option(..., "--key", help="Secret key PREFIX.key (the plant side's).")
+PassphraseOption = typer.Option(None, "--passphrase-file", help=PASSPHRASE_HELP)
+JsonOption = typer.Option(False, "--json", help="Print the result as JSON on stdout.")
+
+
+def passphrase(file: Optional[Path], confirm: bool = False) -> Callable[[], bytes]:
+    """A lazy passphrase source: --passphrase-file, else the file named by $ENCMC_PASSPHRASE_FILE, else a prompt
+    on the terminal. Never a command-line value (it would end up in the shell history and `ps`)."""
+
+    def read() -> bytes:
+        source = file or (Path(os.environ[PASSPHRASE_ENV]) if os.environ.get(PASSPHRASE_ENV) else None)
+        if source is not None:
+            try:
+                return source.read_bytes().rstrip(b"\r\n")
+            except OSError as exc:
+                raise EncmcError(f"cannot read the passphrase file {source}: {exc.strerror}", "check the path")
+        if not sys.stdin.isatty():
+            raise EncmcError("a passphrase is needed and there is no terminal to ask on",
+                             f"give --passphrase-file FILE or set {PASSPHRASE_ENV}")
+        import getpass
+
+        first = getpass.getpass("passphrase: ").encode()
+        if confirm and getpass.getpass("again: ").encode() != first:
+            raise EncmcError("the passphrases differ", "run the command again")
+        return first
+
+    return read
+
+
+def secret_key(key: Path, passphrase_file: Optional[Path] = None) -> SecretKey:
+    """The secret key a command was given by file (its passphrase asked for only if the file is sealed)."""
+    return api.load_key(key, passphrase(passphrase_file))
+
+
+def overrides(items: list[str]) -> dict[str, str]:
+    """``--set NAME=VALUE`` items as {name: text}; the registry parses and checks each value."""
+    changes: dict[str, str] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or not name.strip():
+            raise ParameterError(f"--set {item!r} is not NAME=VALUE", "e.g. --set arm.J=4.5e-5")
+        changes[name.strip()] = text
+    return changes

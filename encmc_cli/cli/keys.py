@@ -1,0 +1,112 @@
+"""``encmc keygen``, ``signkey`` and ``selfcheck``: keys made, written and checked."""
+
+from __future__ import annotations
+
+import time
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from encmc_cli import api
+from encmc_cli.cli import inputs
+from encmc_cli.cli.app import app
+from encmc_cli.cli.render import emit_json, err, fail, out, reports_errors
+from encmc_cli.crypto.groups import NAMED_GROUPS
+from encmc_cli.memory.provenance import generate_signing_key
+
+GroupChoice = Enum("GroupChoice", {name: name for name in (*NAMED_GROUPS, "fresh")}, type=str)  # type: ignore[misc]
+
+
+@app.command()
+@reports_errors
+def keygen(
+    bits: int = typer.Option(2048, "--bits", help="Bit length of the safe prime p (the paper used 128)."),
+    out_prefix: Path = typer.Option(Path("encmc"), "--out", help="Writes PREFIX.pub and PREFIX.key (0600)."),
+    group: Optional[GroupChoice] = typer.Option(
+        None, "--group", help="Named RFC 7919 group or a fresh safe prime [default: named for 2048/3072/4096]."
+    ),
+    full_exponents: bool = typer.Option(
+        False, "--full-exponents", help="Use exponents as long as q instead of twice the security level."
+    ),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing key files."),
+    protect: bool = typer.Option(False, "--passphrase", help="Seal the secret key under a passphrase (scrypt + "
+                                 "AES-GCM), asked twice on the terminal or read from --passphrase-file."),
+    passphrase_file: Optional[Path] = inputs.PassphraseOption,
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Generate an ElGamal key pair over a safe-prime group."""
+    started = time.perf_counter()
+    fresh = (group is None and bits not in (2048, 3072, 4096)) or (group is not None and group.value == "fresh")
+    with err.status(f"searching a {bits}-bit safe prime…" if fresh else "generating the key…"):
+        sk = api.generate_key(bits, group.value if group else None, full_exponents=full_exponents)
+    sealing = protect or passphrase_file is not None
+    pub_path, key_path = api.save_key(sk, out_prefix, force=force,
+                                      passphrase=inputs.passphrase(passphrase_file, confirm=True)()
+                                      if sealing else None)
+    pk = sk.public
+    result = {
+        "public_key": str(pub_path),
+        "secret_key": str(key_path),
+        "group": pk.group.name,
+        "bits": pk.group.bits,
+        "exponent_bits": pk.exponent_bits,
+        "fingerprint": pk.fingerprint,
+        "passphrase_protected": sealing,
+        "seconds": round(time.perf_counter() - started, 3),
+    }
+    if as_json:
+        emit_json(result)
+        return
+    out.print(f"public key  {pub_path}")
+    out.print(f"secret key  {key_path}  (mode 0600: keep it on the plant side)")
+    out.print(f"group       {pk.group.name}, {pk.group.bits} bits, exponents of {pk.exponent_bits} bits")
+    out.print(f"fingerprint {pk.fingerprint}")
+
+
+@app.command()
+@reports_errors
+def signkey(
+    out_prefix: Path = typer.Option(Path("encmc"), "--out", help="Writes PREFIX.sign (0600) and PREFIX.sign.pub."),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing files."),
+) -> None:
+    """Generate an Ed25519 key for signing edits (record, scale --sign-key; inspect --verify --trust)."""
+    key_path, pub_path = generate_signing_key(out_prefix, force)
+    out.print(f"signing key {key_path} (mode 0600)")
+    out.print(f"public key  {pub_path}: {pub_path.read_text().strip()}")
+
+
+@app.command()
+@reports_errors
+def selfcheck(
+    key: Path = typer.Option(..., "--key", help="Secret key file PREFIX.key to check."),
+    trials: int = typer.Option(20, "--trials", min=1, max=10000, help="Random 8x11 products to try."),
+    passphrase_file: Optional[Path] = inputs.PassphraseOption,
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Check a key end to end: Enc/Dec, ⊗, and Dec+(Enc(Φ) ⊗ Enc(ξ)) = Φξ on random data."""
+    result = api.selfcheck(inputs.secret_key(key, passphrase_file), trials)
+    if as_json:
+        emit_json(result)
+    else:
+        names = ("bits", "trials", "max_error", "tolerance", "ms_per_trial", "ok")
+        table = Table(title=f"selfcheck of {key}")
+        for name in names:
+            table.add_column(name)
+        table.add_row(*(f"{result[n]:.3g}" if isinstance(result[n], float) else str(result[n]) for n in names))
+        out.print(table)
+        out.print(f"scale arithmetic: {result['scale_arithmetic']}, "
+                  f"{'agrees' if result['scale_arithmetic_ok'] else 'DISAGREES'} with gmpy2")
+        out.print(f"loop arithmetic: {result['loop_arithmetic']}, "
+                  f"{'agrees' if result['loop_arithmetic_ok'] else 'DISAGREES'} with the reference path")
+    if not result["loop_arithmetic_ok"]:
+        raise fail("the encrypted loop's fast path disagrees with the reference path for this key",
+                   "reinstall encmc (the C extension is broken), or record with the reference path")
+    if not result["scale_arithmetic_ok"]:
+        raise fail("the scale arithmetic disagrees with gmpy2 for this key's modulus",
+                   "reinstall encmc (the C extension is broken); do not scale archives with this installation")
+    if not result["dec_plus_ok"]:
+        raise fail(f"Dec+ erred by {result['max_error']:.3g} > {result['tolerance']:.3g}",
+                   "the key or the installation is broken")

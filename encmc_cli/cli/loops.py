@@ -1,0 +1,97 @@
+"""``encmc record`` and ``replay``: the two loops, parsed, run through the API and rendered."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from encmc_cli import api
+from encmc_cli.cli import inputs
+from encmc_cli.cli.app import app
+from encmc_cli.cli.render import progress, report, reports_errors
+from encmc_cli.sim.scenarios import SCENARIOS
+
+REALTIME_HELP = "Run on the wall clock at Ts; report deadline misses."
+
+
+@app.command()
+@reports_errors
+def record(
+    key: Path = inputs.KeyOption,
+    passphrase_file: Optional[Path] = inputs.PassphraseOption,
+    scenario: str = typer.Option("free", "--scenario", help=f"One of: {', '.join(SCENARIOS)}."),
+    duration: Optional[float] = typer.Option(None, "--duration", help="Seconds to record [default: scenario's]."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the operator's intended trajectory."),
+    overrides: list[str] = typer.Option([], "--set", help=inputs.SET_HELP),
+    out_file: Optional[Path] = typer.Option(None, "--out", help="Archive to write [default: archives/NAME-TIME.h5]."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write the saving-phase panels (a)-(d) into DIR."),
+    pdf: bool = typer.Option(False, "--pdf", help="With --plot, also write PDF."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing archive or figure."),
+    realtime: bool = typer.Option(False, "--realtime", help=REALTIME_HELP),
+    sparse: bool = typer.Option(False, "--sparse", help=inputs.SPARSE_HELP),
+    separate_plants: bool = typer.Option(
+        False, "--separate-plants", help="Leader and follower plant sides on separate computers (no shared hints)."),
+    sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
+) -> None:
+    """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
+    chosen = api.build_scenario(scenario, duration, seed, inputs.overrides(overrides))
+    sk = inputs.secret_key(key, passphrase_file)
+    with progress(f"recording {chosen.name}") as bar:
+        task = bar.add_task("record", total=chosen.steps)
+        result = api.record(sk, scenario, duration, seed, out=out_file, overrides=inputs.overrides(overrides),
+                            force=force, realtime=realtime, sparse=sparse, separate_plants=separate_plants,
+                            sign_key=sign_key, plot=plot, pdf=pdf,
+                            on_step=lambda done, total: bar.update(task, completed=done, total=total))
+    m = result.metrics
+    report(m, as_json, f"recorded {m['archive']}", [
+        ("scenario", f"{chosen.name}: {chosen.description}"),
+        ("steps", f"{m['steps']} x {chosen.Ts * 1e3:g} ms"),
+        ("key", f"{m['bits']} bits, fingerprint {m['fingerprint'][:16]}…"),
+        ("loop wall time", f"{m['loop_seconds']:.2f} s (real time {chosen.steps * chosen.Ts:.1f} s)"),
+        ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),
+        ("max |θl - θf|", f"{m['max_position_error']:.3g} rad"),
+        ("RMS |θl - θf|", f"{m['rms_position_error']:.3g} rad"),
+        ("RMS |τ̂e_l + τ̂e_f|", f"{m['rms_force_sum']:.3g} N m"),
+        ("RMS observer error", f"{m['rms_observer_error']:.3g} N m"),
+        ("vs plaintext run", f"max |Δθ| {m['max_deviation_from_plaintext']:.3g} rad (quantization)"),
+    ])
+
+
+@app.command()
+@reports_errors
+def replay(
+    file: Path = typer.Argument(..., help="Archive (scaled or not) to reproduce."),
+    key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key (the follower plant side's)."),
+    passphrase_file: Optional[Path] = inputs.PassphraseOption,
+    scenario: Optional[str] = typer.Option(None, "--scenario", help="Environment and arm [default: recorded]."),
+    overrides: list[str] = typer.Option([], "--set", help=inputs.SET_HELP),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write the loading-phase panels (e)-(h) into DIR."),
+    pdf: bool = typer.Option(False, "--pdf", help="With --plot, also write PDF."),
+    out_file: Optional[Path] = typer.Option(None, "--out", help="Write the follower's motion to RESULT.csv|.npz."),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
+    realtime: bool = typer.Option(False, "--realtime", help=REALTIME_HELP),
+    sparse: bool = typer.Option(False, "--sparse", help=inputs.SPARSE_HELP),
+    as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
+) -> None:
+    """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
+    sk = inputs.secret_key(key, passphrase_file)
+    changes = inputs.overrides(overrides)
+    with progress("replaying") as bar:
+        task = bar.add_task("replay", total=None)
+        result = api.replay(file, sk, scenario=scenario, overrides=changes, out=out_file, force=force,
+                            realtime=realtime, sparse=sparse, plot=plot, pdf=pdf,
+                            on_step=lambda done, total: bar.update(task, completed=done, total=total))
+    m = result.metrics
+    chosen = result.trace.scenario
+    report(m, as_json, f"replayed {file}", [
+        ("scenario", f"{chosen.name}: {chosen.description}"),
+        ("steps", str(m["steps"])),
+        ("RMS |θf - αx θl|", f"{m['rms_reproduction_error']:.3g} rad "
+                              f"(max {m['max_reproduction_error']:.3g}, range {m['target_range']:.3g})"),
+        ("RMS |τ̂e_f + αy τ̂e_l|", f"{m['rms_force_reproduction_error']:.3g} N m in contact "
+                                    f"({m['contact_steps']} steps, mean contact {m['mean_contact_torque']:.3g} N m)"),
+        ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),
+    ])

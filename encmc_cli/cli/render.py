@@ -1,0 +1,98 @@
+"""Where output goes: results on stdout, diagnostics and progress on stderr (rich), errors as one line."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+from rich.text import Text
+
+from encmc_cli.errors import EncmcError
+
+err = Console(stderr=True, highlight=False, soft_wrap=True)
+# Piped output gets a generous width, so tables are not squeezed into 80 columns for a file or another program.
+out = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else 132)
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def warn(message: str) -> None:
+    err.print(f"[bold yellow]warning:[/] {escape(message)}")
+
+
+def fail(what: str, fix: str = "") -> typer.Exit:
+    """Print the one-line error and return the Exit to raise (exit code 1)."""
+    err.print(f"[bold red]error:[/] {escape(what)}" + (f"; {escape(fix)}" if fix else ""))
+    return typer.Exit(1)
+
+
+def reports_errors(command: F) -> F:
+    """Turn EncmcError (bad input) into one line on stderr and exit 1, never a traceback."""
+
+    @functools.wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except EncmcError as exc:
+            raise fail(exc.what, exc.fix) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
+
+
+def emit_json(payload: dict[str, Any]) -> None:
+    sys.stdout.write(json.dumps(payload, indent=2, default=_jsonable) + "\n")
+
+
+def progress(description: str = "{task.description}") -> Progress:
+    """A progress bar on stderr, shown only on a terminal (pipes and CI logs stay clean)."""
+    return Progress(TextColumn(description), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                    console=err, transient=True, disable=not err.is_terminal)
+
+
+def print_summary(title: str, rows: list[tuple[str, str | Text]]) -> None:
+    """A two-column table; plain strings are shown literally (units like [rad] are not markup)."""
+    table = Table(title=escape(title), show_header=False, title_justify="left")
+    table.add_column("what", style="bold")
+    table.add_column("value")
+    for name, value in rows:
+        table.add_row(Text(name), Text(value) if isinstance(value, str) else value)
+    out.print(table)
+
+
+def realtime_rows(result: dict) -> list[tuple[str, str]]:
+    if "deadline_misses" not in result:
+        return []
+    return [("real time", f"{result['deadline_misses']} deadline misses (worst lateness "
+                          f"{result['worst_lateness_ms']:.2f} ms); latency median {result['latency_median_ms']:.3f}"
+                          f" ms, p99 {result['latency_p99_ms']:.3f} ms")]
+
+
+def report(result: dict, as_json: bool, title: str, rows: list[tuple[str, str | Text]]) -> None:
+    """A command's result: JSON on stdout, or the table, ending with the rows the loop commands share
+    (real-time figures, the result file, the figures) where the result has them."""
+    if as_json:
+        emit_json(result)
+        return
+    print_summary(title, [
+        *rows,
+        *realtime_rows(result),
+        *([("result", result["result"])] if "result" in result else []),
+        *([("figures", ", ".join(result["figures"]))] if "figures" in result else []),
+    ])

@@ -1,0 +1,218 @@
+"""One registry of every parameter: the scenarios' (dotted names such as ``arm.J``) and encmc's own tunables.
+
+Each :class:`Parameter` has a type, a unit, a valid range, a default and a one-line description, here and
+nowhere else. The scenario dataclasses (:mod:`encmc_cli.sim`) take their defaults from it, the paper's
+scenarios are written as changes that go through it, and so do ``--set NAME=VALUE`` and the Python API's
+``overrides=``: a value of the wrong type or outside its range is refused with one line that names the
+parameter, its unit and its range. ``encmc scenarios`` prints the registry.
+
+The tunables (chunk sizes, batch sizes, the real-time rules) are read by the modules that use them, once, at
+import; they are listed so that a reader finds every number that shapes encmc's behaviour in one place.
+
+This module imports nothing of encmc but its errors (and of the rest, numpy's scalar types), so that any module
+may use it.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from encmc_cli.errors import ParameterError
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One named value: its type (``float``, ``int`` or ``str``), unit, valid range and default."""
+
+    name: str
+    kind: type
+    default: Any
+    unit: str
+    help: str
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False  # the range excludes ``low`` (a value must be greater than it)
+    choices: tuple[str, ...] = ()
+    optional: bool = False  # None is a valid value (e.g. "no block")
+
+    def range_text(self) -> str:
+        """The valid values as a person reads them, e.g. "(0, 1000]" or "sines | press"."""
+        if self.choices:
+            return " | ".join(self.choices)
+        if self.low is None and self.high is None:
+            return "any"
+        low = "-inf" if self.low is None else f"{self.low:g}"
+        high = "inf" if self.high is None else f"{self.high:g}"
+        text = f"{'(' if self.low_open else '['}{low}, {high}]"
+        return text + (" or none" if self.optional else "")
+
+    def _refuse(self, value: Any, why: str) -> ParameterError:
+        unit = f" [{self.unit}]" if self.unit else ""
+        return ParameterError(f"parameter {self.name}{unit}: {value!r} {why}",
+                              f"give a value in {self.range_text()}, e.g. {self.name}={self.default!r}"
+                              if self.default is not None else f"give a value in {self.range_text()}")
+
+    def parse(self, value: Any) -> Any:
+        """``value`` (a Python value, or the text of ``--set NAME=VALUE``) as this parameter's type, checked
+        against its range; raises :class:`~encmc_cli.errors.ParameterError` with one line otherwise."""
+        if isinstance(value, str) and self.kind is not str:
+            text = value.strip()
+            if self.optional and text.lower() in ("none", "null", ""):
+                return None
+            try:
+                value = int(text) if self.kind is int else float(text)
+            except ValueError:
+                raise self._refuse(value, f"is not {'a whole number' if self.kind is int else 'a number'}") \
+                    from None
+        if value is None:
+            if self.optional:
+                return None
+            raise self._refuse(value, "is required")
+        if self.kind is str:
+            if not isinstance(value, str) or (self.choices and value not in self.choices):
+                raise self._refuse(value, "is not one of the choices")
+            return value
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+            raise self._refuse(value, "is not a number")
+        if self.kind is int:
+            if not isinstance(value, numbers.Integral):
+                if not (math.isfinite(value) and float(value).is_integer()):
+                    raise self._refuse(value, "is not a whole number")
+            value = int(value)
+        else:
+            value = float(value)
+            if not math.isfinite(value):
+                raise self._refuse(value, "is not finite")
+        if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
+            raise self._refuse(value, "is out of range")
+        if self.high is not None and value > self.high:
+            raise self._refuse(value, "is out of range")
+        return value
+
+    def describe(self) -> dict[str, Any]:
+        """The parameter as JSON-able data (``encmc scenarios --json``)."""
+        return {"name": self.name, "type": self.kind.__name__, "unit": self.unit, "default": self.default,
+                "range": self.range_text(), "help": self.help}
+
+
+_PI = math.pi
+_TWO_PI = 2 * math.pi
+_DAY = 86400.0
+
+#: Scenario parameters, by dotted name (the part of the scenario, then the field).
+SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
+    Parameter("duration", float, 15.0, "s", "length of the recording (at least one sampling period)",
+              0.0, _DAY, low_open=True),
+    # the operator's intended trajectory
+    Parameter("trajectory.kind", str, "sines", "", "sines: a sum of seeded sinusoids; press: a move toward a "
+              "target, then held", choices=("sines", "press")),
+    Parameter("trajectory.amplitude", float, 0.8, "rad", "total amplitude of the sinusoids (sines)", 0.0, _TWO_PI),
+    Parameter("trajectory.frequency", float, 0.25, "Hz", "centre frequency of the sinusoids (sines)", 0.0, 50.0,
+              low_open=True),
+    Parameter("trajectory.components", int, 3, "", "number of sinusoids (sines)", 1, 100),
+    Parameter("trajectory.ramp", float, 1.0, "s", "fade-in time of the sinusoids (sines)", 0.0, _DAY,
+              low_open=True),
+    Parameter("trajectory.target", float, 0.9, "rad", "angle the move goes to (press)", -_TWO_PI, _TWO_PI),
+    Parameter("trajectory.start", float, 0.5, "s", "time the move starts (press)", 0.0, _DAY),
+    Parameter("trajectory.move", float, 5.0, "s", "duration of the minimum-jerk move (press)", 0.0, _DAY,
+              low_open=True),
+    Parameter("trajectory.wobble", float, 0.05, "rad", "amplitude of the slow wobble while holding (press)",
+              0.0, _TWO_PI),
+    Parameter("trajectory.seed", int, 0, "", "seed of the trajectory's frequencies and phases", 0, 2**63 - 1),
+    # the follower's environment
+    Parameter("environment.block_angle", float, None, "rad", "angle of the block the follower meets (none: free "
+              "space)", -_TWO_PI, _TWO_PI, optional=True),
+    Parameter("environment.stiffness", float, 5.0, "N m/rad", "stiffness of the block", 0.0, 1e6),
+    Parameter("environment.damping", float, 0.02, "N m s/rad", "damping of the block", 0.0, 1e4),
+    # the controller (nominal plant, observers, gains)
+    Parameter("controller.J_nom", float, 4.1e-5, "kg m^2", "nominal inertia J̄ (the paper's)", 0.0, 1e3,
+              low_open=True),
+    Parameter("controller.K_nom", float, 0.5, "N m/A", "nominal torque constant K̄ (the paper's)", 0.0, 1e3,
+              low_open=True),
+    Parameter("controller.g", float, 50.0, "rad/s", "cutoff of the disturbance and reaction-force observers",
+              0.0, 1e5, low_open=True),
+    Parameter("controller.Ts", float, 0.02, "s", "sampling period", 1e-5, 10.0),
+    Parameter("controller.Kp", float, 2500.0, "1/s^2", "position gain", 0.0, 1e9),
+    Parameter("controller.Kd", float, 100.0, "1/s", "velocity gain", 0.0, 1e7),
+    Parameter("controller.Kf", float, 1.2e4, "1/(N m s^2)", "force gain", 0.0, 1e9),
+    # the true arm
+    Parameter("arm.J", float, 4.5e-5, "kg m^2", "true inertia of each arm", 0.0, 1e3, low_open=True),
+    Parameter("arm.K", float, 0.48, "N m/A", "true torque constant", 0.0, 1e3, low_open=True),
+    Parameter("arm.a1", float, 2.0e-3, "N m/rad", "cable tension a1 of f = a1 θ + a2 atan(a3 ω + a4) + a5",
+              -1e3, 1e3),
+    Parameter("arm.a2", float, 1.5e-3, "N m", "friction amplitude a2", -1e3, 1e3),
+    Parameter("arm.a3", float, 20.0, "s/rad", "friction sharpness a3", -1e6, 1e6),
+    Parameter("arm.a4", float, 0.05, "", "friction asymmetry a4", -1e3, 1e3),
+    Parameter("arm.a5", float, -7.5e-5, "N m", "friction offset a5", -1e3, 1e3),
+    Parameter("arm.encoder_counts", int, 0, "counts/rev", "encoder resolution (0: ideal angle measurement)",
+              0, 2**31),
+    Parameter("arm.substeps", int, 40, "", "integration sub-steps per sampling period", 1, 10000),
+    # the operator
+    Parameter("operator.stiffness", float, 0.05, "N m/rad", "operator's stiffness toward the intended angle",
+              0.0, 1e6),
+    Parameter("operator.damping", float, 2.0e-3, "N m s/rad", "operator's damping", 0.0, 1e4),
+    # quantization
+    Parameter("gains.xi", float, 1e6, "", "quantization gain γ_ξ of the signals", 0.0, 1e30, low_open=True),
+    Parameter("gains.phi", float, 1e6, "", "quantization gain γ_Φ of the controller's parameters", 0.0, 1e30,
+              low_open=True),
+    # declared physical bounds (public design data)
+    Parameter("bounds.theta", float, _PI, "rad", "declared bound on |θ|", 0.0, 1e6, low_open=True),
+    Parameter("bounds.omega", float, 50.0, "rad/s", "declared bound on |ω|", 0.0, 1e9, low_open=True),
+    Parameter("bounds.tau_ext", float, 2.0, "N m", "declared bound on |τe|", 0.0, 1e6, low_open=True),
+    Parameter("bounds.friction", float, 0.5, "N m", "declared bound on |f(θ, ω)|", 0.0, 1e6, low_open=True),
+    Parameter("bounds.current", float, 20.0, "A", "declared bound on |i|", 0.0, 1e6, low_open=True),
+)
+
+#: encmc's own tunables: how it runs, never what it computes.
+TUNABLES: tuple[Parameter, ...] = (
+    Parameter("memory.chunk_rows", int, 1024, "rows", "archive rows per HDF5 chunk, and per block read or "
+              "written", 1, 1 << 20),
+    Parameter("loops.pool", int, 64, "triples", "encryption randomness kept ready per plant side", 0, 1 << 20),
+    Parameter("loops.realtime_block_rows", int, 64, "rows", "archive rows read at a time by a real-time replay "
+              "(64 rows take ~4 ms at 2048 bits: between two periods)", 1, 1 << 20),
+    Parameter("loops.realtime_worker_below", float, 0.010, "s", "below this period a real-time loop keeps the "
+              "randomness worker; above, idle time prepares the randomness", 0.0, 10.0),
+    Parameter("loops.realtime_spin", float, 0.002, "s", "the last moment before a release is spun, not slept",
+              0.0, 1.0),
+    Parameter("crypto.randomness_batch", int, 64, "triples", "randomness triples per message from the worker "
+              "(32 cost ~10 % at 128 bits in system calls)", 1, 1 << 16),
+    Parameter("crypto.table_window", int, 0, "bits", "window of the fixed-base tables (0: 10 bits at 2048 and "
+              "above, 8 below)", 0, 16),
+    Parameter("scale.initial_share", float, 0.6, "", "the scaling worker's first share of a block", 0.0, 1.0),
+    Parameter("scale.smoothing", float, 0.3, "", "weight of the newest block in the scaling speeds", 0.0, 1.0),
+    Parameter("scale.alpha_bound", float, 10.0, "", "declared bound on |α| when --alpha-bound is not given",
+              0.0, 1e12, low_open=True),
+    Parameter("scale.gain_alpha", float, 1e6, "", "quantization gain γ_α of α (the paper's)", 0.0, 1e30,
+              low_open=True),
+)
+
+REGISTRY: dict[str, Parameter] = {p.name: p for p in (*SCENARIO_PARAMETERS, *TUNABLES)}
+
+
+def parameter(name: str) -> Parameter:
+    """The registry entry ``name``; an unknown name is a one-line :class:`ParameterError`."""
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise ParameterError(f"unknown parameter '{name}'", "see 'encmc scenarios' for the names") from None
+
+
+def default(name: str) -> Any:
+    """The default of parameter ``name``: what the scenario dataclasses and the tunables' users read."""
+    return REGISTRY[name].default
+
+
+def scenario_parameter(name: str) -> Parameter:
+    """A parameter that ``--set`` and ``overrides=`` may change (not a tunable)."""
+    entry = REGISTRY.get(name)
+    if entry is None:
+        raise ParameterError(f"unknown scenario parameter '{name}'", "see 'encmc scenarios' for the names")
+    if entry not in SCENARIO_PARAMETERS:
+        raise ParameterError(f"'{name}' is a tunable of encmc, not a scenario parameter",
+                             "see 'encmc scenarios' for the scenario parameters")
+    return entry

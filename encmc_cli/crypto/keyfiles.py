@@ -1,0 +1,146 @@
+"""Key files: writing a key pair, reading and validating public and secret key files.
+
+Key files are JSON (format ``encmc-key``, version 1); integers are hex strings "0x...". The secret file is
+written with mode 0600 and never contains anything the public file lacks except ``s``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gmpy2
+from gmpy2 import mpz
+
+from encmc_cli.atomic import atomic_output, check_writable
+from encmc_cli.crypto import keyseal
+from encmc_cli.crypto.public import PublicKey, hex_field, public_fields, public_key_from_fields
+from encmc_cli.crypto.secret import SecretKey
+from encmc_cli.errors import EncmcError, KeyFileError
+
+KEY_FORMAT = "encmc-key"
+KEY_VERSION = 1
+
+
+def key_paths(prefix: str | os.PathLike[str]) -> tuple[Path, Path]:
+    """``PREFIX.pub`` and ``PREFIX.key``; a prefix given with either suffix is accepted."""
+    prefix = Path(prefix)
+    if prefix.suffix in (".pub", ".key"):
+        prefix = prefix.with_suffix("")
+    return prefix.with_name(prefix.name + ".pub"), prefix.with_name(prefix.name + ".key")
+
+
+def resolve_key_file(path: str | os.PathLike[str], suffix: str) -> Path:
+    """A key file as the user named it: the path itself if it exists, else ``PATH + suffix`` (a PREFIX)."""
+    path = Path(path)
+    with_suffix = path.with_name(path.name + suffix)
+    return with_suffix if not path.exists() and with_suffix.exists() else path
+
+
+
+def _key_file_fields(pk: PublicKey, kind: str) -> dict[str, Any]:
+    return {"format": KEY_FORMAT, "version": KEY_VERSION, "kind": kind, **public_fields(pk)}
+
+
+def _write_text(path: Path, text: str, mode: int, force: bool) -> None:
+    with atomic_output(path, force=force, mode=mode) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = False,
+                  passphrase: bytes | None = None) -> tuple[Path, Path]:
+    """Write ``PREFIX.pub`` (0644) and ``PREFIX.key`` (0600, s sealed under ``passphrase`` if one is given).
+    Refuses to overwrite unless ``force``."""
+    pub_path, key_path = key_paths(prefix)
+    for path in (pub_path, key_path):  # both checked before either is written
+        try:
+            check_writable(path, force)
+        except EncmcError as exc:
+            raise KeyFileError(exc.what, exc.fix) from None
+    secret_fields = _key_file_fields(sk.public, "secret")
+    if passphrase is None:
+        secret_fields["s"] = hex(sk.s)
+    else:
+        secret_fields["s_sealed"] = keyseal.seal(int(sk.s), passphrase, sk.public.fingerprint)
+    try:
+        _write_text(key_path, json.dumps(secret_fields, indent=2) + "\n", 0o600, force)
+        _write_text(pub_path, json.dumps(_key_file_fields(sk.public, "public"), indent=2) + "\n", 0o644, force)
+    except OSError as exc:
+        raise KeyFileError(f"cannot write key files at {prefix}: {exc.strerror}", "check the folder") from None
+    return pub_path, key_path
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise KeyFileError(f"key file {path} does not exist", "check the path or run 'encmc keygen'") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise KeyFileError(f"cannot read key file {path}: {exc}", "check the path and its permissions") from None
+    try:
+        data = json.loads(text)
+    except (json.JSONDecodeError, RecursionError):
+        raise KeyFileError(f"{path} is not a JSON key file", "pass a file written by 'encmc keygen'") from None
+    if not isinstance(data, dict) or data.get("format") != KEY_FORMAT:
+        raise KeyFileError(f"{path} is not an encmc key file", "pass a file written by 'encmc keygen'")
+    if data.get("version") != KEY_VERSION:
+        raise KeyFileError(
+            f"{path} has key format version {data.get('version')!r}; this encmc reads version {KEY_VERSION}",
+            "upgrade encmc or regenerate the key",
+        )
+    return data
+
+
+
+def load_public_key(path: str | os.PathLike[str]) -> PublicKey:
+    """Read and validate a public key; a secret key file is accepted too (its public part is used)."""
+    path = Path(path)
+    data = _read_json(path)
+    if data.get("kind") not in ("public", "secret"):
+        raise KeyFileError(f"{path}: field 'kind' must be 'public' or 'secret'", "the file is corrupt")
+    return public_key_from_fields(data, path)
+
+
+def _check_private(path: Path) -> None:
+    """Refuse a secret key file that others can read, as ssh does."""
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        raise KeyFileError(f"key file {path} does not exist", "check the path or run 'encmc keygen'") from None
+    except OSError as exc:
+        raise KeyFileError(f"cannot read key file {path}: {exc.strerror}", "check the path") from None
+    if not stat.S_ISREG(mode):
+        raise KeyFileError(f"cannot read key file {path}: not a regular file", "pass the .key file")
+    if mode & 0o077:
+        raise KeyFileError(f"{path} is readable by others (mode {stat.S_IMODE(mode):04o}): a secret key must be "
+                           "private", f"run: chmod 600 {path}")
+
+
+def load_secret_key(path: str | os.PathLike[str],
+                    passphrase: Callable[[], bytes] | None = None) -> SecretKey:
+    """Read and validate a secret key: private file mode, its public part as in :func:`load_public_key`, and
+    h = g^s. A sealed s is opened with ``passphrase()``, called only when the file needs one."""
+    path = Path(path)
+    data = _read_json(path)
+    if data.get("kind") == "public":
+        raise KeyFileError(f"{path} is a public key; this needs the secret key", "pass the .key file")
+    _check_private(path)
+    if data.get("kind") != "secret":
+        raise KeyFileError(f"{path}: field 'kind' must be 'secret'", "the file is corrupt")
+    pk = public_key_from_fields(data, path)
+    if "s_sealed" in data:
+        if passphrase is None:
+            raise KeyFileError(f"{path} is protected by a passphrase",
+                               "give --passphrase-file FILE, set ENCMC_PASSPHRASE_FILE, or run in a terminal")
+        s = mpz(keyseal.unseal(data["s_sealed"], passphrase(), pk.fingerprint, str(path)))
+    else:
+        s = hex_field(data, "s", path)
+    if not (1 < s < pk.group.q) or s.bit_length() > pk.exponent_bits:
+        raise KeyFileError(f"{path}: s is out of range", "the file is corrupt")
+    if gmpy2.powmod(pk.group.g, s, pk.group.p) != pk.h:
+        raise KeyFileError(f"{path}: s does not match h (h != g^s)", "the file is corrupt or mixes two keys")
+    return SecretKey(pk, s)

@@ -1,0 +1,138 @@
+"""ElGamal public keys: (G, g, h = g^s) and the exponent length of the encryption randomness.
+
+A :class:`PublicKey` can encrypt and nothing more. The controller side and the memory are given public keys (or
+nothing at all: ⊗ needs only p), and this module neither defines nor imports anything that holds s, so importing
+it cannot bring a secret key within reach (tests/test_roles.py holds that boundary).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gmpy2
+import numpy as np
+from gmpy2 import mpz
+
+from encmc_cli.crypto.groups import Group, group_from_integers
+from encmc_cli.errors import EncmcError, KeyFileError
+
+#: Below this modulus size a key is for reproducing the paper only (NIST SP 800-57: 2048 bits = 112-bit security).
+SECURE_BITS = 2048
+
+#: NIST SP 800-57 part 1, table 2: finite-field modulus size -> security level in bits.
+_SECURITY_LEVELS = ((15360, 256), (7680, 192), (3072, 128), (2048, 112), (1024, 80))
+
+
+def security_level(bits: int) -> int:
+    """Security level (bits) of a safe-prime group of modulus size ``bits``; 0 below 1024 bits."""
+    for size, level in _SECURITY_LEVELS:
+        if bits >= size:
+            return level
+    return 0
+
+
+def short_exponent_bits(group: Group) -> int:
+    """Exponent length for s and r: twice the security level (NIST SP 800-56A rev. 3, safe-prime groups).
+
+    Below 1024 bits there is no security level to speak of and the full length of q is used.
+    """
+    level = security_level(group.bits)
+    full = int(group.q.bit_length())
+    return min(full, 2 * level) if level else full
+
+
+
+@dataclass(frozen=True)
+class PublicKey:
+    """(G, g, h = g^s) and the exponent length used for the encryption randomness r."""
+
+    group: Group
+    h: mpz
+    exponent_bits: int
+
+    @property
+    def fingerprint(self) -> str:
+        """SHA-256 over the canonical encoding of (p, g, h), hex: what archives and secret keys are matched by."""
+        digest = hashlib.sha256(b"encmc-public-key-v1")
+        for x in (self.group.p, self.group.g, self.h):
+            raw = int(x).to_bytes((int(x).bit_length() + 7) // 8, "big")
+            digest.update(len(raw).to_bytes(4, "big") + raw)
+        return digest.hexdigest()
+
+    def random_exponent(self) -> mpz:
+        """Fresh encryption randomness r in [1, 2^exponent_bits) (or [1, q) for full-length exponents)."""
+        if self.exponent_bits >= self.group.q.bit_length():
+            return mpz(secrets.randbelow(int(self.group.q) - 1) + 1)
+        return mpz(secrets.randbits(self.exponent_bits) | 1)
+
+    def encrypt_elements(self, elements: list[mpz]) -> tuple[list[mpz], list[mpz]]:
+        """Enc(m; r) = (g^r, m h^r) for each element m of G, each with fresh randomness r."""
+        p, g, h = self.group.p, self.group.g, self.h
+        powmod = gmpy2.powmod
+        c1: list[mpz] = []
+        c2: list[mpz] = []
+        for m in elements:
+            r = self.random_exponent()
+            c1.append(powmod(g, r, p))
+            c2.append(m * powmod(h, r, p) % p)
+        return c1, c2
+
+
+
+def public_fields(pk: PublicKey) -> dict[str, Any]:
+    """The public key as the fields :func:`public_key_from_fields` reads (integers as hex strings)."""
+    g = pk.group
+    return {
+        "group": g.name,
+        "bits": g.bits,
+        "p": hex(g.p),
+        "q": hex(g.q),
+        "g": hex(g.g),
+        "h": hex(pk.h),
+        "exponent_bits": pk.exponent_bits,
+        "fingerprint": pk.fingerprint,
+    }
+
+
+
+def hex_field(data: dict[str, Any], name: str, path: Path) -> mpz:
+    value = data.get(name)
+    if not isinstance(value, str) or not value.startswith("0x"):
+        raise KeyFileError(f"{path}: field '{name}' is missing or not a hex string \"0x...\"", "the file is corrupt")
+    try:
+        return mpz(value[2:], 16)
+    except ValueError:
+        raise KeyFileError(f"{path}: field '{name}' is not valid hex", "the file is corrupt") from None
+
+
+def public_key_from_fields(data: dict[str, Any], path: Path | str) -> PublicKey:
+    """Validate and build a public key from its fields (p, q, g, h as \"0x...\", group, exponent_bits,
+    fingerprint), as found in a key file or an archive; ``path`` names the source in error messages."""
+    p, q, g, h = (hex_field(data, n, path) for n in ("p", "q", "g", "h"))
+    name = data.get("group")
+    if not isinstance(name, str):
+        raise KeyFileError(f"{path}: field 'group' is missing", "the file is corrupt")
+    try:
+        group = group_from_integers(name, p, g)
+    except EncmcError as exc:  # say which file is wrong
+        raise KeyFileError(f"{path}: {exc.what}", exc.fix) from None
+    if q != group.q:
+        raise KeyFileError(f"{path}: q is not (p - 1) / 2", "the file is corrupt")
+    if not group.contains(h) or h == 1:
+        raise KeyFileError(f"{path}: h is not in the quadratic-residue subgroup", "the file is corrupt")
+    exponent_bits = data.get("exponent_bits")
+    if isinstance(exponent_bits, np.integer):
+        exponent_bits = int(exponent_bits)
+    if not isinstance(exponent_bits, int) or isinstance(exponent_bits, bool) or not (
+        short_exponent_bits(group) <= exponent_bits <= q.bit_length()
+    ):
+        raise KeyFileError(f"{path}: field 'exponent_bits' is missing or out of range", "the file is corrupt")
+    pk = PublicKey(group, h, int(exponent_bits))
+    if data.get("fingerprint") != pk.fingerprint:
+        raise KeyFileError(f"{path}: the fingerprint does not match the key", "the file is corrupt or was edited")
+    return pk
+

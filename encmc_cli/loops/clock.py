@@ -1,0 +1,68 @@
+"""Running a loop on the wall clock at Ts, and what a real-time loop changes in how the loop is run."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from encmc_cli.config import default
+from encmc_cli.roles.plant import LoopOptions
+
+#: Below this sampling period a real-time loop keeps the randomness worker. Above it the idle part of each period
+#: prepares the randomness and a worker would only compete with the loop for the cores (2048 bits, 50 Hz: no
+#: deadline missed without it, 1 period late in 3 runs with it); at 500 Hz every period ran late without it.
+REALTIME_WORKER_BELOW = default("loops.realtime_worker_below")
+
+
+def realtime_options(options: LoopOptions, Ts: float) -> LoopOptions:
+    """``options`` for a loop on the wall clock at ``Ts``: the worker off above :data:`REALTIME_WORKER_BELOW`
+    unless the caller chose, and left to the machine (a second core) below it."""
+    if options.worker is None and Ts >= REALTIME_WORKER_BELOW:
+        return dataclasses.replace(options, worker=False)
+    return options
+
+
+class RealtimeClock:
+    """Runs a loop on the wall clock: step k is released at t0 + k Ts and must be done before the next release.
+
+    While waiting for a release it spends the idle time on ``idle`` (preparing encryption randomness), then
+    sleeps. It records each step's latency (release to done) and counts deadline misses (latency > Ts).
+    """
+
+    SPIN = default("loops.realtime_spin")  # s
+
+    def __init__(self, Ts: float, idle: Callable[[], None] | None = None) -> None:
+        self.Ts = Ts
+        self.idle = idle
+        self.t0: float | None = None
+        self.release = 0.0
+        self.latencies: list[float] = []
+
+    def wait(self, k: int) -> None:
+        now = time.perf_counter()
+        if self.t0 is None:
+            self.t0 = now
+        self.release = self.t0 + k * self.Ts
+        while self.idle is not None and time.perf_counter() < self.release - 0.2 * self.Ts:
+            self.idle()
+        remaining = self.release - time.perf_counter() - self.SPIN
+        if remaining > 0:
+            time.sleep(remaining)
+        while time.perf_counter() < self.release:  # spin the last moment: a sleeping core wakes up slow
+            pass
+
+    def done(self) -> None:
+        self.latencies.append(time.perf_counter() - self.release)
+
+    def report(self) -> dict[str, float]:
+        lat = np.asarray(self.latencies)
+        late = lat - self.Ts
+        return {
+            "deadline_misses": int(np.sum(late > 0)),
+            "worst_lateness_ms": float(max(0.0, late.max()) * 1e3) if lat.size else 0.0,
+            "latency_median_ms": float(np.median(lat) * 1e3) if lat.size else 0.0,
+            "latency_p99_ms": float(np.percentile(lat, 99) * 1e3) if lat.size else 0.0,
+        }

@@ -1,0 +1,122 @@
+"""The motion-loading system (paper fig. 5(b)): the follower's encrypted loop driven by the archive.
+
+The follower controller side receives the archive's ciphertexts Enc(α_x θ_l,k) and Enc(α_y τ̂e_l,k) in place
+of the leader's live signals, next to the follower plant side's own fresh ciphertexts; the plant side decodes
+every product with its own gain (γ_Φ γ_ξ for its own columns, γ_Φ γ_ξ γ_α for the archive's) and sums (Dec+).
+Nothing of the motion is decrypted in the loop; the plant side decrypts the archive only afterwards, to report
+how well the motion was reproduced.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from encmc_cli import interrupts
+from encmc_cli.config import default
+from encmc_cli.crypto import elgamal
+from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.secret import SecretKey
+from encmc_cli.errors import EncmcError
+from encmc_cli.loops.clock import RealtimeClock
+from encmc_cli.loops.metrics import reproduction_metrics
+from encmc_cli.loops.saving import ArmSide
+from encmc_cli.loops.trace import Trace
+from encmc_cli.memory.format import CHUNK_ROWS
+from encmc_cli.memory.reader import Archive
+from encmc_cli.results import Replay
+from encmc_cli.roles.controller import ControllerSide
+from encmc_cli.roles.plant import LoopOptions, PlantSide, decrypt_signals, require_matching_key
+from encmc_cli.sim import design as d
+from encmc_cli.sim.arm import ExternalTorque
+from encmc_cli.sim.scenarios import Scenario
+
+
+#: Archive rows read at a time on the wall clock: reading and checking a block happens between two periods, and
+#: 64 rows take ~4 ms at 2048 bits (1024 rows took ~60 ms: three periods late at 50 Hz, at every block).
+REALTIME_BLOCK_ROWS = default("loops.realtime_block_rows")
+
+
+def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
+                  options: LoopOptions = LoopOptions(),
+                  clock: RealtimeClock | None = None) -> Iterator[tuple[int, float, ArmSide, np.ndarray, CipherArray]]:
+    """Run the follower's encrypted loop over the archive; per step yields (k, wall seconds, the follower, ψ_f,
+    the loaded ciphertexts), before the follower is advanced (so its θ is the one measured at t_k)."""
+    params = scenario.controller
+    if abs(float(archive.session["Ts"]) - params.Ts) > 1e-12:
+        raise EncmcError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
+                         f"{params.Ts} s", "replay with the controller the motion was recorded with")
+    plant = PlantSide(secret_key, scenario.gains.xi, scenario.bounds.own(params), options)
+    follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment))
+    archive_slot = plant.new_hint_slot()
+    pending: deque = deque()  # the current block's c1 still without their c1^-s, in step order
+
+    def prepare_hints(limit: int | None = None) -> None:
+        """The plant side's c1^-s of the next ``limit`` (or all) pending archive ciphertexts, so that Dec+ needs no
+        exponentiation in the step. Ahead of each block, counted in the total, not in the step; on the wall clock,
+        two at a time in each period's idle time, because a whole block's at once (about 0.5 s per 1024 steps at
+        2048 bits) would stall the loop for many periods."""
+        n = len(pending) if limit is None else min(limit, len(pending))
+        plant.prepare_hints(archive_slot, [pending.popleft() for _ in range(n)])
+
+    if clock is not None and plant.encrypted:
+        def idle() -> None:
+            plant.top_up(options.pool)
+            prepare_hints(2)
+        clock.idle = idle
+    try:
+        ctrl = ControllerSide(*plant.parameters(d.controller_matrix(params), scenario.gains.phi))
+        rows = REALTIME_BLOCK_ROWS if clock is not None else CHUNK_ROWS
+        for start, block in archive.stream(rows, check_members=True):
+            loaded = [archive.cipher_array(name, *block[name]) for name in ("theta", "tau_ext")]
+            if options.fast:
+                plant.hints.clear(archive_slot)  # the last block's hints are of no further use
+                pending.clear()
+                pending.extend(c for pair in zip(loaded[0].c1, loaded[1].c1) for c in pair)
+                if clock is None:
+                    prepare_hints()
+            for j in range(len(loaded[0].c1)):
+                if clock is not None:
+                    clock.wait(start + j)
+                started = time.perf_counter()
+                other = elgamal.concatenate([loaded[0][j : j + 1], loaded[1][j : j + 1]])
+                own = plant.send(follower.own())
+                psi = plant.receive(ctrl.products(own, other))
+                wall = time.perf_counter() - started
+                if clock is not None:
+                    clock.done()
+                yield start + j, wall, follower, psi, other
+                follower.tau_true = follower.arm.advance(follower.apply(psi), params.Ts, follower.external)
+    finally:
+        plant.close()
+
+
+def replay_archive(
+    scenario: Scenario,
+    secret_key: SecretKey,
+    archive: Archive,
+    on_step: Callable[[int], None] | None = None,
+    options: LoopOptions = LoopOptions(),
+    clock: RealtimeClock | None = None,
+) -> Replay:
+    """Reproduce the archive's motion on the follower of ``scenario`` and compare it with the target (the archive
+    decrypted by the plant side after the loop). Returns the :class:`~encmc_cli.results.Replay`."""
+    require_matching_key(archive, secret_key)
+    n = archive.steps
+    theta_f, tau_hat_f, tau_f, wall = (np.zeros(n) for _ in range(4))
+    for k, seconds, follower, psi, _ in loading_steps(scenario, secret_key, archive, options, clock):
+        interrupts.check()
+        theta_f[k], tau_f[k], wall[k] = follower.arm.theta, follower.tau_true, seconds
+        tau_hat_f[k] = psi[d.TAU_EXT_OUT]
+        if on_step:
+            on_step(k)
+    targets = decrypt_signals(archive, secret_key)
+    trace = Trace(scenario, {"t": targets["t"], "theta_f": theta_f, "tau_hat_f": tau_hat_f, "tau_f": tau_f,
+                             "target_theta": targets["theta"], "target_tau": targets["tau_ext"], "wall": wall})
+    metrics = {"archive": str(archive.path), "scenario": scenario.name, "steps": n, **reproduction_metrics(trace),
+               **(clock.report() if clock is not None else {})}
+    return Replay(metrics, Path(archive.path), trace, f"loading phase: {Path(archive.path).name} on {scenario.name}")

@@ -1,0 +1,111 @@
+"""Recording: the encrypted saving loop streamed into the secure motion memory (paper sec. 3.2, eq. (11)).
+
+The archive receives Enc(θ_l) and Enc(τ̂e_l) exactly as they entered the leader's controller, step by step;
+nothing else of the motion. Memory stays bounded whatever the duration: ciphertexts go to disk in chunks and only
+floats for the summary (and, on request, the plot) are kept.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from encmc_cli import __version__
+from encmc_cli.crypto.encoding import integer_bound_bits
+from encmc_cli.crypto.secret import SecretKey
+from encmc_cli.loops.clock import RealtimeClock
+from encmc_cli.loops.metrics import tracking_metrics
+from encmc_cli.loops.saving import run_saving, saving_steps
+from encmc_cli.loops.trace import TraceBuilder
+from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, utc_now
+from encmc_cli.memory.provenance import Signer
+from encmc_cli.memory.writer import write_archive
+from encmc_cli.results import Recording
+from encmc_cli.roles.plant import LoopOptions
+from encmc_cli.sim.design import controller_matrix
+from encmc_cli.sim.scenarios import Scenario
+
+#: The two stored signals and how they are described in the archive.
+STORED = (
+    ("theta", "rad", "leader angle θ_l as it entered the leader's controller"),
+    ("tau_ext", "N m", "leader reaction-force estimate τ̂e_l as it entered the leader's controller"),
+)
+
+
+def signal_specs(scenario: Scenario) -> list[SignalSpec]:
+    """The stored signals with their gain γ_ξ and declared bounds (public design data)."""
+    bounds = {"theta": scenario.bounds.theta, "tau_ext": scenario.bounds.tau_ext}
+    gain = scenario.gains.xi
+    return [SignalSpec(name, n, unit, text, gain, bounds[name],
+                       float(integer_bound_bits(np.float64(gain), np.float64(bounds[name]))))
+            for n, (name, unit, text) in enumerate(STORED)]
+
+
+def session_attributes(scenario: Scenario) -> dict[str, Any]:
+    """What the archive says about the session: timing and public design data, nothing that reveals the motion
+    (no trajectory, seed or environment geometry: those would let anyone re-simulate it)."""
+    phi = controller_matrix(scenario.controller)
+    return {
+        "scenario": scenario.name,
+        "Ts": scenario.Ts,
+        "duration": scenario.steps * scenario.Ts,
+        "steps": scenario.steps,
+        "gain_phi": scenario.gains.phi,
+        "phi_magnitude_bits": float(integer_bound_bits(np.float64(scenario.gains.phi),
+                                                       np.float64(np.max(np.abs(phi))))),
+        "recorded_utc": utc_now(),
+    }
+
+
+def record_session(
+    scenario: Scenario,
+    secret_key: SecretKey,
+    out: Path,
+    force: bool = False,
+    on_step: Callable[[int], None] | None = None,
+    options: LoopOptions = LoopOptions(),
+    clock: RealtimeClock | None = None,
+    sign: Signer | None = None,
+) -> Recording:
+    """Run the encrypted saving loop of ``scenario`` and write its archive to ``out`` (atomically).
+
+    ``on_step(k)`` is called after each step; ``clock`` runs the loop on the wall clock; ``sign`` signs the
+    archive's history entry. Returns the :class:`~encmc_cli.results.Recording` (metrics, trace, archive).
+    """
+    builder = TraceBuilder(scenario)
+
+    def blocks() -> Iterator[Rows]:
+        for step in saving_steps(scenario, secret_key, options, clock):
+            builder.add(step)
+            if on_step:
+                on_step(step.k)
+            yield {"theta": (step.enc_theta_l.c1, step.enc_theta_l.c2),
+                   "tau_ext": (step.enc_tau_l.c1, step.enc_tau_l.c2)}
+
+    history = [HistoryEntry({"operation": "record", "utc": utc_now(), "encmc": __version__,
+                             "scenario": scenario.name})]
+    written = write_archive(out, secret_key.public, session_attributes(scenario), signal_specs(scenario),
+                            history, blocks(), force=force, sign=sign)
+    trace = builder.finish()
+    metrics = tracking_metrics(trace)
+    # The same session in plaintext (cheap: no crypto) shows what quantization and encryption changed.
+    plain = run_saving(scenario)
+    metrics["max_deviation_from_plaintext"] = float(max(
+        np.max(np.abs(trace[name] - plain[name])) for name in ("theta_l", "theta_f")))
+    summary = {
+        "archive": written["path"],
+        "scenario": scenario.name,
+        "steps": written["steps"],
+        "Ts": scenario.Ts,
+        "bits": secret_key.public.group.bits,
+        "fingerprint": secret_key.public.fingerprint,
+        "content_digest": written["content_digest"],
+        "loop_seconds": float(np.sum(trace["wall"])),
+        "sparse": options.sparse,
+        **metrics,
+        **(clock.report() if clock is not None else {}),
+    }
+    return Recording(summary, Path(written["path"]), trace, f"saving phase: {scenario.description}")

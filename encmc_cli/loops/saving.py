@@ -1,0 +1,121 @@
+"""The motion-saving loop (paper fig. 5(a)): leader and follower arms under the four-channel bilateral controller.
+
+One step function, :func:`saving_steps`, runs in both modes; the mode is decided only by whether the plant
+sides hold a key (see :mod:`encmc_cli.roles.plant`). Each step yields what the archive and the plots need,
+including Enc(θ_l) and Enc(τ̂e_l) exactly as they entered the leader's controller (eq. (11)).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import numpy as np
+
+from encmc_cli import interrupts
+from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.fast.decplus import HintBook
+from encmc_cli.crypto.secret import SecretKey
+from encmc_cli.loops.clock import RealtimeClock
+from encmc_cli.loops.trace import Step, Trace, collect
+from encmc_cli.roles.controller import ControllerSide, shared
+from encmc_cli.roles.layout import OWN_TAU_EXT, OWN_THETA
+from encmc_cli.roles.plant import LoopOptions, PlantSide, make_encryptor
+from encmc_cli.sim import design as d
+from encmc_cli.sim.arm import Arm, ExternalTorque
+from encmc_cli.sim.scenarios import Scenario
+
+
+class ArmSide:
+    """One arm with its plant side: true arm, its controller state x, and the last τ̂e."""
+
+    def __init__(self, scenario: Scenario, plant: PlantSide, external: ExternalTorque) -> None:
+        self.arm = Arm(scenario.arm)
+        self.plant = plant
+        self.external = external
+        self.x = np.zeros(d.N_STATE)
+        self.tau_hat = 0.0
+        self.tau_true = 0.0
+
+    def own(self) -> np.ndarray:
+        """[x (5), θ, ω, τ̂e(k-1), f(θ, ω)]: measured and computed on the plant side."""
+        arm, p = self.arm, self.arm.params
+        theta = p.measure(arm.theta)
+        return np.array([*self.x, theta, arm.omega, self.tau_hat, p.friction(theta, arm.omega)])
+
+    def apply(self, psi: np.ndarray) -> float:
+        """Take ψ = [x_next; τ̂d, τ̂e, i]: keep the state and τ̂e, return the current to apply."""
+        self.x = psi[: d.N_STATE]
+        self.tau_hat = float(psi[d.TAU_EXT_OUT])
+        return float(psi[d.CURRENT_OUT])
+
+
+def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
+                 options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None) -> Iterator[Step]:
+    """Run the saving loop of ``scenario``; encrypted when a secret key is given (the plant sides hold it)."""
+    params = scenario.controller
+    bounds = scenario.bounds.own(params)
+    # One plant computer for both arms shares its hints and its randomness; two computers share nothing.
+    hints = HintBook() if options.shared_plant else None
+    encryptor = make_encryptor(secret_key, options) if options.shared_plant else None
+    leader = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
+                     ExternalTorque(scenario.operator))
+    follower = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
+                       ExternalTorque(environment=scenario.environment))
+    if clock is not None and encryptor is not None:
+        clock.idle = lambda: encryptor.top_up(options.pool)
+    try:
+        yield from _saving_loop(scenario, leader, follower, clock)
+    finally:
+        for side in (leader, follower):
+            side.plant.close()
+        if encryptor is not None:
+            encryptor.close()
+
+
+def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
+                 clock: RealtimeClock | None) -> Iterator[Step]:
+    params = scenario.controller
+    phi = d.controller_matrix(params)
+    # Each controller side receives Enc(Φ) from its plant side at set-up; afterwards it never sees a key.
+    ctrl_l = ControllerSide(*leader.plant.parameters(phi, scenario.gains.phi))
+    ctrl_f = ControllerSide(*follower.plant.parameters(phi, scenario.gains.phi))
+
+    Ts, substeps = scenario.Ts, scenario.arm.substeps
+    grid = np.arange(scenario.steps * substeps + 1) * (Ts / substeps)
+    theta_ref, omega_ref = scenario.trajectory.sample(grid)
+    for k in range(scenario.steps):
+        interrupts.check()
+        if clock is not None:
+            clock.wait(k)
+        started = time.perf_counter()
+        plain_l, plain_f = leader.own(), follower.own()
+        own_l, own_f = leader.plant.send(plain_l), follower.plant.send(plain_f)
+        psi_l = leader.plant.receive(ctrl_l.products(own_l, shared(own_f)))
+        psi_f = follower.plant.receive(ctrl_f.products(own_f, shared(own_l)))
+        wall = time.perf_counter() - started
+        if clock is not None:
+            clock.done()  # the currents are ready: this is what the hardware waits for
+
+        enc = isinstance(own_l, CipherArray)
+        step = Step(
+            k=k, t=k * Ts,
+            theta_l=leader.arm.theta, theta_f=follower.arm.theta,
+            omega_l=leader.arm.omega, omega_f=follower.arm.omega,
+            tau_hat_l=float(psi_l[d.TAU_EXT_OUT]), tau_hat_f=float(psi_f[d.TAU_EXT_OUT]),
+            tau_l=leader.tau_true, tau_f=follower.tau_true,
+            current_l=float(psi_l[d.CURRENT_OUT]), current_f=float(psi_f[d.CURRENT_OUT]),
+            theta_ref=float(theta_ref[k * substeps]), wall=wall, own_l=plain_l, own_f=plain_f,
+            enc_theta_l=own_l[OWN_THETA] if enc else None, enc_tau_l=own_l[OWN_TAU_EXT] if enc else None,
+        )
+        window = slice(k * substeps, (k + 1) * substeps + 1)
+        leader.external.set_reference(theta_ref[window], omega_ref[window])
+        leader.tau_true = leader.arm.advance(leader.apply(psi_l), Ts, leader.external)
+        follower.tau_true = follower.arm.advance(follower.apply(psi_f), Ts, follower.external)
+        yield step
+
+
+def run_saving(scenario: Scenario, secret_key: SecretKey | None = None, keep_ciphertexts: bool = False,
+               options: LoopOptions = LoopOptions()) -> Trace:
+    """The saving loop of ``scenario`` run to the end, as a :class:`Trace` (encrypted when a key is given)."""
+    return collect(saving_steps(scenario, secret_key, options), scenario, keep_ciphertexts)

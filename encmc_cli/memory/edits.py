@@ -1,0 +1,171 @@
+"""Spatial scaling of a stored motion without decryption: D(α) of the paper's section 3.1.
+
+Every Enc(θ_l,k) is multiplied by Enc(α_x) and every Enc(τ̂e_l,k) by Enc(α_y), using only the public key inside
+the archive (this module cannot reach a secret key: it never loads one). Enc(α) is stored in the edit history;
+α itself never is. The stored gain becomes γ_ξ γ_α and the declared bound grows by the declared bound on |α|
+(public, and by default not α itself), so that every later product can be checked against the plaintext space,
+including the follower controller's ⊗ Enc(Φ) in replay.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from encmc_cli import __version__
+from encmc_cli.config import default
+from encmc_cli.crypto import elgamal
+from encmc_cli.crypto.encoding import integer_bound_bits
+from encmc_cli.crypto.fast.rowproduct import RowMultiplier
+from encmc_cli.errors import EncmcError, PlaintextOverflowError
+from encmc_cli.memory.format import HistoryEntry, Rows, utc_now, width
+from encmc_cli.memory.provenance import Signer
+from encmc_cli.memory.reader import Archive
+from encmc_cli.memory.writer import write_archive
+
+#: Default declared bound on |α|: scaling factors up to this need no option, and the archive does not reveal α.
+DEFAULT_ALPHA_BOUND = default("scale.alpha_bound")
+DEFAULT_GAIN_ALPHA = default("scale.gain_alpha")  # the paper's γ_α
+
+
+def parse_alpha(text: str) -> tuple[float, float]:
+    """'AX,AY' to two non-zero finite floats (a single number scales both signals)."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2:
+        raise EncmcError(f"--alpha {text!r} is not AX,AY", "give two numbers, e.g. --alpha 2,1")
+    values = []
+    for part in parts:
+        try:
+            value = float(part)
+        except ValueError:
+            raise EncmcError(f"--alpha {text!r}: '{part}' is not a number", "give two numbers, e.g. --alpha 2,1")
+        if not math.isfinite(value):
+            raise EncmcError(f"--alpha {text!r}: {part} is not finite", "give finite numbers")
+        if value == 0.0:  # catches -0.0 as well
+            raise EncmcError(f"--alpha {text!r}: a scaling factor of zero erases the motion",
+                             "give non-zero factors")
+        values.append(value)
+    return values[0], values[1]
+
+
+def scale_plan(archive: Archive, alpha: tuple[float, float], gain: float, alpha_bound: float | None) -> dict[str, Any]:
+    """Check α against the headroom and return the new signal specs; raises before anything is computed."""
+    if not (math.isfinite(gain) and gain > 0):
+        raise EncmcError(f"--gain {gain!r} must be a positive finite number", "e.g. --gain 1e6")
+    bound = DEFAULT_ALPHA_BOUND if alpha_bound is None else alpha_bound
+    if not (math.isfinite(bound) and bound > 0):
+        raise EncmcError(f"--alpha-bound {bound!r} must be a positive finite number", "e.g. --alpha-bound 10")
+    largest = max(abs(alpha[0]), abs(alpha[1]))
+    if largest > bound:
+        raise EncmcError(f"|α| = {largest:g} exceeds the declared α bound {bound:g}",
+                         f"pass --alpha-bound {largest:g} or more (the bound is stored in the archive; α is not)")
+    if min(abs(alpha[0]), abs(alpha[1])) * gain < 0.5:
+        raise EncmcError(f"α = {alpha} times the gain {gain:g} rounds to zero", "raise --gain")
+    group = archive.public_key.group
+    added = float(integer_bound_bits(np.float64(gain), np.float64(bound)))
+    phi_bits = float(archive.session.get("phi_magnitude_bits", 0.0))
+    specs = {}
+    for name, spec in archive.signals.items():
+        bits = spec.magnitude_bits + added
+        if bits + phi_bits >= group.log2_q:
+            raise PlaintextOverflowError(
+                f"scaling {name} would need {bits + phi_bits:.1f} bits in replay (stored {spec.magnitude_bits:.1f} "
+                f"+ α {added:.1f} + controller {phi_bits:.1f}) but the plaintext space has {group.log2_q:.1f}",
+                "lower --gain or --alpha-bound, or record with a larger key",
+            )
+        specs[name] = dataclasses.replace(spec, gain=spec.gain * gain, bound=spec.bound * bound,
+                                          magnitude_bits=bits)
+    return {"specs": specs, "alpha_bound": bound, "added_bits": added}
+
+
+def _component_jobs(block: Rows, names: list[str]) -> list[tuple[int, bytes]]:
+    """A block's packed (n, 2, W) rows as jobs for :class:`RowMultiplier`: c1 and c2 of each signal in turn,
+    job 2i + c taking factor 2i + c (the c-th component of Enc(α) for signal i)."""
+    return [(2 * i + c, np.ascontiguousarray(block[name][:, c, :]).tobytes())
+            for i, name in enumerate(names) for c in (0, 1)]
+
+
+def _rows_from_jobs(block: Rows, names: list[str], results: list[bytes]) -> Rows:
+    out: Rows = {}
+    for i, name in enumerate(names):
+        rows = block[name]
+        scaled = np.empty_like(rows)
+        for c in (0, 1):
+            scaled[:, c, :] = np.frombuffer(results[2 * i + c], dtype=np.uint8).reshape(len(rows), -1)
+        out[name] = scaled
+    return out
+
+
+def scale_archive(
+    archive: Archive,
+    alpha: tuple[float, float],
+    out: Path,
+    gain: float = DEFAULT_GAIN_ALPHA,
+    alpha_bound: float | None = None,
+    force: bool = False,
+    on_block: Callable[[int], None] | None = None,
+    sign: Signer | None = None,
+    worker: bool | None = None,
+) -> dict[str, Any]:
+    """Write D(α) = {x_k ⊗ Enc(α_x)}, {y_k ⊗ Enc(α_y)} to ``out`` (atomically, streaming in chunks).
+
+    ``worker``: share the arithmetic with a second process (default: when a second core is available).
+    """
+    plan = scale_plan(archive, alpha, gain, alpha_bound)
+    pk = archive.public_key
+    factors = {"theta": alpha[0], "tau_ext": alpha[1]}
+    if set(archive.signals) != set(factors):
+        raise EncmcError(f"{archive.path} stores {sorted(archive.signals)}, not theta and tau_ext",
+                         "this encmc scales archives written by 'encmc record'")
+    enc_alpha = {name: elgamal.encrypt(pk, np.array([value]), gain, bound=plan["alpha_bound"])
+                 for name, value in factors.items()}
+    names = list(factors)
+    multiplier_factors = [c for name in names for c in (enc_alpha[name].c1[0], enc_alpha[name].c2[0])]
+
+    def blocks() -> Iterator[Rows]:
+        # Membership is not re-checked here: a product with Enc(α) ∈ G stays in G exactly when the stored
+        # ciphertext was, so scaling cannot create an invalid ciphertext; inspect and replay check it.
+        # Pipelined: the worker computes its share of block k while the writer stores block k-1.
+        with RowMultiplier(multiplier_factors, pk.group.p, width(pk), worker=worker) as multiplier:
+            stream = archive.stream(check_members=False, raw=True)
+            ready: Rows | None = None
+            current = next(stream, None)
+            if current is not None:
+                multiplier.submit(_component_jobs(current[1], names))
+            while current is not None:
+                start, block = current
+                upcoming = next(stream, None)  # read while the worker computes
+                if ready is not None:
+                    yield ready  # written while the worker computes
+                ready = _rows_from_jobs(block, names, multiplier.collect())
+                if on_block:
+                    on_block(start + len(block[names[0]]))
+                current = upcoming
+                if current is not None:
+                    multiplier.submit(_component_jobs(current[1], names))
+            if ready is not None:
+                yield ready
+
+    history = [HistoryEntry(attrs, archive.history_ciphertexts(n)) for n, attrs in enumerate(archive.history)]
+    entry_attrs: dict[str, Any] = {"operation": "scale", "utc": utc_now(), "encmc": __version__,
+                                   "gain_alpha": gain, "alpha_bound": plan["alpha_bound"]}
+    for name, spec in plan["specs"].items():
+        entry_attrs[f"gain_after_{name}"] = spec.gain
+        entry_attrs[f"magnitude_bits_after_{name}"] = spec.magnitude_bits
+    history.append(HistoryEntry(entry_attrs, {f"alpha_{name}": (c.c1, c.c2) for name, c in enc_alpha.items()}))
+    session = {k: v for k, v in archive.session.items() if k != "steps"}
+    session["steps"] = archive.steps
+    result = write_archive(out, pk, session, list(plan["specs"].values()), history, blocks(), force=force,
+                           sign=sign)
+    return {**result, "source": str(archive.path), "gain_alpha": gain, "alpha_bound": plan["alpha_bound"],
+            "signals": {name: {"gain": s.gain, "magnitude_bits": s.magnitude_bits,
+                               "headroom_after_controller_bits": pk.group.log2_q - s.magnitude_bits
+                               - float(archive.session.get("phi_magnitude_bits", 0.0))}
+                        for name, s in plan["specs"].items()}}

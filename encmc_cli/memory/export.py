@@ -1,0 +1,36 @@
+"""Tables out of encmc: equal-length columns of floats to CSV (with a header row) or NumPy's .npz (with units),
+written atomically. What goes in is the caller's: decrypted signals (the plant side's privilege, see
+:func:`encmc_cli.roles.plant.decrypt_signals`) or a replay's trace.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from encmc_cli.atomic import atomic_output
+from encmc_cli.errors import EncmcError
+
+#: The file types a table may be written as.
+TABLE_SUFFIXES = (".csv", ".npz")
+
+
+def check_table_path(out: Path, what: str = "the output") -> None:
+    """Refuse, before any work, an output name that is not .csv or .npz."""
+    if Path(out).suffix.lower() not in TABLE_SUFFIXES:
+        raise EncmcError(f"cannot write {what} to '{Path(out).name}'", "name it .csv or .npz")
+
+
+def write_table(out: Path, columns: dict[str, np.ndarray], units: dict[str, str] | None = None,
+                force: bool = False) -> None:
+    """Equal-length columns to .csv (header row) or .npz (plus a 'units' array), atomically."""
+    check_table_path(out)
+    suffix = out.suffix.lower()
+    with atomic_output(out, force=force) as tmp:
+        if suffix == ".csv":
+            np.savetxt(tmp, np.column_stack(list(columns.values())), delimiter=",", header=",".join(columns),
+                       comments="", fmt="%.9g")
+        else:
+            with open(tmp, "wb") as f:
+                np.savez(f, **columns, units=np.array([f"{k}:{v}" for k, v in (units or {}).items()]))

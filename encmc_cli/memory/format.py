@@ -1,0 +1,141 @@
+"""The archive's format: its names and version, the row codec, the canonical bytes and the digests.
+
+Specified in archives/README.md. Everything the writer, the reader and the provenance chain must agree on byte
+for byte lives here, once: the fixed-width big-endian ciphertext rows, attributes as stored (fixed-length UTF-8)
+and as canonical JSON, the SHA-256 of a dataset's rows and the content digest over the whole file.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import h5py
+import numpy as np
+from gmpy2 import mpz
+
+from encmc_cli.config import default
+from encmc_cli.crypto.public import PublicKey
+
+FORMAT = "encmc-motion-archive"
+VERSION = 1
+SCHEME = "elgamal-qr-safe-prime"
+CHUNK_ROWS = default("memory.chunk_rows")
+#: Root attributes the content digest leaves out: the digest itself and the mark written after it.
+UNDIGESTED = ("content_digest", "complete")
+
+#: A block of rows per signal: (c1, c2) component lists, or already-packed (n, 2, W) uint8 rows.
+Rows = dict[str, "tuple[list[mpz], list[mpz]] | np.ndarray"]
+
+
+@dataclass(frozen=True)
+class SignalSpec:
+    """A stored signal: its meaning, its encoding gain and the public bounds the overflow checks use."""
+
+    name: str  # "theta" (θ_l) or "tau_ext" (τ̂e_l)
+    index: int  # column order: 0 for θ_l, 1 for τ̂e_l
+    unit: str
+    description: str
+    gain: float  # total gain of the stored plaintexts (γ_ξ, times γ_α for each scaling)
+    bound: float  # declared physical bound on |value| in `unit` (times the α bound for each scaling)
+    magnitude_bits: float  # log2 of the bound on the integer plaintext |k|
+
+
+@dataclass(frozen=True)
+class HistoryEntry:
+    """One edit: attributes (operation, time, gains) and small ciphertext datasets (e.g. Enc(α))."""
+
+    attrs: dict[str, Any]
+    ciphertexts: Rows = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Check:
+    name: str
+    ok: bool
+    detail: str
+
+
+def utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+
+
+def width(public_key: PublicKey) -> int:
+    """Bytes per ciphertext component: the byte length of p."""
+    return (public_key.group.bits + 7) // 8
+
+
+def to_rows(c1: list[mpz], c2: list[mpz], w: int) -> np.ndarray:
+    """Ciphertexts to a (n, 2, w) uint8 array, big-endian fixed width."""
+    raw = b"".join(int(a).to_bytes(w, "big") + int(b).to_bytes(w, "big") for a, b in zip(c1, c2))
+    return np.frombuffer(raw, dtype=np.uint8).reshape(len(c1), 2, w)
+
+
+def from_rows(rows: np.ndarray) -> tuple[list[mpz], list[mpz]]:
+    """(n, 2, w) uint8 rows back to ciphertext components."""
+    n, _, w = rows.shape
+    raw = np.ascontiguousarray(rows).tobytes()
+    from_bytes = mpz.from_bytes
+    values = [from_bytes(raw[i : i + w], "big") for i in range(0, len(raw), w)]
+    return values[0::2], values[1::2]
+
+
+def plain(value: Any) -> Any:
+    """An HDF5 attribute as canonical JSON-able Python (for the digests and for readers)."""
+    if isinstance(value, bytes):
+        return value.decode("utf-8", "replace")
+    if isinstance(value, np.ndarray):
+        return [plain(v) for v in value.tolist()]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def attrs_json(obj: h5py.HLObject, skip: tuple[str, ...] = ()) -> str:
+    """An object's attributes as canonical JSON (sorted, ``skip`` left out)."""
+    attrs = {name: plain(obj.attrs[name]) for name in sorted(obj.attrs) if name not in skip}
+    return json.dumps(attrs, sort_keys=True, allow_nan=True)
+
+
+def rows_digest(blocks: Iterable[np.ndarray]) -> str:
+    """SHA-256 of row blocks in C order, as they come (hashlib reads each block's buffer: no copy)."""
+    digest = hashlib.sha256()
+    for block in blocks:
+        digest.update(np.ascontiguousarray(block))
+    return digest.hexdigest()
+
+
+def dataset_blocks(ds: h5py.Dataset, chunk_rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
+    """A dataset's rows, ``chunk_rows`` at a time (bounded memory whatever its length)."""
+    for start in range(0, ds.shape[0], chunk_rows):
+        yield ds[start : start + chunk_rows]
+
+
+def content_digest(f: h5py.File, known: dict[str, str] | None = None) -> str:
+    """SHA-256 over every object in path order: its path, its attributes as canonical JSON, and for a dataset
+    the SHA-256 of its bytes in C order (``known`` supplies those already computed while writing or reading)."""
+    known = known or {}
+    paths: list[str] = []
+    f.visit(paths.append)
+    digest = hashlib.sha256(f"{FORMAT}/{VERSION}\n".encode())
+    digest.update(b"/\n" + attrs_json(f, UNDIGESTED).encode() + b"\n\n")
+    for path in sorted(paths):
+        obj = f[path]
+        data = ""
+        if isinstance(obj, h5py.Dataset):
+            data = known.get("/" + path) or rows_digest(dataset_blocks(obj))
+        digest.update(f"/{path}\n".encode() + attrs_json(obj).encode() + f"\n{data}\n".encode())
+    return digest.hexdigest()
+
+
+def set_attr(obj: h5py.HLObject, name: str, value: Any) -> None:
+    """Attributes as stored: strings as fixed-length UTF-8 bytes (inside the checksummed object header, not
+    in HDF5's unchecksummed global heap, where variable-length strings would live)."""
+    if isinstance(value, str):
+        obj.attrs.create(name, np.bytes_(value.encode("utf-8")))
+    else:
+        obj.attrs[name] = value

@@ -1,0 +1,145 @@
+"""Tamper evidence for the edit history: entries chained by digests, optionally signed with Ed25519.
+
+ElGamal is malleable by design (that is what makes scaling possible), so anyone holding an archive can also
+alter it without the content digest noticing: they can recompute it. The chain and the signatures are what an
+alteration cannot recompute without the signer's key:
+
+- every history entry stores ``prev_entry_digest``, the SHA-256 of the previous entry (its attributes as
+  canonical JSON, signature included, and its datasets' bytes), and ``data_digest``, the SHA-256 of the signals'
+  ciphertext data as that edit left them;
+- a signed entry stores ``signer`` (the raw Ed25519 public key, hex) and ``signature`` (hex) over the entry's
+  canonical bytes without ``signature``.
+
+Only the newest entry's ``data_digest`` can be checked against the data (older ones describe earlier versions);
+an unsigned archive stays valid, it just proves nothing about who wrote it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+from encmc_cli.atomic import atomic_output
+from encmc_cli.errors import EncmcError
+from encmc_cli.memory.format import attrs_json, plain, set_attr
+
+Signer = Callable[[bytes], tuple[str, str]]  # message -> (signer public key hex, signature hex)
+_UNSIGNED = ("signature",)
+
+
+def entry_bytes(group: h5py.Group, skip: tuple[str, ...] = ()) -> bytes:
+    """Canonical bytes of a history entry: its attributes as canonical JSON and each dataset's SHA-256."""
+    parts = [attrs_json(group, skip).encode()]
+    for name in sorted(group):
+        data = np.ascontiguousarray(group[name][()]).tobytes()
+        parts.append(f"\n{name}:{hashlib.sha256(data).hexdigest()}".encode())
+    return b"".join(parts)
+
+
+def entry_digest(group: h5py.Group) -> str:
+    return hashlib.sha256(entry_bytes(group)).hexdigest()
+
+
+def data_digest(signal_hashes: list[str]) -> str:
+    """SHA-256 over the signals' ciphertext-data digests, in signal order."""
+    return hashlib.sha256("\n".join(signal_hashes).encode()).hexdigest()
+
+
+def seal_entry(history: h5py.Group, name: str, signal_hashes: list[str], sign: Signer | None) -> None:
+    """Chain the newest entry to its predecessor and to the data; sign it if a signer is given."""
+    names = sorted(history)
+    entry = history[name]
+    previous = names.index(name) - 1
+    set_attr(entry, "prev_entry_digest", entry_digest(history[names[previous]]) if previous >= 0 else "")
+    set_attr(entry, "data_digest", data_digest(signal_hashes))
+    if sign is not None:
+        public_hex, _ = sign(b"")  # learn the signer's key first: it is part of what is signed
+        set_attr(entry, "signer", public_hex)
+        set_attr(entry, "signature", sign(entry_bytes(entry, _UNSIGNED))[1])
+
+
+# ------------------------------------------------------------------------------------------- signing keys
+
+
+def generate_signing_key(prefix: Path, force: bool) -> tuple[Path, Path]:
+    """PREFIX.sign (PKCS#8 PEM, 0600) and PREFIX.sign.pub (raw public key, hex)."""
+    private = Ed25519PrivateKey.generate()
+    key_path, pub_path = prefix.with_name(prefix.name + ".sign"), prefix.with_name(prefix.name + ".sign.pub")
+    pem = private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                serialization.NoEncryption())
+    raw = private.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    with atomic_output(key_path, force=force, mode=0o600) as tmp:
+        tmp.write_bytes(pem)
+    with atomic_output(pub_path, force=force) as tmp:
+        tmp.write_text(raw.hex() + "\n")
+    return key_path, pub_path
+
+
+def load_signer(path: Path) -> Signer:
+    try:
+        private = serialization.load_pem_private_key(path.read_bytes(), password=None)
+    except FileNotFoundError:
+        raise EncmcError(f"signing key {path} does not exist", "create one with 'encmc signkey'") from None
+    except (ValueError, TypeError, OSError):
+        raise EncmcError(f"{path} is not an Ed25519 signing key", "create one with 'encmc signkey'") from None
+    if not isinstance(private, Ed25519PrivateKey):
+        raise EncmcError(f"{path} is not an Ed25519 signing key", "create one with 'encmc signkey'")
+    public_hex = private.public_key().public_bytes(serialization.Encoding.Raw,
+                                                   serialization.PublicFormat.Raw).hex()
+    return lambda message: (public_hex, private.sign(message).hex())
+
+
+def load_trusted(path: Path) -> str:
+    """A trusted signer: the hex public key written by 'encmc signkey' (PREFIX.sign.pub)."""
+    try:
+        text = path.read_text().strip()
+        Ed25519PublicKey.from_public_bytes(bytes.fromhex(text))
+    except FileNotFoundError:
+        raise EncmcError(f"trusted key {path} does not exist", "give a PREFIX.sign.pub file") from None
+    except (ValueError, OSError, UnicodeDecodeError):
+        raise EncmcError(f"{path} is not an Ed25519 public key", "give a PREFIX.sign.pub file") from None
+    return text
+
+
+# ------------------------------------------------------------------------------------------- verification
+
+
+@dataclass(frozen=True)
+class EntryReport:
+    index: int
+    operation: str
+    chained: bool  # prev_entry_digest matches the previous entry
+    data: bool | None  # newest entry only: data_digest matches the data
+    signature: str  # "unsigned", "valid", "INVALID"
+    signer: str
+    trusted: bool
+
+
+def verify_history(history: h5py.Group, signal_hashes: list[str], trusted: list[str]) -> list[EntryReport]:
+    names = sorted(history)
+    reports = []
+    for n, name in enumerate(names):
+        entry = history[name]
+        attrs = {k: plain(v) for k, v in entry.attrs.items()}
+        expected_prev = entry_digest(history[names[n - 1]]) if n else ""
+        chained = attrs.get("prev_entry_digest") == expected_prev
+        data = attrs.get("data_digest") == data_digest(signal_hashes) if n == len(names) - 1 else None
+        status, signer = "unsigned", str(attrs.get("signer", ""))
+        if "signature" in attrs:
+            try:
+                Ed25519PublicKey.from_public_bytes(bytes.fromhex(signer)).verify(
+                    bytes.fromhex(str(attrs["signature"])), entry_bytes(entry, _UNSIGNED))
+                status = "valid"
+            except (InvalidSignature, ValueError):
+                status = "INVALID"
+        reports.append(EntryReport(n, str(attrs.get("operation", "?")), chained, data, status, signer,
+                                   status == "valid" and signer in trusted))
+    return reports

@@ -1,0 +1,360 @@
+"""Reading the secure motion memory: an archive opened, validated in the order archives/README.md gives, and read
+in chunks.
+
+Every property the format promises is checked, and every failure names the file and what is wrong
+(:class:`~encmc_cli.errors.ArchiveError`); whatever a damaged file makes HDF5 raise becomes such an error too.
+The memory needs no key to do any of this: it holds the public key only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import math
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from gmpy2 import mpz
+
+from encmc_cli.crypto.elgamal import CipherArray, first_invalid
+from encmc_cli.crypto.public import PublicKey, public_key_from_fields
+from encmc_cli.errors import ArchiveError, EncmcError
+from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, Check, Rows, SignalSpec, content_digest,
+                                     from_rows, plain, rows_digest, width)
+from encmc_cli.memory.provenance import EntryReport, verify_history
+
+_REQUIRED_ROOT = ("format", "format_version", "created_by", "complete", "content_digest")
+_REQUIRED_KEY = ("scheme", "group", "bits", "p", "q", "g", "h", "exponent_bits", "fingerprint")
+_REQUIRED_SESSION = ("Ts", "steps", "scenario")
+_REQUIRED_SIGNAL = tuple(SignalSpec.__dataclass_fields__)
+
+
+#: What HDF5 (through h5py) raises on damaged files, besides the OSError of a failed checksum: reading a
+#: corrupt object header or attribute can fail in any of these ways (found by tests/reliability/test_fuzz.py).
+_DAMAGE = (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError, OverflowError, UnicodeError,
+           AttributeError)
+
+
+class Archive:
+    """An open archive: metadata parsed and checked, ciphertexts read on demand in chunks.
+
+    Use :func:`open_archive`; ``checks`` lists what was verified, in order.
+    """
+
+    def __init__(self, path: Path, f: h5py.File) -> None:
+        self.path = path
+        self._f = f
+        self.checks: list[Check] = []
+        self.public_key: PublicKey | None = None
+        self.session: dict[str, Any] = {}
+        self.signals: dict[str, SignalSpec] = {}
+        self.history: list[dict[str, Any]] = []
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self) -> Archive:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def steps(self) -> int:
+        return int(self.session["steps"])
+
+    def _fail(self, check: str, what: str, fix: str) -> None:
+        self.checks.append(Check(check, False, what))
+        raise ArchiveError(f"{self.path}: {what}", fix)
+
+    def _pass(self, check: str, detail: str) -> None:
+        self.checks.append(Check(check, True, detail))
+
+    # -- the checks, in the order a reader must run them (archives/README.md, "Validation")
+
+    def _check_format(self) -> None:
+        f = self._f
+        if plain(f.attrs.get("format")) != FORMAT:
+            self._fail("format", "not an encmc motion archive (no 'format' attribute)",
+                       "pass a file written by 'encmc record' or 'encmc scale'")
+        version = plain(f.attrs.get("format_version"))
+        if not isinstance(version, int):
+            self._fail("format", "the format version is missing", "the file is damaged")
+        if version > VERSION:
+            self._fail("format", f"archive format version {version} is newer than this encmc reads ({VERSION})",
+                       "upgrade encmc")
+        if version < 1:
+            self._fail("format", f"unknown archive format version {version}", "the file is damaged")
+        self._pass("format", f"{FORMAT} version {version}")
+
+    def _check_complete(self) -> None:
+        if not bool(self._f.attrs.get("complete", False)):
+            self._fail("complete", "the archive is incomplete (its writer never finished)",
+                       "record it again; the original was never stored under this name by encmc")
+        self._pass("complete", "complete mark present")
+
+    def _check_structure(self) -> None:
+        f = self._f
+        needs = [("/", f, _REQUIRED_ROOT), ("/key", f.get("key"), _REQUIRED_KEY),
+                 ("/session", f.get("session"), _REQUIRED_SESSION)]
+        for where, obj, required in needs:
+            if not isinstance(obj, h5py.Group):
+                self._fail("structure", f"group {where} is missing", "the file is damaged")
+            for name in required:
+                if name not in obj.attrs:
+                    self._fail("structure", f"attribute '{name}' of {where} is missing", "the file is damaged")
+        signals = f.get("signals")
+        if not isinstance(signals, h5py.Group) or not len(signals):
+            self._fail("structure", "group /signals is missing or empty", "the file is damaged")
+        if not isinstance(f.get("history"), h5py.Group):
+            self._fail("structure", "group /history is missing", "the file is damaged")
+        self.session = {name: plain(value) for name, value in f["session"].attrs.items()}
+        for name in sorted(signals, key=lambda n: str(plain(signals[n].attrs.get("index", "")))):
+            group = signals[name]
+            for attr in _REQUIRED_SIGNAL:
+                if attr not in group.attrs:
+                    self._fail("structure", f"attribute '{attr}' of /signals/{name} is missing", "the file is damaged")
+            ds = group.get("ciphertext")
+            if not isinstance(ds, h5py.Dataset):
+                self._fail("structure", f"dataset /signals/{name}/ciphertext is missing", "the file is damaged")
+            try:
+                spec = SignalSpec(**{a: plain(group.attrs[a]) for a in _REQUIRED_SIGNAL})
+                ok = (spec.name == name and math.isfinite(spec.gain) and spec.gain > 0
+                      and math.isfinite(spec.bound) and spec.bound > 0)
+            except TypeError:
+                ok = False
+            if not ok:
+                self._fail("structure", f"/signals/{name} has invalid attributes", "the file is damaged")
+            self.signals[name] = spec
+        try:
+            steps, ts = int(self.session["steps"]), float(self.session["Ts"])
+        except (TypeError, ValueError):
+            steps, ts = -1, math.nan
+        if steps < 0 or not (ts > 0):
+            self._fail("structure", "session attributes 'steps' or 'Ts' are invalid", "the file is damaged")
+        self.history = [{n: plain(v) for n, v in f["history"][k].attrs.items()} for k in sorted(f["history"])]
+        self._pass("structure", f"{len(self.signals)} signals, {steps} steps, {len(self.history)} history entries")
+
+    def _check_key(self) -> None:
+        attrs = {name: plain(value) for name, value in self._f["key"].attrs.items()}
+        if attrs.get("scheme") != SCHEME:
+            self._fail("public key", f"unknown scheme {attrs.get('scheme')!r}", "this encmc reads " + SCHEME)
+        try:
+            self.public_key = public_key_from_fields(attrs, f"{self.path} /key")
+        except EncmcError as exc:
+            self._fail("public key", exc.what.replace(f"{self.path} /key: ", ""), exc.fix)
+        self._pass("public key", f"{self.public_key.group.name}, {self.public_key.group.bits} bits, "
+                                 f"fingerprint {self.public_key.fingerprint[:16]}…")
+
+    def _check_datasets(self) -> None:
+        w = width(self.public_key)
+        for name in self.signals:
+            ds = self._f[f"signals/{name}/ciphertext"]
+            if not ds.fletcher32:
+                self._fail("checksum filter", f"/signals/{name}/ciphertext has no fletcher32 checksum",
+                           "the file was not written by encmc")
+            if ds.dtype != np.uint8 or ds.ndim != 3 or ds.shape[1:] != (2, w) or ds.shape[0] != self.steps:
+                self._fail("structure", f"/signals/{name}/ciphertext has shape {ds.shape} and type {ds.dtype}, "
+                           f"expected ({self.steps}, 2, {w}) uint8", "the file is damaged")
+        self._pass("checksum filter", "fletcher32 on every ciphertext dataset")
+
+    def _check_content(self) -> None:
+        for _ in self.stream(check_members=True):
+            pass
+
+    def stream(self, chunk_rows: int = CHUNK_ROWS, check_members: bool = True,
+               raw: bool = False) -> Iterator[tuple[int, Rows]]:
+        with self._guard("content"):
+            yield from self._stream(chunk_rows, check_members, raw)
+
+    def _stream(self, chunk_rows: int, check_members: bool, raw: bool) -> Iterator[tuple[int, Rows]]:
+        """All signals in lockstep, (first step, {signal: (c1, c2)}) per block, verified as they are read;
+        with ``raw`` the blocks are the packed uint8 rows (and membership is not checked).
+
+        fletcher32 is verified by HDF5 on every read, subgroup membership per block (``check_members``), and
+        the content digest once the last block has been read: a consumer that writes its output atomically
+        (scale) therefore never publishes anything derived from a damaged archive.
+        """
+        group = self.public_key.group
+        hashers = {name: hashlib.sha256() for name in self.signals}
+        datasets = {name: self._f[f"signals/{name}/ciphertext"] for name in self.signals}
+        for start in range(0, self.steps, chunk_rows):
+            block: Rows = {}
+            for name, ds in datasets.items():
+                rows = self._read(ds, start, start + chunk_rows, name)
+                hashers[name].update(np.ascontiguousarray(rows))
+                if raw:
+                    block[name] = rows
+                    continue
+                c1, c2 = from_rows(rows)
+                if check_members:
+                    bad = first_invalid(group, c1, c2)
+                    if bad is not None:
+                        self._fail("ciphertexts", f"/signals/{name} step {start + bad} is not a valid ciphertext "
+                                   "(outside 0 < c < p or the quadratic-residue subgroup)", "the file is damaged")
+                block[name] = (c1, c2)
+            yield start, block
+        if check_members and not raw:
+            self._pass("ciphertexts", f"{self.steps * len(self.signals)} ciphertexts in the subgroup")
+        known = {f"/signals/{name}/ciphertext": h.hexdigest() for name, h in hashers.items()}
+        try:
+            actual = content_digest(self._f, known)
+        except OSError:
+            self._fail("content digest", "a history dataset fails its checksum", "the file is damaged")
+        if actual != plain(self._f.attrs["content_digest"]):
+            self._fail("content digest", "the content digest does not match (the file was altered)",
+                       "restore it from a copy")
+        self._pass("content digest", f"sha256 {actual[:16]}…")
+
+    def _read(self, ds: h5py.Dataset, start: int, stop: int, name: str) -> np.ndarray:
+        try:
+            return ds[start:stop]
+        except OSError:
+            self._fail("checksum filter", f"/signals/{name} fails its fletcher32 checksum near step {start} "
+                       "(the data is corrupt)", "restore the archive from a copy")
+            raise  # unreachable: _fail raises
+
+    @contextlib.contextmanager
+    def _guard(self, check: str) -> Iterator[None]:
+        """Turn whatever a damaged file makes h5py raise into one ArchiveError naming the file."""
+        try:
+            yield
+        except ArchiveError:
+            raise
+        except _DAMAGE as exc:
+            self.checks.append(Check(check, False, f"unreadable ({type(exc).__name__})"))
+            raise ArchiveError(f"{self.path} is damaged: {type(exc).__name__} while reading ({check})",
+                               "restore the archive from a copy") from None
+
+    def verify(self, content: bool = True) -> None:
+        """Run every check in order; raise ArchiveError at the first that fails."""
+        for name, step in (("format", self._check_format), ("complete", self._check_complete),
+                           ("structure", self._check_structure), ("public key", self._check_key),
+                           ("checksum filter", self._check_datasets),
+                           *((("content", self._check_content),) if content else ())):
+            with self._guard(name):
+                step()
+
+    # -- data
+
+    def chunks(self, name: str, chunk_rows: int = CHUNK_ROWS) -> Iterator[tuple[int, list[mpz], list[mpz]]]:
+        """(first step, c1, c2) blocks of signal ``name``, in order, ``chunk_rows`` at a time."""
+        with self._guard("content"):
+            for n, rows in enumerate(self._blocks(name, chunk_rows)):
+                c1, c2 = from_rows(rows)
+                yield n * chunk_rows, c1, c2
+
+    def _blocks(self, name: str, chunk_rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
+        """The raw (n, 2, W) rows of signal ``name``, ``chunk_rows`` at a time, each checked by fletcher32."""
+        ds = self._f[f"signals/{name}/ciphertext"]
+        for start in range(0, ds.shape[0], chunk_rows):
+            yield self._read(ds, start, start + chunk_rows, name)
+
+    def cipher_array(self, name: str, c1: list[mpz], c2: list[mpz]) -> CipherArray:
+        """Wrap a block of signal ``name`` with its gain and magnitude bound."""
+        spec = self.signals[name]
+        return CipherArray(self.public_key.group, c1, c2, (len(c1),), spec.gain, spec.magnitude_bits)
+
+    def provenance(self, trusted: list[str]) -> list[EntryReport]:
+        """The edit history's chain and signatures (provenance.verify_history); reads the data once."""
+        with self._guard("history"):
+            hashes = [rows_digest(self._blocks(name)) for name in self.signals]
+            return verify_history(self._f["history"], hashes, trusted)
+
+    def history_failure(self, entries: list[EntryReport]) -> ArchiveError | None:
+        """The first break in the verified history ``entries`` as the error to report, or None if it is intact."""
+        for e in entries:
+            what = ("its signature is INVALID" if e.signature == "INVALID" else
+                    "its data digest does not match the data" if e.data is False else
+                    "it is not chained to the entry before it" if not e.chained else None)
+            if what is not None:
+                return ArchiveError(f"{self.path}: history entry {e.index} ({e.operation}): {what} (the archive "
+                                    "was altered after that edit)", "restore it from a copy")
+        return None
+
+    @property
+    def format(self) -> Any:
+        """The root's ``format`` attribute as stored (None where it is missing)."""
+        return plain(self._f.attrs.get("format"))
+
+    @property
+    def format_version(self) -> Any:
+        return plain(self._f.attrs.get("format_version"))
+
+    def report(self) -> dict[str, Any]:
+        """What a reader may know without any key: format, key, session, signals with their headroom, history and
+        the checks run so far, as JSON-able data (``encmc inspect --json``)."""
+        report: dict[str, Any] = {"path": str(self.path), "checks": [dataclasses.asdict(c) for c in self.checks],
+                                  "format": self.format, "format_version": self.format_version}
+        pk = self.public_key
+        if pk is not None:
+            report["key"] = {"group": pk.group.name, "bits": pk.group.bits, "fingerprint": pk.fingerprint}
+        if self.session:
+            report["session"] = self.session
+        if self.signals and pk is not None:
+            phi_bits = float(self.session.get("phi_magnitude_bits", 0.0))
+            report["signals"] = [
+                {**dataclasses.asdict(spec), "headroom_bits": pk.group.log2_q - spec.magnitude_bits,
+                 "headroom_after_controller_bits": pk.group.log2_q - spec.magnitude_bits - phi_bits}
+                for spec in self.signals.values()]
+        report["history"] = self.history
+        return report
+
+    def history_ciphertexts(self, index: int) -> dict[str, tuple[list[mpz], list[mpz]]]:
+        with self._guard("history"):
+            group = self._f["history"][sorted(self._f["history"])[index]]
+            return {name: from_rows(group[name][()]) for name in group if isinstance(group[name], h5py.Dataset)}
+
+
+def open_archive(path: str | Path, verify: bool = True, content: bool = True) -> Archive:
+    """Open and validate an archive; every problem is an ArchiveError naming the file and what is wrong.
+
+    ``verify=False`` opens it unchecked, for :func:`inspect_archive`, which runs and reports the checks itself.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ArchiveError(f"archive {path} does not exist", "check the path")
+    if path.is_dir():
+        raise ArchiveError(f"{path} is a folder, not an archive", "give the .h5 file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        reason = "is truncated" if "truncated" in str(exc) else "is not an HDF5 file (or is damaged)"
+        if not _readable(path):
+            reason = "cannot be read (permissions?)"
+        raise ArchiveError(f"{path} {reason}", "pass an archive written by 'encmc record' or 'encmc scale'") from None
+    archive = Archive(path, f)
+    if verify:
+        try:
+            archive.verify(content)
+        except BaseException:
+            archive.close()
+            raise
+    return archive
+
+
+def _readable(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            f.read(1)
+        return True
+    except OSError:
+        return False
+
+
+def inspect_archive(path: str | Path) -> tuple[Archive | None, list[Check], ArchiveError | None]:
+    """Run every check and report, without raising: (archive or None, checks so far, the failure if any)."""
+    try:
+        archive = open_archive(path, verify=False)
+    except ArchiveError as exc:
+        return None, [Check("readable", False, exc.what)], exc
+    archive.checks.append(Check("readable", True, "HDF5 file opened"))
+    try:
+        archive.verify()
+    except ArchiveError as exc:
+        return archive, archive.checks, exc
+    return archive, archive.checks, None

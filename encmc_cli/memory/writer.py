@@ -1,0 +1,141 @@
+"""Writing the secure motion memory D (paper eq. (11)): an archive streamed in chunks and published atomically.
+
+Rows arrive in blocks of any length; they are buffered per signal up to whole HDF5 chunks, so memory stays
+bounded by one chunk per signal whatever the archive's length. The file is written to a temporary name beside the
+final one and renamed into place only when complete (:mod:`encmc_cli.atomic`), with the content digest and then
+the "complete" mark written last.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterable
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from encmc_cli import __version__, interrupts
+from encmc_cli.atomic import atomic_output
+from encmc_cli.crypto.public import PublicKey, public_fields
+from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, HistoryEntry, Rows, SignalSpec,
+                                     content_digest, set_attr, to_rows, width)
+from encmc_cli.memory.provenance import Signer, seal_entry
+
+
+class _SignalStreams:
+    """The signals' ciphertext datasets of an open file, filled in whole chunks from blocks of any length,
+    each hashed as it is written (the content digest then needs no second pass over the data)."""
+
+    def __init__(self, f: h5py.File, signals: list[SignalSpec], w: int, chunk_rows: int) -> None:
+        self.names = [s.name for s in signals]
+        self.w, self.chunk_rows = w, chunk_rows
+        self.datasets: dict[str, h5py.Dataset] = {}
+        for spec in signals:
+            group = f.create_group(f"signals/{spec.name}")
+            for name, value in asdict(spec).items():
+                set_attr(group, name, value)
+            self.datasets[spec.name] = group.create_dataset(
+                "ciphertext", shape=(0, 2, w), maxshape=(None, 2, w), dtype=np.uint8,
+                chunks=(chunk_rows, 2, w), fletcher32=True)
+        self.hashers = {name: hashlib.sha256() for name in self.names}
+        self.pending: dict[str, list[np.ndarray]] = {name: [] for name in self.names}
+        self.received = {name: 0 for name in self.names}
+        self.written = 0
+
+    def add(self, block: Rows) -> None:
+        """Buffer one block ({signal: (c1, c2) or packed rows}); write whatever fills whole chunks."""
+        if set(block) != set(self.names):
+            raise ValueError(f"row block has signals {sorted(block)}, expected {sorted(self.names)}")
+        for name in self.names:
+            rows = block[name]
+            packed = rows if isinstance(rows, np.ndarray) else to_rows(*rows, self.w)
+            self.pending[name].append(packed)
+            self.received[name] += len(packed)
+        if min(self.received.values()) - self.written >= self.chunk_rows:
+            self._flush(whole_chunks=True)
+
+    def finish(self) -> int:
+        """Write what is left; returns the number of rows per signal."""
+        if len(set(self.received.values())) != 1:
+            raise ValueError(f"signals have different lengths: {self.received}")
+        self._flush(whole_chunks=False)
+        return self.written
+
+    def _flush(self, whole_chunks: bool) -> None:
+        size = min(sum(len(b) for b in self.pending[n]) for n in self.names)
+        take = (size // self.chunk_rows) * self.chunk_rows if whole_chunks else size
+        if take == 0:
+            return
+        for name in self.names:
+            parts = self.pending[name]
+            block = np.concatenate(parts) if len(parts) > 1 else parts[0]
+            ds = self.datasets[name]
+            ds.resize(self.written + take, axis=0)
+            ds[self.written : self.written + take] = block[:take]
+            self.hashers[name].update(np.ascontiguousarray(block[:take]))
+            self.pending[name] = [block[take:]] if take < len(block) else []
+        self.written += take
+
+    def digests(self) -> dict[str, str]:
+        """SHA-256 of each signal's rows, by signal name, in signal order."""
+        return {name: self.hashers[name].hexdigest() for name in self.names}
+
+
+def _write_history_entry(group: h5py.Group, entry: HistoryEntry, w: int) -> None:
+    for name, value in entry.attrs.items():
+        set_attr(group, name, value)
+    for name, (c1, c2) in entry.ciphertexts.items():
+        group.create_dataset(name, data=to_rows(c1, c2, w), fletcher32=True, chunks=(len(c1), 2, w))
+
+
+def write_archive(
+    final: str | Path,
+    public_key: PublicKey,
+    session: dict[str, Any],
+    signals: list[SignalSpec],
+    history: list[HistoryEntry],
+    rows: Iterable[Rows],
+    force: bool = False,
+    chunk_rows: int = CHUNK_ROWS,
+    sign: Signer | None = None,
+) -> dict[str, Any]:
+    """Write an archive from an iterator of row blocks ({signal: (c1, c2)}, any length each), atomically.
+
+    Memory stays bounded by ``chunk_rows`` rows per signal whatever the archive's length. The newest history
+    entry is chained to its predecessor and to the data, and signed with ``sign`` if given. Returns the summary
+    (path, steps, digest). If anything fails, nothing appears under ``final``.
+    """
+    w = width(public_key)
+    with atomic_output(final, force=force) as tmp:
+        # libver "latest": object headers and the superblock carry checksums, so damaged metadata is an
+        # error instead of whatever a damaged header makes HDF5 do (tests/reliability/test_fuzz.py found hangs)
+        with h5py.File(tmp, "w", libver="latest") as f:
+            for name, value in (("format", FORMAT), ("format_version", VERSION),
+                                ("created_by", f"encmc {__version__}"), ("complete", False)):
+                set_attr(f, name, value)
+            key = f.create_group("key")
+            set_attr(key, "scheme", SCHEME)
+            for name, value in public_fields(public_key).items():
+                set_attr(key, name, value)
+            sess = f.create_group("session")
+            for name, value in session.items():
+                set_attr(sess, name, value)
+            streams = _SignalStreams(f, signals, w, chunk_rows)
+            hist = f.create_group("history")
+            for n, entry in enumerate(history):
+                _write_history_entry(hist.create_group(f"{n:04d}"), entry, w)
+            for block in rows:
+                interrupts.check()
+                streams.add(block)
+            written = streams.finish()
+            set_attr(sess, "steps", written)
+            digests = streams.digests()
+            if history:  # chain the newest edit to its predecessor and to the data; sign it if asked
+                seal_entry(hist, f"{len(history) - 1:04d}", list(digests.values()), sign)
+            digest = content_digest(f, {f"/signals/{name}/ciphertext": d for name, d in digests.items()})
+            set_attr(f, "content_digest", digest)
+            set_attr(f, "complete", True)  # last: an archive without it was never finished
+    return {"path": str(final), "steps": written, "content_digest": digest}

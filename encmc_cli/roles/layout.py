@@ -1,0 +1,18 @@
+"""What a plant side sends each step and how the controller side assembles ξ from it (paper eq. (8)).
+
+Shared by both roles; it holds names and index orders only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: What a plant side sends each step: its own controller state and signals, in this order.
+OWN_NAMES = ("e", "e_dot", "q", "z", "i_prev", "theta", "omega", "tau_ext", "friction")
+OWN_THETA, OWN_TAU_EXT = 5, 7
+#: ξ = [own (9), other's θ, other's τ̂e][XI_ORDER]: [x; θ_other, θ_self, ω_self, τ̂e_other, τ̂e_self, f_self].
+XI_ORDER = np.array([0, 1, 2, 3, 4, 9, 5, 6, 10, 7, 8])
+assert [(OWN_NAMES + ("theta_other", "tau_ext_other"))[i] for i in XI_ORDER][5:] == [
+    "theta_other", "theta", "omega", "tau_ext_other", "tau_ext", "friction"]
+#: The entries of the own signals that the other arm's controller side receives (and the archive stores).
+SHARED = [OWN_THETA, OWN_TAU_EXT]

@@ -1,0 +1,201 @@
+"""The plant side (paper fig. 2): the only role that holds the secret key.
+
+Each step it encodes and encrypts its own measurements and controller state, checked first against their
+declared bounds, and runs Dec+ on the products the controller side returns. It alone may decrypt: the archive's
+signals after a replay (:func:`decrypt_signals`), and the c1^(-s) hints of the archive's ciphertexts that let a
+replay's Dec+ run without exponentiations (:meth:`PlantSide.prepare_hints`).
+
+Without a key the same class runs the plaintext loop: Φ and ξ are then floats, the controller side returns the
+products Φ_ij ξ_j and the plant side sums them row by row. The loops are therefore literally the same code in
+both modes, which is what lets the encrypted run be compared with the plaintext one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from gmpy2 import mpz
+
+from encmc_cli import workers
+from encmc_cli.config import default
+from encmc_cli.crypto import elgamal
+from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.encoding import RowSums, encode, integer_bound_bits
+from encmc_cli.crypto.fast.decplus import HintBook, HintDecPlus
+from encmc_cli.crypto.fast.pool import Encryptor
+from encmc_cli.crypto.secret import SecretKey, decrypt
+from encmc_cli.errors import KeyFileError, PlaintextOverflowError
+from encmc_cli.memory.reader import Archive
+from encmc_cli.roles.controller import Payload
+from encmc_cli.roles.layout import OWN_NAMES
+
+
+@dataclass(frozen=True)
+class LoopOptions:
+    """How the encrypted loop is run; none of it changes what is computed, only how fast and what is revealed.
+
+    - ``fast``: the plant side's fast paths (fixed-base tables, pooled randomness, Dec+ from decryption hints,
+      with a full decryption wherever a ciphertext is not the one expected).
+    - ``sparse``: encrypt and multiply only Φ's non-zero entries. 2.5x less work, but the controller side then
+      learns Φ's zero pattern (the structure of the controller, not its gains). Off by default.
+    - ``shared_plant``: both arms' plant sides are one trusted computer (as on a bench with both motors on one
+      PC) and share their decryption hints; otherwise each decrypts the other arm's columns in full.
+    - ``worker``: a second process computes encryption randomness ahead (None: when there is a second core).
+    - ``pool``: randomness triples to keep ready per plant side (filled in idle time in a real-time loop).
+
+    Plain data: nothing starts until :func:`make_encryptor` is called.
+    """
+
+    fast: bool = True
+    sparse: bool = False
+    shared_plant: bool = True
+    worker: bool | None = None
+    pool: int = default("loops.pool")
+
+
+def make_encryptor(secret_key: SecretKey | None, options: LoopOptions) -> Encryptor | None:
+    """The fast encryptor of the plant side(s) (starting its worker where asked), or None for the reference
+    path and the plaintext loop. Whoever makes it closes it."""
+    if secret_key is None or not options.fast:
+        return None
+    worker = options.worker if options.worker is not None else workers.available_cores() >= 2
+    return Encryptor(secret_key.public, worker=worker)
+
+
+class PlantSide:
+    """Encodes (and, with a key, encrypts) one arm's signals and decodes the controller's products (Dec+)."""
+
+    def __init__(self, secret_key: SecretKey | None, gain: float, own_bounds: np.ndarray,
+                 options: LoopOptions = LoopOptions(), hints: HintBook | None = None,
+                 encryptor: Encryptor | None = None) -> None:
+        self._secret_key = secret_key
+        self.gain = gain
+        self.own_bounds = np.asarray(own_bounds, dtype=float)
+        self._own_gains = np.full(self.own_bounds.shape, float(gain))  # constant: computed once, not per step
+        self._own_bits = integer_bound_bits(self._own_gains, self.own_bounds)
+        self.options = options
+        self.hints = hints if hints is not None else HintBook()
+        self._slot = self.hints.new_slot()
+        self._own_encryptor = encryptor is None
+        self._encryptor = encryptor if encryptor is not None else make_encryptor(secret_key, options)
+        self.rows = self.cols = np.zeros(0, dtype=int)
+        self._n_rows = 0
+        self._row_sums: RowSums | None = None
+        self.dec_plus: HintDecPlus | None = None  # Dec+ from hints, once Enc(Φ) was made on the fast path
+
+    @property
+    def encrypted(self) -> bool:
+        return self._secret_key is not None
+
+    @property
+    def full_decryptions(self) -> int:
+        """Entries (or columns) the fast Dec+ could not take from hints and decrypted in full."""
+        return self.dec_plus.full_decryptions if self.dec_plus is not None else 0
+
+    def close(self) -> None:
+        """Release what the fast path started (a randomness worker), if this side owns it."""
+        if self._encryptor is not None and self._own_encryptor:
+            self._encryptor.close()
+
+    def top_up(self, target: int) -> int:
+        """Prepare a little randomness for later steps (idle time, see Encryptor.top_up); returns the pool size."""
+        return self._encryptor.top_up(target) if self._encryptor else 0
+
+    def _encrypt(self, values: np.ndarray, gains: np.ndarray, bound: np.ndarray,
+                 bits: np.ndarray) -> tuple[CipherArray, list]:
+        """Enc with this side's fast encryptor (returning the hints h^-r) or the reference path (no hints);
+        ``gains``, ``bound`` and ``bits`` (the magnitude bound) have the shape of ``values``."""
+        pk = self._secret_key.public
+        if self._encryptor is None:
+            return elgamal.encrypt(pk, values, gains, bound=bound), []
+        c1, c2, hints = self._encryptor.encrypt_elements(encode(values, gains, pk.group))
+        return CipherArray._raw(pk.group, c1, c2, values.shape, gains, bits), hints
+
+    def parameters(self, phi: np.ndarray, gain: float) -> tuple[Payload, np.ndarray]:
+        """Φ for the controller side, as entries (all 88, or the non-zero ones when sparse) and their columns.
+
+        Encrypted with the bound max |Φ|, so that the magnitudes stay hidden; on the fast path the plant side
+        keeps each entry's g^(-r) and h^(-r) for its Dec+ from hints.
+        """
+        phi = np.asarray(phi, dtype=float)
+        mask = phi != 0 if self.options.sparse else np.ones(phi.shape, dtype=bool)
+        self.rows, self.cols = (a.astype(int) for a in np.nonzero(mask))
+        self._n_rows = phi.shape[0]
+        self._row_sums = RowSums(self.rows, self._n_rows)
+        values = phi[self.rows, self.cols]
+        if self._secret_key is None:
+            return values, self.cols
+        gains, bound = np.full(values.shape, float(gain)), np.full(values.shape, float(np.max(np.abs(phi))))
+        enc, hints = self._encrypt(values, gains, bound, integer_bound_bits(gains, bound))
+        if hints:
+            self.dec_plus = HintDecPlus(enc.group, enc.c1, hints, self.rows, self.cols.tolist(), phi.shape,
+                                        self.hints, self._secret_key.decrypt_elements, self._inverse_power)
+        return enc, self.cols
+
+    def send(self, own: np.ndarray) -> Payload:
+        """One step's own signals, checked against their declared bounds, then encrypted (or passed as floats)."""
+        over = np.flatnonzero(~(np.abs(own) <= self.own_bounds))
+        if over.size:
+            n = int(over[0])
+            raise PlaintextOverflowError(
+                f"signal '{OWN_NAMES[n]}' = {own[n]:.4g} exceeds its declared bound {self.own_bounds[n]:.4g}",
+                "the loop went unstable or the scenario needs larger bounds",
+            )
+        if self._secret_key is None:
+            return np.asarray(own, dtype=float)
+        enc, hints = self._encrypt(np.asarray(own, dtype=float), self._own_gains, self.own_bounds, self._own_bits)
+        if hints:
+            self.hints.put(self._slot, enc.c1, hints)
+        return enc
+
+    def receive(self, products: Payload) -> np.ndarray:
+        """ψ from the products of Φ's entries: Dec+ (eq. (10), each decoded with its own gain), summed row by row."""
+        if self._secret_key is None:
+            return np.bincount(self.rows, weights=np.asarray(products, dtype=float), minlength=self._n_rows)
+        if self.dec_plus is not None and self.dec_plus.covers(products):
+            return self.dec_plus(products)
+        return self._row_sums(self._secret_key.decrypt_elements(products.c1, products.c2), products.gain,
+                              products.group)
+
+    def decrypt_products(self, products: CipherArray) -> list[mpz]:
+        """Dec of every product (elements of Z_p, not yet decoded): from the hints where the fast path has them,
+        otherwise the reference decryption; both give exactly the same elements."""
+        if self.dec_plus is not None and self.dec_plus.covers(products):
+            return self.dec_plus.elements(products)
+        return self._secret_key.decrypt_elements(products.c1, products.c2)
+
+    def _inverse_power(self, c1: mpz) -> mpz:
+        """c1^(-s) of one ciphertext without a hint."""
+        return self._secret_key.inverse_powers([c1])[0]
+
+    def new_hint_slot(self) -> int:
+        """A slot of this side's hint book for ciphertexts it did not make (a replay's archive rows)."""
+        return self.hints.new_slot()
+
+    def prepare_hints(self, slot: int, c1: list[mpz]) -> None:
+        """c1^(-s) of ciphertexts this side did not make, added to ``slot``: the plant side's privilege (it holds
+        s), so that Dec+ needs no exponentiation in the step that meets them."""
+        if c1:
+            self.hints.add(slot, c1, self._secret_key.inverse_powers(c1))
+
+
+def require_matching_key(archive: Archive, secret_key: SecretKey) -> None:
+    """Refuse a secret key whose fingerprint is not the archive's, before anything is decrypted."""
+    if secret_key.public.fingerprint != archive.public_key.fingerprint:
+        raise KeyFileError(
+            f"the key (fingerprint {secret_key.public.fingerprint[:16]}…) is not the archive's "
+            f"({archive.public_key.fingerprint[:16]}…)",
+            "use the secret key the archive was recorded with",
+        )
+
+
+def decrypt_signals(archive: Archive, secret_key: SecretKey) -> dict[str, np.ndarray]:
+    """{"t": ..., signal: values} for every stored signal, decrypted chunk by chunk (eq. (2), each signal with its
+    own total gain, so the values are in SI units after any scaling)."""
+    require_matching_key(archive, secret_key)
+    out: dict[str, np.ndarray] = {"t": np.arange(archive.steps) * float(archive.session["Ts"])}
+    for name in archive.signals:
+        parts = [decrypt(secret_key, archive.cipher_array(name, c1, c2)) for _, c1, c2 in archive.chunks(name)]
+        out[name] = np.concatenate(parts) if parts else np.zeros(0)
+    return out

@@ -1,0 +1,106 @@
+"""The experiments of the paper's section 4 as data: every parameter visible, every one overridable.
+
+A :class:`Scenario` bundles the controller design, the true arm, the operator and the intended trajectory, the
+environment, the quantization gains and the declared signal bounds. ``scenario.override({"arm.J": 5e-5})``
+returns a copy with dotted-name changes, each parsed and range-checked by the registry
+(:mod:`encmc_cli.config`); the paper's scenarios themselves are written as such changes of the defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from encmc_cli.config import SCENARIO_PARAMETERS, default, scenario_parameter
+from encmc_cli.errors import EncmcError
+from encmc_cli.sim.arm import ArmParameters, Environment, Operator
+from encmc_cli.sim.bounds import Gains, SignalBounds
+from encmc_cli.sim.design import ControllerParameters
+from encmc_cli.sim.trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One experiment: its name, duration and every part of the simulated system."""
+
+    name: str
+    description: str
+    duration: float = default("duration")  # s
+    trajectory: Trajectory = field(default_factory=Trajectory)
+    environment: Environment = field(default_factory=Environment)
+    controller: ControllerParameters = field(default_factory=ControllerParameters)
+    arm: ArmParameters = field(default_factory=ArmParameters)
+    operator: Operator = field(default_factory=Operator)
+    gains: Gains = field(default_factory=Gains)
+    bounds: SignalBounds = field(default_factory=SignalBounds)
+
+    @property
+    def Ts(self) -> float:
+        return self.controller.Ts
+
+    @property
+    def steps(self) -> int:
+        """N: number of sampling periods."""
+        return int(round(self.duration / self.Ts))
+
+    def parameters(self) -> dict[str, Any]:
+        """Every parameter of the registry with this scenario's value, by dotted name."""
+        values = {}
+        for entry in SCENARIO_PARAMETERS:
+            head, _, tail = entry.name.partition(".")
+            values[entry.name] = getattr(getattr(self, head), tail) if tail else getattr(self, head)
+        return values
+
+    def override(self, changes: dict[str, Any]) -> Scenario:
+        """A copy with dotted-name changes, e.g. {"duration": 5, "arm.J": 5e-5, "environment.block_angle": 0.4};
+        each value is parsed (text as from ``--set``, or a Python value) and checked against the registry."""
+        scenario = self
+        for name, value in changes.items():
+            value = scenario_parameter(name).parse(value)
+            head, _, tail = name.partition(".")
+            if tail:
+                part = dataclasses.replace(getattr(scenario, head), **{tail: value})
+                scenario = dataclasses.replace(scenario, **{head: part})
+            else:
+                scenario = dataclasses.replace(scenario, **{head: value})
+        return scenario.validated()
+
+    def validated(self) -> Scenario:
+        """Checks that involve more than one parameter (each one alone is checked by the registry)."""
+        if self.duration < self.Ts:
+            raise EncmcError(f"duration {self.duration:g} s is shorter than one sampling period ({self.Ts:g} s)",
+                             f"choose at least {self.Ts:g} s")
+        return self
+
+
+def _contact(name: str, description: str, contact_time: float) -> Scenario:
+    """Press toward a block at 0.5 rad so that the intended trajectory reaches it near ``contact_time``.
+
+    The minimum-jerk move from 0 to 0.8 rad passes 0.5 rad (62.5 % of the way) at 56 % of its duration.
+    """
+    start = 0.5
+    return Scenario(name, description).override({
+        "trajectory.kind": "press", "trajectory.target": 0.8, "trajectory.start": start,
+        "trajectory.move": (contact_time - start) / 0.56, "environment.block_angle": 0.5})
+
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("free", "free motion, 15 s (paper sec. 4.1)"),
+        _contact("contact", "contact with an aluminium block from about 5 s (paper sec. 4.2)", 5.0),
+        Scenario("scaling-free", "saving phase of the free-motion scaling case, alpha = (2, 1) (sec. 4.3)").override(
+            {"trajectory.amplitude": 0.6, "trajectory.seed": 3}),
+        _contact("scaling-contact", "saving phase of the contact scaling case, alpha = (1, 2), contact from "
+                 "about 2 s (sec. 4.3)", 2.0),
+    )
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    """The paper's scenario ``name`` (see :data:`SCENARIOS`); an unknown name is a one-line error."""
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise EncmcError(f"unknown scenario '{name}'", f"choose one of {', '.join(SCENARIOS)}") from None

@@ -1,0 +1,132 @@
+"""Linearized closed-loop analysis of the discrete bilateral loop (leader, follower, both controllers).
+
+The arms are linearized at rest (friction slopes ∂f/∂θ, ∂f/∂ω), the operator and a block in contact become
+springs and dampers, and the plant is discretized exactly with a zero-order hold on the current (scipy). The
+loop's state is z = [θ_l, ω_l, θ_f, ω_f, x_l (5), x_f (5), τ̂e_l(k-1), τ̂e_f(k-1)] and z_{k+1} = M z_k.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from encmc_cli.sim import design as d
+from encmc_cli.sim.arm import ArmParameters
+
+if TYPE_CHECKING:
+    from encmc_cli.sim.scenarios import Scenario
+
+
+def _arm_zoh(arm: ArmParameters, stiffness: float, damping: float, Ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretization of J θ̈ = K i - (a1 + k) θ - (c + b) ω with the spring/damper (k, b) attached."""
+    from scipy.signal import cont2discrete  # slow to import: only when an analysis runs
+
+    f_theta, f_omega = arm.friction_slope()
+    a = np.array([[0.0, 1.0], [-(f_theta + stiffness) / arm.J, -(f_omega + damping) / arm.J]])
+    b = np.array([[0.0], [arm.K / arm.J]])
+    ad, bd, *_ = cont2discrete((a, b, np.eye(2), np.zeros((2, 1))), Ts, method="zoh")
+    return ad, bd[:, 0]
+
+
+def closed_loop_matrix(
+    phi: np.ndarray,
+    Ts: float,
+    arm: ArmParameters,
+    leader_load: tuple[float, float],
+    follower_load: tuple[float, float],
+) -> tuple[np.ndarray, np.ndarray]:
+    """(M, E): z_{k+1} = M z_k + E δψ_k, where δψ = [δψ_l (8), δψ_f (8)] perturbs the controllers' outputs.
+
+    ``leader_load`` and ``follower_load`` are (stiffness, damping) attached to each arm: the operator's
+    impedance, and the block's while in contact (zero in free space).
+    """
+    f_theta, f_omega = arm.friction_slope()
+    n = 16
+    arms = {"l": (0, 1), "f": (2, 3)}
+    x_index = {"l": slice(4, 9), "f": slice(9, 14)}
+    prev_tau = {"l": 14, "f": 15}
+    other = {"l": "f", "f": "l"}
+    M = np.zeros((n, n))
+    E = np.zeros((n, 16))
+    for side, load, offset in (("l", leader_load, 0), ("f", follower_load, 8)):
+        theta, omega = arms[side]
+        S = np.zeros((11, n))  # ξ = S z
+        S[:5, x_index[side]] = np.eye(5)
+        S[d.THETA_OTHER, arms[other[side]][0]] = 1.0
+        S[d.THETA_SELF, theta] = 1.0
+        S[d.OMEGA_SELF, omega] = 1.0
+        S[d.TAU_EXT_OTHER, prev_tau[other[side]]] = 1.0
+        S[d.TAU_EXT_SELF, prev_tau[side]] = 1.0
+        S[d.FRICTION_SELF, theta] = f_theta  # the plant side's friction model, linearized
+        S[d.FRICTION_SELF, omega] = f_omega
+        psi = phi @ S
+        M[x_index[side]] = psi[:5]
+        M[prev_tau[side]] = psi[d.TAU_EXT_OUT]
+        ad, bd = _arm_zoh(arm, load[0], load[1], Ts)
+        M[np.ix_([theta, omega], [theta, omega])] = ad
+        M[[theta, omega]] += np.outer(bd, psi[d.CURRENT_OUT])
+        E[x_index[side], offset : offset + 5] = np.eye(5)
+        E[prev_tau[side], offset + d.TAU_EXT_OUT] = 1.0
+        E[[theta, omega], offset + d.CURRENT_OUT] = bd
+    return M, E
+
+
+def spectral_radius(M: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(M))))
+
+
+def impulse_l1(M: np.ndarray, E: np.ndarray, rows: list[int], horizon: int = 20000) -> np.ndarray:
+    """Σ_k |(M^k E)[rows]|, entry by entry: how much a per-step perturbation of each controller output can move
+    each output row, summed over all time (the ℓ1 norm of the impulse response, truncated once it has decayed)."""
+    total = np.zeros((len(rows), E.shape[1]))
+    power = E.copy()
+    for _ in range(horizon):
+        term = np.abs(power[rows])
+        total += term
+        if term.max() < 1e-12 * max(total.max(), 1e-300):
+            break
+        power = M @ power
+    return total
+
+
+def loads(scenario: "Scenario") -> dict[str, tuple[tuple[float, float], tuple[float, float]]]:
+    """(leader load, follower load) for the linearizations that matter: free space, and in contact."""
+    operator = (scenario.operator.stiffness, scenario.operator.damping)
+    env = scenario.environment
+    return {"free": (operator, (0.0, 0.0)), "contact": (operator, (env.stiffness, env.damping))}
+
+
+def spectral_radii(scenario: "Scenario", nominal_plant: bool = False) -> dict[str, float]:
+    """Spectral radius of the linearized loop in free space and in contact (< 1: asymptotically stable).
+
+    ``nominal_plant`` uses J̄, K̄ and no friction instead of the scenario's true arm.
+    """
+    ctrl = scenario.controller
+    arm = scenario.arm
+    if nominal_plant:
+        arm = dataclasses.replace(arm, J=ctrl.J_nom, K=ctrl.K_nom, a1=0.0, a2=0.0)
+    phi = d.controller_matrix(ctrl)
+    return {name: spectral_radius(closed_loop_matrix(phi, ctrl.Ts, arm, *pair)[0])
+            for name, pair in loads(scenario).items()}
+
+
+def quantization_deviation_bound(scenario: "Scenario", xi_max: np.ndarray, shift_units: float) -> float:
+    """A bound on |θ_encrypted - θ_plaintext| from the quantization gains, via the linearized loop.
+
+    Each decoded product Φ_ij ξ_j errs by at most |Φ_ij| δξ + |ξ_j| δΦ + δΦ δξ with δ = shift_units / γ (rounding
+    plus the nearest-element shift); the row sums give a per-step bound on each controller output, and
+    :func:`impulse_l1` carries it to θ_l and θ_f. Linearization makes this an estimate, not a theorem.
+    """
+    ctrl = scenario.controller
+    phi = d.controller_matrix(ctrl)
+    d_xi, d_phi = shift_units / scenario.gains.xi, shift_units / scenario.gains.phi
+    # Zero entries count too: Enc(0) holds the nearest subgroup element to 0, i.e. a few units of 1/γΦ.
+    per_output = (np.abs(phi) * d_xi + np.asarray(xi_max) * d_phi + d_phi * d_xi).sum(axis=1)
+    eps = np.concatenate([per_output, per_output])
+    worst = 0.0
+    for pair in loads(scenario).values():
+        M, E = closed_loop_matrix(phi, ctrl.Ts, scenario.arm, *pair)
+        worst = max(worst, float(np.max(impulse_l1(M, E, [0, 2]) @ eps)))
+    return worst

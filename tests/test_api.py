@@ -1,0 +1,173 @@
+"""The public Python API: the README's snippet runs, results have one shape, the CLI is a face over the API."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_encmc
+
+import encmc_cli as encmc
+from encmc_cli.config import REGISTRY, SCENARIO_PARAMETERS
+from encmc_cli.errors import EncmcError, ParameterError, WeakKeyWarning
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _python_api_snippet() -> str:
+    text = README.read_text(encoding="utf-8")
+    section = text.split("## Python API", 1)[1]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def test_readme_python_api_snippet_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The README's snippet, as a notebook user would paste it, in a fresh folder."""
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(compile(_python_api_snippet(), "README.md", "exec"), namespace)  # noqa: S102
+    rep, rec, fig = namespace["rep"], namespace["rec"], namespace["fig"]
+    assert (tmp_path / "c.h5").is_file() and (tmp_path / "c2.h5").is_file()
+    assert rep.metrics["rms_reproduction_error"] < 0.05 * rep.metrics["target_range"]
+    assert rec.metrics["steps"] == 250 and rep.trace["theta_f"].shape == (250,)
+    assert len(fig.axes) == 4 and [a.get_title()[:3] for a in fig.axes] == ["(e)", "(f)", "(g)", "(h)"]
+    assert namespace["arc"].steps == 250
+
+
+def test_results_share_one_shape(tmp_path: Path, sk128) -> None:
+    with pytest.warns(WeakKeyWarning):
+        key = encmc.generate_key(bits=128)
+    rec = encmc.record(key, scenario="free", duration=0.4, seed=2, out=tmp_path / "f.h5")
+    scaled = encmc.scale(tmp_path / "f.h5", alpha=(2, 1), out=tmp_path / "f2.h5")
+    rep = encmc.replay(tmp_path / "f2.h5", key)
+    for result in (rec, scaled, rep):
+        assert isinstance(result, encmc.Result) and isinstance(result.metrics, dict)
+        assert Path(result.archive).is_file()
+        assert len(result.plot().axes) in (2, 4)
+    assert scaled.trace is None and scaled.archive == tmp_path / "f2.h5"
+    for result in (rec, rep):
+        trace = result.trace
+        assert all(v.shape == (20,) for v in trace.signals.values())
+        assert trace.to_array().shape == (20, len(trace.names))
+        assert trace.units["t"] == "s" and trace.units[trace.names[1]] in ("rad", "N m")
+    # the reproduced motion is twice the recorded one
+    assert np.allclose(rep.trace["target_theta"], 2 * rec.trace["theta_l"], atol=1e-4)
+
+
+def test_cli_json_has_the_api_metrics_keys(tmp_path: Path) -> None:
+    """`encmc record|scale|replay --json` print what the API's .metrics hold, key for key."""
+    key = encmc.generate_key(bits=2048)
+    encmc.save_key(key, tmp_path / "k")
+    rec = encmc.record(key, scenario="contact", duration=0.2, out=tmp_path / "a.h5")
+    cli = json.loads(run_encmc("record", "--key", str(tmp_path / "k.key"), "--scenario", "contact", "--duration",
+                               "0.2", "--out", str(tmp_path / "b.h5"), "--json").stdout)
+    assert set(cli) == set(rec.metrics)
+    scaled = encmc.scale(tmp_path / "a.h5", alpha=2, out=tmp_path / "a2.h5")
+    cli = json.loads(run_encmc("scale", str(tmp_path / "b.h5"), "--alpha", "2", "--out", str(tmp_path / "b2.h5"),
+                               "--json").stdout)
+    assert set(cli) == set(scaled.metrics)
+    rep = encmc.replay(tmp_path / "a2.h5", key)
+    cli = json.loads(run_encmc("replay", str(tmp_path / "b2.h5"), "--key", str(tmp_path / "k.key"),
+                               "--json").stdout)
+    assert set(cli) == set(rep.metrics)
+
+
+def test_api_raises_the_cli_error_types(tmp_path: Path, sk128) -> None:
+    with pytest.raises(ParameterError, match=r"arm\.J \[kg m\^2\]: 'heavy' is not a number"):
+        encmc.record(sk128, overrides={"arm.J": "heavy"}, out=tmp_path / "x.h5")
+    with pytest.raises(ParameterError, match="out of range"):
+        encmc.build_scenario("free", overrides={"arm.J": -1.0})
+    with pytest.raises(EncmcError, match="does not exist"):
+        encmc.open_archive(tmp_path / "missing.h5")
+    with pytest.raises(ParameterError, match="out of range"):
+        encmc.generate_key(bits=10)
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_plots_never_change_the_backend(tmp_path: Path) -> None:
+    """A notebook's backend stays as it is, and pyplot is never imported."""
+    code = f"""
+import matplotlib, sys, warnings
+matplotlib.use("svg")
+warnings.simplefilter("ignore")
+import encmc_cli as encmc
+key = encmc.generate_key(bits=128)
+rec = encmc.record(key, scenario="free", duration=0.2, out={str(tmp_path / "p.h5")!r})
+fig = rec.plot()
+print(matplotlib.get_backend(), "matplotlib.pyplot" in sys.modules, len(fig.axes))
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert proc.stdout.split() == ["svg", "False", "4"]
+
+
+def test_every_scenario_parameter_is_in_the_registry_with_type_unit_range_and_help() -> None:
+    names = set(encmc.build_scenario("free").parameters())
+    assert names == {p.name for p in SCENARIO_PARAMETERS}
+    for entry in REGISTRY.values():
+        assert entry.kind in (int, float, str) and entry.help
+        assert entry.parse(entry.default) == entry.default  # every default is valid
+        if entry.kind is not str:
+            assert entry.low is not None and entry.high is not None
+
+
+@pytest.mark.parametrize("text,why", [("abc", "is not a number"), ("nan", "is not finite"), ("inf", "is not finite"),
+                                      ("-1", "out of range"), ("true", "is not a number")])
+def test_set_refuses_bad_values_with_one_line(tmp_path: Path, text: str, why: str) -> None:
+    encmc.save_key(encmc.generate_key(), tmp_path / "k")
+    proc = run_encmc("record", "--key", str(tmp_path / "k.key"), "--set", f"arm.J={text}", "--out",
+                     str(tmp_path / "r.h5"))
+    assert_one_line_error(proc, "arm.J", why)
+    assert not (tmp_path / "r.h5").exists()
+
+
+def test_set_parses_types_from_the_registry() -> None:
+    scenario = encmc.build_scenario("contact", overrides={"arm.substeps": "20", "environment.block_angle": "none",
+                                                          "trajectory.kind": "sines", "controller.Ts": "0.01"})
+    assert scenario.arm.substeps == 20 and isinstance(scenario.arm.substeps, int)
+    assert scenario.environment.block_angle is None and scenario.Ts == 0.01
+    with pytest.raises(ParameterError, match="whole number"):
+        encmc.build_scenario("free", overrides={"arm.substeps": "2.5"})
+    with pytest.raises(ParameterError, match="choices"):
+        encmc.build_scenario("free", overrides={"trajectory.kind": "zigzag"})
+    with pytest.raises(ParameterError, match="tunable"):
+        encmc.build_scenario("free", overrides={"memory.chunk_rows": 8})
+
+
+def test_scenarios_command_lists_scenarios_parameters_and_units() -> None:
+    proc = run_encmc("scenarios", "--json")
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(proc.stdout)
+    assert data == json.loads(json.dumps(encmc.scenarios()))
+    assert data["scenarios"]["contact"]["parameters"]["environment.block_angle"] == 0.5
+    one = json.loads(run_encmc("scenarios", "contact", "--json").stdout)
+    assert {p["name"]: p["value"] for p in one["parameters"]}["environment.block_angle"] == 0.5
+    text = run_encmc("scenarios").stdout
+    assert "arm.J" in text and "kg m^2" in text and "scaling-contact" in text
+    assert_one_line_error(run_encmc("scenarios", "nope"), "unknown scenario 'nope'")
+
+
+def test_weak_key_warns_once_per_use_and_loudly_on_the_cli(tmp_path: Path) -> None:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        encmc.generate_key(bits=128)
+    assert [w.category for w in caught] == [WeakKeyWarning]
+    proc = run_encmc("keygen", "--bits", "128", "--out", str(tmp_path / "weak"))
+    assert proc.returncode == 0 and proc.stderr.count("warning:") == 1 and "breakable" in proc.stderr
+
+
+def test_public_names_are_documented_with_examples_that_run() -> None:
+    import doctest
+
+    import encmc_cli.api
+
+    for name in ("generate_key", "save_key", "load_key", "record", "scale", "replay", "open_archive", "scenarios",
+                 "build_scenario"):
+        doc = getattr(encmc, name).__doc__
+        assert doc and "Examples" in doc and ">>>" in doc, name
+    outcome = doctest.testmod(encmc_cli.api, optionflags=doctest.ELLIPSIS)
+    assert outcome.failed == 0 and outcome.attempted >= 20, outcome
