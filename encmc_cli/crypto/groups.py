@@ -22,7 +22,7 @@ from gmpy2 import mpz
 
 from encmc_cli.errors import EncmcError
 
-#: RFC 7919 appendix A primes, as printed there (and as OpenSSL ships them). tests/test_groups.py re-derives
+#: RFC 7919 appendix A primes, as printed there (and as OpenSSL ships them). tests/crypto/test_groups.py re-derives
 #: each from its defining formula p = 2^b - 2^(b-64) + (floor(2^(b-130) e) + X) 2^64 - 1.
 _RFC7919_HEX: dict[str, tuple[str, ...]] = {
     "ffdhe2048": (

@@ -2,7 +2,7 @@
 
 A :class:`PublicKey` can encrypt and nothing more. The controller side and the memory are given public keys (or
 nothing at all: ⊗ needs only p), and this module neither defines nor imports anything that holds s, so importing
-it cannot bring a secret key within reach (tests/test_roles.py holds that boundary).
+it cannot bring a secret key within reach (tests/roles/test_roles.py holds that boundary).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Only the plant side (:mod:`encmc_cli.roles.plant`) and the key files (:mod:`encmc_cli.crypto.keyfiles`) import
 this module: it is the one place where arithmetic with s happens, so that the controller side and the memory
-cannot reach it (tests/test_roles.py walks sys.modules after importing them).
+cannot reach it (tests/roles/test_roles.py walks sys.modules after importing them).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 It holds Φ's entries (their ciphertexts, or floats in a plaintext run) and their columns, assembles ξ from its
 own arm's and the other arm's (or the archive's) ciphertexts and returns the products. Nothing here can decrypt:
-this module imports neither the secret key nor anything that holds one (tests/test_roles.py).
+this module imports neither the secret key nor anything that holds one (tests/roles/test_roles.py).
 """
 
 from __future__ import annotations

@@ -45,7 +45,7 @@ class ControllerParameters:
     Kd = 100 s^-1 put the position-error mode at ω_n = 50 rad/s with ζ = 1 (critically damped in continuous
     time; its discrete poles stay inside the unit circle at Ts = 20 ms), Kf = 1.2e4 (N m s^2)^-1 makes the force
     channel's loop gain Kf J̄ ~ 0.5. The paper's printed -0.615 implies Kd = 300 s^-1, which with Kp = 5000 is
-    unstable at 20 ms in our simulation: see tests/test_design.py.
+    unstable at 20 ms in our simulation: see tests/sim/test_design.py.
     """
 
     J_nom: float = default("controller.J_nom")
@@ -59,7 +59,7 @@ class ControllerParameters:
 
 def bilinear(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, Ts: float):
     """Tustin (bilinear) discretization of (A, B, C, D): the generalized bilinear transform with α = 1/2,
-    the same formula as ``scipy.signal.cont2discrete(..., method="bilinear")`` (tests/test_design.py checks
+    the same formula as ``scipy.signal.cont2discrete(..., method="bilinear")`` (tests/sim/test_design.py checks
     that they agree). Written out because importing scipy.signal costs ~0.6 s per command, longer than
     recording the whole 15-s session at 128 bits; scipy still does the zero-order-hold discretization of the
     stability analysis."""

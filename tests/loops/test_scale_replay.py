@@ -152,7 +152,7 @@ def replays(lab, sk128, tmp_path_factory):
 def test_replay_reproduces_free_motion_position(replays) -> None:
     records, results = replays
     m = results["free"].metrics
-    # as tight as the coupling while saving (0.5 % of the range, tests/test_session.py): the follower gets the
+    # as tight as the coupling while saving (0.5 % of the range, tests/loops/test_saving.py): the follower gets the
     # very signals it got then
     assert m["rms_reproduction_error"] < 0.005 * m["target_range"], m
     assert m["max_reproduction_error"] < 0.02 * m["target_range"], m

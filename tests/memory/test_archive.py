@@ -20,7 +20,7 @@ from encmc_cli.roles.plant import decrypt_signals
 from encmc_cli.loops.recording import record_session
 from encmc_cli.sim.scenarios import get_scenario
 
-REFERENCE = Path(__file__).parent / "data" / "reference-v1.h5"
+REFERENCE = Path(__file__).resolve().parents[1] / "data" / "reference-v1.h5"
 SHORT = get_scenario("contact").override({"duration": 1.0})
 
 
