@@ -129,7 +129,17 @@ def load_key(path: PathLike, passphrase: Passphrase = None) -> SecretKey:
 
 
 def load_public_key(path: PathLike) -> PublicKey:
-    """Read and validate a public key file (``PREFIX.pub``; a secret key file gives its public part)."""
+    """Read and validate a public key file (``PREFIX.pub``; a secret key file gives its public part).
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> key = encmc.generate_key()
+    >>> _ = encmc.save_key(key, folder / "lab")
+    >>> encmc.load_public_key(folder / "lab.pub").fingerprint == key.public.fingerprint
+    True
+    """
     return keyfiles.load_public_key(keyfiles.resolve_key_file(path, ".pub"))
 
 
@@ -206,7 +216,7 @@ def open_archive(path: PathLike, verify: bool = True, content: bool = True) -> A
 
 def _loop_options(sparse: bool, separate_plants: bool, realtime: bool, Ts: float) -> LoopOptions:
     if sparse:
-        warnings.warn("sparse: the controller side learns the zero pattern of Φ (which entries are 0: the "
+        warnings.warn("--sparse: the controller side learns the zero pattern of Φ (which entries are 0: the "
                       "controller's structure)", EncmcWarning, stacklevel=3)
     options = LoopOptions(sparse=sparse, shared_plant=not separate_plants)
     return realtime_options(options, Ts) if realtime else options
@@ -337,14 +347,14 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
         if target.resolve() == source.resolve():
             raise EncmcError("--out names the source archive", "use --in-place to replace it")
         check_writable(target, force)
-    started = time.perf_counter()
     with _open_archive(source, content=False) as opened:
         total = opened.steps
+        started = time.perf_counter()
         metrics = edits.scale_archive(opened, factors, target, gain=gain, alpha_bound=alpha_bound,
                                       force=force or in_place, sign=signer,
                                       on_block=(lambda done: on_block(done, total)) if on_block else None)
+        seconds = time.perf_counter() - started
         metrics["Ts"] = float(opened.session["Ts"])
-    seconds = time.perf_counter() - started
     metrics["seconds"] = seconds
     metrics["ciphertexts_per_second"] = 2 * metrics["steps"] / seconds if seconds > 0 else None
     return Scaling(metrics, target, None, f"scaled {source.name} by α = {factors}")
@@ -386,7 +396,7 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
     source = Path(archive)
     sk = _secret(key, passphrase)
     if out is not None:
-        check_table_path(Path(out), "the result")
+        check_table_path(Path(out), "write the result to", "name it .csv or .npz")
         check_writable(Path(out), force)
     figure_path = _figure_target(plot, f"{source.stem}-loading", force)
     with _open_archive(source, content=False) as opened:
@@ -409,9 +419,18 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
 def export(archive: PathLike, key: KeyLike, out: PathLike, force: bool = False,
            passphrase: Passphrase = None) -> dict[str, Any]:
     """Decrypt an archive with the secret key to .csv or .npz (t, theta, tau_ext in SI units); the plant side's
-    privilege. Returns what was written (path, steps, columns, units)."""
+    privilege. Returns what was written (path, steps, columns, units).
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder, key = pathlib.Path(tempfile.mkdtemp()), encmc.generate_key()
+    >>> _ = encmc.record(key, scenario="free", duration=0.1, out=folder / "c.h5")
+    >>> encmc.export(folder / "c.h5", key, folder / "c.csv")["columns"]
+    ['t', 'theta', 'tau_ext']
+    """
     out = Path(out)
-    check_table_path(out)
+    check_table_path(out, "export to", "name the output .csv or .npz")
     check_writable(out, force)
     sk = _secret(key, passphrase)
     with _open_archive(archive) as opened:
@@ -424,7 +443,17 @@ def export(archive: PathLike, key: KeyLike, out: PathLike, force: bool = False,
 def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] = ()) -> tuple[dict[str, Any],
                                                                                            EncmcError | None]:
     """Every check of an archive, keyless, without raising: (the report ``encmc inspect --json`` prints, the
-    first failure or None). ``verify`` checks the edit history's chain and signatures against ``trust``."""
+    first failure or None). ``verify`` checks the edit history's chain and signatures against ``trust``.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> out = pathlib.Path(tempfile.mkdtemp()) / "c.h5"
+    >>> _ = encmc.record(encmc.generate_key(), scenario="free", duration=0.1, out=out)
+    >>> report, failure = encmc.inspect(out, verify=True)
+    >>> failure is None, report["provenance"][0]["operation"]
+    (True, 'record')
+    """
     trusted = [load_trusted(Path(path)) for path in trust]
     opened, checks, failure = inspect_archive(archive)
     if opened is None:
@@ -442,7 +471,16 @@ def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] = ())
 
 def selfcheck(key: KeyLike, trials: int = 20, passphrase: Passphrase = None) -> dict[str, Any]:
     """Check a key and this installation end to end (Enc/Dec, ⊗, Dec+ on random data; the C arithmetic against
-    the reference path); ``"ok"`` says whether all agreed."""
-    from encmc_cli.selfcheck import run_selfcheck
+    the reference path); ``"ok"`` says whether all agreed.
 
+    Examples
+    --------
+    >>> import encmc_cli as encmc
+    >>> encmc.selfcheck(encmc.generate_key(), trials=2)["ok"]
+    True
+    """
+    from encmc_cli.checks import run_selfcheck
+
+    if isinstance(trials, bool) or not isinstance(trials, int) or not 1 <= trials <= 10000:
+        raise ParameterError(f"--trials {trials} is out of range", "choose 1 to 10000")
     return run_selfcheck(_secret(key, passphrase), trials)

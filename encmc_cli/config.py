@@ -60,6 +60,8 @@ class Parameter:
     def parse(self, value: Any) -> Any:
         """``value`` (a Python value, or the text of ``--set NAME=VALUE``) as this parameter's type, checked
         against its range; raises :class:`~encmc_cli.errors.ParameterError` with one line otherwise."""
+        if isinstance(value, str) and self.kind is str and len(value) >= 2 and value[0] == value[-1] == '"':
+            value = value[1:-1]  # --set trajectory.kind='"press"' (JSON-quoted, as earlier versions took it)
         if isinstance(value, str) and self.kind is not str:
             text = value.strip()
             if self.optional and text.lower() in ("none", "null", ""):
@@ -123,7 +125,7 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
               low_open=True),
     Parameter("trajectory.wobble", float, 0.05, "rad", "amplitude of the slow wobble while holding (press)",
               0.0, _TWO_PI),
-    Parameter("trajectory.seed", int, 0, "", "seed of the trajectory's frequencies and phases", 0, 2**63 - 1),
+    Parameter("trajectory.seed", int, 0, "", "seed of the trajectory's frequencies and phases", 0, 2**128 - 1),
     # the follower's environment
     Parameter("environment.block_angle", float, None, "rad", "angle of the block the follower meets (none: free "
               "space)", -_TWO_PI, _TWO_PI, optional=True),
@@ -179,11 +181,21 @@ TUNABLES: tuple[Parameter, ...] = (
               "randomness worker; above, idle time prepares the randomness", 0.0, 10.0),
     Parameter("loops.realtime_spin", float, 0.002, "s", "the last moment before a release is spun, not slept",
               0.0, 1.0),
+    Parameter("loops.idle_margin", float, 0.2, "periods", "idle-time work stops this part of a period before the "
+              "next release", 0.0, 1.0),
+    Parameter("loops.idle_triples", int, 4, "triples", "randomness triples made per idle-time call (keeps each "
+              "call short next to a period)", 1, 1 << 16),
+    Parameter("loops.idle_hints", int, 2, "ciphertexts", "archive c1^-s prepared per idle-time call of a "
+              "real-time replay", 1, 1 << 16),
+    Parameter("workers.poll", float, 0.5, "s", "how often a waiting worker checks that its parent is alive",
+              0.01, 60.0),
     Parameter("crypto.randomness_batch", int, 64, "triples", "randomness triples per message from the worker "
               "(32 cost ~10 % at 128 bits in system calls)", 1, 1 << 16),
     Parameter("crypto.table_window", int, 0, "bits", "window of the fixed-base tables (0: 10 bits at 2048 and "
               "above, 8 below)", 0, 16),
     Parameter("scale.initial_share", float, 0.6, "", "the scaling worker's first share of a block", 0.0, 1.0),
+    Parameter("scale.worker_capacity", int, 4 << 20, "bytes", "largest share of a block sent to the scaling "
+              "worker (larger blocks are computed here alone)", 1 << 10, 1 << 32),
     Parameter("scale.smoothing", float, 0.3, "", "weight of the newest block in the scaling speeds", 0.0, 1.0),
     Parameter("scale.alpha_bound", float, 10.0, "", "declared bound on |α| when --alpha-bound is not given",
               0.0, 1e12, low_open=True),

@@ -57,7 +57,6 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
     figures = []
     for e in EXPERIMENTS:
         duration = e.quick_duration if quick else None
-        scenario = api.build_scenario(e.scenario, duration=duration)  # for the figure's title
         report = (lambda phase: (lambda done, total: on_progress(f"{e.name}: {phase}", done, total))
                   ) if on_progress else (lambda phase: None)
         started = time.perf_counter()
@@ -86,7 +85,7 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
             "seconds": seconds,
         })
         panels = saved.panels() + loaded.panels()
-        title = f"{scenario.description}; replayed with alpha = {e.alpha}; {bits}-bit key"
+        title = f"{saved.trace.scenario.description}; replayed with alpha = {e.alpha}; {bits}-bit key"
         fig = plots.figure(panels, title)
         rows[-1]["figure_axes"] = len(fig.axes)
         figures += plots.save(fig, out_dir / f"{e.name}.png", force=force)

@@ -20,6 +20,8 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from encmc_cli.config import default
+
 
 def available_cores() -> int:
     """Cores this process may run on (the affinity mask, which a container or taskset may restrict)."""
@@ -36,7 +38,7 @@ def context() -> Any:
 
 
 #: How often a waiting worker checks that its parent is still there (s).
-POLL = 0.5
+POLL = default("workers.poll")
 _parent: int | None = None
 
 

@@ -165,8 +165,8 @@ def test_public_names_are_documented_with_examples_that_run() -> None:
 
     import encmc_cli.api
 
-    for name in ("generate_key", "save_key", "load_key", "record", "scale", "replay", "open_archive", "scenarios",
-                 "build_scenario"):
+    for name in ("generate_key", "save_key", "load_key", "load_public_key", "record", "scale", "replay",
+                 "open_archive", "export", "inspect", "selfcheck", "scenarios", "build_scenario"):
         doc = getattr(encmc, name).__doc__
         assert doc and "Examples" in doc and ">>>" in doc, name
     outcome = doctest.testmod(encmc_cli.api, optionflags=doctest.ELLIPSIS)

@@ -17,7 +17,7 @@ from encmc_cli.memory.edits import DEFAULT_ALPHA_BOUND, DEFAULT_GAIN_ALPHA
 
 def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
     rows: list[tuple[str, str | Text]] = [("file", str(file))]
-    if report.get("format") is not None:
+    if "format" in report:
         rows.append(("format", f"{report['format']} version {report['format_version']}"))
     if "key" in report:
         k = report["key"]

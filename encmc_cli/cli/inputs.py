@@ -10,8 +10,6 @@ from typing import Optional
 
 import typer
 
-from encmc_cli import api
-from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import EncmcError, ParameterError
 
 PASSPHRASE_ENV = "ENCMC_PASSPHRASE_FILE"
@@ -47,11 +45,6 @@ def passphrase(file: Optional[Path], confirm: bool = False) -> Callable[[], byte
         return first
 
     return read
-
-
-def secret_key(key: Path, passphrase_file: Optional[Path] = None) -> SecretKey:
-    """The secret key a command was given by file (its passphrase asked for only if the file is sealed)."""
-    return api.load_key(key, passphrase(passphrase_file))
 
 
 def overrides(items: list[str]) -> dict[str, str]:

@@ -87,7 +87,7 @@ def selfcheck(
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Check a key end to end: Enc/Dec, ⊗, and Dec+(Enc(Φ) ⊗ Enc(ξ)) = Φξ on random data."""
-    result = api.selfcheck(inputs.secret_key(key, passphrase_file), trials)
+    result = api.selfcheck(key, trials, passphrase=inputs.passphrase(passphrase_file))
     if as_json:
         emit_json(result)
     else:

@@ -37,15 +37,14 @@ def record(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:
     """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
-    chosen = api.build_scenario(scenario, duration, seed, inputs.overrides(overrides))
-    sk = inputs.secret_key(key, passphrase_file)
-    with progress(f"recording {chosen.name}") as bar:
-        task = bar.add_task("record", total=chosen.steps)
-        result = api.record(sk, scenario, duration, seed, out=out_file, overrides=inputs.overrides(overrides),
+    with progress(f"recording {scenario}") as bar:
+        task = bar.add_task("record", total=None)
+        result = api.record(key, scenario, duration, seed, out=out_file, overrides=inputs.overrides(overrides),
                             force=force, realtime=realtime, sparse=sparse, separate_plants=separate_plants,
-                            sign_key=sign_key, plot=plot, pdf=pdf,
+                            sign_key=sign_key, plot=plot, pdf=pdf, passphrase=inputs.passphrase(passphrase_file),
                             on_step=lambda done, total: bar.update(task, completed=done, total=total))
     m = result.metrics
+    chosen = result.trace.scenario
     report(m, as_json, f"recorded {m['archive']}", [
         ("scenario", f"{chosen.name}: {chosen.description}"),
         ("steps", f"{m['steps']} x {chosen.Ts * 1e3:g} ms"),
@@ -77,12 +76,11 @@ def replay(
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
-    sk = inputs.secret_key(key, passphrase_file)
-    changes = inputs.overrides(overrides)
     with progress("replaying") as bar:
         task = bar.add_task("replay", total=None)
-        result = api.replay(file, sk, scenario=scenario, overrides=changes, out=out_file, force=force,
-                            realtime=realtime, sparse=sparse, plot=plot, pdf=pdf,
+        result = api.replay(file, key, scenario=scenario, overrides=inputs.overrides(overrides), out=out_file,
+                            force=force, realtime=realtime, sparse=sparse, plot=plot, pdf=pdf,
+                            passphrase=inputs.passphrase(passphrase_file),
                             on_step=lambda done, total: bar.update(task, completed=done, total=total))
     m = result.metrics
     chosen = result.trace.scenario

@@ -13,7 +13,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import gmpy2
 from gmpy2 import mpz
 
 from encmc_cli.atomic import atomic_output, check_writable
@@ -139,8 +138,4 @@ def load_secret_key(path: str | os.PathLike[str],
         s = mpz(keyseal.unseal(data["s_sealed"], passphrase(), pk.fingerprint, str(path)))
     else:
         s = hex_field(data, "s", path)
-    if not (1 < s < pk.group.q) or s.bit_length() > pk.exponent_bits:
-        raise KeyFileError(f"{path}: s is out of range", "the file is corrupt")
-    if gmpy2.powmod(pk.group.g, s, pk.group.p) != pk.h:
-        raise KeyFileError(f"{path}: s does not match h (h != g^s)", "the file is corrupt or mixes two keys")
-    return SecretKey(pk, s)
+    return SecretKey.from_exponent(pk, s, str(path))

@@ -1,8 +1,9 @@
 """The secret key: the exponent s, and every operation that uses it (Dec, Dec+, the inverse powers c1^-s).
 
-Only the plant side (:mod:`encmc_cli.roles.plant`) and the key files (:mod:`encmc_cli.crypto.keyfiles`) import
-this module: it is the one place where arithmetic with s happens, so that the controller side and the memory
-cannot reach it (tests/roles/test_roles.py walks sys.modules after importing them).
+It is the one place where arithmetic with s happens. The plant side (:mod:`encmc_cli.roles.plant`), the key
+files (:mod:`encmc_cli.crypto.keyfiles`) and what runs the plant side (the loops, the API, the command line)
+import it; the controller side and the memory never do (tests/roles/test_roles.py walks sys.modules after
+importing them).
 """
 
 from __future__ import annotations
@@ -36,6 +37,16 @@ class SecretKey:
     def _repr_pretty_(self, printer: object, cycle: bool) -> None:
         """IPython's and hypothesis's pretty printers walk a dataclass's fields unless told otherwise."""
         printer.text(repr(self))
+
+    @classmethod
+    def from_exponent(cls, public: PublicKey, s: mpz, source: str) -> SecretKey:
+        """The key (public, s) after checking s: in range for the key's exponent length, and h = g^s;
+        ``source`` names where s came from in the one-line error."""
+        if not (1 < s < public.group.q) or s.bit_length() > public.exponent_bits:
+            raise KeyFileError(f"{source}: s is out of range", "the file is corrupt")
+        if gmpy2.powmod(public.group.g, s, public.group.p) != public.h:
+            raise KeyFileError(f"{source}: s does not match h (h != g^s)", "the file is corrupt or mixes two keys")
+        return cls(public, s)
 
     def decrypt_elements(self, c1: list[mpz], c2: list[mpz]) -> list[mpz]:
         """Dec(c1, c2) = c2 · c1^(-s) mod p for each pair; returns group elements (not yet decoded)."""

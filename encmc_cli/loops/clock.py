@@ -33,6 +33,7 @@ class RealtimeClock:
     """
 
     SPIN = default("loops.realtime_spin")  # s
+    IDLE_MARGIN = default("loops.idle_margin")  # periods
 
     def __init__(self, Ts: float, idle: Callable[[], None] | None = None) -> None:
         self.Ts = Ts
@@ -46,7 +47,7 @@ class RealtimeClock:
         if self.t0 is None:
             self.t0 = now
         self.release = self.t0 + k * self.Ts
-        while self.idle is not None and time.perf_counter() < self.release - 0.2 * self.Ts:
+        while self.idle is not None and time.perf_counter() < self.release - self.IDLE_MARGIN * self.Ts:
             self.idle()
         remaining = self.release - time.perf_counter() - self.SPIN
         if remaining > 0:

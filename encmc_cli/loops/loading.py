@@ -39,6 +39,8 @@ from encmc_cli.sim.scenarios import Scenario
 #: Archive rows read at a time on the wall clock: reading and checking a block happens between two periods, and
 #: 64 rows take ~4 ms at 2048 bits (1024 rows took ~60 ms: three periods late at 50 Hz, at every block).
 REALTIME_BLOCK_ROWS = default("loops.realtime_block_rows")
+#: Archive c1^-s prepared per idle-time call: a few, so that each call stays short next to a period.
+IDLE_HINTS = default("loops.idle_hints")
 
 
 def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
@@ -58,15 +60,15 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     def prepare_hints(limit: int | None = None) -> None:
         """The plant side's c1^-s of the next ``limit`` (or all) pending archive ciphertexts, so that Dec+ needs no
         exponentiation in the step. Ahead of each block, counted in the total, not in the step; on the wall clock,
-        two at a time in each period's idle time, because a whole block's at once (about 0.5 s per 1024 steps at
-        2048 bits) would stall the loop for many periods."""
+        a few at a time (IDLE_HINTS) in each period's idle time, because a whole block's at once (about 0.5 s per
+        1024 steps at 2048 bits) would stall the loop for many periods."""
         n = len(pending) if limit is None else min(limit, len(pending))
         plant.prepare_hints(archive_slot, [pending.popleft() for _ in range(n)])
 
     if clock is not None and plant.encrypted:
         def idle() -> None:
             plant.top_up(options.pool)
-            prepare_hints(2)
+            prepare_hints(IDLE_HINTS)
         clock.idle = idle
     try:
         ctrl = ControllerSide(*plant.parameters(d.controller_matrix(params), scenario.gains.phi))

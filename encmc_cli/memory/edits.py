@@ -166,6 +166,5 @@ def scale_archive(
                            sign=sign)
     return {**result, "source": str(archive.path), "gain_alpha": gain, "alpha_bound": plan["alpha_bound"],
             "signals": {name: {"gain": s.gain, "magnitude_bits": s.magnitude_bits,
-                               "headroom_after_controller_bits": pk.group.log2_q - s.magnitude_bits
-                               - float(archive.session.get("phi_magnitude_bits", 0.0))}
+                               "headroom_after_controller_bits": archive.headroom_after_controller(s)}
                         for name, s in plan["specs"].items()}}

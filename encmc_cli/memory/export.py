@@ -16,10 +16,10 @@ from encmc_cli.errors import EncmcError
 TABLE_SUFFIXES = (".csv", ".npz")
 
 
-def check_table_path(out: Path, what: str = "the output") -> None:
-    """Refuse, before any work, an output name that is not .csv or .npz."""
+def check_table_path(out: Path, doing: str = "write", fix: str = "name the output .csv or .npz") -> None:
+    """Refuse, before any work, an output name that is not .csv or .npz ("cannot DOING 'NAME'; FIX")."""
     if Path(out).suffix.lower() not in TABLE_SUFFIXES:
-        raise EncmcError(f"cannot write {what} to '{Path(out).name}'", "name it .csv or .npz")
+        raise EncmcError(f"cannot {doing} '{Path(out).name}'", fix)
 
 
 def write_table(out: Path, columns: dict[str, np.ndarray], units: dict[str, str] | None = None,

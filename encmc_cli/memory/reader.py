@@ -276,6 +276,12 @@ class Archive:
                                     "was altered after that edit)", "restore it from a copy")
         return None
 
+    def headroom_after_controller(self, spec: SignalSpec) -> float:
+        """Bits of plaintext space left for a signal of ``spec`` once replay multiplies in Enc(Φ): log2 q minus
+        the signal's and Φ's magnitude bounds (negative: the product could overflow)."""
+        phi_bits = float(self.session.get("phi_magnitude_bits", 0.0))
+        return self.public_key.group.log2_q - spec.magnitude_bits - phi_bits
+
     @property
     def format(self) -> Any:
         """The root's ``format`` attribute as stored (None where it is missing)."""
@@ -296,10 +302,9 @@ class Archive:
         if self.session:
             report["session"] = self.session
         if self.signals and pk is not None:
-            phi_bits = float(self.session.get("phi_magnitude_bits", 0.0))
             report["signals"] = [
                 {**dataclasses.asdict(spec), "headroom_bits": pk.group.log2_q - spec.magnitude_bits,
-                 "headroom_after_controller_bits": pk.group.log2_q - spec.magnitude_bits - phi_bits}
+                 "headroom_after_controller_bits": self.headroom_after_controller(spec)}
                 for spec in self.signals.values()]
         report["history"] = self.history
         return report

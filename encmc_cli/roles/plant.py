@@ -129,7 +129,7 @@ class PlantSide:
         gains, bound = np.full(values.shape, float(gain)), np.full(values.shape, float(np.max(np.abs(phi))))
         enc, hints = self._encrypt(values, gains, bound, integer_bound_bits(gains, bound))
         if hints:
-            self.dec_plus = HintDecPlus(enc.group, enc.c1, hints, self.rows, self.cols.tolist(), phi.shape,
+            self.dec_plus = HintDecPlus(enc.group, enc.c1, hints, self._row_sums, self.cols.tolist(), phi.shape[1],
                                         self.hints, self._secret_key.decrypt_elements, self._inverse_power)
         return enc, self.cols
 

@@ -259,4 +259,5 @@ def test_realtime_replay_of_several_blocks_equals_the_batch_replay(tmp_path: Pat
         clock = RealtimeClock(scenario.Ts)
         realtime = replay_archive(scenario, sk128, archive, clock=clock)
     assert len(clock.latencies) == 1100
-    assert np.array_equal(realtime.trace["theta_f"], batch.trace["theta_f"]) and np.array_equal(realtime.trace["tau_hat_f"], batch.trace["tau_hat_f"])
+    for name in ("theta_f", "tau_hat_f"):
+        assert np.array_equal(realtime.trace[name], batch.trace[name])

@@ -76,12 +76,27 @@ def _uses_of_s(path: Path) -> list[int]:
     return [node.lineno for node in ast.walk(tree) if isinstance(node, ast.Attribute) and node.attr == "s"]
 
 
+def _powmod_calls(path: Path) -> list[int]:
+    """Lines that call gmpy2's powmod (every exponentiation with s would be one)."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    return [node.lineno for node in ast.walk(tree) if isinstance(node, (ast.Attribute, ast.Name))
+            and (getattr(node, "attr", None) or getattr(node, "id", None)) == "powmod"]
+
+
+def _modules_where(find) -> dict[str, list[int]]:
+    return {str(path.relative_to(PACKAGE)): lines for path in sorted(PACKAGE.rglob("*.py")) if (lines := find(path))}
+
+
 def test_arithmetic_with_s_lives_in_the_secret_key_module_only() -> None:
-    """Only the secret key's module computes with s; its file module writes s to disk (hex, or sealed)."""
-    users = {str(path.relative_to(PACKAGE)): lines for path in sorted(PACKAGE.rglob("*.py"))
-             if (lines := _uses_of_s(path))}
-    assert set(users) <= {"crypto/secret.py", "crypto/keyfiles.py"}, users
-    assert "crypto/secret.py" in users
+    """Only the secret key's module reads s to compute with it; its file module reads it only to write it to disk
+    (hex, or sealed). Exponentiations elsewhere have public exponents: r (public.py encrypts) and the group
+    checks (groups.py)."""
+    readers = _modules_where(_uses_of_s)
+    assert set(readers) <= {"crypto/secret.py", "crypto/keyfiles.py"}, readers
+    assert "crypto/secret.py" in readers
+    powmods = _modules_where(_powmod_calls)
+    assert set(powmods) <= {"crypto/secret.py", "crypto/public.py", "crypto/groups.py"}, powmods
+    assert "crypto/secret.py" in powmods
 
 
 def test_importing_the_package_loads_no_role() -> None:

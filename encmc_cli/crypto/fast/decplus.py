@@ -66,22 +66,22 @@ InversePower = Callable[[mpz], mpz]
 class HintDecPlus:
     """Dec+ (eq. (10)) of Enc(Φ) ⊗ Enc(ξ) for one Enc(Φ), from hints; exactly the reference Dec+'s result.
 
-    ``phi_c1`` and ``phi_hints`` are Enc(Φ)'s c1 and h^(-r_e) per entry, ``rows`` and ``cols`` each entry's
-    place in Φ of ``shape``. ``full_decryptions`` counts the entries (or columns) that had to be decrypted in full.
+    ``phi_c1`` and ``phi_hints`` are Enc(Φ)'s c1 and h^(-r_e) per entry, ``cols`` each entry's column (of
+    ``n_cols``) and ``row_sums`` the plant side's decoder of the entries' rows. ``full_decryptions`` counts the entries (or columns) that had to be decrypted in full.
     """
 
-    def __init__(self, group: Group, phi_c1: list[mpz], phi_hints: list[mpz], rows: np.ndarray,
-                 cols: list[int], shape: tuple[int, int], hints: HintBook, decrypt: Decrypt, inverse_power: InversePower,
+    def __init__(self, group: Group, phi_c1: list[mpz], phi_hints: list[mpz], row_sums: RowSums,
+                 cols: list[int], n_cols: int, hints: HintBook, decrypt: Decrypt, inverse_power: InversePower,
                  use_native: bool = True) -> None:
         self.group = group
         self.g_inv = batch_invert(phi_c1, group.p)  # g^(-r_e) per entry
         self.h_inv = list(phi_hints)  # h^(-r_e) per entry
         self.cols = list(cols)
         self.hints = hints
-        self.row_sums = RowSums(rows, shape[0])
+        self.row_sums = row_sums
         self._decrypt, self._inverse_power = decrypt, inverse_power
         self._by_entry = gatherer(self.cols)  # a per-column list, spread out to one item per entry
-        self.first_entry = [-1] * shape[1]  # each column's first entry (-1: no entry in it)
+        self.first_entry = [-1] * n_cols  # each column's first entry (-1: no entry in it)
         for e, j in reversed(list(enumerate(self.cols))):
             self.first_entry[j] = e
         self.native = (NativeDecPlus(group, self.g_inv, self.h_inv)
@@ -162,7 +162,7 @@ class NativeDecPlus:
     p of n words), so that REDC(c1 · g^(-r_e) R) = c1 g^(-r_e) and REDC(REDC(c2 · h^(-r_e) R^2) · y) =
     c2 h^(-r_e) y mod p exactly. Entries whose c1 fails the check come back as a list, for a full decryption.
     A whole receive() (Python's share included) measured 2.4x faster than the Python path at 128 bits and
-    1.5x at 2048 bits (time PlantSide.receive with ``_native`` set and set to None).
+    1.5x at 2048 bits (time PlantSide.receive with ``dec_plus.native`` set and set to None).
     """
 
     def __init__(self, group: Group, g_inv: list[mpz], h_inv: list[mpz]) -> None:

@@ -113,7 +113,7 @@ class Encryptor:
             self._pool.extend(_triples(self.pk, self._tables, missing))
         return len(self._pool)
 
-    def top_up(self, target: int, step: int = 4) -> int:
+    def top_up(self, target: int, step: int = default("loops.idle_triples")) -> int:
         """Idle-time work on the wall clock: at most ``step`` more triples, never beyond ``target``, so that one
         call stays short next to a period; returns the pool size."""
         return self.refill(min(len(self._pool) + step, target))

@@ -90,7 +90,7 @@ class RowMultiplier:
     worker share would exceed ``capacity`` bytes are computed here alone.
     """
 
-    def __init__(self, factors: Sequence[mpz], p: mpz, width: int, capacity: int = 4 << 20,
+    def __init__(self, factors: Sequence[mpz], p: mpz, width: int, capacity: int = default("scale.worker_capacity"),
                  worker: bool | None = None) -> None:
         self.factors = [mpz(f) for f in factors]
         self.p = mpz(p)
