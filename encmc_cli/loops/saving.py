@@ -13,7 +13,6 @@ from collections.abc import Iterator
 import numpy as np
 
 from encmc_cli import interrupts
-from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.loops.clock import RealtimeClock
@@ -82,6 +81,7 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
     ctrl_f = ControllerSide(*follower.plant.parameters(phi, scenario.gains.phi))
 
     Ts, substeps = scenario.Ts, scenario.arm.substeps
+    encrypted = leader.plant.encrypted  # the mode is the plant side's: whether it holds a key
     grid = np.arange(scenario.steps * substeps + 1) * (Ts / substeps)
     theta_ref, omega_ref = scenario.trajectory.sample(grid)
     for k in range(scenario.steps):
@@ -97,7 +97,6 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
         if clock is not None:
             clock.done()  # the currents are ready: this is what the hardware waits for
 
-        enc = isinstance(own_l, CipherArray)
         step = Step(
             k=k, t=k * Ts,
             theta_l=leader.arm.theta, theta_f=follower.arm.theta,
@@ -106,7 +105,7 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
             tau_l=leader.tau_true, tau_f=follower.tau_true,
             current_l=float(psi_l[d.CURRENT_OUT]), current_f=float(psi_f[d.CURRENT_OUT]),
             theta_ref=float(theta_ref[k * substeps]), wall=wall, own_l=plain_l, own_f=plain_f,
-            enc_theta_l=own_l[OWN_THETA] if enc else None, enc_tau_l=own_l[OWN_TAU_EXT] if enc else None,
+            enc_theta_l=own_l[OWN_THETA] if encrypted else None, enc_tau_l=own_l[OWN_TAU_EXT] if encrypted else None,
         )
         window = slice(k * substeps, (k + 1) * substeps + 1)
         leader.external.set_reference(theta_ref[window], omega_ref[window])
