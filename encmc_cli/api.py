@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import secrets
 import time
 import warnings
 from collections.abc import Callable
@@ -262,6 +263,8 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
 
     The plant sides hold ``key`` (a SecretKey or its file), the controller sides only Enc(Φ) and ciphertexts;
     Enc(θ_l) and Enc(τ̂e_l) stream into ``out`` (default ``archives/NAME-TIME.h5``) with bounded memory.
+    Without ``seed`` (or ``trajectory.seed`` in ``overrides``) the operator's trajectory is seeded from
+    ``secrets``; the seed is reported in ``metrics["seed"]`` and never stored in the archive.
 
     Parameters
     ----------
@@ -293,6 +296,9 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     >>> rec.metrics["steps"], rec.trace["theta_l"].shape
     (10, (10,))
     """
+    if seed is None and "trajectory.seed" not in (overrides or {}):
+        # A fixed default seed would let anyone re-simulate the motion from the archive's public metadata.
+        seed = secrets.randbelow(2**63)
     chosen = build_scenario(scenario, duration, seed, overrides)
     sk = _secret(key, passphrase)
     options = _loop_options(sparse, separate_plants, realtime, chosen.Ts)
@@ -300,8 +306,9 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     target = Path(out) if out is not None else default_archive_path(chosen.name)
     check_writable(target, force)
     figure_path = _figure_target(plot, f"{target.stem}-saving", force)
-    result = record_session(chosen, sk, target, force=force, on_step=_progress(on_step, chosen.steps), options=options,
-                            clock=RealtimeClock(chosen.Ts) if realtime else None, sign=signer)
+    result = record_session(chosen, sk, target, force=force, on_step=_progress(on_step, chosen.steps),
+                            options=options, clock=RealtimeClock(chosen.Ts) if realtime else None, sign=signer)
+    result.metrics["seed"] = chosen.trajectory.seed  # shown to the user, never stored in the archive
     _write_figures(result, figure_path, pdf, force)
     return result
 

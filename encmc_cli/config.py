@@ -168,6 +168,8 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("bounds.tau_ext", float, 2.0, "N m", "declared bound on |τe|", 0.0, 1e6, low_open=True),
     Parameter("bounds.friction", float, 0.5, "N m", "declared bound on |f(θ, ω)|", 0.0, 1e6, low_open=True),
     Parameter("bounds.current", float, 20.0, "A", "declared bound on |i|", 0.0, 1e6, low_open=True),
+    Parameter("bounds.phi", float, None, "", "declared bound on |Φ|'s entries (none: the power of two at or above "
+              "max |Φ|, which reveals only its order of magnitude)", 0.0, 1e12, low_open=True, optional=True),
 )
 
 #: encmc's own tunables: how it runs, never what it computes.

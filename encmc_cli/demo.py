@@ -61,8 +61,9 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
                   ) if on_progress else (lambda phase: None)
         started = time.perf_counter()
         archive_path, scaled_path = out_dir / f"{e.name}.h5", out_dir / f"{e.name}-scaled.h5"
+        # the paper's fixed seeds: the demo's archives can be re-simulated from their public metadata
         saved = api.record(secret, e.scenario, duration=duration, out=archive_path, force=force,
-                           on_step=report("record"))
+                           seed=api.build_scenario(e.scenario).trajectory.seed, on_step=report("record"))
         api.scale(archive_path, e.alpha, out=scaled_path, force=force)  # the memory: public key only
         loaded = api.replay(scaled_path, secret, on_step=report("replay"))
         seconds = time.perf_counter() - started
@@ -89,5 +90,5 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
         fig = plots.figure(panels, title)
         rows[-1]["figure_axes"] = len(fig.axes)
         figures += plots.save(fig, out_dir / f"{e.name}.png", force=force)
-    return {"bits": bits, "quick": quick, "out": str(out_dir), "key": str(out_dir / "demo.key"),
+    return {"bits": bits, "quick": quick, "fixed_seeds": True, "out": str(out_dir), "key": str(out_dir / "demo.key"),
             "experiments": rows, "figures": [str(f) for f in figures]}

@@ -51,5 +51,8 @@ def demo(
               "|θf - αx θl| [mrad]; replay Δτ: RMS |τ̂e_f + αy τ̂e_l| in contact [mN m]; θ ×, τ ×: reproduced "
               "angle range and contact torque over the recorded ones; ms/step: record / replay medians; s: wall.",
               markup=False)
+    out.print("The demo records with the scenarios' fixed seeds, so its archives can be re-simulated from their "
+              "public metadata: they show the system, they protect nothing ('encmc record' draws a seed).",
+              markup=False)
     out.print(f"key: {result['key']} · archives and figures in {result['out']}/ · figures: "
               + ", ".join(Path(f).name for f in result["figures"]))

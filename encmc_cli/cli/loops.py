@@ -23,7 +23,8 @@ def record(
     passphrase_file: Optional[Path] = inputs.PassphraseOption,
     scenario: str = typer.Option("free", "--scenario", help=f"One of: {', '.join(SCENARIOS)}."),
     duration: Optional[float] = typer.Option(None, "--duration", help="Seconds to record [default: scenario's]."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the operator's intended trajectory."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the operator's intended trajectory "
+                                       "[default: drawn from secrets, shown, never stored]."),
     overrides: list[str] = typer.Option([], "--set", help=inputs.SET_HELP),
     out_file: Optional[Path] = typer.Option(None, "--out", help="Archive to write [default: archives/NAME-TIME.h5]."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write the saving-phase panels (a)-(d) into DIR."),
@@ -48,6 +49,7 @@ def record(
     report(m, as_json, f"recorded {m['archive']}", [
         ("scenario", f"{chosen.name}: {chosen.description}"),
         ("steps", f"{m['steps']} x {chosen.Ts * 1e3:g} ms"),
+        ("seed", f"{m['seed']} (of the operator's trajectory; not stored in the archive)"),
         ("key", f"{m['bits']} bits, fingerprint {m['fingerprint'][:16]}…"),
         ("loop wall time", f"{m['loop_seconds']:.2f} s (real time {chosen.steps * chosen.Ts:.1f} s)"),
         ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),

@@ -73,13 +73,58 @@ def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = F
     return pub_path, key_path
 
 
-def _read_json(path: Path) -> dict[str, Any]:
+#: A key file is a few kilobytes; anything larger is not one (and is not read into memory).
+MAX_KEY_FILE_BYTES = 1 << 20
+
+
+def _refuse_unsafe(path: Path, st: os.stat_result, private: bool) -> None:
+    """A key file must be a regular file; a secret one, owned by this user and readable by nobody else (as
+    OpenSSH treats private keys)."""
+    if not stat.S_ISREG(st.st_mode):
+        raise KeyFileError(f"cannot read key file {path}: not a regular file", "pass the .key file")
+    if not private:
+        return
+    if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
+        raise KeyFileError(f"{path} is owned by another user (uid {st.st_uid}): a secret key must be yours",
+                           "copy it to a file of your own with mode 0600")
+    if st.st_mode & 0o077:
+        raise KeyFileError(f"{path} is readable by others (mode {stat.S_IMODE(st.st_mode):04o}): a secret key must be "
+                           "private", f"run: chmod 600 {path}")
+
+
+def _read_key_file(path: Path, private: bool) -> str:
+    """The file's text, after its type (and, for a secret key, its owner and mode) were checked, before a single
+    byte is read: a FIFO or a device is refused, not opened for reading; the checks are repeated on the open
+    file so that a swap between check and open is caught."""
     try:
-        text = path.read_text(encoding="utf-8")
+        before = os.stat(path)
     except FileNotFoundError:
         raise KeyFileError(f"key file {path} does not exist", "check the path or run 'encmc keygen'") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise KeyFileError(f"cannot read key file {path}: {exc}", "check the path and its permissions") from None
+    except OSError as exc:
+        raise KeyFileError(f"cannot read key file {path}: {exc.strerror}", "check the path") from None
+    _refuse_unsafe(path, before, private)
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise KeyFileError(f"cannot read key file {path}: {exc.strerror}", "check the path and its permissions") \
+            from None
+    with os.fdopen(fd, "rb") as f:
+        now = os.fstat(f.fileno())
+        if (now.st_dev, now.st_ino) != (before.st_dev, before.st_ino):
+            raise KeyFileError(f"key file {path} changed while it was being opened", "run the command again")
+        _refuse_unsafe(path, now, private)
+        if now.st_size > MAX_KEY_FILE_BYTES:
+            raise KeyFileError(f"{path} is too large to be a key file ({now.st_size} bytes)",
+                               "pass a file written by 'encmc keygen'")
+        raw = f.read(MAX_KEY_FILE_BYTES + 1)
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise KeyFileError(f"{path} is not a JSON key file", "pass a file written by 'encmc keygen'") from None
+
+
+def _read_json(path: Path, private: bool = False) -> dict[str, Any]:
+    text = _read_key_file(path, private)
     try:
         data = json.loads(text)
     except (json.JSONDecodeError, RecursionError):
@@ -94,7 +139,6 @@ def _read_json(path: Path) -> dict[str, Any]:
     return data
 
 
-
 def load_public_key(path: str | os.PathLike[str]) -> PublicKey:
     """Read and validate a public key; a secret key file is accepted too (its public part is used)."""
     path = Path(path)
@@ -104,30 +148,17 @@ def load_public_key(path: str | os.PathLike[str]) -> PublicKey:
     return public_key_from_fields(data, path)
 
 
-def _check_private(path: Path) -> None:
-    """Refuse a secret key file that others can read, as ssh does."""
-    try:
-        mode = path.stat().st_mode
-    except FileNotFoundError:
-        raise KeyFileError(f"key file {path} does not exist", "check the path or run 'encmc keygen'") from None
-    except OSError as exc:
-        raise KeyFileError(f"cannot read key file {path}: {exc.strerror}", "check the path") from None
-    if not stat.S_ISREG(mode):
-        raise KeyFileError(f"cannot read key file {path}: not a regular file", "pass the .key file")
-    if mode & 0o077:
-        raise KeyFileError(f"{path} is readable by others (mode {stat.S_IMODE(mode):04o}): a secret key must be "
-                           "private", f"run: chmod 600 {path}")
-
-
 def load_secret_key(path: str | os.PathLike[str],
                     passphrase: Callable[[], bytes] | None = None) -> SecretKey:
-    """Read and validate a secret key: private file mode, its public part as in :func:`load_public_key`, and
-    h = g^s. A sealed s is opened with ``passphrase()``, called only when the file needs one."""
+    """Read and validate a secret key: a regular file owned by this user with a private mode (checked before it
+    is read), its public part as in :func:`load_public_key`, and h = g^s. A sealed s is opened with
+    ``passphrase()``, called only when the file needs one."""
     path = Path(path)
-    data = _read_json(path)
+    if path.suffix == ".pub":
+        raise KeyFileError(f"{path} is a public key; this needs the secret key", "pass the .key file")
+    data = _read_json(path, private=True)
     if data.get("kind") == "public":
         raise KeyFileError(f"{path} is a public key; this needs the secret key", "pass the .key file")
-    _check_private(path)
     if data.get("kind") != "secret":
         raise KeyFileError(f"{path}: field 'kind' must be 'secret'", "the file is corrupt")
     pk = public_key_from_fields(data, path)

@@ -3,7 +3,9 @@
 The sealed form replaces the field ``s`` of a key file by ``s_sealed`` = {kdf, salt, n, r, p, cipher, nonce,
 ciphertext}, all hex or integers. The key's fingerprint is the AEAD's associated data, so a sealed s cannot be
 moved under another public key unnoticed. scrypt's cost (n = 2^15, r = 8, p = 1: ~0.1 s and 32 MiB) is
-stored, so it can be raised later without breaking old files.
+stored, so it can be raised later without breaking old files; a file may ask for at most
+:data:`SCRYPT_MAX_MEMORY` (256 MiB of scrypt's 128 n r bytes) and p <= 4, so that a crafted key file cannot
+make encmc allocate gigabytes or spin for minutes.
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ from cryptography.hazmat.primitives.kdf.scrypt import Scrypt
 from encmc_cli.errors import KeyFileError
 
 SCRYPT_N, SCRYPT_R, SCRYPT_P = 2**15, 8, 1
+#: The largest scrypt cost a sealed key may ask for: memory 128 n r bytes, and parallelism p.
+SCRYPT_MAX_MEMORY, SCRYPT_MAX_P = 256 << 20, 4
 
 
 def _kek(passphrase: bytes, salt: bytes, n: int, r: int, p: int) -> bytes:
@@ -42,8 +46,11 @@ def unseal(sealed: Any, passphrase: bytes, fingerprint: str, source: str) -> int
             raise KeyFileError(f"{source}: unknown key protection {sealed['kdf']}/{sealed['cipher']}",
                                "this encmc reads scrypt/aes-256-gcm")
         n, r, p = (int(sealed[k]) for k in ("n", "r", "p"))
-        if not (2 <= n <= 2**22 and n & (n - 1) == 0 and 1 <= r <= 64 and 1 <= p <= 16):
-            raise KeyFileError(f"{source}: scrypt parameters out of range", "the file is corrupt")
+        if not (2 <= n and n & (n - 1) == 0 and 1 <= r and 1 <= p <= SCRYPT_MAX_P
+                and 128 * n * r <= SCRYPT_MAX_MEMORY):
+            raise KeyFileError(f"{source}: scrypt parameters n={n}, r={r}, p={p} are beyond what encmc accepts "
+                               f"(128 n r <= {SCRYPT_MAX_MEMORY >> 20} MiB, p <= {SCRYPT_MAX_P})",
+                               "the file is corrupt or was crafted")
         salt, nonce, box = (bytes.fromhex(sealed[k]) for k in ("salt", "nonce", "ciphertext"))
         kek = _kek(passphrase, salt, n, r, p)
         raw = AESGCM(kek).decrypt(nonce, box, fingerprint.encode())

@@ -35,11 +35,35 @@ def security_level(bits: int) -> int:
     return 0
 
 
-def short_exponent_bits(group: Group) -> int:
-    """Exponent length for s and r: twice the security level (NIST SP 800-56A rev. 3, safe-prime groups).
+#: RFC 7919 appendix A: the recommended exponent length (bits) for each ffdhe group, by modulus size.
+_RFC7919_EXPONENTS = ((8192, 400), (6144, 375), (4096, 325), (3072, 275), (2048, 225))
+#: NIST SP 800-56A rev. 3, appendix D: the security strength s of each ffdhe safe-prime group; its exponents
+#: must have at least 2s bits.
+_SP800_56A_STRENGTHS = ((8192, 200), (6144, 176), (4096, 152), (3072, 128), (2048, 112))
 
-    Below 1024 bits there is no security level to speak of and the full length of q is used.
+
+def _by_size(table: tuple[tuple[int, int], ...], bits: int) -> int:
+    return next((value for size, value in table if bits >= size), 0)
+
+
+def short_exponent_bits(group: Group) -> int:
+    """Exponent length for s and r (short exponents in a safe-prime group; their security rests on DDH with
+    short exponents): the larger of RFC 7919 appendix A's recommendation and twice the group's security strength
+    (NIST SP 800-56A rev. 3), i.e. 225 bits for ffdhe2048, 275 for ffdhe3072, 325 for ffdhe4096; for a fresh
+    prime, the values of the named group of the same size. Between 1024 and 2048 bits: twice the SP 800-57
+    security level; below 1024 bits there is no security to speak of and the full length of q is used.
     """
+    full = int(group.q.bit_length())
+    if group.bits < 1024:
+        return full
+    wanted = max(_by_size(_RFC7919_EXPONENTS, group.bits), 2 * _by_size(_SP800_56A_STRENGTHS, group.bits),
+                 2 * security_level(group.bits))
+    return min(full, wanted)
+
+
+def legacy_exponent_bits(group: Group) -> int:
+    """The exponent length encmc 0.1 used (twice the SP 800-57 level: 224 bits for ffdhe2048, 256 above), so
+    that key files written then still load; new keys use :func:`short_exponent_bits`."""
     level = security_level(group.bits)
     full = int(group.q.bit_length())
     return min(full, 2 * level) if level else full
@@ -64,10 +88,10 @@ class PublicKey:
         return digest.hexdigest()
 
     def random_exponent(self) -> mpz:
-        """Fresh encryption randomness r in [1, 2^exponent_bits) (or [1, q) for full-length exponents)."""
-        if self.exponent_bits >= self.group.q.bit_length():
-            return mpz(secrets.randbelow(int(self.group.q) - 1) + 1)
-        return mpz(secrets.randbits(self.exponent_bits) | 1)
+        """Fresh encryption randomness r, uniform in [1, 2^exponent_bits) (or [1, q) for full-length exponents),
+        with no forced bit."""
+        limit = int(self.group.q) if self.exponent_bits >= self.group.q.bit_length() else 1 << self.exponent_bits
+        return mpz(secrets.randbelow(limit - 1) + 1)
 
     def encrypt_elements(self, elements: list[mpz]) -> tuple[list[mpz], list[mpz]]:
         """Enc(m; r) = (g^r, m h^r) for each element m of G, each with fresh randomness r."""
@@ -128,7 +152,7 @@ def public_key_from_fields(data: dict[str, Any], path: Path | str) -> PublicKey:
     if isinstance(exponent_bits, np.integer):
         exponent_bits = int(exponent_bits)
     if not isinstance(exponent_bits, int) or isinstance(exponent_bits, bool) or not (
-        short_exponent_bits(group) <= exponent_bits <= q.bit_length()
+        legacy_exponent_bits(group) <= exponent_bits <= q.bit_length()
     ):
         raise KeyFileError(f"{path}: field 'exponent_bits' is missing or out of range", "the file is corrupt")
     pk = PublicKey(group, h, int(exponent_bits))

@@ -71,7 +71,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
             prepare_hints(IDLE_HINTS)
         clock.idle = idle
     try:
-        ctrl = ControllerSide(*plant.parameters(d.controller_matrix(params), scenario.gains.phi))
+        phi = d.controller_matrix(params)
+        ctrl = ControllerSide(*plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi)))
         rows = REALTIME_BLOCK_ROWS if clock is not None else CHUNK_ROWS
         for start, block in archive.stream(rows, check_members=True):
             loaded = [archive.cipher_array(name, *block[name]) for name in ("theta", "tau_ext")]

@@ -54,8 +54,9 @@ def session_attributes(scenario: Scenario) -> dict[str, Any]:
         "duration": scenario.steps * scenario.Ts,
         "steps": scenario.steps,
         "gain_phi": scenario.gains.phi,
+        # from the declared bound on |Φ| (bounds.phi), never from max |Φ| itself
         "phi_magnitude_bits": float(integer_bound_bits(np.float64(scenario.gains.phi),
-                                                       np.float64(np.max(np.abs(phi))))),
+                                                       np.float64(scenario.bounds.phi_bound(phi)))),
         "recorded_utc": utc_now(),
     }
 

@@ -77,8 +77,9 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
     params = scenario.controller
     phi = d.controller_matrix(params)
     # Each controller side receives Enc(Φ) from its plant side at set-up; afterwards it never sees a key.
-    ctrl_l = ControllerSide(*leader.plant.parameters(phi, scenario.gains.phi))
-    ctrl_f = ControllerSide(*follower.plant.parameters(phi, scenario.gains.phi))
+    bound = scenario.bounds.phi_bound(phi)
+    ctrl_l = ControllerSide(*leader.plant.parameters(phi, scenario.gains.phi, bound))
+    ctrl_f = ControllerSide(*follower.plant.parameters(phi, scenario.gains.phi, bound))
 
     Ts, substeps = scenario.Ts, scenario.arm.substeps
     encrypted = leader.plant.encrypted  # the mode is the plant side's: whether it holds a key

@@ -29,6 +29,7 @@ from encmc_cli.errors import KeyFileError, PlaintextOverflowError
 from encmc_cli.memory.reader import Archive
 from encmc_cli.roles.controller import Payload
 from encmc_cli.roles.layout import OWN_NAMES
+from encmc_cli.sim.bounds import SignalBounds
 
 
 @dataclass(frozen=True)
@@ -112,11 +113,12 @@ class PlantSide:
         c1, c2, hints = self._encryptor.encrypt_elements(encode(values, gains, pk.group))
         return CipherArray._raw(pk.group, c1, c2, values.shape, gains, bits), hints
 
-    def parameters(self, phi: np.ndarray, gain: float) -> tuple[Payload, np.ndarray]:
+    def parameters(self, phi: np.ndarray, gain: float, bound: float | None = None) -> tuple[Payload, np.ndarray]:
         """Φ for the controller side, as entries (all 88, or the non-zero ones when sparse) and their columns.
 
-        Encrypted with the bound max |Φ|, so that the magnitudes stay hidden; on the fast path the plant side
-        keeps each entry's g^(-r) and h^(-r) for its Dec+ from hints.
+        Every entry is encrypted with one declared bound (``bound``, default the power of two at or above
+        max |Φ|), so that the magnitudes stay hidden; on the fast path the plant side keeps each entry's g^(-r)
+        and h^(-r) for its Dec+ from hints.
         """
         phi = np.asarray(phi, dtype=float)
         mask = phi != 0 if self.options.sparse else np.ones(phi.shape, dtype=bool)
@@ -126,8 +128,9 @@ class PlantSide:
         values = phi[self.rows, self.cols]
         if self._secret_key is None:
             return values, self.cols
-        gains, bound = np.full(values.shape, float(gain)), np.full(values.shape, float(np.max(np.abs(phi))))
-        enc, hints = self._encrypt(values, gains, bound, integer_bound_bits(gains, bound))
+        declared = SignalBounds(phi=bound).phi_bound(phi)
+        gains, bounds = np.full(values.shape, float(gain)), np.full(values.shape, declared)
+        enc, hints = self._encrypt(values, gains, bounds, integer_bound_bits(gains, bounds))
         if hints:
             self.dec_plus = HintDecPlus(enc.group, enc.c1, hints, self._row_sums, self.cols.tolist(), phi.shape[1],
                                         self.hints, self._secret_key.decrypt_elements, self._inverse_power)

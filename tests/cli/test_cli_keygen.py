@@ -66,4 +66,7 @@ def test_selfcheck_passes_on_a_good_key_and_refuses_a_bad_one(tmp_path: Path) ->
     assert result["loop_arithmetic_ok"] is True and result["loop_arithmetic"].startswith(("C extension", "Python"))
     assert_one_line_error(run_encmc("selfcheck", "--key", str(tmp_path / "k.pub")), "is a public key")
     (tmp_path / "bad.key").write_text("{}")
+    # the mode is checked before a byte is read
+    assert_one_line_error(run_encmc("selfcheck", "--key", str(tmp_path / "bad.key")), "readable by others")
+    (tmp_path / "bad.key").chmod(0o600)
     assert_one_line_error(run_encmc("selfcheck", "--key", str(tmp_path / "bad.key")), "not an encmc key file")

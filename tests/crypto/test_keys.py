@@ -35,8 +35,8 @@ def test_round_trip_and_permissions(saved, sk128) -> None:
 def test_named_group_key_round_trip(tmp_path: Path, sk2048) -> None:
     _, key_path = keyfiles.save_key_pair(sk2048, tmp_path / "k")
     sk = keyfiles.load_secret_key(key_path)
-    assert sk.public.group.name == "ffdhe2048" and sk.public.exponent_bits == 224
-    assert sk.s.bit_length() <= 224
+    assert sk.public.group.name == "ffdhe2048" and sk.public.exponent_bits == 225
+    assert sk.s.bit_length() <= 225
 
 
 def test_refuses_to_overwrite_without_force(saved, tmp_path: Path, sk128) -> None:
@@ -146,9 +146,10 @@ def test_key_paths_accepts_either_suffix(tmp_path: Path) -> None:
     assert keyfiles.key_paths(tmp_path / "a.pub") == expected
 
 
-def test_short_exponent_choice_follows_security_level(sk128) -> None:
+def test_short_exponent_choice_follows_rfc7919_and_sp800_56a(sk128) -> None:
+    """The larger of RFC 7919 appendix A's recommended length and twice SP 800-56A's security strength."""
     assert public.short_exponent_bits(sk128.public.group) == sk128.public.group.q.bit_length()
-    for name, bits in (("ffdhe2048", 224), ("ffdhe3072", 256), ("ffdhe4096", 256)):
+    for name, bits in (("ffdhe2048", 225), ("ffdhe3072", 275), ("ffdhe4096", 325)):
         assert secret.generate(int(name[5:]), name).public.exponent_bits == bits
     full = secret.generate(2048, short_exponents=False)
     assert full.public.exponent_bits == 2047
@@ -170,3 +171,22 @@ def test_secret_exponent_stays_out_of_every_printed_form(sk128) -> None:
     s = str(int(sk128.s))
     for text in (repr(sk128), str(sk128), pretty(sk128), pretty({"key": sk128})):
         assert s not in text and "fingerprint" in text
+
+
+def test_key_files_of_encmc_0_1_with_224_bit_exponents_still_load(tmp_path: Path) -> None:
+    """encmc 0.1 wrote ffdhe2048 keys with 224-bit exponents; they load (and keep their recorded length)."""
+    group = secret.generate(2048).public.group
+    s = gmpy2.mpz(2**223 + 12345)
+    old = secret.SecretKey(public.PublicKey(group, gmpy2.powmod(group.g, s, group.p), 224), s)
+    keyfiles.save_key_pair(old, tmp_path / "old")
+    assert json.loads((tmp_path / "old.key").read_text())["exponent_bits"] == 224
+    loaded = keyfiles.load_secret_key(tmp_path / "old.key")
+    assert loaded.public.exponent_bits == 224 and loaded.s == s
+
+
+def test_encryption_randomness_has_no_forced_bit(sk2048) -> None:
+    """r is uniform in [1, 2^225): about half of the draws are even (``| 1`` made every r odd)."""
+    draws = [sk2048.public.random_exponent() for _ in range(400)]
+    assert all(1 <= r < 2**sk2048.public.exponent_bits for r in draws)
+    assert 120 < sum(r % 2 == 0 for r in draws) < 280
+    assert max(r.bit_length() for r in draws) == sk2048.public.exponent_bits

@@ -135,3 +135,29 @@ def test_passphrase_prompt_on_a_terminal(tmp_path: Path) -> None:
     assert code == 1 and b"wrong passphrase" in text
     code, text = converse(["keygen", "--bits", "128", "--out", "u", "--passphrase"], [b"one", b"two"])
     assert code == 1 and b"passphrases differ" in text and not (tmp_path / "u.key").exists()
+
+
+@pytest.mark.parametrize("n, r, p", [(2**22, 8, 1), (2**15, 128, 1), (2**15, 8, 16), (2**22, 1, 1)])
+def test_scrypt_cost_beyond_the_cap_is_refused_before_deriving(sealed: Path, n: int, r: int, p: int) -> None:
+    """A crafted key file cannot make encmc allocate gigabytes: 128 n r <= 256 MiB and p <= 4."""
+    data = json.loads(sealed.read_text())
+    data["s_sealed"].update(n=n, r=r, p=p)
+    sealed.write_text(json.dumps(data))
+    with pytest.raises(KeyFileError, match="beyond what encmc accepts"):
+        keyfiles.load_secret_key(sealed, passphrase=lambda: b"correct horse")
+
+
+def test_the_scrypt_cap_admits_the_default_cost() -> None:
+    from encmc_cli.crypto import keyseal
+
+    assert 128 * keyseal.SCRYPT_N * keyseal.SCRYPT_R <= keyseal.SCRYPT_MAX_MEMORY
+    assert keyseal.SCRYPT_P <= keyseal.SCRYPT_MAX_P
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="needs root to give a file away")
+def test_secret_key_owned_by_another_user_is_refused(tmp_path: Path, sk128) -> None:
+    """As OpenSSH: a private key file of someone else's, even with mode 0600, is not used."""
+    _, key = keyfiles.save_key_pair(sk128, tmp_path / "k")
+    os.chown(key, 65534, 65534)
+    with pytest.raises(KeyFileError, match="owned by another user"):
+        keyfiles.load_secret_key(key)

@@ -7,6 +7,7 @@ files it held before, byte for byte (so nothing was written under any name, and 
 from __future__ import annotations
 
 import hashlib
+import os
 import shutil
 from pathlib import Path
 
@@ -52,6 +53,10 @@ def lab(tmp_path_factory, sk128) -> Path:
         with h5py.File(root / name, "r+") as f:
             edit(f)
     (root / "garbage.key").write_text("{not json")
+    (root / "garbage.key").chmod(0o600)  # private, so that its content is what gets refused
+    (root / "open.key").write_bytes((root / "k.key").read_bytes())
+    (root / "open.key").chmod(0o644)
+    os.mkfifo(root / "fifo.key", 0o600)  # reading it would block until a writer came: it must be refused unread
     (root / "keydir.key").mkdir()
     (root / "existing.csv").write_text("keep me\n")
     (root / "existing.h5").write_bytes(good)
@@ -115,6 +120,10 @@ def test_every_command_refuses_every_bad_archive(lab: Path, command: str, archiv
     (["replay", "good.h5", "--key", "garbage.key"], "not a JSON key file"),
     (["record", "--key", "keydir.key", "--out", "out.h5"], "cannot read key file"),
     (["record", "--key", "nokey.key", "--out", "out.h5"], "does not exist"),
+    (["record", "--key", "fifo.key", "--out", "out.h5"], "not a regular file"),
+    (["export", "good.h5", "--key", "fifo.key", "--out", "out.csv"], "not a regular file"),
+    (["record", "--key", "open.key", "--out", "out.h5"], "readable by others"),
+    (["record", "--key", "/dev/zero", "--out", "out.h5"], "not a regular file"),
 ])
 def test_keys_wrong_malformed_or_unreadable(lab: Path, args: list[str], needle: str) -> None:
     _bad(lab, args, needle)
@@ -177,4 +186,4 @@ def test_case_count() -> None:
     """The closing note quotes this number: the bad-input cases this module defines."""
     tests = (test_every_command_refuses_every_bad_archive, test_keys_wrong_malformed_or_unreadable,
              test_outputs_that_exist_or_cannot_be_written, test_bad_alpha, test_bad_numbers_and_names)
-    assert sum(_parameter_sets(t) for t in tests) == 99
+    assert sum(_parameter_sets(t) for t in tests) == 103
