@@ -42,3 +42,29 @@ class EncmcWarning(UserWarning):
 
 class WeakKeyWarning(EncmcWarning):
     """A key below 2048 bits: breakable, for reproducing the paper only."""
+
+
+class SafeStop(PlaintextOverflowError):
+    """The plant side refused a value before using it and commanded zero current; the loop stopped there.
+
+    Raised for a signal outside its declared bound (measured, or decoded from the controller side's products)
+    and for products that are not valid ciphertexts or decode beyond the headroom. ``signal`` names what was
+    refused, ``step`` the sampling period (set by the loop), ``value`` and ``bound`` the numbers where there are
+    some; :meth:`report` gives them as JSON-able data.
+    """
+
+    def __init__(self, signal: str, detail: str, value: float | None = None, bound: float | None = None,
+                 step: int | None = None) -> None:
+        self.signal, self.detail, self.value, self.bound, self.step = signal, detail, value, bound, step
+        where = f" at step {step}" if step is not None else ""
+        super().__init__(f"safe stop{where}: {detail}; zero current was commanded",
+                         "the loop went unstable, or its inputs were altered (check the archive with 'encmc "
+                         "inspect --verify'); nothing was stored under the requested name")
+
+    def at(self, step: int) -> SafeStop:
+        """The same stop, placed at ``step``."""
+        return SafeStop(self.signal, self.detail, self.value, self.bound, step)
+
+    def report(self) -> dict:
+        return {"signal": self.signal, "step": self.step, "value": self.value, "bound": self.bound,
+                "detail": self.detail, "current_commanded": 0.0}

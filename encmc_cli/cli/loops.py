@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Optional
 
@@ -10,10 +12,22 @@ import typer
 from encmc_cli import api
 from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
-from encmc_cli.cli.render import progress, report, reports_errors
+from encmc_cli.cli.render import emit_json, progress, report, reports_errors
+from encmc_cli.errors import SafeStop
 from encmc_cli.sim.scenarios import SCENARIOS
 
 REALTIME_HELP = "Run on the wall clock at Ts; report deadline misses."
+
+
+@contextlib.contextmanager
+def _safe_stop_reported(as_json: bool) -> Iterator[None]:
+    """A safe stop is a failure (exit 1, one line); with --json its details also go to stdout."""
+    try:
+        yield
+    except SafeStop as stop:
+        if as_json:
+            emit_json({"safe_stop": stop.report()})
+        raise
 
 
 @app.command()
@@ -38,7 +52,7 @@ def record(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:
     """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
-    with progress(f"recording {scenario}") as bar:
+    with progress(f"recording {scenario}") as bar, _safe_stop_reported(as_json):
         task = bar.add_task("record", total=None)
         result = api.record(key, scenario, duration, seed, out=out_file, overrides=inputs.overrides(overrides),
                             force=force, realtime=realtime, sparse=sparse, separate_plants=separate_plants,
@@ -78,7 +92,7 @@ def replay(
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
-    with progress("replaying") as bar:
+    with progress("replaying") as bar, _safe_stop_reported(as_json):
         task = bar.add_task("replay", total=None)
         result = api.replay(file, key, scenario=scenario, overrides=inputs.overrides(overrides), out=out_file,
                             force=force, realtime=realtime, sparse=sparse, plot=plot, pdf=pdf,

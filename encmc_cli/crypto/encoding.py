@@ -123,8 +123,9 @@ class RowSums:
             self._plans[key] = plan
         return plan
 
-    def __call__(self, elements: list[mpz], gain: np.ndarray, group: Group) -> np.ndarray:
-        """ψ (``n_rows`` floats) from one element of Z_p per entry; ``gain`` is each entry's gain."""
+    def __call__(self, elements: list[mpz], gain: np.ndarray, group: Group, limit: int | None = None) -> np.ndarray:
+        """ψ (``n_rows`` floats) from one element of Z_p per entry; ``gain`` is each entry's gain; a group's sum
+        beyond ``limit`` is refused (see :meth:`finish`)."""
         if len(elements) != self.rows.size:
             raise ValueError(f"{len(elements)} elements for {self.rows.size} entries")
         plan = self.plan(gain)
@@ -132,10 +133,15 @@ class RowSums:
         k = [m if m <= q else m - p for m in elements]  # eq. (2)'s centring, still in integers
         if not plan.in_order:
             k = [k[e] for e in plan.order]
-        return self.finish([sum(k[a:b]) for a, b in zip([0, *plan.ends], plan.ends)], plan)
+        return self.finish([sum(k[a:b]) for a, b in zip([0, *plan.ends], plan.ends)], plan, limit)
 
-    def finish(self, sums: list[int], plan: RowPlan) -> np.ndarray:
-        """ψ from each group's integer sum."""
+    def finish(self, sums: list[int], plan: RowPlan, limit: int | None = None) -> np.ndarray:
+        """ψ from each group's integer sum. With ``limit`` (the largest |sum| that entries within their magnitude
+        bounds can give), a sum beyond it is refused: it can only come from an altered product, and it would
+        otherwise be decoded as a wrong value (or not fit a float at all)."""
+        if limit is not None and any(abs(s) > limit for s in sums):
+            raise PlaintextOverflowError("a decoded magnitude is beyond the headroom of its products",
+                                         "the products were altered")
         values = [float(s) / g for s, g in zip(sums, plan.gains)]
         if plan.rows is None:
             return np.array(values, dtype=float)

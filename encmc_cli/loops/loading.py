@@ -21,7 +21,7 @@ from encmc_cli.config import default
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, SafeStop
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.metrics import reproduction_metrics
 from encmc_cli.loops.saving import ArmSide
@@ -87,8 +87,12 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                     clock.wait(start + j)
                 started = time.perf_counter()
                 other = elgamal.concatenate([loaded[0][j : j + 1], loaded[1][j : j + 1]])
-                own = plant.send(follower.own())
-                psi = plant.receive(ctrl.products(own, other))
+                try:
+                    own = plant.send(follower.own())
+                    psi = plant.receive(ctrl.products(own, other))
+                except SafeStop as stop:
+                    follower.stop(params.Ts)
+                    raise stop.at(start + j) from None
                 wall = time.perf_counter() - started
                 if clock is not None:
                     clock.done()

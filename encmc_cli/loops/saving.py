@@ -15,6 +15,7 @@ import numpy as np
 from encmc_cli import interrupts
 from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
+from encmc_cli.errors import SafeStop
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.trace import Step, Trace, collect
 from encmc_cli.roles.controller import ControllerSide, shared
@@ -41,6 +42,10 @@ class ArmSide:
         arm, p = self.arm, self.arm.params
         theta = p.measure(arm.theta)
         return np.array([*self.x, theta, arm.omega, self.tau_hat, p.friction(theta, arm.omega)])
+
+    def stop(self, Ts: float) -> None:
+        """A safe stop: zero current over this period (the arm coasts against its friction and load)."""
+        self.tau_true = self.arm.advance(0.0, Ts, self.external)
 
     def apply(self, psi: np.ndarray) -> float:
         """Take ψ = [x_next; τ̂d, τ̂e, i]: keep the state and τ̂e, return the current to apply."""
@@ -91,9 +96,14 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
             clock.wait(k)
         started = time.perf_counter()
         plain_l, plain_f = leader.own(), follower.own()
-        own_l, own_f = leader.plant.send(plain_l), follower.plant.send(plain_f)
-        psi_l = leader.plant.receive(ctrl_l.products(own_l, shared(own_f)))
-        psi_f = follower.plant.receive(ctrl_f.products(own_f, shared(own_l)))
+        try:
+            own_l, own_f = leader.plant.send(plain_l), follower.plant.send(plain_f)
+            psi_l = leader.plant.receive(ctrl_l.products(own_l, shared(own_f)))
+            psi_f = follower.plant.receive(ctrl_f.products(own_f, shared(own_l)))
+        except SafeStop as stop:
+            for side in (leader, follower):
+                side.stop(Ts)
+            raise stop.at(k) from None
         wall = time.perf_counter() - started
         if clock is not None:
             clock.done()  # the currents are ready: this is what the hardware waits for

@@ -12,6 +12,7 @@ both modes, which is what lets the encrypted run be compared with the plaintext 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,16 +21,17 @@ from gmpy2 import mpz
 from encmc_cli import workers
 from encmc_cli.config import default
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.encoding import RowSums, encode, integer_bound_bits
 from encmc_cli.crypto.fast.decplus import HintBook, HintDecPlus
 from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.crypto.secret import SecretKey, decrypt
-from encmc_cli.errors import KeyFileError, PlaintextOverflowError
+from encmc_cli.errors import CiphertextError, KeyFileError, PlaintextOverflowError, SafeStop
 from encmc_cli.memory.reader import Archive
 from encmc_cli.roles.controller import Payload
 from encmc_cli.roles.layout import OWN_NAMES
 from encmc_cli.sim.bounds import SignalBounds
+from encmc_cli.sim.design import PSI_NAMES
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,7 @@ class PlantSide:
         self._secret_key = secret_key
         self.gain = gain
         self.own_bounds = np.asarray(own_bounds, dtype=float)
+        self.psi_bounds = psi_bounds(self.own_bounds)
         self._own_gains = np.full(self.own_bounds.shape, float(gain))  # constant: computed once, not per step
         self._own_bits = integer_bound_bits(self._own_gains, self.own_bounds)
         self.options = options
@@ -81,7 +84,7 @@ class PlantSide:
         self._own_encryptor = encryptor is None
         self._encryptor = encryptor if encryptor is not None else make_encryptor(secret_key, options)
         self.rows = self.cols = np.zeros(0, dtype=int)
-        self._n_rows = 0
+        self._n_rows = self._n_cols = 0
         self._row_sums: RowSums | None = None
         self.dec_plus: HintDecPlus | None = None  # Dec+ from hints, once Enc(Φ) was made on the fast path
 
@@ -123,7 +126,7 @@ class PlantSide:
         phi = np.asarray(phi, dtype=float)
         mask = phi != 0 if self.options.sparse else np.ones(phi.shape, dtype=bool)
         self.rows, self.cols = (a.astype(int) for a in np.nonzero(mask))
-        self._n_rows = phi.shape[0]
+        self._n_rows, self._n_cols = phi.shape
         self._row_sums = RowSums(self.rows, self._n_rows)
         values = phi[self.rows, self.cols]
         if self._secret_key is None:
@@ -138,13 +141,7 @@ class PlantSide:
 
     def send(self, own: np.ndarray) -> Payload:
         """One step's own signals, checked against their declared bounds, then encrypted (or passed as floats)."""
-        over = np.flatnonzero(~(np.abs(own) <= self.own_bounds))
-        if over.size:
-            n = int(over[0])
-            raise PlaintextOverflowError(
-                f"signal '{OWN_NAMES[n]}' = {own[n]:.4g} exceeds its declared bound {self.own_bounds[n]:.4g}",
-                "the loop went unstable or the scenario needs larger bounds",
-            )
+        _check_bounds(own, self.own_bounds, OWN_NAMES)
         if self._secret_key is None:
             return np.asarray(own, dtype=float)
         enc, hints = self._encrypt(np.asarray(own, dtype=float), self._own_gains, self.own_bounds, self._own_bits)
@@ -153,13 +150,39 @@ class PlantSide:
         return enc
 
     def receive(self, products: Payload) -> np.ndarray:
-        """ψ from the products of Φ's entries: Dec+ (eq. (10), each decoded with its own gain), summed row by row."""
+        """ψ from the products of Φ's entries: Dec+ (eq. (10), each decoded with its own gain), summed row by row,
+        and checked before anything uses it.
+
+        The plant side is the actuator's last line of defence, so nothing from the controller side is taken on
+        trust: components outside 1..p-1, products that are not ciphertexts of G where they differ from what
+        this side expects (Jacobi symbols, before any exponentiation with s: c1 -> p - c1 would otherwise make
+        ψ's sign follow s's parity), row sums beyond the products' magnitude bounds, and any ψ outside its
+        declared bound (the commanded current included) stop the loop with :class:`SafeStop`.
+        """
         if self._secret_key is None:
-            return np.bincount(self.rows, weights=np.asarray(products, dtype=float), minlength=self._n_rows)
-        if self.dec_plus is not None and self.dec_plus.covers(products):
-            return self.dec_plus(products)
-        return self._row_sums(self._secret_key.decrypt_elements(products.c1, products.c2), products.gain,
-                              products.group)
+            psi = np.bincount(self.rows, weights=np.asarray(products, dtype=float), minlength=self._n_rows)
+        else:
+            psi = self._dec_plus_checked(products)
+        _check_bounds(psi, self.psi_bounds, PSI_NAMES)
+        return psi
+
+    def _dec_plus_checked(self, products: CipherArray) -> np.ndarray:
+        p = products.group.p
+        if products.size and not (min(products.c1) > 0 and min(products.c2) > 0
+                                  and max(products.c1) < p and max(products.c2) < p):
+            raise SafeStop("products", "a product's component is outside 1..p-1 (not a ciphertext)")
+        # the largest |row sum| that entries within their magnitude bounds can give
+        limit = (1 << math.ceil(float(np.max(products.magnitude_bits)))) * self._n_cols if products.size else 0
+        try:
+            if self.dec_plus is not None and self.dec_plus.covers(products):
+                return self.dec_plus(products, limit)
+            if first_invalid(products.group, products.c1, products.c2) is not None:
+                raise CiphertextError("a product is not a ciphertext of the quadratic-residue subgroup",
+                                      "the controller side's products were altered")
+            return self._row_sums(self._secret_key.decrypt_elements(products.c1, products.c2), products.gain,
+                                  products.group, limit)
+        except (CiphertextError, PlaintextOverflowError) as exc:
+            raise SafeStop("products", exc.what) from None
 
     def decrypt_products(self, products: CipherArray) -> list[mpz]:
         """Dec of every product (elements of Z_p, not yet decoded): from the hints where the fast path has them,
@@ -181,6 +204,23 @@ class PlantSide:
         s), so that Dec+ needs no exponentiation in the step that meets them."""
         if c1:
             self.hints.add(slot, c1, self._secret_key.inverse_powers(c1))
+
+
+def psi_bounds(own_bounds: np.ndarray) -> np.ndarray:
+    """Declared bounds for ψ = [x_next (5), τ̂d, τ̂e, i] from a plant side's bounds on [x, θ, ω, τ̂e, f]: the
+    state as sent next step, τ̂e and the current as declared, and τ̂d = c q + d w - J̄ g ω within 3 w (the
+    Tustin low-pass's c and d are below 1, and J̄ g |ω| is part of w's bound)."""
+    own = np.asarray(own_bounds, dtype=float)
+    return np.r_[own[:5], 3 * own[2], own[7], own[4]]
+
+
+def _check_bounds(values: np.ndarray, bounds: np.ndarray, names: tuple[str, ...]) -> None:
+    """SafeStop at the first value outside its bound (NaN included)."""
+    over = np.flatnonzero(~(np.abs(values) <= bounds))
+    if over.size:
+        n = int(over[0])
+        raise SafeStop(names[n], f"signal '{names[n]}' = {values[n]:.4g} exceeds its declared bound {bounds[n]:.4g}",
+                       float(values[n]), float(bounds[n]))
 
 
 def require_matching_key(archive: Archive, secret_key: SecretKey) -> None:

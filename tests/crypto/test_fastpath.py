@@ -18,6 +18,7 @@ from encmc_cli.crypto.fast import native
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.encoding import RowSums
 from encmc_cli.crypto.fast.pool import Encryptor
+from encmc_cli.errors import SafeStop
 from encmc_cli.crypto.fast.tables import FixedBaseTable, batch_invert
 from encmc_cli.sim.scenarios import get_scenario
 from encmc_cli.loops.saving import run_saving
@@ -190,10 +191,13 @@ def test_native_dec_plus_declines_what_it_does_not_cover(sk128) -> None:
         c2 = list(products.c2)
         c2[3] = bad
         assert run(products.c1, c2) is None
-        psi = plant.receive(CipherArray(products.group, products.c1, c2, products.shape, products.gain,
-                                        products.magnitude_bits))
-        assert np.array_equal(psi, _reference(sk128, CipherArray(products.group, products.c1, c2, products.shape,
-                                                                 products.gain, products.magnitude_bits), plant))
+        altered = CipherArray(products.group, products.c1, c2, products.shape, products.gain,
+                              products.magnitude_bits)
+        if 0 < bad < p:  # a plain int: the Python path decrypts it exactly
+            assert np.array_equal(plant.receive(altered), _reference(sk128, altered, plant))
+        else:  # outside 1..p-1: not a ciphertext, refused before anything is decrypted
+            with pytest.raises(SafeStop, match="outside 1..p-1"):
+                plant.receive(altered)
     assert not native.rowmath.bind_mpz(type(mpz(0)), mpz(2**64 + 6))
     assert not native.rowmath.bind_mpz(int, 2**64 + 5)
     assert native.rowmath.bind_mpz(type(mpz(0)), mpz(2**64 + 5))  # still bound to the right type

@@ -16,13 +16,14 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from gmpy2 import mpz
+from gmpy2 import jacobi, mpz
 
 from encmc_cli.crypto.elgamal import CipherArray, gatherer
 from encmc_cli.crypto.encoding import RowSums
 from encmc_cli.crypto.fast import native
 from encmc_cli.crypto.fast.tables import batch_invert
 from encmc_cli.crypto.groups import Group
+from encmc_cli.errors import CiphertextError
 
 
 class HintBook:
@@ -92,21 +93,26 @@ class HintDecPlus:
         """Whether ``products`` has one entry per encrypted entry of Φ (anything else: the reference Dec+)."""
         return products.size == len(self.h_inv)
 
-    def __call__(self, products: CipherArray) -> np.ndarray:
-        """ψ: each product decoded with its own gain, summed row by row; in C where it runs, else in Python."""
+    def __call__(self, products: CipherArray, limit: int | None = None) -> np.ndarray:
+        """ψ: each product decoded with its own gain, summed row by row; in C where it runs, else in Python; a
+        row sum beyond ``limit`` is refused (:meth:`RowSums.finish`)."""
         if self.native is not None:
-            psi = self._native_sums(products)
+            psi = self._native_sums(products, limit)
             if psi is not None:
                 return psi
-        return self.row_sums(self.elements(products), products.gain, products.group)
+        return self.row_sums(self.elements(products), products.gain, products.group, limit)
 
     def column_hints(self, column_c1: list[mpz | None]) -> list[mpz | None]:
         """c1^-s of each column's ciphertext: its hint, or the plant side's full exponentiation where there is none
         (the other arm's column on a separate plant, the archive's, or altered)."""
         column_y = []
+        p = self.group.p
         for c in column_c1:
             y = None if c is None else self.hints.get(c)
             if y is None and c is not None:
+                if jacobi(c, p) != 1:  # c1 -> p - c1 would make Dec depend on s's parity: never decrypt it
+                    raise CiphertextError("a product's c1 is outside the quadratic-residue subgroup",
+                                          "the controller side's products were altered")
                 y = self._inverse_power(c)
                 self.full_decryptions += 1
             column_y.append(y)
@@ -132,11 +138,16 @@ class HintDecPlus:
         return out
 
     def _decrypt_one(self, c1: mpz, c2: mpz) -> mpz:
-        """The reference Dec of one product the hints cannot take, counted."""
+        """The reference Dec of one product the hints cannot take, counted, after checking that it is a
+        ciphertext of G (Jacobi symbols: microseconds, against a millisecond exponentiation)."""
+        p = self.group.p
+        if jacobi(c1, p) != 1 or jacobi(c2, p) != 1:
+            raise CiphertextError("a product is not a ciphertext of the quadratic-residue subgroup",
+                                  "the controller side's products were altered")
         self.full_decryptions += 1
         return self._decrypt([c1], [c2])[0]
 
-    def _native_sums(self, products: CipherArray) -> np.ndarray | None:
+    def _native_sums(self, products: CipherArray, limit: int | None) -> np.ndarray | None:
         """ψ by :class:`NativeDecPlus`: the same check, the same fallbacks, the same ψ; None where the C path does
         not cover the operands."""
         p, q = products.group.p, products.group.q
@@ -151,7 +162,7 @@ class HintDecPlus:
         for e in mismatched:  # re-randomized or tampered: decrypted on its own, added to its group exactly
             m = self._decrypt_one(c1[e], c2[e])
             sums[plan.group_of[e]] += m if m <= q else m - p
-        return self.row_sums.finish(sums, plan)
+        return self.row_sums.finish(sums, plan, limit)
 
 
 class NativeDecPlus:

@@ -1,0 +1,155 @@
+"""The plant side is the actuator's last line of defence: attacks on what it receives must stop it safely.
+
+Each attack is one an adversary with the archive and its public key (or on the controller side) can mount; each
+failed on encmc 0.1 (a command above the bound, a sign that followed s's parity, a ZeroDivisionError, an
+OverflowError) and must now end in a SafeStop before anything is applied.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gmpy2
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_encmc
+
+import encmc_cli as encmc
+from encmc_cli.crypto import elgamal, secret
+from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.errors import SafeStop
+from encmc_cli.loops.loading import loading_steps
+from encmc_cli.memory import reader, writer
+from encmc_cli.memory.format import HistoryEntry, from_rows, to_rows, width
+from encmc_cli.roles.controller import ControllerSide
+from encmc_cli.roles.plant import LoopOptions, PlantSide
+from encmc_cli.sim import design
+from encmc_cli.sim.scenarios import get_scenario
+
+BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
+TAMPERED_STEP = 30
+
+
+def _with_row_replaced(source: Path, target: Path, step: int, theta: float) -> None:
+    """An attacker's archive: row ``step`` of θ replaced by a fresh Enc(theta) under the archive's public key,
+    the digest recomputed (the memory's integrity is not what this test is about)."""
+    with reader.open_archive(source) as archive:
+        pk, spec = archive.public_key, archive.signals["theta"]
+        blocks = []
+        for start, block in archive.stream(raw=True):
+            rows = {name: np.array(r) for name, r in block.items()}
+            if start <= step < start + len(rows["theta"]):
+                forged = elgamal.encrypt(pk, np.array([theta]), spec.gain, bound=abs(theta))
+                rows["theta"][step - start] = to_rows(forged.c1, forged.c2, width(pk))[0]
+            blocks.append(rows)
+        history = [HistoryEntry(attrs) for attrs in archive.history]
+        writer.write_archive(target, pk, dict(archive.session), list(archive.signals.values()), history, blocks)
+
+
+@pytest.fixture
+def forged(tmp_path: Path, sk128) -> Path:
+    encmc.record(sk128, scenario="free", duration=1.0, seed=1, out=tmp_path / "good.h5")
+    _with_row_replaced(tmp_path / "good.h5", tmp_path / "forged.h5", TAMPERED_STEP, 300.0)
+    return tmp_path / "forged.h5"
+
+
+def test_a_forged_row_stops_the_follower_before_any_command_above_the_bound(forged: Path, sk128) -> None:
+    """Enc(300 rad) in the archive: encmc 0.1 commanded 92 A against a 20 A bound for a period."""
+    scenario = get_scenario("free").override({"duration": 1.0})
+    currents = []
+    with reader.open_archive(forged, content=False) as archive:
+        with pytest.raises(SafeStop) as info:
+            for k, _, follower, psi, _ in loading_steps(scenario, sk128, archive, LoopOptions()):
+                currents.append(psi[design.CURRENT_OUT])
+    assert info.value.step == TAMPERED_STEP and len(currents) == TAMPERED_STEP
+    assert max(abs(i) for i in currents) <= scenario.bounds.current
+    assert "exceeds its declared bound" in str(info.value)
+
+
+def test_replay_cli_reports_the_safe_stop_in_one_line_and_in_json(forged: Path, tmp_path: Path, sk128) -> None:
+    keyfile = tmp_path / "k"
+    encmc.save_key(sk128, keyfile)
+    proc = run_encmc("replay", str(forged), "--key", str(tmp_path / "k.key"))
+    assert_one_line_error(proc, f"safe stop at step {TAMPERED_STEP}", "zero current")
+    proc = run_encmc("replay", str(forged), "--key", str(tmp_path / "k.key"), "--json")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    stop = json.loads(proc.stdout)["safe_stop"]
+    assert stop["step"] == TAMPERED_STEP and stop["current_commanded"] == 0.0 and stop["value"] > stop["bound"]
+
+
+def _plant_and_products(sk, seed: int = 0):
+    plant = PlantSide(sk, 1e6, BOUNDS, LoopOptions(worker=False))
+    ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
+    rng = np.random.default_rng(seed)
+    other = PlantSide(sk, 1e6, BOUNDS).send(rng.uniform(-0.1, 0.1, 9))[[5, 7]]
+    return plant, ctrl.products(plant.send(rng.uniform(-0.1, 0.1, 9)), other)
+
+
+def _altered(products: CipherArray, entry: int, c1=None, c2=None) -> CipherArray:
+    a1, a2 = list(products.c1), list(products.c2)
+    if c1 is not None:
+        a1[entry] = c1
+    if c2 is not None:
+        a2[entry] = c2
+    return CipherArray(products.group, a1, a2, products.shape, products.gain, products.magnitude_bits)
+
+
+def _key_with_parity(parity: int) -> secret.SecretKey:
+    while True:
+        key = secret.generate(128)
+        if key.s % 2 == parity:
+            return key
+
+
+@pytest.mark.parametrize("parity", [0, 1], ids=["even-s", "odd-s"])
+@pytest.mark.parametrize("entry", [0, 40, 87])
+@pytest.mark.parametrize("fast", [True, False], ids=["fast", "reference"])
+def test_c1_to_minus_c1_is_refused_whatever_the_parity_of_s(parity: int, entry: int, fast: bool) -> None:
+    """p - c1 is outside G (−1 is a non-residue mod a safe prime): decrypting it would give ±m by s's parity,
+    one bit of s per try. It is refused for both parities, on both paths, before any exponentiation."""
+    sk = _key_with_parity(parity)
+    plant, products = _plant_and_products(sk)
+    if not fast:
+        plant.dec_plus = None
+    p = products.group.p
+    with pytest.raises(SafeStop, match="quadratic-residue subgroup"):
+        plant.receive(_altered(products, entry, c1=p - products.c1[entry]))
+    column = [e for e in range(88) if e % 11 == 5]  # every entry of one column (the other arm's θ)
+    whole = CipherArray(products.group, [p - c if e in column else c for e, c in enumerate(products.c1)],
+                        products.c2, products.shape, products.gain, products.magnitude_bits)
+    with pytest.raises(SafeStop, match="quadratic-residue subgroup"):
+        plant.receive(whole)
+
+
+@pytest.mark.parametrize("c1, c2", [(0, None), (None, 0), ("p", None), (None, "p+1"), (-1, None)])
+def test_components_outside_1_to_p_minus_1_are_refused(sk, c1, c2) -> None:
+    """c1 = 0 raised ZeroDivisionError in encmc 0.1; now every out-of-range component is a SafeStop."""
+    plant, products = _plant_and_products(sk)
+    p = products.group.p
+    value = {"p": p, "p+1": p + 1}
+    with pytest.raises(SafeStop, match="outside 1..p-1"):
+        plant.receive(_altered(products, 3, c1=value.get(c1, c1) if c1 is not None else None,
+                               c2=value.get(c2, c2) if c2 is not None else None))
+
+
+def test_a_huge_plaintext_is_refused_not_an_overflow(sk) -> None:
+    """A product replaced by a valid ciphertext of a huge plaintext (m = g^(10^9 + 7), of the order of p): encmc 0.1
+    gave 'internal error: OverflowError'; now the row sum is beyond the products' headroom and refused."""
+    plant, products = _plant_and_products(sk)
+    big = sk.public.encrypt_elements([gmpy2.powmod(sk.public.group.g, 10**9 + 7, sk.public.group.p)])
+    with pytest.raises(SafeStop, match="beyond the headroom"):
+        plant.receive(_altered(products, 12, c1=big[0][0], c2=big[1][0]))
+
+
+def test_a_decoded_current_above_the_bound_is_never_returned() -> None:
+    """Whatever the products decode to, ψ is checked row by row before it is returned: 92 A against 20 A (what
+    encmc 0.1 commanded for one period) stops the plant side, naming the current and its bound."""
+    plant = PlantSide(None, 1e6, BOUNDS)
+    plant.parameters(design.controller_matrix(), 1e6)
+    products = np.zeros(88)
+    assert np.array_equal(plant.receive(products), np.zeros(8))
+    products[design.CURRENT_OUT * 11] = 92.0
+    with pytest.raises(SafeStop, match="signal 'current' = 92 exceeds its declared bound 20") as info:
+        plant.receive(products)
+    assert info.value.report()["signal"] == "current" and info.value.report()["bound"] == 20.0
