@@ -215,6 +215,23 @@ def open_archive(path: PathLike, verify: bool = True, content: bool = True) -> A
     return _open_archive(path, verify=verify, content=content)
 
 
+def _open_trusted(path: PathLike, trust: list[PathLike] = (), content: bool = True) -> Archive:
+    """Open and verify an archive before any work: every check (the content too, unless ``content=False``), and
+    with ``trust`` the edit history against those keys (:meth:`Archive.history_failure`); raises the one-line
+    ArchiveError of the first failure."""
+    trusted = [load_trusted(Path(t)) for t in trust]
+    opened = _open_archive(path, verify=True, content=content)
+    try:
+        if trusted:
+            failure = opened.history_failure(opened.provenance(trusted), trusted_required=True)
+            if failure is not None:
+                raise failure
+    except BaseException:
+        opened.close()
+        raise
+    return opened
+
+
 def _loop_options(sparse: bool, separate_plants: bool, realtime: bool, Ts: float) -> LoopOptions:
     if sparse:
         warnings.warn("--sparse: the controller side learns the zero pattern of Φ (which entries are 0: the "
@@ -315,7 +332,7 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
 
 def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: PathLike | None = None,
           in_place: bool = False, gain: float = edits.DEFAULT_GAIN_ALPHA, alpha_bound: float | None = None,
-          force: bool = False, sign_key: Signer | PathLike | None = None,
+          force: bool = False, sign_key: Signer | PathLike | None = None, trust: list[PathLike] = (),
           on_block: Callable[[int, int], None] | None = None) -> Scaling:
     """Scale an archive's motion without any key: Enc(θ_l) ⊗ Enc(α_x), Enc(τ̂e_l) ⊗ Enc(α_y) (paper sec. 3.1).
 
@@ -354,7 +371,8 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
         if target.resolve() == source.resolve():
             raise EncmcError("--out names the source archive", "use --in-place to replace it")
         check_writable(target, force)
-    with _open_archive(source, content=False) as opened:
+    # with trust, the source's signatures are verified (a pass over the data) before anything is computed
+    with _open_trusted(source, trust, content=bool(trust)) as opened:
         total = opened.steps
         started = time.perf_counter()
         metrics = edits.scale_archive(opened, factors, target, gain=gain, alpha_bound=alpha_bound,
@@ -370,12 +388,14 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
 def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrides: dict[str, Any] | None = None,
            out: PathLike | None = None, force: bool = False, realtime: bool = False, sparse: bool = False,
            plot: PathLike | None = None, pdf: bool = False, passphrase: Passphrase = None,
-           on_step: Callable[[int, int], None] | None = None) -> Replay:
+           trust: list[PathLike] = (), on_step: Callable[[int, int], None] | None = None) -> Replay:
     """Replay an archive through the follower's encrypted loop and measure how well it reproduces the motion.
 
     The follower's controller side gets the archive's ciphertexts in place of the leader's live signals; the
     plant side (``key``) decrypts the archive only afterwards, to compare. The environment is the recorded
-    scenario's unless ``scenario`` says otherwise.
+    scenario's unless ``scenario`` says otherwise. The archive is verified in full (and with ``trust``, its
+    signatures) before the first row is used, and every row the loop reads is checked against what was
+    verified.
 
     Parameters
     ----------
@@ -406,7 +426,7 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
         check_table_path(Path(out), "write the result to", "name it .csv or .npz")
         check_writable(Path(out), force)
     figure_path = _figure_target(plot, f"{source.stem}-loading", force)
-    with _open_archive(source, content=False) as opened:
+    with _open_trusted(source, trust) as opened:
         chosen = get_scenario(scenario or str(opened.session["scenario"]))
         chosen = chosen.override({"duration": opened.steps * chosen.Ts, **(overrides or {})})
         options = _loop_options(sparse, False, realtime, chosen.Ts)
@@ -424,9 +444,10 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
 
 
 def export(archive: PathLike, key: KeyLike, out: PathLike, force: bool = False,
-           passphrase: Passphrase = None) -> dict[str, Any]:
+           passphrase: Passphrase = None, trust: list[PathLike] = ()) -> dict[str, Any]:
     """Decrypt an archive with the secret key to .csv or .npz (t, theta, tau_ext in SI units); the plant side's
-    privilege. Returns what was written (path, steps, columns, units).
+    privilege. The archive is verified (content, and with ``trust`` its signatures) before a row is decrypted.
+    Returns what was written (path, steps, columns, units).
 
     Examples
     --------
@@ -440,7 +461,7 @@ def export(archive: PathLike, key: KeyLike, out: PathLike, force: bool = False,
     check_table_path(out, "export to", "name the output .csv or .npz")
     check_writable(out, force)
     sk = _secret(key, passphrase)
-    with _open_archive(archive) as opened:
+    with _open_trusted(archive, trust) as opened:
         data = decrypt_signals(opened, sk)
         units = {"t": "s", **{name: spec.unit for name, spec in opened.signals.items()}}
         write_table(out, data, units, force)
@@ -470,7 +491,7 @@ def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] = ())
         if verify and failure is None:
             entries = opened.provenance(trusted)
             report["provenance"] = [dataclasses.asdict(e) for e in entries]
-            failure = opened.history_failure(entries)
+            failure = opened.history_failure(entries, trusted_required=bool(trusted))
         return report, failure
     finally:
         opened.close()

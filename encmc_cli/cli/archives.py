@@ -31,12 +31,17 @@ def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
                                               "after the controller's ⊗"))
     for n, entry in enumerate(report.get("history", [])):
         rows.append((f"history {n}", ", ".join(f"{k}={v}" for k, v in entry.items())))
-    for e in report.get("provenance", []):
+    entries = report.get("provenance", [])
+    for e in entries:
         who = ("unsigned" if e["signature"] == "unsigned" else
                f"signature {e['signature']} by {e['signer'][:16]}… ({'trusted' if e['trusted'] else 'not trusted'})")
+        metadata = ""
+        if e is entries[-1]:
+            metadata = {True: ", metadata ok", False: ", metadata ALTERED", None: ", metadata not signed"}[e["metadata"]]
         rows.append((f"edit {e['index']} {e['operation']}",
                      f"chain {'ok' if e['chained'] else 'BROKEN'}"
-                     + ("" if e["data"] is None else f", data {'ok' if e['data'] else 'ALTERED'}") + f"; {who}"))
+                     + ("" if e["data"] is None else f", data {'ok' if e['data'] else 'ALTERED'}") + metadata
+                     + f"; {who}"))
     for c in report["checks"]:
         rows.append((f"check {c['name']}", Text.assemble(("ok " if c["ok"] else "FAILED ",
                                                           "green" if c["ok"] else "bold red"), c["detail"])))
@@ -69,10 +74,12 @@ def export(
     passphrase_file: Optional[Path] = inputs.PassphraseOption,
     out_file: Path = typer.Option(..., "--out", help="OUT.csv or OUT.npz."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing output."),
+    trust: list[Path] = inputs.TrustOption,
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Decrypt an archive with the secret key to CSV or NumPy (t, theta, tau_ext in SI units)."""
-    result = api.export(file, key, out_file, force=force, passphrase=inputs.passphrase(passphrase_file))
+    result = api.export(file, key, out_file, force=force, passphrase=inputs.passphrase(passphrase_file),
+                        trust=trust)
     if as_json:
         emit_json(result)
     else:
@@ -92,6 +99,7 @@ def scale(
     in_place: bool = typer.Option(False, "--in-place", help="Replace FILE by its scaled version (atomically)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
+    trust: list[Path] = inputs.TrustOption,
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Scale an archive's motion homomorphically (Enc(θ)⊗Enc(α_x), Enc(τ̂e)⊗Enc(α_y)), without any secret key."""
@@ -102,7 +110,7 @@ def scale(
             bar.update(task, completed=done, total=total)
 
         result = api.scale(file, alpha, out=out_file, in_place=in_place, gain=gain, alpha_bound=alpha_bound,
-                           force=force, sign_key=sign_key, on_block=advance)
+                           force=force, sign_key=sign_key, trust=trust, on_block=advance)
     m = result.metrics
     if as_json:
         emit_json(m)

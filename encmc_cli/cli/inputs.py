@@ -21,6 +21,8 @@ SET_HELP = "Change a scenario parameter, e.g. arm.J=4.5e-5 (see 'encmc scenarios
 KeyOption = typer.Option(..., "--key", help="Secret key PREFIX.key (the plant side's).")
 PassphraseOption = typer.Option(None, "--passphrase-file", help=PASSPHRASE_HELP)
 JsonOption = typer.Option(False, "--json", help="Print the result as JSON on stdout.")
+TrustOption = typer.Option([], "--trust", help="Require the archive to be signed by this PREFIX.sign.pub "
+                           "(repeatable); checked before any work.")
 
 
 def passphrase(file: Optional[Path], confirm: bool = False) -> Callable[[], bytes]:

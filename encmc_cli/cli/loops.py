@@ -89,6 +89,7 @@ def replay(
     force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
     realtime: bool = typer.Option(False, "--realtime", help=REALTIME_HELP),
     sparse: bool = typer.Option(False, "--sparse", help=inputs.SPARSE_HELP),
+    trust: list[Path] = inputs.TrustOption,
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
@@ -96,7 +97,7 @@ def replay(
         task = bar.add_task("replay", total=None)
         result = api.replay(file, key, scenario=scenario, overrides=inputs.overrides(overrides), out=out_file,
                             force=force, realtime=realtime, sparse=sparse, plot=plot, pdf=pdf,
-                            passphrase=inputs.passphrase(passphrase_file),
+                            passphrase=inputs.passphrase(passphrase_file), trust=trust,
                             on_step=lambda done, total: bar.update(task, completed=done, total=total))
     m = result.metrics
     chosen = result.trace.scenario

@@ -74,7 +74,9 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         phi = d.controller_matrix(params)
         ctrl = ControllerSide(*plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi)))
         rows = REALTIME_BLOCK_ROWS if clock is not None else CHUNK_ROWS
-        for start, block in archive.stream(rows, check_members=True):
+        # an archive verified in full before the loop (replay's default) is read pinned to what was verified
+        blocks = archive.stream_verified(rows) if archive.pinned else archive.stream(rows, check_members=True)
+        for start, block in blocks:
             loaded = [archive.cipher_array(name, *block[name]) for name in ("theta", "tau_ext")]
             if options.fast:
                 plant.hints.clear(archive_slot)  # the last block's hints are of no further use

@@ -22,7 +22,8 @@ from encmc_cli.config import default
 from encmc_cli.crypto.public import PublicKey
 
 FORMAT = "encmc-motion-archive"
-VERSION = 1
+#: The version this encmc writes; it reads every version from 1 on (archives/README.md, "Versions").
+VERSION = 2
 SCHEME = "elgamal-qr-safe-prime"
 CHUNK_ROWS = default("memory.chunk_rows")
 #: Root attributes the content digest leaves out: the digest itself and the mark written after it.
@@ -121,7 +122,8 @@ def content_digest(f: h5py.File, known: dict[str, str] | None = None) -> str:
     known = known or {}
     paths: list[str] = []
     f.visit(paths.append)
-    digest = hashlib.sha256(f"{FORMAT}/{VERSION}\n".encode())
+    version = plain(f.attrs.get("format_version", VERSION))  # the archive's own version: old archives still check
+    digest = hashlib.sha256(f"{FORMAT}/{version}\n".encode())
     digest.update(b"/\n" + attrs_json(f, UNDIGESTED).encode() + b"\n\n")
     for path in sorted(paths):
         obj = f[path]

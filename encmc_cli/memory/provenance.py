@@ -17,6 +17,7 @@ an unsigned archive stays valid, it just proves nothing about who wrote it.
 from __future__ import annotations
 
 import hashlib
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,13 +54,33 @@ def data_digest(signal_hashes: list[str]) -> str:
     return hashlib.sha256("\n".join(signal_hashes).encode()).hexdigest()
 
 
+def manifest(f: h5py.File, signal_hashes: list[str]) -> str:
+    """Everything a reader uses to decode, check or replay the archive, as canonical JSON (format version 2):
+    the format and version, the public key's fields (fingerprint included), every session attribute (Ts,
+    steps, scenario, Φ's magnitude bound, …), every signal's attributes (unit, gain, bound, magnitude bits, …)
+    and the digest of the ciphertext data. Stored in the newest history entry, so that its signature covers it;
+    a reader recomputes it from the file and compares."""
+    signals = f["signals"]
+    body = {
+        "format": plain(f.attrs.get("format")),
+        "format_version": plain(f.attrs.get("format_version")),
+        "key": {k: plain(v) for k, v in sorted(f["key"].attrs.items())},
+        "session": {k: plain(v) for k, v in sorted(f["session"].attrs.items())},
+        "signals": {name: {k: plain(v) for k, v in sorted(signals[name].attrs.items())} for name in sorted(signals)},
+        "data_digest": data_digest(signal_hashes),
+    }
+    return json.dumps(body, sort_keys=True, allow_nan=True)
+
+
 def seal_entry(history: h5py.Group, name: str, signal_hashes: list[str], sign: Signer | None) -> None:
-    """Chain the newest entry to its predecessor and to the data; sign it if a signer is given."""
+    """Chain the newest entry to its predecessor and to the data, store the manifest of the archive's metadata
+    (:func:`manifest`), and sign it all if a signer is given."""
     names = sorted(history)
     entry = history[name]
     previous = names.index(name) - 1
     set_attr(entry, "prev_entry_digest", entry_digest(history[names[previous]]) if previous >= 0 else "")
     set_attr(entry, "data_digest", data_digest(signal_hashes))
+    set_attr(entry, "manifest", manifest(history.file, signal_hashes))
     if sign is not None:
         public_hex, _ = sign(b"")  # learn the signer's key first: it is part of what is signed
         set_attr(entry, "signer", public_hex)
@@ -121,6 +142,28 @@ class EntryReport:
     signature: str  # "unsigned", "valid", "INVALID"
     signer: str
     trusted: bool
+    # newest entry only: its manifest matches the archive's metadata; None: no manifest (format version 1, where
+    # a signature covers the entry only: "metadata not signed")
+    metadata: bool | None = None
+
+    def failure(self, newest: bool, trusted_required: bool) -> str | None:
+        """Why this entry breaks the archive's integrity (or, with trusted keys required, its trust), or None."""
+        if self.signature == "INVALID":
+            return "its signature is INVALID"
+        if self.data is False:
+            return "its data digest does not match the data"
+        if not self.chained:
+            return "it is not chained to the entry before it"
+        if self.metadata is False:
+            return "its manifest does not match the archive's metadata (gains, bounds, Ts or the key were altered)"
+        if newest and trusted_required:
+            if self.signature == "unsigned":
+                return "it is not signed (a trusted signature is required)"
+            if not self.trusted:
+                return f"it is signed by {self.signer[:16]}…, which is not a trusted key"
+            if self.metadata is None:
+                return "its signature does not cover the metadata (format version 1: metadata not signed)"
+        return None
 
 
 def verify_history(history: h5py.Group, signal_hashes: list[str], trusted: list[str]) -> list[EntryReport]:
@@ -131,7 +174,11 @@ def verify_history(history: h5py.Group, signal_hashes: list[str], trusted: list[
         attrs = {k: plain(v) for k, v in entry.attrs.items()}
         expected_prev = entry_digest(history[names[n - 1]]) if n else ""
         chained = attrs.get("prev_entry_digest") == expected_prev
-        data = attrs.get("data_digest") == data_digest(signal_hashes) if n == len(names) - 1 else None
+        newest = n == len(names) - 1
+        data = attrs.get("data_digest") == data_digest(signal_hashes) if newest else None
+        metadata = None
+        if newest and "manifest" in attrs:
+            metadata = attrs["manifest"] == manifest(history.file, signal_hashes)
         status, signer = "unsigned", str(attrs.get("signer", ""))
         if "signature" in attrs:
             try:
@@ -141,5 +188,5 @@ def verify_history(history: h5py.Group, signal_hashes: list[str], trusted: list[
             except (InvalidSignature, ValueError):
                 status = "INVALID"
         reports.append(EntryReport(n, str(attrs.get("operation", "?")), chained, data, status, signer,
-                                   status == "valid" and signer in trusted))
+                                   status == "valid" and signer in trusted, metadata))
     return reports

@@ -39,6 +39,17 @@ _DAMAGE = (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError, O
            AttributeError)
 
 
+#: Rows per pinned block: what a verified pass remembers of the data (one SHA-256 each), and the granularity at
+#: which later reads are checked against it (a divisor of both the chunk and the real-time block).
+PIN_ROWS = 64
+
+
+def _pin_digests(rows: np.ndarray) -> list[bytes]:
+    """SHA-256 of each PIN_ROWS-row block of ``rows`` (the last one may be shorter)."""
+    return [hashlib.sha256(np.ascontiguousarray(rows[i : i + PIN_ROWS])).digest()
+            for i in range(0, len(rows), PIN_ROWS)]
+
+
 class Archive:
     """An open archive: metadata parsed and checked, ciphertexts read on demand in chunks.
 
@@ -53,6 +64,10 @@ class Archive:
         self.session: dict[str, Any] = {}
         self.signals: dict[str, SignalSpec] = {}
         self.history: list[dict[str, Any]] = []
+        #: After a verified pass over the content: SHA-256 of each signal's data (in signal order), and of each
+        #: PIN_ROWS-row block of it, so that later reads can be checked against what was verified.
+        self.data_hashes: list[str] | None = None
+        self._pins: dict[str, list[bytes]] = {}
 
     def close(self) -> None:
         self._f.close()
@@ -171,22 +186,53 @@ class Archive:
         with self._guard("content"):
             yield from self._stream(chunk_rows, check_members, raw)
 
+    @property
+    def pinned(self) -> bool:
+        """Whether the content was verified in full and every later read is checked against it."""
+        return bool(self._pins)
+
+    def stream_verified(self, chunk_rows: int = CHUNK_ROWS) -> Iterator[tuple[int, Rows]]:
+        """The blocks of an archive opened with its content verified (:func:`open_archive`), each checked against
+        the verified bytes before it is yielded: a row is used only after it was verified, even if the file is
+        changed while it is read. Membership was checked in the verifying pass, so it is not checked again."""
+        if not self.pinned:
+            raise ValueError("stream_verified needs an archive opened with content=True")
+        if chunk_rows % PIN_ROWS:
+            raise ValueError(f"blocks of {chunk_rows} rows are not whole pinned blocks of {PIN_ROWS}")
+        with self._guard("content"):
+            datasets = {name: self._f[f"signals/{name}/ciphertext"] for name in self.signals}
+            for start in range(0, self.steps, chunk_rows):
+                block: Rows = {}
+                for name, ds in datasets.items():
+                    rows = self._read(ds, start, start + chunk_rows, name)
+                    expected = self._pins[name][start // PIN_ROWS : (start + len(rows) + PIN_ROWS - 1) // PIN_ROWS]
+                    if _pin_digests(rows) != expected:
+                        self._fail("content", f"/signals/{name} changed near step {start} after it was verified",
+                                   "make sure nothing writes the archive while it is read")
+                    block[name] = from_rows(rows)
+                yield start, block
+
     def _stream(self, chunk_rows: int, check_members: bool, raw: bool) -> Iterator[tuple[int, Rows]]:
         """All signals in lockstep, (first step, {signal: (c1, c2)}) per block, verified as they are read;
         with ``raw`` the blocks are the packed uint8 rows (and membership is not checked).
 
         fletcher32 is verified by HDF5 on every read, subgroup membership per block (``check_members``), and
         the content digest once the last block has been read: a consumer that writes its output atomically
-        (scale) therefore never publishes anything derived from a damaged archive.
+        (scale) therefore never publishes anything derived from a damaged archive. A full checked pass (the one
+        :meth:`verify` makes) also pins the data for :meth:`stream_verified`.
         """
         group = self.public_key.group
         hashers = {name: hashlib.sha256() for name in self.signals}
+        pins: dict[str, list[bytes]] = {name: [] for name in self.signals}
+        pinning = check_members and not raw and chunk_rows % PIN_ROWS == 0
         datasets = {name: self._f[f"signals/{name}/ciphertext"] for name in self.signals}
         for start in range(0, self.steps, chunk_rows):
             block: Rows = {}
             for name, ds in datasets.items():
                 rows = self._read(ds, start, start + chunk_rows, name)
                 hashers[name].update(np.ascontiguousarray(rows))
+                if pinning:
+                    pins[name].extend(_pin_digests(rows))
                 if raw:
                     block[name] = rows
                     continue
@@ -209,6 +255,9 @@ class Archive:
             self._fail("content digest", "the content digest does not match (the file was altered)",
                        "restore it from a copy")
         self._pass("content digest", f"sha256 {actual[:16]}…")
+        self.data_hashes = [hashers[name].hexdigest() for name in self.signals]
+        if pinning:
+            self._pins = pins
 
     def _read(self, ds: h5py.Dataset, start: int, stop: int, name: str) -> np.ndarray:
         try:
@@ -262,18 +311,20 @@ class Archive:
     def provenance(self, trusted: list[str]) -> list[EntryReport]:
         """The edit history's chain and signatures (provenance.verify_history); reads the data once."""
         with self._guard("history"):
-            hashes = [rows_digest(self._blocks(name)) for name in self.signals]
+            hashes = self.data_hashes or [rows_digest(self._blocks(name)) for name in self.signals]
             return verify_history(self._f["history"], hashes, trusted)
 
-    def history_failure(self, entries: list[EntryReport]) -> ArchiveError | None:
-        """The first break in the verified history ``entries`` as the error to report, or None if it is intact."""
+    def history_failure(self, entries: list[EntryReport], trusted_required: bool = False) -> ArchiveError | None:
+        """The first break in the verified history ``entries`` as the error to report, or None if it is intact;
+        with ``trusted_required``, also the newest entry's lack of a valid trusted signature over the manifest."""
         for e in entries:
-            what = ("its signature is INVALID" if e.signature == "INVALID" else
-                    "its data digest does not match the data" if e.data is False else
-                    "it is not chained to the entry before it" if not e.chained else None)
+            what = e.failure(e is entries[-1], trusted_required)
             if what is not None:
-                return ArchiveError(f"{self.path}: history entry {e.index} ({e.operation}): {what} (the archive "
-                                    "was altered after that edit)", "restore it from a copy")
+                return ArchiveError(f"{self.path}: history entry {e.index} ({e.operation}): {what}",
+                                    "restore the archive from a copy, or trust the key that signed it"
+                                    if trusted_required else "restore the archive from a copy")
+        if trusted_required and not entries:
+            return ArchiveError(f"{self.path}: the archive has no history entry to verify", "restore it from a copy")
         return None
 
     def headroom_after_controller(self, spec: SignalSpec) -> float:

@@ -1,4 +1,4 @@
-"""Regenerate tests/data/reference-v1.h5: a 1-second free-motion archive of format version 1.
+"""Write tests/data/reference-vN.h5 for this encmc's format version N: a 1-second free-motion archive.
 
 Run once per format version (python tests/data/make_reference_archive.py) and commit the result. The secret key
 is generated in memory and discarded: the archive carries only the public key, as every archive does.
@@ -9,11 +9,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from encmc_cli.crypto.secret import generate
+from encmc_cli.memory.format import VERSION
 from encmc_cli.loops.recording import record_session
 from encmc_cli.sim.scenarios import get_scenario
 
 HERE = Path(__file__).resolve().parent
-TARGET = HERE / "reference-v1.h5"
+TARGET = HERE / f"reference-v{VERSION}.h5"
 
 if __name__ == "__main__":
     key = generate(128)

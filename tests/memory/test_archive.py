@@ -20,7 +20,8 @@ from encmc_cli.roles.plant import decrypt_signals
 from encmc_cli.loops.recording import record_session
 from encmc_cli.sim.scenarios import get_scenario
 
-REFERENCE = Path(__file__).resolve().parents[1] / "data" / "reference-v1.h5"
+DATA = Path(__file__).resolve().parents[1] / "data"
+REFERENCE = DATA / "reference-v1.h5"
 SHORT = get_scenario("contact").override({"duration": 1.0})
 
 
@@ -87,9 +88,13 @@ def test_archive_holds_no_secret_no_randomness_no_plaintext(recorded, sk128) -> 
         assert np.float64(value).tobytes() not in raw
 
 
-def test_reference_archive_of_version_1_still_reads() -> None:
-    with reader.open_archive(REFERENCE) as archive:
-        assert archive._f.attrs["format_version"] == 1
+@pytest.mark.parametrize("version", [1, 2])
+def test_reference_archive_of_every_version_still_reads(version: int) -> None:
+    with reader.open_archive(DATA / f"reference-v{version}.h5") as archive:
+        assert archive.format_version == version
+        entries = archive.provenance([])
+        assert all(e.failure(e is entries[-1], False) is None for e in entries)
+        assert entries[-1].metadata is (None if version == 1 else True)  # version 1: "metadata not signed"
         assert archive.steps == 50 and archive.public_key.group.bits == 128
         assert [s.name for s in archive.signals.values()] == ["theta", "tau_ext"]
         blocks = list(archive.chunks("theta"))
@@ -133,7 +138,7 @@ def test_flipped_ciphertext_byte_fails_the_checksum(copy: Path) -> None:
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda f: f.attrs.__setitem__("format_version", 2), "version 2 is newer"),
+        (lambda f: f.attrs.__setitem__("format_version", 3), "version 3 is newer"),
         (lambda f: f.attrs.__setitem__("format", "other"), "not an encmc motion archive"),
         (lambda f: f.attrs.__setitem__("complete", False), "incomplete"),
         (lambda f: f.__delitem__("signals/theta/ciphertext"), "dataset /signals/theta/ciphertext is missing"),

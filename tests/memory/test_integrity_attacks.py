@@ -1,0 +1,162 @@
+"""Attacks on the memory's integrity by someone who can write to an archive (and knows its public key).
+
+Each passed encmc 0.1's checks (or ran the follower first and complained afterwards); each must now be refused,
+with one line naming the entry and why, before any row is used.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_encmc
+
+import encmc_cli as encmc
+from encmc_cli.errors import ArchiveError
+from encmc_cli.memory import format as fmt
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("lab")
+    for args in (["keygen", "--bits", "128", "--out", "k"], ["signkey", "--out", "alice"],
+                 ["signkey", "--out", "mallory"],
+                 ["record", "--key", "k.key", "--duration", "0.6", "--seed", "4", "--out", "rec.h5",
+                  "--sign-key", "alice.sign"]):
+        proc = run_encmc(*args, cwd=root)
+        assert proc.returncode == 0, proc.stderr
+    return root
+
+
+def _copy(lab: Path, tmp_path: Path, name: str = "rec.h5") -> Path:
+    target = tmp_path / name
+    shutil.copy(lab / "rec.h5", target)
+    for key in ("k.key", "k.pub", "alice.sign.pub", "mallory.sign", "mallory.sign.pub"):
+        shutil.copy(lab / key, tmp_path / key)
+    (tmp_path / "k.key").chmod(0o600)
+    return target
+
+
+def _forge(path: Path, edit) -> None:
+    """The attacker's edit, and the unkeyed content digest recomputed, as anyone can."""
+    with h5py.File(path, "r+") as f:
+        edit(f)
+        f.attrs["content_digest"] = fmt.content_digest(f)
+
+
+def _trusted(path: Path, *extra: str):
+    return run_encmc("inspect", path.name, "--verify", "--trust", "alice.sign.pub", *extra, cwd=path.parent)
+
+
+def test_the_honest_archive_passes_with_trust(lab: Path, tmp_path: Path) -> None:
+    path = _copy(lab, tmp_path)
+    proc = _trusted(path, "--json")
+    assert proc.returncode == 0, proc.stderr
+    (entry,) = json.loads(proc.stdout)["provenance"]
+    assert entry["trusted"] and entry["metadata"] is True and entry["signature"] == "valid"
+
+
+def test_a_stripped_signature_fails_trust(lab: Path, tmp_path: Path) -> None:
+    path = _copy(lab, tmp_path)
+
+    def strip(f: h5py.File) -> None:
+        for name in ("signature", "signer"):
+            del f["history/0000"].attrs[name]
+
+    _forge(path, strip)
+    assert_one_line_error(_trusted(path), "history entry 0 (record)", "not signed")
+    assert run_encmc("inspect", path.name, "--verify", cwd=tmp_path).returncode == 0  # unsigned, but intact
+
+
+def test_an_appended_unsigned_edit_fails_trust(lab: Path, tmp_path: Path) -> None:
+    path = _copy(lab, tmp_path)
+    assert run_encmc("scale", path.name, "--alpha", "3", "--in-place", cwd=tmp_path).returncode == 0
+    assert_one_line_error(_trusted(path), "history entry 1 (scale)", "not signed")
+
+
+def test_an_edit_signed_by_the_attackers_own_key_fails_trust(lab: Path, tmp_path: Path) -> None:
+    path = _copy(lab, tmp_path)
+    proc = run_encmc("scale", path.name, "--alpha", "3", "--in-place", "--sign-key", "mallory.sign", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert_one_line_error(_trusted(path), "history entry 1 (scale)", "not a trusted key")
+
+
+@pytest.mark.parametrize("edit, attack", [
+    (lambda f: f["signals/theta"].attrs.__setitem__("gain", f["signals/theta"].attrs["gain"] / 3), "gain / 3"),
+    (lambda f: fmt.set_attr(f["session"], "scenario", "contact"), "scenario"),
+    (lambda f: f["session"].attrs.__setitem__("Ts", 0.01), "Ts"),
+    (lambda f: f["signals/tau_ext"].attrs.__setitem__("bound", 200.0), "bound"),
+], ids=["gain", "scenario", "Ts", "bound"])
+def test_metadata_that_decoding_uses_is_covered_by_the_signature(lab: Path, tmp_path: Path, edit, attack) -> None:
+    """Dividing θ's gain by 3 (export and replay would then give 3θ) passed '--verify --trust' in encmc 0.1."""
+    path = _copy(lab, tmp_path)
+    _forge(path, edit)
+    assert_one_line_error(_trusted(path), "history entry 0", "manifest does not match")
+    assert_one_line_error(run_encmc("inspect", path.name, "--verify", cwd=tmp_path), "manifest does not match")
+
+
+@pytest.mark.parametrize("command", [
+    ["replay", "rec.h5", "--key", "k.key", "--trust", "alice.sign.pub", "--out", "out.csv"],
+    ["export", "rec.h5", "--key", "k.key", "--trust", "alice.sign.pub", "--out", "out.csv"],
+    ["scale", "rec.h5", "--alpha", "2", "--trust", "alice.sign.pub", "--out", "out.h5"],
+], ids=["replay", "export", "scale"])
+def test_commands_with_trust_refuse_before_any_work(lab: Path, tmp_path: Path, command: list[str]) -> None:
+    path = _copy(lab, tmp_path)
+    assert run_encmc(*command, cwd=tmp_path).returncode == 0  # the honest archive passes
+    for out in tmp_path.glob("out.*"):
+        out.unlink()
+    _forge(path, lambda f: f["signals/theta"].attrs.__setitem__("gain", f["signals/theta"].attrs["gain"] / 3))
+    before = path.read_bytes()
+    assert_one_line_error(run_encmc(*command, cwd=tmp_path), "manifest does not match")
+    assert not list(tmp_path.glob("out.*")) and path.read_bytes() == before
+    unsigned = _copy(lab, tmp_path, "other.h5")
+    _forge(unsigned, lambda f: [f["history/0000"].attrs.__delitem__(n) for n in ("signature", "signer")])
+    shutil.copy(unsigned, path)
+    assert_one_line_error(run_encmc(*command, cwd=tmp_path), "not signed")
+
+
+def test_replay_verifies_the_content_before_the_first_step(lab: Path, tmp_path: Path) -> None:
+    """An archive multiplied by Enc(2) with a stale digest: encmc 0.1 ran its steps before the digest failed."""
+    path = _copy(lab, tmp_path)
+    key = encmc.load_key(tmp_path / "k.key")
+    doubled = encmc.scale(path, alpha=2, out=tmp_path / "doubled.h5")
+    with h5py.File(doubled.archive, "r+") as f, h5py.File(path) as g:
+        f.attrs["content_digest"] = g.attrs["content_digest"]  # stale: the original's
+    steps = []
+    with pytest.raises(ArchiveError, match="content digest does not match"):
+        encmc.replay(doubled.archive, key, on_step=lambda done, total: steps.append(done))
+    assert steps == []
+
+
+def test_rows_read_in_the_loop_are_checked_against_the_verified_pass(lab: Path, tmp_path: Path) -> None:
+    """The loop reads rows again after the verifying pass; each block must match what was verified (here the
+    remembered digest of one block is made to differ, as a file changed between the passes would)."""
+    from encmc_cli.loops.loading import loading_steps
+    from encmc_cli.memory.reader import open_archive
+
+    path = _copy(lab, tmp_path)
+    key = encmc.load_key(tmp_path / "k.key")
+    scenario = encmc.build_scenario("free", duration=0.6)
+    with open_archive(path) as archive:  # verified in full: pinned
+        assert archive.pinned
+        assert len(list(loading_steps(scenario, key, archive))) == 30  # the honest bytes pass
+        archive._pins["theta"][0] = bytes(32)
+        used = []
+        with pytest.raises(ArchiveError, match="changed near step 0 after it was verified"):
+            for k, *_ in loading_steps(scenario, key, archive):
+                used.append(k)
+        assert used == []
+
+
+def test_version_1_archives_read_and_say_their_metadata_is_not_signed() -> None:
+    reference = Path(__file__).resolve().parents[1] / "data" / "reference-v1.h5"
+    proc = run_encmc("inspect", str(reference), "--verify")
+    assert proc.returncode == 0, proc.stderr
+    assert "metadata not signed" in proc.stdout
+    report = json.loads(run_encmc("inspect", str(reference), "--verify", "--json").stdout)
+    assert report["provenance"][-1]["metadata"] is None
+    assert np.isfinite(report["signals"][0]["gain"])
