@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from encmc_cli.loops.trace import Trace
 
@@ -50,16 +50,26 @@ class Result:
 
 
 @dataclass
-class Recording(Result):
-    """A saving run written to an archive; ``plot()`` gives panels (a)-(d)."""
+class _LoopResult(Result):
+    """A loop's result: its panels are the trace's signals ``SIGNALS`` drawn by ``plots.PANELS``, next to the
+    stored ciphertexts."""
+
+    PANELS: ClassVar[str] = ""
+    SIGNALS: ClassVar[tuple[str, ...]] = ()
 
     def panels(self) -> list[Panel]:
         from encmc_cli import plots
 
-        tr = self.trace
         enc_theta, enc_tau, p = self._stored_c2()
-        return plots.saving_panels(tr["t"], tr["theta_l"], tr["theta_f"], tr["tau_hat_l"], tr["tau_hat_f"],
-                                   enc_theta, enc_tau, p)
+        return getattr(plots, self.PANELS)(*(self.trace[name] for name in self.SIGNALS), enc_theta, enc_tau, p)
+
+
+@dataclass
+class Recording(_LoopResult):
+    """A saving run written to an archive; ``plot()`` gives panels (a)-(d)."""
+
+    PANELS: ClassVar[str] = "saving_panels"
+    SIGNALS: ClassVar[tuple[str, ...]] = ("t", "theta_l", "theta_f", "tau_hat_l", "tau_hat_f")
 
 
 @dataclass
@@ -74,16 +84,11 @@ class Scaling(Result):
 
 
 @dataclass
-class Replay(Result):
+class Replay(_LoopResult):
     """A loading run driven by an archive; ``plot()`` gives panels (e)-(h)."""
 
-    def panels(self) -> list[Panel]:
-        from encmc_cli import plots
-
-        tr = self.trace
-        enc_theta, enc_tau, p = self._stored_c2()
-        return plots.loading_panels(tr["t"], tr["theta_f"], tr["target_theta"], tr["tau_hat_f"], tr["target_tau"],
-                                    enc_theta, enc_tau, p)
+    PANELS: ClassVar[str] = "loading_panels"
+    SIGNALS: ClassVar[tuple[str, ...]] = ("t", "theta_f", "target_theta", "tau_hat_f", "target_tau")
 
 
 __all__ = ["Recording", "Replay", "Result", "Scaling"]
