@@ -367,6 +367,9 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
         raise EncmcError("give exactly one of --out FILE and --in-place", "e.g. --out scaled.h5")
     target = source if in_place else Path(out)
     signer = _signer(sign_key)
+    if signer is not None and not trust:
+        warnings.warn("--sign-key without --trust: the edit is signed, but the source it was made from was not "
+                      "verified against a trusted key", EncmcWarning, stacklevel=2)
     if not in_place:
         if target.resolve() == source.resolve():
             raise EncmcError("--out names the source archive", "use --in-place to replace it")
@@ -483,6 +486,7 @@ def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] = ())
     (True, 'record')
     """
     trusted = [load_trusted(Path(path)) for path in trust]
+    verify = verify or bool(trusted)  # a trusted key is only asked for to be checked
     opened, checks, failure = inspect_archive(archive)
     if opened is None:
         return {"path": None, "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in checks]}, failure

@@ -39,6 +39,7 @@ class Parameter:
     low_open: bool = False  # the range excludes ``low`` (a value must be greater than it)
     choices: tuple[str, ...] = ()
     optional: bool = False  # None is a valid value (e.g. "no block")
+    multiple_of: int = 1  # an int must be a multiple of this
 
     def range_text(self) -> str:
         """The valid values as a person reads them, e.g. "(0, 1000]" or "sines | press"."""
@@ -94,6 +95,8 @@ class Parameter:
             raise self._refuse(value, "is out of range")
         if self.high is not None and value > self.high:
             raise self._refuse(value, "is out of range")
+        if self.kind is int and value % self.multiple_of:
+            raise self._refuse(value, f"is not a multiple of {self.multiple_of}")
         return value
 
     def describe(self) -> dict[str, Any]:
@@ -175,10 +178,12 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
 #: encmc's own tunables: how it runs, never what it computes.
 TUNABLES: tuple[Parameter, ...] = (
     Parameter("memory.chunk_rows", int, 1024, "rows", "archive rows per HDF5 chunk, and per block read or "
-              "written", 1, 1 << 20),
+              "written (a multiple of the 64-row blocks a verified archive is pinned by)", 64, 1 << 20,
+              multiple_of=64),
     Parameter("loops.pool", int, 64, "triples", "encryption randomness kept ready per plant side", 0, 1 << 20),
     Parameter("loops.realtime_block_rows", int, 64, "rows", "archive rows read at a time by a real-time replay "
-              "(64 rows take ~4 ms at 2048 bits: between two periods)", 1, 1 << 20),
+              "(64 rows take ~4 ms at 2048 bits: between two periods; a multiple of the pinned blocks)", 64, 1 << 20,
+              multiple_of=64),
     Parameter("loops.realtime_worker_below", float, 0.010, "s", "below this period a real-time loop keeps the "
               "randomness worker; above, idle time prepares the randomness", 0.0, 10.0),
     Parameter("loops.realtime_spin", float, 0.002, "s", "the last moment before a release is spun, not slept",

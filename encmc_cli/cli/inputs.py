@@ -11,6 +11,7 @@ from typing import Optional
 import typer
 
 from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.safefiles import read_checked
 
 PASSPHRASE_ENV = "ENCMC_PASSPHRASE_FILE"
 PASSPHRASE_HELP = f"File holding the key's passphrase [default: ${PASSPHRASE_ENV}, else a prompt]."
@@ -31,11 +32,10 @@ def passphrase(file: Optional[Path], confirm: bool = False) -> Callable[[], byte
 
     def read() -> bytes:
         source = file or (Path(os.environ[PASSPHRASE_ENV]) if os.environ.get(PASSPHRASE_ENV) else None)
-        if source is not None:
-            try:
-                return source.read_bytes().rstrip(b"\r\n")
-            except OSError as exc:
-                raise EncmcError(f"cannot read the passphrase file {source}: {exc.strerror}", "check the path")
+        if source is not None:  # a regular file (a FIFO would block), read as key files are
+            if not source.exists():
+                raise EncmcError(f"cannot read the passphrase file {source}: it does not exist", "check the path")
+            return read_checked(source, "passphrase file", False, EncmcError).rstrip(b"\r\n")
         if not sys.stdin.isatty():
             raise EncmcError("a passphrase is needed and there is no terminal to ask on",
                              f"give --passphrase-file FILE or set {PASSPHRASE_ENV}")

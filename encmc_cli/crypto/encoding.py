@@ -64,10 +64,27 @@ def encode(values: np.ndarray, gain: np.ndarray, group: Group) -> list[mpz]:
     return out
 
 
-def decode(elements: Iterable[mpz], gain: np.ndarray, group: Group, shape: tuple[int, ...]) -> np.ndarray:
-    """Eq. (2): elements of Z_p back to reals, each divided by its own gain (``gain`` broadcasts to ``shape``)."""
+def decode(elements: Iterable[mpz], gain: np.ndarray, group: Group, shape: tuple[int, ...],
+           magnitude_bits: np.ndarray | float | None = None) -> np.ndarray:
+    """Eq. (2): elements of Z_p back to reals, each divided by its own gain (``gain`` broadcasts to ``shape``).
+
+    With ``magnitude_bits`` (log2 of the bound on |k|), a larger |k| is refused: it can only come from an
+    altered ciphertext, and it could not be converted to a float anyway."""
     p, q = group.p, group.q
-    k = np.array([float(m) if m <= q else float(m - p) for m in elements], dtype=float).reshape(shape)
+    centred = [m if m <= q else m - p for m in elements]
+    if magnitude_bits is not None and centred:
+        bits = float(np.max(magnitude_bits))
+        if not (math.isfinite(bits) and 0 <= bits < group.log2_q):
+            raise PlaintextOverflowError("the ciphertexts' magnitude bound is invalid", "the data is corrupt")
+        limit = 1 << math.ceil(bits)
+        if any(abs(k) > limit for k in centred):
+            raise PlaintextOverflowError("a decrypted value is beyond its declared magnitude bound",
+                                         "the ciphertexts were altered")
+    try:
+        k = np.array([float(m) for m in centred], dtype=float).reshape(shape)
+    except OverflowError:
+        raise PlaintextOverflowError("a decrypted value is too large to be a signal", "the ciphertexts were altered") \
+            from None
     gain = np.asarray(gain, dtype=float)
     if gain.shape != shape:
         gain = np.broadcast_to(gain, shape)  # refuses a gain that does not fit the shape

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import stat
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ from encmc_cli.crypto import keyseal
 from encmc_cli.crypto.public import PublicKey, hex_field, public_fields, public_key_from_fields
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import EncmcError, KeyFileError
+from encmc_cli.safefiles import read_checked
 
 KEY_FORMAT = "encmc-key"
 KEY_VERSION = 1
@@ -73,50 +73,9 @@ def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = F
     return pub_path, key_path
 
 
-#: A key file is a few kilobytes; anything larger is not one (and is not read into memory).
-MAX_KEY_FILE_BYTES = 1 << 20
-
-
-def _refuse_unsafe(path: Path, st: os.stat_result, private: bool) -> None:
-    """A key file must be a regular file; a secret one, owned by this user and readable by nobody else (as
-    OpenSSH treats private keys)."""
-    if not stat.S_ISREG(st.st_mode):
-        raise KeyFileError(f"cannot read key file {path}: not a regular file", "pass the .key file")
-    if not private:
-        return
-    if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
-        raise KeyFileError(f"{path} is owned by another user (uid {st.st_uid}): a secret key must be yours",
-                           "copy it to a file of your own with mode 0600")
-    if st.st_mode & 0o077:
-        raise KeyFileError(f"{path} is readable by others (mode {stat.S_IMODE(st.st_mode):04o}): a secret key must be "
-                           "private", f"run: chmod 600 {path}")
-
-
 def _read_key_file(path: Path, private: bool) -> str:
-    """The file's text, after its type (and, for a secret key, its owner and mode) were checked, before a single
-    byte is read: a FIFO or a device is refused, not opened for reading; the checks are repeated on the open
-    file so that a swap between check and open is caught."""
-    try:
-        before = os.stat(path)
-    except FileNotFoundError:
-        raise KeyFileError(f"key file {path} does not exist", "check the path or run 'encmc keygen'") from None
-    except OSError as exc:
-        raise KeyFileError(f"cannot read key file {path}: {exc.strerror}", "check the path") from None
-    _refuse_unsafe(path, before, private)
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_NONBLOCK", 0))
-    except OSError as exc:
-        raise KeyFileError(f"cannot read key file {path}: {exc.strerror}", "check the path and its permissions") \
-            from None
-    with os.fdopen(fd, "rb") as f:
-        now = os.fstat(f.fileno())
-        if (now.st_dev, now.st_ino) != (before.st_dev, before.st_ino):
-            raise KeyFileError(f"key file {path} changed while it was being opened", "run the command again")
-        _refuse_unsafe(path, now, private)
-        if now.st_size > MAX_KEY_FILE_BYTES:
-            raise KeyFileError(f"{path} is too large to be a key file ({now.st_size} bytes)",
-                               "pass a file written by 'encmc keygen'")
-        raw = f.read(MAX_KEY_FILE_BYTES + 1)
+    """The key file's text, its type (and, for a secret key, owner and mode) checked before a byte is read."""
+    raw = read_checked(path, "key file", private, KeyFileError, "run 'encmc keygen'")
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError:

@@ -87,10 +87,18 @@ class PublicKey:
             digest.update(len(raw).to_bytes(4, "big") + raw)
         return digest.hexdigest()
 
+    @property
+    def randomness_bits(self) -> int:
+        """Length of the encryption randomness r: the key's exponent length, but never below what
+        :func:`short_exponent_bits` asks for today (a 0.1 key file, or an archive that claims a shorter length,
+        does not shorten r)."""
+        return max(self.exponent_bits, short_exponent_bits(self.group))
+
     def random_exponent(self) -> mpz:
-        """Fresh encryption randomness r, uniform in [1, 2^exponent_bits) (or [1, q) for full-length exponents),
-        with no forced bit."""
-        limit = int(self.group.q) if self.exponent_bits >= self.group.q.bit_length() else 1 << self.exponent_bits
+        """Fresh encryption randomness r, uniform in [1, 2^randomness_bits) (or [1, q) for full-length
+        exponents), with no forced bit."""
+        bits = self.randomness_bits
+        limit = int(self.group.q) if bits >= self.group.q.bit_length() else 1 << bits
         return mpz(secrets.randbelow(limit - 1) + 1)
 
     def encrypt_elements(self, elements: list[mpz]) -> tuple[list[mpz], list[mpz]]:

@@ -16,7 +16,7 @@ import gmpy2
 import numpy as np
 from gmpy2 import mpz
 
-from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.elgamal import CipherArray, check_ciphertexts
 from encmc_cli.crypto.encoding import RowSums, decode
 from encmc_cli.crypto.fast.tables import batch_invert
 from encmc_cli.crypto.groups import fresh_group, named_group
@@ -85,16 +85,18 @@ def require_secret(sk: object) -> SecretKey:
 
 
 def _elements(sk: SecretKey, ct: CipherArray) -> list:
-    """Dec of every element of ``ct`` (not yet decoded), after checking the key fits."""
+    """Dec of every element of ``ct`` (not yet decoded), after checking the key fits and that every ciphertext
+    is one of G: a non-member is never raised to s (its Dec would depend on s's parity)."""
     key = require_secret(sk)
     if ct.group.p != key.public.group.p:
         raise CiphertextError("the ciphertexts belong to another key's group", "use the matching secret key")
+    check_ciphertexts(key.public.group, ct.c1, ct.c2)
     return key.decrypt_elements(ct.c1, ct.c2)
 
 
 def decrypt(sk: SecretKey, ct: CipherArray) -> np.ndarray:
     """Dec then decode (eq. (2)), each element with its own gain; returns floats of ``ct.shape``."""
-    return decode(_elements(sk, ct), ct.gain, ct.group, ct.shape)
+    return decode(_elements(sk, ct), ct.gain, sk.public.group, ct.shape, ct.magnitude_bits)
 
 
 def dec_plus(sk: SecretKey, products: CipherArray) -> np.ndarray:

@@ -31,6 +31,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from encmc_cli.atomic import atomic_output
 from encmc_cli.errors import EncmcError
 from encmc_cli.memory.format import attrs_json, plain, set_attr
+from encmc_cli.safefiles import read_checked
 
 Signer = Callable[[bytes], tuple[str, str]]  # message -> (signer public key hex, signature hex)
 _UNSIGNED = ("signature",)
@@ -105,10 +106,10 @@ def generate_signing_key(prefix: Path, force: bool) -> tuple[Path, Path]:
 
 
 def load_signer(path: Path) -> Signer:
+    """An Ed25519 signing key file (PREFIX.sign): a regular file of this user's, mode 0600, checked before read."""
+    raw = read_checked(Path(path), "signing key", True, EncmcError, "create one with 'encmc signkey'")
     try:
-        private = serialization.load_pem_private_key(path.read_bytes(), password=None)
-    except FileNotFoundError:
-        raise EncmcError(f"signing key {path} does not exist", "create one with 'encmc signkey'") from None
+        private = serialization.load_pem_private_key(raw, password=None)
     except (ValueError, TypeError, OSError):
         raise EncmcError(f"{path} is not an Ed25519 signing key", "create one with 'encmc signkey'") from None
     if not isinstance(private, Ed25519PrivateKey):
@@ -120,11 +121,10 @@ def load_signer(path: Path) -> Signer:
 
 def load_trusted(path: Path) -> str:
     """A trusted signer: the hex public key written by 'encmc signkey' (PREFIX.sign.pub)."""
+    raw = read_checked(Path(path), "trusted key", False, EncmcError, "give a PREFIX.sign.pub file")
     try:
-        text = path.read_text().strip()
+        text = raw.decode("utf-8").strip()
         Ed25519PublicKey.from_public_bytes(bytes.fromhex(text))
-    except FileNotFoundError:
-        raise EncmcError(f"trusted key {path} does not exist", "give a PREFIX.sign.pub file") from None
     except (ValueError, OSError, UnicodeDecodeError):
         raise EncmcError(f"{path} is not an Ed25519 public key", "give a PREFIX.sign.pub file") from None
     return text

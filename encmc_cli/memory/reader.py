@@ -21,6 +21,7 @@ import numpy as np
 from gmpy2 import mpz
 
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
+from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.public import PublicKey, public_key_from_fields
 from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, Check, Rows, SignalSpec, content_digest,
@@ -164,6 +165,18 @@ class Archive:
             self._fail("public key", exc.what.replace(f"{self.path} /key: ", ""), exc.fix)
         self._pass("public key", f"{self.public_key.group.name}, {self.public_key.group.bits} bits, "
                                  f"fingerprint {self.public_key.fingerprint[:16]}…")
+        log2_q = self.public_key.group.log2_q
+        phi_bits = self.session.get("phi_magnitude_bits", 0.0)
+        for spec in self.signals.values():
+            # the overflow checks and the decoder's refusals rest on these: a bound below what the gain and the
+            # declared physical bound imply, or beyond the plaintext space, is not a bound
+            least = float(integer_bound_bits(np.float64(spec.gain), np.float64(spec.bound)))
+            bits = spec.magnitude_bits
+            if not (isinstance(bits, (int, float)) and math.isfinite(bits) and least - 1e-9 <= bits < log2_q):
+                self._fail("structure", f"/signals/{spec.name}: magnitude_bits {bits!r} is not a valid bound for its "
+                           "gain and bound", "the file is damaged")
+        if not (isinstance(phi_bits, (int, float)) and math.isfinite(phi_bits) and 0 <= phi_bits < log2_q):
+            self._fail("structure", f"/session: phi_magnitude_bits {phi_bits!r} is invalid", "the file is damaged")
 
     def _check_datasets(self) -> None:
         w = width(self.public_key)
@@ -191,10 +204,11 @@ class Archive:
         """Whether the content was verified in full and every later read is checked against it."""
         return bool(self._pins)
 
-    def stream_verified(self, chunk_rows: int = CHUNK_ROWS) -> Iterator[tuple[int, Rows]]:
+    def stream_verified(self, chunk_rows: int = CHUNK_ROWS, raw: bool = False) -> Iterator[tuple[int, Rows]]:
         """The blocks of an archive opened with its content verified (:func:`open_archive`), each checked against
         the verified bytes before it is yielded: a row is used only after it was verified, even if the file is
-        changed while it is read. Membership was checked in the verifying pass, so it is not checked again."""
+        changed while it is read. Membership was checked in the verifying pass, so it is not checked again.
+        With ``raw`` the blocks are the packed uint8 rows."""
         if not self.pinned:
             raise ValueError("stream_verified needs an archive opened with content=True")
         if chunk_rows % PIN_ROWS:
@@ -209,7 +223,7 @@ class Archive:
                     if _pin_digests(rows) != expected:
                         self._fail("content", f"/signals/{name} changed near step {start} after it was verified",
                                    "make sure nothing writes the archive while it is read")
-                    block[name] = from_rows(rows)
+                    block[name] = rows if raw else from_rows(rows)
                 yield start, block
 
     def _stream(self, chunk_rows: int, check_members: bool, raw: bool) -> Iterator[tuple[int, Rows]]:
@@ -255,7 +269,8 @@ class Archive:
             self._fail("content digest", "the content digest does not match (the file was altered)",
                        "restore it from a copy")
         self._pass("content digest", f"sha256 {actual[:16]}…")
-        self.data_hashes = [hashers[name].hexdigest() for name in self.signals]
+        if check_members and not raw:  # only a checked pass speaks for the data
+            self.data_hashes = [hashers[name].hexdigest() for name in self.signals]
         if pinning:
             self._pins = pins
 

@@ -167,22 +167,30 @@ class PlantSide:
         return psi
 
     def _dec_plus_checked(self, products: CipherArray) -> np.ndarray:
-        p = products.group.p
-        if products.size and not (min(products.c1) > 0 and min(products.c2) > 0
-                                  and max(products.c1) < p and max(products.c2) < p):
+        """Dec+ with every check; whatever goes wrong with what came from outside is a SafeStop, never a crash."""
+        group = self._secret_key.public.group  # this side's own group: never the one the products claim
+        p = group.p
+        if products.group.p != p or not products.size:
+            raise SafeStop("products", "the products are not ciphertexts of this plant side's key")
+        if not (min(products.c1) > 0 and min(products.c2) > 0 and max(products.c1) < p and max(products.c2) < p):
             raise SafeStop("products", "a product's component is outside 1..p-1 (not a ciphertext)")
+        bits = float(np.max(products.magnitude_bits))
+        gains = products.gain
+        if not (0 <= bits < group.log2_q) or not np.all(np.isfinite(gains) & (gains > 0)):
+            raise SafeStop("products", "the products' gains or magnitude bounds are invalid")
         # the largest |row sum| that entries within their magnitude bounds can give
-        limit = (1 << math.ceil(float(np.max(products.magnitude_bits)))) * self._n_cols if products.size else 0
+        limit = (1 << math.ceil(bits)) * self._n_cols
         try:
             if self.dec_plus is not None and self.dec_plus.covers(products):
                 return self.dec_plus(products, limit)
-            if first_invalid(products.group, products.c1, products.c2) is not None:
+            if first_invalid(group, products.c1, products.c2) is not None:
                 raise CiphertextError("a product is not a ciphertext of the quadratic-residue subgroup",
                                       "the controller side's products were altered")
-            return self._row_sums(self._secret_key.decrypt_elements(products.c1, products.c2), products.gain,
-                                  products.group, limit)
+            return self._row_sums(self._secret_key.decrypt_elements(products.c1, products.c2), gains, group, limit)
         except (CiphertextError, PlaintextOverflowError) as exc:
             raise SafeStop("products", exc.what) from None
+        except (ArithmeticError, ValueError) as exc:  # e.g. a decoded sum that does not fit a float
+            raise SafeStop("products", f"the products cannot be decoded ({type(exc).__name__})") from None
 
     def decrypt_products(self, products: CipherArray) -> list[mpz]:
         """Dec of every product (elements of Z_p, not yet decoded): from the hints where the fast path has them,
@@ -238,7 +246,12 @@ def decrypt_signals(archive: Archive, secret_key: SecretKey) -> dict[str, np.nda
     own total gain, so the values are in SI units after any scaling)."""
     require_matching_key(archive, secret_key)
     out: dict[str, np.ndarray] = {"t": np.arange(archive.steps) * float(archive.session["Ts"])}
-    for name in archive.signals:
-        parts = [decrypt(secret_key, archive.cipher_array(name, c1, c2)) for _, c1, c2 in archive.chunks(name)]
-        out[name] = np.concatenate(parts) if parts else np.zeros(0)
+    parts: dict[str, list[np.ndarray]] = {name: [] for name in archive.signals}
+    # a verified archive is read pinned to what was verified; Dec (secret.decrypt) refuses non-members either way
+    blocks = archive.stream_verified() if archive.pinned else archive.stream(check_members=True)
+    for _, block in blocks:
+        for name, (c1, c2) in block.items():
+            parts[name].append(decrypt(secret_key, archive.cipher_array(name, c1, c2)))
+    for name, values in parts.items():
+        out[name] = np.concatenate(values) if values else np.zeros(0)
     return out

@@ -190,3 +190,10 @@ def test_encryption_randomness_has_no_forced_bit(sk2048) -> None:
     assert all(1 <= r < 2**sk2048.public.exponent_bits for r in draws)
     assert 120 < sum(r % 2 == 0 for r in draws) < 280
     assert max(r.bit_length() for r in draws) == sk2048.public.exponent_bits
+
+
+def test_a_short_recorded_exponent_length_does_not_shorten_the_randomness(sk2048) -> None:
+    """A 0.1 key file (224 bits), or an archive that claims fewer bits, still gets r of today's length."""
+    short = public.PublicKey(sk2048.public.group, sk2048.public.h, 224)
+    assert short.randomness_bits == 225
+    assert max(short.random_exponent().bit_length() for _ in range(200)) == 225

@@ -161,3 +161,24 @@ def test_secret_key_owned_by_another_user_is_refused(tmp_path: Path, sk128) -> N
     os.chown(key, 65534, 65534)
     with pytest.raises(KeyFileError, match="owned by another user"):
         keyfiles.load_secret_key(key)
+
+
+def test_signing_trusted_and_passphrase_files_are_read_like_key_files(tmp_path: Path) -> None:
+    """A FIFO given as a signing key, a trusted key or a passphrase file is refused, not read (it would block);
+    a signing key that others can read is refused, as a secret key is."""
+    assert run_encmc("signkey", "--out", str(tmp_path / "alice")).returncode == 0
+    assert run_encmc("keygen", "--bits", "128", "--out", str(tmp_path / "k")).returncode == 0
+    assert run_encmc("record", "--key", str(tmp_path / "k.key"), "--duration", "0.1", "--out",
+                     str(tmp_path / "a.h5")).returncode == 0
+    os.mkfifo(tmp_path / "fifo")
+    fifo = str(tmp_path / "fifo")
+    assert_one_line_error(run_encmc("scale", str(tmp_path / "a.h5"), "--alpha", "2", "--out", str(tmp_path / "b.h5"),
+                                    "--sign-key", fifo, timeout=60), "not a regular file")
+    assert_one_line_error(run_encmc("inspect", str(tmp_path / "a.h5"), "--trust", fifo, timeout=60),
+                          "not a regular file")
+    assert_one_line_error(run_encmc("keygen", "--bits", "128", "--out", str(tmp_path / "s"), "--passphrase-file",
+                                    fifo, timeout=60), "not a regular file")
+    (tmp_path / "alice.sign").chmod(0o644)
+    assert_one_line_error(run_encmc("scale", str(tmp_path / "a.h5"), "--alpha", "2", "--out", str(tmp_path / "b.h5"),
+                                    "--sign-key", str(tmp_path / "alice.sign")), "readable by others")
+    assert not (tmp_path / "b.h5").exists()

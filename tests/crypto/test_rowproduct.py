@@ -150,8 +150,8 @@ def test_scaled_archive_is_the_same_with_and_without_the_worker(tmp_path, sk128)
     pk = sk128.public
     block = elgamal.encrypt(pk, np.linspace(-1, 1, 700), 1e6, bound=3.2)
     rows = fmt.to_rows(block.c1, block.c2, fmt.width(pk))
-    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.6),
-             fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21.0)]
+    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, float(np.log2(3.2e6 + 257))),
+             fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, float(np.log2(2e6 + 257)))]
     n = 2500  # several blocks of 1024 and a short last one
     session = {"scenario": "free", "Ts": 0.02, "steps": n, "phi_magnitude_bits": 25.6, "gain_phi": 1e6}
     src = tmp_path / "src.h5"

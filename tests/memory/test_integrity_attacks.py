@@ -85,18 +85,21 @@ def test_an_edit_signed_by_the_attackers_own_key_fails_trust(lab: Path, tmp_path
     assert_one_line_error(_trusted(path), "history entry 1 (scale)", "not a trusted key")
 
 
-@pytest.mark.parametrize("edit, attack", [
-    (lambda f: f["signals/theta"].attrs.__setitem__("gain", f["signals/theta"].attrs["gain"] / 3), "gain / 3"),
-    (lambda f: fmt.set_attr(f["session"], "scenario", "contact"), "scenario"),
-    (lambda f: f["session"].attrs.__setitem__("Ts", 0.01), "Ts"),
-    (lambda f: f["signals/tau_ext"].attrs.__setitem__("bound", 200.0), "bound"),
-], ids=["gain", "scenario", "Ts", "bound"])
-def test_metadata_that_decoding_uses_is_covered_by_the_signature(lab: Path, tmp_path: Path, edit, attack) -> None:
+@pytest.mark.parametrize("edit, needle", [
+    (lambda f: f["signals/theta"].attrs.__setitem__("gain", f["signals/theta"].attrs["gain"] / 3),
+     "manifest does not match"),
+    (lambda f: fmt.set_attr(f["session"], "scenario", "contact"), "manifest does not match"),
+    (lambda f: f["session"].attrs.__setitem__("Ts", 0.01), "manifest does not match"),
+    (lambda f: f["signals/tau_ext"].attrs.__setitem__("bound", 1.0), "manifest does not match"),
+    # a larger bound no longer fits the stored magnitude bits: refused by the reader before the history is read
+    (lambda f: f["signals/tau_ext"].attrs.__setitem__("bound", 200.0), "is not a valid bound for its gain"),
+], ids=["gain", "scenario", "Ts", "bound", "bound-beyond-bits"])
+def test_metadata_that_decoding_uses_is_covered_by_the_signature(lab: Path, tmp_path: Path, edit, needle) -> None:
     """Dividing θ's gain by 3 (export and replay would then give 3θ) passed '--verify --trust' in encmc 0.1."""
     path = _copy(lab, tmp_path)
     _forge(path, edit)
-    assert_one_line_error(_trusted(path), "history entry 0", "manifest does not match")
-    assert_one_line_error(run_encmc("inspect", path.name, "--verify", cwd=tmp_path), "manifest does not match")
+    assert_one_line_error(_trusted(path), needle)
+    assert_one_line_error(run_encmc("inspect", path.name, "--verify", cwd=tmp_path), needle)
 
 
 @pytest.mark.parametrize("command", [
@@ -160,3 +163,35 @@ def test_version_1_archives_read_and_say_their_metadata_is_not_signed() -> None:
     report = json.loads(run_encmc("inspect", str(reference), "--verify", "--json").stdout)
     assert report["provenance"][-1]["metadata"] is None
     assert np.isfinite(report["signals"][0]["gain"])
+
+
+def test_trust_on_inspect_implies_verify(lab: Path, tmp_path: Path) -> None:
+    """`inspect --trust K` without --verify exited 0 on a tampered archive; asking for trust now verifies."""
+    path = _copy(lab, tmp_path)
+    _forge(path, lambda f: [f["history/0000"].attrs.__delitem__(n) for n in ("signature", "signer")])
+    assert_one_line_error(run_encmc("inspect", path.name, "--trust", "alice.sign.pub", cwd=tmp_path), "not signed")
+
+
+def test_signing_an_unverified_source_warns(lab: Path, tmp_path: Path) -> None:
+    path = _copy(lab, tmp_path)
+    shutil.copy(lab / "alice.sign", tmp_path / "alice.sign")
+    (tmp_path / "alice.sign").chmod(0o600)
+    proc = run_encmc("scale", path.name, "--alpha", "2", "--out", "s.h5", "--sign-key", "alice.sign", cwd=tmp_path)
+    assert proc.returncode == 0 and "warning: --sign-key without --trust" in proc.stderr
+    proc = run_encmc("scale", path.name, "--alpha", "2", "--out", "t.h5", "--sign-key", "alice.sign", "--trust",
+                     "alice.sign.pub", cwd=tmp_path)
+    assert proc.returncode == 0 and "warning" not in proc.stderr, proc.stderr
+
+
+def test_the_targets_a_replay_decrypts_are_the_verified_rows(lab: Path, tmp_path: Path) -> None:
+    """After the loop the plant side decrypts the archive to compare; those reads are pinned too."""
+    from encmc_cli.memory.reader import open_archive
+    from encmc_cli.roles.plant import decrypt_signals
+
+    path = _copy(lab, tmp_path)
+    key = encmc.load_key(tmp_path / "k.key")
+    with open_archive(path) as archive:
+        assert decrypt_signals(archive, key)["theta"].shape == (30,)
+        archive._pins["tau_ext"][0] = bytes(32)
+        with pytest.raises(ArchiveError, match="after it was verified"):
+            decrypt_signals(archive, key)

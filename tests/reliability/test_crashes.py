@@ -112,7 +112,7 @@ def lab(tmp_path_factory) -> Path:
     pk = sk.public
     block = elgamal.encrypt(pk, np.linspace(-1, 1, 1024), 1e6, bound=3.2)
     rows = fmt.to_rows(block.c1, block.c2, fmt.width(pk))
-    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.6), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21)]
+    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.7), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21)]
     n = 160 * 1024  # long enough that scaling takes about a second (128-bit: checking it stays cheap)
     writer.write_archive(root / "source.h5", pk, {"scenario": "free", "Ts": 0.02, "steps": n,
                                              "phi_magnitude_bits": 25.6, "gain_phi": 1e6}, specs, [],

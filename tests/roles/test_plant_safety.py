@@ -153,3 +153,44 @@ def test_a_decoded_current_above_the_bound_is_never_returned() -> None:
     with pytest.raises(SafeStop, match="signal 'current' = 92 exceeds its declared bound 20") as info:
         plant.receive(products)
     assert info.value.report()["signal"] == "current" and info.value.report()["bound"] == 20.0
+
+
+@pytest.mark.parametrize("field, value", [("magnitude_bits", float("nan")), ("magnitude_bits", 1e4),
+                                          ("magnitude_bits", -1.0), ("gain", 0.0), ("gain", float("inf"))])
+def test_metadata_the_controller_side_attaches_is_not_trusted(sk, field: str, value: float) -> None:
+    """The gains and magnitude bounds riding on the products are checked, never a crash (NaN made
+    ``math.ceil`` raise; a gain of 0 divided by zero)."""
+    plant, products = _plant_and_products(sk)
+    attrs = {"gain": products.gain, "magnitude_bits": products.magnitude_bits}
+    attrs[field] = np.full(products.shape, value)
+    forged = CipherArray(products.group, products.c1, products.c2, products.shape, attrs["gain"],
+                         attrs["magnitude_bits"])
+    with pytest.raises(SafeStop, match="gains or magnitude bounds are invalid"):
+        plant.receive(forged)
+
+
+def test_products_claiming_another_group_are_refused(sk128, sk2048) -> None:
+    """The plant side decrypts in its own group, never in the one the products claim."""
+    plant, products = _plant_and_products(sk128)
+    plant.dec_plus = None  # the reference path, where a forged group once chose the membership check
+    foreign = CipherArray(sk2048.public.group, products.c1, products.c2, products.shape, products.gain,
+                          products.magnitude_bits)
+    with pytest.raises(SafeStop, match="not ciphertexts of this plant side's key"):
+        plant.receive(foreign)
+
+
+def test_export_of_a_huge_plaintext_is_one_line(tmp_path: Path, sk2048) -> None:
+    """A valid ciphertext of m ~ p in an archive made export raise OverflowError (float(m)); now it is refused."""
+    encmc.save_key(sk2048, tmp_path / "k")
+    encmc.record(sk2048, scenario="free", duration=0.2, seed=1, out=tmp_path / "good.h5")
+    with reader.open_archive(tmp_path / "good.h5") as archive:
+        pk = archive.public_key
+        blocks = [{n: np.array(r) for n, r in b.items()} for _, b in archive.stream(raw=True)]
+        big = pk.encrypt_elements([gmpy2.powmod(pk.group.g, 10**9 + 7, pk.group.p)])
+        blocks[0]["theta"][3] = to_rows(big[0], big[1], width(pk))[0]
+        writer.write_archive(tmp_path / "huge.h5", pk, dict(archive.session), list(archive.signals.values()),
+                             [HistoryEntry(a) for a in archive.history], blocks)
+    proc = run_encmc("export", str(tmp_path / "huge.h5"), "--key", str(tmp_path / "k.key"), "--out",
+                     str(tmp_path / "out.csv"))
+    assert_one_line_error(proc, "beyond its declared magnitude bound")
+    assert not (tmp_path / "out.csv").exists()

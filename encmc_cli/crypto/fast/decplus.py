@@ -100,7 +100,7 @@ class HintDecPlus:
             psi = self._native_sums(products, limit)
             if psi is not None:
                 return psi
-        return self.row_sums(self.elements(products), products.gain, products.group, limit)
+        return self.row_sums(self.elements(products), products.gain, self.group, limit)
 
     def column_hints(self, column_c1: list[mpz | None]) -> list[mpz | None]:
         """c1^-s of each column's ciphertext: its hint, or the plant side's full exponentiation where there is none
@@ -124,7 +124,7 @@ class HintDecPlus:
 
         Whole-list passes and C-level gathers rather than one loop with branches: at 128 bits the interpreter,
         not the arithmetic, is most of the cost."""
-        p = products.group.p
+        p = self.group.p
         c1, c2 = products.c1, products.c2
         expected = [a * g % p for a, g in zip(c1, self.g_inv)]  # c1 of Enc(ξ_col(e)) if e is untouched
         column_c1 = [expected[e] if e >= 0 else None for e in self.first_entry]
@@ -150,7 +150,7 @@ class HintDecPlus:
     def _native_sums(self, products: CipherArray, limit: int | None) -> np.ndarray | None:
         """ψ by :class:`NativeDecPlus`: the same check, the same fallbacks, the same ψ; None where the C path does
         not cover the operands."""
-        p, q = products.group.p, products.group.q
+        p, q = self.group.p, self.group.q
         c1, c2, g_inv = products.c1, products.c2, self.g_inv
         column_c1 = [c1[e] * g_inv[e] % p if e >= 0 else None for e in self.first_entry]
         column_y = self.column_hints(column_c1)

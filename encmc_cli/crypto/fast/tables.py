@@ -113,5 +113,5 @@ def fixed_base_tables(pk: PublicKey, window: int | None = None) -> tuple[FixedBa
     """The tables for g and h of ``pk``, built once per key and window (both plant sides share them)."""
     p = pk.group.p
     window = window or default_window(pk.group.bits)
-    return (FixedBaseTable(pk.group.g, p, pk.exponent_bits, window),
-            FixedBaseTable(pk.h, p, pk.exponent_bits, window))
+    return (FixedBaseTable(pk.group.g, p, pk.randomness_bits, window),
+            FixedBaseTable(pk.h, p, pk.randomness_bits, window))
