@@ -170,7 +170,9 @@ def test_scaled_archive_is_the_same_with_and_without_the_worker(tmp_path, sk128)
         # the two runs draw different Enc(α), so compare what the ciphertexts decrypt to
         for worker in (False, True):
             c1, c2 = fmt.from_rows(stored[worker][name])
-            values = secret.decrypt(sk128, elgamal.CipherArray(pk.group, c1, c2, (n,), 1e12, 40.0))
+            # magnitude bound of the scaled rows: stored bits + α bits (|α| <= 10 at γ_α = 1e6)
+            bits = float(np.log2(3.2e6 + 257) + np.log2(10e6 + 257))
+            values = secret.decrypt(sk128, elgamal.CipherArray(pk.group, c1, c2, (n,), 1e12, bits))
             source = np.concatenate([np.linspace(-1, 1, 700)[:: 1 if name == "theta" else -1]] * 4)[:n]
             factor = 2.0 if name == "theta" else -0.5
             assert np.allclose(values, factor * source, atol=1e-4)
