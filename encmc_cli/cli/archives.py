@@ -83,8 +83,8 @@ def export(
     if as_json:
         emit_json(result)
     else:
-        out.print(f"wrote {result['path']}: {result['steps']} steps, columns "
-                  + ", ".join(f"{c} [{result['units'][c]}]" for c in result["columns"]))
+        out.print(f"wrote {result['path']}: {result['steps']} steps, columns "  # units like [s] are not markup
+                  + ", ".join(f"{c} [{result['units'][c]}]" for c in result["columns"]), markup=False)
 
 
 @app.command()

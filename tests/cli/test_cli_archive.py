@@ -76,6 +76,7 @@ def test_inspect_fails_on_a_damaged_archive(tmp_path: Path, workdir: Path) -> No
 def test_export_csv_and_npz(workdir: Path) -> None:
     proc = run_encmc("export", "c.h5", "--key", "k.key", "--out", "c.csv", cwd=workdir)
     assert proc.returncode == 0, proc.stderr
+    assert "columns t [s], theta [rad], tau_ext [N m]" in proc.stdout  # units are text, not markup
     table = np.genfromtxt(workdir / "c.csv", delimiter=",", names=True)
     assert table.dtype.names == ("t", "theta", "tau_ext") and len(table) == 300
     assert 0.45 < table["theta"].max() < 0.55  # pressed against the block at 0.5 rad
