@@ -253,7 +253,7 @@ def _figure_target(plot: PathLike | None, stem: str, force: bool) -> Path | None
     if not folder.is_dir():
         raise EncmcError(f"plot folder {folder} does not exist", "create it first")
     path = folder / f"{stem}.png"
-    check_writable(path, force)
+    check_writable(path, force, protect_keys=True)
     return path
 
 
@@ -267,8 +267,12 @@ def _write_figures(result: Result, path: Path | None, pdf: bool, force: bool) ->
 def default_archive_path(scenario_name: str) -> Path:
     """Where ``record`` writes without ``out``: ``archives/NAME-TIME.h5`` (the folder is made if needed)."""
     folder = Path("archives")
+    if folder.exists() and not folder.is_dir():
+        raise EncmcError("archives is a file, not a folder", "move it away, or give --out")
     folder.mkdir(exist_ok=True)
-    return folder / f"{scenario_name}-{time.strftime('%Y%m%d-%H%M%S')}.h5"
+    # microseconds: two records started in the same second do not collide (and the final link is exclusive)
+    now = time.time()
+    return folder / f"{scenario_name}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(now))}-{int(now % 1 * 1e6):06d}.h5"
 
 
 def record(key: KeyLike, scenario: str = "free", duration: float | None = None, seed: int | None = None,
@@ -321,7 +325,7 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     options = _loop_options(sparse, separate_plants, realtime, chosen.Ts)
     signer = _signer(sign_key)
     target = Path(out) if out is not None else default_archive_path(chosen.name)
-    check_writable(target, force)
+    check_writable(target, force, protect_keys=True)
     figure_path = _figure_target(plot, f"{target.stem}-saving", force)
     result = record_session(chosen, sk, target, force=force, on_step=_progress(on_step, chosen.steps),
                             options=options, clock=RealtimeClock(chosen.Ts) if realtime else None, sign=signer)
@@ -373,7 +377,7 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
     if not in_place:
         if target.resolve() == source.resolve():
             raise EncmcError("--out names the source archive", "use --in-place to replace it")
-        check_writable(target, force)
+        check_writable(target, force, protect_keys=True)
     # with trust, the source's signatures are verified (a pass over the data) before anything is computed
     with _open_trusted(source, trust, content=bool(trust)) as opened:
         total = opened.steps
@@ -427,7 +431,7 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
     sk = _secret(key, passphrase)
     if out is not None:
         check_table_path(Path(out), "write the result to", "name it .csv or .npz")
-        check_writable(Path(out), force)
+        check_writable(Path(out), force, protect_keys=True)
     figure_path = _figure_target(plot, f"{source.stem}-loading", force)
     with _open_trusted(source, trust) as opened:
         chosen = get_scenario(scenario or str(opened.session["scenario"]))
@@ -462,7 +466,7 @@ def export(archive: PathLike, key: KeyLike, out: PathLike, force: bool = False,
     """
     out = Path(out)
     check_table_path(out, "export to", "name the output .csv or .npz")
-    check_writable(out, force)
+    check_writable(out, force, protect_keys=True)
     sk = _secret(key, passphrase)
     with _open_trusted(archive, trust) as opened:
         data = decrypt_signals(opened, sk)

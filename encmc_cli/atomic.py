@@ -24,8 +24,26 @@ from pathlib import Path
 from encmc_cli.errors import EncmcError
 
 
-def check_writable(final: Path, force: bool) -> None:
-    """Fail early, before any work, when ``final`` cannot be written."""
+#: Longest final name written: the temporary name adds the host, the pid and a random part to it, and most file
+#: systems stop at 255 bytes.
+MAX_NAME_BYTES = 180
+#: Names of key files (secret, public, signing): no data output is ever written over one.
+KEY_SUFFIXES = (".key", ".pub", ".sign")
+
+
+def check_writable(final: Path, force: bool, protect_keys: bool = False) -> None:
+    """Fail early, before any work, when ``final`` cannot be written: a name too long, an existing file that is
+    not a regular file (a device, a FIFO), with ``protect_keys`` an existing key file (never overwritten by data,
+    not even with --force), and the checks of the folder."""
+    final = Path(final)
+    if len(os.fsencode(final.name)) > MAX_NAME_BYTES:
+        raise EncmcError(f"the file name '{final.name[:40]}…' is too long ({len(os.fsencode(final.name))} bytes)",
+                         f"choose a name of at most {MAX_NAME_BYTES} bytes")
+    if final.exists() and not final.is_dir() and not final.is_file():
+        raise EncmcError(f"{final} is not a regular file (a device or a FIFO)", "choose another output name")
+    if protect_keys and final.exists() and (final.suffix in KEY_SUFFIXES or final.name.endswith(".sign.pub")):
+        raise EncmcError(f"{final} is a key file; encmc never writes data over a key, not even with --force",
+                         "choose another output name")
     if final.exists() and not force:
         raise EncmcError(f"{final} already exists", "use --force to overwrite it or choose another output name")
     if final.is_dir():

@@ -14,11 +14,16 @@ import signal
 import sys
 
 _pending = False
+_signum = signal.SIGINT
+
+#: The signals that end a command the way Ctrl-C does: its temporary files are removed and nothing appears under
+#: a final name (a terminal closing sends SIGHUP, a service manager SIGTERM).
+HANDLED = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
 
 
 def _handler(signum: int, frame: object) -> None:
-    global _pending
-    _pending = True
+    global _pending, _signum
+    _pending, _signum = True, signum
     raise KeyboardInterrupt
 
 
@@ -32,10 +37,18 @@ _default_unraisable = sys.unraisablehook
 
 
 def install() -> None:
-    """Use this module's handler for SIGINT, unless SIGINT is ignored (a background job, a worker)."""
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-        signal.signal(signal.SIGINT, _handler)
-        sys.unraisablehook = _unraisable
+    """Use this module's handler for SIGINT, SIGTERM and SIGHUP, unless one is ignored (a background job, nohup,
+    a worker)."""
+    for sig in HANDLED:
+        current = signal.getsignal(sig)
+        if current is signal.default_int_handler or current is signal.SIG_DFL:
+            signal.signal(sig, _handler)
+    sys.unraisablehook = _unraisable
+
+
+def exit_code() -> int:
+    """The exit code of a command ended by a signal: 128 + its number, as shells report it (130 for Ctrl-C)."""
+    return 128 + int(_signum)
 
 
 def check() -> None:

@@ -60,6 +60,8 @@ def _run(target: Callable[..., None], args: tuple, parent: int) -> None:
     global _parent
     _parent = parent
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", signal.SIGTERM)):  # the parent's handlers are not ours:
+        signal.signal(sig, signal.SIG_DFL)  # stop() terminates a worker, and that must simply end it
     _die_with_parent()
     if not parent_alive():  # the parent died before the kernel was told
         return

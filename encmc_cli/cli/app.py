@@ -55,6 +55,7 @@ def main() -> None:
     traceback; ENCMC_DEBUG=1 shows the traceback of an internal error."""
     interrupts.install()
     warnings.simplefilter("always", EncmcWarning)
+    warnings.filterwarnings("ignore", category=RuntimeWarning)  # numpy's on NaN or empty data: the result says it
     warnings.showwarning = _show_warning
     try:
         code = app(standalone_mode=False)  # without standalone mode an Exit inside a command is returned
@@ -62,13 +63,14 @@ def main() -> None:
             raise KeyboardInterrupt
         # The work is done and published: a Ctrl-C during the interpreter's teardown must not turn a success
         # into death by signal (it would, with no message, once the handlers below are gone).
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        for sig in interrupts.HANDLED:
+            signal.signal(sig, signal.SIG_IGN)
         sys.exit(code if isinstance(code, int) else 0)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except (typer.Abort, KeyboardInterrupt):
         err.print("[bold red]error:[/] interrupted; nothing was written under the requested name")
-        sys.exit(INTERRUPTED)
+        sys.exit(interrupts.exit_code())
     except typer.TyperException as exc:  # Typer's usage errors (exit code 2) and its other failures
         if type(exc).__name__ == "NoArgsIsHelpError":  # bare `encmc` or a bare group: show the help
             err.print(exc.format_message(), markup=False, highlight=False)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import sys
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -56,8 +57,22 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
+def _strict(value: Any) -> Any:
+    """``value`` with every NaN or infinity as null: strict JSON, which every parser reads."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    if isinstance(value, (np.generic, np.ndarray)):
+        return _strict(_jsonable(value))
+    return value
+
+
 def emit_json(payload: dict[str, Any]) -> None:
-    sys.stdout.write(json.dumps(payload, indent=2, default=_jsonable) + "\n")
+    """``payload`` as strict JSON on stdout (no NaN or Infinity: they become null)."""
+    sys.stdout.write(json.dumps(_strict(payload), indent=2, default=_jsonable, allow_nan=False) + "\n")
 
 
 def progress(description: str = "{task.description}") -> Progress:

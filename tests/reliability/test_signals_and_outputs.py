@@ -1,0 +1,111 @@
+"""A user in a hurry: signals other than Ctrl-C, outputs that must never be written, strict JSON."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import pytest
+from conftest import assert_one_line_error, run_encmc
+
+from encmc_cli.memory import format as fmt
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("outputs")
+    assert run_encmc("keygen", "--bits", "128", "--out", "lab", cwd=root).returncode == 0
+    assert run_encmc("record", "--key", "lab.key", "--duration", "0.2", "--out", "a.h5", cwd=root).returncode == 0
+    return root
+
+
+def _encmc() -> list[str]:
+    exe = Path(sys.executable).with_name("encmc")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "encmc_cli"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
+def test_a_terminated_record_leaves_no_temporary_file(lab: Path, tmp_path: Path, sig: signal.Signals) -> None:
+    """SIGTERM and SIGHUP left `.NAME.*.tmp` behind in encmc 0.1 (only SIGINT was handled)."""
+    for name in ("lab.key", "lab.pub"):
+        (tmp_path / name).write_bytes((lab / name).read_bytes())
+    (tmp_path / "lab.key").chmod(0o600)
+    proc = subprocess.Popen([*_encmc(), "record", "--key", "lab.key", "--duration", "600", "--out", "long.h5"],
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".long.h5.*.tmp")) and time.monotonic() < deadline:
+        time.sleep(0.05)  # the archive is being written
+    assert list(tmp_path.glob(".long.h5.*.tmp")), "the record did not start"
+    proc.send_signal(sig)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + sig, stderr
+    assert "Traceback" not in stderr and stderr.count("error:") == 1 and "interrupted" in stderr
+    assert not list(tmp_path.glob(".long.h5.*")) and not (tmp_path / "long.h5").exists()
+
+
+def test_data_is_never_written_over_a_key_file(lab: Path) -> None:
+    """`record --out lab.key --force` overwrote the secret key in encmc 0.1."""
+    before = (lab / "lab.key").read_bytes()
+    for out in ("lab.key", "lab.pub"):
+        proc = run_encmc("record", "--key", "lab.key", "--duration", "0.1", "--out", out, "--force", cwd=lab)
+        assert_one_line_error(proc, "is a key file")
+    proc = run_encmc("export", "a.h5", "--key", "lab.key", "--out", "lab.key", "--force", cwd=lab)
+    assert proc.returncode != 0
+    assert (lab / "lab.key").read_bytes() == before
+
+
+def test_a_device_is_never_replaced_by_an_output(lab: Path, tmp_path: Path) -> None:
+    """`--out` naming a device node replaced it with a regular file in encmc 0.1."""
+    for name in ("pipe.h5", "pipe.csv"):
+        os.mkfifo(tmp_path / name)
+    assert_one_line_error(run_encmc("record", "--key", str(lab / "lab.key"), "--duration", "0.1", "--out",
+                                    str(tmp_path / "pipe.h5"), "--force"), "not a regular file")
+    assert_one_line_error(run_encmc("export", str(lab / "a.h5"), "--key", str(lab / "lab.key"), "--out",
+                                    str(tmp_path / "pipe.csv"), "--force"), "not a regular file")
+    assert (tmp_path / "pipe.h5").is_fifo() and (tmp_path / "pipe.csv").is_fifo()
+
+
+def test_a_name_too_long_is_one_line(lab: Path) -> None:
+    """Names of about 220 characters gave 'internal error: ENAMETOOLONG'."""
+    name = "x" * 230 + ".h5"
+    assert_one_line_error(run_encmc("record", "--key", "lab.key", "--duration", "0.1", "--out", name, cwd=lab),
+                          "is too long")
+    assert_one_line_error(run_encmc("scale", "a.h5", "--alpha", "2", "--out", name, cwd=lab), "is too long")
+
+
+def test_default_archive_names_do_not_collide() -> None:
+    from encmc_cli.api import default_archive_path
+
+    names = {default_archive_path("free").name for _ in range(50)}
+    assert len(names) > 1  # sub-second parts differ
+
+
+def test_archives_that_is_a_file_is_one_line(lab: Path, tmp_path: Path) -> None:
+    (tmp_path / "archives").write_text("not a folder")
+    proc = run_encmc("record", "--key", str(lab / "lab.key"), "--duration", "0.1", cwd=tmp_path)
+    assert_one_line_error(proc, "archives is a file, not a folder")
+
+
+def _strict_json(text: str) -> dict:
+    def refuse(constant: str) -> None:
+        raise AssertionError(f"{constant} is not JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_json_output_is_strict_even_with_nan_in_the_archive(lab: Path, tmp_path: Path) -> None:
+    """`inspect --json` printed a bare NaN (invalid JSON) for a NaN attribute."""
+    target = tmp_path / "nan.h5"
+    target.write_bytes((lab / "a.h5").read_bytes())
+    with h5py.File(target, "r+") as f:
+        f["session"].attrs["duration"] = float("nan")
+        f.attrs["content_digest"] = fmt.content_digest(f)
+    proc = run_encmc("inspect", str(target), "--json")
+    report = _strict_json(proc.stdout)
+    assert report["session"]["duration"] is None
