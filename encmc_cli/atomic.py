@@ -41,7 +41,7 @@ def check_writable(final: Path, force: bool, protect_keys: bool = False) -> None
                          f"choose a name of at most {MAX_NAME_BYTES} bytes")
     if final.exists() and not final.is_dir() and not final.is_file():
         raise EncmcError(f"{final} is not a regular file (a device or a FIFO)", "choose another output name")
-    if protect_keys and final.exists() and (final.suffix in KEY_SUFFIXES or final.name.endswith(".sign.pub")):
+    if protect_keys and final.is_file() and (final.suffix in KEY_SUFFIXES or final.name.endswith(".sign.pub")):
         raise EncmcError(f"{final} is a key file; encmc never writes data over a key, not even with --force",
                          "choose another output name")
     if final.exists() and not force:

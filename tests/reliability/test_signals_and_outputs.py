@@ -109,3 +109,12 @@ def test_json_output_is_strict_even_with_nan_in_the_archive(lab: Path, tmp_path:
     proc = run_encmc("inspect", str(target), "--json")
     report = _strict_json(proc.stdout)
     assert report["session"]["duration"] is None
+
+
+def test_help_shows_every_default_as_text() -> None:
+    """Rich markup ate every "[default: …]" of the help texts in encmc 0.1."""
+    proc = run_encmc("record", "--help", env={"COLUMNS": "200"})
+    assert proc.returncode == 0
+    text = " ".join(proc.stdout.split())
+    assert "[default: scenario's]" in text and "[default: archives/NAME-TIME.h5]" in text
+    assert "[default: free]" in text
