@@ -80,8 +80,13 @@ def scale_plan(archive: Archive, alpha: tuple[float, float], gain: float, alpha_
                 f"+ α {added:.1f} + controller {phi_bits:.1f}) but the plaintext space has {group.log2_q:.1f}",
                 "lower --gain or --alpha-bound, or record with a larger key",
             )
-        specs[name] = dataclasses.replace(spec, gain=spec.gain * gain, bound=spec.bound * bound,
-                                          magnitude_bits=bits)
+        new_gain, new_bound = spec.gain * gain, spec.bound * bound
+        if not all(math.isfinite(v) and v > 0 for v in (new_gain, new_bound, bits)):
+            # a stored float that overflows would make the archive unreadable (with --in-place, the only copy)
+            raise PlaintextOverflowError(
+                f"scaling {name} would store a gain of {new_gain:g} and a bound of {new_bound:g}: not finite",
+                "lower --gain or --alpha-bound")
+        specs[name] = dataclasses.replace(spec, gain=new_gain, bound=new_bound, magnitude_bits=bits)
     return {"specs": specs, "alpha_bound": bound, "added_bits": added}
 
 

@@ -118,3 +118,19 @@ def test_help_shows_every_default_as_text() -> None:
     text = " ".join(proc.stdout.split())
     assert "[default: scenario's]" in text and "[default: archives/NAME-TIME.h5]" in text
     assert "[default: free]" in text
+
+
+@pytest.mark.parametrize("args", [["--gain", "1e303"], ["--alpha-bound", "1e308", "--gain", "1"]],
+                         ids=["gain", "alpha-bound"])
+def test_a_scaling_that_would_store_an_infinite_float_is_refused(tmp_path: Path, args) -> None:
+    """encmc 0.1 wrote such an archive (and then called it damaged); with --in-place the only copy was lost.
+    At 2048 bits the plaintext space has room for the bits, so only the float overflow stops it."""
+    import encmc_cli as encmc
+
+    target = tmp_path / "a.h5"
+    encmc.record(encmc.generate_key(), scenario="free", duration=0.1, seed=1, out=target)
+    before = target.read_bytes()
+    proc = run_encmc("scale", str(target), "--alpha", "2", "--in-place", *args)
+    assert_one_line_error(proc, "not finite")
+    assert target.read_bytes() == before
+    assert run_encmc("inspect", str(target)).returncode == 0
