@@ -204,7 +204,8 @@ def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
     pk = sk.public
     block = elgamal.encrypt(pk, np.linspace(-1, 1, 1024), 1e6, bound=3.2)
     rows = fmt.to_rows(block.c1, block.c2, fmt.width(pk))
-    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, float(np.log2(3.2e6 + 257))), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, float(np.log2(2e6 + 257)))]
+    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, float(np.log2(3.2e6 + 257))),
+             fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, float(np.log2(2e6 + 257)))]
     out = []
     for n in sizes:
         src = work / f"scale{n}.h5"

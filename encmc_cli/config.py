@@ -213,14 +213,6 @@ TUNABLES: tuple[Parameter, ...] = (
 REGISTRY: dict[str, Parameter] = {p.name: p for p in (*SCENARIO_PARAMETERS, *TUNABLES)}
 
 
-def parameter(name: str) -> Parameter:
-    """The registry entry ``name``; an unknown name is a one-line :class:`ParameterError`."""
-    try:
-        return REGISTRY[name]
-    except KeyError:
-        raise ParameterError(f"unknown parameter '{name}'", "see 'encmc scenarios' for the names") from None
-
-
 def default(name: str) -> Any:
     """The default of parameter ``name``: what the scenario dataclasses and the tunables' users read."""
     return REGISTRY[name].default
