@@ -20,6 +20,7 @@ controller sides in this process; ``open_archive`` and ``scale`` are the memory'
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import secrets
@@ -34,7 +35,8 @@ from encmc_cli.config import SCENARIO_PARAMETERS, TUNABLES
 from encmc_cli.crypto import keyfiles
 from encmc_cli.crypto.public import SECURE_BITS, PublicKey
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import EncmcError, EncmcWarning, ParameterError, WeakKeyWarning
+from encmc_cli.errors import ArchiveError, EncmcError, EncmcWarning, ParameterError, WeakKeyWarning
+from encmc_cli.inplace import locked_for_edit
 from encmc_cli.loops.clock import RealtimeClock, realtime_options
 from encmc_cli.loops.loading import replay_archive
 from encmc_cli.loops.recording import record_session
@@ -215,12 +217,12 @@ def open_archive(path: PathLike, verify: bool = True, content: bool = True) -> A
     return _open_archive(path, verify=verify, content=content)
 
 
-def _open_trusted(path: PathLike, trust: list[PathLike] = (), content: bool = True) -> Archive:
+def _open_trusted(path: PathLike, trust: list[PathLike] = (), content: bool = True, locking: bool = True) -> Archive:
     """Open and verify an archive before any work: every check (the content too, unless ``content=False``), and
     with ``trust`` the edit history against those keys (:meth:`Archive.history_failure`); raises the one-line
     ArchiveError of the first failure."""
     trusted = [load_trusted(Path(t)) for t in trust]
-    opened = _open_archive(path, verify=True, content=content)
+    opened = _open_archive(path, verify=True, content=content, locking=locking)
     try:
         if trusted:
             failure = opened.history_failure(opened.provenance(trusted), trusted_required=True)
@@ -378,12 +380,23 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
         if target.resolve() == source.resolve():
             raise EncmcError("--out names the source archive", "use --in-place to replace it")
         check_writable(target, force, protect_keys=True)
-    # with trust, the source's signatures are verified (a pass over the data) before anything is computed
-    with _open_trusted(source, trust, content=bool(trust)) as opened:
+    with contextlib.ExitStack() as stack:
+        like = None
+        if in_place:  # locked for the whole edit; a symlink's target is edited, keeping its mode and owner
+            target, like = stack.enter_context(locked_for_edit(source))
+        # with trust, the source's signatures are verified (a pass over the data) before anything is computed
+        opened = stack.enter_context(_open_trusted(target if in_place else source, trust, content=bool(trust),
+                                                   locking=not in_place))
+        unknown = opened.unknown_content()
+        if unknown:
+            raise ArchiveError(f"{source} holds content encmc does not know ({unknown[0]}"
+                               + (f" and {len(unknown) - 1} more" if len(unknown) > 1 else "")
+                               + "), which the scaled archive would not keep",
+                               "remove it, or keep it in another file; nothing was written")
         total = opened.steps
         started = time.perf_counter()
         metrics = edits.scale_archive(opened, factors, target, gain=gain, alpha_bound=alpha_bound,
-                                      force=force or in_place, sign=signer,
+                                      force=force or in_place, sign=signer, like=like,
                                       on_block=(lambda done: on_block(done, total)) if on_block else None)
         seconds = time.perf_counter() - started
         metrics["Ts"] = float(opened.session["Ts"])

@@ -14,9 +14,11 @@ file encmc did not name so.
 from __future__ import annotations
 
 import contextlib
+import errno
 import glob
 import os
 import socket
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -36,6 +38,8 @@ def check_writable(final: Path, force: bool, protect_keys: bool = False) -> None
     not a regular file (a device, a FIFO), with ``protect_keys`` an existing key file (never overwritten by data,
     not even with --force), and the checks of the folder."""
     final = Path(final)
+    if final.name in ("", ".", ".."):  # what Path makes of '' and of a folder's own names
+        raise EncmcError(f"the output name '{final}' is not a file name", "give a file name, e.g. out.h5")
     if len(os.fsencode(final.name)) > MAX_NAME_BYTES:
         raise EncmcError(f"the file name '{final.name[:40]}…' is too long ({len(os.fsencode(final.name))} bytes)",
                          f"choose a name of at most {MAX_NAME_BYTES} bytes")
@@ -44,10 +48,10 @@ def check_writable(final: Path, force: bool, protect_keys: bool = False) -> None
     if protect_keys and final.is_file() and (final.suffix in KEY_SUFFIXES or final.name.endswith(".sign.pub")):
         raise EncmcError(f"{final} is a key file; encmc never writes data over a key, not even with --force",
                          "choose another output name")
-    if final.exists() and not force:
-        raise EncmcError(f"{final} already exists", "use --force to overwrite it or choose another output name")
     if final.is_dir():
         raise EncmcError(f"{final} is a folder", "give a file name")
+    if final.exists() and not force:
+        raise EncmcError(f"{final} already exists", "use --force to overwrite it or choose another output name")
     if final.parent.exists() and not final.parent.is_dir():
         raise EncmcError(f"{final.parent} is a file, not a folder", "choose another output path")
     if not final.parent.is_dir():
@@ -87,35 +91,128 @@ def leftovers(final: Path) -> list[Path]:
     return found
 
 
-@contextlib.contextmanager
-def atomic_output(final: str | os.PathLike[str], force: bool = False, mode: int = 0o644) -> Iterator[Path]:
-    """Yield a temporary path beside ``final``; on normal exit move it to ``final``, on any exception delete it."""
-    final = Path(final)
-    check_writable(final, force)
+def storage_error(final: Path, exc: OSError) -> EncmcError | None:
+    """The one-line error for a failed write of ``final`` that is the storage's doing (full, too large, read-only,
+    failing), or None for any other OSError."""
+    reasons = {errno.ENOSPC: "the file system is full", errno.EDQUOT: "the disk quota is exhausted",
+               errno.EFBIG: "the file is larger than this file system or a limit allows",
+               errno.EROFS: "the file system is read-only", errno.EIO: "the device reported an I/O error"}
+    if exc.errno not in reasons:
+        return None
+    return EncmcError(f"cannot write {final}: {reasons[exc.errno]} ({exc.strerror})",
+                      "free some space or choose another folder; nothing was written under that name")
+
+
+def _fsync_path(path: Path, flags: int = os.O_RDONLY) -> None:
+    fd = os.open(path, flags)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _publish(tmp: Path, final: Path, force: bool) -> None:
+    """Move a finished temporary file to ``final``: replacing it with ``force``, else only if it does not exist."""
+    if force:
+        os.replace(tmp, final)
+        return
+    try:
+        os.link(tmp, final)
+    except FileExistsError:
+        raise EncmcError(f"{final} already exists", "use --force to overwrite it") from None
+    tmp.unlink()
+
+
+def _temporary(final: Path, mode: int, like: os.stat_result | None) -> Path:
+    """A new temporary file beside ``final`` (after sweeping dead writers' ones), with ``mode``, or the mode and
+    owner of ``like``."""
     for stale in leftovers(final):
         with contextlib.suppress(FileNotFoundError):  # another writer may be sweeping too
             stale.unlink()
     fd, name = tempfile.mkstemp(dir=final.parent, prefix=f".{final.name}.{_host()}.{os.getpid()}.", suffix=".tmp")
-    tmp = Path(name)
     try:
-        os.fchmod(fd, mode)
-        os.close(fd)
-        yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        if force:
-            os.replace(tmp, final)
-        else:
+        if like is not None:
             try:
-                os.link(tmp, final)
-            except FileExistsError:
-                raise EncmcError(f"{final} already exists", "use --force to overwrite it") from None
-            tmp.unlink()
-        dir_fd = os.open(final.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+                os.fchown(fd, like.st_uid, like.st_gid)
+            except PermissionError:
+                if like.st_uid != os.fstat(fd).st_uid:
+                    raise EncmcError(f"{final} is owned by another user (uid {like.st_uid}); an edit in place "
+                                     "would change its owner", "write the result with --out instead") from None
+                # the group cannot be kept (not one of ours): the owner is, and the mode says who may read
+            mode = stat.S_IMODE(like.st_mode)
+        os.fchmod(fd, mode)
+    except BaseException:
+        os.close(fd)
+        os.unlink(name)
+        raise
+    os.close(fd)
+    return Path(name)
+
+
+def _restore(published: list[tuple[Path, Path | None]]) -> None:
+    """Undo publishing: each final back to what it replaced (or gone, if it was new), newest first."""
+    for final, backup in reversed(published):
+        with contextlib.suppress(FileNotFoundError):
+            if backup is not None:
+                os.replace(backup, final)
+            else:
+                final.unlink()
+
+
+@contextlib.contextmanager
+def atomic_outputs(finals: list[Path], force: bool = False, modes: list[int] | None = None,
+                   like: os.stat_result | None = None) -> Iterator[list[Path]]:
+    """Yield temporary paths beside each of ``finals``; when the block ends normally, move them into place, all
+    of them or none: if a later one cannot be published, the ones before it are put back as they were. On any
+    exception every temporary file is deleted. A failed write that is the storage's doing (a full disk) becomes
+    one :class:`EncmcError` naming the file. ``like``: give the outputs this file's mode and owner (an edit in
+    place)."""
+    finals = [Path(f) for f in finals]
+    modes = modes or [0o644] * len(finals)
+    for final in finals:
+        check_writable(final, force)
+    temps: list[Path] = []
+    backups: list[tuple[Path, Path | None]] = []  # (published final, what it replaced, kept until all are in)
+    current = finals[0]
+    try:
+        for final, mode in zip(finals, modes):
+            temps.append(_temporary(final, mode, like))
+        yield temps
+        for current, tmp in zip(finals, temps):
+            _fsync_path(tmp, os.O_RDWR)
+        for current, tmp in zip(finals, temps):
+            backup = None
+            if len(finals) > 1 and force and current.is_file():  # kept, to be put back if a later one fails
+                backup = _temporary(current, 0o600, None)
+                backup.unlink()
+                os.link(current, backup)
+            _publish(tmp, current, force)
+            backups.append((current, backup))
+        for folder in {final.parent for final in finals}:
+            _fsync_path(folder)
+    except OSError as exc:
+        _restore(backups)
+        error = storage_error(current, exc)
+        if error is None:
+            raise
+        raise error from None
+    except BaseException:
+        _restore(backups)
+        raise
     finally:
-        if tmp.exists():
-            tmp.unlink()
+        for tmp in temps:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+        for _, backup in backups:
+            if backup is not None:
+                with contextlib.suppress(FileNotFoundError):
+                    backup.unlink()
+
+
+@contextlib.contextmanager
+def atomic_output(final: str | os.PathLike[str], force: bool = False, mode: int = 0o644,
+                  like: os.stat_result | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``final``; on normal exit move it to ``final``, on any exception delete it
+    (see :func:`atomic_outputs`)."""
+    with atomic_outputs([Path(final)], force, [mode], like) as (tmp,):
+        yield tmp

@@ -10,6 +10,7 @@ def main() -> None:
     try:
         from encmc_cli.cli import main as run
     except KeyboardInterrupt:
-        sys.stderr.write("error: interrupted while starting; nothing was written\n")
+        if sys.stderr is not None:
+            sys.stderr.write("error: interrupted while starting; nothing was written\n")
         sys.exit(130)
     run()

@@ -11,15 +11,15 @@ import typer
 from rich.markup import escape
 
 from encmc_cli import __version__, interrupts
-from encmc_cli.cli.render import err, out, warn
-from encmc_cli.errors import EncmcWarning
+from encmc_cli.cli import streams
+from encmc_cli.cli.render import err, fail, out, warn
+from encmc_cli.errors import EncmcError, EncmcWarning
 
 app = typer.Typer(
     name="encmc",
     help="Encrypted motion-copying: record, scale and replay robot motion as ElGamal ciphertexts.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
-    add_completion=False,
     rich_markup_mode=None,  # help texts are plain: their "[default: …]" and "[rad]" are text, not markup
 )
 
@@ -54,6 +54,31 @@ INTERRUPTED = 130
 def main() -> None:
     """Console entry point: every failure is one line on stderr (usage errors exit 2, others 1), never a
     traceback; ENCMC_DEBUG=1 shows the traceback of an internal error."""
+    try:
+        streams.install()
+        _run()
+        code = 0
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    except streams.BrokenPipe:
+        code = streams.BROKEN_PIPE
+    except EncmcError as exc:  # outside a command: stdout closed, or --help and --version unable to print
+        fail(exc.what, exc.fix)
+        code = 1
+    try:  # the interpreter flushes stdout once more at exit: a failure there is reported here, not as noise
+        sys.stdout.flush()
+    except streams.BrokenPipe:
+        code = code or streams.BROKEN_PIPE
+    except EncmcError as exc:
+        if code == 0:
+            fail(exc.what, exc.fix)
+            code = 1
+    if code in (1, streams.BROKEN_PIPE):
+        streams.silence_stdout()
+    sys.exit(code)
+
+
+def _run() -> None:
     interrupts.install()
     warnings.simplefilter("always", EncmcWarning)
     warnings.filterwarnings("ignore", category=RuntimeWarning)  # numpy's on NaN or empty data: the result says it
@@ -80,6 +105,8 @@ def main() -> None:
         where = f"; see '{ctx.command_path} --help'" if ctx is not None else ""
         err.print(f"[bold red]error:[/] {escape(exc.format_message().rstrip('.'))}{escape(where)}")
         sys.exit(getattr(exc, "exit_code", 1))
+    except (EncmcError, streams.BrokenPipe):
+        raise
     except Exception as exc:  # a bug: still no traceback for the user, unless asked for
         if os.environ.get("ENCMC_DEBUG"):
             raise

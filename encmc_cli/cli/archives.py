@@ -51,7 +51,7 @@ def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
 @app.command()
 @reports_errors
 def inspect(
-    file: Path = typer.Argument(..., help="Archive to inspect (no key needed)."),
+    file: Path = typer.Argument(..., metavar="FILE", help="Archive to inspect (no key needed)."),
     verify: bool = typer.Option(False, "--verify", help="Check the edit history's chain and signatures."),
     trust: list[Path] = typer.Option([], "--trust", help="A signer's PREFIX.sign.pub to trust (repeatable)."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON on stdout."),
@@ -69,7 +69,7 @@ def inspect(
 @app.command()
 @reports_errors
 def export(
-    file: Path = typer.Argument(..., help="Archive to decrypt."),
+    file: Path = typer.Argument(..., metavar="FILE", help="Archive to decrypt."),
     key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key matching the archive."),
     passphrase_file: Optional[Path] = inputs.PassphraseOption,
     out_file: Path = typer.Option(..., "--out", help="OUT.csv or OUT.npz."),
@@ -90,7 +90,7 @@ def export(
 @app.command()
 @reports_errors
 def scale(
-    file: Path = typer.Argument(..., help="Archive to scale (only its public key is used)."),
+    file: Path = typer.Argument(..., metavar="FILE", help="Archive to scale (only its public key is used)."),
     alpha: str = typer.Option(..., "--alpha", help="AX,AY: factors for θ_l and τ̂e_l (one number: both)."),
     gain: float = typer.Option(DEFAULT_GAIN_ALPHA, "--gain", help="Quantization gain γ_α of α."),
     alpha_bound: Optional[float] = typer.Option(

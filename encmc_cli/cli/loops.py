@@ -78,7 +78,7 @@ def record(
 @app.command()
 @reports_errors
 def replay(
-    file: Path = typer.Argument(..., help="Archive (scaled or not) to reproduce."),
+    file: Path = typer.Argument(..., metavar="FILE", help="Archive (scaled or not) to reproduce."),
     key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key (the follower plant side's)."),
     passphrase_file: Optional[Path] = inputs.PassphraseOption,
     scenario: Optional[str] = typer.Option(None, "--scenario", help="Environment and arm [default: recorded]."),

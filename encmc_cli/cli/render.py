@@ -21,7 +21,8 @@ from encmc_cli.errors import EncmcError
 
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 # Piped output gets a generous width, so tables are not squeezed into 80 columns for a file or another program.
-out = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else 132)
+out = Console(highlight=False, soft_wrap=True, 
+              width=None if sys.stdout is not None and sys.stdout.isatty() else 132)
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -81,13 +82,21 @@ def progress(description: str = "{task.description}") -> Progress:
                     console=err, transient=True, disable=not err.is_terminal)
 
 
+def _spelled(text: str) -> str:
+    """``text`` as stdout can show it: on an ASCII stream, transliterated before the table measures it (so that
+    θ written as 'theta' does not push the table's border out)."""
+    if out.encoding.lower().replace("-", "").startswith("utf"):
+        return text
+    return text.encode("ascii", "encmc-ascii").decode("ascii")
+
+
 def print_summary(title: str, rows: list[tuple[str, str | Text]]) -> None:
     """A two-column table; plain strings are shown literally (units like [rad] are not markup)."""
-    table = Table(title=escape(title), show_header=False, title_justify="left")
+    table = Table(title=escape(_spelled(title)), show_header=False, title_justify="left")
     table.add_column("what", style="bold")
     table.add_column("value")
     for name, value in rows:
-        table.add_row(Text(name), Text(value) if isinstance(value, str) else value)
+        table.add_row(Text(_spelled(name)), Text(_spelled(value)) if isinstance(value, str) else value)
     out.print(table)
 
 

@@ -28,7 +28,7 @@ def _parameter_table(title: str, entries: list[dict], values: dict | None = None
 @app.command()
 @reports_errors
 def scenarios(
-    name: Optional[str] = typer.Argument(None, help="One scenario: its every parameter's value."),
+    name: Optional[str] = typer.Argument(None, metavar="NAME", help="One scenario: its every parameter's value."),
     as_json: bool = typer.Option(False, "--json", help="Print the registry as JSON on stdout."),
 ) -> None:
     """List the paper's scenarios and every parameter ('--set NAME=VALUE') with its unit, range and default."""

@@ -14,7 +14,7 @@ from typing import Any
 
 from gmpy2 import mpz
 
-from encmc_cli.atomic import atomic_output, check_writable
+from encmc_cli.atomic import atomic_outputs, check_writable
 from encmc_cli.crypto import keyseal
 from encmc_cli.crypto.public import PublicKey, hex_field, public_fields, public_key_from_fields
 from encmc_cli.crypto.secret import SecretKey
@@ -45,11 +45,6 @@ def _key_file_fields(pk: PublicKey, kind: str) -> dict[str, Any]:
     return {"format": KEY_FORMAT, "version": KEY_VERSION, "kind": kind, **public_fields(pk)}
 
 
-def _write_text(path: Path, text: str, mode: int, force: bool) -> None:
-    with atomic_output(path, force=force, mode=mode) as tmp:
-        tmp.write_text(text, encoding="utf-8")
-
-
 def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = False,
                   passphrase: bytes | None = None) -> tuple[Path, Path]:
     """Write ``PREFIX.pub`` (0644) and ``PREFIX.key`` (0600, s sealed under ``passphrase`` if one is given).
@@ -65,9 +60,14 @@ def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = F
         secret_fields["s"] = hex(sk.s)
     else:
         secret_fields["s_sealed"] = keyseal.seal(int(sk.s), passphrase, sk.public.fingerprint)
+    texts = [json.dumps(secret_fields, indent=2) + "\n",
+             json.dumps(_key_file_fields(sk.public, "public"), indent=2) + "\n"]
     try:
-        _write_text(key_path, json.dumps(secret_fields, indent=2) + "\n", 0o600, force)
-        _write_text(pub_path, json.dumps(_key_file_fields(sk.public, "public"), indent=2) + "\n", 0o644, force)
+        with atomic_outputs([key_path, pub_path], force=force, modes=[0o600, 0o644]) as temps:
+            for tmp, text in zip(temps, texts):  # a pair or nothing: neither appears unless both are written
+                tmp.write_text(text, encoding="utf-8")
+    except EncmcError as exc:
+        raise KeyFileError(exc.what, exc.fix) from None
     except OSError as exc:
         raise KeyFileError(f"cannot write key files at {prefix}: {exc.strerror}", "check the folder") from None
     return pub_path, key_path

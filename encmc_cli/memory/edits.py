@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -118,10 +119,12 @@ def scale_archive(
     on_block: Callable[[int], None] | None = None,
     sign: Signer | None = None,
     worker: bool | None = None,
+    like: os.stat_result | None = None,
 ) -> dict[str, Any]:
     """Write D(α) = {x_k ⊗ Enc(α_x)}, {y_k ⊗ Enc(α_y)} to ``out`` (atomically, streaming in chunks).
 
     ``worker``: share the arithmetic with a second process (default: when a second core is available).
+    ``like``: for an edit in place, the replaced file (its mode and owner are kept).
     """
     plan = scale_plan(archive, alpha, gain, alpha_bound)
     pk = archive.public_key
@@ -170,7 +173,7 @@ def scale_archive(
     session = {k: v for k, v in archive.session.items() if k != "steps"}
     session["steps"] = archive.steps
     result = write_archive(out, pk, session, list(plan["specs"].values()), history, blocks(), force=force,
-                           sign=sign)
+                           sign=sign, like=like)
     return {**result, "source": str(archive.path), "gain_alpha": gain, "alpha_bound": plan["alpha_bound"],
             "signals": {name: {"gain": s.gain, "magnitude_bits": s.magnitude_bits,
                                "headroom_after_controller_bits": archive.headroom_after_controller(s)}

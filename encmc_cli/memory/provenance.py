@@ -28,7 +28,7 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from encmc_cli.atomic import atomic_output
+from encmc_cli.atomic import atomic_outputs
 from encmc_cli.errors import EncmcError
 from encmc_cli.memory.format import attrs_json, plain, set_attr
 from encmc_cli.safefiles import read_checked
@@ -98,10 +98,9 @@ def generate_signing_key(prefix: Path, force: bool) -> tuple[Path, Path]:
     pem = private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                                 serialization.NoEncryption())
     raw = private.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
-    with atomic_output(key_path, force=force, mode=0o600) as tmp:
-        tmp.write_bytes(pem)
-    with atomic_output(pub_path, force=force) as tmp:
-        tmp.write_text(raw.hex() + "\n")
+    with atomic_outputs([key_path, pub_path], force=force, modes=[0o600, 0o644]) as (key_tmp, pub_tmp):
+        key_tmp.write_bytes(pem)  # a pair or nothing
+        pub_tmp.write_text(raw.hex() + "\n")
     return key_path, pub_path
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import hashlib
 import math
 from collections.abc import Iterator
@@ -375,25 +376,68 @@ class Archive:
         report["history"] = self.history
         return report
 
+    def unknown_content(self) -> list[str]:
+        """What this archive holds that encmc does not write, so that an edit (which writes a new archive from
+        what it knows) would drop it: extra groups, datasets and attributes, by path. Session and history
+        attributes and history datasets are copied whole, so any of those is known."""
+        f, found = self._f, []
+        with self._guard("structure"):
+            def attrs(obj: h5py.HLObject, where: str, known: set[str]) -> None:
+                found.extend(f"attribute '{name}' of {where}" for name in obj.attrs if name not in known)
+
+            def members(group: h5py.Group, where: str, known: set[str]) -> None:
+                found.extend(f"{where.rstrip('/')}/{name}" for name in group if name not in known)
+
+            attrs(f, "/", set(_REQUIRED_ROOT))
+            members(f, "/", {"key", "session", "signals", "history"})
+            attrs(f["key"], "/key", set(_REQUIRED_KEY))
+            members(f["key"], "/key", set())
+            members(f["session"], "/session", set())
+            for name in f["signals"]:
+                group = f["signals"][name]
+                attrs(group, f"/signals/{name}", set(_REQUIRED_SIGNAL))
+                members(group, f"/signals/{name}", {"ciphertext"})
+                if isinstance(group.get("ciphertext"), h5py.Dataset):
+                    attrs(group["ciphertext"], f"/signals/{name}/ciphertext", set())
+            entries = sorted(f["history"])
+            for n, name in enumerate(entries):
+                where = f"/history/{name}"
+                if name != f"{n:04d}":  # an edit numbers its entries afresh
+                    found.append(f"{where} (entries are named 0000, 0001, ...)")
+                for member in f["history"][name]:
+                    obj = f["history"][name][member]
+                    if isinstance(obj, h5py.Dataset):
+                        attrs(obj, f"{where}/{member}", set())
+                    else:
+                        found.append(f"{where}/{member}")
+        return found
+
     def history_ciphertexts(self, index: int) -> dict[str, tuple[list[mpz], list[mpz]]]:
         with self._guard("history"):
             group = self._f["history"][sorted(self._f["history"])[index]]
             return {name: from_rows(group[name][()]) for name in group if isinstance(group[name], h5py.Dataset)}
 
 
-def open_archive(path: str | Path, verify: bool = True, content: bool = True) -> Archive:
+def open_archive(path: str | Path, verify: bool = True, content: bool = True, locking: bool = True) -> Archive:
     """Open and validate an archive; every problem is an ArchiveError naming the file and what is wrong.
 
     ``verify=False`` opens it unchecked, for :func:`inspect_archive`, which runs and reports the checks itself.
+    ``locking=False``: without HDF5's shared lock, for an editor that holds the exclusive one
+    (:mod:`encmc_cli.inplace`).
     """
     path = Path(path)
     if not path.exists():
         raise ArchiveError(f"archive {path} does not exist", "check the path")
     if path.is_dir():
         raise ArchiveError(f"{path} is a folder, not an archive", "give the .h5 file")
+    if not path.is_file():  # a FIFO would block HDF5's open forever, a device would be read as data
+        raise ArchiveError(f"{path} is not a regular file (a FIFO or a device)", "pass the archive itself")
     try:
-        f = h5py.File(path, "r")
+        f = h5py.File(path, "r", locking=locking)
     except OSError as exc:
+        if exc.errno == errno.EAGAIN or "unable to lock file" in str(exc):
+            raise ArchiveError(f"{path} is in use: another program is writing or editing it (it holds the file's "
+                               "lock)", "wait until it has finished and run the command again") from None
         reason = "is truncated" if "truncated" in str(exc) else "is not an HDF5 file (or is damaged)"
         if not _readable(path):
             reason = "cannot be read (permissions?)"

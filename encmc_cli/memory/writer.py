@@ -9,6 +9,7 @@ the "complete" mark written last.
 from __future__ import annotations
 
 import hashlib
+import os
 from collections.abc import Iterable
 from dataclasses import asdict
 from pathlib import Path
@@ -22,6 +23,7 @@ from encmc_cli.atomic import atomic_output
 from encmc_cli.crypto.public import PublicKey, public_fields
 from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, HistoryEntry, Rows, SignalSpec,
                                      content_digest, set_attr, to_rows, width)
+from encmc_cli.memory.hdf5io import LIBVER, WriteThrough
 from encmc_cli.memory.provenance import Signer, seal_entry
 
 
@@ -101,18 +103,18 @@ def write_archive(
     force: bool = False,
     chunk_rows: int = CHUNK_ROWS,
     sign: Signer | None = None,
+    like: os.stat_result | None = None,
 ) -> dict[str, Any]:
     """Write an archive from an iterator of row blocks ({signal: (c1, c2)}, any length each), atomically.
 
     Memory stays bounded by ``chunk_rows`` rows per signal whatever the archive's length. The newest history
-    entry is chained to its predecessor and to the data, and signed with ``sign`` if given. Returns the summary
+    entry is chained to its predecessor and to the data, and signed with ``sign`` if given. ``like``: the file
+    replaced by an edit in place, whose mode and owner the new one keeps. Returns the summary
     (path, steps, digest). If anything fails, nothing appears under ``final``.
     """
     w = width(public_key)
-    with atomic_output(final, force=force) as tmp:
-        # libver "latest": object headers and the superblock carry checksums, so damaged metadata is an
-        # error instead of whatever a damaged header makes HDF5 do (tests/reliability/test_fuzz.py found hangs)
-        with h5py.File(tmp, "w", libver="latest") as f:
+    with atomic_output(final, force=force, like=like) as tmp, WriteThrough(tmp) as disk:
+        with h5py.File(disk, "w", libver=LIBVER) as f:
             for name, value in (("format", FORMAT), ("format_version", VERSION),
                                 ("created_by", f"encmc {__version__}"), ("complete", False)):
                 set_attr(f, name, value)
@@ -129,6 +131,7 @@ def write_archive(
                 _write_history_entry(hist.create_group(f"{n:04d}"), entry, w)
             for block in rows:
                 interrupts.check()
+                disk.check()  # a full disk ends the write here, not after the whole recording
                 streams.add(block)
             written = streams.finish()
             set_attr(sess, "steps", written)
@@ -138,4 +141,5 @@ def write_archive(
             digest = content_digest(f, {f"/signals/{name}/ciphertext": d for name, d in digests.items()})
             set_attr(f, "content_digest", digest)
             set_attr(f, "complete", True)  # last: an archive without it was never finished
+        disk.check()  # what HDF5 wrote while closing
     return {"path": str(final), "steps": written, "content_digest": digest}

@@ -138,7 +138,7 @@ def test_keys_wrong_malformed_or_unreadable(lab: Path, args: list[str], needle: 
     (["record", "--key", "k.key", "--out", "nofolder/out.h5", "--duration", "0.1"], "does not exist"),
     (["record", "--key", "k.key", "--out", "existing.csv/out.h5", "--duration", "0.1"], "is a file, not a folder"),
     (["export", "good.h5", "--key", "k.key", "--out", "nofolder/out.csv"], "does not exist"),
-    (["scale", "good.h5", "--alpha", "2,1", "--out", "keydir.key"], "already exists"),
+    (["scale", "good.h5", "--alpha", "2,1", "--out", "keydir.key"], "is a folder"),
 ])
 def test_outputs_that_exist_or_cannot_be_written(lab: Path, args: list[str], needle: str) -> None:
     _bad(lab, args, needle)
