@@ -82,11 +82,13 @@ def progress(description: str = "{task.description}") -> Progress:
                     console=err, transient=True, disable=not err.is_terminal)
 
 
-def _spelled(text: str) -> str:
+def _spelled(text: str | Text) -> str | Text:
     """``text`` as stdout can show it: on an ASCII stream, transliterated before the table measures it (so that
-    θ written as 'theta' does not push the table's border out)."""
+    θ written as 'theta' does not push the table's border out); styled text keeps its styles."""
     if out.encoding.lower().replace("-", "").startswith("utf"):
         return text
+    if isinstance(text, Text):
+        return Text.assemble(*[(str(_spelled(segment.text)), segment.style) for segment in text.render(out)])
     return text.encode("ascii", "encmc-ascii").decode("ascii")
 
 
@@ -96,7 +98,7 @@ def print_summary(title: str, rows: list[tuple[str, str | Text]]) -> None:
     table.add_column("what", style="bold")
     table.add_column("value")
     for name, value in rows:
-        table.add_row(Text(_spelled(name)), Text(_spelled(value)) if isinstance(value, str) else value)
+        table.add_row(Text(_spelled(name)), Text(_spelled(value)) if isinstance(value, str) else _spelled(value))
     out.print(table)
 
 

@@ -93,6 +93,8 @@ class WriteThrough(io.RawIOBase):
             except OSError as exc:
                 self.error = exc
         self._size = size
+        # held bytes beyond the new end are gone, as they would be on disk
+        self._held = [(offset, held[: max(0, size - offset)]) for offset, held in self._held if offset < size]
         return size
 
     def flush(self) -> None:

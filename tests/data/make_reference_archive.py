@@ -1,6 +1,8 @@
 """Write tests/data/reference-vN.h5 for this encmc's format version N: a 1-second free-motion archive.
 
-Run once per format version (python tests/data/make_reference_archive.py) and commit the result. The secret key
+Run once per format version (python tests/data/make_reference_archive.py) and commit the result. The two files
+here were rewritten object by object with HDF5 1.8-1.10 object versions when encmc 0.3 set those bounds (their
+content, digests and signatures unchanged), so that HDF5 1.10's h5dump reads them too. The secret key
 is generated in memory and discarded: the archive carries only the public key, as every archive does.
 """
 

@@ -1,0 +1,117 @@
+"""The terminal as a user in a hurry leaves it: closed streams, a full stdout, a pipe closed early, an ASCII
+locale, FIFOs where files belong; and shell completion.
+
+encmc 0.2 printed tracebacks for a closed stdout or stdin, did the work and then exited with an internal error
+for /dev/full and PYTHONIOENCODING=ascii, and hung forever on a FIFO given as an archive.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import assert_one_line_error, run_encmc
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("terminal")
+    assert run_encmc("keygen", "--bits", "128", "--out", "k", cwd=root).returncode == 0
+    assert run_encmc("record", "--key", "k.key", "--duration", "0.3", "--out", "a.h5", cwd=root).returncode == 0
+    assert run_encmc("scale", "a.h5", "--alpha", "2", "--out", "s.h5", cwd=root).returncode == 0
+    return root
+
+
+def _encmc() -> list[str]:
+    exe = Path(sys.executable).with_name("encmc")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "encmc_cli"]
+
+
+def _shell(command: str, cwd: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["sh", "-c", command.replace("encmc", " ".join(_encmc()), 1)], cwd=cwd,
+                          capture_output=True, text=True, timeout=300, env={**os.environ, **(env or {})})
+
+
+@pytest.mark.parametrize("args", ["inspect a.h5", "inspect a.h5 --json", "scenarios", "--version", "--help",
+                                  "record --key k.key --duration 0.1 --out never.h5"])
+def test_a_closed_stdout_is_one_line_before_any_work(lab: Path, args: str) -> None:
+    proc = _shell(f"encmc {args} >&-", lab)
+    assert_one_line_error(proc, "standard output is closed")
+    assert not (lab / "never.h5").exists()
+
+
+@pytest.mark.parametrize("args", ["inspect a.h5", "inspect a.h5 --json", "scenarios free", "--version", "--help"])
+def test_a_full_stdout_is_one_line(lab: Path, args: str) -> None:
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full")
+    proc = _shell(f"encmc {args} > /dev/full", lab)
+    assert proc.returncode == 1
+    assert_one_line_error(proc, "cannot write to standard output")
+    assert "Exception ignored" not in proc.stderr
+
+
+def test_a_pipe_closed_by_its_reader_ends_quietly(lab: Path) -> None:
+    read, write = os.pipe()
+    os.close(read)  # the reader has gone before the first byte
+    try:
+        proc = subprocess.run([*_encmc(), "inspect", "a.h5"], cwd=lab, stdout=write, stderr=subprocess.PIPE,
+                              text=True, timeout=300)
+    finally:
+        os.close(write)
+    assert proc.returncode == 141  # 128 + SIGPIPE, as shell tools end
+    assert proc.stderr == ""
+
+
+def test_a_closed_stdin_at_a_passphrase_prompt_is_one_line(lab: Path) -> None:
+    proc = _shell("encmc keygen --bits 128 --out sealed --passphrase <&-", lab)
+    assert_one_line_error(proc, "no terminal")
+    assert not list(lab.glob("sealed*"))
+
+
+@pytest.mark.parametrize("args", [["inspect", "s.h5"], ["scenarios"], ["scenarios", "contact"],
+                                  ["scale", "--help"], ["record", "--key", "k.key", "--duration", "0.1",
+                                                        "--out", "ascii.h5", "--force"]])
+def test_an_ascii_terminal_gets_ascii(lab: Path, args: list[str]) -> None:
+    proc = run_encmc(*args, cwd=lab, env={"PYTHONIOENCODING": "ascii"})
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.isascii() and proc.stderr.isascii()
+    if args[0] == "inspect":
+        assert "(x)" in proc.stdout  # the controller's ⊗, spelled out
+        widths = {len(line) for line in proc.stdout.splitlines()[1:] if line.startswith(("|", "+"))}
+        assert len(widths) == 1, widths  # the table's border is straight: text was spelled before measuring
+    if args == ["scale", "--help"]:
+        assert "theta" in proc.stdout and "alpha" in proc.stdout
+
+
+@pytest.mark.parametrize("command", [["inspect"], ["scale", "--alpha", "2", "--out", "o.h5"],
+                                     ["export", "--key", "k.key", "--out", "o.csv"]])
+def test_a_fifo_or_device_given_as_an_archive_is_refused_without_blocking(lab: Path, tmp_path: Path,
+                                                                         command: list[str]) -> None:
+    fifo = tmp_path / "pipe.h5"
+    os.mkfifo(fifo)
+    for name in ("k.key", "k.pub"):
+        (tmp_path / name).write_bytes((lab / name).read_bytes())
+    (tmp_path / "k.key").chmod(0o600)
+    for target in (str(fifo), "/dev/zero"):
+        args = [command[0], target, *command[1:]]
+        proc = run_encmc(*args, cwd=tmp_path, timeout=60)
+        assert_one_line_error(proc, "not a regular file")
+    assert not (tmp_path / "o.h5").exists() and not (tmp_path / "o.csv").exists()
+
+
+def test_shell_completion_is_offered_and_completes_commands(tmp_path: Path) -> None:
+    shown = run_encmc("--show-completion", "bash")
+    assert shown.returncode == 0 and "_ENCMC_COMPLETE" in shown.stdout, shown.stderr
+    completed = run_encmc(env={"_ENCMC_COMPLETE": "complete_bash", "COMP_WORDS": "encmc rec", "COMP_CWORD": "1"})
+    assert completed.returncode == 0 and "record" in completed.stdout.split(), completed.stdout + completed.stderr
+    options = run_encmc(env={"_ENCMC_COMPLETE": "complete_bash", "COMP_WORDS": "encmc scale --al",
+                             "COMP_CWORD": "2"})
+    assert "--alpha" in options.stdout.split() and "--alpha-bound" in options.stdout.split()
+    home = tmp_path / "home"
+    home.mkdir()
+    installed = run_encmc("--install-completion", "bash", env={"HOME": str(home), "SHELL": "/bin/bash"})
+    assert installed.returncode == 0, installed.stderr
+    assert "encmc" in (home / ".bashrc").read_text()
