@@ -444,7 +444,7 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
     sk = _secret(key, passphrase)
     if out is not None:
         check_table_path(Path(out), "write the result to", "name it .csv or .npz")
-        check_writable(Path(out), force, protect_keys=True)
+        check_writable(Path(out), force, protect_keys=True, inputs=(Path(archive),))
     figure_path = _figure_target(plot, f"{source.stem}-loading", force)
     with _open_trusted(source, trust) as opened:
         chosen = get_scenario(scenario or str(opened.session["scenario"]))
@@ -479,7 +479,7 @@ def export(archive: PathLike, key: KeyLike, out: PathLike, force: bool = False,
     """
     out = Path(out)
     check_table_path(out, "export to", "name the output .csv or .npz")
-    check_writable(out, force, protect_keys=True)
+    check_writable(out, force, protect_keys=True, inputs=(Path(archive),))
     sk = _secret(key, passphrase)
     with _open_trusted(archive, trust) as opened:
         data = decrypt_signals(opened, sk)

@@ -33,13 +33,20 @@ MAX_NAME_BYTES = 180
 KEY_SUFFIXES = (".key", ".pub", ".sign")
 
 
-def check_writable(final: Path, force: bool, protect_keys: bool = False) -> None:
-    """Fail early, before any work, when ``final`` cannot be written: a name too long, an existing file that is
-    not a regular file (a device, a FIFO), with ``protect_keys`` an existing key file (never overwritten by data,
-    not even with --force), and the checks of the folder."""
+def check_writable(final: Path, force: bool, protect_keys: bool = False, inputs: tuple[Path, ...] = ()) -> None:
+    """Fail early, before any work, when ``final`` cannot be written: a name too long or with control characters,
+    an existing file that is not a regular file (a device, a FIFO), one of the command's ``inputs``, with
+    ``protect_keys`` an existing key file (never overwritten by data, not even with --force), and the checks of
+    the folder."""
     final = Path(final)
     if final.name in ("", ".", ".."):  # what Path makes of '' and of a folder's own names
         raise EncmcError(f"the output name '{final}' is not a file name", "give a file name, e.g. out.h5")
+    if any(ord(c) < 32 or ord(c) == 127 for c in str(final)):
+        raise EncmcError(f"the output name {str(final)!r} contains a control character (a newline?)",
+                         "choose a name of printable characters")
+    for source in inputs:
+        if final.exists() and Path(source).exists() and os.path.samefile(final, source):
+            raise EncmcError(f"{final} is an input of this command", "choose another output name")
     if len(os.fsencode(final.name)) > MAX_NAME_BYTES:
         raise EncmcError(f"the file name '{final.name[:40]}…' is too long ({len(os.fsencode(final.name))} bytes)",
                          f"choose a name of at most {MAX_NAME_BYTES} bytes")

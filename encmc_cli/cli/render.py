@@ -31,9 +31,19 @@ def warn(message: str) -> None:
     err.print(f"[bold yellow]warning:[/] {escape(message)}")
 
 
+#: Control characters (a newline in a file name, an escape sequence) shown escaped: an error stays one line and
+#: cannot rewrite the terminal.
+_CONTROL = {c: f"\\x{c:02x}" for c in [*range(32), 127]} | {10: "\\n", 13: "\\r", 9: "\\t"}
+
+
+def one_line(text: str) -> str:
+    """``text`` with control characters escaped (see _CONTROL)."""
+    return text.translate(_CONTROL)
+
+
 def fail(what: str, fix: str = "") -> typer.Exit:
     """Print the one-line error and return the Exit to raise (exit code 1)."""
-    err.print(f"[bold red]error:[/] {escape(what)}" + (f"; {escape(fix)}" if fix else ""))
+    err.print(f"[bold red]error:[/] {escape(one_line(what))}" + (f"; {escape(one_line(fix))}" if fix else ""))
     return typer.Exit(1)
 
 

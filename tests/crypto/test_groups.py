@@ -55,8 +55,8 @@ def test_membership_rejects_non_residues_and_range() -> None:
 def test_group_from_integers_validates() -> None:
     good = fresh_group(128)
     assert group_from_integers("fresh", good.p, good.g).p == good.p
-    with pytest.raises(EncmcError, match="not a prime"):
-        group_from_integers("fresh", good.p + 2, good.g)
+    with pytest.raises(EncmcError, match="not a prime"):  # (p + 2 is itself prime now and then: a twin)
+        group_from_integers("fresh", good.p * 3, good.g)
     non_safe = mpz(2**127 - 1)  # a Mersenne prime, (p-1)/2 is not prime
     with pytest.raises(EncmcError, match="safe prime"):
         group_from_integers("fresh", non_safe, 4)

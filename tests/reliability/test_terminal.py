@@ -115,3 +115,24 @@ def test_shell_completion_is_offered_and_completes_commands(tmp_path: Path) -> N
     installed = run_encmc("--install-completion", "bash", env={"HOME": str(home), "SHELL": "/bin/bash"})
     assert installed.returncode == 0, installed.stderr
     assert "encmc" in (home / ".bashrc").read_text()
+
+
+def test_control_characters_in_names_keep_errors_on_one_line(lab: Path) -> None:
+    proc = run_encmc("inspect", "no\nsuch.h5", cwd=lab)
+    assert_one_line_error(proc, "no\\nsuch.h5", "does not exist")
+    proc = run_encmc("record", "--key", "k.key", "--duration", "0.1", "--out", "bad\x1b[2Jname.h5", cwd=lab)
+    assert_one_line_error(proc, "control character")
+    assert "\x1b" not in proc.stderr and not list(lab.glob("bad*"))
+
+
+def test_an_output_is_never_the_command_s_input(lab: Path, tmp_path: Path) -> None:
+    archive = tmp_path / "archive.csv"  # an archive whose name says table
+    archive.write_bytes((lab / "a.h5").read_bytes())
+    for name in ("k.key", "k.pub"):
+        (tmp_path / name).write_bytes((lab / name).read_bytes())
+    (tmp_path / "k.key").chmod(0o600)
+    before = archive.read_bytes()
+    for command in ("export", "replay"):
+        proc = run_encmc(command, "archive.csv", "--key", "k.key", "--out", "archive.csv", "--force", cwd=tmp_path)
+        assert_one_line_error(proc, "is an input of this command")
+    assert archive.read_bytes() == before
