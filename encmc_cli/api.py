@@ -193,10 +193,12 @@ def build_scenario(name: str = "free", duration: float | None = None, seed: int 
     4.6e-05
     """
     changes = dict(overrides or {})
-    if duration is not None:
-        changes["duration"] = duration
-    if seed is not None:
-        changes["trajectory.seed"] = seed
+    for option, value, parameter in (("--duration", duration, "duration"), ("--seed", seed, "trajectory.seed")):
+        if value is None:
+            continue
+        if parameter in changes:  # one of them would be dropped silently
+            raise ParameterError(f"{option} and --set {parameter} are both given", "give it once")
+        changes[parameter] = value
     return get_scenario(name).override(changes)
 
 
@@ -247,15 +249,18 @@ def _progress(on_step: Callable[[int, int], None] | None, total: int) -> Callabl
     return (lambda k: on_step(k + 1, total)) if on_step is not None else None
 
 
-def _figure_target(plot: PathLike | None, stem: str, force: bool) -> Path | None:
-    """Where ``plot=DIR`` puts a figure, checked before any work starts."""
+def _figure_target(plot: PathLike | None, stem: str, force: bool, pdf: bool = False) -> Path | None:
+    """Where ``plot=DIR`` puts a figure (PNG, and PDF with ``pdf``), checked before any work starts."""
     if plot is None:
         return None
     folder = Path(plot)
+    if folder.exists() and not folder.is_dir():
+        raise EncmcError(f"plot folder {folder} is a file", "give --plot a folder")
     if not folder.is_dir():
         raise EncmcError(f"plot folder {folder} does not exist", "create it first")
     path = folder / f"{stem}.png"
-    check_writable(path, force, protect_keys=True)
+    for suffix in (".png", ".pdf") if pdf else (".png",):
+        check_writable(path.with_suffix(suffix), force, protect_keys=True)
     return path
 
 
@@ -263,7 +268,12 @@ def _write_figures(result: Result, path: Path | None, pdf: bool, force: bool) ->
     if path is not None:
         from encmc_cli import plots
 
-        result.metrics["figures"] = [str(p) for p in plots.save(result.plot(), path, pdf=pdf, force=force)]
+        try:
+            result.metrics["figures"] = [str(p) for p in plots.save(result.plot(), path, pdf=pdf, force=force)]
+        except EncmcError as exc:  # the result itself is complete and in place: say so
+            done = result.metrics.get("archive") or result.metrics.get("result")
+            raise EncmcError(exc.what + (f" (the figure only: {done} was written and is complete)" if done else ""),
+                             exc.fix) from None
 
 
 def default_archive_path(scenario_name: str) -> Path:
@@ -328,7 +338,7 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     signer = _signer(sign_key)
     target = Path(out) if out is not None else default_archive_path(chosen.name)
     check_writable(target, force, protect_keys=True)
-    figure_path = _figure_target(plot, f"{target.stem}-saving", force)
+    figure_path = _figure_target(plot, f"{target.stem}-saving", force, pdf)
     result = record_session(chosen, sk, target, force=force, on_step=_progress(on_step, chosen.steps),
                             options=options, clock=RealtimeClock(chosen.Ts) if realtime else None, sign=signer)
     result.metrics["seed"] = chosen.trajectory.seed  # shown to the user, never stored in the archive
@@ -445,7 +455,10 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
     if out is not None:
         check_table_path(Path(out), "write the result to", "name it .csv or .npz")
         check_writable(Path(out), force, protect_keys=True, inputs=(Path(archive),))
-    figure_path = _figure_target(plot, f"{source.stem}-loading", force)
+    figure_path = _figure_target(plot, f"{source.stem}-loading", force, pdf)
+    if "duration" in (overrides or {}):
+        raise ParameterError("replay runs for the archive's whole length; 'duration' cannot be set",
+                             "leave out --set duration=...")
     with _open_trusted(source, trust) as opened:
         chosen = get_scenario(scenario or str(opened.session["scenario"]))
         chosen = chosen.override({"duration": opened.steps * chosen.Ts, **(overrides or {})})

@@ -23,6 +23,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from encmc_cli import interrupts
 from encmc_cli.errors import EncmcError
 
 
@@ -93,7 +94,8 @@ def leftovers(final: Path) -> list[Path]:
     found = []
     for path in final.parent.glob(glob.escape(prefix) + "*.tmp"):
         pid = path.name[len(prefix):].split(".", 1)[0]
-        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+        if (pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid))
+                and path.is_file() and not path.is_symlink()):  # a folder or a link of that name is not ours
             found.append(path)
     return found
 
@@ -185,18 +187,19 @@ def atomic_outputs(finals: list[Path], force: bool = False, modes: list[int] | N
         for final, mode in zip(finals, modes):
             temps.append(_temporary(final, mode, like))
         yield temps
-        for current, tmp in zip(finals, temps):
-            _fsync_path(tmp, os.O_RDWR)
-        for current, tmp in zip(finals, temps):
-            backup = None
-            if len(finals) > 1 and force and current.is_file():  # kept, to be put back if a later one fails
-                backup = _temporary(current, 0o600, None)
-                backup.unlink()
-                os.link(current, backup)
-            _publish(tmp, current, force)
-            backups.append((current, backup))
-        for folder in {final.parent for final in finals}:
-            _fsync_path(folder)
+        with interrupts.deferred():  # all of them or none: a signal here is raised once they are in place
+            for current, tmp in zip(finals, temps):
+                _fsync_path(tmp, os.O_RDWR)
+            for current, tmp in zip(finals, temps):
+                backup = None
+                if len(finals) > 1 and force and current.is_file():  # kept, to be put back if a later one fails
+                    backup = _temporary(current, 0o600, None)
+                    backup.unlink()
+                    os.link(current, backup)
+                _publish(tmp, current, force)
+                backups.append((current, backup))
+            for folder in {final.parent for final in finals}:
+                _fsync_path(folder)
     except OSError as exc:
         _restore(backups)
         error = storage_error(current, exc)
@@ -214,6 +217,9 @@ def atomic_outputs(finals: list[Path], force: bool = False, modes: list[int] | N
             if backup is not None:
                 with contextlib.suppress(FileNotFoundError):
                     backup.unlink()
+    for final in finals:
+        interrupts.note_written(final)
+    interrupts.check()  # a signal that arrived while publishing ends the command now, the files in place
 
 
 @contextlib.contextmanager

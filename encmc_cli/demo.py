@@ -16,6 +16,7 @@ import numpy as np
 
 from encmc_cli import api
 from encmc_cli.atomic import check_writable
+from encmc_cli.errors import EncmcError
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,8 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
     from encmc_cli import plots  # matplotlib only here
 
     api.check_bits(bits)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise EncmcError(f"{out_dir} is a file, not a folder", "give --out a folder (it is created if needed)")
     out_dir.mkdir(parents=True, exist_ok=True)
     for path in outputs(out_dir, bits):
         check_writable(path, force)

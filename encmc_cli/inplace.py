@@ -13,6 +13,10 @@ done about it:
 * **Hard links** would keep the old version under their other names: refused.
 * **Mode and owner** are those of the file replaced (an owner that cannot be kept is refused).
 * **A read-only file** is refused: its mode says it is not to be changed, even where root could.
+
+A forked worker (:mod:`encmc_cli.workers`) would inherit the locked descriptor, and an flock lasts until the
+last copy is closed: a worker still winding down after its parent was killed would keep the file locked. The
+child therefore closes its copies at once after the fork (the parent's lock is unaffected).
 """
 
 from __future__ import annotations
@@ -27,12 +31,29 @@ from pathlib import Path
 from encmc_cli.errors import EncmcError
 
 
+#: Descriptors holding an edit lock in this process.
+_held: set[int] = set()
+
+
+def _close_in_child() -> None:
+    for fd in _held:
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _held.clear()
+
+
+os.register_at_fork(after_in_child=_close_in_child)
+
+
 def _refuse(given: Path, real: Path, st: os.stat_result) -> None:
     if not stat.S_ISREG(st.st_mode):
         raise EncmcError(f"{given} is not a regular file", "pass the archive itself")
     if st.st_nlink > 1:
         raise EncmcError(f"{given} has {st.st_nlink - 1} other hard link(s), which an edit in place would leave "
                          "holding the old version", "write the result with --out instead")
+    with contextlib.suppress(OSError, AttributeError):
+        if os.statvfs(real.parent).f_flag & os.ST_RDONLY:
+            raise EncmcError(f"{given} is on a read-only file system", "write the result with --out elsewhere")
     if not st.st_mode & 0o222 or not os.access(real, os.W_OK):
         raise EncmcError(f"{given} is read-only (mode {stat.S_IMODE(st.st_mode):04o})",
                          f"make it writable (chmod u+w {given}) or write the result with --out")
@@ -58,6 +79,7 @@ def locked_for_edit(path: str | os.PathLike[str]) -> Iterator[tuple[Path, os.sta
         fd = os.open(real, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
     except OSError as exc:
         raise EncmcError(f"cannot open {given}: {exc.strerror}", "check the path and its permissions") from None
+    _held.add(fd)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -75,4 +97,5 @@ def locked_for_edit(path: str | os.PathLike[str]) -> Iterator[tuple[Path, os.sta
         _refuse(given, real, locked)
         yield real, locked
     finally:
+        _held.discard(fd)
         os.close(fd)

@@ -10,11 +10,16 @@ swallowed KeyboardInterrupt is left out (the user gets the one line of the raise
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
+from collections.abc import Iterator
+from pathlib import Path
 
 _pending = False
 _signum = signal.SIGINT
+_deferring = 0
+_written: list[str] = []
 
 #: The signals that end a command the way Ctrl-C does: its temporary files are removed and nothing appears under
 #: a final name (a terminal closing sends SIGHUP, a service manager SIGTERM).
@@ -23,8 +28,43 @@ HANDLED = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP"
 
 def _handler(signum: int, frame: object) -> None:
     global _pending, _signum
+    if _pending and _deferring:  # a second signal while deferred: the user insists, end now
+        raise KeyboardInterrupt
     _pending, _signum = True, signum
-    raise KeyboardInterrupt
+    if not _deferring:
+        raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def deferred() -> Iterator[None]:
+    """Within the block a signal is only remembered, and raised by the next :func:`check`.
+
+    For code that must not be interrupted at an arbitrary point: HDF5 writing an archive (a KeyboardInterrupt
+    raised inside one of HDF5's callbacks into Python leaves the library unable to close the file, and the
+    interpreter crashes at exit) and the publishing of finished files (an interrupt between two renames would
+    leave half a pair, or report as unwritten a file that was written). A second signal ends it at once.
+    """
+    global _deferring
+    _deferring += 1
+    try:
+        yield
+    finally:
+        _deferring -= 1
+
+
+def note_written(path: Path | str) -> None:
+    """A file was published: an interrupt from now on must say so rather than 'nothing was written'."""
+    _written.append(str(path))
+
+
+def written() -> list[str]:
+    """Files published by this command so far."""
+    return list(_written)
+
+
+def pending() -> bool:
+    """Whether a signal arrived (and has not ended the command yet)."""
+    return _pending
 
 
 def _unraisable(info: "sys.UnraisableHookArgs") -> None:
@@ -41,7 +81,8 @@ def install() -> None:
     a worker)."""
     for sig in HANDLED:
         current = signal.getsignal(sig)
-        if current is signal.default_int_handler or current is signal.SIG_DFL:
+        if (current is signal.default_int_handler or current is signal.SIG_DFL
+                or getattr(current, "encmc_early", False)):  # the entry point's, for the start-up
             signal.signal(sig, _handler)
     sys.unraisablehook = _unraisable
 

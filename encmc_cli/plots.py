@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from encmc_cli.atomic import atomic_output
+from encmc_cli.atomic import atomic_outputs
 
 LEADER, FOLLOWER = "tab:red", "tab:blue"
 
@@ -65,14 +65,12 @@ def figure(panels: list[Panel], title: str, columns: int = 4) -> Figure:
 
 
 def save(fig: Figure, path: Path, pdf: bool = False, force: bool = True) -> list[Path]:
-    """Save as PNG (and PDF), each atomically; returns the paths written."""
-    written = []
-    for suffix in (".png", ".pdf") if pdf else (".png",):
-        target = path.with_suffix(suffix)
-        with atomic_output(target, force=force) as tmp:
-            fig.savefig(tmp, format=suffix[1:], dpi=110)
-        written.append(target)
-    return written
+    """Save as PNG (and PDF), both or neither (atomically); returns the paths written."""
+    targets = [path.with_suffix(suffix) for suffix in ((".png", ".pdf") if pdf else (".png",))]
+    with atomic_outputs(targets, force=force) as temps:
+        for target, tmp in zip(targets, temps):
+            fig.savefig(tmp, format=target.suffix[1:], dpi=110)
+    return targets
 
 
 def saving_panels(t: np.ndarray, theta_l: np.ndarray, theta_f: np.ndarray, tau_l: np.ndarray, tau_f: np.ndarray,

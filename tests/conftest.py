@@ -54,3 +54,24 @@ def assert_one_line_error(proc: subprocess.CompletedProcess[str], *needles: str)
     assert len(lines) == 1, proc.stderr
     for needle in needles:
         assert needle in lines[0], lines[0]
+
+
+def write_long_archive(root: Path, steps: int) -> secret.SecretKey:
+    """A 128-bit key pair ``root/k.*`` and ``root/source.h5``: ``steps`` rows of Enc(linspace) per signal, written
+    straight by the memory's writer (no simulation: long archives in a second, for crash and signal tests)."""
+    import numpy as np
+
+    from encmc_cli.crypto import elgamal, keyfiles
+    from encmc_cli.memory import format as fmt
+    from encmc_cli.memory import writer
+
+    sk = secret.generate(128)
+    keyfiles.save_key_pair(sk, root / "k")
+    pk = sk.public
+    block = elgamal.encrypt(pk, np.linspace(-1, 1, 1024), 1e6, bound=3.2)
+    rows = fmt.to_rows(block.c1, block.c2, fmt.width(pk))
+    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.7), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21)]
+    writer.write_archive(root / "source.h5", pk, {"scenario": "free", "Ts": 0.02, "steps": steps,
+                                                 "phi_magnitude_bits": 25.6, "gain_phi": 1e6}, specs, [],
+                         ({"theta": rows, "tau_ext": rows} for _ in range(steps // 1024)))
+    return sk

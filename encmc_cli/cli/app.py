@@ -6,13 +6,14 @@ import os
 import signal
 import sys
 import warnings
+from pathlib import Path
 
 import typer
 from rich.markup import escape
 
 from encmc_cli import __version__, interrupts
 from encmc_cli.cli import streams
-from encmc_cli.cli.render import err, fail, out, warn
+from encmc_cli.cli.render import err, fail, out, path_error, warn
 from encmc_cli.errors import EncmcError, EncmcWarning
 
 app = typer.Typer(
@@ -62,6 +63,9 @@ def main() -> None:
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except streams.BrokenPipe:
         code = streams.BROKEN_PIPE
+    except KeyboardInterrupt:  # before _run's own handling began
+        err.print("[bold red]error:[/] interrupted; nothing was written")
+        code = interrupts.exit_code()
     except EncmcError as exc:  # outside a command: stdout closed, or --help and --version unable to print
         fail(exc.what, exc.fix)
         code = 1
@@ -78,7 +82,37 @@ def main() -> None:
     sys.exit(code)
 
 
+def _interrupted() -> None:
+    written = interrupts.written()
+    if written:  # the signal came after some output was complete and in place: say so, not "nothing"
+        err.print(f"[bold red]error:[/] interrupted after {escape(', '.join(written))} had been written "
+                  "(complete); nothing else was written")
+    else:
+        err.print("[bold red]error:[/] interrupted; nothing was written under the requested name")
+    sys.exit(interrupts.exit_code())
+
+
+#: What ``--install-completion`` (Typer's) writes to, under the home folder.
+_COMPLETION_FILES = (".bashrc", ".bash_completions/encmc.sh", ".zshrc", ".zfunc/_encmc",
+                     ".config/fish/completions/encmc.fish")
+
+
+def _check_completion_targets() -> None:
+    """Before Typer installs completion: a FIFO where it appends would block forever, a folder or a file where
+    it expects the other gives a traceback; refuse those with one line."""
+    home = Path.home()
+    for name in _COMPLETION_FILES:
+        path = home / name
+        for parent in list(reversed(path.relative_to(home).parents))[1:]:
+            if (home / parent).exists() and not (home / parent).is_dir():
+                raise EncmcError(f"{home / parent} is not a folder", "move it away to install completion")
+        if path.exists() and not path.is_file():
+            raise EncmcError(f"{path} is not a regular file", "move it away to install completion")
+
+
 def _run() -> None:
+    if "--install-completion" in sys.argv[1:]:
+        _check_completion_targets()
     interrupts.install()
     warnings.simplefilter("always", EncmcWarning)
     warnings.filterwarnings("ignore", category=RuntimeWarning)  # numpy's on NaN or empty data: the result says it
@@ -95,8 +129,7 @@ def _run() -> None:
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except (typer.Abort, KeyboardInterrupt):
-        err.print("[bold red]error:[/] interrupted; nothing was written under the requested name")
-        sys.exit(interrupts.exit_code())
+        _interrupted()
     except typer.TyperException as exc:  # Typer's usage errors (exit code 2) and its other failures
         if type(exc).__name__ == "NoArgsIsHelpError":  # bare `encmc` or a bare group: show the help
             err.print(exc.format_message(), markup=False, highlight=False)
@@ -107,7 +140,12 @@ def _run() -> None:
         sys.exit(getattr(exc, "exit_code", 1))
     except (EncmcError, streams.BrokenPipe):
         raise
+    except OSError as exc:  # the environment's doing (a name too long, a symlink loop, permissions), not a bug
+        fail(*path_error(exc))
+        sys.exit(1)
     except Exception as exc:  # a bug: still no traceback for the user, unless asked for
+        if interrupts.pending():  # a signal surfaced as another exception (raised inside a library's code)
+            _interrupted()
         if os.environ.get("ENCMC_DEBUG"):
             raise
         err.print(f"[bold red]internal error:[/] {escape(type(exc).__name__)}: {escape(str(exc))}; set "

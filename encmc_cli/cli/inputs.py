@@ -56,5 +56,8 @@ def overrides(items: list[str]) -> dict[str, str]:
         name, sep, text = item.partition("=")
         if not sep or not name.strip():
             raise ParameterError(f"--set {item!r} is not NAME=VALUE", "e.g. --set arm.J=4.5e-5")
+        if name.strip() in changes and changes[name.strip()] != text:
+            raise ParameterError(f"--set {name.strip()} is given twice ({changes[name.strip()]!r} and {text!r})",
+                                 "give each parameter once")
         changes[name.strip()] = text
     return changes

@@ -26,7 +26,8 @@ def _safe_stop_reported(as_json: bool) -> Iterator[None]:
         yield
     except SafeStop as stop:
         if as_json:
-            emit_json({"safe_stop": stop.report()})
+            emit_json({"error": stop.what, "fix": stop.fix, "safe_stop": stop.report()})
+            stop.json_reported = True  # reports_errors prints the line, not a second object
         raise
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
@@ -47,15 +48,38 @@ def fail(what: str, fix: str = "") -> typer.Exit:
     return typer.Exit(1)
 
 
+def path_error(exc: OSError) -> tuple[str, str]:
+    """(what, fix) for an OSError that reached the command line: a name too long, a symlink loop, a permission."""
+    name = str(exc.filename) if exc.filename is not None else ""
+    if len(name) > 120:
+        name = name[:60] + "…" + name[-40:]
+    what = f"cannot use {name}: {exc.strerror or exc}" if name else f"a file operation failed: {exc.strerror or exc}"
+    return what, "check the path (its length, its links, its permissions)"
+
+
 def reports_errors(command: F) -> F:
-    """Turn EncmcError (bad input) into one line on stderr and exit 1, never a traceback."""
+    """Turn EncmcError (bad input) and the environment's OSError into one line on stderr and exit 1, never a
+    traceback. With ``--json`` the error is also printed on stdout as ``{"error": what, "fix": fix}``, so that a
+    program reading the JSON gets an object on failure too."""
 
     @functools.wraps(command)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return command(*args, **kwargs)
         except EncmcError as exc:
-            raise fail(exc.what, exc.fix) from None
+            if getattr(exc, "json_reported", False):
+                raise fail(exc.what, exc.fix) from None
+            what, fix = exc.what, exc.fix
+        except OSError as exc:
+            what, fix = path_error(exc)
+        except RuntimeError as exc:
+            if "symlink loop" not in str(exc).lower():  # pathlib's resolve() reports a loop so
+                raise
+            what, fix = f"a symbolic link loops: {exc}", "check the path's links"
+        if kwargs.get("as_json"):
+            with contextlib.suppress(EncmcError):
+                emit_json({"error": what, "fix": fix})
+        raise fail(what, fix) from None
 
     return wrapper  # type: ignore[return-value]
 

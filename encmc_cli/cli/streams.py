@@ -4,6 +4,7 @@ without θ.
 * A stream closed before encmc starts is ``None`` in Python. A closed stdin or stderr becomes the null device (no
   prompt can be answered; no diagnostic can be shown). A closed stdout is refused before any work: every command's
   result goes there, and the user redirects it to ``/dev/null`` to drop it on purpose.
+* A failed write to stderr is dropped (a warning that cannot be shown must not end the command).
 * A failed write to stdout (``/dev/full``, a broken disk) becomes :class:`OutputError`, one line; a pipe whose
   reader has gone (``encmc scenarios | head -1``) ends the command quietly with exit code 141 (128 + SIGPIPE), as
   shell tools do.
@@ -101,6 +102,17 @@ class GuardedOutput(io.TextIOBase):
         return self._stream.errors
 
 
+class QuietOutput(GuardedOutput):
+    """Standard error: a diagnostic that cannot be written (stderr to /dev/full, or closed) is dropped; it must
+    not end a command whose work is fine."""
+
+    def _guard(self, call: Any, *args: Any) -> Any:
+        try:
+            return call(*args)
+        except (OSError, ValueError):
+            return len(args[0]) if args else None
+
+
 def _ascii_safe(stream: Any) -> None:
     if isinstance(stream, io.TextIOWrapper) and not (stream.encoding or "").lower().replace("-", "").startswith("utf"):
         stream.reconfigure(errors="encmc-ascii")
@@ -113,6 +125,8 @@ def install() -> None:
     if sys.stderr is None:
         sys.stderr = open(os.devnull, "w", encoding="utf-8")  # noqa: SIM115
     _ascii_safe(sys.stderr)
+    if not isinstance(sys.stderr, QuietOutput):
+        sys.stderr = QuietOutput(sys.stderr)
     if sys.stdout is None:
         sys.stdout = open(os.devnull, "w", encoding="utf-8")  # noqa: SIM115 (nothing is written to it)
         raise OutputError("standard output is closed", "redirect it, e.g. >/dev/null to drop the summary")

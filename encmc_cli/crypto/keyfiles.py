@@ -30,6 +30,11 @@ def key_paths(prefix: str | os.PathLike[str]) -> tuple[Path, Path]:
     prefix = Path(prefix)
     if prefix.suffix in (".pub", ".key"):
         prefix = prefix.with_suffix("")
+    if prefix.name in ("", ".", ".."):
+        raise KeyFileError(f"the key prefix '{prefix}' names no file", "give a name, e.g. --out lab")
+    if prefix.suffix == ".sign":  # PREFIX.pub would be the signing key's PREFIX.sign.pub (a trust anchor)
+        raise KeyFileError(f"the key prefix '{prefix}' ends in .sign, the suffix of signing keys",
+                           "choose another name")
     return prefix.with_name(prefix.name + ".pub"), prefix.with_name(prefix.name + ".key")
 
 
@@ -86,11 +91,11 @@ def _read_json(path: Path, private: bool = False) -> dict[str, Any]:
     text = _read_key_file(path, private)
     try:
         data = json.loads(text)
-    except (json.JSONDecodeError, RecursionError):
+    except (ValueError, RecursionError):  # not JSON, or an integer of more digits than Python converts
         raise KeyFileError(f"{path} is not a JSON key file", "pass a file written by 'encmc keygen'") from None
     if not isinstance(data, dict) or data.get("format") != KEY_FORMAT:
         raise KeyFileError(f"{path} is not an encmc key file", "pass a file written by 'encmc keygen'")
-    if data.get("version") != KEY_VERSION:
+    if type(data.get("version")) is not int or data.get("version") != KEY_VERSION:  # true is not version 1
         raise KeyFileError(
             f"{path} has key format version {data.get('version')!r}; this encmc reads version {KEY_VERSION}",
             "upgrade encmc or regenerate the key",

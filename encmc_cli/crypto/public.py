@@ -163,6 +163,9 @@ def public_key_from_fields(data: dict[str, Any], path: Path | str) -> PublicKey:
         legacy_exponent_bits(group) <= exponent_bits <= q.bit_length()
     ):
         raise KeyFileError(f"{path}: field 'exponent_bits' is missing or out of range", "the file is corrupt")
+    bits = data.get("bits", group.p.bit_length())
+    if type(bits) not in (int, np.int64) or int(bits) != group.p.bit_length():
+        raise KeyFileError(f"{path}: field 'bits' does not match p", "the file is corrupt")
     pk = PublicKey(group, h, int(exponent_bits))
     if data.get("fingerprint") != pk.fingerprint:
         raise KeyFileError(f"{path}: the fingerprint does not match the key", "the file is corrupt or was edited")

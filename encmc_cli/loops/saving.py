@@ -94,6 +94,9 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
         interrupts.check()
         if clock is not None:
             clock.wait(k)
+        # the operator's reference over this period, before anything can stop it: a safe stop advances the arms
+        window = slice(k * substeps, (k + 1) * substeps + 1)
+        leader.external.set_reference(theta_ref[window], omega_ref[window])
         started = time.perf_counter()
         plain_l, plain_f = leader.own(), follower.own()
         try:
@@ -118,8 +121,6 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
             theta_ref=float(theta_ref[k * substeps]), wall=wall, own_l=plain_l, own_f=plain_f,
             enc_theta_l=own_l[OWN_THETA] if encrypted else None, enc_tau_l=own_l[OWN_TAU_EXT] if encrypted else None,
         )
-        window = slice(k * substeps, (k + 1) * substeps + 1)
-        leader.external.set_reference(theta_ref[window], omega_ref[window])
         leader.tau_true = leader.arm.advance(leader.apply(psi_l), Ts, leader.external)
         follower.tau_true = follower.arm.advance(follower.apply(psi_f), Ts, follower.external)
         yield step

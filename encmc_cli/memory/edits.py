@@ -32,6 +32,8 @@ from encmc_cli.memory.writer import write_archive
 #: Default declared bound on |α|: scaling factors up to this need no option, and the archive does not reveal α.
 DEFAULT_ALPHA_BOUND = default("scale.alpha_bound")
 DEFAULT_GAIN_ALPHA = default("scale.gain_alpha")  # the paper's γ_α
+#: Largest relative change of α that quantization with γ_α may make before the scaling is refused.
+QUANTIZATION_TOLERANCE = 1e-3
 
 
 def parse_alpha(text: str) -> tuple[float, float]:
@@ -69,6 +71,11 @@ def scale_plan(archive: Archive, alpha: tuple[float, float], gain: float, alpha_
                          f"pass --alpha-bound {largest:g} or more (the bound is stored in the archive; α is not)")
     if min(abs(alpha[0]), abs(alpha[1])) * gain < 0.5:
         raise EncmcError(f"α = {alpha} times the gain {gain:g} rounds to zero", "raise --gain")
+    for value in alpha:  # Enc(α) holds round(α γ_α) / γ_α: refuse a gain too coarse to carry α
+        stored = round(value * gain) / gain
+        if abs(stored - value) > QUANTIZATION_TOLERANCE * abs(value):
+            raise EncmcError(f"α = {value:g} with the gain γ_α = {gain:g} would be stored as {stored:g}",
+                             f"raise --gain (e.g. --gain {DEFAULT_GAIN_ALPHA:g})")
     group = archive.public_key.group
     added = float(integer_bound_bits(np.float64(gain), np.float64(bound)))
     phi_bits = float(archive.session.get("phi_magnitude_bits", 0.0))

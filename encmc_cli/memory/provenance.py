@@ -93,6 +93,8 @@ def seal_entry(history: h5py.Group, name: str, signal_hashes: list[str], sign: S
 
 def generate_signing_key(prefix: Path, force: bool) -> tuple[Path, Path]:
     """PREFIX.sign (PKCS#8 PEM, 0600) and PREFIX.sign.pub (raw public key, hex)."""
+    if prefix.name in ("", ".", ".."):
+        raise EncmcError(f"the key prefix '{prefix}' names no file", "give a name, e.g. --out alice")
     private = Ed25519PrivateKey.generate()
     key_path, pub_path = prefix.with_name(prefix.name + ".sign"), prefix.with_name(prefix.name + ".sign.pub")
     pem = private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,

@@ -113,7 +113,8 @@ def write_archive(
     (path, steps, digest). If anything fails, nothing appears under ``final``.
     """
     w = width(public_key)
-    with atomic_output(final, force=force, like=like) as tmp, WriteThrough(tmp) as disk:
+    # deferred: a signal is raised at the next interrupts.check(), never inside HDF5 (see interrupts.deferred)
+    with atomic_output(final, force=force, like=like) as tmp, WriteThrough(tmp) as disk, interrupts.deferred():
         with h5py.File(disk, "w", libver=LIBVER) as f:
             for name, value in (("format", FORMAT), ("format_version", VERSION),
                                 ("created_by", f"encmc {__version__}"), ("complete", False)):
@@ -142,4 +143,5 @@ def write_archive(
             set_attr(f, "content_digest", digest)
             set_attr(f, "complete", True)  # last: an archive without it was never finished
         disk.check()  # what HDF5 wrote while closing
+        interrupts.check()  # a signal during the close: the temporary file goes, nothing is published
     return {"path": str(final), "steps": written, "content_digest": digest}

@@ -17,11 +17,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
+from conftest import write_long_archive
 
-from encmc_cli.memory import format as fmt, reader, writer
-from encmc_cli.crypto import elgamal, keyfiles, secret
+from encmc_cli.memory import reader, writer
 
 KILLS = 20
 pytestmark = pytest.mark.slow
@@ -107,16 +106,7 @@ def _kill_campaign(args: list[str], cwd: Path, check, seed: int) -> dict[str, in
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("crash")
-    sk = secret.generate(128)
-    keyfiles.save_key_pair(sk, root / "k")
-    pk = sk.public
-    block = elgamal.encrypt(pk, np.linspace(-1, 1, 1024), 1e6, bound=3.2)
-    rows = fmt.to_rows(block.c1, block.c2, fmt.width(pk))
-    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.7), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 2, 21)]
-    n = 160 * 1024  # long enough that scaling takes about a second (128-bit: checking it stays cheap)
-    writer.write_archive(root / "source.h5", pk, {"scenario": "free", "Ts": 0.02, "steps": n,
-                                             "phi_magnitude_bits": 25.6, "gain_phi": 1e6}, specs, [],
-                    ({"theta": rows, "tau_ext": rows} for _ in range(n // 1024)))
+    write_long_archive(root, 160 * 1024)  # long enough that scaling takes about a second (128-bit: cheap checks)
     return root
 
 

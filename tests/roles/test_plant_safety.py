@@ -21,7 +21,7 @@ from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.errors import SafeStop
 from encmc_cli.loops.loading import loading_steps
 from encmc_cli.memory import reader, writer
-from encmc_cli.memory.format import HistoryEntry, from_rows, to_rows, width
+from encmc_cli.memory.format import HistoryEntry, to_rows, width
 from encmc_cli.roles.controller import ControllerSide
 from encmc_cli.roles.plant import LoopOptions, PlantSide
 from encmc_cli.sim import design

@@ -1,0 +1,159 @@
+"""Cases an outside probe of issue 14 found after the first round of fixes, one test per class of problem."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import assert_one_line_error, run_encmc, write_long_archive
+
+from encmc_cli.crypto import keyfiles
+from encmc_cli.memory import reader
+
+
+def _encmc() -> list[str]:
+    exe = Path(sys.executable).with_name("encmc")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "encmc_cli"]
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("probe")
+    write_long_archive(root, 48 * 1024)  # scaling it takes a few tenths of a second: interrupted anywhere
+    (root / "source.h5").rename(root / "long.h5")
+    return root
+
+
+def _valid(path: Path) -> bool:
+    try:
+        reader.open_archive(path).close()
+        return True
+    except Exception:
+        return False
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_anywhere_in_scale_is_one_honest_line(lab: Path, sig: signal.Signals) -> None:
+    """encmc 0.2.x: SIGSEGV now and then (KeyboardInterrupt raised inside HDF5's write callback), and 'nothing
+    was written' printed after the file had been published."""
+    started = time.perf_counter()
+    assert subprocess.run([*_encmc(), "scale", "long.h5", "--alpha", "2", "--out", "timing.h5", "--force"],
+                          cwd=lab, capture_output=True).returncode == 0
+    duration = time.perf_counter() - started
+    rng = random.Random(int(sig))
+    for _ in range(12):
+        target = lab / "o.h5"
+        target.unlink(missing_ok=True)
+        proc = subprocess.Popen([*_encmc(), "scale", "long.h5", "--alpha", "2", "--out", "o.h5"], cwd=lab,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(rng.uniform(0.3 * duration, 1.1 * duration))
+        proc.send_signal(sig)
+        _, stderr = proc.communicate(timeout=120)
+        assert proc.returncode in (0, 128 + sig), (proc.returncode, stderr)  # never -11
+        assert "Traceback" not in stderr and "internal error" not in stderr, stderr
+        if proc.returncode == 0:
+            assert _valid(target)
+        elif "had been written" in stderr:
+            assert _valid(target), stderr
+        else:
+            assert "nothing was written" in stderr and not target.exists(), stderr
+        assert not [p for p in lab.iterdir() if p.name.startswith(".o.h5.")]
+
+
+def test_an_unwritable_stderr_does_not_stop_a_command(lab: Path, tmp_path: Path) -> None:
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full")
+    proc = subprocess.run(["sh", "-c", " ".join(_encmc()) + " keygen --bits 128 --out w 2>/dev/full"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and (tmp_path / "w.key").is_file() and (tmp_path / "w.pub").is_file()
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["keygen", "--bits", "128", "--out", ""], "names no file"),
+    (["signkey", "--out", ""], "names no file"),
+    (["keygen", "--bits", "128", "--out", "alice.sign", "--force"], "ends in .sign"),
+    (["demo", "--bits", "128", "--quick", "--out", "k.pub"], "is a file, not a folder"),
+    (["record", "--key", "k.key", "--seed", "1", "--set", "trajectory.seed=2"], "both given"),
+    (["record", "--key", "k.key", "--duration", "1", "--set", "duration=2"], "both given"),
+    (["record", "--key", "k.key", "--set", "arm.J=1e-4", "--set", "arm.J=2e-4"], "given twice"),
+    (["record", "--key", "k.key", "--duration", "0.2", "--set", "gains.xi=1e-3", "--out", "x.h5"], "safe stop"),
+    (["replay", "long.h5", "--key", "k.key", "--set", "duration=1"], "cannot be set"),
+    (["scale", "long.h5", "--alpha", "1.4", "--gain", "1", "--out", "x.h5"], "would be stored as 1"),
+    (["scale", "long.h5", "--alpha", "2", "--out", "d" * 300 + "/x.h5"], "too long"),
+    (["inspect", "d" * 300 + ".h5"], "too long"),
+    (["scale", "loop.h5", "--alpha", "2", "--in-place"], ""),
+    (["scale", "long.h5", "--alpha", "2", "--out", "x.h5", "--plot", "."], "No such option"),
+])
+def test_more_bad_input_is_one_line(lab: Path, args: list[str], needle: str) -> None:
+    loop = lab / "loop.h5"
+    if not loop.is_symlink():
+        loop.symlink_to(lab / "loop.h5")
+    proc = run_encmc(*args, cwd=lab)
+    assert_one_line_error(proc, needle)
+    assert "internal error" not in proc.stderr
+    assert not (lab / "x.h5").exists()
+
+
+def test_a_hostile_folder_named_like_a_stale_temporary_file_does_not_block_the_output(lab: Path,
+                                                                                   tmp_path: Path) -> None:
+    for name in ("k.key", "k.pub"):
+        (tmp_path / name).write_bytes((lab / name).read_bytes())
+    (tmp_path / "k.key").chmod(0o600)
+    host = __import__("encmc_cli.atomic", fromlist=["_host"])._host()
+    (tmp_path / f".o.h5.{host}.999999.abcd.tmp").mkdir()  # a dead writer's pid, but a folder
+    proc = run_encmc("record", "--key", "k.key", "--duration", "0.1", "--out", "o.h5", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / f".o.h5.{host}.999999.abcd.tmp").is_dir()  # not ours: left alone
+
+
+def test_a_key_file_with_an_enormous_integer_is_one_line(tmp_path: Path) -> None:
+    (tmp_path / "big.pub").write_text('{"format": "encmc-key", "bits": ' + "9" * 100000 + "}")
+    (tmp_path / "v.pub").write_text('{"format": "encmc-key", "version": true}')
+    for name in ("big.pub", "v.pub"):
+        proc = run_encmc("inspect", "nothing.h5", "--verify", "--trust", name, cwd=tmp_path)
+        assert proc.returncode != 0 and "internal error" not in proc.stderr, proc.stderr
+    from encmc_cli.errors import KeyFileError
+    for name in ("big.pub", "v.pub"):
+        with pytest.raises(KeyFileError):
+            keyfiles.load_public_key(tmp_path / name)
+
+
+def test_json_errors_are_objects_on_stdout(lab: Path) -> None:
+    for args in (["scale", "long.h5", "--alpha", "0", "--out", "x.h5", "--json"], ["scenarios", "nosuch", "--json"],
+                 ["inspect", "missing.h5", "--json"]):
+        proc = run_encmc(*args, cwd=lab)
+        assert proc.returncode == 1, proc.stderr
+        payload = json.loads(proc.stdout)
+        assert isinstance(payload, dict) and ("error" in payload or "checks" in payload), proc.stdout
+
+
+def test_a_pdf_that_exists_is_refused_before_any_work(lab: Path, tmp_path: Path) -> None:
+    for name in ("k.key", "k.pub"):
+        (tmp_path / name).write_bytes((lab / name).read_bytes())
+    (tmp_path / "k.key").chmod(0o600)
+    (tmp_path / "figs").mkdir()
+    (tmp_path / "figs" / "r-saving.pdf").write_text("keep")
+    proc = run_encmc("record", "--key", "k.key", "--duration", "0.2", "--out", "r.h5", "--plot", "figs", "--pdf",
+                     cwd=tmp_path)
+    assert_one_line_error(proc, "already exists")
+    assert not (tmp_path / "r.h5").exists() and not (tmp_path / "figs" / "r-saving.png").exists()
+    assert (tmp_path / "figs" / "r-saving.pdf").read_text() == "keep"
+
+
+@pytest.mark.parametrize("make", ["fifo", "folder"])
+def test_install_completion_refuses_what_would_hang_or_break(tmp_path: Path, make: str) -> None:
+    home = tmp_path / "home"
+    home.mkdir()
+    if make == "fifo":
+        os.mkfifo(home / ".bashrc")
+    else:
+        (home / ".bashrc").mkdir()
+    proc = run_encmc("--install-completion", "bash", env={"HOME": str(home), "SHELL": "/bin/bash"}, timeout=60)
+    assert_one_line_error(proc, "not a regular file")
