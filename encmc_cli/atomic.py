@@ -161,6 +161,7 @@ def _temporary(final: Path, mode: int, like: os.stat_result | None) -> Path:
 def _restore(published: list[tuple[Path, Path | None]]) -> None:
     """Undo publishing: each final back to what it replaced (or gone, if it was new), newest first."""
     for final, backup in reversed(published):
+        interrupts.forget_written(final)
         with contextlib.suppress(FileNotFoundError):
             if backup is not None:
                 os.replace(backup, final)
@@ -198,6 +199,7 @@ def atomic_outputs(finals: list[Path], force: bool = False, modes: list[int] | N
                     os.link(current, backup)
                 _publish(tmp, current, force)
                 backups.append((current, backup))
+                interrupts.note_written(current)  # now, so that a signal in any later line is reported right
             for folder in {final.parent for final in finals}:
                 _fsync_path(folder)
     except OSError as exc:
@@ -210,15 +212,14 @@ def atomic_outputs(finals: list[Path], force: bool = False, modes: list[int] | N
         _restore(backups)
         raise
     finally:
-        for tmp in temps:
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-        for _, backup in backups:
-            if backup is not None:
+        with interrupts.deferred():  # the clean-up runs to the end whatever arrives
+            for tmp in temps:
                 with contextlib.suppress(FileNotFoundError):
-                    backup.unlink()
-    for final in finals:
-        interrupts.note_written(final)
+                    tmp.unlink()
+            for _, backup in backups:
+                if backup is not None:
+                    with contextlib.suppress(FileNotFoundError):
+                        backup.unlink()
     interrupts.check()  # a signal that arrived while publishing ends the command now, the files in place
 
 

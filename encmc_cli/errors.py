@@ -33,7 +33,10 @@ class ArchiveError(EncmcError):
 
 
 class ParameterError(EncmcError):
-    """A scenario parameter or option has the wrong type or is outside its valid range."""
+    """A scenario parameter or option has the wrong type or is outside its valid range: a usage error, so the
+    command line exits with 2, as for Typer's own checks of an option."""
+
+    exit_code = 2
 
 
 class EncmcWarning(UserWarning):

@@ -57,6 +57,12 @@ def note_written(path: Path | str) -> None:
     _written.append(str(path))
 
 
+def forget_written(path: Path | str) -> None:
+    """A published file was taken back (its group could not be completed)."""
+    if str(path) in _written:
+        _written.remove(str(path))
+
+
 def written() -> list[str]:
     """Files published by this command so far."""
     return list(_written)

@@ -42,10 +42,10 @@ def one_line(text: str) -> str:
     return text.translate(_CONTROL)
 
 
-def fail(what: str, fix: str = "") -> typer.Exit:
-    """Print the one-line error and return the Exit to raise (exit code 1)."""
+def fail(what: str, fix: str = "", code: int = 1) -> typer.Exit:
+    """Print the one-line error and return the Exit to raise (exit code 1, or ``code``)."""
     err.print(f"[bold red]error:[/] {escape(one_line(what))}" + (f"; {escape(one_line(fix))}" if fix else ""))
-    return typer.Exit(1)
+    return typer.Exit(code)
 
 
 def path_error(exc: OSError) -> tuple[str, str]:
@@ -64,12 +64,13 @@ def reports_errors(command: F) -> F:
 
     @functools.wraps(command)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        code = 1
         try:
             return command(*args, **kwargs)
         except EncmcError as exc:
             if getattr(exc, "json_reported", False):
                 raise fail(exc.what, exc.fix) from None
-            what, fix = exc.what, exc.fix
+            what, fix, code = exc.what, exc.fix, getattr(exc, "exit_code", 1)
         except OSError as exc:
             what, fix = path_error(exc)
         except RuntimeError as exc:
@@ -79,7 +80,7 @@ def reports_errors(command: F) -> F:
         if kwargs.get("as_json"):
             with contextlib.suppress(EncmcError):
                 emit_json({"error": what, "fix": fix})
-        raise fail(what, fix) from None
+        raise fail(what, fix, code) from None
 
     return wrapper  # type: ignore[return-value]
 

@@ -157,3 +157,13 @@ def test_install_completion_refuses_what_would_hang_or_break(tmp_path: Path, mak
         (home / ".bashrc").mkdir()
     proc = run_encmc("--install-completion", "bash", env={"HOME": str(home), "SHELL": "/bin/bash"}, timeout=60)
     assert_one_line_error(proc, "not a regular file")
+
+
+@pytest.mark.parametrize("args", [["--set", "arm.J=-1"], ["--set", "controller.Ts=nan"], ["--set", "substeps=2.5"],
+                                  ["--set", "arm.J=1e-4", "--set", "arm.J=2e-4"], ["--seed", "1", "--set",
+                                                                                    "trajectory.seed=2"]])
+def test_a_bad_parameter_is_a_usage_error(lab: Path, args: list[str]) -> None:
+    proc = run_encmc("record", "--key", "k.key", "--out", "x.h5", *args, cwd=lab)
+    assert proc.returncode == 2, proc.stderr
+    assert_one_line_error(proc)
+    assert not (lab / "x.h5").exists()
