@@ -158,15 +158,45 @@ def _temporary(final: Path, mode: int, like: os.stat_result | None) -> Path:
     return Path(name)
 
 
-def _restore(published: list[tuple[Path, Path | None]]) -> None:
-    """Undo publishing: each final back to what it replaced (or gone, if it was new), newest first."""
-    for final, backup in reversed(published):
-        interrupts.forget_written(final)
-        with contextlib.suppress(FileNotFoundError):
-            if backup is not None:
-                os.replace(backup, final)
-            else:
-                final.unlink()
+def _restore(published: list[tuple[Path, Path | None, bool]]) -> None:
+    """Undo publishing: each final back to what it replaced, or gone if it was new, newest first (a file that
+    replaced one which could not be backed up stays: removing it would leave nothing)."""
+    with interrupts.deferred():  # an interrupted restore would lose the old files
+        for final, backup, existed in reversed(published):
+            with contextlib.suppress(FileNotFoundError):
+                if backup is not None:
+                    os.replace(backup, final)
+                elif not existed:
+                    final.unlink()
+                else:
+                    continue
+            interrupts.forget_written(final)
+
+
+def _backup(final: Path) -> Path | None:
+    """A second name for the file ``final`` is about to replace, so that it can be put back; None where the
+    file system has no hard links (vfat, some SMB shares): the old file cannot be put back there."""
+    backup = _temporary(final, 0o600, None)
+    backup.unlink()
+    try:
+        os.link(final, backup)
+    except OSError:
+        return None
+    return backup
+
+
+def _still(final: Path, like: os.stat_result | None) -> None:
+    """For an edit in place: refuse to replace ``final`` if it is no longer the file that was read (someone
+    who takes no lock, such as ``record --force``, published another file under that name meanwhile)."""
+    if like is None:
+        return
+    try:
+        now = os.stat(final)
+    except FileNotFoundError:
+        now = None
+    if now is None or (now.st_dev, now.st_ino) != (like.st_dev, like.st_ino):
+        raise EncmcError(f"{final} was replaced by another program during the edit; that file is kept and this "
+                         "edit was not applied", "run the edit again on the new file")
 
 
 @contextlib.contextmanager
@@ -175,49 +205,54 @@ def atomic_outputs(finals: list[Path], force: bool = False, modes: list[int] | N
     """Yield temporary paths beside each of ``finals``; when the block ends normally, move them into place, all
     of them or none: if a later one cannot be published, the ones before it are put back as they were. On any
     exception every temporary file is deleted. A failed write that is the storage's doing (a full disk) becomes
-    one :class:`EncmcError` naming the file. ``like``: give the outputs this file's mode and owner (an edit in
-    place)."""
+    one :class:`EncmcError` naming the file. ``like``: the file an edit in place replaces, whose mode and owner
+    the output gets (and which must still be the file under that name when it is replaced)."""
     finals = [Path(f) for f in finals]
     modes = modes or [0o644] * len(finals)
     for final in finals:
         check_writable(final, force)
     temps: list[Path] = []
-    backups: list[tuple[Path, Path | None]] = []  # (published final, what it replaced, kept until all are in)
-    current = finals[0]
+    published: list[tuple[Path, Path | None, bool]] = []  # (final, its backup, existed): put back if one fails
+    done = False
+    current: Path | str = finals[0] if len(finals) == 1 else ", ".join(str(f) for f in finals)
     try:
         for final, mode in zip(finals, modes):
             temps.append(_temporary(final, mode, like))
         yield temps
-        with interrupts.deferred():  # all of them or none: a signal here is raised once they are in place
+        # Deferred: a signal is raised (by the check below) once all of them are in place, never between two.
+        with interrupts.deferred():
             for current, tmp in zip(finals, temps):
                 _fsync_path(tmp, os.O_RDWR)
             for current, tmp in zip(finals, temps):
-                backup = None
-                if len(finals) > 1 and force and current.is_file():  # kept, to be put back if a later one fails
-                    backup = _temporary(current, 0o600, None)
-                    backup.unlink()
-                    os.link(current, backup)
+                existed = current.is_file()
+                backup = _backup(current) if len(finals) > 1 and force and existed else None
+                _still(current, like)
                 _publish(tmp, current, force)
-                backups.append((current, backup))
-                interrupts.note_written(current)  # now, so that a signal in any later line is reported right
+                published.append((current, backup, existed))
+                interrupts.note_written(current)
+            done = True
             for folder in {final.parent for final in finals}:
-                _fsync_path(folder)
+                # the files are in place: a folder that cannot be synced (a 0333 folder, EIO) must not undo that
+                with contextlib.suppress(OSError):
+                    _fsync_path(folder)
     except OSError as exc:
-        _restore(backups)
-        error = storage_error(current, exc)
+        if not done:
+            _restore(published)
+        error = storage_error(Path(current), exc)
         if error is None:
             raise
         raise error from None
     except BaseException:
-        _restore(backups)
+        if not done:
+            _restore(published)
         raise
     finally:
         with interrupts.deferred():  # the clean-up runs to the end whatever arrives
             for tmp in temps:
                 with contextlib.suppress(FileNotFoundError):
                     tmp.unlink()
-            for _, backup in backups:
-                if backup is not None:
+            for _, backup, _ in published:
+                if backup is not None and done:  # a backup that was not put back is kept, never lost
                     with contextlib.suppress(FileNotFoundError):
                         backup.unlink()
     interrupts.check()  # a signal that arrived while publishing ends the command now, the files in place

@@ -76,7 +76,8 @@ def locked_for_edit(path: str | os.PathLike[str]) -> Iterator[tuple[Path, os.sta
         raise EncmcError(f"archive {given} does not exist", "check the path") from None
     _refuse(given, real, st)
     try:
-        fd = os.open(real, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
+        # read-write: on NFS an exclusive flock is a POSIX write lock, which a read-only descriptor cannot take
+        fd = os.open(real, os.O_RDWR | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
     except OSError as exc:
         raise EncmcError(f"cannot open {given}: {exc.strerror}", "check the path and its permissions") from None
     _held.add(fd)

@@ -28,8 +28,6 @@ HANDLED = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP"
 
 def _handler(signum: int, frame: object) -> None:
     global _pending, _signum
-    if _pending and _deferring:  # a second signal while deferred: the user insists, end now
-        raise KeyboardInterrupt
     _pending, _signum = True, signum
     if not _deferring:
         raise KeyboardInterrupt
@@ -42,7 +40,8 @@ def deferred() -> Iterator[None]:
     For code that must not be interrupted at an arbitrary point: HDF5 writing an archive (a KeyboardInterrupt
     raised inside one of HDF5's callbacks into Python leaves the library unable to close the file, and the
     interpreter crashes at exit) and the publishing of finished files (an interrupt between two renames would
-    leave half a pair, or report as unwritten a file that was written). A second signal ends it at once.
+    leave half a pair, or report as unwritten a file that was written). A deferred region must therefore
+    reach a :func:`check` within a step or a block; SIGKILL remains for a hung one.
     """
     global _deferring
     _deferring += 1

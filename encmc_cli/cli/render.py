@@ -18,6 +18,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 from rich.text import Text
 
+from encmc_cli import interrupts
 from encmc_cli.errors import EncmcError
 
 err = Console(stderr=True, highlight=False, soft_wrap=True)
@@ -68,6 +69,8 @@ def reports_errors(command: F) -> F:
         try:
             return command(*args, **kwargs)
         except EncmcError as exc:
+            if interrupts.pending():  # e.g. a worker killed by the same signal: the signal is the cause
+                raise KeyboardInterrupt from None
             if getattr(exc, "json_reported", False):
                 raise fail(exc.what, exc.fix) from None
             what, fix, code = exc.what, exc.fix, getattr(exc, "exit_code", 1)

@@ -72,6 +72,8 @@ class WriteThrough(io.RawIOBase):
         return n
 
     def write(self, buffer: Any) -> int:
+        if self.closed:  # a late write must not land on a descriptor number the process has reused
+            raise ValueError("write to a closed WriteThrough")
         data = bytes(buffer)
         done = 0
         while self.error is None and done < len(data):

@@ -167,3 +167,43 @@ def test_a_bad_parameter_is_a_usage_error(lab: Path, args: list[str]) -> None:
     assert proc.returncode == 2, proc.stderr
     assert_one_line_error(proc)
     assert not (lab / "x.h5").exists()
+
+
+def test_an_edit_in_place_never_drops_a_file_published_meanwhile(lab: Path, tmp_path: Path) -> None:
+    """`record --force` or `scale --out X --force` take no lock: a file they publish during an edit in place of X
+    must survive the edit (the editor checks, before replacing, that X is still the file it read)."""
+    for attempt in range(5):
+        target = tmp_path / "x.h5"
+        target.write_bytes((lab / "long.h5").read_bytes())
+        replacement = tmp_path / "other.h5"
+        replacement.write_bytes((lab / "long.h5").read_bytes())
+        proc = subprocess.Popen([*_encmc(), "scale", "x.h5", "--alpha", "2", "--in-place"], cwd=tmp_path,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 30
+        while proc.poll() is None and time.monotonic() < deadline and not list(tmp_path.glob(".x.h5.*.tmp")):
+            time.sleep(0.01)  # until the editor writes its new version: it has locked and read the file
+        if proc.poll() is not None:
+            continue  # finished before the replacement: try again
+        os.replace(replacement, target)  # what another writer's publish does
+        marker = target.stat().st_ino
+        _, stderr = proc.communicate(timeout=120)
+        assert proc.returncode == 1, stderr
+        assert_one_line_error(subprocess.CompletedProcess([], 1, "", stderr), "was replaced by another program")
+        assert target.stat().st_ino == marker  # the other writer's file is the one there
+        return
+    pytest.skip("the edit was always faster than the replacement on this machine")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root syncs any folder")
+def test_a_folder_that_cannot_be_synced_does_not_undo_a_replacement(lab: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "d"
+    folder.mkdir()
+    archive = folder / "a.h5"
+    archive.write_bytes((lab / "long.h5").read_bytes())
+    folder.chmod(0o333)  # writable and searchable, not readable: the folder's fsync cannot open it
+    try:
+        proc = run_encmc("scale", str(archive), "--alpha", "2", "--out", str(folder / "b.h5"), cwd=lab)
+        assert proc.returncode == 0, proc.stderr
+    finally:
+        folder.chmod(0o755)
+    assert _valid(folder / "b.h5") and _valid(archive)
