@@ -146,6 +146,10 @@ def _run() -> None:
     except Exception as exc:  # a bug: still no traceback for the user, unless asked for
         if interrupts.pending():  # a signal surfaced as another exception (raised inside a library's code)
             _interrupted()
+        if "_ENCMC_COMPLETE" in os.environ and isinstance(exc, KeyError):  # completion run by hand
+            fail("shell completion was asked for without the shell's COMP_WORDS and COMP_CWORD",
+                 "let the shell call it: encmc --install-completion")
+            sys.exit(1)
         if os.environ.get("ENCMC_DEBUG"):
             raise
         err.print(f"[bold red]internal error:[/] {escape(type(exc).__name__)}: {escape(str(exc))}; set "

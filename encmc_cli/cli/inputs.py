@@ -41,9 +41,13 @@ def passphrase(file: Optional[Path], confirm: bool = False) -> Callable[[], byte
                              f"give --passphrase-file FILE or set {PASSPHRASE_ENV}")
         import getpass
 
-        first = getpass.getpass("passphrase: ").encode()
-        if confirm and getpass.getpass("again: ").encode() != first:
-            raise EncmcError("the passphrases differ", "run the command again")
+        try:
+            first = getpass.getpass("passphrase: ").encode()
+            if confirm and getpass.getpass("again: ").encode() != first:
+                raise EncmcError("the passphrases differ", "run the command again")
+        except EOFError:  # Ctrl-D at the prompt: no passphrase, not an interrupt
+            raise EncmcError("no passphrase was given (end of input at the prompt)",
+                             "run the command again and type it, or give --passphrase-file FILE") from None
         return first
 
     return read

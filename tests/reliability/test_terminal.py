@@ -136,3 +136,26 @@ def test_an_output_is_never_the_command_s_input(lab: Path, tmp_path: Path) -> No
         proc = run_encmc(command, "archive.csv", "--key", "k.key", "--out", "archive.csv", "--force", cwd=tmp_path)
         assert_one_line_error(proc, "is an input of this command")
     assert archive.read_bytes() == before
+
+
+def test_ctrl_d_at_the_passphrase_prompt_is_no_passphrase_not_an_interrupt(tmp_path: Path) -> None:
+    pty = pytest.importorskip("pty")
+    import time
+    pid, fd = pty.fork()
+    if pid == 0:  # the child: encmc on a real terminal
+        os.chdir(tmp_path)
+        os.execv(_encmc()[0], [*_encmc(), "keygen", "--bits", "128", "--out", "sealed", "--passphrase"])
+    seen = b""
+    deadline = time.monotonic() + 120
+    while b"passphrase:" not in seen and time.monotonic() < deadline:
+        seen += os.read(fd, 4096)
+    os.write(fd, b"\x04")  # Ctrl-D
+    try:
+        while chunk := os.read(fd, 4096):
+            seen += chunk
+    except OSError:  # the terminal closes with the child
+        pass
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 1, seen
+    assert b"no passphrase was given" in seen and b"Traceback" not in seen
+    assert not list(tmp_path.glob("sealed*"))
