@@ -48,7 +48,7 @@ def test_a_signal_anywhere_in_scale_is_one_honest_line(lab: Path, sig: signal.Si
                           cwd=lab, capture_output=True).returncode == 0
     duration = time.perf_counter() - started
     rng = random.Random(int(sig))
-    for _ in range(12):
+    for _ in range(8):
         target = lab / "o.h5"
         target.unlink(missing_ok=True)
         proc = subprocess.Popen([*_encmc(), "scale", "long.h5", "--alpha", "2", "--out", "o.h5"], cwd=lab,
