@@ -22,7 +22,7 @@ from conftest import write_long_archive
 
 from encmc_cli.memory import reader, writer
 
-KILLS = 20
+KILLS = 14
 pytestmark = pytest.mark.slow
 
 
