@@ -1,11 +1,16 @@
 """Only the optional C part of encmc; everything else is in pyproject.toml.
 
-encmc_cli/crypto/fast/_rowmath.c (the scale products, the fixed-base powers of the encryption randomness and the
-plant side's Dec+) needs a C compiler and GMP's header (Debian: libgmp-dev). Where either is missing the build
-skips it and encmc runs the same arithmetic in Python, slower (`encmc selfcheck` says which one runs).
+encmc_cli/crypto/fast/_montgomery.c (Montgomery products on fixed-width limb buffers: the controller side's ⊗,
+Dec+, encryption, the randomness and `scale`) needs a C compiler with unsigned __int128 (gcc or clang on a
+64-bit machine) and nothing else. Where it cannot be built, the build goes on without it and encmc runs the
+same arithmetic in Python, much slower; `encmc selfcheck` says which one runs.
 """
+
+import sys
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("encmc_cli.crypto.fast._rowmath", ["encmc_cli/crypto/fast/_rowmath.c"], libraries=["gmp"],
-                             optional=True)])
+# -O3 and unrolling: the inner loops have a compile-time limb count (see the source); measured in benchmarks/
+flags = [] if sys.platform == "win32" else ["-O3", "-funroll-loops"]
+setup(ext_modules=[Extension("encmc_cli.crypto.fast._montgomery", ["encmc_cli/crypto/fast/_montgomery.c"],
+                             extra_compile_args=flags, optional=True)])

@@ -1,7 +1,7 @@
 """``encmc selfcheck``: a key and this installation checked end to end on random data.
 
 - Enc, ⊗ and Dec+: Dec+(Enc(Φ) ⊗ Enc(ξ)) against Φ ξ for random 8x11 Φ and ξ, within the encoding's bound;
-- the scale arithmetic (C extension or Python) against gmpy2, on random residues mod p;
+- the scale arithmetic (C or Python) against gmpy2, on random residues mod p;
 - a few steps of the encrypted loop on the fast path (C where built) against the reference path, bit for bit.
 """
 
@@ -15,7 +15,7 @@ import numpy as np
 from gmpy2 import mpz
 
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.fast import native, rowproduct
+from encmc_cli.crypto.fast import limbs, rowproduct
 from encmc_cli.crypto.public import PublicKey
 from encmc_cli.crypto.secret import SecretKey, dec_plus
 from encmc_cli.loops.saving import run_saving
@@ -52,7 +52,7 @@ def loop_arithmetic_agrees(sk: SecretKey) -> bool:
 
 
 def scale_arithmetic_agrees(pk: PublicKey, trials: int) -> bool:
-    """The products ``scale`` computes (C extension or Python) against gmpy2's, on random residues mod p."""
+    """The products ``scale`` computes (C or Python) against gmpy2's, on random residues mod p."""
     p, w = pk.group.p, width(pk)
     values = [mpz(secrets.randbelow(int(p))) for _ in range(8 * trials)]
     factor = mpz(secrets.randbelow(int(p)))
@@ -72,4 +72,4 @@ def run_selfcheck(sk: SecretKey, trials: int) -> dict[str, Any]:
             "max_error": worst, "tolerance": tolerance, "dec_plus_ok": worst <= tolerance,
             "ok": worst <= tolerance and scale_ok and loop_ok, "ms_per_trial": round(1e3 * seconds / trials, 2),
             "scale_arithmetic": rowproduct.arithmetic(), "scale_arithmetic_ok": scale_ok,
-            "loop_arithmetic": native.loop_arithmetic(), "loop_arithmetic_ok": loop_ok}
+            "loop_arithmetic": limbs.arithmetic(), "loop_arithmetic_ok": loop_ok}

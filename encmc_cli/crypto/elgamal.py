@@ -25,6 +25,7 @@ import numpy as np
 from gmpy2 import mpz
 
 from encmc_cli.crypto.encoding import encode, integer_bound_bits
+from encmc_cli.crypto.fast.limbs import Field
 from encmc_cli.crypto.groups import Group
 from encmc_cli.crypto.public import PublicKey
 from encmc_cli.errors import CiphertextError, PlaintextOverflowError
@@ -44,49 +45,85 @@ def gatherer(indices: list[int]) -> Callable[[list], list]:
 class CipherArray:
     """An array of ElGamal ciphertexts (c1, c2), flat in C order, with per-element gain and magnitude bound.
 
-    ``gain`` is γ for each element (products: the product of the factors' gains); ``magnitude_bits`` is
-    log2 of a public upper bound on |k|, the signed integer the element's plaintext encodes.
+    The ciphertexts are one buffer, ``data``: (size, 2, n) uint64, each component n limbs in normal form (see
+    :mod:`encmc_cli.crypto.fast.limbs`); ``c1`` and ``c2`` are the same values as lists of mpz, made when asked
+    for (the reference path and the tests). ``gain`` is γ for each element (products: the product of the
+    factors' gains); ``magnitude_bits`` is log2 of a public upper bound on |k|, the signed integer the element's
+    plaintext encodes.
     """
 
-    __slots__ = ("group", "c1", "c2", "shape", "gain", "magnitude_bits")
+    __slots__ = ("group", "data", "shape", "gain", "magnitude_bits", "_ints")
 
     def __init__(self, group: Group, c1: list[mpz], c2: list[mpz], shape: tuple[int, ...],
                  gain: np.ndarray | float, magnitude_bits: np.ndarray | float) -> None:
         shape = tuple(int(n) for n in shape)
         if len(c1) != math.prod(shape) or len(c2) != len(c1):
             raise ValueError(f"{len(c1)} ciphertexts do not fill shape {shape}")
-        self._set(group, list(c1), list(c2), shape,
-                  np.broadcast_to(np.asarray(gain, dtype=float), shape),
+        if any(not 0 <= x < group.field.R for x in chain(c1, c2)):
+            raise CiphertextError("a ciphertext component is negative or wider than p", "the data is corrupt")
+        field = group.field
+        data = np.stack([field.from_ints(c1), field.from_ints(c2)], axis=1) if c1 else _empty(field)
+        self._set(group, data, shape, np.broadcast_to(np.asarray(gain, dtype=float), shape),
                   np.broadcast_to(np.asarray(magnitude_bits, dtype=float), shape))
 
-    def _set(self, group: Group, c1: list[mpz], c2: list[mpz], shape: tuple[int, ...], gain: np.ndarray,
+    def _set(self, group: Group, data: np.ndarray, shape: tuple[int, ...], gain: np.ndarray,
              bits: np.ndarray) -> None:
-        self.group, self.c1, self.c2, self.shape, self.gain, self.magnitude_bits = group, c1, c2, shape, gain, bits
+        self.group, self.data, self.shape, self.gain, self.magnitude_bits = group, data, shape, gain, bits
+        self._ints = None
 
     @classmethod
-    def _raw(cls, group: Group, c1: list[mpz], c2: list[mpz], shape: tuple[int, ...], gain: np.ndarray,
+    def _raw(cls, group: Group, data: np.ndarray, shape: tuple[int, ...], gain: np.ndarray,
              bits: np.ndarray) -> CipherArray:
-        """Internal constructor for arrays built by this module's own operations (already consistent)."""
+        """Internal constructor for arrays built from a buffer (by this package's own operations, or checked)."""
         out = cls.__new__(cls)
-        out._set(group, c1, c2, shape, gain, bits)
+        out._set(group, data, shape, gain, bits)
         return out
+
+    @classmethod
+    def from_rows(cls, group: Group, rows: np.ndarray, gain: np.ndarray | float,
+                  magnitude_bits: np.ndarray | float) -> CipherArray:
+        """A 1-d array from the archive's (size, 2, w) big-endian rows: one byte-order conversion."""
+        rows = np.asarray(rows, dtype=np.uint8)
+        shape = (rows.shape[0],)
+        return cls._raw(group, group.field.from_rows(rows), shape,
+                        np.broadcast_to(np.asarray(gain, dtype=float), shape),
+                        np.broadcast_to(np.asarray(magnitude_bits, dtype=float), shape))
+
+    def rows(self, w: int) -> np.ndarray:
+        """The ciphertexts as (size, 2, w) big-endian rows (the archive's and the network's layout)."""
+        return self.group.field.rows(self.data, w)
+
+    def _components(self) -> tuple[list[mpz], list[mpz]]:
+        if self._ints is None:
+            values = self.group.field.to_ints(self.data)
+            self._ints = (values[0::2], values[1::2])
+        return self._ints
+
+    @property
+    def c1(self) -> list[mpz]:
+        """The first components, as mpz."""
+        return self._components()[0]
+
+    @property
+    def c2(self) -> list[mpz]:
+        """The second components, as mpz."""
+        return self._components()[1]
 
     @property
     def size(self) -> int:
-        return len(self.c1)
+        return int(self.data.shape[0])
 
     @property
     def headroom_bits(self) -> float:
         """log2(q) minus the largest element's magnitude bound: how many bits a further ⊗ may add."""
         return self.group.log2_q - float(np.max(self.magnitude_bits)) if self.size else self.group.log2_q
 
-    def take(self, indices: list[int]) -> CipherArray:
+    def take(self, indices: list[int] | np.ndarray) -> CipherArray:
         """Entries ``indices`` of a 1-d array, as a 1-d array (ints, repeats allowed): the controller's gather
         of ξ, without the general indexing machinery of ``[]``."""
         if len(self.shape) != 1:
             raise ValueError("take works on 1-d CipherArrays")
-        gather = gatherer(indices)
-        return CipherArray._raw(self.group, gather(self.c1), gather(self.c2), (len(indices),),
+        return CipherArray._raw(self.group, self.data[indices], (len(indices),),
                                 np.take(self.gain, indices), np.take(self.magnitude_bits, indices))
 
     def __mul__(self, other: CipherArray) -> CipherArray:
@@ -94,15 +131,41 @@ class CipherArray:
 
     def __getitem__(self, key: object) -> CipherArray:
         """NumPy indexing (ints, slices, index arrays) on the ciphertext array; gains and bounds follow."""
-        if type(key) is int and len(self.shape) == 1:  # one entry of a vector (what the archive stores)
-            return CipherArray._raw(self.group, [self.c1[key]], [self.c2[key]], (),
-                                    np.asarray(self.gain[key]), np.asarray(self.magnitude_bits[key]))
         index = np.arange(self.size).reshape(self.shape)[key]
         shape = np.shape(index)
-        flat = np.atleast_1d(index).ravel().tolist()
+        flat = np.atleast_1d(index).ravel()
         gain, bits = np.asarray(self.gain[key]).reshape(shape), np.asarray(self.magnitude_bits[key]).reshape(shape)
-        return CipherArray._raw(self.group, [self.c1[i] for i in flat], [self.c2[i] for i in flat], shape,
-                                gain, bits)
+        return CipherArray._raw(self.group, self.data[flat], shape, gain, bits)
+
+
+def _empty(field: Field) -> np.ndarray:
+    return np.zeros((0, 2, field.n), dtype=np.uint64)
+
+
+class Multiplier:
+    """A CipherArray prepared to multiply others many times (Enc(Φ) on the controller side, Enc(α) in
+    ``scale``): its components are kept in Montgomery form, so that each product of ⊗ is one Montgomery product
+    (:mod:`encmc_cli.crypto.fast.limbs`) and the result comes out in normal form."""
+
+    def __init__(self, factors: CipherArray) -> None:
+        self.factors = factors
+        self.mont = factors.group.field.to_mont(factors.data.reshape(-1, factors.group.field.n))
+
+    def times(self, other: CipherArray, gather: np.ndarray | None = None) -> CipherArray:
+        """factors ⊗ other[gather] (entry e times other's entry gather[e]; default: entry e), with the same
+        overflow check as :func:`multiply`. The result has the factors' shape."""
+        a = self.factors
+        _same_group(a, other)
+        index = np.arange(other.size) if gather is None else np.asarray(gather, dtype=np.int64)
+        if index.size != a.size:
+            raise ValueError(f"{index.size} gathered entries for {a.size} factors")
+        bits = a.magnitude_bits.ravel() + other.magnitude_bits.ravel()[index]
+        _check_headroom(a.group, bits)
+        field = a.group.field
+        components = np.ascontiguousarray((2 * index[:, None] + np.array([0, 1])).ravel(), dtype=np.int64)
+        data = field.mul(other.data.reshape(-1, field.n), self.mont, components, None).reshape(a.size, 2, field.n)
+        gain = a.gain.ravel() * other.gain.ravel()[index]
+        return CipherArray._raw(a.group, data, a.shape, gain.reshape(a.shape), bits.reshape(a.shape))
 
 
 def encrypt(
@@ -139,38 +202,43 @@ def _broadcast_index(shape_a: tuple[int, ...], shape_b: tuple[int, ...]) -> tupl
 def multiply(a: CipherArray, b: CipherArray) -> CipherArray:
     """a ⊗ b: component-wise product mod p, broadcasting as NumPy; Dec(a ⊗ b) = Dec(a) Dec(b) mod p.
 
-    Refuses (PlaintextOverflowError) when the product's magnitude bound reaches q, where decoding would fail.
+    The reference ⊗: gmpy2 products of mpz, one by one (:class:`Multiplier` is the fast path, and the tests
+    hold the two equal). Refuses (PlaintextOverflowError) when the product's magnitude bound reaches q, where
+    decoding would fail.
     """
-    if a.group.p != b.group.p:
-        raise CiphertextError("cannot multiply ciphertexts of different groups", "use one key for both")
+    _same_group(a, b)
     try:
         shape, ia, ib = _broadcast_index(a.shape, b.shape)
     except ValueError:
         raise ValueError(f"shapes {a.shape} and {b.shape} do not broadcast") from None
-    bits = a.magnitude_bits + b.magnitude_bits
-    if bits.size and bits.max() >= a.group.log2_q:
-        raise PlaintextOverflowError(
-            f"the product needs up to {float(bits.max()):.1f} bits but the plaintext space has "
-            f"{a.group.log2_q:.1f}",
-            "lower the gains or the bounds, or use a larger key",
-        )
+    bits = np.broadcast_to(a.magnitude_bits + b.magnitude_bits, shape)
+    _check_headroom(a.group, bits)
     p = a.group.p
     a1, a2, b1, b2 = a.c1, a.c2, b.c1, b.c2
-    gain = a.gain * b.gain
-    if a.shape == b.shape:  # the hot case (Enc(Φ) entries times their gathered Enc(ξ) entries): no index lists
-        return CipherArray._raw(a.group, [x * y % p for x, y in zip(a1, b1)], [x * y % p for x, y in zip(a2, b2)],
-                                shape, gain, bits)
-    return CipherArray._raw(a.group, [a1[i] * b1[j] % p for i, j in zip(ia, ib)],
-                            [a2[i] * b2[j] % p for i, j in zip(ia, ib)], shape, np.broadcast_to(gain, shape),
-                            np.broadcast_to(bits, shape))
+    return CipherArray(a.group, [a1[i] * b1[j] % p for i, j in zip(ia, ib)],
+                       [a2[i] * b2[j] % p for i, j in zip(ia, ib)], shape,
+                       np.broadcast_to(a.gain * b.gain, shape), bits)
+
+
+def _same_group(a: CipherArray, b: CipherArray) -> None:
+    if a.group.p != b.group.p:
+        raise CiphertextError("cannot multiply ciphertexts of different groups", "use one key for both")
+
+
+def _check_headroom(group: Group, bits: np.ndarray) -> None:
+    if bits.size and bits.max() >= group.log2_q:
+        raise PlaintextOverflowError(
+            f"the product needs up to {float(bits.max()):.1f} bits but the plaintext space has "
+            f"{group.log2_q:.1f}",
+            "lower the gains or the bounds, or use a larger key",
+        )
 
 
 def concatenate(arrays: list[CipherArray]) -> CipherArray:
     """Join 1-d CipherArrays end to end (e.g. ξ = [x; v] from parts with different gains)."""
     if not arrays or any(len(a.shape) != 1 or a.group.p != arrays[0].group.p for a in arrays):
         raise ValueError("concatenate takes a non-empty list of 1-d CipherArrays of one group")
-    c1, c2 = list(chain(*[a.c1 for a in arrays])), list(chain(*[a.c2 for a in arrays]))
-    return CipherArray._raw(arrays[0].group, c1, c2,
+    return CipherArray._raw(arrays[0].group, np.concatenate([a.data for a in arrays]),
                             (sum(a.size for a in arrays),), np.concatenate([a.gain for a in arrays]),
                             np.concatenate([a.magnitude_bits for a in arrays]))
 

@@ -100,6 +100,8 @@ class RowPlan(NamedTuple):
     rows: np.ndarray | None  # each group's row (None: group i is row i, for every row)
     group_of: list[int]  # each entry's group
     in_order: bool  # ``order`` is 0, 1, 2, ...
+    order_array: np.ndarray  # ``order`` and ``ends`` as int64 buffers, for the C Dec+
+    ends_array: np.ndarray
 
 
 class RowSums:
@@ -136,7 +138,9 @@ class RowSums:
             direct = np.array_equal(group_rows, np.arange(self.n_rows))  # one group per row, every row present
             plan = RowPlan(order.tolist(), np.r_[starts[1:], r.size].astype(int).tolist() if r.size else [],
                            g[starts].tolist(), None if direct else group_rows, group_of.tolist(),
-                           bool(np.array_equal(order, np.arange(order.size))))
+                           bool(np.array_equal(order, np.arange(order.size))),
+                           np.ascontiguousarray(order, dtype=np.int64),
+                           np.ascontiguousarray(np.r_[starts[1:], r.size] if r.size else [], dtype=np.int64))
             self._plans[key] = plan
         return plan
 

@@ -20,6 +20,7 @@ import gmpy2
 import numpy as np
 from gmpy2 import mpz
 
+from encmc_cli.crypto.fast.limbs import Field
 from encmc_cli.errors import EncmcError
 
 #: RFC 7919 appendix A primes, as printed there (and as OpenSSL ships them). tests/crypto/test_groups.py re-derives
@@ -104,6 +105,11 @@ class Group:
     def half(self) -> mpz:
         """q // 2: encodings must stay below it in magnitude."""
         return self.q // 2
+
+    @cached_property
+    def field(self) -> Field:
+        """Arithmetic mod p on fixed-width limb buffers (the representation of every ciphertext array)."""
+        return Field(self.p, self.q)
 
     def contains(self, x: int) -> bool:
         """Membership in G: 0 < x < p and Legendre symbol (x/p) = 1 (a Jacobi symbol, not an exponentiation)."""

@@ -72,7 +72,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         clock.idle = idle
     try:
         phi = d.controller_matrix(params)
-        ctrl = ControllerSide(*plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi)))
+        ctrl = ControllerSide(*plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi)),
+                              fast=options.fast)
         rows = REALTIME_BLOCK_ROWS if clock is not None else CHUNK_ROWS
         # an archive verified in full before the loop (replay's default) is read pinned to what was verified
         blocks = archive.stream_verified(rows) if archive.pinned else archive.stream(rows, check_members=True)

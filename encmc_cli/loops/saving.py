@@ -83,8 +83,9 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
     phi = d.controller_matrix(params)
     # Each controller side receives Enc(Φ) from its plant side at set-up; afterwards it never sees a key.
     bound = scenario.bounds.phi_bound(phi)
-    ctrl_l = ControllerSide(*leader.plant.parameters(phi, scenario.gains.phi, bound))
-    ctrl_f = ControllerSide(*follower.plant.parameters(phi, scenario.gains.phi, bound))
+    fast = leader.plant.options.fast  # the reference path's ⊗ too, for the bit-for-bit comparisons
+    ctrl_l = ControllerSide(*leader.plant.parameters(phi, scenario.gains.phi, bound), fast=fast)
+    ctrl_f = ControllerSide(*follower.plant.parameters(phi, scenario.gains.phi, bound), fast=fast)
 
     Ts, substeps = scenario.Ts, scenario.arm.substeps
     encrypted = leader.plant.encrypted  # the mode is the plant side's: whether it holds a key

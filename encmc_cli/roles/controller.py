@@ -25,10 +25,13 @@ def shared(own: Payload) -> Payload:
 class ControllerSide:
     """Holds Φ's entries (or their ciphertexts) and their columns, nothing else; returns the products."""
 
-    def __init__(self, phi: Payload, cols: np.ndarray) -> None:
+    def __init__(self, phi: Payload, cols: np.ndarray, fast: bool = True) -> None:
         self.phi = phi
         self.cols = np.asarray(cols, dtype=int)
-        self._gather = XI_ORDER[self.cols].tolist()  # entry e's factor, as a position in [own; other]
+        self._gather = np.ascontiguousarray(XI_ORDER[self.cols], dtype=np.int64)  # entry e's factor in [own; other]
+        # Enc(Φ) is multiplied by a new Enc(ξ) every step: its components are kept in Montgomery form once.
+        # fast=False runs the reference ⊗ (gmpy2, one product at a time), for the bit-for-bit tests.
+        self._multiplier = elgamal.Multiplier(phi) if isinstance(phi, CipherArray) and fast else None
 
     @staticmethod
     def assemble(own: Payload, other: Payload) -> Payload:
@@ -38,8 +41,11 @@ class ControllerSide:
     def products(self, own: Payload, other: Payload) -> Payload:
         """f× of eq. (9): Enc(Φ_e) ⊗ Enc(ξ_col(e)) for every entry e (or Φ_e ξ_col(e) in plaintext).
 
-        ξ_col(e) is gathered straight from [own; other]: ξ itself is never materialized."""
-        return self.phi * _join(own, other).take(self._gather)
+        ξ_col(e) is gathered straight from [own; other]: ξ itself is never materialized, and each product is one
+        Montgomery product in C over the whole array (:class:`elgamal.Multiplier`)."""
+        if self._multiplier is not None:
+            return self._multiplier.times(_join(own, other), self._gather)
+        return self.phi * _join(own, other)[self._gather]
 
 
 def _join(own: Payload, other: Payload) -> Payload:

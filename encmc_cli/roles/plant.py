@@ -107,14 +107,14 @@ class PlantSide:
         return self._encryptor.top_up(target) if self._encryptor else 0
 
     def _encrypt(self, values: np.ndarray, gains: np.ndarray, bound: np.ndarray,
-                 bits: np.ndarray) -> tuple[CipherArray, list]:
-        """Enc with this side's fast encryptor (returning the hints h^-r) or the reference path (no hints);
-        ``gains``, ``bound`` and ``bits`` (the magnitude bound) have the shape of ``values``."""
+                 bits: np.ndarray) -> tuple[CipherArray, np.ndarray | None]:
+        """Enc with this side's fast encryptor (returning the hints h^-r as a limb buffer) or the reference path
+        (no hints); ``gains``, ``bound`` and ``bits`` (the magnitude bound) have the shape of ``values``."""
         pk = self._secret_key.public
         if self._encryptor is None:
-            return elgamal.encrypt(pk, values, gains, bound=bound), []
+            return elgamal.encrypt(pk, values, gains, bound=bound), None
         c1, c2, hints = self._encryptor.encrypt_elements(encode(values, gains, pk.group))
-        return CipherArray._raw(pk.group, c1, c2, values.shape, gains, bits), hints
+        return CipherArray._raw(pk.group, np.stack([c1, c2], axis=1), values.shape, gains, bits), hints
 
     def parameters(self, phi: np.ndarray, gain: float, bound: float | None = None) -> tuple[Payload, np.ndarray]:
         """Φ for the controller side, as entries (all 88, or the non-zero ones when sparse) and their columns.
@@ -134,8 +134,8 @@ class PlantSide:
         declared = SignalBounds(phi=bound).phi_bound(phi)
         gains, bounds = np.full(values.shape, float(gain)), np.full(values.shape, declared)
         enc, hints = self._encrypt(values, gains, bounds, integer_bound_bits(gains, bounds))
-        if hints:
-            self.dec_plus = HintDecPlus(enc.group, enc.c1, hints, self._row_sums, self.cols.tolist(), phi.shape[1],
+        if hints is not None:
+            self.dec_plus = HintDecPlus(enc.group, enc.data[:, 0], hints, self._row_sums, self.cols.tolist(), phi.shape[1],
                                         self.hints, self._secret_key.decrypt_elements, self._inverse_power)
         return enc, self.cols
 
@@ -145,8 +145,8 @@ class PlantSide:
         if self._secret_key is None:
             return np.asarray(own, dtype=float)
         enc, hints = self._encrypt(np.asarray(own, dtype=float), self._own_gains, self.own_bounds, self._own_bits)
-        if hints:
-            self.hints.put(self._slot, enc.c1, hints)
+        if hints is not None:
+            self.hints.put(self._slot, enc.data[:, 0], hints)
         return enc
 
     def receive(self, products: Payload) -> np.ndarray:
@@ -170,9 +170,9 @@ class PlantSide:
         """Dec+ with every check; whatever goes wrong with what came from outside is a SafeStop, never a crash."""
         group = self._secret_key.public.group  # this side's own group: never the one the products claim
         p = group.p
-        if products.group.p != p or not products.size:
+        if products.group.p != p or not products.size or products.data.shape[1:] != (2, group.field.n):
             raise SafeStop("products", "the products are not ciphertexts of this plant side's key")
-        if not (min(products.c1) > 0 and min(products.c2) > 0 and max(products.c1) < p and max(products.c2) < p):
+        if group.field.first_outside(products.data.reshape(-1, group.field.n)) >= 0:
             raise SafeStop("products", "a product's component is outside 1..p-1 (not a ciphertext)")
         bits = float(np.max(products.magnitude_bits))
         gains = products.gain
@@ -211,7 +211,8 @@ class PlantSide:
         """c1^(-s) of ciphertexts this side did not make, added to ``slot``: the plant side's privilege (it holds
         s), so that Dec+ needs no exponentiation in the step that meets them."""
         if c1:
-            self.hints.add(slot, c1, self._secret_key.inverse_powers(c1))
+            field = self._secret_key.public.group.field
+            self.hints.add(slot, field.from_ints(c1), field.from_ints(self._secret_key.inverse_powers(c1)))
 
 
 def psi_bounds(own_bounds: np.ndarray) -> np.ndarray:

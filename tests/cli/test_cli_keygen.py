@@ -62,8 +62,8 @@ def test_selfcheck_passes_on_a_good_key_and_refuses_a_bad_one(tmp_path: Path) ->
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert result["ok"] is True and result["scale_arithmetic_ok"] is True
-    assert result["scale_arithmetic"].startswith(("C extension", "Python"))
-    assert result["loop_arithmetic_ok"] is True and result["loop_arithmetic"].startswith(("C extension", "Python"))
+    assert result["scale_arithmetic"].startswith(("C ", "Python"))
+    assert result["loop_arithmetic_ok"] is True and result["loop_arithmetic"].startswith(("C ", "Python"))
     assert_one_line_error(run_encmc("selfcheck", "--key", str(tmp_path / "k.pub")), "is a public key")
     (tmp_path / "bad.key").write_text("{}")
     # the mode is checked before a byte is read

@@ -14,7 +14,8 @@ from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.roles.controller import ControllerSide
 from encmc_cli.roles.plant import LoopOptions, PlantSide
 
-from encmc_cli.crypto.fast import native
+from encmc_cli.crypto.fast import limbs
+from encmc_cli.crypto.fast.limbs import Field
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.encoding import RowSums
 from encmc_cli.crypto.fast.pool import Encryptor
@@ -24,8 +25,7 @@ from encmc_cli.sim.scenarios import get_scenario
 from encmc_cli.loops.saving import run_saving
 
 BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
-needs_c = pytest.mark.skipif(native.rowmath is None, reason="the C extension was not built here")
-needs_native = pytest.mark.skipif(not native.reads_mpz, reason="the C extension was not built here")
+needs_c = pytest.mark.skipif(limbs.native is None, reason="the C part was not built here")
 
 
 @given(e=st.integers(min_value=0, max_value=2**224 - 1), window=st.sampled_from([1, 5, 8, 10]))
@@ -52,11 +52,8 @@ def _table_pair(sk, window: int) -> tuple[FixedBaseTable, FixedBaseTable]:
     if key not in _TABLES:
         pk = sk.public
         c_table = FixedBaseTable(pk.h, pk.group.p, pk.exponent_bits, window)
-        saved, native.rowmath = native.rowmath, None
-        try:
-            py_table = FixedBaseTable(pk.h, pk.group.p, pk.exponent_bits, window)
-        finally:
-            native.rowmath = saved
+        py_table = FixedBaseTable(pk.h, pk.group.p, pk.exponent_bits, window, Field(pk.group.p, use_native=False))
+        assert np.array_equal(c_table.table, py_table.table)  # the same Montgomery-form table, entry by entry
         _TABLES[key] = (c_table, py_table)
     return _TABLES[key]
 
@@ -68,7 +65,7 @@ def test_native_powers_equal_the_python_table_and_powmod(sk, data, window: int, 
     for exponents 0, 1, the largest the table takes, and anything between."""
     pk = sk.public
     c_table, py_table = _table_pair(sk, window)
-    assert c_table._native is not None and py_table._native is None
+    assert c_table.field.native is not None and py_table.field.native is None
     top = 2**pk.exponent_bits - 1
     exponents = data.draw(st.lists(st.one_of(st.integers(0, top), st.sampled_from([0, 1, top])), max_size=12))
     got = c_table.powers(exponents, inverses)
@@ -94,7 +91,8 @@ def test_encryptor_ciphertexts_and_hints(sk, worker: bool) -> None:
         elements = [gmpy2.powmod(mpz(3 + n), 2, p) for n in range(40)]
         if worker:
             enc.refill(0)  # drain what the worker made so far
-        c1, c2, hints = enc.encrypt_elements(elements)
+        field = sk.public.group.field
+        c1, c2, hints = (field.to_ints(x) for x in enc.encrypt_elements(elements))
         assert sk.decrypt_elements(c1, c2) == elements
         assert hints == [gmpy2.invert(gmpy2.powmod(c, sk.s, p), p) for c in c1]
         assert len(set(c1)) == len(c1)  # every triple used once
@@ -150,57 +148,26 @@ def test_fast_dec_plus_equals_reference_even_when_c1_differs(sk, seed: int, tamp
     assert plant.full_decryptions > before
 
 
-@needs_native
+@needs_c
 @given(seed=st.integers(0, 2**32 - 1), tampered=st.lists(st.integers(0, 87), max_size=12, unique=True),
        scaled=st.booleans())
-def test_native_dec_plus_equals_the_python_path(sk, seed: int, tampered: list[int], scaled: bool) -> None:
+def test_native_dec_plus_equals_the_python_path(sk, seed: int, tampered: list[int], scaled: bool,
+                                                monkeypatch) -> None:
     """The C Dec+ and the Python one give the same ψ, bit for bit: tampered entries (also a column's first,
     which moves the whole column to full decryptions), foreign columns, and columns of another gain (a
     scaled archive's) that split a row into two groups."""
     rng = np.random.default_rng(seed)
     plant, ctrl = _loop_pair(sk, LoopOptions())
-    assert plant.dec_plus.native is not None
     own = plant.send(rng.uniform(-0.5, 0.5, 9) * np.minimum(BOUNDS, 1))
     other = PlantSide(sk, 1e9 if scaled else 1e6, BOUNDS).send(rng.uniform(-0.5, 0.5, 9))[[5, 7]]
     products = _rerandomize(sk, ctrl.products(own, other), tampered)
     fast = plant.receive(products)
     counted = plant.full_decryptions
-    plant.dec_plus.native = None
-    assert np.array_equal(plant.receive(products), fast)
+    with monkeypatch.context() as m:
+        m.setattr(limbs, "native", None)
+        assert np.array_equal(plant.receive(products), fast)
     assert plant.full_decryptions == 2 * counted
     assert np.array_equal(fast, _reference(sk, products, plant))
-
-
-@needs_native
-def test_native_dec_plus_declines_what_it_does_not_cover(sk128) -> None:
-    """Operands that are not non-negative mpz of at most p's size send Dec+ back to the Python path (None),
-    which handles any integer; a foreign layout is never bound."""
-    plant, ctrl = _loop_pair(sk128, LoopOptions())
-    products = ctrl.products(plant.send(np.full(9, 0.01)), plant.send(np.full(9, 0.02))[[5, 7]])
-    p = sk128.public.group.p
-    dec_plus = plant.dec_plus
-    plan = dec_plus.row_sums.plan(products.gain)
-    column_c1 = [products.c1[e] * dec_plus.g_inv[e] % p for e in dec_plus.first_entry]
-    column_y = dec_plus.column_hints(column_c1)
-
-    def run(c1, c2):
-        return dec_plus.native(c1, c2, dec_plus.cols, column_c1, column_y, plan.order, plan.ends)
-
-    assert run(products.c1, products.c2) is not None
-    for bad in (int(products.c2[3]), -products.c2[3], products.c2[3] + (p << 64)):
-        c2 = list(products.c2)
-        c2[3] = bad
-        assert run(products.c1, c2) is None
-        altered = CipherArray(products.group, products.c1, c2, products.shape, products.gain,
-                              products.magnitude_bits)
-        if 0 < bad < p:  # a plain int: the Python path decrypts it exactly
-            assert np.array_equal(plant.receive(altered), _reference(sk128, altered, plant))
-        else:  # outside 1..p-1: not a ciphertext, refused before anything is decrypted
-            with pytest.raises(SafeStop, match="outside 1..p-1"):
-                plant.receive(altered)
-    assert not native.rowmath.bind_mpz(type(mpz(0)), mpz(2**64 + 6))
-    assert not native.rowmath.bind_mpz(int, 2**64 + 5)
-    assert native.rowmath.bind_mpz(type(mpz(0)), mpz(2**64 + 5))  # still bound to the right type
 
 
 def test_hints_are_shared_on_one_plant_and_not_across_plants(sk128) -> None:

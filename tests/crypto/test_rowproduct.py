@@ -14,7 +14,8 @@ from hypothesis import strategies as st
 from encmc_cli.crypto import secret
 from encmc_cli.memory import format as fmt, reader, writer
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.fast import native, rowproduct
+from encmc_cli.crypto.fast import limbs
+from encmc_cli.crypto.fast.limbs import Field
 from encmc_cli.crypto.fast.rowproduct import RowMultiplier, multiply_bytes, multiply_bytes_python
 from encmc_cli.errors import EncmcError
 
@@ -42,52 +43,37 @@ def test_multiply_bytes_is_the_modular_product(sk, seed: int, sizes: list[int]) 
         assert multiply(_packed(values, w), factor, pk.group.p, w) == _expected(values, factor, pk.group.p, w)
 
 
-needs_native = pytest.mark.skipif(rowproduct._rowmath is None, reason="the C extension was not built here")
+needs_native = pytest.mark.skipif(limbs.native is None, reason="the C part was not built here")
 
 
 @needs_native
 @settings(max_examples=300)
-@given(data=st.data(), bits=st.sampled_from([61, 64, 127, 128, 129, 1000, 1024, 2047, 2048, 3072]),
-       odd=st.booleans(), spare=st.integers(0, 9))
-def test_native_products_equal_python_for_every_width_and_modulus(data, bits: int, odd: bool, spare: int) -> None:
-    """Montgomery's path (p odd and filling the top word of a width that is whole words) and the mpz path
-    (every other case, even moduli included) give Python's bytes, also for stored residues >= p."""
-    p = data.draw(st.integers(2 ** (bits - 1), 2**bits - 1)) | (1 if odd else 0)
-    p = max(p, 3)
-    w = (p.bit_length() + 7) // 8 + data.draw(st.sampled_from([0, 0, 1, 8, spare]))
+@given(data=st.data(), bits=st.sampled_from([61, 64, 127, 128, 129, 1000, 1024, 2047, 2048, 3072]))
+def test_native_products_equal_python_for_every_width_and_modulus(data, bits: int) -> None:
+    """The C rows (byte-swapped whole words, or byte by byte where the width is not whole words) give Python's
+    bytes for every odd modulus, also for stored residues >= p."""
+    p = data.draw(st.integers(2 ** (bits - 1), 2**bits - 1)) | 1
+    w = (p.bit_length() + 7) // 8 + data.draw(st.sampled_from([0, 0, 1]))
+    w = min(w, 8 * ((p.bit_length() + 63) // 64))  # rows never wider than p's words
     residues = data.draw(st.lists(st.one_of(st.integers(0, p - 1), st.integers(0, 2 ** (8 * w) - 1),
                                             st.sampled_from([0, 1, p - 1])), max_size=12))
     factor = data.draw(st.integers(0, p - 1))
     raw = b"".join(r.to_bytes(w, "big") for r in residues)
-    got = rowproduct._rowmath.multiply(raw, factor.to_bytes(w, "big"), p.to_bytes(w, "big"), w)
-    assert got == multiply_bytes_python(raw, mpz(factor), mpz(p), w)
+    assert multiply_bytes(raw, mpz(factor), mpz(p), w) == multiply_bytes_python(raw, mpz(factor), mpz(p), w)
 
 
 @needs_native
-def test_native_refuses_malformed_fields() -> None:
+def test_native_refuses_malformed_rows() -> None:
+    field = Field(2**61 - 1)
+    factor = field.to_mont(field.from_ints([3]))
     with pytest.raises(ValueError):
-        rowproduct._rowmath.multiply(b"\x01" * 15, b"\x01" * 8, b"\x07" * 8, 8)  # not whole fields
+        limbs.native.scale_rows(b"\x01" * 15, factor, field.p, field.ninv, 8)  # not whole rows
     with pytest.raises(ValueError):
-        rowproduct._rowmath.multiply(b"\x01" * 16, b"\x01" * 4, b"\x07" * 8, 8)  # factor of another width
+        limbs.native.scale_rows(b"\x01" * 16, factor[:, :0], field.p, field.ninv, 8)  # factor of another width
     with pytest.raises(ValueError):
-        rowproduct._rowmath.multiply(b"\x01" * 16, b"\x01" * 8, bytes(8), 8)  # modulus zero
-
-
-def test_the_extension_is_built_wherever_it_can_be() -> None:
-    """A machine with a C compiler and GMP's header gets the C arithmetic (a silent fallback would hide a
-    broken build behind slower but passing tests)."""
-    import shutil
-    import sysconfig
-
-    # the compiler's default search path, which is all setup.py gives it
-    include_dirs = ["/usr/include", "/usr/local/include", f"/usr/include/{sysconfig.get_config_var('MULTIARCH') or ''}"]
-    can_build = (shutil.which(sysconfig.get_config_var("CC").split()[0] if sysconfig.get_config_var("CC") else "cc")
-                 and any(os.path.exists(os.path.join(d, "gmp.h")) for d in include_dirs))
-    if not can_build:
-        pytest.skip("no C compiler or no gmp.h here: the Python arithmetic is expected")
-    assert rowproduct._rowmath is not None, "gmp.h and a compiler are here, but the C extension is missing"
-    assert rowproduct.arithmetic().startswith("C extension (GMP ")
-    assert native.reads_mpz, "the C Dec+ found gmpy2's mpz layout other than gmpy2.h describes"
+        limbs.native.scale_rows(b"\x01" * 18, factor, field.p, field.ninv, 9)  # rows wider than p's words
+    with pytest.raises(ValueError):
+        limbs.native.scale_rows(b"\x01" * 16, factor, field.p, field.ninv + 2, 8)  # a wrong -1/p
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,7 @@ from conftest import assert_one_line_error, run_encmc
 import encmc_cli as encmc
 from encmc_cli.crypto import elgamal, secret
 from encmc_cli.crypto.elgamal import CipherArray
-from encmc_cli.errors import SafeStop
+from encmc_cli.errors import CiphertextError, SafeStop
 from encmc_cli.loops.loading import loading_steps
 from encmc_cli.memory import reader, writer
 from encmc_cli.memory.format import HistoryEntry, to_rows, width
@@ -122,15 +122,25 @@ def test_c1_to_minus_c1_is_refused_whatever_the_parity_of_s(parity: int, entry: 
         plant.receive(whole)
 
 
-@pytest.mark.parametrize("c1, c2", [(0, None), (None, 0), ("p", None), (None, "p+1"), (-1, None)])
+@pytest.mark.parametrize("c1, c2", [(0, None), (None, 0), ("p", None), (None, "p+1"), ("R-1", None)])
 def test_components_outside_1_to_p_minus_1_are_refused(sk, c1, c2) -> None:
-    """c1 = 0 raised ZeroDivisionError in encmc 0.1; now every out-of-range component is a SafeStop."""
+    """c1 = 0 raised ZeroDivisionError in encmc 0.1; now every out-of-range component is a SafeStop (R - 1: every
+    limb all ones, the largest value a buffer can hold)."""
     plant, products = _plant_and_products(sk)
     p = products.group.p
-    value = {"p": p, "p+1": p + 1}
+    value = {"p": p, "p+1": p + 1, "R-1": products.group.field.R - 1}
     with pytest.raises(SafeStop, match="outside 1..p-1"):
         plant.receive(_altered(products, 3, c1=value.get(c1, c1) if c1 is not None else None,
                                c2=value.get(c2, c2) if c2 is not None else None))
+
+
+def test_a_negative_or_too_wide_component_cannot_become_a_ciphertext_array(sk) -> None:
+    """A component is a fixed-width unsigned buffer: -1 or a value wider than p's words is refused when the
+    array is made, with one clear error, before any role could use it."""
+    _, products = _plant_and_products(sk)
+    for bad in (-1, products.group.field.R):
+        with pytest.raises(CiphertextError, match="negative or wider"):
+            _altered(products, 3, c1=bad, c2=None)
 
 
 def test_a_huge_plaintext_is_refused_not_an_overflow(sk) -> None:

@@ -7,11 +7,11 @@ processes of the plant side.
 
 from __future__ import annotations
 
-import pickle
 import select
 from collections import deque
 from multiprocessing.connection import Connection
 
+import numpy as np
 from gmpy2 import mpz
 
 from encmc_cli import workers
@@ -20,20 +20,26 @@ from encmc_cli.crypto.fast.tables import FixedBaseTable, fixed_base_tables
 from encmc_cli.crypto.public import PublicKey
 
 
-def _triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: int) -> list[tuple[mpz, mpz, mpz]]:
-    """n fresh (g^r, h^r, h^-r) for independent random r."""
+def _triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: int) -> np.ndarray:
+    """n fresh randomness triples for independent random r, as one (n, 3, limbs) buffer: g^r, h^r R (Montgomery
+    form: c2 = mont(m, h^r R) = m h^r is then one product) and h^-r (the decryption hint)."""
     g_table, h_table = tables
+    field = g_table.field
     rs = [pk.random_exponent() for _ in range(n)]
-    h = h_table.powers(rs, inverses=True)
-    return list(zip(g_table.powers(rs), h[0::2], h[1::2]))
+    h_mont = h_table.powers_mont(rs)
+    out = np.empty((n, 3, field.n), dtype=np.uint64)
+    out[:, 0] = field.from_mont(g_table.powers_mont(rs))
+    out[:, 1] = h_mont
+    out[:, 2] = field.from_mont(field.batch_invert_mont(h_mont))
+    return out
 
 
 def _produce(pk: PublicKey, window: int | None, conn: Connection, batch: int) -> None:
     """Worker process: keep the pipe full of randomness triples until the parent goes away."""
     tables = fixed_base_tables(pk, window)
     try:
-        while workers.parent_alive():  # flat ints pickle and unpickle faster than tuples of mpz
-            payload = pickle.dumps([int(x) for t in _triples(pk, tables, batch) for x in t], pickle.HIGHEST_PROTOCOL)
+        while workers.parent_alive():  # the buffer's bytes: nothing to pickle
+            payload = _triples(pk, tables, batch).tobytes()
             while workers.parent_alive():
                 if select.select([], [conn], [], workers.POLL)[1]:  # room in the pipe (else check the parent)
                     conn.send_bytes(payload)
@@ -69,7 +75,9 @@ class Encryptor:
     def __init__(self, pk: PublicKey, window: int | None = None, worker: bool = False) -> None:
         self.pk = pk
         self._tables = fixed_base_tables(pk, window)
-        self._pool: deque[tuple[mpz, mpz, mpz]] = deque()
+        self._field = pk.group.field
+        self._pool: deque[np.ndarray] = deque()  # batches of triples, (k, 3, limbs) each
+        self._pooled = 0
         self._conn: Connection | None = None
         self._process = None
         if worker:
@@ -98,35 +106,61 @@ class Encryptor:
         conn = self._conn
         if conn is None:
             return
+        n = self._field.n
         try:
-            while len(self._pool) < need and conn.poll():
-                flat = list(map(mpz, pickle.loads(conn.recv_bytes())))
-                self._pool.extend(zip(flat[0::3], flat[1::3], flat[2::3]))
+            while self._pooled < need and conn.poll():
+                raw = conn.recv_bytes()
+                if len(raw) % (24 * n):  # not whole triples: the worker is not what it should be
+                    raise OSError("malformed randomness batch")
+                self._put(np.frombuffer(raw, dtype=np.uint64).reshape(-1, 3, n))
         except (EOFError, OSError):
             self.close()
+
+    def _put(self, batch: np.ndarray) -> None:
+        if len(batch):
+            self._pool.append(batch)
+            self._pooled += len(batch)
+
+    def _take(self, count: int) -> np.ndarray:
+        """``count`` triples from the pool (computed here for whatever it lacks); each is used once."""
+        parts, missing = [], count
+        while missing and self._pool:
+            batch = self._pool.popleft()
+            if len(batch) > missing:
+                self._pool.appendleft(batch[missing:])
+                batch = batch[:missing]
+            parts.append(batch)
+            missing -= len(batch)
+            self._pooled -= len(batch)
+        if missing:
+            parts.append(_triples(self.pk, self._tables, missing))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    @property
+    def pooled(self) -> int:
+        """Triples ready."""
+        return self._pooled
 
     def refill(self, target: int) -> int:
         """Fill the pool up to ``target`` triples (call it when there is time to spare); returns the pool size."""
         self._drain(target)
-        missing = target - len(self._pool)
+        missing = target - self._pooled
         if missing > 0:
-            self._pool.extend(_triples(self.pk, self._tables, missing))
-        return len(self._pool)
+            self._put(_triples(self.pk, self._tables, missing))
+        return self._pooled
 
     def top_up(self, target: int, step: int = default("loops.idle_triples")) -> int:
         """Idle-time work on the wall clock: at most ``step`` more triples, never beyond ``target``, so that one
         call stays short next to a period; returns the pool size."""
-        return self.refill(min(len(self._pool) + step, target))
+        return self.refill(min(self._pooled + step, target))
 
-    def encrypt_elements(self, elements: list[mpz]) -> tuple[list[mpz], list[mpz], list[mpz]]:
-        """(c1, c2, hints) with c1 = g^r, c2 = m h^r and hint h^-r = c1^-s for each element; each triple is
-        used once and discarded."""
+    def encrypt_elements(self, elements: list[mpz]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(c1, c2, hints) as (len, limbs) buffers: c1 = g^r, c2 = m h^r and the hint h^-r = c1^-s for each
+        element; each triple is used once and discarded."""
         n = len(elements)
-        if len(self._pool) < n:
+        if self._pooled < n:
             self._drain(n + self.BATCH)
-        take = min(n, len(self._pool))
-        triples = [self._pool.popleft() for _ in range(take)] + _triples(self.pk, self._tables, n - take)
-        p = self.pk.group.p
-        c1 = [t[0] for t in triples]
-        c2 = [m * t[1] % p for m, t in zip(elements, triples)]
-        return c1, c2, [t[2] for t in triples]
+        triples = self._take(n)
+        field = self._field
+        c2 = field.mul(field.from_ints(elements), triples[:, 1])
+        return triples[:, 0], c2, triples[:, 2]

@@ -4,9 +4,9 @@ Scaling an archive multiplies every c1 of a signal by the c1 of Enc(α) and ever
 The components arrive as packed big-endian bytes (the archive's rows), so each product is computed straight
 from and back to bytes.
 
-The products run in C (``_rowmath.c``, GMP on private buffers) where the optional extension was built, else
-in Python with gmpy2: 1.95 against 3.7 µs per product at 2048 bits in one measurement, next to about 2 µs per
-ciphertext for the archive's reading, checksumming, hashing and writing. :class:`RowMultiplier` therefore
+The products run in C (``_montgomery.c``: the factor in Montgomery form once, then one Montgomery product per
+residue, straight from and back to big-endian bytes) where the C part was built, else in Python with gmpy2;
+next to them are the archive's reading, checksumming, hashing and writing, of about the same cost. :class:`RowMultiplier` therefore
 hands a share of every block to a worker process on the second core, pipelined so that the worker computes
 block k while this process writes block k-1 and computes its own share of block k. The share is re-balanced after every block
 from the measured speeds of both processes and of this process's other work, because on a shared machine the
@@ -22,6 +22,7 @@ import multiprocessing
 import struct
 import time
 from collections.abc import Sequence
+from functools import lru_cache
 
 from gmpy2 import mpz
 
@@ -29,7 +30,8 @@ from encmc_cli import workers
 from encmc_cli.config import default
 from encmc_cli.errors import EncmcError
 
-from encmc_cli.crypto.fast.native import rowmath as _rowmath
+from encmc_cli.crypto.fast import limbs
+from encmc_cli.crypto.fast.limbs import Field
 
 #: The worker's first share of a block (it does only arithmetic; this process also reads, hashes and writes), and
 #: the weight of the newest block in the smoothed speeds.
@@ -44,16 +46,22 @@ def multiply_bytes_python(raw: bytes, factor: mpz, p: mpz, width: int) -> bytes:
 
 
 def multiply_bytes(raw: bytes, factor: mpz, p: mpz, width: int) -> bytes:
-    """:func:`multiply_bytes_python`, in C when the optional extension was built: the same bytes, about 1.9x
-    faster at 2048 bits and 13x at 128 (where the conversions are most of the Python cost)."""
-    if _rowmath is None:
+    """:func:`multiply_bytes_python`, in C where the C part was built: the same bytes."""
+    if limbs.native is None:
         return multiply_bytes_python(raw, factor, p, width)
-    return _rowmath.multiply(raw, int(factor).to_bytes(width, "big"), int(p).to_bytes(width, "big"), width)
+    field = _field(int(p))
+    factor_mont = field.to_mont(field.from_ints([int(factor) % int(p)]))
+    return limbs.native.scale_rows(raw, factor_mont, field.p, field.ninv, width)
+
+
+@lru_cache(maxsize=8)
+def _field(p: int) -> Field:
+    return Field(p)
 
 
 def arithmetic() -> str:
     """Which implementation :func:`multiply_bytes` uses, for ``encmc selfcheck`` and the benchmarks."""
-    return f"C extension ({_rowmath.built_with()})" if _rowmath is not None else "Python (C extension not built)"
+    return limbs.arithmetic()
 
 
 def _serve(conn: object, shared: mmap.mmap, capacity: int, factors: list[int], p: int, width: int) -> None:

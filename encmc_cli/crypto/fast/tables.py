@@ -14,10 +14,11 @@ import math
 from functools import lru_cache
 
 import gmpy2
+import numpy as np
 from gmpy2 import mpz
 
 from encmc_cli.config import default
-from encmc_cli.crypto.fast import native
+from encmc_cli.crypto.fast.limbs import Field
 from encmc_cli.crypto.public import PublicKey
 
 def default_window(bits: int) -> int:
@@ -29,61 +30,73 @@ def default_window(bits: int) -> int:
 class FixedBaseTable:
     """base^e mod p for 0 <= e < 2^bits: table[i][d] = base^(d 2^(w i)), so base^e = Π_i table[i][e_i].
 
-    Where the C extension is built (and p is odd) the table lives in C, in Montgomery form, and whole batches
-    of powers are computed there (``_rowmath.powers``). Measured at 2048 bits: a triple (g^r, h^r, h^-r) in
-    65 against 102 µs, both tables built in 0.055 against 0.087 s; 5.2 against 8.4 µs a triple at 128 bits.
+    The table is one (rows, 2^w, n) limb buffer in Montgomery form (:mod:`encmc_cli.crypto.fast.limbs`), built
+    and used in C where the C part was built: a power then costs one product per non-zero digit and no Python
+    object. Without the C part the same table and the same products run through gmpy2.
     """
 
-    def __init__(self, base: mpz, p: mpz, bits: int, window: int = 8) -> None:
-        self.p = p
+    def __init__(self, base: mpz, p: mpz, bits: int, window: int = 8, field: Field | None = None) -> None:
+        if not 1 <= window <= 16:
+            raise ValueError("the window must be 1..16 bits")
+        self.p = mpz(p)
+        self.field = field = field if field is not None else Field(int(p))
         self.window = window
         self.mask = (1 << window) - 1
-        self.limbs = math.ceil(bits / window)
+        self.limbs = math.ceil(bits / window)  # rows of the table (one per digit)
         self.bits = bits
-        self.table: list[list[mpz]] = []
-        self._native: bytes | None = None
-        self._width = 8 * ((int(p).bit_length() + 63) // 64)  # p's whole 64-bit words, in bytes
-        if native.rowmath is not None and p % 2 == 1 and p > 1 and window <= 16:
-            self._native = native.rowmath.fixed_base_table(
-                int(mpz(base) % p).to_bytes(self._width, "big"), int(p).to_bytes(self._width, "big"),
-                self.limbs, window)
+        digits = 1 << window
+        base_mont = field.to_mont(field.from_ints([mpz(base) % self.p]))
+        one_mont = field.to_mont(field.one)
+        self.table = np.empty((self.limbs, digits, field.n), dtype=np.uint64)
+        if field.native is not None:
+            field.native.fixed_base_table(self.table, base_mont, one_mont, field.p, field.ninv, self.limbs, window)
             return
-        step = mpz(base)
+        step = mpz(base) % self.p
+        rows = []
         for _ in range(self.limbs):
             row = [mpz(1), step]
-            for _ in range((1 << window) - 2):
-                row.append(row[-1] * step % p)
-            self.table.append(row)
-            step = row[-1] * step % p  # base^(2^(w (i+1)))
+            for _ in range(digits - 2):
+                row.append(row[-1] * step % self.p)
+            rows.append(row)
+            step = row[-1] * step % self.p  # base^(2^(w (i+1)))
+        self.table[...] = field.from_ints([x * field.R % self.p for row in rows for x in row]).reshape(self.table.shape)
+
+    def powers_mont(self, exponents: list[int]) -> np.ndarray:
+        """base^e R mod p for each exponent, as (len, n) limbs (Montgomery form)."""
+        if any(e >> self.bits or e < 0 for e in exponents):
+            raise ValueError("exponent longer than the table")
+        field = self.field
+        out = np.empty((len(exponents), field.n), dtype=np.uint64)
+        if field.native is not None:
+            ewidth = (self.bits + 7) // 8 or 1
+            raw = b"".join(int(e).to_bytes(ewidth, "little") for e in exponents)
+            field.native.powers(out, self.table, field.p, field.ninv, self.limbs, self.window, raw, ewidth)
+            return out
+        p, r_inv, mask, w = self.p, field.r_inv, self.mask, self.window
+        flat = self.table.reshape(-1, field.n)
+        values = []
+        for e in exponents:
+            result = mpz(field.R) % p  # 1 in Montgomery form
+            for i in range(self.limbs):
+                digit = (e >> (w * i)) & mask
+                if digit:
+                    entry = field.to_ints(flat[i * (1 << w) + digit : i * (1 << w) + digit + 1])[0]
+                    result = result * entry % p * r_inv % p
+            values.append(result)
+        return field.from_ints(values)
 
     def pow(self, e: int) -> mpz:
-        if e >> self.bits:
-            raise ValueError("exponent longer than the table")
-        if self._native is not None:
-            return self.powers([e])[0]
-        p, w, mask = self.p, self.window, self.mask
-        result = mpz(1)
-        for row in self.table:
-            digit = e & mask
-            if digit:
-                result = result * row[digit] % p
-            e >>= w
-        return result
+        return self.powers([e])[0]
 
     def powers(self, exponents: list[int], inverses: bool = False) -> list[mpz]:
         """[base^e for e in exponents], each followed by base^-e when ``inverses`` (one inversion in all)."""
-        if any(e >> self.bits or e < 0 for e in exponents):
-            raise ValueError("exponent longer than the table")
-        if self._native is None:
-            out = [self.pow(e) for e in exponents]
-            if not inverses:
-                return out
-            return [x for pair in zip(out, batch_invert(out, self.p)) for x in pair]
-        ewidth = (self.bits + 7) // 8 or 1
-        raw = native.rowmath.powers(self._native, int(self.p).to_bytes(self._width, "big"), self.limbs,
-                                    self.window, b"".join(int(e).to_bytes(ewidth, "little") for e in exponents),
-                                    ewidth, inverses)
-        return unpack(raw, self._width)
+        field = self.field
+        mont = self.powers_mont(exponents)
+        out = field.to_ints(field.from_mont(mont))
+        if not inverses:
+            return out
+        inv = field.to_ints(field.from_mont(field.batch_invert_mont(mont)))
+        return [x for pair in zip(out, inv) for x in pair]
 
 
 def unpack(raw: bytes, width: int) -> list[mpz]:

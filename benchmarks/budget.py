@@ -1,0 +1,140 @@
+"""The arithmetic a bilateral step needs, counted, against the CPU time it takes.
+
+Every modular product of the loop runs in ``_montgomery.c``. This module wraps that module in a counter that
+attributes each call to its kind by the caller (the controller side's ⊗, the plant side's Dec+, the last
+product of encryption, the encryption randomness), runs a saving loop in one process (no randomness worker,
+so that its products are counted and its CPU time is in the process's), and compares
+
+    Σ (products of a kind per step) × (measured cost of one product)
+
+with the process's CPU time per step. Not a test: numbers for the README's table (benchmarks/bench.py calls it).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+
+import numpy as np
+
+from encmc_cli.crypto.fast import limbs
+
+#: The caller's function (module file stem, function name) that decides a product's kind.
+KINDS = {("controller", "products"): "⊗ (controller side)", ("elgamal", "times"): "⊗ (controller side)",
+         ("decplus", "__call__"): "Dec+ (plant side)", ("decplus", "_columns"): "Dec+ (plant side)",
+         ("decplus", "__init__"): "set-up", ("pool", "encrypt_elements"): "encryption (m h^r)",
+         ("pool", "_triples"): "randomness (g^r, h^r, h^-r)", ("tables", "__init__"): "set-up"}
+
+
+def _kind() -> str:
+    frame = sys._getframe(2)
+    while frame is not None:
+        stem = frame.f_code.co_filename.rsplit("/", 1)[-1].removesuffix(".py")
+        kind = KINDS.get((stem, frame.f_code.co_name))
+        if kind is not None:
+            return kind
+        frame = frame.f_back
+    return "other"
+
+
+class CountingNative:
+    """``_montgomery`` with a count of the products each call makes, by kind."""
+
+    def __init__(self, native) -> None:
+        self.native = native
+        self.counts: Counter[str] = Counter()
+
+    def __getattr__(self, name: str):
+        return getattr(self.native, name)
+
+    def mul(self, out, *args):
+        self.counts[_kind()] += out.shape[0]
+        return self.native.mul(out, *args)
+
+    def dec_sums(self, products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, ninv, plus, minus,
+                 mismatch):
+        failed = self.native.dec_sums(products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, ninv,
+                                      plus, minus, mismatch)
+        self.counts[_kind()] += 3 * len(g_mont) - 2 * failed  # the check for each, two more where it holds
+        return failed
+
+    def powers(self, out, table, p, ninv, rows, window, exps, ewidth):
+        digits = np.frombuffer(exps, dtype=np.uint8).reshape(-1, ewidth)
+        count = 0
+        for e in digits:
+            value = int.from_bytes(e.tobytes(), "little")
+            nonzero = sum(1 for i in range(rows) if (value >> (window * i)) & ((1 << window) - 1))
+            count += max(nonzero - 1, 0)
+        self.counts[_kind()] += count
+        return self.native.powers(out, table, p, ninv, rows, window, exps, ewidth)
+
+    def prefix_products(self, out, x, *args):
+        self.counts[_kind()] += max(len(x) - 1, 0)
+        return self.native.prefix_products(out, x, *args)
+
+    def back_substitute(self, out, x, *args):
+        self.counts[_kind()] += 2 * max(len(x) - 1, 0)
+        return self.native.back_substitute(out, x, *args)
+
+
+def product_cost_us(bits: int, count: int = 20000, repeat: int = 7) -> float:
+    """Median µs per Montgomery product at ``bits`` (one C call over ``count`` products, as the loop's calls)."""
+    from encmc_cli.crypto.secret import generate
+
+    field = generate(bits).public.group.field
+    rng = np.random.default_rng(1)
+    a = field.from_ints([int(x) for x in rng.integers(1, 2**62, size=count)])
+    b = field.to_mont(a)
+    samples = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        field.mul(a, b)
+        samples.append(time.perf_counter() - t)
+    return 1e6 * float(np.median(samples)) / count
+
+
+def budget(bits: int, duration: float = 5.0, runs: int = 3) -> dict:
+    """Products per bilateral step by kind, their predicted time, and the measured CPU time per step."""
+    from encmc_cli.crypto.secret import generate
+    from encmc_cli.loops.saving import run_saving
+    from encmc_cli.roles.plant import LoopOptions
+    from encmc_cli.sim.scenarios import get_scenario
+
+    if limbs.native is None:
+        return {"bits": bits, "error": "the C part was not built"}
+    sk = generate(bits)
+    scenario = get_scenario("free").override({"duration": duration})
+    options = LoopOptions(worker=False)
+    run_saving(scenario.override({"duration": 10 * scenario.Ts}), sk, options=options)  # tables, imports
+    counter = CountingNative(limbs.native)
+    limbs.native = counter
+    try:
+        run_saving(scenario, sk, options=options)
+    finally:
+        limbs.native = counter.native
+    steps = scenario.steps
+    per_step = {kind: n / steps for kind, n in counter.counts.items() if kind != "set-up"}
+    cpu = []
+    for _ in range(runs):
+        t = time.process_time()
+        run_saving(scenario, sk, options=options)
+        cpu.append((time.process_time() - t) / steps)
+    plain = []
+    for _ in range(runs):  # the same loop without a key: the arms, the bookkeeping, no cryptography
+        t = time.process_time()
+        run_saving(scenario, None, options=options)
+        plain.append((time.process_time() - t) / steps)
+    cost = product_cost_us(bits)
+    predicted_ms = sum(per_step.values()) * cost / 1e3
+    measured_ms = 1e3 * float(np.median(cpu))
+    return {"bits": bits, "steps": steps, "products_per_step": per_step, "product_us": cost,
+            "predicted_ms": predicted_ms, "cpu_ms_per_step": measured_ms,
+            "plaintext_cpu_ms_per_step": 1e3 * float(np.median(plain)), "measured_over_predicted": measured_ms / predicted_ms}
+
+
+if __name__ == "__main__":
+    import json
+
+    for b in (128, 2048):
+        print(json.dumps(budget(b), indent=1, ensure_ascii=False))

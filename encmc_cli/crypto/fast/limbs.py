@@ -1,0 +1,163 @@
+"""Residues mod p as fixed-width buffers: the one representation of encmc's ciphertext arrays.
+
+A residue is ``n`` 64-bit limbs, least significant first, in the host's byte order (n = p's 64-bit words), and
+an array of them is a C-contiguous NumPy ``uint64`` array whose last axis is the limbs: a CipherArray's
+ciphertexts are one (size, 2, n) array. The archive's rows (big-endian bytes, see archives/README.md) and the
+network's payload are one byte-order conversion of the same buffer (:meth:`Field.from_rows`, :meth:`Field.rows`).
+
+Products are Montgomery's: ``mont(a, b) = a b R^-1 mod p`` with R = 2^(64 n). A constant that many residues are
+multiplied by is stored once in Montgomery form (x R mod p), so that ``mont(a, x R) = a x mod p`` costs one
+product and no division; every stored ciphertext stays in normal form, so that what the archive and the network
+carry does not depend on the arithmetic. The products run in C (``_montgomery.c``) where setup.py could build it,
+else here, in Python with gmpy2, with the same results (tests/crypto/test_limbs.py compares both for every width).
+
+Side channels: the C products are branch-free, but the fixed-base tables are indexed by digits of the secret
+randomness (as in GMP's own powm), so a process sharing the plant side's cache could time them. The plant side
+is the robot's own computer in this system's model; a deployment that shares it should use a scan of the whole
+table row instead.
+"""
+
+from __future__ import annotations
+
+import gmpy2
+import numpy as np
+from gmpy2 import mpz
+
+try:  # built by setup.py wherever a C compiler exists; optional
+    from encmc_cli.crypto.fast import _montgomery as native
+except ImportError:  # pragma: no cover - depends on the machine that installed encmc
+    native = None
+
+Limbs = np.ndarray  # (..., n) uint64
+
+
+def arithmetic() -> str:
+    """Which implementation runs the products, for ``encmc selfcheck`` and the benchmarks."""
+    return "C (Montgomery on 64-bit limbs)" if native is not None else "Python (gmpy2; the C part was not built)"
+
+
+class Field:
+    """Arithmetic mod an odd p > 1 on limb buffers; one per group (:attr:`Group.field`)."""
+
+    def __init__(self, p: int, q: int | None = None, use_native: bool = True) -> None:
+        p = int(p)
+        if p < 3 or p % 2 == 0:
+            raise ValueError("Montgomery arithmetic needs an odd modulus > 1")
+        self.p_int = p
+        self.n = (p.bit_length() + 63) // 64
+        self.width = 8 * self.n
+        self.R = 1 << (64 * self.n)
+        self.r_inv = mpz(gmpy2.invert(self.R % p, p))
+        self.ninv = (-pow(p, -1, 1 << 64)) % (1 << 64)
+        self.p = self.from_ints([p])[0]
+        self.q = self.from_ints([q if q is not None else (p - 1) // 2])[0]
+        self.r2 = self.from_ints([self.R * self.R % p])  # mont(x, R^2) = x R: into Montgomery form
+        self.one = self.from_ints([1])  # mont(x R, 1) = x: out of it
+        self.use_native = use_native and native is not None
+
+    @property
+    def native(self):  # a property, not an attribute: a Field pickles (modules do not)
+        return native if self.use_native else None
+
+    # ---- conversions ---------------------------------------------------------------------------------------
+
+    def from_ints(self, values: list[int] | list[mpz]) -> Limbs:
+        """(len(values), n) limbs of non-negative integers below R."""
+        w = self.width
+        raw = b"".join(int(v).to_bytes(w, "little") for v in values)
+        return np.frombuffer(raw, dtype="<u8").astype(np.uint64).reshape(len(values), self.n)
+
+    def to_ints(self, limbs: Limbs) -> list[mpz]:
+        """The residues of a (..., n) buffer, flat, as mpz."""
+        raw = np.ascontiguousarray(limbs, dtype="<u8").tobytes()
+        w, from_bytes = self.width, mpz.from_bytes
+        return [from_bytes(raw[i : i + w], "little") for i in range(0, len(raw), w)]
+
+    def to_int(self, limbs: Limbs) -> int:
+        """One residue (n limbs) as a Python int."""
+        return int.from_bytes(np.ascontiguousarray(limbs, dtype="<u8").tobytes(), "little")
+
+    def from_rows(self, rows: np.ndarray) -> Limbs:
+        """Big-endian fixed-width byte rows (..., w) uint8, w <= 8 n, as (..., n) limbs: the archive's codec."""
+        rows = np.asarray(rows, dtype=np.uint8)
+        w = rows.shape[-1]
+        if w > self.width:
+            raise ValueError(f"{w}-byte rows are wider than p's {self.width} bytes")
+        if w < self.width:  # pad on the left (the most significant end) to whole words
+            padded = np.zeros(rows.shape[:-1] + (self.width,), dtype=np.uint8)
+            padded[..., self.width - w :] = rows
+            rows = padded
+        words = np.ascontiguousarray(rows).view(">u8")
+        return np.ascontiguousarray(words[..., ::-1], dtype=np.uint64)
+
+    def rows(self, limbs: Limbs, w: int) -> np.ndarray:
+        """(..., n) limbs as big-endian rows of ``w`` bytes (the inverse of :meth:`from_rows`)."""
+        be = np.ascontiguousarray(np.asarray(limbs)[..., ::-1], dtype=">u8").view(np.uint8)
+        return np.ascontiguousarray(be[..., self.width - w :])
+
+    # ---- products ------------------------------------------------------------------------------------------
+
+    def mul(self, a: Limbs, b: Limbs, ia: np.ndarray | None = None, ib: np.ndarray | None = None) -> Limbs:
+        """mont(a[ia[k]], b[ib[k]]) = a b R^-1 mod p for every k (ia, ib default to k itself); b below p.
+
+        ``a`` and ``b`` are (m, n) buffers; the result is (k, n), canonical (below p)."""
+        count = len(ia) if ia is not None else len(a)
+        out = np.empty((count, self.n), dtype=np.uint64)
+        if self.native is not None:
+            self.native.mul(out, _c(a), _c(b), self.p, self.ninv, _ix(ia), _ix(ib))
+            return out
+        xs, ys = self.to_ints(a), self.to_ints(b)
+        if ia is not None:
+            xs = [xs[i] for i in np.asarray(ia).tolist()]
+        if ib is not None:
+            ys = [ys[i] for i in np.asarray(ib).tolist()]
+        if len(xs) != count or len(ys) != count:
+            raise ValueError("mul: the operands and the output differ in length")
+        p, r_inv = mpz(self.p_int), self.r_inv
+        return self.from_ints([x * y % p * r_inv % p for x, y in zip(xs, ys)])
+
+    def to_mont(self, a: Limbs) -> Limbs:
+        """x R mod p of each residue (for constants: Enc(Φ), factors, hints)."""
+        return self.mul(a, self.r2, ib=np.zeros(len(a), dtype=np.int64))
+
+    def from_mont(self, a: Limbs) -> Limbs:
+        """x of each x R mod p."""
+        return self.mul(a, self.one, ib=np.zeros(len(a), dtype=np.int64))
+
+    def first_outside(self, a: Limbs) -> int:
+        """Index of the first residue not in 1..p-1 (a (m, n) buffer), or -1."""
+        a = _c(a)
+        if self.native is not None:
+            return int(self.native.first_outside(a, self.p))
+        for k, x in enumerate(self.to_ints(a)):
+            if not 0 < x < self.p_int:
+                return k
+        return -1
+
+    def batch_invert_mont(self, x: Limbs) -> Limbs:
+        """x[k]^-1 R of every x[k] R (Montgomery form in and out): one inversion and three products each."""
+        if not len(x):
+            return np.empty((0, self.n), dtype=np.uint64)
+        x = _c(x)
+        if self.native is None:
+            p = self.p_int
+            values = [v * self.r_inv % p for v in self.to_ints(x)]
+            return self.from_ints([gmpy2.invert(v, p) * self.R % p for v in values])
+        prefix = np.empty_like(x)
+        self.native.prefix_products(prefix, x, self.p, self.ninv)
+        total = self.to_int(self.from_mont(prefix[-1:])[0])
+        inverse = self.from_ints([gmpy2.invert(total, self.p_int) * self.R % self.p_int])
+        out = np.empty_like(x)
+        self.native.back_substitute(out, x, prefix, inverse, self.p, self.ninv)
+        return out
+
+
+def _c(a: np.ndarray) -> np.ndarray:
+    return a if a.flags.c_contiguous and a.dtype == np.uint64 else np.ascontiguousarray(a, dtype=np.uint64)
+
+
+def _ix(index: np.ndarray | None) -> np.ndarray | None:
+    if index is None:
+        return None
+    index = np.asarray(index)
+    return index if index.dtype == np.int64 and index.flags.c_contiguous else np.ascontiguousarray(index, np.int64)

@@ -1,0 +1,112 @@
+"""The limb buffers and their Montgomery products: C against Python against plain integers, for every width."""
+
+from __future__ import annotations
+
+import shutil
+import sysconfig
+
+import gmpy2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from encmc_cli.crypto.fast import limbs
+from encmc_cli.crypto.fast.limbs import Field
+
+needs_c = pytest.mark.skipif(limbs.native is None, reason="the C part was not built here")
+
+#: Limb counts with a specialized C product (2, 4, 8, 16, 32, 48, 64) and the generic one in between.
+BITS = [3, 61, 64, 65, 127, 128, 129, 200, 511, 1000, 1024, 2047, 2048, 2049, 3072, 4096]
+
+
+def _odd_modulus(data, bits: int) -> int:
+    return max(3, data.draw(st.integers(2 ** (bits - 1), 2**bits - 1)) | 1)
+
+
+@needs_c
+@settings(max_examples=200)
+@given(data=st.data(), bits=st.sampled_from(BITS))
+def test_c_products_are_montgomery_products_for_every_width(data, bits: int) -> None:
+    """mont(a, b) = a b R^-1 mod p, canonical, for a anywhere below R and b below p, with gathers; the same
+    from C and from Python."""
+    p = _odd_modulus(data, bits)
+    c_field, py_field = Field(p), Field(p, use_native=False)
+    assert c_field.native is not None and py_field.native is None
+    R = c_field.R
+    a = data.draw(st.lists(st.one_of(st.integers(0, R - 1), st.sampled_from([0, 1, p - 1, p, R - 1])),
+                           min_size=1, max_size=8))
+    b = data.draw(st.lists(st.one_of(st.integers(0, p - 1), st.sampled_from([0, 1, p - 1])), min_size=1, max_size=8))
+    ia = np.array(data.draw(st.lists(st.integers(0, len(a) - 1), min_size=len(b), max_size=len(b))), dtype=np.int64)
+    expected = [a[i] * y * pow(R, -1, p) % p for i, y in zip(ia.tolist(), b)]
+    for field in (c_field, py_field):
+        got = field.to_ints(field.mul(field.from_ints(a), field.from_ints(b), ia, None))
+        assert got == expected
+
+
+@settings(max_examples=100)
+@given(data=st.data(), bits=st.sampled_from(BITS), native=st.booleans())
+def test_conversions_and_inverses(data, bits: int, native: bool) -> None:
+    """Montgomery form there and back, batch inverses, and the archive's big-endian rows, both ways."""
+    p = _odd_modulus(data, bits)
+    field = Field(p, use_native=native)
+    values = data.draw(st.lists(st.integers(1, p - 1), max_size=10))
+    if p > 3:  # only primes invert everything: use a prime modulus for the inverses
+        p = int(gmpy2.next_prime(p))
+        if p.bit_length() != field.p_int.bit_length() or (p.bit_length() + 63) // 64 != field.n:
+            return
+        field = Field(p, use_native=native)
+        values = [v % p or 1 for v in values]
+    x = field.from_ints(values)
+    assert field.to_ints(field.from_mont(field.to_mont(x))) == values
+    inv = field.to_ints(field.from_mont(field.batch_invert_mont(field.to_mont(x))))
+    assert inv == [pow(v, -1, p) for v in values]
+    w = (p.bit_length() + 7) // 8
+    rows = field.rows(x, w)
+    assert rows.shape == (len(values), w) and rows.dtype == np.uint8
+    assert [int.from_bytes(r.tobytes(), "big") for r in rows] == values
+    assert np.array_equal(field.from_rows(rows), x)
+
+
+def test_first_outside_finds_zero_p_and_above() -> None:
+    field = Field(2**127 - 1)
+    for native in (True, False):
+        f = field if native else Field(field.p_int, use_native=False)
+        p = f.p_int
+        assert f.first_outside(f.from_ints([1, 5, p - 1])) == -1
+        for bad in (0, p, p + 1, f.R - 1):
+            assert f.first_outside(f.from_ints([1, 2, bad, 0])) == 2
+
+
+@needs_c
+def test_c_refuses_what_does_not_fit() -> None:
+    """Sizes that disagree, indices out of range, an even modulus or a wrong -1/p: a ValueError or IndexError,
+    never a read past a buffer."""
+    field = Field(2**127 - 1)
+    a = field.from_ints([1, 2, 3])
+    out = np.empty((3, field.n), dtype=np.uint64)
+    native = limbs.native
+    with pytest.raises(IndexError):
+        native.mul(out, a, a, field.p, field.ninv, np.array([0, 1, 3], dtype=np.int64), None)
+    with pytest.raises(IndexError):
+        native.mul(out, a, a, field.p, field.ninv, None, np.array([0, -1, 2], dtype=np.int64))
+    with pytest.raises(ValueError):
+        native.mul(out[:2], a, a, field.p, field.ninv, None, None)
+    with pytest.raises(ValueError):
+        native.mul(out, a, a, field.p, field.ninv + 2, None, None)
+    with pytest.raises(ValueError):
+        native.mul(out, a, a, np.array([4, 0], dtype=np.uint64), field.ninv, None, None)
+    with pytest.raises(ValueError):
+        native.mul(out, a.ravel()[:5], a, field.p, field.ninv, None, None)
+    with pytest.raises(ValueError):
+        Field(4)
+
+
+def test_the_c_part_is_built_wherever_a_compiler_is() -> None:
+    """A machine with a C compiler gets the C arithmetic: it needs nothing else (no GMP header), and a silent
+    fallback would hide a broken build behind slower but passing tests."""
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if not shutil.which(cc):
+        pytest.skip("no C compiler here: the Python arithmetic is expected")
+    assert limbs.native is not None, f"{cc} is here, but encmc_cli/crypto/fast/_montgomery.c was not built"
+    assert limbs.arithmetic().startswith("C ")
