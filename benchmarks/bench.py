@@ -177,6 +177,53 @@ def bench_record_and_replay(bits: int, work: Path) -> dict:
     }
 
 
+def bench_randomness(bits: int, repeat: int) -> dict:
+    """How fast one core makes the encryption randomness: (g^r, h^r, h^-r) triples in batches of 64, as the
+    worker makes them, and the modular products each triple costs (counted, see budget.py)."""
+    from budget import CountingNative
+
+    from encmc_cli.crypto.fast import limbs
+    from encmc_cli.crypto.fast.pool import _triples
+    from encmc_cli.crypto.fast.tables import fixed_base_tables
+
+    pk = key_for(bits).public
+    t = time.perf_counter()
+    tables = fixed_base_tables(pk)
+    tables_seconds = time.perf_counter() - t
+    _triples(pk, tables, 64)
+    per_batch = statistics.median(timed(lambda: _triples(pk, tables, 64), repeat))
+    counter = CountingNative(limbs.native)
+    limbs.native = counter
+    try:
+        _triples(pk, tables, 64)
+    finally:
+        limbs.native = counter.native
+    per_second = 64 / per_batch
+    return {"bits": bits, "window": tables[0].window, "table_rows": tables[0].limbs,
+            "table_mb": 2 * tables[0].table.nbytes / 2**20, "tables_seconds": tables_seconds,
+            "triple_us": 1e6 / per_second, "triples_per_second_one_core": per_second,
+            "products_per_triple": sum(counter.counts.values()) / 64,
+            "bilateral_steps_per_second_one_core": per_second / 18}
+
+
+def bench_realtime(bits: int, Ts: float, seconds: float, runs: int, work: Path) -> dict:
+    """`encmc record --realtime` at ``Ts`` (the whole command, archive written), ``runs`` times: late periods."""
+    sk = key_for(bits)
+    keyfiles.save_key_pair(sk, work / f"rt{bits}", force=True)
+    exe = Path(sys.executable).with_name("encmc")
+    out = []
+    for _ in range(runs):
+        proc = subprocess.run([str(exe), "record", "--key", str(work / f"rt{bits}.key"), "--out",
+                               str(work / "rt.h5"), "--force", "--json", "--realtime", "--set",
+                               f"controller.Ts={Ts}", "--set", f"duration={seconds}"],
+                              capture_output=True, text=True, check=True)
+        r = json.loads(proc.stdout)
+        out.append({k: r[k] for k in ("steps", "deadline_misses", "worst_lateness_ms", "latency_median_ms",
+                                      "latency_p99_ms")})
+        out[-1]["late_percent"] = 100 * r["deadline_misses"] / r["steps"]
+    return {"bits": bits, "Ts": Ts, "seconds": seconds, "runs": out}
+
+
 SCALE_CHILD = r"""
 import json, resource, sys, time
 from pathlib import Path
@@ -229,17 +276,29 @@ def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
     return out
 
 
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="fewer repeats and smaller archives")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results.json"))
     args = parser.parse_args()
     quick = args.quick
-    from encmc_cli.crypto.fast.native import loop_arithmetic
-    from encmc_cli.crypto.fast.rowproduct import arithmetic
+    from budget import budget
 
-    results: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
-                                 "scale_arithmetic": arithmetic(), "loop_arithmetic": loop_arithmetic()}}
+    from encmc_cli.crypto.fast import limbs
+
+    results: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                     "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
+                                 "cpu": _cpu_model(), "arithmetic": limbs.arithmetic()}}
     with tempfile.TemporaryDirectory(dir=ROOT / "benchmarks") as tmp:
         work = Path(tmp)
         results["controller_step"] = [
@@ -255,7 +314,12 @@ def main() -> None:
         print(json.dumps(results["record_replay"], indent=1), flush=True)
         results["scale"] = bench_scale(2048, [10_000, 100_000] if quick else [10_000, 100_000, 1_000_000], work)
         print(json.dumps(results["scale"], indent=1), flush=True)
-    Path(args.out).write_text(json.dumps(results, indent=1) + "\n")
+        results["randomness"] = [bench_randomness(128, 50), bench_randomness(2048, 10 if quick else 30)]
+        results["budget"] = [budget(128, 5.0, 2 if quick else 3), budget(2048, 5.0, 2 if quick else 3)]
+        print(json.dumps(results["randomness"] + results["budget"], indent=1, ensure_ascii=False), flush=True)
+        results["realtime_500hz"] = bench_realtime(2048, 0.002, 10.0 if quick else 60.0, 1 if quick else 3, work)
+        print(json.dumps(results["realtime_500hz"], indent=1), flush=True)
+    Path(args.out).write_text(json.dumps(results, indent=1, ensure_ascii=False) + "\n")
     print(f"wrote {args.out}")
 
 

@@ -59,7 +59,7 @@ class CipherArray:
         shape = tuple(int(n) for n in shape)
         if len(c1) != math.prod(shape) or len(c2) != len(c1):
             raise ValueError(f"{len(c1)} ciphertexts do not fill shape {shape}")
-        if any(not 0 <= x < group.field.R for x in chain(c1, c2)):
+        if any(not 0 <= x < group.field.limit for x in chain(c1, c2)):
             raise CiphertextError("a ciphertext component is negative or wider than p", "the data is corrupt")
         field = group.field
         data = np.stack([field.from_ints(c1), field.from_ints(c2)], axis=1) if c1 else _empty(field)
@@ -143,29 +143,37 @@ def _empty(field: Field) -> np.ndarray:
 
 
 class Multiplier:
-    """A CipherArray prepared to multiply others many times (Enc(Φ) on the controller side, Enc(α) in
-    ``scale``): its components are kept in Montgomery form, so that each product of ⊗ is one Montgomery product
-    (:mod:`encmc_cli.crypto.fast.limbs`) and the result comes out in normal form."""
+    """A CipherArray prepared to multiply others many times (Enc(Φ) on the controller side): its components are
+    kept in Montgomery form, so that each product of ⊗ is one Montgomery product
+    (:mod:`encmc_cli.crypto.fast.limbs`) and the result comes out in normal form. ``gather`` fixes which entry
+    of the other operand each factor meets (default: the same index), so that the index arithmetic is done
+    once, not per call."""
 
-    def __init__(self, factors: CipherArray) -> None:
+    def __init__(self, factors: CipherArray, gather: np.ndarray | None = None) -> None:
         self.factors = factors
-        self.mont = factors.group.field.to_mont(factors.data.reshape(-1, factors.group.field.n))
+        field = factors.group.field
+        self.mont = field.to_mont(factors.data.reshape(-1, field.n))
+        self.gather = np.arange(factors.size) if gather is None else np.asarray(gather, dtype=np.int64)
+        if self.gather.shape != (factors.size,):
+            raise ValueError(f"{self.gather.size} gathered entries for {factors.size} factors")
+        self._components = np.ascontiguousarray((2 * self.gather[:, None] + np.array([0, 1])).ravel(), np.int64)
+        self._bits = factors.magnitude_bits.ravel()
+        self._gain = factors.gain.ravel()
 
-    def times(self, other: CipherArray, gather: np.ndarray | None = None) -> CipherArray:
-        """factors ⊗ other[gather] (entry e times other's entry gather[e]; default: entry e), with the same
-        overflow check as :func:`multiply`. The result has the factors' shape."""
+    def times(self, other: CipherArray) -> CipherArray:
+        """factors ⊗ other[gather] (entry e times other's entry gather[e]), with the same overflow check as
+        :func:`multiply`. The result has the factors' shape."""
         a = self.factors
         _same_group(a, other)
-        index = np.arange(other.size) if gather is None else np.asarray(gather, dtype=np.int64)
-        if index.size != a.size:
-            raise ValueError(f"{index.size} gathered entries for {a.size} factors")
-        bits = a.magnitude_bits.ravel() + other.magnitude_bits.ravel()[index]
+        if other.size <= int(self.gather.max(initial=-1)):
+            raise ValueError(f"{other.size} entries cannot be gathered by index {int(self.gather.max())}")
+        bits = self._bits + other.magnitude_bits.ravel()[self.gather]
         _check_headroom(a.group, bits)
         field = a.group.field
-        components = np.ascontiguousarray((2 * index[:, None] + np.array([0, 1])).ravel(), dtype=np.int64)
-        data = field.mul(other.data.reshape(-1, field.n), self.mont, components, None).reshape(a.size, 2, field.n)
-        gain = a.gain.ravel() * other.gain.ravel()[index]
-        return CipherArray._raw(a.group, data, a.shape, gain.reshape(a.shape), bits.reshape(a.shape))
+        data = field.mul(other.data.reshape(-1, field.n), self.mont, self._components, None)
+        gain = self._gain * other.gain.ravel()[self.gather]
+        return CipherArray._raw(a.group, data.reshape(a.size, 2, field.n), a.shape, gain.reshape(a.shape),
+                                bits.reshape(a.shape))
 
 
 def encrypt(

@@ -20,7 +20,7 @@ from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.metrics import tracking_metrics
 from encmc_cli.loops.saving import run_saving, saving_steps
 from encmc_cli.loops.trace import TraceBuilder
-from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, utc_now
+from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, utc_now, width
 from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.writer import write_archive
 from encmc_cli.results import Recording
@@ -77,14 +77,15 @@ def record_session(
     archive's history entry. Returns the :class:`~encmc_cli.results.Recording` (metrics, trace, archive).
     """
     builder = TraceBuilder(scenario)
+    w = width(secret_key.public)
 
     def blocks() -> Iterator[Rows]:
         for step in saving_steps(scenario, secret_key, options, clock):
             builder.add(step)
             if on_step:
                 on_step(step.k)
-            yield {"theta": (step.enc_theta_l.c1, step.enc_theta_l.c2),
-                   "tau_ext": (step.enc_tau_l.c1, step.enc_tau_l.c2)}
+            # the archive's rows are the ciphertexts' own buffer, byte-swapped: no integer objects on the way
+            yield {"theta": step.enc_theta_l.rows(w), "tau_ext": step.enc_tau_l.rows(w)}
 
     history = [HistoryEntry({"operation": "record", "utc": utc_now(), "encmc": __version__,
                              "scenario": scenario.name})]

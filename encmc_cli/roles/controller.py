@@ -31,7 +31,7 @@ class ControllerSide:
         self._gather = np.ascontiguousarray(XI_ORDER[self.cols], dtype=np.int64)  # entry e's factor in [own; other]
         # Enc(Φ) is multiplied by a new Enc(ξ) every step: its components are kept in Montgomery form once.
         # fast=False runs the reference ⊗ (gmpy2, one product at a time), for the bit-for-bit tests.
-        self._multiplier = elgamal.Multiplier(phi) if isinstance(phi, CipherArray) and fast else None
+        self._multiplier = elgamal.Multiplier(phi, self._gather) if isinstance(phi, CipherArray) and fast else None
 
     @staticmethod
     def assemble(own: Payload, other: Payload) -> Payload:
@@ -44,7 +44,7 @@ class ControllerSide:
         ξ_col(e) is gathered straight from [own; other]: ξ itself is never materialized, and each product is one
         Montgomery product in C over the whole array (:class:`elgamal.Multiplier`)."""
         if self._multiplier is not None:
-            return self._multiplier.times(_join(own, other), self._gather)
+            return self._multiplier.times(_join(own, other))
         return self.phi * _join(own, other)[self._gather]
 
 

@@ -24,38 +24,44 @@ def _odd_modulus(data, bits: int) -> int:
     return max(3, data.draw(st.integers(2 ** (bits - 1), 2**bits - 1)) | 1)
 
 
-@needs_c
+def _fields(p: int) -> list[Field]:
+    """Every way this machine computes mod p: each C kernel, and Python with each kernel's R."""
+    kernels = limbs.native.kernels() if limbs.native is not None else (0,)
+    return [Field(p, kernel=k) for k in kernels] + [Field(p, use_native=False, kernel=k) for k in (0, 1)]
+
+
 @settings(max_examples=200)
 @given(data=st.data(), bits=st.sampled_from(BITS))
-def test_c_products_are_montgomery_products_for_every_width(data, bits: int) -> None:
-    """mont(a, b) = a b R^-1 mod p, canonical, for a anywhere below R and b below p, with gathers; the same
-    from C and from Python."""
+def test_products_are_montgomery_products_for_every_width_and_kernel(data, bits: int) -> None:
+    """mont(a, b) = a b R^-1 mod p, canonical, for a anywhere the limbs reach and b below p, with gathers; from
+    each C kernel (scalar, and AVX-512 IFMA where the CPU has it: eight lanes, so lengths 1..19 cover full and
+    partial batches) and from Python."""
     p = _odd_modulus(data, bits)
-    c_field, py_field = Field(p), Field(p, use_native=False)
-    assert c_field.native is not None and py_field.native is None
-    R = c_field.R
-    a = data.draw(st.lists(st.one_of(st.integers(0, R - 1), st.sampled_from([0, 1, p - 1, p, R - 1])),
-                           min_size=1, max_size=8))
-    b = data.draw(st.lists(st.one_of(st.integers(0, p - 1), st.sampled_from([0, 1, p - 1])), min_size=1, max_size=8))
+    fields = _fields(p)
+    limit = fields[0].limit
+    a = data.draw(st.lists(st.one_of(st.integers(0, limit - 1), st.sampled_from([0, 1, p - 1, p, limit - 1])),
+                           min_size=1, max_size=19))
+    b = data.draw(st.lists(st.one_of(st.integers(0, p - 1), st.sampled_from([0, 1, p - 1])), min_size=1, max_size=19))
     ia = np.array(data.draw(st.lists(st.integers(0, len(a) - 1), min_size=len(b), max_size=len(b))), dtype=np.int64)
-    expected = [a[i] * y * pow(R, -1, p) % p for i, y in zip(ia.tolist(), b)]
-    for field in (c_field, py_field):
+    for field in fields:
+        expected = [a[i] * y * pow(field.R, -1, p) % p for i, y in zip(ia.tolist(), b)]
         got = field.to_ints(field.mul(field.from_ints(a), field.from_ints(b), ia, None))
-        assert got == expected
+        assert got == expected, (field.kernel, field.use_native)
 
 
 @settings(max_examples=100)
-@given(data=st.data(), bits=st.sampled_from(BITS), native=st.booleans())
-def test_conversions_and_inverses(data, bits: int, native: bool) -> None:
+@given(data=st.data(), bits=st.sampled_from(BITS), which=st.integers(0, 3))
+def test_conversions_and_inverses(data, bits: int, which: int) -> None:
     """Montgomery form there and back, batch inverses, and the archive's big-endian rows, both ways."""
     p = _odd_modulus(data, bits)
-    field = Field(p, use_native=native)
+    choices = _fields(p)
+    field = choices[which % len(choices)]
     values = data.draw(st.lists(st.integers(1, p - 1), max_size=10))
     if p > 3:  # only primes invert everything: use a prime modulus for the inverses
         p = int(gmpy2.next_prime(p))
         if p.bit_length() != field.p_int.bit_length() or (p.bit_length() + 63) // 64 != field.n:
             return
-        field = Field(p, use_native=native)
+        field = Field(p, use_native=field.use_native, kernel=field.kernel)
         values = [v % p or 1 for v in values]
     x = field.from_ints(values)
     assert field.to_ints(field.from_mont(field.to_mont(x))) == values
@@ -74,7 +80,7 @@ def test_first_outside_finds_zero_p_and_above() -> None:
         f = field if native else Field(field.p_int, use_native=False)
         p = f.p_int
         assert f.first_outside(f.from_ints([1, 5, p - 1])) == -1
-        for bad in (0, p, p + 1, f.R - 1):
+        for bad in (0, p, p + 1, f.limit - 1):
             assert f.first_outside(f.from_ints([1, 2, bad, 0])) == 2
 
 
@@ -87,17 +93,19 @@ def test_c_refuses_what_does_not_fit() -> None:
     out = np.empty((3, field.n), dtype=np.uint64)
     native = limbs.native
     with pytest.raises(IndexError):
-        native.mul(out, a, a, field.p, field.ninv, np.array([0, 1, 3], dtype=np.int64), None)
+        native.mul(out, a, a, field.p, field.mod, np.array([0, 1, 3], dtype=np.int64), None)
     with pytest.raises(IndexError):
-        native.mul(out, a, a, field.p, field.ninv, None, np.array([0, -1, 2], dtype=np.int64))
+        native.mul(out, a, a, field.p, field.mod, None, np.array([0, -1, 2], dtype=np.int64))
     with pytest.raises(ValueError):
-        native.mul(out[:2], a, a, field.p, field.ninv, None, None)
+        native.mul(out[:2], a, a, field.p, field.mod, None, None)
     with pytest.raises(ValueError):
-        native.mul(out, a, a, field.p, field.ninv + 2, None, None)
+        native.mul(out, a, a, field.p, (field.ninv + 2, field.kernel), None, None)
     with pytest.raises(ValueError):
-        native.mul(out, a, a, np.array([4, 0], dtype=np.uint64), field.ninv, None, None)
+        native.mul(out, a, a, field.p, (field.ninv, 7), None, None)  # no such kernel
     with pytest.raises(ValueError):
-        native.mul(out, a.ravel()[:5], a, field.p, field.ninv, None, None)
+        native.mul(out, a, a, np.array([4, 0], dtype=np.uint64), field.mod, None, None)
+    with pytest.raises(ValueError):
+        native.mul(out, a.ravel()[:5], a, field.p, field.mod, None, None)
     with pytest.raises(ValueError):
         Field(4)
 

@@ -67,13 +67,13 @@ def test_native_refuses_malformed_rows() -> None:
     field = Field(2**61 - 1)
     factor = field.to_mont(field.from_ints([3]))
     with pytest.raises(ValueError):
-        limbs.native.scale_rows(b"\x01" * 15, factor, field.p, field.ninv, 8)  # not whole rows
+        limbs.native.scale_rows(b"\x01" * 15, factor, field.p, field.mod, 8)  # not whole rows
     with pytest.raises(ValueError):
-        limbs.native.scale_rows(b"\x01" * 16, factor[:, :0], field.p, field.ninv, 8)  # factor of another width
+        limbs.native.scale_rows(b"\x01" * 16, factor[:, :0], field.p, field.mod, 8)  # factor of another width
     with pytest.raises(ValueError):
-        limbs.native.scale_rows(b"\x01" * 18, factor, field.p, field.ninv, 9)  # rows wider than p's words
+        limbs.native.scale_rows(b"\x01" * 18, factor, field.p, field.mod, 9)  # rows wider than p's words
     with pytest.raises(ValueError):
-        limbs.native.scale_rows(b"\x01" * 16, factor, field.p, field.ninv + 2, 8)  # a wrong -1/p
+        limbs.native.scale_rows(b"\x01" * 16, factor, field.p, (field.ninv + 2, field.kernel), 8)  # a wrong -1/p
 
 
 @pytest.fixture(scope="module")

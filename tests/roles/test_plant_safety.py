@@ -128,7 +128,7 @@ def test_components_outside_1_to_p_minus_1_are_refused(sk, c1, c2) -> None:
     limb all ones, the largest value a buffer can hold)."""
     plant, products = _plant_and_products(sk)
     p = products.group.p
-    value = {"p": p, "p+1": p + 1, "R-1": products.group.field.R - 1}
+    value = {"p": p, "p+1": p + 1, "R-1": products.group.field.limit - 1}
     with pytest.raises(SafeStop, match="outside 1..p-1"):
         plant.receive(_altered(products, 3, c1=value.get(c1, c1) if c1 is not None else None,
                                c2=value.get(c2, c2) if c2 is not None else None))
@@ -138,7 +138,7 @@ def test_a_negative_or_too_wide_component_cannot_become_a_ciphertext_array(sk) -
     """A component is a fixed-width unsigned buffer: -1 or a value wider than p's words is refused when the
     array is made, with one clear error, before any role could use it."""
     _, products = _plant_and_products(sk)
-    for bad in (-1, products.group.field.R):
+    for bad in (-1, products.group.field.limit):
         with pytest.raises(CiphertextError, match="negative or wider"):
             _altered(products, 3, c1=bad, c2=None)
 

@@ -120,28 +120,197 @@ mul_for(Py_ssize_t n)
 /* ---- argument handling -------------------------------------------------------------------------------------- */
 
 typedef struct {
-    Py_ssize_t n;   /* limbs per residue */
+    Py_ssize_t n;   /* 64-bit limbs per residue */
     uint64_t ninv;  /* -p^-1 mod 2^64 */
     const uint64_t *p;
     MulFn mul;
+    int kernel;     /* 0: scalar CIOS, R = 2^(64 n); 1: AVX-512 IFMA, eight products at once, R = 2^(52 L) */
+    int L;          /* 52-bit limbs per residue (kernel 1) */
+    int extra;      /* 52 L - 64 n (kernel 1): what a scalar product divides by in addition, to share R */
 } Modulus;
 
-/* p as n limbs (a buffer of n uint64, odd, > 1) and ninv; 0 with an exception set otherwise */
+static int ifma_usable = 0; /* set at import: the CPU and the OS run AVX-512 IFMA */
+
+/* p as n limbs (a buffer of n uint64, odd, > 1), ninv and the kernel; 0 with an exception set otherwise */
 static int
-modulus_from(Modulus *m, Py_buffer *p, unsigned long long ninv)
+modulus_from(Modulus *m, Py_buffer *p, unsigned long long ninv, int kernel)
 {
     Py_ssize_t n = p->len / 8;
     const uint64_t *pp = p->buf;
     if (p->len % 8 != 0 || n < 1 || n > MAX_LIMBS || !(pp[0] & 1) || (n == 1 && pp[0] == 1) ||
-        (uint64_t)(pp[0] * (uint64_t)ninv) != (uint64_t)-1) {
-        PyErr_SetString(PyExc_ValueError, "the modulus must be odd, > 1, of at most 256 limbs, with ninv = -1/p");
+        (uint64_t)(pp[0] * (uint64_t)ninv) != (uint64_t)-1 || kernel < 0 || kernel > 1 ||
+        (kernel == 1 && !ifma_usable)) {
+        PyErr_SetString(PyExc_ValueError, "the modulus must be odd, > 1, of at most 256 limbs, with ninv = -1/p, "
+                                          "and the kernel one this machine runs");
         return 0;
     }
     m->n = n;
     m->ninv = (uint64_t)ninv;
     m->p = pp;
     m->mul = mul_for(n);
+    m->kernel = kernel;
+    m->L = (int)((64 * n + 51) / 52);
+    m->extra = kernel == 1 ? 52 * m->L - 64 * (int)n : 0;
     return 1;
+}
+
+/* r = r 2^-e mod p for r < p and 0 <= e < 64: one partial REDC row (so that a scalar product has the IFMA
+ * kernel's R when that kernel runs: chains of single products stay scalar) */
+static void
+divide_by_power_of_two(uint64_t *r, const Modulus *m)
+{
+    int e = m->extra;
+    Py_ssize_t n = m->n;
+    uint64_t q = (r[0] * m->ninv) & (((uint64_t)1 << e) - 1), carry = 0, t[MAX_LIMBS + 1];
+    for (Py_ssize_t j = 0; j < n; j++) {
+        u128 s = (u128)q * m->p[j] + r[j] + carry;
+        t[j] = (uint64_t)s;
+        carry = (uint64_t)(s >> 64);
+    }
+    t[n] = carry; /* t = r + q p < 2^e p + p, divisible by 2^e */
+    for (Py_ssize_t j = 0; j < n; j++)
+        t[j] = (t[j] >> e) | (t[j + 1] << (64 - e));
+    t[n] >>= e;
+    uint64_t d[MAX_LIMBS], borrow = 0;
+    for (Py_ssize_t j = 0; j < n; j++) {
+        u128 s = (u128)t[j] - m->p[j] - borrow;
+        d[j] = (uint64_t)s;
+        borrow = (uint64_t)(s >> 64) & 1;
+    }
+    uint64_t keep_t = (uint64_t)0 - (uint64_t)((t[n] == 0) & (borrow == 1));
+    for (Py_ssize_t j = 0; j < n; j++)
+        r[j] = (t[j] & keep_t) | (d[j] & ~keep_t);
+}
+
+/* one product in the kernel's R */
+static void
+mont_one(const Modulus *m, uint64_t *r, const uint64_t *a, const uint64_t *b)
+{
+    m->mul(r, a, b, m->p, m->ninv, (int)m->n);
+    if (m->extra)
+        divide_by_power_of_two(r, m);
+}
+
+#if defined(__x86_64__) && defined(__GNUC__) && (__GNUC__ >= 8 || defined(__clang__))
+#include <immintrin.h>
+#define HAVE_IFMA 1
+#define MAX52 ((64 * MAX_LIMBS + 51) / 52)
+#define MASK52 ((uint64_t)0xFFFFFFFFFFFFF)
+
+/* limbs 52-bit of x (n 64-bit limbs) into lane ``lane`` of a transposed (L x 8) array */
+static inline void
+to52(uint64_t *t, int lane, const uint64_t *x, Py_ssize_t n, int L)
+{
+    for (int k = 0; k < L; k++) {
+        int bit = 52 * k, w = bit / 64, off = bit % 64;
+        uint64_t v = w < n ? x[w] >> off : 0;
+        if (off > 12 && w + 1 < n)
+            v |= x[w + 1] << (64 - off);
+        t[8 * k + lane] = v & MASK52;
+    }
+}
+
+static inline void
+from52(uint64_t *x, const uint64_t *t, int lane, Py_ssize_t n, int L)
+{
+    memset(x, 0, 8 * (size_t)n);
+    for (int k = 0; k < L; k++) {
+        int bit = 52 * k, w = bit / 64, off = bit % 64;
+        uint64_t v = t[8 * k + lane];
+        if (w < n)
+            x[w] |= v << off;
+        if (off > 12 && w + 1 < n)
+            x[w + 1] |= v >> (64 - off);
+    }
+}
+
+/* Eight Montgomery products at once, one per 64-bit lane of AVX-512 registers, in radix 2^52 with IFMA's
+ * 52-bit multiply-accumulate (vpmadd52luq / vpmadd52huq): out[k] = a[k] b[k] 2^(-52 L) mod p, for a[k] < 2^(64 n)
+ * and b[k] < p. Operand scanning into a 2L + 1 limb accumulator: every limb collects at most 4 L 52-bit terms
+ * (< 2^62 for L <= 316), so carries wait until the end. out may alias a or b. */
+__attribute__((target("avx512f,avx512ifma"))) static void
+mont8(const Modulus *m, uint64_t *const *out, const uint64_t *const *a, const uint64_t *const *b)
+{
+    int L = m->L;
+    Py_ssize_t n = m->n;
+    uint64_t ta[8 * MAX52] __attribute__((aligned(64))), tb[8 * MAX52] __attribute__((aligned(64)));
+    uint64_t tp[MAX52];
+    __m512i T[2 * MAX52 + 1];
+    for (int lane = 0; lane < 8; lane++) {
+        to52(ta, lane, a[lane], n, L);
+        to52(tb, lane, b[lane], n, L);
+    }
+    for (int k = 0; k < L; k++) { /* p in radix 2^52 */
+        int bit = 52 * k, w = bit / 64, off = bit % 64;
+        uint64_t v = w < n ? m->p[w] >> off : 0;
+        if (off > 12 && w + 1 < n)
+            v |= m->p[w + 1] << (64 - off);
+        tp[k] = v & MASK52;
+    }
+    const __m512i zero = _mm512_setzero_si512(), mask = _mm512_set1_epi64((long long)MASK52);
+    const __m512i ninv = _mm512_set1_epi64((long long)(m->ninv & MASK52));
+    for (int k = 0; k < 2 * L + 1; k++)
+        T[k] = zero;
+    for (int i = 0; i < L; i++) {
+        __m512i bi = _mm512_load_si512((const void *)(tb + 8 * i));
+        for (int j = 0; j < L; j++) {
+            __m512i aj = _mm512_load_si512((const void *)(ta + 8 * j));
+            T[i + j] = _mm512_madd52lo_epu64(T[i + j], aj, bi);
+            T[i + j + 1] = _mm512_madd52hi_epu64(T[i + j + 1], aj, bi);
+        }
+        __m512i q = _mm512_madd52lo_epu64(zero, T[i], ninv); /* T[i] + q p_0 = 0 mod 2^52 */
+        for (int j = 0; j < L; j++) {
+            __m512i pj = _mm512_set1_epi64((long long)tp[j]);
+            T[i + j] = _mm512_madd52lo_epu64(T[i + j], pj, q);
+            T[i + j + 1] = _mm512_madd52hi_epu64(T[i + j + 1], pj, q);
+        }
+        T[i + 1] = _mm512_add_epi64(T[i + 1], _mm512_srli_epi64(T[i], 52));
+    }
+    /* the result is T[L .. 2L], < 2p: normalize to 52-bit limbs, then subtract p unless that borrows */
+    for (int k = L; k < 2 * L; k++) {
+        T[k + 1] = _mm512_add_epi64(T[k + 1], _mm512_srli_epi64(T[k], 52));
+        T[k] = _mm512_and_si512(T[k], mask);
+    }
+    __m512i borrow = zero;
+    for (int k = 0; k < L; k++) {
+        __m512i d = _mm512_sub_epi64(_mm512_sub_epi64(T[L + k], _mm512_set1_epi64((long long)tp[k])), borrow);
+        borrow = _mm512_srli_epi64(d, 63);
+        _mm512_store_si512((void *)(ta + 8 * k), _mm512_and_si512(d, mask));
+    }
+    __m512i top = _mm512_sub_epi64(T[2 * L], borrow);
+    __mmask8 negative = _mm512_test_epi64_mask(top, _mm512_set1_epi64((long long)1 << 63)); /* keep T there */
+    for (int k = 0; k < L; k++)
+        _mm512_store_si512((void *)(ta + 8 * k),
+                           _mm512_mask_blend_epi64(negative, _mm512_load_si512((const void *)(ta + 8 * k)), T[L + k]));
+    for (int lane = 0; lane < 8; lane++)
+        from52(out[lane], ta, lane, n, L);
+}
+#endif
+
+/* k <= 8 products out[i] = mont(a[i], b[i]) in the kernel's R: eight lanes at once where the IFMA kernel runs */
+static void
+mont_batch(const Modulus *m, uint64_t *const *out, const uint64_t *const *a, const uint64_t *const *b, int k)
+{
+#ifdef HAVE_IFMA
+    if (m->kernel == 1) {
+        if (k == 8) {
+            mont8(m, out, a, b);
+            return;
+        }
+        uint64_t spare[8][MAX_LIMBS];
+        uint64_t *o[8];
+        const uint64_t *x[8], *y[8];
+        for (int i = 0; i < 8; i++) {
+            o[i] = i < k ? out[i] : spare[i];
+            x[i] = i < k ? a[i] : a[0];
+            y[i] = i < k ? b[i] : b[0];
+        }
+        mont8(m, o, x, y);
+        return;
+    }
+#endif
+    for (int i = 0; i < k; i++)
+        mont_one(m, out[i], a[i], b[i]);
 }
 
 /* a buffer of whole residues of m->n limbs: their count, or -1 with an exception set */
@@ -183,14 +352,15 @@ mul(PyObject *self, PyObject *args)
 {
     Py_buffer out, a, b, p, ia = {0}, ib = {0};
     unsigned long long ninv;
+    int kernel;
     PyObject *ia_obj, *ib_obj, *result = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "w*y*y*y*KOO", &out, &a, &b, &p, &ninv, &ia_obj, &ib_obj))
+    if (!PyArg_ParseTuple(args, "w*y*y*y*(Ki)OO", &out, &a, &b, &p, &ninv, &kernel, &ia_obj, &ib_obj))
         return NULL;
     if ((ia_obj != Py_None && PyObject_GetBuffer(ia_obj, &ia, PyBUF_SIMPLE) < 0) ||
         (ib_obj != Py_None && PyObject_GetBuffer(ib_obj, &ib, PyBUF_SIMPLE) < 0))
         goto done;
-    if (!modulus_from(&m, &p, ninv))
+    if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
     Py_ssize_t count = residues(&out, &m, "out"), na = residues(&a, &m, "a"), nb = residues(&b, &m, "b");
     if (count < 0 || na < 0 || nb < 0)
@@ -208,8 +378,17 @@ mul(PyObject *self, PyObject *args)
         const int64_t *ja = ia.buf, *jb = ib.buf;
         Py_ssize_t n = m.n;
         Py_BEGIN_ALLOW_THREADS
-        for (Py_ssize_t k = 0; k < count; k++)
-            m.mul(o + k * n, x + (ja ? ja[k] : k) * n, y + (jb ? jb[k] : k) * n, m.p, m.ninv, (int)n);
+        for (Py_ssize_t k = 0; k < count; k += 8) {
+            int c = count - k < 8 ? (int)(count - k) : 8;
+            uint64_t *op[8];
+            const uint64_t *xp[8], *yp[8];
+            for (int i = 0; i < c; i++) {
+                op[i] = o + (k + i) * n;
+                xp[i] = x + (ja ? ja[k + i] : k + i) * n;
+                yp[i] = y + (jb ? jb[k + i] : k + i) * n;
+            }
+            mont_batch(&m, op, xp, yp, c);
+        }
         Py_END_ALLOW_THREADS
     }
     Py_INCREF(Py_None);
@@ -269,12 +448,13 @@ scale_rows(PyObject *self, PyObject *args)
 {
     Py_buffer raw, factor, p;
     unsigned long long ninv;
+    int kernel;
     Py_ssize_t width;
     PyObject *result = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "y*y*y*Kn", &raw, &factor, &p, &ninv, &width))
+    if (!PyArg_ParseTuple(args, "y*y*y*(Ki)n", &raw, &factor, &p, &ninv, &kernel, &width))
         return NULL;
-    if (!modulus_from(&m, &p, ninv))
+    if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
     if (width < 1 || width > 8 * m.n || raw.len % width != 0 || factor.len != 8 * m.n) {
         PyErr_SetString(PyExc_ValueError, "scale_rows: rows, factor and modulus do not agree in width");
@@ -290,17 +470,29 @@ scale_rows(PyObject *self, PyObject *args)
         Py_ssize_t count = raw.len / width, n = m.n;
         int words = width == 8 * n;
         Py_BEGIN_ALLOW_THREADS
-        uint64_t a[MAX_LIMBS], r[MAX_LIMBS];
-        for (Py_ssize_t k = 0; k < count; k++) {
-            if (words)
-                load_be_words(a, in + k * width, n);
-            else
-                load_be(a, in + k * width, width, n);
-            m.mul(r, a, f, m.p, m.ninv, (int)n);
-            if (words)
-                store_be_words(o + k * width, r, n);
-            else
-                store_be(o + k * width, r, width);
+        uint64_t a[8][MAX_LIMBS];
+        uint64_t *ap[8];
+        const uint64_t *xp[8], *fp[8];
+        for (int i = 0; i < 8; i++) {
+            ap[i] = a[i];
+            xp[i] = a[i];
+            fp[i] = f;
+        }
+        for (Py_ssize_t k = 0; k < count; k += 8) {
+            int c = count - k < 8 ? (int)(count - k) : 8;
+            for (int i = 0; i < c; i++) {
+                if (words)
+                    load_be_words(a[i], in + (k + i) * width, n);
+                else
+                    load_be(a[i], in + (k + i) * width, width, n);
+            }
+            mont_batch(&m, ap, xp, fp, c);
+            for (int i = 0; i < c; i++) {
+                if (words)
+                    store_be_words(o + (k + i) * width, a[i], n);
+                else
+                    store_be(o + (k + i) * width, a[i], width);
+            }
         }
         Py_END_ALLOW_THREADS
     }
@@ -322,12 +514,13 @@ fixed_base_table(PyObject *self, PyObject *args)
 {
     Py_buffer out, base, one, p;
     unsigned long long ninv;
+    int kernel;
     Py_ssize_t rows, window;
     PyObject *result = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "w*y*y*y*Knn", &out, &base, &one, &p, &ninv, &rows, &window))
+    if (!PyArg_ParseTuple(args, "w*y*y*y*(Ki)nn", &out, &base, &one, &p, &ninv, &kernel, &rows, &window))
         return NULL;
-    if (!modulus_from(&m, &p, ninv))
+    if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
     Py_ssize_t n = m.n, digits = (Py_ssize_t)1 << (window > 0 && window <= 16 ? window : 0);
     if (window < 1 || window > 16 || rows < 1 || base.len != 8 * n || one.len != 8 * n ||
@@ -344,8 +537,8 @@ fixed_base_table(PyObject *self, PyObject *args)
             memcpy(row, one.buf, 8 * (size_t)n);
             memcpy(row + n, step, 8 * (size_t)n);
             for (Py_ssize_t d = 2; d < digits; d++)
-                m.mul(row + d * n, row + (d - 1) * n, step, m.p, m.ninv, (int)n);
-            m.mul(step, row + (digits - 1) * n, step, m.p, m.ninv, (int)n); /* base^(2^(w (i+1))) R */
+                mont_one(&m, row + d * n, row + (d - 1) * n, step);
+            mont_one(&m, step, row + (digits - 1) * n, step); /* base^(2^(w (i+1))) R */
         }
         Py_END_ALLOW_THREADS
     }
@@ -379,12 +572,13 @@ powers(PyObject *self, PyObject *args)
 {
     Py_buffer out, table, p, exps;
     unsigned long long ninv;
+    int kernel;
     Py_ssize_t rows, window, ewidth;
     PyObject *result = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "w*y*y*Knny*n", &out, &table, &p, &ninv, &rows, &window, &exps, &ewidth))
+    if (!PyArg_ParseTuple(args, "w*y*y*(Ki)nny*n", &out, &table, &p, &ninv, &kernel, &rows, &window, &exps, &ewidth))
         return NULL;
-    if (!modulus_from(&m, &p, ninv))
+    if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
     Py_ssize_t n = m.n, digits = (Py_ssize_t)1 << (window > 0 && window <= 16 ? window : 0);
     if (window < 1 || window > 16 || rows < 1 || ewidth < 1 || exps.len % ewidth != 0 ||
@@ -404,22 +598,35 @@ powers(PyObject *self, PyObject *args)
         uint64_t *o = out.buf;
         const uint64_t *t = table.buf;
         Py_BEGIN_ALLOW_THREADS
-        for (Py_ssize_t k = 0; k < count; k++) {
-            uint64_t *r = o + k * n;
-            int empty = 1;
+        for (Py_ssize_t k0 = 0; k0 < count; k0 += 8) { /* eight exponents at once, digit row by digit row */
+            int c = count - k0 < 8 ? (int)(count - k0) : 8, empty[8];
+            for (int l = 0; l < c; l++)
+                empty[l] = 1;
             for (Py_ssize_t i = 0; i < rows; i++) {
-                Py_ssize_t d = digit_at(es + k * ewidth, ewidth, i * window, window);
-                if (!d)
-                    continue;
-                const uint64_t *entry = t + (i * digits + d) * n;
-                if (empty)
-                    memcpy(r, entry, 8 * (size_t)n);
-                else
-                    m.mul(r, r, entry, m.p, m.ninv, (int)n);
-                empty = 0;
+                uint64_t *op[8];
+                const uint64_t *xp[8], *yp[8];
+                int batch = 0;
+                for (int l = 0; l < c; l++) {
+                    Py_ssize_t d = digit_at(es + (k0 + l) * ewidth, ewidth, i * window, window);
+                    if (!d)
+                        continue;
+                    uint64_t *r = o + (k0 + l) * n;
+                    const uint64_t *entry = t + (i * digits + d) * n;
+                    if (empty[l]) {
+                        memcpy(r, entry, 8 * (size_t)n);
+                        empty[l] = 0;
+                    } else {
+                        op[batch] = r;
+                        xp[batch] = r;
+                        yp[batch++] = entry;
+                    }
+                }
+                if (batch)
+                    mont_batch(&m, op, xp, yp, batch);
             }
-            if (empty)
-                memcpy(r, t, 8 * (size_t)n); /* row 0, digit 0: 1 */
+            for (int l = 0; l < c; l++)
+                if (empty[l])
+                    memcpy(o + (k0 + l) * n, t, 8 * (size_t)n); /* row 0, digit 0: 1 */
         }
         Py_END_ALLOW_THREADS
     }
@@ -440,11 +647,12 @@ prefix_products(PyObject *self, PyObject *args)
 {
     Py_buffer out, x, p;
     unsigned long long ninv;
+    int kernel;
     PyObject *result = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "w*y*y*K", &out, &x, &p, &ninv))
+    if (!PyArg_ParseTuple(args, "w*y*y*(Ki)", &out, &x, &p, &ninv, &kernel))
         return NULL;
-    if (!modulus_from(&m, &p, ninv))
+    if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
     Py_ssize_t count = residues(&x, &m, "x");
     if (count < 0)
@@ -460,7 +668,7 @@ prefix_products(PyObject *self, PyObject *args)
         if (count)
             memcpy(o, a, 8 * (size_t)n);
         for (Py_ssize_t k = 1; k < count; k++)
-            m.mul(o + k * n, o + (k - 1) * n, a + k * n, m.p, m.ninv, (int)n);
+            mont_one(&m, o + k * n, o + (k - 1) * n, a + k * n);
     }
     Py_INCREF(Py_None);
     result = Py_None;
@@ -478,11 +686,12 @@ back_substitute(PyObject *self, PyObject *args)
 {
     Py_buffer out, x, prefix, inverse, p;
     unsigned long long ninv;
+    int kernel;
     PyObject *result = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "w*y*y*y*y*K", &out, &x, &prefix, &inverse, &p, &ninv))
+    if (!PyArg_ParseTuple(args, "w*y*y*y*y*(Ki)", &out, &x, &prefix, &inverse, &p, &ninv, &kernel))
         return NULL;
-    if (!modulus_from(&m, &p, ninv))
+    if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
     Py_ssize_t count = residues(&x, &m, "x");
     if (count < 0)
@@ -497,8 +706,8 @@ back_substitute(PyObject *self, PyObject *args)
         Py_ssize_t n = m.n;
         memcpy(inv, inverse.buf, 8 * (size_t)n);
         for (Py_ssize_t k = count - 1; k > 0; k--) {
-            m.mul(o + k * n, inv, pre + (k - 1) * n, m.p, m.ninv, (int)n);
-            m.mul(inv, inv, a + k * n, m.p, m.ninv, (int)n);
+            mont_one(&m, o + k * n, inv, pre + (k - 1) * n);
+            mont_one(&m, inv, inv, a + k * n);
         }
         if (count)
             memcpy(o, inv, 8 * (size_t)n);
@@ -569,12 +778,13 @@ dec_sums(PyObject *self, PyObject *args)
 {
     Py_buffer prod, gm, hm, cols, cc1, cy, order, ends, p, q, plus, minus, mism;
     unsigned long long ninv;
+    int kernel;
     PyObject *result = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*y*Kw*w*w*", &prod, &gm, &hm, &cols, &cc1, &cy, &order, &ends, &p,
-                          &q, &ninv, &plus, &minus, &mism))
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*y*(Ki)w*w*w*", &prod, &gm, &hm, &cols, &cc1, &cy, &order, &ends,
+                          &p, &q, &ninv, &kernel, &plus, &minus, &mism))
         return NULL;
-    if (!modulus_from(&m, &p, ninv))
+    if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
     Py_ssize_t n = m.n, entries = residues(&gm, &m, "g_mont"), columns = residues(&cc1, &m, "column_c1");
     if (entries < 0 || columns < 0)
@@ -597,23 +807,60 @@ dec_sums(PyObject *self, PyObject *args)
         memset(pl, 0, (size_t)plus.len);
         memset(mi, 0, (size_t)minus.len);
         memset(bad, 0, (size_t)entries);
+        /* the products first, eight entries at a time: the check c1 g^-r_e (canonical, so == is exact), then
+         * c2 h^-r_e R and Dec = c2 h^-r_e y for the entries that pass it */
+        uint64_t *dec = PyMem_Malloc(8 * (size_t)n * (size_t)(entries ? entries : 1));
+        if (dec == NULL) {
+            PyErr_NoMemory();
+            goto done;
+        }
+        for (Py_ssize_t e0 = 0; e0 < entries; e0 += 8) {
+            int cnt = entries - e0 < 8 ? (int)(entries - e0) : 8, ok = 0;
+            uint64_t *op[8];
+            const uint64_t *xp[8], *yp[8];
+            Py_ssize_t passed[8];
+            for (int i = 0; i < cnt; i++) {
+                op[i] = dec + (e0 + i) * n;
+                xp[i] = c + 2 * (e0 + i) * n;
+                yp[i] = g + (e0 + i) * n;
+            }
+            mont_batch(&m, op, xp, yp, cnt);
+            for (int i = 0; i < cnt; i++) {
+                Py_ssize_t e = e0 + i;
+                if (memcmp(dec + e * n, k1 + col[e] * n, 8 * (size_t)n) != 0) {
+                    bad[e] = 1;
+                    failed++;
+                } else {
+                    passed[ok++] = e;
+                }
+            }
+            for (int i = 0; i < ok; i++) {
+                op[i] = dec + passed[i] * n;
+                xp[i] = c + (2 * passed[i] + 1) * n;
+                yp[i] = h + passed[i] * n;
+            }
+            if (ok)
+                mont_batch(&m, op, xp, yp, ok);
+            for (int i = 0; i < ok; i++) {
+                xp[i] = op[i];
+                yp[i] = ky + col[passed[i]] * n;
+            }
+            if (ok)
+                mont_batch(&m, op, xp, yp, ok);
+        }
         for (Py_ssize_t gi = 0; gi < groups; gi++) {
             if (end[gi] < visited) {
+                PyMem_Free(dec);
                 PyErr_SetString(PyExc_ValueError, "dec_sums: ends must not decrease");
                 goto done;
             }
             uint64_t *sp = pl + gi * (n + 1), *sm = mi + gi * (n + 1);
             for (; visited < end[gi]; visited++) {
-                Py_ssize_t e = ord[visited], j = col[e];
-                uint64_t x[MAX_LIMBS], y[MAX_LIMBS];
-                m.mul(x, c + 2 * e * n, g + e * n, m.p, m.ninv, (int)n); /* c1 g^-r_e: canonical, so == is exact */
-                if (memcmp(x, k1 + j * n, 8 * (size_t)n) != 0) {
-                    bad[e] = 1;
-                    failed++;
+                Py_ssize_t e = ord[visited];
+                if (bad[e])
                     continue;
-                }
-                m.mul(x, c + (2 * e + 1) * n, h + e * n, m.p, m.ninv, (int)n); /* c2 h^-r_e R */
-                m.mul(y, x, ky + j * n, m.p, m.ninv, (int)n);                   /* c2 h^-r_e y: Dec, in [0, p) */
+                const uint64_t *y = dec + e * n; /* Dec, in [0, p) */
+                uint64_t x[MAX_LIMBS];
                 uint64_t *acc = sp, carry = 0;
                 const uint64_t *add = y;
                 if (compare(y, qq, n) > 0) { /* Dec - p < 0: add the magnitude p - Dec to the negative side */
@@ -634,6 +881,7 @@ dec_sums(PyObject *self, PyObject *args)
                 acc[n] += carry;
             }
         }
+        PyMem_Free(dec);
         if (visited != entries) {
             PyErr_SetString(PyExc_ValueError, "dec_sums: the groups do not cover every entry");
             goto done;
@@ -657,7 +905,16 @@ done:
     return result;
 }
 
+static PyObject *
+kernels(PyObject *self, PyObject *unused)
+{
+    return ifma_usable ? Py_BuildValue("(ii)", 0, 1) : Py_BuildValue("(i)", 0);
+}
+
 static PyMethodDef methods[] = {
+    {"kernels", kernels, METH_NOARGS,
+     "kernels() -> tuple: the product kernels this machine runs (0: scalar, R = 2^(64 n); 1: AVX-512 IFMA, eight "
+     "products at once, R = 2^(52 ceil(64 n / 52)))."},
     {"mul", mul, METH_VARARGS,
      "mul(out, a, b, p, ninv, ia, ib): out[k] = a[ia[k]] b[ib[k]] R^-1 mod p (ia, ib: int64 or None)."},
     {"scale_rows", scale_rows, METH_VARARGS,
@@ -679,5 +936,9 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_montgomery",
 PyMODINIT_FUNC
 PyInit__montgomery(void)
 {
+#ifdef HAVE_IFMA
+    __builtin_cpu_init();
+    ifma_usable = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512ifma");
+#endif
     return PyModule_Create(&module);
 }

@@ -113,7 +113,7 @@ class HintDecPlus:
         minus = np.empty((groups, n + 1), dtype=np.uint64)
         mismatch = np.empty(products.size, dtype=np.uint8)
         failed = field.native.dec_sums(products.data, self.g_mont, self.h_mont, self.cols, column_c1, column_y,
-                                       plan.order_array, plan.ends_array, field.p, field.q, field.ninv,
+                                       plan.order_array, plan.ends_array, field.p, field.q, field.mod,
                                        plus, minus, mismatch)
         raw_plus, raw_minus, w = plus.tobytes(), minus.tobytes(), 8 * (n + 1)
         sums = [int.from_bytes(raw_plus[i : i + w], "little") - int.from_bytes(raw_minus[i : i + w], "little")

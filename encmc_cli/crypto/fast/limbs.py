@@ -19,6 +19,8 @@ table row instead.
 
 from __future__ import annotations
 
+import os
+
 import gmpy2
 import numpy as np
 from gmpy2 import mpz
@@ -31,29 +33,52 @@ except ImportError:  # pragma: no cover - depends on the machine that installed 
 Limbs = np.ndarray  # (..., n) uint64
 
 
+#: ENCMC_PRODUCTS=scalar keeps the C part on its scalar products where the CPU has AVX-512 IFMA (to compare
+#: the two kernels, or to rule one out).
+KERNEL_VARIABLE = "ENCMC_PRODUCTS"
+
+
+def default_kernel() -> int:
+    """The fastest product kernel this machine runs: 1 (AVX-512 IFMA, eight products at once) or 0 (scalar)."""
+    if native is None or os.environ.get(KERNEL_VARIABLE, "").strip().lower() == "scalar":
+        return 0
+    return max(native.kernels())
+
+
 def arithmetic() -> str:
     """Which implementation runs the products, for ``encmc selfcheck`` and the benchmarks."""
-    return "C (Montgomery on 64-bit limbs)" if native is not None else "Python (gmpy2; the C part was not built)"
+    if native is None:
+        return "Python (gmpy2; the C part was not built)"
+    if default_kernel() == 1:
+        return "C (Montgomery products, AVX-512 IFMA: eight at once in radix 2^52)"
+    return "C (Montgomery products on 64-bit limbs)"
 
 
 class Field:
     """Arithmetic mod an odd p > 1 on limb buffers; one per group (:attr:`Group.field`)."""
 
-    def __init__(self, p: int, q: int | None = None, use_native: bool = True) -> None:
+    def __init__(self, p: int, q: int | None = None, use_native: bool = True, kernel: int | None = None) -> None:
         p = int(p)
         if p < 3 or p % 2 == 0:
             raise ValueError("Montgomery arithmetic needs an odd modulus > 1")
         self.p_int = p
         self.n = (p.bit_length() + 63) // 64
         self.width = 8 * self.n
-        self.R = 1 << (64 * self.n)
+        self.limit = 1 << (64 * self.n)  # what n limbs hold
+        self.use_native = use_native and native is not None
+        # the kernel fixes R; the Python path computes with either R (so that it can stand in for both)
+        self.kernel = default_kernel() if kernel is None else kernel
+        if self.kernel not in (0, 1) or (self.use_native and self.kernel not in native.kernels()):
+            raise ValueError(f"product kernel {self.kernel} does not run here")
+        # Montgomery's R is the kernel's: 2^(64 n) for the scalar products, 2^(52 L) for IFMA's radix 2^52
+        self.R = 1 << (52 * ((64 * self.n + 51) // 52) if self.kernel == 1 else 64 * self.n)
         self.r_inv = mpz(gmpy2.invert(self.R % p, p))
         self.ninv = (-pow(p, -1, 1 << 64)) % (1 << 64)
+        self.mod = (self.ninv, self.kernel)  # what the C functions take with p
         self.p = self.from_ints([p])[0]
         self.q = self.from_ints([q if q is not None else (p - 1) // 2])[0]
         self.r2 = self.from_ints([self.R * self.R % p])  # mont(x, R^2) = x R: into Montgomery form
         self.one = self.from_ints([1])  # mont(x R, 1) = x: out of it
-        self.use_native = use_native and native is not None
 
     @property
     def native(self):  # a property, not an attribute: a Field pickles (modules do not)
@@ -62,7 +87,7 @@ class Field:
     # ---- conversions ---------------------------------------------------------------------------------------
 
     def from_ints(self, values: list[int] | list[mpz]) -> Limbs:
-        """(len(values), n) limbs of non-negative integers below R."""
+        """(len(values), n) limbs of non-negative integers below 2^(64 n)."""
         w = self.width
         raw = b"".join(int(v).to_bytes(w, "little") for v in values)
         return np.frombuffer(raw, dtype="<u8").astype(np.uint64).reshape(len(values), self.n)
@@ -98,13 +123,14 @@ class Field:
     # ---- products ------------------------------------------------------------------------------------------
 
     def mul(self, a: Limbs, b: Limbs, ia: np.ndarray | None = None, ib: np.ndarray | None = None) -> Limbs:
-        """mont(a[ia[k]], b[ib[k]]) = a b R^-1 mod p for every k (ia, ib default to k itself); b below p.
+        """mont(a[ia[k]], b[ib[k]]) = a b R^-1 mod p for every k (ia, ib default to k itself); b below p, a any
+        value the limbs hold.
 
         ``a`` and ``b`` are (m, n) buffers; the result is (k, n), canonical (below p)."""
         count = len(ia) if ia is not None else len(a)
         out = np.empty((count, self.n), dtype=np.uint64)
         if self.native is not None:
-            self.native.mul(out, _c(a), _c(b), self.p, self.ninv, _ix(ia), _ix(ib))
+            self.native.mul(out, _c(a), _c(b), self.p, self.mod, _ix(ia), _ix(ib))
             return out
         xs, ys = self.to_ints(a), self.to_ints(b)
         if ia is not None:
@@ -144,11 +170,11 @@ class Field:
             values = [v * self.r_inv % p for v in self.to_ints(x)]
             return self.from_ints([gmpy2.invert(v, p) * self.R % p for v in values])
         prefix = np.empty_like(x)
-        self.native.prefix_products(prefix, x, self.p, self.ninv)
+        self.native.prefix_products(prefix, x, self.p, self.mod)
         total = self.to_int(self.from_mont(prefix[-1:])[0])
         inverse = self.from_ints([gmpy2.invert(total, self.p_int) * self.R % self.p_int])
         out = np.empty_like(x)
-        self.native.back_substitute(out, x, prefix, inverse, self.p, self.ninv)
+        self.native.back_substitute(out, x, prefix, inverse, self.p, self.mod)
         return out
 
 

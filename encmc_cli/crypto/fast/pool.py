@@ -132,8 +132,10 @@ class Encryptor:
             parts.append(batch)
             missing -= len(batch)
             self._pooled -= len(batch)
-        if missing:
-            parts.append(_triples(self.pk, self._tables, missing))
+        if missing:  # whole batches of eight: the IFMA kernel computes eight powers in the time of one
+            made = _triples(self.pk, self._tables, -(-missing // 8) * 8)
+            parts.append(made[:missing])
+            self._put(made[missing:])
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     @property

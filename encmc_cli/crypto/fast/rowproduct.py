@@ -51,7 +51,7 @@ def multiply_bytes(raw: bytes, factor: mpz, p: mpz, width: int) -> bytes:
         return multiply_bytes_python(raw, factor, p, width)
     field = _field(int(p))
     factor_mont = field.to_mont(field.from_ints([int(factor) % int(p)]))
-    return limbs.native.scale_rows(raw, factor_mont, field.p, field.ninv, width)
+    return limbs.native.scale_rows(raw, factor_mont, field.p, field.mod, width)
 
 
 @lru_cache(maxsize=8)

@@ -49,7 +49,7 @@ class FixedBaseTable:
         one_mont = field.to_mont(field.one)
         self.table = np.empty((self.limbs, digits, field.n), dtype=np.uint64)
         if field.native is not None:
-            field.native.fixed_base_table(self.table, base_mont, one_mont, field.p, field.ninv, self.limbs, window)
+            field.native.fixed_base_table(self.table, base_mont, one_mont, field.p, field.mod, self.limbs, window)
             return
         step = mpz(base) % self.p
         rows = []
@@ -70,7 +70,7 @@ class FixedBaseTable:
         if field.native is not None:
             ewidth = (self.bits + 7) // 8 or 1
             raw = b"".join(int(e).to_bytes(ewidth, "little") for e in exponents)
-            field.native.powers(out, self.table, field.p, field.ninv, self.limbs, self.window, raw, ewidth)
+            field.native.powers(out, self.table, field.p, field.mod, self.limbs, self.window, raw, ewidth)
             return out
         p, r_inv, mask, w = self.p, field.r_inv, self.mask, self.window
         flat = self.table.reshape(-1, field.n)
