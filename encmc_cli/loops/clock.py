@@ -25,6 +25,11 @@ def realtime_options(options: LoopOptions, Ts: float) -> LoopOptions:
     return options
 
 
+#: Rows a recording on the wall clock writes to its archive at a time (between one period's currents and the
+#: next release): 64 rows at 2048 bits take well under a period at 500 Hz, a 1024-row chunk 3 to 5 ms.
+REALTIME_WRITE_ROWS = 64
+
+
 class RealtimeClock:
     """Runs a loop on the wall clock: step k is released at t0 + k Ts and must be done before the next release.
 

@@ -16,7 +16,7 @@ import numpy as np
 from encmc_cli import __version__
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.loops.clock import RealtimeClock
+from encmc_cli.loops.clock import REALTIME_WRITE_ROWS, RealtimeClock
 from encmc_cli.loops.metrics import tracking_metrics
 from encmc_cli.loops.saving import run_saving, saving_steps
 from encmc_cli.loops.trace import TraceBuilder
@@ -90,7 +90,8 @@ def record_session(
     history = [HistoryEntry({"operation": "record", "utc": utc_now(), "encmc": __version__,
                              "scenario": scenario.name})]
     written = write_archive(out, secret_key.public, session_attributes(scenario), signal_specs(scenario),
-                            history, blocks(), force=force, sign=sign)
+                            history, blocks(), force=force, sign=sign,
+                            write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
     trace = builder.finish()
     metrics = tracking_metrics(trace)
     # The same session in plaintext (cheap: no crypto) shows what quantization and encryption changed.

@@ -28,12 +28,19 @@ from encmc_cli.memory.provenance import Signer, seal_entry
 
 
 class _SignalStreams:
-    """The signals' ciphertext datasets of an open file, filled in whole chunks from blocks of any length,
-    each hashed as it is written (the content digest then needs no second pass over the data)."""
+    """The signals' ciphertext datasets of an open file, filled from blocks of any length, each hashed as it
+    arrives (the content digest then needs no second pass over the data).
 
-    def __init__(self, f: h5py.File, signals: list[SignalSpec], w: int, chunk_rows: int) -> None:
+    Rows are written ``write_rows`` at a time (default: a whole chunk). A real-time recording writes a few
+    at a time: the loop writes between one period's currents and the next release, and a whole chunk's write
+    and checksum at once (3 to 5 ms at 2048 bits) would run late two or three periods at 500 Hz. HDF5 keeps the
+    chunk being filled in its chunk cache, so the file still gets whole checksummed chunks.
+    """
+
+    def __init__(self, f: h5py.File, signals: list[SignalSpec], w: int, chunk_rows: int,
+                 write_rows: int | None = None) -> None:
         self.names = [s.name for s in signals]
-        self.w, self.chunk_rows = w, chunk_rows
+        self.w, self.chunk_rows = w, write_rows or chunk_rows
         self.datasets: dict[str, h5py.Dataset] = {}
         for spec in signals:
             group = f.create_group(f"signals/{spec.name}")
@@ -54,6 +61,7 @@ class _SignalStreams:
         for name in self.names:
             rows = block[name]
             packed = rows if isinstance(rows, np.ndarray) else to_rows(*rows, self.w)
+            self.hashers[name].update(np.ascontiguousarray(packed))
             self.pending[name].append(packed)
             self.received[name] += len(packed)
         if min(self.received.values()) - self.written >= self.chunk_rows:
@@ -77,7 +85,6 @@ class _SignalStreams:
             ds = self.datasets[name]
             ds.resize(self.written + take, axis=0)
             ds[self.written : self.written + take] = block[:take]
-            self.hashers[name].update(np.ascontiguousarray(block[:take]))
             self.pending[name] = [block[take:]] if take < len(block) else []
         self.written += take
 
@@ -104,12 +111,14 @@ def write_archive(
     chunk_rows: int = CHUNK_ROWS,
     sign: Signer | None = None,
     like: os.stat_result | None = None,
+    write_rows: int | None = None,
 ) -> dict[str, Any]:
     """Write an archive from an iterator of row blocks ({signal: (c1, c2)}, any length each), atomically.
 
     Memory stays bounded by ``chunk_rows`` rows per signal whatever the archive's length. The newest history
     entry is chained to its predecessor and to the data, and signed with ``sign`` if given. ``like``: the file
-    replaced by an edit in place, whose mode and owner the new one keeps. Returns the summary
+    replaced by an edit in place, whose mode and owner the new one keeps. ``write_rows``: rows written at a
+    time (default a chunk; a real-time recording writes a few, see _SignalStreams). Returns the summary
     (path, steps, digest). If anything fails, nothing appears under ``final``.
     """
     w = width(public_key)
@@ -126,7 +135,7 @@ def write_archive(
             sess = f.create_group("session")
             for name, value in session.items():
                 set_attr(sess, name, value)
-            streams = _SignalStreams(f, signals, w, chunk_rows)
+            streams = _SignalStreams(f, signals, w, chunk_rows, write_rows)
             hist = f.create_group("history")
             for n, entry in enumerate(history):
                 _write_history_entry(hist.create_group(f"{n:04d}"), entry, w)

@@ -214,6 +214,26 @@ def test_writer_memory_does_not_grow_with_length(tmp_path: Path, sk128) -> None:
         assert archive.steps == 100_000
 
 
+@pytest.mark.parametrize("write_rows", [64, 7])
+def test_writing_a_few_rows_at_a_time_gives_the_same_archive(tmp_path: Path, sk128, write_rows: int) -> None:
+    """A real-time recording writes a few rows at a time: the rows, the digests and the HDF5 chunking (whole
+    1024-row checksummed chunks) are those of the archive written a chunk at a time."""
+    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 1.0, 20.0), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 1.0, 20.0)]
+    session = {"scenario": "x", "Ts": 0.02, "steps": 2500}
+    blocks = list(_rows(sk128.public, 2500))
+    whole = writer.write_archive(tmp_path / "whole.h5", sk128.public, session, specs, [], iter(blocks))
+    few = writer.write_archive(tmp_path / "few.h5", sk128.public, session, specs, [], iter(blocks),
+                               write_rows=write_rows)
+    assert few["content_digest"] == whole["content_digest"] and few["steps"] == 2500
+    with h5py.File(tmp_path / "whole.h5") as a, h5py.File(tmp_path / "few.h5") as b:
+        for name in ("theta", "tau_ext"):
+            da, db = a[f"signals/{name}/ciphertext"], b[f"signals/{name}/ciphertext"]
+            assert db.chunks == da.chunks == (fmt.CHUNK_ROWS, 2, da.shape[2]) and db.fletcher32
+            assert np.array_equal(da[()], db[()])
+    with reader.open_archive(tmp_path / "few.h5") as archive:
+        archive.verify()
+
+
 def test_the_next_write_removes_what_a_killed_writer_left_and_nothing_else(tmp_path: Path) -> None:
     """A writer killed outright leaves .NAME.HOST.PID.XXXX.tmp; the next write of NAME removes it once that
     process is gone, and leaves alone a live writer's file, another host's, another target's and any name it
