@@ -118,3 +118,30 @@ def test_the_c_part_is_built_wherever_a_compiler_is() -> None:
         pytest.skip("no C compiler here: the Python arithmetic is expected")
     assert limbs.native is not None, f"{cc} is here, but encmc_cli/crypto/fast/_montgomery.c was not built"
     assert limbs.arithmetic().startswith("C ")
+
+
+@needs_c
+@pytest.mark.parametrize("kernel", [0, 1])
+@pytest.mark.parametrize("bits", [128, 2048])
+def test_the_loop_is_the_reference_loop_with_every_kernel(monkeypatch, kernel: int, bits: int) -> None:
+    """The whole encrypted loop (⊗, Dec+, encryption, randomness, with its worker) on each product kernel gives
+    the reference path's currents bit for bit; ENCMC_PRODUCTS=scalar picks the scalar kernel."""
+    from encmc_cli.crypto import secret
+    from encmc_cli.loops.saving import run_saving
+    from encmc_cli.roles.plant import LoopOptions
+    from encmc_cli.sim.scenarios import get_scenario
+
+    if kernel not in limbs.native.kernels():
+        pytest.skip("this CPU has no AVX-512 IFMA")
+    if kernel == 0:
+        monkeypatch.setenv(limbs.KERNEL_VARIABLE, "scalar")
+    else:
+        monkeypatch.delenv(limbs.KERNEL_VARIABLE, raising=False)
+    sk = secret.generate(bits)
+    assert sk.public.group.field.kernel == kernel
+    scenario = get_scenario("contact")
+    scenario = scenario.override({"duration": 12 * scenario.Ts})
+    fast = run_saving(scenario, sk, options=LoopOptions(worker=True))
+    reference = run_saving(scenario, sk, options=LoopOptions(fast=False))
+    for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"):
+        assert np.array_equal(fast[name], reference[name]), name
