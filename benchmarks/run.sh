@@ -9,5 +9,7 @@ if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
   "$venv/bin/pip" install -q -e .
   "$venv/bin/pip" install -q --no-deps --ignore-requires-python eclib==2.0.2
+else  # the C part as the code is now (an editable install builds it once, at install time)
+  "$venv/bin/pip" install -q --no-deps -e .
 fi
 "$venv/bin/python" benchmarks/bench.py "$@"

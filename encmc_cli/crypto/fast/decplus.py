@@ -26,13 +26,14 @@ from encmc_cli.errors import CiphertextError
 class HintBook:
     """Decryption hints c1 -> c1^(-s) = h^(-r) of the ciphertexts made this step, by plant side (slot).
 
-    Keys are a c1's limbs as bytes, values its hint's limbs. A plant side's slot is replaced every step, so an
+    Keys are a c1's limbs as bytes, values its hint's limbs as bytes (joined into a buffer in one call). A plant
+    side's slot is replaced every step, so an
     old ciphertext replayed by a controller side finds no hint and is decrypted in full: hints are an
     optimization, never a way to get a wrong plaintext.
     """
 
     def __init__(self) -> None:
-        self._slots: list[dict[bytes, np.ndarray]] = []
+        self._slots: list[dict[bytes, bytes]] = []
 
     def new_slot(self) -> int:
         self._slots.append({})
@@ -48,9 +49,9 @@ class HintBook:
     def add(self, slot: int, c1: np.ndarray, hints: np.ndarray) -> None:
         """Add to a slot (hints prepared a few at a time, as a real-time replay does in idle time); c1 and hints
         are (k, limbs) buffers."""
-        self._slots[slot].update(zip(map(bytes, np.ascontiguousarray(c1)), hints))
+        self._slots[slot].update(zip(map(bytes, np.ascontiguousarray(c1)), map(bytes, np.ascontiguousarray(hints))))
 
-    def get(self, c1: bytes) -> np.ndarray | None:
+    def get(self, c1: bytes) -> bytes | None:
         for slot in self._slots:
             hint = slot.get(c1)
             if hint is not None:
@@ -94,6 +95,11 @@ class HintDecPlus:
             first[j] = e
         self.used_columns = np.flatnonzero(first >= 0)
         self.first_entry = np.ascontiguousarray(first[self.used_columns])
+        self._first_c1 = np.ascontiguousarray(2 * self.first_entry)  # their c1 rows in the products' buffer
+        # each entry's column as a position among the used columns (the C Dec+ reads compact column arrays)
+        position = np.full(n_cols, -1, dtype=np.int64)
+        position[self.used_columns] = np.arange(self.used_columns.size)
+        self.compact_cols = np.ascontiguousarray(position[self.cols])
         self.full_decryptions = 0
 
     def covers(self, products: CipherArray) -> bool:
@@ -112,7 +118,7 @@ class HintDecPlus:
         plus = np.empty((groups, n + 1), dtype=np.uint64)
         minus = np.empty((groups, n + 1), dtype=np.uint64)
         mismatch = np.empty(products.size, dtype=np.uint8)
-        failed = field.native.dec_sums(products.data, self.g_mont, self.h_mont, self.cols, column_c1, column_y,
+        failed = field.native.dec_sums(products.data, self.g_mont, self.h_mont, self.compact_cols, column_c1, column_y,
                                        plan.order_array, plan.ends_array, field.p, field.q, field.mod,
                                        plus, minus, mismatch)
         raw_plus, raw_minus, w = plus.tobytes(), minus.tobytes(), 8 * (n + 1)
@@ -127,27 +133,24 @@ class HintDecPlus:
         return self.row_sums.finish(sums, plan, limit)
 
     def _columns(self, products: CipherArray) -> tuple[np.ndarray, np.ndarray]:
-        """Each column's c1 as the products imply it (its first entry's c1 times g^(-r_e)) and that c1's c1^-s:
-        its hint, or the plant side's full exponentiation where there is none (the other arm's column on a
-        separate plant, the archive's, or altered). Columns without entries are zero, never read."""
+        """Each used column's c1 as the products imply it (its first entry's c1 times g^(-r_e)) and that c1's
+        c1^-s: its hint, or the plant side's full exponentiation where there is none (the other arm's column on a
+        separate plant, the archive's, or altered); both compact, one row per used column."""
         field = self.field
-        c1_first = products.data[self.first_entry, 0]
-        implied = field.mul(c1_first, self.g_mont, None, self.first_entry)
-        column_c1 = np.zeros((self.n_cols, field.n), dtype=np.uint64)
-        column_y = np.zeros_like(column_c1)
-        column_c1[self.used_columns] = implied
+        implied = field.mul(products.data.reshape(-1, field.n), self.g_mont, self._first_c1, self.first_entry)
+        raw, w = implied.tobytes(), field.width
         get = self.hints.get
-        for j, row in zip(self.used_columns.tolist(), implied):
-            y = get(row.tobytes())
-            if y is None:
-                c = field.to_ints(row)[0]
-                if jacobi(c, self.group.p) != 1:  # c1 -> p - c1 would make Dec depend on s's parity: never
-                    raise CiphertextError("a product's c1 is outside the quadratic-residue subgroup",
-                                          "the controller side's products were altered")
-                y = field.from_ints([self._inverse_power(c)])[0]
-                self.full_decryptions += 1
-            column_y[j] = y
-        return column_c1, column_y
+        ys = [get(raw[i : i + w]) for i in range(0, len(raw), w)]
+        if None in ys:
+            for k, y in enumerate(ys):
+                if y is None:
+                    c = field.to_ints(implied[k])[0]
+                    if jacobi(c, self.group.p) != 1:  # c1 -> p - c1 would make Dec depend on s's parity: never
+                        raise CiphertextError("a product's c1 is outside the quadratic-residue subgroup",
+                                              "the controller side's products were altered")
+                    ys[k] = field.from_ints([self._inverse_power(c)]).tobytes()
+                    self.full_decryptions += 1
+        return implied, np.frombuffer(b"".join(ys), dtype=np.uint64).reshape(implied.shape)
 
     def elements(self, products: CipherArray) -> list[mpz]:
         """Dec of each product from the hints; exact: any entry whose c1 is not g^(r_e) times its column's c1
@@ -156,9 +159,9 @@ class HintDecPlus:
         column_c1, column_y = self._columns(products)
         data = products.data
         implied = field.mul(data[:, 0], self.g_mont)
-        dec = field.mul(field.mul(data[:, 1], self.h_mont), column_y, None, self.cols)
+        dec = field.mul(field.mul(data[:, 1], self.h_mont), column_y, None, self.compact_cols)
         out = field.to_ints(dec)
-        mismatched = np.flatnonzero(np.any(implied != column_c1[self.cols], axis=1))
+        mismatched = np.flatnonzero(np.any(implied != column_c1[self.compact_cols], axis=1))
         if mismatched.size:
             c1, c2 = products.c1, products.c2
             for e in mismatched.tolist():  # re-randomized or tampered: on its own
