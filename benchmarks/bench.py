@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from encmc_cli.crypto import elgamal, keyfiles, secret
+from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.loops.loading import replay_archive
 from encmc_cli.loops.saving import run_saving
@@ -84,15 +85,24 @@ def bench_controller_step(bits: int, repeat: int, eclib_repeat: int) -> dict:
     sibling = PlantSide(sk, gain, bounds, LoopOptions(worker=False), book)
     ctrl = ControllerSide(*plant.parameters(phi, gain))
     own = np.array([xi[i] for i in (0, 1, 2, 3, 4, 6, 7, 9, 10)])
-    other = np.zeros(9)
-    other[[5, 7]] = xi[[5, 8]]
+    other = xi[[5, 8]]  # the other arm's θ and τ̂e: 9 + 2 = 11 fresh encryptions per step, as ECLib's
+    other_gain, other_bound = np.full(2, gain), bounds[[5, 7]]
+    other_bits = integer_bound_bits(other_gain, other_bound)
 
     def fast_step():
-        mine, theirs = plant.send(own), sibling.send(other)
-        return plant.receive(ctrl.products(mine, theirs[[5, 7]]))
+        mine = plant.send(own)
+        # the sibling plant side encrypts only the two values this controller uses (its own controller would
+        # take the other seven); its hints go to the shared book, as PlantSide.send does
+        theirs, hints = sibling._encrypt(other, other_gain, other_bound, other_bits)
+        book.put(sibling._slot, theirs.data[:, 0], hints)
+        return plant.receive(ctrl.products(mine, theirs))
 
-    fast_step()
-    result["encmc_fast_ms"] = median_ms(timed(fast_step, repeat))
+    for label, ahead in (("encmc_fast_ms", False), ("encmc_fast_randomness_ahead_ms", True)):
+        # ahead: the (g^r, h^r, h^-r) triples made before the step (what the worker does on the second core)
+        for side in (plant, sibling):
+            side._encryptor.refill(11 * (repeat + 2) if ahead else 0)
+        fast_step()
+        result[label] = median_ms(timed(fast_step, repeat))
     assert np.allclose(fast_step(), phi @ xi, atol=1e-3)
 
     try:
@@ -118,6 +128,7 @@ def bench_controller_step(bits: int, repeat: int, eclib_repeat: int) -> dict:
         result[label] = median_ms(timed(eclib_step, eclib_repeat))
     result["eclib_repeats"] = eclib_repeat
     result["speedup_fast_vs_eclib"] = result["eclib_ms"] / result["encmc_fast_ms"]
+    result["speedup_fast_randomness_ahead_vs_eclib"] = result["eclib_ms"] / result["encmc_fast_randomness_ahead_ms"]
     result["speedup_reference_vs_eclib"] = result["eclib_ms"] / result["encmc_reference_ms"]
     result["speedup_fast_vs_eclib_short_key"] = result["eclib_short_key_ms"] / result["encmc_fast_ms"]
     return result
@@ -276,6 +287,23 @@ def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
     return out
 
 
+def bench_mont_vs_gmp(work: Path) -> dict:
+    """benchmarks/mont_vs_gmp.c (scalar CIOS against GMP's mpn layer, 2048 bits), built with and without
+    -march=native, where a C compiler and GMP's header are present; None otherwise."""
+    out: dict = {}
+    for label, flags in (("portable", ["-O3", "-funroll-loops"]),
+                         ("native", ["-O3", "-funroll-loops", "-march=native"])):
+        exe = work / f"mont_vs_gmp_{label}"
+        built = subprocess.run(["cc", *flags, "-o", str(exe), str(ROOT / "benchmarks" / "mont_vs_gmp.c"), "-lgmp"],
+                               capture_output=True, text=True)
+        if built.returncode != 0:
+            return {"skipped": "no C compiler or no gmp.h here"}
+        text = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout
+        out[label] = {line.split(":")[0].strip(): float(line.split(":")[1].split()[0])
+                      for line in text.splitlines() if line.endswith(" us")}
+    return out
+
+
 def _cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -317,6 +345,8 @@ def main() -> None:
         results["randomness"] = [bench_randomness(128, 50), bench_randomness(2048, 10 if quick else 30)]
         results["budget"] = [budget(128, 5.0, 2 if quick else 3), budget(2048, 5.0, 2 if quick else 3)]
         print(json.dumps(results["randomness"] + results["budget"], indent=1, ensure_ascii=False), flush=True)
+        results["mont_vs_gmp"] = bench_mont_vs_gmp(work)
+        print(json.dumps(results["mont_vs_gmp"], indent=1), flush=True)
         results["realtime_500hz"] = bench_realtime(2048, 0.002, 10.0 if quick else 60.0, 1 if quick else 3, work)
         print(json.dumps(results["realtime_500hz"], indent=1), flush=True)
     Path(args.out).write_text(json.dumps(results, indent=1, ensure_ascii=False) + "\n")

@@ -24,7 +24,12 @@ from encmc_cli.crypto.fast import limbs
 KINDS = {("controller", "products"): "⊗ (controller side)", ("elgamal", "times"): "⊗ (controller side)",
          ("decplus", "__call__"): "Dec+ (plant side)", ("decplus", "_columns"): "Dec+ (plant side)",
          ("decplus", "__init__"): "set-up", ("pool", "encrypt_elements"): "encryption (m h^r)",
-         ("pool", "_triples"): "randomness (g^r, h^r, h^-r)", ("tables", "__init__"): "set-up"}
+         ("pool", "_triples"): "randomness (g^r, h^r, h^-r)", ("tables", "__init__"): "set-up",
+         ("elgamal", "__init__"): "set-up"}
+
+
+#: The suffix of the kinds whose products run one at a time (scalar) whatever the kernel.
+SCALAR = ", one at a time"
 
 
 def _kind() -> str:
@@ -69,20 +74,23 @@ class CountingNative:
         self.counts[_kind()] += count
         return self.native.powers(out, table, p, ninv, rows, window, exps, ewidth)
 
+    # chains of dependent products (the batch inversion) are one product at a time: scalar, on every kernel
     def prefix_products(self, out, x, *args):
-        self.counts[_kind()] += max(len(x) - 1, 0)
+        self.counts[_kind() + SCALAR] += max(len(x) - 1, 0)
         return self.native.prefix_products(out, x, *args)
 
     def back_substitute(self, out, x, *args):
-        self.counts[_kind()] += 2 * max(len(x) - 1, 0)
+        self.counts[_kind() + SCALAR] += 2 * max(len(x) - 1, 0)
         return self.native.back_substitute(out, x, *args)
 
 
-def product_cost_us(bits: int, count: int = 20000, repeat: int = 7) -> float:
-    """Median µs per Montgomery product at ``bits`` (one C call over ``count`` products, as the loop's calls)."""
+def product_cost_us(bits: int, kernel: int | None = None, count: int = 20000, repeat: int = 7) -> float:
+    """Median µs per Montgomery product at ``bits`` on ``kernel`` (default: the machine's), in one C call over
+    ``count`` products."""
+    from encmc_cli.crypto.fast.limbs import Field
     from encmc_cli.crypto.secret import generate
 
-    field = generate(bits).public.group.field
+    field = Field(generate(bits).public.group.p, kernel=kernel)
     rng = np.random.default_rng(1)
     a = field.from_ints([int(x) for x in rng.integers(1, 2**62, size=count)])
     b = field.to_mont(a)
@@ -114,7 +122,7 @@ def budget(bits: int, duration: float = 5.0, runs: int = 3) -> dict:
     finally:
         limbs.native = counter.native
     steps = scenario.steps
-    per_step = {kind: n / steps for kind, n in counter.counts.items() if kind != "set-up"}
+    per_step = {kind: n / steps for kind, n in counter.counts.items() if not kind.startswith("set-up")}
     cpu = []
     for _ in range(runs):
         t = time.process_time()
@@ -125,10 +133,11 @@ def budget(bits: int, duration: float = 5.0, runs: int = 3) -> dict:
         t = time.process_time()
         run_saving(scenario, None, options=options)
         plain.append((time.process_time() - t) / steps)
-    cost = product_cost_us(bits)
-    predicted_ms = sum(per_step.values()) * cost / 1e3
+    cost, scalar_cost = product_cost_us(bits), product_cost_us(bits, kernel=0)
+    predicted_ms = sum(n * (scalar_cost if kind.endswith(SCALAR) else cost) for kind, n in per_step.items()) / 1e3
     measured_ms = 1e3 * float(np.median(cpu))
     return {"bits": bits, "steps": steps, "products_per_step": per_step, "product_us": cost,
+            "scalar_product_us": scalar_cost, "kernel": sk.public.group.field.kernel,
             "predicted_ms": predicted_ms, "cpu_ms_per_step": measured_ms,
             "plaintext_cpu_ms_per_step": 1e3 * float(np.median(plain)), "measured_over_predicted": measured_ms / predicted_ms}
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import secrets
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -87,19 +88,27 @@ class PublicKey:
             digest.update(len(raw).to_bytes(4, "big") + raw)
         return digest.hexdigest()
 
-    @property
+    @cached_property  # asked for with every encryption: computed once per key
     def randomness_bits(self) -> int:
         """Length of the encryption randomness r: the key's exponent length, but never below what
         :func:`short_exponent_bits` asks for today (a 0.1 key file, or an archive that claims a shorter length,
         does not shorten r)."""
         return max(self.exponent_bits, short_exponent_bits(self.group))
 
+    @cached_property
+    def _randomness_limit(self) -> int:
+        bits = self.randomness_bits
+        return int(self.group.q) if bits >= self.group.q.bit_length() else 1 << bits
+
     def random_exponent(self) -> mpz:
         """Fresh encryption randomness r, uniform in [1, 2^randomness_bits) (or [1, q) for full-length
         exponents), with no forced bit."""
-        bits = self.randomness_bits
-        limit = int(self.group.q) if bits >= self.group.q.bit_length() else 1 << bits
-        return mpz(secrets.randbelow(limit - 1) + 1)
+        return mpz(secrets.randbelow(self._randomness_limit - 1) + 1)
+
+    def random_exponents(self, count: int) -> list[int]:
+        """``count`` independent :meth:`random_exponent` values (as ints, for the fixed-base tables)."""
+        below, randbelow = self._randomness_limit - 1, secrets.randbelow
+        return [randbelow(below) + 1 for _ in range(count)]
 
     def encrypt_elements(self, elements: list[mpz]) -> tuple[list[mpz], list[mpz]]:
         """Enc(m; r) = (g^r, m h^r) for each element m of G, each with fresh randomness r."""

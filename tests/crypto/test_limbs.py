@@ -138,6 +138,9 @@ def test_the_loop_is_the_reference_loop_with_every_kernel(monkeypatch, kernel: i
     else:
         monkeypatch.delenv(limbs.KERNEL_VARIABLE, raising=False)
     sk = secret.generate(bits)
+    if kernel == 1 and sk.public.group.field.n <= limbs.IFMA_ABOVE_LIMBS:  # small moduli stay scalar
+        assert sk.public.group.field.kernel == 0
+        sk.public.group.__dict__["field"] = Field(sk.public.group.p, sk.public.group.q, kernel=1)
     assert sk.public.group.field.kernel == kernel
     scenario = get_scenario("contact")
     scenario = scenario.override({"duration": 12 * scenario.Ts})

@@ -38,9 +38,18 @@ Limbs = np.ndarray  # (..., n) uint64
 KERNEL_VARIABLE = "ENCMC_PRODUCTS"
 
 
-def default_kernel() -> int:
-    """The fastest product kernel this machine runs: 1 (AVX-512 IFMA, eight products at once) or 0 (scalar)."""
+#: Moduli of at most this many 64-bit limbs take the scalar products even where IFMA runs: converting eight
+#: operands to radix 2^52 and back costs more than it saves (measured: 128 bits 0.008 against 0.022 µs a
+#: product, 256 bits 0.023 against 0.034; from 384 bits IFMA wins, 2.5x at 2048 and 3.2x at 3072).
+IFMA_ABOVE_LIMBS = 4
+
+
+def default_kernel(limbs: int | None = None) -> int:
+    """The fastest product kernel this machine runs for moduli of ``limbs`` 64-bit words (None: large ones):
+    1 (AVX-512 IFMA, eight products at once) or 0 (scalar)."""
     if native is None or os.environ.get(KERNEL_VARIABLE, "").strip().lower() == "scalar":
+        return 0
+    if limbs is not None and limbs <= IFMA_ABOVE_LIMBS:
         return 0
     return max(native.kernels())
 
@@ -50,7 +59,8 @@ def arithmetic() -> str:
     if native is None:
         return "Python (gmpy2; the C part was not built)"
     if default_kernel() == 1:
-        return "C (Montgomery products, AVX-512 IFMA: eight at once in radix 2^52)"
+        return (f"C (Montgomery products, AVX-512 IFMA: eight at once in radix 2^52, above "
+                f"{64 * IFMA_ABOVE_LIMBS} bits)")
     return "C (Montgomery products on 64-bit limbs)"
 
 
@@ -67,7 +77,7 @@ class Field:
         self.limit = 1 << (64 * self.n)  # what n limbs hold
         self.use_native = use_native and native is not None
         # the kernel fixes R; the Python path computes with either R (so that it can stand in for both)
-        self.kernel = default_kernel() if kernel is None else kernel
+        self.kernel = default_kernel(self.n) if kernel is None else kernel
         if self.kernel not in (0, 1) or (self.use_native and self.kernel not in native.kernels()):
             raise ValueError(f"product kernel {self.kernel} does not run here")
         # Montgomery's R is the kernel's: 2^(64 n) for the scalar products, 2^(52 L) for IFMA's radix 2^52

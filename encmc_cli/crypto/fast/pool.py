@@ -25,7 +25,7 @@ def _triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: in
     form: c2 = mont(m, h^r R) = m h^r is then one product) and h^-r (the decryption hint)."""
     g_table, h_table = tables
     field = g_table.field
-    rs = [pk.random_exponent() for _ in range(n)]
+    rs = pk.random_exponents(n)
     h_mont = h_table.powers_mont(rs)
     out = np.empty((n, 3, field.n), dtype=np.uint64)
     out[:, 0] = field.from_mont(g_table.powers_mont(rs))

@@ -126,5 +126,7 @@ def fixed_base_tables(pk: PublicKey, window: int | None = None) -> tuple[FixedBa
     """The tables for g and h of ``pk``, built once per key and window (both plant sides share them)."""
     p = pk.group.p
     window = window or default_window(pk.group.bits)
-    return (FixedBaseTable(pk.group.g, p, pk.randomness_bits, window),
-            FixedBaseTable(pk.h, p, pk.randomness_bits, window))
+    # the group's own Field: the tables' Montgomery form must have the R of every other product of this key
+    field = pk.group.field
+    return (FixedBaseTable(pk.group.g, p, pk.randomness_bits, window, field),
+            FixedBaseTable(pk.h, p, pk.randomness_bits, window, field))
