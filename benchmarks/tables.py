@@ -1,0 +1,89 @@
+"""The README's performance tables, printed from benchmarks/results.json (so that README and run agree).
+
+    python benchmarks/tables.py [results.json]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def _ms(x: float) -> str:
+    return f"{x:.3g} ms" if x < 1000 else f"{x / 1000:.3g} s"
+
+
+def controller_table(r: dict) -> list[str]:
+    out = ["| key | ECLib 2.0.2 | ECLib, short secret key | encmc reference path | encmc fast path | "
+           "same, randomness made ahead | fast vs ECLib |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for c in r["controller_step"]:
+        out.append(f"| {c['bits']} bits | {_ms(c['eclib_ms'])} | {_ms(c['eclib_short_key_ms'])} | "
+                   f"{_ms(c['encmc_reference_ms'])} | {_ms(c['encmc_fast_ms'])} | "
+                   f"{_ms(c['encmc_fast_randomness_ahead_ms'])} | {c['speedup_fast_vs_eclib']:.0f}x "
+                   f"({c['speedup_fast_randomness_ahead_vs_eclib']:.0f}x ahead) |")
+    return out
+
+
+def system_rows(r: dict) -> dict[str, str]:
+    b128, b2048 = r["bilateral_step"]
+    rows = {}
+    for b in (b128, b2048):
+        d = b["dense"]
+        rows[f"bilateral {b['bits']}"] = (f"{d['median_ms']:.3f} ({d['median_ms_range'][0]:.3f}–"
+                                          f"{d['median_ms_range'][1]:.3f}) / {d['p99_ms']:.2f} ms")
+        rows[f"sparse {b['bits']}"] = f"{b['sparse']['median_ms']:.3f} ms"
+        rows[f"no worker {b['bits']}"] = f"{b['dense_no_worker']['median_ms']:.3f} ms"
+    rows["scale"] = " / ".join(f"{s['ciphertexts_per_second'] / 1e3:.0f}k" for s in r["scale"]) + " ct/s (alone: " + \
+        " / ".join(f"{s['serial_ciphertexts_per_second'] / 1e3:.0f}k" for s in r["scale"]) + "); peak RSS " + \
+        " / ".join(f"{s['peak_rss_mb']:.0f}" for s in r["scale"]) + " MB"
+    rt = r["realtime_500hz"]["runs"]
+    rows["500 Hz"] = ", ".join(f"{x['late_percent']:.2f} %" for x in rt) + " late (latency median " + \
+        ", ".join(f"{x['latency_median_ms']:.2f}" for x in rt) + " ms, p99 " + \
+        ", ".join(f"{x['latency_p99_ms']:.2f}" for x in rt) + " ms, worst " + \
+        ", ".join(f"{x['worst_lateness_ms']:.0f}" for x in rt) + " ms late)"
+    for rr in r["record_replay"]:
+        rows[f"record {rr['bits']}"] = (f"{rr['record_command_seconds']:.2f} s ({rr['real_time_factor']:.0f}x real "
+                                        f"time); replay step {rr['replay_step_median_ms']:.3f} ms "
+                                        f"({rr['replay_over_record_step']:.2f}x a saving step)")
+    return rows
+
+
+def budget_table(r: dict) -> list[str]:
+    out = []
+    for b in r["budget"]:
+        out.append(f"{b['bits']} bits (product {b['product_us']:.3f} µs, one at a time {b['scalar_product_us']:.3f} µs):")
+        out.append("")
+        out.append("| kind | products per step | × cost |")
+        out.append("| --- | --- | --- |")
+        for kind, n in sorted(b["products_per_step"].items(), key=lambda kv: -kv[1]):
+            cost = b["scalar_product_us"] if kind.endswith("one at a time") else b["product_us"]
+            out.append(f"| {kind} | {n:.1f} | {n * cost / 1e3:.3f} ms |")
+        out.append(f"| **predicted** | {sum(b['products_per_step'].values()):.0f} | **{b['predicted_ms']:.3f} ms** |")
+        out.append(f"| **measured CPU per step** (plaintext loop alone: {b['plaintext_cpu_ms_per_step']:.3f} ms) | | "
+                   f"**{b['cpu_ms_per_step']:.3f} ms** ({b['measured_over_predicted']:.2f}x) |")
+        out.append("")
+    return out
+
+
+def main() -> None:
+    path = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent / "results.json")
+    r = json.loads(path.read_text())
+    print(f"{r.get('date', '?')}, {r['machine'].get('cpu', '?')}, {r['machine']['cpus']} cores, "
+          f"Python {r['machine']['python']}, {r['machine'].get('arithmetic', '?')}\n")
+    print("\n".join(controller_table(r)), "\n")
+    for k, v in system_rows(r).items():
+        print(f"{k}: {v}")
+    print()
+    for x in r["randomness"]:
+        print(f"randomness {x['bits']}: {x['triple_us']:.1f} µs a triple, {x['triples_per_second_one_core']:.0f}/s on "
+              f"one core = {x['bilateral_steps_per_second_one_core']:.0f} bilateral steps/s; "
+              f"{x['products_per_triple']:.1f} products a triple; tables {x['table_mb']:.1f} MB in "
+              f"{x['tables_seconds']:.3f} s (window {x['window']})")
+    print()
+    print("\n".join(budget_table(r)))
+    print(json.dumps(r.get("mont_vs_gmp"), indent=1))
+
+
+if __name__ == "__main__":
+    main()
