@@ -164,3 +164,15 @@ def test_take_and_single_entries_agree_with_general_indexing(sk128) -> None:
     assert enc[4].shape == () and np.isclose(float(secret.decrypt(sk128, enc[4])), x[4], atol=1e-3)
     with pytest.raises(ValueError):
         elgamal.encrypt(sk128.public, np.ones((2, 2)), 1e6).take([0])
+
+
+def test_rows_are_the_buffer_byte_swapped_both_ways(sk) -> None:
+    """The archive's and the network's layout: big-endian rows of p's byte width, read back bit for bit."""
+    from encmc_cli.memory import format as fmt
+
+    ct = elgamal.encrypt(sk.public, np.linspace(-1, 1, 7), 1e6, bound=1.0)
+    w = fmt.width(sk.public)
+    rows = ct.rows(w)
+    assert np.array_equal(rows, fmt.to_rows(ct.c1, ct.c2, w))
+    back = elgamal.CipherArray.from_rows(sk.public.group, rows, ct.gain, ct.magnitude_bits)
+    assert back.c1 == ct.c1 and back.c2 == ct.c2 and np.array_equal(back.data, ct.data)
