@@ -139,7 +139,8 @@ def budget(bits: int, duration: float = 5.0, runs: int = 3) -> dict:
     return {"bits": bits, "steps": steps, "products_per_step": per_step, "product_us": cost,
             "scalar_product_us": scalar_cost, "kernel": sk.public.group.field.kernel,
             "predicted_ms": predicted_ms, "cpu_ms_per_step": measured_ms,
-            "plaintext_cpu_ms_per_step": 1e3 * float(np.median(plain)), "measured_over_predicted": measured_ms / predicted_ms}
+            "plaintext_cpu_ms_per_step": 1e3 * float(np.median(plain)),
+            "measured_over_predicted": measured_ms / predicted_ms}
 
 
 if __name__ == "__main__":

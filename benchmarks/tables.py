@@ -52,7 +52,8 @@ def system_rows(r: dict) -> dict[str, str]:
 def budget_table(r: dict) -> list[str]:
     out = []
     for b in r["budget"]:
-        out.append(f"{b['bits']} bits (product {b['product_us']:.3f} µs, one at a time {b['scalar_product_us']:.3f} µs):")
+        out.append(f"{b['bits']} bits (product {b['product_us']:.3f} µs, "
+                   f"one at a time {b['scalar_product_us']:.3f} µs):")
         out.append("")
         out.append("| kind | products per step | × cost |")
         out.append("| --- | --- | --- |")

@@ -17,7 +17,8 @@ from encmc_cli.crypto.fast.limbs import Field
 needs_c = pytest.mark.skipif(limbs.native is None, reason="the C part was not built here")
 
 #: Limb counts with a specialized C product (2, 4, 8, 16, 32, 48, 64) and the generic one in between.
-BITS = [3, 61, 64, 65, 127, 128, 129, 200, 511, 1000, 1024, 2047, 2048, 2049, 3072, 4096]
+#: 320-448: 5-7 limbs (generic scalar code, IFMA); 832: 13 limbs, where 52 L = 64 n (no extra division).
+BITS = [3, 61, 64, 65, 127, 128, 129, 200, 320, 384, 448, 511, 832, 1000, 1024, 2047, 2048, 2049, 3072, 4096]
 
 
 def _odd_modulus(data, bits: int) -> int:
@@ -108,6 +109,41 @@ def test_c_refuses_what_does_not_fit() -> None:
         native.mul(out, a.ravel()[:5], a, field.p, field.mod, None, None)
     with pytest.raises(ValueError):
         Field(4)
+
+
+@needs_c
+def test_c_refuses_malformed_sizes_found_in_review() -> None:
+    """A table size that wraps around (rows = 2^60 + 1 once read past a one-row table), Dec+'s index arrays of
+    the wrong length or visiting an entry twice, rows too narrow for p: one clear error each."""
+    field = Field(2**61 - 1)
+    native = limbs.native
+    table = np.zeros((1, 2, field.n), dtype=np.uint64)
+    out = np.empty((1, field.n), dtype=np.uint64)
+    with pytest.raises(ValueError):
+        native.powers(out, table, field.p, field.mod, 2**60 + 1, 1, bytes([2]), 1)
+    entries, n = 2, field.n
+    products = np.ones((entries, 2, n), dtype=np.uint64)
+    const = np.ones((entries, n), dtype=np.uint64)
+    column = np.ones((1, n), dtype=np.uint64)
+    ends = np.array([entries], dtype=np.int64)
+    sums = np.empty((1, n + 1), dtype=np.uint64)
+
+    def dec(cols, order):
+        return native.dec_sums(products, const, const, np.array(cols, dtype=np.int64), column, column,
+                               np.array(order, dtype=np.int64), ends, field.p, field.q, field.mod, sums,
+                               sums.copy(), np.empty(entries, dtype=np.uint8))
+
+    assert dec([0, 0], [1, 0]) >= 0
+    for cols, order in (([0], [0, 1]), ([0, 0], [0]), ([0, 0], [0, 0])):
+        with pytest.raises(ValueError):
+            dec(cols, order)
+    factor = field.to_mont(field.from_ints([3]))
+    with pytest.raises(ValueError):
+        native.scale_rows(b"\x01" * 14, factor, field.p, field.mod, 7)  # 7 bytes cannot hold a 61-bit p
+    with pytest.raises(ValueError):
+        field.rows(field.from_ints([5]), 9)
+    with pytest.raises(ValueError):
+        field.rows(field.from_ints([5]), 7)
 
 
 def test_the_c_part_is_built_wherever_a_compiler_is() -> None:

@@ -82,7 +82,8 @@ mont_mul_n(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *re
 typedef void (*MulFn)(uint64_t *, const uint64_t *, const uint64_t *, const uint64_t *, uint64_t, int);
 
 #define SPECIALIZED(N)                                                                                           \
-    CLONES static void mont_mul_##N(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *p, uint64_t ninv, \
+    CLONES static void mont_mul_##N(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *p,        \
+                                    uint64_t ninv,                                                               \
                              int n)                                                                              \
     {                                                                                                            \
         (void)n;                                                                                                 \
@@ -154,12 +155,14 @@ modulus_from(Modulus *m, Py_buffer *p, unsigned long long ninv, int kernel)
     return 1;
 }
 
-/* r = r 2^-e mod p for r < p and 0 <= e < 64: one partial REDC row (so that a scalar product has the IFMA
- * kernel's R when that kernel runs: chains of single products stay scalar) */
+/* r = r 2^-e mod p for r < p and 0 < e < 64 (e = 0: nothing to do): one partial REDC row, so that a scalar
+ * product has the IFMA kernel's R when that kernel runs (chains of single products stay scalar) */
 static void
 divide_by_power_of_two(uint64_t *r, const Modulus *m)
 {
     int e = m->extra;
+    if (e <= 0) /* 52 L = 64 n: the kernels' R agree */
+        return;
     Py_ssize_t n = m->n;
     uint64_t q = (r[0] * m->ninv) & (((uint64_t)1 << e) - 1), carry = 0, t[MAX_LIMBS + 1];
     for (Py_ssize_t j = 0; j < n; j++) {
@@ -227,7 +230,8 @@ from52(uint64_t *x, const uint64_t *t, int lane, Py_ssize_t n, int L)
 /* Eight Montgomery products at once, one per 64-bit lane of AVX-512 registers, in radix 2^52 with IFMA's
  * 52-bit multiply-accumulate (vpmadd52luq / vpmadd52huq): out[k] = a[k] b[k] 2^(-52 L) mod p, for a[k] < 2^(64 n)
  * and b[k] < p. Operand scanning into a 2L + 1 limb accumulator: every limb collects at most 4 L 52-bit terms
- * (< 2^62 for L <= 316), so carries wait until the end. out may alias a or b. */
+ * plus the small carries (4 L 2^52 + 2^12 < 2^63 for L <= 512; MAX_LIMBS gives L <= 316), so carries wait until
+ * the end. out may alias a or b. */
 __attribute__((target("avx512f,avx512ifma"))) static void
 mont8(const Modulus *m, uint64_t *const *out, const uint64_t *const *a, const uint64_t *const *b)
 {
@@ -278,7 +282,7 @@ mont8(const Modulus *m, uint64_t *const *out, const uint64_t *const *a, const ui
         _mm512_store_si512((void *)(ta + 8 * k), _mm512_and_si512(d, mask));
     }
     __m512i top = _mm512_sub_epi64(T[2 * L], borrow);
-    __mmask8 negative = _mm512_test_epi64_mask(top, _mm512_set1_epi64((long long)1 << 63)); /* keep T there */
+    __mmask8 negative = _mm512_test_epi64_mask(top, _mm512_set1_epi64(INT64_MIN)); /* keep T there */
     for (int k = 0; k < L; k++)
         _mm512_store_si512((void *)(ta + 8 * k),
                            _mm512_mask_blend_epi64(negative, _mm512_load_si512((const void *)(ta + 8 * k)), T[L + k]));
@@ -297,11 +301,11 @@ mont_batch(const Modulus *m, uint64_t *const *out, const uint64_t *const *a, con
             mont8(m, out, a, b);
             return;
         }
-        uint64_t spare[8][MAX_LIMBS];
+        uint64_t spare[MAX_LIMBS]; /* the padding lanes' results, written one after another and dropped */
         uint64_t *o[8];
         const uint64_t *x[8], *y[8];
         for (int i = 0; i < 8; i++) {
-            o[i] = i < k ? out[i] : spare[i];
+            o[i] = i < k ? out[i] : spare;
             x[i] = i < k ? a[i] : a[0];
             y[i] = i < k ? b[i] : b[0];
         }
@@ -325,6 +329,18 @@ residues(const Py_buffer *b, const Modulus *m, const char *what)
     return b->len / row;
 }
 
+/* whether every one of count indices is in [0, bound); an exception set if not */
+static int
+indices_within(const int64_t *ix, Py_ssize_t count, Py_ssize_t bound, const char *what)
+{
+    for (Py_ssize_t k = 0; k < count; k++)
+        if (ix[k] < 0 || ix[k] >= bound) {
+            PyErr_Format(PyExc_IndexError, "%s[%zd] = %lld is outside 0..%zd", what, k, (long long)ix[k], bound - 1);
+            return 0;
+        }
+    return 1;
+}
+
 /* an index buffer (int64): its length, or -1 with an exception set if an index is outside [0, bound) */
 static Py_ssize_t
 indices(const Py_buffer *b, Py_ssize_t bound, const char *what)
@@ -333,14 +349,8 @@ indices(const Py_buffer *b, Py_ssize_t bound, const char *what)
         PyErr_Format(PyExc_ValueError, "%s must be int64", what);
         return -1;
     }
-    const int64_t *ix = b->buf;
     Py_ssize_t count = b->len / 8;
-    for (Py_ssize_t k = 0; k < count; k++)
-        if (ix[k] < 0 || ix[k] >= bound) {
-            PyErr_Format(PyExc_IndexError, "%s[%zd] = %lld is outside 0..%zd", what, k, (long long)ix[k], bound - 1);
-            return -1;
-        }
-    return count;
+    return indices_within(b->buf, count, bound, what) ? count : -1;
 }
 
 /* ---- mul: the ⊗ of whole arrays --------------------------------------------------------------------------- */
@@ -354,6 +364,7 @@ mul(PyObject *self, PyObject *args)
     unsigned long long ninv;
     int kernel;
     PyObject *ia_obj, *ib_obj, *result = NULL;
+    int64_t *index_copy = NULL;
     Modulus m;
     if (!PyArg_ParseTuple(args, "w*y*y*y*(Ki)OO", &out, &a, &b, &p, &ninv, &kernel, &ia_obj, &ib_obj))
         return NULL;
@@ -365,17 +376,29 @@ mul(PyObject *self, PyObject *args)
     Py_ssize_t count = residues(&out, &m, "out"), na = residues(&a, &m, "a"), nb = residues(&b, &m, "b");
     if (count < 0 || na < 0 || nb < 0)
         goto done;
-    Py_ssize_t ka = ia.buf ? indices(&ia, na, "ia") : na, kb = ib.buf ? indices(&ib, nb, "ib") : nb;
-    if (ka < 0 || kb < 0)
-        goto done;
-    if (ka != count || kb != count) {
-        PyErr_SetString(PyExc_ValueError, "mul: the operands and the output differ in length");
+    Py_ssize_t ka = ia.buf ? ia.len / 8 : na, kb = ib.buf ? ib.len / 8 : nb;
+    if ((ia.buf && ia.len % 8) || (ib.buf && ib.len % 8) || ka != count || kb != count) {
+        PyErr_SetString(PyExc_ValueError, "mul: the operands (or their int64 indices) and the output differ in length");
         goto done;
     }
+    /* the indices are copied, then checked: the loop runs without the GIL, and another thread could otherwise
+     * change an index after its check */
+    index_copy = PyMem_Malloc(8 * (size_t)(2 * count + 1));
+    if (index_copy == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    if (ia.buf)
+        memcpy(index_copy, ia.buf, (size_t)ia.len);
+    if (ib.buf)
+        memcpy(index_copy + count, ib.buf, (size_t)ib.len);
+    if ((ia.buf && !indices_within(index_copy, count, na, "ia")) ||
+        (ib.buf && !indices_within(index_copy + count, count, nb, "ib")))
+        goto done;
     {
         uint64_t *o = out.buf;
         const uint64_t *x = a.buf, *y = b.buf;
-        const int64_t *ja = ia.buf, *jb = ib.buf;
+        const int64_t *ja = ia.buf ? index_copy : NULL, *jb = ib.buf ? index_copy + count : NULL;
         Py_ssize_t n = m.n;
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t k = 0; k < count; k += 8) {
@@ -394,6 +417,7 @@ mul(PyObject *self, PyObject *args)
     Py_INCREF(Py_None);
     result = Py_None;
 done:
+    PyMem_Free(index_copy);
     PyBuffer_Release(&out);
     PyBuffer_Release(&a);
     PyBuffer_Release(&b);
@@ -406,6 +430,19 @@ done:
 }
 
 /* ---- scale on the archive's big-endian rows ----------------------------------------------------------------- */
+
+/* the byte length of p: the narrowest rows that hold every residue */
+static Py_ssize_t
+significant_bytes(const uint64_t *p, Py_ssize_t n)
+{
+    Py_ssize_t top = n - 1;
+    while (top > 0 && p[top] == 0)
+        top--;
+    Py_ssize_t bytes = 8 * top;
+    for (uint64_t v = p[top]; v; v >>= 8)
+        bytes++;
+    return bytes;
+}
 
 static void
 load_be(uint64_t *r, const unsigned char *in, Py_ssize_t width, Py_ssize_t n)
@@ -456,7 +493,7 @@ scale_rows(PyObject *self, PyObject *args)
         return NULL;
     if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
-    if (width < 1 || width > 8 * m.n || raw.len % width != 0 || factor.len != 8 * m.n) {
+    if (width < significant_bytes(m.p, m.n) || width > 8 * m.n || raw.len % width != 0 || factor.len != 8 * m.n) {
         PyErr_SetString(PyExc_ValueError, "scale_rows: rows, factor and modulus do not agree in width");
         goto done;
     }
@@ -581,8 +618,11 @@ powers(PyObject *self, PyObject *args)
     if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
     Py_ssize_t n = m.n, digits = (Py_ssize_t)1 << (window > 0 && window <= 16 ? window : 0);
+    /* sizes compared by division first: a huge rows must not wrap the products around */
     if (window < 1 || window > 16 || rows < 1 || ewidth < 1 || exps.len % ewidth != 0 ||
-        table.len != rows * digits * 8 * n || out.len != exps.len / ewidth * 8 * n) {
+        rows > PY_SSIZE_T_MAX / 16 || rows > table.len / (digits * 8 * n) ||
+        table.len != rows * digits * 8 * n || ewidth > PY_SSIZE_T_MAX / 8 ||
+        out.len / (8 * n) != exps.len / ewidth || out.len % (8 * n) != 0) {
         PyErr_SetString(PyExc_ValueError, "powers: table, exponents and output do not agree in size");
         goto done;
     }
@@ -762,7 +802,8 @@ first_outside(PyObject *self, PyObject *args)
     return PyLong_FromSsize_t(found);
 }
 
-/* ---- Dec+ from hints, summed by groups of entries --------------------------------------------------------------
+/* ---- Dec+ from hints, summed by groups of entries (with the GIL held: its index arrays are checked once and
+ * read throughout) --------------------------------------------------------------
  *
  * dec_sums(products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, ninv, plus, minus, mismatch)
  *   -> number of entries that failed the check
@@ -795,9 +836,28 @@ dec_sums(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "dec_sums: sizes do not agree");
         goto done;
     }
+    if (cols.len != 8 * entries || order.len != 8 * entries) {
+        PyErr_SetString(PyExc_ValueError, "dec_sums: cols and order need one int64 per entry");
+        goto done;
+    }
     if (indices(&cols, columns, "cols") != entries || indices(&order, entries, "order") != entries ||
         indices(&ends, entries + 1, "ends") != groups)
         goto done;
+    {   /* order must visit every entry once: a repeat would sum an entry twice and leave another out */
+        unsigned char *seen = PyMem_Calloc((size_t)(entries ? entries : 1), 1);
+        int repeated = 0;
+        if (seen == NULL) {
+            PyErr_NoMemory();
+            goto done;
+        }
+        for (Py_ssize_t k = 0; k < entries && !repeated; k++)
+            repeated = seen[((const int64_t *)order.buf)[k]]++ != 0;
+        PyMem_Free(seen);
+        if (repeated) {
+            PyErr_SetString(PyExc_ValueError, "dec_sums: order repeats an entry");
+            goto done;
+        }
+    }
     {
         const uint64_t *c = prod.buf, *g = gm.buf, *h = hm.buf, *k1 = cc1.buf, *ky = cy.buf, *qq = q.buf;
         const int64_t *col = cols.buf, *ord = order.buf, *end = ends.buf;

@@ -127,6 +127,8 @@ class Field:
 
     def rows(self, limbs: Limbs, w: int) -> np.ndarray:
         """(..., n) limbs as big-endian rows of ``w`` bytes (the inverse of :meth:`from_rows`)."""
+        if not (self.p_int.bit_length() + 7) // 8 <= w <= self.width:
+            raise ValueError(f"rows of {w} bytes do not fit residues mod a {self.p_int.bit_length()}-bit p")
         be = np.ascontiguousarray(np.asarray(limbs)[..., ::-1], dtype=">u8").view(np.uint8)
         return np.ascontiguousarray(be[..., self.width - w :])
 
