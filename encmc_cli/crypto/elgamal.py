@@ -15,10 +15,8 @@ NumPy does, so Enc(Φ) (8x11) ⊗ Enc(ξ) (11,) is the 8x11 matrix of products E
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from functools import lru_cache
 from itertools import chain
-from operator import itemgetter
 
 import gmpy2
 import numpy as np
@@ -29,17 +27,6 @@ from encmc_cli.crypto.fast.limbs import Field
 from encmc_cli.crypto.groups import Group
 from encmc_cli.crypto.public import PublicKey
 from encmc_cli.errors import CiphertextError, PlaintextOverflowError
-
-
-def gatherer(indices: list[int]) -> Callable[[list], list]:
-    """``f(items) == [items[i] for i in indices]``, gathered in C (operator.itemgetter) rather than bytecode."""
-    if len(indices) == 1:  # itemgetter of one index returns the item itself, not a tuple
-        (only,) = indices
-        return lambda items: [items[only]]
-    if not indices:
-        return lambda items: []
-    get = itemgetter(*indices)
-    return lambda items: list(get(items))
 
 
 class CipherArray:

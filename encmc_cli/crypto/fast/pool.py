@@ -140,11 +140,6 @@ class Encryptor:
             self._put(made[missing:])
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
-    @property
-    def pooled(self) -> int:
-        """Triples ready."""
-        return self._pooled
-
     def refill(self, target: int) -> int:
         """Fill the pool up to ``target`` triples (call it when there is time to spare); returns the pool size."""
         self._drain(target)

@@ -99,12 +99,6 @@ class FixedBaseTable:
         return [x for pair in zip(out, inv) for x in pair]
 
 
-def unpack(raw: bytes, width: int) -> list[mpz]:
-    """The big-endian ``width``-byte fields of ``raw``, as mpz."""
-    from_bytes = mpz.from_bytes
-    return [from_bytes(raw[i : i + width], "big") for i in range(0, len(raw), width)]
-
-
 def batch_invert(values: list[mpz], p: mpz) -> list[mpz]:
     """[v^-1 mod p for v in values] with a single modular inversion."""
     if not values:
