@@ -103,10 +103,10 @@ def selfcheck(
                   f"{'agrees' if result['loop_arithmetic_ok'] else 'DISAGREES'} with the reference path")
     if not result["loop_arithmetic_ok"]:
         raise fail("the encrypted loop's fast path disagrees with the reference path for this key",
-                   "reinstall encmc (the C extension is broken), or record with the reference path")
+                   "reinstall encmc (its C part is broken), or record with the reference path")
     if not result["scale_arithmetic_ok"]:
         raise fail("the scale arithmetic disagrees with gmpy2 for this key's modulus",
-                   "reinstall encmc (the C extension is broken); do not scale archives with this installation")
+                   "reinstall encmc (its C part is broken); do not scale archives with this installation")
     if not result["dec_plus_ok"]:
         raise fail(f"Dec+ erred by {result['max_error']:.3g} > {result['tolerance']:.3g}",
                    "the key or the installation is broken")

@@ -10,11 +10,14 @@
  * arithmetic), and GMP's own header is missing on most fresh machines (gmpy2's wheel bundles the library, not
  * its header). A product in Montgomery form needs no division: it is the CIOS method of Koc, Acar and Kaliski
  * ("Analyzing and comparing Montgomery multiplication algorithms", IEEE Micro 1996) on unsigned __int128, which
- * was as fast as GMP's mpn_mul_n followed by an mpn_addmul_1 reduction at 32 limbs on this project's machine
- * (benchmarks/README.md). The limb count is a compile-time constant for the common key sizes so the compiler
- * unrolls the inner loops; other sizes take the same code with a run-time count.
+ * is as fast as GMP's mpn_mul_n followed by an mpn_addmul_1 reduction at 32 limbs when compiled for the CPU
+ * (hence the x86-64-v3 clones below; portable code is about 1.4x slower: benchmarks/mont_vs_gmp.c). The limb
+ * count is a compile-time constant for the common key sizes so the compiler unrolls the inner loops; other
+ * sizes take the same code with a run-time count. Where the CPU has AVX-512 IFMA, eight independent products
+ * run at once in radix 2^52 (mont8 below), about 2.5x faster at 2048 bits.
  *
- * mont(a, b) = a b R^-1 mod p with R = 2^(64 n), for a < R and b < p; the result is always < p (canonical), so
+ * mont(a, b) = a b R^-1 mod p with R = 2^(64 n) (the IFMA kernel: 2^(52 L)), for a < 2^(64 n) and b < p; the
+ * result is always < p (canonical), so
  * results compare with memcmp. The final subtraction is branch-free. The table look-ups of the fixed-base powers
  * are not: they index by digits of the secret randomness, which a process sharing this machine's cache could
  * time (the plant side is trusted hardware in this system's model; see limbs.py).
