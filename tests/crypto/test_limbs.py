@@ -184,3 +184,22 @@ def test_the_loop_is_the_reference_loop_with_every_kernel(monkeypatch, kernel: i
     reference = run_saving(scenario, sk, options=LoopOptions(fast=False))
     for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"):
         assert np.array_equal(fast[name], reference[name]), name
+
+
+def test_the_loop_without_the_c_part_is_the_reference_loop(monkeypatch) -> None:
+    """A machine without a C compiler runs every fast path in Python (tables, pool, ⊗, Dec+): the same currents,
+    bit for bit, as the reference path."""
+    from encmc_cli.crypto import secret
+    from encmc_cli.loops.saving import run_saving
+    from encmc_cli.roles.plant import LoopOptions
+    from encmc_cli.sim.scenarios import get_scenario
+
+    monkeypatch.setattr(limbs, "native", None)
+    sk = secret.generate(128)
+    assert sk.public.group.field.native is None and limbs.arithmetic().startswith("Python")
+    scenario = get_scenario("contact")
+    scenario = scenario.override({"duration": 8 * scenario.Ts})
+    fast = run_saving(scenario, sk, options=LoopOptions(worker=False))
+    reference = run_saving(scenario, sk, options=LoopOptions(fast=False))
+    for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"):
+        assert np.array_equal(fast[name], reference[name]), name
