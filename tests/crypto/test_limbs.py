@@ -156,6 +156,20 @@ def test_the_c_part_is_built_wherever_a_compiler_is() -> None:
     assert limbs.arithmetic().startswith("C ")
 
 
+def _assert_fast_loop_is_reference(sk, steps: int, worker: bool) -> None:
+    """``steps`` of the contact session on the fast path give the reference path's signals bit for bit."""
+    from encmc_cli.loops.saving import run_saving
+    from encmc_cli.roles.plant import LoopOptions
+    from encmc_cli.sim.scenarios import get_scenario
+
+    scenario = get_scenario("contact")
+    scenario = scenario.override({"duration": steps * scenario.Ts})
+    fast = run_saving(scenario, sk, options=LoopOptions(worker=worker))
+    reference = run_saving(scenario, sk, options=LoopOptions(fast=False))
+    for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"):
+        assert np.array_equal(fast[name], reference[name]), name
+
+
 @needs_c
 @pytest.mark.parametrize("kernel", [0, 1])
 @pytest.mark.parametrize("bits", [128, 2048])
@@ -163,9 +177,6 @@ def test_the_loop_is_the_reference_loop_with_every_kernel(monkeypatch, kernel: i
     """The whole encrypted loop (⊗, Dec+, encryption, randomness, with its worker) on each product kernel gives
     the reference path's currents bit for bit; ENCMC_PRODUCTS=scalar picks the scalar kernel."""
     from encmc_cli.crypto import secret
-    from encmc_cli.loops.saving import run_saving
-    from encmc_cli.roles.plant import LoopOptions
-    from encmc_cli.sim.scenarios import get_scenario
 
     if kernel not in limbs.native.kernels():
         pytest.skip("this CPU has no AVX-512 IFMA")
@@ -178,28 +189,15 @@ def test_the_loop_is_the_reference_loop_with_every_kernel(monkeypatch, kernel: i
         assert sk.public.group.field.kernel == 0
         sk.public.group.__dict__["field"] = Field(sk.public.group.p, sk.public.group.q, kernel=1)
     assert sk.public.group.field.kernel == kernel
-    scenario = get_scenario("contact")
-    scenario = scenario.override({"duration": 12 * scenario.Ts})
-    fast = run_saving(scenario, sk, options=LoopOptions(worker=True))
-    reference = run_saving(scenario, sk, options=LoopOptions(fast=False))
-    for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"):
-        assert np.array_equal(fast[name], reference[name]), name
+    _assert_fast_loop_is_reference(sk, steps=12, worker=True)
 
 
 def test_the_loop_without_the_c_part_is_the_reference_loop(monkeypatch) -> None:
     """A machine without a C compiler runs every fast path in Python (tables, pool, ⊗, Dec+): the same currents,
     bit for bit, as the reference path."""
     from encmc_cli.crypto import secret
-    from encmc_cli.loops.saving import run_saving
-    from encmc_cli.roles.plant import LoopOptions
-    from encmc_cli.sim.scenarios import get_scenario
 
     monkeypatch.setattr(limbs, "native", None)
     sk = secret.generate(128)
     assert sk.public.group.field.native is None and limbs.arithmetic().startswith("Python")
-    scenario = get_scenario("contact")
-    scenario = scenario.override({"duration": 8 * scenario.Ts})
-    fast = run_saving(scenario, sk, options=LoopOptions(worker=False))
-    reference = run_saving(scenario, sk, options=LoopOptions(fast=False))
-    for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"):
-        assert np.array_equal(fast[name], reference[name]), name
+    _assert_fast_loop_is_reference(sk, steps=8, worker=False)
