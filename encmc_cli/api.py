@@ -14,8 +14,9 @@ matplotlib Figure). They take the options of the commands of the same name, and 
 types the command line prints (:class:`~encmc_cli.errors.EncmcError` and its subclasses). Keys below 2048 bits
 and ``sparse=True`` warn with :class:`~encmc_cli.errors.EncmcWarning`.
 
-Which role runs where: ``record`` and ``replay`` run the plant sides (they need the secret key) and the
-controller sides in this process; ``open_archive`` and ``scale`` are the memory's work and take no key at all.
+Which role runs where: ``record`` and ``replay`` run the plant sides (they need the secret key), and the
+controller sides in this process or, with ``controller=``, on a controller service (``encmc serve
+controller``); ``open_archive`` and ``scale`` are the memory's work and take no key at all.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from encmc_cli.atomic import check_writable
-from encmc_cli.config import SCENARIO_PARAMETERS, TUNABLES
+from encmc_cli.config import SCENARIO_PARAMETERS, TUNABLES, default
 from encmc_cli.crypto import keyfiles
 from encmc_cli.crypto.public import SECURE_BITS, PublicKey
 from encmc_cli.crypto.secret import SecretKey
@@ -236,12 +237,31 @@ def _open_trusted(path: PathLike, trust: list[PathLike] = (), content: bool = Tr
     return opened
 
 
-def _loop_options(sparse: bool, separate_plants: bool, realtime: bool, Ts: float) -> LoopOptions:
+def _loop_options(sparse: bool, separate_plants: bool, realtime: bool, Ts: float,
+                  max_misses: int | None = None) -> LoopOptions:
     if sparse:
         warnings.warn("--sparse: the controller side learns the zero pattern of Φ (which entries are 0: the "
                       "controller's structure)", EncmcWarning, stacklevel=3)
-    options = LoopOptions(sparse=sparse, shared_plant=not separate_plants)
+    if max_misses is not None and (isinstance(max_misses, bool) or not isinstance(max_misses, int)
+                                   or max_misses < 1):
+        raise ParameterError(f"--max-misses {max_misses} is out of range", "give 1 or more")
+    options = LoopOptions(sparse=sparse, shared_plant=not separate_plants,
+                          **({"max_misses": max_misses} if max_misses is not None else {}))
     return realtime_options(options, Ts) if realtime else options
+
+
+def _controllers(stack: contextlib.ExitStack, controller: str | None, controller_key: PathLike | None,
+                 identity: PathLike | None, sk: SecretKey, realtime: bool, Ts: float) -> Any:
+    """The loop's controller factory: None (in this process) or sessions on the service at ``controller``,
+    whose replies are awaited one period on the wall clock, ``net.timeout`` otherwise."""
+    if controller is None:
+        if controller_key is not None:
+            raise ParameterError("--controller-key without --controller", "give the service's address too")
+        return None
+    from encmc_cli.net.controller_client import remote_controllers
+
+    timeout = Ts if realtime else default("net.timeout")
+    return stack.enter_context(remote_controllers(controller, controller_key, sk.public, timeout, identity))
 
 
 def _progress(on_step: Callable[[int, int], None] | None, total: int) -> Callable[[int], None] | None:
@@ -291,7 +311,9 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
            out: PathLike | None = None, overrides: dict[str, Any] | None = None, force: bool = False,
            realtime: bool = False, sparse: bool = False, separate_plants: bool = False,
            sign_key: Signer | PathLike | None = None, plot: PathLike | None = None, pdf: bool = False,
-           passphrase: Passphrase = None, on_step: Callable[[int, int], None] | None = None) -> Recording:
+           passphrase: Passphrase = None, on_step: Callable[[int, int], None] | None = None,
+           controller: str | None = None, controller_key: PathLike | None = None, identity: PathLike | None = None,
+           max_misses: int | None = None) -> Recording:
     """Record a simulated bilateral session through the encrypted saving loop into an archive.
 
     The plant sides hold ``key`` (a SecretKey or its file), the controller sides only Enc(Φ) and ciphertexts;
@@ -315,6 +337,12 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
         Write panels (a)-(d) as PNG (and PDF) into the folder ``plot``.
     on_step : callable, optional
         Called as ``on_step(steps done, steps in all)`` after each step.
+    controller, controller_key, identity
+        Run both controller sides on the service at ``controller`` (``tcp://HOST:PORT``, see ``encmc serve
+        controller``), whose public transport key is ``controller_key``; ``identity`` is this client's .zkey.
+    max_misses : int, optional
+        Consecutive periods without a valid reply of a remote controller side (zero current in each) after
+        which the recording stops and nothing is stored (default ``net.max_misses``).
 
     Returns
     -------
@@ -334,13 +362,16 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
         seed = secrets.randbelow(2**63)
     chosen = build_scenario(scenario, duration, seed, overrides)
     sk = _secret(key, passphrase)
-    options = _loop_options(sparse, separate_plants, realtime, chosen.Ts)
+    options = _loop_options(sparse, separate_plants, realtime, chosen.Ts, max_misses)
     signer = _signer(sign_key)
     target = Path(out) if out is not None else default_archive_path(chosen.name)
     check_writable(target, force, protect_keys=True)
     figure_path = _figure_target(plot, f"{target.stem}-saving", force, pdf)
-    result = record_session(chosen, sk, target, force=force, on_step=_progress(on_step, chosen.steps),
-                            options=options, clock=RealtimeClock(chosen.Ts) if realtime else None, sign=signer)
+    with contextlib.ExitStack() as stack:
+        controllers = _controllers(stack, controller, controller_key, identity, sk, realtime, chosen.Ts)
+        result = record_session(chosen, sk, target, force=force, on_step=_progress(on_step, chosen.steps),
+                                options=options, clock=RealtimeClock(chosen.Ts) if realtime else None, sign=signer,
+                                controllers=controllers)
     result.metrics["seed"] = chosen.trajectory.seed  # shown to the user, never stored in the archive
     _write_figures(result, figure_path, pdf, force)
     return result
@@ -418,7 +449,9 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
 def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrides: dict[str, Any] | None = None,
            out: PathLike | None = None, force: bool = False, realtime: bool = False, sparse: bool = False,
            plot: PathLike | None = None, pdf: bool = False, passphrase: Passphrase = None,
-           trust: list[PathLike] = (), on_step: Callable[[int, int], None] | None = None) -> Replay:
+           trust: list[PathLike] = (), on_step: Callable[[int, int], None] | None = None,
+           controller: str | None = None, controller_key: PathLike | None = None, identity: PathLike | None = None,
+           max_misses: int | None = None) -> Replay:
     """Replay an archive through the follower's encrypted loop and measure how well it reproduces the motion.
 
     The follower's controller side gets the archive's ciphertexts in place of the leader's live signals; the
@@ -435,6 +468,8 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
         Write panels (e)-(h) as PNG (and PDF) into the folder ``plot``.
     on_step : callable, optional
         Called as ``on_step(steps done, steps in all)`` after each step.
+    controller, controller_key, identity, max_misses
+        The follower's controller side on a service, as in :func:`record`.
 
     Returns
     -------
@@ -459,12 +494,13 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
     if "duration" in (overrides or {}):
         raise ParameterError("replay runs for the archive's whole length; 'duration' cannot be set",
                              "leave out --set duration=...")
-    with _open_trusted(source, trust) as opened:
+    with _open_trusted(source, trust) as opened, contextlib.ExitStack() as stack:
         chosen = get_scenario(scenario or str(opened.session["scenario"]))
         chosen = chosen.override({"duration": opened.steps * chosen.Ts, **(overrides or {})})
-        options = _loop_options(sparse, False, realtime, chosen.Ts)
+        options = _loop_options(sparse, False, realtime, chosen.Ts, max_misses)
+        controllers = _controllers(stack, controller, controller_key, identity, sk, realtime, chosen.Ts)
         result = replay_archive(chosen, sk, opened, on_step=_progress(on_step, opened.steps), options=options,
-                                clock=RealtimeClock(chosen.Ts) if realtime else None)
+                                clock=RealtimeClock(chosen.Ts) if realtime else None, controllers=controllers)
     if out is not None:
         tr = result.trace
         columns = {"t": "t", "theta_f": "theta_f", "tau_ext_f": "tau_hat_f", "target_theta": "target_theta",

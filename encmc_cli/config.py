@@ -194,6 +194,12 @@ TUNABLES: tuple[Parameter, ...] = (
               "call short next to a period)", 1, 1 << 16),
     Parameter("loops.idle_hints", int, 2, "ciphertexts", "archive c1^-s prepared per idle-time call of a "
               "real-time replay", 1, 1 << 16),
+    Parameter("net.max_misses", int, 10, "periods", "consecutive periods without a valid reply of a remote "
+              "controller side (zero current in each) after which a loop stops", 1, 1 << 20),
+    Parameter("net.timeout", float, 1.0, "s", "how long a loop off the wall clock waits for a remote controller "
+              "side's reply (on the wall clock: one period)", 0.001, 3600.0),
+    Parameter("net.idle_timeout", float, 60.0, "s", "a service drops a session (or an upload) idle this long",
+              0.1, 1e6),
     Parameter("workers.poll", float, 0.5, "s", "how often a waiting worker checks that its parent is alive",
               0.01, 60.0),
     Parameter("crypto.randomness_batch", int, 64, "triples", "randomness triples per message from the worker "

@@ -71,3 +71,12 @@ class SafeStop(PlaintextOverflowError):
     def report(self) -> dict:
         return {"signal": self.signal, "step": self.step, "value": self.value, "bound": self.bound,
                 "detail": self.detail, "current_commanded": 0.0}
+
+
+class ControllerMiss(EncmcError):
+    """No valid reply of a remote controller side for one period (late, lost, refused or malformed): the plant
+    side commands zero current for that period (see :mod:`encmc_cli.loops.faults`)."""
+
+
+class ControllerLost(EncmcError):
+    """A remote controller side missed too many consecutive periods: the loop stopped (zero current in each)."""

@@ -4,7 +4,7 @@
 
 from __future__ import annotations
 
-from encmc_cli.cli import archives, demo, keys, loops, scenarios  # noqa: F401  (each registers its commands)
+from encmc_cli.cli import archives, demo, keys, loops, scenarios, serve  # noqa: F401  (each registers its commands)
 from encmc_cli.cli.app import app, main
 
 __all__ = ["app", "main"]

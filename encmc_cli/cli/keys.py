@@ -35,9 +35,14 @@ def keygen(
     protect: bool = typer.Option(False, "--passphrase", help="Seal the secret key under a passphrase (scrypt + "
                                  "AES-GCM), asked twice on the terminal or read from --passphrase-file."),
     passphrase_file: Optional[Path] = inputs.PassphraseOption,
+    transport: bool = typer.Option(False, "--transport", help="Write a CURVE transport key pair instead: "
+                                   "PREFIX.zpub and PREFIX.zkey (0600), for 'encmc serve' and its clients."),
     as_json: bool = inputs.JsonOption,
 ) -> None:
-    """Generate an ElGamal key pair over a safe-prime group."""
+    """Generate an ElGamal key pair over a safe-prime group (or, with --transport, a CURVE key pair)."""
+    if transport:
+        _transport_keys(out_prefix, force, as_json)
+        return
     started = time.perf_counter()
     fresh = (group is None and bits not in (2048, 3072, 4096)) or (group is not None and group.value == "fresh")
     with err.status(f"searching a {bits}-bit safe prime…" if fresh else "generating the key…"):
@@ -64,6 +69,18 @@ def keygen(
     out.print(f"secret key  {key_path}  (mode 0600: keep it on the plant side)")
     out.print(f"group       {pk.group.name}, {pk.group.bits} bits, exponents of {pk.exponent_bits} bits")
     out.print(f"fingerprint {pk.fingerprint}")
+
+
+def _transport_keys(prefix: Path, force: bool, as_json: bool) -> None:
+    from encmc_cli.net.transport import generate_transport_keys, load_public
+
+    pub_path, key_path = generate_transport_keys(prefix, force)
+    public = load_public(pub_path).decode()
+    if as_json:
+        emit_json({"public_key": str(pub_path), "secret_key": str(key_path), "curve_public": public})
+        return
+    out.print(f"transport public key  {pub_path}: {public}")
+    out.print(f"transport secret key  {key_path}  (mode 0600)")
 
 
 @app.command()

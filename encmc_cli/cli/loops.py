@@ -17,6 +17,14 @@ from encmc_cli.errors import SafeStop
 from encmc_cli.sim.scenarios import SCENARIOS
 
 REALTIME_HELP = "Run on the wall clock at Ts; report deadline misses."
+ControllerOption = typer.Option(None, "--controller", help="Run the controller side on the service at "
+                                "tcp://HOST:PORT ('encmc serve controller') [default: in this process].")
+ControllerKeyOption = typer.Option(None, "--controller-key", help="The controller service's public transport "
+                                   "key SERVICE.zpub.")
+IdentityOption = typer.Option(None, "--identity", help="This client's secret transport key NAME.zkey [default: "
+                              "one for this run, which only services without --allow admit].")
+MaxMissesOption = typer.Option(None, "--max-misses", min=1, help="Stop after this many consecutive periods "
+                               "without the controller's reply (zero current in each) [default: 10].")
 
 
 @contextlib.contextmanager
@@ -50,6 +58,10 @@ def record(
     separate_plants: bool = typer.Option(
         False, "--separate-plants", help="Leader and follower plant sides on separate computers (no shared hints)."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
+    controller: Optional[str] = ControllerOption,
+    controller_key: Optional[Path] = ControllerKeyOption,
+    identity: Optional[Path] = IdentityOption,
+    max_misses: Optional[int] = MaxMissesOption,
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:
     """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
@@ -58,7 +70,9 @@ def record(
         result = api.record(key, scenario, duration, seed, out=out_file, overrides=inputs.overrides(overrides),
                             force=force, realtime=realtime, sparse=sparse, separate_plants=separate_plants,
                             sign_key=sign_key, plot=plot, pdf=pdf, passphrase=inputs.passphrase(passphrase_file),
-                            on_step=lambda done, total: bar.update(task, completed=done, total=total))
+                            on_step=lambda done, total: bar.update(task, completed=done, total=total),
+                            controller=controller, controller_key=controller_key, identity=identity,
+                            max_misses=max_misses)
     m = result.metrics
     chosen = result.trace.scenario
     report(m, as_json, f"recorded {m['archive']}", [
@@ -68,6 +82,7 @@ def record(
         ("key", f"{m['bits']} bits, fingerprint {m['fingerprint'][:16]}…"),
         ("loop wall time", f"{m['loop_seconds']:.2f} s (real time {chosen.steps * chosen.Ts:.1f} s)"),
         ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),
+        *_missed(m),
         ("max |θl - θf|", f"{m['max_position_error']:.3g} rad"),
         ("RMS |θl - θf|", f"{m['rms_position_error']:.3g} rad"),
         ("RMS |τ̂e_l + τ̂e_f|", f"{m['rms_force_sum']:.3g} N m"),
@@ -91,6 +106,10 @@ def replay(
     realtime: bool = typer.Option(False, "--realtime", help=REALTIME_HELP),
     sparse: bool = typer.Option(False, "--sparse", help=inputs.SPARSE_HELP),
     trust: list[Path] = inputs.TrustOption,
+    controller: Optional[str] = ControllerOption,
+    controller_key: Optional[Path] = ControllerKeyOption,
+    identity: Optional[Path] = IdentityOption,
+    max_misses: Optional[int] = MaxMissesOption,
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
@@ -99,7 +118,9 @@ def replay(
         result = api.replay(file, key, scenario=scenario, overrides=inputs.overrides(overrides), out=out_file,
                             force=force, realtime=realtime, sparse=sparse, plot=plot, pdf=pdf,
                             passphrase=inputs.passphrase(passphrase_file), trust=trust,
-                            on_step=lambda done, total: bar.update(task, completed=done, total=total))
+                            on_step=lambda done, total: bar.update(task, completed=done, total=total),
+                            controller=controller, controller_key=controller_key, identity=identity,
+                            max_misses=max_misses)
     m = result.metrics
     chosen = result.trace.scenario
     report(m, as_json, f"replayed {file}", [
@@ -110,4 +131,11 @@ def replay(
         ("RMS |τ̂e_f + αy τ̂e_l|", f"{m['rms_force_reproduction_error']:.3g} N m in contact "
                                     f"({m['contact_steps']} steps, mean contact {m['mean_contact_torque']:.3g} N m)"),
         ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),
+        *_missed(m),
     ])
+
+
+def _missed(m: dict) -> list[tuple[str, str]]:
+    """A line for the periods a remote controller side missed, where there were some."""
+    n = m.get("controller_misses", 0)
+    return [("controller misses", f"{n} periods with zero current (no valid reply in time)")] if n else []

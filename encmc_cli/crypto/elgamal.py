@@ -151,16 +151,22 @@ class Multiplier:
         """factors ⊗ other[gather] (entry e times other's entry gather[e]), with the same overflow check as
         :func:`multiply`. The result has the factors' shape."""
         a = self.factors
+        gain, bits = self.product_metadata(other)
+        field = a.group.field
+        data = field.mul(other.data.reshape(-1, field.n), self.mont, self._components, None)
+        return CipherArray._raw(a.group, data.reshape(a.size, 2, field.n), a.shape, gain, bits)
+
+    def product_metadata(self, other: CipherArray) -> tuple[np.ndarray, np.ndarray]:
+        """The gains and magnitude bounds of factors ⊗ other[gather] (shaped as the factors), with the overflow
+        check: what a plant side knows of products computed elsewhere."""
+        a = self.factors
         _same_group(a, other)
         if other.size <= int(self.gather.max(initial=-1)):
             raise ValueError(f"{other.size} entries cannot be gathered by index {int(self.gather.max())}")
         bits = self._bits + other.magnitude_bits.ravel()[self.gather]
         _check_headroom(a.group, bits)
-        field = a.group.field
-        data = field.mul(other.data.reshape(-1, field.n), self.mont, self._components, None)
         gain = self._gain * other.gain.ravel()[self.gather]
-        return CipherArray._raw(a.group, data.reshape(a.size, 2, field.n), a.shape, gain.reshape(a.shape),
-                                bits.reshape(a.shape))
+        return gain.reshape(a.shape), bits.reshape(a.shape)
 
 
 def encrypt(

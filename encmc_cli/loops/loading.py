@@ -23,13 +23,13 @@ from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import EncmcError, SafeStop
 from encmc_cli.loops.clock import RealtimeClock
+from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.loops.metrics import reproduction_metrics
 from encmc_cli.loops.saving import ArmSide
 from encmc_cli.loops.trace import Trace
 from encmc_cli.memory.format import CHUNK_ROWS
 from encmc_cli.memory.reader import Archive
 from encmc_cli.results import Replay
-from encmc_cli.roles.controller import ControllerSide
 from encmc_cli.roles.plant import LoopOptions, PlantSide, decrypt_signals, require_matching_key
 from encmc_cli.sim import design as d
 from encmc_cli.sim.arm import ExternalTorque
@@ -44,10 +44,12 @@ IDLE_HINTS = default("loops.idle_hints")
 
 
 def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
-                  options: LoopOptions = LoopOptions(),
-                  clock: RealtimeClock | None = None) -> Iterator[tuple[int, float, ArmSide, np.ndarray, CipherArray]]:
+                  options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None,
+                  controllers: ControllerFactory | None = None, misses: MissedPeriods | None = None,
+                  ) -> Iterator[tuple[int, float, ArmSide, np.ndarray | None, CipherArray]]:
     """Run the follower's encrypted loop over the archive; per step yields (k, wall seconds, the follower, ψ_f,
-    the loaded ciphertexts), before the follower is advanced (so its θ is the one measured at t_k)."""
+    the loaded ciphertexts), before the follower is advanced (so its θ is the one measured at t_k). ψ_f is None
+    in a period the (remote) controller side missed: the follower then gets zero current."""
     params = scenario.controller
     if abs(float(archive.session["Ts"]) - params.Ts) > 1e-12:
         raise EncmcError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
@@ -70,10 +72,12 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
             plant.top_up(options.pool)
             prepare_hints(IDLE_HINTS)
         clock.idle = idle
+    misses = misses or MissedPeriods(options.max_misses)
+    ctrl = None
     try:
         phi = d.controller_matrix(params)
-        ctrl = ControllerSide(*plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi)),
-                              fast=options.fast)
+        ctrl = (controllers or in_process(options.fast))(
+            *plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi)))
         rows = REALTIME_BLOCK_ROWS if clock is not None else CHUNK_ROWS
         # an archive verified in full before the loop (replay's default) is read pinned to what was verified
         blocks = archive.stream_verified(rows) if archive.pinned else archive.stream(rows, check_members=True)
@@ -92,7 +96,9 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                 other = elgamal.concatenate([loaded[0][j : j + 1], loaded[1][j : j + 1]])
                 try:
                     own = plant.send(follower.own())
-                    psi = plant.receive(ctrl.products(own, other))
+                    ctrl.submit(own, other)
+                    products = misses.collect("follower", ctrl, start + j)
+                    psi = plant.receive(products) if products is not None else None
                 except SafeStop as stop:
                     follower.stop(params.Ts)
                     raise stop.at(start + j) from None
@@ -100,8 +106,9 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                 if clock is not None:
                     clock.done()
                 yield start + j, wall, follower, psi, other
-                follower.tau_true = follower.arm.advance(follower.apply(psi), params.Ts, follower.external)
+                follower.advance(psi, params.Ts)
     finally:
+        close_all(ctrl)
         plant.close()
 
 
@@ -112,21 +119,24 @@ def replay_archive(
     on_step: Callable[[int], None] | None = None,
     options: LoopOptions = LoopOptions(),
     clock: RealtimeClock | None = None,
+    controllers: ControllerFactory | None = None,
 ) -> Replay:
     """Reproduce the archive's motion on the follower of ``scenario`` and compare it with the target (the archive
     decrypted by the plant side after the loop). Returns the :class:`~encmc_cli.results.Replay`."""
     require_matching_key(archive, secret_key)
     n = archive.steps
     theta_f, tau_hat_f, tau_f, wall = (np.zeros(n) for _ in range(4))
-    for k, seconds, follower, psi, _ in loading_steps(scenario, secret_key, archive, options, clock):
+    misses = MissedPeriods(options.max_misses)
+    for k, seconds, follower, psi, _ in loading_steps(scenario, secret_key, archive, options, clock, controllers,
+                                                      misses):
         interrupts.check()
         theta_f[k], tau_f[k], wall[k] = follower.arm.theta, follower.tau_true, seconds
-        tau_hat_f[k] = psi[d.TAU_EXT_OUT]
+        tau_hat_f[k] = psi[d.TAU_EXT_OUT] if psi is not None else follower.tau_hat
         if on_step:
             on_step(k)
     targets = decrypt_signals(archive, secret_key)
     trace = Trace(scenario, {"t": targets["t"], "theta_f": theta_f, "tau_hat_f": tau_hat_f, "tau_f": tau_f,
                              "target_theta": targets["theta"], "target_tau": targets["tau_ext"], "wall": wall})
     metrics = {"archive": str(archive.path), "scenario": scenario.name, "steps": n, **reproduction_metrics(trace),
-               **(clock.report() if clock is not None else {})}
+               **misses.report(), **(clock.report() if clock is not None else {})}
     return Replay(metrics, Path(archive.path), trace, f"loading phase: {Path(archive.path).name} on {scenario.name}")

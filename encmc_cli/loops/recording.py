@@ -17,6 +17,7 @@ from encmc_cli import __version__
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.loops.clock import REALTIME_WRITE_ROWS, RealtimeClock
+from encmc_cli.loops.faults import ControllerFactory, MissedPeriods
 from encmc_cli.loops.metrics import tracking_metrics
 from encmc_cli.loops.saving import run_saving, saving_steps
 from encmc_cli.loops.trace import TraceBuilder
@@ -70,17 +71,19 @@ def record_session(
     options: LoopOptions = LoopOptions(),
     clock: RealtimeClock | None = None,
     sign: Signer | None = None,
+    controllers: ControllerFactory | None = None,
 ) -> Recording:
     """Run the encrypted saving loop of ``scenario`` and write its archive to ``out`` (atomically).
 
     ``on_step(k)`` is called after each step; ``clock`` runs the loop on the wall clock; ``sign`` signs the
-    archive's history entry. Returns the :class:`~encmc_cli.results.Recording` (metrics, trace, archive).
+    archive's history entry; ``controllers`` makes the arms' controller sides (default: in this process). Returns the :class:`~encmc_cli.results.Recording` (metrics, trace, archive).
     """
     builder = TraceBuilder(scenario)
+    misses = MissedPeriods(options.max_misses)
     w = width(secret_key.public)
 
     def blocks() -> Iterator[Rows]:
-        for step in saving_steps(scenario, secret_key, options, clock):
+        for step in saving_steps(scenario, secret_key, options, clock, controllers, misses):
             builder.add(step)
             if on_step:
                 on_step(step.k)
@@ -109,6 +112,7 @@ def record_session(
         "loop_seconds": float(np.sum(trace["wall"])),
         "sparse": options.sparse,
         **metrics,
+        **misses.report(),
         **(clock.report() if clock is not None else {}),
     }
     return Recording(summary, Path(written["path"]), trace, f"saving phase: {scenario.description}")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
@@ -18,7 +19,8 @@ from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import SafeStop
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.trace import Step, Trace, collect
-from encmc_cli.roles.controller import ControllerSide, shared
+from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
+from encmc_cli.roles.controller import shared
 from encmc_cli.roles.layout import OWN_TAU_EXT, OWN_THETA
 from encmc_cli.roles.plant import LoopOptions, PlantSide, make_encryptor
 from encmc_cli.sim import design as d
@@ -53,10 +55,21 @@ class ArmSide:
         self.tau_hat = float(psi[d.TAU_EXT_OUT])
         return float(psi[d.CURRENT_OUT])
 
+    def advance(self, psi: np.ndarray | None, Ts: float) -> None:
+        """One period with ψ's current, or with zero current and the state kept where the controller side missed
+        the period (ψ None)."""
+        current = self.apply(psi) if psi is not None else 0.0
+        self.tau_true = self.arm.advance(current, Ts, self.external)
+
 
 def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
-                 options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None) -> Iterator[Step]:
-    """Run the saving loop of ``scenario``; encrypted when a secret key is given (the plant sides hold it)."""
+                 options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None,
+                 controllers: ControllerFactory | None = None,
+                 misses: MissedPeriods | None = None) -> Iterator[Step]:
+    """Run the saving loop of ``scenario``; encrypted when a secret key is given (the plant sides hold it).
+
+    ``controllers`` makes each arm's controller side (default: in this process); ``misses`` counts the periods
+    a remote one missed (default: a counter of ``options.max_misses``)."""
     params = scenario.controller
     bounds = scenario.bounds.own(params)
     # One plant computer for both arms shares its hints and its randomness; two computers share nothing.
@@ -69,7 +82,8 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
     if clock is not None and encryptor is not None:
         clock.idle = lambda: encryptor.top_up(options.pool)
     try:
-        yield from _saving_loop(scenario, leader, follower, clock)
+        yield from _saving_loop(scenario, leader, follower, clock, controllers or in_process(options.fast),
+                                misses or MissedPeriods(options.max_misses))
     finally:
         for side in (leader, follower):
             side.plant.close()
@@ -77,16 +91,22 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
             encryptor.close()
 
 
-def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
-                 clock: RealtimeClock | None) -> Iterator[Step]:
+def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide, clock: RealtimeClock | None,
+                 controllers: ControllerFactory, misses: MissedPeriods) -> Iterator[Step]:
     params = scenario.controller
     phi = d.controller_matrix(params)
     # Each controller side receives Enc(Φ) from its plant side at set-up; afterwards it never sees a key.
     bound = scenario.bounds.phi_bound(phi)
-    fast = leader.plant.options.fast  # the reference path's ⊗ too, for the bit-for-bit comparisons
-    ctrl_l = ControllerSide(*leader.plant.parameters(phi, scenario.gains.phi, bound), fast=fast)
-    ctrl_f = ControllerSide(*follower.plant.parameters(phi, scenario.gains.phi, bound), fast=fast)
+    ctrl_l = controllers(*leader.plant.parameters(phi, scenario.gains.phi, bound))
+    ctrl_f = controllers(*follower.plant.parameters(phi, scenario.gains.phi, bound))
+    try:
+        yield from _saving_periods(scenario, leader, follower, clock, ctrl_l, ctrl_f, misses)
+    finally:
+        close_all(ctrl_l, ctrl_f)
 
+
+def _saving_periods(scenario: Scenario, leader: ArmSide, follower: ArmSide, clock: RealtimeClock | None,
+                    ctrl_l: Any, ctrl_f: Any, misses: MissedPeriods) -> Iterator[Step]:
     Ts, substeps = scenario.Ts, scenario.arm.substeps
     encrypted = leader.plant.encrypted  # the mode is the plant side's: whether it holds a key
     grid = np.arange(scenario.steps * substeps + 1) * (Ts / substeps)
@@ -102,8 +122,12 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
         plain_l, plain_f = leader.own(), follower.own()
         try:
             own_l, own_f = leader.plant.send(plain_l), follower.plant.send(plain_f)
-            psi_l = leader.plant.receive(ctrl_l.products(own_l, shared(own_f)))
-            psi_f = follower.plant.receive(ctrl_f.products(own_f, shared(own_l)))
+            # both requests leave before either reply is awaited (a remote controller side answers both at once)
+            ctrl_l.submit(own_l, shared(own_f))
+            ctrl_f.submit(own_f, shared(own_l))
+            products_l, products_f = misses.collect("leader", ctrl_l, k), misses.collect("follower", ctrl_f, k)
+            psi_l = leader.plant.receive(products_l) if products_l is not None else None
+            psi_f = follower.plant.receive(products_f) if products_f is not None else None
         except SafeStop as stop:
             for side in (leader, follower):
                 side.stop(Ts)
@@ -116,15 +140,21 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide,
             k=k, t=k * Ts,
             theta_l=leader.arm.theta, theta_f=follower.arm.theta,
             omega_l=leader.arm.omega, omega_f=follower.arm.omega,
-            tau_hat_l=float(psi_l[d.TAU_EXT_OUT]), tau_hat_f=float(psi_f[d.TAU_EXT_OUT]),
+            tau_hat_l=_output(psi_l, d.TAU_EXT_OUT, leader.tau_hat),
+            tau_hat_f=_output(psi_f, d.TAU_EXT_OUT, follower.tau_hat),
             tau_l=leader.tau_true, tau_f=follower.tau_true,
-            current_l=float(psi_l[d.CURRENT_OUT]), current_f=float(psi_f[d.CURRENT_OUT]),
+            current_l=_output(psi_l, d.CURRENT_OUT, 0.0), current_f=_output(psi_f, d.CURRENT_OUT, 0.0),
             theta_ref=float(theta_ref[k * substeps]), wall=wall, own_l=plain_l, own_f=plain_f,
             enc_theta_l=own_l[OWN_THETA] if encrypted else None, enc_tau_l=own_l[OWN_TAU_EXT] if encrypted else None,
         )
-        leader.tau_true = leader.arm.advance(leader.apply(psi_l), Ts, leader.external)
-        follower.tau_true = follower.arm.advance(follower.apply(psi_f), Ts, follower.external)
+        leader.advance(psi_l, Ts)
+        follower.advance(psi_f, Ts)
         yield step
+
+
+def _output(psi: np.ndarray | None, index: int, missed: float) -> float:
+    """Entry ``index`` of ψ, or ``missed`` in a period the controller side missed."""
+    return float(psi[index]) if psi is not None else missed
 
 
 def run_saving(scenario: Scenario, secret_key: SecretKey | None = None, keep_ciphertexts: bool = False,

@@ -25,13 +25,26 @@ def shared(own: Payload) -> Payload:
 class ControllerSide:
     """Holds Φ's entries (or their ciphertexts) and their columns, nothing else; returns the products."""
 
-    def __init__(self, phi: Payload, cols: np.ndarray, fast: bool = True) -> None:
+    def __init__(self, phi: Payload, cols: np.ndarray, fast: bool = True, gather: np.ndarray | None = None) -> None:
         self.phi = phi
         self.cols = np.asarray(cols, dtype=int)
-        self._gather = np.ascontiguousarray(XI_ORDER[self.cols], dtype=np.int64)  # entry e's factor in [own; other]
+        # entry e's factor in [own; other]; a remote plant side sends it directly (any layout of [own; other])
+        self._gather = np.ascontiguousarray(XI_ORDER[self.cols] if gather is None else gather, dtype=np.int64)
         # Enc(Φ) is multiplied by a new Enc(ξ) every step: its components are kept in Montgomery form once.
         # fast=False runs the reference ⊗ (gmpy2, one product at a time), for the bit-for-bit tests.
         self._multiplier = elgamal.Multiplier(phi, self._gather) if isinstance(phi, CipherArray) and fast else None
+        self._pending: Payload | None = None
+
+    @property
+    def gather(self) -> np.ndarray:
+        """Each entry's index into [own; other] (what :meth:`times` multiplies it by)."""
+        return self._gather
+
+    @classmethod
+    def gathering(cls, phi: Payload, gather: np.ndarray, fast: bool = True) -> ControllerSide:
+        """A controller side that knows only each entry's index into [own; other] (a service's: what a remote
+        plant side sends), not Φ's columns."""
+        return cls(phi, np.full(len(gather), -1), fast, gather=np.asarray(gather, dtype=np.int64))
 
     @staticmethod
     def assemble(own: Payload, other: Payload) -> Payload:
@@ -43,9 +56,25 @@ class ControllerSide:
 
         ξ_col(e) is gathered straight from [own; other]: ξ itself is never materialized, and each product is one
         Montgomery product in C over the whole array (:class:`elgamal.Multiplier`)."""
+        return self.times(_join(own, other))
+
+    def submit(self, own: Payload, other: Payload) -> None:
+        """Start one step's products; :meth:`collect` returns them. In one process the products are computed
+        here; a remote controller side (:class:`encmc_cli.net.controller_client.RemoteController`) sends the
+        request, so that the two arms' requests travel together."""
+        self._pending = self.products(own, other)
+
+    def collect(self) -> Payload:
+        """The products of the last :meth:`submit`."""
+        products, self._pending = self._pending, None
+        return products
+
+    def times(self, joined: Payload) -> Payload:
+        """The same products from [own; other] already joined (what a remote plant side sends, see
+        :mod:`encmc_cli.net.protocol`)."""
         if self._multiplier is not None:
-            return self._multiplier.times(_join(own, other))
-        return self.phi * _join(own, other)[self._gather]
+            return self._multiplier.times(joined)
+        return self.phi * joined[self._gather]
 
 
 def _join(own: Payload, other: Payload) -> Payload:

@@ -46,6 +46,8 @@ class LoopOptions:
       PC) and share their decryption hints; otherwise each decrypts the other arm's columns in full.
     - ``worker``: a second process computes encryption randomness ahead (None: when there is a second core).
     - ``pool``: randomness triples to keep ready per plant side (filled in idle time in a real-time loop).
+    - ``max_misses``: consecutive periods without a valid reply of a remote controller side (each one with zero
+      current) after which the loop stops.
 
     Plain data: nothing starts until :func:`make_encryptor` is called.
     """
@@ -55,6 +57,7 @@ class LoopOptions:
     shared_plant: bool = True
     worker: bool | None = None
     pool: int = default("loops.pool")
+    max_misses: int = default("net.max_misses")
 
 
 def make_encryptor(secret_key: SecretKey | None, options: LoopOptions) -> Encryptor | None:

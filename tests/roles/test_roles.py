@@ -48,8 +48,9 @@ def _loaded_after_import(*names: str) -> dict:
     return json.loads(proc.stdout)
 
 
-@pytest.mark.parametrize("names", [("encmc_cli.roles.controller",), tuple(MEMORY_MODULES), ("encmc_cli.memory",)],
-                         ids=["controller", "memory-modules", "memory-package"])
+@pytest.mark.parametrize("names", [("encmc_cli.roles.controller",), tuple(MEMORY_MODULES), ("encmc_cli.memory",),
+                                   ("encmc_cli.net.controller_service",)],
+                         ids=["controller", "memory-modules", "memory-package", "controller-service"])
 def test_controller_side_and_memory_load_nothing_that_holds_a_secret_key(names: tuple[str, ...]) -> None:
     seen = _loaded_after_import(*names)
     assert not seen["found"], seen["found"]

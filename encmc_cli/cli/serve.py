@@ -1,0 +1,66 @@
+"""``encmc serve controller`` and ``encmc serve memory``: the roles as long-running network services."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from encmc_cli.cli.app import app
+from encmc_cli.cli.render import reports_errors
+from encmc_cli.config import default
+
+serve_app = typer.Typer(help="Run the controller side or the memory as a network service (CURVE-authenticated).",
+                        no_args_is_help=True)
+app.add_typer(serve_app, name="serve")
+
+IdentityOption = typer.Option(..., "--identity", help="This service's secret transport key NAME.zkey "
+                              "(from 'encmc keygen --transport').")
+AllowOption = typer.Option([], "--allow", help="A client's public transport key CLIENT.zpub (repeatable); "
+                           "without it, any client that knows this service's public key (loopback only).")
+IdleOption = typer.Option(default("net.idle_timeout"), "--idle-timeout", min=0.1,
+                          help="Drop a session idle this many seconds.")
+
+
+def _log(line: str) -> None:
+    print(f"encmc: {line}", file=sys.stderr, flush=True)
+
+
+@serve_app.command("controller")
+@reports_errors
+def serve_controller(
+    listen: str = typer.Option("tcp://127.0.0.1:7301", "--listen", help="Address to listen on, tcp://HOST:PORT."),
+    identity: Path = IdentityOption,
+    allow: list[Path] = AllowOption,
+    max_sessions: int = typer.Option(64, "--max-sessions", min=1, max=4096, help="Sessions held at once."),
+    idle_timeout: float = IdleOption,
+) -> None:
+    """The controller side: Enc(Φ) ⊗ Enc(ξ) for plant sides that connect; never sees a key of the scheme."""
+    from encmc_cli.net.controller_service import MAX_FRAME, ControllerService
+
+    server = _server(listen, identity, allow, MAX_FRAME)
+    service = ControllerService(server, max_sessions=max_sessions, idle_timeout=idle_timeout, log=_log)
+    _run(service, server, f"controller side listening on {listen}")
+
+
+def _server(listen: str, identity: Path, allow: list[Path], max_frame: int):  # noqa: ANN202
+    from encmc_cli.net.transport import Server, load_identity, load_public
+
+    me = load_identity(identity)
+    allowed = [load_public(path) for path in allow] or None
+    server = Server(listen, me, allowed, max_frame)
+    return server
+
+
+def _run(service, server, started: str) -> None:  # noqa: ANN001
+    _log(f"{started} (public key {server.public_key.decode()}; "
+         f"{'clients: ' + str(len(server.allowed.allowed)) + ' allowed' if server.allowed.allowed else 'any client on loopback'})")
+    try:
+        service.serve()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+    _log("stopped")

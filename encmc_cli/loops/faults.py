@@ -1,0 +1,65 @@
+"""What a loop does when its controller side does not answer: the plant side's safe command, counted.
+
+A remote controller side (:mod:`encmc_cli.net.controller_client`) can miss a period: the reply comes after the
+deadline, the connection is lost, or the service refuses the step. That period the arm gets zero current (the
+safe command of the integrity rules, DESIGN.md section 6) and keeps its controller state; after ``limit``
+consecutive misses of one arm the run stops with :class:`~encmc_cli.errors.ControllerLost`, and a recording
+then publishes nothing.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+
+from encmc_cli.errors import ControllerLost, ControllerMiss
+from encmc_cli.roles.controller import ControllerSide, Payload
+
+#: How a loop gets an arm's controller side from the plant side's Enc(Φ) and columns: in this process by
+#: default, or a session on a controller service (:meth:`ControllerLink.controller`).
+ControllerFactory = Callable[[Payload, np.ndarray], Any]
+
+
+def in_process(fast: bool) -> ControllerFactory:
+    """Controller sides in this process (``fast``: the C ⊗, else the reference one)."""
+    return lambda phi, cols: ControllerSide(phi, cols, fast=fast)
+
+
+class MissedPeriods:
+    """Counts, per arm, the periods without a valid reply; raises ControllerLost at ``limit`` in a row."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.total = 0
+        self.consecutive: dict[str, int] = {}
+        self.last_reason = ""
+
+    def collect(self, arm: str, controller: Any, k: int) -> Payload | None:
+        """The products of ``controller``'s last submit, or None for a missed period (zero current)."""
+        try:
+            products = controller.collect()
+        except ControllerMiss as miss:
+            self.total += 1
+            self.last_reason = miss.what
+            run = self.consecutive[arm] = self.consecutive.get(arm, 0) + 1
+            if run >= self.limit:
+                raise ControllerLost(
+                    f"the {arm}'s controller side missed {run} consecutive periods up to step {k} ({miss.what}); "
+                    "zero current was commanded in each and the run stopped",
+                    "check the controller service and the network (or raise --max-misses); nothing was stored "
+                    "under the requested name") from None
+            return None
+        self.consecutive[arm] = 0
+        return products
+
+    def report(self) -> dict[str, Any]:
+        return {"controller_misses": self.total}
+
+
+def close_all(*controllers: Any) -> None:
+    """End the controller sides' sessions where they have one (remote ones)."""
+    for controller in controllers:
+        close = getattr(controller, "close", None)
+        if close is not None:
+            close()

@@ -1,0 +1,178 @@
+"""The plant side's end of a remote controller side: Enc(Φ) sent once, each step's ciphertexts sent and the
+products received over an authenticated connection (:mod:`encmc_cli.net.transport`).
+
+:class:`RemoteController` has the in-process controller side's ``submit``/``collect`` (both arms' requests
+leave before either reply is awaited). A reply that does not come by the deadline, an ERROR, or a reply that
+fails its checks is a :class:`ControllerMiss`: the loop commands zero current for that period and counts it
+(:mod:`encmc_cli.loops.faults`). Late replies of earlier steps are recognised by their step counter and dropped.
+After the service restarts (its answer: unknown session) the next step opens a new session first.
+
+The products' gains and magnitude bounds are never taken from the wire: the plant side computes them from its own
+Enc(Φ) and ξ (:meth:`Multiplier.product_metadata`), so a service cannot make Dec+ decode with other gains.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import zmq
+
+from encmc_cli.crypto import elgamal
+from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.public import PublicKey, public_fields
+from encmc_cli.errors import ControllerMiss, EncmcError
+from encmc_cli.memory.format import width
+from encmc_cli.net.controller_service import MAX_FRAME
+from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode, rows_of
+from encmc_cli.net.transport import Client, Identity, TransportError, load_identity, load_public
+
+
+class ControllerLink:
+    """One authenticated connection to a controller service, shared by the sessions of one plant computer."""
+
+    def __init__(self, address: str, server_key: bytes, public_key: PublicKey, identity: Identity | None = None,
+                 connect_timeout: float = 5.0) -> None:
+        self.public_key = public_key
+        self.client = Client(address, server_key, identity, MAX_FRAME)
+        self.client.wait_connected(connect_timeout, "--controller-key")
+        self.address = address
+        self.inbox: dict[bytes, list[Message]] = {}
+        self.malformed = 0
+
+    #: Replies kept per session that nobody has asked for yet (late ones of a closed session are dropped).
+    INBOX = 64
+
+    @property
+    def closed(self) -> bool:
+        return self.client.socket.closed
+
+    def send(self, msg: Message) -> None:
+        try:
+            self.client.socket.send_multipart(msg.frames(), zmq.NOBLOCK, copy=False)
+        except zmq.Again:  # no connection up (IMMEDIATE): the step's reply will be missed, and counted
+            pass
+
+    def receive(self, session: bytes, deadline: float) -> Message | None:
+        """The next message of ``session`` before ``deadline`` (time.monotonic), or None."""
+        while True:
+            queued = self.inbox.get(session)
+            if queued:
+                return queued.pop(0)
+            left = deadline - time.monotonic()
+            if left <= 0 or not self.client.socket.poll(max(0, int(left * 1000 + 0.999))):
+                self.client.events()  # a refused key is one line, not a string of misses
+                return None
+            frames = self.client.socket.recv_multipart(copy=False)
+            try:
+                msg = decode(frames, MAX_FRAME)
+            except ProtocolError:
+                self.malformed += 1
+                continue
+            queue = self.inbox.setdefault(msg.session, [])
+            queue.append(msg)
+            del queue[: -self.INBOX]
+
+    def controller(self, phi: CipherArray, cols: np.ndarray, timeout: float) -> RemoteController:
+        """A remote controller side for one arm (a session of its own on this connection)."""
+        return RemoteController(self, phi, cols, timeout)
+
+    def close(self) -> None:
+        self.client.close()
+
+
+class RemoteController:
+    """One arm's controller side on a service: the in-process ControllerSide's ``submit`` and ``collect``."""
+
+    def __init__(self, link: ControllerLink, phi: CipherArray, cols: np.ndarray, timeout: float) -> None:
+        from encmc_cli.roles.controller import ControllerSide
+
+        self.link, self.phi, self.timeout = link, phi, timeout
+        self.cols = np.asarray(cols, dtype=int)
+        self.gather = ControllerSide(phi, cols, fast=False).gather
+        self._metadata = elgamal.Multiplier(phi, self.gather)
+        self.w = width(link.public_key)
+        self.session = b""
+        self.opened = False
+        self.step = 0
+        self._expected: tuple[int, float, np.ndarray, np.ndarray] | None = None
+        self.sessions_opened = 0
+
+    def _open(self, joined: CipherArray) -> None:
+        self.session = secrets.token_bytes(16)
+        pk_fields = public_fields(self.link.public_key)
+        meta = {"public_key": pk_fields, "entries": self.phi.size, "xi_entries": joined.size,
+                "phi_gain": self.phi.gain.ravel().tolist(), "phi_bits": self.phi.magnitude_bits.ravel().tolist(),
+                "gather": self.gather.tolist(), "xi_gain": joined.gain.tolist(),
+                "xi_bits": joined.magnitude_bits.tolist()}
+        self.link.send(Message(Kind.OPEN, self.session, 0, meta, self.phi.rows(self.w).data))
+        self.opened, self._xi_meta = True, (joined.gain.tobytes(), joined.magnitude_bits.tobytes())
+        self.sessions_opened += 1
+
+    def submit(self, own: CipherArray, other: CipherArray) -> None:
+        joined = elgamal.concatenate([own, other])
+        if not self.opened or self._xi_meta != (joined.gain.tobytes(), joined.magnitude_bits.tobytes()):
+            self._open(joined)
+        gain, bits = self._metadata.product_metadata(joined)
+        self.step += 1
+        self._expected = (self.step, time.monotonic() + self.timeout, gain, bits)
+        self.link.send(Message(Kind.STEP, self.session, self.step, body=joined.rows(self.w).data))
+
+    def collect(self) -> CipherArray:
+        """The products of the last submit, checked, or :class:`ControllerMiss`."""
+        step, deadline, gain, bits = self._expected
+        while True:
+            msg = self.link.receive(self.session, deadline)
+            if msg is None:
+                raise ControllerMiss(f"no reply from the controller side for step {step} within "
+                                     f"{self.timeout * 1e3:.3g} ms")
+            if msg.kind == Kind.OPENED:
+                continue
+            if msg.kind == Kind.ERROR:
+                code, text = str(msg.meta.get("code", "")), str(msg.meta.get("message", ""))[:200]
+                if code == "unknown-session" or msg.step == 0:
+                    self.opened = False  # the service lost or refused the session: the next step opens a new one
+                if code in ("refused", "busy", "version") and msg.step == 0:
+                    raise EncmcError(f"the controller service at {self.link.address} refused the session: {text}",
+                                     "check the key size and gains, or the service's limits")
+                if msg.step in (0, step):
+                    raise ControllerMiss(f"the controller side refused step {step}: {code}: {text}")
+                continue
+            if msg.kind != Kind.PRODUCTS:
+                continue
+            if msg.step != step:  # a late reply of an earlier step (already counted as missed)
+                continue
+            try:
+                rows = rows_of(msg.body, self.phi.size, self.w)
+            except ProtocolError as exc:
+                raise ControllerMiss(f"the controller side's reply to step {step} is malformed: {exc.what}") from None
+            return CipherArray._raw(self.phi.group, self.phi.group.field.from_rows(rows), self.phi.shape, gain, bits)
+
+    def close(self) -> None:
+        """End the session on the service (best effort: an unanswered CLOSE expires there)."""
+        if self.opened and not self.link.closed:
+            self.link.send(Message(Kind.CLOSE, self.session, self.step + 1))
+            self.opened = False
+
+
+
+@contextlib.contextmanager
+def remote_controllers(address: str, server_key: str | os.PathLike[str] | None, public_key: PublicKey,
+                       timeout: float, identity: str | os.PathLike[str] | None = None,
+                       ) -> Iterator[Callable[[CipherArray, np.ndarray], RemoteController]]:
+    """A loop's controller factory (:data:`encmc_cli.loops.faults.ControllerFactory`) whose controller sides are
+    sessions on the service at ``address``, over one connection that is authenticated before the loop starts;
+    ``server_key`` is the service's .zpub, ``identity`` this client's .zkey (None: a key for this run only)."""
+    if server_key is None:
+        raise TransportError("--controller needs the service's public transport key",
+                             "give --controller-key SERVICE.zpub (written by 'encmc keygen --transport')")
+    link = ControllerLink(address, load_public(server_key), public_key,
+                          load_identity(identity) if identity is not None else None)
+    try:
+        yield lambda phi, cols: link.controller(phi, cols, timeout)
+    finally:
+        link.close()

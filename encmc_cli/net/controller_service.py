@@ -1,0 +1,193 @@
+"""``encmc serve controller``: the controller side (paper fig. 2) as a network service, with no key of any kind.
+
+A plant side opens a session with Enc(Φ), its columns and the public gains and bounds of what it will send;
+each step it sends [own; other] (its own 9 ciphertexts and the other arm's, or the archive's, 2) and gets back
+Enc(Φ_e) ⊗ Enc(ξ_col(e)) for every entry e, computed by :class:`~encmc_cli.roles.controller.ControllerSide`
+exactly as in one process. Sessions are independent (several robots, both arms of a bilateral pair), bound to
+the transport key that opened them, bounded in number and size, and dropped when idle.
+
+What the service checks (PROTOCOL.md, "Validation"): every frame's header, type and sizes; the public key's
+group (a safe prime); Enc(Φ)'s components in 1..p-1 and in the subgroup; every step's components in 1..p-1 (the
+products' arithmetic needs it); a step counter that only grows, so a replayed or reordered step is refused.
+Subgroup membership of a step's ciphertexts is the plant side's check, on the products, before Dec+: a
+non-member sent here can only corrupt the sender's own products, and a Jacobi symbol per component would cost
+about a third of a millisecond per step at 2048 bits.
+"""
+
+from __future__ import annotations
+
+import secrets
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import zmq
+
+from encmc_cli.crypto.elgamal import CipherArray, first_invalid
+from encmc_cli.crypto.public import PublicKey, public_key_from_fields
+from encmc_cli.errors import EncmcError
+from encmc_cli.memory.format import width
+from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode, error, need, numbers, rows_of
+from encmc_cli.net.transport import Server
+from encmc_cli.roles.controller import ControllerSide
+
+#: Largest Enc(Φ) a session may hold (entries), and the largest ξ (entries): per-session memory is bounded by
+#: them (4096 entries of 2 x 512 bytes at 2048 bits: 4 MiB).
+MAX_ENTRIES, MAX_XI = 4096, 256
+#: Largest frame the service reads (larger ones drop their connection unread): Enc(Φ) at the largest key.
+MAX_FRAME = 2 * MAX_ENTRIES * 2 * 2048 + (1 << 20)
+
+
+@dataclass
+class Session:
+    """One plant side's controller: its Enc(Φ), whose transport key opened it, and its step counter."""
+
+    owner: bytes
+    key: PublicKey
+    controller: ControllerSide
+    xi_entries: int
+    xi_gain: np.ndarray
+    xi_bits: np.ndarray
+    w: int
+    last_step: int = 0
+    steps: int = 0
+    refused: int = 0
+    seen: float = 0.0
+
+
+class ControllerService:
+    """The service's state and its handling of one message at a time (the loop is :meth:`serve`)."""
+
+    def __init__(self, server: Server, max_sessions: int = 64, idle_timeout: float = 60.0,
+                 log: Callable[[str], None] = lambda line: print(line, file=sys.stderr, flush=True)) -> None:
+        self.server = server
+        self.max_sessions, self.idle_timeout, self.log = max_sessions, idle_timeout, log
+        self.sessions: dict[bytes, Session] = {}
+        self.malformed = 0
+
+    # --- the loop ---------------------------------------------------------------------------------------------
+
+    def serve(self, should_stop: Callable[[], bool] = lambda: False) -> None:
+        """Answer messages until ``should_stop()`` (checked at least every 0.2 s) or an interrupt."""
+        sock = self.server.socket
+        try:
+            while not should_stop():
+                if sock.poll(200):
+                    while True:
+                        try:
+                            frames = sock.recv_multipart(zmq.NOBLOCK, copy=False)
+                        except zmq.Again:
+                            break
+                        self.handle(frames)
+                self.expire()
+        finally:
+            for sid in list(self.sessions):
+                self._end(sid, "service stopped")
+
+    def handle(self, frames: list) -> None:
+        """One received message: [routing id, header, meta, body] -> at most one reply, never an exception. An
+        ERROR names the session and step of the message it answers, where its header could be read."""
+        route = frames[0].bytes
+        owner = (frames[-1].get("User-Id") or "").encode() if frames else b""
+        msg = None
+        try:
+            msg = decode(frames[1:], MAX_FRAME)
+            reply = self._answer(owner, msg)
+        except ProtocolError as exc:
+            self.malformed += exc.code == "malformed"
+            reply = error(exc.code, exc.what, *((msg.session, msg.step) if msg is not None else ()))
+        except EncmcError as exc:  # a key or ciphertexts refused
+            reply = error("refused", exc.what, *((msg.session, msg.step) if msg is not None else ()))
+        if reply is not None:
+            self.server.socket.send_multipart([route, *reply.frames()], copy=False)
+
+    def expire(self) -> None:
+        """Drop sessions idle for longer than ``idle_timeout``."""
+        now = time.monotonic()
+        for sid in [s for s, session in self.sessions.items() if now - session.seen > self.idle_timeout]:
+            self._end(sid, f"expired after {self.idle_timeout:g} s idle")
+
+    # --- messages ---------------------------------------------------------------------------------------------
+
+    def _answer(self, owner: bytes, msg: Message) -> Message | None:
+        if msg.kind == Kind.OPEN:
+            return self._open(owner, msg)
+        session = self.sessions.get(msg.session)
+        if msg.kind not in (Kind.STEP, Kind.CLOSE):
+            raise ProtocolError("unexpected", f"a controller service does not take {msg.kind.name} messages")
+        if session is None or not secrets.compare_digest(session.owner, owner):
+            # another client's session is as unknown as a session that never was
+            raise ProtocolError("unknown-session", "no such session (expired, closed, or the service restarted)")
+        session.seen = time.monotonic()
+        if msg.kind == Kind.CLOSE:
+            self._end(msg.session, "closed by the client")
+            return Message(Kind.CLOSED, msg.session, msg.step)
+        if msg.step <= session.last_step:
+            session.refused += 1
+            raise ProtocolError("replayed", f"step {msg.step} is not after step {session.last_step} (replayed or "
+                                "reordered)")
+        try:
+            xi = self._ciphertexts(session, msg.body, session.xi_entries, session.xi_gain, session.xi_bits)
+        except ProtocolError:
+            session.refused += 1
+            raise
+        session.last_step, session.steps = msg.step, session.steps + 1
+        products = session.controller.times(xi)
+        return Message(Kind.PRODUCTS, msg.session, msg.step, body=products.rows(session.w).data)
+
+    def _open(self, owner: bytes, msg: Message) -> Message:
+        if msg.session in self.sessions:
+            raise ProtocolError("exists", "a session with this id is open")
+        if len(self.sessions) >= self.max_sessions:
+            raise ProtocolError("busy", f"the service holds its {self.max_sessions} sessions",
+                                "close a session or wait for one to expire")
+        meta = msg.meta
+        key = public_key_from_fields(need(meta, "public_key", dict, "an object"), "the OPEN message")
+        entries = need(meta, "entries", int)
+        xi_entries = need(meta, "xi_entries", int)
+        if not (0 < entries <= MAX_ENTRIES and 0 < xi_entries <= MAX_XI):
+            raise ProtocolError("refused", f"{entries} entries and {xi_entries} ξ entries (at most {MAX_ENTRIES} "
+                                f"and {MAX_XI})")
+        log2_q = key.group.log2_q
+        phi_gain = numbers(meta, "phi_gain", entries, 0.0, 1e300)
+        phi_bits = numbers(meta, "phi_bits", entries, 0.0, log2_q)
+        gather = numbers(meta, "gather", entries, 0, xi_entries - 1, integer=True)
+        xi_gain = numbers(meta, "xi_gain", xi_entries, 0.0, 1e300)
+        xi_bits = numbers(meta, "xi_bits", xi_entries, 0.0, log2_q)
+        if np.any(phi_gain <= 0) or np.any(xi_gain <= 0):
+            raise ProtocolError("malformed", "a gain is not positive")
+        w = width(key)
+        phi = self._ciphertexts(None, msg.body, entries, phi_gain, phi_bits, key)
+        if first_invalid(key.group, phi.c1, phi.c2) is not None:
+            raise ProtocolError("refused", "an entry of Enc(Φ) is not a ciphertext of the key's subgroup")
+        # the products' headroom, checked once here: the step's ξ always has these gains and bounds
+        if float(np.max(phi_bits + xi_bits[gather])) >= log2_q:
+            raise ProtocolError("refused", "the products would not fit the plaintext space", "lower the gains")
+        controller = ControllerSide.gathering(phi, gather)
+        self.sessions[msg.session] = Session(owner, key, controller, xi_entries, xi_gain, xi_bits, w,
+                                             seen=time.monotonic())
+        return Message(Kind.OPENED, msg.session, 0, {"entries": entries})
+
+    @staticmethod
+    def _ciphertexts(session: Session | None, body, count: int, gain: np.ndarray, bits: np.ndarray,
+                     key: PublicKey | None = None) -> CipherArray:
+        """``count`` ciphertexts from the body, every component checked to be in 1..p-1."""
+        key = key or session.key
+        group = key.group
+        rows = rows_of(body, count, session.w if session else width(key))
+        try:
+            array = CipherArray.from_rows(group, rows, gain, bits)
+        except ValueError as exc:
+            raise ProtocolError("malformed", f"the ciphertexts cannot be read ({exc})") from None
+        bad = group.field.first_outside(array.data.reshape(-1, group.field.n))
+        if bad >= 0:
+            raise ProtocolError("malformed", f"ciphertext {bad // 2} has a component outside 1..p-1")
+        return array
+
+    def _end(self, sid: bytes, why: str) -> None:
+        session = self.sessions.pop(sid)
+        owner = session.owner.decode(errors="replace")[:8] or "anonymous"
+        self.log(f"session {sid.hex()[:12]}: client {owner}…, {session.key.group.bits} bits, "
+                 f"{session.controller.cols.size} entries, {session.steps} steps, {session.refused} refused; {why}")

@@ -1,0 +1,158 @@
+"""The services' messages: what is sent, and the checks every frame passes before anything uses it.
+
+Specified in PROTOCOL.md (beside this module); this module is its one implementation. A message is three
+ZeroMQ frames: a fixed 32-byte header (magic, version, type, session id, step counter), a JSON object of named
+fields (possibly empty) and a binary body (possibly empty: ciphertexts as the archive's big-endian rows, or a
+piece of a file). Every decoding failure is a :class:`ProtocolError` with a code from :data:`ERROR_CODES`, so a
+service answers a bad frame with an ERROR message and carries on, and a client reports it in one line.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+
+from encmc_cli.errors import EncmcError
+
+MAGIC = b"EMCP"
+VERSION = 1
+#: magic (4), version (1), type (1), reserved (2, zero), session id (16), step counter (8), big-endian.
+HEADER = struct.Struct(">4sBBH16sQ")
+SESSION_BYTES = 16
+NO_SESSION = bytes(SESSION_BYTES)
+#: Largest JSON part of a message (a key's public fields and a history are a few kB).
+MAX_META = 1 << 20
+
+
+class Kind(IntEnum):
+    """Message types (PROTOCOL.md, "Messages")."""
+
+    OPEN = 1          # plant side -> controller: Enc(Φ) and its columns
+    OPENED = 2
+    STEP = 3          # plant side -> controller: the step's [own; other] ciphertexts
+    PRODUCTS = 4      # controller -> plant side: Enc(Φ_e) ⊗ Enc(ξ_col(e))
+    CLOSE = 5
+    CLOSED = 6
+    LIST = 16         # client -> memory
+    LISTING = 17
+    PUT = 18          # client -> memory: an archive's header, rows to follow
+    ROWS = 19         # client -> memory: a block of rows of a PUT
+    COMMIT = 20       # client -> memory: the PUT is complete
+    STORED = 21
+    ABORT = 22
+    GET = 23          # client -> memory: an archive, as its file
+    CHUNK = 24        # memory -> client: a piece of the file
+    SCALE = 25        # client -> memory: scale an archive, keyless, on the memory
+    SCALED = 26
+    ACK = 27          # memory -> client: a ROWS block was written (flow control)
+    ERROR = 31
+
+
+#: ERROR codes: what went wrong, for the peer to say in one line.
+ERROR_CODES = ("malformed", "version", "unexpected", "unknown-session", "replayed", "refused", "busy", "not-found",
+               "exists", "failed")
+
+
+class ProtocolError(EncmcError):
+    """A frame that is not a valid message (``code`` one of :data:`ERROR_CODES`)."""
+
+    def __init__(self, code: str, what: str, fix: str = "") -> None:
+        self.code = code
+        super().__init__(what, fix)
+
+
+@dataclass
+class Message:
+    kind: Kind
+    session: bytes = NO_SESSION
+    step: int = 0
+    meta: dict[str, Any] = field(default_factory=dict)
+    body: bytes | memoryview = b""
+
+    def frames(self) -> list[bytes | memoryview]:
+        """The message as ZeroMQ frames."""
+        meta = json.dumps(self.meta, separators=(",", ":"), allow_nan=False).encode() if self.meta else b""
+        return [HEADER.pack(MAGIC, VERSION, int(self.kind), 0, self.session, self.step), meta, self.body]
+
+
+def error(code: str, text: str, session: bytes = NO_SESSION, step: int = 0) -> Message:
+    """An ERROR message."""
+    return Message(Kind.ERROR, session, step, {"code": code, "message": text[:500]})
+
+
+def decode(frames: list, max_body: int) -> Message:
+    """A message from its frames, checked: three frames, magic, version, a known type, the reserved bits zero,
+    the JSON part an object of at most MAX_META bytes, the body at most ``max_body`` bytes."""
+    if len(frames) != 3:
+        raise ProtocolError("malformed", f"a message has 3 frames, this one {len(frames)}")
+    head, meta, body = (f.buffer if hasattr(f, "buffer") else f for f in frames)
+    if len(head) != HEADER.size:
+        raise ProtocolError("malformed", f"a header has {HEADER.size} bytes, this one {len(head)}")
+    magic, version, kind, reserved, session, step = HEADER.unpack(head)
+    if magic != MAGIC:
+        raise ProtocolError("malformed", "not an encmc message (bad magic)")
+    if version != VERSION:
+        raise ProtocolError("version", f"protocol version {version}; this encmc speaks version {VERSION}",
+                            "run the same encmc version on both ends")
+    try:
+        kind = Kind(kind)
+    except ValueError:
+        raise ProtocolError("malformed", f"unknown message type {kind}") from None
+    if reserved:
+        raise ProtocolError("malformed", "reserved header bits are set")
+    if len(meta) > MAX_META:
+        raise ProtocolError("malformed", f"the JSON part has {len(meta)} bytes (at most {MAX_META})")
+    if len(body) > max_body:
+        raise ProtocolError("malformed", f"the body has {len(body)} bytes (at most {max_body} here)")
+    fields: Any = {}
+    if len(meta):
+        try:
+            fields = json.loads(bytes(meta).decode("utf-8"), parse_constant=_no_constant)
+        except (ValueError, UnicodeDecodeError, RecursionError):
+            raise ProtocolError("malformed", "the JSON part is not valid JSON") from None
+        if not isinstance(fields, dict):
+            raise ProtocolError("malformed", "the JSON part is not an object")
+    return Message(kind, session, step, fields, body)
+
+
+def _no_constant(name: str) -> None:
+    raise ValueError(name)  # NaN and Infinity are not JSON
+
+
+def need(meta: dict[str, Any], name: str, kind: type | tuple[type, ...], what: str = "") -> Any:
+    """Field ``name`` of a message's JSON part, of type ``kind`` (a bool is never an int here)."""
+    value = meta.get(name)
+    ok = isinstance(value, kind) and not (isinstance(value, bool) and bool not in (kind if isinstance(kind, tuple)
+                                                                                     else (kind,)))
+    if isinstance(value, float) and not math.isfinite(value):
+        ok = False
+    if not ok:
+        raise ProtocolError("malformed", f"field '{name}' is missing or not {what or getattr(kind, '__name__', kind)}")
+    return value
+
+
+def numbers(meta: dict[str, Any], name: str, count: int, low: float = -math.inf, high: float = math.inf,
+            integer: bool = False) -> np.ndarray:
+    """Field ``name``: a list of ``count`` finite numbers in [low, high] (integers with ``integer``)."""
+    value = need(meta, name, list, f"a list of {count} numbers")
+    ok = len(value) == count and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+    if ok and integer:
+        ok = all(isinstance(v, int) for v in value)
+    array = np.asarray(value, dtype=np.int64 if integer else float) if ok else None
+    if not ok or not np.all(np.isfinite(array)) or (count and (array.min() < low or array.max() > high)):
+        raise ProtocolError("malformed", f"field '{name}' is not a list of {count} numbers in [{low:g}, {high:g}]")
+    return array
+
+
+def rows_of(body: bytes | memoryview, count: int, w: int) -> np.ndarray:
+    """The body as exactly ``count`` ciphertext rows of ``w``-byte big-endian components: (count, 2, w) uint8."""
+    if len(body) != count * 2 * w:
+        raise ProtocolError("malformed", f"the body has {len(body)} bytes; {count} ciphertexts of {w}-byte "
+                            f"components take {count * 2 * w}")
+    return np.frombuffer(body, dtype=np.uint8).reshape(count, 2, w)

@@ -1,0 +1,101 @@
+"""Helpers of the network tests: real services in subprocesses, on 127.0.0.1 and free ports only."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from encmc_cli.net.transport import Client, generate_transport_keys, load_identity, load_public
+
+LOOPBACK = "127.0.0.1"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind((LOOPBACK, 0))
+        return s.getsockname()[1]
+
+
+class Service:
+    """``encmc serve KIND`` in a subprocess; its stderr goes to a file the tests read."""
+
+    def __init__(self, kind: str, folder: Path, identity: Path, *args: str, port: int | None = None) -> None:
+        self.kind, self.folder, self.identity, self.args = kind, folder, identity, args
+        self.port = port or free_port()
+        self.address = f"tcp://{LOOPBACK}:{self.port}"
+        self.log = folder / f"{kind}-{self.port}.log"
+        self.proc: subprocess.Popen | None = None
+        self.start()
+
+    def start(self) -> None:
+        exe = Path(sys.executable).with_name("encmc")
+        command = [str(exe)] if exe.exists() else [sys.executable, "-m", "encmc_cli"]
+        self.proc = subprocess.Popen([*command, "serve", self.kind, "--listen", self.address, "--identity",
+                                      str(self.identity), *self.args], stderr=open(self.log, "a"),
+                                     stdout=subprocess.DEVNULL, cwd=self.folder)
+        deadline = time.monotonic() + 30
+        while "listening on" not in self.text():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"the {self.kind} service did not start: {self.text()}")
+            time.sleep(0.05)
+
+    def text(self) -> str:
+        return self.log.read_text() if self.log.exists() else ""
+
+    def stop(self, sig: int = signal.SIGTERM) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        return self.proc.wait(timeout=30)
+
+    def restart(self) -> None:
+        self.stop()
+        self.start()
+
+
+def zpub(prefix: Path) -> Path:
+    return prefix.with_name(prefix.name + ".zpub")
+
+
+def zkey(prefix: Path) -> Path:
+    return prefix.with_name(prefix.name + ".zkey")
+
+
+def raw_client(address: str, server: Path, identity: Path | None):
+    """A bare DEALER socket with CURVE (for the protocol's own tests: frames the real client never sends)."""
+    return Client(address, load_public(zpub(server)), load_identity(zkey(identity)) if identity else None,
+                  1 << 26)
+
+
+@pytest.fixture(scope="session")
+def tkeys(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Transport key pairs: the controller service, the memory service, a robot, a stranger."""
+    folder = tmp_path_factory.mktemp("transport")
+    out = {}
+    for name in ("controller", "memory", "robot", "stranger"):
+        generate_transport_keys(folder / name)
+        out[name] = folder / name
+    return out
+
+
+@pytest.fixture
+def services(tmp_path: Path):
+    """Start services with ``services(kind, identity_prefix, *args)``; all are stopped at the end."""
+    started: list[Service] = []
+
+    def start(kind: str, identity: Path, *args: str, port: int | None = None) -> Service:
+        service = Service(kind, tmp_path, zkey(identity), *args, port=port)
+        started.append(service)
+        return service
+
+    yield start
+    for service in started:
+        if service.proc.poll() is None:
+            service.proc.kill()
+            service.proc.wait()
+

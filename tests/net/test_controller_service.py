@@ -1,0 +1,313 @@
+"""The controller side as a network service: real `encmc serve controller` processes on 127.0.0.1, real CURVE.
+
+End to end through the command line (a remote controller side computes what the in-process one does, so the
+decoded loop is the same to the last bit), authentication refused with one line, a protocol that refuses
+replayed, reordered, cross-session and malformed messages and survives them, and the plant side's safe command
+when the service goes away.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_encmc
+from netkit import LOOPBACK, free_port, raw_client, services, tkeys, zkey, zpub  # noqa: F401 (fixtures)
+
+from encmc_cli.crypto import keyfiles
+from encmc_cli.crypto.public import public_fields
+from encmc_cli.memory.format import width
+from encmc_cli.net.protocol import HEADER, MAGIC, VERSION, Kind, Message, decode
+from encmc_cli.roles.plant import LoopOptions, PlantSide
+from encmc_cli.sim.design import controller_matrix
+from encmc_cli.sim.scenarios import get_scenario
+
+
+@pytest.fixture
+def key128(tmp_path: Path, sk128) -> Path:  # noqa: ANN001
+    keyfiles.save_key_pair(sk128, tmp_path / "k")
+    return tmp_path / "k"
+
+
+def _remote(service, keys: dict, who: str = "robot") -> list[str]:  # noqa: ANN001
+    return ["--controller", service.address, "--controller-key", str(zpub(keys["controller"])),
+            "--identity", str(zkey(keys[who]))]
+
+
+def _json(proc) -> dict:  # noqa: ANN001
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
+def test_record_and_replay_through_the_service_equal_the_in_process_loop(tmp_path, key128, tkeys, services):
+    service = services("controller", tkeys["controller"], "--allow", str(zpub(tkeys["robot"])))
+    common = ["--key", str(key128), "--scenario", "contact", "--duration", "1", "--seed", "7", "--json"]
+    remote = _json(run_encmc("record", *common, "--out", str(tmp_path / "r.h5"), *_remote(service, tkeys)))
+    local = _json(run_encmc("record", *common, "--out", str(tmp_path / "l.h5")))
+    # Dec+ is exact: the same seed gives the same decoded loop whoever computed the products
+    for name in ("max_position_error", "rms_position_error", "rms_force_sum", "max_deviation_from_plaintext"):
+        assert remote[name] == local[name], name
+    assert remote["controller_misses"] == 0 and remote["steps"] == 50
+    replayed = _json(run_encmc("replay", str(tmp_path / "r.h5"), "--key", str(key128), "--json",
+                               *_remote(service, tkeys)))
+    replayed_here = _json(run_encmc("replay", str(tmp_path / "r.h5"), "--key", str(key128), "--json"))
+    assert replayed["rms_reproduction_error"] == replayed_here["rms_reproduction_error"]
+    assert replayed["controller_misses"] == 0
+    assert service.stop() == 0
+    log = service.text()
+    assert log.count("closed by the client") == 3  # the two arms' sessions, then the replay's
+    assert "stopped" in log and "Traceback" not in log
+
+
+def test_a_client_whose_key_is_not_allowed_is_refused_with_one_line(tmp_path, key128, tkeys, services):
+    service = services("controller", tkeys["controller"], "--allow", str(zpub(tkeys["robot"])))
+    proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--out", str(tmp_path / "x.h5"),
+                     *_remote(service, tkeys, who="stranger"))
+    assert_one_line_error(proc, "refused this client's transport key")
+    assert not (tmp_path / "x.h5").exists()
+    # no identity at all: a key for this run only, which the allow list does not hold either
+    proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--out", str(tmp_path / "x.h5"),
+                     "--controller", service.address, "--controller-key", str(zpub(tkeys["controller"])))
+    assert_one_line_error(proc, "refused")
+
+
+def test_a_wrong_service_key_or_no_service_is_one_line(tmp_path, key128, tkeys, services):
+    service = services("controller", tkeys["controller"])
+    wrong = ["--controller", service.address, "--controller-key", str(zpub(tkeys["memory"]))]
+    proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--out", str(tmp_path / "x.h5"), *wrong)
+    assert_one_line_error(proc, "no authenticated connection", "--controller-key")
+    nobody = ["--controller", f"tcp://{LOOPBACK}:{free_port()}", "--controller-key", str(zpub(tkeys["controller"]))]
+    proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--out", str(tmp_path / "x.h5"), *nobody)
+    assert_one_line_error(proc, "no authenticated connection")
+    proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--controller", service.address)
+    assert_one_line_error(proc, "--controller-key")
+    proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--controller", "udp://x:1",
+                     "--controller-key", str(zpub(tkeys["controller"])))
+    assert_one_line_error(proc, "tcp://HOST:PORT")
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_the_service_refuses_to_listen_beyond_loopback_without_an_allow_list(tkeys, tmp_path):
+    # refused before any socket is bound: nothing listens on another address, ever
+    proc = run_encmc("serve", "controller", "--listen", f"tcp://0.0.0.0:{free_port()}", "--identity",
+                     str(zkey(tkeys["controller"])), timeout=60)
+    assert_one_line_error(proc, "without --allow")
+    proc = run_encmc("serve", "controller", "--identity", str(zpub(tkeys["controller"])), timeout=60)
+    assert_one_line_error(proc, "public transport key")
+    os.chmod(zkey(tkeys["stranger"]), 0o644)
+    try:
+        proc = run_encmc("serve", "controller", "--identity", str(zkey(tkeys["stranger"])), timeout=60)
+        assert_one_line_error(proc)
+    finally:
+        os.chmod(zkey(tkeys["stranger"]), 0o600)
+
+
+def test_the_service_has_no_key_option_of_the_scheme():
+    text = run_encmc("serve", "controller", "--help").stdout
+    assert "--identity" in text and "--key " not in text and "--passphrase" not in text
+
+
+# --- the protocol, spoken by hand -------------------------------------------------------------------------------
+
+class Raw:
+    """A CURVE client that sends whatever frames a test wants and reads the replies."""
+
+    def __init__(self, service, tkeys: dict, who: str = "robot") -> None:  # noqa: ANN001
+        self.client = raw_client(service.address, tkeys["controller"], tkeys[who])
+        self.client.wait_connected(10, "--controller-key")
+
+    def send(self, frames: list[bytes]) -> None:
+        self.client.socket.send_multipart(frames)
+
+    def ask(self, msg: Message | list[bytes], timeout: float = 5.0) -> Message:
+        self.send(msg.frames() if isinstance(msg, Message) else msg)
+        assert self.client.socket.poll(int(timeout * 1000)), "no reply"
+        return decode(self.client.socket.recv_multipart(), 1 << 26)
+
+    def close(self) -> None:
+        self.client.close()
+
+
+def _open_message(sk, session: bytes, sparse: bool = False) -> tuple[Message, PlantSide, np.ndarray]:  # noqa: ANN001
+    scenario = get_scenario("free")
+    plant = PlantSide(sk, scenario.gains.xi, scenario.bounds.own(scenario.controller), LoopOptions(sparse=sparse))
+    phi = controller_matrix(scenario.controller)
+    enc, cols = plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi))
+    from encmc_cli.roles.controller import ControllerSide
+
+    gather = ControllerSide(enc, cols).gather
+    own = plant.send(np.zeros(9))
+    xi = own.take(list(range(9)) + [5, 7])
+    meta = {"public_key": public_fields(sk.public), "entries": enc.size, "xi_entries": 11,
+            "phi_gain": enc.gain.ravel().tolist(), "phi_bits": enc.magnitude_bits.ravel().tolist(),
+            "gather": gather.tolist(), "xi_gain": xi.gain.tolist(), "xi_bits": xi.magnitude_bits.tolist()}
+    return Message(Kind.OPEN, session, 0, meta, enc.rows(width(sk.public)).tobytes()), plant, xi.rows(
+        width(sk.public)).tobytes()
+
+
+def test_replayed_reordered_and_cross_session_steps_are_refused(sk128, tkeys, services):
+    service = services("controller", tkeys["controller"])
+    robot, stranger = Raw(service, tkeys), Raw(service, tkeys, "stranger")
+    sid = secrets.token_bytes(16)
+    opening, _, xi = _open_message(sk128, sid)
+    assert robot.ask(opening).kind == Kind.OPENED
+    assert robot.ask(opening).meta["code"] == "exists"
+    first = robot.ask(Message(Kind.STEP, sid, 5, body=xi))
+    assert first.kind == Kind.PRODUCTS and first.step == 5 and first.session == sid
+    assert len(first.body) == 88 * 2 * width(sk128.public)
+    for step in (5, 4, 0):  # replayed, reordered
+        reply = robot.ask(Message(Kind.STEP, sid, step, body=xi))
+        assert reply.kind == Kind.ERROR and reply.meta["code"] == "replayed"
+    assert robot.ask(Message(Kind.STEP, sid, 9, body=xi)).kind == Kind.PRODUCTS  # a lost step is no error
+    # another transport key cannot use (or even see) the session
+    assert stranger.ask(Message(Kind.STEP, sid, 10, body=xi)).meta["code"] == "unknown-session"
+    assert stranger.ask(Message(Kind.CLOSE, sid, 10)).meta["code"] == "unknown-session"
+    assert robot.ask(Message(Kind.STEP, sid, 10, body=xi)).kind == Kind.PRODUCTS
+    assert robot.ask(Message(Kind.CLOSE, sid, 11)).kind == Kind.CLOSED
+    assert robot.ask(Message(Kind.STEP, sid, 12, body=xi)).meta["code"] == "unknown-session"
+    robot.close(), stranger.close()
+
+
+def _mutations(opening: Message, sid: bytes, xi: bytes, p: int, w: int) -> list[tuple[str, list[bytes]]]:
+    head = HEADER.pack(MAGIC, VERSION, Kind.STEP, 0, sid, 99)
+    wide = (p + 1).to_bytes(w, "big")
+    bad_meta = dict(opening.meta)
+    out = [
+        ("two frames", [head, b""]),
+        ("short header", [head[:-1], b"", xi]),
+        ("bad magic", [b"XXXX" + head[4:], b"", xi]),
+        ("version", [head[:4] + bytes([VERSION + 1]) + head[5:], b"", xi]),
+        ("unknown type", [head[:5] + bytes([99]) + head[6:], b"", xi]),
+        ("reserved bits", [head[:6] + b"\x00\x01" + head[8:], b"", xi]),
+        ("short body", [head, b"", xi[:-1]]),
+        ("long body", [head, b"", xi + b"\x00"]),
+        ("component = p", [head, b"", p.to_bytes(w, "big") + xi[w:]]),
+        ("component > p", [head, b"", wide + xi[w:]]),
+        ("component 0", [head, b"", bytes(w) + xi[w:]]),
+        ("not JSON", [head, b"{", xi]),
+        ("JSON list", [head, b"[]", xi]),
+        ("NaN", [head[:5] + bytes([Kind.OPEN]) + head[6:], b'{"entries": NaN}', b""]),
+        ("a reply type", [head[:5] + bytes([Kind.PRODUCTS]) + head[6:], b"", xi]),
+    ]
+    for name, value in (("entries", 10**9), ("entries", True), ("gather", [11] * 88), ("phi_bits", [1e9] * 88),
+                        ("public_key", {"p": "0x17"}), ("xi_gain", [0.0] * 11), ("phi_gain", ["1"] * 88)):
+        changed = {**bad_meta, name: value}
+        out.append((f"OPEN {name}", Message(Kind.OPEN, secrets.token_bytes(16), 0, changed, opening.body).frames()))
+    out.append(("OPEN body short", Message(Kind.OPEN, secrets.token_bytes(16), 0, opening.meta,
+                                           opening.body[:-1]).frames()))
+    return out
+
+
+def test_malformed_frames_get_an_error_and_the_service_carries_on(sk128, tkeys, services):
+    service = services("controller", tkeys["controller"])
+    robot = Raw(service, tkeys)
+    sid = secrets.token_bytes(16)
+    opening, _, xi = _open_message(sk128, sid)
+    assert robot.ask(opening).kind == Kind.OPENED
+    w = width(sk128.public)
+    for name, frames in _mutations(opening, sid, xi, int(sk128.public.group.p), w):
+        reply = robot.ask(frames)
+        assert reply.kind == Kind.ERROR, name
+        assert reply.meta["code"] in ("malformed", "version", "unexpected", "refused"), (name, reply.meta)
+    # random frames, by the thousand: every one answered with an ERROR, the session still works
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        frames = [rng.bytes(int(rng.integers(0, 64))) for _ in range(int(rng.integers(1, 5)))]
+        if rng.random() < 0.5 and len(frames) == 3:
+            frames[0] = HEADER.pack(MAGIC, VERSION, int(rng.integers(0, 32)), 0, sid, int(rng.integers(0, 2**63)))
+        assert robot.ask(frames).kind == Kind.ERROR
+    assert robot.ask(Message(Kind.STEP, sid, 2**62, body=xi)).kind == Kind.PRODUCTS
+    robot.close()
+    assert service.proc.poll() is None and "Traceback" not in service.text()
+
+
+def test_a_non_member_enc_phi_is_refused(sk128, tkeys, services):
+    service = services("controller", tkeys["controller"])
+    robot = Raw(service, tkeys)
+    opening, _, _ = _open_message(sk128, secrets.token_bytes(16))
+    p, w = int(sk128.public.group.p), width(sk128.public)
+    c1 = int.from_bytes(opening.body[:w], "big")
+    body = (p - c1).to_bytes(w, "big") + opening.body[w:]  # -c1: Legendre symbol -1 (p = 3 mod 4)
+    reply = robot.ask(Message(Kind.OPEN, opening.session, 0, opening.meta, body))
+    assert reply.kind == Kind.ERROR and reply.meta["code"] == "refused" and "subgroup" in reply.meta["message"]
+    robot.close()
+
+
+def test_sessions_are_bounded_and_expire(sk128, tkeys, services):
+    service = services("controller", tkeys["controller"], "--max-sessions", "2", "--idle-timeout", "0.5")
+    robot = Raw(service, tkeys)
+    ids = [secrets.token_bytes(16) for _ in range(3)]
+    openings = [_open_message(sk128, sid) for sid in ids]
+    assert robot.ask(openings[0][0]).kind == Kind.OPENED
+    assert robot.ask(openings[1][0]).kind == Kind.OPENED
+    assert robot.ask(openings[2][0]).meta["code"] == "busy"
+    time.sleep(1.5)
+    assert robot.ask(Message(Kind.STEP, ids[0], 1, body=openings[0][2])).meta["code"] == "unknown-session"
+    assert robot.ask(openings[2][0]).kind == Kind.OPENED  # room again
+    assert service.text().count("expired") == 2
+    robot.close()
+
+
+def test_a_client_that_vanishes_mid_session_costs_the_service_nothing(sk128, tkeys, services, tmp_path, key128):
+    service = services("controller", tkeys["controller"], "--idle-timeout", "0.5")
+    robot = Raw(service, tkeys)
+    sid = secrets.token_bytes(16)
+    opening, _, xi = _open_message(sk128, sid)
+    assert robot.ask(opening).kind == Kind.OPENED
+    for step in range(1, 50):  # a slow client: asks, never reads the replies
+        robot.send(Message(Kind.STEP, sid, step, body=xi).frames())
+    robot.close()
+    time.sleep(1.5)
+    assert "expired" in service.text()
+    proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--out", str(tmp_path / "ok.h5"),
+                     *_remote(service, tkeys))
+    assert proc.returncode == 0, proc.stderr
+
+
+# --- faults ---------------------------------------------------------------------------------------------------
+
+def test_a_service_that_dies_stops_the_run_after_the_misses_and_stores_nothing(tmp_path, key128, tkeys, services):
+    service = services("controller", tkeys["controller"])
+    out = tmp_path / "gone.h5"
+    import subprocess
+    import sys
+
+    exe = Path(sys.executable).with_name("encmc")
+    proc = subprocess.Popen([str(exe), "record", "--key", str(key128), "--duration", "20", "--realtime",
+                             "--out", str(out), "--max-misses", "5", *_remote(service, tkeys)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3)
+    service.stop(signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=60)
+    done = type("P", (), {"returncode": proc.returncode, "stdout": stdout, "stderr": stderr})
+    assert_one_line_error(done, "missed 5 consecutive periods", "zero current")
+    assert not out.exists() and not list(tmp_path.glob("*.h5*"))
+
+
+def test_the_run_survives_a_restart_of_the_service(tmp_path, key128, tkeys, services):
+    port = free_port()
+    service = services("controller", tkeys["controller"], port=port)
+    out = tmp_path / "survived.h5"
+    import subprocess
+    import sys
+
+    exe = Path(sys.executable).with_name("encmc")
+    proc = subprocess.Popen([str(exe), "record", "--key", str(key128), "--duration", "6", "--realtime",
+                             "--out", str(out), "--max-misses", "1000", "--json", *_remote(service, tkeys)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(2)
+    service.restart()  # SIGTERM, then the same identity on the same port
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr
+    summary = json.loads(stdout)
+    assert 0 < summary["controller_misses"] < 2 * summary["steps"] - 200  # both arms, and ~100 steps before
+    assert summary["steps"] == 300
+    assert run_encmc("inspect", str(out)).returncode == 0
+    assert service.text().count("listening on") == 2
+    assert service.text().count("closed by the client") == 2  # the sessions opened again after the restart
