@@ -46,6 +46,7 @@ from encmc_cli.memory.export import check_table_path, write_table
 from encmc_cli.memory.provenance import Signer, load_signer, load_trusted
 from encmc_cli.memory.reader import Archive, inspect_archive
 from encmc_cli.memory.reader import open_archive as _open_archive
+from encmc_cli.memory.writer import write_archive
 from encmc_cli.results import Recording, Replay, Result, Scaling
 from encmc_cli.roles.plant import LoopOptions, decrypt_signals
 from encmc_cli.sim.scenarios import SCENARIOS, Scenario, get_scenario
@@ -250,6 +251,40 @@ def _loop_options(sparse: bool, separate_plants: bool, realtime: bool, Ts: float
     return realtime_options(options, Ts) if realtime else options
 
 
+def _is_memory(path: Any) -> bool:
+    return isinstance(path, (str, os.PathLike)) and str(path).startswith("encmc://")
+
+
+def _memory(stack: contextlib.ExitStack, address: PathLike, memory_key: PathLike | None,
+            identity: PathLike | None, need_name: bool = True) -> tuple[Any, Any]:
+    """(the parsed ``encmc://HOST:PORT/NAME``, an authenticated client of that memory, closed with ``stack``)."""
+    from encmc_cli.net.memory_client import MemoryAddress, MemoryClient
+
+    parsed = MemoryAddress.parse(address, need_name)
+    return parsed, stack.enter_context(MemoryClient(parsed, memory_key, identity))
+
+
+@contextlib.contextmanager
+def _local(archive: PathLike, memory_key: PathLike | None, identity: PathLike | None):  # noqa: ANN202
+    """``archive`` as a local file: itself, or a memory's archive fetched into a private temporary folder."""
+    if not _is_memory(archive):
+        if memory_key is not None:
+            raise ParameterError("--memory-key without a memory address", "give encmc://HOST:PORT/NAME")
+        yield Path(archive)
+        return
+    from encmc_cli.net.memory_client import MemoryAddress, fetched
+
+    with fetched(MemoryAddress.parse(archive), memory_key, identity) as path:
+        yield path
+
+
+def list_archives(memory: str, memory_key: PathLike | None, identity: PathLike | None = None) -> list[dict[str, Any]]:
+    """What a memory service holds: name, steps, Ts, size and complete for each archive (``encmc list``)."""
+    with contextlib.ExitStack() as stack:
+        _, client = _memory(stack, memory, memory_key, identity, need_name=False)
+        return client.list()
+
+
 def _controllers(stack: contextlib.ExitStack, controller: str | None, controller_key: PathLike | None,
                  identity: PathLike | None, sk: SecretKey, realtime: bool, Ts: float) -> Any:
     """The loop's controller factory: None (in this process) or sessions on the service at ``controller``,
@@ -313,7 +348,7 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
            sign_key: Signer | PathLike | None = None, plot: PathLike | None = None, pdf: bool = False,
            passphrase: Passphrase = None, on_step: Callable[[int, int], None] | None = None,
            controller: str | None = None, controller_key: PathLike | None = None, identity: PathLike | None = None,
-           max_misses: int | None = None) -> Recording:
+           max_misses: int | None = None, memory_key: PathLike | None = None) -> Recording:
     """Record a simulated bilateral session through the encrypted saving loop into an archive.
 
     The plant sides hold ``key`` (a SecretKey or its file), the controller sides only Enc(Φ) and ciphertexts;
@@ -343,6 +378,9 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     max_misses : int, optional
         Consecutive periods without a valid reply of a remote controller side (zero current in each) after
         which the recording stops and nothing is stored (default ``net.max_misses``).
+    memory_key
+        With ``out="encmc://HOST:PORT/NAME"``: the memory service's public transport key; the rows stream to the
+        memory as the loop runs, and it publishes the archive under NAME only when complete.
 
     Returns
     -------
@@ -364,14 +402,23 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     sk = _secret(key, passphrase)
     options = _loop_options(sparse, separate_plants, realtime, chosen.Ts, max_misses)
     signer = _signer(sign_key)
-    target = Path(out) if out is not None else default_archive_path(chosen.name)
-    check_writable(target, force, protect_keys=True)
-    figure_path = _figure_target(plot, f"{target.stem}-saving", force, pdf)
     with contextlib.ExitStack() as stack:
+        if _is_memory(out):
+            if plot is not None:
+                raise ParameterError("--plot with a memory address is not supported",
+                                     "record to a file for the figure, or plot the replay")
+            address, client = _memory(stack, out, memory_key, identity)
+            from encmc_cli.net.memory_client import remote_writer
+
+            target, writer, figure_path = Path(address.name), remote_writer(client, address.name), None
+        else:
+            target = Path(out) if out is not None else default_archive_path(chosen.name)
+            check_writable(target, force, protect_keys=True)
+            writer, figure_path = write_archive, _figure_target(plot, f"{target.stem}-saving", force, pdf)
         controllers = _controllers(stack, controller, controller_key, identity, sk, realtime, chosen.Ts)
         result = record_session(chosen, sk, target, force=force, on_step=_progress(on_step, chosen.steps),
                                 options=options, clock=RealtimeClock(chosen.Ts) if realtime else None, sign=signer,
-                                controllers=controllers)
+                                controllers=controllers, writer=writer)
     result.metrics["seed"] = chosen.trajectory.seed  # shown to the user, never stored in the archive
     _write_figures(result, figure_path, pdf, force)
     return result
@@ -380,7 +427,8 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
 def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: PathLike | None = None,
           in_place: bool = False, gain: float = edits.DEFAULT_GAIN_ALPHA, alpha_bound: float | None = None,
           force: bool = False, sign_key: Signer | PathLike | None = None, trust: list[PathLike] = (),
-          on_block: Callable[[int, int], None] | None = None) -> Scaling:
+          on_block: Callable[[int, int], None] | None = None, memory_key: PathLike | None = None,
+          identity: PathLike | None = None) -> Scaling:
     """Scale an archive's motion without any key: Enc(θ_l) ⊗ Enc(α_x), Enc(τ̂e_l) ⊗ Enc(α_y) (paper sec. 3.1).
 
     Only the public key inside the archive is used; Enc(α) is stored in the edit history, never α. Refused:
@@ -393,6 +441,9 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
         Factors for θ_l and τ̂e_l (one number scales both).
     out, in_place
         Exactly one: the scaled archive's path, or replace ``archive`` atomically.
+    memory_key, identity
+        With ``archive="encmc://HOST:PORT/NAME"`` (and ``out`` on the same memory): the memory scales it itself,
+        keyless; these are its public transport key and this client's.
 
     Returns
     -------
@@ -409,9 +460,12 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
     """
     factors = edits.parse_alpha(alpha if isinstance(alpha, str) else
                                 ",".join(str(a) for a in (alpha if isinstance(alpha, (tuple, list)) else [alpha])))
-    source = Path(archive)
     if in_place == (out is not None):
         raise EncmcError("give exactly one of --out FILE and --in-place", "e.g. --out scaled.h5")
+    if _is_memory(archive) or _is_memory(out):
+        return _scale_on_memory(archive, factors, out, in_place, gain, alpha_bound, force, sign_key, trust,
+                                memory_key, identity)
+    source = Path(archive)
     target = source if in_place else Path(out)
     signer = _signer(sign_key)
     if signer is not None and not trust:
@@ -446,12 +500,39 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
     return Scaling(metrics, target, None, f"scaled {source.name} by α = {factors}")
 
 
+def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathLike | None, in_place: bool,
+                     gain: float, alpha_bound: float | None, force: bool, sign_key: Any, trust: Any,
+                     memory_key: PathLike | None, identity: PathLike | None) -> Scaling:
+    """``scale`` run by the memory service that holds ``archive`` (the result stays there too)."""
+    from encmc_cli.net.memory_client import MemoryAddress
+
+    if not _is_memory(archive) or (out is not None and not _is_memory(out)):
+        raise EncmcError("scale reads and writes on one side: both files, or both on one memory",
+                         "give --out encmc://HOST:PORT/NAME on the source's memory (or fetch with 'encmc export')")
+    source = MemoryAddress.parse(archive)
+    target = MemoryAddress.parse(out) if out is not None else source
+    if (target.host, target.port) != (source.host, source.port):
+        raise EncmcError("--out names another memory than the source's", "scale on the memory that holds it")
+    if sign_key is not None or trust:
+        raise EncmcError("--sign-key and --trust are not supported on a memory service yet",
+                         "scale a local file for a signed edit")
+    if target.name == source.name and not in_place:
+        raise EncmcError("--out names the source archive", "use --in-place to replace it")
+    with contextlib.ExitStack() as stack:
+        _, client = _memory(stack, archive, memory_key, identity)
+        metrics = client.scale(source.name, f"{factors[0]!r},{factors[1]!r}", None if in_place else target.name,
+                               in_place, force, gain, alpha_bound)
+    metrics["path"] = str(target)
+    metrics["source"] = str(source)
+    return Scaling(metrics, Path(target.name), None, f"scaled {source.name} by α = {factors} on {source.host}")
+
+
 def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrides: dict[str, Any] | None = None,
            out: PathLike | None = None, force: bool = False, realtime: bool = False, sparse: bool = False,
            plot: PathLike | None = None, pdf: bool = False, passphrase: Passphrase = None,
            trust: list[PathLike] = (), on_step: Callable[[int, int], None] | None = None,
            controller: str | None = None, controller_key: PathLike | None = None, identity: PathLike | None = None,
-           max_misses: int | None = None) -> Replay:
+           max_misses: int | None = None, memory_key: PathLike | None = None) -> Replay:
     """Replay an archive through the follower's encrypted loop and measure how well it reproduces the motion.
 
     The follower's controller side gets the archive's ciphertexts in place of the leader's live signals; the
@@ -470,6 +551,9 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
         Called as ``on_step(steps done, steps in all)`` after each step.
     controller, controller_key, identity, max_misses
         The follower's controller side on a service, as in :func:`record`.
+    memory_key
+        With ``archive="encmc://HOST:PORT/NAME"``: the memory's public transport key. The archive is fetched
+        into a private temporary folder and checked there as a file would be.
 
     Returns
     -------
@@ -485,11 +569,22 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
     >>> rep.metrics["rms_reproduction_error"] < 0.01, rep.trace["theta_f"].shape
     (True, (50,))
     """
-    source = Path(archive)
     sk = _secret(key, passphrase)
     if out is not None:
         check_table_path(Path(out), "write the result to", "name it .csv or .npz")
-        check_writable(Path(out), force, protect_keys=True, inputs=(Path(archive),))
+        check_writable(Path(out), force, protect_keys=True, inputs=() if _is_memory(archive) else (Path(archive),))
+    with _local(archive, memory_key, identity) as source:
+        result = _replay(source, sk, scenario, overrides, out, force, realtime, sparse, plot, pdf, trust, on_step,
+                         controller, controller_key, identity, max_misses)
+    if _is_memory(archive):
+        result.metrics["archive"] = str(archive)
+    return result
+
+
+def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[str, Any] | None,
+            out: PathLike | None, force: bool, realtime: bool, sparse: bool, plot: PathLike | None, pdf: bool,
+            trust: list[PathLike], on_step: Callable[[int, int], None] | None, controller: str | None,
+            controller_key: PathLike | None, identity: PathLike | None, max_misses: int | None) -> Replay:
     figure_path = _figure_target(plot, f"{source.stem}-loading", force, pdf)
     if "duration" in (overrides or {}):
         raise ParameterError("replay runs for the archive's whole length; 'duration' cannot be set",
@@ -513,7 +608,8 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
 
 
 def export(archive: PathLike, key: KeyLike, out: PathLike, force: bool = False,
-           passphrase: Passphrase = None, trust: list[PathLike] = ()) -> dict[str, Any]:
+           passphrase: Passphrase = None, trust: list[PathLike] = (), memory_key: PathLike | None = None,
+           identity: PathLike | None = None) -> dict[str, Any]:
     """Decrypt an archive with the secret key to .csv or .npz (t, theta, tau_ext in SI units); the plant side's
     privilege. The archive is verified (content, and with ``trust`` its signatures) before a row is decrypted.
     Returns what was written (path, steps, columns, units).
@@ -528,17 +624,17 @@ def export(archive: PathLike, key: KeyLike, out: PathLike, force: bool = False,
     """
     out = Path(out)
     check_table_path(out, "export to", "name the output .csv or .npz")
-    check_writable(out, force, protect_keys=True, inputs=(Path(archive),))
+    check_writable(out, force, protect_keys=True, inputs=() if _is_memory(archive) else (Path(archive),))
     sk = _secret(key, passphrase)
-    with _open_trusted(archive, trust) as opened:
+    with _local(archive, memory_key, identity) as local, _open_trusted(local, trust) as opened:
         data = decrypt_signals(opened, sk)
         units = {"t": "s", **{name: spec.unit for name, spec in opened.signals.items()}}
         write_table(out, data, units, force)
         return {"path": str(out), "steps": opened.steps, "columns": list(data), "units": units}
 
 
-def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] = ()) -> tuple[dict[str, Any],
-                                                                                           EncmcError | None]:
+def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] = (), memory_key: PathLike | None = None,
+            identity: PathLike | None = None) -> tuple[dict[str, Any], EncmcError | None]:
     """Every check of an archive, keyless, without raising: (the report ``encmc inspect --json`` prints, the
     first failure or None). ``verify`` checks the edit history's chain and signatures against ``trust``.
 
@@ -553,6 +649,14 @@ def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] = ())
     """
     trusted = [load_trusted(Path(path)) for path in trust]
     verify = verify or bool(trusted)  # a trusted key is only asked for to be checked
+    with _local(archive, memory_key, identity) as local:
+        report, failure = _inspect(local, verify, trusted)
+    if _is_memory(archive) and report.get("path") is not None:
+        report["path"] = str(archive)
+    return report, failure
+
+
+def _inspect(archive: Path, verify: bool, trusted: list[str]) -> tuple[dict[str, Any], EncmcError | None]:
     opened, checks, failure = inspect_archive(archive)
     if opened is None:
         return {"path": None, "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in checks]}, failure

@@ -100,6 +100,21 @@ def leftovers(final: Path) -> list[Path]:
     return found
 
 
+def sweep_leftovers(folder: Path) -> int:
+    """Remove the temporary files in ``folder`` of writers on this host that no longer run (a crashed service's
+    unfinished archives); returns how many. Nothing under a final name is touched."""
+    removed = 0
+    for path in Path(folder).glob(".*.tmp"):
+        parts = path.name[1:].rsplit(".", 4)  # NAME . HOST . PID . RANDOM . tmp
+        if len(parts) == 5 and parts[1] == _host():
+            final = path.with_name(parts[0])
+            if path in leftovers(final):
+                with contextlib.suppress(FileNotFoundError):
+                    path.unlink()
+                    removed += 1
+    return removed
+
+
 def storage_error(final: Path, exc: OSError) -> EncmcError | None:
     """The one-line error for a failed write of ``final`` that is the storage's doing (full, too large, read-only,
     failing), or None for any other OSError."""

@@ -51,13 +51,16 @@ def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
 @app.command()
 @reports_errors
 def inspect(
-    file: Path = typer.Argument(..., metavar="FILE", help="Archive to inspect (no key needed)."),
+    file: str = typer.Argument(..., metavar="FILE", help="Archive to inspect (no key needed)." + inputs.ARCHIVE_HELP),
     verify: bool = typer.Option(False, "--verify", help="Check the edit history's chain and signatures."),
     trust: list[Path] = typer.Option([], "--trust", help="A signer's PREFIX.sign.pub to trust (repeatable)."),
+    memory_key: Optional[Path] = inputs.MemoryKeyOption,
+    identity: Optional[Path] = inputs.ClientIdentityOption,
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON on stdout."),
 ) -> None:
     """Show an archive's metadata and run every integrity check, without any key."""
-    report, failure = api.inspect(file, verify=verify, trust=trust)
+    report, failure = api.inspect(inputs.archive(file), verify=verify, trust=trust, memory_key=memory_key,
+                                  identity=identity)
     if as_json:
         emit_json(report)
     else:
@@ -69,17 +72,20 @@ def inspect(
 @app.command()
 @reports_errors
 def export(
-    file: Path = typer.Argument(..., metavar="FILE", help="Archive to decrypt."),
+    file: str = typer.Argument(..., metavar="FILE", help="Archive to decrypt." + inputs.ARCHIVE_HELP),
     key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key matching the archive."),
     passphrase_file: Optional[Path] = inputs.PassphraseOption,
     out_file: Path = typer.Option(..., "--out", help="OUT.csv or OUT.npz."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing output."),
     trust: list[Path] = inputs.TrustOption,
+    memory_key: Optional[Path] = inputs.MemoryKeyOption,
+    identity: Optional[Path] = inputs.ClientIdentityOption,
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Decrypt an archive with the secret key to CSV or NumPy (t, theta, tau_ext in SI units)."""
-    result = api.export(file, key, out_file, force=force, passphrase=inputs.passphrase(passphrase_file),
-                        trust=trust)
+    result = api.export(inputs.archive(file), key, out_file, force=force,
+                        passphrase=inputs.passphrase(passphrase_file), trust=trust, memory_key=memory_key,
+                        identity=identity)
     if as_json:
         emit_json(result)
     else:
@@ -90,16 +96,20 @@ def export(
 @app.command()
 @reports_errors
 def scale(
-    file: Path = typer.Argument(..., metavar="FILE", help="Archive to scale (only its public key is used)."),
+    file: str = typer.Argument(..., metavar="FILE", help="Archive to scale (only its public key is used)."
+                               + inputs.ARCHIVE_HELP + " On a memory, the memory does the work."),
     alpha: str = typer.Option(..., "--alpha", help="AX,AY: factors for θ_l and τ̂e_l (one number: both)."),
     gain: float = typer.Option(DEFAULT_GAIN_ALPHA, "--gain", help="Quantization gain γ_α of α."),
     alpha_bound: Optional[float] = typer.Option(
         None, "--alpha-bound", help=f"Declared public bound on |α| [default: {DEFAULT_ALPHA_BOUND:g}]."),
-    out_file: Optional[Path] = typer.Option(None, "--out", help="Write the scaled archive here."),
+    out_file: Optional[str] = typer.Option(None, "--out", help="Write the scaled archive here (on FILE's memory "
+                                           "if FILE is on one)."),
     in_place: bool = typer.Option(False, "--in-place", help="Replace FILE by its scaled version (atomically)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
+    memory_key: Optional[Path] = inputs.MemoryKeyOption,
+    identity: Optional[Path] = inputs.ClientIdentityOption,
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Scale an archive's motion homomorphically (Enc(θ)⊗Enc(α_x), Enc(τ̂e)⊗Enc(α_y)), without any secret key."""
@@ -109,8 +119,9 @@ def scale(
         def advance(done: int, total: int) -> None:
             bar.update(task, completed=done, total=total)
 
-        result = api.scale(file, alpha, out=out_file, in_place=in_place, gain=gain, alpha_bound=alpha_bound,
-                           force=force, sign_key=sign_key, trust=trust, on_block=advance)
+        result = api.scale(inputs.archive(file), alpha, out=inputs.archive(out_file) if out_file else None,
+                           in_place=in_place, gain=gain, alpha_bound=alpha_bound, force=force, sign_key=sign_key,
+                           trust=trust, on_block=advance, memory_key=memory_key, identity=identity)
     m = result.metrics
     if as_json:
         emit_json(m)
@@ -122,3 +133,28 @@ def scale(
                                        " bits after the controller's ⊗"))
     rows.append(("time", f"{m['seconds']:.2f} s"))
     print_summary(f"scaled into {m['path']}", rows)
+
+
+@app.command("list")
+@reports_errors
+def list_archives(
+    memory: str = typer.Argument(..., metavar="MEMORY", help="A memory service, encmc://HOST:PORT."),
+    memory_key: Optional[Path] = inputs.MemoryKeyOption,
+    identity: Optional[Path] = inputs.ClientIdentityOption,
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """List the archives a memory service holds (name, steps, Ts, size, complete)."""
+    entries = api.list_archives(memory, memory_key, identity)
+    if as_json:
+        emit_json({"memory": memory, "archives": entries})
+        return
+    from rich.table import Table
+
+    table = Table(title=f"archives on {memory}")
+    for column in ("name", "steps", "Ts", "size", "complete"):
+        table.add_column(column)
+    for e in entries:
+        table.add_row(str(e.get("name")), str(e.get("steps")), f"{e['Ts']:g} s" if e.get("Ts") else "-",
+                      f"{e['size']:,} B" if e.get("size") is not None else "-",
+                      "yes" if e.get("complete") else "no (arriving)" if e.get("size") is None else "NO")
+    out.print(table)

@@ -26,6 +26,18 @@ TrustOption = typer.Option([], "--trust", help="Require the archive to be signed
                            "(repeatable); checked before any work.")
 
 
+MemoryKeyOption = typer.Option(None, "--memory-key", help="The memory service's public transport key SERVICE.zpub "
+                               "(for encmc://HOST:PORT/NAME addresses).")
+ClientIdentityOption = typer.Option(None, "--identity", help="This client's secret transport key NAME.zkey "
+                                    "[default: one for this run, which only services without --allow admit].")
+ARCHIVE_HELP = " A file, or encmc://HOST:PORT/NAME on a memory service."
+
+
+def archive(text: str) -> Path | str:
+    """An archive argument: a memory address stays text (a Path would fold its '//'), anything else is a path."""
+    return text if text.startswith("encmc://") else Path(text)
+
+
 def passphrase(file: Optional[Path], confirm: bool = False) -> Callable[[], bytes]:
     """A lazy passphrase source: --passphrase-file, else the file named by $ENCMC_PASSPHRASE_FILE, else a prompt
     on the terminal. Never a command-line value (it would end up in the shell history and `ps`)."""

@@ -21,8 +21,7 @@ ControllerOption = typer.Option(None, "--controller", help="Run the controller s
                                 "tcp://HOST:PORT ('encmc serve controller') [default: in this process].")
 ControllerKeyOption = typer.Option(None, "--controller-key", help="The controller service's public transport "
                                    "key SERVICE.zpub.")
-IdentityOption = typer.Option(None, "--identity", help="This client's secret transport key NAME.zkey [default: "
-                              "one for this run, which only services without --allow admit].")
+IdentityOption = inputs.ClientIdentityOption
 MaxMissesOption = typer.Option(None, "--max-misses", min=1, help="Stop after this many consecutive periods "
                                "without the controller's reply (zero current in each) [default: 10].")
 
@@ -49,7 +48,8 @@ def record(
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the operator's intended trajectory "
                                        "[default: drawn from secrets, shown, never stored]."),
     overrides: list[str] = typer.Option([], "--set", help=inputs.SET_HELP),
-    out_file: Optional[Path] = typer.Option(None, "--out", help="Archive to write [default: archives/NAME-TIME.h5]."),
+    out_file: Optional[str] = typer.Option(None, "--out", help="Archive to write, a file or encmc://HOST:PORT/NAME "
+                                           "[default: archives/NAME-TIME.h5]."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write the saving-phase panels (a)-(d) into DIR."),
     pdf: bool = typer.Option(False, "--pdf", help="With --plot, also write PDF."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing archive or figure."),
@@ -62,17 +62,18 @@ def record(
     controller_key: Optional[Path] = ControllerKeyOption,
     identity: Optional[Path] = IdentityOption,
     max_misses: Optional[int] = MaxMissesOption,
+    memory_key: Optional[Path] = inputs.MemoryKeyOption,
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:
     """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
     with progress(f"recording {scenario}") as bar, _safe_stop_reported(as_json):
         task = bar.add_task("record", total=None)
-        result = api.record(key, scenario, duration, seed, out=out_file, overrides=inputs.overrides(overrides),
+        result = api.record(key, scenario, duration, seed, out=inputs.archive(out_file) if out_file else None, overrides=inputs.overrides(overrides),
                             force=force, realtime=realtime, sparse=sparse, separate_plants=separate_plants,
                             sign_key=sign_key, plot=plot, pdf=pdf, passphrase=inputs.passphrase(passphrase_file),
                             on_step=lambda done, total: bar.update(task, completed=done, total=total),
                             controller=controller, controller_key=controller_key, identity=identity,
-                            max_misses=max_misses)
+                            max_misses=max_misses, memory_key=memory_key)
     m = result.metrics
     chosen = result.trace.scenario
     report(m, as_json, f"recorded {m['archive']}", [
@@ -94,7 +95,8 @@ def record(
 @app.command()
 @reports_errors
 def replay(
-    file: Path = typer.Argument(..., metavar="FILE", help="Archive (scaled or not) to reproduce."),
+    file: str = typer.Argument(..., metavar="FILE", help="Archive (scaled or not) to reproduce."
+                               + inputs.ARCHIVE_HELP),
     key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key (the follower plant side's)."),
     passphrase_file: Optional[Path] = inputs.PassphraseOption,
     scenario: Optional[str] = typer.Option(None, "--scenario", help="Environment and arm [default: recorded]."),
@@ -110,17 +112,18 @@ def replay(
     controller_key: Optional[Path] = ControllerKeyOption,
     identity: Optional[Path] = IdentityOption,
     max_misses: Optional[int] = MaxMissesOption,
+    memory_key: Optional[Path] = inputs.MemoryKeyOption,
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
     with progress("replaying") as bar, _safe_stop_reported(as_json):
         task = bar.add_task("replay", total=None)
-        result = api.replay(file, key, scenario=scenario, overrides=inputs.overrides(overrides), out=out_file,
+        result = api.replay(inputs.archive(file), key, scenario=scenario, overrides=inputs.overrides(overrides), out=out_file,
                             force=force, realtime=realtime, sparse=sparse, plot=plot, pdf=pdf,
                             passphrase=inputs.passphrase(passphrase_file), trust=trust,
                             on_step=lambda done, total: bar.update(task, completed=done, total=total),
                             controller=controller, controller_key=controller_key, identity=identity,
-                            max_misses=max_misses)
+                            max_misses=max_misses, memory_key=memory_key)
     m = result.metrics
     chosen = result.trace.scenario
     report(m, as_json, f"replayed {file}", [

@@ -45,6 +45,31 @@ def serve_controller(
     _run(service, server, f"controller side listening on {listen}")
 
 
+@serve_app.command("memory")
+@reports_errors
+def serve_memory(
+    listen: str = typer.Option("tcp://127.0.0.1:7302", "--listen", help="Address to listen on, tcp://HOST:PORT."),
+    root: Path = typer.Option(..., "--root", help="Folder of the stored archives."),
+    identity: Path = IdentityOption,
+    allow: list[Path] = AllowOption,
+    idle_timeout: float = IdleOption,
+) -> None:
+    """The secure motion memory: stores, lists, streams and scales archives; never sees a secret key."""
+    from encmc_cli.net.memory_service import MAX_FRAME, MemoryService
+
+    if not root.is_dir():
+        from encmc_cli.errors import EncmcError
+
+        raise EncmcError(f"--root {root} is not a folder", "create it first")
+    server = _server(listen, identity, allow, MAX_FRAME)
+    try:
+        service = MemoryService(server, root, idle_timeout=idle_timeout, log=_log)
+    except BaseException:
+        server.close()
+        raise
+    _run(service, server, f"memory listening on {listen}, archives in {root}")
+
+
 def _server(listen: str, identity: Path, allow: list[Path], max_frame: int):  # noqa: ANN202
     from encmc_cli.net.transport import Server, load_identity, load_public
 

@@ -72,11 +72,13 @@ def record_session(
     clock: RealtimeClock | None = None,
     sign: Signer | None = None,
     controllers: ControllerFactory | None = None,
+    writer: Callable[..., dict[str, Any]] = write_archive,
 ) -> Recording:
     """Run the encrypted saving loop of ``scenario`` and write its archive to ``out`` (atomically).
 
     ``on_step(k)`` is called after each step; ``clock`` runs the loop on the wall clock; ``sign`` signs the
-    archive's history entry; ``controllers`` makes the arms' controller sides (default: in this process). Returns the :class:`~encmc_cli.results.Recording` (metrics, trace, archive).
+    archive's history entry; ``controllers`` makes the arms' controller sides (default: in this process); ``writer`` stores the archive
+    (default: the file ``out``; a memory service's is :func:`encmc_cli.net.memory_client.remote_writer`). Returns the :class:`~encmc_cli.results.Recording` (metrics, trace, archive).
     """
     builder = TraceBuilder(scenario)
     misses = MissedPeriods(options.max_misses)
@@ -92,7 +94,7 @@ def record_session(
 
     history = [HistoryEntry({"operation": "record", "utc": utc_now(), "encmc": __version__,
                              "scenario": scenario.name})]
-    written = write_archive(out, secret_key.public, session_attributes(scenario), signal_specs(scenario),
+    written = writer(out, secret_key.public, session_attributes(scenario), signal_specs(scenario),
                             history, blocks(), force=force, sign=sign,
                             write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
     trace = builder.finish()

@@ -108,6 +108,11 @@ class Archive:
             self._fail("format", f"unknown archive format version {version}", "the file is damaged")
         self._pass("format", f"{FORMAT} version {version}")
 
+    @property
+    def complete(self) -> bool:
+        """Whether the writer finished (the "complete" mark), unchecked otherwise."""
+        return bool(self._f.attrs.get("complete", False))
+
     def _check_complete(self) -> None:
         if not bool(self._f.attrs.get("complete", False)):
             self._fail("complete", "the archive is incomplete (its writer never finished)",

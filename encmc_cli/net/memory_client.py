@@ -1,0 +1,253 @@
+"""The clients' end of a memory service: ``encmc://HOST:PORT/NAME`` wherever an archive path is accepted.
+
+- a recording streams its rows to the memory as it runs (:func:`remote_writer`: the same contract as
+  :func:`~encmc_cli.memory.writer.write_archive`, so the loop does not know where its archive goes);
+- replay, inspect and export fetch the archive's file into a private temporary folder first
+  (:func:`fetched`), and then check and read it exactly as a local file: the archive's digests, pins and
+  signatures, not the transport, are what vouch for its content;
+- scale asks the memory to do the work (:meth:`MemoryClient.scale`), and ``encmc list`` asks what it holds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import re
+import secrets
+import shutil
+import tempfile
+import time
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from encmc_cli import interrupts
+from encmc_cli.crypto.public import PublicKey, public_fields
+from encmc_cli.errors import EncmcError
+from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, to_rows, width
+from encmc_cli.net.memory_service import MAX_FRAME, archive_name
+from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
+from encmc_cli.net.transport import Client, Identity, TransportError, load_identity, load_public
+
+SCHEME = "encmc://"
+_ADDRESS = re.compile(r"^encmc://([^/\s]+):([0-9]{1,5})(?:/(.*))?$")
+
+
+def is_memory_address(text: Any) -> bool:
+    return isinstance(text, (str, os.PathLike)) and str(text).startswith(SCHEME)
+
+
+@dataclasses.dataclass(frozen=True)
+class MemoryAddress:
+    """``encmc://HOST:PORT/NAME`` (NAME empty for the memory itself)."""
+
+    host: str
+    port: int
+    name: str
+
+    @classmethod
+    def parse(cls, text: str | os.PathLike[str], need_name: bool = True) -> MemoryAddress:
+        m = _ADDRESS.match(str(text))
+        if not m or not 0 < int(m.group(2)) < 65536:
+            raise TransportError(f"'{text}' is not a memory address", "write encmc://HOST:PORT/NAME")
+        name = m.group(3) or ""
+        if need_name:
+            try:
+                name = archive_name(name)
+            except ProtocolError as exc:
+                raise TransportError(f"'{text}': {exc.what}", "write encmc://HOST:PORT/NAME") from None
+        return cls(m.group(1), int(m.group(2)), name)
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp://{self.host}:{self.port}"
+
+    def __str__(self) -> str:
+        return f"{SCHEME}{self.host}:{self.port}/{self.name}"
+
+
+class MemoryClient:
+    """One authenticated connection to a memory service; every call is a request and its reply(ies)."""
+
+    def __init__(self, address: MemoryAddress, server_key: str | os.PathLike[str] | None,
+                 identity: str | os.PathLike[str] | Identity | None = None, timeout: float = 30.0) -> None:
+        if server_key is None:
+            raise TransportError(f"{address} needs the memory service's public transport key",
+                                 "give --memory-key SERVICE.zpub (written by 'encmc keygen --transport')")
+        me = load_identity(identity) if isinstance(identity, (str, os.PathLike)) else identity
+        self.address, self.timeout = address, timeout
+        self.client = Client(address.endpoint, load_public(server_key), me, MAX_FRAME)
+        self.client.wait_connected(min(timeout, 5.0), "--memory-key")
+
+    def __enter__(self) -> MemoryClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.client.close()
+
+    def send(self, msg: Message) -> None:
+        self.client.socket.send_multipart(msg.frames(), copy=False)
+
+    def reply(self, session: bytes, timeout: float | None = None) -> Message:
+        """The next reply for ``session``; an ERROR becomes one line, silence beyond ``timeout`` too."""
+        deadline = time.monotonic() + (timeout or self.timeout)
+        while True:
+            interrupts.check()
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TransportError(f"the memory at {self.address.endpoint} did not answer within "
+                                     f"{timeout or self.timeout:g} s", "check that the service is running")
+            if not self.client.socket.poll(int(min(left, 0.25) * 1000) + 1):
+                self.client.events()
+                continue
+            try:
+                msg = decode(self.client.socket.recv_multipart(copy=False), MAX_FRAME)
+            except ProtocolError:
+                continue
+            if msg.session != session:
+                continue  # a late reply to an earlier request
+            if msg.kind == Kind.ERROR:
+                raise EncmcError(f"the memory refused: {str(msg.meta.get('message', ''))[:300]}",
+                                 "see the memory service's log")
+            return msg
+
+    def request(self, msg: Message, timeout: float | None = None) -> Message:
+        self.send(msg)
+        return self.reply(msg.session, timeout)
+
+    # --- operations -------------------------------------------------------------------------------------------
+
+    def list(self) -> list[dict[str, Any]]:
+        msg = self.request(Message(Kind.LIST, secrets.token_bytes(16)))
+        entries = msg.meta.get("archives")
+        if not isinstance(entries, list):
+            raise EncmcError("the memory's listing is malformed", "check the service's version")
+        return entries
+
+    def fetch(self, name: str, target: Path) -> int:
+        """The archive ``name``'s file, written to ``target``; returns its size. Pieces are requested a few at a
+        time, so that neither side holds more than a few MiB."""
+        session, window = secrets.token_bytes(16), 4
+        size, version, received, step = None, None, 0, 0
+        pending: dict[int, int] = {}  # step -> offset
+        with open(target, "wb") as out:
+            first = self.request(Message(Kind.GET, session, 0, {"name": name, "offset": 0}))
+            size, version = first.meta.get("size"), first.meta.get("version")
+            if not isinstance(size, int) or not isinstance(version, list):
+                raise EncmcError("the memory's reply is malformed", "check the service's version")
+            out.write(first.body)
+            received = len(first.body)
+            next_offset = received
+            from encmc_cli.net.memory_service import MAX_PIECE
+
+            while received < size:
+                while len(pending) < window and next_offset < size:
+                    step += 1
+                    pending[step] = next_offset
+                    self.send(Message(Kind.GET, session, step, {"name": name, "offset": next_offset,
+                                                                "version": version}))
+                    next_offset += MAX_PIECE
+                msg = self.reply(session)
+                if msg.kind != Kind.CHUNK or msg.step not in pending or msg.meta.get("offset") != pending[msg.step]:
+                    raise EncmcError("the memory sent a piece that was not asked for", "run the command again")
+                offset = pending.pop(msg.step)
+                out.seek(offset)
+                out.write(msg.body)
+                received += len(msg.body)
+                if not msg.body:
+                    raise EncmcError(f"{name} got shorter while it was read", "run the command again")
+            out.flush()
+            os.fsync(out.fileno())
+        return int(size)
+
+    def scale(self, source: str, alpha: str, out: str | None, in_place: bool, force: bool,
+              gain: float | None, alpha_bound: float | None) -> dict[str, Any]:
+        meta = {"source": source, "out": out, "in_place": in_place, "alpha": alpha, "force": force,
+                "gain": gain, "alpha_bound": alpha_bound}
+        return self.request(Message(Kind.SCALE, secrets.token_bytes(16), 0, meta), timeout=24 * 3600).meta
+
+
+def remote_writer(client: MemoryClient, name: str):  # noqa: ANN201 - write_archive's signature
+    """A :func:`~encmc_cli.memory.writer.write_archive` that streams the rows to the memory as ``name``."""
+
+    def write(final: Any, public_key: PublicKey, session: dict[str, Any], signals: list[SignalSpec],
+              history: list[HistoryEntry], rows: Iterable[Rows], force: bool = False, sign: Any = None,
+              write_rows: int | None = None, **_: Any) -> dict[str, Any]:
+        if sign is not None:
+            raise EncmcError("--sign-key with a memory address is not supported (the signature covers digests "
+                             "the memory computes)", "record to a file, or leave out --sign-key")
+        w = width(public_key)
+        names = [s.name for s in signals]
+        sid = secrets.token_bytes(16)
+        meta = {"name": name, "force": force, "public_key": public_fields(public_key),
+                "session": {k: _plain(v) for k, v in session.items()},
+                "signals": [_plain(dataclasses.asdict(s)) for s in signals],
+                "history": [{k: _plain(v) for k, v in e.attrs.items()} for e in history]}
+        window = int(client.request(Message(Kind.PUT, sid, 0, meta)).meta.get("window", 1))
+        seq = acked = total = 0
+        block_rows = write_rows or 256
+        buffered: dict[str, list[np.ndarray]] = {n: [] for n in names}
+        committed = False
+
+        def flush() -> None:
+            nonlocal seq, acked, total
+            count = sum(len(b) for b in buffered[names[0]])
+            if not count:
+                return
+            body = np.concatenate([np.concatenate(buffered[n]) for n in names]).tobytes()
+            seq += 1
+            client.send(Message(Kind.ROWS, sid, seq, {"rows": count}, body))
+            total += count
+            for n in names:
+                buffered[n] = []
+            while seq - acked >= window:  # flow control: at most `window` blocks unacknowledged
+                acked = client.reply(sid).step
+
+        try:
+            for block in rows:
+                for n in names:
+                    part = block[n]
+                    buffered[n].append(part if isinstance(part, np.ndarray) else to_rows(*part, w))
+                if sum(len(b) for b in buffered[names[0]]) >= block_rows:
+                    flush()
+            flush()
+            while acked < seq:
+                acked = client.reply(sid).step
+            stored = client.request(Message(Kind.COMMIT, sid, seq + 1, {"rows": total}), timeout=600)
+            committed = True
+        finally:
+            if not committed:
+                with contextlib.suppress(Exception):
+                    client.send(Message(Kind.ABORT, sid, seq + 1))
+        return {"path": str(MemoryAddress(client.address.host, client.address.port, stored.meta["name"])),
+                "steps": int(stored.meta["steps"]), "content_digest": stored.meta["content_digest"]}
+
+    return write
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    return value
+
+
+@contextlib.contextmanager
+def fetched(address: MemoryAddress, server_key: Any, identity: Any = None) -> Iterator[Path]:
+    """The archive at ``address`` as a file in a private temporary folder (0700), removed afterwards."""
+    folder = Path(tempfile.mkdtemp(prefix="encmc-fetch-"))
+    try:
+        path = folder / address.name
+        with MemoryClient(address, server_key, identity) as client:
+            client.fetch(address.name, path)
+        yield path
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
