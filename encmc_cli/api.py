@@ -36,15 +36,14 @@ from encmc_cli.config import SCENARIO_PARAMETERS, TUNABLES, default
 from encmc_cli.crypto import keyfiles
 from encmc_cli.crypto.public import SECURE_BITS, PublicKey
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import ArchiveError, EncmcError, EncmcWarning, ParameterError, WeakKeyWarning
-from encmc_cli.inplace import locked_for_edit
+from encmc_cli.errors import EncmcError, EncmcWarning, ParameterError, WeakKeyWarning
 from encmc_cli.loops.clock import RealtimeClock, realtime_options
 from encmc_cli.loops.loading import replay_archive
 from encmc_cli.loops.recording import record_session
 from encmc_cli.memory import edits
 from encmc_cli.memory.export import check_table_path, write_table
 from encmc_cli.memory.provenance import Signer, load_signer, load_trusted
-from encmc_cli.memory.reader import Archive, inspect_archive
+from encmc_cli.memory.reader import Archive, inspect_archive, open_trusted
 from encmc_cli.memory.reader import open_archive as _open_archive
 from encmc_cli.memory.writer import write_archive
 from encmc_cli.results import Recording, Replay, Result, Scaling
@@ -222,20 +221,9 @@ def open_archive(path: PathLike, verify: bool = True, content: bool = True) -> A
 
 
 def _open_trusted(path: PathLike, trust: list[PathLike] = (), content: bool = True, locking: bool = True) -> Archive:
-    """Open and verify an archive before any work: every check (the content too, unless ``content=False``), and
-    with ``trust`` the edit history against those keys (:meth:`Archive.history_failure`); raises the one-line
-    ArchiveError of the first failure."""
-    trusted = [load_trusted(Path(t)) for t in trust]
-    opened = _open_archive(path, verify=True, content=content, locking=locking)
-    try:
-        if trusted:
-            failure = opened.history_failure(opened.provenance(trusted), trusted_required=True)
-            if failure is not None:
-                raise failure
-    except BaseException:
-        opened.close()
-        raise
-    return opened
+    """Open and verify an archive before any work (see :func:`encmc_cli.memory.reader.open_trusted`), trusting
+    the signers' key files ``trust``."""
+    return open_trusted(path, [load_trusted(Path(t)) for t in trust], content, locking)
 
 
 def _loop_options(sparse: bool, separate_plants: bool, realtime: bool, Ts: float,
@@ -253,6 +241,13 @@ def _loop_options(sparse: bool, separate_plants: bool, realtime: bool, Ts: float
 
 def _is_memory(path: Any) -> bool:
     return isinstance(path, (str, os.PathLike)) and str(path).startswith("encmc://")
+
+
+def _canonical(address: PathLike) -> str:
+    """A memory address as encmc writes it (the archive's name with its .h5)."""
+    from encmc_cli.net.memory_client import MemoryAddress
+
+    return str(MemoryAddress.parse(address))
 
 
 def _memory(stack: contextlib.ExitStack, address: PathLike, memory_key: PathLike | None,
@@ -475,28 +470,8 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
         if target.resolve() == source.resolve():
             raise EncmcError("--out names the source archive", "use --in-place to replace it")
         check_writable(target, force, protect_keys=True)
-    with contextlib.ExitStack() as stack:
-        like = None
-        if in_place:  # locked for the whole edit; a symlink's target is edited, keeping its mode and owner
-            target, like = stack.enter_context(locked_for_edit(source))
-        # with trust, the source's signatures are verified (a pass over the data) before anything is computed
-        opened = stack.enter_context(_open_trusted(target if in_place else source, trust, content=bool(trust),
-                                                   locking=not in_place))
-        unknown = opened.unknown_content()
-        if unknown:
-            raise ArchiveError(f"{source} holds content encmc does not know ({unknown[0]}"
-                               + (f" and {len(unknown) - 1} more" if len(unknown) > 1 else "")
-                               + "), which the scaled archive would not keep",
-                               "remove it, or keep it in another file; nothing was written")
-        total = opened.steps
-        started = time.perf_counter()
-        metrics = edits.scale_archive(opened, factors, target, gain=gain, alpha_bound=alpha_bound,
-                                      force=force or in_place, sign=signer, like=like,
-                                      on_block=(lambda done: on_block(done, total)) if on_block else None)
-        seconds = time.perf_counter() - started
-        metrics["Ts"] = float(opened.session["Ts"])
-    metrics["seconds"] = seconds
-    metrics["ciphertexts_per_second"] = 2 * metrics["steps"] / seconds if seconds > 0 else None
+    metrics = edits.scale_file(source, factors, target, in_place, gain=gain, alpha_bound=alpha_bound, force=force,
+                               sign=signer, trusted=[load_trusted(Path(t)) for t in trust], on_block=on_block)
     return Scaling(metrics, target, None, f"scaled {source.name} by α = {factors}")
 
 
@@ -577,7 +552,7 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
         result = _replay(source, sk, scenario, overrides, out, force, realtime, sparse, plot, pdf, trust, on_step,
                          controller, controller_key, identity, max_misses)
     if _is_memory(archive):
-        result.metrics["archive"] = str(archive)
+        result.metrics["archive"] = _canonical(archive)
     return result
 
 
@@ -652,7 +627,7 @@ def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] = (),
     with _local(archive, memory_key, identity) as local:
         report, failure = _inspect(local, verify, trusted)
     if _is_memory(archive) and report.get("path") is not None:
-        report["path"] = str(archive)
+        report["path"] = _canonical(archive)
     return report, failure
 
 

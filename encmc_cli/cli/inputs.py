@@ -28,8 +28,9 @@ TrustOption = typer.Option([], "--trust", help="Require the archive to be signed
 
 MemoryKeyOption = typer.Option(None, "--memory-key", help="The memory service's public transport key SERVICE.zpub "
                                "(for encmc://HOST:PORT/NAME addresses).")
-ClientIdentityOption = typer.Option(None, "--identity", help="This client's secret transport key NAME.zkey "
-                                    "[default: one for this run, which only services without --allow admit].")
+ClientIdentityOption = typer.Option(None, "--identity", help="This client's transport key pair NAME.zkey (from "
+                                    "'encmc keygen --transport') [default: a pair for this run only, which only "
+                                    "services without --allow admit].")
 ARCHIVE_HELP = " A file, or encmc://HOST:PORT/NAME on a memory service."
 
 

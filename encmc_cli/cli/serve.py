@@ -16,8 +16,8 @@ serve_app = typer.Typer(help="Run the controller side or the memory as a network
                         no_args_is_help=True)
 app.add_typer(serve_app, name="serve")
 
-IdentityOption = typer.Option(..., "--identity", help="This service's secret transport key NAME.zkey "
-                              "(from 'encmc keygen --transport').")
+IdentityOption = typer.Option(..., "--identity", help="This service's transport key pair NAME.zkey (from "
+                              "'encmc keygen --transport'; mode 0600).")
 AllowOption = typer.Option([], "--allow", help="A client's public transport key CLIENT.zpub (repeatable); "
                            "without it, any client that knows this service's public key (loopback only).")
 IdleOption = typer.Option(default("net.idle_timeout"), "--idle-timeout", min=0.1,

@@ -9,9 +9,11 @@ including the follower controller's ⊗ Enc(Φ) in replay.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -23,10 +25,11 @@ from encmc_cli.config import default
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.fast.rowproduct import RowMultiplier
-from encmc_cli.errors import EncmcError, PlaintextOverflowError
+from encmc_cli.errors import ArchiveError, EncmcError, PlaintextOverflowError
+from encmc_cli.inplace import locked_for_edit
 from encmc_cli.memory.format import HistoryEntry, Rows, utc_now, width
 from encmc_cli.memory.provenance import Signer
-from encmc_cli.memory.reader import Archive
+from encmc_cli.memory.reader import Archive, open_trusted
 from encmc_cli.memory.writer import write_archive
 
 #: Default declared bound on |α|: scaling factors up to this need no option, and the archive does not reveal α.
@@ -185,3 +188,36 @@ def scale_archive(
             "signals": {name: {"gain": s.gain, "magnitude_bits": s.magnitude_bits,
                                "headroom_after_controller_bits": archive.headroom_after_controller(s)}
                         for name, s in plan["specs"].items()}}
+
+
+def scale_file(source: Path, alpha: tuple[float, float], target: Path, in_place: bool, gain: float = DEFAULT_GAIN_ALPHA,
+               alpha_bound: float | None = None, force: bool = False, sign: Signer | None = None,
+               trusted: list[str] = (), on_block: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """``scale`` of the file ``source`` into ``target`` (or in place): the memory's whole edit, keyless.
+
+    With ``trusted`` signers the source's history is verified (a pass over the data) before anything is computed;
+    an archive holding content encmc does not know is refused (the scaled one would drop it). An edit in place
+    holds the file's lock throughout and keeps its mode and owner. Returns the metrics of :func:`scale_archive`
+    with the sampling period, the seconds taken and the ciphertexts per second.
+    """
+    with contextlib.ExitStack() as stack:
+        like = None
+        if in_place:  # locked for the whole edit; a symlink's target is edited, keeping its mode and owner
+            target, like = stack.enter_context(locked_for_edit(source))
+        opened = stack.enter_context(open_trusted(target if in_place else source, trusted, content=bool(trusted),
+                                                  locking=not in_place))
+        unknown = opened.unknown_content()
+        if unknown:
+            raise ArchiveError(f"{source} holds content encmc does not know ({unknown[0]}"
+                               + (f" and {len(unknown) - 1} more" if len(unknown) > 1 else "")
+                               + "), which the scaled archive would not keep",
+                               "remove it, or keep it in another file; nothing was written")
+        total = opened.steps
+        started = time.perf_counter()
+        metrics = scale_archive(opened, alpha, target, gain=gain, alpha_bound=alpha_bound, force=force or in_place,
+                                sign=sign, like=like, on_block=(lambda done: on_block(done, total)) if on_block else None)
+        seconds = time.perf_counter() - started
+        metrics["Ts"] = float(opened.session["Ts"])
+    metrics["seconds"] = seconds
+    metrics["ciphertexts_per_second"] = 2 * metrics["steps"] / seconds if seconds > 0 else None
+    return metrics

@@ -457,6 +457,22 @@ def open_archive(path: str | Path, verify: bool = True, content: bool = True, lo
     return archive
 
 
+def open_trusted(path: str | Path, trusted: list[str] = (), content: bool = True, locking: bool = True) -> Archive:
+    """Open and verify an archive before any work: every check (the content too, unless ``content=False``), and
+    with ``trusted`` (signers' public keys, hex) the edit history against them (:meth:`Archive.history_failure`);
+    raises the one-line ArchiveError of the first failure."""
+    opened = open_archive(path, verify=True, content=content, locking=locking)
+    try:
+        if trusted:
+            failure = opened.history_failure(opened.provenance(list(trusted)), trusted_required=True)
+            if failure is not None:
+                raise failure
+    except BaseException:
+        opened.close()
+        raise
+    return opened
+
+
 def _readable(path: Path) -> bool:
     try:
         with open(path, "rb") as f:

@@ -23,8 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zmq
 
 from encmc_cli import interrupts
+from encmc_cli.config import default
 from encmc_cli.crypto.public import PublicKey, public_fields
 from encmc_cli.errors import EncmcError
 from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, to_rows, width
@@ -33,6 +35,8 @@ from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
 from encmc_cli.net.transport import Client, Identity, TransportError, load_identity, load_public
 
 SCHEME = "encmc://"
+#: A recording's rows leave for the memory at least this often (and in blocks of at most 256 rows).
+FLUSH_SECONDS = 0.25
 _ADDRESS = re.compile(r"^encmc://([^/\s]+):([0-9]{1,5})(?:/(.*))?$")
 
 
@@ -73,7 +77,8 @@ class MemoryClient:
     """One authenticated connection to a memory service; every call is a request and its reply(ies)."""
 
     def __init__(self, address: MemoryAddress, server_key: str | os.PathLike[str] | None,
-                 identity: str | os.PathLike[str] | Identity | None = None, timeout: float = 30.0) -> None:
+                 identity: str | os.PathLike[str] | Identity | None = None,
+                 timeout: float = default("net.memory_timeout")) -> None:
         if server_key is None:
             raise TransportError(f"{address} needs the memory service's public transport key",
                                  "give --memory-key SERVICE.zpub (written by 'encmc keygen --transport')")
@@ -92,6 +97,12 @@ class MemoryClient:
         self.client.close()
 
     def send(self, msg: Message) -> None:
+        """Send, waiting at most ``timeout`` for a connection to take the message (the memory may be restarting)."""
+        if not self.client.socket.poll(int(self.timeout * 1000), zmq.POLLOUT):
+            self.client.events()
+            raise TransportError(f"lost the connection to the memory at {self.address.endpoint} (nothing for "
+                                 f"{self.timeout:g} s)", "check that the service is running; what it had not "
+                                 "stored is not stored")
         self.client.socket.send_multipart(msg.frames(), copy=False)
 
     def reply(self, session: bytes, timeout: float | None = None) -> Message:
@@ -192,11 +203,13 @@ def remote_writer(client: MemoryClient, name: str):  # noqa: ANN201 - write_arch
         window = int(client.request(Message(Kind.PUT, sid, 0, meta)).meta.get("window", 1))
         seq = acked = total = 0
         block_rows = write_rows or 256
+        last_flush = time.monotonic()
         buffered: dict[str, list[np.ndarray]] = {n: [] for n in names}
         committed = False
 
         def flush() -> None:
-            nonlocal seq, acked, total
+            nonlocal seq, acked, total, last_flush
+            last_flush = time.monotonic()
             count = sum(len(b) for b in buffered[names[0]])
             if not count:
                 return
@@ -214,7 +227,9 @@ def remote_writer(client: MemoryClient, name: str):  # noqa: ANN201 - write_arch
                 for n in names:
                     part = block[n]
                     buffered[n].append(part if isinstance(part, np.ndarray) else to_rows(*part, w))
-                if sum(len(b) for b in buffered[names[0]]) >= block_rows:
+                # whole blocks, and at least every FLUSH_SECONDS: the memory sees the recording as it happens
+                if (sum(len(b) for b in buffered[names[0]]) >= block_rows
+                        or time.monotonic() - last_flush >= FLUSH_SECONDS):
                     flush()
             flush()
             while acked < seq:

@@ -306,7 +306,7 @@ class MemoryService:
                                                            "version": stat}, piece)
 
     def _scale(self, route: bytes, owner: bytes, msg: Message) -> None:
-        from encmc_cli import api
+        from encmc_cli.memory.edits import parse_alpha, scale_file
 
         meta = msg.meta
         source = archive_name(meta.get("source"))
@@ -315,6 +315,8 @@ class MemoryService:
         alpha = need(meta, "alpha", str, "text such as '1,2'")
         force = need(meta, "force", bool)
         options = {k: need(meta, k, (int, float)) for k in ("gain", "alpha_bound") if meta.get(k) is not None}
+        if not in_place and (self.root / out).exists() and not force:
+            raise ProtocolError("exists", f"{out} already exists on the memory", "use --force or another name")
         if not (self.root / source).is_file():
             raise ProtocolError("not-found", f"{source} is not stored on this memory", "see 'encmc list'")
         if self._busy(source) or self._busy(out):
@@ -324,9 +326,8 @@ class MemoryService:
 
         def run() -> None:
             try:
-                result = api.scale(self.root / source, alpha, out=None if in_place else self.root / out,
-                                   in_place=in_place, force=force, **options)
-                metrics = {k: v for k, v in result.metrics.items() if isinstance(v, (int, float, str, dict))}
+                factors = parse_alpha(alpha)
+                metrics = scale_file(self.root / source, factors, self.root / out, in_place, force=force, **options)
                 metrics.update(source=source, path=out)
                 job.reply = Message(Kind.SCALED, msg.session, msg.step, _json_safe(metrics))
                 self.log(f"scale {source} -> {out}: {metrics.get('steps')} steps, "

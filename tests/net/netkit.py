@@ -40,7 +40,8 @@ class Service:
                                       str(self.identity), *self.args], stderr=open(self.log, "a"),
                                      stdout=subprocess.DEVNULL, cwd=self.folder)
         deadline = time.monotonic() + 30
-        while "listening on" not in self.text():
+        started = self.text().count("listening on")  # a restart appends to the same log
+        while self.text().count("listening on") <= started:
             if self.proc.poll() is not None or time.monotonic() > deadline:
                 raise AssertionError(f"the {self.kind} service did not start: {self.text()}")
             time.sleep(0.05)

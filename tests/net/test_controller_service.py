@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_encmc
-from netkit import LOOPBACK, free_port, raw_client, services, tkeys, zkey, zpub  # noqa: F401 (fixtures)
+import netkit
+from netkit import LOOPBACK, free_port, raw_client, zkey, zpub
 
 from encmc_cli.crypto import keyfiles
 from encmc_cli.crypto.public import public_fields
@@ -27,6 +28,10 @@ from encmc_cli.net.protocol import HEADER, MAGIC, VERSION, Kind, Message, decode
 from encmc_cli.roles.plant import LoopOptions, PlantSide
 from encmc_cli.sim.design import controller_matrix
 from encmc_cli.sim.scenarios import get_scenario
+
+
+#: the shared fixtures (pytest finds them by these names)
+tkeys, services = netkit.tkeys, netkit.services
 
 
 @pytest.fixture

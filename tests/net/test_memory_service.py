@@ -1,0 +1,255 @@
+"""The memory as a network service: real `encmc serve memory` processes on 127.0.0.1, real CURVE, real HDF5.
+
+A recording streamed to the memory is the archive a file recording is (its decryption is the same to the last
+bit); scale runs on the memory; replay, inspect and export read from it; nothing half-written ever appears
+under a name (a client that vanishes, a service killed mid-recording), nothing stored is lost, and malformed or
+hostile messages are refused one by one while the service carries on.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_encmc
+import netkit
+from netkit import raw_client, zkey, zpub
+
+from encmc_cli.crypto import elgamal, keyfiles
+from encmc_cli.crypto.public import public_fields
+from encmc_cli.memory.format import SignalSpec, width
+from encmc_cli.net.protocol import Kind, Message, decode
+
+
+#: the shared fixtures (pytest finds them by these names)
+tkeys, services = netkit.tkeys, netkit.services
+
+
+@pytest.fixture
+def key128(tmp_path: Path, sk128) -> Path:  # noqa: ANN001
+    keyfiles.save_key_pair(sk128, tmp_path / "k")
+    return tmp_path / "k"
+
+
+@pytest.fixture
+def memory(tmp_path: Path, tkeys, services):  # noqa: ANN001
+    root = tmp_path / "store"
+    root.mkdir()
+    service = services("memory", tkeys["memory"], "--root", str(root), "--allow", str(zpub(tkeys["robot"])),
+                       "--idle-timeout", "2")
+    service.root = root
+    return service
+
+
+def _mem(service, tkeys, who: str = "robot") -> list[str]:  # noqa: ANN001
+    return ["--memory-key", str(zpub(tkeys["memory"])), "--identity", str(zkey(tkeys[who]))]
+
+
+def _url(service, name: str = "") -> str:  # noqa: ANN001
+    return f"encmc://127.0.0.1:{service.port}/{name}"
+
+
+def _ok(proc) -> str:  # noqa: ANN001
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def test_record_scale_replay_inspect_export_through_the_memory(tmp_path, key128, tkeys, memory):
+    m = _mem(memory, tkeys)
+    common = ["--key", str(key128), "--scenario", "contact", "--duration", "2", "--seed", "3"]
+    rec = json.loads(_ok(run_encmc("record", *common, "--out", _url(memory, "lab"), "--json", *m)))
+    assert rec["archive"] == _url(memory, "lab.h5") and (memory.root / "lab.h5").is_file()
+    _ok(run_encmc("record", *common, "--out", str(tmp_path / "here.h5")))
+    listing = json.loads(_ok(run_encmc("list", _url(memory).rstrip("/"), "--json", *m)))["archives"]
+    assert [(e["name"], e["steps"], e["Ts"], e["complete"]) for e in listing] == [("lab.h5", 100, 0.02, True)]
+    # scale on the memory (keyless) and here: the same decrypted motion
+    scaled = json.loads(_ok(run_encmc("scale", _url(memory, "lab"), "--alpha", "1,2", "--out",
+                                      _url(memory, "lab2"), "--json", *m)))
+    assert scaled["steps"] == 100 and scaled["path"] == _url(memory, "lab2.h5")
+    _ok(run_encmc("scale", str(tmp_path / "here.h5"), "--alpha", "1,2", "--out", str(tmp_path / "here2.h5")))
+    _ok(run_encmc("export", _url(memory, "lab2"), "--key", str(key128), "--out", str(tmp_path / "m.csv"), *m))
+    _ok(run_encmc("export", str(tmp_path / "here2.h5"), "--key", str(key128), "--out", str(tmp_path / "h.csv")))
+    assert (tmp_path / "m.csv").read_text() == (tmp_path / "h.csv").read_text()
+    remote = json.loads(_ok(run_encmc("replay", _url(memory, "lab2"), "--key", str(key128), "--json", *m)))
+    local = json.loads(_ok(run_encmc("replay", str(tmp_path / "here2.h5"), "--key", str(key128), "--json")))
+    assert remote["rms_reproduction_error"] == local["rms_reproduction_error"]
+    assert remote["archive"] == _url(memory, "lab2.h5")
+    report = json.loads(_ok(run_encmc("inspect", _url(memory, "lab2"), "--verify", "--json", *m)))
+    assert [e["operation"] for e in report["provenance"]] == ["record", "scale"]
+    # in place, on the memory
+    _ok(run_encmc("scale", _url(memory, "lab2"), "--alpha", "0.5", "--in-place", *m))
+    assert json.loads(_ok(run_encmc("inspect", _url(memory, "lab2"), "--json", *m)))["history"][-1][
+        "operation"] == "scale"
+    assert "Traceback" not in memory.text()
+
+
+def test_nothing_stored_is_lost_and_names_stay_inside_the_root(tmp_path, key128, tkeys, memory):
+    m = _mem(memory, tkeys)
+    _ok(run_encmc("record", "--key", str(key128), "--duration", "0.4", "--out", _url(memory, "keep"), *m))
+    before = (memory.root / "keep.h5").read_bytes()
+    proc = run_encmc("record", "--key", str(key128), "--duration", "0.4", "--out", _url(memory, "keep"), *m)
+    assert_one_line_error(proc, "already exists")
+    proc = run_encmc("scale", _url(memory, "keep"), "--alpha", "2", "--out", _url(memory, "keep"), *m)
+    assert_one_line_error(proc, "source")
+    for bad in ("../escape", ".hidden", "a/b", "", "x" * 200):
+        proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--out", _url(memory, bad), *m)
+        assert_one_line_error(proc)
+    proc = run_encmc("replay", _url(memory, "missing"), "--key", str(key128), *m)
+    assert_one_line_error(proc, "not stored")
+    proc = run_encmc("scale", _url(memory, "keep"), "--alpha", "2", "--out", str(tmp_path / "local.h5"), *m)
+    assert_one_line_error(proc, "one side")
+    assert (memory.root / "keep.h5").read_bytes() == before
+    assert sorted(p.name for p in memory.root.iterdir()) == ["keep.h5"]
+    assert not (tmp_path / "escape.h5").exists() and not (tmp_path / "local.h5").exists()
+
+
+def test_a_client_not_allowed_or_a_wrong_memory_key_is_one_line(tmp_path, key128, tkeys, memory):
+    proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--out", _url(memory, "x"),
+                     *_mem(memory, tkeys, who="stranger"))
+    assert_one_line_error(proc, "refused this client's transport key")
+    proc = run_encmc("list", _url(memory).rstrip("/"), "--memory-key", str(zpub(tkeys["controller"])),
+                     "--identity", str(zkey(tkeys["robot"])))
+    assert_one_line_error(proc, "no authenticated connection", "--memory-key")
+    proc = run_encmc("list", _url(memory).rstrip("/"))
+    assert_one_line_error(proc, "--memory-key")
+    assert not list(memory.root.iterdir())
+
+
+def _recording(args: list[str]) -> subprocess.Popen:
+    exe = Path(sys.executable).with_name("encmc")
+    return subprocess.Popen([str(exe), "record", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_rows(service, tkeys, timeout: float = 60) -> None:  # noqa: ANN001
+    """Until the memory lists an upload with rows in it (so that a kill hits a half-written archive)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        listing = json.loads(_ok(run_encmc("list", _url(service).rstrip("/"), "--json", *_mem(service, tkeys))))
+        if any(not e["complete"] and e["steps"] for e in listing["archives"]):
+            return
+        assert time.monotonic() < deadline, "no upload began"
+        time.sleep(0.2)
+
+
+def test_a_client_that_vanishes_mid_recording_leaves_nothing(tmp_path, key128, tkeys, memory):
+    proc = _recording(["--key", str(key128), "--duration", "60", "--realtime", "--out", _url(memory, "gone"),
+                       *_mem(memory, tkeys)])
+    _wait_for_rows(memory, tkeys)
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 20
+    while "nothing stored" not in memory.text():
+        assert time.monotonic() < deadline, memory.text()
+        time.sleep(0.1)
+    assert not list(memory.root.iterdir())  # no archive, and no temporary file either
+    assert memory.proc.poll() is None
+
+
+def test_a_memory_killed_mid_recording_publishes_nothing_and_sweeps_at_restart(tmp_path, key128, tkeys, memory):
+    proc = _recording(["--key", str(key128), "--duration", "60", "--realtime", "--out", _url(memory, "cut"),
+                       "--max-misses", "3", *_mem(memory, tkeys)])
+    _wait_for_rows(memory, tkeys)
+    memory.stop(signal.SIGKILL)
+    assert not (memory.root / "cut.h5").exists() and list(memory.root.glob(".*.tmp"))
+    out, err = proc.communicate(timeout=120)
+    done = type("P", (), {"returncode": proc.returncode, "stdout": out, "stderr": err})
+    assert_one_line_error(done, "memory")
+    memory.start()
+    assert "removed 1 unfinished" in memory.text()
+    assert not list(memory.root.iterdir())
+
+
+def test_a_stopped_memory_stops_cleanly(tkeys, memory):
+    assert memory.stop(signal.SIGTERM) == 0
+    assert memory.text().rstrip().endswith("stopped") and "Traceback" not in memory.text()
+
+
+# --- the protocol, spoken by hand ---------------------------------------------------------------------------
+
+def _put(sk, name: str = "raw") -> Message:  # noqa: ANN001
+    specs = [SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.7), SignalSpec("tau_ext", 1, "N m", "", 1e6, 2.0, 21.0)]
+    import dataclasses
+
+    return Message(Kind.PUT, secrets.token_bytes(16), 0, {
+        "name": name, "force": False, "public_key": public_fields(sk.public),
+        "session": {"scenario": "free", "Ts": 0.02, "gain_phi": 1e6, "phi_magnitude_bits": 25.6},
+        "signals": [dataclasses.asdict(s) for s in specs], "history": [{"operation": "record"}]})
+
+
+def _rows(sk, count: int) -> bytes:  # noqa: ANN001
+    enc = elgamal.encrypt(sk.public, np.linspace(-1, 1, 2 * count), 1e6, bound=3.2)
+    return enc.rows(width(sk.public)).tobytes()
+
+
+def _ask(client, msg: Message | list[bytes]) -> Message:  # noqa: ANN001
+    client.socket.send_multipart(msg.frames() if isinstance(msg, Message) else msg)
+    assert client.socket.poll(10000), "no reply"
+    return decode(client.socket.recv_multipart(), 1 << 26)
+
+
+def test_hostile_uploads_are_refused_and_store_nothing(sk128, tkeys, memory):
+    client = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
+    client.wait_connected(10, "--memory-key")
+    w = width(sk128.public)
+    p = int(sk128.public.group.p)
+    base = _put(sk128)
+    variants = {
+        "name traversal": {"name": "../x"}, "name absolute": {"name": "/etc/x"}, "no force": {"force": None},
+        "bad key": {"public_key": {"group": "fresh", "p": "0x17"}}, "signals": {"signals": [{"name": "x"}]},
+        "session nested": {"session": {"a": {"b": 1}}}, "history": {"history": "record"},
+        "too many signals": {"signals": [dict(base.meta["signals"][0], name=f"s{n}") for n in range(20)]},
+    }
+    for what, change in variants.items():
+        reply = _ask(client, Message(Kind.PUT, secrets.token_bytes(16), 0, {**base.meta, **change}))
+        assert reply.kind == Kind.ERROR, what
+    # a good PUT, then blocks that break the rules: each abandons the upload
+    for what, frames in (
+        ("wrong size", lambda sid: Message(Kind.ROWS, sid, 1, {"rows": 4}, _rows(sk128, 4)[:-1])),
+        ("out of order", lambda sid: Message(Kind.ROWS, sid, 2, {"rows": 4}, _rows(sk128, 4))),
+        ("non-member", lambda sid: Message(Kind.ROWS, sid, 1, {"rows": 4},
+                                           (p - int.from_bytes(_rows(sk128, 4)[:w], "big")).to_bytes(w, "big")
+                                           + _rows(sk128, 4)[w:])),
+        ("component p", lambda sid: Message(Kind.ROWS, sid, 1, {"rows": 4}, p.to_bytes(w, "big")
+                                            + _rows(sk128, 4)[w:])),
+        ("commit short", lambda sid: Message(Kind.COMMIT, sid, 1, {"rows": 5})),
+    ):
+        put = _put(sk128, "victim")
+        assert _ask(client, put).kind == Kind.ACK, what
+        assert _ask(client, frames(put.session)).kind == Kind.ERROR, what
+        # the upload is gone: nothing more can be added to it
+        assert _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 0})).meta["code"] == "unknown-session"
+    # another client cannot write into someone's upload
+    put = _put(sk128, "mine")
+    assert _ask(client, put).kind == Kind.ACK
+    other = raw_client(memory.address, tkeys["memory"], tkeys["robot"])  # a new connection, the same key
+    other.wait_connected(10, "--memory-key")
+    assert _ask(other, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
+    assert _ask(client, Message(Kind.ABORT, put.session, 2)).kind == Kind.ACK
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        frames = [rng.bytes(int(rng.integers(0, 48))) for _ in range(int(rng.integers(1, 5)))]
+        assert _ask(client, frames).kind == Kind.ERROR
+    client.close(), other.close()
+    time.sleep(0.5)
+    assert not list(memory.root.iterdir())
+    assert memory.proc.poll() is None and "Traceback" not in memory.text()
+
+
+def test_a_complete_upload_by_hand_is_a_valid_archive(sk128, tkeys, memory, tmp_path):
+    client = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
+    client.wait_connected(10, "--memory-key")
+    put = _put(sk128, "byhand")
+    assert _ask(client, put).kind == Kind.ACK
+    body = _rows(sk128, 8)  # (2 signals x 8 rows) in signal order
+    assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 8}, body)).kind == Kind.ACK
+    stored = _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 8}))
+    assert stored.kind == Kind.STORED and stored.meta["steps"] == 8
+    client.close()
+    assert run_encmc("inspect", str(memory.root / "byhand.h5")).returncode == 0
