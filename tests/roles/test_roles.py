@@ -49,13 +49,28 @@ def _loaded_after_import(*names: str) -> dict:
 
 
 @pytest.mark.parametrize("names", [("encmc_cli.roles.controller",), tuple(MEMORY_MODULES), ("encmc_cli.memory",),
-                                   ("encmc_cli.net.controller_service",)],
-                         ids=["controller", "memory-modules", "memory-package", "controller-service"])
+                                   ("encmc_cli.net.controller_service",),
+                                   ("encmc_cli.net.memory_service", "encmc_cli.memory.edits")],
+                         ids=["controller", "memory-modules", "memory-package", "controller-service", "memory-service"])
 def test_controller_side_and_memory_load_nothing_that_holds_a_secret_key(names: tuple[str, ...]) -> None:
     seen = _loaded_after_import(*names)
     assert not seen["found"], seen["found"]
     assert not SECRET_MODULES & set(seen["loaded"]), sorted(SECRET_MODULES & set(seen["loaded"]))
     assert set(names) <= set(seen["loaded"])  # the probe did import what it was asked to
+
+
+@pytest.mark.parametrize("kind", ["controller", "memory"])
+def test_a_service_process_loads_nothing_that_holds_a_secret_key(kind: str) -> None:
+    """`encmc serve KIND` runs the command line with only the serve commands: what the process loads, up to the
+    service's own modules and what they load when they work (writing, scaling), holds no secret key."""
+    probe = (f"import sys; sys.argv = ['encmc', 'serve', '{kind}']; import encmc_cli.cli; "
+             "import encmc_cli.net.memory_service, encmc_cli.net.controller_service, encmc_cli.memory.edits, "
+             "encmc_cli.memory.writer, encmc_cli.memory.reader, encmc_cli.net.transport; "
+             "print('\\n'.join(sys.modules))")
+    loaded = set(subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                                check=True).stdout.split())
+    assert "encmc_cli.cli.serve" in loaded and "encmc_cli.net.memory_service" in loaded
+    assert not SECRET_MODULES & loaded, sorted(SECRET_MODULES & loaded)
 
 
 def test_the_probe_would_find_a_secret_key() -> None:
