@@ -349,6 +349,9 @@ def main() -> None:
         print(json.dumps(results["mont_vs_gmp"], indent=1), flush=True)
         results["realtime_500hz"] = bench_realtime(2048, 0.002, 10.0 if quick else 60.0, 1 if quick else 3, work)
         print(json.dumps(results["realtime_500hz"], indent=1), flush=True)
+        from network import bench_network
+
+        results["network"] = bench_network(quick, work)
     Path(args.out).write_text(json.dumps(results, indent=1, ensure_ascii=False) + "\n")
     print(f"wrote {args.out}")
 
