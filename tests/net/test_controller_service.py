@@ -113,6 +113,17 @@ def test_the_service_refuses_to_listen_beyond_loopback_without_an_allow_list(tke
         os.chmod(zkey(tkeys["stranger"]), 0o600)
 
 
+def test_a_port_in_use_or_a_missing_root_is_one_line(tkeys, services, tmp_path):
+    running = services("controller", tkeys["controller"])
+    proc = run_encmc("serve", "controller", "--listen", running.address, "--identity", str(zkey(tkeys["controller"])),
+                     timeout=60)
+    assert_one_line_error(proc, "cannot listen")
+    proc = run_encmc("serve", "memory", "--listen", f"tcp://{LOOPBACK}:{free_port()}", "--root",
+                     str(tmp_path / "nowhere"), "--identity", str(zkey(tkeys["memory"])), timeout=60)
+    assert_one_line_error(proc, "not a folder")
+    assert running.proc.poll() is None
+
+
 def test_the_service_has_no_key_option_of_the_scheme():
     text = run_encmc("serve", "controller", "--help").stdout
     assert "--identity" in text and "--key " not in text and "--passphrase" not in text

@@ -253,3 +253,35 @@ def test_a_complete_upload_by_hand_is_a_valid_archive(sk128, tkeys, memory, tmp_
     assert stored.kind == Kind.STORED and stored.meta["steps"] == 8
     client.close()
     assert run_encmc("inspect", str(memory.root / "byhand.h5")).returncode == 0
+
+
+def test_a_recording_to_the_memory_that_loses_its_controller_stores_nothing(tmp_path, key128, tkeys, memory,
+                                                                           services):
+    controller = services("controller", tkeys["controller"])
+    proc = _recording(["--key", str(key128), "--duration", "60", "--realtime", "--out", _url(memory, "both"),
+                       "--max-misses", "5", "--controller", controller.address, "--controller-key",
+                       str(zpub(tkeys["controller"])), *_mem(memory, tkeys)])
+    _wait_for_rows(memory, tkeys)
+    controller.stop(signal.SIGKILL)
+    out, err = proc.communicate(timeout=120)
+    done = type("P", (), {"returncode": proc.returncode, "stdout": out, "stderr": err})
+    assert_one_line_error(done, "missed 5 consecutive periods")
+    deadline = time.monotonic() + 10
+    while "abandoned by the client" not in memory.text():
+        assert time.monotonic() < deadline, memory.text()
+        time.sleep(0.1)
+    assert not list(memory.root.iterdir())
+
+
+def test_ctrl_c_during_a_recording_to_the_memory_stores_nothing(tmp_path, key128, tkeys, memory):
+    proc = _recording(["--key", str(key128), "--duration", "60", "--realtime", "--out", _url(memory, "stopped"),
+                       *_mem(memory, tkeys)])
+    _wait_for_rows(memory, tkeys)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    deadline = time.monotonic() + 10
+    while "abandoned by the client" not in memory.text():
+        assert time.monotonic() < deadline, memory.text()
+        time.sleep(0.1)
+    assert not list(memory.root.iterdir())
