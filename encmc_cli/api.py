@@ -281,17 +281,23 @@ def list_archives(memory: str, memory_key: PathLike | None, identity: PathLike |
 
 
 def _controllers(stack: contextlib.ExitStack, controller: str | None, controller_key: PathLike | None,
-                 identity: PathLike | None, sk: SecretKey, realtime: bool, Ts: float) -> Any:
-    """The loop's controller factory: None (in this process) or sessions on the service at ``controller``,
-    whose replies are awaited one period on the wall clock, ``net.timeout`` otherwise."""
+                 identity: PathLike | None, sk: SecretKey, clock: RealtimeClock | None) -> Any:
+    """The loop's controller factory: None (in this process) or sessions on the service at ``controller``. On the
+    wall clock a reply is due before the end of its period, less the tenth of it that Dec+ and the currents take
+    (:data:`REPLY_SHARE`); otherwise within ``net.timeout``."""
     if controller is None:
         if controller_key is not None:
             raise ParameterError("--controller-key without --controller", "give the service's address too")
         return None
     from encmc_cli.net.controller_client import remote_controllers
 
-    timeout = Ts if realtime else default("net.timeout")
-    return stack.enter_context(remote_controllers(controller, controller_key, sk.public, timeout, identity))
+    deadline = (lambda: clock.release + REPLY_SHARE * clock.Ts) if clock is not None else None
+    return stack.enter_context(remote_controllers(controller, controller_key, sk.public, default("net.timeout"),
+                                                  identity, deadline))
+
+
+#: On the wall clock, the share of a period by whose end a remote controller side's reply must have come.
+REPLY_SHARE = 0.9
 
 
 def _progress(on_step: Callable[[int, int], None] | None, total: int) -> Callable[[int], None] | None:
@@ -397,6 +403,7 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     sk = _secret(key, passphrase)
     options = _loop_options(sparse, separate_plants, realtime, chosen.Ts, max_misses)
     signer = _signer(sign_key)
+    clock = RealtimeClock(chosen.Ts) if realtime else None
     with contextlib.ExitStack() as stack:
         if _is_memory(out):
             if plot is not None:
@@ -410,10 +417,9 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
             target = Path(out) if out is not None else default_archive_path(chosen.name)
             check_writable(target, force, protect_keys=True)
             writer, figure_path = write_archive, _figure_target(plot, f"{target.stem}-saving", force, pdf)
-        controllers = _controllers(stack, controller, controller_key, identity, sk, realtime, chosen.Ts)
+        controllers = _controllers(stack, controller, controller_key, identity, sk, clock)
         result = record_session(chosen, sk, target, force=force, on_step=_progress(on_step, chosen.steps),
-                                options=options, clock=RealtimeClock(chosen.Ts) if realtime else None, sign=signer,
-                                controllers=controllers, writer=writer)
+                                options=options, clock=clock, sign=signer, controllers=controllers, writer=writer)
     result.metrics["seed"] = chosen.trajectory.seed  # shown to the user, never stored in the archive
     _write_figures(result, figure_path, pdf, force)
     return result
@@ -497,6 +503,11 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
         _, client = _memory(stack, archive, memory_key, identity)
         metrics = client.scale(source.name, f"{factors[0]!r},{factors[1]!r}", None if in_place else target.name,
                                in_place, force, gain, alpha_bound)
+    signals = metrics.get("signals")
+    if not (isinstance(metrics.get("steps"), int) and isinstance(signals, dict) and all(
+            isinstance(v, dict) and {"gain", "headroom_after_controller_bits"} <= set(v) for v in signals.values())
+            and all(isinstance(metrics.get(k), (int, float)) for k in ("alpha_bound", "seconds"))):
+        raise EncmcError("the memory's report of the scaling is malformed", "check the service's version")
     metrics["path"] = str(target)
     metrics["source"] = str(source)
     return Scaling(metrics, Path(target.name), None, f"scaled {source.name} by α = {factors} on {source.host}")
@@ -568,9 +579,10 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         chosen = get_scenario(scenario or str(opened.session["scenario"]))
         chosen = chosen.override({"duration": opened.steps * chosen.Ts, **(overrides or {})})
         options = _loop_options(sparse, False, realtime, chosen.Ts, max_misses)
-        controllers = _controllers(stack, controller, controller_key, identity, sk, realtime, chosen.Ts)
+        clock = RealtimeClock(chosen.Ts) if realtime else None
+        controllers = _controllers(stack, controller, controller_key, identity, sk, clock)
         result = replay_archive(chosen, sk, opened, on_step=_progress(on_step, opened.steps), options=options,
-                                clock=RealtimeClock(chosen.Ts) if realtime else None, controllers=controllers)
+                                clock=clock, controllers=controllers)
     if out is not None:
         tr = result.trace
         columns = {"t": "t", "theta_f": "theta_f", "tau_ext_f": "tau_hat_f", "target_theta": "target_theta",

@@ -67,6 +67,14 @@ def written() -> list[str]:
     return list(_written)
 
 
+def remember(signum: int) -> None:
+    """A signal taken by a handler of its own (a service's, which stops its loop): raised by the next
+    :func:`check` anywhere in the process, so that work in other threads (an archive being written) ends at its
+    next safe point and publishes nothing."""
+    global _pending, _signum
+    _pending, _signum = True, signum
+
+
 def pending() -> bool:
     """Whether a signal arrived (and has not ended the command yet)."""
     return _pending

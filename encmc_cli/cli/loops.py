@@ -141,4 +141,4 @@ def replay(
 def _missed(m: dict) -> list[tuple[str, str]]:
     """A line for the periods a remote controller side missed, where there were some."""
     n = m.get("controller_misses", 0)
-    return [("controller misses", f"{n} periods with zero current (no valid reply in time)")] if n else []
+    return [("controller misses", f"{n} arm-periods with zero current (no valid reply in time)")] if n else []

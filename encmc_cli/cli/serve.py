@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -80,12 +79,25 @@ def _server(listen: str, identity: Path, allow: list[Path], max_frame: int):  # 
 
 
 def _run(service, server, started: str) -> None:  # noqa: ANN001
+    """Serve until SIGINT, SIGTERM or SIGHUP: the loop ends at its next tick, work in progress is abandoned at its
+    next safe point (nothing half-written is published), and the service says so and exits 0."""
+    import signal
+
+    from encmc_cli import interrupts
+
+    stopping: list[int] = []
+
+    def stop(signum: int, frame: object) -> None:
+        stopping.append(signum)
+        interrupts.remember(signum)  # the writer and scaling threads stop at their next block
+
+    for sig in interrupts.HANDLED:
+        signal.signal(sig, stop)
+    allowed = server.allowed.allowed
     _log(f"{started} (public key {server.public_key.decode()}; "
-         f"{'clients: ' + str(len(server.allowed.allowed)) + ' allowed' if server.allowed.allowed else 'any client on loopback'})")
+         + (f"clients: {len(allowed)} allowed)" if allowed else "any client on loopback)"))
     try:
-        service.serve()
-    except KeyboardInterrupt:
-        pass
+        service.serve(should_stop=lambda: bool(stopping))
     finally:
         server.close()
-    _log("stopped")
+    _log(f"stopped ({signal.Signals(stopping[0]).name})" if stopping else "stopped")

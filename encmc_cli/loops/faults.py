@@ -54,6 +54,7 @@ class MissedPeriods:
         return products
 
     def report(self) -> dict[str, Any]:
+        """``controller_misses``: arm-periods without a valid reply (a bilateral period both arms missed is 2)."""
         return {"controller_misses": self.total}
 
 

@@ -21,7 +21,7 @@ from encmc_cli.config import default
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import EncmcError, SafeStop
+from encmc_cli.errors import ControllerLost, EncmcError, SafeStop
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.loops.metrics import reproduction_metrics
@@ -102,6 +102,9 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                 except SafeStop as stop:
                     follower.stop(params.Ts)
                     raise stop.at(start + j) from None
+                except ControllerLost:  # the last missed period, like the others: zero current
+                    follower.stop(params.Ts)
+                    raise
                 wall = time.perf_counter() - started
                 if clock is not None:
                     clock.done()

@@ -16,7 +16,7 @@ import numpy as np
 from encmc_cli import interrupts
 from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import SafeStop
+from encmc_cli.errors import ControllerLost, SafeStop
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.trace import Step, Trace, collect
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
@@ -132,6 +132,10 @@ def _saving_periods(scenario: Scenario, leader: ArmSide, follower: ArmSide, cloc
             for side in (leader, follower):
                 side.stop(Ts)
             raise stop.at(k) from None
+        except ControllerLost:  # the last missed period, like the others: zero current
+            for side in (leader, follower):
+                side.stop(Ts)
+            raise
         wall = time.perf_counter() - started
         if clock is not None:
             clock.done()  # the currents are ready: this is what the hardware waits for

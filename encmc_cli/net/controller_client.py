@@ -41,11 +41,16 @@ class ControllerLink:
         self.client = Client(address, server_key, identity, MAX_FRAME)
         self.client.wait_connected(connect_timeout, "--controller-key")
         self.address = address
-        self.inbox: dict[bytes, list[Message]] = {}
+        self.inbox: dict[bytes, list[Message]] = {}  # replies not yet asked for, of the open sessions only
         self.malformed = 0
 
-    #: Replies kept per session that nobody has asked for yet (late ones of a closed session are dropped).
+    #: Replies kept per session that nobody has asked for yet (late ones beyond these are dropped).
     INBOX = 64
+
+    def register(self, session: bytes, previous: bytes = b"") -> None:
+        """``session`` is open on this link (replacing ``previous``, whose late replies are of no use now)."""
+        self.inbox.pop(previous, None)
+        self.inbox[session] = []
 
     @property
     def closed(self) -> bool:
@@ -58,12 +63,13 @@ class ControllerLink:
             pass
 
     def receive(self, session: bytes, deadline: float) -> Message | None:
-        """The next message of ``session`` before ``deadline`` (time.monotonic), or None."""
+        """The next message of ``session`` before ``deadline`` (time.perf_counter), or None. Messages of sessions
+        this link did not open are dropped unread (a service cannot fill the plant side's memory)."""
         while True:
             queued = self.inbox.get(session)
             if queued:
                 return queued.pop(0)
-            left = deadline - time.monotonic()
+            left = deadline - time.perf_counter()
             if left <= 0 or not self.client.socket.poll(max(0, int(left * 1000 + 0.999))):
                 self.client.events()  # a refused key is one line, not a string of misses
                 return None
@@ -73,13 +79,15 @@ class ControllerLink:
             except ProtocolError:
                 self.malformed += 1
                 continue
-            queue = self.inbox.setdefault(msg.session, [])
-            queue.append(msg)
-            del queue[: -self.INBOX]
+            queue = self.inbox.get(msg.session)
+            if queue is not None:
+                queue.append(msg)
+                del queue[: -self.INBOX]
 
-    def controller(self, phi: CipherArray, cols: np.ndarray, timeout: float) -> RemoteController:
+    def controller(self, phi: CipherArray, cols: np.ndarray, timeout: float,
+                   deadline: Callable[[], float] | None = None) -> RemoteController:
         """A remote controller side for one arm (a session of its own on this connection)."""
-        return RemoteController(self, phi, cols, timeout)
+        return RemoteController(self, phi, cols, timeout, deadline)
 
     def close(self) -> None:
         self.client.close()
@@ -88,10 +96,11 @@ class ControllerLink:
 class RemoteController:
     """One arm's controller side on a service: the in-process ControllerSide's ``submit`` and ``collect``."""
 
-    def __init__(self, link: ControllerLink, phi: CipherArray, cols: np.ndarray, timeout: float) -> None:
+    def __init__(self, link: ControllerLink, phi: CipherArray, cols: np.ndarray, timeout: float,
+                 deadline: Callable[[], float] | None = None) -> None:
         from encmc_cli.roles.controller import ControllerSide
 
-        self.link, self.phi, self.timeout = link, phi, timeout
+        self.link, self.phi, self.timeout, self.deadline = link, phi, timeout, deadline
         self.cols = np.asarray(cols, dtype=int)
         self.gather = ControllerSide(phi, cols, fast=False).gather
         self._metadata = elgamal.Multiplier(phi, self.gather)
@@ -103,7 +112,8 @@ class RemoteController:
         self.sessions_opened = 0
 
     def _open(self, joined: CipherArray) -> None:
-        self.session = secrets.token_bytes(16)
+        previous, self.session = self.session, secrets.token_bytes(16)
+        self.link.register(self.session, previous)
         pk_fields = public_fields(self.link.public_key)
         meta = {"public_key": pk_fields, "entries": self.phi.size, "xi_entries": joined.size,
                 "phi_gain": self.phi.gain.ravel().tolist(), "phi_bits": self.phi.magnitude_bits.ravel().tolist(),
@@ -119,7 +129,9 @@ class RemoteController:
             self._open(joined)
         gain, bits = self._metadata.product_metadata(joined)
         self.step += 1
-        self._expected = (self.step, time.monotonic() + self.timeout, gain, bits)
+        # the reply is due by the period's deadline on the wall clock (``deadline()``), else within ``timeout``
+        due = self.deadline() if self.deadline is not None else time.perf_counter() + self.timeout
+        self._expected = (self.step, due, gain, bits)
         self.link.send(Message(Kind.STEP, self.session, self.step, body=joined.rows(self.w).data))
 
     def collect(self) -> CipherArray:
@@ -128,8 +140,7 @@ class RemoteController:
         while True:
             msg = self.link.receive(self.session, deadline)
             if msg is None:
-                raise ControllerMiss(f"no reply from the controller side for step {step} within "
-                                     f"{self.timeout * 1e3:.3g} ms")
+                raise ControllerMiss(f"no reply from the controller side for step {step} by its deadline")
             if msg.kind == Kind.OPENED:
                 continue
             if msg.kind == Kind.ERROR:
@@ -163,16 +174,18 @@ class RemoteController:
 @contextlib.contextmanager
 def remote_controllers(address: str, server_key: str | os.PathLike[str] | None, public_key: PublicKey,
                        timeout: float, identity: str | os.PathLike[str] | None = None,
+                       deadline: Callable[[], float] | None = None,
                        ) -> Iterator[Callable[[CipherArray, np.ndarray], RemoteController]]:
     """A loop's controller factory (:data:`encmc_cli.loops.faults.ControllerFactory`) whose controller sides are
     sessions on the service at ``address``, over one connection that is authenticated before the loop starts;
-    ``server_key`` is the service's .zpub, ``identity`` this client's .zkey (None: a key for this run only)."""
+    ``server_key`` is the service's .zpub, ``identity`` this client's .zkey (None: a key for this run only);
+    ``deadline()``, where given, is when each step's reply is due (time.perf_counter), instead of ``timeout``."""
     if server_key is None:
         raise TransportError("--controller needs the service's public transport key",
                              "give --controller-key SERVICE.zpub (written by 'encmc keygen --transport')")
     link = ControllerLink(address, load_public(server_key), public_key,
                           load_identity(identity) if identity is not None else None)
     try:
-        yield lambda phi, cols: link.controller(phi, cols, timeout)
+        yield lambda phi, cols: link.controller(phi, cols, timeout, deadline)
     finally:
         link.close()

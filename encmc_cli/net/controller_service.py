@@ -17,19 +17,17 @@ about a third of a millisecond per step at 2048 bits.
 from __future__ import annotations
 
 import secrets
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import zmq
 
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
-from encmc_cli.crypto.public import PublicKey, public_key_from_fields
-from encmc_cli.errors import EncmcError
+from encmc_cli.crypto.public import PublicKey
 from encmc_cli.memory.format import width
-from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode, error, need, numbers, rows_of
+from encmc_cli.net.protocol import MAX_KEY_BITS, Kind, Message, ProtocolError, need, numbers, public_key, rows_of
+from encmc_cli.net.service import Service, stderr_log
 from encmc_cli.net.transport import Server
 from encmc_cli.roles.controller import ControllerSide
 
@@ -37,7 +35,7 @@ from encmc_cli.roles.controller import ControllerSide
 #: them (4096 entries of 2 x 512 bytes at 2048 bits: 4 MiB).
 MAX_ENTRIES, MAX_XI = 4096, 256
 #: Largest frame the service reads (larger ones drop their connection unread): Enc(Φ) at the largest key.
-MAX_FRAME = 2 * MAX_ENTRIES * 2 * 2048 + (1 << 20)
+MAX_FRAME = MAX_ENTRIES * 2 * (MAX_KEY_BITS // 8) + (1 << 20)
 
 
 @dataclass
@@ -57,61 +55,31 @@ class Session:
     seen: float = 0.0
 
 
-class ControllerService:
-    """The service's state and its handling of one message at a time (the loop is :meth:`serve`)."""
+class ControllerService(Service):
+    """The service's state and its answer to one message at a time (the loop is :meth:`Service.serve`)."""
+
+    MAX_FRAME = MAX_FRAME
+    TICK = 0.2
 
     def __init__(self, server: Server, max_sessions: int = 64, idle_timeout: float = 60.0,
-                 log: Callable[[str], None] = lambda line: print(line, file=sys.stderr, flush=True)) -> None:
-        self.server = server
-        self.max_sessions, self.idle_timeout, self.log = max_sessions, idle_timeout, log
+                 log: Callable[[str], None] = stderr_log) -> None:
+        super().__init__(server, log)
+        self.max_sessions, self.idle_timeout = max_sessions, idle_timeout
         self.sessions: dict[bytes, Session] = {}
-        self.malformed = 0
 
-    # --- the loop ---------------------------------------------------------------------------------------------
-
-    def serve(self, should_stop: Callable[[], bool] = lambda: False) -> None:
-        """Answer messages until ``should_stop()`` (checked at least every 0.2 s) or an interrupt."""
-        sock = self.server.socket
-        try:
-            while not should_stop():
-                if sock.poll(200):
-                    while True:
-                        try:
-                            frames = sock.recv_multipart(zmq.NOBLOCK, copy=False)
-                        except zmq.Again:
-                            break
-                        self.handle(frames)
-                self.expire()
-        finally:
-            for sid in list(self.sessions):
-                self._end(sid, "service stopped")
-
-    def handle(self, frames: list) -> None:
-        """One received message: [routing id, header, meta, body] -> at most one reply, never an exception. An
-        ERROR names the session and step of the message it answers, where its header could be read."""
-        route = frames[0].bytes
-        owner = (frames[-1].get("User-Id") or "").encode() if frames else b""
-        msg = None
-        try:
-            msg = decode(frames[1:], MAX_FRAME)
-            reply = self._answer(owner, msg)
-        except ProtocolError as exc:
-            self.malformed += exc.code == "malformed"
-            reply = error(exc.code, exc.what, *((msg.session, msg.step) if msg is not None else ()))
-        except EncmcError as exc:  # a key or ciphertexts refused
-            reply = error("refused", exc.what, *((msg.session, msg.step) if msg is not None else ()))
-        if reply is not None:
-            self.server.socket.send_multipart([route, *reply.frames()], copy=False)
-
-    def expire(self) -> None:
+    def housekeeping(self) -> None:
         """Drop sessions idle for longer than ``idle_timeout``."""
         now = time.monotonic()
         for sid in [s for s, session in self.sessions.items() if now - session.seen > self.idle_timeout]:
             self._end(sid, f"expired after {self.idle_timeout:g} s idle")
 
+    def shutdown(self) -> None:
+        for sid in list(self.sessions):
+            self._end(sid, "service stopped")
+
     # --- messages ---------------------------------------------------------------------------------------------
 
-    def _answer(self, owner: bytes, msg: Message) -> Message | None:
+    def answer(self, route: bytes, owner: bytes, msg: Message) -> Message | None:
         if msg.kind == Kind.OPEN:
             return self._open(owner, msg)
         session = self.sessions.get(msg.session)
@@ -121,13 +89,13 @@ class ControllerService:
             # another client's session is as unknown as a session that never was
             raise ProtocolError("unknown-session", "no such session (expired, closed, or the service restarted)")
         session.seen = time.monotonic()
-        if msg.kind == Kind.CLOSE:
-            self._end(msg.session, "closed by the client")
-            return Message(Kind.CLOSED, msg.session, msg.step)
         if msg.step <= session.last_step:
             session.refused += 1
             raise ProtocolError("replayed", f"step {msg.step} is not after step {session.last_step} (replayed or "
                                 "reordered)")
+        if msg.kind == Kind.CLOSE:
+            self._end(msg.session, "closed by the client")
+            return Message(Kind.CLOSED, msg.session, msg.step)
         try:
             xi = self._ciphertexts(session, msg.body, session.xi_entries, session.xi_gain, session.xi_bits)
         except ProtocolError:
@@ -144,7 +112,7 @@ class ControllerService:
             raise ProtocolError("busy", f"the service holds its {self.max_sessions} sessions",
                                 "close a session or wait for one to expire")
         meta = msg.meta
-        key = public_key_from_fields(need(meta, "public_key", dict, "an object"), "the OPEN message")
+        key = public_key(meta, "the OPEN message")
         entries = need(meta, "entries", int)
         xi_entries = need(meta, "xi_entries", int)
         if not (0 < entries <= MAX_ENTRIES and 0 < xi_entries <= MAX_XI):

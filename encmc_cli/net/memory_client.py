@@ -13,10 +13,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import queue
 import re
 import secrets
 import shutil
 import tempfile
+import threading
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -106,16 +108,23 @@ class MemoryClient:
         self.client.socket.send_multipart(msg.frames(), copy=False)
 
     def reply(self, session: bytes, timeout: float | None = None) -> Message:
-        """The next reply for ``session``; an ERROR becomes one line, silence beyond ``timeout`` too."""
-        deadline = time.monotonic() + (timeout or self.timeout)
+        """The next reply for ``session``; an ERROR becomes one line, silence beyond ``timeout`` too, and so does
+        a lost connection that stays lost for the client's own timeout (a long SCALE waits while it is up)."""
+        limit = timeout or self.timeout
+        deadline = time.monotonic() + limit
+        lost_since: float | None = None
         while True:
             interrupts.check()
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise TransportError(f"the memory at {self.address.endpoint} did not answer within "
-                                     f"{timeout or self.timeout:g} s", "check that the service is running")
-            if not self.client.socket.poll(int(min(left, 0.25) * 1000) + 1):
+            now = time.monotonic()
+            if now >= deadline:
+                raise TransportError(f"the memory at {self.address.endpoint} did not answer within {limit:g} s",
+                                     "check that the service is running")
+            if not self.client.socket.poll(int(min(deadline - now, 0.25) * 1000) + 1):
                 self.client.events()
+                lost_since = None if self.client.connected else (lost_since or now)
+                if lost_since is not None and now - lost_since > self.timeout:
+                    raise TransportError(f"lost the connection to the memory at {self.address.endpoint}",
+                                         "check that the service is running, then run the command again")
                 continue
             try:
                 msg = decode(self.client.socket.recv_multipart(copy=False), MAX_FRAME)
@@ -143,20 +152,24 @@ class MemoryClient:
 
     def fetch(self, name: str, target: Path) -> int:
         """The archive ``name``'s file, written to ``target``; returns its size. Pieces are requested a few at a
-        time, so that neither side holds more than a few MiB."""
-        session, window = secrets.token_bytes(16), 4
-        size, version, received, step = None, None, 0, 0
-        pending: dict[int, int] = {}  # step -> offset
-        with open(target, "wb") as out:
-            first = self.request(Message(Kind.GET, session, 0, {"name": name, "offset": 0}))
-            size, version = first.meta.get("size"), first.meta.get("version")
-            if not isinstance(size, int) or not isinstance(version, list):
-                raise EncmcError("the memory's reply is malformed", "check the service's version")
-            out.write(first.body)
-            received = len(first.body)
-            next_offset = received
-            from encmc_cli.net.memory_service import MAX_PIECE
+        time, so that neither side holds more than a few MiB; a size beyond the free space here, a piece that was
+        not asked for or that would overrun the file, or a file replaced meanwhile is an error."""
+        from encmc_cli.net.memory_service import MAX_PIECE
 
+        session, window = secrets.token_bytes(16), 4
+        first = self.request(Message(Kind.GET, session, 0, {"name": name, "offset": 0}))
+        size, version = first.meta.get("size"), first.meta.get("version")
+        if (isinstance(size, bool) or not isinstance(size, int) or size < 0 or not isinstance(version, list)
+                or first.meta.get("offset") != 0 or len(first.body) > min(size, MAX_PIECE)):
+            raise EncmcError("the memory's reply is malformed", "check the service's version")
+        free = shutil.disk_usage(target.parent).free
+        if size > free:
+            raise EncmcError(f"{name} has {size:,} bytes; the temporary folder {target.parent} has {free:,} free",
+                             "free some space (or set TMPDIR to a larger folder)")
+        pending: dict[int, int] = {}  # step -> offset
+        step, received, next_offset = 0, len(first.body), len(first.body)
+        with open(target, "wb") as out:
+            out.write(first.body)
             while received < size:
                 while len(pending) < window and next_offset < size:
                     step += 1
@@ -165,17 +178,18 @@ class MemoryClient:
                                                                 "version": version}))
                     next_offset += MAX_PIECE
                 msg = self.reply(session)
-                if msg.kind != Kind.CHUNK or msg.step not in pending or msg.meta.get("offset") != pending[msg.step]:
-                    raise EncmcError("the memory sent a piece that was not asked for", "run the command again")
-                offset = pending.pop(msg.step)
+                offset = pending.pop(msg.step, None)
+                if (msg.kind != Kind.CHUNK or offset is None or msg.meta.get("offset") != offset
+                        or not msg.body or offset + len(msg.body) > size
+                        or len(msg.body) != min(MAX_PIECE, size - offset)):
+                    raise EncmcError(f"the memory sent a piece of {name} that was not asked for (or got shorter)",
+                                     "run the command again")
                 out.seek(offset)
                 out.write(msg.body)
                 received += len(msg.body)
-                if not msg.body:
-                    raise EncmcError(f"{name} got shorter while it was read", "run the command again")
             out.flush()
             os.fsync(out.fileno())
-        return int(size)
+        return size
 
     def scale(self, source: str, alpha: str, out: str | None, in_place: bool, force: bool,
               gain: float | None, alpha_bound: float | None) -> dict[str, Any]:
@@ -184,8 +198,18 @@ class MemoryClient:
         return self.request(Message(Kind.SCALE, secrets.token_bytes(16), 0, meta), timeout=24 * 3600).meta
 
 
+#: Row blocks a recording may have waiting for the memory before it stops (a memory that cannot keep up):
+#: at 64 rows a block and 500 Hz, about 8 s of motion.
+BACKLOG = 64
+
+
 def remote_writer(client: MemoryClient, name: str):  # noqa: ANN201 - write_archive's signature
-    """A :func:`~encmc_cli.memory.writer.write_archive` that streams the rows to the memory as ``name``."""
+    """A :func:`~encmc_cli.memory.writer.write_archive` that streams the rows to the memory as ``name``.
+
+    The loop only queues its rows: a thread of their own sends them (the socket is used by that thread alone once
+    the PUT is answered), waits for the memory's ACKs and COMMITs at the end, so that a slow memory never holds up
+    a period. If the memory falls :data:`BACKLOG` blocks behind, refuses a block or goes away, the recording stops
+    with one line at its next step, and the memory stores nothing."""
 
     def write(final: Any, public_key: PublicKey, session: dict[str, Any], signals: list[SignalSpec],
               history: list[HistoryEntry], rows: Iterable[Rows], force: bool = False, sign: Any = None,
@@ -200,50 +224,117 @@ def remote_writer(client: MemoryClient, name: str):  # noqa: ANN201 - write_arch
                 "session": {k: _plain(v) for k, v in session.items()},
                 "signals": [_plain(dataclasses.asdict(s)) for s in signals],
                 "history": [{k: _plain(v) for k, v in e.attrs.items()} for e in history]}
-        window = int(client.request(Message(Kind.PUT, sid, 0, meta)).meta.get("window", 1))
-        seq = acked = total = 0
+        window = client.request(Message(Kind.PUT, sid, 0, meta)).meta.get("window")
+        if isinstance(window, bool) or not isinstance(window, int) or not 1 <= window <= 1024:
+            raise EncmcError("the memory's reply to the recording is malformed", "check the service's version")
+        sender = _Sender(client, sid, window)
+        sender.start()
         block_rows = write_rows or 256
         last_flush = time.monotonic()
         buffered: dict[str, list[np.ndarray]] = {n: [] for n in names}
-        committed = False
-
-        def flush() -> None:
-            nonlocal seq, acked, total, last_flush
-            last_flush = time.monotonic()
-            count = sum(len(b) for b in buffered[names[0]])
-            if not count:
-                return
-            body = np.concatenate([np.concatenate(buffered[n]) for n in names]).tobytes()
-            seq += 1
-            client.send(Message(Kind.ROWS, sid, seq, {"rows": count}, body))
-            total += count
-            for n in names:
-                buffered[n] = []
-            while seq - acked >= window:  # flow control: at most `window` blocks unacknowledged
-                acked = client.reply(sid).step
-
         try:
             for block in rows:
+                sender.check()
                 for n in names:
                     part = block[n]
                     buffered[n].append(part if isinstance(part, np.ndarray) else to_rows(*part, w))
                 # whole blocks, and at least every FLUSH_SECONDS: the memory sees the recording as it happens
                 if (sum(len(b) for b in buffered[names[0]]) >= block_rows
                         or time.monotonic() - last_flush >= FLUSH_SECONDS):
-                    flush()
-            flush()
-            while acked < seq:
-                acked = client.reply(sid).step
-            stored = client.request(Message(Kind.COMMIT, sid, seq + 1, {"rows": total}), timeout=600)
-            committed = True
-        finally:
-            if not committed:
-                with contextlib.suppress(Exception):
-                    client.send(Message(Kind.ABORT, sid, seq + 1))
-        return {"path": str(MemoryAddress(client.address.host, client.address.port, stored.meta["name"])),
-                "steps": int(stored.meta["steps"]), "content_digest": stored.meta["content_digest"]}
+                    sender.put(buffered, names)
+                    last_flush = time.monotonic()
+            sender.put(buffered, names)
+            stored = sender.finish()
+        except BaseException:
+            sender.abandon()
+            raise
+        name_stored, steps, digest = (stored.get(k) for k in ("name", "steps", "content_digest"))
+        if not (isinstance(name_stored, str) and isinstance(steps, int) and isinstance(digest, str)):
+            raise EncmcError("the memory's reply to the recording is malformed", "check the service's version")
+        return {"path": str(MemoryAddress(client.address.host, client.address.port, name_stored)), "steps": steps,
+                "content_digest": digest}
 
     return write
+
+
+class _Sender(threading.Thread):
+    """Sends a recording's blocks to the memory, a window ahead of its ACKs; COMMIT at the end, or ABORT."""
+
+    def __init__(self, client: MemoryClient, sid: bytes, window: int) -> None:
+        super().__init__(name="encmc memory sender", daemon=True)
+        self.client, self.sid, self.window = client, sid, window
+        self.blocks: queue.Queue = queue.Queue(maxsize=BACKLOG)
+        self.failure: BaseException | None = None
+        self.stored: dict[str, Any] | None = None
+
+    def put(self, buffered: dict[str, list[np.ndarray]], names: list[str]) -> None:
+        """Queue what is buffered (and empty the buffers); the loop never waits here."""
+        count = sum(len(b) for b in buffered[names[0]])
+        if not count:
+            return
+        body = np.concatenate([np.concatenate(buffered[n]) for n in names]).tobytes()
+        for n in names:
+            buffered[n] = []
+        try:
+            self.blocks.put_nowait((count, body))
+        except queue.Full:
+            raise TransportError(f"the memory at {self.client.address.endpoint} fell {BACKLOG} blocks behind the "
+                                 "recording", "check the memory service and the network; nothing was stored") from None
+
+    def check(self) -> None:
+        """Raise what went wrong in the sender, in the loop's thread."""
+        if self.failure is not None:
+            raise self.failure
+
+    def run(self) -> None:
+        seq = acked = total = 0
+        try:
+            while True:
+                item = self.blocks.get()
+                if item is None:  # the end: every ACK, then COMMIT
+                    while acked < seq:
+                        acked = self.client.reply(self.sid).step
+                    self.stored = self.client.request(Message(Kind.COMMIT, self.sid, seq + 1, {"rows": total}),
+                                                      timeout=600).meta
+                    return
+                if item is _ABANDON:
+                    with contextlib.suppress(Exception):
+                        self.client.send(Message(Kind.ABORT, self.sid, seq + 1))
+                    return
+                count, body = item
+                seq += 1
+                self.client.send(Message(Kind.ROWS, self.sid, seq, {"rows": count}, body))
+                total += count
+                while seq - acked >= self.window:  # flow control: at most `window` blocks unacknowledged
+                    acked = self.client.reply(self.sid).step
+        except BaseException as exc:  # noqa: BLE001 - handed to the loop's thread by check() and finish()
+            self.failure = exc
+            with contextlib.suppress(Exception):
+                self.client.send(Message(Kind.ABORT, self.sid, seq + 1))
+
+    def finish(self) -> dict[str, Any]:
+        """Wait until the memory has stored the recording (what it says: STORED's fields)."""
+        self.check()
+        self.blocks.put(None)
+        self.join()
+        self.check()
+        return self.stored
+
+    def abandon(self) -> None:
+        """The recording failed or was interrupted: tell the memory, and wait for the sender to end."""
+        if self.is_alive():
+            with contextlib.suppress(queue.Full):
+                while True:  # what is queued is not going to be stored: make room for the order
+                    try:
+                        self.blocks.put_nowait(_ABANDON)
+                        break
+                    except queue.Full:
+                        with contextlib.suppress(queue.Empty):
+                            self.blocks.get_nowait()
+            self.join(timeout=self.client.timeout + 1)
+
+
+_ABANDON = object()
 
 
 def _plain(value: Any) -> Any:

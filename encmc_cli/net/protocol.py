@@ -60,10 +60,11 @@ ERROR_CODES = ("malformed", "version", "unexpected", "unknown-session", "replaye
 
 
 class ProtocolError(EncmcError):
-    """A frame that is not a valid message (``code`` one of :data:`ERROR_CODES`)."""
+    """A frame that is not a valid message (``code`` one of :data:`ERROR_CODES`); ``session`` and ``step`` are
+    the message's, where its header could be read (an ERROR answering it names them)."""
 
-    def __init__(self, code: str, what: str, fix: str = "") -> None:
-        self.code = code
+    def __init__(self, code: str, what: str, fix: str = "", session: bytes = NO_SESSION, step: int = 0) -> None:
+        self.code, self.session, self.step = code, session, step
         super().__init__(what, fix)
 
 
@@ -97,27 +98,31 @@ def decode(frames: list, max_body: int) -> Message:
     magic, version, kind, reserved, session, step = HEADER.unpack(head)
     if magic != MAGIC:
         raise ProtocolError("malformed", "not an encmc message (bad magic)")
+
+    def refuse(code: str, what: str, fix: str = "") -> ProtocolError:
+        return ProtocolError(code, what, fix, session, step)
+
     if version != VERSION:
-        raise ProtocolError("version", f"protocol version {version}; this encmc speaks version {VERSION}",
-                            "run the same encmc version on both ends")
+        raise refuse("version", f"protocol version {version}; this encmc speaks version {VERSION}",
+                     "run the same encmc version on both ends")
     try:
         kind = Kind(kind)
     except ValueError:
-        raise ProtocolError("malformed", f"unknown message type {kind}") from None
+        raise refuse("malformed", f"unknown message type {kind}") from None
     if reserved:
-        raise ProtocolError("malformed", "reserved header bits are set")
+        raise refuse("malformed", "reserved header bits are set")
     if len(meta) > MAX_META:
-        raise ProtocolError("malformed", f"the JSON part has {len(meta)} bytes (at most {MAX_META})")
+        raise refuse("malformed", f"the JSON part has {len(meta)} bytes (at most {MAX_META})")
     if len(body) > max_body:
-        raise ProtocolError("malformed", f"the body has {len(body)} bytes (at most {max_body} here)")
+        raise refuse("malformed", f"the body has {len(body)} bytes (at most {max_body} here)")
     fields: Any = {}
     if len(meta):
         try:
             fields = json.loads(bytes(meta).decode("utf-8"), parse_constant=_no_constant)
         except (ValueError, UnicodeDecodeError, RecursionError):
-            raise ProtocolError("malformed", "the JSON part is not valid JSON") from None
+            raise refuse("malformed", "the JSON part is not valid JSON") from None
         if not isinstance(fields, dict):
-            raise ProtocolError("malformed", "the JSON part is not an object")
+            raise refuse("malformed", "the JSON part is not an object")
     return Message(kind, session, step, fields, body)
 
 
@@ -125,13 +130,24 @@ def _no_constant(name: str) -> None:
     raise ValueError(name)  # NaN and Infinity are not JSON
 
 
+def finite(value: Any) -> bool:
+    """A JSON number that a float holds (a bool is not a number here; 10**400 does not fit)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
+
+
 def need(meta: dict[str, Any], name: str, kind: type | tuple[type, ...], what: str = "") -> Any:
-    """Field ``name`` of a message's JSON part, of type ``kind`` (a bool is never an int here)."""
+    """Field ``name`` of a message's JSON part, of type ``kind`` (a bool is never a number here, a number is
+    finite and fits a float, an int fits 64 bits)."""
     value = meta.get(name)
-    ok = isinstance(value, kind) and not (isinstance(value, bool) and bool not in (kind if isinstance(kind, tuple)
-                                                                                     else (kind,)))
-    if isinstance(value, float) and not math.isfinite(value):
-        ok = False
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    ok = isinstance(value, kinds) and not (isinstance(value, bool) and bool not in kinds)
+    if ok and isinstance(value, (int, float)) and not isinstance(value, bool):
+        ok = finite(value) and (not isinstance(value, int) or -(1 << 63) <= value < (1 << 63))
     if not ok:
         raise ProtocolError("malformed", f"field '{name}' is missing or not {what or getattr(kind, '__name__', kind)}")
     return value
@@ -139,15 +155,30 @@ def need(meta: dict[str, Any], name: str, kind: type | tuple[type, ...], what: s
 
 def numbers(meta: dict[str, Any], name: str, count: int, low: float = -math.inf, high: float = math.inf,
             integer: bool = False) -> np.ndarray:
-    """Field ``name``: a list of ``count`` finite numbers in [low, high] (integers with ``integer``)."""
+    """Field ``name``: a list of ``count`` finite numbers in [low, high] (integers with ``integer``), checked on
+    the JSON values before any conversion."""
     value = need(meta, name, list, f"a list of {count} numbers")
-    ok = len(value) == count and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-    if ok and integer:
-        ok = all(isinstance(v, int) for v in value)
-    array = np.asarray(value, dtype=np.int64 if integer else float) if ok else None
-    if not ok or not np.all(np.isfinite(array)) or (count and (array.min() < low or array.max() > high)):
+    ok = len(value) == count and all(finite(v) and (not integer or isinstance(v, int)) and low <= v <= high
+                                     for v in value)
+    if not ok:
         raise ProtocolError("malformed", f"field '{name}' is not a list of {count} numbers in [{low:g}, {high:g}]")
-    return array
+    return np.asarray(value, dtype=np.int64 if integer else float)
+
+
+#: Largest key a service takes (bits of p): the command line's own limit. Checked before any primality test,
+#: which on a p of millions of bits would hold a service's one thread for hours.
+MAX_KEY_BITS = 16384
+
+
+def public_key(meta: dict[str, Any], where: str):  # noqa: ANN201 - a PublicKey
+    """The public key in field ``public_key``, its size checked before it is validated."""
+    from encmc_cli.crypto.public import public_key_from_fields
+
+    fields = need(meta, "public_key", dict, "an object")
+    p = fields.get("p")
+    if not isinstance(p, str) or len(p) > MAX_KEY_BITS // 4 + 2:
+        raise ProtocolError("refused", f"the key's p is missing or longer than {MAX_KEY_BITS} bits")
+    return public_key_from_fields(fields, where)
 
 
 def rows_of(body: bytes | memoryview, count: int, w: int) -> np.ndarray:

@@ -129,13 +129,22 @@ def parse_endpoint(address: str, what: str) -> tuple[str, int]:
     return m.group(1).strip("[]"), port
 
 
+def resolve(host: str) -> list[str]:
+    """The addresses ``host`` stands for, as literals (a name resolved once: what is checked is what is bound)."""
+    try:
+        infos = socket.getaddrinfo(host, None, proto=socket.IPPROTO_TCP)
+    except OSError:
+        raise TransportError(f"cannot resolve '{host}'", "give an IP address such as 127.0.0.1") from None
+    return list(dict.fromkeys(info[4][0].split("%")[0] for info in infos))
+
+
 def is_loopback(host: str) -> bool:
     """Whether every address ``host`` resolves to is a loopback address."""
     try:
-        infos = socket.getaddrinfo(host, None)
-    except OSError:
+        literals = resolve(host)
+    except TransportError:
         return False
-    return bool(infos) and all(ipaddress.ip_address(info[4][0].split("%")[0]).is_loopback for info in infos)
+    return bool(literals) and all(ipaddress.ip_address(a).is_loopback for a in literals)
 
 
 # --- sockets ----------------------------------------------------------------------------------------------------
@@ -159,10 +168,13 @@ class Server:
 
     def __init__(self, address: str, identity: Identity, allowed: list[bytes] | None, max_message: int) -> None:
         host, port = parse_endpoint(address, "--listen")
-        if allowed is None and not is_loopback(host):
+        literal = resolve(host)[0]  # bound as checked: a name is not resolved a second time by libzmq
+        if allowed is None and not ipaddress.ip_address(literal).is_loopback or (
+                allowed is None and not is_loopback(host)):
             raise TransportError(f"refusing to listen on {host} without --allow: any client knowing the service's "
                                  "public key could connect", "give --allow CLIENT.zpub for each client, or listen "
                                  "on 127.0.0.1")
+        host = literal
         self.public_key = identity.public
         self.context = zmq.Context()
         self.auth = ThreadAuthenticator(self.context)
@@ -175,7 +187,9 @@ class Server:
         self.socket.setsockopt(zmq.MAXMSGSIZE, max_message)  # a larger frame drops its connection, unread
         self.socket.setsockopt(zmq.ROUTER_MANDATORY, 0)  # a reply to a vanished client is dropped, not an error
         self.socket.linger = 0
-        self.socket.sndhwm = self.socket.rcvhwm = 1000
+        # messages queued per connection: ZeroMQ bounds a frame (MAXMSGSIZE), not the frames of a message, so a
+        # low mark is what bounds what one admitted client can make the service buffer
+        self.socket.sndhwm = self.socket.rcvhwm = 100
         try:
             self.socket.bind(f"tcp://{host if ':' not in host else '[' + host + ']'}:{port}")
         except zmq.ZMQError as exc:

@@ -212,12 +212,27 @@ def _mutations(opening: Message, sid: bytes, xi: bytes, p: int, w: int) -> list[
         ("a reply type", [head[:5] + bytes([Kind.PRODUCTS]) + head[6:], b"", xi]),
     ]
     for name, value in (("entries", 10**9), ("entries", True), ("gather", [11] * 88), ("phi_bits", [1e9] * 88),
-                        ("public_key", {"p": "0x17"}), ("xi_gain", [0.0] * 11), ("phi_gain", ["1"] * 88)):
+                        ("public_key", {"p": "0x17"}), ("xi_gain", [0.0] * 11), ("phi_gain", ["1"] * 88),
+                        ("gather", [2**70] * 88), ("phi_gain", [10**400] * 88), ("entries", 2**70),
+                        ("public_key", {**bad_meta["public_key"], "group": "fresh", "p": "0x" + "f" * 5000}),
+                        ("public_key", []), ("xi_bits", None)):
         changed = {**bad_meta, name: value}
         out.append((f"OPEN {name}", Message(Kind.OPEN, secrets.token_bytes(16), 0, changed, opening.body).frames()))
     out.append(("OPEN body short", Message(Kind.OPEN, secrets.token_bytes(16), 0, opening.meta,
                                            opening.body[:-1]).frames()))
     return out
+
+
+def test_an_error_names_the_session_and_step_it_answers(sk128, tkeys, services):
+    service = services("controller", tkeys["controller"])
+    robot = Raw(service, tkeys)
+    sid = secrets.token_bytes(16)
+    for frames in ([HEADER.pack(MAGIC, VERSION, Kind.STEP, 0, sid, 7), b"{", b""],
+                   [HEADER.pack(MAGIC, VERSION + 1, Kind.STEP, 0, sid, 7), b"", b""],
+                   [HEADER.pack(MAGIC, VERSION, Kind.STEP, 0, sid, 7), b"[]", b""]):
+        reply = robot.ask(frames)
+        assert reply.kind == Kind.ERROR and (reply.session, reply.step) == (sid, 7), reply.meta
+    robot.close()
 
 
 def test_malformed_frames_get_an_error_and_the_service_carries_on(sk128, tkeys, services):

@@ -168,7 +168,7 @@ def test_a_memory_killed_mid_recording_publishes_nothing_and_sweeps_at_restart(t
 
 def test_a_stopped_memory_stops_cleanly(tkeys, memory):
     assert memory.stop(signal.SIGTERM) == 0
-    assert memory.text().rstrip().endswith("stopped") and "Traceback" not in memory.text()
+    assert memory.text().rstrip().endswith("stopped (SIGTERM)") and "Traceback" not in memory.text()
 
 
 # --- the protocol, spoken by hand ---------------------------------------------------------------------------
@@ -205,6 +205,11 @@ def test_hostile_uploads_are_refused_and_store_nothing(sk128, tkeys, memory):
         "bad key": {"public_key": {"group": "fresh", "p": "0x17"}}, "signals": {"signals": [{"name": "x"}]},
         "session nested": {"session": {"a": {"b": 1}}}, "history": {"history": "record"},
         "too many signals": {"signals": [dict(base.meta["signals"][0], name=f"s{n}") for n in range(20)]},
+        "gain beyond a float": {"signals": [dict(base.meta["signals"][0], gain=10**400), base.meta["signals"][1]]},
+        "index a bool": {"signals": [dict(base.meta["signals"][0], index=True), base.meta["signals"][1]]},
+        "huge p": {"public_key": {**base.meta["public_key"], "group": "fresh", "p": "0x" + "f" * 5000}},
+        "name with a newline": {"name": "abc\n"}, "name a list": {"name": ["a"]},
+        "session value a list": {"session": {"Ts": [1]}}, "session int beyond a float": {"session": {"x": 10**400}},
     }
     for what, change in variants.items():
         reply = _ask(client, Message(Kind.PUT, secrets.token_bytes(16), 0, {**base.meta, **change}))
@@ -213,11 +218,8 @@ def test_hostile_uploads_are_refused_and_store_nothing(sk128, tkeys, memory):
     for what, frames in (
         ("wrong size", lambda sid: Message(Kind.ROWS, sid, 1, {"rows": 4}, _rows(sk128, 4)[:-1])),
         ("out of order", lambda sid: Message(Kind.ROWS, sid, 2, {"rows": 4}, _rows(sk128, 4))),
-        ("non-member", lambda sid: Message(Kind.ROWS, sid, 1, {"rows": 4},
-                                           (p - int.from_bytes(_rows(sk128, 4)[:w], "big")).to_bytes(w, "big")
-                                           + _rows(sk128, 4)[w:])),
-        ("component p", lambda sid: Message(Kind.ROWS, sid, 1, {"rows": 4}, p.to_bytes(w, "big")
-                                            + _rows(sk128, 4)[w:])),
+        ("rows missing", lambda sid: Message(Kind.ROWS, sid, 1, {}, _rows(sk128, 4))),
+        ("rows a bool", lambda sid: Message(Kind.ROWS, sid, 1, {"rows": True}, _rows(sk128, 1))),
         ("commit short", lambda sid: Message(Kind.COMMIT, sid, 1, {"rows": 5})),
     ):
         put = _put(sk128, "victim")
@@ -225,6 +227,17 @@ def test_hostile_uploads_are_refused_and_store_nothing(sk128, tkeys, memory):
         assert _ask(client, frames(put.session)).kind == Kind.ERROR, what
         # the upload is gone: nothing more can be added to it
         assert _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 0})).meta["code"] == "unknown-session"
+    # blocks whose ciphertexts are not of the subgroup: the writer's check refuses them, and the COMMIT says so
+    for what, body in (
+        ("non-member", (p - int.from_bytes(_rows(sk128, 4)[:w], "big")).to_bytes(w, "big") + _rows(sk128, 4)[w:]),
+        ("component p", p.to_bytes(w, "big") + _rows(sk128, 4)[w:]),
+        ("component 0", bytes(w) + _rows(sk128, 4)[w:]),
+    ):
+        put = _put(sk128, "victim")
+        assert _ask(client, put).kind == Kind.ACK, what
+        assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, body)).kind == Kind.ACK, what
+        reply = _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 4}))
+        assert reply.kind == Kind.ERROR and "subgroup" in reply.meta["message"], (what, reply.meta)
     # another client cannot write into someone's upload
     put = _put(sk128, "mine")
     assert _ask(client, put).kind == Kind.ACK
@@ -240,6 +253,47 @@ def test_hostile_uploads_are_refused_and_store_nothing(sk128, tkeys, memory):
     time.sleep(0.5)
     assert not list(memory.root.iterdir())
     assert memory.proc.poll() is None and "Traceback" not in memory.text()
+
+
+def test_symlinks_in_the_root_are_not_archives(sk128, tkeys, memory, tmp_path, key128):
+    m = _mem(memory, tkeys)
+    outside = tmp_path / "outside.h5"
+    _ok(run_encmc("record", "--key", str(key128), "--duration", "0.2", "--out", str(outside)))
+    before = outside.read_bytes()
+    (memory.root / "link.h5").symlink_to(outside)
+    (memory.root / "dangling.h5").symlink_to(tmp_path / "nothing.h5")
+    listing = json.loads(_ok(run_encmc("list", _url(memory).rstrip("/"), "--json", *m)))["archives"]
+    assert listing == []
+    for args in (["scale", _url(memory, "link"), "--alpha", "2", "--in-place"],
+                 ["scale", _url(memory, "link"), "--alpha", "2", "--out", _url(memory, "copy")],
+                 ["inspect", _url(memory, "link")]):
+        assert_one_line_error(run_encmc(*args, *m), "not stored")
+    assert outside.read_bytes() == before and not (memory.root / "copy.h5").exists()
+    assert memory.proc.poll() is None
+
+
+def test_uploads_at_once_are_bounded(sk128, tkeys, memory):
+    client = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
+    client.wait_connected(10, "--memory-key")
+    replies = [_ask(client, _put(sk128, f"many{n}")) for n in range(20)]
+    assert [r.kind for r in replies[:16]] == [Kind.ACK] * 16
+    assert all(r.kind == Kind.ERROR and r.meta["code"] == "busy" for r in replies[16:])
+    client.close()
+
+
+def test_sigterm_during_an_upload_stops_the_memory_and_stores_nothing(sk128, tkeys, memory):
+    client = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
+    client.wait_connected(10, "--memory-key")
+    put = _put(sk128, "midway")
+    assert _ask(client, put).kind == Kind.ACK
+    assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
+    started = time.monotonic()
+    assert memory.stop(signal.SIGTERM) == 0
+    assert time.monotonic() - started < 10
+    client.close()
+    assert "stopped (SIGTERM)" in memory.text() and "nothing stored" in memory.text()
+    assert "Traceback" not in memory.text()
+    assert not list(memory.root.iterdir())
 
 
 def test_a_complete_upload_by_hand_is_a_valid_archive(sk128, tkeys, memory, tmp_path):
