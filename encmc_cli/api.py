@@ -414,6 +414,8 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
 
             target, writer, figure_path = Path(address.name), remote_writer(client, address.name), None
         else:
+            if memory_key is not None:
+                raise ParameterError("--memory-key without a memory address", "give --out encmc://HOST:PORT/NAME")
             target = Path(out) if out is not None else default_archive_path(chosen.name)
             check_writable(target, force, protect_keys=True)
             writer, figure_path = write_archive, _figure_target(plot, f"{target.stem}-saving", force, pdf)

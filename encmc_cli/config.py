@@ -198,7 +198,9 @@ TUNABLES: tuple[Parameter, ...] = (
               "controller side (zero current in each) after which a loop stops", 1, 1 << 20),
     Parameter("net.timeout", float, 1.0, "s", "how long a loop off the wall clock waits for a remote controller "
               "side's reply (on the wall clock: one period)", 0.001, 3600.0),
-    Parameter("net.memory_timeout", float, 10.0, "s", "how long a client waits for a memory service's reply (or "
+    Parameter("net.connect_timeout", float, 3.0, "s", "how long a client waits for its authenticated connection to "
+              "a service (a refused key is told at once)", 0.1, 3600.0),
+    Parameter("net.memory_timeout", float, 5.0, "s", "how long a client waits for a memory service's reply (or "
               "for its connection to take a message)", 0.1, 3600.0),
     Parameter("net.idle_timeout", float, 60.0, "s", "a service drops a session (or an upload) idle this long",
               0.1, 1e6),

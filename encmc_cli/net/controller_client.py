@@ -22,6 +22,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import zmq
 
+from encmc_cli.config import default
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.public import PublicKey, public_fields
@@ -36,7 +37,7 @@ class ControllerLink:
     """One authenticated connection to a controller service, shared by the sessions of one plant computer."""
 
     def __init__(self, address: str, server_key: bytes, public_key: PublicKey, identity: Identity | None = None,
-                 connect_timeout: float = 5.0) -> None:
+                 connect_timeout: float = default("net.connect_timeout")) -> None:
         self.public_key = public_key
         self.client = Client(address, server_key, identity, MAX_FRAME)
         self.client.wait_connected(connect_timeout, "--controller-key")

@@ -87,7 +87,7 @@ class MemoryClient:
         me = load_identity(identity) if isinstance(identity, (str, os.PathLike)) else identity
         self.address, self.timeout = address, timeout
         self.client = Client(address.endpoint, load_public(server_key), me, MAX_FRAME)
-        self.client.wait_connected(min(timeout, 5.0), "--memory-key")
+        self.client.wait_connected(default("net.connect_timeout"), "--memory-key")
 
     def __enter__(self) -> MemoryClient:
         return self
