@@ -491,7 +491,8 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
 
     if not _is_memory(archive) or (out is not None and not _is_memory(out)):
         raise EncmcError("scale reads and writes on one side: both files, or both on one memory",
-                         "give --out encmc://HOST:PORT/NAME on the source's memory (or fetch with 'encmc export')")
+                         "give --out encmc://HOST:PORT/NAME on the source's memory (a memory's archive is scaled "
+                         "there; encmc has no command that copies archives between a memory and files)")
     source = MemoryAddress.parse(archive)
     target = MemoryAddress.parse(out) if out is not None else source
     if (target.host, target.port) != (source.host, source.port):

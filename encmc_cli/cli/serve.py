@@ -74,7 +74,7 @@ def _server(listen: str, identity: Path, allow: list[Path], max_frame: int):  # 
 
     me = load_identity(identity)
     allowed = [load_public(path) for path in allow] or None
-    server = Server(listen, me, allowed, max_frame)
+    server = Server(listen, me, allowed, max_frame, log=_log)
     return server
 
 

@@ -45,8 +45,8 @@ class MissedPeriods:
             run = self.consecutive[arm] = self.consecutive.get(arm, 0) + 1
             if run >= self.limit:
                 raise ControllerLost(
-                    f"the {arm}'s controller side missed {run} consecutive periods up to step {k} ({miss.what}); "
-                    "zero current was commanded in each and the run stopped",
+                    f"the {arm}'s controller side missed {run} consecutive periods, the last at step {k} "
+                    f"({miss.what}); zero current was commanded in each and the run stopped",
                     "check the controller service and the network (or raise --max-misses); nothing was stored "
                     "under the requested name") from None
             return None

@@ -141,18 +141,19 @@ class RemoteController:
         while True:
             msg = self.link.receive(self.session, deadline)
             if msg is None:
-                raise ControllerMiss(f"no reply from the controller side for step {step} by its deadline")
+                raise ControllerMiss("no reply from the controller side by the period's deadline")
             if msg.kind == Kind.OPENED:
                 continue
             if msg.kind == Kind.ERROR:
                 code, text = str(msg.meta.get("code", "")), str(msg.meta.get("message", ""))[:200]
                 if code == "unknown-session" or msg.step == 0:
                     self.opened = False  # the service lost or refused the session: the next step opens a new one
-                if code in ("refused", "busy", "version") and msg.step == 0:
+                if code in ("refused", "busy", "version", "unexpected", "malformed") and msg.step == 0:
                     raise EncmcError(f"the controller service at {self.link.address} refused the session: {text}",
-                                     "check the key size and gains, or the service's limits")
+                                     "check that the address is a controller service's ('encmc serve controller'), "
+                                     "the key size and gains, and the service's limits")
                 if msg.step in (0, step):
-                    raise ControllerMiss(f"the controller side refused step {step}: {code}: {text}")
+                    raise ControllerMiss(f"the controller side refused the step ({code}: {text})")
                 continue
             if msg.kind != Kind.PRODUCTS:
                 continue

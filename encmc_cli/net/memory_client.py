@@ -20,7 +20,7 @@ import shutil
 import tempfile
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,7 @@ from encmc_cli.errors import EncmcError
 from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, to_rows, width
 from encmc_cli.net.memory_service import MAX_FRAME, archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
-from encmc_cli.net.transport import Client, Identity, TransportError, load_identity, load_public
+from encmc_cli.net.transport import AddressError, Client, Identity, TransportError, load_identity, load_public
 
 SCHEME = "encmc://"
 #: A recording's rows leave for the memory at least this often (and in blocks of at most 256 rows).
@@ -56,15 +56,21 @@ class MemoryAddress:
 
     @classmethod
     def parse(cls, text: str | os.PathLike[str], need_name: bool = True) -> MemoryAddress:
+        """``encmc://HOST:PORT/NAME`` (``need_name``) or ``encmc://HOST:PORT`` (a memory itself)."""
+        form = "encmc://HOST:PORT/NAME" if need_name else "encmc://HOST:PORT"
         m = _ADDRESS.match(str(text))
-        if not m or not 0 < int(m.group(2)) < 65536:
-            raise TransportError(f"'{text}' is not a memory address", "write encmc://HOST:PORT/NAME")
+        if not m:
+            raise AddressError(f"'{text}' is not a memory address", f"write {form}")
+        if not 0 < int(m.group(2)) < 65536:
+            raise AddressError(f"'{text}': port {m.group(2)} is out of range", "choose a port from 1 to 65535")
         name = m.group(3) or ""
         if need_name:
             try:
                 name = archive_name(name)
             except ProtocolError as exc:
-                raise TransportError(f"'{text}': {exc.what}", "write encmc://HOST:PORT/NAME") from None
+                raise AddressError(f"'{text}': {exc.what}", f"write {form}") from None
+        elif name:
+            raise AddressError(f"'{text}' names an archive; this takes a memory", f"write {form}")
         return cls(m.group(1), int(m.group(2)), name)
 
     @property
@@ -98,24 +104,36 @@ class MemoryClient:
     def close(self) -> None:
         self.client.close()
 
-    def send(self, msg: Message) -> None:
-        """Send, waiting at most ``timeout`` for a connection to take the message (the memory may be restarting)."""
-        if not self.client.socket.poll(int(self.timeout * 1000), zmq.POLLOUT):
-            self.client.events()
-            raise TransportError(f"lost the connection to the memory at {self.address.endpoint} (nothing for "
-                                 f"{self.timeout:g} s)", "check that the service is running; what it had not "
-                                 "stored is not stored")
+    def send(self, msg: Message, while_waiting: Callable[[], None] | None = None) -> None:
+        """Send, waiting at most ``timeout`` for a connection to take the message (the memory may be restarting);
+        ``while_waiting()`` is called every 0.1 s meanwhile (to read what the memory said before it went)."""
+        deadline = time.monotonic() + self.timeout
+        while not self.client.socket.poll(100, zmq.POLLOUT):
+            if while_waiting is not None:
+                while_waiting()
+            if time.monotonic() >= deadline:
+                self.client.events()
+                raise TransportError(f"lost the connection to the memory at {self.address.endpoint} (nothing for "
+                                     f"{self.timeout:g} s)", "check that the service is running; what it had not "
+                                     "stored is not stored")
         self.client.socket.send_multipart(msg.frames(), copy=False)
 
-    def reply(self, session: bytes, timeout: float | None = None) -> Message:
+    def socket_send_now(self, msg: Message) -> None:
+        """Send if the connection takes it at once (an ABORT on the way out), else drop it."""
+        self.client.socket.send_multipart(msg.frames(), zmq.NOBLOCK, copy=False)
+
+    def reply(self, session: bytes, timeout: float | None = None, waiting: bool = True) -> Message | None:
         """The next reply for ``session``; an ERROR becomes one line, silence beyond ``timeout`` too, and so does
-        a lost connection that stays lost for the client's own timeout (a long SCALE waits while it is up)."""
+        a lost connection that stays lost for the client's own timeout (a long SCALE waits while it is up).
+        ``waiting=False``: None at once where no reply is there."""
         limit = timeout or self.timeout
         deadline = time.monotonic() + limit
         lost_since: float | None = None
         while True:
             interrupts.check()
             now = time.monotonic()
+            if not waiting and not self.client.socket.poll(0):
+                return None
             if now >= deadline:
                 raise TransportError(f"the memory at {self.address.endpoint} did not answer within {limit:g} s",
                                      "check that the service is running")
@@ -132,9 +150,9 @@ class MemoryClient:
                 continue
             if msg.session != session:
                 continue  # a late reply to an earlier request
-            if msg.kind == Kind.ERROR:
-                raise EncmcError(f"the memory refused: {str(msg.meta.get('message', ''))[:300]}",
-                                 "see the memory service's log")
+            if msg.kind == Kind.ERROR:  # the memory's message says what is wrong and, after a ';', what to do
+                what, _, fix = str(msg.meta.get("message", "no reason given"))[:400].partition("; ")
+                raise EncmcError(f"the memory at {self.address.endpoint}: {what}", fix)
             return msg
 
     def request(self, msg: Message, timeout: float | None = None) -> Message:
@@ -266,6 +284,7 @@ class _Sender(threading.Thread):
         self.blocks: queue.Queue = queue.Queue(maxsize=BACKLOG)
         self.failure: BaseException | None = None
         self.stored: dict[str, Any] | None = None
+        self.acked = 0
 
     def put(self, buffered: dict[str, list[np.ndarray]], names: list[str]) -> None:
         """Queue what is buffered (and empty the buffers); the loop never waits here."""
@@ -287,30 +306,44 @@ class _Sender(threading.Thread):
             raise self.failure
 
     def run(self) -> None:
-        seq = acked = total = 0
+        seq = total = 0
         try:
             while True:
-                item = self.blocks.get()
+                try:
+                    item = self.blocks.get(timeout=0.05)
+                except queue.Empty:  # read what came meanwhile: a connection that drops discards what is unread
+                    self._acks()
+                    continue
                 if item is None:  # the end: every ACK, then COMMIT
-                    while acked < seq:
-                        acked = self.client.reply(self.sid).step
+                    while self.acked < seq:
+                        self.acked = self.client.reply(self.sid).step
                     self.stored = self.client.request(Message(Kind.COMMIT, self.sid, seq + 1, {"rows": total}),
                                                       timeout=600).meta
                     return
                 if item is _ABANDON:
                     with contextlib.suppress(Exception):
-                        self.client.send(Message(Kind.ABORT, self.sid, seq + 1))
+                        self.client.socket_send_now(Message(Kind.ABORT, self.sid, seq + 1))
                     return
                 count, body = item
+                self._acks()  # first: an ERROR that came (the memory stopping) ends the recording
                 seq += 1
-                self.client.send(Message(Kind.ROWS, self.sid, seq, {"rows": count}, body))
+                self.client.send(Message(Kind.ROWS, self.sid, seq, {"rows": count}, body), while_waiting=self._acks)
                 total += count
-                while seq - acked >= self.window:  # flow control: at most `window` blocks unacknowledged
-                    acked = self.client.reply(self.sid).step
+                while seq - self.acked >= self.window:  # flow control: at most `window` blocks unacknowledged
+                    self.acked = self.client.reply(self.sid).step
+                self._acks()
         except BaseException as exc:  # noqa: BLE001 - handed to the loop's thread by check() and finish()
             self.failure = exc
             with contextlib.suppress(Exception):
-                self.client.send(Message(Kind.ABORT, self.sid, seq + 1))
+                self.client.socket_send_now(Message(Kind.ABORT, self.sid, seq + 1))
+
+    def _acks(self) -> None:
+        """The ACKs that have come, without waiting (an ERROR among them is raised)."""
+        while True:
+            ready = self.client.reply(self.sid, 0.001, waiting=False)
+            if ready is None:
+                return
+            self.acked = ready.step
 
     def finish(self) -> dict[str, Any]:
         """Wait until the memory has stored the recording (what it says: STORED's fields)."""

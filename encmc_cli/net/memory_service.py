@@ -54,7 +54,9 @@ def archive_name(text: Any) -> str:
     """A stored archive's name: letters, digits, '.', '_' and '-', no path, at most 128 characters with the
     '.h5' that is added if missing."""
     if not isinstance(text, str) or not _NAME.fullmatch(text.removesuffix(".h5")) or ".." in text:
-        raise ProtocolError("refused", f"'{str(text)[:60]}' is not an archive name (letters, digits, . _ -)")
+        shown = str(text) if len(str(text)) <= 60 else str(text)[:57] + "..."
+        raise ProtocolError("refused", f"'{shown}' is not an archive name (letters, digits, '.', '_' and '-', not "
+                            "starting with '.', no '..', at most 128 characters with the .h5)")
     return text if text.endswith(".h5") else text + ".h5"
 
 
@@ -66,6 +68,7 @@ class Upload:
     """One recording arriving: its writer thread, the queue that feeds it, and how far it got."""
 
     owner: bytes
+    route: bytes
     name: str
     key: PublicKey
     signals: list[str]
@@ -149,8 +152,15 @@ class MemoryService(Service):
                 self._abort(sid, f"no block for {self.idle_timeout:g} s (client gone?)")
 
     def shutdown(self) -> None:
-        for sid in list(self.uploads):
+        told = False
+        for sid, upload in list(self.uploads.items()):
             self._abort(sid, "service stopped")
+            # the recording's client hears of it at once, not when its next block finds no one
+            self.send(upload.route, error("failed", f"the memory is stopping: {upload.name} was not stored",
+                                          sid, upload.seq))
+            told = True
+        if told:  # a client must read it before the connection drops (ZeroMQ discards what is unread then)
+            time.sleep(0.3)
         for job in self.jobs:  # a scaling stops at its next block (the signal is pending), its output not published
             job.thread.join()
 
@@ -216,7 +226,7 @@ class MemoryService(Service):
             raise ProtocolError("malformed", "a recording has 1 to 16 signals of distinct names")
         session = _scalars(need(meta, "session", dict, "an object"), "session")
         history = [HistoryEntry(_scalars(item, "history")) for item in need(meta, "history", list)]
-        upload = Upload(owner, name, key, [s.name for s in specs], width(key), seen=time.monotonic())
+        upload = Upload(owner, route, name, key, [s.name for s in specs], width(key), seen=time.monotonic())
         upload.thread = threading.Thread(target=upload.write, args=(self.root / name, session, specs, history, force),
                                          name=f"put {name}", daemon=True)
         upload.thread.start()

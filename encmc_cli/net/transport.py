@@ -20,6 +20,7 @@ import os
 import re
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,12 +29,16 @@ import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 
 from encmc_cli.atomic import atomic_outputs
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.safefiles import read_checked
 
 
 class TransportError(EncmcError):
     """A transport key, an address or a connection is wrong or failed."""
+
+
+class AddressError(TransportError, ParameterError):
+    """An address that is not of the form asked for: a usage error (exit 2)."""
 
 
 PUBLIC_SUFFIX, SECRET_SUFFIX = ".zpub", ".zkey"
@@ -106,9 +111,13 @@ def load_identity(path: str | os.PathLike[str]) -> Identity:
 
 
 def load_public(path: str | os.PathLike[str]) -> bytes:
-    """A public transport key file (NAME.zpub; a NAME.zkey gives its public part)."""
+    """A public transport key file (NAME.zpub). A secret one (.zkey) is refused: it belongs on its owner's
+    machine only, never where the other party's key is asked for."""
     path = Path(path)
     keys = _keys_in(path, private=path.suffix == SECRET_SUFFIX)
+    if "secret" in keys:
+        raise TransportError(f"{path} is a secret transport key; this needs the other party's public one",
+                             f"pass its {PUBLIC_SUFFIX} file (keep the {SECRET_SUFFIX} where it was made)")
     if "public" not in keys:
         raise TransportError(f"{path} is not a transport key file", "pass a .zpub written by 'encmc keygen --transport'")
     return keys["public"]
@@ -124,8 +133,8 @@ def parse_endpoint(address: str, what: str) -> tuple[str, int]:
     m = _TCP.match(address.strip())
     port = int(m.group(2)) if m else 0
     if not m or not 0 < port < 65536:
-        raise TransportError(f"{what} '{address}' is not an address of the form tcp://HOST:PORT",
-                             "e.g. tcp://127.0.0.1:7301")
+        raise AddressError(f"{what} '{address}' is not an address of the form tcp://HOST:PORT (port 1 to 65535)",
+                           "e.g. tcp://127.0.0.1:7301")
     return m.group(1).strip("[]"), port
 
 
@@ -153,20 +162,23 @@ class _Allowed:
     """ZAP's question "may this client key in?", answered from the allow list (None: any key that completes the
     CURVE handshake, i.e. any client that knows the service's public key)."""
 
-    def __init__(self, allowed: set[bytes] | None) -> None:
-        self.allowed = allowed
+    def __init__(self, allowed: set[bytes] | None, log: Callable[[str], None] | None = None) -> None:
+        self.allowed, self.log = allowed, log
         self.refused = 0
 
     def callback(self, domain: str, key: bytes) -> bool:
         ok = self.allowed is None or zmq.utils.z85.encode(key) in self.allowed or key in self.allowed
         self.refused += not ok
+        if not ok and self.log is not None:
+            self.log(f"refused a client whose key is not allowed ({key.decode(errors='replace')[:8]}…)")
         return ok
 
 
 class Server:
     """A ROUTER socket bound to ``address``, CURVE server with ``identity``, admitting the ``allowed`` keys."""
 
-    def __init__(self, address: str, identity: Identity, allowed: list[bytes] | None, max_message: int) -> None:
+    def __init__(self, address: str, identity: Identity, allowed: list[bytes] | None, max_message: int,
+                 log: Callable[[str], None] | None = None) -> None:
         host, port = parse_endpoint(address, "--listen")
         literal = resolve(host)[0]  # bound as checked: a name is not resolved a second time by libzmq
         if allowed is None and not ipaddress.ip_address(literal).is_loopback or (
@@ -179,7 +191,7 @@ class Server:
         self.context = zmq.Context()
         self.auth = ThreadAuthenticator(self.context)
         self.auth.start()
-        self.allowed = _Allowed(set(allowed) if allowed is not None else None)
+        self.allowed = _Allowed(set(allowed) if allowed is not None else None, log)
         self.auth.configure_curve_callback("*", credentials_provider=self.allowed)
         self.socket = self.context.socket(zmq.ROUTER)
         self.socket.curve_server = True
@@ -197,8 +209,9 @@ class Server:
             raise TransportError(f"cannot listen on {address}: {exc.strerror}",
                                  "choose a free port, or stop the service that holds it") from None
 
-    def close(self) -> None:
-        self.socket.close(linger=0)
+    def close(self, linger: float = 0.5) -> None:
+        """Close; the last replies (a stopping memory's word to its uploading clients) get ``linger`` s to leave."""
+        self.socket.close(linger=int(linger * 1000))
         self.auth.stop()
         self.context.term()
 
@@ -218,7 +231,7 @@ class Client:
         self.socket.linger = 0
         self.socket.setsockopt(zmq.IMMEDIATE, 1)  # nothing queues for a connection that is not up
         self.socket.setsockopt(zmq.RECONNECT_IVL, 100)
-        self.socket.setsockopt(zmq.RECONNECT_IVL_MAX, 2000)
+        self.socket.setsockopt(zmq.RECONNECT_IVL_MAX, 200)  # a restarted service is found within 0.2 s
         self.monitor = self.socket.get_monitor_socket(
             zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
             | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL | zmq.EVENT_DISCONNECTED)

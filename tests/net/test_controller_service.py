@@ -92,9 +92,14 @@ def test_a_wrong_service_key_or_no_service_is_one_line(tmp_path, key128, tkeys, 
     assert_one_line_error(proc, "no authenticated connection")
     proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--controller", service.address)
     assert_one_line_error(proc, "--controller-key")
+    proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--controller", service.address,
+                     "--controller-key", str(zkey(tkeys["controller"])))  # the service's secret key, misplaced
+    assert_one_line_error(proc, "secret transport key", ".zpub")
+    assert proc.returncode == 1
     proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--controller", "udp://x:1",
                      "--controller-key", str(zpub(tkeys["controller"])))
     assert_one_line_error(proc, "tcp://HOST:PORT")
+    assert proc.returncode == 2  # a usage error
     assert not (tmp_path / "x.h5").exists()
 
 
@@ -329,8 +334,11 @@ def test_the_run_survives_a_restart_of_the_service(tmp_path, key128, tkeys, serv
     import sys
 
     exe = Path(sys.executable).with_name("encmc")
-    proc = subprocess.Popen([str(exe), "record", "--key", str(key128), "--duration", "6", "--realtime",
-                             "--out", str(out), "--max-misses", "1000", "--json", *_remote(service, tkeys)],
+    # a gentle motion: with zero current through the outage the leader swings freely on the operator's spring,
+    # and a vigorous one leaves its declared bounds (a safe stop, by design; seen at 0.8 rad)
+    proc = subprocess.Popen([str(exe), "record", "--key", str(key128), "--duration", "6", "--realtime", "--seed", "1",
+                             "--set", "trajectory.amplitude=0.1", "--out", str(out), "--max-misses", "1000", "--json",
+                             *_remote(service, tkeys)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(2)
     service.restart()  # SIGTERM, then the same identity on the same port

@@ -166,6 +166,19 @@ def test_a_memory_killed_mid_recording_publishes_nothing_and_sweeps_at_restart(t
     assert not list(memory.root.iterdir())
 
 
+def test_a_memory_stopped_mid_recording_tells_its_client_at_once(tmp_path, key128, tkeys, memory):
+    proc = _recording(["--key", str(key128), "--duration", "60", "--realtime", "--out", _url(memory, "told"),
+                       *_mem(memory, tkeys)])
+    _wait_for_rows(memory, tkeys)
+    assert memory.stop(signal.SIGTERM) == 0
+    stopped = time.monotonic()
+    out, err = proc.communicate(timeout=60)
+    done = type("P", (), {"returncode": proc.returncode, "stdout": out, "stderr": err})
+    assert_one_line_error(done, "stopping", "not stored")
+    assert time.monotonic() - stopped < 3  # not the connection timeout: the memory said so
+    assert not list(memory.root.iterdir())
+
+
 def test_a_stopped_memory_stops_cleanly(tkeys, memory):
     assert memory.stop(signal.SIGTERM) == 0
     assert memory.text().rstrip().endswith("stopped (SIGTERM)") and "Traceback" not in memory.text()
