@@ -33,7 +33,6 @@ class MissedPeriods:
         self.limit = limit
         self.total = 0
         self.consecutive: dict[str, int] = {}
-        self.last_reason = ""
 
     def collect(self, arm: str, controller: Any, k: int) -> Payload | None:
         """The products of ``controller``'s last submit, or None for a missed period (zero current)."""
@@ -41,7 +40,6 @@ class MissedPeriods:
             products = controller.collect()
         except ControllerMiss as miss:
             self.total += 1
-            self.last_reason = miss.what
             run = self.consecutive[arm] = self.consecutive.get(arm, 0) + 1
             if run >= self.limit:
                 raise ControllerLost(

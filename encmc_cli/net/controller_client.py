@@ -43,7 +43,6 @@ class ControllerLink:
         self.client.wait_connected(connect_timeout, "--controller-key")
         self.address = address
         self.inbox: dict[bytes, list[Message]] = {}  # replies not yet asked for, of the open sessions only
-        self.malformed = 0
 
     #: Replies kept per session that nobody has asked for yet (late ones beyond these are dropped).
     INBOX = 64
@@ -77,8 +76,7 @@ class ControllerLink:
             frames = self.client.socket.recv_multipart(copy=False)
             try:
                 msg = decode(frames, MAX_FRAME)
-            except ProtocolError:
-                self.malformed += 1
+            except ProtocolError:  # not a message: as if nothing came
                 continue
             queue = self.inbox.get(msg.session)
             if queue is not None:
@@ -110,7 +108,6 @@ class RemoteController:
         self.opened = False
         self.step = 0
         self._expected: tuple[int, float, np.ndarray, np.ndarray] | None = None
-        self.sessions_opened = 0
 
     def _open(self, joined: CipherArray) -> None:
         previous, self.session = self.session, secrets.token_bytes(16)
@@ -122,7 +119,6 @@ class RemoteController:
                 "xi_bits": joined.magnitude_bits.tolist()}
         self.link.send(Message(Kind.OPEN, self.session, 0, meta, self.phi.rows(self.w).data))
         self.opened, self._xi_meta = True, (joined.gain.tobytes(), joined.magnitude_bits.tobytes())
-        self.sessions_opened += 1
 
     def submit(self, own: CipherArray, other: CipherArray) -> None:
         joined = elgamal.concatenate([own, other])

@@ -42,10 +42,6 @@ FLUSH_SECONDS = 0.25
 _ADDRESS = re.compile(r"^encmc://([^/\s]+):([0-9]{1,5})(?:/(.*))?$")
 
 
-def is_memory_address(text: Any) -> bool:
-    return isinstance(text, (str, os.PathLike)) and str(text).startswith(SCHEME)
-
-
 @dataclasses.dataclass(frozen=True)
 class MemoryAddress:
     """``encmc://HOST:PORT/NAME`` (NAME empty for the memory itself)."""

@@ -164,11 +164,9 @@ class _Allowed:
 
     def __init__(self, allowed: set[bytes] | None, log: Callable[[str], None] | None = None) -> None:
         self.allowed, self.log = allowed, log
-        self.refused = 0
 
     def callback(self, domain: str, key: bytes) -> bool:
         ok = self.allowed is None or zmq.utils.z85.encode(key) in self.allowed or key in self.allowed
-        self.refused += not ok
         if not ok and self.log is not None:
             self.log(f"refused a client whose key is not allowed ({key.decode(errors='replace')[:8]}…)")
         return ok
