@@ -100,7 +100,6 @@ class RemoteController:
         from encmc_cli.roles.controller import ControllerSide
 
         self.link, self.phi, self.timeout, self.deadline = link, phi, timeout, deadline
-        self.cols = np.asarray(cols, dtype=int)
         self.gather = ControllerSide(phi, cols, fast=False).gather
         self._metadata = elgamal.Multiplier(phi, self.gather)
         self.w = width(link.public_key)
@@ -166,7 +165,6 @@ class RemoteController:
         if self.opened and not self.link.closed:
             self.link.send(Message(Kind.CLOSE, self.session, self.step + 1))
             self.opened = False
-
 
 
 @contextlib.contextmanager

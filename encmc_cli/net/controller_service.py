@@ -97,7 +97,7 @@ class ControllerService(Service):
             self._end(msg.session, "closed by the client")
             return Message(Kind.CLOSED, msg.session, msg.step)
         try:
-            xi = self._ciphertexts(session, msg.body, session.xi_entries, session.xi_gain, session.xi_bits)
+            xi = _ciphertexts(session.key, session.w, msg.body, session.xi_entries, session.xi_gain, session.xi_bits)
         except ProtocolError:
             session.refused += 1
             raise
@@ -127,7 +127,7 @@ class ControllerService(Service):
         if np.any(phi_gain <= 0) or np.any(xi_gain <= 0):
             raise ProtocolError("malformed", "a gain is not positive")
         w = width(key)
-        phi = self._ciphertexts(None, msg.body, entries, phi_gain, phi_bits, key)
+        phi = _ciphertexts(key, w, msg.body, entries, phi_gain, phi_bits)
         if first_invalid(key.group, phi.c1, phi.c2) is not None:
             raise ProtocolError("refused", "an entry of Enc(Φ) is not a ciphertext of the key's subgroup")
         # the products' headroom, checked once here: the step's ξ always has these gains and bounds
@@ -138,24 +138,24 @@ class ControllerService(Service):
                                              seen=time.monotonic())
         return Message(Kind.OPENED, msg.session, 0, {"entries": entries})
 
-    @staticmethod
-    def _ciphertexts(session: Session | None, body, count: int, gain: np.ndarray, bits: np.ndarray,
-                     key: PublicKey | None = None) -> CipherArray:
-        """``count`` ciphertexts from the body, every component checked to be in 1..p-1."""
-        key = key or session.key
-        group = key.group
-        rows = rows_of(body, count, session.w if session else width(key))
-        try:
-            array = CipherArray.from_rows(group, rows, gain, bits)
-        except ValueError as exc:
-            raise ProtocolError("malformed", f"the ciphertexts cannot be read ({exc})") from None
-        bad = group.field.first_outside(array.data.reshape(-1, group.field.n))
-        if bad >= 0:
-            raise ProtocolError("malformed", f"ciphertext {bad // 2} has a component outside 1..p-1")
-        return array
-
     def _end(self, sid: bytes, why: str) -> None:
         session = self.sessions.pop(sid)
         owner = session.owner.decode(errors="replace")[:8] or "anonymous"
         self.log(f"session {sid.hex()[:12]}: client {owner}…, {session.key.group.bits} bits, "
                  f"{session.controller.cols.size} entries, {session.steps} steps, {session.refused} refused; {why}")
+
+
+def _ciphertexts(key: PublicKey, w: int, body: bytes | memoryview, count: int, gain: np.ndarray,
+                 bits: np.ndarray) -> CipherArray:
+    """``count`` ciphertexts of ``key``'s group from a body of ``w``-byte rows, every component checked to be in
+    1..p-1 (what the Montgomery products need)."""
+    group = key.group
+    rows = rows_of(body, count, w)
+    try:
+        array = CipherArray.from_rows(group, rows, gain, bits)
+    except ValueError as exc:
+        raise ProtocolError("malformed", f"the ciphertexts cannot be read ({exc})") from None
+    bad = group.field.first_outside(array.data.reshape(-1, group.field.n))
+    if bad >= 0:
+        raise ProtocolError("malformed", f"ciphertext {bad // 2} has a component outside 1..p-1")
+    return array

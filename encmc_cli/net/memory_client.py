@@ -31,7 +31,7 @@ from encmc_cli import interrupts
 from encmc_cli.config import default
 from encmc_cli.crypto.public import PublicKey, public_fields
 from encmc_cli.errors import EncmcError
-from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, to_rows, width
+from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, plain, to_rows, width
 from encmc_cli.net.memory_service import MAX_FRAME, archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
 from encmc_cli.net.transport import AddressError, Client, Identity, TransportError, load_identity, load_public
@@ -128,9 +128,10 @@ class MemoryClient:
         while True:
             interrupts.check()
             now = time.monotonic()
-            if not waiting and not self.client.socket.poll(0):
-                return None
-            if now >= deadline:
+            if not waiting:  # only what is there already: no deadline to miss
+                if not self.client.socket.poll(0):
+                    return None
+            elif now >= deadline:
                 raise TransportError(f"the memory at {self.address.endpoint} did not answer within {limit:g} s",
                                      "check that the service is running")
             if not self.client.socket.poll(int(min(deadline - now, 0.25) * 1000) + 1):
@@ -235,9 +236,9 @@ def remote_writer(client: MemoryClient, name: str):  # noqa: ANN201 - write_arch
         names = [s.name for s in signals]
         sid = secrets.token_bytes(16)
         meta = {"name": name, "force": force, "public_key": public_fields(public_key),
-                "session": {k: _plain(v) for k, v in session.items()},
-                "signals": [_plain(dataclasses.asdict(s)) for s in signals],
-                "history": [{k: _plain(v) for k, v in e.attrs.items()} for e in history]}
+                "session": {k: plain(v) for k, v in session.items()},
+                "signals": [{k: plain(v) for k, v in dataclasses.asdict(s).items()} for s in signals],
+                "history": [{k: plain(v) for k, v in e.attrs.items()} for e in history]}
         window = client.request(Message(Kind.PUT, sid, 0, meta)).meta.get("window")
         if isinstance(window, bool) or not isinstance(window, int) or not 1 <= window <= 1024:
             raise EncmcError("the memory's reply to the recording is malformed", "check the service's version")
@@ -336,15 +337,20 @@ class _Sender(threading.Thread):
     def _acks(self) -> None:
         """The ACKs that have come, without waiting (an ERROR among them is raised)."""
         while True:
-            ready = self.client.reply(self.sid, 0.001, waiting=False)
+            ready = self.client.reply(self.sid, waiting=False)
             if ready is None:
                 return
             self.acked = ready.step
 
     def finish(self) -> dict[str, Any]:
         """Wait until the memory has stored the recording (what it says: STORED's fields)."""
-        self.check()
-        self.blocks.put(None)
+        while True:  # the queue may be full; a sender that fails meanwhile would never make room
+            self.check()
+            try:
+                self.blocks.put(None, timeout=0.1)
+                break
+            except queue.Full:
+                pass
         self.join()
         self.check()
         return self.stored
@@ -352,26 +358,17 @@ class _Sender(threading.Thread):
     def abandon(self) -> None:
         """The recording failed or was interrupted: tell the memory, and wait for the sender to end."""
         if self.is_alive():
-            with contextlib.suppress(queue.Full):
-                while True:  # what is queued is not going to be stored: make room for the order
-                    try:
-                        self.blocks.put_nowait(_ABANDON)
-                        break
-                    except queue.Full:
-                        with contextlib.suppress(queue.Empty):
-                            self.blocks.get_nowait()
+            while True:  # what is queued is not going to be stored: make room for the order
+                try:
+                    self.blocks.put_nowait(_ABANDON)
+                    break
+                except queue.Full:
+                    with contextlib.suppress(queue.Empty):
+                        self.blocks.get_nowait()
             self.join(timeout=self.client.timeout + 1)
 
 
 _ABANDON = object()
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    return value
 
 
 @contextlib.contextmanager

@@ -147,15 +147,6 @@ def resolve(host: str) -> list[str]:
     return list(dict.fromkeys(info[4][0].split("%")[0] for info in infos))
 
 
-def is_loopback(host: str) -> bool:
-    """Whether every address ``host`` resolves to is a loopback address."""
-    try:
-        literals = resolve(host)
-    except TransportError:
-        return False
-    return bool(literals) and all(ipaddress.ip_address(a).is_loopback for a in literals)
-
-
 # --- sockets ----------------------------------------------------------------------------------------------------
 
 class _Allowed:
@@ -178,13 +169,12 @@ class Server:
     def __init__(self, address: str, identity: Identity, allowed: list[bytes] | None, max_message: int,
                  log: Callable[[str], None] | None = None) -> None:
         host, port = parse_endpoint(address, "--listen")
-        literal = resolve(host)[0]  # bound as checked: a name is not resolved a second time by libzmq
-        if allowed is None and not ipaddress.ip_address(literal).is_loopback or (
-                allowed is None and not is_loopback(host)):
+        literals = resolve(host)  # resolved once: what is checked is what is bound (libzmq does not resolve again)
+        if allowed is None and not all(ipaddress.ip_address(a).is_loopback for a in literals):
             raise TransportError(f"refusing to listen on {host} without --allow: any client knowing the service's "
                                  "public key could connect", "give --allow CLIENT.zpub for each client, or listen "
                                  "on 127.0.0.1")
-        host = literal
+        host = literals[0]
         self.public_key = identity.public
         self.context = zmq.Context()
         self.auth = ThreadAuthenticator(self.context)
