@@ -31,6 +31,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from encmc_cli.atomic import check_writable
 from encmc_cli.config import SCENARIO_PARAMETERS, TUNABLES, default
 from encmc_cli.crypto import keyfiles
@@ -40,6 +42,8 @@ from encmc_cli.errors import EncmcError, EncmcWarning, ParameterError, WeakKeyWa
 from encmc_cli.loops.clock import RealtimeClock, realtime_options
 from encmc_cli.loops.loading import replay_archive
 from encmc_cli.loops.recording import record_session
+from encmc_cli.loops.trace import Trace
+from encmc_cli.loops.truth import TRUTH_SIGNALS, check_truth_path, read_truth, write_truth
 from encmc_cli.memory import edits
 from encmc_cli.memory.export import check_table_path, write_table
 from encmc_cli.memory.provenance import Signer, load_signer, load_trusted
@@ -349,7 +353,8 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
            sign_key: Signer | PathLike | None = None, plot: PathLike | None = None, pdf: bool = False,
            passphrase: Passphrase = None, on_step: Callable[[int, int], None] | None = None,
            controller: str | None = None, controller_key: PathLike | None = None, identity: PathLike | None = None,
-           max_misses: int | None = None, memory_key: PathLike | None = None) -> Recording:
+           max_misses: int | None = None, memory_key: PathLike | None = None,
+           truth: PathLike | None = None) -> Recording:
     """Record a simulated bilateral session through the encrypted saving loop into an archive.
 
     The plant sides hold ``key`` (a SecretKey or its file), the controller sides only Enc(Φ) and ciphertexts;
@@ -382,6 +387,10 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     memory_key
         With ``out="encmc://HOST:PORT/NAME"``: the memory service's public transport key; the rows stream to the
         memory as the loop runs, and it publishes the archive under NAME only when complete.
+    truth
+        Also write the simulation's ground truth (true angles and torques of both arms) to this .npz, mode 0600,
+        for ``replay(truth=...)``: plaintext of the motion, kept apart from the archive (see
+        :mod:`encmc_cli.loops.truth`).
 
     Returns
     -------
@@ -401,6 +410,9 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
         seed = secrets.randbelow(2**63)
     chosen = build_scenario(scenario, duration, seed, overrides)
     sk = _secret(key, passphrase)
+    if truth is not None:
+        check_truth_path(Path(truth))
+        check_writable(Path(truth), force, protect_keys=True)
     options = _loop_options(sparse, separate_plants, realtime, chosen.Ts, max_misses)
     signer = _signer(sign_key)
     clock = RealtimeClock(chosen.Ts) if realtime else None
@@ -423,6 +435,9 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
         result = record_session(chosen, sk, target, force=force, on_step=_progress(on_step, chosen.steps),
                                 options=options, clock=clock, sign=signer, controllers=controllers, writer=writer)
     result.metrics["seed"] = chosen.trajectory.seed  # shown to the user, never stored in the archive
+    if truth is not None:
+        write_truth(Path(truth), result.trace, sk.public.fingerprint, force=force)
+        result.metrics["truth"] = str(truth)
     _write_figures(result, figure_path, pdf, force)
     return result
 
@@ -521,7 +536,8 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
            plot: PathLike | None = None, pdf: bool = False, passphrase: Passphrase = None,
            trust: list[PathLike] = (), on_step: Callable[[int, int], None] | None = None,
            controller: str | None = None, controller_key: PathLike | None = None, identity: PathLike | None = None,
-           max_misses: int | None = None, memory_key: PathLike | None = None) -> Replay:
+           max_misses: int | None = None, memory_key: PathLike | None = None,
+           truth: PathLike | Trace | None = None) -> Replay:
     """Replay an archive through the follower's encrypted loop and measure how well it reproduces the motion.
 
     The follower's controller side gets the archive's ciphertexts in place of the leader's live signals; the
@@ -543,6 +559,10 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
     memory_key
         With ``archive="encmc://HOST:PORT/NAME"``: the memory's public transport key. The archive is fetched
         into a private temporary folder and checked there as a file would be.
+    truth
+        The saving run's ground truth (the .npz ``record(truth=...)`` wrote, or the saving run's Trace): the
+        follower's true contact torque is then judged against α_y times the saving run's (``tau_env_ratio``,
+        ``tau_env_rms_error``); without it, against -α_y τ̂e_l, the leader's recorded estimate.
 
     Returns
     -------
@@ -564,7 +584,7 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
         check_writable(Path(out), force, protect_keys=True, inputs=() if _is_memory(archive) else (Path(archive),))
     with _local(archive, memory_key, identity) as source:
         result = _replay(source, sk, scenario, overrides, out, force, realtime, sparse, plot, pdf, trust, on_step,
-                         controller, controller_key, identity, max_misses)
+                         controller, controller_key, identity, max_misses, truth)
     if _is_memory(archive):
         result.metrics["archive"] = _canonical(archive)
     return result
@@ -573,7 +593,8 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
 def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[str, Any] | None,
             out: PathLike | None, force: bool, realtime: bool, sparse: bool, plot: PathLike | None, pdf: bool,
             trust: list[PathLike], on_step: Callable[[int, int], None] | None, controller: str | None,
-            controller_key: PathLike | None, identity: PathLike | None, max_misses: int | None) -> Replay:
+            controller_key: PathLike | None, identity: PathLike | None, max_misses: int | None,
+            truth: PathLike | Trace | None) -> Replay:
     figure_path = _figure_target(plot, f"{source.stem}-loading", force, pdf)
     if "duration" in (overrides or {}):
         raise ParameterError("replay runs for the archive's whole length; 'duration' cannot be set",
@@ -581,11 +602,12 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
     with _open_trusted(source, trust) as opened, contextlib.ExitStack() as stack:
         chosen = get_scenario(scenario or str(opened.session["scenario"]))
         chosen = chosen.override({"duration": opened.steps * chosen.Ts, **(overrides or {})})
+        reference = _truth(truth, opened, sk)
         options = _loop_options(sparse, False, realtime, chosen.Ts, max_misses)
         clock = RealtimeClock(chosen.Ts) if realtime else None
         controllers = _controllers(stack, controller, controller_key, identity, sk, clock)
         result = replay_archive(chosen, sk, opened, on_step=_progress(on_step, opened.steps), options=options,
-                                clock=clock, controllers=controllers)
+                                clock=clock, controllers=controllers, truth=reference)
     if out is not None:
         tr = result.trace
         columns = {"t": "t", "theta_f": "theta_f", "tau_ext_f": "tau_hat_f", "target_theta": "target_theta",
@@ -595,6 +617,19 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         result.metrics["result"] = str(out)
     _write_figures(result, figure_path, pdf, force)
     return result
+
+
+def _truth(truth: PathLike | Trace | None, archive: Archive, sk: SecretKey) -> dict[str, np.ndarray] | None:
+    """The saving run's true signals for a replay of ``archive``: from a Trace, or checked from a truth file."""
+    if truth is None:
+        return None
+    Ts, steps = float(archive.session["Ts"]), archive.steps
+    if isinstance(truth, Trace):
+        if truth["t"].shape != (steps,):
+            raise ParameterError(f"the saving run has {truth['t'].size} steps, the archive {steps}",
+                                 "give the trace of the recording this archive was made from")
+        return {name: truth[name] for name in TRUTH_SIGNALS}
+    return read_truth(Path(truth), sk.public.fingerprint, Ts, steps)
 
 
 def export(archive: PathLike, key: KeyLike, out: PathLike, force: bool = False,

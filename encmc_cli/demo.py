@@ -1,7 +1,11 @@
-"""The paper's section 4 end to end: key, four experiments recorded, scaled without keys, and replayed.
+"""The paper's section 4 end to end: key, four experiments recorded, scaled without keys, and replayed; and one
+beyond it, a replay in a changed world.
 
-Experiments (saving scenario, α): free motion (1, 1), contact (1, 1), free motion (2, 1), contact (1, 2).
-Each writes its archive, its scaled archive and one 8-panel figure, (a)-(d) saving and (e)-(h) loading.
+Experiments (saving scenario, α): free motion (1, 1), contact (1, 1), free motion (2, 1), contact (1, 2). Each
+writes its archive, its scaled archive and one 8-panel figure, (a)-(d) saving and (e)-(h) loading. At α = (1, 1)
+in the recorded environment a replay copies the saving run exactly (the simulation is deterministic), so
+"contact-moved" replays the contact archive with the block 0.05 rad farther away: what motion-copying does when
+the world differs. Every replay is judged against the saving run's true contact torque (its trace).
 """
 
 from __future__ import annotations
@@ -25,6 +29,9 @@ class Experiment:
     scenario: str
     alpha: tuple[float, float]
     quick_duration: float  # long enough to include the contact, in --quick
+    replay_of: str | None = None  # replay this earlier experiment's scaled archive instead of recording
+    world: tuple[tuple[str, float], ...] = ()  # changes of the follower's world for the replay
+    note: str = ""
 
 
 EXPERIMENTS = (
@@ -32,6 +39,8 @@ EXPERIMENTS = (
     Experiment("contact", "contact", (1.0, 1.0), 6.5),
     Experiment("scaling-free", "scaling-free", (2.0, 1.0), 3.0),
     Experiment("scaling-contact", "scaling-contact", (1.0, 2.0), 3.5),
+    Experiment("contact-moved", "contact", (1.0, 1.0), 6.5, replay_of="contact",
+               world=(("environment.block_angle", 0.55),), note="block at 0.55 rad instead of 0.5"),
 )
 
 
@@ -39,7 +48,9 @@ def outputs(out_dir: Path, bits: int) -> list[Path]:
     """Every file the demo writes, so that all can be checked before any work starts."""
     files = [out_dir / "demo.pub", out_dir / "demo.key"]
     for e in EXPERIMENTS:
-        files += [out_dir / f"{e.name}.h5", out_dir / f"{e.name}-scaled.h5", out_dir / f"{e.name}.png"]
+        if e.replay_of is None:
+            files += [out_dir / f"{e.name}.h5", out_dir / f"{e.name}-scaled.h5"]
+        files.append(out_dir / f"{e.name}.png")
     return files
 
 
@@ -58,38 +69,46 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
     api.save_key(secret, out_dir / "demo", force=force)
     rows = []
     figures = []
+    saved_runs: dict[str, Any] = {}
     for e in EXPERIMENTS:
         duration = e.quick_duration if quick else None
         report = (lambda phase: (lambda done, total: on_progress(f"{e.name}: {phase}", done, total))
                   ) if on_progress else (lambda phase: None)
         started = time.perf_counter()
-        archive_path, scaled_path = out_dir / f"{e.name}.h5", out_dir / f"{e.name}-scaled.h5"
-        # the paper's fixed seeds: the demo's archives can be re-simulated from their public metadata
-        saved = api.record(secret, e.scenario, duration=duration, out=archive_path, force=force,
-                           seed=api.build_scenario(e.scenario).trajectory.seed, on_step=report("record"))
-        api.scale(archive_path, e.alpha, out=scaled_path, force=force)  # the memory: public key only
-        loaded = api.replay(scaled_path, secret, on_step=report("replay"))
+        source = e.replay_of or e.name
+        scaled_path = out_dir / f"{source}-scaled.h5"
+        if e.replay_of is None:
+            archive_path = out_dir / f"{e.name}.h5"
+            # the paper's fixed seeds: the demo's archives can be re-simulated from their public metadata
+            saved_runs[e.name] = api.record(secret, e.scenario, duration=duration, out=archive_path, force=force,
+                                            seed=api.build_scenario(e.scenario).trajectory.seed,
+                                            on_step=report("record"))
+            api.scale(archive_path, e.alpha, out=scaled_path, force=force)  # the memory: public key only
+        saved = saved_runs[source]
+        loaded = api.replay(scaled_path, secret, overrides=dict(e.world), truth=saved.trace,
+                            on_step=report("replay"))
         seconds = time.perf_counter() - started
         s, m = saved.metrics, loaded.metrics
         tr = saved.trace
-        contact = tr["tau_f"] > 0
-        saving_contact = float(np.mean(tr["tau_f"][contact])) if contact.any() else 0.0
         rows.append({
             "experiment": e.name,
             "alpha": list(e.alpha),
+            "world": e.note or "as recorded",
             "steps": s["steps"],
             "saving_max_position_error": s["max_position_error"],
             "saving_rms_force_sum": s["rms_force_sum"],
             "replay_rms_reproduction_error": m["rms_reproduction_error"],
-            "replay_rms_force_error": m["rms_force_reproduction_error"],
+            "replay_tau_env_rms_error": m["tau_env_rms_error"],
+            "replay_tau_env_ratio": m["tau_env_ratio"],
+            "replay_observer_bias": m["observer_bias"],
             "angle_ratio": float(np.ptp(loaded.trace["theta_f"]) / np.ptp(tr["theta_l"])) if np.ptp(tr["theta_l"]) else 0.0,
-            "contact_torque_ratio": m["mean_contact_torque"] / saving_contact if saving_contact else None,
             "record_step_median_ms": s["step_median_ms"],
             "replay_step_median_ms": m["step_median_ms"],
             "seconds": seconds,
         })
         panels = saved.panels() + loaded.panels()
-        title = f"{saved.trace.scenario.description}; replayed with alpha = {e.alpha}; {bits}-bit key"
+        title = (f"{saved.trace.scenario.description}; replayed with alpha = {e.alpha}"
+                 + (f", {e.note}" if e.note else "") + f"; {bits}-bit key")
         fig = plots.figure(panels, title)
         rows[-1]["figure_axes"] = len(fig.axes)
         figures += plots.save(fig, out_dir / f"{e.name}.png", force=force)

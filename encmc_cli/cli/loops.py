@@ -63,6 +63,9 @@ def record(
     identity: Optional[Path] = IdentityOption,
     max_misses: Optional[int] = MaxMissesOption,
     memory_key: Optional[Path] = inputs.MemoryKeyOption,
+    truth: Optional[Path] = typer.Option(None, "--truth", metavar="FILE.npz", help=(
+        "Also write the simulation's ground truth (true angles and torques; plaintext, mode 0600, never in the "
+        "archive) for 'replay --truth'.")),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:
     """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
@@ -73,7 +76,7 @@ def record(
                             sign_key=sign_key, plot=plot, pdf=pdf, passphrase=inputs.passphrase(passphrase_file),
                             on_step=lambda done, total: bar.update(task, completed=done, total=total),
                             controller=controller, controller_key=controller_key, identity=identity,
-                            max_misses=max_misses, memory_key=memory_key)
+                            max_misses=max_misses, memory_key=memory_key, truth=truth)
     m = result.metrics
     chosen = result.trace.scenario
     report(m, as_json, f"recorded {m['archive']}", [
@@ -113,6 +116,9 @@ def replay(
     identity: Optional[Path] = IdentityOption,
     max_misses: Optional[int] = MaxMissesOption,
     memory_key: Optional[Path] = inputs.MemoryKeyOption,
+    truth: Optional[Path] = typer.Option(None, "--truth", metavar="FILE.npz", help=(
+        "The saving run's ground truth from 'record --truth': judge the follower's true contact torque against "
+        "α_y times the saving run's [default: against -α_y τ̂e_l, the leader's recorded estimate].")),
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
@@ -123,7 +129,7 @@ def replay(
                             passphrase=inputs.passphrase(passphrase_file), trust=trust,
                             on_step=lambda done, total: bar.update(task, completed=done, total=total),
                             controller=controller, controller_key=controller_key, identity=identity,
-                            max_misses=max_misses, memory_key=memory_key)
+                            max_misses=max_misses, memory_key=memory_key, truth=truth)
     m = result.metrics
     chosen = result.trace.scenario
     report(m, as_json, f"replayed {file}", [
@@ -131,11 +137,21 @@ def replay(
         ("steps", str(m["steps"])),
         ("RMS |θf - αx θl|", f"{m['rms_reproduction_error']:.3g} rad "
                               f"(max {m['max_reproduction_error']:.3g}, range {m['target_range']:.3g})"),
-        ("RMS |τ̂e_f + αy τ̂e_l|", f"{m['rms_force_reproduction_error']:.3g} N m in contact "
-                                    f"({m['contact_steps']} steps, mean contact {m['mean_contact_torque']:.3g} N m)"),
+        *_force_lines(m),
         ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),
         *_missed(m),
     ])
+
+
+def _force_lines(m: dict) -> list[tuple[str, str]]:
+    """The force reproduction (true torques) and the observer's error, or that there was no contact."""
+    if m["tau_env_ratio"] is None:
+        return [("contact", "none (no force to reproduce)")]
+    return [
+        ("true contact torque", f"{m['tau_env_ratio']:.3f} x the reference, RMS error {m['tau_env_rms_error']:.3g} "
+                                f"N m over {m['tau_env_steps']} steps (reference: {m['tau_env_reference']})"),
+        ("observer τ̂e_f - τe_f", f"bias {m['observer_bias']:.3g} N m, RMS {m['observer_rms_error']:.3g} N m"),
+    ]
 
 
 def _missed(m: dict) -> list[tuple[str, str]]:

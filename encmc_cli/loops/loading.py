@@ -30,7 +30,7 @@ from encmc_cli.loops.trace import Trace
 from encmc_cli.memory.format import CHUNK_ROWS
 from encmc_cli.memory.reader import Archive
 from encmc_cli.results import Replay
-from encmc_cli.roles.plant import LoopOptions, PlantSide, decrypt_signals, require_matching_key
+from encmc_cli.roles.plant import LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, require_matching_key
 from encmc_cli.sim import design as d
 from encmc_cli.sim.arm import ExternalTorque
 from encmc_cli.sim.scenarios import Scenario
@@ -123,9 +123,12 @@ def replay_archive(
     options: LoopOptions = LoopOptions(),
     clock: RealtimeClock | None = None,
     controllers: ControllerFactory | None = None,
+    truth: dict[str, np.ndarray] | None = None,
 ) -> Replay:
     """Reproduce the archive's motion on the follower of ``scenario`` and compare it with the target (the archive
-    decrypted by the plant side after the loop). Returns the :class:`~encmc_cli.results.Replay`."""
+    decrypted by the plant side after the loop) and, where ``truth`` holds the saving run's true signals
+    (:mod:`encmc_cli.loops.truth`), the follower's true contact torque with α_y times the saving run's.
+    Returns the :class:`~encmc_cli.results.Replay`."""
     require_matching_key(archive, secret_key)
     n = archive.steps
     theta_f, tau_hat_f, tau_f, wall = (np.zeros(n) for _ in range(4))
@@ -138,8 +141,14 @@ def replay_archive(
         if on_step:
             on_step(k)
     targets = decrypt_signals(archive, secret_key)
-    trace = Trace(scenario, {"t": targets["t"], "theta_f": theta_f, "tau_hat_f": tau_hat_f, "tau_f": tau_f,
-                             "target_theta": targets["theta"], "target_tau": targets["tau_ext"], "wall": wall})
-    metrics = {"archive": str(archive.path), "scenario": scenario.name, "steps": n, **reproduction_metrics(trace),
+    signals = {"t": targets["t"], "theta_f": theta_f, "tau_hat_f": tau_hat_f, "tau_f": tau_f,
+               "target_theta": targets["theta"], "target_tau": targets["tau_ext"], "wall": wall}
+    alpha_tau = None
+    if truth is not None:
+        signals["reference_tau"] = truth["tau_f"]
+        alpha_tau = decrypt_scalings(archive, secret_key)["tau_ext"]
+    trace = Trace(scenario, signals)
+    metrics = {"archive": str(archive.path), "scenario": scenario.name, "steps": n,
+               **reproduction_metrics(trace, alpha_tau),
                **misses.report(), **(clock.report() if clock is not None else {})}
     return Replay(metrics, Path(archive.path), trace, f"loading phase: {Path(archive.path).name} on {scenario.name}")

@@ -20,7 +20,8 @@ TRACE_FIELDS = ("t", "theta_l", "theta_f", "omega_l", "omega_f", "tau_hat_l", "t
 #: The unit of every signal name a trace may hold (saving and loading runs).
 UNITS = {"t": "s", "theta_l": "rad", "theta_f": "rad", "omega_l": "rad/s", "omega_f": "rad/s",
          "tau_hat_l": "N m", "tau_hat_f": "N m", "tau_l": "N m", "tau_f": "N m", "current_l": "A",
-         "current_f": "A", "theta_ref": "rad", "wall": "s", "target_theta": "rad", "target_tau": "N m"}
+         "current_f": "A", "theta_ref": "rad", "wall": "s", "target_theta": "rad", "target_tau": "N m",
+         "reference_tau": "N m"}
 
 
 @dataclass

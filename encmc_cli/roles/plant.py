@@ -259,3 +259,21 @@ def decrypt_signals(archive: Archive, secret_key: SecretKey) -> dict[str, np.nda
     for name, values in parts.items():
         out[name] = np.concatenate(values) if values else np.zeros(0)
     return out
+
+
+def decrypt_scalings(archive: Archive, secret_key: SecretKey) -> dict[str, float]:
+    """The total spatial scaling α per signal ({"theta": α_x, "tau_ext": α_y}): the product of every scaling's
+    Enc(α) in the archive's history, decrypted (the memory stores α encrypted only; the plant side may read it)."""
+    require_matching_key(archive, secret_key)
+    group = archive.public_key.group
+    total = {name: 1.0 for name in archive.signals}
+    for index, entry in enumerate(archive.history):
+        if entry.get("operation") != "scale":
+            continue
+        stored = archive.history_ciphertexts(index)
+        gain, bound = float(entry["gain_alpha"]), float(entry["alpha_bound"])
+        for name in total:
+            c1, c2 = stored[f"alpha_{name}"]
+            bits = integer_bound_bits(np.array([gain]), np.array([bound]))
+            total[name] *= float(decrypt(secret_key, CipherArray(group, c1, c2, (1,), gain, bits))[0])
+    return total

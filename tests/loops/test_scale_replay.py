@@ -17,6 +17,7 @@ from encmc_cli.crypto import elgamal, keyfiles, secret
 from encmc_cli.roles.plant import decrypt_signals
 from encmc_cli.loops.recording import record_session
 from encmc_cli.loops.loading import replay_archive
+from encmc_cli.loops.truth import TRUTH_SIGNALS
 from encmc_cli.sim.scenarios import get_scenario
 
 SHIFT = 16.5  # rounding plus nearest-element shift, units of 1/γ
@@ -144,8 +145,9 @@ def replays(lab, sk128, tmp_path_factory):
     for name, alpha in (("free", "1,1"), ("contact", "1,1"), ("scaling-free", "2,1"), ("scaling-contact", "1,2")):
         shutil.copy(plant / f"{name}.h5", memory / f"{name}.h5")
         assert run_encmc("scale", f"{name}.h5", "--alpha", alpha, "--out", f"{name}-s.h5", cwd=memory).returncode == 0
+        truth = {signal: records[name].trace[signal] for signal in TRUTH_SIGNALS}
         with open_archive(memory / f"{name}-s.h5") as archive:
-            results[name] = replay_archive(get_scenario(name), sk128, archive)
+            results[name] = replay_archive(get_scenario(name), sk128, archive, truth=truth)
     return records, results
 
 
@@ -162,9 +164,20 @@ def test_replay_reproduces_contact_force(replays) -> None:
     records, results = replays
     m = results["contact"].metrics
     assert m["contact_steps"] > 400  # in contact from about 5 s to the end
-    assert m["rms_force_reproduction_error"] < 0.05 * m["mean_contact_torque"], m
+    assert m["rms_observer_force_sum"] < 0.05 * m["mean_contact_torque"], m
     saving = records["contact"].trace
     assert m["mean_contact_torque"] == pytest.approx(np.mean(saving["tau_f"][saving["tau_f"] > 0]), rel=0.05)
+    # α = (1, 1) in the recorded world: the deterministic loop gets the very signals it got while saving, so
+    # the follower's true torque is the saving run's to the last bit (an informative replay needs a changed world)
+    assert m["tau_env_reference"] == "saving run's true torque"
+    assert m["tau_env_ratio"] == pytest.approx(1.0, rel=1e-12) and m["tau_env_rms_error"] < 1e-12
+    assert 0 < m["observer_bias"] < 0.1 * m["mean_contact_torque"]
+
+
+def test_free_motion_has_no_force_to_reproduce(replays) -> None:
+    _, results = replays
+    m = results["free"].metrics
+    assert m["tau_env_ratio"] is None and m["tau_env_rms_error"] is None and m["observer_bias"] is None
 
 
 def test_alpha_x_two_doubles_the_angle(replays) -> None:
@@ -185,6 +198,11 @@ def test_alpha_y_two_doubles_the_contact_force(replays) -> None:
     # (Kp / Kf) e of the force command, a few per cent at most here.
     assert ratio == pytest.approx(2.0, rel=0.05)
     assert np.max(np.abs(replay.trace["theta_f"][pressing] - 0.5)) < 0.02  # still at the block, pressing harder
+    # the metric decrypts α_y = 2 from the history and judges the true torque against twice the saving run's;
+    # contact starts earlier when pressing harder, so the whole run's ratio is a little lower than the settled one
+    m = replay.metrics
+    assert m["tau_env_ratio"] == pytest.approx(1.0, abs=0.15), m
+    assert m["tau_env_rms_error"] < 0.25 * np.mean(2 * saved["tau_f"][pressing]), m
 
 
 def test_replay_cli_metrics_plot_and_errors(lab, memory: Path, tmp_path: Path) -> None:
@@ -197,7 +215,7 @@ def test_replay_cli_metrics_plot_and_errors(lab, memory: Path, tmp_path: Path) -
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert result["scenario"] == "contact" and result["steps"] == 750
-    for name in ("rms_reproduction_error", "max_reproduction_error", "rms_force_reproduction_error",
+    for name in ("rms_reproduction_error", "max_reproduction_error", "rms_observer_force_sum", "tau_env_ratio",
                  "step_median_ms", "step_p99_ms"):
         assert np.isfinite(result[name])
     assert (figs / "contact-loading.png").read_bytes()[:4] == b"\x89PNG"
@@ -230,9 +248,9 @@ def test_demo_quick_writes_the_four_figures(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert [r["experiment"] for r in result["experiments"]] == ["free", "contact", "scaling-free",
-                                                                "scaling-contact"]
+                                                                "scaling-contact", "contact-moved"]
     assert all(r["figure_axes"] == 8 for r in result["experiments"])
-    assert len(result["figures"]) == 4
+    assert len(result["figures"]) == 5
     for figure in result["figures"]:
         header = Path(figure).read_bytes()[:24]
         assert header[:8] == b"\x89PNG\r\n\x1a\n"
@@ -240,6 +258,10 @@ def test_demo_quick_writes_the_four_figures(tmp_path: Path) -> None:
         assert (w, h) == (1848, 704)  # 4 x 2 panels at 110 dpi
     rows = {r["experiment"]: r for r in result["experiments"]}
     assert rows["scaling-free"]["angle_ratio"] == pytest.approx(2.0, abs=0.1)
+    # the block moved away: the follower presses less than the saving run did, and the table says so
+    assert rows["contact"]["replay_tau_env_ratio"] == pytest.approx(1.0, rel=1e-12)
+    assert rows["contact-moved"]["replay_tau_env_ratio"] < 0.8
+    assert rows["contact-moved"]["replay_tau_env_rms_error"] > 1e-3
     assert (tmp_path / "d" / "demo.key").stat().st_mode & 0o077 == 0
     again = run_encmc("demo", "--quick", "--bits", "128", "--out", str(tmp_path / "d"))
     assert_one_line_error(again, "already exists", "--force")
