@@ -154,9 +154,24 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("arm.a3", float, 20.0, "s/rad", "friction sharpness a3", -1e6, 1e6),
     Parameter("arm.a4", float, 0.05, "", "friction asymmetry a4", -1e3, 1e3),
     Parameter("arm.a5", float, -7.5e-5, "N m", "friction offset a5", -1e3, 1e3),
-    Parameter("arm.encoder_counts", int, 0, "counts/rev", "encoder resolution (0: ideal angle measurement)",
-              0, 2**31),
+    Parameter("arm.encoder_counts", int, 51200, "counts/rev", "encoder resolution at the joint (a 512-line "
+              "quadrature encoder on the motor, 2048 counts, through a 1:25 gear; 0: ideal angle)", 0, 2**31),
     Parameter("arm.substeps", int, 40, "", "integration sub-steps per sampling period", 1, 10000),
+    # the plant side's friction model (identified, so not the true arm's)
+    Parameter("model.a1", float, 1.8e-3, "N m/rad", "plant side's model of a1 (default 10 % below the true arm's)",
+              -1e3, 1e3),
+    Parameter("model.a2", float, 1.35e-3, "N m", "plant side's model of a2 (10 % below)", -1e3, 1e3),
+    Parameter("model.a3", float, 18.0, "s/rad", "plant side's model of a3 (10 % below)", -1e6, 1e6),
+    Parameter("model.a4", float, 0.045, "", "plant side's model of a4 (10 % below)", -1e3, 1e3),
+    Parameter("model.a5", float, -6.75e-5, "N m", "plant side's model of a5 (10 % below in magnitude)", -1e3, 1e3),
+    # what the plant side measures
+    Parameter("sensing.velocity", str, "difference", "", "difference: ω from the encoder by a pseudo-"
+              "differentiator; exact: the true ω", choices=("difference", "exact")),
+    Parameter("sensing.velocity_cutoff", float, 100.0, "rad/s", "cutoff g_v of the pseudo-differentiator "
+              "(2/Ts is the plain backward difference)", 0.0, 1e7, low_open=True),
+    Parameter("sensing.noise", float, 0.0, "rad", "standard deviation of Gaussian noise on each angle reading",
+              0.0, 1.0),
+    Parameter("sensing.seed", int, 0, "", "seed of the sensor noise", 0, 2**63 - 1),
     # the operator
     Parameter("operator.stiffness", float, 0.05, "N m/rad", "operator's stiffness toward the intended angle",
               0.0, 1e6),

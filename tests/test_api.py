@@ -55,8 +55,10 @@ def test_results_share_one_shape(tmp_path: Path, sk128) -> None:
         assert all(v.shape == (20,) for v in trace.signals.values())
         assert trace.to_array().shape == (20, len(trace.names))
         assert trace.units["t"] == "s" and trace.units[trace.names[1]] in ("rad", "N m")
-    # the reproduced motion is twice the recorded one
-    assert np.allclose(rep.trace["target_theta"], 2 * rec.trace["theta_l"], atol=1e-4)
+    # the reproduced motion is twice the recorded one: the archive holds the encoder's reading of θ_l, within
+    # half a count of the true angle (doubled), plus the encoding's few units of 1/γ
+    half_count = np.pi / rec.trace.scenario.arm.encoder_counts
+    assert np.allclose(rep.trace["target_theta"], 2 * rec.trace["theta_l"], atol=2 * half_count + 1e-5)
 
 
 def test_cli_json_has_the_api_metrics_keys(tmp_path: Path) -> None:

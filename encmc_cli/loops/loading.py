@@ -25,7 +25,7 @@ from encmc_cli.errors import ControllerLost, EncmcError, SafeStop
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.loops.metrics import reproduction_metrics
-from encmc_cli.loops.saving import ArmSide
+from encmc_cli.loops.saving import FOLLOWER, ArmSide
 from encmc_cli.loops.trace import Trace
 from encmc_cli.memory.format import CHUNK_ROWS
 from encmc_cli.memory.reader import Archive
@@ -55,7 +55,7 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         raise EncmcError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
                          f"{params.Ts} s", "replay with the controller the motion was recorded with")
     plant = PlantSide(secret_key, scenario.gains.xi, scenario.bounds.own(params), options)
-    follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment))
+    follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment), FOLLOWER)
     archive_slot = plant.new_hint_slot()
     pending: deque = deque()  # the current block's c1 still without their c1^-s, in step order
 

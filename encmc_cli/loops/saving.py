@@ -26,13 +26,19 @@ from encmc_cli.roles.plant import LoopOptions, PlantSide, make_encryptor
 from encmc_cli.sim import design as d
 from encmc_cli.sim.arm import Arm, ExternalTorque
 from encmc_cli.sim.scenarios import Scenario
+from encmc_cli.sim.sensing import Sensor
+
+#: The arms' sensor-noise streams (one seed, independent noise per arm).
+LEADER, FOLLOWER = 0, 1
 
 
 class ArmSide:
-    """One arm with its plant side: true arm, its controller state x, and the last τ̂e."""
+    """One arm with its plant side: true arm, its sensor, its controller state x, and the last τ̂e."""
 
-    def __init__(self, scenario: Scenario, plant: PlantSide, external: ExternalTorque) -> None:
+    def __init__(self, scenario: Scenario, plant: PlantSide, external: ExternalTorque, stream: int) -> None:
         self.arm = Arm(scenario.arm)
+        self.sensor = Sensor(scenario.sensing, scenario.arm.encoder_counts, scenario.Ts, stream)
+        self.model = scenario.model
         self.plant = plant
         self.external = external
         self.x = np.zeros(d.N_STATE)
@@ -40,10 +46,9 @@ class ArmSide:
         self.tau_true = 0.0
 
     def own(self) -> np.ndarray:
-        """[x (5), θ, ω, τ̂e(k-1), f(θ, ω)]: measured and computed on the plant side."""
-        arm, p = self.arm, self.arm.params
-        theta = p.measure(arm.theta)
-        return np.array([*self.x, theta, arm.omega, self.tau_hat, p.friction(theta, arm.omega)])
+        """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)]: measured, estimated and modelled on the plant side (once a period)."""
+        theta, omega = self.sensor.measure(self.arm.theta, self.arm.omega)
+        return np.array([*self.x, theta, omega, self.tau_hat, self.model.friction(theta, omega)])
 
     def stop(self, Ts: float) -> None:
         """A safe stop: zero current over this period (the arm coasts against its friction and load)."""
@@ -76,9 +81,9 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
     hints = HintBook() if options.shared_plant else None
     encryptor = make_encryptor(secret_key, options) if options.shared_plant else None
     leader = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
-                     ExternalTorque(scenario.operator))
+                     ExternalTorque(scenario.operator), LEADER)
     follower = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
-                       ExternalTorque(environment=scenario.environment))
+                       ExternalTorque(environment=scenario.environment), FOLLOWER)
     if clock is not None and encryptor is not None:
         clock.idle = lambda: encryptor.top_up(options.pool)
     try:

@@ -31,7 +31,7 @@ class ArmParameters:
     a3: float = default("arm.a3")
     a4: float = default("arm.a4")
     a5: float = default("arm.a5")
-    encoder_counts: int = default("arm.encoder_counts")
+    encoder_counts: int = default("arm.encoder_counts")  # read by the plant side's sensor (sim.sensing)
     substeps: int = default("arm.substeps")
 
     def friction(self, theta: float, omega: float) -> float:
@@ -41,13 +41,6 @@ class ArmParameters:
     def friction_slope(self) -> tuple[float, float]:
         """(∂f/∂θ, ∂f/∂ω) at rest, for the linearized stability analysis."""
         return self.a1, self.a2 * self.a3 / (1.0 + self.a4**2)
-
-    def measure(self, theta: float) -> float:
-        """The encoder's reading of θ."""
-        if self.encoder_counts <= 0:
-            return theta
-        step = 2.0 * math.pi / self.encoder_counts
-        return round(theta / step) * step
 
 
 @dataclass(frozen=True)

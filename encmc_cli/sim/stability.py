@@ -14,6 +14,7 @@ import numpy as np
 
 from encmc_cli.sim import design as d
 from encmc_cli.sim.arm import ArmParameters
+from encmc_cli.sim.sensing import FrictionModel
 
 if TYPE_CHECKING:
     from encmc_cli.sim.scenarios import Scenario
@@ -36,13 +37,16 @@ def closed_loop_matrix(
     arm: ArmParameters,
     leader_load: tuple[float, float],
     follower_load: tuple[float, float],
+    model: FrictionModel | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(M, E): z_{k+1} = M z_k + E δψ_k, where δψ = [δψ_l (8), δψ_f (8)] perturbs the controllers' outputs.
 
     ``leader_load`` and ``follower_load`` are (stiffness, damping) attached to each arm: the operator's
-    impedance, and the block's while in contact (zero in free space).
+    impedance, and the block's while in contact (zero in free space). ``model`` is the plant side's friction
+    model (default: the true arm's); the plant side's ω is taken as exact (the pseudo-differentiator of
+    :mod:`encmc_cli.sim.sensing` is not in this linearization).
     """
-    f_theta, f_omega = arm.friction_slope()
+    m_theta, m_omega = (model or arm).friction_slope()
     n = 16
     arms = {"l": (0, 1), "f": (2, 3)}
     x_index = {"l": slice(4, 9), "f": slice(9, 14)}
@@ -59,8 +63,8 @@ def closed_loop_matrix(
         S[d.OMEGA_SELF, omega] = 1.0
         S[d.TAU_EXT_OTHER, prev_tau[other[side]]] = 1.0
         S[d.TAU_EXT_SELF, prev_tau[side]] = 1.0
-        S[d.FRICTION_SELF, theta] = f_theta  # the plant side's friction model, linearized
-        S[d.FRICTION_SELF, omega] = f_omega
+        S[d.FRICTION_SELF, theta] = m_theta  # the plant side's friction model, linearized
+        S[d.FRICTION_SELF, omega] = m_omega
         psi = phi @ S
         M[x_index[side]] = psi[:5]
         M[prev_tau[side]] = psi[d.TAU_EXT_OUT]
@@ -101,14 +105,16 @@ def loads(scenario: "Scenario") -> dict[str, tuple[tuple[float, float], tuple[fl
 def spectral_radii(scenario: "Scenario", nominal_plant: bool = False) -> dict[str, float]:
     """Spectral radius of the linearized loop in free space and in contact (< 1: asymptotically stable).
 
-    ``nominal_plant`` uses J̄, K̄ and no friction instead of the scenario's true arm.
+    ``nominal_plant`` uses J̄, K̄ and no friction (neither in the arm nor in the plant side's model) instead of the
+    scenario's true arm and model.
     """
     ctrl = scenario.controller
-    arm = scenario.arm
+    arm, model = scenario.arm, scenario.model
     if nominal_plant:
         arm = dataclasses.replace(arm, J=ctrl.J_nom, K=ctrl.K_nom, a1=0.0, a2=0.0)
+        model = arm
     phi = d.controller_matrix(ctrl)
-    return {name: spectral_radius(closed_loop_matrix(phi, ctrl.Ts, arm, *pair)[0])
+    return {name: spectral_radius(closed_loop_matrix(phi, ctrl.Ts, arm, *pair, model)[0])
             for name, pair in loads(scenario).items()}
 
 
@@ -127,6 +133,6 @@ def quantization_deviation_bound(scenario: "Scenario", xi_max: np.ndarray, shift
     eps = np.concatenate([per_output, per_output])
     worst = 0.0
     for pair in loads(scenario).values():
-        M, E = closed_loop_matrix(phi, ctrl.Ts, scenario.arm, *pair)
+        M, E = closed_loop_matrix(phi, ctrl.Ts, scenario.arm, *pair, scenario.model)
         worst = max(worst, float(np.max(impulse_l1(M, E, [0, 2]) @ eps)))
     return worst

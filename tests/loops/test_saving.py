@@ -64,11 +64,22 @@ def test_free_and_paper_lengths() -> None:
     assert SCENARIOS["free"].steps == 750 and SCENARIOS["free"].Ts == 0.02
 
 
+def _true_model(scenario: Scenario) -> Scenario:
+    """The scenario with the plant side's friction model equal to the true arm's."""
+    arm = scenario.arm
+    return scenario.override({f"model.a{n}": getattr(arm, f"a{n}") for n in range(1, 6)})
+
+
 def test_free_motion_has_no_contact_and_a_small_force_sum(plain_runs) -> None:
     trace = plain_runs["free"]
     assert np.all(trace["tau_f"] == 0.0)
-    # the follower's observer sees nothing but friction-model error; the leader's sees the operator
-    assert np.sqrt(np.mean(trace["tau_hat_f"] ** 2)) < 0.2 * np.sqrt(np.mean(trace["tau_hat_l"] ** 2))
+    # the follower's observer sees nothing but friction-model error (10 % by default) and the velocity estimate's
+    # lag; the leader's sees the operator
+    rms = lambda x: np.sqrt(np.mean(x**2))  # noqa: E731
+    assert rms(trace["tau_hat_f"]) < 0.5 * rms(trace["tau_hat_l"])
+    exact = run_saving(_true_model(SCENARIOS["free"]))
+    assert rms(exact["tau_hat_f"]) < 0.2 * rms(exact["tau_hat_l"])
+    assert rms(exact["tau_hat_f"]) < 0.5 * rms(trace["tau_hat_f"])  # the model's error is most of it
 
 
 @pytest.mark.parametrize("name, contact_time", [("contact", 5.0), ("scaling-contact", 2.0)])
@@ -85,8 +96,12 @@ def test_contact_begins_on_time_and_forces_balance(plain_runs, name: str, contac
     assert contact_force > 0.005
     force_sum = trace["tau_hat_l"][pressing] + trace["tau_hat_f"][pressing]
     assert np.sqrt(np.mean(force_sum**2)) < 0.05 * contact_force
-    # the observer estimates the true contact torque
-    assert np.sqrt(np.mean((trace["tau_hat_f"][pressing] - trace["tau_f"][pressing]) ** 2)) < 0.05 * contact_force
+    # the observer estimates the true contact torque, up to the friction model's static error at the block
+    scenario = SCENARIOS[name]
+    model_error = abs(scenario.arm.friction(block, 0.0) - scenario.model.friction(block, 0.0))
+    assert 0 < model_error < 0.02 * contact_force
+    error = trace["tau_hat_f"][pressing] - trace["tau_f"][pressing]
+    assert np.sqrt(np.mean(error**2)) < 0.05 * contact_force + model_error
 
 
 def test_plaintext_runs_are_deterministic(plain_runs) -> None:
@@ -115,7 +130,9 @@ def _assert_matches_plaintext(sk: SecretKey, scenario: Scenario) -> None:
     assert len(enc.enc_theta_l) == scenario.steps
     theta = np.array([secret.decrypt(sk, c) for c in enc.enc_theta_l])
     tau = np.array([secret.decrypt(sk, c) for c in enc.enc_tau_l])
-    assert np.all(np.abs(theta - enc["theta_l"]) <= 16.5 / scenario.gains.xi)
+    # the encoder's reading of θ_l: within half a count of the true angle
+    half_count = np.pi / scenario.arm.encoder_counts
+    assert np.all(np.abs(theta - enc["theta_l"]) <= 16.5 / scenario.gains.xi + half_count)
     assert np.all(np.abs(tau[1:] - enc["tau_hat_l"][:-1]) <= 16.5 / scenario.gains.xi)  # τ̂e from step k-1
     assert tau[0] == pytest.approx(0.0, abs=16.5 / scenario.gains.xi)
 

@@ -1,0 +1,84 @@
+"""What the plant side knows of its arm: measured angles, estimated velocities and its own friction model.
+
+The true arm (:mod:`encmc_cli.sim.arm`) is not what the plant side sees. It reads an encoder (``arm.encoder_counts``
+per revolution, optionally with Gaussian angle noise ``sensing.noise`` drawn from ``sensing.seed``), estimates ω
+from the readings, and compensates friction with a model it identified, whose coefficients (``model.a1`` …
+``model.a5``) differ from the true arm's.
+
+Velocity (``sensing.velocity``): ``difference`` is the pseudo-differentiator of DOB-based motion control,
+ω̂ = g_v s / (s + g_v) applied to the encoder reading, discretized by Tustin at the sampling period:
+
+    ω̂_k = ((2/Ts - g_v) ω̂_{k-1} + 2 g_v (θ_k - θ_{k-1}) / Ts) / (2/Ts + g_v)
+
+With g_v = 2/Ts (100 rad/s at the paper's 20 ms) it is the backward difference (θ_k - θ_{k-1}) / Ts; a lower
+cutoff filters more and lags more. ``exact`` hands the plant side the true ω (as encmc 0.1 did).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from encmc_cli.config import default
+
+
+@dataclass(frozen=True)
+class FrictionModel:
+    """The plant side's friction model f̂(θ, ω) = â1 θ + â2 atan(â3 ω + â4) + â5 (eq. (5)-(6) with identified
+    coefficients; by default each 10 % below the true arm's)."""
+
+    a1: float = default("model.a1")
+    a2: float = default("model.a2")
+    a3: float = default("model.a3")
+    a4: float = default("model.a4")
+    a5: float = default("model.a5")
+
+    def friction(self, theta: float, omega: float) -> float:
+        """f̂(θ, ω), the f_self entry of ξ."""
+        return self.a1 * theta + self.a2 * math.atan(self.a3 * omega + self.a4) + self.a5
+
+    def friction_slope(self) -> tuple[float, float]:
+        """(∂f̂/∂θ, ∂f̂/∂ω) at rest, for the linearized stability analysis."""
+        return self.a1, self.a2 * self.a3 / (1.0 + self.a4**2)
+
+
+@dataclass(frozen=True)
+class Sensing:
+    """How the plant side measures θ and estimates ω (see the module docstring)."""
+
+    velocity: str = default("sensing.velocity")
+    velocity_cutoff: float = default("sensing.velocity_cutoff")
+    noise: float = default("sensing.noise")
+    seed: int = default("sensing.seed")
+
+
+class Sensor:
+    """One arm's encoder and velocity estimate, sampled once per period at t_k."""
+
+    def __init__(self, sensing: Sensing, encoder_counts: int, Ts: float, stream: int) -> None:
+        self.sensing = sensing
+        self.step = 2.0 * math.pi / encoder_counts if encoder_counts > 0 else 0.0
+        self.Ts = Ts
+        # one stream per arm from the one seed, so that leader and follower get independent noise
+        self._rng = np.random.default_rng([sensing.seed, stream]) if sensing.noise > 0 else None
+        self._previous: float | None = None
+        self._omega = 0.0
+
+    def angle(self, theta: float) -> float:
+        """The encoder's reading of θ (with noise, then quantized to a count)."""
+        if self._rng is not None:
+            theta += float(self._rng.normal(0.0, self.sensing.noise))
+        return round(theta / self.step) * self.step if self.step else theta
+
+    def measure(self, theta: float, omega: float) -> tuple[float, float]:
+        """(θ̃_k, ω̂_k) from the true (θ, ω) at t_k; call once per period."""
+        reading = self.angle(theta)
+        if self.sensing.velocity == "exact":
+            return reading, omega
+        previous = reading if self._previous is None else self._previous
+        w, g = 2.0 / self.Ts, self.sensing.velocity_cutoff
+        self._omega = ((w - g) * self._omega + 2.0 * g * (reading - previous) / self.Ts) / (w + g)
+        self._previous = reading
+        return reading, self._omega
