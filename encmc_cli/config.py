@@ -172,6 +172,12 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("sensing.noise", float, 0.0, "rad", "standard deviation of Gaussian noise on each angle reading",
               0.0, 1.0),
     Parameter("sensing.seed", int, 0, "", "seed of the sensor noise", 0, 2**63 - 1),
+    # the network between the plant and controller sides (simulated)
+    Parameter("network.delay", float, 0.0, "s", "round trip from a plant side's request to its reply (whole and "
+              "fractional periods)", 0.0, 10.0),
+    Parameter("network.jitter", float, 0.0, "s", "extra delay of each reply, uniform in [0, jitter]", 0.0, 10.0),
+    Parameter("network.loss", float, 0.0, "", "fraction of replies lost", 0.0, 1.0),
+    Parameter("network.seed", int, 0, "", "seed of the jitter and the losses", 0, 2**63 - 1),
     # the operator
     Parameter("operator.stiffness", float, 0.05, "N m/rad", "operator's stiffness toward the intended angle",
               0.0, 1e6),

@@ -33,6 +33,8 @@ class MissedPeriods:
         self.limit = limit
         self.total = 0
         self.consecutive: dict[str, int] = {}
+        self.network_total = 0
+        self.network_consecutive: dict[str, int] = {}
 
     def collect(self, arm: str, controller: Any, k: int) -> Payload | None:
         """The products of ``controller``'s last submit, or None for a missed period (zero current)."""
@@ -51,9 +53,25 @@ class MissedPeriods:
         self.consecutive[arm] = 0
         return products
 
+    def slot(self, arm: str, served: bool, k: int) -> None:
+        """One slot of the simulated network (:mod:`encmc_cli.sim.network`): its reply came in time (``served``)
+        or the arm got zero current for it; ControllerLost at ``limit`` missed slots in a row."""
+        if served:
+            self.network_consecutive[arm] = 0
+            return
+        self.network_total += 1
+        run = self.network_consecutive[arm] = self.network_consecutive.get(arm, 0) + 1
+        if run >= self.limit:
+            raise ControllerLost(
+                f"the simulated network lost or delayed past their slots {run} consecutive replies of the {arm}'s "
+                f"controller side, the last in period {k}; zero current was commanded in each and the run stopped",
+                "lower network.loss or network.jitter (or raise --max-misses); nothing was stored under the "
+                "requested name")
+
     def report(self) -> dict[str, Any]:
-        """``controller_misses``: arm-periods without a valid reply (a bilateral period both arms missed is 2)."""
-        return {"controller_misses": self.total}
+        """``controller_misses``: arm-periods without a valid reply (a bilateral period both arms missed is 2);
+        ``network_misses``: slots the simulated network left without a reply in time (zero current in each)."""
+        return {"controller_misses": self.total, "network_misses": self.network_total}
 
 
 def close_all(*controllers: Any) -> None:

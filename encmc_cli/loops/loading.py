@@ -55,7 +55,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         raise EncmcError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
                          f"{params.Ts} s", "replay with the controller the motion was recorded with")
     plant = PlantSide(secret_key, scenario.gains.xi, scenario.bounds.own(params), options)
-    follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment), FOLLOWER)
+    misses = misses or MissedPeriods(options.max_misses)
+    follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment), FOLLOWER, misses)
     archive_slot = plant.new_hint_slot()
     pending: deque = deque()  # the current block's c1 still without their c1^-s, in step order
 
@@ -72,7 +73,6 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
             plant.top_up(options.pool)
             prepare_hints(IDLE_HINTS)
         clock.idle = idle
-    misses = misses or MissedPeriods(options.max_misses)
     ctrl = None
     try:
         phi = d.controller_matrix(params)

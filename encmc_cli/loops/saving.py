@@ -21,22 +21,33 @@ from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.trace import Step, Trace, collect
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.roles.controller import shared
-from encmc_cli.roles.layout import OWN_TAU_EXT, OWN_THETA
+from encmc_cli.roles.layout import OWN_TAU_EXT, OWN_THETA, SHARED, XI_ORDER
 from encmc_cli.roles.plant import LoopOptions, PlantSide, make_encryptor
 from encmc_cli.sim import design as d
 from encmc_cli.sim.arm import Arm, ExternalTorque
 from encmc_cli.sim.scenarios import Scenario
+from encmc_cli.sim.network import Link
 from encmc_cli.sim.sensing import Sensor
 
-#: The arms' sensor-noise streams (one seed, independent noise per arm).
+#: The arms' random streams (one seed each for noise and network, independent per arm), and their names.
 LEADER, FOLLOWER = 0, 1
+ARM_NAMES = ("leader", "follower")
 
 
 class ArmSide:
     """One arm with its plant side: true arm, its sensor, its controller state x, and the last τ̂e."""
 
-    def __init__(self, scenario: Scenario, plant: PlantSide, external: ExternalTorque, stream: int) -> None:
+    def __init__(self, scenario: Scenario, plant: PlantSide, external: ExternalTorque, stream: int,
+                 misses: MissedPeriods | None = None) -> None:
         self.arm = Arm(scenario.arm)
+        self.name = ARM_NAMES[stream]
+        self.k = 0  # the period the arm is in
+        # the simulated network (none where it is ideal, so that such a loop is bit for bit the undelayed one)
+        self.link = None
+        if not scenario.network.ideal:
+            record = misses.slot if misses is not None else (lambda arm, served, k: None)
+            self.link = Link(scenario.network, scenario.Ts, scenario.arm.substeps, stream,
+                             lambda served: record(self.name, served, self.k))
         self.sensor = Sensor(scenario.sensing, scenario.arm.encoder_counts, scenario.Ts, stream)
         self.model = scenario.model
         self.plant = plant
@@ -53,6 +64,7 @@ class ArmSide:
     def stop(self, Ts: float) -> None:
         """A safe stop: zero current over this period (the arm coasts against its friction and load)."""
         self.tau_true = self.arm.advance(0.0, Ts, self.external)
+        self.k += 1
 
     def apply(self, psi: np.ndarray) -> float:
         """Take ψ = [x_next; τ̂d, τ̂e, i]: keep the state and τ̂e, return the current to apply."""
@@ -62,9 +74,18 @@ class ArmSide:
 
     def advance(self, psi: np.ndarray | None, Ts: float) -> None:
         """One period with ψ's current, or with zero current and the state kept where the controller side missed
-        the period (ψ None)."""
-        current = self.apply(psi) if psi is not None else 0.0
-        self.tau_true = self.arm.advance(current, Ts, self.external)
+        the period (ψ None); through the simulated network where there is one (:mod:`encmc_cli.sim.network`)."""
+        if self.link is None:
+            current = self.apply(psi) if psi is not None else 0.0
+            self.tau_true = self.arm.advance(current, Ts, self.external)
+        else:
+            self.link.send(self.k, psi)
+            currents = self.link.currents(self.k, lambda reply: float(reply[d.CURRENT_OUT]))
+            self.tau_true = self.arm.advance(currents, Ts, self.external)
+            newest = self.link.newest((self.k + 1) * Ts)
+            if newest is not None:
+                self.apply(newest)
+        self.k += 1
 
 
 def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
@@ -77,18 +98,18 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
     a remote one missed (default: a counter of ``options.max_misses``)."""
     params = scenario.controller
     bounds = scenario.bounds.own(params)
+    misses = misses or MissedPeriods(options.max_misses)
     # One plant computer for both arms shares its hints and its randomness; two computers share nothing.
     hints = HintBook() if options.shared_plant else None
     encryptor = make_encryptor(secret_key, options) if options.shared_plant else None
     leader = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
-                     ExternalTorque(scenario.operator), LEADER)
+                     ExternalTorque(scenario.operator), LEADER, misses)
     follower = ArmSide(scenario, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
-                       ExternalTorque(environment=scenario.environment), FOLLOWER)
+                       ExternalTorque(environment=scenario.environment), FOLLOWER, misses)
     if clock is not None and encryptor is not None:
         clock.idle = lambda: encryptor.top_up(options.pool)
     try:
-        yield from _saving_loop(scenario, leader, follower, clock, controllers or in_process(options.fast),
-                                misses or MissedPeriods(options.max_misses))
+        yield from _saving_loop(scenario, leader, follower, clock, controllers or in_process(options.fast), misses)
     finally:
         for side in (leader, follower):
             side.plant.close()
@@ -105,13 +126,13 @@ def _saving_loop(scenario: Scenario, leader: ArmSide, follower: ArmSide, clock: 
     ctrl_l = controllers(*leader.plant.parameters(phi, scenario.gains.phi, bound))
     ctrl_f = controllers(*follower.plant.parameters(phi, scenario.gains.phi, bound))
     try:
-        yield from _saving_periods(scenario, leader, follower, clock, ctrl_l, ctrl_f, misses)
+        yield from _saving_periods(scenario, leader, follower, clock, ctrl_l, ctrl_f, misses, phi)
     finally:
         close_all(ctrl_l, ctrl_f)
 
 
 def _saving_periods(scenario: Scenario, leader: ArmSide, follower: ArmSide, clock: RealtimeClock | None,
-                    ctrl_l: Any, ctrl_f: Any, misses: MissedPeriods) -> Iterator[Step]:
+                    ctrl_l: Any, ctrl_f: Any, misses: MissedPeriods, phi: np.ndarray) -> Iterator[Step]:
     Ts, substeps = scenario.Ts, scenario.arm.substeps
     encrypted = leader.plant.encrypted  # the mode is the plant side's: whether it holds a key
     grid = np.arange(scenario.steps * substeps + 1) * (Ts / substeps)
@@ -147,6 +168,7 @@ def _saving_periods(scenario: Scenario, leader: ArmSide, follower: ArmSide, cloc
 
         step = Step(
             k=k, t=k * Ts,
+            psi_error=_decoding_error(phi, plain_l, plain_f, psi_l, psi_f) if encrypted else None,
             theta_l=leader.arm.theta, theta_f=follower.arm.theta,
             omega_l=leader.arm.omega, omega_f=follower.arm.omega,
             tau_hat_l=_output(psi_l, d.TAU_EXT_OUT, leader.tau_hat),
@@ -159,6 +181,18 @@ def _saving_periods(scenario: Scenario, leader: ArmSide, follower: ArmSide, cloc
         leader.advance(psi_l, Ts)
         follower.advance(psi_f, Ts)
         yield step
+
+
+def _decoding_error(phi: np.ndarray, own_l: np.ndarray, own_f: np.ndarray, psi_l: np.ndarray | None,
+                    psi_f: np.ndarray | None) -> np.ndarray:
+    """|ψ from Dec+ - Φ ξ| of both arms (16 values; zero where a period was missed): what quantization and the
+    encoding changed in this step's controller outputs, computed where the plaintext is, on the plant side."""
+    out = np.zeros(2 * d.N_STATE + 2 * d.N_OUTPUT)
+    for n, (own, other, psi) in enumerate(((own_l, own_f, psi_l), (own_f, own_l, psi_f))):
+        if psi is not None:
+            xi = np.concatenate([own, other[SHARED]])[XI_ORDER]
+            out[8 * n : 8 * n + 8] = np.abs(psi - phi @ xi)
+    return out
 
 
 def _output(psi: np.ndarray | None, index: int, missed: float) -> float:

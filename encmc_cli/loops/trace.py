@@ -46,6 +46,7 @@ class Step:
     own_f: np.ndarray | None = None
     enc_theta_l: CipherArray | None = None  # Enc(θ_l,k) as it entered the leader's controller
     enc_tau_l: CipherArray | None = None  # Enc(τ̂e_l,k-1) likewise (the value the controller was given)
+    psi_error: np.ndarray | None = None  # |Dec+ ψ - Φ ξ| of both arms' outputs (encrypted runs)
 
 
 @dataclass
@@ -54,7 +55,8 @@ class Trace:
 
     ``trace["theta_f"]`` is one signal, ``trace.units["theta_f"]`` its unit, ``trace.names`` the names in order
     and ``trace.to_array()`` all of them as one (steps, signals) array. A saving run's trace also keeps the
-    largest |own signal| of both arms (for the quantization bound) and, when asked, the ciphertexts.
+    largest |own signal| of both arms, the largest decoding error of each controller output (for the quantization
+    bounds) and, when asked, the ciphertexts.
     """
 
     scenario: Scenario | None
@@ -62,6 +64,13 @@ class Trace:
     enc_theta_l: list[CipherArray] = field(default_factory=list)
     enc_tau_l: list[CipherArray] = field(default_factory=list)
     own_abs_max: np.ndarray = field(default_factory=lambda: np.zeros(9))  # max |own| over both arms
+    #: |Dec+ ψ - Φ ξ| per step and output, (steps, 16) as [leader (8), follower (8)] (empty for a plaintext run)
+    psi_error: np.ndarray = field(default_factory=lambda: np.zeros((0, 16)))
+
+    @property
+    def psi_error_abs_max(self) -> np.ndarray:
+        """max over the run of |Dec+ ψ - Φ ξ| per output (zero for a plaintext run)."""
+        return self.psi_error.max(axis=0) if self.psi_error.size else np.zeros(16)
 
     @property
     def xi_abs_max(self) -> np.ndarray:
@@ -91,18 +100,23 @@ class TraceBuilder:
         self.trace = Trace(scenario, {})
         self.keep_ciphertexts = keep_ciphertexts
         self._rows: dict[str, list[float]] = {name: [] for name in TRACE_FIELDS}
+        self._errors: list[np.ndarray] = []
 
     def add(self, step: Step) -> None:
         for name in TRACE_FIELDS:
             self._rows[name].append(getattr(step, name))
         for own in (step.own_l, step.own_f):
             np.maximum(self.trace.own_abs_max, np.abs(own), out=self.trace.own_abs_max)
+        if step.psi_error is not None:
+            self._errors.append(step.psi_error)
         if self.keep_ciphertexts and step.enc_theta_l is not None:
             self.trace.enc_theta_l.append(step.enc_theta_l)
             self.trace.enc_tau_l.append(step.enc_tau_l)
 
     def finish(self) -> Trace:
         self.trace.signals = {name: np.asarray(values, dtype=float) for name, values in self._rows.items()}
+        if self._errors:
+            self.trace.psi_error = np.array(self._errors)
         return self.trace
 
 

@@ -76,13 +76,15 @@ class Arm:
         self.theta = theta
         self.omega = omega
 
-    def advance(self, current: float, Ts: float, external: "ExternalTorque") -> float:
-        """Hold ``current`` for Ts; return the external torque at the end of the period (the true τe)."""
+    def advance(self, current: float | list[float], Ts: float, external: "ExternalTorque") -> float:
+        """Hold ``current`` for Ts (or, a list, one current per sub-step); return the external torque at the end
+        of the period (the true τe)."""
         p = self.params
         dt = Ts / p.substeps
         theta, omega = self.theta, self.omega
-        drive, J, friction = p.K * current, p.J, p.friction  # 40 sub-steps a period: look them up once
-        for n in range(p.substeps):
+        J, friction = p.J, p.friction  # 40 sub-steps a period: look them up once
+        drives = [p.K * c for c in current] if isinstance(current, list) else [p.K * current] * p.substeps
+        for n, drive in enumerate(drives):
             tau = external(n, theta, omega)
             omega += dt * (drive - friction(theta, omega) - tau) / J
             theta += dt * omega

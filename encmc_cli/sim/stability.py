@@ -77,6 +77,20 @@ def closed_loop_matrix(
     return M, E
 
 
+def impulse_response(M: np.ndarray, E: np.ndarray, rows: list[int], horizon: int = 20000) -> np.ndarray:
+    """|(M^j E)[rows]| for j = 0, 1, ... until it has decayed: shape (steps, len(rows), perturbations)."""
+    terms, total = [], 0.0
+    power = E.copy()
+    for _ in range(horizon):
+        term = np.abs(power[rows])
+        terms.append(term)
+        total += float(term.sum())
+        if term.max() < 1e-12 * max(total, 1e-300):
+            break
+        power = M @ power
+    return np.array(terms)
+
+
 def spectral_radius(M: np.ndarray) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(M))))
 
@@ -116,6 +130,45 @@ def spectral_radii(scenario: "Scenario", nominal_plant: bool = False) -> dict[st
     phi = d.controller_matrix(ctrl)
     return {name: spectral_radius(closed_loop_matrix(phi, ctrl.Ts, arm, *pair, model)[0])
             for name, pair in loads(scenario).items()}
+
+
+def deviation_bound(scenario: "Scenario", output_error: np.ndarray) -> float:
+    """A bound on |θ_encrypted - θ_plaintext| from the decoding errors of the controller outputs.
+
+    The encrypted loop is the plaintext one with each step's outputs perturbed by e_k = ψ_Dec+ - Φ ξ: the
+    rounding of ξ and Φ to γ-multiples and the few units by which each encoding moves to the nearest element of
+    the group, summed over a row of products. Linearized, the deviation obeys δz_{k+1} = M δz_k + E e_k, so
+
+        |δθ_k| = |Σ_j (M^j E e_{k-1-j})_θ| <= Σ_i Σ_j |(M^j E)_θi| |e_{k-1-j,i}|,
+
+    the error sequence of each output convolved with the magnitude of its impulse response to θ_l and θ_f, taken
+    at its worst step and over free space and contact. ``output_error`` is that sequence, (steps, 16) as
+    [leader (8), follower (8)], measured on the plant side (:attr:`Trace.psi_error`); a (16,) vector of maxima
+    gives the looser ℓ1 form Σ_i ||h_i||_1 max_k |e_k,i|. Unlike :func:`quantization_deviation_bound` it uses the
+    errors that occurred, not 16.5 units on every product at once. It is exact for the linearized loop and an
+    estimate for the true one (friction and contact are not linear, and an encoder's counts are not even
+    continuous: the bound assumes continuous angle sensing); tests/loops/test_saving.py checks that the measured
+    deviation stays below it over several decades of both gains.
+    """
+    from scipy.signal import fftconvolve  # slow to import: only when an analysis runs
+
+    ctrl = scenario.controller
+    phi = d.controller_matrix(ctrl)
+    errors = np.asarray(output_error, dtype=float)
+    worst = 0.0
+    for pair in loads(scenario).values():
+        M, E = closed_loop_matrix(phi, ctrl.Ts, scenario.arm, *pair, scenario.model)
+        if errors.ndim == 1:
+            worst = max(worst, float(np.max(impulse_l1(M, E, [0, 2]) @ errors)))
+            continue
+        h = impulse_response(M, E, [0, 2])  # (lags, 2, 16)
+        for row in range(2):
+            total = np.zeros(errors.shape[0] + h.shape[0] - 1)
+            for i in range(errors.shape[1]):
+                if errors[:, i].any():
+                    total += fftconvolve(errors[:, i], h[:, row, i])
+            worst = max(worst, float(total.max()))
+    return worst
 
 
 def quantization_deviation_bound(scenario: "Scenario", xi_max: np.ndarray, shift_units: float) -> float:

@@ -126,6 +126,7 @@ def _assert_matches_plaintext(sk: SecretKey, scenario: Scenario) -> None:
                     np.max(np.abs(enc["theta_f"] - plain["theta_f"])))
     assert 0 < deviation <= bound, (deviation, bound)  # > 0: it really ran on quantized, encrypted data
     assert bound < 0.1 * tracking_metrics(plain)["motion_range"]  # and the bound itself is not vacuous
+    assert np.all(enc.psi_error_abs_max > 0) and not np.any(plain.psi_error_abs_max)
     # Enc(θ_l) and Enc(τ̂e_l) as they entered the leader's controller
     assert len(enc.enc_theta_l) == scenario.steps
     theta = np.array([secret.decrypt(sk, c) for c in enc.enc_theta_l])
@@ -221,3 +222,31 @@ def test_real_time_keeps_the_randomness_worker_only_for_short_periods() -> None:
     assert _loop_options(False, False, True, 0.02).worker is False  # what record and replay use
     assert _loop_options(False, False, False, 0.02).worker is None
     assert 0.002 < REALTIME_WORKER_BELOW <= 0.02
+
+
+@pytest.mark.parametrize("name", ["free", "contact"])
+@pytest.mark.parametrize("xi, phi, within", [(1e6, 1e6, 10), (1e5, 1e6, 30), (1e6, 1e5, 30), (1e5, 1e5, 30),
+                                             (1e8, 1e7, 30)])
+def test_the_measured_error_bound_holds_over_the_gains(sk128, name: str, xi: float, phi: float, within: float) -> None:
+    """Over three decades of each gain, with continuous angle sensing: the deviation from the plaintext run
+    never exceeds the bound from the outputs' measured decoding errors (stability.deviation_bound), and the
+    bound is within 10x of it at the paper's γ = 10^6 (30x elsewhere). Coarser gains move the loop far enough
+    from the plaintext one that the linearization, and so the bound, is only an estimate (README: the study)."""
+    scenario = SCENARIOS[name].override({"gains.xi": xi, "gains.phi": phi, "duration": 8.0,
+                                         "arm.encoder_counts": 0})
+    plain, enc = run_saving(scenario), run_saving(scenario, sk128)
+    deviation = max(np.max(np.abs(enc[n] - plain[n])) for n in ("theta_l", "theta_f"))
+    bound = stability.deviation_bound(scenario, enc.psi_error)
+    assert 0 < deviation <= bound < within * deviation, (deviation, bound)
+    assert bound <= stability.deviation_bound(scenario, enc.psi_error_abs_max)  # the ℓ1 form is looser
+
+
+def test_an_encoder_puts_a_floor_under_the_deviation(sk128) -> None:
+    """With an encoder, an encrypted and a plaintext run that differ at all soon read angles a whole count
+    apart: the deviation stops shrinking with γ, at about a count or two (stated in the README's study)."""
+    scenario = SCENARIOS["free"].override({"gains.xi": 1e8, "gains.phi": 1e8, "duration": 8.0})
+    count = 2 * np.pi / scenario.arm.encoder_counts
+    plain, enc = run_saving(scenario), run_saving(scenario, sk128)
+    deviation = max(np.max(np.abs(enc[n] - plain[n])) for n in ("theta_l", "theta_f"))
+    continuous = stability.deviation_bound(scenario, enc.psi_error)
+    assert continuous < 0.5 * count < deviation < 10 * count, (continuous, count, deviation)

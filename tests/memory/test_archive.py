@@ -45,7 +45,8 @@ def test_record_then_export_reproduces_the_leaders_signals(recorded, sk128) -> N
         data = decrypt_signals(archive, sk128)
     trace = result.trace
     tol = 16.5 / SHORT.gains.xi  # rounding plus nearest-element shift
-    assert np.all(np.abs(data["theta"] - trace["theta_l"]) <= tol)
+    half_count = np.pi / SHORT.arm.encoder_counts  # the archive holds the encoder's reading of θ_l
+    assert np.all(np.abs(data["theta"] - trace["theta_l"]) <= tol + half_count)
     assert np.all(np.abs(data["tau_ext"][1:] - trace["tau_hat_l"][:-1]) <= tol)  # row k holds τ̂e_l,k-1
     assert np.allclose(data["t"], np.arange(SHORT.steps) * SHORT.Ts)
 
