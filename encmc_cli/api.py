@@ -537,7 +537,7 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
            trust: list[PathLike] = (), on_step: Callable[[int, int], None] | None = None,
            controller: str | None = None, controller_key: PathLike | None = None, identity: PathLike | None = None,
            max_misses: int | None = None, memory_key: PathLike | None = None,
-           truth: PathLike | Trace | None = None) -> Replay:
+           truth: PathLike | Trace | None = None, follower: str = "encrypted") -> Replay:
     """Replay an archive through the follower's encrypted loop and measure how well it reproduces the motion.
 
     The follower's controller side gets the archive's ciphertexts in place of the leader's live signals; the
@@ -563,6 +563,10 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
         The saving run's ground truth (the .npz ``record(truth=...)`` wrote, or the saving run's Trace): the
         follower's true contact torque is then judged against α_y times the saving run's (``tau_env_ratio``,
         ``tau_env_rms_error``); without it, against -α_y τ̂e_l, the leader's recorded estimate.
+    follower : "encrypted" or "plaintext"
+        "plaintext" is the paper's Remark 2: the plant side decrypts the archive's rows and runs the follower's
+        controller unencrypted beside itself (no controller side, no ``controller=``), to show what
+        encryption costs in replay.
 
     Returns
     -------
@@ -578,13 +582,18 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
     >>> rep.metrics["rms_reproduction_error"] < 0.01, rep.trace["theta_f"].shape
     (True, (50,))
     """
+    if follower not in ("encrypted", "plaintext"):
+        raise ParameterError(f"--follower {follower!r} is not encrypted or plaintext", "choose one of the two")
+    if follower == "plaintext" and controller is not None:
+        raise ParameterError("a plaintext follower runs its controller on the plant side, not on a service",
+                             "leave out --controller, or replay with --follower encrypted")
     sk = _secret(key, passphrase)
     if out is not None:
         check_table_path(Path(out), "write the result to", "name it .csv or .npz")
         check_writable(Path(out), force, protect_keys=True, inputs=() if _is_memory(archive) else (Path(archive),))
     with _local(archive, memory_key, identity) as source:
         result = _replay(source, sk, scenario, overrides, out, force, realtime, sparse, plot, pdf, trust, on_step,
-                         controller, controller_key, identity, max_misses, truth)
+                         controller, controller_key, identity, max_misses, truth, follower == "plaintext")
     if _is_memory(archive):
         result.metrics["archive"] = _canonical(archive)
     return result
@@ -594,7 +603,7 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
             out: PathLike | None, force: bool, realtime: bool, sparse: bool, plot: PathLike | None, pdf: bool,
             trust: list[PathLike], on_step: Callable[[int, int], None] | None, controller: str | None,
             controller_key: PathLike | None, identity: PathLike | None, max_misses: int | None,
-            truth: PathLike | Trace | None) -> Replay:
+            truth: PathLike | Trace | None, plaintext: bool) -> Replay:
     figure_path = _figure_target(plot, f"{source.stem}-loading", force, pdf)
     if "duration" in (overrides or {}):
         raise ParameterError("replay runs for the archive's whole length; 'duration' cannot be set",
@@ -607,7 +616,7 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         clock = RealtimeClock(chosen.Ts) if realtime else None
         controllers = _controllers(stack, controller, controller_key, identity, sk, clock)
         result = replay_archive(chosen, sk, opened, on_step=_progress(on_step, opened.steps), options=options,
-                                clock=clock, controllers=controllers, truth=reference)
+                                clock=clock, controllers=controllers, truth=reference, plaintext=plaintext)
     if out is not None:
         tr = result.trace
         columns = {"t": "t", "theta_f": "theta_f", "tau_ext_f": "tau_hat_f", "target_theta": "target_theta",
@@ -630,6 +639,56 @@ def _truth(truth: PathLike | Trace | None, archive: Archive, sk: SecretKey) -> d
                                  "give the trace of the recording this archive was made from")
         return {name: truth[name] for name in TRUTH_SIGNALS}
     return read_truth(Path(truth), sk.public.fingerprint, Ts, steps)
+
+
+def study_delay(scenarios: list[str] | tuple[str, ...] = ("free", "contact"), max_delay: float = 0.04,
+                step: float = 0.0025, jitter: float = 0.0, loss: float = 0.0,
+                overrides: dict[str, Any] | None = None, plot: PathLike | None = None, pdf: bool = False,
+                force: bool = False, on_run: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """The delay study (:func:`encmc_cli.studies.delay_study`): tracking and force errors against the round-trip
+    delay between the plant and controller sides, from 0 to ``max_delay`` in ``step``, and the delay margin per
+    scenario; with ``plot``, the figure ``delay-study.png`` in that folder."""
+    from encmc_cli import studies
+
+    if not (0 < step <= max_delay <= 10.0):
+        raise ParameterError(f"--step {step:g} and --max-delay {max_delay:g} s must satisfy 0 < step <= max-delay "
+                             "<= 10", "e.g. --max-delay 0.04 --step 0.0025")
+    for name in scenarios:
+        get_scenario(name)
+    figure = _figure_target(plot, "delay-study", force, pdf)
+    delays = np.round(np.arange(0.0, max_delay + step / 2, step), 9)
+    result = studies.delay_study(scenarios, delays, jitter, loss, overrides, on_run=on_run)
+    if figure is not None:
+        from encmc_cli import plots
+
+        result["figures"] = [str(p) for p in plots.save(studies.delay_figure(result), figure, pdf, force)]
+    return result
+
+
+def study_quantization(bits: list[int] | tuple[int, ...] = (128, 2048),
+                       scenarios: list[str] | tuple[str, ...] = ("free", "contact"),
+                       exponents: list[int] | tuple[int, ...] = (2, 3, 4, 5, 6, 7, 8, 10, 12, 16, 20, 24, 30),
+                       duration: float | None = None, plot: PathLike | None = None, pdf: bool = False,
+                       force: bool = False, on_run: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """The quantization study (:func:`encmc_cli.studies.quantization_study`): γ_ξ and γ_Φ each over 10^exponents
+    at each key size (keys made for the study and discarded), the deviation from the plaintext run, its bound,
+    stability and refusal; with ``plot``, the figure ``quantization-study.png`` in that folder."""
+    from encmc_cli import studies
+
+    for b in bits:
+        check_bits(b)
+    for name in scenarios:
+        get_scenario(name)
+    figure = _figure_target(plot, "quantization-study", force, pdf)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", WeakKeyWarning)  # a study's 128-bit key protects nothing and is thrown away
+        keys = {b: generate_key(b) for b in bits}
+    result = studies.quantization_study(keys, scenarios, exponents, duration=duration, on_run=on_run)
+    if figure is not None:
+        from encmc_cli import plots
+
+        result["figures"] = [str(p) for p in plots.save(studies.quantization_figure(result), figure, pdf, force)]
+    return result
 
 
 def export(archive: PathLike, key: KeyLike, out: PathLike, force: bool = False,

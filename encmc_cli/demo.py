@@ -5,7 +5,9 @@ Experiments (saving scenario, α): free motion (1, 1), contact (1, 1), free moti
 writes its archive, its scaled archive and one 8-panel figure, (a)-(d) saving and (e)-(h) loading. At α = (1, 1)
 in the recorded environment a replay copies the saving run exactly (the simulation is deterministic), so
 "contact-moved" replays the contact archive with the block 0.05 rad farther away: what motion-copying does when
-the world differs. Every replay is judged against the saving run's true contact torque (its trace).
+the world differs. Every replay is judged against the saving run's true contact torque (its trace), and is
+repeated with the follower's controller unencrypted on the plant side (the paper's Remark 2), to show what
+encryption costs in replay.
 """
 
 from __future__ import annotations
@@ -87,6 +89,8 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
         saved = saved_runs[source]
         loaded = api.replay(scaled_path, secret, overrides=dict(e.world), truth=saved.trace,
                             on_step=report("replay"))
+        # Remark 2 beside it: the same archive, decrypted on the plant side, through the plaintext controller
+        plain = api.replay(scaled_path, secret, overrides=dict(e.world), truth=saved.trace, follower="plaintext")
         seconds = time.perf_counter() - started
         s, m = saved.metrics, loaded.metrics
         tr = saved.trace
@@ -101,6 +105,8 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
             "replay_tau_env_rms_error": m["tau_env_rms_error"],
             "replay_tau_env_ratio": m["tau_env_ratio"],
             "replay_observer_bias": m["observer_bias"],
+            "plaintext_replay_rms_reproduction_error": plain.metrics["rms_reproduction_error"],
+            "plaintext_replay_tau_env_rms_error": plain.metrics["tau_env_rms_error"],
             "angle_ratio": float(np.ptp(loaded.trace["theta_f"]) / np.ptp(tr["theta_l"])) if np.ptp(tr["theta_l"]) else 0.0,
             "record_step_median_ms": s["step_median_ms"],
             "replay_step_median_ms": m["step_median_ms"],

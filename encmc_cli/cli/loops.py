@@ -119,6 +119,9 @@ def replay(
     truth: Optional[Path] = typer.Option(None, "--truth", metavar="FILE.npz", help=(
         "The saving run's ground truth from 'record --truth': judge the follower's true contact torque against "
         "α_y times the saving run's [default: against -α_y τ̂e_l, the leader's recorded estimate].")),
+    follower: str = typer.Option("encrypted", "--follower", metavar="encrypted|plaintext", help=(
+        "plaintext: the paper's Remark 2, the archive decrypted on the plant side and the follower's controller "
+        "run there unencrypted (to compare with the encrypted replay).")),
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
@@ -129,11 +132,13 @@ def replay(
                             passphrase=inputs.passphrase(passphrase_file), trust=trust,
                             on_step=lambda done, total: bar.update(task, completed=done, total=total),
                             controller=controller, controller_key=controller_key, identity=identity,
-                            max_misses=max_misses, memory_key=memory_key, truth=truth)
+                            max_misses=max_misses, memory_key=memory_key, truth=truth, follower=follower)
     m = result.metrics
     chosen = result.trace.scenario
     report(m, as_json, f"replayed {file}", [
         ("scenario", f"{chosen.name}: {chosen.description}"),
+        ("follower", "plaintext controller on the plant side (Remark 2)" if m["follower"] == "plaintext"
+         else "encrypted controller"),
         ("steps", str(m["steps"])),
         ("RMS |θf - αx θl|", f"{m['rms_reproduction_error']:.3g} rad "
                               f"(max {m['max_reproduction_error']:.3g}, range {m['target_range']:.3g})"),

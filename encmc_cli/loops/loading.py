@@ -46,15 +46,22 @@ IDLE_HINTS = default("loops.idle_hints")
 def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                   options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None,
                   controllers: ControllerFactory | None = None, misses: MissedPeriods | None = None,
-                  ) -> Iterator[tuple[int, float, ArmSide, np.ndarray | None, CipherArray]]:
+                  plaintext: bool = False,
+                  ) -> Iterator[tuple[int, float, ArmSide, np.ndarray | None, CipherArray | np.ndarray]]:
     """Run the follower's encrypted loop over the archive; per step yields (k, wall seconds, the follower, ψ_f,
     the loaded ciphertexts), before the follower is advanced (so its θ is the one measured at t_k). ψ_f is None
-    in a period the (remote) controller side missed: the follower then gets zero current."""
+    in a period the (remote) controller side missed: the follower then gets zero current.
+
+    ``plaintext`` is the paper's Remark 2: the plant side decrypts the archive's rows and runs the follower's
+    controller unencrypted, beside itself (the loop is the same code without a key; see roles.plant)."""
     params = scenario.controller
     if abs(float(archive.session["Ts"]) - params.Ts) > 1e-12:
         raise EncmcError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
                          f"{params.Ts} s", "replay with the controller the motion was recorded with")
-    plant = PlantSide(secret_key, scenario.gains.xi, scenario.bounds.own(params), options)
+    if plaintext:
+        require_matching_key(archive, secret_key)
+        targets = decrypt_signals(archive, secret_key)  # Remark 2: the plant side reads the motion itself
+    plant = PlantSide(None if plaintext else secret_key, scenario.gains.xi, scenario.bounds.own(params), options)
     misses = misses or MissedPeriods(options.max_misses)
     follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment), FOLLOWER, misses)
     archive_slot = plant.new_hint_slot()
@@ -68,16 +75,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         n = len(pending) if limit is None else min(limit, len(pending))
         plant.prepare_hints(archive_slot, [pending.popleft() for _ in range(n)])
 
-    if clock is not None and plant.encrypted:
-        def idle() -> None:
-            plant.top_up(options.pool)
-            prepare_hints(IDLE_HINTS)
-        clock.idle = idle
-    ctrl = None
-    try:
-        phi = d.controller_matrix(params)
-        ctrl = (controllers or in_process(options.fast))(
-            *plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi)))
+    def encrypted_rows() -> Iterator[tuple[int, CipherArray]]:
+        """(k, [Enc(α_x θ_l,k); Enc(α_y τ̂e_l,k)]) block by block, with the blocks' hints prepared."""
         rows = REALTIME_BLOCK_ROWS if clock is not None else CHUNK_ROWS
         # an archive verified in full before the loop (replay's default) is read pinned to what was verified
         blocks = archive.stream_verified(rows) if archive.pinned else archive.stream(rows, check_members=True)
@@ -90,26 +89,42 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                 if clock is None:
                     prepare_hints()
             for j in range(len(loaded[0].c1)):
-                if clock is not None:
-                    clock.wait(start + j)
-                started = time.perf_counter()
-                other = elgamal.concatenate([loaded[0][j : j + 1], loaded[1][j : j + 1]])
-                try:
-                    own = plant.send(follower.own())
-                    ctrl.submit(own, other)
-                    products = misses.collect("follower", ctrl, start + j)
-                    psi = plant.receive(products) if products is not None else None
-                except SafeStop as stop:
-                    follower.stop(params.Ts)
-                    raise stop.at(start + j) from None
-                except ControllerLost:  # the last missed period, like the others: zero current
-                    follower.stop(params.Ts)
-                    raise
-                wall = time.perf_counter() - started
-                if clock is not None:
-                    clock.done()
-                yield start + j, wall, follower, psi, other
-                follower.advance(psi, params.Ts)
+                yield start + j, elgamal.concatenate([loaded[0][j : j + 1], loaded[1][j : j + 1]])
+
+    def plaintext_rows() -> Iterator[tuple[int, np.ndarray]]:
+        for k in range(archive.steps):
+            yield k, np.array([targets["theta"][k], targets["tau_ext"][k]])
+
+    if clock is not None and plant.encrypted:
+        def idle() -> None:
+            plant.top_up(options.pool)
+            prepare_hints(IDLE_HINTS)
+        clock.idle = idle
+    ctrl = None
+    try:
+        phi = d.controller_matrix(params)
+        ctrl = (controllers or in_process(options.fast))(
+            *plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi)))
+        for k, other in (plaintext_rows() if plaintext else encrypted_rows()):
+            if clock is not None:
+                clock.wait(k)
+            started = time.perf_counter()
+            try:
+                own = plant.send(follower.own())
+                ctrl.submit(own, other)
+                products = misses.collect("follower", ctrl, k)
+                psi = plant.receive(products) if products is not None else None
+            except SafeStop as stop:
+                follower.stop(params.Ts)
+                raise stop.at(k) from None
+            except ControllerLost:  # the last missed period, like the others: zero current
+                follower.stop(params.Ts)
+                raise
+            wall = time.perf_counter() - started
+            if clock is not None:
+                clock.done()
+            yield k, wall, follower, psi, other
+            follower.advance(psi, params.Ts)
     finally:
         close_all(ctrl)
         plant.close()
@@ -124,17 +139,19 @@ def replay_archive(
     clock: RealtimeClock | None = None,
     controllers: ControllerFactory | None = None,
     truth: dict[str, np.ndarray] | None = None,
+    plaintext: bool = False,
 ) -> Replay:
     """Reproduce the archive's motion on the follower of ``scenario`` and compare it with the target (the archive
     decrypted by the plant side after the loop) and, where ``truth`` holds the saving run's true signals
     (:mod:`encmc_cli.loops.truth`), the follower's true contact torque with α_y times the saving run's.
+    ``plaintext``: the follower's controller unencrypted on the plant side (Remark 2; see :func:`loading_steps`).
     Returns the :class:`~encmc_cli.results.Replay`."""
     require_matching_key(archive, secret_key)
     n = archive.steps
     theta_f, tau_hat_f, tau_f, wall = (np.zeros(n) for _ in range(4))
     misses = MissedPeriods(options.max_misses)
     for k, seconds, follower, psi, _ in loading_steps(scenario, secret_key, archive, options, clock, controllers,
-                                                      misses):
+                                                      misses, plaintext):
         interrupts.check()
         theta_f[k], tau_f[k], wall[k] = follower.arm.theta, follower.tau_true, seconds
         tau_hat_f[k] = psi[d.TAU_EXT_OUT] if psi is not None else follower.tau_hat
@@ -149,6 +166,7 @@ def replay_archive(
         alpha_tau = decrypt_scalings(archive, secret_key)["tau_ext"]
     trace = Trace(scenario, signals)
     metrics = {"archive": str(archive.path), "scenario": scenario.name, "steps": n,
+               "follower": "plaintext" if plaintext else "encrypted",
                **reproduction_metrics(trace, alpha_tau),
                **misses.report(), **(clock.report() if clock is not None else {})}
     return Replay(metrics, Path(archive.path), trace, f"loading phase: {Path(archive.path).name} on {scenario.name}")

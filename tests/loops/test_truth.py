@@ -95,3 +95,20 @@ def test_a_truth_file_of_something_else_is_refused(recorded: Path, tmp_path: Pat
     assert_one_line_error(run_encmc("record", "--key", key, "--duration", "0.1", "--out", str(tmp_path / "x.h5"),
                                     "--truth", str(tmp_path / "x.csv")), "name the truth file .npz")
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_remark_2_a_plaintext_follower_on_the_plant_side(recorded: Path) -> None:
+    """The archive decrypted on the plant side and replayed through the plaintext controller: the same motion as
+    the encrypted replay up to quantization (what encryption costs in replay), and refused on a service."""
+    world = ("--truth", str(recorded / "c.npz"), "--set", "environment.block_angle=0.45")
+    encrypted, plain = _replay(recorded, "c.h5", *world), _replay(recorded, "c.h5", *world, "--follower", "plaintext")
+    assert encrypted["follower"] == "encrypted" and plain["follower"] == "plaintext"
+    assert plain["rms_reproduction_error"] == pytest.approx(encrypted["rms_reproduction_error"], rel=0.02, abs=1e-4)
+    assert plain["tau_env_ratio"] == pytest.approx(encrypted["tau_env_ratio"], rel=0.02)
+    assert plain["rms_reproduction_error"] != encrypted["rms_reproduction_error"]  # really another loop
+    key = str(recorded / "k.key")
+    proc = run_encmc("replay", str(recorded / "c.h5"), "--key", key, "--follower", "plaintext", "--controller",
+                     "tcp://127.0.0.1:9")
+    assert_one_line_error(proc, "not on a service")
+    assert_one_line_error(run_encmc("replay", str(recorded / "c.h5"), "--key", key, "--follower", "clear"),
+                          "is not encrypted or plaintext")

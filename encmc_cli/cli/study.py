@@ -1,0 +1,110 @@
+"""``encmc study delay`` and ``encmc study quantization``: the sensitivity studies, as tables (and figures)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+from rich.text import Text
+
+from encmc_cli import api
+from encmc_cli.cli import inputs
+from encmc_cli.cli.app import app
+from encmc_cli.cli.render import emit_json, out, progress, reports_errors
+
+study_app = typer.Typer(help="Sensitivity studies of the simulated loop: the delay margin, quantization.",
+                        no_args_is_help=True)
+app.add_typer(study_app, name="study")
+
+ScenarioOption = typer.Option(["free", "contact"], "--scenario", help="Scenario to study (repeatable).")
+PlotOption = typer.Option(None, "--plot", help="Write the study's figure (PNG) into DIR.")
+PdfOption = typer.Option(False, "--pdf", help="With --plot, also write PDF.")
+ForceOption = typer.Option(False, "--force", help="Overwrite an existing figure.")
+JsonOption = typer.Option(False, "--json", help="Print the study as JSON on stdout.")
+
+
+def _milli(value: float | None) -> str:
+    return "-" if value is None else f"{1e3 * value:.3g}"
+
+
+@study_app.command("delay")
+@reports_errors
+def delay(
+    scenario: list[str] = ScenarioOption,
+    max_delay: float = typer.Option(0.04, "--max-delay", help="Largest round-trip delay [s]."),
+    step: float = typer.Option(0.0025, "--step", help="Delay step [s]."),
+    jitter: float = typer.Option(0.0, "--jitter", min=0.0, help="Jitter of every run [s] (network.jitter)."),
+    loss: float = typer.Option(0.0, "--loss", min=0.0, max=1.0, help="Loss of every run (network.loss)."),
+    overrides: list[str] = typer.Option([], "--set", help=inputs.SET_HELP),
+    plot: Optional[Path] = PlotOption,
+    pdf: bool = PdfOption,
+    force: bool = ForceOption,
+    as_json: bool = JsonOption,
+) -> None:
+    """RMS tracking and force errors against the delay between plant and controller sides, to the margin."""
+    with progress() as bar:
+        task = bar.add_task("delay study", total=None)
+        result = api.study_delay(scenario, max_delay, step, jitter, loss, inputs.overrides(overrides), plot, pdf,
+                                 force, on_run=lambda done, total: bar.update(task, completed=done, total=total))
+    if as_json:
+        emit_json(result)
+        return
+    table = Table(title="delay study: round trip between the plant and controller sides", title_justify="left")
+    for column in ("scenario", "delay [ms]", "periods", "outcome", "RMS Δθ [mrad]", "max Δθ [mrad]",
+                   "RMS Στ [mN m]"):
+        table.add_column(Text(column), justify="right", no_wrap=True)
+    for r in result["rows"]:
+        table.add_row(r["scenario"], f"{1e3 * r['delay']:.2f}", f"{r['delay_periods']:.3g}", r["outcome"],
+                      _milli(r.get("rms_position_error")), _milli(r.get("max_position_error")),
+                      _milli(r.get("rms_force_sum")))
+    out.print(table)
+    for name, m in result["margins"].items():
+        first = "none up to the largest delay" if m["first_unstable"] is None else \
+            f"unstable (safe stop) from {1e3 * m['first_unstable']:g} ms"
+        margin = "none" if m["margin"] is None else f"{1e3 * m['margin']:g} ms ({m['margin'] / m['Ts']:.3g} periods)"
+        out.print(f"{name}: delay margin {margin}; {first}", markup=False)
+    for figure in result.get("figures", []):
+        out.print(f"figure: {figure}", markup=False)
+
+
+@study_app.command("quantization")
+@reports_errors
+def quantization(
+    bits: list[int] = typer.Option([128, 2048], "--bits", help="Key size (repeatable)."),
+    scenario: list[str] = ScenarioOption,
+    exponent: list[int] = typer.Option([2, 3, 4, 5, 6, 7, 8, 10, 12, 16, 20, 24, 30], "--exponent",
+                                       help="Gains 10^EXPONENT to sweep (repeatable)."),
+    duration: Optional[float] = typer.Option(None, "--duration", help="Shorter runs [s] [default: the scenario's]."),
+    plot: Optional[Path] = PlotOption,
+    pdf: bool = PdfOption,
+    force: bool = ForceOption,
+    as_json: bool = JsonOption,
+) -> None:
+    """γ_ξ and γ_Φ each over decades: deviation from the plaintext run, its bound, stability and refusal."""
+    with progress() as bar:
+        task = bar.add_task("quantization study", total=None)
+        result = api.study_quantization(bits, scenario, exponent, duration, plot, pdf, force,
+                                        on_run=lambda done, total: bar.update(task, completed=done, total=total))
+    if as_json:
+        emit_json(result)
+        return
+    table = Table(title=f"quantization study ({result['sensing']}; the other gain at {result['reference_gain']:g})",
+                  title_justify="left")
+    for column in ("scenario", "bits", "γ_ξ", "γ_Φ", "outcome", "max |Δθ| [rad]", "bound [rad]", "bound ×",
+                   "a priori [rad]"):
+        table.add_column(Text(column), justify="right", no_wrap=True)
+    for r in result["rows"]:
+        measured = "max_deviation" in r
+        table.add_row(r["scenario"], str(r["bits"]), f"{r['gain_xi']:.0e}", f"{r['gain_phi']:.0e}", r["outcome"],
+                      f"{r['max_deviation']:.2e}" if measured else "-", f"{r['bound']:.2e}" if measured else "-",
+                      f"{r['bound'] / r['max_deviation']:.1f}" if measured and r["max_deviation"] else "-",
+                      f"{r['a_priori_bound']:.2e}" if measured else "-")
+    out.print(table)
+    for r in result["rows"]:
+        if r["outcome"] != "ran":
+            out.print(f"{r['scenario']}, {r['bits']} bits, γ_ξ {r['gain_xi']:g}, γ_Φ {r['gain_phi']:g}: "
+                      f"{r['outcome']}: {r['why']}", markup=False)
+    for figure in result.get("figures", []):
+        out.print(f"figure: {figure}", markup=False)
