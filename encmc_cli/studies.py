@@ -155,7 +155,7 @@ def quantization_figure(result: dict[str, Any]) -> Any:
             line, = ax.loglog(x, [r["max_deviation"] for r in rows], "o-", markersize=3, label=f"{name}, {bits} bits")
             ax.loglog(x, [r["bound"] for r in rows], "--", color=line.get_color(), linewidth=1)
         ax.set_xlabel(f"γ_{'ξ' if swept == 'gain_xi' else 'Φ'} (γ_{'Φ' if swept == 'gain_xi' else 'ξ'} = {reference:g})")
-        ax.set_ylabel("max |θ_enc - θ_plain| [rad] (dashed: bound)")
+        ax.set_ylabel("max |Δθ| [rad] (dashed: bound)")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
     fig.suptitle("quantization: deviation of the encrypted loop from the plaintext one")
