@@ -9,7 +9,8 @@ import sys as _sys
 if _sys.argv[1:2] == ["serve"]:  # a service's process never loads the plant side's modules (tests/roles)
     from encmc_cli.cli import serve  # noqa: F401
 else:
-    from encmc_cli.cli import archives, demo, keys, loops, scenarios, serve, study  # noqa: F401  (each registers its commands)
+    # each module registers its commands
+    from encmc_cli.cli import archives, demo, keys, loops, scenarios, serve, study  # noqa: F401
 from encmc_cli.cli.app import app, main
 
 __all__ = ["app", "main"]

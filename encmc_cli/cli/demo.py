@@ -1,4 +1,4 @@
-"""``encmc demo``: the paper's four experiments end to end, as one table and four figures."""
+"""``encmc demo``: the paper's four experiments end to end and one beyond them, as one table and five figures."""
 
 from __future__ import annotations
 
@@ -21,7 +21,8 @@ def demo(
     force: bool = typer.Option(False, "--force", help="Overwrite the outputs of an earlier demo in --out."),
     as_json: bool = typer.Option(False, "--json", help="Print the table as JSON on stdout."),
 ) -> None:
-    """Run the paper's four experiments end to end: record, scale without keys, replay; table and figures."""
+    """Run the paper's four experiments end to end (record, scale without keys, replay) and a replay in a changed
+    world; table and figures."""
     from encmc_cli.demo import run_demo
 
     with progress() as bar:
@@ -53,9 +54,9 @@ def demo(
                       milli(r["replay_observer_bias"]),
                       f"{r['record_step_median_ms']:.2f}/{r['replay_step_median_ms']:.2f}", f"{r['seconds']:.1f}")
     out.print(table)
-    out.print("save Δθ: max |θl - θf| while saving [mrad]; save Στ: RMS |τ̂e_l + τ̂e_f| [mN m]; replay Δθ: RMS "
-              "|θf - αx θl| [mrad]; plain Δθ: the same with the follower's controller unencrypted on the plant side "
-              "(Remark 2) [mrad]; replay Δτe: RMS of the follower's true contact torque minus αy times the "
+    out.print("save Δθ: max |θl - θf| while saving [mrad]; save Στ: RMS |τ̂e_l + τ̂e_f| [mN m]; replay Δθ: "
+              "RMS |θf - αx θl| [mrad]; plain Δθ: the same with the follower's controller unencrypted on the "
+              "plant side (Remark 2) [mrad]; replay Δτe: RMS of the follower's true contact torque minus αy times the "
               "saving run's [mN m]; θ ×: reproduced angle range over the recorded one; τe ×: mean true contact "
               "torque over αy times the saving run's; obs. bias: mean τ̂e_f - τe_f in contact [mN m]; ms/step: "
               "record / replay medians; s: wall. At α = (1, 1) in the recorded world a replay is an exact copy "

@@ -91,7 +91,10 @@ def record(
         ("RMS |θl - θf|", f"{m['rms_position_error']:.3g} rad"),
         ("RMS |τ̂e_l + τ̂e_f|", f"{m['rms_force_sum']:.3g} N m"),
         ("RMS observer error", f"{m['rms_observer_error']:.3g} N m"),
-        ("vs plaintext run", f"max |Δθ| {m['max_deviation_from_plaintext']:.3g} rad (quantization)"),
+        ("vs plaintext run", f"max |Δθ| {m['max_deviation_from_plaintext']:.3g} rad (quantization, and the "
+                             "encoder's counts once the runs differ)"),
+        *([("network (simulated)", f"{m['network_misses']} slots without a reply in time (zero current)")]
+          if m.get("network_misses") else []),
     ])
 
 

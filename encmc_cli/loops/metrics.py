@@ -46,7 +46,8 @@ def reproduction_metrics(trace: Trace, alpha_tau: float | None = None) -> dict[s
       is then the archive's α_y, decrypted by the plant side), else -α_y τ̂e_l, the leader's recorded estimate.
       Over the steps in contact (the follower's, and the saving run's where the truth is known; an estimate is
       never exactly zero, so it cannot mark contact): ``tau_env_ratio`` (mean follower torque over mean
-      reference) and ``tau_env_rms_error``; both None without contact. ``tau_env_reference`` says which reference was used.
+      reference) and ``tau_env_rms_error``; both None without contact. ``tau_env_reference`` says which
+      reference was used.
     - The follower's observer, separately: its bias and RMS error (τ̂e_f - τe_f) over the same steps.
     - ``rms_observer_force_sum``: RMS |τ̂e_f + α_y τ̂e_l| over the follower's contact, i.e. what the two
       estimates say, which is not the force reproduced.

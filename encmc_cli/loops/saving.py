@@ -57,7 +57,8 @@ class ArmSide:
         self.tau_true = 0.0
 
     def own(self) -> np.ndarray:
-        """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)]: measured, estimated and modelled on the plant side (once a period)."""
+        """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)]: measured, estimated and modelled on the plant side (once a
+        period)."""
         theta, omega = self.sensor.measure(self.arm.theta, self.arm.omega)
         return np.array([*self.x, theta, omega, self.tau_hat, self.model.friction(theta, omega)])
 

@@ -64,9 +64,18 @@ def test_record_and_replay_through_the_service_equal_the_in_process_loop(tmp_pat
     replayed_here = _json(run_encmc("replay", str(tmp_path / "r.h5"), "--key", str(key128), "--json"))
     assert replayed["rms_reproduction_error"] == replayed_here["rms_reproduction_error"]
     assert replayed["controller_misses"] == 0
+    # the simulated network sits between the plant sides and whatever controller side they have: on top of the
+    # service it loses and delays replies exactly as in process (same seed, same decoded loop)
+    lossy = ["--set", "network.loss=0.1", "--set", "network.delay=0.004", "--set", "network.seed=3"]
+    remote_lossy = _json(run_encmc("record", *common, *lossy, "--out", str(tmp_path / "rn.h5"),
+                                   *_remote(service, tkeys)))
+    local_lossy = _json(run_encmc("record", *common, *lossy, "--out", str(tmp_path / "ln.h5")))
+    assert remote_lossy["network_misses"] == local_lossy["network_misses"] > 0
+    assert remote_lossy["rms_position_error"] == local_lossy["rms_position_error"] != remote["rms_position_error"]
+    assert remote_lossy["controller_misses"] == 0
     assert service.stop() == 0
     log = service.text()
-    assert log.count("closed by the client") == 3  # the two arms' sessions, then the replay's
+    assert log.count("closed by the client") == 5  # the two arms' sessions, the replay's, the lossy two
     assert "stopped" in log and "Traceback" not in log
 
 
