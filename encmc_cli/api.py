@@ -436,7 +436,7 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
                                 options=options, clock=clock, sign=signer, controllers=controllers, writer=writer)
     result.metrics["seed"] = chosen.trajectory.seed  # shown to the user, never stored in the archive
     if truth is not None:
-        write_truth(Path(truth), result.trace, sk.public.fingerprint, force=force)
+        write_truth(Path(truth), result.trace, sk.public.fingerprint, result.metrics["recording_id"], force=force)
         result.metrics["truth"] = str(truth)
     _write_figures(result, figure_path, pdf, force)
     return result
@@ -638,7 +638,8 @@ def _truth(truth: PathLike | Trace | None, archive: Archive, sk: SecretKey) -> d
             raise ParameterError(f"the saving run has {truth['t'].size} steps, the archive {steps}",
                                  "give the trace of the recording this archive was made from")
         return {name: truth[name] for name in TRUTH_SIGNALS}
-    return read_truth(Path(truth), sk.public.fingerprint, Ts, steps)
+    recording = archive.session.get("recording_id")
+    return read_truth(Path(truth), sk.public.fingerprint, Ts, steps, None if recording is None else str(recording))
 
 
 def study_delay(scenarios: list[str] | tuple[str, ...] = ("free", "contact"), max_delay: float = 0.04,

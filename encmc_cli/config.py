@@ -168,7 +168,8 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("sensing.velocity", str, "difference", "", "difference: ω from the encoder by a pseudo-"
               "differentiator; exact: the true ω", choices=("difference", "exact")),
     Parameter("sensing.velocity_cutoff", float, 100.0, "rad/s", "cutoff g_v of the pseudo-differentiator "
-              "(2/Ts is the plain backward difference)", 0.0, 1e7, low_open=True),
+              "(time constant 1/g_v; a very high cutoff is the plain backward difference)", 0.0, 1e7,
+              low_open=True),
     Parameter("sensing.noise", float, 0.0, "rad", "standard deviation of Gaussian noise on each angle reading",
               0.0, 1.0),
     Parameter("sensing.seed", int, 0, "", "seed of the sensor noise", 0, 2**63 - 1),

@@ -107,6 +107,9 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
             "replay_observer_bias": m["observer_bias"],
             "plaintext_replay_rms_reproduction_error": plain.metrics["rms_reproduction_error"],
             "plaintext_replay_tau_env_rms_error": plain.metrics["tau_env_rms_error"],
+            # what encryption costs in replay: the encrypted follower's largest distance from the plaintext one
+            "plaintext_follower_max_deviation": float(np.max(np.abs(loaded.trace["theta_f"]
+                                                                    - plain.trace["theta_f"]))),
             "angle_ratio": (float(np.ptp(loaded.trace["theta_f"]) / np.ptp(tr["theta_l"]))
                             if np.ptp(tr["theta_l"]) else 0.0),
             "record_step_median_ms": s["step_median_ms"],

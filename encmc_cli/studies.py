@@ -30,7 +30,7 @@ from encmc_cli.sim import stability
 from encmc_cli.sim.scenarios import Scenario, get_scenario
 
 #: The metrics a study row keeps of a run that ended.
-KEPT = ("rms_position_error", "max_position_error", "rms_force_sum", "rms_observer_error")
+KEPT = ("rms_position_error", "max_position_error", "rms_force_sum", "rms_true_force_sum", "rms_observer_error")
 
 
 def _run(scenario: Scenario, key: SecretKey | None = None) -> tuple[dict[str, Any], Any]:
@@ -114,7 +114,8 @@ def quantization_study(keys: dict[int, SecretKey], scenarios: Iterable[str] = ("
 
 
 def delay_figure(result: dict[str, Any]) -> Any:
-    """RMS position error and force sum against delay, per scenario, with the margin marked."""
+    """RMS position error and true force sum (τe_l + τe_f) against delay, per scenario, with the margin
+    marked."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(9.0, 3.4))
@@ -122,14 +123,14 @@ def delay_figure(result: dict[str, Any]) -> Any:
     for name, margin in result["margins"].items():
         rows = [r for r in result["rows"] if r["scenario"] == name and r["outcome"] == "ran"]
         delays = [1e3 * r["delay"] for r in rows]
-        for ax, metric, scale in ((axes[0], "rms_position_error", 1e3), (axes[1], "rms_force_sum", 1e3)):
+        for ax, metric, scale in ((axes[0], "rms_position_error", 1e3), (axes[1], "rms_true_force_sum", 1e3)):
             line, = ax.semilogy(delays, [scale * r[metric] for r in rows], "o-", label=name, markersize=3)
             if margin["first_unstable"] is not None:
                 ax.axvline(1e3 * margin["first_unstable"], color=line.get_color(), linestyle=":", linewidth=1)
     axes[0].set_ylabel("RMS |θl - θf| [mrad]")
-    axes[1].set_ylabel("RMS |τ̂e_l + τ̂e_f| [mN m]")
+    axes[1].set_ylabel("RMS |τe_l + τe_f| (true) [mN m]")
     for ax in axes:
-        ax.set_xlabel("round-trip delay [ms] (dotted: first unstable)")
+        ax.set_xlabel("round-trip delay [ms] (dotted: first run that stopped)")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
     fig.suptitle("delay between the plant and controller sides: errors up to the delay margin")

@@ -89,7 +89,7 @@ def record(
         *_missed(m),
         ("max |θl - θf|", f"{m['max_position_error']:.3g} rad"),
         ("RMS |θl - θf|", f"{m['rms_position_error']:.3g} rad"),
-        ("RMS |τ̂e_l + τ̂e_f|", f"{m['rms_force_sum']:.3g} N m"),
+        ("RMS |τ̂e_l + τ̂e_f|", f"{m['rms_force_sum']:.3g} N m (true torques: {m['rms_true_force_sum']:.3g})"),
         ("RMS observer error", f"{m['rms_observer_error']:.3g} N m"),
         ("vs plaintext run", f"max |Δθ| {m['max_deviation_from_plaintext']:.3g} rad (quantization, and the "
                              "encoder's counts once the runs differ)"),
@@ -153,8 +153,12 @@ def replay(
 
 def _force_lines(m: dict) -> list[tuple[str, str]]:
     """The force reproduction (true torques) and the observer's error, or that there was no contact."""
-    if m["tau_env_ratio"] is None:
+    if not m["tau_env_steps"]:
         return [("contact", "none (no force to reproduce)")]
+    if m["tau_env_ratio"] is None:
+        return [("true contact torque", f"the follower touched for {m['tau_env_steps']} steps (mean "
+                                        f"{m['mean_contact_torque']:.3g} N m) where the reference has no contact; "
+                                        f"RMS error {m['tau_env_rms_error']:.3g} N m")]
     return [
         ("true contact torque", f"{m['tau_env_ratio']:.3f} x the reference, RMS error {m['tau_env_rms_error']:.3g} "
                                 f"N m over {m['tau_env_steps']} steps (reference: {m['tau_env_reference']})"),

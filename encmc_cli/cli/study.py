@@ -53,16 +53,21 @@ def delay(
         return
     table = Table(title="delay study: round trip between the plant and controller sides", title_justify="left")
     for column in ("scenario", "delay [ms]", "periods", "outcome", "RMS Δθ [mrad]", "max Δθ [mrad]",
-                   "RMS Στ [mN m]"):
+                   "RMS Στe [mN m]", "RMS Στ̂e [mN m]"):
         table.add_column(Text(column), justify="right", no_wrap=True)
     for r in result["rows"]:
         table.add_row(r["scenario"], f"{1e3 * r['delay']:.2f}", f"{r['delay_periods']:.3g}", r["outcome"],
                       _milli(r.get("rms_position_error")), _milli(r.get("max_position_error")),
-                      _milli(r.get("rms_force_sum")))
+                      _milli(r.get("rms_true_force_sum")), _milli(r.get("rms_force_sum")))
     out.print(table)
+    out.print("Στe: the true torques τe_l + τe_f (zero for ideal coupling); Στ̂e: the observers' estimates; "
+              "unstable: the run ended in the plant side's safe stop; lost: too many replies in a row missed.",
+              markup=False)
     for name, m in result["margins"].items():
+        stopped = [r["outcome"] for r in result["rows"]
+                   if r["scenario"] == name and r["delay"] == m["first_unstable"]]
         first = "none up to the largest delay" if m["first_unstable"] is None else \
-            f"unstable (safe stop) from {1e3 * m['first_unstable']:g} ms"
+            f"{stopped[0] if stopped else 'stopped'} from {1e3 * m['first_unstable']:g} ms"
         margin = "none" if m["margin"] is None else f"{1e3 * m['margin']:g} ms ({m['margin'] / m['Ts']:.3g} periods)"
         out.print(f"{name}: delay margin {margin}; {first}", markup=False)
     for figure in result.get("figures", []):

@@ -19,7 +19,9 @@ def _latency(wall: np.ndarray) -> dict[str, float]:
 
 
 def tracking_metrics(trace: Trace) -> dict[str, float]:
-    """Coupling quality (eq. (3)): position error, force sum, and the observers' error against the true τe."""
+    """Coupling quality (eq. (3)): position error, the force sum as the observers estimate it and as it truly
+    was (τe_l + τe_f: the operator's torque plus the environment's; zero for ideal coupling), and the
+    observers' error against the true τe."""
     s = trace.signals
     dtheta = s["theta_l"] - s["theta_f"]
     force_sum = s["tau_hat_l"] + s["tau_hat_f"]
@@ -30,6 +32,7 @@ def tracking_metrics(trace: Trace) -> dict[str, float]:
         "max_position_error": float(np.max(np.abs(dtheta))) if dtheta.size else 0.0,
         "rms_position_error": _rms(dtheta),
         "rms_force_sum": _rms(force_sum),
+        "rms_true_force_sum": _rms(s["tau_l"] + s["tau_f"]),
         "rms_observer_error": _rms(observer),
         "motion_range": float(np.ptp(s["theta_l"])) if dtheta.size else 0.0,
         "max_contact_torque": float(np.max(s["tau_f"])) if dtheta.size else 0.0,

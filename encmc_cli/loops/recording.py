@@ -7,6 +7,7 @@ floats for the summary (and, on request, the plot) are kept.
 
 from __future__ import annotations
 
+import secrets
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -59,6 +60,8 @@ def session_attributes(scenario: Scenario) -> dict[str, Any]:
         "phi_magnitude_bits": float(integer_bound_bits(np.float64(scenario.gains.phi),
                                                        np.float64(scenario.bounds.phi_bound(phi)))),
         "recorded_utc": utc_now(),
+        # random, public: ties the simulation's ground truth (loops.truth) to this recording, and nothing else
+        "recording_id": secrets.token_hex(16),
     }
 
 
@@ -94,7 +97,8 @@ def record_session(
 
     history = [HistoryEntry({"operation": "record", "utc": utc_now(), "encmc": __version__,
                              "scenario": scenario.name})]
-    written = writer(out, secret_key.public, session_attributes(scenario), signal_specs(scenario),
+    session = session_attributes(scenario)
+    written = writer(out, secret_key.public, session, signal_specs(scenario),
                             history, blocks(), force=force, sign=sign,
                             write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
     trace = builder.finish()
@@ -111,6 +115,7 @@ def record_session(
         "bits": secret_key.public.group.bits,
         "fingerprint": secret_key.public.fingerprint,
         "content_digest": written["content_digest"],
+        "recording_id": session["recording_id"],
         "loop_seconds": float(np.sum(trace["wall"])),
         "sparse": options.sparse,
         **metrics,

@@ -26,7 +26,9 @@ UNITS = {"t": "s", "theta_l": "rad", "theta_f": "rad", "omega_l": "rad/s", "omeg
 
 @dataclass
 class Step:
-    """One sampling period k: signals at t_k, the currents applied over [t_k, t_k+1), and the step's cost."""
+    """One sampling period k: signals at t_k, the currents the controllers commanded at step k (applied over
+    [t_k, t_k+1), or, through a simulated network, from the reply's arrival or not at all), and the step's
+    cost."""
 
     k: int
     t: float

@@ -32,30 +32,39 @@ def check_truth_path(path: Path) -> None:
         raise EncmcError(f"cannot write the ground truth to '{Path(path).name}'", "name the truth file .npz")
 
 
-def write_truth(path: Path, trace: Trace, fingerprint: str, force: bool = False) -> None:
-    """The saving run's true signals to ``path`` (.npz, mode 0600), tied to the key's fingerprint and Ts."""
+def write_truth(path: Path, trace: Trace, fingerprint: str, recording_id: str, force: bool = False) -> None:
+    """The saving run's true signals to ``path`` (.npz, mode 0600), tied to its archive by the session's random
+    ``recording_id`` (which every edit of the archive keeps), and to the key's fingerprint and Ts."""
     check_truth_path(path)
     columns = {name: np.asarray(trace[name], dtype=float) for name in TRUTH_SIGNALS}
     meta = {"format": FORMAT, "version": VERSION, "fingerprint": fingerprint, "Ts": trace.scenario.Ts,
-            "scenario": trace.scenario.name}
+            "scenario": trace.scenario.name, "recording_id": recording_id}
     with atomic_output(path, force=force, mode=0o600) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **columns, meta=np.array([f"{k}={v}" for k, v in meta.items()]))
 
 
-def read_truth(path: Path, fingerprint: str, Ts: float, steps: int) -> dict[str, np.ndarray]:
-    """The true signals of ``path``, refused with one line unless it is a truth file of the same key, Ts and
-    number of steps as the archive it is to judge."""
+def read_truth(path: Path, fingerprint: str, Ts: float, steps: int, recording_id: str | None
+               ) -> dict[str, np.ndarray]:
+    """The true signals of ``path``, refused with one line unless it is the truth file of the recording
+    ``recording_id`` (the archive's; None for archives older than the id, which are matched by key, Ts and
+    steps only), of the same key, Ts and number of steps."""
     path = Path(path)
 
     def refuse(what: str, fix: str = "give the file 'encmc record --truth' wrote for this archive") -> EncmcError:
         return EncmcError(f"truth file {path}: {what}", fix)
 
     try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {name: data[name] for name in data.files}
+        loaded = np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise refuse("does not exist") from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise refuse(f"is not a readable .npz ({type(exc).__name__})") from None
+    if not isinstance(loaded, np.lib.npyio.NpzFile):  # a bare .npy array under an .npz name
+        raise refuse("is a single NumPy array, not an .npz archive of columns")
+    try:
+        with loaded as data:
+            arrays = {name: data[name] for name in data.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise refuse(f"is not a readable .npz ({type(exc).__name__})") from None
     try:
@@ -66,6 +75,8 @@ def read_truth(path: Path, fingerprint: str, Ts: float, steps: int) -> dict[str,
         raise refuse("is not an encmc truth file (version 1)")
     if meta.get("fingerprint") != fingerprint:
         raise refuse("belongs to another key than the archive's")
+    if recording_id is not None and meta.get("recording_id") != recording_id:
+        raise refuse("is the truth of another recording than the archive's (its recording_id differs)")
     try:
         recorded_Ts = float(meta.get("Ts", "nan"))
     except ValueError:

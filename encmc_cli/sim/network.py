@@ -59,14 +59,21 @@ class Link:
         self._arrival: dict[int, float] = {}  # step -> arrival time (inf: lost)
         self._replies: dict[int, np.ndarray] = {}  # step -> ψ
         self._slot, self._served = -1, False
+        self._unanswered: set[int] = set()  # steps the controller side itself did not answer
         self._state_from = -1  # the newest reply whose state the plant side took
         self.held = 0.0  # the current the actuator holds
 
     def send(self, k: int, psi: np.ndarray | None) -> None:
-        """Step k's reply ψ (None: the controller side missed it) leaves the controller side at t_k."""
+        """Step k's reply ψ leaves the controller side at t_k (None: the controller side itself missed it,
+        counted where it was detected; its slot gets zero current but is not the network's miss)."""
         net = self.network
-        lost = psi is None or (net.loss > 0 and self._rng.random() < net.loss)
+        # the draws happen for every step, so that a controller's miss does not shift the network's randomness
+        lost = net.loss > 0 and self._rng.random() < net.loss
         jitter = self._rng.uniform(0.0, net.jitter) if net.jitter > 0 else 0.0
+        if psi is None:
+            self._arrival[k] = math.inf
+            self._unanswered.add(k)
+            return
         self._arrival[k] = math.inf if lost else k * self.Ts + net.delay + jitter
         if not lost:
             self._replies[k] = psi
@@ -80,8 +87,11 @@ class Link:
             if slot >= 0:
                 if slot != self._slot:  # a slot begins: is its reply in time for it?
                     self._slot = slot
-                    self._served = self._arrival.get(slot, math.inf) < (slot + 1) * self.Ts + self.network.delay
-                    self.on_slot(self._served)
+                    self._served = self._in_time(slot)
+                    if slot in self._unanswered:
+                        self._unanswered.discard(slot)
+                    else:
+                        self.on_slot(self._served)
                     if not self._served:
                         self.held = 0.0  # the safe command, for the whole slot
                 if self._served and self._arrival[slot] <= t + 1e-12:
@@ -89,10 +99,20 @@ class Link:
             out.append(self.held)
         return out
 
+    def _in_time(self, slot: int) -> bool:
+        """Whether ``slot``'s reply arrives by a sub-step of its slot (and so is applied at all)."""
+        arrival = self._arrival.get(slot, math.inf)
+        if math.isinf(arrival):
+            return False
+        dt = self.Ts / self.substeps
+        first_applied = math.ceil(arrival / dt - 1e-9) * dt  # the sub-step at which it takes effect
+        return first_applied < (slot + 1) * self.Ts + self.network.delay - 1e-12
+
     def newest(self, t: float) -> np.ndarray | None:
-        """ψ of the newest reply arrived by t that is newer than the last one taken (else None): the state the
-        next request carries."""
-        arrived = [j for j, a in self._arrival.items() if a <= t + 1e-12 and j > self._state_from]
+        """ψ of the newest reply arrived before t that is newer than the last one taken (else None): the state
+        the request sent at t carries. A reply arriving at t itself is too late for it (the request leaves at
+        t), so a delay of exactly one period is already pipelined."""
+        arrived = [j for j, a in self._arrival.items() if a < t - 1e-12 and j > self._state_from]
         if not arrived:
             return None
         self._state_from = newest = max(arrived)
@@ -102,4 +122,5 @@ class Link:
         for old in [j for j in self._arrival if j < horizon]:
             del self._arrival[old]
             self._replies.pop(old, None)
+            self._unanswered.discard(old)
         return psi

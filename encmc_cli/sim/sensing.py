@@ -6,12 +6,14 @@ from the readings, and compensates friction with a model it identified, whose co
 ``model.a5``) differ from the true arm's.
 
 Velocity (``sensing.velocity``): ``difference`` is the pseudo-differentiator of DOB-based motion control,
-ω̂ = g_v s / (s + g_v) applied to the encoder reading, discretized by Tustin at the sampling period:
+ω̂ = g_v s / (s + g_v) applied to the encoder reading: the backward difference of the readings through a
+first-order low-pass whose pole is matched (a = exp(-g_v Ts), unit gain at DC),
 
-    ω̂_k = ((2/Ts - g_v) ω̂_{k-1} + 2 g_v (θ_k - θ_{k-1}) / Ts) / (2/Ts + g_v)
+    ω̂_k = a ω̂_{k-1} + (1 - a) (θ̃_k - θ̃_{k-1}) / Ts,
 
-With g_v = 2/Ts (100 rad/s at the paper's 20 ms) it is the backward difference (θ_k - θ_{k-1}) / Ts; a lower
-cutoff filters more and lags more. ``exact`` hands the plant side the true ω (as encmc 0.1 did).
+which never rings, whatever g_v Ts (a Tustin discretization does once g_v > 2/Ts). Its time constant is
+1/g_v whatever Ts: 10 ms at the default 100 rad/s (a = 0.14 at the paper's 20 ms, nearly the plain backward
+difference; a = 0.82 at 2 ms). ``exact`` hands the plant side the true ω (as encmc 0.1 did).
 """
 
 from __future__ import annotations
@@ -78,7 +80,12 @@ class Sensor:
         if self.sensing.velocity == "exact":
             return reading, omega
         previous = reading if self._previous is None else self._previous
-        w, g = 2.0 / self.Ts, self.sensing.velocity_cutoff
-        self._omega = ((w - g) * self._omega + 2.0 * g * (reading - previous) / self.Ts) / (w + g)
+        a = velocity_pole(self.sensing.velocity_cutoff, self.Ts)
+        self._omega = a * self._omega + (1.0 - a) * (reading - previous) / self.Ts
         self._previous = reading
         return reading, self._omega
+
+
+def velocity_pole(cutoff: float, Ts: float) -> float:
+    """The pseudo-differentiator's pole a = exp(-g_v Ts) (see the module docstring)."""
+    return math.exp(-cutoff * Ts)

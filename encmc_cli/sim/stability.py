@@ -2,7 +2,9 @@
 
 The arms are linearized at rest (friction slopes ∂f/∂θ, ∂f/∂ω), the operator and a block in contact become
 springs and dampers, and the plant is discretized exactly with a zero-order hold on the current (scipy). The
-loop's state is z = [θ_l, ω_l, θ_f, ω_f, x_l (5), x_f (5), τ̂e_l(k-1), τ̂e_f(k-1)] and z_{k+1} = M z_k.
+loop's state is z = [θ_l, ω_l, θ_f, ω_f, x_l (5), x_f (5), τ̂e_l(k-1), τ̂e_f(k-1)] and, where the plant side
+estimates ω (the default), each arm's last reading and estimate [θ_l(k-1), ω̂_l(k-1), θ_f(k-1), ω̂_f(k-1)];
+z_{k+1} = M z_k.
 """
 
 from __future__ import annotations
@@ -38,33 +40,47 @@ def closed_loop_matrix(
     leader_load: tuple[float, float],
     follower_load: tuple[float, float],
     model: FrictionModel | None = None,
+    velocity_pole: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(M, E): z_{k+1} = M z_k + E δψ_k, where δψ = [δψ_l (8), δψ_f (8)] perturbs the controllers' outputs.
 
     ``leader_load`` and ``follower_load`` are (stiffness, damping) attached to each arm: the operator's
     impedance, and the block's while in contact (zero in free space). ``model`` is the plant side's friction
-    model (default: the true arm's); the plant side's ω is taken as exact (the pseudo-differentiator of
-    :mod:`encmc_cli.sim.sensing` is not in this linearization).
+    model (default: the true arm's). ``velocity_pole`` is the pole a of the plant side's pseudo-differentiator
+    (:mod:`encmc_cli.sim.sensing`; None: the true ω): then z also holds each arm's last reading θ_{k-1} and
+    estimate ω̂_{k-1}, and the ξ entry ω is ω̂_k = a ω̂_{k-1} + (1 - a)(θ_k - θ_{k-1}) / Ts. The encoder's
+    counts are not linear and are left out.
     """
     m_theta, m_omega = (model or arm).friction_slope()
-    n = 16
     arms = {"l": (0, 1), "f": (2, 3)}
     x_index = {"l": slice(4, 9), "f": slice(9, 14)}
     prev_tau = {"l": 14, "f": 15}
+    sensed = {"l": (16, 17), "f": (18, 19)}  # (θ_{k-1}, ω̂_{k-1}) with a pseudo-differentiator
     other = {"l": "f", "f": "l"}
+    n = 16 if velocity_pole is None else 20
     M = np.zeros((n, n))
     E = np.zeros((n, 16))
     for side, load, offset in (("l", leader_load, 0), ("f", follower_load, 8)):
         theta, omega = arms[side]
+        # the plant side's ω as a row over z
+        omega_row = np.zeros(n)
+        if velocity_pole is None:
+            omega_row[omega] = 1.0
+        else:
+            last, estimate = sensed[side]
+            a = velocity_pole
+            omega_row[[theta, last, estimate]] = (1 - a) / Ts, -(1 - a) / Ts, a
+            M[last, theta] = 1.0
+            M[estimate] = omega_row
         S = np.zeros((11, n))  # ξ = S z
         S[:5, x_index[side]] = np.eye(5)
         S[d.THETA_OTHER, arms[other[side]][0]] = 1.0
         S[d.THETA_SELF, theta] = 1.0
-        S[d.OMEGA_SELF, omega] = 1.0
+        S[d.OMEGA_SELF] = omega_row
         S[d.TAU_EXT_OTHER, prev_tau[other[side]]] = 1.0
         S[d.TAU_EXT_SELF, prev_tau[side]] = 1.0
-        S[d.FRICTION_SELF, theta] = m_theta  # the plant side's friction model, linearized
-        S[d.FRICTION_SELF, omega] = m_omega
+        S[d.FRICTION_SELF] = m_omega * omega_row  # the plant side's friction model, linearized
+        S[d.FRICTION_SELF, theta] += m_theta
         psi = phi @ S
         M[x_index[side]] = psi[:5]
         M[prev_tau[side]] = psi[d.TAU_EXT_OUT]
@@ -75,6 +91,20 @@ def closed_loop_matrix(
         E[prev_tau[side], offset + d.TAU_EXT_OUT] = 1.0
         E[[theta, omega], offset + d.CURRENT_OUT] = bd
     return M, E
+
+
+def scenario_loop(scenario: "Scenario", load: tuple[tuple[float, float], tuple[float, float]],
+                  arm: ArmParameters | None = None, model: FrictionModel | ArmParameters | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`closed_loop_matrix` of ``scenario`` under ``load``: its controller, true arm, the plant side's
+    friction model and velocity estimate (``arm`` and ``model`` replace the scenario's)."""
+    from encmc_cli.sim.sensing import velocity_pole
+
+    ctrl = scenario.controller
+    pole = (velocity_pole(scenario.sensing.velocity_cutoff, ctrl.Ts)
+            if scenario.sensing.velocity == "difference" else None)
+    return closed_loop_matrix(d.controller_matrix(ctrl), ctrl.Ts, arm or scenario.arm, *load,
+                              model or scenario.model, pole)
 
 
 def impulse_response(M: np.ndarray, E: np.ndarray, rows: list[int], horizon: int = 20000) -> np.ndarray:
@@ -127,8 +157,7 @@ def spectral_radii(scenario: "Scenario", nominal_plant: bool = False) -> dict[st
     if nominal_plant:
         arm = dataclasses.replace(arm, J=ctrl.J_nom, K=ctrl.K_nom, a1=0.0, a2=0.0)
         model = arm
-    phi = d.controller_matrix(ctrl)
-    return {name: spectral_radius(closed_loop_matrix(phi, ctrl.Ts, arm, *pair, model)[0])
+    return {name: spectral_radius(scenario_loop(scenario, pair, arm, model)[0])
             for name, pair in loads(scenario).items()}
 
 
@@ -152,12 +181,10 @@ def deviation_bound(scenario: "Scenario", output_error: np.ndarray) -> float:
     """
     from scipy.signal import fftconvolve  # slow to import: only when an analysis runs
 
-    ctrl = scenario.controller
-    phi = d.controller_matrix(ctrl)
     errors = np.asarray(output_error, dtype=float)
     worst = 0.0
     for pair in loads(scenario).values():
-        M, E = closed_loop_matrix(phi, ctrl.Ts, scenario.arm, *pair, scenario.model)
+        M, E = scenario_loop(scenario, pair)
         if errors.ndim == 1:
             worst = max(worst, float(np.max(impulse_l1(M, E, [0, 2]) @ errors)))
             continue
@@ -178,14 +205,13 @@ def quantization_deviation_bound(scenario: "Scenario", xi_max: np.ndarray, shift
     plus the nearest-element shift); the row sums give a per-step bound on each controller output, and
     :func:`impulse_l1` carries it to θ_l and θ_f. Linearization makes this an estimate, not a theorem.
     """
-    ctrl = scenario.controller
-    phi = d.controller_matrix(ctrl)
+    phi = d.controller_matrix(scenario.controller)
     d_xi, d_phi = shift_units / scenario.gains.xi, shift_units / scenario.gains.phi
     # Zero entries count too: Enc(0) holds the nearest subgroup element to 0, i.e. a few units of 1/γΦ.
     per_output = (np.abs(phi) * d_xi + np.asarray(xi_max) * d_phi + d_phi * d_xi).sum(axis=1)
     eps = np.concatenate([per_output, per_output])
     worst = 0.0
     for pair in loads(scenario).values():
-        M, E = closed_loop_matrix(phi, ctrl.Ts, scenario.arm, *pair, scenario.model)
+        M, E = scenario_loop(scenario, pair)
         worst = max(worst, float(np.max(impulse_l1(M, E, [0, 2]) @ eps)))
     return worst

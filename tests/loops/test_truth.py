@@ -71,7 +71,13 @@ def test_a_replay_in_a_changed_world_is_judged_by_the_true_torque(recorded: Path
 
 def test_no_contact_means_no_force_metric(recorded: Path) -> None:
     m = _replay(recorded, "f.h5", "--truth", str(recorded / "f.npz"))
-    assert m["tau_env_ratio"] is None and m["tau_env_rms_error"] is None
+    assert m["tau_env_ratio"] is None and m["tau_env_rms_error"] is None and m["tau_env_steps"] == 0
+    # a block in the way of a free-space recording: contact the reference never had; an error, no ratio
+    world = ("--truth", str(recorded / "f.npz"), "--set", "environment.block_angle=0.0")
+    m = _replay(recorded, "f.h5", *world)
+    assert m["tau_env_ratio"] is None and m["tau_env_steps"] > 0 and m["tau_env_rms_error"] > 0
+    text = run_encmc("replay", str(recorded / "f.h5"), "--key", str(recorded / "k.key"), *world)
+    assert text.returncode == 0 and "where the reference has no contact" in text.stdout
 
 
 def test_a_truth_file_of_something_else_is_refused(recorded: Path, tmp_path: Path) -> None:
@@ -80,7 +86,10 @@ def test_a_truth_file_of_something_else_is_refused(recorded: Path, tmp_path: Pat
     def replay(truth: Path):
         return run_encmc("replay", str(recorded / "c.h5"), "--key", key, "--truth", str(truth))
 
-    assert_one_line_error(replay(recorded / "f.npz"), "does not have the archive's")  # another recording
+    assert_one_line_error(replay(recorded / "f.npz"), "the truth of another recording")
+    np.save(tmp_path / "array.npy", np.zeros(3))
+    (tmp_path / "array.npy").rename(tmp_path / "array.npz")
+    assert_one_line_error(replay(tmp_path / "array.npz"), "a single NumPy array")
     assert_one_line_error(replay(tmp_path / "missing.npz"), "does not exist")
     (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 not a zip")
     assert_one_line_error(replay(tmp_path / "junk.npz"), "is not a readable .npz")

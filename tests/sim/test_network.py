@@ -50,6 +50,27 @@ def test_a_fractional_delay_applies_each_current_late_and_keeps_the_state_exact(
     assert taken == [0, 1, 2]  # below a period, each request carries the previous reply's state
 
 
+def test_a_delay_of_one_period_is_already_pipelined() -> None:
+    """A reply arriving at the very instant of the next request is too late for its state."""
+    link = _link(Network(delay=TS))
+    taken = []
+    for k in range(4):
+        link.send(k, _psi(k))
+        link.currents(k, lambda psi: float(psi[-1]))
+        newest = link.newest((k + 1) * TS)
+        taken.append(None if newest is None else int(newest[0]))
+    assert taken == [None, 0, 1, 2]
+
+
+def test_a_reply_after_the_last_sub_step_of_its_slot_is_a_miss() -> None:
+    slots: list[bool] = []
+    link = _link(Network(jitter=TS, seed=0), slots)
+    link._rng = np.random.default_rng(0)  # noqa: SLF001
+    link.send(0, _psi(0))
+    link._arrival[0] = 0.99 * TS  # noqa: SLF001 (after the sub-step at 0.75 Ts, before the slot ends)
+    assert link.currents(0, lambda psi: float(psi[-1])) == [0, 0, 0, 0] and slots == [False]
+
+
 def test_beyond_a_period_the_loop_is_pipelined() -> None:
     link = _link(Network(delay=1.5 * TS))
     taken = []
@@ -65,9 +86,18 @@ def test_beyond_a_period_the_loop_is_pipelined() -> None:
 def test_a_lost_reply_is_zero_current_for_its_slot_and_is_counted() -> None:
     slots: list[bool] = []
     link = _link(Network(delay=0.25 * TS), slots)
+    # step 1's reply never came (the controller side missed it: counted where that was seen, not here)
     currents = _run(link, 4, lost={1})
     assert currents == [[0, 1, 1, 1], [1, 0, 0, 0], [0, 3, 3, 3], [3, 4, 4, 4]]
-    assert slots == [True, False, True, True]
+    assert slots == [True, True, True]
+    # the network loses step 1's reply: the same zero current, and the network's miss
+    slots = []
+    link = _link(Network(delay=0.25 * TS, loss=0.5, seed=0), slots)
+    for k in range(40):
+        link.send(k, _psi(k))
+        link.currents(k, lambda psi: float(psi[-1]))
+        link.newest((k + 1) * TS)
+    assert len(slots) == 40 and 5 < slots.count(False) < 35
     misses = MissedPeriods(limit=3)
     link = Link(Network(loss=1.0), TS, SUB, 0, lambda served: misses.slot("follower", served, 0))
     with pytest.raises(ControllerLost, match="3 consecutive replies of the follower"):
@@ -107,7 +137,7 @@ def test_the_delay_study_finds_the_margin() -> None:
                                  scenarios=("free", "contact"))
     free, contact = result["margins"]["free"], result["margins"]["contact"]
     assert free["margin"] == 0.0025 and free["first_unstable"] == 0.01
-    assert contact["margin"] == 0.02 and contact["first_unstable"] == 0.03  # contact damps: a longer margin
+    assert contact["margin"] == 0.01 and contact["first_unstable"] == 0.02  # contact damps: a longer margin
     ran = {(r["scenario"], r["delay"]): r for r in result["rows"] if r["outcome"] == "ran"}
     assert ran[("free", 0.0025)]["rms_position_error"] > ran[("free", 0.0)]["rms_position_error"]
     assert all(r["why"].startswith("safe stop") for r in result["rows"] if r["outcome"] != "ran")
@@ -118,10 +148,10 @@ def test_record_reports_the_simulated_network(tmp_path, sk128) -> None:
 
     keyfiles.save_key_pair(sk128, tmp_path / "k")
     proc = run_encmc("record", "--key", str(tmp_path / "k.key"), "--duration", "2", "--out", str(tmp_path / "a.h5"),
-                     "--set", "network.delay=0.004", "--set", "network.loss=0.1", "--set", "network.seed=2", "--json")
+                     "--set", "network.delay=0.002", "--set", "network.loss=0.05", "--set", "network.seed=2", "--json")
     assert proc.returncode == 0, proc.stderr
     m = json.loads(proc.stdout)
-    assert 0 < m["network_misses"] < 0.3 * 2 * m["steps"] and m["controller_misses"] == 0
+    assert 0 < m["network_misses"] < 0.15 * 2 * m["steps"] and m["controller_misses"] == 0
     stop = run_encmc("record", "--key", str(tmp_path / "k.key"), "--duration", "2", "--out", str(tmp_path / "b.h5"),
                      "--set", "network.loss=1")
     assert stop.returncode == 1 and "simulated network" in stop.stderr and "Traceback" not in stop.stderr

@@ -23,10 +23,10 @@ def test_the_encoder_reads_whole_counts_within_half_a_count(theta: float, counts
     assert abs(reading - theta) <= step / 2 + 1e-12
 
 
-def test_the_backward_difference_is_the_cutoff_two_over_ts_and_a_ramp_is_estimated() -> None:
+def test_a_high_cutoff_is_the_backward_difference_and_a_ramp_is_estimated() -> None:
     Ts, v = 0.02, 0.7
     theta = v * Ts * np.arange(200) + 0.3 * np.sin(np.arange(200))  # a ramp with wiggles
-    sensor = Sensor(Sensing(velocity_cutoff=2 / Ts), 0, Ts, 0)
+    sensor = Sensor(Sensing(velocity_cutoff=1e7), 0, Ts, 0)
     omega = [sensor.measure(x, 99.0)[1] for x in theta]
     assert omega[0] == 0.0  # no earlier reading: no motion yet
     assert np.allclose(omega[1:], np.diff(theta) / Ts, rtol=1e-12, atol=1e-12)
@@ -36,6 +36,15 @@ def test_the_backward_difference_is_the_cutoff_two_over_ts_and_a_ramp_is_estimat
     assert ramp[5] < 0.9 * v  # and a lag: a low cutoff filters and delays
     exact = Sensor(Sensing(velocity="exact"), 0, Ts, 0)
     assert exact.measure(0.1, 1.25) == (0.1, 1.25)
+
+
+@given(st.floats(1.0, 1e5), st.floats(1e-4, 1.0))
+def test_the_estimate_never_rings(cutoff: float, Ts: float) -> None:
+    """A ramp's estimate rises to its slope without overshoot or sign changes, whatever g_v Ts (a Tustin
+    pseudo-differentiator rings once g_v > 2/Ts)."""
+    sensor = Sensor(Sensing(velocity_cutoff=cutoff), 0, Ts, 0)
+    omega = np.array([sensor.measure(0.2 * Ts * k, 0.0)[1] for k in range(60)])
+    assert np.all(np.diff(omega) >= -1e-12) and np.all(omega <= 0.2 * (1 + 1e-9))
 
 
 def test_noise_is_seeded_and_independent_per_arm() -> None:
