@@ -24,9 +24,10 @@ __version__ = "0.2.0"
 #: Public name -> the module that defines it.
 _API = {
     **{name: "encmc_cli.api" for name in (
-        "generate_key", "save_key", "load_key", "load_public_key", "record", "scale", "replay", "open_archive",
-        "export", "inspect", "selfcheck", "scenarios", "build_scenario")},
-    **{name: "encmc_cli.results" for name in ("Result", "Recording", "Scaling", "Replay")},
+        "generate_key", "save_key", "load_key", "load_public_key", "record", "scale", "retime", "cut", "concat",
+        "replay", "open_archive", "export", "inspect", "selfcheck", "scenarios", "build_scenario", "study_delay",
+        "study_quantization")},
+    **{name: "encmc_cli.results" for name in ("Result", "Recording", "Scaling", "Edit", "Replay")},
     **{name: "encmc_cli.errors" for name in (
         "EncmcError", "KeyFileError", "ArchiveError", "CiphertextError", "PlaintextOverflowError",
         "ParameterError", "EncmcWarning", "WeakKeyWarning")},

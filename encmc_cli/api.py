@@ -38,7 +38,7 @@ from encmc_cli.config import SCENARIO_PARAMETERS, TUNABLES, default
 from encmc_cli.crypto import keyfiles
 from encmc_cli.crypto.public import SECURE_BITS, PublicKey
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import EncmcError, EncmcWarning, ParameterError, WeakKeyWarning
+from encmc_cli.errors import ArchiveError, EncmcError, EncmcWarning, ParameterError, WeakKeyWarning
 from encmc_cli.loops.clock import RealtimeClock, realtime_options
 from encmc_cli.loops.loading import replay_archive
 from encmc_cli.loops.recording import record_session
@@ -50,7 +50,9 @@ from encmc_cli.memory.provenance import Signer, load_signer, load_trusted
 from encmc_cli.memory.reader import Archive, inspect_archive, open_trusted
 from encmc_cli.memory.reader import open_archive as _open_archive
 from encmc_cli.memory.writer import write_archive
-from encmc_cli.results import Recording, Replay, Result, Scaling
+from encmc_cli.memory.retime import DEFAULT_GAIN_WEIGHT, retime_archive
+from encmc_cli.memory.splice import concat_archives, cut_archive
+from encmc_cli.results import Edit, Recording, Replay, Result, Scaling
 from encmc_cli.roles.plant import LoopOptions, decrypt_signals
 from encmc_cli.sim.scenarios import SCENARIOS, Scenario, get_scenario
 
@@ -496,6 +498,81 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
     metrics = edits.scale_file(source, factors, target, in_place, gain=gain, alpha_bound=alpha_bound, force=force,
                                sign=signer, trusted=[load_trusted(Path(t)) for t in trust], on_block=on_block)
     return Scaling(metrics, target, None, f"scaled {source.name} by α = {factors}")
+
+
+def _edit(sources: list[PathLike], out: PathLike, force: bool, sign_key: Signer | PathLike | None,
+          trust: list[PathLike], what: str, run: Callable[[list[Archive], Path, Signer | None], dict[str, Any]]
+          ) -> Edit:
+    """The common frame of the keyless edits in time: files only, sources opened (and with ``trust`` verified),
+    the output checked before any work, the edit signed where asked."""
+    if any(_is_memory(p) for p in [*sources, out]):
+        raise ParameterError(f"{what} on a memory service is not supported by protocol version 1",
+                             "fetch the archive (encmc export needs the key; replay fetches it) or run the edit "
+                             "where the files are")
+    paths = [Path(p) for p in sources]
+    target = Path(out)
+    signer = _signer(sign_key)
+    if signer is not None and not trust:
+        warnings.warn("--sign-key without --trust: the edit is signed, but the source it was made from was not "
+                      "verified against a trusted key", EncmcWarning, stacklevel=3)
+    for path in paths:
+        if target.exists() and path.exists() and os.path.samefile(target, path):
+            raise EncmcError("--out names a source archive", "write the edit to a new file")
+    check_writable(target, force, protect_keys=True)
+    trusted = [load_trusted(Path(t)) for t in trust]
+    with contextlib.ExitStack() as stack:
+        opened = [stack.enter_context(open_trusted(p, trusted, content=True)) for p in paths]
+        for archive in opened:
+            unknown = archive.unknown_content()
+            if unknown:
+                raise ArchiveError(f"{archive.path} holds content encmc does not know ({unknown[0]}), which the "
+                                   f"{what} would not keep", "remove it, or keep it in another file; nothing was "
+                                   "written")
+        started = time.perf_counter()
+        metrics = run(opened, target, signer)
+        metrics["Ts"] = float(opened[0].session["Ts"])
+    metrics["seconds"] = time.perf_counter() - started
+    return Edit(metrics, target, None, f"{what} of {', '.join(p.name for p in paths)}")
+
+
+def retime(archive: PathLike, factor: float, out: PathLike, gain: float = DEFAULT_GAIN_WEIGHT, force: bool = False,
+           sign_key: Signer | PathLike | None = None, trust: list[PathLike] = (),
+           on_block: Callable[[int, int], None] | None = None) -> Edit:
+    """Retime an archive's motion by β = ``factor`` without any key and without FHE (beyond the paper's Remark 1):
+    β = 2 plays it twice as slowly, 0.5 twice as fast. Each output step stores, per signal, Enc(x_k) ⊗ Enc(1 - λ)
+    and Enc(x_k+1) ⊗ Enc(λ); Dec+ on the plant side sums the pair into the linear interpolation (derivation in
+    :mod:`encmc_cli.memory.retime`). ``gain`` is the weights' γ_λ.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = encmc.record(encmc.generate_key(), scenario="free", duration=0.2, out=folder / "c.h5")
+    >>> encmc.retime(folder / "c.h5", 2, out=folder / "slow.h5").metrics["steps"]
+    19
+    """
+    return _edit([archive], out, force, sign_key, trust, "retiming",
+                 lambda opened, target, signer: retime_archive(opened[0], float(factor), target, gain=gain,
+                                                               force=force, sign=signer, on_block=on_block))
+
+
+def cut(archive: PathLike, start: float, end: float | None, out: PathLike, force: bool = False,
+        sign_key: Signer | PathLike | None = None, trust: list[PathLike] = (),
+        on_block: Callable[[int, int], None] | None = None) -> Edit:
+    """The part [start, end) seconds of an archive (end None: to its end), keyless: an index operation."""
+    return _edit([archive], out, force, sign_key, trust, "cut",
+                 lambda opened, target, signer: cut_archive(opened[0], float(start), None if end is None
+                                                            else float(end), target, force=force, sign=signer,
+                                                            on_block=on_block))
+
+
+def concat(archives: list[PathLike], out: PathLike, force: bool = False, sign_key: Signer | PathLike | None = None,
+           trust: list[PathLike] = (), on_block: Callable[[int, int], None] | None = None) -> Edit:
+    """Archives of one key, one Ts and identical signal declarations one after another, keyless: an index
+    operation; refused with one line otherwise."""
+    return _edit(list(archives), out, force, sign_key, trust, "concatenation",
+                 lambda opened, target, signer: concat_archives(opened, target, force=force, sign=signer,
+                                                                on_block=on_block))
 
 
 def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathLike | None, in_place: bool,

@@ -84,6 +84,12 @@ class Scaling(Result):
 
 
 @dataclass
+class Edit(Scaling):
+    """An archive retimed, cut or concatenated without keys; ``plot()`` shows the ciphertexts it now stores
+    (of a retimed signal, the first term's)."""
+
+
+@dataclass
 class Replay(_LoopResult):
     """A loading run driven by an archive; ``plot()`` gives panels (e)-(h)."""
 
@@ -91,4 +97,4 @@ class Replay(_LoopResult):
     SIGNALS: ClassVar[tuple[str, ...]] = ("t", "theta_f", "target_theta", "tau_hat_f", "target_tau")
 
 
-__all__ = ["Recording", "Replay", "Result", "Scaling"]
+__all__ = ["Edit", "Recording", "Replay", "Result", "Scaling"]

@@ -13,6 +13,7 @@ from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, fail, out, print_summary, progress, reports_errors
 from encmc_cli.memory.edits import DEFAULT_ALPHA_BOUND, DEFAULT_GAIN_ALPHA
+from encmc_cli.memory.retime import DEFAULT_GAIN_WEIGHT
 
 
 def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
@@ -29,8 +30,12 @@ def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
         rows.append((f"signal {sig['name']}", f"[{sig['unit']}] gain {sig['gain']:.6g}, bound {sig['bound']:.4g}, "
                                               f"headroom {sig['headroom_after_controller_bits']:.1f} bits "
                                               "after the controller's ⊗"))
-    for n, entry in enumerate(report.get("history", [])):
-        rows.append((f"history {n}", ", ".join(f"{k}={v}" for k, v in entry.items())))
+    history = report.get("history", [])
+    if history:
+        rows.append(("edits", " → ".join(_edit_label(entry) for entry in history)))
+    for n, entry in enumerate(history):
+        shown = {k: v for k, v in entry.items() if k != "manifest"}  # the manifest repeats the rows above
+        rows.append((f"history {n}", ", ".join(f"{k}={v}" for k, v in shown.items())))
     entries = report.get("provenance", [])
     for e in entries:
         who = ("unsigned" if e["signature"] == "unsigned" else
@@ -133,6 +138,94 @@ def scale(
                                        " bits after the controller's ⊗"))
     rows.append(("time", f"{m['seconds']:.2f} s"))
     print_summary(f"scaled into {m['path']}", rows)
+
+
+def _edit_label(entry: dict) -> str:
+    """One history entry as a short label: 'record free', 'scale (α encrypted)', 'retime β=2', 'cut 50:200'."""
+    op = entry.get("operation", "?")
+    if op == "record":
+        return f"record {entry.get('scenario', '')}".strip()
+    if op == "scale":
+        return "scale (α encrypted)"
+    if op == "retime":
+        return f"retime β={entry.get('factor')}"
+    if op == "cut":
+        return f"cut steps {entry.get('start_step')}:{entry.get('end_step')}"
+    if op == "concat":
+        return f"concat ({entry.get('steps')} steps)"
+    return str(op)
+
+
+def _edited(title: str, m: dict, rows: list[tuple[str, str]], as_json: bool) -> None:
+    if as_json:
+        emit_json(m)
+        return
+    print_summary(title, [*rows, ("steps", str(m["steps"])), ("time", f"{m['seconds']:.2f} s")])
+
+
+@app.command()
+@reports_errors
+def retime(
+    file: Path = typer.Argument(..., metavar="FILE", help="Archive to retime (only its public key is used)."),
+    factor: float = typer.Option(..., "--factor", help="β: 2 plays the motion twice as slowly, 0.5 twice as fast."),
+    out_file: Path = typer.Option(..., "--out", help="Write the retimed archive here."),
+    gain: float = typer.Option(DEFAULT_GAIN_WEIGHT, "--gain", help="Quantization gain γ_λ of the weights."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
+    sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
+    trust: list[Path] = inputs.TrustOption,
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Retime an archive's motion without any key and without FHE: each step stores Enc(x_k)⊗Enc(1-λ) and
+    Enc(x_k+1)⊗Enc(λ), which Dec+ sums into the linear interpolation (beyond the paper's Remark 1)."""
+    with progress("retiming") as bar:
+        task = bar.add_task("retime", total=None)
+        result = api.retime(file, factor, out_file, gain=gain, force=force, sign_key=sign_key, trust=trust,
+                            on_block=lambda done, total: bar.update(task, completed=done, total=total))
+    m = result.metrics
+    _edited(f"retimed into {m['path']}", m, [("source", str(file)), ("β", f"{factor:g} ({m['source_steps']} "
+                                                                          f"steps → {m['steps']})"),
+                                             ("γ_λ", f"{gain:g} (each step holds two terms)")], as_json)
+
+
+@app.command()
+@reports_errors
+def cut(
+    file: Path = typer.Argument(..., metavar="FILE", help="Archive to cut (no key is used)."),
+    start: float = typer.Option(0.0, "--start", help="First second kept."),
+    end: Optional[float] = typer.Option(None, "--end", help="Second at which the kept part ends [default: the end]."),
+    out_file: Path = typer.Option(..., "--out", help="Write the cut archive here."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
+    sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
+    trust: list[Path] = inputs.TrustOption,
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Keep the part [start, end) of an archive's motion: an index operation on the ciphertexts, keyless."""
+    with progress("cutting") as bar:
+        task = bar.add_task("cut", total=None)
+        result = api.cut(file, start, end, out_file, force=force, sign_key=sign_key, trust=trust,
+                         on_block=lambda done, total: bar.update(task, completed=done, total=total))
+    m = result.metrics
+    _edited(f"cut into {m['path']}", m, [("source", str(file)),
+                                         ("steps kept", f"{m['start_step']} to {m['end_step']} (exclusive)")], as_json)
+
+
+@app.command()
+@reports_errors
+def concat(
+    files: list[Path] = typer.Argument(..., metavar="FILE...", help="Archives to join, in order (no key is used)."),
+    out_file: Path = typer.Option(..., "--out", help="Write the joined archive here."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
+    sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
+    trust: list[Path] = inputs.TrustOption,
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Join archives of one key, one Ts and identical signal declarations one after another, keyless."""
+    with progress("joining") as bar:
+        task = bar.add_task("concat", total=None)
+        result = api.concat(files, out_file, force=force, sign_key=sign_key, trust=trust,
+                            on_block=lambda done, total: bar.update(task, completed=done, total=total))
+    m = result.metrics
+    _edited(f"joined into {m['path']}", m, [("sources", ", ".join(str(f) for f in files))], as_json)
 
 
 @app.command("list")

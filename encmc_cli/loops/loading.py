@@ -27,7 +27,7 @@ from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, 
 from encmc_cli.loops.metrics import reproduction_metrics
 from encmc_cli.loops.saving import FOLLOWER, ArmSide
 from encmc_cli.loops.trace import Trace
-from encmc_cli.memory.format import CHUNK_ROWS
+from encmc_cli.memory.format import CHUNK_ROWS, term_key
 from encmc_cli.memory.reader import Archive
 from encmc_cli.results import Replay
 from encmc_cli.roles.plant import LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, require_matching_key
@@ -58,6 +58,11 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     if abs(float(archive.session["Ts"]) - params.Ts) > 1e-12:
         raise EncmcError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
                          f"{params.Ts} s", "replay with the controller the motion was recorded with")
+    terms = {spec.terms for name, spec in archive.signals.items() if name in ("theta", "tau_ext")}
+    if len(terms) != 1:
+        raise EncmcError(f"{archive.path} holds retimed and unretimed signals side by side",
+                         "replay an archive that 'encmc retime' made, or its source")
+    terms = terms.pop()
     if plaintext:
         require_matching_key(archive, secret_key)
         targets = decrypt_signals(archive, secret_key)  # Remark 2: the plant side reads the motion itself
@@ -76,20 +81,22 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         plant.prepare_hints(archive_slot, [pending.popleft() for _ in range(n)])
 
     def encrypted_rows() -> Iterator[tuple[int, CipherArray]]:
-        """(k, [Enc(α_x θ_l,k); Enc(α_y τ̂e_l,k)]) block by block, with the blocks' hints prepared."""
+        """(k, [Enc(α_x θ_l,k); Enc(α_y τ̂e_l,k)]) block by block, with the blocks' hints prepared; for a retimed
+        archive the two terms of each, [θa, τ̂a, θb, τ̂b] (see roles.layout)."""
         rows = REALTIME_BLOCK_ROWS if clock is not None else CHUNK_ROWS
         # an archive verified in full before the loop (replay's default) is read pinned to what was verified
         blocks = archive.stream_verified(rows) if archive.pinned else archive.stream(rows, check_members=True)
+        keys = [(term_key(name, t), name) for t in range(terms) for name in ("theta", "tau_ext")]
         for start, block in blocks:
-            loaded = [archive.cipher_array(name, *block[name]) for name in ("theta", "tau_ext")]
+            loaded = [archive.cipher_array(name, *block[key]) for key, name in keys]
             if options.fast:
                 plant.hints.clear(archive_slot)  # the last block's hints are of no further use
                 pending.clear()
-                pending.extend(c for pair in zip(loaded[0].c1, loaded[1].c1) for c in pair)
+                pending.extend(c for step in zip(*(part.c1 for part in loaded)) for c in step)
                 if clock is None:
                     prepare_hints()
             for j in range(len(loaded[0].c1)):
-                yield start + j, elgamal.concatenate([loaded[0][j : j + 1], loaded[1][j : j + 1]])
+                yield start + j, elgamal.concatenate([part[j : j + 1] for part in loaded])
 
     def plaintext_rows() -> Iterator[tuple[int, np.ndarray]]:
         for k in range(archive.steps):
@@ -104,7 +111,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     try:
         phi = d.controller_matrix(params)
         ctrl = (controllers or in_process(options.fast))(
-            *plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi)))
+            *plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi),
+                              paired=terms == 2 and not plaintext))
         for k, other in (plaintext_rows() if plaintext else encrypted_rows()):
             if clock is not None:
                 clock.wait(k)

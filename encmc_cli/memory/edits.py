@@ -144,8 +144,10 @@ def scale_archive(
                          "this encmc scales archives written by 'encmc record'")
     enc_alpha = {name: elgamal.encrypt(pk, np.array([value]), gain, bound=plan["alpha_bound"])
                  for name, value in factors.items()}
-    names = list(factors)
-    multiplier_factors = [c for name in names for c in (enc_alpha[name].c1[0], enc_alpha[name].c2[0])]
+    # every stored term of a signal is multiplied by that signal's Enc(α) (a retimed signal has two)
+    streams = [(key, name) for key, name, _ in archive.streams]
+    names = [key for key, _ in streams]
+    multiplier_factors = [c for _, name in streams for c in (enc_alpha[name].c1[0], enc_alpha[name].c2[0])]
 
     def blocks() -> Iterator[Rows]:
         # Membership is not re-checked here: a product with Enc(α) ∈ G stays in G exactly when the stored

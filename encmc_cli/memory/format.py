@@ -23,7 +23,7 @@ from encmc_cli.crypto.public import PublicKey
 
 FORMAT = "encmc-motion-archive"
 #: The version this encmc writes; it reads every version from 1 on (archives/README.md, "Versions").
-VERSION = 2
+VERSION = 3
 SCHEME = "elgamal-qr-safe-prime"
 CHUNK_ROWS = default("memory.chunk_rows")
 #: Root attributes the content digest leaves out: the digest itself and the mark written after it.
@@ -43,7 +43,24 @@ class SignalSpec:
     description: str
     gain: float  # total gain of the stored plaintexts (γ_ξ, times γ_α for each scaling)
     bound: float  # declared physical bound on |value| in `unit` (times the α bound for each scaling)
-    magnitude_bits: float  # log2 of the bound on the integer plaintext |k|
+    magnitude_bits: float  # log2 of the bound on the integer plaintext |k| (of each term)
+    terms: int = 1  # ciphertexts per step whose decoded sum is the value (2 after a retiming; version 3 on)
+
+    def streams(self) -> list[tuple[str, str]]:
+        """(block key, dataset name) of each term: the signal's own name for the first, NAME+1 for the second."""
+        return [(self.name, "ciphertext"), *((term_key(self.name, t), f"ciphertext_{t}") for t in
+                                             range(1, self.terms))]
+
+
+def term_key(name: str, term: int) -> str:
+    """The key of a signal's term in a block of rows (the first term's is the signal's name)."""
+    return name if term == 0 else f"{name}+{term}"
+
+
+def stream_keys(signals: Iterable[SignalSpec]) -> list[tuple[str, str, str]]:
+    """(block key, signal, dataset path) of every stored term of ``signals``, in signal then term order: the
+    order of the data digest."""
+    return [(key, spec.name, f"signals/{spec.name}/{ds}") for spec in signals for key, ds in spec.streams()]
 
 
 @dataclass(frozen=True)

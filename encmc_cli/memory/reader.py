@@ -26,13 +26,13 @@ from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.public import PublicKey, public_key_from_fields
 from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, Check, Rows, SignalSpec, content_digest,
-                                     from_rows, plain, rows_digest, width)
-from encmc_cli.memory.provenance import EntryReport, verify_history
+                                     from_rows, plain, rows_digest, stream_keys, width)
+from encmc_cli.memory.provenance import EntryReport, entry_digest, verify_history
 
 _REQUIRED_ROOT = ("format", "format_version", "created_by", "complete", "content_digest")
 _REQUIRED_KEY = ("scheme", "group", "bits", "p", "q", "g", "h", "exponent_bits", "fingerprint")
 _REQUIRED_SESSION = ("Ts", "steps", "scenario")
-_REQUIRED_SIGNAL = tuple(SignalSpec.__dataclass_fields__)
+_REQUIRED_SIGNAL = tuple(f for f in SignalSpec.__dataclass_fields__ if f != "terms")  # terms: version 3 on
 
 
 #: What HDF5 (through h5py) raises on damaged files, besides the OSError of a failed checksum: reading a
@@ -144,13 +144,18 @@ class Archive:
             if not isinstance(ds, h5py.Dataset):
                 self._fail("structure", f"dataset /signals/{name}/ciphertext is missing", "the file is damaged")
             try:
-                spec = SignalSpec(**{a: plain(group.attrs[a]) for a in _REQUIRED_SIGNAL})
+                spec = SignalSpec(**{a: plain(group.attrs[a]) for a in _REQUIRED_SIGNAL},
+                                  terms=plain(group.attrs.get("terms", 1)))
                 ok = (spec.name == name and math.isfinite(spec.gain) and spec.gain > 0
-                      and math.isfinite(spec.bound) and spec.bound > 0)
+                      and math.isfinite(spec.bound) and spec.bound > 0
+                      and type(spec.terms) is int and spec.terms in (1, 2))
             except TypeError:
                 ok = False
             if not ok:
                 self._fail("structure", f"/signals/{name} has invalid attributes", "the file is damaged")
+            for _, dataset in spec.streams()[1:]:
+                if not isinstance(group.get(dataset), h5py.Dataset):
+                    self._fail("structure", f"dataset /signals/{name}/{dataset} is missing", "the file is damaged")
             self.signals[name] = spec
         try:
             steps, ts = int(self.session["steps"]), float(self.session["Ts"])
@@ -184,15 +189,20 @@ class Archive:
         if not (isinstance(phi_bits, (int, float)) and math.isfinite(phi_bits) and 0 <= phi_bits < log2_q):
             self._fail("structure", f"/session: phi_magnitude_bits {phi_bits!r} is invalid", "the file is damaged")
 
+    @property
+    def streams(self) -> list[tuple[str, str, str]]:
+        """(block key, signal, dataset path) of every stored term, in the data digest's order."""
+        return stream_keys(self.signals.values())
+
     def _check_datasets(self) -> None:
         w = width(self.public_key)
-        for name in self.signals:
-            ds = self._f[f"signals/{name}/ciphertext"]
+        for _, _, path in self.streams:
+            ds = self._f[path]
             if not ds.fletcher32:
-                self._fail("checksum filter", f"/signals/{name}/ciphertext has no fletcher32 checksum",
+                self._fail("checksum filter", f"/{path} has no fletcher32 checksum",
                            "the file was not written by encmc")
             if ds.dtype != np.uint8 or ds.ndim != 3 or ds.shape[1:] != (2, w) or ds.shape[0] != self.steps:
-                self._fail("structure", f"/signals/{name}/ciphertext has shape {ds.shape} and type {ds.dtype}, "
+                self._fail("structure", f"/{path} has shape {ds.shape} and type {ds.dtype}, "
                            f"expected ({self.steps}, 2, {w}) uint8", "the file is damaged")
         self._pass("checksum filter", "fletcher32 on every ciphertext dataset")
 
@@ -220,7 +230,7 @@ class Archive:
         if chunk_rows % PIN_ROWS:
             raise ValueError(f"blocks of {chunk_rows} rows are not whole pinned blocks of {PIN_ROWS}")
         with self._guard("content"):
-            datasets = {name: self._f[f"signals/{name}/ciphertext"] for name in self.signals}
+            datasets = {key: self._f[path] for key, _, path in self.streams}
             for start in range(0, self.steps, chunk_rows):
                 block: Rows = {}
                 for name, ds in datasets.items():
@@ -242,10 +252,11 @@ class Archive:
         :meth:`verify` makes) also pins the data for :meth:`stream_verified`.
         """
         group = self.public_key.group
-        hashers = {name: hashlib.sha256() for name in self.signals}
-        pins: dict[str, list[bytes]] = {name: [] for name in self.signals}
+        streams = self.streams
+        hashers = {key: hashlib.sha256() for key, _, _ in streams}
+        pins: dict[str, list[bytes]] = {key: [] for key, _, _ in streams}
         pinning = check_members and not raw and chunk_rows % PIN_ROWS == 0
-        datasets = {name: self._f[f"signals/{name}/ciphertext"] for name in self.signals}
+        datasets = {key: self._f[path] for key, _, path in streams}
         for start in range(0, self.steps, chunk_rows):
             block: Rows = {}
             for name, ds in datasets.items():
@@ -265,8 +276,8 @@ class Archive:
                 block[name] = (c1, c2)
             yield start, block
         if check_members and not raw:
-            self._pass("ciphertexts", f"{self.steps * len(self.signals)} ciphertexts in the subgroup")
-        known = {f"/signals/{name}/ciphertext": h.hexdigest() for name, h in hashers.items()}
+            self._pass("ciphertexts", f"{self.steps * len(streams)} ciphertexts in the subgroup")
+        known = {"/" + path: hashers[key].hexdigest() for key, _, path in streams}
         try:
             actual = content_digest(self._f, known)
         except OSError:
@@ -276,7 +287,7 @@ class Archive:
                        "restore it from a copy")
         self._pass("content digest", f"sha256 {actual[:16]}…")
         if check_members and not raw:  # only a checked pass speaks for the data
-            self.data_hashes = [hashers[name].hexdigest() for name in self.signals]
+            self.data_hashes = [hashers[key].hexdigest() for key, _, _ in streams]
         if pinning:
             self._pins = pins
 
@@ -400,10 +411,13 @@ class Archive:
             members(f["session"], "/session", set())
             for name in f["signals"]:
                 group = f["signals"][name]
-                attrs(group, f"/signals/{name}", set(_REQUIRED_SIGNAL))
-                members(group, f"/signals/{name}", {"ciphertext"})
-                if isinstance(group.get("ciphertext"), h5py.Dataset):
-                    attrs(group["ciphertext"], f"/signals/{name}/ciphertext", set())
+                attrs(group, f"/signals/{name}", {*_REQUIRED_SIGNAL, "terms"})
+                datasets = {"ciphertext", "ciphertext_1"} if name in self.signals and \
+                    self.signals[name].terms == 2 else {"ciphertext"}
+                members(group, f"/signals/{name}", datasets)
+                for dataset in sorted(datasets):
+                    if isinstance(group.get(dataset), h5py.Dataset):
+                        attrs(group[dataset], f"/signals/{name}/{dataset}", set())
             entries = sorted(f["history"])
             for n, name in enumerate(entries):
                 where = f"/history/{name}"
@@ -416,6 +430,17 @@ class Archive:
                     else:
                         found.append(f"{where}/{member}")
         return found
+
+    @property
+    def content_digest(self) -> str:
+        """The stored content digest (checked by :meth:`verify`)."""
+        return str(plain(self._f.attrs["content_digest"]))
+
+    def newest_entry_digest(self) -> str:
+        """The digest of the newest history entry's canonical bytes (what a later edit chains to)."""
+        with self._guard("history"):
+            group = self._f["history"]
+            return entry_digest(group[sorted(group)[-1]])
 
     def history_ciphertexts(self, index: int) -> dict[str, tuple[list[mpz], list[mpz]]]:
         with self._guard("history"):

@@ -22,7 +22,7 @@ from encmc_cli import __version__, interrupts
 from encmc_cli.atomic import atomic_output
 from encmc_cli.crypto.public import PublicKey, public_fields
 from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, HistoryEntry, Rows, SignalSpec,
-                                     content_digest, set_attr, to_rows, width)
+                                     content_digest, set_attr, stream_keys, to_rows, width)
 from encmc_cli.memory.hdf5io import LIBVER, WriteThrough
 from encmc_cli.memory.provenance import Signer, seal_entry
 
@@ -39,16 +39,19 @@ class _SignalStreams:
 
     def __init__(self, f: h5py.File, signals: list[SignalSpec], w: int, chunk_rows: int,
                  write_rows: int | None = None) -> None:
-        self.names = [s.name for s in signals]
+        # one stream per stored term: a signal's own name, and NAME+1 for a retimed signal's second term
+        self.names = [key for key, _, _ in stream_keys(signals)]
+        self.paths = {key: "/" + path for key, _, path in stream_keys(signals)}
         self.w, self.chunk_rows = w, write_rows or chunk_rows
         self.datasets: dict[str, h5py.Dataset] = {}
         for spec in signals:
             group = f.create_group(f"signals/{spec.name}")
             for name, value in asdict(spec).items():
                 set_attr(group, name, value)
-            self.datasets[spec.name] = group.create_dataset(
-                "ciphertext", shape=(0, 2, w), maxshape=(None, 2, w), dtype=np.uint8,
-                chunks=(chunk_rows, 2, w), fletcher32=True)
+            for key, dataset in spec.streams():
+                self.datasets[key] = group.create_dataset(
+                    dataset, shape=(0, 2, w), maxshape=(None, 2, w), dtype=np.uint8,
+                    chunks=(chunk_rows, 2, w), fletcher32=True)
         self.hashers = {name: hashlib.sha256() for name in self.names}
         self.pending: dict[str, list[np.ndarray]] = {name: [] for name in self.names}
         self.received = {name: 0 for name in self.names}
@@ -89,8 +92,8 @@ class _SignalStreams:
         self.written += take
 
     def digests(self) -> dict[str, str]:
-        """SHA-256 of each signal's rows, by signal name, in signal order."""
-        return {name: self.hashers[name].hexdigest() for name in self.names}
+        """SHA-256 of each stream's rows, by dataset path, in signal then term order."""
+        return {self.paths[name]: self.hashers[name].hexdigest() for name in self.names}
 
 
 def _write_history_entry(group: h5py.Group, entry: HistoryEntry, w: int) -> None:
@@ -113,7 +116,8 @@ def write_archive(
     like: os.stat_result | None = None,
     write_rows: int | None = None,
 ) -> dict[str, Any]:
-    """Write an archive from an iterator of row blocks ({signal: (c1, c2)}, any length each), atomically.
+    """Write an archive from an iterator of row blocks ({signal: (c1, c2)}, any length each; a signal of two
+    terms has its second under NAME+1, see :func:`~encmc_cli.memory.format.term_key`), atomically.
 
     Memory stays bounded by ``chunk_rows`` rows per signal whatever the archive's length. The newest history
     entry is chained to its predecessor and to the data, and signed with ``sign`` if given. ``like``: the file
@@ -148,7 +152,7 @@ def write_archive(
             digests = streams.digests()
             if history:  # chain the newest edit to its predecessor and to the data; sign it if asked
                 seal_entry(hist, f"{len(history) - 1:04d}", list(digests.values()), sign)
-            digest = content_digest(f, {f"/signals/{name}/ciphertext": d for name, d in digests.items()})
+            digest = content_digest(f, digests)
             set_attr(f, "content_digest", digest)
             set_attr(f, "complete", True)  # last: an archive without it was never finished
         disk.check()  # what HDF5 wrote while closing

@@ -11,7 +11,7 @@ import numpy as np
 
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
-from encmc_cli.roles.layout import SHARED, XI_ORDER
+from encmc_cli.roles.layout import GATHER, SHARED, XI_ORDER
 
 #: What travels between the roles: ciphertexts, or floats in a plaintext run.
 Payload = np.ndarray | CipherArray
@@ -29,7 +29,7 @@ class ControllerSide:
         self.phi = phi
         self.cols = np.asarray(cols, dtype=int)
         # entry e's factor in [own; other]; a remote plant side sends it directly (any layout of [own; other])
-        self._gather = np.ascontiguousarray(XI_ORDER[self.cols] if gather is None else gather, dtype=np.int64)
+        self._gather = np.ascontiguousarray(GATHER[self.cols] if gather is None else gather, dtype=np.int64)
         # Enc(Φ) is multiplied by a new Enc(ξ) every step: its components are kept in Montgomery form once.
         # fast=False runs the reference ⊗ (gmpy2, one product at a time), for the bit-for-bit tests.
         self._multiplier = elgamal.Multiplier(phi, self._gather) if isinstance(phi, CipherArray) and fast else None

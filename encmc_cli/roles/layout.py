@@ -16,3 +16,9 @@ assert [(OWN_NAMES + ("theta_other", "tau_ext_other"))[i] for i in XI_ORDER][5:]
     "theta_other", "theta", "omega", "tau_ext_other", "tau_ext", "friction"]
 #: The entries of the own signals that the other arm's controller side receives (and the archive stores).
 SHARED = [OWN_THETA, OWN_TAU_EXT]
+
+#: A retimed archive (memory.retime) gives each step two terms per signal, [θa, τ̂a, θb, τ̂b]: the second pair
+#: sits after the first in [own; other] and is met by Φ's θ_other and τ̂e_other columns a second time, as two
+#: extra columns of ξ (11 and 12). GATHER maps every column of ξ, those two included, into [own; other].
+THETA_OTHER_B, TAU_EXT_OTHER_B = 11, 12
+GATHER = np.r_[XI_ORDER, 11, 12]

@@ -29,9 +29,9 @@ from encmc_cli.crypto.secret import SecretKey, decrypt
 from encmc_cli.errors import CiphertextError, KeyFileError, PlaintextOverflowError, SafeStop
 from encmc_cli.memory.reader import Archive
 from encmc_cli.roles.controller import Payload
-from encmc_cli.roles.layout import OWN_NAMES
+from encmc_cli.roles.layout import OWN_NAMES, TAU_EXT_OTHER_B, THETA_OTHER_B
 from encmc_cli.sim.bounds import SignalBounds
-from encmc_cli.sim.design import PSI_NAMES
+from encmc_cli.sim.design import PSI_NAMES, TAU_EXT_OTHER, THETA_OTHER
 
 
 @dataclass(frozen=True)
@@ -119,27 +119,38 @@ class PlantSide:
         c1, c2, hints = self._encryptor.encrypt_elements(encode(values, gains, pk.group))
         return CipherArray._raw(pk.group, np.stack([c1, c2], axis=1), values.shape, gains, bits), hints
 
-    def parameters(self, phi: np.ndarray, gain: float, bound: float | None = None) -> tuple[Payload, np.ndarray]:
+    def parameters(self, phi: np.ndarray, gain: float, bound: float | None = None,
+                   paired: bool = False) -> tuple[Payload, np.ndarray]:
         """Φ for the controller side, as entries (all 88, or the non-zero ones when sparse) and their columns.
 
         Every entry is encrypted with one declared bound (``bound``, default the power of two at or above
         max |Φ|), so that the magnitudes stay hidden; on the fast path the plant side keeps each entry's g^(-r)
-        and h^(-r) for its Dec+ from hints.
+        and h^(-r) for its Dec+ from hints. ``paired`` (a replay of a retimed archive, whose steps hold two terms
+        per signal): the entries of the θ_other and τ̂e_other columns come twice, the second time for the
+        second terms (columns 11 and 12, see roles.layout), so that Dec+ sums each pair into the interpolation.
         """
         phi = np.asarray(phi, dtype=float)
         mask = phi != 0 if self.options.sparse else np.ones(phi.shape, dtype=bool)
-        self.rows, self.cols = (a.astype(int) for a in np.nonzero(mask))
-        self._n_rows, self._n_cols = phi.shape
+        rows, cols = (a.astype(int) for a in np.nonzero(mask))
+        n_cols = phi.shape[1]
+        if paired:
+            again = np.isin(cols, (THETA_OTHER, TAU_EXT_OTHER))
+            rows = np.r_[rows, rows[again]]
+            cols = np.r_[cols, np.where(cols[again] == THETA_OTHER, THETA_OTHER_B, TAU_EXT_OTHER_B)]
+            n_cols += 2
+        self.rows, self.cols = rows, cols
+        self._n_rows, self._n_cols = phi.shape[0], n_cols
         self._row_sums = RowSums(self.rows, self._n_rows)
-        values = phi[self.rows, self.cols]
+        values = phi[self.rows, np.where(cols == THETA_OTHER_B, THETA_OTHER, np.where(cols == TAU_EXT_OTHER_B,
+                                                                                      TAU_EXT_OTHER, cols))]
         if self._secret_key is None:
             return values, self.cols
         declared = SignalBounds(phi=bound).phi_bound(phi)
         gains, bounds = np.full(values.shape, float(gain)), np.full(values.shape, declared)
         enc, hints = self._encrypt(values, gains, bounds, integer_bound_bits(gains, bounds))
         if hints is not None:
-            self.dec_plus = HintDecPlus(enc.group, enc.data[:, 0], hints, self._row_sums, self.cols.tolist(), phi.shape[1],
-                                        self.hints, self._secret_key.decrypt_elements, self._inverse_power)
+            self.dec_plus = HintDecPlus(enc.group, enc.data[:, 0], hints, self._row_sums, self.cols.tolist(),
+                                        n_cols, self.hints, self._secret_key.decrypt_elements, self._inverse_power)
         return enc, self.cols
 
     def send(self, own: np.ndarray) -> Payload:
@@ -247,15 +258,19 @@ def require_matching_key(archive: Archive, secret_key: SecretKey) -> None:
 
 def decrypt_signals(archive: Archive, secret_key: SecretKey) -> dict[str, np.ndarray]:
     """{"t": ..., signal: values} for every stored signal, decrypted chunk by chunk (eq. (2), each signal with its
-    own total gain, so the values are in SI units after any scaling)."""
+    own total gain, so the values are in SI units after any scaling; a retimed signal's two terms summed)."""
     require_matching_key(archive, secret_key)
     out: dict[str, np.ndarray] = {"t": np.arange(archive.steps) * float(archive.session["Ts"])}
     parts: dict[str, list[np.ndarray]] = {name: [] for name in archive.signals}
     # a verified archive is read pinned to what was verified; Dec (secret.decrypt) refuses non-members either way
     blocks = archive.stream_verified() if archive.pinned else archive.stream(check_members=True)
     for _, block in blocks:
-        for name, (c1, c2) in block.items():
-            parts[name].append(decrypt(secret_key, archive.cipher_array(name, c1, c2)))
+        values: dict[str, np.ndarray] = {}
+        for key, name, _ in archive.streams:  # a retimed signal's value is the sum of its two terms (Dec+)
+            term = decrypt(secret_key, archive.cipher_array(name, *block[key]))
+            values[name] = values[name] + term if name in values else term
+        for name, value in values.items():
+            parts[name].append(value)
     for name, values in parts.items():
         out[name] = np.concatenate(values) if values else np.zeros(0)
     return out
