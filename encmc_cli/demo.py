@@ -1,13 +1,14 @@
-"""The paper's section 4 end to end: key, four experiments recorded, scaled without keys, and replayed; and one
-beyond it, a replay in a changed world.
+"""The paper's section 4 end to end: key, four experiments recorded, scaled without keys, and replayed; and two
+beyond it: a replay in a changed world, and a replay retimed without keys.
 
 Experiments (saving scenario, α): free motion (1, 1), contact (1, 1), free motion (2, 1), contact (1, 2). Each
 writes its archive, its scaled archive and one 8-panel figure, (a)-(d) saving and (e)-(h) loading. At α = (1, 1)
 in the recorded environment a replay copies the saving run exactly (the simulation is deterministic), so
 "contact-moved" replays the contact archive with the block 0.05 rad farther away: what motion-copying does when
-the world differs. Every replay is judged against the saving run's true contact torque (its trace), and is
-repeated with the follower's controller unencrypted on the plant side (the paper's Remark 2), to show what
-encryption costs in replay.
+the world differs. "free-retimed" replays the free-motion archive retimed by β = 2 without any key (beyond the
+paper's Remark 1, see memory.retime). Every replay is judged against the saving run's true contact torque (its
+trace), and is repeated with the follower's controller unencrypted on the plant side (the paper's Remark 2), to
+show what encryption costs in replay.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ class Experiment:
     replay_of: str | None = None  # replay this earlier experiment's scaled archive instead of recording
     world: tuple[tuple[str, float], ...] = ()  # changes of the follower's world for the replay
     note: str = ""
+    retime: float | None = None  # replay the source's scaled archive retimed by this β (keyless, beyond the paper)
 
 
 EXPERIMENTS = (
@@ -43,6 +45,8 @@ EXPERIMENTS = (
     Experiment("scaling-contact", "scaling-contact", (1.0, 2.0), 3.5),
     Experiment("contact-moved", "contact", (1.0, 1.0), 6.5, replay_of="contact",
                world=(("environment.block_angle", 0.55),), note="block at 0.55 rad instead of 0.5"),
+    Experiment("free-retimed", "free", (1.0, 1.0), 3.0, replay_of="free", retime=2.0,
+               note="retimed by β = 2 without keys: twice as slow"),
 )
 
 
@@ -52,6 +56,8 @@ def outputs(out_dir: Path, bits: int) -> list[Path]:
     for e in EXPERIMENTS:
         if e.replay_of is None:
             files += [out_dir / f"{e.name}.h5", out_dir / f"{e.name}-scaled.h5"]
+        if e.retime is not None:
+            files.append(out_dir / f"{e.name}.h5")
         files.append(out_dir / f"{e.name}.png")
     return files
 
@@ -87,10 +93,13 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
                                             on_step=report("record"))
             api.scale(archive_path, e.alpha, out=scaled_path, force=force)  # the memory: public key only
         saved = saved_runs[source]
-        loaded = api.replay(scaled_path, secret, overrides=dict(e.world), truth=saved.trace,
-                            on_step=report("replay"))
+        truth = saved.trace
+        if e.retime is not None:  # the memory's work again: public key only
+            api.retime(scaled_path, e.retime, out_dir / f"{e.name}.h5", force=force)
+            scaled_path, truth = out_dir / f"{e.name}.h5", None  # the saving run's truth has the old length
+        loaded = api.replay(scaled_path, secret, overrides=dict(e.world), truth=truth, on_step=report("replay"))
         # Remark 2 beside it: the same archive, decrypted on the plant side, through the plaintext controller
-        plain = api.replay(scaled_path, secret, overrides=dict(e.world), truth=saved.trace, follower="plaintext")
+        plain = api.replay(scaled_path, secret, overrides=dict(e.world), truth=truth, follower="plaintext")
         seconds = time.perf_counter() - started
         s, m = saved.metrics, loaded.metrics
         tr = saved.trace
@@ -112,6 +121,7 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
                                                                     - plain.trace["theta_f"]))),
             "angle_ratio": (float(np.ptp(loaded.trace["theta_f"]) / np.ptp(tr["theta_l"]))
                             if np.ptp(tr["theta_l"]) else 0.0),
+            "duration_ratio": loaded.metrics["steps"] / s["steps"],
             "record_step_median_ms": s["step_median_ms"],
             "replay_step_median_ms": m["step_median_ms"],
             "seconds": seconds,

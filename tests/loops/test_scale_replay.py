@@ -243,14 +243,14 @@ def test_replay_rejects_a_ciphertext_outside_the_subgroup(lab, memory: Path, sk1
             replay_archive(get_scenario("free"), sk128, archive)
 
 
-def test_demo_quick_writes_the_four_figures(tmp_path: Path) -> None:
+def test_demo_quick_writes_every_figure(tmp_path: Path) -> None:
     proc = run_encmc("demo", "--quick", "--bits", "128", "--out", str(tmp_path / "d"), "--json")
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert [r["experiment"] for r in result["experiments"]] == ["free", "contact", "scaling-free",
-                                                                "scaling-contact", "contact-moved"]
+                                                                "scaling-contact", "contact-moved", "free-retimed"]
     assert all(r["figure_axes"] == 8 for r in result["experiments"])
-    assert len(result["figures"]) == 5
+    assert len(result["figures"]) == 6
     for figure in result["figures"]:
         header = Path(figure).read_bytes()[:24]
         assert header[:8] == b"\x89PNG\r\n\x1a\n"
@@ -262,6 +262,11 @@ def test_demo_quick_writes_the_four_figures(tmp_path: Path) -> None:
     assert rows["contact"]["replay_tau_env_ratio"] == pytest.approx(1.0, rel=1e-12)
     assert rows["contact-moved"]["replay_tau_env_ratio"] < 0.8
     assert rows["contact-moved"]["replay_tau_env_rms_error"] > 1e-3
+    # retimed by 2 without keys: twice as long, the same angles, tracked as closely as the original replay
+    retimed = rows["free-retimed"]
+    assert retimed["duration_ratio"] == pytest.approx(2.0, abs=0.01)
+    assert retimed["angle_ratio"] == pytest.approx(1, abs=0.05)
+    assert retimed["replay_rms_reproduction_error"] < 2 * rows["free"]["replay_rms_reproduction_error"]
     assert (tmp_path / "d" / "demo.key").stat().st_mode & 0o077 == 0
     again = run_encmc("demo", "--quick", "--bits", "128", "--out", str(tmp_path / "d"))
     assert_one_line_error(again, "already exists", "--force")

@@ -26,7 +26,8 @@ def archives(tmp_path_factory) -> list[Path]:
     assert run_encmc("keygen", "--bits", "128", "--out", "k", cwd=root).returncode == 0
     assert run_encmc("record", "--key", "k.key", "--duration", "0.3", "--out", "a.h5", cwd=root).returncode == 0
     assert run_encmc("scale", "a.h5", "--alpha", "2", "--out", "s.h5", cwd=root).returncode == 0
-    return [root / "a.h5", root / "s.h5", DATA / "reference-v1.h5", DATA / "reference-v2.h5"]
+    return [root / "a.h5", root / "s.h5", DATA / "reference-v1.h5", DATA / "reference-v2.h5",
+            DATA / "reference-v3.h5"]
 
 
 def _tool(*args: str | Path) -> subprocess.CompletedProcess[str]:
