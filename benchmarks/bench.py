@@ -240,12 +240,16 @@ import json, resource, sys, time
 from pathlib import Path
 from encmc_cli.memory.reader import open_archive
 from encmc_cli.memory.edits import scale_archive
-src, dst, worker = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3] == "worker"
+from encmc_cli.memory.retime import retime_archive
+src, dst, mode = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
 with open_archive(src, content=False) as a:
     t = time.perf_counter()
-    scale_archive(a, (2.0, 1.0), dst, force=True, worker=worker)
+    if mode == "retime":  # β = 2: two terms per signal for twice the steps, weights encrypted per row
+        steps = retime_archive(a, 2.0, dst, force=True)["steps"] * 2  # output ciphertexts per signal
+    else:
+        scale_archive(a, (2.0, 1.0), dst, force=True, worker=mode == "worker")
+        steps = a.steps
     seconds = time.perf_counter() - t
-    steps = a.steps
 print(json.dumps({"seconds": seconds, "steps": steps,
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   "worker_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
@@ -253,7 +257,8 @@ print(json.dumps({"seconds": seconds, "steps": steps,
 
 
 def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
-    """`scale` throughput (ciphertexts/s) and the scaling process's peak memory, by archive length.
+    """`scale` throughput (ciphertexts/s) and the scaling process's peak memory, by archive length; `retime`
+    (β = 2, output ciphertexts/s: two terms of both signals per output step) beside it.
 
     The archives repeat real ciphertexts (generating 10^6 fresh ones would dominate the run); the work of
     scaling does not depend on their values.
@@ -272,7 +277,7 @@ def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
                         ({"theta": rows[: min(1024, n - i)], "tau_ext": rows[: min(1024, n - i)]}
                          for i in range(0, n, 1024)), force=True)
         runs = {}
-        for mode in ("worker", "serial"):  # the default (a worker on the second core) and one process alone
+        for mode in ("worker", "serial", "retime"):  # the default (a worker on the second core), one process alone
             proc = subprocess.run([sys.executable, "-c", SCALE_CHILD, str(src), str(work / f"scaled{n}.h5"), mode],
                                   capture_output=True, text=True, check=True)
             runs[mode] = json.loads(proc.stdout)
@@ -280,7 +285,9 @@ def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
         r = {**runs["worker"], "bits": bits,
              "serial_ciphertexts_per_second": runs["serial"]["ciphertexts_per_second"],
              "worker_over_serial": runs["worker"]["ciphertexts_per_second"]
-             / runs["serial"]["ciphertexts_per_second"]}
+             / runs["serial"]["ciphertexts_per_second"],
+             "retime_ciphertexts_per_second": runs["retime"]["ciphertexts_per_second"],
+             "retime_peak_rss_mb": runs["retime"]["peak_rss_mb"]}
         out.append(r)
         for f in (src, work / f"scaled{n}.h5"):
             f.unlink()

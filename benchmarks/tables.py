@@ -36,7 +36,9 @@ def system_rows(r: dict) -> dict[str, str]:
         rows[f"no worker {b['bits']}"] = f"{b['dense_no_worker']['median_ms']:.3f} ms"
     rows["scale"] = " / ".join(f"{s['ciphertexts_per_second'] / 1e3:.0f}k" for s in r["scale"]) + " ct/s (alone: " + \
         " / ".join(f"{s['serial_ciphertexts_per_second'] / 1e3:.0f}k" for s in r["scale"]) + "); peak RSS " + \
-        " / ".join(f"{s['peak_rss_mb']:.0f}" for s in r["scale"]) + " MB"
+        " / ".join(f"{s['peak_rss_mb']:.0f}" for s in r["scale"]) + " MB" + \
+        ("; retime β = 2: " + " / ".join(f"{s['retime_ciphertexts_per_second'] / 1e3:.0f}k" for s in r["scale"])
+         + " output ct/s" if "retime_ciphertexts_per_second" in r["scale"][0] else "")
     rt = r["realtime_500hz"]["runs"]
     rows["500 Hz"] = ", ".join(f"{x['late_percent']:.2f} %" for x in rt) + " late (latency median " + \
         ", ".join(f"{x['latency_median_ms']:.2f}" for x in rt) + " ms, p99 " + \

@@ -51,8 +51,8 @@ from typing import Any
 import numpy as np
 
 from encmc_cli import __version__
-from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.encoding import integer_bound_bits
+from encmc_cli.crypto.encoding import encode, integer_bound_bits
+from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.errors import EncmcError, PlaintextOverflowError
 from encmc_cli.memory.format import CHUNK_ROWS, HistoryEntry, Rows, SignalSpec, term_key, utc_now, width
 from encmc_cli.memory.provenance import Signer
@@ -141,12 +141,14 @@ def retime_archive(archive: Archive, factor: float, out: Path, gain: float = DEF
     def blocks() -> Iterator[Rows]:
         source = archive.stream_verified(raw=True) if archive.pinned else archive.stream(check_members=False, raw=True)
         window = _Window(source, names)
+        # fixed-base tables for the public key: the weights' encryptions are most of the work
+        encryptor = Encryptor(pk)
         for j0 in range(0, total, CHUNK_ROWS):
             kj, lj = k[j0 : j0 + CHUNK_ROWS], lam[j0 : j0 + CHUNK_ROWS]
             window.cover(int(kj[0]), int(kj[-1]) + 1)
             # Enc(1 - λ_j) and Enc(λ_j), fresh for every row: the public key's work, as scale's Enc(α)
-            weights = elgamal.encrypt(pk, np.concatenate([1.0 - lj, lj]), gain, bound=1.0)
-            w_mont = field.to_mont(weights.data.reshape(-1, field.n))
+            c1, c2, _ = encryptor.encrypt_elements(encode(np.concatenate([1.0 - lj, lj]), gain, pk.group))
+            w_mont = field.to_mont(np.stack([c1, c2], axis=1).reshape(-1, field.n))
             n = len(kj)
             out_block: Rows = {}
             for name in names:
