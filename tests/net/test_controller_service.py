@@ -64,6 +64,13 @@ def test_record_and_replay_through_the_service_equal_the_in_process_loop(tmp_pat
     replayed_here = _json(run_encmc("replay", str(tmp_path / "r.h5"), "--key", str(key128), "--json"))
     assert replayed["rms_reproduction_error"] == replayed_here["rms_reproduction_error"]
     assert replayed["controller_misses"] == 0
+    # a retimed archive: four ciphertexts per step from the memory, Φ's other-arm columns met twice, on the service
+    retimed = run_encmc("retime", str(tmp_path / "r.h5"), "--factor", "1.5", "--out", str(tmp_path / "rt.h5"))
+    assert retimed.returncode == 0, retimed.stderr
+    slow = _json(run_encmc("replay", str(tmp_path / "rt.h5"), "--key", str(key128), "--json",
+                           *_remote(service, tkeys)))
+    slow_here = _json(run_encmc("replay", str(tmp_path / "rt.h5"), "--key", str(key128), "--json"))
+    assert slow["steps"] == 74 and slow["rms_reproduction_error"] == slow_here["rms_reproduction_error"]
     # the simulated network sits between the plant sides and whatever controller side they have: on top of the
     # service it loses and delays replies exactly as in process (same seed, same decoded loop)
     lossy = ["--set", "network.loss=0.1", "--set", "network.delay=0.004", "--set", "network.seed=3"]
@@ -75,7 +82,7 @@ def test_record_and_replay_through_the_service_equal_the_in_process_loop(tmp_pat
     assert remote_lossy["controller_misses"] == 0
     assert service.stop() == 0
     log = service.text()
-    assert log.count("closed by the client") == 5  # the two arms' sessions, the replay's, the lossy two
+    assert log.count("closed by the client") == 6  # the arms' two, the replays' two, the lossy recording's two
     assert "stopped" in log and "Traceback" not in log
 
 
