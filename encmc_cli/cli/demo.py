@@ -38,7 +38,7 @@ def demo(
     table = Table(title=f"encmc demo: the paper's experiments with a {bits}-bit key"
                         + (" (quick)" if quick else ""), title_justify="left")
     for column in ("experiment", "α", "save Δθ", "save Στ", "replay Δθ", "vs plain", "replay Δτe", "θ ×",
-                   "t ×", "τe ×", "obs. bias", "ms/step", "s"):
+                   "t ×", "τe ×", "ms/step"):
         table.add_column(Text(column), justify="right", no_wrap=True)
 
     def milli(value: float | None) -> str:
@@ -51,16 +51,15 @@ def demo(
                       milli(r["replay_rms_reproduction_error"]), milli(r["plaintext_follower_max_deviation"]),
                       milli(r["replay_tau_env_rms_error"]),
                       f"{r['angle_ratio']:.2f}", f"{r['duration_ratio']:.2f}", "-" if ratio is None else f"{ratio:.2f}",
-                      milli(r["replay_observer_bias"]),
-                      f"{r['record_step_median_ms']:.2f}/{r['replay_step_median_ms']:.2f}", f"{r['seconds']:.1f}")
+                      f"{r['record_step_median_ms']:.2f}/{r['replay_step_median_ms']:.2f}")
     out.print(table)
     out.print("save Δθ: max |θl - θf| while saving [mrad]; save Στ: RMS |τ̂e_l + τ̂e_f| [mN m]; replay Δθ: RMS "
               "|θf - αx θl| [mrad]; vs plain: max |θf - θf'| [mrad], θf' the follower with its controller "
               "unencrypted on the plant side (Remark 2): what encryption costs in replay; replay Δτe: RMS of the "
               "follower's true contact torque minus αy times the saving run's [mN m]; θ ×: reproduced angle range "
               "over the recorded one; t ×: replay length over the recording's; τe ×: mean true contact torque over "
-              "αy times the saving run's; obs. bias: mean τ̂e_f - τe_f in contact [mN m]; ms/step: record / replay "
-              "medians; s: wall. At α = (1, 1) in the recorded world a replay is an exact copy of the saving run; "
+              "αy times the saving run's; ms/step: record / replay medians (--json has more: the observer's bias, "
+              "the seconds of each row). At α = (1, 1) in the recorded world a replay is an exact copy of the saving run; "
               "the last rows change the world or the time ("
               + "; ".join(f"{r['experiment']}: {r['world']}" for r in result["experiments"]
                           if r["world"] != "as recorded") + ").",
