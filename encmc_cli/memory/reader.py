@@ -153,6 +153,16 @@ class Archive:
                 ok = False
             if not ok:
                 self._fail("structure", f"/signals/{name} has invalid attributes", "the file is damaged")
+            # terms came with version 3: required from it on, impossible before, and no stray second term
+            version = plain(f.attrs.get("format_version"))
+            if isinstance(version, int) and version >= 3 and "terms" not in group.attrs:
+                self._fail("structure", f"attribute 'terms' of /signals/{name} is missing", "the file is damaged")
+            if isinstance(version, int) and version < 3 and ("terms" in group.attrs or "ciphertext_1" in group):
+                self._fail("structure", f"/signals/{name} holds a second term, which format version {version} "
+                           "does not have", "the file is damaged")
+            if spec.terms == 1 and "ciphertext_1" in group:
+                self._fail("structure", f"/signals/{name} has a second term's dataset but terms = 1",
+                           "the file is damaged")
             for _, dataset in spec.streams()[1:]:
                 if not isinstance(group.get(dataset), h5py.Dataset):
                     self._fail("structure", f"dataset /signals/{name}/{dataset} is missing", "the file is damaged")
@@ -231,13 +241,15 @@ class Archive:
             raise ValueError(f"blocks of {chunk_rows} rows are not whole pinned blocks of {PIN_ROWS}")
         with self._guard("content"):
             datasets = {key: self._f[path] for key, _, path in self.streams}
+            where = {key: _where(key, path) for key, _, path in self.streams}
             for start in range(0, self.steps, chunk_rows):
                 block: Rows = {}
                 for name, ds in datasets.items():
-                    rows = self._read(ds, start, start + chunk_rows, name)
+                    rows = self._read(ds, start, start + chunk_rows, where[name])
                     expected = self._pins[name][start // PIN_ROWS : (start + len(rows) + PIN_ROWS - 1) // PIN_ROWS]
                     if _pin_digests(rows) != expected:
-                        self._fail("content", f"/signals/{name} changed near step {start} after it was verified",
+                        self._fail("content", f"/signals/{where[name]} changed near step {start} after it was "
+                                   "verified",
                                    "make sure nothing writes the archive while it is read")
                     block[name] = rows if raw else from_rows(rows)
                 yield start, block
@@ -257,10 +269,11 @@ class Archive:
         pins: dict[str, list[bytes]] = {key: [] for key, _, _ in streams}
         pinning = check_members and not raw and chunk_rows % PIN_ROWS == 0
         datasets = {key: self._f[path] for key, _, path in streams}
+        where = {key: _where(key, path) for key, _, path in streams}  # what a message names
         for start in range(0, self.steps, chunk_rows):
             block: Rows = {}
             for name, ds in datasets.items():
-                rows = self._read(ds, start, start + chunk_rows, name)
+                rows = self._read(ds, start, start + chunk_rows, where[name])
                 hashers[name].update(np.ascontiguousarray(rows))
                 if pinning:
                     pins[name].extend(_pin_digests(rows))
@@ -271,7 +284,7 @@ class Archive:
                 if check_members:
                     bad = first_invalid(group, c1, c2)
                     if bad is not None:
-                        self._fail("ciphertexts", f"/signals/{name} step {start + bad} is not a valid ciphertext "
+                        self._fail("ciphertexts", f"/signals/{where[name]} step {start + bad} is not a valid ciphertext "
                                    "(outside 0 < c < p or the quadratic-residue subgroup)", "the file is damaged")
                 block[name] = (c1, c2)
             yield start, block
@@ -330,10 +343,14 @@ class Archive:
                 yield n * chunk_rows, c1, c2
 
     def _blocks(self, name: str, chunk_rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
-        """The raw (n, 2, W) rows of signal ``name``, ``chunk_rows`` at a time, each checked by fletcher32."""
-        ds = self._f[f"signals/{name}/ciphertext"]
+        """The raw (n, 2, W) rows of signal ``name`` (its first term), ``chunk_rows`` at a time, each checked by
+        fletcher32."""
+        return self._path_blocks(f"signals/{name}/ciphertext", chunk_rows)
+
+    def _path_blocks(self, path: str, chunk_rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
+        ds = self._f[path]
         for start in range(0, ds.shape[0], chunk_rows):
-            yield self._read(ds, start, start + chunk_rows, name)
+            yield self._read(ds, start, start + chunk_rows, path.removeprefix("signals/"))
 
     def cipher_array(self, name: str, c1: list[mpz], c2: list[mpz]) -> CipherArray:
         """Wrap a block of signal ``name`` with its gain and magnitude bound."""
@@ -343,7 +360,7 @@ class Archive:
     def provenance(self, trusted: list[str]) -> list[EntryReport]:
         """The edit history's chain and signatures (provenance.verify_history); reads the data once."""
         with self._guard("history"):
-            hashes = self.data_hashes or [rows_digest(self._blocks(name)) for name in self.signals]
+            hashes = self.data_hashes or [rows_digest(self._path_blocks(path)) for _, _, path in self.streams]
             return verify_history(self._f["history"], hashes, trusted)
 
     def history_failure(self, entries: list[EntryReport], trusted_required: bool = False) -> ArchiveError | None:
@@ -446,6 +463,11 @@ class Archive:
         with self._guard("history"):
             group = self._f["history"][sorted(self._f["history"])[index]]
             return {name: from_rows(group[name][()]) for name in group if isinstance(group[name], h5py.Dataset)}
+
+
+def _where(key: str, path: str) -> str:
+    """How a message names a stored term: the signal for its first term, SIGNAL/ciphertext_1 for the second."""
+    return key if path.endswith("/ciphertext") else path.removeprefix("signals/")
 
 
 def open_archive(path: str | Path, verify: bool = True, content: bool = True, locking: bool = True) -> Archive:

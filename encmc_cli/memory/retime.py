@@ -57,21 +57,29 @@ from encmc_cli.errors import EncmcError, PlaintextOverflowError
 from encmc_cli.memory.format import CHUNK_ROWS, HistoryEntry, Rows, SignalSpec, term_key, utc_now, width
 from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.reader import Archive
+from encmc_cli.memory.splice import new_timeline
 from encmc_cli.memory.writer import write_archive
 
 #: γ_λ, the weights' quantization gain (the paper's γ for every other quantity).
 DEFAULT_GAIN_WEIGHT = 1e6
 #: Largest β accepted: longer outputs than this many times the source are more likely a typo than a wish.
 MAX_FACTOR = 1000.0
+#: Smallest γ_λ accepted: the interpolation errs by up to 16.5/γ_λ of the values (1.6 % at 10^3).
+MIN_GAIN_WEIGHT = 1e3
 
 
-def schedule(steps: int, factor: float) -> tuple[np.ndarray, np.ndarray]:
-    """(k_j, λ_j) for every output step j of a retiming by β = ``factor`` of ``steps`` source steps: output
-    time j Ts shows source time j Ts / β, between steps k_j and k_j + 1 with weight λ_j on the later one."""
+def output_steps(steps: int, factor: float) -> int:
+    """M = floor((N - 1) β) + 1: the output steps of a retiming by β of N source steps."""
+    return int(math.floor((steps - 1) * factor + 1e-9)) + 1
+
+
+def schedule(steps: int, factor: float, first: int = 0, last: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(k_j, λ_j) for the output steps j in [first, last) (default: all) of a retiming by β = ``factor`` of
+    ``steps`` source steps: output time j Ts shows source time j Ts / β, between steps k_j and k_j + 1 with
+    weight λ_j on the later one."""
     if steps < 2:
         raise EncmcError(f"an archive of {steps} step(s) has nothing to interpolate", "retime a longer archive")
-    out = int(math.floor((steps - 1) * factor + 1e-9)) + 1
-    u = np.arange(out) / factor
+    u = np.arange(first, output_steps(steps, factor) if last is None else last) / factor
     k = np.minimum(np.floor(u + 1e-12).astype(np.int64), steps - 2)
     return k, np.clip(u - k, 0.0, 1.0)
 
@@ -81,14 +89,18 @@ def retime_plan(archive: Archive, factor: float, gain: float) -> dict[str, Any]:
     if not (math.isfinite(factor) and 0 < factor <= MAX_FACTOR):
         raise EncmcError(f"--factor {factor!r} must be a positive number up to {MAX_FACTOR:g}",
                          "e.g. --factor 2 (twice as slow) or 0.5 (twice as fast)")
-    if not (math.isfinite(gain) and gain >= 1):
-        raise EncmcError(f"--gain {gain!r} must be a finite number of at least 1", "e.g. --gain 1e6")
+    if not (math.isfinite(gain) and gain >= MIN_GAIN_WEIGHT):
+        raise EncmcError(f"--gain {gain!r} must be a finite number of at least {MIN_GAIN_WEIGHT:g} (the "
+                         "interpolation errs by up to 16.5/γ_λ of the values)", "e.g. --gain 1e6")
     if any(spec.terms != 1 for spec in archive.signals.values()):
         raise EncmcError(f"{archive.path} is already retimed (each step holds two terms)",
                          "retime the archive it was made from, with the product of the two factors")
     if archive.steps < 2:
         raise EncmcError(f"{archive.path} has {archive.steps} step(s): nothing to interpolate",
                          "retime a longer archive")
+    if output_steps(archive.steps, factor) < 2:
+        raise EncmcError(f"--factor {factor:g} leaves {output_steps(archive.steps, factor)} step of "
+                         f"{archive.steps}: nothing of the motion", "choose a larger factor")
     group = archive.public_key.group
     added = float(integer_bound_bits(np.float64(gain), np.float64(1.0)))
     phi_bits = float(archive.session.get("phi_magnitude_bits", 0.0))
@@ -101,8 +113,7 @@ def retime_plan(archive: Archive, factor: float, gain: float) -> dict[str, Any]:
                 f"+ weight {added:.1f} + controller {phi_bits:.1f}) but the plaintext space has {group.log2_q:.1f}",
                 "lower --gain, or record with a larger key")
         specs[name] = dataclasses.replace(spec, gain=spec.gain * gain, magnitude_bits=bits, terms=2)
-    k, lam = schedule(archive.steps, factor)
-    return {"specs": specs, "k": k, "lam": lam, "added_bits": added}
+    return {"specs": specs, "steps": output_steps(archive.steps, factor), "added_bits": added}
 
 
 class _Window:
@@ -118,7 +129,7 @@ class _Window:
         """Hold at least source rows lo..hi (inclusive); drop those below lo."""
         while not self.rows or self.base + len(self.rows[self.names[0]]) <= hi:
             start, block = next(self.blocks)
-            if not self.rows:
+            if not self.rows or self.base + len(self.rows[self.names[0]]) <= lo:  # nothing kept is needed
                 self.base, self.rows = start, {n: block[n] for n in self.names}
             else:
                 self.rows = {n: np.concatenate([self.rows[n], block[n]]) for n in self.names}
@@ -134,17 +145,19 @@ def retime_archive(archive: Archive, factor: float, out: Path, gain: float = DEF
     plan = retime_plan(archive, factor, gain)
     pk = archive.public_key
     field, w = pk.group.field, width(pk)
-    k, lam = plan["k"], plan["lam"]
     names = list(archive.signals)
-    total = len(k)
+    total = plan["steps"]
+    # output rows per block: a block spans about CHUNK_ROWS source rows whatever β (few for β << 1), so the
+    # window of source rows and the schedule stay bounded
+    per_block = max(1, min(CHUNK_ROWS, int(CHUNK_ROWS * factor)))
 
     def blocks() -> Iterator[Rows]:
         source = archive.stream_verified(raw=True) if archive.pinned else archive.stream(check_members=False, raw=True)
         window = _Window(source, names)
         # fixed-base tables for the public key: the weights' encryptions are most of the work
         encryptor = Encryptor(pk)
-        for j0 in range(0, total, CHUNK_ROWS):
-            kj, lj = k[j0 : j0 + CHUNK_ROWS], lam[j0 : j0 + CHUNK_ROWS]
+        for j0 in range(0, total, per_block):
+            kj, lj = schedule(archive.steps, factor, j0, min(j0 + per_block, total))
             window.cover(int(kj[0]), int(kj[-1]) + 1)
             # Enc(1 - λ_j) and Enc(λ_j), fresh for every row: the public key's work, as scale's Enc(α)
             c1, c2, _ = encryptor.encrypt_elements(encode(np.concatenate([1.0 - lj, lj]), gain, pk.group))
@@ -162,6 +175,8 @@ def retime_archive(archive: Archive, factor: float, out: Path, gain: float = DEF
             if on_block:
                 on_block(j0 + n, total)
             yield out_block
+        for _ in source:  # an unverified source's content digest is checked once its last block is read
+            pass
 
     history = [HistoryEntry(attrs, archive.history_ciphertexts(i)) for i, attrs in enumerate(archive.history)]
     entry: dict[str, Any] = {"operation": "retime", "utc": utc_now(), "encmc": __version__, "factor": float(factor),
@@ -170,7 +185,7 @@ def retime_archive(archive: Archive, factor: float, out: Path, gain: float = DEF
         entry[f"gain_after_{name}"] = spec.gain
         entry[f"magnitude_bits_after_{name}"] = spec.magnitude_bits
     history.append(HistoryEntry(entry))
-    session = {key: value for key, value in archive.session.items() if key not in ("steps", "duration")}
+    session = new_timeline(archive.session)
     session["duration"] = total * float(archive.session["Ts"])
     specs: list[SignalSpec] = list(plan["specs"].values())
     result = write_archive(out, pk, session, specs, history, blocks(), force=force, sign=sign)

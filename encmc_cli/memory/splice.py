@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import secrets
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -28,8 +29,17 @@ def _history(archive: Archive) -> list[HistoryEntry]:
 
 
 def _rows(archive: Archive) -> Iterator[tuple[int, Rows]]:
-    """The archive's packed rows block by block, checked against what was verified where it was."""
+    """The archive's packed rows block by block, checked against what was verified where it was (an unverified
+    source's content digest is checked once its last block has been read: read it to the end)."""
     return archive.stream_verified(raw=True) if archive.pinned else archive.stream(check_members=False, raw=True)
+
+
+def new_timeline(session: dict[str, Any]) -> dict[str, Any]:
+    """The session of an edit in time: a new ``recording_id`` (the old one's ground truth no longer matches step
+    for step: loops.truth refuses it), no ``steps`` (the writer sets it)."""
+    out = {key: value for key, value in session.items() if key != "steps"}
+    out["recording_id"] = secrets.token_hex(16)
+    return out
 
 
 def cut_steps(archive: Archive, start: float, end: float | None) -> tuple[int, int]:
@@ -42,7 +52,8 @@ def cut_steps(archive: Archive, start: float, end: float | None) -> tuple[int, i
     if not 0 <= start < stop <= duration + 1e-9:
         raise EncmcError(f"--start {start:g} s and --end {stop:g} s do not select a part of the archive's "
                          f"0 to {duration:g} s", "choose 0 <= start < end <= the archive's duration")
-    first, last = int(round(start / Ts)), min(int(round(stop / Ts)), steps)
+    # the steps k with start <= k Ts < end
+    first, last = math.ceil(start / Ts - 1e-9), min(math.ceil(stop / Ts - 1e-9), steps)
     if last <= first:
         raise EncmcError(f"--start {start:g} s and --end {stop:g} s select no whole step of {Ts:g} s",
                          "widen the interval")
@@ -63,15 +74,13 @@ def cut_archive(archive: Archive, start: float, end: float | None, out: Path, fo
                 yield {key: block[key][lo - at : hi - at] for key in keys}
                 if on_block:
                     on_block(hi - first, last - first)
-            if at + n >= last:
-                break
+            # read on to the end even past ``last``: an unverified source's digest is checked there
 
     history = _history(archive)
     history.append(HistoryEntry({"operation": "cut", "utc": utc_now(), "encmc": __version__, "start_step": first,
                                  "end_step": last, "source_steps": archive.steps}))
-    session = dict(archive.session)
+    session = new_timeline(archive.session)
     session["duration"] = (last - first) * float(archive.session["Ts"])
-    session.pop("steps", None)
     result = write_archive(out, archive.public_key, session, list(archive.signals.values()), history, blocks(),
                            force=force, sign=sign)
     return {**result, "source": str(archive.path), "start_step": first, "end_step": last}
@@ -87,6 +96,10 @@ def check_joinable(parts: list[Archive]) -> None:
         if abs(float(other.session["Ts"]) - float(head.session["Ts"])) > 1e-12:
             raise EncmcError(f"{other.path} was sampled at Ts = {other.session['Ts']} s, {head.path} at "
                              f"{head.session['Ts']} s", "concatenate archives of one sampling period")
+        for name in ("gain_phi", "phi_magnitude_bits"):  # what replay's overflow checks rest on
+            if other.session.get(name) != head.session.get(name):
+                raise EncmcError(f"{other.path} declares {name} = {other.session.get(name)}, {head.path} "
+                                 f"{head.session.get(name)}", "concatenate archives recorded with one controller")
         if other.signals != head.signals:
             name = next(n for n in head.signals if other.signals.get(n) != head.signals[n])
             raise EncmcError(f"{other.path} declares its signal {name} otherwise than {head.path} (unit, gain, "
@@ -114,13 +127,13 @@ def concat_archives(parts: list[Archive], out: Path, force: bool = False, sign: 
 
     history = _history(head)
     # the parts' own histories stay with them, pinned by digest
-    pinned = [{"path": Path(part.path).name, "steps": part.steps, "content_digest": part.content_digest,
-               "newest_entry_digest": part.newest_entry_digest()} for part in parts]
+    pinned = [{"path": Path(part.path).name, "steps": part.steps, "scenario": part.session.get("scenario"),
+               "content_digest": part.content_digest, "newest_entry_digest": part.newest_entry_digest()}
+              for part in parts]
     history.append(HistoryEntry({"operation": "concat", "utc": utc_now(), "encmc": __version__,
                                  "parts": json.dumps(pinned, sort_keys=True), "steps": total}))
-    session = dict(head.session)
+    session = new_timeline(head.session)  # the scenario is the first part's; each part's is in the entry
     session["duration"] = total * float(head.session["Ts"])
-    session.pop("steps", None)
     result = write_archive(out, head.public_key, session, list(head.signals.values()), history, blocks(),
                            force=force, sign=sign)
     return {**result, "sources": [str(p.path) for p in parts], "parts": pinned}

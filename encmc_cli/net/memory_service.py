@@ -370,9 +370,13 @@ class MemoryService(Service):
 
 
 def _spec(item: Any) -> SignalSpec:
-    if not isinstance(item, dict) or set(item) != {f.name for f in dataclasses.fields(SignalSpec)}:
+    fields = {f.name for f in dataclasses.fields(SignalSpec)}
+    # "terms" is optional (clients of encmc 0.2 do not send it) and an upload is a recording: one term
+    if not isinstance(item, dict) or not fields - {"terms"} <= set(item) <= fields:
         raise ProtocolError("malformed", "a signal is described by name, index, unit, description, gain, bound and "
                             "magnitude_bits")
+    if item.get("terms", 1) != 1 or isinstance(item.get("terms"), bool):
+        raise ProtocolError("malformed", "an upload is a recording: each signal has one term")
     spec = SignalSpec(**item)
     ok = (isinstance(spec.name, str) and _NAME.fullmatch(spec.name) and isinstance(spec.index, int)
           and not isinstance(spec.index, bool) and 0 <= spec.index < 16

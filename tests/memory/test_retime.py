@@ -121,7 +121,9 @@ def test_refusals_are_one_line_and_write_nothing(lab, sk128, tmp_path: Path) -> 
         (("retime", str(tmp_path / "r.h5"), "--factor", "2"), "already retimed"),
         (("retime", str(folder / "free.h5"), "--factor", "2", "--gain", "1e30"), "plaintext space"),
         (("cut", str(folder / "free.h5"), "--start", "2", "--end", "1"), "do not select a part"),
-        (("cut", str(folder / "free.h5"), "--start", "0", "--end", "0.001"), "no whole step"),
+        (("cut", str(folder / "free.h5"), "--start", "0.001", "--end", "0.002"), "no whole step"),
+        (("retime", str(folder / "free.h5"), "--factor", "2", "--gain", "10"), "at least 1000"),
+        (("retime", str(folder / "free.h5"), "--factor", "1e-300"), "nothing of the motion"),
         (("concat", str(folder / "free.h5"), str(tmp_path / "r.h5")), "otherwise than"),
         (("concat", str(folder / "free.h5")), "at least two"),
     ]
@@ -138,6 +140,32 @@ def test_refusals_are_one_line_and_write_nothing(lab, sk128, tmp_path: Path) -> 
     assert not out.exists()
 
 
+def test_cut_keeps_the_steps_whose_time_lies_in_the_interval(lab, tmp_path: Path) -> None:
+    """Steps k with start <= k Ts < end, at 20 ms: [0.03, 0.05) holds step 2 alone, [0.05, 0.07) step 3."""
+    folder, _ = lab
+    for start, end, kept in (("0.03", "0.05", (2, 3)), ("0.05", "0.07", (3, 4)), ("0", "0.001", (0, 1))):
+        m = json.loads(run_encmc("cut", str(folder / "free.h5"), "--start", start, "--end", end, "--out",
+                                 str(tmp_path / f"c{start}.h5"), "--json").stdout)
+        assert (m["start_step"], m["end_step"]) == kept
+
+
+def test_an_edit_in_time_gets_a_new_recording_id(lab, tmp_path: Path) -> None:
+    """A ground-truth file matches its recording step for step: after a cut, a concat or a retiming it no longer
+    does, and the edited archive names another recording (scale keeps the timeline, and the id)."""
+    folder, _ = lab
+    with open_archive(folder / "free.h5") as archive:
+        original = archive.session["recording_id"]
+    api.cut(folder / "free.h5", 0.5, None, tmp_path / "c.h5")
+    api.retime(folder / "free.h5", 2.0, tmp_path / "r.h5")
+    api.concat([folder / "free.h5", folder / "free.h5"], tmp_path / "j.h5")
+    api.scale(folder / "free.h5", (2, 1), out=tmp_path / "s.h5")
+    ids = {}
+    for name in ("c", "r", "j", "s"):
+        with open_archive(tmp_path / f"{name}.h5") as archive:
+            ids[name] = archive.session["recording_id"]
+    assert ids["s"] == original and len({original, ids["c"], ids["r"], ids["j"]}) == 4
+
+
 def test_retiming_stores_no_weight_in_the_clear_and_needs_no_key(lab, tmp_path: Path) -> None:
     folder, _ = lab
     memory = tmp_path / "memory"
@@ -151,3 +179,35 @@ def test_retiming_stores_no_weight_in_the_clear_and_needs_no_key(lab, tmp_path: 
         entry = archive.history[-1]
         assert entry["operation"] == "retime" and entry["factor"] == 1.5 and entry["gain_weight"] == 1e6
         assert archive.history_ciphertexts(len(archive.history) - 1) == {}
+
+
+def test_a_retimed_archive_verifies_and_a_damaged_one_is_refused(lab, tmp_path: Path) -> None:
+    import h5py
+
+    from encmc_cli.errors import ArchiveError
+    from encmc_cli.memory.retime import retime_archive
+
+    folder, _ = lab
+    api.retime(folder / "free.h5", 2.0, tmp_path / "r.h5")
+    with open_archive(tmp_path / "r.h5", content=False) as archive:  # unpinned: provenance hashes every term
+        entries = archive.provenance([])
+        assert archive.history_failure(entries) is None and entries[-1].data is True
+    # two rows swapped (checksums rewritten, digest stale): an unverified source is still refused by retime
+    swapped = tmp_path / "swapped.h5"
+    swapped.write_bytes((folder / "free.h5").read_bytes())
+    with h5py.File(swapped, "r+") as f:
+        ds = f["signals/theta/ciphertext"]
+        first, second = ds[3].copy(), ds[4].copy()
+        ds[3], ds[4] = second, first
+    with open_archive(swapped, content=False) as archive, pytest.raises(ArchiveError, match="content digest"):
+        retime_archive(archive, 2.0, tmp_path / "out.h5")
+    assert not (tmp_path / "out.h5").exists()
+    # format 3 requires `terms`, and a second term's dataset needs terms = 2
+    for change, message in ((lambda g: g.attrs.__delitem__("terms"), "attribute 'terms'"),
+                            (lambda g: g.__delitem__("ciphertext_1"), "ciphertext_1 is missing")):
+        damaged = tmp_path / "damaged.h5"
+        damaged.write_bytes((tmp_path / "r.h5").read_bytes())
+        with h5py.File(damaged, "r+") as f:
+            change(f["signals/theta"])
+        with pytest.raises(ArchiveError, match=message):
+            open_archive(damaged).close()
