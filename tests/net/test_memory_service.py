@@ -352,3 +352,19 @@ def test_ctrl_c_during_a_recording_to_the_memory_stores_nothing(tmp_path, key128
         assert time.monotonic() < deadline, memory.text()
         time.sleep(0.1)
     assert not list(memory.root.iterdir())
+
+
+def test_an_upload_describes_one_term_and_older_clients_need_not_say_so() -> None:
+    import dataclasses
+
+    from encmc_cli.net.memory_service import _spec
+    from encmc_cli.net.protocol import ProtocolError
+
+    spec = SignalSpec("theta", 0, "rad", "", 1e6, 3.2, 21.7)
+    described = dataclasses.asdict(spec)
+    assert _spec(described) == spec
+    older = {k: v for k, v in described.items() if k != "terms"}  # an encmc 0.2 client's PUT
+    assert _spec(older) == spec
+    for terms in (2, 0, True, "1"):
+        with pytest.raises(ProtocolError, match="one term"):
+            _spec({**described, "terms": terms})
