@@ -31,10 +31,11 @@ two decrypted terms the same way.
 round(γ x) round(γ_λ w) up to the encoding's nearest-element shift (a few units), so the stored gain becomes
 γ γ_λ and each term's magnitude bound grows by log2(γ_λ + 257) bits; the overflow guard checks that, with
 Enc(Φ)'s bits on top, a term still fits the plaintext space (both terms are separate products, so their sum
-is never formed inside the group). The decoded x'_j differs from the exact interpolation of the decoded source
-by at most |x| (|δw_0| + |δw_1|) plus the source's own encoding error carried by the weights: with
-|δw| <= 0.5/γ_λ (plus the shift, a few units of 1/γ_λ), a few units of |x| / γ_λ, and a few units of 1/(γ γ_λ)
-in the product's own units (tests/memory/test_retime.py).
+is never formed inside the group). The decoded x'_j differs from the interpolation of the decoded source by
+|x_k| |δw_0| + |x_{k+1}| |δw_1|, where |δw| <= 16.5/γ_λ is a weight's rounding plus its nearest-element shift,
+plus a few units of 1/(γ γ_λ) from the product's own encoding (tests/memory/test_retime.py checks this bound).
+It cannot shrink to the last few units: a weight is exact only if round(γ_λ w) is itself in the group, and a
+weight of 0 (every other row at β = 2) never is, since 0 is not in the group (its nearest element is 1).
 
 A retimed signal has two terms (archive format 3, archives/README.md). Retiming it again would need four and is
 refused; ``scale`` multiplies both terms by Enc(α), ``cut`` and ``concat`` move both.
