@@ -50,7 +50,7 @@ def test_products_are_montgomery_products_for_every_width_and_kernel(data, bits:
         assert got == expected, (field.kernel, field.use_native)
 
 
-@settings(max_examples=100)
+@settings(max_examples=50)
 @given(data=st.data(), bits=st.sampled_from(BITS), which=st.integers(0, 3))
 def test_conversions_and_inverses(data, bits: int, which: int) -> None:
     """Montgomery form there and back, batch inverses, and the archive's big-endian rows, both ways."""

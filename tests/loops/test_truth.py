@@ -4,6 +4,7 @@ the ground-truth file ``record --truth`` writes (never the archive), in the reco
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import h5py
@@ -11,7 +12,9 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_encmc
 
+from encmc_cli import api
 from encmc_cli.crypto import keyfiles, secret
+from encmc_cli.errors import WeakKeyWarning
 
 
 @pytest.fixture(scope="module")
@@ -28,10 +31,23 @@ def recorded(tmp_path_factory, sk128) -> Path:
     return folder
 
 
-def _replay(folder: Path, archive: str, *args: str) -> dict:
-    proc = run_encmc("replay", str(folder / archive), "--key", str(folder / "k.key"), "--json", *args)
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout)
+def _replay(folder: Path, archive: str, *args: str, cli: bool = False) -> dict:
+    """`encmc replay ARCHIVE --key k.key ARGS --json`'s metrics: through the command line with ``cli``, else
+    through the API it calls (the same metrics, without a new interpreter for every replay)."""
+    if cli:
+        proc = run_encmc("replay", str(folder / archive), "--key", str(folder / "k.key"), "--json", *args)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout)
+    options: dict = {"overrides": {}}
+    for flag, value in zip(args[::2], args[1::2]):
+        if flag == "--set":
+            name, _, setting = value.partition("=")
+            options["overrides"][name] = setting
+        else:
+            options[flag.removeprefix("--")] = value
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", WeakKeyWarning)
+        return api.replay(folder / archive, folder / "k.key", **options).metrics
 
 
 def test_truth_file_is_private_and_outside_the_archive(recorded: Path) -> None:
@@ -50,7 +66,7 @@ def test_truth_file_is_private_and_outside_the_archive(recorded: Path) -> None:
 
 
 def test_a_replay_in_a_changed_world_is_judged_by_the_true_torque(recorded: Path) -> None:
-    same = _replay(recorded, "c.h5", "--truth", str(recorded / "c.npz"))
+    same = _replay(recorded, "c.h5", "--truth", str(recorded / "c.npz"), cli=True)
     assert same["tau_env_reference"] == "saving run's true torque"
     assert same["tau_env_ratio"] == pytest.approx(1.0, rel=1e-12) and same["tau_env_rms_error"] == 0.0  # a copy of the saving run
     closer = _replay(recorded, "c.h5", "--truth", str(recorded / "c.npz"), "--set", "environment.block_angle=0.45")
@@ -95,11 +111,10 @@ def test_a_truth_file_of_something_else_is_refused(recorded: Path, tmp_path: Pat
     assert_one_line_error(replay(tmp_path / "junk.npz"), "is not a readable .npz")
     np.savez(tmp_path / "other.npz", t=np.zeros(3))
     assert_one_line_error(replay(tmp_path / "other.npz"), "is not an encmc truth file")
-    other = secret.generate(128)
-    keyfiles.save_key_pair(other, tmp_path / "o")
-    proc = run_encmc("record", "--key", str(tmp_path / "o.key"), "--scenario", "scaling-contact", "--duration",
-                     "3.5", "--out", str(tmp_path / "o.h5"), "--truth", str(tmp_path / "o.npz"))
-    assert proc.returncode == 0, proc.stderr
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", WeakKeyWarning)
+        api.record(secret.generate(128), "scaling-contact", duration=3.5, out=tmp_path / "o.h5",
+                   truth=tmp_path / "o.npz")
     assert_one_line_error(replay(tmp_path / "o.npz"), "belongs to another key")
     assert_one_line_error(run_encmc("record", "--key", key, "--duration", "0.1", "--out", str(tmp_path / "x.h5"),
                                     "--truth", str(tmp_path / "x.csv")), "name the truth file .npz")

@@ -15,6 +15,7 @@ from conftest import assert_one_line_error, run_encmc
 
 from encmc_cli import api
 from encmc_cli.crypto import keyfiles, secret
+from encmc_cli.errors import EncmcError
 from encmc_cli.loops.recording import record_session
 from encmc_cli.memory.reader import open_archive
 from encmc_cli.memory.retime import schedule
@@ -117,19 +118,20 @@ def test_refusals_are_one_line_and_write_nothing(lab, sk128, tmp_path: Path) -> 
     assert retimed.returncode == 0, retimed.stderr
     cases = [
         (("retime", str(folder / "free.h5"), "--factor", "0"), "must be a positive number"),
-        (("retime", str(folder / "free.h5"), "--factor", "nan"), "must be a positive number"),
         (("retime", str(tmp_path / "r.h5"), "--factor", "2"), "already retimed"),
         (("retime", str(folder / "free.h5"), "--factor", "2", "--gain", "1e30"), "plaintext space"),
         (("cut", str(folder / "free.h5"), "--start", "2", "--end", "1"), "do not select a part"),
         (("cut", str(folder / "free.h5"), "--start", "0.001", "--end", "0.002"), "no whole step"),
-        (("retime", str(folder / "free.h5"), "--factor", "2", "--gain", "10"), "at least 1000"),
-        (("retime", str(folder / "free.h5"), "--factor", "1e-300"), "nothing of the motion"),
         (("concat", str(folder / "free.h5"), str(tmp_path / "r.h5")), "otherwise than"),
         (("concat", str(folder / "free.h5")), "at least two"),
     ]
     for args, message in cases:
         assert_one_line_error(run_encmc(*args, "--out", str(out)), message)
         assert not out.exists()
+    for factor, gain, message in ((float("nan"), 1e6, "must be a positive number"), (2.0, 10.0, "at least 1000"),
+                                  (1e-300, 1e6, "nothing of the motion")):  # the same checks, from the API
+        with pytest.raises(EncmcError, match=message):
+            api.retime(folder / "free.h5", factor, out, gain=gain)
     other = secret.generate(128)
     record_session(get_scenario("free").override({"duration": 0.5}), other, tmp_path / "o.h5")
     assert_one_line_error(run_encmc("concat", str(folder / "free.h5"), str(tmp_path / "o.h5"), "--out", str(out)),

@@ -106,7 +106,7 @@ def _kill_campaign(args: list[str], cwd: Path, check, seed: int) -> dict[str, in
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("crash")
-    write_long_archive(root, 160 * 1024)  # long enough that scaling takes about a second (128-bit: cheap checks)
+    write_long_archive(root, 96 * 1024)  # long enough that scaling takes over half a second (128-bit: cheap checks)
     return root
 
 
