@@ -27,7 +27,7 @@ from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.fast.rowproduct import RowMultiplier
 from encmc_cli.errors import ArchiveError, EncmcError, PlaintextOverflowError
 from encmc_cli.inplace import locked_for_edit
-from encmc_cli.memory.format import HistoryEntry, Rows, utc_now, width
+from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, utc_now, width
 from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.reader import Archive, open_trusted
 from encmc_cli.memory.writer import write_archive
@@ -79,6 +79,15 @@ def scale_plan(archive: Archive, alpha: tuple[float, float], gain: float, alpha_
         if abs(stored - value) > QUANTIZATION_TOLERANCE * abs(value):
             raise EncmcError(f"α = {value:g} with the gain γ_α = {gain:g} would be stored as {stored:g}",
                              f"raise --gain (e.g. --gain {DEFAULT_GAIN_ALPHA:g})")
+    specs, added = multiplied_specs(archive, "scaling", "α", gain, bound, "lower --gain or --alpha-bound")
+    return {"specs": specs, "alpha_bound": bound, "added_bits": added}
+
+
+def multiplied_specs(archive: Archive, doing: str, factor: str, gain: float, bound: float, fix: str,
+                     **changes: Any) -> tuple[dict[str, SignalSpec], float]:
+    """The signal specs after every stored term is multiplied by Enc(c), c encoded with ``gain`` and |c| <= ``bound``
+    (scale's α, retime's weights), and the bits that adds; refused where a term, times the controller's Enc(Φ)
+    in replay, would overflow the plaintext space, or where a stored float would not be finite."""
     group = archive.public_key.group
     added = float(integer_bound_bits(np.float64(gain), np.float64(bound)))
     phi_bits = float(archive.session.get("phi_magnitude_bits", 0.0))
@@ -87,18 +96,16 @@ def scale_plan(archive: Archive, alpha: tuple[float, float], gain: float, alpha_
         bits = spec.magnitude_bits + added
         if bits + phi_bits >= group.log2_q:
             raise PlaintextOverflowError(
-                f"scaling {name} would need {bits + phi_bits:.1f} bits in replay (stored {spec.magnitude_bits:.1f} "
-                f"+ α {added:.1f} + controller {phi_bits:.1f}) but the plaintext space has {group.log2_q:.1f}",
-                "lower --gain or --alpha-bound, or record with a larger key",
-            )
+                f"{doing} {name} would need {bits + phi_bits:.1f} bits in replay (stored {spec.magnitude_bits:.1f} "
+                f"+ {factor} {added:.1f} + controller {phi_bits:.1f}) but the plaintext space has {group.log2_q:.1f}",
+                f"{fix}, or record with a larger key")
         new_gain, new_bound = spec.gain * gain, spec.bound * bound
         if not all(math.isfinite(v) and v > 0 for v in (new_gain, new_bound, bits)):
             # a stored float that overflows would make the archive unreadable (with --in-place, the only copy)
             raise PlaintextOverflowError(
-                f"scaling {name} would store a gain of {new_gain:g} and a bound of {new_bound:g}: not finite",
-                "lower --gain or --alpha-bound")
-        specs[name] = dataclasses.replace(spec, gain=new_gain, bound=new_bound, magnitude_bits=bits)
-    return {"specs": specs, "alpha_bound": bound, "added_bits": added}
+                f"{doing} {name} would store a gain of {new_gain:g} and a bound of {new_bound:g}: not finite", fix)
+        specs[name] = dataclasses.replace(spec, gain=new_gain, bound=new_bound, magnitude_bits=bits, **changes)
+    return specs, added
 
 
 def _component_jobs(block: Rows, names: list[str]) -> list[tuple[int, bytes]]:

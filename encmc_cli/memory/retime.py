@@ -43,7 +43,6 @@ refused; ``scale`` multiplies both terms by Enc(α), ``cut`` and ``concat`` move
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -52,9 +51,10 @@ from typing import Any
 import numpy as np
 
 from encmc_cli import __version__
-from encmc_cli.crypto.encoding import encode, integer_bound_bits
+from encmc_cli.crypto.encoding import encode
 from encmc_cli.crypto.fast.pool import Encryptor
-from encmc_cli.errors import EncmcError, PlaintextOverflowError
+from encmc_cli.errors import EncmcError
+from encmc_cli.memory.edits import multiplied_specs
 from encmc_cli.memory.format import CHUNK_ROWS, HistoryEntry, Rows, SignalSpec, term_key, utc_now, width
 from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.reader import Archive
@@ -102,18 +102,8 @@ def retime_plan(archive: Archive, factor: float, gain: float) -> dict[str, Any]:
     if output_steps(archive.steps, factor) < 2:
         raise EncmcError(f"--factor {factor:g} leaves {output_steps(archive.steps, factor)} step of "
                          f"{archive.steps}: nothing of the motion", "choose a larger factor")
-    group = archive.public_key.group
-    added = float(integer_bound_bits(np.float64(gain), np.float64(1.0)))
-    phi_bits = float(archive.session.get("phi_magnitude_bits", 0.0))
-    specs = {}
-    for name, spec in archive.signals.items():
-        bits = spec.magnitude_bits + added
-        if bits + phi_bits >= group.log2_q:
-            raise PlaintextOverflowError(
-                f"retiming {name} would need {bits + phi_bits:.1f} bits in replay (stored {spec.magnitude_bits:.1f} "
-                f"+ weight {added:.1f} + controller {phi_bits:.1f}) but the plaintext space has {group.log2_q:.1f}",
-                "lower --gain, or record with a larger key")
-        specs[name] = dataclasses.replace(spec, gain=spec.gain * gain, magnitude_bits=bits, terms=2)
+    # the weights lie in [0, 1]: the bound stays, each term gains the weight's bits, and there are two terms
+    specs, added = multiplied_specs(archive, "retiming", "weight", gain, 1.0, "lower --gain", terms=2)
     return {"specs": specs, "steps": output_steps(archive.steps, factor), "added_bits": added}
 
 
