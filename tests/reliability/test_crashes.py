@@ -22,7 +22,7 @@ from conftest import write_long_archive
 
 from encmc_cli.memory import reader, writer
 
-KILLS = 8  # per command: 24 kills at random moments in all (14 each before the suite neared 10 minutes)
+KILLS = 6  # per command: 18 kills at random moments in all (14 each before the suite outgrew 10 minutes)
 pytestmark = pytest.mark.slow
 
 

@@ -17,7 +17,7 @@ from encmc_cli.errors import ArchiveError, KeyFileError
 from encmc_cli.loops.recording import record_session
 from encmc_cli.sim.scenarios import get_scenario
 
-CASES = int(os.environ.get("ENCMC_FUZZ_CASES", "1200"))  # per test: 2400 in all (ENCMC_FUZZ_CASES for more)
+CASES = int(os.environ.get("ENCMC_FUZZ_CASES", "800"))  # per test: 1600 in all (ENCMC_FUZZ_CASES for more)
 FUZZ = settings(max_examples=CASES, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
 
 
