@@ -20,8 +20,27 @@ import numpy as np
 from encmc_cli.config import default
 
 
+class FrictionLaw:
+    """f(θ, ω) = a1 θ + a2 atan(a3 ω + a4) + a5 (eq. (5)-(6)) of coefficients a1 … a5: the true arm's, and the
+    plant side's model of them (:class:`encmc_cli.sim.sensing.FrictionModel`)."""
+
+    a1: float
+    a2: float
+    a3: float
+    a4: float
+    a5: float
+
+    def friction(self, theta: float, omega: float) -> float:
+        """f(θ, ω) = a1 θ + a2 atan(a3 ω + a4) + a5."""
+        return self.a1 * theta + self.a2 * math.atan(self.a3 * omega + self.a4) + self.a5
+
+    def friction_slope(self) -> tuple[float, float]:
+        """(∂f/∂θ, ∂f/∂ω) at rest, for the linearized stability analysis."""
+        return self.a1, self.a2 * self.a3 / (1.0 + self.a4**2)
+
+
 @dataclass(frozen=True)
-class ArmParameters:
+class ArmParameters(FrictionLaw):
     """The true arm (ours: the paper does not give them). SI units."""
 
     J: float = default("arm.J")
@@ -33,14 +52,6 @@ class ArmParameters:
     a5: float = default("arm.a5")
     encoder_counts: int = default("arm.encoder_counts")  # read by the plant side's sensor (sim.sensing)
     substeps: int = default("arm.substeps")
-
-    def friction(self, theta: float, omega: float) -> float:
-        """f(θ, ω) = a1 θ + a2 atan(a3 ω + a4) + a5 (eq. (5)-(6))."""
-        return self.a1 * theta + self.a2 * math.atan(self.a3 * omega + self.a4) + self.a5
-
-    def friction_slope(self) -> tuple[float, float]:
-        """(∂f/∂θ, ∂f/∂ω) at rest, for the linearized stability analysis."""
-        return self.a1, self.a2 * self.a3 / (1.0 + self.a4**2)
 
 
 @dataclass(frozen=True)

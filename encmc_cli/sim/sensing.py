@@ -24,26 +24,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from encmc_cli.config import default
+from encmc_cli.sim.arm import FrictionLaw
 
 
 @dataclass(frozen=True)
-class FrictionModel:
+class FrictionModel(FrictionLaw):
     """The plant side's friction model f̂(θ, ω) = â1 θ + â2 atan(â3 ω + â4) + â5 (eq. (5)-(6) with identified
-    coefficients; by default each 10 % below the true arm's)."""
+    coefficients; by default each 10 % below the true arm's); its f̂ is the f_self entry of ξ."""
 
     a1: float = default("model.a1")
     a2: float = default("model.a2")
     a3: float = default("model.a3")
     a4: float = default("model.a4")
     a5: float = default("model.a5")
-
-    def friction(self, theta: float, omega: float) -> float:
-        """f̂(θ, ω), the f_self entry of ξ."""
-        return self.a1 * theta + self.a2 * math.atan(self.a3 * omega + self.a4) + self.a5
-
-    def friction_slope(self) -> tuple[float, float]:
-        """(∂f̂/∂θ, ∂f̂/∂ω) at rest, for the linearized stability analysis."""
-        return self.a1, self.a2 * self.a3 / (1.0 + self.a4**2)
 
 
 @dataclass(frozen=True)
