@@ -8,22 +8,36 @@ import signal
 import sys
 
 _received = signal.SIGINT
+#: Whether a signal arrived during the start-up. A KeyboardInterrupt raised inside a finalizer or a weak-reference
+#: callback of an import is swallowed by the interpreter ("Exception ignored"), and the command would then run to
+#: the end as if nothing had happened: :func:`encmc_cli.interrupts.install` takes this over, so the first
+#: ``check()`` raises it again.
+received = False
 
 
 def _early(signum: int, frame: object) -> None:
-    global _received
-    _received = signum
+    global _received, received
+    _received, received = signum, True
     raise KeyboardInterrupt
 
 
+def _unraisable(info: "sys.UnraisableHookArgs") -> None:
+    if info.exc_type is not None and issubclass(info.exc_type, KeyboardInterrupt):
+        return  # remembered in `received`: the command ends with its one line, not "Exception ignored"
+    _default_unraisable(info)
+
+
+_default_unraisable = sys.unraisablehook
 _early.encmc_early = True  # type: ignore[attr-defined]  # interrupts.install() replaces it
 
 
 def main() -> None:
-    for name in ("SIGTERM", "SIGHUP"):
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
         sig = getattr(signal, name, None)
-        if sig is not None and signal.getsignal(sig) is signal.SIG_DFL:  # not if ignored (nohup)
+        # not if ignored (nohup, a background job)
+        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, signal.default_int_handler):
             signal.signal(sig, _early)
+    sys.unraisablehook = _unraisable
     try:
         from encmc_cli.cli import main as run
     except KeyboardInterrupt:

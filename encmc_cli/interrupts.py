@@ -98,6 +98,9 @@ def install() -> None:
                 or getattr(current, "encmc_early", False)):  # the entry point's, for the start-up
             signal.signal(sig, _handler)
     sys.unraisablehook = _unraisable
+    entry = sys.modules.get("encmc_cli.entry")
+    if entry is not None and entry.received:  # a signal during the start-up that an import swallowed
+        remember(entry._received)
 
 
 def exit_code() -> int:

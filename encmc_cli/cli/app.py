@@ -118,6 +118,7 @@ def _run() -> None:
     warnings.filterwarnings("ignore", category=RuntimeWarning)  # numpy's on NaN or empty data: the result says it
     warnings.showwarning = _show_warning
     try:
+        interrupts.check()  # a signal during the start-up that an import swallowed
         code = app(standalone_mode=False)  # without standalone mode an Exit inside a command is returned
         if code == INTERRUPTED:  # Typer turns Ctrl-C (and EOF at a prompt) into a silent 130
             raise KeyboardInterrupt

@@ -207,3 +207,34 @@ def test_ctrl_c_while_starting_is_one_line(lab: Path) -> None:
         lines = [line for line in err.strip().splitlines() if not line.startswith("warning: a 128-bit key")]
         assert len(lines) == 1 and lines[0].startswith("error: interrupted"), (delay, err)
         assert not (lab / "starting.h5").exists()
+
+
+_SWALLOWED_AT_START = """
+import builtins, os, signal, sys
+import encmc_cli.entry as entry
+sys.argv = ["encmc", "record", "--key", "k.key", "--duration", "60", "--out", "starting.h5"]
+class Finalized:
+    def __del__(self):  # the handler's KeyboardInterrupt is raised in here, and the interpreter swallows it
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(1000):
+            pass
+real_import = builtins.__import__
+def importing(name, *args, **kwargs):
+    if name == "encmc_cli.cli":
+        builtins.__import__ = real_import
+        Finalized()
+    return real_import(name, *args, **kwargs)
+builtins.__import__ = importing
+entry.main()
+"""
+
+
+def test_ctrl_c_swallowed_while_starting_still_ends_the_command(lab: Path) -> None:
+    """A Ctrl-C during the start-up whose KeyboardInterrupt an import's finalizer swallowed ("Exception ignored")
+    is remembered: the command ends with the one line instead of recording for a minute (seen once in CI)."""
+    proc = subprocess.run([sys.executable, "-c", _SWALLOWED_AT_START], cwd=lab, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 130, (proc.returncode, proc.stderr)
+    lines = [line for line in proc.stderr.strip().splitlines() if not line.startswith("warning: a 128-bit key")]
+    assert len(lines) == 1 and lines[0].startswith("error: interrupted"), proc.stderr
+    assert not (lab / "starting.h5").exists()
