@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from encmc_cli.atomic import check_writable
-from encmc_cli.config import SCENARIO_PARAMETERS, TUNABLES, default
+from encmc_cli.config import SCENARIO_PARAMETERS, TUNABLES, default, scenario_parameter
 from encmc_cli.crypto import keyfiles
 from encmc_cli.crypto.public import SECURE_BITS, PublicKey
 from encmc_cli.crypto.secret import SecretKey
@@ -410,7 +410,16 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     if seed is None and "trajectory.seed" not in (overrides or {}):
         # A fixed default seed would let anyone re-simulate the motion from the archive's public metadata.
         seed = secrets.randbelow(2**63)
+    if "trajectory2.seed" not in (overrides or {}):
+        # the other joints' motion likewise: from the seed, so that --seed repeats a recording of every joint
+        first = seed if seed is not None else scenario_parameter("trajectory.seed").parse(
+            (overrides or {})["trajectory.seed"])
+        overrides = {**(overrides or {}), "trajectory2.seed": (first + 1) % 2**128}
     chosen = build_scenario(scenario, duration, seed, overrides)
+    if truth is not None and not chosen.robot.builtin:
+        raise ParameterError("truth files are for the built-in one-axis arm so far",
+                             "leave out --truth for an arm of several joints (replay then judges the force "
+                             "against the leader's recorded estimate)")
     sk = _secret(key, passphrase)
     if truth is not None:
         check_truth_path(Path(truth))
@@ -444,7 +453,7 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     return result
 
 
-def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: PathLike | None = None,
+def scale(archive: PathLike, alpha: tuple[float, float] | float | str | dict[str, tuple[float, float]], out: PathLike | None = None,
           in_place: bool = False, gain: float = edits.DEFAULT_GAIN_ALPHA, alpha_bound: float | None = None,
           force: bool = False, sign_key: Signer | PathLike | None = None, trust: list[PathLike] = (),
           on_block: Callable[[int, int], None] | None = None, memory_key: PathLike | None = None,
@@ -457,8 +466,9 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
 
     Parameters
     ----------
-    alpha : (float, float), float or "AX,AY"
-        Factors for θ_l and τ̂e_l (one number scales both).
+    alpha : (float, float), float, "AX,AY", {joint: (float, float)} or "JOINT=AX,AY;JOINT=AX,AY"
+        Factors for θ_l and τ̂e_l (one number scales both), of every joint; or per joint of an arm of several
+        (a joint not named keeps α = 1, 1).
     out, in_place
         Exactly one: the scaled archive's path, or replace ``archive`` atomically.
     memory_key, identity
@@ -478,11 +488,18 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str, out: Path
     >>> encmc.scale(folder / "c.h5", alpha=(1, 2), out=folder / "c2.h5").metrics["steps"]
     5
     """
-    factors = edits.parse_alpha(alpha if isinstance(alpha, str) else
-                                ",".join(str(a) for a in (alpha if isinstance(alpha, (tuple, list)) else [alpha])))
+    if isinstance(alpha, dict):
+        factors = edits.parse_alpha(";".join(f"{joint}={','.join(str(a) for a in pair)}"
+                                             for joint, pair in alpha.items()))
+    else:
+        factors = edits.parse_alpha(alpha if isinstance(alpha, str) else ",".join(
+            str(a) for a in (alpha if isinstance(alpha, (tuple, list)) else [alpha])))
     if in_place == (out is not None):
         raise EncmcError("give exactly one of --out FILE and --in-place", "e.g. --out scaled.h5")
     if _is_memory(archive) or _is_memory(out):
+        if isinstance(factors, dict):
+            raise ParameterError("α per joint on a memory service is not supported by protocol version 1",
+                                 "give one pair for every joint (--alpha AX,AY), or scale the file where it is")
         return _scale_on_memory(archive, factors, out, in_place, gain, alpha_bound, force, sign_key, trust,
                                 memory_key, identity)
     source = Path(archive)
@@ -687,7 +704,9 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
                              "leave out --set duration=...")
     with _open_trusted(source, trust) as opened, contextlib.ExitStack() as stack:
         chosen = get_scenario(scenario or str(opened.session["scenario"]))
-        chosen = chosen.override({"duration": opened.steps * chosen.Ts, **(overrides or {})})
+        # the arm the motion was recorded on (archives before version 4: the built-in one-axis arm)
+        robot = {"robot.model": str(opened.session.get("robot", "builtin"))}
+        chosen = chosen.override({"duration": opened.steps * chosen.Ts, **robot, **(overrides or {})})
         reference = _truth(truth, opened, sk)
         options = _loop_options(sparse, False, realtime, chosen.Ts, max_misses)
         clock = RealtimeClock(chosen.Ts) if realtime else None

@@ -15,6 +15,7 @@ may use it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 from dataclasses import dataclass
@@ -129,6 +130,10 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("trajectory.wobble", float, 0.05, "rad", "amplitude of the slow wobble while holding (press)",
               0.0, _TWO_PI),
     Parameter("trajectory.seed", int, 0, "", "seed of the trajectory's frequencies and phases", 0, 2**128 - 1),
+    # the robot: the built-in integrator of the paper's one yaw axis, or an arm with n joints in MuJoCo
+    Parameter("robot.model", str, "builtin", "", "builtin: the paper's yaw axis, integrated by encmc; yaw, "
+              "yaw-pitch: MuJoCo models shipped with encmc (encmc_cli/robots/models)",
+              choices=("builtin", "yaw", "yaw-pitch")),
     # the follower's environment
     Parameter("environment.block_angle", float, None, "rad", "angle of the block the follower meets (none: free "
               "space)", -_TWO_PI, _TWO_PI, optional=True),
@@ -241,6 +246,21 @@ TUNABLES: tuple[Parameter, ...] = (
     Parameter("scale.gain_alpha", float, 1e6, "", "quantization gain γ_α of α (the paper's)", 0.0, 1e30,
               low_open=True),
 )
+
+def _second_trajectory() -> tuple[Parameter, ...]:
+    """``trajectory2.*``: the intended motion of every joint after the first (each with its own seed, the
+    joint's index added to ``trajectory2.seed``), with the first joint's parameters and defaults of its own."""
+    defaults = {"amplitude": 0.3, "frequency": 0.2, "target": 0.3, "wobble": 0.02, "seed": 1}
+    made = []
+    for entry in SCENARIO_PARAMETERS:
+        head, _, tail = entry.name.partition(".")
+        if head == "trajectory":
+            made.append(dataclasses.replace(entry, name=f"trajectory2.{tail}", default=defaults.get(tail, entry.default),
+                                            help=f"{entry.help}; of the joints after the first"))
+    return tuple(made)
+
+
+SCENARIO_PARAMETERS = (*SCENARIO_PARAMETERS, *_second_trajectory())
 
 REGISTRY: dict[str, Parameter] = {p.name: p for p in (*SCENARIO_PARAMETERS, *TUNABLES)}
 

@@ -9,7 +9,7 @@ result keeps no ciphertexts in memory.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -29,6 +29,8 @@ class Result:
     archive: Path
     trace: Trace | None = None
     title: str = ""
+    #: an arm of several joints: every joint's trace by name (``trace`` is the first joint's)
+    joint_traces: dict[str, Trace] = field(default_factory=dict)
 
     def panels(self) -> list[Panel]:
         """The figure's panels (the paper's letters), for :meth:`plot` or a figure of one's own."""
@@ -45,7 +47,9 @@ class Result:
         from encmc_cli.memory.reader import open_archive
 
         with open_archive(self.archive, content=False) as archive:
-            c2 = {name: [int(c) for _, _, block in archive.chunks(name) for c in block] for name in archive.signals}
+            first = next(iter(archive.signals.values())).joint  # the first joint's, as in ``trace``
+            c2 = {spec.quantity: [int(c) for _, _, block in archive.chunks(name) for c in block]
+                  for name, spec in archive.signals.items() if spec.joint == first}
             return c2["theta"], c2["tau_ext"], int(archive.public_key.group.p)
 
 

@@ -103,7 +103,8 @@ def export(
 def scale(
     file: str = typer.Argument(..., metavar="FILE", help="Archive to scale (only its public key is used)."
                                + inputs.ARCHIVE_HELP + " On a memory, the memory does the work."),
-    alpha: str = typer.Option(..., "--alpha", help="AX,AY: factors for θ_l and τ̂e_l (one number: both)."),
+    alpha: str = typer.Option(..., "--alpha", help="AX,AY: factors for θ_l and τ̂e_l (one number: both), of every joint; or per joint, "
+                       "'yaw=2,1;pitch=1,1' (a joint not named keeps 1,1)."),
     gain: float = typer.Option(DEFAULT_GAIN_ALPHA, "--gain", help="Quantization gain γ_α of α."),
     alpha_bound: Optional[float] = typer.Option(
         None, "--alpha-bound", help=f"Declared public bound on |α| [default: {DEFAULT_ALPHA_BOUND:g}]."),

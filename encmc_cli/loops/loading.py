@@ -43,6 +43,58 @@ REALTIME_BLOCK_ROWS = default("loops.realtime_block_rows")
 IDLE_HINTS = default("loops.idle_hints")
 
 
+class ArchiveRows:
+    """The archive's ciphertexts for the follower's controller sides, step by step and block by block, with the
+    plant side's c1^-s of each block prepared ahead (so that Dec+ needs no exponentiation in the step).
+
+    ``groups`` names the signals each controller side receives, e.g. [["theta", "tau_ext"]] for the one-axis arm
+    or one pair per joint; each step yields one CipherArray per group, [Enc(α_x θ_l,k); Enc(α_y τ̂e_l,k)], or for
+    a retimed archive the two terms of each, [θa, τ̂a, θb, τ̂b] (see roles.layout)."""
+
+    def __init__(self, archive: Archive, plant: PlantSide, options: LoopOptions, clock: RealtimeClock | None,
+                 groups: list[list[str]]) -> None:
+        terms = {archive.signals[name].terms for group in groups for name in group}
+        if len(terms) != 1:
+            raise EncmcError(f"{archive.path} holds retimed and unretimed signals side by side",
+                             "replay an archive that 'encmc retime' made, or its source")
+        self.terms = terms.pop()
+        self.archive, self.plant, self.options, self.clock = archive, plant, options, clock
+        self.keys = [[(term_key(name, t), name) for t in range(self.terms) for name in group] for group in groups]
+        self.slot = plant.new_hint_slot()
+        self.pending: deque = deque()  # the current block's c1 still without their c1^-s, in step order
+
+    def prepare_hints(self, limit: int | None = None) -> None:
+        """The plant side's c1^-s of the next ``limit`` (or all) pending archive ciphertexts: ahead of each block,
+        counted in the total, not in the step; on the wall clock, a few at a time (IDLE_HINTS) in each period's
+        idle time, because a whole block's at once (about 0.5 s per 1024 steps at 2048 bits) would stall the
+        loop for many periods."""
+        n = len(self.pending) if limit is None else min(limit, len(self.pending))
+        self.plant.prepare_hints(self.slot, [self.pending.popleft() for _ in range(n)])
+
+    def __iter__(self) -> Iterator[tuple[int, list[CipherArray]]]:
+        archive = self.archive
+        rows = REALTIME_BLOCK_ROWS if self.clock is not None else CHUNK_ROWS
+        # an archive verified in full before the loop (replay's default) is read pinned to what was verified
+        blocks = archive.stream_verified(rows) if archive.pinned else archive.stream(rows, check_members=True)
+        for start, block in blocks:
+            loaded = [[archive.cipher_array(name, *block[key]) for key, name in keys] for keys in self.keys]
+            if self.options.fast:
+                self.plant.hints.clear(self.slot)  # the last block's hints are of no further use
+                self.pending.clear()
+                self.pending.extend(c for step in zip(*(part.c1 for group in loaded for part in group)) for c in step)
+                if self.clock is None:
+                    self.prepare_hints()
+            for j in range(len(loaded[0][0].c1)):
+                yield start + j, [elgamal.concatenate([part[j : j + 1] for part in group]) for group in loaded]
+
+
+def check_timing(scenario: Scenario, archive: Archive) -> None:
+    """Refuse a replay whose controller does not sample at the archive's Ts."""
+    if abs(float(archive.session["Ts"]) - scenario.Ts) > 1e-12:
+        raise EncmcError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
+                         f"{scenario.Ts} s", "replay with the controller the motion was recorded with")
+
+
 def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                   options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None,
                   controllers: ControllerFactory | None = None, misses: MissedPeriods | None = None,
@@ -55,48 +107,18 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     ``plaintext`` is the paper's Remark 2: the plant side decrypts the archive's rows and runs the follower's
     controller unencrypted, beside itself (the loop is the same code without a key; see roles.plant)."""
     params = scenario.controller
-    if abs(float(archive.session["Ts"]) - params.Ts) > 1e-12:
-        raise EncmcError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
-                         f"{params.Ts} s", "replay with the controller the motion was recorded with")
-    terms = {spec.terms for name, spec in archive.signals.items() if name in ("theta", "tau_ext")}
-    if len(terms) != 1:
-        raise EncmcError(f"{archive.path} holds retimed and unretimed signals side by side",
-                         "replay an archive that 'encmc retime' made, or its source")
-    terms = terms.pop()
+    check_timing(scenario, archive)
     if plaintext:
         require_matching_key(archive, secret_key)
         targets = decrypt_signals(archive, secret_key)  # Remark 2: the plant side reads the motion itself
     plant = PlantSide(None if plaintext else secret_key, scenario.gains.xi, scenario.bounds.own(params), options)
     misses = misses or MissedPeriods(options.max_misses)
     follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment), FOLLOWER, misses)
-    archive_slot = plant.new_hint_slot()
-    pending: deque = deque()  # the current block's c1 still without their c1^-s, in step order
-
-    def prepare_hints(limit: int | None = None) -> None:
-        """The plant side's c1^-s of the next ``limit`` (or all) pending archive ciphertexts, so that Dec+ needs no
-        exponentiation in the step. Ahead of each block, counted in the total, not in the step; on the wall clock,
-        a few at a time (IDLE_HINTS) in each period's idle time, because a whole block's at once (about 0.5 s per
-        1024 steps at 2048 bits) would stall the loop for many periods."""
-        n = len(pending) if limit is None else min(limit, len(pending))
-        plant.prepare_hints(archive_slot, [pending.popleft() for _ in range(n)])
+    rows = ArchiveRows(archive, plant, options, clock, [["theta", "tau_ext"]])
 
     def encrypted_rows() -> Iterator[tuple[int, CipherArray]]:
-        """(k, [Enc(α_x θ_l,k); Enc(α_y τ̂e_l,k)]) block by block, with the blocks' hints prepared; for a retimed
-        archive the two terms of each, [θa, τ̂a, θb, τ̂b] (see roles.layout)."""
-        rows = REALTIME_BLOCK_ROWS if clock is not None else CHUNK_ROWS
-        # an archive verified in full before the loop (replay's default) is read pinned to what was verified
-        blocks = archive.stream_verified(rows) if archive.pinned else archive.stream(rows, check_members=True)
-        keys = [(term_key(name, t), name) for t in range(terms) for name in ("theta", "tau_ext")]
-        for start, block in blocks:
-            loaded = [archive.cipher_array(name, *block[key]) for key, name in keys]
-            if options.fast:
-                plant.hints.clear(archive_slot)  # the last block's hints are of no further use
-                pending.clear()
-                pending.extend(c for step in zip(*(part.c1 for part in loaded)) for c in step)
-                if clock is None:
-                    prepare_hints()
-            for j in range(len(loaded[0].c1)):
-                yield start + j, elgamal.concatenate([part[j : j + 1] for part in loaded])
+        for k, (other,) in rows:
+            yield k, other
 
     def plaintext_rows() -> Iterator[tuple[int, np.ndarray]]:
         for k in range(archive.steps):
@@ -105,14 +127,14 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     if clock is not None and plant.encrypted:
         def idle() -> None:
             plant.top_up(options.pool)
-            prepare_hints(IDLE_HINTS)
+            rows.prepare_hints(IDLE_HINTS)
         clock.idle = idle
     ctrl = None
     try:
         phi = d.controller_matrix(params)
         ctrl = (controllers or in_process(options.fast))(
             *plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi),
-                              paired=terms == 2 and not plaintext))
+                              paired=rows.terms == 2 and not plaintext))
         for k, other in (plaintext_rows() if plaintext else encrypted_rows()):
             if clock is not None:
                 clock.wait(k)
@@ -153,7 +175,14 @@ def replay_archive(
     decrypted by the plant side after the loop) and, where ``truth`` holds the saving run's true signals
     (:mod:`encmc_cli.loops.truth`), the follower's true contact torque with α_y times the saving run's.
     ``plaintext``: the follower's controller unencrypted on the plant side (Remark 2; see :func:`loading_steps`).
-    Returns the :class:`~encmc_cli.results.Replay`."""
+    Returns the :class:`~encmc_cli.results.Replay`. An arm of several joints (``robot.model``) is replayed by
+    :func:`encmc_cli.loops.joints.replay_joints`."""
+    if not scenario.robot.builtin:
+        if plaintext or truth is not None:
+            raise EncmcError("a plaintext follower and truth files are for the built-in one-axis arm so far",
+                             "replay an arm of several joints with its encrypted follower, without --truth")
+        from encmc_cli.loops.joints import replay_joints  # it imports this module
+        return replay_joints(scenario, secret_key, archive, on_step, options, clock, controllers)
     require_matching_key(archive, secret_key)
     n = archive.steps
     theta_f, tau_hat_f, tau_f, wall = (np.zeros(n) for _ in range(4))

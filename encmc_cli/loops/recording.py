@@ -19,10 +19,11 @@ from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.loops.clock import REALTIME_WRITE_ROWS, RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods
+from encmc_cli.loops.joints import joint_saving_steps, robot_joints, run_joint_saving
 from encmc_cli.loops.metrics import tracking_metrics
 from encmc_cli.loops.saving import run_saving, saving_steps
 from encmc_cli.loops.trace import TraceBuilder
-from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, utc_now, width
+from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, signal_name, utc_now, width
 from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.writer import write_archive
 from encmc_cli.results import Recording
@@ -38,12 +39,15 @@ STORED = (
 
 
 def signal_specs(scenario: Scenario) -> list[SignalSpec]:
-    """The stored signals with their gain γ_ξ and declared bounds (public design data)."""
+    """The stored signals with their gain γ_ξ and declared bounds (public design data): θ_l and τ̂e_l of every
+    joint of the scenario's robot, in joint order."""
     bounds = {"theta": scenario.bounds.theta, "tau_ext": scenario.bounds.tau_ext}
     gain = scenario.gains.xi
-    return [SignalSpec(name, n, unit, text, gain, bounds[name],
-                       float(integer_bound_bits(np.float64(gain), np.float64(bounds[name]))))
-            for n, (name, unit, text) in enumerate(STORED)]
+    joints = robot_joints(scenario)
+    return [SignalSpec(signal_name(name, joint.name, len(joints)), len(STORED) * j + n, unit,
+                       text if len(joints) == 1 else f"{text}, joint {joint.name}", gain, bounds[name],
+                       float(integer_bound_bits(np.float64(gain), np.float64(bounds[name]))), joint=joint.name)
+            for j, joint in enumerate(joints) for n, (name, unit, text) in enumerate(STORED)]
 
 
 def session_attributes(scenario: Scenario) -> dict[str, Any]:
@@ -62,6 +66,9 @@ def session_attributes(scenario: Scenario) -> dict[str, Any]:
         "recorded_utc": utc_now(),
         # random, public: ties the simulation's ground truth (loops.truth) to this recording, and nothing else
         "recording_id": secrets.token_hex(16),
+        # which arm, and its joints in the signals' order (public: the robot, not its motion)
+        "robot": scenario.robot.model,
+        "joints": ",".join(joint.name for joint in robot_joints(scenario)),
     }
 
 
@@ -83,17 +90,26 @@ def record_session(
     archive's history entry; ``controllers`` makes the arms' controller sides (default: in this process); ``writer`` stores the archive
     (default: the file ``out``; a memory service's is :func:`encmc_cli.net.memory_client.remote_writer`). Returns the :class:`~encmc_cli.results.Recording` (metrics, trace, archive).
     """
-    builder = TraceBuilder(scenario)
+    joints = robot_joints(scenario)
+    builders = [TraceBuilder(scenario) for _ in joints]
     misses = MissedPeriods(options.max_misses)
     w = width(secret_key.public)
+    if scenario.robot.builtin:
+        periods = ([step] for step in saving_steps(scenario, secret_key, options, clock, controllers, misses))
+    else:
+        periods = joint_saving_steps(scenario, secret_key, options, clock, controllers, misses)
 
     def blocks() -> Iterator[Rows]:
-        for step in saving_steps(scenario, secret_key, options, clock, controllers, misses):
-            builder.add(step)
+        for period in periods:
+            rows: Rows = {}
+            for builder, joint, step in zip(builders, joints, period):
+                builder.add(step)
+                # the archive's rows are the ciphertexts' own buffer, byte-swapped: no integer objects on the way
+                rows[signal_name("theta", joint.name, len(joints))] = step.enc_theta_l.rows(w)
+                rows[signal_name("tau_ext", joint.name, len(joints))] = step.enc_tau_l.rows(w)
             if on_step:
-                on_step(step.k)
-            # the archive's rows are the ciphertexts' own buffer, byte-swapped: no integer objects on the way
-            yield {"theta": step.enc_theta_l.rows(w), "tau_ext": step.enc_tau_l.rows(w)}
+                on_step(period[0].k)
+            yield rows
 
     history = [HistoryEntry({"operation": "record", "utc": utc_now(), "encmc": __version__,
                              "scenario": scenario.name})]
@@ -101,12 +117,15 @@ def record_session(
     written = writer(out, secret_key.public, session, signal_specs(scenario),
                             history, blocks(), force=force, sign=sign,
                             write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
-    trace = builder.finish()
-    metrics = tracking_metrics(trace)
+    traces = [builder.finish() for builder in builders]
     # The same session in plaintext (cheap: no crypto) shows what quantization and encryption changed.
-    plain = run_saving(scenario)
-    metrics["max_deviation_from_plaintext"] = float(max(
-        np.max(np.abs(trace[name] - plain[name])) for name in ("theta_l", "theta_f")))
+    plains = [run_saving(scenario)] if scenario.robot.builtin else run_joint_saving(scenario)
+    per_joint = {}
+    for joint, trace, plain in zip(joints, traces, plains):
+        per_joint[joint.name] = {**tracking_metrics(trace), "max_deviation_from_plaintext": float(max(
+            np.max(np.abs(trace[name] - plain[name])) for name in ("theta_l", "theta_f")))}
+    trace = traces[0]
+    metrics = dict(per_joint[joints[0].name])  # the first joint's at the top, every joint's under "joints"
     summary = {
         "archive": written["path"],
         "scenario": scenario.name,
@@ -119,7 +138,9 @@ def record_session(
         "loop_seconds": float(np.sum(trace["wall"])),
         "sparse": options.sparse,
         **metrics,
+        **({"joints": per_joint} if len(joints) > 1 else {}),
         **misses.report(),
         **(clock.report() if clock is not None else {}),
     }
-    return Recording(summary, Path(written["path"]), trace, f"saving phase: {scenario.description}")
+    return Recording(summary, Path(written["path"]), trace, f"saving phase: {scenario.description}",
+                     joint_traces=dict(zip((joint.name for joint in joints), traces)))

@@ -39,9 +39,24 @@ DEFAULT_GAIN_ALPHA = default("scale.gain_alpha")  # the paper's γ_α
 QUANTIZATION_TOLERANCE = 1e-3
 
 
-def parse_alpha(text: str) -> tuple[float, float]:
-    """'AX,AY' to two non-zero finite floats (a single number scales both signals)."""
-    parts = [p.strip() for p in text.split(",")]
+
+def parse_alpha(text: str) -> tuple[float, float] | dict[str, tuple[float, float]]:
+    """'AX,AY' to two non-zero finite floats (a single number scales both signals), for every joint; or
+    'JOINT=AX,AY;JOINT=AX,AY' to such a pair per joint."""
+    if "=" in text:
+        pairs: dict[str, tuple[float, float]] = {}
+        for item in (part.strip() for part in text.split(";") if part.strip()):
+            joint, _, values = item.partition("=")
+            if not joint.strip() or joint.strip() in pairs:
+                raise EncmcError(f"--alpha {text!r}: '{item}' names no joint, or one twice",
+                                 "e.g. --alpha 'yaw=2,1;pitch=1,1'")
+            pairs[joint.strip()] = _alpha_pair(values, text)
+        return pairs
+    return _alpha_pair(text, text)
+
+
+def _alpha_pair(part_text: str, text: str) -> tuple[float, float]:
+    parts = [p.strip() for p in part_text.split(",")]
     if len(parts) == 1:
         parts = parts * 2
     if len(parts) != 2:
@@ -61,26 +76,49 @@ def parse_alpha(text: str) -> tuple[float, float]:
     return values[0], values[1]
 
 
-def scale_plan(archive: Archive, alpha: tuple[float, float], gain: float, alpha_bound: float | None) -> dict[str, Any]:
-    """Check α against the headroom and return the new signal specs; raises before anything is computed."""
+def signal_factors(archive: Archive, alpha: tuple[float, float] | dict[str, tuple[float, float]]) -> dict[str, float]:
+    """α per stored signal: α_x for each joint's θ_l, α_y for its τ̂e_l (paper sec. 3.1, per joint)."""
+    quantities = {"theta": 0, "tau_ext": 1}
+    joints = {spec.joint for spec in archive.signals.values()}
+    if any(spec.quantity not in quantities for spec in archive.signals.values()) or \
+            len(archive.signals) != 2 * len(joints):
+        raise EncmcError(f"{archive.path} stores {sorted(archive.signals)}, not theta and tau_ext of each joint",
+                         "this encmc scales archives written by 'encmc record'")
+    if isinstance(alpha, dict):
+        unknown = sorted(set(alpha) - joints)
+        if unknown:
+            raise EncmcError(f"--alpha names the joint '{unknown[0]}', which {archive.path} does not have",
+                             f"its joints are {', '.join(sorted(joints))}")
+        pair = lambda joint: alpha.get(joint, (1.0, 1.0))  # noqa: E731
+    else:
+        pair = lambda joint: alpha  # noqa: E731
+    return {name: pair(spec.joint)[quantities[spec.quantity]] for name, spec in archive.signals.items()}
+
+
+def scale_plan(archive: Archive, alpha: tuple[float, float] | dict[str, tuple[float, float]], gain: float,
+               alpha_bound: float | None) -> dict[str, Any]:
+    """Check α against the headroom and return the new signal specs and α per signal; raises before anything
+    is computed."""
+    factors = signal_factors(archive, alpha)
+    values = list(factors.values())
     if not (math.isfinite(gain) and gain > 0):
         raise EncmcError(f"--gain {gain!r} must be a positive finite number", "e.g. --gain 1e6")
     bound = DEFAULT_ALPHA_BOUND if alpha_bound is None else alpha_bound
     if not (math.isfinite(bound) and bound > 0):
         raise EncmcError(f"--alpha-bound {bound!r} must be a positive finite number", "e.g. --alpha-bound 10")
-    largest = max(abs(alpha[0]), abs(alpha[1]))
+    largest = max(abs(v) for v in values)
     if largest > bound:
         raise EncmcError(f"|α| = {largest:g} exceeds the declared α bound {bound:g}",
                          f"pass --alpha-bound {largest:g} or more (the bound is stored in the archive; α is not)")
-    if min(abs(alpha[0]), abs(alpha[1])) * gain < 0.5:
+    if min(abs(v) for v in values) * gain < 0.5:
         raise EncmcError(f"α = {alpha} times the gain {gain:g} rounds to zero", "raise --gain")
-    for value in alpha:  # Enc(α) holds round(α γ_α) / γ_α: refuse a gain too coarse to carry α
+    for value in values:  # Enc(α) holds round(α γ_α) / γ_α: refuse a gain too coarse to carry α
         stored = round(value * gain) / gain
         if abs(stored - value) > QUANTIZATION_TOLERANCE * abs(value):
             raise EncmcError(f"α = {value:g} with the gain γ_α = {gain:g} would be stored as {stored:g}",
                              f"raise --gain (e.g. --gain {DEFAULT_GAIN_ALPHA:g})")
     specs, added = multiplied_specs(archive, "scaling", "α", gain, bound, "lower --gain or --alpha-bound")
-    return {"specs": specs, "alpha_bound": bound, "added_bits": added}
+    return {"specs": specs, "alpha_bound": bound, "added_bits": added, "factors": factors}
 
 
 def multiplied_specs(archive: Archive, doing: str, factor: str, gain: float, bound: float, fix: str,
@@ -128,7 +166,7 @@ def _rows_from_jobs(block: Rows, names: list[str], results: list[bytes]) -> Rows
 
 def scale_archive(
     archive: Archive,
-    alpha: tuple[float, float],
+    alpha: tuple[float, float] | dict[str, tuple[float, float]],
     out: Path,
     gain: float = DEFAULT_GAIN_ALPHA,
     alpha_bound: float | None = None,
@@ -145,10 +183,7 @@ def scale_archive(
     """
     plan = scale_plan(archive, alpha, gain, alpha_bound)
     pk = archive.public_key
-    factors = {"theta": alpha[0], "tau_ext": alpha[1]}
-    if set(archive.signals) != set(factors):
-        raise EncmcError(f"{archive.path} stores {sorted(archive.signals)}, not theta and tau_ext",
-                         "this encmc scales archives written by 'encmc record'")
+    factors = plan["factors"]
     enc_alpha = {name: elgamal.encrypt(pk, np.array([value]), gain, bound=plan["alpha_bound"])
                  for name, value in factors.items()}
     # every stored term of a signal is multiplied by that signal's Enc(α) (a retimed signal has two)
@@ -199,7 +234,7 @@ def scale_archive(
                         for name, s in plan["specs"].items()}}
 
 
-def scale_file(source: Path, alpha: tuple[float, float], target: Path, in_place: bool, gain: float = DEFAULT_GAIN_ALPHA,
+def scale_file(source: Path, alpha: tuple[float, float] | dict[str, tuple[float, float]], target: Path, in_place: bool, gain: float = DEFAULT_GAIN_ALPHA,
                alpha_bound: float | None = None, force: bool = False, sign: Signer | None = None,
                trusted: list[str] = (), on_block: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """``scale`` of the file ``source`` into ``target`` (or in place): the memory's whole edit, keyless.

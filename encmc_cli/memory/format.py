@@ -23,7 +23,7 @@ from encmc_cli.crypto.public import PublicKey
 
 FORMAT = "encmc-motion-archive"
 #: The version this encmc writes; it reads every version from 1 on (archives/README.md, "Versions").
-VERSION = 3
+VERSION = 4
 SCHEME = "elgamal-qr-safe-prime"
 CHUNK_ROWS = default("memory.chunk_rows")
 #: Root attributes the content digest leaves out: the digest itself and the mark written after it.
@@ -37,19 +37,31 @@ Rows = dict[str, "tuple[list[mpz], list[mpz]] | np.ndarray"]
 class SignalSpec:
     """A stored signal: its meaning, its encoding gain and the public bounds the overflow checks use."""
 
-    name: str  # "theta" (θ_l) or "tau_ext" (τ̂e_l)
-    index: int  # column order: 0 for θ_l, 1 for τ̂e_l
+    name: str  # "theta" (θ_l) or "tau_ext" (τ̂e_l); of n > 1 joints, "theta.<joint>" and "tau_ext.<joint>"
+    index: int  # column order: 0 for θ_l, 1 for τ̂e_l (then the next joint's, 2 and 3, and so on)
     unit: str
     description: str
     gain: float  # total gain of the stored plaintexts (γ_ξ, times γ_α for each scaling)
     bound: float  # declared physical bound on |value| in `unit` (times the α bound for each scaling)
     magnitude_bits: float  # log2 of the bound on the integer plaintext |k| (of each term)
     terms: int = 1  # ciphertexts per step whose decoded sum is the value (2 after a retiming; version 3 on)
+    joint: str = "yaw"  # the joint the signal belongs to (version 4 on; before, the paper's yaw axis)
+
+    @property
+    def quantity(self) -> str:
+        """What the signal is, whatever its joint: "theta" or "tau_ext"."""
+        return self.name.split(".", 1)[0]
 
     def streams(self) -> list[tuple[str, str]]:
         """(block key, dataset name) of each term: the signal's own name for the first, NAME+1 for the second."""
         return [(self.name, "ciphertext"), *((term_key(self.name, t), f"ciphertext_{t}") for t in
                                              range(1, self.terms))]
+
+
+def signal_name(quantity: str, joint: str, joints: int) -> str:
+    """The stored name of a joint's signal: the quantity alone in an archive of one joint (every archive before
+    version 4), "<quantity>.<joint>" in one of several."""
+    return quantity if joints == 1 else f"{quantity}.{joint}"
 
 
 def term_key(name: str, term: int) -> str:

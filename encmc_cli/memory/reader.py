@@ -32,7 +32,9 @@ from encmc_cli.memory.provenance import EntryReport, entry_digest, verify_histor
 _REQUIRED_ROOT = ("format", "format_version", "created_by", "complete", "content_digest")
 _REQUIRED_KEY = ("scheme", "group", "bits", "p", "q", "g", "h", "exponent_bits", "fingerprint")
 _REQUIRED_SESSION = ("Ts", "steps", "scenario")
-_REQUIRED_SIGNAL = tuple(f for f in SignalSpec.__dataclass_fields__ if f != "terms")  # terms: version 3 on
+#: terms came with version 3, joint with version 4
+_REQUIRED_SIGNAL = tuple(f for f in SignalSpec.__dataclass_fields__ if f not in ("terms", "joint"))
+_SIGNAL_SINCE = {"terms": 3, "joint": 4}
 
 
 #: What HDF5 (through h5py) raises on damaged files, besides the OSError of a failed checksum: reading a
@@ -145,18 +147,25 @@ class Archive:
                 self._fail("structure", f"dataset /signals/{name}/ciphertext is missing", "the file is damaged")
             try:
                 spec = SignalSpec(**{a: plain(group.attrs[a]) for a in _REQUIRED_SIGNAL},
-                                  terms=plain(group.attrs.get("terms", 1)))
+                                  terms=plain(group.attrs.get("terms", 1)),
+                                  joint=plain(group.attrs.get("joint", "yaw")))
                 ok = (spec.name == name and math.isfinite(spec.gain) and spec.gain > 0
                       and math.isfinite(spec.bound) and spec.bound > 0
-                      and type(spec.terms) is int and spec.terms in (1, 2))
+                      and type(spec.terms) is int and spec.terms in (1, 2)
+                      and isinstance(spec.joint, str) and spec.joint != "")
             except TypeError:
                 ok = False
             if not ok:
                 self._fail("structure", f"/signals/{name} has invalid attributes", "the file is damaged")
-            # terms came with version 3: required from it on, impossible before, and no stray second term
+            # terms came with version 3 and joint with 4: required from then on; no stray second term before 3
             version = plain(f.attrs.get("format_version"))
-            if isinstance(version, int) and version >= 3 and "terms" not in group.attrs:
-                self._fail("structure", f"attribute 'terms' of /signals/{name} is missing", "the file is damaged")
+            for attr, since in _SIGNAL_SINCE.items():
+                if isinstance(version, int) and version >= since and attr not in group.attrs:
+                    self._fail("structure", f"attribute '{attr}' of /signals/{name} is missing",
+                               "the file is damaged")
+                if isinstance(version, int) and version < since and attr == "joint" and attr in group.attrs:
+                    self._fail("structure", f"/signals/{name} names a joint, which format version {version} "
+                               "does not have", "the file is damaged")
             if isinstance(version, int) and version < 3 and ("terms" in group.attrs or "ciphertext_1" in group):
                 self._fail("structure", f"/signals/{name} holds a second term, which format version {version} "
                            "does not have", "the file is damaged")
@@ -428,7 +437,7 @@ class Archive:
             members(f["session"], "/session", set())
             for name in f["signals"]:
                 group = f["signals"][name]
-                attrs(group, f"/signals/{name}", {*_REQUIRED_SIGNAL, "terms"})
+                attrs(group, f"/signals/{name}", {*_REQUIRED_SIGNAL, *_SIGNAL_SINCE})
                 datasets = {"ciphertext", "ciphertext_1"} if name in self.signals and \
                     self.signals[name].terms == 2 else {"ciphertext"}
                 members(group, f"/signals/{name}", datasets)

@@ -19,7 +19,19 @@ from encmc_cli.sim.bounds import Gains, SignalBounds
 from encmc_cli.sim.design import ControllerParameters
 from encmc_cli.sim.network import Network
 from encmc_cli.sim.sensing import FrictionModel, Sensing
-from encmc_cli.sim.trajectory import Trajectory
+from encmc_cli.sim.trajectory import Trajectory, later_joints
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """Which arm: ``builtin`` (the paper's yaw axis, integrated by encmc) or a MuJoCo model of
+    :mod:`encmc_cli.robots.mujoco` (its joints, their nominal parameters and the block come from the model)."""
+
+    model: str = default("robot.model")
+
+    @property
+    def builtin(self) -> bool:
+        return self.model == "builtin"
 
 
 @dataclass(frozen=True)
@@ -30,6 +42,8 @@ class Scenario:
     description: str
     duration: float = default("duration")  # s
     trajectory: Trajectory = field(default_factory=Trajectory)
+    trajectory2: Trajectory = field(default_factory=later_joints)  # the joints after the first
+    robot: RobotModel = field(default_factory=RobotModel)
     environment: Environment = field(default_factory=Environment)
     controller: ControllerParameters = field(default_factory=ControllerParameters)
     arm: ArmParameters = field(default_factory=ArmParameters)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,3 +63,14 @@ class Trajectory:
             wobble_rate = self.wobble * (hold_rate * np.sin(w * t + phase) + hold * w * np.cos(w * t + phase))
             return self.target * s + wobble, self.target * ds / self.move + wobble_rate
         raise ValueError(f"unknown trajectory kind '{self.kind}' (sines or press)")
+
+
+def later_joints() -> Trajectory:
+    """The intended motion of the joints after the first (``trajectory2.*``, see :mod:`encmc_cli.config`)."""
+    return Trajectory(**{name: default(f"trajectory2.{name}") for name in Trajectory.__dataclass_fields__})
+
+
+def joint_trajectory(first: Trajectory, later: Trajectory, joint: int) -> Trajectory:
+    """Joint ``joint``'s intended motion: ``first`` for joint 0, ``later`` with its seed moved by the joint's
+    index for the others (so that no two joints move alike)."""
+    return first if joint == 0 else dataclasses.replace(later, seed=later.seed + joint - 1)

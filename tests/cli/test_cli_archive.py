@@ -53,7 +53,7 @@ def test_inspect_needs_no_key(tmp_path: Path, workdir: Path) -> None:
     proc = run_encmc("inspect", "c.h5", "--json", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
-    assert report["format_version"] == 3 and report["key"]["bits"] == 128
+    assert report["format_version"] == 4 and report["key"]["bits"] == 128
     assert report["session"]["steps"] == 300 and all(c["ok"] for c in report["checks"])
     assert {s["name"] for s in report["signals"]} == {"theta", "tau_ext"}
     assert all(s["headroom_after_controller_bits"] > 40 for s in report["signals"])

@@ -142,7 +142,7 @@ def test_flipped_ciphertext_byte_fails_the_checksum(copy: Path) -> None:
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda f: f.attrs.__setitem__("format_version", 4), "version 4 is newer"),
+        (lambda f: f.attrs.__setitem__("format_version", 5), "version 5 is newer"),
         (lambda f: f.attrs.__setitem__("format", "other"), "not an encmc motion archive"),
         (lambda f: f.attrs.__setitem__("complete", False), "incomplete"),
         (lambda f: f.__delitem__("signals/theta/ciphertext"), "dataset /signals/theta/ciphertext is missing"),

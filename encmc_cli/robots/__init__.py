@@ -1,0 +1,90 @@
+"""The robot interface: what the plant side needs of an arm, and nothing more.
+
+A plant side talks to its arm through five calls, whatever is behind them (the built-in integrator, MuJoCo, or a
+real robot's driver):
+
+- ``joints``: the arm's joints, in order, each with the nominal parameters its controller is designed with
+  (:class:`Joint`: J̄, K̄, encoder resolution); they are the datasheet values, not the truth;
+- ``read()``: the joint angles [rad] and velocities [rad/s] now (a driver returns its encoder readings and its
+  own velocity estimate; the plant side's :class:`~encmc_cli.sim.sensing.Sensor` quantizes a simulation's and
+  estimates ω from the angles by default);
+- ``command(current)``: motor currents [A] per joint, held until the next command (the plant side has already
+  limited them to their declared bounds, see :mod:`encmc_cli.roles.plant`);
+- ``hold(Ts)``: the clock: return when the next sampling period begins (a simulation integrates the held
+  currents over Ts; a driver sleeps until its next deadline, or lets :class:`~encmc_cli.loops.clock.RealtimeClock`
+  do it and returns at once);
+- ``stop()``: the safe stop: zero current now (and the brakes, where the arm has them); after it only ``close()``.
+
+The loops of :mod:`encmc_cli.loops.joints` use nothing else, so they run against any implementation:
+:class:`~encmc_cli.robots.simulated.IntegratorRobot` (the one-joint arm of encmc's paper scenarios) and
+:class:`~encmc_cli.robots.mujoco.MujocoRobot` (n joints from an MJCF model). A simulation also tells the truth the
+plant side cannot measure (``true_external_torque()``): the metrics use it, the controller never does. README.md,
+"Robots", shows how a real driver is wrapped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Joint:
+    """One joint as its controller is designed for it: name, nominal inertia J̄ [kg m²], nominal torque constant
+    K̄ [N m/A], the encoder's counts per joint revolution, and the modelled gravity torque Ḡ cos θ [N m] (Ḡ = 0
+    on a vertical axis), which the plant side adds to its friction model f̂ so that the reaction-force observer
+    reports contact, not the link's weight."""
+
+    name: str
+    J_nom: float
+    K_nom: float
+    encoder_counts: int
+    gravity: float = 0.0
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """What the plant side calls (see the module docstring); arrays have one entry per joint, in ``joints``'
+    order, in SI units."""
+
+    joints: tuple[Joint, ...]
+
+    def read(self) -> tuple[np.ndarray, np.ndarray]:
+        """(θ [rad], ω [rad/s]) of every joint now."""
+        ...
+
+    def command(self, current: np.ndarray) -> None:
+        """Hold ``current`` [A] on every joint's motor from now until the next command."""
+        ...
+
+    def hold(self, Ts: float) -> None:
+        """Return when the next sampling period begins (``Ts`` [s] after this one)."""
+        ...
+
+    def stop(self) -> None:
+        """Zero current on every joint now (the safe stop)."""
+        ...
+
+    def close(self) -> None:
+        """Release the arm (after a stop, or at the end of a run)."""
+        ...
+
+
+class SimulatedRobot:
+    """What the simulations share beyond the interface: the operator's intended motion for the sub-steps of the
+    coming period (a leader's), and the true external torque per joint (the metrics' ground truth)."""
+
+    joints: tuple[Joint, ...]
+
+    def set_reference(self, theta_ref: np.ndarray, omega_ref: np.ndarray) -> None:
+        """The operator's intended (θ*, ω*) on this period's sub-step grid: arrays (substeps + 1, joints)."""
+        raise NotImplementedError
+
+    def true_external_torque(self) -> np.ndarray:
+        """τe [N m] per joint at the start of the period (operator's or environment's), as the arm feels it."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Nothing to release in a simulation."""

@@ -1,0 +1,47 @@
+<!-- The paper's arm with both of its axes (sec. 4: a yaw and a pitch axis; its experiments move yaw only).
+     The pitch link carries its weight at 6 cm, so gravity loads pitch with up to 0.012 N m, and the yaw axis's
+     inertia changes with the pitch angle (coupling): both are disturbances the DOB of each joint absorbs.
+     SI units throughout. -->
+<mujoco model="encmc-yaw-pitch">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="0.0005" integrator="Euler" gravity="0 0 -9.81">
+    <!-- the block is a body welded to the world, and the first link a child of the world: let them touch -->
+    <flag filterparent="disable"/>
+  </option>
+  <custom>
+    <!-- per joint, read by encmc_cli.robots.mujoco (see yaw.xml for the meaning). The yaw axis's inertia runs
+         from 4.6e-5 (pitch link vertical) to 1.27e-4 kg m^2 (horizontal); its J̄ is near the low end, because a
+         J̄ above the true inertia drives the DOB loop unstable at Ts = 20 ms (seen with J̄ = 1.2e-4: an
+         oscillation at half the sampling rate once the pitch link hung down) -->
+    <numeric name="friction_yaw" data="2.0e-3 1.5e-3 20.0 0.05 -7.5e-5"/>
+    <numeric name="nominal_yaw" data="5.0e-5 0.5 0"/>
+    <numeric name="encoder_yaw" data="51200"/>
+    <numeric name="friction_pitch" data="0 1.2e-3 20.0 0.0 0"/>
+    <numeric name="nominal_pitch" data="8.0e-5 0.5 0.0106"/>
+    <numeric name="encoder_pitch" data="51200"/>
+  </custom>
+  <worldbody>
+    <body name="yaw_link">
+      <joint name="yaw" type="hinge" axis="0 0 1"/>
+      <inertial pos="0 0 0" mass="0.05" diaginertia="4.5e-5 4.5e-5 4.5e-5"/>
+      <body name="pitch_link" pos="0 0 0.03">
+        <!-- pitch about the link's y axis: at θ_pitch = 0 the link is horizontal, gravity pulls it down -->
+        <joint name="pitch" type="hinge" axis="0 -1 0"/>
+        <inertial pos="0.06 0 0" mass="0.02" diaginertia="1.0e-6 1.0e-5 1.0e-5"/>
+        <geom name="pitch_tip" type="capsule" fromto="0 0 0 0.1 0 0" size="0.005" mass="0" contype="1"
+              conaffinity="1"/>
+      </body>
+    </body>
+    <!-- the block of a contact scenario: its face meets the link at yaw = 0 here, and its body is turned
+         to environment.block_angle by encmc_cli.robots.mujoco (which also sets its stiffness); without a block angle it
+         takes no contacts -->
+    <body name="block">
+      <geom name="block" type="box" pos="0.075 0.025 0.03" size="0.03 0.02 0.03" contype="1" conaffinity="1"
+            solimp="0.9 0.9 0.001" friction="0 0 0" condim="1"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="yaw" joint="yaw" gear="0.48" ctrllimited="false"/>
+    <motor name="pitch" joint="pitch" gear="0.48" ctrllimited="false"/>
+  </actuator>
+</mujoco>

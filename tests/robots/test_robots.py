@@ -1,0 +1,156 @@
+"""The robot interface, the MuJoCo arms and the loops of several joints (issue 19)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_encmc
+
+import encmc_cli as encmc
+from encmc_cli.loops.joints import joint_phis, robot_joints, run_joint_saving
+from encmc_cli.loops.saving import run_saving
+from encmc_cli.memory.reader import open_archive
+from encmc_cli.robots import Joint, Robot
+from encmc_cli.robots.mujoco import MODELS, MujocoRobot, model_joints
+from encmc_cli.robots.simulated import IntegratorRobot
+from encmc_cli.sim.arm import ArmParameters, Environment, Operator
+from encmc_cli.sim.design import controller_matrix
+from encmc_cli.sim.scenarios import get_scenario
+
+#: the stated tolerance between MuJoCo's one-joint model and encmc's integrator: both are semi-implicit Euler on
+#: the same sub-step, so they agree to rounding (seen: 2e-17 rad over 10 s)
+ONE_JOINT_TOLERANCE = 1e-9  # rad
+
+
+def _drive(robots: list, currents: np.ndarray, references: np.ndarray | None = None) -> np.ndarray:
+    """θ of each robot after each period of ``currents`` (and, for leaders, the operator's reference)."""
+    angles = np.zeros((len(currents), len(robots)))
+    for k, current in enumerate(currents):
+        for n, robot in enumerate(robots):
+            if references is not None:
+                robot.set_reference(references[k], np.zeros_like(references[k]))
+            robot.command(np.array([current]))
+            robot.hold(0.02)
+            angles[k, n] = robot.read()[0][0]
+    return angles
+
+
+@pytest.mark.parametrize("leader", [False, True], ids=["free", "operator"])
+def test_one_joint_mujoco_model_agrees_with_the_integrator(leader: bool) -> None:
+    rng = np.random.default_rng(7)
+    currents = 0.004 * np.sin(0.05 * np.arange(500)) + 0.002 * rng.normal(size=500)
+    operator = Operator() if leader else None
+    joint = robot_joints(get_scenario("free"))[0]
+    robots = [MujocoRobot("yaw", 0.02, 40, operator=operator), IntegratorRobot(ArmParameters(), joint, operator)]
+    references = (np.tile(np.linspace(0, 1, 41)[:, None], (500, 1, 1)) * 0.3) if leader else None
+    angles = _drive(robots, currents, references)
+    assert np.ptp(angles[:, 1]) > 0.05  # it moved
+    assert np.max(np.abs(angles[:, 0] - angles[:, 1])) < ONE_JOINT_TOLERANCE
+
+
+def test_shipped_models_and_the_interface() -> None:
+    assert set(MODELS) == {"yaw", "yaw-pitch"}
+    pitch = model_joints("yaw-pitch")
+    assert [j.name for j in pitch] == ["yaw", "pitch"]
+    assert pitch[1].gravity > 0 and pitch[0].gravity == 0  # gravity loads pitch only
+    for robot in (MujocoRobot("yaw-pitch", 0.02, 40), IntegratorRobot(ArmParameters(), Joint("yaw", 4.1e-5, 0.5, 51200))):
+        assert isinstance(robot, Robot)
+    # with no current, gravity pulls the pitch link down and leaves the vertical yaw axis alone
+    robot = MujocoRobot("yaw-pitch", 0.02, 40)
+    for _ in range(10):
+        robot.command(np.zeros(2))
+        robot.hold(0.02)
+    theta, _ = robot.read()
+    assert theta[1] < -0.05 and abs(theta[0]) < 1e-6
+
+
+def test_the_block_is_mujoco_contact() -> None:
+    """A follower pushed into the block stops at its angle and the contact holds the push, as the integrator's
+    spring-damper block does (averaged: MuJoCo's contact chatters at the sub-millirad level); with no block angle
+    the arm passes."""
+    push = np.array([0.01])  # A: 4.8 mN m
+    env = Environment(block_angle=0.3, stiffness=5.0)
+    joint = robot_joints(get_scenario("free"))[0]
+    robots = [MujocoRobot("yaw", 0.02, 40, environment=env), IntegratorRobot(ArmParameters(), joint, None, env),
+              MujocoRobot("yaw", 0.02, 40, environment=Environment(block_angle=None))]
+    theta, tau = np.zeros((300, 3)), np.zeros((300, 3))
+    for k in range(300):
+        for n, robot in enumerate(robots):
+            robot.command(push)
+            robot.hold(0.02)
+            theta[k, n], tau[k, n] = robot.read()[0][0], robot.true_external_torque()[0]
+    rest = slice(150, None)
+    assert np.all(np.abs(theta[rest, 0] - 0.3) < 2e-3)
+    assert abs(np.mean(tau[rest, 0]) - np.mean(tau[rest, 1])) < 0.05 * np.mean(tau[rest, 1])
+    assert theta[-1, 2] > 1.0 and np.all(tau[:, 2] == 0.0)
+
+
+def test_the_joint_loop_on_the_builtin_arm_is_the_one_axis_loop(sk128) -> None:
+    scenario = get_scenario("contact").override({"duration": 3})
+    for key in (None, sk128):
+        one = run_saving(scenario, key)
+        joint = run_joint_saving(scenario, key)[0]
+        for name in one.names:
+            if name != "wall":
+                np.testing.assert_array_equal(one[name], joint[name], err_msg=name)
+
+
+def test_each_joint_has_its_own_phi() -> None:
+    scenario = get_scenario("free").override({"robot.model": "yaw-pitch"})
+    phis = joint_phis(scenario)
+    assert len(phis) == 2 and phis[0].shape == (8, 11)
+    assert not np.array_equal(phis[0], phis[1])  # J̄ differs per joint
+    one = get_scenario("free").override({"robot.model": "yaw"})
+    np.testing.assert_array_equal(joint_phis(one)[0], controller_matrix(one.controller))  # the paper's J̄, K̄
+
+
+def test_two_joint_plaintext_loop_couples_both_joints_and_compensates_gravity() -> None:
+    free, contact = (run_joint_saving(get_scenario(name).override({"robot.model": "yaw-pitch", "duration": 8}))
+                     for name in ("free", "contact"))
+    for trace in free:
+        assert math.sqrt(np.mean((trace["theta_l"] - trace["theta_f"]) ** 2)) < 0.01  # θ_l - θ_f -> 0
+    pitch = free[1]
+    # the weight of the link is in the plant side's model: the operator does not hold it up (0.45 rad of sag without)
+    assert math.sqrt(np.mean((pitch["theta_l"] - pitch["theta_ref"]) ** 2)) < 0.15
+    yaw = contact[0]
+    assert np.max(yaw["theta_f"]) < 0.52 and np.max(yaw["tau_f"]) > 0.005  # the block at 0.5 rad stops the follower
+
+
+def test_two_joint_record_scale_retime_replay(tmp_path: Path, sk128) -> None:
+    """Per-joint archives end to end through the API: record, inspect, scale per joint, retime, replay."""
+    rec = encmc.record(sk128, scenario="free", duration=3.0, seed=4, out=tmp_path / "two.h5",
+                       overrides={"robot.model": "yaw-pitch"})
+    assert set(rec.metrics["joints"]) == {"yaw", "pitch"} and set(rec.joint_traces) == {"yaw", "pitch"}
+    with open_archive(tmp_path / "two.h5") as archive:
+        assert archive.format_version == 4
+        assert archive.session["robot"] == "yaw-pitch" and archive.session["joints"] == "yaw,pitch"
+        assert {name: spec.joint for name, spec in archive.signals.items()} == {
+            "theta.yaw": "yaw", "tau_ext.yaw": "yaw", "theta.pitch": "pitch", "tau_ext.pitch": "pitch"}
+    encmc.scale(tmp_path / "two.h5", {"yaw": (2.0, 1.0)}, out=tmp_path / "x2.h5")
+    replay = encmc.replay(tmp_path / "x2.h5", sk128)
+    yaw, pitch = (replay.joint_traces[name] for name in ("yaw", "pitch"))
+    count = 2 * math.pi / 51200  # the archive holds the encoder's reading of θ_l: within a count of the truth
+    np.testing.assert_allclose(yaw["target_theta"], 2 * rec.joint_traces["yaw"]["theta_l"], atol=2 * count)
+    np.testing.assert_allclose(pitch["target_theta"], rec.joint_traces["pitch"]["theta_l"], atol=count)
+    for name, metrics in replay.metrics["joints"].items():  # the follower reproduces each joint's target
+        assert metrics["rms_reproduction_error"] < 0.02 * max(metrics["target_range"], 0.1), name
+    encmc.retime(tmp_path / "two.h5", 2.0, out=tmp_path / "slow.h5")
+    slow = encmc.replay(tmp_path / "slow.h5", sk128)
+    assert slow.metrics["steps"] == 2 * 150 - 1
+    assert all(m["rms_reproduction_error"] < 0.02 for m in slow.metrics["joints"].values())
+
+
+def test_two_joint_refusals(tmp_path: Path, sk128) -> None:
+    encmc.record(sk128, scenario="free", duration=0.2, out=tmp_path / "two.h5", overrides={"robot.model": "yaw-pitch"})
+    from encmc_cli.crypto.keyfiles import save_key_pair
+    save_key_pair(sk128, tmp_path / "k")
+    assert_one_line_error(run_encmc("scale", "two.h5", "--alpha", "elbow=2,1", "--out", "x.h5", cwd=tmp_path),
+                          "elbow")
+    assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--set", "robot.model=yaw",
+                                    cwd=tmp_path), "joints")
+    assert_one_line_error(run_encmc("record", "--key", "k.key", "--set", "robot.model=yaw-pitch", "--duration",
+                                    "0.2", "--truth", "t.npz", "--out", "y.h5", cwd=tmp_path), "truth")
+    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "y.h5").exists()
