@@ -147,17 +147,20 @@ def _arm(scenario: Scenario, secret_key: SecretKey | None, options: LoopOptions,
 def joint_saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
                        options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None,
                        controllers: ControllerFactory | None = None,
-                       misses: MissedPeriods | None = None) -> Iterator[list[Step]]:
+                       misses: MissedPeriods | None = None,
+                       robots: tuple[Robot, Robot] | None = None) -> Iterator[list[Step]]:
     """The bilateral saving loop of ``scenario``'s robot, joint by joint (encrypted when a key is given); per
     period the list of every joint's :class:`Step`, with Enc(θ_l,j) and Enc(τ̂e_l,j) as they entered the leader's
-    controllers."""
+    controllers. ``robots``: the (leader, follower) arms, any implementation of :class:`Robot` (default: the
+    scenario's simulation); where they are not simulations the true torques are NaN."""
     misses = misses or MissedPeriods(options.max_misses)
     hints = HintBook() if options.shared_plant else None
     encryptor = make_encryptor(secret_key, options) if options.shared_plant else None
     arms: list[RobotSide] = []
     ctrls: list[Any] = []
     try:
-        arms = [_arm(scenario, secret_key, options, arm, hints, encryptor) for arm in (LEADER, FOLLOWER)]
+        arms = [_arm(scenario, secret_key, options, arm, hints, encryptor, robots[arm] if robots else None)
+                for arm in (LEADER, FOLLOWER)]
         if clock is not None and encryptor is not None:
             clock.idle = lambda: encryptor.top_up(options.pool)
         phis = joint_phis(scenario)
@@ -194,9 +197,10 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
         if clock is not None:
             clock.wait(k)
         window = slice(k * substeps, (k + 1) * substeps + 1)
-        leader.robot.set_reference(theta_ref[window], omega_ref[window])
+        if isinstance(leader.robot, SimulatedRobot):  # a real leader has a real operator
+            leader.robot.set_reference(theta_ref[window], omega_ref[window])
         true_l, true_f = leader.robot.read(), follower.robot.read()
-        tau_l, tau_f = leader.robot.true_external_torque(), follower.robot.true_external_torque()
+        tau_l, tau_f = _true_torque(leader.robot, n), _true_torque(follower.robot, n)
         started = time.perf_counter()
         plain_l, plain_f = leader.own(), follower.own()
         try:
@@ -241,6 +245,11 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
         yield steps
 
 
+def _true_torque(robot: Robot, n: int) -> np.ndarray:
+    """The true external torque per joint where the robot is a simulation; NaN for a real one."""
+    return robot.true_external_torque() if isinstance(robot, SimulatedRobot) else np.full(n, np.nan)
+
+
 def collect_joints(steps: Iterator[list[Step]], scenario: Scenario) -> list[Trace]:
     """A run of :func:`joint_saving_steps` to the end, as one :class:`Trace` per joint."""
     builders: list[TraceBuilder] = []
@@ -274,15 +283,17 @@ def archive_joints(archive: Archive, scenario: Scenario) -> tuple[Joint, ...]:
 def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                         options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None,
                         controllers: ControllerFactory | None = None, misses: MissedPeriods | None = None,
+                        robot: Robot | None = None,
                         ) -> Iterator[tuple[int, float, RobotSide, list[np.ndarray | None]]]:
     """The follower's encrypted loop over the archive, joint by joint: per step (k, wall seconds, the follower,
     every joint's ψ_f or None where its controller side missed the period), before the follower is advanced.
-    Each joint's controller side receives that joint's Enc(α_x θ_l,k) and Enc(α_y τ̂e_l,k) from the archive."""
+    Each joint's controller side receives that joint's Enc(α_x θ_l,k) and Enc(α_y τ̂e_l,k) from the archive.
+    ``robot``: the follower, any implementation of :class:`Robot` (default: the scenario's simulation)."""
     check_timing(scenario, archive)
     joints = archive_joints(archive, scenario)
     misses = misses or MissedPeriods(options.max_misses)
     hints, encryptor = HintBook(), make_encryptor(secret_key, options)
-    follower = _arm(scenario, secret_key, options, FOLLOWER, hints, encryptor)
+    follower = _arm(scenario, secret_key, options, FOLLOWER, hints, encryptor, robot)
     ctrls: list[Any] = []
     try:
         plant = follower.joints[0].plant  # the joints' plant sides share the hints: any of them prepares them
@@ -342,7 +353,7 @@ def replay_joints(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                                                           controllers, misses):
         interrupts.check()
         theta_f[k] = follower.robot.read()[0]
-        tau_f[k] = follower.robot.true_external_torque()
+        tau_f[k] = _true_torque(follower.robot, len(joints))
         tau_hat_f[k] = [psi[d.TAU_EXT_OUT] if psi is not None else side.tau_hat
                         for side, psi in zip(follower.joints, psis)]
         wall[k] = seconds

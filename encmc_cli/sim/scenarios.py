@@ -113,6 +113,14 @@ SCENARIOS: dict[str, Scenario] = {
             {"trajectory.amplitude": 0.6, "trajectory.seed": 3}),
         _contact("scaling-contact", "saving phase of the contact scaling case, alpha = (1, 2), contact from "
                  "about 2 s (sec. 4.3)", 2.0),
+        # the paper's arm with both its axes, in MuJoCo (beyond the paper's experiments, which move yaw only)
+        Scenario("arm2-free", "yaw-and-pitch arm (MuJoCo), free motion of both joints, 15 s").override(
+            {"robot.model": "yaw-pitch"}),
+        _contact("arm2-contact", "yaw-and-pitch arm (MuJoCo): yaw presses on the block from about 5 s while pitch "
+                 "moves", 5.0).override({"robot.model": "yaw-pitch"}),
+        Scenario("arm2-scaling", "yaw-and-pitch arm (MuJoCo), saving phase for scaling per joint, e.g. "
+                 "alpha 'yaw=2,1;pitch=1,1'").override({"robot.model": "yaw-pitch", "trajectory.amplitude": 0.4,
+                                                        "trajectory.seed": 3}),
     )
 }
 

@@ -1,5 +1,6 @@
 """Write tests/data/reference-vN.h5 for this encmc's format version N: a 1-second free-motion archive (from
-version 3 on, retimed by β = 2, so that the reference holds the two-term signals version 3 introduced).
+version 3 on, retimed by β = 2, so that the reference holds the two-term signals version 3 introduced; from
+version 4 on, of the yaw-and-pitch arm, so that it holds the per-joint signals version 4 introduced).
 
 Run once per format version (python tests/data/make_reference_archive.py) and commit the result. The two files
 here were rewritten object by object with HDF5 1.8-1.10 object versions when encmc 0.3 set those bounds (their
@@ -27,7 +28,8 @@ if __name__ == "__main__":
     key = generate(128)
     with tempfile.TemporaryDirectory() as folder:
         source = Path(folder) / "source.h5"
-        result = record_session(get_scenario("free").override({"duration": 1.0}), key, source, force=True)
+        scenario = get_scenario("arm2-free" if VERSION >= 4 else "free").override({"duration": 1.0})
+        result = record_session(scenario, key, source, force=True)
         with open_archive(source) as archive:
             metrics = retime_archive(archive, 2.0, TARGET, force=True)
     print(TARGET, metrics["steps"], metrics["content_digest"])

@@ -89,19 +89,23 @@ def test_archive_holds_no_secret_no_randomness_no_plaintext(recorded, sk128) -> 
         assert np.float64(value).tobytes() not in raw
 
 
-@pytest.mark.parametrize("version", [1, 2, 3])
+@pytest.mark.parametrize("version", [1, 2, 3, 4])
 def test_reference_archive_of_every_version_still_reads(version: int) -> None:
     with reader.open_archive(DATA / f"reference-v{version}.h5") as archive:
         assert archive.format_version == version
         entries = archive.provenance([])
         assert all(e.failure(e is entries[-1], False) is None for e in entries)
         assert entries[-1].metadata is (None if version == 1 else True)  # version 1: "metadata not signed"
-        # version 3's reference is the 50-step recording retimed by 2: 99 steps of two terms each
-        assert archive.steps == (99 if version == 3 else 50) and archive.public_key.group.bits == 128
-        assert [s.name for s in archive.signals.values()] == ["theta", "tau_ext"]
-        assert {s.terms for s in archive.signals.values()} == {2 if version == 3 else 1}
-        assert [e["operation"] for e in archive.history] == (["record", "retime"] if version == 3 else ["record"])
-        blocks = list(archive.chunks("theta"))
+        # version 3's and 4's references are the 50-step recordings retimed by 2: 99 steps of two terms each
+        assert archive.steps == (99 if version >= 3 else 50) and archive.public_key.group.bits == 128
+        # version 4's is of the yaw-and-pitch arm: θ and τ̂e per joint
+        joints = {spec.joint for spec in archive.signals.values()}
+        assert joints == ({"yaw", "pitch"} if version == 4 else {"yaw"}) and len(archive.signals) == 2 * len(joints)
+        assert [s.name for s in archive.signals.values()] == (
+            ["theta.yaw", "tau_ext.yaw", "theta.pitch", "tau_ext.pitch"] if version == 4 else ["theta", "tau_ext"])
+        assert {s.terms for s in archive.signals.values()} == {2 if version >= 3 else 1}
+        assert [e["operation"] for e in archive.history] == (["record", "retime"] if version >= 3 else ["record"])
+        blocks = list(archive.chunks(next(iter(archive.signals))))
         assert len(blocks[0][1]) == archive.steps
 
 

@@ -27,7 +27,7 @@ def archives(tmp_path_factory) -> list[Path]:
     assert run_encmc("record", "--key", "k.key", "--duration", "0.3", "--out", "a.h5", cwd=root).returncode == 0
     assert run_encmc("scale", "a.h5", "--alpha", "2", "--out", "s.h5", cwd=root).returncode == 0
     return [root / "a.h5", root / "s.h5", DATA / "reference-v1.h5", DATA / "reference-v2.h5",
-            DATA / "reference-v3.h5"]
+            DATA / "reference-v3.h5", DATA / "reference-v4.h5"]
 
 
 def _tool(*args: str | Path) -> subprocess.CompletedProcess[str]:
@@ -62,4 +62,4 @@ def test_h5ls_lists_every_object(archives: list[Path]) -> None:
     for archive in archives:
         proc = _tool("h5ls", "-r", archive)
         assert proc.returncode == 0 and "*ERROR*" not in proc.stdout, proc.stdout + proc.stderr
-        assert re.search(r"/signals/theta/ciphertext\s+Dataset", proc.stdout), proc.stdout
+        assert re.search(r"/signals/theta(\.yaw)?/ciphertext\s+Dataset", proc.stdout), proc.stdout

@@ -154,3 +154,42 @@ def test_two_joint_refusals(tmp_path: Path, sk128) -> None:
     assert_one_line_error(run_encmc("record", "--key", "k.key", "--set", "robot.model=yaw-pitch", "--duration",
                                     "0.2", "--truth", "t.npz", "--out", "y.h5", cwd=tmp_path), "truth")
     assert not (tmp_path / "x.h5").exists() and not (tmp_path / "y.h5").exists()
+
+
+class _Driver:
+    """A robot that is not a simulation, as a driver wrapper is: only the interface's five calls (here in front
+    of a MuJoCo arm standing in for the hardware, the process boundary of a real robot)."""
+
+    def __init__(self, arm: MujocoRobot) -> None:
+        self._arm, self.joints, self.calls = arm, arm.joints, []
+
+    def read(self):
+        self.calls.append("read")
+        return self._arm.read()
+
+    def command(self, current):
+        self.calls.append("command")
+        assert np.all(np.abs(current) <= 20.0)  # the declared current bound, enforced before the robot
+        self._arm.command(current)
+
+    def hold(self, Ts):
+        self.calls.append("hold")
+        self._arm.hold(Ts)
+
+    def stop(self):
+        self.calls.append("stop")
+        self._arm.stop()
+
+    def close(self):
+        self.calls.append("close")
+
+
+def test_the_loops_run_against_any_robot(tmp_path: Path, sk128) -> None:
+    from encmc_cli.loops.joints import collect_joints, joint_saving_steps
+    scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
+    leader = _Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, operator=Operator()))
+    follower = _Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment()))
+    traces = collect_joints(joint_saving_steps(scenario, sk128, robots=(leader, follower)), scenario)
+    assert len(traces) == 2 and all(np.isnan(t["tau_f"]).all() for t in traces)  # no truth from a real arm
+    assert all(np.isfinite(t["tau_hat_f"]).all() for t in traces)
+    assert follower.calls.count("hold") == scenario.steps and follower.calls[-1] == "close"
