@@ -43,7 +43,7 @@ from encmc_cli.loops.clock import RealtimeClock, realtime_options
 from encmc_cli.loops.loading import replay_archive
 from encmc_cli.loops.recording import record_session
 from encmc_cli.loops.trace import Trace
-from encmc_cli.loops.truth import TRUTH_SIGNALS, check_truth_path, read_truth, write_truth
+from encmc_cli.loops.truth import TRUTH_SIGNALS, check_truth_path, read_truth, truth_column, write_truth
 from encmc_cli.memory import edits
 from encmc_cli.memory.export import check_table_path, write_table
 from encmc_cli.memory.provenance import Signer, load_signer, load_trusted
@@ -416,10 +416,6 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
             (overrides or {})["trajectory.seed"])
         overrides = {**(overrides or {}), "trajectory2.seed": (first + 1) % 2**128}
     chosen = build_scenario(scenario, duration, seed, overrides)
-    if truth is not None and not chosen.robot.builtin:
-        raise ParameterError("truth files are for the built-in one-axis arm so far",
-                             "leave out --truth for an arm of several joints (replay then judges the force "
-                             "against the leader's recorded estimate)")
     sk = _secret(key, passphrase)
     if truth is not None:
         check_truth_path(Path(truth))
@@ -447,7 +443,8 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
                                 options=options, clock=clock, sign=signer, controllers=controllers, writer=writer)
     result.metrics["seed"] = chosen.trajectory.seed  # shown to the user, never stored in the archive
     if truth is not None:
-        write_truth(Path(truth), result.trace, sk.public.fingerprint, result.metrics["recording_id"], force=force)
+        write_truth(Path(truth), result.joint_traces, sk.public.fingerprint, result.metrics["recording_id"],
+                    force=force)
         result.metrics["truth"] = str(truth)
     _write_figures(result, figure_path, pdf, force)
     return result
@@ -724,18 +721,28 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
     return result
 
 
-def _truth(truth: PathLike | Trace | None, archive: Archive, sk: SecretKey) -> dict[str, np.ndarray] | None:
-    """The saving run's true signals for a replay of ``archive``: from a Trace, or checked from a truth file."""
+def _truth(truth: PathLike | Trace | dict[str, Trace] | None, archive: Archive, sk: SecretKey
+           ) -> dict[str, np.ndarray] | None:
+    """The saving run's true signals for a replay of ``archive``: from a Trace (or every joint's, by name, as
+    ``Recording.joint_traces``), or checked from a truth file; columns named as loops.truth.truth_column."""
     if truth is None:
         return None
     Ts, steps = float(archive.session["Ts"]), archive.steps
-    if isinstance(truth, Trace):
-        if truth["t"].shape != (steps,):
-            raise ParameterError(f"the saving run has {truth['t'].size} steps, the archive {steps}",
-                                 "give the trace of the recording this archive was made from")
-        return {name: truth[name] for name in TRUTH_SIGNALS}
+    joints = tuple(str(archive.session.get("joints", "yaw")).split(","))
+    if isinstance(truth, (Trace, dict)):
+        traces = truth if isinstance(truth, dict) else {"yaw": truth}
+        if tuple(traces) != joints and len(joints) > 1:
+            raise ParameterError(f"the saving run has the joints {', '.join(traces)}, the archive "
+                                 f"{', '.join(joints)}", "give the traces of the recording this archive was made from")
+        for trace in traces.values():
+            if trace["t"].shape != (steps,):
+                raise ParameterError(f"the saving run has {trace['t'].size} steps, the archive {steps}",
+                                     "give the trace of the recording this archive was made from")
+        return {truth_column(name, joint, len(traces)): trace[name]
+                for joint, trace in traces.items() for name in TRUTH_SIGNALS}
     recording = archive.session.get("recording_id")
-    return read_truth(Path(truth), sk.public.fingerprint, Ts, steps, None if recording is None else str(recording))
+    return read_truth(Path(truth), sk.public.fingerprint, Ts, steps, None if recording is None else str(recording),
+                      joints)
 
 
 def study_delay(scenarios: list[str] | tuple[str, ...] = ("free", "contact"), max_delay: float = 0.04,

@@ -40,7 +40,9 @@ from encmc_cli.roles.layout import OWN_TAU_EXT, OWN_THETA
 from encmc_cli.memory.format import signal_name
 from encmc_cli.memory.reader import Archive
 from encmc_cli.results import Replay
-from encmc_cli.roles.plant import LoopOptions, PlantSide, decrypt_signals, make_encryptor, require_matching_key
+from encmc_cli.loops.truth import truth_column
+from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, make_encryptor,
+                                   require_matching_key)
 from encmc_cli.robots import Joint, Robot, SimulatedRobot
 from encmc_cli.sim import design as d
 from encmc_cli.sim.scenarios import Scenario
@@ -340,9 +342,12 @@ def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Arch
 
 def replay_joints(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                   on_step: Callable[[int], None] | None = None, options: LoopOptions = LoopOptions(),
-                  clock: RealtimeClock | None = None, controllers: ControllerFactory | None = None) -> Replay:
-    """Reproduce an archive of several joints on the scenario's robot (see :func:`replay_archive`): the
-    reproduction metrics of every joint under ``joints``, the first joint's also at the top."""
+                  clock: RealtimeClock | None = None, controllers: ControllerFactory | None = None,
+                  truth: dict[str, np.ndarray] | None = None) -> Replay:
+    """Reproduce an archive of several joints on the scenario's robot (see
+    :func:`~encmc_cli.loops.loading.replay_archive`): the reproduction metrics of every joint under ``joints``
+    (judged against the saving run's true torques where ``truth`` has them, columns as
+    :func:`~encmc_cli.loops.truth.truth_column`), the first joint's also at the top."""
     require_matching_key(archive, secret_key)
     joints = archive_joints(archive, scenario)
     n, names = archive.steps, [joint.name for joint in joints]
@@ -360,13 +365,18 @@ def replay_joints(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         if on_step:
             on_step(k)
     targets = decrypt_signals(archive, secret_key)
+    alphas = decrypt_scalings(archive, secret_key) if truth is not None else {}
     traces, per_joint = {}, {}
     for j, name in enumerate(names):
         signals = {"t": targets["t"], "theta_f": theta_f[:, j], "tau_hat_f": tau_hat_f[:, j], "tau_f": tau_f[:, j],
                    "target_theta": targets[signal_name("theta", name, len(names))],
                    "target_tau": targets[signal_name("tau_ext", name, len(names))], "wall": wall}
+        alpha_tau = None
+        if truth is not None:
+            signals["reference_tau"] = truth[truth_column("tau_f", name, len(names))]
+            alpha_tau = alphas[signal_name("tau_ext", name, len(names))]
         traces[name] = Trace(scenario, signals)
-        per_joint[name] = reproduction_metrics(traces[name])
+        per_joint[name] = reproduction_metrics(traces[name], alpha_tau)
     metrics = {"archive": str(archive.path), "scenario": scenario.name, "robot": scenario.robot.model,
                "steps": n, "follower": "encrypted", **per_joint[names[0]],
                **({"joints": per_joint} if len(names) > 1 else {}),

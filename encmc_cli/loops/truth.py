@@ -32,23 +32,34 @@ def check_truth_path(path: Path) -> None:
         raise EncmcError(f"cannot write the ground truth to '{Path(path).name}'", "name the truth file .npz")
 
 
-def write_truth(path: Path, trace: Trace, fingerprint: str, recording_id: str, force: bool = False) -> None:
+def truth_column(name: str, joint: str, joints: int) -> str:
+    """A truth file's column of ``joint``: the signal's name for an arm of one joint, "<name>.<joint>" else (as
+    the archive names its signals)."""
+    return name if joints == 1 or name == "t" else f"{name}.{joint}"
+
+
+def write_truth(path: Path, traces: Trace | dict[str, Trace], fingerprint: str, recording_id: str,
+                force: bool = False) -> None:
     """The saving run's true signals to ``path`` (.npz, mode 0600), tied to its archive by the session's random
-    ``recording_id`` (which every edit of the archive keeps), and to the key's fingerprint and Ts."""
+    ``recording_id`` (which every edit of the archive keeps), and to the key's fingerprint and Ts; ``traces``: the
+    run's trace, or every joint's by name (an arm of several joints: a column per signal and joint)."""
     check_truth_path(path)
-    columns = {name: np.asarray(trace[name], dtype=float) for name in TRUTH_SIGNALS}
+    traces = traces if isinstance(traces, dict) else {"yaw": traces}
+    columns = {truth_column(name, joint, len(traces)): np.asarray(trace[name], dtype=float)
+               for joint, trace in traces.items() for name in TRUTH_SIGNALS}
+    trace = next(iter(traces.values()))
     meta = {"format": FORMAT, "version": VERSION, "fingerprint": fingerprint, "Ts": trace.scenario.Ts,
-            "scenario": trace.scenario.name, "recording_id": recording_id}
+            "scenario": trace.scenario.name, "recording_id": recording_id, "joints": ",".join(traces)}
     with atomic_output(path, force=force, mode=0o600) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **columns, meta=np.array([f"{k}={v}" for k, v in meta.items()]))
 
 
-def read_truth(path: Path, fingerprint: str, Ts: float, steps: int, recording_id: str | None
-               ) -> dict[str, np.ndarray]:
+def read_truth(path: Path, fingerprint: str, Ts: float, steps: int, recording_id: str | None,
+               joints: tuple[str, ...] = ("yaw",)) -> dict[str, np.ndarray]:
     """The true signals of ``path``, refused with one line unless it is the truth file of the recording
     ``recording_id`` (the archive's; None for archives older than the id, which are matched by key, Ts and
-    steps only), of the same key, Ts and number of steps."""
+    steps only), of the same key, Ts, number of steps and joints; columns named as :func:`truth_column`."""
     path = Path(path)
 
     def refuse(what: str, fix: str = "give the file 'encmc record --truth' wrote for this archive") -> EncmcError:
@@ -83,8 +94,10 @@ def read_truth(path: Path, fingerprint: str, Ts: float, steps: int, recording_id
         recorded_Ts = float("nan")
     if not abs(recorded_Ts - Ts) <= 1e-12:
         raise refuse(f"was sampled at Ts = {meta.get('Ts')} s, the archive at {Ts:g} s")
+    if meta.get("joints", "yaw") != ",".join(joints):
+        raise refuse(f"holds the joints {meta.get('joints', 'yaw')}, the archive {','.join(joints)}")
     out = {}
-    for name in TRUTH_SIGNALS:
+    for name in {truth_column(name, joint, len(joints)) for joint in joints for name in TRUTH_SIGNALS}:
         column = arrays.get(name)
         if column is None or column.dtype.kind != "f" or column.shape != (steps,):
             raise refuse(f"column '{name}' is missing or does not have the archive's {steps} steps",

@@ -151,9 +151,29 @@ def test_two_joint_refusals(tmp_path: Path, sk128) -> None:
                           "elbow")
     assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--set", "robot.model=yaw",
                                     cwd=tmp_path), "joints")
-    assert_one_line_error(run_encmc("record", "--key", "k.key", "--set", "robot.model=yaw-pitch", "--duration",
-                                    "0.2", "--truth", "t.npz", "--out", "y.h5", cwd=tmp_path), "truth")
-    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "y.h5").exists()
+    assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--follower", "plaintext",
+                                    cwd=tmp_path), "plaintext")
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_two_joint_contact_replay_is_judged_against_the_true_torques(tmp_path: Path, sk128) -> None:
+    """The fidelity metrics per joint: the truth file holds every joint's true torques, and a replay of the
+    contact archive scaled by α_y = 2 on yaw reproduces twice the true contact torque there (tau_env_ratio is
+    the follower's torque over α_y times the saving run's)."""
+    rec = encmc.record(sk128, scenario="arm2-contact", duration=7.0, seed=2, out=tmp_path / "c.h5",
+                       truth=tmp_path / "c-truth.npz")
+    assert (tmp_path / "c-truth.npz").stat().st_mode & 0o777 == 0o600
+    encmc.scale(tmp_path / "c.h5", {"yaw": (1.0, 2.0)}, out=tmp_path / "c2.h5")
+    replay = encmc.replay(tmp_path / "c2.h5", sk128, truth=tmp_path / "c-truth.npz")
+    yaw = replay.metrics["joints"]["yaw"]
+    assert yaw["tau_env_reference"] != "leader's recorded estimate" and yaw["tau_env_steps"] > 20
+    assert 0.85 < yaw["tau_env_ratio"] < 1.15, yaw
+    from_traces = encmc.replay(tmp_path / "c2.h5", sk128, truth=rec.joint_traces)  # the API's own form
+    assert from_traces.metrics["joints"]["yaw"]["tau_env_ratio"] == yaw["tau_env_ratio"]
+    other = encmc.record(sk128, scenario="arm2-contact", duration=7.0, seed=2, out=tmp_path / "d.h5")
+    with pytest.raises(encmc.EncmcError, match="another recording"):
+        encmc.replay(tmp_path / "d.h5", sk128, truth=tmp_path / "c-truth.npz")
+    del other
 
 
 class _Driver:
