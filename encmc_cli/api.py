@@ -331,7 +331,13 @@ def _write_figures(result: Result, path: Path | None, pdf: bool, force: bool) ->
         from encmc_cli import plots
 
         try:
-            result.metrics["figures"] = [str(p) for p in plots.save(result.plot(), path, pdf=pdf, force=force)]
+            if result.joints:  # an arm of several joints: one figure per joint, NAME-JOINT.png
+                result.metrics["figures"] = [
+                    str(p) for joint in result.joints
+                    for p in plots.save(result.plot(joint), path.with_name(f"{path.stem}-{joint}{path.suffix}"),
+                                        pdf=pdf, force=force)]
+            else:
+                result.metrics["figures"] = [str(p) for p in plots.save(result.plot(), path, pdf=pdf, force=force)]
         except EncmcError as exc:  # the result itself is complete and in place: say so
             done = result.metrics.get("archive") or result.metrics.get("result")
             raise EncmcError(exc.what + (f" (the figure only: {done} was written and is complete)" if done else ""),

@@ -32,24 +32,33 @@ class Result:
     #: an arm of several joints: every joint's trace by name (``trace`` is the first joint's)
     joint_traces: dict[str, Trace] = field(default_factory=dict)
 
-    def panels(self) -> list[Panel]:
-        """The figure's panels (the paper's letters), for :meth:`plot` or a figure of one's own."""
+    def panels(self, joint: str | None = None) -> list[Panel]:
+        """The figure's panels (the paper's letters), for :meth:`plot` or a figure of one's own; of ``joint``
+        (default: the first) for an arm of several joints."""
         raise NotImplementedError
 
-    def plot(self) -> Figure:
-        """The paper's panels as a matplotlib Figure (the backend is left as it is)."""
+    def plot(self, joint: str | None = None) -> Figure:
+        """The paper's panels as a matplotlib Figure (the backend is left as it is); of ``joint`` (default: the
+        first) for an arm of several joints."""
         from encmc_cli import plots
 
-        return plots.figure(self.panels(), self.title)
+        title = self.title if joint is None else f"{self.title}, joint {joint}"
+        return plots.figure(self.panels(joint), title)
 
-    def _stored_c2(self) -> tuple[list[int], list[int], int]:
-        """The c2 of every stored Enc(θ_l) and Enc(τ̂e_l), and p: read from the archive, no key needed."""
+    @property
+    def joints(self) -> list[str]:
+        """The joints of an arm of several (whose figures are drawn one per joint); empty for one."""
+        return list(self.joint_traces) if len(self.joint_traces) > 1 else []
+
+    def _stored_c2(self, joint: str | None = None) -> tuple[list[int], list[int], int]:
+        """The c2 of every stored Enc(θ_l) and Enc(τ̂e_l) of ``joint`` (default: the first), and p: read from the
+        archive, no key needed."""
         from encmc_cli.memory.reader import open_archive
 
         with open_archive(self.archive, content=False) as archive:
-            first = next(iter(archive.signals.values())).joint  # the first joint's, as in ``trace``
+            chosen = joint or next(iter(archive.signals.values())).joint
             c2 = {spec.quantity: [int(c) for _, _, block in archive.chunks(name) for c in block]
-                  for name, spec in archive.signals.items() if spec.joint == first}
+                  for name, spec in archive.signals.items() if spec.joint == chosen}
             return c2["theta"], c2["tau_ext"], int(archive.public_key.group.p)
 
 
@@ -61,11 +70,12 @@ class _LoopResult(Result):
     PANELS: ClassVar[str] = ""
     SIGNALS: ClassVar[tuple[str, ...]] = ()
 
-    def panels(self) -> list[Panel]:
+    def panels(self, joint: str | None = None) -> list[Panel]:
         from encmc_cli import plots
 
-        enc_theta, enc_tau, p = self._stored_c2()
-        return getattr(plots, self.PANELS)(*(self.trace[name] for name in self.SIGNALS), enc_theta, enc_tau, p)
+        trace = self.trace if joint is None else self.joint_traces[joint]
+        enc_theta, enc_tau, p = self._stored_c2(joint)
+        return getattr(plots, self.PANELS)(*(trace[name] for name in self.SIGNALS), enc_theta, enc_tau, p)
 
 
 @dataclass
@@ -80,10 +90,10 @@ class Recording(_LoopResult):
 class Scaling(Result):
     """An archive scaled without keys; ``plot()`` shows the ciphertexts it now stores."""
 
-    def panels(self) -> list[Panel]:
+    def panels(self, joint: str | None = None) -> list[Panel]:
         from encmc_cli import plots
 
-        enc_theta, enc_tau, p = self._stored_c2()
+        enc_theta, enc_tau, p = self._stored_c2(joint)
         return plots.stored_panels(self.metrics["Ts"], enc_theta, enc_tau, p)
 
 

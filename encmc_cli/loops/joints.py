@@ -70,6 +70,13 @@ def make_robot(scenario: Scenario, arm: int) -> SimulatedRobot:
     return MujocoRobot(scenario.robot.model, scenario.Ts, scenario.arm.substeps, operator, environment)
 
 
+def require_ideal_network(scenario: Scenario) -> None:
+    """The simulated network (sim.network) sits in the one-axis loop only: refuse it here rather than ignore it."""
+    if not scenario.network.ideal:
+        raise EncmcError("the simulated network (network.*) is for the built-in one-axis arm so far",
+                         "leave out --set network.... for an arm of several joints")
+
+
 def joint_controller(scenario: Scenario, joint: Joint) -> d.ControllerParameters:
     """The controller design of ``joint``: the scenario's gains with the joint's own nominal J̄ and K̄."""
     return dataclasses.replace(scenario.controller, J_nom=joint.J_nom, K_nom=joint.K_nom)
@@ -292,6 +299,7 @@ def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Arch
     Each joint's controller side receives that joint's Enc(α_x θ_l,k) and Enc(α_y τ̂e_l,k) from the archive.
     ``robot``: the follower, any implementation of :class:`Robot` (default: the scenario's simulation)."""
     check_timing(scenario, archive)
+    require_ideal_network(scenario)
     joints = archive_joints(archive, scenario)
     misses = misses or MissedPeriods(options.max_misses)
     hints, encryptor = HintBook(), make_encryptor(secret_key, options)

@@ -371,8 +371,9 @@ class MemoryService(Service):
 
 def _spec(item: Any) -> SignalSpec:
     fields = {f.name for f in dataclasses.fields(SignalSpec)}
-    # "terms" is optional (clients of encmc 0.2 do not send it) and an upload is a recording: one term
-    if not isinstance(item, dict) or not fields - {"terms"} <= set(item) <= fields:
+    # "terms" and "joint" are optional (clients of encmc 0.2 and 0.3 do not send them; "joint" then means the
+    # yaw axis) and an upload is a recording: one term
+    if not isinstance(item, dict) or not fields - {"terms", "joint"} <= set(item) <= fields:
         raise ProtocolError("malformed", "a signal is described by name, index, unit, description, gain, bound and "
                             "magnitude_bits")
     if item.get("terms", 1) != 1 or isinstance(item.get("terms"), bool):
@@ -382,6 +383,7 @@ def _spec(item: Any) -> SignalSpec:
           and not isinstance(spec.index, bool) and 0 <= spec.index < 16
           and isinstance(spec.unit, str) and len(spec.unit) < 64
           and isinstance(spec.description, str) and len(spec.description) < 4096
+          and isinstance(spec.joint, str) and _NAME.fullmatch(spec.joint)
           and all(finite(v) and v > 0 for v in (spec.gain, spec.bound, spec.magnitude_bits)))
     if not ok:
         raise ProtocolError("malformed", f"signal {str(item.get('name'))[:40]!r} is not a valid description")
