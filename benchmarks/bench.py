@@ -217,8 +217,34 @@ def bench_randomness(bits: int, repeat: int) -> dict:
             "bilateral_steps_per_second_one_core": per_second / 18}
 
 
-def bench_realtime(bits: int, Ts: float, seconds: float, runs: int, work: Path) -> dict:
-    """`encmc record --realtime` at ``Ts`` (the whole command, archive written), ``runs`` times: late periods."""
+def bench_joints(bits: int, duration: float, repeats: int) -> dict:
+    """Bilateral steps of arms of one and two joints (both arms, every joint's plant and controller sides, the
+    physics), from saving runs of the free scenario: the built-in one-axis loop, the one-axis MuJoCo arm and the
+    yaw-and-pitch MuJoCo arm through the joint loop. Taking turns, ``repeats`` runs each, medians of the runs."""
+    from encmc_cli.loops.joints import run_joint_saving
+
+    sk = key_for(bits)
+    out: dict = {"bits": bits, "repeats": repeats}
+    configs = (("builtin_one_axis_loop", "builtin", lambda s: run_saving(s, sk)["wall"]),
+               ("mujoco_yaw", "yaw", lambda s: run_joint_saving(s, sk)[0]["wall"]),
+               ("mujoco_yaw_pitch", "yaw-pitch", lambda s: run_joint_saving(s, sk)[0]["wall"]))
+    runs: dict[str, list[tuple[float, float]]] = {name: [] for name, _, _ in configs}
+    for _ in range(repeats):
+        for name, model, run in configs:
+            scenario = get_scenario("free").override({"duration": duration, "robot.model": model})
+            wall = list(run(scenario))
+            runs[name].append((median_ms(wall), p99_ms(wall)))
+    for name, results in runs.items():
+        medians, p99s = zip(*results)
+        out[name] = {"median_ms": statistics.median(medians), "median_ms_range": [min(medians), max(medians)],
+                     "p99_ms": statistics.median(p99s)}
+    out["two_over_one_joint"] = out["mujoco_yaw_pitch"]["median_ms"] / out["mujoco_yaw"]["median_ms"]
+    return out
+
+
+def bench_realtime(bits: int, Ts: float, seconds: float, runs: int, work: Path, extra: tuple[str, ...] = ()) -> dict:
+    """`encmc record --realtime` at ``Ts`` (the whole command, archive written), ``runs`` times: late periods;
+    ``extra``: more options (e.g. another robot)."""
     sk = key_for(bits)
     keyfiles.save_key_pair(sk, work / f"rt{bits}", force=True)
     exe = Path(sys.executable).with_name("encmc")
@@ -226,13 +252,13 @@ def bench_realtime(bits: int, Ts: float, seconds: float, runs: int, work: Path) 
     for _ in range(runs):
         proc = subprocess.run([str(exe), "record", "--key", str(work / f"rt{bits}.key"), "--out",
                                str(work / "rt.h5"), "--force", "--json", "--realtime", "--set",
-                               f"controller.Ts={Ts}", "--set", f"duration={seconds}"],
+                               f"controller.Ts={Ts}", "--set", f"duration={seconds}", *extra],
                               capture_output=True, text=True, check=True)
         r = json.loads(proc.stdout)
         out.append({k: r[k] for k in ("steps", "deadline_misses", "worst_lateness_ms", "latency_median_ms",
                                       "latency_p99_ms")})
         out[-1]["late_percent"] = 100 * r["deadline_misses"] / r["steps"]
-    return {"bits": bits, "Ts": Ts, "seconds": seconds, "runs": out}
+    return {"bits": bits, "Ts": Ts, "seconds": seconds, "options": list(extra), "runs": out}
 
 
 SCALE_CHILD = r"""
@@ -345,6 +371,8 @@ def main() -> None:
         results["bilateral_step"] = [bench_bilateral(128, 15.0, 2 if quick else 5),
                                      bench_bilateral(2048, 5.0 if quick else 15.0, 1 if quick else 3)]
         print(json.dumps(results["bilateral_step"], indent=1), flush=True)
+        results["joints"] = bench_joints(2048, 5.0 if quick else 15.0, 1 if quick else 3)
+        print(json.dumps(results["joints"], indent=1), flush=True)
         results["record_replay"] = [bench_record_and_replay(128, work), bench_record_and_replay(2048, work)]
         print(json.dumps(results["record_replay"], indent=1), flush=True)
         results["scale"] = bench_scale(2048, [10_000, 100_000] if quick else [10_000, 100_000, 1_000_000], work)
@@ -356,6 +384,9 @@ def main() -> None:
         print(json.dumps(results["mont_vs_gmp"], indent=1), flush=True)
         results["realtime_500hz"] = bench_realtime(2048, 0.002, 10.0 if quick else 60.0, 1 if quick else 3, work)
         print(json.dumps(results["realtime_500hz"], indent=1), flush=True)
+        results["realtime_50hz_two_joints"] = bench_realtime(2048, 0.02, 20.0 if quick else 60.0, 1 if quick else 3,
+                                                             work, ("--set", "robot.model=yaw-pitch"))
+        print(json.dumps(results["realtime_50hz_two_joints"], indent=1), flush=True)
         from network import bench_network
 
         results["network"] = bench_network(quick, work)

@@ -6,7 +6,9 @@ writes its archive, its scaled archive and one 8-panel figure, (a)-(d) saving an
 in the recorded environment a replay copies the saving run exactly (the simulation is deterministic), so
 "contact-moved" replays the contact archive with the block 0.05 rad farther away: what motion-copying does when
 the world differs. "free-retimed" replays the free-motion archive retimed by β = 2 without any key (beyond the
-paper's Remark 1, see memory.retime). Every replay is judged against the saving run's true contact torque (its
+paper's Remark 1, see memory.retime). "arm2-contact" is the paper's arm with both its axes in MuJoCo (yaw presses
+on the block while pitch moves against gravity), scaled by α = (1, 2) on yaw and (1, 1) on pitch: one row and
+one figure per joint. Every replay is judged against the saving run's true contact torque (its
 trace), and is repeated with the follower's controller unencrypted on the plant side (the paper's Remark 2), to
 show what encryption costs in replay.
 """
@@ -30,7 +32,7 @@ from encmc_cli.errors import EncmcError
 class Experiment:
     name: str
     scenario: str
-    alpha: tuple[float, float]
+    alpha: tuple[float, float] | dict[str, tuple[float, float]]  # of every joint, or per joint
     quick_duration: float  # long enough to include the contact, in --quick
     replay_of: str | None = None  # replay this earlier experiment's scaled archive instead of recording
     world: tuple[tuple[str, float], ...] = ()  # changes of the follower's world for the replay
@@ -47,7 +49,21 @@ EXPERIMENTS = (
                world=(("environment.block_angle", 0.55),), note="block at 0.55 rad instead of 0.5"),
     Experiment("free-retimed", "free", (1.0, 1.0), 3.0, replay_of="free", retime=2.0,
                note="retimed by β = 2 without keys: twice as slow"),
+    Experiment("arm2-contact", "arm2-contact", {"yaw": (1.0, 2.0), "pitch": (1.0, 1.0)}, 7.0,
+               note="yaw-and-pitch arm in MuJoCo"),
 )
+
+
+def joints_of(e: Experiment) -> list[str | None]:
+    """The joints an experiment reports one by one ([None]: the one-axis arm, reported as a whole)."""
+    from encmc_cli.loops.joints import robot_joints
+
+    joints = robot_joints(api.build_scenario(e.scenario))
+    return [joint.name for joint in joints] if len(joints) > 1 else [None]
+
+
+def _named(base: str, joint: str | None) -> str:
+    return base if joint is None else f"{base}-{joint}"
 
 
 def outputs(out_dir: Path, bits: int) -> list[Path]:
@@ -58,7 +74,7 @@ def outputs(out_dir: Path, bits: int) -> list[Path]:
             files += [out_dir / f"{e.name}.h5", out_dir / f"{e.name}-scaled.h5"]
         if e.retime is not None:
             files.append(out_dir / f"{e.name}.h5")
-        files.append(out_dir / f"{e.name}.png")
+        files += [out_dir / f"{_named(e.name, joint)}.png" for joint in joints_of(e)]
     return files
 
 
@@ -93,7 +109,7 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
                                             on_step=report("record"))
             api.scale(archive_path, e.alpha, out=scaled_path, force=force)  # the memory: public key only
         saved = saved_runs[source]
-        truth = saved.trace
+        truth = saved.joint_traces if len(saved.joint_traces) > 1 else saved.trace
         if e.retime is not None:  # the memory's work again: public key only
             api.retime(scaled_path, e.retime, out_dir / f"{e.name}.h5", force=force)
             scaled_path, truth = out_dir / f"{e.name}.h5", None  # the saving run's truth has the old length
@@ -101,36 +117,46 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
         # Remark 2 beside it: the same archive, decrypted on the plant side, through the plaintext controller
         plain = api.replay(scaled_path, secret, overrides=dict(e.world), truth=truth, follower="plaintext")
         seconds = time.perf_counter() - started
-        s, m = saved.metrics, loaded.metrics
-        tr = saved.trace
-        rows.append({
-            "experiment": e.name,
-            "alpha": list(e.alpha),
-            "world": e.note or "as recorded",
-            "steps": s["steps"],
-            "saving_max_position_error": s["max_position_error"],
-            "saving_rms_force_sum": s["rms_force_sum"],
-            "replay_rms_reproduction_error": m["rms_reproduction_error"],
-            "replay_tau_env_rms_error": m["tau_env_rms_error"],
-            "replay_tau_env_ratio": m["tau_env_ratio"],
-            "replay_observer_bias": m["observer_bias"],
-            "plaintext_replay_rms_reproduction_error": plain.metrics["rms_reproduction_error"],
-            "plaintext_replay_tau_env_rms_error": plain.metrics["tau_env_rms_error"],
-            # what encryption costs in replay: the encrypted follower's largest distance from the plaintext one
-            "plaintext_follower_max_deviation": float(np.max(np.abs(loaded.trace["theta_f"]
-                                                                    - plain.trace["theta_f"]))),
-            "angle_ratio": (float(np.ptp(loaded.trace["theta_f"]) / np.ptp(tr["theta_l"]))
-                            if np.ptp(tr["theta_l"]) else 0.0),
-            "duration_ratio": loaded.metrics["steps"] / s["steps"],
-            "record_step_median_ms": s["step_median_ms"],
-            "replay_step_median_ms": m["step_median_ms"],
-            "seconds": seconds,
-        })
-        panels = saved.panels() + loaded.panels()
-        title = (f"{saved.trace.scenario.description}; replayed with alpha = {e.alpha}"
-                 + (f", {e.note}" if e.note else "") + f"; {bits}-bit key")
-        fig = plots.figure(panels, title)
-        rows[-1]["figure_axes"] = len(fig.axes)
-        figures += plots.save(fig, out_dir / f"{e.name}.png", force=force)
+        for joint in joints_of(e):
+            rows.append(_row(e, joint, saved, loaded, plain, seconds))
+            panels = saved.panels(joint) + loaded.panels(joint)
+            alpha = e.alpha[joint] if isinstance(e.alpha, dict) else e.alpha
+            title = (f"{saved.trace.scenario.description}; replayed with alpha = {alpha}"
+                     + (f", {e.note}" if e.note else "") + (f"; joint {joint}" if joint else "") + f"; {bits}-bit key")
+            fig = plots.figure(panels, title)
+            rows[-1]["figure_axes"] = len(fig.axes)
+            figures += plots.save(fig, out_dir / f"{_named(e.name, joint)}.png", force=force)
     return {"bits": bits, "quick": quick, "fixed_seeds": True, "out": str(out_dir), "key": str(out_dir / "demo.key"),
             "experiments": rows, "figures": [str(f) for f in figures]}
+
+
+def _row(e: Experiment, joint: str | None, saved: Any, loaded: Any, plain: Any, seconds: float) -> dict[str, Any]:
+    """One table row: the experiment, or one joint of it."""
+    def of(result: Any) -> tuple[dict[str, Any], Any]:
+        if joint is None:
+            return result.metrics, result.trace
+        return result.metrics["joints"][joint], result.joint_traces[joint]
+
+    (s, tr), (m, loaded_trace), (p, plain_trace) = of(saved), of(loaded), of(plain)
+    return {
+        "experiment": _named(e.name, joint),
+        "alpha": list(e.alpha[joint] if isinstance(e.alpha, dict) else e.alpha),
+        "world": e.note or "as recorded",
+        "steps": saved.metrics["steps"],
+        "saving_max_position_error": s["max_position_error"],
+        "saving_rms_force_sum": s["rms_force_sum"],
+        "replay_rms_reproduction_error": m["rms_reproduction_error"],
+        "replay_tau_env_rms_error": m["tau_env_rms_error"],
+        "replay_tau_env_ratio": m["tau_env_ratio"],
+        "replay_observer_bias": m["observer_bias"],
+        "plaintext_replay_rms_reproduction_error": p["rms_reproduction_error"],
+        "plaintext_replay_tau_env_rms_error": p["tau_env_rms_error"],
+        # what encryption costs in replay: the encrypted follower's largest distance from the plaintext one
+        "plaintext_follower_max_deviation": float(np.max(np.abs(loaded_trace["theta_f"] - plain_trace["theta_f"]))),
+        "angle_ratio": (float(np.ptp(loaded_trace["theta_f"]) / np.ptp(tr["theta_l"])) if np.ptp(tr["theta_l"])
+                        else 0.0),
+        "duration_ratio": loaded.metrics["steps"] / saved.metrics["steps"],
+        "record_step_median_ms": s["step_median_ms"],
+        "replay_step_median_ms": m["step_median_ms"],
+        "seconds": seconds,
+    }

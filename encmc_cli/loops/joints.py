@@ -292,24 +292,33 @@ def archive_joints(archive: Archive, scenario: Scenario) -> tuple[Joint, ...]:
 def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                         options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None,
                         controllers: ControllerFactory | None = None, misses: MissedPeriods | None = None,
-                        robot: Robot | None = None,
+                        robot: Robot | None = None, plaintext: bool = False,
                         ) -> Iterator[tuple[int, float, RobotSide, list[np.ndarray | None]]]:
     """The follower's encrypted loop over the archive, joint by joint: per step (k, wall seconds, the follower,
     every joint's ψ_f or None where its controller side missed the period), before the follower is advanced.
     Each joint's controller side receives that joint's Enc(α_x θ_l,k) and Enc(α_y τ̂e_l,k) from the archive.
-    ``robot``: the follower, any implementation of :class:`Robot` (default: the scenario's simulation)."""
+    ``robot``: the follower, any implementation of :class:`Robot` (default: the scenario's simulation).
+    ``plaintext``: the paper's Remark 2, as in :func:`~encmc_cli.loops.loading.loading_steps`: the plant side
+    decrypts the archive and runs every joint's controller unencrypted, beside itself."""
     check_timing(scenario, archive)
     require_ideal_network(scenario)
     joints = archive_joints(archive, scenario)
+    names = [[signal_name(q, joint.name, len(joints)) for q in ("theta", "tau_ext")] for joint in joints]
+    if plaintext:
+        require_matching_key(archive, secret_key)
+        targets = decrypt_signals(archive, secret_key)  # Remark 2: the plant side reads the motion itself
+    key = None if plaintext else secret_key
     misses = misses or MissedPeriods(options.max_misses)
-    hints, encryptor = HintBook(), make_encryptor(secret_key, options)
-    follower = _arm(scenario, secret_key, options, FOLLOWER, hints, encryptor, robot)
+    hints, encryptor = HintBook(), make_encryptor(key, options)
+    follower = _arm(scenario, key, options, FOLLOWER, hints, encryptor, robot)
     ctrls: list[Any] = []
     try:
         plant = follower.joints[0].plant  # the joints' plant sides share the hints: any of them prepares them
-        rows = ArchiveRows(archive, plant, options, clock,
-                           [[signal_name(q, joint.name, len(joints)) for q in ("theta", "tau_ext")] for joint in joints])
-        if clock is not None:
+        rows: Any = ArchiveRows(archive, plant, options, clock, names)
+        if plaintext:
+            rows = ((k, [np.array([targets[theta][k], targets[tau][k]]) for theta, tau in names])
+                    for k in range(archive.steps))
+        elif clock is not None:
             def idle() -> None:
                 plant.top_up(options.pool)
                 rows.prepare_hints(IDLE_HINTS)
@@ -317,7 +326,7 @@ def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Arch
         factory = controllers or in_process(options.fast)
         for side, phi in zip(follower.joints, joint_phis(scenario)):
             ctrls.append(factory(*side.plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi),
-                                                        paired=rows.terms == 2)))
+                                                        paired=not plaintext and rows.terms == 2)))
         for k, others in rows:
             if clock is not None:
                 clock.wait(k)
@@ -351,7 +360,7 @@ def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Arch
 def replay_joints(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                   on_step: Callable[[int], None] | None = None, options: LoopOptions = LoopOptions(),
                   clock: RealtimeClock | None = None, controllers: ControllerFactory | None = None,
-                  truth: dict[str, np.ndarray] | None = None) -> Replay:
+                  truth: dict[str, np.ndarray] | None = None, plaintext: bool = False) -> Replay:
     """Reproduce an archive of several joints on the scenario's robot (see
     :func:`~encmc_cli.loops.loading.replay_archive`): the reproduction metrics of every joint under ``joints``
     (judged against the saving run's true torques where ``truth`` has them, columns as
@@ -363,7 +372,7 @@ def replay_joints(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     wall = np.zeros(n)
     misses = MissedPeriods(options.max_misses)
     for k, seconds, follower, psis in joint_loading_steps(scenario, secret_key, archive, options, clock,
-                                                          controllers, misses):
+                                                          controllers, misses, plaintext=plaintext):
         interrupts.check()
         theta_f[k] = follower.robot.read()[0]
         tau_f[k] = _true_torque(follower.robot, len(joints))
@@ -386,7 +395,7 @@ def replay_joints(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         traces[name] = Trace(scenario, signals)
         per_joint[name] = reproduction_metrics(traces[name], alpha_tau)
     metrics = {"archive": str(archive.path), "scenario": scenario.name, "robot": scenario.robot.model,
-               "steps": n, "follower": "encrypted", **per_joint[names[0]],
+               "steps": n, "follower": "plaintext" if plaintext else "encrypted", **per_joint[names[0]],
                **({"joints": per_joint} if len(names) > 1 else {}),
                **misses.report(), **(clock.report() if clock is not None else {})}
     return Replay(metrics, Path(archive.path), traces[names[0]],

@@ -178,11 +178,8 @@ def replay_archive(
     Returns the :class:`~encmc_cli.results.Replay`. An arm of several joints (``robot.model``) is replayed by
     :func:`encmc_cli.loops.joints.replay_joints`."""
     if not scenario.robot.builtin:
-        if plaintext:
-            raise EncmcError("a plaintext follower (Remark 2) is for the built-in one-axis arm so far",
-                             "replay an arm of several joints with its encrypted follower")
         from encmc_cli.loops.joints import replay_joints  # it imports this module
-        return replay_joints(scenario, secret_key, archive, on_step, options, clock, controllers, truth)
+        return replay_joints(scenario, secret_key, archive, on_step, options, clock, controllers, truth, plaintext)
     require_matching_key(archive, secret_key)
     n = archive.steps
     theta_f, tau_hat_f, tau_f, wall = (np.zeros(n) for _ in range(4))

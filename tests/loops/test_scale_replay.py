@@ -247,10 +247,11 @@ def test_demo_quick_writes_every_figure(tmp_path: Path) -> None:
     proc = run_encmc("demo", "--quick", "--bits", "128", "--out", str(tmp_path / "d"), "--json")
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
-    assert [r["experiment"] for r in result["experiments"]] == ["free", "contact", "scaling-free",
-                                                                "scaling-contact", "contact-moved", "free-retimed"]
+    assert [r["experiment"] for r in result["experiments"]] == [
+        "free", "contact", "scaling-free", "scaling-contact", "contact-moved", "free-retimed", "arm2-contact-yaw",
+        "arm2-contact-pitch"]
     assert all(r["figure_axes"] == 8 for r in result["experiments"])
-    assert len(result["figures"]) == 6
+    assert len(result["figures"]) == 8
     for figure in result["figures"]:
         header = Path(figure).read_bytes()[:24]
         assert header[:8] == b"\x89PNG\r\n\x1a\n"
@@ -267,6 +268,12 @@ def test_demo_quick_writes_every_figure(tmp_path: Path) -> None:
     assert retimed["duration_ratio"] == pytest.approx(2.0, abs=0.01)
     assert retimed["angle_ratio"] == pytest.approx(1, abs=0.05)
     assert retimed["replay_rms_reproduction_error"] < 2 * rows["free"]["replay_rms_reproduction_error"]
+    # the yaw-and-pitch arm in MuJoCo, α_y = 2: the yaw follower presses with twice the saving run's true torque,
+    # and both joints reproduce their targets
+    yaw, pitch = rows["arm2-contact-yaw"], rows["arm2-contact-pitch"]
+    assert yaw["replay_tau_env_ratio"] == pytest.approx(1.0, abs=0.15)
+    assert yaw["replay_rms_reproduction_error"] < 0.01 and pitch["replay_rms_reproduction_error"] < 0.01
+    assert yaw["plaintext_follower_max_deviation"] < 2e-3 and pitch["plaintext_follower_max_deviation"] < 2e-3
     assert (tmp_path / "d" / "demo.key").stat().st_mode & 0o077 == 0
     again = run_encmc("demo", "--quick", "--bits", "128", "--out", str(tmp_path / "d"))
     assert_one_line_error(again, "already exists", "--force")

@@ -151,8 +151,8 @@ def test_two_joint_refusals(tmp_path: Path, sk128) -> None:
                           "elbow")
     assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--set", "robot.model=yaw",
                                     cwd=tmp_path), "joints")
-    assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--follower", "plaintext",
-                                    cwd=tmp_path), "plaintext")
+    assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--set", "network.loss=0.1",
+                                    cwd=tmp_path), "network")
     assert not (tmp_path / "x.h5").exists()
 
 
