@@ -90,6 +90,13 @@ class Scenario:
         if self.duration < self.Ts:
             raise EncmcError(f"duration {self.duration:g} s is shorter than one sampling period ({self.Ts:g} s)",
                              f"choose at least {self.Ts:g} s")
+        if not self.robot.builtin:  # a MuJoCo model carries its own arm: refuse what would be silently ignored
+            own = [f"arm.{name}" for name in ("J", "K", "a1", "a2", "a3", "a4", "a5", "encoder_counts")
+                   if getattr(self.arm, name) != getattr(ArmParameters(), name)]
+            if own:
+                raise EncmcError(f"{own[0]} is the built-in arm's; the robot '{self.robot.model}' takes its "
+                                 "inertia, torque constant, friction and encoder from its MJCF model",
+                                 f"leave out --set {own[0]}, or change the model (encmc_cli/robots/models)")
         return self
 
 

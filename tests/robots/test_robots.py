@@ -137,6 +137,13 @@ def test_two_joint_record_scale_retime_replay(tmp_path: Path, sk128) -> None:
     np.testing.assert_allclose(pitch["target_theta"], rec.joint_traces["pitch"]["theta_l"], atol=count)
     for name, metrics in replay.metrics["joints"].items():  # the follower reproduces each joint's target
         assert metrics["rms_reproduction_error"] < 0.02 * max(metrics["target_range"], 0.1), name
+    encmc.export(tmp_path / "x2.h5", sk128, out=tmp_path / "x2.csv")
+    header = (tmp_path / "x2.csv").read_text().splitlines()[0]
+    assert header == "t,theta.yaw,tau_ext.yaw,theta.pitch,tau_ext.pitch"
+    encmc.cut(tmp_path / "x2.h5", out=tmp_path / "part.h5", start=1.0, end=2.0)
+    encmc.concat([tmp_path / "part.h5", tmp_path / "part.h5"], out=tmp_path / "twice.h5")
+    with open_archive(tmp_path / "twice.h5") as archive:
+        assert archive.steps == 100 and len(archive.signals) == 4
     encmc.retime(tmp_path / "two.h5", 2.0, out=tmp_path / "slow.h5")
     slow = encmc.replay(tmp_path / "slow.h5", sk128)
     assert slow.metrics["steps"] == 2 * 150 - 1
@@ -205,11 +212,21 @@ class _Driver:
 
 
 def test_the_loops_run_against_any_robot(tmp_path: Path, sk128) -> None:
+    """The saving loop on the wall clock (as on hardware) with robots that are only the interface."""
+    from encmc_cli.loops.clock import RealtimeClock
     from encmc_cli.loops.joints import collect_joints, joint_saving_steps
     scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
     leader = _Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, operator=Operator()))
     follower = _Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment()))
-    traces = collect_joints(joint_saving_steps(scenario, sk128, robots=(leader, follower)), scenario)
+    clock = RealtimeClock(scenario.Ts)
+    traces = collect_joints(joint_saving_steps(scenario, sk128, clock=clock, robots=(leader, follower)), scenario)
+    assert len(clock.latencies) == scenario.steps
     assert len(traces) == 2 and all(np.isnan(t["tau_f"]).all() for t in traces)  # no truth from a real arm
     assert all(np.isfinite(t["tau_hat_f"]).all() for t in traces)
     assert follower.calls.count("hold") == scenario.steps and follower.calls[-1] == "close"
+
+
+def test_parameters_of_the_builtin_arm_are_refused_for_a_mujoco_model() -> None:
+    with pytest.raises(encmc.EncmcError, match="arm.J is the built-in arm's"):
+        get_scenario("arm2-free").override({"arm.J": 5e-5})
+    assert get_scenario("free").override({"arm.J": 5e-5}).arm.J == 5e-5  # the built-in arm takes them
