@@ -175,7 +175,7 @@ def scenarios() -> dict[str, Any]:
     >>> import encmc_cli as encmc
     >>> registry = encmc.scenarios()
     >>> sorted(registry["scenarios"])
-    ['contact', 'free', 'scaling-contact', 'scaling-free']
+    ['arm2-contact', 'arm2-free', 'arm2-scaling', 'contact', 'free', 'scaling-contact', 'scaling-free']
     >>> [p["unit"] for p in registry["parameters"] if p["name"] == "arm.J"]
     ['kg m^2']
     """
@@ -717,11 +717,16 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         result = replay_archive(chosen, sk, opened, on_step=_progress(on_step, opened.steps), options=options,
                                 clock=clock, controllers=controllers, truth=reference, plaintext=plaintext)
     if out is not None:
-        tr = result.trace
-        columns = {"t": "t", "theta_f": "theta_f", "tau_ext_f": "tau_hat_f", "target_theta": "target_theta",
+        columns = {"theta_f": "theta_f", "tau_ext_f": "tau_hat_f", "target_theta": "target_theta",
                    "target_tau_ext": "target_tau"}  # file column -> trace signal
-        write_table(Path(out), {column: tr[name] for column, name in columns.items()},
-                    {column: tr.units[name] for column, name in columns.items()}, force=force)
+        # an arm of several joints: every joint's columns, named COLUMN.JOINT as the archive names its signals
+        traces = {f".{joint}": result.joint_traces[joint] for joint in result.joints} or {"": result.trace}
+        table = {"t": result.trace["t"]}
+        units = {"t": result.trace.units["t"]}
+        for suffix, tr in traces.items():
+            for column, name in columns.items():
+                table[column + suffix], units[column + suffix] = tr[name], tr.units[name]
+        write_table(Path(out), table, units, force=force)
         result.metrics["result"] = str(out)
     _write_figures(result, figure_path, pdf, force)
     return result

@@ -46,7 +46,7 @@ from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, dec
 from encmc_cli.robots import Joint, Robot, SimulatedRobot
 from encmc_cli.sim import design as d
 from encmc_cli.sim.scenarios import Scenario
-from encmc_cli.sim.sensing import Sensor
+from encmc_cli.sim.sensing import FrictionModel, Sensor
 from encmc_cli.sim.trajectory import joint_trajectory
 
 
@@ -82,9 +82,10 @@ def joint_controller(scenario: Scenario, joint: Joint) -> d.ControllerParameters
     return dataclasses.replace(scenario.controller, J_nom=joint.J_nom, K_nom=joint.K_nom)
 
 
-def joint_phis(scenario: Scenario) -> list[np.ndarray]:
-    """Φ_j of every joint (8x11 each, eq. (7))."""
-    return [d.controller_matrix(joint_controller(scenario, joint)) for joint in robot_joints(scenario)]
+def joint_phis(scenario: Scenario, joints: tuple[Joint, ...] | None = None) -> list[np.ndarray]:
+    """Φ_j of every joint (8x11 each, eq. (7)) of ``joints`` (default: the scenario's robot's), each from the
+    joint's own nominal J̄ and K̄ and the scenario's gains."""
+    return [d.controller_matrix(joint_controller(scenario, joint)) for joint in joints or robot_joints(scenario)]
 
 
 class JointSide:
@@ -96,7 +97,8 @@ class JointSide:
         self.plant = plant
         # streams 0 and 1 are the one-axis loop's leader and follower: joint 0 is that loop bit for bit
         self.sensor = Sensor(scenario.sensing, joint.encoder_counts, scenario.Ts, stream)
-        self.model = scenario.model
+        # the joint's own identified friction model where its robot has one, else the scenario's (model.*)
+        self.model = FrictionModel(*joint.friction_model) if joint.friction_model else scenario.model
         self.x = np.zeros(d.N_STATE)
         self.tau_hat = 0.0
 
@@ -139,14 +141,22 @@ class RobotSide:
         self.robot.hold(Ts)
 
     def close(self) -> None:
-        for side in self.joints:
-            side.plant.close()
-        self.robot.close()
+        """Zero current, then release the arm and the plant sides: at the end of every run, however it ends."""
+        try:
+            self.robot.stop()
+        finally:
+            try:
+                self.robot.close()
+            finally:
+                for side in self.joints:
+                    side.plant.close()
 
 
 def _arm(scenario: Scenario, secret_key: SecretKey | None, options: LoopOptions, arm: int,
          hints: HintBook | None, encryptor: Any, robot: Robot | None = None) -> RobotSide:
     robot = robot if robot is not None else make_robot(scenario, arm)
+    if not robot.joints:
+        raise EncmcError(f"the {ARM_NAMES[arm]} robot has no joints", "give a robot with at least one joint")
     bounds = scenario.bounds.own(scenario.controller)
     joints = [JointSide(scenario, joint, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
                         2 * j + arm) for j, joint in enumerate(robot.joints)]
@@ -168,11 +178,15 @@ def joint_saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
     arms: list[RobotSide] = []
     ctrls: list[Any] = []
     try:
-        arms = [_arm(scenario, secret_key, options, arm, hints, encryptor, robots[arm] if robots else None)
-                for arm in (LEADER, FOLLOWER)]
+        for arm in (LEADER, FOLLOWER):
+            arms.append(_arm(scenario, secret_key, options, arm, hints, encryptor, robots[arm] if robots else None))
+        leader, follower = ([side.joint.name for side in a.joints] for a in arms)
+        if leader != follower:
+            raise EncmcError(f"the leader's joints ({', '.join(leader)}) are not the follower's "
+                             f"({', '.join(follower)})", "copy motion between arms with the same joints")
         if clock is not None and encryptor is not None:
             clock.idle = lambda: encryptor.top_up(options.pool)
-        phis = joint_phis(scenario)
+        phis = joint_phis(scenario, arms[0].robot.joints)
         factory = controllers or in_process(options.fast)
         for side in arms:  # each joint's controller side receives its Enc(Φ_j) at set-up, and never a key
             for joint, phi in zip(side.joints, phis):
@@ -278,13 +292,12 @@ def run_joint_saving(scenario: Scenario, secret_key: SecretKey | None = None,
     return collect_joints(joint_saving_steps(scenario, secret_key, options), scenario)
 
 
-def archive_joints(archive: Archive, scenario: Scenario) -> tuple[Joint, ...]:
-    """The scenario robot's joints, refused unless they are the archive's (same names, same order)."""
-    joints = robot_joints(scenario)
+def archive_joints(archive: Archive, joints: tuple[Joint, ...], robot: str) -> tuple[Joint, ...]:
+    """``joints`` (the follower robot's), refused unless they are the archive's (same names, same order)."""
     stored = str(archive.session.get("joints", "yaw")).split(",")
     if stored != [joint.name for joint in joints]:
         raise EncmcError(f"{archive.path} holds the joints {', '.join(stored)}, but the robot "
-                         f"'{scenario.robot.model}' has {', '.join(j.name for j in joints)}",
+                         f"'{robot}' has {', '.join(j.name for j in joints)}",
                          "replay on the robot the motion was recorded on (--set robot.model=...)")
     return joints
 
@@ -302,17 +315,19 @@ def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Arch
     decrypts the archive and runs every joint's controller unencrypted, beside itself."""
     check_timing(scenario, archive)
     require_ideal_network(scenario)
-    joints = archive_joints(archive, scenario)
-    names = [[signal_name(q, joint.name, len(joints)) for q in ("theta", "tau_ext")] for joint in joints]
     if plaintext:
         require_matching_key(archive, secret_key)
         targets = decrypt_signals(archive, secret_key)  # Remark 2: the plant side reads the motion itself
     key = None if plaintext else secret_key
     misses = misses or MissedPeriods(options.max_misses)
     hints, encryptor = HintBook(), make_encryptor(key, options)
-    follower = _arm(scenario, key, options, FOLLOWER, hints, encryptor, robot)
+    follower: RobotSide | None = None
     ctrls: list[Any] = []
     try:
+        follower = _arm(scenario, key, options, FOLLOWER, hints, encryptor, robot)
+        joints = archive_joints(archive, follower.robot.joints,
+                                scenario.robot.model if robot is None else type(robot).__name__)
+        names = [[signal_name(q, joint.name, len(joints)) for q in ("theta", "tau_ext")] for joint in joints]
         plant = follower.joints[0].plant  # the joints' plant sides share the hints: any of them prepares them
         rows: Any = ArchiveRows(archive, plant, options, clock, names)
         if plaintext:
@@ -324,7 +339,7 @@ def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Arch
                 rows.prepare_hints(IDLE_HINTS)
             clock.idle = idle
         factory = controllers or in_process(options.fast)
-        for side, phi in zip(follower.joints, joint_phis(scenario)):
+        for side, phi in zip(follower.joints, joint_phis(scenario, joints)):
             ctrls.append(factory(*side.plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi),
                                                         paired=not plaintext and rows.terms == 2)))
         for k, others in rows:
@@ -352,7 +367,8 @@ def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Arch
             follower.advance(psis, scenario.Ts)
     finally:
         close_all(*ctrls)
-        follower.close()
+        if follower is not None:
+            follower.close()
         if encryptor is not None:
             encryptor.close()
 
@@ -366,7 +382,7 @@ def replay_joints(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     (judged against the saving run's true torques where ``truth`` has them, columns as
     :func:`~encmc_cli.loops.truth.truth_column`), the first joint's also at the top."""
     require_matching_key(archive, secret_key)
-    joints = archive_joints(archive, scenario)
+    joints = archive_joints(archive, robot_joints(scenario), scenario.robot.model)
     n, names = archive.steps, [joint.name for joint in joints]
     theta_f, tau_hat_f, tau_f = (np.zeros((n, len(joints))) for _ in range(3))
     wall = np.zeros(n)

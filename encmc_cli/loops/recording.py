@@ -27,6 +27,7 @@ from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, signal_name,
 from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.writer import write_archive
 from encmc_cli.results import Recording
+from encmc_cli.robots import Joint, Robot
 from encmc_cli.roles.plant import LoopOptions
 from encmc_cli.sim.design import controller_matrix
 from encmc_cli.sim.scenarios import Scenario
@@ -38,19 +39,19 @@ STORED = (
 )
 
 
-def signal_specs(scenario: Scenario) -> list[SignalSpec]:
+def signal_specs(scenario: Scenario, joints: tuple[Joint, ...] | None = None) -> list[SignalSpec]:
     """The stored signals with their gain γ_ξ and declared bounds (public design data): θ_l and τ̂e_l of every
-    joint of the scenario's robot, in joint order."""
+    joint (default: of the scenario's robot), in joint order."""
     bounds = {"theta": scenario.bounds.theta, "tau_ext": scenario.bounds.tau_ext}
     gain = scenario.gains.xi
-    joints = robot_joints(scenario)
+    joints = joints or robot_joints(scenario)
     return [SignalSpec(signal_name(name, joint.name, len(joints)), len(STORED) * j + n, unit,
                        text if len(joints) == 1 else f"{text}, joint {joint.name}", gain, bounds[name],
                        float(integer_bound_bits(np.float64(gain), np.float64(bounds[name]))), joint=joint.name)
             for j, joint in enumerate(joints) for n, (name, unit, text) in enumerate(STORED)]
 
 
-def session_attributes(scenario: Scenario) -> dict[str, Any]:
+def session_attributes(scenario: Scenario, joints: tuple[Joint, ...] | None = None) -> dict[str, Any]:
     """What the archive says about the session: timing and public design data, nothing that reveals the motion
     (no trajectory, seed or environment geometry: those would let anyone re-simulate it)."""
     phi = controller_matrix(scenario.controller)
@@ -68,7 +69,7 @@ def session_attributes(scenario: Scenario) -> dict[str, Any]:
         "recording_id": secrets.token_hex(16),
         # which arm, and its joints in the signals' order (public: the robot, not its motion)
         "robot": scenario.robot.model,
-        "joints": ",".join(joint.name for joint in robot_joints(scenario)),
+        "joints": ",".join(joint.name for joint in joints or robot_joints(scenario)),
     }
 
 
@@ -83,21 +84,26 @@ def record_session(
     sign: Signer | None = None,
     controllers: ControllerFactory | None = None,
     writer: Callable[..., dict[str, Any]] = write_archive,
+    robots: tuple[Robot, Robot] | None = None,
 ) -> Recording:
     """Run the encrypted saving loop of ``scenario`` and write its archive to ``out`` (atomically).
 
     ``on_step(k)`` is called after each step; ``clock`` runs the loop on the wall clock; ``sign`` signs the
-    archive's history entry; ``controllers`` makes the arms' controller sides (default: in this process); ``writer`` stores the archive
-    (default: the file ``out``; a memory service's is :func:`encmc_cli.net.memory_client.remote_writer`). Returns the :class:`~encmc_cli.results.Recording` (metrics, trace, archive).
+    archive's history entry; ``controllers`` makes the arms' controller sides (default: in this process);
+    ``writer`` stores the archive (default: the file ``out``; a memory service's is
+    :func:`encmc_cli.net.memory_client.remote_writer`); ``robots``: the (leader, follower) arms, any
+    :class:`~encmc_cli.robots.Robot` (default: the scenario's simulation; real arms are recorded through the loop
+    of several joints, :mod:`encmc_cli.loops.joints`). Returns the :class:`~encmc_cli.results.Recording`
+    (metrics, trace, archive).
     """
-    joints = robot_joints(scenario)
+    joints = tuple(robots[0].joints) if robots else robot_joints(scenario)
     builders = [TraceBuilder(scenario) for _ in joints]
     misses = MissedPeriods(options.max_misses)
     w = width(secret_key.public)
-    if scenario.robot.builtin:
+    if scenario.robot.builtin and robots is None:
         periods = ([step] for step in saving_steps(scenario, secret_key, options, clock, controllers, misses))
     else:
-        periods = joint_saving_steps(scenario, secret_key, options, clock, controllers, misses)
+        periods = joint_saving_steps(scenario, secret_key, options, clock, controllers, misses, robots)
 
     def blocks() -> Iterator[Rows]:
         for period in periods:
@@ -113,17 +119,20 @@ def record_session(
 
     history = [HistoryEntry({"operation": "record", "utc": utc_now(), "encmc": __version__,
                              "scenario": scenario.name})]
-    session = session_attributes(scenario)
-    written = writer(out, secret_key.public, session, signal_specs(scenario),
+    session = session_attributes(scenario, joints)
+    written = writer(out, secret_key.public, session, signal_specs(scenario, joints),
                             history, blocks(), force=force, sign=sign,
                             write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
     traces = [builder.finish() for builder in builders]
     # The same session in plaintext (cheap: no crypto) shows what quantization and encryption changed.
-    plains = [run_saving(scenario)] if scenario.robot.builtin else run_joint_saving(scenario)
+    # (not for robots of one's own: a real arm's run cannot be repeated)
+    plains = [None] * len(joints) if robots else (
+        [run_saving(scenario)] if scenario.robot.builtin else run_joint_saving(scenario))
     per_joint = {}
     for joint, trace, plain in zip(joints, traces, plains):
-        per_joint[joint.name] = {**tracking_metrics(trace), "max_deviation_from_plaintext": float(max(
-            np.max(np.abs(trace[name] - plain[name])) for name in ("theta_l", "theta_f")))}
+        per_joint[joint.name] = {**tracking_metrics(trace), "max_deviation_from_plaintext": None if plain is None
+                                 else float(max(np.max(np.abs(trace[name] - plain[name]))
+                                                for name in ("theta_l", "theta_f")))}
     trace = traces[0]
     metrics = dict(per_joint[joints[0].name])  # the first joint's at the top, every joint's under "joints"
     summary = {

@@ -46,6 +46,9 @@ def parse_alpha(text: str) -> tuple[float, float] | dict[str, tuple[float, float
     if "=" in text:
         pairs: dict[str, tuple[float, float]] = {}
         for item in (part.strip() for part in text.split(";") if part.strip()):
+            if "=" not in item:
+                raise EncmcError(f"--alpha {text!r}: '{item}' names no joint; one pair for every joint and pairs "
+                                 "per joint cannot be mixed", "e.g. --alpha 'yaw=2,1;pitch=1,1', or --alpha 2,1")
             joint, _, values = item.partition("=")
             if not joint.strip() or joint.strip() in pairs:
                 raise EncmcError(f"--alpha {text!r}: '{item}' names no joint, or one twice",

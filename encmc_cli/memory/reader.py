@@ -13,6 +13,7 @@ import dataclasses
 import errno
 import hashlib
 import math
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.public import PublicKey, public_key_from_fields
 from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, Check, Rows, SignalSpec, content_digest,
-                                     from_rows, plain, rows_digest, stream_keys, width)
+                                     from_rows, plain, rows_digest, signal_name, stream_keys, width)
 from encmc_cli.memory.provenance import EntryReport, entry_digest, verify_history
 
 _REQUIRED_ROOT = ("format", "format_version", "created_by", "complete", "content_digest")
@@ -35,6 +36,8 @@ _REQUIRED_SESSION = ("Ts", "steps", "scenario")
 #: terms came with version 3, joint with version 4
 _REQUIRED_SIGNAL = tuple(f for f in SignalSpec.__dataclass_fields__ if f not in ("terms", "joint"))
 _SIGNAL_SINCE = {"terms": 3, "joint": 4}
+#: A joint's name: no "." (it separates quantity and joint in a signal's name) and no "," (session ``joints``).
+_JOINT = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 #: What HDF5 (through h5py) raises on damaged files, besides the OSError of a failed checksum: reading a
@@ -137,7 +140,11 @@ class Archive:
         if not isinstance(f.get("history"), h5py.Group):
             self._fail("structure", "group /history is missing", "the file is damaged")
         self.session = {name: plain(value) for name, value in f["session"].attrs.items()}
-        for name in sorted(signals, key=lambda n: str(plain(signals[n].attrs.get("index", "")))):
+        def order(n: str) -> tuple[int, str]:  # by the integer index (as written), damaged ones last
+            index = plain(signals[n].attrs.get("index"))
+            return (index, n) if isinstance(index, int) and not isinstance(index, bool) else (1 << 62, n)
+
+        for name in sorted(signals, key=order):
             group = signals[name]
             for attr in _REQUIRED_SIGNAL:
                 if attr not in group.attrs:
@@ -176,6 +183,7 @@ class Archive:
                 if not isinstance(group.get(dataset), h5py.Dataset):
                     self._fail("structure", f"dataset /signals/{name}/{dataset} is missing", "the file is damaged")
             self.signals[name] = spec
+        self._check_joints(plain(f.attrs.get("format_version")))
         try:
             steps, ts = int(self.session["steps"]), float(self.session["Ts"])
         except (TypeError, ValueError):
@@ -184,6 +192,26 @@ class Archive:
             self._fail("structure", "session attributes 'steps' or 'Ts' are invalid", "the file is damaged")
         self.history = [{n: plain(v) for n, v in f["history"][k].attrs.items()} for k in sorted(f["history"])]
         self._pass("structure", f"{len(self.signals)} signals, {steps} steps, {len(self.history)} history entries")
+
+    def _check_joints(self, version: Any) -> None:
+        """Signals and joints agree (version 4 on): indices 0 … n-1, each joint's signals named after it, and the
+        session's ``joints`` (and ``robot``) what the signals say; so that an edit per joint and a replay, which
+        find signals by name, meet the same ones."""
+        specs = list(self.signals.values())
+        if sorted(spec.index for spec in specs) != list(range(len(specs))):
+            self._fail("structure", "the signals' indices are not 0, 1, … without gaps or repeats", "the file is damaged")
+        if not (isinstance(version, int) and version >= 4):
+            return
+        joints = list(dict.fromkeys(spec.joint for spec in specs))  # in index order
+        for spec in specs:
+            if not _JOINT.fullmatch(spec.joint) or spec.name != signal_name(spec.quantity, spec.joint, len(joints)):
+                self._fail("structure", f"/signals/{spec.name} does not carry its joint '{spec.joint}' in its name",
+                           "the file is damaged")
+        for attr, expected in (("joints", ",".join(joints)), ("robot", None)):
+            value = self.session.get(attr)
+            if value is not None and (not isinstance(value, str) or (expected is not None and value != expected)):
+                self._fail("structure", f"session attribute '{attr}' = {str(value)[:60]!r} does not match the "
+                           "signals", "the file is damaged")
 
     def _check_key(self) -> None:
         attrs = {name: plain(value) for name, value in self._f["key"].attrs.items()}

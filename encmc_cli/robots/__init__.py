@@ -5,15 +5,19 @@ real robot's driver):
 
 - ``joints``: the arm's joints, in order, each with the nominal parameters its controller is designed with
   (:class:`Joint`: J̄, K̄, encoder resolution); they are the datasheet values, not the truth;
-- ``read()``: the joint angles [rad] and velocities [rad/s] now (a driver returns its encoder readings and its
-  own velocity estimate; the plant side's :class:`~encmc_cli.sim.sensing.Sensor` quantizes a simulation's and
-  estimates ω from the angles by default);
+- ``read()``: the joint angles [rad] and velocities [rad/s] now. The plant side's
+  :class:`~encmc_cli.sim.sensing.Sensor` then treats them as a simulation's: it rounds the angles to the joint's
+  encoder counts (idempotent for a driver's readings of that resolution), adds ``sensing.noise`` (0 by default:
+  keep it so on hardware) and, with ``sensing.velocity=difference`` (the default), estimates ω from the angles;
+  ``sensing.velocity=exact`` uses the driver's velocities;
 - ``command(current)``: motor currents [A] per joint, held until the next command (the plant side has already
   limited them to their declared bounds, see :mod:`encmc_cli.roles.plant`);
 - ``hold(Ts)``: the clock: return when the next sampling period begins (a simulation integrates the held
   currents over Ts; a driver sleeps until its next deadline, or lets :class:`~encmc_cli.loops.clock.RealtimeClock`
   do it and returns at once);
-- ``stop()``: the safe stop: zero current now (and the brakes, where the arm has them); after it only ``close()``.
+- ``stop()``: the safe stop: zero current now (and the brakes, where the arm has them); after it the loop lets
+  the period pass (``hold``) and calls ``close()``. Every run ends with ``stop()`` then ``close()``, whatever
+  ends it (the last step, a safe stop, Ctrl-C, an error).
 
 The loops of :mod:`encmc_cli.loops.joints` use nothing else, so they run against any implementation:
 :class:`~encmc_cli.robots.simulated.IntegratorRobot` (the one-joint arm of encmc's paper scenarios) and
@@ -35,13 +39,17 @@ class Joint:
     """One joint as its controller is designed for it: name, nominal inertia J̄ [kg m²], nominal torque constant
     K̄ [N m/A], the encoder's counts per joint revolution, and the modelled gravity torque Ḡ cos θ [N m] (Ḡ = 0
     on a vertical axis), which the plant side adds to its friction model f̂ so that the reaction-force observer
-    reports contact, not the link's weight."""
+    reports contact, not the link's weight (a model of one's own angle only, zero at the horizontal: right for a
+    joint whose link alone hangs on it, as the paper's pitch; a shoulder carrying an elbow needs the arm's full
+    gravity model). ``friction_model``: the plant side's identified f̂ coefficients â1 … â5 of this joint (None:
+    the scenario's ``model.*``)."""
 
     name: str
     J_nom: float
     K_nom: float
     encoder_counts: int
     gravity: float = 0.0
+    friction_model: tuple[float, float, float, float, float] | None = None
 
 
 @runtime_checkable

@@ -9,10 +9,11 @@ current in A. The time step is Ts / ``arm.substeps`` (MuJoCo's Euler integrator 
 own), and the current is held over each period.
 
 A model's ``nominal_<joint>`` numeric holds J̄, K̄ and Ḡ, the datasheet values its joint's controller is designed
-with (Ḡ cos θ: the modelled gravity torque); ``encoder_<joint>`` the encoder's counts per revolution. The block of a contact scenario is the model's
-``block`` geom, placed at ``environment.block_angle`` about the first joint's axis; its stiffness and damping are
-the scenario's (``environment.stiffness`` in N m/rad at the joint, turned into the contact's linear stiffness at
-the point of contact).
+with (Ḡ cos θ: the modelled gravity torque); ``model_<joint>`` the plant side's identified friction coefficients
+â1 … â5 (the MuJoCo models' own: ``model.*`` and ``arm.*`` are the built-in arm's); ``encoder_<joint>`` the
+encoder's counts per revolution. The block of a contact scenario is the model's ``block`` geom, turned to
+``environment.block_angle`` about the first joint's axis; its stiffness and damping are MuJoCo's, from the geom's
+``solref`` and ``solimp`` (``environment.stiffness`` and ``damping`` are the built-in spring-damper block's).
 """
 
 from __future__ import annotations
@@ -63,7 +64,11 @@ def _numeric(model, name: str) -> np.ndarray:  # noqa: ANN001
 def _joint(model, j: int) -> Joint:  # noqa: ANN001
     name = model.joint(j).name
     J_nom, K_nom, gravity = _numeric(model, f"nominal_{name}")
-    return Joint(name, float(J_nom), float(K_nom), int(_numeric(model, f"encoder_{name}")[0]), float(gravity))
+    friction = tuple(float(a) for a in _numeric(model, f"model_{name}"))
+    if len(friction) != 5:
+        raise EncmcError(f"the robot model's numeric 'model_{name}' has {len(friction)} values", "give â1 … â5")
+    return Joint(name, float(J_nom), float(K_nom), int(_numeric(model, f"encoder_{name}")[0]), float(gravity),
+                 friction)
 
 
 class MujocoRobot(SimulatedRobot):
@@ -75,6 +80,7 @@ class MujocoRobot(SimulatedRobot):
         self._mj = mujoco
         self.model = mujoco.MjModel.from_xml_string(model_xml(name))
         self.model.opt.timestep = Ts / substeps
+        self.Ts = Ts
         self.data = mujoco.MjData(self.model)
         self.substeps = substeps
         self.joints = tuple(_joint(self.model, j) for j in range(self.model.njnt))
@@ -101,18 +107,6 @@ class MujocoRobot(SimulatedRobot):
             return
         a = environment.block_angle
         self.model.body("block").quat[:] = math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)
-        # MuJoCo takes a negative solref as stiffness and damping of the constraint's reference acceleration
-        # (mass-normalized, with J the first joint's inertia in the initial configuration), and its solver then
-        # also holds back a fraction d (the impedance, solimp) of the push into the block, so that at rest
-        # d k x = (1 - d) a: solref = -(1 - d)/d (k, b) / J gives the block the scenario's static stiffness k
-        # [N m/rad] and damping b [N m s/rad]
-        mujoco = self._mj
-        mujoco.mj_forward(self.model, self.data)
-        inertia = np.zeros((self.model.nv, self.model.nv))
-        mujoco.mj_fullM(self.model, self.data, inertia)
-        d = float(block.solimp[0])
-        scale = (1 - d) / d / inertia[0, 0]
-        block.solref[:] = -environment.stiffness * scale, -environment.damping * scale
 
     def _external(self, n: int) -> np.ndarray:
         """τe per joint at sub-step n: the operator's impedance torque, or minus the contact's joint torque."""
@@ -130,6 +124,9 @@ class MujocoRobot(SimulatedRobot):
 
     def hold(self, Ts: float) -> None:
         """Ts of simulated time with the commanded currents (the time step was set from Ts at construction)."""
+        if abs(Ts - self.Ts) > 1e-12:
+            raise EncmcError(f"this MuJoCo arm steps periods of {self.Ts} s, not {Ts} s",
+                             "make the robot with the loop's sampling period")
         mujoco, model, d = self._mj, self.model, self.data
         a1, a2, a3, a4, a5 = self._friction.T
         d.ctrl[:] = self._current

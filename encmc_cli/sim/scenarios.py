@@ -91,13 +91,21 @@ class Scenario:
             raise EncmcError(f"duration {self.duration:g} s is shorter than one sampling period ({self.Ts:g} s)",
                              f"choose at least {self.Ts:g} s")
         if not self.robot.builtin:  # a MuJoCo model carries its own arm: refuse what would be silently ignored
-            own = [f"arm.{name}" for name in ("J", "K", "a1", "a2", "a3", "a4", "a5", "encoder_counts")
-                   if getattr(self.arm, name) != getattr(ArmParameters(), name)]
+            defaults = Scenario("", "")
+            own = [f"{part}.{name}" for part, names in _BUILTIN_ARM.items() for name in names
+                   if getattr(getattr(self, part), name) != getattr(getattr(defaults, part), name)]
             if own:
                 raise EncmcError(f"{own[0]} is the built-in arm's; the robot '{self.robot.model}' takes its "
-                                 "inertia, torque constant, friction and encoder from its MJCF model",
+                                 "inertia, torque constant, friction, nominal parameters, friction model, encoder and "
+                                 "block contact from its MJCF model",
                                  f"leave out --set {own[0]}, or change the model (encmc_cli/robots/models)")
         return self
+
+
+#: What the built-in arm takes from the scenario and a MuJoCo model from its MJCF (robots.mujoco).
+_BUILTIN_ARM = {"arm": ("J", "K", "a1", "a2", "a3", "a4", "a5", "encoder_counts"),
+                "controller": ("J_nom", "K_nom"), "model": ("a1", "a2", "a3", "a4", "a5"),
+                "environment": ("stiffness", "damping")}
 
 
 def _contact(name: str, description: str, contact_time: float) -> Scenario:

@@ -223,10 +223,51 @@ def test_the_loops_run_against_any_robot(tmp_path: Path, sk128) -> None:
     assert len(clock.latencies) == scenario.steps
     assert len(traces) == 2 and all(np.isnan(t["tau_f"]).all() for t in traces)  # no truth from a real arm
     assert all(np.isfinite(t["tau_hat_f"]).all() for t in traces)
-    assert follower.calls.count("hold") == scenario.steps and follower.calls[-1] == "close"
+    assert follower.calls.count("hold") == scenario.steps and follower.calls[-2:] == ["stop", "close"]
+    # recorded into an archive the same way (the arm's joints name its signals)
+    from encmc_cli.loops.recording import record_session
+    robots = tuple(_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, **kind))
+                   for kind in ({"operator": Operator()}, {"environment": Environment()}))
+    recording = record_session(scenario, sk128, tmp_path / "arm.h5", robots=robots)
+    assert recording.metrics["max_deviation_from_plaintext"] is None  # a real arm's run cannot be repeated
+    with open_archive(tmp_path / "arm.h5") as archive:
+        assert archive.session["joints"] == "yaw,pitch" and archive.steps == scenario.steps
+
+
+def test_a_run_that_ends_early_still_stops_the_arms(sk128) -> None:
+    """Whatever ends a run (here: the consumer stops reading after 3 periods, as Ctrl-C does), both arms get
+    zero current and are released."""
+    from encmc_cli.loops.joints import joint_saving_steps
+    scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
+    robots = tuple(_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, **kind))
+                   for kind in ({"operator": Operator()}, {"environment": Environment()}))
+    steps = joint_saving_steps(scenario, sk128, robots=robots)
+    for _ in range(3):
+        next(steps)
+    steps.close()
+    for robot in robots:
+        assert robot.calls[-2:] == ["stop", "close"] and robot.calls.count("hold") == 3  # a hold per period
 
 
 def test_parameters_of_the_builtin_arm_are_refused_for_a_mujoco_model() -> None:
     with pytest.raises(encmc.EncmcError, match="arm.J is the built-in arm's"):
         get_scenario("arm2-free").override({"arm.J": 5e-5})
     assert get_scenario("free").override({"arm.J": 5e-5}).arm.J == 5e-5  # the built-in arm takes them
+
+
+@pytest.mark.parametrize("damage, needle", [
+    (lambda f: f["signals/theta.yaw"].attrs.create("joint", np.bytes_(b"pitch")), "does not carry its joint"),
+    (lambda f: f["session"].attrs.create("joints", np.bytes_(b"elbow,wrist")), "does not match the signals"),
+    (lambda f: f["signals/theta.pitch"].attrs.__setitem__("index", 7), "indices"),
+    (lambda f: f["signals/theta.yaw"].attrs.__delitem__("joint"), "'joint' of /signals/theta.yaw is missing"),
+], ids=["joint-swapped", "session-joints", "index-gap", "joint-missing"])
+def test_a_per_joint_archive_whose_joints_disagree_is_refused(tmp_path: Path, sk128, damage, needle) -> None:
+    """Scale per joint and replay find signals by name: an archive whose names, joints, indices and session do
+    not agree could make them meet different signals, so it is damaged (before any digest is checked)."""
+    import h5py
+
+    encmc.record(sk128, scenario="arm2-free", duration=0.2, out=tmp_path / "two.h5")
+    with h5py.File(tmp_path / "two.h5", "r+") as f:
+        damage(f)
+    with pytest.raises(encmc.ArchiveError, match=needle):
+        open_archive(tmp_path / "two.h5")

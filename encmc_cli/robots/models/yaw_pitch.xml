@@ -4,10 +4,7 @@
      SI units throughout. -->
 <mujoco model="encmc-yaw-pitch">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.0005" integrator="Euler" gravity="0 0 -9.81">
-    <!-- the block is a body welded to the world, and the first link a child of the world: let them touch -->
-    <flag filterparent="disable"/>
-  </option>
+  <option timestep="0.0005" integrator="Euler" gravity="0 0 -9.81"/>
   <custom>
     <!-- per joint, read by encmc_cli.robots.mujoco (see yaw.xml for the meaning). The yaw axis's inertia runs
          from 4.6e-5 (pitch link vertical) to 1.27e-4 kg m^2 (horizontal); its J̄ is near the low end, because a
@@ -16,9 +13,11 @@
     <numeric name="friction_yaw" data="2.0e-3 1.5e-3 20.0 0.05 -7.5e-5"/>
     <numeric name="nominal_yaw" data="5.0e-5 0.5 0"/>
     <numeric name="encoder_yaw" data="51200"/>
+    <numeric name="model_yaw" data="1.8e-3 1.35e-3 18.0 0.045 -6.75e-5"/>
     <numeric name="friction_pitch" data="0 1.2e-3 20.0 0.0 0"/>
     <numeric name="nominal_pitch" data="8.0e-5 0.5 0.0106"/>
     <numeric name="encoder_pitch" data="51200"/>
+    <numeric name="model_pitch" data="0 1.08e-3 18.0 0 0"/>
   </custom>
   <worldbody>
     <body name="yaw_link">
@@ -32,12 +31,14 @@
               conaffinity="1"/>
       </body>
     </body>
-    <!-- the block of a contact scenario: its face meets the link at yaw = 0 here, and its body is turned
-         to environment.block_angle by encmc_cli.robots.mujoco (which also sets its stiffness); without a block angle it
-         takes no contacts -->
+    <!-- the block of a contact scenario: its face meets the link at yaw = 0 here, and its body is turned to
+         environment.block_angle by encmc_cli.robots.mujoco; without a block angle it takes no contacts. A stiff
+         block (the paper's aluminium) in MuJoCo's own terms: solref's time constant of 5 ms (ten time steps),
+         critically damped; priority 1, so that its frictionless one-dimensional contact is the pair's (without it
+         MuJoCo takes the larger condim and friction of the two geoms, and friction would hold the pitch link) -->
     <body name="block">
       <geom name="block" type="box" pos="0.075 0.025 0.03" size="0.03 0.02 0.03" contype="1" conaffinity="1"
-            solimp="0.9 0.9 0.001" friction="0 0 0" condim="1"/>
+            priority="1" condim="1" friction="0 0 0" solref="0.005 1" solimp="0.9 0.95 0.001"/>
     </body>
   </worldbody>
   <actuator>
