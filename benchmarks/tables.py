@@ -44,6 +44,17 @@ def system_rows(r: dict) -> dict[str, str]:
         ", ".join(f"{x['latency_median_ms']:.2f}" for x in rt) + " ms, p99 " + \
         ", ".join(f"{x['latency_p99_ms']:.2f}" for x in rt) + " ms, worst " + \
         ", ".join(f"{x['worst_lateness_ms']:.0f}" for x in rt) + " ms late)"
+    if "joints" in r:
+        j = r["joints"]
+        rows["joints 2048"] = " / ".join(
+            f"{j[k]['median_ms']:.2f} ({j[k]['median_ms_range'][0]:.2f}–{j[k]['median_ms_range'][1]:.2f}), "
+            f"p99 {j[k]['p99_ms']:.2f} ms" for k in ("builtin_one_axis_loop", "mujoco_yaw", "mujoco_yaw_pitch")) + \
+            f" (one axis / MuJoCo yaw / yaw-pitch; two over one joint {j['two_over_one_joint']:.2f}x)"
+    if "realtime_50hz_two_joints" in r:
+        rt2 = r["realtime_50hz_two_joints"]["runs"]
+        rows["50 Hz, 2 joints"] = ", ".join(f"{x['late_percent']:.2f} %" for x in rt2) + " late (latency median " + \
+            ", ".join(f"{x['latency_median_ms']:.2f}" for x in rt2) + " ms, p99 " + \
+            ", ".join(f"{x['latency_p99_ms']:.2f}" for x in rt2) + " ms)"
     for rr in r["record_replay"]:
         rows[f"record {rr['bits']}"] = (f"{rr['record_command_seconds']:.2f} s ({rr['real_time_factor']:.0f}x real "
                                         f"time); replay step {rr['replay_step_median_ms']:.3f} ms "
