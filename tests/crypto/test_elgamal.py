@@ -6,7 +6,7 @@ import gmpy2
 import numpy as np
 import pytest
 from gmpy2 import mpz
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -62,6 +62,7 @@ def _decplus_bound(phi: np.ndarray, xi: np.ndarray, g_phi: float, g_xi) -> np.nd
     return (np.abs(phi) * d_xi + np.abs(xi) * d_phi + d_phi * d_xi).sum(axis=-1)
 
 
+@settings(max_examples=40)  # every example: 99 reference encryptions and 88 decryptions (0.17 s at 2048 bits)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_dec_plus_of_phi_times_xi_is_phi_xi(sk, seed: int) -> None:
     rng = np.random.default_rng(seed)

@@ -6,7 +6,7 @@ import gmpy2
 import numpy as np
 import pytest
 from gmpy2 import mpz
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from encmc_cli.sim import design
@@ -135,6 +135,12 @@ def _rerandomize(sk, products: CipherArray, entries: list[int]) -> CipherArray:
     return CipherArray(products.group, c1, c2, products.shape, products.gain, products.magnitude_bits)
 
 
+#: examples of the property tests whose every example decrypts 88 products by the reference path (about 0.17 s at
+#: 2048 bits): 40 keep the suite in its budget; the 128-bit runs cover the same code paths in more of them
+HEAVY = settings(max_examples=40)
+
+
+@HEAVY
 @given(seed=st.integers(0, 2**32 - 1), tampered=st.lists(st.integers(0, 87), max_size=12, unique=True))
 def test_fast_dec_plus_equals_reference_even_when_c1_differs(sk, seed: int, tampered: list[int]) -> None:
     rng = np.random.default_rng(seed)
@@ -149,6 +155,7 @@ def test_fast_dec_plus_equals_reference_even_when_c1_differs(sk, seed: int, tamp
 
 
 @needs_c
+@HEAVY
 @given(seed=st.integers(0, 2**32 - 1), tampered=st.lists(st.integers(0, 87), max_size=12, unique=True),
        scaled=st.booleans())
 def test_native_dec_plus_equals_the_python_path(sk, seed: int, tampered: list[int], scaled: bool,
