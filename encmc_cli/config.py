@@ -132,8 +132,8 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("trajectory.seed", int, 0, "", "seed of the trajectory's frequencies and phases", 0, 2**128 - 1),
     # the robot: the built-in integrator of the paper's one yaw axis, or an arm with n joints in MuJoCo
     Parameter("robot.model", str, "builtin", "", "builtin: the paper's yaw axis, integrated by encmc; yaw, "
-              "yaw-pitch: MuJoCo models shipped with encmc (encmc_cli/robots/models)",
-              choices=("builtin", "yaw", "yaw-pitch")),
+              "yaw-pitch: MuJoCo models shipped with encmc (encmc_cli/robots/models); or the path of an MJCF "
+              "file of one's own (.xml, with encmc's numerics per joint: README, 'Arms of several joints')"),
     # the follower's environment
     Parameter("environment.block_angle", float, None, "rad", "angle of the block the follower meets (none: free "
               "space)", -_TWO_PI, _TWO_PI, optional=True),

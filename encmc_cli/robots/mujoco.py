@@ -1,4 +1,6 @@
-"""Arms with several joints, simulated by MuJoCo from the MJCF models shipped in ``robots/models``.
+"""Arms with several joints, simulated by MuJoCo from the MJCF models shipped in ``robots/models`` (``robot.model``
+``yaw`` or ``yaw-pitch``) or from an MJCF file of one's own (``robot.model=PATH.xml``: hinge joints, one motor
+per joint in the joints' order, and the numerics below for every joint).
 
 MuJoCo integrates the rigid-body dynamics (inertia that changes with the configuration, gravity, Coriolis
 coupling) and solves the contact with the block; what MJCF cannot say is added here, each sub-step, as joint
@@ -14,13 +16,16 @@ with (Ḡ cos θ: the modelled gravity torque); ``model_<joint>`` the plant side
 encoder's counts per revolution. The block of a contact scenario is the model's ``block`` geom, turned to
 ``environment.block_angle`` about the first joint's axis; its stiffness and damping are MuJoCo's, from the geom's
 ``solref`` and ``solimp`` (``environment.stiffness`` and ``damping`` are the built-in spring-damper block's).
+The block is a geom of its own body, fixed to the world; its face should meet the first link at angle 0.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from functools import cache
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 
@@ -28,8 +33,10 @@ from encmc_cli.errors import EncmcError
 from encmc_cli.robots import Joint, SimulatedRobot
 from encmc_cli.sim.arm import Environment, Operator
 
-#: The models shipped with encmc, by name (``robot.model``).
+#: The models shipped with encmc, by name (``robot.model``; it also takes the path of an MJCF file of one's own).
 MODELS = {"yaw": "yaw.xml", "yaw-pitch": "yaw_pitch.xml"}
+#: A joint's name: what the archive's signal names and the session's ``joints`` can carry.
+_JOINT_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 def _mujoco():  # noqa: ANN202 - the module; imported on first use (it takes ~0.1 s and is not needed otherwise)
@@ -42,33 +49,76 @@ def _mujoco():  # noqa: ANN202 - the module; imported on first use (it takes ~0.
 
 @cache
 def model_xml(name: str) -> str:
-    """The MJCF text of the shipped model ``name``."""
-    if name not in MODELS:
-        raise EncmcError(f"unknown robot model '{name}'", f"choose one of {', '.join(MODELS)}")
-    return resources.files("encmc_cli.robots").joinpath("models", MODELS[name]).read_text("utf-8")
+    """The MJCF text of ``name``: a model shipped with encmc, or the path of an MJCF file of one's own."""
+    if name in MODELS:
+        return resources.files("encmc_cli.robots").joinpath("models", MODELS[name]).read_text("utf-8")
+    if not name.lower().endswith(".xml"):
+        raise EncmcError(f"unknown robot model '{name}'",
+                         f"choose one of {', '.join(MODELS)}, or give the path of an MJCF file (.xml)")
+    try:
+        return Path(name).read_text("utf-8")
+    except FileNotFoundError:
+        raise EncmcError(f"robot model {name} does not exist", "check the path of the MJCF file") from None
+    except (OSError, UnicodeError) as exc:
+        raise EncmcError(f"robot model {name} cannot be read ({type(exc).__name__})",
+                         "give a readable MJCF file in UTF-8") from None
+
+
+def load_model(name: str):  # noqa: ANN201 - a mujoco.MjModel
+    """The compiled model ``name`` (see :func:`model_xml`), checked to be an arm encmc can drive: hinge joints,
+    one motor per joint in joint order, and every joint's numerics (see the module docstring)."""
+    mujoco = _mujoco()
+    model_xml(name)  # a missing or unreadable file is told as such
+    try:
+        # MuJoCo resolves a file's includes and meshes from its folder
+        model = (mujoco.MjModel.from_xml_string(model_xml(name)) if name in MODELS
+                 else mujoco.MjModel.from_xml_path(str(Path(name))))
+    except ValueError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise EncmcError(f"robot model {name}: MuJoCo cannot load it ({first})", "fix the MJCF file") from None
+    if model.njnt < 1 or any(model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE for j in range(model.njnt)):
+        raise EncmcError(f"robot model {name}: its joints must be hinges (one or more)",
+                         "encmc drives rotary joints, one motor each")
+    drives = [int(model.actuator_trnid[a, 0]) for a in range(model.nu)
+              if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT]
+    if model.nu != model.njnt or drives != list(range(model.njnt)):
+        raise EncmcError(f"robot model {name}: it needs one motor per joint, in the joints' order "
+                         f"({model.nu} actuators for {model.njnt} joints)", "give each joint one <motor joint=...>")
+    for j in range(model.njnt):
+        joint = model.joint(j).name
+        if not _JOINT_NAME.fullmatch(joint):
+            raise EncmcError(f"robot model {name}: joint name {joint!r} is not letters, digits, _ or -",
+                             "name every joint so (the archive names its signals after them)")
+        for numeric, size in (("nominal", 3), ("model", 5), ("friction", 5), ("encoder", 1)):
+            values = _numeric(model, f"{numeric}_{joint}", name)
+            if values.size != size or not np.all(np.isfinite(values)):
+                raise EncmcError(f"robot model {name}: numeric '{numeric}_{joint}' needs {size} finite values",
+                                 "see encmc_cli/robots/mujoco.py for the numerics of a joint")
+    return model
 
 
 def model_joints(name: str) -> tuple[Joint, ...]:
-    """The joints of the shipped model ``name`` with their nominal parameters (from its numerics)."""
-    model = _mujoco().MjModel.from_xml_string(model_xml(name))
-    return tuple(_joint(model, j) for j in range(model.njnt))
+    """The joints of the model ``name`` with their nominal parameters (from its numerics)."""
+    model = load_model(name)
+    return tuple(_joint(model, j, name) for j in range(model.njnt))
 
 
-def _numeric(model, name: str) -> np.ndarray:  # noqa: ANN001
+def _numeric(model, name: str, source: str = "") -> np.ndarray:  # noqa: ANN001
     try:
         return np.array(model.numeric(name).data, dtype=float)
     except KeyError:
-        raise EncmcError(f"the robot model lacks its numeric '{name}'", "see encmc_cli/robots/mujoco.py") from None
+        raise EncmcError(f"robot model {source}: it lacks the numeric '{name}'",
+                         "see encmc_cli/robots/mujoco.py for the numerics of a joint") from None
 
 
-def _joint(model, j: int) -> Joint:  # noqa: ANN001
+def _joint(model, j: int, source: str) -> Joint:  # noqa: ANN001
     name = model.joint(j).name
-    J_nom, K_nom, gravity = _numeric(model, f"nominal_{name}")
-    friction = tuple(float(a) for a in _numeric(model, f"model_{name}"))
-    if len(friction) != 5:
-        raise EncmcError(f"the robot model's numeric 'model_{name}' has {len(friction)} values", "give â1 … â5")
-    return Joint(name, float(J_nom), float(K_nom), int(_numeric(model, f"encoder_{name}")[0]), float(gravity),
-                 friction)
+    J_nom, K_nom, gravity = _numeric(model, f"nominal_{name}", source)
+    friction = tuple(float(a) for a in _numeric(model, f"model_{name}", source))
+    encoder = int(_numeric(model, f"encoder_{name}", source)[0])
+    if not (J_nom > 0 and K_nom > 0 and encoder >= 0):
+        raise EncmcError(f"robot model {source}: joint {name}'s J̄ and K̄ must be positive", "fix its numerics")
+    return Joint(name, float(J_nom), float(K_nom), encoder, float(gravity), friction)
 
 
 class MujocoRobot(SimulatedRobot):
@@ -78,12 +128,12 @@ class MujocoRobot(SimulatedRobot):
                  environment: Environment | None = None) -> None:
         mujoco = _mujoco()
         self._mj = mujoco
-        self.model = mujoco.MjModel.from_xml_string(model_xml(name))
+        self.model = load_model(name)
         self.model.opt.timestep = Ts / substeps
         self.Ts = Ts
         self.data = mujoco.MjData(self.model)
         self.substeps = substeps
-        self.joints = tuple(_joint(self.model, j) for j in range(self.model.njnt))
+        self.joints = tuple(_joint(self.model, j, name) for j in range(self.model.njnt))
         n = len(self.joints)
         self._friction = np.array([_numeric(self.model, f"friction_{j.name}") for j in self.joints]).reshape(n, 5)
         self._operator = operator
@@ -95,18 +145,24 @@ class MujocoRobot(SimulatedRobot):
         self._tau = self._external(0)
 
     def _place_block(self, environment: Environment | None) -> None:
-        """The ``block`` geom at the environment's angle, or out of the way (no contacts) where there is none."""
+        """The ``block`` geom at the environment's angle (its body, fixed to the world, turned about the first
+        joint's axis), or out of the way (no contacts) where there is none."""
         try:
             block = self.model.geom("block")
         except KeyError:
             if environment is not None and environment.block_angle is not None:
-                raise EncmcError("this robot model has no block", "choose a model with a 'block' geom") from None
+                raise EncmcError("this robot model has no block", "add a geom named 'block' in a body fixed to "
+                                 "the world, or leave out environment.block_angle") from None
             return
         if environment is None or environment.block_angle is None:
             block.contype[:] = block.conaffinity[:] = 0
             return
+        body = int(block.bodyid[0])
+        if body == 0 or self.model.body_weldid[body] != 0:
+            raise EncmcError("the robot model's block must be a geom of its own body, fixed to the world",
+                             "put <geom name=\"block\"> in a <body> of the worldbody, without joints")
         a = environment.block_angle
-        self.model.body("block").quat[:] = math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)
+        self.model.body(body).quat[:] = math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)
 
     def _external(self, n: int) -> np.ndarray:
         """τe per joint at sub-step n: the operator's impedance torque, or minus the contact's joint torque."""

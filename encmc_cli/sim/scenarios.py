@@ -90,6 +90,10 @@ class Scenario:
         if self.duration < self.Ts:
             raise EncmcError(f"duration {self.duration:g} s is shorter than one sampling period ({self.Ts:g} s)",
                              f"choose at least {self.Ts:g} s")
+        if not (self.robot.builtin or self.robot.model in ("yaw", "yaw-pitch")
+                or self.robot.model.lower().endswith(".xml")):
+            raise EncmcError(f"unknown robot model '{self.robot.model}'",
+                             "choose builtin, yaw or yaw-pitch, or give the path of an MJCF file (.xml)")
         if not self.robot.builtin:  # a MuJoCo model carries its own arm: refuse what would be silently ignored
             defaults = Scenario("", "")
             own = [f"{part}.{name}" for part, names in _BUILTIN_ARM.items() for name in names

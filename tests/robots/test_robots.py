@@ -271,3 +271,59 @@ def test_a_per_joint_archive_whose_joints_disagree_is_refused(tmp_path: Path, sk
         damage(f)
     with pytest.raises(encmc.ArchiveError, match=needle):
         open_archive(tmp_path / "two.h5")
+
+
+_THREE_JOINTS = """<mujoco model="three">
+  <option timestep="0.0005" integrator="Euler"/>
+  <custom>
+    <numeric name="friction_yaw" data="2.0e-3 1.5e-3 20.0 0.05 -7.5e-5"/>
+    <numeric name="nominal_yaw" data="5.0e-5 0.5 0"/><numeric name="model_yaw" data="1.8e-3 1.35e-3 18 0.045 -6.75e-5"/>
+    <numeric name="encoder_yaw" data="51200"/>
+    <numeric name="friction_tilt" data="0 1.2e-3 20.0 0 0"/>
+    <numeric name="nominal_tilt" data="8.0e-5 0.5 0.0106"/><numeric name="model_tilt" data="0 1.08e-3 18 0 0"/>
+    <numeric name="encoder_tilt" data="51200"/>
+    <numeric name="friction_twist" data="0 1.0e-3 20.0 0 0"/>
+    <numeric name="nominal_twist" data="2.0e-5 0.5 0"/><numeric name="model_twist" data="0 0.9e-3 18 0 0"/>
+    <numeric name="encoder_twist" data="51200"/>
+  </custom>
+  <worldbody>
+    <body name="base"><joint name="yaw" type="hinge" axis="0 0 1"/>
+      <inertial pos="0 0 0" mass="0.05" diaginertia="4.5e-5 4.5e-5 4.5e-5"/>
+      <body name="link" pos="0 0 0.03"><joint name="tilt" type="hinge" axis="0 -1 0"/>
+        <inertial pos="0.06 0 0" mass="0.02" diaginertia="1.0e-6 1.0e-5 1.0e-5"/>
+        <body name="wrist" pos="0.1 0 0"><joint name="twist" type="hinge" axis="1 0 0"/>
+          <inertial pos="0 0 0" mass="0.005" diaginertia="2.0e-5 1.2e-5 1.2e-5"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator><motor joint="yaw" gear="0.48"/><motor joint="tilt" gear="0.48"/><motor joint="twist" gear="0.48"/></actuator>
+</mujoco>
+"""
+
+
+def test_an_mjcf_file_of_ones_own_with_three_joints(tmp_path: Path, sk128) -> None:
+    """robot.model=PATH.xml: a three-joint arm of one's own is recorded and replayed joint by joint; a model
+    encmc cannot drive is refused with one line."""
+    model = tmp_path / "three.xml"
+    model.write_text(_THREE_JOINTS)
+    rec = encmc.record(sk128, scenario="free", duration=2.0, seed=1, out=tmp_path / "three.h5",
+                       overrides={"robot.model": str(model)})
+    assert list(rec.metrics["joints"]) == ["yaw", "tilt", "twist"]
+    assert all(m["rms_position_error"] < 0.01 for m in rec.metrics["joints"].values())
+    replay = encmc.replay(tmp_path / "three.h5", sk128)
+    assert all(m["rms_reproduction_error"] < 0.02 for m in replay.metrics["joints"].values())
+    keys = tmp_path / "k"
+    from encmc_cli.crypto.keyfiles import save_key_pair
+    save_key_pair(sk128, keys)
+    for text, needle in ((_THREE_JOINTS.replace('<motor joint="twist" gear="0.48"/>', ""), "one motor per joint"),
+                         (_THREE_JOINTS.replace('<numeric name="model_tilt" data="0 1.08e-3 18 0 0"/>', ""),
+                          "model_tilt"),
+                         (_THREE_JOINTS.replace('type="hinge" axis="1 0 0"', 'type="slide" axis="1 0 0"'), "hinges"),
+                         (_THREE_JOINTS[:200], "MuJoCo cannot load it")):
+        model.write_text(text)
+        assert_one_line_error(run_encmc("record", "--key", "k.key", "--set", f"robot.model={model}", "--duration",
+                                        "0.2", "--out", "bad.h5", cwd=tmp_path), needle)
+    assert_one_line_error(run_encmc("record", "--key", "k.key", "--set", "robot.model=gone.xml", "--out", "bad.h5",
+                                    cwd=tmp_path), "does not exist")
+    assert not (tmp_path / "bad.h5").exists()
