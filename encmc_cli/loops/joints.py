@@ -33,7 +33,7 @@ from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.loops.loading import IDLE_HINTS, ArchiveRows, check_timing
 from encmc_cli.loops.metrics import reproduction_metrics
-from encmc_cli.loops.saving import ARM_NAMES, FOLLOWER, LEADER, _decoding_error, _output
+from encmc_cli.loops.saving import ARM_NAMES, FOLLOWER, LEADER, decoding_error, output_or
 from encmc_cli.loops.trace import Step, Trace, TraceBuilder
 from encmc_cli.roles.controller import shared
 from encmc_cli.roles.layout import OWN_TAU_EXT, OWN_THETA
@@ -127,8 +127,9 @@ class RobotSide:
         self.joints = joints
         self.name = name
 
-    def own(self) -> list[np.ndarray]:
-        theta, omega = self.robot.read()
+    def own(self, reading: tuple[np.ndarray, np.ndarray]) -> list[np.ndarray]:
+        """Every joint's own signals from one ``robot.read()`` (θ, ω per joint)."""
+        theta, omega = reading
         return [side.own(float(theta[j]), float(omega[j])) for j, side in enumerate(self.joints)]
 
     def advance(self, psis: list[np.ndarray | None], Ts: float) -> None:
@@ -222,10 +223,10 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
         window = slice(k * substeps, (k + 1) * substeps + 1)
         if isinstance(leader.robot, SimulatedRobot):  # a real leader has a real operator
             leader.robot.set_reference(theta_ref[window], omega_ref[window])
-        true_l, true_f = leader.robot.read(), follower.robot.read()
         tau_l, tau_f = _true_torque(leader.robot, n), _true_torque(follower.robot, n)
         started = time.perf_counter()
-        plain_l, plain_f = leader.own(), follower.own()
+        true_l, true_f = leader.robot.read(), follower.robot.read()  # once a period: a driver's bus transaction
+        plain_l, plain_f = leader.own(true_l), follower.own(true_f)
         try:
             own_l = [side.plant.send(own) for side, own in zip(leader.joints, plain_l)]
             own_f = [side.plant.send(own) for side, own in zip(follower.joints, plain_f)]
@@ -253,13 +254,13 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
             lj, fj = leader.joints[j], follower.joints[j]
             steps.append(Step(
                 k=k, t=k * Ts,
-                psi_error=_decoding_error(phis[j], plain_l[j], plain_f[j], psi_l[j], psi_f[j]) if encrypted else None,
+                psi_error=decoding_error(phis[j], plain_l[j], plain_f[j], psi_l[j], psi_f[j]) if encrypted else None,
                 theta_l=float(true_l[0][j]), theta_f=float(true_f[0][j]),
                 omega_l=float(true_l[1][j]), omega_f=float(true_f[1][j]),
-                tau_hat_l=_output(psi_l[j], d.TAU_EXT_OUT, lj.tau_hat),
-                tau_hat_f=_output(psi_f[j], d.TAU_EXT_OUT, fj.tau_hat),
+                tau_hat_l=output_or(psi_l[j], d.TAU_EXT_OUT, lj.tau_hat),
+                tau_hat_f=output_or(psi_f[j], d.TAU_EXT_OUT, fj.tau_hat),
                 tau_l=float(tau_l[j]), tau_f=float(tau_f[j]),
-                current_l=_output(psi_l[j], d.CURRENT_OUT, 0.0), current_f=_output(psi_f[j], d.CURRENT_OUT, 0.0),
+                current_l=output_or(psi_l[j], d.CURRENT_OUT, 0.0), current_f=output_or(psi_f[j], d.CURRENT_OUT, 0.0),
                 theta_ref=float(theta_ref[k * substeps, j]), wall=wall, own_l=plain_l[j], own_f=plain_f[j],
                 enc_theta_l=own_l[j][OWN_THETA] if encrypted else None,
                 enc_tau_l=own_l[j][OWN_TAU_EXT] if encrypted else None))
@@ -347,7 +348,7 @@ def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Arch
                 clock.wait(k)
             started = time.perf_counter()
             try:
-                own = [side.plant.send(o) for side, o in zip(follower.joints, follower.own())]
+                own = [side.plant.send(o) for side, o in zip(follower.joints, follower.own(follower.robot.read()))]
                 for ctrl, mine, other in zip(ctrls, own, others):
                     ctrl.submit(mine, other)
                 psis = []

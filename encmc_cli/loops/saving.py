@@ -169,13 +169,13 @@ def _saving_periods(scenario: Scenario, leader: ArmSide, follower: ArmSide, cloc
 
         step = Step(
             k=k, t=k * Ts,
-            psi_error=_decoding_error(phi, plain_l, plain_f, psi_l, psi_f) if encrypted else None,
+            psi_error=decoding_error(phi, plain_l, plain_f, psi_l, psi_f) if encrypted else None,
             theta_l=leader.arm.theta, theta_f=follower.arm.theta,
             omega_l=leader.arm.omega, omega_f=follower.arm.omega,
-            tau_hat_l=_output(psi_l, d.TAU_EXT_OUT, leader.tau_hat),
-            tau_hat_f=_output(psi_f, d.TAU_EXT_OUT, follower.tau_hat),
+            tau_hat_l=output_or(psi_l, d.TAU_EXT_OUT, leader.tau_hat),
+            tau_hat_f=output_or(psi_f, d.TAU_EXT_OUT, follower.tau_hat),
             tau_l=leader.tau_true, tau_f=follower.tau_true,
-            current_l=_output(psi_l, d.CURRENT_OUT, 0.0), current_f=_output(psi_f, d.CURRENT_OUT, 0.0),
+            current_l=output_or(psi_l, d.CURRENT_OUT, 0.0), current_f=output_or(psi_f, d.CURRENT_OUT, 0.0),
             theta_ref=float(theta_ref[k * substeps]), wall=wall, own_l=plain_l, own_f=plain_f,
             enc_theta_l=own_l[OWN_THETA] if encrypted else None, enc_tau_l=own_l[OWN_TAU_EXT] if encrypted else None,
         )
@@ -184,7 +184,7 @@ def _saving_periods(scenario: Scenario, leader: ArmSide, follower: ArmSide, cloc
         yield step
 
 
-def _decoding_error(phi: np.ndarray, own_l: np.ndarray, own_f: np.ndarray, psi_l: np.ndarray | None,
+def decoding_error(phi: np.ndarray, own_l: np.ndarray, own_f: np.ndarray, psi_l: np.ndarray | None,
                     psi_f: np.ndarray | None) -> np.ndarray:
     """|ψ from Dec+ - Φ ξ| of both arms (16 values; zero where a period was missed): what quantization and the
     encoding changed in this step's controller outputs, computed where the plaintext is, on the plant side."""
@@ -196,7 +196,7 @@ def _decoding_error(phi: np.ndarray, own_l: np.ndarray, own_f: np.ndarray, psi_l
     return out
 
 
-def _output(psi: np.ndarray | None, index: int, missed: float) -> float:
+def output_or(psi: np.ndarray | None, index: int, missed: float) -> float:
     """Entry ``index`` of ψ, or ``missed`` in a period the controller side missed."""
     return float(psi[index]) if psi is not None else missed
 
