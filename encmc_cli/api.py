@@ -40,8 +40,9 @@ from encmc_cli.crypto.public import SECURE_BITS, PublicKey
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ArchiveError, EncmcError, EncmcWarning, ParameterError, WeakKeyWarning
 from encmc_cli.loops.clock import RealtimeClock, realtime_options
+from encmc_cli.loops.joints import robot_joints
 from encmc_cli.loops.loading import replay_archive
-from encmc_cli.loops.recording import record_session
+from encmc_cli.loops.recording import EXTERNAL_ROBOT, record_session
 from encmc_cli.loops.trace import Trace
 from encmc_cli.loops.truth import TRUTH_SIGNALS, check_truth_path, read_truth, truth_column, write_truth
 from encmc_cli.memory import edits
@@ -311,8 +312,10 @@ def _progress(on_step: Callable[[int, int], None] | None, total: int) -> Callabl
     return (lambda k: on_step(k + 1, total)) if on_step is not None else None
 
 
-def _figure_target(plot: PathLike | None, stem: str, force: bool, pdf: bool = False) -> Path | None:
-    """Where ``plot=DIR`` puts a figure (PNG, and PDF with ``pdf``), checked before any work starts."""
+def _figure_target(plot: PathLike | None, stem: str, force: bool, pdf: bool = False,
+                   joints: list[str] | tuple[str, ...] = ()) -> Path | None:
+    """Where ``plot=DIR`` puts a figure (PNG, and PDF with ``pdf``), checked before any work starts; for an arm of
+    several ``joints``, each joint's (see :func:`_joint_figure`)."""
     if plot is None:
         return None
     folder = Path(plot)
@@ -321,9 +324,15 @@ def _figure_target(plot: PathLike | None, stem: str, force: bool, pdf: bool = Fa
     if not folder.is_dir():
         raise EncmcError(f"plot folder {folder} does not exist", "create it first")
     path = folder / f"{stem}.png"
-    for suffix in (".png", ".pdf") if pdf else (".png",):
-        check_writable(path.with_suffix(suffix), force, protect_keys=True)
+    for target in [_joint_figure(path, joint) for joint in joints] if len(joints) > 1 else [path]:
+        for suffix in (".png", ".pdf") if pdf else (".png",):
+            check_writable(target.with_suffix(suffix), force, protect_keys=True)
     return path
+
+
+def _joint_figure(path: Path, joint: str) -> Path:
+    """The figure of one joint of an arm of several: NAME-JOINT.png beside NAME.png."""
+    return path.with_name(f"{path.stem}-{joint}{path.suffix}")
 
 
 def _write_figures(result: Result, path: Path | None, pdf: bool, force: bool) -> None:
@@ -334,12 +343,13 @@ def _write_figures(result: Result, path: Path | None, pdf: bool, force: bool) ->
             if result.joints:  # an arm of several joints: one figure per joint, NAME-JOINT.png
                 result.metrics["figures"] = [
                     str(p) for joint in result.joints
-                    for p in plots.save(result.plot(joint), path.with_name(f"{path.stem}-{joint}{path.suffix}"),
-                                        pdf=pdf, force=force)]
+                    for p in plots.save(result.plot(joint), _joint_figure(path, joint), pdf=pdf, force=force)]
             else:
                 result.metrics["figures"] = [str(p) for p in plots.save(result.plot(), path, pdf=pdf, force=force)]
         except EncmcError as exc:  # the result itself is complete and in place: say so
-            done = result.metrics.get("archive") or result.metrics.get("result")
+            # what the command wrote (a replay's "archive" is what it read)
+            done = result.metrics.get("result") if isinstance(result, Replay) else (
+                result.metrics.get("archive") or result.metrics.get("result"))
             raise EncmcError(exc.what + (f" (the figure only: {done} was written and is complete)" if done else ""),
                              exc.fix) from None
 
@@ -443,7 +453,8 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
                 raise ParameterError("--memory-key without a memory address", "give --out encmc://HOST:PORT/NAME")
             target = Path(out) if out is not None else default_archive_path(chosen.name)
             check_writable(target, force, protect_keys=True)
-            writer, figure_path = write_archive, _figure_target(plot, f"{target.stem}-saving", force, pdf)
+            joints = [joint.name for joint in robot_joints(chosen)]
+            writer, figure_path = write_archive, _figure_target(plot, f"{target.stem}-saving", force, pdf, joints)
         controllers = _controllers(stack, controller, controller_key, identity, sk, clock)
         result = record_session(chosen, sk, target, force=force, on_step=_progress(on_step, chosen.steps),
                                 options=options, clock=clock, sign=signer, controllers=controllers, writer=writer)
@@ -701,15 +712,22 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
             trust: list[PathLike], on_step: Callable[[int, int], None] | None, controller: str | None,
             controller_key: PathLike | None, identity: PathLike | None, max_misses: int | None,
             truth: PathLike | Trace | None, plaintext: bool) -> Replay:
-    figure_path = _figure_target(plot, f"{source.stem}-loading", force, pdf)
     if "duration" in (overrides or {}):
         raise ParameterError("replay runs for the archive's whole length; 'duration' cannot be set",
                              "leave out --set duration=...")
     with _open_trusted(source, trust) as opened, contextlib.ExitStack() as stack:
+        # checked before any work: the figures of an arm of several joints are one per joint
+        figure_path = _figure_target(plot, f"{source.stem}-loading", force, pdf,
+                                     str(opened.session.get("joints", "yaw")).split(","))
         chosen = get_scenario(scenario or str(opened.session["scenario"]))
         # the arm the motion was recorded on (archives before version 4: the built-in one-axis arm)
         robot = {"robot.model": str(opened.session.get("robot", "builtin"))}
+        if robot["robot.model"] == EXTERNAL_ROBOT and "robot.model" not in (overrides or {}):
+            raise ParameterError(f"{source} was recorded on robots of one's own (record_session(robots=...))",
+                                 "replay it on such a robot with encmc_cli.loops.joints.joint_loading_steps("
+                                 "robot=...), or give --set robot.model=...")
         chosen = chosen.override({"duration": opened.steps * chosen.Ts, **robot, **(overrides or {})})
+        _check_robot(opened, chosen)
         reference = _truth(truth, opened, sk)
         options = _loop_options(sparse, False, realtime, chosen.Ts, max_misses)
         clock = RealtimeClock(chosen.Ts) if realtime else None
@@ -730,6 +748,17 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         result.metrics["result"] = str(out)
     _write_figures(result, figure_path, pdf, force)
     return result
+
+
+def _check_robot(archive: Archive, scenario: Scenario) -> None:
+    """Refuse a replay on a MuJoCo model whose MJCF text is not the one the archive was recorded with."""
+    stored = archive.session.get("robot_digest")
+    if stored is None or scenario.robot.builtin or str(archive.session.get("robot")) != scenario.robot.model:
+        return  # no digest (older archives, the built-in arm), or another robot chosen on purpose (--set)
+    from encmc_cli.robots.mujoco import model_digest
+    if model_digest(scenario.robot.model) != stored:
+        raise EncmcError(f"the robot model {scenario.robot.model} is not the one {archive.path} was recorded with "
+                         "(its MJCF text changed)", "replay on the model file the motion was recorded on")
 
 
 def _truth(truth: PathLike | Trace | dict[str, Trace] | None, archive: Archive, sk: SecretKey

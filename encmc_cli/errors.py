@@ -68,6 +68,10 @@ class SafeStop(PlaintextOverflowError):
         """The same stop, placed at ``step``."""
         return SafeStop(self.signal, self.detail, self.value, self.bound, step)
 
+    def of(self, where: str) -> SafeStop:
+        """The same stop, saying where it happened (an arm's joint, e.g. "follower pitch")."""
+        return SafeStop(self.signal, f"{where}: {self.detail}", self.value, self.bound, self.step)
+
     def report(self) -> dict:
         return {"signal": self.signal, "step": self.step, "value": self.value, "bound": self.bound,
                 "detail": self.detail, "current_commanded": 0.0}

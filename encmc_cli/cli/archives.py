@@ -26,6 +26,8 @@ def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
     if "session" in report:
         sess = report["session"]
         rows.append(("session", f"scenario {sess.get('scenario')}, Ts {sess.get('Ts')} s, {sess.get('steps')} steps"))
+        if "robot" in sess or "joints" in sess:
+            rows.append(("robot", f"{sess.get('robot', 'builtin')}, joints {sess.get('joints', 'yaw')}"))
     for sig in report.get("signals", []):
         rows.append((f"signal {sig['name']}", f"[{sig['unit']}] gain {sig['gain']:.6g}, bound {sig['bound']:.4g}, "
                                               f"headroom {sig['headroom_after_controller_bits']:.1f} bits "

@@ -103,7 +103,7 @@ class JointSide:
         self.tau_hat = 0.0
 
     def own(self, theta: float, omega: float) -> np.ndarray:
-        """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)] of this joint (see :meth:`encmc_cli.loops.saving.ArmSide.own`)."""
+        """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)] of this joint (as :meth:`encmc_cli.loops.saving.ArmSide.own`)."""
         theta, omega = self.sensor.measure(theta, omega)
         model = self.model.friction(theta, omega)
         if self.joint.gravity:  # the modelled weight of the link (robots.Joint)
@@ -173,6 +173,7 @@ def joint_saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
     period the list of every joint's :class:`Step`, with Enc(θ_l,j) and Enc(τ̂e_l,j) as they entered the leader's
     controllers. ``robots``: the (leader, follower) arms, any implementation of :class:`Robot` (default: the
     scenario's simulation); where they are not simulations the true torques are NaN."""
+    require_ideal_network(scenario)
     misses = misses or MissedPeriods(options.max_misses)
     hints = HintBook() if options.shared_plant else None
     encryptor = make_encryptor(secret_key, options) if options.shared_plant else None
@@ -227,21 +228,26 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
         started = time.perf_counter()
         true_l, true_f = leader.robot.read(), follower.robot.read()  # once a period: a driver's bus transaction
         plain_l, plain_f = leader.own(true_l), follower.own(true_f)
+        where = ""  # the arm and joint a safe stop names
         try:
-            own_l = [side.plant.send(own) for side, own in zip(leader.joints, plain_l)]
-            own_f = [side.plant.send(own) for side, own in zip(follower.joints, plain_f)]
+            own_l, own_f = [], []
+            for side, plain, out in ((leader, plain_l, own_l), (follower, plain_f, own_f)):
+                for joint, own in zip(side.joints, plain):
+                    where = f"{side.name} {joint.joint.name}"
+                    out.append(joint.plant.send(own))
             for j in range(n):  # every request leaves before any reply is awaited
                 ctrl_l[j].submit(own_l[j], shared(own_f[j]))
                 ctrl_f[j].submit(own_f[j], shared(own_l[j]))
             psi_l, psi_f = [], []
             for j in range(n):
                 for side, ctrl, out in ((leader, ctrl_l[j], psi_l), (follower, ctrl_f[j], psi_f)):
-                    products = misses.collect(f"{side.name} {side.joints[j].joint.name}", ctrl, k)
+                    where = f"{side.name} {side.joints[j].joint.name}"
+                    products = misses.collect(where, ctrl, k)
                     out.append(side.joints[j].plant.receive(products) if products is not None else None)
         except SafeStop as stop:
             for side in arms:
                 side.stop(Ts)
-            raise stop.at(k) from None
+            raise stop.at(k).of(where) from None
         except ControllerLost:
             for side in arms:
                 side.stop(Ts)
@@ -347,17 +353,22 @@ def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Arch
             if clock is not None:
                 clock.wait(k)
             started = time.perf_counter()
+            where = ""  # the joint a safe stop names
             try:
-                own = [side.plant.send(o) for side, o in zip(follower.joints, follower.own(follower.robot.read()))]
+                own = []
+                for side, o in zip(follower.joints, follower.own(follower.robot.read())):
+                    where = f"follower {side.joint.name}"
+                    own.append(side.plant.send(o))
                 for ctrl, mine, other in zip(ctrls, own, others):
                     ctrl.submit(mine, other)
                 psis = []
                 for side, ctrl in zip(follower.joints, ctrls):
-                    products = misses.collect(f"follower {side.joint.name}", ctrl, k)
+                    where = f"follower {side.joint.name}"
+                    products = misses.collect(where, ctrl, k)
                     psis.append(side.plant.receive(products) if products is not None else None)
             except SafeStop as stop:
                 follower.stop(scenario.Ts)
-                raise stop.at(k) from None
+                raise stop.at(k).of(where) from None
             except ControllerLost:
                 follower.stop(scenario.Ts)
                 raise

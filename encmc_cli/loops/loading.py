@@ -108,6 +108,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     controller unencrypted, beside itself (the loop is the same code without a key; see roles.plant)."""
     params = scenario.controller
     check_timing(scenario, archive)
+    from encmc_cli.loops.joints import archive_joints, robot_joints  # it imports this module
+    archive_joints(archive, robot_joints(scenario), scenario.robot.model)  # the one-axis arm's archives only
     if plaintext:
         require_matching_key(archive, secret_key)
         targets = decrypt_signals(archive, secret_key)  # Remark 2: the plant side reads the motion itself

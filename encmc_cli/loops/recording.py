@@ -39,6 +39,10 @@ STORED = (
 )
 
 
+#: The session's ``robot`` of a recording made with robots of one's own (``record_session(robots=...)``).
+EXTERNAL_ROBOT = "external"
+
+
 def signal_specs(scenario: Scenario, joints: tuple[Joint, ...] | None = None) -> list[SignalSpec]:
     """The stored signals with their gain γ_ξ and declared bounds (public design data): θ_l and τ̂e_l of every
     joint (default: of the scenario's robot), in joint order."""
@@ -49,6 +53,15 @@ def signal_specs(scenario: Scenario, joints: tuple[Joint, ...] | None = None) ->
                        text if len(joints) == 1 else f"{text}, joint {joint.name}", gain, bounds[name],
                        float(integer_bound_bits(np.float64(gain), np.float64(bounds[name]))), joint=joint.name)
             for j, joint in enumerate(joints) for n, (name, unit, text) in enumerate(STORED)]
+
+
+def robot_identity(scenario: Scenario) -> dict[str, str]:
+    """A MuJoCo model's name as stored (a file's absolute path) and the SHA-256 of its MJCF text, which a replay
+    checks; nothing for the built-in arm."""
+    if scenario.robot.builtin:
+        return {}
+    from encmc_cli.robots.mujoco import model_digest, model_name
+    return {"robot": model_name(scenario.robot.model), "robot_digest": model_digest(scenario.robot.model)}
 
 
 def session_attributes(scenario: Scenario, joints: tuple[Joint, ...] | None = None) -> dict[str, Any]:
@@ -70,6 +83,7 @@ def session_attributes(scenario: Scenario, joints: tuple[Joint, ...] | None = No
         # which arm, and its joints in the signals' order (public: the robot, not its motion)
         "robot": scenario.robot.model,
         "joints": ",".join(joint.name for joint in joints or robot_joints(scenario)),
+        **robot_identity(scenario),
     }
 
 
@@ -120,6 +134,8 @@ def record_session(
     history = [HistoryEntry({"operation": "record", "utc": utc_now(), "encmc": __version__,
                              "scenario": scenario.name})]
     session = session_attributes(scenario, joints)
+    if robots is not None:  # arms of one's own: no model a replay could rebuild them from
+        session["robot"] = EXTERNAL_ROBOT
     written = writer(out, secret_key.public, session, signal_specs(scenario, joints),
                             history, blocks(), force=force, sign=sign,
                             write_rows=REALTIME_WRITE_ROWS if clock is not None else None)

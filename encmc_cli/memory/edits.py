@@ -82,16 +82,16 @@ def _alpha_pair(part_text: str, text: str) -> tuple[float, float]:
 def signal_factors(archive: Archive, alpha: tuple[float, float] | dict[str, tuple[float, float]]) -> dict[str, float]:
     """α per stored signal: α_x for each joint's θ_l, α_y for its τ̂e_l (paper sec. 3.1, per joint)."""
     quantities = {"theta": 0, "tau_ext": 1}
-    joints = {spec.joint for spec in archive.signals.values()}
+    joints = list(dict.fromkeys(spec.joint for spec in archive.signals.values()))  # in the archive's order
     if any(spec.quantity not in quantities for spec in archive.signals.values()) or \
             len(archive.signals) != 2 * len(joints):
         raise EncmcError(f"{archive.path} stores {sorted(archive.signals)}, not theta and tau_ext of each joint",
                          "this encmc scales archives written by 'encmc record'")
     if isinstance(alpha, dict):
-        unknown = sorted(set(alpha) - joints)
+        unknown = [joint for joint in alpha if joint not in joints]
         if unknown:
             raise EncmcError(f"--alpha names the joint '{unknown[0]}', which {archive.path} does not have",
-                             f"its joints are {', '.join(sorted(joints))}")
+                             f"its joints are {', '.join(joints)}")
         pair = lambda joint: alpha.get(joint, (1.0, 1.0))  # noqa: E731
     else:
         pair = lambda joint: alpha  # noqa: E731

@@ -199,7 +199,8 @@ class Archive:
         find signals by name, meet the same ones."""
         specs = list(self.signals.values())
         if sorted(spec.index for spec in specs) != list(range(len(specs))):
-            self._fail("structure", "the signals' indices are not 0, 1, … without gaps or repeats", "the file is damaged")
+            self._fail("structure", "the signals' indices are not 0, 1, … without gaps or repeats",
+                       "the file is damaged")
         if not (isinstance(version, int) and version >= 4):
             return
         joints = list(dict.fromkeys(spec.joint for spec in specs))  # in index order

@@ -96,6 +96,12 @@ def check_joinable(parts: list[Archive]) -> None:
         if abs(float(other.session["Ts"]) - float(head.session["Ts"])) > 1e-12:
             raise EncmcError(f"{other.path} was sampled at Ts = {other.session['Ts']} s, {head.path} at "
                              f"{head.session['Ts']} s", "concatenate archives of one sampling period")
+        for name, default in (("robot", "builtin"), ("joints", "yaw")):  # one arm's motion after another's
+            if str(other.session.get(name, default)) != str(head.session.get(name, default)):
+                raise EncmcError(f"{other.path} was recorded on the robot {other.session.get('robot', 'builtin')} "
+                                 f"(joints {other.session.get('joints', 'yaw')}), {head.path} on "
+                                 f"{head.session.get('robot', 'builtin')} (joints {head.session.get('joints', 'yaw')})",
+                                 "concatenate archives of one robot")
         for name in ("gain_phi", "phi_magnitude_bits"):  # what replay's overflow checks rest on
             if other.session.get(name) != head.session.get(name):
                 raise EncmcError(f"{other.path} declares {name} = {other.session.get(name)}, {head.path} "

@@ -16,12 +16,13 @@ with (Ḡ cos θ: the modelled gravity torque); ``model_<joint>`` the plant side
 encoder's counts per revolution. The block of a contact scenario is the model's ``block`` geom, turned to
 ``environment.block_angle`` about the first joint's axis; its stiffness and damping are MuJoCo's, from the geom's
 ``solref`` and ``solimp`` (``environment.stiffness`` and ``damping`` are the built-in spring-damper block's).
-The block is a geom of its own body, fixed to the world; its face should meet the first link at angle 0.
+The block is a geom of its own body, a child of the worldbody without joints, placed so that its face meets the
+first link at angle 0: encmc turns that body about the first joint's axis, through its anchor.
 """
 
 from __future__ import annotations
 
-import math
+import hashlib
 import re
 from functools import cache
 from importlib import resources
@@ -35,6 +36,8 @@ from encmc_cli.sim.arm import Environment, Operator
 
 #: The models shipped with encmc, by name (``robot.model``; it also takes the path of an MJCF file of one's own).
 MODELS = {"yaw": "yaw.xml", "yaw-pitch": "yaw_pitch.xml"}
+#: Contact torques below this [N m] are the solver's residue, not contact (see MujocoRobot._external).
+CONTACT_RESIDUE = 1e-6
 #: A joint's name: what the archive's signal names and the session's ``joints`` can carry.
 _JOINT_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
@@ -48,10 +51,15 @@ def _mujoco():  # noqa: ANN202 - the module; imported on first use (it takes ~0.
 
 
 @cache
+def _shipped(name: str) -> str:
+    return resources.files("encmc_cli.robots").joinpath("models", MODELS[name]).read_text("utf-8")
+
+
 def model_xml(name: str) -> str:
-    """The MJCF text of ``name``: a model shipped with encmc, or the path of an MJCF file of one's own."""
+    """The MJCF text of ``name``: a model shipped with encmc, or the path of an MJCF file of one's own (read each
+    time: a replay checks it against the digest its recording stored)."""
     if name in MODELS:
-        return resources.files("encmc_cli.robots").joinpath("models", MODELS[name]).read_text("utf-8")
+        return _shipped(name)
     if not name.lower().endswith(".xml"):
         raise EncmcError(f"unknown robot model '{name}'",
                          f"choose one of {', '.join(MODELS)}, or give the path of an MJCF file (.xml)")
@@ -64,6 +72,16 @@ def model_xml(name: str) -> str:
                          "give a readable MJCF file in UTF-8") from None
 
 
+def model_digest(name: str) -> str:
+    """SHA-256 of the model's MJCF text: what a recording stores, so that a replay on an edited file is refused."""
+    return hashlib.sha256(model_xml(name).encode("utf-8")).hexdigest()
+
+
+def model_name(name: str) -> str:
+    """The name a recording stores: a shipped model's, or the absolute path of a file of one's own."""
+    return name if name in MODELS else str(Path(name).resolve())
+
+
 def load_model(name: str):  # noqa: ANN201 - a mujoco.MjModel
     """The compiled model ``name`` (see :func:`model_xml`), checked to be an arm encmc can drive: hinge joints,
     one motor per joint in joint order, and every joint's numerics (see the module docstring)."""
@@ -74,16 +92,25 @@ def load_model(name: str):  # noqa: ANN201 - a mujoco.MjModel
         model = (mujoco.MjModel.from_xml_string(model_xml(name)) if name in MODELS
                  else mujoco.MjModel.from_xml_path(str(Path(name))))
     except ValueError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise EncmcError(f"robot model {name}: MuJoCo cannot load it ({first})", "fix the MJCF file") from None
+        said = " ".join(str(exc).split())[:300] or type(exc).__name__  # MuJoCo's message, on one line
+        raise EncmcError(f"robot model {name}: MuJoCo cannot load it ({said})", "fix the MJCF file") from None
     if model.njnt < 1 or any(model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE for j in range(model.njnt)):
         raise EncmcError(f"robot model {name}: its joints must be hinges (one or more)",
                          "encmc drives rotary joints, one motor each")
-    drives = [int(model.actuator_trnid[a, 0]) for a in range(model.nu)
-              if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT]
+    drives = [int(model.actuator_trnid[a, 0]) if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT else -1
+              for a in range(model.nu)]
     if model.nu != model.njnt or drives != list(range(model.njnt)):
+        names = ", ".join(model.joint(j).name if j >= 0 else "no joint" for j in drives)
         raise EncmcError(f"robot model {name}: it needs one motor per joint, in the joints' order "
-                         f"({model.nu} actuators for {model.njnt} joints)", "give each joint one <motor joint=...>")
+                         f"({model.nu} actuators driving {names or 'nothing'}; joints "
+                         f"{', '.join(model.joint(j).name for j in range(model.njnt))})",
+                         "give each joint one <motor joint=...>, in the joints' order")
+    for a in range(model.nu):  # a <motor>: torque = gear x ctrl, no activation dynamics, no bias (not <position>)
+        if (model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE
+                or model.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_NONE
+                or model.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED or model.actuator_gainprm[a, 0] != 1):
+            raise EncmcError(f"robot model {name}: actuator {a} is not a <motor> (a servo or a filtered actuator "
+                             "would close a loop of its own around the current)", "use <motor joint=... gear=K>")
     for j in range(model.njnt):
         joint = model.joint(j).name
         if not _JOINT_NAME.fullmatch(joint):
@@ -115,9 +142,14 @@ def _joint(model, j: int, source: str) -> Joint:  # noqa: ANN001
     name = model.joint(j).name
     J_nom, K_nom, gravity = _numeric(model, f"nominal_{name}", source)
     friction = tuple(float(a) for a in _numeric(model, f"model_{name}", source))
-    encoder = int(_numeric(model, f"encoder_{name}", source)[0])
-    if not (J_nom > 0 and K_nom > 0 and encoder >= 0):
-        raise EncmcError(f"robot model {source}: joint {name}'s J̄ and K̄ must be positive", "fix its numerics")
+    counts = float(_numeric(model, f"encoder_{name}", source)[0])
+    if not (J_nom > 0 and K_nom > 0):
+        raise EncmcError(f"robot model {source}: joint {name}'s J̄ and K̄ (nominal_{name}) must be positive",
+                         "fix its numerics")
+    if not (counts >= 0 and counts == int(counts)):
+        raise EncmcError(f"robot model {source}: encoder_{name} = {counts:g} is not a whole number of counts "
+                         "(0: no quantization)", "fix its numerics")
+    encoder = int(counts)
     return Joint(name, float(J_nom), float(K_nom), encoder, float(gravity), friction)
 
 
@@ -158,11 +190,21 @@ class MujocoRobot(SimulatedRobot):
             block.contype[:] = block.conaffinity[:] = 0
             return
         body = int(block.bodyid[0])
-        if body == 0 or self.model.body_weldid[body] != 0:
-            raise EncmcError("the robot model's block must be a geom of its own body, fixed to the world",
-                             "put <geom name=\"block\"> in a <body> of the worldbody, without joints")
-        a = environment.block_angle
-        self.model.body(body).quat[:] = math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)
+        if body == 0 or self.model.body_parentid[body] != 0 or self.model.body_weldid[body] != 0:
+            raise EncmcError("the robot model's block must be a geom of its own body, a child of the worldbody "
+                             "without joints", "put <geom name=\"block\"> in a <body> of the worldbody")
+        # turn the block's body about the first joint's axis, through its anchor, by the block angle
+        mujoco = self._mj
+        mujoco.mj_forward(self.model, self.data)
+        anchor, axis = np.array(self.data.xanchor[0]), np.array(self.data.xaxis[0])
+        turn = np.zeros(4)
+        mujoco.mju_axisAngle2Quat(turn, axis, environment.block_angle)
+        frame = self.model.body(body)
+        moved = np.zeros(3)
+        mujoco.mju_rotVecQuat(moved, np.array(frame.pos) - anchor, turn)
+        quat = np.zeros(4)
+        mujoco.mju_mulQuat(quat, turn, np.array(frame.quat))
+        frame.pos[:], frame.quat[:] = anchor + moved, quat
 
     def _external(self, n: int) -> np.ndarray:
         """τe per joint at sub-step n: the operator's impedance torque, or minus the contact's joint torque."""
@@ -170,7 +212,12 @@ class MujocoRobot(SimulatedRobot):
             d = self.data
             return (self._operator.stiffness * (d.qpos - self._theta_ref[n])
                     + self._operator.damping * (d.qvel - self._omega_ref[n]))
-        return -np.array(self.data.qfrc_constraint)
+        tau = -np.array(self.data.qfrc_constraint)
+        # MuJoCo's solver leaves torques of 1e-8 N m on a joint that a contact barely loads (seen: pitch while yaw
+        # presses, 5e-8 N m); the metrics mark contact where the true torque is non-zero, as the built-in block's is
+        # exactly zero out of contact, so such residue is reported as none
+        tau[np.abs(tau) < CONTACT_RESIDUE] = 0.0
+        return tau
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array(self.data.qpos), np.array(self.data.qvel)

@@ -102,7 +102,8 @@ class Scenario:
                 raise EncmcError(f"{own[0]} is the built-in arm's; the robot '{self.robot.model}' takes its "
                                  "inertia, torque constant, friction, nominal parameters, friction model, encoder and "
                                  "block contact from its MJCF model",
-                                 f"leave out --set {own[0]}, or change the model (encmc_cli/robots/models)")
+                                 f"leave out --set {own[0]}, or copy the model, change it and give --set "
+                                 "robot.model=PATH.xml")
         return self
 
 

@@ -160,6 +160,11 @@ def test_two_joint_refusals(tmp_path: Path, sk128) -> None:
                                     cwd=tmp_path), "joints")
     assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--set", "network.loss=0.1",
                                     cwd=tmp_path), "network")
+    assert_one_line_error(run_encmc("record", "--key", "k.key", "--scenario", "arm2-free", "--set",
+                                    "network.delay=0.03", "--duration", "0.2", "--out", "x.h5", cwd=tmp_path), "network")
+    # an archive of two joints on the built-in one-axis arm
+    assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--set", "robot.model=builtin",
+                                    "--json", cwd=tmp_path), "joints")
     assert not (tmp_path / "x.h5").exists()
 
 
@@ -327,3 +332,43 @@ def test_an_mjcf_file_of_ones_own_with_three_joints(tmp_path: Path, sk128) -> No
     assert_one_line_error(run_encmc("record", "--key", "k.key", "--set", "robot.model=gone.xml", "--out", "bad.h5",
                                     cwd=tmp_path), "does not exist")
     assert not (tmp_path / "bad.h5").exists()
+
+
+def test_a_safe_stop_names_its_arm_and_joint(tmp_path: Path, sk128) -> None:
+    # the pitch link falls under gravity at the start: faster than a declared |ω| of 0.2 rad/s
+    from encmc_cli.errors import SafeStop
+    with pytest.raises(SafeStop, match=r"(leader|follower) pitch: signal 'omega'"):
+        encmc.record(sk128, scenario="arm2-free", duration=1.0, out=tmp_path / "x.h5",
+                     overrides={"bounds.omega": 0.2})
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_a_model_file_is_tied_to_its_recordings(tmp_path: Path, sk128) -> None:
+    """The archive stores a model file's absolute path and the SHA-256 of its text: a replay from another folder
+    finds it, a replay on an edited file is refused; and archives of two robots do not concatenate."""
+    model = tmp_path / "three.xml"
+    model.write_text(_THREE_JOINTS)
+    import os
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        encmc.record(sk128, scenario="free", duration=0.4, out="a.h5", overrides={"robot.model": "three.xml"})
+    finally:
+        os.chdir(cwd)
+    with open_archive(tmp_path / "a.h5") as archive:
+        assert archive.session["robot"] == str(model.resolve()) and len(archive.session["robot_digest"]) == 64
+    assert set(encmc.replay(tmp_path / "a.h5", sk128).metrics["joints"]) == {"yaw", "tilt", "twist"}
+    model.write_text(_THREE_JOINTS.replace('gear="0.48"/></actuator>', 'gear="0.5"/></actuator>'))
+    with pytest.raises(encmc.EncmcError, match="not the one .* was recorded with"):
+        encmc.replay(tmp_path / "a.h5", sk128)
+    encmc.record(sk128, scenario="arm2-free", duration=0.4, out=tmp_path / "b.h5")
+    with pytest.raises(encmc.EncmcError, match="robot"):
+        encmc.concat([tmp_path / "b.h5", tmp_path / "a.h5"], out=tmp_path / "ab.h5")
+
+
+def test_figures_of_every_joint_are_checked_before_the_run(tmp_path: Path, sk128) -> None:
+    (tmp_path / "figs").mkdir()
+    (tmp_path / "figs" / "r-saving-pitch.png").write_bytes(b"mine")
+    with pytest.raises(encmc.EncmcError, match="already exists"):
+        encmc.record(sk128, scenario="arm2-free", duration=0.2, out=tmp_path / "r.h5", plot=tmp_path / "figs")
+    assert not (tmp_path / "r.h5").exists() and (tmp_path / "figs" / "r-saving-pitch.png").read_bytes() == b"mine"
