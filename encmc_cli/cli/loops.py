@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Optional
 
@@ -87,12 +87,7 @@ def record(
         ("loop wall time", f"{m['loop_seconds']:.2f} s (real time {chosen.steps * chosen.Ts:.1f} s)"),
         ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),
         *_missed(m),
-        ("max |θl - θf|", f"{m['max_position_error']:.3g} rad"),
-        ("RMS |θl - θf|", f"{m['rms_position_error']:.3g} rad"),
-        ("RMS |τ̂e_l + τ̂e_f|", f"{m['rms_force_sum']:.3g} N m (true torques: {m['rms_true_force_sum']:.3g})"),
-        ("RMS observer error", f"{m['rms_observer_error']:.3g} N m"),
-        ("vs plaintext run", f"max |Δθ| {m['max_deviation_from_plaintext']:.3g} rad (quantization, and the "
-                             "encoder's counts once the runs differ)"),
+        *_per_joint(m, _tracking_lines),
         *([("network (simulated)", f"{m['network_misses']} slots without a reply in time (zero current)")]
           if m.get("network_misses") else []),
     ])
@@ -143,12 +138,37 @@ def replay(
         ("follower", "plaintext controller on the plant side (Remark 2)" if m["follower"] == "plaintext"
          else "encrypted controller"),
         ("steps", str(m["steps"])),
-        ("RMS |θf - αx θl|", f"{m['rms_reproduction_error']:.3g} rad "
-                              f"(max {m['max_reproduction_error']:.3g}, range {m['target_range']:.3g})"),
-        *_force_lines(m),
+        *_per_joint(m, _reproduction_lines),
         ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),
         *_missed(m),
     ])
+
+
+def _per_joint(m: dict, lines: Callable[[dict], list[tuple[str, str]]]) -> list[tuple[str, str]]:
+    """``lines`` of the metrics, or of every joint's (``m["joints"]``), each label led by the joint's name."""
+    if "joints" not in m:
+        return lines(m)
+    return [(f"{joint}: {label}", text) for joint, jm in m["joints"].items() for label, text in lines(jm)]
+
+
+def _tracking_lines(m: dict) -> list[tuple[str, str]]:
+    """How closely the saving run coupled the arms (eq. (3)), and what encryption changed."""
+    plain = m["max_deviation_from_plaintext"]
+    return [
+        ("max |θl - θf|", f"{m['max_position_error']:.3g} rad"),
+        ("RMS |θl - θf|", f"{m['rms_position_error']:.3g} rad"),
+        ("RMS |τ̂e_l + τ̂e_f|", f"{m['rms_force_sum']:.3g} N m (true torques: {m['rms_true_force_sum']:.3g})"),
+        ("RMS observer error", f"{m['rms_observer_error']:.3g} N m"),
+        *([("vs plaintext run", f"max |Δθ| {plain:.3g} rad (quantization, and the encoder's counts once the runs "
+                                "differ)")] if plain is not None else []),
+    ]
+
+
+def _reproduction_lines(m: dict) -> list[tuple[str, str]]:
+    """How well the replay reproduced position and force."""
+    return [("RMS |θf - αx θl|", f"{m['rms_reproduction_error']:.3g} rad "
+                                 f"(max {m['max_reproduction_error']:.3g}, range {m['target_range']:.3g})"),
+            *_force_lines(m)]
 
 
 def _force_lines(m: dict) -> list[tuple[str, str]]:

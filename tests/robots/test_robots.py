@@ -154,6 +154,8 @@ def test_two_joint_refusals(tmp_path: Path, sk128) -> None:
     encmc.record(sk128, scenario="free", duration=0.2, out=tmp_path / "two.h5", overrides={"robot.model": "yaw-pitch"})
     from encmc_cli.crypto.keyfiles import save_key_pair
     save_key_pair(sk128, tmp_path / "k")
+    text = run_encmc("replay", "two.h5", "--key", "k.key", cwd=tmp_path)  # every joint's lines in the summary
+    assert text.returncode == 0 and "yaw: RMS |θf - αx θl|" in text.stdout and "pitch: RMS" in text.stdout
     assert_one_line_error(run_encmc("scale", "two.h5", "--alpha", "elbow=2,1", "--out", "x.h5", cwd=tmp_path),
                           "elbow")
     assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--set", "robot.model=yaw",
