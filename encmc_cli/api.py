@@ -467,9 +467,10 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     return result
 
 
-def scale(archive: PathLike, alpha: tuple[float, float] | float | str | dict[str, tuple[float, float]], out: PathLike | None = None,
-          in_place: bool = False, gain: float = edits.DEFAULT_GAIN_ALPHA, alpha_bound: float | None = None,
-          force: bool = False, sign_key: Signer | PathLike | None = None, trust: list[PathLike] = (),
+def scale(archive: PathLike, alpha: tuple[float, float] | float | str | dict[str, tuple[float, float]],
+          out: PathLike | None = None, in_place: bool = False, gain: float = edits.DEFAULT_GAIN_ALPHA,
+          alpha_bound: float | None = None, force: bool = False, sign_key: Signer | PathLike | None = None,
+          trust: list[PathLike] = (),
           on_block: Callable[[int, int], None] | None = None, memory_key: PathLike | None = None,
           identity: PathLike | None = None) -> Scaling:
     """Scale an archive's motion without any key: Enc(θ_l) ⊗ Enc(α_x), Enc(τ̂e_l) ⊗ Enc(α_y) (paper sec. 3.1).

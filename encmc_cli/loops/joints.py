@@ -103,7 +103,7 @@ class JointSide:
         self.tau_hat = 0.0
 
     def own(self, theta: float, omega: float) -> np.ndarray:
-        """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)] of this joint (as :meth:`encmc_cli.loops.saving.ArmSide.own`)."""
+        """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)] of this joint (as in the one-axis loop, ArmSide.own)."""
         theta, omega = self.sensor.measure(theta, omega)
         model = self.model.friction(theta, omega)
         if self.joint.gravity:  # the modelled weight of the link (robots.Joint)

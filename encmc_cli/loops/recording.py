@@ -136,6 +136,7 @@ def record_session(
     session = session_attributes(scenario, joints)
     if robots is not None:  # arms of one's own: no model a replay could rebuild them from
         session["robot"] = EXTERNAL_ROBOT
+        session.pop("robot_digest", None)
     written = writer(out, secret_key.public, session, signal_specs(scenario, joints),
                             history, blocks(), force=force, sign=sign,
                             write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
