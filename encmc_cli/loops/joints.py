@@ -42,7 +42,7 @@ from encmc_cli.memory.reader import Archive
 from encmc_cli.results import Replay
 from encmc_cli.loops.truth import truth_column
 from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, make_encryptor,
-                                   require_matching_key)
+                                   require_matching_key, start_pose)
 from encmc_cli.robots import Joint, Robot, SimulatedRobot
 from encmc_cli.sim import design as d
 from encmc_cli.sim.scenarios import Scenario
@@ -299,6 +299,25 @@ def run_joint_saving(scenario: Scenario, secret_key: SecretKey | None = None,
     return collect_joints(joint_saving_steps(scenario, secret_key, options), scenario)
 
 
+#: How far [rad] a real follower may stand from where the replayed motion begins (it is not moved there).
+START_TOLERANCE = 0.05
+
+
+def start_at(robot: Robot, pose: np.ndarray, joints: tuple[Joint, ...]) -> None:
+    """A simulated follower starts at rest at ``pose``, where the replayed motion begins (a cut archive's
+    mid-motion too; a recording's own start is 0); a real one must already stand there (homed by its driver):
+    a joint farther than START_TOLERANCE away is refused before any current is commanded."""
+    if isinstance(robot, SimulatedRobot):
+        robot.place(pose)
+        return
+    theta, _ = robot.read()
+    far = np.flatnonzero(np.abs(np.asarray(theta, dtype=float) - pose) > START_TOLERANCE)
+    if far.size:
+        j = int(far[0])
+        raise EncmcError(f"the follower's joint {joints[j].name} is at {float(theta[j]):.3f} rad, but the motion "
+                         f"begins at {pose[j]:.3f} rad", "home the arm to the archive's start pose first")
+
+
 def archive_joints(archive: Archive, joints: tuple[Joint, ...], robot: str) -> tuple[Joint, ...]:
     """``joints`` (the follower robot's), refused unless they are the archive's (same names, same order)."""
     stored = str(archive.session.get("joints", "yaw")).split(",")
@@ -335,6 +354,8 @@ def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Arch
         joints = archive_joints(archive, follower.robot.joints,
                                 scenario.robot.model if robot is None else type(robot).__name__)
         names = [[signal_name(q, joint.name, len(joints)) for q in ("theta", "tau_ext")] for joint in joints]
+        start_at(follower.robot, start_pose(archive, secret_key, [theta for theta, _ in names],
+                                            [joint.encoder_counts for joint in joints]), joints)
         plant = follower.joints[0].plant  # the joints' plant sides share the hints: any of them prepares them
         rows: Any = ArchiveRows(archive, plant, options, clock, names)
         if plaintext:

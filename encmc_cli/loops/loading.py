@@ -30,7 +30,8 @@ from encmc_cli.loops.trace import Trace
 from encmc_cli.memory.format import CHUNK_ROWS, term_key
 from encmc_cli.memory.reader import Archive
 from encmc_cli.results import Replay
-from encmc_cli.roles.plant import LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, require_matching_key
+from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, require_matching_key,
+                                   start_pose)
 from encmc_cli.sim import design as d
 from encmc_cli.sim.arm import ExternalTorque
 from encmc_cli.sim.scenarios import Scenario
@@ -116,6 +117,9 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     plant = PlantSide(None if plaintext else secret_key, scenario.gains.xi, scenario.bounds.own(params), options)
     misses = misses or MissedPeriods(options.max_misses)
     follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment), FOLLOWER, misses)
+    # the simulated follower starts at rest where the motion begins (a cut one mid-motion too), as a real one
+    # would after homing; a recording's own start is 0
+    follower.arm.theta = float(start_pose(archive, secret_key, ["theta"], [scenario.arm.encoder_counts])[0])
     rows = ArchiveRows(archive, plant, options, clock, [["theta", "tau_ext"]])
 
     def encrypted_rows() -> Iterator[tuple[int, CipherArray]]:

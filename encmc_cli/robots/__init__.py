@@ -94,5 +94,10 @@ class SimulatedRobot:
         """τe [N m] per joint at the start of the period (operator's or environment's), as the arm feels it."""
         raise NotImplementedError
 
+    def place(self, theta: np.ndarray) -> None:
+        """Put the arm at rest at the angles ``theta`` [rad] (a simulation's start pose: where a real arm is
+        brought by homing it before a replay)."""
+        raise NotImplementedError
+
     def close(self) -> None:
         """Nothing to release in a simulation."""

@@ -252,3 +252,8 @@ class MujocoRobot(SimulatedRobot):
 
     def true_external_torque(self) -> np.ndarray:
         return self._tau
+
+    def place(self, theta: np.ndarray) -> None:
+        self.data.qpos[:], self.data.qvel[:] = np.asarray(theta, dtype=float), 0.0
+        self._mj.mj_forward(self.model, self.data)
+        self._tau = self._external(self.substeps)

@@ -41,3 +41,7 @@ class IntegratorRobot(SimulatedRobot):
 
     def true_external_torque(self) -> np.ndarray:
         return np.array([self._tau])
+
+    def place(self, theta: np.ndarray) -> None:
+        self._arm.theta, self._arm.omega = float(np.asarray(theta, dtype=float)[0]), 0.0
+        self._tau = self._external(0, self._arm.theta, 0.0)

@@ -27,7 +27,7 @@ from encmc_cli.crypto.fast.decplus import HintBook, HintDecPlus
 from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.crypto.secret import SecretKey, decrypt
 from encmc_cli.errors import CiphertextError, KeyFileError, PlaintextOverflowError, SafeStop
-from encmc_cli.memory.reader import Archive
+from encmc_cli.memory.reader import PIN_ROWS, Archive
 from encmc_cli.roles.controller import Payload
 from encmc_cli.roles.layout import OWN_NAMES, TAU_EXT_OTHER_B, THETA_OTHER_B
 from encmc_cli.sim.bounds import SignalBounds
@@ -274,6 +274,25 @@ def decrypt_signals(archive: Archive, secret_key: SecretKey) -> dict[str, np.nda
     for name, values in parts.items():
         out[name] = np.concatenate(values) if values else np.zeros(0)
     return out
+
+
+def start_pose(archive: Archive, secret_key: SecretKey, names: list[str], counts: list[int]) -> np.ndarray:
+    """Where the replayed motion begins: the first step's θ_l of each joint (signals ``names``), decrypted from the
+    archive's first block only (a retimed signal's two terms summed) and rounded to the joint's encoder
+    ``counts`` per revolution, as the follower's encoder would read it (so that a recording's rest at 0, which
+    decodes within a few 1/γ of 0, is 0 exactly)."""
+    require_matching_key(archive, secret_key)
+    blocks = (archive.stream_verified(PIN_ROWS) if archive.pinned
+              else archive.stream(PIN_ROWS, check_members=True))  # one small block: the first row is all it needs
+    _, block = next(iter(blocks))
+    pose = np.zeros(len(names))
+    streams = {name: [key for key, signal, _ in archive.streams if signal == name] for name in names}
+    for n, name in enumerate(names):
+        for key in streams[name]:
+            c1, c2 = block[key]
+            pose[n] += float(decrypt(secret_key, archive.cipher_array(name, c1[:1], c2[:1]))[0])
+    steps = np.array([2 * math.pi / c if c > 0 else 0.0 for c in counts])
+    return np.where(steps > 0, np.round(pose / np.where(steps > 0, steps, 1)) * steps, pose)
 
 
 def decrypt_scalings(archive: Archive, secret_key: SecretKey) -> dict[str, float]:

@@ -374,3 +374,29 @@ def test_figures_of_every_joint_are_checked_before_the_run(tmp_path: Path, sk128
     with pytest.raises(encmc.EncmcError, match="already exists"):
         encmc.record(sk128, scenario="arm2-free", duration=0.2, out=tmp_path / "r.h5", plot=tmp_path / "figs")
     assert not (tmp_path / "r.h5").exists() and (tmp_path / "figs" / "r-saving-pitch.png").read_bytes() == b"mine"
+
+
+def test_a_replay_begins_where_the_motion_does(tmp_path: Path, sk128) -> None:
+    """A cut archive begins mid-motion: the simulated follower starts at rest there, not at 0 (which made it
+    overshoot toward the first target); a real follower standing elsewhere is refused before any current."""
+    from encmc_cli.loops.joints import joint_loading_steps
+    from encmc_cli.memory.reader import open_archive as opened
+    count = 2 * math.pi / 51200
+    for scenario in ("free", "arm2-free"):
+        rec = encmc.record(sk128, scenario=scenario, duration=4.0, seed=3, out=tmp_path / f"{scenario}.h5")
+        t, theta = rec.trace["t"], np.abs(rec.trace["theta_l"])
+        start = float(t[np.argmax(np.where((t > 1.0) & (t < 3.0), theta, 0.0))])  # where yaw is farthest out
+        encmc.cut(tmp_path / f"{scenario}.h5", out=tmp_path / f"{scenario}-cut.h5", start=start, end=None)
+        replay = encmc.replay(tmp_path / f"{scenario}-cut.h5", sk128)
+        for trace in (replay.joint_traces or {"yaw": replay.trace}).values():
+            assert abs(trace["theta_f"][0] - trace["target_theta"][0]) <= count
+        yaw = (replay.joint_traces or {"yaw": replay.trace})["yaw"]
+        assert abs(yaw["target_theta"][0]) > 0.1  # it does begin mid-motion
+        assert replay.metrics["max_reproduction_error"] < 0.05
+    scenario = get_scenario("arm2-free").override({"duration": 2.0})
+    driver = _Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment()))
+    with opened(tmp_path / "arm2-free-cut.h5") as archive:
+        with pytest.raises(encmc.EncmcError, match="home the arm"):
+            next(joint_loading_steps(scenario.override({"duration": archive.steps * scenario.Ts}), sk128, archive,
+                                     robot=driver))
+    assert "command" not in driver.calls and driver.calls[-2:] == ["stop", "close"]
