@@ -38,14 +38,27 @@ def key128(tmp_path: Path, sk128) -> Path:  # noqa: ANN001
     return tmp_path / "k"
 
 
-@pytest.fixture
-def memory(tmp_path: Path, tkeys, services):  # noqa: ANN001
+def _memory(tmp_path: Path, tkeys, services, idle: float):  # noqa: ANN001, ANN202
     root = tmp_path / "store"
     root.mkdir()
     service = services("memory", tkeys["memory"], "--root", str(root), "--allow", str(zpub(tkeys["robot"])),
-                       "--idle-timeout", "2")
+                       "--idle-timeout", f"{idle:g}")
     service.root = root
     return service
+
+
+@pytest.fixture
+def memory(tmp_path: Path, tkeys, services):  # noqa: ANN001
+    """A memory that drops an upload after 2 s without a block (so that a vanished client is seen quickly)."""
+    return _memory(tmp_path, tkeys, services, 2)
+
+
+@pytest.fixture
+def patient_memory(tmp_path: Path, tkeys, services):  # noqa: ANN001
+    """A memory that waits 20 s for an upload's first block: for recordings whose set-up (a remote controller
+    side's sessions, on a loaded machine) can take longer than the 2 s of ``memory`` before their first 64 rows
+    (1.3 s at 50 Hz); seen in two full CI runs, where the upload was dropped before it began."""
+    return _memory(tmp_path, tkeys, services, 20)
 
 
 def _mem(service, tkeys, who: str = "robot") -> list[str]:  # noqa: ANN001
@@ -127,14 +140,18 @@ def _recording(args: list[str]) -> subprocess.Popen:
     return subprocess.Popen([str(exe), "record", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _wait_for_rows(service, tkeys, timeout: float = 60) -> None:  # noqa: ANN001
-    """Until the memory lists an upload with rows in it (so that a kill hits a half-written archive)."""
+def _wait_for_rows(service, tkeys, timeout: float = 60, proc: subprocess.Popen | None = None) -> None:  # noqa: ANN001
+    """Until the memory lists an upload with rows in it (so that a kill hits a half-written archive); a recording
+    ``proc`` that ended before is a failure with what it said."""
     deadline = time.monotonic() + timeout
     while True:
         listing = json.loads(_ok(run_encmc("list", _url(service).rstrip("/"), "--json", *_mem(service, tkeys))))
         if any(not e["complete"] and e["steps"] for e in listing["archives"]):
             return
-        assert time.monotonic() < deadline, "no upload began"
+        if proc is not None and proc.poll() is not None:
+            out, err = proc.communicate()
+            raise AssertionError(f"the recording ended (rc {proc.returncode}) before any upload: {err[-2000:]}")
+        assert time.monotonic() < deadline, f"no upload began; the memory said: {service.text()[-2000:]}"
         time.sleep(0.2)
 
 
@@ -322,13 +339,14 @@ def test_a_complete_upload_by_hand_is_a_valid_archive(sk128, tkeys, memory, tmp_
     assert run_encmc("inspect", str(memory.root / "byhand.h5")).returncode == 0
 
 
-def test_a_recording_to_the_memory_that_loses_its_controller_stores_nothing(tmp_path, key128, tkeys, memory,
-                                                                           services):
+def test_a_recording_to_the_memory_that_loses_its_controller_stores_nothing(tmp_path, key128, tkeys,
+                                                                           patient_memory, services):
+    memory = patient_memory
     controller = services("controller", tkeys["controller"])
     proc = _recording(["--key", str(key128), "--duration", "60", "--realtime", "--out", _url(memory, "both"),
                        "--max-misses", "5", "--controller", controller.address, "--controller-key",
                        str(zpub(tkeys["controller"])), *_mem(memory, tkeys)])
-    _wait_for_rows(memory, tkeys)
+    _wait_for_rows(memory, tkeys, proc=proc)
     controller.stop(signal.SIGKILL)
     out, err = proc.communicate(timeout=120)
     done = type("P", (), {"returncode": proc.returncode, "stdout": out, "stderr": err})

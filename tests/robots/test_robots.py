@@ -184,10 +184,9 @@ def test_two_joint_contact_replay_is_judged_against_the_true_torques(tmp_path: P
     assert 0.85 < yaw["tau_env_ratio"] < 1.15, yaw
     from_traces = encmc.replay(tmp_path / "c2.h5", sk128, truth=rec.joint_traces)  # the API's own form
     assert from_traces.metrics["joints"]["yaw"]["tau_env_ratio"] == yaw["tau_env_ratio"]
-    other = encmc.record(sk128, scenario="arm2-contact", duration=7.0, seed=2, out=tmp_path / "d.h5")
+    encmc.record(sk128, scenario="arm2-free", duration=0.2, out=tmp_path / "d.h5")  # another recording
     with pytest.raises(encmc.EncmcError, match="another recording"):
         encmc.replay(tmp_path / "d.h5", sk128, truth=tmp_path / "c-truth.npz")
-    del other
 
 
 class _Driver:
