@@ -355,7 +355,8 @@ def joint_loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Arch
                                 scenario.robot.model if robot is None else type(robot).__name__)
         names = [[signal_name(q, joint.name, len(joints)) for q in ("theta", "tau_ext")] for joint in joints]
         start_at(follower.robot, start_pose(archive, secret_key, [theta for theta, _ in names],
-                                            [joint.encoder_counts for joint in joints]), joints)
+                                            [joint.encoder_counts for joint in joints], scenario.bounds.theta),
+                 joints)
         plant = follower.joints[0].plant  # the joints' plant sides share the hints: any of them prepares them
         rows: Any = ArchiveRows(archive, plant, options, clock, names)
         if plaintext:

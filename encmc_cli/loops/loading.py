@@ -119,7 +119,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment), FOLLOWER, misses)
     # the simulated follower starts at rest where the motion begins (a cut one mid-motion too), as a real one
     # would after homing; a recording's own start is 0
-    follower.arm.theta = float(start_pose(archive, secret_key, ["theta"], [scenario.arm.encoder_counts])[0])
+    follower.arm.theta = float(start_pose(archive, secret_key, ["theta"], [scenario.arm.encoder_counts],
+                                          scenario.bounds.theta)[0])
     rows = ArchiveRows(archive, plant, options, clock, [["theta", "tau_ext"]])
 
     def encrypted_rows() -> Iterator[tuple[int, CipherArray]]:

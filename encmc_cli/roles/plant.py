@@ -276,7 +276,8 @@ def decrypt_signals(archive: Archive, secret_key: SecretKey) -> dict[str, np.nda
     return out
 
 
-def start_pose(archive: Archive, secret_key: SecretKey, names: list[str], counts: list[int]) -> np.ndarray:
+def start_pose(archive: Archive, secret_key: SecretKey, names: list[str], counts: list[int],
+               bound: float) -> np.ndarray:
     """Where the replayed motion begins: the first step's θ_l of each joint (signals ``names``), decrypted from the
     archive's first block only (a retimed signal's two terms summed) and rounded to the joint's encoder
     ``counts`` per revolution, as the follower's encoder would read it (so that a recording's rest at 0, which
@@ -291,6 +292,8 @@ def start_pose(archive: Archive, secret_key: SecretKey, names: list[str], counts
         for key in streams[name]:
             c1, c2 = block[key]
             pose[n] += float(decrypt(secret_key, archive.cipher_array(name, c1[:1], c2[:1]))[0])
+    # a decoded value, checked against its declared bound (|θ| <= bounds.theta) before anything uses it
+    _check_bounds(pose, np.full(len(pose), float(bound)), tuple(names))
     steps = np.array([2 * math.pi / c if c > 0 else 0.0 for c in counts])
     return np.where(steps > 0, np.round(pose / np.where(steps > 0, steps, 1)) * steps, pose)
 

@@ -392,6 +392,10 @@ def test_a_replay_begins_where_the_motion_does(tmp_path: Path, sk128) -> None:
         yaw = (replay.joint_traces or {"yaw": replay.trace})["yaw"]
         assert abs(yaw["target_theta"][0]) > 0.1  # it does begin mid-motion
         assert replay.metrics["max_reproduction_error"] < 0.05
+        # the start pose is a decoded value: checked against its declared bound before the follower is placed
+        from encmc_cli.errors import SafeStop
+        with pytest.raises(SafeStop, match="exceeds its declared bound"):
+            encmc.replay(tmp_path / f"{scenario}-cut.h5", sk128, overrides={"bounds.theta": 0.05})
     scenario = get_scenario("arm2-free").override({"duration": 2.0})
     driver = _Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment()))
     with opened(tmp_path / "arm2-free-cut.h5") as archive:
