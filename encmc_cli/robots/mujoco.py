@@ -126,8 +126,11 @@ def load_model(name: str):  # noqa: ANN201 - a mujoco.MjModel
 
 def model_joints(name: str) -> tuple[Joint, ...]:
     """The joints of the model ``name`` with their nominal parameters (from its numerics)."""
-    model = load_model(name)
-    return tuple(_joint(model, j, name) for j in range(model.njnt))
+    return _joints(load_model(name), name)
+
+
+def _joints(model, source: str) -> tuple[Joint, ...]:  # noqa: ANN001
+    return tuple(_joint(model, j, source) for j in range(model.njnt))
 
 
 def _numeric(model, name: str, source: str = "") -> np.ndarray:  # noqa: ANN001
@@ -165,7 +168,7 @@ class MujocoRobot(SimulatedRobot):
         self.Ts = Ts
         self.data = mujoco.MjData(self.model)
         self.substeps = substeps
-        self.joints = tuple(_joint(self.model, j, name) for j in range(self.model.njnt))
+        self.joints = _joints(self.model, name)
         n = len(self.joints)
         self._friction = np.array([_numeric(self.model, f"friction_{j.name}") for j in self.joints]).reshape(n, 5)
         self._operator = operator
