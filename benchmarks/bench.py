@@ -320,6 +320,31 @@ def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
     return out
 
 
+def bench_products(bits_list: tuple[int, ...] = (128, 2048, 3072)) -> list[dict]:
+    """µs per Montgomery product (one C call over 20000 independent products) for each code this machine runs:
+    the scalar products in portable C and with mulx/adcx/adox, and AVX-512 IFMA's eight at once."""
+    from budget import product_cost_us
+
+    from encmc_cli.crypto.fast import limbs
+
+    if limbs.native is None:
+        return [{"skipped": "the C part was not built"}]
+    before, out = limbs.scalar_code(), []
+    try:
+        for bits in bits_list:
+            row: dict = {"bits": bits}
+            for portable in (True, False):
+                code = limbs.scalar_code(portable)
+                row[code] = product_cost_us(bits, kernel=0)
+            limbs.scalar_code(before == "portable")
+            if 1 in limbs.native.kernels():
+                row["ifma"] = product_cost_us(bits, kernel=1)
+            out.append(row)
+    finally:
+        limbs.scalar_code(before == "portable")
+    return out
+
+
 def bench_mont_vs_gmp(work: Path) -> dict:
     """benchmarks/mont_vs_gmp.c (scalar CIOS against GMP's mpn layer, 2048 bits), built with and without
     -march=native, where a C compiler and GMP's header are present; None otherwise."""
@@ -362,6 +387,8 @@ def main() -> None:
                                  "cpu": _cpu_model(), "arithmetic": limbs.arithmetic()}}
     with tempfile.TemporaryDirectory(dir=ROOT / "benchmarks") as tmp:
         work = Path(tmp)
+        results["products"] = bench_products()
+        print(json.dumps(results["products"], indent=1), flush=True)
         results["controller_step"] = [
             bench_controller_step(128, 200, 20),
             bench_controller_step(2048, 30 if quick else 100, 2 if quick else 5),

@@ -25,6 +25,26 @@ def _odd_modulus(data, bits: int) -> int:
     return max(3, data.draw(st.integers(2 ** (bits - 1), 2**bits - 1)) | 1)
 
 
+def _scalar_codes() -> list[bool]:
+    """The codes of the scalar products this machine runs, as the ``portable`` flag of limbs.scalar_code: the
+    mulx/adcx/adox code where the CPU has it, and the portable C code everywhere."""
+    if limbs.native is None:
+        return [True]
+    current = limbs.scalar_code()
+    try:
+        return [False, True] if limbs.scalar_code(False) == "adx" else [True]
+    finally:
+        limbs.scalar_code(current == "portable")
+
+
+@pytest.fixture
+def restore_scalar_code():
+    """Puts the scalar products back on the code they ran before the test."""
+    before = limbs.scalar_code()
+    yield
+    limbs.scalar_code(before == "portable")
+
+
 def _fields(p: int) -> list[Field]:
     """Every way this machine computes mod p: each C kernel, and Python with each kernel's R."""
     kernels = limbs.native.kernels() if limbs.native is not None else (0,)
@@ -33,10 +53,10 @@ def _fields(p: int) -> list[Field]:
 
 @settings(max_examples=200)
 @given(data=st.data(), bits=st.sampled_from(BITS))
-def test_products_are_montgomery_products_for_every_width_and_kernel(data, bits: int) -> None:
+def test_products_are_montgomery_products_for_every_width_and_kernel(data, bits: int, restore_scalar_code) -> None:
     """mont(a, b) = a b R^-1 mod p, canonical, for a anywhere the limbs reach and b below p, with gathers; from
-    each C kernel (scalar, and AVX-512 IFMA where the CPU has it: eight lanes, so lengths 1..19 cover full and
-    partial batches) and from Python."""
+    each C kernel (scalar, in its portable C and its mulx/adcx/adox code where the CPU has it, and AVX-512 IFMA
+    where the CPU has it: eight lanes, so lengths 1..19 cover full and partial batches) and from Python."""
     p = _odd_modulus(data, bits)
     fields = _fields(p)
     limit = fields[0].limit
@@ -44,10 +64,12 @@ def test_products_are_montgomery_products_for_every_width_and_kernel(data, bits:
                            min_size=1, max_size=19))
     b = data.draw(st.lists(st.one_of(st.integers(0, p - 1), st.sampled_from([0, 1, p - 1])), min_size=1, max_size=19))
     ia = np.array(data.draw(st.lists(st.integers(0, len(a) - 1), min_size=len(b), max_size=len(b))), dtype=np.int64)
-    for field in fields:
-        expected = [a[i] * y * pow(field.R, -1, p) % p for i, y in zip(ia.tolist(), b)]
-        got = field.to_ints(field.mul(field.from_ints(a), field.from_ints(b), ia, None))
-        assert got == expected, (field.kernel, field.use_native)
+    for portable in _scalar_codes():
+        limbs.scalar_code(portable)
+        for field in fields:
+            expected = [a[i] * y * pow(field.R, -1, p) % p for i, y in zip(ia.tolist(), b)]
+            got = field.to_ints(field.mul(field.from_ints(a), field.from_ints(b), ia, None))
+            assert got == expected, (field.kernel, field.use_native, limbs.scalar_code())
 
 
 @settings(max_examples=50)
@@ -73,6 +95,22 @@ def test_conversions_and_inverses(data, bits: int, which: int) -> None:
     assert rows.shape == (len(values), w) and rows.dtype == np.uint8
     assert [int.from_bytes(r.tobytes(), "big") for r in rows] == values
     assert np.array_equal(field.from_rows(rows), x)
+
+
+@needs_c
+@pytest.mark.parametrize("limbs_count", [2, 4, 8, 16, 32, 48, 64])
+def test_the_carries_at_their_largest(limbs_count: int, restore_scalar_code) -> None:
+    """The operands where every carry of a row is set: p = 2^(64 n) - 1 (every limb all ones, ninv = 1), a = p
+    and 2^(64 n) - 1, b = p - 1, and a p whose top limb alone is all ones; each scalar code gives the plain
+    integers' answer (the ADX code's two carry chains overflow into t_n and t_(n+1) exactly here)."""
+    limit = 1 << (64 * limbs_count)
+    for p in (limit - 1, limit - (1 << (64 * limbs_count - 64)) + 1 | 1, (limit >> 1) + 1):
+        for portable in _scalar_codes():
+            limbs.scalar_code(portable)
+            field = Field(p, kernel=0)
+            a, b = [limit - 1, p, p - 1, 1, 0], [p - 1, p - 1, p - 1, p - 1, p - 1]
+            expected = [x * y * pow(field.R, -1, p) % p for x, y in zip(a, b)]
+            assert field.to_ints(field.mul(field.from_ints(a), field.from_ints(b))) == expected, limbs.scalar_code()
 
 
 def test_first_outside_finds_zero_p_and_above() -> None:
@@ -171,17 +209,22 @@ def _assert_fast_loop_is_reference(sk, steps: int, worker: bool) -> None:
 
 
 @needs_c
-@pytest.mark.parametrize("kernel", [0, 1])
+@pytest.mark.parametrize("kernel", ["adx", "portable", 1])
 @pytest.mark.parametrize("bits", [128, 2048])
-def test_the_loop_is_the_reference_loop_with_every_kernel(monkeypatch, kernel: int, bits: int) -> None:
+def test_the_loop_is_the_reference_loop_with_every_kernel(monkeypatch, restore_scalar_code, kernel, bits: int) -> None:
     """The whole encrypted loop (⊗, Dec+, encryption, randomness, with its worker) on each product kernel gives
-    the reference path's currents bit for bit; ENCMC_PRODUCTS=scalar picks the scalar kernel."""
+    the reference path's currents bit for bit; ENCMC_PRODUCTS=scalar picks the scalar kernel, on the code of
+    limbs.scalar_code ("adx" where the CPU has mulx and adcx / adox, else "portable")."""
     from encmc_cli.crypto import secret
 
-    if kernel not in limbs.native.kernels():
+    if kernel == 1 and kernel not in limbs.native.kernels():
         pytest.skip("this CPU has no AVX-512 IFMA")
-    if kernel == 0:
+    if kernel == "adx" and limbs.scalar_code(False) != "adx":
+        pytest.skip("this CPU has no BMI2 and ADX")
+    if kernel in ("adx", "portable"):
         monkeypatch.setenv(limbs.KERNEL_VARIABLE, "scalar")
+        assert limbs.scalar_code(kernel == "portable") == kernel
+        kernel = 0
     else:
         monkeypatch.delenv(limbs.KERNEL_VARIABLE, raising=False)
     sk = secret.generate(bits)

@@ -13,8 +13,10 @@
  * is as fast as GMP's mpn_mul_n followed by an mpn_addmul_1 reduction at 32 limbs when compiled for the CPU
  * (hence the x86-64-v3 clones below; portable code is about 1.4x slower: benchmarks/mont_vs_gmp.c). The limb
  * count is a compile-time constant for the common key sizes so the compiler unrolls the inner loops; other
- * sizes take the same code with a run-time count. Where the CPU has AVX-512 IFMA, eight independent products
- * run at once in radix 2^52 (mont8 below), about 2.5x faster at 2048 bits.
+ * sizes take the same code with a run-time count. Where the CPU has BMI2 and ADX (x86-64 since 2014), the same
+ * CIOS rows run in inline assembly with two carry chains (adx_mul_N below), several times faster than the
+ * compiler's single chain. Where the CPU has AVX-512 IFMA, eight independent products run at once in radix
+ * 2^52 (mont8 below). benchmarks/bench.py's "products" block measures each of them.
  *
  * mont(a, b) = a b R^-1 mod p with R = 2^(64 n) (the IFMA kernel: 2^(52 L)), for a < 2^(64 n) and b < p; the
  * result is always < p (canonical), so
@@ -30,6 +32,21 @@
 typedef unsigned __int128 u128;
 
 #define MAX_LIMBS 256 /* up to 16384-bit moduli */
+
+/* r = t - p unless that borrows (t < 2p, n + 1 limbs), choosing by mask rather than by branch */
+static inline __attribute__((always_inline)) void
+subtract_unless_below(uint64_t *r, const uint64_t *t, const uint64_t *restrict p, const int n)
+{
+    uint64_t d[MAX_LIMBS], borrow = 0;
+    for (int j = 0; j < n; j++) {
+        u128 s = (u128)t[j] - p[j] - borrow;
+        d[j] = (uint64_t)s;
+        borrow = (uint64_t)(s >> 64) & 1;
+    }
+    uint64_t keep_t = (uint64_t)0 - (uint64_t)((t[n] == 0) & (borrow == 1));
+    for (int j = 0; j < n; j++)
+        r[j] = (t[j] & keep_t) | (d[j] & ~keep_t);
+}
 
 /* t = a b R^-1 mod p (CIOS). n may be a constant at the call site: the function is inlined and unrolled. */
 static inline __attribute__((always_inline)) void
@@ -61,16 +78,7 @@ mont_mul_n(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *re
         t[n - 1] = (uint64_t)s;
         t[n] = t[n + 1] + (uint64_t)(s >> 64);
     }
-    /* t < 2p: subtract p unless that borrows, choosing by mask rather than by branch */
-    uint64_t d[MAX_LIMBS], borrow = 0;
-    for (int j = 0; j < n; j++) {
-        u128 s = (u128)t[j] - p[j] - borrow;
-        d[j] = (uint64_t)s;
-        borrow = (uint64_t)(s >> 64) & 1;
-    }
-    uint64_t keep_t = (uint64_t)0 - (uint64_t)((t[n] == 0) & (borrow == 1));
-    for (int j = 0; j < n; j++)
-        r[j] = (t[j] & keep_t) | (d[j] & ~keep_t);
+    subtract_unless_below(r, t, p, n);
 }
 
 /* The specialized products are also compiled for x86-64-v3 (mulx, adx) and picked at load time where glibc's
@@ -106,9 +114,123 @@ mont_mul_any(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *
     mont_mul_n(r, a, b, p, ninv, n);
 }
 
+/* ---- the same CIOS product with two carry chains (mulx, adcx, adox) ------------------------------------------
+ *
+ * Why: in C, each limb of a CIOS row is one chain of additions through the carry flag (t[j] + lo + carry, then
+ * the high word), so the rows run at the latency of that chain, not at the multiplier's rate. BMI2's mulx leaves
+ * the flags alone and ADX's adcx / adox add through the carry and the overflow flag separately: the low words of
+ * a row go through one chain and the high words through the other, as in Intel's "New instructions supporting
+ * large integer arithmetic" (Gopal et al., 2012) and GMP's mul_basecase for such CPUs. No compiler emits this from
+ * C, hence the inline assembly. Row i of the product (t has n + 2 limbs, as in mont_mul_n):
+ *   phase 1: t += a b_i         limb j: t_j += lo(a_j b_i) [CF] + hi(a_(j-1) b_i) [OF]
+ *   phase 2: t = (t + m p) / 2^64, m = t_0 ninv: limb j >= 1 goes to t_(j-1) = t_j + lo(m p_j) [CF] + hi(m p_(j-1)) [OF]
+ * The high words alternate between r9 and r10 (the one of limb j - 1 is still needed while limb j's is made).
+ * Results equal mont_mul_n's bit for bit (tests/crypto/test_limbs.py runs both on every width). */
+#if defined(__x86_64__) && defined(__GNUC__)
+#define HAVE_ADX 1
+#include <cpuid.h>
+
+#define ADX_PHASE1(j, HI, HI_BEFORE)                                                                            \
+    "mulx 8*(" #j ")(%[a]), %%r11, %%" HI "\n\t"                                                                \
+    "mov 8*(" #j ")(%[t]), %%rax\n\t"                                                                           \
+    "adcx %%r11, %%rax\n\t"                                                                                     \
+    "adox %%" HI_BEFORE ", %%rax\n\t"                                                                           \
+    "mov %%rax, 8*(" #j ")(%[t])\n\t"
+#define ADX_PHASE2(j, HI, HI_BEFORE)                                                                            \
+    "mulx 8*(" #j ")(%[p]), %%r11, %%" HI "\n\t"                                                                \
+    "mov 8*(" #j ")(%[t]), %%rax\n\t"                                                                           \
+    "adcx %%r11, %%rax\n\t"                                                                                     \
+    "adox %%" HI_BEFORE ", %%rax\n\t"                                                                           \
+    "mov %%rax, 8*(" #j "-1)(%[t])\n\t"
+/* four limbs from j (a multiple of 4): even limbs leave their high word in r9 in phase 1, in r10 in phase 2 */
+#define ADX_PHASE1_4(j)                                                                                         \
+    ADX_PHASE1(j, "r9", "r10") ADX_PHASE1(j + 1, "r10", "r9") ADX_PHASE1(j + 2, "r9", "r10")                    \
+        ADX_PHASE1(j + 3, "r10", "r9")
+#define ADX_PHASE2_4(j)                                                                                         \
+    ADX_PHASE2(j, "r10", "r9") ADX_PHASE2(j + 1, "r9", "r10") ADX_PHASE2(j + 2, "r10", "r9")                    \
+        ADX_PHASE2(j + 3, "r9", "r10")
+#define ADX_PHASE1_16(j) ADX_PHASE1_4(j) ADX_PHASE1_4(j + 4) ADX_PHASE1_4(j + 8) ADX_PHASE1_4(j + 12)
+#define ADX_PHASE2_16(j) ADX_PHASE2_4(j) ADX_PHASE2_4(j + 4) ADX_PHASE2_4(j + 8) ADX_PHASE2_4(j + 12)
+/* the rows of n limbs, n a multiple of 4; phase 2's limbs 1-3 follow limb 0, which the row does first */
+#define ADX_ROW1_4 ADX_PHASE1_4(0)
+#define ADX_ROW1_8 ADX_ROW1_4 ADX_PHASE1_4(4)
+#define ADX_ROW1_16 ADX_PHASE1_16(0)
+#define ADX_ROW1_32 ADX_ROW1_16 ADX_PHASE1_16(16)
+#define ADX_ROW1_48 ADX_ROW1_32 ADX_PHASE1_16(32)
+#define ADX_ROW1_64 ADX_ROW1_48 ADX_PHASE1_16(48)
+#define ADX_ROW2_4 ADX_PHASE2(1, "r9", "r10") ADX_PHASE2(2, "r10", "r9") ADX_PHASE2(3, "r9", "r10")
+#define ADX_ROW2_8 ADX_ROW2_4 ADX_PHASE2_4(4)
+#define ADX_ROW2_16 ADX_ROW2_8 ADX_PHASE2_4(8) ADX_PHASE2_4(12)
+#define ADX_ROW2_32 ADX_ROW2_16 ADX_PHASE2_16(16)
+#define ADX_ROW2_48 ADX_ROW2_32 ADX_PHASE2_16(32)
+#define ADX_ROW2_64 ADX_ROW2_48 ADX_PHASE2_16(48)
+
+/* the last limb (n - 1, odd) left its high word in r10 in phase 1 and in r9 in phase 2 */
+#define ADX_PRODUCT(N)                                                                                          \
+    static void adx_mul_##N(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *p, uint64_t ninv, \
+                            int n)                                                                              \
+    {                                                                                                           \
+        (void)n;                                                                                                \
+        uint64_t t[N + 2];                                                                                      \
+        memset(t, 0, sizeof t);                                                                                 \
+        for (int i = 0; i < N; i++)                                                                             \
+            __asm__ volatile("xor %%r10d, %%r10d\n\t" /* the high word before limb 0; clears CF and OF */       \
+                             "mov %[bi], %%rdx\n\t" ADX_ROW1_##N                                                \
+                             "mov $0, %%r11d\n\t" /* t_n += CF + OF + high word; t_(n+1) = CF + OF */            \
+                             "mov 8*" #N "(%[t]), %%rax\n\t"                                                     \
+                             "adcx %%r11, %%rax\n\t"                                                            \
+                             "adox %%r10, %%rax\n\t"                                                            \
+                             "mov %%rax, 8*" #N "(%[t])\n\t"                                                     \
+                             "mov $0, %%eax\n\t"                                                                \
+                             "adcx %%r11, %%rax\n\t"                                                            \
+                             "adox %%r11, %%rax\n\t"                                                            \
+                             "mov %%rax, 8*" #N "+8(%[t])\n\t"                                                   \
+                             "mov (%[t]), %%rdx\n\t" /* m = t_0 ninv */                                         \
+                             "imul %[ninv], %%rdx\n\t"                                                          \
+                             "xor %%r11d, %%r11d\n\t"                                                           \
+                             "mulx (%[p]), %%r11, %%r10\n\t"                                                    \
+                             "mov (%[t]), %%rax\n\t"                                                            \
+                             "adcx %%r11, %%rax\n\t" /* 0, and its carry */                                     \
+                             ADX_ROW2_##N "mov $0, %%r11d\n\t"                                                   \
+                             "mov 8*" #N "(%[t]), %%rax\n\t"                                                     \
+                             "adcx %%r11, %%rax\n\t"                                                            \
+                             "adox %%r9, %%rax\n\t"                                                             \
+                             "mov %%rax, 8*" #N "-8(%[t])\n\t"                                                   \
+                             "mov 8*" #N "+8(%[t]), %%rax\n\t"                                                   \
+                             "adcx %%r11, %%rax\n\t"                                                            \
+                             "adox %%r11, %%rax\n\t"                                                            \
+                             "mov %%rax, 8*" #N "(%[t])\n\t"                                                     \
+                             :                                                                                  \
+                             : [a] "r"(a), [t] "r"(t), [p] "r"(p), [bi] "r"(b[i]), [ninv] "r"(ninv)             \
+                             : "rax", "rdx", "r9", "r10", "r11", "cc", "memory");                               \
+        subtract_unless_below(r, t, p, N);                                                                      \
+    }
+ADX_PRODUCT(4)
+ADX_PRODUCT(8)
+ADX_PRODUCT(16)
+ADX_PRODUCT(32)
+ADX_PRODUCT(48)
+ADX_PRODUCT(64)
+#endif
+
+/* 1 where the CPU runs mulx and adcx / adox (BMI2 and ADX: cpuid leaf 7, EBX bits 8 and 19), and the products
+ * use them unless use_portable(True) said otherwise */
+static int adx_usable = 0, adx_active = 0;
+
 static MulFn
 mul_for(Py_ssize_t n)
 {
+#ifdef HAVE_ADX
+    if (adx_active)
+        switch (n) {
+        case 4: return adx_mul_4;
+        case 8: return adx_mul_8;
+        case 16: return adx_mul_16;
+        case 32: return adx_mul_32;
+        case 48: return adx_mul_48;
+        case 64: return adx_mul_64;
+        }
+#endif
     switch (n) {
     case 2: return mont_mul_2;
     case 4: return mont_mul_4;
@@ -974,10 +1096,31 @@ kernels(PyObject *self, PyObject *unused)
     return ifma_usable ? Py_BuildValue("(ii)", 0, 1) : Py_BuildValue("(i)", 0);
 }
 
+/* scalar_products(portable=None) -> str: which code runs the scalar products ("adx": mulx with two carry chains,
+ * for 4 to 64 limbs in steps of the specialized widths; "portable": C); portable=True / False chooses (ADX only
+ * where the CPU has it) */
+static PyObject *
+scalar_products(PyObject *self, PyObject *args)
+{
+    PyObject *portable = Py_None;
+    if (!PyArg_ParseTuple(args, "|O", &portable))
+        return NULL;
+    if (portable != Py_None) {
+        int flag = PyObject_IsTrue(portable);
+        if (flag < 0)
+            return NULL;
+        adx_active = adx_usable && !flag;
+    }
+    return PyUnicode_FromString(adx_active ? "adx" : "portable");
+}
+
 static PyMethodDef methods[] = {
     {"kernels", kernels, METH_NOARGS,
      "kernels() -> tuple: the product kernels this machine runs (0: scalar, R = 2^(64 n); 1: AVX-512 IFMA, eight "
      "products at once, R = 2^(52 ceil(64 n / 52)))."},
+    {"scalar_products", scalar_products, METH_VARARGS,
+     "scalar_products(portable=None) -> 'adx' or 'portable': the code of the scalar products; portable=True makes "
+     "it the C code, False the mulx/adcx/adox code where the CPU has BMI2 and ADX."},
     {"mul", mul, METH_VARARGS,
      "mul(out, a, b, p, ninv, ia, ib): out[k] = a[ia[k]] b[ib[k]] R^-1 mod p (ia, ib: int64 or None)."},
     {"scale_rows", scale_rows, METH_VARARGS,
@@ -1002,6 +1145,11 @@ PyInit__montgomery(void)
 #ifdef HAVE_IFMA
     __builtin_cpu_init();
     ifma_usable = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512ifma");
+#endif
+#ifdef HAVE_ADX
+    unsigned int eax, ebx, ecx, edx;
+    if (__get_cpuid_count(7, 0, &eax, &ebx, &ecx, &edx))
+        adx_usable = adx_active = ((ebx >> 8) & 1) && ((ebx >> 19) & 1);
 #endif
     return PyModule_Create(&module);
 }

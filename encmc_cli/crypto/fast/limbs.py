@@ -33,9 +33,27 @@ except ImportError:  # pragma: no cover - depends on the machine that installed 
 Limbs = np.ndarray  # (..., n) uint64
 
 
-#: ENCMC_PRODUCTS=scalar keeps the C part on its scalar products where the CPU has AVX-512 IFMA (to compare
-#: the two kernels, or to rule one out).
+#: ENCMC_PRODUCTS=scalar keeps the C part on its scalar products where the CPU has AVX-512 IFMA, and
+#: ENCMC_PRODUCTS=portable also keeps those on the plain C code where the CPU has mulx and adcx / adox (to compare
+#: the kernels, or to rule one out).
 KERNEL_VARIABLE = "ENCMC_PRODUCTS"
+
+
+def _chosen() -> str:
+    return os.environ.get(KERNEL_VARIABLE, "").strip().lower()
+
+
+def scalar_code(portable: bool | None = None) -> str:
+    """Which code runs the scalar products: "adx" (mulx with two carry chains, for 4 to 64 limbs where the CPU
+    has BMI2 and ADX) or "portable" (C); ``portable`` chooses, for this process (its workers read
+    ENCMC_PRODUCTS)."""
+    if native is None:
+        return "portable"
+    return native.scalar_products(portable)
+
+
+if native is not None and _chosen() == "portable":
+    scalar_code(True)
 
 
 #: Moduli of at most this many 64-bit limbs take the scalar products even where IFMA runs: converting eight
@@ -47,7 +65,7 @@ IFMA_ABOVE_LIMBS = 4
 def default_kernel(limbs: int | None = None) -> int:
     """The fastest product kernel this machine runs for moduli of ``limbs`` 64-bit words (None: large ones):
     1 (AVX-512 IFMA, eight products at once) or 0 (scalar)."""
-    if native is None or os.environ.get(KERNEL_VARIABLE, "").strip().lower() == "scalar":
+    if native is None or _chosen() in ("scalar", "portable"):
         return 0
     if limbs is not None and limbs <= IFMA_ABOVE_LIMBS:
         return 0
@@ -61,7 +79,8 @@ def arithmetic() -> str:
     if default_kernel() == 1:
         return (f"C (Montgomery products, AVX-512 IFMA: eight at once in radix 2^52, above "
                 f"{64 * IFMA_ABOVE_LIMBS} bits)")
-    return "C (Montgomery products on 64-bit limbs)"
+    code = " with mulx, adcx and adox" if scalar_code() == "adx" else ""
+    return f"C (Montgomery products on 64-bit limbs{code})"
 
 
 class Field:
