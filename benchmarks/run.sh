@@ -9,7 +9,8 @@ if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
   "$venv/bin/pip" install -q -e .
   "$venv/bin/pip" install -q --no-deps --ignore-requires-python eclib==2.0.2
-else  # the C part as the code is now (an editable install builds it once, at install time)
-  "$venv/bin/pip" install -q --no-deps -e .
+else  # the C part as the code is now (an editable install builds it once, at install time), and any dependency
+      # added since the environment was made (eclib keeps its --no-deps install)
+  "$venv/bin/pip" install -q -e .
 fi
 "$venv/bin/python" benchmarks/bench.py "$@"
