@@ -320,37 +320,57 @@ def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
     return out
 
 
-def bench_products(bits_list: tuple[int, ...] = (128, 2048, 3072)) -> list[dict]:
-    """µs per Montgomery product (one C call over 20000 independent products) for each code this machine runs:
-    the scalar products in portable C and with mulx/adcx/adox, and AVX-512 IFMA's eight at once."""
-    from budget import product_cost_us
-
+def bench_products(bits_list: tuple[int, ...] = (128, 1024, 2048, 3072), count: int = 256,
+                   repeat: int = 300) -> list[dict]:
+    """µs per Montgomery product for each code this machine runs: the scalar products in portable C and with
+    mulx/adcx/adox, and AVX-512 IFMA's eight at once. One C call over ``count`` independent products (in cache),
+    the codes taking turns ``repeat`` times; the minimum (the arithmetic's own cost, what a quiet moment of this
+    shared machine gives) and the median."""
     from encmc_cli.crypto.fast import limbs
+    from encmc_cli.crypto.fast.limbs import Field
+    from encmc_cli.crypto.secret import generate
 
     if limbs.native is None:
         return [{"skipped": "the C part was not built"}]
     before, out = limbs.scalar_code(), []
+    codes = [("portable", 0, True)] + ([("adx", 0, False)] if limbs.scalar_code(False) == "adx" else [])
+    codes += [("ifma", 1, None)] if 1 in limbs.native.kernels() else []
+    rng = np.random.default_rng(1)
     try:
         for bits in bits_list:
-            row: dict = {"bits": bits}
-            for portable in (True, False):
-                code = limbs.scalar_code(portable)
-                row[code] = product_cost_us(bits, kernel=0)
-            limbs.scalar_code(before == "portable")
-            if 1 in limbs.native.kernels():
-                row["ifma"] = product_cost_us(bits, kernel=1)
-            out.append(row)
+            p = generate(bits).public.group.p
+            samples: dict[str, list[float]] = {name: [] for name, _, _ in codes}
+            fields = {name: Field(p, kernel=kernel) for name, kernel, _ in codes}
+            operands = {}
+            for name, field in fields.items():
+                a = field.from_ints([int(x) for x in rng.integers(1, 2**62, size=count)])
+                operands[name] = (a, field.to_mont(a))
+            for _ in range(repeat):
+                for name, _, portable in codes:
+                    if portable is not None:
+                        limbs.scalar_code(portable)
+                    a, b = operands[name]
+                    t = time.perf_counter()
+                    fields[name].mul(a, b)
+                    samples[name].append((time.perf_counter() - t) / count)
+                limbs.scalar_code(before == "portable")
+            out.append({"bits": bits, "count": count, "repeat": repeat,
+                        **{name: {"min_us": 1e6 * min(v), "median_us": 1e6 * statistics.median(v)}
+                           for name, v in samples.items()}})
     finally:
         limbs.scalar_code(before == "portable")
     return out
 
 
 def bench_mont_vs_gmp(work: Path) -> dict:
-    """benchmarks/mont_vs_gmp.c (scalar CIOS against GMP's mpn layer, 2048 bits), built with and without
-    -march=native, where a C compiler and GMP's header are present; None otherwise."""
+    """benchmarks/mont_vs_gmp.c (encmc's scalar kernels, portable C and mulx/adcx/adox, against GMP's mpn layer,
+    2048 bits), built with and without -march=native, where a C compiler and GMP's header are present."""
+    import sysconfig
+
     out: dict = {}
-    for label, flags in (("portable", ["-O3", "-funroll-loops"]),
-                         ("native", ["-O3", "-funroll-loops", "-march=native"])):
+    common = ["-O3", "-funroll-loops", f"-I{sysconfig.get_paths()['include']}", "-ffunction-sections",
+              "-fdata-sections", "-Wl,--gc-sections"]
+    for label, flags in (("portable", common), ("native", [*common, "-march=native"])):
         exe = work / f"mont_vs_gmp_{label}"
         built = subprocess.run(["cc", *flags, "-o", str(exe), str(ROOT / "benchmarks" / "mont_vs_gmp.c"), "-lgmp"],
                                capture_output=True, text=True)
