@@ -21,8 +21,6 @@ import numbers
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from encmc_cli.errors import ParameterError
 
 
@@ -81,6 +79,8 @@ class Parameter:
             if not isinstance(value, str) or (self.choices and value not in self.choices):
                 raise self._refuse(value, "is not one of the choices")
             return value
+        import numpy as np  # here, not at the top: every command's start-up imports this module
+
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
             raise self._refuse(value, "is not a number")
         if self.kind is int:
@@ -245,6 +245,8 @@ TUNABLES: tuple[Parameter, ...] = (
               0.0, 1e12, low_open=True),
     Parameter("scale.gain_alpha", float, 1e6, "", "quantization gain γ_α of α (the paper's)", 0.0, 1e30,
               low_open=True),
+    Parameter("retime.gain_weight", float, 1e6, "", "quantization gain γ_λ of retime's interpolation weights",
+              0.0, 1e30, low_open=True),
 )
 
 def _second_trajectory() -> tuple[Parameter, ...]:

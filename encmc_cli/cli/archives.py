@@ -8,12 +8,11 @@ from typing import Optional
 import typer
 from rich.text import Text
 
-from encmc_cli import api
+from encmc_cli.cli.deferred import api
 from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, fail, out, print_summary, progress, reports_errors
-from encmc_cli.memory.edits import DEFAULT_ALPHA_BOUND, DEFAULT_GAIN_ALPHA
-from encmc_cli.memory.retime import DEFAULT_GAIN_WEIGHT
+from encmc_cli.config import default
 
 
 def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
@@ -107,9 +106,9 @@ def scale(
                                + inputs.ARCHIVE_HELP + " On a memory, the memory does the work."),
     alpha: str = typer.Option(..., "--alpha", help="AX,AY: factors for θ_l and τ̂e_l (one number: both), of every joint; or per joint, "
                        "'yaw=2,1;pitch=1,1' (a joint not named keeps 1,1)."),
-    gain: float = typer.Option(DEFAULT_GAIN_ALPHA, "--gain", help="Quantization gain γ_α of α."),
+    gain: float = typer.Option(default("scale.gain_alpha"), "--gain", help="Quantization gain γ_α of α."),
     alpha_bound: Optional[float] = typer.Option(
-        None, "--alpha-bound", help=f"Declared public bound on |α| [default: {DEFAULT_ALPHA_BOUND:g}]."),
+        None, "--alpha-bound", help=f"Declared public bound on |α| [default: {default('scale.alpha_bound'):g}]."),
     out_file: Optional[str] = typer.Option(None, "--out", help="Write the scaled archive here (on FILE's memory "
                                            "if FILE is on one)."),
     in_place: bool = typer.Option(False, "--in-place", help="Replace FILE by its scaled version (atomically)."),
@@ -172,7 +171,7 @@ def retime(
     file: Path = typer.Argument(..., metavar="FILE", help="Archive to retime (only its public key is used)."),
     factor: float = typer.Option(..., "--factor", help="β: 2 plays the motion twice as slowly, 0.5 twice as fast."),
     out_file: Path = typer.Option(..., "--out", help="Write the retimed archive here."),
-    gain: float = typer.Option(DEFAULT_GAIN_WEIGHT, "--gain", help="Quantization gain γ_λ of the weights."),
+    gain: float = typer.Option(default("retime.gain_weight"), "--gain", help="Quantization gain γ_λ of the weights."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,

@@ -10,12 +10,11 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from encmc_cli import api
+from encmc_cli.cli.deferred import api
 from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, err, fail, out, reports_errors
-from encmc_cli.crypto.groups import NAMED_GROUPS
-from encmc_cli.memory.provenance import generate_signing_key
+from encmc_cli.crypto.rfc7919 import NAMED_GROUPS
 
 GroupChoice = Enum("GroupChoice", {name: name for name in (*NAMED_GROUPS, "fresh")}, type=str)  # type: ignore[misc]
 
@@ -90,6 +89,8 @@ def signkey(
     force: bool = typer.Option(False, "--force", help="Overwrite existing files."),
 ) -> None:
     """Generate an Ed25519 key for signing edits (record, scale --sign-key; inspect --verify --trust)."""
+    from encmc_cli.memory.provenance import generate_signing_key  # cryptography: only for this command
+
     key_path, pub_path = generate_signing_key(out_prefix, force)
     out.print(f"signing key {key_path} (mode 0600)")
     out.print(f"public key  {pub_path}: {pub_path.read_text().strip()}")

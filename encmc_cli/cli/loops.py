@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from encmc_cli import api
+from encmc_cli.cli.deferred import api
 from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, progress, report, reports_errors

@@ -10,7 +10,6 @@ import sys
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -89,6 +88,8 @@ def reports_errors(command: F) -> F:
 
 
 def _jsonable(value: Any) -> Any:
+    import numpy as np  # here, not at the top: see encmc_cli.cli.deferred
+
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):
@@ -104,7 +105,8 @@ def _strict(value: Any) -> Any:
         return {k: _strict(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [_strict(v) for v in value]
-    if isinstance(value, (np.generic, np.ndarray)):
+    np = sys.modules.get("numpy")  # a NumPy value exists only where numpy was loaded
+    if np is not None and isinstance(value, (np.generic, np.ndarray)):
         return _strict(_jsonable(value))
     return value
 

@@ -8,7 +8,7 @@ import typer
 from rich.table import Table
 from rich.text import Text
 
-from encmc_cli import api
+from encmc_cli.cli.deferred import api
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, out, reports_errors
 from encmc_cli.sim.scenarios import get_scenario

@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 from rich.text import Text
 
-from encmc_cli import api
+from encmc_cli.cli.deferred import api
 from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, out, progress, reports_errors

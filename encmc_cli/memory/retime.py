@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from encmc_cli import __version__
+from encmc_cli.config import default
 from encmc_cli.crypto.encoding import encode
 from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.errors import EncmcError
@@ -62,7 +63,7 @@ from encmc_cli.memory.splice import new_timeline
 from encmc_cli.memory.writer import write_archive
 
 #: γ_λ, the weights' quantization gain (the paper's γ for every other quantity).
-DEFAULT_GAIN_WEIGHT = 1e6
+DEFAULT_GAIN_WEIGHT = default("retime.gain_weight")
 #: Largest β accepted: longer outputs than this many times the source are more likely a typo than a wish.
 MAX_FACTOR = 1000.0
 #: Smallest γ_λ accepted: the interpolation errs by up to 16.5/γ_λ of the values (1.6 % at 10^3).
