@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
+import sys
 import sysconfig
 
 import gmpy2
@@ -95,6 +98,26 @@ def test_conversions_and_inverses(data, bits: int, which: int) -> None:
     assert rows.shape == (len(values), w) and rows.dtype == np.uint8
     assert [int.from_bytes(r.tobytes(), "big") for r in rows] == values
     assert np.array_equal(field.from_rows(rows), x)
+
+
+@needs_c
+def test_the_assembly_runs_wherever_the_cpu_has_bmi2_and_adx(restore_scalar_code) -> None:
+    """The mulx/adcx/adox code is chosen exactly where the kernel reports BMI2 and ADX (so that the tests of both
+    scalar codes test both wherever they can), and ENCMC_PRODUCTS=portable turns it off."""
+    import platform
+    from pathlib import Path
+
+    cpuinfo = Path("/proc/cpuinfo")
+    if platform.machine() not in ("x86_64", "AMD64") or not cpuinfo.exists():
+        pytest.skip("the assembly is x86-64's; the flags are read from Linux's /proc/cpuinfo")
+    flags = next((line.split(":", 1)[1].split() for line in cpuinfo.read_text().splitlines()
+                  if line.startswith("flags")), [])
+    assert (limbs.scalar_code(False) == "adx") == ("bmi2" in flags and "adx" in flags)
+    assert limbs.scalar_code(True) == "portable"
+    code = "import encmc_cli.crypto.fast.limbs as l; print(l.scalar_code(), l.arithmetic())"
+    env = {**os.environ, limbs.KERNEL_VARIABLE: "portable"}
+    shown = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    assert shown.startswith("portable ") and "mulx" not in shown
 
 
 @needs_c
@@ -221,6 +244,8 @@ def test_the_loop_is_the_reference_loop_with_every_kernel(monkeypatch, restore_s
         pytest.skip("this CPU has no AVX-512 IFMA")
     if kernel == "adx" and limbs.scalar_code(False) != "adx":
         pytest.skip("this CPU has no BMI2 and ADX")
+    if kernel == "adx" and bits == 128:
+        pytest.skip("a 128-bit modulus (2 limbs) takes the C code on every CPU (the portable case covers it)")
     if kernel in ("adx", "portable"):
         monkeypatch.setenv(limbs.KERNEL_VARIABLE, "scalar")
         assert limbs.scalar_code(kernel == "portable") == kernel

@@ -214,7 +214,7 @@ ADX_PRODUCT(64)
 #endif
 
 /* 1 where the CPU runs mulx and adcx / adox (BMI2 and ADX: cpuid leaf 7, EBX bits 8 and 19), and the products
- * use them unless use_portable(True) said otherwise */
+ * use them unless scalar_products(True) said otherwise */
 static int adx_usable = 0, adx_active = 0;
 
 static MulFn
@@ -1148,8 +1148,12 @@ PyInit__montgomery(void)
 #endif
 #ifdef HAVE_ADX
     unsigned int eax, ebx, ecx, edx;
-    if (__get_cpuid_count(7, 0, &eax, &ebx, &ecx, &edx))
+    /* __get_cpuid_max and the __cpuid_count macro are in every cpuid.h since GCC 4.3 (__get_cpuid_count only
+     * since 6.3) */
+    if (__get_cpuid_max(0, 0) >= 7) {
+        __cpuid_count(7, 0, eax, ebx, ecx, edx);
         adx_usable = adx_active = ((ebx >> 8) & 1) && ((ebx >> 19) & 1);
+    }
 #endif
     return PyModule_Create(&module);
 }

@@ -35,7 +35,8 @@ Limbs = np.ndarray  # (..., n) uint64
 
 #: ENCMC_PRODUCTS=scalar keeps the C part on its scalar products where the CPU has AVX-512 IFMA, and
 #: ENCMC_PRODUCTS=portable also keeps those on the plain C code where the CPU has mulx and adcx / adox (to compare
-#: the kernels, or to rule one out).
+#: the kernels, or to rule one out). "portable" is read when this module is imported (workers inherit it), the
+#: kernel on every Field made.
 KERNEL_VARIABLE = "ENCMC_PRODUCTS"
 
 
