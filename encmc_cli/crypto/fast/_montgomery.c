@@ -13,7 +13,7 @@
  * is as fast as GMP's mpn_mul_n followed by an mpn_addmul_1 reduction at 32 limbs when compiled for the CPU
  * (hence the x86-64-v3 clones below; portable code is about 1.4x slower: benchmarks/mont_vs_gmp.c). The limb
  * count is a compile-time constant for the common key sizes so the compiler unrolls the inner loops; other
- * sizes take the same code with a run-time count. Where the CPU has BMI2 and ADX (x86-64 since 2014), the same
+ * sizes take the same code with a run-time count. Where the CPU has BMI2 and ADX (Intel since Broadwell, AMD since Zen), the same
  * CIOS rows run in inline assembly with two carry chains (adx_mul_N below), faster than the compiler's single
  * chain. Where the CPU has AVX-512 IFMA, eight independent products run at once in radix
  * 2^52 (mont8 below). benchmarks/bench.py's "products" block measures each of them.
