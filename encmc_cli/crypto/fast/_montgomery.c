@@ -13,10 +13,10 @@
  * is as fast as GMP's mpn_mul_n followed by an mpn_addmul_1 reduction at 32 limbs when compiled for the CPU
  * (hence the x86-64-v3 clones below; portable code is about 1.4x slower: benchmarks/mont_vs_gmp.c). The limb
  * count is a compile-time constant for the common key sizes so the compiler unrolls the inner loops; other
- * sizes take the same code with a run-time count. Where the CPU has BMI2 and ADX (Intel since Broadwell, AMD since Zen), the same
- * CIOS rows run in inline assembly with two carry chains (adx_mul_N below), faster than the compiler's single
- * chain. Where the CPU has AVX-512 IFMA, eight independent products run at once in radix
- * 2^52 (mont8 below). benchmarks/bench.py's "products" block measures each of them.
+ * sizes take the same code with a run-time count. Where the CPU has BMI2 and ADX (Intel since Broadwell, AMD
+ * since Zen), the same CIOS rows run in inline assembly with two carry chains (adx_mul_N below), faster than the
+ * compiler's single chain. Where the CPU has AVX-512 IFMA, eight independent products run at once in radix 2^52
+ * (mont8 below). benchmarks/bench.py's "products" block measures each of them.
  *
  * mont(a, b) = a b R^-1 mod p with R = 2^(64 n) (the IFMA kernel: 2^(52 L)), for a < 2^(64 n) and b < p; the
  * result is always < p (canonical), so
@@ -125,7 +125,8 @@ mont_mul_any(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *
  * flag apart runs both chains at once; AMD's Zen 3 makes each adcx wait for the adox before it.) Row i of the
  * product (t has n + 2 limbs, as in mont_mul_n):
  *   phase 1: t += a b_i         limb j: t_j += lo(a_j b_i) [CF] + hi(a_(j-1) b_i) [OF]
- *   phase 2: t = (t + m p) / 2^64, m = t_0 ninv: limb j >= 1 goes to t_(j-1) = t_j + lo(m p_j) [CF] + hi(m p_(j-1)) [OF]
+ *   phase 2: t = (t + m p) / 2^64, m = t_0 ninv:
+ *            limb j >= 1 goes to t_(j-1) = t_j + lo(m p_j) [CF] + hi(m p_(j-1)) [OF]
  * The high words alternate between r9 and r10 (the one of limb j - 1 is still needed while limb j's is made).
  * Results equal mont_mul_n's bit for bit (tests/crypto/test_limbs.py runs both on every width). */
 #if defined(__x86_64__) && defined(__GNUC__)
