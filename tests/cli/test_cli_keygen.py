@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import stat
+import subprocess
+import sys
 from pathlib import Path
 
 from conftest import assert_one_line_error, run_encmc
@@ -16,6 +18,15 @@ def test_version_and_help() -> None:
     assert run_encmc("--version").stdout.strip() == f"encmc {__version__}"
     proc = run_encmc("--help")
     assert proc.returncode == 0 and "keygen" in proc.stdout
+
+
+def test_the_command_line_starts_without_the_loops_hdf5_or_the_signatures() -> None:
+    """Building the CLI (what --help, --version and every argument error cost) loads encmc's API only when a
+    command body uses it: no loop, no h5py, no cryptography, no MuJoCo at start-up (cli/deferred.py)."""
+    code = ("import sys, encmc_cli.cli; heavy = ('h5py', 'cryptography', 'mujoco', 'encmc_cli.loops.saving', "
+            "'encmc_cli.roles.plant', 'encmc_cli.memory.reader'); print([m for m in heavy if m in sys.modules])")
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert loaded.strip() == "[]"
 
 
 def test_keygen_paper_setting_warns_and_writes_0600(tmp_path: Path) -> None:
