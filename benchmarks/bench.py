@@ -353,7 +353,6 @@ def bench_products(bits_list: tuple[int, ...] = (128, 1024, 2048, 3072), count: 
                     t = time.perf_counter()
                     fields[name].mul(a, b)
                     samples[name].append((time.perf_counter() - t) / count)
-                limbs.scalar_code(before == "portable")
             out.append({"bits": bits, "count": count, "repeat": repeat,
                         **{name: {"min_us": 1e6 * min(v), "median_us": 1e6 * statistics.median(v)}
                            for name, v in samples.items()}})
