@@ -8,6 +8,7 @@ the "complete" mark written last.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 from collections.abc import Iterable
@@ -126,8 +127,13 @@ def write_archive(
     (path, steps, digest). If anything fails, nothing appears under ``final``.
     """
     w = width(public_key)
+    # A generator of rows (a scale's worker, a service's queue) is closed when the write ends, however it ends:
+    # left to the garbage collector, its clean-up ran at exit in any order with its objects' own (a pipe closed
+    # twice, a traceback after the error line).
+    done = contextlib.closing(rows) if hasattr(rows, "close") else contextlib.nullcontext()
     # deferred: a signal is raised at the next interrupts.check(), never inside HDF5 (see interrupts.deferred)
-    with atomic_output(final, force=force, like=like) as tmp, WriteThrough(tmp) as disk, interrupts.deferred():
+    with done, atomic_output(final, force=force, like=like) as tmp, WriteThrough(tmp) as disk, \
+            interrupts.deferred():
         with h5py.File(disk, "w", libver=LIBVER) as f:
             for name, value in (("format", FORMAT), ("format_version", VERSION),
                                 ("created_by", f"encmc {__version__}"), ("complete", False)):

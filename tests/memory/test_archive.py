@@ -285,3 +285,31 @@ def test_a_killed_writer_not_yet_reaped_counts_as_gone() -> None:
     finally:
         child.kill()
         child.wait()
+
+
+def test_a_failed_write_closes_its_row_generator_before_it_returns(tmp_path: Path, sk128) -> None:
+    """scale's rows come from a generator that owns a worker process: a write that fails must close it at once.
+    Left to the garbage collector, its clean-up ran at exit after its pipe's own finalizer, and a full disk
+    printed a traceback after the error line."""
+    pk = sk128.public
+    enc = elgamal.encrypt(pk, np.zeros(4), 1e3, bound=1.0)
+    rows = fmt.to_rows(enc.c1, enc.c2, fmt.width(pk))
+    spec = fmt.SignalSpec("theta", 0, "rad", "", 1e3, 1.0, 10.0)
+    closed: list[str] = []
+
+    def blocks():
+        try:
+            yield {"theta": rows}
+            yield {"omega": rows}  # not a signal of the archive: the writer refuses it while this waits
+            yield {"theta": rows}
+        finally:
+            closed.append("closed")
+
+    source = blocks()  # still referenced: only the writer can have closed it
+    with pytest.raises(ValueError, match="row block has signals"):
+        writer.write_archive(tmp_path / "a.h5", pk, {"scenario": "free", "Ts": 0.02, "steps": 8}, [spec], [],
+                             source)
+    assert closed == ["closed"]
+    assert source.gi_frame is None
+    assert not (tmp_path / "a.h5").exists()
+    assert list(tmp_path.iterdir()) == []

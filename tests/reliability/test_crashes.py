@@ -1,6 +1,7 @@
 """SIGKILL at random moments: the final name never holds an incomplete archive; a source is never altered or lost.
 
-Each command is first timed once; then it is killed 20 times at moments drawn uniformly over that time (seeded).
+Each command is first timed (the shorter of two runs); then it is killed KILLS times at moments drawn uniformly
+over that time (seeded).
 After every kill the final name holds nothing or an archive that passes every check; every source still
 passes every check, byte-identical to before unless the command was `scale --in-place` and it completed; and
 no worker process of the killed command is left running.
@@ -80,9 +81,14 @@ def _gone(pids: list[int], timeout: float = 5.0) -> bool:
 
 
 def _kill_campaign(args: list[str], cwd: Path, check, seed: int) -> dict[str, int]:
-    started = time.perf_counter()
-    assert _encmc(*args, cwd=cwd).wait() == 0
-    duration = time.perf_counter() - started
+    # the shorter of two timed runs: the first (cold files, a slow moment of a noisy machine) can take twice
+    # as long, and kill moments drawn over it then mostly find the command finished
+    durations = []
+    for _ in range(2):
+        started = time.perf_counter()
+        assert _encmc(*args, cwd=cwd).wait() == 0
+        durations.append(time.perf_counter() - started)
+    duration = min(durations)
     rng = random.Random(seed)
     outcome = {"killed": 0, "finished": 0, "workers": 0}
     for _ in range(KILLS):
