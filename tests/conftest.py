@@ -20,6 +20,15 @@ settings.register_profile("dev", max_examples=60, deadline=None,
 settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
 
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto`` (pyproject's addopts): one test process per core this process may use, at most four (each
+    test may start services and workers of its own); none on one core, where the tests run in this process."""
+    from encmc_cli.workers import available_cores
+
+    cores = available_cores()
+    return min(cores, 4) if cores > 1 else 0
+
+
 @pytest.fixture(scope="session")
 def sk128() -> secret.SecretKey:
     """A fresh 128-bit key: the paper's setting."""

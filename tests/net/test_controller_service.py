@@ -332,13 +332,13 @@ def test_a_service_that_dies_stops_the_run_after_the_misses_and_stores_nothing(t
 
     exe = Path(sys.executable).with_name("encmc")
     proc = subprocess.Popen([str(exe), "record", "--key", str(key128), "--duration", "20", "--realtime",
-                             "--out", str(out), "--max-misses", "5", *_remote(service, tkeys)],
+                             "--out", str(out), "--max-misses", "25", *_remote(service, tkeys)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(3)
     service.stop(signal.SIGKILL)
     stdout, stderr = proc.communicate(timeout=60)
     done = type("P", (), {"returncode": proc.returncode, "stdout": stdout, "stderr": stderr})
-    assert_one_line_error(done, "missed 5 consecutive periods", "zero current")
+    assert_one_line_error(done, "missed 25 consecutive periods", "zero current")
     assert not out.exists() and not list(tmp_path.glob("*.h5*"))
 
 

@@ -344,13 +344,13 @@ def test_a_recording_to_the_memory_that_loses_its_controller_stores_nothing(tmp_
     memory = patient_memory
     controller = services("controller", tkeys["controller"])
     proc = _recording(["--key", str(key128), "--duration", "60", "--realtime", "--out", _url(memory, "both"),
-                       "--max-misses", "5", "--controller", controller.address, "--controller-key",
+                       "--max-misses", "25", "--controller", controller.address, "--controller-key",
                        str(zpub(tkeys["controller"])), *_mem(memory, tkeys)])
     _wait_for_rows(memory, tkeys, proc=proc)
     controller.stop(signal.SIGKILL)
     out, err = proc.communicate(timeout=120)
     done = type("P", (), {"returncode": proc.returncode, "stdout": out, "stderr": err})
-    assert_one_line_error(done, "missed 5 consecutive periods")
+    assert_one_line_error(done, "missed 25 consecutive periods")
     deadline = time.monotonic() + 10
     while "abandoned by the client" not in memory.text():
         assert time.monotonic() < deadline, memory.text()
