@@ -16,6 +16,7 @@ holds it); the simulated network (:mod:`encmc_cli.sim.network`) is the one-axis 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -421,16 +422,18 @@ def replay_joints(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     theta_f, tau_hat_f, tau_f = (np.zeros((n, len(joints))) for _ in range(3))
     wall = np.zeros(n)
     misses = MissedPeriods(options.max_misses)
-    for k, seconds, follower, psis in joint_loading_steps(scenario, secret_key, archive, options, clock,
-                                                          controllers, misses, plaintext=plaintext):
-        interrupts.check()
-        theta_f[k] = follower.robot.read()[0]
-        tau_f[k] = _true_torque(follower.robot, len(joints))
-        tau_hat_f[k] = [psi[d.TAU_EXT_OUT] if psi is not None else side.tau_hat
-                        for side, psi in zip(follower.joints, psis)]
-        wall[k] = seconds
-        if on_step:
-            on_step(k)
+    # closed when the loop ends, however it ends: it owns the plant sides' worker, the sessions and the robot
+    with contextlib.closing(joint_loading_steps(scenario, secret_key, archive, options, clock, controllers, misses,
+                                                plaintext=plaintext)) as steps:
+        for k, seconds, follower, psis in steps:
+            interrupts.check()
+            theta_f[k] = follower.robot.read()[0]
+            tau_f[k] = _true_torque(follower.robot, len(joints))
+            tau_hat_f[k] = [psi[d.TAU_EXT_OUT] if psi is not None else side.tau_hat
+                            for side, psi in zip(follower.joints, psis)]
+            wall[k] = seconds
+            if on_step:
+                on_step(k)
     targets = decrypt_signals(archive, secret_key)
     alphas = decrypt_scalings(archive, secret_key) if truth is not None else {}
     traces, per_joint = {}, {}

@@ -9,6 +9,7 @@ how well the motion was reproduced.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
@@ -115,29 +116,29 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         require_matching_key(archive, secret_key)
         targets = decrypt_signals(archive, secret_key)  # Remark 2: the plant side reads the motion itself
     plant = PlantSide(None if plaintext else secret_key, scenario.gains.xi, scenario.bounds.own(params), options)
-    misses = misses or MissedPeriods(options.max_misses)
-    follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment), FOLLOWER, misses)
-    # the simulated follower starts at rest where the motion begins (a cut one mid-motion too), as a real one
-    # would after homing; a recording's own start is 0
-    follower.arm.theta = float(start_pose(archive, secret_key, ["theta"], [scenario.arm.encoder_counts],
-                                          scenario.bounds.theta)[0])
-    rows = ArchiveRows(archive, plant, options, clock, [["theta", "tau_ext"]])
-
-    def encrypted_rows() -> Iterator[tuple[int, CipherArray]]:
-        for k, (other,) in rows:
-            yield k, other
-
-    def plaintext_rows() -> Iterator[tuple[int, np.ndarray]]:
-        for k in range(archive.steps):
-            yield k, np.array([targets["theta"][k], targets["tau_ext"][k]])
-
-    if clock is not None and plant.encrypted:
-        def idle() -> None:
-            plant.top_up(options.pool)
-            rows.prepare_hints(IDLE_HINTS)
-        clock.idle = idle
     ctrl = None
-    try:
+    try:  # from here on the plant side (and its randomness worker) is closed however this ends
+        misses = misses or MissedPeriods(options.max_misses)
+        follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment), FOLLOWER, misses)
+        # the simulated follower starts at rest where the motion begins (a cut one mid-motion too), as a real one
+        # would after homing; a recording's own start is 0
+        follower.arm.theta = float(start_pose(archive, secret_key, ["theta"], [scenario.arm.encoder_counts],
+                                              scenario.bounds.theta)[0])
+        rows = ArchiveRows(archive, plant, options, clock, [["theta", "tau_ext"]])
+
+        def encrypted_rows() -> Iterator[tuple[int, CipherArray]]:
+            for k, (other,) in rows:
+                yield k, other
+
+        def plaintext_rows() -> Iterator[tuple[int, np.ndarray]]:
+            for k in range(archive.steps):
+                yield k, np.array([targets["theta"][k], targets["tau_ext"][k]])
+
+        if clock is not None and plant.encrypted:
+            def idle() -> None:
+                plant.top_up(options.pool)
+                rows.prepare_hints(IDLE_HINTS)
+            clock.idle = idle
         phi = d.controller_matrix(params)
         ctrl = (controllers or in_process(options.fast))(
             *plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi),
@@ -191,13 +192,15 @@ def replay_archive(
     n = archive.steps
     theta_f, tau_hat_f, tau_f, wall = (np.zeros(n) for _ in range(4))
     misses = MissedPeriods(options.max_misses)
-    for k, seconds, follower, psi, _ in loading_steps(scenario, secret_key, archive, options, clock, controllers,
-                                                      misses, plaintext):
-        interrupts.check()
-        theta_f[k], tau_f[k], wall[k] = follower.arm.theta, follower.tau_true, seconds
-        tau_hat_f[k] = psi[d.TAU_EXT_OUT] if psi is not None else follower.tau_hat
-        if on_step:
-            on_step(k)
+    # closed when the loop ends, however it ends: it owns the plant side's worker and the controller session
+    with contextlib.closing(loading_steps(scenario, secret_key, archive, options, clock, controllers, misses,
+                                          plaintext)) as steps:
+        for k, seconds, follower, psi, _ in steps:
+            interrupts.check()
+            theta_f[k], tau_f[k], wall[k] = follower.arm.theta, follower.tau_true, seconds
+            tau_hat_f[k] = psi[d.TAU_EXT_OUT] if psi is not None else follower.tau_hat
+            if on_step:
+                on_step(k)
     targets = decrypt_signals(archive, secret_key)
     signals = {"t": targets["t"], "theta_f": theta_f, "tau_hat_f": tau_hat_f, "tau_f": tau_f,
                "target_theta": targets["theta"], "target_tau": targets["tau_ext"], "wall": wall}

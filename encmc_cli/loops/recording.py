@@ -7,6 +7,7 @@ floats for the summary (and, on request, the plot) are kept.
 
 from __future__ import annotations
 
+import contextlib
 import secrets
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -115,9 +116,10 @@ def record_session(
     misses = MissedPeriods(options.max_misses)
     w = width(secret_key.public)
     if scenario.robot.builtin and robots is None:
-        periods = ([step] for step in saving_steps(scenario, secret_key, options, clock, controllers, misses))
+        loop = saving_steps(scenario, secret_key, options, clock, controllers, misses)
+        periods = ([step] for step in loop)
     else:
-        periods = joint_saving_steps(scenario, secret_key, options, clock, controllers, misses, robots)
+        loop = periods = joint_saving_steps(scenario, secret_key, options, clock, controllers, misses, robots)
 
     def blocks() -> Iterator[Rows]:
         for period in periods:
@@ -137,9 +139,11 @@ def record_session(
     if robots is not None:  # arms of one's own: no model a replay could rebuild them from
         session["robot"] = EXTERNAL_ROBOT
         session.pop("robot_digest", None)
-    written = writer(out, secret_key.public, session, signal_specs(scenario, joints),
-                            history, blocks(), force=force, sign=sign,
-                            write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
+    # the loop owns a randomness worker, controller sessions and the robots: released when the write ends, however
+    # it ends (a full disk, Ctrl-C, a memory service gone), not whenever the traceback that holds it is collected
+    with contextlib.closing(loop):
+        written = writer(out, secret_key.public, session, signal_specs(scenario, joints), history, blocks(),
+                         force=force, sign=sign, write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
     traces = [builder.finish() for builder in builders]
     # The same session in plaintext (cheap: no crypto) shows what quantization and encryption changed.
     # (not for robots of one's own: a real arm's run cannot be repeated)

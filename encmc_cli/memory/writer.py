@@ -124,16 +124,18 @@ def write_archive(
     entry is chained to its predecessor and to the data, and signed with ``sign`` if given. ``like``: the file
     replaced by an edit in place, whose mode and owner the new one keeps. ``write_rows``: rows written at a
     time (default a chunk; a real-time recording writes a few, see _SignalStreams). Returns the summary
-    (path, steps, digest). If anything fails, nothing appears under ``final``.
+    (path, steps, digest). If anything fails, nothing appears under ``final``. ``rows`` is closed (if it can be)
+    when the write ends.
     """
     w = width(public_key)
-    # A generator of rows (a scale's worker, a service's queue) is closed when the write ends, however it ends:
-    # left to the garbage collector, its clean-up ran at exit in any order with its objects' own (a pipe closed
-    # twice, a traceback after the error line).
+    # This function owns ``rows``: a generator (a scale's worker, a service's queue) is closed when the write ends,
+    # however it ends. Left to the garbage collector, its clean-up ran at exit in any order with its objects' own
+    # (a pipe closed twice: a traceback after the error line). Innermost: a signal cannot cut the clean-up short,
+    # and a worker (which holds the temporary file) has ended before that file is removed.
     done = contextlib.closing(rows) if hasattr(rows, "close") else contextlib.nullcontext()
     # deferred: a signal is raised at the next interrupts.check(), never inside HDF5 (see interrupts.deferred)
-    with done, atomic_output(final, force=force, like=like) as tmp, WriteThrough(tmp) as disk, \
-            interrupts.deferred():
+    with atomic_output(final, force=force, like=like) as tmp, WriteThrough(tmp) as disk, interrupts.deferred(), \
+            done:
         with h5py.File(disk, "w", libver=LIBVER) as f:
             for name, value in (("format", FORMAT), ("format_version", VERSION),
                                 ("created_by", f"encmc {__version__}"), ("complete", False)):

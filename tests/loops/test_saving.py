@@ -269,3 +269,49 @@ def test_an_encoder_puts_a_floor_under_the_deviation(sk128) -> None:
     deviation = max(np.max(np.abs(enc[n] - plain[n])) for n in ("theta_l", "theta_f"))
     continuous = stability.deviation_bound(scenario, enc.psi_error)
     assert continuous < 0.5 * count < deviation < 10 * count, (continuous, count, deviation)
+
+
+@pytest.mark.parametrize("model", ["builtin", "yaw"], ids=["one-axis loop", "loop of several joints"])
+def test_a_recording_whose_write_fails_stops_its_worker_before_the_error_arrives(sk128, tmp_path, model) -> None:
+    """The loop owns the randomness worker: a write that fails (a full disk, a memory service gone) must end it
+    then, not when the traceback holding the loop is collected (here, pytest keeps that traceback)."""
+    import multiprocessing
+
+    from encmc_cli.loops.recording import record_session
+
+    def failing_writer(out, public_key, session, signals, history, rows, **options):
+        for n, _ in enumerate(rows):
+            if n == 3:
+                raise EncmcError("the disk is full", "free some space")
+        raise AssertionError("the writer was given fewer than four blocks")
+
+    scenario = get_scenario("free").override({"duration": 1.0, "robot.model": model})
+    assert not multiprocessing.active_children()
+    with pytest.raises(EncmcError, match="the disk is full") as caught:
+        record_session(scenario, sk128, tmp_path / "never.h5", options=LoopOptions(worker=True),
+                       writer=failing_writer)
+    assert caught.tb is not None  # held: record_session's frame, and whatever it did not close, are still alive
+    assert not multiprocessing.active_children()
+
+
+@pytest.mark.parametrize("model", ["builtin", "yaw"], ids=["one-axis loop", "loop of several joints"])
+def test_a_replay_that_fails_mid_loop_stops_its_worker_before_the_error_arrives(sk128, tmp_path, model) -> None:
+    """The same for a replay: a step that fails (here the caller's on_step) ends the follower's worker at once."""
+    import multiprocessing
+
+    from encmc_cli.loops.loading import replay_archive
+    from encmc_cli.loops.recording import record_session
+    from encmc_cli.memory.reader import open_archive
+
+    scenario = get_scenario("free").override({"duration": 1.0, "robot.model": model})
+    record_session(scenario, sk128, tmp_path / "a.h5", options=LoopOptions(worker=False))
+
+    def failing_step(k: int) -> None:
+        if k == 3:
+            raise EncmcError("the operator stopped it", "start again")
+
+    with open_archive(tmp_path / "a.h5") as archive, \
+            pytest.raises(EncmcError, match="the operator stopped it") as caught:
+        replay_archive(scenario, sk128, archive, on_step=failing_step, options=LoopOptions(worker=True))
+    assert caught.tb is not None
+    assert not multiprocessing.active_children()
