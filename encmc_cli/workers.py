@@ -8,6 +8,11 @@ user never sees a second traceback from the child.
 runs: on Linux the kernel is asked to kill the worker then (PR_SET_PDEATHSIG); elsewhere, and as a second line
 of defence, the workers' loops wait with a timeout and stop once :func:`parent_alive` says the parent is gone.
 A forked worker holds copies of its parent's pipe ends and open files, so it would otherwise wait forever.
+
+A worker needs none of its parent's files (it computes on what it was handed and talks through its pipe), so it
+lets them go as it starts (:func:`_release_inherited_files`): otherwise it kept whatever the parent had open at
+the fork, such as HDF5's lock on an archive another job of a memory service had read, or a temporary file a
+failed command had removed (its space came back only when the worker ended).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import ctypes
 import multiprocessing
 import os
 import signal
+import stat
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -56,9 +62,36 @@ def _die_with_parent() -> None:
             pass
 
 
+def _release_inherited_files() -> None:
+    """In a new worker: every regular file inherited from the parent (stdin, stdout and stderr excepted) is
+    pointed at /dev/null, which drops this process's share of the open file and of any lock on it.
+
+    Pointed, not closed: objects inherited from the parent may still own these numbers and close them one day,
+    which must not close something else. Pipes and sockets are left alone (this worker's own pipe among them, and
+    multiprocessing's, whose end tells the parent that the child has ended). Where /proc is missing, nothing
+    changes."""
+    try:
+        fds = [int(name) for name in os.listdir("/proc/self/fd")]
+    except OSError:
+        return
+    null = os.open(os.devnull, os.O_RDWR)
+    try:
+        for fd in fds:
+            if fd <= 2 or fd == null:
+                continue
+            try:
+                if stat.S_ISREG(os.fstat(fd).st_mode):
+                    os.dup2(null, fd, inheritable=False)
+            except OSError:  # closed since the listing (the listing's own descriptor)
+                continue
+    finally:
+        os.close(null)
+
+
 def _run(target: Callable[..., None], args: tuple, parent: int) -> None:
     global _parent
     _parent = parent
+    _release_inherited_files()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", signal.SIGTERM)):  # the parent's handlers are not ours:
         signal.signal(sig, signal.SIG_DFL)  # stop() terminates a worker, and that must simply end it

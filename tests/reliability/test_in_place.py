@@ -175,3 +175,44 @@ def test_a_folder_one_cannot_write_is_refused_before_any_work(source: Path, tmp_
         assert_one_line_error(_scale_in_place(archive, tmp_path), "not writable")
     finally:
         folder.chmod(0o755)
+
+
+def _say_ready_and_wait(conn) -> None:  # noqa: ANN001
+    conn.send_bytes(b"ready")
+    conn.recv_bytes()
+
+
+@pytest.mark.parametrize("how", ["flock", "hdf5"])
+def test_a_worker_keeps_no_file_or_lock_its_parent_had_open(tmp_path: Path, how: str) -> None:
+    """A worker forked while its parent holds an archive (a memory service's other job, an edit's lock) must not
+    keep the archive, or its lock, once the parent lets it go: the lock would refuse the next edit as in use."""
+    from encmc_cli import workers
+
+    path = tmp_path / "a.h5"
+    if how == "flock":
+        path.write_bytes(b"an archive")
+        fd = os.open(path, os.O_RDWR)
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        let_go = lambda: os.close(fd)  # noqa: E731
+    else:  # HDF5's own lock, as a reader of the memory service holds it
+        with h5py.File(path, "w") as f:
+            f["x"] = [1, 2, 3]
+        held = h5py.File(path, "r", locking=True)
+        let_go = held.close
+    conn, child = workers.context().Pipe()
+    process = workers.start(_say_ready_and_wait, (child,))
+    child.close()
+    try:
+        assert conn.poll(30) and conn.recv_bytes() == b"ready"  # it started, and its pipe still works
+        let_go()
+        other = os.open(path, os.O_RDWR)
+        try:
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)  # BlockingIOError while the worker shares the lock
+        finally:
+            os.close(other)
+        if how == "hdf5":
+            with h5py.File(path, "r+", locking=True):  # HDF5 refuses a file another process holds locked
+                pass
+    finally:
+        conn.send_bytes(b"")
+        workers.stop(process)
