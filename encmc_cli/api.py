@@ -354,15 +354,25 @@ def _write_figures(result: Result, path: Path | None, pdf: bool, force: bool) ->
                              exc.fix) from None
 
 
-def default_archive_path(scenario_name: str) -> Path:
-    """Where ``record`` writes without ``out``: ``archives/NAME-TIME.h5`` (the folder is made if needed)."""
+def default_archive_path(scenario_name: str, stack: contextlib.ExitStack | None = None) -> Path:
+    """Where ``record`` writes without ``out``: ``archives/NAME-TIME.h5`` (the folder is made if needed; with
+    ``stack``, a folder made here is removed again when the stack closes with the folder still empty, so that a
+    command refused after this point leaves nothing behind)."""
     folder = Path("archives")
     if folder.exists() and not folder.is_dir():
         raise EncmcError("archives is a file, not a folder", "move it away, or give --out")
-    folder.mkdir(exist_ok=True)
+    if not folder.exists():
+        folder.mkdir(exist_ok=True)
+        if stack is not None:
+            stack.callback(_remove_if_empty, folder)
     # microseconds: two records started in the same second do not collide (and the final link is exclusive)
     now = time.time()
     return folder / f"{scenario_name}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(now))}-{int(now % 1 * 1e6):06d}.h5"
+
+
+def _remove_if_empty(folder: Path) -> None:
+    with contextlib.suppress(OSError):  # not empty (the archive is there), or already gone
+        folder.rmdir()
 
 
 def record(key: KeyLike, scenario: str = "free", duration: float | None = None, seed: int | None = None,
@@ -451,7 +461,7 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
         else:
             if memory_key is not None:
                 raise ParameterError("--memory-key without a memory address", "give --out encmc://HOST:PORT/NAME")
-            target = Path(out) if out is not None else default_archive_path(chosen.name)
+            target = Path(out) if out is not None else default_archive_path(chosen.name, stack)
             check_writable(target, force, protect_keys=True)
             joints = [joint.name for joint in robot_joints(chosen)]
             writer, figure_path = write_archive, _figure_target(plot, f"{target.stem}-saving", force, pdf, joints)

@@ -106,17 +106,19 @@ def test_a_wrong_service_key_or_no_service_is_one_line(tmp_path, key128, tkeys, 
     nobody = ["--controller", f"tcp://{LOOPBACK}:{free_port()}", "--controller-key", str(zpub(tkeys["controller"]))]
     proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--out", str(tmp_path / "x.h5"), *nobody)
     assert_one_line_error(proc, "no authenticated connection")
-    proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--controller", service.address)
+    # without --out (refused before the default archives/ folder is made: in tmp_path, were it made anyway)
+    proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--controller", service.address,
+                     cwd=tmp_path)
     assert_one_line_error(proc, "--controller-key")
     proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--controller", service.address,
-                     "--controller-key", str(zkey(tkeys["controller"])))  # the service's secret key, misplaced
+                     "--controller-key", str(zkey(tkeys["controller"])), cwd=tmp_path)  # the service's secret key
     assert_one_line_error(proc, "secret transport key", ".zpub")
     assert proc.returncode == 1
     proc = run_encmc("record", "--key", str(key128), "--duration", "0.2", "--controller", "udp://x:1",
-                     "--controller-key", str(zpub(tkeys["controller"])))
+                     "--controller-key", str(zpub(tkeys["controller"])), cwd=tmp_path)
     assert_one_line_error(proc, "tcp://HOST:PORT")
     assert proc.returncode == 2  # a usage error
-    assert not (tmp_path / "x.h5").exists()
+    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "archives").exists()
 
 
 def test_the_service_refuses_to_listen_beyond_loopback_without_an_allow_list(tkeys, tmp_path):
