@@ -30,8 +30,22 @@ from encmc_cli.errors import EncmcError
 #: Longest final name written: the temporary name adds the host, the pid and a random part to it, and most file
 #: systems stop at 255 bytes.
 MAX_NAME_BYTES = 180
-#: Names of key files (secret, public, signing): no data output is ever written over one.
-KEY_SUFFIXES = (".key", ".pub", ".sign")
+#: Names of key files (secret, public, signing, transport): no data output is ever written over one.
+KEY_SUFFIXES = (".key", ".pub", ".sign", ".zkey", ".zpub")
+#: How a key file begins, whatever its name (an ElGamal key, sealed or not, is JSON naming its format; a signing
+#: key is PEM; a transport key is ZeroMQ's certificate): a key renamed to out.h5 is protected too.
+KEY_MARKERS = (b'"format": "encmc-', b"-----BEGIN ", b"ZeroMQ CURVE certificate")
+
+
+def _looks_like_a_key(path: Path) -> bool:
+    if path.suffix in KEY_SUFFIXES or path.name.endswith(".sign.pub"):
+        return True
+    try:
+        with open(path, "rb") as f:
+            head = f.read(512)
+    except OSError:  # unreadable: the checks below say why, if it matters
+        return False
+    return any(marker in head for marker in KEY_MARKERS)
 
 
 def check_writable(final: Path, force: bool, protect_keys: bool = False, inputs: tuple[Path, ...] = ()) -> None:
@@ -53,7 +67,7 @@ def check_writable(final: Path, force: bool, protect_keys: bool = False, inputs:
                          f"choose a name of at most {MAX_NAME_BYTES} bytes")
     if final.exists() and not final.is_dir() and not final.is_file():
         raise EncmcError(f"{final} is not a regular file (a device or a FIFO)", "choose another output name")
-    if protect_keys and final.is_file() and (final.suffix in KEY_SUFFIXES or final.name.endswith(".sign.pub")):
+    if protect_keys and final.is_file() and _looks_like_a_key(final):
         raise EncmcError(f"{final} is a key file; encmc never writes data over a key, not even with --force",
                          "choose another output name")
     if final.is_dir():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from enum import Enum
 from pathlib import Path
@@ -15,15 +16,25 @@ from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, err, fail, out, reports_errors
 from encmc_cli.crypto.rfc7919 import NAMED_GROUPS
+from encmc_cli.errors import ParameterError
 
 GroupChoice = Enum("GroupChoice", {name: name for name in (*NAMED_GROUPS, "fresh")}, type=str)  # type: ignore[misc]
+
+
+def _prefix(given: str) -> Path:
+    """--out PREFIX of the key commands: a folder (``keys/``, or an existing one) is refused, since the files would
+    otherwise be written beside it as keys.key, keys.pub."""
+    if given.endswith(("/", os.sep)) or Path(given).is_dir():
+        raise ParameterError(f"--out {given} names a folder; key files are named PREFIX and a suffix (PREFIX.key)",
+                             f"give a prefix inside it, e.g. --out {given.rstrip('/' + os.sep) or '.'}/lab")
+    return Path(given)
 
 
 @app.command()
 @reports_errors
 def keygen(
     bits: int = typer.Option(2048, "--bits", help="Bit length of the safe prime p (the paper used 128)."),
-    out_prefix: Path = typer.Option(Path("encmc"), "--out", help="Writes PREFIX.pub and PREFIX.key (0600)."),
+    out_prefix: str = typer.Option("encmc", "--out", help="Writes PREFIX.pub and PREFIX.key (0600)."),
     group: Optional[GroupChoice] = typer.Option(
         None, "--group", help="Named RFC 7919 group or a fresh safe prime [default: named for 2048/3072/4096]."
     ),
@@ -39,6 +50,7 @@ def keygen(
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Generate an ElGamal key pair over a safe-prime group (or, with --transport, a CURVE key pair)."""
+    out_prefix = _prefix(out_prefix)
     if transport:
         _transport_keys(out_prefix, force, as_json)
         return
@@ -85,13 +97,13 @@ def _transport_keys(prefix: Path, force: bool, as_json: bool) -> None:
 @app.command()
 @reports_errors
 def signkey(
-    out_prefix: Path = typer.Option(Path("encmc"), "--out", help="Writes PREFIX.sign (0600) and PREFIX.sign.pub."),
+    out_prefix: str = typer.Option("encmc", "--out", help="Writes PREFIX.sign (0600) and PREFIX.sign.pub."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing files."),
 ) -> None:
     """Generate an Ed25519 key for signing edits (record, scale --sign-key; inspect --verify --trust)."""
     from encmc_cli.memory.provenance import generate_signing_key  # cryptography: only for this command
 
-    key_path, pub_path = generate_signing_key(out_prefix, force)
+    key_path, pub_path = generate_signing_key(_prefix(out_prefix), force)
     out.print(f"signing key {key_path} (mode 0600)")
     out.print(f"public key  {pub_path}: {pub_path.read_text().strip()}")
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -58,6 +59,23 @@ def test_data_is_never_written_over_a_key_file(lab: Path) -> None:
     proc = run_encmc("export", "a.h5", "--key", "lab.key", "--out", "lab.key", "--force", cwd=lab)
     assert proc.returncode != 0
     assert (lab / "lab.key").read_bytes() == before
+
+
+def test_no_key_of_any_kind_is_overwritten_by_data(lab: Path, tmp_path: Path) -> None:
+    """Transport keys (.zkey, .zpub) were overwritten by record, scale and cut with --force, and so was any key
+    under another name: a key is recognized by its content as well as by its name."""
+    assert run_encmc("keygen", "--transport", "--out", "z", cwd=tmp_path).returncode == 0
+    shutil.copy(lab / "lab.key", tmp_path / "renamed.h5")
+    assert run_encmc("signkey", "--out", "signer", cwd=tmp_path).returncode == 0
+    shutil.copy(tmp_path / "signer.sign", tmp_path / "signer.csv")
+    keys = {name: (tmp_path / name).read_bytes() for name in ("z.zkey", "z.zpub", "renamed.h5", "signer.csv")}
+    archive, key = str(lab / "a.h5"), str(lab / "lab.key")
+    for args, out in ((["record", "--key", key, "--duration", "0.1"], "z.zkey"),
+                      (["scale", archive, "--alpha", "2"], "z.zpub"), (["cut", archive, "--start", "0.1"], "z.zkey"),
+                      (["scale", archive, "--alpha", "2"], "renamed.h5"), (["export", archive, "--key", key],
+                                                                          "signer.csv")):
+        assert_one_line_error(run_encmc(*args, "--out", out, "--force", cwd=tmp_path), "is a key file")
+    assert {name: (tmp_path / name).read_bytes() for name in keys} == keys
 
 
 def test_a_device_is_never_replaced_by_an_output(lab: Path, tmp_path: Path) -> None:
