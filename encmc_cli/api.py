@@ -901,6 +901,8 @@ def _inspect(archive: Path, verify: bool, trusted: list[str]) -> tuple[dict[str,
         return {"path": None, "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in checks]}, failure
     try:
         report = opened.report()
+        if failure is None and not all(check["ok"] for check in report["checks"]):
+            raise ArchiveError(f"{archive} is damaged: its metadata cannot be read", "restore the archive from a copy")
         if verify and failure is None:
             entries = opened.provenance(trusted)
             report["provenance"] = [dataclasses.asdict(e) for e in entries]

@@ -168,9 +168,9 @@ def _edited(title: str, m: dict, rows: list[tuple[str, str]], as_json: bool) -> 
 @app.command()
 @reports_errors
 def retime(
-    file: Path = typer.Argument(..., metavar="FILE", help="Archive to retime (only its public key is used)."),
+    file: str = typer.Argument(..., metavar="FILE", help="Archive to retime (only its public key is used)."),
     factor: float = typer.Option(..., "--factor", help="β: 2 plays the motion twice as slowly, 0.5 twice as fast."),
-    out_file: Path = typer.Option(..., "--out", help="Write the retimed archive here."),
+    out_file: str = typer.Option(..., "--out", help="Write the retimed archive here."),
     gain: float = typer.Option(default("retime.gain_weight"), "--gain", help="Quantization gain γ_λ of the weights."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
@@ -192,10 +192,10 @@ def retime(
 @app.command()
 @reports_errors
 def cut(
-    file: Path = typer.Argument(..., metavar="FILE", help="Archive to cut (no key is used)."),
+    file: str = typer.Argument(..., metavar="FILE", help="Archive to cut (no key is used)."),
     start: float = typer.Option(0.0, "--start", help="First second kept."),
     end: Optional[float] = typer.Option(None, "--end", help="Second at which the kept part ends [default: the end]."),
-    out_file: Path = typer.Option(..., "--out", help="Write the cut archive here."),
+    out_file: str = typer.Option(..., "--out", help="Write the cut archive here."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
@@ -214,8 +214,8 @@ def cut(
 @app.command()
 @reports_errors
 def concat(
-    files: list[Path] = typer.Argument(..., metavar="FILE...", help="Archives to join, in order (no key is used)."),
-    out_file: Path = typer.Option(..., "--out", help="Write the joined archive here."),
+    files: list[str] = typer.Argument(..., metavar="FILE...", help="Archives to join, in order (no key is used)."),
+    out_file: str = typer.Option(..., "--out", help="Write the joined archive here."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,

@@ -431,7 +431,16 @@ class Archive:
 
     def report(self) -> dict[str, Any]:
         """What a reader may know without any key: format, key, session, signals with their headroom, history and
-        the checks run so far, as JSON-able data (``encmc inspect --json``)."""
+        the checks run so far, as JSON-able data (``encmc inspect --json``). Metadata too damaged to read (a
+        failed check stopped before it) leaves the path and the checks only, and a failed check "report"."""
+        try:
+            return self._report()
+        except _DAMAGE as exc:
+            if not self.checks or self.checks[-1].ok:  # nothing said yet why this file cannot be read
+                self.checks.append(Check("report", False, f"unreadable metadata ({type(exc).__name__})"))
+            return {"path": str(self.path), "checks": [dataclasses.asdict(c) for c in self.checks]}
+
+    def _report(self) -> dict[str, Any]:
         report: dict[str, Any] = {"path": str(self.path), "checks": [dataclasses.asdict(c) for c in self.checks],
                                   "format": self.format, "format_version": self.format_version}
         pk = self.public_key

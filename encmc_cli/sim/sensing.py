@@ -65,7 +65,9 @@ class Sensor:
         """The encoder's reading of θ (with noise, then quantized to a count)."""
         if self._rng is not None:
             theta += float(self._rng.normal(0.0, self.sensing.noise))
-        return round(theta / self.step) * self.step if self.step else theta
+        if not self.step or not math.isfinite(theta):  # a diverged simulation: the plant side's bound check stops
+            return theta                                 # the loop on it, with one line
+        return round(theta / self.step) * self.step
 
     def measure(self, theta: float, omega: float) -> tuple[float, float]:
         """(θ̃_k, ω̂_k) from the true (θ, ω) at t_k; call once per period."""

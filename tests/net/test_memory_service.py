@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_encmc
 import netkit
-from netkit import raw_client, zkey, zpub
+from netkit import LOOPBACK, raw_client, zkey, zpub
 
 from encmc_cli.crypto import elgamal, keyfiles
 from encmc_cli.crypto.public import public_fields
@@ -386,3 +386,14 @@ def test_an_upload_describes_one_term_and_older_clients_need_not_say_so() -> Non
     for terms in (2, 0, True, "1"):
         with pytest.raises(ProtocolError, match="one term"):
             _spec({**described, "terms": terms})
+
+
+def test_edits_in_time_on_a_memory_address_are_refused_by_name(tmp_path) -> None:
+    """retime, cut and concat of an encmc:// address said "archive encmc:/HOST... does not exist" (the command
+    line had made a file path of it, with one slash less); protocol version 1 has no message for these edits."""
+    address = f"encmc://{LOOPBACK}:9/a"
+    for args in (["retime", address, "--factor", "2", "--out", "r.h5"], ["cut", address, "--out", "c.h5"],
+                 ["concat", address, address, "--out", "j.h5"], ["cut", "a.h5", "--out", address]):
+        proc = run_encmc(*args, cwd=tmp_path)
+        assert_one_line_error(proc, "on a memory service is not supported by protocol version 1")
+    assert not list(tmp_path.iterdir())

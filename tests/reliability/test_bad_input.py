@@ -37,6 +37,9 @@ def lab(tmp_path_factory, sk128) -> Path:
     flipped = bytearray(good)
     flipped[offset + 5] ^= 0x20
     (root / "flipped.h5").write_bytes(bytes(flipped))
+    damaged = bytearray(good)
+    damaged[200] ^= 0x10  # in the root group's checksummed metadata: HDF5 cannot open "/" (inspect crashed here)
+    (root / "metadata.h5").write_bytes(bytes(damaged))
     p = int(sk128.public.group.p)
     edits = {
         "newer.h5": lambda f: f.attrs.__setitem__("format_version", 7),
@@ -81,6 +84,7 @@ BAD_ARCHIVES = {
     "truncated.h5": "",
     "text.h5": "not an HDF5 file",
     "flipped.h5": "fletcher32",
+    "metadata.h5": "is damaged",
     "newer.h5": "version 7 is newer",
     "foreign.h5": "not an encmc motion archive",
     "nodata.h5": "dataset /signals/tau_ext/ciphertext is missing",
@@ -167,7 +171,13 @@ def test_bad_alpha(lab: Path, alpha: str, needle: str) -> None:
     (["record", "--key", "k.key", "--out", "out.h5", "--duration", "inf"], "duration"),
     (["record", "--key", "k.key", "--out", "out.h5", "--duration", "soon"], "--duration"),
     (["record", "--key", "k.key", "--out", "out.h5", "--set", "arm.J"], "NAME=VALUE"),
+    # within the range, but the simulated arm diverges to NaN at once ("internal error: cannot convert float NaN")
+    (["record", "--key", "k.key", "--out", "out.h5", "--duration", "0.3", "--set", "arm.J=1e-100"], "safe stop"),
+    (["replay", "good.h5", "--key", "k.key", "--set", "arm.J=1e-300"], "safe stop"),
     (["keygen", "--bits", "12", "--out", "new"], "--bits 12"),
+    # a folder as the prefix: the files were written beside it, as somewhere.key and somewhere.pub
+    (["keygen", "--bits", "128", "--out", "somewhere/"], "names a folder"),
+    (["signkey", "--out", "keydir.key"], "names a folder"),
     (["demo", "--bits", "99999", "--out", "d"], "--bits 99999"),
 ])
 def test_bad_numbers_and_names(lab: Path, args: list[str], needle: str) -> None:
@@ -186,4 +196,4 @@ def test_case_count() -> None:
     """The closing note quotes this number: the bad-input cases this module defines."""
     tests = (test_every_command_refuses_every_bad_archive, test_keys_wrong_malformed_or_unreadable,
              test_outputs_that_exist_or_cannot_be_written, test_bad_alpha, test_bad_numbers_and_names)
-    assert sum(_parameter_sets(t) for t in tests) == 103
+    assert sum(_parameter_sets(t) for t in tests) == 112
