@@ -24,7 +24,8 @@ GroupChoice = Enum("GroupChoice", {name: name for name in (*NAMED_GROUPS, "fresh
 def _prefix(given: str) -> Path:
     """--out PREFIX of the key commands: a folder (``keys/``, or an existing one) is refused, since the files would
     otherwise be written beside it as keys.key, keys.pub."""
-    if given.endswith(("/", os.sep)) or Path(given).is_dir():
+    named = Path(given).name not in ("", ".", "..")  # otherwise the key files' own check says it names no file
+    if named and (given.endswith(("/", os.sep)) or Path(given).is_dir()):
         raise ParameterError(f"--out {given} names a folder; key files are named PREFIX and a suffix (PREFIX.key)",
                              f"give a prefix inside it, e.g. --out {given.rstrip('/' + os.sep) or '.'}/lab")
     return Path(given)
