@@ -48,6 +48,19 @@ def _looks_like_a_key(path: Path) -> bool:
     return any(marker in head for marker in KEY_MARKERS)
 
 
+def key_prefix(prefix: str | os.PathLike[str], example: str, error: type[EncmcError] = EncmcError) -> Path:
+    """The PREFIX of a key command's files as a path, refused (as ``error``) where it names no file ('', '.', '..')
+    or a folder (``keys/``, or an existing one: the files would otherwise be written beside it, as keys.key)."""
+    given = os.fspath(prefix)
+    path = Path(given)
+    if path.name in ("", ".", ".."):
+        raise error(f"the key prefix '{path}' names no file", f"give a name, e.g. --out {example}")
+    if given.endswith(("/", os.sep)) or path.is_dir():
+        raise error(f"the key prefix '{given}' names a folder; key files are named PREFIX and a suffix",
+                    f"give a prefix inside it, e.g. --out {given.rstrip('/' + os.sep)}/{example}")
+    return path
+
+
 def check_writable(final: Path, force: bool, protect_keys: bool = False, inputs: tuple[Path, ...] = ()) -> None:
     """Fail early, before any work, when ``final`` cannot be written: a name too long or with control characters,
     an existing file that is not a regular file (a device, a FIFO), one of the command's ``inputs``, with

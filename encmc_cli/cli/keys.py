@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import time
 from enum import Enum
 from pathlib import Path
@@ -16,19 +15,8 @@ from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, err, fail, out, reports_errors
 from encmc_cli.crypto.rfc7919 import NAMED_GROUPS
-from encmc_cli.errors import ParameterError
 
 GroupChoice = Enum("GroupChoice", {name: name for name in (*NAMED_GROUPS, "fresh")}, type=str)  # type: ignore[misc]
-
-
-def _prefix(given: str) -> Path:
-    """--out PREFIX of the key commands: a folder (``keys/``, or an existing one) is refused, since the files would
-    otherwise be written beside it as keys.key, keys.pub."""
-    named = Path(given).name not in ("", ".", "..")  # otherwise the key files' own check says it names no file
-    if named and (given.endswith(("/", os.sep)) or Path(given).is_dir()):
-        raise ParameterError(f"--out {given} names a folder; key files are named PREFIX and a suffix (PREFIX.key)",
-                             f"give a prefix inside it, e.g. --out {given.rstrip('/' + os.sep) or '.'}/lab")
-    return Path(given)
 
 
 @app.command()
@@ -51,7 +39,6 @@ def keygen(
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Generate an ElGamal key pair over a safe-prime group (or, with --transport, a CURVE key pair)."""
-    out_prefix = _prefix(out_prefix)
     if transport:
         _transport_keys(out_prefix, force, as_json)
         return
@@ -83,7 +70,7 @@ def keygen(
     out.print(f"fingerprint {pk.fingerprint}")
 
 
-def _transport_keys(prefix: Path, force: bool, as_json: bool) -> None:
+def _transport_keys(prefix: str, force: bool, as_json: bool) -> None:
     from encmc_cli.net.transport import generate_transport_keys, load_public
 
     pub_path, key_path = generate_transport_keys(prefix, force)
@@ -104,7 +91,7 @@ def signkey(
     """Generate an Ed25519 key for signing edits (record, scale --sign-key; inspect --verify --trust)."""
     from encmc_cli.memory.provenance import generate_signing_key  # cryptography: only for this command
 
-    key_path, pub_path = generate_signing_key(_prefix(out_prefix), force)
+    key_path, pub_path = generate_signing_key(out_prefix, force)
     out.print(f"signing key {key_path} (mode 0600)")
     out.print(f"public key  {pub_path}: {pub_path.read_text().strip()}")
 

@@ -14,7 +14,7 @@ from typing import Any
 
 from gmpy2 import mpz
 
-from encmc_cli.atomic import atomic_outputs, check_writable
+from encmc_cli.atomic import atomic_outputs, check_writable, key_prefix
 from encmc_cli.crypto import keyseal
 from encmc_cli.crypto.public import PublicKey, hex_field, public_fields, public_key_from_fields
 from encmc_cli.crypto.secret import SecretKey
@@ -27,11 +27,9 @@ KEY_VERSION = 1
 
 def key_paths(prefix: str | os.PathLike[str]) -> tuple[Path, Path]:
     """``PREFIX.pub`` and ``PREFIX.key``; a prefix given with either suffix is accepted."""
-    prefix = Path(prefix)
+    prefix = key_prefix(prefix, "lab", KeyFileError)
     if prefix.suffix in (".pub", ".key"):
         prefix = prefix.with_suffix("")
-    if prefix.name in ("", ".", ".."):
-        raise KeyFileError(f"the key prefix '{prefix}' names no file", "give a name, e.g. --out lab")
     if prefix.suffix == ".sign":  # PREFIX.pub would be the signing key's PREFIX.sign.pub (a trust anchor)
         raise KeyFileError(f"the key prefix '{prefix}' ends in .sign, the suffix of signing keys",
                            "choose another name")

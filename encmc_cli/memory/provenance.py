@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +29,7 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from encmc_cli.atomic import atomic_outputs
+from encmc_cli.atomic import atomic_outputs, key_prefix
 from encmc_cli.errors import EncmcError
 from encmc_cli.memory.format import attrs_json, plain, set_attr
 from encmc_cli.safefiles import read_checked
@@ -91,10 +92,9 @@ def seal_entry(history: h5py.Group, name: str, signal_hashes: list[str], sign: S
 # ------------------------------------------------------------------------------------------- signing keys
 
 
-def generate_signing_key(prefix: Path, force: bool) -> tuple[Path, Path]:
+def generate_signing_key(prefix: str | os.PathLike[str], force: bool) -> tuple[Path, Path]:
     """PREFIX.sign (PKCS#8 PEM, 0600) and PREFIX.sign.pub (raw public key, hex)."""
-    if prefix.name in ("", ".", ".."):
-        raise EncmcError(f"the key prefix '{prefix}' names no file", "give a name, e.g. --out alice")
+    prefix = key_prefix(prefix, "alice")
     private = Ed25519PrivateKey.generate()
     key_path, pub_path = prefix.with_name(prefix.name + ".sign"), prefix.with_name(prefix.name + ".sign.pub")
     pem = private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,

@@ -28,7 +28,7 @@ import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 
-from encmc_cli.atomic import atomic_outputs
+from encmc_cli.atomic import atomic_outputs, key_prefix
 from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.safefiles import read_checked
 
@@ -47,9 +47,7 @@ _KEY_LINE = re.compile(rb'^\s*(public|secret)-key\s*=\s*"([0-9A-Za-z.\-:+=^!/*?&
 
 def transport_key_paths(prefix: str | os.PathLike[str]) -> tuple[Path, Path]:
     """``PREFIX.zpub`` and ``PREFIX.zkey``."""
-    prefix = Path(prefix)
-    if prefix.name in ("", ".", ".."):
-        raise TransportError(f"the key prefix '{prefix}' names no file", "give a name, e.g. --out robot")
+    prefix = key_prefix(prefix, "robot", TransportError)
     return prefix.with_name(prefix.name + PUBLIC_SUFFIX), prefix.with_name(prefix.name + SECRET_SUFFIX)
 
 
