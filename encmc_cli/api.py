@@ -50,7 +50,7 @@ from encmc_cli.memory.export import check_table_path, write_table
 from encmc_cli.memory.provenance import Signer, load_signer, load_trusted
 from encmc_cli.memory.reader import Archive, inspect_archive, open_trusted
 from encmc_cli.memory.reader import open_archive as _open_archive
-from encmc_cli.memory.writer import write_archive
+from encmc_cli.memory.writer import check_archive_name, write_archive
 from encmc_cli.memory.retime import DEFAULT_GAIN_WEIGHT, retime_archive
 from encmc_cli.memory.splice import concat_archives, cut_archive
 from encmc_cli.results import Edit, Recording, Replay, Result, Scaling
@@ -463,6 +463,7 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
                 raise ParameterError("--memory-key without a memory address", "give --out encmc://HOST:PORT/NAME")
             target = Path(out) if out is not None else default_archive_path(chosen.name, stack)
             check_writable(target, force, protect_keys=True)
+            check_archive_name(target)
             joints = [joint.name for joint in robot_joints(chosen)]
             writer, figure_path = write_archive, _figure_target(plot, f"{target.stem}-saving", force, pdf, joints)
         controllers = _controllers(stack, controller, controller_key, identity, sk, clock)
@@ -537,6 +538,7 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str | dict[str
         if target.resolve() == source.resolve():
             raise EncmcError("--out names the source archive", "use --in-place to replace it")
         check_writable(target, force, protect_keys=True)
+        check_archive_name(target)
     metrics = edits.scale_file(source, factors, target, in_place, gain=gain, alpha_bound=alpha_bound, force=force,
                                sign=signer, trusted=[load_trusted(Path(t)) for t in trust], on_block=on_block)
     return Scaling(metrics, target, None, f"scaled {source.name} by α = {factors}")
@@ -561,6 +563,7 @@ def _edit(sources: list[PathLike], out: PathLike, force: bool, sign_key: Signer 
         if target.exists() and path.exists() and os.path.samefile(target, path):
             raise EncmcError("--out names a source archive", "write the edit to a new file")
     check_writable(target, force, protect_keys=True)
+    check_archive_name(target)
     trusted = [load_trusted(Path(t)) for t in trust]
     with contextlib.ExitStack() as stack:
         opened = [stack.enter_context(open_trusted(p, trusted, content=True)) for p in paths]
@@ -737,7 +740,10 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
             raise ParameterError(f"{source} was recorded on robots of one's own (record_session(robots=...))",
                                  "replay it on such a robot with encmc_cli.loops.joints.joint_loading_steps("
                                  "robot=...), or give --set robot.model=...")
-        chosen = chosen.override({"duration": opened.steps * chosen.Ts, **robot, **(overrides or {})})
+        # the controller samples at the archive's Ts unless told otherwise (a different one is refused below)
+        timing = {} if "controller.Ts" in (overrides or {}) else {"controller.Ts": _archive_ts(opened)}
+        chosen = chosen.override({**robot, **timing, **(overrides or {})})
+        chosen = chosen.override({"duration": opened.steps * chosen.Ts})
         _check_robot(opened, chosen)
         reference = _truth(truth, opened, sk)
         options = _loop_options(sparse, False, realtime, chosen.Ts, max_misses)
@@ -759,6 +765,15 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         result.metrics["result"] = str(out)
     _write_figures(result, figure_path, pdf, force)
     return result
+
+
+def _archive_ts(archive: Archive) -> float:
+    """The sampling period an archive was recorded at, checked as ``--set controller.Ts`` would be."""
+    try:
+        return scenario_parameter("controller.Ts").parse(archive.session["Ts"])
+    except ParameterError:
+        raise ArchiveError(f"{archive.path} says it was sampled at Ts = {archive.session['Ts']!r} s, which is not "
+                           "a valid sampling period", "the archive is damaged; replay another copy") from None
 
 
 def _check_robot(archive: Archive, scenario: Scenario) -> None:

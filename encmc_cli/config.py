@@ -24,6 +24,15 @@ from typing import Any
 from encmc_cli.errors import ParameterError
 
 
+def number_text(value: float) -> str:
+    """``value`` as short as "%g" writes it where that is exact, else in full (2π as 6.283185307179586, not
+    6.28319): a bound a user copies from a message or a table must be one the check accepts."""
+    if isinstance(value, int):  # a whole number in full (a seed's 2^128 - 1 is not 3.40282e+38)
+        return str(value)
+    short = f"{value:g}"
+    return short if float(short) == value else repr(float(value))
+
+
 @dataclass(frozen=True)
 class Parameter:
     """One named value: its type (``float``, ``int`` or ``str``), unit, valid range and default."""
@@ -46,8 +55,8 @@ class Parameter:
             return " | ".join(self.choices)
         if self.low is None and self.high is None:
             return "any"
-        low = "-inf" if self.low is None else f"{self.low:g}"
-        high = "inf" if self.high is None else f"{self.high:g}"
+        low = "-inf" if self.low is None else number_text(self.low)
+        high = "inf" if self.high is None else number_text(self.high)
         text = f"{'(' if self.low_open else '['}{low}, {high}]"
         return text + (" or none" if self.optional else "")
 

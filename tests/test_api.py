@@ -117,6 +117,19 @@ def test_every_scenario_parameter_is_in_the_registry_with_type_unit_range_and_he
             assert entry.low is not None and entry.high is not None
 
 
+def test_every_range_a_parameter_shows_holds_bounds_it_accepts() -> None:
+    """The range in `encmc scenarios` and in a refusal is one a user can copy: a closed bound as printed is
+    accepted (2π printed as 6.28319 was refused, being above 2π)."""
+    for entry in REGISTRY.values():
+        if entry.kind is str or entry.choices:
+            continue
+        low, high = entry.range_text().removesuffix(" or none").strip("[(]").split(", ")
+        assert entry.parse(high) == entry.high, entry.name
+        assert entry.kind(low) == entry.low, entry.name
+        if not entry.low_open:
+            assert entry.parse(low) == entry.low, entry.name
+
+
 @pytest.mark.parametrize("text,why", [("abc", "is not a number"), ("nan", "is not finite"), ("inf", "is not finite"),
                                       ("-1", "out of range"), ("true", "is not a number")])
 def test_set_refuses_bad_values_with_one_line(tmp_path: Path, text: str, why: str) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
@@ -13,7 +14,7 @@ from rich.markup import escape
 
 from encmc_cli import __version__, interrupts
 from encmc_cli.cli import streams
-from encmc_cli.cli.render import err, fail, out, path_error, warn
+from encmc_cli.cli.render import emit_json, err, fail, out, path_error, warn
 from encmc_cli.errors import EncmcError, EncmcWarning
 
 app = typer.Typer(
@@ -110,6 +111,12 @@ def _check_completion_targets() -> None:
             raise EncmcError(f"{path} is not a regular file", "move it away to install completion")
 
 
+def _asks_for_json(args: list[str]) -> bool:
+    """Whether the command line has ``--json`` as an option (not after ``--``, where it would be an argument)."""
+    options = args[: args.index("--")] if "--" in args else args
+    return "--json" in options
+
+
 def _run() -> None:
     if "--install-completion" in sys.argv[1:]:
         _check_completion_targets()
@@ -136,8 +143,12 @@ def _run() -> None:
             err.print(exc.format_message(), markup=False, highlight=False)
             sys.exit(2)
         ctx = getattr(exc, "ctx", None)
-        where = f"; see '{ctx.command_path} --help'" if ctx is not None else ""
-        err.print(f"[bold red]error:[/] {escape(exc.format_message().rstrip('.'))}{escape(where)}")
+        what = exc.format_message().rstrip(".")
+        fix = f"see '{ctx.command_path} --help'" if ctx is not None else ""
+        if _asks_for_json(sys.argv[1:]):  # a program reading the JSON gets an object for a usage error too
+            with contextlib.suppress(EncmcError):
+                emit_json({"error": what, "fix": fix})
+        err.print(f"[bold red]error:[/] {escape(what)}{escape('; ' + fix if fix else '')}")
         sys.exit(getattr(exc, "exit_code", 1))
     except (EncmcError, streams.BrokenPipe):
         raise

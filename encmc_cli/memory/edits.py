@@ -21,11 +21,11 @@ from typing import Any
 import numpy as np
 
 from encmc_cli import __version__
-from encmc_cli.config import default
+from encmc_cli.config import default, number_text
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.fast.rowproduct import RowMultiplier
-from encmc_cli.errors import ArchiveError, EncmcError, PlaintextOverflowError
+from encmc_cli.errors import ArchiveError, EncmcError, ParameterError, PlaintextOverflowError
 from encmc_cli.inplace import locked_for_edit
 from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, utc_now, width
 from encmc_cli.memory.provenance import Signer
@@ -47,12 +47,13 @@ def parse_alpha(text: str) -> tuple[float, float] | dict[str, tuple[float, float
         pairs: dict[str, tuple[float, float]] = {}
         for item in (part.strip() for part in text.split(";") if part.strip()):
             if "=" not in item:
-                raise EncmcError(f"--alpha {text!r}: '{item}' names no joint; one pair for every joint and pairs "
-                                 "per joint cannot be mixed", "e.g. --alpha 'yaw=2,1;pitch=1,1', or --alpha 2,1")
+                raise ParameterError(f"--alpha {text!r}: '{item}' names no joint; one pair for every joint and "
+                                     "pairs per joint cannot be mixed",
+                                     "e.g. --alpha 'yaw=2,1;pitch=1,1', or --alpha 2,1")
             joint, _, values = item.partition("=")
             if not joint.strip() or joint.strip() in pairs:
-                raise EncmcError(f"--alpha {text!r}: '{item}' names no joint, or one twice",
-                                 "e.g. --alpha 'yaw=2,1;pitch=1,1'")
+                raise ParameterError(f"--alpha {text!r}: '{item}' names no joint, or one twice",
+                                     "e.g. --alpha 'yaw=2,1;pitch=1,1'")
             pairs[joint.strip()] = _alpha_pair(values, text)
         return pairs
     return _alpha_pair(text, text)
@@ -63,18 +64,19 @@ def _alpha_pair(part_text: str, text: str) -> tuple[float, float]:
     if len(parts) == 1:
         parts = parts * 2
     if len(parts) != 2:
-        raise EncmcError(f"--alpha {text!r} is not AX,AY", "give two numbers, e.g. --alpha 2,1")
+        raise ParameterError(f"--alpha {text!r} is not AX,AY", "give two numbers, e.g. --alpha 2,1")
     values = []
     for part in parts:
         try:
             value = float(part)
         except ValueError:
-            raise EncmcError(f"--alpha {text!r}: '{part}' is not a number", "give two numbers, e.g. --alpha 2,1")
+            raise ParameterError(f"--alpha {text!r}: '{part}' is not a number",
+                                 "give two numbers, e.g. --alpha 2,1") from None
         if not math.isfinite(value):
-            raise EncmcError(f"--alpha {text!r}: {part} is not finite", "give finite numbers")
+            raise ParameterError(f"--alpha {text!r}: {part} is not finite", "give finite numbers")
         if value == 0.0:  # catches -0.0 as well
-            raise EncmcError(f"--alpha {text!r}: a scaling factor of zero erases the motion",
-                             "give non-zero factors")
+            raise ParameterError(f"--alpha {text!r}: a scaling factor of zero erases the motion",
+                                 "give non-zero factors")
         values.append(value)
     return values[0], values[1]
 
@@ -105,21 +107,22 @@ def scale_plan(archive: Archive, alpha: tuple[float, float] | dict[str, tuple[fl
     factors = signal_factors(archive, alpha)
     values = list(factors.values())
     if not (math.isfinite(gain) and gain > 0):
-        raise EncmcError(f"--gain {gain!r} must be a positive finite number", "e.g. --gain 1e6")
+        raise ParameterError(f"--gain {gain!r} must be a positive finite number", "e.g. --gain 1e6")
     bound = DEFAULT_ALPHA_BOUND if alpha_bound is None else alpha_bound
     if not (math.isfinite(bound) and bound > 0):
-        raise EncmcError(f"--alpha-bound {bound!r} must be a positive finite number", "e.g. --alpha-bound 10")
+        raise ParameterError(f"--alpha-bound {bound!r} must be a positive finite number", "e.g. --alpha-bound 10")
     largest = max(abs(v) for v in values)
     if largest > bound:
-        raise EncmcError(f"|α| = {largest:g} exceeds the declared α bound {bound:g}",
-                         f"pass --alpha-bound {largest:g} or more (the bound is stored in the archive; α is not)")
+        raise ParameterError(f"|α| = {number_text(largest)} exceeds the declared α bound {number_text(bound)}",
+                             f"pass --alpha-bound {number_text(largest)} or more (the bound is stored in the "
+                             "archive; α is not)")
     if min(abs(v) for v in values) * gain < 0.5:
-        raise EncmcError(f"α = {alpha} times the gain {gain:g} rounds to zero", "raise --gain")
+        raise ParameterError(f"α = {alpha} times the gain {gain:g} rounds to zero", "raise --gain")
     for value in values:  # Enc(α) holds round(α γ_α) / γ_α: refuse a gain too coarse to carry α
         stored = round(value * gain) / gain
         if abs(stored - value) > QUANTIZATION_TOLERANCE * abs(value):
-            raise EncmcError(f"α = {value:g} with the gain γ_α = {gain:g} would be stored as {stored:g}",
-                             f"raise --gain (e.g. --gain {DEFAULT_GAIN_ALPHA:g})")
+            raise ParameterError(f"α = {number_text(value)} with the gain γ_α = {gain:g} would be stored as "
+                                 f"{stored:g}", f"raise --gain (e.g. --gain {DEFAULT_GAIN_ALPHA:g})")
     specs, added = multiplied_specs(archive, "scaling", "α", gain, bound, "lower --gain or --alpha-bound")
     return {"specs": specs, "alpha_bound": bound, "added_bits": added, "factors": factors}
 

@@ -20,12 +20,27 @@ import h5py
 import numpy as np
 
 from encmc_cli import __version__, interrupts
-from encmc_cli.atomic import atomic_output
+from encmc_cli.atomic import KEY_SUFFIXES, atomic_output
+from encmc_cli.errors import EncmcError
 from encmc_cli.crypto.public import PublicKey, public_fields
 from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, HistoryEntry, Rows, SignalSpec,
                                      content_digest, set_attr, stream_keys, to_rows, width)
 from encmc_cli.memory.hdf5io import LIBVER, WriteThrough
 from encmc_cli.memory.provenance import Signer, seal_entry
+
+
+#: Suffixes of the other files encmc reads or writes (tables, figures, reports, keys): an archive written under one
+#: of them would be taken for that kind of file by every other program (and by encmc's own checks).
+OTHER_FORMATS = (".csv", ".npz", ".npy", ".png", ".pdf", ".svg", ".json", ".txt", *KEY_SUFFIXES)
+
+
+def check_archive_name(final: str | Path) -> None:
+    """Refuse, before any work, a new archive's name whose suffix is another format's (``motion.npz``); a name
+    with no suffix, or any other, is taken as given (.h5 is the convention)."""
+    suffix = Path(final).suffix.lower()
+    if suffix in OTHER_FORMATS:
+        raise EncmcError(f"'{Path(final).name}' is named like a {suffix} file, but an archive is HDF5",
+                         f"name it {Path(final).with_suffix('.h5').name}")
 
 
 class _SignalStreams:

@@ -125,13 +125,71 @@ def test_a_key_file_with_an_enormous_integer_is_one_line(tmp_path: Path) -> None
             keyfiles.load_public_key(tmp_path / name)
 
 
-def test_json_errors_are_objects_on_stdout(lab: Path) -> None:
-    for args in (["scale", "long.h5", "--alpha", "0", "--out", "x.h5", "--json"], ["scenarios", "nosuch", "--json"],
-                 ["inspect", "missing.h5", "--json"]):
-        proc = run_encmc(*args, cwd=lab)
-        assert proc.returncode == 1, proc.stderr
-        payload = json.loads(proc.stdout)
-        assert isinstance(payload, dict) and ("error" in payload or "checks" in payload), proc.stdout
+@pytest.mark.parametrize("args, code", [
+    (["scale", "long.h5", "--alpha", "0", "--out", "x.h5", "--json"], 2),
+    (["scenarios", "nosuch", "--json"], 1),
+    (["inspect", "missing.h5", "--json"], 1),
+    # Typer's own usage errors: a value its type refuses, an unknown option, a missing one
+    (["scale", "long.h5", "--alpha", "2", "--gain", "abc", "--out", "x.h5", "--json"], 2),
+    (["record", "--key", "k.key", "--bogus", "--json"], 2),
+    (["scale", "long.h5", "--out", "x.h5", "--json"], 2),
+])
+def test_json_errors_are_objects_on_stdout(lab: Path, args: list[str], code: int) -> None:
+    proc = run_encmc(*args, cwd=lab)
+    assert proc.returncode == code, proc.stderr
+    payload = json.loads(proc.stdout)
+    assert isinstance(payload, dict) and ("error" in payload or "checks" in payload), proc.stdout
+    assert_one_line_error(proc)
+
+
+def test_json_after_a_double_dash_is_an_argument_not_the_option(lab: Path) -> None:
+    proc = run_encmc("inspect", "--bogus", "--", "--json", cwd=lab)
+    assert proc.returncode == 2 and proc.stdout == "", proc.stdout
+    assert_one_line_error(proc, "--bogus")
+
+
+@pytest.mark.parametrize("option", [["--alpha", "nan"], ["--alpha", "inf"], ["--alpha", "abc"], ["--alpha", "0"],
+                                    ["--alpha", "1,2,3"], ["--alpha", "11"], ["--alpha", "yaw=2;3"],
+                                    ["--alpha", "2", "--gain", "nan"], ["--alpha", "2", "--gain", "-1"],
+                                    ["--alpha", "2", "--alpha-bound", "0"], ["--alpha", "2", "--alpha-bound", "nan"],
+                                    ["--alpha", "1e-9"], ["--alpha", "1.4", "--gain", "1"]])
+def test_every_bad_number_given_to_scale_is_a_usage_error(lab: Path, option: list[str]) -> None:
+    """Exit 2, as for Typer's own checks of an option: a bad α, γ_α or α bound is the command line's fault."""
+    proc = run_encmc("scale", "long.h5", *option, "--out", "x.h5", cwd=lab)
+    assert proc.returncode == 2, proc.stderr
+    assert_one_line_error(proc)
+    assert not (lab / "x.h5").exists()
+
+
+def test_the_alpha_bound_a_refusal_suggests_is_one_that_is_accepted(lab: Path) -> None:
+    proc = run_encmc("scale", "long.h5", "--alpha", "10.0000001", "--out", "x.h5", cwd=lab)
+    assert_one_line_error(proc, "--alpha-bound 10.0000001 or more")
+    proc = run_encmc("scale", "long.h5", "--alpha", "10.0000001", "--alpha-bound", "10.0000001", "--out",
+                     "suggested.h5", "--json", cwd=lab)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["alpha_bound"] == 10.0000001
+
+
+@pytest.mark.parametrize("name", ["x.npz", "x.csv", "x.PNG", "x.pdf", "x.json", "x.pub", "x.key", "x.zkey"])
+def test_an_archive_is_never_written_under_another_formats_name(lab: Path, name: str) -> None:
+    for args in (["record", "--key", "k.key", "--duration", "0.1"], ["scale", "long.h5", "--alpha", "2"],
+                 ["cut", "long.h5", "--end", "1"], ["concat", "long.h5", "long.h5"],
+                 ["retime", "long.h5", "--factor", "2"]):
+        proc = run_encmc(*args, "--out", name, cwd=lab)
+        assert_one_line_error(proc, "an archive is HDF5", "x.h5")
+        assert not (lab / name).exists() and not (lab / "x.h5").exists()
+
+
+def test_a_replay_samples_at_the_archives_period_unless_told_otherwise(lab: Path, tmp_path: Path) -> None:
+    archive = tmp_path / "fast.h5"
+    proc = run_encmc("record", "--key", str(lab / "k.key"), "--duration", "0.2", "--set", "controller.Ts=0.004",
+                     "--out", str(archive))
+    assert proc.returncode == 0, proc.stderr
+    proc = run_encmc("replay", str(archive), "--key", str(lab / "k.key"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["steps"] == 50
+    proc = run_encmc("replay", str(archive), "--key", str(lab / "k.key"), "--set", "controller.Ts=0.02")
+    assert_one_line_error(proc, "sampled at Ts = 0.004 s")
 
 
 def test_a_pdf_that_exists_is_refused_before_any_work(lab: Path, tmp_path: Path) -> None:
