@@ -110,8 +110,8 @@ class CipherArray:
         of ξ, without the general indexing machinery of ``[]``."""
         if len(self.shape) != 1:
             raise ValueError("take works on 1-d CipherArrays")
-        return CipherArray._raw(self.group, self.data[indices], (len(indices),),
-                                np.take(self.gain, indices), np.take(self.magnitude_bits, indices))
+        return CipherArray._raw(self.group, self.data[indices], (len(indices),), self.gain[indices],
+                                self.magnitude_bits[indices])
 
     def __mul__(self, other: CipherArray) -> CipherArray:
         return multiply(self, other)
@@ -138,6 +138,9 @@ class Multiplier:
 
     def __init__(self, factors: CipherArray, gather: np.ndarray | None = None) -> None:
         self.factors = factors
+        # the gains and bounds of the products, by the other operand's: a loop multiplies by the same ones every
+        # step, and working them out again (with the headroom check) cost as much as the products at 128 bits
+        self._metadata: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         field = factors.group.field
         self.mont = field.to_mont(factors.data.reshape(-1, field.n))
         self.gather = np.arange(factors.size) if gather is None else np.asarray(gather, dtype=np.int64)
@@ -146,6 +149,7 @@ class Multiplier:
         self._components = np.ascontiguousarray((2 * self.gather[:, None] + np.array([0, 1])).ravel(), np.int64)
         self._bits = factors.magnitude_bits.ravel()
         self._gain = factors.gain.ravel()
+        self._largest = int(self.gather.max(initial=-1))
 
     def times(self, other: CipherArray) -> CipherArray:
         """factors ⊗ other[gather] (entry e times other's entry gather[e]), with the same overflow check as
@@ -161,12 +165,23 @@ class Multiplier:
         check: what a plant side knows of products computed elsewhere."""
         a = self.factors
         _same_group(a, other)
-        if other.size <= int(self.gather.max(initial=-1)):
-            raise ValueError(f"{other.size} entries cannot be gathered by index {int(self.gather.max())}")
+        if other.size <= self._largest:
+            raise ValueError(f"{other.size} entries cannot be gathered by index {self._largest}")
+        key = (other.shape, other.gain.dtype.str, other.magnitude_bits.dtype.str, other.gain.tobytes(),
+               other.magnitude_bits.tobytes())
+        known = self._metadata.get(key)
+        if known is not None:
+            return known
         bits = self._bits + other.magnitude_bits.ravel()[self.gather]
         _check_headroom(a.group, bits)
         gain = self._gain * other.gain.ravel()[self.gather]
-        return gain.reshape(a.shape), bits.reshape(a.shape)
+        known = gain.reshape(a.shape), bits.reshape(a.shape)
+        for array in known:  # shared by every product array made with them
+            array.flags.writeable = False
+        if len(self._metadata) >= 16:  # other operands than a loop's: do not grow without end
+            self._metadata.clear()
+        self._metadata[key] = known
+        return known
 
 
 def encrypt(
@@ -239,8 +254,8 @@ def concatenate(arrays: list[CipherArray]) -> CipherArray:
     """Join 1-d CipherArrays end to end (e.g. ξ = [x; v] from parts with different gains)."""
     if not arrays or any(len(a.shape) != 1 or a.group.p != arrays[0].group.p for a in arrays):
         raise ValueError("concatenate takes a non-empty list of 1-d CipherArrays of one group")
-    return CipherArray._raw(arrays[0].group, np.concatenate([a.data for a in arrays]),
-                            (sum(a.size for a in arrays),), np.concatenate([a.gain for a in arrays]),
+    data = np.concatenate([a.data for a in arrays])
+    return CipherArray._raw(arrays[0].group, data, (len(data),), np.concatenate([a.gain for a in arrays]),
                             np.concatenate([a.magnitude_bits for a in arrays]))
 
 

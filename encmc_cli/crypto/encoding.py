@@ -102,6 +102,8 @@ class RowPlan(NamedTuple):
     in_order: bool  # ``order`` is 0, 1, 2, ...
     order_array: np.ndarray  # ``order`` and ``ends`` as int64 buffers, for the C Dec+
     ends_array: np.ndarray
+    gains_array: np.ndarray  # ``gains`` (float64) and each group's row (int64, every group's), for the C end
+    rows_array: np.ndarray
 
 
 class RowSums:
@@ -140,7 +142,9 @@ class RowSums:
                            g[starts].tolist(), None if direct else group_rows, group_of.tolist(),
                            bool(np.array_equal(order, np.arange(order.size))),
                            np.ascontiguousarray(order, dtype=np.int64),
-                           np.ascontiguousarray(np.r_[starts[1:], r.size] if r.size else [], dtype=np.int64))
+                           np.ascontiguousarray(np.r_[starts[1:], r.size] if r.size else [], dtype=np.int64),
+                           np.ascontiguousarray(g[starts], dtype=float),
+                           np.ascontiguousarray(group_rows, dtype=np.int64))
             self._plans[key] = plan
         return plan
 

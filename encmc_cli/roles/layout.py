@@ -15,7 +15,7 @@ XI_ORDER = np.array([0, 1, 2, 3, 4, 9, 5, 6, 10, 7, 8])
 assert [(OWN_NAMES + ("theta_other", "tau_ext_other"))[i] for i in XI_ORDER][5:] == [
     "theta_other", "theta", "omega", "tau_ext_other", "tau_ext", "friction"]
 #: The entries of the own signals that the other arm's controller side receives (and the archive stores).
-SHARED = [OWN_THETA, OWN_TAU_EXT]
+SHARED = np.array([OWN_THETA, OWN_TAU_EXT])
 
 #: A retimed archive (memory.retime) gives each step two terms per signal, [θa, τ̂a, θb, τ̂b]: the second pair
 #: sits after the first in [own; other] and is met by Φ's θ_other and τ̂e_other columns a second time, as two

@@ -22,7 +22,7 @@ from encmc_cli import workers
 from encmc_cli.config import default
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
-from encmc_cli.crypto.encoding import RowSums, encode, integer_bound_bits
+from encmc_cli.crypto.encoding import RowSums, integer_bound_bits
 from encmc_cli.crypto.fast.decplus import HintBook, HintDecPlus
 from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.crypto.secret import SecretKey, decrypt
@@ -116,8 +116,8 @@ class PlantSide:
         pk = self._secret_key.public
         if self._encryptor is None:
             return elgamal.encrypt(pk, values, gains, bound=bound), None
-        c1, c2, hints = self._encryptor.encrypt_elements(encode(values, gains, pk.group))
-        return CipherArray._raw(pk.group, np.stack([c1, c2], axis=1), values.shape, gains, bits), hints
+        data, hints = self._encryptor.encrypt_values(values, gains)
+        return CipherArray._raw(pk.group, data, values.shape, gains, bits), hints
 
     def parameters(self, phi: np.ndarray, gain: float, bound: float | None = None,
                    paired: bool = False) -> tuple[Payload, np.ndarray]:
@@ -183,14 +183,18 @@ class PlantSide:
     def _dec_plus_checked(self, products: CipherArray) -> np.ndarray:
         """Dec+ with every check; whatever goes wrong with what came from outside is a SafeStop, never a crash."""
         group = self._secret_key.public.group  # this side's own group: never the one the products claim
-        p = group.p
-        if products.group.p != p or not products.size or products.data.shape[1:] != (2, group.field.n):
+        field, data = group.field, products.data
+        if products.group.p != group.p or not products.size or data.shape[1:] != (2, field.n):
             raise SafeStop("products", "the products are not ciphertexts of this plant side's key")
-        if group.field.first_outside(products.data.reshape(-1, group.field.n)) >= 0:
+        if field.first_outside(data.reshape(-1, field.n)) >= 0:
             raise SafeStop("products", "a product's component is outside 1..p-1 (not a ciphertext)")
-        bits = float(np.max(products.magnitude_bits))
-        gains = products.gain
-        if not (0 <= bits < group.log2_q) or not np.all(np.isfinite(gains) & (gains > 0)):
+        gains, claimed = products.gain, products.magnitude_bits
+        if not (type(gains) is np.ndarray and type(claimed) is np.ndarray
+                and gains.shape == claimed.shape == products.shape and gains.size == products.size):
+            raise SafeStop("products", "the products' gains or magnitude bounds are invalid")
+        # reductions by method, not by np.max's wrapper: this runs every step; NaN fails every comparison
+        bits = float(claimed.max())
+        if not (0 <= bits < group.log2_q and 0 < gains.min() and gains.max() < math.inf):
             raise SafeStop("products", "the products' gains or magnitude bounds are invalid")
         # the largest |row sum| that entries within their magnitude bounds can give
         limit = (1 << math.ceil(bits)) * self._n_cols
@@ -239,9 +243,9 @@ def psi_bounds(own_bounds: np.ndarray) -> np.ndarray:
 
 def _check_bounds(values: np.ndarray, bounds: np.ndarray, names: tuple[str, ...]) -> None:
     """SafeStop at the first value outside its bound (NaN included)."""
-    over = np.flatnonzero(~(np.abs(values) <= bounds))
-    if over.size:
-        n = int(over[0])
+    within = np.abs(values) <= bounds
+    if not within.all():
+        n = int(np.flatnonzero(~within)[0])
         raise SafeStop(names[n], f"signal '{names[n]}' = {values[n]:.4g} exceeds its declared bound {bounds[n]:.4g}",
                        float(values[n]), float(bounds[n]))
 

@@ -17,9 +17,9 @@ from encmc_cli.roles.plant import LoopOptions, PlantSide
 from encmc_cli.crypto.fast import limbs
 from encmc_cli.crypto.fast.limbs import Field
 from encmc_cli.crypto.elgamal import CipherArray
-from encmc_cli.crypto.encoding import RowSums
+from encmc_cli.crypto.encoding import RowSums, encode
 from encmc_cli.crypto.fast.pool import Encryptor
-from encmc_cli.errors import SafeStop
+from encmc_cli.errors import PlaintextOverflowError, SafeStop
 from encmc_cli.crypto.fast.tables import FixedBaseTable, batch_invert
 from encmc_cli.sim.scenarios import get_scenario
 from encmc_cli.loops.saving import run_saving
@@ -100,6 +100,53 @@ def test_encryptor_ciphertexts_and_hints(sk, worker: bool) -> None:
     finally:
         enc.close()
     assert enc._process is None
+
+
+@pytest.fixture(scope="module")
+def encryptors(sk128, sk2048):
+    made = {bits: Encryptor(key.public) for bits, key in ((128, sk128), (2048, sk2048))}
+    yield made
+    for enc in made.values():
+        enc.close()
+
+
+_SIGNAL = st.one_of(st.floats(-1e3, 1e3, allow_nan=False), st.sampled_from([0.0, -0.0, 1e-9, -1e-9, 0.5e-6]),
+                    st.floats(-4.7e12, 4.7e12, allow_nan=False))  # the last: |γ x| across 2^62 at γ = 1e6
+
+
+@settings(max_examples=60, deadline=None)
+@given(bits=st.sampled_from([128, 2048]), values=st.lists(_SIGNAL, min_size=1, max_size=20),
+       gain=st.sampled_from([1.0, 1e3, 1e6, 1e9]))
+def test_encrypt_values_is_encode_then_encrypt_exactly(encryptors, sk128, sk2048, bits: int, values: list[float],
+                                                      gain: float) -> None:
+    """The plant side's C encoder (with its own Jacobi symbols) gives the reference encoder's elements, bit for bit,
+    ties of rint and negative values included; what it does not take (|γ x| >= 2^62) goes to the reference."""
+    sk = sk128 if bits == 128 else sk2048
+    enc, group = encryptors[bits], sk.public.group
+    x = np.array(values)
+    data, hints = enc.encrypt_values(x, np.full(x.shape, gain))
+    c1, c2 = group.field.to_ints(data[:, 0]), group.field.to_ints(data[:, 1])
+    assert sk.decrypt_elements(c1, c2) == encode(x, np.full(x.shape, gain), group)
+    assert group.field.to_ints(hints) == [gmpy2.invert(gmpy2.powmod(c, sk.s, group.p), group.p) for c in c1]
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 1e300])
+def test_encrypt_values_refuses_what_encode_refuses(encryptors, bad: float) -> None:
+    with pytest.raises(PlaintextOverflowError):
+        encryptors[128].encrypt_values(np.array([1.0, bad]), np.array([1e6, 1e6]))
+
+
+def test_the_c_encoder_searches_past_non_residues_in_the_reference_order(sk128, encryptors) -> None:
+    """k, k+1, k-1, k+2, ...: found values whose neighbours are non-residues on either side, and 0 (not in G)."""
+    group = sk128.public.group
+    p = group.p
+    ks = [k for k in range(-3000, 3000) if gmpy2.jacobi(k % p, p) != 1
+          and gmpy2.jacobi((k + 1) % p, p) != 1][:10]
+    assert len(ks) >= 5
+    x = np.array([0.0, *map(float, ks)])
+    data, _ = encryptors[128].encrypt_values(x, np.ones(x.shape))
+    decrypted = sk128.decrypt_elements(group.field.to_ints(data[:, 0]), group.field.to_ints(data[:, 1]))
+    assert decrypted == encode(x, np.ones(x.shape), group)
 
 
 def test_top_up_adds_a_few_triples_at_a_time_up_to_its_target(sk128) -> None:

@@ -8,6 +8,7 @@ OverflowError) and must now end in a SafeStop before anything is applied.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import gmpy2
@@ -152,6 +153,24 @@ def test_a_huge_plaintext_is_refused_not_an_overflow(sk) -> None:
         plant.receive(_altered(products, 12, c1=big[0][0], c2=big[1][0]))
 
 
+@pytest.mark.parametrize("fast", [True, False], ids=["fast", "reference"])
+def test_a_row_sum_of_63_bits_beyond_the_headroom_is_refused(sk, fast: bool) -> None:
+    """Below 2^63 the fast Dec+ makes ψ in C: its headroom check must refuse what the reference refuses, for a
+    product replaced by a valid ciphertext of 2^60 and for products whose claimed bounds are lower than their
+    plaintexts (what a lying controller side could send)."""
+    plant, products = _plant_and_products(sk)
+    if not fast:
+        plant.dec_plus = None
+    assert math.ceil(max(products.magnitude_bits.ravel())) <= 55  # 2^60 is beyond 2^55 x 11, within 63 bits
+    m = sk.public.encrypt_elements([gmpy2.mpz(2) ** 60])
+    with pytest.raises(SafeStop, match="beyond the headroom"):
+        plant.receive(_altered(products, 12, c1=m[0][0], c2=m[1][0]))
+    low = CipherArray(products.group, products.c1, products.c2, products.shape, products.gain,
+                      np.full(products.shape, 1.0))
+    with pytest.raises(SafeStop, match="beyond the headroom"):
+        plant.receive(low)
+
+
 def test_a_decoded_current_above_the_bound_is_never_returned() -> None:
     """Whatever the products decode to, ψ is checked row by row before it is returned: 92 A against 20 A (what
     encmc 0.1 commanded for one period) stops the plant side, naming the current and its bound."""
@@ -175,6 +194,19 @@ def test_metadata_the_controller_side_attaches_is_not_trusted(sk, field: str, va
     attrs[field] = np.full(products.shape, value)
     forged = CipherArray(products.group, products.c1, products.c2, products.shape, attrs["gain"],
                          attrs["magnitude_bits"])
+    with pytest.raises(SafeStop, match="gains or magnitude bounds are invalid"):
+        plant.receive(forged)
+
+
+@pytest.mark.parametrize("gain, bits", [("empty", None), (None, "empty"), ("short", None), ("scalar", None)])
+def test_metadata_of_the_wrong_shape_is_refused_not_a_crash(sk, gain, bits) -> None:
+    """Products made without the public constructor's broadcasting (a remote payload, a bug): gains or bounds
+    that do not have one entry per product are a SafeStop, not a ValueError out of a reduction."""
+    plant, products = _plant_and_products(sk)
+    forms = {"empty": np.zeros(0), "short": np.ones(3), "scalar": 1e12, None: None}
+    forged = CipherArray._raw(products.group, products.data, products.shape,
+                              products.gain if gain is None else forms[gain],
+                              products.magnitude_bits if bits is None else forms[bits])
     with pytest.raises(SafeStop, match="gains or magnitude bounds are invalid"):
         plant.receive(forged)
 

@@ -26,6 +26,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <math.h>
 #include <stdint.h>
 #include <string.h>
 
@@ -1093,6 +1094,207 @@ done:
     return result;
 }
 
+/* sums_to_floats(plus, minus, gains, rows, limit, out) -> int: the end of Dec+ (RowSums.finish) on dec_sums'
+ * output, for sums that fit 63 bits: each group's sum s = plus - minus, refused beyond limit, then
+ * out[rows[g]] += s / gains[g] in the order of the groups (out starts at zero: np.bincount's order, so the
+ * result is the reference's bit for bit: a 63-bit integer converts to the nearest double as Python's float()
+ * does; with positive gains, as the plant side requires, no quotient is -0.0, where 0.0 + q would differ).
+ * Returns 0 when out holds ψ, 1 where a |sum| exceeds limit, 2 where a sum does not fit 63 bits: the caller
+ * then takes the reference path on the same sums (which refuses, or converts wider integers). */
+static PyObject *
+sums_to_floats(PyObject *self, PyObject *args)
+{
+    Py_buffer plus, minus, gains, rows, out;
+    unsigned long long limit;
+    PyObject *result = NULL;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*Kw*", &plus, &minus, &gains, &rows, &limit, &out))
+        return NULL;
+    Py_ssize_t groups = gains.len / 8, rows_out = out.len / 8;
+    if (gains.len % 8 || out.len % 8 || rows.len != gains.len || minus.len != plus.len || groups == 0 ||
+        plus.len % (8 * groups) || plus.len == 0) {
+        PyErr_SetString(PyExc_ValueError, "sums_to_floats: sizes do not agree");
+        goto done;
+    }
+    if (indices(&rows, rows_out, "rows") != groups)
+        goto done;
+    {
+        Py_ssize_t w = plus.len / (8 * groups); /* n + 1 limbs per sum */
+        const uint64_t *pl = plus.buf, *mi = minus.buf;
+        const double *gain = gains.buf;
+        const int64_t *row = rows.buf;
+        double *psi = out.buf;
+        int status = 0;
+        for (Py_ssize_t g = 0; g < groups && !status; g++) { /* every sum checked before ψ is touched */
+            const uint64_t *a = pl + g * w, *b = mi + g * w;
+            uint64_t high = 0;
+            for (Py_ssize_t t = 1; t < w; t++)
+                high |= a[t] | b[t];
+            if (high || a[0] >> 63 || b[0] >> 63) {
+                status = 2;
+                break;
+            }
+            int64_t s = (int64_t)a[0] - (int64_t)b[0];
+            if ((uint64_t)(s < 0 ? -s : s) > limit)
+                status = 1;
+        }
+        if (!status) {
+            for (Py_ssize_t r = 0; r < rows_out; r++)
+                psi[r] = 0.0;
+            for (Py_ssize_t g = 0; g < groups; g++)
+                psi[row[g]] += (double)((int64_t)pl[g * w] - (int64_t)mi[g * w]) / gain[g];
+        }
+        result = PyLong_FromLong(status);
+    }
+done:
+    PyBuffer_Release(&plus);
+    PyBuffer_Release(&minus);
+    PyBuffer_Release(&gains);
+    PyBuffer_Release(&rows);
+    PyBuffer_Release(&out);
+    return result;
+}
+
+/* ---- encode_encrypt: eq. (1) and the last product of Enc, for a whole array --------------------------------- */
+
+/* the Jacobi symbol (x / y) of 64-bit x and odd y > 0 (binary algorithm: reciprocity and (2 / y)) */
+static int
+jacobi_u64(uint64_t x, uint64_t y)
+{
+    int t = 1;
+    x %= y;
+    while (x) {
+        int z = __builtin_ctzll(x);
+        x >>= z;
+        if ((z & 1) && ((y & 7) == 3 || (y & 7) == 5))
+            t = -t;
+        if ((x & 3) == 3 && (y & 3) == 3)
+            t = -t;
+        uint64_t r = y % x;
+        y = x;
+        x = r;
+    }
+    return y == 1 ? t : 0;
+}
+
+/* (v / p) for a signed 64-bit v (|v| < p) and the odd n-limb p: (v / p) = (-1 / p)^[v < 0] (2 / p)^e (p mod a / a)
+ * times reciprocity's sign, with |v| = 2^e a, a odd; p mod a is n divisions of 128 by 64 bits */
+static int
+jacobi_small(int64_t v, const uint64_t *p, Py_ssize_t n)
+{
+    if (v == 0)
+        return 0;
+    uint64_t a = v < 0 ? (uint64_t)0 - (uint64_t)v : (uint64_t)v, p0 = p[0];
+    int t = (v < 0 && (p0 & 3) == 3) ? -1 : 1;
+    int z = __builtin_ctzll(a);
+    a >>= z;
+    if ((z & 1) && ((p0 & 7) == 3 || (p0 & 7) == 5))
+        t = -t;
+    if (a == 1)
+        return t;
+    if ((a & 3) == 3 && (p0 & 3) == 3)
+        t = -t;
+    uint64_t r = 0;
+    for (Py_ssize_t i = n - 1; i >= 0; i--)
+        r = (uint64_t)((((u128)r << 64) | p[i]) % a);
+    return t * jacobi_u64(r, a);
+}
+
+/* v mod p as n limbs, for |v| < p */
+static void
+residue_of(uint64_t *r, int64_t v, const uint64_t *p, Py_ssize_t n)
+{
+    memset(r, 0, sizeof(uint64_t) * (size_t)n);
+    if (v >= 0) {
+        r[0] = (uint64_t)v;
+        return;
+    }
+    uint64_t borrow = 0, a = (uint64_t)0 - (uint64_t)v;
+    for (Py_ssize_t j = 0; j < n; j++) {
+        u128 s = (u128)p[j] - (j == 0 ? a : 0) - borrow;
+        r[j] = (uint64_t)s;
+        borrow = (uint64_t)(s >> 64) & 1;
+    }
+}
+
+/* encode_encrypt(out, values, gains, triples, p, (ninv, kernel), max_shift) -> bool: Enc(γ x) of every value
+ * from prepared randomness, with the encoding of encoding.encode (eq. (1)) done here: k = rint(γ x), then the
+ * first of k, k+1, k-1, k+2, ... whose residue mod p is in G (Jacobi symbol 1), at most max_shift away; then
+ * out[k] = (g^r, mont(m, h^r R)) from triples[k] = (g^r, h^r R, h^-r). False, with out unspecified, where a value
+ * is outside what this path takes (NaN or infinite, |γ x| >= 2^62, no element within max_shift): the caller
+ * then runs the reference encoder, which says what is wrong. The caller makes sure that 2^62 + max_shift is
+ * below q / 2 (the plaintext space's half), so that every k taken here fits. */
+static PyObject *
+encode_encrypt(PyObject *self, PyObject *args)
+{
+    Py_buffer out, values, gains, triples, p;
+    unsigned long long ninv;
+    int kernel, max_shift;
+    PyObject *result = NULL;
+    Modulus m;
+    if (!PyArg_ParseTuple(args, "w*y*y*y*y*(Ki)i", &out, &values, &gains, &triples, &p, &ninv, &kernel, &max_shift))
+        return NULL;
+    if (!modulus_from(&m, &p, ninv, kernel))
+        goto done;
+    Py_ssize_t n = m.n, count = values.len / 8;
+    if (values.len % 8 || gains.len != values.len || out.len != 16 * n * count || triples.len != 24 * n * count) {
+        PyErr_SetString(PyExc_ValueError, "encode_encrypt: values, gains, triples and out differ in length");
+        goto done;
+    }
+    {
+        const double *x = values.buf, *gain = gains.buf;
+        const uint64_t *tr = triples.buf;
+        uint64_t *o = out.buf;
+        int taken = 1;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t k = 0; k < count && taken; k += 8) {
+            int c = count - k < 8 ? (int)(count - k) : 8;
+            uint64_t *op[8], encoded[8][MAX_LIMBS];
+            const uint64_t *xp[8], *yp[8];
+            for (int i = 0; i < c && taken; i++) {
+                double scaled = gain[k + i] * x[k + i];
+                if (!(scaled > -4611686018427387904.0 && scaled < 4611686018427387904.0)) { /* 2^62; NaN too */
+                    taken = 0;
+                    break;
+                }
+                int64_t v = (int64_t)nearbyint(scaled), found = 0;
+                int d;
+                for (d = 0; d <= max_shift; d++) {
+                    if (jacobi_small(v + d, m.p, n) == 1) {
+                        found = v + d;
+                        break;
+                    }
+                    if (d && jacobi_small(v - d, m.p, n) == 1) {
+                        found = v - d;
+                        break;
+                    }
+                }
+                if (d > max_shift) {
+                    taken = 0;
+                    break;
+                }
+                uint64_t *row = o + 2 * n * (k + i);
+                const uint64_t *t = tr + 3 * n * (k + i);
+                memcpy(row, t, 8 * (size_t)n); /* c1 = g^r */
+                residue_of(encoded[i], found, m.p, n);
+                op[i] = row + n; /* c2 = mont(m, h^r R) = m h^r */
+                xp[i] = encoded[i];
+                yp[i] = t + n;
+            }
+            if (taken)
+                mont_batch(&m, op, xp, yp, c);
+        }
+        Py_END_ALLOW_THREADS
+        result = PyBool_FromLong(taken);
+    }
+done:
+    PyBuffer_Release(&out);
+    PyBuffer_Release(&values);
+    PyBuffer_Release(&gains);
+    PyBuffer_Release(&triples);
+    PyBuffer_Release(&p);
+    return result;
+}
+
 static PyObject *
 kernels(PyObject *self, PyObject *unused)
 {
@@ -1137,6 +1339,10 @@ static PyMethodDef methods[] = {
      "back_substitute(out, x, prefix, inverse, p, ninv): every x[k]^-1 from one inverse of the product."},
     {"first_outside", first_outside, METH_VARARGS, "first_outside(x, p): first residue not in 1..p-1, or -1."},
     {"dec_sums", dec_sums, METH_VARARGS, "Dec+ from hints, summed per group of entries (see the source)."},
+    {"sums_to_floats", sums_to_floats, METH_VARARGS,
+     "sums_to_floats(plus, minus, gains, rows, limit, out) -> 0, 1 (beyond limit) or 2 (wider than 63 bits)."},
+    {"encode_encrypt", encode_encrypt, METH_VARARGS,
+     "encode_encrypt(out, values, gains, triples, p, ninv, max_shift) -> bool: eq. (1) and Enc's last product."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_montgomery",

@@ -23,40 +23,52 @@ from encmc_cli.crypto.groups import Group
 from encmc_cli.errors import CiphertextError
 
 
+_WIDEST = (1 << 64) - 1  # the largest limit the C ending takes (its sums have 63 bits)
+
+
 class HintBook:
     """Decryption hints c1 -> c1^(-s) = h^(-r) of the ciphertexts made this step, by plant side (slot).
 
     Keys are a c1's limbs as bytes, values its hint's limbs as bytes (joined into a buffer in one call). A plant
-    side's slot is replaced every step, so an
-    old ciphertext replayed by a controller side finds no hint and is decrypted in full: hints are an
-    optimization, never a way to get a wrong plaintext.
+    side's slot is replaced every step, so an old ciphertext replayed by a controller side finds no hint and is
+    decrypted in full: hints are an optimization, never a way to get a wrong plaintext. Every slot's hints are
+    in one dictionary (a look-up per column per step, on the plant side's hot path), each slot keeping the list
+    of its keys so that replacing it removes exactly its own. A c1 found in two slots has one hint (c1^-s), so
+    sharing the dictionary cannot mix hints up; clearing one slot can at most cost the other a full decryption.
     """
 
     def __init__(self) -> None:
-        self._slots: list[dict[bytes, bytes]] = []
+        self._hints: dict[bytes, bytes] = {}
+        self._slots: list[list[bytes]] = []
 
     def new_slot(self) -> int:
-        self._slots.append({})
+        self._slots.append([])
         return len(self._slots) - 1
 
     def put(self, slot: int, c1: np.ndarray, hints: np.ndarray) -> None:
-        self._slots[slot] = {}
+        self.clear(slot)
         self.add(slot, c1, hints)
 
     def clear(self, slot: int) -> None:
-        self._slots[slot] = {}
+        pop = self._hints.pop
+        for key in self._slots[slot]:
+            pop(key, None)
+        self._slots[slot] = []
 
     def add(self, slot: int, c1: np.ndarray, hints: np.ndarray) -> None:
         """Add to a slot (hints prepared a few at a time, as a real-time replay does in idle time); c1 and hints
         are (k, limbs) buffers."""
-        self._slots[slot].update(zip(map(bytes, np.ascontiguousarray(c1)), map(bytes, np.ascontiguousarray(hints))))
+        keys, raw, w = c1.tobytes(), hints.tobytes(), 8 * c1.shape[-1]  # tobytes: C order, contiguous or not
+        new = [keys[i : i + w] for i in range(0, len(keys), w)]
+        self._hints.update(zip(new, [raw[i : i + w] for i in range(0, len(raw), w)]))
+        self._slots[slot].extend(new)
 
     def get(self, c1: bytes) -> bytes | None:
-        for slot in self._slots:
-            hint = slot.get(c1)
-            if hint is not None:
-                return hint
-        return None
+        return self._hints.get(c1)
+
+    def lookup(self, c1: list[bytes]) -> list[bytes | None]:
+        """:meth:`get` of each (one call per step, not one per column)."""
+        return list(map(self._hints.get, c1))
 
 
 #: Dec of a list of ciphertexts (c1, c2) to elements of Z_p, and c1 -> c1^(-s): the plant side's two secret
@@ -121,6 +133,11 @@ class HintDecPlus:
         failed = field.native.dec_sums(products.data, self.g_mont, self.h_mont, self.compact_cols, column_c1, column_y,
                                        plan.order_array, plan.ends_array, field.p, field.q, field.mod,
                                        plus, minus, mismatch)
+        if not failed and groups and (limit is None or limit >= 0):  # the usual step: ψ made in C too
+            psi = np.empty(self.row_sums.n_rows)
+            if not field.native.sums_to_floats(plus, minus, plan.gains_array, plan.rows_array,
+                                               _WIDEST if limit is None else min(limit, _WIDEST), psi):
+                return psi
         raw_plus, raw_minus, w = plus.tobytes(), minus.tobytes(), 8 * (n + 1)
         sums = [int.from_bytes(raw_plus[i : i + w], "little") - int.from_bytes(raw_minus[i : i + w], "little")
                 for i in range(0, len(raw_plus), w)]
@@ -139,8 +156,7 @@ class HintDecPlus:
         field = self.field
         implied = field.mul(products.data.reshape(-1, field.n), self.g_mont, self._first_c1, self.first_entry)
         raw, w = implied.tobytes(), field.width
-        get = self.hints.get
-        ys = [get(raw[i : i + w]) for i in range(0, len(raw), w)]
+        ys = self.hints.lookup([raw[i : i + w] for i in range(0, len(raw), w)])
         if None in ys:
             for k, y in enumerate(ys):
                 if y is None:

@@ -16,6 +16,7 @@ from gmpy2 import mpz
 
 from encmc_cli import workers
 from encmc_cli.config import default
+from encmc_cli.crypto.encoding import MAX_SHIFT, encode
 from encmc_cli.crypto.fast.tables import FixedBaseTable, fixed_base_tables
 from encmc_cli.crypto.public import PublicKey
 
@@ -78,6 +79,8 @@ class Encryptor:
         self.pk = pk
         self._tables = fixed_base_tables(pk, window)
         self._field = pk.group.field
+        # the C encoder takes |k| < 2^62 (plus the search's shift); it must stay below q / 2, as encode requires
+        self._small_codes = pk.group.half > (1 << 62) + MAX_SHIFT
         self._pool: deque[np.ndarray] = deque()  # batches of triples, (k, 3, limbs) each
         self._pooled = 0
         self._conn: Connection | None = None
@@ -152,6 +155,33 @@ class Encryptor:
         """Idle-time work on the wall clock: at most ``step`` more triples, never beyond ``target``, so that one
         call stays short next to a period; returns the pool size."""
         return self.refill(min(self._pooled + step, target))
+
+    def encrypt_values(self, values: np.ndarray, gains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Enc(γ x) of a flat float array (eq. (1), then ElGamal): the ciphertexts as one (len, 2, limbs) buffer
+        and the hints h^-r as (len, limbs).
+
+        In C where it runs (``_montgomery.encode_encrypt``: the encoding, the nearest-element search with Jacobi
+        symbols of small integers, and c2's product, with no Python object per value); it is the plant side's
+        hot path, where the reference encoder's mpz arithmetic cost more than the products. Values the C path
+        does not take (NaN, infinite, |γ x| >= 2^62) go to :func:`~encmc_cli.crypto.encoding.encode`, which
+        refuses or encodes them; both give exactly the same elements (tests/crypto/test_fastpath.py)."""
+        x = np.ascontiguousarray(values, dtype=float).reshape(-1)
+        gain = gains if (type(gains) is np.ndarray and gains.dtype == float and gains.shape == x.shape
+                         and gains.flags.c_contiguous) else \
+            np.ascontiguousarray(np.broadcast_to(np.asarray(gains, dtype=float), np.shape(values))).reshape(-1)
+        field, n = self._field, len(x)
+        if self._pooled < n:
+            self._drain(n + self.BATCH)
+        triples = self._take(n)
+        out = np.empty((n, 2, field.n), dtype=np.uint64)
+        native = field.native
+        if native is not None and self._small_codes and native.encode_encrypt(
+                out, x, gain, triples if triples.flags.c_contiguous else np.ascontiguousarray(triples), field.p,
+                field.mod, MAX_SHIFT):
+            return out, triples[:, 2]
+        out[:, 0] = triples[:, 0]
+        out[:, 1] = field.mul(field.from_ints(encode(x, gain, self.pk.group)), triples[:, 1])
+        return out, triples[:, 2]
 
     def encrypt_elements(self, elements: list[mpz]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(c1, c2, hints) as (len, limbs) buffers: c1 = g^r, c2 = m h^r and the hint h^-r = c1^-s for each
