@@ -24,6 +24,7 @@ from encmc_cli.crypto.fast import limbs
 KINDS = {("controller", "products"): "⊗ (controller side)", ("elgamal", "times"): "⊗ (controller side)",
          ("decplus", "__call__"): "Dec+ (plant side)", ("decplus", "_columns"): "Dec+ (plant side)",
          ("decplus", "__init__"): "set-up", ("pool", "encrypt_elements"): "encryption (m h^r)",
+         ("pool", "encrypt_values"): "encryption (m h^r)",
          ("pool", "_triples"): "randomness (g^r, h^r, h^-r)", ("tables", "__init__"): "set-up",
          ("elgamal", "__init__"): "set-up"}
 
@@ -63,6 +64,12 @@ class CountingNative:
                                       plus, minus, mismatch)
         self.counts[_kind()] += 3 * len(g_mont) - 2 * failed  # the check for each, two more where it holds
         return failed
+
+    def encode_encrypt(self, out, values, gains, triples, p, ninv, max_shift):
+        done = self.native.encode_encrypt(out, values, gains, triples, p, ninv, max_shift)
+        if done:  # one product per value (m h^r); otherwise the reference encoder's mul is counted instead
+            self.counts[_kind()] += len(values)
+        return done
 
     def powers(self, out, table, p, ninv, rows, window, exps, ewidth):
         digits = np.frombuffer(exps, dtype=np.uint8).reshape(-1, ewidth)
