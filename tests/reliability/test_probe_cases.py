@@ -148,13 +148,29 @@ def test_json_after_a_double_dash_is_an_argument_not_the_option(lab: Path) -> No
     assert_one_line_error(proc, "--bogus")
 
 
-@pytest.mark.parametrize("option", [["--alpha", "nan"], ["--alpha", "inf"], ["--alpha", "abc"], ["--alpha", "0"],
-                                    ["--alpha", "1,2,3"], ["--alpha", "11"], ["--alpha", "yaw=2;3"],
-                                    ["--alpha", "2", "--gain", "nan"], ["--alpha", "2", "--gain", "-1"],
-                                    ["--alpha", "2", "--alpha-bound", "0"], ["--alpha", "2", "--alpha-bound", "nan"],
-                                    ["--alpha", "1e-9"], ["--alpha", "1.4", "--gain", "1"]])
-def test_every_bad_number_given_to_scale_is_a_usage_error(lab: Path, option: list[str]) -> None:
-    """Exit 2, as for Typer's own checks of an option: a bad α, γ_α or α bound is the command line's fault."""
+#: Every class of bad number scale takes: α not a number, not finite, zero, not a pair, beyond its bound, per joint
+#: malformed, rounding to zero or stored too coarsely; γ_α and the α bound not positive and finite.
+_BAD_SCALE = [dict(alpha="nan"), dict(alpha="inf"), dict(alpha="abc"), dict(alpha="0"), dict(alpha="1,2,3"),
+              dict(alpha="11"), dict(alpha="yaw=2;3"), dict(alpha="2", gain=float("nan")), dict(alpha="2", gain=-1.0),
+              dict(alpha="2", alpha_bound=0.0), dict(alpha="2", alpha_bound=float("nan")), dict(alpha="1e-9"),
+              dict(alpha="1.4", gain=1.0)]
+
+
+@pytest.mark.parametrize("bad", _BAD_SCALE, ids=lambda bad: ",".join(f"{k}={v}" for k, v in bad.items()))
+def test_every_bad_number_given_to_scale_is_a_parameter_error(lab: Path, bad: dict) -> None:
+    """A ParameterError, which the command line turns into exit 2, as for Typer's own checks of an option."""
+    from encmc_cli import api
+    from encmc_cli.errors import ParameterError
+
+    with pytest.raises(ParameterError):
+        api.scale(lab / "long.h5", out=lab / "x.h5", **bad)
+    assert not (lab / "x.h5").exists()
+
+
+@pytest.mark.parametrize("option", [["--alpha", "nan"], ["--alpha", "abc"], ["--alpha", "11"],
+                                    ["--alpha", "2", "--gain", "-1"], ["--alpha", "2", "--alpha-bound", "0"],
+                                    ["--alpha", "1.4", "--gain", "1"]])
+def test_a_bad_number_given_to_scale_exits_2(lab: Path, option: list[str]) -> None:
     proc = run_encmc("scale", "long.h5", *option, "--out", "x.h5", cwd=lab)
     assert proc.returncode == 2, proc.stderr
     assert_one_line_error(proc)
@@ -170,14 +186,25 @@ def test_the_alpha_bound_a_refusal_suggests_is_one_that_is_accepted(lab: Path) -
     assert json.loads(proc.stdout)["alpha_bound"] == 10.0000001
 
 
-@pytest.mark.parametrize("name", ["x.npz", "x.csv", "x.PNG", "x.pdf", "x.json", "x.pub", "x.key", "x.zkey"])
-def test_an_archive_is_never_written_under_another_formats_name(lab: Path, name: str) -> None:
-    for args in (["record", "--key", "k.key", "--duration", "0.1"], ["scale", "long.h5", "--alpha", "2"],
-                 ["cut", "long.h5", "--end", "1"], ["concat", "long.h5", "long.h5"],
-                 ["retime", "long.h5", "--factor", "2"]):
-        proc = run_encmc(*args, "--out", name, cwd=lab)
-        assert_one_line_error(proc, "an archive is HDF5", "x.h5")
-        assert not (lab / name).exists() and not (lab / "x.h5").exists()
+@pytest.mark.parametrize("args, name", [
+    (["record", "--key", "k.key", "--duration", "0.1"], "x.npz"), (["scale", "long.h5", "--alpha", "2"], "x.csv"),
+    (["cut", "long.h5", "--end", "1"], "x.PNG"), (["concat", "long.h5", "long.h5"], "x.json"),
+    (["retime", "long.h5", "--factor", "2"], "x.pub")])
+def test_an_archive_is_never_written_under_another_formats_name(lab: Path, args: list[str], name: str) -> None:
+    proc = run_encmc(*args, "--out", name, cwd=lab)
+    assert_one_line_error(proc, "an archive is HDF5", "x.h5")
+    assert not (lab / name).exists() and not (lab / "x.h5").exists()
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".csv", ".npy", ".PNG", ".pdf", ".svg", ".json", ".txt", ".key", ".pub",
+                                    ".sign", ".zkey", ".zpub"])
+def test_every_other_formats_suffix_is_refused_for_an_archive(lab: Path, suffix: str) -> None:
+    from encmc_cli import api
+    from encmc_cli.errors import EncmcError
+
+    with pytest.raises(EncmcError, match="an archive is HDF5"):
+        api.scale(lab / "long.h5", alpha=2, out=lab / f"x{suffix}")
+    assert not (lab / f"x{suffix}").exists()
 
 
 def test_a_replay_samples_at_the_archives_period_unless_told_otherwise(lab: Path, tmp_path: Path) -> None:
