@@ -116,6 +116,9 @@ def scale_plan(archive: Archive, alpha: tuple[float, float] | dict[str, tuple[fl
         raise ParameterError(f"|α| = {number_text(largest)} exceeds the declared α bound {number_text(bound)}",
                              f"pass --alpha-bound {number_text(largest)} or more (the bound is stored in the "
                              "archive; α is not)")
+    if not math.isfinite(largest * gain):  # round() of it would raise OverflowError
+        raise ParameterError(f"α = {number_text(largest)} times the gain γ_α = {gain:g} is not a finite number",
+                             "lower --gain or α")
     if min(abs(v) for v in values) * gain < 0.5:
         raise ParameterError(f"α = {alpha} times the gain {gain:g} rounds to zero", "raise --gain")
     for value in values:  # Enc(α) holds round(α γ_α) / γ_α: refuse a gain too coarse to carry α

@@ -37,10 +37,12 @@ OTHER_FORMATS = (".csv", ".npz", ".npy", ".png", ".pdf", ".svg", ".json", ".txt"
 def check_archive_name(final: str | Path) -> None:
     """Refuse, before any work, a new archive's name whose suffix is another format's (``motion.npz``); a name
     with no suffix, or any other, is taken as given (.h5 is the convention)."""
-    suffix = Path(final).suffix.lower()
+    path = Path(final)
+    suffix = path.suffix.lower().strip()  # 'motion.csv ' is taken for a .csv file too
     if suffix in OTHER_FORMATS:
-        raise EncmcError(f"'{Path(final).name}' is named like a {suffix} file, but an archive is HDF5",
-                         f"name it {Path(final).with_suffix('.h5').name}")
+        stem = path.name[: -len(path.suffix)]
+        raise EncmcError(f"'{path.name}' is named like a {suffix} file, but an archive is HDF5",
+                         f"name it {stem if stem.lower().endswith(('.h5', '.hdf5')) else stem + '.h5'}")
 
 
 class _SignalStreams:

@@ -153,7 +153,8 @@ def test_json_after_a_double_dash_is_an_argument_not_the_option(lab: Path) -> No
 _BAD_SCALE = [dict(alpha="nan"), dict(alpha="inf"), dict(alpha="abc"), dict(alpha="0"), dict(alpha="1,2,3"),
               dict(alpha="11"), dict(alpha="yaw=2;3"), dict(alpha="2", gain=float("nan")), dict(alpha="2", gain=-1.0),
               dict(alpha="2", alpha_bound=0.0), dict(alpha="2", alpha_bound=float("nan")), dict(alpha="1e-9"),
-              dict(alpha="1.4", gain=1.0)]
+              dict(alpha="1.4", gain=1.0), dict(alpha="2", gain=1e308),
+              dict(alpha="1e200", alpha_bound=1e200, gain=1e200)]
 
 
 @pytest.mark.parametrize("bad", _BAD_SCALE, ids=lambda bad: ",".join(f"{k}={v}" for k, v in bad.items()))
@@ -197,14 +198,16 @@ def test_an_archive_is_never_written_under_another_formats_name(lab: Path, args:
 
 
 @pytest.mark.parametrize("suffix", [".npz", ".csv", ".npy", ".PNG", ".pdf", ".svg", ".json", ".txt", ".key", ".pub",
-                                    ".sign", ".zkey", ".zpub"])
+                                    ".sign", ".zkey", ".zpub", ".csv "])
 def test_every_other_formats_suffix_is_refused_for_an_archive(lab: Path, suffix: str) -> None:
     from encmc_cli import api
     from encmc_cli.errors import EncmcError
 
-    with pytest.raises(EncmcError, match="an archive is HDF5"):
+    with pytest.raises(EncmcError, match="an archive is HDF5; name it x.h5$"):
         api.scale(lab / "long.h5", alpha=2, out=lab / f"x{suffix}")
     assert not (lab / f"x{suffix}").exists()
+    with pytest.raises(EncmcError, match="name it x.h5$"):  # not x.h5.h5
+        api.scale(lab / "long.h5", alpha=2, out=lab / f"x.h5{suffix}")
 
 
 def test_a_replay_samples_at_the_archives_period_unless_told_otherwise(lab: Path, tmp_path: Path) -> None:
