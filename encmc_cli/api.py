@@ -442,8 +442,8 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
             (overrides or {})["trajectory.seed"])
         overrides = {**(overrides or {}), "trajectory2.seed": (first + 1) % 2**128}
     chosen = build_scenario(scenario, duration, seed, overrides)
-    if out is not None and not _is_memory(out):
-        check_archive_name(Path(out))  # before the key (and its passphrase's prompt)
+    if out is not None and not _is_memory(out) and not os.path.lexists(out):
+        check_archive_name(Path(out))  # before the key and its passphrase's prompt (an existing key: see below)
     sk = _secret(key, passphrase)
     if truth is not None:
         check_truth_path(Path(truth))
@@ -465,6 +465,7 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
                 raise ParameterError("--memory-key without a memory address", "give --out encmc://HOST:PORT/NAME")
             target = Path(out) if out is not None else default_archive_path(chosen.name, stack)
             check_writable(target, force, protect_keys=True)
+            check_archive_name(target)
             joints = [joint.name for joint in robot_joints(chosen)]
             writer, figure_path = write_archive, _figure_target(plot, f"{target.stem}-saving", force, pdf, joints)
         controllers = _controllers(stack, controller, controller_key, identity, sk, clock)
