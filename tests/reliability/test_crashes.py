@@ -198,21 +198,41 @@ def test_ctrl_c_is_one_line_and_leaves_nothing(lab: Path, command: str) -> None:
     assert _gone(workers)
 
 
-def test_ctrl_c_while_starting_is_one_line(lab: Path) -> None:
-    """Ctrl-C while encmc is still importing numpy, h5py and gmpy2 (its first few hundred milliseconds)."""
+def _wait_for_mapping(proc: subprocess.Popen, marker: str, timeout: float = 60.0) -> bool:
+    """Poll /proc/<pid>/maps until a shared object whose path contains `marker` is mapped: the moment the process
+    is inside that extension's import (True), or the process has ended first (False)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            if marker in Path(f"/proc/{proc.pid}/maps").read_text():
+                return True
+        except OSError:
+            return False
+        time.sleep(0.0005)
+    return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc/<pid>/maps to see the imports")
+@pytest.mark.parametrize("marker", ["_multiarray_umath", "/h5py/", "gmpy2"])
+def test_ctrl_c_while_starting_is_one_line(lab: Path, marker: str) -> None:
+    """Ctrl-C while encmc is still importing numpy, h5py and gmpy2 (its first few hundred milliseconds).
+
+    The signal is sent when the extension's shared object appears in the process's memory map, not after a fixed
+    delay: on a loaded machine the interpreter's own start-up (site, the console script's `import re`) can outlast
+    any fixed delay, and a signal there is Python's, before a line of encmc has run."""
     exe = Path(sys.executable).with_name("encmc")
-    for delay in (0.12, 0.2, 0.3):
-        proc = subprocess.Popen([str(exe), "record", "--key", "k.key", "--duration", "60", "--out", "starting.h5"],
-                                cwd=lab, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                start_new_session=True,
-                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-        time.sleep(delay)
-        os.killpg(proc.pid, signal.SIGINT)
-        _, err = proc.communicate(timeout=30)
-        assert proc.returncode == 130, (delay, proc.returncode, err)
-        lines = [line for line in err.strip().splitlines() if not line.startswith("warning: a 128-bit key")]
-        assert len(lines) == 1 and lines[0].startswith("error: interrupted"), (delay, err)
-        assert not (lab / "starting.h5").exists()
+    proc = subprocess.Popen([str(exe), "record", "--key", "k.key", "--duration", "60", "--out", "starting.h5"],
+                            cwd=lab, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    seen = _wait_for_mapping(proc, marker)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert seen, (marker, proc.returncode, err)
+    assert proc.returncode == 130, (marker, proc.returncode, err)
+    lines = [line for line in err.strip().splitlines() if not line.startswith("warning: a 128-bit key")]
+    assert len(lines) == 1 and lines[0].startswith("error: interrupted"), (marker, err)
+    assert not (lab / "starting.h5").exists()
 
 
 _SWALLOWED_AT_START = """
