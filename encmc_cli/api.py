@@ -523,7 +523,7 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str | dict[str
         factors = edits.parse_alpha(alpha if isinstance(alpha, str) else ",".join(
             str(a) for a in (alpha if isinstance(alpha, (tuple, list)) else [alpha])))
     if in_place == (out is not None):
-        raise EncmcError("give exactly one of --out FILE and --in-place", "e.g. --out scaled.h5")
+        raise ParameterError("give exactly one of --out FILE and --in-place", "e.g. --out scaled.h5")
     if _is_memory(archive) or _is_memory(out):
         if isinstance(factors, dict):
             raise ParameterError("α per joint on a memory service is not supported by protocol version 1",
@@ -538,7 +538,7 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str | dict[str
                       "verified against a trusted key", EncmcWarning, stacklevel=2)
     if not in_place:
         if target.resolve() == source.resolve():
-            raise EncmcError("--out names the source archive", "use --in-place to replace it")
+            raise ParameterError("--out names the source archive", "use --in-place to replace it")
         check_writable(target, force, protect_keys=True)
         check_archive_name(target)
     metrics = edits.scale_file(source, factors, target, in_place, gain=gain, alpha_bound=alpha_bound, force=force,
@@ -563,7 +563,7 @@ def _edit(sources: list[PathLike], out: PathLike, force: bool, sign_key: Signer 
                       "verified against a trusted key", EncmcWarning, stacklevel=3)
     for path in paths:
         if target.exists() and path.exists() and os.path.samefile(target, path):
-            raise EncmcError("--out names a source archive", "write the edit to a new file")
+            raise ParameterError("--out names a source archive", "write the edit to a new file")
     check_writable(target, force, protect_keys=True)
     check_archive_name(target)
     trusted = [load_trusted(Path(t)) for t in trust]
@@ -629,18 +629,19 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
     from encmc_cli.net.memory_client import MemoryAddress
 
     if not _is_memory(archive) or (out is not None and not _is_memory(out)):
-        raise EncmcError("scale reads and writes on one side: both files, or both on one memory",
+        raise ParameterError("scale reads and writes on one side: both files, or both on one memory",
                          "give --out encmc://HOST:PORT/NAME on the source's memory (a memory's archive is scaled "
                          "there; encmc has no command that copies archives between a memory and files)")
     source = MemoryAddress.parse(archive)
     target = MemoryAddress.parse(out) if out is not None else source
     if (target.host, target.port) != (source.host, source.port):
-        raise EncmcError("--out names another memory than the source's", "scale on the memory that holds it")
+        raise ParameterError("--out names another memory than the source's", "scale on the memory that holds it")
     if sign_key is not None or trust:
-        raise EncmcError("--sign-key and --trust are not supported on a memory service yet",
+        raise ParameterError("--sign-key and --trust are not supported on a memory service yet",
                          "scale a local file for a signed edit")
     if target.name == source.name and not in_place:
-        raise EncmcError("--out names the source archive", "use --in-place to replace it")
+        raise ParameterError("--out names the source archive", "use --in-place to replace it")
+    edits.check_factors(list(factors), gain, alpha_bound)  # the memory checks again; a usage error is ours
     with contextlib.ExitStack() as stack:
         _, client = _memory(stack, archive, memory_key, identity)
         metrics = client.scale(source.name, f"{factors[0]!r},{factors[1]!r}", None if in_place else target.name,
@@ -785,7 +786,7 @@ def _check_robot(archive: Archive, scenario: Scenario) -> None:
         return  # no digest (older archives, the built-in arm), or another robot chosen on purpose (--set)
     from encmc_cli.robots.mujoco import model_digest
     if model_digest(scenario.robot.model) != stored:
-        raise EncmcError(f"the robot model {scenario.robot.model} is not the one {archive.path} was recorded with "
+        raise ParameterError(f"the robot model {scenario.robot.model} is not the one {archive.path} was recorded with "
                          "(its MJCF text changed)", "replay on the model file the motion was recorded on")
 
 

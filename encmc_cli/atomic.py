@@ -24,7 +24,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from encmc_cli import interrupts
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, ParameterError
 
 
 #: Longest final name written: the temporary name adds the host, the pid and a random part to it, and most file
@@ -68,13 +68,13 @@ def check_writable(final: Path, force: bool, protect_keys: bool = False, inputs:
     the folder."""
     final = Path(final)
     if final.name in ("", ".", ".."):  # what Path makes of '' and of a folder's own names
-        raise EncmcError(f"the output name '{final}' is not a file name", "give a file name, e.g. out.h5")
+        raise ParameterError(f"the output name '{final}' is not a file name", "give a file name, e.g. out.h5")
     if any(ord(c) < 32 or ord(c) == 127 for c in str(final)):
-        raise EncmcError(f"the output name {str(final)!r} contains a control character (a newline?)",
+        raise ParameterError(f"the output name {str(final)!r} contains a control character (a newline?)",
                          "choose a name of printable characters")
     for source in inputs:
         if final.exists() and Path(source).exists() and os.path.samefile(final, source):
-            raise EncmcError(f"{final} is an input of this command", "choose another output name")
+            raise ParameterError(f"{final} is an input of this command", "choose another output name")
     if len(os.fsencode(final.name)) > MAX_NAME_BYTES:
         raise EncmcError(f"the file name '{final.name[:40]}…' is too long ({len(os.fsencode(final.name))} bytes)",
                          f"choose a name of at most {MAX_NAME_BYTES} bytes")

@@ -33,8 +33,10 @@ class ArchiveError(EncmcError):
 
 
 class ParameterError(EncmcError):
-    """A scenario parameter or option has the wrong type or is outside its valid range: a usage error, so the
-    command line exits with 2, as for Typer's own checks of an option."""
+    """A usage error, so the command line exits with 2, as for Typer's own checks of an option: a scenario
+    parameter or an option of the wrong type or outside its valid range, options that contradict each other,
+    one that does not fit the archive named (a joint it lacks, another Ts), an output named like another
+    format. What the files hold or the system does (a corrupt archive, a full disk) is a failure: exit 1."""
 
     exit_code = 2
 

@@ -114,7 +114,16 @@ def _check_completion_targets() -> None:
 def _asks_for_json(args: list[str]) -> bool:
     """Whether the command line has ``--json`` as an option (not after ``--``, where it would be an argument)."""
     options = args[: args.index("--")] if "--" in args else args
-    return "--json" in options
+    return any(arg == "--json" or arg.startswith("--json=") for arg in options)  # '--json=1': Click refuses it
+
+
+def _command_path(args: list[str]) -> str:
+    """'encmc COMMAND' for a usage error Click raised before it made a context (an option given a value it does
+    not take), or 'encmc' where the command is not one of ours."""
+    names = {command.name or command.callback.__name__ for command in app.registered_commands if command.callback}
+    names |= {group.name for group in app.registered_groups if group.name}
+    first = next((arg for arg in args if not arg.startswith("-")), None)
+    return f"encmc {first}" if first in names else "encmc"
 
 
 def _run() -> None:
@@ -144,7 +153,7 @@ def _run() -> None:
             sys.exit(2)
         ctx = getattr(exc, "ctx", None)
         what = exc.format_message().rstrip(".")
-        fix = f"see '{ctx.command_path} --help'" if ctx is not None else ""
+        fix = f"see '{ctx.command_path if ctx is not None else _command_path(sys.argv[1:])} --help'"
         if _asks_for_json(sys.argv[1:]):  # a program reading the JSON gets an object for a usage error too
             with contextlib.suppress(EncmcError):
                 emit_json({"error": what, "fix": fix})

@@ -12,7 +12,7 @@ from encmc_cli.cli.deferred import api
 from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, fail, out, print_summary, progress, reports_errors
-from encmc_cli.config import default
+from encmc_cli.config import default, number_text
 
 
 def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
@@ -67,8 +67,8 @@ def inspect(
     """Show an archive's metadata and run every integrity check, without any key."""
     report, failure = api.inspect(inputs.archive(file), verify=verify, trust=trust, memory_key=memory_key,
                                   identity=identity)
-    if as_json:
-        emit_json(report)
+    if as_json:  # a failed check also gives "error" and "fix", as every other command's failure does
+        emit_json(report if failure is None else {**report, "error": failure.what, "fix": failure.fix})
     else:
         print_summary(f"archive {file}", _inspect_rows(file, report))
     if failure is not None:
@@ -134,7 +134,7 @@ def scale(
         emit_json(m)
         return
     rows = [("source", str(file)), ("steps", str(m["steps"])),
-            ("γ_α, α bound", f"{gain:g}, {m['alpha_bound']:g} (α itself is stored only encrypted)")]
+            ("γ_α, α bound", f"{gain:g}, {number_text(m['alpha_bound'])} (α itself is stored only encrypted)")]
     for name, info in m["signals"].items():
         rows.append((f"signal {name}", f"gain {info['gain']:.6g}, headroom {info['headroom_after_controller_bits']:.1f}"
                                        " bits after the controller's ⊗"))

@@ -11,16 +11,18 @@ from rich.text import Text
 from encmc_cli.cli.deferred import api
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, out, reports_errors
+from encmc_cli.config import number_text
 from encmc_cli.sim.scenarios import get_scenario
 
 
 def _parameter_table(title: str, entries: list[dict], values: dict | None = None) -> Table:
     table = Table(title=title, title_justify="left")
     for column in ("name", "value" if values is not None else "default", "unit", "range", "description"):
-        table.add_column(Text(column))
+        # folded, never cut off with '…': a range or a value is copied from here into --set
+        table.add_column(Text(column), overflow="fold")
     for p in entries:
         value = values[p["name"]] if values is not None else p["default"]
-        table.add_row(Text(p["name"]), Text(f"{value:g}" if isinstance(value, float) else str(value)),
+        table.add_row(Text(p["name"]), Text(number_text(value) if isinstance(value, (int, float)) else str(value)),
                       Text(p["unit"]), Text(p["range"]), Text(p["help"]))
     return table
 
@@ -50,7 +52,7 @@ def scenarios(
         table.add_column(Text(column))
     for key, s in registry["scenarios"].items():
         table.add_row(Text(key), Text(s["description"]), Text(f"{s['duration']:g}"),
-                      Text(", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                      Text(", ".join(f"{k}={number_text(v)}" if isinstance(v, float) else f"{k}={v}"
                                      for k, v in s["parameters"].items()) or "-"))
     out.print(table)
     out.print(_parameter_table("parameters (--set NAME=VALUE)", registry["parameters"]))

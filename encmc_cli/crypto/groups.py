@@ -22,7 +22,7 @@ from gmpy2 import mpz
 
 from encmc_cli.crypto.fast.limbs import Field
 from encmc_cli.crypto.rfc7919 import NAMED_GROUPS, PRIMES_HEX as _RFC7919_HEX
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, ParameterError
 
 
 #: Miller-Rabin rounds for accepting a prime we did not take from a standard.
@@ -79,7 +79,7 @@ def named_group(name: str) -> Group:
     These primes are = 7 (mod 8), so 2 is a quadratic residue and generates G (q is prime).
     """
     if name not in _RFC7919_HEX:
-        raise EncmcError(f"unknown group '{name}'", f"use one of {', '.join(NAMED_GROUPS)} or 'fresh'")
+        raise ParameterError(f"unknown group '{name}'", f"use one of {', '.join(NAMED_GROUPS)} or 'fresh'")
     p = _named_prime(name)
     return Group(name=name, p=p, q=(p - 1) // 2, g=mpz(2))
 
@@ -114,7 +114,7 @@ def _sieve_window(q0: int, width: int) -> np.ndarray:
 def fresh_group(bits: int) -> Group:
     """A new safe prime p of exactly ``bits`` bits and its QR subgroup, generator g = 4 (a square, != 1)."""
     if bits < MIN_FRESH_BITS:
-        raise EncmcError(f"a fresh group needs at least {MIN_FRESH_BITS} bits, got {bits}", "use --bits 64 or more")
+        raise ParameterError(f"a fresh group needs at least {MIN_FRESH_BITS} bits, got {bits}", "use --bits 64 or more")
     width = 1 << 16
     while True:
         # q has bits-1 bits with its top bit set, so p = 2q + 1 has exactly `bits` bits; q odd.

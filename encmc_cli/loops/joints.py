@@ -29,7 +29,7 @@ import numpy as np
 from encmc_cli import interrupts
 from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import ControllerLost, EncmcError, SafeStop
+from encmc_cli.errors import ControllerLost, EncmcError, ParameterError, SafeStop
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.loops.loading import IDLE_HINTS, ArchiveRows, check_timing
@@ -74,7 +74,7 @@ def make_robot(scenario: Scenario, arm: int) -> SimulatedRobot:
 def require_ideal_network(scenario: Scenario) -> None:
     """The simulated network (sim.network) sits in the one-axis loop only: refuse it here rather than ignore it."""
     if not scenario.network.ideal:
-        raise EncmcError("the simulated network (network.*) is for the built-in one-axis arm so far",
+        raise ParameterError("the simulated network (network.*) is for the built-in one-axis arm so far",
                          "leave out --set network.... for an arm of several joints")
 
 
@@ -323,7 +323,7 @@ def archive_joints(archive: Archive, joints: tuple[Joint, ...], robot: str) -> t
     """``joints`` (the follower robot's), refused unless they are the archive's (same names, same order)."""
     stored = str(archive.session.get("joints", "yaw")).split(",")
     if stored != [joint.name for joint in joints]:
-        raise EncmcError(f"{archive.path} holds the joints {', '.join(stored)}, but the robot "
+        raise ParameterError(f"{archive.path} holds the joints {', '.join(stored)}, but the robot "
                          f"'{robot}' has {', '.join(j.name for j in joints)}",
                          "replay on the robot the motion was recorded on (--set robot.model=...)")
     return joints

@@ -22,7 +22,7 @@ from encmc_cli.config import default
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import ControllerLost, EncmcError, SafeStop
+from encmc_cli.errors import ControllerLost, EncmcError, ParameterError, SafeStop
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.loops.metrics import reproduction_metrics
@@ -93,7 +93,7 @@ class ArchiveRows:
 def check_timing(scenario: Scenario, archive: Archive) -> None:
     """Refuse a replay whose controller does not sample at the archive's Ts."""
     if abs(float(archive.session["Ts"]) - scenario.Ts) > 1e-12:
-        raise EncmcError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
+        raise ParameterError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
                          f"{scenario.Ts} s", "replay with the controller the motion was recorded with")
 
 

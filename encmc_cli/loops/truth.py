@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from encmc_cli.atomic import atomic_output
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.loops.trace import Trace
 
 #: The true signals of a saving run a truth file holds (SI units; see loops.trace.UNITS).
@@ -29,7 +29,7 @@ VERSION = 1
 def check_truth_path(path: Path) -> None:
     """Refuse, before any work, a truth file name that is not .npz."""
     if Path(path).suffix.lower() != ".npz":
-        raise EncmcError(f"cannot write the ground truth to '{Path(path).name}'", "name the truth file .npz")
+        raise ParameterError(f"cannot write the ground truth to '{Path(path).name}'", "name the truth file .npz")
 
 
 def truth_column(name: str, joint: str, joints: int) -> str:

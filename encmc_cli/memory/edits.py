@@ -45,7 +45,10 @@ def parse_alpha(text: str) -> tuple[float, float] | dict[str, tuple[float, float
     'JOINT=AX,AY;JOINT=AX,AY' to such a pair per joint."""
     if "=" in text:
         pairs: dict[str, tuple[float, float]] = {}
-        for item in (part.strip() for part in text.split(";") if part.strip()):
+        for item in (part.strip() for part in text.split(";")):
+            if not item:
+                raise ParameterError(f"--alpha {text!r} has an empty entry (a ';' too many)",
+                                     "e.g. --alpha 'yaw=2,1;pitch=1,1'")
             if "=" not in item:
                 raise ParameterError(f"--alpha {text!r}: '{item}' names no joint; one pair for every joint and "
                                      "pairs per joint cannot be mixed",
@@ -68,6 +71,8 @@ def _alpha_pair(part_text: str, text: str) -> tuple[float, float]:
     values = []
     for part in parts:
         try:
+            if "_" in part:  # float() reads '1_0' as 10: a typo, not a number a user means
+                raise ValueError(part)
             value = float(part)
         except ValueError:
             raise ParameterError(f"--alpha {text!r}: '{part}' is not a number",
@@ -92,7 +97,7 @@ def signal_factors(archive: Archive, alpha: tuple[float, float] | dict[str, tupl
     if isinstance(alpha, dict):
         unknown = [joint for joint in alpha if joint not in joints]
         if unknown:
-            raise EncmcError(f"--alpha names the joint '{unknown[0]}', which {archive.path} does not have",
+            raise ParameterError(f"--alpha names the joint '{unknown[0]}', which {archive.path} does not have",
                              f"its joints are {', '.join(joints)}")
         pair = lambda joint: alpha.get(joint, (1.0, 1.0))  # noqa: E731
     else:
@@ -105,7 +110,14 @@ def scale_plan(archive: Archive, alpha: tuple[float, float] | dict[str, tuple[fl
     """Check α against the headroom and return the new signal specs and α per signal; raises before anything
     is computed."""
     factors = signal_factors(archive, alpha)
-    values = list(factors.values())
+    bound = check_factors(list(factors.values()), gain, alpha_bound)
+    specs, added = multiplied_specs(archive, "scaling", "α", gain, bound, "lower --gain or --alpha-bound")
+    return {"specs": specs, "alpha_bound": bound, "added_bits": added, "factors": factors}
+
+
+def check_factors(values: list[float], gain: float, alpha_bound: float | None) -> float:
+    """Check the factors α against the declared bound and the gain γ_α alone (no archive needed, so a client
+    checks them before it asks a memory service); returns the bound."""
     if not (math.isfinite(gain) and gain > 0):
         raise ParameterError(f"--gain {gain!r} must be a positive finite number", "e.g. --gain 1e6")
     bound = DEFAULT_ALPHA_BOUND if alpha_bound is None else alpha_bound
@@ -120,14 +132,14 @@ def scale_plan(archive: Archive, alpha: tuple[float, float] | dict[str, tuple[fl
         raise ParameterError(f"α = {number_text(largest)} times the gain γ_α = {gain:g} is not a finite number",
                              "lower --gain or α")
     if min(abs(v) for v in values) * gain < 0.5:
-        raise ParameterError(f"α = {alpha} times the gain {gain:g} rounds to zero", "raise --gain")
+        raise ParameterError(f"α = {number_text(min(values, key=abs))} times the gain {gain:g} rounds to zero",
+                             "raise --gain")
     for value in values:  # Enc(α) holds round(α γ_α) / γ_α: refuse a gain too coarse to carry α
         stored = round(value * gain) / gain
         if abs(stored - value) > QUANTIZATION_TOLERANCE * abs(value):
             raise ParameterError(f"α = {number_text(value)} with the gain γ_α = {gain:g} would be stored as "
                                  f"{stored:g}", f"raise --gain (e.g. --gain {DEFAULT_GAIN_ALPHA:g})")
-    specs, added = multiplied_specs(archive, "scaling", "α", gain, bound, "lower --gain or --alpha-bound")
-    return {"specs": specs, "alpha_bound": bound, "added_bits": added, "factors": factors}
+    return bound
 
 
 def multiplied_specs(archive: Archive, doing: str, factor: str, gain: float, bound: float, fix: str,

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from encmc_cli.atomic import atomic_output
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import ParameterError
 
 #: The file types a table may be written as.
 TABLE_SUFFIXES = (".csv", ".npz")
@@ -19,7 +19,7 @@ TABLE_SUFFIXES = (".csv", ".npz")
 def check_table_path(out: Path, doing: str = "write", fix: str = "name the output .csv or .npz") -> None:
     """Refuse, before any work, an output name that is not .csv or .npz ("cannot DOING 'NAME'; FIX")."""
     if Path(out).suffix.lower() not in TABLE_SUFFIXES:
-        raise EncmcError(f"cannot {doing} '{Path(out).name}'", fix)
+        raise ParameterError(f"cannot {doing} '{Path(out).name}'", fix)
 
 
 def write_table(out: Path, columns: dict[str, np.ndarray], units: dict[str, str] | None = None,

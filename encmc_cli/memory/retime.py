@@ -54,7 +54,7 @@ from encmc_cli import __version__
 from encmc_cli.config import default
 from encmc_cli.crypto.encoding import encode
 from encmc_cli.crypto.fast.pool import Encryptor
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.memory.edits import multiplied_specs
 from encmc_cli.memory.format import CHUNK_ROWS, HistoryEntry, Rows, SignalSpec, term_key, utc_now, width
 from encmc_cli.memory.provenance import Signer
@@ -89,10 +89,10 @@ def schedule(steps: int, factor: float, first: int = 0, last: int | None = None)
 def retime_plan(archive: Archive, factor: float, gain: float) -> dict[str, Any]:
     """Check β and γ_λ against the archive and the plaintext space; the new signal specs, before any work."""
     if not (math.isfinite(factor) and 0 < factor <= MAX_FACTOR):
-        raise EncmcError(f"--factor {factor!r} must be a positive number up to {MAX_FACTOR:g}",
+        raise ParameterError(f"--factor {factor!r} must be a positive number up to {MAX_FACTOR:g}",
                          "e.g. --factor 2 (twice as slow) or 0.5 (twice as fast)")
     if not (math.isfinite(gain) and gain >= MIN_GAIN_WEIGHT):
-        raise EncmcError(f"--gain {gain!r} must be a finite number of at least {MIN_GAIN_WEIGHT:g} (the "
+        raise ParameterError(f"--gain {gain!r} must be a finite number of at least {MIN_GAIN_WEIGHT:g} (the "
                          "interpolation errs by up to 16.5/γ_λ of the values)", "e.g. --gain 1e6")
     if any(spec.terms != 1 for spec in archive.signals.values()):
         raise EncmcError(f"{archive.path} is already retimed (each step holds two terms)",
@@ -101,7 +101,7 @@ def retime_plan(archive: Archive, factor: float, gain: float) -> dict[str, Any]:
         raise EncmcError(f"{archive.path} has {archive.steps} step(s): nothing to interpolate",
                          "retime a longer archive")
     if output_steps(archive.steps, factor) < 2:
-        raise EncmcError(f"--factor {factor:g} leaves {output_steps(archive.steps, factor)} step of "
+        raise ParameterError(f"--factor {factor:g} leaves {output_steps(archive.steps, factor)} step of "
                          f"{archive.steps}: nothing of the motion", "choose a larger factor")
     # the weights lie in [0, 1]: the bound stays, each term gains the weight's bits, and there are two terms
     specs, added = multiplied_specs(archive, "retiming", "weight", gain, 1.0, "lower --gain", terms=2)

@@ -21,8 +21,9 @@ import numpy as np
 
 from encmc_cli import __version__, interrupts
 from encmc_cli.atomic import KEY_SUFFIXES, atomic_output
-from encmc_cli.errors import EncmcError
 from encmc_cli.crypto.public import PublicKey, public_fields
+from encmc_cli.errors import ParameterError
+from encmc_cli.memory.export import TABLE_SUFFIXES
 from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, HistoryEntry, Rows, SignalSpec,
                                      content_digest, set_attr, stream_keys, to_rows, width)
 from encmc_cli.memory.hdf5io import LIBVER, WriteThrough
@@ -31,7 +32,7 @@ from encmc_cli.memory.provenance import Signer, seal_entry
 
 #: Suffixes of the other files encmc reads or writes (tables, figures, reports, keys): an archive written under one
 #: of them would be taken for that kind of file by every other program (and by encmc's own checks).
-OTHER_FORMATS = (".csv", ".npz", ".npy", ".png", ".pdf", ".svg", ".json", ".txt", *KEY_SUFFIXES)
+OTHER_FORMATS = (*TABLE_SUFFIXES, ".npy", ".png", ".pdf", ".svg", ".json", ".txt", *KEY_SUFFIXES)
 
 
 def check_archive_name(final: str | Path) -> None:
@@ -41,7 +42,7 @@ def check_archive_name(final: str | Path) -> None:
     suffix = path.suffix.lower().strip()  # 'motion.csv ' is taken for a .csv file too
     if suffix in OTHER_FORMATS:
         stem = path.name[: -len(path.suffix)]
-        raise EncmcError(f"'{path.name}' is named like a {suffix} file, but an archive is HDF5",
+        raise ParameterError(f"'{path.name}' is named like a {suffix} file, but an archive is HDF5",
                          f"name it {stem if stem.lower().endswith(('.h5', '.hdf5')) else stem + '.h5'}")
 
 

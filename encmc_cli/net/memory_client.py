@@ -30,7 +30,7 @@ import zmq
 from encmc_cli import interrupts
 from encmc_cli.config import default
 from encmc_cli.crypto.public import PublicKey, public_fields
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, plain, to_rows, width
 from encmc_cli.net.memory_service import MAX_FRAME, archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
@@ -230,7 +230,7 @@ def remote_writer(client: MemoryClient, name: str):  # noqa: ANN201 - write_arch
               history: list[HistoryEntry], rows: Iterable[Rows], force: bool = False, sign: Any = None,
               write_rows: int | None = None, **_: Any) -> dict[str, Any]:
         if sign is not None:
-            raise EncmcError("--sign-key with a memory address is not supported (the signature covers digests "
+            raise ParameterError("--sign-key with a memory address is not supported (the signature covers digests "
                              "the memory computes)", "record to a file, or leave out --sign-key")
         w = width(public_key)
         names = [s.name for s in signals]

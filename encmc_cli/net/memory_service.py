@@ -35,8 +35,9 @@ import numpy as np
 from encmc_cli.atomic import sweep_leftovers
 from encmc_cli.crypto.elgamal import first_invalid
 from encmc_cli.crypto.public import PublicKey
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.memory.format import HistoryEntry, SignalSpec, from_rows, width
+from encmc_cli.memory.writer import check_archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, finite, error, need, public_key
 from encmc_cli.net.service import Service, stderr_log
 
@@ -57,6 +58,10 @@ def archive_name(text: Any) -> str:
         shown = str(text) if len(str(text)) <= 60 else str(text)[:57] + "..."
         raise ProtocolError("refused", f"'{shown}' is not an archive name (letters, digits, '.', '_' and '-', not "
                             "starting with '.', no '..', at most 128 characters with the .h5)")
+    try:
+        check_archive_name(text)  # 'x.PNG' would be stored as 'x.PNG.h5'
+    except ParameterError as exc:
+        raise ProtocolError("refused", f"{exc.what}; {exc.fix}") from None
     return text if text.endswith(".h5") else text + ".h5"
 
 

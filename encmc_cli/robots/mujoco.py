@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.robots import Joint, SimulatedRobot
 from encmc_cli.sim.arm import Environment, Operator
 
@@ -61,7 +61,7 @@ def model_xml(name: str) -> str:
     if name in MODELS:
         return _shipped(name)
     if not name.lower().endswith(".xml"):
-        raise EncmcError(f"unknown robot model '{name}'",
+        raise ParameterError(f"unknown robot model '{name}'",
                          f"choose one of {', '.join(MODELS)}, or give the path of an MJCF file (.xml)")
     try:
         return Path(name).read_text("utf-8")

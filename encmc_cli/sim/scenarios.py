@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from encmc_cli.config import SCENARIO_PARAMETERS, default, scenario_parameter
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import ParameterError
 from encmc_cli.sim.arm import ArmParameters, Environment, Operator
 from encmc_cli.sim.bounds import Gains, SignalBounds
 from encmc_cli.sim.design import ControllerParameters
@@ -88,18 +88,18 @@ class Scenario:
     def validated(self) -> Scenario:
         """Checks that involve more than one parameter (each one alone is checked by the registry)."""
         if self.duration < self.Ts:
-            raise EncmcError(f"duration {self.duration:g} s is shorter than one sampling period ({self.Ts:g} s)",
+            raise ParameterError(f"duration {self.duration:g} s is shorter than one sampling period ({self.Ts:g} s)",
                              f"choose at least {self.Ts:g} s")
         if not (self.robot.builtin or self.robot.model in ("yaw", "yaw-pitch")
                 or self.robot.model.lower().endswith(".xml")):
-            raise EncmcError(f"unknown robot model '{self.robot.model}'",
+            raise ParameterError(f"unknown robot model '{self.robot.model}'",
                              "choose builtin, yaw or yaw-pitch, or give the path of an MJCF file (.xml)")
         if not self.robot.builtin:  # a MuJoCo model carries its own arm: refuse what would be silently ignored
             defaults = Scenario("", "")
             own = [f"{part}.{name}" for part, names in _BUILTIN_ARM.items() for name in names
                    if getattr(getattr(self, part), name) != getattr(getattr(defaults, part), name)]
             if own:
-                raise EncmcError(f"{own[0]} is the built-in arm's; the robot '{self.robot.model}' takes its "
+                raise ParameterError(f"{own[0]} is the built-in arm's; the robot '{self.robot.model}' takes its "
                                  "inertia, torque constant, friction, nominal parameters, friction model, encoder and "
                                  "block contact from its MJCF model",
                                  f"leave out --set {own[0]}, or copy the model, change it and give --set "
@@ -150,4 +150,4 @@ def get_scenario(name: str) -> Scenario:
     try:
         return SCENARIOS[name]
     except KeyError:
-        raise EncmcError(f"unknown scenario '{name}'", f"choose one of {', '.join(SCENARIOS)}") from None
+        raise ParameterError(f"unknown scenario '{name}'", f"choose one of {', '.join(SCENARIOS)}") from None

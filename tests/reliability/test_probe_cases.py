@@ -194,6 +194,7 @@ def test_the_alpha_bound_a_refusal_suggests_is_one_that_is_accepted(lab: Path) -
 def test_an_archive_is_never_written_under_another_formats_name(lab: Path, args: list[str], name: str) -> None:
     proc = run_encmc(*args, "--out", name, cwd=lab)
     assert_one_line_error(proc, "an archive is HDF5", "x.h5")
+    assert proc.returncode == 2
     assert not (lab / name).exists() and not (lab / "x.h5").exists()
 
 
@@ -220,6 +221,7 @@ def test_a_replay_samples_at_the_archives_period_unless_told_otherwise(lab: Path
     assert json.loads(proc.stdout)["steps"] == 50
     proc = run_encmc("replay", str(archive), "--key", str(lab / "k.key"), "--set", "controller.Ts=0.02")
     assert_one_line_error(proc, "sampled at Ts = 0.004 s")
+    assert proc.returncode == 2  # the option does not fit the archive: a usage error
 
 
 def test_a_pdf_that_exists_is_refused_before_any_work(lab: Path, tmp_path: Path) -> None:

@@ -1,0 +1,127 @@
+"""A usage error exits 2, a failure 1 (README: the command line): every class of usage error is a ParameterError,
+checked through the API (one process), and the mapping to exit codes and to JSON through a few real commands."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from conftest import assert_one_line_error, run_encmc, write_long_archive
+
+from encmc_cli import api
+from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.memory import edits
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("usage")
+    write_long_archive(root, 2048)
+    return root
+
+
+def _cases(lab: Path) -> dict[str, tuple]:
+    source, key, memory = lab / "source.h5", lab / "k.key", "encmc://127.0.0.1:9"  # port 9: nobody is asked
+    return {
+        # options that contradict each other
+        "scale --out and --in-place": (lambda: api.scale(source, 2, out=lab / "x.h5", in_place=True),
+                                       "exactly one of --out"),
+        "scale with neither": (lambda: api.scale(source, 2), "exactly one of --out"),
+        "scale --out the source": (lambda: api.scale(source, 2, out=source), "names the source"),
+        "concat --out a source": (lambda: api.concat([source, source], out=source), "source"),
+        "scale a file into a memory": (lambda: api.scale(source, 2, out=f"{memory}/x.h5"), "one side"),
+        # an option that does not fit the archive named
+        "scale a joint it lacks": (lambda: api.scale(source, {"elbow": (2, 1)}, out=lab / "x.h5"), "elbow"),
+        "retime to under two steps": (lambda: api.retime(source, 1e-4, out=lab / "x.h5"), "nothing of the motion"),
+        # option values out of range or malformed
+        "retime --factor 0": (lambda: api.retime(source, 0, out=lab / "x.h5"), "--factor"),
+        "retime --factor nan": (lambda: api.retime(source, float("nan"), out=lab / "x.h5"), "--factor"),
+        "retime --gain 0": (lambda: api.retime(source, 2, out=lab / "x.h5", gain=0), "--gain"),
+        "--alpha 1_0": (lambda: edits.parse_alpha("1_0"), "not a number"),
+        "--alpha 'yaw=2,1;'": (lambda: edits.parse_alpha("yaw=2,1;"), "empty entry"),
+        "--alpha ';yaw=2,1'": (lambda: edits.parse_alpha(";yaw=2,1"), "empty entry"),
+        "record --scenario bogus": (lambda: api.record(key, scenario="bogus", out=lab / "x.h5"), "unknown scenario"),
+        "record --set robot.model=bogus": (lambda: api.record(key, overrides={"robot.model": "bogus"},
+                                                              out=lab / "x.h5"), "unknown robot model"),
+        "keygen --group bogus": (lambda: api.generate_key(group="bogus"), "unknown group"),
+        "keygen --group fresh --bits 32": (lambda: api.generate_key(bits=32, group="fresh"), "out of range"),
+        # an output named like another format, on files and on a memory
+        "record --out x.npz": (lambda: api.record(key, duration=0.1, out=lab / "x.npz"), "an archive is HDF5"),
+        "record --out encmc://…/x.PNG": (lambda: api.record(key, duration=0.1, out=f"{memory}/x.PNG"),
+                                        "an archive is HDF5"),
+        "export --out x.txt": (lambda: api.export(source, key, lab / "x.txt"), "x.txt"),
+        "an output name with a newline": (lambda: api.scale(source, 2, out=lab / "x\n.h5"), "control character"),
+        # the α bound on a memory: refused here, before the memory is asked (it checks too)
+        "scale on a memory beyond the α bound": (lambda: api.scale(f"{memory}/source.h5", 11, in_place=True),
+                                                 "exceeds the declared α bound"),
+    }
+
+
+_NAMES = list(_cases(Path("/")))
+
+
+@pytest.mark.parametrize("name", _NAMES)
+def test_every_usage_error_is_a_parameter_error(lab: Path, name: str) -> None:
+    call, needle = _cases(lab)[name]
+    with pytest.raises(ParameterError) as caught:
+        call()
+    assert needle in str(caught.value), caught.value
+    assert not [p for p in lab.iterdir() if p.name.startswith("x")], "an output was written"
+
+
+def test_what_the_files_hold_is_a_failure_not_a_usage_error(lab: Path, tmp_path: Path) -> None:
+    """The other side of the rule: a missing or corrupt archive, or an existing output, exits 1."""
+    (tmp_path / "bad.h5").write_bytes(b"not HDF5")
+    (tmp_path / "taken.h5").write_bytes(b"keep")
+    for call in (lambda: api.scale(tmp_path / "missing.h5", 2, out=tmp_path / "o.h5"),
+                 lambda: api.scale(tmp_path / "bad.h5", 2, out=tmp_path / "o.h5"),
+                 lambda: api.scale(lab / "source.h5", 2, out=tmp_path / "taken.h5")):
+        with pytest.raises(EncmcError) as caught:
+            call()
+        assert not isinstance(caught.value, ParameterError), caught.value
+    assert (tmp_path / "taken.h5").read_bytes() == b"keep"
+
+
+def test_the_memory_refuses_a_name_of_another_format_itself() -> None:
+    """A client that does not check (another program) is refused by the service: 'x.PNG' is not stored as
+    'x.PNG.h5'."""
+    from encmc_cli.net.memory_service import archive_name
+    from encmc_cli.net.protocol import ProtocolError
+
+    assert archive_name("x") == "x.h5" and archive_name("x.h5") == "x.h5"
+    for name in ("x.PNG", "x.npz", "x.h5.json", "x.key"):
+        with pytest.raises(ProtocolError, match="an archive is HDF5"):
+            archive_name(name)
+
+
+@pytest.mark.parametrize("args, code", [
+    (["scale", "source.h5", "--alpha", "2", "--out", "x.h5", "--in-place"], 2),
+    (["retime", "source.h5", "--factor", "0", "--out", "x.h5"], 2),
+    (["record", "--key", "k.key", "--scenario", "bogus", "--out", "x.h5"], 2),
+    (["scale", "source.h5", "--alpha", "elbow=2,1", "--out", "x.h5"], 2),
+    (["scale", "missing.h5", "--alpha", "2", "--out", "x.h5"], 1),
+])
+def test_the_command_line_exits_2_for_a_usage_error_and_1_for_a_failure(lab: Path, args: list[str],
+                                                                          code: int) -> None:
+    proc = run_encmc(*args, "--json", cwd=lab)
+    assert proc.returncode == code, proc.stderr
+    assert_one_line_error(proc)
+    reply = json.loads(proc.stdout)
+    assert reply["error"] and reply["fix"], reply
+    assert not (lab / "x.h5").exists()
+
+
+def test_a_flag_given_a_value_is_json_with_a_fix_too(lab: Path) -> None:
+    proc = run_encmc("keygen", "--json=1", cwd=lab)
+    assert proc.returncode == 2
+    assert json.loads(proc.stdout) == {"error": "Option '--json' does not take a value",
+                                       "fix": "see 'encmc keygen --help'"}
+
+
+def test_inspect_json_of_a_missing_archive_has_the_error_and_the_checks(lab: Path) -> None:
+    proc = run_encmc("inspect", "missing.h5", "--json", cwd=lab)
+    assert proc.returncode == 1
+    report = json.loads(proc.stdout)
+    assert "does not exist" in report["error"] and report["fix"]
+    assert report["checks"][0]["name"] == "readable" and not report["checks"][0]["ok"]
