@@ -111,17 +111,11 @@ def test_every_command_rejects_a_non_archive(workdir: Path, tmp_path: Path, cont
 
 
 def test_record_bad_arguments(workdir: Path, tmp_path: Path) -> None:
+    """What tests/reliability/test_bad_input.py does not run (it has an unknown scenario, every bad duration, a
+    public key as --key and an existing --out)."""
     key = str(workdir / "k.key")
-    assert_one_line_error(run_encmc("record", "--key", key, "--scenario", "moon", "--out", str(tmp_path / "a.h5")),
-                          "unknown scenario 'moon'")
-    for duration in ("0", "-3", "1e12", "nan"):
-        assert_one_line_error(run_encmc("record", "--key", key, "--duration", duration, "--out",
-                                        str(tmp_path / "a.h5")), "duration")
     assert_one_line_error(run_encmc("record", "--key", key, "--set", "arm.nothing=1", "--out",
                                     str(tmp_path / "a.h5")), "unknown scenario parameter")
-    assert_one_line_error(run_encmc("record", "--key", str(workdir / "k.pub"), "--out", str(tmp_path / "a.h5")),
-                          "is a public key")
-    assert_one_line_error(run_encmc("record", "--key", key, "--out", str(workdir / "c.h5")), "already exists")
     assert_one_line_error(run_encmc("record", "--key", key, "--duration", "0.1", "--out", str(tmp_path / "a.h5"),
                                     "--plot", str(tmp_path / "nofolder")), "does not exist")
     assert list(tmp_path.iterdir()) == []

@@ -112,33 +112,39 @@ def test_edits_compose_and_inspect_shows_the_chain(lab, sk128, tmp_path: Path) -
 
 
 def test_refusals_are_one_line_and_write_nothing(lab, sk128, tmp_path: Path) -> None:
+    """Each refusal through the API (what the commands call); two of them through the command line, for the
+    one line and the exit code (every other EncmcError is printed the same way: tests/reliability)."""
     folder, _ = lab
     out = tmp_path / "x.h5"
-    retimed = run_encmc("retime", str(folder / "free.h5"), "--factor", "2", "--out", str(tmp_path / "r.h5"))
-    assert retimed.returncode == 0, retimed.stderr
-    cases = [
-        (("retime", str(folder / "free.h5"), "--factor", "0"), "must be a positive number"),
-        (("retime", str(tmp_path / "r.h5"), "--factor", "2"), "already retimed"),
-        (("retime", str(folder / "free.h5"), "--factor", "2", "--gain", "1e30"), "plaintext space"),
-        (("cut", str(folder / "free.h5"), "--start", "2", "--end", "1"), "do not select a part"),
-        (("cut", str(folder / "free.h5"), "--start", "0.001", "--end", "0.002"), "no whole step"),
-        (("concat", str(folder / "free.h5"), str(tmp_path / "r.h5")), "otherwise than"),
-        (("concat", str(folder / "free.h5")), "at least two"),
-    ]
-    for args, message in cases:
-        assert_one_line_error(run_encmc(*args, "--out", str(out)), message)
-        assert not out.exists()
-    for factor, gain, message in ((float("nan"), 1e6, "must be a positive number"), (2.0, 10.0, "at least 1000"),
-                                  (1e-300, 1e6, "nothing of the motion")):  # the same checks, from the API
-        with pytest.raises(EncmcError, match=message):
-            api.retime(folder / "free.h5", factor, out, gain=gain)
+    free = folder / "free.h5"
+    api.retime(free, 2, tmp_path / "r.h5")
     other = secret.generate(128)
     record_session(get_scenario("free").override({"duration": 0.5}), other, tmp_path / "o.h5")
-    assert_one_line_error(run_encmc("concat", str(folder / "free.h5"), str(tmp_path / "o.h5"), "--out", str(out)),
-                          "another public key")
     record_session(get_scenario("free").override({"duration": 0.5, "controller.Ts": 0.01}), sk128, tmp_path / "t.h5")
-    assert_one_line_error(run_encmc("concat", str(folder / "free.h5"), str(tmp_path / "t.h5"), "--out", str(out)),
-                          "sampled at")
+    cases = [
+        (lambda: api.retime(free, 0, out), "must be a positive number"),
+        (lambda: api.retime(free, float("nan"), out), "must be a positive number"),
+        (lambda: api.retime(free, 2.0, out, gain=10.0), "at least 1000"),
+        (lambda: api.retime(free, 1e-300, out), "nothing of the motion"),
+        (lambda: api.retime(tmp_path / "r.h5", 2, out), "already retimed"),
+        (lambda: api.retime(free, 2, out, gain=1e30), "plaintext space"),
+        (lambda: api.cut(free, 2, 1, out), "do not select a part"),
+        (lambda: api.cut(free, 0.001, 0.002, out), "no whole step"),
+        (lambda: api.concat([free, tmp_path / "r.h5"], out), "otherwise than"),
+        (lambda: api.concat([free], out), "at least two"),
+        (lambda: api.concat([free, tmp_path / "o.h5"], out), "another public key"),
+        (lambda: api.concat([free, tmp_path / "t.h5"], out), "sampled at"),
+    ]
+    for call, message in cases:
+        with pytest.raises(EncmcError, match=message):
+            call()
+        assert not out.exists()
+    proc = run_encmc("retime", str(free), "--factor", "0", "--out", str(out))
+    assert_one_line_error(proc, "must be a positive number")
+    assert proc.returncode == 2
+    proc = run_encmc("concat", str(free), str(tmp_path / "o.h5"), "--out", str(out))
+    assert_one_line_error(proc, "another public key")
+    assert proc.returncode == 1
     assert not out.exists()
 
 

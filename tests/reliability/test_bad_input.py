@@ -1,6 +1,7 @@
 """Bad input, command by command: one clear line, a non-zero exit, no output, inputs byte-identical.
 
-Every case runs the installed `encmc` in a folder of real files; afterwards the folder must hold exactly the
+Every case runs in a folder of real files, the installed `encmc` or (for the matrix of every command against
+every bad archive, and the bad factors) the public API it calls; afterwards the folder must hold exactly the
 files it held before, byte for byte (so nothing was written under any name, and nothing stored was lost).
 """
 
@@ -9,11 +10,14 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
+import warnings
 from pathlib import Path
 
 import h5py
 import pytest
 
+from encmc_cli import api
+from encmc_cli.errors import EncmcError, ParameterError, WeakKeyWarning
 from encmc_cli.memory import format as fmt
 from encmc_cli.crypto import keyfiles, secret
 from encmc_cli.loops.recording import record_session
@@ -101,15 +105,49 @@ COMMANDS = {
 }
 
 
-@pytest.mark.parametrize("command", list(COMMANDS))
-@pytest.mark.parametrize("archive", list(BAD_ARCHIVES))
-def test_every_command_refuses_every_bad_archive(lab: Path, command: str, archive: str) -> None:
-    needle = BAD_ARCHIVES[archive]
+def _inspect(path: Path) -> None:
+    _, failure = api.inspect(path)
+    if failure is not None:
+        raise failure
+
+
+#: The same commands through the public API (what the command line calls), in this process.
+API_COMMANDS = {
+    "inspect": _inspect,
+    "export": lambda f: api.export(f, f.parent / "k.key", f.parent / "out.csv"),
+    "scale": lambda f: api.scale(f, (2, 1), out=f.parent / "out.h5"),
+    "scale-in-place": lambda f: api.scale(f, (2, 1), in_place=True),
+    "replay": lambda f: api.replay(f, f.parent / "k.key", out=f.parent / "out.csv"),
+}
+
+
+def _needle(command: str, archive: str) -> str:
     if command.startswith("scale") and archive in ("toolarge.h5", "nonmember.h5"):
         # scale does not test subgroup membership (⊗ with Enc(α) preserves it: archives/README.md); the
         # edit is still caught, by the content digest, before anything is published
-        needle = "content digest does not match"
-    _bad(lab, COMMANDS[command](archive), needle)
+        return "content digest does not match"
+    return BAD_ARCHIVES[archive]
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+@pytest.mark.parametrize("archive", list(BAD_ARCHIVES))
+def test_every_command_refuses_every_bad_archive(lab: Path, command: str, archive: str) -> None:
+    """Through the API, every pair: an EncmcError (the command line's one line; anything else would be its
+    'internal error'), saying what is wrong, with every file as it was."""
+    before = _snapshot(lab)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", WeakKeyWarning)
+        with pytest.raises(EncmcError) as caught:
+            API_COMMANDS[command](lab / archive)
+    assert _needle(command, archive) in str(caught.value), caught.value
+    assert _snapshot(lab) == before, "a file was written, changed or removed"
+
+
+@pytest.mark.parametrize("archive", list(BAD_ARCHIVES))
+def test_every_bad_archive_is_one_line_on_the_command_line(lab: Path, archive: str) -> None:
+    """Each bad archive once through the installed command, the commands taking turns."""
+    command = list(COMMANDS)[list(BAD_ARCHIVES).index(archive) % len(COMMANDS)]
+    _bad(lab, COMMANDS[command](archive), _needle(command, archive))
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -153,7 +191,11 @@ def test_outputs_that_exist_or_cannot_be_written(lab: Path, args: list[str], nee
     ("1e300,1", "exceeds the declared"), ("two,1", "not a number"), ("", "not a number"), ("1,2,3", "not AX,AY"),
 ])
 def test_bad_alpha(lab: Path, alpha: str, needle: str) -> None:
-    _bad(lab, ["scale", "good.h5", "--alpha", alpha, "--out", "out.h5"], needle)
+    """Through the API (tests/reliability/test_usage_errors.py runs such refusals through the command line)."""
+    before = _snapshot(lab)
+    with pytest.raises(ParameterError, match=needle):
+        api.scale(lab / "good.h5", alpha, out=lab / "out.h5")
+    assert _snapshot(lab) == before, "a file was written, changed or removed"
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -194,6 +236,7 @@ def _parameter_sets(test) -> int:
 
 def test_case_count() -> None:
     """The closing note quotes this number: the bad-input cases this module defines."""
-    tests = (test_every_command_refuses_every_bad_archive, test_keys_wrong_malformed_or_unreadable,
-             test_outputs_that_exist_or_cannot_be_written, test_bad_alpha, test_bad_numbers_and_names)
-    assert sum(_parameter_sets(t) for t in tests) == 112
+    tests = (test_every_command_refuses_every_bad_archive, test_every_bad_archive_is_one_line_on_the_command_line,
+             test_keys_wrong_malformed_or_unreadable, test_outputs_that_exist_or_cannot_be_written, test_bad_alpha,
+             test_bad_numbers_and_names)
+    assert sum(_parameter_sets(t) for t in tests) == 124

@@ -127,7 +127,7 @@ def test_a_key_file_with_an_enormous_integer_is_one_line(tmp_path: Path) -> None
 
 @pytest.mark.parametrize("args, code", [
     (["scale", "long.h5", "--alpha", "0", "--out", "x.h5", "--json"], 2),
-    (["scenarios", "nosuch", "--json"], 1),
+    (["scenarios", "nosuch", "--json"], 2),  # an unknown name: a usage error
     (["inspect", "missing.h5", "--json"], 1),
     # Typer's own usage errors: a value its type refuses, an unknown option, a missing one
     (["scale", "long.h5", "--alpha", "2", "--gain", "abc", "--out", "x.h5", "--json"], 2),
@@ -138,7 +138,7 @@ def test_json_errors_are_objects_on_stdout(lab: Path, args: list[str], code: int
     proc = run_encmc(*args, cwd=lab)
     assert proc.returncode == code, proc.stderr
     payload = json.loads(proc.stdout)
-    assert isinstance(payload, dict) and ("error" in payload or "checks" in payload), proc.stdout
+    assert isinstance(payload, dict) and payload["error"] and payload["fix"], proc.stdout
     assert_one_line_error(proc)
 
 

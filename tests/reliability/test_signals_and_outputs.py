@@ -15,6 +15,8 @@ import h5py
 import pytest
 from conftest import assert_one_line_error, run_encmc
 
+from encmc_cli import api
+from encmc_cli.errors import EncmcError
 from encmc_cli.memory import format as fmt
 
 
@@ -69,12 +71,15 @@ def test_no_key_of_any_kind_is_overwritten_by_data(lab: Path, tmp_path: Path) ->
     assert run_encmc("signkey", "--out", "signer", cwd=tmp_path).returncode == 0
     shutil.copy(tmp_path / "signer.sign", tmp_path / "signer.csv")
     keys = {name: (tmp_path / name).read_bytes() for name in ("z.zkey", "z.zpub", "renamed.h5", "signer.csv")}
-    archive, key = str(lab / "a.h5"), str(lab / "lab.key")
-    for args, out in ((["record", "--key", key, "--duration", "0.1"], "z.zkey"),
-                      (["scale", archive, "--alpha", "2"], "z.zpub"), (["cut", archive, "--start", "0.1"], "z.zkey"),
-                      (["scale", archive, "--alpha", "2"], "renamed.h5"), (["export", archive, "--key", key],
-                                                                          "signer.csv")):
-        assert_one_line_error(run_encmc(*args, "--out", out, "--force", cwd=tmp_path), "is a key file")
+    archive, key = lab / "a.h5", lab / "lab.key"
+    assert_one_line_error(run_encmc("record", "--key", str(key), "--duration", "0.1", "--out", "z.zkey", "--force",
+                                    cwd=tmp_path), "is a key file")
+    for call in (lambda: api.scale(archive, 2, out=tmp_path / "z.zpub", force=True),  # the rest through the API
+                 lambda: api.cut(archive, 0.1, None, tmp_path / "z.zkey", force=True),
+                 lambda: api.scale(archive, 2, out=tmp_path / "renamed.h5", force=True),
+                 lambda: api.export(archive, key, tmp_path / "signer.csv", force=True)):
+        with pytest.raises(EncmcError, match="is a key file"):
+            call()
     assert {name: (tmp_path / name).read_bytes() for name in keys} == keys
 
 
