@@ -15,6 +15,7 @@ serve_app = typer.Typer(help="Run the controller side or the memory as a network
                         no_args_is_help=True)
 app.add_typer(serve_app, name="serve")
 
+LISTEN_HELP = "Address to listen on, tcp://HOST:PORT (port 0: one the system chooses, named in the first line)."
 IdentityOption = typer.Option(..., "--identity", help="This service's transport key pair NAME.zkey (from "
                               "'encmc keygen --transport'; mode 0600).")
 AllowOption = typer.Option([], "--allow", help="A client's public transport key CLIENT.zpub (repeatable); "
@@ -30,7 +31,7 @@ def _log(line: str) -> None:
 @serve_app.command("controller")
 @reports_errors
 def serve_controller(
-    listen: str = typer.Option("tcp://127.0.0.1:7301", "--listen", help="Address to listen on, tcp://HOST:PORT."),
+    listen: str = typer.Option("tcp://127.0.0.1:7301", "--listen", help=LISTEN_HELP),
     identity: Path = IdentityOption,
     allow: list[Path] = AllowOption,
     max_sessions: int = typer.Option(64, "--max-sessions", min=1, max=4096, help="Sessions held at once."),
@@ -41,13 +42,13 @@ def serve_controller(
 
     server = _server(listen, identity, allow, MAX_FRAME)
     service = ControllerService(server, max_sessions=max_sessions, idle_timeout=idle_timeout, log=_log)
-    _run(service, server, f"controller side listening on {listen}")
+    _run(service, server, f"controller side listening on {server.endpoint}")
 
 
 @serve_app.command("memory")
 @reports_errors
 def serve_memory(
-    listen: str = typer.Option("tcp://127.0.0.1:7302", "--listen", help="Address to listen on, tcp://HOST:PORT."),
+    listen: str = typer.Option("tcp://127.0.0.1:7302", "--listen", help=LISTEN_HELP),
     root: Path = typer.Option(..., "--root", help="Folder of the stored archives."),
     identity: Path = IdentityOption,
     allow: list[Path] = AllowOption,
@@ -66,7 +67,7 @@ def serve_memory(
     except BaseException:
         server.close()
         raise
-    _run(service, server, f"memory listening on {listen}, archives in {root}")
+    _run(service, server, f"memory listening on {server.endpoint}, archives in {root}")
 
 
 def _server(listen: str, identity: Path, allow: list[Path], max_frame: int):  # noqa: ANN202

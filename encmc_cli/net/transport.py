@@ -126,13 +126,15 @@ def load_public(path: str | os.PathLike[str]) -> bytes:
 _TCP = re.compile(r"^tcp://(\[[0-9a-fA-F:.]+\]|[A-Za-z0-9.\-]+):([0-9]{1,5})$")
 
 
-def parse_endpoint(address: str, what: str) -> tuple[str, int]:
-    """(host, port) of ``tcp://HOST:PORT``; anything else is refused with one line."""
+def parse_endpoint(address: str, what: str, any_port: bool = False) -> tuple[str, int]:
+    """(host, port) of ``tcp://HOST:PORT``; anything else is refused with one line. ``any_port``: port 0 is
+    taken too (a service listening on a port the system chooses, which it then names)."""
     m = _TCP.match(address.strip())
-    port = int(m.group(2)) if m else 0
-    if not m or not 0 < port < 65536:
-        raise AddressError(f"{what} '{address}' is not an address of the form tcp://HOST:PORT (port 1 to 65535)",
-                           "e.g. tcp://127.0.0.1:7301")
+    port = int(m.group(2)) if m else -1
+    lowest = 0 if any_port else 1
+    if not m or not lowest <= port < 65536:
+        raise AddressError(f"{what} '{address}' is not an address of the form tcp://HOST:PORT (port {lowest} to "
+                           "65535)", "e.g. tcp://127.0.0.1:7301")
     return m.group(1).strip("[]"), port
 
 
@@ -166,7 +168,7 @@ class Server:
 
     def __init__(self, address: str, identity: Identity, allowed: list[bytes] | None, max_message: int,
                  log: Callable[[str], None] | None = None) -> None:
-        host, port = parse_endpoint(address, "--listen")
+        host, port = parse_endpoint(address, "--listen", any_port=True)
         literals = resolve(host)  # resolved once: what is checked is what is bound (libzmq does not resolve again)
         if allowed is None and not all(ipaddress.ip_address(a).is_loopback for a in literals):
             raise TransportError(f"refusing to listen on {host} without --allow: any client knowing the service's "
@@ -189,11 +191,14 @@ class Server:
         # low mark is what bounds what one admitted client can make the service buffer
         self.socket.sndhwm = self.socket.rcvhwm = 100
         try:
-            self.socket.bind(f"tcp://{host if ':' not in host else '[' + host + ']'}:{port}")
+            # port 0: one the system chooses ('*' to libzmq), free at the moment of the bind, with no race
+            self.socket.bind(f"tcp://{host if ':' not in host else '[' + host + ']'}:{port or '*'}")
         except zmq.ZMQError as exc:
             self.close()
             raise TransportError(f"cannot listen on {address}: {exc.strerror}",
                                  "choose a free port, or stop the service that holds it") from None
+        #: the address bound, with the port the system chose for port 0
+        self.endpoint: str = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
 
     def close(self, linger: float = 0.5) -> None:
         """Close; the last replies (a stopping memory's word to its uploading clients) get ``linger`` s to leave."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+import secrets
 import signal
 import socket
 import subprocess
@@ -26,12 +28,17 @@ class Service:
     """``encmc serve KIND`` in a subprocess; its stderr goes to a file the tests read."""
 
     def __init__(self, kind: str, folder: Path, identity: Path, *args: str, port: int | None = None) -> None:
+        """Started on ``port``, or where none is given on port 0 (the system chooses, the service names it: no
+        other test can take the port between its choice and the bind); a restart reuses the port."""
         self.kind, self.folder, self.identity, self.args = kind, folder, identity, args
-        self.port = port or free_port()
-        self.address = f"tcp://{LOOPBACK}:{self.port}"
-        self.log = folder / f"{kind}-{self.port}.log"
+        self.port = port or 0
+        self.log = folder / f"{kind}-{secrets.token_hex(4)}.log"
         self.proc: subprocess.Popen | None = None
         self.start()
+
+    @property
+    def address(self) -> str:
+        return f"tcp://{LOOPBACK}:{self.port}"
 
     def start(self) -> None:
         exe = Path(sys.executable).with_name("encmc")
@@ -45,6 +52,9 @@ class Service:
             if self.proc.poll() is not None or time.monotonic() > deadline:
                 raise AssertionError(f"the {self.kind} service did not start: {self.text()}")
             time.sleep(0.05)
+        bound = re.findall(rf"listening on tcp://{re.escape(LOOPBACK)}:(\d+)", self.text())
+        assert bound, self.text()
+        self.port = int(bound[-1])
 
     def text(self) -> str:
         return self.log.read_text() if self.log.exists() else ""

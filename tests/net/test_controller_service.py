@@ -345,8 +345,7 @@ def test_a_service_that_dies_stops_the_run_after_the_misses_and_stores_nothing(t
 
 
 def test_the_run_survives_a_restart_of_the_service(tmp_path, key128, tkeys, services):
-    port = free_port()
-    service = services("controller", tkeys["controller"], port=port)
+    service = services("controller", tkeys["controller"])  # restarted below on the port it was given
     out = tmp_path / "survived.h5"
     import subprocess
     import sys
