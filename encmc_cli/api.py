@@ -444,6 +444,11 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
     chosen = build_scenario(scenario, duration, seed, overrides)
     if out is not None and not _is_memory(out) and not os.path.lexists(out):
         check_archive_name(Path(out))  # before the key and its passphrase's prompt (an existing key: see below)
+    if _is_memory(out):
+        _check_memory_output_name(out)
+    if _is_memory(out) and sign_key is not None:  # before the key, and before the memory is asked
+        raise ParameterError("--sign-key with a memory address is not supported (the signature covers digests the "
+                             "memory computes)", "record to a file, or leave out --sign-key")
     sk = _secret(key, passphrase)
     if truth is not None:
         check_truth_path(Path(truth))
@@ -464,8 +469,7 @@ def record(key: KeyLike, scenario: str = "free", duration: float | None = None, 
             if memory_key is not None:
                 raise ParameterError("--memory-key without a memory address", "give --out encmc://HOST:PORT/NAME")
             target = Path(out) if out is not None else default_archive_path(chosen.name, stack)
-            check_writable(target, force, protect_keys=True)
-            check_archive_name(target)
+            _check_new_archive(target, force)
             joints = [joint.name for joint in robot_joints(chosen)]
             writer, figure_path = write_archive, _figure_target(plot, f"{target.stem}-saving", force, pdf, joints)
         controllers = _controllers(stack, controller, controller_key, identity, sk, clock)
@@ -539,8 +543,7 @@ def scale(archive: PathLike, alpha: tuple[float, float] | float | str | dict[str
     if not in_place:
         if target.resolve() == source.resolve():
             raise ParameterError("--out names the source archive", "use --in-place to replace it")
-        check_writable(target, force, protect_keys=True)
-        check_archive_name(target)
+        _check_new_archive(target, force)
     metrics = edits.scale_file(source, factors, target, in_place, gain=gain, alpha_bound=alpha_bound, force=force,
                                sign=signer, trusted=[load_trusted(Path(t)) for t in trust], on_block=on_block)
     return Scaling(metrics, target, None, f"scaled {source.name} by α = {factors}")
@@ -564,8 +567,7 @@ def _edit(sources: list[PathLike], out: PathLike, force: bool, sign_key: Signer 
     for path in paths:
         if target.exists() and path.exists() and os.path.samefile(target, path):
             raise ParameterError("--out names a source archive", "write the edit to a new file")
-    check_writable(target, force, protect_keys=True)
-    check_archive_name(target)
+    _check_new_archive(target, force)
     trusted = [load_trusted(Path(t)) for t in trust]
     with contextlib.ExitStack() as stack:
         opened = [stack.enter_context(open_trusted(p, trusted, content=True)) for p in paths]
@@ -622,6 +624,22 @@ def concat(archives: list[PathLike], out: PathLike, force: bool = False, sign_ke
                                                                 on_block=on_block))
 
 
+def _check_new_archive(target: Path, force: bool) -> None:
+    """An output archive's name and place, before any work. A name not yet taken is checked for another
+    format's suffix first (a usage error, with or without --force); an existing one for what it is first (a
+    folder named x.key is a folder, a key file a key file)."""
+    if not os.path.lexists(target):
+        check_archive_name(target)
+    check_writable(target, force, protect_keys=True)
+    check_archive_name(target)
+
+
+def _check_memory_output_name(out: PathLike) -> None:
+    """A new archive on a memory named like another format is refused here, as the memory would (the name as
+    given: the address's parser has already added '.h5')."""
+    check_archive_name(Path(str(out).rsplit("/", 1)[-1]))
+
+
 def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathLike | None, in_place: bool,
                      gain: float, alpha_bound: float | None, force: bool, sign_key: Any, trust: Any,
                      memory_key: PathLike | None, identity: PathLike | None) -> Scaling:
@@ -641,6 +659,8 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
                          "scale a local file for a signed edit")
     if target.name == source.name and not in_place:
         raise ParameterError("--out names the source archive", "use --in-place to replace it")
+    if out is not None:
+        _check_memory_output_name(out)
     edits.check_factors(list(factors), gain, alpha_bound)  # the memory checks again; a usage error is ours
     with contextlib.ExitStack() as stack:
         _, client = _memory(stack, archive, memory_key, identity)
@@ -786,7 +806,7 @@ def _check_robot(archive: Archive, scenario: Scenario) -> None:
         return  # no digest (older archives, the built-in arm), or another robot chosen on purpose (--set)
     from encmc_cli.robots.mujoco import model_digest
     if model_digest(scenario.robot.model) != stored:
-        raise ParameterError(f"the robot model {scenario.robot.model} is not the one {archive.path} was recorded with "
+        raise EncmcError(f"the robot model {scenario.robot.model} is not the one {archive.path} was recorded with "
                          "(its MJCF text changed)", "replay on the model file the motion was recorded on")
 
 

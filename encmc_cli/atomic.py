@@ -76,7 +76,7 @@ def check_writable(final: Path, force: bool, protect_keys: bool = False, inputs:
         if final.exists() and Path(source).exists() and os.path.samefile(final, source):
             raise ParameterError(f"{final} is an input of this command", "choose another output name")
     if len(os.fsencode(final.name)) > MAX_NAME_BYTES:
-        raise EncmcError(f"the file name '{final.name[:40]}…' is too long ({len(os.fsencode(final.name))} bytes)",
+        raise ParameterError(f"the file name '{final.name[:40]}…' is too long ({len(os.fsencode(final.name))} bytes)",
                          f"choose a name of at most {MAX_NAME_BYTES} bytes")
     if final.exists() and not final.is_dir() and not final.is_file():
         raise EncmcError(f"{final} is not a regular file (a device or a FIFO)", "choose another output name")

@@ -22,12 +22,15 @@ settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
 # Run as a background job or under nohup, this process starts with SIGINT or SIGHUP ignored, and every encmc it
 # starts would inherit that (encmc keeps an ignored signal ignored, as a background job expects): the tests that
-# interrupt a command would then see it run to its end. Their commands get the dispositions of a terminal's.
-if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-for _sig in (signal.SIGHUP, signal.SIGTERM):
+# interrupt a command would then see it run to its end. A handler that does nothing keeps ignoring the signal
+# here, and, unlike SIG_IGN, is not inherited: a program this process starts gets the signal's default.
+def _still_ignored(signum: int, frame: object) -> None:
+    pass
+
+
+for _sig in (signal.SIGINT, signal.SIGHUP, signal.SIGTERM):
     if signal.getsignal(_sig) == signal.SIG_IGN:
-        signal.signal(_sig, signal.SIG_DFL)
+        signal.signal(_sig, _still_ignored)
 
 
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:

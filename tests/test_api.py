@@ -163,7 +163,7 @@ def test_scenarios_command_lists_scenarios_parameters_and_units() -> None:
     assert {p["name"]: p["value"] for p in one["parameters"]}["environment.block_angle"] == 0.5
     text = run_encmc("scenarios").stdout
     assert "arm.J" in text and "kg m^2" in text and "scaling-contact" in text
-    assert_one_line_error(run_encmc("scenarios", "nope"), "unknown scenario 'nope'")
+    # 'scenarios NAME' of an unknown name: tests/reliability/test_probe_cases.py (--json, exit 2)
 
 
 def test_weak_key_warns_once_per_use_and_loudly_on_the_cli(tmp_path: Path) -> None:

@@ -118,12 +118,21 @@ def _asks_for_json(args: list[str]) -> bool:
 
 
 def _command_path(args: list[str]) -> str:
-    """'encmc COMMAND' for a usage error Click raised before it made a context (an option given a value it does
-    not take), or 'encmc' where the command is not one of ours."""
-    names = {command.name or command.callback.__name__ for command in app.registered_commands if command.callback}
-    names |= {group.name for group in app.registered_groups if group.name}
-    first = next((arg for arg in args if not arg.startswith("-")), None)
-    return f"encmc {first}" if first in names else "encmc"
+    """'encmc COMMAND' ('encmc GROUP COMMAND') for a usage error Click raised before it made a context (an option
+    given a value it does not take), as far as the words name our commands."""
+    path, typer_app = ["encmc"], app
+    for word in (arg for arg in args if not arg.startswith("-")):
+        commands = {c.name or c.callback.__name__.replace("_", "-") for c in typer_app.registered_commands
+                    if c.callback}
+        groups = {g.name: g.typer_instance for g in typer_app.registered_groups if g.name}
+        if word in groups:
+            path.append(word)
+            typer_app = groups[word]
+            continue
+        if word in commands:
+            path.append(word)
+        break
+    return " ".join(path)
 
 
 def _run() -> None:

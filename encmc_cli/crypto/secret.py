@@ -21,7 +21,7 @@ from encmc_cli.crypto.encoding import RowSums, decode
 from encmc_cli.crypto.fast.tables import batch_invert
 from encmc_cli.crypto.groups import fresh_group, named_group
 from encmc_cli.crypto.public import PublicKey, short_exponent_bits
-from encmc_cli.errors import CiphertextError, KeyFileError
+from encmc_cli.errors import CiphertextError, KeyFileError, ParameterError
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ def generate(bits: int, group_name: str | None = None, short_exponents: bool = T
         group_name = f"ffdhe{bits}" if bits in (2048, 3072, 4096) else "fresh"
     group = fresh_group(bits) if group_name == "fresh" else named_group(group_name)
     if group.bits != bits:
-        raise KeyFileError(f"group {group_name} has {group.bits} bits, not {bits}", "drop --bits or --group")
+        raise ParameterError(f"group {group_name} has {group.bits} bits, not {bits}", "drop --bits or --group")
     exponent_bits = short_exponent_bits(group) if short_exponents else int(group.q.bit_length())
     while True:
         s = mpz(secrets.randbits(exponent_bits))

@@ -30,7 +30,7 @@ from encmc_cli.errors import ControllerMiss, EncmcError
 from encmc_cli.memory.format import width
 from encmc_cli.net.controller_service import MAX_FRAME
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode, rows_of
-from encmc_cli.net.transport import Client, Identity, TransportError, load_identity, load_public
+from encmc_cli.net.transport import Client, Identity, TransportError, TransportUsageError, load_identity, load_public
 
 
 class ControllerLink:
@@ -177,7 +177,7 @@ def remote_controllers(address: str, server_key: str | os.PathLike[str] | None, 
     ``server_key`` is the service's .zpub, ``identity`` this client's .zkey (None: a key for this run only);
     ``deadline()``, where given, is when each step's reply is due (time.perf_counter), instead of ``timeout``."""
     if server_key is None:
-        raise TransportError("--controller needs the service's public transport key",
+        raise TransportUsageError("--controller needs the service's public transport key",
                              "give --controller-key SERVICE.zpub (written by 'encmc keygen --transport')")
     link = ControllerLink(address, load_public(server_key), public_key,
                           load_identity(identity) if identity is not None else None)

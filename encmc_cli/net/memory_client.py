@@ -34,7 +34,8 @@ from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, plain, to_rows, width
 from encmc_cli.net.memory_service import MAX_FRAME, archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
-from encmc_cli.net.transport import AddressError, Client, Identity, TransportError, load_identity, load_public
+from encmc_cli.net.transport import (AddressError, Client, Identity, TransportError, TransportUsageError,
+                                     load_identity, load_public)
 
 SCHEME = "encmc://"
 #: A recording's rows leave for the memory at least this often (and in blocks of at most 256 rows).
@@ -84,7 +85,7 @@ class MemoryClient:
                  identity: str | os.PathLike[str] | Identity | None = None,
                  timeout: float = default("net.memory_timeout")) -> None:
         if server_key is None:
-            raise TransportError(f"{address} needs the memory service's public transport key",
+            raise TransportUsageError(f"{address} needs the memory service's public transport key",
                                  "give --memory-key SERVICE.zpub (written by 'encmc keygen --transport')")
         me = load_identity(identity) if isinstance(identity, (str, os.PathLike)) else identity
         self.address, self.timeout = address, timeout

@@ -51,17 +51,18 @@ MAX_UPLOADS, MAX_JOBS = 16, 4
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,123}")
 
 
-def archive_name(text: Any) -> str:
+def archive_name(text: Any, new: bool = False) -> str:
     """A stored archive's name: letters, digits, '.', '_' and '-', no path, at most 128 characters with the
-    '.h5' that is added if missing."""
+    '.h5' that is added if missing; a ``new`` one (to be written) not named like another format."""
     if not isinstance(text, str) or not _NAME.fullmatch(text.removesuffix(".h5")) or ".." in text:
         shown = str(text) if len(str(text)) <= 60 else str(text)[:57] + "..."
         raise ProtocolError("refused", f"'{shown}' is not an archive name (letters, digits, '.', '_' and '-', not "
                             "starting with '.', no '..', at most 128 characters with the .h5)")
-    try:
-        check_archive_name(text)  # 'x.PNG' would be stored as 'x.PNG.h5'
-    except ParameterError as exc:
-        raise ProtocolError("refused", f"{exc.what}; {exc.fix}") from None
+    if new:
+        try:
+            check_archive_name(text)  # 'x.PNG' would be stored as 'x.PNG.h5'
+        except ParameterError as exc:
+            raise ProtocolError("refused", f"{exc.what}; {exc.fix}") from None
     return text if text.endswith(".h5") else text + ".h5"
 
 
@@ -219,7 +220,7 @@ class MemoryService(Service):
         if len(self.uploads) >= MAX_UPLOADS:
             raise ProtocolError("busy", f"the memory is receiving {MAX_UPLOADS} recordings", "try again later")
         meta = msg.meta
-        name = archive_name(meta.get("name"))
+        name = archive_name(meta.get("name"), new=True)
         force = need(meta, "force", bool)
         if self._busy(name):
             raise ProtocolError("busy", f"{name} is being written", "wait, or choose another name")
@@ -338,7 +339,7 @@ class MemoryService(Service):
         meta = msg.meta
         source = archive_name(meta.get("source"))
         in_place = need(meta, "in_place", bool)
-        out = source if in_place else archive_name(meta.get("out"))
+        out = source if in_place else archive_name(meta.get("out"), new=True)
         alpha = need(meta, "alpha", str, "text such as '1,2'")
         force = need(meta, "force", bool)
         options = {k: need(meta, k, (int, float)) for k in ("gain", "alpha_bound") if meta.get(k) is not None}

@@ -41,6 +41,10 @@ class AddressError(TransportError, ParameterError):
     """An address that is not of the form asked for: a usage error (exit 2)."""
 
 
+class TransportUsageError(TransportError, ParameterError):
+    """A transport option missing, or contradicting another: a usage error (exit 2)."""
+
+
 PUBLIC_SUFFIX, SECRET_SUFFIX = ".zpub", ".zkey"
 _KEY_LINE = re.compile(rb'^\s*(public|secret)-key\s*=\s*"([0-9A-Za-z.\-:+=^!/*?&<>()\[\]{}@%$#]{40})"\s*$', re.M)
 
@@ -171,7 +175,7 @@ class Server:
         host, port = parse_endpoint(address, "--listen", any_port=True)
         literals = resolve(host)  # resolved once: what is checked is what is bound (libzmq does not resolve again)
         if allowed is None and not all(ipaddress.ip_address(a).is_loopback for a in literals):
-            raise TransportError(f"refusing to listen on {host} without --allow: any client knowing the service's "
+            raise TransportUsageError(f"refusing to listen on {host} without --allow: any client knowing the service's "
                                  "public key could connect", "give --allow CLIENT.zpub for each client, or listen "
                                  "on 127.0.0.1")
         host = literals[0]

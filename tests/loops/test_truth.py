@@ -14,7 +14,7 @@ from conftest import assert_one_line_error, run_encmc
 
 from encmc_cli import api
 from encmc_cli.crypto import keyfiles, secret
-from encmc_cli.errors import WeakKeyWarning
+from encmc_cli.errors import EncmcError, WeakKeyWarning
 
 
 @pytest.fixture(scope="module")
@@ -97,25 +97,32 @@ def test_no_contact_means_no_force_metric(recorded: Path) -> None:
 
 
 def test_a_truth_file_of_something_else_is_refused(recorded: Path, tmp_path: Path) -> None:
+    """Each refusal through the API the command calls; the first and the last through the command line."""
     key = str(recorded / "k.key")
 
     def replay(truth: Path):
         return run_encmc("replay", str(recorded / "c.h5"), "--key", key, "--truth", str(truth))
 
+    def refused(truth: Path, message: str) -> None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", WeakKeyWarning)
+            with pytest.raises(EncmcError, match=message):
+                api.replay(recorded / "c.h5", key, truth=truth)
+
     assert_one_line_error(replay(recorded / "f.npz"), "the truth of another recording")
     np.save(tmp_path / "array.npy", np.zeros(3))
     (tmp_path / "array.npy").rename(tmp_path / "array.npz")
-    assert_one_line_error(replay(tmp_path / "array.npz"), "a single NumPy array")
-    assert_one_line_error(replay(tmp_path / "missing.npz"), "does not exist")
+    refused(tmp_path / "array.npz", "a single NumPy array")
+    refused(tmp_path / "missing.npz", "does not exist")
     (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 not a zip")
-    assert_one_line_error(replay(tmp_path / "junk.npz"), "is not a readable .npz")
+    refused(tmp_path / "junk.npz", "is not a readable .npz")
     np.savez(tmp_path / "other.npz", t=np.zeros(3))
-    assert_one_line_error(replay(tmp_path / "other.npz"), "is not an encmc truth file")
+    refused(tmp_path / "other.npz", "is not an encmc truth file")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", WeakKeyWarning)
         api.record(secret.generate(128), "scaling-contact", duration=3.5, out=tmp_path / "o.h5",
                    truth=tmp_path / "o.npz")
-    assert_one_line_error(replay(tmp_path / "o.npz"), "belongs to another key")
+    refused(tmp_path / "o.npz", "belongs to another key")
     assert_one_line_error(run_encmc("record", "--key", key, "--duration", "0.1", "--out", str(tmp_path / "x.h5"),
                                     "--truth", str(tmp_path / "x.csv")), "name the truth file .npz")
     assert not (tmp_path / "x.h5").exists()

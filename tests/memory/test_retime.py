@@ -15,7 +15,7 @@ from conftest import assert_one_line_error, run_encmc
 
 from encmc_cli import api
 from encmc_cli.crypto import keyfiles, secret
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.loops.recording import record_session
 from encmc_cli.memory.reader import open_archive
 from encmc_cli.memory.retime import schedule
@@ -135,9 +135,12 @@ def test_refusals_are_one_line_and_write_nothing(lab, sk128, tmp_path: Path) -> 
         (lambda: api.concat([free, tmp_path / "o.h5"], out), "another public key"),
         (lambda: api.concat([free, tmp_path / "t.h5"], out), "sampled at"),
     ]
+    usage = {"must be a positive number", "at least 1000", "nothing of the motion", "do not select a part",
+             "no whole step", "at least two"}  # option values (exit 2); the rest is what the archives hold (1)
     for call, message in cases:
-        with pytest.raises(EncmcError, match=message):
+        with pytest.raises(EncmcError, match=message) as caught:
             call()
+        assert isinstance(caught.value, ParameterError) == (message in usage), (message, type(caught.value))
         assert not out.exists()
     proc = run_encmc("retime", str(free), "--factor", "0", "--out", str(out))
     assert_one_line_error(proc, "must be a positive number")

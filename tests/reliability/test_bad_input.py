@@ -8,6 +8,7 @@ files it held before, byte for byte (so nothing was written under any name, and 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shutil
 import warnings
@@ -140,14 +141,23 @@ def test_every_command_refuses_every_bad_archive(lab: Path, command: str, archiv
         with pytest.raises(EncmcError) as caught:
             API_COMMANDS[command](lab / archive)
     assert _needle(command, archive) in str(caught.value), caught.value
+    assert not isinstance(caught.value, ParameterError), "what a file holds is a failure (exit 1), not usage"
     assert _snapshot(lab) == before, "a file was written, changed or removed"
 
 
 @pytest.mark.parametrize("archive", list(BAD_ARCHIVES))
 def test_every_bad_archive_is_one_line_on_the_command_line(lab: Path, archive: str) -> None:
-    """Each bad archive once through the installed command, the commands taking turns."""
-    command = list(COMMANDS)[list(BAD_ARCHIVES).index(archive) % len(COMMANDS)]
-    _bad(lab, COMMANDS[command](archive), _needle(command, archive))
+    """Each bad archive through the installed command: `inspect`, whose table once crashed on a damaged root
+    group, and `inspect --json`, whose report names the error; exit 1 (a failure, not a usage error)."""
+    before = _snapshot(lab)
+    table = run_encmc("inspect", archive, cwd=lab)
+    assert_one_line_error(table, BAD_ARCHIVES[archive])
+    assert table.returncode == 1
+    report = run_encmc("inspect", archive, "--json", cwd=lab)
+    assert report.returncode == 1 and "Traceback" not in report.stderr
+    payload = json.loads(report.stdout)
+    assert BAD_ARCHIVES[archive] in payload["error"] and payload["fix"], payload
+    assert _snapshot(lab) == before, "a file was written, changed or removed"
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -215,7 +215,8 @@ def _wait_for_mapping(proc: subprocess.Popen, marker: str, timeout: float = 60.0
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc/<pid>/maps to see the imports")
 @pytest.mark.parametrize("marker", ["_multiarray_umath", "/h5py/", "gmpy2"])
 def test_ctrl_c_while_starting_is_one_line(lab: Path, marker: str) -> None:
-    """Ctrl-C while encmc is still importing numpy, h5py and gmpy2 (its first few hundred milliseconds).
+    """Ctrl-C while encmc is still importing numpy (the command line's own imports, under the entry point's
+    early handler), then h5py and gmpy2 (the command's, after :mod:`encmc_cli.interrupts` took over).
 
     The signal is sent when the extension's shared object appears in the process's memory map, not after a fixed
     delay: on a loaded machine the interpreter's own start-up (site, the console script's `import re`) can outlast
@@ -232,6 +233,8 @@ def test_ctrl_c_while_starting_is_one_line(lab: Path, marker: str) -> None:
     assert proc.returncode == 130, (marker, proc.returncode, err)
     lines = [line for line in err.strip().splitlines() if not line.startswith("warning: a 128-bit key")]
     assert len(lines) == 1 and lines[0].startswith("error: interrupted"), (marker, err)
+    if marker == "_multiarray_umath":
+        assert "while starting" in lines[0], err  # the entry point's handler, not the command's
     assert not (lab / "starting.h5").exists()
 
 

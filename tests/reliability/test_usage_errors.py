@@ -11,6 +11,7 @@ from conftest import assert_one_line_error, run_encmc, write_long_archive
 
 from encmc_cli import api
 from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.crypto.groups import fresh_group
 from encmc_cli.memory import edits
 
 
@@ -29,7 +30,16 @@ def _cases(lab: Path) -> dict[str, tuple]:
                                        "exactly one of --out"),
         "scale with neither": (lambda: api.scale(source, 2), "exactly one of --out"),
         "scale --out the source": (lambda: api.scale(source, 2, out=source), "names the source"),
-        "concat --out a source": (lambda: api.concat([source, source], out=source), "source"),
+        "concat --out a source": (lambda: api.concat([source, source], out=source), "names a source archive"),
+        "concat of one archive": (lambda: api.concat([source], out=lab / "x.h5"), "at least two"),
+        "cut --start after --end": (lambda: api.cut(source, 2, 1, lab / "x.h5"), "do not select a part"),
+        "cut --start nan": (lambda: api.cut(source, float("nan"), None, lab / "x.h5"), "finite"),
+        "cut selecting no whole step": (lambda: api.cut(source, 0.001, 0.002, lab / "x.h5"), "no whole step"),
+        "record --sign-key to a memory": (lambda: api.record(lab / "nokey.key", duration=0.1, out=f"{memory}/x.h5",
+                                                             sign_key=lab / "nosigner.sign"), "--sign-key"),
+        "a memory without --memory-key": (lambda: api.inspect(f"{memory}/source.h5"), "--memory-key"),
+        "keygen --group ffdhe2048 --bits 3072": (lambda: api.generate_key(bits=3072, group="ffdhe2048"),
+                                                 "drop --bits or --group"),
         "scale a file into a memory": (lambda: api.scale(source, 2, out=f"{memory}/x.h5"), "one side"),
         # an option that does not fit the archive named
         "scale a joint it lacks": (lambda: api.scale(source, {"elbow": (2, 1)}, out=lab / "x.h5"), "elbow"),
@@ -46,6 +56,8 @@ def _cases(lab: Path) -> dict[str, tuple]:
                                                               out=lab / "x.h5"), "unknown robot model"),
         "keygen --group bogus": (lambda: api.generate_key(group="bogus"), "unknown group"),
         "keygen --group fresh --bits 32": (lambda: api.generate_key(bits=32, group="fresh"), "out of range"),
+        "a fresh group of 32 bits": (lambda: fresh_group(32), "at least"),
+        "a name too long": (lambda: api.scale(source, 2, out=lab / ("x" * 200 + ".h5")), "too long"),
         # an output named like another format, on files and on a memory
         "record --out x.npz": (lambda: api.record(key, duration=0.1, out=lab / "x.npz"), "an archive is HDF5"),
         "record --out encmc://…/x.PNG": (lambda: api.record(key, duration=0.1, out=f"{memory}/x.PNG"),
@@ -55,6 +67,8 @@ def _cases(lab: Path) -> dict[str, tuple]:
         # the α bound on a memory: refused here, before the memory is asked (it checks too)
         "scale on a memory beyond the α bound": (lambda: api.scale(f"{memory}/source.h5", 11, in_place=True),
                                                  "exceeds the declared α bound"),
+        "scale on a memory to x.npz": (lambda: api.scale(f"{memory}/source.h5", 2, out=f"{memory}/x.npz"),
+                                       "an archive is HDF5"),
     }
 
 
@@ -89,10 +103,11 @@ def test_the_memory_refuses_a_name_of_another_format_itself() -> None:
     from encmc_cli.net.memory_service import archive_name
     from encmc_cli.net.protocol import ProtocolError
 
-    assert archive_name("x") == "x.h5" and archive_name("x.h5") == "x.h5"
+    assert archive_name("x", new=True) == "x.h5" and archive_name("x.h5", new=True) == "x.h5"
     for name in ("x.PNG", "x.npz", "x.h5.json", "x.key"):
         with pytest.raises(ProtocolError, match="an archive is HDF5"):
-            archive_name(name)
+            archive_name(name, new=True)
+        assert archive_name(name) == f"{name}.h5"  # a source stored under that name before is still found
 
 
 @pytest.mark.parametrize("args, code", [
@@ -113,10 +128,10 @@ def test_the_command_line_exits_2_for_a_usage_error_and_1_for_a_failure(lab: Pat
 
 
 def test_a_flag_given_a_value_is_json_with_a_fix_too(lab: Path) -> None:
-    proc = run_encmc("keygen", "--json=1", cwd=lab)
+    proc = run_encmc("study", "delay", "--json=1", cwd=lab)
     assert proc.returncode == 2
     assert json.loads(proc.stdout) == {"error": "Option '--json' does not take a value",
-                                       "fix": "see 'encmc keygen --help'"}
+                                       "fix": "see 'encmc study delay --help'"}
 
 
 def test_inspect_json_of_a_missing_archive_has_the_error_and_the_checks(lab: Path) -> None:
