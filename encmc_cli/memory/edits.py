@@ -71,9 +71,7 @@ def _alpha_pair(part_text: str, text: str) -> tuple[float, float]:
     values = []
     for part in parts:
         try:
-            if "_" in part:  # float() reads '1_0' as 10: a typo, not a number a user means
-                raise ValueError(part)
-            value = float(part)
+            value = float(part)  # Python's syntax, as every other number option: 1_000 is a thousand
         except ValueError:
             raise ParameterError(f"--alpha {text!r}: '{part}' is not a number",
                                  "give two numbers, e.g. --alpha 2,1") from None

@@ -48,7 +48,7 @@ def _cases(lab: Path) -> dict[str, tuple]:
         "retime --factor 0": (lambda: api.retime(source, 0, out=lab / "x.h5"), "--factor"),
         "retime --factor nan": (lambda: api.retime(source, float("nan"), out=lab / "x.h5"), "--factor"),
         "retime --gain 0": (lambda: api.retime(source, 2, out=lab / "x.h5", gain=0), "--gain"),
-        "--alpha 1_0": (lambda: edits.parse_alpha("1_0"), "not a number"),
+        "--alpha 1e": (lambda: edits.parse_alpha("1e"), "not a number"),
         "--alpha 'yaw=2,1;'": (lambda: edits.parse_alpha("yaw=2,1;"), "empty entry"),
         "--alpha ';yaw=2,1'": (lambda: edits.parse_alpha(";yaw=2,1"), "empty entry"),
         "record --scenario bogus": (lambda: api.record(key, scenario="bogus", out=lab / "x.h5"), "unknown scenario"),
@@ -140,3 +140,12 @@ def test_inspect_json_of_a_missing_archive_has_the_error_and_the_checks(lab: Pat
     report = json.loads(proc.stdout)
     assert "does not exist" in report["error"] and report["fix"]
     assert report["checks"][0]["name"] == "readable" and not report["checks"][0]["ok"]
+
+
+def test_numbers_are_read_alike_by_every_option() -> None:
+    """--alpha, --set and Typer's own options all read Python's number syntax: '1_000' is a thousand in each
+    (refusing it in --alpha alone, as this session first did, made --alpha the odd one out)."""
+    from encmc_cli.config import scenario_parameter
+
+    assert edits.parse_alpha("1_000,2") == (1000.0, 2.0)
+    assert scenario_parameter("gains.phi").parse("1_000") == 1000.0
