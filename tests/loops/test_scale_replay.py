@@ -101,15 +101,8 @@ def test_scaling_twice_composes_and_in_place_is_atomic(memory: Path, sk128) -> N
     assert np.allclose(after["tau_ext"], 3.0 * before["tau_ext"], atol=1e-4)
 
 
-@pytest.mark.parametrize("alpha, message", [
-    ("0,1", "zero"), ("-0.0,1", "zero"), ("nan,1", "not finite"), ("inf,1", "not finite"),
-    ("1,-inf", "not finite"), ("abc,1", "not a number"), ("1,2,3", "not AX,AY"), ("1e300,1", "exceeds the declared"),
-    ("20,1", "exceeds the declared"),
-])
-def test_bad_alpha_is_refused_and_nothing_written(memory: Path, alpha: str, message: str) -> None:
-    before = (memory / "free.h5").read_bytes()
-    assert_one_line_error(_scale(memory, "free.h5", "--alpha", alpha, "--out", "x.h5"), message)
-    assert not (memory / "x.h5").exists() and (memory / "free.h5").read_bytes() == before
+# bad --alpha values: tests/reliability/test_bad_input.py::test_bad_alpha (through the API, every file kept
+# byte for byte) and tests/reliability/test_probe_cases.py (through the command line, exit 2)
 
 
 def test_overflow_is_refused_including_the_controllers_factor(memory: Path) -> None:

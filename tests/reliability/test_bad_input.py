@@ -199,6 +199,7 @@ def test_outputs_that_exist_or_cannot_be_written(lab: Path, args: list[str], nee
 @pytest.mark.parametrize("alpha, needle", [
     ("0,1", "zero"), ("1,-0", "zero"), ("-0.0,-0.0", "zero"), ("nan,1", "not finite"), ("1,inf", "not finite"),
     ("1e300,1", "exceeds the declared"), ("two,1", "not a number"), ("", "not a number"), ("1,2,3", "not AX,AY"),
+    ("1,-inf", "not finite"), ("20,1", "exceeds the declared"),
 ])
 def test_bad_alpha(lab: Path, alpha: str, needle: str) -> None:
     """Through the API (tests/reliability/test_usage_errors.py runs such refusals through the command line)."""
@@ -249,4 +250,4 @@ def test_case_count() -> None:
     tests = (test_every_command_refuses_every_bad_archive, test_every_bad_archive_is_one_line_on_the_command_line,
              test_keys_wrong_malformed_or_unreadable, test_outputs_that_exist_or_cannot_be_written, test_bad_alpha,
              test_bad_numbers_and_names)
-    assert sum(_parameter_sets(t) for t in tests) == 124
+    assert sum(_parameter_sets(t) for t in tests) == 126
