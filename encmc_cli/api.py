@@ -648,15 +648,15 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
 
     if not _is_memory(archive) or (out is not None and not _is_memory(out)):
         raise ParameterError("scale reads and writes on one side: both files, or both on one memory",
-                         "give --out encmc://HOST:PORT/NAME on the source's memory (a memory's archive is scaled "
-                         "there; encmc has no command that copies archives between a memory and files)")
+                             "give --out encmc://HOST:PORT/NAME on the source's memory (a memory's archive is scaled "
+                             "there; encmc has no command that copies archives between a memory and files)")
     source = MemoryAddress.parse(archive)
     target = MemoryAddress.parse(out) if out is not None else source
     if (target.host, target.port) != (source.host, source.port):
         raise ParameterError("--out names another memory than the source's", "scale on the memory that holds it")
     if sign_key is not None or trust:
         raise ParameterError("--sign-key and --trust are not supported on a memory service yet",
-                         "scale a local file for a signed edit")
+                             "scale a local file for a signed edit")
     if target.name == source.name and not in_place:
         raise ParameterError("--out names the source archive", "use --in-place to replace it")
     if out is not None:

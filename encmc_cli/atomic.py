@@ -71,13 +71,13 @@ def check_writable(final: Path, force: bool, protect_keys: bool = False, inputs:
         raise ParameterError(f"the output name '{final}' is not a file name", "give a file name, e.g. out.h5")
     if any(ord(c) < 32 or ord(c) == 127 for c in str(final)):
         raise ParameterError(f"the output name {str(final)!r} contains a control character (a newline?)",
-                         "choose a name of printable characters")
+                             "choose a name of printable characters")
     for source in inputs:
         if final.exists() and Path(source).exists() and os.path.samefile(final, source):
             raise ParameterError(f"{final} is an input of this command", "choose another output name")
     if len(os.fsencode(final.name)) > MAX_NAME_BYTES:
         raise ParameterError(f"the file name '{final.name[:40]}…' is too long ({len(os.fsencode(final.name))} bytes)",
-                         f"choose a name of at most {MAX_NAME_BYTES} bytes")
+                             f"choose a name of at most {MAX_NAME_BYTES} bytes")
     if final.exists() and not final.is_dir() and not final.is_file():
         raise EncmcError(f"{final} is not a regular file (a device or a FIFO)", "choose another output name")
     if protect_keys and final.is_file() and _looks_like_a_key(final):

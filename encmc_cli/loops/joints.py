@@ -75,7 +75,7 @@ def require_ideal_network(scenario: Scenario) -> None:
     """The simulated network (sim.network) sits in the one-axis loop only: refuse it here rather than ignore it."""
     if not scenario.network.ideal:
         raise ParameterError("the simulated network (network.*) is for the built-in one-axis arm so far",
-                         "leave out --set network.... for an arm of several joints")
+                             "leave out --set network.... for an arm of several joints")
 
 
 def joint_controller(scenario: Scenario, joint: Joint) -> d.ControllerParameters:
@@ -324,8 +324,8 @@ def archive_joints(archive: Archive, joints: tuple[Joint, ...], robot: str) -> t
     stored = str(archive.session.get("joints", "yaw")).split(",")
     if stored != [joint.name for joint in joints]:
         raise ParameterError(f"{archive.path} holds the joints {', '.join(stored)}, but the robot "
-                         f"'{robot}' has {', '.join(j.name for j in joints)}",
-                         "replay on the robot the motion was recorded on (--set robot.model=...)")
+                             f"'{robot}' has {', '.join(j.name for j in joints)}",
+                             "replay on the robot the motion was recorded on (--set robot.model=...)")
     return joints
 
 

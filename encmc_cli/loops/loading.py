@@ -94,7 +94,7 @@ def check_timing(scenario: Scenario, archive: Archive) -> None:
     """Refuse a replay whose controller does not sample at the archive's Ts."""
     if abs(float(archive.session["Ts"]) - scenario.Ts) > 1e-12:
         raise ParameterError(f"the archive was sampled at Ts = {archive.session['Ts']} s but the scenario uses "
-                         f"{scenario.Ts} s", "replay with the controller the motion was recorded with")
+                             f"{scenario.Ts} s", "replay with the controller the motion was recorded with")
 
 
 def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,

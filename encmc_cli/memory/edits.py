@@ -96,7 +96,7 @@ def signal_factors(archive: Archive, alpha: tuple[float, float] | dict[str, tupl
         unknown = [joint for joint in alpha if joint not in joints]
         if unknown:
             raise ParameterError(f"--alpha names the joint '{unknown[0]}', which {archive.path} does not have",
-                             f"its joints are {', '.join(joints)}")
+                                 f"its joints are {', '.join(joints)}")
         pair = lambda joint: alpha.get(joint, (1.0, 1.0))  # noqa: E731
     else:
         pair = lambda joint: alpha  # noqa: E731

@@ -51,12 +51,12 @@ def cut_steps(archive: Archive, start: float, end: float | None) -> tuple[int, i
     stop = duration if end is None else end
     if not 0 <= start < stop <= duration + 1e-9:
         raise ParameterError(f"--start {start:g} s and --end {stop:g} s do not select a part of the archive's "
-                         f"0 to {duration:g} s", "choose 0 <= start < end <= the archive's duration")
+                             f"0 to {duration:g} s", "choose 0 <= start < end <= the archive's duration")
     # the steps k with start <= k Ts < end
     first, last = math.ceil(start / Ts - 1e-9), min(math.ceil(stop / Ts - 1e-9), steps)
     if last <= first:
         raise ParameterError(f"--start {start:g} s and --end {stop:g} s select no whole step of {Ts:g} s",
-                         "widen the interval")
+                             "widen the interval")
     return first, last
 
 

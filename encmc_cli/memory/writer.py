@@ -43,7 +43,7 @@ def check_archive_name(final: str | Path) -> None:
     if suffix in OTHER_FORMATS:
         stem = path.name[: -len(path.suffix)]
         raise ParameterError(f"'{path.name}' is named like a {suffix} file, but an archive is HDF5",
-                         f"name it {stem if stem.lower().endswith(('.h5', '.hdf5')) else stem + '.h5'}")
+                             f"name it {stem if stem.lower().endswith(('.h5', '.hdf5')) else stem + '.h5'}")
 
 
 class _SignalStreams:

@@ -178,7 +178,7 @@ def remote_controllers(address: str, server_key: str | os.PathLike[str] | None, 
     ``deadline()``, where given, is when each step's reply is due (time.perf_counter), instead of ``timeout``."""
     if server_key is None:
         raise TransportUsageError("--controller needs the service's public transport key",
-                             "give --controller-key SERVICE.zpub (written by 'encmc keygen --transport')")
+                                  "give --controller-key SERVICE.zpub (written by 'encmc keygen --transport')")
     link = ControllerLink(address, load_public(server_key), public_key,
                           load_identity(identity) if identity is not None else None)
     try:

@@ -86,7 +86,7 @@ class MemoryClient:
                  timeout: float = default("net.memory_timeout")) -> None:
         if server_key is None:
             raise TransportUsageError(f"{address} needs the memory service's public transport key",
-                                 "give --memory-key SERVICE.zpub (written by 'encmc keygen --transport')")
+                                      "give --memory-key SERVICE.zpub (written by 'encmc keygen --transport')")
         me = load_identity(identity) if isinstance(identity, (str, os.PathLike)) else identity
         self.address, self.timeout = address, timeout
         self.client = Client(address.endpoint, load_public(server_key), me, MAX_FRAME)
@@ -232,7 +232,7 @@ def remote_writer(client: MemoryClient, name: str):  # noqa: ANN201 - write_arch
               write_rows: int | None = None, **_: Any) -> dict[str, Any]:
         if sign is not None:
             raise ParameterError("--sign-key with a memory address is not supported (the signature covers digests "
-                             "the memory computes)", "record to a file, or leave out --sign-key")
+                                 "the memory computes)", "record to a file, or leave out --sign-key")
         w = width(public_key)
         names = [s.name for s in signals]
         sid = secrets.token_bytes(16)

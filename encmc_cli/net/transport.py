@@ -176,8 +176,8 @@ class Server:
         literals = resolve(host)  # resolved once: what is checked is what is bound (libzmq does not resolve again)
         if allowed is None and not all(ipaddress.ip_address(a).is_loopback for a in literals):
             raise TransportUsageError(f"refusing to listen on {host} without --allow: any client knowing the service's "
-                                 "public key could connect", "give --allow CLIENT.zpub for each client, or listen "
-                                 "on 127.0.0.1")
+                                      "public key could connect", "give --allow CLIENT.zpub for each client, or listen "
+                                      "on 127.0.0.1")
         host = literals[0]
         self.public_key = identity.public
         self.context = zmq.Context()

@@ -62,7 +62,7 @@ def model_xml(name: str) -> str:
         return _shipped(name)
     if not name.lower().endswith(".xml"):
         raise ParameterError(f"unknown robot model '{name}'",
-                         f"choose one of {', '.join(MODELS)}, or give the path of an MJCF file (.xml)")
+                             f"choose one of {', '.join(MODELS)}, or give the path of an MJCF file (.xml)")
     try:
         return Path(name).read_text("utf-8")
     except FileNotFoundError:

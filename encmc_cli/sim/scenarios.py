@@ -89,21 +89,21 @@ class Scenario:
         """Checks that involve more than one parameter (each one alone is checked by the registry)."""
         if self.duration < self.Ts:
             raise ParameterError(f"duration {self.duration:g} s is shorter than one sampling period ({self.Ts:g} s)",
-                             f"choose at least {self.Ts:g} s")
+                                 f"choose at least {self.Ts:g} s")
         if not (self.robot.builtin or self.robot.model in ("yaw", "yaw-pitch")
                 or self.robot.model.lower().endswith(".xml")):
             raise ParameterError(f"unknown robot model '{self.robot.model}'",
-                             "choose builtin, yaw or yaw-pitch, or give the path of an MJCF file (.xml)")
+                                 "choose builtin, yaw or yaw-pitch, or give the path of an MJCF file (.xml)")
         if not self.robot.builtin:  # a MuJoCo model carries its own arm: refuse what would be silently ignored
             defaults = Scenario("", "")
             own = [f"{part}.{name}" for part, names in _BUILTIN_ARM.items() for name in names
                    if getattr(getattr(self, part), name) != getattr(getattr(defaults, part), name)]
             if own:
                 raise ParameterError(f"{own[0]} is the built-in arm's; the robot '{self.robot.model}' takes its "
-                                 "inertia, torque constant, friction, nominal parameters, friction model, encoder and "
-                                 "block contact from its MJCF model",
-                                 f"leave out --set {own[0]}, or copy the model, change it and give --set "
-                                 "robot.model=PATH.xml")
+                                     "inertia, torque constant, friction, nominal parameters, friction model, "
+                                     "encoder and block contact from its MJCF model",
+                                     f"leave out --set {own[0]}, or copy the model, change it and give --set "
+                                     "robot.model=PATH.xml")
         return self
 
 
