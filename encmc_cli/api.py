@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import os
 import secrets
 import time
@@ -306,6 +307,9 @@ def _controllers(stack: contextlib.ExitStack, controller: str | None, controller
 #: On the wall clock, the share of a period by whose end a remote controller side's reply must have come.
 REPLY_SHARE = 0.9
 
+#: The most delays one delay study runs per scenario (each is a whole run of the loop).
+MAX_STUDY_DELAYS = 1000
+
 
 def _progress(on_step: Callable[[int, int], None] | None, total: int) -> Callable[[int], None] | None:
     """A loop's per-step callback (step k) as the API's ``on_step(steps done, steps in all)``."""
@@ -556,8 +560,8 @@ def _edit(sources: list[PathLike], out: PathLike, force: bool, sign_key: Signer 
     the output checked before any work, the edit signed where asked."""
     if any(_is_memory(p) for p in [*sources, out]):
         raise ParameterError(f"{what} on a memory service is not supported by protocol version 1",
-                             "fetch the archive (encmc export needs the key; replay fetches it) or run the edit "
-                             "where the files are")
+                             "run the edit on the archive's file where the memory keeps it (encmc has no command "
+                             "that copies an archive off a memory)")
     paths = [Path(p) for p in sources]
     target = Path(out)
     signer = _signer(sign_key)
@@ -763,6 +767,11 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
             raise ParameterError(f"{source} was recorded on robots of one's own (record_session(robots=...))",
                                  "replay it on such a robot with encmc_cli.loops.joints.joint_loading_steps("
                                  "robot=...), or give --set robot.model=...")
+        if scenario is not None and "robot.model" not in (overrides or {}) \
+                and chosen.robot.model != robot["robot.model"]:  # the archive's arm would silently win
+            raise ParameterError(f"--scenario {scenario} is on the robot '{chosen.robot.model}', but {source} was "
+                                 f"recorded on '{robot['robot.model']}'",
+                                 "choose a scenario of that robot, or --set robot.model=... to replay on another")
         # the controller samples at the archive's Ts unless told otherwise (a different one is refused below)
         timing = {} if "controller.Ts" in (overrides or {}) else {"controller.Ts": _archive_ts(opened)}
         chosen = chosen.override({**robot, **timing, **(overrides or {})})
@@ -846,6 +855,10 @@ def study_delay(scenarios: list[str] | tuple[str, ...] = ("free", "contact"), ma
     if not (0 < step <= max_delay <= 10.0):
         raise ParameterError(f"--step {step:g} and --max-delay {max_delay:g} s must satisfy 0 < step <= max-delay "
                              "<= 10", "e.g. --max-delay 0.04 --step 0.0025")
+    if max_delay / step > MAX_STUDY_DELAYS:  # each delay is a whole run per scenario
+        raise ParameterError(f"--max-delay {max_delay:g} s in steps of {step:g} s is {max_delay / step:.3g} delays, "
+                             f"more than {MAX_STUDY_DELAYS}",
+                             f"raise --step to {max_delay / MAX_STUDY_DELAYS:g} s or more")
     for name in scenarios:
         get_scenario(name)
     figure = _figure_target(plot, "delay-study", force, pdf)
@@ -872,6 +885,11 @@ def study_quantization(bits: list[int] | tuple[int, ...] = (128, 2048),
         check_bits(b)
     for name in scenarios:
         get_scenario(name)
+    gains = scenario_parameter("gains.xi")
+    for e in exponents:  # 10.0**400 would overflow; 10^e must be a gain the scenario takes
+        if not (isinstance(e, int) and -300 <= e <= 300 and gains.low < 10.0**e <= gains.high):
+            raise ParameterError(f"--exponent {e}: the gain 10^{e} is outside {gains.range_text()}",
+                                 f"choose exponents up to {math.floor(math.log10(gains.high))}")
     figure = _figure_target(plot, "quantization-study", force, pdf)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", WeakKeyWarning)  # a study's 128-bit key protects nothing and is thrown away

@@ -62,16 +62,19 @@ def key_prefix(prefix: str | os.PathLike[str], example: str, error: type[EncmcEr
 
 
 def check_writable(final: Path, force: bool, protect_keys: bool = False, inputs: tuple[Path, ...] = ()) -> None:
-    """Fail early, before any work, when ``final`` cannot be written: a name too long or with control characters,
-    an existing file that is not a regular file (a device, a FIFO), one of the command's ``inputs``, with
-    ``protect_keys`` an existing key file (never overwritten by data, not even with --force), and the checks of
-    the folder."""
+    """Fail early, before any work, when ``final`` cannot be written: a name too long, with control characters or
+    (a new one) a space at an end, an existing file that is not a regular file (a device, a FIFO), one of the
+    command's ``inputs``, with ``protect_keys`` an existing key file (never overwritten by data, not even with
+    --force), and the checks of the folder."""
     final = Path(final)
     if final.name in ("", ".", ".."):  # what Path makes of '' and of a folder's own names
         raise ParameterError(f"the output name '{final}' is not a file name", "give a file name, e.g. out.h5")
     if any(ord(c) < 32 or ord(c) == 127 for c in str(final)):
         raise ParameterError(f"the output name {str(final)!r} contains a control character (a newline?)",
                              "choose a name of printable characters")
+    if final.name != final.name.strip() and not final.exists():  # 'x.h5 ': a slip, and a file hard to name later
+        raise ParameterError(f"the output name {final.name!r} begins or ends with a space",
+                             f"name it {final.name.strip()!r}")
     for source in inputs:
         if final.exists() and Path(source).exists() and os.path.samefile(final, source):
             raise ParameterError(f"{final} is an input of this command", "choose another output name")

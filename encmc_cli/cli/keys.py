@@ -15,6 +15,7 @@ from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, err, fail, out, reports_errors
 from encmc_cli.crypto.rfc7919 import NAMED_GROUPS
+from encmc_cli.errors import ParameterError
 
 GroupChoice = Enum("GroupChoice", {name: name for name in (*NAMED_GROUPS, "fresh")}, type=str)  # type: ignore[misc]
 
@@ -22,6 +23,7 @@ GroupChoice = Enum("GroupChoice", {name: name for name in (*NAMED_GROUPS, "fresh
 @app.command()
 @reports_errors
 def keygen(
+    ctx: typer.Context,
     bits: int = typer.Option(2048, "--bits", help="Bit length of the safe prime p (the paper used 128)."),
     out_prefix: str = typer.Option("encmc", "--out", help="Writes PREFIX.pub and PREFIX.key (0600)."),
     group: Optional[GroupChoice] = typer.Option(
@@ -40,6 +42,19 @@ def keygen(
 ) -> None:
     """Generate an ElGamal key pair over a safe-prime group (or, with --transport, a CURVE key pair)."""
     if transport:
+        # a CURVE key pair has no group, no exponents and no passphrase sealing: an option for the scheme's key
+        # given with --transport would be silently dropped (a secret written in the clear where one was asked
+        # to be sealed), so it is refused
+        given = [f"--{name.replace('_', '-')}" for name in ("bits", "group", "full_exponents", "protect")
+                 if ctx.get_parameter_source(name).name in ("COMMANDLINE", "ENVIRONMENT")]
+        given = ["--passphrase" if g == "--protect" else g for g in given]
+        if passphrase_file is not None:
+            given.append("--passphrase-file")
+        if given:
+            sealing = given[0].startswith("--passphrase")
+            raise ParameterError(f"{given[0]} is for the scheme's key, not a transport key pair (--transport)",
+                                 f"leave out {given[0]}" + (" (a .zkey is protected by its mode 0600; encmc does not "
+                                                            "seal transport keys)" if sealing else ""))
         _transport_keys(out_prefix, force, as_json)
         return
     started = time.perf_counter()

@@ -113,6 +113,13 @@ def scale_plan(archive: Archive, alpha: tuple[float, float] | dict[str, tuple[fl
     return {"specs": specs, "alpha_bound": bound, "added_bits": added, "factors": factors}
 
 
+def _gain_for(value: float, gain: float) -> float:
+    """A power of ten, above ``gain``, at which round(α γ_α) / γ_α is within the tolerance of α (what a refusal
+    suggests: the default gain is no suggestion when it is the gain that was refused)."""
+    need = 0.5 / (QUANTIZATION_TOLERANCE * abs(value))  # the rounding errs by at most 0.5 / γ_α
+    return max(10.0 ** math.ceil(math.log10(need)), 10.0 ** (math.floor(math.log10(gain)) + 1))
+
+
 def check_factors(values: list[float], gain: float, alpha_bound: float | None) -> float:
     """Check the factors α against the declared bound and the gain γ_α alone (no archive needed, so a client
     checks them before it asks a memory service); returns the bound."""
@@ -130,13 +137,14 @@ def check_factors(values: list[float], gain: float, alpha_bound: float | None) -
         raise ParameterError(f"α = {number_text(largest)} times the gain γ_α = {gain:g} is not a finite number",
                              "lower --gain or α")
     if min(abs(v) for v in values) * gain < 0.5:
-        raise ParameterError(f"α = {number_text(min(values, key=abs))} times the gain {gain:g} rounds to zero",
-                             "raise --gain")
+        smallest = min(values, key=abs)
+        raise ParameterError(f"α = {number_text(smallest)} times the gain {gain:g} rounds to zero",
+                             f"raise --gain (e.g. --gain {_gain_for(smallest, gain):g})")
     for value in values:  # Enc(α) holds round(α γ_α) / γ_α: refuse a gain too coarse to carry α
         stored = round(value * gain) / gain
         if abs(stored - value) > QUANTIZATION_TOLERANCE * abs(value):
             raise ParameterError(f"α = {number_text(value)} with the gain γ_α = {gain:g} would be stored as "
-                                 f"{stored:g}", f"raise --gain (e.g. --gain {DEFAULT_GAIN_ALPHA:g})")
+                                 f"{stored:g}", f"raise --gain (e.g. --gain {_gain_for(value, gain):g})")
     return bound
 
 

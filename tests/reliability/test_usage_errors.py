@@ -67,6 +67,11 @@ def _cases(lab: Path) -> dict[str, tuple]:
         # the α bound on a memory: refused here, before the memory is asked (it checks too)
         "scale on a memory beyond the α bound": (lambda: api.scale(f"{memory}/source.h5", 11, in_place=True),
                                                  "exceeds the declared α bound"),
+        "an output name ending in a space": (lambda: api.scale(source, 2, out=lab / "x.h5 "), "ends with a space"),
+        "replay --scenario of another robot": (lambda: api.replay(source, key, scenario="arm2-contact"),
+                                               "recorded on 'builtin'"),
+        "study delay --step 1e-300": (lambda: api.study_delay(["free"], step=1e-300), "more than 1000"),
+        "study quantization --exponent 400": (lambda: api.study_quantization([128], ["free"], [400]), "10^400"),
         "scale on a memory to x.npz": (lambda: api.scale(f"{memory}/source.h5", 2, out=f"{memory}/x.npz"),
                                        "an archive is HDF5"),
     }
@@ -149,3 +154,26 @@ def test_numbers_are_read_alike_by_every_option() -> None:
 
     assert edits.parse_alpha("1_000,2") == (1000.0, 2.0)
     assert scenario_parameter("gains.phi").parse("1_000") == 1000.0
+
+
+def test_keygen_transport_refuses_the_scheme_keys_options(tmp_path: Path) -> None:
+    """A probe found `keygen --transport --passphrase` writing the CURVE secret in the clear, and --bits, --group
+    and --full-exponents ignored: each is now a usage error, and nothing is written."""
+    (tmp_path / "pp").write_text("a passphrase\n")
+    (tmp_path / "pp").chmod(0o600)
+    for option in (["--passphrase-file", "pp"], ["--bits", "3072"]):
+        proc = run_encmc("keygen", "--transport", *option, "--out", "t", "--json", cwd=tmp_path)
+        assert proc.returncode == 2, proc.stderr
+        assert_one_line_error(proc, option[0], "not a transport key pair")
+        assert json.loads(proc.stdout)["fix"].startswith(f"leave out {option[0]}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pp"]
+
+
+@pytest.mark.parametrize("alpha", [1.4e-6, 3.3e-6, 1e-9])
+def test_the_gain_a_refusal_suggests_is_one_that_is_accepted(lab: Path, alpha: float) -> None:
+    """The probe's case: the fix said '--gain 1e+06', the very gain refused."""
+    with pytest.raises(ParameterError, match="raise --gain") as caught:
+        api.scale(lab / "source.h5", (alpha, 1), out=lab / "g.h5")
+    suggested = float(caught.value.fix.split("--gain ")[-1].rstrip(")"))
+    assert suggested > edits.DEFAULT_GAIN_ALPHA
+    edits.check_factors([alpha, 1.0], suggested, None)  # accepted: what the scaling checks about α and γ_α
