@@ -278,7 +278,19 @@ def _local(archive: PathLike, memory_key: PathLike | None, identity: PathLike | 
     from encmc_cli.net.memory_client import MemoryAddress, fetched
 
     with fetched(MemoryAddress.parse(archive), memory_key, identity) as path:
-        yield path
+        try:
+            yield path
+        except EncmcError as exc:
+            raise _named(exc, path, archive)
+
+
+def _named(exc: EncmcError, local: Path, archive: PathLike) -> EncmcError:
+    """``exc`` naming the archive as the user gave it (encmc://...), not its temporary copy, which is gone by the
+    time the line is read."""
+    if _is_memory(archive) and str(local) in exc.what:
+        exc.what = exc.what.replace(str(local), _canonical(archive))
+        exc.args = (f"{exc.what}; {exc.fix}" if exc.fix else exc.what,)
+    return exc
 
 
 def list_archives(memory: str, memory_key: PathLike | None, identity: PathLike | None = None) -> list[dict[str, Any]]:
@@ -649,6 +661,7 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
                      memory_key: PathLike | None, identity: PathLike | None) -> Scaling:
     """``scale`` run by the memory service that holds ``archive`` (the result stays there too)."""
     from encmc_cli.net.memory_client import MemoryAddress
+    from encmc_cli.net.transport import resolve
 
     if not _is_memory(archive) or (out is not None and not _is_memory(out)):
         raise ParameterError("scale reads and writes on one side: both files, or both on one memory",
@@ -656,7 +669,8 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
                              "there; encmc has no command that copies archives between a memory and files)")
     source = MemoryAddress.parse(archive)
     target = MemoryAddress.parse(out) if out is not None else source
-    if (target.host, target.port) != (source.host, source.port):
+    if target.port != source.port or (target.host != source.host
+                                      and not set(resolve(target.host)) & set(resolve(source.host))):
         raise ParameterError("--out names another memory than the source's", "scale on the memory that holds it")
     if sign_key is not None or trust:
         raise ParameterError("--sign-key and --trust are not supported on a memory service yet",
@@ -946,6 +960,8 @@ def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] = (),
     verify = verify or bool(trusted)  # a trusted key is only asked for to be checked
     with _local(archive, memory_key, identity) as local:
         report, failure = _inspect(local, verify, trusted)
+        if failure is not None:
+            failure = _named(failure, local, archive)
     if _is_memory(archive) and report.get("path") is not None:
         report["path"] = _canonical(archive)
     return report, failure

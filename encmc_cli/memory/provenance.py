@@ -95,6 +95,10 @@ def seal_entry(history: h5py.Group, name: str, signal_hashes: list[str], sign: S
 def generate_signing_key(prefix: str | os.PathLike[str], force: bool) -> tuple[Path, Path]:
     """PREFIX.sign (PKCS#8 PEM, 0600) and PREFIX.sign.pub (raw public key, hex)."""
     prefix = key_prefix(prefix, "alice")
+    for suffix in (".sign.pub", ".sign"):  # --out alice.sign means alice (as keygen's --out k.key means k)
+        if prefix.name.endswith(suffix) and prefix.name != suffix:
+            prefix = prefix.with_name(prefix.name[: -len(suffix)])
+            break
     private = Ed25519PrivateKey.generate()
     key_path, pub_path = prefix.with_name(prefix.name + ".sign"), prefix.with_name(prefix.name + ".sign.pub")
     pem = private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,

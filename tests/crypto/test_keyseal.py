@@ -182,3 +182,13 @@ def test_signing_trusted_and_passphrase_files_are_read_like_key_files(tmp_path: 
     assert_one_line_error(run_encmc("scale", str(tmp_path / "a.h5"), "--alpha", "2", "--out", str(tmp_path / "b.h5"),
                                     "--sign-key", str(tmp_path / "alice.sign")), "readable by others")
     assert not (tmp_path / "b.h5").exists()
+
+
+def test_signkey_out_with_the_suffix_names_the_prefix(tmp_path: Path) -> None:
+    """--out alice.sign wrote alice.sign.sign (keygen's --out k.key means k): the suffix is the prefix's."""
+    from encmc_cli.memory.provenance import generate_signing_key
+
+    for given in ("alice.sign", "bob.sign.pub", "carol"):
+        key, pub = generate_signing_key(tmp_path / given, force=False)
+        stem = given.split(".")[0]
+        assert (key.name, pub.name) == (f"{stem}.sign", f"{stem}.sign.pub")

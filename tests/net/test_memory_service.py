@@ -397,3 +397,24 @@ def test_edits_in_time_on_a_memory_address_are_refused_by_name(tmp_path) -> None
         proc = run_encmc(*args, cwd=tmp_path)
         assert_one_line_error(proc, "on a memory service is not supported by protocol version 1")
     assert not list(tmp_path.iterdir())
+
+
+def test_a_refusal_of_a_fetched_archive_names_its_address_not_the_temporary_copy(tmp_path, key128, tkeys, memory):
+    """A probe: `inspect` and `replay` of encmc://.../m2 with --trust named /tmp/encmc-fetch-XXXX/m2.h5, a folder
+    that is gone when the user reads the line."""
+    import warnings
+
+    from encmc_cli import api
+    from encmc_cli.errors import EncmcError, WeakKeyWarning
+    from encmc_cli.memory.provenance import generate_signing_key
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", WeakKeyWarning)
+        api.record(key128.with_suffix(".key"), duration=0.2, out=memory.root / "m2.h5")  # stored, never signed
+        _, pub = generate_signing_key(tmp_path / "alice", force=False)
+        remote = {"memory_key": zpub(tkeys["memory"]), "identity": zkey(tkeys["robot"])}
+        _, failure = api.inspect(_url(memory, "m2"), trust=[pub], **remote)
+        with pytest.raises(EncmcError) as caught:
+            api.replay(_url(memory, "m2"), key128.with_suffix(".key"), trust=[pub], **remote)
+    for what in (failure.what, caught.value.what):
+        assert _url(memory, "m2.h5") in what and "encmc-fetch" not in what, what

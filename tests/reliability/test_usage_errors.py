@@ -72,6 +72,9 @@ def _cases(lab: Path) -> dict[str, tuple]:
                                                "recorded on 'builtin'"),
         "study delay --step 1e-300": (lambda: api.study_delay(["free"], step=1e-300), "more than 1000"),
         "study quantization --exponent 400": (lambda: api.study_quantization([128], ["free"], [400]), "10^400"),
+        "scale onto the source's memory by another name": (lambda: api.scale(f"{memory}/source.h5", 2,
+                                                                              out="encmc://localhost:9/x.h5"),
+                                                            "--memory-key"),  # localhost is 127.0.0.1: no refusal
         "scale on a memory to x.npz": (lambda: api.scale(f"{memory}/source.h5", 2, out=f"{memory}/x.npz"),
                                        "an archive is HDF5"),
     }
