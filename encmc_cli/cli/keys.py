@@ -45,9 +45,9 @@ def keygen(
         # a CURVE key pair has no group, no exponents and no passphrase sealing: an option for the scheme's key
         # given with --transport would be silently dropped (a secret written in the clear where one was asked
         # to be sealed), so it is refused
-        given = [f"--{name.replace('_', '-')}" for name in ("bits", "group", "full_exponents", "protect")
+        flags = {"bits": "--bits", "group": "--group", "full_exponents": "--full-exponents", "protect": "--passphrase"}
+        given = [flag for name, flag in flags.items()
                  if ctx.get_parameter_source(name).name in ("COMMANDLINE", "ENVIRONMENT")]
-        given = ["--passphrase" if g == "--protect" else g for g in given]
         if passphrase_file is not None:
             given.append("--passphrase-file")
         if given:
