@@ -644,10 +644,12 @@ def _check_new_archive(target: Path, force: bool) -> None:
     """An output archive's name and place, before any work. A name not yet taken is checked for another
     format's suffix first (a usage error, with or without --force); an existing one for what it is first (a
     folder named x.key is a folder, a key file a key file)."""
-    if not os.path.lexists(target):
+    if os.path.lexists(target):
+        check_writable(target, force, protect_keys=True)
         check_archive_name(target)
-    check_writable(target, force, protect_keys=True)
-    check_archive_name(target)
+    else:
+        check_archive_name(target)
+        check_writable(target, force, protect_keys=True)
 
 
 def _check_memory_output_name(out: PathLike) -> None:

@@ -37,7 +37,7 @@ from encmc_cli.crypto.elgamal import first_invalid
 from encmc_cli.crypto.public import PublicKey
 from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.memory.format import HistoryEntry, SignalSpec, from_rows, width
-from encmc_cli.memory.writer import check_archive_name
+from encmc_cli.memory.writer import check_archive_name, write_archive
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, finite, error, need, public_key
 from encmc_cli.net.service import Service, stderr_log
 
@@ -108,8 +108,6 @@ class Upload:
     def write(self, final: Path, session: dict[str, Any], specs: list[SignalSpec], history: list[HistoryEntry],
               force: bool) -> None:
         """The writer thread's body: the archive, or a failure; never an exception out of the thread."""
-        from encmc_cli.memory.writer import write_archive
-
         try:
             self.result = write_archive(final, self.key, session, specs, history, self.feed(), force=force)
         except EncmcError as exc:
