@@ -76,6 +76,8 @@ class PlantSide:
                  options: LoopOptions = LoopOptions(), hints: HintBook | None = None,
                  encryptor: Encryptor | None = None) -> None:
         self._secret_key = secret_key
+        self._group = secret_key.public.group if secret_key is not None else None
+        self._log2_q = float(self._group.log2_q) if self._group is not None else 0.0
         self.gain = gain
         self.own_bounds = np.asarray(own_bounds, dtype=float)
         self.psi_bounds = psi_bounds(self.own_bounds)
@@ -176,6 +178,10 @@ class PlantSide:
         if self._secret_key is None:
             psi = np.bincount(self.rows, weights=np.asarray(products, dtype=float), minlength=self._n_rows)
         else:
+            if self.dec_plus is not None and products.group is self._group:  # the same ψ, in one C call
+                psi = self.dec_plus.usual_psi(products, self._log2_q, self.psi_bounds)
+                if psi is not None:
+                    return psi
             psi = self._dec_plus_checked(products)
         _check_bounds(psi, self.psi_bounds, PSI_NAMES)
         return psi

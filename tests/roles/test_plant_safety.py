@@ -79,12 +79,20 @@ def test_replay_cli_reports_the_safe_stop_in_one_line_and_in_json(forged: Path, 
     assert stop["step"] == TAMPERED_STEP and stop["current_commanded"] == 0.0 and stop["value"] > stop["bound"]
 
 
-def _plant_and_products(sk, seed: int = 0):
+def _plant_and_products(sk, seed: int = 0, shared: bool = True):
+    """A plant side and one step's genuine products. ``shared``: both arms' plant sides share their hints (the
+    default loop), and the plant side has decrypted these products once, so that it keeps their plan and the
+    attacks below meet its one-call usual step first (``HintDecPlus.usual_psi``); otherwise the other arm's
+    columns have no hints and are decrypted in full."""
     plant = PlantSide(sk, 1e6, BOUNDS, LoopOptions(worker=False))
     ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
     rng = np.random.default_rng(seed)
-    other = PlantSide(sk, 1e6, BOUNDS).send(rng.uniform(-0.1, 0.1, 9))[[5, 7]]
-    return plant, ctrl.products(plant.send(rng.uniform(-0.1, 0.1, 9)), other)
+    other = PlantSide(sk, 1e6, BOUNDS, hints=plant.hints if shared else None).send(rng.uniform(-0.1, 0.1, 9))[[5, 7]]
+    products = ctrl.products(plant.send(rng.uniform(-0.1, 0.1, 9)), other)
+    if shared:
+        reference = plant._dec_plus_checked(products)
+        assert np.array_equal(plant.dec_plus.usual_psi(products, sk.public.group.log2_q, plant.psi_bounds), reference)
+    return plant, products
 
 
 def _altered(products: CipherArray, entry: int, c1=None, c2=None) -> CipherArray:
@@ -105,13 +113,14 @@ def _key_with_parity(parity: int) -> secret.SecretKey:
 
 @pytest.mark.parametrize("parity", [0, 1], ids=["even-s", "odd-s"])
 @pytest.mark.parametrize("entry", [0, 40, 87])
-@pytest.mark.parametrize("fast", [True, False], ids=["fast", "reference"])
-def test_c1_to_minus_c1_is_refused_whatever_the_parity_of_s(parity: int, entry: int, fast: bool) -> None:
+@pytest.mark.parametrize("fast", ["fast", "separate", "reference"])
+def test_c1_to_minus_c1_is_refused_whatever_the_parity_of_s(parity: int, entry: int, fast: str) -> None:
     """p - c1 is outside G (−1 is a non-residue mod a safe prime): decrypting it would give ±m by s's parity,
-    one bit of s per try. It is refused for both parities, on both paths, before any exponentiation."""
+    one bit of s per try. It is refused for both parities, on every path (hints shared by both arms' plant sides,
+    a plant side of its own, the reference), before any exponentiation."""
     sk = _key_with_parity(parity)
-    plant, products = _plant_and_products(sk)
-    if not fast:
+    plant, products = _plant_and_products(sk, shared=fast != "separate")
+    if fast == "reference":
         plant.dec_plus = None
     p = products.group.p
     with pytest.raises(SafeStop, match="quadratic-residue subgroup"):

@@ -18,7 +18,7 @@ import numpy as np
 from gmpy2 import jacobi, mpz
 
 from encmc_cli.crypto.elgamal import CipherArray
-from encmc_cli.crypto.encoding import RowSums
+from encmc_cli.crypto.encoding import RowPlan, RowSums
 from encmc_cli.crypto.groups import Group
 from encmc_cli.errors import CiphertextError
 
@@ -62,6 +62,11 @@ class HintBook:
         new = [keys[i : i + w] for i in range(0, len(keys), w)]
         self._hints.update(zip(new, [raw[i : i + w] for i in range(0, len(raw), w)]))
         self._slots[slot].extend(new)
+
+    @property
+    def table(self) -> dict[bytes, bytes]:
+        """Every slot's hints in one dictionary, c1 -> c1^(-s) (what the C Dec+ looks its columns up in)."""
+        return self._hints
 
     def get(self, c1: bytes) -> bytes | None:
         return self._hints.get(c1)
@@ -113,6 +118,9 @@ class HintDecPlus:
         position[self.used_columns] = np.arange(self.used_columns.size)
         self.compact_cols = np.ascontiguousarray(position[self.cols])
         self.full_decryptions = 0
+        self._data_shape = (len(self.h_mont), 2, field.n)
+        # the gains of the last products decrypted in C and their plan: what the usual step's products carry
+        self._usual: tuple[np.ndarray, RowPlan] | None = None
 
     def covers(self, products: CipherArray) -> bool:
         """Whether ``products`` has one entry per encrypted entry of Φ (anything else: the reference Dec+)."""
@@ -126,6 +134,9 @@ class HintDecPlus:
         field, n = self.field, self.field.n
         column_c1, column_y = self._columns(products)
         plan = self.row_sums.plan(products.gain)
+        gains = products.gain
+        if type(gains) is np.ndarray and gains.dtype == float and gains.size == len(self.h_mont):
+            self._usual = np.array(gains, dtype=float).ravel(), plan  # a copy: the plan is made for these values
         groups = len(plan.ends)
         plus = np.empty((groups, n + 1), dtype=np.uint64)
         minus = np.empty((groups, n + 1), dtype=np.uint64)
@@ -148,6 +159,33 @@ class HintDecPlus:
                 m = self._decrypt_one(c1[e], c2[e])
                 sums[plan.group_of[e]] += int(m if m <= q else m - p)
         return self.row_sums.finish(sums, plan, limit)
+
+    def usual_psi(self, products: CipherArray, log2_q: float, bounds: np.ndarray) -> np.ndarray | None:
+        """ψ of the usual step in one C call (``_montgomery.dec_plus_psi``), or None for anything else.
+
+        Why: at small keys the step is the interpreter's, not the products'. The usual step is the one in which
+        nothing is wrong: the products pass every check of the plant side's :meth:`PlantSide.receive
+        <encmc_cli.roles.plant.PlantSide.receive>` (components in 1..p-1, gains and magnitude bounds valid, every
+        row sum within the products' headroom, every |ψ| within ``bounds``), every column's hint is in the book,
+        no product was re-randomized, and their gains are those of the last products decrypted here (whose plan
+        is kept). Where any of that is not so, None, and the caller runs the reference sequence, which gives the
+        same ψ or says what is wrong."""
+        usual = self._usual
+        if usual is None or self.field.native is None:
+            return None
+        gains, claimed = products.gain, products.magnitude_bits
+        if not (type(gains) is np.ndarray and type(claimed) is np.ndarray and products.data.shape == self._data_shape
+                and gains.shape == claimed.shape == products.shape):
+            return None
+        plan_gains, plan = usual
+        field = self.field
+        psi = np.empty(self.row_sums.n_rows)
+        if field.native.dec_plus_psi(products.data, gains, claimed, plan_gains, self.g_mont, self.h_mont,
+                                     self.compact_cols, self.first_entry, self.hints.table, plan.order_array,
+                                     plan.ends_array, plan.gains_array, plan.rows_array, field.p, field.q, field.mod,
+                                     log2_q, self.n_cols, bounds, psi):
+            return psi
+        return None
 
     def _columns(self, products: CipherArray) -> tuple[np.ndarray, np.ndarray]:
         """Each used column's c1 as the products imply it (its first entry's c1 times g^(-r_e)) and that c1's

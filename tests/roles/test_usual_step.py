@@ -1,0 +1,179 @@
+"""The plant side's one-call usual step (``HintDecPlus.usual_psi``) is a shortcut, never a second set of rules.
+
+Whatever arrives from the controller side, :meth:`PlantSide.receive` must give what the reference sequence of
+checks and Dec+ gives: the same ψ bit for bit, or the same SafeStop. These tests tamper with one thing at a time
+(a component, a re-randomization, a gain, a magnitude bound, a missing hint, a bound on ψ) on a plant side that
+has the usual step ready, and compare the two; and they check that the usual step is really taken where nothing
+is wrong (a shortcut that never ran would pass every other test).
+"""
+
+from __future__ import annotations
+
+import gmpy2
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.errors import SafeStop
+from encmc_cli.roles.controller import ControllerSide
+from encmc_cli.roles.plant import LoopOptions, PlantSide
+from encmc_cli.sim import design
+from encmc_cli.sim.scenarios import get_scenario
+
+BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
+
+
+def _loop_step(sk, seed: int = 0):
+    """Both arms' plant sides sharing their hints (the default loop), the leader's controller side, and the
+    products of one step after the leader's plant side decrypted an earlier step's (so that it keeps their plan)."""
+    rng = np.random.default_rng(seed)
+    leader = PlantSide(sk, 1e6, BOUNDS, LoopOptions(worker=False))
+    follower = PlantSide(sk, 1e6, BOUNDS, LoopOptions(worker=False), hints=leader.hints)
+    ctrl = ControllerSide(*leader.parameters(design.controller_matrix(), 1e6))
+
+    def step():
+        own = leader.send(rng.uniform(-0.1, 0.1, 9))
+        return ctrl.products(own, follower.send(rng.uniform(-0.1, 0.1, 9))[[5, 7]])
+
+    leader.receive(step())
+    return leader, follower, step()
+
+
+def _outcome(run):
+    try:
+        return "psi", run().tobytes()
+    except SafeStop as stop:
+        return "stop", str(stop)
+
+
+def _reference(plant: PlantSide, products) -> tuple[str, object]:
+    """What receive gives without the usual step: the reference sequence (the plan it keeps is put back)."""
+    kept, plant.dec_plus._usual = plant.dec_plus._usual, None
+    try:
+        return _outcome(lambda: plant.receive(products))
+    finally:
+        plant.dec_plus._usual = kept
+
+
+def _same_as_reference(plant: PlantSide, products) -> tuple[str, object]:
+    expected = _reference(plant, products)
+    group = plant._secret_key.public.group
+    shortcut = plant.dec_plus.usual_psi(products, group.log2_q, plant.psi_bounds)
+    if shortcut is not None:  # the shortcut may decline anything; what it gives must be the reference's ψ
+        assert expected == ("psi", shortcut.tobytes())
+    assert _outcome(lambda: plant.receive(products)) == expected
+    return expected
+
+
+def _with_data(products: CipherArray, data: np.ndarray, gain=None, bits=None) -> CipherArray:
+    return CipherArray._raw(products.group, data, products.shape,
+                            products.gain if gain is None else gain,
+                            products.magnitude_bits if bits is None else bits)
+
+
+@pytest.mark.parametrize("bits", [128, 2048])
+def test_the_usual_step_is_taken_and_gives_the_reference_psi(bits: int, sk128, sk2048) -> None:
+    sk = sk128 if bits == 128 else sk2048
+    plant, _, products = _loop_step(sk)
+    psi = plant.dec_plus.usual_psi(products, sk.public.group.log2_q, plant.psi_bounds)
+    assert psi is not None
+    assert _reference(plant, products) == ("psi", psi.tobytes())
+    before = plant.full_decryptions
+    assert np.array_equal(plant.receive(products), psi) and plant.full_decryptions == before
+
+
+@given(entry=st.integers(0, 87), which=st.sampled_from([0, 1]), limb=st.integers(0, 1),
+       value=st.sampled_from([0, 1, 2, (1 << 64) - 1]) | st.integers(0, (1 << 64) - 1))
+def test_an_altered_limb_gives_what_the_reference_gives(sk128, entry: int, which: int, limb: int, value: int) -> None:
+    plant, _, products = _loop_step(sk128)
+    data = products.data.copy()
+    data[entry, which, limb] = value
+    _same_as_reference(plant, _with_data(products, data))
+
+
+@pytest.mark.parametrize("value", ["0", "p", "p+1", "R-1", "p-c"])
+@pytest.mark.parametrize("which", [0, 1], ids=["c1", "c2"])
+@pytest.mark.parametrize("entry", [0, 5, 87])
+def test_a_component_outside_1_to_p_minus_1_or_outside_g_gives_the_reference_safe_stop(
+        sk128, value: str, which: int, entry: int) -> None:
+    plant, _, products = _loop_step(sk128)
+    group = sk128.public.group
+    c = [list(products.c1), list(products.c2)]
+    c[which][entry] = {"0": 0, "p": group.p, "p+1": group.p + 1, "R-1": group.field.limit - 1,
+                       "p-c": group.p - c[which][entry]}[value]
+    kind, text = _same_as_reference(plant, CipherArray._raw(group, np.stack(
+        [group.field.from_ints(c[0]), group.field.from_ints(c[1])], axis=1), products.shape, products.gain,
+        products.magnitude_bits))
+    # p - c2 is outside G too, but Dec from hints checks c1 alone (c1 decides what s is raised to): it gives -m,
+    # as the reference does, which the bounds then judge like any other altered plaintext
+    assert kind == "stop" or (which, value) == (1, "p-c")
+
+
+@pytest.mark.parametrize("bits", [128, 2048])
+@pytest.mark.parametrize("entry", [0, 5, 40, 87])
+def test_a_re_randomized_product_is_decrypted_in_full_with_the_same_psi(bits: int, entry: int, sk128, sk2048) -> None:
+    """c1 g^t, c2 h^t: a valid ciphertext of the same plaintext that no hint covers."""
+    sk = sk128 if bits == 128 else sk2048
+    plant, _, products = _loop_step(sk)
+    group, h = sk.public.group, sk.public.h
+    c1, c2 = list(products.c1), list(products.c2)
+    c1[entry], c2[entry] = c1[entry] * group.g % group.p, c2[entry] * h % group.p
+    altered = CipherArray(group, c1, c2, products.shape, products.gain, products.magnitude_bits)
+    assert plant.dec_plus.usual_psi(altered, group.log2_q, plant.psi_bounds) is None
+    before = plant.full_decryptions
+    assert _same_as_reference(plant, altered) == ("psi", plant.receive(products).tobytes())
+    assert plant.full_decryptions > before
+
+
+@given(entry=st.integers(0, 87), field=st.sampled_from(["gain", "bits"]),
+       value=st.sampled_from([0.0, -1.0, 0.5, 2.0, 1e12, 1e300, float("nan"), float("inf"), -float("inf"),
+                              127.0, 126.9, 200.0]))
+def test_an_altered_gain_or_bound_gives_what_the_reference_gives(sk128, entry: int, field: str, value: float) -> None:
+    plant, _, products = _loop_step(sk128)
+    gain, bits = products.gain.copy(), products.magnitude_bits.copy()
+    with np.errstate(over="ignore"):  # a gain times 1e300 is inf, which is one of the cases
+        (gain if field == "gain" else bits)[entry] = value if field == "bits" or value in (0.0, -1.0) or value != value \
+            else gain[entry] * value
+    _same_as_reference(plant, _with_data(products, products.data, gain, bits))
+
+
+def test_gains_or_bounds_of_another_kind_give_what_the_reference_gives(sk128) -> None:
+    plant, _, products = _loop_step(sk128)
+    for gain, bits in ((products.gain.astype(np.float32), None), (None, products.magnitude_bits.astype(np.int64)),
+                       (products.gain[::-1].copy()[::-1], None), (products.gain.reshape(8, 11), None),
+                       (products.gain.astype(">f8"), None)):
+        _same_as_reference(plant, _with_data(products, products.data, gain, bits))
+    _same_as_reference(plant, _with_data(products, products.data.astype(np.float64)))
+    _same_as_reference(plant, _with_data(products, np.asfortranarray(products.data)))
+
+
+def test_a_missing_hint_gives_what_the_reference_gives(sk128) -> None:
+    """The follower's slot cleared (as on a second plant computer): its columns are decrypted in full."""
+    plant, follower, products = _loop_step(sk128)
+    plant.hints.clear(follower._slot)
+    group = sk128.public.group
+    assert plant.dec_plus.usual_psi(products, group.log2_q, plant.psi_bounds) is None
+    assert _same_as_reference(plant, products)[0] == "psi"
+
+
+@pytest.mark.parametrize("row", range(8))
+def test_a_psi_beyond_its_bound_gives_the_reference_safe_stop(sk128, row: int) -> None:
+    plant, _, products = _loop_step(sk128)
+    psi = plant.receive(products)
+    plant.psi_bounds = plant.psi_bounds.copy()
+    plant.psi_bounds[row] = abs(psi[row]) / 2
+    kind, text = _same_as_reference(plant, products)
+    assert kind == "stop" and "exceeds its declared bound" in text
+
+
+def test_a_valid_ciphertext_of_a_huge_plaintext_gives_the_reference_safe_stop(sk128) -> None:
+    plant, _, products = _loop_step(sk128)
+    group = sk128.public.group
+    big = sk128.public.encrypt_elements([gmpy2.powmod(group.g, 10**9 + 7, group.p)])
+    c1, c2 = list(products.c1), list(products.c2)
+    c1[12], c2[12] = big[0][0], big[1][0]
+    kind, text = _same_as_reference(plant, CipherArray(group, c1, c2, products.shape, products.gain,
+                                                       products.magnitude_bits))
+    assert kind == "stop" and "beyond the headroom" in text
