@@ -79,7 +79,7 @@ class PlantSide:
         self._group = secret_key.public.group if secret_key is not None else None
         self._log2_q = float(self._group.log2_q) if self._group is not None else 0.0
         self.gain = gain
-        self.own_bounds = np.asarray(own_bounds, dtype=float)
+        self.own_bounds = np.ascontiguousarray(own_bounds, dtype=float)  # C-contiguous: the C send reads it
         self.psi_bounds = psi_bounds(self.own_bounds)
         self._own_gains = np.full(self.own_bounds.shape, float(gain))  # constant: computed once, not per step
         self._own_bits = integer_bound_bits(self._own_gains, self.own_bounds)
@@ -157,6 +157,14 @@ class PlantSide:
 
     def send(self, own: np.ndarray) -> Payload:
         """One step's own signals, checked against their declared bounds, then encrypted (or passed as floats)."""
+        encryptor = self._encryptor
+        if (encryptor is not None and type(own) is np.ndarray and own.dtype == float
+                and own.shape == self.own_bounds.shape and own.flags.c_contiguous):  # the same, in two C calls
+            made = encryptor.encrypt_within(own, self._own_gains, self.own_bounds)
+            if made is not None:
+                data, triples = made
+                self.hints.put_made(self._slot, data, triples)
+                return CipherArray._raw(self._group, data, own.shape, self._own_gains, self._own_bits)
         _check_bounds(own, self.own_bounds, OWN_NAMES)
         if self._secret_key is None:
             return np.asarray(own, dtype=float)

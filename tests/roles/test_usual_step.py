@@ -16,6 +16,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.encoding import encode
+from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.errors import SafeStop
 from encmc_cli.roles.controller import ControllerSide
 from encmc_cli.roles.plant import LoopOptions, PlantSide
@@ -177,3 +179,52 @@ def test_a_valid_ciphertext_of_a_huge_plaintext_gives_the_reference_safe_stop(sk
     kind, text = _same_as_reference(plant, CipherArray(group, c1, c2, products.shape, products.gain,
                                                        products.magnitude_bits))
     assert kind == "stop" and "beyond the headroom" in text
+
+
+# ---- the plant side's send: bounds, eq. (1), Enc and the hints in two C calls ----------------------------------
+
+@pytest.mark.parametrize("bits", [128, 2048])
+def test_send_in_c_encrypts_the_reference_encoding_and_keeps_exactly_the_hints_put_keeps(bits, sk128, sk2048) -> None:
+    sk = sk128 if bits == 128 else sk2048
+    plant = PlantSide(sk, 1e6, BOUNDS, LoopOptions(worker=False))
+    values = np.random.default_rng(3).uniform(-0.1, 0.1, 9)
+    taken = []
+    original = plant._encryptor.encrypt_within
+    plant._encryptor.encrypt_within = lambda *a: taken.append(original(*a)) or taken[-1]
+    sent = plant.send(values)
+    assert taken and taken[0] is not None  # the C send ran
+    assert sk.decrypt_elements(sent.c1, sent.c2) == encode(values, plant._own_gains, sk.public.group)
+    triples = taken[0][1]
+    book = HintBook()
+    book.put(book.new_slot(), sent.data[:, 0], triples[:, 2])
+    assert plant.hints.table == book.table and len(plant.hints.table) == 9
+    for c1, hint in zip(sent.c1, sk.inverse_powers(sent.c1)):  # each hint is c1^-s
+        assert plant.hints.get(sent.group.field.from_ints([c1]).tobytes()) == sent.group.field.from_ints([hint]).tobytes()
+    again = plant.send(values)  # the slot is replaced, not grown
+    assert len(plant.hints.table) == 9 and plant.hints.get(sent.data[0, 0].tobytes()) is None
+    assert plant.hints.get(again.data[0, 0].tobytes()) is not None
+
+
+@pytest.mark.parametrize("entry", range(9))
+@pytest.mark.parametrize("value", [1e9, -1e9, float("nan"), float("inf")])
+def test_send_refuses_a_value_beyond_its_bound_as_the_reference_does(sk128, entry: int, value: float) -> None:
+    plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
+    values = np.zeros(9)
+    values[entry] = value
+    with pytest.raises(SafeStop) as fast:
+        plant.send(values)
+    reference = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
+    with pytest.raises(SafeStop) as slow:
+        reference.send(values)
+    assert str(fast.value) == str(slow.value) and "exceeds its declared bound" in str(fast.value)
+    assert plant.hints.table == {}  # nothing of a refused step is kept
+
+
+def test_send_of_other_kinds_of_arrays_takes_the_reference_sequence(sk128) -> None:
+    """A list, float32, a strided view: the same ciphertexts' plaintexts as the float64 array's."""
+    plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
+    values = np.random.default_rng(4).uniform(-0.1, 0.1, 18)[::2]
+    expected = encode(values, plant._own_gains, sk128.public.group)
+    for form in (values, list(values), np.ascontiguousarray(values)):
+        sent = plant.send(form)
+        assert sk128.decrypt_elements(sent.c1, sent.c2) == expected and len(plant.hints.table) == 9

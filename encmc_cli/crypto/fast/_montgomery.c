@@ -1420,76 +1420,149 @@ residue_of(uint64_t *r, int64_t v, const uint64_t *p, Py_ssize_t n)
  * is outside what this path takes (NaN or infinite, |γ x| >= 2^62, no element within max_shift): the caller
  * then runs the reference encoder, which says what is wrong. The caller makes sure that 2^62 + max_shift is
  * below q / 2 (the plaintext space's half), so that every k taken here fits. */
+/* encode_encrypt's work on buffers of ``count`` values: 1 where out holds every Enc, 0 where a value is outside
+ * what this path takes (out unspecified) */
+static int
+encode_encrypt_core(const Modulus *m, uint64_t *o, const double *x, const double *gain, const uint64_t *tr,
+                    Py_ssize_t count, int max_shift)
+{
+    Py_ssize_t n = m->n;
+    int taken = 1;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t k = 0; k < count && taken; k += 8) {
+        int c = count - k < 8 ? (int)(count - k) : 8;
+        uint64_t *op[8], encoded[8][MAX_LIMBS];
+        const uint64_t *xp[8], *yp[8];
+        for (int i = 0; i < c && taken; i++) {
+            double scaled = gain[k + i] * x[k + i];
+            if (!(scaled > -4611686018427387904.0 && scaled < 4611686018427387904.0)) { /* 2^62; NaN too */
+                taken = 0;
+                break;
+            }
+            int64_t v = (int64_t)nearbyint(scaled), found = 0;
+            int d;
+            for (d = 0; d <= max_shift; d++) {
+                if (jacobi_small(v + d, m->p, n) == 1) {
+                    found = v + d;
+                    break;
+                }
+                if (d && jacobi_small(v - d, m->p, n) == 1) {
+                    found = v - d;
+                    break;
+                }
+            }
+            if (d > max_shift) {
+                taken = 0;
+                break;
+            }
+            uint64_t *row = o + 2 * n * (k + i);
+            const uint64_t *t = tr + 3 * n * (k + i);
+            memcpy(row, t, 8 * (size_t)n); /* c1 = g^r */
+            residue_of(encoded[i], found, m->p, n);
+            op[i] = row + n; /* c2 = mont(m, h^r R) = m h^r */
+            xp[i] = encoded[i];
+            yp[i] = t + n;
+        }
+        if (taken)
+            mont_batch(m, op, xp, yp, c);
+    }
+    Py_END_ALLOW_THREADS
+    return taken;
+}
+
+/* encode_encrypt(out, values, gains, triples, p, (ninv, kernel), max_shift, bounds=None) -> bool: Enc(γ x) of every
+ * value from prepared randomness, with the encoding of encoding.encode (eq. (1)) done here: k = rint(γ x), then the
+ * first of k, k+1, k-1, k+2, ... whose residue mod p is in G (Jacobi symbol 1), at most max_shift away; then
+ * out[k] = (g^r, mont(m, h^r R)) from triples[k] = (g^r, h^r R, h^-r). False, with out unspecified, where a value
+ * is outside what this path takes (NaN or infinite, |γ x| >= 2^62, no element within max_shift, or, with
+ * ``bounds``, |x| beyond its bound): the caller then runs the reference sequence, which says what is wrong. The
+ * caller makes sure that 2^62 + max_shift is below q / 2 (the plaintext space's half), so that every k taken here
+ * fits. */
 static PyObject *
 encode_encrypt(PyObject *self, PyObject *args)
 {
-    Py_buffer out, values, gains, triples, p;
+    Py_buffer out, values, gains, triples, p, bounds = {0};
     unsigned long long ninv;
     int kernel, max_shift;
-    PyObject *result = NULL;
+    PyObject *result = NULL, *bounds_obj = Py_None;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "w*y*y*y*y*(Ki)i", &out, &values, &gains, &triples, &p, &ninv, &kernel, &max_shift))
+    if (!PyArg_ParseTuple(args, "w*y*y*y*y*(Ki)i|O", &out, &values, &gains, &triples, &p, &ninv, &kernel,
+                          &max_shift, &bounds_obj))
         return NULL;
+    if (bounds_obj != Py_None && PyObject_GetBuffer(bounds_obj, &bounds, PyBUF_SIMPLE) < 0)
+        goto done;
     if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
     Py_ssize_t n = m.n, count = values.len / 8;
-    if (values.len % 8 || gains.len != values.len || out.len != 16 * n * count || triples.len != 24 * n * count) {
-        PyErr_SetString(PyExc_ValueError, "encode_encrypt: values, gains, triples and out differ in length");
+    if (values.len % 8 || gains.len != values.len || out.len != 16 * n * count || triples.len != 24 * n * count ||
+        (bounds.obj && bounds.len != values.len)) {
+        PyErr_SetString(PyExc_ValueError, "encode_encrypt: values, gains, triples, bounds and out differ in length");
         goto done;
     }
-    {
-        const double *x = values.buf, *gain = gains.buf;
-        const uint64_t *tr = triples.buf;
-        uint64_t *o = out.buf;
-        int taken = 1;
-        Py_BEGIN_ALLOW_THREADS
-        for (Py_ssize_t k = 0; k < count && taken; k += 8) {
-            int c = count - k < 8 ? (int)(count - k) : 8;
-            uint64_t *op[8], encoded[8][MAX_LIMBS];
-            const uint64_t *xp[8], *yp[8];
-            for (int i = 0; i < c && taken; i++) {
-                double scaled = gain[k + i] * x[k + i];
-                if (!(scaled > -4611686018427387904.0 && scaled < 4611686018427387904.0)) { /* 2^62; NaN too */
-                    taken = 0;
-                    break;
-                }
-                int64_t v = (int64_t)nearbyint(scaled), found = 0;
-                int d;
-                for (d = 0; d <= max_shift; d++) {
-                    if (jacobi_small(v + d, m.p, n) == 1) {
-                        found = v + d;
-                        break;
-                    }
-                    if (d && jacobi_small(v - d, m.p, n) == 1) {
-                        found = v - d;
-                        break;
-                    }
-                }
-                if (d > max_shift) {
-                    taken = 0;
-                    break;
-                }
-                uint64_t *row = o + 2 * n * (k + i);
-                const uint64_t *t = tr + 3 * n * (k + i);
-                memcpy(row, t, 8 * (size_t)n); /* c1 = g^r */
-                residue_of(encoded[i], found, m.p, n);
-                op[i] = row + n; /* c2 = mont(m, h^r R) = m h^r */
-                xp[i] = encoded[i];
-                yp[i] = t + n;
+    if (bounds.obj) { /* |x| within its bound, NaN failing, before anything is encrypted */
+        const double *x = values.buf, *bound = bounds.buf;
+        for (Py_ssize_t k = 0; k < count; k++)
+            if (!(fabs(x[k]) <= bound[k])) {
+                result = PyBool_FromLong(0);
+                goto done;
             }
-            if (taken)
-                mont_batch(&m, op, xp, yp, c);
-        }
-        Py_END_ALLOW_THREADS
-        result = PyBool_FromLong(taken);
     }
+    result = PyBool_FromLong(encode_encrypt_core(&m, out.buf, values.buf, gains.buf, triples.buf, count, max_shift));
 done:
     PyBuffer_Release(&out);
     PyBuffer_Release(&values);
     PyBuffer_Release(&gains);
     PyBuffer_Release(&triples);
     PyBuffer_Release(&p);
+    if (bounds.obj)
+        PyBuffer_Release(&bounds);
     return result;
+}
+
+/* put_hints(table, old_keys, out, triples, n) -> list: a hint book's slot replaced (HintBook.put) by the hints of
+ * ciphertexts just made by encode_encrypt: each key of old_keys removed from table where present, then, for every
+ * ciphertext k, table[c1_k] = h^-r_k, both as the bytes of their n limbs (c1 is out[k][0], the hint triples[k][2]);
+ * returns the new keys. */
+static PyObject *
+put_hints(PyObject *self, PyObject *args)
+{
+    PyObject *table, *old, *keys = NULL;
+    Py_buffer out, triples;
+    Py_ssize_t n;
+    if (!PyArg_ParseTuple(args, "O!O!y*y*n", &PyDict_Type, &table, &PyList_Type, &old, &out, &triples, &n))
+        return NULL;
+    Py_ssize_t count = n > 0 ? out.len / (16 * n) : 0;
+    if (n < 1 || out.len != 16 * n * count || triples.len != 24 * n * count) {
+        PyErr_SetString(PyExc_ValueError, "put_hints: out and triples differ in count or width");
+        goto done;
+    }
+    for (Py_ssize_t k = 0; k < PyList_GET_SIZE(old); k++) {
+        if (PyDict_DelItem(table, PyList_GET_ITEM(old, k)) < 0) {
+            if (!PyErr_ExceptionMatches(PyExc_KeyError))
+                goto done;
+            PyErr_Clear();
+        }
+    }
+    keys = PyList_New(count);
+    if (keys == NULL)
+        goto done;
+    const char *o = out.buf, *t = triples.buf;
+    for (Py_ssize_t k = 0; k < count; k++) {
+        PyObject *key = PyBytes_FromStringAndSize(o + 16 * n * k, 8 * n);
+        PyObject *hint = key ? PyBytes_FromStringAndSize(t + 8 * n * (3 * k + 2), 8 * n) : NULL;
+        if (hint == NULL || PyDict_SetItem(table, key, hint) < 0) {
+            Py_XDECREF(key);
+            Py_XDECREF(hint);
+            Py_CLEAR(keys);
+            goto done;
+        }
+        Py_DECREF(hint);
+        PyList_SET_ITEM(keys, k, key); /* the list takes the reference */
+    }
+done:
+    PyBuffer_Release(&out);
+    PyBuffer_Release(&triples);
+    return keys;
 }
 
 static PyObject *
@@ -1540,6 +1613,9 @@ static PyMethodDef methods[] = {
      "sums_to_floats(plus, minus, gains, rows, limit, out) -> 0, 1 (beyond limit) or 2 (wider than 63 bits)."},
     {"dec_plus_psi", dec_plus_psi, METH_VARARGS,
      "dec_plus_psi(products, gains, bits, plan_gains, ...) -> bool: the plant side's usual step of Dec+ (see the "
+     "source)."},
+    {"put_hints", put_hints, METH_VARARGS,
+     "put_hints(table, old_keys, out, triples, n) -> list: a hint book's slot replaced by the hints of out (see the "
      "source)."},
     {"encode_encrypt", encode_encrypt, METH_VARARGS,
      "encode_encrypt(out, values, gains, triples, p, ninv, max_shift) -> bool: eq. (1) and Enc's last product."},

@@ -19,6 +19,7 @@ from gmpy2 import jacobi, mpz
 
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.encoding import RowPlan, RowSums
+from encmc_cli.crypto.fast.limbs import native
 from encmc_cli.crypto.groups import Group
 from encmc_cli.errors import CiphertextError
 
@@ -48,6 +49,14 @@ class HintBook:
     def put(self, slot: int, c1: np.ndarray, hints: np.ndarray) -> None:
         self.clear(slot)
         self.add(slot, c1, hints)
+
+    def put_made(self, slot: int, data: np.ndarray, triples: np.ndarray) -> None:
+        """:meth:`put` of ciphertexts just made from ``triples`` ((k, 2, limbs) and (k, 3, limbs) C-contiguous
+        buffers: each c1 is g^r, its hint h^-r the triple's last component), in one C call where it runs."""
+        if native is None:
+            self.put(slot, data[:, 0], triples[:, 2])
+        else:
+            self._slots[slot] = native.put_hints(self._hints, self._slots[slot], data, triples, data.shape[-1])
 
     def clear(self, slot: int) -> None:
         pop = self._hints.pop

@@ -183,6 +183,28 @@ class Encryptor:
         out[:, 1] = field.mul(field.from_ints(encode(x, gain, self.pk.group)), triples[:, 1])
         return out, triples[:, 2]
 
+    def encrypt_within(self, values: np.ndarray, gains: np.ndarray,
+                       bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """:meth:`encrypt_values` of a plant side's step, with its bounds checked in the same C call: the
+        ciphertexts and the triples they used ((len, 3, limbs): their hints are the last component), or None where
+        the C path declines (a value beyond its bound, NaN included, or one the reference encoder must take), the
+        triples it took then discarded. ``values``, ``gains`` and ``bounds`` are C-contiguous float64 arrays of one
+        length. Why: this is half of the plant side's Python per step at small keys."""
+        field = self._field
+        native = field.native
+        if native is None or not self._small_codes:
+            return None
+        n = len(values)
+        if self._pooled < n:
+            self._drain(n + self.BATCH)
+        triples = self._take(n)
+        if not triples.flags.c_contiguous:
+            triples = np.ascontiguousarray(triples)
+        out = np.empty((n, 2, field.n), dtype=np.uint64)
+        if native.encode_encrypt(out, values, gains, triples, field.p, field.mod, MAX_SHIFT, bounds):
+            return out, triples
+        return None
+
     def encrypt_elements(self, elements: list[mpz]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(c1, c2, hints) as (len, limbs) buffers: c1 = g^r, c2 = m h^r and the hint h^-r = c1^-s for each
         element; each triple is used once and discarded."""
