@@ -110,8 +110,9 @@ class CipherArray:
         of ξ, without the general indexing machinery of ``[]``."""
         if len(self.shape) != 1:
             raise ValueError("take works on 1-d CipherArrays")
-        return CipherArray._raw(self.group, self.data[indices], (len(indices),), self.gain[indices],
-                                self.magnitude_bits[indices])
+        # ndarray.take, not [indices]: the same entries (and IndexError) in a third of the time, once a step
+        return CipherArray._raw(self.group, self.data.take(indices, axis=0), (len(indices),),
+                                self.gain.take(indices), self.magnitude_bits.take(indices))
 
     def __mul__(self, other: CipherArray) -> CipherArray:
         return multiply(self, other)
@@ -123,6 +124,10 @@ class CipherArray:
         flat = np.atleast_1d(index).ravel()
         gain, bits = np.asarray(self.gain[key]).reshape(shape), np.asarray(self.magnitude_bits[key]).reshape(shape)
         return CipherArray._raw(self.group, self.data[flat], shape, gain, bits)
+
+
+#: The dtypes of a CipherArray's limbs and metadata (NumPy's dtype objects of built-in types are singletons).
+_LIMB, _FLOAT = np.dtype(np.uint64), np.dtype(np.float64)
 
 
 def _empty(field: Field) -> np.ndarray:
@@ -141,6 +146,7 @@ class Multiplier:
         # the gains and bounds of the products, by the other operand's: a loop multiplies by the same ones every
         # step, and working them out again (with the headroom check) cost as much as the products at 128 bits
         self._metadata: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._joined: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # the same, by the unjoined operands'
         field = factors.group.field
         self.mont = field.to_mont(factors.data.reshape(-1, field.n))
         self.gather = np.arange(factors.size) if gather is None else np.asarray(gather, dtype=np.int64)
@@ -159,6 +165,33 @@ class Multiplier:
         field = a.group.field
         data = field.mul(other.data.reshape(-1, field.n), self.mont, self._components, None)
         return CipherArray._raw(a.group, data.reshape(a.size, 2, field.n), a.shape, gain, bits)
+
+    def times_joined(self, own: CipherArray, other: CipherArray) -> CipherArray:
+        """:meth:`times` of ``concatenate([own, other])`` without joining them: the products in one C call that
+        gathers each factor's operand from either array (``_montgomery.mul_joined``), and the products' gains
+        and bounds cached by the operands' own. Why: at small keys joining the arrays cost more than the
+        products. Arrays of other kinds (not 1-d float64 metadata, not contiguous uint64 limbs, another group
+        object) take :meth:`times` of the joined array, with the same result."""
+        a = self.factors
+        field = a.group.field
+        native = field.native
+        if not (native is not None and own.group is a.group and other.group is a.group
+                and len(own.shape) == 1 and len(other.shape) == 1
+                and own.data.dtype is _LIMB and other.data.dtype is _LIMB
+                and own.data.flags.c_contiguous and other.data.flags.c_contiguous
+                and own.gain.dtype is _FLOAT and own.magnitude_bits.dtype is _FLOAT
+                and other.gain.dtype is _FLOAT and other.magnitude_bits.dtype is _FLOAT):
+            return self.times(concatenate([own, other]))
+        key = (own.gain.tobytes(), own.magnitude_bits.tobytes(), other.gain.tobytes(), other.magnitude_bits.tobytes())
+        known = self._joined.get(key)
+        if known is None:  # the metadata, its checks and its errors: product_metadata's, on the joined array
+            known = self.product_metadata(concatenate([own, other]))
+            if len(self._joined) >= 16:
+                self._joined.clear()
+            self._joined[key] = known
+        out = np.empty((a.size, 2, field.n), dtype=np.uint64)
+        native.mul_joined(out, own.data, other.data, self.mont, field.p, field.mod, self._components)
+        return CipherArray._raw(a.group, out, a.shape, *known)
 
     def product_metadata(self, other: CipherArray) -> tuple[np.ndarray, np.ndarray]:
         """The gains and magnitude bounds of factors ⊗ other[gather] (shaped as the factors), with the overflow

@@ -109,7 +109,7 @@ class JointSide:
         model = self.model.friction(theta, omega)
         if self.joint.gravity:  # the modelled weight of the link (robots.Joint)
             model += self.joint.gravity * math.cos(theta)
-        return np.array([*self.x, theta, omega, self.tau_hat, model])
+        return np.array(self.x.tolist() + [theta, omega, self.tau_hat, model])  # tolist: twice as fast as *
 
     def apply(self, psi: np.ndarray | None) -> float:
         """Keep ψ's state and τ̂e and return its current; zero current, the state kept, in a missed period."""

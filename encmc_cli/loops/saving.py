@@ -60,7 +60,7 @@ class ArmSide:
         """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)]: measured, estimated and modelled on the plant side (once a
         period)."""
         theta, omega = self.sensor.measure(self.arm.theta, self.arm.omega)
-        return np.array([*self.x, theta, omega, self.tau_hat, self.model.friction(theta, omega)])
+        return np.array(self.x.tolist() + [theta, omega, self.tau_hat, self.model.friction(theta, omega)])  # tolist: twice as fast as *
 
     def stop(self, Ts: float) -> None:
         """A safe stop: zero current over this period (the arm coasts against its friction and load)."""

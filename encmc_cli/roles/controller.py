@@ -56,6 +56,8 @@ class ControllerSide:
 
         ξ_col(e) is gathered straight from [own; other]: ξ itself is never materialized, and each product is one
         Montgomery product in C over the whole array (:class:`elgamal.Multiplier`)."""
+        if self._multiplier is not None and isinstance(own, CipherArray) and isinstance(other, CipherArray):
+            return self._multiplier.times_joined(own, other)  # the same products, [own; other] never joined
         return self.times(_join(own, other))
 
     def submit(self, own: Payload, other: Payload) -> None:

@@ -558,6 +558,71 @@ done:
     return result;
 }
 
+/* mul_joined(out, a0, a1, b, p, (ninv, kernel), ia): out[k] = mont(x[ia[k]], b[k]) where x is a0's residues followed
+ * by a1's, without joining them: the controller side's ⊗ of Enc(Φ) (b, in Montgomery form) with ξ's entries
+ * gathered straight from an arm's own ciphertexts and the other arm's (Multiplier.times_joined). */
+static PyObject *
+mul_joined(PyObject *self, PyObject *args)
+{
+    Py_buffer out, a0, a1, b, p, ia;
+    unsigned long long ninv;
+    int kernel;
+    PyObject *result = NULL;
+    int64_t *index_copy = NULL;
+    Modulus m;
+    if (!PyArg_ParseTuple(args, "w*y*y*y*y*(Ki)y*", &out, &a0, &a1, &b, &p, &ninv, &kernel, &ia))
+        return NULL;
+    if (!modulus_from(&m, &p, ninv, kernel))
+        goto done;
+    Py_ssize_t count = residues(&out, &m, "out"), n0 = residues(&a0, &m, "a0"), n1 = residues(&a1, &m, "a1"),
+               nb = residues(&b, &m, "b");
+    if (count < 0 || n0 < 0 || n1 < 0 || nb < 0)
+        goto done;
+    if (ia.len % 8 || ia.len / 8 != count || nb != count) {
+        PyErr_SetString(PyExc_ValueError, "mul_joined: the indices, b and the output differ in length");
+        goto done;
+    }
+    /* copied, then checked: the products run without the GIL (see mul) */
+    index_copy = PyMem_Malloc(8 * (size_t)(count + 1));
+    if (index_copy == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    memcpy(index_copy, ia.buf, (size_t)ia.len);
+    if (!indices_within(index_copy, count, n0 + n1, "ia"))
+        goto done;
+    {
+        uint64_t *o = out.buf;
+        const uint64_t *x0 = a0.buf, *x1 = a1.buf, *y = b.buf;
+        Py_ssize_t n = m.n;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t k = 0; k < count; k += 8) {
+            int c = count - k < 8 ? (int)(count - k) : 8;
+            uint64_t *op[8];
+            const uint64_t *xp[8], *yp[8];
+            for (int i = 0; i < c; i++) {
+                int64_t j = index_copy[k + i];
+                op[i] = o + (k + i) * n;
+                xp[i] = j < n0 ? x0 + j * n : x1 + (j - n0) * n;
+                yp[i] = y + (k + i) * n;
+            }
+            mont_batch(&m, op, xp, yp, c);
+        }
+        Py_END_ALLOW_THREADS
+    }
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    PyMem_Free(index_copy);
+    PyBuffer_Release(&out);
+    PyBuffer_Release(&a0);
+    PyBuffer_Release(&a1);
+    PyBuffer_Release(&b);
+    PyBuffer_Release(&p);
+    PyBuffer_Release(&ia);
+    return result;
+}
+
 /* ---- scale on the archive's big-endian rows ----------------------------------------------------------------- */
 
 /* the byte length of p: the narrowest rows that hold every residue */
@@ -1598,6 +1663,8 @@ static PyMethodDef methods[] = {
      "it the C code, False the mulx/adcx/adox code where the CPU has BMI2 and ADX."},
     {"mul", mul, METH_VARARGS,
      "mul(out, a, b, p, ninv, ia, ib): out[k] = a[ia[k]] b[ib[k]] R^-1 mod p (ia, ib: int64 or None)."},
+    {"mul_joined", mul_joined, METH_VARARGS,
+     "mul_joined(out, a0, a1, b, p, ninv, ia): out[k] = x[ia[k]] b[k] R^-1 mod p, x being a0's residues then a1's."},
     {"scale_rows", scale_rows, METH_VARARGS,
      "scale_rows(raw, factor_mont, p, ninv, width) -> bytes: big-endian residues times factor mod p."},
     {"fixed_base_table", fixed_base_table, METH_VARARGS,

@@ -1,10 +1,17 @@
-"""The plant side's one-call usual step (``HintDecPlus.usual_psi``) is a shortcut, never a second set of rules.
+"""A step's three operations in a few C calls each are shortcuts, never a second set of rules.
 
-Whatever arrives from the controller side, :meth:`PlantSide.receive` must give what the reference sequence of
-checks and Dec+ gives: the same ψ bit for bit, or the same SafeStop. These tests tamper with one thing at a time
-(a component, a re-randomization, a gain, a magnitude bound, a missing hint, a bound on ψ) on a plant side that
-has the usual step ready, and compare the two; and they check that the usual step is really taken where nothing
-is wrong (a shortcut that never ran would pass every other test).
+- The plant side's receive (``HintDecPlus.usual_psi``): whatever arrives from the controller side,
+  :meth:`PlantSide.receive` must give what the reference sequence of checks and Dec+ gives: the same ψ bit for
+  bit, or the same SafeStop. These tests tamper with one thing at a time (a component, a re-randomization, a
+  gain, a magnitude bound, a missing hint, a bound on ψ) on a plant side that has the usual step ready, and
+  compare the two.
+- The plant side's send (bounds, eq. (1), Enc and the hints): the reference encoding, the hints HintBook.put
+  keeps, the reference SafeStop.
+- The controller side's ⊗ (``Multiplier.times_joined``): the products and metadata of :meth:`Multiplier.times`
+  on the joined operands, and its errors.
+
+Each also checks that the shortcut is really taken where nothing is wrong (one that never ran would pass every
+other test).
 """
 
 from __future__ import annotations
@@ -15,10 +22,11 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.encoding import encode
 from encmc_cli.crypto.fast.decplus import HintBook
-from encmc_cli.errors import SafeStop
+from encmc_cli.errors import PlaintextOverflowError, SafeStop
 from encmc_cli.roles.controller import ControllerSide
 from encmc_cli.roles.plant import LoopOptions, PlantSide
 from encmc_cli.sim import design
@@ -228,3 +236,60 @@ def test_send_of_other_kinds_of_arrays_takes_the_reference_sequence(sk128) -> No
     for form in (values, list(values), np.ascontiguousarray(values)):
         sent = plant.send(form)
         assert sk128.decrypt_elements(sent.c1, sent.c2) == expected and len(plant.hints.table) == 9
+
+
+# ---- the controller side's ⊗ without joining [own; other] ----------------------------------------------------
+
+def _operands(sk, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    plant = PlantSide(sk, 1e6, BOUNDS, LoopOptions(worker=False))
+    ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
+    return ctrl, plant.send(rng.uniform(-0.1, 0.1, 9)), plant.send(rng.uniform(-0.1, 0.1, 9))[[5, 7]]
+
+
+def _same_products(a: CipherArray, b: CipherArray) -> None:
+    assert a.group is b.group and a.shape == b.shape
+    assert np.array_equal(a.data, b.data) and a.data.dtype == b.data.dtype
+    assert a.gain.tobytes() == b.gain.tobytes() and a.magnitude_bits.tobytes() == b.magnitude_bits.tobytes()
+
+
+@pytest.mark.parametrize("bits", [128, 2048])
+def test_the_joined_products_are_those_of_the_joined_array(bits: int, sk128, sk2048) -> None:
+    sk = sk128 if bits == 128 else sk2048
+    ctrl, own, other = _operands(sk)
+    multiplier = ctrl._multiplier
+    expected = multiplier.times(elgamal.concatenate([own, other]))
+    for _ in range(2):  # the second time from the metadata cache
+        _same_products(ctrl.products(own, other), expected)
+    assert len(multiplier._joined) == 1  # the one-call path ran (the joined one keeps no entry there)
+    reference = ControllerSide(ctrl.phi, ctrl.cols, fast=False).products(own, other)  # gmpy2, one by one
+    _same_products(reference, expected)
+
+
+def test_operands_of_other_kinds_give_the_same_products(sk128) -> None:
+    ctrl, own, other = _operands(sk128)
+    expected = ctrl._multiplier.times(elgamal.concatenate([own, other]))
+    strided = CipherArray._raw(own.group, np.asfortranarray(own.data), own.shape, own.gain, own.magnitude_bits)
+    broadcast = CipherArray(own.group, own.c1, own.c2, own.shape, float(own.gain[0]), own.magnitude_bits)
+    for a in (strided, own):
+        _same_products(ctrl.products(a, other), expected)
+    _same_products(ctrl.products(broadcast, other),
+                   ctrl._multiplier.times(elgamal.concatenate([broadcast, other])))
+    metadata = CipherArray._raw(other.group, other.data, other.shape, other.gain.astype(np.float32),
+                                other.magnitude_bits)
+    _same_products(ctrl.products(own, metadata), ctrl._multiplier.times(elgamal.concatenate([own, metadata])))
+
+
+def test_joined_products_refuse_what_times_refuses(sk128) -> None:
+    ctrl, own, other = _operands(sk128)
+    short = other[[0]]
+    with pytest.raises(ValueError, match="cannot be gathered"):
+        ctrl.products(own, short)
+    wide = CipherArray._raw(other.group, other.data, other.shape, other.gain, other.magnitude_bits + 200)
+    with pytest.raises(PlaintextOverflowError) as joined:
+        ctrl.products(own, wide)
+    with pytest.raises(PlaintextOverflowError) as reference:
+        ctrl._multiplier.times(elgamal.concatenate([own, wide]))
+    assert str(joined.value) == str(reference.value)
+    changed = CipherArray._raw(other.group, other.data, other.shape, other.gain * 2, other.magnitude_bits)
+    _same_products(ctrl.products(own, changed), ctrl._multiplier.times(elgamal.concatenate([own, changed])))
