@@ -168,7 +168,7 @@ class Multiplier:
 
     def times_joined(self, own: CipherArray, other: CipherArray) -> CipherArray:
         """:meth:`times` of ``concatenate([own, other])`` without joining them: the products in one C call that
-        gathers each factor's operand from either array (``_montgomery.mul_joined``), and the products' gains
+        gathers each factor's operand from either array (``_montgomery.mul`` with its ``a1``), and the products' gains
         and bounds cached by the operands' own. Why: at small keys joining the arrays cost more than the
         products. Arrays of other kinds (not 1-d float64 metadata, not contiguous uint64 limbs, another group
         object) take :meth:`times` of the joined array, with the same result."""
@@ -190,7 +190,7 @@ class Multiplier:
                 self._joined.clear()
             self._joined[key] = known
         out = np.empty((a.size, 2, field.n), dtype=np.uint64)
-        native.mul_joined(out, own.data, other.data, self.mont, field.p, field.mod, self._components)
+        native.mul(out, own.data, self.mont, field.p, field.mod, self._components, None, other.data)
         return CipherArray._raw(a.group, out, a.shape, *known)
 
     def product_metadata(self, other: CipherArray) -> tuple[np.ndarray, np.ndarray]:

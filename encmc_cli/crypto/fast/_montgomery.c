@@ -484,27 +484,35 @@ indices(const Py_buffer *b, Py_ssize_t bound, const char *what)
 
 /* ---- mul: the ⊗ of whole arrays --------------------------------------------------------------------------- */
 
-/* mul(out, a, b, p, ninv, ia, ib): out[k] = mont(a[ia[k]], b[ib[k]]) for every k; ia / ib may be None (then k
- * itself). b's residues must be below p (they are the constants: Enc(Φ) in Montgomery form, R^2, a factor). */
+/* mul(out, a, b, p, ninv, ia, ib, a1=None): out[k] = mont(a[ia[k]], b[ib[k]]) for every k; ia / ib may be None
+ * (then k itself). b's residues must be below p (they are the constants: Enc(Φ) in Montgomery form, R^2, a factor).
+ * With a1, ia indexes a's residues followed by a1's, without joining them: the controller side's ⊗ gathers ξ's
+ * entries straight from an arm's own ciphertexts and the other arm's (Multiplier.times_joined). */
 static PyObject *
 mul(PyObject *self, PyObject *args)
 {
-    Py_buffer out, a, b, p, ia = {0}, ib = {0};
+    Py_buffer out, a, b, p, ia = {0}, ib = {0}, a1 = {0};
     unsigned long long ninv;
     int kernel;
-    PyObject *ia_obj, *ib_obj, *result = NULL;
+    PyObject *ia_obj, *ib_obj, *a1_obj = Py_None, *result = NULL;
     int64_t *index_copy = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "w*y*y*y*(Ki)OO", &out, &a, &b, &p, &ninv, &kernel, &ia_obj, &ib_obj))
+    if (!PyArg_ParseTuple(args, "w*y*y*y*(Ki)OO|O", &out, &a, &b, &p, &ninv, &kernel, &ia_obj, &ib_obj, &a1_obj))
         return NULL;
     if ((ia_obj != Py_None && PyObject_GetBuffer(ia_obj, &ia, PyBUF_SIMPLE) < 0) ||
-        (ib_obj != Py_None && PyObject_GetBuffer(ib_obj, &ib, PyBUF_SIMPLE) < 0))
+        (ib_obj != Py_None && PyObject_GetBuffer(ib_obj, &ib, PyBUF_SIMPLE) < 0) ||
+        (a1_obj != Py_None && PyObject_GetBuffer(a1_obj, &a1, PyBUF_SIMPLE) < 0))
         goto done;
     if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
     Py_ssize_t count = residues(&out, &m, "out"), na = residues(&a, &m, "a"), nb = residues(&b, &m, "b");
-    if (count < 0 || na < 0 || nb < 0)
+    Py_ssize_t n1 = a1.obj ? residues(&a1, &m, "a1") : 0;
+    if (count < 0 || na < 0 || nb < 0 || n1 < 0)
         goto done;
+    if (a1.obj && !ia.buf) {
+        PyErr_SetString(PyExc_ValueError, "mul: a1 needs the indices ia");
+        goto done;
+    }
     Py_ssize_t ka = ia.buf ? ia.len / 8 : na, kb = ib.buf ? ib.len / 8 : nb;
     if ((ia.buf && ia.len % 8) || (ib.buf && ib.len % 8) || ka != count || kb != count) {
         PyErr_SetString(PyExc_ValueError, "mul: the operands (or their int64 indices) and the output differ in length");
@@ -521,12 +529,12 @@ mul(PyObject *self, PyObject *args)
         memcpy(index_copy, ia.buf, (size_t)ia.len);
     if (ib.buf)
         memcpy(index_copy + count, ib.buf, (size_t)ib.len);
-    if ((ia.buf && !indices_within(index_copy, count, na, "ia")) ||
+    if ((ia.buf && !indices_within(index_copy, count, na + n1, "ia")) ||
         (ib.buf && !indices_within(index_copy + count, count, nb, "ib")))
         goto done;
     {
         uint64_t *o = out.buf;
-        const uint64_t *x = a.buf, *y = b.buf;
+        const uint64_t *x = a.buf, *x1 = a1.obj ? a1.buf : NULL, *y = b.buf;
         const int64_t *ja = ia.buf ? index_copy : NULL, *jb = ib.buf ? index_copy + count : NULL;
         Py_ssize_t n = m.n;
         Py_BEGIN_ALLOW_THREADS
@@ -535,8 +543,9 @@ mul(PyObject *self, PyObject *args)
             uint64_t *op[8];
             const uint64_t *xp[8], *yp[8];
             for (int i = 0; i < c; i++) {
+                Py_ssize_t j = ja ? ja[k + i] : k + i;
                 op[i] = o + (k + i) * n;
-                xp[i] = x + (ja ? ja[k + i] : k + i) * n;
+                xp[i] = j < na ? x + j * n : x1 + (j - na) * n;
                 yp[i] = y + (jb ? jb[k + i] : k + i) * n;
             }
             mont_batch(&m, op, xp, yp, c);
@@ -555,71 +564,8 @@ done:
         PyBuffer_Release(&ia);
     if (ib.buf)
         PyBuffer_Release(&ib);
-    return result;
-}
-
-/* mul_joined(out, a0, a1, b, p, (ninv, kernel), ia): out[k] = mont(x[ia[k]], b[k]) where x is a0's residues followed
- * by a1's, without joining them: the controller side's ⊗ of Enc(Φ) (b, in Montgomery form) with ξ's entries
- * gathered straight from an arm's own ciphertexts and the other arm's (Multiplier.times_joined). */
-static PyObject *
-mul_joined(PyObject *self, PyObject *args)
-{
-    Py_buffer out, a0, a1, b, p, ia;
-    unsigned long long ninv;
-    int kernel;
-    PyObject *result = NULL;
-    int64_t *index_copy = NULL;
-    Modulus m;
-    if (!PyArg_ParseTuple(args, "w*y*y*y*y*(Ki)y*", &out, &a0, &a1, &b, &p, &ninv, &kernel, &ia))
-        return NULL;
-    if (!modulus_from(&m, &p, ninv, kernel))
-        goto done;
-    Py_ssize_t count = residues(&out, &m, "out"), n0 = residues(&a0, &m, "a0"), n1 = residues(&a1, &m, "a1"),
-               nb = residues(&b, &m, "b");
-    if (count < 0 || n0 < 0 || n1 < 0 || nb < 0)
-        goto done;
-    if (ia.len % 8 || ia.len / 8 != count || nb != count) {
-        PyErr_SetString(PyExc_ValueError, "mul_joined: the indices, b and the output differ in length");
-        goto done;
-    }
-    /* copied, then checked: the products run without the GIL (see mul) */
-    index_copy = PyMem_Malloc(8 * (size_t)(count + 1));
-    if (index_copy == NULL) {
-        PyErr_NoMemory();
-        goto done;
-    }
-    memcpy(index_copy, ia.buf, (size_t)ia.len);
-    if (!indices_within(index_copy, count, n0 + n1, "ia"))
-        goto done;
-    {
-        uint64_t *o = out.buf;
-        const uint64_t *x0 = a0.buf, *x1 = a1.buf, *y = b.buf;
-        Py_ssize_t n = m.n;
-        Py_BEGIN_ALLOW_THREADS
-        for (Py_ssize_t k = 0; k < count; k += 8) {
-            int c = count - k < 8 ? (int)(count - k) : 8;
-            uint64_t *op[8];
-            const uint64_t *xp[8], *yp[8];
-            for (int i = 0; i < c; i++) {
-                int64_t j = index_copy[k + i];
-                op[i] = o + (k + i) * n;
-                xp[i] = j < n0 ? x0 + j * n : x1 + (j - n0) * n;
-                yp[i] = y + (k + i) * n;
-            }
-            mont_batch(&m, op, xp, yp, c);
-        }
-        Py_END_ALLOW_THREADS
-    }
-    Py_INCREF(Py_None);
-    result = Py_None;
-done:
-    PyMem_Free(index_copy);
-    PyBuffer_Release(&out);
-    PyBuffer_Release(&a0);
-    PyBuffer_Release(&a1);
-    PyBuffer_Release(&b);
-    PyBuffer_Release(&p);
-    PyBuffer_Release(&ia);
+    if (a1.obj)
+        PyBuffer_Release(&a1);
     return result;
 }
 
@@ -1662,9 +1608,8 @@ static PyMethodDef methods[] = {
      "scalar_products(portable=None) -> 'adx' or 'portable': the code of the scalar products; portable=True makes "
      "it the C code, False the mulx/adcx/adox code where the CPU has BMI2 and ADX."},
     {"mul", mul, METH_VARARGS,
-     "mul(out, a, b, p, ninv, ia, ib): out[k] = a[ia[k]] b[ib[k]] R^-1 mod p (ia, ib: int64 or None)."},
-    {"mul_joined", mul_joined, METH_VARARGS,
-     "mul_joined(out, a0, a1, b, p, ninv, ia): out[k] = x[ia[k]] b[k] R^-1 mod p, x being a0's residues then a1's."},
+     "mul(out, a, b, p, ninv, ia, ib, a1=None): out[k] = a[ia[k]] b[ib[k]] R^-1 mod p (ia, ib: int64 or None; with "
+     "a1, ia indexes a's residues then a1's)."},
     {"scale_rows", scale_rows, METH_VARARGS,
      "scale_rows(raw, factor_mont, p, ninv, width) -> bytes: big-endian residues times factor mod p."},
     {"fixed_base_table", fixed_base_table, METH_VARARGS,
