@@ -23,7 +23,8 @@ from encmc_cli.crypto.fast import limbs
 #: The caller's function (module file stem, function name) that decides a product's kind.
 KINDS = {("controller", "products"): "⊗ (controller side)", ("elgamal", "times"): "⊗ (controller side)",
          ("decplus", "__call__"): "Dec+ (plant side)", ("decplus", "_columns"): "Dec+ (plant side)",
-         ("decplus", "__init__"): "set-up", ("pool", "encrypt_elements"): "encryption (m h^r)",
+         ("decplus", "usual_psi"): "Dec+ (plant side)", ("elgamal", "times_joined"): "⊗ (controller side)",
+         ("pool", "encrypt_within"): "encryption (m h^r)", ("decplus", "__init__"): "set-up", ("pool", "encrypt_elements"): "encryption (m h^r)",
          ("pool", "encrypt_values"): "encryption (m h^r)",
          ("pool", "_triples"): "randomness (g^r, h^r, h^-r)", ("tables", "__init__"): "set-up",
          ("elgamal", "__init__"): "set-up"}
@@ -55,7 +56,7 @@ class CountingNative:
         return getattr(self.native, name)
 
     def mul(self, out, *args):
-        self.counts[_kind()] += out.shape[0]
+        self.counts[_kind()] += out.size // out.shape[-1]  # every residue of out is one product
         return self.native.mul(out, *args)
 
     def dec_sums(self, products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, ninv, plus, minus,
@@ -65,8 +66,14 @@ class CountingNative:
         self.counts[_kind()] += 3 * len(g_mont) - 2 * failed  # the check for each, two more where it holds
         return failed
 
-    def encode_encrypt(self, out, values, gains, triples, p, ninv, max_shift):
-        done = self.native.encode_encrypt(out, values, gains, triples, p, ninv, max_shift)
+    def dec_plus_psi(self, products, gains, bits, plan_gains, g_mont, h_mont, cols, first, *args):
+        usual = self.native.dec_plus_psi(products, gains, bits, plan_gains, g_mont, h_mont, cols, first, *args)
+        if usual:  # each used column's c1, then the check and the two products of Dec for every entry
+            self.counts[_kind()] += len(first) + 3 * len(g_mont)
+        return usual
+
+    def encode_encrypt(self, out, values, gains, triples, p, ninv, max_shift, *bounds):
+        done = self.native.encode_encrypt(out, values, gains, triples, p, ninv, max_shift, *bounds)
         if done:  # one product per value (m h^r); otherwise the reference encoder's mul is counted instead
             self.counts[_kind()] += len(values)
         return done

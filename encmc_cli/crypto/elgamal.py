@@ -119,6 +119,11 @@ class CipherArray:
 
     def __getitem__(self, key: object) -> CipherArray:
         """NumPy indexing (ints, slices, index arrays) on the ciphertext array; gains and bounds follow."""
+        if type(key) is int and len(self.shape) == 1 and 0 <= key < self.shape[0]:
+            # one entry (the loop keeps two a step): what the general path gives, without its index arrays
+            return CipherArray._raw(self.group, self.data[key : key + 1].copy(), (),
+                                    np.asarray(self.gain[key]).reshape(()),
+                                    np.asarray(self.magnitude_bits[key]).reshape(()))
         index = np.arange(self.size).reshape(self.shape)[key]
         shape = np.shape(index)
         flat = np.atleast_1d(index).ravel()

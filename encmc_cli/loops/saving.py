@@ -21,7 +21,7 @@ from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.trace import Step, Trace, collect
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.roles.controller import shared
-from encmc_cli.roles.layout import OWN_TAU_EXT, OWN_THETA, SHARED, XI_ORDER
+from encmc_cli.roles.layout import OWN_NAMES, OWN_TAU_EXT, OWN_THETA, SHARED, XI_ORDER
 from encmc_cli.roles.plant import LoopOptions, PlantSide, make_encryptor
 from encmc_cli.sim import design as d
 from encmc_cli.sim.arm import Arm, ExternalTorque
@@ -184,15 +184,21 @@ def _saving_periods(scenario: Scenario, leader: ArmSide, follower: ArmSide, cloc
         yield step
 
 
+#: Each entry of ξ (XI_ORDER of [own; other's θ, τ̂e]) as an index into [own; other], both whole: ξ in one gather
+XI_OF_BOTH = np.array([i if i < len(OWN_NAMES) else len(OWN_NAMES) + int(SHARED[i - len(OWN_NAMES)])
+                       for i in XI_ORDER])
+
+
 def decoding_error(phi: np.ndarray, own_l: np.ndarray, own_f: np.ndarray, psi_l: np.ndarray | None,
                     psi_f: np.ndarray | None) -> np.ndarray:
     """|ψ from Dec+ - Φ ξ| of both arms (16 values; zero where a period was missed): what quantization and the
     encoding changed in this step's controller outputs, computed where the plaintext is, on the plant side."""
     out = np.zeros(2 * d.N_STATE + 2 * d.N_OUTPUT)
-    for n, (own, other, psi) in enumerate(((own_l, own_f, psi_l), (own_f, own_l, psi_f))):
-        if psi is not None:
-            xi = np.concatenate([own, other[SHARED]])[XI_ORDER]
-            out[8 * n : 8 * n + 8] = np.abs(psi - phi @ xi)
+    both = np.concatenate((own_l, own_f, own_l))  # [l; f] for the leader's ξ, [f; l] (from 9 on) for the follower's
+    if psi_l is not None:
+        out[:8] = np.abs(psi_l - phi @ both[XI_OF_BOTH])
+    if psi_f is not None:
+        out[8:] = np.abs(psi_f - phi @ both[XI_OF_BOTH + len(OWN_NAMES)])
     return out
 
 
