@@ -158,13 +158,23 @@ def test_take_and_single_entries_agree_with_general_indexing(sk128) -> None:
     gains = np.linspace(1e5, 2e6, 11)
     enc = elgamal.encrypt(sk128.public, x, gains, bound=5.0)
     index = [10, 0, 3, 3, -1, 7]
-    for got, want in ((enc.take(index), enc[np.array(index)]), (enc[4], enc[np.int64(4)])):
+    singles = [(enc[k], enc[np.int64(k)]) for k in [*range(11), -1, -11]]  # int: the loop's own shortcut
+    for got, want in ((enc.take(index), enc[np.array(index)]), *singles):
         assert got.shape == want.shape and got.c1 == want.c1 and got.c2 == want.c2
+        assert np.array_equal(got.data, want.data) and got.data.shape == want.data.shape
+        assert got.gain.shape == want.gain.shape and got.gain.dtype == want.gain.dtype
         assert np.array_equal(got.gain, want.gain) and np.array_equal(got.magnitude_bits, want.magnitude_bits)
+    for outside in (11, -12):
+        with pytest.raises(IndexError):
+            enc[outside]
     assert np.allclose(secret.decrypt(sk128, enc.take(index)), x[index], atol=1e-3)
     assert enc[4].shape == () and np.isclose(float(secret.decrypt(sk128, enc[4])), x[4], atol=1e-3)
     with pytest.raises(ValueError):
         elgamal.encrypt(sk128.public, np.ones((2, 2)), 1e6).take([0])
+    entry = enc[4]
+    kept = entry.data.copy()
+    enc.data[4] = enc.data[5]  # an entry is a copy, as the general indexing's is
+    assert np.array_equal(entry.data, kept)
 
 
 def test_rows_are_the_buffer_byte_swapped_both_ways(sk) -> None:
