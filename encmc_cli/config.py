@@ -243,7 +243,7 @@ TUNABLES: tuple[Parameter, ...] = (
     Parameter("workers.poll", float, 0.5, "s", "how often a waiting worker checks that its parent is alive",
               0.01, 60.0),
     Parameter("crypto.randomness_batch", int, 64, "triples", "randomness triples per message from the worker "
-              "(32 cost ~10 % at 128 bits in system calls)", 1, 1 << 16),
+              "(at least: small keys send about 24 KiB a message; 32 cost ~10 % at 128 bits in system calls)", 1, 1 << 16),
     Parameter("crypto.table_window", int, 0, "bits", "window of the fixed-base tables (0: 10 bits at 2048 and "
               "above, 8 below)", 0, 16),
     Parameter("scale.initial_share", float, 0.6, "", "the scaling worker's first share of a block", 0.0, 1.0),

@@ -74,6 +74,10 @@ class Encryptor:
     """
 
     BATCH = default("crypto.randomness_batch")
+    #: Small keys send more triples a message, about this many bytes: at 128 bits BATCH triples are 3 KiB, and a
+    #: message costs its system calls more than its bytes (README, Performance); from 1024 bits on, BATCH triples
+    #: are this much already.
+    MESSAGE_BYTES = 24 << 10
 
     def __init__(self, pk: PublicKey, window: int | None = None, worker: bool = False) -> None:
         self.pk = pk
@@ -81,6 +85,7 @@ class Encryptor:
         self._field = pk.group.field
         # the C encoder takes |k| < 2^62 (plus the search's shift); it must stay below q / 2, as encode requires
         self._small_codes = pk.group.half > (1 << 62) + MAX_SHIFT
+        self._batch = max(self.BATCH, self.MESSAGE_BYTES // (24 * self._field.n))  # triples per worker message
         self._pool: deque[np.ndarray] = deque()  # batches of triples, (k, 3, limbs) each
         self._pooled = 0
         self._conn: Connection | None = None
@@ -88,7 +93,7 @@ class Encryptor:
         if worker:
             self._conn, writer = workers.context().Pipe(duplex=False)
             _widen(writer)
-            self._process = workers.start(_produce, (pk, window, writer, self.BATCH))
+            self._process = workers.start(_produce, (pk, window, writer, self._batch))
             writer.close()  # the worker's copy is the one that writes
 
     def close(self) -> None:
@@ -171,7 +176,7 @@ class Encryptor:
             np.ascontiguousarray(np.broadcast_to(np.asarray(gains, dtype=float), np.shape(values))).reshape(-1)
         field, n = self._field, len(x)
         if self._pooled < n:
-            self._drain(n + self.BATCH)
+            self._drain(n + self._batch)
         triples = self._take(n)
         out = np.empty((n, 2, field.n), dtype=np.uint64)
         native = field.native
@@ -196,7 +201,7 @@ class Encryptor:
             return None
         n = len(values)
         if self._pooled < n:
-            self._drain(n + self.BATCH)
+            self._drain(n + self._batch)
         triples = self._take(n)
         if not triples.flags.c_contiguous:
             triples = np.ascontiguousarray(triples)
@@ -210,7 +215,7 @@ class Encryptor:
         element; each triple is used once and discarded."""
         n = len(elements)
         if self._pooled < n:
-            self._drain(n + self.BATCH)
+            self._drain(n + self._batch)
         triples = self._take(n)
         field = self._field
         c2 = field.mul(field.from_ints(elements), triples[:, 1])
