@@ -110,7 +110,8 @@ class CipherArray:
         of ξ, without the general indexing machinery of ``[]``."""
         if len(self.shape) != 1:
             raise ValueError("take works on 1-d CipherArrays")
-        # ndarray.take, not [indices]: the same entries (and IndexError) in a third of the time, once a step
+        # ndarray.take, not [indices]: for integer indices (the loop's) the same entries and IndexError, in a third
+        # of the time, once a step
         return CipherArray._raw(self.group, self.data.take(indices, axis=0), (len(indices),),
                                 self.gain.take(indices), self.magnitude_bits.take(indices))
 

@@ -158,7 +158,7 @@ class PlantSide:
     def send(self, own: np.ndarray) -> Payload:
         """One step's own signals, checked against their declared bounds, then encrypted (or passed as floats)."""
         encryptor = self._encryptor
-        if (encryptor is not None and type(own) is np.ndarray and own.dtype == float
+        if (encryptor is not None and self._secret_key is not None and type(own) is np.ndarray and own.dtype == float
                 and own.shape == self.own_bounds.shape and own.flags.c_contiguous):  # the same, in two C calls
             made = encryptor.encrypt_within(own, self._own_gains, self.own_bounds)
             if made is not None:

@@ -149,6 +149,42 @@ def test_an_altered_gain_or_bound_gives_what_the_reference_gives(sk128, entry: i
     _same_as_reference(plant, _with_data(products, products.data, gain, bits))
 
 
+@pytest.mark.parametrize("bits", [128, 2048])
+def test_every_magnitude_bound_at_once_gives_what_the_reference_gives(bits: int, sk128, sk2048) -> None:
+    """The headroom limit's exact value: every product claiming the same bound, from far too low to generous, so
+    that the limit 2^ceil(bound) x columns moves across the row sums (a limit twice too loose passed the tests
+    that change one entry at a time)."""
+    sk = sk128 if bits == 128 else sk2048
+    plant, _, products = _loop_step(sk)
+    kinds = set()
+    for v in np.arange(30.0, 60.0, 0.05):
+        kinds.add(_same_as_reference(plant, _with_data(products, products.data, None,
+                                                       np.full(products.shape, v)))[0])
+    assert kinds == {"psi", "stop"}
+
+
+def test_gains_the_plan_was_made_for_are_checked_again_in_c(sk128) -> None:
+    """The plan's gains are ones the reference already accepted, so the C checks of gains (positive, finite, no
+    NaN) are a second line: a plan kept for invalid gains must still make the shortcut decline."""
+    plant, _, products = _loop_step(sk128)
+    group = sk128.public.group
+    _, plan = plant.dec_plus._usual
+    for value in (0.0, -1.0, float("inf"), float("nan")):
+        gains = products.gain.copy()
+        gains[7] = value
+        plant.dec_plus._usual = gains.copy(), plan
+        assert plant.dec_plus.usual_psi(_with_data(products, products.data, gains), group.log2_q,
+                                        plant.psi_bounds) is None
+
+
+def test_bounds_on_psi_of_another_kind_give_what_the_reference_gives(sk128) -> None:
+    plant, _, products = _loop_step(sk128)
+    for bounds in (plant.psi_bounds.tolist(), plant.psi_bounds.astype(np.int64), plant.psi_bounds[:1],
+                   plant.psi_bounds.astype(np.float32), np.repeat(plant.psi_bounds, 2)[::2]):
+        plant.psi_bounds = bounds
+        _same_as_reference(plant, products)
+
+
 def test_gains_or_bounds_of_another_kind_give_what_the_reference_gives(sk128) -> None:
     plant, _, products = _loop_step(sk128)
     for gain, bits in ((products.gain.astype(np.float32), None), (None, products.magnitude_bits.astype(np.int64)),
@@ -278,6 +314,19 @@ def test_operands_of_other_kinds_give_the_same_products(sk128) -> None:
     metadata = CipherArray._raw(other.group, other.data, other.shape, other.gain.astype(np.float32),
                                 other.magnitude_bits)
     _same_products(ctrl.products(own, metadata), ctrl._multiplier.times(elgamal.concatenate([own, metadata])))
+
+
+def test_the_metadata_cache_tells_every_operand_apart(sk128) -> None:
+    """Each half of the cache key matters: operands whose own or other gains and bounds differ get their own
+    metadata, never the one cached for the first pair."""
+    ctrl, own, other = _operands(sk128)
+    ctrl.products(own, other)
+    for a, b in ((CipherArray._raw(own.group, own.data, own.shape, own.gain * 2, own.magnitude_bits), other),
+                 (CipherArray._raw(own.group, own.data, own.shape, own.gain, own.magnitude_bits + 1), other),
+                 (own, CipherArray._raw(other.group, other.data, other.shape, other.gain * 2, other.magnitude_bits)),
+                 (own, CipherArray._raw(other.group, other.data, other.shape, other.gain, other.magnitude_bits + 1))):
+        _same_products(ctrl.products(a, b), ctrl._multiplier.times(elgamal.concatenate([a, b])))
+    assert len(ctrl._multiplier._joined) == 5
 
 
 def test_joined_products_refuse_what_times_refuses(sk128) -> None:

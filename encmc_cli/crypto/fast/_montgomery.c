@@ -943,17 +943,8 @@ first_outside(PyObject *self, PyObject *args)
 }
 
 /* ---- Dec+ from hints, summed by groups of entries (with the GIL held: its index arrays are checked once and
- * read throughout) --------------------------------------------------------------
- *
- * dec_sums(products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, ninv, plus, minus, mismatch)
- *   -> number of entries that failed the check
- *
- * products: E ciphertexts (c1, c2); g_mont[e] = g^-r_e R, h_mont[e] = h^-r_e R^2 (mod p); cols[e] entry e's
- * column; column_c1[j] the c1 that column j's ciphertext has (as the plant side knows it) and column_y[j] its
- * c1^-s. For each entry e, visited in ``order`` and summed in groups closed by ``ends``: if mont(c1_e, g_mont[e])
- * = c1_e g^-r_e equals column_c1[cols[e]], its Dec = mont(mont(c2_e, h_mont[e]), y) = c2_e h^-r_e y is centred
- * (above q: minus p) and added to its group (plus and minus: G x (n + 1) limbs, the positive and the negative
- * magnitudes); otherwise mismatch[e] = 1 and the entry is left out, for the caller to decrypt in full. */
+ * read throughout) -------------------------------------------------------------- */
+
 /* whether cols (one per entry, each below columns), order (a permutation of the entries) and ends (groups, each
  * within 0..entries) are a valid plan; an exception set if not */
 static int
@@ -976,19 +967,19 @@ plan_valid(const int64_t *cols, Py_ssize_t columns, const int64_t *order, const 
     if (seen != seen_small)
         PyMem_Free(seen);
     if (repeated) {
-        PyErr_SetString(PyExc_ValueError, "dec_sums: order repeats an entry");
+        PyErr_SetString(PyExc_ValueError, "the Dec+ plan: order repeats an entry");
         return 0;
     }
     Py_ssize_t visited = 0;
     for (Py_ssize_t gi = 0; gi < groups; gi++) {
         if (ends[gi] < visited) {
-            PyErr_SetString(PyExc_ValueError, "dec_sums: ends must not decrease");
+            PyErr_SetString(PyExc_ValueError, "the Dec+ plan: ends must not decrease");
             return 0;
         }
         visited = ends[gi];
     }
     if (visited != entries) {
-        PyErr_SetString(PyExc_ValueError, "dec_sums: the groups do not cover every entry");
+        PyErr_SetString(PyExc_ValueError, "the Dec+ plan: the groups do not cover every entry");
         return 0;
     }
     return 1;
@@ -1078,6 +1069,15 @@ dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint
     return failed;
 }
 
+/* dec_sums(products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, ninv, plus, minus, mismatch)
+ *   -> number of entries that failed the check
+ *
+ * products: E ciphertexts (c1, c2); g_mont[e] = g^-r_e R, h_mont[e] = h^-r_e R^2 (mod p); cols[e] entry e's
+ * column; column_c1[j] the c1 that column j's ciphertext has (as the plant side knows it) and column_y[j] its
+ * c1^-s. For each entry e, visited in ``order`` and summed in groups closed by ``ends``: if mont(c1_e, g_mont[e])
+ * = c1_e g^-r_e equals column_c1[cols[e]], its Dec = mont(mont(c2_e, h_mont[e]), y) = c2_e h^-r_e y is centred
+ * (above q: minus p) and added to its group (plus and minus: G x (n + 1) limbs, the positive and the negative
+ * magnitudes); otherwise mismatch[e] = 1 and the entry is left out, for the caller to decrypt in full. */
 static PyObject *
 dec_sums(PyObject *self, PyObject *args)
 {
@@ -1129,13 +1129,6 @@ done:
     return result;
 }
 
-/* sums_to_floats(plus, minus, gains, rows, limit, out) -> int: the end of Dec+ (RowSums.finish) on dec_sums'
- * output, for sums that fit 63 bits: each group's sum s = plus - minus, refused beyond limit, then
- * out[rows[g]] += s / gains[g] in the order of the groups (out starts at zero: np.bincount's order, so the
- * result is the reference's bit for bit: a 63-bit integer converts to the nearest double as Python's float()
- * does; with positive gains, as the plant side requires, no quotient is -0.0, where 0.0 + q would differ).
- * Returns 0 when out holds ψ, 1 where a |sum| exceeds limit, 2 where a sum does not fit 63 bits: the caller
- * then takes the reference path on the same sums (which refuses, or converts wider integers). */
 /* sums_to_floats' work: 0 (out holds ψ), 1 or 2 (out untouched); rows already checked against rows_out */
 static int
 sums_core(const uint64_t *pl, const uint64_t *mi, Py_ssize_t w, const double *gain, const int64_t *row,
@@ -1159,6 +1152,13 @@ sums_core(const uint64_t *pl, const uint64_t *mi, Py_ssize_t w, const double *ga
     return 0;
 }
 
+/* sums_to_floats(plus, minus, gains, rows, limit, out) -> int: the end of Dec+ (RowSums.finish) on dec_sums'
+ * output, for sums that fit 63 bits: each group's sum s = plus - minus, refused beyond limit, then
+ * out[rows[g]] += s / gains[g] in the order of the groups (out starts at zero: np.bincount's order, so the
+ * result is the reference's bit for bit: a 63-bit integer converts to the nearest double as Python's float()
+ * does; with positive gains, as the plant side requires, no quotient is -0.0, where 0.0 + q would differ).
+ * Returns 0 when out holds ψ, 1 where a |sum| exceeds limit, 2 where a sum does not fit 63 bits: the caller
+ * then takes the reference path on the same sums (which refuses, or converts wider integers). */
 static PyObject *
 sums_to_floats(PyObject *self, PyObject *args)
 {
@@ -1227,18 +1227,18 @@ native_buffer(PyObject *obj, Py_buffer *b, const char *kinds)
 static PyObject *
 dec_plus_psi(PyObject *self, PyObject *args)
 {
-    Py_buffer prod = {0}, gains = {0}, bits = {0}, pgain, gm, hm, cols, first, order, ends, ggain, grow, p, q, bounds,
-              out;
-    PyObject *prod_obj, *gains_obj, *bits_obj, *hints, *result = NULL;
+    Py_buffer prod = {0}, gains = {0}, bits = {0}, bounds = {0}, pgain, gm, hm, cols, first, order, ends, ggain, grow,
+              p, q, out;
+    PyObject *prod_obj, *gains_obj, *bits_obj, *bounds_obj, *hints, *result = NULL;
     unsigned long long ninv;
     int kernel, usual = 0;
     double log2_q;
     Py_ssize_t n_cols;
     uint64_t *work = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "OOOy*y*y*y*y*O!y*y*y*y*y*y*(Ki)dny*w*", &prod_obj, &gains_obj, &bits_obj, &pgain,
+    if (!PyArg_ParseTuple(args, "OOOy*y*y*y*y*O!y*y*y*y*y*y*(Ki)dnOw*", &prod_obj, &gains_obj, &bits_obj, &pgain,
                           &gm, &hm, &cols, &first, &PyDict_Type, &hints, &order, &ends, &ggain, &grow, &p, &q, &ninv,
-                          &kernel, &log2_q, &n_cols, &bounds, &out))
+                          &kernel, &log2_q, &n_cols, &bounds_obj, &out))
         return NULL;
     if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
@@ -1248,15 +1248,17 @@ dec_plus_psi(PyObject *self, PyObject *args)
         goto done;
     if (hm.len != gm.len || cols.len != 8 * entries || order.len != 8 * entries || first.len % 8 || ends.len % 8 ||
         pgain.len != 8 * entries || ggain.len != 8 * groups || grow.len != ggain.len || q.len != p.len ||
-        bounds.len != out.len || out.len % 8 || groups == 0 || entries == 0 || n_cols < 0) {
+        out.len % 8 || groups == 0 || entries == 0 || n_cols < 0) {
         PyErr_SetString(PyExc_ValueError, "dec_plus_psi: the plant side's arrays do not agree in size");
         goto done;
     }
     if (!plan_valid(cols.buf, used, order.buf, ends.buf, entries, groups) ||
         !indices_within(first.buf, used, entries, "first") || !indices_within(grow.buf, groups, rows_out, "rows"))
         goto done;
-    /* what came from the controller side: its shape, kinds, components, gains and bounds */
-    if (!native_buffer(prod_obj, &prod, "LQ") || prod.len != 16 * n * entries ||
+    /* the bounds on ψ (the plant side's, but a public attribute: of another kind, the reference judges), then
+     * what came from the controller side: its shape, kinds, components, gains and bounds */
+    if (!native_buffer(bounds_obj, &bounds, "d") || bounds.len != out.len ||
+        !native_buffer(prod_obj, &prod, "LQ") || prod.len != 16 * n * entries ||
         !native_buffer(gains_obj, &gains, "d") || gains.len != pgain.len ||
         !native_buffer(bits_obj, &bits, "d") || bits.len != pgain.len ||
         memcmp(gains.buf, pgain.buf, (size_t)pgain.len) != 0)
@@ -1357,7 +1359,8 @@ done:
     PyBuffer_Release(&grow);
     PyBuffer_Release(&p);
     PyBuffer_Release(&q);
-    PyBuffer_Release(&bounds);
+    if (bounds.obj)
+        PyBuffer_Release(&bounds);
     PyBuffer_Release(&out);
     return result;
 }
@@ -1424,13 +1427,6 @@ residue_of(uint64_t *r, int64_t v, const uint64_t *p, Py_ssize_t n)
     }
 }
 
-/* encode_encrypt(out, values, gains, triples, p, (ninv, kernel), max_shift) -> bool: Enc(γ x) of every value
- * from prepared randomness, with the encoding of encoding.encode (eq. (1)) done here: k = rint(γ x), then the
- * first of k, k+1, k-1, k+2, ... whose residue mod p is in G (Jacobi symbol 1), at most max_shift away; then
- * out[k] = (g^r, mont(m, h^r R)) from triples[k] = (g^r, h^r R, h^-r). False, with out unspecified, where a value
- * is outside what this path takes (NaN or infinite, |γ x| >= 2^62, no element within max_shift): the caller
- * then runs the reference encoder, which says what is wrong. The caller makes sure that 2^62 + max_shift is
- * below q / 2 (the plaintext space's half), so that every k taken here fits. */
 /* encode_encrypt's work on buffers of ``count`` values: 1 where out holds every Enc, 0 where a value is outside
  * what this path takes (out unspecified) */
 static int
@@ -1500,14 +1496,15 @@ encode_encrypt(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "w*y*y*y*y*(Ki)i|O", &out, &values, &gains, &triples, &p, &ninv, &kernel,
                           &max_shift, &bounds_obj))
         return NULL;
-    if (bounds_obj != Py_None && PyObject_GetBuffer(bounds_obj, &bounds, PyBUF_SIMPLE) < 0)
+    if (bounds_obj != Py_None && (!native_buffer(bounds_obj, &bounds, "d") || bounds.len != values.len)) {
+        result = PyBool_FromLong(0); /* bounds of another kind: the caller's reference sequence judges */
         goto done;
+    }
     if (!modulus_from(&m, &p, ninv, kernel))
         goto done;
     Py_ssize_t n = m.n, count = values.len / 8;
-    if (values.len % 8 || gains.len != values.len || out.len != 16 * n * count || triples.len != 24 * n * count ||
-        (bounds.obj && bounds.len != values.len)) {
-        PyErr_SetString(PyExc_ValueError, "encode_encrypt: values, gains, triples, bounds and out differ in length");
+    if (values.len % 8 || gains.len != values.len || out.len != 16 * n * count || triples.len != 24 * n * count) {
+        PyErr_SetString(PyExc_ValueError, "encode_encrypt: values, gains, triples and out differ in length");
         goto done;
     }
     if (bounds.obj) { /* |x| within its bound, NaN failing, before anything is encrypted */
@@ -1542,8 +1539,8 @@ put_hints(PyObject *self, PyObject *args)
     Py_ssize_t n;
     if (!PyArg_ParseTuple(args, "O!O!y*y*n", &PyDict_Type, &table, &PyList_Type, &old, &out, &triples, &n))
         return NULL;
-    Py_ssize_t count = n > 0 ? out.len / (16 * n) : 0;
-    if (n < 1 || out.len != 16 * n * count || triples.len != 24 * n * count) {
+    Py_ssize_t count = n > 0 && n <= MAX_LIMBS ? out.len / (16 * n) : 0;
+    if (n < 1 || n > MAX_LIMBS || out.len != 16 * n * count || triples.len != 24 * n * count) {
         PyErr_SetString(PyExc_ValueError, "put_hints: out and triples differ in count or width");
         goto done;
     }
@@ -1630,7 +1627,8 @@ static PyMethodDef methods[] = {
      "put_hints(table, old_keys, out, triples, n) -> list: a hint book's slot replaced by the hints of out (see the "
      "source)."},
     {"encode_encrypt", encode_encrypt, METH_VARARGS,
-     "encode_encrypt(out, values, gains, triples, p, ninv, max_shift) -> bool: eq. (1) and Enc's last product."},
+     "encode_encrypt(out, values, gains, triples, p, ninv, max_shift, bounds=None) -> bool: eq. (1) and Enc's last "
+     "product (False, for the reference sequence, where a value is outside what this path takes or its bound)."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_montgomery",
