@@ -207,7 +207,8 @@ def build_scenario(name: str = "free", duration: float | None = None, seed: int 
             continue
         if parameter in changes:  # one of them would be dropped silently
             raise ParameterError(f"{option} and --set {parameter} are both given", "give it once")
-        changes[parameter] = value
+        # checked here, under the option's own name, so that a refusal does not answer in --set's syntax
+        changes[parameter] = dataclasses.replace(scenario_parameter(parameter), flag=option).parse(value)
     return get_scenario(name).override(changes)
 
 

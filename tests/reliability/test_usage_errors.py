@@ -180,3 +180,26 @@ def test_the_gain_a_refusal_suggests_is_one_that_is_accepted(lab: Path, alpha: f
     suggested = float(caught.value.fix.split("--gain ")[-1].rstrip(")"))
     assert suggested > edits.DEFAULT_GAIN_ALPHA
     edits.check_factors([alpha, 1.0], suggested, None)  # accepted: what the scaling checks about α and γ_α
+
+
+@pytest.mark.parametrize("option, value, parameter", [("duration", 0.0, "duration"), ("duration", -5.0, "duration"),
+                                                      ("duration", float("nan"), "duration"),
+                                                      ("seed", -3, "trajectory.seed")])
+def test_a_refused_option_is_named_as_it_was_given(option: str, value: float, parameter: str) -> None:
+    """--duration 0 is answered in --duration's syntax ('e.g. --duration 15.0'), not --set's ('duration=15.0');
+    --set duration=0 keeps --set's."""
+    with pytest.raises(ParameterError) as flag:
+        api.build_scenario("free", **{option: value})
+    assert flag.value.what.startswith(f"--{option}") and f"e.g. --{option} " in flag.value.fix
+    assert "=" not in flag.value.fix
+    with pytest.raises(ParameterError) as setting:
+        api.build_scenario("free", overrides={parameter: value})
+    assert setting.value.what.startswith(f"parameter {parameter}") and f"e.g. {parameter}=" in setting.value.fix
+
+
+def test_record_duration_zero_suggests_the_option_itself(lab: Path) -> None:
+    proc = run_encmc("record", "--key", "k.key", "--out", "x.h5", "--duration", "0", cwd=lab)
+    assert proc.returncode == 2
+    assert_one_line_error(proc)
+    assert "e.g. --duration 15.0" in proc.stderr and "duration=" not in proc.stderr
+    assert not (lab / "x.h5").exists()
