@@ -32,6 +32,12 @@ KINDS = {("controller", "products"): "⊗ (controller side)", ("elgamal", "times
 
 #: The suffix of the kinds whose products run one at a time (scalar) whatever the kernel.
 SCALAR = ", one at a time"
+#: The suffix of the products by a constant from its table (Field.constants), which cost less than Montgomery's.
+TABLES = ", from tables"
+
+
+def _tables(mod) -> bool:
+    return len(mod) > 2 and mod[2] > 0
 
 
 def _kind() -> str:
@@ -55,21 +61,25 @@ class CountingNative:
     def __getattr__(self, name: str):
         return getattr(self.native, name)
 
-    def mul(self, out, *args):
-        self.counts[_kind()] += out.size // out.shape[-1]  # every residue of out is one product
-        return self.native.mul(out, *args)
+    def mul(self, out, a, b, p, mod, *args):
+        # every residue of out is one product
+        self.counts[_kind() + (TABLES if _tables(mod) else "")] += out.size // out.shape[-1]
+        return self.native.mul(out, a, b, p, mod, *args)
 
-    def dec_sums(self, products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, ninv, plus, minus,
+    def dec_sums(self, products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, mod, plus, minus,
                  mismatch):
-        failed = self.native.dec_sums(products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, ninv,
+        failed = self.native.dec_sums(products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, mod,
                                       plus, minus, mismatch)
-        self.counts[_kind()] += 3 * len(g_mont) - 2 * failed  # the check for each, two more where it holds
+        # the check for each (by g^-r), two more where it holds (by h^-r, then by the column's hint)
+        self.counts[_kind() + (TABLES if _tables(mod) else "")] += 2 * len(g_mont) - failed
+        self.counts[_kind()] += len(g_mont) - failed
         return failed
 
     def dec_plus_psi(self, products, gains, bits, plan_gains, g_mont, h_mont, cols, first, *args):
         usual = self.native.dec_plus_psi(products, gains, bits, plan_gains, g_mont, h_mont, cols, first, *args)
         if usual:  # each used column's c1, then the check and the two products of Dec for every entry
-            self.counts[_kind()] += len(first) + 3 * len(g_mont)
+            self.counts[_kind() + (TABLES if _tables(args[7]) else "")] += len(first) + 2 * len(g_mont)
+            self.counts[_kind()] += len(g_mont)
         return usual
 
     def encode_encrypt(self, out, values, gains, triples, p, ninv, max_shift, *bounds):
@@ -98,20 +108,29 @@ class CountingNative:
         return self.native.back_substitute(out, x, *args)
 
 
-def product_cost_us(bits: int, kernel: int | None = None, count: int = 20000, repeat: int = 7) -> float:
+def product_cost_us(bits: int, kernel: int | None = None, count: int = 20000, repeat: int = 7,
+                    tables: bool = False, constants: int = 704) -> float:
     """Median µs per Montgomery product at ``bits`` on ``kernel`` (default: the machine's), in one C call over
-    ``count`` products."""
+    ``count`` products; with ``tables``, per product by a constant from its table, ``constants`` of them taken
+    in turn (704: a dense 2048-bit bilateral step's, so that the tables are read from where the loop reads
+    them)."""
     from encmc_cli.crypto.fast.limbs import Field
     from encmc_cli.crypto.secret import generate
 
-    field = Field(generate(bits).public.group.p, kernel=kernel)
+    field = Field(generate(bits).public.group.p, kernel=kernel, tables=tables or None)
     rng = np.random.default_rng(1)
     a = field.from_ints([int(x) for x in rng.integers(1, 2**62, size=count)])
-    b = field.to_mont(a)
+    if tables:
+        b = field.constants(field.to_mont(a[:constants]))
+        ib = np.arange(count, dtype=np.int64) % len(b)
+        product = lambda: field.mul_constants(a, b, None, ib)  # noqa: E731
+    else:
+        b = field.to_mont(a)
+        product = lambda: field.mul(a, b)  # noqa: E731
     samples = []
     for _ in range(repeat):
         t = time.perf_counter()
-        field.mul(a, b)
+        product()
         samples.append(time.perf_counter() - t)
     return 1e6 * float(np.median(samples)) / count
 
@@ -148,10 +167,12 @@ def budget(bits: int, duration: float = 5.0, runs: int = 3) -> dict:
         run_saving(scenario, None, options=options)
         plain.append((time.process_time() - t) / steps)
     cost, scalar_cost = product_cost_us(bits), product_cost_us(bits, kernel=0)
-    predicted_ms = sum(n * (scalar_cost if kind.endswith(SCALAR) else cost) for kind, n in per_step.items()) / 1e3
+    table_cost = product_cost_us(bits, tables=True) if sk.public.group.field.table_rows else cost
+    predicted_ms = sum(n * (scalar_cost if kind.endswith(SCALAR) else table_cost if kind.endswith(TABLES) else cost)
+                       for kind, n in per_step.items()) / 1e3
     measured_ms = 1e3 * float(np.median(cpu))
     return {"bits": bits, "steps": steps, "products_per_step": per_step, "product_us": cost,
-            "scalar_product_us": scalar_cost, "kernel": sk.public.group.field.kernel,
+            "scalar_product_us": scalar_cost, "table_product_us": table_cost, "kernel": sk.public.group.field.kernel,
             "predicted_ms": predicted_ms, "cpu_ms_per_step": measured_ms,
             "plaintext_cpu_ms_per_step": 1e3 * float(np.median(plain)),
             "measured_over_predicted": measured_ms / predicted_ms}

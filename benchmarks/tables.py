@@ -65,13 +65,15 @@ def system_rows(r: dict) -> dict[str, str]:
 def budget_table(r: dict) -> list[str]:
     out = []
     for b in r["budget"]:
+        table = b.get("table_product_us", b["product_us"])
         out.append(f"{b['bits']} bits (product {b['product_us']:.3f} µs, "
-                   f"one at a time {b['scalar_product_us']:.3f} µs):")
+                   f"one at a time {b['scalar_product_us']:.3f} µs, from a table {table:.3f} µs):")
         out.append("")
         out.append("| kind | products per step | × cost |")
         out.append("| --- | --- | --- |")
         for kind, n in sorted(b["products_per_step"].items(), key=lambda kv: -kv[1]):
-            cost = b["scalar_product_us"] if kind.endswith("one at a time") else b["product_us"]
+            cost = (b["scalar_product_us"] if kind.endswith("one at a time") else table if kind.endswith("from tables")
+                    else b["product_us"])
             out.append(f"| {kind} | {n:.1f} | {n * cost / 1e3:.3f} ms |")
         out.append(f"| **predicted** | {sum(b['products_per_step'].values()):.0f} | **{b['predicted_ms']:.3f} ms** |")
         out.append(f"| **measured CPU per step** (plaintext loop alone: {b['plaintext_cpu_ms_per_step']:.3f} ms) | | "

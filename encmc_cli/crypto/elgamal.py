@@ -142,7 +142,8 @@ def _empty(field: Field) -> np.ndarray:
 
 class Multiplier:
     """A CipherArray prepared to multiply others many times (Enc(Φ) on the controller side): its components are
-    kept in Montgomery form, so that each product of ⊗ is one Montgomery product
+    kept in Montgomery form, as constants (:meth:`Field.constants <encmc_cli.crypto.fast.limbs.Field.constants>`:
+    tables at large keys), so that each product of ⊗ is one product by a constant
     (:mod:`encmc_cli.crypto.fast.limbs`) and the result comes out in normal form. ``gather`` fixes which entry
     of the other operand each factor meets (default: the same index), so that the index arithmetic is done
     once, not per call."""
@@ -154,7 +155,7 @@ class Multiplier:
         self._metadata: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         self._joined: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # the same, by the unjoined operands'
         field = factors.group.field
-        self.mont = field.to_mont(factors.data.reshape(-1, field.n))
+        self.mont = field.constants(field.to_mont(factors.data.reshape(-1, field.n)))
         self.gather = np.arange(factors.size) if gather is None else np.asarray(gather, dtype=np.int64)
         if self.gather.shape != (factors.size,):
             raise ValueError(f"{self.gather.size} gathered entries for {factors.size} factors")
@@ -169,7 +170,7 @@ class Multiplier:
         a = self.factors
         gain, bits = self.product_metadata(other)
         field = a.group.field
-        data = field.mul(other.data.reshape(-1, field.n), self.mont, self._components, None)
+        data = field.mul_constants(other.data.reshape(-1, field.n), self.mont, self._components, None)
         return CipherArray._raw(a.group, data.reshape(a.size, 2, field.n), a.shape, gain, bits)
 
     def times_joined(self, own: CipherArray, other: CipherArray) -> CipherArray:
@@ -196,7 +197,7 @@ class Multiplier:
                 self._joined.clear()
             self._joined[key] = known
         out = np.empty((a.size, 2, field.n), dtype=np.uint64)
-        native.mul(out, own.data, self.mont, field.p, field.mod, self._components, None, other.data)
+        native.mul(out, own.data, self.mont, field.p, field.cmod, self._components, None, other.data)
         return CipherArray._raw(a.group, out, a.shape, *known)
 
     def product_metadata(self, other: CipherArray) -> tuple[np.ndarray, np.ndarray]:

@@ -136,6 +136,80 @@ def test_the_carries_at_their_largest(limbs_count: int, restore_scalar_code) -> 
             assert field.to_ints(field.mul(field.from_ints(a), field.from_ints(b))) == expected, limbs.scalar_code()
 
 
+@settings(max_examples=150)
+@given(data=st.data(), bits=st.sampled_from(BITS))
+def test_products_by_constants_from_their_tables_are_montgomery_products(data, bits: int, restore_scalar_code,
+                                                                          monkeypatch) -> None:
+    """A constant's table (Field.constants) gives the very residue mont(a, b) of the constant itself, for a
+    anywhere the limbs reach, with gathers, for every width (the specialized ones and the generic code, forced on
+    where the default keeps the plain products), from each scalar code, each kernel, and from the Python
+    computation of the same sum of digits times table rows (the C part switched off after the tables were made)."""
+    p = _odd_modulus(data, bits)
+    kernels = limbs.native.kernels() if limbs.native is not None else (0,)
+    limit = 1 << (64 * ((p.bit_length() + 63) // 64))
+    a = data.draw(st.lists(st.one_of(st.integers(0, limit - 1), st.sampled_from([0, 1, p - 1, p, limit - 1])),
+                           min_size=1, max_size=12))
+    b = data.draw(st.lists(st.one_of(st.integers(0, p - 1), st.sampled_from([0, 1, p - 1])), min_size=1, max_size=12))
+    ia = np.array(data.draw(st.lists(st.integers(0, len(a) - 1), min_size=len(b), max_size=len(b))), dtype=np.int64)
+    for kernel in kernels:
+        for portable in _scalar_codes():
+            limbs.scalar_code(portable)
+            field = Field(p, kernel=kernel, tables=True)
+            assert field.table_rows == (-(-field.n // limbs.native.FIXED_DIGIT) if limbs.native is not None else 0)
+            A, B = field.from_ints(a), field.from_ints(b)
+            expected = [a[i] * y * pow(field.R, -1, p) % p for i, y in zip(ia.tolist(), b)]
+            tables = field.constants(B)
+            got = field.mul_constants(A, tables, ia, None)
+            assert field.to_ints(got) == expected, (kernel, limbs.scalar_code())
+            assert np.array_equal(got, field.mul(A, B, ia, None))
+            if field.table_rows:
+                with monkeypatch.context() as m:
+                    m.setattr(limbs, "native", None)
+                    assert field.to_ints(field.mul_constants(A, tables, ia, None)) == expected
+
+
+@needs_c
+@pytest.mark.parametrize("limbs_count", [1, 2, 5, 16, 32, 48, 64])
+def test_products_from_tables_with_the_carries_at_their_largest(limbs_count: int, restore_scalar_code) -> None:
+    """The table product where every carry is set: p = 2^(64 n) - 1, a p with only its top limb all ones and the
+    smallest p of n limbs, a = 2^(64 n) - 1 (every digit all ones), b = p - 1; the sum of a table's rows reaches
+    its bound of n + D + 1 limbs here and every reduction row carries out."""
+    limit = 1 << (64 * limbs_count)
+    for p in (limit - 1, limit - (1 << (64 * limbs_count - 64)) + 1 | 1, (limit >> 1) + 1):
+        for portable in _scalar_codes():
+            limbs.scalar_code(portable)
+            field = Field(p, kernel=0, tables=True)
+            a, b = [limit - 1, p, p - 1, 1, 0, limit - 1], [p - 1, p - 1, p - 1, p - 1, p - 1, 1]
+            expected = [x * y * pow(field.R, -1, p) % p for x, y in zip(a, b)]
+            got = field.mul_constants(field.from_ints(a), field.constants(field.from_ints(b)))
+            assert field.to_ints(got) == expected, limbs.scalar_code()
+
+
+@needs_c
+def test_tables_and_their_modulus_must_agree() -> None:
+    """A modulus tuple whose table rows are not p's, or a buffer that is not whole tables: refused, never a read
+    past a buffer; plain constants and tables are told apart only by the modulus given with them."""
+    field = Field(int(gmpy2.next_prime(2**2047)), tables=True)
+    a = field.from_ints([1, 2, 3])
+    tables = field.constants(a)
+    out = np.empty((3, field.n), dtype=np.uint64)
+    native = limbs.native
+    native.mul(out, a, tables, field.p, field.cmod, None, None)
+    assert field.to_ints(out) == field.to_ints(field.mul(a, a))
+    with pytest.raises(ValueError, match="rows"):
+        native.mul(out, a, tables, field.p, (field.ninv, field.kernel, field.table_rows + 1), None, None)
+    with pytest.raises(ValueError, match="tables"):
+        native.mul(out, a, tables.ravel()[: -field.n], field.p, field.cmod, None, None)
+    with pytest.raises(ValueError):  # three tables read as residues: 24 constants for 3 products
+        native.mul(out, a, tables, field.p, field.mod, None, None)
+    with pytest.raises(TypeError):
+        native.mul(out, a, tables, field.p, [field.ninv, field.kernel], None, None)
+    with pytest.raises(IndexError):
+        native.mul(out, a, tables, field.p, field.cmod, None, np.array([0, 1, 3], dtype=np.int64))
+    with pytest.raises(ValueError):
+        native.scale_rows(b"\x01" * field.width, tables[0].tobytes()[:-8], field.p, field.cmod, field.width)
+
+
 def test_first_outside_finds_zero_p_and_above() -> None:
     field = Field(2**127 - 1)
     for native in (True, False):

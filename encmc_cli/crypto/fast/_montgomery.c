@@ -93,27 +93,28 @@ mont_mul_n(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *re
 
 typedef void (*MulFn)(uint64_t *, const uint64_t *, const uint64_t *, const uint64_t *, uint64_t, int);
 
-#define SPECIALIZED(N)                                                                                           \
-    CLONES static void mont_mul_##N(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *p,        \
-                                    uint64_t ninv,                                                               \
-                             int n)                                                                              \
+/* KIND_N: the inline KIND_n for N limbs (unrolled); KIND_any: for any n */
+#define SPECIALIZED(KIND, N)                                                                                     \
+    CLONES static void KIND##_##N(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *p,          \
+                                  uint64_t ninv, int n)                                                          \
     {                                                                                                            \
         (void)n;                                                                                                 \
-        mont_mul_n(r, a, b, p, ninv, N);                                                                         \
+        KIND##_n(r, a, b, p, ninv, N);                                                                           \
     }
-SPECIALIZED(2)
-SPECIALIZED(4)
-SPECIALIZED(8)
-SPECIALIZED(16)
-SPECIALIZED(32)
-SPECIALIZED(48)
-SPECIALIZED(64)
-
-CLONES static void
-mont_mul_any(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *p, uint64_t ninv, int n)
-{
-    mont_mul_n(r, a, b, p, ninv, n);
-}
+#define ANY_WIDTH(KIND)                                                                                          \
+    CLONES static void KIND##_any(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *p,          \
+                                  uint64_t ninv, int n)                                                          \
+    {                                                                                                            \
+        KIND##_n(r, a, b, p, ninv, n);                                                                           \
+    }
+SPECIALIZED(mont_mul, 2)
+SPECIALIZED(mont_mul, 4)
+SPECIALIZED(mont_mul, 8)
+SPECIALIZED(mont_mul, 16)
+SPECIALIZED(mont_mul, 32)
+SPECIALIZED(mont_mul, 48)
+SPECIALIZED(mont_mul, 64)
+ANY_WIDTH(mont_mul)
 
 /* ---- the same CIOS product with two carry chains (mulx, adcx, adox) ------------------------------------------
  *
@@ -169,7 +170,30 @@ mont_mul_any(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *
 #define ADX_ROW2_48 ADX_ROW2_32 ADX_PHASE2_16(32)
 #define ADX_ROW2_64 ADX_ROW2_48 ADX_PHASE2_16(48)
 
-/* the last limb (n - 1, odd) left its high word in r10 in phase 1 and in r9 in phase 2 */
+/* the last limb (n - 1, odd) left its high word in r10 in phase 1 and in r9 in phase 2 (ADX_ROW1_END, ADX_ROW2) */
+/* phase 1's end: t_n += CF + OF + the high word, then rax = CF + OF (what goes above t_n) */
+#define ADX_ROW1_END(N)                                                                                         \
+    "mov $0, %%r11d\n\t"                                                                                        \
+    "mov 8*" #N "(%[t]), %%rax\n\t"                                                                             \
+    "adcx %%r11, %%rax\n\t"                                                                                     \
+    "adox %%r10, %%rax\n\t"                                                                                     \
+    "mov %%rax, 8*" #N "(%[t])\n\t"                                                                             \
+    "mov $0, %%eax\n\t"                                                                                         \
+    "adcx %%r11, %%rax\n\t"                                                                                     \
+    "adox %%r11, %%rax\n\t"
+/* phase 2 (a reduction row): t_(n-1) = t_n + CF + OF + the high word; CF and OF are left for what is above */
+#define ADX_ROW2(N)                                                                                             \
+    "mov (%[t]), %%rdx\n\t" /* m = t_0 ninv */                                                                  \
+    "imul %[ninv], %%rdx\n\t"                                                                                   \
+    "xor %%r11d, %%r11d\n\t"                                                                                    \
+    "mulx (%[p]), %%r11, %%r10\n\t"                                                                             \
+    "mov (%[t]), %%rax\n\t"                                                                                     \
+    "adcx %%r11, %%rax\n\t" /* 0, and its carry */                                                              \
+    ADX_ROW2_##N "mov $0, %%r11d\n\t"                                                                           \
+    "mov 8*" #N "(%[t]), %%rax\n\t"                                                                             \
+    "adcx %%r11, %%rax\n\t"                                                                                     \
+    "adox %%r9, %%rax\n\t"                                                                                      \
+    "mov %%rax, 8*" #N "-8(%[t])\n\t"
 #define ADX_PRODUCT(N)                                                                                          \
     static void adx_mul_##N(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *p, uint64_t ninv, \
                             int n)                                                                              \
@@ -179,31 +203,12 @@ mont_mul_any(uint64_t *r, const uint64_t *a, const uint64_t *b, const uint64_t *
         memset(t, 0, sizeof t);                                                                                 \
         for (int i = 0; i < N; i++)                                                                             \
             __asm__ volatile("xor %%r10d, %%r10d\n\t" /* the high word before limb 0; clears CF and OF */       \
-                             "mov %[bi], %%rdx\n\t" ADX_ROW1_##N                                                \
-                             "mov $0, %%r11d\n\t" /* t_n += CF + OF + high word; t_(n+1) = CF + OF */            \
-                             "mov 8*" #N "(%[t]), %%rax\n\t"                                                     \
-                             "adcx %%r11, %%rax\n\t"                                                            \
-                             "adox %%r10, %%rax\n\t"                                                            \
-                             "mov %%rax, 8*" #N "(%[t])\n\t"                                                     \
-                             "mov $0, %%eax\n\t"                                                                \
+                             "mov %[bi], %%rdx\n\t" ADX_ROW1_##N ADX_ROW1_END(N)                                \
+                             "mov %%rax, 8*" #N "+8(%[t])\n\t" /* t_(n+1) = CF + OF */                          \
+                             ADX_ROW2(N) "mov 8*" #N "+8(%[t]), %%rax\n\t"                                      \
                              "adcx %%r11, %%rax\n\t"                                                            \
                              "adox %%r11, %%rax\n\t"                                                            \
-                             "mov %%rax, 8*" #N "+8(%[t])\n\t"                                                   \
-                             "mov (%[t]), %%rdx\n\t" /* m = t_0 ninv */                                         \
-                             "imul %[ninv], %%rdx\n\t"                                                          \
-                             "xor %%r11d, %%r11d\n\t"                                                           \
-                             "mulx (%[p]), %%r11, %%r10\n\t"                                                    \
-                             "mov (%[t]), %%rax\n\t"                                                            \
-                             "adcx %%r11, %%rax\n\t" /* 0, and its carry */                                     \
-                             ADX_ROW2_##N "mov $0, %%r11d\n\t"                                                   \
-                             "mov 8*" #N "(%[t]), %%rax\n\t"                                                     \
-                             "adcx %%r11, %%rax\n\t"                                                            \
-                             "adox %%r9, %%rax\n\t"                                                             \
-                             "mov %%rax, 8*" #N "-8(%[t])\n\t"                                                   \
-                             "mov 8*" #N "+8(%[t]), %%rax\n\t"                                                   \
-                             "adcx %%r11, %%rax\n\t"                                                            \
-                             "adox %%r11, %%rax\n\t"                                                            \
-                             "mov %%rax, 8*" #N "(%[t])\n\t"                                                     \
+                             "mov %%rax, 8*" #N "(%[t])\n\t"                                                    \
                              :                                                                                  \
                              : [a] "r"(a), [t] "r"(t), [p] "r"(p), [bi] "r"(b[i]), [ninv] "r"(ninv)             \
                              : "rax", "rdx", "r9", "r10", "r11", "cc", "memory");                               \
@@ -247,6 +252,148 @@ mul_for(Py_ssize_t n)
     }
 }
 
+/* ---- products by a constant from its table ----------------------------------------------------------------
+ *
+ * Why: most constants of the loop are the same in every step (the controller side's Enc(Φ), the plant side's g^-r
+ * and h^-r of Φ's entries, scale's Enc(α)), and a product by a constant b can skip half of Montgomery's work when b
+ * is expanded once into a table of T = ceil(n / FIXED_DIGIT) residues
+ *     tab[k] = b R^-1 2^(64 (D k + D + 1)) mod p        (D = FIXED_DIGIT; R the kernel's)
+ * Then, a's limbs taken D at a time, sum_k (a's digit k) tab[k] = a b R^-1 2^(64 (D + 1)) (mod p): n rows of one
+ * limb of a times one residue of the table (the first half of a CIOS row each), then D + 1 reduction rows dividing
+ * by 2^(64 (D + 1)), about n + D + 1 rows against CIOS's 2 n. The result is mont(a, b), the same residue, so a
+ * table stands in for its constant wherever one is taken (mul, dec_sums, dec_plus_psi, scale_rows, given the
+ * modulus as (ninv, kernel, T)). D trades the table's size (T n limbs: 2 KiB per constant at 2048 bits) for the
+ * reduction rows: with one limb per digit (8 KiB) the loop's tables no longer fit this machine's caches.
+ * Bounds: every digit is below 2^(64 D) and every entry below p < 2^(64 n), so the sum is below T 2^(64 (n + D)),
+ * n + D + 1 limbs; each reduction row maps t to (t + m p) / 2^64 < t / 2^64 + p, so after D + 1 of them t < 2p
+ * (T + 2 < 2^64), and one subtraction (branch-free) makes it canonical. */
+#define FIXED_DIGIT 4
+
+typedef MulFn FixedFn; /* the same arguments, b being the constant's table */
+
+/* t[from..top] += carry, carried through (branch-free) */
+static inline __attribute__((always_inline)) void
+carry_through(uint64_t *t, int from, int top, uint64_t carry)
+{
+    for (int j = from; j <= top; j++) {
+        uint64_t s = t[j] + carry;
+        carry = s < carry;
+        t[j] = s;
+    }
+}
+
+/* one reduction row's tail: t[j - 1] = t[j] + carry for j = from..hi, then t[hi] = the carry out */
+static inline __attribute__((always_inline)) void
+shift_down(uint64_t *t, int from, int hi, uint64_t carry)
+{
+    for (int j = from; j <= hi; j++) {
+        uint64_t s = t[j] + carry;
+        carry = s < carry;
+        t[j - 1] = s;
+    }
+    t[hi] = carry;
+}
+
+/* r = mont(a, b) from b's table (above); n may be a constant at the call site. r may alias a. */
+static inline __attribute__((always_inline)) void
+fixed_mul_n(uint64_t *r, const uint64_t *a, const uint64_t *tab, const uint64_t *restrict p, uint64_t ninv,
+            const int n)
+{
+    const int top = n + FIXED_DIGIT; /* t[0..top] */
+    uint64_t t[MAX_LIMBS + FIXED_DIGIT + 1];
+    for (int j = 0; j <= top; j++)
+        t[j] = 0;
+    for (int i = 0; i < n; i++) { /* t += a_i tab[i / D] 2^(64 (i mod D)) */
+        const int l = i % FIXED_DIGIT;
+        const uint64_t *b = tab + (size_t)(i / FIXED_DIGIT) * (size_t)n, ai = a[i];
+        uint64_t carry = 0;
+        for (int j = 0; j < n; j++) {
+            u128 s = (u128)b[j] * ai + t[l + j] + carry;
+            t[l + j] = (uint64_t)s;
+            carry = (uint64_t)(s >> 64);
+        }
+        carry_through(t, l + n, top, carry);
+    }
+    for (int k = 0; k <= FIXED_DIGIT; k++) { /* t = (t + m p) / 2^64, t[0..hi] live */
+        const int hi = top - k;
+        uint64_t m = t[0] * ninv;
+        u128 s = (u128)m * p[0] + t[0];
+        uint64_t carry = (uint64_t)(s >> 64);
+        for (int j = 1; j < n; j++) {
+            s = (u128)m * p[j] + t[j] + carry;
+            t[j - 1] = (uint64_t)s;
+            carry = (uint64_t)(s >> 64);
+        }
+        shift_down(t, n, hi, carry);
+    }
+    subtract_unless_below(r, t, p, n);
+}
+
+SPECIALIZED(fixed_mul, 16)
+SPECIALIZED(fixed_mul, 32)
+SPECIALIZED(fixed_mul, 48)
+SPECIALIZED(fixed_mul, 64)
+ANY_WIDTH(fixed_mul)
+
+#ifdef HAVE_ADX
+/* The same with the rows of adx_mul_N: a table row's phase 1 at t + l, then the reduction rows' phase 2, their
+ * carries taken on in C (bit for bit fixed_mul_n's). */
+#define ADX_FIXED(N)                                                                                            \
+    static void adx_fixed_##N(uint64_t *r, const uint64_t *a, const uint64_t *tab, const uint64_t *p,           \
+                              uint64_t ninv, int n)                                                             \
+    {                                                                                                           \
+        (void)n;                                                                                                \
+        const int top = N + FIXED_DIGIT;                                                                        \
+        uint64_t t[N + FIXED_DIGIT + 1], carry;                                                                 \
+        memset(t, 0, sizeof t);                                                                                 \
+        for (int i = 0; i < N; i++) {                                                                           \
+            const int l = i % FIXED_DIGIT;                                                                      \
+            __asm__ volatile("xor %%r10d, %%r10d\n\t"                                                           \
+                             "mov %[ai], %%rdx\n\t" ADX_ROW1_##N ADX_ROW1_END(N) "mov %%rax, %[c]\n\t"          \
+                             : [c] "=r"(carry)                                                                  \
+                             : [a] "r"(tab + (size_t)(i / FIXED_DIGIT) * N), [t] "r"(t + l), [ai] "r"(a[i])     \
+                             : "rax", "rdx", "r9", "r10", "r11", "cc", "memory");                               \
+            carry_through(t, l + N + 1, top, carry);                                                            \
+        }                                                                                                       \
+        for (int k = 0; k <= FIXED_DIGIT; k++) {                                                                \
+            __asm__ volatile(ADX_ROW2(N) "mov $0, %%eax\n\t"                                                    \
+                             "adcx %%r11, %%rax\n\t"                                                            \
+                             "adox %%r11, %%rax\n\t"                                                            \
+                             "mov %%rax, %[c]\n\t"                                                              \
+                             : [c] "=r"(carry)                                                                  \
+                             : [t] "r"(t), [p] "r"(p), [ninv] "r"(ninv)                                         \
+                             : "rax", "rdx", "r9", "r10", "r11", "cc", "memory");                               \
+            shift_down(t, N + 1, top - k, carry);                                                               \
+        }                                                                                                       \
+        subtract_unless_below(r, t, p, N);                                                                      \
+    }
+ADX_FIXED(16)
+ADX_FIXED(32)
+ADX_FIXED(48)
+ADX_FIXED(64)
+#endif
+
+static FixedFn
+fixed_for(Py_ssize_t n)
+{
+#ifdef HAVE_ADX
+    if (adx_active)
+        switch (n) {
+        case 16: return adx_fixed_16;
+        case 32: return adx_fixed_32;
+        case 48: return adx_fixed_48;
+        case 64: return adx_fixed_64;
+        }
+#endif
+    switch (n) {
+    case 16: return fixed_mul_16;
+    case 32: return fixed_mul_32;
+    case 48: return fixed_mul_48;
+    case 64: return fixed_mul_64;
+    default: return fixed_mul_any;
+    }
+}
+
 /* ---- argument handling -------------------------------------------------------------------------------------- */
 
 typedef struct {
@@ -257,6 +404,8 @@ typedef struct {
     int kernel;     /* 0: scalar CIOS, R = 2^(64 n); 1: AVX-512 IFMA, eight products at once, R = 2^(52 L) */
     int L;          /* 52-bit limbs per residue (kernel 1) */
     int extra;      /* 52 L - 64 n (kernel 1): what a scalar product divides by in addition, to share R */
+    Py_ssize_t rows; /* the constants' form: 0, residues; else tables of ``rows`` residues (products by a constant) */
+    FixedFn fixed;
 } Modulus;
 
 static int ifma_usable = 0; /* set at import: the CPU and the OS run AVX-512 IFMA */
@@ -281,7 +430,42 @@ modulus_from(Modulus *m, Py_buffer *p, unsigned long long ninv, int kernel)
     m->kernel = kernel;
     m->L = (int)((64 * n + 51) / 52);
     m->extra = kernel == 1 ? 52 * m->L - 64 * (int)n : 0;
+    m->rows = 0;
+    m->fixed = fixed_for(n);
     return 1;
+}
+
+/* modulus_from for the functions that take constants: the modulus as (ninv, kernel) (constants as residues) or
+ * (ninv, kernel, rows) (constants as tables of rows = ceil(n / FIXED_DIGIT) residues; 0: as residues) */
+static int
+modulus_with_constants(Modulus *m, Py_buffer *p, PyObject *mod)
+{
+    unsigned long long ninv;
+    int kernel;
+    Py_ssize_t rows = 0;
+    if (!PyTuple_Check(mod) || !PyArg_ParseTuple(mod, "Ki|n", &ninv, &kernel, &rows)) {
+        if (!PyErr_Occurred() || PyErr_ExceptionMatches(PyExc_TypeError)) {
+            PyErr_Clear();
+            PyErr_SetString(PyExc_TypeError, "the modulus must be (ninv, kernel) or (ninv, kernel, table rows)");
+        }
+        return 0;
+    }
+    if (!modulus_from(m, p, ninv, kernel))
+        return 0;
+    if (rows != 0 && rows != (m->n + FIXED_DIGIT - 1) / FIXED_DIGIT) {
+        PyErr_Format(PyExc_ValueError, "tables of constants mod a %zd-limb p have %zd rows, not %zd", m->n,
+                     (m->n + FIXED_DIGIT - 1) / FIXED_DIGIT, rows);
+        return 0;
+    }
+    m->rows = rows;
+    return 1;
+}
+
+/* the constant k of a buffer of constants: a residue, or its table */
+static inline const uint64_t *
+constant_at(const Modulus *m, const uint64_t *base, Py_ssize_t k)
+{
+    return base + k * m->n * (m->rows ? m->rows : 1);
 }
 
 /* r = r 2^-e mod p for r < p and 0 < e < 64 (e = 0: nothing to do): one partial REDC row, so that a scalar
@@ -446,6 +630,30 @@ mont_batch(const Modulus *m, uint64_t *const *out, const uint64_t *const *a, con
         mont_one(m, out[i], a[i], b[i]);
 }
 
+/* k <= 8 products out[i] = mont(a[i], b[i]) where every b[i] is a constant in the modulus's form (constant_at) */
+static void
+constant_batch(const Modulus *m, uint64_t *const *out, const uint64_t *const *a, const uint64_t *const *b, int k)
+{
+    if (!m->rows) {
+        mont_batch(m, out, a, b, k);
+        return;
+    }
+    for (int i = 0; i < k; i++)
+        m->fixed(out[i], a[i], b[i], m->p, m->ninv, (int)m->n);
+}
+
+/* a buffer of whole constants (constant_at): their count, or -1 with an exception set */
+static Py_ssize_t
+constants(const Py_buffer *b, const Modulus *m, const char *what)
+{
+    Py_ssize_t size = 8 * m->n * (m->rows ? m->rows : 1);
+    if (b->len % size != 0) {
+        PyErr_Format(PyExc_ValueError, "%s is not a whole number of %s", what, m->rows ? "tables" : "residues");
+        return -1;
+    }
+    return b->len / size;
+}
+
 /* a buffer of whole residues of m->n limbs: their count, or -1 with an exception set */
 static Py_ssize_t
 residues(const Py_buffer *b, const Modulus *m, const char *what)
@@ -484,28 +692,27 @@ indices(const Py_buffer *b, Py_ssize_t bound, const char *what)
 
 /* ---- mul: the ⊗ of whole arrays --------------------------------------------------------------------------- */
 
-/* mul(out, a, b, p, ninv, ia, ib, a1=None): out[k] = mont(a[ia[k]], b[ib[k]]) for every k; ia / ib may be None
- * (then k itself). b's residues must be below p (they are the constants: Enc(Φ) in Montgomery form, R^2, a factor).
+/* mul(out, a, b, p, mod, ia, ib, a1=None): out[k] = mont(a[ia[k]], b[ib[k]]) for every k; ia / ib may be None
+ * (then k itself). b's residues must be below p (they are the constants: Enc(Φ) in Montgomery form, R^2, a factor);
+ * with mod = (ninv, kernel, rows), b holds their tables (constant_at).
  * With a1, ia indexes a's residues followed by a1's, without joining them: the controller side's ⊗ gathers ξ's
  * entries straight from an arm's own ciphertexts and the other arm's (Multiplier.times_joined). */
 static PyObject *
 mul(PyObject *self, PyObject *args)
 {
     Py_buffer out, a, b, p, ia = {0}, ib = {0}, a1 = {0};
-    unsigned long long ninv;
-    int kernel;
-    PyObject *ia_obj, *ib_obj, *a1_obj = Py_None, *result = NULL;
+    PyObject *mod, *ia_obj, *ib_obj, *a1_obj = Py_None, *result = NULL;
     int64_t *index_copy = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "w*y*y*y*(Ki)OO|O", &out, &a, &b, &p, &ninv, &kernel, &ia_obj, &ib_obj, &a1_obj))
+    if (!PyArg_ParseTuple(args, "w*y*y*y*OOO|O", &out, &a, &b, &p, &mod, &ia_obj, &ib_obj, &a1_obj))
         return NULL;
     if ((ia_obj != Py_None && PyObject_GetBuffer(ia_obj, &ia, PyBUF_SIMPLE) < 0) ||
         (ib_obj != Py_None && PyObject_GetBuffer(ib_obj, &ib, PyBUF_SIMPLE) < 0) ||
         (a1_obj != Py_None && PyObject_GetBuffer(a1_obj, &a1, PyBUF_SIMPLE) < 0))
         goto done;
-    if (!modulus_from(&m, &p, ninv, kernel))
+    if (!modulus_with_constants(&m, &p, mod))
         goto done;
-    Py_ssize_t count = residues(&out, &m, "out"), na = residues(&a, &m, "a"), nb = residues(&b, &m, "b");
+    Py_ssize_t count = residues(&out, &m, "out"), na = residues(&a, &m, "a"), nb = constants(&b, &m, "b");
     Py_ssize_t n1 = a1.obj ? residues(&a1, &m, "a1") : 0;
     if (count < 0 || na < 0 || nb < 0 || n1 < 0)
         goto done;
@@ -546,9 +753,9 @@ mul(PyObject *self, PyObject *args)
                 Py_ssize_t j = ja ? ja[k + i] : k + i;
                 op[i] = o + (k + i) * n;
                 xp[i] = j < na ? x + j * n : x1 + (j - na) * n;
-                yp[i] = y + (jb ? jb[k + i] : k + i) * n;
+                yp[i] = constant_at(&m, y, jb ? jb[k + i] : k + i);
             }
-            mont_batch(&m, op, xp, yp, c);
+            constant_batch(&m, op, xp, yp, c);
         }
         Py_END_ALLOW_THREADS
     }
@@ -618,22 +825,21 @@ store_be_words(unsigned char *out, const uint64_t *x, Py_ssize_t n)
     }
 }
 
-/* scale_rows(raw, factor, p, ninv, width) -> bytes: each width-byte big-endian residue c of raw replaced by
- * mont(c, factor) in the same layout; with factor = f R mod p (limbs) that is c f mod p. */
+/* scale_rows(raw, factor, p, mod, width) -> bytes: each width-byte big-endian residue c of raw replaced by
+ * mont(c, factor) in the same layout; with factor = f R mod p (limbs, or its table: constant_at) that is c f mod p. */
 static PyObject *
 scale_rows(PyObject *self, PyObject *args)
 {
     Py_buffer raw, factor, p;
-    unsigned long long ninv;
-    int kernel;
     Py_ssize_t width;
-    PyObject *result = NULL;
+    PyObject *mod, *result = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "y*y*y*(Ki)n", &raw, &factor, &p, &ninv, &kernel, &width))
+    if (!PyArg_ParseTuple(args, "y*y*y*On", &raw, &factor, &p, &mod, &width))
         return NULL;
-    if (!modulus_from(&m, &p, ninv, kernel))
+    if (!modulus_with_constants(&m, &p, mod))
         goto done;
-    if (width < significant_bytes(m.p, m.n) || width > 8 * m.n || raw.len % width != 0 || factor.len != 8 * m.n) {
+    if (width < significant_bytes(m.p, m.n) || width > 8 * m.n || raw.len % width != 0 ||
+        factor.len != 8 * m.n * (m.rows ? m.rows : 1)) {
         PyErr_SetString(PyExc_ValueError, "scale_rows: rows, factor and modulus do not agree in width");
         goto done;
     }
@@ -663,7 +869,7 @@ scale_rows(PyObject *self, PyObject *args)
                 else
                     load_be(a[i], in + (k + i) * width, width, n);
             }
-            mont_batch(&m, ap, xp, fp, c);
+            constant_batch(&m, ap, xp, fp, c);
             for (int i = 0; i < c; i++) {
                 if (words)
                     store_be_words(o + (k + i) * width, a[i], n);
@@ -1011,9 +1217,9 @@ dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint
         for (int i = 0; i < cnt; i++) {
             op[i] = dec + (e0 + i) * n;
             xp[i] = c + 2 * (e0 + i) * n;
-            yp[i] = g + (e0 + i) * n;
+            yp[i] = constant_at(m, g, e0 + i);
         }
-        mont_batch(m, op, xp, yp, cnt);
+        constant_batch(m, op, xp, yp, cnt);
         for (int i = 0; i < cnt; i++) {
             Py_ssize_t e = e0 + i;
             if (memcmp(dec + e * n, k1 + col[e] * n, 8 * (size_t)n) != 0) {
@@ -1026,10 +1232,10 @@ dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint
         for (int i = 0; i < ok; i++) {
             op[i] = dec + passed[i] * n;
             xp[i] = c + (2 * passed[i] + 1) * n;
-            yp[i] = h + passed[i] * n;
+            yp[i] = constant_at(m, h, passed[i]);
         }
         if (ok)
-            mont_batch(m, op, xp, yp, ok);
+            constant_batch(m, op, xp, yp, ok);
         for (int i = 0; i < ok; i++) {
             xp[i] = op[i];
             yp[i] = ky + col[passed[i]] * n;
@@ -1069,10 +1275,11 @@ dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint
     return failed;
 }
 
-/* dec_sums(products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, ninv, plus, minus, mismatch)
+/* dec_sums(products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, mod, plus, minus, mismatch)
  *   -> number of entries that failed the check
  *
- * products: E ciphertexts (c1, c2); g_mont[e] = g^-r_e R, h_mont[e] = h^-r_e R^2 (mod p); cols[e] entry e's
+ * products: E ciphertexts (c1, c2); g_mont[e] = g^-r_e R, h_mont[e] = h^-r_e R^2 (mod p), or their tables where mod
+ * gives table rows; cols[e] entry e's
  * column; column_c1[j] the c1 that column j's ciphertext has (as the plant side knows it) and column_y[j] its
  * c1^-s. For each entry e, visited in ``order`` and summed in groups closed by ``ends``: if mont(c1_e, g_mont[e])
  * = c1_e g^-r_e equals column_c1[cols[e]], its Dec = mont(mont(c2_e, h_mont[e]), y) = c2_e h^-r_e y is centred
@@ -1082,20 +1289,18 @@ static PyObject *
 dec_sums(PyObject *self, PyObject *args)
 {
     Py_buffer prod, gm, hm, cols, cc1, cy, order, ends, p, q, plus, minus, mism;
-    unsigned long long ninv;
-    int kernel;
-    PyObject *result = NULL;
+    PyObject *mod, *result = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*y*(Ki)w*w*w*", &prod, &gm, &hm, &cols, &cc1, &cy, &order, &ends,
-                          &p, &q, &ninv, &kernel, &plus, &minus, &mism))
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*y*Ow*w*w*", &prod, &gm, &hm, &cols, &cc1, &cy, &order, &ends,
+                          &p, &q, &mod, &plus, &minus, &mism))
         return NULL;
-    if (!modulus_from(&m, &p, ninv, kernel))
+    if (!modulus_with_constants(&m, &p, mod))
         goto done;
-    Py_ssize_t n = m.n, entries = residues(&gm, &m, "g_mont"), columns = residues(&cc1, &m, "column_c1");
+    Py_ssize_t n = m.n, entries = constants(&gm, &m, "g_mont"), columns = residues(&cc1, &m, "column_c1");
     if (entries < 0 || columns < 0)
         goto done;
     Py_ssize_t groups = ends.len / 8;
-    if (prod.len != 2 * gm.len || hm.len != gm.len || cy.len != cc1.len || q.len != p.len ||
+    if (prod.len != 16 * n * entries || hm.len != gm.len || cy.len != cc1.len || q.len != p.len ||
         mism.len != entries || plus.len != groups * 8 * (n + 1) || minus.len != plus.len || ends.len % 8) {
         PyErr_SetString(PyExc_ValueError, "dec_sums: sizes do not agree");
         goto done;
@@ -1215,7 +1420,7 @@ native_buffer(PyObject *obj, Py_buffer *b, const char *kinds)
 }
 
 /* dec_plus_psi(products, gains, bits, plan_gains, g_mont, h_mont, cols, first, hints, order, ends, group_gains,
- *              group_rows, p, q, (ninv, kernel), log2_q, n_cols, bounds, psi) -> bool
+ *              group_rows, p, q, mod, log2_q, n_cols, bounds, psi) -> bool
  *
  * True with psi = ψ where the products are the usual step's: E ciphertexts ((E, 2, n) uint64, every component in
  * 1..p-1) whose gains (float64) are plan_gains exactly (the gains the plan of order, ends, group_gains and
@@ -1229,20 +1434,19 @@ dec_plus_psi(PyObject *self, PyObject *args)
 {
     Py_buffer prod = {0}, gains = {0}, bits = {0}, bounds = {0}, pgain, gm, hm, cols, first, order, ends, ggain, grow,
               p, q, out;
-    PyObject *prod_obj, *gains_obj, *bits_obj, *bounds_obj, *hints, *result = NULL;
-    unsigned long long ninv;
-    int kernel, usual = 0;
+    PyObject *prod_obj, *gains_obj, *bits_obj, *bounds_obj, *hints, *mod, *result = NULL;
+    int usual = 0;
     double log2_q;
     Py_ssize_t n_cols;
     uint64_t *work = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "OOOy*y*y*y*y*O!y*y*y*y*y*y*(Ki)dnOw*", &prod_obj, &gains_obj, &bits_obj, &pgain,
-                          &gm, &hm, &cols, &first, &PyDict_Type, &hints, &order, &ends, &ggain, &grow, &p, &q, &ninv,
-                          &kernel, &log2_q, &n_cols, &bounds_obj, &out))
+    if (!PyArg_ParseTuple(args, "OOOy*y*y*y*y*O!y*y*y*y*y*y*OdnOw*", &prod_obj, &gains_obj, &bits_obj, &pgain,
+                          &gm, &hm, &cols, &first, &PyDict_Type, &hints, &order, &ends, &ggain, &grow, &p, &q, &mod,
+                          &log2_q, &n_cols, &bounds_obj, &out))
         return NULL;
-    if (!modulus_from(&m, &p, ninv, kernel))
+    if (!modulus_with_constants(&m, &p, mod))
         goto done;
-    Py_ssize_t n = m.n, entries = residues(&gm, &m, "g_mont"), used = first.len / 8, groups = ends.len / 8,
+    Py_ssize_t n = m.n, entries = constants(&gm, &m, "g_mont"), used = first.len / 8, groups = ends.len / 8,
                rows_out = out.len / 8;
     if (entries < 0)
         goto done;
@@ -1307,9 +1511,9 @@ dec_plus_psi(PyObject *self, PyObject *args)
             for (int i = 0; i < cnt; i++) {
                 op[i] = implied + (k0 + i) * n;
                 xp[i] = c + 2 * fe[k0 + i] * n;
-                yp[i] = (const uint64_t *)gm.buf + fe[k0 + i] * n;
+                yp[i] = constant_at(&m, gm.buf, fe[k0 + i]);
             }
-            mont_batch(&m, op, xp, yp, cnt);
+            constant_batch(&m, op, xp, yp, cnt);
         }
         for (Py_ssize_t k = 0; k < used; k++) { /* and its hint c1^-s */
             PyObject *key = PyBytes_FromStringAndSize((const char *)(implied + k * n), 8 * n);
@@ -1650,5 +1854,10 @@ PyInit__montgomery(void)
         adx_usable = adx_active = ((ebx >> 8) & 1) && ((ebx >> 19) & 1);
     }
 #endif
-    return PyModule_Create(&module);
+    PyObject *mod = PyModule_Create(&module);
+    if (mod != NULL && PyModule_AddIntConstant(mod, "FIXED_DIGIT", FIXED_DIGIT) < 0) {
+        Py_DECREF(mod);
+        return NULL;
+    }
+    return mod;
 }

@@ -101,16 +101,21 @@ class HintDecPlus:
     Per entry e of column j the check c1_e g^(-r_e) = c1_j and the decryption c2_e h^(-r_e) y_j (y_j = c1_j^(-s),
     the column's hint) are three Montgomery products with the constants kept in Montgomery form: g^(-r_e) R and
     h^(-r_e) R^2, so that mont(c1_e, g^(-r_e) R) = c1_e g^(-r_e) and mont(mont(c2_e, h^(-r_e) R^2), y_j) =
-    c2_e h^(-r_e) y_j exactly. In C they run with the centring and the sums (``_montgomery.dec_sums``); without
-    the C part, the same products run through :class:`Field`'s Python path and the sums in :class:`RowSums`.
+    c2_e h^(-r_e) y_j exactly. The two constants of each entry are the same in every step, so they are kept in the
+    form of :meth:`Field.constants <encmc_cli.crypto.fast.limbs.Field.constants>` (tables at large keys: the
+    same products with about half the rows). In C they run with the centring and the sums
+    (``_montgomery.dec_sums``); without the C part, the same products run through :class:`Field`'s Python path
+    and the sums in :class:`RowSums`.
     """
 
     def __init__(self, group: Group, phi_c1: np.ndarray, phi_hints: np.ndarray, row_sums: RowSums,
                  cols: list[int], n_cols: int, hints: HintBook, decrypt: Decrypt, inverse_power: InversePower) -> None:
         self.group = group
         field = self.field = group.field
-        self.g_mont = field.batch_invert_mont(field.to_mont(phi_c1))  # g^(-r_e) R per entry
-        self.h_mont = field.to_mont(field.to_mont(phi_hints))  # h^(-r_e) R^2 per entry
+        self.entries = len(phi_c1)
+        # g^(-r_e) R and h^(-r_e) R^2 per entry, as constants
+        self.g_mont = field.constants(field.batch_invert_mont(field.to_mont(phi_c1)))
+        self.h_mont = field.constants(field.to_mont(field.to_mont(phi_hints)))
         self.cols = np.asarray(cols, dtype=np.int64)
         self.n_cols = n_cols
         self.hints = hints
@@ -127,13 +132,13 @@ class HintDecPlus:
         position[self.used_columns] = np.arange(self.used_columns.size)
         self.compact_cols = np.ascontiguousarray(position[self.cols])
         self.full_decryptions = 0
-        self._data_shape = (len(self.h_mont), 2, field.n)
+        self._data_shape = (self.entries, 2, field.n)
         # the gains of the last products decrypted in C and their plan: what the usual step's products carry
         self._usual: tuple[np.ndarray, RowPlan] | None = None
 
     def covers(self, products: CipherArray) -> bool:
         """Whether ``products`` has one entry per encrypted entry of Φ (anything else: the reference Dec+)."""
-        return products.size == len(self.h_mont)
+        return products.size == self.entries
 
     def __call__(self, products: CipherArray, limit: int | None = None) -> np.ndarray:
         """ψ: each product decoded with its own gain, summed row by row; in C where it runs, else in Python; a
@@ -144,14 +149,14 @@ class HintDecPlus:
         column_c1, column_y = self._columns(products)
         plan = self.row_sums.plan(products.gain)
         gains = products.gain
-        if type(gains) is np.ndarray and gains.dtype == float and gains.size == len(self.h_mont):
+        if type(gains) is np.ndarray and gains.dtype == float and gains.size == self.entries:
             self._usual = np.array(gains, dtype=float).ravel(), plan  # a copy: the plan is made for these values
         groups = len(plan.ends)
         plus = np.empty((groups, n + 1), dtype=np.uint64)
         minus = np.empty((groups, n + 1), dtype=np.uint64)
         mismatch = np.empty(products.size, dtype=np.uint8)
         failed = field.native.dec_sums(products.data, self.g_mont, self.h_mont, self.compact_cols, column_c1, column_y,
-                                       plan.order_array, plan.ends_array, field.p, field.q, field.mod,
+                                       plan.order_array, plan.ends_array, field.p, field.q, field.cmod,
                                        plus, minus, mismatch)
         if not failed and groups and (limit is None or limit >= 0):  # the usual step: ψ made in C too
             psi = np.empty(self.row_sums.n_rows)
@@ -191,8 +196,8 @@ class HintDecPlus:
         psi = np.empty(self.row_sums.n_rows)
         if field.native.dec_plus_psi(products.data, gains, claimed, plan_gains, self.g_mont, self.h_mont,
                                      self.compact_cols, self.first_entry, self.hints.table, plan.order_array,
-                                     plan.ends_array, plan.gains_array, plan.rows_array, field.p, field.q, field.mod,
-                                     log2_q, self.n_cols, bounds, psi):
+                                     plan.ends_array, plan.gains_array, plan.rows_array, field.p, field.q,
+                                     field.cmod, log2_q, self.n_cols, bounds, psi):
             return psi
         return None
 
@@ -201,7 +206,8 @@ class HintDecPlus:
         c1^-s: its hint, or the plant side's full exponentiation where there is none (the other arm's column on a
         separate plant, the archive's, or altered); both compact, one row per used column."""
         field = self.field
-        implied = field.mul(products.data.reshape(-1, field.n), self.g_mont, self._first_c1, self.first_entry)
+        implied = field.mul_constants(products.data.reshape(-1, field.n), self.g_mont, self._first_c1,
+                                      self.first_entry)
         raw, w = implied.tobytes(), field.width
         ys = self.hints.lookup([raw[i : i + w] for i in range(0, len(raw), w)])
         if None in ys:
@@ -221,8 +227,8 @@ class HintDecPlus:
         field = self.field
         column_c1, column_y = self._columns(products)
         data = products.data
-        implied = field.mul(data[:, 0], self.g_mont)
-        dec = field.mul(field.mul(data[:, 1], self.h_mont), column_y, None, self.compact_cols)
+        implied = field.mul_constants(data[:, 0], self.g_mont)
+        dec = field.mul(field.mul_constants(data[:, 1], self.h_mont), column_y, None, self.compact_cols)
         out = field.to_ints(dec)
         mismatched = np.flatnonzero(np.any(implied != column_c1[self.compact_cols], axis=1))
         if mismatched.size:

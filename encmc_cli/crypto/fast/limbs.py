@@ -11,6 +11,10 @@ product and no division; every stored ciphertext stays in normal form, so that w
 carry does not depend on the arithmetic. The products run in C (``_montgomery.c``) where setup.py could build it,
 else here, in Python with gmpy2, with the same results (tests/crypto/test_limbs.py compares both for every width).
 
+A constant multiplied in every step (Enc(Φ), the plant side's g^-r and h^-r of Φ's entries, scale's Enc(α)) is
+expanded once into a table (:meth:`Field.constants`) from which the C part computes the same product with about
+half of Montgomery's rows (the derivation is in ``_montgomery.c``); the table form exists only in memory.
+
 Side channels: the C products are branch-free, but the fixed-base tables are indexed by digits of the secret
 randomness (as in GMP's own powm), so a process sharing the plant side's cache could time them. The plant side
 is the robot's own computer in this system's model; a deployment that shares it should use a scan of the whole
@@ -62,6 +66,11 @@ if native is not None and _chosen() == "portable":
 #: product, 256 bits 0.023 against 0.034; from 384 bits IFMA wins, 2.5x at 2048 and 3.2x at 3072).
 IFMA_ABOVE_LIMBS = 4
 
+#: Moduli of at least this many limbs multiply by constants from their tables (:meth:`Field.constants`): at 1024
+#: bits and more a table's product takes about n + 5 rows against Montgomery's 2 n; below, the rows saved do not
+#: pay for the tables. Not where IFMA runs: its eight products at once were not measured against the tables.
+TABLES_FROM_LIMBS = 16
+
 
 def default_kernel(limbs: int | None = None) -> int:
     """The fastest product kernel this machine runs for moduli of ``limbs`` 64-bit words (None: large ones):
@@ -81,13 +90,17 @@ def arithmetic() -> str:
         return (f"C (Montgomery products, AVX-512 IFMA: eight at once in radix 2^52, above "
                 f"{64 * IFMA_ABOVE_LIMBS} bits)")
     code = " with mulx, adcx and adox" if scalar_code() == "adx" else ""
-    return f"C (Montgomery products on 64-bit limbs{code})"
+    return (f"C (Montgomery products on 64-bit limbs{code}; constants from tables from "
+            f"{64 * TABLES_FROM_LIMBS} bits)")
 
 
 class Field:
     """Arithmetic mod an odd p > 1 on limb buffers; one per group (:attr:`Group.field`)."""
 
-    def __init__(self, p: int, q: int | None = None, use_native: bool = True, kernel: int | None = None) -> None:
+    def __init__(self, p: int, q: int | None = None, use_native: bool = True, kernel: int | None = None,
+                 tables: bool | None = None) -> None:
+        """``tables``: whether constants take the form of tables (:meth:`constants`); None: where that pays
+        (the C part, the scalar kernel, at least :data:`TABLES_FROM_LIMBS` limbs)."""
         p = int(p)
         if p < 3 or p % 2 == 0:
             raise ValueError("Montgomery arithmetic needs an odd modulus > 1")
@@ -105,10 +118,16 @@ class Field:
         self.r_inv = mpz(gmpy2.invert(self.R % p, p))
         self.ninv = (-pow(p, -1, 1 << 64)) % (1 << 64)
         self.mod = (self.ninv, self.kernel)  # what the C functions take with p
+        self.digit = native.FIXED_DIGIT if self.use_native else 0  # limbs per digit of a table's product
+        if tables is None:
+            tables = self.kernel == 0 and self.n >= TABLES_FROM_LIMBS
+        self.table_rows = -(-self.n // self.digit) if tables and self.use_native else 0
+        self.cmod = (self.ninv, self.kernel, self.table_rows)  # the same, for constants in the form of constants()
         self.p = self.from_ints([p])[0]
         self.q = self.from_ints([q if q is not None else (p - 1) // 2])[0]
         self.r2 = self.from_ints([self.R * self.R % p])  # mont(x, R^2) = x R: into Montgomery form
         self.one = self.from_ints([1])  # mont(x R, 1) = x: out of it
+        self._shifts: Limbs | None = None  # made on the first constants()
 
     @property
     def native(self):  # a property, not an attribute: a Field pickles (modules do not)
@@ -173,6 +192,52 @@ class Field:
             raise ValueError("mul: the operands and the output differ in length")
         p, r_inv = mpz(self.p_int), self.r_inv
         return self.from_ints([x * y % p * r_inv % p for x, y in zip(xs, ys)])
+
+    def constants(self, b: Limbs) -> Limbs:
+        """Constants b (an (m, n) buffer below p, as :meth:`mul` takes them) in the form that
+        :meth:`mul_constants` takes: the tables tab[k] = b R^-1 2^(64 (D k + D + 1)) mod p (m, rows, n) where the
+        C part computes from them (:attr:`table_rows` > 0), else b itself. Each table costs ``rows`` products."""
+        b = _c(b)
+        rows = self.table_rows
+        if not rows:
+            return b
+        digit = native.FIXED_DIGIT
+        if self._shifts is None:  # 2^(64 (D k + D + 1)) mod p: mont(b, it) = b R^-1 2^(64 (D k + D + 1))
+            self._shifts = self.from_ints([pow(2, 64 * (digit * k + digit + 1), self.p_int) for k in range(rows)])
+        count = len(b)
+        tables = self.mul(b, self._shifts, np.repeat(np.arange(count, dtype=np.int64), rows),
+                          np.tile(np.arange(rows, dtype=np.int64), count))
+        return tables.reshape(count, rows, self.n)
+
+    def mul_constants(self, a: Limbs, tables: Limbs, ia: np.ndarray | None = None,
+                      ib: np.ndarray | None = None) -> Limbs:
+        """:meth:`mul` by constants in the form of :meth:`constants` (the same residues)."""
+        if not self.table_rows:
+            return self.mul(a, tables, ia, ib)
+        count = len(ia) if ia is not None else len(a)
+        if self.native is None:  # tables made while the C part ran (the tests switch it off)
+            return self._mul_tables(a, tables, ia, ib)
+        out = np.empty((count, self.n), dtype=np.uint64)
+        self.native.mul(out, _c(a), _c(tables), self.p, self.cmod, _ix(ia), _ix(ib))
+        return out
+
+    def _mul_tables(self, a: Limbs, tables: Limbs, ia: np.ndarray | None, ib: np.ndarray | None) -> Limbs:
+        """The C part's product from a table, in Python: sum_k (a's k-th digit of D limbs) tab[k], divided by
+        2^(64 (D + 1)) mod p (the derivation in ``_montgomery.c``)."""
+        rows, shift = self.table_rows, 64 * self.digit
+        xs = self.to_ints(a)
+        flat = self.to_ints(np.asarray(tables).reshape(-1, self.n))
+        ys = [flat[k * rows : (k + 1) * rows] for k in range(len(flat) // rows)]
+        if ia is not None:
+            xs = [xs[i] for i in np.asarray(ia).tolist()]
+        if ib is not None:
+            ys = [ys[i] for i in np.asarray(ib).tolist()]
+        if len(xs) != len(ys):
+            raise ValueError("mul: the operands and the output differ in length")
+        p, mask = mpz(self.p_int), (mpz(1) << shift) - 1
+        unshift = mpz(gmpy2.invert(mpz(2) ** (shift + 64), p))
+        return self.from_ints([sum(((x >> (shift * k)) & mask) * t for k, t in enumerate(tab)) * unshift % p
+                               for x, tab in zip(xs, ys)])
 
     def to_mont(self, a: Limbs) -> Limbs:
         """x R mod p of each residue (for constants: Enc(Φ), factors, hints)."""

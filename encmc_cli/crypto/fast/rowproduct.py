@@ -4,8 +4,8 @@ Scaling an archive multiplies every c1 of a signal by the c1 of Enc(α) and ever
 The components arrive as packed big-endian bytes (the archive's rows), so each product is computed straight
 from and back to bytes.
 
-The products run in C (``_montgomery.c``: the factor in Montgomery form once, then one Montgomery product per
-residue, straight from and back to big-endian bytes) where the C part was built, else in Python with gmpy2;
+The products run in C (``_montgomery.c``: the factor as a constant once, in Montgomery form and at large keys
+as its table, then one product per residue, straight from and back to big-endian bytes) where the C part was built, else in Python with gmpy2;
 next to them are the archive's reading, checksumming, hashing and writing, of about the same cost.
 :class:`RowMultiplier` therefore hands a share of every block to a worker process on the second core, pipelined
 so that the worker computes block k while this process writes block k-1 and computes its own share of block k.
@@ -51,13 +51,18 @@ def multiply_bytes(raw: bytes, factor: mpz, p: mpz, width: int) -> bytes:
     if limbs.native is None:
         return multiply_bytes_python(raw, factor, p, width)
     field = _field(int(p))
-    factor_mont = field.to_mont(field.from_ints([int(factor) % int(p)]))
-    return limbs.native.scale_rows(raw, factor_mont, field.p, field.mod, width)
+    return limbs.native.scale_rows(raw, _constant(field, int(factor) % int(p)), field.p, field.cmod, width)
 
 
 @lru_cache(maxsize=8)
 def _field(p: int) -> Field:
     return Field(p)
+
+
+@lru_cache(maxsize=64)
+def _constant(field: Field, factor: int) -> bytes:
+    """factor R mod p as a constant (Field.constants): made once per factor, not once per block."""
+    return field.constants(field.to_mont(field.from_ints([factor]))).tobytes()
 
 
 def arithmetic() -> str:
