@@ -158,6 +158,30 @@ def bench_bilateral(bits: int, duration: float, repeats: int) -> dict:
     return out
 
 
+def bench_tables(bits: int, duration: float, repeats: int) -> dict:
+    """The bilateral step (dense, with and without the worker) with constants as Montgomery residues and as
+    tables (Field.constants), in one process on the same key, the two taking turns ``repeats`` times: what the
+    tables change in the loop, where their 2 KiB each compete for the caches with the randomness's tables."""
+    from encmc_cli.crypto.fast.limbs import Field
+
+    sk = key_for(bits)
+    group = sk.public.group
+    fields = {"montgomery": Field(group.p, group.q, tables=False), "tables": Field(group.p, group.q, tables=True)}
+    scenario = get_scenario("free").override({"duration": duration})
+    runs: dict[str, list[float]] = {}
+    try:
+        for _ in range(repeats):
+            for worker in (True, False):
+                for name, field in fields.items():
+                    group.__dict__["field"] = field  # the group's cached field: every role made below uses it
+                    wall = list(run_saving(scenario, sk, options=LoopOptions(worker=worker))["wall"])
+                    runs.setdefault(f"{name}{'' if worker else '_no_worker'}", []).append(median_ms(wall))
+    finally:
+        group.__dict__.pop("field", None)
+    return {"bits": bits, "repeats": repeats, **{name: {"median_ms": statistics.median(v), "runs_ms": v}
+                                                 for name, v in runs.items()}}
+
+
 def bench_record_and_replay(bits: int, work: Path) -> dict:
     """`encmc record` of the 15-s free session as a user runs it (whole command), and a replay of it."""
     sk = key_for(bits)
@@ -323,9 +347,10 @@ def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
 def bench_products(bits_list: tuple[int, ...] = (128, 1024, 2048, 3072), count: int = 256,
                    repeat: int = 300) -> list[dict]:
     """µs per Montgomery product for each code this machine runs: the scalar products in portable C and with
-    mulx/adcx/adox, and AVX-512 IFMA's eight at once. One C call over ``count`` independent products (in cache),
-    the codes taking turns ``repeat`` times; the minimum (the arithmetic's own cost, what a quiet moment of this
-    shared machine gives) and the median."""
+    mulx/adcx/adox, and AVX-512 IFMA's eight at once; and where constants take tables (Field.constants), the
+    product by ``count`` distinct constants from their tables on the default scalar code ("tables"). One C call
+    over ``count`` independent products (in cache), the codes taking turns ``repeat`` times; the minimum (the
+    arithmetic's own cost, what a quiet moment of this shared machine gives) and the median."""
     from encmc_cli.crypto.fast import limbs
     from encmc_cli.crypto.fast.limbs import Field
     from encmc_cli.crypto.secret import generate
@@ -345,6 +370,10 @@ def bench_products(bits_list: tuple[int, ...] = (128, 1024, 2048, 3072), count: 
             for name, field in fields.items():
                 a = field.from_ints([int(x) for x in rng.integers(1, 2**62, size=count)])
                 operands[name] = (a, field.to_mont(a))
+            tabled = Field(p, kernel=0, tables=True)
+            if tabled.n >= limbs.TABLES_FROM_LIMBS:
+                a = tabled.from_ints([int(x) for x in rng.integers(1, 2**62, size=count)])
+                samples["tables"], tables = [], tabled.constants(tabled.to_mont(a))
             for _ in range(repeat):
                 for name, _, portable in codes:
                     if portable is not None:
@@ -353,6 +382,11 @@ def bench_products(bits_list: tuple[int, ...] = (128, 1024, 2048, 3072), count: 
                     t = time.perf_counter()
                     fields[name].mul(a, b)
                     samples[name].append((time.perf_counter() - t) / count)
+                if "tables" in samples:
+                    limbs.scalar_code(before == "portable")
+                    t = time.perf_counter()
+                    tabled.mul_constants(a, tables)
+                    samples["tables"].append((time.perf_counter() - t) / count)
             out.append({"bits": bits, "count": count, "repeat": repeat,
                         **{name: {"min_us": 1e6 * min(v), "median_us": 1e6 * statistics.median(v)}
                            for name, v in samples.items()}})
@@ -417,6 +451,8 @@ def main() -> None:
         results["bilateral_step"] = [bench_bilateral(128, 15.0, 2 if quick else 5),
                                      bench_bilateral(2048, 5.0 if quick else 15.0, 1 if quick else 3)]
         print(json.dumps(results["bilateral_step"], indent=1), flush=True)
+        results["tables_vs_montgomery"] = bench_tables(2048, 3.0, 2 if quick else 4)
+        print(json.dumps(results["tables_vs_montgomery"], indent=1), flush=True)
         results["joints"] = bench_joints(2048, 5.0 if quick else 15.0, 1 if quick else 3)
         print(json.dumps(results["joints"], indent=1), flush=True)
         results["record_replay"] = [bench_record_and_replay(128, work), bench_record_and_replay(2048, work)]

@@ -96,6 +96,13 @@ def main() -> None:
               f"one core = {x['bilateral_steps_per_second_one_core']:.0f} bilateral steps/s; "
               f"{x['products_per_triple']:.1f} products a triple; tables {x['table_mb']:.1f} MB in "
               f"{x['tables_seconds']:.3f} s (window {x['window']})")
+    t = r.get("tables_vs_montgomery")
+    if t:
+        print(f"bilateral step {t['bits']} bits, constants as Montgomery residues / as tables, taking turns "
+              f"{t['repeats']} times: " + "; ".join(
+                  f"{label} {', '.join(f'{x:.2f}' for x in t['montgomery' + key]['runs_ms'])} / "
+                  f"{', '.join(f'{x:.2f}' for x in t['tables' + key]['runs_ms'])} ms"
+                  for label, key in (("with the worker", ""), ("without", "_no_worker"))))
     print()
     print("\n".join(budget_table(r)))
     print(json.dumps(r.get("mont_vs_gmp"), indent=1))
