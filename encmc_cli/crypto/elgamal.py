@@ -197,7 +197,8 @@ class Multiplier:
                 self._joined.clear()
             self._joined[key] = known
         out = np.empty((a.size, 2, field.n), dtype=np.uint64)
-        native.mul(out, own.data, self.mont, field.p, field.cmod, self._components, None, other.data)
+        native.mul(out, own.data, self.mont, field.p, field.modulus_for(self.mont), self._components, None,
+                   other.data)
         return CipherArray._raw(a.group, out, a.shape, *known)
 
     def product_metadata(self, other: CipherArray) -> tuple[np.ndarray, np.ndarray]:

@@ -210,6 +210,24 @@ def test_tables_and_their_modulus_must_agree() -> None:
         native.scale_rows(b"\x01" * field.width, tables[0].tobytes()[:-8], field.p, field.cmod, field.width)
 
 
+@needs_c
+def test_constants_beyond_the_table_budget_stay_residues(monkeypatch, sk2048) -> None:
+    """More constants than MAX_TABLE_BYTES holds as tables (a service's Enc(Φ) of thousands of entries at a large
+    key) stay plain residues, with the modulus that says so; the products are the same, and so is the whole
+    loop, whose Enc(Φ) and Dec+ constants then take the plain products."""
+    field = Field(int(gmpy2.next_prime(2**2047)), tables=True)
+    b = field.from_ints(list(range(5, 45)))
+    a = field.from_ints([3**k for k in range(40)])
+    assert field.constants(b).ndim == 3 and field.modulus_for(field.constants(b)) == field.cmod
+    monkeypatch.setattr(limbs, "MAX_TABLE_BYTES", 39 * field.table_rows * field.width)
+    plain = field.constants(b)
+    assert plain.shape == b.shape and field.modulus_for(plain) == field.mod
+    assert np.array_equal(field.mul_constants(a, plain), field.mul(a, b))
+    assert field.constants(b[:39]).ndim == 3  # exactly the budget: tables
+    monkeypatch.setattr(limbs, "MAX_TABLE_BYTES", 0)
+    _assert_fast_loop_is_reference(sk2048, steps=6, worker=False)
+
+
 def test_first_outside_finds_zero_p_and_above() -> None:
     field = Field(2**127 - 1)
     for native in (True, False):

@@ -116,6 +116,7 @@ class HintDecPlus:
         # g^(-r_e) R and h^(-r_e) R^2 per entry, as constants
         self.g_mont = field.constants(field.batch_invert_mont(field.to_mont(phi_c1)))
         self.h_mont = field.constants(field.to_mont(field.to_mont(phi_hints)))
+        self._mod = field.modulus_for(self.h_mont)
         self.cols = np.asarray(cols, dtype=np.int64)
         self.n_cols = n_cols
         self.hints = hints
@@ -156,7 +157,7 @@ class HintDecPlus:
         minus = np.empty((groups, n + 1), dtype=np.uint64)
         mismatch = np.empty(products.size, dtype=np.uint8)
         failed = field.native.dec_sums(products.data, self.g_mont, self.h_mont, self.compact_cols, column_c1, column_y,
-                                       plan.order_array, plan.ends_array, field.p, field.q, field.cmod,
+                                       plan.order_array, plan.ends_array, field.p, field.q, self._mod,
                                        plus, minus, mismatch)
         if not failed and groups and (limit is None or limit >= 0):  # the usual step: ψ made in C too
             psi = np.empty(self.row_sums.n_rows)
@@ -197,7 +198,7 @@ class HintDecPlus:
         if field.native.dec_plus_psi(products.data, gains, claimed, plan_gains, self.g_mont, self.h_mont,
                                      self.compact_cols, self.first_entry, self.hints.table, plan.order_array,
                                      plan.ends_array, plan.gains_array, plan.rows_array, field.p, field.q,
-                                     field.cmod, log2_q, self.n_cols, bounds, psi):
+                                     self._mod, log2_q, self.n_cols, bounds, psi):
             return psi
         return None
 

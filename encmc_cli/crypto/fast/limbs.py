@@ -70,6 +70,10 @@ IFMA_ABOVE_LIMBS = 4
 #: bits and more a table's product takes about n + 5 rows against Montgomery's 2 n; below, the rows saved do not
 #: pay for the tables. Not where IFMA runs: its eight products at once were not measured against the tables.
 TABLES_FROM_LIMBS = 16
+#: The most bytes one call of :meth:`Field.constants` turns into tables (more constants stay plain residues): a
+#: table is n / 4 times its constant's size, and a controller service holds one Enc(Φ) per session, of up to
+#: 4096 entries at up to 16384 bits (1 GiB as tables). A dense bilateral arm takes 352 KiB at 2048 bits.
+MAX_TABLE_BYTES = 4 << 20
 
 
 def default_kernel(limbs: int | None = None) -> int:
@@ -196,10 +200,12 @@ class Field:
     def constants(self, b: Limbs) -> Limbs:
         """Constants b (an (m, n) buffer below p, as :meth:`mul` takes them) in the form that
         :meth:`mul_constants` takes: the tables tab[k] = b R^-1 2^(64 (D k + D + 1)) mod p (m, rows, n) where the
-        C part computes from them (:attr:`table_rows` > 0), else b itself. Each table costs ``rows`` products."""
+        C part computes from them (:attr:`table_rows` > 0) and they take at most :data:`MAX_TABLE_BYTES`, else b
+        itself (:meth:`modulus_for` gives the modulus the C functions take with either). Each table costs ``rows``
+        products."""
         b = _c(b)
         rows = self.table_rows
-        if not rows:
+        if not rows or b.size * rows * 8 > MAX_TABLE_BYTES:
             return b
         digit = native.FIXED_DIGIT
         if self._shifts is None:  # 2^(64 (D k + D + 1)) mod p: mont(b, it) = b R^-1 2^(64 (D k + D + 1))
@@ -212,7 +218,7 @@ class Field:
     def mul_constants(self, a: Limbs, tables: Limbs, ia: np.ndarray | None = None,
                       ib: np.ndarray | None = None) -> Limbs:
         """:meth:`mul` by constants in the form of :meth:`constants` (the same residues)."""
-        if not self.table_rows:
+        if tables.ndim == 2:  # plain residues
             return self.mul(a, tables, ia, ib)
         count = len(ia) if ia is not None else len(a)
         if self.native is None:  # tables made while the C part ran (the tests switch it off)
@@ -220,6 +226,10 @@ class Field:
         out = np.empty((count, self.n), dtype=np.uint64)
         self.native.mul(out, _c(a), _c(tables), self.p, self.cmod, _ix(ia), _ix(ib))
         return out
+
+    def modulus_for(self, constants: Limbs) -> tuple:
+        """What the C functions take with p for constants in the form of :meth:`constants`."""
+        return self.cmod if constants.ndim == 3 else self.mod
 
     def _mul_tables(self, a: Limbs, tables: Limbs, ia: np.ndarray | None, ib: np.ndarray | None) -> Limbs:
         """The C part's product from a table, in Python: sum_k (a's k-th digit of D limbs) tab[k], divided by

@@ -25,6 +25,7 @@ import time
 from collections.abc import Sequence
 from functools import lru_cache
 
+import numpy as np
 from gmpy2 import mpz
 
 from encmc_cli import workers
@@ -51,7 +52,8 @@ def multiply_bytes(raw: bytes, factor: mpz, p: mpz, width: int) -> bytes:
     if limbs.native is None:
         return multiply_bytes_python(raw, factor, p, width)
     field = _field(int(p))
-    return limbs.native.scale_rows(raw, _constant(field, int(factor) % int(p)), field.p, field.cmod, width)
+    constant = _constant(field, int(factor) % int(p))
+    return limbs.native.scale_rows(raw, constant.tobytes(), field.p, field.modulus_for(constant), width)
 
 
 @lru_cache(maxsize=8)
@@ -60,9 +62,9 @@ def _field(p: int) -> Field:
 
 
 @lru_cache(maxsize=64)
-def _constant(field: Field, factor: int) -> bytes:
+def _constant(field: Field, factor: int) -> np.ndarray:
     """factor R mod p as a constant (Field.constants): made once per factor, not once per block."""
-    return field.constants(field.to_mont(field.from_ints([factor]))).tobytes()
+    return field.constants(field.to_mont(field.from_ints([factor])))
 
 
 def arithmetic() -> str:
