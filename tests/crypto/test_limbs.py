@@ -136,8 +136,12 @@ def test_the_carries_at_their_largest(limbs_count: int, restore_scalar_code) -> 
             assert field.to_ints(field.mul(field.from_ints(a), field.from_ints(b))) == expected, limbs.scalar_code()
 
 
+#: BITS and moduli whose top limb holds one bit, at the widths with assembly (16, 32, 48 and 64 limbs)
+TABLE_BITS = BITS + [961, 1985, 3009, 4033]
+
+
 @settings(max_examples=150)
-@given(data=st.data(), bits=st.sampled_from(BITS))
+@given(data=st.data(), bits=st.sampled_from(TABLE_BITS))
 def test_products_by_constants_from_their_tables_are_montgomery_products(data, bits: int, restore_scalar_code,
                                                                           monkeypatch) -> None:
     """A constant's table (Field.constants) gives the very residue mont(a, b) of the constant itself, for a
@@ -163,19 +167,21 @@ def test_products_by_constants_from_their_tables_are_montgomery_products(data, b
             assert field.to_ints(got) == expected, (kernel, limbs.scalar_code())
             assert np.array_equal(got, field.mul(A, B, ia, None))
             if field.table_rows:
-                with monkeypatch.context() as m:
+                with monkeypatch.context() as m:  # the tables made before, and tables made now
                     m.setattr(limbs, "native", None)
                     assert field.to_ints(field.mul_constants(A, tables, ia, None)) == expected
+                    assert np.array_equal(field.constants(B), tables)
 
 
 @needs_c
-@pytest.mark.parametrize("limbs_count", [1, 2, 5, 16, 32, 48, 64])
+@pytest.mark.parametrize("limbs_count", [2, 5, 16, 32, 48, 64])
 def test_products_from_tables_with_the_carries_at_their_largest(limbs_count: int, restore_scalar_code) -> None:
-    """The table product where every carry is set: p = 2^(64 n) - 1, a p with only its top limb all ones and the
-    smallest p of n limbs, a = 2^(64 n) - 1 (every digit all ones), b = p - 1; the sum of a table's rows reaches
-    its bound of n + D + 1 limbs here and every reduction row carries out."""
+    """The table product where every carry is set: p = 2^(64 n) - 1, a p with only its top limb all ones, the
+    smallest p of 64 n bits and the smallest of n limbs, a = 2^(64 n) - 1 (every digit all ones), b = p - 1; the
+    sum of a table's rows reaches its bound of n + D + 1 limbs here and every reduction row carries out."""
     limit = 1 << (64 * limbs_count)
-    for p in (limit - 1, limit - (1 << (64 * limbs_count - 64)) + 1 | 1, (limit >> 1) + 1):
+    for p in (limit - 1, limit - (1 << (64 * limbs_count - 64)) + 1 | 1, (limit >> 1) + 1,
+              (1 << (64 * limbs_count - 64)) + 1):
         for portable in _scalar_codes():
             limbs.scalar_code(portable)
             field = Field(p, kernel=0, tables=True)
@@ -208,6 +214,8 @@ def test_tables_and_their_modulus_must_agree() -> None:
         native.mul(out, a, tables, field.p, field.cmod, None, np.array([0, 1, 3], dtype=np.int64))
     with pytest.raises(ValueError):
         native.scale_rows(b"\x01" * field.width, tables[0].tobytes()[:-8], field.p, field.cmod, field.width)
+    with pytest.raises(ValueError):  # residues in the shape of one table: refused before the C part reads them
+        field.mul_constants(a[:1], tables.reshape(-1, field.n)[:8].reshape(1, 8, field.n)[:, :4])
 
 
 @needs_c

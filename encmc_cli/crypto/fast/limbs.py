@@ -207,7 +207,7 @@ class Field:
         rows = self.table_rows
         if not rows or b.size * rows * 8 > MAX_TABLE_BYTES:
             return b
-        digit = native.FIXED_DIGIT
+        digit = self.digit
         if self._shifts is None:  # 2^(64 (D k + D + 1)) mod p: mont(b, it) = b R^-1 2^(64 (D k + D + 1))
             self._shifts = self.from_ints([pow(2, 64 * (digit * k + digit + 1), self.p_int) for k in range(rows)])
         count = len(b)
@@ -220,6 +220,8 @@ class Field:
         """:meth:`mul` by constants in the form of :meth:`constants` (the same residues)."""
         if tables.ndim == 2:  # plain residues
             return self.mul(a, tables, ia, ib)
+        if tables.shape[1:] != (self.table_rows, self.n):  # the C part would read residues as whole tables
+            raise ValueError(f"tables of {tables.shape[1:]} residues and limbs, not ({self.table_rows}, {self.n})")
         count = len(ia) if ia is not None else len(a)
         if self.native is None:  # tables made while the C part ran (the tests switch it off)
             return self._mul_tables(a, tables, ia, ib)
