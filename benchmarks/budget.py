@@ -136,7 +136,8 @@ def product_cost_us(bits: int, kernel: int | None = None, count: int = 20000, re
 
 
 def budget(bits: int, duration: float = 5.0, runs: int = 3) -> dict:
-    """Products per bilateral step by kind, their predicted time, and the measured CPU time per step."""
+    """Products per bilateral step by kind, their predicted time, and the measured CPU time per step; the ratio
+    of the two is the median of the runs' own ratios (each run priced at the costs measured right before it)."""
     from encmc_cli.crypto.secret import generate
     from encmc_cli.loops.saving import run_saving
     from encmc_cli.roles.plant import LoopOptions
@@ -156,26 +157,40 @@ def budget(bits: int, duration: float = 5.0, runs: int = 3) -> dict:
         limbs.native = counter.native
     steps = scenario.steps
     per_step = {kind: n / steps for kind, n in counter.counts.items() if not kind.startswith("set-up")}
-    cpu = []
+    tabled = bool(sk.public.group.field.table_rows)
+
+    def costs() -> tuple[float, float, float]:
+        cost = product_cost_us(bits)
+        return cost, product_cost_us(bits, kernel=0), product_cost_us(bits, tables=True) if tabled else cost
+
+    def predicted(cost: float, scalar_cost: float, table_cost: float) -> float:
+        return sum(n * (scalar_cost if kind.endswith(SCALAR) else table_cost if kind.endswith(TABLES) else cost)
+                   for kind, n in per_step.items()) / 1e3
+
+    # each run's CPU time beside the products' costs measured just before it: on a shared machine whose speed
+    # changes by 2x within minutes, a ratio of figures taken minutes apart says more about the machine
+    cpu, ratios, samples = [], [], []
     for _ in range(runs):
+        sample = costs()
         t = time.process_time()
         run_saving(scenario, sk, options=options)
         cpu.append((time.process_time() - t) / steps)
+        samples.append(sample)
+        ratios.append(1e3 * cpu[-1] / predicted(*sample))
     plain = []
     for _ in range(runs):  # the same loop without a key: the arms, the bookkeeping, no cryptography
         t = time.process_time()
         run_saving(scenario, None, options=options)
         plain.append((time.process_time() - t) / steps)
-    cost, scalar_cost = product_cost_us(bits), product_cost_us(bits, kernel=0)
-    table_cost = product_cost_us(bits, tables=True) if sk.public.group.field.table_rows else cost
-    predicted_ms = sum(n * (scalar_cost if kind.endswith(SCALAR) else table_cost if kind.endswith(TABLES) else cost)
-                       for kind, n in per_step.items()) / 1e3
+    cost, scalar_cost, table_cost = (float(np.median(column)) for column in zip(*samples))
+    predicted_ms = predicted(cost, scalar_cost, table_cost)
     measured_ms = 1e3 * float(np.median(cpu))
     return {"bits": bits, "steps": steps, "products_per_step": per_step, "product_us": cost,
             "scalar_product_us": scalar_cost, "table_product_us": table_cost, "kernel": sk.public.group.field.kernel,
             "predicted_ms": predicted_ms, "cpu_ms_per_step": measured_ms,
             "plaintext_cpu_ms_per_step": 1e3 * float(np.median(plain)),
-            "measured_over_predicted": measured_ms / predicted_ms}
+            "measured_over_predicted_by_run": ratios,
+            "measured_over_predicted": float(np.median(ratios))}
 
 
 if __name__ == "__main__":

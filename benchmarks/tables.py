@@ -77,7 +77,9 @@ def budget_table(r: dict) -> list[str]:
             out.append(f"| {kind} | {n:.1f} | {n * cost / 1e3:.3f} ms |")
         out.append(f"| **predicted** | {sum(b['products_per_step'].values()):.0f} | **{b['predicted_ms']:.3f} ms** |")
         out.append(f"| **measured CPU per step** (plaintext loop alone: {b['plaintext_cpu_ms_per_step']:.3f} ms) | | "
-                   f"**{b['cpu_ms_per_step']:.3f} ms** ({b['measured_over_predicted']:.2f}x) |")
+                   f"**{b['cpu_ms_per_step']:.3f} ms** ({b['measured_over_predicted']:.2f}x"
+                   + (f"; by run {', '.join(f'{x:.2f}' for x in b['measured_over_predicted_by_run'])}"
+                      if "measured_over_predicted_by_run" in b else "") + ") |")
         out.append("")
     return out
 
