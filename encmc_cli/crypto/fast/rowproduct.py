@@ -5,11 +5,11 @@ The components arrive as packed big-endian bytes (the archive's rows), so each p
 from and back to bytes.
 
 The products run in C (``_montgomery.c``: the factor as a constant once, in Montgomery form and at large keys
-as its table, then one product per residue, straight from and back to big-endian bytes) where the C part was built, else in Python with gmpy2;
-next to them are the archive's reading, checksumming, hashing and writing, of about the same cost.
-:class:`RowMultiplier` therefore hands a share of every block to a worker process on the second core, pipelined
-so that the worker computes block k while this process writes block k-1 and computes its own share of block k.
-The share is re-balanced after every block
+as its table, then one product per residue, straight from and back to big-endian bytes) where the C part was
+built, else in Python with gmpy2; next to them are the archive's reading, checksumming, hashing and writing, of
+about the same cost. :class:`RowMultiplier` therefore hands a share of every block to a worker process on the
+second core, pipelined so that the worker computes block k while this process writes block k-1 and computes its
+own share of block k. The share is re-balanced after every block
 from the measured speeds of both processes and of this process's other work, because on a shared machine the
 two cores rarely run at the same speed for long. The blocks travel through a shared anonymous mapping (a pipe
 copies too slowly: ~2 ms per block, as much as the work it carries). The worker holds only public values (p
@@ -53,7 +53,7 @@ def multiply_bytes(raw: bytes, factor: mpz, p: mpz, width: int) -> bytes:
         return multiply_bytes_python(raw, factor, p, width)
     field = _field(int(p))
     constant = _constant(field, int(factor) % int(p))
-    return limbs.native.scale_rows(raw, constant.tobytes(), field.p, field.modulus_for(constant), width)
+    return limbs.native.scale_rows(raw, constant, field.p, field.modulus_for(constant), width)
 
 
 @lru_cache(maxsize=8)
