@@ -156,6 +156,7 @@ class Multiplier:
         self._joined: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # the same, by the unjoined operands'
         field = factors.group.field
         self.mont = field.constants(field.to_mont(factors.data.reshape(-1, field.n)))
+        self._mod = field.modulus_for(self.mont)  # what the C part takes with p for them
         self.gather = np.arange(factors.size) if gather is None else np.asarray(gather, dtype=np.int64)
         if self.gather.shape != (factors.size,):
             raise ValueError(f"{self.gather.size} gathered entries for {factors.size} factors")
@@ -197,8 +198,7 @@ class Multiplier:
                 self._joined.clear()
             self._joined[key] = known
         out = np.empty((a.size, 2, field.n), dtype=np.uint64)
-        native.mul(out, own.data, self.mont, field.p, field.modulus_for(self.mont), self._components, None,
-                   other.data)
+        native.mul(out, own.data, self.mont, field.p, self._mod, self._components, None, other.data)
         return CipherArray._raw(a.group, out, a.shape, *known)
 
     def product_metadata(self, other: CipherArray) -> tuple[np.ndarray, np.ndarray]:
