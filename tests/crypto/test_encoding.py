@@ -111,3 +111,21 @@ def test_row_sums_center_each_entry_before_summing() -> None:
 def test_row_sums_refuse_a_wrong_number_of_elements() -> None:
     with pytest.raises(ValueError, match="elements"):
         RowSums(np.array([0, 1]), 2)([gmpy2.mpz(1)], np.ones(2), G128)
+
+
+@pytest.mark.parametrize("group", [G128, G2048], ids=["128bit", "2048bit"])
+def test_decoding_centres_at_q_exactly(group) -> None:
+    """Eq. (2)'s centring: q is the largest positive value, q + 1 the most negative (q + 1 - p = -q)."""
+    q, p = int(group.q), int(group.p)
+    values = decode([gmpy2.mpz(q), gmpy2.mpz(q + 1), gmpy2.mpz(q - 1), gmpy2.mpz(p - 1)], 1.0, group, (4,))
+    assert values[0] == float(q) and values[1] == float(-q)
+    assert values[2] == float(q - 1) and values[3] == -1.0
+
+
+@pytest.mark.parametrize("group", [G128, G2048], ids=["128bit", "2048bit"])
+def test_row_sums_centre_at_q_exactly(group) -> None:
+    """Dec+'s integer centring has the same boundary as eq. (2): q stays q, q + 1 becomes -q."""
+    q = int(group.q)
+    rows = RowSums(np.array([0, 1, 2]), 3)
+    psi = rows([gmpy2.mpz(q), gmpy2.mpz(q + 1), gmpy2.mpz(q - 1)], np.ones(3), group)
+    assert psi.tolist() == [float(q), float(-q), float(q - 1)]

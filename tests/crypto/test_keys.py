@@ -197,3 +197,18 @@ def test_a_short_recorded_exponent_length_does_not_shorten_the_randomness(sk2048
     short = public.PublicKey(sk2048.public.group, sk2048.public.h, 224)
     assert short.randomness_bits == 225
     assert max(short.random_exponent().bit_length() for _ in range(200)) == 225
+
+
+@pytest.mark.parametrize("short", [True, False], ids=["short", "full"])
+def test_the_secret_exponent_reaches_its_declared_length(short: bool) -> None:
+    """s is uniform below 2^exponent_bits (and below q): over 48 keys its top bit is set in about half, and its
+    length reaches exponent_bits (a key drawn with fewer bits, say half, would never get there)."""
+    keys = [secret.generate(2048, short_exponents=short) for _ in range(48)]
+    bits = keys[0].public.exponent_bits
+    assert bits == (225 if short else 2047)
+    lengths = [int(k.s).bit_length() for k in keys]
+    assert max(lengths) == bits and all(1 < k.s < k.public.group.q for k in keys)
+    assert 8 < sum(length == bits for length in lengths) < 40
+    assert len({int(k.s) for k in keys}) == 48
+    for k in keys[:4]:
+        assert gmpy2.powmod(k.public.group.g, k.s, k.public.group.p) == k.public.h

@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
-from encmc_cli.memory import format as fmt, reader, writer
+from encmc_cli.memory import edits, format as fmt, reader, writer
 from encmc_cli.crypto import elgamal, public
 from encmc_cli.errors import ArchiveError
 from encmc_cli.roles.plant import decrypt_signals
@@ -23,6 +23,7 @@ from encmc_cli.sim.scenarios import get_scenario
 DATA = Path(__file__).resolve().parents[1] / "data"
 REFERENCE = DATA / "reference-v1.h5"
 SHORT = get_scenario("contact").override({"duration": 1.0})
+SPECS = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 1.0, 20.0), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 1.0, 20.0)]
 
 
 @pytest.fixture(scope="module")
@@ -178,6 +179,67 @@ def test_ciphertext_outside_the_subgroup_is_rejected(copy: Path, sk128) -> None:
     _fails(copy, "step 3 is not a valid ciphertext")
 
 
+def _redigest(path: Path) -> None:
+    """What anyone can do to an unsigned archive: recompute its unkeyed content digest after an edit."""
+    with h5py.File(path, "r+") as f:
+        fmt.set_attr(f, "content_digest", fmt.content_digest(f))
+
+
+@pytest.mark.parametrize("signal", ["theta", "tau_ext"])
+def test_a_row_rewritten_with_p_minus_c2_is_refused_even_with_a_recomputed_digest(copy: Path, sk128,
+                                                                                  signal: str) -> None:
+    """p - c2 decrypts to -m (a flipped sign): only c2's subgroup check stands between it and the plant."""
+    p = int(sk128.public.group.p)
+    with h5py.File(copy, "r+") as f:
+        ds = f[f"signals/{signal}/ciphertext"]
+        c1, c2 = fmt.from_rows(ds[5:6])
+        ds[5:6] = fmt.to_rows(c1, [p - c2[0]], 16)
+    _redigest(copy)
+    _fails(copy, f"/signals/{signal}", "step 5 is not a valid ciphertext")
+    with h5py.File(copy, "r+") as f:
+        ds = f[f"signals/{signal}/ciphertext"]
+        ds[5:6] = fmt.to_rows(c1, [p + 1], 16)  # c2 >= p
+    _redigest(copy)
+    _fails(copy, "step 5 is not a valid ciphertext")
+
+
+def test_an_altered_history_dataset_fails_the_digest_of_an_unsigned_archive(copy: Path, tmp_path: Path) -> None:
+    """The digest covers every dataset's bytes, the edit history's Enc(α) included, not only the signals'."""
+    scaled = tmp_path / "scaled.h5"
+    edits.scale_file(copy, (2.0, 0.5), scaled, in_place=False)
+    with h5py.File(scaled, "r+") as f:
+        datasets: list[str] = []
+        f["history"].visititems(lambda name, obj: datasets.append(name) if isinstance(obj, h5py.Dataset) else None)
+        assert datasets, "a scaling stores Enc(α) in the history"
+        for name in datasets:
+            ds = f["history"][name]
+            ds[...] = np.flip(ds[...])  # the same shape, dtype and checksum-valid write; other bytes
+    _fails(scaled, "content digest does not match")
+
+
+def test_an_archive_whose_writer_stopped_before_the_end_fails_the_complete_check(tmp_path: Path, sk128,
+                                                                                monkeypatch) -> None:
+    """The "complete" mark stays false until the very last write: the file as it stands once every row is
+    written (flushed and copied just before the content digest, where the writer is stopped) is refused as
+    incomplete, and nothing appears under the final name."""
+    target, snapshot = tmp_path / "half.h5", tmp_path / "snapshot.h5"
+
+    def stop_here(f: h5py.File, known=None) -> str:
+        f.flush()
+        (temporary,) = (p for p in tmp_path.iterdir() if p != snapshot)  # the writer's, under another name
+        shutil.copy(temporary, snapshot)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(writer, "content_digest", stop_here)
+    with pytest.raises(KeyboardInterrupt):
+        writer.write_archive(target, sk128.public, {"scenario": "x", "Ts": 0.02, "steps": 1000}, SPECS, [],
+                             _rows(sk128.public, 1000))
+    assert not target.exists()
+    with h5py.File(snapshot, "r") as f:
+        assert f.attrs["complete"] == False  # noqa: E712 (numpy's bool)
+    _fails(snapshot, "incomplete")
+
+
 def test_interrupted_record_leaves_nothing(tmp_path: Path, sk128) -> None:
     target = tmp_path / "never.h5"
 
@@ -206,7 +268,7 @@ def _rows(pk: public.PublicKey, n: int):
 
 
 def _peak_write(tmp_path: Path, sk, n: int) -> int:
-    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 1.0, 20.0), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 1.0, 20.0)]
+    specs = SPECS
     tracemalloc.start()
     writer.write_archive(tmp_path / f"big{n}.h5", sk.public, {"scenario": "x", "Ts": 0.02, "steps": n}, specs,
                     [], _rows(sk.public, n))
@@ -226,7 +288,7 @@ def test_writer_memory_does_not_grow_with_length(tmp_path: Path, sk128) -> None:
 def test_writing_a_few_rows_at_a_time_gives_the_same_archive(tmp_path: Path, sk128, write_rows: int) -> None:
     """A real-time recording writes a few rows at a time: the rows, the digests and the HDF5 chunking (whole
     1024-row checksummed chunks) are those of the archive written a chunk at a time."""
-    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 1.0, 20.0), fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 1.0, 20.0)]
+    specs = SPECS
     session = {"scenario": "x", "Ts": 0.02, "steps": 2500}
     blocks = list(_rows(sk128.public, 2500))
     whole = writer.write_archive(tmp_path / "whole.h5", sk128.public, session, specs, [], iter(blocks))

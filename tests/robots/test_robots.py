@@ -403,3 +403,31 @@ def test_a_replay_begins_where_the_motion_does(tmp_path: Path, sk128) -> None:
             next(joint_loading_steps(scenario.override({"duration": archive.steps * scenario.Ts}), sk128, archive,
                                      robot=driver))
     assert "command" not in driver.calls and driver.calls[-2:] == ["stop", "close"]
+
+
+@pytest.mark.parametrize("loop", ["saving", "loading"])
+def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Path, sk128, loop: str) -> None:
+    """The safe stop's order on the robot: after the refused reading, ``stop`` (zero current), then the period's
+    ``hold``, then the end of the run's ``stop`` and ``close``; never a ``hold`` with the last current applied."""
+    from encmc_cli.errors import SafeStop
+    from encmc_cli.loops.joints import joint_loading_steps, joint_saving_steps
+    scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
+    # the pitch link falls under gravity at the start: faster than a declared |ω| of 0.2 rad/s
+    tight = scenario.override({"bounds.omega": 0.2})
+    if loop == "saving":
+        robots = tuple(_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, **kind))
+                       for kind in ({"operator": Operator()}, {"environment": Environment()}))
+        with pytest.raises(SafeStop) as info:
+            for _ in joint_saving_steps(tight, sk128, robots=robots):
+                pass
+    else:
+        encmc.record(sk128, scenario="arm2-free", duration=1.0, out=tmp_path / "a.h5")
+        robots = (_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment())),)
+        with open_archive(tmp_path / "a.h5") as archive, pytest.raises(SafeStop) as info:
+            for _ in joint_loading_steps(tight, sk128, archive, robot=robots[0]):
+                pass
+    assert info.value.step is not None and info.value.step >= 1
+    for robot in robots:
+        last_read = len(robot.calls) - 1 - robot.calls[::-1].index("read")
+        assert robot.calls[last_read + 1:] == ["stop", "hold", "stop", "close"], robot.calls[-8:]
+        assert robot.calls.count("hold") == info.value.step + 1

@@ -245,3 +245,25 @@ def test_export_of_a_huge_plaintext_is_one_line(tmp_path: Path, sk2048) -> None:
                      str(tmp_path / "out.csv"))
     assert_one_line_error(proc, "beyond its declared magnitude bound")
     assert not (tmp_path / "out.csv").exists()
+
+
+def test_a_forged_first_row_is_refused_by_the_start_pose_check(tmp_path: Path, sk128) -> None:
+    """Enc(4 rad) at step 0 (beyond θ's bound of π, within the magnitude its gain allows, 2^22 / 1e6 rad): the
+    start pose is a decoded value, refused against its bound before the follower is placed or any step runs
+    (the stop has no step: it is not the first period's check)."""
+    from encmc_cli.roles.plant import start_pose
+    encmc.record(sk128, scenario="free", duration=1.0, seed=1, out=tmp_path / "good.h5")
+    _with_row_replaced(tmp_path / "good.h5", tmp_path / "first.h5", 0, 4.0)
+    scenario = get_scenario("free").override({"duration": 1.0})
+    with reader.open_archive(tmp_path / "first.h5") as archive:
+        with pytest.raises(SafeStop, match="signal 'theta' = 4 exceeds its declared bound") as info:
+            start_pose(archive, sk128, ["theta"], [scenario.arm.encoder_counts], scenario.bounds.theta)
+        assert info.value.step is None and info.value.signal == "theta" and info.value.value == pytest.approx(4.0)
+        steps = []
+        with pytest.raises(SafeStop) as info:
+            for k, *_ in loading_steps(scenario, sk128, archive, LoopOptions()):
+                steps.append(k)
+        assert steps == [] and info.value.step is None and info.value.value == pytest.approx(4.0)
+    with reader.open_archive(tmp_path / "good.h5") as archive:  # the honest archive starts where it was recorded
+        pose = start_pose(archive, sk128, ["theta"], [scenario.arm.encoder_counts], scenario.bounds.theta)
+        assert pose.tolist() == [0.0]
