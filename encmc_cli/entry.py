@@ -40,7 +40,12 @@ def main() -> None:
     sys.unraisablehook = _unraisable
     try:
         from encmc_cli.cli import main as run
-    except KeyboardInterrupt:
+    except BaseException:
+        # A signal during the imports is a KeyboardInterrupt, or another exception where the interpreter wraps
+        # it: Python 3.11 turns one raised inside a __set_name__ (a dataclass field's) into a RuntimeError. What
+        # decides is whether a signal arrived, not the exception's type; without one, an import bug is raised.
+        if not received:
+            raise
         if sys.stderr is not None:
             sys.stderr.write("error: interrupted while starting; nothing was written\n")
         sys.exit(128 + int(_received))
