@@ -187,3 +187,34 @@ def test_rows_are_the_buffer_byte_swapped_both_ways(sk) -> None:
     assert np.array_equal(rows, fmt.to_rows(ct.c1, ct.c2, w))
     back = elgamal.CipherArray.from_rows(sk.public.group, rows, ct.gain, ct.magnitude_bits)
     assert back.c1 == ct.c1 and back.c2 == ct.c2 and np.array_equal(back.data, ct.data)
+
+
+def test_component_lists_must_fill_the_shape_both(sk128) -> None:
+    group = sk128.public.group
+    ct = encrypt(sk128.public, np.array([1.0, 2.0]), 1e6)
+    for c1, c2 in ((ct.c1, ct.c2[:1]), (ct.c1[:1], ct.c2), (ct.c1 + ct.c1[:1], ct.c2 + ct.c2[:1])):
+        with pytest.raises(ValueError, match="do not fill shape"):
+            CipherArray(group, c1, c2, (2,), 1e6, 20.0)
+    assert CipherArray(group, ct.c1, ct.c2, (2,), 1e6, 20.0).c2 == ct.c2
+
+
+def test_concatenation_of_one_array_and_of_an_empty_one(sk128) -> None:
+    ct = encrypt(sk128.public, np.array([1.0, -2.0]), np.array([1e3, 1e6]))
+    empty = encrypt(sk128.public, np.zeros(0), 1e6)
+    assert empty.data.shape == (0, 2, sk128.public.group.field.n) and empty.shape == (0,)
+    for joined in (concatenate([ct]), concatenate([empty, ct]), concatenate([ct, empty])):
+        assert joined.shape == (2,) and joined.c1 == ct.c1 and joined.c2 == ct.c2
+        assert joined.gain.tolist() == [1e3, 1e6] and np.array_equal(joined.magnitude_bits, ct.magnitude_bits)
+        assert np.allclose(decrypt(sk128, joined), [1.0, -2.0], atol=SHIFT / 1e3)
+
+
+def test_a_product_whose_bound_reaches_log2_q_is_refused_and_one_just_below_is_not(sk128) -> None:
+    """The product's magnitude bound must stay strictly below log2(q): at log2(q) decoding could wrap."""
+    group = sk128.public.group
+    ct = encrypt(sk128.public, np.array([1.0]), 1.0)
+    one = CipherArray(group, ct.c1, ct.c2, (1,), 1.0, 0.0)
+    at_limit = CipherArray(group, ct.c1, ct.c2, (1,), 1.0, group.log2_q)
+    below = CipherArray(group, ct.c1, ct.c2, (1,), 1.0, float(np.nextafter(group.log2_q, 0.0)))
+    with pytest.raises(PlaintextOverflowError, match="plaintext space"):
+        elgamal.multiply(at_limit, one)
+    assert elgamal.multiply(below, one).magnitude_bits[0] < group.log2_q

@@ -11,8 +11,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from encmc_cli.crypto import encoding
 from encmc_cli.crypto.encoding import RowSums, decode, encode, headroom_bits, integer_bound_bits
-from encmc_cli.crypto.groups import fresh_group, named_group
+from encmc_cli.crypto.groups import Group, fresh_group, named_group
 from encmc_cli.errors import PlaintextOverflowError
 
 G128 = fresh_group(128)
@@ -65,14 +66,44 @@ def test_non_finite_values_are_refused(bad: float) -> None:
 
 
 def test_values_that_do_not_fit_are_refused() -> None:
-    with pytest.raises(PlaintextOverflowError, match="does not fit"):
+    with pytest.raises(PlaintextOverflowError, match="does not fit") as refused:
         encode(np.array([1e33]), 1e6, G128)  # 1e39 > q/2 ~ 2^126 ~ 8.5e37
+    # the message names the plaintext space's limit q/2 as a power of two
+    assert f"(|k| < q/2 ~ 2^{round(math.log2(int(G128.q) / 2))})" in str(refused.value)
     encode(np.array([1e30]), 1e6, G128)  # 1e36 fits
+
+
+class _Jacobi:
+    """gmpy2 as the encoder sees it, over a broken group whose only element is ``m + shift`` (a stand-in for a
+    modulus that is not a safe prime: no real one has a run of 513 non-residues to test the search's limit)."""
+
+    def __init__(self, element: int) -> None:
+        self.element = element
+
+    def jacobi(self, cand, p) -> int:  # noqa: ANN001
+        return 1 if cand == self.element else -1
+
+
+@pytest.mark.parametrize("shift", [256, -256, 1, -1])
+def test_the_nearest_element_search_walks_max_shift_each_way(monkeypatch, shift: int) -> None:
+    m = gmpy2.mpz(10**6)
+    monkeypatch.setattr(encoding, "gmpy2", _Jacobi(int(m) + shift))
+    assert encoding._nearest_element(m, G128.p) == m + shift
+
+
+@pytest.mark.parametrize("shift", [257, -257])
+def test_the_nearest_element_search_stops_after_max_shift(monkeypatch, shift: int) -> None:
+    m = gmpy2.mpz(10**6)
+    monkeypatch.setattr(encoding, "gmpy2", _Jacobi(int(m) + shift))
+    with pytest.raises(PlaintextOverflowError, match="no subgroup element within 256 of 1000000"):
+        encoding._nearest_element(m, G128.p)
 
 
 def test_headroom_bits() -> None:
     log2q = math.log2(int(G128.q))
     assert headroom_bits(G128, []) == pytest.approx(log2q)
+    # a value of 0 still moves by up to MAX_SHIFT = 256 in the search, so |k| <= 257
+    assert float(integer_bound_bits(np.float64(1.0), np.float64(0.0))) == math.log2(257)
     one = float(integer_bound_bits(np.float64(1e6), np.float64(50.0)))
     assert one == pytest.approx(math.log2(5e7 + 257))
     assert headroom_bits(G128, [(1e6, 50.0), (1e6, 10.0)]) == pytest.approx(log2q - one - math.log2(1e7 + 257))
@@ -113,19 +144,65 @@ def test_row_sums_refuse_a_wrong_number_of_elements() -> None:
         RowSums(np.array([0, 1]), 2)([gmpy2.mpz(1)], np.ones(2), G128)
 
 
-@pytest.mark.parametrize("group", [G128, G2048], ids=["128bit", "2048bit"])
-def test_decoding_centres_at_q_exactly(group) -> None:
-    """Eq. (2)'s centring: q is the largest positive value, q + 1 the most negative (q + 1 - p = -q)."""
+def test_decoding_centres_at_q_exactly(group=G128) -> None:
+    """Eq. (2)'s centring: q is the largest positive value, q + 1 the most negative (q + 1 - p = -q). (At 2048
+    bits, q is beyond a float: a value that large is refused whichever side it is centred to.)"""
     q, p = int(group.q), int(group.p)
     values = decode([gmpy2.mpz(q), gmpy2.mpz(q + 1), gmpy2.mpz(q - 1), gmpy2.mpz(p - 1)], 1.0, group, (4,))
     assert values[0] == float(q) and values[1] == float(-q)
     assert values[2] == float(q - 1) and values[3] == -1.0
 
 
-@pytest.mark.parametrize("group", [G128, G2048], ids=["128bit", "2048bit"])
-def test_row_sums_centre_at_q_exactly(group) -> None:
+def test_row_sums_centre_at_q_exactly(group=G128) -> None:
     """Dec+'s integer centring has the same boundary as eq. (2): q stays q, q + 1 becomes -q."""
     q = int(group.q)
     rows = RowSums(np.array([0, 1, 2]), 3)
     psi = rows([gmpy2.mpz(q), gmpy2.mpz(q + 1), gmpy2.mpz(q - 1)], np.ones(3), group)
     assert psi.tolist() == [float(q), float(-q), float(q - 1)]
+
+
+@pytest.mark.parametrize("group", [G128, G2048], ids=["128bit", "2048bit"])
+def test_decoding_refuses_a_value_beyond_its_magnitude_bound_and_keeps_one_at_it(group) -> None:
+    """``magnitude_bits`` = 3 allows |k| <= 2^3 exactly: 8 and -8 decode, 9 and -9 are refused."""
+    p = group.p
+    values = decode([gmpy2.mpz(8), p - 8, gmpy2.mpz(0)], 1.0, group, (3,), magnitude_bits=3.0)
+    assert values.tolist() == [8.0, -8.0, 0.0]
+    for beyond in (gmpy2.mpz(9), p - 9):
+        with pytest.raises(PlaintextOverflowError, match="beyond its declared magnitude bound"):
+            decode([gmpy2.mpz(1), beyond], 1.0, group, (2,), magnitude_bits=3.0)
+
+
+@pytest.mark.parametrize("group", [G128, G2048], ids=["128bit", "2048bit"])
+def test_a_magnitude_bound_is_valid_from_zero_to_below_log2_q(group) -> None:
+    """0 bits (|k| <= 1) is a valid bound; a negative one, log2(q) itself, NaN and infinity are corrupt data."""
+    assert decode([gmpy2.mpz(1), group.p - 1], 1.0, group, (2,), magnitude_bits=0.0).tolist() == [1.0, -1.0]
+    assert decode([gmpy2.mpz(1)], 1.0, group, (1,), magnitude_bits=group.log2_q - 0.01).tolist() == [1.0]
+    for bad in (-0.5, -1.0, group.log2_q, group.log2_q + 1, math.nan, math.inf):
+        with pytest.raises(PlaintextOverflowError, match="magnitude bound is invalid"):
+            decode([gmpy2.mpz(1)], 1.0, group, (1,), magnitude_bits=bad)
+
+
+def test_decoding_refuses_a_gain_that_does_not_fit_the_shape() -> None:
+    """A gain numpy would broadcast to a larger array ((2, 1) against (2,)) is refused, not silently used."""
+    with pytest.raises(ValueError):
+        decode([gmpy2.mpz(1), gmpy2.mpz(2)], np.array([[1.0], [2.0]]), G128, (2,))
+    assert decode([gmpy2.mpz(4), gmpy2.mpz(6)], np.array([2.0, 3.0]), G128, (2,)).tolist() == [2.0, 2.0]
+
+
+def _small_safe_prime_group(bits: int = 40) -> Group:
+    """A real safe-prime group small enough that q // 2 and its neighbours are exact floats."""
+    q = gmpy2.next_prime(gmpy2.mpz(1) << (bits - 1))
+    while not gmpy2.is_prime(2 * q + 1):
+        q = gmpy2.next_prime(q)
+    return Group("small", 2 * q + 1, q, gmpy2.mpz(4))
+
+
+def test_encoding_refuses_exactly_half_of_q_and_keeps_one_below() -> None:
+    """|k| < q/2 (q // 2 itself does not fit: a product's centring needs the margin), of either sign."""
+    group = _small_safe_prime_group()
+    half = int(group.half)
+    for bad in (half, -half, half + 1):
+        with pytest.raises(PlaintextOverflowError, match="does not fit"):
+            encode(np.array([float(bad)]), 1.0, group)
+    (m,) = encode(np.array([float(half - 1000)]), 1.0, group)
+    assert abs(_signed(m, group) - (half - 1000)) <= 256

@@ -1,0 +1,407 @@
+"""Mutation testing of the security- and safety-critical modules, on cosmic-ray, sized for a 2-core machine.
+
+    python tools/mutation.py crypto/encoding.py      # one module (a path under encmc_cli/, see mutation.toml)
+    python tools/mutation.py --all --jobs 2          # every module of tools/mutation.toml, two at a time
+    python tools/mutation.py --report                # the table of the last scores (docs/testing.md's)
+
+Why cosmic-ray (and not mutmut 3): cosmic-ray mutates the module's file on disk and runs a test command, so a
+mutant is seen by everything the tests start, the ``encmc`` commands and the ``encmc serve`` services in their
+own processes included, exactly as when a bug is applied to a clone by hand. mutmut 3 rewrites every function
+into a trampoline switched in the test process, which the many subprocess tests here would not see.
+
+What this file adds to cosmic-ray, and why:
+
+* **A scratch copy per module** (``$TMPDIR/encmc-mutation/MODULE``, put first on ``PYTHONPATH``): the work tree
+  is never touched, and two modules run at once without seeing each other's mutants.
+* **Test selection by coverage.** One coverage run of the module's test folders (``coverage`` with a context per
+  test, carried into the tests' subprocesses through ``COVERAGE_PROCESS_START`` and an environment variable the
+  configuration expands) maps each line to the tests that execute it. Each mutant then runs only those tests,
+  fastest first, stopping at the first failure (``_select``, cosmic-ray's test command): a few seconds each
+  instead of the folders' minutes. A mutant no test executes survives without a run.
+* **Mutants that cannot change behaviour are skipped**: those inside annotations (the modules use
+  ``from __future__ import annotations``; an annotation is never evaluated), lines marked ``# pragma: no
+  mutate``, and the equivalent mutants listed in ``tools/mutation-equivalent.toml``, each with its reason.
+
+Scores go to ``tools/mutation-results.json`` (one entry per module, replaced by each run of it) and from there
+to the table in docs/testing.md (``--report --write``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import concurrent.futures
+import difflib
+import hashlib
+import json
+import os
+import shutil
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "tools" / "mutation.toml"
+EQUIVALENT = ROOT / "tools" / "mutation-equivalent.toml"
+RESULTS = ROOT / "tools" / "mutation-results.json"
+DOCS = ROOT / "docs" / "testing.md"
+PLUGIN = "mutation_plugin"  # tools/mutation_plugin.py: each test's coverage context
+BEGIN, END = "<!-- mutation scores: begin (python tools/mutation.py --report --write) -->", "<!-- mutation scores: end -->"
+
+
+def _config() -> dict:
+    return tomllib.loads(CONFIG.read_text())
+
+
+def _slug(module: str) -> str:
+    return module.removesuffix(".py").replace("/", ".")
+
+
+# --- the scratch copy -------------------------------------------------------------------------------------------
+
+def _copy_project(tree: Path) -> None:
+    """The package (with its built C part), the tests, the tools and the project files, into ``tree``."""
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis", ".pytest_cache")
+    for name in ("encmc_cli", "tests", "tools"):
+        shutil.copytree(ROOT / name, tree / name, ignore=ignore)
+    for name in ("pyproject.toml", "setup.py", "README.md"):
+        shutil.copy(ROOT / name, tree / name)
+
+
+def scratch(module: str, base: Path) -> Path:
+    """A copy of the project in ``base/MODULE``, with the module's pristine source kept beside it."""
+    tree = base / _slug(module)
+    if tree.exists():
+        shutil.rmtree(tree)
+    _copy_project(tree)
+    shutil.copy(tree / "encmc_cli" / module, tree / ".pristine.py")
+    return tree
+
+
+def _env(tree: Path) -> dict[str, str]:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(tree / "tools")]), PYTHONDONTWRITEBYTECODE="1")
+    env.pop("COVERAGE_PROCESS_START", None)
+    return env
+
+
+def _pytest(tree: Path, *args: str) -> list[str]:
+    # -n 0: one process (the coverage contexts and -x need it; the machine's other core runs another module)
+    return [sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider", "-p", PLUGIN, *args]
+
+
+# --- which tests execute which lines ----------------------------------------------------------------------------
+
+def _fingerprint(folders: list[str]) -> str:
+    """A digest of the package's sources and of the tests in ``folders`` (with the shared conftest): a module's
+    coverage map is reused while it is unchanged."""
+    digest = hashlib.sha256()
+    paths = [p for p in (ROOT / "encmc_cli").rglob("*") if p.suffix in (".py", ".c", ".h", ".json")]
+    paths += [p for p in (ROOT / "tests").glob("*.py")]
+    paths += [p for folder in folders for p in (ROOT / folder).rglob("*") if p.suffix in (".py", ".json", ".h5")]
+    for path in sorted(set(paths)):
+        if path.is_file():
+            digest.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
+
+
+def coverage_maps(modules: list[str], base: Path, jobs: int, log=lambda line: print(line, flush=True)) -> dict[str, dict]:
+    """{module: {"lines": {line: [test ids]}, "durations": {test id: seconds}}} over each module's folders.
+
+    One coverage run serves every module asked for that has no map of the current sources yet: the union of
+    their folders, all their files measured at once, on ``jobs`` cores. Maps are kept in ``base`` and reused.
+    A test that fails without a mutant is left out (it would "kill" every mutant it runs against)."""
+    config = _config()
+    cache_file = base / "coverage-maps.json"
+    cache = json.loads(cache_file.read_text()) if cache_file.exists() else {}
+    fingerprints = {m: _fingerprint(config["modules"][m]) for m in modules}
+    missing = [m for m in modules if cache.get(m, {}).get("fingerprint") != fingerprints[m]]
+    if missing:
+        folders = sorted({f for m in missing for f in config["modules"][m]})
+        log(f"coverage of {', '.join(folders)} for {', '.join(missing)}")
+        measured, failed = _measure(missing, folders, base / "coverage", jobs)
+        if failed:
+            log(f"{len(failed)} tests fail without any mutant and are left out: " + ", ".join(failed))
+        for module in missing:
+            cache[module] = {"fingerprint": fingerprints[module], **measured[module]}
+        cache_file.write_text(json.dumps(cache))
+    maps = {}
+    for module in modules:
+        folders = tuple(f.rstrip("/") + "/" for f in config["modules"][module])
+        measured = cache[module]
+        lines = {line: [t for t in tests if t.startswith(folders)] for line, tests in measured["lines"].items()}
+        maps[module] = {"lines": {line: tests for line, tests in lines.items() if tests},
+                        "durations": measured["durations"]}
+    return maps
+
+
+def _measure(modules: list[str], folders: list[str], tree: Path, jobs: int) -> tuple[dict[str, dict], list[str]]:
+    if tree.exists():
+        shutil.rmtree(tree)
+    _copy_project(tree)
+    data, rc = tree / ".coverage-mutation", tree / ".coveragerc-mutation"
+    rc.write_text("[run]\n"
+                  f"data_file = {data}\n"
+                  "parallel = true\n"
+                  "sigterm = true\n"
+                  "include =\n" + "".join(f"    {tree / 'encmc_cli' / m}\n" for m in modules) +
+                  "context = ${ENCMC_MUTATION_CONTEXT}\n")
+    env = _env(tree)
+    env["COVERAGE_PROCESS_START"] = str(rc)  # every Python process the tests start measures itself
+    env["ENCMC_MUTATION_DURATIONS"] = str(tree / ".durations")
+    # the test processes of pytest-xdist are such processes too: the plugin switches each one's context
+    subprocess.run([sys.executable, "-m", "coverage", "run", f"--rcfile={rc}", "-m", "pytest", "-q",
+                    "-n", str(jobs) if jobs > 1 else "0", "-p", "no:cacheprovider", "-p", PLUGIN, *folders],
+                   cwd=tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run([sys.executable, "-m", "coverage", "combine", f"--rcfile={rc}"], cwd=tree, env=env,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    import coverage
+
+    cov = coverage.CoverageData(basename=str(data))
+    cov.read()
+    durations: dict[str, float] = {}
+    failed: set[str] = set()
+    for part in tree.glob(".durations.*.json"):
+        record = json.loads(part.read_text())
+        durations.update(record["durations"])
+        failed.update(record["failed"])
+    maps = {}
+    for module in modules:
+        by_line = cov.contexts_by_lineno(str(tree / "encmc_cli" / module))
+        lines = {str(line): sorted(c for c in contexts if c and c not in failed) for line, contexts in by_line.items()}
+        maps[module] = {"lines": {line: tests for line, tests in lines.items() if tests}, "durations": durations}
+    return maps, sorted(failed)
+
+
+# --- which mutants are skipped ----------------------------------------------------------------------------------
+
+def _annotation_spans(source: str) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    spans = []
+    for node in ast.walk(ast.parse(source)):
+        notes = []
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            notes.append(node.returns)
+        elif isinstance(node, ast.arg):
+            notes.append(node.annotation)
+        elif isinstance(node, ast.AnnAssign):
+            notes.append(node.annotation)
+        spans += [((n.lineno, n.col_offset), (n.end_lineno, n.end_col_offset)) for n in notes if n is not None]
+    return spans
+
+
+def _equivalents(module: str) -> list[dict]:
+    if not EQUIVALENT.exists():
+        return []
+    return [e for e in tomllib.loads(EQUIVALENT.read_text()).get("equivalent", []) if e["module"] == module]
+
+
+def prune_operators(session: Path) -> int:
+    """Drop the binary and comparison replacements outside tools/mutation.toml's [operators]; how many."""
+    keep = _config()["operators"]
+    kept = {f"core/ReplaceBinaryOperator_{k}" for k in keep["binary"]}
+    kept |= {f"core/ReplaceComparisonOperator_{k}" for k in keep["comparison"]}
+    db = sqlite3.connect(session)
+    drop = [job for job, operator in db.execute("select job_id, operator_name from mutation_specs")
+            if operator.startswith(("core/ReplaceBinaryOperator_", "core/ReplaceComparisonOperator_"))
+            and operator not in kept]
+    for table in ("mutation_specs", "work_items"):
+        db.executemany(f"delete from {table} where job_id = ?", [(job,) for job in drop])
+    db.commit()
+    db.close()
+    return len(drop)
+
+
+def _mutated_line(source: str, operator: str, args: str | None, occurrence: int, line: int) -> str:
+    """The text of ``line`` (stripped) after cosmic-ray's mutation ``operator`` #``occurrence``."""
+    from cosmic_ray.mutating import mutate_code
+    from cosmic_ray.plugins import get_operator
+
+    options = json.loads(args or "{}")
+    options = json.loads(options) if isinstance(options, str) else options  # cosmic-ray stores it encoded twice
+    mutated = mutate_code(source, get_operator(operator)(**options), occurrence)
+    return mutated.splitlines()[line - 1].strip() if mutated else ""
+
+
+def skip_unchangeable(session: Path, module_file: Path, module: str) -> dict[str, str]:
+    """Mark as skipped the mutants that cannot change behaviour; {job id: why}."""
+    source = module_file.read_text()
+    lines = source.splitlines()
+    notes = _annotation_spans(source)
+    equivalent = _equivalents(module)
+    why: dict[str, str] = {}
+    db = sqlite3.connect(session)
+    for job, operator, args, occurrence, line, col in db.execute(
+            "select job_id, operator_name, operator_args, occurrence, start_pos_row, start_pos_col "
+            "from mutation_specs"):
+        text = lines[line - 1] if 0 < line <= len(lines) else ""
+        if any(a <= (line, col) < b for a, b in notes):
+            why[job] = "annotation"
+        elif "pragma: no mutate" in text:
+            why[job] = "pragma"
+        else:
+            for e in equivalent:
+                if e["line"].strip() == text.strip() and e["operator"] == operator and (
+                        "mutant" not in e or _mutated_line(source, operator, args, occurrence, line) == e["mutant"]):
+                    why[job] = "equivalent: " + e["reason"]
+    db.close()
+    from cosmic_ray.work_db import WorkDB, use_db
+    from cosmic_ray.work_item import WorkerOutcome, WorkResult
+
+    with use_db(str(session), WorkDB.Mode.open) as work_db:
+        for job in why:
+            work_db.set_result(job, WorkResult(worker_outcome=WorkerOutcome.SKIPPED))
+    return why
+
+
+# --- one mutant's tests (cosmic-ray's test command) -------------------------------------------------------------
+
+def select(tree: Path, module: str) -> int:
+    """Run the tests that execute the lines this mutant changed, fastest first, to the first failure."""
+    mutated = (tree / "encmc_cli" / module).read_text().splitlines()
+    pristine = (tree / ".pristine.py").read_text().splitlines()
+    changed: set[int] = set()
+    for tag, i1, i2, _, _ in difflib.SequenceMatcher(None, pristine, mutated, autojunk=False).get_opcodes():
+        if tag != "equal":
+            changed.update(range(i1 + 1, max(i2, i1 + 1) + 1))
+    cmap = json.loads((tree / ".coverage-map.json").read_text())
+    tests: set[str] = set()
+    for line in changed:
+        tests.update(cmap["lines"].get(str(line), []))
+    if not tests:
+        return 0  # executed by no test: it survives
+    ordered = sorted(tests, key=lambda t: cmap["durations"].get(t, 60.0))
+    args = tree / ".selected"
+    args.write_text("\n".join(ordered))
+    proc = subprocess.run(_pytest(tree, "-x", f"@{args}"), cwd=tree, env=_env(tree), stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+    return 0 if proc.returncode == 0 else 1
+
+
+# --- a module, start to end -------------------------------------------------------------------------------------
+
+def run_module(module: str, cmap: dict, base: Path, log=lambda line: print(line, flush=True)) -> dict:
+    config = _config()
+    started = time.monotonic()
+    tree = scratch(module, base)
+    (tree / ".coverage-map.json").write_text(json.dumps(cmap))
+    cfg = tree / ".cosmic-ray.toml"
+    cfg.write_text(
+        "[cosmic-ray]\n"
+        f'module-path = "{tree / "encmc_cli" / module}"\n'
+        f"timeout = {float(config['settings']['timeout'])}\n"
+        "excluded-modules = []\n"
+        f'test-command = "{sys.executable} {tree / "tools" / "mutation.py"} --select {module} --tree {tree}"\n'
+        '[cosmic-ray.distributor]\nname = "local"\n')
+    session = tree / ".session.sqlite"
+    subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "init", str(cfg), str(session)], cwd=tree, check=True,
+                   env=_env(tree), stdout=subprocess.DEVNULL)
+    prune_operators(session)
+    skipped = skip_unchangeable(session, tree / "encmc_cli" / module, module)
+    db = sqlite3.connect(session)
+    total = db.execute("select count(*) from work_items").fetchone()[0]
+    db.close()
+    log(f"{module}: {total} mutants, {len(skipped)} skipped; running the rest")
+    subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "exec", str(cfg), str(session)], cwd=tree,
+                   env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return summarize(module, session, tree, skipped, time.monotonic() - started)
+
+
+def summarize(module: str, session: Path, tree: Path, skipped: dict[str, str], seconds: float) -> dict:
+    db = sqlite3.connect(session)
+    rows = db.execute("select s.job_id, s.operator_name, s.start_pos_row, r.worker_outcome, r.test_outcome "
+                      "from mutation_specs s left join work_results r on s.job_id = r.job_id").fetchall()
+    db.close()
+    lines = (tree / ".pristine.py").read_text().splitlines()
+    counts = {"killed": 0, "survived": 0, "skipped": 0, "incompetent": 0, "not run": 0}
+    survivors = []
+    for job, operator, line, worker, test in rows:
+        if worker == "skipped":
+            counts["skipped"] += 1
+        elif test == "killed":
+            counts["killed"] += 1
+        elif test == "survived":
+            counts["survived"] += 1
+            survivors.append({"line": line, "operator": operator, "source": lines[line - 1].strip()})
+        elif test == "incompetent" or worker in ("exception", "abnormal"):
+            counts["incompetent"] += 1
+        else:
+            counts["not run"] += 1
+    judged = counts["killed"] + counts["survived"]
+    result = {"module": module, **counts, "score": round(100 * counts["killed"] / judged, 1) if judged else None,
+              "seconds": round(seconds), "date": time.strftime("%Y-%m-%d"),
+              "survivors": sorted(survivors, key=lambda s: (s["line"], s["operator"]))}
+    return result
+
+
+def _save(result: dict) -> None:
+    results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    results[result["module"]] = result
+    RESULTS.write_text(json.dumps(dict(sorted(results.items())), indent=1) + "\n")
+
+
+def table() -> str:
+    results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    rows = ["| module | mutants | killed | survived | skipped (equivalent, annotation) | score | run on |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+    for module in _config()["modules"]:
+        r = results.get(module)
+        if r is None:
+            rows.append(f"| `{module}` | | | | | not run yet | |")
+            continue
+        total = r["killed"] + r["survived"] + r["skipped"] + r["incompetent"] + r["not run"]
+        rows.append(f"| `{module}` | {total} | {r['killed']} | {r['survived']} | {r['skipped']} | "
+                    f"{r['score']} % | {r['date']} |")
+    return "\n".join(rows)
+
+
+def _write_docs() -> None:
+    text = DOCS.read_text()
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    DOCS.write_text(f"{head}{BEGIN}\n{table()}\n{END}{tail}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("modules", nargs="*", help="paths under encmc_cli/, as in tools/mutation.toml")
+    parser.add_argument("--all", action="store_true", help="every module of tools/mutation.toml")
+    parser.add_argument("--jobs", type=int, default=1, help="modules at once (each runs on one core)")
+    parser.add_argument("--report", action="store_true", help="print the scores of the last runs")
+    parser.add_argument("--write", action="store_true", help="with --report: write them into docs/testing.md")
+    parser.add_argument("--select", metavar="MODULE", help=argparse.SUPPRESS)  # cosmic-ray's test command
+    parser.add_argument("--tree", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.select:
+        return select(args.tree, args.select)
+    if args.report:
+        if args.write:
+            _write_docs()
+        print(table())
+        return 0
+    known = _config()["modules"]
+    modules = list(known) if args.all else args.modules
+    unknown = [m for m in modules if m not in known]
+    if not modules or unknown:
+        parser.error(f"name modules of tools/mutation.toml ({', '.join(known)})" if not unknown else
+                     f"not in tools/mutation.toml: {', '.join(unknown)}")
+    base = Path(tempfile.gettempdir()) / "encmc-mutation"
+    base.mkdir(exist_ok=True)
+    maps = coverage_maps(modules, base, max(1, args.jobs))
+    with concurrent.futures.ThreadPoolExecutor(max(1, args.jobs)) as pool:
+        running = [pool.submit(run_module, m, maps[m], base) for m in modules]
+        for done in concurrent.futures.as_completed(running):
+            result = done.result()
+            _save(result)
+            print(f"{result['module']}: {result['killed']} killed, {result['survived']} survived, "
+                  f"{result['skipped']} skipped, {result['incompetent']} incompetent: score {result['score']} % "
+                  f"({result['seconds']} s)", flush=True)
+            for s in result["survivors"]:
+                print(f"    survived  line {s['line']:4d}  {s['operator']:45s}  {s['source'][:70]}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
