@@ -2,6 +2,7 @@
 
     python tools/mutation.py crypto/encoding.py      # one module (a path under encmc_cli/, see mutation.toml)
     python tools/mutation.py --all --jobs 2          # every module of tools/mutation.toml, two at a time
+    python tools/mutation.py --survivors crypto/encoding.py  # only the last run's survivors, after adding tests
     python tools/mutation.py --report                # the table of the last scores (docs/testing.md's)
 
 Why cosmic-ray (and not mutmut 3): cosmic-ray mutates the module's file on disk and runs a test command, so a
@@ -282,7 +283,8 @@ def select(tree: Path, module: str) -> int:
 
 # --- a module, start to end -------------------------------------------------------------------------------------
 
-def run_module(module: str, cmap: dict, base: Path, log=lambda line: print(line, flush=True)) -> dict:
+def run_module(module: str, cmap: dict, base: Path, survivors_only: bool = False,
+               log=lambda line: print(line, flush=True)) -> dict:
     config = _config()
     started = time.monotonic()
     tree = scratch(module, base)
@@ -300,38 +302,72 @@ def run_module(module: str, cmap: dict, base: Path, log=lambda line: print(line,
                    env=_env(tree), stdout=subprocess.DEVNULL)
     prune_operators(session)
     skipped = skip_unchangeable(session, tree / "encmc_cli" / module, module)
+    carried = carry_over_killed(module, session, tree, skipped) if survivors_only else 0
     db = sqlite3.connect(session)
     total = db.execute("select count(*) from work_items").fetchone()[0]
     db.close()
-    log(f"{module}: {total} mutants, {len(skipped)} skipped; running the rest")
+    log(f"{module}: {total} mutants, {len(skipped)} skipped, {carried} killed in the last run; running the rest")
     subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "exec", str(cfg), str(session)], cwd=tree,
                    env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return summarize(module, session, tree, skipped, time.monotonic() - started)
 
 
+def _source_digest(tree: Path) -> str:
+    return hashlib.sha256((tree / ".pristine.py").read_bytes()).hexdigest()
+
+
+def carry_over_killed(module: str, session: Path, tree: Path, skipped: dict[str, str]) -> int:
+    """For ``--survivors``: every mutant that is not among the last run's survivors counts as killed again,
+    without a run (tests added since can only kill more). Refused when the module's source has changed."""
+    last = json.loads(RESULTS.read_text()).get(module) if RESULTS.exists() else None
+    if last is None or last.get("source") != _source_digest(tree):
+        raise SystemExit(f"{module}: --survivors needs a full run of this very source first; run it without")
+    survivors = {(s["operator"], s["source"], s["mutant"]) for s in last["survivors"]}
+    source = (tree / ".pristine.py").read_text()
+    lines = source.splitlines()
+    from cosmic_ray.work_db import WorkDB, use_db
+    from cosmic_ray.work_item import TestOutcome, WorkerOutcome, WorkResult
+
+    db = sqlite3.connect(session)
+    specs = db.execute("select job_id, operator_name, operator_args, occurrence, start_pos_row from mutation_specs")
+    killed = [job for job, operator, args, occurrence, line in specs if job not in skipped and
+              (operator, lines[line - 1].strip(), _mutated_line(source, operator, args, occurrence, line))
+              not in survivors]
+    db.close()
+    with use_db(str(session), WorkDB.Mode.open) as work_db:
+        for job in killed:
+            work_db.set_result(job, WorkResult(worker_outcome=WorkerOutcome.NORMAL, test_outcome=TestOutcome.KILLED,
+                                               output="killed in the last run"))
+    return len(killed)
+
+
 def summarize(module: str, session: Path, tree: Path, skipped: dict[str, str], seconds: float) -> dict:
     db = sqlite3.connect(session)
-    rows = db.execute("select s.job_id, s.operator_name, s.start_pos_row, r.worker_outcome, r.test_outcome "
+    rows = db.execute("select s.job_id, s.operator_name, s.operator_args, s.occurrence, s.start_pos_row, "
+                      "r.worker_outcome, r.test_outcome "
                       "from mutation_specs s left join work_results r on s.job_id = r.job_id").fetchall()
     db.close()
-    lines = (tree / ".pristine.py").read_text().splitlines()
+    source = (tree / ".pristine.py").read_text()
+    lines = source.splitlines()
     counts = {"killed": 0, "survived": 0, "skipped": 0, "incompetent": 0, "not run": 0}
     survivors = []
-    for job, operator, line, worker, test in rows:
+    for job, operator, args, occurrence, line, worker, test in rows:
+        worker, test = (worker or "").lower(), (test or "").lower()  # cosmic-ray stores KILLED, SKIPPED, ...
         if worker == "skipped":
             counts["skipped"] += 1
         elif test == "killed":
             counts["killed"] += 1
         elif test == "survived":
             counts["survived"] += 1
-            survivors.append({"line": line, "operator": operator, "source": lines[line - 1].strip()})
+            survivors.append({"line": line, "operator": operator, "source": lines[line - 1].strip(),
+                              "mutant": _mutated_line(source, operator, args, occurrence, line)})
         elif test == "incompetent" or worker in ("exception", "abnormal"):
             counts["incompetent"] += 1
         else:
             counts["not run"] += 1
     judged = counts["killed"] + counts["survived"]
     result = {"module": module, **counts, "score": round(100 * counts["killed"] / judged, 1) if judged else None,
-              "seconds": round(seconds), "date": time.strftime("%Y-%m-%d"),
+              "seconds": round(seconds), "date": time.strftime("%Y-%m-%d"), "source": _source_digest(tree),
               "survivors": sorted(survivors, key=lambda s: (s["line"], s["operator"]))}
     return result
 
@@ -369,6 +405,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("modules", nargs="*", help="paths under encmc_cli/, as in tools/mutation.toml")
     parser.add_argument("--all", action="store_true", help="every module of tools/mutation.toml")
     parser.add_argument("--jobs", type=int, default=1, help="modules at once (each runs on one core)")
+    parser.add_argument("--survivors", action="store_true",
+                        help="run only the last run's survivors (after adding tests; the module unchanged)")
     parser.add_argument("--report", action="store_true", help="print the scores of the last runs")
     parser.add_argument("--write", action="store_true", help="with --report: write them into docs/testing.md")
     parser.add_argument("--select", metavar="MODULE", help=argparse.SUPPRESS)  # cosmic-ray's test command
@@ -391,7 +429,7 @@ def main(argv: list[str] | None = None) -> int:
     base.mkdir(exist_ok=True)
     maps = coverage_maps(modules, base, max(1, args.jobs))
     with concurrent.futures.ThreadPoolExecutor(max(1, args.jobs)) as pool:
-        running = [pool.submit(run_module, m, maps[m], base) for m in modules]
+        running = [pool.submit(run_module, m, maps[m], base, args.survivors) for m in modules]
         for done in concurrent.futures.as_completed(running):
             result = done.result()
             _save(result)

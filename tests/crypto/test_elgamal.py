@@ -218,3 +218,19 @@ def test_a_product_whose_bound_reaches_log2_q_is_refused_and_one_just_below_is_n
     with pytest.raises(PlaintextOverflowError, match="plaintext space"):
         elgamal.multiply(at_limit, one)
     assert elgamal.multiply(below, one).magnitude_bits[0] < group.log2_q
+
+
+def test_check_ciphertexts_names_a_subgroup_failure_next_to_a_valid_c1_of_one(sk128) -> None:
+    """c1 = 1 is an element of G (g^0): a pair (1, non-member) is "not in the subgroup", not "out of range"."""
+    group = sk128.public.group
+    ct = encrypt(sk128.public, np.array([1.0]), 1e6)
+    with pytest.raises(CiphertextError, match="ciphertext 0 is not in the quadratic-residue subgroup"):
+        check_ciphertexts(group, [mpz(1)], [group.p - ct.c2[0]])
+    with pytest.raises(CiphertextError, match="ciphertext 0 is out of range"):
+        check_ciphertexts(group, [mpz(1)], [group.p])
+
+
+def test_a_multiplier_of_no_factors_takes_an_empty_operand(sk128) -> None:
+    empty = encrypt(sk128.public, np.zeros(0), 1e6)
+    product = elgamal.Multiplier(empty).times(empty)
+    assert product.shape == (0,) and product.data.shape == (0, 2, sk128.public.group.field.n)

@@ -9,7 +9,7 @@ from pathlib import Path
 import gmpy2
 import pytest
 
-from encmc_cli.crypto import keyfiles, public, secret
+from encmc_cli.crypto import groups, keyfiles, public, secret
 from encmc_cli.errors import KeyFileError
 
 
@@ -212,3 +212,34 @@ def test_the_secret_exponent_reaches_its_declared_length(short: bool) -> None:
     assert len({int(k.s) for k in keys}) == 48
     for k in keys[:4]:
         assert gmpy2.powmod(k.public.group.g, k.s, k.public.group.p) == k.public.h
+
+
+@pytest.mark.parametrize("bits", [2048, 3072, 4096])
+def test_the_standard_sizes_take_their_rfc7919_group(bits: int) -> None:
+    """2048, 3072 and 4096 bits are ffdhe2048/3072/4096 (a fresh prime of that size would take minutes)."""
+    key = secret.generate(bits)
+    assert key.public.group.name == f"ffdhe{bits}" and key.public.group.bits == bits
+    assert key.public.group.p == groups.named_group(f"ffdhe{bits}").p
+
+
+def test_a_secret_key_prints_as_its_fingerprints_first_16_digits(sk128) -> None:
+    assert repr(sk128) == f"SecretKey(fingerprint={sk128.public.fingerprint[:16]}…)"
+
+
+def test_the_secret_exponent_is_checked_at_its_range_and_length_edges(sk2048) -> None:
+    """from_exponent takes 1 < s < q with at most exponent_bits bits (and h = g^s); each edge, both sides."""
+    group, bits = sk2048.public.group, sk2048.public.exponent_bits
+
+    def key(s: int, exponent_bits: int = bits) -> secret.SecretKey:
+        s = gmpy2.mpz(s)
+        h = gmpy2.powmod(group.g, s, group.p)
+        return secret.SecretKey.from_exponent(public.PublicKey(group, h, exponent_bits), s, "k.key")
+
+    assert key(2).s == 2 and key(2**bits - 1).s == 2**bits - 1
+    for s in (1, 0, 2**bits):
+        with pytest.raises(KeyFileError, match="k.key: s is out of range"):
+            key(s)
+    full = int(group.q.bit_length())
+    assert key(group.q - 1, full).s == group.q - 1
+    with pytest.raises(KeyFileError, match="s is out of range"):
+        key(group.q, full)

@@ -267,3 +267,80 @@ def test_a_forged_first_row_is_refused_by_the_start_pose_check(tmp_path: Path, s
     with reader.open_archive(tmp_path / "good.h5") as archive:  # the honest archive starts where it was recorded
         pose = start_pose(archive, sk128, ["theta"], [scenario.arm.encoder_counts], scenario.bounds.theta)
         assert pose.tolist() == [0.0]
+
+
+def _square_near(target: int, group, up: bool) -> int:  # noqa: ANN001
+    """The element of G nearest ``target`` from above (or from below): a plaintext Dec+ can be given exactly."""
+    k = target
+    while gmpy2.jacobi(k, group.p) != 1:
+        k += 1 if up else -1
+    return k
+
+
+@pytest.mark.parametrize("paired", [False, True], ids=["one-term", "paired"])
+def test_the_row_sum_limit_is_the_bound_times_the_columns_incl_a_retimed_replays_two(sk128, paired: bool) -> None:
+    """Dec+ refuses a row sum beyond 2^ceil(bits) x its columns: 11, or 13 for a retimed archive's replay
+    (θ_other and τ̂e_other come twice). A sum at the limit is decoded (with a gain that keeps ψ small)."""
+    group = sk128.public.group
+    plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
+    plant.parameters(design.controller_matrix(), 1e6, paired=paired)
+    n, limit = plant.rows.size, (1 << 10) * (13 if paired else 11)
+    assert n == (88 + 16 if paired else 88)
+    row0 = int(np.sum(plant.rows == 0))
+
+    def products(first: int) -> CipherArray:
+        k = [first] + [1] * (n - 1)  # row 0 sums to first + row0 - 1
+        c1, c2 = sk128.public.encrypt_elements([gmpy2.mpz(v) for v in k])
+        return CipherArray(group, c1, c2, (n,), 1e12, 10.0)
+
+    above = _square_near(limit + 1 - (row0 - 1), group, up=True)
+    with pytest.raises(SafeStop, match="beyond the headroom"):
+        plant.receive(products(above))
+    at = _square_near(limit - (row0 - 1), group, up=False)
+    psi = plant.receive(products(at))
+    assert psi[0] == pytest.approx((at + row0 - 1) / 1e12) and psi[1] == pytest.approx(np.sum(plant.rows == 1) / 1e12)
+
+
+def test_sparse_parameters_are_the_non_zero_entries_and_the_full_ones_all_88() -> None:
+    phi = design.controller_matrix()
+    sparse = PlantSide(None, 1e6, BOUNDS, LoopOptions(sparse=True))
+    values, cols = sparse.parameters(phi, 1e6)
+    rows, expected_cols = np.nonzero(phi)
+    assert np.array_equal(values, phi[rows, expected_cols]) and np.array_equal(cols, expected_cols)
+    assert np.array_equal(sparse.rows, rows) and np.all(values != 0) and values.size < 88
+    full_values, full_cols = PlantSide(None, 1e6, BOUNDS).parameters(phi, 1e6)
+    assert np.array_equal(full_values, phi.ravel()) and np.array_equal(full_cols, np.tile(np.arange(11), 8))
+
+
+def test_only_a_plant_side_with_a_secret_key_is_encrypted(sk128) -> None:
+    plain, keyed = PlantSide(None, 1e6, BOUNDS), PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
+    assert plain.encrypted is False and keyed.encrypted is True
+    assert isinstance(plain.send(np.zeros(9)), np.ndarray) and isinstance(keyed.send(np.zeros(9)), CipherArray)
+
+
+@pytest.mark.parametrize("counts", [0, 4096, 1000])
+def test_the_start_pose_is_rounded_to_the_followers_encoder_counts(tmp_path: Path, sk128, counts: int) -> None:
+    """θ = 0.5 rad at step 0 becomes the nearest multiple of 2π / counts (as the encoder reads it); with no
+    encoder (0 counts) the decoded value itself."""
+    from encmc_cli.roles.plant import start_pose
+    encmc.record(sk128, scenario="free", duration=1.0, seed=1, out=tmp_path / "good.h5")
+    _with_row_replaced(tmp_path / "good.h5", tmp_path / "half.h5", 0, 0.5)
+    with reader.open_archive(tmp_path / "half.h5") as archive:
+        (pose,) = start_pose(archive, sk128, ["theta"], [counts], math.pi)
+    if counts:
+        step = 2 * math.pi / counts
+        assert pose == round(0.5 / step) * step
+    else:
+        assert abs(pose - 0.5) < 1e-4
+
+
+def test_a_wrong_key_is_named_by_both_fingerprints_first_16_digits(tmp_path: Path, sk128) -> None:
+    from encmc_cli.errors import KeyFileError
+    from encmc_cli.roles.plant import decrypt_signals
+    encmc.record(sk128, scenario="free", duration=0.2, seed=1, out=tmp_path / "a.h5")
+    other = secret.generate(128)
+    with reader.open_archive(tmp_path / "a.h5") as archive, pytest.raises(KeyFileError) as refused:
+        decrypt_signals(archive, other)
+    assert str(refused.value).startswith(
+        f"the key (fingerprint {other.public.fingerprint[:16]}…) is not the archive's "
+        f"({sk128.public.fingerprint[:16]}…)")
