@@ -135,7 +135,7 @@ def coverage_maps(modules: list[str], base: Path, jobs: int, log=lambda line: pr
         measured = cache[module]
         lines = {line: [t for t in tests if t.startswith(folders)] for line, tests in measured["lines"].items()}
         maps[module] = {"lines": {line: tests for line, tests in lines.items() if tests},
-                        "durations": measured["durations"]}
+                        "durations": measured["durations"], "import_lines": measured.get("import_lines")}
     return maps
 
 
@@ -173,7 +173,9 @@ def _measure(modules: list[str], folders: list[str], tree: Path, jobs: int) -> t
     for module in modules:
         by_line = cov.contexts_by_lineno(str(tree / "encmc_cli" / module))
         lines = {str(line): sorted(c for c in contexts if c and c not in failed) for line, contexts in by_line.items()}
-        maps[module] = {"lines": {line: tests for line, tests in lines.items() if tests}, "durations": durations}
+        maps[module] = {"lines": {line: tests for line, tests in lines.items() if tests}, "durations": durations,
+                        # run while the module was imported, outside any test (constants, defaults, decorators)
+                        "import_lines": sorted(int(line) for line, contexts in by_line.items() if "" in contexts)}
     return maps, sorted(failed)
 
 
@@ -271,6 +273,11 @@ def select(tree: Path, module: str) -> int:
     tests: set[str] = set()
     for line in changed:
         tests.update(cmap["lines"].get(str(line), []))
+    imported = cmap.get("import_lines")
+    if not tests and (imported is None or changed & set(imported)):
+        # a line run when the module is imported (a constant, a default, a decorator): what it sets is used by
+        # the module's code, so every test that runs any of the module's lines may see the mutant
+        tests = {test for covering in cmap["lines"].values() for test in covering}
     if not tests:
         return 0  # executed by no test: it survives
     ordered = sorted(tests, key=lambda t: cmap["durations"].get(t, 60.0))
@@ -310,6 +317,14 @@ def run_module(module: str, cmap: dict, base: Path, survivors_only: bool = False
     subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "exec", str(cfg), str(session)], cwd=tree,
                    env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return summarize(module, session, tree, skipped, time.monotonic() - started)
+
+
+def _commit() -> str:
+    """The commit the run's tests come from (with "+" when the work tree had changes)."""
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    dirty = subprocess.run(["git", "status", "--porcelain", "encmc_cli", "tests"], cwd=ROOT, capture_output=True,
+                           text=True)
+    return head.stdout.strip() + ("+" if dirty.stdout.strip() else "")
 
 
 def _source_digest(tree: Path) -> str:
@@ -367,7 +382,8 @@ def summarize(module: str, session: Path, tree: Path, skipped: dict[str, str], s
             counts["not run"] += 1
     judged = counts["killed"] + counts["survived"]
     result = {"module": module, **counts, "score": round(100 * counts["killed"] / judged, 1) if judged else None,
-              "seconds": round(seconds), "date": time.strftime("%Y-%m-%d"), "source": _source_digest(tree),
+              "seconds": round(seconds), "date": time.strftime("%Y-%m-%d"), "commit": _commit(),
+              "source": _source_digest(tree),
               "survivors": sorted(survivors, key=lambda s: (s["line"], s["operator"]))}
     return result
 
@@ -380,16 +396,17 @@ def _save(result: dict) -> None:
 
 def table() -> str:
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    rows = ["| module | mutants | killed | survived | skipped (equivalent, annotation) | score | run on |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+    rows = ["| module | mutants | killed | survived | skipped (equivalent, annotation) | score | run on | tests of |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | --- | --- |"]
     for module in _config()["modules"]:
         r = results.get(module)
         if r is None:
-            rows.append(f"| `{module}` | | | | | not run yet | |")
+            rows.append(f"| `{module}` | | | | | not run yet | | |")
             continue
         total = r["killed"] + r["survived"] + r["skipped"] + r["incompetent"] + r["not run"]
+        partial = f" (stopped with {r['not run']} not run)" if r["not run"] else ""
         rows.append(f"| `{module}` | {total} | {r['killed']} | {r['survived']} | {r['skipped']} | "
-                    f"{r['score']} % | {r['date']} |")
+                    f"{r['score']} %{partial} | {r['date']} | {r.get('commit', '')} |")
     return "\n".join(rows)
 
 

@@ -206,3 +206,12 @@ def test_encoding_refuses_exactly_half_of_q_and_keeps_one_below() -> None:
             encode(np.array([float(bad)]), 1.0, group)
     (m,) = encode(np.array([float(half - 1000)]), 1.0, group)
     assert abs(_signed(m, group) - (half - 1000)) <= 256
+
+
+def test_row_sums_accept_a_sum_at_the_limit_and_refuse_one_beyond() -> None:
+    rows = RowSums(np.array([0, 0, 1]), 2)
+    p = G128.p
+    assert rows([gmpy2.mpz(60), gmpy2.mpz(40), p - 100], np.ones(3), G128, limit=100).tolist() == [100.0, -100.0]
+    for beyond in ([gmpy2.mpz(61), gmpy2.mpz(40), gmpy2.mpz(1)], [gmpy2.mpz(1), gmpy2.mpz(1), p - 101]):
+        with pytest.raises(PlaintextOverflowError, match="beyond the headroom of its products"):
+            rows(beyond, np.ones(3), G128, limit=100)
