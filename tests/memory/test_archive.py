@@ -375,3 +375,28 @@ def test_a_failed_write_closes_its_row_generator_before_it_returns(tmp_path: Pat
     assert source.gi_frame is None
     assert not (tmp_path / "a.h5").exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def _signal_row_swapped(f: h5py.File) -> None:
+    ds = f["signals/theta/ciphertext"]
+    first, second = ds[0:1].copy(), ds[1:2].copy()  # two valid ciphertexts, in the other order
+    ds[0:1], ds[1:2] = second, first
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda f: f.attrs.__setitem__("created_by", "someone else"),  # a root attribute
+        lambda f: f["history/0000"].attrs.__setitem__("utc", "2020-01-01T00:00:00+00:00"),  # a group's
+        lambda f: f["signals/theta/ciphertext"].attrs.__setitem__("note", "added"),  # a dataset's
+        lambda f: f.create_group("extra"),  # an object that was not there
+        _signal_row_swapped,  # the signals' bytes
+    ],
+    ids=["root-attribute", "history-attribute", "dataset-attribute", "new-group", "signal-rows"],
+)
+def test_every_object_attribute_and_byte_is_under_the_content_digest(copy: Path, edit) -> None:
+    """The digest covers the root's attributes (but the digest and the complete mark), every object's path and
+    attributes, and every dataset's bytes: each edit, on an unsigned archive, fails it."""
+    with h5py.File(copy, "r+") as f:
+        edit(f)
+    _fails(copy, "content digest does not match")

@@ -1,0 +1,146 @@
+"""The plant side's own bookkeeping, each part by what it does: who closes the randomness worker, the bounds ψ
+is held to, which value a safe stop names, the hints of ciphertexts it did not make, and the paths it takes
+without a fast path or without a key."""
+
+from __future__ import annotations
+
+import multiprocessing
+from pathlib import Path
+
+import gmpy2
+import numpy as np
+import pytest
+
+import encmc_cli as encmc
+from encmc_cli.crypto import secret
+from encmc_cli.crypto.elgamal import CipherArray, encrypt
+from encmc_cli.crypto.fast.pool import Encryptor
+from encmc_cli.errors import ArchiveError, SafeStop
+from encmc_cli.memory import reader
+from encmc_cli.roles.controller import ControllerSide
+from encmc_cli.roles.plant import LoopOptions, PlantSide, psi_bounds, start_pose
+from encmc_cli.sim import design
+from encmc_cli.sim.scenarios import get_scenario
+
+BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
+
+
+def _step(plant: PlantSide, own: object) -> CipherArray:
+    """One step's products of Φ (made by ``plant``) times its own signals and an Enc of the other arm's two."""
+    ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
+    other = PlantSide(plant._secret_key, 1e6, BOUNDS, hints=plant.hints).send(np.zeros(9))[[5, 7]]
+    return ctrl.products(plant.send(own), other)
+
+
+def test_a_plant_side_closes_the_randomness_worker_it_started_and_not_one_it_was_given(sk128) -> None:
+    before = set(multiprocessing.active_children())
+    shared = Encryptor(sk128.public, worker=True)
+    given = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(), encryptor=shared)
+    own = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=True))
+    workers = set(multiprocessing.active_children()) - before
+    assert len(workers) == 2
+    given.close()
+    assert set(multiprocessing.active_children()) - before == workers  # the shared worker still runs
+    own.close()
+    left = set(multiprocessing.active_children()) - before
+    assert len(left) == 1 and left < workers
+    shared.close()
+    assert set(multiprocessing.active_children()) - before == set()
+
+
+def test_without_a_key_or_a_fast_path_nothing_is_pooled_or_decrypted_in_full(sk128) -> None:
+    plain = PlantSide(None, 1e6, BOUNDS)
+    reference = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
+    fast = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
+    assert plain.top_up(8) == 0 and reference.top_up(8) == 0 and fast.top_up(8) == 4  # four a call at most
+    assert plain.full_decryptions == 0 and reference.full_decryptions == 0
+    fast.close()
+
+
+def test_decrypt_products_without_hints_is_the_reference_decryption(sk128) -> None:
+    reference = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
+    products = _step(reference, np.zeros(9))
+    assert reference.decrypt_products(products) == sk128.decrypt_elements(products.c1, products.c2)
+
+
+def test_own_signals_sent_as_a_list_still_leave_their_hints(sk128) -> None:
+    """A list takes the general encryption, not the one-call C path; its hints must still reach the book, so
+    that Dec+ decrypts none of the products in full."""
+    plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
+    products = _step(plant, [0.01] * 9)
+    psi = plant.receive(products)
+    assert plant.full_decryptions == 0
+    elements = sk128.decrypt_elements(products.c1, products.c2)
+    assert plant.decrypt_products(products) == elements and np.all(np.isfinite(psi))
+    plant.close()
+
+
+def test_hints_prepared_for_an_archives_ciphertexts_are_their_inverse_powers(sk128) -> None:
+    plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
+    ct = encrypt(sk128.public, np.array([0.5, -0.25]), 1e6)
+    slot = plant.new_hint_slot()
+    plant.prepare_hints(slot, ct.c1)
+    field = sk128.public.group.field
+    for c1, hint in zip(ct.c1, sk128.inverse_powers(ct.c1)):
+        assert plant.hints.get(field.from_ints([c1]).tobytes()) == field.from_ints([hint]).tobytes()
+    plant.prepare_hints(slot, [])  # nothing to prepare: nothing changes
+    assert len(plant.hints.table) == 2
+    plant.close()
+
+
+def test_psi_is_held_to_the_state_bounds_three_times_omegas_the_external_torque_and_the_current() -> None:
+    """ψ = [x_next (5), τ̂d, τ̂e, i] from the own bounds [x (5), θ, ω, τ̂e, f]: τ̂d within 3 w (the third own)."""
+    own = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0])
+    assert psi_bounds(own).tolist() == [1.0, 2.0, 3.0, 4.0, 5.0, 9.0, 8.0, 5.0]
+
+
+def test_a_safe_stop_names_the_first_value_beyond_its_bound() -> None:
+    plant = PlantSide(None, 1e6, BOUNDS)
+    plant.parameters(design.controller_matrix(), 1e6)
+    products = np.zeros(88)
+    products[design.CURRENT_OUT * 11] = 92.0  # the current, ψ's last
+    products[0] = 1e6  # and e, ψ's first
+    with pytest.raises(SafeStop, match="signal 'e' = 1e\\+06 exceeds") as info:
+        plant.receive(products)
+    assert info.value.signal == "e"
+
+
+def test_products_of_another_group_of_the_same_width_or_none_at_all_are_refused(sk128) -> None:
+    plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
+    products = _step(plant, np.zeros(9))
+    other = secret.generate(128)
+    assert other.public.group.field.n == sk128.public.group.field.n and other.public.group.p != sk128.public.group.p
+    foreign = CipherArray(other.public.group, products.c1, products.c2, products.shape, products.gain,
+                          products.magnitude_bits)
+    empty = products.take([])
+    for bad in (foreign, empty):
+        with pytest.raises(SafeStop, match="not ciphertexts of this plant side's key"):
+            plant.receive(bad)
+
+
+def test_products_with_a_magnitude_bound_of_zero_bits_are_decoded(sk128) -> None:
+    """0 bits (|k| <= 1) is a valid bound: products of 1 with bound 0 are ψ = (entries per row) / γ."""
+    plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
+    plant.parameters(design.controller_matrix(), 1e6)
+    n = plant.rows.size
+    c1, c2 = sk128.public.encrypt_elements([gmpy2.mpz(1)] * n)
+    psi = plant.receive(CipherArray(sk128.public.group, c1, c2, (n,), 1e9, 0.0))
+    assert psi.tolist() == (np.bincount(plant.rows, minlength=8) / 1e9).tolist()
+
+
+def test_a_non_member_first_row_of_an_unverified_archive_is_refused_by_the_reader(tmp_path: Path, sk128) -> None:
+    """The start pose reads the first block with the reader's membership check, which names the step."""
+    import h5py
+
+    from encmc_cli.memory import format as fmt
+
+    encmc.record(sk128, scenario="free", duration=0.2, seed=1, out=tmp_path / "a.h5")
+    with h5py.File(tmp_path / "a.h5", "r+") as f:
+        ds = f["signals/theta/ciphertext"]
+        c1, c2 = fmt.from_rows(ds[0:1])
+        ds[0:1] = fmt.to_rows([sk128.public.group.p - c1[0]], c2, ds.shape[-1])  # -c1: a non-member
+        f.attrs["content_digest"] = fmt.content_digest(f)
+    with reader.open_archive(tmp_path / "a.h5", content=False) as archive:
+        assert not archive.pinned
+        with pytest.raises(ArchiveError, match="step 0 is not a valid ciphertext"):
+            start_pose(archive, sk128, ["theta"], [0], 3.2)
