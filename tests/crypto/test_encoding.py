@@ -215,3 +215,19 @@ def test_row_sums_accept_a_sum_at_the_limit_and_refuse_one_beyond() -> None:
     for beyond in ([gmpy2.mpz(61), gmpy2.mpz(40), gmpy2.mpz(1)], [gmpy2.mpz(1), gmpy2.mpz(1), p - 101]):
         with pytest.raises(PlaintextOverflowError, match="beyond the headroom of its products"):
             rows(beyond, np.ones(3), G128, limit=100)
+
+
+def test_a_decrypted_value_beyond_a_float_is_refused_not_an_overflow() -> None:
+    """At 2048 bits a value near q (an altered ciphertext, no magnitude bound given) cannot become a float."""
+    with pytest.raises(PlaintextOverflowError, match="too large to be a signal"):
+        decode([G2048.q - 5], 1.0, G2048, (1,))
+
+
+def test_row_sums_take_a_gain_as_a_list_a_scalar_or_an_array_of_another_shape() -> None:
+    elements = [gmpy2.mpz(v) for v in (10, 200, 3000, 40000)]
+    expected = [10 / 1 + 200 / 10, 3000 / 100 + 40000 / 1000]
+    for gain in (np.array([1.0, 10.0, 100.0, 1000.0]), [1.0, 10.0, 100.0, 1000.0],
+                 np.array([[1.0, 10.0], [100.0, 1000.0]]), np.array([1, 10, 100, 1000])):
+        rows = RowSums(np.array([0, 0, 1, 1]), 2)  # a new one each: its plans are cached by the gains' bytes
+        assert rows(elements, gain, G128).tolist() == pytest.approx(expected)
+    assert RowSums(np.array([0, 0, 1, 1]), 2)(elements, 10.0, G128).tolist() == pytest.approx([21.0, 4300.0])
