@@ -37,6 +37,7 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -283,9 +284,17 @@ def select(tree: Path, module: str) -> int:
     ordered = sorted(tests, key=lambda t: cmap["durations"].get(t, 60.0))
     args = tree / ".selected"
     args.write_text("\n".join(ordered))
-    proc = subprocess.run(_pytest(tree, "-x", f"@{args}"), cwd=tree, env=_env(tree), stdout=subprocess.DEVNULL,
-                          stderr=subprocess.DEVNULL)
-    return 0 if proc.returncode == 0 else 1
+    # a mutant that hangs a test (a loop that never ends, a reply that never comes) is killed: after three times
+    # what the tests took in the coverage run (itself slowed by coverage), and half a minute, with all they started
+    limit = 30 + 3 * sum(cmap["durations"].get(t, 60.0) for t in ordered)
+    proc = subprocess.Popen(_pytest(tree, "-x", f"@{args}"), cwd=tree, env=_env(tree), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        return 0 if proc.wait(timeout=limit) == 0 else 1
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        return 1
 
 
 # --- a module, start to end -------------------------------------------------------------------------------------
