@@ -400,3 +400,30 @@ def test_every_object_attribute_and_byte_is_under_the_content_digest(copy: Path,
     with h5py.File(copy, "r+") as f:
         edit(f)
     _fails(copy, "content digest does not match")
+
+
+def test_signals_of_different_lengths_are_refused_and_nothing_is_published(tmp_path: Path, sk128) -> None:
+    one = elgamal.encrypt(sk128.public, np.array([0.5]), 1e6)
+    blocks = [{"theta": (one.c1 * 3, one.c2 * 3), "tau_ext": (one.c1 * 2, one.c2 * 2)}]
+    with pytest.raises(ValueError, match="signals have different lengths: {'theta': 3, 'tau_ext': 2}"):
+        writer.write_archive(tmp_path / "a.h5", sk128.public, {"scenario": "x", "Ts": 0.02}, SPECS, [],
+                             iter(blocks))
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("name, suggestion", [
+    ("motion.npz", "motion.h5"), ("motion.CSV", "motion.h5"), ("motion.csv ", "motion.h5"), ("m.h5.npz", "m.h5"),
+    ("m.hdf5.png", "m.hdf5"), ("lab.key", "lab.h5"), ("lab.zpub", "lab.h5"), ("a.json", "a.h5"), ("a.txt", "a.h5"),
+    ("a.npy", "a.h5"), ("a.pdf", "a.h5"), ("a.svg", "a.h5"), ("a.pub", "a.h5"), ("a.sign", "a.h5"),
+    ("a.zkey", "a.h5"),
+])
+def test_an_archive_named_like_another_format_is_refused_with_a_name_to_use(name: str, suggestion: str) -> None:
+    from encmc_cli.errors import ParameterError
+    with pytest.raises(ParameterError, match="is named like a .* file, but an archive is HDF5") as refused:
+        writer.check_archive_name(Path("out") / name)
+    assert str(refused.value).endswith(f"name it {suggestion}")
+
+
+@pytest.mark.parametrize("name", ["motion", "motion.h5", "motion.hdf5", "motion.bin", "motion.csv.h5"])
+def test_an_archive_name_of_no_other_format_is_taken_as_given(name: str) -> None:
+    writer.check_archive_name(name)
