@@ -144,3 +144,39 @@ def test_a_non_member_first_row_of_an_unverified_archive_is_refused_by_the_reade
         assert not archive.pinned
         with pytest.raises(ArchiveError, match="step 0 is not a valid ciphertext"):
             start_pose(archive, sk128, ["theta"], [0], 3.2)
+
+
+@pytest.mark.parametrize("sparse", [False, True], ids=["full", "sparse"])
+def test_a_retimed_replays_second_terms_meet_the_entries_of_their_own_columns(sparse: bool) -> None:
+    """With ``paired``, the θ_other and τ̂e_other entries come again for the second terms (columns 11 and 12):
+    Σ_e Φ_e ξ[col e] is Φ ξ with each of those two signals the sum of its terms (rows 0 and 1 of Φ have a
+    θ_other entry and no τ̂e_other one, so a sparse Φ tells the two apart)."""
+    phi = design.controller_matrix()
+    plant = PlantSide(None, 1e6, BOUNDS, LoopOptions(sparse=sparse))
+    values, cols = plant.parameters(phi, 1e6, paired=True)
+    xi = np.random.default_rng(3).uniform(-1, 1, 13)
+    combined = xi[:11].copy()
+    combined[design.THETA_OTHER] += xi[11]
+    combined[design.TAU_EXT_OTHER] += xi[12]
+    assert np.allclose(np.bincount(plant.rows, weights=values * xi[cols], minlength=8), phi @ combined)
+
+
+def test_values_exactly_at_their_bounds_pass() -> None:
+    """A bound is inclusive: |value| <= bound passes, for the own signals sent and for ψ received."""
+    plant = PlantSide(None, 1e6, BOUNDS)
+    assert np.array_equal(plant.send(BOUNDS.copy()), BOUNDS) and np.array_equal(plant.send(-BOUNDS), -BOUNDS)
+    plant.parameters(design.controller_matrix(), 1e6)
+    products = np.zeros(88)
+    products[design.CURRENT_OUT * 11] = plant.psi_bounds[-1]
+    assert plant.receive(products)[-1] == plant.psi_bounds[-1]
+
+
+def test_the_loop_runs_the_fast_paths_on_every_core_with_their_hints_shared_unless_asked(sk128) -> None:
+    """LoopOptions' defaults: fast paths on, Φ dense (no zero pattern revealed), both arms' hints shared, the
+    randomness worker where there is a second core."""
+    options = LoopOptions()
+    assert (options.fast, options.sparse, options.shared_plant, options.worker) == (True, False, True, None)
+    plant = PlantSide(sk128, 1e6, BOUNDS, options)
+    plant.parameters(design.controller_matrix(), 1e6)
+    assert plant.dec_plus is not None  # Dec+ from hints: made on the fast path only
+    plant.close()
