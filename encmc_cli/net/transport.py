@@ -19,6 +19,7 @@ import ipaddress
 import os
 import re
 import socket
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -80,7 +81,7 @@ def _keys_in(path: Path, private: bool) -> dict[str, bytes]:
     try:
         for value in keys.values():
             zmq.utils.z85.decode(value)
-    except ValueError:
+    except (ValueError, struct.error):  # Z85 digits whose value overflows 32 bits fail in struct, not as ValueError
         keys = {}
     return keys
 
