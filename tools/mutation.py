@@ -275,10 +275,11 @@ def select(tree: Path, module: str) -> int:
     for line in changed:
         tests.update(cmap["lines"].get(str(line), []))
     imported = cmap.get("import_lines")
-    if not tests and (imported is None or changed & set(imported)):
+    if changed & set(imported or ()) or (imported is None and not tests):
         # a line run when the module is imported (a constant, a default, a decorator): what it sets is used by
-        # the module's code, so every test that runs any of the module's lines may see the mutant
-        tests = {test for covering in cmap["lines"].values() for test in covering}
+        # the module's code, so every test that runs any of the module's lines may see the mutant (the tests
+        # that ran the line itself are only those that imported the module in a process of their own)
+        tests |= {test for covering in cmap["lines"].values() for test in covering}
     if not tests:
         return 0  # executed by no test: it survives
     ordered = sorted(tests, key=lambda t: cmap["durations"].get(t, 60.0))
