@@ -180,3 +180,26 @@ def test_the_loop_runs_the_fast_paths_on_every_core_with_their_hints_shared_unle
     plant.parameters(design.controller_matrix(), 1e6)
     assert plant.dec_plus is not None  # Dec+ from hints: made on the fast path only
     plant.close()
+
+
+def test_an_archive_of_no_steps_decrypts_to_empty_signals(tmp_path: Path, sk128) -> None:
+    from encmc_cli.memory import format as fmt, writer
+    from encmc_cli.roles.plant import decrypt_signals
+    specs = [fmt.SignalSpec("theta", 0, "rad", "", 1e6, 1.0, 20.0),
+             fmt.SignalSpec("tau_ext", 1, "N m", "", 1e6, 1.0, 20.0)]
+    writer.write_archive(tmp_path / "zero.h5", sk128.public, {"scenario": "x", "Ts": 0.02}, specs, [], iter([]))
+    with reader.open_archive(tmp_path / "zero.h5") as archive:
+        signals = decrypt_signals(archive, sk128)
+    assert sorted(signals) == ["t", "tau_ext", "theta"] and all(v.shape == (0,) for v in signals.values())
+
+
+def test_products_of_another_group_are_refused_on_the_fast_path_too(sk128) -> None:
+    plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
+    products = _step(plant, np.zeros(9))
+    assert np.all(np.isfinite(plant.receive(products)))  # the genuine ones pass (and set up the usual step)
+    other = secret.generate(128)
+    foreign = CipherArray(other.public.group, products.c1, products.c2, products.shape, products.gain,
+                          products.magnitude_bits)
+    with pytest.raises(SafeStop, match="not ciphertexts of this plant side's key"):
+        plant.receive(foreign)
+    plant.close()
