@@ -345,8 +345,8 @@ def carry_over_killed(module: str, session: Path, tree: Path, skipped: dict[str,
     """For ``--survivors``: every mutant that is not among the last run's survivors counts as killed again,
     without a run (tests added since can only kill more). Refused when the module's source has changed."""
     last = json.loads(RESULTS.read_text()).get(module) if RESULTS.exists() else None
-    if last is None or last.get("source") != _source_digest(tree):
-        raise SystemExit(f"{module}: --survivors needs a full run of this very source first; run it without")
+    if last is None or last.get("source") != _source_digest(tree) or last.get("not run"):
+        raise SystemExit(f"{module}: --survivors needs a complete run of this very source first; run it without")
     survivors = {(s["operator"], s["source"], s["mutant"]) for s in last["survivors"]}
     source = (tree / ".pristine.py").read_text()
     lines = source.splitlines()
