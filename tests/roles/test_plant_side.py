@@ -203,3 +203,58 @@ def test_products_of_another_group_are_refused_on_the_fast_path_too(sk128) -> No
     with pytest.raises(SafeStop, match="not ciphertexts of this plant side's key"):
         plant.receive(foreign)
     plant.close()
+
+
+def test_loop_options_are_frozen_values() -> None:
+    import dataclasses
+    options = LoopOptions(pool=8)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        options.fast = False  # type: ignore[misc]
+    assert hash(options) == hash(LoopOptions(pool=8)) and {options: 1}[LoopOptions(pool=8)] == 1
+
+
+@pytest.mark.parametrize("bits", [-0.5, -1.0, "log2q", float("nan")])
+def test_a_magnitude_bound_outside_0_to_below_log2_q_is_invalid_metadata(sk128, bits) -> None:
+    plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
+    products = _step(plant, np.zeros(9))
+    claimed = sk128.public.group.log2_q if bits == "log2q" else bits
+    altered = CipherArray(products.group, products.c1, products.c2, products.shape, products.gain,
+                          np.full(products.shape, claimed))
+    with pytest.raises(SafeStop, match="the products' gains or magnitude bounds are invalid"):
+        plant.receive(altered)
+
+
+@pytest.mark.parametrize("entry, component", [(0, 0), (0, 1), (87, 1)])
+def test_a_component_outside_1_to_p_minus_1_is_refused_at_any_entry(sk128, entry: int, component: int) -> None:
+    plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
+    products = _step(plant, np.zeros(9))
+    parts = [list(products.c1), list(products.c2)]
+    parts[component][entry] = sk128.public.group.p  # p itself: not a residue modulo p
+    altered = CipherArray(products.group, *parts, products.shape, products.gain, products.magnitude_bits)
+    with pytest.raises(SafeStop, match="outside 1..p-1"):
+        plant.receive(altered)
+
+
+def test_decrypted_signals_carry_their_sample_times(tmp_path: Path, sk128) -> None:
+    from encmc_cli.roles.plant import decrypt_signals
+    encmc.record(sk128, scenario="free", duration=0.2, seed=1, out=tmp_path / "a.h5")
+    with reader.open_archive(tmp_path / "a.h5") as archive:
+        ts, steps = float(archive.session["Ts"]), archive.steps
+        assert np.array_equal(decrypt_signals(archive, sk128)["t"], np.arange(steps) * ts) and steps > 1
+
+
+def test_an_unverified_archive_is_decrypted_with_the_readers_membership_check(tmp_path: Path, sk128) -> None:
+    import h5py
+
+    from encmc_cli.memory import format as fmt
+    from encmc_cli.roles.plant import decrypt_signals
+
+    encmc.record(sk128, scenario="free", duration=0.2, seed=1, out=tmp_path / "a.h5")
+    with h5py.File(tmp_path / "a.h5", "r+") as f:
+        ds = f["signals/tau_ext/ciphertext"]
+        c1, c2 = fmt.from_rows(ds[3:4])
+        ds[3:4] = fmt.to_rows(c1, [sk128.public.group.p - c2[0]], ds.shape[-1])  # -c2: a non-member
+        f.attrs["content_digest"] = fmt.content_digest(f)
+    with reader.open_archive(tmp_path / "a.h5", content=False) as archive:
+        with pytest.raises(ArchiveError, match="step 3 is not a valid ciphertext"):
+            decrypt_signals(archive, sk128)
