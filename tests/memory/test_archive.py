@@ -427,3 +427,17 @@ def test_an_archive_named_like_another_format_is_refused_with_a_name_to_use(name
 @pytest.mark.parametrize("name", ["motion", "motion.h5", "motion.hdf5", "motion.bin", "motion.csv.h5"])
 def test_an_archive_name_of_no_other_format_is_taken_as_given(name: str) -> None:
     writer.check_archive_name(name)
+
+
+def test_the_writer_keeps_an_existing_file_unless_forced(tmp_path: Path, sk128) -> None:
+    target = tmp_path / "a.h5"
+    target.write_bytes(b"precious")
+    from encmc_cli.errors import EncmcError
+    with pytest.raises(EncmcError, match="already exists"):
+        writer.write_archive(target, sk128.public, {"scenario": "x", "Ts": 0.02}, SPECS, [],
+                             iter(_rows(sk128.public, 500)))
+    assert target.read_bytes() == b"precious" and sorted(p.name for p in tmp_path.iterdir()) == ["a.h5"]
+    writer.write_archive(target, sk128.public, {"scenario": "x", "Ts": 0.02}, SPECS, [],
+                         iter(_rows(sk128.public, 500)), force=True)
+    with reader.open_archive(target) as archive:
+        assert archive.steps == 500
