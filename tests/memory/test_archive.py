@@ -441,3 +441,12 @@ def test_the_writer_keeps_an_existing_file_unless_forced(tmp_path: Path, sk128) 
                          iter(_rows(sk128.public, 500)), force=True)
     with reader.open_archive(target) as archive:
         assert archive.steps == 500
+
+
+def test_an_archive_of_no_steps_has_empty_datasets_and_verifies(tmp_path: Path, sk128) -> None:
+    writer.write_archive(tmp_path / "zero.h5", sk128.public, {"scenario": "x", "Ts": 0.02}, SPECS, [], iter([]))
+    with h5py.File(tmp_path / "zero.h5") as f:
+        assert [f[f"signals/{s}/ciphertext"].shape[0] for s in ("theta", "tau_ext")] == [0, 0]
+    with reader.open_archive(tmp_path / "zero.h5") as archive:
+        assert archive.steps == 0
+        archive.verify()

@@ -258,3 +258,15 @@ def test_an_unverified_archive_is_decrypted_with_the_readers_membership_check(tm
     with reader.open_archive(tmp_path / "a.h5", content=False) as archive:
         with pytest.raises(ArchiveError, match="step 3 is not a valid ciphertext"):
             decrypt_signals(archive, sk128)
+
+
+@pytest.mark.parametrize("gain", [1.0, 0.5])
+def test_products_with_a_gain_of_one_or_below_are_decoded(sk128, gain: float) -> None:
+    """Any positive finite gain is valid metadata: products of 1 with gain 1 (or 0.5) decode to ψ_e = 11 (or 22),
+    eleven entries a row, which the bound on e then stops (the stop names the decoded value)."""
+    plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
+    plant.parameters(design.controller_matrix(), 1e6)
+    n = plant.rows.size
+    c1, c2 = sk128.public.encrypt_elements([gmpy2.mpz(1)] * n)
+    with pytest.raises(SafeStop, match=f"signal 'e' = {11 / gain:g} exceeds its declared bound"):
+        plant.receive(CipherArray(sk128.public.group, c1, c2, (n,), gain, 0.0))
