@@ -318,7 +318,7 @@ def test_only_a_plant_side_with_a_secret_key_is_encrypted(sk128) -> None:
     assert isinstance(plain.send(np.zeros(9)), np.ndarray) and isinstance(keyed.send(np.zeros(9)), CipherArray)
 
 
-@pytest.mark.parametrize("counts", [0, 4096, 1000])
+@pytest.mark.parametrize("counts", [0, 1, 4096, 1000])
 def test_the_start_pose_is_rounded_to_the_followers_encoder_counts(tmp_path: Path, sk128, counts: int) -> None:
     """θ = 0.5 rad at step 0 becomes the nearest multiple of 2π / counts (as the encoder reads it); with no
     encoder (0 counts) the decoded value itself."""
