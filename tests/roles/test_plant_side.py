@@ -5,6 +5,7 @@ without a fast path or without a key."""
 from __future__ import annotations
 
 import multiprocessing
+import time
 from pathlib import Path
 
 import gmpy2
@@ -32,20 +33,32 @@ def _step(plant: PlantSide, own: object) -> CipherArray:
     return ctrl.products(plant.send(own), other)
 
 
+def _new_children(before: set, count: int) -> set:
+    """The worker processes started since ``before``, once there are ``count`` of them (a terminated worker can
+    take a moment to be gone, longer under a coverage run's signal handling): at most 20 s."""
+    deadline = time.monotonic() + 20
+    while True:
+        new = set(multiprocessing.active_children()) - before
+        if len(new) == count or time.monotonic() > deadline:
+            return new
+        time.sleep(0.05)
+
+
 def test_a_plant_side_closes_the_randomness_worker_it_started_and_not_one_it_was_given(sk128) -> None:
     before = set(multiprocessing.active_children())
     shared = Encryptor(sk128.public, worker=True)
     given = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(), encryptor=shared)
     own = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=True))
-    workers = set(multiprocessing.active_children()) - before
+    workers = _new_children(before, 2)
     assert len(workers) == 2
     given.close()
-    assert set(multiprocessing.active_children()) - before == workers  # the shared worker still runs
+    time.sleep(0.2)  # had it stopped the shared worker, that one would be gone by now
+    assert _new_children(before, 2) == workers  # the shared worker still runs
     own.close()
-    left = set(multiprocessing.active_children()) - before
+    left = _new_children(before, 1)
     assert len(left) == 1 and left < workers
     shared.close()
-    assert set(multiprocessing.active_children()) - before == set()
+    assert _new_children(before, 0) == set()
 
 
 def test_without_a_key_or_a_fast_path_nothing_is_pooled_or_decrypted_in_full(sk128) -> None:
