@@ -303,7 +303,7 @@ def select(tree: Path, module: str) -> int:
 def run_module(module: str, cmap: dict, base: Path, survivors_only: bool = False,
                log=lambda line: print(line, flush=True)) -> dict:
     config = _config()
-    started = time.monotonic()
+    started, commit = time.monotonic(), _commit()  # the tests as they are when the scratch copy is made
     tree = scratch(module, base)
     (tree / ".coverage-map.json").write_text(json.dumps(cmap))
     cfg = tree / ".cosmic-ray.toml"
@@ -326,7 +326,7 @@ def run_module(module: str, cmap: dict, base: Path, survivors_only: bool = False
     log(f"{module}: {total} mutants, {len(skipped)} skipped, {carried} killed in the last run; running the rest")
     subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "exec", str(cfg), str(session)], cwd=tree,
                    env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return summarize(module, session, tree, skipped, time.monotonic() - started)
+    return summarize(module, session, tree, skipped, time.monotonic() - started, commit)
 
 
 def _commit() -> str:
@@ -366,7 +366,8 @@ def carry_over_killed(module: str, session: Path, tree: Path, skipped: dict[str,
     return len(killed)
 
 
-def summarize(module: str, session: Path, tree: Path, skipped: dict[str, str], seconds: float) -> dict:
+def summarize(module: str, session: Path, tree: Path, skipped: dict[str, str], seconds: float,
+              commit: str = "") -> dict:
     db = sqlite3.connect(session)
     rows = db.execute("select s.job_id, s.operator_name, s.operator_args, s.occurrence, s.start_pos_row, "
                       "r.worker_outcome, r.test_outcome "
@@ -392,7 +393,7 @@ def summarize(module: str, session: Path, tree: Path, skipped: dict[str, str], s
             counts["not run"] += 1
     judged = counts["killed"] + counts["survived"]
     result = {"module": module, **counts, "score": round(100 * counts["killed"] / judged, 1) if judged else None,
-              "seconds": round(seconds), "date": time.strftime("%Y-%m-%d"), "commit": _commit(),
+              "seconds": round(seconds), "date": time.strftime("%Y-%m-%d"), "commit": commit,
               "source": _source_digest(tree),
               "survivors": sorted(survivors, key=lambda s: (s["line"], s["operator"]))}
     return result
