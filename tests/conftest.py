@@ -78,6 +78,13 @@ def assert_one_line_error(proc: subprocess.CompletedProcess[str], *needles: str)
         assert needle in lines[0], lines[0]
 
 
+def record_lab(root: Path) -> Path:
+    """``root`` with a 128-bit key pair (lab.key, lab.pub) and a 0.2 s recording (a.h5), made by the command line."""
+    assert run_encmc("keygen", "--bits", "128", "--out", "lab", cwd=root).returncode == 0
+    assert run_encmc("record", "--key", "lab.key", "--duration", "0.2", "--out", "a.h5", cwd=root).returncode == 0
+    return root
+
+
 def write_long_archive(root: Path, steps: int) -> secret.SecretKey:
     """A 128-bit key pair ``root/k.*`` and ``root/source.h5``: ``steps`` rows of Enc(linspace) per signal, written
     straight by the memory's writer (no simulation: long archives in a second, for crash and signal tests)."""

@@ -52,7 +52,8 @@ EQUIVALENT = ROOT / "tools" / "mutation-equivalent.toml"
 RESULTS = ROOT / "tools" / "mutation-results.json"
 DOCS = ROOT / "docs" / "testing.md"
 PLUGIN = "mutation_plugin"  # tools/mutation_plugin.py: each test's coverage context
-BEGIN, END = "<!-- mutation scores: begin (python tools/mutation.py --report --write) -->", "<!-- mutation scores: end -->"
+BEGIN = "<!-- mutation scores: begin (python tools/mutation.py --report --write) -->"
+END = "<!-- mutation scores: end -->"
 
 
 def _config() -> dict:
@@ -90,9 +91,10 @@ def _env(tree: Path) -> dict[str, str]:
     return env
 
 
-def _pytest(tree: Path, *args: str) -> list[str]:
-    # -n 0: one process (the coverage contexts and -x need it; the machine's other core runs another module)
-    return [sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider", "-p", PLUGIN, *args]
+def _pytest(*args: str, workers: int = 0) -> list[str]:
+    """pytest with the plugin, as ``python -m`` takes it. A mutant's tests run in one process (``-x`` needs it;
+    the machine's other core runs another module); the coverage run may take ``workers``."""
+    return ["pytest", "-q", "-n", str(workers), "-p", "no:cacheprovider", "-p", PLUGIN, *args]
 
 
 # --- which tests execute which lines ----------------------------------------------------------------------------
@@ -110,7 +112,11 @@ def _fingerprint(folders: list[str]) -> str:
     return digest.hexdigest()
 
 
-def coverage_maps(modules: list[str], base: Path, jobs: int, log=lambda line: print(line, flush=True)) -> dict[str, dict]:
+def _say(line: str) -> None:
+    print(line, flush=True)
+
+
+def coverage_maps(modules: list[str], base: Path, jobs: int, log=_say) -> dict[str, dict]:
     """{module: {"lines": {line: [test ids]}, "durations": {test id: seconds}}} over each module's folders.
 
     One coverage run serves every module asked for that has no map of the current sources yet: the union of
@@ -120,7 +126,8 @@ def coverage_maps(modules: list[str], base: Path, jobs: int, log=lambda line: pr
     cache_file = base / "coverage-maps.json"
     cache = json.loads(cache_file.read_text()) if cache_file.exists() else {}
     fingerprints = {m: _fingerprint(config["modules"][m]) for m in modules}
-    missing = [m for m in modules if cache.get(m, {}).get("fingerprint") != fingerprints[m]]
+    missing = [m for m in modules if cache.get(m, {}).get("fingerprint") != fingerprints[m]
+               or "import_lines" not in cache[m]]  # a map of an older format of this file
     if missing:
         folders = sorted({f for m in missing for f in config["modules"][m]})
         log(f"coverage of {', '.join(folders)} for {', '.join(missing)}")
@@ -136,7 +143,7 @@ def coverage_maps(modules: list[str], base: Path, jobs: int, log=lambda line: pr
         measured = cache[module]
         lines = {line: [t for t in tests if t.startswith(folders)] for line, tests in measured["lines"].items()}
         maps[module] = {"lines": {line: tests for line, tests in lines.items() if tests},
-                        "durations": measured["durations"], "import_lines": measured.get("import_lines")}
+                        "durations": measured["durations"], "import_lines": measured["import_lines"]}
     return maps
 
 
@@ -155,8 +162,8 @@ def _measure(modules: list[str], folders: list[str], tree: Path, jobs: int) -> t
     env["COVERAGE_PROCESS_START"] = str(rc)  # every Python process the tests start measures itself
     env["ENCMC_MUTATION_DURATIONS"] = str(tree / ".durations")
     # the test processes of pytest-xdist are such processes too: the plugin switches each one's context
-    subprocess.run([sys.executable, "-m", "coverage", "run", f"--rcfile={rc}", "-m", "pytest", "-q",
-                    "-n", str(jobs) if jobs > 1 else "0", "-p", "no:cacheprovider", "-p", PLUGIN, *folders],
+    subprocess.run([sys.executable, "-m", "coverage", "run", f"--rcfile={rc}", "-m",
+                    *_pytest(*folders, workers=jobs if jobs > 1 else 0)],
                    cwd=tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     subprocess.run([sys.executable, "-m", "coverage", "combine", f"--rcfile={rc}"], cwd=tree, env=env,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -274,8 +281,7 @@ def select(tree: Path, module: str) -> int:
     tests: set[str] = set()
     for line in changed:
         tests.update(cmap["lines"].get(str(line), []))
-    imported = cmap.get("import_lines")
-    if changed & set(imported or ()) or (imported is None and not tests):
+    if changed & set(cmap["import_lines"]):
         # a line run when the module is imported (a constant, a default, a decorator): what it sets is used by
         # the module's code, so every test that runs any of the module's lines may see the mutant (the tests
         # that ran the line itself are only those that imported the module in a process of their own)
@@ -288,8 +294,8 @@ def select(tree: Path, module: str) -> int:
     # a mutant that hangs a test (a loop that never ends, a reply that never comes) is killed: after three times
     # what the tests took in the coverage run (itself slowed by coverage), and half a minute, with all they started
     limit = 30 + 3 * sum(cmap["durations"].get(t, 60.0) for t in ordered)
-    proc = subprocess.Popen(_pytest(tree, "-x", f"@{args}"), cwd=tree, env=_env(tree), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen([sys.executable, "-m", *_pytest("-x", f"@{args}")], cwd=tree, env=_env(tree),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         return 0 if proc.wait(timeout=limit) == 0 else 1
     except subprocess.TimeoutExpired:
@@ -301,7 +307,7 @@ def select(tree: Path, module: str) -> int:
 # --- a module, start to end -------------------------------------------------------------------------------------
 
 def run_module(module: str, cmap: dict, base: Path, survivors_only: bool = False,
-               log=lambda line: print(line, flush=True)) -> dict:
+               log=_say) -> dict:
     config = _config()
     started, commit = time.monotonic(), _commit()  # the tests as they are when the scratch copy is made
     tree = scratch(module, base)

@@ -8,11 +8,10 @@ whatever a name resolves to.
 
 from __future__ import annotations
 
-import secrets
 import socket
-import pytest
-import zmq
+
 import netkit
+import pytest
 from netkit import LOOPBACK, free_port, raw_client, zkey, zpub
 
 from encmc_cli.net import controller_service, memory_service

@@ -24,8 +24,8 @@ def _frames(magic: bytes = MAGIC, version: int = VERSION, kind: int = int(Kind.S
 def test_a_message_survives_its_frames_unchanged() -> None:
     sent = Message(Kind.PUT, SESSION, 2**64 - 1, {"name": "a", "rows": [1, 2.5]}, b"\x00\x01")
     got = decode(sent.frames(), 2)
-    assert (got.kind, got.session, got.step, got.meta, bytes(got.body)) == (Kind.PUT, SESSION, 2**64 - 1,
-                                                                            {"name": "a", "rows": [1, 2.5]}, b"\x00\x01")
+    assert (got.kind, got.session, got.step, got.meta) == (Kind.PUT, SESSION, 2**64 - 1, {"name": "a", "rows": [1, 2.5]})
+    assert bytes(got.body) == b"\x00\x01"
     assert Message(Kind.LIST).frames()[1] == b""  # no fields: an empty JSON part
     assert decode(Message(Kind.LIST).frames(), 0).meta == {}
 

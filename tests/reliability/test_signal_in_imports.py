@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import run_encmc
+from conftest import record_lab
 
 #: Runs ``encmc ARGS`` (through the console entry point) with a hook that signals the process when ``MODULE`` loads.
 HARNESS = r'''
@@ -47,10 +47,7 @@ main()
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("imports")
-    assert run_encmc("keygen", "--bits", "128", "--out", "lab", cwd=root).returncode == 0
-    assert run_encmc("record", "--key", "lab.key", "--duration", "0.2", "--out", "a.h5", cwd=root).returncode == 0
-    return root
+    return record_lab(tmp_path_factory.mktemp("imports"))
 
 
 @pytest.mark.parametrize("module, moment", [

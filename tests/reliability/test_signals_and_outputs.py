@@ -13,7 +13,7 @@ from pathlib import Path
 
 import h5py
 import pytest
-from conftest import assert_one_line_error, run_encmc
+from conftest import assert_one_line_error, record_lab, run_encmc
 
 from encmc_cli import api
 from encmc_cli.errors import EncmcError
@@ -22,10 +22,7 @@ from encmc_cli.memory import format as fmt
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("outputs")
-    assert run_encmc("keygen", "--bits", "128", "--out", "lab", cwd=root).returncode == 0
-    assert run_encmc("record", "--key", "lab.key", "--duration", "0.2", "--out", "a.h5", cwd=root).returncode == 0
-    return root
+    return record_lab(tmp_path_factory.mktemp("outputs"))
 
 
 def _encmc() -> list[str]:
