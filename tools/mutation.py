@@ -17,7 +17,8 @@ What this file adds to cosmic-ray, and why:
 * **Test selection by coverage.** One coverage run of the module's test folders (``coverage`` with a context per
   test, carried into the tests' subprocesses through ``COVERAGE_PROCESS_START`` and an environment variable the
   configuration expands) maps each line to the tests that execute it. Each mutant then runs only those tests,
-  fastest first, stopping at the first failure (``_select``, cosmic-ray's test command): a few seconds each
+  likeliest killers first (the tests that killed earlier mutants), then fastest first, stopping at the first
+  failure, each test under its own time limit (``select``, cosmic-ray's test command): a few seconds each
   instead of the folders' minutes. A mutant no test executes survives without a run.
 * **Mutants that cannot change behaviour are skipped**: those inside annotations (the modules use
   ``from __future__ import annotations``; an annotation is never evaluated), lines marked ``# pragma: no
@@ -269,8 +270,32 @@ def skip_unchangeable(session: Path, module_file: Path, module: str) -> dict[str
 
 # --- one mutant's tests (cosmic-ray's test command) -------------------------------------------------------------
 
+def _killers(tree: Path) -> dict:
+    """The tests that killed this module's earlier mutants: {"lines": {line: [tests]}, "count": {test: n}}."""
+    path = tree / ".killers.json"
+    return json.loads(path.read_text()) if path.exists() else {"lines": {}, "count": {}}
+
+
+def _order(tests: set[str], changed: set[int], cmap: dict, killers: dict) -> list[str]:
+    """Fastest first, after the tests that killed a mutant of the same lines and then any mutant of the module:
+    a module's mutants fall mostly to a few tests, and neighbouring mutants to the same one."""
+    near = {t for line in changed for t in killers["lines"].get(str(line), [])}
+
+    def key(test: str) -> tuple[int, float]:
+        tier = 0 if test in near else 1 if test in killers["count"] else 2
+        return tier, cmap["durations"].get(test, 60.0)
+
+    return sorted(tests, key=key)
+
+
+def _limit(test: str, cmap: dict) -> float:
+    # a test is stopped (and the mutant counted killed: it hangs the test) after three times what it took in the
+    # coverage run, itself slowed by coverage, and ten seconds
+    return 10 + 3 * cmap["durations"].get(test, 60.0)
+
+
 def select(tree: Path, module: str) -> int:
-    """Run the tests that execute the lines this mutant changed, fastest first, to the first failure."""
+    """Run the tests that execute the lines this mutant changed, likeliest killers first, to the first failure."""
     mutated = (tree / "encmc_cli" / module).read_text().splitlines()
     pristine = (tree / ".pristine.py").read_text().splitlines()
     changed: set[int] = set()
@@ -288,20 +313,36 @@ def select(tree: Path, module: str) -> int:
         tests |= {test for covering in cmap["lines"].values() for test in covering}
     if not tests:
         return 0  # executed by no test: it survives
-    ordered = sorted(tests, key=lambda t: cmap["durations"].get(t, 60.0))
-    args = tree / ".selected"
-    args.write_text("\n".join(ordered))
-    # a mutant that hangs a test (a loop that never ends, a reply that never comes) is killed: after three times
-    # what the tests took in the coverage run (itself slowed by coverage), and half a minute, with all they started
-    limit = 30 + 3 * sum(cmap["durations"].get(t, 60.0) for t in ordered)
-    proc = subprocess.Popen([sys.executable, "-m", *_pytest("-x", f"@{args}")], cwd=tree, env=_env(tree),
+    killers = _killers(tree)
+    ordered = _order(tests, changed, cmap, killers)
+    (tree / ".selected").write_text("\n".join(ordered))
+    (tree / ".limits.json").write_text(json.dumps({t: _limit(t, cmap) for t in ordered}))
+    killer = tree / ".killer"
+    killer.unlink(missing_ok=True)
+    env = dict(_env(tree), ENCMC_MUTATION_LIMITS=str(tree / ".limits.json"), ENCMC_MUTATION_KILLER=str(killer))
+    # each test has its own limit (the plugin); this one is the backstop for a hang outside any test
+    limit = 60 + sum(_limit(t, cmap) for t in ordered)
+    proc = subprocess.Popen([sys.executable, "-m", *_pytest("-x", f"@{tree / '.selected'}")], cwd=tree, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        return 0 if proc.wait(timeout=limit) == 0 else 1
+        status = proc.wait(timeout=limit)
     except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-        return 1
+        status = -1
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)  # what the tests started and left (a service a hung test waited on)
+    except ProcessLookupError:
+        pass
+    proc.wait()
+    if status != 0 and killer.exists():
+        test = killer.read_text()
+        killers["count"][test] = killers["count"].get(test, 0) + 1
+        for line in changed:
+            near = killers["lines"].setdefault(str(line), [])
+            if test not in near:
+                near.insert(0, test)
+        (tree / ".killers.json.part").write_text(json.dumps(killers))
+        (tree / ".killers.json.part").replace(tree / ".killers.json")
+    return 0 if status == 0 else 1
 
 
 # --- a module, start to end -------------------------------------------------------------------------------------
