@@ -122,21 +122,29 @@ def coverage_maps(modules: list[str], base: Path, jobs: int, log=_say) -> dict[s
 
     One coverage run serves every module asked for that has no map of the current sources yet: the union of
     their folders, all their files measured at once, on ``jobs`` cores. Maps are kept in ``base`` and reused.
-    A test that fails without a mutant is left out (it would "kill" every mutant it runs against)."""
+
+    A test that fails in the coverage run is run again without coverage: one that passes then failed only
+    under measurement (coverage's own SIGTERM handler and data files meet the tests of signals and of a full
+    disk) and is kept as *unmeasured*, run after the covering tests against every mutant of the module; one
+    that fails again is left out (it would "kill" every mutant it runs against)."""
     config = _config()
     cache_file = base / "coverage-maps.json"
     cache = json.loads(cache_file.read_text()) if cache_file.exists() else {}
     fingerprints = {m: _fingerprint(config["modules"][m]) for m in modules}
     missing = [m for m in modules if cache.get(m, {}).get("fingerprint") != fingerprints[m]
-               or "import_lines" not in cache[m]]  # a map of an older format of this file
+               or "unmeasured" not in cache[m]]  # a map of an older format of this file
     if missing:
         folders = sorted({f for m in missing for f in config["modules"][m]})
         log(f"coverage of {', '.join(folders)} for {', '.join(missing)}")
         measured, failed = _measure(missing, folders, base / "coverage", jobs)
-        if failed:
-            log(f"{len(failed)} tests fail without any mutant and are left out: " + ", ".join(failed))
+        unmeasured = _pass_unmeasured(failed, base / "coverage")
+        if unmeasured:
+            log(f"{len(unmeasured)} tests fail only under coverage and run unmeasured: " + ", ".join(unmeasured))
+        if set(failed) - set(unmeasured):
+            log(f"{len(set(failed) - set(unmeasured))} tests fail without any mutant and are left out: "
+                + ", ".join(sorted(set(failed) - set(unmeasured))))
         for module in missing:
-            cache[module] = {"fingerprint": fingerprints[module], **measured[module]}
+            cache[module] = {"fingerprint": fingerprints[module], **measured[module], "unmeasured": unmeasured}
         cache_file.write_text(json.dumps(cache))
     maps = {}
     for module in modules:
@@ -144,8 +152,20 @@ def coverage_maps(modules: list[str], base: Path, jobs: int, log=_say) -> dict[s
         measured = cache[module]
         lines = {line: [t for t in tests if t.startswith(folders)] for line, tests in measured["lines"].items()}
         maps[module] = {"lines": {line: tests for line, tests in lines.items() if tests},
-                        "durations": measured["durations"], "import_lines": measured["import_lines"]}
+                        "durations": measured["durations"], "import_lines": measured["import_lines"],
+                        "unmeasured": [t for t in measured["unmeasured"] if t.startswith(folders)]}
     return maps
+
+
+def _pass_unmeasured(failed: list[str], tree: Path) -> list[str]:
+    """Those of ``failed`` (in the coverage run) that pass when run again without coverage, one at a time."""
+    passing = []
+    for test in failed:
+        run = subprocess.run([sys.executable, "-m", *_pytest(test)], cwd=tree, env=_env(tree),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if run.returncode == 0:
+            passing.append(test)
+    return passing
 
 
 def _measure(modules: list[str], folders: list[str], tree: Path, jobs: int) -> tuple[dict[str, dict], list[str]]:
@@ -311,10 +331,11 @@ def select(tree: Path, module: str) -> int:
         # the module's code, so every test that runs any of the module's lines may see the mutant (the tests
         # that ran the line itself are only those that imported the module in a process of their own)
         tests |= {test for covering in cmap["lines"].values() for test in covering}
-    if not tests:
+    if not tests and not cmap.get("unmeasured"):
         return 0  # executed by no test: it survives
     killers = _killers(tree)
-    ordered = _order(tests, changed, cmap, killers)
+    # the tests coverage could not follow may run any line: after the others, for every mutant
+    ordered = _order(tests, changed, cmap, killers) + [t for t in cmap.get("unmeasured", []) if t not in tests]
     (tree / ".selected").write_text("\n".join(ordered))
     (tree / ".limits.json").write_text(json.dumps({t: _limit(t, cmap) for t in ordered}))
     killer = tree / ".killer"
