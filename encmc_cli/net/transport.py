@@ -190,6 +190,7 @@ class Server:
         self.socket.curve_server = True
         self.socket.curve_publickey, self.socket.curve_secretkey = identity.public, identity.secret
         self.socket.setsockopt(zmq.MAXMSGSIZE, max_message)  # a larger frame drops its connection, unread
+        self.socket.ipv6 = ":" in host  # libzmq binds an IPv6 literal only when told (it cannot, by default)
         self.socket.setsockopt(zmq.ROUTER_MANDATORY, 0)  # a reply to a vanished client is dropped, not an error
         self.socket.linger = 0
         # messages queued per connection: ZeroMQ bounds a frame (MAXMSGSIZE), not the frames of a message, so a
@@ -224,6 +225,7 @@ class Client:
         self.socket.curve_serverkey = server_key
         self.socket.curve_publickey, self.socket.curve_secretkey = identity.public, identity.secret
         self.socket.setsockopt(zmq.MAXMSGSIZE, max_message)
+        self.socket.ipv6 = ":" in host  # the service's IPv6 literal, as for its bind
         self.socket.linger = 0
         self.socket.setsockopt(zmq.IMMEDIATE, 1)  # nothing queues for a connection that is not up
         self.socket.setsockopt(zmq.RECONNECT_IVL, 100)

@@ -134,3 +134,36 @@ def test_a_name_that_resolves_to_loopback_and_a_public_address_is_refused_withou
     server = Server(f"tcp://loop.test:{free_port()}", load_identity(zkey(tkeys["controller"])), None, 1 << 20)
     assert server.endpoint.startswith(f"tcp://{LOOPBACK}:")
     server.close()
+
+
+def _has_ipv6_loopback() -> bool:
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _has_ipv6_loopback(), reason="this machine has no IPv6 loopback")
+def test_a_service_listens_on_the_ipv6_loopback_and_a_client_reaches_it(tkeys) -> None:
+    """``tcp://[::1]:PORT`` passes the loopback rule, so it must also bind and connect (libzmq needs its IPv6
+    option for an IPv6 literal, both sides), and a message crosses both ways."""
+    server = Server(f"tcp://[::1]:{free_port()}", load_identity(zkey(tkeys["controller"])), None, 1 << 20)
+    try:
+        assert server.endpoint.startswith("tcp://[::1]:")
+        client = Client(server.endpoint, load_public(zpub(tkeys["controller"])), load_identity(zkey(tkeys["robot"])),
+                        1 << 20)
+        try:
+            client.wait_connected(10, "--key")
+            client.socket.send_multipart(_frames(b"{}", b"ping"))
+            assert server.socket.poll(10000)
+            route, *frames = server.socket.recv_multipart()
+            assert decode(frames, 1 << 10).body == b"ping"
+            server.socket.send_multipart([route, *_frames(b"{}", b"pong")])
+            assert client.socket.poll(10000)
+            assert decode(client.socket.recv_multipart(), 1 << 10).body == b"pong"
+        finally:
+            client.close()
+    finally:
+        server.close()
