@@ -234,3 +234,18 @@ def test_a_multiplier_of_no_factors_takes_an_empty_operand(sk128) -> None:
     empty = encrypt(sk128.public, np.zeros(0), 1e6)
     product = elgamal.Multiplier(empty).times(empty)
     assert product.shape == (0,) and product.data.shape == (0, 2, sk128.public.group.field.n)
+
+
+def test_a_c2_of_zero_is_out_of_range_not_a_non_member(sk128) -> None:
+    group = sk128.public.group
+    ct = encrypt(sk128.public, np.array([1.0]), 1e6)
+    with pytest.raises(CiphertextError, match="ciphertext 0 is out of range"):
+        check_ciphertexts(group, ct.c1, [mpz(0)])
+
+
+def test_headroom_is_log2_q_less_the_largest_bound(sk128) -> None:
+    group = sk128.public.group
+    ct = encrypt(sk128.public, np.array([1.0, -3.0]), 1e6, bound=np.array([2.0, 4.0]))
+    assert ct.headroom_bits == pytest.approx(group.log2_q - float(ct.magnitude_bits.max()))
+    assert 0 < ct.headroom_bits < group.log2_q
+    assert encrypt(sk128.public, np.zeros(0), 1e6).headroom_bits == group.log2_q

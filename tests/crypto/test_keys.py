@@ -243,3 +243,13 @@ def test_the_secret_exponent_is_checked_at_its_range_and_length_edges(sk2048) ->
     assert key(group.q - 1, full).s == group.q - 1
     with pytest.raises(KeyFileError, match="s is out of range"):
         key(group.q, full)
+
+
+def test_key_generation_draws_again_until_1_lt_s_lt_q(monkeypatch) -> None:
+    """s = 0 or 1 (or q and beyond) would be a key that hides nothing: such draws are thrown away, and the first
+    draw inside (1, q) is the key, 2 included."""
+    q = groups.named_group("ffdhe2048").q
+    draws = iter([0, 1, int(q), 2, 3])
+    monkeypatch.setattr(secret.secrets, "randbits", lambda bits: next(draws))
+    sk = secret.generate(2048, short_exponents=False)
+    assert sk.s == 2 and sk.public.h == gmpy2.powmod(sk.public.group.g, 2, sk.public.group.p)
