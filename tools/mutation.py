@@ -343,6 +343,7 @@ def select(tree: Path, module: str) -> int:
     env = dict(_env(tree), ENCMC_MUTATION_LIMITS=str(tree / ".limits.json"), ENCMC_MUTATION_KILLER=str(killer))
     # each test has its own limit (the plugin); this one is the backstop for a hang outside any test
     limit = 60 + sum(_limit(t, cmap) for t in ordered)
+    started = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", *_pytest("-x", f"@{tree / '.selected'}")], cwd=tree, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
@@ -354,8 +355,12 @@ def select(tree: Path, module: str) -> int:
     except ProcessLookupError:
         pass
     proc.wait()
-    if status != 0 and killer.exists():
-        test = killer.read_text()
+    test = killer.read_text() if status != 0 and killer.exists() else None
+    with open(tree / ".select-log.jsonl", "a") as log:  # where a run's time goes: see docs/testing.md
+        log.write(json.dumps({"lines": sorted(changed), "tests": len(ordered), "status": status, "killer": test,
+                              "at": ordered.index(test) if test in ordered else None,
+                              "seconds": round(time.monotonic() - started, 2)}) + "\n")
+    if test is not None:
         killers["count"][test] = killers["count"].get(test, 0) + 1
         for line in changed:
             near = killers["lines"].setdefault(str(line), [])
