@@ -253,3 +253,13 @@ def test_key_generation_draws_again_until_1_lt_s_lt_q(monkeypatch) -> None:
     monkeypatch.setattr(secret.secrets, "randbits", lambda bits: next(draws))
     sk = secret.generate(2048, short_exponents=False)
     assert sk.s == 2 and sk.public.h == gmpy2.powmod(sk.public.group.g, 2, sk.public.group.p)
+
+
+def test_a_secret_key_cannot_be_altered_once_made(sk128) -> None:
+    """A key object is shared by the plant side's parts (its decryptor, its Dec+ hints): none may swap s."""
+    import dataclasses
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sk128.s = gmpy2.mpz(2)  # type: ignore[misc]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sk128.public = sk128.public  # type: ignore[misc]
