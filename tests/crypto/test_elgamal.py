@@ -258,3 +258,11 @@ def test_concatenate_refuses_no_arrays_an_array_not_1d_and_two_groups(sk128, sk2
                    [one, encrypt(sk2048.public, np.array([1.0]), 1e3)]):
         with pytest.raises(ValueError, match=message):
             concatenate(arrays)
+
+
+def test_one_entry_past_the_end_is_an_index_error_as_in_numpy(sk128) -> None:
+    ct = encrypt(sk128.public, np.array([1.0, 2.0]), 1e3)
+    for key in (2, 3, -3):
+        with pytest.raises(IndexError):
+            ct[key]
+    assert np.allclose(decrypt(sk128, ct[-1]), 2.0, atol=SHIFT / 1e3)

@@ -391,8 +391,9 @@ def _signal_row_swapped(f: h5py.File) -> None:
         lambda f: f["signals/theta/ciphertext"].attrs.__setitem__("note", "added"),  # a dataset's
         lambda f: f.create_group("extra"),  # an object that was not there
         _signal_row_swapped,  # the signals' bytes
+        lambda f: f["signals/theta/ciphertext"].attrs.__setitem__("note", float("nan")),  # JSON has no word for
     ],
-    ids=["root-attribute", "history-attribute", "dataset-attribute", "new-group", "signal-rows"],
+    ids=["root-attribute", "history-attribute", "dataset-attribute", "new-group", "signal-rows", "nan-attribute"],
 )
 def test_every_object_attribute_and_byte_is_under_the_content_digest(copy: Path, edit) -> None:
     """The digest covers the root's attributes (but the digest and the complete mark), every object's path and
@@ -450,3 +451,11 @@ def test_an_archive_of_no_steps_has_empty_datasets_and_verifies(tmp_path: Path, 
     with reader.open_archive(tmp_path / "zero.h5") as archive:
         assert archive.steps == 0
         archive.verify()
+
+
+def test_times_in_an_archive_are_utc_to_the_second() -> None:
+    """The archive's times (recorded_utc, each edit's utc) are ISO 8601 in UTC, whole seconds: no finer clock
+    reading than a second leaves the plant side in the metadata."""
+    import re
+
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00", fmt.utc_now())
