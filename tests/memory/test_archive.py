@@ -459,3 +459,17 @@ def test_times_in_an_archive_are_utc_to_the_second() -> None:
     import re
 
     assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00", fmt.utc_now())
+
+
+def test_a_datasets_blocks_are_all_its_rows_in_order(tmp_path: Path) -> None:
+    """The content digest reads a dataset in blocks: every row must be in one, however many blocks it takes
+    (a digest of the first block only would let every later row be rewritten)."""
+    import hashlib
+
+    rows = np.arange(10 * 2 * 3, dtype=np.uint8).reshape(10, 2, 3)
+    with h5py.File(tmp_path / "d.h5", "w") as f:
+        ds = f.create_dataset("rows", data=rows)
+        blocks = list(fmt.dataset_blocks(ds, chunk_rows=4))
+        assert [len(b) for b in blocks] == [4, 4, 2]
+        assert np.array_equal(np.concatenate(blocks), rows)
+        assert fmt.rows_digest(fmt.dataset_blocks(ds, chunk_rows=4)) == hashlib.sha256(rows.tobytes()).hexdigest()
