@@ -266,3 +266,16 @@ def test_one_entry_past_the_end_is_an_index_error_as_in_numpy(sk128) -> None:
         with pytest.raises(IndexError):
             ct[key]
     assert np.allclose(decrypt(sk128, ct[-1]), 2.0, atol=SHIFT / 1e3)
+
+
+def test_a_products_gains_and_bounds_are_read_only(sk128) -> None:
+    """The product's metadata is cached and shared by every later product with the same operands: writing
+    into one array's must fail, not change the others'."""
+    phi = encrypt(sk128.public, np.array([1.0, 2.0]), 1e3)
+    xi = encrypt(sk128.public, np.array([3.0, 4.0]), 1e3)
+    multiplier = elgamal.Multiplier(phi)
+    first, second = multiplier.times(xi), multiplier.times(xi)
+    for array in (first.gain, first.magnitude_bits):
+        with pytest.raises(ValueError, match="read-only"):
+            array[0] = 0.0
+    assert np.all(second.gain == 1e6)
