@@ -473,3 +473,11 @@ def test_a_datasets_blocks_are_all_its_rows_in_order(tmp_path: Path) -> None:
         assert [len(b) for b in blocks] == [4, 4, 2]
         assert np.array_equal(np.concatenate(blocks), rows)
         assert fmt.rows_digest(fmt.dataset_blocks(ds, chunk_rows=4)) == hashlib.sha256(rows.tobytes()).hexdigest()
+
+
+@pytest.mark.parametrize("bits, w", [(128, 16), (129, 17), (135, 17), (136, 17), (2048, 256), (2049, 257)])
+def test_a_ciphertext_component_takes_the_byte_length_of_p(bits: int, w: int) -> None:
+    """Rows are fixed-width big-endian: one byte short for a p of 8k + 1 bits would cut its top bit off."""
+    from types import SimpleNamespace
+
+    assert fmt.width(SimpleNamespace(group=SimpleNamespace(bits=bits))) == w
