@@ -279,3 +279,12 @@ def test_a_products_gains_and_bounds_are_read_only(sk128) -> None:
         with pytest.raises(ValueError, match="read-only"):
             array[0] = 0.0
     assert np.all(second.gain == 1e6)
+
+
+def test_a_pair_of_ones_is_a_ciphertext(sk128) -> None:
+    """1 is an element of G (g^0): (1, 1) is the encryption of 1 with r = 0, and is taken in either place."""
+    group = sk128.public.group
+    ct = encrypt(sk128.public, np.array([1.0]), 1e6)
+    for c1, c2 in (([mpz(1)], [mpz(1)]), (ct.c1, [mpz(1)]), ([mpz(1)], ct.c2)):
+        check_ciphertexts(group, c1, c2)
+        assert elgamal.first_invalid(group, c1, c2) is None

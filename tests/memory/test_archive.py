@@ -481,3 +481,14 @@ def test_a_ciphertext_component_takes_the_byte_length_of_p(bits: int, w: int) ->
     from types import SimpleNamespace
 
     assert fmt.width(SimpleNamespace(group=SimpleNamespace(bits=bits))) == w
+
+
+def test_the_formats_records_are_frozen_values() -> None:
+    """A signal's spec, a history entry and a check's verdict are values: reassigning a field (a check's ok,
+    say) after the fact must fail, not change what was decided."""
+    import dataclasses
+
+    for record, name in ((SPECS[0], "gain"), (fmt.HistoryEntry({"operation": "record"}), "attrs"),
+                         (fmt.Check("digest", False, "does not match"), "ok")):
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(record, name, None)
