@@ -167,3 +167,26 @@ def test_a_service_listens_on_the_ipv6_loopback_and_a_client_reaches_it(tkeys) -
             client.close()
     finally:
         server.close()
+
+
+def test_closing_gives_the_last_messages_the_linger_asked_in_seconds(tkeys, monkeypatch) -> None:
+    """close(linger=s) hands libzmq s * 1000 ms to send what is queued (a client's CLOSE, a stopping memory's
+    word to its uploaders): a unit slip would drop them (s / 1000) or hold a stopping process (s * 10^6)."""
+    import zmq
+
+    closed: dict[int, int | None] = {}
+    original = zmq.Socket.close
+
+    def close(self, linger=None):  # noqa: ANN001, ANN202
+        closed.setdefault(id(self), linger)
+        return original(self, linger=linger)
+
+    server = Server(f"tcp://{LOOPBACK}:{free_port()}", load_identity(zkey(tkeys["controller"])), None, 1 << 20)
+    client = Client(server.endpoint, load_public(zpub(tkeys["controller"])), load_identity(zkey(tkeys["robot"])),
+                    1 << 20)
+    client.wait_connected(10, "--key")
+    monkeypatch.setattr(zmq.Socket, "close", close)
+    sockets = id(client.socket), id(client.monitor), id(server.socket)
+    client.close(linger=0.25)
+    server.close(linger=0.5)
+    assert [closed[s] for s in sockets] == [250, 0, 500]  # the monitor only receives: nothing to linger for
