@@ -288,3 +288,10 @@ def test_a_pair_of_ones_is_a_ciphertext(sk128) -> None:
     for c1, c2 in (([mpz(1)], [mpz(1)]), (ct.c1, [mpz(1)]), ([mpz(1)], ct.c2)):
         check_ciphertexts(group, c1, c2)
         assert elgamal.first_invalid(group, c1, c2) is None
+
+
+def test_a_non_member_c1_beside_a_c2_of_one_is_named_a_subgroup_failure(sk128) -> None:
+    group = sk128.public.group
+    ct = encrypt(sk128.public, np.array([1.0]), 1e6)
+    with pytest.raises(CiphertextError, match="ciphertext 0 is not in the quadratic-residue subgroup"):
+        check_ciphertexts(group, [group.p - ct.c1[0]], [mpz(1)])
