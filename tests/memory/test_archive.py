@@ -492,3 +492,15 @@ def test_the_formats_records_are_frozen_values() -> None:
                          (fmt.Check("digest", False, "does not match"), "ok")):
         with pytest.raises(dataclasses.FrozenInstanceError):
             setattr(record, name, None)
+
+
+def test_every_dataset_of_an_edited_archive_carries_the_checksum_filter(copy: Path, tmp_path: Path) -> None:
+    """A flipped bit in storage is found by HDF5's Fletcher-32 on read: the edit history's Enc(α) as well as
+    the signals'."""
+    scaled = tmp_path / "scaled.h5"
+    edits.scale_file(copy, (2.0, 0.5), scaled, in_place=False)
+    with h5py.File(scaled) as f:
+        datasets: dict[str, h5py.Dataset] = {}
+        f.visititems(lambda name, obj: datasets.setdefault(name, obj) if isinstance(obj, h5py.Dataset) else None)
+        assert any(name.startswith("history/") for name in datasets)
+        assert [name for name, ds in datasets.items() if not ds.fletcher32] == []
