@@ -68,3 +68,18 @@ def test_nothing_is_published_or_synced_when_the_block_fails(tmp_path: Path, cal
             raise RuntimeError("the writer failed")
     assert not final.exists() and list(tmp_path.iterdir()) == []
     assert not [c for c in calls if c[0] in ("link", "replace")]
+
+
+def test_an_existing_file_is_kept_unless_force_is_asked(tmp_path: Path) -> None:
+    """atomic_output's default is to keep what is there: nothing is written, the file is unchanged."""
+    from encmc_cli.errors import EncmcError
+
+    final = tmp_path / "a.h5"
+    final.write_bytes(b"precious")
+    with pytest.raises(EncmcError, match="already exists"):
+        with atomic.atomic_output(final) as tmp:
+            tmp.write_bytes(b"new")
+    assert final.read_bytes() == b"precious" and sorted(p.name for p in tmp_path.iterdir()) == ["a.h5"]
+    with atomic.atomic_output(final, force=True) as tmp:
+        tmp.write_bytes(b"new")
+    assert final.read_bytes() == b"new"
