@@ -145,3 +145,23 @@ def test_rows_are_exactly_count_ciphertexts_of_two_components() -> None:
         with pytest.raises(ProtocolError, match=f"the body has 24 bytes; {count} ciphertexts of {w}-byte components "
                                                 f"take {count * 2 * w}"):
             rows_of(body, count, w)
+
+
+def test_the_message_types_and_error_codes_are_protocol_mds() -> None:
+    """The numbers on the wire are the document's: a type renumbered in the code (CHUNK as 23, say) would
+    speak another protocol to any other implementation of PROTOCOL.md."""
+    import re
+    from pathlib import Path
+
+    text = (Path(protocol.__file__).parent / "PROTOCOL.md").read_text()
+    table = {int(n): name for n, name in re.findall(r"^\| (\d+) \| ([A-Z]+) \|", text, flags=re.M)}
+    assert table == {int(kind): kind.name for kind in Kind}
+    codes = re.search(r"ERROR codes: (.*?)\n\n", text, flags=re.S).group(1)
+    assert re.findall(r"`([a-z-]+)`", codes) == list(protocol.ERROR_CODES)
+
+
+def test_an_error_without_a_step_answers_step_0_and_cuts_its_text_at_500_characters() -> None:
+    sent = protocol.error("busy", "x" * 600)
+    got = decode(sent.frames(), 0)
+    assert (got.kind, got.session, got.step) == (Kind.ERROR, NO_SESSION, 0)
+    assert got.meta == {"code": "busy", "message": "x" * 500}

@@ -83,3 +83,18 @@ def test_an_existing_file_is_kept_unless_force_is_asked(tmp_path: Path) -> None:
     with atomic.atomic_output(final, force=True) as tmp:
         tmp.write_bytes(b"new")
     assert final.read_bytes() == b"new"
+
+
+def test_published_files_get_0644_unless_a_mode_is_asked(tmp_path: Path) -> None:
+    """Data files are readable by all and writable by the owner (never executable); a key's own mode is asked
+    for (0600)."""
+    import stat
+
+    finals = [tmp_path / "a.csv", tmp_path / "b.png"]
+    with atomic.atomic_outputs(finals) as temps:
+        for tmp in temps:
+            tmp.write_bytes(b"x")
+    assert [stat.S_IMODE(f.stat().st_mode) for f in finals] == [0o644, 0o644]
+    with atomic.atomic_output(tmp_path / "k.key", mode=0o600) as tmp:
+        tmp.write_bytes(b"x")
+    assert stat.S_IMODE((tmp_path / "k.key").stat().st_mode) == 0o600
