@@ -1,0 +1,62 @@
+"""The checks of safefiles.read_checked at their edges: which modes a private file may have, who must own it,
+what is not a regular file, and the size limit, each with its one line."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from encmc_cli import safefiles
+from encmc_cli.errors import EncmcError, KeyFileError
+
+
+def _file(tmp_path: Path, mode: int, data: bytes = b"secret") -> Path:
+    path = tmp_path / "k.key"
+    path.write_bytes(data)
+    os.chmod(path, mode)
+    return path
+
+
+@pytest.mark.parametrize("mode", [0o600, 0o400, 0o700])
+def test_a_private_file_for_its_owner_only_is_read(tmp_path: Path, mode: int) -> None:
+    assert safefiles.read_checked(_file(tmp_path, mode), "secret key", private=True) == b"secret"
+
+
+@pytest.mark.parametrize("mode", [0o601, 0o602, 0o604, 0o610, 0o620, 0o640, 0o666])
+def test_a_private_file_any_other_may_touch_is_refused(tmp_path: Path, mode: int) -> None:
+    path = _file(tmp_path, mode)
+    with pytest.raises(KeyFileError, match=f"is readable by others \\(mode {mode:04o}\\): a secret key must be "
+                                           f"private; run: chmod 600 {path}"):
+        safefiles.read_checked(path, "secret key", private=True, error=KeyFileError)
+    assert safefiles.read_checked(path, "public key", private=False) == b"secret"  # a public one may be shared
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="needs root to give a file away")
+def test_a_private_file_of_another_user_is_refused_whatever_its_mode(tmp_path: Path) -> None:
+    path = _file(tmp_path, 0o600)
+    os.chown(path, 4242, 4242)
+    with pytest.raises(EncmcError, match="is owned by another user \\(uid 4242\\): a secret key must be yours"):
+        safefiles.read_checked(path, "secret key", private=True)
+    assert safefiles.read_checked(path, "public key", private=False) == b"secret"
+
+
+def test_the_size_limit_is_inclusive(tmp_path: Path) -> None:
+    at = _file(tmp_path, 0o600, bytes(safefiles.MAX_BYTES))
+    assert len(safefiles.read_checked(at, "secret key", private=True)) == safefiles.MAX_BYTES
+    over = _file(tmp_path, 0o600, bytes(safefiles.MAX_BYTES + 1))
+    with pytest.raises(EncmcError, match=f"is too large to be a secret key \\({safefiles.MAX_BYTES + 1} bytes\\)"):
+        safefiles.read_checked(over, "secret key", private=True)
+
+
+def test_a_folder_and_a_fifo_are_not_read_and_a_missing_file_says_how_to_make_one(tmp_path: Path) -> None:
+    os.mkfifo(tmp_path / "fifo")
+    for path in (tmp_path, tmp_path / "fifo"):
+        with pytest.raises(EncmcError, match=f"cannot read passphrase {path}: not a regular file; pass the "
+                                             "passphrase itself"):
+            safefiles.read_checked(path, "passphrase", private=False)
+    with pytest.raises(EncmcError, match="secret key .*nothing does not exist; check the path or run encmc keygen"):
+        safefiles.read_checked(tmp_path / "nothing", "secret key", private=True, make="run encmc keygen")
+    with pytest.raises(EncmcError, match="secret key .*nothing does not exist; check the path$"):
+        safefiles.read_checked(tmp_path / "nothing", "secret key", private=True)
