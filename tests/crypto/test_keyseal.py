@@ -192,3 +192,48 @@ def test_signkey_out_with_the_suffix_names_the_prefix(tmp_path: Path) -> None:
         key, pub = generate_signing_key(tmp_path / given, force=False)
         stem = given.split(".")[0]
         assert (key.name, pub.name) == (f"{stem}.sign", f"{stem}.sign.pub")
+
+
+def _sealed_with(s: int, passphrase: bytes, fingerprint: str, n: int, r: int, p: int) -> dict:
+    """A sealed s made here with pyca/cryptography directly (not with keyseal.seal), at any scrypt cost."""
+    from cryptography.hazmat.primitives.ciphers.aead import AESGCM
+    from cryptography.hazmat.primitives.kdf.scrypt import Scrypt
+
+    salt, nonce = bytes(range(16)), bytes(range(12))
+    kek = Scrypt(salt=salt, length=32, n=n, r=r, p=p).derive(passphrase)
+    box = AESGCM(kek).encrypt(nonce, s.to_bytes((s.bit_length() + 7) // 8, "big"), fingerprint.encode())
+    return {"kdf": "scrypt", "salt": salt.hex(), "n": n, "r": r, "p": p, "cipher": "aes-256-gcm",
+            "nonce": nonce.hex(), "ciphertext": box.hex()}
+
+
+@pytest.mark.parametrize("n, r, p", [(2, 1, 1), (4, 1, 4), (2**18, 8, 1)])  # the last: 128 n r = 256 MiB
+def test_scrypt_costs_at_the_caps_edges_are_taken(n: int, r: int, p: int) -> None:
+    from encmc_cli.crypto import keyseal
+
+    sealed = _sealed_with(12345, b"pw", "f" * 64, n, r, p)
+    assert keyseal.unseal(sealed, b"pw", "f" * 64, "k.key") == 12345
+
+
+@pytest.mark.parametrize("n, r, p", [(1, 1, 1), (0, 1, 1), (3, 1, 1), (6, 1, 1), (2, 0, 1), (2, 1, 0), (2, 1, 5),
+                                     (2**18, 9, 1), (2**19, 8, 1)])
+def test_scrypt_costs_just_beyond_the_caps_edges_are_refused(n: int, r: int, p: int) -> None:
+    from encmc_cli.crypto import keyseal
+
+    sealed = {"kdf": "scrypt", "salt": "00" * 16, "n": n, "r": r, "p": p, "cipher": "aes-256-gcm",
+              "nonce": "00" * 12, "ciphertext": "00" * 32}
+    with pytest.raises(KeyFileError, match=f"k.key: scrypt parameters n={n}, r={r}, p={p} are beyond what encmc "
+                                           "accepts \\(128 n r <= 256 MiB, p <= 4\\)"):
+        keyseal.unseal(sealed, b"pw", "f" * 64, "k.key")
+
+
+@pytest.mark.parametrize("s", [2, 255, 256, 2**16 + 1, 2**224 - 1, 2**2047 + 3])
+def test_seal_stores_the_documented_cost_and_gives_s_back_at_every_byte_length(s: int) -> None:
+    from encmc_cli.crypto import keyseal
+
+    sealed = keyseal.seal(s, b"pw", "f" * 64)
+    assert {k: sealed[k] for k in ("kdf", "n", "r", "p", "cipher")} == {"kdf": "scrypt", "n": 2**15, "r": 8, "p": 1,
+                                                                        "cipher": "aes-256-gcm"}
+    assert len(bytes.fromhex(sealed["salt"])) == 16 and len(bytes.fromhex(sealed["nonce"])) == 12
+    assert keyseal.unseal(sealed, b"pw", "f" * 64, "k.key") == s
+    with pytest.raises(KeyFileError, match="k.key: wrong passphrase"):
+        keyseal.unseal(sealed, b"pw", "e" * 64, "k.key")  # another key's fingerprint: the AEAD's data differs
