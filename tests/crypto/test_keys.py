@@ -21,6 +21,7 @@ def saved(tmp_path: Path, sk128: secret.SecretKey) -> tuple[Path, Path]:
 def test_round_trip_and_permissions(saved, sk128) -> None:
     pub_path, key_path = saved
     assert stat.S_IMODE(key_path.stat().st_mode) == 0o600
+    assert stat.S_IMODE(pub_path.stat().st_mode) == 0o644  # a public key is for sharing
     pk = keyfiles.load_public_key(pub_path)
     sk = keyfiles.load_secret_key(key_path)
     assert pk == sk128.public and sk.s == sk128.s
