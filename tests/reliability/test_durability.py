@@ -95,6 +95,9 @@ def test_published_files_get_0644_unless_a_mode_is_asked(tmp_path: Path) -> None
         for tmp in temps:
             tmp.write_bytes(b"x")
     assert [stat.S_IMODE(f.stat().st_mode) for f in finals] == [0o644, 0o644]
+    with atomic.atomic_output(tmp_path / "c.csv") as tmp:
+        tmp.write_bytes(b"x")
+    assert stat.S_IMODE((tmp_path / "c.csv").stat().st_mode) == 0o644
     with atomic.atomic_output(tmp_path / "k.key", mode=0o600) as tmp:
         tmp.write_bytes(b"x")
     assert stat.S_IMODE((tmp_path / "k.key").stat().st_mode) == 0o600
