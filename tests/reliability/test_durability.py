@@ -101,3 +101,35 @@ def test_published_files_get_0644_unless_a_mode_is_asked(tmp_path: Path) -> None
     with atomic.atomic_output(tmp_path / "k.key", mode=0o600) as tmp:
         tmp.write_bytes(b"x")
     assert stat.S_IMODE((tmp_path / "k.key").stat().st_mode) == 0o600
+
+
+def test_a_sweep_removes_dead_writers_files_only_and_counts_them(tmp_path: Path) -> None:
+    """What a crashed memory service left is swept at its start: only temporary files of this host's writers
+    that no longer run, and the count it reports is theirs."""
+    import subprocess
+    import sys
+
+    assert atomic.sweep_leftovers(tmp_path) == 0
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    host = atomic._host()
+    stale = [tmp_path / f".a.h5.{host}.{gone.pid}.k3j2.tmp", tmp_path / f".b.h5.{host}.{gone.pid}.x9y8.tmp"]
+    live = tmp_path / f".c.h5.{host}.{os.getppid()}.a1b2.tmp"
+    for path in (*stale, live):
+        path.write_bytes(b"half-written")
+    assert atomic.sweep_leftovers(tmp_path) == 2
+    assert not any(p.exists() for p in stale) and live.exists()
+    assert atomic.sweep_leftovers(tmp_path) == 0
+
+
+def test_another_users_live_process_keeps_its_temporary_file(tmp_path: Path, monkeypatch) -> None:
+    """os.kill(pid, 0) on another user's process is refused (EPERM): that process runs, its file is not ours
+    to remove."""
+    def refused(pid: int, sig: int) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(atomic.os, "kill", refused)
+    assert atomic._alive(4242) is True
+    path = tmp_path / f".a.h5.{atomic._host()}.4242.k3j2.tmp"
+    path.write_bytes(b"half-written")
+    assert atomic.leftovers(tmp_path / "a.h5") == [] and atomic.sweep_leftovers(tmp_path) == 0 and path.exists()
