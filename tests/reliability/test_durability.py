@@ -133,3 +133,43 @@ def test_another_users_live_process_keeps_its_temporary_file(tmp_path: Path, mon
     path = tmp_path / f".a.h5.{atomic._host()}.4242.k3j2.tmp"
     path.write_bytes(b"half-written")
     assert atomic.leftovers(tmp_path / "a.h5") == [] and atomic.sweep_leftovers(tmp_path) == 0 and path.exists()
+
+
+def test_a_host_name_becomes_a_file_name_part_without_dots_or_separators(monkeypatch) -> None:
+    import socket
+
+    for name, part in (("lab-1.example.org", "lab-1-example-org"), ("robot_2", "robot_2"), ("a/b c", "a-b-c"),
+                       ("", "host")):
+        monkeypatch.setattr(socket, "gethostname", lambda name=name: name)
+        assert atomic._host() == part
+
+
+def _like(path: Path, uid: int, mode: int) -> os.stat_result:
+    st = os.stat(path)
+    return os.stat_result((mode, st.st_ino, st.st_dev, st.st_nlink, uid, 4242, st.st_size, int(st.st_atime),
+                           int(st.st_mtime), int(st.st_ctime)))
+
+
+def test_an_edit_in_place_keeps_the_owner_or_refuses_when_it_cannot(tmp_path: Path, monkeypatch) -> None:
+    """The temporary file takes the original's owner and group (``like``). Where that is refused (EPERM, as for
+    any user but root): another owner's file is refused in one line and nothing is left; a group that is not
+    ours is let go, and the original's mode is kept."""
+    import stat
+
+    from encmc_cli.errors import EncmcError
+
+    original = tmp_path / "a.h5"
+    original.write_bytes(b"old")
+
+    def refused(fd: int, uid: int, gid: int) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(atomic.os, "fchown", refused)
+    with pytest.raises(EncmcError, match="is owned by another user \\(uid 4243\\); an edit in place would change "
+                                         "its owner"):
+        with atomic.atomic_output(original, force=True, like=_like(original, 4243, 0o100640)):
+            pass
+    assert original.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["a.h5"]
+    with atomic.atomic_output(original, force=True, like=_like(original, os.getuid(), 0o100640)) as tmp:
+        tmp.write_bytes(b"new")
+    assert original.read_bytes() == b"new" and stat.S_IMODE(original.stat().st_mode) == 0o640
