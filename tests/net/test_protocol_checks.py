@@ -165,3 +165,9 @@ def test_an_error_without_a_step_answers_step_0_and_cuts_its_text_at_500_charact
     got = decode(sent.frames(), 0)
     assert (got.kind, got.session, got.step) == (Kind.ERROR, NO_SESSION, 0)
     assert got.meta == {"code": "busy", "message": "x" * 500}
+
+
+def test_numbers_without_bounds_take_any_finite_value_and_no_other() -> None:
+    assert numbers({"v": [-1e300, 0, 1e300]}, "v", 3).tolist() == [-1e300, 0.0, 1e300]
+    with pytest.raises(ProtocolError, match="field 'v' is not a list of 1 numbers in \\[-inf, inf\\]"):
+        numbers({"v": [float("inf")]}, "v", 1)
