@@ -173,3 +173,30 @@ def test_an_edit_in_place_keeps_the_owner_or_refuses_when_it_cannot(tmp_path: Pa
     with atomic.atomic_output(original, force=True, like=_like(original, os.getuid(), 0o100640)) as tmp:
         tmp.write_bytes(b"new")
     assert original.read_bytes() == b"new" and stat.S_IMODE(original.stat().st_mode) == 0o640
+
+
+def test_a_final_name_may_take_180_bytes_and_no_more(tmp_path: Path) -> None:
+    """The temporary name adds host, pid and a random part to the final one; file systems stop at 255 bytes."""
+    from encmc_cli.errors import ParameterError
+
+    atomic.check_writable(tmp_path / ("a" * 177 + ".h5"), force=False)  # 180 bytes
+    name = "é" * 89 + ".h5"  # 181 bytes in UTF-8, in 92 characters: the limit counts bytes
+    with pytest.raises(ParameterError, match=f"the file name '{'é' * 40}…' is too long \\(181 bytes\\); choose a "
+                                             "name of at most 180 bytes"):
+        atomic.check_writable(tmp_path / name, force=False)
+
+
+def test_asking_whether_a_writer_still_runs_sends_it_nothing(tmp_path: Path) -> None:
+    """The check is signal 0 (no signal at all): a live writer asked about must keep running."""
+    import subprocess
+    import sys
+    import time
+
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        assert atomic._alive(child.pid)
+        time.sleep(0.3)
+        assert child.poll() is None and atomic._alive(child.pid)
+    finally:
+        child.kill()
+        child.wait()
