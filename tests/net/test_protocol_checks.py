@@ -171,3 +171,11 @@ def test_numbers_without_bounds_take_any_finite_value_and_no_other() -> None:
     assert numbers({"v": [-1e300, 0, 1e300]}, "v", 3).tolist() == [-1e300, 0.0, 1e300]
     with pytest.raises(ProtocolError, match="field 'v' is not a list of 1 numbers in \\[-inf, inf\\]"):
         numbers({"v": [float("inf")]}, "v", 1)
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
+def test_a_message_is_never_sent_with_a_number_json_has_no_word_for(value: float) -> None:
+    """NaN and the infinities are not JSON: a peer following PROTOCOL.md could not read them, so the sender
+    fails before anything leaves."""
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        Message(Kind.PUT, SESSION, 1, {"session": {"Ts": value}}).frames()
