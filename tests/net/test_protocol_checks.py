@@ -179,3 +179,8 @@ def test_a_message_is_never_sent_with_a_number_json_has_no_word_for(value: float
     fails before anything leaves."""
     with pytest.raises(ValueError, match="not JSON compliant"):
         Message(Kind.PUT, SESSION, 1, {"session": {"Ts": value}}).frames()
+
+
+def test_a_message_without_a_session_or_step_sends_zeros() -> None:
+    got = decode(Message(Kind.LIST).frames(), 0)
+    assert (got.session, got.step, got.meta, bytes(got.body)) == (NO_SESSION, 0, {}, b"")
