@@ -144,7 +144,8 @@ def coverage_maps(modules: list[str], base: Path, jobs: int, log=_say) -> dict[s
             log(f"{len(set(failed) - set(unmeasured))} tests fail without any mutant and are left out: "
                 + ", ".join(sorted(set(failed) - set(unmeasured))))
         for module in missing:
-            cache[module] = {"fingerprint": fingerprints[module], **measured[module], "unmeasured": unmeasured}
+            cache[module] = {"fingerprint": fingerprints[module], **measured[module], "unmeasured": unmeasured,
+                             "failed": sorted(set(failed) - set(unmeasured))}
         cache_file.write_text(json.dumps(cache))
     maps = {}
     for module in modules:
@@ -153,7 +154,11 @@ def coverage_maps(modules: list[str], base: Path, jobs: int, log=_say) -> dict[s
         lines = {line: [t for t in tests if t.startswith(folders)] for line, tests in measured["lines"].items()}
         maps[module] = {"lines": {line: tests for line, tests in lines.items() if tests},
                         "durations": measured["durations"], "import_lines": measured["import_lines"],
-                        "unmeasured": [t for t in measured["unmeasured"] if t.startswith(folders)]}
+                        "unmeasured": [t for t in measured["unmeasured"] if t.startswith(folders)],
+                        # every test of the folders that passes (a mutant of an import line may need one that runs
+                        # none of the module's lines: see select)
+                        "passing": sorted(t for t in measured["durations"] if t.startswith(folders)
+                                          and t not in measured.get("failed", []))}
     return maps
 
 
@@ -331,6 +336,10 @@ def select(tree: Path, module: str) -> int:
         # the module's code, so every test that runs any of the module's lines may see the mutant (the tests
         # that ran the line itself are only those that imported the module in a process of their own)
         tests |= {test for covering in cmap["lines"].values() for test in covering}
+        # and every other test of those tests' files: a test may check what the line makes without running any of
+        # the module's lines (a frozen dataclass refuses an assignment in code the decorator generated)
+        files = {test.split("::", 1)[0] for test in tests}
+        tests |= {test for test in cmap.get("passing", []) if test.split("::", 1)[0] in files}
     if not tests and not cmap.get("unmeasured"):
         return 0  # executed by no test: it survives
     killers = _killers(tree)
