@@ -215,7 +215,7 @@ def test_scrypt_costs_at_the_caps_edges_are_taken(n: int, r: int, p: int) -> Non
 
 
 @pytest.mark.parametrize("n, r, p", [(1, 1, 1), (0, 1, 1), (3, 1, 1), (6, 1, 1), (2, 0, 1), (2, 1, 0), (2, 1, 5),
-                                     (2**18, 9, 1), (2**19, 8, 1)])
+                                     (2**18, 9, 1), (2**19, 8, 1), (1024, 2049, 1)])  # the last: 128 n r just over
 def test_scrypt_costs_just_beyond_the_caps_edges_are_refused(n: int, r: int, p: int) -> None:
     from encmc_cli.crypto import keyseal
 

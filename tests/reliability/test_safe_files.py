@@ -60,3 +60,17 @@ def test_a_folder_and_a_fifo_are_not_read_and_a_missing_file_says_how_to_make_on
         safefiles.read_checked(tmp_path / "nothing", "secret key", private=True, make="run encmc keygen")
     with pytest.raises(EncmcError, match="secret key .*nothing does not exist; check the path$"):
         safefiles.read_checked(tmp_path / "nothing", "secret key", private=True)
+
+
+def test_a_file_that_cannot_be_opened_after_its_checks_is_one_line(tmp_path: Path, monkeypatch) -> None:
+    """Between the checks and the open the file may go, or its permissions change (root reads any mode, so the
+    open is made to fail here): one line naming the file and the reason."""
+    path = _file(tmp_path, 0o600)
+
+    def refused(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(safefiles.os, "open", refused)
+    with pytest.raises(KeyFileError, match=f"cannot read secret key {path}: Permission denied; check the path and "
+                                           "its permissions"):
+        safefiles.read_checked(path, "secret key", private=True, error=KeyFileError)
