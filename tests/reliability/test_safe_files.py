@@ -74,3 +74,9 @@ def test_a_file_that_cannot_be_opened_after_its_checks_is_one_line(tmp_path: Pat
     with pytest.raises(KeyFileError, match=f"cannot read secret key {path}: Permission denied; check the path and "
                                            "its permissions"):
         safefiles.read_checked(path, "secret key", private=True, error=KeyFileError)
+
+
+def test_the_limit_is_one_mebibyte(tmp_path: Path) -> None:
+    """Key and passphrase files are a few kilobytes: the limit is 1 MiB, not more of memory for a crafted one."""
+    with pytest.raises(EncmcError, match=f"is too large to be a secret key \\({(1 << 20) + 1} bytes\\)"):
+        safefiles.read_checked(_file(tmp_path, 0o600, bytes((1 << 20) + 1)), "secret key", private=True)
