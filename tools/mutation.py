@@ -132,20 +132,20 @@ def coverage_maps(modules: list[str], base: Path, jobs: int, log=_say) -> dict[s
     cache = json.loads(cache_file.read_text()) if cache_file.exists() else {}
     fingerprints = {m: _fingerprint(config["modules"][m]) for m in modules}
     missing = [m for m in modules if cache.get(m, {}).get("fingerprint") != fingerprints[m]
-               or "unmeasured" not in cache[m]]  # a map of an older format of this file
+               or "failed" not in cache[m]]  # a map of an older format of this file
     if missing:
         folders = sorted({f for m in missing for f in config["modules"][m]})
         log(f"coverage of {', '.join(folders)} for {', '.join(missing)}")
         measured, failed = _measure(missing, folders, base / "coverage", jobs)
         unmeasured = _pass_unmeasured(failed, base / "coverage")
+        left_out = sorted(set(failed) - set(unmeasured))
         if unmeasured:
             log(f"{len(unmeasured)} tests fail only under coverage and run unmeasured: " + ", ".join(unmeasured))
-        if set(failed) - set(unmeasured):
-            log(f"{len(set(failed) - set(unmeasured))} tests fail without any mutant and are left out: "
-                + ", ".join(sorted(set(failed) - set(unmeasured))))
+        if left_out:
+            log(f"{len(left_out)} tests fail without any mutant and are left out: " + ", ".join(left_out))
         for module in missing:
             cache[module] = {"fingerprint": fingerprints[module], **measured[module], "unmeasured": unmeasured,
-                             "failed": sorted(set(failed) - set(unmeasured))}
+                             "failed": left_out}
         cache_file.write_text(json.dumps(cache))
     maps = {}
     for module in modules:
@@ -158,7 +158,7 @@ def coverage_maps(modules: list[str], base: Path, jobs: int, log=_say) -> dict[s
                         # every test of the folders that passes (a mutant of an import line may need one that runs
                         # none of the module's lines: see select)
                         "passing": sorted(t for t in measured["durations"] if t.startswith(folders)
-                                          and t not in measured.get("failed", []))}
+                                          and t not in measured["failed"])}
     return maps
 
 
@@ -339,12 +339,12 @@ def select(tree: Path, module: str) -> int:
         # and every other test of those tests' files: a test may check what the line makes without running any of
         # the module's lines (a frozen dataclass refuses an assignment in code the decorator generated)
         files = {test.split("::", 1)[0] for test in tests}
-        tests |= {test for test in cmap.get("passing", []) if test.split("::", 1)[0] in files}
-    if not tests and not cmap.get("unmeasured"):
+        tests |= {test for test in cmap["passing"] if test.split("::", 1)[0] in files}
+    if not tests and not cmap["unmeasured"]:
         return 0  # executed by no test: it survives
     killers = _killers(tree)
     # the tests coverage could not follow may run any line: after the others, for every mutant
-    ordered = _order(tests, changed, cmap, killers) + [t for t in cmap.get("unmeasured", []) if t not in tests]
+    ordered = _order(tests, changed, cmap, killers) + [t for t in cmap["unmeasured"] if t not in tests]
     (tree / ".selected").write_text("\n".join(ordered))
     (tree / ".limits.json").write_text(json.dumps({t: _limit(t, cmap) for t in ordered}))
     killer = tree / ".killer"
