@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import stat
 from pathlib import Path
 
@@ -264,3 +266,17 @@ def test_a_secret_key_cannot_be_altered_once_made(sk128) -> None:
         sk128.s = gmpy2.mpz(2)  # type: ignore[misc]
     with pytest.raises(dataclasses.FrozenInstanceError):
         sk128.public = sk128.public  # type: ignore[misc]
+
+
+
+def test_a_write_error_that_is_not_the_storages_is_one_key_file_error(tmp_path: Path, sk128, monkeypatch) -> None:
+    # A file system without hard links (vfat, some SMB and FUSE mounts) refuses the no-clobber publish with EPERM:
+    # no full disk, so atomic_outputs passes the OSError on; it must still end as one error naming the key files.
+    def no_hard_links(src, dst, *args, **kwargs):
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+    monkeypatch.setattr(os, "link", no_hard_links)
+    with pytest.raises(KeyFileError) as info:
+        keyfiles.save_key_pair(sk128, tmp_path / "k")
+    assert info.value.what == f"cannot write key files at {tmp_path / 'k'}: Operation not permitted"
+    assert info.value.fix == "check the folder"
+    assert list(tmp_path.iterdir()) == []  # no temporary file, no half pair
