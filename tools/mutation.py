@@ -4,6 +4,7 @@
     python tools/mutation.py --all --jobs 2          # every module of tools/mutation.toml, two at a time
     python tools/mutation.py --survivors crypto/encoding.py  # only the last run's survivors, after adding tests
     python tools/mutation.py --report                # the table of the last scores (docs/testing.md's)
+    python tools/mutation.py --progress              # how far the runs under way are, and their survivors so far
 
 Why cosmic-ray (and not mutmut 3): cosmic-ray mutates the module's file on disk and runs a test command, so a
 mutant is seen by everything the tests start, the ``encmc`` commands and the ``encmc serve`` services in their
@@ -481,6 +482,24 @@ def summarize(module: str, session: Path, tree: Path, skipped: dict[str, str], s
     return result
 
 
+def progress(base: Path, modules: list[str]) -> str:
+    """Each scratch copy's session as it stands (a run under way, or the last one): mutants done of all, killed
+    and survived so far, and each survivor's line, as it was and as the mutant has it."""
+    out = []
+    for module in modules:
+        tree = base / _slug(module)
+        session = tree / ".session.sqlite"
+        if not session.exists() or not (tree / ".pristine.py").exists():
+            continue
+        result = summarize(module, session, tree, {}, 0.0)
+        done = result["killed"] + result["survived"] + result["skipped"] + result["incompetent"]
+        out.append(f"{module}: {done} of {done + result['not run']} done, {result['killed']} killed, "
+                   f"{result['survived']} survived")
+        for s in result["survivors"]:
+            out.append(f"    line {s['line']:4d}  {s['source'][:96]}\n           ->  {s['mutant'][:96]}")
+    return "\n".join(out)
+
+
 def _save(result: dict) -> None:
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     results[result["module"]] = result
@@ -518,6 +537,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--survivors", action="store_true",
                         help="run only the last run's survivors (after adding tests; the module unchanged)")
     parser.add_argument("--report", action="store_true", help="print the scores of the last runs")
+    parser.add_argument("--progress", action="store_true",
+                        help="how far the runs under way (or the last ones) are, with their survivors so far")
     parser.add_argument("--write", action="store_true", help="with --report: write them into docs/testing.md")
     parser.add_argument("--select", metavar="MODULE", help=argparse.SUPPRESS)  # cosmic-ray's test command
     parser.add_argument("--tree", type=Path, help=argparse.SUPPRESS)
@@ -530,12 +551,15 @@ def main(argv: list[str] | None = None) -> int:
         print(table())
         return 0
     known = _config()["modules"]
+    base = Path(tempfile.gettempdir()) / "encmc-mutation"
+    if args.progress:
+        print(progress(base, args.modules or list(known)))
+        return 0
     modules = list(known) if args.all else args.modules
     unknown = [m for m in modules if m not in known]
     if not modules or unknown:
         parser.error(f"name modules of tools/mutation.toml ({', '.join(known)})" if not unknown else
                      f"not in tools/mutation.toml: {', '.join(unknown)}")
-    base = Path(tempfile.gettempdir()) / "encmc-mutation"
     base.mkdir(exist_ok=True)
     maps = coverage_maps(modules, base, max(1, args.jobs))
     with concurrent.futures.ThreadPoolExecutor(max(1, args.jobs)) as pool:
