@@ -105,8 +105,18 @@ def services(tmp_path: Path):
         return service
 
     yield start
+    # SIGTERM first, as an operator stops a service: it exits through its own shutdown, so what the stop leaves
+    # behind is what a user would see (and a measuring run, tools/mutation.py, gets the service's coverage data)
     for service in started:
         if service.proc.poll() is None:
+            service.proc.terminate()
+    hung = []
+    for service in started:
+        try:
+            service.proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
             service.proc.kill()
             service.proc.wait()
+            hung.append(service.kind)
+    assert not hung, f"these services did not stop on SIGTERM within 15 s: {', '.join(hung)}"
 
