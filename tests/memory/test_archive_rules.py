@@ -1,0 +1,274 @@
+"""Every rule of the archive reader (archives/README.md, "Validation") refuses the damage it is there for, with
+its own message: each case below breaks one rule of a real archive (a fresh recording, or a reference archive of
+the version the rule is about) and nothing else that is checked before it."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from encmc_cli.memory import edits, format as fmt, reader
+from encmc_cli.errors import ArchiveError
+from encmc_cli.loops.recording import record_session
+from encmc_cli.sim.scenarios import get_scenario
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory, sk128) -> Path:
+    path = tmp_path_factory.mktemp("rules") / "rec.h5"
+    record_session(get_scenario("contact").override({"duration": 1.0}), sk128, path)
+    return path
+
+
+def _copy(source: Path, tmp_path: Path) -> Path:
+    target = tmp_path / "copy.h5"
+    shutil.copy(source, target)
+    os.chmod(target, 0o644)
+    return target
+
+
+def _refused(path: Path, message: str) -> ArchiveError:
+    with pytest.raises(ArchiveError) as info:
+        reader.open_archive(path).close()
+    assert message in info.value.what, info.value.what
+    assert info.value.what.startswith(str(path)), info.value.what
+    return info.value
+
+
+def _rewrite(f: h5py.File, path: str, data: np.ndarray, **options) -> None:
+    """Replace a dataset by ``data`` under the same name, keeping its attributes."""
+    attrs = dict(f[path].attrs)
+    del f[path]
+    ds = f.create_dataset(path, data=data, **options)
+    for name, value in attrs.items():
+        ds.attrs[name] = value
+
+
+CURRENT = {  # on a fresh recording (format version 4, one joint: theta and tau_ext)
+    "format version missing": (lambda f: f.attrs.__delitem__("format_version"), "the format version is missing"),
+    "format version 0": (lambda f: f.attrs.__setitem__("format_version", 0), "unknown archive format version 0"),
+    "format version text": (lambda f: fmt.set_attr(f, "format_version", "4"), "the format version is missing"),
+    "gain of the wrong type": (lambda f: fmt.set_attr(f["signals/theta"], "gain", "1e6"),
+                               "/signals/theta has invalid attributes"),
+    "bound zero": (lambda f: f["signals/theta"].attrs.__setitem__("bound", 0.0),
+                   "/signals/theta has invalid attributes"),
+    "bound infinite": (lambda f: f["signals/theta"].attrs.__setitem__("bound", np.inf),
+                       "/signals/theta has invalid attributes"),
+    "gain not finite": (lambda f: f["signals/theta"].attrs.__setitem__("gain", np.nan),
+                        "/signals/theta has invalid attributes"),
+    "terms 3": (lambda f: f["signals/theta"].attrs.__setitem__("terms", 3), "/signals/theta has invalid attributes"),
+    "terms a float": (lambda f: f["signals/theta"].attrs.__setitem__("terms", 1.0),
+                      "/signals/theta has invalid attributes"),
+    "joint empty": (lambda f: fmt.set_attr(f["signals/theta"], "joint", ""), "/signals/theta has invalid attributes"),
+    "name not its group's": (lambda f: fmt.set_attr(f["signals/theta"], "name", "tau_ext"),
+                             "/signals/theta has invalid attributes"),
+    "terms missing (version 3 on)": (lambda f: f["signals/theta"].attrs.__delitem__("terms"),
+                                     "attribute 'terms' of /signals/theta is missing"),
+    "joint missing (version 4 on)": (lambda f: f["signals/theta"].attrs.__delitem__("joint"),
+                                     "attribute 'joint' of /signals/theta is missing"),
+    "a second term's dataset with terms 1": (
+        lambda f: f["signals/theta"].create_dataset("ciphertext_1", data=f["signals/theta/ciphertext"][()]),
+        "/signals/theta has a second term's dataset but terms = 1"),
+    "a second term declared, not stored": (lambda f: f["signals/theta"].attrs.__setitem__("terms", 2),
+                                           "dataset /signals/theta/ciphertext_1 is missing"),
+    "steps negative": (lambda f: f["session"].attrs.__setitem__("steps", -1), "'steps' or 'Ts' are invalid"),
+    "steps text": (lambda f: fmt.set_attr(f["session"], "steps", "fifty"), "'steps' or 'Ts' are invalid"),
+    "Ts zero": (lambda f: f["session"].attrs.__setitem__("Ts", 0.0), "'steps' or 'Ts' are invalid"),
+    "Ts not a number": (lambda f: f["session"].attrs.__setitem__("Ts", np.nan), "'steps' or 'Ts' are invalid"),
+    "an index repeated": (lambda f: f["signals/tau_ext"].attrs.__setitem__("index", 0),
+                          "the signals' indices are not 0, 1, … without gaps or repeats"),
+    "an index skipped": (lambda f: f["signals/tau_ext"].attrs.__setitem__("index", 2),
+                         "the signals' indices are not 0, 1, … without gaps or repeats"),
+    "a joint name with a dot": (lambda f: [fmt.set_attr(f[f"signals/{n}"], "joint", "y.aw")
+                                           for n in ("theta", "tau_ext")],
+                                "/signals/theta does not carry its joint 'y.aw' in its name"),
+    "one joint renamed": (lambda f: fmt.set_attr(f["signals/tau_ext"], "joint", "pitch"),
+                          "/signals/theta does not carry its joint 'yaw' in its name"),
+    "session joints not the signals'": (lambda f: fmt.set_attr(f["session"], "joints", "yaw,pitch"),
+                                        "session attribute 'joints' = 'yaw,pitch' does not match the signals"),
+    "session robot not text": (lambda f: f["session"].attrs.__setitem__("robot", 7),
+                               "session attribute 'robot' = '7' does not match the signals"),
+    "phi bound negative": (lambda f: f["session"].attrs.__setitem__("phi_magnitude_bits", -1.0),
+                           "/session: phi_magnitude_bits -1.0 is invalid"),
+    "phi bound the whole plaintext space": (
+        lambda f: f["session"].attrs.__setitem__("phi_magnitude_bits", 127.0),
+        "/session: phi_magnitude_bits 127.0 is invalid"),
+    "phi bound text": (lambda f: fmt.set_attr(f["session"], "phi_magnitude_bits", "3"),
+                       "/session: phi_magnitude_bits '3' is invalid"),
+    "magnitude bound the whole plaintext space": (
+        lambda f: f["signals/theta"].attrs.__setitem__("magnitude_bits", 127.0),
+        "/signals/theta: magnitude_bits 127.0 is not a valid bound"),
+    "a dataset without its checksum": (
+        lambda f: _rewrite(f, "signals/theta/ciphertext", f["signals/theta/ciphertext"][()], chunks=True),
+        "/signals/theta/ciphertext has no fletcher32 checksum"),
+    "a dataset a row short": (
+        lambda f: _rewrite(f, "signals/theta/ciphertext", f["signals/theta/ciphertext"][1:], fletcher32=True),
+        "/signals/theta/ciphertext has shape (49, 2, 16) and type uint8, expected (50, 2, 16) uint8"),
+    "a dataset of another type": (
+        lambda f: _rewrite(f, "signals/theta/ciphertext", f["signals/theta/ciphertext"][()].astype(np.int16),
+                           fletcher32=True),
+        "/signals/theta/ciphertext has shape (50, 2, 16) and type int16"),
+    "a group for a dataset": (
+        lambda f: (f["signals/theta"].__delitem__("ciphertext"), f["signals/theta"].create_group("ciphertext")),
+        "dataset /signals/theta/ciphertext is missing"),
+    "no history": (lambda f: f.__delitem__("history"), "group /history is missing"),
+    "no signals": (lambda f: [f["signals"].__delitem__(n) for n in list(f["signals"])],
+                   "group /signals is missing or empty"),
+    "no key group": (lambda f: f.__delitem__("key"), "group /key is missing"),
+}
+
+
+@pytest.mark.parametrize("case", list(CURRENT))
+def test_each_rule_of_a_current_archive_refuses_its_damage(recorded: Path, tmp_path: Path, case: str) -> None:
+    edit, message = CURRENT[case]
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        edit(f)
+    _refused(path, message)
+
+
+OLDER = {  # on the reference archives of the versions the rules are about
+    "a joint in version 3": (3, lambda f: fmt.set_attr(f["signals/theta"], "joint", "yaw"),
+                             "/signals/theta names a joint, which format version 3 does not have"),
+    "a second term in version 2": (2, lambda f: f["signals/theta"].attrs.__setitem__("terms", 1),
+                                   "/signals/theta holds a second term, which format version 2 does not have"),
+    "a second term's dataset in version 2": (
+        2, lambda f: f["signals/theta"].create_dataset("ciphertext_1", data=f["signals/theta/ciphertext"][()]),
+        "/signals/theta holds a second term, which format version 2 does not have"),
+    "a joint's signal renamed in version 4": (
+        4, lambda f: fmt.set_attr(f["signals/theta.pitch"], "joint", "roll"),
+        "/signals/theta.pitch does not carry its joint 'roll' in its name"),
+    "the session's joints reordered in version 4": (
+        4, lambda f: fmt.set_attr(f["session"], "joints", "pitch,yaw"),
+        "session attribute 'joints' = 'pitch,yaw' does not match the signals"),
+}
+
+
+@pytest.mark.parametrize("case", list(OLDER))
+def test_each_rule_of_an_older_version_refuses_its_damage(tmp_path: Path, case: str) -> None:
+    version, edit, message = OLDER[case]
+    path = _copy(DATA / f"reference-v{version}.h5", tmp_path)
+    with h5py.File(path, "r+") as f:
+        edit(f)
+    _refused(path, message)
+
+
+def test_a_version_3_archive_without_joints_is_not_asked_for_them(tmp_path: Path) -> None:
+    """The joint rules start at version 4: a version 3 archive has neither ``joint`` nor ``joints``, and reads."""
+    with reader.open_archive(DATA / "reference-v3.h5") as archive:
+        assert {spec.joint for spec in archive.signals.values()} == {"yaw"}
+        assert "joints" not in archive.session
+
+
+def test_a_history_dataset_that_fails_its_checksum_is_named(recorded: Path, tmp_path: Path) -> None:
+    """A flipped byte in the edit history's Enc(α) (a checksummed dataset like the signals'): the content check
+    names the history, not a missing digest."""
+    scaled = tmp_path / "scaled.h5"
+    edits.scale_file(recorded, (2.0, 0.5), scaled, in_place=False)
+    with h5py.File(scaled, "r") as f:
+        names: list[str] = []
+        f["history"].visititems(lambda n, obj: names.append(n) if isinstance(obj, h5py.Dataset) else None)
+        ds = f["history"][names[0]]
+        assert ds.fletcher32
+        offset = ds.id.get_offset() if ds.chunks is None else ds.id.get_chunk_info(0).byte_offset
+    data = bytearray(scaled.read_bytes())
+    data[offset + 3] ^= 0x01
+    scaled.write_bytes(bytes(data))
+    _refused(scaled, "a history dataset fails its checksum")
+
+
+def test_a_folder_is_not_an_archive(tmp_path: Path) -> None:
+    error = _refused(tmp_path, "is a folder, not an archive")
+    assert error.fix == "give the .h5 file"
+
+
+def _what_open_archive_says(path: Path, as_user: int | None) -> str:
+    """open_archive(path)'s error, from a forked child that first becomes ``as_user`` (its modules are already
+    imported: nothing of the project needs to be readable by that user)."""
+    read_end, write_end = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: report one line, never return into pytest
+        os.close(read_end)
+        try:
+            if as_user is not None:
+                os.setgid(as_user)
+                os.setuid(as_user)
+            reader.open_archive(path).close()
+            line = "opened"
+        except ArchiveError as exc:
+            line = exc.what
+        except BaseException as exc:  # noqa: BLE001 - reported to the parent, which fails the test
+            line = f"{type(exc).__name__}: {exc}"
+        os.write(write_end, line.encode())
+        os._exit(0)
+    os.close(write_end)
+    with os.fdopen(read_end, "rb") as pipe:
+        said = pipe.read().decode()
+    os.waitpid(pid, 0)
+    return said
+
+
+def test_an_unreadable_archive_says_permissions(recorded: Path) -> None:
+    """A file the user may not read: HDF5 cannot open it, and the message says why (not "not an HDF5 file"). As
+    root every file is readable, so there the reader runs as the unprivileged user ``nobody``."""
+    folder = Path(tempfile.mkdtemp(prefix="encmc-perm-"))
+    try:
+        os.chmod(folder, 0o755)
+        path = folder / "secret.h5"
+        shutil.copy(recorded, path)
+        os.chmod(path, 0)
+        said = _what_open_archive_says(path, 65534 if os.geteuid() == 0 else None)
+        assert said == f"{path} cannot be read (permissions?)"
+    finally:
+        shutil.rmtree(folder)
+
+
+def test_streaming_against_the_verified_pass_needs_that_pass(recorded: Path) -> None:
+    with reader.open_archive(recorded, content=False) as archive:
+        assert not archive.pinned
+        with pytest.raises(ValueError, match="needs an archive opened with content=True"):
+            next(archive.stream_verified())
+    with reader.open_archive(recorded) as archive:
+        assert archive.pinned
+        with pytest.raises(ValueError, match=f"blocks of 96 rows are not whole pinned blocks of {reader.PIN_ROWS}"):
+            next(archive.stream_verified(chunk_rows=96))
+        assert sum(len(block["theta"][0]) for _, block in archive.stream_verified(chunk_rows=128)) == archive.steps
+
+
+def test_trust_asked_of_an_archive_with_no_history_is_refused(recorded: Path) -> None:
+    with reader.open_archive(recorded) as archive:
+        failure = archive.history_failure([], trusted_required=True)
+        assert failure is not None
+        assert failure.what == f"{recorded}: the archive has no history entry to verify"
+        assert archive.history_failure([], trusted_required=False) is None
+
+
+def test_a_report_of_unreadable_metadata_says_so(recorded: Path, tmp_path: Path) -> None:
+    """A report whose metadata cannot be read (here, the session group gone after the checks passed) keeps the
+    path and the checks, and adds a failed check "report" saying why."""
+    path = _copy(recorded, tmp_path)
+    archive = reader.open_archive(path, content=False)
+    archive.close()
+    report = archive.report()
+    assert set(report) == {"path", "checks"} and report["path"] == str(path)
+    assert report["checks"][-1] == {"name": "report", "ok": False, "detail": report["checks"][-1]["detail"]}
+    assert report["checks"][-1]["detail"].startswith("unreadable metadata (")
+
+
+def test_unknown_content_names_misnumbered_entries_and_groups_inside_an_entry(recorded: Path,
+                                                                             tmp_path: Path) -> None:
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        f["history"].move("0000", "0007")
+        f["history/0007"].create_group("notes")
+    with reader.open_archive(path, verify=False) as archive:
+        assert archive.unknown_content() == ["/history/0007 (entries are named 0000, 0001, ...)",
+                                             "/history/0007/notes"]
