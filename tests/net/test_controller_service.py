@@ -213,36 +213,57 @@ def test_replayed_reordered_and_cross_session_steps_are_refused(sk128, tkeys, se
     robot.close(), stranger.close()
 
 
-def _mutations(opening: Message, sid: bytes, xi: bytes, p: int, w: int) -> list[tuple[str, list[bytes]]]:
+def _mutations(opening: Message, sid: bytes, xi: bytes, p: int, w: int) -> list[tuple[str, list[bytes], str, str]]:
+    """(what, frames, the ERROR's code, what its message says) for each malformed or refused message."""
     head = HEADER.pack(MAGIC, VERSION, Kind.STEP, 0, sid, 99)
     wide = (p + 1).to_bytes(w, "big")
     bad_meta = dict(opening.meta)
+    outside = "ciphertext 0 has a component outside 1..p-1"
     out = [
-        ("two frames", [head, b""]),
-        ("short header", [head[:-1], b"", xi]),
-        ("bad magic", [b"XXXX" + head[4:], b"", xi]),
-        ("version", [head[:4] + bytes([VERSION + 1]) + head[5:], b"", xi]),
-        ("unknown type", [head[:5] + bytes([99]) + head[6:], b"", xi]),
-        ("reserved bits", [head[:6] + b"\x00\x01" + head[8:], b"", xi]),
-        ("short body", [head, b"", xi[:-1]]),
-        ("long body", [head, b"", xi + b"\x00"]),
-        ("component = p", [head, b"", p.to_bytes(w, "big") + xi[w:]]),
-        ("component > p", [head, b"", wide + xi[w:]]),
-        ("component 0", [head, b"", bytes(w) + xi[w:]]),
-        ("not JSON", [head, b"{", xi]),
-        ("JSON list", [head, b"[]", xi]),
-        ("NaN", [head[:5] + bytes([Kind.OPEN]) + head[6:], b'{"entries": NaN}', b""]),
-        ("a reply type", [head[:5] + bytes([Kind.PRODUCTS]) + head[6:], b"", xi]),
+        ("two frames", [head, b""], "malformed", "a message has 3 frames, this one 2"),
+        ("short header", [head[:-1], b"", xi], "malformed", "a header has 32 bytes, this one 31"),
+        ("bad magic", [b"XXXX" + head[4:], b"", xi], "malformed", "not an encmc message (bad magic)"),
+        ("version", [head[:4] + bytes([VERSION + 1]) + head[5:], b"", xi], "version",
+         f"protocol version {VERSION + 1}; this encmc speaks version {VERSION}"),
+        ("unknown type", [head[:5] + bytes([99]) + head[6:], b"", xi], "malformed", "unknown message type 99"),
+        ("reserved bits", [head[:6] + b"\x00\x01" + head[8:], b"", xi], "malformed", "reserved header bits are set"),
+        ("short body", [head, b"", xi[:-1]], "malformed",
+         f"the body has {len(xi) - 1} bytes; 11 ciphertexts of {w}-byte components take {len(xi)}"),
+        ("long body", [head, b"", xi + b"\x00"], "malformed", f"the body has {len(xi) + 1} bytes"),
+        ("component = p", [head, b"", p.to_bytes(w, "big") + xi[w:]], "malformed", outside),
+        ("component > p", [head, b"", wide + xi[w:]], "malformed", outside),
+        ("component 0", [head, b"", bytes(w) + xi[w:]], "malformed", outside),
+        ("not JSON", [head, b"{", xi], "malformed", "the JSON part is not valid JSON"),
+        ("JSON list", [head, b"[]", xi], "malformed", "the JSON part is not an object"),
+        ("NaN", [head[:5] + bytes([Kind.OPEN]) + head[6:], b'{"entries": NaN}', b""], "malformed",
+         "the JSON part is not valid JSON"),
+        ("a reply type", [head[:5] + bytes([Kind.PRODUCTS]) + head[6:], b"", xi], "unexpected",
+         "a controller service does not take PRODUCTS messages"),
     ]
-    for name, value in (("entries", 10**9), ("entries", True), ("gather", [11] * 88), ("phi_bits", [1e9] * 88),
-                        ("public_key", {"p": "0x17"}), ("xi_gain", [0.0] * 11), ("phi_gain", ["1"] * 88),
-                        ("gather", [2**70] * 88), ("phi_gain", [10**400] * 88), ("entries", 2**70),
-                        ("public_key", {**bad_meta["public_key"], "group": "fresh", "p": "0x" + "f" * 5000}),
-                        ("public_key", []), ("xi_bits", None)):
+    entries = bad_meta["entries"]
+    for name, value, code, message in (
+            ("entries", 10**9, "refused", "1000000000 entries and 11 ξ entries (at most 4096 and 256)"),
+            ("entries", True, "malformed", "field 'entries' is missing or not int"),
+            ("gather", [11] * entries, "malformed", f"field 'gather' is not a list of {entries} numbers in [0, 10]"),
+            ("phi_bits", [1e9] * entries, "malformed", f"field 'phi_bits' is not a list of {entries} numbers in [0, "),
+            ("public_key", {"p": "0x17"}, "refused", "field 'q' is missing or not a hex string"),
+            ("xi_gain", [0.0] * 11, "malformed", "a gain is not positive"),
+            ("phi_gain", ["1"] * entries, "malformed", f"field 'phi_gain' is not a list of {entries} numbers"),
+            ("gather", [2**70] * entries, "malformed", f"field 'gather' is not a list of {entries} numbers"),
+            ("phi_gain", [10**400] * entries, "malformed", f"field 'phi_gain' is not a list of {entries} numbers"),
+            ("entries", 2**70, "malformed", "field 'entries' is missing or not int"),
+            ("public_key", {**bad_meta["public_key"], "group": "fresh", "p": "0x" + "f" * 5000}, "refused",
+             "the key's p is missing or longer than 16384 bits"),
+            ("public_key", [], "malformed", "field 'public_key' is missing or not an object"),
+            ("xi_bits", None, "malformed", "field 'xi_bits' is missing or not a list of 11 numbers"),
+            # Φ's bound and ξ's together reach the plaintext space: the products could wrap around
+            ("phi_bits", [120.0] * entries, "refused", "the products would not fit the plaintext space")):
         changed = {**bad_meta, name: value}
-        out.append((f"OPEN {name}", Message(Kind.OPEN, secrets.token_bytes(16), 0, changed, opening.body).frames()))
+        out.append((f"OPEN {name}", Message(Kind.OPEN, secrets.token_bytes(16), 0, changed, opening.body).frames(),
+                    code, message))
     out.append(("OPEN body short", Message(Kind.OPEN, secrets.token_bytes(16), 0, opening.meta,
-                                           opening.body[:-1]).frames()))
+                                           opening.body[:-1]).frames(), "malformed",
+                f"the body has {len(opening.body) - 1} bytes; {entries} ciphertexts of {w}-byte components take"))
     return out
 
 
@@ -265,10 +286,10 @@ def test_malformed_frames_get_an_error_and_the_service_carries_on(sk128, tkeys, 
     opening, _, xi = _open_message(sk128, sid)
     assert robot.ask(opening).kind == Kind.OPENED
     w = width(sk128.public)
-    for name, frames in _mutations(opening, sid, xi, int(sk128.public.group.p), w):
+    for name, frames, code, message in _mutations(opening, sid, xi, int(sk128.public.group.p), w):
         reply = robot.ask(frames)
         assert reply.kind == Kind.ERROR, name
-        assert reply.meta["code"] in ("malformed", "version", "unexpected", "refused"), (name, reply.meta)
+        assert reply.meta["code"] == code and message in reply.meta["message"], (name, reply.meta)
     # random frames, by the thousand: every one answered with an ERROR, the session still works
     rng = np.random.default_rng(1)
     for _ in range(300):

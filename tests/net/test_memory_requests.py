@@ -1,0 +1,214 @@
+"""Each refusal of the memory service, by its error code and what it says, and the service serving on after it.
+
+The requests are spoken by hand (PROTOCOL.md) to a real ``encmc serve memory`` on 127.0.0.1: a second upload
+under an open upload's id or name, a block after the writer failed, a GET of another version of a file or past
+its end, SCALE requests that name their source as output, an existing name, a name being written, more jobs than
+the memory runs, an α the memory cannot read; a LIST with a damaged file in the store.
+"""
+
+from __future__ import annotations
+
+import secrets
+import shutil
+import time
+
+import netkit
+import pytest
+from conftest import assert_one_line_error, run_encmc
+from netkit import raw_client, zkey, zpub
+
+from encmc_cli.loops.recording import record_session
+from encmc_cli.memory.format import width
+from encmc_cli.memory.reader import open_archive
+from encmc_cli.net.memory_service import MAX_JOBS, MAX_PIECE, _json_safe, archive_name
+from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
+from encmc_cli.sim.scenarios import get_scenario
+
+from test_memory_service import _ask, _memory, _put, _rows
+
+tkeys, services = netkit.tkeys, netkit.services
+
+
+@pytest.fixture
+def memory(tmp_path, tkeys, services):  # noqa: ANN001, ANN201
+    return _memory(tmp_path, tkeys, services, 20)
+
+
+@pytest.fixture
+def client(memory, tkeys):  # noqa: ANN001, ANN201
+    raw = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
+    raw.wait_connected(10, "--memory-key")
+    yield raw
+    raw.close()
+
+
+@pytest.fixture(scope="module")
+def stored(tmp_path_factory, sk128):  # noqa: ANN001, ANN201
+    """A recording long enough that a scaling of it on the memory takes a while (seconds, not milliseconds)."""
+    path = tmp_path_factory.mktemp("stored") / "long.h5"
+    record_session(get_scenario("contact").override({"duration": 40.0}), sk128, path)
+    return path
+
+
+def _refused(reply: Message, code: str, message: str) -> None:
+    assert reply.kind == Kind.ERROR, reply.meta
+    assert reply.meta["code"] == code and message in reply.meta["message"], reply.meta
+
+
+def _scale(source: str, **meta) -> Message:  # noqa: ANN003
+    return Message(Kind.SCALE, secrets.token_bytes(16), 1, {"source": source, "alpha": "2", "in_place": False,
+                                                            "force": False, **meta})
+
+
+def test_an_upload_id_or_name_already_open_is_refused_and_the_first_upload_goes_on(sk128, memory, client) -> None:
+    put = _put(sk128, "first")
+    assert _ask(client, put).kind == Kind.ACK
+    _refused(_ask(client, put), "exists", "an upload with this id is open")
+    _refused(_ask(client, _put(sk128, "first")), "busy", "first.h5 is being written")
+    _refused(_ask(client, _put(sk128, "picture.PNG")), "refused", "picture.PNG")  # named like another format
+    assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
+    stored = _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 4}))
+    assert stored.kind == Kind.STORED and stored.meta["name"] == "first.h5" and stored.meta["steps"] == 4
+    assert sorted(p.name for p in memory.root.iterdir()) == ["first.h5"]
+
+
+def test_a_block_after_the_writer_refused_one_says_why_and_abandons_the_upload(sk128, memory, client) -> None:
+    """A block of non-members passes the loop (which reads headers only) and fails in the writer thread: the
+    next block hears why, and the upload is gone."""
+    p, w = int(sk128.public.group.p), width(sk128.public)
+    put = _put(sk128, "poisoned")
+    assert _ask(client, put).kind == Kind.ACK
+    good = _rows(sk128, 4)
+    poisoned = (p - int.from_bytes(good[:w], "big")).to_bytes(w, "big") + good[w:]
+    assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, poisoned)).kind == Kind.ACK
+    for step in range(2, 40):  # the writer checks the block in its own thread: the blocks after are taken
+        reply = _ask(client, Message(Kind.ROWS, put.session, step, {"rows": 4}, good))  # until it has
+        if reply.kind == Kind.ERROR:
+            break
+        time.sleep(0.25)
+    _refused(reply, "failed", "the memory could not write poisoned.h5: row 0 of signal 'theta' in block 1 is not "
+             "a ciphertext of the key's subgroup; the upload is abandoned, nothing is stored")
+    _refused(_ask(client, Message(Kind.COMMIT, put.session, step + 1, {"rows": 4 * step})), "unknown-session",
+             "no such upload")
+    assert list(memory.root.iterdir()) == []
+
+
+def test_get_refuses_another_version_of_the_file_and_an_offset_past_its_end(memory, client, stored) -> None:
+    shutil.copy(stored, memory.root / "a.h5")
+    size = (memory.root / "a.h5").stat().st_size
+    first = _ask(client, Message(Kind.GET, secrets.token_bytes(16), 1, {"name": "a", "offset": 0}))
+    assert first.kind == Kind.CHUNK and first.meta["size"] == size and len(first.body) == min(size, MAX_PIECE)
+    assert first.body == stored.read_bytes()[:MAX_PIECE]
+    version = first.meta["version"]
+    last = _ask(client, Message(Kind.GET, secrets.token_bytes(16), 2, {"name": "a", "offset": size,
+                                                                        "version": version}))
+    assert last.kind == Kind.CHUNK and last.body == b""  # the end itself: an empty piece, no error
+    _refused(_ask(client, Message(Kind.GET, secrets.token_bytes(16), 3, {"name": "a", "offset": size + 1})),
+             "malformed", f"offset {size + 1} is outside the file ({size} bytes)")
+    _refused(_ask(client, Message(Kind.GET, secrets.token_bytes(16), 4, {"name": "a", "offset": -1})),
+             "malformed", f"offset -1 is outside the file ({size} bytes)")
+    shutil.copy(stored, memory.root / "b.h5")
+    (memory.root / "b.h5").replace(memory.root / "a.h5")  # another file under the name between two pieces
+    _refused(_ask(client, Message(Kind.GET, secrets.token_bytes(16), 5, {"name": "a", "offset": MAX_PIECE,
+                                                                          "version": version})),
+             "failed", "a.h5 changed while it was being read")
+
+
+def test_scale_requests_that_would_lose_or_clash_are_refused(memory, client, stored) -> None:
+    shutil.copy(stored, memory.root / "a.h5")
+    shutil.copy(stored, memory.root / "b.h5")
+    before = {p.name: p.read_bytes() for p in memory.root.iterdir()}
+    _refused(_ask(client, _scale("a", out="a")), "refused", "the output names the source archive")
+    _refused(_ask(client, _scale("a", out="b")), "exists", "b.h5 already exists on the memory")
+    _refused(_ask(client, _scale("missing", out="c")), "not-found", "missing.h5 is not stored on this memory")
+    assert {p.name: p.read_bytes() for p in memory.root.iterdir()} == before
+
+
+def test_a_scaling_the_memory_cannot_read_alpha_for_is_answered_failed(memory, client, stored) -> None:
+    shutil.copy(stored, memory.root / "a.h5")
+    reply = _ask(client, _scale("a", out="c", alpha="two"))
+    assert reply.kind == Kind.ERROR and reply.meta["code"] == "failed", reply.meta
+    assert "two" in reply.meta["message"], reply.meta
+    assert sorted(p.name for p in memory.root.iterdir()) == ["a.h5"]
+
+
+def _burst(client, messages: list[Message], timeout: float = 300) -> dict[bytes, Message]:  # noqa: ANN001
+    """Send all of ``messages`` before reading any reply (a scaling takes seconds, a request microseconds), then
+    one reply per message, by session."""
+    for msg in messages:
+        client.socket.send_multipart(msg.frames())
+    replies: dict[bytes, Message] = {}
+    deadline = time.monotonic() + timeout
+    while len(replies) < len(messages) and time.monotonic() < deadline:
+        if client.socket.poll(1000):
+            reply = decode(client.socket.recv_multipart(), 1 << 26)
+            replies[reply.session] = reply
+    assert len(replies) == len(messages), [r.meta for r in replies.values()]
+    return replies
+
+
+def test_scalings_at_once_are_bounded(memory, client, stored) -> None:
+    for n in range(MAX_JOBS + 1):
+        shutil.copy(stored, memory.root / f"a{n}.h5")
+    jobs = [_scale(f"a{n}", out=f"out{n}") for n in range(MAX_JOBS + 1)]
+    replies = _burst(client, jobs)
+    _refused(replies[jobs[-1].session], "busy", f"the memory is running {MAX_JOBS} scalings")
+    assert [replies[job.session].kind for job in jobs[:MAX_JOBS]] == [Kind.SCALED] * MAX_JOBS
+    assert sorted(p.name for p in memory.root.iterdir()) == sorted(
+        [*(f"a{n}.h5" for n in range(MAX_JOBS + 1)), *(f"out{n}.h5" for n in range(MAX_JOBS))])
+
+
+def test_a_scaling_into_a_name_being_written_or_out_of_a_source_being_scaled_is_busy(sk128, memory, client,
+                                                                                      stored) -> None:
+    shutil.copy(stored, memory.root / "a.h5")
+    shutil.copy(stored, memory.root / "b.h5")
+    put = _put(sk128, "arriving")
+    running = _scale("a", out="out")
+    into_upload = _scale("b", out="arriving", force=True)
+    out_of_running = _scale("a", out="other")
+    into_running = _scale("b", out="out", force=True)
+    replies = _burst(client, [put, running, into_upload, out_of_running, into_running])
+    assert replies[put.session].kind == Kind.ACK and replies[running.session].kind == Kind.SCALED
+    _refused(replies[into_upload.session], "busy", "arriving.h5 is being written")
+    _refused(replies[out_of_running.session], "busy", "a.h5 is being written")
+    _refused(replies[into_running.session], "busy", "out.h5 is being written")
+    assert _ask(client, Message(Kind.ABORT, put.session, 1)).kind == Kind.ACK
+    assert sorted(p.name for p in memory.root.iterdir()) == ["a.h5", "b.h5", "out.h5"]
+
+
+def test_a_listing_names_a_damaged_file_and_lists_the_good_ones(memory, client, stored, tkeys) -> None:
+    shutil.copy(stored, memory.root / "good.h5")
+    (memory.root / "bad.h5").write_bytes(b"not an archive")
+    listing = _ask(client, Message(Kind.LIST, secrets.token_bytes(16), 1, {}))
+    entries = {e["name"]: e for e in listing.meta["archives"]}
+    with open_archive(stored, content=False) as archive:
+        steps = archive.steps
+    assert entries["good.h5"]["complete"] is True and entries["good.h5"]["steps"] == steps
+    bad = entries["bad.h5"]
+    assert (bad["steps"], bad["Ts"], bad["complete"]) == (None, None, False)
+    assert "is not an HDF5 file" in bad["problem"] and bad["size"] == len(b"not an archive")
+
+
+def test_a_root_that_is_a_file_is_one_line(tkeys, tmp_path) -> None:  # noqa: ANN001
+    (tmp_path / "file").write_text("x")
+    proc = run_encmc("serve", "memory", "--listen", "tcp://127.0.0.1:0", "--identity",
+                     str(zkey(tkeys["memory"])), "--root", str(tmp_path / "file"),
+                     "--allow", str(zpub(tkeys["robot"])))
+    assert_one_line_error(proc, f"--root {tmp_path / 'file'} is not a folder")
+
+
+def test_replies_carry_only_what_json_can_say() -> None:
+    import numpy as np
+
+    assert _json_safe({"a": (np.float64(1.5), [np.int64(2)]), 3: float("nan"), "b": np.float32("inf")}) == {
+        "a": [1.5, [2]], "3": None, "b": None}
+    assert type(_json_safe(np.int64(7))) is int and _json_safe("x") == "x"
+
+
+def test_a_stored_name_is_a_plain_file_name() -> None:
+    assert archive_name("motion") == "motion.h5" and archive_name("motion.h5") == "motion.h5"
+    for bad in ("../x", ".hidden", "a/b", "", "x" * 126, 5, None, "a..b"):
+        with pytest.raises(ProtocolError) as info:
+            archive_name(bad)
+        assert info.value.code == "refused" and "is not an archive name" in info.value.what
+    assert archive_name("x" * 124) == "x" * 124 + ".h5"
