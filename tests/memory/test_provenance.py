@@ -9,8 +9,12 @@ from pathlib import Path
 import h5py
 import pytest
 from conftest import assert_one_line_error, run_encmc
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric import ec
 
+from encmc_cli.errors import EncmcError
 from encmc_cli.memory import format as fmt
+from encmc_cli.memory.provenance import EntryReport, load_signer
 
 
 @pytest.fixture(scope="module")
@@ -91,3 +95,41 @@ def test_bad_signing_and_trust_keys(signed: Path) -> None:
                           "not an Ed25519 public key")
     assert not (signed / "x.h5").exists()
     assert (signed / "lab.sign").stat().st_mode & 0o077 == 0
+
+
+def _entry(**changes) -> EntryReport:  # noqa: ANN003
+    sound = dict(index=1, operation="scale", chained=True, data=True, signature="valid", signer="ab" * 32,
+                 trusted=True, metadata=True)
+    return EntryReport(**{**sound, **changes})
+
+
+@pytest.mark.parametrize("changes, newest, trusted_required, failure", [
+    ({}, True, True, None),
+    ({"signature": "INVALID", "data": False, "chained": False}, False, False, "its signature is INVALID"),
+    ({"data": False, "chained": False, "metadata": False}, False, False, "its data digest does not match the data"),
+    ({"data": None}, True, False, None),  # an older entry has no data digest to match
+    ({"chained": False, "metadata": False}, False, False, "it is not chained to the entry before it"),
+    ({"metadata": False}, True, False,
+     "its manifest does not match the archive's metadata (gains, bounds, Ts or the key were altered)"),
+    ({"signature": "unsigned", "trusted": False}, True, True, "it is not signed (a trusted signature is required)"),
+    ({"signature": "unsigned", "trusted": False}, True, False, None),  # no trust asked: unsigned is intact
+    ({"signature": "unsigned", "trusted": False}, False, True, None),  # trust is asked of the newest entry only
+    ({"trusted": False}, True, True, f"it is signed by {'ab' * 8}…, which is not a trusted key"),
+    ({"metadata": None}, True, True,
+     "its signature does not cover the metadata (format version 1: metadata not signed)"),
+    ({"metadata": None}, True, False, None),  # a version 1 archive is intact, only not trusted
+])
+def test_an_entrys_failure_is_the_first_broken_rule_in_order(changes, newest: bool, trusted_required: bool,
+                                                              failure) -> None:  # noqa: ANN001
+    assert _entry(**changes).failure(newest, trusted_required) == failure
+
+
+def test_a_pem_key_of_another_algorithm_is_not_a_signing_key(tmp_path: Path) -> None:
+    path = tmp_path / "ec.sign"
+    path.write_bytes(ec.generate_private_key(ec.SECP256R1()).private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
+    path.chmod(0o600)
+    with pytest.raises(EncmcError) as info:
+        load_signer(path)
+    assert info.value.what == f"{path} is not an Ed25519 signing key"
+    assert info.value.fix == "create one with 'encmc signkey'"
