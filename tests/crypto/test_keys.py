@@ -9,6 +9,7 @@ import stat
 from pathlib import Path
 
 import gmpy2
+import numpy as np
 import pytest
 
 from encmc_cli.crypto import groups, keyfiles, public, secret
@@ -280,3 +281,16 @@ def test_a_write_error_that_is_not_the_storages_is_one_key_file_error(tmp_path: 
     assert info.value.what == f"cannot write key files at {tmp_path / 'k'}: Operation not permitted"
     assert info.value.fix == "check the folder"
     assert list(tmp_path.iterdir()) == []  # no temporary file, no half pair
+
+
+def test_fields_read_as_numpy_integers_give_the_same_key(sk128) -> None:
+    # h5py hands attributes back as numpy scalars: a key built from them is the key, its lengths plain ints
+    fields = public.public_fields(sk128.public)
+    fields["exponent_bits"], fields["bits"] = np.int64(fields["exponent_bits"]), np.int64(fields["bits"])
+    pk = public.public_key_from_fields(fields, "an archive /key")
+    assert pk == sk128.public and type(pk.exponent_bits) is int
+    for bad in (np.int64(1), np.int64(sk128.public.group.q.bit_length() + 1)):
+        with pytest.raises(KeyFileError, match="'exponent_bits' is missing or out of range"):
+            public.public_key_from_fields({**fields, "exponent_bits": bad}, "an archive /key")
+    with pytest.raises(KeyFileError, match="field 'bits' does not match p"):
+        public.public_key_from_fields({**fields, "bits": np.int64(127)}, "an archive /key")
