@@ -4,13 +4,15 @@ who the authenticator admits, and the transport key files' checks."""
 from __future__ import annotations
 
 import socket
+import time
 from pathlib import Path
 
 import pytest
 import zmq
 
-from encmc_cli.net.transport import (AddressError, Identity, TransportError, _Allowed, generate_transport_keys,
-                                     load_identity, load_public, parse_endpoint, resolve, transport_key_paths)
+from encmc_cli.net.transport import (AddressError, Client, Identity, Server, TransportError, _Allowed,
+                                     generate_transport_keys, load_identity, load_public, parse_endpoint, resolve,
+                                     transport_key_paths)
 
 
 @pytest.mark.parametrize("address, expected", [
@@ -118,3 +120,87 @@ def test_a_key_of_z85_digits_whose_value_overflows_is_not_a_transport_key(tmp_pa
     path.write_text('curve\n    public-key = "' + "#" * 40 + '"\n')
     with pytest.raises(TransportError, match="is not a transport key file"):
         load_public(path)
+
+
+def test_a_transport_key_pair_is_not_overwritten_without_force(tmp_path: Path) -> None:
+    pub, key = generate_transport_keys(tmp_path / "robot")
+    before = pub.read_bytes(), key.read_bytes()
+    with pytest.raises(Exception, match="already exists") as info:
+        generate_transport_keys(tmp_path / "robot")
+    assert "--force" in getattr(info.value, "fix", "")
+    assert (pub.read_bytes(), key.read_bytes()) == before
+    generate_transport_keys(tmp_path / "robot", force=True)
+    assert pub.read_bytes() != before[0] and load_identity(key).public == load_public(pub)
+    assert key.stat().st_mode & 0o777 == 0o600
+
+
+def test_a_log_only_when_there_is_one() -> None:
+    """A service without a log (a test's, an embedding's) still refuses quietly."""
+    public, _ = zmq.curve_keypair()
+    other, _ = zmq.curve_keypair()
+    assert _Allowed({public}, None).callback("*", other) is False
+
+
+@pytest.fixture
+def pair(tmp_path: Path):
+    """A Server and a Client of it on 127.0.0.1, with real CURVE keys; closed at the end."""
+    generate_transport_keys(tmp_path / "service")
+    generate_transport_keys(tmp_path / "client")
+    port = socket.socket()
+    port.bind(("127.0.0.1", 0))
+    address = f"tcp://127.0.0.1:{port.getsockname()[1]}"
+    port.close()
+    server = Server(address, load_identity(tmp_path / "service.zkey"), None, 1 << 20)
+    client = Client(server.endpoint, load_public(tmp_path / "service.zpub"), load_identity(tmp_path / "client.zkey"),
+                    1 << 16)
+    yield server, client
+    client.close()
+    server.close()
+
+
+def test_the_sockets_are_set_as_the_transport_promises(pair) -> None:
+    """Each option is a rule of the transport (its comments say why): no linger on a vanished peer, a low
+    high-water mark (what one admitted client can make the service buffer), the frame limit, nothing queued for
+    a connection that is not up, a restarted service found again within 0.2 s."""
+    server, client = pair
+    s, c = server.socket, client.socket
+    assert (s.getsockopt(zmq.LINGER), s.getsockopt(zmq.SNDHWM), s.getsockopt(zmq.RCVHWM)) == (0, 100, 100)
+    assert (s.getsockopt(zmq.MAXMSGSIZE), s.getsockopt(zmq.IPV6), s.getsockopt(zmq.CURVE_SERVER)) == (1 << 20, 0, 1)
+    assert (c.getsockopt(zmq.LINGER), c.getsockopt(zmq.MAXMSGSIZE), c.getsockopt(zmq.IPV6)) == (0, 1 << 16, 0)
+    assert (c.getsockopt(zmq.IMMEDIATE), c.getsockopt(zmq.RECONNECT_IVL), c.getsockopt(zmq.RECONNECT_IVL_MAX)) == (
+        1, 100, 200)
+
+
+def test_the_client_watches_handshakes_and_disconnections_only(pair) -> None:
+    """The monitor reports what wait_connected and the loss of a service turn on, and nothing else (no
+    connect, connect-delayed or retried events to wade through)."""
+    server, client = pair
+    client.wait_connected(10, "--key")
+    assert client.connected
+    server.close()
+    deadline = time.monotonic() + 10
+    seen: list[int] = []
+    while client.connected and time.monotonic() < deadline:
+        client.monitor.poll(100)
+        seen += client.events()
+    assert not client.connected and zmq.EVENT_DISCONNECTED in seen
+    time.sleep(0.5)  # reconnection attempts to the closed port: none of them is reported
+    seen += client.events()
+    watched = {zmq.EVENT_HANDSHAKE_SUCCEEDED, zmq.EVENT_HANDSHAKE_FAILED_AUTH, zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL,
+               zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL, zmq.EVENT_DISCONNECTED}
+    assert set(seen) <= watched, seen
+
+
+def test_no_connection_within_the_timeout_is_one_line_naming_the_key_option(tmp_path: Path) -> None:
+    generate_transport_keys(tmp_path / "service")
+    port = socket.socket()
+    port.bind(("127.0.0.1", 0))  # bound, not listening: nothing answers there
+    client = Client(f"tcp://127.0.0.1:{port.getsockname()[1]}", load_public(tmp_path / "service.zpub"), None, 1 << 16)
+    started = time.monotonic()
+    with pytest.raises(TransportError) as info:
+        client.wait_connected(0.5, "--memory-key")
+    port.close()
+    assert 0.5 <= time.monotonic() - started < 5
+    assert info.value.what == f"no authenticated connection to {client.address} within 0.5 s"
+    assert info.value.fix == "check that the service runs there and that --memory-key is its .zpub"
+    assert client.socket.closed
