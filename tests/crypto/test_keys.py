@@ -294,3 +294,17 @@ def test_fields_read_as_numpy_integers_give_the_same_key(sk128) -> None:
             public.public_key_from_fields({**fields, "exponent_bits": bad}, "an archive /key")
     with pytest.raises(KeyFileError, match="field 'bits' does not match p"):
         public.public_key_from_fields({**fields, "bits": np.int64(127)}, "an archive /key")
+
+
+def test_a_key_file_is_format_encmc_key_version_1(saved, sk128, tmp_path: Path) -> None:
+    """The key file format as documented (docs: key files): a reader of version 1 files, encmc's or another's,
+    reads these; a file of another version is refused, not misread."""
+    pub_path, key_path = saved
+    for path, kind in ((pub_path, "public"), (key_path, "secret")):
+        data = json.loads(path.read_text())
+        assert (data["format"], data["version"], data["kind"]) == ("encmc-key", 1, kind)
+    data = json.loads(pub_path.read_text())
+    other = tmp_path / "v0.pub"
+    other.write_text(json.dumps({**data, "version": 0}))
+    with pytest.raises(KeyFileError, match="has key format version 0; this encmc reads version 1"):
+        keyfiles.load_public_key(other)

@@ -80,3 +80,4 @@ def test_the_limit_is_one_mebibyte(tmp_path: Path) -> None:
     """Key and passphrase files are a few kilobytes: the limit is 1 MiB, not more of memory for a crafted one."""
     with pytest.raises(EncmcError, match=f"is too large to be a secret key \\({(1 << 20) + 1} bytes\\)"):
         safefiles.read_checked(_file(tmp_path, 0o600, bytes((1 << 20) + 1)), "secret key", private=True)
+    assert len(safefiles.read_checked(_file(tmp_path, 0o600, bytes(1 << 20)), "secret key", private=True)) == 1 << 20
