@@ -44,9 +44,10 @@ def client(memory, tkeys):  # noqa: ANN001, ANN201
 
 @pytest.fixture(scope="module")
 def stored(tmp_path_factory, sk128):  # noqa: ANN001, ANN201
-    """A recording long enough that a scaling of it on the memory takes a while (seconds, not milliseconds)."""
+    """A recording long enough that a scaling of it on the memory takes a while (half a second here), against the
+    microseconds a request takes to arrive."""
     path = tmp_path_factory.mktemp("stored") / "long.h5"
-    record_session(get_scenario("contact").override({"duration": 40.0}), sk128, path)
+    record_session(get_scenario("contact").override({"duration": 150.0}), sk128, path)
     return path
 
 
@@ -133,8 +134,8 @@ def test_a_scaling_the_memory_cannot_read_alpha_for_is_answered_failed(memory, c
 
 
 def _burst(client, messages: list[Message], timeout: float = 300) -> dict[bytes, Message]:  # noqa: ANN001
-    """Send all of ``messages`` before reading any reply (a scaling takes seconds, a request microseconds), then
-    one reply per message, by session."""
+    """Send all of ``messages`` before reading any reply (a scaling takes a good part of a second, a request
+    microseconds), then one reply per message, by session."""
     for msg in messages:
         client.socket.send_multipart(msg.frames())
     replies: dict[bytes, Message] = {}
