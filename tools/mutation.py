@@ -5,6 +5,7 @@
     python tools/mutation.py --survivors crypto/encoding.py  # only the last run's survivors, after adding tests
     python tools/mutation.py --report                # the table of the last scores (docs/testing.md's)
     python tools/mutation.py --progress              # how far the runs under way are, and their survivors so far
+    python tools/mutation.py --resume MODULE...      # go on with runs stopped part way (same module source)
 
 Why cosmic-ray (and not mutmut 3): cosmic-ray mutates the module's file on disk and runs a test command, so a
 mutant is seen by everything the tests start, the ``encmc`` commands and the ``encmc serve`` services in their
@@ -383,10 +384,23 @@ def select(tree: Path, module: str) -> int:
 
 # --- a module, start to end -------------------------------------------------------------------------------------
 
+#: What a run stopped part way leaves in its scratch copy and ``--resume`` carries into a fresh one.
+_SESSION_FILES = (".session.sqlite", ".killers.json", ".select-log.jsonl", ".cosmic-ray.toml")
+
+
+def _resumable(module: str, base: Path) -> bool:
+    """Whether the module's scratch copy holds a session of this very source (only then can a run go on)."""
+    tree = base / _slug(module)
+    return ((tree / ".session.sqlite").exists() and (tree / ".pristine.py").exists()
+            and (tree / ".pristine.py").read_bytes() == (ROOT / "encmc_cli" / module).read_bytes())
+
+
 def run_module(module: str, cmap: dict, base: Path, survivors_only: bool = False,
-               log=_say) -> dict:
+               log=_say, resume: bool = False) -> dict:
     config = _config()
     started, commit = time.monotonic(), _commit()  # the tests as they are when the scratch copy is made
+    if resume and _resumable(module, base):
+        return _resume(module, cmap, base, started, commit, log)
     tree = scratch(module, base)
     (tree / ".coverage-map.json").write_text(json.dumps(cmap))
     cfg = tree / ".cosmic-ray.toml"
@@ -410,6 +424,37 @@ def run_module(module: str, cmap: dict, base: Path, survivors_only: bool = False
     subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "exec", str(cfg), str(session)], cwd=tree,
                    env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return summarize(module, session, tree, skipped, time.monotonic() - started, commit)
+
+
+def _resume(module: str, cmap: dict, base: Path, started: float, commit: str, log=_say) -> dict:
+    """Go on with a run stopped part way (``--resume``): the mutants judged keep their results; the project,
+    the tests and the coverage map are today's (tests added since may kill what is left); equivalents listed
+    since are skipped."""
+    tree = base / _slug(module)
+    kept = base / f".{_slug(module)}.kept"
+    shutil.rmtree(kept, ignore_errors=True)
+    kept.mkdir()
+    for name in _SESSION_FILES:
+        if (tree / name).exists():
+            shutil.move(tree / name, kept / name)
+    tree = scratch(module, base)
+    for name in _SESSION_FILES:
+        if (kept / name).exists():
+            shutil.move(kept / name, tree / name)
+    kept.rmdir()
+    (tree / ".coverage-map.json").write_text(json.dumps(cmap))
+    session, cfg = tree / ".session.sqlite", tree / ".cosmic-ray.toml"
+    skipped = skip_unchangeable(session, tree / "encmc_cli" / module, module)
+    db = sqlite3.connect(session)
+    total = db.execute("select count(*) from work_items").fetchone()[0]
+    done = db.execute("select count(*) from work_results").fetchone()[0]
+    db.close()
+    log(f"{module}: resuming, {done} of {total} mutants judged or skipped; running the rest")
+    subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "exec", str(cfg), str(session)], cwd=tree,
+                   env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    result = summarize(module, session, tree, skipped, time.monotonic() - started, commit)
+    result["resumed"] = True
+    return result
 
 
 def _commit() -> str:
@@ -536,6 +581,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=1, help="modules at once (each runs on one core)")
     parser.add_argument("--survivors", action="store_true",
                         help="run only the last run's survivors (after adding tests; the module unchanged)")
+    parser.add_argument("--resume", action="store_true",
+                        help="go on with runs stopped part way (of the same module source), keeping their results")
     parser.add_argument("--report", action="store_true", help="print the scores of the last runs")
     parser.add_argument("--progress", action="store_true",
                         help="how far the runs under way (or the last ones) are, with their survivors so far")
@@ -563,7 +610,7 @@ def main(argv: list[str] | None = None) -> int:
     base.mkdir(exist_ok=True)
     maps = coverage_maps(modules, base, max(1, args.jobs))
     with concurrent.futures.ThreadPoolExecutor(max(1, args.jobs)) as pool:
-        running = [pool.submit(run_module, m, maps[m], base, args.survivors) for m in modules]
+        running = [pool.submit(run_module, m, maps[m], base, args.survivors, resume=args.resume) for m in modules]
         for done in concurrent.futures.as_completed(running):
             result = done.result()
             _save(result)

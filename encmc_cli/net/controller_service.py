@@ -150,11 +150,7 @@ def _ciphertexts(key: PublicKey, w: int, body: bytes | memoryview, count: int, g
     """``count`` ciphertexts of ``key``'s group from a body of ``w``-byte rows, every component checked to be in
     1..p-1 (what the Montgomery products need)."""
     group = key.group
-    rows = rows_of(body, count, w)
-    try:
-        array = CipherArray.from_rows(group, rows, gain, bits)
-    except ValueError as exc:
-        raise ProtocolError("malformed", f"the ciphertexts cannot be read ({exc})") from None
+    array = CipherArray.from_rows(group, rows_of(body, count, w), gain, bits)  # rows_of checked the length
     bad = group.field.first_outside(array.data.reshape(-1, group.field.n))
     if bad >= 0:
         raise ProtocolError("malformed", f"ciphertext {bad // 2} has a component outside 1..p-1")

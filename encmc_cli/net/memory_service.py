@@ -163,10 +163,13 @@ class MemoryService(Service):
             self.send(upload.route, error("failed", f"the memory is stopping: {upload.name} was not stored",
                                           sid, upload.seq))
             told = True
-        if told:  # a client must read it before the connection drops (ZeroMQ discards what is unread then)
-            time.sleep(0.3)
         for job in self.jobs:  # a scaling stops at its next block (the signal is pending), its output not published
             job.thread.join()
+            self.send(job.route, job.reply)  # its client hears of it now: the loop that would answer has ended
+            told = True
+        self.jobs.clear()
+        if told:  # a client must read it before the connection drops (ZeroMQ discards what is unread then)
+            time.sleep(0.3)
 
     # --- messages ---------------------------------------------------------------------------------------------
 
@@ -180,11 +183,7 @@ class MemoryService(Service):
     def _stored(self, name: str) -> Path:
         """The file of a stored archive: a regular file directly under the root (a symlink there is not one)."""
         path = self.root / name
-        try:
-            ok = os.path.isfile(path) and not os.path.islink(path)
-        except OSError:
-            ok = False
-        if not ok:
+        if not os.path.isfile(path) or os.path.islink(path):  # neither raises: a path it cannot stat is not one
             raise ProtocolError("not-found", f"{name} is not stored on this memory", "see 'encmc list'")
         return path
 
@@ -299,9 +298,7 @@ class MemoryService(Service):
         return Message(Kind.ACK, msg.session, msg.step)
 
     def _abort(self, sid: bytes, why: str) -> None:
-        upload = self.uploads.pop(sid, None)
-        if upload is None:
-            return
+        upload = self.uploads.pop(sid)  # every caller has just found it
         while True:  # make room for the sentinel: what was queued is not going to be stored anyway
             try:
                 upload.blocks.put_nowait(_ABORT)

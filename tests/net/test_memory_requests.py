@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import secrets
 import shutil
+import signal
 import time
 
 import netkit
@@ -213,3 +214,18 @@ def test_a_stored_name_is_a_plain_file_name() -> None:
             archive_name(bad)
         assert info.value.code == "refused" and "is not an archive name" in info.value.what
     assert archive_name("x" * 124) == "x" * 124 + ".h5"
+
+
+def test_a_memory_stopped_mid_scaling_tells_its_client_and_publishes_nothing(memory, client, stored) -> None:
+    shutil.copy(stored, memory.root / "a.h5")
+    job = _scale("a", out="out")
+    client.socket.send_multipart(job.frames())
+    time.sleep(0.05)  # the request is read at once; the scaling takes a good part of a second
+    memory.proc.send_signal(signal.SIGTERM)
+    # read while the memory stops: ZeroMQ discards what is unread once the connection drops
+    assert client.socket.poll(5000), f"the client of the interrupted scaling heard nothing: {memory.text()}"
+    _refused(decode(client.socket.recv_multipart(), 1 << 26), "failed",
+             "the memory stopped during the scaling; nothing was written")
+    assert memory.proc.wait(30) == 0
+    assert sorted(p.name for p in memory.root.iterdir()) == ["a.h5"]  # no output, no temporary file
+    assert "Traceback" not in memory.text()
