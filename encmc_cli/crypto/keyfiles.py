@@ -14,7 +14,7 @@ from typing import Any
 
 from gmpy2 import mpz
 
-from encmc_cli.atomic import atomic_outputs, check_writable, key_prefix
+from encmc_cli.atomic import atomic_outputs, key_prefix
 from encmc_cli.crypto import keyseal
 from encmc_cli.crypto.public import PublicKey, hex_field, public_fields, public_key_from_fields
 from encmc_cli.crypto.secret import SecretKey
@@ -51,24 +51,19 @@ def _key_file_fields(pk: PublicKey, kind: str) -> dict[str, Any]:
 def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = False,
                   passphrase: bytes | None = None) -> tuple[Path, Path]:
     """Write ``PREFIX.pub`` (0644) and ``PREFIX.key`` (0600, s sealed under ``passphrase`` if one is given).
-    Refuses to overwrite unless ``force``."""
+    Refuses to overwrite unless ``force``: both names are checked (by atomic_outputs, as the block opens)
+    before s is sealed, which takes a while, and before either file is written."""
     pub_path, key_path = key_paths(prefix)
-    for path in (pub_path, key_path):  # both checked before either is written
-        try:
-            check_writable(path, force)
-        except EncmcError as exc:
-            raise KeyFileError(exc.what, exc.fix) from None
-    secret_fields = _key_file_fields(sk.public, "secret")
-    if passphrase is None:
-        secret_fields["s"] = hex(sk.s)
-    else:
-        secret_fields["s_sealed"] = keyseal.seal(int(sk.s), passphrase, sk.public.fingerprint)
-    texts = [json.dumps(secret_fields, indent=2) + "\n",
-             json.dumps(_key_file_fields(sk.public, "public"), indent=2) + "\n"]
     try:
-        with atomic_outputs([key_path, pub_path], force=force, modes=[0o600, 0o644]) as temps:
-            for tmp, text in zip(temps, texts):  # a pair or nothing: neither appears unless both are written
-                tmp.write_text(text, encoding="utf-8")
+        with atomic_outputs([key_path, pub_path], force=force, modes=[0o600, 0o644]) as (key_tmp, pub_tmp):
+            secret_fields = _key_file_fields(sk.public, "secret")
+            if passphrase is None:
+                secret_fields["s"] = hex(sk.s)
+            else:
+                secret_fields["s_sealed"] = keyseal.seal(int(sk.s), passphrase, sk.public.fingerprint)
+            # a pair or nothing: neither appears unless both are written
+            key_tmp.write_text(json.dumps(secret_fields, indent=2) + "\n", encoding="utf-8")
+            pub_tmp.write_text(json.dumps(_key_file_fields(sk.public, "public"), indent=2) + "\n", encoding="utf-8")
     except EncmcError as exc:
         raise KeyFileError(exc.what, exc.fix) from None
     except OSError as exc:

@@ -4,6 +4,7 @@ what is not a regular file, and the size limit, each with its one line."""
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 
 import pytest
@@ -81,3 +82,33 @@ def test_the_limit_is_one_mebibyte(tmp_path: Path) -> None:
     with pytest.raises(EncmcError, match=f"is too large to be a secret key \\({(1 << 20) + 1} bytes\\)"):
         safefiles.read_checked(_file(tmp_path, 0o600, bytes((1 << 20) + 1)), "secret key", private=True)
     assert len(safefiles.read_checked(_file(tmp_path, 0o600, bytes(1 << 20)), "secret key", private=True)) == 1 << 20
+
+
+def test_a_file_swapped_for_a_fifo_after_its_check_is_not_waited_on(tmp_path: Path, monkeypatch) -> None:
+    """The open does not block on a FIFO that took the file's place between the check and the open (the open is
+    non-blocking; the check on the open descriptor then refuses it). The race is made by the stat the check sees,
+    that of the regular file the name held a moment before."""
+    regular = _file(tmp_path, 0o600)
+    fifo = tmp_path / "swapped"
+    os.mkfifo(fifo, 0o600)
+    real_stat = os.stat
+    monkeypatch.setattr(safefiles.os, "stat", lambda path, *a, **k: real_stat(regular if Path(path) == fifo else path,
+                                                                               *a, **k))
+    outcome: list[BaseException | bytes] = []
+    reader = threading.Thread(target=lambda: outcome.append(_try(lambda: safefiles.read_checked(
+        fifo, "secret key", private=True))), daemon=True)
+    reader.start()
+    reader.join(5)
+    if reader.is_alive():  # blocked in open(): let it go before failing
+        os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+        reader.join(5)
+        pytest.fail("read_checked blocked on a FIFO that replaced the file")
+    assert isinstance(outcome[0], EncmcError), outcome
+    assert str(outcome[0]).startswith(f"secret key {fifo} changed while it was being opened"), outcome
+
+
+def _try(call):  # noqa: ANN001, ANN202
+    try:
+        return call()
+    except BaseException as exc:  # noqa: BLE001 - the test looks at it
+        return exc
