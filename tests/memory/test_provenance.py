@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -14,7 +15,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 
 from encmc_cli.errors import EncmcError
 from encmc_cli.memory import format as fmt
-from encmc_cli.memory.provenance import EntryReport, load_signer
+from encmc_cli.memory.provenance import EntryReport, generate_signing_key, load_signer
 
 
 @pytest.fixture(scope="module")
@@ -133,3 +134,39 @@ def test_a_pem_key_of_another_algorithm_is_not_a_signing_key(tmp_path: Path) -> 
         load_signer(path)
     assert info.value.what == f"{path} is not an Ed25519 signing key"
     assert info.value.fix == "create one with 'encmc signkey'"
+
+
+def test_a_history_entrys_enc_alpha_is_under_its_signature(signed: Path, tmp_path: Path) -> None:
+    """The scale entry's datasets (Enc(α)) are part of what its signature covers, not only its attributes."""
+    target = tmp_path / "a.h5"
+    shutil.copy(signed / "scaled.h5", target)
+
+    def flip(f):  # noqa: ANN001, ANN202
+        names = [n for n in f["history/0001"] if isinstance(f["history/0001"][n], h5py.Dataset)]
+        assert names, "a scale entry stores Enc(α)"
+        ds = f["history/0001"][names[0]]
+        ds[...] = ds[...][:, ::-1]  # c1 and c2 swapped: the same shape and type, other bytes
+
+    _forge(target, flip)
+    assert_one_line_error(_verify(tmp_path, "a.h5"), "history entry 1", "signature is INVALID")
+
+
+def test_metadata_json_has_no_word_for_is_a_mismatch_not_a_crash(signed: Path, tmp_path: Path) -> None:
+    """A session attribute set to NaN (and the content digest recomputed): the manifest the reader computes no
+    longer matches the signed one, and that is what it says."""
+    target = tmp_path / "n.h5"
+    shutil.copy(signed / "rec.h5", target)
+    _forge(target, lambda f: f["session"].attrs.__setitem__("duration", float("nan")))
+    assert_one_line_error(_verify(tmp_path, "n.h5"), "history entry 0", "manifest does not match")
+
+
+def test_signing_key_files_are_0600_and_0644_and_one_suffix_is_taken_off(tmp_path: Path) -> None:
+    key, pub = generate_signing_key(tmp_path / "lab.sign.sign.pub", force=False)
+    assert (key.name, pub.name) == ("lab.sign.sign", "lab.sign.sign.pub")  # one suffix off, never two
+    assert (key.stat().st_mode & 0o777, pub.stat().st_mode & 0o777) == (0o600, 0o644)
+    assert load_signer(key)(b"m")[0] == pub.read_text().strip()
+
+
+def test_an_entry_report_cannot_be_altered_once_made() -> None:
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        _entry().trusted = False

@@ -112,3 +112,11 @@ def _try(call):  # noqa: ANN001, ANN202
         return call()
     except BaseException as exc:  # noqa: BLE001 - the test looks at it
         return exc
+
+
+def test_a_path_that_cannot_be_looked_up_is_one_line(tmp_path: Path) -> None:
+    """Not "does not exist": a path through a regular file (ENOTDIR) says what the system said."""
+    path = _file(tmp_path, 0o600) / "inside"
+    with pytest.raises(KeyFileError) as info:
+        safefiles.read_checked(path, "secret key", private=True, error=KeyFileError)
+    assert (info.value.what, info.value.fix) == (f"cannot read secret key {path}: Not a directory", "check the path")
