@@ -427,9 +427,9 @@ def run_module(module: str, cmap: dict, base: Path, survivors_only: bool = False
 
 
 def _resume(module: str, cmap: dict, base: Path, started: float, commit: str, log=_say) -> dict:
-    """Go on with a run stopped part way (``--resume``): the mutants judged keep their results; the project,
-    the tests and the coverage map are today's (tests added since may kill what is left); equivalents listed
-    since are skipped."""
+    """Go on with a run stopped part way (``--resume``): the mutants killed or skipped keep their results, the
+    survivors and the mutants not run are run; the project, the tests and the coverage map are today's (tests
+    added since may kill what is left); equivalents listed since are skipped."""
     tree = base / _slug(module)
     kept = base / f".{_slug(module)}.kept"
     shutil.rmtree(kept, ignore_errors=True)
@@ -444,6 +444,10 @@ def _resume(module: str, cmap: dict, base: Path, started: float, commit: str, lo
     kept.rmdir()
     (tree / ".coverage-map.json").write_text(json.dumps(cmap))
     session, cfg = tree / ".session.sqlite", tree / ".cosmic-ray.toml"
+    db = sqlite3.connect(session)
+    with db:  # the survivors so far are judged again: tests added since may kill them
+        db.execute("delete from work_results where lower(test_outcome) = 'survived'")
+    db.close()
     skipped = skip_unchangeable(session, tree / "encmc_cli" / module, module)
     db = sqlite3.connect(session)
     total = db.execute("select count(*) from work_items").fetchone()[0]
