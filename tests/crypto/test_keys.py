@@ -308,3 +308,28 @@ def test_a_key_file_is_format_encmc_key_version_1(saved, sk128, tmp_path: Path) 
     other.write_text(json.dumps({**data, "version": 0}))
     with pytest.raises(KeyFileError, match="has key format version 0; this encmc reads version 1"):
         keyfiles.load_public_key(other)
+
+
+#: RFC 2409 section 6.2, the 1024-bit MODP group's prime (a safe prime: group_from_integers checks it)
+_RFC2409_1024 = int(
+    "FFFFFFFFFFFFFFFFC90FDAA22168C234C4C6628B80DC1CD129024E088A67CC74020BBEA63B139B22514A08798E3404DD"
+    "EF9519B3CD3A431B302B0A6DF25F14374FE1356D6D51C245E485B576625E7EC6F44C42E9A637ED6B0BFF5CB6F406B7ED"
+    "EE386BFB5A899FA5AE9F24117C4B1FE649286651ECE65381FFFFFFFFFFFFFFFF", 16)
+
+
+def test_from_1024_bits_exponents_are_short_below_they_are_full() -> None:
+    """1024 bits is the first size with a security level (80 bits, SP 800-57): exponents of twice that, 160 bits;
+    below it the full length of q (there is no security to keep them short for)."""
+    group = groups.group_from_integers("fresh", _RFC2409_1024, 4)
+    assert group.bits == 1024 and public.security_level(1024) == 80 and public.security_level(1023) == 0
+    assert public.short_exponent_bits(group) == 160
+    assert public.legacy_exponent_bits(group) == 160
+
+
+def test_an_exponent_length_below_encmc_0_1s_is_refused(sk2048) -> None:
+    """ffdhe2048: 224 bits (encmc 0.1's length, 2 x 112) is the least a key file may record; 223 is refused."""
+    assert public.legacy_exponent_bits(sk2048.public.group) == 224
+    fields = public.public_fields(sk2048.public)
+    assert public.public_key_from_fields({**fields, "exponent_bits": 224}, "k.pub").exponent_bits == 224
+    with pytest.raises(KeyFileError, match="'exponent_bits' is missing or out of range"):
+        public.public_key_from_fields({**fields, "exponent_bits": 223}, "k.pub")

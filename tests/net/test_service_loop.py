@@ -48,14 +48,15 @@ class Failing(Service):
 def running(tkeys):  # noqa: ANN001, ANN201
     """(a client, the service's log lines), with a Failing service serving in a thread until the test ends."""
     def start(kind: type[Service] = Failing):  # noqa: ANN202
-        server = Server(f"tcp://{LOOPBACK}:{free_port()}", load_identity(zkey(tkeys["memory"])), None, 1 << 20)
+        # the socket's limit above the service's: what is tested is the loop's own bound (Service.MAX_FRAME)
+        server = Server(f"tcp://{LOOPBACK}:{free_port()}", load_identity(zkey(tkeys["memory"])), None, 1 << 22)
         lines: list[str] = []
         service = kind(server, log=lines.append)
         stop = threading.Event()
         thread = threading.Thread(target=service.serve, args=(stop.is_set,), daemon=True)
         thread.start()
         client = Client(server.endpoint, load_public(zpub(tkeys["memory"])), load_identity(zkey(tkeys["robot"])),
-                        1 << 20)
+                        1 << 22)
         client.wait_connected(10, "--memory-key")
         started.append((client, server, stop, thread))
         return client, lines
@@ -142,3 +143,13 @@ def test_the_abstract_service_answers_every_message_with_an_internal_error(runni
 def test_the_default_log_is_a_line_on_stderr(capsys) -> None:  # noqa: ANN001
     stderr_log("listening on tcp://127.0.0.1:5555")
     assert capsys.readouterr() == ("", "listening on tcp://127.0.0.1:5555\n")
+
+
+def test_a_body_up_to_the_services_frame_limit_is_taken_and_one_byte_more_refused(running) -> None:  # noqa: ANN001
+    client, _ = running()
+    assert Service.MAX_FRAME == 1 << 20
+    at = Message(Kind.LIST, secrets.token_bytes(16), 3, {}, bytes(Service.MAX_FRAME))
+    assert _ask(client, at).kind == Kind.LISTING
+    over = Message(Kind.LIST, secrets.token_bytes(16), 4, {}, bytes(Service.MAX_FRAME + 1))
+    _error(_ask(client, over), "malformed", f"the body has {Service.MAX_FRAME + 1} bytes (at most {Service.MAX_FRAME} "
+           "here)", over)
