@@ -333,3 +333,26 @@ def test_an_exponent_length_below_encmc_0_1s_is_refused(sk2048) -> None:
     assert public.public_key_from_fields({**fields, "exponent_bits": 224}, "k.pub").exponent_bits == 224
     with pytest.raises(KeyFileError, match="'exponent_bits' is missing or out of range"):
         public.public_key_from_fields({**fields, "exponent_bits": 223}, "k.pub")
+
+
+@pytest.mark.parametrize("which", ["short", "full"])
+def test_the_randomness_spans_exactly_1_to_its_limit(sk128, sk2048, monkeypatch, which: str) -> None:
+    """r is in [1, 2^bits) (or [1, q) at full length): at the CSPRNG's two extremes (the operating system's
+    randomness is the boundary made to answer them), r is 1 and the limit minus 1, never 0 and never the limit
+    (r = q would make c1 = 1 and c2 = m)."""
+    pk = sk2048.public if which == "short" else sk128.public
+    limit = 1 << pk.randomness_bits if which == "short" else int(pk.group.q)
+    for extreme, expected in ((lambda n: 0, 1), (lambda n: n - 1, limit - 1)):
+        monkeypatch.setattr(public.secrets, "randbelow", extreme)
+        assert pk.random_exponent() == expected and pk.random_exponents(3) == [expected] * 3
+
+
+def test_each_size_takes_the_larger_of_rfc7919_and_twice_sp800_56a() -> None:
+    """By size: RFC 7919's lengths (225, 275, 325, 375, 400) are each at least twice SP 800-56A's strength, so
+    they are what a group of that size gets. The lengths depend on the size alone: groups of 6144 and 8192 bits
+    (no named group here, and slow to generate) are given as their sizes, p = 2^(bits-1) + 1."""
+    for bits, expected in ((2048, 225), (3072, 275), (4096, 325), (6144, 375), (8192, 400)):
+        p = gmpy2.mpz(2) ** (bits - 1) + 1
+        assert public.short_exponent_bits(groups.Group(name="fresh", p=p, q=(p - 1) // 2, g=gmpy2.mpz(4))) == expected
+    for bits in (2048, 3072, 4096):
+        assert public.short_exponent_bits(groups.named_group(f"ffdhe{bits}")) == {2048: 225, 3072: 275, 4096: 325}[bits]
