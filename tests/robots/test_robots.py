@@ -10,12 +10,14 @@ import pytest
 from conftest import assert_one_line_error, run_encmc
 
 import encmc_cli as encmc
+from encmc_cli.errors import ControllerLost, ControllerMiss
 from encmc_cli.loops.joints import joint_phis, robot_joints, run_joint_saving
 from encmc_cli.loops.saving import run_saving
 from encmc_cli.memory.reader import open_archive
 from encmc_cli.robots import Joint, Robot
 from encmc_cli.robots.mujoco import MODELS, MujocoRobot, model_joints
 from encmc_cli.robots.simulated import IntegratorRobot
+from encmc_cli.roles.plant import LoopOptions
 from encmc_cli.sim.arm import ArmParameters, Environment, Operator
 from encmc_cli.sim.design import controller_matrix
 from encmc_cli.sim.scenarios import get_scenario
@@ -194,7 +196,7 @@ class _Driver:
     of a MuJoCo arm standing in for the hardware, the process boundary of a real robot)."""
 
     def __init__(self, arm: MujocoRobot) -> None:
-        self._arm, self.joints, self.calls = arm, arm.joints, []
+        self._arm, self.joints, self.calls, self.currents = arm, arm.joints, [], []
 
     def read(self):
         self.calls.append("read")
@@ -202,6 +204,7 @@ class _Driver:
 
     def command(self, current):
         self.calls.append("command")
+        self.currents.append(np.array(current, dtype=float))
         assert np.all(np.abs(current) <= 20.0)  # the declared current bound, enforced before the robot
         self._arm.command(current)
 
@@ -431,3 +434,48 @@ def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Pa
         last_read = len(robot.calls) - 1 - robot.calls[::-1].index("read")
         assert robot.calls[last_read + 1:] == ["stop", "hold", "stop", "close"], robot.calls[-8:]
         assert robot.calls.count("hold") == info.value.step + 1
+
+
+class _Unanswered:
+    """A remote controller side that never answers in time (the far end of a link gone quiet: the process
+    boundary the loops meet through ``controllers``), as the network client reports it: a miss per period."""
+
+    def __init__(self, *parameters: object) -> None:
+        pass
+
+    def submit(self, *signals: object) -> None:
+        pass
+
+    def collect(self) -> None:
+        raise ControllerMiss("no reply within the period")
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("loop", ["saving", "loading"])
+def test_a_lost_controller_stops_the_robot_before_the_period_passes(tmp_path: Path, sk128, loop: str) -> None:
+    """Too many periods without products (ControllerLost): each arm gets ``stop`` (zero current) right after its
+    last reading, then the period's ``hold``, then the end of the run's ``stop`` and ``close``."""
+    from encmc_cli.loops.joints import joint_loading_steps, joint_saving_steps
+    scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
+    options = LoopOptions(max_misses=3)
+    if loop == "saving":
+        robots = tuple(_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, **kind))
+                       for kind in ({"operator": Operator()}, {"environment": Environment()}))
+        with pytest.raises(ControllerLost):
+            for _ in joint_saving_steps(scenario, sk128, options, controllers=_Unanswered, robots=robots):
+                pass
+    else:
+        encmc.record(sk128, scenario="arm2-free", duration=1.0, out=tmp_path / "a.h5")
+        robots = (_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment())),)
+        with open_archive(tmp_path / "a.h5") as archive, pytest.raises(ControllerLost):
+            for _ in joint_loading_steps(scenario, sk128, archive, options, controllers=_Unanswered,
+                                         robot=robots[0]):
+                pass
+    for robot in robots:
+        last_read = len(robot.calls) - 1 - robot.calls[::-1].index("read")
+        assert robot.calls[last_read + 1:] == ["stop", "hold", "stop", "close"], robot.calls[-8:]
+        # periods 0 and 1 missed (zero current, the run goes on), the third miss in a row ends it
+        assert robot.calls.count("command") == 2 and robot.calls.count("hold") == 3, robot.calls
+        assert all(np.all(current == 0.0) for current in robot.currents), robot.currents
