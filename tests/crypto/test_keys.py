@@ -351,8 +351,14 @@ def test_each_size_takes_the_larger_of_rfc7919_and_twice_sp800_56a() -> None:
     """By size: RFC 7919's lengths (225, 275, 325, 375, 400) are each at least twice SP 800-56A's strength, so
     they are what a group of that size gets. The lengths depend on the size alone: groups of 6144 and 8192 bits
     (no named group here, and slow to generate) are given as their sizes, p = 2^(bits-1) + 1."""
-    for bits, expected in ((2048, 225), (3072, 275), (4096, 325), (6144, 375), (8192, 400)):
+    for bits, expected in ((2048, 225), (3072, 275), (4096, 325), (6144, 375), (8192, 400),
+                           # a bit either side of each size: the tier below, or the size's own
+                           (2047, 160), (2049, 225), (3071, 225), (3073, 275), (4095, 275), (4097, 325),
+                           (6143, 325), (6145, 375), (7679, 375),
+                           # from 7680 bits SP 800-57's 192-bit level (twice: 384) passes RFC 7919's 375
+                           (7680, 384), (8191, 384), (8193, 400)):
         p = gmpy2.mpz(2) ** (bits - 1) + 1
-        assert public.short_exponent_bits(groups.Group(name="fresh", p=p, q=(p - 1) // 2, g=gmpy2.mpz(4))) == expected
+        assert public.short_exponent_bits(groups.Group(name="fresh", p=p, q=(p - 1) // 2, g=gmpy2.mpz(4))) == \
+            expected, bits
     for bits in (2048, 3072, 4096):
         assert public.short_exponent_bits(groups.named_group(f"ffdhe{bits}")) == {2048: 225, 3072: 275, 4096: 325}[bits]
