@@ -10,8 +10,11 @@ the subclass here only decides how ``answer`` fails.
 from __future__ import annotations
 
 import errno
+import os
 import secrets
 import threading
+import time
+from pathlib import Path
 
 import netkit
 import pytest
@@ -22,7 +25,7 @@ from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
 from encmc_cli.net.service import Service, stderr_log
 from encmc_cli.net.transport import Client, Server, load_identity, load_public
 
-tkeys = netkit.tkeys
+tkeys, services = netkit.tkeys, netkit.services
 
 
 class Failing(Service):
@@ -153,3 +156,21 @@ def test_a_body_up_to_the_services_frame_limit_is_taken_and_one_byte_more_refuse
     over = Message(Kind.LIST, secrets.token_bytes(16), 4, {}, bytes(Service.MAX_FRAME + 1))
     _error(_ask(client, over), "malformed", f"the body has {Service.MAX_FRAME + 1} bytes (at most {Service.MAX_FRAME} "
            "here)", over)
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User and system CPU time of a process so far (/proc/PID/stat, fields 14 and 15, in clock ticks)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@pytest.mark.parametrize("kind", ["controller", "memory"])
+def test_an_idle_service_sleeps_in_its_poll(kind: str, tkeys, services, tmp_path) -> None:  # noqa: ANN001
+    """Between messages a service waits in poll for a tick at a time, not in a loop that polls without waiting:
+    two seconds idle cost it a small fraction of a core (a loop that spins costs one whole)."""
+    args = ("--root", str(tmp_path)) if kind == "memory" else ()
+    service = services(kind, tkeys[kind], *args)
+    before = _cpu_seconds(service.proc.pid)
+    time.sleep(2.0)
+    used = _cpu_seconds(service.proc.pid) - before
+    assert used < 0.5, f"{used:.2f} s of CPU in 2 s idle"
