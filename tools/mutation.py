@@ -5,6 +5,7 @@
     python tools/mutation.py --survivors crypto/encoding.py  # only the last run's survivors, after adding tests
     python tools/mutation.py --report                # the table of the last scores (docs/testing.md's)
     python tools/mutation.py --progress              # how far the runs under way are, and their survivors so far
+    python tools/mutation.py --progress --write      # ... and save them as results (a run stopped part way)
     python tools/mutation.py --resume MODULE...      # go on with runs stopped part way (same module source)
 
 Why cosmic-ray (and not mutmut 3): cosmic-ray mutates the module's file on disk and runs a test command, so a
@@ -531,16 +532,23 @@ def summarize(module: str, session: Path, tree: Path, skipped: dict[str, str], s
     return result
 
 
-def progress(base: Path, modules: list[str]) -> str:
+def progress(base: Path, modules: list[str], write: bool = False) -> str:
     """Each scratch copy's session as it stands (a run under way, or the last one): mutants done of all, killed
-    and survived so far, and each survivor's line, as it was and as the mutant has it."""
+    and survived so far, and each survivor's line, as it was and as the mutant has it. With ``write``, a session
+    of the module's source as it is now is also saved as that module's result (with its "not run" count, so a
+    run stopped part way is reported as such)."""
     out = []
     for module in modules:
         tree = base / _slug(module)
         session = tree / ".session.sqlite"
         if not session.exists() or not (tree / ".pristine.py").exists():
             continue
-        result = summarize(module, session, tree, {}, 0.0)
+        result = summarize(module, session, tree, {}, 0.0, "")
+        if write and _resumable(module, base):
+            last = json.loads(RESULTS.read_text()).get(module, {}) if RESULTS.exists() else {}
+            if last.get("source") != result["source"] or last.get("not run") or last.get("date") is None:
+                result.update(seconds=None, commit=_commit())  # the commit of now: the session's own is not kept
+                _save(result)
         done = result["killed"] + result["survived"] + result["skipped"] + result["incompetent"]
         out.append(f"{module}: {done} of {done + result['not run']} done, {result['killed']} killed, "
                    f"{result['survived']} survived")
@@ -590,7 +598,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report", action="store_true", help="print the scores of the last runs")
     parser.add_argument("--progress", action="store_true",
                         help="how far the runs under way (or the last ones) are, with their survivors so far")
-    parser.add_argument("--write", action="store_true", help="with --report: write them into docs/testing.md")
+    parser.add_argument("--write", action="store_true",
+                        help="with --report: write them into docs/testing.md; with --progress: save the runs under "
+                             "way as the modules' results")
     parser.add_argument("--select", metavar="MODULE", help=argparse.SUPPRESS)  # cosmic-ray's test command
     parser.add_argument("--tree", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -604,7 +614,7 @@ def main(argv: list[str] | None = None) -> int:
     known = _config()["modules"]
     base = Path(tempfile.gettempdir()) / "encmc-mutation"
     if args.progress:
-        print(progress(base, args.modules or list(known)))
+        print(progress(base, args.modules or list(known), args.write))
         return 0
     modules = list(known) if args.all else args.modules
     unknown = [m for m in modules if m not in known]
