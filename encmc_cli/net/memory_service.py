@@ -48,15 +48,15 @@ MAX_FRAME = MAX_BLOCK_BYTES + (1 << 20)
 WINDOW = 8
 #: Recordings arriving and scalings running at once, at most (each holds a thread, an open file and a queue).
 MAX_UPLOADS, MAX_JOBS = 16, 4
-_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,123}")
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,124}")  # 125 and ".h5": 128 characters
 
 
 def archive_name(text: Any, new: bool = False) -> str:
     """A stored archive's name: letters, digits, '.', '_' and '-', no path, at most 128 characters with the
     '.h5' that is added if missing; a ``new`` one (to be written) not named like another format."""
     if not isinstance(text, str) or not _NAME.fullmatch(text.removesuffix(".h5")) or ".." in text:
-        shown = str(text) if len(str(text)) <= 60 else str(text)[:57] + "..."
-        raise ProtocolError("refused", f"'{shown}' is not an archive name (letters, digits, '.', '_' and '-', not "
+        shown = repr(str(text) if len(str(text)) <= 60 else str(text)[:57] + "...")  # a newline stays on its line
+        raise ProtocolError("refused", f"{shown} is not an archive name (letters, digits, '.', '_' and '-', not "
                             "starting with '.', no '..', at most 128 characters with the .h5)")
     if new:
         try:

@@ -213,7 +213,7 @@ def test_a_stored_name_is_a_plain_file_name() -> None:
         with pytest.raises(ProtocolError) as info:
             archive_name(bad)
         assert info.value.code == "refused" and "is not an archive name" in info.value.what
-    assert archive_name("x" * 124) == "x" * 124 + ".h5"
+    assert archive_name("x" * 125) == "x" * 125 + ".h5"  # with the .h5, the 128 characters PROTOCOL.md allows
 
 
 def test_a_memory_stopped_mid_scaling_tells_its_client_and_publishes_nothing(memory, client, stored) -> None:
@@ -229,3 +229,77 @@ def test_a_memory_stopped_mid_scaling_tells_its_client_and_publishes_nothing(mem
     assert memory.proc.wait(30) == 0
     assert sorted(p.name for p in memory.root.iterdir()) == ["a.h5"]  # no output, no temporary file
     assert "Traceback" not in memory.text()
+
+
+_NAME_RULE = "is not an archive name (letters, digits, '.', '_' and '-', not starting with '.', no '..', at most 128"
+_SIGNAL = "signal 'theta' is not a valid description"
+_SESSION = "the session attributes are not a small object of text and numbers"
+
+
+def _put_refusals(base: Message) -> list[tuple[str, dict, str, str]]:
+    """(what, the PUT's changed fields, the ERROR's code, how its message begins)."""
+    s0, s1 = base.meta["signals"]
+    return [
+        ("name traversal", {"name": "../x"}, "refused", f"'../x' {_NAME_RULE}"),
+        ("name absolute", {"name": "/etc/x"}, "refused", f"'/etc/x' {_NAME_RULE}"),
+        ("name with a newline", {"name": "abc\n"}, "refused", f"'abc\\n' {_NAME_RULE}"),  # shown escaped
+        ("name a list", {"name": ["a"]}, "refused", f"\"['a']\" {_NAME_RULE}"),
+        ("name .h5 only", {"name": ".h5"}, "refused", f"'.h5' {_NAME_RULE}"),
+        ("name too long", {"name": "x" * 126}, "refused", f"'{'x' * 57}...' {_NAME_RULE}"),
+        ("name of another format", {"name": "x.PNG"}, "refused",
+         "'x.PNG' is named like a .png file, but an archive is HDF5; name it x.h5"),
+        ("no force", {"force": None}, "malformed", "field 'force' is missing or not bool"),
+        ("bad key", {"public_key": {"group": "fresh", "p": "0x17"}}, "refused",
+         "the PUT message: field 'q' is missing or not a hex string"),
+        ("huge p", {"public_key": {**base.meta["public_key"], "group": "fresh", "p": "0x" + "f" * 5000}}, "refused",
+         "the key's p is missing or longer than 16384 bits"),
+        ("a signal of one field", {"signals": [{"name": "x"}]}, "malformed",
+         "a signal is described by name, index, unit, description, gain, bound and magnitude_bits"),
+        ("a signal with an unknown field", {"signals": [dict(s0, colour="red"), s1]}, "malformed",
+         "a signal is described by name, index, unit, description, gain, bound and magnitude_bits"),
+        ("two terms", {"signals": [dict(s0, terms=2), s1]}, "malformed",
+         "an upload is a recording: each signal has one term"),
+        ("terms a bool", {"signals": [dict(s0, terms=True), s1]}, "malformed",
+         "an upload is a recording: each signal has one term"),
+        ("no signals", {"signals": []}, "malformed", "a recording has 1 to 16 signals of distinct names"),
+        ("17 signals", {"signals": [dict(s0, name=f"s{n}", index=n % 16) for n in range(17)]}, "malformed",
+         "a recording has 1 to 16 signals of distinct names"),
+        ("two signals of one name", {"signals": [s0, dict(s1, name="theta")]}, "malformed",
+         "a recording has 1 to 16 signals of distinct names"),
+        ("gain beyond a float", {"signals": [dict(s0, gain=10**400), s1]}, "malformed", _SIGNAL),
+        ("index a bool", {"signals": [dict(s0, index=True), s1]}, "malformed", _SIGNAL),
+        ("index 16", {"signals": [dict(s0, index=16), s1]}, "malformed", _SIGNAL),
+        ("index -1", {"signals": [dict(s0, index=-1), s1]}, "malformed", _SIGNAL),
+        ("a unit of 64 characters", {"signals": [dict(s0, unit="u" * 64), s1]}, "malformed", _SIGNAL),
+        ("a description of 4096", {"signals": [dict(s0, description="d" * 4096), s1]}, "malformed", _SIGNAL),
+        ("a joint with a space", {"signals": [dict(s0, joint="a b"), s1]}, "malformed", _SIGNAL),
+        ("a bound of 0", {"signals": [dict(s0, bound=0.0), s1]}, "malformed", _SIGNAL),
+        ("a magnitude bound of text", {"signals": [dict(s0, magnitude_bits="nan"), s1]}, "malformed", _SIGNAL),
+        ("a name of text no file takes", {"signals": [dict(s0, name="a/b"), s1]}, "malformed",
+         "signal 'a/b' is not a valid description"),
+        ("session nested", {"session": {"a": {"b": 1}}}, "malformed", _SESSION),
+        ("session value a list", {"session": {"Ts": [1]}}, "malformed", _SESSION),
+        ("session int beyond a float", {"session": {"x": 10**400}}, "malformed", _SESSION),
+        ("session of 65 attributes", {"session": {f"k{n}": 1 for n in range(65)}}, "malformed", _SESSION),
+        ("session value of 4096 characters", {"session": {"k": "v" * 4096}}, "malformed", _SESSION),
+        ("session name with a space", {"session": {"a b": 1}}, "malformed", _SESSION),
+        ("history not a list", {"history": "record"}, "malformed", "field 'history' is missing or not list"),
+        ("history entry not an object", {"history": ["record"]}, "malformed",
+         "the history attributes are not a small object of text and numbers"),
+    ]
+
+
+def test_each_malformed_put_is_refused_by_its_rule_and_nothing_is_stored(sk128, memory, client) -> None:
+    base = _put(sk128)
+    for what, change, code, message in _put_refusals(base):
+        reply = _ask(client, Message(Kind.PUT, secrets.token_bytes(16), 0, {**base.meta, **change}))
+        assert reply.kind == Kind.ERROR, what
+        assert reply.meta["code"] == code and reply.meta["message"].startswith(message), (what, reply.meta)
+    # at the edges of the rules: taken
+    for change in ({"session": {f"k{n}": 1 for n in range(64)}}, {"session": {"k": "v" * 4095}},
+                   {"signals": [dict(base.meta["signals"][0], index=15), base.meta["signals"][1]]},
+                   {"name": "x" * 125}):  # 125 and ".h5": the 128 characters PROTOCOL.md allows
+        put = Message(Kind.PUT, secrets.token_bytes(16), 0, {**base.meta, **change, "name": change.get("name", "edge")})
+        assert _ask(client, put).kind == Kind.ACK, change
+        assert _ask(client, Message(Kind.ABORT, put.session, 1)).kind == Kind.ACK
+    assert list(memory.root.iterdir()) == []
