@@ -25,6 +25,7 @@ from encmc_cli.crypto import keyfiles
 from encmc_cli.crypto.public import public_fields
 from encmc_cli.memory.format import width
 from encmc_cli.net.protocol import HEADER, MAGIC, VERSION, Kind, Message, decode
+from encmc_cli.net.transport import load_public
 from encmc_cli.roles.plant import LoopOptions, PlantSide
 from encmc_cli.sim.design import controller_matrix
 from encmc_cli.sim.scenarios import get_scenario
@@ -388,3 +389,33 @@ def test_the_run_survives_a_restart_of_the_service(tmp_path, key128, tkeys, serv
     assert run_encmc("inspect", str(out)).returncode == 0
     assert service.text().count("listening on") == 2
     assert service.text().count("closed by the client") == 2  # the sessions opened again after the restart
+
+
+def test_each_session_ends_with_one_log_line_of_what_it_did(sk128, tkeys, services):
+    """The operator's record of a session, written as it ends (closed, expired, or the service stopping): its
+    id, the client's key, the key size, Enc(Φ)'s entries, the steps answered and the steps refused, and why."""
+    service = services("controller", tkeys["controller"], "--max-sessions", "2", "--idle-timeout", "1")
+    robot = Raw(service, tkeys)
+    closed, expired, stopped = (secrets.token_bytes(16) for _ in range(3))
+    opening, _, xi = _open_message(sk128, closed)
+    assert robot.ask(opening).kind == Kind.OPENED
+    assert robot.ask(Message(Kind.STEP, closed, 1, body=xi)).kind == Kind.PRODUCTS
+    assert robot.ask(Message(Kind.STEP, closed, 2, body=xi)).kind == Kind.PRODUCTS
+    assert robot.ask(Message(Kind.STEP, closed, 2, body=xi)).meta["code"] == "replayed"
+    assert robot.ask(Message(Kind.STEP, closed, 3, body=xi[:-1])).meta["code"] == "malformed"
+    assert robot.ask(Message(Kind.CLOSE, closed, 4)).kind == Kind.CLOSED
+    assert robot.ask(_open_message(sk128, expired)[0]).kind == Kind.OPENED
+    time.sleep(2.0)
+    assert robot.ask(_open_message(sk128, stopped)[0]).kind == Kind.OPENED
+    robot.close()
+    assert service.stop() == 0
+    client = load_public(zpub(tkeys["robot"])).decode()[:8]
+    entries = opening.meta["entries"]
+    lines = [line.removeprefix("encmc: ") for line in service.text().splitlines() if "session " in line]
+    assert lines == [
+        f"session {closed.hex()[:12]}: client {client}…, 128 bits, {entries} entries, 2 steps, 2 refused; closed by "
+        "the client",
+        f"session {expired.hex()[:12]}: client {client}…, 128 bits, {entries} entries, 0 steps, 0 refused; expired "
+        "after 1 s idle",
+        f"session {stopped.hex()[:12]}: client {client}…, 128 bits, {entries} entries, 0 steps, 0 refused; service "
+        "stopped"], service.text()
