@@ -362,3 +362,15 @@ def test_each_size_takes_the_larger_of_rfc7919_and_twice_sp800_56a() -> None:
             expected, bits
     for bits in (2048, 3072, 4096):
         assert public.short_exponent_bits(groups.named_group(f"ffdhe{bits}")) == {2048: 225, 3072: 275, 4096: 325}[bits]
+
+
+def test_the_security_levels_of_sp800_57_at_each_threshold() -> None:
+    """NIST SP 800-57 part 1, table 2: the level from each modulus size on, and the one below it just before."""
+    for bits, level in ((1023, 0), (1024, 80), (2047, 80), (2048, 112), (3071, 112), (3072, 128), (7679, 128),
+                        (7680, 192), (15359, 192), (15360, 256), (30000, 256)):
+        assert public.security_level(bits) == level, bits
+    # from 15360 bits the 256-bit level decides the length: 512 bits, past RFC 7919's 400
+    for bits, expected in ((15359, 400), (15360, 512)):
+        p = gmpy2.mpz(2) ** (bits - 1) + 1
+        assert public.short_exponent_bits(groups.Group(name="fresh", p=p, q=(p - 1) // 2, g=gmpy2.mpz(4))) == \
+            expected, bits
