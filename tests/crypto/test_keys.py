@@ -6,6 +6,7 @@ import errno
 import json
 import os
 import stat
+import warnings
 from pathlib import Path
 
 import gmpy2
@@ -13,7 +14,8 @@ import numpy as np
 import pytest
 
 from encmc_cli.crypto import groups, keyfiles, public, secret
-from encmc_cli.errors import KeyFileError
+from encmc_cli import api
+from encmc_cli.errors import KeyFileError, WeakKeyWarning
 
 
 @pytest.fixture
@@ -374,3 +376,21 @@ def test_the_security_levels_of_sp800_57_at_each_threshold() -> None:
         p = gmpy2.mpz(2) ** (bits - 1) + 1
         assert public.short_exponent_bits(groups.Group(name="fresh", p=p, q=(p - 1) // 2, g=gmpy2.mpz(4))) == \
             expected, bits
+
+
+def test_a_key_below_2048_bits_warns_and_2048_does_not() -> None:
+    """SP 800-57's 112-bit level starts at 2048 bits: anything smaller is for reproducing the paper, loudly."""
+    assert public.SECURE_BITS == 2048
+    with pytest.warns(WeakKeyWarning, match="a 2047-bit key is breakable and is for reproducing the paper only; use "
+                                            "--bits 2048 or more for anything real"):
+        api._warn_if_weak(2047)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        api._warn_if_weak(2048)
+
+
+@pytest.mark.parametrize("value", ["225", None, 225.0, [225]])
+def test_an_exponent_length_that_is_not_an_integer_is_refused(sk2048, value) -> None:
+    fields = public.public_fields(sk2048.public)
+    with pytest.raises(KeyFileError, match="'exponent_bits' is missing or out of range"):
+        public.public_key_from_fields({**fields, "exponent_bits": value}, "k.pub")

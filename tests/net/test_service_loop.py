@@ -68,9 +68,12 @@ def running(tkeys):  # noqa: ANN001, ANN201
     yield start
     for client, server, stop, thread in started:
         client.close()
+        asked = time.monotonic()
         stop.set()
         thread.join(10)
-        assert not thread.is_alive(), "the service did not stop at its next tick"
+        assert not thread.is_alive(), "the service did not stop"
+        # an idle loop sees the stop at its next tick (0.1 s): a tick ten times longer would be missed here
+        assert time.monotonic() - asked < 0.6, f"the service took {time.monotonic() - asked:.2f} s to stop"
         server.close()
 
 
