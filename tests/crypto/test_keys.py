@@ -104,6 +104,12 @@ def test_h_outside_subgroup_fails(saved, sk128) -> None:
     _rewrite(pub_path, h=hex(p - sk128.public.h))  # -h: a non-residue
     with pytest.raises(KeyFileError, match="h is not in the quadratic-residue subgroup"):
         keyfiles.load_public_key(pub_path)
+    # h = 1 = g^0 is in the subgroup but is no key (every "encryption" would be m itself in c2); 4 = 2^2 is one
+    fields = public.public_fields(sk128.public)
+    with pytest.raises(KeyFileError, match="h is not in the quadratic-residue subgroup"):
+        public.public_key_from_fields({**fields, "h": "0x1", "fingerprint": None}, "k.pub")
+    with pytest.raises(KeyFileError, match="the fingerprint does not match the key"):  # past the h check
+        public.public_key_from_fields({**fields, "h": "0x4"}, "k.pub")
 
 
 def test_non_safe_prime_fails(saved) -> None:

@@ -177,3 +177,45 @@ def test_an_idle_service_sleeps_in_its_poll(kind: str, tkeys, services, tmp_path
     time.sleep(2.0)
     used = _cpu_seconds(service.proc.pid) - before
     assert used < 0.5, f"{used:.2f} s of CPU in 2 s idle"
+
+
+class _Ended(Exception):
+    """How the test ends a loop that was given no stop condition."""
+
+
+class _Unstopped(Failing):
+    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+        super().__init__(*args, **kwargs)
+        self.ended = threading.Event()
+
+    def housekeeping(self) -> None:
+        if self.ended.is_set():
+            raise _Ended
+
+
+def test_without_a_stop_condition_the_loop_serves_until_something_ends_it(tkeys) -> None:  # noqa: ANN001
+    """serve()'s default never asks it to stop (an embedding ends it by other means: here its housekeeping)."""
+    server = Server(f"tcp://{LOOPBACK}:{free_port()}", load_identity(zkey(tkeys["memory"])), None, 1 << 20)
+    service = _Unstopped(server, log=[].append)
+    outcome: list[str] = []
+
+    def run() -> None:
+        try:
+            service.serve()
+            outcome.append("returned")
+        except _Ended:
+            outcome.append("ended")
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    client = Client(server.endpoint, load_public(zpub(tkeys["memory"])), load_identity(zkey(tkeys["robot"])), 1 << 20)
+    try:
+        client.wait_connected(10, "--memory-key")
+        time.sleep(0.3)  # several ticks with no stop condition: still serving
+        assert thread.is_alive() and _ask(client, _msg(Kind.LIST)).kind == Kind.LISTING
+        service.ended.set()
+        thread.join(10)
+        assert outcome == ["ended"]
+    finally:
+        client.close()
+        server.close()
