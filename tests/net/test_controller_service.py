@@ -257,6 +257,11 @@ def _mutations(opening: Message, sid: bytes, xi: bytes, p: int, w: int) -> list[
              "the key's p is missing or longer than 16384 bits"),
             ("public_key", [], "malformed", "field 'public_key' is missing or not an object"),
             ("xi_bits", None, "malformed", "field 'xi_bits' is missing or not a list of 11 numbers"),
+            # a negative magnitude bound would lower the headroom check below the products' true size
+            ("xi_bits", [-0.5] * 11, "malformed", "field 'xi_bits' is not a list of 11 numbers in [0, "),
+            ("phi_bits", [-0.5] * entries, "malformed", f"field 'phi_bits' is not a list of {entries} numbers in [0, "),
+            ("xi_gain", [-1.0] * 11, "malformed", "field 'xi_gain' is not a list of 11 numbers in [0, 1e+300]"),
+            ("gather", [-1] * entries, "malformed", f"field 'gather' is not a list of {entries} numbers in [0, 10]"),
             # Φ's bound and ξ's together reach the plaintext space: the products could wrap around
             ("phi_bits", [120.0] * entries, "refused", "the products would not fit the plaintext space")):
         changed = {**bad_meta, name: value}
