@@ -424,3 +424,33 @@ def test_each_session_ends_with_one_log_line_of_what_it_did(sk128, tkeys, servic
         "after 1 s idle",
         f"session {stopped.hex()[:12]}: client {client}…, 128 bits, {entries} entries, 0 steps, 0 refused; service "
         "stopped"], service.text()
+
+
+def test_the_edges_of_an_open_and_of_the_first_step(sk128, tkeys, services):
+    """What OPEN takes at its edges (one ξ entry; gains of 1, or of a millionth), what it refuses just past them
+    (no entries; a negative gain), and a new session's first step: step 0 is not after the OPEN's step 0."""
+    service = services("controller", tkeys["controller"])
+    robot = Raw(service, tkeys)
+    opening, _, xi = _open_message(sk128, secrets.token_bytes(16))
+    meta, entries = opening.meta, opening.meta["entries"]
+    one_xi = {**meta, "xi_entries": 1, "gather": [0] * entries, "xi_gain": meta["xi_gain"][:1],
+              "xi_bits": meta["xi_bits"][:1]}
+    taken = {"one ξ entry": one_xi, "gains of 1": {**meta, "phi_gain": [1.0] * entries, "xi_gain": [1.0] * 11},
+             "gains of a millionth": {**meta, "phi_gain": [1e-6] * entries}}
+    for what, changed in taken.items():
+        reply = robot.ask(Message(Kind.OPEN, secrets.token_bytes(16), 0, changed, opening.body))
+        assert reply.kind == Kind.OPENED, (what, reply.meta)
+    for changed, code, message in (
+            ({**meta, "entries": 0}, "refused", "0 entries and 11 ξ entries (at most 4096 and 256)"),
+            ({**meta, "xi_entries": 0}, "refused", f"{entries} entries and 0 ξ entries"),
+            ({**meta, "phi_gain": [-1.0] * entries}, "malformed",
+             f"field 'phi_gain' is not a list of {entries} numbers in [0, 1e+300]")):
+        reply = robot.ask(Message(Kind.OPEN, secrets.token_bytes(16), 0, changed, opening.body))
+        assert reply.kind == Kind.ERROR and reply.meta["code"] == code and message in reply.meta["message"], (
+            changed, reply.meta)
+    sid = secrets.token_bytes(16)
+    assert robot.ask(Message(Kind.OPEN, sid, 0, meta, opening.body)).kind == Kind.OPENED
+    reply = robot.ask(Message(Kind.STEP, sid, 0, body=xi))
+    assert reply.meta["code"] == "replayed" and "step 0 is not after step 0" in reply.meta["message"], reply.meta
+    assert robot.ask(Message(Kind.STEP, sid, 1, body=xi)).kind == Kind.PRODUCTS
+    robot.close()
