@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import os
 import stat
@@ -400,3 +401,28 @@ def test_an_exponent_length_that_is_not_an_integer_is_refused(sk2048, value) -> 
     fields = public.public_fields(sk2048.public)
     with pytest.raises(KeyFileError, match="'exponent_bits' is missing or out of range"):
         public.public_key_from_fields({**fields, "exponent_bits": value}, "k.pub")
+
+
+def test_below_1024_bits_the_exponents_are_the_full_length_of_q() -> None:
+    for bits in (1023, 512, 128):
+        p = gmpy2.mpz(2) ** (bits - 1) + 1
+        group = groups.Group(name="fresh", p=p, q=(p - 1) // 2, g=gmpy2.mpz(4))
+        assert public.short_exponent_bits(group) == public.legacy_exponent_bits(group) == bits - 1, bits
+
+
+def test_the_fingerprint_is_sha256_of_the_length_prefixed_minimal_big_endian_p_g_h(sk128) -> None:
+    """The fingerprint's encoding, computed here from its description (a 4-byte length, then the integer's
+    minimal big-endian bytes), for values h of every bit length modulo 8 (where a byte count rounds)."""
+    group = sk128.public.group
+    seen = set()
+    for s in range(2, 400):
+        h = gmpy2.powmod(group.g, s, group.p)
+        if h.bit_length() % 8 in seen:
+            continue
+        seen.add(h.bit_length() % 8)
+        digest = hashlib.sha256(b"encmc-public-key-v1")
+        for x in (int(group.p), int(group.g), int(h)):
+            raw = x.to_bytes(-(-x.bit_length() // 8), "big")
+            digest.update(len(raw).to_bytes(4, "big") + raw)
+        assert public.PublicKey(group, h, 127).fingerprint == digest.hexdigest()
+    assert seen == set(range(8))
