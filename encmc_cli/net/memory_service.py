@@ -165,7 +165,8 @@ class MemoryService(Service):
             told = True
         for job in self.jobs:  # a scaling stops at its next block (the signal is pending), its output not published
             job.thread.join()
-            self.send(job.route, job.reply)  # its client hears of it now: the loop that would answer has ended
+            # its client hears of it now: the loop that would answer has ended
+            self.send(job.route, job.reply or error("failed", "the scaling stopped without a result"))
             told = True
         self.jobs.clear()
         if told:  # a client must read it before the connection drops (ZeroMQ discards what is unread then)
@@ -348,6 +349,7 @@ class MemoryService(Service):
         if self._busy(source) or self._busy(out):
             raise ProtocolError("busy", f"{source if self._busy(source) else out} is being written", "wait")
         job = Job(route, (source, out))
+        before = _file_version(self.root / out)
 
         def run() -> None:
             try:
@@ -360,14 +362,28 @@ class MemoryService(Service):
             except EncmcError as exc:
                 job.reply = error("failed", exc.what + (f"; {exc.fix}" if exc.fix else ""), msg.session, msg.step)
             except BaseException as exc:  # noqa: BLE001 - the service stopping, or a bug: the client hears of it
-                job.reply = error("failed", "the memory stopped during the scaling; nothing was written"
-                                  if isinstance(exc, KeyboardInterrupt) else f"{type(exc).__name__}: {exc}",
-                                  msg.session, msg.step)
+                if not isinstance(exc, KeyboardInterrupt):
+                    what = f"{type(exc).__name__}: {exc}"
+                elif _file_version(self.root / out) != before:  # the signal came as the output was published
+                    what = f"the memory stopped as the scaling ended: {out} was written; check it with 'encmc inspect'"
+                else:
+                    what = "the memory stopped during the scaling; nothing was written"
+                job.reply = error("failed", what, msg.session, msg.step)
 
         job.thread = threading.Thread(target=run, name=f"scale {source}", daemon=True)
         self.jobs.append(job)
         job.thread.start()
         return None
+
+
+def _file_version(path: Path) -> tuple[int, int, int] | None:
+    """(device, inode, modification time) of the file at ``path``, None where there is none: what tells whether a
+    scaling published its output (a new file, or the archive replaced in place) before it was stopped."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_mtime_ns
 
 
 def _spec(item: Any) -> SignalSpec:

@@ -303,3 +303,18 @@ def test_each_malformed_put_is_refused_by_its_rule_and_nothing_is_stored(sk128, 
         assert _ask(client, put).kind == Kind.ACK, change
         assert _ask(client, Message(Kind.ABORT, put.session, 1)).kind == Kind.ACK
     assert list(memory.root.iterdir()) == []
+
+
+def test_what_tells_a_published_output_is_the_files_identity(tmp_path) -> None:  # noqa: ANN001
+    """The stop-as-it-ends reply rests on this: no file, a new file, and the same name replaced (as an edit in
+    place publishes) each read differently; an untouched file reads the same."""
+    from encmc_cli.net.memory_service import _file_version
+
+    path = tmp_path / "a.h5"
+    assert _file_version(path) is None
+    path.write_bytes(b"one")
+    first = _file_version(path)
+    assert first is not None and _file_version(path) == first
+    (tmp_path / "b.h5").write_bytes(b"two")
+    (tmp_path / "b.h5").replace(path)
+    assert _file_version(path) != first
