@@ -220,8 +220,11 @@ def test_a_memory_stopped_mid_scaling_tells_its_client_and_publishes_nothing(mem
     shutil.copy(stored, memory.root / "a.h5")
     job = _scale("a", out="out")
     client.socket.send_multipart(job.frames())
-    time.sleep(0.05)  # the request is read at once; the scaling takes a good part of a second
-    memory.proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + 30
+    while not any(p.name.endswith(".tmp") for p in memory.root.iterdir()):  # the scaling has begun its output
+        assert time.monotonic() < deadline, f"the scaling never began: {memory.text()}"
+        time.sleep(0.005)
+    memory.proc.send_signal(signal.SIGTERM)  # it takes a good part of a second more
     # read while the memory stops: ZeroMQ discards what is unread once the connection drops
     assert client.socket.poll(5000), f"the client of the interrupted scaling heard nothing: {memory.text()}"
     _refused(decode(client.socket.recv_multipart(), 1 << 26), "failed",
