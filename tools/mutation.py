@@ -422,9 +422,14 @@ def run_module(module: str, cmap: dict, base: Path, survivors_only: bool = False
     total = db.execute("select count(*) from work_items").fetchone()[0]
     db.close()
     log(f"{module}: {total} mutants, {len(skipped)} skipped, {carried} killed in the last run; running the rest")
+    _execute(tree, cfg, session)
+    return summarize(module, session, tree, skipped, time.monotonic() - started, commit)
+
+
+def _execute(tree: Path, cfg: Path, session: Path) -> None:
+    """cosmic-ray's exec: every mutant of the session without a result, each against ``select``."""
     subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "exec", str(cfg), str(session)], cwd=tree,
                    env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return summarize(module, session, tree, skipped, time.monotonic() - started, commit)
 
 
 def _resume(module: str, cmap: dict, base: Path, started: float, commit: str, log=_say) -> dict:
@@ -455,8 +460,7 @@ def _resume(module: str, cmap: dict, base: Path, started: float, commit: str, lo
     done = db.execute("select count(*) from work_results").fetchone()[0]
     db.close()
     log(f"{module}: resuming, {done} of {total} mutants judged or skipped; running the rest")
-    subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "exec", str(cfg), str(session)], cwd=tree,
-                   env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _execute(tree, cfg, session)
     result = summarize(module, session, tree, skipped, time.monotonic() - started, commit)
     result["resumed"] = True
     return result
@@ -546,7 +550,7 @@ def progress(base: Path, modules: list[str], write: bool = False) -> str:
         result = summarize(module, session, tree, {}, 0.0, "")
         if write and _resumable(module, base):
             last = json.loads(RESULTS.read_text()).get(module, {}) if RESULTS.exists() else {}
-            if last.get("source") != result["source"] or last.get("not run") or last.get("date") is None:
+            if last.get("source") != result["source"] or last.get("not run"):  # never over a complete run
                 result.update(seconds=None, commit=_commit())  # the commit of now: the session's own is not kept
                 _save(result)
         done = result["killed"] + result["survived"] + result["skipped"] + result["incompetent"]
