@@ -14,6 +14,7 @@ import signal
 import time
 
 import netkit
+import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_encmc
 from netkit import raw_client, zkey, zpub
@@ -21,7 +22,7 @@ from netkit import raw_client, zkey, zpub
 from encmc_cli.loops.recording import record_session
 from encmc_cli.memory.format import width
 from encmc_cli.memory.reader import open_archive
-from encmc_cli.net.memory_service import MAX_JOBS, MAX_PIECE, _json_safe, archive_name
+from encmc_cli.net.memory_service import MAX_JOBS, MAX_PIECE, _file_version, _json_safe, archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
 from encmc_cli.sim.scenarios import get_scenario
 
@@ -200,8 +201,6 @@ def test_a_root_that_is_a_file_is_one_line(tkeys, tmp_path) -> None:  # noqa: AN
 
 
 def test_replies_carry_only_what_json_can_say() -> None:
-    import numpy as np
-
     assert _json_safe({"a": (np.float64(1.5), [np.int64(2)]), 3: float("nan"), "b": np.float32("inf")}) == {
         "a": [1.5, [2]], "3": None, "b": None}
     assert type(_json_safe(np.int64(7))) is int and _json_safe("x") == "x"
@@ -311,8 +310,6 @@ def test_each_malformed_put_is_refused_by_its_rule_and_nothing_is_stored(sk128, 
 def test_what_tells_a_published_output_is_the_files_identity(tmp_path) -> None:  # noqa: ANN001
     """The stop-as-it-ends reply rests on this: no file, a new file, and the same name replaced (as an edit in
     place publishes) each read differently; an untouched file reads the same."""
-    from encmc_cli.net.memory_service import _file_version
-
     path = tmp_path / "a.h5"
     assert _file_version(path) is None
     path.write_bytes(b"one")
