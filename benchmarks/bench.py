@@ -57,7 +57,7 @@ def representative_xi() -> np.ndarray:
     """ξ_l at step 300 of the free-motion plaintext run: realistic magnitudes for every entry."""
     from encmc_cli.loops.saving import saving_steps
 
-    for step in saving_steps(get_scenario("free")):
+    for (step,) in saving_steps(get_scenario("free")):
         if step.k == 300:
             own, other = step.own_l, np.array([step.theta_f, step.tau_hat_f])
             return np.concatenate([own, other])[[0, 1, 2, 3, 4, 9, 5, 6, 10, 7, 8]]
@@ -149,7 +149,7 @@ def bench_bilateral(bits: int, duration: float, repeats: int) -> dict:
     for _ in range(repeats):
         for name, options in configs:
             t = time.perf_counter()
-            wall = list(run_saving(scenario, sk, options=options)["wall"])
+            wall = list(run_saving(scenario, sk, options=options)[0]["wall"])
             runs[name].append((median_ms(wall), p99_ms(wall), time.perf_counter() - t))
     for name, results in runs.items():
         medians, p99s, loops = zip(*results)
@@ -174,7 +174,7 @@ def bench_tables(bits: int, duration: float, repeats: int) -> dict:
             for worker in (True, False):
                 for name, field in fields.items():
                     group.__dict__["field"] = field  # the group's cached field: every role made below uses it
-                    wall = list(run_saving(scenario, sk, options=LoopOptions(worker=worker))["wall"])
+                    wall = list(run_saving(scenario, sk, options=LoopOptions(worker=worker))[0]["wall"])
                     runs.setdefault(f"{name}{'' if worker else '_no_worker'}", []).append(median_ms(wall))
     finally:
         group.__dict__.pop("field", None)
@@ -244,14 +244,12 @@ def bench_randomness(bits: int, repeat: int) -> dict:
 def bench_joints(bits: int, duration: float, repeats: int) -> dict:
     """Bilateral steps of arms of one and two joints (both arms, every joint's plant and controller sides, the
     physics), from saving runs of the free scenario: the built-in one-axis loop, the one-axis MuJoCo arm and the
-    yaw-and-pitch MuJoCo arm through the joint loop. Taking turns, ``repeats`` runs each, medians of the runs."""
-    from encmc_cli.loops.joints import run_joint_saving
-
+    yaw-and-pitch MuJoCo arm, all through the one loop. Taking turns, ``repeats`` runs each, medians of the runs."""
     sk = key_for(bits)
     out: dict = {"bits": bits, "repeats": repeats}
-    configs = (("builtin_one_axis_loop", "builtin", lambda s: run_saving(s, sk)["wall"]),
-               ("mujoco_yaw", "yaw", lambda s: run_joint_saving(s, sk)[0]["wall"]),
-               ("mujoco_yaw_pitch", "yaw-pitch", lambda s: run_joint_saving(s, sk)[0]["wall"]))
+    configs = (("builtin_one_axis_loop", "builtin", lambda s: run_saving(s, sk)[0]["wall"]),
+               ("mujoco_yaw", "yaw", lambda s: run_saving(s, sk)[0]["wall"]),
+               ("mujoco_yaw_pitch", "yaw-pitch", lambda s: run_saving(s, sk)[0]["wall"]))
     runs: dict[str, list[tuple[float, float]]] = {name: [] for name, _, _ in configs}
     for _ in range(repeats):
         for name, model, run in configs:

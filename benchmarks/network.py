@@ -85,11 +85,11 @@ def bench_latency(sk: secret.SecretKey, address: str, work: Path, duration: floa
     runs: dict[str, list[tuple[float, float]]] = {"in_process": [], "remote": []}
     wire: list[float] = []
     for _ in range(repeats):
-        wall = list(run_saving(scenario, sk, options=LoopOptions())["wall"])
+        wall = list(run_saving(scenario, sk, options=LoopOptions())[0]["wall"])
         runs["in_process"].append((1e3 * statistics.median(wall), 1e3 * float(np.percentile(wall, 99))))
         before = _loopback_bytes()
         with remote_controllers(address, work / "controller.zpub", sk.public, 5.0, work / "robot.zkey") as make:
-            trace = collect(saving_steps(scenario, sk, LoopOptions(), controllers=make), scenario)
+            trace = collect(saving_steps(scenario, sk, LoopOptions(), controllers=make), scenario)[0]
         wire.append((_loopback_bytes() - before) / scenario.steps)
         wall = list(trace["wall"])
         runs["remote"].append((1e3 * statistics.median(wall), 1e3 * float(np.percentile(wall, 99))))

@@ -41,7 +41,7 @@ from encmc_cli.crypto.public import SECURE_BITS, PublicKey
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ArchiveError, EncmcError, EncmcWarning, ParameterError, WeakKeyWarning
 from encmc_cli.loops.clock import RealtimeClock, realtime_options
-from encmc_cli.loops.joints import robot_joints
+from encmc_cli.loops.arms import robot_joints
 from encmc_cli.loops.loading import replay_archive
 from encmc_cli.loops.recording import EXTERNAL_ROBOT, record_session
 from encmc_cli.loops.trace import Trace
@@ -782,7 +782,7 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         robot = {"robot.model": str(opened.session.get("robot", "builtin"))}
         if robot["robot.model"] == EXTERNAL_ROBOT and "robot.model" not in (overrides or {}):
             raise ParameterError(f"{source} was recorded on robots of one's own (record_session(robots=...))",
-                                 "replay it on such a robot with encmc_cli.loops.joints.joint_loading_steps("
+                                 "replay it on such a robot with encmc_cli.loops.loading.loading_steps("
                                  "robot=...), or give --set robot.model=...")
         if scenario is not None and "robot.model" not in (overrides or {}) \
                 and chosen.robot.model != robot["robot.model"]:  # the archive's arm would silently win

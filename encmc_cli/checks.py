@@ -45,8 +45,8 @@ def loop_arithmetic_agrees(sk: SecretKey) -> bool:
     """A few steps of the contact session, fast path (C where built) against the reference path: bit for bit."""
     scenario = get_scenario("contact")
     scenario = scenario.override({"duration": 8 * scenario.Ts})
-    fast = run_saving(scenario, sk, options=LoopOptions(worker=False))
-    reference = run_saving(scenario, sk, options=LoopOptions(fast=False))
+    fast = run_saving(scenario, sk, options=LoopOptions(worker=False))[0]
+    reference = run_saving(scenario, sk, options=LoopOptions(fast=False))[0]
     return all(np.array_equal(fast[name], reference[name])
                for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"))
 

@@ -56,7 +56,7 @@ EXPERIMENTS = (
 
 def joints_of(e: Experiment) -> list[str | None]:
     """The joints an experiment reports one by one ([None]: the one-axis arm, reported as a whole)."""
-    from encmc_cli.loops.joints import robot_joints
+    from encmc_cli.loops.arms import robot_joints
 
     joints = robot_joints(api.build_scenario(e.scenario))
     return [joint.name for joint in joints] if len(joints) > 1 else [None]

@@ -36,7 +36,7 @@ KEPT = ("rms_position_error", "max_position_error", "rms_force_sum", "rms_true_f
 def _run(scenario: Scenario, key: SecretKey | None = None) -> tuple[dict[str, Any], Any]:
     """(outcome and metrics, trace or None) of one saving run that may stop."""
     try:
-        trace = run_saving(scenario, key)
+        trace = run_saving(scenario, key)[0]
     except SafeStop as stop:
         return {"outcome": "unstable", "why": stop.what}, None
     except ControllerLost as lost:

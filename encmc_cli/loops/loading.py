@@ -1,4 +1,5 @@
-"""The motion-loading system (paper fig. 5(b)): the follower's encrypted loop driven by the archive.
+"""The motion-loading system (paper fig. 5(b)): the follower's encrypted loop driven by the archive, joint by
+joint, through the robot interface (:mod:`encmc_cli.loops.arms`, :mod:`encmc_cli.robots`).
 
 The follower controller side receives the archive's ciphertexts Enc(α_x θ_l,k) and Enc(α_y τ̂e_l,k) in place
 of the leader's live signals, next to the follower plant side's own fresh ciphertexts; the plant side decodes
@@ -14,6 +15,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -23,18 +25,21 @@ from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ControllerLost, EncmcError, ParameterError, SafeStop
+from encmc_cli.crypto.fast.decplus import HintBook
+from encmc_cli.loops.arms import (FOLLOWER, RobotSide, archive_joints, joint_phis, make_arm, robot_joints, start_at,
+                                  true_torque)
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.loops.metrics import reproduction_metrics
-from encmc_cli.loops.saving import FOLLOWER, ArmSide
 from encmc_cli.loops.trace import Trace
-from encmc_cli.memory.format import CHUNK_ROWS, term_key
+from encmc_cli.loops.truth import truth_column
+from encmc_cli.memory.format import CHUNK_ROWS, signal_name, term_key
 from encmc_cli.memory.reader import Archive
 from encmc_cli.results import Replay
-from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, require_matching_key,
-                                   start_pose)
+from encmc_cli.robots import Robot
+from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, make_encryptor,
+                                   require_matching_key, start_pose)
 from encmc_cli.sim import design as d
-from encmc_cli.sim.arm import ExternalTorque
 from encmc_cli.sim.scenarios import Scenario
 
 
@@ -100,72 +105,86 @@ def check_timing(scenario: Scenario, archive: Archive) -> None:
 def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                   options: LoopOptions = LoopOptions(), clock: RealtimeClock | None = None,
                   controllers: ControllerFactory | None = None, misses: MissedPeriods | None = None,
-                  plaintext: bool = False,
-                  ) -> Iterator[tuple[int, float, ArmSide, np.ndarray | None, CipherArray | np.ndarray]]:
-    """Run the follower's encrypted loop over the archive; per step yields (k, wall seconds, the follower, ψ_f,
-    the loaded ciphertexts), before the follower is advanced (so its θ is the one measured at t_k). ψ_f is None
-    in a period the (remote) controller side missed: the follower then gets zero current.
+                  robot: Robot | None = None, plaintext: bool = False,
+                  ) -> Iterator[tuple[int, float, RobotSide, list[np.ndarray | None]]]:
+    """The follower's encrypted loop over the archive, joint by joint: per step (k, wall seconds, the follower,
+    every joint's ψ_f or None where its controller side missed the period: that joint then gets zero current),
+    before the follower is advanced (so its θ is the one measured at t_k). Each joint's controller side receives
+    that joint's Enc(α_x θ_l,k) and Enc(α_y τ̂e_l,k) from the archive, next to its plant side's own fresh
+    ciphertexts.
 
-    ``plaintext`` is the paper's Remark 2: the plant side decrypts the archive's rows and runs the follower's
+    ``robot``: the follower, any implementation of :class:`Robot` (default: the scenario's simulation).
+    ``plaintext`` is the paper's Remark 2: the plant side decrypts the archive's rows and runs every joint's
     controller unencrypted, beside itself (the loop is the same code without a key; see roles.plant)."""
-    params = scenario.controller
     check_timing(scenario, archive)
-    from encmc_cli.loops.joints import archive_joints, robot_joints  # it imports this module
-    archive_joints(archive, robot_joints(scenario), scenario.robot.model)  # the one-axis arm's archives only
     if plaintext:
         require_matching_key(archive, secret_key)
         targets = decrypt_signals(archive, secret_key)  # Remark 2: the plant side reads the motion itself
-    plant = PlantSide(None if plaintext else secret_key, scenario.gains.xi, scenario.bounds.own(params), options)
-    ctrl = None
-    try:  # from here on the plant side (and its randomness worker) is closed however this ends
-        misses = misses or MissedPeriods(options.max_misses)
-        follower = ArmSide(scenario, plant, ExternalTorque(environment=scenario.environment), FOLLOWER, misses)
-        # the simulated follower starts at rest where the motion begins (a cut one mid-motion too), as a real one
+    key = None if plaintext else secret_key
+    misses = misses or MissedPeriods(options.max_misses)
+    hints, encryptor = HintBook(), make_encryptor(key, options)
+    follower: RobotSide | None = None
+    ctrls: list[Any] = []
+    try:  # from here on the plant sides (and their randomness worker) are closed however this ends
+        follower = make_arm(scenario, key, options, FOLLOWER, hints, encryptor, misses, robot)
+        joints = archive_joints(archive, follower.robot.joints,
+                                scenario.robot.model if robot is None else type(robot).__name__)
+        names = [[signal_name(q, joint.name, len(joints)) for q in ("theta", "tau_ext")] for joint in joints]
+        # a simulated follower starts at rest where the motion begins (a cut one mid-motion too), as a real one
         # would after homing; a recording's own start is 0
-        follower.arm.theta = float(start_pose(archive, secret_key, ["theta"], [scenario.arm.encoder_counts],
-                                              scenario.bounds.theta)[0])
-        rows = ArchiveRows(archive, plant, options, clock, [["theta", "tau_ext"]])
-
-        def encrypted_rows() -> Iterator[tuple[int, CipherArray]]:
-            for k, (other,) in rows:
-                yield k, other
-
-        def plaintext_rows() -> Iterator[tuple[int, np.ndarray]]:
-            for k in range(archive.steps):
-                yield k, np.array([targets["theta"][k], targets["tau_ext"][k]])
-
-        if clock is not None and plant.encrypted:
+        start_at(follower.robot, start_pose(archive, secret_key, [theta for theta, _ in names],
+                                            [joint.encoder_counts for joint in joints], scenario.bounds.theta),
+                 joints)
+        plant = follower.joints[0].plant  # the joints' plant sides share the hints: any of them prepares them
+        rows: Any = ArchiveRows(archive, plant, options, clock, names)
+        if plaintext:
+            rows = ((k, [np.array([targets[theta][k], targets[tau][k]]) for theta, tau in names])
+                    for k in range(archive.steps))
+        elif clock is not None:
             def idle() -> None:
                 plant.top_up(options.pool)
                 rows.prepare_hints(IDLE_HINTS)
             clock.idle = idle
-        phi = d.controller_matrix(params)
-        ctrl = (controllers or in_process(options.fast))(
-            *plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi),
-                              paired=rows.terms == 2 and not plaintext))
-        for k, other in (plaintext_rows() if plaintext else encrypted_rows()):
+        factory = controllers or in_process(options.fast)
+        for side, phi in zip(follower.joints, joint_phis(scenario, joints)):
+            ctrls.append(factory(*side.plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi),
+                                                        paired=not plaintext and rows.terms == 2)))
+        n = len(joints)
+        for k, others in rows:
             if clock is not None:
                 clock.wait(k)
             started = time.perf_counter()
+            where = ""  # the joint a safe stop names
             try:
-                own = plant.send(follower.own())
-                ctrl.submit(own, other)
-                products = misses.collect("follower", ctrl, k)
-                psi = plant.receive(products) if products is not None else None
+                own = []
+                for j, o in enumerate(follower.own(follower.robot.read())):
+                    where = follower.where(j)
+                    own.append(follower.joints[j].plant.send(o))
+                for ctrl, mine, other in zip(ctrls, own, others):
+                    ctrl.submit(mine, other)
+                psis = []
+                for j, (side, ctrl) in enumerate(zip(follower.joints, ctrls)):
+                    where = follower.where(j)
+                    products = misses.collect(where, ctrl, k)
+                    psis.append(side.plant.receive(products) if products is not None else None)
             except SafeStop as stop:
-                follower.stop(params.Ts)
-                raise stop.at(k) from None
+                follower.stop(scenario.Ts)
+                stop = stop.at(k)
+                raise (stop.of(where) if n > 1 else stop) from None
             except ControllerLost:  # the last missed period, like the others: zero current
-                follower.stop(params.Ts)
+                follower.stop(scenario.Ts)
                 raise
             wall = time.perf_counter() - started
             if clock is not None:
                 clock.done()
-            yield k, wall, follower, psi, other
-            follower.advance(psi, params.Ts)
+            yield k, wall, follower, psis
+            follower.advance(k, psis, scenario.Ts)
     finally:
-        close_all(ctrl)
-        plant.close()
+        close_all(*ctrls)
+        if follower is not None:
+            follower.close()
+        if encryptor is not None:
+            encryptor.close()
 
 
 def replay_archive(
@@ -181,36 +200,46 @@ def replay_archive(
 ) -> Replay:
     """Reproduce the archive's motion on the follower of ``scenario`` and compare it with the target (the archive
     decrypted by the plant side after the loop) and, where ``truth`` holds the saving run's true signals
-    (:mod:`encmc_cli.loops.truth`), the follower's true contact torque with α_y times the saving run's.
-    ``plaintext``: the follower's controller unencrypted on the plant side (Remark 2; see :func:`loading_steps`).
-    Returns the :class:`~encmc_cli.results.Replay`. An arm of several joints (``robot.model``) is replayed by
-    :func:`encmc_cli.loops.joints.replay_joints`."""
-    if not scenario.robot.builtin:
-        from encmc_cli.loops.joints import replay_joints  # it imports this module
-        return replay_joints(scenario, secret_key, archive, on_step, options, clock, controllers, truth, plaintext)
+    (:mod:`encmc_cli.loops.truth`, columns as :func:`~encmc_cli.loops.truth.truth_column`), the follower's true
+    contact torque with α_y times the saving run's. ``plaintext``: the follower's controller unencrypted on the
+    plant side (Remark 2; see :func:`loading_steps`). Returns the :class:`~encmc_cli.results.Replay`: the
+    reproduction metrics of the first joint at the top and, for an arm of several joints, every joint's under
+    ``joints``."""
     require_matching_key(archive, secret_key)
-    n = archive.steps
-    theta_f, tau_hat_f, tau_f, wall = (np.zeros(n) for _ in range(4))
+    joints = archive_joints(archive, robot_joints(scenario), scenario.robot.model)
+    n, names = archive.steps, [joint.name for joint in joints]
+    theta_f, tau_hat_f, tau_f = (np.zeros((n, len(joints))) for _ in range(3))
+    wall = np.zeros(n)
     misses = MissedPeriods(options.max_misses)
-    # closed when the loop ends, however it ends: it owns the plant side's worker and the controller session
+    # closed when the loop ends, however it ends: it owns the plant sides' worker, the sessions and the robot
     with contextlib.closing(loading_steps(scenario, secret_key, archive, options, clock, controllers, misses,
-                                          plaintext)) as steps:
-        for k, seconds, follower, psi, _ in steps:
+                                          plaintext=plaintext)) as steps:
+        for k, seconds, follower, psis in steps:
             interrupts.check()
-            theta_f[k], tau_f[k], wall[k] = follower.arm.theta, follower.tau_true, seconds
-            tau_hat_f[k] = psi[d.TAU_EXT_OUT] if psi is not None else follower.tau_hat
+            theta_f[k] = follower.robot.read()[0]
+            tau_f[k] = true_torque(follower.robot, len(joints))
+            tau_hat_f[k] = [psi[d.TAU_EXT_OUT] if psi is not None else side.tau_hat
+                            for side, psi in zip(follower.joints, psis)]
+            wall[k] = seconds
             if on_step:
                 on_step(k)
     targets = decrypt_signals(archive, secret_key)
-    signals = {"t": targets["t"], "theta_f": theta_f, "tau_hat_f": tau_hat_f, "tau_f": tau_f,
-               "target_theta": targets["theta"], "target_tau": targets["tau_ext"], "wall": wall}
-    alpha_tau = None
-    if truth is not None:
-        signals["reference_tau"] = truth["tau_f"]
-        alpha_tau = decrypt_scalings(archive, secret_key)["tau_ext"]
-    trace = Trace(scenario, signals)
-    metrics = {"archive": str(archive.path), "scenario": scenario.name, "steps": n,
-               "follower": "plaintext" if plaintext else "encrypted",
-               **reproduction_metrics(trace, alpha_tau),
+    alphas = decrypt_scalings(archive, secret_key) if truth is not None else {}
+    traces, per_joint = {}, {}
+    for j, name in enumerate(names):
+        signals = {"t": targets["t"], "theta_f": theta_f[:, j], "tau_hat_f": tau_hat_f[:, j], "tau_f": tau_f[:, j],
+                   "target_theta": targets[signal_name("theta", name, len(names))],
+                   "target_tau": targets[signal_name("tau_ext", name, len(names))], "wall": wall}
+        alpha_tau = None
+        if truth is not None:
+            signals["reference_tau"] = truth[truth_column("tau_f", name, len(names))]
+            alpha_tau = alphas[signal_name("tau_ext", name, len(names))]
+        traces[name] = Trace(scenario, signals)
+        per_joint[name] = reproduction_metrics(traces[name], alpha_tau)
+    metrics = {"archive": str(archive.path), "scenario": scenario.name, "robot": scenario.robot.model,
+               "steps": n, "follower": "plaintext" if plaintext else "encrypted", **per_joint[names[0]],
+               **({"joints": per_joint} if len(names) > 1 else {}),
                **misses.report(), **(clock.report() if clock is not None else {})}
-    return Replay(metrics, Path(archive.path), trace, f"loading phase: {Path(archive.path).name} on {scenario.name}")
+    on = scenario.name if scenario.robot.builtin else f"{scenario.name} ({scenario.robot.model})"
+    return Replay(metrics, Path(archive.path), traces[names[0]], f"loading phase: {Path(archive.path).name} on {on}",
+                  joint_traces=traces)

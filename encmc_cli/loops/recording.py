@@ -20,7 +20,7 @@ from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.loops.clock import REALTIME_WRITE_ROWS, RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods
-from encmc_cli.loops.joints import joint_saving_steps, robot_joints, run_joint_saving
+from encmc_cli.loops.arms import robot_joints
 from encmc_cli.loops.metrics import tracking_metrics
 from encmc_cli.loops.saving import run_saving, saving_steps
 from encmc_cli.loops.trace import TraceBuilder
@@ -107,22 +107,18 @@ def record_session(
     archive's history entry; ``controllers`` makes the arms' controller sides (default: in this process);
     ``writer`` stores the archive (default: the file ``out``; a memory service's is
     :func:`encmc_cli.net.memory_client.remote_writer`); ``robots``: the (leader, follower) arms, any
-    :class:`~encmc_cli.robots.Robot` (default: the scenario's simulation; real arms are recorded through the loop
-    of several joints, :mod:`encmc_cli.loops.joints`). Returns the :class:`~encmc_cli.results.Recording`
+    :class:`~encmc_cli.robots.Robot` (default: the scenario's simulation). Returns the
+    :class:`~encmc_cli.results.Recording`
     (metrics, trace, archive).
     """
     joints = tuple(robots[0].joints) if robots else robot_joints(scenario)
     builders = [TraceBuilder(scenario) for _ in joints]
     misses = MissedPeriods(options.max_misses)
     w = width(secret_key.public)
-    if scenario.robot.builtin and robots is None:
-        loop = saving_steps(scenario, secret_key, options, clock, controllers, misses)
-        periods = ([step] for step in loop)
-    else:
-        loop = periods = joint_saving_steps(scenario, secret_key, options, clock, controllers, misses, robots)
+    loop = saving_steps(scenario, secret_key, options, clock, controllers, misses, robots)
 
     def blocks() -> Iterator[Rows]:
-        for period in periods:
+        for period in loop:
             rows: Rows = {}
             for builder, joint, step in zip(builders, joints, period):
                 builder.add(step)
@@ -147,8 +143,7 @@ def record_session(
     traces = [builder.finish() for builder in builders]
     # The same session in plaintext (cheap: no crypto) shows what quantization and encryption changed.
     # (not for robots of one's own: a real arm's run cannot be repeated)
-    plains = [None] * len(joints) if robots else (
-        [run_saving(scenario)] if scenario.robot.builtin else run_joint_saving(scenario))
+    plains = [None] * len(joints) if robots else run_saving(scenario)
     per_joint = {}
     for joint, trace, plain in zip(joints, traces, plains):
         per_joint[joint.name] = {**tracking_metrics(trace), "max_deviation_from_plaintext": None if plain is None

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.errors import EncmcError
 from encmc_cli.roles.layout import SHARED, XI_ORDER
 
 if TYPE_CHECKING:
@@ -122,10 +123,14 @@ class TraceBuilder:
         return self.trace
 
 
-def collect(steps: Iterator[Step], scenario: Scenario, keep_ciphertexts: bool = False) -> Trace:
-    builder = TraceBuilder(scenario, keep_ciphertexts)
-    for step in steps:
-        builder.add(step)
-    return builder.finish()
-
-
+def collect(periods: Iterator[list[Step]], scenario: Scenario, keep_ciphertexts: bool = False) -> list[Trace]:
+    """A run of a loop to the end (per period, every joint's :class:`Step`), as one :class:`Trace` per joint."""
+    builders: list[TraceBuilder] = []
+    for period in periods:
+        if not builders:
+            builders = [TraceBuilder(scenario, keep_ciphertexts) for _ in period]
+        for builder, step in zip(builders, period):
+            builder.add(step)
+    if not builders:
+        raise EncmcError("the run has no steps", "record for at least one sampling period")
+    return [builder.finish() for builder in builders]

@@ -19,7 +19,7 @@ real robot's driver):
   the period pass (``hold``) and calls ``close()``. Every run ends with ``stop()`` then ``close()``, whatever
   ends it (the last step, a safe stop, Ctrl-C, an error).
 
-The loops of :mod:`encmc_cli.loops.joints` use nothing else, so they run against any implementation:
+The loops (:mod:`encmc_cli.loops.saving`, :mod:`encmc_cli.loops.loading`) use nothing else, so they run against any implementation:
 :class:`~encmc_cli.robots.simulated.IntegratorRobot` (the one-joint arm of encmc's paper scenarios) and
 :class:`~encmc_cli.robots.mujoco.MujocoRobot` (n joints from an MJCF model). A simulation also tells the truth the
 plant side cannot measure (``true_external_torque()``): the metrics use it, the controller never does. README.md,
@@ -92,6 +92,12 @@ class SimulatedRobot:
 
     def true_external_torque(self) -> np.ndarray:
         """τe [N m] per joint at the start of the period (operator's or environment's), as the arm feels it."""
+        raise NotImplementedError
+
+    def command_substeps(self, currents: np.ndarray) -> None:
+        """Currents [A] for each sub-step of the coming period, (substeps, joints), in place of one held current:
+        what the simulated network (:mod:`encmc_cli.sim.network`) makes of replies that arrive within a period.
+        The next :meth:`command` or :meth:`stop` holds one current again."""
         raise NotImplementedError
 
     def place(self, theta: np.ndarray) -> None:

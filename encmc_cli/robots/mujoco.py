@@ -228,6 +228,9 @@ class MujocoRobot(SimulatedRobot):
     def command(self, current: np.ndarray) -> None:
         self._current = np.asarray(current, dtype=float).copy()
 
+    def command_substeps(self, currents: np.ndarray) -> None:
+        self._current = np.asarray(currents, dtype=float).reshape(self.substeps, len(self.joints)).copy()
+
     def hold(self, Ts: float) -> None:
         """Ts of simulated time with the commanded currents (the time step was set from Ts at construction)."""
         if abs(Ts - self.Ts) > 1e-12:
@@ -235,8 +238,11 @@ class MujocoRobot(SimulatedRobot):
                              "make the robot with the loop's sampling period")
         mujoco, model, d = self._mj, self.model, self.data
         a1, a2, a3, a4, a5 = self._friction.T
-        d.ctrl[:] = self._current
+        schedule = self._current if self._current.ndim == 2 else None  # one current per sub-step
+        d.ctrl[:] = self._current if schedule is None else schedule[0]
         for n in range(self.substeps):
+            if schedule is not None:
+                d.ctrl[:] = schedule[n]
             theta, omega = d.qpos, d.qvel
             friction = a1 * theta + a2 * np.arctan(a3 * omega + a4) + a5
             applied = -friction

@@ -2,7 +2,7 @@
 
 It is :class:`encmc_cli.sim.arm.Arm` (semi-implicit Euler on ``arm.substeps`` sub-steps, the paper's friction
 model, the operator's impedance or the spring-damper block) seen through :class:`encmc_cli.robots.Robot`, so that
-the loops of :mod:`encmc_cli.loops.joints` run the paper's arm and a MuJoCo model with the same code.
+the loops run the paper's arm and a MuJoCo model with the same code.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ class IntegratorRobot(SimulatedRobot):
         self.joints = (joint,)
         self._arm = Arm(arm)
         self._external = ExternalTorque(operator, environment)
-        self._current = 0.0
+        self._current: float | list[float] = 0.0  # held over the period, or one per sub-step
         self._tau = 0.0
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
@@ -29,6 +29,9 @@ class IntegratorRobot(SimulatedRobot):
 
     def command(self, current: np.ndarray) -> None:
         self._current = float(np.asarray(current, dtype=float)[0])
+
+    def command_substeps(self, currents: np.ndarray) -> None:
+        self._current = [float(c) for c in np.asarray(currents, dtype=float)[:, 0]]
 
     def hold(self, Ts: float) -> None:
         self._tau = self._arm.advance(self._current, Ts, self._external)

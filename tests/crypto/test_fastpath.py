@@ -262,8 +262,8 @@ def test_sparse_multiplies_only_nonzero_entries(sk128) -> None:
 
 def test_fast_loop_is_bitwise_the_reference_loop(sk128) -> None:
     scenario = get_scenario("contact").override({"duration": 6.0})
-    fast = run_saving(scenario, sk128)
-    reference = run_saving(scenario, sk128, options=LoopOptions(fast=False))
-    separate = run_saving(scenario, sk128, options=LoopOptions(shared_plant=False, worker=True))
+    fast = run_saving(scenario, sk128)[0]
+    reference = run_saving(scenario, sk128, options=LoopOptions(fast=False))[0]
+    separate = run_saving(scenario, sk128, options=LoopOptions(shared_plant=False, worker=True))[0]
     for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l"):
         assert np.array_equal(fast[name], reference[name]) and np.array_equal(separate[name], reference[name])

@@ -325,8 +325,8 @@ def _assert_fast_loop_is_reference(sk, steps: int, worker: bool) -> None:
 
     scenario = get_scenario("contact")
     scenario = scenario.override({"duration": steps * scenario.Ts})
-    fast = run_saving(scenario, sk, options=LoopOptions(worker=worker))
-    reference = run_saving(scenario, sk, options=LoopOptions(fast=False))
+    fast = run_saving(scenario, sk, options=LoopOptions(worker=worker))[0]
+    reference = run_saving(scenario, sk, options=LoopOptions(fast=False))[0]
     for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"):
         assert np.array_equal(fast[name], reference[name]), name
 

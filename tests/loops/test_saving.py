@@ -37,7 +37,7 @@ POSITION_MAX, POSITION_RMS = 0.02, 0.005
 
 @pytest.fixture(scope="module")
 def plain_runs():
-    return {name: run_saving(scenario) for name, scenario in SCENARIOS.items()}
+    return {name: run_saving(scenario)[0] for name, scenario in SCENARIOS.items()}
 
 
 @pytest.mark.parametrize("name", list(SCENARIOS))
@@ -82,7 +82,7 @@ def test_free_motion_has_no_contact_and_a_small_force_sum(plain_runs) -> None:
     # lag; the leader's sees the operator
     rms = lambda x: np.sqrt(np.mean(x**2))  # noqa: E731
     assert rms(trace["tau_hat_f"]) < 0.5 * rms(trace["tau_hat_l"])
-    exact = run_saving(_true_model(SCENARIOS["free"]))
+    exact = run_saving(_true_model(SCENARIOS["free"]))[0]
     assert rms(exact["tau_hat_f"]) < 0.2 * rms(exact["tau_hat_l"])
     assert rms(exact["tau_hat_f"]) < 0.5 * rms(trace["tau_hat_f"])  # the model's error is most of it
 
@@ -110,10 +110,10 @@ def test_contact_begins_on_time_and_forces_balance(plain_runs, name: str, contac
 
 
 def test_plaintext_runs_are_deterministic(plain_runs) -> None:
-    again = run_saving(SCENARIOS["contact"])
+    again = run_saving(SCENARIOS["contact"])[0]
     for name in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f"):
         assert np.array_equal(again[name], plain_runs["contact"][name])
-    other_seed = run_saving(SCENARIOS["free"].override({"trajectory.seed": 7}))
+    other_seed = run_saving(SCENARIOS["free"].override({"trajectory.seed": 7}))[0]
     assert not np.allclose(other_seed["theta_l"], plain_runs["free"]["theta_l"])
 
 
@@ -124,8 +124,8 @@ def _deviation_bound(scenario: Scenario, plain) -> float:
 
 
 def _assert_matches_plaintext(sk: SecretKey, scenario: Scenario) -> None:
-    plain = run_saving(scenario)
-    enc = run_saving(scenario, sk, keep_ciphertexts=True)
+    plain = run_saving(scenario)[0]
+    enc = run_saving(scenario, sk, keep_ciphertexts=True)[0]
     bound = _deviation_bound(scenario, plain)
     deviation = max(np.max(np.abs(enc["theta_l"] - plain["theta_l"])),
                     np.max(np.abs(enc["theta_f"] - plain["theta_f"])))
@@ -153,7 +153,7 @@ def test_encrypted_run_at_2048_bits_matches_plaintext_short(sk2048) -> None:
 
 def test_encrypted_runs_are_deterministic_for_one_key(sk128) -> None:
     scenario = SCENARIOS["free"].override({"duration": 2.0})
-    a, b = run_saving(scenario, sk128, True), run_saving(scenario, sk128, True)
+    a, b = run_saving(scenario, sk128, True)[0], run_saving(scenario, sk128, True)[0]
     assert np.array_equal(a["theta_f"], b["theta_f"]) and np.array_equal(a["tau_hat_l"], b["tau_hat_l"])
     assert a.enc_theta_l[5].c1 != b.enc_theta_l[5].c1  # fresh randomness every time
 
@@ -196,7 +196,7 @@ def test_a_signal_beyond_its_declared_bound_is_refused_by_name() -> None:
 
 def test_encoder_quantization_option_still_tracks() -> None:
     coarse = SCENARIOS["free"].override({"arm.encoder_counts": 4096})
-    m = tracking_metrics(run_saving(coarse))
+    m = tracking_metrics(run_saving(coarse)[0])
     assert m["max_position_error"] < POSITION_MAX * m["motion_range"]
 
 
@@ -251,9 +251,9 @@ def test_the_measured_error_bound_holds_over_the_gains(name: str, xi: float, phi
     linearization, and so the bound, is only an estimate (README: the quantization study)."""
     scenario = SCENARIOS[name].override({"gains.xi": xi, "gains.phi": phi, "duration": 8.0,
                                          "arm.encoder_counts": 0})
-    plain = run_saving(scenario)
+    plain = run_saving(scenario)[0]
     for p in FIXED_PRIMES:
-        enc = run_saving(scenario, _fixed_key(p))
+        enc = run_saving(scenario, _fixed_key(p))[0]
         deviation = max(np.max(np.abs(enc[n] - plain[n])) for n in ("theta_l", "theta_f"))
         bound = stability.deviation_bound(scenario, enc.psi_error)
         assert 0 < deviation <= bound < within * deviation, (hex(p), deviation, bound)
@@ -265,7 +265,7 @@ def test_an_encoder_puts_a_floor_under_the_deviation(sk128) -> None:
     apart: the deviation stops shrinking with γ, at about a count or two (stated in the README's study)."""
     scenario = SCENARIOS["free"].override({"gains.xi": 1e8, "gains.phi": 1e8, "duration": 8.0})
     count = 2 * np.pi / scenario.arm.encoder_counts
-    plain, enc = run_saving(scenario), run_saving(scenario, sk128)
+    plain, enc = run_saving(scenario)[0], run_saving(scenario, sk128)[0]
     deviation = max(np.max(np.abs(enc[n] - plain[n])) for n in ("theta_l", "theta_f"))
     continuous = stability.deviation_bound(scenario, enc.psi_error)
     assert continuous < 0.5 * count < deviation < 10 * count, (continuous, count, deviation)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -10,8 +11,9 @@ import pytest
 from conftest import assert_one_line_error, run_encmc
 
 import encmc_cli as encmc
-from encmc_cli.errors import ControllerLost, ControllerMiss
-from encmc_cli.loops.joints import joint_phis, robot_joints, run_joint_saving
+from encmc_cli.errors import ControllerLost, ControllerMiss, ParameterError, SafeStop
+from encmc_cli.loops.arms import joint_phis, robot_joints
+from encmc_cli.loops.faults import MissedPeriods
 from encmc_cli.loops.saving import run_saving
 from encmc_cli.memory.reader import open_archive
 from encmc_cli.robots import Joint, Robot
@@ -90,16 +92,6 @@ def test_the_block_is_mujoco_contact() -> None:
     assert theta[-1, 2] > 1.0 and np.all(tau[:, 2] == 0.0)
 
 
-def test_the_joint_loop_on_the_builtin_arm_is_the_one_axis_loop(sk128) -> None:
-    scenario = get_scenario("contact").override({"duration": 3})
-    for key in (None, sk128):
-        one = run_saving(scenario, key)
-        joint = run_joint_saving(scenario, key)[0]
-        for name in one.names:
-            if name != "wall":
-                np.testing.assert_array_equal(one[name], joint[name], err_msg=name)
-
-
 def test_each_joint_has_its_own_phi() -> None:
     scenario = get_scenario("free").override({"robot.model": "yaw-pitch"})
     phis = joint_phis(scenario)
@@ -110,7 +102,7 @@ def test_each_joint_has_its_own_phi() -> None:
 
 
 def test_two_joint_plaintext_loop_couples_both_joints_and_compensates_gravity() -> None:
-    free, contact = (run_joint_saving(get_scenario(name).override({"robot.model": "yaw-pitch", "duration": 8}))
+    free, contact = (run_saving(get_scenario(name).override({"robot.model": "yaw-pitch", "duration": 8}))
                      for name in ("free", "contact"))
     for trace in free:
         assert math.sqrt(np.mean((trace["theta_l"] - trace["theta_f"]) ** 2)) < 0.01  # θ_l - θ_f -> 0
@@ -162,10 +154,6 @@ def test_two_joint_refusals(tmp_path: Path, sk128) -> None:
                           "elbow")
     assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--set", "robot.model=yaw",
                                     cwd=tmp_path), "joints")
-    assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--set", "network.loss=0.1",
-                                    cwd=tmp_path), "network")
-    assert_one_line_error(run_encmc("record", "--key", "k.key", "--scenario", "arm2-free", "--set",
-                                    "network.delay=0.03", "--duration", "0.2", "--out", "x.h5", cwd=tmp_path), "network")
     # an archive of two joints on the built-in one-axis arm
     assert_one_line_error(run_encmc("replay", "two.h5", "--key", "k.key", "--set", "robot.model=builtin",
                                     "--json", cwd=tmp_path), "joints")
@@ -223,12 +211,13 @@ class _Driver:
 def test_the_loops_run_against_any_robot(tmp_path: Path, sk128) -> None:
     """The saving loop on the wall clock (as on hardware) with robots that are only the interface."""
     from encmc_cli.loops.clock import RealtimeClock
-    from encmc_cli.loops.joints import collect_joints, joint_saving_steps
+    from encmc_cli.loops.saving import saving_steps
+    from encmc_cli.loops.trace import collect
     scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
     leader = _Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, operator=Operator()))
     follower = _Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment()))
     clock = RealtimeClock(scenario.Ts)
-    traces = collect_joints(joint_saving_steps(scenario, sk128, clock=clock, robots=(leader, follower)), scenario)
+    traces = collect(saving_steps(scenario, sk128, clock=clock, robots=(leader, follower)), scenario)
     assert len(clock.latencies) == scenario.steps
     assert len(traces) == 2 and all(np.isnan(t["tau_f"]).all() for t in traces)  # no truth from a real arm
     assert all(np.isfinite(t["tau_hat_f"]).all() for t in traces)
@@ -246,11 +235,11 @@ def test_the_loops_run_against_any_robot(tmp_path: Path, sk128) -> None:
 def test_a_run_that_ends_early_still_stops_the_arms(sk128) -> None:
     """Whatever ends a run (here: the consumer stops reading after 3 periods, as Ctrl-C does), both arms get
     zero current and are released."""
-    from encmc_cli.loops.joints import joint_saving_steps
+    from encmc_cli.loops.saving import saving_steps
     scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
     robots = tuple(_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, **kind))
                    for kind in ({"operator": Operator()}, {"environment": Environment()}))
-    steps = joint_saving_steps(scenario, sk128, robots=robots)
+    steps = saving_steps(scenario, sk128, robots=robots)
     for _ in range(3):
         next(steps)
     steps.close()
@@ -381,7 +370,7 @@ def test_figures_of_every_joint_are_checked_before_the_run(tmp_path: Path, sk128
 def test_a_replay_begins_where_the_motion_does(tmp_path: Path, sk128) -> None:
     """A cut archive begins mid-motion: the simulated follower starts at rest there, not at 0 (which made it
     overshoot toward the first target); a real follower standing elsewhere is refused before any current."""
-    from encmc_cli.loops.joints import joint_loading_steps
+    from encmc_cli.loops.loading import loading_steps
     from encmc_cli.memory.reader import open_archive as opened
     count = 2 * math.pi / 51200
     for scenario in ("free", "arm2-free"):
@@ -403,7 +392,7 @@ def test_a_replay_begins_where_the_motion_does(tmp_path: Path, sk128) -> None:
     driver = _Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment()))
     with opened(tmp_path / "arm2-free-cut.h5") as archive:
         with pytest.raises(encmc.EncmcError, match="home the arm"):
-            next(joint_loading_steps(scenario.override({"duration": archive.steps * scenario.Ts}), sk128, archive,
+            next(loading_steps(scenario.override({"duration": archive.steps * scenario.Ts}), sk128, archive,
                                      robot=driver))
     assert "command" not in driver.calls and driver.calls[-2:] == ["stop", "close"]
 
@@ -413,7 +402,8 @@ def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Pa
     """The safe stop's order on the robot: after the refused reading, ``stop`` (zero current), then the period's
     ``hold``, then the end of the run's ``stop`` and ``close``; never a ``hold`` with the last current applied."""
     from encmc_cli.errors import SafeStop
-    from encmc_cli.loops.joints import joint_loading_steps, joint_saving_steps
+    from encmc_cli.loops.loading import loading_steps
+    from encmc_cli.loops.saving import saving_steps
     scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
     # the pitch link falls under gravity at the start: faster than a declared |ω| of 0.2 rad/s
     tight = scenario.override({"bounds.omega": 0.2})
@@ -421,13 +411,13 @@ def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Pa
         robots = tuple(_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, **kind))
                        for kind in ({"operator": Operator()}, {"environment": Environment()}))
         with pytest.raises(SafeStop) as info:
-            for _ in joint_saving_steps(tight, sk128, robots=robots):
+            for _ in saving_steps(tight, sk128, robots=robots):
                 pass
     else:
         encmc.record(sk128, scenario="arm2-free", duration=1.0, out=tmp_path / "a.h5")
         robots = (_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment())),)
         with open_archive(tmp_path / "a.h5") as archive, pytest.raises(SafeStop) as info:
-            for _ in joint_loading_steps(tight, sk128, archive, robot=robots[0]):
+            for _ in loading_steps(tight, sk128, archive, robot=robots[0]):
                 pass
     assert info.value.step is not None and info.value.step >= 1
     for robot in robots:
@@ -457,20 +447,21 @@ class _Unanswered:
 def test_a_lost_controller_stops_the_robot_before_the_period_passes(tmp_path: Path, sk128, loop: str) -> None:
     """Too many periods without products (ControllerLost): each arm gets ``stop`` (zero current) right after its
     last reading, then the period's ``hold``, then the end of the run's ``stop`` and ``close``."""
-    from encmc_cli.loops.joints import joint_loading_steps, joint_saving_steps
+    from encmc_cli.loops.loading import loading_steps
+    from encmc_cli.loops.saving import saving_steps
     scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
     options = LoopOptions(max_misses=3)
     if loop == "saving":
         robots = tuple(_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, **kind))
                        for kind in ({"operator": Operator()}, {"environment": Environment()}))
         with pytest.raises(ControllerLost):
-            for _ in joint_saving_steps(scenario, sk128, options, controllers=_Unanswered, robots=robots):
+            for _ in saving_steps(scenario, sk128, options, controllers=_Unanswered, robots=robots):
                 pass
     else:
         encmc.record(sk128, scenario="arm2-free", duration=1.0, out=tmp_path / "a.h5")
         robots = (_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment())),)
         with open_archive(tmp_path / "a.h5") as archive, pytest.raises(ControllerLost):
-            for _ in joint_loading_steps(scenario, sk128, archive, options, controllers=_Unanswered,
+            for _ in loading_steps(scenario, sk128, archive, options, controllers=_Unanswered,
                                          robot=robots[0]):
                 pass
     for robot in robots:
@@ -479,3 +470,48 @@ def test_a_lost_controller_stops_the_robot_before_the_period_passes(tmp_path: Pa
         # periods 0 and 1 missed (zero current, the run goes on), the third miss in a row ends it
         assert robot.calls.count("command") == 2 and robot.calls.count("hold") == 3, robot.calls
         assert all(np.all(current == 0.0) for current in robot.currents), robot.currents
+
+
+def test_the_simulated_network_delays_every_joint_of_a_two_joint_arm(tmp_path: Path, sk128) -> None:
+    """network.* on the yaw-and-pitch arm: each reply is applied from its arrival, lost ones are counted, an
+    ideal network changes nothing, and a delay beyond the loop's margin ends in the plant side's safe stop."""
+    from encmc_cli.loops.saving import saving_steps
+    from encmc_cli.loops.trace import collect
+    base = get_scenario("arm2-free").override({"duration": 2.0})
+    ideal = run_saving(base)
+    delayed = base.override({"network.delay": 0.001, "network.jitter": 0.0005, "network.seed": 1})
+    a, b = run_saving(delayed), run_saving(delayed)
+    for j in range(2):  # every joint feels the network, reproducibly
+        np.testing.assert_array_equal(a[j]["theta_f"], b[j]["theta_f"])
+        assert not np.array_equal(a[j]["theta_f"], ideal[j]["theta_f"])
+        assert math.sqrt(np.mean((a[j]["theta_l"] - a[j]["theta_f"]) ** 2)) < 0.02  # and still tracks
+    zero = base.override({"network.delay": 0.0, "network.jitter": 0.0, "network.loss": 0.0, "network.seed": 9})
+    np.testing.assert_array_equal(run_saving(zero)[1]["theta_f"], ideal[1]["theta_f"])
+    misses = MissedPeriods(limit=50)
+    lossy = delayed.override({"network.loss": 0.05, "network.seed": 4})  # a seed whose lost replies pitch survives
+    collect(saving_steps(lossy, misses=misses), lossy)
+    assert 2 < misses.report()["network_misses"] < 0.2 * 2 * lossy.steps  # of both arms' slots, one in twenty lost
+    with pytest.raises(SafeStop, match="exceeds its declared bound"):
+        run_saving(base.override({"network.delay": 0.03, "duration": 8.0}))
+    # recorded and replayed through the network from the command line, on two joints
+    from encmc_cli.crypto.keyfiles import save_key_pair
+    save_key_pair(sk128, tmp_path / "k")
+    record = run_encmc("record", "--key", "k.key", "--scenario", "arm2-free", "--set", "network.delay=0.001",
+                       "--duration", "1", "--out", "two.h5", "--json", cwd=tmp_path)
+    assert record.returncode == 0, record.stderr
+    replay = run_encmc("replay", "two.h5", "--key", "k.key", "--set", "network.loss=0.1", "--set",
+                       "network.seed=2", "--json", cwd=tmp_path)
+    assert replay.returncode == 0, replay.stderr
+    metrics = json.loads(replay.stdout)
+    assert metrics["network_misses"] > 0 and set(metrics["joints"]) == {"yaw", "pitch"}
+
+
+def test_the_simulated_network_is_refused_with_robots_of_ones_own(sk128) -> None:
+    """A real arm has a real network: network.* with driver robots is one clear error, before any current."""
+    from encmc_cli.loops.saving import saving_steps
+    scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 0.2, "network.delay": 0.002})
+    robots = tuple(_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, **kind))
+                   for kind in ({"operator": Operator()}, {"environment": Environment()}))
+    with pytest.raises(ParameterError, match="real arm has a real network"):
+        next(saving_steps(scenario, sk128, robots=robots))
+    assert robots[0].calls == [] and robots[1].calls == []  # refused before either arm was touched

@@ -61,7 +61,7 @@ def test_a_forged_row_stops_the_follower_before_any_command_above_the_bound(forg
     currents = []
     with reader.open_archive(forged, content=False) as archive:
         with pytest.raises(SafeStop) as info:
-            for k, _, follower, psi, _ in loading_steps(scenario, sk128, archive, LoopOptions()):
+            for k, _, follower, (psi,) in loading_steps(scenario, sk128, archive, LoopOptions()):
                 currents.append(psi[design.CURRENT_OUT])
     assert info.value.step == TAMPERED_STEP and len(currents) == TAMPERED_STEP
     assert max(abs(i) for i in currents) <= scenario.bounds.current

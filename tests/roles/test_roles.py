@@ -23,7 +23,8 @@ PACKAGE = Path(encmc_cli.__file__).parent
 MEMORY_MODULES = sorted(f"encmc_cli.memory.{m.name}" for m in pkgutil.iter_modules(encmc_cli.memory.__path__))
 #: Modules that hold, define or read a secret key, by name (the check below also finds them by content).
 SECRET_MODULES = {"encmc_cli.crypto.secret", "encmc_cli.crypto.keyfiles", "encmc_cli.crypto.keyseal",
-                  "encmc_cli.roles.plant", "encmc_cli.api", "encmc_cli.loops.saving", "encmc_cli.loops.loading"}
+                  "encmc_cli.roles.plant", "encmc_cli.api", "encmc_cli.loops.saving", "encmc_cli.loops.loading",
+                  "encmc_cli.loops.arms"}
 
 _PROBE = """
 import importlib, inspect, json, sys

@@ -120,12 +120,12 @@ def test_jitter_past_the_slot_is_a_miss_and_within_it_a_late_current() -> None:
 
 def test_the_network_is_seeded_and_an_ideal_one_changes_nothing() -> None:
     base = SCENARIOS["free"].override({"duration": 3.0})
-    plain = run_saving(base)
+    plain = run_saving(base)[0]
     assert Network().ideal and not Network(delay=1e-3).ideal
     lossy = base.override({"network.loss": 0.2, "network.jitter": 0.01, "network.seed": 4})
-    a, b = run_saving(lossy), run_saving(lossy)
+    a, b = run_saving(lossy)[0], run_saving(lossy)[0]
     assert np.array_equal(a["theta_f"], b["theta_f"])
-    assert not np.array_equal(a["theta_f"], run_saving(lossy.override({"network.seed": 5}))["theta_f"])
+    assert not np.array_equal(a["theta_f"], run_saving(lossy.override({"network.seed": 5}))[0]["theta_f"])
     assert not np.array_equal(a["theta_f"], plain["theta_f"])
     # a delay too long for the free-space loop ends in the plant side's safe stop, not in a diverged run
     with pytest.raises(SafeStop, match="exceeds its declared bound"):

@@ -63,13 +63,13 @@ def test_noise_is_seeded_and_independent_per_arm() -> None:
 def test_noise_and_the_model_change_the_run_and_the_seed_reproduces_it() -> None:
     base = SCENARIOS["free"].override({"duration": 2.0})
     noisy = base.override({"sensing.noise": 2e-4, "sensing.seed": 3})
-    a, b = run_saving(noisy), run_saving(noisy)
+    a, b = run_saving(noisy)[0], run_saving(noisy)[0]
     assert np.array_equal(a["theta_f"], b["theta_f"])
-    assert not np.array_equal(a["theta_f"], run_saving(noisy.override({"sensing.seed": 4}))["theta_f"])
-    assert not np.array_equal(a["theta_f"], run_saving(base)["theta_f"])
+    assert not np.array_equal(a["theta_f"], run_saving(noisy.override({"sensing.seed": 4}))[0]["theta_f"])
+    assert not np.array_equal(a["theta_f"], run_saving(base)[0]["theta_f"])
     # a friction model far from the arm makes the follower's observer see a force where there is none
-    wrong = run_saving(base.override({"model.a2": 0.0}))
-    assert np.max(np.abs(wrong["tau_hat_f"])) > 2 * np.max(np.abs(run_saving(base)["tau_hat_f"]))
+    wrong = run_saving(base.override({"model.a2": 0.0}))[0]
+    assert np.max(np.abs(wrong["tau_hat_f"])) > 2 * np.max(np.abs(run_saving(base)[0]["tau_hat_f"]))
 
 
 def test_defaults_are_stated_and_checked() -> None:

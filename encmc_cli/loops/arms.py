@@ -1,0 +1,224 @@
+"""The arms of the loops, as the plant side sees them: a :class:`~encmc_cli.robots.Robot` and one plant side per
+joint, with the controller state each joint's loop carries through the plant side.
+
+Each joint has its own four-channel bilateral controller, as in the motion-copying literature: Φ_j is built from
+the joint's own nominal J̄_j and K̄_j (the paper's design, :func:`encmc_cli.sim.design.controller_matrix`), and
+its DOB absorbs what the one-axis model leaves out (gravity, the inertia the other joints add, their coupling).
+Every joint of every arm has its own plant side (encoding, encryption, Dec+, the declared bounds) and its own
+controller side (Enc(Φ_j) ⊗ Enc(ξ_j), eq. (9)), so the controller side's work grows linearly with the joints.
+The plant side sees its arm only through :class:`~encmc_cli.robots.Robot`: ``read``, ``command``, ``hold`` and
+``stop``; the simulations' truth (``true_external_torque``) goes to the metrics only. The built-in one-axis arm
+is :class:`~encmc_cli.robots.simulated.IntegratorRobot` through the same code.
+
+Between a plant side and its controller sides there may be a simulated network (:mod:`encmc_cli.sim.network`):
+an arm's replies then arrive late, or never, and each is applied from its arrival on the simulation's sub-step
+grid (:meth:`SimulatedRobot.command_substeps`). It needs a simulated arm: a real one has a real network.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from encmc_cli.crypto.fast.decplus import HintBook
+from encmc_cli.crypto.secret import SecretKey
+from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.loops.faults import MissedPeriods
+from encmc_cli.robots import Joint, Robot, SimulatedRobot
+from encmc_cli.roles.plant import LoopOptions, PlantSide
+from encmc_cli.sim import design as d
+from encmc_cli.sim.network import Link
+from encmc_cli.sim.scenarios import Scenario
+from encmc_cli.sim.sensing import FrictionModel, Sensor
+
+if TYPE_CHECKING:
+    from encmc_cli.memory.reader import Archive
+
+#: The arms, as indices (each joint's random streams are 2 j + arm) and as named in messages.
+LEADER, FOLLOWER = 0, 1
+ARM_NAMES = ("leader", "follower")
+
+#: How far [rad] a real follower may stand from where the replayed motion begins (it is not moved there).
+START_TOLERANCE = 0.05
+
+
+def robot_joints(scenario: Scenario) -> tuple[Joint, ...]:
+    """The joints of the scenario's robot, with their nominal parameters."""
+    if scenario.robot.builtin:
+        c = scenario.controller
+        return (Joint("yaw", c.J_nom, c.K_nom, scenario.arm.encoder_counts),)
+    from encmc_cli.robots.mujoco import model_joints
+    return model_joints(scenario.robot.model)
+
+
+def make_robot(scenario: Scenario, arm: int) -> SimulatedRobot:
+    """The scenario's simulated arm ``arm`` (LEADER: driven by the operator; FOLLOWER: meeting the environment)."""
+    operator = scenario.operator if arm == LEADER else None
+    environment = scenario.environment if arm == FOLLOWER else None
+    if scenario.robot.builtin:
+        from encmc_cli.robots.simulated import IntegratorRobot
+        return IntegratorRobot(scenario.arm, robot_joints(scenario)[0], operator, environment)
+    from encmc_cli.robots.mujoco import MujocoRobot
+    return MujocoRobot(scenario.robot.model, scenario.Ts, scenario.arm.substeps, operator, environment)
+
+
+def joint_controller(scenario: Scenario, joint: Joint) -> d.ControllerParameters:
+    """The controller design of ``joint``: the scenario's gains with the joint's own nominal J̄ and K̄."""
+    return dataclasses.replace(scenario.controller, J_nom=joint.J_nom, K_nom=joint.K_nom)
+
+
+def joint_phis(scenario: Scenario, joints: tuple[Joint, ...] | None = None) -> list[np.ndarray]:
+    """Φ_j of every joint (8x11 each, eq. (7)) of ``joints`` (default: the scenario's robot's), each from the
+    joint's own nominal J̄ and K̄ and the scenario's gains."""
+    return [d.controller_matrix(joint_controller(scenario, joint)) for joint in joints or robot_joints(scenario)]
+
+
+class JointSide:
+    """One joint of one arm on the plant side: its sensor, its friction model, its controller state x and τ̂e,
+    and its :class:`PlantSide`."""
+
+    def __init__(self, scenario: Scenario, joint: Joint, plant: PlantSide, stream: int) -> None:
+        self.joint = joint
+        self.plant = plant
+        self.sensor = Sensor(scenario.sensing, joint.encoder_counts, scenario.Ts, stream)
+        # the joint's own identified friction model where its robot has one, else the scenario's (model.*)
+        self.model = FrictionModel(*joint.friction_model) if joint.friction_model else scenario.model
+        self.x = np.zeros(d.N_STATE)
+        self.tau_hat = 0.0
+
+    def own(self, theta: float, omega: float) -> np.ndarray:
+        """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)] of this joint: measured, estimated and modelled on the plant
+        side (once a period)."""
+        theta, omega = self.sensor.measure(theta, omega)
+        model = self.model.friction(theta, omega)
+        if self.joint.gravity:  # the modelled weight of the link (robots.Joint)
+            model += self.joint.gravity * math.cos(theta)
+        return np.array(self.x.tolist() + [theta, omega, self.tau_hat, model])  # tolist: twice as fast as *
+
+    def apply(self, psi: np.ndarray | None) -> float:
+        """Take ψ = [x_next; τ̂d, τ̂e, i]: keep the state and τ̂e and return the current; zero current, the state
+        kept, in a missed period (ψ None)."""
+        if psi is None:
+            return 0.0
+        self.x = psi[: d.N_STATE]
+        self.tau_hat = float(psi[d.TAU_EXT_OUT])
+        return float(psi[d.CURRENT_OUT])
+
+
+class RobotSide:
+    """One arm: its robot, its joints' plant sides, and the simulated network to its controller sides (``link``,
+    None where the network is ideal: such a loop is then bit for bit the one without a network)."""
+
+    def __init__(self, robot: Robot, joints: list[JointSide], name: str, link: Link | None = None) -> None:
+        self.robot = robot
+        self.joints = joints
+        self.name = name
+        self.link = link
+        self.period = 0  # the period being advanced: the one a missed slot of the network is counted in
+
+    def where(self, j: int) -> str:
+        """How messages name joint ``j`` of this arm: the arm, and the joint where the arm has several."""
+        return self.name if len(self.joints) == 1 else f"{self.name} {self.joints[j].joint.name}"
+
+    def own(self, reading: tuple[np.ndarray, np.ndarray]) -> list[np.ndarray]:
+        """Every joint's own signals from one ``robot.read()`` (θ, ω per joint)."""
+        theta, omega = reading
+        return [side.own(float(theta[j]), float(omega[j])) for j, side in enumerate(self.joints)]
+
+    def advance(self, k: int, psis: list[np.ndarray | None], Ts: float) -> None:
+        """Period k with every joint's ψ (None: its controller side missed the period: zero current, the state
+        kept), at once or through the simulated network."""
+        self.period = k
+        if self.link is None:
+            self.robot.command(np.array([side.apply(psi) for side, psi in zip(self.joints, psis)]))
+            self.robot.hold(Ts)
+            return
+        link, robot = self.link, self.robot
+        assert isinstance(robot, SimulatedRobot)  # checked where the link is made (make_arm)
+        # one reply per arm and period, all its joints' ψ together: answered unless every joint was missed
+        link.send(k, None if all(psi is None for psi in psis) else psis)
+        schedule = np.zeros((link.substeps, len(self.joints)))
+        for n, held in enumerate(link.currents(k, self._currents)):  # zero (a missed slot) or every joint's
+            schedule[n] = held
+        robot.command_substeps(schedule)
+        robot.hold(Ts)
+        newest = link.newest((k + 1) * Ts)
+        if newest is not None:
+            for side, psi in zip(self.joints, newest):
+                side.apply(psi)
+
+    def _currents(self, reply: list[np.ndarray | None]) -> np.ndarray:
+        """Every joint's current of one reply through the network (zero for a joint its controller missed)."""
+        return np.array([float(psi[d.CURRENT_OUT]) if psi is not None else 0.0 for psi in reply])
+
+    def stop(self, Ts: float) -> None:
+        """The safe stop: zero current, and the period passes."""
+        self.robot.stop()
+        self.robot.hold(Ts)
+
+    def close(self) -> None:
+        """Zero current, then release the arm and the plant sides: at the end of every run, however it ends."""
+        try:
+            self.robot.stop()
+        finally:
+            try:
+                self.robot.close()
+            finally:
+                for side in self.joints:
+                    side.plant.close()
+
+
+def make_arm(scenario: Scenario, secret_key: SecretKey | None, options: LoopOptions, arm: int,
+             hints: HintBook | None, encryptor: object, misses: MissedPeriods,
+             robot: Robot | None = None) -> RobotSide:
+    """Arm ``arm`` of ``scenario`` (its robot: ``robot``, or the scenario's simulation), a plant side per joint
+    (sharing ``hints`` and ``encryptor`` where they are given: one plant computer), and the scenario's simulated
+    network, whose missed slots ``misses`` counts."""
+    robot = robot if robot is not None else make_robot(scenario, arm)
+    if not scenario.network.ideal and not isinstance(robot, SimulatedRobot):  # before anything is commanded
+        raise ParameterError("the simulated network (network.*) delays the replies to a simulated arm; a real arm "
+                             "has a real network", "leave out --set network.... with robots of one's own")
+    if not robot.joints:
+        raise EncmcError(f"the {ARM_NAMES[arm]} robot has no joints", "give a robot with at least one joint")
+    bounds = scenario.bounds.own(scenario.controller)
+    # streams 2 j + arm: joint 0's are the one-axis arm's leader (0) and follower (1) streams
+    joints = [JointSide(scenario, joint, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
+                        2 * j + arm) for j, joint in enumerate(robot.joints)]
+    side = RobotSide(robot, joints, ARM_NAMES[arm])
+    if not scenario.network.ideal:
+        side.link = Link(scenario.network, scenario.Ts, scenario.arm.substeps, arm,
+                         lambda served: misses.slot(side.name, served, side.period))
+    return side
+
+
+def true_torque(robot: Robot, n: int) -> np.ndarray:
+    """The true external torque per joint where the robot is a simulation; NaN for a real one."""
+    return robot.true_external_torque() if isinstance(robot, SimulatedRobot) else np.full(n, np.nan)
+
+
+def start_at(robot: Robot, pose: np.ndarray, joints: tuple[Joint, ...]) -> None:
+    """A simulated follower starts at rest at ``pose``, where the replayed motion begins (a cut archive's
+    mid-motion too; a recording's own start is 0); a real one must already stand there (homed by its driver):
+    a joint farther than START_TOLERANCE away is refused before any current is commanded."""
+    if isinstance(robot, SimulatedRobot):
+        robot.place(pose)
+        return
+    theta, _ = robot.read()
+    far = np.flatnonzero(np.abs(np.asarray(theta, dtype=float) - pose) > START_TOLERANCE)
+    if far.size:
+        j = int(far[0])
+        raise EncmcError(f"the follower's joint {joints[j].name} is at {float(theta[j]):.3f} rad, but the motion "
+                         f"begins at {pose[j]:.3f} rad", "home the arm to the archive's start pose first")
+
+
+def archive_joints(archive: Archive, joints: tuple[Joint, ...], robot: str) -> tuple[Joint, ...]:
+    """``joints`` (the follower robot's), refused unless they are the archive's (same names, same order)."""
+    stored = str(archive.session.get("joints", "yaw")).split(",")
+    if stored != [joint.name for joint in joints]:
+        raise ParameterError(f"{archive.path} holds the joints {', '.join(stored)}, but the robot "
+                             f"'{robot}' has {', '.join(j.name for j in joints)}",
+                             "replay on the robot the motion was recorded on (--set robot.model=...)")
+    return joints
