@@ -1,14 +1,21 @@
 """encmc: encrypted motion-copying (Takanashi, Teranishi, Kogiso, "Secure Motion-Copying via Homomorphic
 Encryption").
 
-The public API (see :mod:`encmc_cli.api`)::
+The public API (:mod:`encmc_cli.api`), from a key to a replay (this is the example; the README and the API's
+docstrings point here)::
 
     import encmc_cli as encmc
-    key = encmc.generate_key(bits=2048)            # encmc.load_key("lab.key") for a key file
-    rec = encmc.record(key, scenario="contact", duration=5.0, seed=1, out="c.h5")
-    arc = encmc.open_archive("c.h5")               # keyless: metadata, checks, history
-    encmc.scale("c.h5", alpha=(1, 2), out="c2.h5") # keyless
+    key = encmc.generate_key(bits=2048)                       # encmc.load_key("lab.key") for a key file
+    session = encmc.build_scenario("contact", duration=5.0)   # seeded from secrets; seed=1 repeats it
+    rec = encmc.record(key, session, out="c.h5")
+    arc = encmc.open_archive("c.h5")                          # keyless: metadata, checks, history
+    encmc.scale("c.h5", alpha=(1, 2), out="c2.h5")            # keyless
     rep = encmc.replay("c2.h5", key)
+    fig = rep.plot()                                          # panels (e)-(h); rec.plot() gives (a)-(d)
+
+Options that travel together are small dataclasses: ``encmc.Outputs(path, force, plot, pdf)``,
+``encmc.Loop(realtime=True, ...)``, ``encmc.Remote(controller="tcp://HOST:PORT", controller_key=..., ...)``,
+``encmc.EditOptions(force, sign_key, trust)``, ``encmc.KeyFile(path, passphrase)``.
 
 The names are loaded on first use (PEP 562), so that importing one role's package, e.g. the controller side or
 the memory, loads nothing of the others: that is what keeps the secret key out of their reach.
@@ -25,8 +32,8 @@ __version__ = "0.4.0"
 _API = {
     **{name: "encmc_cli.api" for name in (
         "generate_key", "save_key", "load_key", "load_public_key", "record", "scale", "retime", "cut", "concat",
-        "replay", "open_archive", "export", "inspect", "selfcheck", "scenarios", "build_scenario", "study_delay",
-        "study_quantization")},
+        "replay", "open_archive", "export", "inspect", "list_archives", "selfcheck", "scenarios", "build_scenario",
+        "study_delay", "study_quantization", "KeyFile", "Remote", "Outputs", "Loop", "EditOptions")},
     **{name: "encmc_cli.results" for name in ("Result", "Recording", "Scaling", "Edit", "Replay")},
     **{name: "encmc_cli.errors" for name in (
         "EncmcError", "KeyFileError", "ArchiveError", "CiphertextError", "PlaintextOverflowError",

@@ -6,8 +6,10 @@ scenarios are written as changes that go through it, and so do ``--set NAME=VALU
 ``overrides=``: a value of the wrong type or outside its range is refused with one line that names the
 parameter, its unit and its range. ``encmc scenarios`` prints the registry.
 
-The tunables (chunk sizes, batch sizes, the real-time rules) are read by the modules that use them, once, at
-import; they are listed so that a reader finds every number that shapes encmc's behaviour in one place.
+The tunables (chunk sizes, batch sizes, the real-time rules) are listed so that a reader finds every number
+that shapes encmc's behaviour in one place; the loops and the workers read theirs where they use them
+(:func:`tunable`), so that :func:`tuned` changes them for a block of code. (The archive's chunk size and the edits'
+gains are still read once, at import: they are defaults of the format and of the API's parameters.)
 
 This module imports nothing of encmc but its errors (and of the rest, numpy's scalar types), so that any module
 may use it.
@@ -15,9 +17,11 @@ may use it.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import numbers
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -283,6 +287,39 @@ REGISTRY: dict[str, Parameter] = {p.name: p for p in (*SCENARIO_PARAMETERS, *TUN
 def default(name: str) -> Any:
     """The default of parameter ``name``: what the scenario dataclasses and the tunables' users read."""
     return REGISTRY[name].default
+
+
+#: Tunables set for this process (:func:`tuned`), by name; the others are at their defaults.
+_TUNED: dict[str, Any] = {}
+
+
+def tunable(name: str) -> Any:
+    """The tunable ``name`` as it is now: read where it is used (never frozen at import), so that a test or an
+    API caller can change it with :func:`tuned`."""
+    entry = REGISTRY[name]
+    if entry not in TUNABLES:
+        raise KeyError(f"{name} is not a tunable")
+    return _TUNED.get(name, entry.default)
+
+
+@contextlib.contextmanager
+def tuned(**values: Any) -> Iterator[None]:
+    """Tunables set for the duration of a ``with`` block, by name with ``__`` for the dot (``tuned(
+    loops__idle_hints=8)``), each checked against its range as ``--set`` checks a scenario parameter."""
+    changes = {}
+    for key, value in values.items():
+        name = key.replace("__", ".")
+        entry = REGISTRY.get(name)
+        if entry is None or entry not in TUNABLES:
+            raise ParameterError(f"unknown tunable '{name}'", "see 'encmc scenarios --json', \"tunables\"")
+        changes[name] = entry.parse(value)
+    before = dict(_TUNED)
+    _TUNED.update(changes)
+    try:
+        yield
+    finally:
+        _TUNED.clear()
+        _TUNED.update(before)
 
 
 def scenario_parameter(name: str) -> Parameter:

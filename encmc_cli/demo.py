@@ -26,6 +26,7 @@ import numpy as np
 from encmc_cli import api
 from encmc_cli.atomic import check_writable
 from encmc_cli.errors import EncmcError
+from encmc_cli.sim.scenarios import get_scenario
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,7 @@ def joints_of(e: Experiment) -> list[str | None]:
     """The joints an experiment reports one by one ([None]: the one-axis arm, reported as a whole)."""
     from encmc_cli.loops.arms import robot_joints
 
-    joints = robot_joints(api.build_scenario(e.scenario))
+    joints = robot_joints(get_scenario(e.scenario))
     return [joint.name for joint in joints] if len(joints) > 1 else [None]
 
 
@@ -81,7 +82,7 @@ def outputs(out_dir: Path, bits: int) -> list[Path]:
 def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
              on_progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
     """Run the four experiments; returns the table rows and the paths written."""
-    from encmc_cli import plots  # matplotlib only here
+    from encmc_cli.plots import panels as plots  # matplotlib only here
 
     api.check_bits(bits)
     if out_dir.exists() and not out_dir.is_dir():
@@ -104,18 +105,20 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
         if e.replay_of is None:
             archive_path = out_dir / f"{e.name}.h5"
             # the paper's fixed seeds: the demo's archives can be re-simulated from their public metadata
-            saved_runs[e.name] = api.record(secret, e.scenario, duration=duration, out=archive_path, force=force,
-                                            seed=api.build_scenario(e.scenario).trajectory.seed,
-                                            on_step=report("record"))
-            api.scale(archive_path, e.alpha, out=scaled_path, force=force)  # the memory: public key only
+            session = api.build_scenario(e.scenario, duration, get_scenario(e.scenario).trajectory.seed)
+            saved_runs[e.name] = api.record(secret, session, out=api.Outputs(archive_path, force),
+                                            loop=api.Loop(on_step=report("record")))
+            api.scale(archive_path, e.alpha, out=scaled_path, edit=api.EditOptions(force))  # the memory: public key only
         saved = saved_runs[source]
         truth = saved.joint_traces if len(saved.joint_traces) > 1 else saved.trace
         if e.retime is not None:  # the memory's work again: public key only
-            api.retime(scaled_path, e.retime, out_dir / f"{e.name}.h5", force=force)
+            api.retime(scaled_path, e.retime, out_dir / f"{e.name}.h5", edit=api.EditOptions(force))
             scaled_path, truth = out_dir / f"{e.name}.h5", None  # the saving run's truth has the old length
-        loaded = api.replay(scaled_path, secret, overrides=dict(e.world), truth=truth, on_step=report("replay"))
+        loaded = api.replay(scaled_path, secret, overrides=dict(e.world), truth=truth,
+                            loop=api.Loop(on_step=report("replay")))
         # Remark 2 beside it: the same archive, decrypted on the plant side, through the plaintext controller
-        plain = api.replay(scaled_path, secret, overrides=dict(e.world), truth=truth, follower="plaintext")
+        plain = api.replay(scaled_path, secret, overrides=dict(e.world), truth=truth,
+                           loop=api.Loop(follower="plaintext"))
         seconds = time.perf_counter() - started
         for joint in joints_of(e):
             rows.append(_row(e, joint, saved, loaded, plain, seconds))

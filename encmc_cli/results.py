@@ -18,7 +18,7 @@ from encmc_cli.loops.trace import Trace
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from encmc_cli.plots import Panel
+    from encmc_cli.plots.panels import Panel
 
 
 @dataclass
@@ -40,7 +40,7 @@ class Result:
     def plot(self, joint: str | None = None) -> Figure:
         """The paper's panels as a matplotlib Figure (the backend is left as it is); of ``joint`` (default: the
         first) for an arm of several joints."""
-        from encmc_cli import plots
+        from encmc_cli.plots import panels as plots
 
         title = self.title if joint is None else f"{self.title}, joint {joint}"
         return plots.figure(self.panels(joint), title)
@@ -71,7 +71,7 @@ class _LoopResult(Result):
     SIGNALS: ClassVar[tuple[str, ...]] = ()
 
     def panels(self, joint: str | None = None) -> list[Panel]:
-        from encmc_cli import plots
+        from encmc_cli.plots import panels as plots
 
         trace = self.trace if joint is None else self.joint_traces[joint]
         enc_theta, enc_tau, p = self._stored_c2(joint)
@@ -91,7 +91,7 @@ class Scaling(Result):
     """An archive scaled without keys; ``plot()`` shows the ciphertexts it now stores."""
 
     def panels(self, joint: str | None = None) -> list[Panel]:
-        from encmc_cli import plots
+        from encmc_cli.plots import panels as plots
 
         enc_theta, enc_tau, p = self._stored_c2(joint)
         return plots.stored_panels(self.metrics["Ts"], enc_theta, enc_tau, p)

@@ -26,7 +26,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from encmc_cli.config import default
+from encmc_cli.config import tunable
 
 
 def available_cores() -> int:
@@ -43,8 +43,11 @@ def context() -> Any:
     return multiprocessing.get_context("fork" if "fork" in methods else "spawn")
 
 
-#: How often a waiting worker checks that its parent is still there (s).
-POLL = default("workers.poll")
+
+def poll() -> float:
+    """How often a waiting worker checks that its parent is still there (s): ``workers.poll``."""
+    return tunable("workers.poll")
+
 _parent: int | None = None
 
 

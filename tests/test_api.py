@@ -1,11 +1,12 @@
-"""The public Python API: the README's snippet runs, results have one shape, the CLI is a face over the API."""
+"""The public Python API: the package's example runs, results have one shape, the CLI is a face over the API."""
 
 from __future__ import annotations
 
+import importlib
 import json
-import re
 import subprocess
 import sys
+import textwrap
 import warnings
 from pathlib import Path
 
@@ -20,30 +21,33 @@ from encmc_cli.errors import EncmcError, ParameterError, WeakKeyWarning
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-def _python_api_snippet() -> str:
-    text = README.read_text(encoding="utf-8")
-    section = text.split("## Python API", 1)[1]
-    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+def _example() -> str:
+    """The one example: encmc_cli's docstring (README.md and the API's docstrings point to it)."""
+    import encmc_cli
+
+    return textwrap.dedent(encmc_cli.__doc__.split("::\n\n", 1)[1].split("\n\n", 1)[0])
 
 
-def test_readme_python_api_snippet_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The README's snippet, as a notebook user would paste it, in a fresh folder."""
+def test_the_packages_example_runs_as_written(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The example, as a notebook user would paste it, in a fresh folder; README.md points to it and does not
+    repeat it."""
     monkeypatch.chdir(tmp_path)
     namespace: dict = {}
-    exec(compile(_python_api_snippet(), "README.md", "exec"), namespace)  # noqa: S102
+    exec(compile(_example(), "encmc_cli example", "exec"), namespace)  # noqa: S102 - our own docstring
     rep, rec, fig = namespace["rep"], namespace["rec"], namespace["fig"]
     assert (tmp_path / "c.h5").is_file() and (tmp_path / "c2.h5").is_file()
     assert rep.metrics["rms_reproduction_error"] < 0.05 * rep.metrics["target_range"]
     assert rec.metrics["steps"] == 250 and rep.trace["theta_f"].shape == (250,)
     assert len(fig.axes) == 4 and [a.get_title()[:3] for a in fig.axes] == ["(e)", "(f)", "(g)", "(h)"]
     assert namespace["arc"].steps == 250
+    assert "encmc.record(" not in README.read_text(encoding="utf-8")  # one place
 
 
 def test_results_share_one_shape(tmp_path: Path, sk128) -> None:
     with pytest.warns(WeakKeyWarning):
         key = encmc.generate_key(bits=128)
-    rec = encmc.record(key, scenario="free", duration=0.4, seed=2, out=tmp_path / "f.h5")
-    scaled = encmc.scale(tmp_path / "f.h5", alpha=(2, 1), out=tmp_path / "f2.h5")
+    rec = encmc.record(key, encmc.build_scenario("free", duration=0.4, seed=2), out=tmp_path / "f.h5")
+    scaled = encmc.scale(tmp_path / "f.h5", (2, 1), out=tmp_path / "f2.h5")
     rep = encmc.replay(tmp_path / "f2.h5", key)
     for result in (rec, scaled, rep):
         assert isinstance(result, encmc.Result) and isinstance(result.metrics, dict)
@@ -65,11 +69,11 @@ def test_cli_json_has_the_api_metrics_keys(tmp_path: Path) -> None:
     """`encmc record|scale|replay --json` print what the API's .metrics hold, key for key."""
     key = encmc.generate_key(bits=2048)
     encmc.save_key(key, tmp_path / "k")
-    rec = encmc.record(key, scenario="contact", duration=0.2, out=tmp_path / "a.h5")
+    rec = encmc.record(key, encmc.build_scenario("contact", duration=0.2), out=tmp_path / "a.h5")
     cli = json.loads(run_encmc("record", "--key", str(tmp_path / "k.key"), "--scenario", "contact", "--duration",
                                "0.2", "--out", str(tmp_path / "b.h5"), "--json").stdout)
     assert set(cli) == set(rec.metrics)
-    scaled = encmc.scale(tmp_path / "a.h5", alpha=2, out=tmp_path / "a2.h5")
+    scaled = encmc.scale(tmp_path / "a.h5", 2, out=tmp_path / "a2.h5")
     cli = json.loads(run_encmc("scale", str(tmp_path / "b.h5"), "--alpha", "2", "--out", str(tmp_path / "b2.h5"),
                                "--json").stdout)
     assert set(cli) == set(scaled.metrics)
@@ -81,7 +85,7 @@ def test_cli_json_has_the_api_metrics_keys(tmp_path: Path) -> None:
 
 def test_api_raises_the_cli_error_types(tmp_path: Path, sk128) -> None:
     with pytest.raises(ParameterError, match=r"arm\.J \[kg m\^2\]: 'heavy' is not a number"):
-        encmc.record(sk128, overrides={"arm.J": "heavy"}, out=tmp_path / "x.h5")
+        encmc.record(sk128, encmc.build_scenario('free', overrides={"arm.J": "heavy"}), out=tmp_path / "x.h5")
     with pytest.raises(ParameterError, match="out of range"):
         encmc.build_scenario("free", overrides={"arm.J": -1.0})
     with pytest.raises(EncmcError, match="does not exist"):
@@ -99,7 +103,7 @@ matplotlib.use("svg")
 warnings.simplefilter("ignore")
 import encmc_cli as encmc
 key = encmc.generate_key(bits=128)
-rec = encmc.record(key, scenario="free", duration=0.2, out={str(tmp_path / "p.h5")!r})
+rec = encmc.record(key, encmc.build_scenario("free", duration=0.2), out={str(tmp_path / "p.h5")!r})
 fig = rec.plot()
 print(matplotlib.get_backend(), "matplotlib.pyplot" in sys.modules, len(fig.axes))
 """
@@ -177,6 +181,7 @@ def test_weak_key_warns_once_per_use_and_loudly_on_the_cli(tmp_path: Path) -> No
 
 def test_public_names_are_documented_with_examples_that_run() -> None:
     import doctest
+    import pkgutil
 
     import encmc_cli.api
 
@@ -184,5 +189,47 @@ def test_public_names_are_documented_with_examples_that_run() -> None:
                  "open_archive", "export", "inspect", "selfcheck", "scenarios", "build_scenario"):
         doc = getattr(encmc, name).__doc__
         assert doc and "Examples" in doc and ">>>" in doc, name
-    outcome = doctest.testmod(encmc_cli.api, optionflags=doctest.ELLIPSIS)
-    assert outcome.failed == 0 and outcome.attempted >= 20, outcome
+    attempted = 0
+    for module in pkgutil.iter_modules(encmc_cli.api.__path__):
+        outcome = doctest.testmod(importlib.import_module(f"encmc_cli.api.{module.name}"),
+                                  optionflags=doctest.ELLIPSIS)
+        assert outcome.failed == 0, (module.name, outcome)
+        attempted += outcome.attempted
+    assert attempted >= 20
+
+
+def _documented_parameters(doc: str) -> dict[str, str]:
+    """numpydoc's Parameters section: {name: type} (a line "name : type", or "a, b" naming several)."""
+    section = doc.split("Parameters\n    ----------\n", 1)[1].split("\n\n    Returns", 1)[0]
+    out = {}
+    for line in section.splitlines():
+        if line.startswith("    ") and not line.startswith("     ") and " : " in line:
+            names, kind = line.strip().split(" : ", 1)
+            for name in names.split(", "):
+                out[name] = kind
+    return out
+
+
+def test_every_public_function_documents_every_parameter_with_its_type() -> None:
+    """As python-control's docstrings_test: each public function of the API lists each of its parameters in
+    its numpydoc Parameters section, with a type, and nothing it does not take; none takes more than 9."""
+    import inspect
+
+    import encmc_cli.api
+
+    checked = 0
+    for name in encmc_cli.api.__all__:
+        function = getattr(encmc_cli.api, name)
+        if not inspect.isfunction(function):
+            continue
+        parameters = list(inspect.signature(function).parameters)
+        assert len(parameters) <= 9, (name, len(parameters))
+        if not parameters:
+            continue
+        doc = inspect.getdoc(function) or ""
+        assert "Parameters\n----------\n" in doc, f"{name} has no Parameters section"
+        documented = _documented_parameters(function.__doc__)
+        assert set(documented) == set(parameters), (name, sorted(set(parameters) ^ set(documented)))
+        assert all(kind.strip() for kind in documented.values()), name
+        checked += 1
+    assert checked >= 20

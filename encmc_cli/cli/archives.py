@@ -65,8 +65,8 @@ def inspect(
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON on stdout."),
 ) -> None:
     """Show an archive's metadata and run every integrity check, without any key."""
-    report, failure = api.inspect(inputs.archive(file), verify=verify, trust=trust, memory_key=memory_key,
-                                  identity=identity)
+    report, failure = api.inspect(inputs.archive(file), verify=verify, trust=trust,
+                                  remote=api.Remote(memory_key=memory_key, identity=identity))
     if as_json:  # a failed check also gives "error" and "fix", as every other command's failure does
         emit_json(report if failure is None else {**report, "error": failure.what, "fix": failure.fix})
     else:
@@ -89,9 +89,9 @@ def export(
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Decrypt an archive with the secret key to CSV or NumPy (t, theta, tau_ext in SI units)."""
-    result = api.export(inputs.archive(file), key, out_file, force=force,
-                        passphrase=inputs.passphrase(passphrase_file), trust=trust, memory_key=memory_key,
-                        identity=identity)
+    result = api.export(inputs.archive(file), api.KeyFile(key, inputs.passphrase(passphrase_file)),
+                        api.Outputs(out_file, force), trust=trust,
+                        remote=api.Remote(memory_key=memory_key, identity=identity))
     if as_json:
         emit_json(result)
     else:
@@ -127,8 +127,9 @@ def scale(
             bar.update(task, completed=done, total=total)
 
         result = api.scale(inputs.archive(file), alpha, out=inputs.archive(out_file) if out_file else None,
-                           in_place=in_place, gain=gain, alpha_bound=alpha_bound, force=force, sign_key=sign_key,
-                           trust=trust, on_block=advance, memory_key=memory_key, identity=identity)
+                           in_place=in_place, gain=gain, alpha_bound=alpha_bound,
+                           edit=api.EditOptions(force, sign_key, trust, advance),
+                           remote=api.Remote(memory_key=memory_key, identity=identity))
     m = result.metrics
     if as_json:
         emit_json(m)
@@ -181,8 +182,8 @@ def retime(
     Enc(x_k+1)⊗Enc(λ), which Dec+ sums into the linear interpolation (beyond the paper's Remark 1)."""
     with progress("retiming") as bar:
         task = bar.add_task("retime", total=None)
-        result = api.retime(file, factor, out_file, gain=gain, force=force, sign_key=sign_key, trust=trust,
-                            on_block=lambda done, total: bar.update(task, completed=done, total=total))
+        result = api.retime(file, factor, out_file, gain=gain, edit=api.EditOptions(
+            force, sign_key, trust, lambda done, total: bar.update(task, completed=done, total=total)))
     m = result.metrics
     _edited(f"retimed into {m['path']}", m, [("source", str(file)), ("β", f"{factor:g} ({m['source_steps']} "
                                                                           f"steps → {m['steps']})"),
@@ -204,8 +205,8 @@ def cut(
     """Keep the part [start, end) of an archive's motion: an index operation on the ciphertexts, keyless."""
     with progress("cutting") as bar:
         task = bar.add_task("cut", total=None)
-        result = api.cut(file, start, end, out_file, force=force, sign_key=sign_key, trust=trust,
-                         on_block=lambda done, total: bar.update(task, completed=done, total=total))
+        result = api.cut(file, start, end, out_file, edit=api.EditOptions(
+            force, sign_key, trust, lambda done, total: bar.update(task, completed=done, total=total)))
     m = result.metrics
     _edited(f"cut into {m['path']}", m, [("source", str(file)),
                                          ("steps kept", f"{m['start_step']} to {m['end_step']} (exclusive)")], as_json)
@@ -224,8 +225,8 @@ def concat(
     """Join archives of one key, one Ts and identical signal declarations one after another, keyless."""
     with progress("joining") as bar:
         task = bar.add_task("concat", total=None)
-        result = api.concat(files, out_file, force=force, sign_key=sign_key, trust=trust,
-                            on_block=lambda done, total: bar.update(task, completed=done, total=total))
+        result = api.concat(files, out_file, edit=api.EditOptions(
+            force, sign_key, trust, lambda done, total: bar.update(task, completed=done, total=total)))
     m = result.metrics
     _edited(f"joined into {m['path']}", m, [("sources", ", ".join(str(f) for f in files))], as_json)
 
@@ -239,7 +240,7 @@ def list_archives(
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """List the archives a memory service holds (name, steps, Ts, size, complete)."""
-    entries = api.list_archives(memory, memory_key, identity)
+    entries = api.list_archives(memory, api.Remote(memory_key=memory_key, identity=identity))
     if as_json:
         emit_json({"memory": memory, "archives": entries})
         return

@@ -120,7 +120,7 @@ def selfcheck(
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Check a key end to end: Enc/Dec, ⊗, and Dec+(Enc(Φ) ⊗ Enc(ξ)) = Φξ on random data."""
-    result = api.selfcheck(key, trials, passphrase=inputs.passphrase(passphrase_file))
+    result = api.selfcheck(api.KeyFile(key, inputs.passphrase(passphrase_file)), trials)
     if as_json:
         emit_json(result)
     else:

@@ -71,12 +71,13 @@ def record(
     """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
     with progress(f"recording {scenario}") as bar, _safe_stop_reported(as_json):
         task = bar.add_task("record", total=None)
-        result = api.record(key, scenario, duration, seed, out=inputs.archive(out_file) if out_file else None, overrides=inputs.overrides(overrides),
-                            force=force, realtime=realtime, sparse=sparse, separate_plants=separate_plants,
-                            sign_key=sign_key, plot=plot, pdf=pdf, passphrase=inputs.passphrase(passphrase_file),
-                            on_step=lambda done, total: bar.update(task, completed=done, total=total),
-                            controller=controller, controller_key=controller_key, identity=identity,
-                            max_misses=max_misses, memory_key=memory_key, truth=truth)
+        session = api.build_scenario(scenario, duration, seed, inputs.overrides(overrides))
+        result = api.record(
+            api.KeyFile(key, inputs.passphrase(passphrase_file)), session,
+            out=api.Outputs(inputs.archive(out_file) if out_file else None, force, plot, pdf),
+            loop=api.Loop(realtime, sparse, separate_plants, max_misses,
+                          on_step=lambda done, total: bar.update(task, completed=done, total=total)),
+            remote=api.Remote(controller, controller_key, memory_key, identity), sign_key=sign_key, truth=truth)
     m = result.metrics
     chosen = result.trace.scenario
     report(m, as_json, f"recorded {m['archive']}", [
@@ -125,12 +126,12 @@ def replay(
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
     with progress("replaying") as bar, _safe_stop_reported(as_json):
         task = bar.add_task("replay", total=None)
-        result = api.replay(inputs.archive(file), key, scenario=scenario, overrides=inputs.overrides(overrides), out=out_file,
-                            force=force, realtime=realtime, sparse=sparse, plot=plot, pdf=pdf,
-                            passphrase=inputs.passphrase(passphrase_file), trust=trust,
-                            on_step=lambda done, total: bar.update(task, completed=done, total=total),
-                            controller=controller, controller_key=controller_key, identity=identity,
-                            max_misses=max_misses, memory_key=memory_key, truth=truth, follower=follower)
+        result = api.replay(
+            inputs.archive(file), api.KeyFile(key, inputs.passphrase(passphrase_file)), scenario,
+            inputs.overrides(overrides), out=api.Outputs(out_file, force, plot, pdf),
+            loop=api.Loop(realtime, sparse, max_misses=max_misses, follower=follower,
+                          on_step=lambda done, total: bar.update(task, completed=done, total=total)),
+            remote=api.Remote(controller, controller_key, memory_key, identity), trust=trust, truth=truth)
     m = result.metrics
     chosen = result.trace.scenario
     report(m, as_json, f"replayed {file}", [

@@ -46,8 +46,9 @@ def delay(
     """RMS tracking and force errors against the delay between plant and controller sides, to the margin."""
     with progress() as bar:
         task = bar.add_task("delay study", total=None)
-        result = api.study_delay(scenario, max_delay, step, jitter, loss, inputs.overrides(overrides), plot, pdf,
-                                 force, on_run=lambda done, total: bar.update(task, completed=done, total=total))
+        result = api.study_delay(scenario, max_delay, step, {"jitter": jitter, "loss": loss},
+                                 inputs.overrides(overrides), api.Outputs(None, force, plot, pdf),
+                                 on_run=lambda done, total: bar.update(task, completed=done, total=total))
     if as_json:
         emit_json(result)
         return
@@ -90,7 +91,7 @@ def quantization(
     """γ_ξ and γ_Φ each over decades: deviation from the plaintext run, its bound, stability and refusal."""
     with progress() as bar:
         task = bar.add_task("quantization study", total=None)
-        result = api.study_quantization(bits, scenario, exponent, duration, plot, pdf, force,
+        result = api.study_quantization(bits, scenario, exponent, duration, api.Outputs(None, force, plot, pdf),
                                         on_run=lambda done, total: bar.update(task, completed=done, total=total))
     if as_json:
         emit_json(result)

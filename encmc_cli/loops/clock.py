@@ -8,19 +8,16 @@ from collections.abc import Callable
 
 import numpy as np
 
-from encmc_cli.config import default
+from encmc_cli.config import tunable
 from encmc_cli.roles.plant import LoopOptions
-
-#: Below this sampling period a real-time loop keeps the randomness worker. Above it the idle part of each period
-#: prepares the randomness and a worker would only compete with the loop for the cores (2048 bits, 50 Hz: no
-#: deadline missed without it, 1 period late in 3 runs with it); at 500 Hz every period ran late without it.
-REALTIME_WORKER_BELOW = default("loops.realtime_worker_below")
 
 
 def realtime_options(options: LoopOptions, Ts: float) -> LoopOptions:
-    """``options`` for a loop on the wall clock at ``Ts``: the worker off above :data:`REALTIME_WORKER_BELOW`
-    unless the caller chose, and left to the machine (a second core) below it."""
-    if options.worker is None and Ts >= REALTIME_WORKER_BELOW:
+    """``options`` for a loop on the wall clock at ``Ts``: the worker off from ``loops.realtime_worker_below`` on
+    unless the caller chose, and left to the machine (a second core) below it. At long periods the idle part of
+    each period prepares the randomness and a worker would only compete with the loop for the cores; at short
+    ones the idle part is too short (benchmarks/README.md, realtime_500hz, measures both)."""
+    if options.worker is None and Ts >= tunable("loops.realtime_worker_below"):
         return dataclasses.replace(options, worker=False)
     return options
 
@@ -37,9 +34,6 @@ class RealtimeClock:
     sleeps. It records each step's latency (release to done) and counts deadline misses (latency > Ts).
     """
 
-    SPIN = default("loops.realtime_spin")  # s
-    IDLE_MARGIN = default("loops.idle_margin")  # periods
-
     def __init__(self, Ts: float, idle: Callable[[], None] | None = None) -> None:
         self.Ts = Ts
         self.idle = idle
@@ -52,9 +46,10 @@ class RealtimeClock:
         if self.t0 is None:
             self.t0 = now
         self.release = self.t0 + k * self.Ts
-        while self.idle is not None and time.perf_counter() < self.release - self.IDLE_MARGIN * self.Ts:
+        margin, spin = tunable("loops.idle_margin"), tunable("loops.realtime_spin")  # periods, s
+        while self.idle is not None and time.perf_counter() < self.release - margin * self.Ts:
             self.idle()
-        remaining = self.release - time.perf_counter() - self.SPIN
+        remaining = self.release - time.perf_counter() - spin
         if remaining > 0:
             time.sleep(remaining)
         while time.perf_counter() < self.release:  # spin the last moment: a sleeping core wakes up slow

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from encmc_cli import interrupts
-from encmc_cli.config import default
+from encmc_cli.config import tunable
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.secret import SecretKey
@@ -43,11 +43,6 @@ from encmc_cli.sim import design as d
 from encmc_cli.sim.scenarios import Scenario
 
 
-#: Archive rows read at a time on the wall clock: reading and checking a block happens between two periods, and
-#: 64 rows take ~4 ms at 2048 bits (1024 rows took ~60 ms: three periods late at 50 Hz, at every block).
-REALTIME_BLOCK_ROWS = default("loops.realtime_block_rows")
-#: Archive c1^-s prepared per idle-time call: a few, so that each call stays short next to a period.
-IDLE_HINTS = default("loops.idle_hints")
 
 
 class ArchiveRows:
@@ -72,7 +67,7 @@ class ArchiveRows:
 
     def prepare_hints(self, limit: int | None = None) -> None:
         """The plant side's c1^-s of the next ``limit`` (or all) pending archive ciphertexts: ahead of each block,
-        counted in the total, not in the step; on the wall clock, a few at a time (IDLE_HINTS) in each period's
+        counted in the total, not in the step; on the wall clock, a few at a time (``loops.idle_hints``) in each period's
         idle time, because a whole block's at once (about 0.5 s per 1024 steps at 2048 bits) would stall the
         loop for many periods."""
         n = len(self.pending) if limit is None else min(limit, len(self.pending))
@@ -80,7 +75,8 @@ class ArchiveRows:
 
     def __iter__(self) -> Iterator[tuple[int, list[CipherArray]]]:
         archive = self.archive
-        rows = REALTIME_BLOCK_ROWS if self.clock is not None else CHUNK_ROWS
+        # on the wall clock, reading and checking a block happens between two periods: a short block
+        rows = tunable("loops.realtime_block_rows") if self.clock is not None else CHUNK_ROWS
         # an archive verified in full before the loop (replay's default) is read pinned to what was verified
         blocks = archive.stream_verified(rows) if archive.pinned else archive.stream(rows, check_members=True)
         for start, block in blocks:
@@ -143,7 +139,7 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         elif clock is not None:
             def idle() -> None:
                 plant.top_up(options.pool)
-                rows.prepare_hints(IDLE_HINTS)
+                rows.prepare_hints(tunable("loops.idle_hints"))  # a few: each call stays short next to a period
             clock.idle = idle
         factory = controllers or in_process(options.fast)
         for side, phi in zip(follower.joints, joint_phis(scenario, joints)):

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from encmc_cli.crypto import groups, keyfiles, public, secret
-from encmc_cli import api
+from encmc_cli.api import keys as api_keys
 from encmc_cli.errors import KeyFileError, WeakKeyWarning
 
 
@@ -390,10 +390,10 @@ def test_a_key_below_2048_bits_warns_and_2048_does_not() -> None:
     assert public.SECURE_BITS == 2048
     with pytest.warns(WeakKeyWarning, match="a 2047-bit key is breakable and is for reproducing the paper only; use "
                                             "--bits 2048 or more for anything real"):
-        api._warn_if_weak(2047)
+        api_keys.warn_if_weak(2047)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        api._warn_if_weak(2048)
+        api_keys.warn_if_weak(2048)
 
 
 @pytest.mark.parametrize("value", ["225", None, 225.0, [225]])

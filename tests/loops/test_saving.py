@@ -19,7 +19,7 @@ from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.groups import group_from_integers
 from encmc_cli.crypto.public import PublicKey, short_exponent_bits
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import EncmcError, PlaintextOverflowError
+from encmc_cli.errors import EncmcError, ParameterError, PlaintextOverflowError
 from encmc_cli.sim.scenarios import SCENARIOS, Scenario, get_scenario
 from encmc_cli.loops.metrics import tracking_metrics
 from encmc_cli.loops.saving import run_saving, saving_steps
@@ -218,15 +218,38 @@ def test_scenarios_are_data() -> None:
 def test_real_time_keeps_the_randomness_worker_only_for_short_periods() -> None:
     """On the wall clock a 20-ms period prepares its randomness in idle time (no worker); a 2-ms period has no
     idle time for it, so the worker runs there, as it does off the clock whenever there is a second core."""
-    from encmc_cli.api import _loop_options
-    from encmc_cli.loops.clock import REALTIME_WORKER_BELOW, realtime_options
+    from encmc_cli.api.options import Loop
+    from encmc_cli.api.running import loop_options
+    from encmc_cli.config import tunable
+    from encmc_cli.loops.clock import realtime_options
 
     assert realtime_options(LoopOptions(), 0.02).worker is False
     assert realtime_options(LoopOptions(), 0.002).worker is None
     assert realtime_options(LoopOptions(worker=True), 0.02).worker is True  # the caller's choice stands
-    assert _loop_options(False, False, True, 0.02).worker is False  # what record and replay use
-    assert _loop_options(False, False, False, 0.02).worker is None
-    assert 0.002 < REALTIME_WORKER_BELOW <= 0.02
+    assert loop_options(Loop(realtime=True), 0.02).worker is False  # what record and replay use
+    assert loop_options(Loop(), 0.02).worker is None
+    assert 0.002 < tunable("loops.realtime_worker_below") <= 0.02
+
+
+def test_a_tunable_is_read_where_it_is_used_and_can_be_changed_for_a_block() -> None:
+    """config.tuned() changes a tunable for a with-block (checked against its range), and the code that uses it
+    reads it then, not at import."""
+    from encmc_cli.config import tunable, tuned
+    from encmc_cli.loops.clock import realtime_options
+
+    below = tunable("loops.realtime_worker_below")
+    with tuned(loops__realtime_worker_below=0.001):
+        assert tunable("loops.realtime_worker_below") == 0.001
+        assert realtime_options(LoopOptions(), 0.002).worker is False  # 2 ms is now above the threshold
+    assert tunable("loops.realtime_worker_below") == below and realtime_options(LoopOptions(), 0.002).worker is None
+    with pytest.raises(ParameterError, match="unknown tunable 'loops.nothing'"):
+        with tuned(loops__nothing=1):
+            pass
+    with pytest.raises(ParameterError, match="out of range"):
+        with tuned(loops__idle_hints=-1):
+            pass
+    with pytest.raises(KeyError):
+        tunable("arm.J")  # a scenario parameter is the scenario's, not a tunable
 
 
 #: Three 128-bit safe primes (generator 4): the encrypted loop's decoded values depend on the group alone (the

@@ -43,6 +43,8 @@ def _replay(folder: Path, archive: str, *args: str, cli: bool = False) -> dict:
         if flag == "--set":
             name, _, setting = value.partition("=")
             options["overrides"][name] = setting
+        elif flag == "--follower":
+            options["loop"] = api.Loop(follower=value)
         else:
             options[flag.removeprefix("--")] = value
     with warnings.catch_warnings():
@@ -120,8 +122,7 @@ def test_a_truth_file_of_something_else_is_refused(recorded: Path, tmp_path: Pat
     refused(tmp_path / "other.npz", "is not an encmc truth file")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", WeakKeyWarning)
-        api.record(secret.generate(128), "scaling-contact", duration=3.5, out=tmp_path / "o.h5",
-                   truth=tmp_path / "o.npz")
+        api.record(secret.generate(128), api.build_scenario("scaling-contact", duration=3.5), out=tmp_path / "o.h5", truth=tmp_path / "o.npz")
     refused(tmp_path / "o.npz", "belongs to another key")
     assert_one_line_error(run_encmc("record", "--key", key, "--duration", "0.1", "--out", str(tmp_path / "x.h5"),
                                     "--truth", str(tmp_path / "x.csv")), "name the truth file .npz")

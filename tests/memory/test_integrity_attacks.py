@@ -126,12 +126,12 @@ def test_replay_verifies_the_content_before_the_first_step(lab: Path, tmp_path: 
     """An archive multiplied by Enc(2) with a stale digest: encmc 0.1 ran its steps before the digest failed."""
     path = _copy(lab, tmp_path)
     key = encmc.load_key(tmp_path / "k.key")
-    doubled = encmc.scale(path, alpha=2, out=tmp_path / "doubled.h5")
+    doubled = encmc.scale(path, 2, out=tmp_path / "doubled.h5")
     with h5py.File(doubled.archive, "r+") as f, h5py.File(path) as g:
         f.attrs["content_digest"] = g.attrs["content_digest"]  # stale: the original's
     steps = []
     with pytest.raises(ArchiveError, match="content digest does not match"):
-        encmc.replay(doubled.archive, key, on_step=lambda done, total: steps.append(done))
+        encmc.replay(doubled.archive, key, loop=encmc.Loop(on_step=lambda done, total: steps.append(done)))
     assert steps == []
 
 

@@ -64,7 +64,7 @@ def test_export_of_a_retimed_archive_is_the_interpolation(lab, sk128, factor: fl
 
 def test_replay_of_a_retimed_archive_follows_the_slow_motion(lab, sk128, tmp_path: Path) -> None:
     folder, runs = lab
-    api.retime(folder / "free.h5", 2.0, tmp_path / "slow.h5")
+    api.retime(folder / "free.h5", 2.0, out=tmp_path / "slow.h5")
     rep = api.replay(tmp_path / "slow.h5", sk128)
     m = rep.metrics
     assert m["steps"] == 2 * runs["free"].metrics["steps"] - 1
@@ -77,7 +77,7 @@ def test_replay_of_a_retimed_archive_follows_the_slow_motion(lab, sk128, tmp_pat
     assert np.max(np.abs(rep.trace["target_theta"] - slow)) < 2 * count
     assert np.sqrt(np.mean((rep.trace["theta_f"] - slow) ** 2)) < 0.005 * np.ptp(slow)
     # Dec+ really summed the pairs: the plaintext follower of the same archive moves the same way
-    plain = api.replay(tmp_path / "slow.h5", sk128, follower="plaintext")
+    plain = api.replay(tmp_path / "slow.h5", sk128, loop=api.Loop(follower="plaintext"))
     assert np.max(np.abs(plain.trace["theta_f"] - rep.trace["theta_f"])) < 1e-3
 
 
@@ -117,23 +117,23 @@ def test_refusals_are_one_line_and_write_nothing(lab, sk128, tmp_path: Path) -> 
     folder, _ = lab
     out = tmp_path / "x.h5"
     free = folder / "free.h5"
-    api.retime(free, 2, tmp_path / "r.h5")
+    api.retime(free, 2, out=tmp_path / "r.h5")
     other = secret.generate(128)
     record_session(get_scenario("free").override({"duration": 0.5}), other, tmp_path / "o.h5")
     record_session(get_scenario("free").override({"duration": 0.5, "controller.Ts": 0.01}), sk128, tmp_path / "t.h5")
     cases = [
-        (lambda: api.retime(free, 0, out), "must be a positive number"),
-        (lambda: api.retime(free, float("nan"), out), "must be a positive number"),
-        (lambda: api.retime(free, 2.0, out, gain=10.0), "at least 1000"),
-        (lambda: api.retime(free, 1e-300, out), "nothing of the motion"),
-        (lambda: api.retime(tmp_path / "r.h5", 2, out), "already retimed"),
-        (lambda: api.retime(free, 2, out, gain=1e30), "plaintext space"),
-        (lambda: api.cut(free, 2, 1, out), "do not select a part"),
-        (lambda: api.cut(free, 0.001, 0.002, out), "no whole step"),
-        (lambda: api.concat([free, tmp_path / "r.h5"], out), "otherwise than"),
-        (lambda: api.concat([free], out), "at least two"),
-        (lambda: api.concat([free, tmp_path / "o.h5"], out), "another public key"),
-        (lambda: api.concat([free, tmp_path / "t.h5"], out), "sampled at"),
+        (lambda: api.retime(free, 0, out=out), "must be a positive number"),
+        (lambda: api.retime(free, float("nan"), out=out), "must be a positive number"),
+        (lambda: api.retime(free, 2.0, out=out, gain=10.0), "at least 1000"),
+        (lambda: api.retime(free, 1e-300, out=out), "nothing of the motion"),
+        (lambda: api.retime(tmp_path / "r.h5", 2, out=out), "already retimed"),
+        (lambda: api.retime(free, 2, out=out, gain=1e30), "plaintext space"),
+        (lambda: api.cut(free, 2, 1, out=out), "do not select a part"),
+        (lambda: api.cut(free, 0.001, 0.002, out=out), "no whole step"),
+        (lambda: api.concat([free, tmp_path / "r.h5"], out=out), "otherwise than"),
+        (lambda: api.concat([free], out=out), "at least two"),
+        (lambda: api.concat([free, tmp_path / "o.h5"], out=out), "another public key"),
+        (lambda: api.concat([free, tmp_path / "t.h5"], out=out), "sampled at"),
     ]
     usage = {"must be a positive number", "at least 1000", "nothing of the motion", "do not select a part",
              "no whole step", "at least two"}  # option values (exit 2); the rest is what the archives hold (1)
@@ -166,9 +166,9 @@ def test_an_edit_in_time_gets_a_new_recording_id(lab, tmp_path: Path) -> None:
     folder, _ = lab
     with open_archive(folder / "free.h5") as archive:
         original = archive.session["recording_id"]
-    api.cut(folder / "free.h5", 0.5, None, tmp_path / "c.h5")
-    api.retime(folder / "free.h5", 2.0, tmp_path / "r.h5")
-    api.concat([folder / "free.h5", folder / "free.h5"], tmp_path / "j.h5")
+    api.cut(folder / "free.h5", 0.5, None, out=tmp_path / "c.h5")
+    api.retime(folder / "free.h5", 2.0, out=tmp_path / "r.h5")
+    api.concat([folder / "free.h5", folder / "free.h5"], out=tmp_path / "j.h5")
     api.scale(folder / "free.h5", (2, 1), out=tmp_path / "s.h5")
     ids = {}
     for name in ("c", "r", "j", "s"):
@@ -199,7 +199,7 @@ def test_a_retimed_archive_verifies_and_a_damaged_one_is_refused(lab, tmp_path: 
     from encmc_cli.memory.retime import retime_archive
 
     folder, _ = lab
-    api.retime(folder / "free.h5", 2.0, tmp_path / "r.h5")
+    api.retime(folder / "free.h5", 2.0, out=tmp_path / "r.h5")
     with open_archive(tmp_path / "r.h5", content=False) as archive:  # unpinned: provenance hashes every term
         entries = archive.provenance([])
         assert archive.history_failure(entries) is None and entries[-1].data is True

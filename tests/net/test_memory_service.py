@@ -410,11 +410,11 @@ def test_a_refusal_of_a_fetched_archive_names_its_address_not_the_temporary_copy
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", WeakKeyWarning)
-        api.record(key128.with_suffix(".key"), duration=0.2, out=memory.root / "m2.h5")  # stored, never signed
+        api.record(key128.with_suffix(".key"), api.build_scenario('free', duration=0.2), out=memory.root / "m2.h5")  # stored, never signed
         _, pub = generate_signing_key(tmp_path / "alice", force=False)
-        remote = {"memory_key": zpub(tkeys["memory"]), "identity": zkey(tkeys["robot"])}
-        _, failure = api.inspect(_url(memory, "m2"), trust=[pub], **remote)
+        remote = api.Remote(memory_key=zpub(tkeys["memory"]), identity=zkey(tkeys["robot"]))
+        _, failure = api.inspect(_url(memory, "m2"), trust=[pub], remote=remote)
         with pytest.raises(EncmcError) as caught:
-            api.replay(_url(memory, "m2"), key128.with_suffix(".key"), trust=[pub], **remote)
+            api.replay(_url(memory, "m2"), key128.with_suffix(".key"), trust=[pub], remote=remote)
     for what in (failure.what, caught.value.what):
         assert _url(memory, "m2.h5") in what and "encmc-fetch" not in what, what

@@ -205,10 +205,10 @@ def test_every_other_formats_suffix_is_refused_for_an_archive(lab: Path, suffix:
     from encmc_cli.errors import EncmcError
 
     with pytest.raises(EncmcError, match="an archive is HDF5; name it x.h5$"):
-        api.scale(lab / "long.h5", alpha=2, out=lab / f"x{suffix}")
+        api.scale(lab / "long.h5", 2, out=lab / f"x{suffix}")
     assert not (lab / f"x{suffix}").exists()
     with pytest.raises(EncmcError, match="name it x.h5$"):  # not x.h5.h5
-        api.scale(lab / "long.h5", alpha=2, out=lab / f"x.h5{suffix}")
+        api.scale(lab / "long.h5", 2, out=lab / f"x.h5{suffix}")
 
 
 def test_a_replay_samples_at_the_archives_period_unless_told_otherwise(lab: Path, tmp_path: Path) -> None:

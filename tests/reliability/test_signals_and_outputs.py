@@ -71,10 +71,10 @@ def test_no_key_of_any_kind_is_overwritten_by_data(lab: Path, tmp_path: Path) ->
     archive, key = lab / "a.h5", lab / "lab.key"
     assert_one_line_error(run_encmc("record", "--key", str(key), "--duration", "0.1", "--out", "z.zkey", "--force",
                                     cwd=tmp_path), "is a key file")
-    for call in (lambda: api.scale(archive, 2, out=tmp_path / "z.zpub", force=True),  # the rest through the API
-                 lambda: api.cut(archive, 0.1, None, tmp_path / "z.zkey", force=True),
-                 lambda: api.scale(archive, 2, out=tmp_path / "renamed.h5", force=True),
-                 lambda: api.export(archive, key, tmp_path / "signer.csv", force=True)):
+    for call in (lambda: api.scale(archive, 2, out=tmp_path / "z.zpub", edit=api.EditOptions(force=True)),  # the rest through the API
+                 lambda: api.cut(archive, 0.1, None, out=tmp_path / "z.zkey", edit=api.EditOptions(force=True)),
+                 lambda: api.scale(archive, 2, out=tmp_path / "renamed.h5", edit=api.EditOptions(force=True)),
+                 lambda: api.export(archive, key, api.Outputs(tmp_path / "signer.csv", force=True))):
         with pytest.raises(EncmcError, match="is a key file"):
             call()
     assert {name: (tmp_path / name).read_bytes() for name in keys} == keys
@@ -148,7 +148,7 @@ def test_a_scaling_that_would_store_an_infinite_float_is_refused(tmp_path: Path,
     import encmc_cli as encmc
 
     target = tmp_path / "a.h5"
-    encmc.record(encmc.generate_key(), scenario="free", duration=0.1, seed=1, out=target)
+    encmc.record(encmc.generate_key(), encmc.build_scenario("free", duration=0.1, seed=1), out=target)
     before = target.read_bytes()
     proc = run_encmc("scale", str(target), "--alpha", "2", "--in-place", *args)
     assert_one_line_error(proc, "not finite")

@@ -115,8 +115,7 @@ def test_two_joint_plaintext_loop_couples_both_joints_and_compensates_gravity() 
 
 def test_two_joint_record_scale_retime_replay(tmp_path: Path, sk128) -> None:
     """Per-joint archives end to end through the API: record, inspect, scale per joint, retime, replay."""
-    rec = encmc.record(sk128, scenario="free", duration=3.0, seed=4, out=tmp_path / "two.h5",
-                       overrides={"robot.model": "yaw-pitch"})
+    rec = encmc.record(sk128, encmc.build_scenario("free", duration=3.0, seed=4, overrides={"robot.model": "yaw-pitch"}), out=tmp_path / "two.h5")
     assert set(rec.metrics["joints"]) == {"yaw", "pitch"} and set(rec.joint_traces) == {"yaw", "pitch"}
     with open_archive(tmp_path / "two.h5") as archive:
         assert archive.format_version == 4
@@ -131,10 +130,10 @@ def test_two_joint_record_scale_retime_replay(tmp_path: Path, sk128) -> None:
     np.testing.assert_allclose(pitch["target_theta"], rec.joint_traces["pitch"]["theta_l"], atol=count)
     for name, metrics in replay.metrics["joints"].items():  # the follower reproduces each joint's target
         assert metrics["rms_reproduction_error"] < 0.02 * max(metrics["target_range"], 0.1), name
-    encmc.export(tmp_path / "x2.h5", sk128, out=tmp_path / "x2.csv")
+    encmc.export(tmp_path / "x2.h5", sk128, tmp_path / "x2.csv")
     header = (tmp_path / "x2.csv").read_text().splitlines()[0]
     assert header == "t,theta.yaw,tau_ext.yaw,theta.pitch,tau_ext.pitch"
-    encmc.cut(tmp_path / "x2.h5", out=tmp_path / "part.h5", start=1.0, end=2.0)
+    encmc.cut(tmp_path / "x2.h5", 1.0, 2.0, out=tmp_path / "part.h5")
     encmc.concat([tmp_path / "part.h5", tmp_path / "part.h5"], out=tmp_path / "twice.h5")
     with open_archive(tmp_path / "twice.h5") as archive:
         assert archive.steps == 100 and len(archive.signals) == 4
@@ -145,7 +144,7 @@ def test_two_joint_record_scale_retime_replay(tmp_path: Path, sk128) -> None:
 
 
 def test_two_joint_refusals(tmp_path: Path, sk128) -> None:
-    encmc.record(sk128, scenario="free", duration=0.2, out=tmp_path / "two.h5", overrides={"robot.model": "yaw-pitch"})
+    encmc.record(sk128, encmc.build_scenario("free", duration=0.2, overrides={"robot.model": "yaw-pitch"}), out=tmp_path / "two.h5")
     from encmc_cli.crypto.keyfiles import save_key_pair
     save_key_pair(sk128, tmp_path / "k")
     text = run_encmc("replay", "two.h5", "--key", "k.key", cwd=tmp_path)  # every joint's lines in the summary
@@ -164,8 +163,7 @@ def test_two_joint_contact_replay_is_judged_against_the_true_torques(tmp_path: P
     """The fidelity metrics per joint: the truth file holds every joint's true torques, and a replay of the
     contact archive scaled by α_y = 2 on yaw reproduces twice the true contact torque there (tau_env_ratio is
     the follower's torque over α_y times the saving run's)."""
-    rec = encmc.record(sk128, scenario="arm2-contact", duration=7.0, seed=2, out=tmp_path / "c.h5",
-                       truth=tmp_path / "c-truth.npz")
+    rec = encmc.record(sk128, encmc.build_scenario("arm2-contact", duration=7.0, seed=2), out=tmp_path / "c.h5", truth=tmp_path / "c-truth.npz")
     assert (tmp_path / "c-truth.npz").stat().st_mode & 0o777 == 0o600
     encmc.scale(tmp_path / "c.h5", {"yaw": (1.0, 2.0)}, out=tmp_path / "c2.h5")
     replay = encmc.replay(tmp_path / "c2.h5", sk128, truth=tmp_path / "c-truth.npz")
@@ -174,7 +172,7 @@ def test_two_joint_contact_replay_is_judged_against_the_true_torques(tmp_path: P
     assert 0.85 < yaw["tau_env_ratio"] < 1.15, yaw
     from_traces = encmc.replay(tmp_path / "c2.h5", sk128, truth=rec.joint_traces)  # the API's own form
     assert from_traces.metrics["joints"]["yaw"]["tau_env_ratio"] == yaw["tau_env_ratio"]
-    encmc.record(sk128, scenario="arm2-free", duration=0.2, out=tmp_path / "d.h5")  # another recording
+    encmc.record(sk128, encmc.build_scenario("arm2-free", duration=0.2), out=tmp_path / "d.h5")  # another recording
     with pytest.raises(encmc.EncmcError, match="another recording"):
         encmc.replay(tmp_path / "d.h5", sk128, truth=tmp_path / "c-truth.npz")
 
@@ -264,7 +262,7 @@ def test_a_per_joint_archive_whose_joints_disagree_is_refused(tmp_path: Path, sk
     not agree could make them meet different signals, so it is damaged (before any digest is checked)."""
     import h5py
 
-    encmc.record(sk128, scenario="arm2-free", duration=0.2, out=tmp_path / "two.h5")
+    encmc.record(sk128, encmc.build_scenario("arm2-free", duration=0.2), out=tmp_path / "two.h5")
     with h5py.File(tmp_path / "two.h5", "r+") as f:
         damage(f)
     with pytest.raises(encmc.ArchiveError, match=needle):
@@ -305,8 +303,7 @@ def test_an_mjcf_file_of_ones_own_with_three_joints(tmp_path: Path, sk128) -> No
     encmc cannot drive is refused with one line."""
     model = tmp_path / "three.xml"
     model.write_text(_THREE_JOINTS)
-    rec = encmc.record(sk128, scenario="free", duration=2.0, seed=1, out=tmp_path / "three.h5",
-                       overrides={"robot.model": str(model)})
+    rec = encmc.record(sk128, encmc.build_scenario("free", duration=2.0, seed=1, overrides={"robot.model": str(model)}), out=tmp_path / "three.h5")
     assert list(rec.metrics["joints"]) == ["yaw", "tilt", "twist"]
     assert all(m["rms_position_error"] < 0.01 for m in rec.metrics["joints"].values())
     replay = encmc.replay(tmp_path / "three.h5", sk128)
@@ -329,10 +326,8 @@ def test_an_mjcf_file_of_ones_own_with_three_joints(tmp_path: Path, sk128) -> No
 
 def test_a_safe_stop_names_its_arm_and_joint(tmp_path: Path, sk128) -> None:
     # the pitch link falls under gravity at the start: faster than a declared |ω| of 0.2 rad/s
-    from encmc_cli.errors import SafeStop
     with pytest.raises(SafeStop, match=r"(leader|follower) pitch: signal 'omega'"):
-        encmc.record(sk128, scenario="arm2-free", duration=1.0, out=tmp_path / "x.h5",
-                     overrides={"bounds.omega": 0.2})
+        encmc.record(sk128, encmc.build_scenario("arm2-free", duration=1.0, overrides={"bounds.omega": 0.2}), out=tmp_path / "x.h5")
     assert not (tmp_path / "x.h5").exists()
 
 
@@ -345,7 +340,7 @@ def test_a_model_file_is_tied_to_its_recordings(tmp_path: Path, sk128) -> None:
     cwd = os.getcwd()
     os.chdir(tmp_path)
     try:
-        encmc.record(sk128, scenario="free", duration=0.4, out="a.h5", overrides={"robot.model": "three.xml"})
+        encmc.record(sk128, encmc.build_scenario("free", duration=0.4, overrides={"robot.model": "three.xml"}), out="a.h5")
     finally:
         os.chdir(cwd)
     with open_archive(tmp_path / "a.h5") as archive:
@@ -354,7 +349,7 @@ def test_a_model_file_is_tied_to_its_recordings(tmp_path: Path, sk128) -> None:
     model.write_text(_THREE_JOINTS.replace('gear="0.48"/></actuator>', 'gear="0.5"/></actuator>'))
     with pytest.raises(encmc.EncmcError, match="not the one .* was recorded with"):
         encmc.replay(tmp_path / "a.h5", sk128)
-    encmc.record(sk128, scenario="arm2-free", duration=0.4, out=tmp_path / "b.h5")
+    encmc.record(sk128, encmc.build_scenario("arm2-free", duration=0.4), out=tmp_path / "b.h5")
     with pytest.raises(encmc.EncmcError, match="robot"):
         encmc.concat([tmp_path / "b.h5", tmp_path / "a.h5"], out=tmp_path / "ab.h5")
 
@@ -363,7 +358,7 @@ def test_figures_of_every_joint_are_checked_before_the_run(tmp_path: Path, sk128
     (tmp_path / "figs").mkdir()
     (tmp_path / "figs" / "r-saving-pitch.png").write_bytes(b"mine")
     with pytest.raises(encmc.EncmcError, match="already exists"):
-        encmc.record(sk128, scenario="arm2-free", duration=0.2, out=tmp_path / "r.h5", plot=tmp_path / "figs")
+        encmc.record(sk128, encmc.build_scenario("arm2-free", duration=0.2), out=encmc.Outputs(path=tmp_path / "r.h5", plot=tmp_path / "figs"))
     assert not (tmp_path / "r.h5").exists() and (tmp_path / "figs" / "r-saving-pitch.png").read_bytes() == b"mine"
 
 
@@ -374,10 +369,10 @@ def test_a_replay_begins_where_the_motion_does(tmp_path: Path, sk128) -> None:
     from encmc_cli.memory.reader import open_archive as opened
     count = 2 * math.pi / 51200
     for scenario in ("free", "arm2-free"):
-        rec = encmc.record(sk128, scenario=scenario, duration=4.0, seed=3, out=tmp_path / f"{scenario}.h5")
+        rec = encmc.record(sk128, encmc.build_scenario(scenario, duration=4.0, seed=3), out=tmp_path / f"{scenario}.h5")
         t, theta = rec.trace["t"], np.abs(rec.trace["theta_l"])
         start = float(t[np.argmax(np.where((t > 1.0) & (t < 3.0), theta, 0.0))])  # where yaw is farthest out
-        encmc.cut(tmp_path / f"{scenario}.h5", out=tmp_path / f"{scenario}-cut.h5", start=start, end=None)
+        encmc.cut(tmp_path / f"{scenario}.h5", start, None, out=tmp_path / f"{scenario}-cut.h5")
         replay = encmc.replay(tmp_path / f"{scenario}-cut.h5", sk128)
         for trace in (replay.joint_traces or {"yaw": replay.trace}).values():
             assert abs(trace["theta_f"][0] - trace["target_theta"][0]) <= count
@@ -385,7 +380,6 @@ def test_a_replay_begins_where_the_motion_does(tmp_path: Path, sk128) -> None:
         assert abs(yaw["target_theta"][0]) > 0.1  # it does begin mid-motion
         assert replay.metrics["max_reproduction_error"] < 0.05
         # the start pose is a decoded value: checked against its declared bound before the follower is placed
-        from encmc_cli.errors import SafeStop
         with pytest.raises(SafeStop, match="exceeds its declared bound"):
             encmc.replay(tmp_path / f"{scenario}-cut.h5", sk128, overrides={"bounds.theta": 0.05})
     scenario = get_scenario("arm2-free").override({"duration": 2.0})
@@ -401,7 +395,6 @@ def test_a_replay_begins_where_the_motion_does(tmp_path: Path, sk128) -> None:
 def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Path, sk128, loop: str) -> None:
     """The safe stop's order on the robot: after the refused reading, ``stop`` (zero current), then the period's
     ``hold``, then the end of the run's ``stop`` and ``close``; never a ``hold`` with the last current applied."""
-    from encmc_cli.errors import SafeStop
     from encmc_cli.loops.loading import loading_steps
     from encmc_cli.loops.saving import saving_steps
     scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
@@ -414,7 +407,7 @@ def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Pa
             for _ in saving_steps(tight, sk128, robots=robots):
                 pass
     else:
-        encmc.record(sk128, scenario="arm2-free", duration=1.0, out=tmp_path / "a.h5")
+        encmc.record(sk128, encmc.build_scenario("arm2-free", duration=1.0), out=tmp_path / "a.h5")
         robots = (_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment())),)
         with open_archive(tmp_path / "a.h5") as archive, pytest.raises(SafeStop) as info:
             for _ in loading_steps(tight, sk128, archive, robot=robots[0]):
@@ -458,7 +451,7 @@ def test_a_lost_controller_stops_the_robot_before_the_period_passes(tmp_path: Pa
             for _ in saving_steps(scenario, sk128, options, controllers=_Unanswered, robots=robots):
                 pass
     else:
-        encmc.record(sk128, scenario="arm2-free", duration=1.0, out=tmp_path / "a.h5")
+        encmc.record(sk128, encmc.build_scenario("arm2-free", duration=1.0), out=tmp_path / "a.h5")
         robots = (_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment())),)
         with open_archive(tmp_path / "a.h5") as archive, pytest.raises(ControllerLost):
             for _ in loading_steps(scenario, sk128, archive, options, controllers=_Unanswered,

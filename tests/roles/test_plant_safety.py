@@ -50,7 +50,7 @@ def _with_row_replaced(source: Path, target: Path, step: int, theta: float) -> N
 
 @pytest.fixture
 def forged(tmp_path: Path, sk128) -> Path:
-    encmc.record(sk128, scenario="free", duration=1.0, seed=1, out=tmp_path / "good.h5")
+    encmc.record(sk128, encmc.build_scenario("free", duration=1.0, seed=1), out=tmp_path / "good.h5")
     _with_row_replaced(tmp_path / "good.h5", tmp_path / "forged.h5", TAMPERED_STEP, 300.0)
     return tmp_path / "forged.h5"
 
@@ -233,7 +233,7 @@ def test_products_claiming_another_group_are_refused(sk128, sk2048) -> None:
 def test_export_of_a_huge_plaintext_is_one_line(tmp_path: Path, sk2048) -> None:
     """A valid ciphertext of m ~ p in an archive made export raise OverflowError (float(m)); now it is refused."""
     encmc.save_key(sk2048, tmp_path / "k")
-    encmc.record(sk2048, scenario="free", duration=0.2, seed=1, out=tmp_path / "good.h5")
+    encmc.record(sk2048, encmc.build_scenario("free", duration=0.2, seed=1), out=tmp_path / "good.h5")
     with reader.open_archive(tmp_path / "good.h5") as archive:
         pk = archive.public_key
         blocks = [{n: np.array(r) for n, r in b.items()} for _, b in archive.stream(raw=True)]
@@ -252,7 +252,7 @@ def test_a_forged_first_row_is_refused_by_the_start_pose_check(tmp_path: Path, s
     start pose is a decoded value, refused against its bound before the follower is placed or any step runs
     (the stop has no step: it is not the first period's check)."""
     from encmc_cli.roles.plant import start_pose
-    encmc.record(sk128, scenario="free", duration=1.0, seed=1, out=tmp_path / "good.h5")
+    encmc.record(sk128, encmc.build_scenario("free", duration=1.0, seed=1), out=tmp_path / "good.h5")
     _with_row_replaced(tmp_path / "good.h5", tmp_path / "first.h5", 0, 4.0)
     scenario = get_scenario("free").override({"duration": 1.0})
     with reader.open_archive(tmp_path / "first.h5") as archive:
@@ -323,7 +323,7 @@ def test_the_start_pose_is_rounded_to_the_followers_encoder_counts(tmp_path: Pat
     """θ = 0.5 rad at step 0 becomes the nearest multiple of 2π / counts (as the encoder reads it); with no
     encoder (0 counts) the decoded value itself."""
     from encmc_cli.roles.plant import start_pose
-    encmc.record(sk128, scenario="free", duration=1.0, seed=1, out=tmp_path / "good.h5")
+    encmc.record(sk128, encmc.build_scenario("free", duration=1.0, seed=1), out=tmp_path / "good.h5")
     _with_row_replaced(tmp_path / "good.h5", tmp_path / "half.h5", 0, 0.5)
     with reader.open_archive(tmp_path / "half.h5") as archive:
         (pose,) = start_pose(archive, sk128, ["theta"], [counts], math.pi)
@@ -337,7 +337,7 @@ def test_the_start_pose_is_rounded_to_the_followers_encoder_counts(tmp_path: Pat
 def test_a_wrong_key_is_named_by_both_fingerprints_first_16_digits(tmp_path: Path, sk128) -> None:
     from encmc_cli.errors import KeyFileError
     from encmc_cli.roles.plant import decrypt_signals
-    encmc.record(sk128, scenario="free", duration=0.2, seed=1, out=tmp_path / "a.h5")
+    encmc.record(sk128, encmc.build_scenario("free", duration=0.2, seed=1), out=tmp_path / "a.h5")
     other = secret.generate(128)
     with reader.open_archive(tmp_path / "a.h5") as archive, pytest.raises(KeyFileError) as refused:
         decrypt_signals(archive, other)

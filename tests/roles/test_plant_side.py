@@ -147,7 +147,7 @@ def test_a_non_member_first_row_of_an_unverified_archive_is_refused_by_the_reade
 
     from encmc_cli.memory import format as fmt
 
-    encmc.record(sk128, scenario="free", duration=0.2, seed=1, out=tmp_path / "a.h5")
+    encmc.record(sk128, encmc.build_scenario("free", duration=0.2, seed=1), out=tmp_path / "a.h5")
     with h5py.File(tmp_path / "a.h5", "r+") as f:
         ds = f["signals/theta/ciphertext"]
         c1, c2 = fmt.from_rows(ds[0:1])
@@ -250,7 +250,7 @@ def test_a_component_outside_1_to_p_minus_1_is_refused_at_any_entry(sk128, entry
 
 def test_decrypted_signals_carry_their_sample_times(tmp_path: Path, sk128) -> None:
     from encmc_cli.roles.plant import decrypt_signals
-    encmc.record(sk128, scenario="free", duration=0.2, seed=1, out=tmp_path / "a.h5")
+    encmc.record(sk128, encmc.build_scenario("free", duration=0.2, seed=1), out=tmp_path / "a.h5")
     with reader.open_archive(tmp_path / "a.h5") as archive:
         ts, steps = float(archive.session["Ts"]), archive.steps
         assert np.array_equal(decrypt_signals(archive, sk128)["t"], np.arange(steps) * ts) and steps > 1
@@ -262,7 +262,7 @@ def test_an_unverified_archive_is_decrypted_with_the_readers_membership_check(tm
     from encmc_cli.memory import format as fmt
     from encmc_cli.roles.plant import decrypt_signals
 
-    encmc.record(sk128, scenario="free", duration=0.2, seed=1, out=tmp_path / "a.h5")
+    encmc.record(sk128, encmc.build_scenario("free", duration=0.2, seed=1), out=tmp_path / "a.h5")
     with h5py.File(tmp_path / "a.h5", "r+") as f:
         ds = f["signals/tau_ext/ciphertext"]
         c1, c2 = fmt.from_rows(ds[3:4])

@@ -42,7 +42,7 @@ def _produce(pk: PublicKey, window: int | None, conn: Connection, batch: int) ->
         while workers.parent_alive():  # the buffer's bytes: nothing to pickle
             payload = _triples(pk, tables, batch).tobytes()
             while workers.parent_alive():
-                if select.select([], [conn], [], workers.POLL)[1]:  # room in the pipe (else check the parent)
+                if select.select([], [conn], [], workers.poll())[1]:  # room in the pipe (else check the parent)
                     conn.send_bytes(payload)
                     break
     except (BrokenPipeError, ConnectionResetError):  # the parent closed its end: nobody wants more

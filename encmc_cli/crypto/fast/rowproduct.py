@@ -78,7 +78,7 @@ def _serve(conn: object, shared: mmap.mmap, capacity: int, factors: list[int], p
     mp_factors, mp_p = [mpz(f) for f in factors], mpz(p)
     while True:
         try:
-            while not conn.poll(workers.POLL):
+            while not conn.poll(workers.poll()):
                 if not workers.parent_alive():
                     return
             message = conn.recv_bytes()

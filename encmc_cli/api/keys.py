@@ -1,0 +1,217 @@
+"""Keys: generating, saving and loading the ElGamal key pair (the plant side's), and the self-check of a key and
+of this installation."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Any, Union
+
+from encmc_cli.api.options import KeyFile, Passphrase, PathLike
+from encmc_cli.crypto import keyfiles
+from encmc_cli.crypto.public import SECURE_BITS, PublicKey
+from encmc_cli.crypto.secret import SecretKey
+from encmc_cli.errors import ParameterError, WeakKeyWarning
+from encmc_cli.memory.provenance import Signer, load_signer
+
+__all__ = ["KeyLike", "MIN_BITS", "MAX_BITS", "check_bits", "generate_key", "save_key", "load_key",
+           "load_public_key", "secret_key", "signer", "selfcheck"]
+
+#: A secret key, the path of its file, or its file with the passphrase that unseals it.
+KeyLike = Union[SecretKey, PathLike, KeyFile]
+
+#: Key sizes :func:`generate_key` accepts (bits of p).
+MIN_BITS, MAX_BITS = 64, 16384
+
+
+def warn_if_weak(bits: int) -> None:
+    """A :class:`WeakKeyWarning` for a key below SECURE_BITS (for reproducing the paper only)."""
+    if bits < SECURE_BITS:
+        warnings.warn(f"a {bits}-bit key is breakable and is for reproducing the paper only; use --bits "
+                      f"{SECURE_BITS} or more for anything real", WeakKeyWarning, stacklevel=3)
+
+
+def check_bits(bits: int) -> None:
+    """Refuse a key size outside [MIN_BITS, MAX_BITS] before any work.
+
+    Parameters
+    ----------
+    bits : int
+        Bit length of the safe prime p.
+    """
+    if isinstance(bits, bool) or not isinstance(bits, int) or not MIN_BITS <= bits <= MAX_BITS:
+        raise ParameterError(f"--bits {bits} is out of range", f"choose {MIN_BITS} to {MAX_BITS} (2048 or more "
+                             "for real use)")
+
+
+def generate_key(bits: int = 2048, group: str | None = None, full_exponents: bool = False) -> SecretKey:
+    """Generate an ElGamal key pair over a safe-prime group (nothing is written; see :func:`save_key`).
+
+    Parameters
+    ----------
+    bits : int
+        Bit length of the safe prime p; 2048, 3072 and 4096 use the RFC 7919 groups (instant), other sizes a
+        fresh safe prime. Below 2048 bits the key is breakable and a :class:`WeakKeyWarning` says so.
+    group : str, optional
+        ``"ffdhe2048"``, ``"ffdhe3072"``, ``"ffdhe4096"`` or ``"fresh"`` (default: named where one exists).
+    full_exponents : bool
+        Exponents as long as q instead of twice the security level.
+
+    Returns
+    -------
+    SecretKey
+        The key pair (its public part is ``.public``).
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc
+    >>> key = encmc.generate_key(bits=2048)
+    >>> key.public.group.name
+    'ffdhe2048'
+    """
+    check_bits(bits)
+    warn_if_weak(bits)
+    from encmc_cli.crypto.secret import generate
+
+    return generate(bits, group, short_exponents=not full_exponents)
+
+
+def save_key(key: SecretKey, prefix: PathLike, force: bool = False,
+             passphrase: bytes | None = None) -> tuple[Path, Path]:
+    """Write ``PREFIX.pub`` and ``PREFIX.key`` (mode 0600; s sealed under ``passphrase`` if given).
+
+    Parameters
+    ----------
+    key : SecretKey
+        The key pair to write.
+    prefix : str or path
+        The files' common name: PREFIX.pub and PREFIX.key.
+    force : bool
+        Overwrite existing key files.
+    passphrase : bytes, optional
+        Seal the secret exponent under it (scrypt and AES-GCM).
+
+    Returns
+    -------
+    (Path, Path)
+        The public and the secret key file.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> pub, sec = encmc.save_key(encmc.generate_key(), folder / "lab")
+    >>> oct(sec.stat().st_mode & 0o777)
+    '0o600'
+    """
+    return keyfiles.save_key_pair(key, prefix, force=force, passphrase=passphrase)
+
+
+def load_key(path: PathLike, passphrase: Passphrase = None) -> SecretKey:
+    """Read and validate a secret key file (``PREFIX.key``, or ``PREFIX``); refused if others can read it.
+
+    Parameters
+    ----------
+    path : str or path
+        The key file, or its prefix.
+    passphrase : bytes or callable, optional
+        The passphrase of a sealed key, or a function that returns it (called only if the file is sealed).
+
+    Returns
+    -------
+    SecretKey
+        The key pair.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = encmc.save_key(encmc.generate_key(), folder / "lab")
+    >>> encmc.load_key(folder / "lab").public.group.bits
+    2048
+    """
+    source = (lambda: passphrase) if isinstance(passphrase, bytes) else passphrase
+    key = keyfiles.load_secret_key(keyfiles.resolve_key_file(path, ".key"), passphrase=source)
+    warn_if_weak(key.public.group.bits)
+    return key
+
+
+def load_public_key(path: PathLike) -> PublicKey:
+    """Read and validate a public key file (``PREFIX.pub``; a secret key file gives its public part).
+
+    Parameters
+    ----------
+    path : str or path
+        The key file, or its prefix.
+
+    Returns
+    -------
+    PublicKey
+        The public key.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> key = encmc.generate_key()
+    >>> _ = encmc.save_key(key, folder / "lab")
+    >>> encmc.load_public_key(folder / "lab.pub").fingerprint == key.public.fingerprint
+    True
+    """
+    return keyfiles.load_public_key(keyfiles.resolve_key_file(path, ".pub"))
+
+
+def secret_key(key: KeyLike) -> SecretKey:
+    """``key`` itself, or read from its file (unsealed with its passphrase, where a :class:`KeyFile` gives one).
+
+    Parameters
+    ----------
+    key : SecretKey, path or KeyFile
+        The key, its file, or its file and passphrase.
+
+    Returns
+    -------
+    SecretKey
+        The key pair.
+    """
+    if isinstance(key, SecretKey):
+        return key
+    if isinstance(key, KeyFile):
+        return load_key(key.path, key.passphrase)
+    return load_key(key)
+
+
+def signer(sign_key: Signer | PathLike | None) -> Signer | None:
+    """A signing function: ``sign_key`` itself where it is one, else read from its file."""
+    if sign_key is None or callable(sign_key):
+        return sign_key
+    return load_signer(Path(sign_key))
+
+
+def selfcheck(key: KeyLike, trials: int = 20) -> dict[str, Any]:
+    """Check a key and this installation end to end (Enc/Dec, ⊗, Dec+ on random data; the C arithmetic against
+    the reference path).
+
+    Parameters
+    ----------
+    key : SecretKey, path or KeyFile
+        The key to check.
+    trials : int
+        Random trials of each operation (1 to 10000).
+
+    Returns
+    -------
+    dict
+        ``"ok"`` says whether all agreed; the other keys, what each check found.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc
+    >>> encmc.selfcheck(encmc.generate_key(), trials=2)["ok"]
+    True
+    """
+    from encmc_cli.checks import run_selfcheck
+
+    if isinstance(trials, bool) or not isinstance(trials, int) or not 1 <= trials <= 10000:
+        raise ParameterError(f"--trials {trials} is out of range", "choose 1 to 10000")
+    return run_selfcheck(secret_key(key), trials)
