@@ -52,7 +52,7 @@ class Parameter:
     choices: tuple[str, ...] = ()
     optional: bool = False  # None is a valid value (e.g. "no block")
     multiple_of: int = 1  # an int must be a multiple of this
-    flag: str | None = None  # the command-line option that gives it, where it has its own (--duration)
+    flag: str | None = None  # the API parameter that gives it, where it has its own (duration: --duration)
 
     def range_text(self) -> str:
         """The valid values as a person reads them, e.g. "(0, 1000]" or "sines | press"."""
@@ -67,8 +67,8 @@ class Parameter:
 
     def _refuse(self, value: Any, why: str) -> ParameterError:
         unit = f" [{self.unit}]" if self.unit else ""
-        # named as the user gave it: its own option, or the registry's name (--set NAME=VALUE)
-        named, example = (self.flag, f"{self.flag} {self.default!r}") if self.flag else \
+        # named as the user gave it: its own parameter (the CLI's own option), or the registry's name (--set)
+        named, example = (f"«{self.flag}»", f"«{self.flag}» {self.default!r}") if self.flag else \
             (f"parameter {self.name}", f"{self.name}={self.default!r}")
         return ParameterError(f"{named}{unit}: {value!r} {why}",
                               f"give a value in {self.range_text()}, e.g. {example}"

@@ -1,19 +1,60 @@
-"""The one error type a user sees: what is wrong and what to do, printed as one line by the CLI."""
+"""The one error type a user sees: what is wrong and what to do, printed as one line by the CLI.
+
+An error carries data, not a rendering: a parameter it names is written «name» in its text (the API's keyword,
+e.g. «max_misses»; «set:NAME» for a scenario parameter given by name). ``what`` and ``fix`` read it as the API
+caller wrote it (``max_misses``, ``overrides["NAME"]``); the command line renders the same error with its flags
+(``--max-misses``, ``--set NAME``) and its exit code (:mod:`encmc_cli.cli.render`).
+"""
 
 from __future__ import annotations
+
+import re
+from collections.abc import Callable
+
+#: A parameter named in an error's text: «name», or «set:NAME» for a scenario parameter.
+_NAMED = re.compile(r"«([A-Za-z_][\w.:-]*)»")
+
+
+def api_name(name: str) -> str:
+    """How the Python API names parameter ``name`` in a message: its keyword, or ``overrides["NAME"]``."""
+    kind, _, rest = name.partition(":")
+    return f'overrides["{rest}"]' if kind == "set" and rest else name
+
+
+def rendered(text: str, name_of: Callable[[str], str]) -> str:
+    """``text`` with each «parameter» written by ``name_of``."""
+    return _NAMED.sub(lambda m: name_of(m.group(1)), text)
 
 
 class EncmcError(Exception):
     """A failure caused by input, files or keys, never by a bug.
 
-    ``what`` says what is wrong, ``fix`` what the user can do about it. The CLI prints both on one line and
-    exits 1; library callers can catch the subclasses below.
+    ``what`` says what is wrong, ``fix`` what the user can do about it (with the parameters they name as the API
+    calls them); :meth:`render` gives both with other names for the parameters (the CLI's flags). The CLI
+    prints them on one line and exits 1 (2 for a :class:`ParameterError`); library callers can catch the
+    subclasses below.
     """
 
     def __init__(self, what: str, fix: str = "") -> None:
-        self.what = what
-        self.fix = fix
-        super().__init__(f"{what}; {fix}" if fix else what)
+        self.template = (what, fix)  # as written, parameters marked «name»
+        self.what = rendered(what, api_name)
+        self.fix = rendered(fix, api_name)
+        super().__init__(f"{self.what}; {self.fix}" if self.fix else self.what)
+
+    @property
+    def parameters(self) -> list[str]:
+        """The parameters the error names, in order (e.g. ["max_misses"], ["set:duration"])."""
+        return _NAMED.findall(" ".join(self.template))
+
+    def render(self, name_of: Callable[[str], str]) -> tuple[str, str]:
+        """(what, fix) with each parameter named by ``name_of`` (the CLI: its flag)."""
+        return rendered(self.template[0], name_of), rendered(self.template[1], name_of)
+
+    def replace_text(self, old: str, new: str) -> None:
+        """Write ``new`` for ``old`` in the message (e.g. a temporary copy's path for the address the user gave)."""
+        self.template = (self.template[0].replace(old, new), self.template[1].replace(old, new))
+        self.what, self.fix = self.what.replace(old, new), self.fix.replace(old, new)
+        self.args = (f"{self.what}; {self.fix}" if self.fix else self.what,)
 
 
 class KeyFileError(EncmcError):
@@ -32,13 +73,12 @@ class ArchiveError(EncmcError):
     """An archive is missing, corrupt, incomplete or of an unknown format."""
 
 
-class ParameterError(EncmcError):
-    """A usage error, so the command line exits with 2, as for Typer's own checks of an option: a scenario
-    parameter or an option of the wrong type or outside its valid range, options that contradict each other,
-    one that does not fit the archive named (a joint it lacks, another Ts), an output named like another
-    format. What the files hold or the system does (a corrupt archive, a full disk) is a failure: exit 1."""
-
-    exit_code = 2
+class ParameterError(EncmcError, ValueError):
+    """A usage error (a value the caller chose is wrong: a ValueError too): a scenario parameter or an option of
+    the wrong type or outside its valid range, options that contradict each other, one that does not fit the
+    archive named (a joint it lacks, another Ts), an output named like another format. The command line exits
+    with 2 for it, as for Typer's own checks of an option; what the files hold or the system does (a corrupt
+    archive, a full disk) is a failure: exit 1."""
 
 
 class EncmcWarning(UserWarning):

@@ -79,11 +79,11 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
         factors = edits.parse_alpha(alpha if isinstance(alpha, str) else ",".join(
             str(a) for a in (alpha if isinstance(alpha, (tuple, list)) else [alpha])))
     if in_place == (out is not None):
-        raise ParameterError("give exactly one of --out FILE and --in-place", "e.g. --out scaled.h5")
+        raise ParameterError("give exactly one of «out» FILE and «in_place»", "e.g. «out» scaled.h5")
     if is_memory(archive) or is_memory(out):
         if isinstance(factors, dict):
             raise ParameterError("α per joint on a memory service is not supported by protocol version 1",
-                                 "give one pair for every joint (--alpha AX,AY), or scale the file where it is")
+                                 "give one pair for every joint («alpha» AX,AY), or scale the file where it is")
         return _scale_on_memory(archive, factors, out, in_place, gain, alpha_bound, edit, remote)
     source = Path(archive)
     target = source if in_place else Path(out)
@@ -93,7 +93,7 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
                       "verified against a trusted key", EncmcWarning, stacklevel=2)
     if not in_place:
         if target.resolve() == source.resolve():
-            raise ParameterError("--out names the source archive", "use --in-place to replace it")
+            raise ParameterError("«out» names the source archive", "use «in_place» to replace it")
         check_new_archive(target, edit.force)
     metrics = edits.scale_file(source, factors, target, in_place, gain=gain, alpha_bound=alpha_bound,
                                force=edit.force, sign=sign, trusted=[load_trusted(Path(t)) for t in edit.trust],
@@ -109,18 +109,18 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
 
     if not is_memory(archive) or (out is not None and not is_memory(out)):
         raise ParameterError("scale reads and writes on one side: both files, or both on one memory",
-                             "give --out encmc://HOST:PORT/NAME on the source's memory (a memory's archive is scaled "
+                             "give «out» encmc://HOST:PORT/NAME on the source's memory (a memory's archive is scaled "
                              "there; encmc has no command that copies archives between a memory and files)")
     source = MemoryAddress.parse(archive)
     target = MemoryAddress.parse(out) if out is not None else source
     if target.port != source.port or (target.host != source.host
                                       and not set(resolve(target.host)) & set(resolve(source.host))):
-        raise ParameterError("--out names another memory than the source's", "scale on the memory that holds it")
+        raise ParameterError("«out» names another memory than the source's", "scale on the memory that holds it")
     if edit.sign_key is not None or edit.trust:
-        raise ParameterError("--sign-key and --trust are not supported on a memory service yet",
+        raise ParameterError("«sign_key» and «trust» are not supported on a memory service yet",
                              "scale a local file for a signed edit")
     if target.name == source.name and not in_place:
-        raise ParameterError("--out names the source archive", "use --in-place to replace it")
+        raise ParameterError("«out» names the source archive", "use «in_place» to replace it")
     if out is not None:
         check_memory_output_name(out)
     edits.check_factors(list(factors), gain, alpha_bound)  # the memory checks again; a usage error is ours
@@ -154,7 +154,7 @@ def _edit(sources: list[PathLike], out: PathLike, edit: EditOptions, what: str,
                       "verified against a trusted key", EncmcWarning, stacklevel=3)
     for path in paths:
         if target.exists() and path.exists() and os.path.samefile(target, path):
-            raise ParameterError("--out names a source archive", "write the edit to a new file")
+            raise ParameterError("«out» names a source archive", "write the edit to a new file")
     check_new_archive(target, edit.force)
     trusted = [load_trusted(Path(t)) for t in edit.trust]
     with contextlib.ExitStack() as stack:

@@ -40,7 +40,7 @@ def check_bits(bits: int) -> None:
         Bit length of the safe prime p.
     """
     if isinstance(bits, bool) or not isinstance(bits, int) or not MIN_BITS <= bits <= MAX_BITS:
-        raise ParameterError(f"--bits {bits} is out of range", f"choose {MIN_BITS} to {MAX_BITS} (2048 or more "
+        raise ParameterError(f"«bits» {bits} is out of range", f"choose {MIN_BITS} to {MAX_BITS} (2048 or more "
                              "for real use)")
 
 
@@ -213,5 +213,5 @@ def selfcheck(key: KeyLike, trials: int = 20) -> dict[str, Any]:
     from encmc_cli.checks import run_selfcheck
 
     if isinstance(trials, bool) or not isinstance(trials, int) or not 1 <= trials <= 10000:
-        raise ParameterError(f"--trials {trials} is out of range", "choose 1 to 10000")
+        raise ParameterError(f"«trials» {trials} is out of range", "choose 1 to 10000")
     return run_selfcheck(secret_key(key), trials)

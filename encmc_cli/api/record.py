@@ -82,8 +82,8 @@ def record(key: KeyLike, scenario: str | Scenario = "free", out: PathLike | Outp
     if to_memory:
         check_memory_output_name(outputs.path)
         if sign_key is not None:  # before the key, and before the memory is asked
-            raise ParameterError("--sign-key with a memory address is not supported (the signature covers digests "
-                                 "the memory computes)", "record to a file, or leave out --sign-key")
+            raise ParameterError("«sign_key» with a memory address is not supported (the signature covers digests "
+                                 "the memory computes)", "record to a file, or leave out «sign_key»")
     sk = secret_key(key)
     if truth is not None:
         check_truth_path(Path(truth))
@@ -94,7 +94,7 @@ def record(key: KeyLike, scenario: str | Scenario = "free", out: PathLike | Outp
     with contextlib.ExitStack() as stack:
         if to_memory:
             if outputs.plot is not None:
-                raise ParameterError("--plot with a memory address is not supported",
+                raise ParameterError("«plot» with a memory address is not supported",
                                      "record to a file for the figure, or plot the replay")
             address, client = memory_client(stack, outputs.path, remote.memory_key, remote.identity)
             from encmc_cli.net.memory_client import remote_writer
@@ -102,7 +102,7 @@ def record(key: KeyLike, scenario: str | Scenario = "free", out: PathLike | Outp
             target, writer, figure_path = Path(address.name), remote_writer(client, address.name), None
         else:
             if remote.memory_key is not None:
-                raise ParameterError("--memory-key without a memory address", "give --out encmc://HOST:PORT/NAME")
+                raise ParameterError("«memory_key» without a memory address", "give «out» encmc://HOST:PORT/NAME")
             target = Path(outputs.path) if outputs.path is not None else default_archive_path(chosen.name, stack)
             check_new_archive(target, outputs.force)
             joints = [joint.name for joint in robot_joints(chosen)]
@@ -139,7 +139,7 @@ def default_archive_path(scenario_name: str, stack: contextlib.ExitStack | None 
     """
     folder = Path("archives")
     if folder.exists() and not folder.is_dir():
-        raise EncmcError("archives is a file, not a folder", "move it away, or give --out")
+        raise EncmcError("archives is a file, not a folder", "move it away, or give «out»")
     if not folder.exists():
         folder.mkdir(exist_ok=True)
         if stack is not None:

@@ -88,10 +88,10 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
     (True, (50,))
     """
     if loop.follower not in FOLLOWERS:
-        raise ParameterError(f"--follower {loop.follower!r} is not encrypted or plaintext", "choose one of the two")
+        raise ParameterError(f"«follower» {loop.follower!r} is not encrypted or plaintext", "choose one of the two")
     if loop.follower == "plaintext" and remote.controller is not None:
         raise ParameterError("a plaintext follower runs its controller on the plant side, not on a service",
-                             "leave out --controller, or replay with --follower encrypted")
+                             "leave out «controller», or replay with «follower» encrypted")
     outputs = out if isinstance(out, Outputs) else Outputs(out)
     sk = secret_key(key)
     if outputs.path is not None:
@@ -109,7 +109,7 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
             loop: Loop, remote: Remote, trust: Any, truth: Any) -> Replay:
     if "duration" in (overrides or {}):
         raise ParameterError("replay runs for the archive's whole length; 'duration' cannot be set",
-                             "leave out --set duration=...")
+                             "leave out «set:duration»=...")
     with open_trusted(source, trust) as opened, contextlib.ExitStack() as stack:
         # checked before any work: the figures of an arm of several joints are one per joint
         figure_path = figure_target(outputs.plot, f"{source.stem}-loading", outputs.force, outputs.pdf,
@@ -136,12 +136,12 @@ def _scenario(opened: Archive, source: Path, scenario: str | None, overrides: di
     if robot["robot.model"] == EXTERNAL_ROBOT and "robot.model" not in (overrides or {}):
         raise ParameterError(f"{source} was recorded on robots of one's own (record_session(robots=...))",
                              "replay it on such a robot with encmc_cli.loops.loading.loading_steps("
-                             "robot=...), or give --set robot.model=...")
+                             "robot=...), or give «set:robot.model»=...")
     if scenario is not None and "robot.model" not in (overrides or {}) \
             and chosen.robot.model != robot["robot.model"]:  # the archive's arm would silently win
-        raise ParameterError(f"--scenario {scenario} is on the robot '{chosen.robot.model}', but {source} was "
+        raise ParameterError(f"«scenario» {scenario} is on the robot '{chosen.robot.model}', but {source} was "
                              f"recorded on '{robot['robot.model']}'",
-                             "choose a scenario of that robot, or --set robot.model=... to replay on another")
+                             "choose a scenario of that robot, or «set:robot.model»=... to replay on another")
     # the controller samples at the archive's Ts unless told otherwise (a different one is refused by the loop)
     timing = {} if "controller.Ts" in (overrides or {}) else {"controller.Ts": _archive_ts(opened)}
     chosen = chosen.override({**robot, **timing, **(overrides or {})})

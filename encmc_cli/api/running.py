@@ -33,7 +33,7 @@ def loop_options(loop: Loop, Ts: float) -> LoopOptions:
     max_misses = loop.max_misses
     if max_misses is not None and (isinstance(max_misses, bool) or not isinstance(max_misses, int)
                                    or max_misses < 1):
-        raise ParameterError(f"--max-misses {max_misses} is out of range", "give 1 or more")
+        raise ParameterError(f"«max_misses» {max_misses} is out of range", "give 1 or more")
     options = LoopOptions(sparse=loop.sparse, shared_plant=not loop.separate_plants,
                           **({"max_misses": max_misses} if max_misses is not None else {}))
     return realtime_options(options, Ts) if loop.realtime else options
@@ -45,7 +45,7 @@ def controllers(stack: contextlib.ExitStack, remote: Remote, sk: SecretKey, cloc
     currents take (:data:`REPLY_SHARE`); otherwise within ``net.timeout``."""
     if remote.controller is None:
         if remote.controller_key is not None:
-            raise ParameterError("--controller-key without --controller", "give the service's address too")
+            raise ParameterError("«controller_key» without «controller»", "give the service's address too")
         return None
     from encmc_cli.net.controller_client import remote_controllers
 

@@ -76,12 +76,12 @@ def build_scenario(name: str = "free", duration: float | None = None, seed: int 
     7
     """
     changes = dict(overrides or {})
-    for option, value, parameter in (("--duration", duration, "duration"), ("--seed", seed, "trajectory.seed")):
+    for option, value, parameter in (("duration", duration, "duration"), ("seed", seed, "trajectory.seed")):
         if value is None:
             continue
         if parameter in changes:  # one of them would be dropped silently
-            raise ParameterError(f"{option} and --set {parameter} are both given", "give it once")
-        # checked here, under the option's own name, so that a refusal does not answer in --set's syntax
+            raise ParameterError(f"«{option}» and «set:{parameter}» are both given", "give it once")
+        # checked here, under the parameter's own name, so that a refusal does not answer in --set's syntax
         changes[parameter] = dataclasses.replace(scenario_parameter(parameter), flag=option).parse(value)
     if "trajectory.seed" not in changes:
         changes["trajectory.seed"] = secrets.randbelow(2**63)

@@ -55,12 +55,12 @@ def study_delay(scenarios: list[str] | tuple[str, ...] = ("free", "contact"), ma
     from encmc_cli import studies
 
     if not (0 < step <= max_delay <= 10.0):
-        raise ParameterError(f"--step {step:g} and --max-delay {max_delay:g} s must satisfy 0 < step <= max-delay "
-                             "<= 10", "e.g. --max-delay 0.04 --step 0.0025")
+        raise ParameterError(f"«step» {step:g} and «max_delay» {max_delay:g} s must satisfy 0 < step <= max-delay "
+                             "<= 10", "e.g. «max_delay» 0.04 «step» 0.0025")
     if max_delay / step > MAX_STUDY_DELAYS:  # each delay is a whole run per scenario
-        raise ParameterError(f"--max-delay {max_delay:g} s in steps of {step:g} s is {max_delay / step:.3g} delays, "
+        raise ParameterError(f"«max_delay» {max_delay:g} s in steps of {step:g} s is {max_delay / step:.3g} delays, "
                              f"more than {MAX_STUDY_DELAYS}",
-                             f"raise --step to {max_delay / MAX_STUDY_DELAYS:g} s or more")
+                             f"raise «step» to {max_delay / MAX_STUDY_DELAYS:g} s or more")
     for name in scenarios:
         get_scenario(name)
     figure = figure_target(figures.plot, "delay-study", figures.force, figures.pdf)
@@ -110,7 +110,7 @@ def study_quantization(bits: list[int] | tuple[int, ...] = (128, 2048),
     gains = scenario_parameter("gains.xi")
     for e in exponents:  # 10.0**400 would overflow; 10^e must be a gain the scenario takes
         if not (isinstance(e, int) and -300 <= e <= 300 and gains.low < 10.0**e <= gains.high):
-            raise ParameterError(f"--exponent {e}: the gain 10^{e} is outside {gains.range_text()}",
+            raise ParameterError(f"«exponents» {e}: the gain 10^{e} is outside {gains.range_text()}",
                                  f"choose exponents up to {math.floor(math.log10(gains.high))}")
     figure = figure_target(figures.plot, "quantization-study", figures.force, figures.pdf)
     with warnings.catch_warnings():

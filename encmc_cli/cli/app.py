@@ -14,7 +14,7 @@ from rich.markup import escape
 
 from encmc_cli import __version__, interrupts
 from encmc_cli.cli import streams
-from encmc_cli.cli.render import emit_json, err, fail, out, path_error, warn
+from encmc_cli.cli.render import described, emit_json, err, fail, out, path_error, warn
 from encmc_cli.errors import EncmcError, EncmcWarning
 
 app = typer.Typer(
@@ -68,7 +68,7 @@ def main() -> None:
         err.print("[bold red]error:[/] interrupted; nothing was written")
         code = interrupts.exit_code()
     except EncmcError as exc:  # outside a command: stdout closed, or --help and --version unable to print
-        fail(exc.what, exc.fix)
+        fail(*described(exc)[:2])
         code = 1
     try:  # the interpreter flushes stdout once more at exit: a failure there is reported here, not as noise
         sys.stdout.flush()
@@ -76,7 +76,7 @@ def main() -> None:
         code = code or streams.BROKEN_PIPE
     except EncmcError as exc:
         if code == 0:
-            fail(exc.what, exc.fix)
+            fail(*described(exc)[:2])
             code = 1
     if code in (1, streams.BROKEN_PIPE):
         streams.silence_stdout()
@@ -138,6 +138,9 @@ def _command_path(args: list[str]) -> str:
 def _run() -> None:
     if "--install-completion" in sys.argv[1:]:
         _check_completion_targets()
+    from encmc_cli.cli.commands import register
+
+    register(sys.argv[1:])  # the command's own module (every module for the help and completion)
     interrupts.install()
     warnings.simplefilter("always", EncmcWarning)
     warnings.filterwarnings("ignore", category=RuntimeWarning)  # numpy's on NaN or empty data: the result says it

@@ -11,7 +11,7 @@ from rich.text import Text
 from encmc_cli.cli.deferred import api
 from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
-from encmc_cli.cli.render import emit_json, fail, out, print_summary, progress, reports_errors
+from encmc_cli.cli.render import described, emit_json, fail, out, print_summary, progress, reports_errors
 from encmc_cli.config import default, number_text
 
 
@@ -67,12 +67,13 @@ def inspect(
     """Show an archive's metadata and run every integrity check, without any key."""
     report, failure = api.inspect(inputs.archive(file), verify=verify, trust=trust,
                                   remote=api.Remote(memory_key=memory_key, identity=identity))
+    what, fix, _ = described(failure) if failure is not None else ("", "", 0)
     if as_json:  # a failed check also gives "error" and "fix", as every other command's failure does
-        emit_json(report if failure is None else {**report, "error": failure.what, "fix": failure.fix})
+        emit_json(report if failure is None else {**report, "error": what, "fix": fix})
     else:
         print_summary(f"archive {file}", _inspect_rows(file, report))
     if failure is not None:
-        raise fail(failure.what, failure.fix)
+        raise fail(what, fix)
 
 
 @app.command()

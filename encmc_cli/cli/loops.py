@@ -12,7 +12,7 @@ import typer
 from encmc_cli.cli.deferred import api
 from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
-from encmc_cli.cli.render import emit_json, progress, report, reports_errors
+from encmc_cli.cli.render import described, emit_json, progress, report, reports_errors
 from encmc_cli.errors import SafeStop
 from encmc_cli.sim.scenarios import SCENARIOS
 
@@ -33,7 +33,8 @@ def _safe_stop_reported(as_json: bool) -> Iterator[None]:
         yield
     except SafeStop as stop:
         if as_json:
-            emit_json({"error": stop.what, "fix": stop.fix, "safe_stop": stop.report()})
+            what, fix, _ = described(stop)
+            emit_json({"error": what, "fix": fix, "safe_stop": stop.report()})
             stop.json_reported = True  # reports_errors prints the line, not a second object
         raise
 

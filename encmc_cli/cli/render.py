@@ -18,7 +18,7 @@ from rich.table import Table
 from rich.text import Text
 
 from encmc_cli import interrupts
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, ParameterError
 
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 # Piped output gets a generous width, so tables are not squeezed into 80 columns for a file or another program.
@@ -40,6 +40,25 @@ _CONTROL = {c: f"\\x{c:02x}" for c in [*range(32), 127]} | {10: "\\n", 13: "\\r"
 def one_line(text: str) -> str:
     """``text`` with control characters escaped (see _CONTROL)."""
     return text.translate(_CONTROL)
+
+
+#: The command line's flag for each API parameter an error names where it is not --NAME-WITH-DASHES.
+FLAGS = {"exponents": "--exponent"}
+
+
+def flag(parameter: str) -> str:
+    """The command-line flag of API parameter ``parameter`` (``set:NAME``: ``--set NAME``)."""
+    kind, _, name = parameter.partition(":")
+    if kind == "set" and name:
+        return f"--set {name}"
+    return FLAGS.get(parameter, "--" + parameter.replace("_", "-"))
+
+
+def described(exc: EncmcError) -> tuple[str, str, int]:
+    """(what, fix, exit code) of an error as the command line says it: its parameters named by their flags,
+    exit 2 for a usage error (ParameterError, as for Typer's own checks of an option), 1 for any other."""
+    what, fix = exc.render(flag)
+    return what, fix, 2 if isinstance(exc, ParameterError) else 1
 
 
 def fail(what: str, fix: str = "", code: int = 1) -> typer.Exit:
@@ -70,9 +89,9 @@ def reports_errors(command: F) -> F:
         except EncmcError as exc:
             if interrupts.pending():  # e.g. a worker killed by the same signal: the signal is the cause
                 raise KeyboardInterrupt from None
+            what, fix, code = described(exc)
             if getattr(exc, "json_reported", False):
-                raise fail(exc.what, exc.fix) from None
-            what, fix, code = exc.what, exc.fix, getattr(exc, "exit_code", 1)
+                raise fail(what, fix) from None
         except OSError as exc:
             what, fix = path_error(exc)
         except RuntimeError as exc:

@@ -355,7 +355,7 @@ class Archive:
         """Turn whatever a damaged file makes h5py raise into one ArchiveError naming the file."""
         try:
             yield
-        except ArchiveError:
+        except EncmcError:  # said already (a usage error is a ValueError too: not h5py's damage)
             raise
         except _DAMAGE as exc:
             self.checks.append(Check(check, False, f"unreadable ({type(exc).__name__})"))

@@ -44,7 +44,7 @@ def local_copy(archive: PathLike, memory_key: PathLike | None, identity: PathLik
     errors then name the address, not the copy)."""
     if not is_memory(archive):
         if memory_key is not None:
-            raise ParameterError("--memory-key without a memory address", "give encmc://HOST:PORT/NAME")
+            raise ParameterError("«memory_key» without a memory address", "give encmc://HOST:PORT/NAME")
         yield Path(archive)
         return
     from encmc_cli.net.memory_client import MemoryAddress, fetched
@@ -60,6 +60,5 @@ def named(exc: EncmcError, local: Path, archive: PathLike) -> EncmcError:
     """``exc`` naming the archive as the user gave it (encmc://...), not its temporary copy, which is gone by the
     time the line is read."""
     if is_memory(archive) and str(local) in exc.what:
-        exc.what = exc.what.replace(str(local), canonical(archive))
-        exc.args = (f"{exc.what}; {exc.fix}" if exc.fix else exc.what,)
+        exc.replace_text(str(local), canonical(archive))
     return exc

@@ -27,7 +27,7 @@ def figure_target(plot: str | os.PathLike[str] | None, stem: str, force: bool, p
         return None
     folder = Path(plot)
     if folder.exists() and not folder.is_dir():
-        raise EncmcError(f"plot folder {folder} is a file", "give --plot a folder")
+        raise EncmcError(f"plot folder {folder} is a file", "give «plot» a folder")
     if not folder.is_dir():
         raise EncmcError(f"plot folder {folder} does not exist", "create it first")
     path = folder / f"{stem}.png"
@@ -65,5 +65,6 @@ def write_figures(result: Result, path: Path | None, pdf: bool, force: bool) -> 
         # what the command wrote (a replay's "archive" is what it read)
         done: Any = result.metrics.get("result") if type(result).__name__ == "Replay" else (
             result.metrics.get("archive") or result.metrics.get("result"))
-        raise EncmcError(exc.what + (f" (the figure only: {done} was written and is complete)" if done else ""),
-                         exc.fix) from None
+        what, fix = exc.template  # the parameters still marked, for the command line to name
+        raise EncmcError(what + (f" (the figure only: {done} was written and is complete)" if done else ""),
+                         fix) from None

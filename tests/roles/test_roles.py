@@ -62,9 +62,9 @@ def test_controller_side_and_memory_load_nothing_that_holds_a_secret_key(names: 
 
 @pytest.mark.parametrize("kind", ["controller", "memory"])
 def test_a_service_process_loads_nothing_that_holds_a_secret_key(kind: str) -> None:
-    """`encmc serve KIND` runs the command line with only the serve commands: what the process loads, up to the
+    """`encmc serve KIND` loads only the serve commands (cli/commands.py's table): what the process loads, up to the
     service's own modules and what they load when they work (writing, scaling), holds no secret key."""
-    probe = (f"import sys; sys.argv = ['encmc', 'serve', '{kind}']; import encmc_cli.cli; "
+    probe = (f"import sys; from encmc_cli.cli.commands import register; register(['serve', '{kind}']); "
              "import encmc_cli.net.memory_service, encmc_cli.net.controller_service, encmc_cli.memory.edits, "
              "encmc_cli.memory.writer, encmc_cli.memory.reader, encmc_cli.net.transport; "
              "print('\\n'.join(sys.modules))")
