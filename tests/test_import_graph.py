@@ -113,3 +113,9 @@ def test_the_loops_are_one_saving_and_one_loading_loop_over_the_robot_interface(
     for module in graph:  # nothing of the loops reaches into a simulation's arm but the robots
         if module.startswith("encmc_cli.loops."):
             assert "encmc_cli.sim.arm" not in graph[module], module
+
+
+def test_the_plant_side_reads_an_archive_through_the_rows_protocol_not_the_hdf5_reader() -> None:
+    graph = import_graph()
+    assert "encmc_cli.memory.reader" not in graph["encmc_cli.roles.plant"]
+    assert "encmc_cli.memory.rows" in graph["encmc_cli.roles.plant"]

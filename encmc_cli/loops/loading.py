@@ -78,8 +78,7 @@ class ArchiveRows:
         # on the wall clock, reading and checking a block happens between two periods: a short block
         rows = tunable("loops.realtime_block_rows") if self.clock is not None else CHUNK_ROWS
         # an archive verified in full before the loop (replay's default) is read pinned to what was verified
-        blocks = archive.stream_verified(rows) if archive.pinned else archive.stream(rows, check_members=True)
-        for start, block in blocks:
+        for start, block in archive.blocks(rows):
             loaded = [[archive.cipher_array(name, *block[key]) for key, name in keys] for keys in self.keys]
             if self.options.fast:
                 self.plant.hints.clear(self.slot)  # the last block's hints are of no further use

@@ -224,8 +224,7 @@ def scale_archive(
         # Pipelined: the worker computes its share of block k while the writer stores block k-1.
         with RowMultiplier(multiplier_factors, pk.group.p, width(pk), worker=worker) as multiplier:
             # a source verified in full (scale --trust) is read pinned to what was verified
-            stream = (archive.stream_verified(raw=True) if archive.pinned
-                      else archive.stream(check_members=False, raw=True))
+            stream = archive.blocks(raw=True)
             ready: Rows | None = None
             current = next(stream, None)
             if current is not None:

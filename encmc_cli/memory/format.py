@@ -26,6 +26,9 @@ FORMAT = "encmc-motion-archive"
 VERSION = 4
 SCHEME = "elgamal-qr-safe-prime"
 CHUNK_ROWS = default("memory.chunk_rows")
+#: Rows per pinned block: what a verified pass remembers of the data (one SHA-256 each), and the granularity at
+#: which later reads are checked against it (a divisor of both the chunk and the real-time block).
+PIN_ROWS = 64
 #: Root attributes the content digest leaves out: the digest itself and the mark written after it.
 UNDIGESTED = ("content_digest", "complete")
 

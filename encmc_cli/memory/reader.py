@@ -26,8 +26,8 @@ from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.public import PublicKey, public_key_from_fields
 from encmc_cli.errors import ArchiveError, EncmcError
-from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, Check, Rows, SignalSpec, content_digest,
-                                     from_rows, plain, rows_digest, signal_name, stream_keys, width)
+from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, PIN_ROWS, SCHEME, VERSION, Check, Rows, SignalSpec,
+                                     content_digest, from_rows, plain, rows_digest, signal_name, stream_keys, width)
 from encmc_cli.memory.provenance import EntryReport, entry_digest, verify_history
 
 _REQUIRED_ROOT = ("format", "format_version", "created_by", "complete", "content_digest")
@@ -45,10 +45,6 @@ _JOINT = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _DAMAGE = (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError, OverflowError, UnicodeError,
            AttributeError)
 
-
-#: Rows per pinned block: what a verified pass remembers of the data (one SHA-256 each), and the granularity at
-#: which later reads are checked against it (a divisor of both the chunk and the real-time block).
-PIN_ROWS = 64
 
 
 def _pin_digests(rows: np.ndarray) -> list[bytes]:
@@ -267,6 +263,15 @@ class Archive:
     def pinned(self) -> bool:
         """Whether the content was verified in full and every later read is checked against it."""
         return bool(self._pins)
+
+    def blocks(self, chunk_rows: int = CHUNK_ROWS, raw: bool = False) -> Iterator[tuple[int, Rows]]:
+        """The archive's rows, block by block ((first step, {stream: (c1, c2)}), or the packed uint8 rows with
+        ``raw``): pinned to the verified pass where the archive had one (:meth:`stream_verified`: what replay,
+        export and the edits read), else checked as they are read (:meth:`stream`; subgroup membership unless
+        ``raw``, whose consumers check what they use). What every reader of rows calls (:mod:`encmc_cli.memory.rows`)."""
+        if self.pinned:
+            return self.stream_verified(chunk_rows, raw=raw)
+        return self.stream(chunk_rows, check_members=not raw, raw=raw)
 
     def stream_verified(self, chunk_rows: int = CHUNK_ROWS, raw: bool = False) -> Iterator[tuple[int, Rows]]:
         """The blocks of an archive opened with its content verified (:func:`open_archive`), each checked against

@@ -144,7 +144,7 @@ def retime_archive(archive: Archive, factor: float, out: Path, gain: float = DEF
     per_block = max(1, min(CHUNK_ROWS, int(CHUNK_ROWS * factor)))
 
     def blocks() -> Iterator[Rows]:
-        source = archive.stream_verified(raw=True) if archive.pinned else archive.stream(check_members=False, raw=True)
+        source = archive.blocks(raw=True)
         window = _Window(source, names)
         # fixed-base tables for the public key: the weights' encryptions are most of the work
         encryptor = Encryptor(pk)

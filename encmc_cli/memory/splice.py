@@ -31,7 +31,7 @@ def _history(archive: Archive) -> list[HistoryEntry]:
 def _rows(archive: Archive) -> Iterator[tuple[int, Rows]]:
     """The archive's packed rows block by block, checked against what was verified where it was (an unverified
     source's content digest is checked once its last block has been read: read it to the end)."""
-    return archive.stream_verified(raw=True) if archive.pinned else archive.stream(check_members=False, raw=True)
+    return archive.blocks(raw=True)
 
 
 def new_timeline(session: dict[str, Any]) -> dict[str, Any]:

@@ -27,7 +27,8 @@ from encmc_cli.crypto.fast.decplus import HintBook, HintDecPlus
 from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.crypto.secret import SecretKey, decrypt
 from encmc_cli.errors import CiphertextError, KeyFileError, PlaintextOverflowError, SafeStop
-from encmc_cli.memory.reader import PIN_ROWS, Archive
+from encmc_cli.memory.format import PIN_ROWS
+from encmc_cli.memory.rows import RowSource
 from encmc_cli.roles.controller import Payload
 from encmc_cli.roles.layout import OWN_NAMES, TAU_EXT_OTHER_B, THETA_OTHER_B
 from encmc_cli.sim.bounds import SignalBounds
@@ -264,7 +265,7 @@ def _check_bounds(values: np.ndarray, bounds: np.ndarray, names: tuple[str, ...]
                        float(values[n]), float(bounds[n]))
 
 
-def require_matching_key(archive: Archive, secret_key: SecretKey) -> None:
+def require_matching_key(archive: RowSource, secret_key: SecretKey) -> None:
     """Refuse a secret key whose fingerprint is not the archive's, before anything is decrypted."""
     if secret_key.public.fingerprint != archive.public_key.fingerprint:
         raise KeyFileError(
@@ -274,15 +275,14 @@ def require_matching_key(archive: Archive, secret_key: SecretKey) -> None:
         )
 
 
-def decrypt_signals(archive: Archive, secret_key: SecretKey) -> dict[str, np.ndarray]:
+def decrypt_signals(archive: RowSource, secret_key: SecretKey) -> dict[str, np.ndarray]:
     """{"t": ..., signal: values} for every stored signal, decrypted chunk by chunk (eq. (2), each signal with its
     own total gain, so the values are in SI units after any scaling; a retimed signal's two terms summed)."""
     require_matching_key(archive, secret_key)
     out: dict[str, np.ndarray] = {"t": np.arange(archive.steps) * float(archive.session["Ts"])}
     parts: dict[str, list[np.ndarray]] = {name: [] for name in archive.signals}
     # a verified archive is read pinned to what was verified; Dec (secret.decrypt) refuses non-members either way
-    blocks = archive.stream_verified() if archive.pinned else archive.stream(check_members=True)
-    for _, block in blocks:
+    for _, block in archive.blocks():
         values: dict[str, np.ndarray] = {}
         for key, name, _ in archive.streams:  # a retimed signal's value is the sum of its two terms (Dec+)
             term = decrypt(secret_key, archive.cipher_array(name, *block[key]))
@@ -294,16 +294,14 @@ def decrypt_signals(archive: Archive, secret_key: SecretKey) -> dict[str, np.nda
     return out
 
 
-def start_pose(archive: Archive, secret_key: SecretKey, names: list[str], counts: list[int],
+def start_pose(archive: RowSource, secret_key: SecretKey, names: list[str], counts: list[int],
                bound: float) -> np.ndarray:
     """Where the replayed motion begins: the first step's θ_l of each joint (signals ``names``), decrypted from the
     archive's first block only (a retimed signal's two terms summed) and rounded to the joint's encoder
     ``counts`` per revolution, as the follower's encoder would read it (so that a recording's rest at 0, which
     decodes within a few 1/γ of 0, is 0 exactly)."""
     require_matching_key(archive, secret_key)
-    blocks = (archive.stream_verified(PIN_ROWS) if archive.pinned
-              else archive.stream(PIN_ROWS, check_members=True))  # one small block: the first row is all it needs
-    _, block = next(iter(blocks))
+    _, block = next(iter(archive.blocks(PIN_ROWS)))  # one small block: the first row is all it needs
     pose = np.zeros(len(names))
     streams = {name: [key for key, signal, _ in archive.streams if signal == name] for name in names}
     for n, name in enumerate(names):
@@ -316,7 +314,7 @@ def start_pose(archive: Archive, secret_key: SecretKey, names: list[str], counts
     return np.where(steps > 0, np.round(pose / np.where(steps > 0, steps, 1)) * steps, pose)
 
 
-def decrypt_scalings(archive: Archive, secret_key: SecretKey) -> dict[str, float]:
+def decrypt_scalings(archive: RowSource, secret_key: SecretKey) -> dict[str, float]:
     """The total spatial scaling α per signal ({"theta": α_x, "tau_ext": α_y}): the product of every scaling's
     Enc(α) in the archive's history, decrypted (the memory stores α encrypted only; the plant side may read it)."""
     require_matching_key(archive, secret_key)
