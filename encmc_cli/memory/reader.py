@@ -29,13 +29,13 @@ from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, PIN_ROWS, SCHEME, VERSION, Check, Rows, SignalSpec,
                                      content_digest, from_rows, plain, rows_digest, signal_name, stream_keys, width)
 from encmc_cli.memory.provenance import EntryReport, entry_digest, verify_history
+from encmc_cli.memory.validation import SIGNAL_ATTRIBUTES_SINCE, broken_signal_rule
 
 _REQUIRED_ROOT = ("format", "format_version", "created_by", "complete", "content_digest")
 _REQUIRED_KEY = ("scheme", "group", "bits", "p", "q", "g", "h", "exponent_bits", "fingerprint")
 _REQUIRED_SESSION = ("Ts", "steps", "scenario")
 #: terms came with version 3, joint with version 4
-_REQUIRED_SIGNAL = tuple(f for f in SignalSpec.__dataclass_fields__ if f not in ("terms", "joint"))
-_SIGNAL_SINCE = {"terms": 3, "joint": 4}
+_REQUIRED_SIGNAL = tuple(f for f in SignalSpec.__dataclass_fields__ if f not in SIGNAL_ATTRIBUTES_SINCE)
 #: A joint's name: no "." (it separates quantity and joint in a signal's name) and no "," (session ``joints``).
 _JOINT = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
@@ -160,18 +160,10 @@ class Archive:
                 ok = False
             if not ok:
                 self._fail("structure", f"/signals/{name} has invalid attributes", "the file is damaged")
-            # terms came with version 3 and joint with 4: required from then on; no stray second term before 3
-            version = plain(f.attrs.get("format_version"))
-            for attr, since in _SIGNAL_SINCE.items():
-                if isinstance(version, int) and version >= since and attr not in group.attrs:
-                    self._fail("structure", f"attribute '{attr}' of /signals/{name} is missing",
-                               "the file is damaged")
-                if isinstance(version, int) and version < since and attr == "joint" and attr in group.attrs:
-                    self._fail("structure", f"/signals/{name} names a joint, which format version {version} "
-                               "does not have", "the file is damaged")
-            if isinstance(version, int) and version < 3 and ("terms" in group.attrs or "ciphertext_1" in group):
-                self._fail("structure", f"/signals/{name} holds a second term, which format version {version} "
-                           "does not have", "the file is damaged")
+            # what the file's format version requires of a signal, and forbids (memory/validation.py)
+            broken = broken_signal_rule(group, name, plain(f.attrs.get("format_version")))
+            if broken is not None:
+                self._fail("structure", broken, "the file is damaged")
             if spec.terms == 1 and "ciphertext_1" in group:
                 self._fail("structure", f"/signals/{name} has a second term's dataset but terms = 1",
                            "the file is damaged")
@@ -480,7 +472,7 @@ class Archive:
             members(f["session"], "/session", set())
             for name in f["signals"]:
                 group = f["signals"][name]
-                attrs(group, f"/signals/{name}", {*_REQUIRED_SIGNAL, *_SIGNAL_SINCE})
+                attrs(group, f"/signals/{name}", {*_REQUIRED_SIGNAL, *SIGNAL_ATTRIBUTES_SINCE})
                 datasets = {"ciphertext", "ciphertext_1"} if name in self.signals and \
                     self.signals[name].terms == 2 else {"ciphertext"}
                 members(group, f"/signals/{name}", datasets)

@@ -272,3 +272,18 @@ def test_unknown_content_names_misnumbered_entries_and_groups_inside_an_entry(re
     with reader.open_archive(path, verify=False) as archive:
         assert archive.unknown_content() == ["/history/0007 (entries are named 0000, 0001, ...)",
                                              "/history/0007/notes"]
+
+
+def test_the_version_rules_are_the_specifications_table() -> None:
+    """archives/README.md, "Validation": versions 1 and 2 name no joint and store no second term, version 3
+    requires terms and names no joint, version 4 requires both (memory/validation.py holds them as data)."""
+    from encmc_cli.memory.validation import SIGNAL_RULES
+
+    expected = {1: ["names a joint", "holds a second term"], 2: ["names a joint", "holds a second term"],
+                3: ["attribute 'terms'", "names a joint"], 4: ["attribute 'terms'", "attribute 'joint'"],
+                5: ["attribute 'terms'", "attribute 'joint'"]}
+    for version, rules in expected.items():
+        applied = [rule.message for rule in SIGNAL_RULES if rule.applies(version)]
+        assert len(applied) == len(rules) and all(r in m for r, m in zip(rules, applied)), (version, applied)
+    assert not any(rule.applies(None) or rule.applies("4") for rule in SIGNAL_RULES)
+
