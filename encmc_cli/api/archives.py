@@ -15,6 +15,7 @@ from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.memory.export import check_table_path, write_table
 from encmc_cli.memory.provenance import load_trusted
 from encmc_cli.memory.reader import Archive, inspect_archive
+from encmc_cli.memory.report import archive_report
 from encmc_cli.memory.reader import open_archive as _open_archive
 from encmc_cli.memory.reader import open_trusted as _open_trusted
 from encmc_cli.net.addresses import canonical, is_memory, local_copy, memory_client, named
@@ -121,7 +122,7 @@ def _inspect(archive: Path, verify: bool, trusted: list[str]) -> tuple[dict[str,
     if opened is None:
         return {"path": None, "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in checks]}, failure
     try:
-        report = opened.report()
+        report = archive_report(opened)
         if failure is None and not all(check["ok"] for check in report["checks"]):
             raise ArchiveError(f"{archive} is damaged: its metadata cannot be read", "restore the archive from a copy")
         if verify and failure is None:

@@ -30,6 +30,7 @@ from encmc_cli.inplace import locked_for_edit
 from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, utc_now, width
 from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.reader import Archive, open_trusted
+from encmc_cli.memory.report import headroom_after_controller
 from encmc_cli.memory.writer import write_archive
 
 #: Default declared bound on |α|: scaling factors up to this need no option, and the archive does not reveal α.
@@ -256,7 +257,7 @@ def scale_archive(
                            sign=sign, like=like)
     return {**result, "source": str(archive.path), "gain_alpha": gain, "alpha_bound": plan["alpha_bound"],
             "signals": {name: {"gain": s.gain, "magnitude_bits": s.magnitude_bits,
-                               "headroom_after_controller_bits": archive.headroom_after_controller(s)}
+                               "headroom_after_controller_bits": headroom_after_controller(archive, s)}
                         for name, s in plan["specs"].items()}}
 
 

@@ -9,7 +9,6 @@ The memory needs no key to do any of this: it holds the public key only.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import errno
 import hashlib
 import math
@@ -42,7 +41,7 @@ _JOINT = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 #: What HDF5 (through h5py) raises on damaged files, besides the OSError of a failed checksum: reading a
 #: corrupt object header or attribute can fail in any of these ways (found by tests/reliability/test_fuzz.py).
-_DAMAGE = (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError, OverflowError, UnicodeError,
+DAMAGE = (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError, OverflowError, UnicodeError,
            AttributeError)
 
 
@@ -354,7 +353,7 @@ class Archive:
             yield
         except EncmcError:  # said already (a usage error is a ValueError too: not h5py's damage)
             raise
-        except _DAMAGE as exc:
+        except DAMAGE as exc:
             self.checks.append(Check(check, False, f"unreadable ({type(exc).__name__})"))
             raise ArchiveError(f"{self.path} is damaged: {type(exc).__name__} while reading ({check})",
                                "restore the archive from a copy") from None
@@ -411,12 +410,6 @@ class Archive:
             return ArchiveError(f"{self.path}: the archive has no history entry to verify", "restore it from a copy")
         return None
 
-    def headroom_after_controller(self, spec: SignalSpec) -> float:
-        """Bits of plaintext space left for a signal of ``spec`` once replay multiplies in Enc(Φ): log2 q minus
-        the signal's and Φ's magnitude bounds (negative: the product could overflow)."""
-        phi_bits = float(self.session.get("phi_magnitude_bits", 0.0))
-        return self.public_key.group.log2_q - spec.magnitude_bits - phi_bits
-
     @property
     def format(self) -> Any:
         """The root's ``format`` attribute as stored (None where it is missing)."""
@@ -425,33 +418,6 @@ class Archive:
     @property
     def format_version(self) -> Any:
         return plain(self._f.attrs.get("format_version"))
-
-    def report(self) -> dict[str, Any]:
-        """What a reader may know without any key: format, key, session, signals with their headroom, history and
-        the checks run so far, as JSON-able data (``encmc inspect --json``). Metadata too damaged to read (a
-        failed check stopped before it) leaves the path and the checks only, and a failed check "report"."""
-        try:
-            return self._report()
-        except _DAMAGE as exc:
-            if not self.checks or self.checks[-1].ok:  # nothing said yet why this file cannot be read
-                self.checks.append(Check("report", False, f"unreadable metadata ({type(exc).__name__})"))
-            return {"path": str(self.path), "checks": [dataclasses.asdict(c) for c in self.checks]}
-
-    def _report(self) -> dict[str, Any]:
-        report: dict[str, Any] = {"path": str(self.path), "checks": [dataclasses.asdict(c) for c in self.checks],
-                                  "format": self.format, "format_version": self.format_version}
-        pk = self.public_key
-        if pk is not None:
-            report["key"] = {"group": pk.group.name, "bits": pk.group.bits, "fingerprint": pk.fingerprint}
-        if self.session:
-            report["session"] = self.session
-        if self.signals and pk is not None:
-            report["signals"] = [
-                {**dataclasses.asdict(spec), "headroom_bits": pk.group.log2_q - spec.magnitude_bits,
-                 "headroom_after_controller_bits": self.headroom_after_controller(spec)}
-                for spec in self.signals.values()]
-        report["history"] = self.history
-        return report
 
     def unknown_content(self) -> list[str]:
         """What this archive holds that encmc does not write, so that an edit (which writes a new archive from

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from encmc_cli.memory import edits, format as fmt, reader
+from encmc_cli.memory.report import archive_report
 from encmc_cli.errors import ArchiveError
 from encmc_cli.loops.recording import record_session
 from encmc_cli.sim.scenarios import get_scenario
@@ -257,7 +258,7 @@ def test_a_report_of_unreadable_metadata_says_so(recorded: Path, tmp_path: Path)
     path = _copy(recorded, tmp_path)
     archive = reader.open_archive(path, content=False)
     archive.close()
-    report = archive.report()
+    report = archive_report(archive)
     assert set(report) == {"path", "checks"} and report["path"] == str(path)
     assert report["checks"][-1] == {"name": "report", "ok": False, "detail": report["checks"][-1]["detail"]}
     assert report["checks"][-1]["detail"].startswith("unreadable metadata (")
