@@ -272,3 +272,24 @@ def test_unknown_content_names_misnumbered_entries_and_groups_inside_an_entry(re
     with reader.open_archive(path, verify=False) as archive:
         assert archive.unknown_content() == ["/history/0007 (entries are named 0000, 0001, ...)",
                                              "/history/0007/notes"]
+
+
+def test_damage_that_breaks_the_reader_itself_is_a_failed_check(recorded: Path, tmp_path: Path) -> None:
+    """A signal that is a dataset where a group belongs makes h5py raise inside the structure check: the
+    report lists that check as failed (not passed) with what was raised, and the error names the file."""
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        attrs = dict(f["signals/theta"].attrs)
+        del f["signals/theta"]
+        dataset = f["signals"].create_dataset("theta", data=np.zeros(3))
+        for name, value in attrs.items():  # every attribute the rules read first is there
+            dataset.attrs[name] = value
+    opened, checks, failure = reader.inspect_archive(path)
+    try:
+        assert failure is not None and failure.what == f"{path} is damaged: AttributeError while reading (structure)"
+        last = checks[-1]
+        assert (last.name, last.ok, last.detail) == ("structure", False, "unreadable (AttributeError)")
+        assert all(check.ok for check in checks[:-1])
+    finally:
+        if opened is not None:
+            opened.close()

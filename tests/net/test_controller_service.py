@@ -285,6 +285,64 @@ def test_an_error_names_the_session_and_step_it_answers(sk128, tkeys, services):
     robot.close()
 
 
+def _resized(opening: Message, entries: int, w: int) -> Message:
+    """The OPEN message with Enc(Φ) of ``entries`` ciphertexts (its own entries repeated), gains, bounds and
+    gather to match."""
+    meta, n = dict(opening.meta), opening.meta["entries"]
+    def cycle(values):  # noqa: ANN001, ANN202
+        return [values[i % n] for i in range(entries)]
+    rows = np.frombuffer(opening.body, np.uint8).reshape(n, 2 * w)
+    body = rows[[i % n for i in range(entries)]].tobytes()
+    meta.update(entries=entries, phi_gain=cycle(meta["phi_gain"]), phi_bits=cycle(meta["phi_bits"]),
+                gather=cycle(meta["gather"]))
+    return Message(Kind.OPEN, secrets.token_bytes(16), 0, meta, body)
+
+
+def test_open_takes_each_limit_at_its_edge_and_refuses_beyond_it(sk128, tkeys, services):
+    """The largest Φ and ξ a session may have are taken; one more entry is refused; products whose bound reaches
+    the plaintext space exactly (log2 q) are refused, a hair below it taken."""
+    from encmc_cli.net.controller_service import MAX_ENTRIES, MAX_XI
+
+    service = services("controller", tkeys["controller"])
+    robot = Raw(service, tkeys)
+    opening, _, _ = _open_message(sk128, secrets.token_bytes(16))
+    w = width(sk128.public)
+    largest = robot.ask(_resized(opening, MAX_ENTRIES, w))
+    assert largest.kind == Kind.OPENED and largest.meta["entries"] == MAX_ENTRIES
+    beyond = robot.ask(_resized(opening, MAX_ENTRIES + 1, w))
+    assert beyond.meta["code"] == "refused" and f"{MAX_ENTRIES + 1} entries" in beyond.meta["message"]
+    meta = dict(opening.meta)
+    widest = {**meta, "xi_entries": MAX_XI, "xi_gain": meta["xi_gain"] + [1.0] * (MAX_XI - 11),
+              "xi_bits": meta["xi_bits"] + [0.0] * (MAX_XI - 11)}
+    assert robot.ask(Message(Kind.OPEN, secrets.token_bytes(16), 0, widest, opening.body)).kind == Kind.OPENED
+    wider = {**widest, "xi_entries": MAX_XI + 1, "xi_gain": widest["xi_gain"] + [1.0],
+             "xi_bits": widest["xi_bits"] + [0.0]}
+    reply = robot.ask(Message(Kind.OPEN, secrets.token_bytes(16), 0, wider, opening.body))
+    assert reply.meta["code"] == "refused" and f"{MAX_XI + 1} ξ entries" in reply.meta["message"]
+    log2_q = sk128.public.group.log2_q
+    for phi_bits, opened in ((log2_q, False), (float(np.nextafter(log2_q, 0.0)), True)):
+        edge = {**meta, "xi_bits": [0.0] * 11, "phi_bits": [phi_bits] * meta["entries"]}
+        reply = robot.ask(Message(Kind.OPEN, secrets.token_bytes(16), 0, edge, opening.body))
+        assert (reply.kind == Kind.OPENED) == opened, (phi_bits, reply.meta)
+        if not opened:
+            assert reply.meta["message"].startswith("the products would not fit the plaintext space")
+    robot.close()
+
+
+def test_a_service_made_in_python_has_the_command_lines_defaults():
+    """ControllerService(server) and MemoryService(server, root) hold sessions as `encmc serve` does."""
+    import inspect
+
+    from encmc_cli.config import default
+    from encmc_cli.net.controller_service import ControllerService
+    from encmc_cli.net.memory_service import MemoryService
+
+    for service in (ControllerService, MemoryService):
+        assert inspect.signature(service).parameters["idle_timeout"].default == default("net.idle_timeout")
+    cli = run_encmc("serve", "controller", "--help").stdout
+    assert inspect.signature(ControllerService).parameters["max_sessions"].default == 64 and "64" in cli
+
+
 def test_malformed_frames_get_an_error_and_the_service_carries_on(sk128, tkeys, services):
     service = services("controller", tkeys["controller"])
     robot = Raw(service, tkeys)
