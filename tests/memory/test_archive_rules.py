@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from encmc_cli.memory import edits, format as fmt, reader
-from encmc_cli.errors import ArchiveError
+from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.loops.recording import record_session
 from encmc_cli.sim.scenarios import get_scenario
 
@@ -293,3 +293,41 @@ def test_damage_that_breaks_the_reader_itself_is_a_failed_check(recorded: Path, 
     finally:
         if opened is not None:
             opened.close()
+
+
+def test_the_digest_check_names_the_digest_it_found(recorded: Path) -> None:
+    """The content-digest check's detail is the first 16 hex digits of the archive's digest (what `encmc
+    inspect` prints beside the fingerprint)."""
+    with reader.open_archive(recorded) as archive:
+        digest = fmt.plain(archive._f.attrs["content_digest"])  # noqa: SLF001 - the stored digest, as written
+        check = next(c for c in archive.checks if c.name == "content digest")
+    assert check.ok and check.detail == f"sha256 {digest[:16]}…" and len(digest) == 64
+
+
+def test_a_verified_archive_holds_its_read_lock_so_no_edit_replaces_it(recorded: Path, tmp_path: Path) -> None:
+    """open_trusted (what replay, export and the edits read through) keeps HDF5's shared lock by default: an
+    edit in place of the same file is refused while the archive is open, and goes through once it is closed."""
+    path = _copy(recorded, tmp_path)
+    with reader.open_trusted(path):
+        with pytest.raises(EncmcError, match="is in use"):
+            edits.scale_file(path, (2.0, 1.0), path, True)
+    edits.scale_file(path, (2.0, 1.0), path, True)
+
+
+def test_a_report_after_a_failed_check_adds_no_second_reason(recorded: Path, tmp_path: Path) -> None:
+    """Metadata that cannot be read after a check has already failed for it: the report keeps that failure as the
+    last word (it adds a failed "report" check only where every check so far passed)."""
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        attrs = dict(f["signals/theta"].attrs)
+        del f["signals/theta"]
+        dataset = f["signals"].create_dataset("theta", data=np.zeros(3))
+        for name, value in attrs.items():
+            dataset.attrs[name] = value
+    opened, checks, failure = reader.inspect_archive(path)
+    try:
+        assert failure is not None and checks[0].ok and not checks[-1].ok
+        names = [c["name"] for c in opened.report()["checks"]]
+        assert names[-1] == "structure" and "report" not in names
+    finally:
+        opened.close()

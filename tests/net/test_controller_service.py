@@ -234,6 +234,11 @@ def _mutations(opening: Message, sid: bytes, xi: bytes, p: int, w: int) -> list[
         ("component = p", [head, b"", p.to_bytes(w, "big") + xi[w:]], "malformed", outside),
         ("component > p", [head, b"", wide + xi[w:]], "malformed", outside),
         ("component 0", [head, b"", bytes(w) + xi[w:]], "malformed", outside),
+        # the second ciphertext's c1 (component 2 of the body): the message names the ciphertext, not the component
+        ("component = p later", [head, b"", xi[:2 * w] + p.to_bytes(w, "big") + xi[3 * w:]], "malformed",
+         "ciphertext 1 has a component outside 1..p-1"),
+        ("component = p last", [head, b"", xi[:-w] + p.to_bytes(w, "big")], "malformed",
+         "ciphertext 10 has a component outside 1..p-1"),
         ("not JSON", [head, b"{", xi], "malformed", "the JSON part is not valid JSON"),
         ("JSON list", [head, b"[]", xi], "malformed", "the JSON part is not an object"),
         ("NaN", [head[:5] + bytes([Kind.OPEN]) + head[6:], b'{"entries": NaN}', b""], "malformed",
@@ -309,6 +314,7 @@ def test_open_takes_each_limit_at_its_edge_and_refuses_beyond_it(sk128, tkeys, s
     w = width(sk128.public)
     largest = robot.ask(_resized(opening, MAX_ENTRIES, w))
     assert largest.kind == Kind.OPENED and largest.meta["entries"] == MAX_ENTRIES
+    assert largest.step == 0  # the OPEN's own step: a session's steps start after it
     beyond = robot.ask(_resized(opening, MAX_ENTRIES + 1, w))
     assert beyond.meta["code"] == "refused" and f"{MAX_ENTRIES + 1} entries" in beyond.meta["message"]
     meta = dict(opening.meta)
