@@ -254,6 +254,7 @@ def _mutations(opening: Message, sid: bytes, xi: bytes, p: int, w: int) -> list[
             ("phi_bits", [1e9] * entries, "malformed", f"field 'phi_bits' is not a list of {entries} numbers in [0, "),
             ("public_key", {"p": "0x17"}, "refused", "field 'q' is missing or not a hex string"),
             ("xi_gain", [0.0] * 11, "malformed", "a gain is not positive"),
+            ("phi_gain", [0.0] * entries, "malformed", "a gain is not positive"),
             ("phi_gain", ["1"] * entries, "malformed", f"field 'phi_gain' is not a list of {entries} numbers"),
             ("gather", [2**70] * entries, "malformed", f"field 'gather' is not a list of {entries} numbers"),
             ("phi_gain", [10**400] * entries, "malformed", f"field 'phi_gain' is not a list of {entries} numbers"),
@@ -315,6 +316,8 @@ def test_open_takes_each_limit_at_its_edge_and_refuses_beyond_it(sk128, tkeys, s
     largest = robot.ask(_resized(opening, MAX_ENTRIES, w))
     assert largest.kind == Kind.OPENED and largest.meta["entries"] == MAX_ENTRIES
     assert largest.step == 0  # the OPEN's own step: a session's steps start after it
+    smallest = robot.ask(_resized(opening, 1, w))  # a Φ of one entry is a Φ
+    assert smallest.kind == Kind.OPENED and smallest.meta["entries"] == 1
     beyond = robot.ask(_resized(opening, MAX_ENTRIES + 1, w))
     assert beyond.meta["code"] == "refused" and f"{MAX_ENTRIES + 1} entries" in beyond.meta["message"]
     meta = dict(opening.meta)
