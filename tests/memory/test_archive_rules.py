@@ -15,7 +15,7 @@ import pytest
 
 from encmc_cli.memory import edits, format as fmt, reader
 from encmc_cli.memory.report import archive_report
-from encmc_cli.errors import ArchiveError
+from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.loops.recording import record_session
 from encmc_cli.sim.scenarios import get_scenario
 
@@ -288,3 +288,61 @@ def test_the_version_rules_are_the_specifications_table() -> None:
         assert len(applied) == len(rules) and all(r in m for r, m in zip(rules, applied)), (version, applied)
     assert not any(rule.applies(None) or rule.applies("4") for rule in SIGNAL_RULES)
 
+
+def test_damage_that_breaks_the_reader_itself_is_a_failed_check(recorded: Path, tmp_path: Path) -> None:
+    """A signal that is a dataset where a group belongs makes h5py raise inside the structure check: the
+    report lists that check as failed (not passed) with what was raised, and the error names the file."""
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        attrs = dict(f["signals/theta"].attrs)
+        del f["signals/theta"]
+        dataset = f["signals"].create_dataset("theta", data=np.zeros(3))
+        for name, value in attrs.items():  # every attribute the rules read first is there
+            dataset.attrs[name] = value
+    opened, checks, failure = reader.inspect_archive(path)
+    try:
+        assert failure is not None and failure.what == f"{path} is damaged: AttributeError while reading (structure)"
+        last = checks[-1]
+        assert (last.name, last.ok, last.detail) == ("structure", False, "unreadable (AttributeError)")
+        assert all(check.ok for check in checks[:-1])
+    finally:
+        if opened is not None:
+            opened.close()
+
+
+def test_the_digest_check_names_the_digest_it_found(recorded: Path) -> None:
+    """The content-digest check's detail is the first 16 hex digits of the archive's digest (what `encmc
+    inspect` prints beside the fingerprint)."""
+    with reader.open_archive(recorded) as archive:
+        digest = fmt.plain(archive._f.attrs["content_digest"])  # noqa: SLF001 - the stored digest, as written
+        check = next(c for c in archive.checks if c.name == "content digest")
+    assert check.ok and check.detail == f"sha256 {digest[:16]}…" and len(digest) == 64
+
+
+def test_a_verified_archive_holds_its_read_lock_so_no_edit_replaces_it(recorded: Path, tmp_path: Path) -> None:
+    """open_trusted (what replay, export and the edits read through) keeps HDF5's shared lock by default: an
+    edit in place of the same file is refused while the archive is open, and goes through once it is closed."""
+    path = _copy(recorded, tmp_path)
+    with reader.open_trusted(path):
+        with pytest.raises(EncmcError, match="is in use"):
+            edits.scale_file(path, (2.0, 1.0), path, True)
+    edits.scale_file(path, (2.0, 1.0), path, True)
+
+
+def test_a_report_after_a_failed_check_adds_no_second_reason(recorded: Path, tmp_path: Path) -> None:
+    """Metadata that cannot be read after a check has already failed for it: the report keeps that failure as the
+    last word (it adds a failed "report" check only where every check so far passed)."""
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        attrs = dict(f["signals/theta"].attrs)
+        del f["signals/theta"]
+        dataset = f["signals"].create_dataset("theta", data=np.zeros(3))
+        for name, value in attrs.items():
+            dataset.attrs[name] = value
+    opened, checks, failure = reader.inspect_archive(path)
+    try:
+        assert failure is not None and checks[0].ok and not checks[-1].ok
+        names = [c["name"] for c in archive_report(opened)["checks"]]
+        assert names[-1] == "structure" and "report" not in names
+    finally:
+        opened.close()
