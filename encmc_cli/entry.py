@@ -40,6 +40,9 @@ def main() -> None:
     sys.unraisablehook = _unraisable
     try:
         from encmc_cli.cli import main as run
+        from encmc_cli.cli.commands import register
+
+        register(sys.argv[1:])  # the command's module (every module for the help): part of starting
     except BaseException:
         # A signal during the imports is a KeyboardInterrupt, or another exception where the interpreter wraps
         # it: Python 3.11 turns one raised inside a __set_name__ (a dataclass field's) into a RuntimeError. What

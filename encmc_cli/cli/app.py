@@ -140,7 +140,7 @@ def _run() -> None:
         _check_completion_targets()
     from encmc_cli.cli.commands import register
 
-    register(sys.argv[1:])  # the command's own module (every module for the help and completion)
+    register(sys.argv[1:])  # already done by the console script's start (entry.py); here for a direct call
     interrupts.install()
     warnings.simplefilter("always", EncmcWarning)
     warnings.filterwarnings("ignore", category=RuntimeWarning)  # numpy's on NaN or empty data: the result says it

@@ -186,12 +186,16 @@ def test_the_gain_a_refusal_suggests_is_one_that_is_accepted(lab: Path, alpha: f
                                                       ("duration", float("nan"), "duration"),
                                                       ("seed", -3, "trajectory.seed")])
 def test_a_refused_option_is_named_as_it_was_given(option: str, value: float, parameter: str) -> None:
-    """--duration 0 is answered in --duration's syntax ('e.g. --duration 15.0'), not --set's ('duration=15.0');
-    --set duration=0 keeps --set's."""
+    """duration=0 is answered in the parameter's own terms ('e.g. duration 15.0'; on the command line 'e.g.
+    --duration 15.0'), not --set's ('duration=15.0'); overrides={"duration": 0} keeps --set's."""
+    from encmc_cli.cli.render import described
+
     with pytest.raises(ParameterError) as flag:
         api.build_scenario("free", **{option: value})
-    assert flag.value.what.startswith(f"--{option}") and f"e.g. --{option} " in flag.value.fix
+    assert flag.value.what.startswith(option) and f"e.g. {option} " in flag.value.fix
     assert "=" not in flag.value.fix
+    what, fix, code = described(flag.value)
+    assert what.startswith(f"--{option}") and f"e.g. --{option} " in fix and code == 2
     with pytest.raises(ParameterError) as setting:
         api.build_scenario("free", overrides={parameter: value})
     assert setting.value.what.startswith(f"parameter {parameter}") and f"e.g. {parameter}=" in setting.value.fix
