@@ -60,6 +60,8 @@ CURRENT = {  # on a fresh recording (format version 4, one joint: theta and tau_
                                "/signals/theta has invalid attributes"),
     "bound zero": (lambda f: f["signals/theta"].attrs.__setitem__("bound", 0.0),
                    "/signals/theta has invalid attributes"),
+    "gain zero": (lambda f: f["signals/theta"].attrs.__setitem__("gain", 0.0),
+                  "/signals/theta has invalid attributes"),
     "bound infinite": (lambda f: f["signals/theta"].attrs.__setitem__("bound", np.inf),
                        "/signals/theta has invalid attributes"),
     "gain not finite": (lambda f: f["signals/theta"].attrs.__setitem__("gain", np.nan),
@@ -331,3 +333,59 @@ def test_a_report_after_a_failed_check_adds_no_second_reason(recorded: Path, tmp
         assert names[-1] == "structure" and "report" not in names
     finally:
         opened.close()
+
+
+def test_an_archive_of_one_row_past_a_pinned_block_reads_pinned(tmp_path: Path, sk128) -> None:
+    """65 steps: the verified pass pins two blocks, the second of one row; reading pinned checks that row against
+    its own pin (not a slice that misses it)."""
+    path = tmp_path / "65.h5"
+    record_session(get_scenario("free").override({"duration": 1.3}), sk128, path)
+    with reader.open_archive(path) as archive:
+        assert archive.steps == 65 and archive.pinned
+        starts = [start for start, _ in archive.stream_verified(64)]
+        assert starts == [0, 64]
+        assert sum(len(block["theta"][0]) for _, block in archive.stream_verified(64)) == 65
+
+
+def test_the_report_names_the_format_and_the_key(recorded: Path) -> None:
+    with reader.open_archive(recorded) as archive:
+        report = archive.report()
+        assert (report["format"], report["format_version"]) == (fmt.FORMAT, fmt.VERSION)
+        assert report["key"] == {"group": archive.public_key.group.name, "bits": archive.public_key.group.bits,
+                                 "fingerprint": archive.public_key.fingerprint}
+
+
+def test_the_newest_history_entry_is_the_last_one(recorded: Path, tmp_path: Path) -> None:
+    """What a later edit chains to: the digest of the newest entry (after a scaling, the scaling's)."""
+    from encmc_cli.memory.provenance import entry_digest
+
+    scaled = tmp_path / "scaled.h5"
+    edits.scale_file(recorded, (2.0, 1.0), scaled, False)
+    with h5py.File(scaled, "r") as f:
+        newest, first = entry_digest(f["history/0001"]), entry_digest(f["history/0000"])
+    with reader.open_archive(scaled) as archive:
+        assert len(archive.history) == 2 and archive.newest_entry_digest() == newest != first
+
+
+def test_a_broken_history_says_how_to_recover_by_what_was_asked(recorded: Path, tmp_path: Path) -> None:
+    """A history that fails verification: restore it; where a trusted signature was required, or trust the key that
+    signed it."""
+    from encmc_cli.memory.provenance import generate_signing_key, load_trusted
+
+    path = _copy(recorded, tmp_path)
+    _, pub = generate_signing_key(tmp_path / "stranger", force=False)
+    with reader.open_archive(path) as archive:
+        trusted = [load_trusted(pub)]
+        entries = archive.provenance(trusted)
+        required = archive.history_failure(entries, trusted_required=True)  # unsigned: not by the trusted key
+        assert required is not None
+        assert required.fix == "restore the archive from a copy, or trust the key that signed it"
+    scaled = tmp_path / "scaled.h5"
+    edits.scale_file(path, (2.0, 1.0), scaled, False)
+    with h5py.File(scaled, "r+") as f:
+        f["history/0000"].attrs["utc"] = "2000-01-01T00:00:00Z"  # no longer the entry the next one chains to
+    with reader.open_archive(scaled, content=False) as archive:
+        entries = archive.provenance([])
+        broken = archive.history_failure(entries)
+        assert broken is not None and broken.fix == "restore the archive from a copy", broken
+
