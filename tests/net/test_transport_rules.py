@@ -80,6 +80,16 @@ def test_a_transport_key_pair_loads_both_ways_and_each_file_is_refused_where_the
         load_public(key)
 
 
+def test_a_public_key_renamed_to_a_secret_one_is_not_an_identity(tmp_path: Path) -> None:
+    """A .zpub's content under a .zkey name (public half only, mode 0600): not a secret transport key."""
+    pub, _ = generate_transport_keys(tmp_path / "a")
+    renamed = tmp_path / "renamed.zkey"
+    renamed.write_bytes(pub.read_bytes())
+    renamed.chmod(0o600)
+    with pytest.raises(TransportError, match="is not a secret transport key"):
+        load_identity(renamed)
+
+
 def test_a_secret_key_file_whose_halves_do_not_match_is_corrupt(tmp_path: Path) -> None:
     _, key = generate_transport_keys(tmp_path / "a")
     _, other = generate_transport_keys(tmp_path / "b")
