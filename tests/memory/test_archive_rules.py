@@ -364,7 +364,7 @@ def test_an_archive_of_one_row_past_a_pinned_block_reads_pinned(tmp_path: Path, 
 
 def test_the_report_names_the_format_and_the_key(recorded: Path) -> None:
     with reader.open_archive(recorded) as archive:
-        report = archive.report()
+        report = archive_report(archive)
         assert (report["format"], report["format_version"]) == (fmt.FORMAT, fmt.VERSION)
         assert report["key"] == {"group": archive.public_key.group.name, "bits": archive.public_key.group.bits,
                                  "fingerprint": archive.public_key.fingerprint}
