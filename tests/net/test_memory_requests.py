@@ -223,9 +223,10 @@ def test_a_memory_stopped_mid_scaling_tells_its_client_and_publishes_nothing(mem
     while not any(p.name.endswith(".tmp") for p in memory.root.iterdir()):  # the scaling has begun its output
         assert time.monotonic() < deadline, f"the scaling never began: {memory.text()}"
         time.sleep(0.005)
-    memory.proc.send_signal(signal.SIGTERM)  # it takes a good part of a second more
-    # read while the memory stops: ZeroMQ discards what is unread once the connection drops
-    assert client.socket.poll(5000), f"the client of the interrupted scaling heard nothing: {memory.text()}"
+    memory.proc.send_signal(signal.SIGTERM)  # it stops at the scaling's next block: a second, or more under load
+    # read while the memory stops: ZeroMQ discards what is unread once the connection drops (the memory waits
+    # for the block, tells the client, and only then closes; a loaded machine has made that take over 5 s)
+    assert client.socket.poll(30000), f"the client of the interrupted scaling heard nothing: {memory.text()}"
     _refused(decode(client.socket.recv_multipart(), 1 << 26), "failed",
              "the memory stopped during the scaling; nothing was written")
     assert memory.proc.wait(30) == 0
