@@ -404,3 +404,13 @@ def test_a_broken_history_says_how_to_recover_by_what_was_asked(recorded: Path, 
         broken = archive.history_failure(entries)
         assert broken is not None and broken.fix == "restore the archive from a copy", broken
 
+
+
+def test_open_trusted_verifies_the_content_unless_told_not_to(recorded: Path, tmp_path: Path) -> None:
+    """What replay, export and the edits open with: the content digest is checked before anything is used."""
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        fmt.set_attr(f, "content_digest", "0" * 64)
+    with pytest.raises(ArchiveError, match="the content digest does not match"):
+        reader.open_trusted(path).close()
+    reader.open_trusted(path, content=False).close()  # asked not to: the data is checked as it is read

@@ -214,3 +214,12 @@ def test_no_connection_within_the_timeout_is_one_line_naming_the_key_option(tmp_
     assert info.value.what == f"no authenticated connection to {client.address} within 0.5 s"
     assert info.value.fix == "check that the service runs there and that --memory-key is its .zpub"
     assert client.socket.closed
+
+
+def test_a_transport_key_pair_is_a_value() -> None:
+    """An Identity cannot be changed once made (it is handed to sockets and kept by services)."""
+    import dataclasses
+
+    identity = Identity.ephemeral()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        identity.secret = b"x" * 40  # type: ignore[misc]
