@@ -226,7 +226,7 @@ TUNABLES: tuple[Parameter, ...] = (
               multiple_of=64),
     Parameter("loops.pool", int, 64, "triples", "encryption randomness kept ready per plant side", 0, 1 << 20),
     Parameter("loops.realtime_block_rows", int, 64, "rows", "archive rows read at a time by a real-time replay "
-              "(64 rows take ~4 ms at 2048 bits: between two periods; a multiple of the pinned blocks)", 64, 1 << 20,
+              "(a short block is read and checked between two periods; a multiple of the pinned blocks)", 64, 1 << 20,
               multiple_of=64),
     Parameter("loops.realtime_worker_below", float, 0.010, "s", "below this period a real-time loop keeps the "
               "randomness worker; above, idle time prepares the randomness", 0.0, 10.0),

@@ -16,7 +16,7 @@ from encmc_cli.safefiles import read_checked
 PASSPHRASE_ENV = "ENCMC_PASSPHRASE_FILE"
 PASSPHRASE_HELP = f"File holding the key's passphrase [default: ${PASSPHRASE_ENV}, else a prompt]."
 SIGN_HELP = "Sign this edit with an Ed25519 key from 'encmc signkey' (PREFIX.sign)."
-SPARSE_HELP = "Skip Φ's zero entries (2.5x faster; reveals Φ's zero pattern to the controller side)."
+SPARSE_HELP = "Skip Φ's zero entries (faster; reveals Φ's zero pattern to the controller side)."
 SET_HELP = "Change a scenario parameter, e.g. arm.J=4.5e-5 (see 'encmc scenarios'; repeatable)."
 
 KeyOption = typer.Option(..., "--key", help="Secret key PREFIX.key (the plant side's).")

@@ -23,7 +23,8 @@ def realtime_options(options: LoopOptions, Ts: float) -> LoopOptions:
 
 
 #: Rows a recording on the wall clock writes to its archive at a time (between one period's currents and the
-#: next release): 64 rows at 2048 bits take well under a period at 500 Hz, a 1024-row chunk 3 to 5 ms.
+#: next release): a few rows fit in a 500-Hz period, a whole chunk's write and checksum does not
+#: (benchmarks/README.md, realtime_500hz).
 REALTIME_WRITE_ROWS = 64
 
 

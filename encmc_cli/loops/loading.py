@@ -67,8 +67,8 @@ class ArchiveRows:
 
     def prepare_hints(self, limit: int | None = None) -> None:
         """The plant side's c1^-s of the next ``limit`` (or all) pending archive ciphertexts: ahead of each block,
-        counted in the total, not in the step; on the wall clock, a few at a time (``loops.idle_hints``) in each period's
-        idle time, because a whole block's at once (about 0.5 s per 1024 steps at 2048 bits) would stall the
+        counted in the total, not in the step; on the wall clock, a few at a time (``loops.idle_hints``) in each
+        period's idle time, because a whole block's at once (an exponentiation per ciphertext) would stall the
         loop for many periods."""
         n = len(self.pending) if limit is None else min(limit, len(self.pending))
         self.plant.prepare_hints(self.slot, [self.pending.popleft() for _ in range(n)])

@@ -52,7 +52,7 @@ class _SignalStreams:
 
     Rows are written ``write_rows`` at a time (default: a whole chunk). A real-time recording writes a few
     at a time: the loop writes between one period's currents and the next release, and a whole chunk's write
-    and checksum at once (3 to 5 ms at 2048 bits) would run late two or three periods at 500 Hz. HDF5 keeps the
+    and checksum at once would run late several periods at 500 Hz (benchmarks/README.md, realtime_500hz). HDF5 keeps the
     chunk being filled in its chunk cache, so the file still gets whole checksummed chunks.
     """
 

@@ -60,9 +60,9 @@ class ControllerParameters:
 def bilinear(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, Ts: float):
     """Tustin (bilinear) discretization of (A, B, C, D): the generalized bilinear transform with α = 1/2,
     the same formula as ``scipy.signal.cont2discrete(..., method="bilinear")`` (tests/sim/test_design.py checks
-    that they agree). Written out because importing scipy.signal costs ~0.6 s per command, longer than
-    recording the whole 15-s session at 128 bits; scipy still does the zero-order-hold discretization of the
-    stability analysis."""
+    that they agree). Written out because importing scipy.signal costs every command more than recording a
+    short session at 128 bits takes; scipy still does the zero-order-hold discretization of the stability
+    analysis."""
     n = a.shape[0]
     ima = np.eye(n) - 0.5 * Ts * a
     ad = np.linalg.solve(ima, np.eye(n) + 0.5 * Ts * a)

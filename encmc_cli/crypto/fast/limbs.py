@@ -62,8 +62,8 @@ if native is not None and _chosen() == "portable":
 
 
 #: Moduli of at most this many 64-bit limbs take the scalar products even where IFMA runs: converting eight
-#: operands to radix 2^52 and back costs more than it saves (measured: 128 bits 0.008 against 0.022 µs a
-#: product, 256 bits 0.023 against 0.034; from 384 bits IFMA wins, 2.5x at 2048 and 3.2x at 3072).
+#: operands to radix 2^52 and back costs more than it saves there; from 384 bits IFMA wins (benchmarks/README.md,
+#: mont_vs_gmp, measures both).
 IFMA_ABOVE_LIMBS = 4
 
 #: Moduli of at least this many limbs multiply by constants from their tables (:meth:`Field.constants`): at 1024

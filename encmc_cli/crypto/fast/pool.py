@@ -66,9 +66,9 @@ class Encryptor:
     loop; whenever it falls behind, triples are computed here, so the worker only ever adds throughput. The
     triples are plant-side secrets (h^r masks a plaintext): they stay on this machine, in a pipe between the
     two processes of the plant side. A bare pipe (widened where Linux allows) rather than a multiprocessing.Queue:
-    the queue's feeder thread often had not written what the worker had made, so the loop found it empty (32 of
-    64 buffered batches reached it in one test). Taking a batch still costs about 40 µs at 128 bits, half of it
-    system calls, hence batches of 64 triples (measured: 32 made the 128-bit step ~10 % slower). A batch travels
+    the queue's feeder thread often had not written what the worker had made, so the loop found it empty. Taking
+    a batch still costs system calls, hence batches of 64 triples (benchmarks/README.md, randomness, measures the
+    batch sizes). A batch travels
     as the raw bytes of its (64, 3, limbs) buffer, h^r in Montgomery form: the worker is forked from this
     process and computes with the key's own Field, so both use the same kernel and the same R.
     """

@@ -12,7 +12,7 @@ second core, pipelined so that the worker computes block k while this process wr
 own share of block k. The share is re-balanced after every block
 from the measured speeds of both processes and of this process's other work, because on a shared machine the
 two cores rarely run at the same speed for long. The blocks travel through a shared anonymous mapping (a pipe
-copies too slowly: ~2 ms per block, as much as the work it carries). The worker holds only public values (p
+copies too slowly: its copies cost as much as the work a block carries). The worker holds only public values (p
 and the factors, which are ciphertexts) and returns exactly the bytes of the serial computation.
 """
 
