@@ -414,3 +414,48 @@ def test_open_trusted_verifies_the_content_unless_told_not_to(recorded: Path, tm
     with pytest.raises(ArchiveError, match="the content digest does not match"):
         reader.open_trusted(path).close()
     reader.open_trusted(path, content=False).close()  # asked not to: the data is checked as it is read
+
+
+def test_an_archive_without_its_complete_mark_is_not_complete(recorded: Path, tmp_path: Path) -> None:
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        del f.attrs["complete"]
+    archive = reader.open_archive(path, verify=False)
+    try:
+        assert archive.complete is False
+    finally:
+        archive.close()
+    with reader.open_archive(recorded) as archive:
+        assert archive.complete is True
+
+
+def test_a_version_3_archive_is_not_held_to_version_4s_joint_rules(tmp_path: Path) -> None:
+    """A session attribute 'joints' means nothing before version 4: a version 3 archive that happens to carry
+    one that would break version 4's rules still passes the structure checks."""
+    path = _copy(DATA / "reference-v3.h5", tmp_path)
+    with h5py.File(path, "r+") as f:
+        fmt.set_attr(f["session"], "joints", "not,these")
+    with reader.open_archive(path, content=False) as archive:  # the content digest covers the session: not read
+        assert archive.format_version == 3 and archive.session["joints"] == "not,these"
+
+
+def test_a_magnitude_bound_of_exactly_the_plaintext_space_is_refused(recorded: Path, tmp_path: Path) -> None:
+    path = _copy(recorded, tmp_path)
+    with reader.open_archive(recorded) as archive:
+        log2_q = archive.public_key.group.log2_q
+    with h5py.File(path, "r+") as f:
+        f["signals/theta"].attrs["magnitude_bits"] = log2_q
+    _refused(path, f"/signals/theta: magnitude_bits {log2_q!r} is not a valid bound")
+
+
+def test_only_a_checked_pass_remembers_the_datas_digests(recorded: Path) -> None:
+    """A verified open keeps each stream's digest (the history check uses them instead of reading the data
+    again); an open that left the data unchecked keeps none."""
+    with reader.open_archive(recorded) as archive:
+        assert archive.data_hashes is not None and len(archive.data_hashes) == len(archive.streams)
+        assert all(len(h) == 64 for h in archive.data_hashes)
+    with reader.open_archive(recorded, content=False) as archive:
+        assert archive.data_hashes is None
+        for _ in archive.stream(check_members=False, raw=True):  # an unchecked pass speaks for nothing
+            pass
+        assert archive.data_hashes is None
