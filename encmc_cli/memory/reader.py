@@ -151,7 +151,8 @@ class Archive:
                 spec = SignalSpec(**{a: plain(group.attrs[a]) for a in _REQUIRED_SIGNAL},
                                   terms=plain(group.attrs.get("terms", 1)),
                                   joint=plain(group.attrs.get("joint", "yaw")))
-                ok = (spec.name == name and math.isfinite(spec.gain) and spec.gain > 0
+                ok = (spec.name == name and type(spec.index) is int  # not a bool: True would pass for 1
+                      and math.isfinite(spec.gain) and spec.gain > 0
                       and math.isfinite(spec.bound) and spec.bound > 0
                       and type(spec.terms) is int and spec.terms in (1, 2)
                       and isinstance(spec.joint, str) and spec.joint != "")
