@@ -463,3 +463,19 @@ def test_only_a_checked_pass_remembers_the_datas_digests(recorded: Path) -> None
         for _ in archive.stream(check_members=False, raw=True):  # an unchecked pass speaks for nothing
             pass
         assert archive.data_hashes is None
+
+
+def test_inspect_keeps_the_archive_and_every_check_before_the_failure(recorded: Path, tmp_path: Path) -> None:
+    """inspect_archive opens without verifying, then runs the checks: a failure late in the order (the content
+    digest) leaves the archive open and every earlier check listed as passed, for the report."""
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        fmt.set_attr(f, "content_digest", "0" * 64)
+    opened, checks, failure = reader.inspect_archive(path)
+    try:
+        assert opened is not None and failure is not None and "content digest does not match" in failure.what
+        names = [c.name for c in checks]
+        assert names[:4] == ["readable", "format", "complete", "structure"] and all(c.ok for c in checks[:-1])
+        assert (checks[-1].name, checks[-1].ok) == ("content digest", False)
+    finally:
+        opened.close()
