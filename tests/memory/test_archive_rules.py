@@ -479,3 +479,45 @@ def test_inspect_keeps_the_archive_and_every_check_before_the_failure(recorded: 
         assert (checks[-1].name, checks[-1].ok) == ("content digest", False)
     finally:
         opened.close()
+
+
+def test_the_key_check_names_the_fingerprint_it_found(recorded: Path) -> None:
+    with reader.open_archive(recorded) as archive:
+        check = next(c for c in archive.checks if c.name == "public key")
+        fingerprint = archive.public_key.fingerprint
+    assert check.ok and check.detail.endswith(f"fingerprint {fingerprint[:16]}…")
+
+
+def test_a_signals_chunks_start_where_they_begin(tmp_path: Path, sk128) -> None:
+    path = tmp_path / "65.h5"
+    record_session(get_scenario("free").override({"duration": 1.3}), sk128, path)
+    with reader.open_archive(path) as archive:
+        chunks = [(start, len(c1)) for start, c1, _ in archive.chunks("theta", 64)]
+    assert chunks == [(0, 64), (64, 1)] and all(type(start) is int for start, _ in chunks)
+
+
+def test_the_history_check_reads_every_block_of_an_unverified_archive(tmp_path: Path, sk128) -> None:
+    """Opened without its content verified, the history's data digests are computed from the file, all of it
+    (here more than one chunk of rows), and a scaled archive's history verifies."""
+    path, scaled = tmp_path / "long.h5", tmp_path / "scaled.h5"
+    record_session(get_scenario("free").override({"duration": 21.0}), sk128, path)  # 1050 steps
+    edits.scale_file(path, (2.0, 1.0), scaled, False)
+    with reader.open_archive(scaled, content=False) as archive:
+        assert archive.steps > fmt.CHUNK_ROWS and archive.data_hashes is None
+        entries = archive.provenance([])
+        assert archive.history_failure(entries) is None and entries[-1].data is True
+
+
+def test_a_report_of_an_archive_whose_key_failed_keeps_what_was_read(recorded: Path, tmp_path: Path) -> None:
+    """The key check failed (an unknown scheme): the report still has the session and the history, and no
+    signals (their headroom needs the key)."""
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        fmt.set_attr(f["key"], "scheme", "rsa")
+    opened, checks, failure = reader.inspect_archive(path)
+    try:
+        assert failure is not None and "unknown scheme 'rsa'" in failure.what
+        report = archive_report(opened)
+        assert "session" in report and "history" in report and "signals" not in report and "key" not in report
+    finally:
+        opened.close()
