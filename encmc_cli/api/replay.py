@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -116,7 +117,7 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
                                     str(opened.session.get("joints", "yaw")).split(","))
         chosen = _scenario(opened, source, scenario, overrides)
         reference = _truth(truth, opened, sk)
-        options = loop_options(Loop(loop.realtime, loop.sparse, False, loop.max_misses), chosen.Ts)
+        options = loop_options(dataclasses.replace(loop, separate_plants=False), chosen.Ts)  # one plant side
         clock = RealtimeClock(chosen.Ts) if loop.realtime else None
         result = replay_archive(chosen, sk, opened, on_step=progress(loop.on_step, opened.steps), options=options,
                                 clock=clock, controllers=controllers(stack, remote, sk, clock), truth=reference,

@@ -62,8 +62,10 @@ def write_figures(result: Result, path: Path | None, pdf: bool, force: bool) -> 
         else:
             result.metrics["figures"] = save_figure(result.plot(), path, pdf, force)
     except EncmcError as exc:  # the result itself is complete and in place: say so
+        from encmc_cli.results import Replay
+
         # what the command wrote (a replay's "archive" is what it read)
-        done: Any = result.metrics.get("result") if type(result).__name__ == "Replay" else (
+        done: Any = result.metrics.get("result") if isinstance(result, Replay) else (
             result.metrics.get("archive") or result.metrics.get("result"))
         what, fix = exc.template  # the parameters still marked, for the command line to name
         raise EncmcError(what + (f" (the figure only: {done} was written and is complete)" if done else ""),
