@@ -233,3 +233,22 @@ def test_every_public_function_documents_every_parameter_with_its_type() -> None
         assert all(kind.strip() for kind in documented.values()), name
         checked += 1
     assert checked >= 20
+
+
+def test_a_figure_that_cannot_be_written_says_the_result_itself_is_complete(tmp_path: Path, sk128) -> None:
+    """The figure is written last: where it fails (here a folder appears under its name while the loop runs),
+    the error says that the archive (record) or the table (replay) was written and is complete."""
+    figures = tmp_path / "figs"
+    figures.mkdir()
+
+    def block(name: str):  # noqa: ANN202 - an on_step that puts a folder where the figure goes
+        return lambda done, total: (figures / name).mkdir(exist_ok=True)
+
+    with pytest.raises(EncmcError, match=r"\(the figure only: .*c\.h5 was written and is complete\)"):
+        encmc.record(sk128, encmc.build_scenario("free", duration=0.2), out=encmc.Outputs(tmp_path / "c.h5",
+                     plot=figures), loop=encmc.Loop(on_step=block("c-saving.png")))
+    assert (tmp_path / "c.h5").is_file()
+    with pytest.raises(EncmcError, match=r"\(the figure only: .*r\.csv was written and is complete\)"):
+        encmc.replay(tmp_path / "c.h5", sk128, out=encmc.Outputs(tmp_path / "r.csv", plot=figures),
+                     loop=encmc.Loop(on_step=block("c-loading.png")))
+    assert (tmp_path / "r.csv").is_file()
