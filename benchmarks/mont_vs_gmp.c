@@ -1,8 +1,8 @@
-/* One 2048-bit Montgomery product: encmc's own kernels (encmc_cli/crypto/fast/_montgomery.c, included whole: the
+/* One 2048-bit Montgomery product: encmc's own kernels (encmc_cli/crypto/fast/kernels.c, included whole: the
  * portable C CIOS and, where the CPU has BMI2 and ADX, the mulx/adcx/adox code) against GMP's mpn_mul_n followed
  * by a Montgomery reduction with mpn_addmul_1 (what encmc's earlier C extension ran), and mpn_mul_n alone.
  * Each figure is the minimum over many short timings of independent products, so that a busy moment of a shared
- * machine does not count. Needs GMP's header and Python's (the module's source includes Python.h; nothing of
+ * machine does not count. Needs GMP's header and Python's (the kernels' source includes Python.h; nothing of
  * Python is linked: the linker drops the unused module functions).
  *
  *     cc -O3 -funroll-loops -I"$(python3 -c 'import sysconfig; print(sysconfig.get_paths()["include"])')" \
@@ -10,7 +10,7 @@
  *
  * benchmarks/bench.py builds and runs it where gmp.h is present (block "mont_vs_gmp" of results.json).
  */
-#include "../encmc_cli/crypto/fast/_montgomery.c"
+#include "../encmc_cli/crypto/fast/kernels.c"
 #include <gmp.h>
 #include <stdio.h>
 #include <time.h>
