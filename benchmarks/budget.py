@@ -23,7 +23,7 @@ from encmc_cli.crypto.fast import limbs
 #: The caller's function (module file stem, function name) that decides a product's kind.
 KINDS = {("controller", "products"): "⊗ (controller side)", ("elgamal", "times"): "⊗ (controller side)",
          ("decplus", "__call__"): "Dec+ (plant side)", ("decplus", "_columns"): "Dec+ (plant side)",
-         ("decplus", "usual_psi"): "Dec+ (plant side)", ("elgamal", "times_joined"): "⊗ (controller side)",
+         ("decplus", "usual_psi"): "Dec+ (plant side)", ("steps", "try_times"): "⊗ (controller side)",
          ("pool", "encrypt_within"): "encryption (m h^r)", ("decplus", "__init__"): "set-up", ("pool", "encrypt_elements"): "encryption (m h^r)",
          ("pool", "encrypt_values"): "encryption (m h^r)",
          ("pool", "_triples"): "randomness (g^r, h^r, h^-r)", ("tables", "__init__"): "set-up",

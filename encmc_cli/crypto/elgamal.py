@@ -59,11 +59,16 @@ class CipherArray:
         self._ints = None
 
     @classmethod
-    def _raw(cls, group: Group, data: np.ndarray, shape: tuple[int, ...], gain: np.ndarray,
-             bits: np.ndarray) -> CipherArray:
-        """Internal constructor for arrays built from a buffer (by this package's own operations, or checked)."""
+    def from_limbs(cls, group: Group, data: np.ndarray, shape: tuple[int, ...], gain: np.ndarray,
+                   magnitude_bits: np.ndarray) -> CipherArray:
+        """An array on a limb buffer, as it is: ``data`` (size, 2, n) uint64 in normal form (see
+        :mod:`encmc_cli.crypto.fast.limbs`), ``gain`` and ``magnitude_bits`` arrays of ``shape``, all taken without
+        a copy or a check. The constructor of the fast paths, whose buffers are this package's own results (an
+        encryption, a product) or were checked where they came in (:meth:`Field.first_outside
+        <encmc_cli.crypto.fast.limbs.Field.first_outside>`, :func:`first_invalid`); a second scheme's arrays
+        will be made the same way. Anything else: the checked constructor or :meth:`from_rows`."""
         out = cls.__new__(cls)
-        out._set(group, data, shape, gain, bits)
+        out._set(group, data, shape, gain, magnitude_bits)
         return out
 
     @classmethod
@@ -72,9 +77,9 @@ class CipherArray:
         """A 1-d array from the archive's (size, 2, w) big-endian rows: one byte-order conversion."""
         rows = np.asarray(rows, dtype=np.uint8)
         shape = (rows.shape[0],)
-        return cls._raw(group, group.field.from_rows(rows), shape,
-                        np.broadcast_to(np.asarray(gain, dtype=float), shape),
-                        np.broadcast_to(np.asarray(magnitude_bits, dtype=float), shape))
+        return cls.from_limbs(group, group.field.from_rows(rows), shape,
+                              np.broadcast_to(np.asarray(gain, dtype=float), shape),
+                              np.broadcast_to(np.asarray(magnitude_bits, dtype=float), shape))
 
     def rows(self, w: int) -> np.ndarray:
         """The ciphertexts as (size, 2, w) big-endian rows (the archive's and the network's layout)."""
@@ -112,8 +117,8 @@ class CipherArray:
             raise ValueError("take works on 1-d CipherArrays")
         # ndarray.take, not [indices]: for integer indices (the loop's) the same entries and IndexError, in a third
         # of the time, once a step
-        return CipherArray._raw(self.group, self.data.take(indices, axis=0), (len(indices),),
-                                self.gain.take(indices), self.magnitude_bits.take(indices))
+        return CipherArray.from_limbs(self.group, self.data.take(indices, axis=0), (len(indices),),
+                                      self.gain.take(indices), self.magnitude_bits.take(indices))
 
     def __mul__(self, other: CipherArray) -> CipherArray:
         return multiply(self, other)
@@ -122,18 +127,14 @@ class CipherArray:
         """NumPy indexing (ints, slices, index arrays) on the ciphertext array; gains and bounds follow."""
         if type(key) is int and len(self.shape) == 1 and 0 <= key < self.shape[0]:
             # one entry (the loop keeps two a step): what the general path gives, without its index arrays
-            return CipherArray._raw(self.group, self.data[key : key + 1].copy(), (),
-                                    np.asarray(self.gain[key]).reshape(()),
-                                    np.asarray(self.magnitude_bits[key]).reshape(()))
+            return CipherArray.from_limbs(self.group, self.data[key : key + 1].copy(), (),
+                                          np.asarray(self.gain[key]).reshape(()),
+                                          np.asarray(self.magnitude_bits[key]).reshape(()))
         index = np.arange(self.size).reshape(self.shape)[key]
         shape = np.shape(index)
         flat = np.atleast_1d(index).ravel()
         gain, bits = np.asarray(self.gain[key]).reshape(shape), np.asarray(self.magnitude_bits[key]).reshape(shape)
-        return CipherArray._raw(self.group, self.data[flat], shape, gain, bits)
-
-
-#: The dtypes of a CipherArray's limbs and metadata (NumPy's dtype objects of built-in types are singletons).
-_LIMB, _FLOAT = np.dtype(np.uint64), np.dtype(np.float64)
+        return CipherArray.from_limbs(self.group, self.data[flat], shape, gain, bits)
 
 
 def _empty(field: Field) -> np.ndarray:
@@ -153,14 +154,14 @@ class Multiplier:
         # the gains and bounds of the products, by the other operand's: a loop multiplies by the same ones every
         # step, and working them out again (with the headroom check) cost as much as the products at 128 bits
         self._metadata: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
-        self._joined: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # the same, by the unjoined operands'
         field = factors.group.field
         self.mont = field.constants(field.to_mont(factors.data.reshape(-1, field.n)))
-        self._mod = field.modulus_for(self.mont)  # what the C part takes with p for them
+        self.modulus = field.modulus_for(self.mont)  # what the C part takes with p for them
         self.gather = np.arange(factors.size) if gather is None else np.asarray(gather, dtype=np.int64)
         if self.gather.shape != (factors.size,):
             raise ValueError(f"{self.gather.size} gathered entries for {factors.size} factors")
-        self._components = np.ascontiguousarray((2 * self.gather[:, None] + np.array([0, 1])).ravel(), np.int64)
+        # each product's operand component: entry e's c1 and c2 meet the other's gather[e]'s
+        self.components = np.ascontiguousarray((2 * self.gather[:, None] + np.array([0, 1])).ravel(), np.int64)
         self._bits = factors.magnitude_bits.ravel()
         self._gain = factors.gain.ravel()
         self._largest = int(self.gather.max(initial=-1))
@@ -171,35 +172,8 @@ class Multiplier:
         a = self.factors
         gain, bits = self.product_metadata(other)
         field = a.group.field
-        data = field.mul_constants(other.data.reshape(-1, field.n), self.mont, self._components, None)
-        return CipherArray._raw(a.group, data.reshape(a.size, 2, field.n), a.shape, gain, bits)
-
-    def times_joined(self, own: CipherArray, other: CipherArray) -> CipherArray:
-        """:meth:`times` of ``concatenate([own, other])`` without joining them: the products in one C call that
-        gathers each factor's operand from either array (``_montgomery.mul`` with its ``a1``), and the products' gains
-        and bounds cached by the operands' own. Why: at small keys joining the arrays cost more than the
-        products. Arrays of other kinds (not 1-d float64 metadata, not contiguous uint64 limbs, another group
-        object) take :meth:`times` of the joined array, with the same result."""
-        a = self.factors
-        field = a.group.field
-        native = field.native
-        if not (native is not None and own.group is a.group and other.group is a.group
-                and len(own.shape) == 1 and len(other.shape) == 1
-                and own.data.dtype is _LIMB and other.data.dtype is _LIMB
-                and own.data.flags.c_contiguous and other.data.flags.c_contiguous
-                and own.gain.dtype is _FLOAT and own.magnitude_bits.dtype is _FLOAT
-                and other.gain.dtype is _FLOAT and other.magnitude_bits.dtype is _FLOAT):
-            return self.times(concatenate([own, other]))
-        key = (own.gain.tobytes(), own.magnitude_bits.tobytes(), other.gain.tobytes(), other.magnitude_bits.tobytes())
-        known = self._joined.get(key)
-        if known is None:  # the metadata, its checks and its errors: product_metadata's, on the joined array
-            known = self.product_metadata(concatenate([own, other]))
-            if len(self._joined) >= 16:
-                self._joined.clear()
-            self._joined[key] = known
-        out = np.empty((a.size, 2, field.n), dtype=np.uint64)
-        native.mul(out, own.data, self.mont, field.p, self._mod, self._components, None, other.data)
-        return CipherArray._raw(a.group, out, a.shape, *known)
+        data = field.mul_constants(other.data.reshape(-1, field.n), self.mont, self.components, None)
+        return CipherArray.from_limbs(a.group, data.reshape(a.size, 2, field.n), a.shape, gain, bits)
 
     def product_metadata(self, other: CipherArray) -> tuple[np.ndarray, np.ndarray]:
         """The gains and magnitude bounds of factors ⊗ other[gather] (shaped as the factors), with the overflow
@@ -296,8 +270,8 @@ def concatenate(arrays: list[CipherArray]) -> CipherArray:
     if not arrays or any(len(a.shape) != 1 or a.group.p != arrays[0].group.p for a in arrays):
         raise ValueError("concatenate takes a non-empty list of 1-d CipherArrays of one group")
     data = np.concatenate([a.data for a in arrays])
-    return CipherArray._raw(arrays[0].group, data, (len(data),), np.concatenate([a.gain for a in arrays]),
-                            np.concatenate([a.magnitude_bits for a in arrays]))
+    return CipherArray.from_limbs(arrays[0].group, data, (len(data),), np.concatenate([a.gain for a in arrays]),
+                                  np.concatenate([a.magnitude_bits for a in arrays]))
 
 
 def first_invalid(group: Group, c1: list[mpz], c2: list[mpz]) -> int | None:

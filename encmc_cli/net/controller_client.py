@@ -158,7 +158,8 @@ class RemoteController:
                 rows = rows_of(msg.body, self.phi.size, self.w)
             except ProtocolError as exc:
                 raise ControllerMiss(f"the controller side's reply to step {step} is malformed: {exc.what}") from None
-            return CipherArray._raw(self.phi.group, self.phi.group.field.from_rows(rows), self.phi.shape, gain, bits)
+            group = self.phi.group
+            return CipherArray.from_limbs(group, group.field.from_rows(rows), self.phi.shape, gain, bits)
 
     def close(self) -> None:
         """End the session on the service (best effort: an unanswered CLOSE expires there)."""

@@ -11,6 +11,7 @@ import numpy as np
 
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.fast.steps import JoinedProducts
 from encmc_cli.roles.layout import GATHER, SHARED, XI_ORDER
 
 #: What travels between the roles: ciphertexts, or floats in a plaintext run.
@@ -33,6 +34,7 @@ class ControllerSide:
         # Enc(Φ) is multiplied by a new Enc(ξ) every step: its components are kept in Montgomery form once.
         # fast=False runs the reference ⊗ (gmpy2, one product at a time), for the bit-for-bit tests.
         self._multiplier = elgamal.Multiplier(phi, self._gather) if isinstance(phi, CipherArray) and fast else None
+        self._joined = JoinedProducts.of(self._multiplier)  # the fast step, where the C part runs
         self._pending: Payload | None = None
 
     @property
@@ -55,9 +57,12 @@ class ControllerSide:
         """f× of eq. (9): Enc(Φ_e) ⊗ Enc(ξ_col(e)) for every entry e (or Φ_e ξ_col(e) in plaintext).
 
         ξ_col(e) is gathered straight from [own; other]: ξ itself is never materialized, and each product is one
-        Montgomery product in C over the whole array (:class:`elgamal.Multiplier`)."""
-        if self._multiplier is not None and isinstance(own, CipherArray) and isinstance(other, CipherArray):
-            return self._multiplier.times_joined(own, other)  # the same products, [own; other] never joined
+        Montgomery product in C over the whole array (:class:`elgamal.Multiplier`,
+        :class:`~encmc_cli.crypto.fast.steps.JoinedProducts`)."""
+        if self._joined is not None:
+            products = self._joined.try_times(own, other)  # the same products, [own; other] never joined
+            if products is not None:
+                return products
         return self.times(_join(own, other))
 
     def submit(self, own: Payload, other: Payload) -> None:

@@ -25,6 +25,7 @@ from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.encoding import RowSums, integer_bound_bits
 from encmc_cli.crypto.fast.decplus import HintBook, HintDecPlus
 from encmc_cli.crypto.fast.pool import Encryptor
+from encmc_cli.crypto.fast.steps import OwnEncryption, UsualDecPlus
 from encmc_cli.crypto.secret import SecretKey, decrypt
 from encmc_cli.errors import CiphertextError, KeyFileError, PlaintextOverflowError, SafeStop
 from encmc_cli.memory.format import PIN_ROWS
@@ -78,7 +79,6 @@ class PlantSide:
                  encryptor: Encryptor | None = None) -> None:
         self._secret_key = secret_key
         self._group = secret_key.public.group if secret_key is not None else None
-        self._log2_q = float(self._group.log2_q) if self._group is not None else 0.0
         self.gain = gain
         self.own_bounds = np.ascontiguousarray(own_bounds, dtype=float)  # C-contiguous: the C send reads it
         self.psi_bounds = psi_bounds(self.own_bounds)
@@ -93,6 +93,11 @@ class PlantSide:
         self._n_rows = self._n_cols = 0
         self._row_sums: RowSums | None = None
         self.dec_plus: HintDecPlus | None = None  # Dec+ from hints, once Enc(Φ) was made on the fast path
+        # the fast steps, chosen here and in parameters() (None: the reference path only)
+        self._fast_send = (OwnEncryption(self._encryptor, self.hints, self._slot, self._group, self._own_gains,
+                                         self.own_bounds, self._own_bits)
+                           if self._encryptor is not None and secret_key is not None else None)
+        self._fast_receive: UsualDecPlus | None = None
 
     @property
     def encrypted(self) -> bool:
@@ -120,7 +125,7 @@ class PlantSide:
         if self._encryptor is None:
             return elgamal.encrypt(pk, values, gains, bound=bound), None
         data, hints = self._encryptor.encrypt_values(values, gains)
-        return CipherArray._raw(pk.group, data, values.shape, gains, bits), hints
+        return CipherArray.from_limbs(pk.group, data, values.shape, gains, bits), hints
 
     def parameters(self, phi: np.ndarray, gain: float, bound: float | None = None,
                    paired: bool = False) -> tuple[Payload, np.ndarray]:
@@ -154,18 +159,16 @@ class PlantSide:
         if hints is not None:
             self.dec_plus = HintDecPlus(enc.group, enc.data[:, 0], hints, self._row_sums, self.cols.tolist(),
                                         n_cols, self.hints, self._secret_key.decrypt_elements, self._inverse_power)
+            if enc.group.field.native is not None:  # the usual step in one C call
+                self._fast_receive = UsualDecPlus(self.dec_plus, self._group)
         return enc, self.cols
 
     def send(self, own: np.ndarray) -> Payload:
         """One step's own signals, checked against their declared bounds, then encrypted (or passed as floats)."""
-        encryptor = self._encryptor
-        if (encryptor is not None and self._secret_key is not None and type(own) is np.ndarray and own.dtype == float
-                and own.shape == self.own_bounds.shape and own.flags.c_contiguous):  # the same, in two C calls
-            made = encryptor.encrypt_within(own, self._own_gains, self.own_bounds)
-            if made is not None:
-                data, triples = made
-                self.hints.put_made(self._slot, data, triples)
-                return CipherArray._raw(self._group, data, own.shape, self._own_gains, self._own_bits)
+        if self._fast_send is not None:
+            enc = self._fast_send.try_send(own)
+            if enc is not None:
+                return enc
         _check_bounds(own, self.own_bounds, OWN_NAMES)
         if self._secret_key is None:
             return np.asarray(own, dtype=float)
@@ -187,8 +190,8 @@ class PlantSide:
         if self._secret_key is None:
             psi = np.bincount(self.rows, weights=np.asarray(products, dtype=float), minlength=self._n_rows)
         else:
-            if self.dec_plus is not None and products.group is self._group:  # the same ψ, in one C call
-                psi = self.dec_plus.usual_psi(products, self._log2_q, self.psi_bounds)
+            if self._fast_receive is not None:  # the same ψ, in one C call
+                psi = self._fast_receive.try_receive(products, self.psi_bounds)
                 if psi is not None:
                     return psi
             psi = self._dec_plus_checked(products)

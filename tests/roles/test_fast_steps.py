@@ -7,7 +7,7 @@
   compare the two.
 - The plant side's send (bounds, eq. (1), Enc and the hints): the reference encoding, the hints HintBook.put
   keeps, the reference SafeStop.
-- The controller side's ⊗ (``Multiplier.times_joined``): the products and metadata of :meth:`Multiplier.times`
+- The controller side's ⊗ (``JoinedProducts.try_times``): the products and metadata of :meth:`Multiplier.times`
   on the joined operands, and its errors.
 
 Each also checks that the shortcut is really taken where nothing is wrong (one that never ran would pass every
@@ -78,9 +78,9 @@ def _same_as_reference(plant: PlantSide, products) -> tuple[str, object]:
 
 
 def _with_data(products: CipherArray, data: np.ndarray, gain=None, bits=None) -> CipherArray:
-    return CipherArray._raw(products.group, data, products.shape,
-                            products.gain if gain is None else gain,
-                            products.magnitude_bits if bits is None else bits)
+    return CipherArray.from_limbs(products.group, data, products.shape,
+                                  products.gain if gain is None else gain,
+                                  products.magnitude_bits if bits is None else bits)
 
 
 @pytest.mark.parametrize("bits", [128, 2048])
@@ -113,7 +113,7 @@ def test_a_component_outside_1_to_p_minus_1_or_outside_g_gives_the_reference_saf
     c = [list(products.c1), list(products.c2)]
     c[which][entry] = {"0": 0, "p": group.p, "p+1": group.p + 1, "R-1": group.field.limit - 1,
                        "p-c": group.p - c[which][entry]}[value]
-    kind, text = _same_as_reference(plant, CipherArray._raw(group, np.stack(
+    kind, text = _same_as_reference(plant, CipherArray.from_limbs(group, np.stack(
         [group.field.from_ints(c[0]), group.field.from_ints(c[1])], axis=1), products.shape, products.gain,
         products.magnitude_bits))
     # p - c2 is outside G too, but Dec from hints checks c1 alone (c1 decides what s is raised to): it gives -m,
@@ -297,7 +297,7 @@ def test_the_joined_products_are_those_of_the_joined_array(bits: int, sk128, sk2
     expected = multiplier.times(elgamal.concatenate([own, other]))
     for _ in range(2):  # the second time from the metadata cache
         _same_products(ctrl.products(own, other), expected)
-    assert len(multiplier._joined) == 1  # the one-call path ran (the joined one keeps no entry there)
+    assert len(ctrl._joined._known) == 1  # the one-call path ran (the joined one keeps no entry there)
     reference = ControllerSide(ctrl.phi, ctrl.cols, fast=False).products(own, other)  # gmpy2, one by one
     _same_products(reference, expected)
 
@@ -305,14 +305,14 @@ def test_the_joined_products_are_those_of_the_joined_array(bits: int, sk128, sk2
 def test_operands_of_other_kinds_give_the_same_products(sk128) -> None:
     ctrl, own, other = _operands(sk128)
     expected = ctrl._multiplier.times(elgamal.concatenate([own, other]))
-    strided = CipherArray._raw(own.group, np.asfortranarray(own.data), own.shape, own.gain, own.magnitude_bits)
+    strided = CipherArray.from_limbs(own.group, np.asfortranarray(own.data), own.shape, own.gain, own.magnitude_bits)
     broadcast = CipherArray(own.group, own.c1, own.c2, own.shape, float(own.gain[0]), own.magnitude_bits)
     for a in (strided, own):
         _same_products(ctrl.products(a, other), expected)
     _same_products(ctrl.products(broadcast, other),
                    ctrl._multiplier.times(elgamal.concatenate([broadcast, other])))
-    metadata = CipherArray._raw(other.group, other.data, other.shape, other.gain.astype(np.float32),
-                                other.magnitude_bits)
+    metadata = CipherArray.from_limbs(other.group, other.data, other.shape, other.gain.astype(np.float32),
+                                      other.magnitude_bits)
     _same_products(ctrl.products(own, metadata), ctrl._multiplier.times(elgamal.concatenate([own, metadata])))
 
 
@@ -321,12 +321,15 @@ def test_the_metadata_cache_tells_every_operand_apart(sk128) -> None:
     metadata, never the one cached for the first pair."""
     ctrl, own, other = _operands(sk128)
     ctrl.products(own, other)
-    for a, b in ((CipherArray._raw(own.group, own.data, own.shape, own.gain * 2, own.magnitude_bits), other),
-                 (CipherArray._raw(own.group, own.data, own.shape, own.gain, own.magnitude_bits + 1), other),
-                 (own, CipherArray._raw(other.group, other.data, other.shape, other.gain * 2, other.magnitude_bits)),
-                 (own, CipherArray._raw(other.group, other.data, other.shape, other.gain, other.magnitude_bits + 1))):
+    def like(a: CipherArray, gain: np.ndarray, bits: np.ndarray) -> CipherArray:
+        return CipherArray.from_limbs(a.group, a.data, a.shape, gain, bits)
+
+    for a, b in ((like(own, own.gain * 2, own.magnitude_bits), other),
+                 (like(own, own.gain, own.magnitude_bits + 1), other),
+                 (own, like(other, other.gain * 2, other.magnitude_bits)),
+                 (own, like(other, other.gain, other.magnitude_bits + 1))):
         _same_products(ctrl.products(a, b), ctrl._multiplier.times(elgamal.concatenate([a, b])))
-    assert len(ctrl._multiplier._joined) == 5
+    assert len(ctrl._joined._known) == 5
 
 
 def test_joined_products_refuse_what_times_refuses(sk128) -> None:
@@ -334,11 +337,11 @@ def test_joined_products_refuse_what_times_refuses(sk128) -> None:
     short = other[[0]]
     with pytest.raises(ValueError, match="cannot be gathered"):
         ctrl.products(own, short)
-    wide = CipherArray._raw(other.group, other.data, other.shape, other.gain, other.magnitude_bits + 200)
+    wide = CipherArray.from_limbs(other.group, other.data, other.shape, other.gain, other.magnitude_bits + 200)
     with pytest.raises(PlaintextOverflowError) as joined:
         ctrl.products(own, wide)
     with pytest.raises(PlaintextOverflowError) as reference:
         ctrl._multiplier.times(elgamal.concatenate([own, wide]))
     assert str(joined.value) == str(reference.value)
-    changed = CipherArray._raw(other.group, other.data, other.shape, other.gain * 2, other.magnitude_bits)
+    changed = CipherArray.from_limbs(other.group, other.data, other.shape, other.gain * 2, other.magnitude_bits)
     _same_products(ctrl.products(own, changed), ctrl._multiplier.times(elgamal.concatenate([own, changed])))

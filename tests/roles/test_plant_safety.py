@@ -213,9 +213,9 @@ def test_metadata_of_the_wrong_shape_is_refused_not_a_crash(sk, gain, bits) -> N
     that do not have one entry per product are a SafeStop, not a ValueError out of a reduction."""
     plant, products = _plant_and_products(sk)
     forms = {"empty": np.zeros(0), "short": np.ones(3), "scalar": 1e12, None: None}
-    forged = CipherArray._raw(products.group, products.data, products.shape,
-                              products.gain if gain is None else forms[gain],
-                              products.magnitude_bits if bits is None else forms[bits])
+    forged = CipherArray.from_limbs(products.group, products.data, products.shape,
+                                    products.gain if gain is None else forms[gain],
+                                    products.magnitude_bits if bits is None else forms[bits])
     with pytest.raises(SafeStop, match="gains or magnitude bounds are invalid"):
         plant.receive(forged)
 
