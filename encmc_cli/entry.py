@@ -1,6 +1,6 @@
 """The console command's entry point: kept free of imports so that a signal while the rest of encmc loads
 (numpy, h5py, gmpy2: a few hundred milliseconds) is one line too, not a traceback from inside an import, and
-SIGTERM or SIGHUP do not kill it silently before :mod:`encmc_cli.interrupts` is installed."""
+SIGTERM or SIGHUP do not kill it silently before :mod:`encmc_cli.infra.interrupts` is installed."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import sys
 _received = signal.SIGINT
 #: Whether a signal arrived during the start-up. A KeyboardInterrupt raised inside a finalizer or a weak-reference
 #: callback of an import is swallowed by the interpreter ("Exception ignored"), and the command would then run to
-#: the end as if nothing had happened: :func:`encmc_cli.interrupts.install` takes this over, so the first
+#: the end as if nothing had happened: :func:`encmc_cli.infra.interrupts.install` takes this over, so the first
 #: ``check()`` raises it again.
 received = False
 

@@ -36,7 +36,7 @@ for _sig in (signal.SIGINT, signal.SIGHUP, signal.SIGTERM):
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     """``-n auto`` (pyproject's addopts): one test process per core this process may use, at most four (each
     test may start services and workers of its own); none on one core, where the tests run in this process."""
-    from encmc_cli.workers import available_cores
+    from encmc_cli.infra.workers import available_cores
 
     cores = available_cores()
     return min(cores, 4) if cores > 1 else 0

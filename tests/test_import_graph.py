@@ -119,3 +119,33 @@ def test_the_plant_side_reads_an_archive_through_the_rows_protocol_not_the_hdf5_
     graph = import_graph()
     assert "encmc_cli.memory.reader" not in graph["encmc_cli.roles.plant"]
     assert "encmc_cli.memory.rows" in graph["encmc_cli.roles.plant"]
+
+
+#: The package root holds only the shared vocabulary and the entry points; everything else is in a layer.
+ROOT_MODULES = {"__init__", "__main__", "entry", "config", "errors", "results"}
+
+
+def test_the_package_root_shows_the_layers() -> None:
+    """Infrastructure in infra/, experiments in experiments/, the rest by role; nothing else at the root."""
+    assert {p.stem for p in PACKAGE.glob("*.py")} == ROOT_MODULES
+    assert {"infra", "experiments", "api", "cli", "crypto", "roles", "memory", "net", "loops"} <= {
+        p.name for p in PACKAGE.iterdir() if (p / "__init__.py").exists()}
+
+
+def test_infrastructure_stands_on_nothing_but_errors_and_config() -> None:
+    graph = import_graph()
+    allowed = {"encmc_cli.errors", "encmc_cli.config", "encmc_cli.infra"}
+    infra = [m for m in graph if m.startswith("encmc_cli.infra.")]
+    assert len(infra) == 5
+    for module in infra:
+        assert all(t.startswith("encmc_cli.infra") or t in allowed for t in graph[module]), (module, graph[module])
+
+
+def test_nothing_below_the_api_imports_the_experiments_or_the_command_line() -> None:
+    graph = import_graph()
+    for module, targets in graph.items():
+        if module.startswith(("encmc_cli.experiments", "encmc_cli.cli", "encmc_cli.api")) or module in (
+                "encmc_cli", "encmc_cli.__main__", "encmc_cli.entry"):
+            continue
+        above = {t for t in targets if t.startswith(("encmc_cli.experiments", "encmc_cli.cli"))}
+        assert not above, (module, above)

@@ -10,14 +10,14 @@ from typing import Any
 
 from encmc_cli.api.keys import KeyLike, secret_key
 from encmc_cli.api.options import Outputs, PathLike, Remote
-from encmc_cli.atomic import check_writable
 from encmc_cli.errors import ArchiveError, EncmcError
+from encmc_cli.infra.atomic import check_writable
 from encmc_cli.memory.export import check_table_path, write_table
 from encmc_cli.memory.provenance import load_trusted
 from encmc_cli.memory.reader import Archive, inspect_archive
-from encmc_cli.memory.report import archive_report
 from encmc_cli.memory.reader import open_archive as _open_archive
 from encmc_cli.memory.reader import open_trusted as _open_trusted
+from encmc_cli.memory.report import archive_report
 from encmc_cli.net.addresses import canonical, is_memory, local_copy, memory_client, named
 from encmc_cli.roles.plant import decrypt_signals
 

@@ -210,7 +210,7 @@ def selfcheck(key: KeyLike, trials: int = 20) -> dict[str, Any]:
     >>> encmc.selfcheck(encmc.generate_key(), trials=2)["ok"]
     True
     """
-    from encmc_cli.checks import run_selfcheck
+    from encmc_cli.api.selfcheck import run_selfcheck
 
     if isinstance(trials, bool) or not isinstance(trials, int) or not 1 <= trials <= 10000:
         raise ParameterError(f"«trials» {trials} is out of range", "choose 1 to 10000")

@@ -13,8 +13,8 @@ from encmc_cli.api.options import Loop, Outputs, PathLike, Remote
 from encmc_cli.api.running import (check_memory_output_name, check_new_archive, controllers, loop_options,
                                    progress)
 from encmc_cli.api.scenarios import build_scenario
-from encmc_cli.atomic import check_writable
 from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.infra.atomic import check_writable
 from encmc_cli.loops.arms import robot_joints
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.recording import record_session

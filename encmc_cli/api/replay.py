@@ -13,10 +13,10 @@ from encmc_cli.api.archives import open_trusted
 from encmc_cli.api.keys import KeyLike, secret_key
 from encmc_cli.api.options import Loop, Outputs, PathLike, Remote
 from encmc_cli.api.running import controllers, loop_options, progress
-from encmc_cli.atomic import check_writable
 from encmc_cli.config import scenario_parameter
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ArchiveError, EncmcError, ParameterError
+from encmc_cli.infra.atomic import check_writable
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.loading import replay_archive
 from encmc_cli.loops.recording import EXTERNAL_ROBOT

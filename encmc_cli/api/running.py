@@ -11,10 +11,10 @@ from pathlib import Path
 from typing import Any
 
 from encmc_cli.api.options import Loop, PathLike, Remote
-from encmc_cli.atomic import check_writable
 from encmc_cli.config import default
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import EncmcWarning, ParameterError
+from encmc_cli.infra.atomic import check_writable
 from encmc_cli.loops.clock import RealtimeClock, realtime_options
 from encmc_cli.memory.writer import check_archive_name
 from encmc_cli.roles.plant import LoopOptions

@@ -27,7 +27,7 @@ def study_delay(scenarios: list[str] | tuple[str, ...] = ("free", "contact"), ma
                 step: float = 0.0025, network: dict[str, float] | None = None,
                 overrides: dict[str, Any] | None = None, figures: Outputs = Outputs(),
                 on_run: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """The delay study (:func:`encmc_cli.studies.delay_study`): tracking and force errors against the round-trip
+    """The delay study (:func:`encmc_cli.experiments.studies.delay_study`): tracking and force errors against the round-trip
     delay between the plant and controller sides, and the delay margin per scenario.
 
     Parameters
@@ -52,7 +52,7 @@ def study_delay(scenarios: list[str] | tuple[str, ...] = ("free", "contact"), ma
     dict
         Every run's outcome and errors, and ``"margins"`` per scenario.
     """
-    from encmc_cli import studies
+    from encmc_cli.experiments import studies
 
     if not (0 < step <= max_delay <= 10.0):
         raise ParameterError(f"«step» {step:g} and «max_delay» {max_delay:g} s must satisfy 0 < step <= max-delay "
@@ -77,7 +77,7 @@ def study_quantization(bits: list[int] | tuple[int, ...] = (128, 2048),
                        exponents: list[int] | tuple[int, ...] = (2, 3, 4, 5, 6, 7, 8, 10, 12, 16, 20, 24, 30),
                        duration: float | None = None, figures: Outputs = Outputs(),
                        on_run: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """The quantization study (:func:`encmc_cli.studies.quantization_study`): γ_ξ and γ_Φ each over
+    """The quantization study (:func:`encmc_cli.experiments.studies.quantization_study`): γ_ξ and γ_Φ each over
     10^exponents at each key size (keys made for the study and discarded), the deviation from the plaintext
     run, its bound, stability and refusal.
 
@@ -101,7 +101,7 @@ def study_quantization(bits: list[int] | tuple[int, ...] = (128, 2048),
     dict
         Every run's deviation, bound and outcome.
     """
-    from encmc_cli import studies
+    from encmc_cli.experiments import studies
 
     for b in bits:
         check_bits(b)

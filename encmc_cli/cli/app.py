@@ -12,10 +12,11 @@ from pathlib import Path
 import typer
 from rich.markup import escape
 
-from encmc_cli import __version__, interrupts
+from encmc_cli import __version__
 from encmc_cli.cli import streams
 from encmc_cli.cli.render import described, emit_json, err, fail, out, path_error, warn
 from encmc_cli.errors import EncmcError, EncmcWarning
+from encmc_cli.infra import interrupts
 
 app = typer.Typer(
     name="encmc",

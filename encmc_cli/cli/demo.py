@@ -23,7 +23,7 @@ def demo(
 ) -> None:
     """Run the paper's four experiments end to end (record, scale without keys, replay) and a replay in a changed
     world; table and figures."""
-    from encmc_cli.demo import run_demo
+    from encmc_cli.experiments.demo import run_demo
 
     with progress() as bar:
         task = bar.add_task("demo", total=1)

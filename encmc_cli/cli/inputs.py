@@ -11,7 +11,7 @@ from typing import Optional
 import typer
 
 from encmc_cli.errors import EncmcError, ParameterError
-from encmc_cli.safefiles import read_checked
+from encmc_cli.infra.safefiles import read_checked
 
 PASSPHRASE_ENV = "ENCMC_PASSPHRASE_FILE"
 PASSPHRASE_HELP = f"File holding the key's passphrase [default: ${PASSPHRASE_ENV}, else a prompt]."

@@ -17,8 +17,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 from rich.text import Text
 
-from encmc_cli import interrupts
 from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.infra import interrupts
 
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 # Piped output gets a generous width, so tables are not squeezed into 80 columns for a file or another program.

@@ -84,7 +84,7 @@ def _run(service, server, started: str) -> None:  # noqa: ANN001
     next safe point (nothing half-written is published), and the service says so and exits 0."""
     import signal
 
-    from encmc_cli import interrupts
+    from encmc_cli.infra import interrupts
 
     stopping: list[int] = []
 

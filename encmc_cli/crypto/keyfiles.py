@@ -14,12 +14,12 @@ from typing import Any
 
 from gmpy2 import mpz
 
-from encmc_cli.atomic import atomic_outputs, key_prefix
 from encmc_cli.crypto import keyseal
 from encmc_cli.crypto.public import PublicKey, hex_field, public_fields, public_key_from_fields
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import EncmcError, KeyFileError
-from encmc_cli.safefiles import read_checked
+from encmc_cli.infra.atomic import atomic_outputs, key_prefix
+from encmc_cli.infra.safefiles import read_checked
 
 KEY_FORMAT = "encmc-key"
 KEY_VERSION = 1

@@ -19,13 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from encmc_cli import interrupts
 from encmc_cli.config import tunable
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ControllerLost, EncmcError, ParameterError, SafeStop
-from encmc_cli.crypto.fast.decplus import HintBook
+from encmc_cli.infra import interrupts
 from encmc_cli.loops.arms import (FOLLOWER, RobotSide, archive_joints, joint_phis, make_arm, robot_joints, start_at,
                                   true_torque)
 from encmc_cli.loops.clock import RealtimeClock

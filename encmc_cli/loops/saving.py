@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from encmc_cli import interrupts
 from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ControllerLost, EncmcError, SafeStop
+from encmc_cli.infra import interrupts
 from encmc_cli.loops.arms import FOLLOWER, LEADER, RobotSide, joint_phis, make_arm, true_torque
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from encmc_cli.atomic import atomic_output
 from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.infra.atomic import atomic_output
 from encmc_cli.loops.trace import Trace
 
 #: The true signals of a saving run a truth file holds (SI units; see loops.trace.UNITS).

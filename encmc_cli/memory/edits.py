@@ -26,7 +26,7 @@ from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.fast.rowproduct import RowMultiplier
 from encmc_cli.errors import ArchiveError, EncmcError, ParameterError, PlaintextOverflowError
-from encmc_cli.inplace import locked_for_edit
+from encmc_cli.infra.inplace import locked_for_edit
 from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, utc_now, width
 from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.reader import Archive, open_trusted

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from encmc_cli.atomic import atomic_output
 from encmc_cli.errors import ParameterError
+from encmc_cli.infra.atomic import atomic_output
 
 #: The file types a table may be written as.
 TABLE_SUFFIXES = (".csv", ".npz")

@@ -11,7 +11,7 @@ Two things h5py does not do on its own:
   HDF5 writes to (h5py's ``fileobj`` driver): it never reports a failed write to HDF5. It keeps the first error,
   and from then on holds what HDF5 writes in memory, so HDF5 can still finish and close cleanly; the writer calls
   :meth:`WriteThrough.check` after each block and at the end, which raises the kept error. The file is a
-  temporary one (:mod:`encmc_cli.atomic`) and is deleted, so the bytes in memory are never needed; they stay
+  temporary one (:mod:`encmc_cli.infra.atomic`) and is deleted, so the bytes in memory are never needed; they stay
   bounded by what HDF5 writes between two checks (one block and the closing metadata).
 """
 
@@ -100,7 +100,7 @@ class WriteThrough(io.RawIOBase):
         return size
 
     def flush(self) -> None:
-        """Nothing is buffered here; durability is :func:`encmc_cli.atomic.atomic_output`'s fsync."""
+        """Nothing is buffered here; durability is :func:`encmc_cli.infra.atomic.atomic_output`'s fsync."""
 
     def close(self) -> None:
         if not self.closed:

@@ -29,10 +29,10 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from encmc_cli.atomic import atomic_outputs, key_prefix
 from encmc_cli.errors import EncmcError
+from encmc_cli.infra.atomic import atomic_outputs, key_prefix
+from encmc_cli.infra.safefiles import read_checked
 from encmc_cli.memory.format import attrs_json, plain, set_attr
-from encmc_cli.safefiles import read_checked
 
 Signer = Callable[[bytes], tuple[str, str]]  # message -> (signer public key hex, signature hex)
 _UNSIGNED = ("signature",)

@@ -486,7 +486,7 @@ def open_archive(path: str | Path, verify: bool = True, content: bool = True, lo
 
     ``verify=False`` opens it unchecked, for :func:`inspect_archive`, which runs and reports the checks itself.
     ``locking=False``: without HDF5's shared lock, for an editor that holds the exclusive one
-    (:mod:`encmc_cli.inplace`).
+    (:mod:`encmc_cli.infra.inplace`).
     """
     path = Path(path)
     if not path.exists():

@@ -2,7 +2,7 @@
 
 Rows arrive in blocks of any length; they are buffered per signal up to whole HDF5 chunks, so memory stays
 bounded by one chunk per signal whatever the archive's length. The file is written to a temporary name beside the
-final one and renamed into place only when complete (:mod:`encmc_cli.atomic`), with the content digest and then
+final one and renamed into place only when complete (:mod:`encmc_cli.infra.atomic`), with the content digest and then
 the "complete" mark written last.
 """
 
@@ -19,10 +19,11 @@ from typing import Any
 import h5py
 import numpy as np
 
-from encmc_cli import __version__, interrupts
-from encmc_cli.atomic import KEY_SUFFIXES, atomic_output
+from encmc_cli import __version__
 from encmc_cli.crypto.public import PublicKey, public_fields
 from encmc_cli.errors import ParameterError
+from encmc_cli.infra import interrupts
+from encmc_cli.infra.atomic import KEY_SUFFIXES, atomic_output
 from encmc_cli.memory.export import TABLE_SUFFIXES
 from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, HistoryEntry, Rows, SignalSpec,
                                      content_digest, set_attr, stream_keys, to_rows, width)

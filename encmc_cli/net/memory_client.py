@@ -27,10 +27,10 @@ from typing import Any
 import numpy as np
 import zmq
 
-from encmc_cli import interrupts
 from encmc_cli.config import default
 from encmc_cli.crypto.public import PublicKey, public_fields
 from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.infra import interrupts
 from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, plain, to_rows, width
 from encmc_cli.net.memory_service import MAX_FRAME, archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode

@@ -32,10 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from encmc_cli.atomic import sweep_leftovers
 from encmc_cli.crypto.elgamal import first_invalid
 from encmc_cli.crypto.public import PublicKey
 from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.infra.atomic import sweep_leftovers
 from encmc_cli.memory.format import HistoryEntry, SignalSpec, from_rows, width
 from encmc_cli.memory.writer import check_archive_name, write_archive
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, finite, error, need, public_key

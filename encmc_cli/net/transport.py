@@ -29,9 +29,9 @@ import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 
-from encmc_cli.atomic import atomic_outputs, key_prefix
 from encmc_cli.errors import EncmcError, ParameterError
-from encmc_cli.safefiles import read_checked
+from encmc_cli.infra.atomic import atomic_outputs, key_prefix
+from encmc_cli.infra.safefiles import read_checked
 
 
 class TransportError(EncmcError):

@@ -7,8 +7,8 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from encmc_cli.atomic import check_writable
 from encmc_cli.errors import EncmcError
+from encmc_cli.infra.atomic import check_writable
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

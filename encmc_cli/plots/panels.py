@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from encmc_cli.atomic import atomic_outputs
+from encmc_cli.infra.atomic import atomic_outputs
 
 LEADER, FOLLOWER = "tab:red", "tab:blue"
 

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 import numpy as np
 from gmpy2 import mpz
 
-from encmc_cli import workers
 from encmc_cli.config import default
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
@@ -28,6 +27,7 @@ from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.crypto.fast.steps import OwnEncryption, UsualDecPlus
 from encmc_cli.crypto.secret import SecretKey, decrypt
 from encmc_cli.errors import CiphertextError, KeyFileError, PlaintextOverflowError, SafeStop
+from encmc_cli.infra import workers
 from encmc_cli.memory.format import PIN_ROWS
 from encmc_cli.memory.rows import RowSource
 from encmc_cli.roles.controller import Payload

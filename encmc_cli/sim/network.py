@@ -15,7 +15,7 @@ What the plant side does with the replies:
   period of delay (and jitter) that is reply k-1's, and the loop is exactly the undelayed one with the current
   applied late. From one period on, the state itself is one period old or more: the encrypted controller's
   state makes the round trip through the plant side, so a longer round trip is not just a later current but a
-  different, pipelined loop. The delay study (:mod:`encmc_cli.studies`) shows where that fails.
+  different, pipelined loop. The delay study (:mod:`encmc_cli.experiments.studies`) shows where that fails.
 
 A scenario with no delay, jitter or loss uses no link at all, so its loop is bit for bit the one without this
 module.

@@ -13,11 +13,11 @@ import h5py
 import numpy as np
 import pytest
 
-from encmc_cli.memory import edits, format as fmt, reader, writer
 from encmc_cli.crypto import elgamal, public
 from encmc_cli.errors import ArchiveError
-from encmc_cli.roles.plant import decrypt_signals
 from encmc_cli.loops.recording import record_session
+from encmc_cli.memory import edits, format as fmt, reader, writer
+from encmc_cli.roles.plant import decrypt_signals
 from encmc_cli.sim.scenarios import get_scenario
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -308,7 +308,7 @@ def test_the_next_write_removes_what_a_killed_writer_left_and_nothing_else(tmp_p
     """A writer killed outright leaves .NAME.HOST.PID.XXXX.tmp; the next write of NAME removes it once that
     process is gone, and leaves alone a live writer's file, another host's, another target's and any name it
     did not make."""
-    from encmc_cli import atomic
+    from encmc_cli.infra import atomic
 
     gone = subprocess.Popen([sys.executable, "-c", "pass"])
     gone.wait()  # its pid no longer runs
@@ -334,7 +334,7 @@ def test_a_killed_writer_not_yet_reaped_counts_as_gone() -> None:
     import signal
     import time
 
-    from encmc_cli import atomic
+    from encmc_cli.infra import atomic
 
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from encmc_cli import atomic
 from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.infra import atomic
 
 
 def test_an_existing_file_is_kept_unless_force_is_asked(tmp_path: Path) -> None:

@@ -216,7 +216,7 @@ def _wait_for_mapping(proc: subprocess.Popen, marker: str, timeout: float = 60.0
 @pytest.mark.parametrize("marker", ["_multiarray_umath", "/h5py/", "gmpy2"])
 def test_ctrl_c_while_starting_is_one_line(lab: Path, marker: str) -> None:
     """Ctrl-C while encmc is still importing numpy (the command line's own imports, under the entry point's
-    early handler), then h5py and gmpy2 (the command's, after :mod:`encmc_cli.interrupts` took over).
+    early handler), then h5py and gmpy2 (the command's, after :mod:`encmc_cli.infra.interrupts` took over).
 
     The signal is sent when the extension's shared object appears in the process's memory map, not after a fixed
     delay: on a loaded machine the interpreter's own start-up (site, the console script's `import re`) can outlast

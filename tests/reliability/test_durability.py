@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from encmc_cli import atomic
+from encmc_cli.infra import atomic
 
 
 @pytest.fixture

@@ -24,8 +24,8 @@ from pathlib import Path
 import pytest
 from conftest import assert_one_line_error, run_encmc
 
-from encmc_cli.atomic import atomic_outputs
 from encmc_cli.errors import EncmcError
+from encmc_cli.infra.atomic import atomic_outputs
 
 
 def _encmc() -> list[str]:

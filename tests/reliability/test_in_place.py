@@ -186,7 +186,7 @@ def _say_ready_and_wait(conn) -> None:  # noqa: ANN001
 def test_a_worker_keeps_no_file_or_lock_its_parent_had_open(tmp_path: Path, how: str) -> None:
     """A worker forked while its parent holds an archive (a memory service's other job, an edit's lock) must not
     keep the archive, or its lock, once the parent lets it go: the lock would refuse the next edit as in use."""
-    from encmc_cli import workers
+    from encmc_cli.infra import workers
 
     path = tmp_path / "a.h5"
     if how == "flock":

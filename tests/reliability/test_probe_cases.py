@@ -106,7 +106,7 @@ def test_a_hostile_folder_named_like_a_stale_temporary_file_does_not_block_the_o
     for name in ("k.key", "k.pub"):
         (tmp_path / name).write_bytes((lab / name).read_bytes())
     (tmp_path / "k.key").chmod(0o600)
-    host = __import__("encmc_cli.atomic", fromlist=["_host"])._host()
+    host = __import__("encmc_cli.infra.atomic", fromlist=["_host"])._host()
     (tmp_path / f".o.h5.{host}.999999.abcd.tmp").mkdir()  # a dead writer's pid, but a folder
     proc = run_encmc("record", "--key", "k.key", "--duration", "0.1", "--out", "o.h5", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from encmc_cli import safefiles
 from encmc_cli.errors import EncmcError, KeyFileError
+from encmc_cli.infra import safefiles
 
 
 def _file(tmp_path: Path, mode: int, data: bytes = b"secret") -> Path:

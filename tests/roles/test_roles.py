@@ -128,4 +128,4 @@ def test_reading_a_scenario_loads_no_cryptography() -> None:
              "print(sorted(m for m in sys.modules if m.split('.')[0] in ('encmc_cli', 'gmpy2', 'h5py')))")
     loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
     assert "gmpy2" not in loaded and "h5py" not in loaded and "encmc_cli.crypto" not in loaded
-    assert "encmc_cli.workers" not in loaded and "encmc_cli.sim.scenarios" in loaded
+    assert "encmc_cli.infra.workers" not in loaded and "encmc_cli.sim.scenarios" in loaded

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from conftest import run_encmc
 
-from encmc_cli import studies
 from encmc_cli.errors import ControllerLost, SafeStop
+from encmc_cli.experiments import studies
 from encmc_cli.loops.faults import MissedPeriods
 from encmc_cli.loops.saving import run_saving
 from encmc_cli.sim.network import Link, Network

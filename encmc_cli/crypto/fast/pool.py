@@ -14,11 +14,11 @@ from multiprocessing.connection import Connection
 import numpy as np
 from gmpy2 import mpz
 
-from encmc_cli import workers
 from encmc_cli.config import default
 from encmc_cli.crypto.encoding import MAX_SHIFT, encode
 from encmc_cli.crypto.fast.tables import FixedBaseTable, fixed_base_tables
 from encmc_cli.crypto.public import PublicKey
+from encmc_cli.infra import workers
 
 
 def _triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: int) -> np.ndarray:

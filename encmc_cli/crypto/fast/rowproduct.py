@@ -28,9 +28,9 @@ from functools import lru_cache
 import numpy as np
 from gmpy2 import mpz
 
-from encmc_cli import workers
 from encmc_cli.config import default
 from encmc_cli.errors import EncmcError
+from encmc_cli.infra import workers
 
 from encmc_cli.crypto.fast import limbs
 from encmc_cli.crypto.fast.limbs import Field

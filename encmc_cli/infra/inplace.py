@@ -1,7 +1,7 @@
 """Editing a file in place without losing it or anyone's other edit.
 
 An edit in place writes the new version beside the file and renames it over the old one
-(:mod:`encmc_cli.atomic`), so the old version is whole until the new one is. What else can go wrong, and what is
+(:mod:`encmc_cli.infra.atomic`), so the old version is whole until the new one is. What else can go wrong, and what is
 done about it:
 
 * **Two editors at once** would each read the old version and the second rename would drop the first edit. The
@@ -14,7 +14,7 @@ done about it:
 * **Mode and owner** are those of the file replaced (an owner that cannot be kept is refused).
 * **A read-only file** is refused: its mode says it is not to be changed, even where root could.
 
-A forked worker (:mod:`encmc_cli.workers`) would inherit the locked descriptor, and an flock lasts until the
+A forked worker (:mod:`encmc_cli.infra.workers`) would inherit the locked descriptor, and an flock lasts until the
 last copy is closed: a worker still winding down after its parent was killed would keep the file locked. The
 child therefore closes its copies at once after the fork (the parent's lock is unaffected).
 """

@@ -23,8 +23,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from encmc_cli import interrupts
 from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.infra import interrupts
 
 
 #: Longest final name written: the temporary name adds the host, the pid and a random part to it, and most file

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from encmc_cli import api
-from encmc_cli.atomic import check_writable
 from encmc_cli.errors import EncmcError
+from encmc_cli.infra.atomic import check_writable
 from encmc_cli.sim.scenarios import get_scenario
 
 
