@@ -13,7 +13,7 @@ from encmc_cli.api.options import Outputs, PathLike, Remote
 from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.infra.atomic import check_writable
 from encmc_cli.memory.export import check_table_path, write_table
-from encmc_cli.memory.provenance import load_trusted
+from encmc_cli.memory.provenance import history_failure, load_trusted
 from encmc_cli.memory.reader import Archive, inspect_archive
 from encmc_cli.memory.reader import open_archive as _open_archive
 from encmc_cli.memory.reader import open_trusted as _open_trusted
@@ -128,7 +128,7 @@ def _inspect(archive: Path, verify: bool, trusted: list[str]) -> tuple[dict[str,
         if verify and failure is None:
             entries = opened.provenance(trusted)
             report["provenance"] = [dataclasses.asdict(e) for e in entries]
-            failure = opened.history_failure(entries, trusted_required=bool(trusted))
+            failure = history_failure(opened.path, entries, trusted_required=bool(trusted))
         return report, failure
     finally:
         opened.close()

@@ -29,7 +29,7 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.infra.atomic import atomic_outputs, key_prefix
 from encmc_cli.infra.safefiles import read_checked
 from encmc_cli.memory.format import attrs_json, plain, set_attr
@@ -169,6 +169,22 @@ class EntryReport:
             if self.metadata is None:
                 return "its signature does not cover the metadata (format version 1: metadata not signed)"
         return None
+
+
+def history_failure(path: str | os.PathLike[str], entries: list[EntryReport],
+                    trusted_required: bool = False) -> ArchiveError | None:
+    """The first break in the verified history ``entries`` (:func:`verify_history`) of the archive at ``path`` as
+    the error to report, or None if it is intact; with ``trusted_required``, also the newest entry's lack of a
+    valid trusted signature over the manifest."""
+    for e in entries:
+        what = e.failure(e is entries[-1], trusted_required)
+        if what is not None:
+            return ArchiveError(f"{path}: history entry {e.index} ({e.operation}): {what}",
+                                "restore the archive from a copy, or trust the key that signed it"
+                                if trusted_required else "restore the archive from a copy")
+    if trusted_required and not entries:
+        return ArchiveError(f"{path}: the archive has no history entry to verify", "restore it from a copy")
+    return None
 
 
 def verify_history(history: h5py.Group, signal_hashes: list[str], trusted: list[str]) -> list[EntryReport]:

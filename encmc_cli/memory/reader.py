@@ -27,14 +27,9 @@ from encmc_cli.crypto.public import PublicKey, public_key_from_fields
 from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, PIN_ROWS, SCHEME, VERSION, Check, Rows, SignalSpec,
                                      content_digest, from_rows, plain, rows_digest, signal_name, stream_keys, width)
-from encmc_cli.memory.provenance import EntryReport, entry_digest, verify_history
-from encmc_cli.memory.validation import SIGNAL_ATTRIBUTES_SINCE, broken_signal_rule
-
-_REQUIRED_ROOT = ("format", "format_version", "created_by", "complete", "content_digest")
-_REQUIRED_KEY = ("scheme", "group", "bits", "p", "q", "g", "h", "exponent_bits", "fingerprint")
-_REQUIRED_SESSION = ("Ts", "steps", "scenario")
-#: terms came with version 3, joint with version 4
-_REQUIRED_SIGNAL = tuple(f for f in SignalSpec.__dataclass_fields__ if f not in SIGNAL_ATTRIBUTES_SINCE)
+from encmc_cli.memory.provenance import EntryReport, entry_digest, history_failure, verify_history
+from encmc_cli.memory.validation import (REQUIRED, REQUIRED_SIGNAL, broken_signal_rule, invalid_signal_values,
+                                         unknown_content)
 #: A joint's name: no "." (it separates quantity and joint in a signal's name) and no "," (session ``joints``).
 _JOINT = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
@@ -121,9 +116,8 @@ class Archive:
 
     def _check_structure(self) -> None:
         f = self._f
-        needs = [("/", f, _REQUIRED_ROOT), ("/key", f.get("key"), _REQUIRED_KEY),
-                 ("/session", f.get("session"), _REQUIRED_SESSION)]
-        for where, obj, required in needs:
+        for where, required in REQUIRED.items():
+            obj = f if where == "/" else f.get(where[1:])
             if not isinstance(obj, h5py.Group):
                 self._fail("structure", f"group {where} is missing", "the file is damaged")
             for name in required:
@@ -141,24 +135,15 @@ class Archive:
 
         for name in sorted(signals, key=order):
             group = signals[name]
-            for attr in _REQUIRED_SIGNAL:
+            for attr in REQUIRED_SIGNAL:
                 if attr not in group.attrs:
                     self._fail("structure", f"attribute '{attr}' of /signals/{name} is missing", "the file is damaged")
             ds = group.get("ciphertext")
             if not isinstance(ds, h5py.Dataset):
                 self._fail("structure", f"dataset /signals/{name}/ciphertext is missing", "the file is damaged")
-            try:
-                spec = SignalSpec(**{a: plain(group.attrs[a]) for a in _REQUIRED_SIGNAL},
-                                  terms=plain(group.attrs.get("terms", 1)),
-                                  joint=plain(group.attrs.get("joint", "yaw")))
-                ok = (spec.name == name and type(spec.index) is int  # not a bool: True would pass for 1
-                      and math.isfinite(spec.gain) and spec.gain > 0
-                      and math.isfinite(spec.bound) and spec.bound > 0
-                      and type(spec.terms) is int and spec.terms in (1, 2)
-                      and isinstance(spec.joint, str) and spec.joint != "")
-            except TypeError:
-                ok = False
-            if not ok:
+            spec = SignalSpec(**{a: plain(group.attrs[a]) for a in REQUIRED_SIGNAL},
+                              terms=plain(group.attrs.get("terms", 1)), joint=plain(group.attrs.get("joint", "yaw")))
+            if invalid_signal_values(spec, name):  # memory/validation.py: what each attribute must be
                 self._fail("structure", f"/signals/{name} has invalid attributes", "the file is damaged")
             # what the file's format version requires of a signal, and forbids (memory/validation.py)
             broken = broken_signal_rule(group, name, plain(f.attrs.get("format_version")))
@@ -398,19 +383,6 @@ class Archive:
             hashes = self.data_hashes or [rows_digest(self._path_blocks(path)) for _, _, path in self.streams]
             return verify_history(self._f["history"], hashes, trusted)
 
-    def history_failure(self, entries: list[EntryReport], trusted_required: bool = False) -> ArchiveError | None:
-        """The first break in the verified history ``entries`` as the error to report, or None if it is intact;
-        with ``trusted_required``, also the newest entry's lack of a valid trusted signature over the manifest."""
-        for e in entries:
-            what = e.failure(e is entries[-1], trusted_required)
-            if what is not None:
-                return ArchiveError(f"{self.path}: history entry {e.index} ({e.operation}): {what}",
-                                    "restore the archive from a copy, or trust the key that signed it"
-                                    if trusted_required else "restore the archive from a copy")
-        if trusted_required and not entries:
-            return ArchiveError(f"{self.path}: the archive has no history entry to verify", "restore it from a copy")
-        return None
-
     @property
     def format(self) -> Any:
         """The root's ``format`` attribute as stored (None where it is missing)."""
@@ -421,43 +393,10 @@ class Archive:
         return plain(self._f.attrs.get("format_version"))
 
     def unknown_content(self) -> list[str]:
-        """What this archive holds that encmc does not write, so that an edit (which writes a new archive from
-        what it knows) would drop it: extra groups, datasets and attributes, by path. Session and history
-        attributes and history datasets are copied whole, so any of those is known."""
-        f, found = self._f, []
+        """What this archive holds that encmc does not write (:func:`encmc_cli.memory.validation.unknown_content`):
+        what an edit would drop."""
         with self._guard("structure"):
-            def attrs(obj: h5py.HLObject, where: str, known: set[str]) -> None:
-                found.extend(f"attribute '{name}' of {where}" for name in obj.attrs if name not in known)
-
-            def members(group: h5py.Group, where: str, known: set[str]) -> None:
-                found.extend(f"{where.rstrip('/')}/{name}" for name in group if name not in known)
-
-            attrs(f, "/", set(_REQUIRED_ROOT))
-            members(f, "/", {"key", "session", "signals", "history"})
-            attrs(f["key"], "/key", set(_REQUIRED_KEY))
-            members(f["key"], "/key", set())
-            members(f["session"], "/session", set())
-            for name in f["signals"]:
-                group = f["signals"][name]
-                attrs(group, f"/signals/{name}", {*_REQUIRED_SIGNAL, *SIGNAL_ATTRIBUTES_SINCE})
-                datasets = {"ciphertext", "ciphertext_1"} if name in self.signals and \
-                    self.signals[name].terms == 2 else {"ciphertext"}
-                members(group, f"/signals/{name}", datasets)
-                for dataset in sorted(datasets):
-                    if isinstance(group.get(dataset), h5py.Dataset):
-                        attrs(group[dataset], f"/signals/{name}/{dataset}", set())
-            entries = sorted(f["history"])
-            for n, name in enumerate(entries):
-                where = f"/history/{name}"
-                if name != f"{n:04d}":  # an edit numbers its entries afresh
-                    found.append(f"{where} (entries are named 0000, 0001, ...)")
-                for member in f["history"][name]:
-                    obj = f["history"][name][member]
-                    if isinstance(obj, h5py.Dataset):
-                        attrs(obj, f"{where}/{member}", set())
-                    else:
-                        found.append(f"{where}/{member}")
-        return found
+            return unknown_content(self._f, self.signals)
 
     @property
     def content_digest(self) -> str:
@@ -517,12 +456,12 @@ def open_archive(path: str | Path, verify: bool = True, content: bool = True, lo
 
 def open_trusted(path: str | Path, trusted: list[str] = (), content: bool = True, locking: bool = True) -> Archive:
     """Open and verify an archive before any work: every check (the content too, unless ``content=False``), and
-    with ``trusted`` (signers' public keys, hex) the edit history against them (:meth:`Archive.history_failure`);
-    raises the one-line ArchiveError of the first failure."""
+    with ``trusted`` (signers' public keys, hex) the edit history against them
+    (:func:`~encmc_cli.memory.provenance.history_failure`); raises the one-line ArchiveError of the first failure."""
     opened = open_archive(path, verify=True, content=content, locking=locking)
     try:
         if trusted:
-            failure = opened.history_failure(opened.provenance(list(trusted)), trusted_required=True)
+            failure = history_failure(opened.path, opened.provenance(list(trusted)), trusted_required=True)
             if failure is not None:
                 raise failure
     except BaseException:

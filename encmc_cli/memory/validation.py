@@ -1,20 +1,63 @@
-"""The archive format's rules that depend on its version, as data (archives/README.md, "Validation"): what each
-version of a signal's group must hold, and must not. The reader (:mod:`encmc_cli.memory.reader`) applies them in
-this order, after the rules every version shares; a new format version adds rows here, not branches there."""
+"""The archive format's structure rules as data (archives/README.md, "Validation"): the attributes each group
+must have, what a signal's attributes must be, what each format version of a signal's group must hold and must
+not, and what an archive holds beyond what encmc writes. The reader (:mod:`encmc_cli.memory.reader`) applies them
+in the specified order; a new format version adds rows here, not branches there."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import h5py
 
-__all__ = ["SignalRule", "SIGNAL_RULES", "SIGNAL_ATTRIBUTES_SINCE", "broken_signal_rule"]
+from encmc_cli.memory.format import SignalSpec
+
+__all__ = ["REQUIRED", "SIGNAL_VALUES", "SignalRule", "SIGNAL_RULES", "SIGNAL_ATTRIBUTES_SINCE", "REQUIRED_SIGNAL",
+           "broken_signal_rule", "invalid_signal_values", "unknown_content"]
+
+#: The attributes every archive's root, /key and /session must have (any version).
+REQUIRED = {"/": ("format", "format_version", "created_by", "complete", "content_digest"),
+            "/key": ("scheme", "group", "bits", "p", "q", "g", "h", "exponent_bits", "fingerprint"),
+            "/session": ("Ts", "steps", "scenario")}
 
 #: Attributes of a signal's group that a version introduced, and the version (terms: retiming's two terms;
 #: joint: arms of several joints).
 SIGNAL_ATTRIBUTES_SINCE = {"terms": 3, "joint": 4}
+
+#: The attributes a signal's group has in every version.
+REQUIRED_SIGNAL = tuple(f for f in SignalSpec.__dataclass_fields__ if f not in SIGNAL_ATTRIBUTES_SINCE)
+
+
+def _positive(value: Any) -> bool:
+    return math.isfinite(value) and value > 0
+
+
+#: What each of a signal's attributes must be, given the signal's name in the file (every version; the attributes
+#: that a version introduced have their defaults before it: one term, joint "yaw").
+SIGNAL_VALUES: dict[str, Callable[[SignalSpec, str], bool]] = {
+    "name": lambda spec, name: spec.name == name,
+    "index": lambda spec, _: type(spec.index) is int,  # not a bool: True would pass for 1
+    "gain": lambda spec, _: _positive(spec.gain),
+    "bound": lambda spec, _: _positive(spec.bound),
+    "terms": lambda spec, _: type(spec.terms) is int and spec.terms in (1, 2),
+    "joint": lambda spec, _: isinstance(spec.joint, str) and spec.joint != "",
+}
+
+
+def invalid_signal_values(spec: SignalSpec, name: str) -> list[str]:
+    """The attributes of signal ``name`` that :data:`SIGNAL_VALUES` refuses (of another type than their rule
+    compares: refused too)."""
+    broken = []
+    for attr, holds in SIGNAL_VALUES.items():
+        try:
+            ok = holds(spec, name)
+        except TypeError:
+            ok = False
+        if not ok:
+            broken.append(attr)
+    return broken
 
 
 @dataclass(frozen=True)
@@ -52,3 +95,42 @@ def broken_signal_rule(group: h5py.Group, name: str, version: Any) -> str | None
         if rule.applies(version) and not rule.holds(group):
             return rule.message.format(name=name, version=version)
     return None
+
+
+def unknown_content(f: h5py.File, signals: dict[str, SignalSpec]) -> list[str]:
+    """What the archive ``f`` (its ``signals`` as read) holds that encmc does not write, so that an edit (which
+    writes a new archive from what it knows) would drop it: extra groups, datasets and attributes, by path.
+    Session and history attributes and history datasets are copied whole, so any of those is known."""
+    found: list[str] = []
+
+    def attrs(obj: h5py.HLObject, where: str, known: set[str]) -> None:
+        found.extend(f"attribute '{name}' of {where}" for name in obj.attrs if name not in known)
+
+    def members(group: h5py.Group, where: str, known: set[str]) -> None:
+        found.extend(f"{where.rstrip('/')}/{name}" for name in group if name not in known)
+
+    attrs(f, "/", set(REQUIRED["/"]))
+    members(f, "/", {"key", "session", "signals", "history"})
+    attrs(f["key"], "/key", set(REQUIRED["/key"]))
+    members(f["key"], "/key", set())
+    members(f["session"], "/session", set())
+    for name in f["signals"]:
+        group = f["signals"][name]
+        attrs(group, f"/signals/{name}", {*REQUIRED_SIGNAL, *SIGNAL_ATTRIBUTES_SINCE})
+        datasets = {"ciphertext", "ciphertext_1"} if name in signals and signals[name].terms == 2 else {"ciphertext"}
+        members(group, f"/signals/{name}", datasets)
+        for dataset in sorted(datasets):
+            if isinstance(group.get(dataset), h5py.Dataset):
+                attrs(group[dataset], f"/signals/{name}/{dataset}", set())
+    entries = sorted(f["history"])
+    for n, name in enumerate(entries):
+        where = f"/history/{name}"
+        if name != f"{n:04d}":  # an edit numbers its entries afresh
+            found.append(f"{where} (entries are named 0000, 0001, ...)")
+        for member in f["history"][name]:
+            obj = f["history"][name][member]
+            if isinstance(obj, h5py.Dataset):
+                attrs(obj, f"{where}/{member}", set())
+            else:
+                found.append(f"{where}/{member}")
+    return found

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from encmc_cli.memory import edits, format as fmt, reader
+from encmc_cli.memory.provenance import history_failure
 from encmc_cli.memory.report import archive_report
 from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.loops.recording import record_session
@@ -252,10 +253,10 @@ def test_streaming_against_the_verified_pass_needs_that_pass(recorded: Path) -> 
 
 def test_trust_asked_of_an_archive_with_no_history_is_refused(recorded: Path) -> None:
     with reader.open_archive(recorded) as archive:
-        failure = archive.history_failure([], trusted_required=True)
+        failure = history_failure(archive.path, [], trusted_required=True)
         assert failure is not None
         assert failure.what == f"{recorded}: the archive has no history entry to verify"
-        assert archive.history_failure([], trusted_required=False) is None
+        assert history_failure(archive.path, [], trusted_required=False) is None
 
 
 def test_a_report_of_unreadable_metadata_says_so(recorded: Path, tmp_path: Path) -> None:
@@ -396,7 +397,7 @@ def test_a_broken_history_says_how_to_recover_by_what_was_asked(recorded: Path, 
     with reader.open_archive(path) as archive:
         trusted = [load_trusted(pub)]
         entries = archive.provenance(trusted)
-        required = archive.history_failure(entries, trusted_required=True)  # unsigned: not by the trusted key
+        required = history_failure(archive.path, entries, trusted_required=True)  # unsigned: not by the trusted key
         assert required is not None
         assert required.fix == "restore the archive from a copy, or trust the key that signed it"
     scaled = tmp_path / "scaled.h5"
@@ -405,7 +406,7 @@ def test_a_broken_history_says_how_to_recover_by_what_was_asked(recorded: Path, 
         f["history/0000"].attrs["utc"] = "2000-01-01T00:00:00Z"  # no longer the entry the next one chains to
     with reader.open_archive(scaled, content=False) as archive:
         entries = archive.provenance([])
-        broken = archive.history_failure(entries)
+        broken = history_failure(archive.path, entries)
         assert broken is not None and broken.fix == "restore the archive from a copy", broken
 
 
@@ -505,7 +506,7 @@ def test_the_history_check_reads_every_block_of_an_unverified_archive(tmp_path: 
     with reader.open_archive(scaled, content=False) as archive:
         assert archive.steps > fmt.CHUNK_ROWS and archive.data_hashes is None
         entries = archive.provenance([])
-        assert archive.history_failure(entries) is None and entries[-1].data is True
+        assert history_failure(archive.path, entries) is None and entries[-1].data is True
 
 
 def test_a_report_of_an_archive_whose_key_failed_keeps_what_was_read(recorded: Path, tmp_path: Path) -> None:

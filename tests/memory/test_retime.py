@@ -17,6 +17,7 @@ from encmc_cli import api
 from encmc_cli.crypto import keyfiles, secret
 from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.loops.recording import record_session
+from encmc_cli.memory.provenance import history_failure
 from encmc_cli.memory.reader import open_archive
 from encmc_cli.memory.retime import schedule
 from encmc_cli.sim.scenarios import get_scenario
@@ -202,7 +203,7 @@ def test_a_retimed_archive_verifies_and_a_damaged_one_is_refused(lab, tmp_path: 
     api.retime(folder / "free.h5", 2.0, out=tmp_path / "r.h5")
     with open_archive(tmp_path / "r.h5", content=False) as archive:  # unpinned: provenance hashes every term
         entries = archive.provenance([])
-        assert archive.history_failure(entries) is None and entries[-1].data is True
+        assert history_failure(archive.path, entries) is None and entries[-1].data is True
     # two rows swapped (checksums rewritten, digest stale): an unverified source is still refused by retime
     swapped = tmp_path / "swapped.h5"
     swapped.write_bytes((folder / "free.h5").read_bytes())
