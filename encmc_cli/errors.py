@@ -42,6 +42,13 @@ class EncmcError(Exception):
         super().__init__(f"{self.what}; {self.fix}" if self.fix else self.what)
 
     @property
+    def marked(self) -> str:
+        """The message as written, "what; fix" with its parameters still «marked»: what a service sends, so that
+        the client names them as its caller does (an API keyword, a command-line flag)."""
+        what, fix = self.template
+        return f"{what}; {fix}" if fix else what
+
+    @property
     def parameters(self) -> list[str]:
         """The parameters the error names, in order (e.g. ["max_misses"], ["set:duration"])."""
         return _NAMED.findall(" ".join(self.template))
@@ -82,7 +89,16 @@ class ParameterError(EncmcError, ValueError):
 
 
 class EncmcWarning(UserWarning):
-    """Something the user should know that is not an error (the CLI prints it as one 'warning:' line)."""
+    """Something the user should know that is not an error (the CLI prints it as one 'warning:' line, with the
+    parameters it names «marked» as flags, as an error's)."""
+
+    def __init__(self, text: str = "") -> None:
+        self.template = text  # as written, parameters marked «name»
+        super().__init__(rendered(text, api_name))
+
+    def render(self, name_of: Callable[[str], str]) -> str:
+        """The text with each parameter named by ``name_of`` (the CLI: its flag)."""
+        return rendered(self.template, name_of)
 
 
 class WeakKeyWarning(EncmcWarning):

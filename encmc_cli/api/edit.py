@@ -89,7 +89,7 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
     target = source if in_place else Path(out)
     sign = signer(edit.sign_key)
     if sign is not None and not edit.trust:
-        warnings.warn("--sign-key without --trust: the edit is signed, but the source it was made from was not "
+        warnings.warn("«sign_key» without «trust»: the edit is signed, but the source it was made from was not "
                       "verified against a trusted key", EncmcWarning, stacklevel=2)
     if not in_place:
         if target.resolve() == source.resolve():
@@ -150,7 +150,7 @@ def _edit(sources: list[PathLike], out: PathLike, edit: EditOptions, what: str,
     target = Path(out)
     sign = signer(edit.sign_key)
     if sign is not None and not edit.trust:
-        warnings.warn("--sign-key without --trust: the edit is signed, but the source it was made from was not "
+        warnings.warn("«sign_key» without «trust»: the edit is signed, but the source it was made from was not "
                       "verified against a trusted key", EncmcWarning, stacklevel=3)
     for path in paths:
         if target.exists() and path.exists() and os.path.samefile(target, path):

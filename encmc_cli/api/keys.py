@@ -27,7 +27,7 @@ MIN_BITS, MAX_BITS = 64, 16384
 def warn_if_weak(bits: int) -> None:
     """A :class:`WeakKeyWarning` for a key below SECURE_BITS (for reproducing the paper only)."""
     if bits < SECURE_BITS:
-        warnings.warn(f"a {bits}-bit key is breakable and is for reproducing the paper only; use --bits "
+        warnings.warn(f"a {bits}-bit key is breakable and is for reproducing the paper only; use «bits» "
                       f"{SECURE_BITS} or more for anything real", WeakKeyWarning, stacklevel=3)
 
 

@@ -28,7 +28,7 @@ REPLY_SHARE = 0.9
 def loop_options(loop: Loop, Ts: float) -> LoopOptions:
     """The plant sides' options of ``loop`` at the sampling period ``Ts`` (checked; ``sparse`` warns)."""
     if loop.sparse:
-        warnings.warn("--sparse: the controller side learns the zero pattern of Φ (which entries are 0: the "
+        warnings.warn("«sparse»: the controller side learns the zero pattern of Φ (which entries are 0: the "
                       "controller's structure)", EncmcWarning, stacklevel=3)
     max_misses = loop.max_misses
     if max_misses is not None and (isinstance(max_misses, bool) or not isinstance(max_misses, int)

@@ -14,7 +14,7 @@ from rich.markup import escape
 
 from encmc_cli import __version__
 from encmc_cli.cli import streams
-from encmc_cli.cli.render import described, emit_json, err, fail, out, path_error, warn
+from encmc_cli.cli.render import described, emit_json, err, fail, flag, out, path_error, warn
 from encmc_cli.errors import EncmcError, EncmcWarning
 from encmc_cli.infra import interrupts
 
@@ -43,7 +43,7 @@ def _root(
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
     """encmc's own warnings (weak keys, disclosures) as one 'warning:' line; others as Python prints them."""
     if issubclass(category, EncmcWarning):
-        warn(str(message))
+        warn(message.render(flag) if isinstance(message, EncmcWarning) else str(message))
     else:
         _default_showwarning(message, category, filename, lineno, file, line)
 

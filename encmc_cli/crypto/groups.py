@@ -114,7 +114,7 @@ def _sieve_window(q0: int, width: int) -> np.ndarray:
 def fresh_group(bits: int) -> Group:
     """A new safe prime p of exactly ``bits`` bits and its QR subgroup, generator g = 4 (a square, != 1)."""
     if bits < MIN_FRESH_BITS:
-        raise ParameterError(f"a fresh group needs at least {MIN_FRESH_BITS} bits, got {bits}", "use --bits 64 or more")
+        raise ParameterError(f"a fresh group needs at least {MIN_FRESH_BITS} bits, got {bits}", "use «bits» 64 or more")
     width = 1 << 16
     while True:
         # q has bits-1 bits with its top bit set, so p = 2q + 1 has exactly `bits` bits; q odd.

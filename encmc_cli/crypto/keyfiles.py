@@ -65,7 +65,7 @@ def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = F
             key_tmp.write_text(json.dumps(secret_fields, indent=2) + "\n", encoding="utf-8")
             pub_tmp.write_text(json.dumps(_key_file_fields(sk.public, "public"), indent=2) + "\n", encoding="utf-8")
     except EncmcError as exc:
-        raise KeyFileError(exc.what, exc.fix) from None
+        raise KeyFileError(*exc.template) from None  # as written: the caller names its parameters
     except OSError as exc:
         raise KeyFileError(f"cannot write key files at {prefix}: {exc.strerror}", "check the folder") from None
     return pub_path, key_path

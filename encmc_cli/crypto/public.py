@@ -160,7 +160,7 @@ def public_key_from_fields(data: dict[str, Any], path: Path | str) -> PublicKey:
     try:
         group = group_from_integers(name, p, g)
     except EncmcError as exc:  # say which file is wrong
-        raise KeyFileError(f"{path}: {exc.what}", exc.fix) from None
+        raise KeyFileError(f"{path}: {exc.template[0]}", exc.template[1]) from None
     if q != group.q:
         raise KeyFileError(f"{path}: q is not (p - 1) / 2", "the file is corrupt")
     if not group.contains(h) or h == 1:

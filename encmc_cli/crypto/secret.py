@@ -68,7 +68,7 @@ def generate(bits: int, group_name: str | None = None, short_exponents: bool = T
         group_name = f"ffdhe{bits}" if bits in (2048, 3072, 4096) else "fresh"
     group = fresh_group(bits) if group_name == "fresh" else named_group(group_name)
     if group.bits != bits:
-        raise ParameterError(f"group {group_name} has {group.bits} bits, not {bits}", "drop --bits or --group")
+        raise ParameterError(f"group {group_name} has {group.bits} bits, not {bits}", "drop «bits» or «group»")
     exponent_bits = short_exponent_bits(group) if short_exponents else int(group.q.bit_length())
     while True:
         s = mpz(secrets.randbits(exponent_bits))

@@ -84,12 +84,12 @@ def check_writable(final: Path, force: bool, protect_keys: bool = False, inputs:
     if final.exists() and not final.is_dir() and not final.is_file():
         raise EncmcError(f"{final} is not a regular file (a device or a FIFO)", "choose another output name")
     if protect_keys and final.is_file() and _looks_like_a_key(final):
-        raise EncmcError(f"{final} is a key file; encmc never writes data over a key, not even with --force",
+        raise EncmcError(f"{final} is a key file; encmc never writes data over a key, not even with «force»",
                          "choose another output name")
     if final.is_dir():
         raise EncmcError(f"{final} is a folder", "give a file name")
     if final.exists() and not force:
-        raise EncmcError(f"{final} already exists", "use --force to overwrite it or choose another output name")
+        raise EncmcError(f"{final} already exists", "use «force» to overwrite it or choose another output name")
     if final.parent.exists() and not final.parent.is_dir():
         raise EncmcError(f"{final.parent} is a file, not a folder", "choose another output path")
     if not final.parent.is_dir():
@@ -173,7 +173,7 @@ def _publish(tmp: Path, final: Path, force: bool) -> None:
     try:
         os.link(tmp, final)
     except FileExistsError:
-        raise EncmcError(f"{final} already exists", "use --force to overwrite it") from None
+        raise EncmcError(f"{final} already exists", "use «force» to overwrite it") from None
     tmp.unlink()
 
 

@@ -47,7 +47,7 @@ class MissedPeriods:
                 raise ControllerLost(
                     f"the {arm}'s controller side missed {run} consecutive periods, the last at step {k} "
                     f"({miss.what}); zero current was commanded in each and the run stopped",
-                    "check the controller service and the network (or raise --max-misses); nothing was stored "
+                    "check the controller service and the network (or raise «max_misses»); nothing was stored "
                     "under the requested name") from None
             return None
         self.consecutive[arm] = 0
@@ -65,7 +65,7 @@ class MissedPeriods:
             raise ControllerLost(
                 f"the simulated network lost or delayed past their slots {run} consecutive replies of the {arm}'s "
                 f"controller side, the last in period {k}; zero current was commanded in each and the run stopped",
-                "lower network.loss or network.jitter (or raise --max-misses); nothing was stored under the "
+                "lower network.loss or network.jitter (or raise «max_misses»); nothing was stored under the "
                 "requested name")
 
     def report(self) -> dict[str, Any]:

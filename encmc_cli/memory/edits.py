@@ -48,16 +48,16 @@ def parse_alpha(text: str) -> tuple[float, float] | dict[str, tuple[float, float
         pairs: dict[str, tuple[float, float]] = {}
         for item in (part.strip() for part in text.split(";")):
             if not item:
-                raise ParameterError(f"--alpha {text!r} has an empty entry (a ';' too many)",
-                                     "e.g. --alpha 'yaw=2,1;pitch=1,1'")
+                raise ParameterError(f"«alpha» {text!r} has an empty entry (a ';' too many)",
+                                     "e.g. «alpha» 'yaw=2,1;pitch=1,1'")
             if "=" not in item:
-                raise ParameterError(f"--alpha {text!r}: '{item}' names no joint; one pair for every joint and "
+                raise ParameterError(f"«alpha» {text!r}: '{item}' names no joint; one pair for every joint and "
                                      "pairs per joint cannot be mixed",
-                                     "e.g. --alpha 'yaw=2,1;pitch=1,1', or --alpha 2,1")
+                                     "e.g. «alpha» 'yaw=2,1;pitch=1,1', or «alpha» 2,1")
             joint, _, values = item.partition("=")
             if not joint.strip() or joint.strip() in pairs:
-                raise ParameterError(f"--alpha {text!r}: '{item}' names no joint, or one twice",
-                                     "e.g. --alpha 'yaw=2,1;pitch=1,1'")
+                raise ParameterError(f"«alpha» {text!r}: '{item}' names no joint, or one twice",
+                                     "e.g. «alpha» 'yaw=2,1;pitch=1,1'")
             pairs[joint.strip()] = _alpha_pair(values, text)
         return pairs
     return _alpha_pair(text, text)
@@ -68,18 +68,18 @@ def _alpha_pair(part_text: str, text: str) -> tuple[float, float]:
     if len(parts) == 1:
         parts = parts * 2
     if len(parts) != 2:
-        raise ParameterError(f"--alpha {text!r} is not AX,AY", "give two numbers, e.g. --alpha 2,1")
+        raise ParameterError(f"«alpha» {text!r} is not AX,AY", "give two numbers, e.g. «alpha» 2,1")
     values = []
     for part in parts:
         try:
             value = float(part)  # Python's syntax, as every other number option: 1_000 is a thousand
         except ValueError:
-            raise ParameterError(f"--alpha {text!r}: '{part}' is not a number",
-                                 "give two numbers, e.g. --alpha 2,1") from None
+            raise ParameterError(f"«alpha» {text!r}: '{part}' is not a number",
+                                 "give two numbers, e.g. «alpha» 2,1") from None
         if not math.isfinite(value):
-            raise ParameterError(f"--alpha {text!r}: {part} is not finite", "give finite numbers")
+            raise ParameterError(f"«alpha» {text!r}: {part} is not finite", "give finite numbers")
         if value == 0.0:  # catches -0.0 as well
-            raise ParameterError(f"--alpha {text!r}: a scaling factor of zero erases the motion",
+            raise ParameterError(f"«alpha» {text!r}: a scaling factor of zero erases the motion",
                                  "give non-zero factors")
         values.append(value)
     return values[0], values[1]
@@ -96,7 +96,7 @@ def signal_factors(archive: Archive, alpha: tuple[float, float] | dict[str, tupl
     if isinstance(alpha, dict):
         unknown = [joint for joint in alpha if joint not in joints]
         if unknown:
-            raise ParameterError(f"--alpha names the joint '{unknown[0]}', which {archive.path} does not have",
+            raise ParameterError(f"«alpha» names the joint '{unknown[0]}', which {archive.path} does not have",
                                  f"its joints are {', '.join(joints)}")
         pair = lambda joint: alpha.get(joint, (1.0, 1.0))  # noqa: E731
     else:
@@ -110,7 +110,7 @@ def scale_plan(archive: Archive, alpha: tuple[float, float] | dict[str, tuple[fl
     is computed."""
     factors = signal_factors(archive, alpha)
     bound = check_factors(list(factors.values()), gain, alpha_bound)
-    specs, added = multiplied_specs(archive, "scaling", "α", gain, bound, "lower --gain or --alpha-bound")
+    specs, added = multiplied_specs(archive, "scaling", "α", gain, bound, "lower «gain» or «alpha_bound»")
     return {"specs": specs, "alpha_bound": bound, "added_bits": added, "factors": factors}
 
 
@@ -125,27 +125,27 @@ def check_factors(values: list[float], gain: float, alpha_bound: float | None) -
     """Check the factors α against the declared bound and the gain γ_α alone (no archive needed, so a client
     checks them before it asks a memory service); returns the bound."""
     if not (math.isfinite(gain) and gain > 0):
-        raise ParameterError(f"--gain {gain!r} must be a positive finite number", "e.g. --gain 1e6")
+        raise ParameterError(f"«gain» {gain!r} must be a positive finite number", "e.g. «gain» 1e6")
     bound = DEFAULT_ALPHA_BOUND if alpha_bound is None else alpha_bound
     if not (math.isfinite(bound) and bound > 0):
-        raise ParameterError(f"--alpha-bound {bound!r} must be a positive finite number", "e.g. --alpha-bound 10")
+        raise ParameterError(f"«alpha_bound» {bound!r} must be a positive finite number", "e.g. «alpha_bound» 10")
     largest = max(abs(v) for v in values)
     if largest > bound:
         raise ParameterError(f"|α| = {number_text(largest)} exceeds the declared α bound {number_text(bound)}",
-                             f"pass --alpha-bound {number_text(largest)} or more (the bound is stored in the "
+                             f"pass «alpha_bound» {number_text(largest)} or more (the bound is stored in the "
                              "archive; α is not)")
     if not math.isfinite(largest * gain):  # round() of it would raise OverflowError
         raise ParameterError(f"α = {number_text(largest)} times the gain γ_α = {gain:g} is not a finite number",
-                             "lower --gain or α")
+                             "lower «gain» or α")
     if min(abs(v) for v in values) * gain < 0.5:
         smallest = min(values, key=abs)
         raise ParameterError(f"α = {number_text(smallest)} times the gain {gain:g} rounds to zero",
-                             f"raise --gain (e.g. --gain {_gain_for(smallest, gain):g})")
+                             f"raise «gain» (e.g. «gain» {_gain_for(smallest, gain):g})")
     for value in values:  # Enc(α) holds round(α γ_α) / γ_α: refuse a gain too coarse to carry α
         stored = round(value * gain) / gain
         if abs(stored - value) > QUANTIZATION_TOLERANCE * abs(value):
             raise ParameterError(f"α = {number_text(value)} with the gain γ_α = {gain:g} would be stored as "
-                                 f"{stored:g}", f"raise --gain (e.g. --gain {_gain_for(value, gain):g})")
+                                 f"{stored:g}", f"raise «gain» (e.g. «gain» {_gain_for(value, gain):g})")
     return bound
 
 

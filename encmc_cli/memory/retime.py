@@ -89,11 +89,11 @@ def schedule(steps: int, factor: float, first: int = 0, last: int | None = None)
 def retime_plan(archive: Archive, factor: float, gain: float) -> dict[str, Any]:
     """Check β and γ_λ against the archive and the plaintext space; the new signal specs, before any work."""
     if not (math.isfinite(factor) and 0 < factor <= MAX_FACTOR):
-        raise ParameterError(f"--factor {factor!r} must be a positive number up to {MAX_FACTOR:g}",
-                             "e.g. --factor 2 (twice as slow) or 0.5 (twice as fast)")
+        raise ParameterError(f"«factor» {factor!r} must be a positive number up to {MAX_FACTOR:g}",
+                             "e.g. «factor» 2 (twice as slow) or 0.5 (twice as fast)")
     if not (math.isfinite(gain) and gain >= MIN_GAIN_WEIGHT):
-        raise ParameterError(f"--gain {gain!r} must be a finite number of at least {MIN_GAIN_WEIGHT:g} (the "
-                             "interpolation errs by up to 16.5/γ_λ of the values)", "e.g. --gain 1e6")
+        raise ParameterError(f"«gain» {gain!r} must be a finite number of at least {MIN_GAIN_WEIGHT:g} (the "
+                             "interpolation errs by up to 16.5/γ_λ of the values)", "e.g. «gain» 1e6")
     if any(spec.terms != 1 for spec in archive.signals.values()):
         raise EncmcError(f"{archive.path} is already retimed (each step holds two terms)",
                          "retime the archive it was made from, with the product of the two factors")
@@ -101,10 +101,10 @@ def retime_plan(archive: Archive, factor: float, gain: float) -> dict[str, Any]:
         raise EncmcError(f"{archive.path} has {archive.steps} step(s): nothing to interpolate",
                          "retime a longer archive")
     if output_steps(archive.steps, factor) < 2:
-        raise ParameterError(f"--factor {factor:g} leaves {output_steps(archive.steps, factor)} step of "
+        raise ParameterError(f"«factor» {factor:g} leaves {output_steps(archive.steps, factor)} step of "
                              f"{archive.steps}: nothing of the motion", "choose a larger factor")
     # the weights lie in [0, 1]: the bound stays, each term gains the weight's bits, and there are two terms
-    specs, added = multiplied_specs(archive, "retiming", "weight", gain, 1.0, "lower --gain", terms=2)
+    specs, added = multiplied_specs(archive, "retiming", "weight", gain, 1.0, "lower «gain»", terms=2)
     return {"specs": specs, "steps": output_steps(archive.steps, factor), "added_bits": added}
 
 

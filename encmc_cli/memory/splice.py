@@ -47,15 +47,15 @@ def cut_steps(archive: Archive, start: float, end: float | None) -> tuple[int, i
     Ts, steps = float(archive.session["Ts"]), archive.steps
     duration = steps * Ts
     if not math.isfinite(start) or (end is not None and not math.isfinite(end)):
-        raise ParameterError("--start and --end must be finite numbers of seconds", "e.g. --start 2 --end 6.5")
+        raise ParameterError("«start» and «end» must be finite numbers of seconds", "e.g. «start» 2 «end» 6.5")
     stop = duration if end is None else end
     if not 0 <= start < stop <= duration + 1e-9:
-        raise ParameterError(f"--start {start:g} s and --end {stop:g} s do not select a part of the archive's "
+        raise ParameterError(f"«start» {start:g} s and «end» {stop:g} s do not select a part of the archive's "
                              f"0 to {duration:g} s", "choose 0 <= start < end <= the archive's duration")
     # the steps k with start <= k Ts < end
     first, last = math.ceil(start / Ts - 1e-9), min(math.ceil(stop / Ts - 1e-9), steps)
     if last <= first:
-        raise ParameterError(f"--start {start:g} s and --end {stop:g} s select no whole step of {Ts:g} s",
+        raise ParameterError(f"«start» {start:g} s and «end» {stop:g} s select no whole step of {Ts:g} s",
                              "widen the interval")
     return first, last
 
@@ -116,7 +116,7 @@ def concat_archives(parts: list[Archive], out: Path, force: bool = False, sign: 
                     on_block: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """``parts`` one after another into ``out`` (atomically; keyless, no ⊗)."""
     if len(parts) < 2:
-        raise ParameterError("concat needs at least two archives", "give two or more archives before --out")
+        raise ParameterError("concat needs at least two archives", "give two or more archives")
     check_joinable(parts)
     head = parts[0]
     keys = [key for key, _, _ in head.streams]

@@ -40,7 +40,7 @@ class ControllerLink:
                  connect_timeout: float = default("net.connect_timeout")) -> None:
         self.public_key = public_key
         self.client = Client(address, server_key, identity, MAX_FRAME)
-        self.client.wait_connected(connect_timeout, "--controller-key")
+        self.client.wait_connected(connect_timeout, "«controller_key»")
         self.address = address
         self.inbox: dict[bytes, list[Message]] = {}  # replies not yet asked for, of the open sessions only
 
@@ -178,8 +178,8 @@ def remote_controllers(address: str, server_key: str | os.PathLike[str] | None, 
     ``server_key`` is the service's .zpub, ``identity`` this client's .zkey (None: a key for this run only);
     ``deadline()``, where given, is when each step's reply is due (time.perf_counter), instead of ``timeout``."""
     if server_key is None:
-        raise TransportUsageError("--controller needs the service's public transport key",
-                                  "give --controller-key SERVICE.zpub (written by 'encmc keygen --transport')")
+        raise TransportUsageError("«controller» needs the service's public transport key",
+                                  "give «controller_key» SERVICE.zpub (written by 'encmc keygen --transport')")
     link = ControllerLink(address, load_public(server_key), public_key,
                           load_identity(identity) if identity is not None else None)
     try:

@@ -65,7 +65,7 @@ class MemoryAddress:
             try:
                 name = archive_name(name)
             except ProtocolError as exc:
-                raise AddressError(f"'{text}': {exc.what}", f"write {form}") from None
+                raise AddressError(f"'{text}': {exc.template[0]}", f"write {form}") from None
         elif name:
             raise AddressError(f"'{text}' names an archive; this takes a memory", f"write {form}")
         return cls(m.group(1), int(m.group(2)), name)
@@ -86,11 +86,11 @@ class MemoryClient:
                  timeout: float = default("net.memory_timeout")) -> None:
         if server_key is None:
             raise TransportUsageError(f"{address} needs the memory service's public transport key",
-                                      "give --memory-key SERVICE.zpub (written by 'encmc keygen --transport')")
+                                      "give «memory_key» SERVICE.zpub (written by 'encmc keygen --transport')")
         me = load_identity(identity) if isinstance(identity, (str, os.PathLike)) else identity
         self.address, self.timeout = address, timeout
         self.client = Client(address.endpoint, load_public(server_key), me, MAX_FRAME)
-        self.client.wait_connected(default("net.connect_timeout"), "--memory-key")
+        self.client.wait_connected(default("net.connect_timeout"), "«memory_key»")
 
     def __enter__(self) -> MemoryClient:
         return self
@@ -231,8 +231,8 @@ def remote_writer(client: MemoryClient, name: str):  # noqa: ANN201 - write_arch
               history: list[HistoryEntry], rows: Iterable[Rows], force: bool = False, sign: Any = None,
               write_rows: int | None = None, **_: Any) -> dict[str, Any]:
         if sign is not None:
-            raise ParameterError("--sign-key with a memory address is not supported (the signature covers digests "
-                                 "the memory computes)", "record to a file, or leave out --sign-key")
+            raise ParameterError("«sign_key» with a memory address is not supported (the signature covers digests "
+                                 "the memory computes)", "record to a file, or leave out «sign_key»")
         w = width(public_key)
         names = [s.name for s in signals]
         sid = secrets.token_bytes(16)

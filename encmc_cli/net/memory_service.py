@@ -62,7 +62,7 @@ def archive_name(text: Any, new: bool = False) -> str:
         try:
             check_archive_name(text)  # 'x.PNG' would be stored as 'x.PNG.h5'
         except ParameterError as exc:
-            raise ProtocolError("refused", f"{exc.what}; {exc.fix}") from None
+            raise ProtocolError("refused", exc.marked) from None
     return text if text.endswith(".h5") else text + ".h5"
 
 
@@ -223,7 +223,7 @@ class MemoryService(Service):
         if self._busy(name):
             raise ProtocolError("busy", f"{name} is being written", "wait, or choose another name")
         if os.path.lexists(self.root / name) and not force:
-            raise ProtocolError("exists", f"{name} already exists on the memory", "use --force or another name")
+            raise ProtocolError("exists", f"{name} already exists on the memory", "use «force» or another name")
         key = public_key(meta, "the PUT message")
         specs = [_spec(item) for item in need(meta, "signals", list)]
         if not 0 < len(specs) <= 16 or len({s.name for s in specs}) != len(specs):
@@ -265,7 +265,7 @@ class MemoryService(Service):
                 raise ProtocolError("busy", f"more than {WINDOW} blocks were sent ahead of their ACKs") from None
         except ProtocolError as exc:
             self._abort(msg.session, exc.what)
-            raise ProtocolError(exc.code, exc.what + "; the upload is abandoned, nothing is stored") from None
+            raise ProtocolError(exc.code, exc.template[0] + "; the upload is abandoned, nothing is stored") from None
         upload.seq, upload.rows = msg.step, upload.rows + count
         return Message(Kind.ACK, msg.session, msg.step)
 
@@ -343,7 +343,7 @@ class MemoryService(Service):
         if out == source and not in_place:
             raise ProtocolError("refused", "the output names the source archive", "scale it in place instead")
         if not in_place and os.path.lexists(self.root / out) and not force:
-            raise ProtocolError("exists", f"{out} already exists on the memory", "use --force or another name")
+            raise ProtocolError("exists", f"{out} already exists on the memory", "use «force» or another name")
         if len(self.jobs) >= MAX_JOBS:
             raise ProtocolError("busy", f"the memory is running {MAX_JOBS} scalings", "try again later")
         if self._busy(source) or self._busy(out):
@@ -360,7 +360,7 @@ class MemoryService(Service):
                 self.log(f"scale {source} -> {out}: {metrics.get('steps')} steps, "
                          f"{metrics.get('ciphertexts_per_second') or 0:.0f} ciphertexts/s")
             except EncmcError as exc:
-                job.reply = error("failed", exc.what + (f"; {exc.fix}" if exc.fix else ""), msg.session, msg.step)
+                job.reply = error("failed", exc.marked, msg.session, msg.step)
             except BaseException as exc:  # noqa: BLE001 - the service stopping, or a bug: the client hears of it
                 if not isinstance(exc, KeyboardInterrupt):
                     what = f"{type(exc).__name__}: {exc}"

@@ -56,9 +56,9 @@ class Service:
             where = (msg.session, msg.step)
             reply = self.answer(route, owner, msg)
         except ProtocolError as exc:
-            reply = error(exc.code, exc.what + (f"; {exc.fix}" if exc.fix else ""), *(where or (exc.session, exc.step)))
+            reply = error(exc.code, exc.marked, *(where or (exc.session, exc.step)))
         except EncmcError as exc:  # a key, a ciphertext or a file refused
-            reply = error("refused", exc.what + (f"; {exc.fix}" if exc.fix else ""), *where)
+            reply = error("refused", exc.marked, *where)
         except OSError as exc:  # the service's own storage
             self.log(f"storage error: {exc}")
             reply = error("failed", f"the service could not read or write its files ({exc.strerror or exc})", *where)

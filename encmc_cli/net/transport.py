@@ -173,11 +173,11 @@ class Server:
 
     def __init__(self, address: str, identity: Identity, allowed: list[bytes] | None, max_message: int,
                  log: Callable[[str], None] | None = None) -> None:
-        host, port = parse_endpoint(address, "--listen", any_port=True)
+        host, port = parse_endpoint(address, "«listen»", any_port=True)
         literals = resolve(host)  # resolved once: what is checked is what is bound (libzmq does not resolve again)
         if allowed is None and not all(ipaddress.ip_address(a).is_loopback for a in literals):
-            raise TransportUsageError(f"refusing to listen on {host} without --allow: any client knowing the service's "
-                                      "public key could connect", "give --allow CLIENT.zpub for each client, or listen "
+            raise TransportUsageError(f"refusing to listen on {host} without «allow»: any client knowing the service's "
+                                      "public key could connect", "give «allow» CLIENT.zpub for each client, or listen "
                                       "on 127.0.0.1")
         host = literals[0]
         self.public_key = identity.public
@@ -251,7 +251,7 @@ class Client:
             elif event == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
                 self.close(linger=0)
                 raise TransportError(f"the service at {self.address} refused this client's transport key",
-                                     "ask its operator to --allow your .zpub, or pass --identity with an allowed key")
+                                     "ask its operator to «allow» your .zpub, or pass «identity» with an allowed key")
         return seen
 
     def wait_connected(self, timeout: float, key_option: str) -> None:

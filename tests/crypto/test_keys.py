@@ -389,7 +389,7 @@ def test_a_key_below_2048_bits_warns_and_2048_does_not() -> None:
     """SP 800-57's 112-bit level starts at 2048 bits: anything smaller is for reproducing the paper, loudly."""
     assert public.SECURE_BITS == 2048
     with pytest.warns(WeakKeyWarning, match="a 2047-bit key is breakable and is for reproducing the paper only; use "
-                                            "--bits 2048 or more for anything real"):
+                                            "bits 2048 or more for anything real"):
         api_keys.warn_if_weak(2047)
     with warnings.catch_warnings():
         warnings.simplefilter("error")

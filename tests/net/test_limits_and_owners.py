@@ -14,6 +14,7 @@ import netkit
 import pytest
 from netkit import LOOPBACK, free_port, raw_client, zkey, zpub
 
+from encmc_cli.cli.render import described
 from encmc_cli.net import controller_service, memory_service
 from encmc_cli.net.protocol import HEADER, MAGIC, MAX_META, VERSION, Kind, Message, ProtocolError, decode
 from encmc_cli.net.transport import Client, Server, TransportUsageError, load_identity, load_public
@@ -128,8 +129,9 @@ def test_a_name_that_resolves_to_loopback_and_a_public_address_is_refused_withou
                                                                                       addresses) -> None:
     """Refused before any socket is bound (192.0.2.0/24 and 2001:db8::/32 are documentation ranges: never bound)."""
     resolver["both.test"] = addresses
-    with pytest.raises(TransportUsageError, match="refusing to listen on both.test without --allow"):
+    with pytest.raises(TransportUsageError, match="refusing to listen on both.test without allow") as refused:
         Server(f"tcp://both.test:{free_port()}", load_identity(zkey(tkeys["controller"])), None, 1 << 20)
+    assert "without --allow" in described(refused.value)[0]  # the command line names its flag
     resolver["loop.test"] = [LOOPBACK]
     server = Server(f"tcp://loop.test:{free_port()}", load_identity(zkey(tkeys["controller"])), None, 1 << 20)
     assert server.endpoint.startswith(f"tcp://{LOOPBACK}:")

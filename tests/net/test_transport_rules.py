@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import zmq
 
+from encmc_cli.cli.render import described
 from encmc_cli.net.transport import (AddressError, Client, Identity, Server, TransportError, _Allowed,
                                      generate_transport_keys, load_identity, load_public, parse_endpoint, resolve,
                                      transport_key_paths)
@@ -137,7 +138,7 @@ def test_a_transport_key_pair_is_not_overwritten_without_force(tmp_path: Path) -
     before = pub.read_bytes(), key.read_bytes()
     with pytest.raises(Exception, match="already exists") as info:
         generate_transport_keys(tmp_path / "robot")
-    assert "--force" in getattr(info.value, "fix", "")
+    assert info.value.parameters == ["force"] and "--force" in described(info.value)[1]
     assert (pub.read_bytes(), key.read_bytes()) == before
     generate_transport_keys(tmp_path / "robot", force=True)
     assert pub.read_bytes() != before[0] and load_identity(key).public == load_public(pub)

@@ -38,17 +38,17 @@ def _cases(lab: Path) -> dict[str, tuple]:
         "record --sign-key to a memory": (lambda: api.record(lab / "nokey.key", api.build_scenario("free", duration=0.1),
                                                              out=f"{memory}/x.h5", sign_key=lab / "nosigner.sign"),
                                           "sign_key with a memory address"),
-        "a memory without --memory-key": (lambda: api.inspect(f"{memory}/source.h5"), "--memory-key"),
+        "a memory without --memory-key": (lambda: api.inspect(f"{memory}/source.h5"), "give memory_key"),
         "keygen --group ffdhe2048 --bits 3072": (lambda: api.generate_key(bits=3072, group="ffdhe2048"),
-                                                 "drop --bits or --group"),
+                                                 "drop bits or group"),
         "scale a file into a memory": (lambda: api.scale(source, 2, out=f"{memory}/x.h5"), "one side"),
         # an option that does not fit the archive named
         "scale a joint it lacks": (lambda: api.scale(source, {"elbow": (2, 1)}, out=lab / "x.h5"), "elbow"),
         "retime to under two steps": (lambda: api.retime(source, 1e-4, out=lab / "x.h5"), "nothing of the motion"),
         # option values out of range or malformed
-        "retime --factor 0": (lambda: api.retime(source, 0, out=lab / "x.h5"), "--factor"),
-        "retime --factor nan": (lambda: api.retime(source, float("nan"), out=lab / "x.h5"), "--factor"),
-        "retime --gain 0": (lambda: api.retime(source, 2, out=lab / "x.h5", gain=0), "--gain"),
+        "retime --factor 0": (lambda: api.retime(source, 0, out=lab / "x.h5"), "factor 0.0 must"),
+        "retime --factor nan": (lambda: api.retime(source, float("nan"), out=lab / "x.h5"), "factor nan must"),
+        "retime --gain 0": (lambda: api.retime(source, 2, out=lab / "x.h5", gain=0), "gain 0 must"),
         "--alpha 1e": (lambda: edits.parse_alpha("1e"), "not a number"),
         "--alpha 'yaw=2,1;'": (lambda: edits.parse_alpha("yaw=2,1;"), "empty entry"),
         "--alpha ';yaw=2,1'": (lambda: edits.parse_alpha(";yaw=2,1"), "empty entry"),
@@ -74,7 +74,7 @@ def _cases(lab: Path) -> dict[str, tuple]:
         "study quantization --exponent 400": (lambda: api.study_quantization(bits=[128], scenarios=["free"], exponents=[400]), "10^400"),
         "scale onto the source's memory by another name": (lambda: api.scale(f"{memory}/source.h5", 2,
                                                                               out="encmc://localhost:9/x.h5"),
-                                                            "--memory-key"),  # localhost is 127.0.0.1: no refusal
+                                                            "give memory_key"),  # localhost is 127.0.0.1: no refusal
         "scale on a memory to x.npz": (lambda: api.scale(f"{memory}/source.h5", 2, out=f"{memory}/x.npz"),
                                        "an archive is HDF5"),
     }
@@ -89,6 +89,7 @@ def test_every_usage_error_is_a_parameter_error(lab: Path, name: str) -> None:
     with pytest.raises(ParameterError) as caught:
         call()
     assert needle in str(caught.value), caught.value
+    assert " --" not in str(caught.value).replace("encmc keygen --transport", ""), "an API error names a CLI flag"
     assert not [p for p in lab.iterdir() if p.name.startswith("x")], "an output was written"
 
 
@@ -175,9 +176,9 @@ def test_keygen_transport_refuses_the_scheme_keys_options(tmp_path: Path) -> Non
 @pytest.mark.parametrize("alpha", [1.4e-6, 3.3e-6, 1e-9])
 def test_the_gain_a_refusal_suggests_is_one_that_is_accepted(lab: Path, alpha: float) -> None:
     """The probe's case: the fix said '--gain 1e+06', the very gain refused."""
-    with pytest.raises(ParameterError, match="raise --gain") as caught:
+    with pytest.raises(ParameterError, match=r"raise gain \(e.g. gain ") as caught:
         api.scale(lab / "source.h5", (alpha, 1), out=lab / "g.h5")
-    suggested = float(caught.value.fix.split("--gain ")[-1].rstrip(")"))
+    suggested = float(caught.value.fix.split("gain ")[-1].rstrip(")"))
     assert suggested > edits.DEFAULT_GAIN_ALPHA
     edits.check_factors([alpha, 1.0], suggested, None)  # accepted: what the scaling checks about α and γ_α
 
