@@ -4,6 +4,7 @@ the version the rule is about) and nothing else that is checked before it."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import tempfile
@@ -15,7 +16,7 @@ import pytest
 
 from encmc_cli.memory import edits, format as fmt, reader
 from encmc_cli.memory.provenance import history_failure
-from encmc_cli.memory.report import archive_report
+from encmc_cli.memory.report import archive_report, headroom_after_controller
 from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.loops.recording import record_session
 from encmc_cli.sim.scenarios import get_scenario
@@ -271,6 +272,40 @@ def test_a_report_of_unreadable_metadata_says_so(recorded: Path, tmp_path: Path)
     assert report["checks"][-1]["detail"].startswith("unreadable metadata (")
 
 
+def test_a_report_adds_its_own_failed_check_only_where_none_said_why(recorded: Path, tmp_path: Path) -> None:
+    """Unreadable metadata after a failed check keeps that check as the last word; after passed checks, or none,
+    the report says "unreadable metadata" itself."""
+    from encmc_cli.memory.format import Check
+
+    path = _copy(recorded, tmp_path)
+    for checks, added in (([Check("format", True, "ok"), Check("complete", True, "ok"),
+                            Check("structure", False, "group /session is missing")], False),
+                          ([Check("format", True, "ok"), Check("complete", True, "ok")], True), ([], True)):
+        archive = reader.open_archive(path, content=False)
+        archive.close()
+        archive.checks = list(checks)
+        report = archive_report(archive)
+        assert report["checks"][: len(checks)] == [dataclasses.asdict(c) for c in checks]
+        assert len(report["checks"]) == len(checks) + added
+        if added:
+            assert report["checks"][-1]["name"] == "report" and not report["checks"][-1]["ok"]
+
+
+def test_the_reports_headroom_is_the_plaintext_space_left(recorded: Path) -> None:
+    """headroom_bits = log2 q - the signal's magnitude bound; after the controller, Φ's bound too (0 where an
+    archive records none)."""
+    with reader.open_archive(recorded) as archive:
+        log2_q, phi_bits = archive.public_key.group.log2_q, float(archive.session["phi_magnitude_bits"])
+        assert phi_bits > 1
+        signals = archive_report(archive)["signals"]
+        for spec, row in zip(archive.signals.values(), signals):
+            assert row["headroom_bits"] == log2_q - spec.magnitude_bits
+            assert row["headroom_after_controller_bits"] == log2_q - spec.magnitude_bits - phi_bits
+        del archive.session["phi_magnitude_bits"]
+        spec = next(iter(archive.signals.values()))
+        assert headroom_after_controller(archive, spec) == log2_q - spec.magnitude_bits
+
+
 def test_unknown_content_names_misnumbered_entries_and_groups_inside_an_entry(recorded: Path,
                                                                              tmp_path: Path) -> None:
     path = _copy(recorded, tmp_path)
@@ -287,13 +322,15 @@ def test_the_version_rules_are_the_specifications_table() -> None:
     requires terms and names no joint, version 4 requires both (memory/validation.py holds them as data)."""
     from encmc_cli.memory.validation import SIGNAL_RULES
 
-    expected = {1: ["names a joint", "holds a second term"], 2: ["names a joint", "holds a second term"],
+    expected = {0: [], 1: ["names a joint", "holds a second term"], 2: ["names a joint", "holds a second term"],
                 3: ["attribute 'terms'", "names a joint"], 4: ["attribute 'terms'", "attribute 'joint'"],
                 5: ["attribute 'terms'", "attribute 'joint'"]}
     for version, rules in expected.items():
         applied = [rule.message for rule in SIGNAL_RULES if rule.applies(version)]
         assert len(applied) == len(rules) and all(r in m for r, m in zip(rules, applied)), (version, applied)
     assert not any(rule.applies(None) or rule.applies("4") for rule in SIGNAL_RULES)
+    with pytest.raises(dataclasses.FrozenInstanceError):  # the table is data nobody changes by accident
+        SIGNAL_RULES[0].since = 9
 
 
 def test_damage_that_breaks_the_reader_itself_is_a_failed_check(recorded: Path, tmp_path: Path) -> None:
