@@ -8,8 +8,8 @@ parameter, its unit and its range. ``encmc scenarios`` prints the registry.
 
 The tunables (chunk sizes, batch sizes, the real-time rules) are listed so that a reader finds every number
 that shapes encmc's behaviour in one place; the loops and the workers read theirs where they use them
-(:func:`tunable`), so that :func:`tuned` changes them for a block of code. (The archive's chunk size and the edits'
-gains are still read once, at import: they are defaults of the format and of the API's parameters.)
+(:func:`tunable`), so that :func:`tuned` changes them for a block of code. (The edits' gains γ_α and γ_λ are read
+once, at import: they are the defaults of the API's ``gain`` parameters, which a caller changes by passing one.)
 
 This module imports nothing of encmc but its errors (and of the rest, numpy's scalar types), so that any module
 may use it.

@@ -33,7 +33,7 @@ from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, 
 from encmc_cli.loops.metrics import reproduction_metrics
 from encmc_cli.loops.trace import Trace
 from encmc_cli.loops.truth import truth_column
-from encmc_cli.memory.format import CHUNK_ROWS, signal_name, term_key
+from encmc_cli.memory.format import chunk_size, signal_name, term_key
 from encmc_cli.memory.reader import Archive
 from encmc_cli.results import Replay
 from encmc_cli.robots import Robot
@@ -76,7 +76,7 @@ class ArchiveRows:
     def __iter__(self) -> Iterator[tuple[int, list[CipherArray]]]:
         archive = self.archive
         # on the wall clock, reading and checking a block happens between two periods: a short block
-        rows = tunable("loops.realtime_block_rows") if self.clock is not None else CHUNK_ROWS
+        rows = tunable("loops.realtime_block_rows") if self.clock is not None else chunk_size()
         # an archive verified in full before the loop (replay's default) is read pinned to what was verified
         for start, block in archive.blocks(rows):
             loaded = [[archive.cipher_array(name, *block[key]) for key, name in keys] for keys in self.keys]

@@ -18,14 +18,20 @@ import h5py
 import numpy as np
 from gmpy2 import mpz
 
-from encmc_cli.config import default
+from encmc_cli.config import tunable
 from encmc_cli.crypto.public import PublicKey
 
 FORMAT = "encmc-motion-archive"
 #: The version this encmc writes; it reads every version from 1 on (archives/README.md, "Versions").
 VERSION = 4
 SCHEME = "elgamal-qr-safe-prime"
-CHUNK_ROWS = default("memory.chunk_rows")
+
+
+def chunk_size() -> int:
+    """Archive rows per HDF5 chunk and per block read or written: the tunable ``memory.chunk_rows`` as it is now
+    (a reader's block size need not be the file's chunk size)."""
+    return tunable("memory.chunk_rows")
+
 #: Rows per pinned block: what a verified pass remembers of the data (one SHA-256 each), and the granularity at
 #: which later reads are checked against it (a divisor of both the chunk and the real-time block).
 PIN_ROWS = 64
@@ -142,8 +148,9 @@ def rows_digest(blocks: Iterable[np.ndarray]) -> str:
     return digest.hexdigest()
 
 
-def dataset_blocks(ds: h5py.Dataset, chunk_rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
+def dataset_blocks(ds: h5py.Dataset, chunk_rows: int | None = None) -> Iterator[np.ndarray]:
     """A dataset's rows, ``chunk_rows`` at a time (bounded memory whatever its length)."""
+    chunk_rows = chunk_size() if chunk_rows is None else chunk_rows
     for start in range(0, ds.shape[0], chunk_rows):
         yield ds[start : start + chunk_rows]
 

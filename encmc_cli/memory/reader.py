@@ -25,7 +25,7 @@ from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.public import PublicKey, public_key_from_fields
 from encmc_cli.errors import ArchiveError, EncmcError
-from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, PIN_ROWS, SCHEME, VERSION, Check, Rows, SignalSpec,
+from encmc_cli.memory.format import (FORMAT, PIN_ROWS, SCHEME, VERSION, Check, Rows, SignalSpec, chunk_size,
                                      content_digest, from_rows, plain, rows_digest, signal_name, stream_keys, width)
 from encmc_cli.memory.provenance import EntryReport, entry_digest, history_failure, verify_history
 from encmc_cli.memory.validation import (REQUIRED, REQUIRED_SIGNAL, broken_signal_rule, invalid_signal_values,
@@ -231,8 +231,9 @@ class Archive:
         for _ in self.stream(check_members=True):
             pass
 
-    def stream(self, chunk_rows: int = CHUNK_ROWS, check_members: bool = True,
+    def stream(self, chunk_rows: int | None = None, check_members: bool = True,
                raw: bool = False) -> Iterator[tuple[int, Rows]]:
+        chunk_rows = chunk_size() if chunk_rows is None else chunk_rows
         with self._guard("content"):
             yield from self._stream(chunk_rows, check_members, raw)
 
@@ -241,20 +242,22 @@ class Archive:
         """Whether the content was verified in full and every later read is checked against it."""
         return bool(self._pins)
 
-    def blocks(self, chunk_rows: int = CHUNK_ROWS, raw: bool = False) -> Iterator[tuple[int, Rows]]:
+    def blocks(self, chunk_rows: int | None = None, raw: bool = False) -> Iterator[tuple[int, Rows]]:
         """The archive's rows, block by block ((first step, {stream: (c1, c2)}), or the packed uint8 rows with
         ``raw``): pinned to the verified pass where the archive had one (:meth:`stream_verified`: what replay,
         export and the edits read), else checked as they are read (:meth:`stream`; subgroup membership unless
         ``raw``, whose consumers check what they use). What every reader of rows calls (:mod:`encmc_cli.memory.rows`)."""
+        chunk_rows = chunk_size() if chunk_rows is None else chunk_rows
         if self.pinned:
             return self.stream_verified(chunk_rows, raw=raw)
         return self.stream(chunk_rows, check_members=not raw, raw=raw)
 
-    def stream_verified(self, chunk_rows: int = CHUNK_ROWS, raw: bool = False) -> Iterator[tuple[int, Rows]]:
+    def stream_verified(self, chunk_rows: int | None = None, raw: bool = False) -> Iterator[tuple[int, Rows]]:
         """The blocks of an archive opened with its content verified (:func:`open_archive`), each checked against
         the verified bytes before it is yielded: a row is used only after it was verified, even if the file is
         changed while it is read. Membership was checked in the verifying pass, so it is not checked again.
         With ``raw`` the blocks are the packed uint8 rows."""
+        chunk_rows = chunk_size() if chunk_rows is None else chunk_rows
         if not self.pinned:
             raise ValueError("stream_verified needs an archive opened with content=True")
         if chunk_rows % PIN_ROWS:
@@ -355,19 +358,22 @@ class Archive:
 
     # -- data
 
-    def chunks(self, name: str, chunk_rows: int = CHUNK_ROWS) -> Iterator[tuple[int, list[mpz], list[mpz]]]:
+    def chunks(self, name: str, chunk_rows: int | None = None) -> Iterator[tuple[int, list[mpz], list[mpz]]]:
         """(first step, c1, c2) blocks of signal ``name``, in order, ``chunk_rows`` at a time."""
+        chunk_rows = chunk_size() if chunk_rows is None else chunk_rows
         with self._guard("content"):
             for n, rows in enumerate(self._blocks(name, chunk_rows)):
                 c1, c2 = from_rows(rows)
                 yield n * chunk_rows, c1, c2
 
-    def _blocks(self, name: str, chunk_rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
+    def _blocks(self, name: str, chunk_rows: int | None = None) -> Iterator[np.ndarray]:
         """The raw (n, 2, W) rows of signal ``name`` (its first term), ``chunk_rows`` at a time, each checked by
         fletcher32."""
+        chunk_rows = chunk_size() if chunk_rows is None else chunk_rows
         return self._path_blocks(f"signals/{name}/ciphertext", chunk_rows)
 
-    def _path_blocks(self, path: str, chunk_rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
+    def _path_blocks(self, path: str, chunk_rows: int | None = None) -> Iterator[np.ndarray]:
+        chunk_rows = chunk_size() if chunk_rows is None else chunk_rows
         ds = self._f[path]
         for start in range(0, ds.shape[0], chunk_rows):
             yield self._read(ds, start, start + chunk_rows, path.removeprefix("signals/"))

@@ -56,7 +56,7 @@ from encmc_cli.crypto.encoding import encode
 from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.memory.edits import multiplied_specs
-from encmc_cli.memory.format import CHUNK_ROWS, HistoryEntry, Rows, SignalSpec, term_key, utc_now, width
+from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, chunk_size, term_key, utc_now, width
 from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.reader import Archive
 from encmc_cli.memory.splice import new_timeline
@@ -139,9 +139,10 @@ def retime_archive(archive: Archive, factor: float, out: Path, gain: float = DEF
     field, w = pk.group.field, width(pk)
     names = list(archive.signals)
     total = plan["steps"]
-    # output rows per block: a block spans about CHUNK_ROWS source rows whatever β (few for β << 1), so the
+    # output rows per block: a block spans about chunk_size() source rows whatever β (few for β << 1), so the
     # window of source rows and the schedule stay bounded
-    per_block = max(1, min(CHUNK_ROWS, int(CHUNK_ROWS * factor)))
+    chunk = chunk_size()
+    per_block = max(1, min(chunk, int(chunk * factor)))
 
     def blocks() -> Iterator[Rows]:
         source = archive.blocks(raw=True)

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
-from encmc_cli.memory.format import CHUNK_ROWS, Rows, SignalSpec
+from encmc_cli.memory.format import Rows, SignalSpec
 
 if TYPE_CHECKING:
     from encmc_cli.crypto.elgamal import CipherArray
@@ -40,8 +40,9 @@ class RowSource(Protocol):
         """(block key, signal name, dataset path) of every stored term, in order."""
         ...
 
-    def blocks(self, chunk_rows: int = CHUNK_ROWS, raw: bool = False) -> Iterator[tuple[int, Rows]]:
-        """(first step, {block key: (c1, c2)}) per block of ``chunk_rows`` (the packed rows with ``raw``)."""
+    def blocks(self, chunk_rows: int | None = None, raw: bool = False) -> Iterator[tuple[int, Rows]]:
+        """(first step, {block key: (c1, c2)}) per block of ``chunk_rows`` (None: the tunable memory.chunk_rows;
+        the packed rows with ``raw``)."""
         ...
 
     def cipher_array(self, name: str, c1: Any, c2: Any) -> CipherArray:

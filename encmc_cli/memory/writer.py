@@ -25,7 +25,7 @@ from encmc_cli.errors import ParameterError
 from encmc_cli.infra import interrupts
 from encmc_cli.infra.atomic import KEY_SUFFIXES, atomic_output
 from encmc_cli.memory.export import TABLE_SUFFIXES
-from encmc_cli.memory.format import (CHUNK_ROWS, FORMAT, SCHEME, VERSION, HistoryEntry, Rows, SignalSpec,
+from encmc_cli.memory.format import (FORMAT, SCHEME, VERSION, HistoryEntry, Rows, SignalSpec, chunk_size,
                                      content_digest, set_attr, stream_keys, to_rows, width)
 from encmc_cli.memory.hdf5io import LIBVER, WriteThrough
 from encmc_cli.memory.provenance import Signer, seal_entry
@@ -131,7 +131,7 @@ def write_archive(
     history: list[HistoryEntry],
     rows: Iterable[Rows],
     force: bool = False,
-    chunk_rows: int = CHUNK_ROWS,
+    chunk_rows: int | None = None,
     sign: Signer | None = None,
     like: os.stat_result | None = None,
     write_rows: int | None = None,
@@ -146,6 +146,7 @@ def write_archive(
     (path, steps, digest). If anything fails, nothing appears under ``final``. ``rows`` is closed (if it can be)
     when the write ends.
     """
+    chunk_rows = chunk_size() if chunk_rows is None else chunk_rows
     w = width(public_key)
     # This function owns ``rows``: a generator (a scale's worker, a service's queue) is closed when the write ends,
     # however it ends. Left to the garbage collector, its clean-up ran at exit in any order with its objects' own

@@ -69,7 +69,7 @@ def test_archive_is_self_describing(recorded, sk128) -> None:
     with h5py.File(path) as f:
         ds = f["signals/theta/ciphertext"]
         assert ds.dtype == np.uint8 and ds.shape == (SHORT.steps, 2, 16)
-        assert ds.fletcher32 and ds.chunks == (fmt.CHUNK_ROWS, 2, 16) and ds.compression is None
+        assert ds.fletcher32 and ds.chunks == (fmt.chunk_size(), 2, 16) and ds.compression is None
 
 
 def test_archive_holds_no_secret_no_randomness_no_plaintext(recorded, sk128) -> None:
@@ -298,7 +298,7 @@ def test_writing_a_few_rows_at_a_time_gives_the_same_archive(tmp_path: Path, sk1
     with h5py.File(tmp_path / "whole.h5") as a, h5py.File(tmp_path / "few.h5") as b:
         for name in ("theta", "tau_ext"):
             da, db = a[f"signals/{name}/ciphertext"], b[f"signals/{name}/ciphertext"]
-            assert db.chunks == da.chunks == (fmt.CHUNK_ROWS, 2, da.shape[2]) and db.fletcher32
+            assert db.chunks == da.chunks == (fmt.chunk_size(), 2, da.shape[2]) and db.fletcher32
             assert np.array_equal(da[()], db[()])
     with reader.open_archive(tmp_path / "few.h5") as archive:
         archive.verify()
@@ -504,3 +504,22 @@ def test_every_dataset_of_an_edited_archive_carries_the_checksum_filter(copy: Pa
         f.visititems(lambda name, obj: datasets.setdefault(name, obj) if isinstance(obj, h5py.Dataset) else None)
         assert any(name.startswith("history/") for name in datasets)
         assert [name for name, ds in datasets.items() if not ds.fletcher32] == []
+
+
+def test_the_chunk_size_is_read_when_used(tmp_path, sk128) -> None:
+    """memory.chunk_rows is a tunable like the others: tuned() changes the chunks of an archive written and the
+    blocks read, in this process, without a reload."""
+    from encmc_cli import config
+    from encmc_cli.loops.recording import record_session
+    from encmc_cli.memory.reader import open_archive
+    from encmc_cli.sim.scenarios import get_scenario
+
+    with config.tuned(memory__chunk_rows=64):
+        record_session(get_scenario("free").override({"duration": 3.0}), sk128, tmp_path / "a.h5")
+        with open_archive(tmp_path / "a.h5") as archive:
+            firsts = [first for first, _ in archive.blocks()]
+            assert firsts == list(range(0, archive.steps, 64)) and len(firsts) > 2
+            paths = [path for _, _, path in archive.streams]
+    with h5py.File(tmp_path / "a.h5", "r") as f:
+        assert all(f[path].chunks[0] == 64 for path in paths)
+    assert fmt.chunk_size() == config.default("memory.chunk_rows")

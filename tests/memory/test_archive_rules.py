@@ -541,7 +541,7 @@ def test_the_history_check_reads_every_block_of_an_unverified_archive(tmp_path: 
     record_session(get_scenario("free").override({"duration": 21.0}), sk128, path)  # 1050 steps
     edits.scale_file(path, (2.0, 1.0), scaled, False)
     with reader.open_archive(scaled, content=False) as archive:
-        assert archive.steps > fmt.CHUNK_ROWS and archive.data_hashes is None
+        assert archive.steps > fmt.chunk_size() and archive.data_hashes is None
         entries = archive.provenance([])
         assert history_failure(archive.path, entries) is None and entries[-1].data is True
 
