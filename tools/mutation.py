@@ -569,18 +569,27 @@ def _save(result: dict) -> None:
 
 def table() -> str:
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    rows = ["| module | mutants | killed | survived | skipped (equivalent, annotation) | score | run on | tests of |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | --- | --- |"]
+    rows = ["| module | mutants | killed | survived | skipped (equivalent, annotation) | score | run on | tests of "
+            "| source |", "| --- | ---: | ---: | ---: | ---: | ---: | --- | --- | --- |"]
     for module in _config()["modules"]:
         r = results.get(module)
         if r is None:
-            rows.append(f"| `{module}` | | | | | not run yet | | |")
+            rows.append(f"| `{module}` | | | | | not run yet | | | |")
             continue
         total = r["killed"] + r["survived"] + r["skipped"] + r["incompetent"] + r["not run"]
         partial = f" (stopped with {r['not run']} not run)" if r["not run"] else ""
         rows.append(f"| `{module}` | {total} | {r['killed']} | {r['survived']} | {r['skipped']} | "
-                    f"{r['score']} %{partial} | {r['date']} | {r.get('commit', '')} |")
+                    f"{r['score']} %{partial} | {r['date']} | {r.get('commit', '')} | {_source_state(module, r)} |")
     return "\n".join(rows)
+
+
+def _source_state(module: str, result: dict) -> str:
+    """Whether a result is of the module's source as it is now ("current") or of an earlier one ("changed
+    since": its score is the earlier source's, until the module is run again)."""
+    path = ROOT / "encmc_cli" / module
+    if not path.exists():
+        return "moved or gone"
+    return "current" if hashlib.sha256(path.read_bytes()).hexdigest() == result.get("source") else "changed since"
 
 
 def _write_docs() -> None:
