@@ -86,7 +86,7 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
 
     api.check_bits(bits)
     if out_dir.exists() and not out_dir.is_dir():
-        raise EncmcError(f"{out_dir} is a file, not a folder", "give --out a folder (it is created if needed)")
+        raise EncmcError(f"{out_dir} is a file, not a folder", "give «out» a folder (it is created if needed)")
     out_dir.mkdir(parents=True, exist_ok=True)
     for path in outputs(out_dir, bits):
         check_writable(path, force)

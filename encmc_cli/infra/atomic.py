@@ -54,10 +54,10 @@ def key_prefix(prefix: str | os.PathLike[str], example: str, error: type[EncmcEr
     given = os.fspath(prefix)
     path = Path(given)
     if path.name in ("", ".", ".."):
-        raise error(f"the key prefix '{path}' names no file", f"give a name, e.g. --out {example}")
+        raise error(f"the key prefix '{path}' names no file", f"give a name, e.g. «out» {example}")
     if given.endswith(("/", os.sep)) or path.is_dir():
         raise error(f"the key prefix '{given}' names a folder; key files are named PREFIX and a suffix",
-                    f"give a prefix inside it, e.g. --out {given.rstrip('/' + os.sep)}/{example}")
+                    f"give a prefix inside it, e.g. «out» {given.rstrip('/' + os.sep)}/{example}")
     return path
 
 
@@ -191,7 +191,7 @@ def _temporary(final: Path, mode: int, like: os.stat_result | None) -> Path:
             except PermissionError:
                 if like.st_uid != os.fstat(fd).st_uid:
                     raise EncmcError(f"{final} is owned by another user (uid {like.st_uid}); an edit in place "
-                                     "would change its owner", "write the result with --out instead") from None
+                                     "would change its owner", "write the result with «out» instead") from None
                 # the group cannot be kept (not one of ours): the owner is, and the mode says who may read
             mode = stat.S_IMODE(like.st_mode)
         os.fchmod(fd, mode)

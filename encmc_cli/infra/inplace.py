@@ -50,16 +50,16 @@ def _refuse(given: Path, real: Path, st: os.stat_result) -> None:
         raise EncmcError(f"{given} is not a regular file", "pass the archive itself")
     if st.st_nlink > 1:
         raise EncmcError(f"{given} has {st.st_nlink - 1} other hard link(s), which an edit in place would leave "
-                         "holding the old version", "write the result with --out instead")
+                         "holding the old version", "write the result with «out» instead")
     with contextlib.suppress(OSError, AttributeError):
         if os.statvfs(real.parent).f_flag & os.ST_RDONLY:
-            raise EncmcError(f"{given} is on a read-only file system", "write the result with --out elsewhere")
+            raise EncmcError(f"{given} is on a read-only file system", "write the result with «out» elsewhere")
     if not st.st_mode & 0o222 or not os.access(real, os.W_OK):
         raise EncmcError(f"{given} is read-only (mode {stat.S_IMODE(st.st_mode):04o})",
                          f"make it writable (chmod u+w {given}) or write the result with --out")
     if not os.access(real.parent, os.W_OK):
         raise EncmcError(f"folder {real.parent} is not writable, so {given} cannot be replaced",
-                         "write the result with --out elsewhere")
+                         "write the result with «out» elsewhere")
 
 
 @contextlib.contextmanager
