@@ -56,7 +56,7 @@ def _refuse(given: Path, real: Path, st: os.stat_result) -> None:
             raise EncmcError(f"{given} is on a read-only file system", "write the result with «out» elsewhere")
     if not st.st_mode & 0o222 or not os.access(real, os.W_OK):
         raise EncmcError(f"{given} is read-only (mode {stat.S_IMODE(st.st_mode):04o})",
-                         f"make it writable (chmod u+w {given}) or write the result with --out")
+                         f"make it writable (chmod u+w {given}) or write the result with «out»")
     if not os.access(real.parent, os.W_OK):
         raise EncmcError(f"folder {real.parent} is not writable, so {given} cannot be replaced",
                          "write the result with «out» elsewhere")

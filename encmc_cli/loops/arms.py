@@ -180,7 +180,7 @@ def make_arm(scenario: Scenario, secret_key: SecretKey | None, options: LoopOpti
     robot = robot if robot is not None else make_robot(scenario, arm)
     if not scenario.network.ideal and not isinstance(robot, SimulatedRobot):  # before anything is commanded
         raise ParameterError("the simulated network (network.*) delays the replies to a simulated arm; a real arm "
-                             "has a real network", "leave out --set network.... with robots of one's own")
+                             "has a real network", "leave out the network.* parameters with robots of one's own")
     if not robot.joints:
         raise EncmcError(f"the {ARM_NAMES[arm]} robot has no joints", "give a robot with at least one joint")
     bounds = scenario.bounds.own(scenario.controller)

@@ -111,7 +111,7 @@ class Upload:
         try:
             self.result = write_archive(final, self.key, session, specs, history, self.feed(), force=force)
         except EncmcError as exc:
-            self.failure = exc.what
+            self.failure = exc.marked  # sent to the client, which names its parameters
         except BaseException as exc:  # noqa: BLE001 - a signal (the service stopping) or a bug: nothing stored
             self.failure = "the memory is stopping" if isinstance(exc, KeyboardInterrupt) else (
                 f"{type(exc).__name__}: {exc}")
@@ -137,7 +137,7 @@ class MemoryService(Service):
         super().__init__(server, log)
         self.root, self.idle_timeout = Path(root), idle_timeout
         if not self.root.is_dir():
-            raise EncmcError(f"--root {root} is not a folder", "create it first")
+            raise EncmcError(f"«root» {root} is not a folder", "create it first")
         swept = sweep_leftovers(self.root)
         if swept:
             self.log(f"removed {swept} unfinished file(s) of an earlier run (nothing under a final name)")

@@ -95,7 +95,7 @@ class PlantSide:
         self.dec_plus: HintDecPlus | None = None  # Dec+ from hints, once Enc(Φ) was made on the fast path
         # the fast steps, chosen here and in parameters() (None: the reference path only)
         self._fast_send = (OwnEncryption(self._encryptor, self.hints, self._slot, self._group, self._own_gains,
-                                         self.own_bounds, self._own_bits)
+                                         self._own_bits)
                            if self._encryptor is not None and secret_key is not None else None)
         self._fast_receive: UsualDecPlus | None = None
 
@@ -138,6 +138,7 @@ class PlantSide:
         second terms (columns 11 and 12, see roles.layout), so that Dec+ sums each pair into the interpolation.
         """
         phi = np.asarray(phi, dtype=float)
+        self._fast_receive = None  # a new Φ: chosen again below, with its Dec+
         mask = phi != 0 if self.options.sparse else np.ones(phi.shape, dtype=bool)
         rows, cols = (a.astype(int) for a in np.nonzero(mask))
         n_cols = phi.shape[1]
@@ -166,7 +167,7 @@ class PlantSide:
     def send(self, own: np.ndarray) -> Payload:
         """One step's own signals, checked against their declared bounds, then encrypted (or passed as floats)."""
         if self._fast_send is not None:
-            enc = self._fast_send.try_send(own)
+            enc = self._fast_send.try_send(own, self.own_bounds)
             if enc is not None:
                 return enc
         _check_bounds(own, self.own_bounds, OWN_NAMES)
@@ -190,8 +191,9 @@ class PlantSide:
         if self._secret_key is None:
             psi = np.bincount(self.rows, weights=np.asarray(products, dtype=float), minlength=self._n_rows)
         else:
-            if self._fast_receive is not None:  # the same ψ, in one C call
-                psi = self._fast_receive.try_receive(products, self.psi_bounds)
+            fast = self._fast_receive
+            if fast is not None and fast.dec_plus is self.dec_plus:  # the same ψ, in one C call
+                psi = fast.try_receive(products, self.psi_bounds)
                 if psi is not None:
                     return psi
             psi = self._dec_plus_checked(products)

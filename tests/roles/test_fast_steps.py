@@ -345,3 +345,21 @@ def test_joined_products_refuse_what_times_refuses(sk128) -> None:
     assert str(joined.value) == str(reference.value)
     changed = CipherArray.from_limbs(other.group, other.data, other.shape, other.gain * 2, other.magnitude_bits)
     _same_products(ctrl.products(own, changed), ctrl._multiplier.times(elgamal.concatenate([own, changed])))
+
+
+def test_the_fast_steps_follow_the_c_part_and_the_plant_sides_state_as_they_are_now(sk128, monkeypatch) -> None:
+    """A fast step chosen when the role was made still asks, each call, for what it depends on: the C part
+    switched off later (the field's), the plant side's current bounds, the Dec+ it has now."""
+    ctrl, own, other = _operands(sk128)
+    expected = ctrl.products(own, other)
+    monkeypatch.setattr(own.group.field, "use_native", False)
+    _same_products(ctrl.products(own, other), expected)  # the reference path, not an AttributeError
+    monkeypatch.undo()
+    plant, _, products = _loop_step(sk128)
+    own_values = np.full(9, 0.01)
+    plant.own_bounds = np.full(9, 0.001)  # tighter bounds set after the plant side was made: the send obeys them
+    with pytest.raises(SafeStop, match="exceeds its declared bound"):
+        plant.send(own_values)
+    reference = plant._dec_plus_checked(products)
+    plant.dec_plus = None  # no Dec+ from hints any more: the one-call receive is not used either
+    assert np.array_equal(plant.receive(products), reference)

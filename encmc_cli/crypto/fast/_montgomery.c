@@ -16,12 +16,12 @@
  * its header). A product in Montgomery form needs no division: it is the CIOS method of Koc, Acar and Kaliski
  * ("Analyzing and comparing Montgomery multiplication algorithms", IEEE Micro 1996) on unsigned __int128, which
  * is as fast as GMP's mpn_mul_n followed by an mpn_addmul_1 reduction at 32 limbs when compiled for the CPU
- * (hence the x86-64-v3 clones below; portable code is about 1.4x slower: benchmarks/mont_vs_gmp.c). The limb
+ * (hence the x86-64-v3 clones in kernels.c; portable code is about 1.4x slower: benchmarks/mont_vs_gmp.c). The limb
  * count is a compile-time constant for the common key sizes so the compiler unrolls the inner loops; other
  * sizes take the same code with a run-time count. Where the CPU has BMI2 and ADX (Intel since Broadwell, AMD
- * since Zen), the same CIOS rows run in inline assembly with two carry chains (adx_mul_N below), faster than the
+ * since Zen), the same CIOS rows run in inline assembly with two carry chains (adx_mul_N in kernels.c), faster than the
  * compiler's single chain. Where the CPU has AVX-512 IFMA, eight independent products run at once in radix 2^52
- * (mont8 below). benchmarks/bench.py's "products" block measures each of them.
+ * (mont8 in kernels.c). benchmarks/bench.py's "products" block measures each of them.
  *
  * mont(a, b) = a b R^-1 mod p with R = 2^(64 n) (the IFMA kernel: 2^(52 L)), for a < 2^(64 n) and b < p; the
  * result is always < p (canonical), so

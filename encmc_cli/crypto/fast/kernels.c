@@ -642,7 +642,7 @@ indices(const Py_buffer *b, Py_ssize_t bound, const char *what)
  * (then k itself). b's residues must be below p (they are the constants: Enc(Φ) in Montgomery form, R^2, a factor);
  * with mod = (ninv, kernel, rows), b holds their tables (constant_at).
  * With a1, ia indexes a's residues followed by a1's, without joining them: the controller side's ⊗ gathers ξ's
- * entries straight from an arm's own ciphertexts and the other arm's (Multiplier.times_joined). */
+ * entries straight from an arm's own ciphertexts and the other arm's (JoinedProducts.try_times, steps.py). */
 INTERNAL PyObject *
 mul(PyObject *self, PyObject *args)
 {

@@ -33,23 +33,26 @@ _LIMB, _FLOAT = np.dtype(np.uint64), np.dtype(np.float64)
 
 
 class OwnEncryption:
-    """A plant side's send of its own signals: checked against ``bounds``, encoded (eq. (1)) with ``gains`` and
-    encrypted in one C call (:meth:`Encryptor.encrypt_within <encmc_cli.crypto.fast.pool.Encryptor.encrypt_within>`),
-    their hints put in ``slot`` of ``hints``. ``bits`` are the magnitude bounds the ciphertexts carry."""
+    """A plant side's send of its own signals: encoded (eq. (1)) with ``gains`` and encrypted in one C call that
+    checks them against their bounds (:meth:`Encryptor.encrypt_within
+    <encmc_cli.crypto.fast.pool.Encryptor.encrypt_within>`), their hints put in ``slot`` of ``hints``. ``bits`` are
+    the magnitude bounds the ciphertexts carry."""
 
     def __init__(self, encryptor: Encryptor, hints: HintBook, slot: int, group: Group, gains: np.ndarray,
-                 bounds: np.ndarray, bits: np.ndarray) -> None:
+                 bits: np.ndarray) -> None:
         self.encryptor, self.hints, self.slot, self.group = encryptor, hints, slot, group
-        self.gains, self.bounds, self.bits = gains, bounds, bits
+        self.gains, self.bits = gains, bits
 
-    def try_send(self, own: np.ndarray) -> CipherArray | None:
-        """Enc(own), or None where the C path declines (not a C-contiguous float64 array of the bounds' shape, a
-        value beyond its bound or NaN, one the reference encoder must take): the reference send then checks
-        and encrypts it, or says which signal is out of bounds."""
-        if not (type(own) is np.ndarray and own.dtype == float and own.shape == self.bounds.shape
-                and own.flags.c_contiguous):
+    def try_send(self, own: np.ndarray, bounds: np.ndarray) -> CipherArray | None:
+        """Enc(own) with every value within ``bounds`` (the plant side's, as they are now), or None where the C
+        path declines (not a C-contiguous float64 array of the gains' shape, a value beyond its bound or NaN, one
+        the reference encoder must take): the reference send then checks and encrypts it, or says which signal
+        is out of bounds."""
+        if not (type(own) is np.ndarray and own.dtype == float and own.shape == self.gains.shape
+                and own.flags.c_contiguous and type(bounds) is np.ndarray and bounds.shape == own.shape
+                and bounds.dtype == float and bounds.flags.c_contiguous):
             return None
-        made = self.encryptor.encrypt_within(own, self.gains, self.bounds)
+        made = self.encryptor.encrypt_within(own, self.gains, bounds)
         if made is None:
             return None
         data, triples = made
@@ -97,7 +100,8 @@ class JoinedProducts:
         uint64 limbs), which the controller side then joins and multiplies."""
         m = self.multiplier
         a = m.factors
-        if not (type(own) is CipherArray and type(other) is CipherArray
+        native = a.group.field.native  # read each call: the C part can be switched off (ENCMC_PRODUCTS, the tests)
+        if not (native is not None and type(own) is CipherArray and type(other) is CipherArray
                 and own.group is a.group and other.group is a.group
                 and len(own.shape) == 1 and len(other.shape) == 1
                 and own.data.dtype is _LIMB and other.data.dtype is _LIMB
@@ -114,5 +118,5 @@ class JoinedProducts:
             self._known[key] = known
         field = a.group.field
         out = np.empty((a.size, 2, field.n), dtype=np.uint64)
-        field.native.mul(out, own.data, m.mont, field.p, m.modulus, m.components, None, other.data)
+        native.mul(out, own.data, m.mont, field.p, m.modulus, m.components, None, other.data)
         return CipherArray.from_limbs(a.group, out, a.shape, *known)
