@@ -372,7 +372,7 @@ def select(tree: Path, module: str) -> int:
         log.write(json.dumps({"lines": sorted(changed), "tests": len(ordered), "status": status, "killer": test,
                               "at": ordered.index(test) if test in ordered else None,
                               "seconds": round(time.monotonic() - started, 2)}) + "\n")
-    if test is not None:
+    if test is not None and test in ordered:  # not the plugin's word for a process that would not exit
         killers["count"][test] = killers["count"].get(test, 0) + 1
         for line in changed:
             near = killers["lines"].setdefault(str(line), [])

@@ -6,7 +6,11 @@ each test's duration (so that a mutant runs its fastest tests first), and the te
 When a mutant's tests run, two more jobs: each test is stopped after its own time limit (a mutant that hangs
 one test is killed at once, not after the limit of all of them; ``ENCMC_MUTATION_LIMITS`` names the file of
 limits), and the first failing test is written down (``ENCMC_MUTATION_KILLER``), so the next mutants run it
-first."""
+first. A process that does not exit once its tests are done (a mutant that leaves a ZeroMQ socket open blocks
+the context's end at exit, outside any test's limit) is stopped after ``EXIT_SECONDS`` and counts as killed: a
+command of encmc's would hang the same way.
+
+The limits apply only where ``ENCMC_MUTATION_LIMITS`` is set (a mutant's run), never to the coverage run."""
 
 from __future__ import annotations
 
@@ -19,6 +23,8 @@ import pytest
 
 _durations: dict[str, float] = {}
 _failed: list[str] = []
+#: Seconds a mutant's test process may take to exit after its last test.
+EXIT_SECONDS = 20.0
 _limits: dict[str, float] | None = None
 
 
@@ -84,3 +90,7 @@ def pytest_sessionfinish(session) -> None:  # noqa: ANN001
     if path and _durations:  # one file per test process (pytest-xdist's workers each write theirs)
         with open(f"{path}.{os.getpid()}.json", "w") as f:
             json.dump({"durations": _durations, "failed": _failed}, f)
+    if os.environ.get("ENCMC_MUTATION_LIMITS"):  # a mutant's run: its process must also exit
+        watchdog = threading.Timer(EXIT_SECONDS, _hung, ("(the test process did not exit after its tests)",))
+        watchdog.daemon = True
+        watchdog.start()
