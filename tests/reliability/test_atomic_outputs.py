@@ -129,3 +129,38 @@ def test_asking_whether_a_writer_still_runs_sends_it_nothing(tmp_path: Path) -> 
     finally:
         child.kill()
         child.wait()
+
+
+def test_a_name_with_the_delete_character_is_refused_as_a_control_character(tmp_path: Path) -> None:
+    """DEL (127) is a control character as those below 32 are; the first printable one beyond ASCII is not."""
+    with pytest.raises(ParameterError, match="control character"):
+        atomic.check_writable(tmp_path / "x\x7f.h5", force=False)
+    atomic.check_writable(tmp_path / "x\x80.h5", force=False)  # refused by nothing here (a file system may)
+
+
+def test_a_full_disk_while_two_outputs_are_written_names_both(tmp_path: Path) -> None:
+    """A write that fails inside the block (before any output is published) cannot say which file it was: the
+    error names every output, and none of them is left."""
+    import errno
+
+    finals = [tmp_path / "t.csv", tmp_path / "t.npz"]
+    with pytest.raises(EncmcError) as caught:
+        with atomic.atomic_outputs(finals):
+            raise OSError(errno.ENOSPC, "No space left on device")
+    assert f"cannot write {finals[0]}, {finals[1]}: the file system is full" in str(caught.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_edit_in_place_refused_because_the_file_changed_leaves_nothing_beside_it(tmp_path: Path) -> None:
+    """One output replaced in place needs no second name for the old file (nothing else is published with it):
+    when the edit is refused, the folder holds the new file of the other program and nothing else."""
+    final = tmp_path / "a.h5"
+    final.write_bytes(b"old")
+    like = os.stat(final)
+    with pytest.raises(EncmcError, match="was replaced by another program"):
+        with atomic.atomic_outputs([final], force=True, like=like) as (tmp,):
+            tmp.write_bytes(b"edited")
+            other = tmp_path / "other"
+            other.write_bytes(b"theirs")
+            os.replace(other, final)  # another program publishes under the same name meanwhile
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.h5"] and final.read_bytes() == b"theirs"
