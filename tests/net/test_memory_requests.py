@@ -319,3 +319,22 @@ def test_what_tells_a_published_output_is_the_files_identity(tmp_path) -> None: 
     (tmp_path / "b.h5").write_bytes(b"two")
     (tmp_path / "b.h5").replace(path)
     assert _file_version(path) != first
+
+
+def test_a_listing_passes_over_what_is_not_a_file_and_lists_what_comes_after(memory, client, stored) -> None:
+    """Names sorted before an archive that are a folder or a link are left out, and the listing goes on."""
+    import os
+
+    (memory.root / "a-folder.h5").mkdir()
+    os.symlink(stored, memory.root / "b-link.h5")
+    shutil.copy(stored, memory.root / "c.h5")
+    listing = _ask(client, Message(Kind.LIST, secrets.token_bytes(16), 1, {}))
+    assert [e["name"] for e in listing.meta["archives"]] == ["c.h5"]
+
+
+def test_a_block_out_of_order_names_the_block_expected(sk128, memory, client) -> None:
+    put = _put(sk128, "ordered")
+    assert _ask(client, put).kind == Kind.ACK
+    assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
+    _refused(_ask(client, Message(Kind.ROWS, put.session, 3, {"rows": 4}, _rows(sk128, 4))), "replayed",
+             "block 3 is not block 2 (a block was lost, replayed or reordered)")
