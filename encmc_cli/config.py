@@ -246,6 +246,8 @@ TUNABLES: tuple[Parameter, ...] = (
               "a service (a refused key is told at once)", 0.1, 3600.0),
     Parameter("net.memory_timeout", float, 5.0, "s", "how long a client waits for a memory service's reply (or "
               "for its connection to take a message)", 0.1, 3600.0),
+    Parameter("net.max_sessions", int, 64, "sessions", "sessions a controller service holds at once (its "
+              "--max-sessions)", 1, 4096),
     Parameter("net.idle_timeout", float, 60.0, "s", "a service drops a session (or an upload) idle this long",
               0.1, 1e6),
     Parameter("workers.poll", float, 0.5, "s", "how often a waiting worker checks that its parent is alive",

@@ -34,7 +34,8 @@ def serve_controller(
     listen: str = typer.Option("tcp://127.0.0.1:7301", "--listen", help=LISTEN_HELP),
     identity: Path = IdentityOption,
     allow: list[Path] = AllowOption,
-    max_sessions: int = typer.Option(64, "--max-sessions", min=1, max=4096, help="Sessions held at once."),
+    max_sessions: int = typer.Option(default("net.max_sessions"), "--max-sessions", min=1, max=4096,
+                                     help="Sessions held at once."),
     idle_timeout: float = IdleOption,
 ) -> None:
     """The controller side: Enc(Φ) ⊗ Enc(ξ) for plant sides that connect; never sees a key of the scheme."""

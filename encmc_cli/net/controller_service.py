@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from encmc_cli.config import default
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.public import PublicKey
 from encmc_cli.memory.format import width
@@ -61,8 +62,8 @@ class ControllerService(Service):
     MAX_FRAME = MAX_FRAME
     TICK = 0.2
 
-    def __init__(self, server: Server, max_sessions: int = 64, idle_timeout: float = 60.0,
-                 log: Callable[[str], None] = stderr_log) -> None:
+    def __init__(self, server: Server, max_sessions: int = default("net.max_sessions"),
+                 idle_timeout: float = default("net.idle_timeout"), log: Callable[[str], None] = stderr_log) -> None:
         super().__init__(server, log)
         self.max_sessions, self.idle_timeout = max_sessions, idle_timeout
         self.sessions: dict[bytes, Session] = {}

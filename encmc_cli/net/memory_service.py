@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from encmc_cli.config import default
 from encmc_cli.crypto.elgamal import first_invalid
 from encmc_cli.crypto.public import PublicKey
 from encmc_cli.errors import EncmcError, ParameterError
@@ -132,7 +133,7 @@ class MemoryService(Service):
 
     MAX_FRAME = MAX_FRAME
 
-    def __init__(self, server: Any, root: Path, idle_timeout: float = 60.0,
+    def __init__(self, server: Any, root: Path, idle_timeout: float = default("net.idle_timeout"),
                  log: Callable[[str], None] = stderr_log) -> None:
         super().__init__(server, log)
         self.root, self.idle_timeout = Path(root), idle_timeout
