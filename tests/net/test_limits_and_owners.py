@@ -138,6 +138,14 @@ def test_a_name_that_resolves_to_loopback_and_a_public_address_is_refused_withou
     server.close()
 
 
+def test_a_name_of_several_loopback_addresses_listens_on_the_first_it_resolves_to(resolver, tkeys) -> None:
+    """The address checked is the address bound: the first of the name's (as the system's resolver orders them)."""
+    resolver["both.loop.test"] = [LOOPBACK, "127.0.0.2"]
+    server = Server(f"tcp://both.loop.test:{free_port()}", load_identity(zkey(tkeys["controller"])), None, 1 << 20)
+    assert server.endpoint.startswith(f"tcp://{LOOPBACK}:")
+    server.close()
+
+
 def _has_ipv6_loopback() -> bool:
     try:
         with socket.socket(socket.AF_INET6) as probe:
