@@ -133,8 +133,10 @@ def test_asking_whether_a_writer_still_runs_sends_it_nothing(tmp_path: Path) -> 
 
 def test_a_name_with_the_delete_character_is_refused_as_a_control_character(tmp_path: Path) -> None:
     """DEL (127) is a control character as those below 32 are; the first printable one beyond ASCII is not."""
-    with pytest.raises(ParameterError, match="control character"):
-        atomic.check_writable(tmp_path / "x\x7f.h5", force=False)
+    for name in ("x\x7f.h5", "x\x1f.h5", "x\x00.h5"):
+        with pytest.raises(ParameterError, match="control character"):
+            atomic.check_writable(tmp_path / name, force=False)
+    atomic.check_writable(tmp_path / "x~ .h5", force=False)  # '~' (126) and ' ' (32) are printable
     atomic.check_writable(tmp_path / "x\x80.h5", force=False)  # refused by nothing here (a file system may)
 
 
@@ -164,3 +166,40 @@ def test_an_edit_in_place_refused_because_the_file_changed_leaves_nothing_beside
             other.write_bytes(b"theirs")
             os.replace(other, final)  # another program publishes under the same name meanwhile
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.h5"] and final.read_bytes() == b"theirs"
+
+
+def test_a_file_named_as_a_key_is_a_key_whatever_it_holds(tmp_path: Path) -> None:
+    """protect_keys refuses to write over a file by its name alone (.key, .pub, ...), as over one that begins like
+    a key whatever its name."""
+    named = tmp_path / "notes.key"
+    named.write_bytes(b"plain text, not a key")
+    with pytest.raises(EncmcError, match="is a key file"):
+        atomic.check_writable(named, force=True, protect_keys=True)
+    unnamed = tmp_path / "out.h5"
+    unnamed.write_bytes(b"-----BEGIN PRIVATE KEY-----\n")
+    with pytest.raises(EncmcError, match="is a key file"):
+        atomic.check_writable(unnamed, force=True, protect_keys=True)
+    plain = tmp_path / "data.h5"
+    plain.write_bytes(b"plain")
+    atomic.check_writable(plain, force=True, protect_keys=True)
+
+
+def test_an_edit_in_place_whose_file_was_deleted_meanwhile_is_refused_not_a_crash(tmp_path: Path) -> None:
+    final = tmp_path / "a.h5"
+    final.write_bytes(b"old")
+    like = os.stat(final)
+    with pytest.raises(EncmcError, match="was replaced by another program"):
+        with atomic.atomic_outputs([final], force=True, like=like) as (tmp,):
+            tmp.write_bytes(b"edited")
+            final.unlink()  # another program removed it during the edit
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_sweep_removes_only_files_of_the_temporary_form(tmp_path: Path) -> None:
+    """NAME.HOST.PID.RANDOM.tmp, of this host, of a writer that no longer runs: a name without the random part
+    is not one encmc wrote, and stays."""
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    foreign = tmp_path / f".x.{atomic._host()}.{gone.pid}.tmp"
+    foreign.write_bytes(b"someone else's")
+    assert atomic.sweep_leftovers(tmp_path) == 0 and foreign.exists()
