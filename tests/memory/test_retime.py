@@ -223,3 +223,24 @@ def test_a_retimed_archive_verifies_and_a_damaged_one_is_refused(lab, tmp_path: 
             change(f["signals/theta"])
         with pytest.raises(ArchiveError, match=message):
             open_archive(damaged).close()
+
+
+@pytest.mark.parametrize("dataset, named", [("ciphertext", "/signals/theta step 4"),
+                                            ("ciphertext_1", "/signals/theta/ciphertext_1 step 4")])
+def test_a_damaged_row_of_a_retimed_archive_is_named_by_its_term(lab, tmp_path, dataset: str, named: str) -> None:
+    """The first term is the signal's, as in any archive; the second is named by its dataset."""
+    import h5py
+
+    folder, _ = lab
+    api.retime(folder / "free.h5", 2.0, out=tmp_path / "r.h5")
+    with open_archive(tmp_path / "r.h5", content=False) as archive:
+        p = int(archive.public_key.group.p)
+    with h5py.File(tmp_path / "r.h5", "r+") as f:
+        ds = f[f"signals/theta/{dataset}"]
+        row = ds[4].copy()
+        row[0] = np.frombuffer((p - int.from_bytes(row[0].tobytes(), "big")).to_bytes(row.shape[1], "big"),
+                               dtype=np.uint8)  # p - c1: outside the subgroup
+        ds[4] = row
+    with pytest.raises(EncmcError) as refused:
+        open_archive(tmp_path / "r.h5").close()
+    assert f"{named} is not a valid ciphertext" in refused.value.what, refused.value.what

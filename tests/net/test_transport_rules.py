@@ -224,3 +224,10 @@ def test_a_transport_key_pair_is_a_value() -> None:
     identity = Identity.ephemeral()
     with pytest.raises(dataclasses.FrozenInstanceError):
         identity.secret = b"x" * 40  # type: ignore[misc]
+
+
+def test_each_transport_key_file_says_what_to_do_with_it(tmp_path: Path) -> None:
+    """The comment heading each file tells a reader which one to keep and which one to give away."""
+    pub, key = generate_transport_keys(tmp_path / "robot")
+    assert "public: give it to the other party" in pub.read_text() and "secret" not in pub.read_text()
+    assert "secret: keep it private (mode 0600)" in key.read_text()
