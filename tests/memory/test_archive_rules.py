@@ -121,6 +121,11 @@ CURRENT = {  # on a fresh recording (format version 4, one joint: theta and tau_
     "a dataset a row short": (
         lambda f: _rewrite(f, "signals/theta/ciphertext", f["signals/theta/ciphertext"][1:], fletcher32=True),
         "/signals/theta/ciphertext has shape (49, 2, 16) and type uint8, expected (50, 2, 16) uint8"),
+    "a dataset of rows a byte too wide": (
+        lambda f: _rewrite(f, "signals/theta/ciphertext", np.pad(f["signals/theta/ciphertext"][()], ((0, 0), (0, 0),
+                                                                                                  (0, 1))),
+                           fletcher32=True),
+        "/signals/theta/ciphertext has shape (50, 2, 17) and type uint8, expected (50, 2, 16) uint8"),
     "a dataset of another type": (
         lambda f: _rewrite(f, "signals/theta/ciphertext", f["signals/theta/ciphertext"][()].astype(np.int16),
                            fletcher32=True),
@@ -559,3 +564,4 @@ def test_a_report_of_an_archive_whose_key_failed_keeps_what_was_read(recorded: P
         assert "session" in report and "history" in report and "signals" not in report and "key" not in report
     finally:
         opened.close()
+
