@@ -153,19 +153,27 @@ def test_a_full_disk_while_two_outputs_are_written_names_both(tmp_path: Path) ->
     assert list(tmp_path.iterdir()) == []
 
 
-def test_an_edit_in_place_refused_because_the_file_changed_leaves_nothing_beside_it(tmp_path: Path) -> None:
+def _replace_by_another_program(final: Path) -> None:
+    other = final.with_name("other")
+    other.write_bytes(b"theirs")
+    os.replace(other, final)
+
+
+@pytest.mark.parametrize("meanwhile, left", [(_replace_by_another_program, {"a.h5": b"theirs"}),
+                                             (Path.unlink, {})], ids=["replaced", "deleted"])
+def test_an_edit_in_place_whose_file_changed_meanwhile_is_refused_and_leaves_nothing_beside_it(
+        tmp_path: Path, meanwhile, left: dict) -> None:  # noqa: ANN001
     """One output replaced in place needs no second name for the old file (nothing else is published with it):
-    when the edit is refused, the folder holds the new file of the other program and nothing else."""
+    when the edit is refused (another program published or deleted the file meanwhile), the folder holds what
+    that program left and nothing else."""
     final = tmp_path / "a.h5"
     final.write_bytes(b"old")
     like = os.stat(final)
     with pytest.raises(EncmcError, match="was replaced by another program"):
         with atomic.atomic_outputs([final], force=True, like=like) as (tmp,):
             tmp.write_bytes(b"edited")
-            other = tmp_path / "other"
-            other.write_bytes(b"theirs")
-            os.replace(other, final)  # another program publishes under the same name meanwhile
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.h5"] and final.read_bytes() == b"theirs"
+            meanwhile(final)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == left
 
 
 def test_a_file_named_as_a_key_is_a_key_whatever_it_holds(tmp_path: Path) -> None:
@@ -182,17 +190,6 @@ def test_a_file_named_as_a_key_is_a_key_whatever_it_holds(tmp_path: Path) -> Non
     plain = tmp_path / "data.h5"
     plain.write_bytes(b"plain")
     atomic.check_writable(plain, force=True, protect_keys=True)
-
-
-def test_an_edit_in_place_whose_file_was_deleted_meanwhile_is_refused_not_a_crash(tmp_path: Path) -> None:
-    final = tmp_path / "a.h5"
-    final.write_bytes(b"old")
-    like = os.stat(final)
-    with pytest.raises(EncmcError, match="was replaced by another program"):
-        with atomic.atomic_outputs([final], force=True, like=like) as (tmp,):
-            tmp.write_bytes(b"edited")
-            final.unlink()  # another program removed it during the edit
-    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_sweep_removes_only_files_of_the_temporary_form(tmp_path: Path) -> None:
