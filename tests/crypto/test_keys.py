@@ -415,7 +415,12 @@ def test_the_fingerprint_is_sha256_of_the_length_prefixed_minimal_big_endian_p_g
     minimal big-endian bytes), for values h of every bit length modulo 8 (where a byte count rounds)."""
     group = sk128.public.group
     seen = set()
-    for s in range(2, 400):
+    # a power of g has bit length |p| - k with probability about 2^-(k+1): 20000 of them hold every class modulo 8
+    # (the rarest, k = 7, is then missed with probability about e^-78; the 400 taken before could miss one, as a
+    # fresh clone's run with a fresh 128-bit p did)
+    for s in range(2, 20000):
+        if len(seen) == 8:
+            break
         h = gmpy2.powmod(group.g, s, group.p)
         if h.bit_length() % 8 in seen:
             continue
