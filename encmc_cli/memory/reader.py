@@ -247,8 +247,7 @@ class Archive:
         ``raw``): pinned to the verified pass where the archive had one (:meth:`stream_verified`: what replay,
         export and the edits read), else checked as they are read (:meth:`stream`; subgroup membership unless
         ``raw``, whose consumers check what they use). What every reader of rows calls (:mod:`encmc_cli.memory.rows`)."""
-        chunk_rows = chunk_size() if chunk_rows is None else chunk_rows
-        if self.pinned:
+        if self.pinned:  # each of the two reads the chunk size where it is None
             return self.stream_verified(chunk_rows, raw=raw)
         return self.stream(chunk_rows, check_members=not raw, raw=raw)
 
@@ -369,7 +368,6 @@ class Archive:
     def _blocks(self, name: str, chunk_rows: int | None = None) -> Iterator[np.ndarray]:
         """The raw (n, 2, W) rows of signal ``name`` (its first term), ``chunk_rows`` at a time, each checked by
         fletcher32."""
-        chunk_rows = chunk_size() if chunk_rows is None else chunk_rows
         return self._path_blocks(f"signals/{name}/ciphertext", chunk_rows)
 
     def _path_blocks(self, path: str, chunk_rows: int | None = None) -> Iterator[np.ndarray]:
