@@ -43,7 +43,7 @@ def one_line(text: str) -> str:
 
 
 #: The command line's flag for each API parameter an error names where it is not --NAME-WITH-DASHES.
-FLAGS = {"exponents": "--exponent"}
+FLAGS = {"exponents": "--exponent", "passphrase": "--passphrase-file"}
 
 
 def flag(parameter: str) -> str:

@@ -122,7 +122,7 @@ def load_secret_key(path: str | os.PathLike[str],
     if "s_sealed" in data:
         if passphrase is None:
             raise KeyFileError(f"{path} is protected by a passphrase",
-                               "give --passphrase-file FILE, set ENCMC_PASSPHRASE_FILE, or run in a terminal")
+                               "give its «passphrase»")
         s = mpz(keyseal.unseal(data["s_sealed"], passphrase(), pk.fingerprint, str(path)))
     else:
         s = hex_field(data, "s", path)

@@ -35,7 +35,7 @@ import numpy as np
 from encmc_cli.config import default
 from encmc_cli.crypto.elgamal import first_invalid
 from encmc_cli.crypto.public import PublicKey
-from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.errors import EncmcError, ParameterError, api_name, rendered
 from encmc_cli.infra.atomic import sweep_leftovers
 from encmc_cli.memory.format import HistoryEntry, SignalSpec, from_rows, width
 from encmc_cli.memory.writer import check_archive_name, write_archive
@@ -65,6 +65,12 @@ def archive_name(text: Any, new: bool = False) -> str:
         except ParameterError as exc:
             raise ProtocolError("refused", exc.marked) from None
     return text if text.endswith(".h5") else text + ".h5"
+
+
+def unrooted(exc: EncmcError, root: Path) -> str:
+    """``exc`` as a client hears it: marked (:meth:`Service.said`), its files named as the client names them,
+    without the memory's root (where the memory keeps its files is not the client's business)."""
+    return exc.marked.replace(f"{root}{os.sep}", "")
 
 
 _END, _ABORT = object(), object()
@@ -112,7 +118,7 @@ class Upload:
         try:
             self.result = write_archive(final, self.key, session, specs, history, self.feed(), force=force)
         except EncmcError as exc:
-            self.failure = exc.marked  # sent to the client, which names its parameters
+            self.failure = unrooted(exc, final.parent)  # sent to the client, which names its parameters
         except BaseException as exc:  # noqa: BLE001 - a signal (the service stopping) or a bug: nothing stored
             self.failure = "the memory is stopping" if isinstance(exc, KeyboardInterrupt) else (
                 f"{type(exc).__name__}: {exc}")
@@ -144,6 +150,9 @@ class MemoryService(Service):
             self.log(f"removed {swept} unfinished file(s) of an earlier run (nothing under a final name)")
         self.uploads: dict[bytes, Upload] = {}
         self.jobs: list[Job] = []
+
+    def said(self, exc: EncmcError) -> str:
+        return unrooted(exc, self.root)
 
     def housekeeping(self) -> None:
         for job in [j for j in self.jobs if not j.thread.is_alive()]:
@@ -286,7 +295,7 @@ class MemoryService(Service):
         del self.uploads[sid]
         if upload.failure is not None or upload.result is None:
             why = upload.failure or "its writer stopped"
-            self.log(f"put {upload.name}: failed ({why}); nothing stored")
+            self.log(f"put {upload.name}: failed ({rendered(why, api_name)}); nothing stored")  # the client: marked
             self.send(route, error("failed", f"the memory could not write {upload.name}: {why}", session, step))
             return
         self.log(f"put {upload.name}: {upload.result['steps']} steps stored, client "
@@ -361,7 +370,7 @@ class MemoryService(Service):
                 self.log(f"scale {source} -> {out}: {metrics.get('steps')} steps, "
                          f"{metrics.get('ciphertexts_per_second') or 0:.0f} ciphertexts/s")
             except EncmcError as exc:
-                job.reply = error("failed", exc.marked, msg.session, msg.step)
+                job.reply = error("failed", self.said(exc), msg.session, msg.step)
             except BaseException as exc:  # noqa: BLE001 - the service stopping, or a bug: the client hears of it
                 if not isinstance(exc, KeyboardInterrupt):
                     what = f"{type(exc).__name__}: {exc}"

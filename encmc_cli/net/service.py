@@ -56,9 +56,9 @@ class Service:
             where = (msg.session, msg.step)
             reply = self.answer(route, owner, msg)
         except ProtocolError as exc:
-            reply = error(exc.code, exc.marked, *(where or (exc.session, exc.step)))
+            reply = error(exc.code, self.said(exc), *(where or (exc.session, exc.step)))
         except EncmcError as exc:  # a key, a ciphertext or a file refused
-            reply = error("refused", exc.marked, *where)
+            reply = error("refused", self.said(exc), *where)
         except OSError as exc:  # the service's own storage
             self.log(f"storage error: {exc}")
             reply = error("failed", f"the service could not read or write its files ({exc.strerror or exc})", *where)
@@ -68,6 +68,10 @@ class Service:
             reply = error("failed", f"internal error ({type(exc).__name__})", *where)
         if reply is not None:
             self.send(route, reply)
+
+    def said(self, exc: EncmcError) -> str:
+        """What a client hears of ``exc``: its message with the parameters still marked (the client names them)."""
+        return exc.marked
 
     def send(self, route: bytes, reply: Message) -> None:
         self.server.socket.send_multipart([route, *reply.frames()], copy=False)

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from conftest import assert_one_line_error, run_encmc
 
+from encmc_cli.cli import render
 from encmc_cli.crypto import keyfiles, secret
 from encmc_cli.errors import KeyFileError
 
@@ -30,8 +31,10 @@ def test_sealed_key_round_trip_and_no_plain_s(sealed: Path, sk128) -> None:
 def test_wrong_missing_or_empty_passphrase(sealed: Path, sk128, tmp_path: Path) -> None:
     with pytest.raises(KeyFileError, match="wrong passphrase"):
         keyfiles.load_secret_key(sealed, passphrase=lambda: b"battery staple")
-    with pytest.raises(KeyFileError, match="protected by a passphrase"):
+    with pytest.raises(KeyFileError, match="protected by a passphrase") as missing:
         keyfiles.load_secret_key(sealed)
+    assert missing.value.parameters == ["passphrase"]  # named as the API's keyword; the CLI renders its flag
+    assert render.described(missing.value)[1] == "give its --passphrase-file"
     with pytest.raises(KeyFileError, match="empty"):
         keyfiles.save_key_pair(sk128, tmp_path / "e", passphrase=b"")
 

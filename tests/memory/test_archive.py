@@ -203,6 +203,25 @@ def test_a_row_rewritten_with_p_minus_c2_is_refused_even_with_a_recomputed_diges
     _fails(copy, "step 5 is not a valid ciphertext")
 
 
+def test_blocks_of_an_archive_opened_without_its_content_pass_check_membership(copy: Path, sk128) -> None:
+    """Opened without the verifying pass (``content=False``), :meth:`Archive.blocks` checks each block's
+    subgroup membership as it reads it, raw rows excepted (their consumers check what they use): a p - c2 row,
+    digest recomputed, is refused before its block reaches the caller."""
+    p = int(sk128.public.group.p)
+    with h5py.File(copy, "r+") as f:
+        ds = f["signals/theta/ciphertext"]
+        c1, c2 = fmt.from_rows(ds[5:6])
+        ds[5:6] = fmt.to_rows(c1, [p - c2[0]], 16)
+    _redigest(copy)
+    with reader.open_archive(copy, content=False) as archive:
+        assert not archive.pinned
+        with pytest.raises(ArchiveError, match="/signals/theta step 5 is not a valid ciphertext"):
+            next(archive.blocks())
+    with reader.open_archive(copy, content=False) as archive:
+        first, block = next(archive.blocks(raw=True))
+        assert first == 0 and block["theta"].dtype == np.uint8  # raw: not checked here
+
+
 def test_an_altered_history_dataset_fails_the_digest_of_an_unsigned_archive(copy: Path, tmp_path: Path) -> None:
     """The digest covers every dataset's bytes, the edit history's Enc(α) included, not only the signals'."""
     scaled = tmp_path / "scaled.h5"

@@ -96,6 +96,25 @@ def test_a_block_after_the_writer_refused_one_says_why_and_abandons_the_upload(s
     assert list(memory.root.iterdir()) == []
 
 
+def test_a_name_taken_during_an_upload_fails_its_commit_and_keeps_what_took_it(sk128, memory, client) -> None:
+    """A file put under the upload's name meanwhile (by anything but the memory) is not overwritten: the commit
+    fails with the writer's error, its parameter marked for the client to name (PROTOCOL.md), and the memory's
+    own log says it as the API does."""
+    put = _put(sk128, "late")
+    assert _ask(client, put).kind == Kind.ACK
+    assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
+    (memory.root / "late.h5").write_bytes(b"someone else's")
+    reply = _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 4}))
+    _refused(reply, "failed", "the memory could not write late.h5: late.h5 already exists; use «force» to overwrite")
+    assert str(memory.root) not in reply.meta["message"]  # where the memory keeps its files is its own business
+    assert (memory.root / "late.h5").read_bytes() == b"someone else's"
+    deadline = time.monotonic() + 10
+    while "put late.h5: failed" not in memory.text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    line = next(line for line in memory.text().splitlines() if "put late.h5: failed" in line)
+    assert "already exists" in line and "force" in line and "«" not in line, line
+
+
 def test_get_refuses_another_version_of_the_file_and_an_offset_past_its_end(memory, client, stored) -> None:
     shutil.copy(stored, memory.root / "a.h5")
     size = (memory.root / "a.h5").stat().st_size

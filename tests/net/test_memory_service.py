@@ -110,6 +110,7 @@ def test_nothing_stored_is_lost_and_names_stay_inside_the_root(tmp_path, key128,
     proc = run_encmc("record", "--key", str(key128), "--duration", "0.4", "--out", _url(memory, "keep"), *m)
     assert_one_line_error(proc, "already exists")
     assert "use --force or another name" in proc.stderr  # the memory marks the client's parameter, the CLI names it
+    assert "«" not in memory.text()  # its own log names parameters as the API does, never as marked
     proc = run_encmc("scale", _url(memory, "keep"), "--alpha", "2", "--out", _url(memory, "keep"), *m)
     assert_one_line_error(proc, "source")
     for bad in ("../escape", ".hidden", "a/b", "", "x" * 200):
