@@ -145,6 +145,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
             ctrls.append(factory(*side.plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi),
                                                         paired=not plaintext and rows.terms == 2)))
         n = len(joints)
+        # the joints' plant sides and the names messages give them, looked up once and not in every period
+        plants, named = [side.plant for side in follower.joints], [follower.where(j) for j in range(n)]
         for k, others in rows:
             if clock is not None:
                 clock.wait(k)
@@ -153,15 +155,15 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
             try:
                 own = []
                 for j, o in enumerate(follower.own(follower.robot.read())):
-                    where = follower.where(j)
-                    own.append(follower.joints[j].plant.send(o))
+                    where = named[j]
+                    own.append(plants[j].send(o))
                 for ctrl, mine, other in zip(ctrls, own, others):
                     ctrl.submit(mine, other)
                 psis = []
-                for j, (side, ctrl) in enumerate(zip(follower.joints, ctrls)):
-                    where = follower.where(j)
+                for j, ctrl in enumerate(ctrls):
+                    where = named[j]
                     products = misses.collect(where, ctrl, k)
-                    psis.append(side.plant.receive(products) if products is not None else None)
+                    psis.append(plants[j].receive(products) if products is not None else None)
             except SafeStop as stop:
                 follower.stop(scenario.Ts)
                 stop = stop.at(k)

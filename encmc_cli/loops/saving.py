@@ -90,6 +90,8 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
     Ts, substeps = scenario.Ts, scenario.arm.substeps
     encrypted = leader.joints[0].plant.encrypted  # the mode is the plant side's: whether it holds a key
     theta_ref, omega_ref = _references(scenario, n)
+    # each arm's plant sides and the names messages give its joints, looked up once and not in every period
+    per_joint = [([joint.plant for joint in side.joints], [side.where(j) for j in range(n)]) for side in arms]
     for k in range(scenario.steps):
         interrupts.check()
         if clock is not None:
@@ -105,19 +107,19 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
         where = ""  # the arm and joint a safe stop names
         try:
             own_l, own_f = [], []
-            for side, plain, out in ((leader, plain_l, own_l), (follower, plain_f, own_f)):
+            for (plants, names), plain, out in ((per_joint[0], plain_l, own_l), (per_joint[1], plain_f, own_f)):
                 for j, own in enumerate(plain):
-                    where = side.where(j)
-                    out.append(side.joints[j].plant.send(own))
+                    where = names[j]
+                    out.append(plants[j].send(own))
             for j in range(n):  # every request leaves before any reply is awaited
                 ctrl_l[j].submit(own_l[j], shared(own_f[j]))
                 ctrl_f[j].submit(own_f[j], shared(own_l[j]))
             psi_l, psi_f = [], []
             for j in range(n):
-                for side, ctrl, out in ((leader, ctrl_l[j], psi_l), (follower, ctrl_f[j], psi_f)):
-                    where = side.where(j)
+                for (plants, names), ctrl, out in ((per_joint[0], ctrl_l[j], psi_l), (per_joint[1], ctrl_f[j], psi_f)):
+                    where = names[j]
                     products = misses.collect(where, ctrl, k)
-                    out.append(side.joints[j].plant.receive(products) if products is not None else None)
+                    out.append(plants[j].receive(products) if products is not None else None)
         except SafeStop as stop:
             for side in arms:
                 side.stop(Ts)

@@ -322,6 +322,21 @@ def test_unknown_content_names_misnumbered_entries_and_groups_inside_an_entry(re
                                              "/history/0007/notes"]
 
 
+def test_unknown_content_names_what_a_signal_holds_beyond_the_format(recorded: Path, tmp_path: Path) -> None:
+    """Each signal's unknown attributes, members and dataset attributes are named (an edit would drop them)."""
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        f["signals/theta"].attrs["calibration"] = "lab 3"
+        f["signals/tau_ext"].create_group("extra")
+        f["signals/tau_ext/ciphertext"].attrs["note"] = 1
+        f["signals/theta/ciphertext"].attrs["who"] = "me"
+    with reader.open_archive(path, verify=False) as archive:
+        assert archive.unknown_content() == ["/signals/tau_ext/extra",
+                                             "attribute 'note' of /signals/tau_ext/ciphertext",
+                                             "attribute 'calibration' of /signals/theta",
+                                             "attribute 'who' of /signals/theta/ciphertext"]
+
+
 def test_the_version_rules_are_the_specifications_table() -> None:
     """archives/README.md, "Validation": versions 1 and 2 name no joint and store no second term, version 3
     requires terms and names no joint, version 4 requires both (memory/validation.py holds them as data)."""

@@ -16,6 +16,8 @@ other test).
 
 from __future__ import annotations
 
+import dataclasses
+
 import gmpy2
 import numpy as np
 import pytest
@@ -26,6 +28,7 @@ from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.encoding import encode
 from encmc_cli.crypto.fast.decplus import HintBook
+from encmc_cli.crypto.fast.steps import UsualDecPlus
 from encmc_cli.errors import PlaintextOverflowError, SafeStop
 from encmc_cli.roles.controller import ControllerSide
 from encmc_cli.roles.plant import LoopOptions, PlantSide
@@ -92,6 +95,25 @@ def test_the_usual_step_is_taken_and_gives_the_reference_psi(bits: int, sk128, s
     assert _reference(plant, products) == ("psi", psi.tobytes())
     before = plant.full_decryptions
     assert np.array_equal(plant.receive(products), psi) and plant.full_decryptions == before
+
+
+def test_the_one_call_receive_takes_the_usual_products_and_declines_other_kinds(sk128, monkeypatch) -> None:
+    """The plant side's receive of the usual step is the one C call; the strategy declines what is not a
+    CipherArray of the plant side's own group object (the reference receive then decides about it)."""
+    plant, _, products = _loop_step(sk128)
+    strategy = UsualDecPlus(plant.dec_plus, products.group)
+    psi = strategy.try_receive(products, plant.psi_bounds)
+    assert psi is not None and _reference(plant, products) == ("psi", psi.tobytes())
+    stranger = dataclasses.replace(products.group)  # the same numbers, another object
+    assert strategy.try_receive(CipherArray.from_limbs(stranger, products.data, products.shape, products.gain,
+                                                       products.magnitude_bits), plant.psi_bounds) is None
+    assert strategy.try_receive([products], plant.psi_bounds) is None
+    plant, _, products = _loop_step(sk128, seed=1)
+    calls = []
+    usual = plant.dec_plus.usual_psi
+    monkeypatch.setattr(plant.dec_plus, "usual_psi", lambda *args: calls.append(1) or usual(*args))
+    plant.receive(products)
+    assert calls == [1]  # the receive took its one-call step
 
 
 @given(entry=st.integers(0, 87), which=st.sampled_from([0, 1]), limb=st.integers(0, 1),

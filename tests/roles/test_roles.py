@@ -74,6 +74,16 @@ def test_a_service_process_loads_nothing_that_holds_a_secret_key(kind: str) -> N
     assert not SECRET_MODULES & loaded, sorted(SECRET_MODULES & loaded)
 
 
+@pytest.mark.parametrize("names", [("encmc_cli.roles.controller",), ("encmc_cli.net.controller_service",)])
+def test_the_controller_side_loads_no_plant_side_machinery(names: tuple[str, ...]) -> None:
+    """Enc's randomness pool (it holds r ahead of use) and Dec+ (hints c1^-s) are the plant side's: the controller
+    side imports the fast steps' module for its products, and loads neither (that module names them for its type
+    annotations only)."""
+    loaded = set(_loaded_after_import(*names)["loaded"])
+    assert "encmc_cli.crypto.fast.steps" in loaded  # the controller side's own fast step is there
+    assert not {"encmc_cli.crypto.fast.pool", "encmc_cli.crypto.fast.decplus"} & loaded, sorted(loaded)
+
+
 def test_the_probe_would_find_a_secret_key() -> None:
     """The check above can fail: importing the plant side loads the secret key's module, and the probe sees it."""
     seen = _loaded_after_import("encmc_cli.roles.plant")
