@@ -220,6 +220,11 @@ def test_blocks_of_an_archive_opened_without_its_content_pass_check_membership(c
     with reader.open_archive(copy, content=False) as archive:
         first, block = next(archive.blocks(raw=True))
         assert first == 0 and block["theta"].dtype == np.uint8  # raw: not checked here
+    with reader.open_archive(copy, content=False) as archive:
+        assert sum(len(b["theta"]) for _, b in archive.stream(raw=True)) == archive.steps  # digest intact
+        assert not archive.pinned  # a pass that checked no membership pins nothing to stream against
+        with pytest.raises(ArchiveError, match="/signals/theta step 5 is not a valid ciphertext"):
+            list(archive.blocks())
 
 
 def test_an_altered_history_dataset_fails_the_digest_of_an_unsigned_archive(copy: Path, tmp_path: Path) -> None:

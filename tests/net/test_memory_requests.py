@@ -24,6 +24,7 @@ from encmc_cli.memory.format import width
 from encmc_cli.memory.reader import open_archive
 from encmc_cli.net.memory_service import MAX_JOBS, MAX_PIECE, _file_version, _json_safe, archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
+from encmc_cli.net.transport import load_public
 from encmc_cli.sim.scenarios import get_scenario
 
 from test_memory_service import _ask, _memory, _put, _rows
@@ -63,7 +64,8 @@ def _scale(source: str, **meta) -> Message:  # noqa: ANN003
                                                             "force": False, **meta})
 
 
-def test_an_upload_id_or_name_already_open_is_refused_and_the_first_upload_goes_on(sk128, memory, client) -> None:
+def test_an_upload_id_or_name_already_open_is_refused_and_the_first_upload_goes_on(sk128, memory, client,
+                                                                                   tkeys) -> None:
     put = _put(sk128, "first")
     assert _ask(client, put).kind == Kind.ACK
     _refused(_ask(client, put), "exists", "an upload with this id is open")
@@ -73,6 +75,10 @@ def test_an_upload_id_or_name_already_open_is_refused_and_the_first_upload_goes_
     stored = _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 4}))
     assert stored.kind == Kind.STORED and stored.meta["name"] == "first.h5" and stored.meta["steps"] == 4
     assert sorted(p.name for p in memory.root.iterdir()) == ["first.h5"]
+    # the log names the client by the first 8 characters of its public key (enough to tell clients apart; the
+    # key itself is in the client's .zpub)
+    stored_line = f"put first.h5: 4 steps stored, client {load_public(zpub(tkeys['robot']))[:8].decode()}…\n"
+    assert stored_line in memory.text(), memory.text()
 
 
 def test_a_block_after_the_writer_refused_one_says_why_and_abandons_the_upload(sk128, memory, client) -> None:

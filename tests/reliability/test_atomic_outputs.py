@@ -140,6 +140,23 @@ def test_a_name_with_the_delete_character_is_refused_as_a_control_character(tmp_
     atomic.check_writable(tmp_path / "x\x80.h5", force=False)  # refused by nothing here (a file system may)
 
 
+def test_every_output_is_checked_before_the_block_runs(tmp_path: Path) -> None:
+    """The outputs are refused before anything is written: one in a folder that does not exist (the first
+    output's folder does), an existing file without force; the block never runs and nothing is left."""
+    existing = tmp_path / "old.csv"
+    existing.write_text("kept")
+    missing = tmp_path / "missing" / "x.csv"
+    for finals, force, said in (([tmp_path / "new.csv", missing], True, f"folder {missing.parent} does not exist"),
+                                ([existing], False, f"{existing} already exists; use force to overwrite it or "
+                                                    "choose another output name")):
+        ran = []
+        with pytest.raises(EncmcError) as caught:
+            with atomic.atomic_outputs(finals, force=force):
+                ran.append(True)
+        assert str(caught.value).startswith(said) and ran == []
+    assert [p.name for p in tmp_path.iterdir()] == ["old.csv"] and existing.read_text() == "kept"
+
+
 def test_a_full_disk_while_two_outputs_are_written_names_both(tmp_path: Path) -> None:
     """A write that fails inside the block (before any output is published) cannot say which file it was: the
     error names every output, and none of them is left."""
