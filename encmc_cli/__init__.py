@@ -5,13 +5,14 @@ The public API (:mod:`encmc_cli.api`), from a key to a replay (this is the examp
 docstrings point here)::
 
     import encmc_cli as encmc
-    key = encmc.generate_key(bits=2048)                       # encmc.load_key("lab.key") for a key file
-    session = encmc.build_scenario("contact", duration=5.0)   # seeded from secrets; seed=1 repeats it
-    rec = encmc.record(key, session, out="c.h5")
-    arc = encmc.open_archive("c.h5")                          # keyless: metadata, checks, history
-    encmc.scale("c.h5", alpha=(1, 2), out="c2.h5")            # keyless
+    key = encmc.generate_key(bits=2048)
+    encmc.save_key(key, "lab")                       # lab.key (mode 0600) and lab.pub; encmc.load_key("lab.key")
+    rec = encmc.record(key, "contact", out="c.h5")   # the paper's 15-s contact session, seeded from secrets
+    arc = encmc.open_archive("c.h5")                 # keyless: metadata, checks, history
+    encmc.scale("c.h5", alpha=(1, 2), out="c2.h5")   # keyless: the same motion, twice the force
     rep = encmc.replay("c2.h5", key)
-    fig = rep.plot()                                          # panels (e)-(h); rec.plot() gives (a)-(d)
+    print(rep.metrics["tau_env_ratio"])              # follower's force / (2 x the leader's): about 1
+    fig = rep.plot()                                 # panels (e)-(h); rec.plot() gives (a)-(d)
 
 Options that travel together are small dataclasses: ``encmc.Outputs(path, force, plot, pdf)``,
 ``encmc.Loop(realtime=True, ...)``, ``encmc.Remote(controller="tcp://HOST:PORT", controller_key=..., ...)``,

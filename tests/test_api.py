@@ -37,9 +37,10 @@ def test_the_packages_example_runs_as_written(tmp_path: Path, monkeypatch: pytes
     rep, rec, fig = namespace["rep"], namespace["rec"], namespace["fig"]
     assert (tmp_path / "c.h5").is_file() and (tmp_path / "c2.h5").is_file()
     assert rep.metrics["rms_reproduction_error"] < 0.05 * rep.metrics["target_range"]
-    assert rec.metrics["steps"] == 250 and rep.trace["theta_f"].shape == (250,)
+    assert rec.metrics["steps"] == 750 and rep.trace["theta_f"].shape == (750,)
+    assert rep.metrics["contact_steps"] > 100 and 0.7 < rep.metrics["tau_env_ratio"] < 1.3  # twice the force
     assert len(fig.axes) == 4 and [a.get_title()[:3] for a in fig.axes] == ["(e)", "(f)", "(g)", "(h)"]
-    assert namespace["arc"].steps == 250
+    assert namespace["arc"].steps == 750 and (tmp_path / "lab.key").stat().st_mode & 0o777 == 0o600
     assert "encmc.record(" not in README.read_text(encoding="utf-8")  # one place
 
 

@@ -36,8 +36,8 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
     """Scale an archive's motion without any key: Enc(θ_l) ⊗ Enc(α_x), Enc(τ̂e_l) ⊗ Enc(α_y) (paper sec. 3.1).
 
     Only the public key inside the archive is used; Enc(α) is stored in the edit history, never α. Refused:
-    α = 0, non-finite α, |α| above the declared ``alpha_bound`` (default 10, stored instead of α), and any gain
-    that would overflow the plaintext space once replay multiplies in Enc(Φ).
+    α = 0, non-finite α, an α whose magnitude exceeds the declared ``alpha_bound`` (default 10, stored instead
+    of α), and any gain that would overflow the plaintext space once replay multiplies in Enc(Φ).
 
     Parameters
     ----------
@@ -53,7 +53,7 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
     gain : float
         γ_α, the encoding gain of α.
     alpha_bound : float, optional
-        The declared bound on |α| [default 10].
+        The declared bound on the magnitude of α [default 10].
     edit : EditOptions
         ``force``, ``sign_key``, ``trust`` and ``on_block(done, total)``.
     remote : Remote

@@ -23,12 +23,12 @@ from encmc_cli.memory.format import width
 from encmc_cli.roles.plant import LoopOptions
 from encmc_cli.sim.scenarios import get_scenario
 
-#: The random data's ranges and gain: |Φ| <= 50, |ξ| <= 10, γ = 10^6.
+#: The random data's ranges and gain: ``|Φ| <= 50``, ``|ξ| <= 10``, γ = 10^6.
 PHI_MAX, XI_MAX, GAIN = 50.0, 10.0, 1e6
 
 
 def dec_plus_error(sk: SecretKey, trials: int) -> tuple[float, float]:
-    """(largest |Dec+(Enc(Φ) ⊗ Enc(ξ)) - Φ ξ| over ``trials`` random pairs, the bound it must stay within)."""
+    """(largest ``|Dec+(Enc(Φ) ⊗ Enc(ξ)) - Φ ξ|`` over ``trials`` random pairs, the bound it must stay within)."""
     rng = np.random.default_rng()
     worst = 0.0
     for _ in range(trials):

@@ -20,16 +20,19 @@ __all__ = ["figure_target", "joint_figure", "write_figures", "save_figure"]
 
 def figure_target(plot: str | os.PathLike[str] | None, stem: str, force: bool, pdf: bool = False,
                   joints: list[str] | tuple[str, ...] = ()) -> Path | None:
-    """Where a command's figure goes in the folder ``plot`` (``stem``.png, and .pdf with ``pdf``), checked before
-    any work starts; for an arm of several ``joints``, each joint's (:func:`joint_figure`). None without a
-    folder."""
+    """Where a command's figure goes in the folder ``plot`` (``stem``.png, and .pdf with ``pdf``; the folder is made
+    if its parent exists), checked before any work starts; for an arm of several ``joints``, each joint's
+    (:func:`joint_figure`). None without a folder."""
     if plot is None:
         return None
     folder = Path(plot)
     if folder.exists() and not folder.is_dir():
         raise EncmcError(f"plot folder {folder} is a file", "give «plot» a folder")
     if not folder.is_dir():
-        raise EncmcError(f"plot folder {folder} does not exist", "create it first")
+        if not folder.parent.is_dir():  # one new folder, as mkdir makes it: a typo in a path is not a tree
+            raise EncmcError(f"plot folder {folder} cannot be made: {folder.parent} does not exist",
+                             "create it first, or give «plot» another folder")
+        folder.mkdir(exist_ok=True)  # exist_ok: a second command making it at the same moment
     path = folder / f"{stem}.png"
     for target in [joint_figure(path, joint) for joint in joints] if len(joints) > 1 else [path]:
         for suffix in (".png", ".pdf") if pdf else (".png",):

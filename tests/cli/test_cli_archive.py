@@ -117,8 +117,17 @@ def test_record_bad_arguments(workdir: Path, tmp_path: Path) -> None:
     assert_one_line_error(run_encmc("record", "--key", key, "--set", "arm.nothing=1", "--out",
                                     str(tmp_path / "a.h5")), "unknown scenario parameter")
     assert_one_line_error(run_encmc("record", "--key", key, "--duration", "0.1", "--out", str(tmp_path / "a.h5"),
-                                    "--plot", str(tmp_path / "nofolder")), "does not exist")
+                                    "--plot", str(tmp_path / "no" / "folder")),
+                          f"plot folder {tmp_path / 'no' / 'folder'} cannot be made: {tmp_path / 'no'} does not exist")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_plot_folder_that_does_not_exist_is_made(workdir: Path, tmp_path: Path) -> None:
+    """As mkdir would make it: one new folder inside one that exists (the README's quick start relies on it)."""
+    proc = run_encmc("record", "--key", str(workdir / "k.key"), "--duration", "0.2", "--out", "a.h5",
+                     "--plot", "figs", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == ["a-saving.png"]
 
 
 def test_record_realtime_and_sparse_report_what_they_did(workdir: Path, tmp_path: Path) -> None:

@@ -1,0 +1,48 @@
+"""README.md is a way in: its quick start runs verbatim, in order, in an empty folder, and its links lead
+somewhere (issue: first contact)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+
+def quick_start() -> list[str]:
+    """The command lines of the README's quick start block, as a user would paste them."""
+    text = README.read_text(encoding="utf-8")
+    block = text.split("<!-- quick start: begin", 1)[1].split("<!-- quick start: end -->", 1)[0]
+    body = block.split("```sh\n", 1)[1].split("```", 1)[0]
+    return [line for line in body.splitlines() if line.strip()]
+
+
+def test_the_quick_start_runs_verbatim_in_an_empty_folder(tmp_path: Path) -> None:
+    """Each line through a shell, as typed with the virtual environment active (its bin/ first on PATH)."""
+    commands = quick_start()
+    assert 6 <= len(commands) <= 10
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
+           "COLUMNS": "80"}
+    for command in commands:
+        proc = subprocess.run(["bash", "-c", command], cwd=tmp_path, env=env, capture_output=True, text=True,
+                              timeout=600)
+        assert proc.returncode == 0, (command, proc.stdout[-2000:], proc.stderr[-2000:])
+        assert "warning" not in proc.stderr.lower(), (command, proc.stderr)  # a new user's first hour is clean
+    made = {str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")}
+    assert {"lab.key", "lab.pub", "contact.h5", "contact-x2.h5", "slow.h5", "slow.csv",
+            "figs/contact-saving.png", "figs/contact-x2-loading.png"} <= made, sorted(made)
+    assert (tmp_path / "lab.key").stat().st_mode & 0o777 == 0o600
+
+
+def test_the_readme_is_short_and_its_links_lead_somewhere() -> None:
+    text = README.read_text(encoding="utf-8")
+    assert len(text.splitlines()) <= 250
+    targets = re.findall(r"\]\(([^)#]+)\)", text)
+    assert targets, "the README links into the documentation"
+    missing = [t for t in targets if not t.startswith("http") and not (ROOT / t).exists()]
+    assert missing == []
+    assert "this machine" not in text and not re.search(r"\b20\d\d-\d\d-\d\d\b", text)  # no work log
