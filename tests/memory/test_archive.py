@@ -167,6 +167,24 @@ def test_damaged_metadata_is_named(copy: Path, edit, message: str) -> None:
     _fails(copy, message)
 
 
+def test_a_magnitude_bound_may_fall_short_of_its_gains_by_rounding_only(copy: Path) -> None:
+    """A signal's magnitude_bits is at least what its gain and bound imply (integer_bound_bits), less 1e-9 for a
+    float's rounding in another writer; a bound below that is not a bound."""
+    from encmc_cli.crypto.encoding import integer_bound_bits
+
+    with h5py.File(copy, "r") as f:
+        attrs = f["signals/theta"].attrs
+        least = float(integer_bound_bits(np.float64(attrs["gain"]), np.float64(attrs["bound"])))
+    for bits, accepted in ((least - 1e-9, True), (least - 3e-9, False)):
+        with h5py.File(copy, "r+") as f:
+            f["signals/theta"].attrs["magnitude_bits"] = bits
+        _redigest(copy)
+        if accepted:
+            reader.open_archive(copy).close()
+        else:
+            _fails(copy, f"magnitude_bits {bits!r} is not a valid bound")
+
+
 def test_ciphertext_outside_the_subgroup_is_rejected(copy: Path, sk128) -> None:
     p = int(sk128.public.group.p)
     with h5py.File(copy, "r+") as f:

@@ -178,3 +178,30 @@ def test_a_forced_pair_that_fails_halfway_puts_the_old_pair_back(tmp_path: Path)
             (second / "x").write_text("")
     assert first.read_text() == "old secret"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["k.key", "k.pub"]
+
+
+def test_a_failure_halfway_on_a_file_system_without_hard_links_undoes_what_it_can(tmp_path: Path,
+                                                                                  monkeypatch) -> None:
+    """Without hard links (vfat, some SMB shares: link() fails with EPERM) a replaced file has no second name to
+    be put back from, so it stays replaced; every other output is still undone: the new one before it is gone."""
+    import errno
+
+    new, replaced, failing = tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "c.csv"
+    replaced.write_text("old")
+    failing.write_text("old c")
+
+    def no_links(*args, **kwargs):  # noqa: ANN002, ANN003
+        raise OSError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "link", no_links)
+    with pytest.raises(OSError):
+        with atomic_outputs([new, replaced, failing], force=True) as (a, b, c):
+            a.write_text("new a")
+            b.write_text("new b")
+            c.write_text("new c")
+            failing.unlink()
+            failing.mkdir()  # the third cannot be replaced
+            (failing / "x").write_text("")
+    assert not new.exists()  # undone although the file after it could not be put back
+    assert replaced.read_text() == "new b"  # nothing to put back from: it stays, as the docstring says
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b.csv", "c.csv"]
