@@ -32,9 +32,10 @@ __version__ = "0.4.0"
 #: Public name -> the module that defines it.
 _API = {
     **{name: "encmc_cli.api" for name in (
-        "generate_key", "save_key", "load_key", "load_public_key", "record", "scale", "retime", "cut", "concat",
-        "replay", "open_archive", "export", "inspect", "list_archives", "selfcheck", "scenarios", "build_scenario",
-        "study_delay", "study_quantization", "KeyFile", "Remote", "Outputs", "Loop", "EditOptions")},
+        "generate_key", "save_key", "load_key", "load_public_key", "seal_key", "unseal_key", "record", "scale",
+        "retime", "cut", "concat", "replay", "open_archive", "export", "inspect", "list_archives", "selfcheck",
+        "scenarios", "build_scenario", "study_delay", "study_quantization", "KeyFile", "Remote", "Outputs", "Loop",
+        "EditOptions")},
     **{name: "encmc_cli.results" for name in ("Result", "Recording", "Scaling", "Edit", "Replay")},
     **{name: "encmc_cli.errors" for name in (
         "EncmcError", "KeyFileError", "ArchiveError", "CiphertextError", "PlaintextOverflowError",

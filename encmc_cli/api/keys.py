@@ -15,7 +15,7 @@ from encmc_cli.errors import ParameterError, WeakKeyWarning
 from encmc_cli.memory.provenance import Signer, load_signer
 
 __all__ = ["KeyLike", "MIN_BITS", "MAX_BITS", "check_bits", "generate_key", "save_key", "load_key",
-           "load_public_key", "secret_key", "signer", "selfcheck"]
+           "load_public_key", "seal_key", "unseal_key", "secret_key", "signer", "selfcheck"]
 
 #: A secret key, the path of its file, or its file with the passphrase that unseals it.
 KeyLike = Union[SecretKey, PathLike, KeyFile]
@@ -77,7 +77,7 @@ def generate_key(bits: int = 2048, group: str | None = None, full_exponents: boo
 
 
 def save_key(key: SecretKey, prefix: PathLike, force: bool = False,
-             passphrase: bytes | None = None) -> tuple[Path, Path]:
+             passphrase: Passphrase = None) -> tuple[Path, Path]:
     """Write ``PREFIX.pub`` and ``PREFIX.key`` (mode 0600; s sealed under ``passphrase`` if given).
 
     Parameters
@@ -88,8 +88,9 @@ def save_key(key: SecretKey, prefix: PathLike, force: bool = False,
         The files' common name: PREFIX.pub and PREFIX.key.
     force : bool
         Overwrite existing key files.
-    passphrase : bytes, optional
-        Seal the secret exponent under it (scrypt and AES-GCM).
+    passphrase : bytes or callable, optional
+        Seal the secret exponent under it (scrypt and AES-GCM); a function that returns it is called only once
+        both names are known to be free (so that a prompt never comes before a refusal).
 
     Returns
     -------
@@ -134,6 +135,61 @@ def load_key(path: PathLike, passphrase: Passphrase = None) -> SecretKey:
     key = keyfiles.load_secret_key(keyfiles.resolve_key_file(path, ".key"), passphrase=source)
     warn_if_weak(key.public.group.bits)
     return key
+
+
+def seal_key(path: PathLike, passphrase: Passphrase, current: Passphrase = None) -> Path:
+    """Seal an existing secret key file under ``passphrase``: the same key (its public file and every archive of
+    it stay valid), s sealed (scrypt and AES-GCM), the file replaced atomically with mode 0600.
+
+    Parameters
+    ----------
+    path : str or path
+        The secret key file (``PREFIX.key``, or ``PREFIX``).
+    passphrase : bytes or callable
+        The passphrase to seal it under, or a function that returns it (called once the key is read).
+    current : bytes or callable, optional
+        The passphrase the file is sealed under now, if it is (to change a passphrase).
+
+    Returns
+    -------
+    Path
+        The key file.
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = encmc.save_key(encmc.generate_key(), folder / "lab")
+    >>> encmc.seal_key(folder / "lab.key", b"correct horse").name
+    'lab.key'
+    >>> encmc.load_key(folder / "lab", b"correct horse").public.group.name
+    'ffdhe2048'
+    """
+    if passphrase is None:
+        raise ParameterError("sealing needs a «passphrase»", "give one (unseal_key writes the key in the clear)")
+    target = keyfiles.resolve_key_file(path, ".key")
+    keyfiles.reseal_secret_key(target, passphrase, current)
+    return target
+
+
+def unseal_key(path: PathLike, passphrase: Passphrase) -> Path:
+    """Write a sealed secret key file's s in the clear again (the same key; mode 0600, replaced atomically).
+
+    Parameters
+    ----------
+    path : str or path
+        The sealed secret key file (``PREFIX.key``, or ``PREFIX``).
+    passphrase : bytes or callable
+        Its passphrase, or a function that returns it.
+
+    Returns
+    -------
+    Path
+        The key file.
+    """
+    target = keyfiles.resolve_key_file(path, ".key")
+    keyfiles.reseal_secret_key(target, None, passphrase)
+    return target
 
 
 def load_public_key(path: PathLike) -> PublicKey:

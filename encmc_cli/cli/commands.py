@@ -16,7 +16,7 @@ COMMANDS = {
     "inspect": "archives", "export": "archives", "scale": "archives", "retime": "archives", "cut": "archives",
     "concat": "archives", "list": "archives",
     "demo": "demo",
-    "keygen": "keys", "signkey": "keys", "selfcheck": "keys",
+    "keygen": "keys", "seal": "keys", "unseal": "keys", "signkey": "keys", "selfcheck": "keys",
     "record": "loops", "replay": "loops",
     "scenarios": "scenarios",
     "serve": "serve",

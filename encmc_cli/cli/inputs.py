@@ -39,12 +39,15 @@ def archive(text: str) -> Path | str:
     return text if text.startswith("encmc://") else Path(text)
 
 
-def passphrase(file: Optional[Path], confirm: bool = False) -> Callable[[], bytes]:
-    """A lazy passphrase source: --passphrase-file, else the file named by $ENCMC_PASSPHRASE_FILE, else a prompt
-    on the terminal. Never a command-line value (it would end up in the shell history and `ps`)."""
+def passphrase(file: Optional[Path], confirm: bool = False, prompt: str = "passphrase: ",
+               environment: bool = True) -> Callable[[], bytes]:
+    """A lazy passphrase source: --passphrase-file, else (with ``environment``) the file named by
+    $ENCMC_PASSPHRASE_FILE, else ``prompt`` on the terminal. Never a command-line value (it would end up in the
+    shell history and `ps`)."""
 
     def read() -> bytes:
-        source = file or (Path(os.environ[PASSPHRASE_ENV]) if os.environ.get(PASSPHRASE_ENV) else None)
+        named = environment and os.environ.get(PASSPHRASE_ENV)
+        source = file or (Path(os.environ[PASSPHRASE_ENV]) if named else None)
         if source is not None:  # a regular file (a FIFO would block), read as key files are
             if not source.exists():
                 raise EncmcError(f"cannot read the passphrase file {source}: it does not exist", "check the path")
@@ -55,7 +58,7 @@ def passphrase(file: Optional[Path], confirm: bool = False) -> Callable[[], byte
         import getpass
 
         try:
-            first = getpass.getpass("passphrase: ").encode()
+            first = getpass.getpass(prompt).encode()
             if confirm and getpass.getpass("again: ").encode() != first:
                 raise EncmcError("the passphrases differ", "run the command again")
         except EOFError:  # Ctrl-D at the prompt: no passphrase, not an interrupt

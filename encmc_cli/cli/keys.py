@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from encmc_cli.cli.deferred import api
@@ -62,8 +63,9 @@ def keygen(
     with err.status(f"searching a {bits}-bit safe prime…" if fresh else "generating the key…"):
         sk = api.generate_key(bits, group.value if group else None, full_exponents=full_exponents)
     sealing = protect or passphrase_file is not None
+    # the passphrase is asked for only once both outputs are known to be free (save_key calls it then)
     pub_path, key_path = api.save_key(sk, out_prefix, force=force,
-                                      passphrase=inputs.passphrase(passphrase_file, confirm=True)()
+                                      passphrase=inputs.passphrase(passphrase_file, confirm=True)
                                       if sealing else None)
     pk = sk.public
     result = {
@@ -95,6 +97,44 @@ def _transport_keys(prefix: str, force: bool, as_json: bool) -> None:
         return
     out.print(f"transport public key  {pub_path}: {public}")
     out.print(f"transport secret key  {key_path}  (mode 0600)")
+
+
+@app.command()
+@reports_errors
+def seal(
+    key: Path = typer.Argument(..., metavar="KEY", help="Secret key file PREFIX.key to seal (the same key: its "
+                               ".pub and every archive stay valid)."),
+    passphrase_file: Optional[Path] = typer.Option(None, "--passphrase-file", help="File holding the new "
+                                                   f"passphrase [default: ${inputs.PASSPHRASE_ENV}, else a prompt, "
+                                                   "asked twice]."),
+    current_file: Optional[Path] = typer.Option(None, "--current-passphrase-file", help="File holding the "
+                                                "passphrase it is sealed under now, to change it [default: a "
+                                                "prompt]."),
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Seal an existing secret key under a passphrase (scrypt + AES-GCM), or change its passphrase."""
+    current = inputs.passphrase(current_file, prompt="current passphrase: ", environment=False)
+    path = api.seal_key(key, inputs.passphrase(passphrase_file, confirm=True, prompt="new passphrase: "), current)
+    _resealed(path, True, as_json)
+
+
+@app.command()
+@reports_errors
+def unseal(
+    key: Path = typer.Argument(..., metavar="KEY", help="Sealed secret key file PREFIX.key."),
+    passphrase_file: Optional[Path] = inputs.PassphraseOption,
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Write a sealed secret key in the clear again (still mode 0600)."""
+    _resealed(api.unseal_key(key, inputs.passphrase(passphrase_file)), False, as_json)
+
+
+def _resealed(path: Path, sealed: bool, as_json: bool) -> None:
+    if as_json:
+        emit_json({"secret_key": str(path), "passphrase_protected": sealed})
+        return
+    out.print(f"secret key  {escape(str(path))}  " + ("sealed under the passphrase" if sealed else
+                                                      "in the clear (mode 0600: keep it on the plant side)"))
 
 
 @app.command()

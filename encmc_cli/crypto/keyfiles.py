@@ -48,27 +48,61 @@ def _key_file_fields(pk: PublicKey, kind: str) -> dict[str, Any]:
     return {"format": KEY_FORMAT, "version": KEY_VERSION, "kind": kind, **public_fields(pk)}
 
 
+#: A passphrase, or a function that gives it (asked only once the outputs are known to be free).
+Passphrase = bytes | Callable[[], bytes] | None
+
+
+def _secret_text(sk: SecretKey, passphrase: Passphrase) -> str:
+    """The secret key file's JSON: s in hex, or sealed under the passphrase (``passphrase()`` called here)."""
+    fields = _key_file_fields(sk.public, "secret")
+    if passphrase is None:
+        fields["s"] = hex(sk.s)
+    else:
+        phrase = passphrase() if callable(passphrase) else passphrase
+        fields["s_sealed"] = keyseal.seal(int(sk.s), phrase, sk.public.fingerprint)
+    return json.dumps(fields, indent=2) + "\n"
+
+
 def save_key_pair(sk: SecretKey, prefix: str | os.PathLike[str], force: bool = False,
-                  passphrase: bytes | None = None) -> tuple[Path, Path]:
+                  passphrase: Passphrase = None) -> tuple[Path, Path]:
     """Write ``PREFIX.pub`` (0644) and ``PREFIX.key`` (0600, s sealed under ``passphrase`` if one is given).
     Refuses to overwrite unless ``force``: both names are checked (by atomic_outputs, as the block opens)
-    before s is sealed, which takes a while, and before either file is written."""
+    before the passphrase is asked for (a callable) and s sealed, which takes a while, and before either file is
+    written."""
     pub_path, key_path = key_paths(prefix)
     try:
         with atomic_outputs([key_path, pub_path], force=force, modes=[0o600, 0o644]) as (key_tmp, pub_tmp):
-            secret_fields = _key_file_fields(sk.public, "secret")
-            if passphrase is None:
-                secret_fields["s"] = hex(sk.s)
-            else:
-                secret_fields["s_sealed"] = keyseal.seal(int(sk.s), passphrase, sk.public.fingerprint)
             # a pair or nothing: neither appears unless both are written
-            key_tmp.write_text(json.dumps(secret_fields, indent=2) + "\n", encoding="utf-8")
+            key_tmp.write_text(_secret_text(sk, passphrase), encoding="utf-8")
             pub_tmp.write_text(json.dumps(_key_file_fields(sk.public, "public"), indent=2) + "\n", encoding="utf-8")
     except EncmcError as exc:
         raise KeyFileError(*exc.template) from None  # as written: the caller names its parameters
     except OSError as exc:
         raise KeyFileError(f"cannot write key files at {prefix}: {exc.strerror}", "check the folder") from None
     return pub_path, key_path
+
+
+def reseal_secret_key(path: str | os.PathLike[str], passphrase: Passphrase,
+                      old_passphrase: Passphrase = None) -> SecretKey:
+    """Rewrite the secret key file ``path`` with the same key, s sealed under ``passphrase`` (None: in the
+    clear); ``old_passphrase`` opens it if it is sealed. The file is replaced atomically and keeps mode 0600;
+    the key is never changed, so its public file and every archive stay valid. Returns the key."""
+    path = Path(path)
+    opener = (lambda: old_passphrase) if isinstance(old_passphrase, bytes) else old_passphrase
+    sk = load_secret_key(path, opener)
+    try:
+        with atomic_outputs([path], force=True, modes=[0o600]) as (tmp,):
+            tmp.write_text(_secret_text(sk, passphrase), encoding="utf-8")
+    except EncmcError as exc:
+        raise KeyFileError(*exc.template) from None
+    except OSError as exc:
+        raise KeyFileError(f"cannot write {path}: {exc.strerror}", "check the folder") from None
+    return sk
+
+
+def is_sealed(path: str | os.PathLike[str]) -> bool:
+    """Whether the secret key file ``path`` holds s sealed under a passphrase (its owner and mode checked)."""
+    return "s_sealed" in _read_json(Path(path), private=True)
 
 
 def _read_key_file(path: Path, private: bool) -> str:

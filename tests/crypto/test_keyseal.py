@@ -240,3 +240,40 @@ def test_seal_stores_the_documented_cost_and_gives_s_back_at_every_byte_length(s
     assert keyseal.unseal(sealed, b"pw", "f" * 64, "k.key") == s
     with pytest.raises(KeyFileError, match="k.key: wrong passphrase"):
         keyseal.unseal(sealed, b"pw", "e" * 64, "k.key")  # another key's fingerprint: the AEAD's data differs
+
+
+def test_an_existing_key_is_sealed_changed_and_unsealed_without_becoming_another_key(tmp_path: Path) -> None:
+    """encmc seal / unseal rewrite only s's form: the public file, the fingerprint (and so every archive of the
+    key) stay; the file stays 0600; a wrong current passphrase changes nothing."""
+    assert run_encmc("keygen", "--bits", "128", "--out", "k", cwd=tmp_path).returncode == 0
+    public, before = (tmp_path / "k.pub").read_bytes(), keyfiles.load_secret_key(tmp_path / "k.key")
+    (tmp_path / "p1").write_text("first horse\n")
+    (tmp_path / "p2").write_text("second horse\n")
+    proc = run_encmc("seal", "k.key", "--passphrase-file", "p1", "--json", cwd=tmp_path)
+    assert proc.returncode == 0 and json.loads(proc.stdout) == {"secret_key": "k.key", "passphrase_protected": True}
+    data = json.loads((tmp_path / "k.key").read_text())
+    assert "s" not in data and "s_sealed" in data and (tmp_path / "k.key").stat().st_mode & 0o777 == 0o600
+    assert keyfiles.load_secret_key(tmp_path / "k.key", lambda: b"first horse").s == before.s
+    sealed_once = (tmp_path / "k.key").read_bytes()
+    assert_one_line_error(run_encmc("seal", "k.key", "--passphrase-file", "p2", "--current-passphrase-file", "p2",
+                                    cwd=tmp_path), "wrong passphrase")
+    assert (tmp_path / "k.key").read_bytes() == sealed_once
+    assert run_encmc("seal", "k.key", "--passphrase-file", "p2", "--current-passphrase-file", "p1",
+                     cwd=tmp_path).returncode == 0
+    assert keyfiles.load_secret_key(tmp_path / "k.key", lambda: b"second horse").s == before.s
+    assert run_encmc("unseal", "k.key", "--passphrase-file", "p2", cwd=tmp_path).returncode == 0
+    assert keyfiles.load_secret_key(tmp_path / "k.key").s == before.s and "s" in json.loads(
+        (tmp_path / "k.key").read_text())
+    assert (tmp_path / "k.pub").read_bytes() == public
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["k.key", "k.pub", "p1", "p2"]  # nothing beside them
+
+
+def test_keygen_refuses_taken_outputs_before_asking_for_a_passphrase(tmp_path: Path) -> None:
+    """The passphrase is asked for only once the outputs are known to be free: with no terminal and no file, a
+    taken name is what the one line says (not the missing passphrase)."""
+    assert run_encmc("keygen", "--bits", "128", "--out", "k", cwd=tmp_path).returncode == 0
+    proc = run_encmc("keygen", "--bits", "128", "--out", "k", "--passphrase", cwd=tmp_path,
+                     env={"ENCMC_PASSPHRASE_FILE": ""})
+    assert_one_line_error(proc, "k.key already exists")
+    with pytest.raises(KeyFileError, match="already exists"):
+        keyfiles.save_key_pair(secret.generate(128), tmp_path / "k", passphrase=lambda: pytest.fail("asked"))
