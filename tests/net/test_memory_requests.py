@@ -121,6 +121,30 @@ def test_a_name_taken_during_an_upload_fails_its_commit_and_keeps_what_took_it(s
     assert "already exists" in line and "force" in line and "«" not in line, line
 
 
+def test_a_commit_must_follow_the_last_block_and_count_every_row(sk128, memory, client) -> None:
+    """COMMIT is the step after the last block and names every row that arrived; a commit that skips a step (a
+    block the client thinks it sent), or that counts other rows, abandons the upload and stores nothing."""
+    for step, rows in ((3, 4), (2, 8)):
+        put = _put(sk128, "counted")
+        assert _ask(client, put).kind == Kind.ACK
+        assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
+        _refused(_ask(client, Message(Kind.COMMIT, put.session, step, {"rows": rows})), "refused",
+                 f"the client says {rows} rows in {step - 1} blocks; the memory got 4 in 1: the upload is abandoned")
+    assert list(memory.root.iterdir()) == []
+
+
+def test_a_signal_bound_below_one_is_a_bound(sk128, memory, client) -> None:
+    """Gains, bounds and magnitude bounds must be positive, not above 1: θ bounded by 0.5 rad is a signal."""
+    put = _put(sk128, "small")
+    put.meta["signals"][0]["bound"] = 0.5
+    assert _ask(client, put).kind == Kind.ACK
+    assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
+    stored = _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 4}))
+    assert stored.kind == Kind.STORED, stored.meta
+    with open_archive(memory.root / "small.h5") as archive:
+        assert archive.signals["theta"].bound == 0.5
+
+
 def test_get_refuses_another_version_of_the_file_and_an_offset_past_its_end(memory, client, stored) -> None:
     shutil.copy(stored, memory.root / "a.h5")
     size = (memory.root / "a.h5").stat().st_size
