@@ -20,6 +20,11 @@ settings.register_profile("dev", max_examples=60, deadline=None,
                           suppress_health_check=[HealthCheck.function_scoped_fixture])
 settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
+# pytest-xdist's workers export COLUMNS=80 and LINES, which encmc honours for piped output: every encmc a test
+# starts then sees the width it asks for (env={"COLUMNS": ...}), else the piped default, as from a script.
+for _name in ("COLUMNS", "LINES"):
+    os.environ.pop(_name, None)
+
 # Run as a background job or under nohup, this process starts with SIGINT or SIGHUP ignored, and every encmc it
 # starts would inherit that (encmc keeps an ignored signal ignored, as a background job expects): the tests that
 # interrupt a command would then see it run to its end. A handler that does nothing keeps ignoring the signal

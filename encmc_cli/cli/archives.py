@@ -249,7 +249,7 @@ def list_archives(
 
     table = Table(title=f"archives on {memory}")
     for column in ("name", "steps", "Ts", "size", "complete"):
-        table.add_column(column)
+        table.add_column(column, overflow="fold")  # never cut with "…": names are copied from here
     for e in entries:
         table.add_row(str(e.get("name")), str(e.get("steps")), f"{e['Ts']:g} s" if e.get("Ts") else "-",
                       f"{e['size']:,} B" if e.get("size") is not None else "-",

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich import box
 from rich.table import Table
 from rich.text import Text
 
@@ -35,37 +36,59 @@ def demo(
     if as_json:
         emit_json(result)
         return
-    table = Table(title=f"encmc demo: the paper's experiments with a {bits}-bit key"
-                        + (" (quick)" if quick else ""), title_justify="left")
-    for column in ("experiment", "α", "save Δθ", "save Στ", "replay Δθ", "vs plain", "replay Δτe", "θ ×",
-                   "t ×", "τe ×", "ms/step"):
-        table.add_column(Text(column), justify="right", no_wrap=True)
-
-    def milli(value: float | None) -> str:
-        return "-" if value is None else f"{1e3 * value:.2f}"
-
-    for r in result["experiments"]:
-        ratio = r["replay_tau_env_ratio"]
-        table.add_row(r["experiment"], Text(f"({r['alpha'][0]:g},{r['alpha'][1]:g})"),
-                      milli(r["saving_max_position_error"]), milli(r["saving_rms_force_sum"]),
-                      milli(r["replay_rms_reproduction_error"]), milli(r["plaintext_follower_max_deviation"]),
-                      milli(r["replay_tau_env_rms_error"]),
-                      f"{r['angle_ratio']:.2f}", f"{r['duration_ratio']:.2f}", "-" if ratio is None else f"{ratio:.2f}",
-                      f"{r['record_step_median_ms']:.2f}/{r['replay_step_median_ms']:.2f}")
-    out.print(table)
-    out.print("save Δθ: max |θl - θf| while saving [mrad]; save Στ: RMS |τ̂e_l + τ̂e_f| [mN m]; replay Δθ: RMS "
-              "|θf - αx θl| [mrad]; vs plain: max |θf - θf'| [mrad], θf' the follower with its controller "
-              "unencrypted on the plant side (Remark 2): what encryption costs in replay; replay Δτe: RMS of the "
-              "follower's true contact torque minus αy times the saving run's [mN m]; θ ×: reproduced angle range "
-              "over the recorded one; t ×: replay length over the recording's; τe ×: mean true contact torque over "
-              "αy times the saving run's; ms/step: record / replay medians (--json has more: the observer's bias, "
-              "the seconds of each row). At α = (1, 1) in the recorded world a replay is an exact copy of the saving run; "
-              "the last rows change the world or the time ("
+    for table in tables(result):
+        out.print(table)
+    out.print(LEGEND + " At α = (1, 1) in the recorded world a replay is an exact copy of the saving run; the last "
+              "rows change the world or the time ("
               + "; ".join(f"{r['experiment']}: {r['world']}" for r in result["experiments"]
                           if r["world"] != "as recorded") + ").",
-              markup=False)
+              markup=False, soft_wrap=False)  # prose: wrapped at the terminal's width, by words
     out.print("The demo records with the scenarios' fixed seeds, so its archives can be re-simulated from their "
               "public metadata: they show the system, they protect nothing ('encmc record' draws a seed).",
-              markup=False)
+              markup=False, soft_wrap=False)
     out.print(f"key: {result['key']} · archives and figures in {result['out']}/ · figures: "
-              + ", ".join(Path(f).name for f in result["figures"]))
+              + ", ".join(Path(f).name for f in result["figures"]), markup=False, soft_wrap=False)
+
+
+#: What the columns of the two tables say (printed under them).
+LEGEND = ("Δθ: |θl - θf| while saving, |θf - αx θl| in replay [mrad], RMS and max; Στ: RMS |τ̂e_l + τ̂e_f| "
+          "while saving [mN m]; vs plain: max |θf - θf'| [mrad], θf' the follower with its controller unencrypted "
+          "on the plant side (Remark 2): what encryption costs in replay; Δτe: RMS of the follower's true contact "
+          "torque minus αy times the saving run's [mN m]; θ ×: reproduced angle range over the recorded one; t ×: "
+          "replay length over the recording's; τe ×: mean true contact torque over αy times the saving run's (– "
+          "where there is no contact to stand on); ms/step: medians (--json has more: the observer's bias, the "
+          "seconds of each row).")
+
+#: Below this mean reference torque [N m] a joint is not in contact: a ratio would stand on noise (the block's
+#: contact torques are tens of mN m; a joint that never touches it sees a few µN m of solver noise).
+CONTACT_TORQUE = 1e-3
+
+
+def tables(result: dict) -> list[Table]:
+    """The demo's table as two, each within 80 columns: the saving runs, then the replays, the same statistic in
+    the columns that are compared (RMS beside RMS, max beside max)."""
+    def milli(value: float | None) -> str:
+        return "–" if value is None else f"{1e3 * value:.2f}"
+
+    def table(title: str, columns: tuple[str, ...]) -> Table:
+        t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+        for n, column in enumerate(columns):
+            t.add_column(Text(column), justify="left" if n == 0 else "right", no_wrap=True)
+        return t
+
+    bits, quick = result["bits"], " (quick)" if result["quick"] else ""
+    saving = table(f"encmc demo, {bits}-bit key{quick}: saving", (
+        "experiment", "α", "Δθ\nRMS", "Δθ\nmax", "Στ\nRMS", "ms/\nstep"))
+    replay = table("replay", ("experiment", "Δθ\nRMS", "Δθ\nmax", "vs\nplain", "Δτe\nRMS", "θ ×", "t ×", "τe ×",
+                              "ms/\nstep"))
+    for r in result["experiments"]:
+        ratio = r["replay_tau_env_ratio"]
+        grounded = ratio is not None and abs(r.get("replay_tau_env_reference_mean") or 0.0) >= CONTACT_TORQUE
+        saving.add_row(r["experiment"], Text(f"({r['alpha'][0]:g},{r['alpha'][1]:g})"),
+                       milli(r["saving_rms_position_error"]), milli(r["saving_max_position_error"]),
+                       milli(r["saving_rms_force_sum"]), f"{r['record_step_median_ms']:.2f}")
+        replay.add_row(r["experiment"], milli(r["replay_rms_reproduction_error"]),
+                       milli(r["replay_max_reproduction_error"]), milli(r["plaintext_follower_max_deviation"]),
+                       milli(r["replay_tau_env_rms_error"]), f"{r['angle_ratio']:.2f}", f"{r['duration_ratio']:.2f}",
+                       f"{ratio:.2f}" if grounded else "–", f"{r['replay_step_median_ms']:.2f}")
+    return [saving, replay]

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.markup import escape
 from rich.table import Table
 
 from encmc_cli.cli.deferred import api
@@ -133,7 +132,7 @@ def _resealed(path: Path, sealed: bool, as_json: bool) -> None:
     if as_json:
         emit_json({"secret_key": str(path), "passphrase_protected": sealed})
         return
-    out.print(f"secret key  {escape(str(path))}  " + ("sealed under the passphrase" if sealed else
+    out.print(f"secret key  {path}  " + ("sealed under the passphrase" if sealed else
                                                       "in the clear (mode 0600: keep it on the plant side)"))
 
 
@@ -167,13 +166,14 @@ def selfcheck(
         names = ("bits", "trials", "max_error", "tolerance", "ms_per_trial", "ok")
         table = Table(title=f"selfcheck of {key}")
         for name in names:
-            table.add_column(name)
+            table.add_column(name, overflow="fold")
         table.add_row(*(f"{result[n]:.3g}" if isinstance(result[n], float) else str(result[n]) for n in names))
         out.print(table)
         out.print(f"scale arithmetic: {result['scale_arithmetic']}, "
-                  f"{'agrees' if result['scale_arithmetic_ok'] else 'DISAGREES'} with gmpy2")
+                  f"{'agrees' if result['scale_arithmetic_ok'] else 'DISAGREES'} with gmpy2", soft_wrap=False)
         out.print(f"loop arithmetic: {result['loop_arithmetic']}, "
-                  f"{'agrees' if result['loop_arithmetic_ok'] else 'DISAGREES'} with the reference path")
+                  f"{'agrees' if result['loop_arithmetic_ok'] else 'DISAGREES'} with the reference path",
+                  soft_wrap=False)
     if not result["loop_arithmetic_ok"]:
         raise fail("the encrypted loop's fast path disagrees with the reference path for this key",
                    "reinstall encmc (its C part is broken), or record with the reference path")

@@ -6,6 +6,7 @@ import contextlib
 import functools
 import json
 import math
+import os
 import sys
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -21,9 +22,12 @@ from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.infra import interrupts
 
 err = Console(stderr=True, highlight=False, soft_wrap=True)
-# Piped output gets a generous width, so tables are not squeezed into 80 columns for a file or another program.
-out = Console(highlight=False, soft_wrap=True, 
-              width=None if sys.stdout is not None and sys.stdout.isatty() else 132)
+# Piped output gets a generous width, so tables are not squeezed into 80 columns for a file or another program,
+# unless COLUMNS says how wide (as a terminal does; rich reads it).
+# No markup on stdout: what it prints comes from file names, archives and services as often as from encmc, and a
+# name such as lab[v2] must not lose its brackets (rich would read [v2] as a style).
+out = Console(highlight=False, soft_wrap=True, markup=False,
+              width=None if (sys.stdout is not None and sys.stdout.isatty()) or os.environ.get("COLUMNS") else 132)
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -153,9 +157,9 @@ def _spelled(text: str | Text) -> str | Text:
 
 def print_summary(title: str, rows: list[tuple[str, str | Text]]) -> None:
     """A two-column table; plain strings are shown literally (units like [rad] are not markup)."""
-    table = Table(title=escape(_spelled(title)), show_header=False, title_justify="left")
+    table = Table(title=_spelled(title), show_header=False, title_justify="left")
     table.add_column("what", style="bold")
-    table.add_column("value")
+    table.add_column("value", overflow="fold")  # a digest or a path is folded, never cut with "…"
     for name, value in rows:
         table.add_row(Text(_spelled(name)), Text(_spelled(value)) if isinstance(value, str) else _spelled(value))
     out.print(table)

@@ -49,7 +49,7 @@ def scenarios(
         return
     table = Table(title="scenarios (record --scenario NAME)", title_justify="left")
     for column in ("name", "description", "duration [s]", "changes from the defaults"):
-        table.add_column(Text(column))
+        table.add_column(Text(column), overflow="fold")
     for key, s in registry["scenarios"].items():
         table.add_row(Text(key), Text(s["description"]), Text(f"{s['duration']:g}"),
                       Text(", ".join(f"{k}={number_text(v)}" if isinstance(v, float) else f"{k}={v}"

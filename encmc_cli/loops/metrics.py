@@ -50,7 +50,7 @@ def reproduction_metrics(trace: Trace, alpha_tau: float | None = None) -> dict[s
       Over the steps in contact (the follower's, and the saving run's where the truth is known; an estimate is
       never exactly zero, so it cannot mark contact): ``tau_env_ratio`` (mean follower torque over mean
       reference) and ``tau_env_rms_error``; both None without contact. ``tau_env_reference`` says which
-      reference was used.
+      reference was used, ``tau_env_reference_mean`` its mean over those steps (a ratio of tiny torques is noise).
     - The follower's observer, separately: its bias and RMS error (τ̂e_f - τe_f) over the same steps.
     - ``rms_observer_force_sum``: RMS |τ̂e_f + α_y τ̂e_l| over the follower's contact, i.e. what the two
       estimates say, which is not the force reproduced.
@@ -78,6 +78,7 @@ def reproduction_metrics(trace: Trace, alpha_tau: float | None = None) -> dict[s
         "tau_env_rms_error": _rms(tau_f[contact] - reference[contact]) if contact.any() else None,
         "tau_env_reference": kind,
         "tau_env_steps": int(contact.sum()),
+        "tau_env_reference_mean": mean_reference if contact.any() else None,
         "observer_bias": float(np.mean(observer)) if observer.size else None,
         "observer_rms_error": _rms(observer) if observer.size else None,
         "rms_observer_force_sum": _rms(estimate_sum[follower_contact]),

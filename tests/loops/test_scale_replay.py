@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
 import struct
@@ -236,6 +237,24 @@ def test_replay_rejects_a_ciphertext_outside_the_subgroup(lab, memory: Path, sk1
             replay_archive(get_scenario("free"), sk128, archive)
 
 
+def _fits_80_columns(result: dict) -> None:
+    """The demo's tables rendered 80 columns wide: every line within them, no cell cut (rich's '…'), every
+    experiment's name whole, a ratio without contact shown as '–'."""
+    from rich.console import Console
+
+    from encmc_cli.cli.demo import tables
+
+    console = Console(width=80, record=True, file=io.StringIO())
+    for table in tables(result):
+        console.print(table)
+    text = console.export_text()
+    assert "…" not in text and max(len(line) for line in text.splitlines()) <= 80, text
+    for r in result["experiments"]:
+        assert f" {r['experiment']} " in text or text.count(r["experiment"]) >= 2
+    pitch = next(line for line in text.splitlines()[::-1] if line.lstrip().startswith("arm2-contact-pitch"))
+    assert "–" in pitch  # the pitch joint never touches the block
+
+
 def test_demo_quick_writes_every_figure(tmp_path: Path) -> None:
     proc = run_encmc("demo", "--quick", "--bits", "128", "--out", str(tmp_path / "d"), "--json")
     assert proc.returncode == 0, proc.stderr
@@ -251,6 +270,7 @@ def test_demo_quick_writes_every_figure(tmp_path: Path) -> None:
         w, h = struct.unpack(">II", header[16:24])
         assert (w, h) == (1848, 704)  # 4 x 2 panels at 110 dpi
     rows = {r["experiment"]: r for r in result["experiments"]}
+    _fits_80_columns(result)
     assert rows["scaling-free"]["angle_ratio"] == pytest.approx(2.0, abs=0.1)
     # the block moved away: the follower presses less than the saving run did, and the table says so
     assert rows["contact"]["replay_tau_env_ratio"] == pytest.approx(1.0, rel=1e-12)
