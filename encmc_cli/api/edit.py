@@ -98,7 +98,16 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
     metrics = edits.scale_file(source, factors, target, in_place, gain=gain, alpha_bound=alpha_bound,
                                force=edit.force, sign=sign, trusted=[load_trusted(Path(t)) for t in edit.trust],
                                on_block=edit.on_block)
+    metrics["alpha"] = _applied(factors)
     return Scaling(metrics, target, None, f"scaled {source.name} by α = {factors}")
+
+
+def _applied(factors: tuple[float, float] | dict[str, tuple[float, float]]) -> list[float] | dict[str, list[float]]:
+    """The α an edit applied, as its result says it to the user who gave it (never stored: the archive holds
+    Enc(α) only): one [α_x, α_y] for every joint, or one per joint named (the others keep [1, 1])."""
+    if isinstance(factors, dict):
+        return {joint: [float(ax), float(ay)] for joint, (ax, ay) in factors.items()}
+    return [float(factors[0]), float(factors[1])]
 
 
 def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathLike | None, in_place: bool,
@@ -135,6 +144,7 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
         raise EncmcError("the memory's report of the scaling is malformed", "check the service's version")
     metrics["path"] = str(target)
     metrics["source"] = str(source)
+    metrics["alpha"] = _applied(factors)  # said here, by the client who gave it: the memory never learns α
     return Scaling(metrics, Path(target.name), None, f"scaled {source.name} by α = {factors} on {source.host}")
 
 

@@ -135,7 +135,11 @@ def scale(
     if as_json:
         emit_json(m)
         return
+    applied = m["alpha"]
+    said = (", ".join(f"{joint} ({ax:g}, {ay:g})" for joint, (ax, ay) in applied.items()) + "; every other joint (1, 1)"
+            if isinstance(applied, dict) else f"({applied[0]:g}, {applied[1]:g}) on every joint")
     rows = [("source", str(file)), ("steps", str(m["steps"])),
+            ("α applied", f"{said}: θ_l × α_x, τ̂e_l × α_y"),
             ("γ_α, α bound", f"{gain:g}, {number_text(m['alpha_bound'])} (α itself is stored only encrypted)")]
     for name, info in m["signals"].items():
         rows.append((f"signal {name}", f"gain {info['gain']:.6g}, headroom {info['headroom_after_controller_bits']:.1f}"

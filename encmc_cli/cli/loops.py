@@ -167,8 +167,11 @@ def _tracking_lines(m: dict) -> list[tuple[str, str]]:
 
 
 def _reproduction_lines(m: dict) -> list[tuple[str, str]]:
-    """How well the replay reproduced position and force."""
-    return [("RMS |θf - αx θl|", f"{m['rms_reproduction_error']:.3g} rad "
+    """The α the archive applies (decrypted on the plant side) and how well the replay reproduced position and
+    force."""
+    ax, ay = m["alpha"]
+    return [("α applied", f"({ax:g}, {ay:g}): θ_l × {ax:g}, τ̂e_l × {ay:g} (decrypted here from the archive's Enc(α))"),
+            ("RMS |θf - αx θl|", f"{m['rms_reproduction_error']:.3g} rad "
                                  f"(max {m['max_reproduction_error']:.3g}, range {m['target_range']:.3g})"),
             *_force_lines(m)]
 

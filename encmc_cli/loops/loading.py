@@ -221,7 +221,7 @@ def replay_archive(
             if on_step:
                 on_step(k)
     targets = decrypt_signals(archive, secret_key)
-    alphas = decrypt_scalings(archive, secret_key) if truth is not None else {}
+    alphas = decrypt_scalings(archive, secret_key)  # the plant side may read α; it is the user's own input
     traces, per_joint = {}, {}
     for j, name in enumerate(names):
         signals = {"t": targets["t"], "theta_f": theta_f[:, j], "tau_hat_f": tau_hat_f[:, j], "tau_f": tau_f[:, j],
@@ -232,11 +232,15 @@ def replay_archive(
             signals["reference_tau"] = truth[truth_column("tau_f", name, len(names))]
             alpha_tau = alphas[signal_name("tau_ext", name, len(names))]
         traces[name] = Trace(scenario, signals)
-        per_joint[name] = reproduction_metrics(traces[name], alpha_tau)
+        per_joint[name] = {**reproduction_metrics(traces[name], alpha_tau),
+                           "alpha": [alphas[signal_name("theta", name, len(names))],
+                                     alphas[signal_name("tau_ext", name, len(names))]]}
     metrics = {"archive": str(archive.path), "scenario": scenario.name, "robot": scenario.robot.model,
                "steps": n, "follower": "plaintext" if plaintext else "encrypted", **per_joint[names[0]],
                **({"joints": per_joint} if len(names) > 1 else {}),
                **misses.report(), **(clock.report() if clock is not None else {})}
     on = scenario.name if scenario.robot.builtin else f"{scenario.name} ({scenario.robot.model})"
-    return Replay(metrics, Path(archive.path), traces[names[0]], f"loading phase: {Path(archive.path).name} on {on}",
-                  joint_traces=traces)
+    ax, ay = per_joint[names[0]]["alpha"]
+    scaled = f", α = ({ax:g}, {ay:g})" if len(names) == 1 else ""  # a figure per joint names its own (plots)
+    return Replay(metrics, Path(archive.path), traces[names[0]],
+                  f"loading phase: {Path(archive.path).name} on {on}{scaled}", joint_traces=traces)

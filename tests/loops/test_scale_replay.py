@@ -89,6 +89,20 @@ def test_history_holds_encrypted_alpha_never_alpha(memory: Path, sk128) -> None:
             assert abs(value - alpha) <= SHIFT / 1e6
 
 
+def test_every_command_that_applies_alpha_says_which(memory: Path, lab) -> None:
+    """One number means both factors, and the scaling says so; the replay says the α it decrypted (the user's own
+    input, on the user's terminal: it never enters the archive, see above)."""
+    plant, _ = lab
+    proc = _scale(memory, "free.h5", "--alpha", "2", "--out", "s.h5")
+    assert proc.returncode == 0 and json.loads(proc.stdout)["alpha"] == [2.0, 2.0]
+    text = run_encmc("scale", "free.h5", "--alpha", "1.5,0.5", "--out", "t.h5", cwd=memory).stdout
+    assert "(1.5, 0.5) on every joint" in text
+    shutil.copy(memory / "t.h5", plant / "t.h5")
+    replayed = run_encmc("replay", "t.h5", "--key", "k.key", "--json", cwd=plant)
+    assert json.loads(replayed.stdout)["alpha"] == pytest.approx([1.5, 0.5], abs=1e-5)
+    assert "α applied" in run_encmc("replay", "t.h5", "--key", "k.key", cwd=plant).stdout
+
+
 def test_scaling_twice_composes_and_in_place_is_atomic(memory: Path, sk128) -> None:
     original = (memory / "contact.h5").read_bytes()
     assert _scale(memory, "contact.h5", "--alpha", "2,1", "--out", "c.h5").returncode == 0
