@@ -48,8 +48,10 @@ def _cli_reference() -> str:
 
     register([])
     command = typer.main.get_command(app)
-    text = typer.cli.get_docs_for_click(obj=command, ctx=click_core.Context(command, info_name="encmc"),
-                                        name="encmc", title="Command-line reference")
+    ctx = click_core.Context(command, info_name="encmc")
+    for name in command.list_commands(ctx):  # each in the help's style (cli/helpstyle.py), as the help shows it
+        command.get_command(ctx, name)
+    text = typer.cli.get_docs_for_click(obj=command, ctx=ctx, name="encmc", title="Command-line reference")
     return text.strip() + "\n"
 
 

@@ -14,12 +14,14 @@ from rich.markup import escape
 
 from encmc_cli import __version__
 from encmc_cli.cli import streams
+from encmc_cli.cli.helpstyle import Commands
 from encmc_cli.cli.render import described, emit_json, err, fail, flag, out, path_error, warn
 from encmc_cli.errors import EncmcError, EncmcWarning
 from encmc_cli.infra import interrupts
 
 app = typer.Typer(
     name="encmc",
+    cls=Commands,  # commands in the workflow's order, metavars that say what a value is (cli/helpstyle.py)
     help="Encrypted motion-copying: record, scale and replay robot motion as ElGamal ciphertexts.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,

@@ -54,10 +54,10 @@ def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
     return rows
 
 
-@app.command()
+@app.command(short_help="Show an archive's metadata and checks; no key.")
 @reports_errors
 def inspect(
-    file: str = typer.Argument(..., metavar="FILE", help="Archive to inspect (no key needed)." + inputs.ARCHIVE_HELP),
+    file: str = typer.Argument(..., metavar="ARCHIVE", help="Archive to inspect (no key needed)." + inputs.ARCHIVE_HELP),
     verify: bool = typer.Option(False, "--verify", help="Check the edit history's chain and signatures."),
     trust: list[Path] = typer.Option([], "--trust", help="A signer's PREFIX.sign.pub to trust (repeatable)."),
     memory_key: Optional[Path] = inputs.MemoryKeyOption,
@@ -76,10 +76,10 @@ def inspect(
         raise fail(what, fix)
 
 
-@app.command()
+@app.command(short_help="Decrypt an archive to CSV or NumPy.")
 @reports_errors
 def export(
-    file: str = typer.Argument(..., metavar="FILE", help="Archive to decrypt." + inputs.ARCHIVE_HELP),
+    file: str = typer.Argument(..., metavar="ARCHIVE", help="Archive to decrypt." + inputs.ARCHIVE_HELP),
     key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key matching the archive."),
     passphrase_file: Optional[Path] = inputs.PassphraseOption,
     out_file: Path = typer.Option(..., "--out", help="OUT.csv or OUT.npz."),
@@ -100,19 +100,19 @@ def export(
                   + ", ".join(f"{c} [{result['units'][c]}]" for c in result["columns"]), markup=False)
 
 
-@app.command()
+@app.command(short_help="Scale an archive's motion by α; no key.")
 @reports_errors
 def scale(
-    file: str = typer.Argument(..., metavar="FILE", help="Archive to scale (only its public key is used)."
+    file: str = typer.Argument(..., metavar="ARCHIVE", help="Archive to scale (only its public key is used)."
                                + inputs.ARCHIVE_HELP + " On a memory, the memory does the work."),
     alpha: str = typer.Option(..., "--alpha", help="AX,AY: factors for θ_l and τ̂e_l (one number: both), of every joint; or per joint, "
                        "'yaw=2,1;pitch=1,1' (a joint not named keeps 1,1)."),
     gain: float = typer.Option(default("scale.gain_alpha"), "--gain", help="Quantization gain γ_α of α."),
     alpha_bound: Optional[float] = typer.Option(
         None, "--alpha-bound", help=f"Declared public bound on |α| [default: {default('scale.alpha_bound'):g}]."),
-    out_file: Optional[str] = typer.Option(None, "--out", help="Write the scaled archive here (on FILE's memory "
-                                           "if FILE is on one)."),
-    in_place: bool = typer.Option(False, "--in-place", help="Replace FILE by its scaled version (atomically)."),
+    out_file: Optional[str] = typer.Option(None, "--out", help="Write the scaled archive here (on ARCHIVE's memory "
+                                           "if ARCHIVE is on one)."),
+    in_place: bool = typer.Option(False, "--in-place", help="Replace ARCHIVE by its scaled version (atomically)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
@@ -171,10 +171,10 @@ def _edited(title: str, m: dict, rows: list[tuple[str, str]], as_json: bool) -> 
     print_summary(title, [*rows, ("steps", str(m["steps"])), ("time", f"{m['seconds']:.2f} s")])
 
 
-@app.command()
+@app.command(short_help="Retime an archive's motion by β; no key, no FHE.")
 @reports_errors
 def retime(
-    file: str = typer.Argument(..., metavar="FILE", help="Archive to retime (only its public key is used)."),
+    file: str = typer.Argument(..., metavar="ARCHIVE", help="Archive to retime (only its public key is used)."),
     factor: float = typer.Option(..., "--factor", help="β: 2 plays the motion twice as slowly, 0.5 twice as fast."),
     out_file: str = typer.Option(..., "--out", help="Write the retimed archive here."),
     gain: float = typer.Option(default("retime.gain_weight"), "--gain", help="Quantization gain γ_λ of the weights."),
@@ -195,10 +195,10 @@ def retime(
                                              ("γ_λ", f"{gain:g} (each step holds two terms)")], as_json)
 
 
-@app.command()
+@app.command(short_help="Keep a time window of an archive; no key.")
 @reports_errors
 def cut(
-    file: str = typer.Argument(..., metavar="FILE", help="Archive to cut (no key is used)."),
+    file: str = typer.Argument(..., metavar="ARCHIVE", help="Archive to cut (no key is used)."),
     start: float = typer.Option(0.0, "--start", help="First second kept."),
     end: Optional[float] = typer.Option(None, "--end", help="Second at which the kept part ends [default: the end]."),
     out_file: str = typer.Option(..., "--out", help="Write the cut archive here."),
@@ -217,10 +217,10 @@ def cut(
                                          ("steps kept", f"{m['start_step']} to {m['end_step']} (exclusive)")], as_json)
 
 
-@app.command()
+@app.command(short_help="Join archives one after the other; no key.")
 @reports_errors
 def concat(
-    files: list[str] = typer.Argument(..., metavar="FILE...", help="Archives to join, in order (no key is used)."),
+    files: list[str] = typer.Argument(..., metavar="ARCHIVE...", help="Archives to join, in order (no key is used)."),
     out_file: str = typer.Option(..., "--out", help="Write the joined archive here."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
@@ -236,7 +236,7 @@ def concat(
     _edited(f"joined into {m['path']}", m, [("sources", ", ".join(str(f) for f in files))], as_json)
 
 
-@app.command("list")
+@app.command("list", short_help="List the archives on a memory service.")
 @reports_errors
 def list_archives(
     memory: str = typer.Argument(..., metavar="MEMORY", help="A memory service, encmc://HOST:PORT."),

@@ -11,16 +11,13 @@ from __future__ import annotations
 import importlib
 import os
 
-#: command -> the module of encmc_cli.cli that registers it; the modules in the order the help lists them.
+#: command -> the module of encmc_cli.cli that registers it, in the order of the workflow (the help's: cli/helpstyle.py).
 COMMANDS = {
-    "inspect": "archives", "export": "archives", "scale": "archives", "retime": "archives", "cut": "archives",
-    "concat": "archives", "list": "archives",
-    "demo": "demo",
     "keygen": "keys", "seal": "keys", "unseal": "keys", "signkey": "keys", "selfcheck": "keys",
-    "record": "loops", "replay": "loops",
-    "scenarios": "scenarios",
-    "serve": "serve",
-    "study": "study",
+    "record": "loops", "inspect": "archives", "scale": "archives", "retime": "archives", "cut": "archives",
+    "concat": "archives", "replay": "loops", "export": "archives",
+    "serve": "serve", "list": "archives",
+    "scenarios": "scenarios", "study": "study", "demo": "demo",
 }
 
 #: Set by the shell when it asks for completions (Typer's protocol for a program named encmc).

@@ -13,7 +13,7 @@ from encmc_cli.cli.app import app
 from encmc_cli.cli.render import emit_json, out, progress, reports_errors
 
 
-@app.command()
+@app.command(short_help="Run the paper's experiments: table and figures.")
 @reports_errors
 def demo(
     out_dir: Path = typer.Option(Path("archives/demo"), "--out", help="Folder for the key, archives and figures."),

@@ -20,7 +20,7 @@ from encmc_cli.errors import ParameterError
 GroupChoice = Enum("GroupChoice", {name: name for name in (*NAMED_GROUPS, "fresh")}, type=str)  # type: ignore[misc]
 
 
-@app.command()
+@app.command(short_help="Make an ElGamal key pair (or a CURVE transport pair).")
 @reports_errors
 def keygen(
     ctx: typer.Context,
@@ -98,7 +98,7 @@ def _transport_keys(prefix: str, force: bool, as_json: bool) -> None:
     out.print(f"transport secret key  {key_path}  (mode 0600)")
 
 
-@app.command()
+@app.command(short_help="Seal an existing secret key under a passphrase.")
 @reports_errors
 def seal(
     key: Path = typer.Argument(..., metavar="KEY", help="Secret key file PREFIX.key to seal (the same key: its "
@@ -117,7 +117,7 @@ def seal(
     _resealed(path, True, as_json)
 
 
-@app.command()
+@app.command(short_help="Write a sealed secret key in the clear again.")
 @reports_errors
 def unseal(
     key: Path = typer.Argument(..., metavar="KEY", help="Sealed secret key file PREFIX.key."),
@@ -136,7 +136,7 @@ def _resealed(path: Path, sealed: bool, as_json: bool) -> None:
                                                       "in the clear (mode 0600: keep it on the plant side)"))
 
 
-@app.command()
+@app.command(short_help="Make an Ed25519 key for signing edits.")
 @reports_errors
 def signkey(
     out_prefix: str = typer.Option("encmc", "--out", help="Writes PREFIX.sign (0600) and PREFIX.sign.pub."),
@@ -150,7 +150,7 @@ def signkey(
     out.print(f"public key  {pub_path}: {pub_path.read_text().strip()}")
 
 
-@app.command()
+@app.command(short_help="Check a key and this installation end to end.")
 @reports_errors
 def selfcheck(
     key: Path = typer.Option(..., "--key", help="Secret key file PREFIX.key to check."),

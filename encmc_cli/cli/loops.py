@@ -39,7 +39,7 @@ def _safe_stop_reported(as_json: bool) -> Iterator[None]:
         raise
 
 
-@app.command()
+@app.command(short_help="Record a bilateral session into an encrypted archive.")
 @reports_errors
 def record(
     key: Path = inputs.KeyOption,
@@ -95,10 +95,10 @@ def record(
     ])
 
 
-@app.command()
+@app.command(short_help="Replay an archive through the follower's encrypted loop.")
 @reports_errors
 def replay(
-    file: str = typer.Argument(..., metavar="FILE", help="Archive (scaled or not) to reproduce."
+    file: str = typer.Argument(..., metavar="ARCHIVE", help="Archive (scaled or not) to reproduce."
                                + inputs.ARCHIVE_HELP),
     key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key (the follower plant side's)."),
     passphrase_file: Optional[Path] = inputs.PassphraseOption,

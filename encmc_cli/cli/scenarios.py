@@ -27,7 +27,7 @@ def _parameter_table(title: str, entries: list[dict], values: dict | None = None
     return table
 
 
-@app.command()
+@app.command(short_help="List the scenarios and every parameter for --set.")
 @reports_errors
 def scenarios(
     name: Optional[str] = typer.Argument(None, metavar="NAME", help="One scenario: its every parameter's value."),

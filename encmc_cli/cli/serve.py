@@ -13,7 +13,7 @@ from encmc_cli.config import default
 
 serve_app = typer.Typer(help="Run the controller side or the memory as a network service (CURVE-authenticated).",
                         no_args_is_help=True)
-app.add_typer(serve_app, name="serve")
+app.add_typer(serve_app, name="serve", short_help="Run the controller side or the memory as a service.")
 
 LISTEN_HELP = "Address to listen on, tcp://HOST:PORT (port 0: one the system chooses, named in the first line)."
 IdentityOption = typer.Option(..., "--identity", help="This service's transport key pair NAME.zkey (from "
@@ -28,7 +28,7 @@ def _log(line: str) -> None:
     print(f"encmc: {line}", file=sys.stderr, flush=True)
 
 
-@serve_app.command("controller")
+@serve_app.command("controller", short_help="The controller side: Enc(Φ) ⊗ Enc(ξ), no key.")
 @reports_errors
 def serve_controller(
     listen: str = typer.Option("tcp://127.0.0.1:7301", "--listen", help=LISTEN_HELP),
@@ -46,7 +46,7 @@ def serve_controller(
     _run(service, server, f"controller side listening on {server.endpoint}")
 
 
-@serve_app.command("memory")
+@serve_app.command("memory", short_help="The motion memory: stores, lists and scales archives.")
 @reports_errors
 def serve_memory(
     listen: str = typer.Option("tcp://127.0.0.1:7302", "--listen", help=LISTEN_HELP),

@@ -16,7 +16,7 @@ from encmc_cli.cli.render import emit_json, out, progress, reports_errors
 
 study_app = typer.Typer(help="Sensitivity studies of the simulated loop: the delay margin, quantization.",
                         no_args_is_help=True)
-app.add_typer(study_app, name="study")
+app.add_typer(study_app, name="study", short_help="Study the loop: the delay margin, quantization.")
 
 ScenarioOption = typer.Option(["free", "contact"], "--scenario", help="Scenario to study (repeatable).")
 PlotOption = typer.Option(None, "--plot", help="Write the study's figure (PNG) into DIR.")
@@ -29,7 +29,7 @@ def _milli(value: float | None) -> str:
     return "-" if value is None else f"{1e3 * value:.3g}"
 
 
-@study_app.command("delay")
+@study_app.command("delay", short_help="Errors against the plant-controller delay.")
 @reports_errors
 def delay(
     scenario: list[str] = ScenarioOption,
@@ -75,7 +75,7 @@ def delay(
         out.print(f"figure: {figure}", markup=False)
 
 
-@study_app.command("quantization")
+@study_app.command("quantization", short_help="The gains γ_ξ, γ_Φ over decades, with the bound.")
 @reports_errors
 def quantization(
     bits: list[int] = typer.Option([128, 2048], "--bits", help="Key size (repeatable)."),

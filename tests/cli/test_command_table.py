@@ -27,7 +27,7 @@ def test_a_command_loads_its_own_module_and_the_help_all_of_them() -> None:
                          (["nosuchcommand"], ["archives", "demo", "keys", "loops", "scenarios", "serve", "study"])):
         out = subprocess.run([sys.executable, "-c", probe, *argv], capture_output=True, text=True, check=True)
         first, modules = out.stdout.splitlines()
-        assert eval(first) == loaded, (argv, first)  # noqa: S307 - our own probe's list
+        assert sorted(eval(first)) == loaded, (argv, first)  # noqa: S307 - our own probe's list
         assert {f"encmc_cli.cli.{m}" for m in loaded} <= set(eval(modules)), (argv, modules)  # noqa: S307
         if argv[0] == "serve":
             assert "encmc_cli.cli.loops" not in modules and "encmc_cli.cli.keys" not in modules
