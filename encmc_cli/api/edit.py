@@ -99,7 +99,7 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
                                force=edit.force, sign=sign, trusted=[load_trusted(Path(t)) for t in edit.trust],
                                on_block=edit.on_block)
     metrics["alpha"] = _applied(factors)
-    return Scaling(metrics, target, None, f"scaled {source.name} by α = {factors}")
+    return Scaling(_with_archive(metrics), target, None, f"scaled {source.name} by α = {factors}")
 
 
 def _applied(factors: tuple[float, float] | dict[str, tuple[float, float]]) -> list[float] | dict[str, list[float]]:
@@ -145,7 +145,8 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
     metrics["path"] = str(target)
     metrics["source"] = str(source)
     metrics["alpha"] = _applied(factors)  # said here, by the client who gave it: the memory never learns α
-    return Scaling(metrics, Path(target.name), None, f"scaled {source.name} by α = {factors} on {source.host}")
+    return Scaling(_with_archive(metrics), Path(target.name), None,
+                   f"scaled {source.name} by α = {factors} on {source.host}")
 
 
 def _edit(sources: list[PathLike], out: PathLike, edit: EditOptions, what: str,
@@ -179,7 +180,14 @@ def _edit(sources: list[PathLike], out: PathLike, edit: EditOptions, what: str,
         metrics = run(opened, target, sign)
         metrics["Ts"] = float(opened[0].session["Ts"])
     metrics["seconds"] = time.perf_counter() - started
-    return Edit(metrics, target, None, f"{what} of {', '.join(p.name for p in paths)}")
+    return Edit(_with_archive(metrics), target, None, f"{what} of {', '.join(p.name for p in paths)}")
+
+
+def _with_archive(metrics: dict[str, Any]) -> dict[str, Any]:
+    """An edit's result names its output ``archive``, as record's does; ``path``, its name before 0.5, stays
+    beside it for one version."""
+    metrics["archive"] = metrics["path"]
+    return metrics
 
 
 def retime(archive: PathLike, factor: float, out: PathLike, gain: float = DEFAULT_GAIN_WEIGHT,

@@ -15,7 +15,7 @@ from rich.markup import escape
 from encmc_cli import __version__
 from encmc_cli.cli import streams
 from encmc_cli.cli.helpstyle import Commands
-from encmc_cli.cli.render import described, emit_json, err, fail, flag, out, path_error, warn
+from encmc_cli.cli.render import described, emit_json, err, fail, flag, interrupted, out, path_error, warn
 from encmc_cli.errors import EncmcError, EncmcWarning
 from encmc_cli.infra import interrupts
 
@@ -87,12 +87,7 @@ def main() -> None:
 
 
 def _interrupted() -> None:
-    written = interrupts.written()
-    if written:  # the signal came after some output was complete and in place: say so, not "nothing"
-        err.print(f"[bold red]error:[/] interrupted after {escape(', '.join(written))} had been written "
-                  "(complete); nothing else was written")
-    else:
-        err.print("[bold red]error:[/] interrupted; nothing was written under the requested name")
+    err.print(f"[bold red]error:[/] {escape(interrupted())}")
     sys.exit(interrupts.exit_code())
 
 

@@ -141,13 +141,19 @@ def _resealed(path: Path, sealed: bool, as_json: bool) -> None:
 def signkey(
     out_prefix: str = typer.Option("encmc", "--out", help="Writes PREFIX.sign (0600) and PREFIX.sign.pub."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing files."),
+    as_json: bool = inputs.JsonOption,
 ) -> None:
-    """Generate an Ed25519 key for signing edits (record, scale --sign-key; inspect --verify --trust)."""
+    """Generate an Ed25519 key for signing archives: the --sign-key of record, scale, retime, cut and concat;
+    --trust PREFIX.sign.pub checks their signatures (inspect --verify, replay, export and the four edits)."""
     from encmc_cli.memory.provenance import generate_signing_key  # cryptography: only for this command
 
     key_path, pub_path = generate_signing_key(out_prefix, force)
+    public = pub_path.read_text().strip()
+    if as_json:
+        emit_json({"signing_key": str(key_path), "public_key": str(pub_path), "ed25519_public": public})
+        return
     out.print(f"signing key {key_path} (mode 0600)")
-    out.print(f"public key  {pub_path}: {pub_path.read_text().strip()}")
+    out.print(f"public key  {pub_path}: {public}")
 
 
 @app.command(short_help="Check a key and this installation end to end.")

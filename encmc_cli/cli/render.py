@@ -80,6 +80,14 @@ def path_error(exc: OSError) -> tuple[str, str]:
     return what, "check the path (its length, its links, its permissions)"
 
 
+def interrupted() -> str:
+    """What an interrupted command says it left: the outputs already complete and in place, or nothing."""
+    written = interrupts.written()
+    if written:  # the signal came after some output was complete and in place: say so, not "nothing"
+        return f"interrupted after {', '.join(written)} had been written (complete); nothing else was written"
+    return "interrupted; nothing was written under the requested name"
+
+
 def reports_errors(command: F) -> F:
     """Turn EncmcError (bad input) and the environment's OSError into one line on stderr and exit 1, never a
     traceback. With ``--json`` the error is also printed on stdout as ``{"error": what, "fix": fix}``, so that a
@@ -90,6 +98,11 @@ def reports_errors(command: F) -> F:
         code = 1
         try:
             return command(*args, **kwargs)
+        except KeyboardInterrupt:  # a signal: the entry point says so on stderr and exits 128 + N
+            if kwargs.get("as_json"):
+                with contextlib.suppress(EncmcError, OSError):
+                    emit_json({"error": interrupted(), "fix": "run the command again"})
+            raise
         except EncmcError as exc:
             if interrupts.pending():  # e.g. a worker killed by the same signal: the signal is the cause
                 raise KeyboardInterrupt from None

@@ -24,6 +24,7 @@ import unicodedata
 from typing import Any
 
 from encmc_cli.errors import EncmcError
+from encmc_cli.infra import interrupts
 
 #: Exit code when stdout's reader has gone (128 + SIGPIPE).
 BROKEN_PIPE = 141
@@ -78,7 +79,9 @@ class GuardedOutput(io.TextIOBase):
         except OSError as exc:
             if exc.errno == errno.EPIPE:
                 raise BrokenPipe from None
-            raise OutputError(f"cannot write to standard output: {exc.strerror or exc}",
+            written = interrupts.written()  # what the command published before it came to print its result
+            raise OutputError(f"cannot write to standard output: {exc.strerror or exc}"
+                              + (f"; {', '.join(written)} had been written (complete)" if written else ""),
                               "redirect it to a file on a disk with space, or to /dev/null") from None
 
     def write(self, text: str) -> int:

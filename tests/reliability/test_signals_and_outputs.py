@@ -49,6 +49,25 @@ def test_a_terminated_record_leaves_no_temporary_file(lab: Path, tmp_path: Path,
     assert not list(tmp_path.glob(".long.h5.*")) and not (tmp_path / "long.h5").exists()
 
 
+def test_an_interrupted_command_with_json_prints_the_error_object(lab: Path, tmp_path: Path) -> None:
+    """--json promises {"error", "fix"} on stdout for every failure: Ctrl-C too (the one line on stderr stays)."""
+    for name in ("lab.key", "lab.pub"):
+        (tmp_path / name).write_bytes((lab / name).read_bytes())
+    (tmp_path / "lab.key").chmod(0o600)
+    proc = subprocess.Popen([*_encmc(), "record", "--key", "lab.key", "--duration", "600", "--out", "long.h5",
+                             "--json"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".long.h5.*.tmp")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert list(tmp_path.glob(".long.h5.*.tmp")), "the record did not start"
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert json.loads(stdout) == {"error": "interrupted; nothing was written under the requested name",
+                                  "fix": "run the command again"}
+    assert "Traceback" not in stderr and stderr.count("error:") == 1
+
+
 def test_data_is_never_written_over_a_key_file(lab: Path) -> None:
     """`record --out lab.key --force` overwrote the secret key in encmc 0.1."""
     before = (lab / "lab.key").read_bytes()

@@ -8,6 +8,7 @@ for /dev/full and PYTHONIOENCODING=ascii, and hung forever on a FIFO given as an
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -51,6 +52,22 @@ def test_a_full_stdout_is_one_line(lab: Path, args: str) -> None:
     assert proc.returncode == 1
     assert_one_line_error(proc, "cannot write to standard output")
     assert "Exception ignored" not in proc.stderr
+
+
+@pytest.mark.parametrize("args, written", [("keygen --bits 128 --out full", "full.key, full.pub"),
+                                           ("export a.h5 --key k.key --out full.csv", "full.csv"),
+                                           ("scale a.h5 --alpha 2 --out full.h5", "full.h5")])
+def test_a_full_stdout_after_the_files_were_written_names_them(lab: Path, tmp_path: Path, args: str,
+                                                              written: str) -> None:
+    """The files are complete and in place before the result is printed: the one line says which they are."""
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full")
+    for name in ("a.h5", "k.key", "k.pub"):
+        shutil.copy(lab / name, tmp_path / name)
+    (tmp_path / "k.key").chmod(0o600)
+    proc = _shell(f"encmc {args} > /dev/full", tmp_path)
+    assert_one_line_error(proc, "cannot write to standard output", f"{written} had been written (complete)")
+    assert all((tmp_path / name).is_file() for name in written.split(", "))
 
 
 def test_a_pipe_closed_by_its_reader_ends_quietly(lab: Path) -> None:
