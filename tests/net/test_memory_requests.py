@@ -12,6 +12,7 @@ import secrets
 import shutil
 import signal
 import time
+from pathlib import Path
 
 import netkit
 import numpy as np
@@ -350,11 +351,41 @@ def test_each_malformed_put_is_refused_by_its_rule_and_nothing_is_stored(sk128, 
     # at the edges of the rules: taken
     for change in ({"session": {f"k{n}": 1 for n in range(64)}}, {"session": {"k": "v" * 4095}},
                    {"signals": [dict(base.meta["signals"][0], index=15), base.meta["signals"][1]]},
+                   {"signals": [dict(base.meta["signals"][n % 2], name=f"s{n}", index=n) for n in range(16)]},
                    {"name": "x" * 125}):  # 125 and ".h5": the 128 characters PROTOCOL.md allows
         put = Message(Kind.PUT, secrets.token_bytes(16), 0, {**base.meta, **change, "name": change.get("name", "edge")})
         assert _ask(client, put).kind == Kind.ACK, change
         assert _ask(client, Message(Kind.ABORT, put.session, 1)).kind == Kind.ACK
     assert list(memory.root.iterdir()) == []
+
+
+def test_a_block_of_no_rows_is_refused_with_the_size_it_would_take(sk128, memory, client) -> None:
+    """ROWS carries at least one row, and its body is rows x signals x 2 x w bytes (PROTOCOL.md): the refusal says
+    how many bytes the block's rows take."""
+    w = width(sk128.public)
+    for rows, body in ((0, b""), (2, _rows(sk128, 4))):
+        put = _put(sk128, f"rows{rows}")
+        assert _ask(client, put).kind == Kind.ACK
+        _refused(_ask(client, Message(Kind.ROWS, put.session, 1, {"rows": rows}, body)), "malformed",
+                 f"a block of {rows} rows of 2 signals takes {rows * 2 * 2 * w} bytes, not {len(body)}")
+    assert list(memory.root.iterdir()) == []
+
+
+def test_a_malformed_signal_is_named_by_the_first_40_characters_of_its_name(sk128, client) -> None:
+    base = _put(sk128)
+    long_name = "n" * 39 + "xyz" + "!"  # not a valid name; the message quotes 40 characters of it
+    put = Message(Kind.PUT, secrets.token_bytes(16), 0, {**base.meta, "signals": [
+        dict(base.meta["signals"][0], name=long_name), base.meta["signals"][1]]})
+    _refused(_ask(client, put), "malformed", f"signal {long_name[:40]!r} is not a valid description")
+
+
+def test_the_limits_are_the_specifications() -> None:
+    """PROTOCOL.md's numbers, as written there: a CHUNK of up to 1 MiB, a ROWS body of at most 16 MiB."""
+    from encmc_cli.net.memory_service import MAX_BLOCK_BYTES
+
+    spec = (Path(__file__).resolve().parents[2] / "encmc_cli" / "net" / "PROTOCOL.md").read_text(encoding="utf-8")
+    assert "up to 1 MiB of the file from `offset`" in spec and MAX_PIECE == 1 << 20
+    assert "the body at most 16 MiB" in spec and MAX_BLOCK_BYTES == 16 << 20
 
 
 def test_what_tells_a_published_output_is_the_files_identity(tmp_path) -> None:  # noqa: ANN001
