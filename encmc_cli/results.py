@@ -50,16 +50,21 @@ class Result:
         """The joints of an arm of several (whose figures are drawn one per joint); empty for one."""
         return list(self.joint_traces) if len(self.joint_traces) > 1 else []
 
-    def _stored_c2(self, joint: str | None = None) -> tuple[list[int], list[int], int]:
-        """The c2 of every stored Enc(θ_l) and Enc(τ̂e_l) of ``joint`` (default: the first), and p: read from the
-        archive, no key needed."""
+    def _stored(self, joint: str | None = None) -> tuple[tuple[list[int], list[int]], tuple[list[int], list[int]],
+                                                         int]:
+        """(c1, c2) of every stored Enc(θ_l) and of every Enc(τ̂e_l) of ``joint`` (default: the first), and p: read
+        from the archive, no key needed."""
         from encmc_cli.memory.reader import open_archive
 
         with open_archive(self.archive, content=False) as archive:
             chosen = joint or next(iter(archive.signals.values())).joint
-            c2 = {spec.quantity: [int(c) for _, _, block in archive.chunks(name) for c in block]
-                  for name, spec in archive.signals.items() if spec.joint == chosen}
-            return c2["theta"], c2["tau_ext"], int(archive.public_key.group.p)
+            stored = {}
+            for name, spec in archive.signals.items():
+                if spec.joint == chosen:
+                    blocks = list(archive.chunks(name))
+                    stored[spec.quantity] = ([int(c) for _, c1, _ in blocks for c in c1],
+                                             [int(c) for _, _, c2 in blocks for c in c2])
+            return stored["theta"], stored["tau_ext"], int(archive.public_key.group.p)
 
 
 @dataclass
@@ -74,7 +79,7 @@ class _LoopResult(Result):
         from encmc_cli.plots import panels as plots
 
         trace = self.trace if joint is None else self.joint_traces[joint]
-        enc_theta, enc_tau, p = self._stored_c2(joint)
+        enc_theta, enc_tau, p = self._stored(joint)
         return getattr(plots, self.PANELS)(*(trace[name] for name in self.SIGNALS), enc_theta, enc_tau, p)
 
 
@@ -93,7 +98,7 @@ class Scaling(Result):
     def panels(self, joint: str | None = None) -> list[Panel]:
         from encmc_cli.plots import panels as plots
 
-        enc_theta, enc_tau, p = self._stored_c2(joint)
+        enc_theta, enc_tau, p = self._stored(joint)
         return plots.stored_panels(self.metrics["Ts"], enc_theta, enc_tau, p)
 
 

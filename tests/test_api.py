@@ -253,3 +253,28 @@ def test_a_figure_that_cannot_be_written_says_the_result_itself_is_complete(tmp_
         encmc.replay(tmp_path / "c.h5", sk128, out=encmc.Outputs(tmp_path / "r.csv", plot=figures),
                      loop=encmc.Loop(on_step=block("c-loading.png")))
     assert (tmp_path / "r.csv").is_file()
+
+
+def test_the_figures_are_fit_to_publish(tmp_path: Path, sk128) -> None:
+    """Legends off the data (under each panel), torques in mN m as in the tables, α and the archive's name in a
+    replay's title, ciphertext panels that show both components as fractions of p."""
+    rec = encmc.record(sk128, encmc.build_scenario("contact", duration=0.6, seed=1), out=tmp_path / "c.h5")
+    encmc.scale(tmp_path / "c.h5", (1, 2), out=tmp_path / "c2.h5")
+    rep = encmc.replay(tmp_path / "c2.h5", sk128)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    for fig, title in ((rec.plot(), None), (rep.plot(), "c2.h5 on contact, α = (1, 2)")):
+        FigureCanvasAgg(fig).draw()  # lays the figure out as saving it does
+        assert title is None or title in fig._suptitle.get_text()
+        angle, torque, enc_theta, enc_tau = fig.axes
+        assert torque.get_ylabel() == "torque [mN m]"
+        for ax in (angle, torque, enc_theta, enc_tau):
+            legend = ax.get_legend()
+            renderer = fig.canvas.get_renderer()
+            assert legend.get_window_extent(renderer).y1 < ax.get_window_extent(renderer).y0  # under the panel
+        for ax in (enc_theta, enc_tau):
+            c1, c2 = ax.get_lines()
+            assert (c1.get_label(), c2.get_label()) == ("c1 = g^r", "c2 = m h^r") and ax.get_ylabel() == "component / p"
+            for line in (c1, c2):
+                y = line.get_ydata()
+                assert 0 < y.min() and y.max() < 1 and line.get_markersize() <= 2

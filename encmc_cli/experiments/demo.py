@@ -124,7 +124,8 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
             rows.append(_row(e, joint, saved, loaded, plain, seconds))
             panels = saved.panels(joint) + loaded.panels(joint)
             alpha = e.alpha[joint] if isinstance(e.alpha, dict) else e.alpha
-            title = (f"{saved.trace.scenario.description}; replayed with alpha = {alpha}"
+            title = (f"{Path(loaded.archive).name}: {saved.trace.scenario.description}; replayed with α = "
+                     f"({alpha[0]:g}, {alpha[1]:g})"
                      + (f", {e.note}" if e.note else "") + (f"; joint {joint}" if joint else "") + f"; {bits}-bit key")
             fig = plots.figure(panels, title)
             rows[-1]["figure_axes"] = len(fig.axes)

@@ -118,6 +118,8 @@ def delay_figure(result: dict[str, Any]) -> Any:
     marked."""
     from matplotlib.figure import Figure
 
+    from encmc_cli.plots.panels import plain_log_ticks
+
     fig = Figure(figsize=(9.0, 3.4))
     axes = fig.subplots(1, 2)
     for name, margin in result["margins"].items():
@@ -133,6 +135,7 @@ def delay_figure(result: dict[str, Any]) -> Any:
         ax.set_xlabel("round-trip delay [ms] (dotted: first run that stopped)")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
+        plain_log_ticks(ax)
     fig.suptitle("delay between the plant and controller sides: errors up to the delay margin")
     fig.tight_layout()
     return fig
@@ -141,6 +144,8 @@ def delay_figure(result: dict[str, Any]) -> Any:
 def quantization_figure(result: dict[str, Any]) -> Any:
     """Largest deviation from the plaintext run (and its bound) against γ_ξ and γ_Φ, per key size."""
     from matplotlib.figure import Figure
+
+    from encmc_cli.plots.panels import plain_log_ticks
 
     reference = result["reference_gain"]
     fig = Figure(figsize=(9.0, 3.4))
@@ -159,6 +164,7 @@ def quantization_figure(result: dict[str, Any]) -> Any:
         ax.set_ylabel("max |Δθ| [rad] (dashed: bound)")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
+        plain_log_ticks(ax)
     fig.suptitle("quantization: deviation of the encrypted loop from the plaintext one")
     fig.tight_layout()
     return fig
