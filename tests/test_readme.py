@@ -46,3 +46,14 @@ def test_the_readme_is_short_and_its_links_lead_somewhere() -> None:
     missing = [t for t in targets if not t.startswith("http") and not (ROOT / t).exists()]
     assert missing == []
     assert "this machine" not in text and not re.search(r"\b20\d\d-\d\d-\d\d\b", text)  # no work log
+
+
+def test_the_readmes_command_list_is_the_programs() -> None:
+    """Every command of the command line, in the help's order, and nothing else."""
+    from encmc_cli.cli.commands import COMMANDS
+
+    text = README.read_text(encoding="utf-8")
+    block = text.split("<!-- commands: begin", 1)[1].split("<!-- commands: end -->", 1)[0]
+    listed = [name for row in block.splitlines()[3:] if row.startswith("| `")
+              for name in re.findall(r"`(\w+)`", row.split("|")[1])]
+    assert listed == list(COMMANDS)
