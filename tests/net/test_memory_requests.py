@@ -352,6 +352,7 @@ def test_each_malformed_put_is_refused_by_its_rule_and_nothing_is_stored(sk128, 
     for change in ({"session": {f"k{n}": 1 for n in range(64)}}, {"session": {"k": "v" * 4095}},
                    {"signals": [dict(base.meta["signals"][0], index=15), base.meta["signals"][1]]},
                    {"signals": [dict(base.meta["signals"][n % 2], name=f"s{n}", index=n) for n in range(16)]},
+                   {"signals": [dict(base.meta["signals"][0], unit="u" * 63), base.meta["signals"][1]]},
                    {"name": "x" * 125}):  # 125 and ".h5": the 128 characters PROTOCOL.md allows
         put = Message(Kind.PUT, secrets.token_bytes(16), 0, {**base.meta, **change, "name": change.get("name", "edge")})
         assert _ask(client, put).kind == Kind.ACK, change
@@ -381,11 +382,12 @@ def test_a_malformed_signal_is_named_by_the_first_40_characters_of_its_name(sk12
 
 def test_the_limits_are_the_specifications() -> None:
     """PROTOCOL.md's numbers, as written there: a CHUNK of up to 1 MiB, a ROWS body of at most 16 MiB."""
-    from encmc_cli.net.memory_service import MAX_BLOCK_BYTES
+    from encmc_cli.net.memory_service import MAX_BLOCK_BYTES, MAX_UPLOADS
 
     spec = (Path(__file__).resolve().parents[2] / "encmc_cli" / "net" / "PROTOCOL.md").read_text(encoding="utf-8")
     assert "up to 1 MiB of the file from `offset`" in spec and MAX_PIECE == 1 << 20
     assert "the body at most 16 MiB" in spec and MAX_BLOCK_BYTES == 16 << 20
+    assert "most 16 recordings and runs at most 4 scalings at once" in spec and (MAX_UPLOADS, MAX_JOBS) == (16, 4)
 
 
 def test_what_tells_a_published_output_is_the_files_identity(tmp_path) -> None:  # noqa: ANN001
