@@ -150,6 +150,7 @@ def test_flipped_ciphertext_byte_fails_the_checksum(copy: Path) -> None:
         (lambda f: f.attrs.__setitem__("format_version", 5), "version 5 is newer"),
         (lambda f: f.attrs.__setitem__("format", "other"), "not an encmc motion archive"),
         (lambda f: f.attrs.__setitem__("complete", False), "incomplete"),
+        (lambda f: f.attrs.__delitem__("complete"), "incomplete"),  # no mark at all: not complete either
         (lambda f: f.__delitem__("signals/theta/ciphertext"), "dataset /signals/theta/ciphertext is missing"),
         (lambda f: f["signals/theta"].attrs.__delitem__("gain"), "attribute 'gain' of /signals/theta"),
         (lambda f: f["session"].attrs.__delitem__("Ts"), "attribute 'Ts' of /session"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -335,6 +336,29 @@ def test_unknown_content_names_what_a_signal_holds_beyond_the_format(recorded: P
                                              "attribute 'note' of /signals/tau_ext/ciphertext",
                                              "attribute 'calibration' of /signals/theta",
                                              "attribute 'who' of /signals/theta/ciphertext"]
+
+
+def test_signals_are_checked_in_the_order_of_their_indices_damaged_ones_last(recorded: Path, tmp_path: Path) -> None:
+    """The first thing wrong is what the one line names: signals are read by their index, and one whose index is
+    not an integer (a boolean is not one) after every other."""
+    path = _copy(recorded, tmp_path)
+    with h5py.File(path, "r+") as f:
+        f["signals/theta"].attrs["index"] = True
+        f["signals/tau_ext"].attrs["index"] = 5
+        f["signals/tau_ext"].attrs["gain"] = -1.0
+    with pytest.raises(ArchiveError, match="/signals/tau_ext"):
+        reader.open_archive(path, content=False).close()
+
+
+def test_a_joints_attribute_that_does_not_match_is_quoted_to_60_characters(recorded: Path, tmp_path: Path) -> None:
+    path = _copy(recorded, tmp_path)
+    value = "j" * 59 + "xyz"
+    with h5py.File(path, "r+") as f:
+        if f.attrs.get("format_version", 0) < 4:
+            pytest.skip("joints are named from format version 4")
+        f["session"].attrs["joints"] = value
+    with pytest.raises(ArchiveError, match=re.escape(f"session attribute 'joints' = {value[:60]!r} does not match")):
+        reader.open_archive(path, content=False).close()
 
 
 def test_the_version_rules_are_the_specifications_table() -> None:
