@@ -27,6 +27,7 @@ from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.loops.faults import MissedPeriods
+from encmc_cli.memory.format import JOINT_NAME
 from encmc_cli.robots import Joint, Robot, SimulatedRobot
 from encmc_cli.roles.plant import LoopOptions, PlantSide
 from encmc_cli.sim import design as d
@@ -183,6 +184,14 @@ def make_arm(scenario: Scenario, secret_key: SecretKey | None, options: LoopOpti
                              "has a real network", "leave out the network.* parameters with robots of one's own")
     if not robot.joints:
         raise EncmcError(f"the {ARM_NAMES[arm]} robot has no joints", "give a robot with at least one joint")
+    names = [joint.name for joint in robot.joints]
+    for name in names:  # the archive names its signals after the joints: refused before anything moves
+        if not isinstance(name, str) or not JOINT_NAME.fullmatch(name):
+            raise EncmcError(f"the {ARM_NAMES[arm]} robot's joint name {name!r} is not 1 to 64 letters, digits, _ "
+                             "or -", "name every joint so (the archive names its signals after them)")
+    if len(set(names)) != len(names):
+        raise EncmcError(f"the {ARM_NAMES[arm]} robot names two joints alike ({', '.join(names)})",
+                         "give every joint a name of its own")
     bounds = scenario.bounds.own(scenario.controller)
     # streams 2 j + arm: joint 0's are the one-axis arm's leader (0) and follower (1) streams
     joints = [JointSide(scenario, joint, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),

@@ -7,6 +7,7 @@ and as canonical JSON, the SHA-256 of a dataset's rows and the content digest ov
 
 from __future__ import annotations
 
+import re
 import datetime as _dt
 import hashlib
 import json
@@ -31,6 +32,11 @@ def chunk_size() -> int:
     """Archive rows per HDF5 chunk and per block read or written: the tunable ``memory.chunk_rows`` as it is now
     (a reader's block size need not be the file's chunk size)."""
     return tunable("memory.chunk_rows")
+
+#: A joint's name: the archive names its signals after it (theta_yaw), so a name must survive in an HDF5 path and
+#: in the memory's protocol alike; every robot's joints are held to it before anything moves (loops/arms.py), and
+#: every archive's before it is written. The reader's rule for version 4 (reader._JOINT) is the same.
+JOINT_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 #: Rows per pinned block: what a verified pass remembers of the data (one SHA-256 each), and the granularity at
 #: which later reads are checked against it (a divisor of both the chunk and the real-time block).

@@ -21,12 +21,12 @@ import numpy as np
 
 from encmc_cli import __version__
 from encmc_cli.crypto.public import PublicKey, public_fields
-from encmc_cli.errors import ParameterError
+from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.infra import interrupts
 from encmc_cli.infra.atomic import KEY_SUFFIXES, atomic_output
 from encmc_cli.memory.export import TABLE_SUFFIXES
-from encmc_cli.memory.format import (FORMAT, SCHEME, VERSION, HistoryEntry, Rows, SignalSpec, chunk_size,
-                                     content_digest, set_attr, stream_keys, to_rows, width)
+from encmc_cli.memory.format import (FORMAT, JOINT_NAME, SCHEME, VERSION, HistoryEntry, Rows, SignalSpec,
+                                     chunk_size, content_digest, set_attr, stream_keys, to_rows, width)
 from encmc_cli.memory.hdf5io import LIBVER, WriteThrough
 from encmc_cli.memory.provenance import Signer, seal_entry
 
@@ -148,6 +148,10 @@ def write_archive(
     """
     chunk_rows = chunk_size() if chunk_rows is None else chunk_rows
     w = width(public_key)
+    for spec in signals:  # what the reader requires of a joint (format.JOINT_NAME): never write what none reads
+        if not isinstance(spec.joint, str) or not JOINT_NAME.fullmatch(spec.joint):
+            raise EncmcError(f"signal {spec.name}: joint name {str(spec.joint)[:70]!r} is not 1 to 64 letters, "
+                             "digits, _ or -", "name the robot's joints so (the archive names its signals after them)")
     # This function owns ``rows``: a generator (a scale's worker, a service's queue) is closed when the write ends,
     # however it ends. Left to the garbage collector, its clean-up ran at exit in any order with its objects' own
     # (a pipe closed twice: a traceback after the error line). Innermost: a signal cannot cut the clean-up short,

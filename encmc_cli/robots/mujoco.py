@@ -23,7 +23,6 @@ first link at angle 0: encmc turns that body about the first joint's axis, throu
 from __future__ import annotations
 
 import hashlib
-import re
 from functools import cache
 from importlib import resources
 from pathlib import Path
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.memory.format import JOINT_NAME
 from encmc_cli.robots import Joint, SimulatedRobot
 from encmc_cli.sim.arm import Environment, Operator
 
@@ -39,7 +39,6 @@ MODELS = {"yaw": "yaw.xml", "yaw-pitch": "yaw_pitch.xml"}
 #: Contact torques below this [N m] are the solver's residue, not contact (see MujocoRobot._external).
 CONTACT_RESIDUE = 1e-6
 #: A joint's name: what the archive's signal names and the session's ``joints`` can carry.
-_JOINT_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 def _mujoco():  # noqa: ANN202 - the module; imported on first use (it takes ~0.1 s and is not needed otherwise)
@@ -113,7 +112,7 @@ def load_model(name: str):  # noqa: ANN201 - a mujoco.MjModel
                              "would close a loop of its own around the current)", "use <motor joint=... gear=K>")
     for j in range(model.njnt):
         joint = model.joint(j).name
-        if not _JOINT_NAME.fullmatch(joint):
+        if not JOINT_NAME.fullmatch(joint):
             raise EncmcError(f"robot model {name}: joint name {joint!r} is not letters, digits, _ or -",
                              "name every joint so (the archive names its signals after them)")
         for numeric, size in (("nominal", 3), ("model", 5), ("friction", 5), ("encoder", 1)):

@@ -566,3 +566,15 @@ def test_the_chunk_size_is_read_when_used(tmp_path, sk128) -> None:
     with h5py.File(tmp_path / "a.h5", "r") as f:
         assert all(f[path].chunks[0] == 64 for path in paths)
     assert fmt.chunk_size() == config.default("memory.chunk_rows")
+
+
+def test_an_archive_whose_joint_no_reader_takes_is_never_written(tmp_path: Path, sk128) -> None:
+    """The writer holds every signal's joint to the reader's rule (format.JOINT_NAME): a memory's upload or an
+    API caller with a joint named otherwise gets one error, and nothing appears under the name."""
+    import dataclasses
+
+    specs = [dataclasses.replace(s, joint="yaw axis") for s in SPECS]
+    with pytest.raises(writer.EncmcError, match="joint name 'yaw axis' is not 1 to 64 letters"):
+        writer.write_archive(tmp_path / "x.h5", sk128.public, {"scenario": "x", "Ts": 0.02, "steps": 0}, specs, [],
+                             iter([]))
+    assert list(tmp_path.iterdir()) == []

@@ -508,3 +508,29 @@ def test_the_simulated_network_is_refused_with_robots_of_ones_own(sk128) -> None
     with pytest.raises(ParameterError, match="real arm has a real network"):
         next(saving_steps(scenario, sk128, robots=robots))
     assert robots[0].calls == [] and robots[1].calls == []  # refused before either arm was touched
+
+
+@pytest.mark.parametrize("names, said", [(("yaw axis",), "joint name 'yaw axis' is not 1 to 64 letters"),
+                                         (("a.b",), "joint name 'a.b'"), (("j" * 65,), "is not 1 to 64"),
+                                         (("yaw", "yaw"), "names two joints alike (yaw, yaw)")])
+def test_a_robot_whose_joints_the_archive_cannot_name_is_refused_before_anything_moves(sk128, names, said) -> None:
+    """The archive names its signals after the joints, and the reader (format version 4) and the memory take
+    letters, digits, _ and - only: a robot of one's own with other names, or two alike, is refused at set-up."""
+    import re
+
+    from encmc_cli.loops.saving import saving_steps
+
+    scenario = get_scenario("free").override({"duration": 0.1})
+    joints = [Joint(name, 4.1e-5, 0.5, 51200) for name in names]
+    robots = tuple(_Driver(IntegratorRobot(ArmParameters(), joints[0])) for _ in range(2))
+    for robot in robots:
+        robot.joints = tuple(joints)
+    with pytest.raises(encmc.EncmcError, match=re.escape(said)):
+        next(iter(saving_steps(scenario, sk128, robots=robots)))
+    assert all("hold" not in robot.calls and "command" not in robot.calls for robot in robots)
+
+
+def test_the_readers_joint_rule_is_the_formats() -> None:
+    from encmc_cli.memory import format as fmt, reader
+
+    assert reader._JOINT.pattern == fmt.JOINT_NAME.pattern
