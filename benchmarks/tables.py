@@ -1,6 +1,7 @@
-"""The README's performance tables, printed from benchmarks/results.json (so that README and run agree).
+"""The performance tables, printed from benchmarks/results.json (so that README, docs and run agree).
 
-    python benchmarks/tables.py [results.json]
+    python benchmarks/tables.py [results.json]            # every table, on stdout
+    python benchmarks/tables.py --readme [results.json]   # README.md's headline table, written in place
 """
 
 from __future__ import annotations
@@ -84,9 +85,46 @@ def budget_table(r: dict) -> list[str]:
     return out
 
 
+README_BEGIN = "<!-- performance: begin"
+README_END = "<!-- performance: end -->"
+
+
+def headline_table(r: dict) -> list[str]:
+    """README's one table: the figures a new user asks for first, with the machine and the date of the run."""
+    c2048 = next(c for c in r["controller_step"] if c["bits"] == 2048)
+    b128, b2048 = r["bilateral_step"]
+    rec = {x["bits"]: x for x in r["record_replay"]}
+    biggest = r["scale"][-1]
+    m = r["machine"]
+    return [f"Measured {r.get('date', '?')} on {m.get('cpu', '?')} ({m['cpus']} cores), Python {m['python']}.", "",
+            "| what | figure |", "| --- | --- |",
+            f"| a bilateral step, both arms, 2048-bit key | {_ms(b2048['dense']['median_ms'])} (128 bits: "
+            f"{_ms(b128['dense']['median_ms'])}) |",
+            f"| the controller side's step, 2048 bits | {_ms(c2048['encmc_fast_ms'])}, "
+            f"{c2048['speedup_fast_vs_eclib']:.0f}x faster than ECLib 2.0.2 ({_ms(c2048['eclib_ms'])}) |",
+            f"| `encmc record` of the 15-s session, 2048 bits | {rec[2048]['record_command_seconds']:.2f} s "
+            f"({rec[2048]['real_time_factor']:.0f}x real time) |",
+            f"| `encmc scale`, {biggest['steps']:,}-step archive, 2048 bits | "
+            f"{biggest['ciphertexts_per_second'] / 1e3:.0f}k ciphertexts/s |"]
+
+
+def write_readme(r: dict, readme: Path) -> None:
+    """Replace README's headline table (between its markers) by the one of ``r``."""
+    text = readme.read_text(encoding="utf-8")
+    head, rest = text.split(README_BEGIN, 1)
+    marker_line, _, tail = rest.partition("\n")
+    _, end = tail.split(README_END, 1)
+    readme.write_text(head + README_BEGIN + marker_line + "\n" + "\n".join(headline_table(r)) + "\n" + README_END
+                      + end, encoding="utf-8")
+
+
 def main() -> None:
-    path = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent / "results.json")
+    args = [a for a in sys.argv[1:] if a != "--readme"]
+    path = Path(args[0] if args else Path(__file__).parent / "results.json")
     r = json.loads(path.read_text())
+    if "--readme" in sys.argv[1:]:
+        write_readme(r, Path(__file__).resolve().parent.parent / "README.md")
+        return
     print(f"{r.get('date', '?')}, {r['machine'].get('cpu', '?')}, {r['machine']['cpus']} cores, "
           f"Python {r['machine']['python']}, {r['machine'].get('arithmetic', '?')}\n")
     print("\n".join(controller_table(r)), "\n")

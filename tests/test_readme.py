@@ -57,3 +57,37 @@ def test_the_readmes_command_list_is_the_programs() -> None:
     listed = [name for row in block.splitlines()[3:] if row.startswith("| `")
               for name in re.findall(r"`(\w+)`", row.split("|")[1])]
     assert listed == list(COMMANDS)
+
+
+def test_the_readmes_performance_table_is_the_committed_runs() -> None:
+    """README's headline table is written from benchmarks/results.json by benchmarks/tables.py --readme, and is
+    what that file says (or, with no run committed, says so)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import json
+
+    import tables
+
+    block = README.read_text(encoding="utf-8").split(tables.README_BEGIN, 1)[1].split(tables.README_END, 1)[0]
+    body = block.split("\n", 1)[1].strip()
+    results = ROOT / "benchmarks" / "results.json"
+    if results.exists():
+        assert body == "\n".join(tables.headline_table(json.loads(results.read_text()))).strip()
+    else:
+        assert "No `benchmarks/results.json` has been committed yet" in body
+
+
+def test_the_headline_table_is_written_between_its_markers(tmp_path: Path) -> None:
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import tables
+
+    run = {"date": "D", "machine": {"cpu": "CPU X", "cpus": 2, "python": "3.11"},
+           "controller_step": [{"bits": 2048, "encmc_fast_ms": 0.5, "eclib_ms": 900.0, "speedup_fast_vs_eclib": 1800}],
+           "bilateral_step": [{"dense": {"median_ms": 0.07}}, {"dense": {"median_ms": 0.9}}],
+           "record_replay": [{"bits": 2048, "record_command_seconds": 1.7, "real_time_factor": 9.0}],
+           "scale": [{"steps": 100000, "ciphertexts_per_second": 3e5}]}
+    readme = tmp_path / "README.md"
+    readme.write_text(f"top\n{tables.README_BEGIN} (note) -->\nold\n{tables.README_END}\nbottom\n")
+    tables.write_readme(run, readme)
+    text = readme.read_text()
+    assert text.startswith("top\n") and text.endswith(f"{tables.README_END}\nbottom\n") and "old" not in text
+    assert "Measured D on CPU X (2 cores)" in text and "1800x faster than ECLib 2.0.2 (900 ms)" in text
