@@ -82,10 +82,12 @@ def test_record_scale_replay_inspect_export_through_the_memory(tmp_path, key128,
     _ok(run_encmc("record", *common, "--out", str(tmp_path / "here.h5")))
     listing = json.loads(_ok(run_encmc("list", _url(memory).rstrip("/"), "--json", *m)))["archives"]
     assert [(e["name"], e["steps"], e["Ts"], e["complete"]) for e in listing] == [("lab.h5", 100, 0.02, True)]
+    table = run_encmc("list", _url(memory).rstrip("/"), *m, env={"COLUMNS": "80"}).stdout  # whole at 80 columns
+    assert "lab.h5" in table and "…" not in table and max(len(line) for line in table.splitlines()) <= 80
     # scale on the memory (keyless) and here: the same decrypted motion
     scaled = json.loads(_ok(run_encmc("scale", _url(memory, "lab"), "--alpha", "1,2", "--out",
                                       _url(memory, "lab2"), "--json", *m)))
-    assert scaled["steps"] == 100 and scaled["path"] == _url(memory, "lab2.h5")
+    assert scaled["steps"] == 100 and scaled["archive"] == scaled["path"] == _url(memory, "lab2.h5")
     _ok(run_encmc("scale", str(tmp_path / "here.h5"), "--alpha", "1,2", "--out", str(tmp_path / "here2.h5")))
     _ok(run_encmc("export", _url(memory, "lab2"), "--key", str(key128), "--out", str(tmp_path / "m.csv"), *m))
     _ok(run_encmc("export", str(tmp_path / "here2.h5"), "--key", str(key128), "--out", str(tmp_path / "h.csv")))
