@@ -186,6 +186,21 @@ def test_a_magnitude_bound_may_fall_short_of_its_gains_by_rounding_only(copy: Pa
             _fails(copy, f"magnitude_bits {bits!r} is not a valid bound")
 
 
+def test_phis_magnitude_bound_must_lie_below_log2_q(copy: Path) -> None:
+    """Φ's declared magnitude bound leaves room in the plaintext space: log2 q itself is refused, just below it
+    is taken (the overflow checks rest on it)."""
+    with reader.open_archive(copy) as archive:
+        log2_q = float(archive.public_key.group.log2_q)
+    for bits, accepted in ((np.nextafter(log2_q, 0.0), True), (log2_q, False)):
+        with h5py.File(copy, "r+") as f:
+            f["session"].attrs["phi_magnitude_bits"] = bits
+        _redigest(copy)
+        if accepted:
+            reader.open_archive(copy).close()
+        else:
+            _fails(copy, f"phi_magnitude_bits {bits!r} is invalid")
+
+
 def test_ciphertext_outside_the_subgroup_is_rejected(copy: Path, sk128) -> None:
     p = int(sk128.public.group.p)
     with h5py.File(copy, "r+") as f:
