@@ -83,7 +83,7 @@ def record(
     chosen = result.trace.scenario
     report(m, as_json, f"recorded {m['archive']}", [
         ("scenario", f"{chosen.name}: {chosen.description}"),
-        ("steps", f"{m['steps']} x {chosen.Ts * 1e3:g} ms"),
+        ("steps", f"{m['steps']} x {chosen.Ts * 1e3:g} ms ({m['steps'] * chosen.Ts:g} s)"),
         ("seed", f"{m['seed']} (of the operator's trajectory; not stored in the archive)"),
         ("key", f"{m['bits']} bits, fingerprint {m['fingerprint'][:16]}…"),
         ("loop wall time", f"{m['loop_seconds']:.2f} s (real time {chosen.steps * chosen.Ts:.1f} s)"),

@@ -127,14 +127,14 @@ def _contact(name: str, description: str, contact_time: float) -> Scenario:
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
-        Scenario("free", "free motion, 15 s (paper sec. 4.1)"),
+        Scenario("free", "free motion (paper sec. 4.1)"),
         _contact("contact", "contact with an aluminium block from about 5 s (paper sec. 4.2)", 5.0),
         Scenario("scaling-free", "saving phase of the free-motion scaling case, alpha = (2, 1) (sec. 4.3)").override(
             {"trajectory.amplitude": 0.6, "trajectory.seed": 3}),
         _contact("scaling-contact", "saving phase of the contact scaling case, alpha = (1, 2), contact from "
                  "about 2 s (sec. 4.3)", 2.0),
         # the paper's arm with both its axes, in MuJoCo (beyond the paper's experiments, which move yaw only)
-        Scenario("arm2-free", "yaw-and-pitch arm (MuJoCo), free motion of both joints, 15 s").override(
+        Scenario("arm2-free", "yaw-and-pitch arm (MuJoCo), free motion of both joints").override(
             {"robot.model": "yaw-pitch"}),
         _contact("arm2-contact", "yaw-and-pitch arm (MuJoCo): yaw presses on the block from about 5 s while pitch "
                  "moves", 5.0).override({"robot.model": "yaw-pitch"}),
