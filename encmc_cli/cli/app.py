@@ -86,6 +86,13 @@ def main() -> None:
     sys.exit(code)
 
 
+def _one_clause(message: str) -> str:
+    """Typer's message as the first half of "what; fix", without its full stop, a second sentence in brackets:
+    "No such command 'recrod'. Did you mean 'record'?" as "No such command 'recrod' (did you mean 'record'?)"."""
+    first, sep, rest = message.rstrip(".").partition(". ")
+    return f"{first} ({rest[:1].lower()}{rest[1:]})" if sep and rest else first
+
+
 def _interrupted() -> None:
     err.print(f"[bold red]error:[/] {escape(interrupted())}")
     sys.exit(interrupts.exit_code())
@@ -162,7 +169,7 @@ def _run() -> None:
             err.print(exc.format_message(), markup=False, highlight=False)
             sys.exit(2)
         ctx = getattr(exc, "ctx", None)
-        what = exc.format_message().rstrip(".")
+        what = _one_clause(exc.format_message())
         fix = f"see '{ctx.command_path if ctx is not None else _command_path(sys.argv[1:])} --help'"
         if _asks_for_json(sys.argv[1:]):  # a program reading the JSON gets an object for a usage error too
             with contextlib.suppress(EncmcError):

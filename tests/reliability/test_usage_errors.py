@@ -208,3 +208,11 @@ def test_record_duration_zero_suggests_the_option_itself(lab: Path) -> None:
     assert_one_line_error(proc)
     assert "e.g. --duration 15.0" in proc.stderr and "duration=" not in proc.stderr
     assert not (lab / "x.h5").exists()
+
+
+def test_a_typo_is_one_clause_with_its_suggestion_then_the_fix() -> None:
+    """Typer's "No such command 'recrod'. Did you mean 'record'?" reads as one clause before "; see ...", not as
+    a question followed by a semicolon."""
+    proc = run_encmc("recrod")
+    assert proc.returncode == 2
+    assert_one_line_error(proc, "No such command 'recrod' (did you mean 'record'?); see 'encmc --help'")
