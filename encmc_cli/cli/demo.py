@@ -1,4 +1,5 @@
-"""``encmc demo``: the paper's four experiments end to end and one beyond them, as one table and five figures."""
+"""``encmc demo``: the paper's four experiments end to end and three beyond them, as two tables and a figure per
+row."""
 
 from __future__ import annotations
 
@@ -22,8 +23,9 @@ def demo(
     force: bool = typer.Option(False, "--force", help="Overwrite the outputs of an earlier demo in --out."),
     as_json: bool = typer.Option(False, "--json", help="Print the table as JSON on stdout."),
 ) -> None:
-    """Run the paper's four experiments end to end (record, scale without keys, replay) and a replay in a changed
-    world; table and figures."""
+    """Run the paper's four experiments end to end (record, scale without keys, replay) and three beyond them (a
+    replay in a changed world, one retimed without keys, the yaw-and-pitch arm: a row per joint); tables and
+    figures."""
     from encmc_cli.experiments.demo import run_demo
 
     with progress() as bar:
