@@ -229,6 +229,25 @@ def test_a_scaling_into_a_name_being_written_or_out_of_a_source_being_scaled_is_
     assert sorted(p.name for p in memory.root.iterdir()) == ["a.h5", "b.h5", "out.h5"]
 
 
+def test_a_reply_to_a_client_that_has_gone_is_dropped_and_the_memory_serves_on(memory, client, stored,
+                                                                                tkeys) -> None:
+    """A client that asks for a scaling and disconnects before the answer: the answer has nowhere to go and is
+    dropped (ROUTER_MANDATORY off), and the memory goes on serving the next client."""
+    shutil.copy(stored, memory.root / "a.h5")
+    gone = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
+    gone.wait_connected(10, "--memory-key")
+    gone.socket.send_multipart(_scale("a", out="out").frames())
+    gone.close()
+    deadline = time.monotonic() + 60
+    while not (memory.root / "out.h5").exists():  # the scaling finishes and its answer is sent to no one
+        assert time.monotonic() < deadline, memory.text()
+        time.sleep(0.05)
+    time.sleep(0.5)
+    listing = _ask(client, Message(Kind.LIST, secrets.token_bytes(16), 1, {}))
+    assert sorted(e["name"] for e in listing.meta["archives"]) == ["a.h5", "out.h5"]
+    assert memory.proc.poll() is None and "Traceback" not in memory.text()
+
+
 def test_a_listing_names_a_damaged_file_and_lists_the_good_ones(memory, client, stored, tkeys) -> None:
     shutil.copy(stored, memory.root / "good.h5")
     (memory.root / "bad.h5").write_bytes(b"not an archive")
