@@ -257,6 +257,7 @@ def test_blocks_of_an_archive_opened_without_its_content_pass_check_membership(c
     with reader.open_archive(copy, content=False) as archive:
         assert sum(len(b["theta"]) for _, b in archive.stream(raw=True)) == archive.steps  # digest intact
         assert not archive.pinned  # a pass that checked no membership pins nothing to stream against
+        assert "ciphertexts" not in [c.name for c in archive.checks]  # nor says it checked any
         with pytest.raises(ArchiveError, match="/signals/theta step 5 is not a valid ciphertext"):
             list(archive.blocks())
 
