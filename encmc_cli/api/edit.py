@@ -144,7 +144,7 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
         raise EncmcError("the memory's report of the scaling is malformed", "check the service's version")
     metrics["path"] = str(target)
     metrics["source"] = str(source)
-    metrics["alpha"] = _applied(factors)  # said here, by the client who gave it: the memory never learns α
+    metrics["alpha"] = _applied(factors)  # said by the client that gave it: the memory's reply does not carry α
     return Scaling(_with_archive(metrics), Path(target.name), None,
                    f"scaled {source.name} by α = {factors} on {source.host}")
 

@@ -131,8 +131,7 @@ def load_key(path: PathLike, passphrase: Passphrase = None) -> SecretKey:
     >>> encmc.load_key(folder / "lab").public.group.bits
     2048
     """
-    source = (lambda: passphrase) if isinstance(passphrase, bytes) else passphrase
-    key = keyfiles.load_secret_key(keyfiles.resolve_key_file(path, ".key"), passphrase=source)
+    key = keyfiles.load_secret_key(keyfiles.resolve_key_file(path, ".key"), passphrase=passphrase)
     warn_if_weak(key.public.group.bits)
     return key
 

@@ -57,7 +57,8 @@ def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
 @app.command(short_help="Show an archive's metadata and checks; no key.")
 @reports_errors
 def inspect(
-    file: str = typer.Argument(..., metavar="ARCHIVE", help="Archive to inspect (no key needed)." + inputs.ARCHIVE_HELP),
+    file: str = typer.Argument(..., metavar="ARCHIVE",
+                               help="Archive to inspect (no key needed)." + inputs.ARCHIVE_HELP),
     verify: bool = typer.Option(False, "--verify", help="Check the edit history's chain and signatures."),
     trust: list[Path] = typer.Option([], "--trust", help="A signer's PREFIX.sign.pub to trust (repeatable)."),
     memory_key: Optional[Path] = inputs.MemoryKeyOption,

@@ -11,7 +11,8 @@ from __future__ import annotations
 import importlib
 import os
 
-#: command -> the module of encmc_cli.cli that registers it, in the order of the workflow (the help's: cli/helpstyle.py).
+#: command -> the module of encmc_cli.cli that registers it, in the order of the workflow (the help's order:
+#: cli/helpstyle.py).
 COMMANDS = {
     "keygen": "keys", "seal": "keys", "unseal": "keys", "signkey": "keys", "selfcheck": "keys",
     "record": "loops", "inspect": "archives", "scale": "archives", "retime": "archives", "cut": "archives",

@@ -88,8 +88,7 @@ def reseal_secret_key(path: str | os.PathLike[str], passphrase: Passphrase,
     clear); ``old_passphrase`` opens it if it is sealed. The file is replaced atomically and keeps mode 0600;
     the key is never changed, so its public file and every archive stay valid. Returns the key."""
     path = Path(path)
-    opener = (lambda: old_passphrase) if isinstance(old_passphrase, bytes) else old_passphrase
-    sk = load_secret_key(path, opener)
+    sk = load_secret_key(path, old_passphrase)
     try:
         with atomic_outputs([path], force=True, modes=[0o600]) as (tmp,):
             tmp.write_text(_secret_text(sk, passphrase), encoding="utf-8")
@@ -98,11 +97,6 @@ def reseal_secret_key(path: str | os.PathLike[str], passphrase: Passphrase,
     except OSError as exc:
         raise KeyFileError(f"cannot write {path}: {exc.strerror}", "check the folder") from None
     return sk
-
-
-def is_sealed(path: str | os.PathLike[str]) -> bool:
-    """Whether the secret key file ``path`` holds s sealed under a passphrase (its owner and mode checked)."""
-    return "s_sealed" in _read_json(Path(path), private=True)
 
 
 def _read_key_file(path: Path, private: bool) -> str:
@@ -139,11 +133,10 @@ def load_public_key(path: str | os.PathLike[str]) -> PublicKey:
     return public_key_from_fields(data, path)
 
 
-def load_secret_key(path: str | os.PathLike[str],
-                    passphrase: Callable[[], bytes] | None = None) -> SecretKey:
+def load_secret_key(path: str | os.PathLike[str], passphrase: Passphrase = None) -> SecretKey:
     """Read and validate a secret key: a regular file owned by this user with a private mode (checked before it
     is read), its public part as in :func:`load_public_key`, and h = g^s. A sealed s is opened with
-    ``passphrase()``, called only when the file needs one."""
+    ``passphrase`` (a function that gives it is called only when the file needs one)."""
     path = Path(path)
     if path.suffix == ".pub":
         raise KeyFileError(f"{path} is a public key; this needs the secret key", "pass the .key file")
@@ -157,7 +150,8 @@ def load_secret_key(path: str | os.PathLike[str],
         if passphrase is None:
             raise KeyFileError(f"{path} is protected by a passphrase",
                                "give its «passphrase»")
-        s = mpz(keyseal.unseal(data["s_sealed"], passphrase(), pk.fingerprint, str(path)))
+        phrase = passphrase() if callable(passphrase) else passphrase
+        s = mpz(keyseal.unseal(data["s_sealed"], phrase, pk.fingerprint, str(path)))
     else:
         s = hex_field(data, "s", path)
     return SecretKey.from_exponent(pk, s, str(path))

@@ -43,14 +43,16 @@ class Panel:
 
 
 def over_p(components: list[int], p: int) -> np.ndarray:
-    """Ciphertext components as fractions of p (exact integer division first: they exceed a float's range)."""
+    """Ciphertext components as fractions of p (Python's integer division is exact and correctly rounded for
+    integers beyond a float's range)."""
     p = int(p)
-    return np.array([(int(c) << 53) // p for c in components], dtype=float) / float(1 << 53)
+    return np.array([int(c) / p for c in components])
 
 
 def ciphertext_series(t: np.ndarray, c1: list[int], c2: list[int], p: int) -> tuple[Series, Series]:
     """c1 / p and c2 / p over time as small dots."""
-    return (Series(t, over_p(c1, p), "c1 = g^r", C1, ".", 1.5), Series(t, over_p(c2, p), "c2 = m h^r", LEADER, ".", 1.5))
+    return (Series(t, over_p(c1, p), "c1 = g^r", C1, ".", 1.5),
+            Series(t, over_p(c2, p), "c2 = m h^r", LEADER, ".", 1.5))
 
 
 def plain_log_ticks(ax: object) -> None:

@@ -176,14 +176,7 @@ def test_a_magnitude_bound_may_fall_short_of_its_gains_by_rounding_only(copy: Pa
     with h5py.File(copy, "r") as f:
         attrs = f["signals/theta"].attrs
         least = float(integer_bound_bits(np.float64(attrs["gain"]), np.float64(attrs["bound"])))
-    for bits, accepted in ((least - 1e-9, True), (least - 3e-9, False)):
-        with h5py.File(copy, "r+") as f:
-            f["signals/theta"].attrs["magnitude_bits"] = bits
-        _redigest(copy)
-        if accepted:
-            reader.open_archive(copy).close()
-        else:
-            _fails(copy, f"magnitude_bits {bits!r} is not a valid bound")
+    _taken_then_refused(copy, "signals/theta", "magnitude_bits", least - 1e-9, least - 3e-9, "is not a valid bound")
 
 
 def test_phis_magnitude_bound_must_lie_below_log2_q(copy: Path) -> None:
@@ -191,14 +184,20 @@ def test_phis_magnitude_bound_must_lie_below_log2_q(copy: Path) -> None:
     is taken (the overflow checks rest on it)."""
     with reader.open_archive(copy) as archive:
         log2_q = float(archive.public_key.group.log2_q)
-    for bits, accepted in ((np.nextafter(log2_q, 0.0), True), (log2_q, False)):
+    _taken_then_refused(copy, "session", "phi_magnitude_bits", np.nextafter(log2_q, 0.0), log2_q, "is invalid")
+
+
+def _taken_then_refused(copy: Path, group: str, attr: str, taken: float, refused: float, said: str) -> None:
+    """``attr`` of ``group`` set to each value with the digest recomputed (what anyone can do to an unsigned
+    archive): the first is read, the second refused with "ATTR VALUE SAID"."""
+    for value, accepted in ((taken, True), (refused, False)):
         with h5py.File(copy, "r+") as f:
-            f["session"].attrs["phi_magnitude_bits"] = bits
+            f[group].attrs[attr] = value
         _redigest(copy)
         if accepted:
             reader.open_archive(copy).close()
         else:
-            _fails(copy, f"phi_magnitude_bits {bits!r} is invalid")
+            _fails(copy, f"{attr} {value!r} {said}")
 
 
 def test_ciphertext_outside_the_subgroup_is_rejected(copy: Path, sk128) -> None:
