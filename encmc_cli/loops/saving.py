@@ -90,8 +90,11 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
     Ts, substeps = scenario.Ts, scenario.arm.substeps
     encrypted = leader.joints[0].plant.encrypted  # the mode is the plant side's: whether it holds a key
     theta_ref, omega_ref = _references(scenario, n)
-    # each arm's plant sides and the names messages give its joints, looked up once and not in every period
-    per_joint = [([joint.plant for joint in side.joints], [side.where(j) for j in range(n)]) for side in arms]
+    # each arm's plant sides' send and receive and the names messages give its joints, looked up once and not in
+    # every period (the step is timed, and at small keys Python's look-ups are a visible part of it)
+    (send_l, send_f), (receive_l, receive_f) = ([[getattr(joint.plant, call) for joint in side.joints] for side in arms]
+                                                for call in ("send", "receive"))
+    names = names_l, names_f = [[side.where(j) for j in range(n)] for side in arms]
     for k in range(scenario.steps):
         interrupts.check()
         if clock is not None:
@@ -104,27 +107,28 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
         started = time.perf_counter()
         true_l, true_f = leader.robot.read(), follower.robot.read()  # once a period: a driver's bus transaction
         plain_l, plain_f = leader.own(true_l), follower.own(true_f)
-        where = ""  # the arm and joint a safe stop names
+        own_l: list = []
+        own_f: list = []
+        psi_l: list = []
+        psi_f: list = []
         try:
-            own_l, own_f = [], []
-            for (plants, names), plain, out in ((per_joint[0], plain_l, own_l), (per_joint[1], plain_f, own_f)):
-                for j, own in enumerate(plain):
-                    where = names[j]
-                    out.append(plants[j].send(own))
+            for send, plain in zip(send_l, plain_l):
+                own_l.append(send(plain))
+            for send, plain in zip(send_f, plain_f):
+                own_f.append(send(plain))
             for j in range(n):  # every request leaves before any reply is awaited
                 ctrl_l[j].submit(own_l[j], shared(own_f[j]))
                 ctrl_f[j].submit(own_f[j], shared(own_l[j]))
-            psi_l, psi_f = [], []
-            for j in range(n):
-                for (plants, names), ctrl, out in ((per_joint[0], ctrl_l[j], psi_l), (per_joint[1], ctrl_f[j], psi_f)):
-                    where = names[j]
-                    products = misses.collect(where, ctrl, k)
-                    out.append(plants[j].receive(products) if products is not None else None)
+            for j in range(n):  # joint by joint, the leader's reply first (as _stopped_at counts them)
+                products = misses.collect(names_l[j], ctrl_l[j], k)
+                psi_l.append(receive_l[j](products) if products is not None else None)
+                products = misses.collect(names_f[j], ctrl_f[j], k)
+                psi_f.append(receive_f[j](products) if products is not None else None)
         except SafeStop as stop:
             for side in arms:
                 side.stop(Ts)
             stop = stop.at(k)
-            raise (stop.of(where) if n > 1 else stop) from None
+            raise (stop.of(_stopped_at(names, own_l, own_f, psi_l, psi_f)) if n > 1 else stop) from None
         except ControllerLost:  # the last missed period, like the others: zero current
             for side in arms:
                 side.stop(Ts)
@@ -150,6 +154,17 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
         leader.advance(k, psi_l, Ts)
         follower.advance(k, psi_f, Ts)
         yield steps
+
+
+def _stopped_at(names: list[list[str]], own_l: list, own_f: list, psi_l: list, psi_f: list) -> str:
+    """The arm and joint whose send or receive raised a safe stop: the first one of the period's order (every
+    send, leader's then follower's, then each joint's two receives) whose result is missing."""
+    (names_l, names_f), n = names, len(names[0])
+    if len(own_l) < n:
+        return names_l[len(own_l)]
+    if len(own_f) < n:
+        return names_f[len(own_f)]
+    return names_l[len(psi_l)] if len(psi_l) == len(psi_f) else names_f[len(psi_f)]
 
 
 #: Each entry of ξ (XI_ORDER of [own; other's θ, τ̂e]) as an index into [own; other], both whole: ξ in one gather

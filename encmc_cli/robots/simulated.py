@@ -23,9 +23,17 @@ class IntegratorRobot(SimulatedRobot):
         self._external = ExternalTorque(operator, environment)
         self._current: float | list[float] = 0.0  # held over the period, or one per sub-step
         self._tau = 0.0
+        self._sample()
+
+    def _sample(self) -> None:
+        # read()'s arrays are made when the state changes (hold, place), not in read(): a read is inside the
+        # loop's timed step, as a driver's bus transaction is; read-only, since every read of a period shares them
+        self._reading = (np.array([self._arm.theta]), np.array([self._arm.omega]))
+        for values in self._reading:
+            values.flags.writeable = False
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.array([self._arm.theta]), np.array([self._arm.omega])
+        return self._reading
 
     def command(self, current: np.ndarray) -> None:
         self._current = float(np.asarray(current, dtype=float)[0])
@@ -35,6 +43,7 @@ class IntegratorRobot(SimulatedRobot):
 
     def hold(self, Ts: float) -> None:
         self._tau = self._arm.advance(self._current, Ts, self._external)
+        self._sample()
 
     def stop(self) -> None:
         self._current = 0.0
@@ -48,3 +57,4 @@ class IntegratorRobot(SimulatedRobot):
     def place(self, theta: np.ndarray) -> None:
         self._arm.theta, self._arm.omega = float(np.asarray(theta, dtype=float)[0]), 0.0
         self._tau = self._external(0, self._arm.theta, 0.0)
+        self._sample()

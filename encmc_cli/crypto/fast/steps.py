@@ -42,15 +42,24 @@ class OwnEncryption:
                  bits: np.ndarray) -> None:
         self.encryptor, self.hints, self.slot, self.group = encryptor, hints, slot, group
         self.gains, self.bits = gains, bits
+        self._bounds: np.ndarray | None = None  # the last bounds taken: a loop's own, checked once
+
+    def _takes(self, bounds: object) -> bool:
+        """Whether the C path can read ``bounds``: a C-contiguous float64 array of the gains' shape (then kept, so
+        that a loop's bounds, the same array every step, are checked once)."""
+        if not (type(bounds) is np.ndarray and bounds.dtype is _FLOAT and bounds.shape == self.gains.shape
+                and bounds.flags.c_contiguous):
+            return False
+        self._bounds = bounds
+        return True
 
     def try_send(self, own: np.ndarray, bounds: np.ndarray) -> CipherArray | None:
         """Enc(own) with every value within ``bounds`` (the plant side's, as they are now), or None where the C
         path declines (not a C-contiguous float64 array of the gains' shape, a value beyond its bound or NaN, one
         the reference encoder must take): the reference send then checks and encrypts it, or says which signal
         is out of bounds."""
-        if not (type(own) is np.ndarray and own.dtype == float and own.shape == self.gains.shape
-                and own.flags.c_contiguous and type(bounds) is np.ndarray and bounds.shape == own.shape
-                and bounds.dtype == float and bounds.flags.c_contiguous):
+        if not (type(own) is np.ndarray and own.dtype is _FLOAT and own.shape == self.gains.shape
+                and own.flags.c_contiguous and (bounds is self._bounds or self._takes(bounds))):
             return None
         made = self.encryptor.encrypt_within(own, self.gains, bounds)
         if made is None:
