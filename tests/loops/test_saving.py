@@ -338,3 +338,75 @@ def test_a_replay_that_fails_mid_loop_stops_its_worker_before_the_error_arrives(
         replay_archive(scenario, sk128, archive, on_step=failing_step, options=LoopOptions(worker=True))
     assert caught.tb is not None
     assert not multiprocessing.active_children()
+
+
+class _Beyond:
+    """A robot (the interface's five calls) whose joint ``joint`` reads an angle beyond any bound from step 3 on:
+    a sensor fault, as a driver would report it."""
+
+    def __init__(self, arm, joint: int) -> None:
+        self._arm, self.joints, self._joint, self._reads = arm, arm.joints, joint, 0
+
+    def read(self):
+        theta, omega = (np.array(a, dtype=float) for a in self._arm.read())
+        self._reads += 1
+        if self._reads > 3:
+            theta[self._joint] = 100.0
+        return theta, omega
+
+    def command(self, current):
+        self._arm.command(current)
+
+    def hold(self, Ts):
+        self._arm.hold(Ts)
+
+    def stop(self):
+        self._arm.stop()
+
+    def close(self):
+        self._arm.close()
+
+
+class _Inflated(ControllerSide):
+    """A controller side whose products, from step 3 on, are each ⊗ Enc(2^20) under the plant side's public key
+    (what an adversary who holds only ciphertexts and the public key can do): ψ comes out 2^20 times too large."""
+
+    def collect(self):
+        from encmc_cli.crypto import elgamal
+        products = super().collect()
+        self.steps = getattr(self, "steps", 0) + 1
+        if self.steps <= 3:
+            return products
+        ones = np.ones(products.size)
+        big = elgamal.encrypt(self.public_key, ones * 2.0**20, ones, bound=ones * 2.0**20)
+        return products * big
+
+
+@pytest.mark.parametrize("stage", ["send", "receive"])
+@pytest.mark.parametrize("arm, joint", [(0, 0), (0, 1), (1, 0), (1, 1)])
+def test_a_safe_stop_names_the_arm_and_joint_it_came_from(sk128, stage: str, arm: int, joint: int) -> None:
+    """On an arm of several joints, a safe stop says whose measurement (send) or reply (receive) it refused,
+    whichever of the period's calls it came from; the other arm and joints are not named."""
+    from encmc_cli.errors import SafeStop
+    from encmc_cli.robots.mujoco import MujocoRobot
+    from encmc_cli.sim.arm import Environment, Operator
+    scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 0.2})
+    robots = [MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, operator=Operator()),
+              MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment())]
+    made = []
+
+    def controllers(phi, cols):  # made leader's joints first, then the follower's
+        made.append(None)
+        if stage == "receive" and len(made) - 1 == 2 * arm + joint:
+            side = _Inflated(phi, cols)
+            side.public_key = sk128.public
+            return side
+        return ControllerSide(phi, cols)
+
+    if stage == "send":
+        robots[arm] = _Beyond(robots[arm], joint)
+    with pytest.raises(SafeStop) as stop:
+        for _ in saving_steps(scenario, sk128, controllers=controllers, robots=tuple(robots)):
+            pass
+    where = f"{('leader', 'follower')[arm]} {('yaw', 'pitch')[joint]}: "
+    assert stop.value.detail.startswith(where) and stop.value.step == 3, stop.value.detail
