@@ -127,7 +127,10 @@ class RobotSide:
     def own(self, reading: tuple[np.ndarray, np.ndarray]) -> list[np.ndarray]:
         """Every joint's own signals from one ``robot.read()`` (θ, ω per joint)."""
         theta, omega = reading
-        return [side.own(float(theta[j]), float(omega[j])) for j, side in enumerate(self.joints)]
+        if not len(theta) == len(omega) == len(self.joints):
+            raise EncmcError(f"the {self.name} robot read {len(theta)} angles and {len(omega)} velocities for its "
+                             f"{len(self.joints)} joints", "fix the robot's read() to give one of each per joint")
+        return [side.own(float(t), float(w)) for side, t, w in zip(self.joints, theta, omega)]
 
     def advance(self, k: int, psis: list[np.ndarray | None], Ts: float) -> None:
         """Period k with every joint's ψ (None: its controller side missed the period: zero current, the state

@@ -60,6 +60,9 @@ class Sensor:
         self._rng = np.random.default_rng([sensing.seed, stream]) if sensing.noise > 0 else None
         self._previous: float | None = None
         self._omega = 0.0
+        # the frozen settings' consequences, once and not every period (measure is inside the loop's timed step)
+        self._exact = sensing.velocity == "exact"
+        self._pole = velocity_pole(sensing.velocity_cutoff, Ts)
 
     def angle(self, theta: float) -> float:
         """The encoder's reading of θ (with noise, then quantized to a count)."""
@@ -72,10 +75,10 @@ class Sensor:
     def measure(self, theta: float, omega: float) -> tuple[float, float]:
         """(θ̃_k, ω̂_k) from the true (θ, ω) at t_k; call once per period."""
         reading = self.angle(theta)
-        if self.sensing.velocity == "exact":
+        if self._exact:
             return reading, omega
         previous = reading if self._previous is None else self._previous
-        a = velocity_pole(self.sensing.velocity_cutoff, self.Ts)
+        a = self._pole
         self._omega = a * self._omega + (1.0 - a) * (reading - previous) / self.Ts
         self._previous = reading
         return reading, self._omega

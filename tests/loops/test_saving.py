@@ -410,3 +410,16 @@ def test_a_safe_stop_names_the_arm_and_joint_it_came_from(sk128, stage: str, arm
             pass
     where = f"{('leader', 'follower')[arm]} {('yaw', 'pitch')[joint]}: "
     assert stop.value.detail.startswith(where) and stop.value.step == 3, stop.value.detail
+
+
+def test_a_reading_without_one_value_per_joint_is_refused_in_one_line(sk128) -> None:
+    """A driver whose read() gives fewer angles than its arm has joints stops the run with the arm's name and
+    the counts, before anything is encrypted (not an IndexError from deep in the loop)."""
+    from encmc_cli.robots.mujoco import MujocoRobot
+    from encmc_cli.sim.arm import Environment, Operator
+    scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 0.1})
+    leader = MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, operator=Operator())
+    follower = _Beyond(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, environment=Environment()), 0)
+    follower.read = lambda: (np.zeros(1), np.zeros(2))
+    with pytest.raises(EncmcError, match="the follower robot read 1 angles and 2 velocities for its 2 joints"):
+        next(saving_steps(scenario, sk128, robots=(leader, follower)))
