@@ -1,5 +1,5 @@
-"""The paper's section 4 end to end: key, four experiments recorded, scaled without keys, and replayed; and two
-beyond it: a replay in a changed world, and a replay retimed without keys.
+"""The paper's section 4 end to end: key, four experiments recorded, scaled without keys, and replayed; and three
+beyond it: a replay in a changed world, a replay retimed without keys, and an arm of two joints.
 
 Experiments (saving scenario, α): free motion (1, 1), contact (1, 1), free motion (2, 1), contact (1, 2). Each
 writes its archive, its scaled archive and one 8-panel figure, (a)-(d) saving and (e)-(h) loading. At α = (1, 1)
