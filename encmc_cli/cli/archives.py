@@ -11,7 +11,7 @@ from rich.text import Text
 from encmc_cli.cli.deferred import api
 from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
-from encmc_cli.cli.render import described, emit_json, fail, out, print_summary, progress, reports_errors
+from encmc_cli.cli.render import described, emit_json, fail, out, print_summary, progress, reports_errors, shown
 from encmc_cli.config import default, number_text
 
 
@@ -255,8 +255,11 @@ def list_archives(
     table = Table(title=f"archives on {memory}")
     for column in ("name", "steps", "Ts", "size", "complete"):
         table.add_column(column, overflow="fold")  # never cut with "…": names are copied from here
-    for e in entries:
-        table.add_row(str(e.get("name")), str(e.get("steps")), f"{e['Ts']:g} s" if e.get("Ts") else "-",
-                      f"{e['size']:,} B" if e.get("size") is not None else "-",
-                      "yes" if e.get("complete") else "no (arriving)" if e.get("size") is None else "NO")
+    for e in entries:  # a peer's data: shown escaped, numbers only where they are numbers
+        ts, size = e.get("Ts"), e.get("size")
+        number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
+        table.add_row(*(Text(shown(cell)) for cell in (
+            str(e.get("name")), str(e.get("steps")), f"{ts:g} s" if number(ts) and ts else "-",
+            f"{size:,} B" if number(size) else "-",
+            "yes" if e.get("complete") is True else "no (arriving)" if size is None else "NO")))
     out.print(table)

@@ -6,12 +6,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich import box
 from rich.table import Table
 from rich.text import Text
 
 from encmc_cli.cli.app import app
-from encmc_cli.cli.render import emit_json, out, progress, reports_errors
+from encmc_cli.cli.render import emit_json, numbers_table, out, progress, reports_errors
 
 
 @app.command(short_help="Run the paper's experiments: table and figures.")
@@ -72,16 +71,10 @@ def tables(result: dict) -> list[Table]:
     def milli(value: float | None) -> str:
         return "–" if value is None else f"{1e3 * value:.2f}"
 
-    def table(title: str, columns: tuple[str, ...]) -> Table:
-        t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
-        for n, column in enumerate(columns):
-            t.add_column(Text(column), justify="left" if n == 0 else "right", no_wrap=True)
-        return t
-
     bits, quick = result["bits"], " (quick)" if result["quick"] else ""
-    saving = table(f"encmc demo, {bits}-bit key{quick}: saving", (
+    saving = numbers_table(f"encmc demo, {bits}-bit key{quick}: saving", (
         "experiment", "α", "Δθ\nRMS", "Δθ\nmax", "Στ\nRMS", "ms/\nstep"))
-    replay = table("replay", ("experiment", "Δθ\nRMS", "Δθ\nmax", "vs\nplain", "Δτe\nRMS", "θ ×", "t ×", "τe ×",
+    replay = numbers_table("replay", ("experiment", "Δθ\nRMS", "Δθ\nmax", "vs\nplain", "Δτe\nRMS", "θ ×", "t ×", "τe ×",
                               "ms/\nstep"))
     for r in result["experiments"]:
         ratio = r["replay_tau_env_ratio"]

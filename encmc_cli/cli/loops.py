@@ -140,7 +140,7 @@ def replay(
         ("follower", "plaintext controller on the plant side (Remark 2)" if m["follower"] == "plaintext"
          else "encrypted controller"),
         ("steps", str(m["steps"])),
-        *_per_joint(m, _reproduction_lines),
+        *_per_joint(m, lambda joint: _reproduction_lines(joint, m["scalings"])),
         ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),
         *_missed(m),
     ])
@@ -166,11 +166,13 @@ def _tracking_lines(m: dict) -> list[tuple[str, str]]:
     ]
 
 
-def _reproduction_lines(m: dict) -> list[tuple[str, str]]:
-    """The α the archive applies (decrypted on the plant side) and how well the replay reproduced position and
-    force."""
+def _reproduction_lines(m: dict, scalings: int) -> list[tuple[str, str]]:
+    """The α the archive applies (decrypted on the plant side from its ``scalings`` scale entries) and how well
+    the replay reproduced position and force."""
     ax, ay = m["alpha"]
-    return [("α applied", f"({ax:g}, {ay:g}): θ_l × {ax:g}, τ̂e_l × {ay:g} (decrypted here from the archive's Enc(α))"),
+    applied = (f"({ax:g}, {ay:g}): θ_l × {ax:g}, τ̂e_l × {ay:g} (decrypted here from the archive's Enc(α))"
+               if scalings else "(1, 1): the archive is not scaled")
+    return [("α applied", applied),
             ("RMS |θf - αx θl|", f"{m['rms_reproduction_error']:.3g} rad "
                                  f"(max {m['max_reproduction_error']:.3g}, range {m['target_range']:.3g})"),
             *_force_lines(m)]

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -33,7 +34,8 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def warn(message: str) -> None:
-    err.print(f"[bold yellow]warning:[/] {escape(message)}")
+    """A warning on stderr: one line, as an error is (a script filters them by line; a terminal folds them)."""
+    err.print(f"[bold yellow]warning:[/] {escape(one_line(message))}")
 
 
 #: Control characters (a newline in a file name, an escape sequence) shown escaped: an error stays one line and
@@ -158,23 +160,36 @@ def progress(description: str = "{task.description}") -> Progress:
                     console=err, transient=True, disable=not err.is_terminal)
 
 
-def _spelled(text: str | Text) -> str | Text:
-    """``text`` as stdout can show it: on an ASCII stream, transliterated before the table measures it (so that
-    θ written as 'theta' does not push the table's border out); styled text keeps its styles."""
+def shown(text: str | Text) -> str | Text:
+    """``text`` as stdout may show it, whatever file or peer it came from: control characters escaped (an escape
+    sequence in an archive's attribute or a memory's listing must not retitle or clear the terminal: one_line),
+    and on an ASCII stream transliterated before a table measures it (so that θ written as 'theta' does not push
+    the table's border out); styled text keeps its styles. (stdout interprets no markup: see ``out``.)"""
+    if isinstance(text, Text):
+        return Text.assemble(*[(str(shown(segment.text)), segment.style) for segment in text.render(out)])
+    text = one_line(text)
     if out.encoding.lower().replace("-", "").startswith("utf"):
         return text
-    if isinstance(text, Text):
-        return Text.assemble(*[(str(_spelled(segment.text)), segment.style) for segment in text.render(out)])
     return text.encode("ascii", "encmc-ascii").decode("ascii")
+
+
+def numbers_table(title: str, columns: tuple[str, ...]) -> Table:
+    """A table of results within 80 columns: no vertical rules, names over units on two lines ("delay\\n[ms]"),
+    the first column left and the numbers right, no cell ever wrapped or cut."""
+    table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False, show_edge=False,
+                  padding=(0, 1, 0, 0))
+    for n, column in enumerate(columns):
+        table.add_column(Text(column), justify="left" if n == 0 else "right", no_wrap=True)
+    return table
 
 
 def print_summary(title: str, rows: list[tuple[str, str | Text]]) -> None:
     """A two-column table; plain strings are shown literally (units like [rad] are not markup)."""
-    table = Table(title=_spelled(title), show_header=False, title_justify="left")
+    table = Table(title=shown(title), show_header=False, title_justify="left")
     table.add_column("what", style="bold")
     table.add_column("value", overflow="fold")  # a digest or a path is folded, never cut with "…"
     for name, value in rows:
-        table.add_row(Text(_spelled(name)), Text(_spelled(value)) if isinstance(value, str) else _spelled(value))
+        table.add_row(Text(shown(name)), Text(shown(value)) if isinstance(value, str) else shown(value))
     out.print(table)
 
 

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Any, Optional
 
 import typer
-from rich.table import Table
+from rich.console import Group
+from rich.padding import Padding
 from rich.text import Text
 
 from encmc_cli.cli.deferred import api
@@ -15,16 +16,19 @@ from encmc_cli.config import number_text
 from encmc_cli.sim.scenarios import get_scenario
 
 
-def _parameter_table(title: str, entries: list[dict], values: dict | None = None) -> Table:
-    table = Table(title=title, title_justify="left")
-    for column in ("name", "value" if values is not None else "default", "unit", "range", "description"):
-        # folded, never cut off with '…': a range or a value is copied from here into --set
-        table.add_column(Text(column), overflow="fold")
+def _parameter_list(title: str, entries: list[dict], values: dict | None = None) -> Group:
+    """Each parameter as a line (its name, value or default with the unit, range) and its description indented
+    below: a name is typed into --set and a value or range copied from here, so neither is ever broken or cut,
+    and five columns do not fit 80 (a description squeezed to a word a line)."""
+    said = "=" if values is not None else "default"
+    lines: list[Any] = [Text(title, style="bold")]
     for p in entries:
         value = values[p["name"]] if values is not None else p["default"]
-        table.add_row(Text(p["name"]), Text(number_text(value) if isinstance(value, (int, float)) else str(value)),
-                      Text(p["unit"]), Text(p["range"]), Text(p["help"]))
-    return table
+        shown = number_text(value) if isinstance(value, (int, float)) else str(value)
+        lines.append(Text.assemble((p["name"], "bold"), f" {said} {shown}" + (f" {p['unit']}" if p["unit"] else ""),
+                                   f"   range {p['range']}", overflow="fold"))
+        lines.append(Padding(Text(p["help"]), (0, 0, 0, 4), expand=False))
+    return Group(*lines)
 
 
 @app.command(short_help="List the scenarios and every parameter for --set.")
@@ -42,18 +46,19 @@ def scenarios(
             emit_json({"name": name, "description": chosen.description, "steps": chosen.steps,
                        "parameters": [{**p, "value": values[p["name"]]} for p in registry["parameters"]]})
             return
-        out.print(_parameter_table(f"scenario {name}: {chosen.description}", registry["parameters"], values))
+        out.print(_parameter_list(f"scenario {name}: {chosen.description}", registry["parameters"], values), soft_wrap=False)
         return
     if as_json:
         emit_json(registry)
         return
-    table = Table(title="scenarios (record --scenario NAME)", title_justify="left")
-    for column in ("name", "description", "duration [s]", "changes from the defaults"):
-        table.add_column(Text(column), overflow="fold")
-    for key, s in registry["scenarios"].items():
-        table.add_row(Text(key), Text(s["description"]), Text(f"{s['duration']:g}"),
-                      Text(", ".join(f"{k}={number_text(v)}" if isinstance(v, float) else f"{k}={v}"
-                                     for k, v in s["parameters"].items()) or "-"))
-    out.print(table)
-    out.print(_parameter_table("parameters (--set NAME=VALUE)", registry["parameters"]))
-    out.print(_parameter_table("tunables (fixed per installation; listed for reference)", registry["tunables"]))
+    lines: list[Any] = [Text("scenarios (record --scenario NAME)", style="bold")]
+    for key, sc in registry["scenarios"].items():
+        lines.append(Text.assemble((key, "bold"), f" ({sc['duration']:g} s)"))
+        lines.append(Padding(Text(sc["description"]), (0, 0, 0, 4), expand=False))
+        # NAME=VALUE, one a line, as --set takes it
+        changes = [f"{k}={number_text(v)}" if isinstance(v, float) else f"{k}={v}" for k, v in sc["parameters"].items()]
+        lines += [Padding(Text(change, no_wrap=True), (0, 0, 0, 6), expand=False)
+                  for change in changes or ["(no changes from the defaults)"]]
+    out.print(Group(*lines), soft_wrap=False)
+    out.print(_parameter_list("parameters (--set NAME=VALUE)", registry["parameters"]), soft_wrap=False)
+    out.print(_parameter_list("tunables (fixed per installation; listed for reference)", registry["tunables"]), soft_wrap=False)

@@ -6,13 +6,11 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.table import Table
-from rich.text import Text
 
 from encmc_cli.cli.deferred import api
 from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
-from encmc_cli.cli.render import emit_json, out, progress, reports_errors
+from encmc_cli.cli.render import emit_json, numbers_table, out, progress, reports_errors
 
 study_app = typer.Typer(help="Sensitivity studies of the simulated loop: the delay margin, quantization.",
                         no_args_is_help=True)
@@ -52,18 +50,17 @@ def delay(
     if as_json:
         emit_json(result)
         return
-    table = Table(title="delay study: round trip between the plant and controller sides", title_justify="left")
-    for column in ("scenario", "delay [ms]", "periods", "outcome", "RMS Δθ [mrad]", "max Δθ [mrad]",
-                   "RMS Στe [mN m]", "RMS Στ̂e [mN m]"):
-        table.add_column(Text(column), justify="right", no_wrap=True)
+    table = numbers_table("delay study: round trip between the plant and controller sides", (
+        "scenario", "delay\n[ms]", "delay\n[Ts]", "outcome", "RMS Δθ\n[mrad]", "max Δθ\n[mrad]", "RMS Στe\n[mN m]",
+        "RMS Στ̂e\n[mN m]"))
     for r in result["rows"]:
         table.add_row(r["scenario"], f"{1e3 * r['delay']:.2f}", f"{r['delay_periods']:.3g}", r["outcome"],
                       _milli(r.get("rms_position_error")), _milli(r.get("max_position_error")),
                       _milli(r.get("rms_true_force_sum")), _milli(r.get("rms_force_sum")))
-    out.print(table)
+    out.print(table, soft_wrap=False)  # a title longer than the table wraps
     out.print("Στe: the true torques τe_l + τe_f (zero for ideal coupling); Στ̂e: the observers' estimates; "
               "unstable: the run ended in the plant side's safe stop; lost: too many replies in a row missed.",
-              markup=False)
+              markup=False, soft_wrap=False)  # prose: wrapped at the terminal's width
     for name, m in result["margins"].items():
         stopped = [r["outcome"] for r in result["rows"]
                    if r["scenario"] == name and r["delay"] == m["first_unstable"]]
@@ -96,21 +93,19 @@ def quantization(
     if as_json:
         emit_json(result)
         return
-    table = Table(title=f"quantization study ({result['sensing']}; the other gain at {result['reference_gain']:g})",
-                  title_justify="left")
-    for column in ("scenario", "bits", "γ_ξ", "γ_Φ", "outcome", "max |Δθ| [rad]", "bound [rad]", "bound ×",
-                   "a priori [rad]"):
-        table.add_column(Text(column), justify="right", no_wrap=True)
+    table = numbers_table(
+        f"quantization study ({result['sensing']}; the other gain at {result['reference_gain']:g})",
+        ("scenario", "bits", "γ_ξ", "γ_Φ", "outcome", "max |Δθ|\n[rad]", "bound\n[rad]", "bound\n×", "a priori\n[rad]"))
     for r in result["rows"]:
         measured = "max_deviation" in r
         table.add_row(r["scenario"], str(r["bits"]), f"{r['gain_xi']:.0e}", f"{r['gain_phi']:.0e}", r["outcome"],
                       f"{r['max_deviation']:.2e}" if measured else "-", f"{r['bound']:.2e}" if measured else "-",
                       f"{r['bound'] / r['max_deviation']:.1f}" if measured and r["max_deviation"] else "-",
                       f"{r['a_priori_bound']:.2e}" if measured else "-")
-    out.print(table)
+    out.print(table, soft_wrap=False)  # a title longer than the table wraps
     for r in result["rows"]:
         if r["outcome"] != "ran":
             out.print(f"{r['scenario']}, {r['bits']} bits, γ_ξ {r['gain_xi']:g}, γ_Φ {r['gain_phi']:g}: "
-                      f"{r['outcome']}: {r['why']}", markup=False)
+                      f"{r['outcome']}: {r['why']}", markup=False, soft_wrap=False)
     for figure in result.get("figures", []):
         out.print(f"figure: {figure}", markup=False)

@@ -235,8 +235,10 @@ def replay_archive(
         per_joint[name] = {**reproduction_metrics(traces[name], alpha_tau),
                            "alpha": [alphas[signal_name("theta", name, len(names))],
                                      alphas[signal_name("tau_ext", name, len(names))]]}
+    scalings = sum(1 for entry in archive.history if entry.get("operation") == "scale")  # whose Enc(α) it applies
     metrics = {"archive": str(archive.path), "scenario": scenario.name, "robot": scenario.robot.model,
-               "steps": n, "follower": "plaintext" if plaintext else "encrypted", **per_joint[names[0]],
+               "steps": n, "follower": "plaintext" if plaintext else "encrypted", "scalings": scalings,
+               **per_joint[names[0]],
                **({"joints": per_joint} if len(names) > 1 else {}),
                **misses.report(), **(clock.report() if clock is not None else {})}
     on = scenario.name if scenario.robot.builtin else f"{scenario.name} ({scenario.robot.model})"

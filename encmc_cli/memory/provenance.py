@@ -179,12 +179,21 @@ def history_failure(path: str | os.PathLike[str], entries: list[EntryReport],
     for e in entries:
         what = e.failure(e is entries[-1], trusted_required)
         if what is not None:
-            return ArchiveError(f"{path}: history entry {e.index} ({e.operation}): {what}",
-                                "restore the archive from a copy, or trust the key that signed it"
-                                if trusted_required else "restore the archive from a copy")
+            return ArchiveError(f"{path}: history entry {e.index} ({e.operation}): {what}", _fix(e))
     if trusted_required and not entries:
         return ArchiveError(f"{path}: the archive has no history entry to verify", "restore it from a copy")
     return None
+
+
+def _fix(e: EntryReport) -> str:
+    """What to do about entry ``e``'s failure: a damaged or altered entry needs a good copy; an intact one that
+    fails only the trust check needs a trusted signature (there is no signer to trust where nothing signed it)."""
+    if e.failure(True, False) is not None:
+        return "restore the archive from a copy"
+    if e.signature == "valid" and e.metadata is not None:
+        return ("if you know the key that signed it as its editor's, trust it (--trust ITS.sign.pub); else restore "
+                "the archive from a copy")
+    return "use a copy whose newest edit was signed (--sign-key) by a key you trust"
 
 
 def verify_history(history: h5py.Group, signal_hashes: list[str], trusted: list[str]) -> list[EntryReport]:

@@ -7,6 +7,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
+import encmc_cli as encmc
 from conftest import run_encmc
 from rich.cells import cell_len
 
@@ -57,3 +59,26 @@ def test_keygen_and_signkey_print_their_files_names_whole(tmp_path: Path) -> Non
     assert "k[a].pub" in text and "k[a].key" in text
     text = _at(80, "signkey", "--out", "s[b]", cwd=tmp_path)
     assert "s[b].sign" in text and "s[b].sign.pub" in text
+
+
+#: The other tables a new user meets: the scenarios' parameters (typed into --set) and the studies' results.
+TABLES = {
+    "scenarios": ("scenarios",),
+    "scenarios contact": ("scenarios", "contact"),
+    "study delay": ("study", "delay", "--scenario", "free", "--max-delay", "0.02", "--step", "0.02"),
+    "study quantization": ("study", "quantization", "--bits", "128", "--scenario", "free", "--exponent", "3",
+                           "--exponent", "30", "--duration", "0.4"),
+}
+
+
+@pytest.mark.parametrize("command", sorted(TABLES))
+def test_the_scenario_and_study_tables_are_complete_at_80_columns(tmp_path: Path, command: str) -> None:
+    """Nothing cut, no line beyond 80 columns; a parameter's name (what --set takes) never broken over lines."""
+    narrow, wide = _at(80, *TABLES[command], cwd=tmp_path), _at(300, *TABLES[command], cwd=tmp_path)
+    assert max(cell_len(line) for line in narrow.splitlines()) <= 80, narrow
+    assert narrow.count("…") == wide.count("…") == 0, narrow
+    if command.startswith("scenarios"):
+        registry = encmc.scenarios()  # 'scenarios' lists the parameters and tunables, 'scenarios NAME' its values
+        listed = registry["parameters"] + (registry["tunables"] if command == "scenarios" else [])
+        for p in listed:  # each whole on one line, as --set takes it
+            assert any(line.startswith(f"{p['name']} ") for line in narrow.splitlines()), p["name"]

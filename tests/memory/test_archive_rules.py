@@ -469,18 +469,26 @@ def test_the_newest_history_entry_is_the_last_one(recorded: Path, tmp_path: Path
 
 
 def test_a_broken_history_says_how_to_recover_by_what_was_asked(recorded: Path, tmp_path: Path) -> None:
-    """A history that fails verification: restore it; where a trusted signature was required, or trust the key that
-    signed it."""
-    from encmc_cli.memory.provenance import generate_signing_key, load_trusted
+    """A history that fails verification: restore it; where a trusted signature was required and the history is
+    intact, a copy signed by a trusted key (nothing signed it), or the signer's key trusted (a key one does not
+    know signed it)."""
+    from encmc_cli.memory.provenance import generate_signing_key, load_signer, load_trusted
 
     path = _copy(recorded, tmp_path)
-    _, pub = generate_signing_key(tmp_path / "stranger", force=False)
+    _, pub = generate_signing_key(tmp_path / "trusted", force=False)
     with reader.open_archive(path) as archive:
         trusted = [load_trusted(pub)]
         entries = archive.provenance(trusted)
         required = history_failure(archive.path, entries, trusted_required=True)  # unsigned: not by the trusted key
-        assert required is not None
-        assert required.fix == "restore the archive from a copy, or trust the key that signed it"
+        assert required is not None and "not signed" in required.what
+        assert required.fix == "use a copy whose newest edit was signed (--sign-key) by a key you trust"
+    stranger, _ = generate_signing_key(tmp_path / "stranger", force=False)
+    signed = tmp_path / "signed.h5"
+    edits.scale_file(path, (2.0, 1.0), signed, False, sign=load_signer(stranger))
+    with reader.open_archive(signed) as archive:
+        required = history_failure(archive.path, archive.provenance(trusted), trusted_required=True)
+        assert required is not None and "not a trusted key" in required.what
+        assert required.fix.startswith("if you know the key that signed it as its editor's, trust it")
     scaled = tmp_path / "scaled.h5"
     edits.scale_file(path, (2.0, 1.0), scaled, False)
     with h5py.File(scaled, "r+") as f:

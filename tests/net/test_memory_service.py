@@ -394,12 +394,12 @@ def test_an_upload_describes_one_term_and_older_clients_need_not_say_so() -> Non
 
 def test_edits_in_time_on_a_memory_address_are_refused_by_name(tmp_path) -> None:
     """retime, cut and concat of an encmc:// address said "archive encmc:/HOST... does not exist" (the command
-    line had made a file path of it, with one slash less); protocol version 1 has no message for these edits."""
+    line had made a file path of it, with one slash less); the protocol has no message for these edits."""
     address = f"encmc://{LOOPBACK}:9/a"
     for args in (["retime", address, "--factor", "2", "--out", "r.h5"], ["cut", address, "--out", "c.h5"],
                  ["concat", address, address, "--out", "j.h5"], ["cut", "a.h5", "--out", address]):
         proc = run_encmc(*args, cwd=tmp_path)
-        assert_one_line_error(proc, "on a memory service is not supported by protocol version 1")
+        assert_one_line_error(proc, "on a memory service is not supported by protocol version 2")
     assert not list(tmp_path.iterdir())
 
 
@@ -422,3 +422,14 @@ def test_a_refusal_of_a_fetched_archive_names_its_address_not_the_temporary_copy
             api.replay(_url(memory, "m2"), key128.with_suffix(".key"), trust=[pub], remote=remote)
     for what in (failure.what, caught.value.what):
         assert _url(memory, "m2.h5") in what and "encmc-fetch" not in what, what
+
+
+def test_a_listing_shows_a_peers_text_escaped_never_raw_nor_as_markup(tmp_path, tkeys, memory):
+    """File names in the memory's folder (which no encmc client could have stored) carrying an escape sequence,
+    a bell and rich markup: `list` shows them as text, escaped; the terminal never receives them raw."""
+    (memory.root / "evil\x1b]0;PWNED\x07.h5").write_bytes(b"not an archive")
+    (memory.root / "[bold green]verified.h5").write_bytes(b"not an archive")
+    proc = run_encmc("list", _url(memory).rstrip("/"), *_mem(memory, tkeys), env={"COLUMNS": "300"})
+    assert proc.returncode == 0, proc.stderr
+    assert "\x1b" not in proc.stdout and "\x07" not in proc.stdout, repr(proc.stdout)
+    assert "evil\\x1b]0;PWNED\\x07.h5" in proc.stdout and "[bold green]verified.h5" in proc.stdout, proc.stdout

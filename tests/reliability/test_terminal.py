@@ -79,7 +79,10 @@ def test_a_pipe_closed_by_its_reader_ends_quietly(lab: Path) -> None:
     finally:
         os.close(write)
     assert proc.returncode == 141  # 128 + SIGPIPE, as shell tools end
-    assert proc.stderr == ""
+    # nothing about the pipe: only the weak-key warning that inspecting a 128-bit archive always gives
+    assert proc.stderr.splitlines() == [
+        "warning: a.h5 is encrypted under a 128-bit key, which is breakable: for reproducing the paper only (use keys "
+        "of 2048 bits or more for anything real)"]
 
 
 def test_a_closed_stdin_at_a_passphrase_prompt_is_one_line(lab: Path) -> None:
