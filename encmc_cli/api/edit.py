@@ -21,6 +21,7 @@ from encmc_cli.memory.reader import Archive, open_trusted
 from encmc_cli.memory.retime import DEFAULT_GAIN_WEIGHT, retime_archive
 from encmc_cli.memory.splice import concat_archives, cut_archive
 from encmc_cli.net.addresses import is_memory, memory_client
+from encmc_cli.net.protocol import VERSION
 from encmc_cli.results import Edit, Scaling
 
 __all__ = ["Alpha", "scale", "retime", "cut", "concat"]
@@ -81,9 +82,6 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
     if in_place == (out is not None):
         raise ParameterError("give exactly one of «out» FILE and «in_place»", "e.g. «out» scaled.h5")
     if is_memory(archive) or is_memory(out):
-        if isinstance(factors, dict):
-            raise ParameterError("α per joint on a memory service is not supported by protocol version 1",
-                                 "give one pair for every joint («alpha» AX,AY), or scale the file where it is")
         return _scale_on_memory(archive, factors, out, in_place, gain, alpha_bound, edit, remote)
     source = Path(archive)
     target = source if in_place else Path(out)
@@ -110,9 +108,12 @@ def _applied(factors: tuple[float, float] | dict[str, tuple[float, float]]) -> l
     return [float(factors[0]), float(factors[1])]
 
 
-def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathLike | None, in_place: bool,
-                     gain: float, alpha_bound: float | None, edit: EditOptions, remote: Remote) -> Scaling:
-    """``scale`` run by the memory service that holds ``archive`` (the result stays there too)."""
+def _scale_on_memory(archive: PathLike, factors: tuple[float, float] | dict[str, tuple[float, float]],
+                     out: PathLike | None, in_place: bool, gain: float, alpha_bound: float | None, edit: EditOptions,
+                     remote: Remote) -> Scaling:
+    """``scale`` run by the memory service that holds ``archive`` (the result stays there too). α stays here: this
+    client asks for the archive's public key and signals, encrypts α under that key with fresh randomness, and
+    sends only Enc(α)."""
     from encmc_cli.net.memory_client import MemoryAddress
     from encmc_cli.net.transport import resolve
 
@@ -132,11 +133,14 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float], out: PathL
         raise ParameterError("«out» names the source archive", "use «in_place» to replace it")
     if out is not None:
         check_memory_output_name(out)
-    edits.check_factors(list(factors), gain, alpha_bound)  # the memory checks again; a usage error is ours
+    # α's own checks before any connection: a usage error is ours, whatever the memory holds
+    pairs = list(factors.values()) if isinstance(factors, dict) else [factors]
+    edits.check_factors([a for pair in pairs for a in pair], gain, alpha_bound)
     with contextlib.ExitStack() as stack:
         _, client = memory_client(stack, archive, remote.memory_key, remote.identity)
-        metrics = client.scale(source.name, f"{factors[0]!r},{factors[1]!r}", None if in_place else target.name,
-                               in_place, edit.force, gain, alpha_bound)
+        public_key, signals = client.describe(source.name)
+        encrypted = edits.encrypt_alpha(public_key, signals, factors, gain, alpha_bound, archive)
+        metrics = client.scale(source.name, encrypted, None if in_place else target.name, in_place, edit.force)
     signals = metrics.get("signals")
     if not (isinstance(metrics.get("steps"), int) and isinstance(signals, dict) and all(
             isinstance(v, dict) and {"gain", "headroom_after_controller_bits"} <= set(v) for v in signals.values())
@@ -154,7 +158,7 @@ def _edit(sources: list[PathLike], out: PathLike, edit: EditOptions, what: str,
     """The common frame of the keyless edits in time: files only, sources opened (and with ``trust`` verified),
     the output checked before any work, the edit signed where asked."""
     if any(is_memory(p) for p in [*sources, out]):
-        raise ParameterError(f"{what} on a memory service is not supported by protocol version 1",
+        raise ParameterError(f"{what} on a memory service is not supported by protocol version {VERSION}",
                              "run the edit on the archive's file where the memory keeps it (encmc has no command "
                              "that copies an archive off a memory)")
     paths = [Path(p) for p in sources]

@@ -25,6 +25,7 @@ from encmc_cli.config import default, number_text
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.fast.rowproduct import RowMultiplier
+from encmc_cli.crypto.public import PublicKey
 from encmc_cli.errors import ArchiveError, EncmcError, ParameterError, PlaintextOverflowError
 from encmc_cli.infra.inplace import locked_for_edit
 from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, utc_now, width
@@ -85,33 +86,66 @@ def _alpha_pair(part_text: str, text: str) -> tuple[float, float]:
     return values[0], values[1]
 
 
-def signal_factors(archive: Archive, alpha: tuple[float, float] | dict[str, tuple[float, float]]) -> dict[str, float]:
-    """α per stored signal: α_x for each joint's θ_l, α_y for its τ̂e_l (paper sec. 3.1, per joint)."""
+def signal_factors(signals: dict[str, tuple[str, str]], alpha: tuple[float, float] | dict[str, tuple[float, float]],
+                   path: object) -> dict[str, float]:
+    """α per stored signal: α_x for each joint's θ_l, α_y for its τ̂e_l (paper sec. 3.1, per joint); ``signals``
+    maps each stored signal's name to its (joint, quantity), ``path`` names the archive in messages."""
     quantities = {"theta": 0, "tau_ext": 1}
-    joints = list(dict.fromkeys(spec.joint for spec in archive.signals.values()))  # in the archive's order
-    if any(spec.quantity not in quantities for spec in archive.signals.values()) or \
-            len(archive.signals) != 2 * len(joints):
-        raise EncmcError(f"{archive.path} stores {sorted(archive.signals)}, not theta and tau_ext of each joint",
+    joints = list(dict.fromkeys(joint for joint, _ in signals.values()))  # in the archive's order
+    if any(quantity not in quantities for _, quantity in signals.values()) or len(signals) != 2 * len(joints):
+        raise EncmcError(f"{path} stores {sorted(signals)}, not theta and tau_ext of each joint",
                          "this encmc scales archives written by 'encmc record'")
     if isinstance(alpha, dict):
         unknown = [joint for joint in alpha if joint not in joints]
         if unknown:
-            raise ParameterError(f"«alpha» names the joint '{unknown[0]}', which {archive.path} does not have",
+            raise ParameterError(f"«alpha» names the joint '{unknown[0]}', which {path} does not have",
                                  f"its joints are {', '.join(joints)}")
         pair = lambda joint: alpha.get(joint, (1.0, 1.0))  # noqa: E731
     else:
         pair = lambda joint: alpha  # noqa: E731
-    return {name: pair(spec.joint)[quantities[spec.quantity]] for name, spec in archive.signals.items()}
+    return {name: pair(joint)[quantities[quantity]] for name, (joint, quantity) in signals.items()}
 
 
-def scale_plan(archive: Archive, alpha: tuple[float, float] | dict[str, tuple[float, float]], gain: float,
-               alpha_bound: float | None) -> dict[str, Any]:
-    """Check α against the headroom and return the new signal specs and α per signal; raises before anything
-    is computed."""
-    factors = signal_factors(archive, alpha)
+def stored_signals(archive: Archive) -> dict[str, tuple[str, str]]:
+    """Each stored signal's (joint, quantity): what a client needs to say α per signal."""
+    return {name: (spec.joint, spec.quantity) for name, spec in archive.signals.items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class EncryptedAlpha:
+    """Enc(α) of every stored signal of one archive, made by the client under the archive's public key with fresh
+    randomness (``fingerprint``: that key's), with the public encoding gain γ_α and declared bound on |α|: what
+    a memory is given to scale with, so that it never learns α nor the randomness."""
+
+    factors: dict[str, elgamal.CipherArray]
+    gain: float
+    alpha_bound: float
+    fingerprint: str
+
+
+def encrypt_alpha(public_key: PublicKey, signals: dict[str, tuple[str, str]],
+                  alpha: tuple[float, float] | dict[str, tuple[float, float]], gain: float = DEFAULT_GAIN_ALPHA,
+                  alpha_bound: float | None = None, path: object = "the archive") -> EncryptedAlpha:
+    """Enc(α) for each of ``signals`` (:func:`stored_signals`): α checked against the bound and the gain
+    (:func:`check_factors`), then encrypted under ``public_key`` with fresh randomness, on the client's side."""
+    factors = signal_factors(signals, alpha, path)
     bound = check_factors(list(factors.values()), gain, alpha_bound)
-    specs, added = multiplied_specs(archive, "scaling", "α", gain, bound, "lower «gain» or «alpha_bound»")
-    return {"specs": specs, "alpha_bound": bound, "added_bits": added, "factors": factors}
+    return EncryptedAlpha({name: elgamal.encrypt(public_key, np.array([value]), gain, bound=bound)
+                           for name, value in factors.items()}, float(gain), bound, public_key.fingerprint)
+
+
+def scale_plan(archive: Archive, alpha: EncryptedAlpha) -> dict[str, Any]:
+    """Check Enc(α) against the archive (its key, its signals) and the headroom, and return the new signal specs;
+    raises before anything is computed."""
+    if alpha.fingerprint != archive.public_key.fingerprint:
+        raise ParameterError(f"α was encrypted under the key {alpha.fingerprint[:16]}…, but {archive.path} is "
+                             f"under {archive.public_key.fingerprint[:16]}…", "encrypt α under the archive's key")
+    if sorted(alpha.factors) != sorted(archive.signals):
+        raise ParameterError(f"Enc(α) is given for {', '.join(sorted(alpha.factors))}, but {archive.path} stores "
+                             f"{', '.join(sorted(archive.signals))}", "give Enc(α) for every stored signal")
+    specs, added = multiplied_specs(archive, "scaling", "α", alpha.gain, alpha.alpha_bound,
+                                    "lower «gain» or «alpha_bound»")
+    return {"specs": specs, "alpha_bound": alpha.alpha_bound, "added_bits": added}
 
 
 def _gain_for(value: float, gain: float) -> float:
@@ -194,7 +228,7 @@ def _rows_from_jobs(block: Rows, names: list[str], results: list[bytes]) -> Rows
 
 def scale_archive(
     archive: Archive,
-    alpha: tuple[float, float] | dict[str, tuple[float, float]],
+    alpha: tuple[float, float] | dict[str, tuple[float, float]] | EncryptedAlpha,
     out: Path,
     gain: float = DEFAULT_GAIN_ALPHA,
     alpha_bound: float | None = None,
@@ -206,14 +240,16 @@ def scale_archive(
 ) -> dict[str, Any]:
     """Write D(α) = {x_k ⊗ Enc(α_x)}, {y_k ⊗ Enc(α_y)} to ``out`` (atomically, streaming in chunks).
 
-    ``worker``: share the arithmetic with a second process (default: when a second core is available).
+    ``alpha``: the factors (encrypted here, where the user gave them: a local scale is its own client), or
+    :class:`EncryptedAlpha` made by a client (a memory service's scale; ``gain`` and ``alpha_bound`` are then
+    its). ``worker``: share the arithmetic with a second process (default: when a second core is available).
     ``like``: for an edit in place, the replaced file (its mode and owner are kept).
     """
-    plan = scale_plan(archive, alpha, gain, alpha_bound)
     pk = archive.public_key
-    factors = plan["factors"]
-    enc_alpha = {name: elgamal.encrypt(pk, np.array([value]), gain, bound=plan["alpha_bound"])
-                 for name, value in factors.items()}
+    if not isinstance(alpha, EncryptedAlpha):
+        alpha = encrypt_alpha(pk, stored_signals(archive), alpha, gain, alpha_bound, archive.path)
+    plan = scale_plan(archive, alpha)
+    gain, enc_alpha = alpha.gain, alpha.factors
     # every stored term of a signal is multiplied by that signal's Enc(α) (a retimed signal has two)
     streams = [(key, name) for key, name, _ in archive.streams]
     names = [key for key, _ in streams]
@@ -261,7 +297,8 @@ def scale_archive(
                         for name, s in plan["specs"].items()}}
 
 
-def scale_file(source: Path, alpha: tuple[float, float] | dict[str, tuple[float, float]], target: Path, in_place: bool, gain: float = DEFAULT_GAIN_ALPHA,
+def scale_file(source: Path, alpha: tuple[float, float] | dict[str, tuple[float, float]] | EncryptedAlpha,
+               target: Path, in_place: bool, gain: float = DEFAULT_GAIN_ALPHA,
                alpha_bound: float | None = None, force: bool = False, sign: Signer | None = None,
                trusted: list[str] = (), on_block: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """``scale`` of the file ``source`` into ``target`` (or in place): the memory's whole edit, keyless.

@@ -22,7 +22,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zmq
@@ -36,6 +36,9 @@ from encmc_cli.net.memory_service import MAX_FRAME, archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
 from encmc_cli.net.transport import (AddressError, Client, Identity, TransportError, TransportUsageError,
                                      load_identity, load_public)
+
+if TYPE_CHECKING:
+    from encmc_cli.memory.edits import EncryptedAlpha
 
 SCHEME = "encmc://"
 #: A recording's rows leave for the memory at least this often (and in blocks of at most 256 rows).
@@ -207,11 +210,39 @@ class MemoryClient:
             os.fsync(out.fileno())
         return size
 
-    def scale(self, source: str, alpha: str, out: str | None, in_place: bool, force: bool,
-              gain: float | None, alpha_bound: float | None) -> dict[str, Any]:
-        meta = {"source": source, "out": out, "in_place": in_place, "alpha": alpha, "force": force,
-                "gain": gain, "alpha_bound": alpha_bound}
-        return self.request(Message(Kind.SCALE, secrets.token_bytes(16), 0, meta), timeout=24 * 3600).meta
+    def describe(self, name: str) -> tuple[PublicKey, dict[str, tuple[str, str]]]:
+        """The archive ``name``'s public key (validated here, as a key file's) and its signals' (joint, quantity):
+        what this client encrypts α under and for."""
+        from encmc_cli.net.protocol import public_key
+
+        msg = self.request(Message(Kind.DESCRIBE, secrets.token_bytes(16), 0, {"name": name}))
+        signals = msg.meta.get("signals")
+        if msg.kind != Kind.DESCRIPTION or not isinstance(signals, list) or not 0 < len(signals) <= 16 or not all(
+                isinstance(s, dict) and all(isinstance(s.get(k), str) for k in ("name", "joint", "quantity"))
+                for s in signals):
+            raise EncmcError("the memory's description of the archive is malformed", "check the service's version")
+        try:
+            key = public_key(msg.meta, f"the memory's description of {name}")
+        except ProtocolError as exc:
+            raise EncmcError(f"the memory's description of {name}: {exc.what}", "check the service") from None
+        return key, {s["name"]: (s["joint"], s["quantity"]) for s in signals}
+
+    def scale(self, source: str, alpha: EncryptedAlpha, out: str | None, in_place: bool,
+              force: bool) -> dict[str, Any]:
+        """Scale ``source`` on the memory by ``alpha``, Enc(α) made here: the message carries ciphertexts, the
+        public gain and bound and the key's fingerprint, never α (:func:`scale_message`)."""
+        return self.request(scale_message(source, alpha, out, in_place, force), timeout=24 * 3600).meta
+
+
+def scale_message(source: str, alpha: EncryptedAlpha, out: str | None, in_place: bool, force: bool) -> Message:
+    """The SCALE request (PROTOCOL.md): Enc(α) of each signal as one archive row in the body, in the order of
+    ``factors``."""
+    names = list(alpha.factors)
+    w = (next(iter(alpha.factors.values())).group.bits + 7) // 8  # the archive's row width (format.width)
+    body = b"".join(to_rows(c.c1, c.c2, w).tobytes() for c in alpha.factors.values())
+    meta = {"source": source, "out": out, "in_place": in_place, "force": force, "factors": names,
+            "fingerprint": alpha.fingerprint, "gain": alpha.gain, "alpha_bound": alpha.alpha_bound}
+    return Message(Kind.SCALE, secrets.token_bytes(16), 0, meta, body)
 
 
 #: Row blocks a recording may have waiting for the memory before it stops (a memory that cannot keep up):

@@ -39,7 +39,7 @@ from encmc_cli.errors import EncmcError, ParameterError, api_name, rendered
 from encmc_cli.infra.atomic import sweep_leftovers
 from encmc_cli.memory.format import HistoryEntry, SignalSpec, from_rows, width
 from encmc_cli.memory.writer import check_archive_name, write_archive
-from encmc_cli.net.protocol import Kind, Message, ProtocolError, finite, error, need, public_key
+from encmc_cli.net.protocol import Kind, Message, ProtocolError, finite, error, need, public_key, rows_of
 from encmc_cli.net.service import Service, stderr_log
 
 #: Largest ROWS body (rows x signals x 2 x w bytes) and largest file piece a GET returns.
@@ -186,7 +186,8 @@ class MemoryService(Service):
 
     def answer(self, route: bytes, owner: bytes, msg: Message) -> Message | None:
         handlers = {Kind.LIST: self._list, Kind.PUT: self._put, Kind.ROWS: self._rows, Kind.COMMIT: self._commit,
-                    Kind.ABORT: self._client_abort, Kind.GET: self._get, Kind.SCALE: self._scale}
+                    Kind.ABORT: self._client_abort, Kind.GET: self._get, Kind.SCALE: self._scale,
+                    Kind.DESCRIBE: self._describe}
         if msg.kind not in handlers:
             raise ProtocolError("unexpected", f"a memory service does not take {msg.kind.name} messages")
         return handlers[msg.kind](route, owner, msg)
@@ -339,17 +340,67 @@ class MemoryService(Service):
         return Message(Kind.CHUNK, msg.session, msg.step, {"name": name, "offset": offset, "size": st.st_size,
                                                            "version": version}, piece)
 
+    def _describe(self, route: bytes, owner: bytes, msg: Message) -> Message:
+        """An archive's public key and signals: what a client encrypts α under and for (the metadata's checks
+        only, as a listing's)."""
+        from encmc_cli.crypto.public import public_fields
+        from encmc_cli.memory.edits import stored_signals
+        from encmc_cli.memory.reader import open_archive
+
+        name = archive_name(msg.meta.get("name"))
+        path = self._stored(name)
+        try:
+            with open_archive(path, verify=True, content=False) as archive:
+                signals = stored_signals(archive)
+                meta = {"name": name, "public_key": public_fields(archive.public_key), "steps": archive.steps,
+                        "signals": [{"name": n, "joint": j, "quantity": q} for n, (j, q) in signals.items()]}
+        except EncmcError as exc:
+            raise ProtocolError("failed", self.said(exc)) from None
+        return Message(Kind.DESCRIPTION, msg.session, msg.step, meta)
+
+    def _enc_alpha(self, path: Path, meta: dict[str, Any], body: bytes | memoryview):  # noqa: ANN202
+        """The client's Enc(α) of a SCALE (fields ``factors``, ``fingerprint``, ``gain``, ``alpha_bound``; one row a
+        signal in the body), checked against the archive at ``path``: its key, every component in G."""
+        from encmc_cli.crypto.elgamal import CipherArray
+        from encmc_cli.crypto.encoding import integer_bound_bits
+        from encmc_cli.memory.edits import EncryptedAlpha
+        from encmc_cli.memory.reader import open_archive
+
+        if "alpha" in meta:  # a client of protocol version 1 in a version-2 frame: α must not travel
+            raise ProtocolError("malformed", "a SCALE carries Enc(α) made by the client, not α",
+                                "run the same encmc version on both ends")
+        names = need(meta, "factors", list, "a list of signal names")
+        fingerprint = need(meta, "fingerprint", str, "the archive key's fingerprint")
+        gain, bound = need(meta, "gain", (int, float)), need(meta, "alpha_bound", (int, float))
+        if not (names and all(isinstance(n, str) for n in names) and len(set(names)) == len(names) <= 16
+                and gain > 0 and bound > 0):
+            raise ProtocolError("malformed", "a SCALE names 1 to 16 distinct signals, with a positive gain and bound")
+        try:
+            with open_archive(path, verify=True, content=False) as archive:
+                pk = archive.public_key
+        except EncmcError as exc:
+            raise ProtocolError("failed", self.said(exc)) from None
+        if fingerprint != pk.fingerprint:
+            raise ProtocolError("refused", f"α was encrypted under the key {fingerprint[:16]}…, not the archive's",
+                                "describe the archive again and encrypt α under its key")
+        rows = rows_of(body, len(names), width(pk))
+        c1, c2 = from_rows(rows)
+        bad = first_invalid(pk.group, c1, c2)
+        if bad is not None:
+            raise ProtocolError("refused", f"Enc(α) of {names[bad][:40]!r} is not a ciphertext of the archive's group")
+        bits = integer_bound_bits(np.float64(gain), np.float64(bound))
+        factors = {n: CipherArray(pk.group, [a], [b], (1,), float(gain), float(bits)) for n, a, b in zip(names, c1, c2)}
+        return EncryptedAlpha(factors, float(gain), float(bound), fingerprint)
+
     def _scale(self, route: bytes, owner: bytes, msg: Message) -> None:
-        from encmc_cli.memory.edits import parse_alpha, scale_file
+        from encmc_cli.memory.edits import scale_file
 
         meta = msg.meta
         source = archive_name(meta.get("source"))
         in_place = need(meta, "in_place", bool)
         out = source if in_place else archive_name(meta.get("out"), new=True)
-        alpha = need(meta, "alpha", str, "text such as '1,2'")
         force = need(meta, "force", bool)
-        options = {k: need(meta, k, (int, float)) for k in ("gain", "alpha_bound") if meta.get(k) is not None}
-        self._stored(source)
+        alpha = self._enc_alpha(self._stored(source), meta, msg.body)
         if out == source and not in_place:
             raise ProtocolError("refused", "the output names the source archive", "scale it in place instead")
         if not in_place and os.path.lexists(self.root / out) and not force:
@@ -363,8 +414,7 @@ class MemoryService(Service):
 
         def run() -> None:
             try:
-                metrics = scale_file(self.root / source, parse_alpha(alpha), self.root / out, in_place, force=force,
-                                     **options)
+                metrics = scale_file(self.root / source, alpha, self.root / out, in_place, force=force)
                 metrics.update(source=source, path=out)
                 job.reply = Message(Kind.SCALED, msg.session, msg.step, _json_safe(metrics))
                 self.log(f"scale {source} -> {out}: {metrics.get('steps')} steps, "

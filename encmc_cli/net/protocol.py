@@ -12,16 +12,18 @@ from __future__ import annotations
 import json
 import math
 import struct
+import warnings
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any
 
 import numpy as np
 
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, WeakKeyWarning
 
 MAGIC = b"EMCP"
-VERSION = 1
+#: Version 2: SCALE carries Enc(α) made by the client, never α (PROTOCOL.md, "Versions").
+VERSION = 2
 #: magic (4), version (1), type (1), reserved (2, zero), session id (16), step counter (8), big-endian.
 HEADER = struct.Struct(">4sBBH16sQ")
 SESSION_BYTES = 16
@@ -51,6 +53,8 @@ class Kind(IntEnum):
     SCALE = 25        # client -> memory: scale an archive, keyless, on the memory
     SCALED = 26
     ACK = 27          # memory -> client: a ROWS block was written (flow control)
+    DESCRIBE = 28     # client -> memory: an archive's public key and signals (to encrypt α under)
+    DESCRIPTION = 29
     ERROR = 31
 
 
@@ -172,13 +176,17 @@ MAX_KEY_BITS = 16384
 
 def public_key(meta: dict[str, Any], where: str):  # noqa: ANN201 - a PublicKey
     """The public key in field ``public_key``, its size checked before it is validated."""
-    from encmc_cli.crypto.public import public_key_from_fields
+    from encmc_cli.crypto.public import SECURE_BITS, public_key_from_fields
 
     fields = need(meta, "public_key", dict, "an object")
     p = fields.get("p")
     if not isinstance(p, str) or len(p) > MAX_KEY_BITS // 4 + 2:
         raise ProtocolError("refused", f"the key's p is missing or longer than {MAX_KEY_BITS} bits")
-    return public_key_from_fields(fields, where)
+    key = public_key_from_fields(fields, where)
+    if key.group.bits < SECURE_BITS:  # a service serving such a key says so (once: see cli.app)
+        warnings.warn(f"{where} carries a {key.group.bits}-bit key, which is breakable: for reproducing the paper "
+                      "only", WeakKeyWarning, stacklevel=2)
+    return key
 
 
 def rows_of(body: bytes | memoryview, count: int, w: int) -> np.ndarray:

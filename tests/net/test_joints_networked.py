@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import assert_one_line_error, run_encmc
+from conftest import run_encmc
 import netkit
 from netkit import zkey, zpub
 
@@ -46,12 +46,18 @@ def test_two_joints_through_the_controller_and_the_memory_services(tmp_path, key
             if not key.startswith("step_"):  # timings differ, the decoded loop does not
                 assert served["joints"][name][key] == value, (name, key)
     assert served["controller_misses"] == 0 and (root / "two.h5").is_file()
-    # per-joint signals on the memory; scaled there (one pair for every joint), replayed through the controller
+    # per-joint signals on the memory; scaled there (one pair for every joint, and a pair per joint: the client
+    # encrypts each signal's α itself), replayed through the controller
     report = _json(run_encmc("inspect", f"{url}/two", "--json", *mem))
     assert [s["name"] for s in report["signals"]] == ["theta.yaw", "tau_ext.yaw", "theta.pitch", "tau_ext.pitch"]
     assert run_encmc("scale", f"{url}/two", "--alpha", "2,1", "--out", f"{url}/two2", *mem).returncode == 0
-    assert_one_line_error(run_encmc("scale", f"{url}/two", "--alpha", "yaw=2,1", "--out", f"{url}/x", *mem),
-                          "per joint")
+    per_joint = _json(run_encmc("scale", f"{url}/two", "--alpha", "yaw=2,1;pitch=1,3", "--out", f"{url}/x",
+                                "--json", *mem))
+    assert per_joint["alpha"] == {"yaw": [2.0, 1.0], "pitch": [1.0, 3.0]}
+    applied = _json(run_encmc("replay", f"{url}/x", "--key", str(key128), "--json", *mem))
+    # the α a replay applies is Enc(α)'s decryption: α within its encoding (the nearest element of G to α γ_α)
+    assert {j: m["alpha"] for j, m in applied["joints"].items()} == {
+        "yaw": pytest.approx([2.0, 1.0], abs=1e-5), "pitch": pytest.approx([1.0, 3.0], abs=1e-5)}
     replayed = _json(run_encmc("replay", f"{url}/two2", "--key", str(key128), "--json", *remote, *mem[:2]))
     assert set(replayed["joints"]) == {"yaw", "pitch"} and replayed["controller_misses"] == 0
     assert controller.stop() == 0

@@ -21,8 +21,10 @@ from conftest import assert_one_line_error, run_encmc
 from netkit import raw_client, zkey, zpub
 
 from encmc_cli.loops.recording import record_session
+from encmc_cli.memory.edits import encrypt_alpha, stored_signals
 from encmc_cli.memory.format import width
 from encmc_cli.memory.reader import open_archive
+from encmc_cli.net.memory_client import scale_message
 from encmc_cli.net.memory_service import MAX_JOBS, MAX_PIECE, _file_version, _json_safe, archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
 from encmc_cli.net.transport import load_public
@@ -60,9 +62,15 @@ def _refused(reply: Message, code: str, message: str) -> None:
     assert reply.meta["code"] == code and message in reply.meta["message"], reply.meta
 
 
-def _scale(source: str, **meta) -> Message:  # noqa: ANN003
-    return Message(Kind.SCALE, secrets.token_bytes(16), 1, {"source": source, "alpha": "2", "in_place": False,
-                                                            "force": False, **meta})
+@pytest.fixture(scope="module")
+def alpha(stored):  # noqa: ANN001, ANN201
+    """Enc(2, 2) under the stored recording's key, as a client makes it."""
+    with open_archive(stored, content=False) as archive:
+        return encrypt_alpha(archive.public_key, stored_signals(archive), (2.0, 2.0))
+
+
+def _scale(alpha, source: str, out: str | None = None, force: bool = False) -> Message:  # noqa: ANN001
+    return scale_message(source, alpha, out, False, force)
 
 
 def test_an_upload_id_or_name_already_open_is_refused_and_the_first_upload_goes_on(sk128, memory, client,
@@ -167,22 +175,45 @@ def test_get_refuses_another_version_of_the_file_and_an_offset_past_its_end(memo
              "failed", "a.h5 changed while it was being read")
 
 
-def test_scale_requests_that_would_lose_or_clash_are_refused(memory, client, stored) -> None:
+def test_scale_requests_that_would_lose_or_clash_are_refused(memory, client, stored, alpha) -> None:
     shutil.copy(stored, memory.root / "a.h5")
     shutil.copy(stored, memory.root / "b.h5")
     before = {p.name: p.read_bytes() for p in memory.root.iterdir()}
-    _refused(_ask(client, _scale("a", out="a")), "refused", "the output names the source archive")
-    _refused(_ask(client, _scale("a", out="b")), "exists", "b.h5 already exists on the memory")
-    _refused(_ask(client, _scale("missing", out="c")), "not-found", "missing.h5 is not stored on this memory")
+    _refused(_ask(client, _scale(alpha, "a", out="a")), "refused", "the output names the source archive")
+    _refused(_ask(client, _scale(alpha, "a", out="b")), "exists", "b.h5 already exists on the memory")
+    _refused(_ask(client, _scale(alpha, "missing", out="c")), "not-found", "missing.h5 is not stored on this memory")
     assert {p.name: p.read_bytes() for p in memory.root.iterdir()} == before
 
 
-def test_a_scaling_the_memory_cannot_read_alpha_for_is_answered_failed(memory, client, stored) -> None:
+def test_a_scaling_with_an_enc_alpha_the_memory_cannot_use_is_refused(memory, client, stored, alpha,
+                                                                      sk2048) -> None:
+    """α itself (a version-1 field), Enc(α) under another key, a row that is not a ciphertext of the archive's
+    group, Enc(α) for other signals than the archive's, or no gain: each refused before any work, nothing
+    written, and the memory serves on."""
+    import dataclasses
+
+    from encmc_cli.crypto.elgamal import CipherArray
     shutil.copy(stored, memory.root / "a.h5")
-    reply = _ask(client, _scale("a", out="c", alpha="two"))
-    assert reply.kind == Kind.ERROR and reply.meta["code"] == "failed", reply.meta
-    assert "two" in reply.meta["message"], reply.meta
+    with_alpha = _scale(alpha, "a", out="c")
+    with_alpha.meta["alpha"] = "2,2"
+    _refused(_ask(client, with_alpha), "malformed", "a SCALE carries Enc(α) made by the client, not α")
+    with open_archive(stored, content=False) as archive:
+        signals = stored_signals(archive)
+    other_key = encrypt_alpha(sk2048.public, signals, (2.0, 2.0))
+    _refused(_ask(client, _scale(other_key, "a", out="c")), "refused", "not the archive's")
+    name, first = next(iter(alpha.factors.items()))
+    group = first.group
+    outside = CipherArray(group, [group.p - 1], [2], (1,), first.gain, first.magnitude_bits)  # p - 1 ∉ G
+    forged = dataclasses.replace(alpha, factors={**alpha.factors, name: outside})
+    _refused(_ask(client, _scale(forged, "a", out="c")), "refused", "is not a ciphertext of the archive's group")
+    fewer = dataclasses.replace(alpha, factors=dict(list(alpha.factors.items())[:1]))
+    reply = _ask(client, _scale(fewer, "a", out="c"))
+    assert reply.kind == Kind.ERROR and "give Enc(α) for every stored signal" in reply.meta["message"], reply.meta
+    no_gain = _scale(alpha, "a", out="c")
+    del no_gain.meta["gain"]
+    _refused(_ask(client, no_gain), "malformed", "field 'gain' is missing")
     assert sorted(p.name for p in memory.root.iterdir()) == ["a.h5"]
+    assert _ask(client, _scale(alpha, "a", out="c")).kind == Kind.SCALED
 
 
 def _burst(client, messages: list[Message], timeout: float = 300) -> dict[bytes, Message]:  # noqa: ANN001
@@ -200,10 +231,10 @@ def _burst(client, messages: list[Message], timeout: float = 300) -> dict[bytes,
     return replies
 
 
-def test_scalings_at_once_are_bounded(memory, client, stored) -> None:
+def test_scalings_at_once_are_bounded(memory, client, stored, alpha) -> None:
     for n in range(MAX_JOBS + 1):
         shutil.copy(stored, memory.root / f"a{n}.h5")
-    jobs = [_scale(f"a{n}", out=f"out{n}") for n in range(MAX_JOBS + 1)]
+    jobs = [_scale(alpha, f"a{n}", out=f"out{n}") for n in range(MAX_JOBS + 1)]
     replies = _burst(client, jobs)
     _refused(replies[jobs[-1].session], "busy", f"the memory is running {MAX_JOBS} scalings")
     assert [replies[job.session].kind for job in jobs[:MAX_JOBS]] == [Kind.SCALED] * MAX_JOBS
@@ -212,14 +243,14 @@ def test_scalings_at_once_are_bounded(memory, client, stored) -> None:
 
 
 def test_a_scaling_into_a_name_being_written_or_out_of_a_source_being_scaled_is_busy(sk128, memory, client,
-                                                                                      stored) -> None:
+                                                                                      stored, alpha) -> None:
     shutil.copy(stored, memory.root / "a.h5")
     shutil.copy(stored, memory.root / "b.h5")
     put = _put(sk128, "arriving")
-    running = _scale("a", out="out")
-    into_upload = _scale("b", out="arriving", force=True)
-    out_of_running = _scale("a", out="other")
-    into_running = _scale("b", out="out", force=True)
+    running = _scale(alpha, "a", out="out")
+    into_upload = _scale(alpha, "b", out="arriving", force=True)
+    out_of_running = _scale(alpha, "a", out="other")
+    into_running = _scale(alpha, "b", out="out", force=True)
     replies = _burst(client, [put, running, into_upload, out_of_running, into_running])
     assert replies[put.session].kind == Kind.ACK and replies[running.session].kind == Kind.SCALED
     _refused(replies[into_upload.session], "busy", "arriving.h5 is being written")
@@ -229,14 +260,14 @@ def test_a_scaling_into_a_name_being_written_or_out_of_a_source_being_scaled_is_
     assert sorted(p.name for p in memory.root.iterdir()) == ["a.h5", "b.h5", "out.h5"]
 
 
-def test_a_reply_to_a_client_that_has_gone_is_dropped_and_the_memory_serves_on(memory, client, stored,
+def test_a_reply_to_a_client_that_has_gone_is_dropped_and_the_memory_serves_on(memory, client, stored, alpha,
                                                                                 tkeys) -> None:
     """A client that asks for a scaling and disconnects before the answer: the answer has nowhere to go and is
     dropped (ROUTER_MANDATORY off), and the memory goes on serving the next client."""
     shutil.copy(stored, memory.root / "a.h5")
     gone = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
     gone.wait_connected(10, "--memory-key")
-    gone.socket.send_multipart(_scale("a", out="out").frames())
+    gone.socket.send_multipart(_scale(alpha, "a", out="out").frames())
     gone.close()
     deadline = time.monotonic() + 60
     while not (memory.root / "out.h5").exists():  # the scaling finishes and its answer is sent to no one
@@ -284,9 +315,9 @@ def test_a_stored_name_is_a_plain_file_name() -> None:
     assert archive_name("x" * 125) == "x" * 125 + ".h5"  # with the .h5, the 128 characters PROTOCOL.md allows
 
 
-def test_a_memory_stopped_mid_scaling_tells_its_client_and_publishes_nothing(memory, client, stored) -> None:
+def test_a_memory_stopped_mid_scaling_tells_its_client_and_publishes_nothing(memory, client, stored, alpha) -> None:
     shutil.copy(stored, memory.root / "a.h5")
-    job = _scale("a", out="out")
+    job = _scale(alpha, "a", out="out")
     client.socket.send_multipart(job.frames())
     deadline = time.monotonic() + 30
     while not any(p.name.endswith(".tmp") for p in memory.root.iterdir()):  # the scaling has begun its output
