@@ -83,6 +83,14 @@ def assert_one_line_error(proc: subprocess.CompletedProcess[str], *needles: str)
         assert needle in lines[0], lines[0]
 
 
+def beside_weak_key_warnings(stderr: str) -> list[str]:
+    """``stderr``'s lines but the warnings every use of a 128-bit key or archive gives (the tests' keys are the
+    paper's 128 bits): what a test asserts is the rest, exactly."""
+    weak = ("warning: a 128-bit key is breakable", "is encrypted under a 128-bit key, which is breakable")
+    return [line for line in stderr.strip().splitlines()
+            if not (line.startswith("warning:") and any(w in line for w in weak))]
+
+
 def record_lab(root: Path) -> Path:
     """``root`` with a 128-bit key pair (lab.key, lab.pub) and a 0.2 s recording (a.h5), made by the command line."""
     assert run_encmc("keygen", "--bits", "128", "--out", "lab", cwd=root).returncode == 0

@@ -27,6 +27,7 @@ from encmc_cli.memory.reader import Archive
 from encmc_cli.net.addresses import canonical, is_memory, local_copy
 from encmc_cli.plots import figure_target, write_figures
 from encmc_cli.results import Replay
+from encmc_cli.robots.mujoco import MODELS
 from encmc_cli.sim.scenarios import Scenario, get_scenario
 
 __all__ = ["replay"]
@@ -138,6 +139,12 @@ def _scenario(opened: Archive, source: Path, scenario: str | None, overrides: di
         raise ParameterError(f"{source} was recorded on robots of one's own (record_session(robots=...))",
                              "replay it on such a robot with encmc_cli.loops.loading.loading_steps("
                              "robot=...), or give «set:robot.model»=...")
+    named = robot["robot.model"]
+    if "robot.model" not in (overrides or {}) and named not in ("builtin", *MODELS):
+        # a model file is code-like input (MJCF includes other files, MuJoCo parses it): loaded only when the user
+        # names it, never because an archive (which anyone may have written) does
+        raise ParameterError(f"{source} was recorded on the model file {named[:200]}, which encmc loads only when "
+                             "you name it", f"check the file, then give «set:robot.model»={named[:200]}")
     if scenario is not None and "robot.model" not in (overrides or {}) \
             and chosen.robot.model != robot["robot.model"]:  # the archive's arm would silently win
         raise ParameterError(f"«scenario» {scenario} is on the robot '{chosen.robot.model}', but {source} was "

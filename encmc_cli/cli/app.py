@@ -16,7 +16,7 @@ from encmc_cli import __version__
 from encmc_cli.cli import streams
 from encmc_cli.cli.helpstyle import Commands
 from encmc_cli.cli.render import described, emit_json, err, fail, flag, interrupted, out, path_error, warn
-from encmc_cli.errors import EncmcError, EncmcWarning
+from encmc_cli.errors import EncmcError, EncmcWarning, WeakKeyWarning
 from encmc_cli.infra import interrupts
 
 app = typer.Typer(
@@ -43,11 +43,19 @@ def _root(
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
-    """encmc's own warnings (weak keys, disclosures) as one 'warning:' line; others as Python prints them."""
+    """encmc's own warnings (weak keys, disclosures) as one 'warning:' line; others as Python prints them. A weak
+    key is said once per command (or service): the key, its archives and their copies all say the same."""
+    if issubclass(category, WeakKeyWarning):
+        if _weak_said:
+            return
+        _weak_said.append(True)
     if issubclass(category, EncmcWarning):
         warn(message.render(flag) if isinstance(message, EncmcWarning) else str(message))
     else:
         _default_showwarning(message, category, filename, lineno, file, line)
+
+
+_weak_said: list[bool] = []
 
 
 _default_showwarning = warnings.showwarning

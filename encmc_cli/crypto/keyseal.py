@@ -46,11 +46,12 @@ def unseal(sealed: Any, passphrase: bytes, fingerprint: str, source: str) -> int
             raise KeyFileError(f"{source}: unknown key protection {sealed['kdf']}/{sealed['cipher']}",
                                "this encmc reads scrypt/aes-256-gcm")
         n, r, p = (int(sealed[k]) for k in ("n", "r", "p"))
+        # n < 2^(16 r) is RFC 7914's own bound (N < 2^(128 r / 8)), which OpenSSL enforces as a MemoryError
         if not (2 <= n and n & (n - 1) == 0 and 1 <= r and 1 <= p <= SCRYPT_MAX_P
-                and 128 * n * r <= SCRYPT_MAX_MEMORY):
+                and 128 * n * r <= SCRYPT_MAX_MEMORY and n < 1 << (16 * r)):
             raise KeyFileError(f"{source}: scrypt parameters n={n}, r={r}, p={p} are beyond what encmc accepts "
-                               f"(128 n r <= {SCRYPT_MAX_MEMORY >> 20} MiB, p <= {SCRYPT_MAX_P})",
-                               "the file is corrupt or was crafted")
+                               f"(n a power of two below 2^(16 r), 128 n r <= {SCRYPT_MAX_MEMORY >> 20} MiB, "
+                               f"p <= {SCRYPT_MAX_P})", "the file is corrupt or was crafted")
         salt, nonce, box = (bytes.fromhex(sealed[k]) for k in ("salt", "nonce", "ciphertext"))
         kek = _kek(passphrase, salt, n, r, p)
         raw = AESGCM(kek).decrypt(nonce, box, fingerprint.encode())
@@ -61,4 +62,7 @@ def unseal(sealed: Any, passphrase: bytes, fingerprint: str, source: str) -> int
                            "give the passphrase the key was written with") from None
     except (KeyError, TypeError, ValueError, AttributeError):
         raise KeyFileError(f"{source}: field 's_sealed' is malformed", "the file is corrupt") from None
+    except MemoryError:  # scrypt's memory within the bound above, but not available on this machine now
+        raise KeyFileError(f"{source}: this machine has not the memory its scrypt parameters need ({128 * n * r >> 20} "
+                           "MiB)", "free some memory, or re-seal the key with 'encmc seal' on a larger machine") from None
     return int.from_bytes(raw, "big")

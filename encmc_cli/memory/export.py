@@ -24,10 +24,12 @@ def check_table_path(out: Path, doing: str = "write", fix: str = "name the outpu
 
 def write_table(out: Path, columns: dict[str, np.ndarray], units: dict[str, str] | None = None,
                 force: bool = False) -> None:
-    """Equal-length columns to .csv (header row) or .npz (plus a 'units' array), atomically."""
+    """Equal-length columns to .csv (header row) or .npz (plus a 'units' array), atomically, mode 0600: every table
+    written here (export's, replay's) holds decrypted motion, which belongs with the secret key, not with the
+    archive."""
     check_table_path(out)
     suffix = out.suffix.lower()
-    with atomic_output(out, force=force) as tmp:
+    with atomic_output(out, force=force, mode=0o600) as tmp:
         if suffix == ".csv":
             np.savetxt(tmp, np.column_stack(list(columns.values())), delimiter=",", header=",".join(columns),
                        comments="", fmt="%.9g")

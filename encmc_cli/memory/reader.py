@@ -13,6 +13,7 @@ import errno
 import hashlib
 import math
 import re
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -23,12 +24,13 @@ from gmpy2 import mpz
 
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.encoding import integer_bound_bits
-from encmc_cli.crypto.public import PublicKey, public_key_from_fields
-from encmc_cli.errors import ArchiveError, EncmcError
+from encmc_cli.crypto.public import SECURE_BITS, PublicKey, public_key_from_fields
+from encmc_cli.errors import ArchiveError, EncmcError, WeakKeyWarning
 from encmc_cli.memory.format import (FORMAT, PIN_ROWS, SCHEME, VERSION, Check, Rows, SignalSpec, chunk_size,
                                      content_digest, from_rows, plain, rows_digest, signal_name, stream_keys, width)
 from encmc_cli.memory.provenance import EntryReport, entry_digest, history_failure, verify_history
-from encmc_cli.memory.validation import (REQUIRED, REQUIRED_SIGNAL, broken_signal_rule, invalid_signal_values,
+from encmc_cli.memory.validation import (MAX_HISTORY_ROWS, REQUIRED, REQUIRED_SIGNAL, broken_history_entry,
+                                         broken_signal_rule, invalid_signal_values, storage_problem,
                                          unknown_content)
 #: A joint's name: no "." (it separates quantity and joint in a signal's name) and no "," (session ``joints``).
 _JOINT = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -226,6 +228,42 @@ class Archive:
                 self._fail("structure", f"/{path} has shape {ds.shape} and type {ds.dtype}, "
                            f"expected ({self.steps}, 2, {w}) uint8", "the file is damaged")
         self._pass("checksum filter", "fletcher32 on every ciphertext dataset")
+        self._check_storage(w)
+
+    def _check_storage(self, w: int) -> None:
+        """Every dataset in the file, before a byte of any is read: a signal's term (shape checked above), a
+        history entry's small ciphertext rows, or nothing the format declares; none kept outside the file or
+        declaring more than it stores (:func:`~encmc_cli.memory.validation.storage_problem`), so that no crafted
+        file can make a reader hang or run out of memory."""
+        f = self._f
+        streams = {path for _, _, path in self.streams}
+        found: list[tuple[str, h5py.Dataset]] = []
+        f.visititems(lambda path, obj: found.append((path, obj)) if isinstance(obj, h5py.Dataset) else None)
+        size = f.id.get_filesize()
+        for path in sorted(streams):  # a link could lead a read into another file
+            if not isinstance(f.get(path, getlink=True), h5py.HardLink):
+                self._fail("storage", f"/{path} is a link, not a dataset of the archive", "the file was not "
+                           "written by encmc")
+        for path, ds in found:
+            parts = path.split("/")
+            if path not in streams and not (len(parts) == 3 and parts[0] == "history"):
+                self._fail("storage", f"/{path} is a dataset the archive format does not declare",
+                           "remove it (encmc reads no content it does not know), or restore the file from a copy")
+            if path not in streams and not (ds.dtype == np.uint8 and ds.ndim == 3 and ds.shape[1:] == (2, w)
+                                            and ds.shape[0] <= MAX_HISTORY_ROWS):
+                self._fail("storage", f"/{path} has shape {ds.shape} and type {ds.dtype}, expected at most "
+                           f"{MAX_HISTORY_ROWS} ciphertext rows ({w}-byte components)", "the file is damaged")
+            problem = storage_problem(ds, size)
+            if problem is not None:
+                self._fail("storage", f"/{path} {problem}", "the file was not written by encmc")
+        names = sorted(self.signals)
+        for name in sorted(f["history"]):
+            entry = f["history"][name]
+            problem = (broken_history_entry(name, entry, names, w) if isinstance(entry, h5py.Group)
+                       else f"/history/{name} is not an entry")
+            if problem is not None:
+                self._fail("storage", problem, "the file is damaged")
+        self._pass("storage", "every dataset declared, stored in the file, within its size")
 
     def _check_content(self) -> None:
         for _ in self.stream(check_members=True):
@@ -381,6 +419,12 @@ class Archive:
         spec = self.signals[name]
         return CipherArray(self.public_key.group, c1, c2, (len(c1),), spec.gain, spec.magnitude_bits)
 
+    @property
+    def signed(self) -> bool:
+        """Whether any entry of the edit history carries a signature (which every reader then verifies)."""
+        with self._guard("history"):
+            return any("signature" in self._f["history"][name].attrs for name in self._f["history"])
+
     def provenance(self, trusted: list[str]) -> list[EntryReport]:
         """The edit history's chain and signatures (provenance.verify_history); reads the data once."""
         with self._guard("history"):
@@ -455,19 +499,36 @@ def open_archive(path: str | Path, verify: bool = True, content: bool = True, lo
         except BaseException:
             archive.close()
             raise
+        warn_if_weak(archive)
     return archive
+
+
+def warn_if_weak(archive: Archive) -> None:
+    """A :class:`~encmc_cli.errors.WeakKeyWarning` for an archive under a key below 2048 bits: every command and
+    service that reads one says so."""
+    bits = archive.public_key.group.bits if archive.public_key is not None else SECURE_BITS
+    if bits < SECURE_BITS:
+        warnings.warn(f"{archive.path.name} is encrypted under a {bits}-bit key, which is breakable: for "
+                      f"reproducing the paper only (use keys of {SECURE_BITS} bits or more for anything real)",
+                      WeakKeyWarning, stacklevel=3)
 
 
 def open_trusted(path: str | Path, trusted: list[str] = (), content: bool = True, locking: bool = True) -> Archive:
     """Open and verify an archive before any work: every check (the content too, unless ``content=False``), and
     with ``trusted`` (signers' public keys, hex) the edit history against them
-    (:func:`~encmc_cli.memory.provenance.history_failure`); raises the one-line ArchiveError of the first failure."""
+    (:func:`~encmc_cli.memory.provenance.history_failure`); raises the one-line ArchiveError of the first failure.
+    Without ``trusted``, a history that carries a signature is verified all the same (an invalid signature, or a
+    signed manifest that no longer matches, is refused whether or not trust was asked for); only an absent
+    signature is allowed."""
     opened = open_archive(path, verify=True, content=content, locking=locking)
     try:
+        failure = None
         if trusted:
             failure = history_failure(opened.path, opened.provenance(list(trusted)), trusted_required=True)
-            if failure is not None:
-                raise failure
+        elif opened.signed:
+            failure = history_failure(opened.path, opened.provenance([]))
+        if failure is not None:
+            raise failure
     except BaseException:
         opened.close()
         raise
@@ -494,4 +555,5 @@ def inspect_archive(path: str | Path) -> tuple[Archive | None, list[Check], Arch
         archive.verify()
     except ArchiveError as exc:
         return archive, archive.checks, exc
+    warn_if_weak(archive)
     return archive, archive.checks, None

@@ -11,11 +11,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import h5py
+import numpy as np
 
-from encmc_cli.memory.format import SignalSpec
+from encmc_cli.memory.format import SignalSpec, plain
 
 __all__ = ["REQUIRED", "SIGNAL_VALUES", "SignalRule", "SIGNAL_RULES", "SIGNAL_ATTRIBUTES_SINCE", "REQUIRED_SIGNAL",
-           "broken_signal_rule", "invalid_signal_values", "unknown_content"]
+           "HISTORY_NUMBERS", "HISTORY_DATASETS", "MAX_HISTORY_ROWS", "broken_signal_rule", "broken_history_entry",
+           "invalid_signal_values", "storage_problem", "unknown_content"]
 
 #: The attributes every archive's root, /key and /session must have (any version).
 REQUIRED = {"/": ("format", "format_version", "created_by", "complete", "content_digest"),
@@ -94,6 +96,51 @@ def broken_signal_rule(group: h5py.Group, name: str, version: Any) -> str | None
     for rule in SIGNAL_RULES:
         if rule.applies(version) and not rule.holds(group):
             return rule.message.format(name=name, version=version)
+    return None
+
+
+#: The positive numbers each kind of history entry must hold (archives/README.md, "Operation-specific history
+#: attributes"): what replay decodes a scaling's Enc(α) with, and what a retiming was made with.
+HISTORY_NUMBERS = {"scale": ("gain_alpha", "alpha_bound"), "retime": ("factor", "gain_weight")}
+#: The datasets each kind of history entry must hold for every stored signal S: a scaling's Enc(α_S).
+HISTORY_DATASETS = {"scale": ("alpha_{signal}",)}
+#: The most rows a history entry's dataset may hold (a scaling's Enc(α) is one; the format has no bigger one).
+MAX_HISTORY_ROWS = 64
+
+
+def broken_history_entry(name: str, entry: h5py.Group, signals: list[str], w: int) -> str | None:
+    """What history entry ``name`` lacks that a reader will use (the numbers and datasets of its operation, see
+    :data:`HISTORY_NUMBERS`, :data:`HISTORY_DATASETS`; ``w``: the archive's row width), or None. Checked when the
+    archive is opened, so that a forged entry stops a replay before its loop, not after it."""
+    operation = plain(entry.attrs.get("operation"))
+    if not isinstance(operation, str):
+        return f"/history/{name} has no operation"
+    for attr in HISTORY_NUMBERS.get(operation, ()):
+        value = plain(entry.attrs.get(attr))
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not _positive(value):
+            return f"attribute '{attr}' of /history/{name} ({operation}) is missing or not a positive number"
+    for pattern in HISTORY_DATASETS.get(operation, ()):
+        for signal in signals:
+            dataset = pattern.format(signal=signal)
+            ds = entry.get(dataset)
+            if not isinstance(ds, h5py.Dataset) or ds.dtype != np.uint8 or ds.shape != (1, 2, w):
+                return f"/history/{name} ({operation}) has no ciphertext row {dataset}"
+    return None
+
+
+def storage_problem(ds: h5py.Dataset, file_size: int) -> str | None:
+    """Why reading all of ``ds`` could hang a reader or exhaust its memory, or None; checked before a byte of it is
+    read: data kept outside the file (a virtual dataset's sources; external storage, which may be a FIFO or
+    /dev/zero), storage that does not hold what the shape declares (unallocated chunks, which a read fills with
+    zeros for as long as the shape says), or more data than the file has bytes."""
+    if ds.is_virtual:
+        return "is a virtual dataset (its data is in other files)"
+    if ds.external:
+        return "keeps its data outside the file (external storage)"
+    if ds.nbytes > file_size:
+        return f"declares {ds.nbytes:,} bytes of data, more than the file's {file_size:,}"
+    if ds.id.get_storage_size() < ds.nbytes:
+        return "declares more data than it stores (unallocated chunks)"
     return None
 
 

@@ -142,3 +142,22 @@ def test_record_realtime_and_sparse_report_what_they_did(workdir: Path, tmp_path
     replay = run_encmc("replay", str(tmp_path / "rt.h5"), "--key", str(workdir / "k.key"), "--realtime", "--json")
     assert replay.returncode == 0, replay.stderr
     assert "deadline_misses" in json.loads(replay.stdout)
+
+
+def test_decrypted_outputs_are_written_for_the_key_holder_only(tmp_path: Path, sk128) -> None:
+    """export --out and replay --out write the decrypted motion: mode 0600, as --truth and the secret key are
+    (a lab's umask of 022 would otherwise publish it to every user of the machine)."""
+    import stat
+
+    from encmc_cli.crypto import keyfiles
+    from encmc_cli.loops.recording import record_session
+    from encmc_cli.sim.scenarios import get_scenario
+
+    keyfiles.save_key_pair(sk128, tmp_path / "k")
+    record_session(get_scenario("free").override({"duration": 0.2}), sk128, tmp_path / "a.h5")
+    for args, out in ((["export", "a.h5", "--key", "k.key", "--out", "m.csv"], "m.csv"),
+                      (["export", "a.h5", "--key", "k.key", "--out", "m.npz"], "m.npz"),
+                      (["replay", "a.h5", "--key", "k.key", "--out", "r.csv"], "r.csv")):
+        proc = run_encmc(*args, cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr
+        assert stat.S_IMODE((tmp_path / out).stat().st_mode) == 0o600, out

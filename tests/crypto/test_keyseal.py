@@ -209,7 +209,8 @@ def _sealed_with(s: int, passphrase: bytes, fingerprint: str, n: int, r: int, p:
             "nonce": nonce.hex(), "ciphertext": box.hex()}
 
 
-@pytest.mark.parametrize("n, r, p", [(2, 1, 1), (4, 1, 4), (2**18, 8, 1)])  # the last: 128 n r = 256 MiB
+@pytest.mark.parametrize("n, r, p", [(2, 1, 1), (4, 1, 4), (2**18, 8, 1), (2**15, 1, 1)])
+# (2**18, 8, 1): 128 n r = 256 MiB; (2**15, 1, 1): the largest n for r = 1 (n < 2^(16 r))
 def test_scrypt_costs_at_the_caps_edges_are_taken(n: int, r: int, p: int) -> None:
     from encmc_cli.crypto import keyseal
 
@@ -218,14 +219,16 @@ def test_scrypt_costs_at_the_caps_edges_are_taken(n: int, r: int, p: int) -> Non
 
 
 @pytest.mark.parametrize("n, r, p", [(1, 1, 1), (0, 1, 1), (3, 1, 1), (6, 1, 1), (2, 0, 1), (2, 1, 0), (2, 1, 5),
-                                     (2**18, 9, 1), (2**19, 8, 1), (1024, 2049, 1)])  # the last: 128 n r just over
+                                     (2**18, 9, 1), (2**19, 8, 1), (1024, 2049, 1), (2**16, 1, 1), (2**17, 1, 1)])
+# (1024, 2049, 1): 128 n r just over; (2**16, 1, 1): n = 2^(16 r), within the memory cap, which OpenSSL refuses
 def test_scrypt_costs_just_beyond_the_caps_edges_are_refused(n: int, r: int, p: int) -> None:
     from encmc_cli.crypto import keyseal
 
     sealed = {"kdf": "scrypt", "salt": "00" * 16, "n": n, "r": r, "p": p, "cipher": "aes-256-gcm",
               "nonce": "00" * 12, "ciphertext": "00" * 32}
     with pytest.raises(KeyFileError, match=f"k.key: scrypt parameters n={n}, r={r}, p={p} are beyond what encmc "
-                                           "accepts \\(128 n r <= 256 MiB, p <= 4\\)"):
+                                           "accepts \\(n a power of two below 2\\^\\(16 r\\), 128 n r <= 256 MiB, "
+                                           "p <= 4\\)"):
         keyseal.unseal(sealed, b"pw", "f" * 64, "k.key")
 
 

@@ -64,7 +64,7 @@ def test_archive_is_self_describing(recorded, sk128) -> None:
         assert archive.signals["tau_ext"].unit == "N m"
         assert archive.history[0]["operation"] == "record"
         assert [c.name for c in archive.checks] == ["format", "complete", "structure", "public key",
-                                                    "checksum filter", "ciphertexts", "content digest"]
+                                                    "checksum filter", "storage", "ciphertexts", "content digest"]
         assert all(c.ok for c in archive.checks)
     with h5py.File(path) as f:
         ds = f["signals/theta/ciphertext"]

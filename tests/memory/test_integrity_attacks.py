@@ -13,7 +13,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, run_encmc
+from conftest import assert_one_line_error, beside_weak_key_warnings, run_encmc
 
 import encmc_cli as encmc
 from encmc_cli.errors import ArchiveError
@@ -122,6 +122,32 @@ def test_commands_with_trust_refuse_before_any_work(lab: Path, tmp_path: Path, c
     assert_one_line_error(run_encmc(*command, cwd=tmp_path), "not signed")
 
 
+@pytest.mark.parametrize("command", [
+    ["replay", "rec.h5", "--key", "k.key", "--out", "out.csv"],
+    ["export", "rec.h5", "--key", "k.key", "--out", "out.csv"],
+    ["scale", "rec.h5", "--alpha", "2", "--out", "out.h5"],
+    ["retime", "rec.h5", "--factor", "2", "--out", "out.h5"],
+], ids=["replay", "export", "scale", "retime"])
+def test_a_signature_present_is_verified_without_trust_too(lab: Path, tmp_path: Path, command: list[str]) -> None:
+    """Without --trust an absent signature is allowed, but one that is there is checked: an INVALID signature or
+    a signed manifest that no longer matches is refused by every command, before any work (encmc 0.4 accepted
+    both in silence, while 'inspect --verify' exited 1 on them)."""
+    path = _copy(lab, tmp_path)
+    _forge(path, lambda f: f["signals/theta"].attrs.__setitem__("gain", f["signals/theta"].attrs["gain"] / 3))
+    assert_one_line_error(run_encmc(*command, cwd=tmp_path), "manifest does not match")
+    path = _copy(lab, tmp_path)
+    with h5py.File(path, "r") as f:
+        signature = str(fmt.plain(f["history/0000"].attrs["signature"]))
+    flipped = ("0" if signature[0] != "0" else "1") + signature[1:]
+    _forge(path, lambda f: fmt.set_attr(f["history/0000"], "signature", flipped))
+    assert_one_line_error(run_encmc(*command, cwd=tmp_path), "signature is INVALID")
+    assert not list(tmp_path.glob("out.*"))
+    unsigned = _copy(lab, tmp_path)  # no signature at all: allowed without --trust
+    _forge(unsigned, lambda f: [f["history/0000"].attrs.__delitem__(n) for n in ("signature", "signer")])
+    proc = run_encmc(*command, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_replay_verifies_the_content_before_the_first_step(lab: Path, tmp_path: Path) -> None:
     """An archive multiplied by Enc(2) with a stale digest: encmc 0.1 ran its steps before the digest failed."""
     path = _copy(lab, tmp_path)
@@ -180,7 +206,7 @@ def test_signing_an_unverified_source_warns(lab: Path, tmp_path: Path) -> None:
     assert proc.returncode == 0 and "warning: --sign-key without --trust" in proc.stderr
     proc = run_encmc("scale", path.name, "--alpha", "2", "--out", "t.h5", "--sign-key", "alice.sign", "--trust",
                      "alice.sign.pub", cwd=tmp_path)
-    assert proc.returncode == 0 and "warning" not in proc.stderr, proc.stderr
+    assert proc.returncode == 0 and beside_weak_key_warnings(proc.stderr) == [], proc.stderr
 
 
 def test_the_targets_a_replay_decrypts_are_the_verified_rows(lab: Path, tmp_path: Path) -> None:

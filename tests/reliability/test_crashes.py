@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import write_long_archive
+from conftest import beside_weak_key_warnings, write_long_archive
 
 from encmc_cli.memory import reader, writer
 
@@ -190,7 +190,7 @@ def test_ctrl_c_is_one_line_and_leaves_nothing(lab: Path, command: str) -> None:
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
-    lines = [line for line in err.strip().splitlines() if not line.startswith("warning: a 128-bit key")]
+    lines = beside_weak_key_warnings(err)
     assert len(lines) == 1 and lines[0].startswith("error: interrupted"), err
     assert "Traceback" not in err
     assert not target.exists()
@@ -231,7 +231,7 @@ def test_ctrl_c_while_starting_is_one_line(lab: Path, marker: str) -> None:
     _, err = proc.communicate(timeout=30)
     assert seen, (marker, proc.returncode, err)
     assert proc.returncode == 130, (marker, proc.returncode, err)
-    lines = [line for line in err.strip().splitlines() if not line.startswith("warning: a 128-bit key")]
+    lines = beside_weak_key_warnings(err)
     assert len(lines) == 1 and lines[0].startswith("error: interrupted"), (marker, err)
     if marker == "_multiarray_umath":
         assert "while starting" in lines[0], err  # the entry point's handler, not the command's
@@ -264,6 +264,6 @@ def test_ctrl_c_swallowed_while_starting_still_ends_the_command(lab: Path) -> No
     proc = subprocess.run([sys.executable, "-c", _SWALLOWED_AT_START], cwd=lab, capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 130, (proc.returncode, proc.stderr)
-    lines = [line for line in proc.stderr.strip().splitlines() if not line.startswith("warning: a 128-bit key")]
+    lines = beside_weak_key_warnings(proc.stderr)
     assert len(lines) == 1 and lines[0].startswith("error: interrupted"), proc.stderr
     assert not (lab / "starting.h5").exists()

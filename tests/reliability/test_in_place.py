@@ -148,6 +148,8 @@ UNKNOWN = {
     "a dataset in a signal": lambda f: f["signals/theta"].create_dataset("extra", data=[1, 2]),
     "a key attribute": lambda f: f["key"].attrs.create("comment", b"x"),
 }
+#: Unknown content that no reader opens (a dataset could be any size, or stored anywhere): refused at open.
+REFUSED_AT_OPEN = {"a dataset in a signal": "/signals/theta/extra is a dataset the archive format does not declare"}
 
 
 @pytest.mark.parametrize("what", list(UNKNOWN))
@@ -160,7 +162,7 @@ def test_content_encmc_does_not_know_is_never_dropped(source: Path, tmp_path: Pa
     before = _digest(archive)
     args = ["--in-place"] if in_place else ["--out", "b.h5"]
     proc = run_encmc("scale", "a.h5", "--alpha", "2", *args, cwd=tmp_path)
-    assert_one_line_error(proc, "content encmc does not know")
+    assert_one_line_error(proc, REFUSED_AT_OPEN.get(what, "content encmc does not know"))
     assert _digest(archive) == before and not (tmp_path / "b.h5").exists()
 
 

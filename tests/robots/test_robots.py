@@ -306,8 +306,11 @@ def test_an_mjcf_file_of_ones_own_with_three_joints(tmp_path: Path, sk128) -> No
     rec = encmc.record(sk128, encmc.build_scenario("free", duration=2.0, seed=1, overrides={"robot.model": str(model)}), out=tmp_path / "three.h5")
     assert list(rec.metrics["joints"]) == ["yaw", "tilt", "twist"]
     assert all(m["rms_position_error"] < 0.01 for m in rec.metrics["joints"].values())
-    replay = encmc.replay(tmp_path / "three.h5", sk128)
+    replay = encmc.replay(tmp_path / "three.h5", sk128, overrides={"robot.model": str(model)})
     assert all(m["rms_reproduction_error"] < 0.02 for m in replay.metrics["joints"].values())
+    # the archive names the file, but a model file is loaded only when the user names it
+    with pytest.raises(encmc.ParameterError, match="loads only when you name it"):
+        encmc.replay(tmp_path / "three.h5", sk128)
     keys = tmp_path / "k"
     from encmc_cli.crypto.keyfiles import save_key_pair
     save_key_pair(sk128, keys)
@@ -322,6 +325,27 @@ def test_an_mjcf_file_of_ones_own_with_three_joints(tmp_path: Path, sk128) -> No
     assert_one_line_error(run_encmc("record", "--key", "k.key", "--set", "robot.model=gone.xml", "--out", "bad.h5",
                                     cwd=tmp_path), "does not exist")
     assert not (tmp_path / "bad.h5").exists()
+
+
+def test_an_archive_cannot_make_the_plant_machine_load_a_model_file(tmp_path: Path, sk128) -> None:
+    """An archive (anyone may have written it) whose session names a model file with an <include> of a system
+    file: replay and the command line refuse it in one line, before MuJoCo sees the file."""
+    import h5py
+
+    from encmc_cli.memory import format as fmt
+    hostile = tmp_path / "hostile.xml"
+    hostile.write_text('<mujoco><include file="/etc/passwd"/></mujoco>')
+    encmc.record(sk128, encmc.build_scenario("free", duration=0.2), out=tmp_path / "a.h5")
+    with h5py.File(tmp_path / "a.h5", "r+") as f:
+        fmt.set_attr(f["session"], "robot", str(hostile))
+        fmt.set_attr(f, "content_digest", fmt.content_digest(f))  # unkeyed: anyone recomputes it
+    hostile.chmod(0)  # were it opened, it could not be read (root aside): the refusal is by name, before any open
+    with pytest.raises(encmc.ParameterError, match=f"recorded on the model file {hostile}, which encmc loads only"):
+        encmc.replay(tmp_path / "a.h5", sk128)
+    from encmc_cli.crypto.keyfiles import save_key_pair
+    save_key_pair(sk128, tmp_path / "k")
+    assert_one_line_error(run_encmc("replay", "a.h5", "--key", "k.key", cwd=tmp_path),
+                          f"give --set robot.model={hostile}")
 
 
 def test_a_safe_stop_names_its_arm_and_joint(tmp_path: Path, sk128) -> None:
@@ -345,10 +369,11 @@ def test_a_model_file_is_tied_to_its_recordings(tmp_path: Path, sk128) -> None:
         os.chdir(cwd)
     with open_archive(tmp_path / "a.h5") as archive:
         assert archive.session["robot"] == str(model.resolve()) and len(archive.session["robot_digest"]) == 64
-    assert set(encmc.replay(tmp_path / "a.h5", sk128).metrics["joints"]) == {"yaw", "tilt", "twist"}
+    named = {"robot.model": str(model)}  # a model file is loaded only when the user names it
+    assert set(encmc.replay(tmp_path / "a.h5", sk128, overrides=named).metrics["joints"]) == {"yaw", "tilt", "twist"}
     model.write_text(_THREE_JOINTS.replace('gear="0.48"/></actuator>', 'gear="0.5"/></actuator>'))
     with pytest.raises(encmc.EncmcError, match="not the one .* was recorded with"):
-        encmc.replay(tmp_path / "a.h5", sk128)
+        encmc.replay(tmp_path / "a.h5", sk128, overrides=named)
     encmc.record(sk128, encmc.build_scenario("arm2-free", duration=0.4), out=tmp_path / "b.h5")
     with pytest.raises(encmc.EncmcError, match="robot"):
         encmc.concat([tmp_path / "b.h5", tmp_path / "a.h5"], out=tmp_path / "ab.h5")
