@@ -16,7 +16,7 @@ docstrings point here)::
 
 Options that travel together are small dataclasses: ``encmc.Outputs(path, force, plot, pdf)``,
 ``encmc.Loop(realtime=True, ...)``, ``encmc.Remote(controller="tcp://HOST:PORT", controller_key=..., ...)``,
-``encmc.EditOptions(force, sign_key, trust)``, ``encmc.KeyFile(path, passphrase)``.
+``encmc.Trust(keys, pin)``, ``encmc.EditOptions(force, sign_key, trust)``, ``encmc.KeyFile(path, passphrase)``.
 
 The names are loaded on first use (PEP 562), so that importing one role's package, e.g. the controller side or
 the memory, loads nothing of the others: that is what keeps the secret key out of their reach.
@@ -35,7 +35,7 @@ _API = {
         "generate_key", "save_key", "load_key", "load_public_key", "seal_key", "unseal_key", "record", "scale",
         "retime", "cut", "concat", "replay", "open_archive", "export", "inspect", "list_archives", "selfcheck",
         "scenarios", "build_scenario", "study_delay", "study_quantization", "KeyFile", "Remote", "Outputs", "Loop",
-        "EditOptions")},
+        "Trust", "EditOptions")},
     **{name: "encmc_cli.results" for name in ("Result", "Recording", "Scaling", "Edit", "Replay")},
     **{name: "encmc_cli.errors" for name in (
         "EncmcError", "KeyFileError", "ArchiveError", "CiphertextError", "PlaintextOverflowError",

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from encmc_cli.api.keys import KeyLike, secret_key
-from encmc_cli.api.options import Outputs, PathLike, Remote
+from encmc_cli.api.options import Outputs, PathLike, Remote, Trust, trust_parts
 from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.infra.atomic import check_writable
 from encmc_cli.memory.export import check_table_path, write_table
@@ -54,7 +54,7 @@ def open_archive(path: PathLike, verify: bool = True, content: bool = True) -> A
 
 
 def open_trusted(path: PathLike, trust: list[PathLike] | tuple[PathLike, ...] = (), content: bool = True,
-                 locking: bool = True) -> Archive:
+                 locking: bool = True, pin: str | None = None) -> Archive:
     """Open and verify an archive before any work (see :func:`encmc_cli.memory.reader.open_trusted`), trusting
     the signers' key files ``trust``.
 
@@ -68,13 +68,16 @@ def open_trusted(path: PathLike, trust: list[PathLike] | tuple[PathLike, ...] = 
         Verify the data too.
     locking : bool
         Hold a shared lock on the file while it is open.
+    pin : str, optional
+        The version required (:attr:`Archive.version`, which ``inspect`` prints): any other version, or another
+        archive, is refused, signed or not.
 
     Returns
     -------
     Archive
         The verified archive, its rows read pinned to what was verified.
     """
-    return _open_trusted(path, [load_trusted(Path(t)) for t in trust], content, locking)
+    return _open_trusted(path, [load_trusted(Path(t)) for t in trust], content, locking, pin)
 
 
 def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] | tuple[PathLike, ...] = (),
@@ -125,6 +128,8 @@ def _inspect(archive: Path, verify: bool, trusted: list[str]) -> tuple[dict[str,
         report = archive_report(opened)
         if failure is None and not all(check["ok"] for check in report["checks"]):
             raise ArchiveError(f"{archive} is damaged: its metadata cannot be read", "restore the archive from a copy")
+        if failure is None:  # the history's bytes are read only once the storage check has passed
+            report["version"], report["recording"] = opened.version, opened.recording
         if verify and failure is None:
             entries = opened.provenance(trusted)
             report["provenance"] = [dataclasses.asdict(e) for e in entries]
@@ -135,7 +140,7 @@ def _inspect(archive: Path, verify: bool, trusted: list[str]) -> tuple[dict[str,
 
 
 def export(archive: PathLike, key: KeyLike, out: PathLike | Outputs,
-           trust: list[PathLike] | tuple[PathLike, ...] = (), remote: Remote = Remote()) -> dict[str, Any]:
+           trust: Trust | list[PathLike] | tuple[PathLike, ...] = (), remote: Remote = Remote()) -> dict[str, Any]:
     """Decrypt an archive with the secret key to .csv or .npz (t, theta, tau_ext in SI units); the plant side's
     privilege. The archive is verified (content, and with ``trust`` its signatures) before a row is decrypted.
 
@@ -147,8 +152,9 @@ def export(archive: PathLike, key: KeyLike, out: PathLike | Outputs,
         The secret key of the archive's public key.
     out : str, path or Outputs
         The table to write (.csv or .npz); an :class:`Outputs` with ``force`` overwrites one.
-    trust : list of paths
-        Signers' public key files the history's signatures must be of.
+    trust : list of paths, or Trust
+        Signers' public key files the history's signatures must be of; a :class:`Trust` can also pin the
+        version (the digest ``inspect`` prints), refusing any other.
     remote : Remote
         With a memory address: the memory's key and this client's identity.
 
@@ -170,7 +176,8 @@ def export(archive: PathLike, key: KeyLike, out: PathLike | Outputs,
     check_table_path(target, "export to", "name the output .csv or .npz")
     check_writable(target, outputs.force, protect_keys=True, inputs=() if is_memory(archive) else (Path(archive),))
     sk = secret_key(key)
-    with local_copy(archive, remote.memory_key, remote.identity) as local, open_trusted(local, trust) as opened:
+    keys, pin = trust_parts(trust)
+    with local_copy(archive, remote.memory_key, remote.identity) as local, open_trusted(local, keys, pin=pin) as opened:
         data = decrypt_signals(opened, sk)
         units = {"t": "s", **{name: spec.unit for name, spec in opened.signals.items()}}
         write_table(target, data, units, outputs.force)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from encmc_cli.api.keys import signer
-from encmc_cli.api.options import EditOptions, PathLike, Remote
+from encmc_cli.api.options import EditOptions, PathLike, Remote, trust_parts
 from encmc_cli.api.running import check_memory_output_name, check_new_archive
 from encmc_cli.errors import ArchiveError, EncmcError, EncmcWarning, ParameterError
 from encmc_cli.memory import edits
@@ -86,7 +86,8 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
     source = Path(archive)
     target = source if in_place else Path(out)
     sign = signer(edit.sign_key)
-    if sign is not None and not edit.trust:
+    keys, pin = trust_parts(edit.trust)
+    if sign is not None and not keys:
         warnings.warn("«sign_key» without «trust»: the edit is signed, but the source it was made from was not "
                       "verified against a trusted key", EncmcWarning, stacklevel=2)
     if not in_place:
@@ -94,8 +95,8 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
             raise ParameterError("«out» names the source archive", "use «in_place» to replace it")
         check_new_archive(target, edit.force)
     metrics = edits.scale_file(source, factors, target, in_place, gain=gain, alpha_bound=alpha_bound,
-                               force=edit.force, sign=sign, trusted=[load_trusted(Path(t)) for t in edit.trust],
-                               on_block=edit.on_block)
+                               force=edit.force, sign=sign, trusted=[load_trusted(Path(t)) for t in keys],
+                               on_block=edit.on_block, pin=pin)
     metrics["alpha"] = _applied(factors)
     return Scaling(_with_archive(metrics), target, None, f"scaled {source.name} by α = {factors}")
 
@@ -126,8 +127,8 @@ def _scale_on_memory(archive: PathLike, factors: tuple[float, float] | dict[str,
     if target.port != source.port or (target.host != source.host
                                       and not set(resolve(target.host)) & set(resolve(source.host))):
         raise ParameterError("«out» names another memory than the source's", "scale on the memory that holds it")
-    if edit.sign_key is not None or edit.trust:
-        raise ParameterError("«sign_key» and «trust» are not supported on a memory service yet",
+    if edit.sign_key is not None or any(trust_parts(edit.trust)):
+        raise ParameterError("«sign_key», «trust» and «pin» are not supported by a scale on a memory service yet",
                              "scale a local file for a signed edit")
     if target.name == source.name and not in_place:
         raise ParameterError("«out» names the source archive", "use «in_place» to replace it")
@@ -164,16 +165,20 @@ def _edit(sources: list[PathLike], out: PathLike, edit: EditOptions, what: str,
     paths = [Path(p) for p in sources]
     target = Path(out)
     sign = signer(edit.sign_key)
-    if sign is not None and not edit.trust:
+    keys, pin = trust_parts(edit.trust)
+    if sign is not None and not keys:
         warnings.warn("«sign_key» without «trust»: the edit is signed, but the source it was made from was not "
                       "verified against a trusted key", EncmcWarning, stacklevel=3)
     for path in paths:
         if target.exists() and path.exists() and os.path.samefile(target, path):
             raise ParameterError("«out» names a source archive", "write the edit to a new file")
     check_new_archive(target, edit.force)
-    trusted = [load_trusted(Path(t)) for t in edit.trust]
+    trusted = [load_trusted(Path(t)) for t in keys]
+    if pin is not None and len(paths) > 1:
+        raise ParameterError("«pin» names one archive's version, and this edit reads several",
+                             "check each source's version with encmc inspect, or pin them one at a time")
     with contextlib.ExitStack() as stack:
-        opened = [stack.enter_context(open_trusted(p, trusted, content=True)) for p in paths]
+        opened = [stack.enter_context(open_trusted(p, trusted, content=True, pin=pin)) for p in paths]
         for archive in opened:
             unknown = archive.unknown_content()
             if unknown:

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from encmc_cli.memory.provenance import Signer
 
-__all__ = ["PathLike", "Passphrase", "KeyFile", "Remote", "Outputs", "Loop", "EditOptions"]
+__all__ = ["PathLike", "Passphrase", "KeyFile", "Remote", "Outputs", "Loop", "Trust", "EditOptions", "trust_parts"]
 
 PathLike = str | os.PathLike[str]
 #: A passphrase, or a function that returns it (called only if the key file is sealed).
@@ -71,12 +71,31 @@ class Loop:
 
 
 @dataclass(frozen=True)
+class Trust:
+    """What an archive must be before it is used: its newest edit signed by one of the signers' public key files
+    ``keys`` (``encmc signkey``), and, with ``pin``, that version of it (the digest ``inspect`` prints as its
+    version): a signature says who wrote a version, a pin which version it is. A plain list of key files is the
+    same as ``Trust(keys)``."""
+
+    keys: tuple[PathLike, ...] | list[PathLike] = ()
+    pin: str | None = None
+
+
+def trust_parts(trust: "Trust | tuple[PathLike, ...] | list[PathLike]") -> tuple[list[PathLike], str | None]:
+    """(the signers' key files, the pinned version or None) of a ``trust`` argument."""
+    if isinstance(trust, Trust):
+        return list(trust.keys), trust.pin
+    return list(trust), None
+
+
+@dataclass(frozen=True)
 class EditOptions:
     """How a keyless edit (scale, retime, cut, concat) writes its archive: over an existing one only with
     ``force``; signed with ``sign_key`` (an Ed25519 key file of ``encmc signkey``, or a Signer); its sources
-    verified against the signers' public keys ``trust`` first; ``on_block(done, total)`` after each block."""
+    verified first against ``trust`` (the signers' public key files, or a :class:`Trust` that also pins the
+    version); ``on_block(done, total)`` after each block."""
 
     force: bool = False
     sign_key: "Signer | PathLike | None" = None
-    trust: tuple[PathLike, ...] | list[PathLike] = ()
+    trust: "Trust | tuple[PathLike, ...] | list[PathLike]" = ()
     on_block: Callable[[int, int], None] | None = None

@@ -11,7 +11,7 @@ import numpy as np
 
 from encmc_cli.api.archives import open_trusted
 from encmc_cli.api.keys import KeyLike, secret_key
-from encmc_cli.api.options import Loop, Outputs, PathLike, Remote
+from encmc_cli.api.options import Loop, Outputs, PathLike, Remote, Trust, trust_parts
 from encmc_cli.api.running import controllers, loop_options, progress
 from encmc_cli.config import scenario_parameter
 from encmc_cli.crypto.secret import SecretKey
@@ -39,7 +39,7 @@ FOLLOWERS = ("encrypted", "plaintext")
 
 def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrides: dict[str, Any] | None = None,
            out: PathLike | Outputs | None = None, loop: Loop = Loop(), remote: Remote = Remote(),
-           trust: list[PathLike] | tuple[PathLike, ...] = (),
+           trust: Trust | list[PathLike] | tuple[PathLike, ...] = (),
            truth: PathLike | Trace | dict[str, Trace] | None = None) -> Replay:
     """Replay an archive through the follower's encrypted loop and measure how well it reproduces the motion.
 
@@ -68,8 +68,10 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
     remote : Remote
         The follower's controller side on a service (``controller``, ``controller_key``), the memory's key for
         an ``encmc://`` archive (``memory_key``), and this client's ``identity``.
-    trust : list of paths
-        Signers' public key files the history's signatures must be of.
+    trust : list of paths, or Trust
+        Signers' public key files the history's signatures must be of; a :class:`Trust` can also pin the
+        version (the digest ``inspect`` prints): another version, or another archive under its name, is refused
+        before the first step, signed or not.
     truth : path, Trace or {joint: Trace}, optional
         The saving run's ground truth (the .npz ``record(truth=...)`` wrote, or the saving run's traces): the
         follower's true contact torque is judged against α_y times the saving run's (``tau_env_ratio``,
@@ -112,7 +114,8 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
     if "duration" in (overrides or {}):
         raise ParameterError("replay runs for the archive's whole length; 'duration' cannot be set",
                              "leave out «set:duration»=...")
-    with open_trusted(source, trust) as opened, contextlib.ExitStack() as stack:
+    keys, pin = trust_parts(trust)
+    with open_trusted(source, keys, pin=pin) as opened, contextlib.ExitStack() as stack:
         # checked before any work: the figures of an arm of several joints are one per joint
         figure_path = figure_target(outputs.plot, f"{source.stem}-loading", outputs.force, outputs.pdf,
                                     str(opened.session.get("joints", "yaw")).split(","))

@@ -34,6 +34,9 @@ def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
     history = report.get("history", [])
     if history:
         rows.append(("edits", " → ".join(_edit_label(entry) for entry in history)))
+    if report.get("version"):  # what --pin takes: this version of this recording
+        rows.append(("version", f"{report['version']} (--pin)"))
+        rows.append(("recording", str(report["recording"])))
     for n, entry in enumerate(history):
         shown = {k: v for k, v in entry.items() if k != "manifest"}  # the manifest repeats the rows above
         rows.append((f"history {n}", ", ".join(f"{k}={v}" for k, v in shown.items())))
@@ -86,13 +89,14 @@ def export(
     out_file: Path = typer.Option(..., "--out", help="OUT.csv or OUT.npz."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing output."),
     trust: list[Path] = inputs.TrustOption,
+    pin: Optional[str] = inputs.PinOption,
     memory_key: Optional[Path] = inputs.MemoryKeyOption,
     identity: Optional[Path] = inputs.ClientIdentityOption,
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Decrypt an archive with the secret key to CSV or NumPy (t, theta, tau_ext in SI units)."""
     result = api.export(inputs.archive(file), api.KeyFile(key, inputs.passphrase(passphrase_file)),
-                        api.Outputs(out_file, force), trust=trust,
+                        api.Outputs(out_file, force), trust=api.Trust(trust, pin),
                         remote=api.Remote(memory_key=memory_key, identity=identity))
     if as_json:
         emit_json(result)
@@ -117,6 +121,7 @@ def scale(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
+    pin: Optional[str] = inputs.PinOption,
     memory_key: Optional[Path] = inputs.MemoryKeyOption,
     identity: Optional[Path] = inputs.ClientIdentityOption,
     as_json: bool = inputs.JsonOption,
@@ -130,7 +135,7 @@ def scale(
 
         result = api.scale(inputs.archive(file), alpha, out=inputs.archive(out_file) if out_file else None,
                            in_place=in_place, gain=gain, alpha_bound=alpha_bound,
-                           edit=api.EditOptions(force, sign_key, trust, advance),
+                           edit=api.EditOptions(force, sign_key, api.Trust(trust, pin), advance),
                            remote=api.Remote(memory_key=memory_key, identity=identity))
     m = result.metrics
     if as_json:
@@ -182,6 +187,7 @@ def retime(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
+    pin: Optional[str] = inputs.PinOption,
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Retime an archive's motion without any key and without FHE: each step stores Enc(x_k)⊗Enc(1-λ) and
@@ -189,7 +195,7 @@ def retime(
     with progress("retiming") as bar:
         task = bar.add_task("retime", total=None)
         result = api.retime(file, factor, out_file, gain=gain, edit=api.EditOptions(
-            force, sign_key, trust, lambda done, total: bar.update(task, completed=done, total=total)))
+            force, sign_key, api.Trust(trust, pin), lambda done, total: bar.update(task, completed=done, total=total)))
     m = result.metrics
     _edited(f"retimed into {m['path']}", m, [("source", str(file)), ("β", f"{factor:g} ({m['source_steps']} "
                                                                           f"steps → {m['steps']})"),
@@ -206,13 +212,14 @@ def cut(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
+    pin: Optional[str] = inputs.PinOption,
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Keep the part [start, end) of an archive's motion: an index operation on the ciphertexts, keyless."""
     with progress("cutting") as bar:
         task = bar.add_task("cut", total=None)
         result = api.cut(file, start, end, out_file, edit=api.EditOptions(
-            force, sign_key, trust, lambda done, total: bar.update(task, completed=done, total=total)))
+            force, sign_key, api.Trust(trust, pin), lambda done, total: bar.update(task, completed=done, total=total)))
     m = result.metrics
     _edited(f"cut into {m['path']}", m, [("source", str(file)),
                                          ("steps kept", f"{m['start_step']} to {m['end_step']} (exclusive)")], as_json)
@@ -253,7 +260,7 @@ def list_archives(
     from rich.table import Table
 
     table = Table(title=f"archives on {memory}")
-    for column in ("name", "steps", "Ts", "size", "complete"):
+    for column in ("name", "steps", "Ts", "size", "complete", "owner"):
         table.add_column(column, overflow="fold")  # never cut with "…": names are copied from here
     for e in entries:  # a peer's data: shown escaped, numbers only where they are numbers
         ts, size = e.get("Ts"), e.get("size")
@@ -261,5 +268,7 @@ def list_archives(
         table.add_row(*(Text(shown(cell)) for cell in (
             str(e.get("name")), str(e.get("steps")), f"{ts:g} s" if number(ts) and ts else "-",
             f"{size:,} B" if number(size) else "-",
-            "yes" if e.get("complete") is True else "no (arriving)" if size is None else "NO")))
+            "yes" if e.get("complete") is True else "no (arriving)" if size is None else "NO",
+            # the owner's transport key, its first 10 characters (the whole key: --json); none: the admins'
+            str(e.get("owner") or "admins")[:10])))
     out.print(table)

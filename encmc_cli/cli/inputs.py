@@ -24,6 +24,8 @@ PassphraseOption = typer.Option(None, "--passphrase-file", help=PASSPHRASE_HELP)
 JsonOption = typer.Option(False, "--json", help="Print the result as JSON on stdout.")
 TrustOption = typer.Option([], "--trust", help="Require the archive to be signed by this PREFIX.sign.pub "
                            "(repeatable); checked before any work.")
+PinOption = typer.Option(None, "--pin", metavar="VERSION", help="Require this version of the archive (the digest "
+                         "'encmc inspect' prints): another version or archive, signed or not, is refused.")
 
 
 MemoryKeyOption = typer.Option(None, "--memory-key", help="The memory service's public transport key SERVICE.zpub "

@@ -111,6 +111,7 @@ def replay(
     realtime: bool = typer.Option(False, "--realtime", help=REALTIME_HELP),
     sparse: bool = typer.Option(False, "--sparse", help=inputs.SPARSE_HELP),
     trust: list[Path] = inputs.TrustOption,
+    pin: Optional[str] = inputs.PinOption,
     controller: Optional[str] = ControllerOption,
     controller_key: Optional[Path] = ControllerKeyOption,
     identity: Optional[Path] = IdentityOption,
@@ -132,7 +133,8 @@ def replay(
             inputs.overrides(overrides), out=api.Outputs(out_file, force, plot, pdf),
             loop=api.Loop(realtime, sparse, max_misses=max_misses, follower=follower,
                           on_step=lambda done, total: bar.update(task, completed=done, total=total)),
-            remote=api.Remote(controller, controller_key, memory_key, identity), trust=trust, truth=truth)
+            remote=api.Remote(controller, controller_key, memory_key, identity), trust=api.Trust(trust, pin),
+            truth=truth)
     m = result.metrics
     chosen = result.trace.scenario
     report(m, as_json, f"replayed {file}", [

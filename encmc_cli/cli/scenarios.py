@@ -46,7 +46,8 @@ def scenarios(
             emit_json({"name": name, "description": chosen.description, "steps": chosen.steps,
                        "parameters": [{**p, "value": values[p["name"]]} for p in registry["parameters"]]})
             return
-        out.print(_parameter_list(f"scenario {name}: {chosen.description}", registry["parameters"], values), soft_wrap=False)
+        out.print(_parameter_list(f"scenario {name}: {chosen.description}", registry["parameters"], values),
+                  soft_wrap=False)
         return
     if as_json:
         emit_json(registry)
@@ -61,4 +62,5 @@ def scenarios(
                   for change in changes or ["(no changes from the defaults)"]]
     out.print(Group(*lines), soft_wrap=False)
     out.print(_parameter_list("parameters (--set NAME=VALUE)", registry["parameters"]), soft_wrap=False)
-    out.print(_parameter_list("tunables (fixed per installation; listed for reference)", registry["tunables"]), soft_wrap=False)
+    out.print(_parameter_list("tunables (fixed per installation; listed for reference)", registry["tunables"]),
+              soft_wrap=False)

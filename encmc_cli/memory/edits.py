@@ -300,10 +300,12 @@ def scale_archive(
 def scale_file(source: Path, alpha: tuple[float, float] | dict[str, tuple[float, float]] | EncryptedAlpha,
                target: Path, in_place: bool, gain: float = DEFAULT_GAIN_ALPHA,
                alpha_bound: float | None = None, force: bool = False, sign: Signer | None = None,
-               trusted: list[str] = (), on_block: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+               trusted: list[str] = (), on_block: Callable[[int, int], None] | None = None,
+               pin: str | None = None) -> dict[str, Any]:
     """``scale`` of the file ``source`` into ``target`` (or in place): the memory's whole edit, keyless.
 
-    With ``trusted`` signers the source's history is verified (a pass over the data) before anything is computed;
+    With ``trusted`` signers (or a ``pin``: the version required) the source's history is verified (a pass over
+    the data) before anything is computed;
     an archive holding content encmc does not know is refused (the scaled one would drop it). An edit in place
     holds the file's lock throughout and keeps its mode and owner. Returns the metrics of :func:`scale_archive`
     with the sampling period, the seconds taken and the ciphertexts per second.
@@ -313,7 +315,7 @@ def scale_file(source: Path, alpha: tuple[float, float] | dict[str, tuple[float,
         if in_place:  # locked for the whole edit; a symlink's target is edited, keeping its mode and owner
             target, like = stack.enter_context(locked_for_edit(source))
         opened = stack.enter_context(open_trusted(target if in_place else source, trusted, content=bool(trusted),
-                                                  locking=not in_place))
+                                                  locking=not in_place, pin=pin))
         unknown = opened.unknown_content()
         if unknown:
             raise ArchiveError(f"{source} holds content encmc does not know ({unknown[0]}"

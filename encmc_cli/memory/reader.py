@@ -25,7 +25,7 @@ from gmpy2 import mpz
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.public import SECURE_BITS, PublicKey, public_key_from_fields
-from encmc_cli.errors import ArchiveError, EncmcError, WeakKeyWarning
+from encmc_cli.errors import ArchiveError, EncmcError, ParameterError, WeakKeyWarning
 from encmc_cli.memory.format import (FORMAT, PIN_ROWS, SCHEME, VERSION, Check, Rows, SignalSpec, chunk_size,
                                      content_digest, from_rows, plain, rows_digest, signal_name, stream_keys, width)
 from encmc_cli.memory.provenance import EntryReport, entry_digest, history_failure, verify_history
@@ -425,6 +425,23 @@ class Archive:
         with self._guard("history"):
             return any("signature" in self._f["history"][name].attrs for name in self._f["history"])
 
+    @property
+    def version(self) -> str | None:
+        """The newest history entry's digest (SHA-256 of its attributes and datasets): it chains to every entry
+        before it and names the data's digest and the manifest of the metadata, so it names this version of this
+        recording; what ``inspect`` prints and ``--pin`` takes. None without a history entry."""
+        with self._guard("history"):
+            names = sorted(self._f["history"])
+            return entry_digest(self._f["history"][names[-1]]) if names else None
+
+    @property
+    def recording(self) -> str | None:
+        """The first history entry's digest: which recording this archive was edited from (its every edit keeps
+        it)."""
+        with self._guard("history"):
+            names = sorted(self._f["history"])
+            return entry_digest(self._f["history"][names[0]]) if names else None
+
     def provenance(self, trusted: list[str]) -> list[EntryReport]:
         """The edit history's chain and signatures (provenance.verify_history); reads the data once."""
         with self._guard("history"):
@@ -513,26 +530,56 @@ def warn_if_weak(archive: Archive) -> None:
                       WeakKeyWarning, stacklevel=3)
 
 
-def open_trusted(path: str | Path, trusted: list[str] = (), content: bool = True, locking: bool = True) -> Archive:
+def open_trusted(path: str | Path, trusted: list[str] = (), content: bool = True, locking: bool = True,
+                 pin: str | None = None) -> Archive:
     """Open and verify an archive before any work: every check (the content too, unless ``content=False``), and
     with ``trusted`` (signers' public keys, hex) the edit history against them
     (:func:`~encmc_cli.memory.provenance.history_failure`); raises the one-line ArchiveError of the first failure.
     Without ``trusted``, a history that carries a signature is verified all the same (an invalid signature, or a
     signed manifest that no longer matches, is refused whether or not trust was asked for); only an absent
-    signature is allowed."""
+    signature is allowed. With ``pin`` (a version's digest, :attr:`Archive.version`), the whole history is
+    verified and the newest entry must be that version: a signature alone does not say which of its signer's
+    versions or archives this is (rollback, substitution)."""
+    pin = check_pin(pin)
     opened = open_archive(path, verify=True, content=content, locking=locking)
     try:
         failure = None
-        if trusted:
-            failure = history_failure(opened.path, opened.provenance(list(trusted)), trusted_required=True)
-        elif opened.signed:
-            failure = history_failure(opened.path, opened.provenance([]))
+        if trusted or opened.signed or pin is not None:
+            entries = opened.provenance(list(trusted))
+            failure = history_failure(opened.path, entries, trusted_required=bool(trusted))
+            if failure is None and pin is not None:
+                failure = _pin_failure(opened, entries, pin)
         if failure is not None:
             raise failure
     except BaseException:
         opened.close()
         raise
     return opened
+
+
+def _pin_failure(archive: Archive, entries: list[EntryReport], pin: str) -> ArchiveError | None:
+    """Why ``archive`` (its history verified: ``entries``) is not the pinned version, or None."""
+    if not entries or entries[-1].metadata is not True:  # format version 1: the entry does not bind the metadata
+        return ArchiveError(f"{archive.path} cannot be pinned: its newest entry has no manifest of the metadata",
+                            "pin an archive whose newest edit this encmc made (every edit writes the manifest; "
+                            "a scale by α = (1, 1) changes nothing else)")
+    version = archive.version or ""
+    if version != pin:
+        return ArchiveError(f"{archive.path} is the version {version[:16]}…, not the pinned {pin[:16]}…",
+                            "find the version you pinned (a copy, or the memory it was stored on), or check this "
+                            "one (encmc inspect --verify) and pin it instead")
+    return None
+
+
+def check_pin(pin: str | None) -> str | None:
+    """``pin`` as a version's digest: 64 hex digits (what ``inspect`` prints as the version), case ignored."""
+    if pin is None:
+        return None
+    text = pin.strip().lower()
+    if len(text) != 64 or any(c not in "0123456789abcdef" for c in text):
+        raise ParameterError(f"«pin» {pin[:80]!r} is not a version digest",
+                             "give the 64 hex digits that 'encmc inspect' prints as the archive's version")
+    return text
 
 
 def _readable(path: Path) -> bool:
