@@ -250,6 +250,8 @@ TUNABLES: tuple[Parameter, ...] = (
               "--max-sessions)", 1, 4096),
     Parameter("net.idle_timeout", float, 60.0, "s", "a service drops a session (or an upload) idle this long",
               0.1, 1e6),
+    Parameter("net.max_fresh_bits", int, 1024, "bits", "largest fresh group (a key of no RFC 7919 group) a service "
+              "verifies from a peer, by Miller-Rabin once per key (its --max-fresh-bits)", 64, 16384),
     Parameter("workers.poll", float, 0.5, "s", "how often a waiting worker checks that its parent is alive",
               0.01, 60.0),
     Parameter("crypto.randomness_batch", int, 64, "triples", "randomness triples per message from the worker "

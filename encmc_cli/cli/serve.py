@@ -20,6 +20,10 @@ IdentityOption = typer.Option(..., "--identity", help="This service's transport 
                               "'encmc keygen --transport'; mode 0600).")
 AllowOption = typer.Option([], "--allow", help="A client's public transport key CLIENT.zpub (repeatable); "
                            "without it, any client that knows this service's public key (loopback only).")
+FreshBitsOption = typer.Option(default("net.max_fresh_bits"), "--max-fresh-bits", min=64, max=16384,
+                               help="Largest fresh group (a key of no RFC 7919 group, e.g. keygen --bits 128) a "
+                               "client may send: each is verified by Miller-Rabin once, which takes seconds beyond a "
+                               "few thousand bits.")
 IdleOption = typer.Option(default("net.idle_timeout"), "--idle-timeout", min=0.1,
                           help="Drop a session idle this many seconds.")
 
@@ -37,12 +41,14 @@ def serve_controller(
     max_sessions: int = typer.Option(default("net.max_sessions"), "--max-sessions", min=1, max=4096,
                                      help="Sessions held at once."),
     idle_timeout: float = IdleOption,
+    max_fresh_bits: int = FreshBitsOption,
 ) -> None:
     """The controller side: Enc(Φ) ⊗ Enc(ξ) for plant sides that connect; never sees a key of the scheme."""
     from encmc_cli.net.controller_service import MAX_FRAME, ControllerService
 
     server = _server(listen, identity, allow, MAX_FRAME)
-    service = ControllerService(server, max_sessions=max_sessions, idle_timeout=idle_timeout, log=_log)
+    service = ControllerService(server, max_sessions=max_sessions, idle_timeout=idle_timeout, log=_log,
+                                fresh_bits=max_fresh_bits)
     _run(service, server, f"controller side listening on {server.endpoint}")
 
 
@@ -54,6 +60,10 @@ def serve_memory(
     identity: Path = IdentityOption,
     allow: list[Path] = AllowOption,
     idle_timeout: float = IdleOption,
+    max_fresh_bits: int = FreshBitsOption,
+    admin: list[Path] = typer.Option([], "--admin", help="A client's public transport key CLIENT.zpub that may "
+                                     "replace or scale in place any archive (repeatable); every other client only "
+                                     "the archives it stored."),
 ) -> None:
     """The secure motion memory: stores, lists, streams and scales archives; never sees a secret key."""
     from encmc_cli.net.memory_service import MAX_FRAME, MemoryService
@@ -62,9 +72,13 @@ def serve_memory(
         from encmc_cli.errors import EncmcError
 
         raise EncmcError(f"--root {root} is not a folder", "create it first")
+    from encmc_cli.net.transport import load_public
+
+    admins = [load_public(path) for path in admin]
     server = _server(listen, identity, allow, MAX_FRAME)
     try:
-        service = MemoryService(server, root, idle_timeout=idle_timeout, log=_log)
+        service = MemoryService(server, root, idle_timeout=idle_timeout, log=_log, fresh_bits=max_fresh_bits,
+                                admins=admins)
     except BaseException:
         server.close()
         raise

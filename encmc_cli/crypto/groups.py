@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import secrets
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import gmpy2
 import numpy as np
@@ -130,6 +130,17 @@ def fresh_group(bits: int) -> Group:
                     return Group(name="fresh", p=p, q=q, g=mpz(4))
 
 
+@lru_cache(maxsize=256)
+def _fresh_prime_problem(p: mpz) -> str | None:
+    """Why ``p`` is not a safe prime of at least MIN_FRESH_BITS bits, or None. Cached: a key is verified once
+    per process however often it is opened or sent (Miller-Rabin on a large p takes a long time)."""
+    if p.bit_length() < MIN_FRESH_BITS or not gmpy2.is_prime(p, _MR_ROUNDS):
+        return "p is not a prime of at least 64 bits"
+    if not gmpy2.is_prime((p - 1) // 2, _MR_ROUNDS):
+        return "p is not a safe prime ((p-1)/2 is not prime)"
+    return None
+
+
 def group_from_integers(name: str, p: int, g: int) -> Group:
     """Validate (name, p, g) as they come from a file: p a safe prime (by table for named groups), g in G."""
     p = mpz(p)
@@ -137,10 +148,9 @@ def group_from_integers(name: str, p: int, g: int) -> Group:
         if p != _named_prime(name):
             raise EncmcError(f"p is not the prime of group {name}", "the file was altered or names the wrong group")
     elif name == "fresh":
-        if p.bit_length() < MIN_FRESH_BITS or not gmpy2.is_prime(p, _MR_ROUNDS):
-            raise EncmcError("p is not a prime of at least 64 bits", "regenerate the key with 'encmc keygen'")
-        if not gmpy2.is_prime((p - 1) // 2, _MR_ROUNDS):
-            raise EncmcError("p is not a safe prime ((p-1)/2 is not prime)", "regenerate the key with 'encmc keygen'")
+        problem = _fresh_prime_problem(p)
+        if problem is not None:
+            raise EncmcError(problem, "regenerate the key with 'encmc keygen'")
     else:
         raise EncmcError(f"unknown group '{name}'", f"expected one of {', '.join(NAMED_GROUPS)} or 'fresh'")
     group = Group(name=name, p=p, q=(p - 1) // 2, g=mpz(g))

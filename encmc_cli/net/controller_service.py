@@ -27,7 +27,8 @@ from encmc_cli.config import default
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.public import PublicKey
 from encmc_cli.memory.format import width
-from encmc_cli.net.protocol import MAX_KEY_BITS, Kind, Message, ProtocolError, need, numbers, public_key, rows_of
+from encmc_cli.net.protocol import (FRESH_BITS, MAX_KEY_BITS, Kind, Message, ProtocolError, need, numbers, public_key,
+                                    rows_of)
 from encmc_cli.net.service import Service, stderr_log
 from encmc_cli.net.transport import Server
 from encmc_cli.roles.controller import ControllerSide
@@ -63,8 +64,9 @@ class ControllerService(Service):
     TICK = 0.2
 
     def __init__(self, server: Server, max_sessions: int = default("net.max_sessions"),
-                 idle_timeout: float = default("net.idle_timeout"), log: Callable[[str], None] = stderr_log) -> None:
-        super().__init__(server, log)
+                 idle_timeout: float = default("net.idle_timeout"), log: Callable[[str], None] = stderr_log,
+                 fresh_bits: int = FRESH_BITS) -> None:
+        super().__init__(server, log, fresh_bits)
         self.max_sessions, self.idle_timeout = max_sessions, idle_timeout
         self.sessions: dict[bytes, Session] = {}
 
@@ -113,7 +115,7 @@ class ControllerService(Service):
             raise ProtocolError("busy", f"the service holds its {self.max_sessions} sessions",
                                 "close a session or wait for one to expire")
         meta = msg.meta
-        key = public_key(meta, "the OPEN message")
+        key = public_key(meta, "the OPEN message", self.fresh_bits)
         entries = need(meta, "entries", int)
         xi_entries = need(meta, "xi_entries", int)
         if not (0 < entries <= MAX_ENTRIES and 0 < xi_entries <= MAX_XI):

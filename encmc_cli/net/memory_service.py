@@ -39,7 +39,8 @@ from encmc_cli.errors import EncmcError, ParameterError, api_name, rendered
 from encmc_cli.infra.atomic import sweep_leftovers
 from encmc_cli.memory.format import HistoryEntry, SignalSpec, from_rows, width
 from encmc_cli.memory.writer import check_archive_name, write_archive
-from encmc_cli.net.protocol import Kind, Message, ProtocolError, finite, error, need, public_key, rows_of
+from encmc_cli.net.protocol import FRESH_BITS, Kind, Message, ProtocolError, finite, error, need, public_key, rows_of
+from encmc_cli.net.owners import Owners
 from encmc_cli.net.service import Service, stderr_log
 
 #: Largest ROWS body (rows x signals x 2 x w bytes) and largest file piece a GET returns.
@@ -49,6 +50,8 @@ MAX_FRAME = MAX_BLOCK_BYTES + (1 << 20)
 WINDOW = 8
 #: Recordings arriving and scalings running at once, at most (each holds a thread, an open file and a queue).
 MAX_UPLOADS, MAX_JOBS = 16, 4
+#: Recordings one client key may be sending at once: the rest of MAX_UPLOADS stays for the others.
+MAX_UPLOADS_PER_CLIENT = 4
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,124}")  # 125 and ".h5": 128 characters
 
 
@@ -94,6 +97,7 @@ class Upload:
     rows: int = 0
     seen: float = 0.0
     commit: tuple[bytes, bytes, int] | None = None  # (route, session, step) of the COMMIT being finished
+    replaces: bool = False  # an archive of that name was there (it keeps its owner)
 
     def feed(self) -> Iterator[dict[str, np.ndarray]]:
         """The blocks for the writer, each checked for subgroup membership first (in this thread)."""
@@ -132,6 +136,7 @@ class Job:
     names: tuple[str, ...]
     thread: threading.Thread | None = None
     reply: Message | None = None
+    claim: tuple[str, bytes] | None = None  # (the new archive, its owner): recorded when the scaling succeeds
 
 
 class MemoryService(Service):
@@ -140,11 +145,14 @@ class MemoryService(Service):
     MAX_FRAME = MAX_FRAME
 
     def __init__(self, server: Any, root: Path, idle_timeout: float = default("net.idle_timeout"),
-                 log: Callable[[str], None] = stderr_log) -> None:
-        super().__init__(server, log)
+                 log: Callable[[str], None] = stderr_log, fresh_bits: int = FRESH_BITS,
+                 admins: list[bytes] | tuple[bytes, ...] = ()) -> None:
+        super().__init__(server, log, fresh_bits)
         self.root, self.idle_timeout = Path(root), idle_timeout
         if not self.root.is_dir():
             raise EncmcError(f"«root» {root} is not a folder", "create it first")
+        self.owners = Owners(self.root, admins)  # who may replace what (owners.py)
+        self.owners.forget_missing({p.name for p in self.root.glob("*.h5")})
         swept = sweep_leftovers(self.root)
         if swept:
             self.log(f"removed {swept} unfinished file(s) of an earlier run (nothing under a final name)")
@@ -157,6 +165,8 @@ class MemoryService(Service):
     def housekeeping(self) -> None:
         for job in [j for j in self.jobs if not j.thread.is_alive()]:
             self.jobs.remove(job)
+            if job.claim is not None and job.reply is not None and job.reply.kind == Kind.SCALED:
+                self.owners.claim(*job.claim)
             self.send(job.route, job.reply or error("failed", "the scaling stopped without a result"))
         now = time.monotonic()
         for sid, upload in list(self.uploads.items()):
@@ -207,7 +217,8 @@ class MemoryService(Service):
             try:
                 if path.is_symlink() or not path.is_file():
                     continue
-                entry: dict[str, Any] = {"name": path.name, "size": path.lstat().st_size}
+                entry: dict[str, Any] = {"name": path.name, "size": path.lstat().st_size,
+                                         "owner": self.owners.owner(path.name)}
             except OSError:  # gone meanwhile, or unreadable
                 continue
             try:  # the metadata's checks only: a listing must not read every archive's content
@@ -217,8 +228,16 @@ class MemoryService(Service):
                 entry.update(steps=None, Ts=None, complete=False, problem=str(exc)[:200])
             entries.append(entry)
         for upload in self.uploads.values():
-            entries.append({"name": upload.name, "size": None, "steps": upload.rows, "Ts": None, "complete": False})
+            entries.append({"name": upload.name, "size": None, "steps": upload.rows, "Ts": None, "complete": False,
+                            "owner": upload.owner.decode(errors="replace")})
         return Message(Kind.LISTING, msg.session, msg.step, {"archives": entries})
+
+    def _may_change(self, name: str, client: bytes, exists: bool) -> None:
+        """Refuse a client that would replace, or edit in place, an archive it does not own."""
+        if not self.owners.may_change(name, client, exists):
+            whose = "another client" if self.owners.owner(name) else "the memory's admins (it was not stored here)"
+            raise ProtocolError("refused", f"{name} belongs to {whose}", "write a new name; only its owner or an "
+                                "--admin key may replace it or scale it in place")
 
     def _busy(self, name: str) -> bool:
         return any(u.name == name for u in self.uploads.values()) or any(name in j.names for j in self.jobs)
@@ -228,20 +247,26 @@ class MemoryService(Service):
             raise ProtocolError("exists", "an upload with this id is open")
         if len(self.uploads) >= MAX_UPLOADS:
             raise ProtocolError("busy", f"the memory is receiving {MAX_UPLOADS} recordings", "try again later")
+        if sum(1 for u in self.uploads.values() if u.owner == owner) >= MAX_UPLOADS_PER_CLIENT:
+            raise ProtocolError("busy", f"this client is already sending {MAX_UPLOADS_PER_CLIENT} recordings",
+                                "finish one first")
         meta = msg.meta
         name = archive_name(meta.get("name"), new=True)
         force = need(meta, "force", bool)
         if self._busy(name):
             raise ProtocolError("busy", f"{name} is being written", "wait, or choose another name")
-        if os.path.lexists(self.root / name) and not force:
+        exists = os.path.lexists(self.root / name)
+        if exists and not force:
             raise ProtocolError("exists", f"{name} already exists on the memory", "use «force» or another name")
-        key = public_key(meta, "the PUT message")
+        self._may_change(name, owner, exists)
+        key = public_key(meta, "the PUT message", self.fresh_bits)
         specs = [_spec(item) for item in need(meta, "signals", list)]
         if not 0 < len(specs) <= 16 or len({s.name for s in specs}) != len(specs):
             raise ProtocolError("malformed", "a recording has 1 to 16 signals of distinct names")
         session = _scalars(need(meta, "session", dict, "an object"), "session")
         history = [HistoryEntry(_scalars(item, "history")) for item in need(meta, "history", list)]
-        upload = Upload(owner, route, name, key, [s.name for s in specs], width(key), seen=time.monotonic())
+        upload = Upload(owner, route, name, key, [s.name for s in specs], width(key), seen=time.monotonic(),
+                        replaces=exists)
         upload.thread = threading.Thread(target=upload.write, args=(self.root / name, session, specs, history, force),
                                          name=f"put {name}", daemon=True)
         upload.thread.start()
@@ -299,6 +324,8 @@ class MemoryService(Service):
             self.log(f"put {upload.name}: failed ({rendered(why, api_name)}); nothing stored")  # the client: marked
             self.send(route, error("failed", f"the memory could not write {upload.name}: {why}", session, step))
             return
+        if not upload.replaces:  # a new name is its writer's; a replaced archive keeps its owner
+            self.owners.claim(upload.name, upload.owner)
         self.log(f"put {upload.name}: {upload.result['steps']} steps stored, client "
                  f"{upload.owner.decode(errors='replace')[:8]}…")
         self.send(route, Message(Kind.STORED, session, step, {"name": upload.name, "steps": upload.result["steps"],
@@ -409,7 +436,9 @@ class MemoryService(Service):
             raise ProtocolError("busy", f"the memory is running {MAX_JOBS} scalings", "try again later")
         if self._busy(source) or self._busy(out):
             raise ProtocolError("busy", f"{source if self._busy(source) else out} is being written", "wait")
-        job = Job(route, (source, out))
+        exists = os.path.lexists(self.root / out)
+        self._may_change(out, owner, exists)
+        job = Job(route, (source, out), claim=None if exists else (out, owner))
         before = _file_version(self.root / out)
 
         def run() -> None:

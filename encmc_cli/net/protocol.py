@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from encmc_cli.config import default
 from encmc_cli.errors import EncmcError, WeakKeyWarning
 
 MAGIC = b"EMCP"
@@ -174,14 +175,31 @@ def numbers(meta: dict[str, Any], name: str, count: int, low: float = -math.inf,
 MAX_KEY_BITS = 16384
 
 
-def public_key(meta: dict[str, Any], where: str):  # noqa: ANN201 - a PublicKey
-    """The public key in field ``public_key``, its size checked before it is validated."""
+#: The largest fresh group (a safe prime of no standard, verified by Miller-Rabin) a peer may send by default:
+#: at 1024 bits its verification takes milliseconds; 2048 bits and more are RFC 7919's named groups, checked by
+#: table. A service started with --max-fresh-bits accepts larger ones (each verified once, then cached).
+FRESH_BITS: int = default("net.max_fresh_bits")
+
+
+def public_key(meta: dict[str, Any], where: str, fresh_bits: int = FRESH_BITS):  # noqa: ANN201 - a PublicKey
+    """The public key in field ``public_key``, its size checked before it is validated: a named group's p by
+    table, a fresh group's by Miller-Rabin only up to ``fresh_bits`` (a peer cannot make a service spend
+    seconds per message on a large p)."""
     from encmc_cli.crypto.public import SECURE_BITS, public_key_from_fields
 
     fields = need(meta, "public_key", dict, "an object")
     p = fields.get("p")
     if not isinstance(p, str) or len(p) > MAX_KEY_BITS // 4 + 2:
         raise ProtocolError("refused", f"the key's p is missing or longer than {MAX_KEY_BITS} bits")
+    if fields.get("group") == "fresh":
+        try:
+            bits = int(p, 16).bit_length()
+        except ValueError:
+            raise ProtocolError("malformed", "the key's p is not a hexadecimal number") from None
+        if bits > fresh_bits:
+            raise ProtocolError("refused", f"the key is of a fresh {bits}-bit group; this side verifies fresh groups "
+                                f"up to {fresh_bits} bits", "use a named group (encmc keygen --bits 2048 or more), or "
+                                "start the service with a larger --max-fresh-bits")
     key = public_key_from_fields(fields, where)
     if key.group.bits < SECURE_BITS:  # a service serving such a key says so (once: see cli.app)
         warnings.warn(f"{where} carries a {key.group.bits}-bit key, which is breakable: for reproducing the paper "

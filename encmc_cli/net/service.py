@@ -8,7 +8,7 @@ from collections.abc import Callable
 import zmq
 
 from encmc_cli.errors import EncmcError
-from encmc_cli.net.protocol import Message, ProtocolError, decode, error
+from encmc_cli.net.protocol import FRESH_BITS, Message, ProtocolError, decode, error
 from encmc_cli.net.transport import Server
 
 
@@ -25,8 +25,9 @@ class Service:
     MAX_FRAME = 1 << 20
     TICK = 0.1
 
-    def __init__(self, server: Server, log: Callable[[str], None] = stderr_log) -> None:
+    def __init__(self, server: Server, log: Callable[[str], None] = stderr_log, fresh_bits: int = FRESH_BITS) -> None:
         self.server, self.log = server, log
+        self.fresh_bits = fresh_bits  # the largest fresh group it verifies from a peer (protocol.public_key)
 
     def serve(self, should_stop: Callable[[], bool] = lambda: False) -> None:
         """Answer messages until ``should_stop()`` (checked every TICK seconds)."""

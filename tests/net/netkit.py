@@ -69,6 +69,13 @@ class Service:
         self.start()
 
 
+def kept(root: Path) -> list[str]:
+    """The names in a memory's folder but its record of owners (the service's own state, encmc_cli/net/owners.py)."""
+    from encmc_cli.net.owners import RECORD
+
+    return sorted(p.name for p in root.iterdir() if p.name != RECORD)
+
+
 def zpub(prefix: Path) -> Path:
     return prefix.with_name(prefix.name + ".zpub")
 

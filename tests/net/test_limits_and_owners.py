@@ -12,7 +12,7 @@ import socket
 
 import netkit
 import pytest
-from netkit import LOOPBACK, free_port, raw_client, zkey, zpub
+from netkit import LOOPBACK, free_port, kept, raw_client, zkey, zpub
 
 from encmc_cli.cli.render import described
 from encmc_cli.net import controller_service, memory_service
@@ -103,7 +103,7 @@ def test_a_second_client_key_cannot_touch_the_first_ones_upload(sk128, tkeys, se
     assert _ask(owner, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
     stored = _ask(owner, Message(Kind.COMMIT, put.session, 2, {"rows": 4}))
     assert stored.kind == Kind.STORED and stored.meta["steps"] == 4, stored.meta
-    assert sorted(p.name for p in root.iterdir()) == ["mine.h5"]
+    assert kept(root) == ["mine.h5"]
     owner.close(), other.close()
 
 

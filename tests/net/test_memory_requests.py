@@ -18,7 +18,7 @@ import netkit
 import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_encmc
-from netkit import raw_client, zkey, zpub
+from netkit import kept, raw_client, zkey, zpub
 
 from encmc_cli.loops.recording import record_session
 from encmc_cli.memory.edits import encrypt_alpha, stored_signals
@@ -83,7 +83,7 @@ def test_an_upload_id_or_name_already_open_is_refused_and_the_first_upload_goes_
     assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
     stored = _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 4}))
     assert stored.kind == Kind.STORED and stored.meta["name"] == "first.h5" and stored.meta["steps"] == 4
-    assert sorted(p.name for p in memory.root.iterdir()) == ["first.h5"]
+    assert kept(memory.root) == ["first.h5"]
     # the log names the client by the first 8 characters of its public key (enough to tell clients apart; the
     # key itself is in the client's .zpub)
     stored_line = f"put first.h5: 4 steps stored, client {load_public(zpub(tkeys['robot']))[:8].decode()}…\n"
@@ -178,11 +178,11 @@ def test_get_refuses_another_version_of_the_file_and_an_offset_past_its_end(memo
 def test_scale_requests_that_would_lose_or_clash_are_refused(memory, client, stored, alpha) -> None:
     shutil.copy(stored, memory.root / "a.h5")
     shutil.copy(stored, memory.root / "b.h5")
-    before = {p.name: p.read_bytes() for p in memory.root.iterdir()}
+    before = {name: (memory.root / name).read_bytes() for name in kept(memory.root)}
     _refused(_ask(client, _scale(alpha, "a", out="a")), "refused", "the output names the source archive")
     _refused(_ask(client, _scale(alpha, "a", out="b")), "exists", "b.h5 already exists on the memory")
     _refused(_ask(client, _scale(alpha, "missing", out="c")), "not-found", "missing.h5 is not stored on this memory")
-    assert {p.name: p.read_bytes() for p in memory.root.iterdir()} == before
+    assert {name: (memory.root / name).read_bytes() for name in kept(memory.root)} == before
 
 
 def test_a_scaling_with_an_enc_alpha_the_memory_cannot_use_is_refused(memory, client, stored, alpha,
@@ -212,7 +212,7 @@ def test_a_scaling_with_an_enc_alpha_the_memory_cannot_use_is_refused(memory, cl
     no_gain = _scale(alpha, "a", out="c")
     del no_gain.meta["gain"]
     _refused(_ask(client, no_gain), "malformed", "field 'gain' is missing")
-    assert sorted(p.name for p in memory.root.iterdir()) == ["a.h5"]
+    assert kept(memory.root) == ["a.h5"]
     assert _ask(client, _scale(alpha, "a", out="c")).kind == Kind.SCALED
 
 
@@ -238,7 +238,7 @@ def test_scalings_at_once_are_bounded(memory, client, stored, alpha) -> None:
     replies = _burst(client, jobs)
     _refused(replies[jobs[-1].session], "busy", f"the memory is running {MAX_JOBS} scalings")
     assert [replies[job.session].kind for job in jobs[:MAX_JOBS]] == [Kind.SCALED] * MAX_JOBS
-    assert sorted(p.name for p in memory.root.iterdir()) == sorted(
+    assert kept(memory.root) == sorted(
         [*(f"a{n}.h5" for n in range(MAX_JOBS + 1)), *(f"out{n}.h5" for n in range(MAX_JOBS))])
 
 
@@ -257,7 +257,7 @@ def test_a_scaling_into_a_name_being_written_or_out_of_a_source_being_scaled_is_
     _refused(replies[out_of_running.session], "busy", "a.h5 is being written")
     _refused(replies[into_running.session], "busy", "out.h5 is being written")
     assert _ask(client, Message(Kind.ABORT, put.session, 1)).kind == Kind.ACK
-    assert sorted(p.name for p in memory.root.iterdir()) == ["a.h5", "b.h5", "out.h5"]
+    assert kept(memory.root) == ["a.h5", "b.h5", "out.h5"]
 
 
 def test_a_reply_to_a_client_that_has_gone_is_dropped_and_the_memory_serves_on(memory, client, stored, alpha,
@@ -330,7 +330,7 @@ def test_a_memory_stopped_mid_scaling_tells_its_client_and_publishes_nothing(mem
     _refused(decode(client.socket.recv_multipart(), 1 << 26), "failed",
              "the memory stopped during the scaling; nothing was written")
     assert memory.proc.wait(30) == 0
-    assert sorted(p.name for p in memory.root.iterdir()) == ["a.h5"]  # no output, no temporary file
+    assert kept(memory.root) == ["a.h5"]  # no output, no temporary file
     assert "Traceback" not in memory.text()
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import secrets
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,12 +21,13 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_encmc
 import netkit
-from netkit import LOOPBACK, raw_client, zkey, zpub
+from netkit import LOOPBACK, kept, raw_client, zkey, zpub
 
 from encmc_cli.crypto import elgamal, keyfiles
 from encmc_cli.crypto.public import public_fields
 from encmc_cli.memory.format import SignalSpec, width
 from encmc_cli.net.protocol import Kind, Message, decode
+from encmc_cli.net.transport import load_public
 
 
 #: the shared fixtures (pytest finds them by these names)
@@ -123,7 +125,7 @@ def test_nothing_stored_is_lost_and_names_stay_inside_the_root(tmp_path, key128,
     proc = run_encmc("scale", _url(memory, "keep"), "--alpha", "2", "--out", str(tmp_path / "local.h5"), *m)
     assert_one_line_error(proc, "one side")
     assert (memory.root / "keep.h5").read_bytes() == before
-    assert sorted(p.name for p in memory.root.iterdir()) == ["keep.h5"]
+    assert kept(memory.root) == ["keep.h5"]
     assert not (tmp_path / "escape.h5").exists() and not (tmp_path / "local.h5").exists()
 
 
@@ -306,13 +308,27 @@ def test_symlinks_in_the_root_are_not_archives(sk128, tkeys, memory, tmp_path, k
     assert memory.proc.poll() is None
 
 
-def test_uploads_at_once_are_bounded(sk128, tkeys, memory):
-    client = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
-    client.wait_connected(10, "--memory-key")
-    replies = [_ask(client, _put(sk128, f"many{n}")) for n in range(20)]
-    assert [r.kind for r in replies[:16]] == [Kind.ACK] * 16
-    assert all(r.kind == Kind.ERROR and r.meta["code"] == "busy" for r in replies[16:])
-    client.close()
+def test_uploads_at_once_are_bounded(sk128, tmp_path, tkeys, services):
+    """Five client keys open four uploads each: the memory takes 16 at once, and says it is busy to the rest."""
+    from encmc_cli.net.memory_service import MAX_UPLOADS, MAX_UPLOADS_PER_CLIENT
+    from encmc_cli.net.transport import generate_transport_keys
+
+    keys = []
+    for n in range(5):
+        generate_transport_keys(tmp_path / f"client{n}")
+        keys.append(tmp_path / f"client{n}")
+    root = tmp_path / "store"
+    root.mkdir()
+    memory = services("memory", tkeys["memory"], "--root", str(root),
+                      *[a for key in keys for a in ("--allow", str(zpub(key)))])
+    replies = []
+    for n, key in enumerate(keys):
+        client = raw_client(memory.address, tkeys["memory"], key)
+        client.wait_connected(10, "--memory-key")
+        replies += [_ask(client, _put(sk128, f"many{n}-{k}")) for k in range(MAX_UPLOADS_PER_CLIENT)]
+    assert [r.kind for r in replies[:MAX_UPLOADS]] == [Kind.ACK] * MAX_UPLOADS
+    assert all(r.kind == Kind.ERROR and r.meta["code"] == "busy" and f"receiving {MAX_UPLOADS} recordings"
+               in r.meta["message"] for r in replies[MAX_UPLOADS:])
 
 
 def test_sigterm_during_an_upload_stops_the_memory_and_stores_nothing(sk128, tkeys, memory):
@@ -433,3 +449,95 @@ def test_a_listing_shows_a_peers_text_escaped_never_raw_nor_as_markup(tmp_path, 
     assert proc.returncode == 0, proc.stderr
     assert "\x1b" not in proc.stdout and "\x07" not in proc.stdout, repr(proc.stdout)
     assert "evil\\x1b]0;PWNED\\x07.h5" in proc.stdout and "[bold green]verified.h5" in proc.stdout, proc.stdout
+
+
+def _hostile_key(sk, p: int) -> dict:  # noqa: ANN001
+    """``sk``'s public key fields claiming a fresh group of prime ``p`` (the fingerprint is never reached)."""
+    return {**public_fields(sk.public), "group": "fresh", "p": hex(p), "q": hex((p - 1) // 2),
+            "bits": p.bit_length()}
+
+
+def test_a_hostile_prime_is_refused_at_once_and_other_clients_are_answered_meanwhile(sk128, tkeys, memory):
+    """PUTs carrying p = 2^11213 - 1 (a Mersenne prime: 4.8 s of Miller-Rabin a message in encmc 0.4) and a
+    1024-bit composite arrive in a stream; another client's LISTs are each answered well within their deadline."""
+    import threading
+
+    hostile = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
+    hostile.wait_connected(10, "--memory-key")
+    honest = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
+    honest.wait_connected(10, "--memory-key")
+    mersenne = (1 << 11213) - 1
+    composite = 3 * ((1 << 1022) + 1)  # odd, 1024 bits
+    assert composite.bit_length() == 1024
+    replies: list[Message] = []
+
+    def flood() -> None:
+        for n in range(12):
+            put = _put(sk128, f"h{n}")
+            put.meta["public_key"] = _hostile_key(sk128, mersenne if n % 2 == 0 else composite)
+            replies.append(_ask(hostile, put))
+
+    thread = threading.Thread(target=flood)
+    started = time.monotonic()
+    thread.start()
+    waits = []
+    while thread.is_alive() and time.monotonic() - started < 30:
+        asked = time.monotonic()
+        assert _ask(honest, Message(Kind.LIST, secrets.token_bytes(16))).kind == Kind.LISTING
+        waits.append(time.monotonic() - asked)
+    thread.join(30)
+    assert len(replies) == 12 and all(r.kind == Kind.ERROR and r.meta["code"] == "refused" for r in replies)
+    assert "fresh 11213-bit group" in replies[0].meta["message"] and "--max-fresh-bits" in replies[0].meta["message"]
+    assert "not a prime" in replies[1].meta["message"]
+    assert waits and max(waits) < 1.0, waits  # net.memory_timeout is 5 s
+    assert time.monotonic() - started < 10
+    assert not list(memory.root.glob("h*.h5"))
+
+
+def test_an_archive_belongs_to_the_key_that_stored_it(tmp_path, key128, tkeys, services):
+    """Two client keys and an admin: neither client may replace or scale in place the other's archive (nor one
+    the memory did not store); each may read it and scale it into a new name, which is then theirs; the admin
+    may replace any. The listing says whose each is; the record survives a restart."""
+    root = tmp_path / "store"
+    root.mkdir()
+    allow = [a for who in ("robot", "stranger", "controller") for a in ("--allow", str(zpub(tkeys[who])))]
+    memory = services("memory", tkeys["memory"], "--root", str(root), *allow, "--admin", str(zpub(tkeys["controller"])))
+    alice, bob, admin = (_mem(memory, tkeys, who) for who in ("robot", "stranger", "controller"))
+    record = ["record", "--key", str(key128), "--duration", "0.2"]
+    _ok(run_encmc(*record, "--out", _url(memory, "alices"), *alice))
+    shutil.copy(root / "alices.h5", root / "by-hand.h5")  # put there by the operator: the admins'
+    for name in ("alices", "by-hand"):
+        assert_one_line_error(run_encmc("scale", _url(memory, name), "--alpha", "2", "--in-place", *bob),
+                              f"{name}.h5 belongs to", "only its owner or an --admin key")
+        assert_one_line_error(run_encmc(*record, "--out", _url(memory, name), "--force", *bob), f"{name}.h5 belongs to")
+    assert_one_line_error(run_encmc("scale", _url(memory, "alices"), "--alpha", "2", "--out", _url(memory, "by-hand"),
+                                    "--force", *alice), "by-hand.h5 belongs to the memory's admins")
+    _ok(run_encmc("export", _url(memory, "alices"), "--key", str(key128), "--out", str(tmp_path / "m.csv"), *bob))
+    _ok(run_encmc("scale", _url(memory, "alices"), "--alpha", "2", "--out", _url(memory, "bobs"), *bob))
+    _ok(run_encmc("scale", _url(memory, "bobs"), "--alpha", "0.5", "--in-place", *bob))
+    _ok(run_encmc("scale", _url(memory, "alices"), "--alpha", "2", "--in-place", *alice))
+    _ok(run_encmc("scale", _url(memory, "by-hand"), "--alpha", "2", "--in-place", *admin))
+    _ok(run_encmc(*record, "--out", _url(memory, "bobs"), "--force", *admin))
+    listing = {e["name"]: e["owner"] for e in json.loads(_ok(run_encmc("list", _url(memory).rstrip("/"), "--json",
+                                                                        *alice)))["archives"]}
+    key_of = {who: load_public(zpub(tkeys[who])).decode() for who in ("robot", "stranger")}
+    assert listing == {"alices.h5": key_of["robot"], "bobs.h5": key_of["stranger"], "by-hand.h5": ""}
+    table = run_encmc("list", _url(memory).rstrip("/"), *alice, env={"COLUMNS": "80"}).stdout
+    assert key_of["stranger"][:10] in table and "admins" in table
+    assert memory.stop() == 0
+    again = services("memory", tkeys["memory"], "--root", str(root), *allow)
+    assert_one_line_error(run_encmc("scale", _url(again, "alices"), "--alpha", "2", "--in-place",
+                                    *_mem(again, tkeys, "stranger")), "alices.h5 belongs to another client")
+
+
+def test_one_client_cannot_hold_every_upload(sk128, tkeys, memory):
+    """A client that opens uploads and sends nothing holds at most MAX_UPLOADS_PER_CLIENT of them (of the memory's
+    MAX_UPLOADS: the rest stay for the other clients' recordings)."""
+    from encmc_cli.net.memory_service import MAX_UPLOADS_PER_CLIENT
+
+    idle = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
+    idle.wait_connected(10, "--memory-key")
+    replies = [_ask(idle, _put(sk128, f"idle{n}")) for n in range(MAX_UPLOADS_PER_CLIENT + 1)]
+    assert [r.kind for r in replies[:-1]] == [Kind.ACK] * MAX_UPLOADS_PER_CLIENT
+    assert replies[-1].kind == Kind.ERROR and replies[-1].meta["code"] == "busy"
+    assert f"already sending {MAX_UPLOADS_PER_CLIENT} recordings" in replies[-1].meta["message"]
