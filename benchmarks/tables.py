@@ -89,6 +89,18 @@ README_BEGIN = "<!-- performance: begin"
 README_END = "<!-- performance: end -->"
 
 
+def _day(stamp: str) -> str:
+    """The run's day as words ("24 December 2026"): the README dates its one table, without reading as a log of
+    timestamped runs (results.json keeps the time)."""
+    import datetime
+
+    try:
+        day = datetime.datetime.strptime(stamp[:10], "%Y-%m-%d")
+    except ValueError:
+        return stamp
+    return f"{day.day} {day:%B %Y}"
+
+
 def headline_table(r: dict) -> list[str]:
     """README's one table: the figures a new user asks for first, with the machine and the date of the run."""
     c2048 = next(c for c in r["controller_step"] if c["bits"] == 2048)
@@ -96,7 +108,8 @@ def headline_table(r: dict) -> list[str]:
     rec = {x["bits"]: x for x in r["record_replay"]}
     biggest = r["scale"][-1]
     m = r["machine"]
-    return [f"Measured {r.get('date', '?')} on {m.get('cpu', '?')} ({m['cpus']} cores), Python {m['python']}.", "",
+    return [f"Measured {_day(r.get('date', '?'))} on {m.get('cpu', '?')} ({m['cpus']} cores), Python {m['python']}.",
+            "",
             "| what | figure |", "| --- | --- |",
             f"| a bilateral step, both arms, 2048-bit key | {_ms(b2048['dense']['median_ms'])} (128 bits: "
             f"{_ms(b128['dense']['median_ms'])}) |",
