@@ -62,6 +62,10 @@ def manifest(f: h5py.File, signal_hashes: list[str]) -> str:
     steps, scenario, Φ's magnitude bound, …), every signal's attributes (unit, gain, bound, magnitude bits, …)
     and the digest of the ciphertext data. Stored in the newest history entry, so that its signature covers it;
     a reader recomputes it from the file and compares."""
+    return _manifest_text(f, data_digest(signal_hashes))
+
+
+def _manifest_text(f: h5py.File, digest: str) -> str:
     signals = f["signals"]
     body = {
         "format": plain(f.attrs.get("format")),
@@ -69,9 +73,39 @@ def manifest(f: h5py.File, signal_hashes: list[str]) -> str:
         "key": {k: plain(v) for k, v in sorted(f["key"].attrs.items())},
         "session": {k: plain(v) for k, v in sorted(f["session"].attrs.items())},
         "signals": {name: {k: plain(v) for k, v in sorted(signals[name].attrs.items())} for name in sorted(signals)},
-        "data_digest": data_digest(signal_hashes),
+        "data_digest": digest,
     }
     return json.dumps(body, sort_keys=True, allow_nan=True)
+
+
+def newest_entry_failure(history: h5py.Group, trusted: list[str]) -> str | None:
+    """What is wrong with the newest entry's signature or its manifest of the metadata, read before any signal
+    data: its signature invalid, its manifest not the file's metadata (the data digest it names is checked with
+    the data, later), or, with ``trusted`` keys, not signed by one of them. None where nothing is (yet) wrong."""
+    names = sorted(history)
+    if not names:
+        return None
+    attrs = {k: plain(v) for k, v in history[names[-1]].attrs.items()}
+    signer = str(attrs.get("signer", ""))
+    if "signature" in attrs:
+        try:
+            Ed25519PublicKey.from_public_bytes(bytes.fromhex(signer)).verify(
+                bytes.fromhex(str(attrs["signature"])), entry_bytes(history[names[-1]], _UNSIGNED))
+        except (InvalidSignature, ValueError):
+            return "its signature is INVALID"
+    if "manifest" in attrs:
+        try:
+            named = json.loads(str(attrs["manifest"])).get("data_digest")
+        except (ValueError, AttributeError):
+            named = None
+        if not isinstance(named, str) or attrs["manifest"] != _manifest_text(history.file, named):
+            return "its manifest does not match the archive's metadata (gains, bounds, Ts or the key were altered)"
+    if trusted:
+        if "signature" not in attrs:
+            return "it is not signed (a trusted signature is required)"
+        if signer not in trusted:
+            return f"it is signed by {signer[:16]}…, which is not a trusted key"
+    return None
 
 
 def seal_entry(history: h5py.Group, name: str, signal_hashes: list[str], sign: Signer | None) -> None:

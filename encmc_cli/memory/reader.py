@@ -28,7 +28,8 @@ from encmc_cli.crypto.public import SECURE_BITS, PublicKey, public_key_from_fiel
 from encmc_cli.errors import ArchiveError, EncmcError, ParameterError, WeakKeyWarning
 from encmc_cli.memory.format import (FORMAT, PIN_ROWS, SCHEME, VERSION, Check, Rows, SignalSpec, chunk_size,
                                      content_digest, from_rows, plain, rows_digest, signal_name, stream_keys, width)
-from encmc_cli.memory.provenance import EntryReport, entry_digest, history_failure, verify_history
+from encmc_cli.memory.provenance import (EntryReport, entry_digest, history_failure, newest_entry_failure,
+                                         verify_history)
 from encmc_cli.memory.validation import (MAX_HISTORY_ROWS, REQUIRED, REQUIRED_SIGNAL, broken_history_entry,
                                          broken_signal_rule, invalid_signal_values, storage_problem,
                                          unknown_content)
@@ -442,6 +443,25 @@ class Archive:
             names = sorted(self._f["history"])
             return entry_digest(self._f["history"][names[0]]) if names else None
 
+    def verify_content(self) -> None:
+        """The content's checks (checksums, membership, digest): what ``verify(content=True)`` adds, run later."""
+        with self._guard("content"):
+            self._check_content()
+
+    def newest_entry_failure(self, trusted: list[str]) -> ArchiveError | None:
+        """The newest history entry's signature and manifest checked before a byte of signal data is read
+        (:func:`~encmc_cli.memory.provenance.newest_entry_failure`), as the error to report, or None."""
+        with self._guard("history"):
+            names = sorted(self._f["history"])
+            what = newest_entry_failure(self._f["history"], trusted)
+            if what is None:
+                return None
+            entry = self._f["history"][names[-1]]
+            operation = plain(entry.attrs.get("operation", "?"))
+        return ArchiveError(f"{self.path}: history entry {len(names) - 1} ({operation}): {what}",
+                            "restore the archive from a copy" if "INVALID" in what or "manifest" in what
+                            else "use a copy whose newest edit was signed (--sign-key) by a key you trust")
+
     def provenance(self, trusted: list[str]) -> list[EntryReport]:
         """The edit history's chain and signatures (provenance.verify_history); reads the data once."""
         with self._guard("history"):
@@ -541,9 +561,17 @@ def open_trusted(path: str | Path, trusted: list[str] = (), content: bool = True
     verified and the newest entry must be that version: a signature alone does not say which of its signer's
     versions or archives this is (rollback, substitution)."""
     pin = check_pin(pin)
-    opened = open_archive(path, verify=True, content=content, locking=locking)
+    # the data is read only after the newest entry's signature and manifest (which binds every shape and gain)
+    # have been checked: a forged file is refused on what it claims, before anything it claims is read
+    opened = open_archive(path, verify=True, content=False, locking=locking)
     try:
         failure = None
+        if trusted or opened.signed:
+            failure = opened.newest_entry_failure(list(trusted))
+            if failure is not None:
+                raise failure
+        if content:
+            opened.verify_content()
         if trusted or opened.signed or pin is not None:
             entries = opened.provenance(list(trusted))
             failure = history_failure(opened.path, entries, trusted_required=bool(trusted))

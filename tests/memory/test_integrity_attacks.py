@@ -221,3 +221,24 @@ def test_the_targets_a_replay_decrypts_are_the_verified_rows(lab: Path, tmp_path
         archive._pins["tau_ext"][0] = bytes(32)
         with pytest.raises(ArchiveError, match="after it was verified"):
             decrypt_signals(archive, key)
+
+
+@pytest.mark.parametrize("trust", [True, False], ids=["with-trust", "signed-without-trust"])
+def test_the_signed_manifest_is_checked_before_a_byte_of_data_is_read(lab: Path, tmp_path: Path, trust: bool) -> None:
+    """θ's gain altered and the data behind it broken: the refusal is the manifest's (what the file claims is
+    checked first), not the checksum's (which would mean the data was read before its claims were)."""
+    path = _copy(lab, tmp_path)
+    with h5py.File(path, "r+") as f:
+        ds = f["signals/theta/ciphertext"]
+        offset = ds.id.get_chunk_info(0).byte_offset
+        f["signals/theta"].attrs["gain"] = 5e5  # decoded values doubled
+    with open(path, "r+b") as raw:  # and the first chunk of data broken (fletcher32 would fail on it)
+        raw.seek(offset + 3)
+        byte = raw.read(1)
+        raw.seek(offset + 3)
+        raw.write(bytes([byte[0] ^ 0xFF]))
+    args = ["--trust", "alice.sign.pub"] if trust else []
+    for command in (["replay", path.name, "--key", "k.key"], ["export", path.name, "--key", "k.key", "--out", "m.csv"]):
+        proc = run_encmc(*command, *args, cwd=tmp_path)
+        assert_one_line_error(proc, "history entry 0 (record)", "manifest does not match the archive's metadata")
+        assert "fletcher32" not in proc.stderr

@@ -96,9 +96,11 @@ def test_the_memory_receives_enc_alpha_with_fresh_randomness_never_alpha(recordi
     gain = float(first.meta["gain"])
     values = {n: float(decrypt(sk128, CipherArray(pk.group, [a], [b], (1,), gain, 64.0))[0])
               for n, a, b in zip(names, c1, c2)}
-    assert values == {"theta": 2.5, "tau_ext": 0.75}, values
-    for value in (2.5, 0.75):  # nor any plain encoding of α in the body's bytes
-        assert int(round(value * gain)).to_bytes(w, "big") not in bytes(first.body)
+    # α within its encoding (round(α γ_α) moved to the nearest element of G: a few units of 1/γ_α)
+    assert values == {"theta": pytest.approx(2.5, abs=1e-5), "tau_ext": pytest.approx(0.75, abs=1e-5)}, values
+    encoded = [abs(int(m if m <= pk.group.q else m - pk.group.p)) for m in sk128.decrypt_elements(c1, c2)]
+    for value in (*encoded, round(2.5 * gain), round(0.75 * gain)):  # nor any plain encoding of α in the bytes
+        assert int(value).to_bytes(w, "big") not in bytes(first.body)
     # fresh randomness: the same α again is other ciphertexts (the memory cannot tell two scalings' α apart)
     memory.received.clear()
     second = _scale_on(memory, port, tkeys, (2.5, 0.75))
