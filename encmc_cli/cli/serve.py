@@ -99,6 +99,11 @@ def _run(service, server, started: str) -> None:  # noqa: ANN001
     next safe point (nothing half-written is published), and the service says so and exits 0."""
     import signal
 
+    from encmc_cli.crypto.groups import limit_fresh_bits
+
+    # the process's own limit too: an archive it opens (a file put in its folder) costs no more than a message
+    limit_fresh_bits(service.fresh_bits)
+
     from encmc_cli.infra import interrupts
 
     stopping: list[int] = []

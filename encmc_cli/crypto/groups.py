@@ -130,6 +130,17 @@ def fresh_group(bits: int) -> Group:
                     return Group(name="fresh", p=p, q=q, g=mpz(4))
 
 
+#: The largest fresh group this process tests by Miller-Rabin wherever a key comes from (a key file, an archive,
+#: a peer): the largest key encmc makes; a service lowers it to its --max-fresh-bits (:func:`limit_fresh_bits`),
+#: so that a hand-placed or fetched archive cannot cost it more than a peer's message may.
+_fresh_limit = [16384]
+
+
+def limit_fresh_bits(bits: int) -> None:
+    """Test fresh groups of at most ``bits`` bits in this process from now on (a larger p is refused untested)."""
+    _fresh_limit[0] = int(bits)
+
+
 @lru_cache(maxsize=256)
 def _fresh_prime_problem(p: mpz) -> str | None:
     """Why ``p`` is not a safe prime of at least MIN_FRESH_BITS bits, or None. Cached: a key is verified once
@@ -148,6 +159,9 @@ def group_from_integers(name: str, p: int, g: int) -> Group:
         if p != _named_prime(name):
             raise EncmcError(f"p is not the prime of group {name}", "the file was altered or names the wrong group")
     elif name == "fresh":
+        if p.bit_length() > _fresh_limit[0]:  # before any test: Miller-Rabin on a huge p takes minutes
+            raise EncmcError(f"p is a fresh group of {p.bit_length()} bits, more than this process verifies "
+                             f"({_fresh_limit[0]})", "use a named group (encmc keygen --bits 2048 or more)")
         problem = _fresh_prime_problem(p)
         if problem is not None:
             raise EncmcError(problem, "regenerate the key with 'encmc keygen'")

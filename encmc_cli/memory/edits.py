@@ -314,8 +314,9 @@ def scale_file(source: Path, alpha: tuple[float, float] | dict[str, tuple[float,
         like = None
         if in_place:  # locked for the whole edit; a symlink's target is edited, keeping its mode and owner
             target, like = stack.enter_context(locked_for_edit(source))
-        opened = stack.enter_context(open_trusted(target if in_place else source, trusted, content=bool(trusted),
-                                                  locking=not in_place, pin=pin))
+        opened = stack.enter_context(open_trusted(target if in_place else source, trusted,
+                                                  content=bool(trusted) or pin is not None, locking=not in_place,
+                                                  pin=pin))
         unknown = opened.unknown_content()
         if unknown:
             raise ArchiveError(f"{source} holds content encmc does not know ({unknown[0]}"

@@ -566,7 +566,9 @@ def open_trusted(path: str | Path, trusted: list[str] = (), content: bool = True
     opened = open_archive(path, verify=True, content=False, locking=locking)
     try:
         failure = None
-        if trusted or opened.signed:
+        if pin is not None and opened.version != pin:  # another version: refused on what it is, before any data
+            raise _pin_failure(opened, [], pin)
+        if trusted or opened.signed or pin is not None:
             failure = opened.newest_entry_failure(list(trusted))
             if failure is not None:
                 raise failure
@@ -586,16 +588,17 @@ def open_trusted(path: str | Path, trusted: list[str] = (), content: bool = True
 
 
 def _pin_failure(archive: Archive, entries: list[EntryReport], pin: str) -> ArchiveError | None:
-    """Why ``archive`` (its history verified: ``entries``) is not the pinned version, or None."""
-    if not entries or entries[-1].metadata is not True:  # format version 1: the entry does not bind the metadata
-        return ArchiveError(f"{archive.path} cannot be pinned: its newest entry has no manifest of the metadata",
-                            "pin an archive whose newest edit this encmc made (every edit writes the manifest; "
-                            "a scale by α = (1, 1) changes nothing else)")
+    """Why ``archive`` is not the pinned version (its version differs, or, its history verified as ``entries``,
+    its newest entry binds no metadata), or None."""
     version = archive.version or ""
     if version != pin:
         return ArchiveError(f"{archive.path} is the version {version[:16]}…, not the pinned {pin[:16]}…",
                             "find the version you pinned (a copy, or the memory it was stored on), or check this "
                             "one (encmc inspect --verify) and pin it instead")
+    if not entries or entries[-1].metadata is not True:  # format version 1: the entry does not bind the metadata
+        return ArchiveError(f"{archive.path} cannot be pinned: its newest entry has no manifest of the metadata",
+                            "pin an archive whose newest edit this encmc made (every edit writes the manifest; "
+                            "a scale by α = (1, 1) changes nothing else)")
     return None
 
 

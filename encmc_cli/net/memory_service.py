@@ -166,7 +166,7 @@ class MemoryService(Service):
         for job in [j for j in self.jobs if not j.thread.is_alive()]:
             self.jobs.remove(job)
             if job.claim is not None and job.reply is not None and job.reply.kind == Kind.SCALED:
-                self.owners.claim(*job.claim)
+                self._claim(*job.claim)
             self.send(job.route, job.reply or error("failed", "the scaling stopped without a result"))
         now = time.monotonic()
         for sid, upload in list(self.uploads.items()):
@@ -231,6 +231,11 @@ class MemoryService(Service):
             entries.append({"name": upload.name, "size": None, "steps": upload.rows, "Ts": None, "complete": False,
                             "owner": upload.owner.decode(errors="replace")})
         return Message(Kind.LISTING, msg.session, msg.step, {"archives": entries})
+
+    def _claim(self, name: str, client: bytes) -> None:
+        problem = self.owners.claim(name, client)
+        if problem is not None:  # the archive is stored all the same; its owner is not on disk
+            self.log(f"{name}: the owner record could not be saved ({problem}); after a restart it is the admins'")
 
     def _may_change(self, name: str, client: bytes, exists: bool) -> None:
         """Refuse a client that would replace, or edit in place, an archive it does not own."""
@@ -325,7 +330,7 @@ class MemoryService(Service):
             self.send(route, error("failed", f"the memory could not write {upload.name}: {why}", session, step))
             return
         if not upload.replaces:  # a new name is its writer's; a replaced archive keeps its owner
-            self.owners.claim(upload.name, upload.owner)
+            self._claim(upload.name, upload.owner)
         self.log(f"put {upload.name}: {upload.result['steps']} steps stored, client "
                  f"{upload.owner.decode(errors='replace')[:8]}…")
         self.send(route, Message(Kind.STORED, session, step, {"name": upload.name, "steps": upload.result["steps"],

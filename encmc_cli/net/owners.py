@@ -54,10 +54,16 @@ class Owners:
         owner = self.owner(name)
         return bool(owner) and owner.encode() == client
 
-    def claim(self, name: str, client: bytes) -> None:
-        """``name`` now belongs to ``client`` (a new archive, or one it replaced)."""
+    def claim(self, name: str, client: bytes) -> str | None:
+        """``name`` now belongs to ``client`` (a new archive); returns why the record could not be saved (a full
+        disk), or None. Unsaved, the claim holds until the service stops; after a restart the archive is the
+        admins' (the safe side)."""
         self.owners[name] = client.decode(errors="replace")
-        self._save()
+        try:
+            self._save()
+        except (OSError, EncmcError) as exc:
+            return str(exc)
+        return None
 
     def forget_missing(self, names: set[str]) -> None:
         """Drop the record of archives no longer in the folder (removed by hand), so that a new archive of that

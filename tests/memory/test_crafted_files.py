@@ -51,6 +51,12 @@ def _wide_row(f: h5py.File) -> None:  # shape (1, 2^36): a MemoryError once read
     f["history/0001"].create_dataset("alpha_theta", shape=(1, 2**36), dtype="u1", chunks=(1, 1024))
 
 
+def _huge_fresh_prime(f: h5py.File) -> None:  # Miller-Rabin on p = 2^86243 - 1 would take hours
+    p = (1 << 86243) - 1
+    for name, value in (("group", "fresh"), ("p", hex(p)), ("q", hex((p - 1) // 2)), ("bits", p.bit_length())):
+        f["key"].attrs[name] = value
+
+
 def _virtual(f: h5py.File) -> None:
     layout = h5py.VirtualLayout(shape=(1, 2, f["signals/theta/ciphertext"].shape[2]), dtype="u1")
     layout[0] = h5py.VirtualSource("/dev/zero", "x", shape=layout.shape[1:])
@@ -88,6 +94,8 @@ CRAFTED = {
     "external storage on a FIFO": (None, "keeps its data outside the file"),
     "a row of 2^36 bytes": (_wide_row, "/history/0001/alpha_theta has shape (1, 68719476736)"),
     "a virtual dataset": (_virtual, "is a virtual dataset"),
+    "a fresh group of 86243 bits": (_huge_fresh_prime, "p is a fresh group of 86243 bits, more than this process "
+                                                       "verifies"),
     "a signal of 2^30 steps never stored": (_sparse_signal, "/ciphertext declares 34,359,738,368 bytes of data, more "
                                                            "than the file's"),
     "a dataset the format does not declare": (_undeclared, "/extra is a dataset the archive format does not declare"),

@@ -122,3 +122,18 @@ def test_a_pin_that_is_not_a_digest_is_a_usage_error(lab: Path, tmp_path: Path) 
     with pytest.raises(ParameterError, match="one archive's version"):
         encmc.concat([lab / "rec.h5", lab / "other.h5"], tmp_path / "j.h5",
                      edit=encmc.EditOptions(trust=encmc.Trust(pin=_version(lab / "rec.h5"))))
+
+
+def test_another_version_is_refused_on_what_it_is_before_its_data_is_read(lab: Path, tmp_path: Path) -> None:
+    """v1 under the name, its first chunk of data broken: --pin V2 names the version, not the checksum."""
+    served = _served(lab, tmp_path, "v1.h5")
+    with h5py.File(served, "r") as f:
+        offset = f["signals/theta/ciphertext"].id.get_chunk_info(0).byte_offset
+    with open(served, "r+b") as raw:
+        raw.seek(offset + 3)
+        byte = raw.read(1)
+        raw.seek(offset + 3)
+        raw.write(bytes([byte[0] ^ 0xFF]))
+    proc = run_encmc("replay", served.name, "--key", "k.key", "--pin", _version(lab / "v2.h5"), cwd=tmp_path)
+    assert_one_line_error(proc, "motion.h5 is the version", "not the pinned")
+    assert "fletcher32" not in proc.stderr
