@@ -13,12 +13,13 @@ service at its start rather than hand the archives to whoever asks first.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import tempfile
 from pathlib import Path
 
 from encmc_cli.errors import EncmcError
-from encmc_cli.infra.atomic import atomic_output
 
 RECORD = ".owners.json"
 
@@ -61,8 +62,8 @@ class Owners:
         self.owners[name] = client.decode(errors="replace")
         try:
             self._save()
-        except (OSError, EncmcError) as exc:
-            return str(exc)
+        except OSError as exc:
+            return exc.strerror or str(exc)
         return None
 
     def forget_missing(self, names: set[str]) -> None:
@@ -75,5 +76,17 @@ class Owners:
             self._save()
 
     def _save(self) -> None:
-        with atomic_output(self.path, force=True, mode=0o600) as tmp:
-            Path(tmp).write_text(json.dumps(self.owners, sort_keys=True, indent=0), encoding="utf-8")
+        """Write the record beside itself and rename it into place. Not through ``atomic_output``: that raises a
+        pending SIGTERM once the file is in place, and the service must still send its replies while it stops."""
+        fd, tmp = tempfile.mkstemp(prefix=f".{RECORD}.", suffix=".tmp", dir=self.path.parent)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as out:
+                out.write(json.dumps(self.owners, sort_keys=True, indent=0))
+                out.flush()
+                os.fsync(out.fileno())
+            os.chmod(tmp, 0o600)
+            os.replace(tmp, self.path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
