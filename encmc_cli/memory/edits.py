@@ -114,13 +114,13 @@ def stored_signals(archive: Archive) -> dict[str, tuple[str, str]]:
 @dataclasses.dataclass(frozen=True)
 class EncryptedAlpha:
     """Enc(α) of every stored signal of one archive, made by the client under the archive's public key with fresh
-    randomness (``fingerprint``: that key's), with the public encoding gain γ_α and declared bound on |α|: what
-    a memory is given to scale with, so that it never learns α nor the randomness."""
+    randomness, with that key, the public encoding gain γ_α and the declared bound on |α|: what a memory is
+    given to scale with, so that it never learns α nor the randomness."""
 
     factors: dict[str, elgamal.CipherArray]
     gain: float
     alpha_bound: float
-    fingerprint: str
+    public_key: PublicKey
 
 
 def encrypt_alpha(public_key: PublicKey, signals: dict[str, tuple[str, str]],
@@ -131,15 +131,16 @@ def encrypt_alpha(public_key: PublicKey, signals: dict[str, tuple[str, str]],
     factors = signal_factors(signals, alpha, path)
     bound = check_factors(list(factors.values()), gain, alpha_bound)
     return EncryptedAlpha({name: elgamal.encrypt(public_key, np.array([value]), gain, bound=bound)
-                           for name, value in factors.items()}, float(gain), bound, public_key.fingerprint)
+                           for name, value in factors.items()}, float(gain), bound, public_key)
 
 
 def scale_plan(archive: Archive, alpha: EncryptedAlpha) -> dict[str, Any]:
     """Check Enc(α) against the archive (its key, its signals) and the headroom, and return the new signal specs;
     raises before anything is computed."""
-    if alpha.fingerprint != archive.public_key.fingerprint:
-        raise ParameterError(f"α was encrypted under the key {alpha.fingerprint[:16]}…, but {archive.path} is "
-                             f"under {archive.public_key.fingerprint[:16]}…", "encrypt α under the archive's key")
+    if alpha.public_key.fingerprint != archive.public_key.fingerprint:
+        raise ParameterError(f"α was encrypted under the key {alpha.public_key.fingerprint[:16]}…, but "
+                             f"{archive.path} is under {archive.public_key.fingerprint[:16]}…",
+                             "encrypt α under the archive's key")
     if sorted(alpha.factors) != sorted(archive.signals):
         raise ParameterError(f"Enc(α) is given for {', '.join(sorted(alpha.factors))}, but {archive.path} stores "
                              f"{', '.join(sorted(archive.signals))}", "give Enc(α) for every stored signal")

@@ -78,34 +78,37 @@ def _manifest_text(f: h5py.File, digest: str) -> str:
     return json.dumps(body, sort_keys=True, allow_nan=True)
 
 
-def newest_entry_failure(history: h5py.Group, trusted: list[str]) -> str | None:
-    """What is wrong with the newest entry's signature or its manifest of the metadata, read before any signal
-    data: its signature invalid, its manifest not the file's metadata (the data digest it names is checked with
-    the data, later), or, with ``trusted`` keys, not signed by one of them. None where nothing is (yet) wrong."""
+def _signature(entry: h5py.Group, attrs: dict) -> str:
+    """The entry's signature: "unsigned", "valid" (by its ``signer``) or "INVALID"."""
+    if "signature" not in attrs:
+        return "unsigned"
+    try:
+        Ed25519PublicKey.from_public_bytes(bytes.fromhex(str(attrs.get("signer", "")))).verify(
+            bytes.fromhex(str(attrs["signature"])), entry_bytes(entry, _UNSIGNED))
+    except (InvalidSignature, ValueError):
+        return "INVALID"
+    return "valid"
+
+
+def newest_entry_report(history: h5py.Group, trusted: list[str]) -> EntryReport | None:
+    """The newest entry's signature and manifest, checked before any signal data is read: its manifest against
+    the file's metadata with the data digest it names (which the data is checked against later, with the chain);
+    None without entries. :func:`history_failure` of it says what is wrong, as of the whole history."""
     names = sorted(history)
     if not names:
         return None
-    attrs = {k: plain(v) for k, v in history[names[-1]].attrs.items()}
-    signer = str(attrs.get("signer", ""))
-    if "signature" in attrs:
-        try:
-            Ed25519PublicKey.from_public_bytes(bytes.fromhex(signer)).verify(
-                bytes.fromhex(str(attrs["signature"])), entry_bytes(history[names[-1]], _UNSIGNED))
-        except (InvalidSignature, ValueError):
-            return "its signature is INVALID"
+    entry = history[names[-1]]
+    attrs = {k: plain(v) for k, v in entry.attrs.items()}
+    metadata = None
     if "manifest" in attrs:
         try:
             named = json.loads(str(attrs["manifest"])).get("data_digest")
         except (ValueError, AttributeError):
             named = None
-        if not isinstance(named, str) or attrs["manifest"] != _manifest_text(history.file, named):
-            return "its manifest does not match the archive's metadata (gains, bounds, Ts or the key were altered)"
-    if trusted:
-        if "signature" not in attrs:
-            return "it is not signed (a trusted signature is required)"
-        if signer not in trusted:
-            return f"it is signed by {signer[:16]}…, which is not a trusted key"
-    return None
+        metadata = isinstance(named, str) and attrs["manifest"] == _manifest_text(history.file, named)
+    status, signer = _signature(entry, attrs), str(attrs.get("signer", ""))
+    return EntryReport(len(names) - 1, str(attrs.get("operation", "?")), True, None, status, signer,
+                       status == "valid" and signer in trusted, metadata)
 
 
 def seal_entry(history: h5py.Group, name: str, signal_hashes: list[str], sign: Signer | None) -> None:
@@ -243,14 +246,7 @@ def verify_history(history: h5py.Group, signal_hashes: list[str], trusted: list[
         metadata = None
         if newest and "manifest" in attrs:
             metadata = attrs["manifest"] == manifest(history.file, signal_hashes)
-        status, signer = "unsigned", str(attrs.get("signer", ""))
-        if "signature" in attrs:
-            try:
-                Ed25519PublicKey.from_public_bytes(bytes.fromhex(signer)).verify(
-                    bytes.fromhex(str(attrs["signature"])), entry_bytes(entry, _UNSIGNED))
-                status = "valid"
-            except (InvalidSignature, ValueError):
-                status = "INVALID"
+        status, signer = _signature(entry, attrs), str(attrs.get("signer", ""))
         reports.append(EntryReport(n, str(attrs.get("operation", "?")), chained, data, status, signer,
                                    status == "valid" and signer in trusted, metadata))
     return reports

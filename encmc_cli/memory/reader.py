@@ -28,7 +28,7 @@ from encmc_cli.crypto.public import SECURE_BITS, PublicKey, public_key_from_fiel
 from encmc_cli.errors import ArchiveError, EncmcError, ParameterError, WeakKeyWarning
 from encmc_cli.memory.format import (FORMAT, PIN_ROWS, SCHEME, VERSION, Check, Rows, SignalSpec, chunk_size,
                                      content_digest, from_rows, plain, rows_digest, signal_name, stream_keys, width)
-from encmc_cli.memory.provenance import (EntryReport, entry_digest, history_failure, newest_entry_failure,
+from encmc_cli.memory.provenance import (EntryReport, entry_digest, history_failure, newest_entry_report,
                                          verify_history)
 from encmc_cli.memory.validation import (MAX_HISTORY_ROWS, REQUIRED, REQUIRED_SIGNAL, broken_history_entry,
                                          broken_signal_rule, invalid_signal_values, storage_problem,
@@ -431,17 +431,18 @@ class Archive:
         """The newest history entry's digest (SHA-256 of its attributes and datasets): it chains to every entry
         before it and names the data's digest and the manifest of the metadata, so it names this version of this
         recording; what ``inspect`` prints and ``--pin`` takes. None without a history entry."""
-        with self._guard("history"):
-            names = sorted(self._f["history"])
-            return entry_digest(self._f["history"][names[-1]]) if names else None
+        return self._entry_digest(-1)
 
     @property
     def recording(self) -> str | None:
         """The first history entry's digest: which recording this archive was edited from (its every edit keeps
         it)."""
+        return self._entry_digest(0)
+
+    def _entry_digest(self, index: int) -> str | None:
         with self._guard("history"):
             names = sorted(self._f["history"])
-            return entry_digest(self._f["history"][names[0]]) if names else None
+            return entry_digest(self._f["history"][names[index]]) if names else None
 
     def verify_content(self) -> None:
         """The content's checks (checksums, membership, digest): what ``verify(content=True)`` adds, run later."""
@@ -449,18 +450,11 @@ class Archive:
             self._check_content()
 
     def newest_entry_failure(self, trusted: list[str]) -> ArchiveError | None:
-        """The newest history entry's signature and manifest checked before a byte of signal data is read
-        (:func:`~encmc_cli.memory.provenance.newest_entry_failure`), as the error to report, or None."""
+        """The newest history entry's signature and manifest, checked before a byte of signal data is read
+        (:func:`~encmc_cli.memory.provenance.newest_entry_report`), as the error to report, or None."""
         with self._guard("history"):
-            names = sorted(self._f["history"])
-            what = newest_entry_failure(self._f["history"], trusted)
-            if what is None:
-                return None
-            entry = self._f["history"][names[-1]]
-            operation = plain(entry.attrs.get("operation", "?"))
-        return ArchiveError(f"{self.path}: history entry {len(names) - 1} ({operation}): {what}",
-                            "restore the archive from a copy" if "INVALID" in what or "manifest" in what
-                            else "use a copy whose newest edit was signed (--sign-key) by a key you trust")
+            report = newest_entry_report(self._f["history"], trusted)
+        return None if report is None else history_failure(self.path, [report], trusted_required=bool(trusted))
 
     def provenance(self, trusted: list[str]) -> list[EntryReport]:
         """The edit history's chain and signatures (provenance.verify_history); reads the data once."""
@@ -568,13 +562,14 @@ def open_trusted(path: str | Path, trusted: list[str] = (), content: bool = True
         failure = None
         if pin is not None and opened.version != pin:  # another version: refused on what it is, before any data
             raise _pin_failure(opened, [], pin)
-        if trusted or opened.signed or pin is not None:
+        verifying = bool(trusted) or pin is not None or opened.signed
+        if verifying:
             failure = opened.newest_entry_failure(list(trusted))
             if failure is not None:
                 raise failure
         if content:
             opened.verify_content()
-        if trusted or opened.signed or pin is not None:
+        if verifying:
             entries = opened.provenance(list(trusted))
             failure = history_failure(opened.path, entries, trusted_required=bool(trusted))
             if failure is None and pin is not None:

@@ -34,6 +34,7 @@ from encmc_cli.infra import interrupts
 from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, plain, to_rows, width
 from encmc_cli.net.memory_service import MAX_FRAME, archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
+from encmc_cli.net.protocol import public_key as described_key
 from encmc_cli.net.transport import (AddressError, Client, Identity, TransportError, TransportUsageError,
                                      load_identity, load_public)
 
@@ -213,8 +214,6 @@ class MemoryClient:
     def describe(self, name: str) -> tuple[PublicKey, dict[str, tuple[str, str]]]:
         """The archive ``name``'s public key (validated here, as a key file's) and its signals' (joint, quantity):
         what this client encrypts α under and for."""
-        from encmc_cli.net.protocol import public_key
-
         msg = self.request(Message(Kind.DESCRIBE, secrets.token_bytes(16), 0, {"name": name}))
         signals = msg.meta.get("signals")
         if msg.kind != Kind.DESCRIPTION or not isinstance(signals, list) or not 0 < len(signals) <= 16 or not all(
@@ -222,7 +221,7 @@ class MemoryClient:
                 for s in signals):
             raise EncmcError("the memory's description of the archive is malformed", "check the service's version")
         try:
-            key = public_key(msg.meta, f"the memory's description of {name}")
+            key = described_key(msg.meta, f"the memory's description of {name}")
         except ProtocolError as exc:
             raise EncmcError(f"the memory's description of {name}: {exc.what}", "check the service") from None
         return key, {s["name"]: (s["joint"], s["quantity"]) for s in signals}
@@ -238,10 +237,10 @@ def scale_message(source: str, alpha: EncryptedAlpha, out: str | None, in_place:
     """The SCALE request (PROTOCOL.md): Enc(α) of each signal as one archive row in the body, in the order of
     ``factors``."""
     names = list(alpha.factors)
-    w = (next(iter(alpha.factors.values())).group.bits + 7) // 8  # the archive's row width (format.width)
+    w = width(alpha.public_key)
     body = b"".join(to_rows(c.c1, c.c2, w).tobytes() for c in alpha.factors.values())
     meta = {"source": source, "out": out, "in_place": in_place, "force": force, "factors": names,
-            "fingerprint": alpha.fingerprint, "gain": alpha.gain, "alpha_bound": alpha.alpha_bound}
+            "fingerprint": alpha.public_key.fingerprint, "gain": alpha.gain, "alpha_bound": alpha.alpha_bound}
     return Message(Kind.SCALE, secrets.token_bytes(16), 0, meta, body)
 
 

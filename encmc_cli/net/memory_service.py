@@ -422,7 +422,7 @@ class MemoryService(Service):
             raise ProtocolError("refused", f"Enc(α) of {names[bad][:40]!r} is not a ciphertext of the archive's group")
         bits = integer_bound_bits(np.float64(gain), np.float64(bound))
         factors = {n: CipherArray(pk.group, [a], [b], (1,), float(gain), float(bits)) for n, a, b in zip(names, c1, c2)}
-        return EncryptedAlpha(factors, float(gain), float(bound), fingerprint)
+        return EncryptedAlpha(factors, float(gain), float(bound), pk)
 
     def _scale(self, route: bytes, owner: bytes, msg: Message) -> None:
         from encmc_cli.memory.edits import scale_file
@@ -435,13 +435,13 @@ class MemoryService(Service):
         alpha = self._enc_alpha(self._stored(source), meta, msg.body)
         if out == source and not in_place:
             raise ProtocolError("refused", "the output names the source archive", "scale it in place instead")
-        if not in_place and os.path.lexists(self.root / out) and not force:
+        exists = os.path.lexists(self.root / out)
+        if not in_place and exists and not force:
             raise ProtocolError("exists", f"{out} already exists on the memory", "use «force» or another name")
         if len(self.jobs) >= MAX_JOBS:
             raise ProtocolError("busy", f"the memory is running {MAX_JOBS} scalings", "try again later")
         if self._busy(source) or self._busy(out):
             raise ProtocolError("busy", f"{source if self._busy(source) else out} is being written", "wait")
-        exists = os.path.lexists(self.root / out)
         self._may_change(out, owner, exists)
         job = Job(route, (source, out), claim=None if exists else (out, owner))
         before = _file_version(self.root / out)
