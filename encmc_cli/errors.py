@@ -105,6 +105,16 @@ class WeakKeyWarning(EncmcWarning):
     """A key below 2048 bits: breakable, for reproducing the paper only."""
 
 
+#: What to do after a safe stop, by its cause (SafeStop.cause).
+_FIXES = {
+    "controller": "the controller side did not follow the protocol (or an old reply was replayed to this plant "
+                  "side): check the controller's host before running again; nothing was stored under the "
+                  "requested name",
+    "signal": "the loop went unstable, or its inputs were altered (check the archive with 'encmc inspect "
+              "--verify'); nothing was stored under the requested name",
+}
+
+
 class SafeStop(PlaintextOverflowError):
     """The plant side refused a value before using it and commanded zero current; the loop stopped there.
 
@@ -118,9 +128,13 @@ class SafeStop(PlaintextOverflowError):
                  step: int | None = None) -> None:
         self.signal, self.detail, self.value, self.bound, self.step = signal, detail, value, bound, step
         where = f" at step {step}" if step is not None else ""
-        super().__init__(f"safe stop{where}: {detail}; zero current was commanded",
-                         "the loop went unstable, or its inputs were altered (check the archive with 'encmc "
-                         "inspect --verify'); nothing was stored under the requested name")
+        super().__init__(f"safe stop{where}: {detail}; zero current was commanded", _FIXES[self.cause])
+
+    @property
+    def cause(self) -> str:
+        """"controller": the controller side's reply was refused (signal "products"); "signal": a measured or
+        decoded value beyond its declared bound (the loop itself, or what the archive holds)."""
+        return "controller" if self.signal == "products" else "signal"
 
     def at(self, step: int) -> SafeStop:
         """The same stop, placed at ``step``."""
@@ -131,8 +145,8 @@ class SafeStop(PlaintextOverflowError):
         return SafeStop(self.signal, f"{where}: {self.detail}", self.value, self.bound, self.step)
 
     def report(self) -> dict:
-        return {"signal": self.signal, "step": self.step, "value": self.value, "bound": self.bound,
-                "detail": self.detail, "current_commanded": 0.0}
+        return {"cause": self.cause, "signal": self.signal, "step": self.step, "value": self.value,
+                "bound": self.bound, "detail": self.detail, "current_commanded": 0.0}
 
 
 class ControllerMiss(EncmcError):

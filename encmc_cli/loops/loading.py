@@ -162,8 +162,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                 psis = []
                 for j, ctrl in enumerate(ctrls):
                     where = named[j]
-                    products = misses.collect(where, ctrl, k)
-                    psis.append(plants[j].receive(products) if products is not None else None)
+                    products = misses.collect(where, ctrl, k)  # checked against the archive's row it was sent
+                    psis.append(plants[j].receive(products, others[j]) if products is not None else None)
             except SafeStop as stop:
                 follower.stop(scenario.Ts)
                 stop = stop.at(k)

@@ -116,14 +116,17 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
                 own_l.append(send(plain))
             for send, plain in zip(send_f, plain_f):
                 own_f.append(send(plain))
+            # what each controller side receives besides its arm's own: the other arm's θ and τ̂e (its plant side
+            # checks the products against both)
+            other_l, other_f = [shared(o) for o in own_f], [shared(o) for o in own_l]
             for j in range(n):  # every request leaves before any reply is awaited
-                ctrl_l[j].submit(own_l[j], shared(own_f[j]))
-                ctrl_f[j].submit(own_f[j], shared(own_l[j]))
+                ctrl_l[j].submit(own_l[j], other_l[j])
+                ctrl_f[j].submit(own_f[j], other_f[j])
             for j in range(n):  # joint by joint, the leader's reply first (as _stopped_at counts them)
                 products = misses.collect(names_l[j], ctrl_l[j], k)
-                psi_l.append(receive_l[j](products) if products is not None else None)
+                psi_l.append(receive_l[j](products, other_l[j]) if products is not None else None)
                 products = misses.collect(names_f[j], ctrl_f[j], k)
-                psi_f.append(receive_f[j](products) if products is not None else None)
+                psi_f.append(receive_f[j](products, other_f[j]) if products is not None else None)
         except SafeStop as stop:
             for side in arms:
                 side.stop(Ts)

@@ -31,7 +31,7 @@ from encmc_cli.infra import workers
 from encmc_cli.memory.format import PIN_ROWS
 from encmc_cli.memory.rows import RowSource
 from encmc_cli.roles.controller import Payload
-from encmc_cli.roles.layout import OWN_NAMES, TAU_EXT_OTHER_B, THETA_OTHER_B
+from encmc_cli.roles.layout import GATHER, OWN_NAMES, TAU_EXT_OTHER_B, THETA_OTHER_B
 from encmc_cli.sim.bounds import SignalBounds
 from encmc_cli.sim.design import PSI_NAMES, TAU_EXT_OTHER, THETA_OTHER
 
@@ -93,6 +93,11 @@ class PlantSide:
         self._n_rows = self._n_cols = 0
         self._row_sums: RowSums | None = None
         self.dec_plus: HintDecPlus | None = None  # Dec+ from hints, once Enc(Φ) was made on the fast path
+        # what every reply of the controller side is checked against: Enc(Φ), prepared as the controller side
+        # prepares it (so the honest products are computed here as there), and this side's last Enc(own)
+        self._honest: elgamal.Multiplier | None = None
+        self._sent: CipherArray | None = None
+        self._column_index = np.zeros(0, dtype=np.int64)  # each used column of ξ as an index into [own; other]
         # the fast steps, chosen here and in parameters() (None: the reference path only)
         self._fast_send = (OwnEncryption(self._encryptor, self.hints, self._slot, self._group, self._own_gains,
                                          self._own_bits)
@@ -138,7 +143,7 @@ class PlantSide:
         second terms (columns 11 and 12, see roles.layout), so that Dec+ sums each pair into the interpolation.
         """
         phi = np.asarray(phi, dtype=float)
-        self._fast_receive = None  # a new Φ: chosen again below, with its Dec+
+        self._fast_receive = self.dec_plus = None  # a new Φ: chosen again below, with its Dec+
         mask = phi != 0 if self.options.sparse else np.ones(phi.shape, dtype=bool)
         rows, cols = (a.astype(int) for a in np.nonzero(mask))
         n_cols = phi.shape[1]
@@ -157,9 +162,12 @@ class PlantSide:
         declared = SignalBounds(phi=bound).phi_bound(phi)
         gains, bounds = np.full(values.shape, float(gain)), np.full(values.shape, declared)
         enc, hints = self._encrypt(values, gains, bounds, integer_bound_bits(gains, bounds))
+        self._honest = elgamal.Multiplier(enc, GATHER[self.cols])  # the controller side's gather (roles.controller)
         if hints is not None:
             self.dec_plus = HintDecPlus(enc.group, enc.data[:, 0], hints, self._row_sums, self.cols.tolist(),
-                                        n_cols, self.hints, self._secret_key.decrypt_elements, self._inverse_power)
+                                        n_cols, self.hints, self._secret_key.decrypt_elements, self._inverse_power,
+                                        _codes(enc, hints))
+            self._column_index = np.ascontiguousarray(GATHER[self.dec_plus.used_columns], dtype=np.int64)
             if enc.group.field.native is not None:  # the usual step in one C call
                 self._fast_receive = UsualDecPlus(self.dec_plus, self._group)
         return enc, self.cols
@@ -169,6 +177,7 @@ class PlantSide:
         if self._fast_send is not None:
             enc = self._fast_send.try_send(own, self.own_bounds)
             if enc is not None:
+                self._sent = enc
                 return enc
         _check_bounds(own, self.own_bounds, OWN_NAMES)
         if self._secret_key is None:
@@ -176,31 +185,70 @@ class PlantSide:
         enc, hints = self._encrypt(np.asarray(own, dtype=float), self._own_gains, self.own_bounds, self._own_bits)
         if hints is not None:
             self.hints.put(self._slot, enc.data[:, 0], hints)
+        self._sent = enc
         return enc
 
-    def receive(self, products: Payload) -> np.ndarray:
+    def receive(self, products: Payload, other: Payload | None) -> np.ndarray:
         """ψ from the products of Φ's entries: Dec+ (eq. (10), each decoded with its own gain), summed row by row,
-        and checked before anything uses it.
+        and checked before anything uses it. ``other`` is what the controller side received besides this side's
+        last send (the other arm's θ and τ̂e, or the archive's row), as it was sent.
 
         The plant side is the actuator's last line of defence, so nothing from the controller side is taken on
-        trust: components outside 1..p-1, products that are not ciphertexts of G where they differ from what
-        this side expects (Jacobi symbols, before any exponentiation with s: c1 -> p - c1 would otherwise make
-        ψ's sign follow s's parity), row sums beyond the products' magnitude bounds, and any ψ outside its
-        declared bound (the commanded current included) stop the loop with :class:`SafeStop`.
+        trust: the products must be exactly Enc(Φ) ⊗ Enc(ξ) of this step (:meth:`_check_honest`: a deviating
+        controller side, one that re-randomizes, and an old or replayed reply are all refused at the first such
+        step, before any row of ψ is used, whatever the data); then any ψ outside its declared bound (the
+        commanded current included) stops the loop with :class:`SafeStop` too. Before the comparison, the cheap
+        diagnoses of malformed replies: components outside 1..p-1, invalid gains or magnitude bounds.
         """
         if self._secret_key is None:
             psi = np.bincount(self.rows, weights=np.asarray(products, dtype=float), minlength=self._n_rows)
         else:
             fast = self._fast_receive
             if fast is not None and fast.dec_plus is self.dec_plus:  # the same ψ, in one C call
-                psi = fast.try_receive(products, self.psi_bounds)
-                if psi is not None:
-                    return psi
-            psi = self._dec_plus_checked(products)
+                columns = self._sent_columns(other)
+                if columns is not None:
+                    psi = fast.try_receive(products, self.psi_bounds, columns)
+                    if psi is not None:
+                        return psi
+            psi = self._dec_plus_checked(products, other)
         _check_bounds(psi, self.psi_bounds, PSI_NAMES)
         return psi
 
-    def _dec_plus_checked(self, products: CipherArray) -> np.ndarray:
+    def _sent_columns(self, other: object) -> np.ndarray | None:
+        """The ciphertexts sent this step in each used column of ξ ((used, 2, limbs), the fast Dec+'s order), from
+        this side's last send and ``other``; None where they are not of the usual kind (the reference decides)."""
+        sent = self._sent
+        if not (sent is not None and type(other) is CipherArray and len(other.shape) == 1
+                and other.data.dtype == sent.data.dtype and other.data.shape[1:] == sent.data.shape[1:]
+                and self._column_index.size and int(self._column_index.max()) < sent.size + other.size):
+            return None
+        return np.concatenate((sent.data, other.data))[self._column_index]
+
+    def _check_honest(self, products: CipherArray, other: object) -> None:
+        """SafeStop unless ``products`` are exactly Enc(Φ) ⊗ Enc(ξ) of this step: ξ gathered from this side's last
+        send and ``other`` as the controller side gathers it, the products computed here as it computes them and
+        compared in full (both components of every entry, the gains and the magnitude bounds).
+
+        Why ciphertexts and not decoded values within the quantization: a comparison of plaintexts lets a
+        controller side that sends Enc(guess) learn whether its guess was right (whether a signal is exactly at
+        rest, say), a safe stop or none telling it; a comparison of ciphertexts fails exactly where the controller
+        side deviated, which it knows already, so the outcome tells it nothing of Φ or ξ. ξ's ciphertexts are
+        fresh every step, which binds each reply to its step: an old reply fails as any other deviation does."""
+        sent, honest = self._sent, self._honest
+        if sent is None or honest is None or type(other) is not CipherArray:
+            raise SafeStop("products", "this step's Enc(ξ) is not known to the plant side, so the controller "
+                                       "side's products cannot be checked")
+        try:
+            expected = honest.times(elgamal.concatenate([sent, other]))
+        except (ArithmeticError, ValueError, CiphertextError, PlaintextOverflowError):
+            raise SafeStop("products", "this step's Enc(ξ) does not fit Enc(Φ), so the controller side's products "
+                                       "cannot be checked") from None
+        if not (expected.data.shape == products.data.shape and np.array_equal(expected.data, products.data)
+                and np.array_equal(expected.gain, products.gain)
+                and np.array_equal(expected.magnitude_bits, products.magnitude_bits)):
+            raise SafeStop("products", DEVIATED)
+
+    def _dec_plus_checked(self, products: CipherArray, other: object) -> np.ndarray:
         """Dec+ with every check; whatever goes wrong with what came from outside is a SafeStop, never a crash."""
         group = self._secret_key.public.group  # this side's own group: never the one the products claim
         field, data = group.field, products.data
@@ -216,6 +264,7 @@ class PlantSide:
         bits = float(claimed.max())
         if not (0 <= bits < group.log2_q and 0 < gains.min() and gains.max() < math.inf):
             raise SafeStop("products", "the products' gains or magnitude bounds are invalid")
+        self._check_honest(products, other)
         # the largest |row sum| that entries within their magnitude bounds can give
         limit = (1 << math.ceil(bits)) * self._n_cols
         try:
@@ -251,6 +300,23 @@ class PlantSide:
         if c1:
             field = self._secret_key.public.group.field
             self.hints.add(slot, field.from_ints(c1), field.from_ints(self._secret_key.inverse_powers(c1)))
+
+
+#: What a safe stop says of products that are not Enc(Φ) ⊗ Enc(ξ) of this step.
+DEVIATED = ("the controller side's products are not Enc(Φ) ⊗ Enc(ξ) of this step (it deviated from the protocol, "
+            "or an old reply was replayed)")
+
+
+def _codes(enc: CipherArray, hints: np.ndarray) -> np.ndarray | None:
+    """Each entry's plaintext integer (eq. (1)'s, centred) from its c2 and hint h^-r: what the fast check of the
+    products compares their decryptions with (:meth:`HintDecPlus.usual_psi`); None where one does not fit int64."""
+    group, field = enc.group, enc.group.field
+    elements = field.to_ints(field.mul(field.to_mont(np.ascontiguousarray(enc.data[:, 1])), hints))
+    p, q = int(group.p), int(group.q)
+    codes = [int(m) if m <= q else int(m) - p for m in elements]
+    if any(abs(c) >= 1 << 63 for c in codes):
+        return None
+    return np.array(codes, dtype=np.int64)
 
 
 def psi_bounds(own_bounds: np.ndarray) -> np.ndarray:

@@ -194,11 +194,17 @@ def test_fast_dec_plus_equals_reference_even_when_c1_differs(sk, seed: int, tamp
     plant, ctrl = _loop_pair(sk, LoopOptions())
     own = plant.send(rng.uniform(-0.5, 0.5, 9) * np.minimum(BOUNDS, 1))
     other = PlantSide(sk, 1e6, BOUNDS).send(rng.uniform(-0.5, 0.5, 9))[[5, 7]]  # no shared hints
-    products = _rerandomize(sk, ctrl.products(own, other), tampered)
+    honest = ctrl.products(own, other)
+    products = _rerandomize(sk, honest, tampered)
     before = plant.full_decryptions
-    assert np.array_equal(plant.receive(products), _reference(sk, products, plant))
+    # Dec+ from hints (behind the plant side's exact check of the products) is exact whatever it is given
+    assert np.array_equal(plant.dec_plus(products), _reference(sk, products, plant))
     # the other arm's two columns have no hints; each tampered entry outside a column's first is decrypted alone
     assert plant.full_decryptions > before
+    if tampered:  # receive refuses re-randomized products as a deviation; the honest ones give the same ψ
+        with pytest.raises(SafeStop, match="not Enc"):
+            plant.receive(products, other)
+    assert np.array_equal(plant.receive(honest, other), _reference(sk, honest, plant))
 
 
 @needs_c
@@ -215,11 +221,11 @@ def test_native_dec_plus_equals_the_python_path(sk, seed: int, tampered: list[in
     own = plant.send(rng.uniform(-0.5, 0.5, 9) * np.minimum(BOUNDS, 1))
     other = PlantSide(sk, 1e9 if scaled else 1e6, BOUNDS).send(rng.uniform(-0.5, 0.5, 9))[[5, 7]]
     products = _rerandomize(sk, ctrl.products(own, other), tampered)
-    fast = plant.receive(products)
+    fast = plant.dec_plus(products)
     counted = plant.full_decryptions
     with monkeypatch.context() as m:
         m.setattr(limbs, "native", None)
-        assert np.array_equal(plant.receive(products), fast)
+        assert np.array_equal(plant.dec_plus(products), fast)
     assert plant.full_decryptions == 2 * counted
     assert np.array_equal(fast, _reference(sk, products, plant))
 
@@ -231,21 +237,24 @@ def test_hints_are_shared_on_one_plant_and_not_across_plants(sk128) -> None:
     follower = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(), book)
     own, other = leader.send(rng.uniform(-0.1, 0.1, 9)), follower.send(rng.uniform(-0.1, 0.1, 9))[[5, 7]]
     products = ctrl.products(own, other)
-    assert np.array_equal(leader.receive(products), _reference(sk128, products, leader))
+    assert np.array_equal(leader.receive(products, other), _reference(sk128, products, leader))
     assert leader.full_decryptions == 0  # every column had a hint
     stranger, ctrl2 = _loop_pair(sk128, LoopOptions())
     products = ctrl2.products(stranger.send(np.zeros(9)), other)
-    assert np.array_equal(stranger.receive(products), _reference(sk128, products, stranger))
+    assert np.array_equal(stranger.receive(products, other), _reference(sk128, products, stranger))
     assert stranger.full_decryptions == 2  # one exponentiation per foreign column
 
 
-def test_an_old_ciphertext_finds_no_hint(sk128) -> None:
+def test_an_old_ciphertext_finds_no_hint_and_an_old_reply_is_refused(sk128) -> None:
     plant, ctrl = _loop_pair(sk128, LoopOptions())
     first = plant.send(np.full(9, 0.01))
     plant.send(np.full(9, 0.02))  # the next step replaces this side's hints
     products = ctrl.products(first, first[[5, 7]])
-    assert np.array_equal(plant.receive(products), _reference(sk128, products, plant))
-    assert plant.full_decryptions == 11
+    with pytest.raises(SafeStop, match="not Enc"):  # the last step's reply, for this step: refused
+        plant.receive(products, first[[5, 7]])
+    assert plant.full_decryptions == 0  # refused before anything was decrypted
+    assert np.array_equal(plant.dec_plus(products), _reference(sk128, products, plant))
+    assert plant.full_decryptions == 11  # Dec+ from hints finds none for them: every column in full
 
 
 def test_sparse_multiplies_only_nonzero_entries(sk128) -> None:
@@ -254,8 +263,8 @@ def test_sparse_multiplies_only_nonzero_entries(sk128) -> None:
     assert ctrl.phi.size == int(np.count_nonzero(phi)) == 35
     xi_own = np.array([0.01, 0.2, 0.03, 0.01, 0.2, 0.4, 1.0, 0.005, 0.001])
     other = np.array([0.41, -0.004])
-    psi = plant.receive(ctrl.products(plant.send(xi_own), PlantSide(sk128, 1e6, BOUNDS).send(
-        np.concatenate([np.zeros(5), [other[0], 0, other[1], 0]]))[[5, 7]]))
+    sent = PlantSide(sk128, 1e6, BOUNDS).send(np.concatenate([np.zeros(5), [other[0], 0, other[1], 0]]))[[5, 7]]
+    psi = plant.receive(ctrl.products(plant.send(xi_own), sent), sent)
     xi = np.concatenate([xi_own, other])[[0, 1, 2, 3, 4, 9, 5, 6, 10, 7, 8]]
     assert np.allclose(psi, phi @ xi, atol=1e-3)
 

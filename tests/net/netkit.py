@@ -27,10 +27,13 @@ def free_port() -> int:
 class Service:
     """``encmc serve KIND`` in a subprocess; its stderr goes to a file the tests read."""
 
-    def __init__(self, kind: str, folder: Path, identity: Path, *args: str, port: int | None = None) -> None:
+    def __init__(self, kind: str, folder: Path, identity: Path, *args: str, port: int | None = None,
+                 command: list[str] | None = None) -> None:
         """Started on ``port``, or where none is given on port 0 (the system chooses, the service names it: no
-        other test can take the port between its choice and the bind); a restart reuses the port."""
+        other test can take the port between its choice and the bind); a restart reuses the port. ``command``:
+        what runs in place of ``encmc`` (an adversary's build of the service)."""
         self.kind, self.folder, self.identity, self.args = kind, folder, identity, args
+        self.command = command
         self.port = port or 0
         self.log = folder / f"{kind}-{secrets.token_hex(4)}.log"
         self.proc: subprocess.Popen | None = None
@@ -42,7 +45,7 @@ class Service:
 
     def start(self) -> None:
         exe = Path(sys.executable).with_name("encmc")
-        command = [str(exe)] if exe.exists() else [sys.executable, "-m", "encmc_cli"]
+        command = self.command or ([str(exe)] if exe.exists() else [sys.executable, "-m", "encmc_cli"])
         self.proc = subprocess.Popen([*command, "serve", self.kind, "--listen", self.address, "--identity",
                                       str(self.identity), *self.args], stderr=open(self.log, "a"),
                                      stdout=subprocess.DEVNULL, cwd=self.folder)
@@ -106,8 +109,9 @@ def services(tmp_path: Path):
     """Start services with ``services(kind, identity_prefix, *args)``; all are stopped at the end."""
     started: list[Service] = []
 
-    def start(kind: str, identity: Path, *args: str, port: int | None = None) -> Service:
-        service = Service(kind, tmp_path, zkey(identity), *args, port=port)
+    def start(kind: str, identity: Path, *args: str, port: int | None = None,
+              command: list[str] | None = None) -> Service:
+        service = Service(kind, tmp_path, zkey(identity), *args, port=port, command=command)
         started.append(service)
         return service
 

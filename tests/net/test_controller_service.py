@@ -12,6 +12,7 @@ import json
 import os
 import secrets
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -521,3 +522,39 @@ def test_the_edges_of_an_open_and_of_the_first_step(sk128, tkeys, services):
     assert reply.meta["code"] == "replayed" and "step 0 is not after step 0" in reply.meta["message"], reply.meta
     assert robot.ask(Message(Kind.STEP, sid, 1, body=xi)).kind == Kind.PRODUCTS
     robot.close()
+
+
+#: An adversary's controller service: encmc's own, honest for its first steps and then replying to each step
+#: with the products of six steps earlier (what a compromised host, or one replaying recorded traffic, sends).
+STALE_SERVICE = """
+import sys
+from encmc_cli.roles import controller
+honest = controller.ControllerSide.times
+def times(self, joined):
+    kept = self.__dict__.setdefault("kept", [])
+    kept.append(honest(self, joined))
+    return kept[-7] if len(kept) > 20 else kept[-1]
+controller.ControllerSide.times = times
+from encmc_cli.entry import main
+sys.argv = ["encmc", *sys.argv[1:]]
+main()
+"""
+
+
+def test_a_controller_service_that_replays_old_replies_is_named_in_the_safe_stop(tmp_path, key128, tkeys,
+                                                                                 services):
+    """Over real sockets: the plant side stops at the first stale reply, with one line that names the controller
+    side as the cause (and --json says so), and nothing is stored."""
+    launcher = tmp_path / "stale_service.py"
+    launcher.write_text(STALE_SERVICE)
+    service = services("controller", tkeys["controller"], "--allow", str(zpub(tkeys["robot"])),
+                       command=[sys.executable, str(launcher)])
+    common = ["--key", str(key128), "--scenario", "free", "--duration", "1", "--seed", "7"]
+    proc = run_encmc("record", *common, "--out", str(tmp_path / "r.h5"), *_remote(service, tkeys))
+    assert_one_line_error(proc, "safe stop at step 20", "not Enc(Φ) ⊗ Enc(ξ) of this step",
+                          "controller side did not follow the protocol")
+    assert not (tmp_path / "r.h5").exists()
+    proc = run_encmc("record", *common, "--out", str(tmp_path / "r.h5"), "--json", *_remote(service, tkeys))
+    stop = json.loads(proc.stdout)["safe_stop"]
+    assert proc.returncode == 1 and stop["cause"] == "controller" and stop["step"] == 20
+    assert not (tmp_path / "r.h5").exists()

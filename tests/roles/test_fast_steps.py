@@ -31,7 +31,7 @@ from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.fast.steps import UsualDecPlus
 from encmc_cli.errors import PlaintextOverflowError, SafeStop
 from encmc_cli.roles.controller import ControllerSide
-from encmc_cli.roles.plant import LoopOptions, PlantSide
+from encmc_cli.roles.plant import DEVIATED, LoopOptions, PlantSide
 from encmc_cli.sim import design
 from encmc_cli.sim.scenarios import get_scenario
 
@@ -48,10 +48,11 @@ def _loop_step(sk, seed: int = 0):
 
     def step():
         own = leader.send(rng.uniform(-0.1, 0.1, 9))
-        return ctrl.products(own, follower.send(rng.uniform(-0.1, 0.1, 9))[[5, 7]])
+        other = follower.send(rng.uniform(-0.1, 0.1, 9))[[5, 7]]
+        return ctrl.products(own, other), other
 
-    leader.receive(step())
-    return leader, follower, step()
+    leader.receive(*step())
+    return (leader, follower, *step())
 
 
 def _outcome(run):
@@ -61,22 +62,27 @@ def _outcome(run):
         return "stop", str(stop)
 
 
-def _reference(plant: PlantSide, products) -> tuple[str, object]:
+def _reference(plant: PlantSide, products, other) -> tuple[str, object]:
     """What receive gives without the usual step: the reference sequence (the plan it keeps is put back)."""
     kept, plant.dec_plus._usual = plant.dec_plus._usual, None
     try:
-        return _outcome(lambda: plant.receive(products))
+        return _outcome(lambda: plant.receive(products, other))
     finally:
         plant.dec_plus._usual = kept
 
 
-def _same_as_reference(plant: PlantSide, products) -> tuple[str, object]:
-    expected = _reference(plant, products)
-    group = plant._secret_key.public.group
-    shortcut = plant.dec_plus.usual_psi(products, group.log2_q, plant.psi_bounds)
+def _usual(plant: PlantSide, products, other):
+    """The one-call Dec+ of ``products`` against the columns ``other`` completes (None: it declines)."""
+    return plant.dec_plus.usual_psi(products, plant._secret_key.public.group.log2_q, plant.psi_bounds,
+                                    plant._sent_columns(other))
+
+
+def _same_as_reference(plant: PlantSide, products, other) -> tuple[str, object]:
+    expected = _reference(plant, products, other)
+    shortcut = _usual(plant, products, other)
     if shortcut is not None:  # the shortcut may decline anything; what it gives must be the reference's ψ
         assert expected == ("psi", shortcut.tobytes())
-    assert _outcome(lambda: plant.receive(products)) == expected
+    assert _outcome(lambda: plant.receive(products, other)) == expected
     return expected
 
 
@@ -89,40 +95,41 @@ def _with_data(products: CipherArray, data: np.ndarray, gain=None, bits=None) ->
 @pytest.mark.parametrize("bits", [128, 2048])
 def test_the_usual_step_is_taken_and_gives_the_reference_psi(bits: int, sk128, sk2048) -> None:
     sk = sk128 if bits == 128 else sk2048
-    plant, _, products = _loop_step(sk)
-    psi = plant.dec_plus.usual_psi(products, sk.public.group.log2_q, plant.psi_bounds)
+    plant, _, products, other = _loop_step(sk)
+    psi = _usual(plant, products, other)
     assert psi is not None
-    assert _reference(plant, products) == ("psi", psi.tobytes())
+    assert _reference(plant, products, other) == ("psi", psi.tobytes())
     before = plant.full_decryptions
-    assert np.array_equal(plant.receive(products), psi) and plant.full_decryptions == before
+    assert np.array_equal(plant.receive(products, other), psi) and plant.full_decryptions == before
 
 
 def test_the_one_call_receive_takes_the_usual_products_and_declines_other_kinds(sk128, monkeypatch) -> None:
     """The plant side's receive of the usual step is the one C call; the strategy declines what is not a
     CipherArray of the plant side's own group object (the reference receive then decides about it)."""
-    plant, _, products = _loop_step(sk128)
+    plant, _, products, other = _loop_step(sk128)
     strategy = UsualDecPlus(plant.dec_plus, products.group)
-    psi = strategy.try_receive(products, plant.psi_bounds)
-    assert psi is not None and _reference(plant, products) == ("psi", psi.tobytes())
+    columns = plant._sent_columns(other)
+    psi = strategy.try_receive(products, plant.psi_bounds, columns)
+    assert psi is not None and _reference(plant, products, other) == ("psi", psi.tobytes())
     stranger = dataclasses.replace(products.group)  # the same numbers, another object
     assert strategy.try_receive(CipherArray.from_limbs(stranger, products.data, products.shape, products.gain,
-                                                       products.magnitude_bits), plant.psi_bounds) is None
-    assert strategy.try_receive([products], plant.psi_bounds) is None
-    plant, _, products = _loop_step(sk128, seed=1)
+                                                       products.magnitude_bits), plant.psi_bounds, columns) is None
+    assert strategy.try_receive([products], plant.psi_bounds, columns) is None
+    plant, _, products, other = _loop_step(sk128, seed=1)
     calls = []
     usual = plant.dec_plus.usual_psi
     monkeypatch.setattr(plant.dec_plus, "usual_psi", lambda *args: calls.append(1) or usual(*args))
-    plant.receive(products)
+    plant.receive(products, other)
     assert calls == [1]  # the receive took its one-call step
 
 
 @given(entry=st.integers(0, 87), which=st.sampled_from([0, 1]), limb=st.integers(0, 1),
        value=st.sampled_from([0, 1, 2, (1 << 64) - 1]) | st.integers(0, (1 << 64) - 1))
 def test_an_altered_limb_gives_what_the_reference_gives(sk128, entry: int, which: int, limb: int, value: int) -> None:
-    plant, _, products = _loop_step(sk128)
+    plant, _, products, other = _loop_step(sk128)
     data = products.data.copy()
     data[entry, which, limb] = value
-    _same_as_reference(plant, _with_data(products, data))
+    _same_as_reference(plant, _with_data(products, data), other)
 
 
 @pytest.mark.parametrize("value", ["0", "p", "p+1", "R-1", "p-c"])
@@ -130,121 +137,123 @@ def test_an_altered_limb_gives_what_the_reference_gives(sk128, entry: int, which
 @pytest.mark.parametrize("entry", [0, 5, 87])
 def test_a_component_outside_1_to_p_minus_1_or_outside_g_gives_the_reference_safe_stop(
         sk128, value: str, which: int, entry: int) -> None:
-    plant, _, products = _loop_step(sk128)
+    plant, _, products, other = _loop_step(sk128)
     group = sk128.public.group
     c = [list(products.c1), list(products.c2)]
     c[which][entry] = {"0": 0, "p": group.p, "p+1": group.p + 1, "R-1": group.field.limit - 1,
                        "p-c": group.p - c[which][entry]}[value]
     kind, text = _same_as_reference(plant, CipherArray.from_limbs(group, np.stack(
         [group.field.from_ints(c[0]), group.field.from_ints(c[1])], axis=1), products.shape, products.gain,
-        products.magnitude_bits))
-    # p - c2 is outside G too, but Dec from hints checks c1 alone (c1 decides what s is raised to): it gives -m,
-    # as the reference does, which the bounds then judge like any other altered plaintext
-    assert kind == "stop" or (which, value) == (1, "p-c")
+        products.magnitude_bits), other)
+    # p - c2 is a valid-looking component of -m: refused as a deviation from the honest product, whatever m is
+    assert kind == "stop"
+    assert ("outside 1..p-1" in text) if value in ("0", "p", "p+1", "R-1") else (DEVIATED in text)
 
 
 @pytest.mark.parametrize("bits", [128, 2048])
 @pytest.mark.parametrize("entry", [0, 5, 40, 87])
-def test_a_re_randomized_product_is_decrypted_in_full_with_the_same_psi(bits: int, entry: int, sk128, sk2048) -> None:
-    """c1 g^t, c2 h^t: a valid ciphertext of the same plaintext that no hint covers."""
+def test_a_re_randomized_product_is_refused_as_a_deviation(bits: int, entry: int, sk128, sk2048) -> None:
+    """c1 g^t, c2 h^t: a valid ciphertext of the same plaintext, not the product the protocol makes. Refused,
+    so that a stop never depends on the plaintext (a controller side free to re-encrypt could send Enc(guess))."""
     sk = sk128 if bits == 128 else sk2048
-    plant, _, products = _loop_step(sk)
+    plant, _, products, other = _loop_step(sk)
     group, h = sk.public.group, sk.public.h
     c1, c2 = list(products.c1), list(products.c2)
     c1[entry], c2[entry] = c1[entry] * group.g % group.p, c2[entry] * h % group.p
     altered = CipherArray(group, c1, c2, products.shape, products.gain, products.magnitude_bits)
-    assert plant.dec_plus.usual_psi(altered, group.log2_q, plant.psi_bounds) is None
-    before = plant.full_decryptions
-    assert _same_as_reference(plant, altered) == ("psi", plant.receive(products).tobytes())
-    assert plant.full_decryptions > before
+    assert _usual(plant, altered, other) is None
+    assert _same_as_reference(plant, altered, other) == ("stop", str(SafeStop("products", DEVIATED)))
+    assert plant.receive(products, other) is not None  # the honest products of the same step still pass
 
 
 @given(entry=st.integers(0, 87), field=st.sampled_from(["gain", "bits"]),
        value=st.sampled_from([0.0, -1.0, 0.5, 2.0, 1e12, 1e300, float("nan"), float("inf"), -float("inf"),
                               127.0, 126.9, 200.0]))
 def test_an_altered_gain_or_bound_gives_what_the_reference_gives(sk128, entry: int, field: str, value: float) -> None:
-    plant, _, products = _loop_step(sk128)
+    plant, _, products, other = _loop_step(sk128)
     gain, bits = products.gain.copy(), products.magnitude_bits.copy()
     with np.errstate(over="ignore"):  # a gain times 1e300 is inf, which is one of the cases
         (gain if field == "gain" else bits)[entry] = value if field == "bits" or value in (0.0, -1.0) or value != value \
             else gain[entry] * value
-    _same_as_reference(plant, _with_data(products, products.data, gain, bits))
+    kind, text = _same_as_reference(plant, _with_data(products, products.data, gain, bits), other)
+    assert kind == "stop"  # honest components with other metadata: a deviation too (it would rescale ψ)
 
 
 @pytest.mark.parametrize("bits", [128, 2048])
 def test_every_magnitude_bound_at_once_gives_what_the_reference_gives(bits: int, sk128, sk2048) -> None:
-    """The headroom limit's exact value: every product claiming the same bound, from far too low to generous, so
-    that the limit 2^ceil(bound) x columns moves across the row sums (a limit twice too loose passed the tests
-    that change one entry at a time)."""
+    """Every product claiming the same bound, from far too low to generous: none is the honest products' (whose
+    bounds differ by column), so each is refused, by the shortcut and the reference alike, before any headroom
+    limit is worked out from it; the honest bounds pass."""
     sk = sk128 if bits == 128 else sk2048
-    plant, _, products = _loop_step(sk)
+    plant, _, products, other = _loop_step(sk)
     kinds = set()
     for v in np.arange(30.0, 60.0, 0.05):
         kinds.add(_same_as_reference(plant, _with_data(products, products.data, None,
-                                                       np.full(products.shape, v)))[0])
-    assert kinds == {"psi", "stop"}
+                                                       np.full(products.shape, v)), other))
+    assert {kind for kind, _ in kinds} == {"stop"}
+    assert _same_as_reference(plant, products, other)[0] == "psi"
 
 
 def test_gains_the_plan_was_made_for_are_checked_again_in_c(sk128) -> None:
     """The plan's gains are ones the reference already accepted, so the C checks of gains (positive, finite, no
     NaN) are a second line: a plan kept for invalid gains must still make the shortcut decline."""
-    plant, _, products = _loop_step(sk128)
+    plant, _, products, other = _loop_step(sk128)
     group = sk128.public.group
-    _, plan = plant.dec_plus._usual
+    _, bits, plan = plant.dec_plus._usual
     for value in (0.0, -1.0, float("inf"), float("nan")):
         gains = products.gain.copy()
         gains[7] = value
-        plant.dec_plus._usual = gains.copy(), plan
+        plant.dec_plus._usual = gains.copy(), bits, plan
         assert plant.dec_plus.usual_psi(_with_data(products, products.data, gains), group.log2_q,
-                                        plant.psi_bounds) is None
+                                        plant.psi_bounds, plant._sent_columns(other)) is None
 
 
 def test_bounds_on_psi_of_another_kind_give_what_the_reference_gives(sk128) -> None:
-    plant, _, products = _loop_step(sk128)
+    plant, _, products, other = _loop_step(sk128)
     for bounds in (plant.psi_bounds.tolist(), plant.psi_bounds.astype(np.int64), plant.psi_bounds[:1],
                    plant.psi_bounds.astype(np.float32), np.repeat(plant.psi_bounds, 2)[::2]):
         plant.psi_bounds = bounds
-        _same_as_reference(plant, products)
+        _same_as_reference(plant, products, other)
 
 
 def test_gains_or_bounds_of_another_kind_give_what_the_reference_gives(sk128) -> None:
-    plant, _, products = _loop_step(sk128)
+    plant, _, products, other = _loop_step(sk128)
     for gain, bits in ((products.gain.astype(np.float32), None), (None, products.magnitude_bits.astype(np.int64)),
                        (products.gain[::-1].copy()[::-1], None), (products.gain.reshape(8, 11), None),
                        (products.gain.astype(">f8"), None)):
-        _same_as_reference(plant, _with_data(products, products.data, gain, bits))
-    _same_as_reference(plant, _with_data(products, products.data.astype(np.float64)))
-    _same_as_reference(plant, _with_data(products, np.asfortranarray(products.data)))
+        _same_as_reference(plant, _with_data(products, products.data, gain, bits), other)
+    _same_as_reference(plant, _with_data(products, products.data.astype(np.float64)), other)
+    _same_as_reference(plant, _with_data(products, np.asfortranarray(products.data)), other)
 
 
 def test_a_missing_hint_gives_what_the_reference_gives(sk128) -> None:
     """The follower's slot cleared (as on a second plant computer): its columns are decrypted in full."""
-    plant, follower, products = _loop_step(sk128)
+    plant, follower, products, other = _loop_step(sk128)
     plant.hints.clear(follower._slot)
     group = sk128.public.group
-    assert plant.dec_plus.usual_psi(products, group.log2_q, plant.psi_bounds) is None
-    assert _same_as_reference(plant, products)[0] == "psi"
+    assert plant.dec_plus.usual_psi(products, group.log2_q, plant.psi_bounds, plant._sent_columns(other)) is None
+    assert _same_as_reference(plant, products, other)[0] == "psi"
 
 
 @pytest.mark.parametrize("row", range(8))
 def test_a_psi_beyond_its_bound_gives_the_reference_safe_stop(sk128, row: int) -> None:
-    plant, _, products = _loop_step(sk128)
-    psi = plant.receive(products)
+    plant, _, products, other = _loop_step(sk128)
+    psi = plant.receive(products, other)
     plant.psi_bounds = plant.psi_bounds.copy()
     plant.psi_bounds[row] = abs(psi[row]) / 2
-    kind, text = _same_as_reference(plant, products)
+    kind, text = _same_as_reference(plant, products, other)
     assert kind == "stop" and "exceeds its declared bound" in text
 
 
 def test_a_valid_ciphertext_of_a_huge_plaintext_gives_the_reference_safe_stop(sk128) -> None:
-    plant, _, products = _loop_step(sk128)
+    plant, _, products, other = _loop_step(sk128)
     group = sk128.public.group
     big = sk128.public.encrypt_elements([gmpy2.powmod(group.g, 10**9 + 7, group.p)])
     c1, c2 = list(products.c1), list(products.c2)
     c1[12], c2[12] = big[0][0], big[1][0]
     kind, text = _same_as_reference(plant, CipherArray(group, c1, c2, products.shape, products.gain,
-                                                       products.magnitude_bits))
-    assert kind == "stop" and "beyond the headroom" in text
+                                                       products.magnitude_bits), other)
+    assert kind == "stop" and DEVIATED in text  # refused before it is decoded, so before any headroom check
 
 
 # ---- the plant side's send: bounds, eq. (1), Enc and the hints in two C calls ----------------------------------
@@ -377,11 +386,11 @@ def test_the_fast_steps_follow_the_c_part_and_the_plant_sides_state_as_they_are_
     monkeypatch.setattr(own.group.field, "use_native", False)
     _same_products(ctrl.products(own, other), expected)  # the reference path, not an AttributeError
     monkeypatch.undo()
-    plant, _, products = _loop_step(sk128)
+    plant, _, products, other = _loop_step(sk128)
     own_values = np.full(9, 0.01)
     plant.own_bounds = np.full(9, 0.001)  # tighter bounds set after the plant side was made: the send obeys them
     with pytest.raises(SafeStop, match="exceeds its declared bound"):
         plant.send(own_values)
-    reference = plant._dec_plus_checked(products)
+    reference = plant._dec_plus_checked(products, other)
     plant.dec_plus = None  # no Dec+ from hints any more: the one-call receive is not used either
-    assert np.array_equal(plant.receive(products), reference)
+    assert np.array_equal(plant.receive(products, other), reference)

@@ -19,7 +19,7 @@ from conftest import assert_one_line_error, run_encmc
 import encmc_cli as encmc
 from encmc_cli.crypto import elgamal, secret
 from encmc_cli.crypto.elgamal import CipherArray
-from encmc_cli.errors import CiphertextError, SafeStop
+from encmc_cli.errors import CiphertextError, PlaintextOverflowError, SafeStop
 from encmc_cli.loops.loading import loading_steps
 from encmc_cli.memory import reader, writer
 from encmc_cli.memory.format import HistoryEntry, to_rows, width
@@ -90,9 +90,10 @@ def _plant_and_products(sk, seed: int = 0, shared: bool = True):
     other = PlantSide(sk, 1e6, BOUNDS, hints=plant.hints if shared else None).send(rng.uniform(-0.1, 0.1, 9))[[5, 7]]
     products = ctrl.products(plant.send(rng.uniform(-0.1, 0.1, 9)), other)
     if shared:
-        reference = plant._dec_plus_checked(products)
-        assert np.array_equal(plant.dec_plus.usual_psi(products, sk.public.group.log2_q, plant.psi_bounds), reference)
-    return plant, products
+        reference = plant._dec_plus_checked(products, other)
+        assert np.array_equal(plant.dec_plus.usual_psi(products, sk.public.group.log2_q, plant.psi_bounds,
+                                                       plant._sent_columns(other)), reference)
+    return plant, products, other
 
 
 def _altered(products: CipherArray, entry: int, c1=None, c2=None) -> CipherArray:
@@ -117,37 +118,42 @@ def _key_with_parity(parity: int) -> secret.SecretKey:
 def test_c1_to_minus_c1_is_refused_whatever_the_parity_of_s(parity: int, entry: int, fast: str) -> None:
     """p - c1 is outside G (−1 is a non-residue mod a safe prime): decrypting it would give ±m by s's parity,
     one bit of s per try. It is refused for both parities, on every path (hints shared by both arms' plant sides,
-    a plant side of its own, the reference), before any exponentiation."""
+    a plant side of its own, the reference), as a deviation from the honest products, before anything is
+    decrypted: no exponentiation with s ever meets a c1 the controller side chose."""
     sk = _key_with_parity(parity)
-    plant, products = _plant_and_products(sk, shared=fast != "separate")
+    plant, products, other = _plant_and_products(sk, shared=fast != "separate")
     if fast == "reference":
         plant.dec_plus = None
+    powers = []
+    plant._inverse_power = lambda c1: powers.append(c1)  # a full decryption would call it (or Dec of the key)
     p = products.group.p
-    with pytest.raises(SafeStop, match="quadratic-residue subgroup"):
-        plant.receive(_altered(products, entry, c1=p - products.c1[entry]))
+    with pytest.raises(SafeStop, match="not Enc\\(Φ\\) ⊗ Enc\\(ξ\\) of this step") as info:
+        plant.receive(_altered(products, entry, c1=p - products.c1[entry]), other)
+    assert info.value.report()["cause"] == "controller"
     column = [e for e in range(88) if e % 11 == 5]  # every entry of one column (the other arm's θ)
     whole = CipherArray(products.group, [p - c if e in column else c for e, c in enumerate(products.c1)],
                         products.c2, products.shape, products.gain, products.magnitude_bits)
-    with pytest.raises(SafeStop, match="quadratic-residue subgroup"):
-        plant.receive(whole)
+    with pytest.raises(SafeStop, match="not Enc\\(Φ\\) ⊗ Enc\\(ξ\\) of this step"):
+        plant.receive(whole, other)
+    assert powers == []
 
 
 @pytest.mark.parametrize("c1, c2", [(0, None), (None, 0), ("p", None), (None, "p+1"), ("R-1", None)])
 def test_components_outside_1_to_p_minus_1_are_refused(sk, c1, c2) -> None:
     """c1 = 0 raised ZeroDivisionError in encmc 0.1; now every out-of-range component is a SafeStop (R - 1: every
     limb all ones, the largest value a buffer can hold)."""
-    plant, products = _plant_and_products(sk)
+    plant, products, other = _plant_and_products(sk)
     p = products.group.p
     value = {"p": p, "p+1": p + 1, "R-1": products.group.field.limit - 1}
     with pytest.raises(SafeStop, match="outside 1..p-1"):
         plant.receive(_altered(products, 3, c1=value.get(c1, c1) if c1 is not None else None,
-                               c2=value.get(c2, c2) if c2 is not None else None))
+                               c2=value.get(c2, c2) if c2 is not None else None), other)
 
 
 def test_a_negative_or_too_wide_component_cannot_become_a_ciphertext_array(sk) -> None:
     """A component is a fixed-width unsigned buffer: -1 or a value wider than p's words is refused when the
     array is made, with one clear error, before any role could use it."""
-    _, products = _plant_and_products(sk)
+    _, products, _ = _plant_and_products(sk)
     for bad in (-1, products.group.field.limit):
         with pytest.raises(CiphertextError, match="negative or wider"):
             _altered(products, 3, c1=bad, c2=None)
@@ -155,29 +161,42 @@ def test_a_negative_or_too_wide_component_cannot_become_a_ciphertext_array(sk) -
 
 def test_a_huge_plaintext_is_refused_not_an_overflow(sk) -> None:
     """A product replaced by a valid ciphertext of a huge plaintext (m = g^(10^9 + 7), of the order of p): encmc 0.1
-    gave 'internal error: OverflowError'; now the row sum is beyond the products' headroom and refused."""
-    plant, products = _plant_and_products(sk)
+    gave 'internal error: OverflowError'; now it is refused as a deviation before it is decoded, and the decoder
+    behind that check refuses it too (its row sum is beyond the products' headroom)."""
+    plant, products, other = _plant_and_products(sk)
     big = sk.public.encrypt_elements([gmpy2.powmod(sk.public.group.g, 10**9 + 7, sk.public.group.p)])
-    with pytest.raises(SafeStop, match="beyond the headroom"):
-        plant.receive(_altered(products, 12, c1=big[0][0], c2=big[1][0]))
+    altered = _altered(products, 12, c1=big[0][0], c2=big[1][0])
+    with pytest.raises(SafeStop, match="not Enc"):
+        plant.receive(altered, other)
+    with pytest.raises(PlaintextOverflowError, match="beyond the headroom"):
+        plant.dec_plus(altered, (1 << 55) * 11)
 
 
 @pytest.mark.parametrize("fast", [True, False], ids=["fast", "reference"])
 def test_a_row_sum_of_63_bits_beyond_the_headroom_is_refused(sk, fast: bool) -> None:
-    """Below 2^63 the fast Dec+ makes ψ in C: its headroom check must refuse what the reference refuses, for a
-    product replaced by a valid ciphertext of 2^60 and for products whose claimed bounds are lower than their
-    plaintexts (what a lying controller side could send)."""
-    plant, products = _plant_and_products(sk)
-    if not fast:
-        plant.dec_plus = None
+    """The decoder behind the exact check (a second line: honest products stay within their headroom). Below 2^63
+    the fast Dec+ makes ψ in C: its headroom check must refuse what the reference refuses, for a product replaced
+    by a valid ciphertext of 2^60 and for a limit below the plaintexts (what lying bounds would give). Through
+    receive, both are deviations."""
+    plant, products, other = _plant_and_products(sk)
     assert math.ceil(max(products.magnitude_bits.ravel())) <= 55  # 2^60 is beyond 2^55 x 11, within 63 bits
     m = sk.public.encrypt_elements([gmpy2.mpz(2) ** 60])
-    with pytest.raises(SafeStop, match="beyond the headroom"):
-        plant.receive(_altered(products, 12, c1=m[0][0], c2=m[1][0]))
+    altered = _altered(products, 12, c1=m[0][0], c2=m[1][0])
     low = CipherArray(products.group, products.c1, products.c2, products.shape, products.gain,
                       np.full(products.shape, 1.0))
-    with pytest.raises(SafeStop, match="beyond the headroom"):
-        plant.receive(low)
+    for forged in (altered, low):
+        with pytest.raises(SafeStop, match="not Enc"):
+            plant.receive(forged, other)
+
+    def decode(forged: CipherArray, limit: int):
+        if fast:
+            return plant.dec_plus(forged, limit)
+        elements = sk.decrypt_elements(forged.c1, forged.c2)
+        return plant._row_sums(elements, forged.gain, sk.public.group, limit)
+
+    for forged, limit in ((altered, (1 << 55) * 11), (low, (1 << 1) * 11)):
+        with pytest.raises(PlaintextOverflowError, match="beyond the headroom"):
+            decode(forged, limit)
 
 
 def test_a_decoded_current_above_the_bound_is_never_returned() -> None:
@@ -186,11 +205,12 @@ def test_a_decoded_current_above_the_bound_is_never_returned() -> None:
     plant = PlantSide(None, 1e6, BOUNDS)
     plant.parameters(design.controller_matrix(), 1e6)
     products = np.zeros(88)
-    assert np.array_equal(plant.receive(products), np.zeros(8))
+    assert np.array_equal(plant.receive(products, None), np.zeros(8))
     products[design.CURRENT_OUT * 11] = 92.0
     with pytest.raises(SafeStop, match="signal 'current' = 92 exceeds its declared bound 20") as info:
-        plant.receive(products)
+        plant.receive(products, None)
     assert info.value.report()["signal"] == "current" and info.value.report()["bound"] == 20.0
+    assert info.value.report()["cause"] == "signal"
 
 
 @pytest.mark.parametrize("field, value", [("magnitude_bits", float("nan")), ("magnitude_bits", 1e4),
@@ -198,36 +218,36 @@ def test_a_decoded_current_above_the_bound_is_never_returned() -> None:
 def test_metadata_the_controller_side_attaches_is_not_trusted(sk, field: str, value: float) -> None:
     """The gains and magnitude bounds riding on the products are checked, never a crash (NaN made
     ``math.ceil`` raise; a gain of 0 divided by zero)."""
-    plant, products = _plant_and_products(sk)
+    plant, products, other = _plant_and_products(sk)
     attrs = {"gain": products.gain, "magnitude_bits": products.magnitude_bits}
     attrs[field] = np.full(products.shape, value)
     forged = CipherArray(products.group, products.c1, products.c2, products.shape, attrs["gain"],
                          attrs["magnitude_bits"])
     with pytest.raises(SafeStop, match="gains or magnitude bounds are invalid"):
-        plant.receive(forged)
+        plant.receive(forged, other)
 
 
 @pytest.mark.parametrize("gain, bits", [("empty", None), (None, "empty"), ("short", None), ("scalar", None)])
 def test_metadata_of_the_wrong_shape_is_refused_not_a_crash(sk, gain, bits) -> None:
     """Products made without the public constructor's broadcasting (a remote payload, a bug): gains or bounds
     that do not have one entry per product are a SafeStop, not a ValueError out of a reduction."""
-    plant, products = _plant_and_products(sk)
+    plant, products, other = _plant_and_products(sk)
     forms = {"empty": np.zeros(0), "short": np.ones(3), "scalar": 1e12, None: None}
     forged = CipherArray.from_limbs(products.group, products.data, products.shape,
                                     products.gain if gain is None else forms[gain],
                                     products.magnitude_bits if bits is None else forms[bits])
     with pytest.raises(SafeStop, match="gains or magnitude bounds are invalid"):
-        plant.receive(forged)
+        plant.receive(forged, other)
 
 
 def test_products_claiming_another_group_are_refused(sk128, sk2048) -> None:
     """The plant side decrypts in its own group, never in the one the products claim."""
-    plant, products = _plant_and_products(sk128)
+    plant, products, other = _plant_and_products(sk128)
     plant.dec_plus = None  # the reference path, where a forged group once chose the membership check
     foreign = CipherArray(sk2048.public.group, products.c1, products.c2, products.shape, products.gain,
                           products.magnitude_bits)
     with pytest.raises(SafeStop, match="not ciphertexts of this plant side's key"):
-        plant.receive(foreign)
+        plant.receive(foreign, other)
 
 
 def test_export_of_a_huge_plaintext_is_one_line(tmp_path: Path, sk2048) -> None:
@@ -280,7 +300,8 @@ def _square_near(target: int, group, up: bool) -> int:  # noqa: ANN001
 @pytest.mark.parametrize("paired", [False, True], ids=["one-term", "paired"])
 def test_the_row_sum_limit_is_the_bound_times_the_columns_incl_a_retimed_replays_two(sk128, paired: bool) -> None:
     """Dec+ refuses a row sum beyond 2^ceil(bits) x its columns: 11, or 13 for a retimed archive's replay
-    (θ_other and τ̂e_other come twice). A sum at the limit is decoded (with a gain that keeps ψ small)."""
+    (θ_other and τ̂e_other come twice). A sum at the limit is decoded (with a gain that keeps ψ small). The
+    decoder behind the exact check, given plaintexts no controller side could make honestly."""
     group = sk128.public.group
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
     plant.parameters(design.controller_matrix(), 1e6, paired=paired)
@@ -294,10 +315,15 @@ def test_the_row_sum_limit_is_the_bound_times_the_columns_incl_a_retimed_replays
         return CipherArray(group, c1, c2, (n,), 1e12, 10.0)
 
     above = _square_near(limit + 1 - (row0 - 1), group, up=True)
-    with pytest.raises(SafeStop, match="beyond the headroom"):
-        plant.receive(products(above))
+    def receive(forged: CipherArray) -> np.ndarray:
+        bits = float(forged.magnitude_bits.max())
+        return plant._row_sums(sk128.decrypt_elements(forged.c1, forged.c2), forged.gain, group,
+                               (1 << math.ceil(bits)) * plant._n_cols)
+
+    with pytest.raises(PlaintextOverflowError, match="beyond the headroom"):
+        receive(products(above))
     at = _square_near(limit - (row0 - 1), group, up=False)
-    psi = plant.receive(products(at))
+    psi = receive(products(at))
     assert psi[0] == pytest.approx((at + row0 - 1) / 1e12) and psi[1] == pytest.approx(np.sum(plant.rows == 1) / 1e12)
 
 

@@ -26,11 +26,12 @@ from encmc_cli.sim.scenarios import get_scenario
 BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
 
 
-def _step(plant: PlantSide, own: object) -> CipherArray:
-    """One step's products of Φ (made by ``plant``) times its own signals and an Enc of the other arm's two."""
+def _step(plant: PlantSide, own: object) -> tuple[CipherArray, CipherArray]:
+    """One step's products of Φ (made by ``plant``) times its own signals and an Enc of the other arm's two, and
+    that Enc (what the plant side checks the products against)."""
     ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
     other = PlantSide(plant._secret_key, 1e6, BOUNDS, hints=plant.hints).send(np.zeros(9))[[5, 7]]
-    return ctrl.products(plant.send(own), other)
+    return ctrl.products(plant.send(own), other), other
 
 
 def _new_children(before: set, count: int) -> set:
@@ -72,7 +73,7 @@ def test_without_a_key_or_a_fast_path_nothing_is_pooled_or_decrypted_in_full(sk1
 
 def test_decrypt_products_without_hints_is_the_reference_decryption(sk128) -> None:
     reference = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    products = _step(reference, np.zeros(9))
+    products, _ = _step(reference, np.zeros(9))
     assert reference.decrypt_products(products) == sk128.decrypt_elements(products.c1, products.c2)
 
 
@@ -80,8 +81,8 @@ def test_own_signals_sent_as_a_list_still_leave_their_hints(sk128) -> None:
     """A list takes the general encryption, not the one-call C path; its hints must still reach the book, so
     that Dec+ decrypts none of the products in full."""
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
-    products = _step(plant, [0.01] * 9)
-    psi = plant.receive(products)
+    products, other = _step(plant, [0.01] * 9)
+    psi = plant.receive(products, other)
     assert plant.full_decryptions == 0
     elements = sk128.decrypt_elements(products.c1, products.c2)
     assert plant.decrypt_products(products) == elements and np.all(np.isfinite(psi))
@@ -114,13 +115,13 @@ def test_a_safe_stop_names_the_first_value_beyond_its_bound() -> None:
     products[design.CURRENT_OUT * 11] = 92.0  # the current, ψ's last
     products[0] = 1e6  # and e, ψ's first
     with pytest.raises(SafeStop, match="signal 'e' = 1e\\+06 exceeds") as info:
-        plant.receive(products)
+        plant.receive(products, None)
     assert info.value.signal == "e"
 
 
 def test_products_of_another_group_of_the_same_width_or_none_at_all_are_refused(sk128) -> None:
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    products = _step(plant, np.zeros(9))
+    products, sent = _step(plant, np.zeros(9))
     other = secret.generate(128)
     assert other.public.group.field.n == sk128.public.group.field.n and other.public.group.p != sk128.public.group.p
     foreign = CipherArray(other.public.group, products.c1, products.c2, products.shape, products.gain,
@@ -128,17 +129,26 @@ def test_products_of_another_group_of_the_same_width_or_none_at_all_are_refused(
     empty = products.take([])
     for bad in (foreign, empty):
         with pytest.raises(SafeStop, match="not ciphertexts of this plant side's key"):
-            plant.receive(bad)
+            plant.receive(bad, sent)
+
+
+def _decoded(plant: PlantSide, sk, products: CipherArray) -> np.ndarray:
+    """ψ as the decoder behind the exact check gives it (RowSums, with the limit receive works out)."""
+    limit = (1 << int(np.ceil(products.magnitude_bits.max()))) * plant._n_cols
+    return plant._row_sums(sk.decrypt_elements(products.c1, products.c2), products.gain, sk.public.group, limit)
 
 
 def test_products_with_a_magnitude_bound_of_zero_bits_are_decoded(sk128) -> None:
-    """0 bits (|k| <= 1) is a valid bound: products of 1 with bound 0 are ψ = (entries per row) / γ."""
+    """0 bits (|k| <= 1) is a valid bound: products of 1 with bound 0 are ψ = (entries per row) / γ, as the
+    decoder gives them; made outside the protocol, receive refuses them as a deviation first."""
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    plant.parameters(design.controller_matrix(), 1e6)
+    products, other = _step(plant, np.zeros(9))
     n = plant.rows.size
     c1, c2 = sk128.public.encrypt_elements([gmpy2.mpz(1)] * n)
-    psi = plant.receive(CipherArray(sk128.public.group, c1, c2, (n,), 1e9, 0.0))
-    assert psi.tolist() == (np.bincount(plant.rows, minlength=8) / 1e9).tolist()
+    ones = CipherArray(sk128.public.group, c1, c2, (n,), 1e9, 0.0)
+    assert _decoded(plant, sk128, ones).tolist() == (np.bincount(plant.rows, minlength=8) / 1e9).tolist()
+    with pytest.raises(SafeStop, match="not Enc"):
+        plant.receive(ones, other)
 
 
 def test_a_non_member_first_row_of_an_unverified_archive_is_refused_by_the_reader(tmp_path: Path, sk128) -> None:
@@ -181,7 +191,7 @@ def test_values_exactly_at_their_bounds_pass() -> None:
     plant.parameters(design.controller_matrix(), 1e6)
     products = np.zeros(88)
     products[design.CURRENT_OUT * 11] = plant.psi_bounds[-1]
-    assert plant.receive(products)[-1] == plant.psi_bounds[-1]
+    assert plant.receive(products, None)[-1] == plant.psi_bounds[-1]
 
 
 def test_the_loop_runs_the_fast_paths_on_every_core_with_their_hints_shared_unless_asked(sk128) -> None:
@@ -208,13 +218,13 @@ def test_an_archive_of_no_steps_decrypts_to_empty_signals(tmp_path: Path, sk128)
 
 def test_products_of_another_group_are_refused_on_the_fast_path_too(sk128) -> None:
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
-    products = _step(plant, np.zeros(9))
-    assert np.all(np.isfinite(plant.receive(products)))  # the genuine ones pass (and set up the usual step)
+    products, sent = _step(plant, np.zeros(9))
+    assert np.all(np.isfinite(plant.receive(products, sent)))  # the genuine ones pass (and set up the usual step)
     other = secret.generate(128)
     foreign = CipherArray(other.public.group, products.c1, products.c2, products.shape, products.gain,
                           products.magnitude_bits)
     with pytest.raises(SafeStop, match="not ciphertexts of this plant side's key"):
-        plant.receive(foreign)
+        plant.receive(foreign, sent)
     plant.close()
 
 
@@ -229,23 +239,23 @@ def test_loop_options_are_frozen_values() -> None:
 @pytest.mark.parametrize("bits", [-0.5, -1.0, "log2q", float("nan")])
 def test_a_magnitude_bound_outside_0_to_below_log2_q_is_invalid_metadata(sk128, bits) -> None:
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    products = _step(plant, np.zeros(9))
+    products, other = _step(plant, np.zeros(9))
     claimed = sk128.public.group.log2_q if bits == "log2q" else bits
     altered = CipherArray(products.group, products.c1, products.c2, products.shape, products.gain,
                           np.full(products.shape, claimed))
     with pytest.raises(SafeStop, match="the products' gains or magnitude bounds are invalid"):
-        plant.receive(altered)
+        plant.receive(altered, other)
 
 
 @pytest.mark.parametrize("entry, component", [(0, 0), (0, 1), (87, 1)])
 def test_a_component_outside_1_to_p_minus_1_is_refused_at_any_entry(sk128, entry: int, component: int) -> None:
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    products = _step(plant, np.zeros(9))
+    products, other = _step(plant, np.zeros(9))
     parts = [list(products.c1), list(products.c2)]
     parts[component][entry] = sk128.public.group.p  # p itself: not a residue modulo p
     altered = CipherArray(products.group, *parts, products.shape, products.gain, products.magnitude_bits)
     with pytest.raises(SafeStop, match="outside 1..p-1"):
-        plant.receive(altered)
+        plant.receive(altered, other)
 
 
 def test_decrypted_signals_carry_their_sample_times(tmp_path: Path, sk128) -> None:
@@ -275,11 +285,15 @@ def test_an_unverified_archive_is_decrypted_with_the_readers_membership_check(tm
 
 @pytest.mark.parametrize("gain", [1.0, 0.5])
 def test_products_with_a_gain_of_one_or_below_are_decoded(sk128, gain: float) -> None:
-    """Any positive finite gain is valid metadata: products of 1 with gain 1 (or 0.5) decode to ψ_e = 11 (or 22),
-    eleven entries a row, which the bound on e then stops (the stop names the decoded value)."""
+    """Any positive finite gain is valid metadata to the decoder: products of 1 with gain 1 (or 0.5) decode to
+    ψ_e = 11 (or 22), eleven entries a row; receive refuses them first, as products no honest controller side
+    makes (metadata other than the honest products' would rescale ψ)."""
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    plant.parameters(design.controller_matrix(), 1e6)
+    _, other = _step(plant, np.zeros(9))
     n = plant.rows.size
     c1, c2 = sk128.public.encrypt_elements([gmpy2.mpz(1)] * n)
-    with pytest.raises(SafeStop, match=f"signal 'e' = {11 / gain:g} exceeds its declared bound"):
-        plant.receive(CipherArray(sk128.public.group, c1, c2, (n,), gain, 0.0))
+    ones = CipherArray(sk128.public.group, c1, c2, (n,), gain, 0.0)
+    assert _decoded(plant, sk128, ones)[0] == 11 / gain
+    with pytest.raises(SafeStop, match="not Enc") as info:
+        plant.receive(ones, other)
+    assert info.value.cause == "controller"

@@ -84,12 +84,29 @@ plan_valid(const int64_t *cols, Py_ssize_t columns, const int64_t *order, const 
     return 1;
 }
 
+/* whether the centred value of the n-limb magnitude ``mag`` (negative where ``negative``) is v exactly */
+static int
+centred_is(const uint64_t *mag, int negative, Py_ssize_t n, __int128 v)
+{
+    u128 want = v < 0 ? (u128)0 - (u128)v : (u128)v;
+    int same = (v < 0) == negative && mag[0] == (uint64_t)want;
+    if (n > 1)
+        same &= mag[1] == (uint64_t)(want >> 64);
+    else
+        same &= (want >> 64) == 0;
+    for (Py_ssize_t t = 2; t < n; t++)
+        same &= mag[t] == 0;
+    return same;
+}
+
 /* dec_sums' work on a valid plan (plan_valid): the number of entries that failed the check, or -1 (no memory,
- * an exception set) */
+ * an exception set). With ``phi_code`` and ``col_code`` (each entry's and each column's plaintext integer, as
+ * the plant side knows them), an entry whose centred Dec is not phi_code[e] col_code[col[e]] fails it too. */
 static Py_ssize_t
 dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint64_t *h, const int64_t *col,
               const uint64_t *k1, const uint64_t *ky, const int64_t *ord, const int64_t *end, Py_ssize_t entries,
-              Py_ssize_t groups, const uint64_t *qq, uint64_t *pl, uint64_t *mi, unsigned char *bad)
+              Py_ssize_t groups, const uint64_t *qq, uint64_t *pl, uint64_t *mi, unsigned char *bad,
+              const int64_t *phi_code, const int64_t *col_code)
 {
     Py_ssize_t n = m->n, visited = 0, failed = 0;
     memset(pl, 0, 8 * (size_t)groups * (size_t)(n + 1));
@@ -156,6 +173,11 @@ dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint
                 acc = sm;
                 add = x;
             }
+            if (phi_code && !centred_is(add, acc == sm, n, (__int128)phi_code[e] * col_code[col[e]])) {
+                bad[e] = 1;
+                failed++;
+                continue;
+            }
             for (Py_ssize_t t = 0; t < n; t++) {
                 u128 s = (u128)acc[t] + add[t] + carry;
                 acc[t] = (uint64_t)s;
@@ -206,7 +228,8 @@ dec_sums(PyObject *self, PyObject *args)
         goto done;
     {
         Py_ssize_t failed = dec_sums_core(&m, prod.buf, gm.buf, hm.buf, cols.buf, cc1.buf, cy.buf, order.buf,
-                                          ends.buf, entries, groups, q.buf, plus.buf, minus.buf, mism.buf);
+                                          ends.buf, entries, groups, q.buf, plus.buf, minus.buf, mism.buf, NULL,
+                                          NULL);
         if (failed >= 0)
             result = PyLong_FromSsize_t(failed);
     }
@@ -312,45 +335,76 @@ native_buffer(PyObject *obj, Py_buffer *b, const char *kinds)
     return 1;
 }
 
-/* dec_plus_psi(products, gains, bits, plan_gains, g_mont, h_mont, cols, first, hints, order, ends, group_gains,
- *              group_rows, p, q, mod, log2_q, n_cols, bounds, psi) -> bool
+/* the centred integer of a residue y in [0, p) (y above q: y - p) into *v, or 0 where it does not fit 63 bits */
+static int
+centred_int64(const uint64_t *y, const uint64_t *p, const uint64_t *q, Py_ssize_t n, int64_t *v)
+{
+    uint64_t mag[MAX_LIMBS];
+    int negative = compare(y, q, n) > 0;
+    uint64_t borrow = 0;
+    for (Py_ssize_t t = 0; t < n; t++) {
+        if (negative) {
+            u128 s = (u128)p[t] - y[t] - borrow;
+            mag[t] = (uint64_t)s;
+            borrow = (uint64_t)(s >> 64) & 1;
+        } else {
+            mag[t] = y[t];
+        }
+    }
+    uint64_t high = 0;
+    for (Py_ssize_t t = 1; t < n; t++)
+        high |= mag[t];
+    if (high || mag[0] >> 63)
+        return 0;
+    *v = negative ? -(int64_t)mag[0] : (int64_t)mag[0];
+    return 1;
+}
+
+/* dec_plus_psi(products, gains, bits, plan_gains, plan_bits, g_mont, h_mont, cols, columns, phi_codes, r2, hints,
+ *              order, ends, group_gains, group_rows, p, q, mod, log2_q, n_cols, bounds, psi) -> bool
  *
- * True with psi = ψ where the products are the usual step's: E ciphertexts ((E, 2, n) uint64, every component in
- * 1..p-1) whose gains (float64) are plan_gains exactly (the gains the plan of order, ends, group_gains and
- * group_rows was made for) and whose magnitude bounds ``bits`` have a maximum in [0, log2_q), with positive
- * finite gains; every used column's c1 (entry first[k]'s c1 times g^-r of that entry) found in ``hints`` (a dict
- * of c1 limbs as bytes -> c1^-s limbs as bytes), every entry's c1 the one its column implies (dec_sums), every
- * group's sum within 63 bits and within 2^ceil(max bits) n_cols, and every |ψ_r| <= bounds[r]. False otherwise,
- * with psi unspecified. An exception only where the plant side's own arrays disagree (a bug, not an input). */
+ * True with psi = ψ where the products are the usual step's and exactly Enc(Φ) ⊗ Enc(ξ) of this step: E
+ * ciphertexts ((E, 2, n) uint64, every component in 1..p-1) whose gains and magnitude bounds (float64) are
+ * plan_gains and plan_bits exactly (those of the last products checked and decrypted here, for which the plan of
+ * order, ends, group_gains and group_rows was made); ``columns`` holds the ciphertext the plant side sent in
+ * each used column of ξ this step ((used, 2, n)), whose c1 must be in ``hints`` (a dict of c1 limbs as bytes ->
+ * c1^-s limbs as bytes); every entry's c1 must be c1(Enc(Φ_e)) times its column's (dec_sums' check against
+ * these c1, not against ones the products imply), and every entry's centred Dec must be phi_codes[e] times its
+ * column's plaintext integer (Dec of the column's ciphertext, c2 y = mont(mont(c2, r2), y), which must fit 63
+ * bits). With c1 fixed, Dec is a bijection of c2, so the two comparisons hold exactly where each product is the
+ * honest one (see HintDecPlus.usual_psi). Then every group's sum within 63 bits and within 2^ceil(max bits)
+ * n_cols, and every |ψ_r| <= bounds[r]. False otherwise, with psi unspecified. An exception only where the plant
+ * side's own arrays disagree (a bug, not an input). */
 INTERNAL PyObject *
 dec_plus_psi(PyObject *self, PyObject *args)
 {
-    Py_buffer prod = {0}, gains = {0}, bits = {0}, bounds = {0}, pgain, gm, hm, cols, first, order, ends, ggain, grow,
-              p, q, out;
+    Py_buffer prod = {0}, gains = {0}, bits = {0}, bounds = {0}, pgain, pbits, gm, hm, cols, columns, codes, r2,
+              order, ends, ggain, grow, p, q, out;
     PyObject *prod_obj, *gains_obj, *bits_obj, *bounds_obj, *hints, *mod, *result = NULL;
     int usual = 0;
     double log2_q;
     Py_ssize_t n_cols;
     uint64_t *work = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "OOOy*y*y*y*y*O!y*y*y*y*y*y*OdnOw*", &prod_obj, &gains_obj, &bits_obj, &pgain,
-                          &gm, &hm, &cols, &first, &PyDict_Type, &hints, &order, &ends, &ggain, &grow, &p, &q, &mod,
-                          &log2_q, &n_cols, &bounds_obj, &out))
+    if (!PyArg_ParseTuple(args, "OOOy*y*y*y*y*y*y*y*O!y*y*y*y*y*y*OdnOw*", &prod_obj, &gains_obj, &bits_obj, &pgain,
+                          &pbits, &gm, &hm, &cols, &columns, &codes, &r2, &PyDict_Type, &hints, &order, &ends,
+                          &ggain, &grow, &p, &q, &mod, &log2_q, &n_cols, &bounds_obj, &out))
         return NULL;
     if (!modulus_with_constants(&m, &p, mod))
         goto done;
-    Py_ssize_t n = m.n, entries = constants(&gm, &m, "g_mont"), used = first.len / 8, groups = ends.len / 8,
+    Py_ssize_t n = m.n, entries = constants(&gm, &m, "g_mont"), used = columns.len / (16 * n), groups = ends.len / 8,
                rows_out = out.len / 8;
     if (entries < 0)
         goto done;
-    if (hm.len != gm.len || cols.len != 8 * entries || order.len != 8 * entries || first.len % 8 || ends.len % 8 ||
-        pgain.len != 8 * entries || ggain.len != 8 * groups || grow.len != ggain.len || q.len != p.len ||
+    if (hm.len != gm.len || cols.len != 8 * entries || order.len != 8 * entries || columns.len % (16 * n) ||
+        codes.len != 8 * entries || r2.len != 8 * n || ends.len % 8 || pgain.len != 8 * entries ||
+        pbits.len != pgain.len || ggain.len != 8 * groups || grow.len != ggain.len || q.len != p.len ||
         out.len % 8 || groups == 0 || entries == 0 || n_cols < 0) {
         PyErr_SetString(PyExc_ValueError, "dec_plus_psi: the plant side's arrays do not agree in size");
         goto done;
     }
     if (!plan_valid(cols.buf, used, order.buf, ends.buf, entries, groups) ||
-        !indices_within(first.buf, used, entries, "first") || !indices_within(grow.buf, groups, rows_out, "rows"))
+        !indices_within(grow.buf, groups, rows_out, "rows"))
         goto done;
     /* the bounds on ψ (the plant side's, but a public attribute: of another kind, the reference judges), then
      * what came from the controller side: its shape, kinds, components, gains and bounds */
@@ -358,7 +412,7 @@ dec_plus_psi(PyObject *self, PyObject *args)
         !native_buffer(prod_obj, &prod, "LQ") || prod.len != 16 * n * entries ||
         !native_buffer(gains_obj, &gains, "d") || gains.len != pgain.len ||
         !native_buffer(bits_obj, &bits, "d") || bits.len != pgain.len ||
-        memcmp(gains.buf, pgain.buf, (size_t)pgain.len) != 0)
+        memcmp(gains.buf, pgain.buf, (size_t)pgain.len) != 0 || memcmp(bits.buf, pbits.buf, (size_t)pbits.len) != 0)
         goto decided;
     {
         const uint64_t *c = prod.buf;
@@ -389,27 +443,20 @@ dec_plus_psi(PyObject *self, PyObject *args)
             limit = wide > UINT64_MAX ? UINT64_MAX : (uint64_t)wide;
         }
         size_t w = (size_t)(n + 1);
-        work = PyMem_Malloc(8 * (2 * (size_t)used * (size_t)n + 2 * (size_t)groups * w) + (size_t)entries + 8);
+        work = PyMem_Malloc(8 * (2 * (size_t)used * (size_t)n + 2 * (size_t)groups * w + (size_t)used + 2 * (size_t)n) +
+                            (size_t)entries + 8);
         if (work == NULL) {
             PyErr_NoMemory();
             goto done;
         }
-        uint64_t *implied = work, *ys = implied + used * n, *plus = ys + used * n, *minus = plus + groups * w;
-        unsigned char *bad = (unsigned char *)(minus + groups * w);
-        const int64_t *fe = first.buf;
-        for (Py_ssize_t k0 = 0; k0 < used; k0 += 8) { /* each used column's c1, as its first entry implies it */
-            int cnt = used - k0 < 8 ? (int)(used - k0) : 8;
-            uint64_t *op[8];
-            const uint64_t *xp[8], *yp[8];
-            for (int i = 0; i < cnt; i++) {
-                op[i] = implied + (k0 + i) * n;
-                xp[i] = c + 2 * fe[k0 + i] * n;
-                yp[i] = constant_at(&m, gm.buf, fe[k0 + i]);
-            }
-            constant_batch(&m, op, xp, yp, cnt);
-        }
-        for (Py_ssize_t k = 0; k < used; k++) { /* and its hint c1^-s */
-            PyObject *key = PyBytes_FromStringAndSize((const char *)(implied + k * n), 8 * n);
+        uint64_t *sent = work, *ys = sent + used * n, *plus = ys + used * n, *minus = plus + groups * w,
+                 *scratch = minus + groups * w, *col_dec = scratch + n;
+        int64_t *col_code = (int64_t *)(col_dec + n);
+        unsigned char *bad = (unsigned char *)(col_code + used);
+        const uint64_t *col_ct = columns.buf;
+        for (Py_ssize_t k = 0; k < used; k++) { /* each used column's c1 as sent, its hint c1^-s and its plaintext */
+            memcpy(sent + k * n, col_ct + 2 * k * n, 8 * (size_t)n);
+            PyObject *key = PyBytes_FromStringAndSize((const char *)(sent + k * n), 8 * n);
             if (key == NULL)
                 goto done;
             PyObject *hint = PyDict_GetItemWithError(hints, key); /* borrowed */
@@ -422,9 +469,13 @@ dec_plus_psi(PyObject *self, PyObject *args)
             if (!PyBytes_Check(hint) || PyBytes_GET_SIZE(hint) != 8 * n)
                 goto decided;
             memcpy(ys + k * n, PyBytes_AS_STRING(hint), 8 * (size_t)n);
+            mont_one(&m, scratch, col_ct + (2 * k + 1) * n, r2.buf); /* c2 R */
+            mont_one(&m, col_dec, scratch, ys + k * n);            /* c2 c1^-s = Dec */
+            if (!centred_int64(col_dec, m.p, q.buf, n, col_code + k))
+                goto decided;
         }
-        Py_ssize_t failed = dec_sums_core(&m, c, gm.buf, hm.buf, cols.buf, implied, ys, order.buf, ends.buf, entries,
-                                          groups, q.buf, plus, minus, bad);
+        Py_ssize_t failed = dec_sums_core(&m, c, gm.buf, hm.buf, cols.buf, sent, ys, order.buf, ends.buf, entries,
+                                          groups, q.buf, plus, minus, bad, codes.buf, col_code);
         if (failed < 0)
             goto done;
         if (failed || sums_core(plus, minus, (Py_ssize_t)w, ggain.buf, grow.buf, groups, limit, out.buf, rows_out))
@@ -446,10 +497,13 @@ done:
     if (bits.obj)
         PyBuffer_Release(&bits);
     PyBuffer_Release(&pgain);
+    PyBuffer_Release(&pbits);
     PyBuffer_Release(&gm);
     PyBuffer_Release(&hm);
     PyBuffer_Release(&cols);
-    PyBuffer_Release(&first);
+    PyBuffer_Release(&columns);
+    PyBuffer_Release(&codes);
+    PyBuffer_Release(&r2);
     PyBuffer_Release(&order);
     PyBuffer_Release(&ends);
     PyBuffer_Release(&ggain);

@@ -3,8 +3,10 @@
 A product Enc(Φ_e) ⊗ Enc(ξ_j) has c1 = g^(r_e) g^(r_j). The plant side stored h^(-r_e) when it encrypted Φ and
 gets h^(-r_j) back from its own encryption of ξ_j (a *hint*, kept in a :class:`HintBook`), so c1^(-s) =
 h^(-r_e) h^(-r_j) costs two multiplications. :class:`HintDecPlus` checks each c1 against g^(r_e) times its
-column's c1 first and decrypts in full wherever they differ (a re-randomizing or tampering controller side), so
-the result is always exactly Dec+'s.
+column's c1 first and decrypts in full wherever they differ, so the result is always exactly Dec+'s. (The plant
+side refuses such products before Dec+ runs: only Enc(Φ) ⊗ Enc(ξ) of the step, exactly, is accepted from a
+controller side; see :meth:`PlantSide.receive <encmc_cli.roles.plant.PlantSide.receive>`. The usual step's one
+C call checks that exactness itself, :meth:`HintDecPlus.usual_psi`.)
 
 No arithmetic with s happens here: the two operations that need it, a full Dec of a ciphertext and c1^(-s) of a
 column without a hint, are handed in by the plant side (:mod:`encmc_cli.roles.plant`) as callables.
@@ -109,7 +111,8 @@ class HintDecPlus:
     """
 
     def __init__(self, group: Group, phi_c1: np.ndarray, phi_hints: np.ndarray, row_sums: RowSums,
-                 cols: list[int], n_cols: int, hints: HintBook, decrypt: Decrypt, inverse_power: InversePower) -> None:
+                 cols: list[int], n_cols: int, hints: HintBook, decrypt: Decrypt, inverse_power: InversePower,
+                 phi_codes: np.ndarray | None = None) -> None:
         self.group = group
         field = self.field = group.field
         self.entries = len(phi_c1)
@@ -134,8 +137,10 @@ class HintDecPlus:
         self.compact_cols = np.ascontiguousarray(position[self.cols])
         self.full_decryptions = 0
         self._data_shape = (self.entries, 2, field.n)
-        # the gains of the last products decrypted in C and their plan: what the usual step's products carry
-        self._usual: tuple[np.ndarray, RowPlan] | None = None
+        # Φ's entries as the plant side encoded them (int64, or None where one does not fit): the usual step's check
+        self.phi_codes = None if phi_codes is None else np.ascontiguousarray(phi_codes, dtype=np.int64)
+        # the gains and bounds of the last products decrypted in C and their plan: what the usual step's carry
+        self._usual: tuple[np.ndarray, np.ndarray, RowPlan] | None = None
 
     def covers(self, products: CipherArray) -> bool:
         """Whether ``products`` has one entry per encrypted entry of Φ (anything else: the reference Dec+)."""
@@ -150,8 +155,11 @@ class HintDecPlus:
         column_c1, column_y = self._columns(products)
         plan = self.row_sums.plan(products.gain)
         gains = products.gain
-        if type(gains) is np.ndarray and gains.dtype == float and gains.size == self.entries:
-            self._usual = np.array(gains, dtype=float).ravel(), plan  # a copy: the plan is made for these values
+        bits = products.magnitude_bits
+        if (type(gains) is np.ndarray and gains.dtype == float and gains.size == self.entries
+                and type(bits) is np.ndarray and bits.dtype == float and bits.size == self.entries):
+            # copies: the plan is made for these values
+            self._usual = np.array(gains, dtype=float).ravel(), np.array(bits, dtype=float).ravel(), plan
         groups = len(plan.ends)
         plus = np.empty((groups, n + 1), dtype=np.uint64)
         minus = np.empty((groups, n + 1), dtype=np.uint64)
@@ -175,30 +183,39 @@ class HintDecPlus:
                 sums[plan.group_of[e]] += int(m if m <= q else m - p)
         return self.row_sums.finish(sums, plan, limit)
 
-    def usual_psi(self, products: CipherArray, log2_q: float, bounds: np.ndarray) -> np.ndarray | None:
+    def usual_psi(self, products: CipherArray, log2_q: float, bounds: np.ndarray,
+                  columns: np.ndarray) -> np.ndarray | None:
         """ψ of the usual step in one C call (``_montgomery.dec_plus_psi``), or None for anything else.
 
         Why: at small keys the step is the interpreter's, not the products'. The usual step is the one in which
-        nothing is wrong: the products pass every check of the plant side's :meth:`PlantSide.receive
-        <encmc_cli.roles.plant.PlantSide.receive>` (components in 1..p-1, gains and magnitude bounds valid, every
-        row sum within the products' headroom, every |ψ| within ``bounds``), every column's hint is in the book,
-        no product was re-randomized, and their gains are those of the last products decrypted here (whose plan
-        is kept). Where any of that is not so, None, and the caller runs the reference sequence, which gives the
-        same ψ or says what is wrong."""
+        nothing is wrong: the products are exactly Enc(Φ) ⊗ Enc(ξ) of this step, ``columns`` being the
+        ciphertexts the plant side sent in each used column ((used, 2, limbs), in the order of
+        :attr:`used_columns`); they pass every check of the plant side's :meth:`PlantSide.receive
+        <encmc_cli.roles.plant.PlantSide.receive>` (components in 1..p-1, gains and magnitude bounds those of the
+        last products checked here, whose plan is kept, every row sum within the products' headroom, every |ψ|
+        within ``bounds``), and every column's hint is in the book. Where any of that is not so, None, and the
+        caller runs the reference sequence, which gives the same ψ or says what is wrong.
+
+        Exactness is checked without computing the products again: each product's c1 against c1(Enc(Φ_e)) times
+        its column's c1 as sent (one product, the one Dec+ from hints needs anyway), and its Dec against Φ_e's
+        and the column's plaintext integers (:attr:`phi_codes`; the column's by one decryption per column). For a
+        fixed c1, Dec is a bijection of c2, so both hold exactly where the product is the honest one: the outcome
+        depends on what the controller side sent, never on the plaintexts (a test of plaintexts alone, Dec_e =
+        Φ_e ξ_j, would let a controller side that sends Enc(guess) learn whether guess = Φ_e ξ_j)."""
         usual = self._usual
-        if usual is None or self.field.native is None:
+        if usual is None or self.field.native is None or self.phi_codes is None:
             return None
         gains, claimed = products.gain, products.magnitude_bits
         if not (type(gains) is np.ndarray and type(claimed) is np.ndarray and products.data.shape == self._data_shape
                 and gains.shape == claimed.shape == products.shape):
             return None
-        plan_gains, plan = usual
+        plan_gains, plan_bits, plan = usual
         field = self.field
         psi = np.empty(self.row_sums.n_rows)
-        if field.native.dec_plus_psi(products.data, gains, claimed, plan_gains, self.g_mont, self.h_mont,
-                                     self.compact_cols, self.first_entry, self.hints.table, plan.order_array,
-                                     plan.ends_array, plan.gains_array, plan.rows_array, field.p, field.q,
-                                     self._mod, log2_q, self.n_cols, bounds, psi):
+        if field.native.dec_plus_psi(products.data, gains, claimed, plan_gains, plan_bits, self.g_mont, self.h_mont,
+                                     self.compact_cols, columns, self.phi_codes, field.r2, self.hints.table,
+                                     plan.order_array, plan.ends_array, plan.gains_array, plan.rows_array, field.p,
+                                     field.q, self._mod, log2_q, self.n_cols, bounds, psi):
             return psi
         return None
 

@@ -78,12 +78,13 @@ class UsualDecPlus:
         self.dec_plus, self.group = dec_plus, group
         self.log2_q = float(group.log2_q)
 
-    def try_receive(self, products: object, bounds: np.ndarray) -> np.ndarray | None:
-        """ψ with every |ψ_r| within ``bounds`` (the plant side's, as they are now), or None for anything but the
-        usual step's products (the reference receive then decides)."""
+    def try_receive(self, products: object, bounds: np.ndarray, columns: np.ndarray) -> np.ndarray | None:
+        """ψ with every |ψ_r| within ``bounds`` (the plant side's, as they are now) from products that are exactly
+        Enc(Φ) ⊗ Enc(ξ) of ``columns`` (the ciphertexts sent in each used column of ξ), or None for anything but
+        the usual step's products (the reference receive then decides)."""
         if type(products) is not CipherArray or products.group is not self.group:
             return None
-        return self.dec_plus.usual_psi(products, self.log2_q, bounds)
+        return self.dec_plus.usual_psi(products, self.log2_q, bounds, columns)
 
 
 class JoinedProducts:
