@@ -95,7 +95,7 @@ def bench_controller_step(bits: int, repeat: int, eclib_repeat: int) -> dict:
         # take the other seven); its hints go to the shared book, as PlantSide.send does
         theirs, hints = sibling._encrypt(other, other_gain, other_bound, other_bits)
         book.put(sibling._slot, theirs.data[:, 0], hints)
-        return plant.receive(ctrl.products(mine, theirs))
+        return plant.receive(ctrl.products(mine, theirs), theirs)
 
     for label, ahead in (("encmc_fast_ms", False), ("encmc_fast_randomness_ahead_ms", True)):
         # ahead: the (g^r, h^r, h^-r) triples made before the step (what the worker does on the second core)

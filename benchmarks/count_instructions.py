@@ -59,12 +59,12 @@ seen = {}
 receive, send, submit = plant.PlantSide.receive, plant.PlantSide.send, controller.ControllerSide.submit
 
 
-def capture_receive(self, products):
+def capture_receive(self, products, other):
     seen["receives"] = seen.get("receives", 0) + 1
     if seen["receives"] == 60:  # both arms receive once a step: the 30th step
-        seen["side"], seen["products"] = self, products
+        seen["side"], seen["products"], seen["other"] = self, products, other
         raise KeyboardInterrupt
-    return receive(self, products)
+    return receive(self, products, other)
 
 
 def capture_send(self, own):
@@ -85,7 +85,7 @@ try:
 except KeyboardInterrupt:
     pass
 plant.PlantSide.receive, plant.PlantSide.send, controller.ControllerSide.submit = receive, send, submit
-side, products, ctrl = seen["side"], seen["products"], seen["controller"]
+side, products, other, ctrl = seen["side"], seen["products"], seen["other"], seen["controller"]
 own, (ctrl_own, ctrl_other) = seen["own"][id(side)], seen["xi"]
 side._encryptor.refill(9 * 3000 + 64)  # the same randomness whatever the count
 for _ in range(calls):
@@ -96,7 +96,7 @@ for _ in range(calls):
         ctrl.submit(ctrl_own, ctrl_other)
         ctrl.collect()
     else:
-        side.receive(products)
+        side.receive(products, other)
 """
 
 
