@@ -132,8 +132,9 @@ class SafeStop(PlaintextOverflowError):
 
     @property
     def cause(self) -> str:
-        """"controller": the controller side's reply was refused (signal "products"); "signal": a measured or
-        decoded value beyond its declared bound (the loop itself, or what the archive holds)."""
+        """"controller": the controller side's reply was refused (signal "products"); "signal": anything else, a
+        measured or decoded value beyond its declared bound or a ξ that cannot be decoded (signal "xi": the loop
+        itself, or what the archive holds)."""
         return "controller" if self.signal == "products" else "signal"
 
     def at(self, step: int) -> SafeStop:

@@ -236,13 +236,13 @@ class PlantSide:
         fresh every step, which binds each reply to its step: an old reply fails as any other deviation does."""
         sent, honest = self._sent, self._honest
         if sent is None or honest is None or type(other) is not CipherArray:
-            raise SafeStop("products", "this step's Enc(ξ) is not known to the plant side, so the controller "
-                                       "side's products cannot be checked")
+            raise SafeStop("xi", "this step's Enc(ξ) is not known to the plant side, so the controller side's "
+                                 "products cannot be checked")
         try:
             expected = honest.times(elgamal.concatenate([sent, other]))
         except (ArithmeticError, ValueError, CiphertextError, PlaintextOverflowError):
-            raise SafeStop("products", "this step's Enc(ξ) does not fit Enc(Φ), so the controller side's products "
-                                       "cannot be checked") from None
+            raise SafeStop("xi", "this step's Enc(ξ) does not fit Enc(Φ), so the controller side's products "
+                                 "cannot be checked") from None
         if not (expected.data.shape == products.data.shape and np.array_equal(expected.data, products.data)
                 and np.array_equal(expected.gain, products.gain)
                 and np.array_equal(expected.magnitude_bits, products.magnitude_bits)):
@@ -265,6 +265,8 @@ class PlantSide:
         if not (0 <= bits < group.log2_q and 0 < gains.min() and gains.max() < math.inf):
             raise SafeStop("products", "the products' gains or magnitude bounds are invalid")
         self._check_honest(products, other)
+        # from here on the products are the honest ones: what still fails is in ξ (an archive's row beyond its
+        # declared magnitude, say), not the controller side's doing ("xi": SafeStop.cause "signal")
         # the largest |row sum| that entries within their magnitude bounds can give
         limit = (1 << math.ceil(bits)) * self._n_cols
         try:
@@ -275,9 +277,9 @@ class PlantSide:
                                       "the controller side's products were altered")
             return self._row_sums(self._secret_key.decrypt_elements(products.c1, products.c2), gains, group, limit)
         except (CiphertextError, PlaintextOverflowError) as exc:
-            raise SafeStop("products", exc.what) from None
+            raise SafeStop("xi", exc.what) from None
         except (ArithmeticError, ValueError) as exc:  # e.g. a decoded sum that does not fit a float
-            raise SafeStop("products", f"the products cannot be decoded ({type(exc).__name__})") from None
+            raise SafeStop("xi", f"the products cannot be decoded ({type(exc).__name__})") from None
 
     def decrypt_products(self, products: CipherArray) -> list[mpz]:
         """Dec of every product (elements of Z_p, not yet decoded): from the hints where the fast path has them,

@@ -190,3 +190,22 @@ def test_a_deviating_controller_is_stopped_in_a_replay_too(sk128, recording: Pat
 def test_a_signal_beyond_its_bound_is_not_blamed_on_the_controller() -> None:
     stop = SafeStop("current", "signal 'current' = 30 exceeds its declared bound 20", 30.0, 20.0, 4)
     assert stop.cause == "signal" and stop.report()["cause"] == "signal" and "unstable" in stop.fix
+
+
+def test_a_row_beyond_its_magnitude_with_honest_products_is_not_blamed_on_the_controller(sk128) -> None:
+    """Products that pass the exact check are the honest ones: a failure after it comes from ξ (here the other
+    arm's column holds Enc(2^70) under the declared bounds, as a tampered unsigned archive's row could), so the
+    stop's cause is "signal", with the archive's advice, never the controller's."""
+    from encmc_cli.roles.plant import PlantSide
+    bounds = get_scenario("free").bounds.own(design.ControllerParameters())
+    plant = PlantSide(sk128, 1e6, bounds, LoopOptions(worker=False))
+    ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
+    honest = PlantSide(sk128, 1e6, bounds, hints=plant.hints).send(np.zeros(9))[[5, 7]]
+    c1, c2 = sk128.public.encrypt_elements([2 ** 70, 2 ** 70])
+    other = CipherArray(honest.group, c1, c2, honest.shape, honest.gain, honest.magnitude_bits)
+    plant.prepare_hints(plant.new_hint_slot(), list(other.c1))
+    products = ctrl.products(plant.send(np.zeros(9)), other)
+    with pytest.raises(SafeStop) as info:
+        plant.receive(products, other)
+    assert info.value.cause == "signal" and "beyond the headroom" in info.value.detail
+    assert "inspect --verify" in info.value.fix

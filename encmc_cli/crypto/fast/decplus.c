@@ -471,7 +471,8 @@ dec_plus_psi(PyObject *self, PyObject *args)
             memcpy(ys + k * n, PyBytes_AS_STRING(hint), 8 * (size_t)n);
             mont_one(&m, scratch, col_ct + (2 * k + 1) * n, r2.buf); /* c2 R */
             mont_one(&m, col_dec, scratch, ys + k * n);            /* c2 c1^-s = Dec */
-            if (!centred_int64(col_dec, m.p, q.buf, n, col_code + k))
+            /* 0 is never an honest plaintext (nor a hint): with it every product would decrypt to 0 */
+            if (!centred_int64(col_dec, m.p, q.buf, n, col_code + k) || col_code[k] == 0)
                 goto decided;
         }
         Py_ssize_t failed = dec_sums_core(&m, c, gm.buf, hm.buf, cols.buf, sent, ys, order.buf, ends.buf, entries,

@@ -33,8 +33,9 @@ class HintBook:
     """Decryption hints c1 -> c1^(-s) = h^(-r) of the ciphertexts made this step, by plant side (slot).
 
     Keys are a c1's limbs as bytes, values its hint's limbs as bytes (joined into a buffer in one call). A plant
-    side's slot is replaced every step, so an old ciphertext replayed by a controller side finds no hint and is
-    decrypted in full: hints are an optimization, never a way to get a wrong plaintext. Every slot's hints are
+    side's slot is replaced every step, so an old ciphertext finds no hint (the plant side refuses a reply with one
+    before Dec+; Dec+ alone would decrypt it in full): hints are an optimization, never a way to get a wrong
+    plaintext. Every slot's hints are
     in one dictionary (a look-up per column per step, on the plant side's hot path), each slot keeping the list
     of its keys so that replacing it removes exactly its own. A c1 found in two slots has one hint (c1^-s), so
     sharing the dictionary cannot mix hints up; clearing one slot can at most cost the other a full decryption.
