@@ -20,6 +20,7 @@ regular files directly under the root: a symlink there is not served, listed or 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import queue
 import re
@@ -158,6 +159,7 @@ class MemoryService(Service):
             self.log(f"removed {swept} unfinished file(s) of an earlier run (nothing under a final name)")
         self.uploads: dict[bytes, Upload] = {}
         self.jobs: list[Job] = []
+        self._last_job_reply = -math.inf  # when housekeeping last answered a finished scaling (time.monotonic)
 
     def said(self, exc: EncmcError) -> str:
         return unrooted(exc, self.root)
@@ -168,6 +170,7 @@ class MemoryService(Service):
             if job.claim is not None and job.reply is not None and job.reply.kind == Kind.SCALED:
                 self._claim(*job.claim)
             self.send(job.route, job.reply or error("failed", "the scaling stopped without a result"))
+            self._last_job_reply = time.monotonic()
         now = time.monotonic()
         for sid, upload in list(self.uploads.items()):
             if upload.commit is not None and not upload.thread.is_alive():
@@ -189,7 +192,9 @@ class MemoryService(Service):
             self.send(job.route, job.reply or error("failed", "the scaling stopped without a result"))
             told = True
         self.jobs.clear()
-        if told:  # a client must read it before the connection drops (ZeroMQ discards what is unread then)
+        # a client must read its reply before the connection drops (ZeroMQ discards what is unread then): also
+        # the reply housekeeping sent just before the stop, to a scaling that the signal ended first
+        if told or time.monotonic() - self._last_job_reply < 0.3:
             time.sleep(0.3)
 
     # --- messages ---------------------------------------------------------------------------------------------
