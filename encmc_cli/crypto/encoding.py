@@ -64,31 +64,36 @@ def encode(values: np.ndarray, gain: np.ndarray, group: Group) -> list[mpz]:
     return out
 
 
+def centred(elements: Iterable[mpz], group: Group) -> list[mpz]:
+    """Eq. (2)'s centring, in integers: m if m <= q else m - p for each element of Z_p."""
+    p, q = group.p, group.q
+    return [m if m <= q else m - p for m in elements]
+
+
 def decode(elements: Iterable[mpz], gain: np.ndarray, group: Group, shape: tuple[int, ...],
            magnitude_bits: np.ndarray | float | None = None) -> np.ndarray:
     """Eq. (2): elements of Z_p back to reals, each divided by its own gain (``gain`` broadcasts to ``shape``).
 
     With ``magnitude_bits`` (log2 of the bound on |k|), a larger |k| is refused: it can only come from an
     altered ciphertext, and it could not be converted to a float anyway."""
-    p, q = group.p, group.q
-    centred = [m if m <= q else m - p for m in elements]
-    if magnitude_bits is not None and centred:
+    k = centred(elements, group)
+    if magnitude_bits is not None and k:
         bits = float(np.max(magnitude_bits))
         if not (math.isfinite(bits) and 0 <= bits < group.log2_q):
             raise PlaintextOverflowError("the ciphertexts' magnitude bound is invalid", "the data is corrupt")
         limit = 1 << math.ceil(bits)
-        if any(abs(k) > limit for k in centred):
+        if any(abs(m) > limit for m in k):
             raise PlaintextOverflowError("a decrypted value is beyond its declared magnitude bound",
                                          "the ciphertexts were altered")
     try:
-        k = np.array([float(m) for m in centred], dtype=float).reshape(shape)
+        values = np.array([float(m) for m in k], dtype=float).reshape(shape)
     except OverflowError:
         raise PlaintextOverflowError("a decrypted value is too large to be a signal", "the ciphertexts were altered") \
             from None
     gain = np.asarray(gain, dtype=float)
     if gain.shape != shape:
         gain = np.broadcast_to(gain, shape)  # refuses a gain that does not fit the shape
-    return k / gain
+    return values / gain
 
 
 class RowPlan(NamedTuple):
@@ -154,8 +159,7 @@ class RowSums:
         if len(elements) != self.rows.size:
             raise ValueError(f"{len(elements)} elements for {self.rows.size} entries")
         plan = self.plan(gain)
-        p, q = group.p, group.q
-        k = [m if m <= q else m - p for m in elements]  # eq. (2)'s centring, still in integers
+        k = centred(elements, group)  # still in integers
         if not plan.in_order:
             k = [k[e] for e in plan.order]
         return self.finish([sum(k[a:b]) for a, b in zip([0, *plan.ends], plan.ends)], plan, limit)

@@ -21,7 +21,7 @@ from gmpy2 import mpz
 from encmc_cli.config import default
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
-from encmc_cli.crypto.encoding import RowSums, integer_bound_bits
+from encmc_cli.crypto.encoding import RowSums, centred, integer_bound_bits
 from encmc_cli.crypto.fast.decplus import HintBook, HintDecPlus
 from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.crypto.fast.steps import OwnEncryption, UsualDecPlus
@@ -98,6 +98,7 @@ class PlantSide:
         self._honest: elgamal.Multiplier | None = None
         self._sent: CipherArray | None = None
         self._column_index = np.zeros(0, dtype=np.int64)  # each used column of ξ as an index into [own; other]
+        self._column_reach = 0  # how many entries [own; other] must have for it (the largest index + 1)
         # the fast steps, chosen here and in parameters() (None: the reference path only)
         self._fast_send = (OwnEncryption(self._encryptor, self.hints, self._slot, self._group, self._own_gains,
                                          self._own_bits)
@@ -168,6 +169,7 @@ class PlantSide:
                                         n_cols, self.hints, self._secret_key.decrypt_elements, self._inverse_power,
                                         _codes(enc, hints))
             self._column_index = np.ascontiguousarray(GATHER[self.dec_plus.used_columns], dtype=np.int64)
+            self._column_reach = int(self._column_index.max(initial=-1)) + 1
             if enc.group.field.native is not None:  # the usual step in one C call
                 self._fast_receive = UsualDecPlus(self.dec_plus, self._group)
         return enc, self.cols
@@ -220,7 +222,7 @@ class PlantSide:
         sent = self._sent
         if not (sent is not None and type(other) is CipherArray and len(other.shape) == 1
                 and other.data.dtype == sent.data.dtype and other.data.shape[1:] == sent.data.shape[1:]
-                and self._column_index.size and int(self._column_index.max()) < sent.size + other.size):
+                and 0 < self._column_reach <= sent.size + other.size):
             return None
         return np.concatenate((sent.data, other.data))[self._column_index]
 
@@ -312,13 +314,11 @@ DEVIATED = ("the controller side's products are not Enc(Φ) ⊗ Enc(ξ) of this 
 def _codes(enc: CipherArray, hints: np.ndarray) -> np.ndarray | None:
     """Each entry's plaintext integer (eq. (1)'s, centred) from its c2 and hint h^-r: what the fast check of the
     products compares their decryptions with (:meth:`HintDecPlus.usual_psi`); None where one does not fit int64."""
-    group, field = enc.group, enc.group.field
-    elements = field.to_ints(field.mul(field.to_mont(np.ascontiguousarray(enc.data[:, 1])), hints))
-    p, q = int(group.p), int(group.q)
-    codes = [int(m) if m <= q else int(m) - p for m in elements]
+    field = enc.group.field
+    codes = centred(field.to_ints(field.mul(field.to_mont(np.ascontiguousarray(enc.data[:, 1])), hints)), enc.group)
     if any(abs(c) >= 1 << 63 for c in codes):
         return None
-    return np.array(codes, dtype=np.int64)
+    return np.array([int(c) for c in codes], dtype=np.int64)
 
 
 def psi_bounds(own_bounds: np.ndarray) -> np.ndarray:

@@ -84,6 +84,24 @@ plan_valid(const int64_t *cols, Py_ssize_t columns, const int64_t *order, const 
     return 1;
 }
 
+/* eq. (2)'s centring of a residue y in [0, p): its magnitude, y itself or (y above q, negative) p - y written
+ * into ``scratch`` (n limbs); *negative says which */
+static const uint64_t *
+centred_magnitude(const uint64_t *y, const uint64_t *p, const uint64_t *q, Py_ssize_t n, uint64_t *scratch,
+                  int *negative)
+{
+    *negative = compare(y, q, n) > 0;
+    if (!*negative)
+        return y;
+    uint64_t borrow = 0;
+    for (Py_ssize_t t = 0; t < n; t++) {
+        u128 s = (u128)p[t] - y[t] - borrow;
+        scratch[t] = (uint64_t)s;
+        borrow = (uint64_t)(s >> 64) & 1;
+    }
+    return scratch;
+}
+
 /* whether the centred value of the n-limb magnitude ``mag`` (negative where ``negative``) is v exactly */
 static int
 centred_is(const uint64_t *mag, int negative, Py_ssize_t n, __int128 v)
@@ -159,21 +177,11 @@ dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint
             Py_ssize_t e = ord[visited];
             if (bad[e])
                 continue;
-            const uint64_t *y = dec + e * n; /* Dec, in [0, p) */
-            uint64_t x[MAX_LIMBS];
-            uint64_t *acc = sp, carry = 0;
-            const uint64_t *add = y;
-            if (compare(y, qq, n) > 0) { /* Dec - p < 0: add the magnitude p - Dec to the negative side */
-                uint64_t borrow = 0;
-                for (Py_ssize_t t = 0; t < n; t++) {
-                    u128 s = (u128)m->p[t] - y[t] - borrow;
-                    x[t] = (uint64_t)s;
-                    borrow = (uint64_t)(s >> 64) & 1;
-                }
-                acc = sm;
-                add = x;
-            }
-            if (phi_code && !centred_is(add, acc == sm, n, (__int128)phi_code[e] * col_code[col[e]])) {
+            uint64_t x[MAX_LIMBS], carry = 0;
+            int negative; /* Dec - p < 0: its magnitude p - Dec goes to the negative side */
+            const uint64_t *add = centred_magnitude(dec + e * n, m->p, qq, n, x, &negative);
+            uint64_t *acc = negative ? sm : sp;
+            if (phi_code && !centred_is(add, negative, n, (__int128)phi_code[e] * col_code[col[e]])) {
                 bad[e] = 1;
                 failed++;
                 continue;
@@ -339,18 +347,9 @@ native_buffer(PyObject *obj, Py_buffer *b, const char *kinds)
 static int
 centred_int64(const uint64_t *y, const uint64_t *p, const uint64_t *q, Py_ssize_t n, int64_t *v)
 {
-    uint64_t mag[MAX_LIMBS];
-    int negative = compare(y, q, n) > 0;
-    uint64_t borrow = 0;
-    for (Py_ssize_t t = 0; t < n; t++) {
-        if (negative) {
-            u128 s = (u128)p[t] - y[t] - borrow;
-            mag[t] = (uint64_t)s;
-            borrow = (uint64_t)(s >> 64) & 1;
-        } else {
-            mag[t] = y[t];
-        }
-    }
+    uint64_t scratch[MAX_LIMBS];
+    int negative;
+    const uint64_t *mag = centred_magnitude(y, p, q, n, scratch, &negative);
     uint64_t high = 0;
     for (Py_ssize_t t = 1; t < n; t++)
         high |= mag[t];
