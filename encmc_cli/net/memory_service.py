@@ -468,6 +468,7 @@ class MemoryService(Service):
                 else:
                     what = "the memory stopped during the scaling; nothing was written"
                 job.reply = error("failed", what, msg.session, msg.step)
+                self.log(f"scale {source} -> {out}: {what}")
 
         job.thread = threading.Thread(target=run, name=f"scale {source}", daemon=True)
         self.jobs.append(job)
