@@ -22,8 +22,8 @@ AllowOption = typer.Option([], "--allow", help="A client's public transport key 
                            "without it, any client that knows this service's public key (loopback only).")
 FreshBitsOption = typer.Option(default("net.max_fresh_bits"), "--max-fresh-bits", min=64, max=16384,
                                help="Largest fresh group (a key of no RFC 7919 group, e.g. keygen --bits 128) a "
-                               "client may send: each is verified by Miller-Rabin once, which takes seconds beyond a "
-                               "few thousand bits.")
+                               "client may send: each is verified by Miller-Rabin once, in a worker process (seconds "
+                               "beyond a few thousand bits, while other clients are answered).")
 IdleOption = typer.Option(default("net.idle_timeout"), "--idle-timeout", min=0.1,
                           help="Drop a session idle this many seconds.")
 

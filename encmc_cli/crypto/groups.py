@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import math
 import secrets
+import threading
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from collections import OrderedDict
+from functools import cached_property
 
 import gmpy2
 import numpy as np
@@ -141,15 +143,47 @@ def limit_fresh_bits(bits: int) -> None:
     _fresh_limit[0] = int(bits)
 
 
-@lru_cache(maxsize=256)
-def _fresh_prime_problem(p: mpz) -> str | None:
-    """Why ``p`` is not a safe prime of at least MIN_FRESH_BITS bits, or None. Cached: a key is verified once
-    per process however often it is opened or sent (Miller-Rabin on a large p takes a long time)."""
+#: Verdicts on fresh primes, newest last: p -> why it is not a safe prime of at least MIN_FRESH_BITS bits (None:
+#: it is one). A key is tested once per process however often it is opened or sent (Miller-Rabin on a large p
+#: takes a long time); a service's worker process tests a peer's and the service keeps its verdict here
+#: (encmc_cli.net.verifier). Bounded, oldest out first, so that a peer's stream of primes cannot fill memory.
+_verdicts: OrderedDict[mpz, str | None] = OrderedDict()
+_VERDICTS = 256
+_verdicts_lock = threading.Lock()  # a service's upload and scaling threads open keys too
+
+
+def fresh_prime_problem(p: mpz) -> str | None:
+    """Why ``p`` is not a safe prime of at least MIN_FRESH_BITS bits, or None (tested now, not cached)."""
     if p.bit_length() < MIN_FRESH_BITS or not gmpy2.is_prime(p, _MR_ROUNDS):
         return "p is not a prime of at least 64 bits"
     if not gmpy2.is_prime((p - 1) // 2, _MR_ROUNDS):
         return "p is not a safe prime ((p-1)/2 is not prime)"
     return None
+
+
+def knows_fresh_prime(p: mpz) -> bool:
+    """Whether this process has a verdict on ``p`` already."""
+    with _verdicts_lock:
+        return p in _verdicts
+
+
+def remember_fresh_prime(p: mpz, problem: str | None) -> None:
+    """Keep the verdict ``problem`` (of :func:`fresh_prime_problem`) on ``p``."""
+    with _verdicts_lock:
+        _verdicts[p] = problem
+        _verdicts.move_to_end(p)
+        while len(_verdicts) > _VERDICTS:
+            _verdicts.popitem(last=False)
+
+
+def _fresh_prime_verdict(p: mpz) -> str | None:
+    with _verdicts_lock:
+        if p in _verdicts:
+            _verdicts.move_to_end(p)
+            return _verdicts[p]
+    problem = fresh_prime_problem(p)
+    remember_fresh_prime(p, problem)
+    return problem
 
 
 def group_from_integers(name: str, p: int, g: int) -> Group:
@@ -162,7 +196,7 @@ def group_from_integers(name: str, p: int, g: int) -> Group:
         if p.bit_length() > _fresh_limit[0]:  # before any test: Miller-Rabin on a huge p takes minutes
             raise EncmcError(f"p is a fresh group of {p.bit_length()} bits, more than this process verifies "
                              f"({_fresh_limit[0]})", "use a named group (encmc keygen --bits 2048 or more)")
-        problem = _fresh_prime_problem(p)
+        problem = _fresh_prime_verdict(p)
         if problem is not None:
             raise EncmcError(problem, "regenerate the key with 'encmc keygen'")
     else:

@@ -30,7 +30,7 @@ from encmc_cli.errors import ControllerMiss, EncmcError
 from encmc_cli.memory.format import width
 from encmc_cli.net.controller_service import MAX_FRAME
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode, rows_of
-from encmc_cli.net.transport import Client, Identity, TransportError, TransportUsageError, load_identity, load_public
+from encmc_cli.net.transport import Client, Identity, TransportUsageError, load_identity, load_public
 
 
 class ControllerLink:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Callable
 
 import zmq
@@ -10,6 +11,7 @@ import zmq
 from encmc_cli.errors import EncmcError
 from encmc_cli.net.protocol import FRESH_BITS, Message, ProtocolError, decode, error
 from encmc_cli.net.transport import Server
+from encmc_cli.net.verifier import GroupVerifier
 
 
 def stderr_log(line: str) -> None:
@@ -28,33 +30,62 @@ class Service:
     def __init__(self, server: Server, log: Callable[[str], None] = stderr_log, fresh_bits: int = FRESH_BITS) -> None:
         self.server, self.log = server, log
         self.fresh_bits = fresh_bits  # the largest fresh group it verifies from a peer (protocol.public_key)
+        self.verifier = GroupVerifier()
 
     def serve(self, should_stop: Callable[[], bool] = lambda: False) -> None:
         """Answer messages until ``should_stop()`` (checked every TICK seconds)."""
         sock = self.server.socket
+        poller = zmq.Poller()
+        poller.register(sock, zmq.POLLIN)
+        poller.register(self.verifier.fd, zmq.POLLIN)  # a fresh group's verdict has come
         try:
             while not should_stop():
-                if sock.poll(int(self.TICK * 1000)):
+                if sock in dict(poller.poll(int(self.TICK * 1000))):
                     for _ in range(1000):  # then housekeeping, even under a flood
                         try:
                             frames = sock.recv_multipart(zmq.NOBLOCK, copy=False)
                         except zmq.Again:
                             break
                         self.handle(frames)
+                for (route, owner, msg), failure in self.verifier.finished():
+                    if failure is None:
+                        self.respond(route, owner, msg)
+                    else:
+                        self.send(route, error("failed", failure, msg.session, msg.step))
                 self.housekeeping()
         finally:
+            told = False
+            for route, _owner, msg in self.verifier.abandon():
+                self.send(route, error("failed", "the service is stopping", msg.session, msg.step))
+                told = True
             self.shutdown()
+            self.verifier.close()
+            if told:  # a client must read its reply before the connection drops (ZeroMQ discards what is unread)
+                time.sleep(0.3)
 
     def handle(self, frames: list) -> None:
-        """[routing id, header, fields, body] -> at most one reply. An ERROR names the session and step of the
-        message it answers, where its header could be read; a bug is logged and answered, never fatal."""
+        """[routing id, header, fields, body] -> at most one reply, now or (a key of a fresh group that must be
+        verified first: :mod:`encmc_cli.net.verifier`) once its group is verified."""
         route = frames[0].bytes
         owner = (frames[-1].get("User-Id") or "").encode() if len(frames) > 1 else b""
-        msg = None
+        self.respond(route, owner, frames=frames[1:])
+
+    def respond(self, route: bytes, owner: bytes, msg: Message | None = None, frames: list | None = None) -> None:
+        """Answer ``msg``, or the message in ``frames`` once decoded, never raising. An ERROR names the session
+        and step of the message it answers, where its header could be read; a bug is logged and answered,
+        never fatal."""
         where: tuple[bytes, int] | tuple[()] = ()
         try:
-            msg = decode(frames[1:], self.MAX_FRAME)
+            if msg is None:
+                msg = decode(frames, self.MAX_FRAME)
             where = (msg.session, msg.step)
+            if self.verifier.holds(route):  # behind the client's message that waits for its group's test
+                self.verifier.park(route, (route, owner, msg))
+                return
+            p = self.verifier.prime_to_verify(msg.meta, self.fresh_bits)
+            if p is not None:
+                self.verifier.park(route, (route, owner, msg), p)  # answered when the verdict comes
+                return
             reply = self.answer(route, owner, msg)
         except ProtocolError as exc:
             reply = error(exc.code, self.said(exc), *(where or (exc.session, exc.step)))

@@ -254,10 +254,10 @@ def test_headroom_is_log2_q_less_the_largest_bound(sk128) -> None:
 def test_concatenate_refuses_no_arrays_an_array_not_1d_and_two_groups(sk128, sk2048) -> None:
     message = "concatenate takes a non-empty list of 1-d CipherArrays of one group"
     one = encrypt(sk128.public, np.array([1.0, 2.0]), 1e3)
-    for arrays in ([], [one, encrypt(sk128.public, np.ones((2, 2)), 1e3)], [encrypt(sk128.public, 1.0, 1e3)],
-                   [one, encrypt(sk2048.public, np.array([1.0]), 1e3)]):
+    for parts in ([], [one, encrypt(sk128.public, np.ones((2, 2)), 1e3)], [encrypt(sk128.public, 1.0, 1e3)],
+                  [one, encrypt(sk2048.public, np.array([1.0]), 1e3)]):
         with pytest.raises(ValueError, match=message):
-            concatenate(arrays)
+            concatenate(parts)
 
 
 def test_one_entry_past_the_end_is_an_index_error_as_in_numpy(sk128) -> None:

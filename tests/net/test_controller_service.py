@@ -305,6 +305,107 @@ def _resized(opening: Message, entries: int, w: int) -> Message:
     return Message(Kind.OPEN, secrets.token_bytes(16), 0, meta, body)
 
 
+def _hostile_open(p: int) -> Message:
+    """An OPEN whose key claims a fresh group of prime ``p`` (its test is what the service spends time on)."""
+    from encmc_cli.crypto import secret
+
+    forged, _, _ = _open_message(secret.generate(128), secrets.token_bytes(16))
+    forged.meta["public_key"] = {**forged.meta["public_key"], "group": "fresh", "p": hex(p), "q": hex(p >> 1),
+                                 "bits": p.bit_length()}
+    return forged
+
+
+def test_a_robots_steps_are_answered_while_a_hostile_open_waits_for_its_groups_test(sk128, tkeys, services):
+    """A controller service started to accept fresh groups of up to 16384 bits: another client's OPEN carrying
+    p = 2^11213 - 1 (seconds of Miller-Rabin) is tested in the service's worker process while a robot's session
+    steps, each step answered at once (not after the test); the OPEN is refused when its verdict comes."""
+    service = services("controller", tkeys["controller"], "--max-fresh-bits", "16384")
+    robot, hostile = Raw(service, tkeys), Raw(service, tkeys, "stranger")
+    sid = secrets.token_bytes(16)
+    opening, _, xi = _open_message(sk128, sid)
+    assert robot.ask(opening).kind == Kind.OPENED
+    forged = _hostile_open((1 << 11213) - 1)
+    hostile.send(forged.frames())
+    waits, step = [], 1
+    started = time.monotonic()
+    while not hostile.client.socket.poll(0) and time.monotonic() - started < 30:
+        asked = time.monotonic()
+        reply = robot.ask(Message(Kind.STEP, sid, step, body=xi))
+        assert reply.kind == Kind.PRODUCTS and reply.step == step
+        waits.append(time.monotonic() - asked)
+        step += 1
+    assert hostile.client.socket.poll(1000), "the hostile OPEN was never answered"
+    refusal = decode(hostile.client.socket.recv_multipart(), 1 << 26)
+    assert refusal.meta["code"] == "refused" and "not a safe prime" in refusal.meta["message"], refusal.meta
+    # the test ran for seconds, the robot's steps each took milliseconds (the old answering thread: seconds)
+    assert time.monotonic() - started > 1.0 and len(waits) > 50 and max(waits) < 0.5, (len(waits), max(waits))
+    robot.close(), hostile.close()
+
+
+def _children(pid: int) -> set[int]:
+    return {int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()}
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads a process's children from /proc")
+def test_a_service_stopped_while_it_tests_a_group_stops_at_once_and_tells_the_waiting_client(tkeys, services):
+    """SIGTERM while the worker process has seconds of Miller-Rabin to go: the service ends its worker, answers
+    the OPEN that waited with 'the service is stopping' and exits within a second; no worker is left behind."""
+    service = services("controller", tkeys["controller"], "--max-fresh-bits", "16384")
+    hostile = Raw(service, tkeys, "stranger")
+    before = _children(service.proc.pid)
+    p = (1 << 11213) - 1
+    forged = _hostile_open(p)
+    hostile.send(forged.frames())
+    deadline = time.monotonic() + 10
+    while not _children(service.proc.pid) - before and time.monotonic() < deadline:
+        time.sleep(0.05)
+    workers = _children(service.proc.pid) - before
+    assert workers, "no worker process was started for the group's test"
+    time.sleep(0.5)  # the test under way (it takes seconds)
+    asked = time.monotonic()
+    service.proc.send_signal(signal.SIGTERM)
+    assert hostile.client.socket.poll(1500), "the waiting OPEN was not answered"
+    reply = decode(hostile.client.socket.recv_multipart(), 1 << 26)
+    assert reply.meta["code"] == "failed" and "stopping" in reply.meta["message"], reply.meta
+    assert service.proc.wait(timeout=10) == 0
+    assert time.monotonic() - asked < 1.5
+    def running(pid: int) -> bool:
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+        except OSError:
+            return False
+
+    deadline = time.monotonic() + 2  # the worker is killed; multiprocessing's resource tracker sees its pipe close
+    while any(running(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(running(pid) for pid in workers), [Path(f"/proc/{pid}/cmdline").read_bytes() for pid in workers]
+    hostile.close()
+
+
+def test_a_clients_steps_behind_an_open_that_waits_for_its_groups_test_are_answered_after_it(tkeys, services):
+    """A 512-bit key of a fresh group (tested in the worker process, not where it arrives): the plant side's first
+    STEPs, sent right behind the OPEN, wait with it and are answered after it, in order (not refused as steps of
+    a session that does not exist yet); the next session with the same group is opened at once (cached)."""
+    from encmc_cli.crypto import secret
+
+    sk = secret.generate(512)
+    service = services("controller", tkeys["controller"])
+    robot = Raw(service, tkeys)
+    for attempt in range(2):
+        sid = secrets.token_bytes(16)
+        opening, _, xi = _open_message(sk, sid)
+        robot.send(opening.frames())
+        for step in (1, 2, 3):
+            robot.send(Message(Kind.STEP, sid, step, body=xi).frames())
+        replies = []
+        for _ in range(4):
+            assert robot.client.socket.poll(10000), "no reply"
+            replies.append(decode(robot.client.socket.recv_multipart(), 1 << 26))
+        assert [r.kind for r in replies] == [Kind.OPENED] + [Kind.PRODUCTS] * 3, [r.meta for r in replies]
+        assert [r.step for r in replies[1:]] == [1, 2, 3]
+    robot.close()
+
+
 def test_open_takes_each_limit_at_its_edge_and_refuses_beyond_it(sk128, tkeys, services):
     """The largest Φ and ξ a session may have are taken; one more entry is refused; products whose bound reaches
     the plaintext space exactly (log2 q) are refused, a hair below it taken."""

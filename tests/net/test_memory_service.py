@@ -494,6 +494,64 @@ def test_a_hostile_prime_is_refused_at_once_and_other_clients_are_answered_meanw
     assert not list(memory.root.glob("h*.h5"))
 
 
+def _replies(client, count: int, within: float) -> list[tuple[Message, float]]:  # noqa: ANN001
+    """The next ``count`` replies on ``client``'s socket, each with the seconds it took from now."""
+    out, started = [], time.monotonic()
+    while len(out) < count and client.socket.poll(max(1, int((started + within - time.monotonic()) * 1000))):
+        out.append((decode(client.socket.recv_multipart(), 1 << 26), time.monotonic() - started))
+    return out
+
+
+def test_a_large_fresh_prime_is_tested_off_the_answering_thread_while_other_clients_are_answered(
+        tmp_path, sk128, tkeys, services):
+    """A memory started to accept fresh groups of up to 16384 bits: PUTs carrying p = 2^11213 - 1 (seconds of
+    Miller-Rabin; prime, but (p-1)/2 is not) and 2048-bit composites wait for their verdict while another
+    client's LISTs are each answered at once; a fifth prime under test is refused as busy, at once; the verdicts
+    come, and the next PUT with the same p is refused from the cache, at once."""
+    root = tmp_path / "store"
+    root.mkdir()
+    memory = services("memory", tkeys["memory"], "--root", str(root), "--allow", str(zpub(tkeys["robot"])),
+                      "--max-fresh-bits", "16384")
+    hostile = [raw_client(memory.address, tkeys["memory"], tkeys["robot"]) for _ in range(5)]  # 5 connections
+    honest = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
+    for client in (*hostile, honest):
+        client.wait_connected(10, "--memory-key")
+    mersenne = (1 << 11213) - 1
+    composites = [3 * ((1 << 2046) + 2 * k + 1) for k in range(4)]  # odd, 2048 bits, each its own p
+    assert all(c.bit_length() == 2048 for c in composites)
+
+    def put(client, p: int, n: int) -> None:  # noqa: ANN001
+        msg = _put(sk128, f"h{n}")
+        msg.meta["public_key"] = _hostile_key(sk128, p)
+        client.socket.send_multipart(msg.frames())
+
+    for n in range(3):
+        put(hostile[0], mersenne, n)  # one connection's three PUTs wait for one test
+    for n, p in enumerate(composites[:3]):
+        put(hostile[1 + n], p, 3 + n)  # queued behind it in the worker
+    time.sleep(0.2)
+    put(hostile[4], composites[3], 6)  # a fifth prime while four are under test or queued for it
+    busy = _replies(hostile[4], 1, 2.0)
+    assert busy and busy[0][0].meta["code"] == "busy" and "verifying 4 other fresh groups" in \
+        busy[0][0].meta["message"], busy
+    waits = []
+    started = time.monotonic()
+    while not hostile[0].socket.poll(0) and time.monotonic() - started < 30:
+        asked = time.monotonic()
+        assert _ask(honest, Message(Kind.LIST, secrets.token_bytes(16))).kind == Kind.LISTING
+        waits.append(time.monotonic() - asked)
+    assert len(waits) > 10 and max(waits) < 1.0, waits  # while the test ran: net.memory_timeout is 5 s
+    verdicts = _replies(hostile[0], 3, 30) + [r for client in hostile[1:4] for r in _replies(client, 1, 30)]
+    assert len(verdicts) == 6, verdicts
+    assert all(reply.meta["code"] == "refused" for reply, _ in verdicts)
+    assert all("not a safe prime" in reply.meta["message"] for reply, _ in verdicts[:3])
+    assert all("not a prime" in reply.meta["message"] for reply, _ in verdicts[3:])
+    put(hostile[4], mersenne, 7)
+    again = _replies(hostile[4], 1, 5)
+    assert again and "not a safe prime" in again[0][0].meta["message"] and again[0][1] < 0.5, again
+    assert not list(root.glob("h*.h5"))
+
+
 def test_an_archive_belongs_to_the_key_that_stored_it(tmp_path, key128, tkeys, services):
     """Two client keys and an admin: neither client may replace or scale in place the other's archive (nor one
     the memory did not store); each may read it and scale it into a new name, which is then theirs; the admin
