@@ -21,6 +21,7 @@ from encmc_cli.errors import ArchiveError
 from encmc_cli.loops.recording import record_session
 from encmc_cli.memory import format as fmt
 from encmc_cli.memory.reader import open_archive, open_trusted
+from encmc_cli.memory.validation import MAX_HISTORY_ROWS
 from encmc_cli.sim.scenarios import get_scenario
 
 
@@ -84,6 +85,12 @@ def _scale_without_alpha(f: h5py.File) -> None:
     del f["history/0001/alpha_tau_ext"]
 
 
+def _long_history_row(f: h5py.File) -> None:  # a scaling's Enc(α) of 65 ciphertexts: more than any entry has
+    w = f["history/0001/alpha_theta"].shape[2]
+    del f["history/0001/alpha_theta"]
+    f["history/0001"].create_dataset("alpha_theta", data=np.ones((MAX_HISTORY_ROWS + 1, 2, w), dtype="u1"))
+
+
 def _scale_with_bad_gain(f: h5py.File) -> None:
     fmt.set_attr(f["history/0001"], "gain_alpha", "abc")
 
@@ -94,6 +101,8 @@ CRAFTED = {
     "external storage on a FIFO": (None, "keeps its data outside the file"),
     "a row of 2^36 bytes": (_wide_row, "/history/0001/alpha_theta has shape (1, 68719476736)"),
     "a virtual dataset": (_virtual, "is a virtual dataset"),
+    "a history row of 65 ciphertexts": (_long_history_row, f"/history/0001/alpha_theta has shape "
+                                                           f"({MAX_HISTORY_ROWS + 1}, 2, "),
     "a fresh group of 86243 bits": (_huge_fresh_prime, "p is a fresh group of 86243 bits, more than this process "
                                                        "verifies"),
     "a signal of 2^30 steps never stored": (_sparse_signal, "/ciphertext declares 34,359,738,368 bytes of data, more "

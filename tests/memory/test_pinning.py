@@ -65,7 +65,7 @@ def test_inspect_prints_the_version_and_the_recording_it_was_edited_from(lab: Pa
 @pytest.mark.parametrize("stored", ["v1.h5", "other.h5"], ids=["rollback", "substitution"])
 def test_trust_alone_accepts_a_signed_rollback_or_substitution_and_a_pin_refuses_it(lab: Path, tmp_path: Path,
                                                                                    stored: str) -> None:
-    expected = _version(lab / "v2.h5")
+    expected, found = _version(lab / "v2.h5"), _version(lab / stored)
     served = _served(lab, tmp_path, stored)
     trust = ["--trust", "alice.sign.pub"]
     # what --trust alone protects: who signed it, not which of their versions or archives it is
@@ -76,7 +76,8 @@ def test_trust_alone_accepts_a_signed_rollback_or_substitution_and_a_pin_refuses
                  ["retime", served.name, "--factor", "2", "--out", "r.h5"],
                  ["cut", served.name, "--end", "0.2", "--out", "c.h5"]):
         proc = run_encmc(*args, *trust, "--pin", expected, cwd=tmp_path)
-        assert_one_line_error(proc, "motion.h5 is the version", f"not the pinned {expected[:16]}")
+        # both versions by their first 16 hex digits: enough to tell them apart, short enough for one line
+        assert_one_line_error(proc, f"motion.h5 is the version {found[:16]}…, not the pinned {expected[:16]}…")
         assert not any((tmp_path / name).exists() for name in ("m.csv", "s.h5", "r.h5", "c.h5")), args
 
 

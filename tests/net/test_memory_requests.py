@@ -186,7 +186,7 @@ def test_scale_requests_that_would_lose_or_clash_are_refused(memory, client, sto
 
 
 def test_a_scaling_with_an_enc_alpha_the_memory_cannot_use_is_refused(memory, client, stored, alpha,
-                                                                      sk2048) -> None:
+                                                                      sk128, sk2048) -> None:
     """α itself (a version-1 field), Enc(α) under another key, a row that is not a ciphertext of the archive's
     group, Enc(α) for other signals than the archive's, or no gain: each refused before any work, nothing
     written, and the memory serves on."""
@@ -212,8 +212,16 @@ def test_a_scaling_with_an_enc_alpha_the_memory_cannot_use_is_refused(memory, cl
     no_gain = _scale(alpha, "a", out="c")
     del no_gain.meta["gain"]
     _refused(_ask(client, no_gain), "malformed", "field 'gain' is missing")
+    for gain in (0.0, -1e6):
+        nonpositive = _scale(alpha, "a", out="c")
+        nonpositive.meta["gain"] = gain
+        _refused(_ask(client, nonpositive), "malformed", "with a positive gain and bound")
     assert kept(memory.root) == ["a.h5"]
     assert _ask(client, _scale(alpha, "a", out="c")).kind == Kind.SCALED
+    # any positive gain is the client's choice: 1 (α an integer) and below
+    for n, gain in enumerate((1.0, 0.5)):
+        assert _ask(client, _scale(encrypt_alpha(sk128.public, signals, (2.0, 2.0), gain=gain), "a",
+                                   out=f"g{n}")).kind == Kind.SCALED, gain
 
 
 def _burst(client, messages: list[Message], timeout: float = 300) -> dict[bytes, Message]:  # noqa: ANN001
