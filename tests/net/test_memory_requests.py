@@ -206,6 +206,13 @@ def test_a_scaling_with_an_enc_alpha_the_memory_cannot_use_is_refused(memory, cl
     outside = CipherArray(group, [group.p - 1], [2], (1,), first.gain, first.magnitude_bits)  # p - 1 ∉ G
     forged = dataclasses.replace(alpha, factors={**alpha.factors, name: outside})
     _refused(_ask(client, _scale(forged, "a", out="c")), "refused", "is not a ciphertext of the archive's group")
+    # at most 16 signals (an archive's most): 16 names are judged against the archive, 17 refused as malformed
+    sixteen = _ask(client, _scale(dataclasses.replace(alpha, factors={f"s{i}": first for i in range(16)}), "a",
+                                  out="c"))
+    assert sixteen.kind == Kind.ERROR and "give Enc(α) for every stored signal" in sixteen.meta["message"], \
+        sixteen.meta
+    _refused(_ask(client, _scale(dataclasses.replace(alpha, factors={f"s{i}": first for i in range(17)}), "a",
+                                 out="c")), "malformed", "a SCALE names 1 to 16 distinct signals")
     fewer = dataclasses.replace(alpha, factors=dict(list(alpha.factors.items())[:1]))
     reply = _ask(client, _scale(fewer, "a", out="c"))
     assert reply.kind == Kind.ERROR and "give Enc(α) for every stored signal" in reply.meta["message"], reply.meta
