@@ -1,0 +1,122 @@
+"""The services' verifier of fresh groups (encmc_cli.net.verifier) on its own: which keys it tests off the
+answering thread, its limits, the order it gives parked messages back in, and its worker process (real: a
+multiprocessing pool of one, real Miller-Rabin)."""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import time
+
+import pytest
+from gmpy2 import mpz
+
+from encmc_cli.crypto import groups
+from encmc_cli.net.protocol import ProtocolError
+from encmc_cli.net.verifier import INLINE_BITS, MAX_PRIMES, MAX_WAITING, GroupVerifier
+
+
+def _meta(p: int, group: str = "fresh") -> dict:
+    return {"public_key": {"group": group, "p": hex(p), "g": "0x4"}}
+
+
+def _safe_prime(bits: int) -> int:
+    return int(groups.fresh_group(bits).p)
+
+
+def _verdicts(verifier: GroupVerifier, count: int, within: float = 60) -> list:
+    """The next ``count`` items the verifier gives back, waiting on its file descriptor as a service does."""
+    out, deadline = [], time.monotonic() + within
+    while len(out) < count and time.monotonic() < deadline:
+        select.select([verifier.fd], [], [], 0.5)
+        out += list(verifier.finished())
+    return out
+
+
+@pytest.fixture(scope="module")
+def safe() -> int:
+    """A 600-bit safe prime: tested off the thread, in about 15 ms."""
+    return _safe_prime(600)
+
+
+@pytest.fixture
+def verifier():
+    v = GroupVerifier()
+    yield v
+    v.close()
+
+
+def test_only_an_untested_fresh_group_above_the_inline_size_and_within_the_limit_is_tested_off_the_thread() -> None:
+    small, large = _safe_prime(INLINE_BITS), _safe_prime(INLINE_BITS + 1)
+    assert small.bit_length() == INLINE_BITS and large.bit_length() == INLINE_BITS + 1
+    assert GroupVerifier.prime_to_verify(_meta(small), 16384) is None  # tested where it arrives: sub-millisecond
+    assert GroupVerifier.prime_to_verify(_meta(large), 16384) == large
+    assert GroupVerifier.prime_to_verify(_meta(large), INLINE_BITS + 1) == large  # the limit itself is allowed
+    assert GroupVerifier.prime_to_verify(_meta(large), INLINE_BITS) is None  # beyond it: the key's check refuses
+    assert GroupVerifier.prime_to_verify(_meta(large, "ffdhe2048"), 16384) is None  # a named group: by table
+    for meta in ({}, {"public_key": "x"}, {"public_key": {"group": "fresh", "p": "zz"}},
+                 {"public_key": {"group": "fresh", "p": 7}}, {"public_key": {"group": "fresh", "p": "f" * 4200}}):
+        assert GroupVerifier.prime_to_verify(meta, 16384) is None, meta  # malformed: refused by the key's check
+    groups.remember_fresh_prime(mpz(large), None)
+    assert GroupVerifier.prime_to_verify(_meta(large), 16384) is None  # verified once: from the cache
+
+
+def test_the_verdict_comes_back_with_the_parked_messages_in_order_and_lands_in_the_cache(verifier, safe) -> None:
+    p = safe
+    verifier.park(b"a", "a1", p)
+    verifier.park(b"b", "b1", p)  # another client, the same group: one test
+    assert verifier.holds(b"a") and verifier.holds(b"b") and not verifier.holds(b"c")
+    verifier.park(b"a", "a2")  # the client's next message waits behind its first
+    assert _verdicts(verifier, 3) == [("a1", None), ("b1", None), ("a2", None)]
+    assert not verifier.holds(b"a") and groups.knows_fresh_prime(mpz(p))
+    composite = 3 * ((1 << 1022) + 1)
+    verifier.park(b"a", "a3", composite)
+    assert _verdicts(verifier, 1) == [("a3", None)]
+    with pytest.raises(Exception, match="not a prime"):  # the key's own check now refuses it, from the cache
+        groups.group_from_integers("fresh", composite, 4)
+
+
+def test_a_peer_cannot_queue_more_than_the_limits(verifier) -> None:
+    primes = [3 * ((1 << 2046) + 2 * k + 1) for k in range(MAX_PRIMES + 1)]
+    verifier.park(b"x", "x0", (1 << 11213) - 1)  # seconds of testing: what follows waits in the worker's queue
+    for n, p in enumerate(primes[1:MAX_PRIMES]):
+        verifier.park(b"y%d" % n, "y", p)
+    with pytest.raises(ProtocolError, match=f"verifying {MAX_PRIMES} other fresh groups") as busy:
+        verifier.park(b"z", "z", primes[MAX_PRIMES])
+    assert busy.value.code == "busy" and not verifier.holds(b"z")
+    for n in range(MAX_WAITING - 1):
+        verifier.park(b"w%d" % n, "w", primes[1])
+    with pytest.raises(ProtocolError, match=f"{MAX_WAITING} messages already wait") as full:
+        verifier.park(b"v", "v", primes[1])
+    assert full.value.code == "busy"
+    with pytest.raises(ProtocolError, match=f"{MAX_WAITING} messages already wait"):
+        for _ in range(MAX_WAITING):
+            verifier.park(b"x", "x+")  # behind its own first message: the same bound
+    given_back = list(verifier.abandon())  # the worker stopped mid-test: every parked item back, none held
+    assert given_back[0] == "x0" and len(given_back) == 1 + (MAX_PRIMES - 1) + (MAX_WAITING - 1) + MAX_WAITING - 1
+    assert not verifier.holds(b"x") and not verifier.holds(b"y0")
+
+
+def _worker_pids(parent: int) -> set[int]:
+    out = set()
+    for child in open(f"/proc/{parent}/task/{parent}/children").read().split():
+        if "spawn_main" in open(f"/proc/{child}/cmdline").read():
+            out.add(int(child))
+    return out
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="finds the worker in /proc")
+def test_a_ctrl_c_that_reaches_the_worker_neither_ends_it_nor_loses_the_test(verifier, safe) -> None:
+    """A terminal's Ctrl-C goes to the whole process group: the service stops by its own handler; its worker
+    goes on quietly (no traceback of its own) until the service ends it."""
+    verifier.park(b"a", "a1", 3 * ((1 << 1022) + 1))  # a composite: refused at once, once the worker is up
+    assert _verdicts(verifier, 1) == [("a1", None)]
+    (worker,) = _worker_pids(os.getpid())
+    os.kill(worker, signal.SIGINT)
+    mersenne = (1 << 4423) - 1  # a prime, (p-1)/2 not: a tenth of a second of testing
+    verifier.park(b"b", "b1", mersenne)
+    verifier.park(b"c", "c1", safe)
+    assert _verdicts(verifier, 2) == [("b1", None), ("c1", None)]
+    assert _worker_pids(os.getpid()) == {worker}  # the same worker did all three
+    assert groups._verdicts[mpz(safe)] is None and "not a safe prime" in groups._verdicts[mpz(mersenne)]
