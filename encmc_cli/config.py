@@ -201,6 +201,12 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("network.jitter", float, 0.0, "s", "extra delay of each reply, uniform in [0, jitter]", 0.0, 10.0),
     Parameter("network.loss", float, 0.0, "", "fraction of replies lost", 0.0, 1.0),
     Parameter("network.seed", int, 0, "", "seed of the jitter and the losses", 0, 2**63 - 1),
+    # what the plant side commands in a period without a valid reply (sim.network.Faults)
+    Parameter("faults.on_miss", str, "hold", "", "hold: a missed reply holds the last applied current, and "
+              "further misses in a row take it to zero over faults.ramp; zero: zero current in every missed period "
+              "(safe in free space; in contact it releases the stored energy)", choices=("hold", "zero")),
+    Parameter("faults.ramp", float, 0.2, "s", "how long after the first of missed replies in a row the held "
+              "current reaches zero (faults.on_miss=hold; the default: when net.max_misses at 20 ms end the run)", 0.0, 60.0),
     # the operator
     Parameter("operator.stiffness", float, 0.05, "N m/rad", "operator's stiffness toward the intended angle",
               0.0, 1e6),
@@ -239,7 +245,7 @@ TUNABLES: tuple[Parameter, ...] = (
     Parameter("loops.idle_hints", int, 2, "ciphertexts", "archive c1^-s prepared per idle-time call of a "
               "real-time replay", 1, 1 << 16),
     Parameter("net.max_misses", int, 10, "periods", "consecutive periods without a valid reply of a remote "
-              "controller side (zero current in each) after which a loop stops", 1, 1 << 20),
+              "controller side (faults.on_miss in each) after which a loop stops", 1, 1 << 20),
     Parameter("net.timeout", float, 1.0, "s", "how long a loop off the wall clock waits for a remote controller "
               "side's reply (on the wall clock: one period)", 0.001, 3600.0),
     Parameter("net.connect_timeout", float, 3.0, "s", "how long a client waits for its authenticated connection to "

@@ -23,7 +23,8 @@ ControllerKeyOption = typer.Option(None, "--controller-key", help="The controlle
                                    "key SERVICE.zpub.")
 IdentityOption = inputs.ClientIdentityOption
 MaxMissesOption = typer.Option(None, "--max-misses", min=1, help="Stop after this many consecutive periods "
-                               "without the controller's reply (zero current in each) [default: 10].")
+                               "without the controller's reply (in each the current held, then ramped down: "
+                               "faults.on_miss) [default: 10].")
 
 
 @contextlib.contextmanager
@@ -90,7 +91,7 @@ def record(
         ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),
         *_missed(m),
         *_per_joint(m, _tracking_lines),
-        *([("network (simulated)", f"{m['network_misses']} slots without a reply in time (zero current)")]
+        *([("network (simulated)", f"{m['network_misses']} slots without a reply in time (current: faults.on_miss)")]
           if m.get("network_misses") else []),
     ])
 
@@ -198,4 +199,4 @@ def _force_lines(m: dict) -> list[tuple[str, str]]:
 def _missed(m: dict) -> list[tuple[str, str]]:
     """A line for the periods a remote controller side missed, where there were some."""
     n = m.get("controller_misses", 0)
-    return [("controller misses", f"{n} arm-periods with zero current (no valid reply in time)")] if n else []
+    return [("controller misses", f"{n} arm-periods without a valid reply in time (current: faults.on_miss)")] if n else []

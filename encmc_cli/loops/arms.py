@@ -89,6 +89,9 @@ class JointSide:
         self.model = FrictionModel(*joint.friction_model) if joint.friction_model else scenario.model
         self.x = np.zeros(d.N_STATE)
         self.tau_hat = 0.0
+        self.faults, self.Ts = scenario.faults, scenario.Ts
+        self.replied = 0.0  # the current the last reply gave
+        self.missed = 0  # periods in a row without a reply
 
     def own(self, theta: float, omega: float) -> np.ndarray:
         """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)] of this joint: measured, estimated and modelled on the plant
@@ -100,13 +103,22 @@ class JointSide:
         return np.array(self.x.tolist() + [theta, omega, self.tau_hat, model])  # tolist: twice as fast as *
 
     def apply(self, psi: np.ndarray | None) -> float:
-        """Take ψ = [x_next; τ̂d, τ̂e, i]: keep the state and τ̂e and return the current; zero current, the state
-        kept, in a missed period (ψ None)."""
+        """Take ψ = [x_next; τ̂d, τ̂e, i]: keep the state and τ̂e and return the current. In a missed period (ψ
+        None) the state is kept and the current is the faults' (:class:`~encmc_cli.sim.network.Faults`: the last
+        one held, ramped down over further misses, or zero), which the state's i then is: the observers
+        (K̄ i_prev) see the current actually applied."""
         if psi is None:
-            return 0.0
+            self.missed += 1
+            current = float(self.faults.current(self.replied, self.missed, self.Ts))
+            if self.x[d.I_PREV] != current:
+                self.x = self.x.copy()  # a view of the last ψ, which the trace may keep
+                self.x[d.I_PREV] = current
+            return current
+        self.missed = 0
         self.x = psi[: d.N_STATE]
         self.tau_hat = float(psi[d.TAU_EXT_OUT])
-        return float(psi[d.CURRENT_OUT])
+        self.replied = float(psi[d.CURRENT_OUT])
+        return self.replied
 
 
 class RobotSide:
@@ -133,8 +145,8 @@ class RobotSide:
         return [side.own(float(t), float(w)) for side, t, w in zip(self.joints, theta, omega)]
 
     def advance(self, k: int, psis: list[np.ndarray | None], Ts: float) -> None:
-        """Period k with every joint's ψ (None: its controller side missed the period: zero current, the state
-        kept), at once or through the simulated network."""
+        """Period k with every joint's ψ (None: its controller side missed the period: the faults' current, the
+        state kept), at once or through the simulated network."""
         self.period = k
         if self.link is None:
             self.robot.command(np.array([side.apply(psi) for side, psi in zip(self.joints, psis)]))
@@ -145,7 +157,7 @@ class RobotSide:
         # one reply per arm and period, all its joints' ψ together: answered unless every joint was missed
         link.send(k, None if all(psi is None for psi in psis) else psis)
         schedule = np.zeros((link.substeps, len(self.joints)))
-        for n, held in enumerate(link.currents(k, self._currents)):  # zero (a missed slot) or every joint's
+        for n, held in enumerate(link.currents(k, self._currents)):  # the faults' (a missed slot) or every joint's
             schedule[n] = held
         robot.command_substeps(schedule)
         robot.hold(Ts)
@@ -155,8 +167,10 @@ class RobotSide:
                 side.apply(psi)
 
     def _currents(self, reply: list[np.ndarray | None]) -> np.ndarray:
-        """Every joint's current of one reply through the network (zero for a joint its controller missed)."""
-        return np.array([float(psi[d.CURRENT_OUT]) if psi is not None else 0.0 for psi in reply])
+        """Every joint's current of one reply through the network (for a joint its controller missed, the current
+        it holds: the reply came, so the miss is that joint's alone and isolated)."""
+        return np.array([float(psi[d.CURRENT_OUT]) if psi is not None else side.replied
+                         for side, psi in zip(self.joints, reply)])
 
     def stop(self, Ts: float) -> None:
         """The safe stop: zero current, and the period passes."""
@@ -202,7 +216,7 @@ def make_arm(scenario: Scenario, secret_key: SecretKey | None, options: LoopOpti
     side = RobotSide(robot, joints, ARM_NAMES[arm])
     if not scenario.network.ideal:
         side.link = Link(scenario.network, scenario.Ts, scenario.arm.substeps, arm,
-                         lambda served: misses.slot(side.name, served, side.period))
+                         lambda served: misses.slot(side.name, served, side.period), scenario.faults)
     return side
 
 

@@ -1,9 +1,10 @@
 """What a loop does when its controller side does not answer: the plant side's safe command, counted.
 
 A remote controller side (:mod:`encmc_cli.net.controller_client`) can miss a period: the reply comes after the
-deadline, the connection is lost, or the service refuses the step. That period the arm gets zero current (the
-safe command of the integrity rules, DESIGN.md section 6) and keeps its controller state; after ``limit``
-consecutive misses of one arm the run stops with :class:`~encmc_cli.errors.ControllerLost`, and a recording
+deadline, the connection is lost, or the service refuses the step. That period the arm keeps its controller
+state and gets the faults' current (:class:`~encmc_cli.sim.network.Faults`: by default the last current held,
+ramped to zero over further misses; graceful, not abrupt, DESIGN.md section 6); after ``limit`` consecutive
+misses of one arm the run stops with :class:`~encmc_cli.errors.ControllerLost` (zero current), and a recording
 then publishes nothing.
 """
 
@@ -37,7 +38,7 @@ class MissedPeriods:
         self.network_consecutive: dict[str, int] = {}
 
     def collect(self, arm: str, controller: Any, k: int) -> Payload | None:
-        """The products of ``controller``'s last submit, or None for a missed period (zero current)."""
+        """The products of ``controller``'s last submit, or None for a missed period (the faults' current)."""
         try:
             products = controller.collect()
         except ControllerMiss as miss:
@@ -46,7 +47,8 @@ class MissedPeriods:
             if run >= self.limit:
                 raise ControllerLost(
                     f"the {arm}'s controller side missed {run} consecutive periods, the last at step {k} "
-                    f"({miss.what}); zero current was commanded in each and the run stopped",
+                    f"({miss.what}); the faults' current was commanded in each (faults.on_miss), then zero "
+                    "current, and the run stopped",
                     "check the controller service and the network (or raise «max_misses»); nothing was stored "
                     "under the requested name") from None
             return None
@@ -55,7 +57,7 @@ class MissedPeriods:
 
     def slot(self, arm: str, served: bool, k: int) -> None:
         """One slot of the simulated network (:mod:`encmc_cli.sim.network`): its reply came in time (``served``)
-        or the arm got zero current for it; ControllerLost at ``limit`` missed slots in a row."""
+        or the arm got the faults' current for it; ControllerLost at ``limit`` missed slots in a row."""
         if served:
             self.network_consecutive[arm] = 0
             return
@@ -64,13 +66,14 @@ class MissedPeriods:
         if run >= self.limit:
             raise ControllerLost(
                 f"the simulated network lost or delayed past their slots {run} consecutive replies of the {arm}'s "
-                f"controller side, the last in period {k}; zero current was commanded in each and the run stopped",
+                f"controller side, the last in period {k}; the faults' current was commanded in each "
+                "(faults.on_miss), then zero current, and the run stopped",
                 "lower network.loss or network.jitter (or raise «max_misses»); nothing was stored under the "
                 "requested name")
 
     def report(self) -> dict[str, Any]:
         """``controller_misses``: arm-periods without a valid reply (a bilateral period both arms missed is 2);
-        ``network_misses``: slots the simulated network left without a reply in time (zero current in each)."""
+        ``network_misses``: slots the simulated network left without a reply in time (the faults' current in each)."""
         return {"controller_misses": self.total, "network_misses": self.network_total}
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -46,13 +47,38 @@ class Network:
         return self.delay == 0 and self.jitter == 0 and self.loss == 0
 
 
+@dataclass(frozen=True)
+class Faults:
+    """What the plant side commands in a period without a valid reply (a reply lost, late, refused or missed by
+    the controller side): graceful, not abrupt. Zero current at once is safe in free space and wrong in contact,
+    where it releases the energy stored in the contact (the follower springs back and hits again).
+
+    - ``on_miss`` "hold": an isolated miss holds the current last applied from a reply; each further miss in a
+      row takes it linearly toward zero, reaching zero ``ramp`` seconds after the first. "zero": zero current
+      in every missed period (encmc 0.5's rule).
+    """
+
+    on_miss: str = default("faults.on_miss")
+    ramp: float = default("faults.ramp")
+
+    def current(self, replied: Any, run: int, Ts: float) -> Any:
+        """The current of the ``run``-th missed period in a row (1: the first), after ``replied`` (a float or an
+        array, one per joint) was the last current a reply gave."""
+        if self.on_miss == "zero":
+            return replied * 0.0
+        if run <= 1:
+            return replied
+        left = 1.0 - (run - 1) * Ts / self.ramp if self.ramp > 0 else 0.0
+        return replied * max(0.0, left)
+
+
 class Link:
     """One arm's simulated network: when each reply arrives, which current holds at each sub-step, which state
     the next request carries. ``on_slot(served)`` is told, slot by slot, whether its reply came in time."""
 
     def __init__(self, network: Network, Ts: float, substeps: int, stream: int,
-                 on_slot: Callable[[bool], None]) -> None:
-        self.network = network
+                 on_slot: Callable[[bool], None], faults: Faults = Faults()) -> None:
+        self.network, self.faults = network, faults
         self.Ts, self.substeps = Ts, substeps
         self.on_slot = on_slot
         self._rng = np.random.default_rng([network.seed, stream])
@@ -62,10 +88,12 @@ class Link:
         self._unanswered: set[int] = set()  # steps the controller side itself did not answer
         self._state_from = -1  # the newest reply whose state the plant side took
         self.held = 0.0  # the current the actuator holds
+        self._replied: Any = 0.0  # the current the last reply applied gave
+        self._run = 0  # slots in a row without a reply in time
 
     def send(self, k: int, psi: np.ndarray | None) -> None:
         """Step k's reply ψ leaves the controller side at t_k (None: the controller side itself missed it,
-        counted where it was detected; its slot gets zero current but is not the network's miss)."""
+        counted where it was detected; its slot gets the faults' command but is not the network's miss)."""
         net = self.network
         # the draws happen for every step, so that a controller's miss does not shift the network's randomness
         lost = net.loss > 0 and self._rng.random() < net.loss
@@ -92,10 +120,12 @@ class Link:
                         self._unanswered.discard(slot)
                     else:
                         self.on_slot(self._served)
-                    if not self._served:
-                        self.held = 0.0  # the safe command, for the whole slot
+                    if not self._served:  # the faults' command, for the whole slot
+                        self._run += 1
+                        self.held = self.faults.current(self._replied, self._run, self.Ts)
                 if self._served and self._arrival[slot] <= t + 1e-12:
-                    self.held = current_of(self._replies[slot])
+                    self.held = self._replied = current_of(self._replies[slot])
+                    self._run = 0
             out.append(self.held)
         return out
 

@@ -17,7 +17,7 @@ from encmc_cli.errors import ParameterError
 from encmc_cli.sim.arm import ArmParameters, Environment, Operator
 from encmc_cli.sim.bounds import Gains, SignalBounds
 from encmc_cli.sim.design import ControllerParameters
-from encmc_cli.sim.network import Network
+from encmc_cli.sim.network import Faults, Network
 from encmc_cli.sim.sensing import FrictionModel, Sensing
 from encmc_cli.sim.trajectory import Trajectory, later_joints
 
@@ -50,6 +50,7 @@ class Scenario:
     model: FrictionModel = field(default_factory=FrictionModel)
     sensing: Sensing = field(default_factory=Sensing)
     network: Network = field(default_factory=Network)
+    faults: Faults = field(default_factory=Faults)
     operator: Operator = field(default_factory=Operator)
     gains: Gains = field(default_factory=Gains)
     bounds: SignalBounds = field(default_factory=SignalBounds)

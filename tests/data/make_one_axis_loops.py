@@ -36,7 +36,9 @@ from encmc_cli.sim.scenarios import get_scenario
 TARGET = Path(__file__).resolve().parent / "one-axis-loops.npz"
 
 #: The simulated network of the network cases (delay and jitter within the free loop's margin).
-NETWORK = {"network.delay": 0.002, "network.jitter": 0.0005, "network.loss": 0.05, "network.seed": 3}
+#: The values were recorded under encmc 0.5's rule, zero current in a missed slot (faults.on_miss=zero).
+NETWORK = {"network.delay": 0.002, "network.jitter": 0.0005, "network.loss": 0.05, "network.seed": 3,
+           "faults.on_miss": "zero"}
 
 
 #: The fixed test key: a 128-bit safe prime p, g = 4, and a secret exponent s.

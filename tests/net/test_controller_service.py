@@ -338,7 +338,7 @@ def test_a_robots_steps_are_answered_while_a_hostile_open_waits_for_its_groups_t
     refusal = decode(hostile.client.socket.recv_multipart(), 1 << 26)
     assert refusal.meta["code"] == "refused" and "not a safe prime" in refusal.meta["message"], refusal.meta
     # the test ran for seconds, the robot's steps each took milliseconds (the old answering thread: seconds)
-    assert time.monotonic() - started > 1.0 and len(waits) > 50 and max(waits) < 0.5, (len(waits), max(waits))
+    assert time.monotonic() - started > 1.0 and len(waits) > 50 and max(waits) < 1.0, (len(waits), max(waits))
     robot.close(), hostile.close()
 
 

@@ -12,14 +12,14 @@ from encmc_cli.errors import ControllerLost, SafeStop
 from encmc_cli.experiments import studies
 from encmc_cli.loops.faults import MissedPeriods
 from encmc_cli.loops.saving import run_saving
-from encmc_cli.sim.network import Link, Network
+from encmc_cli.sim.network import Faults, Link, Network
 from encmc_cli.sim.scenarios import SCENARIOS
 
 TS, SUB = 0.02, 4
 
 
-def _link(network: Network, slots: list[bool] | None = None) -> Link:
-    return Link(network, TS, SUB, 0, (slots.append if slots is not None else lambda served: None))
+def _link(network: Network, slots: list[bool] | None = None, faults: Faults = Faults()) -> Link:
+    return Link(network, TS, SUB, 0, (slots.append if slots is not None else lambda served: None), faults)
 
 
 def _psi(k: int) -> np.ndarray:
@@ -83,14 +83,17 @@ def test_beyond_a_period_the_loop_is_pipelined() -> None:
     assert taken == [None, 0, 1, 2, 3]  # at t_{k+1} the newest state is reply k-1's: one period old
 
 
-def test_a_lost_reply_is_zero_current_for_its_slot_and_is_counted() -> None:
+def test_a_lost_reply_holds_the_last_current_for_its_slot_or_zero_and_is_counted() -> None:
     slots: list[bool] = []
     link = _link(Network(delay=0.25 * TS), slots)
-    # step 1's reply never came (the controller side missed it: counted where that was seen, not here)
+    # step 1's reply never came (the controller side missed it: counted where that was seen, not here): the
+    # current of reply 0 holds through its slot (faults.on_miss=hold, the default), until reply 2 comes
     currents = _run(link, 4, lost={1})
-    assert currents == [[0, 1, 1, 1], [1, 0, 0, 0], [0, 3, 3, 3], [3, 4, 4, 4]]
+    assert currents == [[0, 1, 1, 1], [1, 1, 1, 1], [1, 3, 3, 3], [3, 4, 4, 4]]
     assert slots == [True, True, True]
-    # the network loses step 1's reply: the same zero current, and the network's miss
+    zero = _run(_link(Network(delay=0.25 * TS), faults=Faults(on_miss="zero")), 4, lost={1})
+    assert zero == [[0, 1, 1, 1], [1, 0, 0, 0], [0, 3, 3, 3], [3, 4, 4, 4]]  # encmc 0.5's rule
+    # the network loses step 1's reply: the same command, and the network's miss
     slots = []
     link = _link(Network(delay=0.25 * TS, loss=0.5, seed=0), slots)
     for k in range(40):
@@ -103,6 +106,18 @@ def test_a_lost_reply_is_zero_current_for_its_slot_and_is_counted() -> None:
     with pytest.raises(ControllerLost, match="3 consecutive replies of the follower"):
         _run(link, 5)
     assert misses.report()["network_misses"] == 3
+
+
+def test_missed_slots_in_a_row_ramp_the_held_current_to_zero_over_the_ramp_time() -> None:
+    """faults.ramp = 3 periods: the first missed slot holds reply 1's current (2), the next ones take it down
+    linearly (2/3 of it, 1/3), then zero until a reply comes; a reply in time resets the ramp."""
+    link = _link(Network(), faults=Faults(on_miss="hold", ramp=3 * TS))
+    currents = _run(link, 9, lost={2, 3, 4, 5, 6})
+    held = [c[0] for c in currents]
+    assert held[:2] == [1, 2] and held[7:] == [8, 9]
+    assert held[2:7] == pytest.approx([2, 2 * 2 / 3, 2 / 3, 0, 0])
+    assert Faults(ramp=0.0).current(np.array([1.0, -2.0]), 2, TS).tolist() == [0, 0]  # no ramp: hold once, then 0
+    assert Faults(ramp=0.0).current(np.array([1.0, -2.0]), 1, TS).tolist() == [1, -2]
 
 
 def test_jitter_past_the_slot_is_a_miss_and_within_it_a_late_current() -> None:
@@ -122,7 +137,9 @@ def test_the_network_is_seeded_and_an_ideal_one_changes_nothing() -> None:
     base = SCENARIOS["free"].override({"duration": 3.0})
     plain = run_saving(base)[0]
     assert Network().ideal and not Network(delay=1e-3).ideal
-    lossy = base.override({"network.loss": 0.2, "network.jitter": 0.01, "network.seed": 4})
+    # jitter within the free loop's delay margin (about 5 ms): 10 ms of it, at 20 % loss, drives the loop
+    # unstable with the current held through the lost slots (and to 147 mrad of error with zero current)
+    lossy = base.override({"network.loss": 0.2, "network.jitter": 0.003, "network.seed": 4})
     a, b = run_saving(lossy)[0], run_saving(lossy)[0]
     assert np.array_equal(a["theta_f"], b["theta_f"])
     assert not np.array_equal(a["theta_f"], run_saving(lossy.override({"network.seed": 5}))[0]["theta_f"])
