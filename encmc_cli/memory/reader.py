@@ -506,6 +506,14 @@ def open_archive(path: str | Path, verify: bool = True, content: bool = True, lo
     ``locking=False``: without HDF5's shared lock, for an editor that holds the exclusive one
     (:mod:`encmc_cli.infra.inplace`).
     """
+    archive = _opened(path, verify, content, locking)
+    if verify:
+        warn_if_weak(archive)
+    return archive
+
+
+def _opened(path: str | Path, verify: bool, content: bool, locking: bool) -> Archive:
+    """:func:`open_archive` without its warning (whoever calls this warns, naming its own caller's line)."""
     path = Path(path)
     if not path.exists():
         raise ArchiveError(f"archive {path} does not exist", "check the path")
@@ -530,13 +538,13 @@ def open_archive(path: str | Path, verify: bool = True, content: bool = True, lo
         except BaseException:
             archive.close()
             raise
-        warn_if_weak(archive)
     return archive
 
 
 def warn_if_weak(archive: Archive) -> None:
     """A :class:`~encmc_cli.errors.WeakKeyWarning` for an archive under a key below 2048 bits: every command and
-    service that reads one says so."""
+    service that reads one says so. Called by the public opening functions only: the warning names the line
+    that called them."""
     bits = archive.public_key.group.bits if archive.public_key is not None else SECURE_BITS
     if bits < SECURE_BITS:
         warnings.warn(f"{archive.path.name} is encrypted under a {bits}-bit key, which is breakable: for "
@@ -557,7 +565,8 @@ def open_trusted(path: str | Path, trusted: list[str] = (), content: bool = True
     pin = check_pin(pin)
     # the data is read only after the newest entry's signature and manifest (which binds every shape and gain)
     # have been checked: a forged file is refused on what it claims, before anything it claims is read
-    opened = open_archive(path, verify=True, content=False, locking=locking)
+    opened = _opened(path, verify=True, content=False, locking=locking)
+    warn_if_weak(opened)
     try:
         failure = None
         if pin is not None and opened.version != pin:  # another version: refused on what it is, before any data

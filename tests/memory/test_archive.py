@@ -593,3 +593,18 @@ def test_an_archive_whose_joint_no_reader_takes_is_never_written(tmp_path: Path,
         writer.write_archive(tmp_path / "x.h5", sk128.public, {"scenario": "x", "Ts": 0.02, "steps": 0}, specs, [],
                              iter([]))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_small_keys_warning_points_at_the_code_that_opened_the_archive(recorded) -> None:
+    """An API caller's warning names its own line (where it opened the archive), not encmc's internals."""
+    import warnings
+
+    from encmc_cli.errors import WeakKeyWarning
+
+    path = recorded[0]
+    for opening in (lambda: reader.open_archive(path), lambda: reader.open_trusted(path)):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            opening().close()
+        weak = [w for w in caught if issubclass(w.category, WeakKeyWarning)]
+        assert len(weak) == 1 and weak[0].filename == __file__, [(w.filename, w.lineno) for w in weak]

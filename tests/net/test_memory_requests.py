@@ -97,14 +97,15 @@ def test_a_block_after_the_writer_refused_one_says_why_and_abandons_the_upload(s
     put = _put(sk128, "poisoned")
     assert _ask(client, put).kind == Kind.ACK
     good = _rows(sk128, 4)
-    poisoned = (p - int.from_bytes(good[:w], "big")).to_bytes(w, "big") + good[w:]
+    at = (1 * 4 + 2) * 2 * w  # signal 1 (tau_ext), row 2 of the block's 4: its c1 replaced by p - c1 (not in G)
+    poisoned = good[:at] + (p - int.from_bytes(good[at:at + w], "big")).to_bytes(w, "big") + good[at + w:]
     assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, poisoned)).kind == Kind.ACK
     for step in range(2, 40):  # the writer checks the block in its own thread: the blocks after are taken
         reply = _ask(client, Message(Kind.ROWS, put.session, step, {"rows": 4}, good))  # until it has
         if reply.kind == Kind.ERROR:
             break
         time.sleep(0.25)
-    _refused(reply, "failed", "the memory could not write poisoned.h5: row 0 of signal 'theta' in block 1 is not "
+    _refused(reply, "failed", "the memory could not write poisoned.h5: row 2 of signal 'tau_ext' in block 1 is not "
              "a ciphertext of the key's subgroup; the upload is abandoned, nothing is stored")
     _refused(_ask(client, Message(Kind.COMMIT, put.session, step + 1, {"rows": 4 * step})), "unknown-session",
              "no such upload")
