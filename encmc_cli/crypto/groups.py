@@ -149,6 +149,9 @@ def limit_fresh_bits(bits: int) -> None:
 #: (encmc_cli.net.verifier). Bounded, oldest out first, so that a peer's stream of primes cannot fill memory.
 _verdicts: OrderedDict[mpz, str | None] = OrderedDict()
 _VERDICTS = 256
+#: Only verdicts on primes larger than this are kept: a smaller one is tested in well under a millisecond, and
+#: a stream of them (a peer's keys) must not push the large ones out.
+CACHED_ABOVE_BITS = 256
 _verdicts_lock = threading.Lock()  # a service's upload and scaling threads open keys too
 
 
@@ -168,7 +171,9 @@ def knows_fresh_prime(p: mpz) -> bool:
 
 
 def remember_fresh_prime(p: mpz, problem: str | None) -> None:
-    """Keep the verdict ``problem`` (of :func:`fresh_prime_problem`) on ``p``."""
+    """Keep the verdict ``problem`` (of :func:`fresh_prime_problem`) on ``p`` (if p is large enough to keep)."""
+    if p.bit_length() <= CACHED_ABOVE_BITS:
+        return
     with _verdicts_lock:
         _verdicts[p] = problem
         _verdicts.move_to_end(p)

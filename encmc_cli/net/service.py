@@ -9,9 +9,9 @@ from collections.abc import Callable
 import zmq
 
 from encmc_cli.errors import EncmcError
-from encmc_cli.net.protocol import FRESH_BITS, Message, ProtocolError, decode, error
+from encmc_cli.net.protocol import FRESH_BITS, Kind, Message, ProtocolError, decode, error
 from encmc_cli.net.transport import Server
-from encmc_cli.net.verifier import GroupVerifier
+from encmc_cli.net.verifier import INLINE_BITS, GroupVerifier
 
 
 def stderr_log(line: str) -> None:
@@ -26,20 +26,30 @@ class Service:
 
     MAX_FRAME = 1 << 20
     TICK = 0.1
+    #: the messages that carry a client's public key, whose group is tested before they are answered
+    KEYED: tuple[Kind, ...] = (Kind.OPEN, Kind.PUT)
 
     def __init__(self, server: Server, log: Callable[[str], None] = stderr_log, fresh_bits: int = FRESH_BITS) -> None:
         self.server, self.log = server, log
         self.fresh_bits = fresh_bits  # the largest fresh group it verifies from a peer (protocol.public_key)
-        self.verifier = GroupVerifier()
+        self.verifier = GroupVerifier(log)
 
     def serve(self, should_stop: Callable[[], bool] = lambda: False) -> None:
         """Answer messages until ``should_stop()`` (checked every TICK seconds)."""
         sock = self.server.socket
         poller = zmq.Poller()
         poller.register(sock, zmq.POLLIN)
-        poller.register(self.verifier.fd, zmq.POLLIN)  # a fresh group's verdict has come
+        watched: list[int] = []  # the verifier's: a fresh group's verdict has come, or its worker has died
+        if self.fresh_bits > INLINE_BITS:
+            self.verifier.start()  # now, not at the first such key (a worker's start-up takes most of a second)
         try:
             while not should_stop():
+                if self.verifier.fds != watched:
+                    for fd in watched:
+                        poller.unregister(fd)
+                    watched = self.verifier.fds
+                    for fd in watched:
+                        poller.register(fd, zmq.POLLIN)
                 if sock in dict(poller.poll(int(self.TICK * 1000))):
                     for _ in range(1000):  # then housekeeping, even under a flood
                         try:
@@ -59,7 +69,6 @@ class Service:
                 self.send(route, error("failed", "the service is stopping", msg.session, msg.step))
                 told = True
             self.shutdown()
-            self.verifier.close()
             if told:  # a client must read its reply before the connection drops (ZeroMQ discards what is unread)
                 time.sleep(0.3)
 
@@ -82,9 +91,9 @@ class Service:
             if self.verifier.holds(route):  # behind the client's message that waits for its group's test
                 self.verifier.park(route, (route, owner, msg))
                 return
-            p = self.verifier.prime_to_verify(msg.meta, self.fresh_bits)
+            p = self.verifier.prime_to_verify(msg.meta, self.fresh_bits) if msg.kind in self.KEYED else None
             if p is not None:
-                self.verifier.park(route, (route, owner, msg), p)  # answered when the verdict comes
+                self.verifier.park(route, (route, owner, msg), p, owner)  # answered when the verdict comes
                 return
             reply = self.answer(route, owner, msg)
         except ProtocolError as exc:

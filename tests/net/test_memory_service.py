@@ -510,9 +510,8 @@ def test_a_large_fresh_prime_is_tested_off_the_answering_thread_while_other_clie
     come, and the next PUT with the same p is refused from the cache, at once."""
     root = tmp_path / "store"
     root.mkdir()
-    memory = services("memory", tkeys["memory"], "--root", str(root), "--allow", str(zpub(tkeys["robot"])),
-                      "--max-fresh-bits", "16384")
-    hostile = [raw_client(memory.address, tkeys["memory"], tkeys["robot"]) for _ in range(5)]  # 5 connections
+    memory = services("memory", tkeys["memory"], "--root", str(root), "--max-fresh-bits", "16384")
+    hostile = [raw_client(memory.address, tkeys["memory"], None) for _ in range(5)]  # 5 client keys (one prime each)
     honest = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
     for client in (*hostile, honest):
         client.wait_connected(10, "--memory-key")
@@ -549,6 +548,7 @@ def test_a_large_fresh_prime_is_tested_off_the_answering_thread_while_other_clie
     put(hostile[4], mersenne, 7)
     again = _replies(hostile[4], 1, 5)
     assert again and "not a safe prime" in again[0][0].meta["message"] and again[0][1] < 0.5, again
+    assert memory.text().count("testing a fresh 11213-bit group in the worker process") == 1  # once, then cached
     assert not list(root.glob("h*.h5"))
 
 

@@ -14,7 +14,7 @@ from gmpy2 import mpz
 
 from encmc_cli.crypto import groups
 from encmc_cli.net.protocol import ProtocolError
-from encmc_cli.net.verifier import INLINE_BITS, MAX_PRIMES, MAX_WAITING, GroupVerifier
+from encmc_cli.net.verifier import INLINE_BITS, MAX_PRIMES, MAX_PRIMES_PER_CLIENT, MAX_WAITING, GroupVerifier
 
 
 def _meta(p: int, group: str = "fresh") -> dict:
@@ -26,11 +26,11 @@ def _safe_prime(bits: int) -> int:
 
 
 def _verdicts(verifier: GroupVerifier, count: int, within: float = 60) -> list:
-    """The next ``count`` items the verifier gives back, waiting on its file descriptor as a service does."""
+    """The next ``count`` items the verifier gives back, read as a service does: when its descriptors say so."""
     out, deadline = [], time.monotonic() + within
     while len(out) < count and time.monotonic() < deadline:
-        select.select([verifier.fd], [], [], 0.5)
-        out += list(verifier.finished())
+        if select.select(verifier.fds, [], [], max(0.0, deadline - time.monotonic()))[0]:
+            out += list(verifier.finished())
     return out
 
 
@@ -44,7 +44,7 @@ def safe() -> int:
 def verifier():
     v = GroupVerifier()
     yield v
-    v.close()
+    list(v.abandon())
 
 
 def test_only_an_untested_fresh_group_above_the_inline_size_and_within_the_limit_is_tested_off_the_thread() -> None:
@@ -64,14 +64,14 @@ def test_only_an_untested_fresh_group_above_the_inline_size_and_within_the_limit
 
 def test_the_verdict_comes_back_with_the_parked_messages_in_order_and_lands_in_the_cache(verifier, safe) -> None:
     p = safe
-    verifier.park(b"a", "a1", p)
-    verifier.park(b"b", "b1", p)  # another client, the same group: one test
+    verifier.park(b"a", "a1", p, b"A")
+    verifier.park(b"b", "b1", p, b"B")  # another client, the same group: one test
     assert verifier.holds(b"a") and verifier.holds(b"b") and not verifier.holds(b"c")
     verifier.park(b"a", "a2")  # the client's next message waits behind its first
     assert _verdicts(verifier, 3) == [("a1", None), ("b1", None), ("a2", None)]
     assert not verifier.holds(b"a") and groups.knows_fresh_prime(mpz(p))
     composite = 3 * ((1 << 1022) + 1)
-    verifier.park(b"a", "a3", composite)
+    verifier.park(b"a", "a3", composite, b"A")
     assert _verdicts(verifier, 1) == [("a3", None)]
     with pytest.raises(Exception, match="not a prime"):  # the key's own check now refuses it, from the cache
         groups.group_from_integers("fresh", composite, 4)
@@ -79,23 +79,48 @@ def test_the_verdict_comes_back_with_the_parked_messages_in_order_and_lands_in_t
 
 def test_a_peer_cannot_queue_more_than_the_limits(verifier) -> None:
     primes = [3 * ((1 << 2046) + 2 * k + 1) for k in range(MAX_PRIMES + 1)]
-    verifier.park(b"x", "x0", (1 << 11213) - 1)  # seconds of testing: what follows waits in the worker's queue
+    verifier.park(b"x", "x0", (1 << 11213) - 1, b"X")  # seconds of testing: what follows waits in the worker
+    with pytest.raises(ProtocolError, match="this client's key waits for another fresh group's test") as mine:
+        verifier.park(b"x2", "x", primes[0], b"X")  # the same client key on another connection
+    assert mine.value.code == "busy" and MAX_PRIMES_PER_CLIENT == 1
     for n, p in enumerate(primes[1:MAX_PRIMES]):
-        verifier.park(b"y%d" % n, "y", p)
+        verifier.park(b"y%d" % n, "y", p, b"Y%d" % n)
     with pytest.raises(ProtocolError, match=f"verifying {MAX_PRIMES} other fresh groups") as busy:
-        verifier.park(b"z", "z", primes[MAX_PRIMES])
+        verifier.park(b"z", "z", primes[MAX_PRIMES], b"Z")
     assert busy.value.code == "busy" and not verifier.holds(b"z")
     for n in range(MAX_WAITING - 1):
-        verifier.park(b"w%d" % n, "w", primes[1])
+        verifier.park(b"w%d" % n, "w", primes[1], b"W")  # messages for a prime under test: no new test
     with pytest.raises(ProtocolError, match=f"{MAX_WAITING} messages already wait") as full:
-        verifier.park(b"v", "v", primes[1])
+        verifier.park(b"v", "v", primes[1], b"V")
     assert full.value.code == "busy"
     with pytest.raises(ProtocolError, match=f"{MAX_WAITING} messages already wait"):
         for _ in range(MAX_WAITING):
             verifier.park(b"x", "x+")  # behind its own first message: the same bound
     given_back = list(verifier.abandon())  # the worker stopped mid-test: every parked item back, none held
     assert given_back[0] == "x0" and len(given_back) == 1 + (MAX_PRIMES - 1) + (MAX_WAITING - 1) + MAX_WAITING - 1
-    assert not verifier.holds(b"x") and not verifier.holds(b"y0")
+    assert not verifier.holds(b"x") and not verifier.holds(b"y0") and verifier.fds == []
+
+
+@pytest.mark.parametrize("when", ["testing", "idle"])
+def test_a_worker_that_dies_fails_its_tests_at_once_and_the_next_prime_gets_a_new_one(verifier, safe,
+                                                                                     when: str) -> None:
+    """Killed outright (the OOM killer, kill -9) in the middle of a test, or while it waits for one: the
+    messages waiting are answered as failed when it dies, not never, and the next prime starts a new worker."""
+    verifier.start()
+    first = verifier._worker.process.pid  # noqa: SLF001
+    if when == "testing":
+        verifier.park(b"a", "a1", (1 << 11213) - 1, b"A")
+        time.sleep(0.5)
+    os.kill(first, signal.SIGKILL)
+    if when == "testing":
+        ((item, failure),) = _verdicts(verifier, 1, 10)
+        assert item == "a1" and "verifier process stopped" in failure and not verifier.holds(b"a")
+    else:
+        assert _verdicts(verifier, 1, 2) == []  # nothing was waiting; the death is noticed all the same
+        assert verifier.fds == []
+    verifier.park(b"b", "b1", safe, b"B")
+    assert _verdicts(verifier, 1, 30) == [("b1", None)]
+    assert verifier._worker.process.pid != first  # noqa: SLF001
 
 
 def _worker_pids(parent: int) -> set[int]:
@@ -110,13 +135,13 @@ def _worker_pids(parent: int) -> set[int]:
 def test_a_ctrl_c_that_reaches_the_worker_neither_ends_it_nor_loses_the_test(verifier, safe) -> None:
     """A terminal's Ctrl-C goes to the whole process group: the service stops by its own handler; its worker
     goes on quietly (no traceback of its own) until the service ends it."""
-    verifier.park(b"a", "a1", 3 * ((1 << 1022) + 1))  # a composite: refused at once, once the worker is up
+    verifier.park(b"a", "a1", 3 * ((1 << 1022) + 1), b"A")  # a composite: refused at once, once the worker is up
     assert _verdicts(verifier, 1) == [("a1", None)]
     (worker,) = _worker_pids(os.getpid())
     os.kill(worker, signal.SIGINT)
     mersenne = (1 << 4423) - 1  # a prime, (p-1)/2 not: a tenth of a second of testing
-    verifier.park(b"b", "b1", mersenne)
-    verifier.park(b"c", "c1", safe)
+    verifier.park(b"b", "b1", mersenne, b"B")
+    verifier.park(b"c", "c1", safe, b"C")
     assert _verdicts(verifier, 2) == [("b1", None), ("c1", None)]
     assert _worker_pids(os.getpid()) == {worker}  # the same worker did all three
     assert groups._verdicts[mpz(safe)] is None and "not a safe prime" in groups._verdicts[mpz(mersenne)]
