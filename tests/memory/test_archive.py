@@ -66,6 +66,8 @@ def test_archive_is_self_describing(recorded, sk128) -> None:
         assert [c.name for c in archive.checks] == ["format", "complete", "structure", "public key",
                                                     "checksum filter", "storage", "ciphertexts", "content digest"]
         assert all(c.ok for c in archive.checks)
+        counted = next(c for c in archive.checks if c.name == "ciphertexts")  # both signals, every step
+        assert f"{2 * SHORT.steps} ciphertexts in the subgroup" in counted.detail, counted
     with h5py.File(path) as f:
         ds = f["signals/theta/ciphertext"]
         assert ds.dtype == np.uint8 and ds.shape == (SHORT.steps, 2, 16)

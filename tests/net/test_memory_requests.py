@@ -207,6 +207,8 @@ def test_a_scaling_with_an_enc_alpha_the_memory_cannot_use_is_refused(memory, cl
     outside = CipherArray(group, [group.p - 1], [2], (1,), first.gain, first.magnitude_bits)  # p - 1 ∉ G
     forged = dataclasses.replace(alpha, factors={**alpha.factors, name: outside})
     _refused(_ask(client, _scale(forged, "a", out="c")), "refused", "is not a ciphertext of the archive's group")
+    long = dataclasses.replace(alpha, factors={"n" * 50: outside})  # a name is shown by its first 40 characters
+    _refused(_ask(client, _scale(long, "a", out="c")), "refused", f"Enc(α) of {'n' * 40!r} is not a ciphertext")
     # at most 16 signals (an archive's most): 16 names are judged against the archive, 17 refused as malformed
     sixteen = _ask(client, _scale(dataclasses.replace(alpha, factors={f"s{i}": first for i in range(16)}), "a",
                                   out="c"))
