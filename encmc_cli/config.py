@@ -207,6 +207,9 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
               "(safe in free space; in contact it releases the stored energy)", choices=("hold", "zero")),
     Parameter("faults.ramp", float, 0.2, "s", "how long after the first of missed replies in a row the held "
               "current reaches zero (faults.on_miss=hold; the default: when net.max_misses at 20 ms end the run)", 0.0, 60.0),
+    Parameter("faults.fallback", float, 0.5, "s", "after a safe stop, how long the plant side holds the arm "
+              "where it is with its own plaintext controller before it commands zero current (0: at once)",
+              0.0, 60.0),
     # the operator
     Parameter("operator.stiffness", float, 0.05, "N m/rad", "operator's stiffness toward the intended angle",
               0.0, 1e6),

@@ -29,3 +29,17 @@ def test_every_equivalent_mutant_is_at_a_line_its_module_has() -> None:
         if entry["module"] not in config["modules"] or entry["line"] not in lines or not entry.get("reason"):
             stale.append(f"{entry['module']}: {entry['line'][:70]}")
     assert stale == []
+
+
+def test_every_hand_made_mutant_still_finds_its_text_once() -> None:
+    """tools/hand_mutants.py applies each bug by replacing a piece of code that must occur exactly once: a
+    refactoring that moves it (the centring into one helper, a loop's stop behind its fallback) must update it."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("hand_mutants", ROOT / "tools" / "hand_mutants.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert len(module.MUTANTS) >= 20
+    for mid, path, old, new, folders in module.MUTANTS:
+        assert (ROOT / "encmc_cli" / path).read_text().count(old) == 1, mid
+        assert old != new and all((ROOT / folder).exists() for folder in folders), mid

@@ -21,13 +21,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 #: (id, module under encmc_cli/, the text as it is, the text of the bug, the test folders that guard it)
 MUTANTS = [
-    ('M02a', 'crypto/encoding.py',
-     'centred = [m if m <= q else m - p for m in elements]',
-     'centred = [m if m < q else m - p for m in elements]',
-     ['tests/crypto/test_encoding.py']),
-    ('M02b', 'crypto/encoding.py',
-     'k = [m if m <= q else m - p for m in elements]',
-     'k = [m if m < q else m - p for m in elements]',
+    ('M02', 'crypto/encoding.py',  # eq. (2)'s centring, one helper for decode, the row sums and the Φ codes
+     'return [m if m <= q else m - p for m in elements]',
+     'return [m if m < q else m - p for m in elements]',
      ['tests/crypto/test_encoding.py', 'tests/roles']),
     ('M04', 'crypto/elgamal.py',
      ' or jacobi(b, p) != 1:',
@@ -98,24 +94,20 @@ MUTANTS = [
      '                pass\n',
      ['tests/robots', 'tests/loops']),
     ('J4', 'loops/saving.py',
-     '        except SafeStop as stop:\n            for side in arms:\n                side.stop(Ts)\n',
-     '        except SafeStop as stop:\n            for side in arms:\n                pass\n',
+     '            fall_back(arms, Ts)\n            for side in arms:\n                side.stop(Ts)\n            stop = stop.at(k)',
+     '            fall_back(arms, Ts)\n            for side in arms:\n                pass\n            stop = stop.at(k)',
      ['tests/robots', 'tests/loops']),
     ('J5', 'loops/saving.py',
-     '        except ControllerLost:  # the last missed period, like the others: zero current\n'
-     '            for side in arms:\n                side.stop(Ts)\n',
-     '        except ControllerLost:  # the last missed period, like the others: zero current\n'
-     '            for side in arms:\n                pass\n',
+     '            fall_back(arms, Ts)\n            for side in arms:\n                side.stop(Ts)\n            raise',
+     '            fall_back(arms, Ts)\n            for side in arms:\n                pass\n            raise',
      ['tests/robots', 'tests/loops']),
     ('J6', 'loops/loading.py',
-     '            except SafeStop as stop:\n                follower.stop(scenario.Ts)\n',
-     '            except SafeStop as stop:\n                pass\n',
+     '            except SafeStop as stop:\n                fall_back([follower], scenario.Ts)\n                follower.stop(scenario.Ts)\n',
+     '            except SafeStop as stop:\n                fall_back([follower], scenario.Ts)\n                pass\n',
      ['tests/robots', 'tests/loops']),
     ('J7', 'loops/loading.py',
-     '            except ControllerLost:  # the last missed period, like the others: zero current\n'
-     '                follower.stop(scenario.Ts)\n',
-     '            except ControllerLost:  # the last missed period, like the others: zero current\n'
-     '                pass\n',
+     '                fall_back([follower], scenario.Ts)\n                follower.stop(scenario.Ts)\n                raise',
+     '                fall_back([follower], scenario.Ts)\n                pass\n                raise',
      ['tests/robots', 'tests/loops']),
     ('J8', 'loops/loading.py',
      '        if follower is not None:\n            follower.close()\n',

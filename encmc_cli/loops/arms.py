@@ -31,7 +31,7 @@ from encmc_cli.memory.format import JOINT_NAME
 from encmc_cli.robots import Joint, Robot, SimulatedRobot
 from encmc_cli.roles.plant import LoopOptions, PlantSide
 from encmc_cli.sim import design as d
-from encmc_cli.sim.network import Link
+from encmc_cli.sim.network import Faults, Link
 from encmc_cli.sim.scenarios import Scenario
 from encmc_cli.sim.sensing import FrictionModel, Sensor
 
@@ -90,6 +90,7 @@ class JointSide:
         self.x = np.zeros(d.N_STATE)
         self.tau_hat = 0.0
         self.faults, self.Ts = scenario.faults, scenario.Ts
+        self.phi: np.ndarray | None = None  # Φ_j in plaintext, for the local fallback (RobotSide.fall_back)
         self.replied = 0.0  # the current the last reply gave
         self.missed = 0  # periods in a row without a reply
 
@@ -125,8 +126,9 @@ class RobotSide:
     """One arm: its robot, its joints' plant sides, and the simulated network to its controller sides (``link``,
     None where the network is ideal: such a loop is then bit for bit the one without a network)."""
 
-    def __init__(self, robot: Robot, joints: list[JointSide], name: str, link: Link | None = None) -> None:
-        self.robot = robot
+    def __init__(self, robot: Robot, joints: list[JointSide], name: str, link: Link | None = None,
+                 faults: Faults = Faults()) -> None:
+        self.robot, self.faults = robot, faults
         self.joints = joints
         self.name = name
         self.link = link
@@ -173,9 +175,30 @@ class RobotSide:
                          for side, psi in zip(self.joints, reply)])
 
     def stop(self, Ts: float) -> None:
-        """The safe stop: zero current, and the period passes."""
+        """The safe stop: zero current, and the period passes (after :func:`fall_back`, where the loop runs it)."""
         self.robot.stop()
         self.robot.hold(Ts)
+
+    def hold_still(self, Ts: float, start: bool) -> bool:
+        """One period of the local fallback (:func:`fall_back`): each joint's controller in plaintext, holding the
+        angle it had at the fallback's ``start``. False, with nothing commanded, where a measured or computed
+        value is beyond its declared bound (the arm is then stopped at once)."""
+        own = self.own(self.robot.read())
+        if start:
+            self._hold = [float(o[d.N_STATE]) for o in own]  # each joint's measured θ
+            for side in self.joints:
+                side.x = side.x.copy()  # a view of the last ψ, which the trace may keep
+                side.x[d.E] = 0.0  # the position error's memory: no derivative kick from a stale e
+        currents = []
+        for side, o, angle in zip(self.joints, own, self._hold):
+            xi = np.concatenate((o[: d.N_STATE], [angle, o[5], o[6], -o[7], o[7], o[8]]))
+            psi = side.phi @ xi
+            if np.any(np.abs(o) > side.plant.own_bounds) or np.any(np.abs(psi) > side.plant.psi_bounds):
+                return False
+            currents.append(side.apply(psi))
+        self.robot.command(np.array(currents))
+        self.robot.hold(Ts)
+        return True
 
     def close(self) -> None:
         """Zero current, then release the arm and the plant sides: at the end of every run, however it ends."""
@@ -187,6 +210,29 @@ class RobotSide:
             finally:
                 for side in self.joints:
                     side.plant.close()
+
+
+def fall_back(arms: list[RobotSide], Ts: float) -> int:
+    """DESIGN.md section 6: after a safe stop (too many misses, a controller fault, a signal beyond its bound) the
+    plant side keeps every arm still itself, for ``faults.fallback`` seconds, before it lets go. Each joint's
+    controller runs on the plant side in plaintext (the paper's Remark 2: ψ = Φ_j ξ with its own Φ_j) as a
+    position hold at the angle the joint had when the fallback began: θ_other is that angle and τ̂e_other =
+    -τ̂e_self cancels the force channel, so the position loop and the observers remain, their states going on
+    from the encrypted loop's (gravity and contact included). All arms period by period together; an arm with a
+    value beyond its declared bound leaves at once. Returns the periods run."""
+    active = [side for side in arms if side.faults.fallback > 0 and all(j.phi is not None for j in side.joints)]
+    periods = int(round(max((side.faults.fallback for side in active), default=0.0) / Ts))
+    for n in range(periods):
+        still = []
+        for side in active:
+            if side.hold_still(Ts, n == 0):
+                still.append(side)
+            else:
+                side.robot.stop()  # at once, not after the other arms' fallback
+        active = still
+        if not active:
+            return n
+    return periods
 
 
 def make_arm(scenario: Scenario, secret_key: SecretKey | None, options: LoopOptions, arm: int,
@@ -213,7 +259,9 @@ def make_arm(scenario: Scenario, secret_key: SecretKey | None, options: LoopOpti
     # streams 2 j + arm: joint 0's are the one-axis arm's leader (0) and follower (1) streams
     joints = [JointSide(scenario, joint, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
                         2 * j + arm) for j, joint in enumerate(robot.joints)]
-    side = RobotSide(robot, joints, ARM_NAMES[arm])
+    for side, phi in zip(joints, joint_phis(scenario, tuple(robot.joints))):
+        side.phi = phi
+    side = RobotSide(robot, joints, ARM_NAMES[arm], faults=scenario.faults)
     if not scenario.network.ideal:
         side.link = Link(scenario.network, scenario.Ts, scenario.arm.substeps, arm,
                          lambda served: misses.slot(side.name, served, side.period), scenario.faults)

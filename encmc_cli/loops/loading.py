@@ -26,8 +26,8 @@ from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ControllerLost, EncmcError, ParameterError, SafeStop
 from encmc_cli.infra import interrupts
-from encmc_cli.loops.arms import (FOLLOWER, RobotSide, archive_joints, joint_phis, make_arm, robot_joints, start_at,
-                                  true_torque)
+from encmc_cli.loops.arms import (FOLLOWER, RobotSide, archive_joints, fall_back, joint_phis, make_arm, robot_joints,
+                                  start_at, true_torque)
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.loops.metrics import reproduction_metrics
@@ -165,10 +165,12 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                     products = misses.collect(where, ctrl, k)  # checked against the archive's row it was sent
                     psis.append(plants[j].receive(products, others[j]) if products is not None else None)
             except SafeStop as stop:
+                fall_back([follower], scenario.Ts)
                 follower.stop(scenario.Ts)
                 stop = stop.at(k)
                 raise (stop.of(where) if n > 1 else stop) from None
-            except ControllerLost:  # the last missed period, like the others: zero current
+            except ControllerLost:  # the last missed period, like the others; then the fallback, then zero current
+                fall_back([follower], scenario.Ts)
                 follower.stop(scenario.Ts)
                 raise
             wall = time.perf_counter() - started

@@ -19,7 +19,7 @@ from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ControllerLost, EncmcError, SafeStop
 from encmc_cli.infra import interrupts
-from encmc_cli.loops.arms import FOLLOWER, LEADER, RobotSide, joint_phis, make_arm, true_torque
+from encmc_cli.loops.arms import FOLLOWER, LEADER, RobotSide, fall_back, joint_phis, make_arm, true_torque
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.loops.trace import Step, Trace, collect
@@ -128,11 +128,13 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
                 products = misses.collect(names_f[j], ctrl_f[j], k)
                 psi_f.append(receive_f[j](products, other_f[j]) if products is not None else None)
         except SafeStop as stop:
+            fall_back(arms, Ts)
             for side in arms:
                 side.stop(Ts)
             stop = stop.at(k)
             raise (stop.of(_stopped_at(names, own_l, own_f, psi_l, psi_f)) if n > 1 else stop) from None
-        except ControllerLost:  # the last missed period, like the others: zero current
+        except ControllerLost:  # the last missed period, like the others; then the fallback, then zero current
+            fall_back(arms, Ts)
             for side in arms:
                 side.stop(Ts)
             raise

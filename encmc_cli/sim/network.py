@@ -56,10 +56,14 @@ class Faults:
     - ``on_miss`` "hold": an isolated miss holds the current last applied from a reply; each further miss in a
       row takes it linearly toward zero, reaching zero ``ramp`` seconds after the first. "zero": zero current
       in every missed period (encmc 0.5's rule).
+    - ``fallback``: after a safe stop (too many misses, a controller fault, a signal beyond its bound), how long
+      the plant side holds the arm still with its own plaintext controller before zero current
+      (:meth:`encmc_cli.loops.arms.RobotSide.fall_back`; 0: zero current at once).
     """
 
     on_miss: str = default("faults.on_miss")
     ramp: float = default("faults.ramp")
+    fallback: float = default("faults.fallback")
 
     def current(self, replied: Any, run: int, Ts: float) -> Any:
         """The current of the ``run``-th missed period in a row (1: the first), after ``replied`` (a float or an

@@ -182,11 +182,13 @@ class _Driver:
     of a MuJoCo arm standing in for the hardware, the process boundary of a real robot)."""
 
     def __init__(self, arm: MujocoRobot) -> None:
-        self._arm, self.joints, self.calls, self.currents = arm, arm.joints, [], []
+        self._arm, self.joints, self.calls, self.currents, self.angles = arm, arm.joints, [], [], []
 
     def read(self):
         self.calls.append("read")
-        return self._arm.read()
+        theta, omega = self._arm.read()
+        self.angles.append(np.array(theta, dtype=float))
+        return theta, omega
 
     def command(self, current):
         self.calls.append("command")
@@ -418,8 +420,10 @@ def test_a_replay_begins_where_the_motion_does(tmp_path: Path, sk128) -> None:
 
 @pytest.mark.parametrize("loop", ["saving", "loading"])
 def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Path, sk128, loop: str) -> None:
-    """The safe stop's order on the robot: after the refused reading, ``stop`` (zero current), then the period's
-    ``hold``, then the end of the run's ``stop`` and ``close``; never a ``hold`` with the last current applied."""
+    """The safe stop's order on the robot: after the refused reading, never a ``hold`` with the loop's last
+    current applied: the fallback's periods (read, its own current checked against the bounds, hold) until a value
+    is beyond its bound (then ``stop`` at once) or its time is up, then the stop's ``stop`` and the period's
+    ``hold``, then the end of the run's ``stop`` and ``close``."""
     from encmc_cli.loops.loading import loading_steps
     from encmc_cli.loops.saving import saving_steps
     scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
@@ -439,9 +443,16 @@ def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Pa
                 pass
     assert info.value.step is not None and info.value.step >= 1
     for robot in robots:
-        last_read = len(robot.calls) - 1 - robot.calls[::-1].index("read")
-        assert robot.calls[last_read + 1:] == ["stop", "hold", "stop", "close"], robot.calls[-8:]
-        assert robot.calls.count("hold") == info.value.step + 1
+        holds = [n for n, call in enumerate(robot.calls) if call == "hold"]
+        # the step's reading: the first after the hold of the period before it (one hold a period)
+        refused = robot.calls.index("read", holds[info.value.step - 1])
+        tail, held = robot.calls[refused + 1:], 0
+        while tail[:3] == ["read", "command", "hold"]:  # the fallback's periods: its own, checked current
+            tail, held = tail[3:], held + 1
+        if held < 25:  # it ended early on a value beyond its bound: the arm stopped at once
+            assert tail[:2] == ["read", "stop"], robot.calls[refused:]
+            tail = tail[2:]
+        assert tail == ["stop", "hold", "stop", "close"], robot.calls[refused:]
 
 
 class _Unanswered:
@@ -463,8 +474,10 @@ class _Unanswered:
 
 @pytest.mark.parametrize("loop", ["saving", "loading"])
 def test_a_lost_controller_stops_the_robot_before_the_period_passes(tmp_path: Path, sk128, loop: str) -> None:
-    """Too many periods without products (ControllerLost): each arm gets ``stop`` (zero current) right after its
-    last reading, then the period's ``hold``, then the end of the run's ``stop`` and ``close``."""
+    """Too many periods without products (ControllerLost): the plant side's fallback holds each arm where it is
+    for faults.fallback (0.5 s: 25 periods of read, command, hold, both arms period by period), then each arm
+    gets ``stop`` (zero current) and the period's ``hold``, then the end of the run's ``stop`` and ``close``.
+    Through the fallback the arms stay still: the pitch link does not fall, as it would with zero current."""
     from encmc_cli.loops.loading import loading_steps
     from encmc_cli.loops.saving import saving_steps
     scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
@@ -483,11 +496,22 @@ def test_a_lost_controller_stops_the_robot_before_the_period_passes(tmp_path: Pa
                                          robot=robots[0]):
                 pass
     for robot in robots:
-        last_read = len(robot.calls) - 1 - robot.calls[::-1].index("read")
-        assert robot.calls[last_read + 1:] == ["stop", "hold", "stop", "close"], robot.calls[-8:]
-        # periods 0 and 1 missed (zero current, the run goes on), the third miss in a row ends it
-        assert robot.calls.count("command") == 2 and robot.calls.count("hold") == 3, robot.calls
-        assert all(np.all(current == 0.0) for current in robot.currents), robot.currents
+        # periods 0 and 1 missed (the current held: none was ever given, so zero; the run goes on), the third
+        # miss in a row ends it; then the fallback's 25 periods, then the stop
+        fallback = ["read", "command", "hold"] * 25
+        start = ["read"] if loop == "loading" else []  # a replay reads a real follower's pose first (start_at)
+        calls = robot.calls[len(start):]
+        assert robot.calls[:len(start)] == start
+        assert calls[:7] == ["read", "command", "hold", "read", "command", "hold", "read"], calls[:8]
+        assert calls[7:] == fallback + ["stop", "hold", "stop", "close"], calls[-8:]
+        assert all(np.all(current == 0.0) for current in robot.currents[:2]), robot.currents
+        assert np.any(np.array(robot.currents[2:]) != 0.0)  # the fallback holds the arm against gravity
+        # the pitch link fell for the three periods without a current; the fallback catches it and keeps it
+        # still: over its last 10 periods each joint moves less than 3 mrad, within 60 mrad of where it began
+        angles = np.array(robot.angles)
+        assert np.all(np.ptp(angles[-10:], axis=0) < 0.003), angles[-10:]
+        first = len(start) + 3  # the fallback's first reading
+        assert np.all(np.abs(angles[-1] - angles[first]) < 0.06), (angles[first], angles[-1])
 
 
 def test_the_simulated_network_delays_every_joint_of_a_two_joint_arm(tmp_path: Path, sk128) -> None:
