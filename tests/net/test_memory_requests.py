@@ -222,9 +222,9 @@ def test_a_scaling_with_an_enc_alpha_the_memory_cannot_use_is_refused(memory, cl
     no_gain = _scale(alpha, "a", out="c")
     del no_gain.meta["gain"]
     _refused(_ask(client, no_gain), "malformed", "field 'gain' is missing")
-    for gain in (0.0, -1e6):
+    for field, value in (("gain", 0.0), ("gain", -1e6), ("alpha_bound", 0.0)):
         nonpositive = _scale(alpha, "a", out="c")
-        nonpositive.meta["gain"] = gain
+        nonpositive.meta[field] = value
         _refused(_ask(client, nonpositive), "malformed", "with a positive gain and bound")
     assert kept(memory.root) == ["a.h5"]
     assert _ask(client, _scale(alpha, "a", out="c")).kind == Kind.SCALED

@@ -596,6 +596,8 @@ def test_one_client_cannot_hold_every_upload(sk128, tkeys, memory):
     idle = raw_client(memory.address, tkeys["memory"], tkeys["robot"])
     idle.wait_connected(10, "--memory-key")
     replies = [_ask(idle, _put(sk128, f"idle{n}")) for n in range(MAX_UPLOADS_PER_CLIENT + 1)]
-    assert [r.kind for r in replies[:-1]] == [Kind.ACK] * MAX_UPLOADS_PER_CLIENT
+    assert [r.kind for r in replies[:-1]] == [Kind.ACK] * MAX_UPLOADS_PER_CLIENT == [Kind.ACK] * 4  # PROTOCOL.md
+    assert all(r.meta["window"] == 8 for r in replies[:-1])  # the blocks a client may send ahead (PROTOCOL.md)
     assert replies[-1].kind == Kind.ERROR and replies[-1].meta["code"] == "busy"
+    assert "this client is already sending 4 recordings" in replies[-1].meta["message"]
     assert f"already sending {MAX_UPLOADS_PER_CLIENT} recordings" in replies[-1].meta["message"]
