@@ -113,6 +113,11 @@ MUTANTS = [
      '        if follower is not None:\n            follower.close()\n',
      '        if follower is not None:\n            pass\n',
      ['tests/robots', 'tests/loops']),
+    ('J9', 'loops/arms.py',  # the fallback's own bound check: it must not hold an arm that is past its bounds
+     '            if np.any(np.abs(o) > side.plant.own_bounds) or np.any(np.abs(psi) > side.plant.psi_bounds):\n'
+     '                return False\n',
+     '',
+     ['tests/robots', 'tests/loops']),
     ('C22', 'net/controller_service.py',
      'if session is None or not secrets.compare_digest(session.owner, owner):',
      'if session is None:',

@@ -442,6 +442,7 @@ def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Pa
             for _ in loading_steps(tight, sk128, archive, robot=robots[0]):
                 pass
     assert info.value.step is not None and info.value.step >= 1
+    fallback_periods = []
     for robot in robots:
         holds = [n for n, call in enumerate(robot.calls) if call == "hold"]
         # the step's reading: the first after the hold of the period before it (one hold a period)
@@ -453,6 +454,10 @@ def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Pa
             assert tail[:2] == ["read", "stop"], robot.calls[refused:]
             tail = tail[2:]
         assert tail == ["stop", "hold", "stop", "close"], robot.calls[refused:]
+        fallback_periods.append(held)
+    # the falling pitch link leaves its bound again within the fallback (its first reading, at the instant of the
+    # refused one, gives the sensor no time: ω̂ 0), and that arm is stopped at once, before its time is up
+    assert min(fallback_periods) < 25, fallback_periods
 
 
 class _Unanswered:
