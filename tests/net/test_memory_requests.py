@@ -488,3 +488,13 @@ def test_a_block_out_of_order_names_the_block_expected(sk128, memory, client) ->
     assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
     _refused(_ask(client, Message(Kind.ROWS, put.session, 3, {"rows": 4}, _rows(sk128, 4))), "replayed",
              "block 3 is not block 2 (a block was lost, replayed or reordered)")
+
+
+def test_a_refused_name_is_shown_whole_up_to_60_characters_and_cut_beyond() -> None:
+    """A peer's name that is not an archive name comes back in the error as text: whole up to 60 characters (a
+    name one can still read and fix), beyond that its first 57 and '...' (a frame may carry a megabyte)."""
+    for text, shown in (("a/" + "b" * 58, "a/" + "b" * 58), ("a/" + "b" * 59, "a/" + "b" * 55 + "...")):
+        with pytest.raises(ProtocolError) as refused:
+            archive_name(text)
+        assert refused.value.code == "refused"
+        assert refused.value.what.startswith(f"{shown!r} is not an archive name"), refused.value.what
