@@ -206,7 +206,8 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
               "further misses in a row take it to zero over faults.ramp; zero: zero current in every missed period "
               "(safe in free space; in contact it releases the stored energy)", choices=("hold", "zero")),
     Parameter("faults.ramp", float, 0.2, "s", "how long after the first of missed replies in a row the held "
-              "current reaches zero (faults.on_miss=hold; the default: when net.max_misses at 20 ms end the run)", 0.0, 60.0),
+              "current reaches zero (faults.on_miss=hold; the default: when net.max_misses at 20 ms end the run)",
+              0.0, 60.0),
     Parameter("faults.fallback", float, 0.5, "s", "after a safe stop, how long the plant side holds the arm "
               "where it is with its own plaintext controller before it commands zero current (0: at once)",
               0.0, 60.0),

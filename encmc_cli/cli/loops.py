@@ -199,4 +199,6 @@ def _force_lines(m: dict) -> list[tuple[str, str]]:
 def _missed(m: dict) -> list[tuple[str, str]]:
     """A line for the periods a remote controller side missed, where there were some."""
     n = m.get("controller_misses", 0)
-    return [("controller misses", f"{n} arm-periods without a valid reply in time (current: faults.on_miss)")] if n else []
+    if not n:
+        return []
+    return [("controller misses", f"{n} arm-periods without a valid reply in time (current: faults.on_miss)")]

@@ -133,6 +133,7 @@ class RobotSide:
         self.name = name
         self.link = link
         self.period = 0  # the period being advanced: the one a missed slot of the network is counted in
+        self._hold: list[float] = []  # each joint's angle the fallback holds (hold_still)
 
     def where(self, j: int) -> str:
         """How messages name joint ``j`` of this arm: the arm, and the joint where the arm has several."""
@@ -191,7 +192,8 @@ class RobotSide:
                 side.x[d.E] = 0.0  # the position error's memory: no derivative kick from a stale e
         currents = []
         for side, o, angle in zip(self.joints, own, self._hold):
-            xi = np.concatenate((o[: d.N_STATE], [angle, o[5], o[6], -o[7], o[7], o[8]]))
+            theta, omega, tau_hat, model = o[d.N_STATE:]  # own(): [x, θ̃, ω̂, τ̂e(k-1), f̂]
+            xi = np.concatenate((o[: d.N_STATE], [angle, theta, omega, -tau_hat, tau_hat, model]))
             psi = side.phi @ xi
             if np.any(np.abs(o) > side.plant.own_bounds) or np.any(np.abs(psi) > side.plant.psi_bounds):
                 return False

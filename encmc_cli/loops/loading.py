@@ -26,8 +26,8 @@ from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ControllerLost, EncmcError, ParameterError, SafeStop
 from encmc_cli.infra import interrupts
-from encmc_cli.loops.arms import (FOLLOWER, RobotSide, archive_joints, fall_back, joint_phis, make_arm, robot_joints,
-                                  start_at, true_torque)
+from encmc_cli.loops.arms import (FOLLOWER, RobotSide, archive_joints, fall_back, make_arm, robot_joints, start_at,
+                                  true_torque)
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.loops.metrics import reproduction_metrics
@@ -141,8 +141,9 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                 rows.prepare_hints(tunable("loops.idle_hints"))  # a few: each call stays short next to a period
             clock.idle = idle
         factory = controllers or in_process(options.fast)
-        for side, phi in zip(follower.joints, joint_phis(scenario, joints)):
-            ctrls.append(factory(*side.plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi),
+        for side in follower.joints:  # each joint's Φ_j as make_arm gave it (the one its fallback runs too)
+            ctrls.append(factory(*side.plant.parameters(side.phi, scenario.gains.phi,
+                                                        scenario.bounds.phi_bound(side.phi),
                                                         paired=not plaintext and rows.terms == 2)))
         n = len(joints)
         # the joints' plant sides and the names messages give them, looked up once and not in every period

@@ -19,7 +19,7 @@ from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ControllerLost, EncmcError, SafeStop
 from encmc_cli.infra import interrupts
-from encmc_cli.loops.arms import FOLLOWER, LEADER, RobotSide, fall_back, joint_phis, make_arm, true_torque
+from encmc_cli.loops.arms import FOLLOWER, LEADER, RobotSide, fall_back, make_arm, true_torque
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
 from encmc_cli.loops.trace import Step, Trace, collect
@@ -61,7 +61,7 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
                              f"({', '.join(follower)})", "copy motion between arms with the same joints")
         if clock is not None and encryptor is not None:
             clock.idle = lambda: encryptor.top_up(options.pool)
-        phis = joint_phis(scenario, arms[0].robot.joints)
+        phis = [joint.phi for joint in arms[0].joints]  # Φ_j as make_arm gave each joint (its fallback's too)
         factory = controllers or in_process(options.fast)
         for side in arms:  # each joint's controller side receives its Enc(Φ_j) at set-up, and never a key
             for joint, phi in zip(side.joints, phis):
