@@ -178,6 +178,11 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("arm.a5", float, -7.5e-5, "N m", "friction offset a5", -1e3, 1e3),
     Parameter("arm.encoder_counts", int, 51200, "counts/rev", "encoder resolution at the joint (a 512-line "
               "quadrature encoder on the motor, 2048 counts, through a 1:25 gear; 0: ideal angle)", 0, 2**31),
+    Parameter("arm.current_limit", float, 0.2, "A", "the motor's current limit, which the plant side never commands "
+              "beyond (an assumption: the paper gives no rating; 5x the largest current of its scenarios)", 0.0, 1e6,
+              low_open=True),
+    Parameter("arm.velocity_limit", float, 10.0, "rad/s", "the joint's velocity limit, which the plant side keeps the "
+              "arm within (an assumption: 6x the fastest motion of the paper's scenarios)", 0.0, 1e9, low_open=True),
     Parameter("arm.substeps", int, 40, "", "integration sub-steps per sampling period", 1, 10000),
     # the plant side's friction model (identified, so not the true arm's)
     Parameter("model.a1", float, 1.8e-3, "N m/rad", "plant side's model of a1 (default 10 % below the true arm's)",
@@ -221,10 +226,12 @@ SCENARIO_PARAMETERS: tuple[Parameter, ...] = (
               low_open=True),
     # declared physical bounds (public design data)
     Parameter("bounds.theta", float, _PI, "rad", "declared bound on |θ|", 0.0, 1e6, low_open=True),
-    Parameter("bounds.omega", float, 50.0, "rad/s", "declared bound on |ω|", 0.0, 1e9, low_open=True),
+    Parameter("bounds.omega", float, None, "rad/s", "declared bound on |ω| (none: each joint's velocity limit; "
+              "a joint's own limit applies where it is tighter)", 0.0, 1e9, low_open=True, optional=True),
     Parameter("bounds.tau_ext", float, 2.0, "N m", "declared bound on |τe|", 0.0, 1e6, low_open=True),
     Parameter("bounds.friction", float, 0.5, "N m", "declared bound on |f(θ, ω)|", 0.0, 1e6, low_open=True),
-    Parameter("bounds.current", float, 20.0, "A", "declared bound on |i|", 0.0, 1e6, low_open=True),
+    Parameter("bounds.current", float, None, "A", "declared bound on |i| (none: each joint's current limit; a "
+              "joint's own limit applies where it is tighter)", 0.0, 1e6, low_open=True, optional=True),
     Parameter("bounds.phi", float, None, "", "declared bound on |Φ|'s entries (none: the power of two at or above "
               "max |Φ|, which reveals only its order of magnitude)", 0.0, 1e12, low_open=True, optional=True),
 )

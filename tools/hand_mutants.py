@@ -114,10 +114,34 @@ MUTANTS = [
      '        if follower is not None:\n            pass\n',
      ['tests/robots', 'tests/loops']),
     ('J9', 'loops/arms.py',  # the fallback's own bound check: it must not hold an arm that is past its bounds
-     '            if np.any(np.abs(o) > side.plant.own_bounds) or np.any(np.abs(psi) > side.plant.psi_bounds):\n'
+     '            if np.any(np.abs(o) > side.plant.own_bounds) or not np.all(np.abs(psi) <= side.plant.psi_bounds):\n'
      '                return False\n',
      '',
      ['tests/robots', 'tests/loops']),
+    ('J10', 'loops/saving.py',  # the saving loop's check of each current against the joint's velocity and range
+     'psi_l.append(admit_l[j](receive_l[j](products, other_l[j])) if',
+     'psi_l.append((receive_l[j](products, other_l[j])) if',
+     ['tests/robots', 'tests/loops', 'tests/roles']),
+    ('J11', 'loops/loading.py',  # the replay's
+     'psis.append(follower.joints[j].admit(plants[j].receive(products, others[j]))',
+     'psis.append((plants[j].receive(products, others[j]))',
+     ['tests/robots', 'tests/loops', 'tests/roles']),
+    ('J12', 'loops/arms.py',  # the range's look-ahead of two periods cut to one
+     '        theta_next = theta + 2 * Ts * omega_next\n',
+     '        theta_next = theta + Ts * omega_next\n',
+     ['tests/robots', 'tests/loops', 'tests/roles']),
+    ('J13', 'loops/arms.py',  # the modelled weight no longer starts the controller state
+     '        if not self.angles and self.joint.gravity:\n            self.settle(theta)\n',
+     '',
+     ['tests/robots', 'tests/loops']),
+    ('J14', 'loops/arms.py',  # the fallback's current no longer saturates at the bound
+     '            psi[d.CURRENT_OUT] = psi[d.I_PREV] = min(max(float(psi[d.CURRENT_OUT]), -limit), limit)\n',
+     '',
+     ['tests/robots', 'tests/loops']),
+    ('J15', 'sim/bounds.py',  # a joint's own limit no longer tightens the declared bound
+     '    return min(value for value in (declared, limit) if value is not None)\n',
+     '    return declared if declared is not None else limit\n',
+     ['tests/robots', 'tests/loops', 'tests/roles']),
     ('C22', 'net/controller_service.py',
      'if session is None or not secrets.compare_digest(session.owner, owner):',
      'if session is None:',

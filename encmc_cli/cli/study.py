@@ -68,11 +68,17 @@ def delay(
             f"{stopped[0] if stopped else 'stopped'} from {1e3 * m['first_unstable']:g} ms"
         margin = "none" if m["margin"] is None else f"{1e3 * m['margin']:g} ms ({m['margin'] / m['Ts']:.3g} periods)"
         out.print(f"{name}: delay margin {margin}; {first}", markup=False)
+        linear = m["linearized"]
+
+        def up_to(entry: dict) -> str:
+            return "stable over the grid" if entry["first_unstable"] is None else f"{1e3 * (entry['margin'] or 0):g} ms"
+        out.print(f"    linearized: {up_to(linear['at_rest'])} about rest (friction's slope damps it), "
+                  f"{up_to(linear['no_friction'])} without friction (a moving arm's)", markup=False)
     for figure in result.get("figures", []):
         out.print(f"figure: {figure}", markup=False)
 
 
-@study_app.command("quantization", short_help="The gains γ_ξ, γ_Φ over decades, with the bound.")
+@study_app.command("quantization", short_help="The gains γ_ξ, γ_Φ over decades, with the estimate.")
 @reports_errors
 def quantization(
     bits: list[int] = typer.Option([128, 2048], "--bits", help="Key size (repeatable)."),
@@ -85,7 +91,7 @@ def quantization(
     force: bool = ForceOption,
     as_json: bool = JsonOption,
 ) -> None:
-    """γ_ξ and γ_Φ each over decades: deviation from the plaintext run, its bound, stability and refusal."""
+    """γ_ξ and γ_Φ each over decades: deviation from the plaintext run, its estimate, stability and refusal."""
     with progress() as bar:
         task = bar.add_task("quantization study", total=None)
         result = api.study_quantization(bits, scenario, exponent, duration, api.Outputs(None, force, plot, pdf),
@@ -95,13 +101,14 @@ def quantization(
         return
     table = numbers_table(
         f"quantization study ({result['sensing']}; the other gain at {result['reference_gain']:g})",
-        ("scenario", "bits", "γ_ξ", "γ_Φ", "outcome", "max |Δθ|\n[rad]", "bound\n[rad]", "bound\n×", "a priori\n[rad]"))
+        ("scenario", "bits", "γ_ξ", "γ_Φ", "outcome", "max |Δθ|\n[rad]", "estimate\n[rad]", "est.\n×",
+         "a priori\n[rad]"))
     for r in result["rows"]:
         measured = "max_deviation" in r
         table.add_row(r["scenario"], str(r["bits"]), f"{r['gain_xi']:.0e}", f"{r['gain_phi']:.0e}", r["outcome"],
-                      f"{r['max_deviation']:.2e}" if measured else "-", f"{r['bound']:.2e}" if measured else "-",
-                      f"{r['bound'] / r['max_deviation']:.1f}" if measured and r["max_deviation"] else "-",
-                      f"{r['a_priori_bound']:.2e}" if measured else "-")
+                      f"{r['max_deviation']:.2e}" if measured else "-", f"{r['estimate']:.2e}" if measured else "-",
+                      f"{r['estimate'] / r['max_deviation']:.1f}" if measured and r["max_deviation"] else "-",
+                      f"{r['a_priori_estimate']:.2e}" if measured else "-")
     out.print(table, soft_wrap=False)  # a title longer than the table wraps
     for r in result["rows"]:
         if r["outcome"] != "ran":

@@ -1,15 +1,17 @@
 """Sensitivity studies of the simulated loop: the delay margin and the quantization study (``encmc study``).
 
 Both sweep one thing and run the saving loop to the end or to its safe stop, which is how this loop goes
-unstable: the plant side stops the moment a decoded value leaves its declared bound (|ω| > 50 rad/s, ...).
+unstable: the plant side stops the moment a decoded value leaves its declared bound, or a current would take the
+arm past its velocity bound (10 rad/s on the built-in arm) or its range.
 
 - :func:`delay_study`: the round trip between the plant and controller sides (:mod:`encmc_cli.sim.network`)
   from 0 up past the first delay at which the loop stops; the delay margin is the largest delay that ran. It
   runs the plaintext loop by default: the loop code is the same with a key (roles.plant), and the encrypted
   run differs from it only by quantization, which the second study measures.
 - :func:`quantization_study`: γ_ξ and γ_Φ each over decades at given key sizes: the largest deviation of the
-  encrypted run from the plaintext one, the bound from the outputs' measured decoding errors
-  (:func:`encmc_cli.sim.stability.deviation_bound`), the a-priori bound from the gains alone, and the outcome
+  encrypted run from the plaintext one, the estimate from the outputs' measured decoding errors
+  (:func:`encmc_cli.sim.stability.deviation_estimate`; an estimate, not a bound: see its docstring), the
+  a-priori estimate from the gains alone, and the outcome
   (ran, unstable, or refused because the encoded values would overflow the group). Angle sensing is continuous
   (``arm.encoder_counts`` = 0) so that the deviation is the encryption's alone; with the default encoder the
   deviation does not fall below a count or two whatever γ (tests/loops/test_saving.py).
@@ -49,7 +51,9 @@ def delay_study(scenarios: Iterable[str] = ("free", "contact"), delays: Iterable
                 jitter: float = 0.0, loss: float = 0.0, overrides: dict[str, Any] | None = None,
                 key: SecretKey | None = None, on_run: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """RMS tracking and force errors against the round-trip delay; per scenario, the delay margin (the largest
-    delay that ran to the end) and the first delay at which the loop stopped (None if none did)."""
+    delay that ran to the end), the first delay at which the loop stopped (None if none did), and the linearized
+    loop's margins on a 0.25-ms grid (``linearized``: about rest, and without friction; the scenario's contact
+    linearization where it has a block, its free one otherwise)."""
     delays = [float(x) for x in (np.arange(0.0, 0.0405, 0.0025) if delays is None else delays)]
     names = list(scenarios)
     rows, margins = [], {}
@@ -68,7 +72,13 @@ def delay_study(scenarios: Iterable[str] = ("free", "contact"), delays: Iterable
             done += 1
             if on_run:
                 on_run(done, total)
-        margins[name] = {"margin": margin, "first_unstable": first_stop, "Ts": base.Ts}
+        # the linearized loop's margins beside the simulated one (stability.delay_margins): about rest, where
+        # friction's slope damps it, and without friction (its slope when the arm moves is near zero)
+        load = "contact" if base.environment.block_angle is not None else "free"
+        linearized = {kind: stability.delay_margins(base, longest=max(delays, default=0.0),
+                                                    nominal_plant=nominal)[load]
+                      for kind, nominal in (("at_rest", False), ("no_friction", True))}
+        margins[name] = {"margin": margin, "first_unstable": first_stop, "Ts": base.Ts, "linearized": linearized}
     return {"study": "delay", "jitter": jitter, "loss": loss, "encrypted": key is not None, "rows": rows,
             "margins": margins}
 
@@ -99,9 +109,9 @@ def quantization_study(keys: dict[int, SecretKey], scenarios: Iterable[str] = ("
                 row.update(result)
                 if enc is not None and plain is not None:
                     deviation = max(float(np.max(np.abs(enc[n] - plain[n]))) for n in ("theta_l", "theta_f"))
-                    bound = stability.deviation_bound(scenario, enc.psi_error)
-                    row.update(max_deviation=deviation, bound=bound,
-                               a_priori_bound=stability.quantization_deviation_bound(scenario, plain.xi_abs_max,
+                    estimate = stability.deviation_estimate(scenario, enc.psi_error)
+                    row.update(max_deviation=deviation, estimate=estimate,
+                               a_priori_estimate=stability.quantization_deviation_estimate(scenario, plain.xi_abs_max,
                                                                                      16.5))
                 elif plain is None:
                     row["why"] = (row["why"] + "; " if row["why"] else "") + "the plaintext run stopped too"
@@ -142,7 +152,7 @@ def delay_figure(result: dict[str, Any]) -> Any:
 
 
 def quantization_figure(result: dict[str, Any]) -> Any:
-    """Largest deviation from the plaintext run (and its bound) against γ_ξ and γ_Φ, per key size."""
+    """Largest deviation from the plaintext run (and its estimate) against γ_ξ and γ_Φ, per key size."""
     from matplotlib.figure import Figure
 
     from encmc_cli.plots.panels import plain_log_ticks
@@ -159,9 +169,9 @@ def quantization_figure(result: dict[str, Any]) -> Any:
                 continue
             x = [r[swept] for r in rows]
             line, = ax.loglog(x, [r["max_deviation"] for r in rows], "o-", markersize=3, label=f"{name}, {bits} bits")
-            ax.loglog(x, [r["bound"] for r in rows], "--", color=line.get_color(), linewidth=1)
+            ax.loglog(x, [r["estimate"] for r in rows], "--", color=line.get_color(), linewidth=1)
         ax.set_xlabel(f"γ_{'ξ' if swept == 'gain_xi' else 'Φ'} (γ_{'Φ' if swept == 'gain_xi' else 'ξ'} = {reference:g})")
-        ax.set_ylabel("max |Δθ| [rad] (dashed: bound)")
+        ax.set_ylabel("max |Δθ| [rad] (dashed: estimate)")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
         plain_log_ticks(ax)

@@ -25,7 +25,7 @@ import numpy as np
 
 from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.errors import EncmcError, ParameterError, SafeStop
 from encmc_cli.loops.faults import MissedPeriods
 from encmc_cli.memory.format import JOINT_NAME
 from encmc_cli.robots import Joint, Robot, SimulatedRobot
@@ -50,7 +50,8 @@ def robot_joints(scenario: Scenario) -> tuple[Joint, ...]:
     """The joints of the scenario's robot, with their nominal parameters."""
     if scenario.robot.builtin:
         c = scenario.controller
-        return (Joint("yaw", c.J_nom, c.K_nom, scenario.arm.encoder_counts),)
+        return (Joint("yaw", c.J_nom, c.K_nom, scenario.arm.encoder_counts,
+                      current_limit=scenario.arm.current_limit, velocity_limit=scenario.arm.velocity_limit),)
     from encmc_cli.robots.mujoco import model_joints
     return model_joints(scenario.robot.model)
 
@@ -84,12 +85,23 @@ class JointSide:
     def __init__(self, scenario: Scenario, joint: Joint, plant: PlantSide, stream: int) -> None:
         self.joint = joint
         self.plant = plant
+        # what admit() keeps the joint within: its velocity bound and range (SignalBounds.for_joint)
+        self.omega_bound = float(plant.own_bounds[d.N_STATE + 1])
+        theta_bound = float(plant.own_bounds[d.N_STATE])
+        low, high = joint.position_limits or (-theta_bound, theta_bound)
+        self.range = max(low, -theta_bound), min(high, theta_bound)
+        self.angles: list[float] = []  # θ̃ of the last three periods, the newest last (own())
+        self.omega_hat = 0.0  # ω̂ of this period
+        self.signals = [0.0, 0.0, 0.0, 0.0]  # θ̃, ω̂, τ̂e(k-1), f̂ of this period (own())
+        self.acceleration = 0.0  # the nominal model's ω̇ over the last period, under the current applied (apply())
+        self.tau_dist = 0.0  # τ̂d of the last reply
         self.sensor = Sensor(scenario.sensing, joint.encoder_counts, scenario.Ts, stream)
         # the joint's own identified friction model where its robot has one, else the scenario's (model.*)
         self.model = FrictionModel(*joint.friction_model) if joint.friction_model else scenario.model
         self.x = np.zeros(d.N_STATE)
         self.tau_hat = 0.0
         self.faults, self.Ts = scenario.faults, scenario.Ts
+        self.controller = joint_controller(scenario, joint)
         self.phi: np.ndarray | None = None  # Φ_j in plaintext, for the local fallback (RobotSide.fall_back)
         self.replied = 0.0  # the current the last reply gave
         self.missed = 0  # periods in a row without a reply
@@ -98,10 +110,66 @@ class JointSide:
         """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)] of this joint: measured, estimated and modelled on the plant
         side (once a period)."""
         theta, omega = self.sensor.measure(theta, omega)
+        if not self.angles and self.joint.gravity:
+            self.settle(theta)
+        self.angles = self.angles[-2:] + [theta]
+        self.omega_hat = omega
         model = self.model.friction(theta, omega)
         if self.joint.gravity:  # the modelled weight of the link (robots.Joint)
             model += self.joint.gravity * math.cos(theta)
-        return np.array(self.x.tolist() + [theta, omega, self.tau_hat, model])  # tolist: twice as fast as *
+        self.signals = [theta, omega, self.tau_hat, model]
+        return np.array(self.x.tolist() + self.signals)  # tolist: twice as fast as *
+
+    def again(self) -> np.ndarray:
+        """This period's own signals once more, with the state as it is now (the fallback's first period: the arm
+        has not moved since own() measured it, and measuring again at the same instant would tell ω̂ it is at rest)."""
+        return np.array(self.x.tolist() + self.signals)
+
+    def settle(self, theta: float) -> None:
+        """Start the controller state where the joint, at rest at ``theta``, holds its modelled weight Ḡ cos θ:
+        the steady state of the DOB and the RFOB under that load (DESIGN.md section 3's filters, q = z = LPF's
+        state for a constant input, b w / (1 - a)), and i_prev = Ḡ cos θ / K̄. The first period's τ̂d is then the
+        weight, the current holds the link from the first period on (the feedforward of its weight) and τ̂e is
+        zero; from zero, the link sags until the DOB has learnt its weight (0.14 rad in 0.1 s, pitch)."""
+        weight = self.joint.gravity * math.cos(theta)
+        a, b, _, _ = d.observer_filter(self.controller.g, self.Ts)
+        self.x = np.zeros(d.N_STATE)
+        self.x[d.Q] = b * weight / (1.0 - a)  # the DOB's input K̄ i_prev + J̄ g ω at rest: the weight
+        self.x[d.Z] = 0.0  # the RFOB's: that minus the modelled weight
+        self.x[d.I_PREV] = weight / self.joint.K_nom
+        self.tau_dist, self.acceleration = weight, 0.0
+
+    def admit(self, psi: np.ndarray) -> np.ndarray:
+        """ψ, unless its current would take the joint past its velocity bound within the coming period or out of
+        its range within two: then SafeStop, before anything is applied (DESIGN.md section 6). A current that
+        leaves the joint less far beyond than zero current would (braking an arm that is already too fast, or
+        too near the end of its range) is not refused: it is not what takes the arm there.
+
+        The prediction is the plant side's nominal model of the joint, J̄ ω̇ = K̄ i - τ̂d, with τ̂d the DOB's
+        estimate of every other torque on it (friction, weight, contact, the operator), the current held over
+        each period: ω at t_k from the last two angles, (θ̃_k - θ̃_k-1) / Ts + (Ts / 2) ω̇_k-1 (exact for a
+        constant ω̇, and without the velocity estimate's lag), then ω_k+1 = ω_k + Ts ω̇_k. The range (the
+        joint's, within ±bounds.theta) must hold a period later at that velocity too, θ̃_k + 2 Ts ω_k+1: a
+        refusal in the next period stops the arm only in the period after. The current's own bound is Dec+'s
+        check (:meth:`PlantSide.receive`)."""
+        angles, Ts, joint = self.angles, self.Ts, self.joint
+        theta, omega = angles[-1], self.omega_hat
+        if len(angles) > 1:
+            omega = (angles[-1] - angles[-2]) / Ts + 0.5 * Ts * self.acceleration
+        current = float(psi[d.CURRENT_OUT])
+        coasting = omega - Ts * float(psi[d.TAU_DIST_OUT]) / joint.J_nom  # ω_k+1 with zero current
+        omega_next = coasting + Ts * joint.K_nom * current / joint.J_nom
+        if not abs(omega_next) <= max(self.omega_bound, abs(coasting)):  # NaN too
+            raise SafeStop("current", f"the current {current:.4g} A would take the joint to {omega_next:.4g} rad/s "
+                           f"within one period, beyond its velocity bound {self.omega_bound:.4g} rad/s",
+                           omega_next, self.omega_bound)
+        low, high = self.range
+        theta_next = theta + 2 * Ts * omega_next
+        if _beyond(theta_next, low, high) > _beyond(theta + 2 * Ts * coasting, low, high):
+            raise SafeStop("current", f"the current {current:.4g} A would take the joint to {theta_next:.4g} rad "
+                           f"within two periods, outside its range [{low:.4g}, {high:.4g}] rad",
+                           theta_next, high if theta_next > high else low)
+        return psi
 
     def apply(self, psi: np.ndarray | None) -> float:
         """Take ψ = [x_next; τ̂d, τ̂e, i]: keep the state and τ̂e and return the current. In a missed period (ψ
@@ -114,12 +182,19 @@ class JointSide:
             if self.x[d.I_PREV] != current:
                 self.x = self.x.copy()  # a view of the last ψ, which the trace may keep
                 self.x[d.I_PREV] = current
-            return current
-        self.missed = 0
-        self.x = psi[: d.N_STATE]
-        self.tau_hat = float(psi[d.TAU_EXT_OUT])
-        self.replied = float(psi[d.CURRENT_OUT])
-        return self.replied
+        else:
+            self.missed = 0
+            self.x = psi[: d.N_STATE]
+            self.tau_hat = float(psi[d.TAU_EXT_OUT])
+            self.tau_dist = float(psi[d.TAU_DIST_OUT])
+            current = self.replied = float(psi[d.CURRENT_OUT])
+        self.acceleration = (self.joint.K_nom * current - self.tau_dist) / self.joint.J_nom
+        return current
+
+
+def _beyond(theta: float, low: float, high: float) -> float:
+    """How far [rad] ``theta`` is outside [low, high] (0 within)."""
+    return max(low - theta, theta - high, 0.0)
 
 
 class RobotSide:
@@ -168,6 +243,8 @@ class RobotSide:
         if newest is not None:
             for side, psi in zip(self.joints, newest):
                 side.apply(psi)
+        for side, currents in zip(self.joints, schedule.T):  # what the period applied, sub-step by sub-step
+            side.acceleration = float(np.mean(side.joint.K_nom * currents - side.tau_dist)) / side.joint.J_nom
 
     def _currents(self, reply: list[np.ndarray | None]) -> np.ndarray:
         """Every joint's current of one reply through the network (for a joint its controller missed, the current
@@ -182,20 +259,34 @@ class RobotSide:
 
     def hold_still(self, Ts: float, start: bool) -> bool:
         """One period of the local fallback (:func:`fall_back`): each joint's controller in plaintext, holding the
-        angle it had at the fallback's ``start``. False, with nothing commanded, where a measured or computed
-        value is beyond its declared bound (the arm is then stopped at once)."""
-        own = self.own(self.robot.read())
-        if start:
-            self._hold = [float(o[d.N_STATE]) for o in own]  # each joint's measured θ
+        angle it had at the fallback's ``start``, its current saturated at the joint's bound. False, with nothing
+        commanded, where a measured or computed value is beyond its declared bound, or a current would take a
+        joint past its velocity bound or range (:meth:`JointSide.admit`): the arm is then stopped at once."""
+        if start:  # in the period whose reply was refused: what was measured in it, not a second reading
             for side in self.joints:
                 side.x = side.x.copy()  # a view of the last ψ, which the trace may keep
-                side.x[d.E] = 0.0  # the position error's memory: no derivative kick from a stale e
+                # the position error's memory as if the held angle had been the reference a period ago too,
+                # θ̃_k - θ̃_k-1: ė then damps the motion from the first period on (e = 0 would leave the first
+                # period undamped), and no stale e of the encrypted loop kicks it
+                side.x[d.E] = side.angles[-1] - side.angles[-2] if len(side.angles) > 1 else 0.0
+            own = [side.again() for side in self.joints]
+            self._hold = [float(o[d.N_STATE]) for o in own]  # each joint's measured θ
+        else:
+            own = self.own(self.robot.read())
         currents = []
         for side, o, angle in zip(self.joints, own, self._hold):
             theta, omega, tau_hat, model = o[d.N_STATE:]  # own(): [x, θ̃, ω̂, τ̂e(k-1), f̂]
             xi = np.concatenate((o[: d.N_STATE], [angle, theta, omega, -tau_hat, tau_hat, model]))
             psi = side.phi @ xi
-            if np.any(np.abs(o) > side.plant.own_bounds) or np.any(np.abs(psi) > side.plant.psi_bounds):
+            # the fallback is the plant side's own servo: its current saturates at the bound (braking an arm that
+            # a refused command left moving fast takes all of it), and the state's i is the current applied
+            limit = float(side.plant.psi_bounds[d.CURRENT_OUT])
+            psi[d.CURRENT_OUT] = psi[d.I_PREV] = min(max(float(psi[d.CURRENT_OUT]), -limit), limit)
+            if np.any(np.abs(o) > side.plant.own_bounds) or not np.all(np.abs(psi) <= side.plant.psi_bounds):
+                return False
+            try:
+                side.admit(psi)
+            except SafeStop:
                 return False
             currents.append(side.apply(psi))
         self.robot.command(np.array(currents))
@@ -257,10 +348,11 @@ def make_arm(scenario: Scenario, secret_key: SecretKey | None, options: LoopOpti
     if len(set(names)) != len(names):
         raise EncmcError(f"the {ARM_NAMES[arm]} robot names two joints alike ({', '.join(names)})",
                          "give every joint a name of its own")
-    bounds = scenario.bounds.own(scenario.controller)
+    # each joint's plant side checks its own bounds: the declared ones within the joint's limits (DESIGN.md 6)
+    bounds = [scenario.bounds.for_joint(joint).own(joint_controller(scenario, joint)) for joint in robot.joints]
     # streams 2 j + arm: joint 0's are the one-axis arm's leader (0) and follower (1) streams
-    joints = [JointSide(scenario, joint, PlantSide(secret_key, scenario.gains.xi, bounds, options, hints, encryptor),
-                        2 * j + arm) for j, joint in enumerate(robot.joints)]
+    joints = [JointSide(scenario, joint, PlantSide(secret_key, scenario.gains.xi, own, options, hints, encryptor),
+                        2 * j + arm) for j, (joint, own) in enumerate(zip(robot.joints, bounds))]
     for side, phi in zip(joints, joint_phis(scenario, tuple(robot.joints))):
         side.phi = phi
     side = RobotSide(robot, joints, ARM_NAMES[arm], faults=scenario.faults)

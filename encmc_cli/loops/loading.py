@@ -164,7 +164,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                 for j, ctrl in enumerate(ctrls):
                     where = named[j]
                     products = misses.collect(where, ctrl, k)  # checked against the archive's row it was sent
-                    psis.append(plants[j].receive(products, others[j]) if products is not None else None)
+                    psis.append(follower.joints[j].admit(plants[j].receive(products, others[j]))
+                                if products is not None else None)
             except SafeStop as stop:
                 fall_back([follower], scenario.Ts)
                 follower.stop(scenario.Ts)

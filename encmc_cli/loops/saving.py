@@ -94,6 +94,7 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
     # every period (the step is timed, and at small keys Python's look-ups are a visible part of it)
     (send_l, send_f), (receive_l, receive_f) = ([[getattr(joint.plant, call) for joint in side.joints] for side in arms]
                                                 for call in ("send", "receive"))
+    admit_l, admit_f = ([joint.admit for joint in side.joints] for side in arms)
     names = names_l, names_f = [[side.where(j) for j in range(n)] for side in arms]
     for k in range(scenario.steps):
         interrupts.check()
@@ -124,9 +125,9 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
                 ctrl_f[j].submit(own_f[j], other_f[j])
             for j in range(n):  # joint by joint, the leader's reply first (as _stopped_at counts them)
                 products = misses.collect(names_l[j], ctrl_l[j], k)
-                psi_l.append(receive_l[j](products, other_l[j]) if products is not None else None)
+                psi_l.append(admit_l[j](receive_l[j](products, other_l[j])) if products is not None else None)
                 products = misses.collect(names_f[j], ctrl_f[j], k)
-                psi_f.append(receive_f[j](products, other_f[j]) if products is not None else None)
+                psi_f.append(admit_f[j](receive_f[j](products, other_f[j])) if products is not None else None)
         except SafeStop as stop:
             fall_back(arms, Ts)
             for side in arms:

@@ -42,7 +42,13 @@ class Joint:
     reports contact, not the link's weight (a model of one's own angle only, zero at the horizontal: right for a
     joint whose link alone hangs on it, as the paper's pitch; a shoulder carrying an elbow needs the arm's full
     gravity model). ``friction_model``: the plant side's identified f̂ coefficients â1 … â5 of this joint (None:
-    the scenario's ``model.*``)."""
+    the scenario's ``model.*``).
+
+    The joint's own limits, which its plant side enforces (:meth:`encmc_cli.sim.bounds.SignalBounds.for_joint`):
+    ``current_limit`` [A], the largest |i| its motor takes (its rating, or the amplifier's setting);
+    ``velocity_limit`` [rad/s], the largest |ω| it may reach; ``position_limits`` [rad], its range (lower,
+    upper), where it has one. None: the joint declares none, and the scenario's ``bounds.current`` or
+    ``bounds.omega`` must then be set."""
 
     name: str
     J_nom: float
@@ -50,6 +56,9 @@ class Joint:
     encoder_counts: int
     gravity: float = 0.0
     friction_model: tuple[float, float, float, float, float] | None = None
+    current_limit: float | None = None
+    velocity_limit: float | None = None
+    position_limits: tuple[float, float] | None = None
 
 
 @runtime_checkable

@@ -11,11 +11,14 @@ current in A. The time step is Ts / ``arm.substeps`` (MuJoCo's Euler integrator 
 own), and the current is held over each period.
 
 A model's ``nominal_<joint>`` numeric holds J̄, K̄ and Ḡ, the datasheet values its joint's controller is designed
-with (Ḡ cos θ: the modelled gravity torque); ``model_<joint>`` the plant side's identified friction coefficients
-â1 … â5 (the MuJoCo models' own: ``model.*`` and ``arm.*`` are the built-in arm's); ``encoder_<joint>`` the
-encoder's counts per revolution. The block of a contact scenario is the model's ``block`` geom, turned to
-``environment.block_angle`` about the first joint's axis; its stiffness and damping are MuJoCo's, from the geom's
-``solref`` and ``solimp`` (``environment.stiffness`` and ``damping`` are the built-in spring-damper block's).
+with (Ḡ cos θ: the modelled gravity torque); ``model_<joint>`` the plant side's identified friction coefficients â1
+… â5 (the MuJoCo models' own: ``model.*`` and ``arm.*`` are the built-in arm's); ``encoder_<joint>`` the encoder's
+counts per revolution. A joint's limits, which its plant side enforces (:class:`~encmc_cli.robots.Joint`): its
+motor's ``ctrlrange`` (current [A], with ``ctrllimited``, so that MuJoCo's motor saturates there too), its ``range``
+(with ``limited``) and its ``velocity_<joint>`` numeric [rad/s]. The block of a contact scenario is the model's
+``block`` geom, turned to ``environment.block_angle`` about the first joint's axis; its stiffness and damping are
+MuJoCo's, from the geom's ``solref`` and ``solimp`` (``environment.stiffness`` and ``damping`` are the built-in
+spring-damper block's).
 The block is a geom of its own body, a child of the worldbody without joints, placed so that its face meets the
 first link at angle 0: encmc turns that body about the first joint's axis, through its anchor.
 """
@@ -152,7 +155,36 @@ def _joint(model, j: int, source: str) -> Joint:  # noqa: ANN001
         raise EncmcError(f"robot model {source}: encoder_{name} = {counts:g} is not a whole number of counts "
                          "(0: no quantization)", "fix its numerics")
     encoder = int(counts)
-    return Joint(name, float(J_nom), float(K_nom), encoder, float(gravity), friction)
+    return Joint(name, float(J_nom), float(K_nom), encoder, float(gravity), friction, *_limits(model, j, source))
+
+
+#: A joint's (current, velocity, position) limits as robots.Joint takes them; None where there is none.
+_Limits = tuple[float | None, float | None, tuple[float, float] | None]
+
+
+def _limits(model, j: int, source: str) -> _Limits:  # noqa: ANN001
+    """Joint ``j``'s current, velocity and position limits (robots.Joint): its motor's ``ctrlrange`` (the
+    smaller end's magnitude: a symmetric bound within both), its ``velocity_<joint>`` numeric (MJCF has no
+    velocity limits) and its ``range``; None where the model has none."""
+    name = model.joint(j).name
+    current = None
+    if model.actuator_ctrllimited[j]:  # motor j drives joint j (load_model checks it)
+        current = float(np.min(np.abs(model.actuator_ctrlrange[j])))
+    velocity = None
+    try:
+        values = np.array(model.numeric(f"velocity_{name}").data, dtype=float)
+    except KeyError:
+        values = None
+    if values is not None:
+        if not (values.size == 1 and np.isfinite(values[0]) and values[0] > 0):
+            raise EncmcError(f"robot model {source}: numeric 'velocity_{name}' needs one positive value (rad/s)",
+                             "see encmc_cli/robots/mujoco.py for the numerics of a joint")
+        velocity = float(values[0])
+    if current is not None and not current > 0:
+        raise EncmcError(f"robot model {source}: motor {name}'s ctrlrange leaves no current (0 at one end)",
+                         "give the motor a ctrlrange around 0, e.g. ctrlrange=\"-0.2 0.2\"")
+    position = tuple(float(v) for v in model.jnt_range[j]) if model.jnt_limited[j] else None
+    return current, velocity, position
 
 
 class MujocoRobot(SimulatedRobot):

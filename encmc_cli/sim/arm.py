@@ -51,6 +51,9 @@ class ArmParameters(FrictionLaw):
     a4: float = default("arm.a4")
     a5: float = default("arm.a5")
     encoder_counts: int = default("arm.encoder_counts")  # read by the plant side's sensor (sim.sensing)
+    # the joint's limits, which the plant side enforces (robots.Joint; an assumption, see the registry)
+    current_limit: float = default("arm.current_limit")
+    velocity_limit: float = default("arm.velocity_limit")
     substeps: int = default("arm.substeps")
 
 

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from encmc_cli.config import default
 from encmc_cli.errors import ParameterError
 from encmc_cli.sim.design import ControllerParameters
+
+if TYPE_CHECKING:
+    from encmc_cli.robots import Joint
 
 
 @dataclass(frozen=True)
@@ -18,21 +23,37 @@ class SignalBounds:
     plaintext headroom of every product is computed from them."""
 
     theta: float = default("bounds.theta")
-    omega: float = default("bounds.omega")
+    omega: float | None = default("bounds.omega")
     tau_ext: float = default("bounds.tau_ext")
     friction: float = default("bounds.friction")
-    current: float = default("bounds.current")
+    current: float | None = default("bounds.current")
     phi: float | None = default("bounds.phi")
 
+    def for_joint(self, joint: Joint) -> SignalBounds:
+        """The bounds one joint's plant side enforces (DESIGN.md section 6: the declared bounds come from the
+        robot): |i| and |ω| within the joint's own limits (:class:`~encmc_cli.robots.Joint`) and within the
+        declared ``bounds.current`` and ``bounds.omega`` where those are set (the tighter of the two), |θ| within
+        ``bounds.theta`` and the farther end of the joint's range."""
+        current = _tighter(self.current, joint.current_limit, "current", joint.name, "A")
+        omega = _tighter(self.omega, joint.velocity_limit, "omega", joint.name, "rad/s")
+        theta = self.theta
+        if joint.position_limits is not None:
+            theta = min(theta, max(abs(float(end)) for end in joint.position_limits))
+        return dataclasses.replace(self, current=current, omega=omega, theta=theta)
+
     def own(self, params: ControllerParameters) -> np.ndarray:
-        """Bounds for a plant side's [e, ė, q, z, i, θ, ω, τ̂e, f].
+        """Bounds for a plant side's [e, ė, q, z, i, θ, ω, τ̂e, f] (of one joint: :meth:`for_joint`; where the
+        current or velocity bound is not set, the built-in arm's limits ``arm.current_limit`` and
+        ``arm.velocity_limit``).
 
         e = θ_other - θ_self is at most 2 θmax and ė at most 2 θmax / Ts; the observers' low-pass states are
         bounded by the bound on their input w = K̄ i + J̄ g ω + |f| (the filter's DC gain b / (1 - a) is 1).
         """
-        w = params.K_nom * self.current + params.J_nom * params.g * self.omega + self.friction
-        return np.array([2 * self.theta, 2 * self.theta / params.Ts, w, w, self.current,
-                         self.theta, self.omega, self.tau_ext, self.friction])
+        current = self.current if self.current is not None else default("arm.current_limit")
+        omega = self.omega if self.omega is not None else default("arm.velocity_limit")
+        w = params.K_nom * current + params.J_nom * params.g * omega + self.friction
+        return np.array([2 * self.theta, 2 * self.theta / params.Ts, w, w, current,
+                         self.theta, omega, self.tau_ext, self.friction])
 
     def phi_bound(self, phi: np.ndarray) -> float:
         """The declared bound on |Φ|'s entries: what Enc(Φ)'s overflow checks and the archive use, so that
@@ -45,6 +66,18 @@ class SignalBounds:
                                  f"{self.phi:g}", f"--set bounds.phi={2.0 ** math.ceil(math.log2(largest)):g} "
                                  "or more")
         return float(self.phi)
+
+
+def _tighter(declared: float | None, limit: float | None, name: str, joint: str, unit: str) -> float:
+    """The declared bound ``bounds.<name>`` or the joint's own limit, whichever is tighter; one of them must be
+    known."""
+    if limit is not None and not (math.isfinite(limit) and limit > 0):
+        raise ParameterError(f"joint {joint} declares a {name} limit of {limit!r} {unit}",
+                             "give the robot's joint a positive, finite limit (robots.Joint)")
+    if declared is None and limit is None:
+        raise ParameterError(f"joint {joint} declares no {name} limit, and bounds.{name} is not set",
+                             f"--set bounds.{name}=VALUE ({unit}), or give the robot's joint its limit")
+    return min(value for value in (declared, limit) if value is not None)
 
 
 @dataclass(frozen=True)

@@ -102,14 +102,15 @@ class Scenario:
             if own:
                 raise ParameterError(f"{own[0]} is the built-in arm's; the robot '{self.robot.model}' takes its "
                                      "inertia, torque constant, friction, nominal parameters, friction model, "
-                                     "encoder and block contact from its MJCF model",
+                                     "encoder, limits and block contact from its MJCF model",
                                      f"leave out --set {own[0]}, or copy the model, change it and give --set "
                                      "robot.model=PATH.xml")
         return self
 
 
 #: What the built-in arm takes from the scenario and a MuJoCo model from its MJCF (robots.mujoco).
-_BUILTIN_ARM = {"arm": ("J", "K", "a1", "a2", "a3", "a4", "a5", "encoder_counts"),
+_BUILTIN_ARM = {"arm": ("J", "K", "a1", "a2", "a3", "a4", "a5", "encoder_counts", "current_limit",
+                        "velocity_limit"),
                 "controller": ("J_nom", "K_nom"), "model": ("a1", "a2", "a3", "a4", "a5"),
                 "environment": ("stiffness", "damping")}
 

@@ -24,7 +24,10 @@ from encmc_cli.crypto.fast.tables import FixedBaseTable, batch_invert
 from encmc_cli.sim.scenarios import get_scenario
 from encmc_cli.loops.saving import run_saving
 
-BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
+# bounds of the crypto checks' tests: wide, so that the random signals below decode within them (the robot's
+# own limits, 0.2 A and 10 rad/s, are the subject of tests/roles/test_limits.py)
+BOUNDS = get_scenario("free").override({"bounds.current": 20.0, "bounds.omega": 50.0}).bounds.own(
+    design.ControllerParameters())
 needs_c = pytest.mark.skipif(limbs.native is None, reason="the C part was not built here")
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from encmc_cli.errors import SafeStop
 from encmc_cli.loops.arms import JointSide, robot_joints
 from encmc_cli.loops.saving import run_saving
 from encmc_cli.roles.plant import PlantSide
@@ -52,8 +53,13 @@ def test_in_contact_under_loss_holding_keeps_the_follower_on_the_block() -> None
     lossless run's; with zero current, 196 mrad and 2.7 times the torque (the follower springs back and hits)."""
     base = SCENARIOS["contact"]
     lossless = run_saving(base)[0]
-    runs = {policy: run_saving(base.override({"network.loss": 0.2, "network.seed": 0,
-                                              "faults.on_miss": policy}))[0] for policy in ("hold", "zero")}
+    lossy = {"network.loss": 0.2, "network.seed": 0}
+    # with zero current the leader, released under the operator's push, runs past its velocity limit: the plant
+    # side stops the run; with the limit lifted, the run shows what zero current does to the contact
+    with pytest.raises(SafeStop, match="velocity bound 10 rad/s"):
+        run_saving(base.override({**lossy, "faults.on_miss": "zero"}))
+    runs = {policy: run_saving(base.override({**lossy, "faults.on_miss": policy, "arm.velocity_limit": 1e3}))[0]
+            for policy in ("hold", "zero")}
 
     def error(t) -> float:  # noqa: ANN001
         return float(np.max(np.abs(t["theta_l"] - t["theta_f"])))

@@ -19,7 +19,7 @@ from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.groups import group_from_integers
 from encmc_cli.crypto.public import PublicKey, short_exponent_bits
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import EncmcError, ParameterError, PlaintextOverflowError
+from encmc_cli.errors import EncmcError, ParameterError, PlaintextOverflowError, SafeStop
 from encmc_cli.sim.scenarios import SCENARIOS, Scenario, get_scenario
 from encmc_cli.loops.metrics import tracking_metrics
 from encmc_cli.loops.saving import run_saving, saving_steps
@@ -47,7 +47,7 @@ def test_scenarios_run_to_the_end_bounded_and_tracking(plain_runs, name: str) ->
     assert len(trace["t"]) == scenario.steps
     for signal in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"):
         assert np.all(np.isfinite(trace[signal]))
-    assert np.max(np.abs(trace["current_l"])) < scenario.bounds.current
+    assert np.max(np.abs(trace["current_l"])) < scenario.arm.current_limit
     m = tracking_metrics(trace)
     assert m["motion_range"] > 0.4
     # At impact the block stops the follower within milliseconds while the leader needs about two periods to be
@@ -118,9 +118,9 @@ def test_plaintext_runs_are_deterministic(plain_runs) -> None:
 
 
 def _deviation_bound(scenario: Scenario, plain) -> float:
-    """Bound from the gains (stability.quantization_deviation_bound), with the plaintext run's |ξ| maxima."""
+    """Bound from the gains (stability.quantization_deviation_estimate), with the plaintext run's |ξ| maxima."""
     # 16.5 units: rounding plus a nearest-element shift; a shift of more than 16 has probability ~2^-31.
-    return stability.quantization_deviation_bound(scenario, plain.xi_abs_max, shift_units=16.5)
+    return stability.quantization_deviation_estimate(scenario, plain.xi_abs_max, shift_units=16.5)
 
 
 def _assert_matches_plaintext(sk: SecretKey, scenario: Scenario) -> None:
@@ -188,10 +188,17 @@ def test_controller_side_holds_only_ciphertexts(sk128) -> None:
 
 
 def test_a_signal_beyond_its_declared_bound_is_refused_by_name() -> None:
-    tight = SCENARIOS["free"].override({"bounds.theta": 0.1})
-    with pytest.raises(PlaintextOverflowError, match="signal 'theta' = .* exceeds its declared bound"):
+    tight = SCENARIOS["free"].override({"bounds.tau_ext": 1e-4})
+    with pytest.raises(PlaintextOverflowError, match="signal 'tau_ext' = .* exceeds its declared bound"):
         for _ in saving_steps(tight):
             pass
+    # a tight bound on θ is met before the arm gets there: the current that would take it beyond is refused
+    tight = SCENARIOS["free"].override({"bounds.theta": 0.1})
+    with pytest.raises(SafeStop, match=r"would take the joint to 0\.1\d* rad within two periods, outside its range "
+                                       r"\[-0\.1, 0\.1\]") as info:
+        for _ in saving_steps(tight):
+            pass
+    assert info.value.signal == "current" and info.value.bound == 0.1
 
 
 def test_encoder_quantization_option_still_tracks() -> None:
@@ -268,7 +275,7 @@ def _fixed_key(p: int) -> SecretKey:
 @pytest.mark.parametrize("xi, phi, within", [(1e6, 1e6, 10), (1e7, 1e6, 20), (1e6, 1e7, 20), (1e8, 1e7, 20)])
 def test_the_measured_error_bound_holds_over_the_gains(name: str, xi: float, phi: float, within: float) -> None:
     """From the paper's γ = 10^6 on, with continuous angle sensing, for three fixed groups: the deviation from the
-    plaintext run never exceeds the bound from the outputs' measured decoding errors (stability.deviation_bound),
+    plaintext run never exceeds the bound from the outputs' measured decoding errors (stability.deviation_estimate),
     and the bound is within 10x of it at 10^6 (20x at finer gains, where the errors are a few units). Coarser
     gains move the loop far enough from the plaintext one (contact begins at another moment) that the
     linearization, and so the bound, is only an estimate (README: the quantization study)."""
@@ -278,9 +285,9 @@ def test_the_measured_error_bound_holds_over_the_gains(name: str, xi: float, phi
     for p in FIXED_PRIMES:
         enc = run_saving(scenario, _fixed_key(p))[0]
         deviation = max(np.max(np.abs(enc[n] - plain[n])) for n in ("theta_l", "theta_f"))
-        bound = stability.deviation_bound(scenario, enc.psi_error)
+        bound = stability.deviation_estimate(scenario, enc.psi_error)
         assert 0 < deviation <= bound < within * deviation, (hex(p), deviation, bound)
-        assert bound <= stability.deviation_bound(scenario, enc.psi_error_abs_max)  # the ℓ1 form is looser
+        assert bound <= stability.deviation_estimate(scenario, enc.psi_error_abs_max)  # the ℓ1 form is looser
 
 
 def test_an_encoder_puts_a_floor_under_the_deviation(sk128) -> None:
@@ -290,7 +297,7 @@ def test_an_encoder_puts_a_floor_under_the_deviation(sk128) -> None:
     count = 2 * np.pi / scenario.arm.encoder_counts
     plain, enc = run_saving(scenario)[0], run_saving(scenario, sk128)[0]
     deviation = max(np.max(np.abs(enc[n] - plain[n])) for n in ("theta_l", "theta_f"))
-    continuous = stability.deviation_bound(scenario, enc.psi_error)
+    continuous = stability.deviation_estimate(scenario, enc.psi_error)
     assert continuous < 0.5 * count < deviation < 10 * count, (continuous, count, deviation)
 
 

@@ -193,7 +193,7 @@ class _Driver:
     def command(self, current):
         self.calls.append("command")
         self.currents.append(np.array(current, dtype=float))
-        assert np.all(np.abs(current) <= 20.0)  # the declared current bound, enforced before the robot
+        assert all(abs(i) <= j.current_limit for i, j in zip(current, self.joints))  # enforced before the robot
         self._arm.command(current)
 
     def hold(self, Ts):
@@ -276,13 +276,13 @@ _THREE_JOINTS = """<mujoco model="three">
   <custom>
     <numeric name="friction_yaw" data="2.0e-3 1.5e-3 20.0 0.05 -7.5e-5"/>
     <numeric name="nominal_yaw" data="5.0e-5 0.5 0"/><numeric name="model_yaw" data="1.8e-3 1.35e-3 18 0.045 -6.75e-5"/>
-    <numeric name="encoder_yaw" data="51200"/>
+    <numeric name="encoder_yaw" data="51200"/><numeric name="velocity_yaw" data="10"/>
     <numeric name="friction_tilt" data="0 1.2e-3 20.0 0 0"/>
     <numeric name="nominal_tilt" data="8.0e-5 0.5 0.0106"/><numeric name="model_tilt" data="0 1.08e-3 18 0 0"/>
-    <numeric name="encoder_tilt" data="51200"/>
+    <numeric name="encoder_tilt" data="51200"/><numeric name="velocity_tilt" data="10"/>
     <numeric name="friction_twist" data="0 1.0e-3 20.0 0 0"/>
     <numeric name="nominal_twist" data="2.0e-5 0.5 0"/><numeric name="model_twist" data="0 0.9e-3 18 0 0"/>
-    <numeric name="encoder_twist" data="51200"/>
+    <numeric name="encoder_twist" data="51200"/><numeric name="velocity_twist" data="10"/>
   </custom>
   <worldbody>
     <body name="base"><joint name="yaw" type="hinge" axis="0 0 1"/>
@@ -295,7 +295,8 @@ _THREE_JOINTS = """<mujoco model="three">
       </body>
     </body>
   </worldbody>
-  <actuator><motor joint="yaw" gear="0.48"/><motor joint="tilt" gear="0.48"/><motor joint="twist" gear="0.48"/></actuator>
+  <actuator><motor joint="yaw" gear="0.48" ctrlrange="-0.2 0.2"/><motor joint="tilt" gear="0.48" ctrlrange="-0.2 0.2"/>
+    <motor joint="twist" gear="0.48" ctrlrange="-0.2 0.2"/></actuator>
 </mujoco>
 """
 
@@ -316,7 +317,8 @@ def test_an_mjcf_file_of_ones_own_with_three_joints(tmp_path: Path, sk128) -> No
     keys = tmp_path / "k"
     from encmc_cli.crypto.keyfiles import save_key_pair
     save_key_pair(sk128, keys)
-    for text, needle in ((_THREE_JOINTS.replace('<motor joint="twist" gear="0.48"/>', ""), "one motor per joint"),
+    for text, needle in ((_THREE_JOINTS.replace('<motor joint="twist" gear="0.48" ctrlrange="-0.2 0.2"/>', ""),
+                          "one motor per joint"),
                          (_THREE_JOINTS.replace('<numeric name="model_tilt" data="0 1.08e-3 18 0 0"/>', ""),
                           "model_tilt"),
                          (_THREE_JOINTS.replace('type="hinge" axis="1 0 0"', 'type="slide" axis="1 0 0"'), "hinges"),
@@ -351,8 +353,8 @@ def test_an_archive_cannot_make_the_plant_machine_load_a_model_file(tmp_path: Pa
 
 
 def test_a_safe_stop_names_its_arm_and_joint(tmp_path: Path, sk128) -> None:
-    # the pitch link falls under gravity at the start: faster than a declared |ω| of 0.2 rad/s
-    with pytest.raises(SafeStop, match=r"(leader|follower) pitch: signal 'omega'"):
+    # the yaw joint's sinusoid is faster than a declared |ω| of 0.2 rad/s: the current that would take it there
+    with pytest.raises(SafeStop, match=r"(leader|follower) yaw: the current .* beyond its velocity bound 0\.2 rad/s"):
         encmc.record(sk128, encmc.build_scenario("arm2-free", duration=1.0, overrides={"bounds.omega": 0.2}), out=tmp_path / "x.h5")
     assert not (tmp_path / "x.h5").exists()
 
@@ -373,7 +375,8 @@ def test_a_model_file_is_tied_to_its_recordings(tmp_path: Path, sk128) -> None:
         assert archive.session["robot"] == str(model.resolve()) and len(archive.session["robot_digest"]) == 64
     named = {"robot.model": str(model)}  # a model file is loaded only when the user names it
     assert set(encmc.replay(tmp_path / "a.h5", sk128, overrides=named).metrics["joints"]) == {"yaw", "tilt", "twist"}
-    model.write_text(_THREE_JOINTS.replace('gear="0.48"/></actuator>', 'gear="0.5"/></actuator>'))
+    model.write_text(_THREE_JOINTS.replace('gear="0.48" ctrlrange="-0.2 0.2"/></actuator>',
+                                           'gear="0.5" ctrlrange="-0.2 0.2"/></actuator>'))
     with pytest.raises(encmc.EncmcError, match="not the one .* was recorded with"):
         encmc.replay(tmp_path / "a.h5", sk128, overrides=named)
     encmc.record(sk128, encmc.build_scenario("arm2-free", duration=0.4), out=tmp_path / "b.h5")
@@ -427,8 +430,9 @@ def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Pa
     from encmc_cli.loops.loading import loading_steps
     from encmc_cli.loops.saving import saving_steps
     scenario = get_scenario("free").override({"robot.model": "yaw-pitch", "duration": 1.0})
-    # the pitch link falls under gravity at the start: faster than a declared |ω| of 0.2 rad/s
-    tight = scenario.override({"bounds.omega": 0.2})
+    # the pitch link's weight model is 1.3 % off: its observer reports a few 0.1 mN m, beyond a declared |τe| of
+    # 0.02 mN m, within the first periods (the arms at rest: robots of one's own get no operator's reference)
+    tight = scenario.override({"bounds.tau_ext": 2e-5})
     if loop == "saving":
         robots = tuple(_Driver(MujocoRobot("yaw-pitch", scenario.Ts, scenario.arm.substeps, **kind))
                        for kind in ({"operator": Operator()}, {"environment": Environment()}))
@@ -448,15 +452,17 @@ def test_a_safe_stop_commands_zero_current_before_the_period_passes(tmp_path: Pa
         # the step's reading: the first after the hold of the period before it (one hold a period)
         refused = robot.calls.index("read", holds[info.value.step - 1])
         tail, held = robot.calls[refused + 1:], 0
-        while tail[:3] == ["read", "command", "hold"]:  # the fallback's periods: its own, checked current
+        if tail[:2] == ["command", "hold"]:  # the fallback's first period: the refused period's own reading
+            tail, held = tail[2:], 1
+        while held and tail[:3] == ["read", "command", "hold"]:  # its next periods: its own, checked current
             tail, held = tail[3:], held + 1
         if held < 25:  # it ended early on a value beyond its bound: the arm stopped at once
-            assert tail[:2] == ["read", "stop"], robot.calls[refused:]
-            tail = tail[2:]
+            ended = ["stop"] if held == 0 else ["read", "stop"]  # (the first period reads nothing new)
+            assert tail[:len(ended)] == ended, robot.calls[refused:]
+            tail = tail[len(ended):]
         assert tail == ["stop", "hold", "stop", "close"], robot.calls[refused:]
         fallback_periods.append(held)
-    # the falling pitch link leaves its bound again within the fallback (its first reading, at the instant of the
-    # refused one, gives the sensor no time: ω̂ 0), and that arm is stopped at once, before its time is up
+    # the fallback's own τ̂e leaves its bound as well, and that arm is stopped at once, before its time is up
     assert min(fallback_periods) < 25, fallback_periods
 
 
@@ -480,7 +486,8 @@ class _Unanswered:
 @pytest.mark.parametrize("loop", ["saving", "loading"])
 def test_a_lost_controller_stops_the_robot_before_the_period_passes(tmp_path: Path, sk128, loop: str) -> None:
     """Too many periods without products (ControllerLost): the plant side's fallback holds each arm where it is
-    for faults.fallback (0.5 s: 25 periods of read, command, hold, both arms period by period), then each arm
+    for faults.fallback (0.5 s: 25 periods of command, hold, each after the first reading again, both arms
+    period by period), then each arm
     gets ``stop`` (zero current) and the period's ``hold``, then the end of the run's ``stop`` and ``close``.
     Through the fallback the arms stay still: the pitch link does not fall, as it would with zero current."""
     from encmc_cli.loops.loading import loading_steps
@@ -503,7 +510,8 @@ def test_a_lost_controller_stops_the_robot_before_the_period_passes(tmp_path: Pa
     for robot in robots:
         # periods 0 and 1 missed (the current held: none was ever given, so zero; the run goes on), the third
         # miss in a row ends it; then the fallback's 25 periods, then the stop
-        fallback = ["read", "command", "hold"] * 25
+        # (the fallback's first period uses the period's own reading: the arm has not moved since)
+        fallback = ["command", "hold"] + ["read", "command", "hold"] * 24
         start = ["read"] if loop == "loading" else []  # a replay reads a real follower's pose first (start_at)
         calls = robot.calls[len(start):]
         assert robot.calls[:len(start)] == start
@@ -538,7 +546,7 @@ def test_the_simulated_network_delays_every_joint_of_a_two_joint_arm(tmp_path: P
     lossy = delayed.override({"network.loss": 0.05, "network.seed": 4})  # a seed whose lost replies pitch survives
     collect(saving_steps(lossy, misses=misses), lossy)
     assert 2 < misses.report()["network_misses"] < 0.2 * 2 * lossy.steps  # of both arms' slots, one in twenty lost
-    with pytest.raises(SafeStop, match="exceeds its declared bound"):
+    with pytest.raises(SafeStop, match="exceeds its declared bound|beyond its velocity bound"):
         run_saving(base.override({"network.delay": 0.03, "duration": 8.0}))
     # recorded and replayed through the network from the command line, on two joints
     from encmc_cli.crypto.keyfiles import save_key_pair

@@ -28,7 +28,10 @@ from encmc_cli.roles.plant import LoopOptions, PlantSide
 from encmc_cli.sim import design
 from encmc_cli.sim.scenarios import get_scenario
 
-BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
+# bounds of the crypto checks' tests: wide, so that the random signals below decode within them (the robot's
+# own limits, 0.2 A and 10 rad/s, are the subject of tests/roles/test_limits.py)
+BOUNDS = get_scenario("free").override({"bounds.current": 20.0, "bounds.omega": 50.0}).bounds.own(
+    design.ControllerParameters())
 TAMPERED_STEP = 30
 
 
@@ -64,7 +67,7 @@ def test_a_forged_row_stops_the_follower_before_any_command_above_the_bound(forg
             for k, _, follower, (psi,) in loading_steps(scenario, sk128, archive, LoopOptions()):
                 currents.append(psi[design.CURRENT_OUT])
     assert info.value.step == TAMPERED_STEP and len(currents) == TAMPERED_STEP
-    assert max(abs(i) for i in currents) <= scenario.bounds.current
+    assert max(abs(i) for i in currents) <= scenario.arm.current_limit
     assert "exceeds its declared bound" in str(info.value)
 
 

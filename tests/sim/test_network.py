@@ -145,7 +145,7 @@ def test_the_network_is_seeded_and_an_ideal_one_changes_nothing() -> None:
     assert not np.array_equal(a["theta_f"], run_saving(lossy.override({"network.seed": 5}))[0]["theta_f"])
     assert not np.array_equal(a["theta_f"], plain["theta_f"])
     # a delay too long for the free-space loop ends in the plant side's safe stop, not in a diverged run
-    with pytest.raises(SafeStop, match="exceeds its declared bound"):
+    with pytest.raises(SafeStop, match="exceeds its declared bound|beyond its velocity bound"):
         run_saving(base.override({"network.delay": 0.015}))
 
 

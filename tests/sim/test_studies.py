@@ -29,7 +29,7 @@ def test_study_quantization_command(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     rows = {(r["gain_xi"], r["gain_phi"]): r for r in json.loads(proc.stdout)["rows"]}
     assert rows[(1e6, 1e6)]["outcome"] == "ran"
-    assert 0 < rows[(1e6, 1e6)]["max_deviation"] and rows[(1e6, 1e6)]["bound"] > 0  # held: tests/loops
+    assert 0 < rows[(1e6, 1e6)]["max_deviation"] and rows[(1e6, 1e6)]["estimate"] > 0  # held: tests/loops
     assert rows[(1e6, 1e2)]["outcome"] == "unstable" and "safe stop" in rows[(1e6, 1e2)]["why"]
     assert rows[(1e30, 1e6)]["outcome"] == "refused" and "plaintext space" in rows[(1e30, 1e6)]["why"]
     assert (tmp_path / "quantization-study.png").read_bytes()[:4] == b"\x89PNG"

@@ -12,10 +12,14 @@
            Ḡ cos θ is the gravity the plant side adds to its friction model f̂ (the reaction-force observer
            then reports the contact alone, not the link's weight)
          model_J: â1 … â5, the plant side's identified friction model f̂ of the joint (10 % below the truth)
-         encoder_J: counts per joint revolution -->
+         encoder_J: counts per joint revolution
+         velocity_J: the joint's velocity limit [rad/s], which the plant side keeps it within (optional; MJCF has
+           none). The motor's ctrlrange is its current limit [A]: the built-in arm's arm.current_limit and
+           arm.velocity_limit (an assumption: the paper gives no rating) -->
     <numeric name="friction_yaw" data="2.0e-3 1.5e-3 20.0 0.05 -7.5e-5"/>
     <numeric name="nominal_yaw" data="4.1e-5 0.5 0"/>
     <numeric name="encoder_yaw" data="51200"/>
+    <numeric name="velocity_yaw" data="10"/>
     <numeric name="model_yaw" data="1.8e-3 1.35e-3 18.0 0.045 -6.75e-5"/>
   </custom>
   <worldbody>
@@ -37,6 +41,6 @@
   </worldbody>
   <actuator>
     <!-- current in A to torque in N m: the motor's torque constant K (arm.K) -->
-    <motor name="yaw" joint="yaw" gear="0.48" ctrllimited="false"/>
+    <motor name="yaw" joint="yaw" gear="0.48" ctrllimited="true" ctrlrange="-0.2 0.2"/>
   </actuator>
 </mujoco>

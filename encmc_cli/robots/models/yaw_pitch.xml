@@ -9,14 +9,21 @@
     <!-- per joint, read by encmc_cli.robots.mujoco (see yaw.xml for the meaning). The yaw axis's inertia runs
          from 4.6e-5 (pitch link vertical) to 1.27e-4 kg m^2 (horizontal); its J̄ is near the low end, because a
          J̄ above the true inertia drives the DOB loop unstable at Ts = 20 ms (seen with J̄ = 1.2e-4: an
-         oscillation at half the sampling rate once the pitch link hung down) -->
+         oscillation at half the sampling rate once the pitch link hung down). The pitch link's weight Ḡ is
+         identified, not a datasheet value: K̄ times the current that holds the link horizontal at rest (a static
+         test; 0.01226 N m here, the true m g r = 0.01177 N m seen through K̄ / K = 0.5 / 0.48), taken 1.3 % low
+         for the test's error. In these units the reaction-force observer's K̄ i - Ḡ cos θ is zero at rest, so the
+         link's weight is neither a sag at the start nor a phantom force (a weight of 0.0106, m g r 10 % low as
+         the friction models are, gave 0.14 rad of sag in 0.1 s and a bias of 1.6 mN m) -->
     <numeric name="friction_yaw" data="2.0e-3 1.5e-3 20.0 0.05 -7.5e-5"/>
     <numeric name="nominal_yaw" data="5.0e-5 0.5 0"/>
     <numeric name="encoder_yaw" data="51200"/>
+    <numeric name="velocity_yaw" data="10"/>
     <numeric name="model_yaw" data="1.8e-3 1.35e-3 18.0 0.045 -6.75e-5"/>
     <numeric name="friction_pitch" data="0 1.2e-3 20.0 0.0 0"/>
-    <numeric name="nominal_pitch" data="8.0e-5 0.5 0.0106"/>
+    <numeric name="nominal_pitch" data="8.0e-5 0.5 0.0121"/>
     <numeric name="encoder_pitch" data="51200"/>
+    <numeric name="velocity_pitch" data="10"/>
     <numeric name="model_pitch" data="0 1.08e-3 18.0 0 0"/>
   </custom>
   <worldbody>
@@ -42,7 +49,7 @@
     </body>
   </worldbody>
   <actuator>
-    <motor name="yaw" joint="yaw" gear="0.48" ctrllimited="false"/>
-    <motor name="pitch" joint="pitch" gear="0.48" ctrllimited="false"/>
+    <motor name="yaw" joint="yaw" gear="0.48" ctrllimited="true" ctrlrange="-0.2 0.2"/>
+    <motor name="pitch" joint="pitch" gear="0.48" ctrllimited="true" ctrlrange="-0.2 0.2"/>
   </actuator>
 </mujoco>
