@@ -21,6 +21,8 @@ def demo(
     quick: bool = typer.Option(False, "--quick", help="Short runs (a few seconds each), e.g. for tests."),
     force: bool = typer.Option(False, "--force", help="Overwrite the outputs of an earlier demo in --out."),
     as_json: bool = typer.Option(False, "--json", help="Print the table as JSON on stdout."),
+    rate: int = typer.Option(50, "--rate", help="Sampling rate [Hz]: 50 (the paper's Ts = 20 ms and our gains), "
+                             "or 200 or 1000 with the paper's printed gains (Kp = 5000, Kd = 300)."),
 ) -> None:
     """Run the paper's four experiments end to end (record, scale without keys, replay) and three beyond them (a
     replay in a changed world, one retimed without keys, the yaw-and-pitch arm: a row per joint); tables and
@@ -33,7 +35,7 @@ def demo(
         def report(what: str, done: int, total: int) -> None:
             bar.update(task, description=what, completed=done, total=total)
 
-        result = run_demo(out_dir, bits, quick, force, on_progress=report)
+        result = run_demo(out_dir, bits, quick, force, on_progress=report, rate=rate)
     if as_json:
         emit_json(result)
         return
@@ -72,7 +74,8 @@ def tables(result: dict) -> list[Table]:
         return "–" if value is None else f"{1e3 * value:.2f}"
 
     bits, quick = result["bits"], " (quick)" if result["quick"] else ""
-    saving = numbers_table(f"encmc demo, {bits}-bit key{quick}: saving", (
+    rate = f", {result['rate']} Hz" if result.get("rate", 50) != 50 else ""
+    saving = numbers_table(f"encmc demo, {bits}-bit key{quick}{rate}: saving", (
         "experiment", "α", "Δθ\nRMS", "Δθ\nmax", "Στ\nRMS", "ms/\nstep"))
     replay = numbers_table("replay", ("experiment", "Δθ\nRMS", "Δθ\nmax", "vs\nplain", "Δτe\nRMS", "θ ×", "t ×", "τe ×",
                               "ms/\nstep"))

@@ -26,7 +26,7 @@ import numpy as np
 from encmc_cli import api
 from encmc_cli.errors import EncmcError
 from encmc_cli.infra.atomic import check_writable
-from encmc_cli.sim.scenarios import get_scenario
+from encmc_cli.sim.scenarios import RATES, get_scenario
 
 
 @dataclass(frozen=True)
@@ -79,12 +79,32 @@ def outputs(out_dir: Path, bits: int) -> list[Path]:
     return files
 
 
+def scenario_of(e: Experiment, rate: int) -> str:
+    """The scenario an experiment records: its own at the paper's 50 Hz, or the same at ``rate`` Hz with the
+    paper's printed gains (:func:`encmc_cli.sim.scenarios.at_rate`, e.g. ``contact-1khz``)."""
+    if rate == PAPER_RATE:
+        return e.scenario
+    suffix = {hz: name for name, hz in RATES.items()}.get(rate)
+    if suffix is None:
+        raise EncmcError(f"the demo runs at {PAPER_RATE} Hz (the paper's) or at "
+                         f"{', '.join(f'{hz} Hz' for hz in sorted(RATES.values()))}, not {rate} Hz",
+                         f"choose «rate» {PAPER_RATE}, {', '.join(str(hz) for hz in sorted(RATES.values()))}")
+    return f"{e.scenario}-{suffix}"
+
+
+#: The paper's sampling rate (Ts = 20 ms).
+PAPER_RATE = 50
+
+
 def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
-             on_progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
-    """Run the four experiments; returns the table rows and the paths written."""
+             on_progress: Callable[[str, int, int], None] | None = None, rate: int = PAPER_RATE) -> dict[str, Any]:
+    """Run the four experiments (and three beyond them) at ``rate`` Hz; returns the table rows and the paths
+    written."""
     from encmc_cli.plots import panels as plots  # matplotlib only here
 
     api.check_bits(bits)
+    for e in EXPERIMENTS:  # an unknown rate: before anything is written
+        scenario_of(e, rate)
     if out_dir.exists() and not out_dir.is_dir():
         raise EncmcError(f"{out_dir} is a file, not a folder", "give «out» a folder (it is created if needed)")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -105,7 +125,8 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
         if e.replay_of is None:
             archive_path = out_dir / f"{e.name}.h5"
             # the paper's fixed seeds: the demo's archives can be re-simulated from their public metadata
-            session = api.build_scenario(e.scenario, duration, get_scenario(e.scenario).trajectory.seed)
+            name = scenario_of(e, rate)
+            session = api.build_scenario(name, duration, get_scenario(name).trajectory.seed)
             saved_runs[e.name] = api.record(secret, session, out=api.Outputs(archive_path, force),
                                             loop=api.Loop(on_step=report("record")))
             api.scale(archive_path, e.alpha, out=scaled_path, edit=api.EditOptions(force))  # the memory: public key only
@@ -130,7 +151,8 @@ def run_demo(out_dir: Path, bits: int, quick: bool, force: bool,
             fig = plots.figure(panels, title)
             rows[-1]["figure_axes"] = len(fig.axes)
             figures += plots.save(fig, out_dir / f"{_named(e.name, joint)}.png", force=force)
-    return {"bits": bits, "quick": quick, "fixed_seeds": True, "out": str(out_dir), "key": str(out_dir / "demo.key"),
+    return {"bits": bits, "quick": quick, "rate": rate, "fixed_seeds": True, "out": str(out_dir),
+            "key": str(out_dir / "demo.key"),
             "experiments": rows, "figures": [str(f) for f in figures]}
 
 

@@ -32,7 +32,8 @@ from encmc_cli.sim import stability
 from encmc_cli.sim.scenarios import Scenario, get_scenario
 
 #: The metrics a study row keeps of a run that ended.
-KEPT = ("rms_position_error", "max_position_error", "rms_force_sum", "rms_true_force_sum", "rms_observer_error")
+KEPT = ("rms_position_error", "max_position_error", "rms_force_sum", "rms_true_force_sum", "rms_observer_error",
+        "max_contact_torque")
 
 
 def _run(scenario: Scenario, key: SecretKey | None = None) -> tuple[dict[str, Any], Any]:

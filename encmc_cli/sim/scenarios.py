@@ -147,9 +147,37 @@ SCENARIOS: dict[str, Scenario] = {
 }
 
 
+#: Sampling rates beyond the paper's 50 Hz, by the suffix of a scenario's name: ``contact-1khz`` is ``contact``
+#: sampled at 1 kHz (:func:`at_rate`).
+RATES = {"1khz": 1000, "200hz": 200}
+#: The paper's printed gains (Kp, Kd: the -0.615 of its current row), unstable at its own 20 ms and stable from 5 ms
+#: on (docs/guide/simulation.md); the rates above use them.
+PAPER_GAINS = {"controller.Kp": 5000.0, "controller.Kd": 300.0}
+
+
+def at_rate(scenario: Scenario, rate: int, name: str | None = None) -> Scenario:
+    """``scenario`` sampled at ``rate`` Hz with the paper's printed gains (Kp = 5000, Kd = 300), the arm
+    integrated on the same 0.5-ms sub-steps as at 20 ms (at least one per period); everything else as it was."""
+    Ts = 1.0 / rate
+    changes = {"controller.Ts": Ts, "arm.substeps": max(1, round(scenario.arm.substeps * Ts / scenario.Ts)),
+               **PAPER_GAINS}
+    rated = scenario.override(changes)
+    return dataclasses.replace(rated, name=name or scenario.name,
+                               description=f"{scenario.description}, at {rate:g} Hz with the paper's gains")
+
+
+for _base in ("free", "contact"):  # the ones `encmc scenarios` lists; any other takes a suffix too (get_scenario)
+    for _suffix, _rate in RATES.items():
+        SCENARIOS[f"{_base}-{_suffix}"] = at_rate(SCENARIOS[_base], _rate, f"{_base}-{_suffix}")
+
+
 def get_scenario(name: str) -> Scenario:
-    """The paper's scenario ``name`` (see :data:`SCENARIOS`); an unknown name is a one-line error."""
-    try:
+    """The paper's scenario ``name`` (see :data:`SCENARIOS`), or any of them at a rate of :data:`RATES`
+    (``arm2-contact-1khz``); an unknown name is a one-line error."""
+    if name in SCENARIOS:
         return SCENARIOS[name]
-    except KeyError:
-        raise ParameterError(f"unknown scenario '{name}'", f"choose one of {', '.join(SCENARIOS)}") from None
+    base, _, suffix = name.rpartition("-")
+    if suffix in RATES and base in SCENARIOS and not base.endswith(tuple(f"-{s}" for s in RATES)):
+        return at_rate(SCENARIOS[base], RATES[suffix], name)
+    raise ParameterError(f"unknown scenario '{name}'", f"choose one of {', '.join(SCENARIOS)} (any of them at "
+                         f"another rate: NAME-{', NAME-'.join(RATES)})")

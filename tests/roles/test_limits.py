@@ -260,3 +260,26 @@ def test_a_joint_range_is_never_left(tmp_path: Path, sk128) -> None:
     stop, peaks = _replay_watched(scenario, sk128, tmp_path / "forged.h5")
     assert stop is not None and "outside its range [-1.2, 1.2] rad" in str(stop)
     assert peaks["theta"] < 1.2 and peaks["omega"] <= 10.0
+
+
+@pytest.mark.parametrize("scenario_name", ["free", "arm2-free"])
+def test_the_leader_is_kept_within_its_bounds_too(scenario_name: str) -> None:
+    """Arms that start 0.2 rad apart: the bilateral controller pulls the leader toward the follower with a current
+    that would take it to 15 rad/s within a period; the leader's plant side refuses it at step 0 (it is checked
+    first in a period), before anything moves. Standing 0.05 rad apart, the arms come together within bounds."""
+    from encmc_cli.loops.arms import LEADER
+    from encmc_cli.loops.saving import saving_steps
+    scenario = get_scenario(scenario_name).override({"duration": 1.0})
+    for offset, stopped in ((0.2, True), (0.05, False)):
+        leader, follower = make_robot(scenario, LEADER), make_robot(scenario, FOLLOWER)
+        follower.place(np.r_[offset, np.zeros(len(follower.joints) - 1)])
+        steps = saving_steps(scenario, None, robots=(leader, follower))
+        if stopped:
+            with pytest.raises(SafeStop, match=r"the current .* would take the joint to 1\d\.?\d* rad/s within one "
+                                               r"period, beyond its velocity bound 10 rad/s") as info:
+                next(steps)
+            assert info.value.step == 0
+            assert scenario_name == "free" or str(info.value).startswith("safe stop at step 0: leader yaw:")
+            assert np.abs(leader.read()[1]).max() < 10.0
+        else:
+            assert len(list(steps)) == scenario.steps
