@@ -27,6 +27,9 @@ def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
         rows.append(("session", f"scenario {sess.get('scenario')}, Ts {sess.get('Ts')} s, {sess.get('steps')} steps"))
         if "robot" in sess or "joints" in sess:
             rows.append(("robot", f"{sess.get('robot', 'builtin')}, joints {sess.get('joints', 'yaw')}"))
+        if "bounds_current" in sess and "bounds_omega" in sess:  # what each joint's plant side enforced
+            rows.append(("bounds", f"|i| <= {sess['bounds_current']} A, |ω| <= {sess['bounds_omega']} rad/s, joint "
+                                   "by joint"))
     for sig in report.get("signals", []):
         rows.append((f"signal {sig['name']}", f"[{sig['unit']}] gain {sig['gain']:.6g}, bound {sig['bound']:.4g}, "
                                               f"headroom {sig['headroom_after_controller_bits']:.1f} bits "

@@ -69,6 +69,7 @@ def session_attributes(scenario: Scenario, joints: tuple[Joint, ...] | None = No
     """What the archive says about the session: timing and public design data, nothing that reveals the motion
     (no trajectory, seed or environment geometry: those would let anyone re-simulate it)."""
     phi = controller_matrix(scenario.controller)
+    joints = joints or robot_joints(scenario)
     return {
         "scenario": scenario.name,
         "Ts": scenario.Ts,
@@ -83,7 +84,11 @@ def session_attributes(scenario: Scenario, joints: tuple[Joint, ...] | None = No
         "recording_id": secrets.token_hex(16),
         # which arm, and its joints in the signals' order (public: the robot, not its motion)
         "robot": scenario.robot.model,
-        "joints": ",".join(joint.name for joint in joints or robot_joints(scenario)),
+        "joints": ",".join(joint.name for joint in joints),
+        # the bounds each joint's plant side enforced (SignalBounds.for_joint: the robot's limits, or the
+        # declared bounds.* where tighter): public design data, in the joints' order
+        "bounds_current": ",".join(f"{scenario.bounds.for_joint(joint).current:g}" for joint in joints),
+        "bounds_omega": ",".join(f"{scenario.bounds.for_joint(joint).omega:g}" for joint in joints),
         **robot_identity(scenario),
     }
 

@@ -283,3 +283,15 @@ def test_the_leader_is_kept_within_its_bounds_too(scenario_name: str) -> None:
             assert np.abs(leader.read()[1]).max() < 10.0
         else:
             assert len(list(steps)) == scenario.steps
+
+
+def test_the_archive_says_which_bounds_its_plant_sides_enforced(tmp_path: Path, sk128) -> None:
+    """Public design data in the session, joint by joint: the robot's limits, or the declared bound where it is
+    tighter (not 20 A and 50 rad/s)."""
+    scenario = encmc.build_scenario("arm2-free", duration=0.2, overrides={"bounds.omega": 5.0})
+    encmc.record(sk128, scenario, out=tmp_path / "a.h5")
+    with reader.open_archive(tmp_path / "a.h5") as archive:
+        assert (archive.session["bounds_current"], archive.session["bounds_omega"]) == ("0.2,0.2", "5,5")
+    encmc.save_key(sk128, tmp_path / "k")
+    shown = run_encmc("inspect", str(tmp_path / "a.h5"))
+    assert shown.returncode == 0 and "|i| <= 0.2,0.2 A, |ω| <= 5,5 rad/s" in shown.stdout
