@@ -283,6 +283,32 @@ def bench_realtime(bits: int, Ts: float, seconds: float, runs: int, work: Path, 
     return {"bits": bits, "Ts": Ts, "seconds": seconds, "options": list(extra), "runs": out}
 
 
+def bench_realtime_chain(bits: int, scenario: str, seconds: float, runs: int, work: Path) -> dict:
+    """``scenario`` end to end on the wall clock, ``runs`` times: `encmc record --realtime`, `encmc scale` (α =
+    (1, 2), no key) and `encmc replay --realtime` of the scaled archive (whole commands): late periods of each."""
+    sk = key_for(bits)
+    keyfiles.save_key_pair(sk, work / f"chain{bits}", force=True)
+    exe = str(Path(sys.executable).with_name("encmc"))
+    key, recorded, scaled = str(work / f"chain{bits}.key"), str(work / "chain.h5"), str(work / "chain-scaled.h5")
+    out = []
+    for _ in range(runs):
+        record = subprocess.run([exe, "record", "--key", key, "--scenario", scenario, "--duration", str(seconds),
+                                 "--out", recorded, "--force", "--json", "--realtime"],
+                                capture_output=True, text=True, check=True)
+        subprocess.run([exe, "scale", recorded, "--alpha", "1,2", "--out", scaled, "--force"], capture_output=True,
+                       text=True, check=True)
+        replay = subprocess.run([exe, "replay", scaled, "--key", key, "--json", "--realtime"],
+                                capture_output=True, text=True, check=True)
+        run = {}
+        for phase, proc in (("record", record), ("replay", replay)):
+            r = json.loads(proc.stdout)
+            run[phase] = {k: r[k] for k in ("steps", "deadline_misses", "worst_lateness_ms", "latency_median_ms",
+                                            "latency_p99_ms", "step_median_ms")}
+            run[phase]["late_percent"] = 100 * r["deadline_misses"] / r["steps"]
+        out.append(run)
+    return {"bits": bits, "scenario": scenario, "seconds": seconds, "runs": out}
+
+
 SCALE_CHILD = r"""
 import json, resource, sys, time
 from pathlib import Path
@@ -464,6 +490,8 @@ def main() -> None:
         print(json.dumps(results["mont_vs_gmp"], indent=1), flush=True)
         results["realtime_500hz"] = bench_realtime(2048, 0.002, 10.0 if quick else 60.0, 1 if quick else 3, work)
         print(json.dumps(results["realtime_500hz"], indent=1), flush=True)
+        results["realtime_1khz_128"] = bench_realtime_chain(128, "contact-1khz", 15.0, 1 if quick else 3, work)
+        print(json.dumps(results["realtime_1khz_128"], indent=1), flush=True)
         results["realtime_50hz_two_joints"] = bench_realtime(2048, 0.02, 20.0 if quick else 60.0, 1 if quick else 3,
                                                              work, ("--set", "robot.model=yaw-pitch"))
         print(json.dumps(results["realtime_50hz_two_joints"], indent=1), flush=True)

@@ -56,6 +56,13 @@ def system_rows(r: dict) -> dict[str, str]:
         rows["50 Hz, 2 joints"] = ", ".join(f"{x['late_percent']:.2f} %" for x in rt2) + " late (latency median " + \
             ", ".join(f"{x['latency_median_ms']:.2f}" for x in rt2) + " ms, p99 " + \
             ", ".join(f"{x['latency_p99_ms']:.2f}" for x in rt2) + " ms)"
+    if "realtime_1khz_128" in r:
+        kilo = r["realtime_1khz_128"]
+        chain = kilo["runs"]
+        rows["1 kHz, 128 bits"] = "; ".join(
+            f"{phase} " + ", ".join(f"{x[phase]['late_percent']:.2f} %" for x in chain) + " late (p99 "
+            + ", ".join(f"{x[phase]['latency_p99_ms']:.2f}" for x in chain) + " ms)"
+            for phase in ("record", "replay")) + f" ({kilo['scenario']}, {kilo['seconds']:g} s, scaled by α = (1, 2))"
     for rr in r["record_replay"]:
         rows[f"record {rr['bits']}"] = (f"{rr['record_command_seconds']:.2f} s ({rr['real_time_factor']:.0f}x real "
                                         f"time); replay step {rr['replay_step_median_ms']:.3f} ms "
