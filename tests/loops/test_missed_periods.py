@@ -69,3 +69,49 @@ def test_in_contact_under_loss_holding_keeps_the_follower_on_the_block() -> None
 
     assert error(runs["hold"]) < 0.025 and error(runs["hold"]) < error(runs["zero"])
     assert abs(peak(runs["hold"]) / peak(lossless) - 1) < 0.10 < abs(peak(runs["zero"]) / peak(lossless) - 1)
+
+
+def test_a_controller_that_stops_answering_mid_contact_lets_the_follower_down_gently() -> None:
+    """The controller side falls silent at step 400 (3 s into the contact): the held current ramps down, the
+    misses end the run after 10 periods, the plant side's fallback holds the arm where it is, then zero current.
+    The follower never presses harder than before, and never springs back (on zero current at once it did)."""
+    from encmc_cli.errors import ControllerLost, ControllerMiss
+    from encmc_cli.loops.arms import FOLLOWER, LEADER, make_robot
+    from encmc_cli.loops.saving import saving_steps
+    from encmc_cli.roles.controller import ControllerSide
+    from encmc_cli.roles.plant import LoopOptions
+
+    class FallsSilent(ControllerSide):  # an in-process controller side whose replies stop coming at step 400
+        def __init__(self, *parameters) -> None:  # noqa: ANN002
+            super().__init__(*parameters)
+            self.k = 0
+
+        def submit(self, own, other) -> None:  # noqa: ANN001
+            super().submit(own, other)
+            self.k += 1
+
+        def collect(self):  # noqa: ANN201
+            if self.k > 400:
+                raise ControllerMiss("no reply within the period")
+            return super().collect()
+
+    scenario = SCENARIOS["contact"]
+    leader, follower = make_robot(scenario, LEADER), make_robot(scenario, FOLLOWER)
+    seen = []
+    hold = follower.hold
+
+    def watched(Ts: float) -> None:
+        hold(Ts)
+        seen.append((follower.read()[0][0], follower.read()[1][0], follower.true_external_torque()[0]))
+
+    follower.hold = watched
+    with pytest.raises(ControllerLost, match="missed 10 consecutive periods, the last at step 409"):
+        for _ in saving_steps(scenario, None, LoopOptions(max_misses=10), controllers=FallsSilent,
+                              robots=(leader, follower)):
+            pass
+    theta, omega, torque = np.array(seen).T
+    assert torque[:400].max() > 0.01  # it was pressing on the block, the press still rising
+    assert torque[400:].max() <= 1.001 * torque[:400].max()  # never harder after the loss (the held period:
+    assert torque[-2] < 0.6 * torque[:400].max()  # 1e-6 of it), then down to half and held there
+    assert np.abs(omega[400:]).max() < 0.1 and np.ptp(theta[400:]) < 0.01  # no spring-back
+    assert len(seen) == 409 + 25 + 1  # periods 0-408 (the tenth miss, at 409, ends it), the fallback, the stop
