@@ -90,7 +90,8 @@ class JointSide:
         theta_bound = float(plant.own_bounds[d.N_STATE])
         low, high = joint.position_limits or (-theta_bound, theta_bound)
         self.range = max(low, -theta_bound), min(high, theta_bound)
-        self.angles: list[float] = []  # θ̃ of the last three periods, the newest last (own())
+        self.theta: float | None = None  # θ̃ of this period and of the one before (own())
+        self.previous: float | None = None
         self.omega_hat = 0.0  # ω̂ of this period
         self.signals = [0.0, 0.0, 0.0, 0.0]  # θ̃, ω̂, τ̂e(k-1), f̂ of this period (own())
         self.acceleration = 0.0  # the nominal model's ω̇ over the last period, under the current applied (apply())
@@ -101,6 +102,8 @@ class JointSide:
         self.x = np.zeros(d.N_STATE)
         self.tau_hat = 0.0
         self.faults, self.Ts = scenario.faults, scenario.Ts
+        # admit()'s model of a period: Δω per A of current and per N m of other torque, Ts K̄ / J̄ and Ts / J̄
+        self._per_current, self._per_torque = scenario.Ts * joint.K_nom / joint.J_nom, scenario.Ts / joint.J_nom
         self.controller = joint_controller(scenario, joint)
         self.phi: np.ndarray | None = None  # Φ_j in plaintext, for the local fallback (RobotSide.fall_back)
         self.replied = 0.0  # the current the last reply gave
@@ -110,9 +113,9 @@ class JointSide:
         """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)] of this joint: measured, estimated and modelled on the plant
         side (once a period)."""
         theta, omega = self.sensor.measure(theta, omega)
-        if not self.angles and self.joint.gravity:
+        if self.theta is None and self.joint.gravity:
             self.settle(theta)
-        self.angles = self.angles[-2:] + [theta]
+        self.previous, self.theta = self.theta, theta
         self.omega_hat = omega
         model = self.model.friction(theta, omega)
         if self.joint.gravity:  # the modelled weight of the link (robots.Joint)
@@ -152,20 +155,20 @@ class JointSide:
         joint's, within ±bounds.theta) must hold a period later at that velocity too, θ̃_k + 2 Ts ω_k+1: a
         refusal in the next period stops the arm only in the period after. The current's own bound is Dec+'s
         check (:meth:`PlantSide.receive`)."""
-        angles, Ts, joint = self.angles, self.Ts, self.joint
-        theta, omega = angles[-1], self.omega_hat
-        if len(angles) > 1:
-            omega = (angles[-1] - angles[-2]) / Ts + 0.5 * Ts * self.acceleration
-        current = float(psi[d.CURRENT_OUT])
-        coasting = omega - Ts * float(psi[d.TAU_DIST_OUT]) / joint.J_nom  # ω_k+1 with zero current
-        omega_next = coasting + Ts * joint.K_nom * current / joint.J_nom
-        if not abs(omega_next) <= max(self.omega_bound, abs(coasting)):  # NaN too
+        # this runs every period for every joint of both arms: plain floats and constants made once (__init__)
+        theta, previous, Ts = self.theta, self.previous, self.Ts
+        omega = self.omega_hat if previous is None else (theta - previous) / Ts + 0.5 * Ts * self.acceleration
+        current = psi.item(d.CURRENT_OUT)
+        coasting = omega - self._per_torque * psi.item(d.TAU_DIST_OUT)  # ω_k+1 with zero current
+        omega_next = coasting + self._per_current * current
+        bound = self.omega_bound
+        if not -bound <= omega_next <= bound and not abs(omega_next) <= abs(coasting):  # NaN too
             raise SafeStop("current", f"the current {current:.4g} A would take the joint to {omega_next:.4g} rad/s "
-                           f"within one period, beyond its velocity bound {self.omega_bound:.4g} rad/s",
-                           omega_next, self.omega_bound)
+                           f"within one period, beyond its velocity bound {bound:.4g} rad/s", omega_next, bound)
         low, high = self.range
         theta_next = theta + 2 * Ts * omega_next
-        if _beyond(theta_next, low, high) > _beyond(theta + 2 * Ts * coasting, low, high):
+        if not low <= theta_next <= high and _beyond(theta_next, low, high) > _beyond(theta + 2 * Ts * coasting,
+                                                                                      low, high):
             raise SafeStop("current", f"the current {current:.4g} A would take the joint to {theta_next:.4g} rad "
                            f"within two periods, outside its range [{low:.4g}, {high:.4g}] rad",
                            theta_next, high if theta_next > high else low)
@@ -268,7 +271,7 @@ class RobotSide:
                 # the position error's memory as if the held angle had been the reference a period ago too,
                 # θ̃_k - θ̃_k-1: ė then damps the motion from the first period on (e = 0 would leave the first
                 # period undamped), and no stale e of the encrypted loop kicks it
-                side.x[d.E] = side.angles[-1] - side.angles[-2] if len(side.angles) > 1 else 0.0
+                side.x[d.E] = side.theta - side.previous if side.previous is not None else 0.0
             own = [side.again() for side in self.joints]
             self._hold = [float(o[d.N_STATE]) for o in own]  # each joint's measured θ
         else:

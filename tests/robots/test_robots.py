@@ -353,9 +353,13 @@ def test_an_archive_cannot_make_the_plant_machine_load_a_model_file(tmp_path: Pa
 
 
 def test_a_safe_stop_names_its_arm_and_joint(tmp_path: Path, sk128) -> None:
-    # the yaw joint's sinusoid is faster than a declared |ω| of 0.2 rad/s: the current that would take it there
-    with pytest.raises(SafeStop, match=r"(leader|follower) yaw: the current .* beyond its velocity bound 0\.2 rad/s"):
-        encmc.record(sk128, encmc.build_scenario("arm2-free", duration=1.0, overrides={"bounds.omega": 0.2}), out=tmp_path / "x.h5")
+    # the joints' sinusoids are faster than a declared |ω| of 0.2 rad/s: the current that would take one there is
+    # refused, or (where the operator's push is what moves the leader past it) its measured ω is
+    for seed in (1, 2, 3):
+        with pytest.raises(SafeStop, match=r"(leader|follower) (yaw|pitch): (the current .* beyond its velocity "
+                                           r"bound 0\.2 rad/s|signal 'omega' = .* exceeds its declared bound 0\.2)"):
+            encmc.record(sk128, encmc.build_scenario("arm2-free", duration=1.0, seed=seed,
+                                                     overrides={"bounds.omega": 0.2}), out=tmp_path / "x.h5")
     assert not (tmp_path / "x.h5").exists()
 
 
