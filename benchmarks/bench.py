@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from encmc_cli.loops.arms import joint_bounds
 from encmc_cli.crypto import elgamal, keyfiles, secret
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.fast.decplus import HintBook
@@ -80,7 +81,7 @@ def bench_controller_step(bits: int, repeat: int, eclib_repeat: int) -> dict:
 
     # encmc, fast path: fixed-base tables, hint-based Dec+ (both arms on one plant computer)
     book = HintBook()
-    bounds = get_scenario("free").bounds.own(design.ControllerParameters())
+    bounds = joint_bounds(get_scenario("free"))
     plant = PlantSide(sk, gain, bounds, LoopOptions(worker=False), book)
     sibling = PlantSide(sk, gain, bounds, LoopOptions(worker=False), book)
     ctrl = ControllerSide(*plant.parameters(phi, gain))

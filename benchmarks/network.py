@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from encmc_cli.loops.arms import joint_bounds
 from encmc_cli.crypto import elgamal, keyfiles, secret
 from encmc_cli.loops.saving import run_saving, saving_steps
 from encmc_cli.loops.trace import collect
@@ -143,7 +144,7 @@ def _session_client(address: str, work: str, bits: int, seconds: float, start: f
 
     sk = kf.load_secret_key(Path(work) / f"k{bits}.key")
     scenario = get_scenario("free")
-    plant = PlantSide(sk, scenario.gains.xi, scenario.bounds.own(scenario.controller), LoopOptions(worker=False))
+    plant = PlantSide(sk, scenario.gains.xi, joint_bounds(scenario), LoopOptions(worker=False))
     phi = controller_matrix(scenario.controller)
     enc, cols = plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi))
     own = plant.send(np.zeros(9))

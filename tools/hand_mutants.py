@@ -114,8 +114,7 @@ MUTANTS = [
      '        if follower is not None:\n            pass\n',
      ['tests/robots', 'tests/loops']),
     ('J9', 'loops/arms.py',  # the fallback's own bound check: it must not hold an arm that is past its bounds
-     '            if np.any(np.abs(o) > side.plant.own_bounds) or not np.all(np.abs(psi) <= side.plant.psi_bounds):\n'
-     '                return False\n',
+     '            if np.any(np.abs(o) > side.plant.own_bounds):\n                return False\n',
      '',
      ['tests/robots', 'tests/loops']),
     ('J10', 'loops/saving.py',  # the saving loop's check of each current against the joint's velocity and range
@@ -127,21 +126,30 @@ MUTANTS = [
      'psis.append((plants[j].receive(products, others[j]))',
      ['tests/robots', 'tests/loops', 'tests/roles']),
     ('J12', 'loops/arms.py',  # the range's look-ahead of two periods cut to one
-     '        theta_next = theta + 2 * Ts * omega_next\n',
-     '        theta_next = theta + Ts * omega_next\n',
+     '        theta_next = theta + 2 * self.Ts * omega_next\n',
+     '        theta_next = theta + self.Ts * omega_next\n',
      ['tests/robots', 'tests/loops', 'tests/roles']),
     ('J13', 'loops/arms.py',  # the modelled weight no longer starts the controller state
-     '        if not self.angles and self.joint.gravity:\n            self.settle(theta)\n',
+     '        if self.theta is None and self.joint.gravity:\n            self.settle(theta)\n',
      '',
      ['tests/robots', 'tests/loops']),
-    ('J14', 'loops/arms.py',  # the fallback's current no longer saturates at the bound
-     '            psi[d.CURRENT_OUT] = psi[d.I_PREV] = min(max(float(psi[d.CURRENT_OUT]), -limit), limit)\n',
+    ('J14', 'loops/arms.py',  # the fallback's current no longer brought within the bounds
+     '            psi[d.CURRENT_OUT] = psi[d.I_PREV] = side.limit(psi.item(d.CURRENT_OUT), psi.item(d.TAU_DIST_OUT))\n',
      '',
      ['tests/robots', 'tests/loops']),
     ('J15', 'sim/bounds.py',  # a joint's own limit no longer tightens the declared bound
      '    return min(value for value in (declared, limit) if value is not None)\n',
      '    return declared if declared is not None else limit\n',
      ['tests/robots', 'tests/loops', 'tests/roles']),
+    ('J16', 'loops/arms.py',  # a missed period's held current no longer brought within the bounds
+     '            current = self.limit(float(self.faults.current(self.replied, self.missed, self.Ts)))\n',
+     '            current = float(self.faults.current(self.replied, self.missed, self.Ts))\n',
+     ['tests/roles', 'tests/loops', 'tests/robots']),
+    ('J17', 'loops/arms.py',  # the braking exemption made symmetric again (a reversal past the bound admitted)
+     '        return (min(-bound, coasting), max(bound, coasting), min(low, theta_coasting), max(high, theta_coasting))\n',
+     '        return (-max(bound, abs(coasting)), max(bound, abs(coasting)), min(low, theta_coasting),\n'
+     '                max(high, theta_coasting))\n',
+     ['tests/roles', 'tests/loops', 'tests/robots']),
     ('C22', 'net/controller_service.py',
      'if session is None or not secrets.compare_digest(session.owner, owner):',
      'if session is None:',

@@ -71,7 +71,9 @@ def delay(
         linear = m["linearized"]
 
         def up_to(entry: dict) -> str:
-            return "stable over the grid" if entry["first_unstable"] is None else f"{1e3 * (entry['margin'] or 0):g} ms"
+            if entry["first_unstable"] is None:
+                return "stable over the grid"
+            return "unstable at 0 ms" if entry["margin"] is None else f"{1e3 * entry['margin']:g} ms"
         out.print(f"    linearized: {up_to(linear['at_rest'])} about rest (friction's slope damps it), "
                   f"{up_to(linear['no_friction'])} without friction (a moving arm's)", markup=False)
     for figure in result.get("figures", []):

@@ -72,6 +72,14 @@ def joint_controller(scenario: Scenario, joint: Joint) -> d.ControllerParameters
     return dataclasses.replace(scenario.controller, J_nom=joint.J_nom, K_nom=joint.K_nom)
 
 
+def joint_bounds(scenario: Scenario, joint: Joint | None = None) -> np.ndarray:
+    """The bounds ``joint``'s plant side checks its own signals against (default: the scenario's robot's first
+    joint): the declared ones within the joint's limits (SignalBounds.for_joint, DESIGN.md section 6), with the
+    joint's own J̄ and K̄."""
+    joint = joint or robot_joints(scenario)[0]
+    return scenario.bounds.for_joint(joint).own(joint_controller(scenario, joint))
+
+
 def joint_phis(scenario: Scenario, joints: tuple[Joint, ...] | None = None) -> list[np.ndarray]:
     """Φ_j of every joint (8x11 each, eq. (7)) of ``joints`` (default: the scenario's robot's), each from the
     joint's own nominal J̄ and K̄ and the scenario's gains."""
@@ -87,6 +95,7 @@ class JointSide:
         self.plant = plant
         # what admit() keeps the joint within: its velocity bound and range (SignalBounds.for_joint)
         self.omega_bound = float(plant.own_bounds[d.N_STATE + 1])
+        self.current_bound = float(plant.psi_bounds[d.CURRENT_OUT])
         theta_bound = float(plant.own_bounds[d.N_STATE])
         low, high = joint.position_limits or (-theta_bound, theta_bound)
         self.range = max(low, -theta_bound), min(high, theta_bound)
@@ -130,49 +139,80 @@ class JointSide:
 
     def settle(self, theta: float) -> None:
         """Start the controller state where the joint, at rest at ``theta``, holds its modelled weight Ḡ cos θ:
-        the steady state of the DOB and the RFOB under that load (DESIGN.md section 3's filters, q = z = LPF's
-        state for a constant input, b w / (1 - a)), and i_prev = Ḡ cos θ / K̄. The first period's τ̂d is then the
-        weight, the current holds the link from the first period on (the feedforward of its weight) and τ̂e is
-        zero; from zero, the link sags until the DOB has learnt its weight (0.14 rad in 0.1 s, pitch)."""
+        the observers' low-pass states at their steady state under a constant input w (DESIGN.md section 3's
+        filters, b w / (1 - a)), the DOB's w = K̄ i_prev = Ḡ cos θ and the RFOB's w = K̄ i_prev - f̂(θ, 0) - Ḡ cos θ,
+        and i_prev = Ḡ cos θ / K̄. The first period's τ̂d is then the weight, its current holds the link from the
+        first period on (the feedforward of its weight) and its τ̂e is minus the friction model's torque at rest (zero
+        for the pitch joints shipped); from zero, the link sags until the DOB has learnt its weight (0.14 rad in
+        0.1 s, pitch). It does not make up for a wrong weight: Ḡ must be identified to about 1 % (the shipped
+        model's is 1.3 % low; 10 % low, the sag over 0.2 s is 69 mrad again and the force channel's bias
+        1.6 mN m, the phantom force the operator feels)."""
         weight = self.joint.gravity * math.cos(theta)
         a, b, _, _ = d.observer_filter(self.controller.g, self.Ts)
         self.x = np.zeros(d.N_STATE)
         self.x[d.Q] = b * weight / (1.0 - a)  # the DOB's input K̄ i_prev + J̄ g ω at rest: the weight
-        self.x[d.Z] = 0.0  # the RFOB's: that minus the modelled weight
+        # the RFOB's: that minus f̂ at rest, the friction model's (cable) torque and the modelled weight
+        self.x[d.Z] = -b * self.model.friction(theta, 0.0) / (1.0 - a)
         self.x[d.I_PREV] = weight / self.joint.K_nom
         self.tau_dist, self.acceleration = weight, 0.0
 
-    def admit(self, psi: np.ndarray) -> np.ndarray:
-        """ψ, unless its current would take the joint past its velocity bound within the coming period or out of
-        its range within two: then SafeStop, before anything is applied (DESIGN.md section 6). A current that
-        leaves the joint less far beyond than zero current would (braking an arm that is already too fast, or
-        too near the end of its range) is not refused: it is not what takes the arm there.
-
-        The prediction is the plant side's nominal model of the joint, J̄ ω̇ = K̄ i - τ̂d, with τ̂d the DOB's
-        estimate of every other torque on it (friction, weight, contact, the operator), the current held over
-        each period: ω at t_k from the last two angles, (θ̃_k - θ̃_k-1) / Ts + (Ts / 2) ω̇_k-1 (exact for a
-        constant ω̇, and without the velocity estimate's lag), then ω_k+1 = ω_k + Ts ω̇_k. The range (the
-        joint's, within ±bounds.theta) must hold a period later at that velocity too, θ̃_k + 2 Ts ω_k+1: a
-        refusal in the next period stops the arm only in the period after. The current's own bound is Dec+'s
-        check (:meth:`PlantSide.receive`)."""
-        # this runs every period for every joint of both arms: plain floats and constants made once (__init__)
+    def _coasting(self, tau_dist: float) -> tuple[float, float]:
+        """(θ̃_k, ω_k+1 with zero current) by the plant side's nominal model of the joint, J̄ ω̇ = K̄ i - τ̂d, with
+        τ̂d the DOB's estimate of every other torque on it (friction, weight, contact, the operator), the current
+        held over each period: ω at t_k from the last two angles, (θ̃_k - θ̃_k-1) / Ts + (Ts / 2) ω̇_k-1 (exact
+        for a constant ω̇, and without the velocity estimate's lag), then ω_k+1 = ω_k + Ts ω̇_k."""
         theta, previous, Ts = self.theta, self.previous, self.Ts
         omega = self.omega_hat if previous is None else (theta - previous) / Ts + 0.5 * Ts * self.acceleration
+        return theta, omega - self._per_torque * tau_dist
+
+    def _allowed(self, theta: float, coasting: float) -> tuple[float, float, float, float]:
+        """The velocities and angles a current may lead to: (ω low, ω high, θ low, θ high). Within the bound and
+        the range, or between them and where zero current leads (a current that brakes an arm already beyond is
+        not what takes it there; one that reverses it beyond the other side is)."""
+        bound, (low, high) = self.omega_bound, self.range
+        theta_coasting = theta + 2 * self.Ts * coasting
+        return (min(-bound, coasting), max(bound, coasting), min(low, theta_coasting), max(high, theta_coasting))
+
+    def admit(self, psi: np.ndarray) -> np.ndarray:
+        """ψ, unless its current would take the joint past its velocity bound within the coming period or out of
+        its range within two: then SafeStop, before anything is applied (DESIGN.md section 6; the prediction:
+        :meth:`_coasting`, the limits: :meth:`_allowed`). The range (the joint's, within ±bounds.theta) must hold
+        a period later at the predicted velocity too, θ̃_k + 2 Ts ω_k+1: a refusal in the next period stops the
+        arm only in the period after. The current's own bound is Dec+'s check (:meth:`PlantSide.receive`); a
+        current the plant side commands itself goes through :meth:`limit` instead."""
+        # this runs every period for every joint of both arms: plain floats and constants made once (__init__)
+        theta, coasting = self._coasting(psi.item(d.TAU_DIST_OUT))
         current = psi.item(d.CURRENT_OUT)
-        coasting = omega - self._per_torque * psi.item(d.TAU_DIST_OUT)  # ω_k+1 with zero current
         omega_next = coasting + self._per_current * current
-        bound = self.omega_bound
-        if not -bound <= omega_next <= bound and not abs(omega_next) <= abs(coasting):  # NaN too
+        bound, (low, high) = self.omega_bound, self.range
+        theta_next = theta + 2 * self.Ts * omega_next
+        if -bound <= omega_next <= bound and low <= theta_next <= high:  # the usual case
+            return psi
+        omega_low, omega_high, theta_low, theta_high = self._allowed(theta, coasting)
+        if not omega_low <= omega_next <= omega_high:  # NaN too
             raise SafeStop("current", f"the current {current:.4g} A would take the joint to {omega_next:.4g} rad/s "
                            f"within one period, beyond its velocity bound {bound:.4g} rad/s", omega_next, bound)
-        low, high = self.range
-        theta_next = theta + 2 * Ts * omega_next
-        if not low <= theta_next <= high and _beyond(theta_next, low, high) > _beyond(theta + 2 * Ts * coasting,
-                                                                                      low, high):
+        if not theta_low <= theta_next <= theta_high:
             raise SafeStop("current", f"the current {current:.4g} A would take the joint to {theta_next:.4g} rad "
                            f"within two periods, outside its range [{low:.4g}, {high:.4g}] rad",
                            theta_next, high if theta_next > high else low)
         return psi
+
+    def limit(self, current: float, tau_dist: float | None = None) -> float:
+        """``current`` brought within what :meth:`admit` allows (and the current's bound): for a current the
+        plant side commands itself, a missed period's held or ramped one (the faults') or its fallback's, which
+        it must keep within the bounds as it does the controller's, but with no reply to refuse. ``tau_dist``:
+        the DOB's estimate to predict with (default: the last reply's)."""
+        if self.theta is None:  # nothing measured yet: nothing to predict from, only the current's bound
+            return min(max(current, -self.current_bound), self.current_bound)
+        theta, coasting = self._coasting(self.tau_dist if tau_dist is None else tau_dist)
+        omega_low, omega_high, theta_low, theta_high = self._allowed(theta, coasting)
+        gain, span = self._per_current, 2 * self.Ts * self._per_current  # Δω and Δθ (two periods) per A
+        low = max((omega_low - coasting) / gain, (theta_low - theta - 2 * self.Ts * coasting) / span,
+                  -self.current_bound)
+        high = min((omega_high - coasting) / gain, (theta_high - theta - 2 * self.Ts * coasting) / span,
+                   self.current_bound)
+        return min(max(current, low), high) if low <= high else 0.0
 
     def apply(self, psi: np.ndarray | None) -> float:
         """Take ψ = [x_next; τ̂d, τ̂e, i]: keep the state and τ̂e and return the current. In a missed period (ψ
@@ -181,7 +221,9 @@ class JointSide:
         (K̄ i_prev) see the current actually applied."""
         if psi is None:
             self.missed += 1
-            current = float(self.faults.current(self.replied, self.missed, self.Ts))
+            # held or ramped, and within the bounds: a held current that was admitted for the last period can take
+            # the joint past them in this one
+            current = self.limit(float(self.faults.current(self.replied, self.missed, self.Ts)))
             if self.x[d.I_PREV] != current:
                 self.x = self.x.copy()  # a view of the last ψ, which the trace may keep
                 self.x[d.I_PREV] = current
@@ -238,7 +280,8 @@ class RobotSide:
         # one reply per arm and period, all its joints' ψ together: answered unless every joint was missed
         link.send(k, None if all(psi is None for psi in psis) else psis)
         schedule = np.zeros((link.substeps, len(self.joints)))
-        for n, held in enumerate(link.currents(k, self._currents)):  # the faults' (a missed slot) or every joint's
+        # at each sub-step every joint's current: a reply's, or the faults' of a missed slot (within the bounds)
+        for n, held in enumerate(link.currents(k, self._currents, self._limit)):
             schedule[n] = held
         robot.command_substeps(schedule)
         robot.hold(Ts)
@@ -248,6 +291,10 @@ class RobotSide:
                 side.apply(psi)
         for side, currents in zip(self.joints, schedule.T):  # what the period applied, sub-step by sub-step
             side.acceleration = float(np.mean(side.joint.K_nom * currents - side.tau_dist)) / side.joint.J_nom
+
+    def _limit(self, held: np.ndarray) -> np.ndarray:
+        """The faults' currents of a missed slot, each within its joint's bounds (JointSide.limit)."""
+        return np.array([side.limit(float(i)) for side, i in zip(self.joints, np.broadcast_to(held, len(self.joints)))])
 
     def _currents(self, reply: list[np.ndarray | None]) -> np.ndarray:
         """Every joint's current of one reply through the network (for a joint its controller missed, the current
@@ -262,9 +309,9 @@ class RobotSide:
 
     def hold_still(self, Ts: float, start: bool) -> bool:
         """One period of the local fallback (:func:`fall_back`): each joint's controller in plaintext, holding the
-        angle it had at the fallback's ``start``, its current saturated at the joint's bound. False, with nothing
-        commanded, where a measured or computed value is beyond its declared bound, or a current would take a
-        joint past its velocity bound or range (:meth:`JointSide.admit`): the arm is then stopped at once."""
+        angle it had at the fallback's ``start``, its current brought within the joint's current bound and what
+        keeps it within its velocity bound and range (:meth:`JointSide.limit`). False, with nothing commanded,
+        where a measured or computed value is beyond its declared bound: the arm is then stopped at once."""
         if start:  # in the period whose reply was refused: what was measured in it, not a second reading
             for side in self.joints:
                 side.x = side.x.copy()  # a view of the last ψ, which the trace may keep
@@ -281,15 +328,13 @@ class RobotSide:
             theta, omega, tau_hat, model = o[d.N_STATE:]  # own(): [x, θ̃, ω̂, τ̂e(k-1), f̂]
             xi = np.concatenate((o[: d.N_STATE], [angle, theta, omega, -tau_hat, tau_hat, model]))
             psi = side.phi @ xi
-            # the fallback is the plant side's own servo: its current saturates at the bound (braking an arm that
-            # a refused command left moving fast takes all of it), and the state's i is the current applied
-            limit = float(side.plant.psi_bounds[d.CURRENT_OUT])
-            psi[d.CURRENT_OUT] = psi[d.I_PREV] = min(max(float(psi[d.CURRENT_OUT]), -limit), limit)
-            if np.any(np.abs(o) > side.plant.own_bounds) or not np.all(np.abs(psi) <= side.plant.psi_bounds):
+            # the fallback is the plant side's own servo: its current saturates at the bound and at what keeps the
+            # joint within its velocity bound and range (JointSide.limit: braking an arm that a refused command
+            # left moving fast may take all of it), and the state's i is the current applied
+            if np.any(np.abs(o) > side.plant.own_bounds):
                 return False
-            try:
-                side.admit(psi)
-            except SafeStop:
+            psi[d.CURRENT_OUT] = psi[d.I_PREV] = side.limit(psi.item(d.CURRENT_OUT), psi.item(d.TAU_DIST_OUT))
+            if not np.all(np.abs(psi) <= side.plant.psi_bounds):
                 return False
             currents.append(side.apply(psi))
         self.robot.command(np.array(currents))
@@ -352,7 +397,7 @@ def make_arm(scenario: Scenario, secret_key: SecretKey | None, options: LoopOpti
         raise EncmcError(f"the {ARM_NAMES[arm]} robot names two joints alike ({', '.join(names)})",
                          "give every joint a name of its own")
     # each joint's plant side checks its own bounds: the declared ones within the joint's limits (DESIGN.md 6)
-    bounds = [scenario.bounds.for_joint(joint).own(joint_controller(scenario, joint)) for joint in robot.joints]
+    bounds = [joint_bounds(scenario, joint) for joint in robot.joints]
     # streams 2 j + arm: joint 0's are the one-axis arm's leader (0) and follower (1) streams
     joints = [JointSide(scenario, joint, PlantSide(secret_key, scenario.gains.xi, own, options, hints, encryptor),
                         2 * j + arm) for j, (joint, own) in enumerate(zip(robot.joints, bounds))]

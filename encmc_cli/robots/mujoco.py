@@ -169,7 +169,11 @@ def _limits(model, j: int, source: str) -> _Limits:  # noqa: ANN001
     name = model.joint(j).name
     current = None
     if model.actuator_ctrllimited[j]:  # motor j drives joint j (load_model checks it)
-        current = float(np.min(np.abs(model.actuator_ctrlrange[j])))
+        low, high = (float(v) for v in model.actuator_ctrlrange[j])
+        if not low < 0 < high:  # MuJoCo would clamp zero current, and a stop, into it
+            raise EncmcError(f"robot model {source}: motor {name}'s ctrlrange [{low:g}, {high:g}] does not contain "
+                             "zero current", "give the motor a ctrlrange around 0, e.g. ctrlrange=\"-0.2 0.2\"")
+        current = min(-low, high)
     velocity = None
     try:
         values = np.array(model.numeric(f"velocity_{name}").data, dtype=float)
@@ -180,9 +184,6 @@ def _limits(model, j: int, source: str) -> _Limits:  # noqa: ANN001
             raise EncmcError(f"robot model {source}: numeric 'velocity_{name}' needs one positive value (rad/s)",
                              "see encmc_cli/robots/mujoco.py for the numerics of a joint")
         velocity = float(values[0])
-    if current is not None and not current > 0:
-        raise EncmcError(f"robot model {source}: motor {name}'s ctrlrange leaves no current (0 at one end)",
-                         "give the motor a ctrlrange around 0, e.g. ctrlrange=\"-0.2 0.2\"")
     position = tuple(float(v) for v in model.jnt_range[j]) if model.jnt_limited[j] else None
     return current, velocity, position
 

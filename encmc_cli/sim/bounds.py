@@ -42,18 +42,19 @@ class SignalBounds:
         return dataclasses.replace(self, current=current, omega=omega, theta=theta)
 
     def own(self, params: ControllerParameters) -> np.ndarray:
-        """Bounds for a plant side's [e, ė, q, z, i, θ, ω, τ̂e, f] (of one joint: :meth:`for_joint`; where the
-        current or velocity bound is not set, the built-in arm's limits ``arm.current_limit`` and
-        ``arm.velocity_limit``).
+        """Bounds for a plant side's [e, ė, q, z, i, θ, ω, τ̂e, f]: of one joint, so the current and velocity
+        bounds must be known (:meth:`for_joint` gives them; :func:`encmc_cli.loops.arms.joint_bounds` the whole).
 
         e = θ_other - θ_self is at most 2 θmax and ė at most 2 θmax / Ts; the observers' low-pass states are
         bounded by the bound on their input w = K̄ i + J̄ g ω + |f| (the filter's DC gain b / (1 - a) is 1).
         """
-        current = self.current if self.current is not None else default("arm.current_limit")
-        omega = self.omega if self.omega is not None else default("arm.velocity_limit")
-        w = params.K_nom * current + params.J_nom * params.g * omega + self.friction
-        return np.array([2 * self.theta, 2 * self.theta / params.Ts, w, w, current,
-                         self.theta, omega, self.tau_ext, self.friction])
+        if self.current is None or self.omega is None:
+            raise ParameterError("a plant side's bounds need the current and velocity bounds of its joint",
+                                 "take them from the joint (SignalBounds.for_joint), or set bounds.current and "
+                                 "bounds.omega")
+        w = params.K_nom * self.current + params.J_nom * params.g * self.omega + self.friction
+        return np.array([2 * self.theta, 2 * self.theta / params.Ts, w, w, self.current,
+                         self.theta, self.omega, self.tau_ext, self.friction])
 
     def phi_bound(self, phi: np.ndarray) -> float:
         """The declared bound on |Φ|'s entries: what Enc(Φ)'s overflow checks and the archive use, so that

@@ -110,8 +110,10 @@ class Link:
         if not lost:
             self._replies[k] = psi
 
-    def currents(self, k: int, current_of: Callable[[np.ndarray], float]) -> list[float]:
-        """The current at each sub-step of period k, reply by reply (``current_of`` reads it from ψ)."""
+    def currents(self, k: int, current_of: Callable[[np.ndarray], float],
+                 limit: Callable[[Any], Any] | None = None) -> list[float]:
+        """The current at each sub-step of period k, reply by reply (``current_of`` reads it from ψ); ``limit``
+        brings the faults' current of a missed slot within the plant side's bounds (JointSide.limit)."""
         out = []
         for n in range(self.substeps):
             t = (k + n / self.substeps) * self.Ts
@@ -127,6 +129,8 @@ class Link:
                     if not self._served:  # the faults' command, for the whole slot
                         self._run += 1
                         self.held = self.faults.current(self._replied, self._run, self.Ts)
+                        if limit is not None:
+                            self.held = limit(self.held)
                 if self._served and self._arrival[slot] <= t + 1e-12:
                     self.held = self._replied = current_of(self._replies[slot])
                     self._run = 0

@@ -119,7 +119,8 @@ def delayed_loop_matrix(
 ) -> np.ndarray:
     """M of z_{k+1} = M z_k for the loop of :func:`closed_loop_matrix` with a round trip of ``delay`` seconds
     between the plant and the controller sides, as :mod:`encmc_cli.sim.network` runs it (exact discrete delay
-    states, no approximation of the delay):
+    states; the simulation applies a reply from the first integration sub-step at or after its arrival, so the
+    two are the same loop where the delay is a whole number of sub-steps, 0.5 ms by default):
 
     with delay = m Ts + τ (0 <= τ < Ts), reply j governs the slot [t_j + delay, t_j+1 + delay), so in period
     j the arm holds reply j-m-1's current for τ and reply j-m's for the rest:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from encmc_cli.errors import SafeStop
-from encmc_cli.loops.arms import JointSide, robot_joints
+from encmc_cli.loops.arms import JointSide, robot_joints, joint_bounds
 from encmc_cli.loops.saving import run_saving
 from encmc_cli.roles.plant import PlantSide
 from encmc_cli.sim import design as d
@@ -18,7 +18,7 @@ from encmc_cli.sim.scenarios import SCENARIOS
 
 def _joint(changes: dict) -> JointSide:
     scenario = SCENARIOS["contact"].override(changes)
-    plant = PlantSide(None, scenario.gains.xi, scenario.bounds.own(scenario.controller))
+    plant = PlantSide(None, scenario.gains.xi, joint_bounds(scenario))
     return JointSide(scenario, robot_joints(scenario)[0], plant, 1)
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from gmpy2 import mpz
 
+from encmc_cli.loops.arms import joint_bounds
 from encmc_cli.crypto import secret
 from encmc_cli.sim import design, stability
 from encmc_cli.roles.controller import ControllerSide
@@ -177,7 +178,7 @@ def _holds_secret(obj, seen=None) -> bool:
 
 
 def test_controller_side_holds_only_ciphertexts(sk128) -> None:
-    plant = PlantSide(sk128, 1e6, SCENARIOS["free"].bounds.own(design.ControllerParameters()))
+    plant = PlantSide(sk128, 1e6, joint_bounds(SCENARIOS["free"]))
     ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
     assert isinstance(ctrl.phi, CipherArray) and not _holds_secret(ctrl)
     assert _holds_secret(plant)

@@ -22,6 +22,7 @@ from conftest import assert_one_line_error, run_encmc
 import netkit
 from netkit import LOOPBACK, free_port, raw_client, zkey, zpub
 
+from encmc_cli.loops.arms import joint_bounds
 from encmc_cli.crypto import keyfiles
 from encmc_cli.crypto.public import public_fields
 from encmc_cli.memory.format import width
@@ -177,7 +178,7 @@ class Raw:
 
 def _open_message(sk, session: bytes, sparse: bool = False) -> tuple[Message, PlantSide, np.ndarray]:  # noqa: ANN001
     scenario = get_scenario("free")
-    plant = PlantSide(sk, scenario.gains.xi, scenario.bounds.own(scenario.controller), LoopOptions(sparse=sparse))
+    plant = PlantSide(sk, scenario.gains.xi, joint_bounds(scenario), LoopOptions(sparse=sparse))
     phi = controller_matrix(scenario.controller)
     enc, cols = plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi))
     from encmc_cli.roles.controller import ControllerSide

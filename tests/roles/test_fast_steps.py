@@ -24,6 +24,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from encmc_cli.loops.arms import joint_bounds
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.encoding import encode
@@ -35,7 +36,7 @@ from encmc_cli.roles.plant import DEVIATED, LoopOptions, PlantSide
 from encmc_cli.sim import design
 from encmc_cli.sim.scenarios import get_scenario
 
-BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
+BOUNDS = joint_bounds(get_scenario("free"))
 
 
 def _loop_step(sk, seed: int = 0):

@@ -22,7 +22,7 @@ from test_malicious_controller import ATTACKS, _factory
 
 import encmc_cli as encmc
 from encmc_cli.crypto import elgamal
-from encmc_cli.errors import ParameterError, SafeStop
+from encmc_cli.errors import ControllerLost, ParameterError, SafeStop
 from encmc_cli.loops.arms import FOLLOWER, JointSide, make_robot, robot_joints
 from encmc_cli.loops.loading import loading_steps
 from encmc_cli.memory import reader, writer
@@ -190,7 +190,7 @@ def _replay_watched(scenario, sk, path: Path, controllers=None):  # noqa: ANN001
             for _ in loading_steps(scenario, sk, archive, LoopOptions(worker=False), controllers=controllers,
                                    robot=robot):
                 pass
-        except SafeStop as exc:
+        except (SafeStop, ControllerLost) as exc:
             stop = exc
     return stop, {name: np.max(values) for name, values in seen.items()}
 
@@ -295,3 +295,52 @@ def test_the_archive_says_which_bounds_its_plant_sides_enforced(tmp_path: Path, 
     encmc.save_key(sk128, tmp_path / "k")
     shown = run_encmc("inspect", str(tmp_path / "a.h5"))
     assert shown.returncode == 0 and "|i| <= 0.2,0.2 A, |ω| <= 5,5 rad/s" in shown.stdout
+
+
+def test_a_current_that_reverses_the_arm_past_the_other_bound_is_refused() -> None:
+    """At 12 rad/s (beyond the bound: the operator's push, say), braking is not refused, but a current that would
+    swing the arm to -12 rad/s is: the exemption is for what zero current would leave, on its side only."""
+    side = _joint_side()
+    side.own(0.0, 0.0)
+    side.apply(_psi(0.0))
+    side.own(12.0 * 0.02, 12.0)
+    per_amp = 0.02 * 0.5 / 4.1e-5  # Δω per A over a period
+    assert side.admit(_psi(-5.0 / per_amp)) is not None  # to 7 rad/s
+    with pytest.raises(SafeStop, match="beyond its velocity bound 10 rad/s"):
+        side.admit(_psi(-24.0 / per_amp))
+    # the plant side's own currents are brought within the same limits
+    assert side.limit(-24.0 / per_amp) == pytest.approx(-22.0 / per_amp, rel=1e-3)  # (the encoder's counts)
+    assert side.limit(0.0) == 0.0 and side.limit(1.0) == 0.0  # zero current stays allowed, more is not
+
+
+class _FallsSilent:
+    """A controller side honest until step ``after``, then without replies (a host gone quiet)."""
+
+    def __init__(self, phi, cols, after: int) -> None:  # noqa: ANN001
+        from encmc_cli.roles.controller import ControllerSide
+        self.side, self.after, self.k = ControllerSide(phi, cols), after, 0
+
+    def submit(self, own, other) -> None:  # noqa: ANN001
+        self.side.submit(own, other)
+        self.k += 1
+
+    def collect(self):  # noqa: ANN201
+        from encmc_cli.errors import ControllerMiss
+        if self.k > self.after:
+            raise ControllerMiss("no reply within the period")
+        return self.side.collect()
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_held_current_is_kept_within_the_bounds(recorded, tmp_path: Path, sk128) -> None:
+    """A forged row that the arm can follow (0.13 rad) and then no reply: the last current, admitted for the
+    period it was given for, held longer would take the arm to 17 rad/s; the plant side holds only what keeps it
+    within its bound (then the misses end the run, the fallback holds the arm, then zero current)."""
+    name, path, theta = recorded
+    scenario = get_scenario(name).override({"duration": 2.0})
+    _forge(path, tmp_path / "forged.h5", {30: float(theta[30]) + 0.13})
+    stop, peaks = _replay_watched(scenario, sk128, tmp_path / "forged.h5",
+                                  lambda phi, cols: _FallsSilent(phi, cols, 30))
+    _within(scenario, peaks)

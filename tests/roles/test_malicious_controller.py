@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 import encmc_cli as encmc
+from encmc_cli.loops.arms import joint_bounds
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray
 from encmc_cli.crypto.secret import decrypt
@@ -197,7 +198,7 @@ def test_a_row_beyond_its_magnitude_with_honest_products_is_not_blamed_on_the_co
     arm's column holds Enc(2^70) under the declared bounds, as a tampered unsigned archive's row could), so the
     stop's cause is "signal", with the archive's advice, never the controller's."""
     from encmc_cli.roles.plant import PlantSide
-    bounds = get_scenario("free").bounds.own(design.ControllerParameters())
+    bounds = joint_bounds(get_scenario("free"))
     plant = PlantSide(sk128, 1e6, bounds, LoopOptions(worker=False))
     ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
     honest = PlantSide(sk128, 1e6, bounds, hints=plant.hints).send(np.zeros(9))[[5, 7]]

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import encmc_cli as encmc
+from encmc_cli.loops.arms import joint_bounds
 from encmc_cli.crypto import secret
 from encmc_cli.crypto.elgamal import CipherArray, encrypt
 from encmc_cli.crypto.fast.pool import Encryptor
@@ -23,7 +24,7 @@ from encmc_cli.roles.plant import LoopOptions, PlantSide, psi_bounds, start_pose
 from encmc_cli.sim import design
 from encmc_cli.sim.scenarios import get_scenario
 
-BOUNDS = get_scenario("free").bounds.own(design.ControllerParameters())
+BOUNDS = joint_bounds(get_scenario("free"))
 
 
 def _step(plant: PlantSide, own: object) -> tuple[CipherArray, CipherArray]:
