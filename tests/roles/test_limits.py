@@ -22,7 +22,7 @@ from test_malicious_controller import ATTACKS, _factory
 
 import encmc_cli as encmc
 from encmc_cli.crypto import elgamal
-from encmc_cli.errors import ControllerLost, ParameterError, SafeStop
+from encmc_cli.errors import ControllerLost, EncmcError, ParameterError, SafeStop
 from encmc_cli.loops.arms import FOLLOWER, JointSide, make_robot, robot_joints
 from encmc_cli.loops.loading import loading_steps
 from encmc_cli.memory import reader, writer
@@ -49,6 +49,10 @@ def test_every_robot_declares_its_limits(tmp_path: Path) -> None:
                       .replace('<numeric name="velocity_yaw" data="10"/>', ""))
     (joint,) = model_joints(str(ranged))
     assert (joint.current_limit, joint.velocity_limit, joint.position_limits) == (0.15, None, (-0.5, 0.7))
+    shifted = tmp_path / "shifted.xml"  # a ctrlrange without zero: MuJoCo would clamp a stop's zero current into it
+    shifted.write_text(model_xml("yaw").replace('ctrlrange="-0.2 0.2"', 'ctrlrange="0.05 0.3"'))
+    with pytest.raises(EncmcError, match=r"motor yaw's ctrlrange \[0.05, 0.3\] does not contain zero current"):
+        model_joints(str(shifted))
     with pytest.raises(ParameterError, match="robot.model"):  # the built-in arm's limits are not a model's
         get_scenario("arm2-free").override({"arm.velocity_limit": 5})
 
