@@ -27,7 +27,11 @@ def demo(
     """Run the paper's four experiments end to end (record, scale without keys, replay) and three beyond them (a
     replay in a changed world, one retimed without keys, the yaw-and-pitch arm: a row per joint); tables and
     figures."""
-    from encmc_cli.experiments.demo import run_demo
+    from encmc_cli.experiments.demo import PAPER_RATE, RATES, run_demo
+
+    if rate != PAPER_RATE and rate not in RATES.values():  # a usage error (exit 2), before anything runs
+        raise typer.BadParameter(f"{rate} Hz is not a rate the demo runs; choose {PAPER_RATE} (the paper's), "
+                                 f"{' or '.join(str(hz) for hz in sorted(RATES.values()))}", param_hint="--rate")
 
     with progress() as bar:
         task = bar.add_task("demo", total=1)

@@ -45,7 +45,8 @@ def _safe_stop_reported(as_json: bool) -> Iterator[None]:
 def record(
     key: Path = inputs.KeyOption,
     passphrase_file: Optional[Path] = inputs.PassphraseOption,
-    scenario: str = typer.Option("free", "--scenario", help=f"One of: {', '.join(SCENARIOS)}."),
+    scenario: str = typer.Option("free", "--scenario", help=f"One of: {', '.join(SCENARIOS)}; any of them at "
+                                 "another rate with -1khz or -200hz (the paper's gains)."),
     duration: Optional[float] = typer.Option(None, "--duration", help="Seconds to record [default: scenario's]."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the operator's intended trajectory "
                                        "[default: drawn from secrets, shown, never stored]."),

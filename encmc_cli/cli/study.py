@@ -67,6 +67,8 @@ def delay(
         first = "none up to the largest delay" if m["first_unstable"] is None else \
             f"{stopped[0] if stopped else 'stopped'} from {1e3 * m['first_unstable']:g} ms"
         margin = "none" if m["margin"] is None else f"{1e3 * m['margin']:g} ms ({m['margin'] / m['Ts']:.3g} periods)"
+        if m["margin"] is not None and m["first_unstable"] is None:
+            margin = f"at least {margin}"  # the largest delay studied: the margin may be larger
         out.print(f"{name}: delay margin {margin}; {first}", markup=False)
         linear = m["linearized"]
 
@@ -75,7 +77,8 @@ def delay(
                 return "stable over the grid"
             return "unstable at 0 ms" if entry["margin"] is None else f"{1e3 * entry['margin']:g} ms"
         out.print(f"    linearized: {up_to(linear['at_rest'])} about rest (friction's slope damps it), "
-                  f"{up_to(linear['no_friction'])} without friction (a moving arm's)", markup=False)
+                  f"{up_to(linear['no_friction'])} without friction (a moving arm's)", markup=False,
+                  soft_wrap=False)  # prose: wrapped at the terminal's width
     for figure in result.get("figures", []):
         out.print(f"figure: {figure}", markup=False)
 

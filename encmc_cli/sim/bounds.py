@@ -34,6 +34,17 @@ class SignalBounds:
         robot): |i| and |ω| within the joint's own limits (:class:`~encmc_cli.robots.Joint`) and within the
         declared ``bounds.current`` and ``bounds.omega`` where those are set (the tighter of the two), |θ| within
         ``bounds.theta`` and the farther end of the joint's range."""
+        missing = [name for name, declared, limit in (("current", self.current, joint.current_limit),
+                                                       ("omega", self.omega, joint.velocity_limit))
+                   if declared is None and limit is None]
+        if missing:  # both at once, so that one run says everything to set
+            wanted = {"current": ("current", "bounds.current=A"), "omega": ("velocity", "bounds.omega=RAD_S")}
+            raise ParameterError(f"joint {joint.name} declares no {' and no '.join(wanted[m][0] for m in missing)} "
+                                 f"limit, and {' and '.join(f'bounds.{m}' for m in missing)} "
+                                 f"{'is' if len(missing) == 1 else 'are'} not set",
+                                 " ".join(f"--set {wanted[m][1]}" for m in missing) + ", or give the joint its "
+                                 "limits (a MuJoCo model: its motor's ctrlrange and a velocity_<joint> numeric; a "
+                                 "driver: Joint(current_limit=..., velocity_limit=...))")
         current = _tighter(self.current, joint.current_limit, "current", joint.name, "A")
         omega = _tighter(self.omega, joint.velocity_limit, "omega", joint.name, "rad/s")
         theta = self.theta
@@ -70,15 +81,12 @@ class SignalBounds:
 
 
 def _tighter(declared: float | None, limit: float | None, name: str, joint: str, unit: str) -> float:
-    """The declared bound ``bounds.<name>`` or the joint's own limit, whichever is tighter; one of them must be
-    known."""
+    """The declared bound ``bounds.<name>`` or the joint's own limit, whichever is tighter (one of them is known:
+    :meth:`SignalBounds.for_joint` checks it first)."""
     if limit is not None and not (math.isfinite(limit) and limit > 0):
         raise ParameterError(f"joint {joint} declares a {name} limit of {limit!r} {unit}",
                              "give the robot's joint a positive, finite limit (robots.Joint)")
-    if declared is None and limit is None:
-        raise ParameterError(f"joint {joint} declares no {name} limit, and bounds.{name} is not set",
-                             f"--set bounds.{name}=VALUE ({unit}), or give the robot's joint its limit")
-    return min(value for value in (declared, limit) if value is not None)
+    return min(value for value in (declared, limit) if value is not None)  # one is known (for_joint)
 
 
 @dataclass(frozen=True)

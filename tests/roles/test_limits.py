@@ -64,8 +64,12 @@ def test_the_declared_bounds_default_to_the_robots_and_the_tighter_one_applies()
     assert dataclasses.astuple(SignalBounds(current=0.05, omega=50.0).for_joint(joint))[:5] == (2.0, 10.0, 2.0, 0.5,
                                                                                                 0.05)
     bare = Joint("yaw", 4.1e-5, 0.5, 51200)  # a driver's joint that declares nothing: the bounds must be set
-    with pytest.raises(ParameterError, match="joint yaw declares no current limit, and bounds.current is not set"):
-        SignalBounds().for_joint(bare)
+    with pytest.raises(ParameterError, match="joint yaw declares no current and no velocity limit, and "
+                                             "bounds.current and bounds.omega are not set"):
+        SignalBounds().for_joint(bare)  # both named at once
+    with pytest.raises(ParameterError, match="declares no velocity limit, and bounds.omega is not set; "
+                                             "--set bounds.omega=RAD_S"):
+        SignalBounds(current=1.0).for_joint(bare)
     assert SignalBounds(current=1.0, omega=3.0).for_joint(bare).omega == 3.0
     with pytest.raises(ParameterError, match="velocity limit|omega limit"):
         SignalBounds().for_joint(dataclasses.replace(joint, velocity_limit=math.nan))
@@ -82,8 +86,9 @@ def test_a_model_without_limits_needs_declared_bounds(tmp_path: Path, sk128) -> 
     encmc.save_key(sk128, tmp_path / "k")
     proc = run_encmc("record", "--key", "k.key", "--set", f"robot.model={bare}", "--duration", "0.2", "--out",
                      "a.h5", cwd=tmp_path)
-    assert_one_line_error(proc, "joint yaw declares no current limit, and bounds.current is not set",
-                          "--set bounds.current=")
+    assert_one_line_error(proc, "joint yaw declares no current and no velocity limit, and bounds.current and "
+                                "bounds.omega are not set", "--set bounds.current=A --set bounds.omega=RAD_S",
+                          "ctrlrange")
     assert not (tmp_path / "a.h5").exists()
     proc = run_encmc("record", "--key", "k.key", "--set", f"robot.model={bare}", "--set", "bounds.current=0.2",
                      "--set", "bounds.omega=10", "--duration", "0.2", "--out", "a.h5", cwd=tmp_path)

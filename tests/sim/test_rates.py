@@ -72,4 +72,4 @@ def test_the_demo_refuses_a_rate_it_does_not_run_before_writing_anything(tmp_pat
         run_demo(tmp_path / "demo", 128, True, False, rate=500)
     assert not (tmp_path / "demo").exists()
     assert_one_line_error(run_encmc("demo", "--rate", "500", "--bits", "128", "--out", str(tmp_path / "d")),
-                          "not 500 Hz")
+                          "500 Hz is not a rate the demo runs")
