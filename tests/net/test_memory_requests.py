@@ -3,7 +3,8 @@
 The requests are spoken by hand (PROTOCOL.md) to a real ``encmc serve memory`` on 127.0.0.1: a second upload
 under an open upload's id or name, a block after the writer failed, a GET of another version of a file or past
 its end, SCALE requests that name their source as output, an existing name, a name being written, more jobs than
-the memory runs, an α the memory cannot read; a LIST with a damaged file in the store.
+the memory runs, an α the memory cannot read; a LIST with a damaged file in the store. And what is just inside a rule is
+taken (a PUT at each signal rule's edge, a scaling by 0.5), and every ACK names the step it answers.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from encmc_cli.net.memory_client import scale_message
 from encmc_cli.net.memory_service import MAX_JOBS, MAX_PIECE, _file_version, _json_safe, archive_name
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
 from encmc_cli.net.transport import load_public
+from encmc_cli.roles.plant import decrypt_scalings
 from encmc_cli.sim.scenarios import get_scenario
 
 from test_memory_service import _ask, _memory, _put, _rows
@@ -498,3 +500,39 @@ def test_a_refused_name_is_shown_whole_up_to_60_characters_and_cut_beyond() -> N
             archive_name(text)
         assert refused.value.code == "refused"
         assert refused.value.what.startswith(f"{shown!r} is not an archive name"), refused.value.what
+
+
+def test_a_put_just_inside_each_signal_rule_is_taken(sk128, memory, client) -> None:
+    """One signal (a recording has 1 to 16), a description of 4095 characters (under 4096), and descriptions
+    without the optional "terms" and "joint" (what clients of encmc 0.2 and 0.3 send)."""
+    base = _put(sk128)
+    s0, s1 = base.meta["signals"]
+    older = [{k: v for k, v in s.items() if k not in ("terms", "joint")} for s in (s0, s1)]
+    for what, signals in (("one signal", [s0]), ("a description of 4095", [dict(s0, description="d" * 4095), s1]),
+                          ("no terms, no joint", older)):
+        put = Message(Kind.PUT, secrets.token_bytes(16), 0, {**base.meta, "name": "edge", "signals": signals})
+        reply = _ask(client, put)
+        assert reply.kind == Kind.ACK, (what, reply.meta)
+        assert _ask(client, Message(Kind.ABORT, put.session, 1)).kind == Kind.ACK
+    assert list(memory.root.iterdir()) == []
+
+
+def test_every_ack_names_the_step_it_answers(sk128, memory, client) -> None:
+    """PUT is step 0 of an upload, each ROWS the next (DESIGN.md section 6: a step counter in every message)."""
+    put = _put(sk128, "steps")
+    ack = _ask(client, put)
+    assert (ack.kind, ack.step) == (Kind.ACK, 0)
+    ack = _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4)))
+    assert (ack.kind, ack.step) == (Kind.ACK, 1)
+    assert _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 4})).kind == Kind.STORED
+
+
+def test_a_scaling_by_a_factor_below_one_is_a_scaling(sk128, memory, client, stored) -> None:
+    """Enc(α) with α = 0.5 and a declared bound of 0.5 (below 1: positive is the rule) scales on the memory."""
+    shutil.copy(stored, memory.root / "half.h5")
+    with open_archive(stored, content=False) as archive:
+        alpha = encrypt_alpha(archive.public_key, stored_signals(archive), (0.5, 0.5), alpha_bound=0.5)
+    reply = _ask(client, scale_message("half", alpha, "halved", False, False))
+    assert reply.kind == Kind.SCALED, reply.meta
+    with open_archive(memory.root / "halved.h5") as archive:
+        assert decrypt_scalings(archive, sk128) == {name: 0.5 for name in archive.signals}
