@@ -138,7 +138,7 @@ MUTANTS = [
      '',
      ['tests/robots', 'tests/loops']),
     ('J15', 'sim/bounds.py',  # a joint's own limit no longer tightens the declared bound
-     '    return min(value for value in (declared, limit) if value is not None)\n',
+     '    return min(value for value in (declared, limit) if value is not None)  # one is known (for_joint)\n',
      '    return declared if declared is not None else limit\n',
      ['tests/robots', 'tests/loops', 'tests/roles']),
     ('J16', 'loops/arms.py',  # a missed period's held current no longer brought within the bounds
