@@ -351,5 +351,5 @@ def test_a_held_current_is_kept_within_the_bounds(recorded, tmp_path: Path, sk12
     scenario = get_scenario(name).override({"duration": 2.0})
     _forge(path, tmp_path / "forged.h5", {30: float(theta[30]) + 0.13})
     stop, peaks = _replay_watched(scenario, sk128, tmp_path / "forged.h5",
-                                  lambda phi, cols: _FallsSilent(phi, cols, 30))
+                                  lambda phi, cols: _FallsSilent(phi, cols, 31))
     _within(scenario, peaks)
