@@ -536,3 +536,20 @@ def test_a_scaling_by_a_factor_below_one_is_a_scaling(sk128, memory, client, sto
     assert reply.kind == Kind.SCALED, reply.meta
     with open_archive(memory.root / "halved.h5") as archive:
         assert decrypt_scalings(archive, sk128) == {name: 0.5 for name in archive.signals}
+
+
+def test_a_scaling_into_a_name_of_another_format_is_refused(memory, client, stored, alpha) -> None:
+    """An output named like another format ('x.png' would be stored as 'x.png.h5') is refused, as encmc refuses it
+    for a file of one's own; nothing is written."""
+    shutil.copy(stored, memory.root / "a.h5")
+    _refused(_ask(client, _scale(alpha, "a", out="x.png")), "refused", "x.png")
+    assert kept(memory.root) == ["a.h5"]
+
+
+def test_a_listing_says_at_most_200_characters_of_a_files_problem(memory, client) -> None:
+    """A damaged file whose name makes its problem long: the listing carries the problem's first 200 characters."""
+    name = "d" * 150 + ".h5"
+    (memory.root / name).write_bytes(b"not an archive")
+    listing = _ask(client, Message(Kind.LIST, secrets.token_bytes(16), 1, {}))
+    problem = {e["name"]: e for e in listing.meta["archives"]}[name]["problem"]
+    assert len(problem) == 200 and name[:100] in problem
