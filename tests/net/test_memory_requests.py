@@ -553,3 +553,36 @@ def test_a_listing_says_at_most_200_characters_of_a_files_problem(memory, client
     listing = _ask(client, Message(Kind.LIST, secrets.token_bytes(16), 1, {}))
     problem = {e["name"]: e for e in listing.meta["archives"]}[name]["problem"]
     assert len(problem) == 200 and name[:100] in problem
+
+
+def test_a_description_of_a_damaged_file_says_why_and_the_memory_serves_on(memory, client, stored) -> None:
+    """DESCRIBE (what a client encrypts α under) of a file that is not an archive: the reader's own words, code
+    failed; the next request is answered."""
+    (memory.root / "bad.h5").write_bytes(b"not an archive")
+    _refused(_ask(client, Message(Kind.DESCRIBE, secrets.token_bytes(16), 1, {"name": "bad"})), "failed",
+             "bad.h5 is not an HDF5 file")
+    shutil.copy(stored, memory.root / "good.h5")
+    reply = _ask(client, Message(Kind.DESCRIBE, secrets.token_bytes(16), 1, {"name": "good"}))
+    assert reply.kind == Kind.DESCRIPTION and reply.meta["name"] == "good.h5", reply.meta
+
+
+def test_a_listing_and_a_description_do_not_read_the_data(memory, client, stored) -> None:
+    """LIST and DESCRIBE check each archive's metadata, not its data (a listing must not read every archive): an
+    archive whose rows were swapped (valid ciphertexts, its content digest no longer theirs) is listed complete
+    and described; the reader that fetches it refuses it (the memory is not trusted to have checked)."""
+    import h5py
+
+    damaged = memory.root / "swapped.h5"
+    shutil.copy(stored, damaged)
+    with h5py.File(damaged, "r+") as f:
+        rows = f["signals/theta/ciphertext"]
+        first, second = rows[0], rows[1]
+        rows[0], rows[1] = second, first
+    entry = {e["name"]: e for e in _ask(client, Message(Kind.LIST, secrets.token_bytes(16), 1, {})).meta["archives"]}
+    assert entry["swapped.h5"]["complete"] is True and "problem" not in entry["swapped.h5"]
+    reply = _ask(client, Message(Kind.DESCRIBE, secrets.token_bytes(16), 1, {"name": "swapped"}))
+    assert reply.kind == Kind.DESCRIPTION, reply.meta
+    from encmc_cli.errors import ArchiveError
+    with pytest.raises(ArchiveError, match="the content digest does not match"):
+        with open_archive(damaged) as archive:
+            archive.steps
