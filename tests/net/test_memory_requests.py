@@ -535,7 +535,9 @@ def test_a_scaling_by_a_factor_below_one_is_a_scaling(sk128, memory, client, sto
     reply = _ask(client, scale_message("half", alpha, "halved", False, False))
     assert reply.kind == Kind.SCALED, reply.meta
     with open_archive(memory.root / "halved.h5") as archive:
-        assert decrypt_scalings(archive, sk128) == {name: 0.5 for name in archive.signals}
+        # α as the plant side decodes it: within a few units of 1/γ_α (the encoding moves it to the nearest element
+        # of the group)
+        assert decrypt_scalings(archive, sk128) == pytest.approx({name: 0.5 for name in archive.signals}, abs=1e-5)
 
 
 def test_a_scaling_into_a_name_of_another_format_is_refused(memory, client, stored, alpha) -> None:
