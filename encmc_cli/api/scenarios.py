@@ -27,8 +27,10 @@ def scenarios() -> dict[str, Any]:
     --------
     >>> import encmc_cli as encmc
     >>> registry = encmc.scenarios()
-    >>> sorted(registry["scenarios"])  # and any of them at 1 kHz or 200 Hz by name: encmc.build_scenario
-    ['arm2-contact', 'arm2-free', 'arm2-scaling', 'contact', 'contact-1khz', 'contact-200hz', 'free', 'free-1khz', 'free-200hz', 'scaling-contact', 'scaling-free']
+    >>> sorted(n for n in registry["scenarios"] if not n.endswith(("-1khz", "-200hz")))
+    ['arm2-contact', 'arm2-free', 'arm2-scaling', 'contact', 'free', 'scaling-contact', 'scaling-free']
+    >>> registry["scenarios"]["contact-1khz"]["steps"]  # free and contact listed at 1 and 0.2 kHz; any by name
+    15000
     >>> [p["unit"] for p in registry["parameters"] if p["name"] == "arm.J"]
     ['kg m^2']
     """

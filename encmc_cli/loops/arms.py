@@ -237,11 +237,6 @@ class JointSide:
         return current
 
 
-def _beyond(theta: float, low: float, high: float) -> float:
-    """How far [rad] ``theta`` is outside [low, high] (0 within)."""
-    return max(low - theta, theta - high, 0.0)
-
-
 class RobotSide:
     """One arm: its robot, its joints' plant sides, and the simulated network to its controller sides (``link``,
     None where the network is ideal: such a loop is then bit for bit the one without a network)."""
@@ -328,11 +323,11 @@ class RobotSide:
             theta, omega, tau_hat, model = o[d.N_STATE:]  # own(): [x, θ̃, ω̂, τ̂e(k-1), f̂]
             xi = np.concatenate((o[: d.N_STATE], [angle, theta, omega, -tau_hat, tau_hat, model]))
             psi = side.phi @ xi
+            if np.any(np.abs(o) > side.plant.own_bounds):
+                return False
             # the fallback is the plant side's own servo: its current saturates at the bound and at what keeps the
             # joint within its velocity bound and range (JointSide.limit: braking an arm that a refused command
             # left moving fast may take all of it), and the state's i is the current applied
-            if np.any(np.abs(o) > side.plant.own_bounds):
-                return False
             psi[d.CURRENT_OUT] = psi[d.I_PREV] = side.limit(psi.item(d.CURRENT_OUT), psi.item(d.TAU_DIST_OUT))
             if not np.all(np.abs(psi) <= side.plant.psi_bounds):
                 return False

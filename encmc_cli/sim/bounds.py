@@ -49,7 +49,11 @@ class SignalBounds:
         omega = _tighter(self.omega, joint.velocity_limit, "omega", joint.name, "rad/s")
         theta = self.theta
         if joint.position_limits is not None:
-            theta = min(theta, max(abs(float(end)) for end in joint.position_limits))
+            low, high = (float(end) for end in joint.position_limits)
+            if not (math.isfinite(low) and math.isfinite(high) and low < high):
+                raise ParameterError(f"joint {joint.name} declares a range of [{low!r}, {high!r}] rad",
+                                     "give the robot's joint a finite range, lower end first (robots.Joint)")
+            theta = min(theta, max(abs(low), abs(high)))
         return dataclasses.replace(self, current=current, omega=omega, theta=theta)
 
     def own(self, params: ControllerParameters) -> np.ndarray:

@@ -73,6 +73,9 @@ def test_the_declared_bounds_default_to_the_robots_and_the_tighter_one_applies()
     assert SignalBounds(current=1.0, omega=3.0).for_joint(bare).omega == 3.0
     with pytest.raises(ParameterError, match="velocity limit|omega limit"):
         SignalBounds().for_joint(dataclasses.replace(joint, velocity_limit=math.nan))
+    for ends in ((1.0, -1.0), (0.0, 0.0), (-math.inf, 1.0), (math.nan, 1.0)):  # a driver's range must be one
+        with pytest.raises(ParameterError, match="joint yaw declares a range of"):
+            SignalBounds().for_joint(dataclasses.replace(joint, position_limits=ends))
     # each joint's plant side checks its own: the follower's bounds are the joint's, not 20 A and 50 rad/s
     scenario = get_scenario("free")
     plant = PlantSide(None, 1e6, scenario.bounds.for_joint(robot_joints(scenario)[0]).own(scenario.controller))

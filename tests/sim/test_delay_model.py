@@ -15,7 +15,8 @@ from encmc_cli.sim.scenarios import get_scenario
 from encmc_cli.sim.sensing import velocity_pole
 
 
-def _stepped(scenario, load, delay: float, z_arms: np.ndarray, periods: int, substeps: int = 40) -> np.ndarray:  # noqa: ANN001
+def _stepped(scenario, load, delay: float, z_arms: np.ndarray, periods: int,  # noqa: ANN001
+             substeps: int = 40) -> np.ndarray:
     """[θ_l, ω_l, θ_f, ω_f] after ``periods`` of the linear loop, from the arms at ``z_arms`` and every
     controller state, reply and sensing state at zero: each arm integrated over sub-steps of Ts / ``substeps``
     (exact ZOH of each), the current at each sub-step that of the reply whose slot [t_j + delay, t_j+1 + delay)
