@@ -203,7 +203,8 @@ def test_a_scaling_with_an_enc_alpha_the_memory_cannot_use_is_refused(memory, cl
     with open_archive(stored, content=False) as archive:
         signals = stored_signals(archive)
     other_key = encrypt_alpha(sk2048.public, signals, (2.0, 2.0))
-    _refused(_ask(client, _scale(other_key, "a", out="c")), "refused", "not the archive's")
+    _refused(_ask(client, _scale(other_key, "a", out="c")), "refused",  # the key named by its first 16 digits
+             f"α was encrypted under the key {sk2048.public.fingerprint[:16]}…, not the archive's")
     name, first = next(iter(alpha.factors.items()))
     group = first.group
     outside = CipherArray(group, [group.p - 1], [2], (1,), first.gain, first.magnitude_bits)  # p - 1 ∉ G
@@ -333,6 +334,11 @@ def test_a_stored_name_is_a_plain_file_name() -> None:
             archive_name(bad)
         assert info.value.code == "refused" and "is not an archive name" in info.value.what
     assert archive_name("x" * 125) == "x" * 125 + ".h5"  # with the .h5, the 128 characters PROTOCOL.md allows
+    # a stored archive is looked up by its name as given ('take.csv' is 'take.csv.h5'); only a name to be written
+    # is refused for looking like another format
+    assert archive_name("take.csv") == "take.csv.h5"
+    with pytest.raises(ProtocolError, match="named like a .csv file"):
+        archive_name("take.csv", new=True)
 
 
 def test_a_memory_stopped_mid_scaling_tells_its_client_and_publishes_nothing(memory, client, stored, alpha) -> None:
@@ -588,3 +594,81 @@ def test_a_listing_and_a_description_do_not_read_the_data(memory, client, stored
     with pytest.raises(ArchiveError, match="the content digest does not match"):
         with open_archive(damaged) as archive:
             archive.steps
+
+
+def test_a_block_of_one_row_is_a_block(sk128, memory, client) -> None:
+    """One row is the least a ROWS carries (PROTOCOL.md): taken, and stored as a one-step archive."""
+    put = _put(sk128, "one")
+    assert _ask(client, put).kind == Kind.ACK
+    assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 1}, _rows(sk128, 1))).kind == Kind.ACK
+    stored = _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 1}))
+    assert stored.kind == Kind.STORED and stored.meta["steps"] == 1, stored.meta
+
+
+def _logged(memory, text: str, timeout: float = 10) -> str:  # noqa: ANN001
+    """The memory's first log line holding ``text``, once it has been written."""
+    deadline = time.monotonic() + timeout
+    while text not in memory.text():
+        assert time.monotonic() < deadline, memory.text()
+        time.sleep(0.05)
+    return next(line for line in memory.text().splitlines() if text in line)
+
+
+def test_an_owner_record_that_cannot_be_saved_is_logged_and_the_archive_is_stored(sk128, memory, client) -> None:
+    """A new archive's owner is recorded in the memory's owner record; when that record cannot be written (here a
+    folder stands in its place, as a full disk would fail it), the archive is stored all the same and the log says
+    that after a restart it is the admins'. A record that is saved is not reported."""
+    import json
+
+    for name in ("saved", "unsaved"):
+        if name == "unsaved":
+            (memory.root / ".owners.json").unlink()
+            (memory.root / ".owners.json").mkdir()
+        put = _put(sk128, name)
+        assert _ask(client, put).kind == Kind.ACK
+        assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
+        assert _ask(client, Message(Kind.COMMIT, put.session, 2, {"rows": 4})).kind == Kind.STORED
+        _logged(memory, f"put {name}.h5: 4 steps stored")
+        if name == "saved":
+            assert "could not be saved" not in memory.text()
+            assert list(json.loads((memory.root / ".owners.json").read_text())) == ["saved.h5"]
+    line = _logged(memory, "unsaved.h5: the owner record could not be saved")
+    assert "after a restart it is the admins'" in line, line
+    assert sorted(p.name for p in memory.root.glob("*.h5")) == ["saved.h5", "unsaved.h5"]
+
+
+def test_a_scaling_is_logged_with_its_steps_and_rate(memory, client, stored, alpha) -> None:
+    shutil.copy(stored, memory.root / "a.h5")
+    reply = _ask(client, _scale(alpha, "a", out="b"))
+    assert reply.kind == Kind.SCALED, reply.meta
+    import re
+
+    logged = re.search(r"scale a\.h5 -> b\.h5: (\d+) steps, (\d+) ciphertexts/s", _logged(memory, "scale a.h5"))
+    assert logged and int(logged[1]) == reply.meta["steps"] and int(logged[2]) > 0, memory.text()
+
+
+def test_a_scaling_of_a_damaged_source_is_refused_with_the_readers_words(memory, client, stored, alpha) -> None:
+    """A source that is not an archive: refused when Enc(α) is checked against it (code failed, as a DESCRIBE of
+    it), before any job; nothing written."""
+    (memory.root / "bad.h5").write_bytes(b"not an archive")
+    _refused(_ask(client, _scale(alpha, "bad", out="c")), "failed", "bad.h5 is not an HDF5 file")
+    assert kept(memory.root) == ["bad.h5"]
+
+
+def test_a_scalings_data_are_checked_in_its_job_not_while_the_others_wait(memory, client, stored, alpha) -> None:
+    """A SCALE's checks before its job read the metadata only (the thread that answers every client must not read
+    a whole archive): a listing asked after a scaling of an archive with swapped rows is answered first, and the
+    scaling fails in its job when its pass over the data meets the content digest."""
+    import h5py
+
+    damaged = memory.root / "swapped.h5"
+    shutil.copy(stored, damaged)
+    with h5py.File(damaged, "r+") as f:
+        rows = f["signals/theta/ciphertext"]
+        first, second = rows[0], rows[1]
+        rows[0], rows[1] = second, first
+    job, listing = _scale(alpha, "swapped", out="out"), Message(Kind.LIST, secrets.token_bytes(16), 1, {})
+    replies = _burst(client, [job, listing])
+    assert list(replies) == [listing.session, job.session], [r.meta for r in replies.values()]
+    _refused(replies[job.session], "failed", "the content digest does not match")
+    assert kept(memory.root) == ["swapped.h5"]
