@@ -1,14 +1,16 @@
-"""A recording's writer that falls behind: the memory holds one window of blocks for it, and no more.
+"""The memory's file work stalled (a slow or hung disk): a recording's writer a window behind, a scaling that
+outlives the service's loop.
 
-The memory ACKs a block as soon as it has queued it for the upload's writer thread. A writer that stalls (a slow or
-hung disk) is made here by holding the HDF5 library's lock in the test's thread: the writer cannot create its file,
-so it takes no block. The memory is a real ``MemoryService`` on a real ROUTER socket with CURVE on 127.0.0.1, serving
-in a thread of the test's process (the lock is a lock of this process), spoken to by a real client.
+A stalled disk is made here by holding the HDF5 library's lock in the test's thread: every h5py call of the memory's
+writer and scaling threads waits for it. The memory is a real ``MemoryService`` on a real ROUTER socket with CURVE on
+127.0.0.1, serving in a thread of the test's process (the lock is a lock of this process), spoken to by a real
+client.
 """
 
 from __future__ import annotations
 
 import secrets
+import shutil
 import threading
 import time
 
@@ -17,9 +19,14 @@ import netkit
 import pytest
 from netkit import LOOPBACK, free_port, kept, zkey, zpub
 
+from encmc_cli.loops.recording import record_session
+from encmc_cli.memory.edits import encrypt_alpha, stored_signals
+from encmc_cli.memory.reader import open_archive
+from encmc_cli.net.memory_client import scale_message
 from encmc_cli.net.memory_service import WINDOW, MemoryService
 from encmc_cli.net.protocol import Kind, Message, decode
 from encmc_cli.net.transport import Client, Server, load_identity, load_public
+from encmc_cli.sim.scenarios import get_scenario
 
 from test_memory_service import _put, _rows
 
@@ -28,19 +35,26 @@ tkeys = netkit.tkeys
 
 @pytest.fixture
 def memory(tmp_path, tkeys):  # noqa: ANN001, ANN201
-    """(the service, a client of it, its log lines), serving in a thread until the test ends."""
+    """(the service, a client of it, its log lines, the event that stops its loop, the event the loop has seen
+    it), serving in a thread until the test ends."""
     root = tmp_path / "store"
     root.mkdir()
     server = Server(f"tcp://{LOOPBACK}:{free_port()}", load_identity(zkey(tkeys["memory"])), None, 1 << 22)
     lines: list[str] = []
     service = MemoryService(server, root, idle_timeout=60, log=lines.append)
-    stop = threading.Event()
-    thread = threading.Thread(target=service.serve, args=(stop.is_set,), daemon=True)
+    stop, stopping = threading.Event(), threading.Event()
+
+    def should_stop() -> bool:
+        if stop.is_set():
+            stopping.set()  # the loop ends now: its housekeeping runs no more, the service's shutdown follows
+        return stop.is_set()
+
+    thread = threading.Thread(target=service.serve, args=(should_stop,), daemon=True)
     thread.start()
     client = Client(server.endpoint, load_public(zpub(tkeys["memory"])), load_identity(zkey(tkeys["robot"])),
                     1 << 22)
     client.wait_connected(10, "--memory-key")
-    yield service, client, lines
+    yield service, client, lines, stop, stopping
     client.close()
     stop.set()
     thread.join(10)
@@ -61,7 +75,7 @@ def test_a_writer_a_window_behind_abandons_its_upload_and_the_memory_serves_on(s
     """With the writer stalled, the memory queues the window's blocks and one more (ACKing each), refuses the next
     as busy, abandons the upload (its queue full: what was queued is dropped to make room for the writer's stop)
     and stores nothing; once the disk moves again, the writer ends and the memory answers the next request."""
-    service, client, lines = memory
+    service, client, lines, _, _ = memory
     put = _put(sk128, "stalled")
     block = _rows(sk128, 4)
     lock = h5py._objects.phil  # what every h5py call takes first: the writer stops at its first one
@@ -92,3 +106,38 @@ def test_a_writer_a_window_behind_abandons_its_upload_and_the_memory_serves_on(s
     _send(client, listing)
     reply = _reply(client)
     assert reply.kind == Kind.LISTING and reply.meta["archives"] == [], reply.meta
+
+
+@pytest.fixture(scope="module")
+def stored(tmp_path_factory, sk128):  # noqa: ANN001, ANN201
+    """A recording whose scaling takes a good part of a second (150 s of contact at 50 Hz)."""
+    path = tmp_path_factory.mktemp("stored") / "long.h5"
+    record_session(get_scenario("contact").override({"duration": 150.0}), sk128, path)
+    return path
+
+
+def test_a_scaling_that_outlives_the_loop_is_answered_when_the_service_stops(memory, stored) -> None:
+    """The loop ends (a stop asked) while a scaling is held up by the disk: the scaling is no longer seen by the
+    loop's housekeeping, so the service's shutdown waits for it and sends its own reply (here its result: nothing
+    interrupted it), not a generic failure."""
+    service, client, lines, stop, stopping = memory
+    shutil.copy(stored, service.root / "a.h5")
+    with open_archive(stored, content=False) as archive:
+        alpha = encrypt_alpha(archive.public_key, stored_signals(archive), (2.0, 2.0))
+    _send(client, scale_message("a", alpha, "out", False, False))
+    deadline = time.monotonic() + 20
+    while not service.jobs:  # its checks done on the loop's thread (which reads the archive's metadata with h5py)
+        assert time.monotonic() < deadline, f"the scaling never began: {lines}"
+        time.sleep(0.001)
+    lock = h5py._objects.phil
+    lock.acquire()  # the scaling stops at its next h5py call
+    try:
+        assert service.jobs[0].reply is None, "the scaling ended before the disk stalled"  # (or has not started)
+        stop.set()
+        assert stopping.wait(10), "the loop did not see the stop"
+    finally:
+        lock.release()
+    reply = _reply(client)
+    assert reply.kind == Kind.SCALED and reply.meta["path"] == "out.h5", reply.meta
+    with open_archive(service.root / "out.h5") as archive:
+        assert archive.complete and archive.steps == reply.meta["steps"]
