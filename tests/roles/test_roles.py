@@ -25,6 +25,10 @@ MEMORY_MODULES = sorted(f"encmc_cli.memory.{m.name}" for m in pkgutil.iter_modul
 SECRET_MODULES = {"encmc_cli.crypto.secret", "encmc_cli.crypto.keyfiles", "encmc_cli.crypto.keyseal",
                   "encmc_cli.roles.plant", "encmc_cli.api", "encmc_cli.loops.saving", "encmc_cli.loops.loading",
                   "encmc_cli.loops.arms"}
+#: The plant side's own machinery, which the controller side and the memory never load: the fast Dec+, which
+#: decrypts with the secret key's hints. (The fast encryptor's pool is not in it: the memory encrypts with a public
+#: key too, retime's weights.)
+PLANT_ONLY_MODULES = {"encmc_cli.crypto.fast.decplus"}
 
 _PROBE = """
 import importlib, inspect, json, sys
@@ -57,6 +61,7 @@ def test_controller_side_and_memory_load_nothing_that_holds_a_secret_key(names: 
     seen = _loaded_after_import(*names)
     assert not seen["found"], seen["found"]
     assert not SECRET_MODULES & set(seen["loaded"]), sorted(SECRET_MODULES & set(seen["loaded"]))
+    assert not PLANT_ONLY_MODULES & set(seen["loaded"]), sorted(PLANT_ONLY_MODULES & set(seen["loaded"]))
     assert set(names) <= set(seen["loaded"])  # the probe did import what it was asked to
 
 
