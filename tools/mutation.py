@@ -36,7 +36,9 @@ from __future__ import annotations
 import argparse
 import ast
 import concurrent.futures
+import contextlib
 import difflib
+import fcntl
 import hashlib
 import json
 import os
@@ -48,6 +50,7 @@ import sys
 import tempfile
 import time
 import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,6 +123,17 @@ def _say(line: str) -> None:
     print(line, flush=True)
 
 
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """An exclusive lock on ``path`` (created if missing) for the block: runs of two commands take turns."""
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def coverage_maps(modules: list[str], base: Path, jobs: int, log=_say) -> dict[str, dict]:
     """{module: {"lines": {line: [test ids]}, "durations": {test id: seconds}}} over each module's folders.
 
@@ -139,17 +153,27 @@ def coverage_maps(modules: list[str], base: Path, jobs: int, log=_say) -> dict[s
     if missing:
         folders = sorted({f for m in missing for f in config["modules"][m]})
         log(f"coverage of {', '.join(folders)} for {', '.join(missing)}")
-        measured, failed = _measure(missing, folders, base / "coverage", jobs)
-        unmeasured = _pass_unmeasured(failed, base / "coverage")
+        # a tree of this run's own: two runs at once (``--jobs`` is one process; two commands are two) must not
+        # measure into, combine or delete each other's data
+        tree = base / f"coverage-{os.getpid()}"
+        try:
+            measured, failed = _measure(missing, folders, tree, jobs)
+            unmeasured = _pass_unmeasured(failed, tree)
+        finally:
+            shutil.rmtree(tree, ignore_errors=True)
         left_out = sorted(set(failed) - set(unmeasured))
         if unmeasured:
             log(f"{len(unmeasured)} tests fail only under coverage and run unmeasured: " + ", ".join(unmeasured))
         if left_out:
             log(f"{len(left_out)} tests fail without any mutant and are left out: " + ", ".join(left_out))
-        for module in missing:
-            cache[module] = {"fingerprint": fingerprints[module], **measured[module], "unmeasured": unmeasured,
-                             "failed": left_out}
-        cache_file.write_text(json.dumps(cache))
+        with _locked(base / "coverage-maps.lock"):  # what another run saved meanwhile is kept
+            cache = json.loads(cache_file.read_text()) if cache_file.exists() else {}
+            for module in missing:
+                cache[module] = {"fingerprint": fingerprints[module], **measured[module], "unmeasured": unmeasured,
+                                 "failed": left_out}
+            temporary = cache_file.with_name(f".{cache_file.name}.{os.getpid()}")
+            temporary.write_text(json.dumps(cache))
+            os.replace(temporary, cache_file)
     maps = {}
     for module in modules:
         folders = tuple(f.rstrip("/") + "/" for f in config["modules"][module])
@@ -562,9 +586,10 @@ def progress(base: Path, modules: list[str], write: bool = False) -> str:
 
 
 def _save(result: dict) -> None:
-    results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    results[result["module"]] = result
-    RESULTS.write_text(json.dumps(dict(sorted(results.items())), indent=1) + "\n")
+    with _locked(Path(tempfile.gettempdir()) / "encmc-mutation-results.lock"):  # two runs ending at once: both kept
+        results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+        results[result["module"]] = result
+        RESULTS.write_text(json.dumps(dict(sorted(results.items())), indent=1) + "\n")
 
 
 def table() -> str:
