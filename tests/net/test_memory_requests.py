@@ -574,10 +574,9 @@ def test_a_description_of_a_damaged_file_says_why_and_the_memory_serves_on(memor
     assert reply.kind == Kind.DESCRIPTION and reply.meta["name"] == "good.h5", reply.meta
 
 
-def test_a_listing_and_a_description_do_not_read_the_data(memory, client, stored) -> None:
-    """LIST and DESCRIBE check each archive's metadata, not its data (a listing must not read every archive): an
-    archive whose rows were swapped (valid ciphertexts, its content digest no longer theirs) is listed complete
-    and described; the reader that fetches it refuses it (the memory is not trusted to have checked)."""
+def _swapped(memory, stored: Path) -> Path:  # noqa: ANN001
+    """A copy of ``stored`` on the memory with its first two θ rows swapped: valid ciphertexts, the content digest
+    no longer theirs."""
     import h5py
 
     damaged = memory.root / "swapped.h5"
@@ -586,6 +585,14 @@ def test_a_listing_and_a_description_do_not_read_the_data(memory, client, stored
         rows = f["signals/theta/ciphertext"]
         first, second = rows[0], rows[1]
         rows[0], rows[1] = second, first
+    return damaged
+
+
+def test_a_listing_and_a_description_do_not_read_the_data(memory, client, stored) -> None:
+    """LIST and DESCRIBE check each archive's metadata, not its data (a listing must not read every archive): an
+    archive whose rows were swapped (valid ciphertexts, its content digest no longer theirs) is listed complete
+    and described; the reader that fetches it refuses it (the memory is not trusted to have checked)."""
+    damaged = _swapped(memory, stored)
     entry = {e["name"]: e for e in _ask(client, Message(Kind.LIST, secrets.token_bytes(16), 1, {})).meta["archives"]}
     assert entry["swapped.h5"]["complete"] is True and "problem" not in entry["swapped.h5"]
     reply = _ask(client, Message(Kind.DESCRIBE, secrets.token_bytes(16), 1, {"name": "swapped"}))
@@ -659,14 +666,7 @@ def test_a_scalings_data_are_checked_in_its_job_not_while_the_others_wait(memory
     """A SCALE's checks before its job read the metadata only (the thread that answers every client must not read
     a whole archive): a listing asked after a scaling of an archive with swapped rows is answered first, and the
     scaling fails in its job when its pass over the data meets the content digest."""
-    import h5py
-
-    damaged = memory.root / "swapped.h5"
-    shutil.copy(stored, damaged)
-    with h5py.File(damaged, "r+") as f:
-        rows = f["signals/theta/ciphertext"]
-        first, second = rows[0], rows[1]
-        rows[0], rows[1] = second, first
+    _swapped(memory, stored)
     job, listing = _scale(alpha, "swapped", out="out"), Message(Kind.LIST, secrets.token_bytes(16), 1, {})
     replies = _burst(client, [job, listing])
     assert list(replies) == [listing.session, job.session], [r.meta for r in replies.values()]
