@@ -58,6 +58,13 @@ def test_only_an_untested_fresh_group_above_the_inline_size_and_within_the_limit
     for meta in ({}, {"public_key": "x"}, {"public_key": {"group": "fresh", "p": "zz"}},
                  {"public_key": {"group": "fresh", "p": 7}}, {"public_key": {"group": "fresh", "p": "f" * 4200}}):
         assert GroupVerifier.prime_to_verify(meta, 16384) is None, meta  # malformed: refused by the key's check
+    # the text's length is the message's own limit ("0x" and 16384 / 4 digits), whatever its value: zeros in front
+    # of a p that needs its test do not buy one for a text the key's check refuses
+    digits = hex(large)[2:]
+    at_limit, beyond = ({"public_key": {"group": "fresh", "p": "0x" + digits.rjust(n, "0"), "g": "0x4"}}
+                        for n in (16384 // 4, 16384 // 4 + 1))
+    assert GroupVerifier.prime_to_verify(at_limit, 16384) == large
+    assert GroupVerifier.prime_to_verify(beyond, 16384) is None
     groups.remember_fresh_prime(mpz(large), None)
     assert GroupVerifier.prime_to_verify(_meta(large), 16384) is None  # verified once: from the cache
 
