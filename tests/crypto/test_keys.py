@@ -116,8 +116,11 @@ def test_h_outside_subgroup_fails(saved, sk128) -> None:
 def test_non_safe_prime_fails(saved) -> None:
     pub_path, _ = saved
     _rewrite(pub_path, p=hex(2**127 - 1), q=hex((2**127 - 2) // 2))
-    with pytest.raises(KeyFileError, match="safe prime"):
+    with pytest.raises(KeyFileError, match="safe prime") as info:
         keyfiles.load_public_key(pub_path)
+    # the file named before the group's own words, and the group's own fix after them
+    what, fix = info.value.template
+    assert what.startswith(f"{pub_path}: ") and "safe prime" in what and fix == "regenerate the key with 'encmc keygen'"
 
 
 def test_secret_that_does_not_match_h_fails(saved, sk128) -> None:
