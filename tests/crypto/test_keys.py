@@ -261,6 +261,18 @@ def test_the_secret_exponent_is_checked_at_its_range_and_length_edges(sk2048) ->
         key(group.q, full)
 
 
+def test_encryption_randomness_is_drawn_below_q_or_below_its_short_length(sk128, monkeypatch) -> None:
+    """r is uniform in [1, q) where the key's exponents are full length (q's own length: the 128-bit keys), and
+    in [1, 2^225) for a 2048-bit key's short ones: the bound handed to the system's randomness (r = draw + 1)."""
+    bounds = []
+    monkeypatch.setattr(public.secrets, "randbelow", lambda n: bounds.append(n) or n - 1)
+    full, short = sk128.public, secret.generate(2048, "ffdhe2048").public
+    assert full.randomness_bits == full.group.q.bit_length() and short.randomness_bits == 225
+    assert full.random_exponent() == full.group.q - 1 and full.random_exponents(2) == [int(full.group.q) - 1] * 2
+    assert short.random_exponent() == 2**225 - 1
+    assert bounds == [int(full.group.q) - 1] * 3 + [2**225 - 1]
+
+
 def test_key_generation_draws_again_until_1_lt_s_lt_q(monkeypatch) -> None:
     """s = 0 or 1 (or q and beyond) would be a key that hides nothing: such draws are thrown away, and the first
     draw inside (1, q) is the key, 2 included."""
