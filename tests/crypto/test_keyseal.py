@@ -280,3 +280,31 @@ def test_keygen_refuses_taken_outputs_before_asking_for_a_passphrase(tmp_path: P
     assert_one_line_error(proc, "k.key already exists")
     with pytest.raises(KeyFileError, match="already exists"):
         keyfiles.save_key_pair(secret.generate(128), tmp_path / "k", passphrase=lambda: pytest.fail("asked"))
+
+
+_LOW_MEMORY = """
+import resource, sys
+from encmc_cli.crypto import keyseal
+from encmc_cli.errors import KeyFileError
+size = int(next(line for line in open("/proc/self/status") if line.startswith("VmSize")).split()[1]) * 1024
+resource.setrlimit(resource.RLIMIT_AS, (size + (64 << 20), size + (64 << 20)))  # 64 MiB more than now
+sealed = {"kdf": "scrypt", "cipher": "aes-256-gcm", "n": 1 << 17, "r": 8, "p": 1, "salt": "00" * 16,
+          "nonce": "00" * 12, "ciphertext": "00" * 48}
+try:
+    keyseal.unseal(sealed, b"passphrase", "fingerprint", "k.key")
+except KeyFileError as exc:
+    print("\\n".join(exc.template))
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the process's size from /proc")
+def test_scrypt_parameters_within_the_bound_but_not_in_memory_now_are_one_key_file_error() -> None:
+    """n = 2^17, r = 8 need 128 MiB (within encmc's 256): a process allowed 64 MiB more than it has hears that
+    this machine has not that memory now, and how much its parameters need, not a MemoryError."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", _LOW_MEMORY], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.splitlines() == [
+        "k.key: this machine has not the memory its scrypt parameters need (128 MiB)",
+        "free some memory, or re-seal the key with 'encmc seal' on a larger machine"], (proc.stdout, proc.stderr)
