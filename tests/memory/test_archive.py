@@ -595,6 +595,12 @@ def test_an_archive_whose_joint_no_reader_takes_is_never_written(tmp_path: Path,
         writer.write_archive(tmp_path / "x.h5", sk128.public, {"scenario": "x", "Ts": 0.02, "steps": 0}, specs, [],
                              iter([]))
     assert list(tmp_path.iterdir()) == []
+    # a long name is shown by its first 70 characters (the line stays readable), quoted as given
+    long = [dataclasses.replace(s, joint="j" * 65 + "x" * 10) for s in SPECS]
+    with pytest.raises(writer.EncmcError) as info:
+        writer.write_archive(tmp_path / "x.h5", sk128.public, {"scenario": "x", "Ts": 0.02, "steps": 0}, long, [],
+                             iter([]))
+    assert f"joint name {'j' * 65 + 'x' * 5!r} is not 1 to 64 letters" in info.value.template[0], info.value.template
 
 
 def test_a_small_keys_warning_points_at_the_code_that_opened_the_archive(recorded) -> None:
