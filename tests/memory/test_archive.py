@@ -261,6 +261,9 @@ def test_blocks_of_an_archive_opened_without_its_content_pass_check_membership(c
         assert "ciphertexts" not in [c.name for c in archive.checks]  # nor says it checked any
         with pytest.raises(ArchiveError, match="/signals/theta step 5 is not a valid ciphertext"):
             list(archive.blocks())
+    with reader.open_archive(copy, content=False) as archive:  # a plain stream checks membership unless told not to
+        with pytest.raises(ArchiveError, match="/signals/theta step 5 is not a valid ciphertext"):
+            list(archive.stream())
 
 
 def test_an_altered_history_dataset_fails_the_digest_of_an_unsigned_archive(copy: Path, tmp_path: Path) -> None:
