@@ -138,3 +138,13 @@ def test_another_version_is_refused_on_what_it_is_before_its_data_is_read(lab: P
     proc = run_encmc("replay", served.name, "--key", "k.key", "--pin", _version(lab / "v2.h5"), cwd=tmp_path)
     assert_one_line_error(proc, "motion.h5 is the version", "not the pinned")
     assert "fletcher32" not in proc.stderr
+
+
+def test_an_archive_whose_newest_entry_binds_no_metadata_cannot_be_pinned() -> None:
+    """A format-1 archive (its history entries carry no manifest of the metadata) pinned by its own version: the
+    version matches, but a pin would not hold its metadata, so it is refused, saying how to get a pinnable one."""
+    reference = Path(__file__).resolve().parents[1] / "data" / "reference-v1.h5"
+    with encmc.open_archive(reference) as archive:
+        version = archive.version
+    with pytest.raises(ArchiveError, match="cannot be pinned: its newest entry has no manifest of the metadata"):
+        open_trusted(reference, pin=version)
