@@ -7,8 +7,9 @@ its own ``benchmarks/bench.py`` in its own environment (``TREE/benchmarks/.venv`
 makes it), in rounds that alternate which tree goes first (A B, B A, ...), so that a slow phase of a noisy machine
 falls on both. Measured each turn: the bilateral step at 128 and 2048 bits (dense and sparse, median and p99,
 from ``bench_bilateral``), ``encmc record`` of the 15-s free session at 2048 bits (the whole command's wall time),
-and ``scale`` of a 10^5-step archive (ciphertexts per second). Printed: each figure's median over the rounds for each tree, its spread (the rounds'
-lowest and highest), and the ratio of the medians; with ``--out``, every round's figures as JSON.
+and ``scale`` of a 10^5-step archive (ciphertexts per second). Printed: each figure's median over the rounds for
+each tree, its spread (the rounds' lowest and highest), and the ratio of the medians; with ``--out``, every
+round's figures as JSON.
 
 How to read it: a ratio inside both trees' spreads is noise on this machine; only a ratio beyond them, in the
 same direction in every round, is a change.
