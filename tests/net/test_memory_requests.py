@@ -9,6 +9,8 @@ taken (a PUT at each signal rule's edge, a scaling by 0.5), and every ACK names 
 
 from __future__ import annotations
 
+import json
+import re
 import secrets
 import shutil
 import signal
@@ -27,6 +29,7 @@ from encmc_cli.memory.format import width
 from encmc_cli.memory.reader import open_archive
 from encmc_cli.net.memory_client import scale_message
 from encmc_cli.net.memory_service import MAX_JOBS, MAX_PIECE, _file_version, _json_safe, archive_name
+from encmc_cli.net.owners import RECORD
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
 from encmc_cli.net.transport import load_public
 from encmc_cli.roles.plant import decrypt_scalings
@@ -625,12 +628,11 @@ def test_an_owner_record_that_cannot_be_saved_is_logged_and_the_archive_is_store
     """A new archive's owner is recorded in the memory's owner record; when that record cannot be written (here a
     folder stands in its place, as a full disk would fail it), the archive is stored all the same and the log says
     that after a restart it is the admins'. A record that is saved is not reported."""
-    import json
-
+    record = memory.root / RECORD
     for name in ("saved", "unsaved"):
         if name == "unsaved":
-            (memory.root / ".owners.json").unlink()
-            (memory.root / ".owners.json").mkdir()
+            record.unlink()
+            record.mkdir()
         put = _put(sk128, name)
         assert _ask(client, put).kind == Kind.ACK
         assert _ask(client, Message(Kind.ROWS, put.session, 1, {"rows": 4}, _rows(sk128, 4))).kind == Kind.ACK
@@ -638,7 +640,7 @@ def test_an_owner_record_that_cannot_be_saved_is_logged_and_the_archive_is_store
         _logged(memory, f"put {name}.h5: 4 steps stored")
         if name == "saved":
             assert "could not be saved" not in memory.text()
-            assert list(json.loads((memory.root / ".owners.json").read_text())) == ["saved.h5"]
+            assert list(json.loads(record.read_text())) == ["saved.h5"]
     line = _logged(memory, "unsaved.h5: the owner record could not be saved")
     assert "after a restart it is the admins'" in line, line
     assert sorted(p.name for p in memory.root.glob("*.h5")) == ["saved.h5", "unsaved.h5"]
@@ -648,8 +650,6 @@ def test_a_scaling_is_logged_with_its_steps_and_rate(memory, client, stored, alp
     shutil.copy(stored, memory.root / "a.h5")
     reply = _ask(client, _scale(alpha, "a", out="b"))
     assert reply.kind == Kind.SCALED, reply.meta
-    import re
-
     logged = re.search(r"scale a\.h5 -> b\.h5: (\d+) steps, (\d+) ciphertexts/s", _logged(memory, "scale a.h5"))
     assert logged and int(logged[1]) == reply.meta["steps"] and int(logged[2]) > 0, memory.text()
 

@@ -28,7 +28,7 @@ from encmc_cli.net.protocol import Kind, Message, decode
 from encmc_cli.net.transport import Client, Server, load_identity, load_public
 from encmc_cli.sim.scenarios import get_scenario
 
-from test_memory_service import _put, _rows
+from test_memory_service import _ask, _put, _rows
 
 tkeys = netkit.tkeys
 
@@ -63,6 +63,7 @@ def memory(tmp_path, tkeys):  # noqa: ANN001, ANN201
 
 
 def _send(client: Client, msg: Message) -> None:
+    """Send without waiting (the reply is read later, or comes only once the disk moves again)."""
     client.socket.send_multipart(msg.frames())
 
 
@@ -81,11 +82,9 @@ def test_a_writer_a_window_behind_abandons_its_upload_and_the_memory_serves_on(s
     lock = h5py._objects.phil  # what every h5py call takes first: the writer stops at its first one
     lock.acquire()
     try:
-        _send(client, put)
-        assert _reply(client).kind == Kind.ACK
+        assert _ask(client, put).kind == Kind.ACK
         for step in range(1, WINDOW + 2):  # each block waits for its ACK: the client keeps within any window
-            _send(client, Message(Kind.ROWS, put.session, step, {"rows": 4}, block))
-            ack = _reply(client)
+            ack = _ask(client, Message(Kind.ROWS, put.session, step, {"rows": 4}, block))
             assert (ack.kind, ack.step) == (Kind.ACK, step), ack.meta
         _send(client, Message(Kind.ROWS, put.session, WINDOW + 2, {"rows": 4}, block))
         deadline = time.monotonic() + 20  # the memory drops the upload at once, then waits for its writer
@@ -102,9 +101,7 @@ def test_a_writer_a_window_behind_abandons_its_upload_and_the_memory_serves_on(s
     assert kept(service.root) == [] and not list(service.root.glob("*.h5"))
     assert f"put stalled.h5: more than {WINDOW} blocks were sent ahead of their ACKs after {4 * (WINDOW + 1)} rows; " \
            "nothing stored" in lines, lines
-    listing = Message(Kind.LIST, secrets.token_bytes(16), 1, {})
-    _send(client, listing)
-    reply = _reply(client)
+    reply = _ask(client, Message(Kind.LIST, secrets.token_bytes(16), 1, {}))
     assert reply.kind == Kind.LISTING and reply.meta["archives"] == [], reply.meta
 
 
