@@ -77,6 +77,18 @@ def _sparse_signal(f: h5py.File) -> None:  # a signal declaring 2^30 steps it ne
     f["session"].attrs["steps"] = 2**30
 
 
+def _soft_link(f: h5py.File) -> None:  # θ's rows read through a link to τ̂e's: same shape, another signal
+    del f["signals/theta/ciphertext"]
+    f["signals/theta/ciphertext"] = h5py.SoftLink("/signals/tau_ext/ciphertext")
+
+
+def _external_link(f: h5py.File) -> None:  # θ's rows read from another file, here an exact copy of this one
+    copy = Path(f.filename).with_name("elsewhere.h5")
+    shutil.copy(f.filename, copy)
+    del f["signals/theta/ciphertext"]
+    f["signals/theta/ciphertext"] = h5py.ExternalLink(str(copy), "/signals/theta/ciphertext")
+
+
 def _undeclared(f: h5py.File) -> None:
     f.create_dataset("extra", data=np.zeros(8, np.uint8))
 
@@ -107,6 +119,8 @@ CRAFTED = {
                                                        "verifies"),
     "a signal of 2^30 steps never stored": (_sparse_signal, "/ciphertext declares 34,359,738,368 bytes of data, more "
                                                            "than the file's"),
+    "a signal's rows a link within the file": (_soft_link, "/signals/theta/ciphertext is a link, not a dataset"),
+    "a signal's rows a link to another file": (_external_link, "/signals/theta/ciphertext is a link, not a dataset"),
     "a dataset the format does not declare": (_undeclared, "/extra is a dataset the archive format does not declare"),
     "a scaling without its Enc(α)": (_scale_without_alpha, "/history/0001 (scale) has no ciphertext row alpha_tau_ext"),
     "a scaling whose gain is text": (_scale_with_bad_gain, "attribute 'gain_alpha' of /history/0001 (scale) is missing "

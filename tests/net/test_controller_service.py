@@ -28,6 +28,7 @@ from encmc_cli.crypto.public import public_fields
 from encmc_cli.memory.format import width
 from encmc_cli.net.protocol import HEADER, MAGIC, VERSION, Kind, Message, decode
 from encmc_cli.net.transport import load_public
+from encmc_cli.net.verifier import INLINE_BITS
 from encmc_cli.roles.plant import LoopOptions, PlantSide
 from encmc_cli.sim.design import controller_matrix
 from encmc_cli.sim.scenarios import get_scenario
@@ -347,6 +348,26 @@ def _children(pid: int) -> set[int]:
     return {int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()}
 
 
+def _group_workers(pid: int) -> set[int]:
+    return {child for child in _children(pid) if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes()}
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads a process's children from /proc")
+@pytest.mark.parametrize("max_fresh_bits, workers", [(str(INLINE_BITS + 1), 1), (str(INLINE_BITS), 0)])
+def test_the_group_worker_starts_with_a_service_whose_groups_may_need_it_and_only_then(tkeys, services,
+                                                                                       max_fresh_bits, workers):
+    """A service that may be sent a fresh group above the inline tests' size starts its worker process with
+    itself, before any client (its start-up takes most of a second, which the first such key must not wait for);
+    one whose largest fresh group is tested inline never starts one."""
+    service = services("controller", tkeys["controller"], "--max-fresh-bits", max_fresh_bits)
+    deadline = time.monotonic() + (10 if workers else 2)  # the absent worker: given the time the present one takes
+    while len(_group_workers(service.proc.pid)) < workers and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if not workers:
+        time.sleep(2)
+    assert len(_group_workers(service.proc.pid)) == workers and service.proc.poll() is None
+
+
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads a process's children from /proc")
 def test_a_service_stopped_while_it_tests_a_group_stops_at_once_and_tells_the_waiting_client(tkeys, services):
     """SIGTERM while the worker process has seconds of Miller-Rabin to go: the service ends its worker, answers
@@ -359,8 +380,7 @@ def test_a_service_stopped_while_it_tests_a_group_stops_at_once_and_tells_the_wa
     deadline = time.monotonic() + 10
     while "testing a fresh 11213-bit group" not in service.text() and time.monotonic() < deadline:
         time.sleep(0.05)
-    workers = {pid for pid in _children(service.proc.pid)
-               if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()}
+    workers = _group_workers(service.proc.pid)
     assert len(workers) == 1, "no worker process tests the group"
     time.sleep(0.5)  # the test under way (it takes seconds)
     asked = time.monotonic()
