@@ -220,11 +220,14 @@ class PlantSide:
         """The ciphertexts sent this step in each used column of ξ ((used, 2, limbs), the fast Dec+'s order), from
         this side's last send and ``other``; None where they are not of the usual kind (the reference decides)."""
         sent = self._sent
-        if not (sent is not None and type(other) is CipherArray and len(other.shape) == 1
-                and other.data.dtype == sent.data.dtype and other.data.shape[1:] == sent.data.shape[1:]
-                and 0 < self._column_reach <= sent.size + other.size):
+        if sent is None or type(other) is not CipherArray:
             return None
-        return np.concatenate((sent.data, other.data))[self._column_index]
+        mine, theirs = sent.data, other.data
+        if not (len(other.shape) == 1 and theirs.dtype == mine.dtype and theirs.shape[1:] == mine.shape[1:]
+                and 0 < self._column_reach <= len(mine) + len(theirs)):
+            return None
+        # take() along the rows, not fancy indexing: a third of its time on arrays this small, twice a period
+        return np.concatenate((mine, theirs)).take(self._column_index, axis=0)
 
     def _check_honest(self, products: CipherArray, other: object) -> None:
         """SafeStop unless ``products`` are exactly Enc(Φ) ⊗ Enc(ξ) of this step: ξ gathered from this side's last
