@@ -12,7 +12,8 @@ from encmc_cli.api.keys import KeyLike, secret_key
 from encmc_cli.api.options import Outputs, PathLike, Remote, Trust, trust_parts
 from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.infra.atomic import check_writable
-from encmc_cli.memory.export import check_table_path, write_table
+from encmc_cli.memory.export import export_format, write_table
+from encmc_cli.memory.joint_states import TOPIC, write_joint_states
 from encmc_cli.memory.provenance import history_failure, load_trusted
 from encmc_cli.memory.reader import Archive, inspect_archive
 from encmc_cli.memory.reader import open_archive as _open_archive
@@ -140,9 +141,12 @@ def _inspect(archive: Path, verify: bool, trusted: list[str]) -> tuple[dict[str,
 
 
 def export(archive: PathLike, key: KeyLike, out: PathLike | Outputs,
-           trust: Trust | list[PathLike] | tuple[PathLike, ...] = (), remote: Remote = Remote()) -> dict[str, Any]:
-    """Decrypt an archive with the secret key to .csv or .npz (t, theta, tau_ext in SI units); the plant side's
-    privilege. The archive is verified (content, and with ``trust`` its signatures) before a row is decrypted.
+           trust: Trust | list[PathLike] | tuple[PathLike, ...] = (), remote: Remote = Remote(),
+           file_format: str | None = None) -> dict[str, Any]:
+    """Decrypt an archive with the secret key to a table (.csv or .npz: t, theta, tau_ext in SI units) or to ROS 2
+    joint states (.mcap: one ``sensor_msgs/msg/JointState`` per step, :mod:`encmc_cli.memory.joint_states`); the
+    plant side's privilege. The archive is verified (content, and with ``trust`` its signatures) before a row is
+    decrypted; the output is written atomically, mode 0600.
 
     Parameters
     ----------
@@ -151,17 +155,19 @@ def export(archive: PathLike, key: KeyLike, out: PathLike | Outputs,
     key : SecretKey, path or KeyFile
         The secret key of the archive's public key.
     out : str, path or Outputs
-        The table to write (.csv or .npz); an :class:`Outputs` with ``force`` overwrites one.
+        The file to write (.csv, .npz or .mcap); an :class:`Outputs` with ``force`` overwrites one.
     trust : list of paths, or Trust
         Signers' public key files the history's signatures must be of; a :class:`Trust` can also pin the
         version (the digest ``inspect`` prints), refusing any other.
     remote : Remote
         With a memory address: the memory's key and this client's identity.
+    file_format : str, optional
+        ``"csv"``, ``"npz"`` or ``"mcap"``; ``out``'s suffix must name the same (default: the one it names).
 
     Returns
     -------
     dict
-        What was written: path, steps, columns, units.
+        What was written: path, format, steps, columns, units (and for .mcap: topic, messages, joints).
 
     Examples
     --------
@@ -173,15 +179,23 @@ def export(archive: PathLike, key: KeyLike, out: PathLike | Outputs,
     """
     outputs = out if isinstance(out, Outputs) else Outputs(out)
     target = Path(outputs.path)
-    check_table_path(target, "export to", "name the output .csv or .npz")
+    kind = export_format(target, file_format)
     check_writable(target, outputs.force, protect_keys=True, inputs=() if is_memory(archive) else (Path(archive),))
     sk = secret_key(key)
     keys, pin = trust_parts(trust)
     with local_copy(archive, remote.memory_key, remote.identity) as local, open_trusted(local, keys, pin=pin) as opened:
         data = decrypt_signals(opened, sk)
         units = {"t": "s", **{name: spec.unit for name, spec in opened.signals.items()}}
-        write_table(target, data, units, outputs.force)
-        return {"path": str(target), "steps": opened.steps, "columns": list(data), "units": units}
+        result = {"path": str(target), "format": kind, "steps": opened.steps, "columns": list(data), "units": units}
+        if kind != "mcap":
+            write_table(target, data, units, outputs.force)
+            return result
+        joints = list(dict.fromkeys(spec.joint for spec in sorted(opened.signals.values(), key=lambda s: s.index)))
+        about = {"source": Path(str(archive)).name, "format_version": str(opened.format_version),
+                 "Ts": repr(float(opened.session["Ts"])), "steps": str(opened.steps), "joints": ",".join(joints),
+                 "units": "position rad, effort N m (the leader's θ and τ̂e, after the archive's edits)"}
+        messages = write_joint_states(target, data, joints, about, outputs.force)
+        return {**result, "topic": TOPIC, "messages": messages, "joints": joints}
 
 
 def list_archives(memory: str, remote: Remote = Remote()) -> list[dict[str, Any]]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
@@ -83,13 +84,20 @@ def inspect(
         raise fail(what, fix)
 
 
-@app.command(short_help="Decrypt an archive to CSV or NumPy.")
+#: The formats of ``encmc export --format``: memory.export.EXPORT_FORMATS, written out so that the command line's
+#: start does not import NumPy (a test holds the two equal)
+ExportFormat = Enum("ExportFormat", {name: name for name in ("csv", "npz", "mcap")}, type=str)  # type: ignore[misc]
+
+
+@app.command(short_help="Decrypt an archive to CSV, NumPy or MCAP.")
 @reports_errors
 def export(
     file: str = typer.Argument(..., metavar="ARCHIVE", help="Archive to decrypt." + inputs.ARCHIVE_HELP),
     key: Path = typer.Option(..., "--key", help="Secret key PREFIX.key matching the archive."),
     passphrase_file: Optional[Path] = inputs.PassphraseOption,
-    out_file: Path = typer.Option(..., "--out", help="OUT.csv or OUT.npz."),
+    out_file: Path = typer.Option(..., "--out", help="OUT.csv, OUT.npz or OUT.mcap."),
+    file_format: Optional[ExportFormat] = typer.Option(  # type: ignore[valid-type]
+        None, "--format", help="csv, npz or mcap (ROS 2 JointState messages) [default: --out's suffix]."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing output."),
     trust: list[Path] = inputs.TrustOption,
     pin: Optional[str] = inputs.PinOption,
@@ -97,12 +105,17 @@ def export(
     identity: Optional[Path] = inputs.ClientIdentityOption,
     as_json: bool = inputs.JsonOption,
 ) -> None:
-    """Decrypt an archive with the secret key to CSV or NumPy (t, theta, tau_ext in SI units)."""
+    """Decrypt an archive with the secret key to CSV or NumPy (t, theta, tau_ext in SI units), or to MCAP for the
+    ROS 2 tools (one sensor_msgs/msg/JointState per step on /leader/joint_states: Foxglove, PlotJuggler)."""
     result = api.export(inputs.archive(file), api.KeyFile(key, inputs.passphrase(passphrase_file)),
                         api.Outputs(out_file, force), trust=api.Trust(trust, pin),
-                        remote=api.Remote(memory_key=memory_key, identity=identity))
+                        remote=api.Remote(memory_key=memory_key, identity=identity),
+                        file_format=file_format.value if file_format is not None else None)
     if as_json:
         emit_json(result)
+    elif result["format"] == "mcap":
+        out.print(f"wrote {result['path']}: {result['messages']} JointState messages on {result['topic']}, "
+                  f"joints {', '.join(result['joints'])} (position [rad], effort [N m])", markup=False)
     else:
         out.print(f"wrote {result['path']}: {result['steps']} steps, columns "  # units like [s] are not markup
                   + ", ".join(f"{c} [{result['units'][c]}]" for c in result["columns"]), markup=False)

@@ -49,7 +49,7 @@ def one_line(text: str) -> str:
 
 
 #: The command line's flag for each API parameter an error names where it is not --NAME-WITH-DASHES.
-FLAGS = {"exponents": "--exponent", "passphrase": "--passphrase-file"}
+FLAGS = {"exponents": "--exponent", "passphrase": "--passphrase-file", "file_format": "--format"}
 
 
 def flag(parameter: str) -> str:

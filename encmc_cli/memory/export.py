@@ -36,3 +36,26 @@ def write_table(out: Path, columns: dict[str, np.ndarray], units: dict[str, str]
         else:
             with open(tmp, "wb") as f:
                 np.savez(f, **columns, units=np.array([f"{k}:{v}" for k, v in (units or {}).items()]))
+
+
+#: What ``encmc export`` writes, by name: a table (.csv, .npz) or ROS 2 joint states (.mcap,
+#: :mod:`encmc_cli.memory.joint_states`).
+EXPORT_FORMATS = ("csv", "npz", "mcap")
+
+
+def export_format(out: Path, file_format: str | None = None) -> str:
+    """The format an export to ``out`` is written in: ``file_format`` where given (which ``out``'s suffix must then
+    name too: a file's name says what it holds), else the one ``out``'s suffix names; refused, before any work,
+    where neither names one of :data:`EXPORT_FORMATS`."""
+    suffix = Path(out).suffix.lower()[1:]
+    if file_format is None:
+        if suffix not in EXPORT_FORMATS:
+            raise ParameterError(f"cannot export to '{Path(out).name}'", "name the output .csv, .npz or .mcap")
+        return suffix
+    if file_format not in EXPORT_FORMATS:
+        raise ParameterError(f"«file_format» {str(file_format)[:20]!r} is not a format encmc exports",
+                             f"choose one of {', '.join(EXPORT_FORMATS)}")
+    if suffix != file_format:
+        raise ParameterError(f"«out» '{Path(out).name}' does not name a .{file_format} file",
+                             f"name it {Path(out).stem}.{file_format}, or leave out «file_format»")
+    return file_format

@@ -92,7 +92,8 @@ def test_export_refuses_the_wrong_key_and_bad_outputs(workdir: Path) -> None:
                           "is not the archive's")
     assert_one_line_error(run_encmc("export", "c.h5", "--key", "k.pub", "--out", "w.csv", cwd=workdir),
                           "is a public key")
-    assert_one_line_error(run_encmc("export", "c.h5", "--key", "k.key", "--out", "w.txt", cwd=workdir), ".csv or .npz")
+    assert_one_line_error(run_encmc("export", "c.h5", "--key", "k.key", "--out", "w.txt", cwd=workdir),
+                          ".csv, .npz or .mcap")
     assert not (workdir / "w.csv").exists() and not (workdir / "w.txt").exists()
     (workdir / "exists.csv").write_text("keep")
     assert_one_line_error(run_encmc("export", "c.h5", "--key", "k.key", "--out", "exists.csv", cwd=workdir),
