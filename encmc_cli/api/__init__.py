@@ -26,12 +26,12 @@ from encmc_cli.api.keys import (MAX_BITS, MIN_BITS, KeyLike, check_bits, generat
 from encmc_cli.api.options import EditOptions, KeyFile, Loop, Outputs, Passphrase, PathLike, Remote, Trust
 from encmc_cli.api.record import default_archive_path, record
 from encmc_cli.api.replay import replay
-from encmc_cli.api.scenarios import build_scenario, scenarios
+from encmc_cli.api.scenarios import build_scenario, list_robots, scenarios
 from encmc_cli.api.studies import study_delay, study_quantization
 
-__all__ = ["Alpha", "EditOptions", "KeyFile", "KeyLike", "Loop", "MAX_BITS", "MIN_BITS", "Outputs", "Passphrase",
-           "PathLike", "Remote", "Trust", "build_scenario", "check_bits", "concat", "cut", "default_archive_path",
-           "export",
-           "generate_key", "inspect", "list_archives", "load_key", "load_public_key", "open_archive", "open_trusted",
-           "record", "replay", "retime", "save_key", "scale", "scenarios", "seal_key", "secret_key", "selfcheck",
-           "study_delay", "study_quantization", "unseal_key"]
+__all__ = ["Alpha", "EditOptions", "KeyFile", "KeyLike", "Loop", "MAX_BITS", "MIN_BITS", "Outputs",
+           "Passphrase", "PathLike", "Remote", "Trust", "build_scenario", "check_bits", "concat", "cut",
+           "default_archive_path", "export", "generate_key", "inspect", "list_archives", "list_robots",
+           "load_key", "load_public_key", "open_archive", "open_trusted", "record", "replay", "retime",
+           "save_key", "scale", "scenarios", "seal_key", "secret_key", "selfcheck", "study_delay",
+           "study_quantization", "unseal_key"]

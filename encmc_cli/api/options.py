@@ -6,8 +6,8 @@ default)."""
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -60,7 +60,10 @@ class Loop:
     ``separate_plants`` (the two plant sides on separate computers, no shared decryption hints); with a remote
     controller, ``max_misses`` consecutive periods without its reply (zero current in each) end the run
     (default ``net.max_misses``); for a replay, ``follower`` "encrypted" or "plaintext" (the paper's Remark 2:
-    the controller unencrypted on the plant side); ``on_step(done, total)`` after each step."""
+    the controller unencrypted on the plant side); ``on_step(done, total)`` after each step. ``robot``: the arms
+    it drives, by the name ``encmc robots`` lists (a simulation, which is the scenario's ``robot.model``, or an
+    installed driver, :mod:`encmc_cli.robots.registry`), with ``robot_options`` (KEY: VALUE strings) for a
+    driver [default: the scenario's simulation]."""
 
     realtime: bool = False
     sparse: bool = False
@@ -68,6 +71,8 @@ class Loop:
     max_misses: int | None = None
     follower: str = "encrypted"
     on_step: Callable[[int, int], None] | None = None
+    robot: str | None = None
+    robot_options: Mapping[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,8 @@ from pathlib import Path
 
 from encmc_cli.api.keys import KeyLike, secret_key, signer
 from encmc_cli.api.options import Loop, Outputs, PathLike, Remote
-from encmc_cli.api.running import (check_memory_output_name, check_new_archive, controllers, loop_options,
-                                   progress)
+from encmc_cli.api.running import (check_memory_output_name, check_new_archive, controllers, driven_arms, loop_options,
+                                   progress, robot_choice)
 from encmc_cli.api.scenarios import build_scenario
 from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.infra.atomic import check_writable
@@ -32,7 +32,8 @@ __all__ = ["record", "default_archive_path"]
 def record(key: KeyLike, scenario: str | Scenario = "free", out: PathLike | Outputs | None = None,
            loop: Loop = Loop(), remote: Remote = Remote(), sign_key: Signer | PathLike | None = None,
            truth: PathLike | None = None) -> Recording:
-    """Record a simulated bilateral session through the encrypted saving loop into an archive.
+    """Record a bilateral session through the encrypted saving loop into an archive: simulated, or on the arms of
+    a driver (``loop.robot``).
 
     The plant sides hold ``key``, the controller sides only Enc(Φ) and ciphertexts; Enc(θ_l) and Enc(τ̂e_l)
     stream into the archive with bounded memory.
@@ -49,7 +50,9 @@ def record(key: KeyLike, scenario: str | Scenario = "free", out: PathLike | Outp
         service (the rows stream there as the loop runs; it publishes the archive only when complete). An
         :class:`Outputs` also says ``force`` (overwrite) and ``plot``/``pdf`` (panels (a)-(d) into a folder).
     loop : Loop
-        ``realtime``, ``sparse``, ``separate_plants``, ``max_misses`` and ``on_step(done, total)``.
+        ``realtime``, ``sparse``, ``separate_plants``, ``max_misses``, ``on_step(done, total)``, and ``robot``
+        with ``robot_options``: a simulation or an installed driver by name (``encmc robots``); a driver makes
+        the leader and the follower, and its joints' limits are the bounds the archive declares.
     remote : Remote
         The controller service that runs both controller sides (``controller``, ``controller_key``), the
         memory's key for an ``encmc://`` archive (``memory_key``), and this client's ``identity``.
@@ -75,6 +78,7 @@ def record(key: KeyLike, scenario: str | Scenario = "free", out: PathLike | Outp
     (10, (10,))
     """
     chosen = build_scenario(scenario) if isinstance(scenario, str) else scenario
+    chosen, driver = robot_choice(chosen, loop)
     outputs = out if isinstance(out, Outputs) else Outputs(out)
     to_memory = is_memory(outputs.path)
     if outputs.path is not None and not to_memory and not os.path.lexists(outputs.path):
@@ -99,19 +103,23 @@ def record(key: KeyLike, scenario: str | Scenario = "free", out: PathLike | Outp
             address, client = memory_client(stack, outputs.path, remote.memory_key, remote.identity)
             from encmc_cli.net.memory_client import remote_writer
 
-            target, writer, figure_path = Path(address.name), remote_writer(client, address.name), None
+            target, writer = Path(address.name), remote_writer(client, address.name)
         else:
             if remote.memory_key is not None:
                 raise ParameterError("«memory_key» without a memory address", "give «out» encmc://HOST:PORT/NAME")
             target = Path(outputs.path) if outputs.path is not None else default_archive_path(chosen.name, stack)
             check_new_archive(target, outputs.force)
-            joints = [joint.name for joint in robot_joints(chosen)]
             writer = write_archive
-            figure_path = figure_target(outputs.plot, f"{target.stem}-saving", outputs.force, outputs.pdf, joints)
+        # a driver's arms, opened once the outputs are checked (and released however this ends)
+        robots = tuple(driven_arms(stack, driver, ("leader", "follower"), loop)) if driver else None
+        joints = [joint.name for joint in (robots[0].joints if robots else robot_joints(chosen))]
+        figure_path = None if to_memory else figure_target(outputs.plot, f"{target.stem}-saving", outputs.force,
+                                                           outputs.pdf, joints)
         result = record_session(chosen, sk, target, force=outputs.force, on_step=progress(loop.on_step, chosen.steps),
                                 options=options, clock=clock, sign=sign,
-                                controllers=controllers(stack, remote, sk, clock), writer=writer)
-    result.metrics["seed"] = chosen.trajectory.seed  # shown to the user, never stored in the archive
+                                controllers=controllers(stack, remote, sk, clock), writer=writer, robots=robots)
+    # shown to the user, never stored in the archive; a driver's leader has a real operator, and no seed
+    result.metrics["seed"] = chosen.trajectory.seed if driver is None else None
     if truth is not None:
         write_truth(Path(truth), result.joint_traces, sk.public.fingerprint, result.metrics["recording_id"],
                     force=outputs.force)

@@ -12,7 +12,7 @@ import numpy as np
 from encmc_cli.api.archives import open_trusted
 from encmc_cli.api.keys import KeyLike, secret_key
 from encmc_cli.api.options import Loop, Outputs, PathLike, Remote, Trust, trust_parts
-from encmc_cli.api.running import controllers, loop_options, progress
+from encmc_cli.api.running import controllers, driven_arms, loop_options, progress, robot_choice
 from encmc_cli.config import scenario_parameter
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ArchiveError, EncmcError, ParameterError
@@ -28,6 +28,7 @@ from encmc_cli.net.addresses import canonical, is_memory, local_copy
 from encmc_cli.plots import figure_target, write_figures
 from encmc_cli.results import Replay
 from encmc_cli.robots.mujoco import MODELS
+from encmc_cli.robots.registry import DRIVER_PREFIX
 from encmc_cli.sim.scenarios import Scenario, get_scenario
 
 __all__ = ["replay"]
@@ -64,7 +65,9 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
         ``force`` and ``plot``/``pdf`` (panels (e)-(h) into a folder).
     loop : Loop
         ``realtime``, ``sparse``, ``max_misses``, ``follower`` ("plaintext": the paper's Remark 2, the archive
-        decrypted on the plant side and the follower's controller run there unencrypted) and ``on_step``.
+        decrypted on the plant side and the follower's controller run there unencrypted), ``on_step``, and
+        ``robot`` with ``robot_options``: the follower, a simulation or an installed driver by name (``encmc
+        robots``) [default: the archive's simulation; an archive recorded on a driver needs it named].
     remote : Remote
         The follower's controller side on a service (``controller``, ``controller_key``), the memory's key for
         an ``encmc://`` archive (``memory_key``), and this client's ``identity``.
@@ -119,25 +122,45 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         # checked before any work: the figures of an arm of several joints are one per joint
         figure_path = figure_target(outputs.plot, f"{source.stem}-loading", outputs.force, outputs.pdf,
                                     str(opened.session.get("joints", "yaw")).split(","))
-        chosen = _scenario(opened, source, scenario, overrides)
+        chosen, driver = _scenario(opened, source, scenario, overrides, loop)
         reference = _truth(truth, opened, sk)
         options = loop_options(dataclasses.replace(loop, separate_plants=False), chosen.Ts)  # one plant side
         clock = RealtimeClock(chosen.Ts) if loop.realtime else None
+        ctrls = controllers(stack, remote, sk, clock)
+        # a driver's follower, opened once everything else is checked (and released however this ends)
+        robot = driven_arms(stack, driver, ("follower",), loop)[0] if driver else None
         result = replay_archive(chosen, sk, opened, on_step=progress(loop.on_step, opened.steps), options=options,
-                                clock=clock, controllers=controllers(stack, remote, sk, clock), truth=reference,
-                                plaintext=loop.follower == "plaintext")
+                                clock=clock, controllers=ctrls, truth=reference,
+                                plaintext=loop.follower == "plaintext", robot=robot)
     if outputs.path is not None:
         _write_result(result, Path(outputs.path), outputs.force)
     write_figures(result, figure_path, outputs.pdf, outputs.force)
     return result
 
 
-def _scenario(opened: Archive, source: Path, scenario: str | None, overrides: dict[str, Any] | None) -> Scenario:
-    """The replay's scenario: the recorded one (or ``scenario``) on the archive's arm, at its Ts, for its length,
-    with ``overrides``."""
-    chosen = get_scenario(scenario or str(opened.session["scenario"]))
+def _scenario(opened: Archive, source: Path, scenario: str | None, overrides: dict[str, Any] | None,
+              loop: Loop) -> tuple[Scenario, str | None]:
+    """(the replay's scenario, the driver's name or None): the recorded scenario (or ``scenario``) on the
+    archive's arm (or ``loop.robot``), at its Ts, for its length, with ``overrides``."""
+    if loop.robot is not None and (overrides or {}).get("robot.model", loop.robot) != loop.robot:
+        raise ParameterError(f"«robot» {loop.robot} and «set:robot.model» {overrides['robot.model']} name two "
+                             "robots", "give one of them")
+    base, driver = robot_choice(get_scenario(scenario or str(opened.session["scenario"])), loop)
+    stored = str(opened.session.get("robot", "builtin"))
+    if driver is not None:  # the archive's joints must be the driver's (the loop checks them)
+        timing = {} if "controller.Ts" in (overrides or {}) else {"controller.Ts": _archive_ts(opened)}
+        chosen = base.override({**timing, **(overrides or {})})
+        return chosen.override({"duration": opened.steps * chosen.Ts}), driver
+    if loop.robot is not None:  # a simulation named: as «set:robot.model»
+        overrides = {**(overrides or {}), "robot.model": loop.robot}
+    if stored.startswith(DRIVER_PREFIX) and "robot.model" not in (overrides or {}):
+        name = stored[len(DRIVER_PREFIX):]
+        raise ParameterError(f"{source} was recorded on the driver {name[:60]}",
+                             f"replay it on that driver: «robot» {name[:60]} (with its «robot_options»), or on a "
+                             "simulation with «robot»")
+    chosen = base
     # the arm the motion was recorded on (archives before version 4: the built-in one-axis arm)
-    robot = {"robot.model": str(opened.session.get("robot", "builtin"))}
+    robot = {"robot.model": stored}
     if robot["robot.model"] == EXTERNAL_ROBOT and "robot.model" not in (overrides or {}):
         raise ParameterError(f"{source} was recorded on robots of one's own (record_session(robots=...))",
                              "replay it on such a robot with encmc_cli.loops.loading.loading_steps("
@@ -158,7 +181,7 @@ def _scenario(opened: Archive, source: Path, scenario: str | None, overrides: di
     chosen = chosen.override({**robot, **timing, **(overrides or {})})
     chosen = chosen.override({"duration": opened.steps * chosen.Ts})
     _check_robot(opened, chosen)
-    return chosen
+    return chosen, None
 
 
 def _write_result(result: Replay, path: Path, force: bool) -> None:

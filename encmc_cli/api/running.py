@@ -17,9 +17,12 @@ from encmc_cli.errors import EncmcWarning, ParameterError
 from encmc_cli.infra.atomic import check_writable
 from encmc_cli.loops.clock import RealtimeClock, realtime_options
 from encmc_cli.memory.writer import check_archive_name
+from encmc_cli.robots.registry import Opened, check_choice, open_arms
 from encmc_cli.roles.plant import LoopOptions
+from encmc_cli.sim.scenarios import Scenario
 
-__all__ = ["REPLY_SHARE", "loop_options", "controllers", "progress", "check_new_archive", "check_memory_output_name"]
+__all__ = ["REPLY_SHARE", "loop_options", "controllers", "progress", "check_new_archive", "check_memory_output_name",
+           "robot_choice", "driven_arms"]
 
 #: On the wall clock, the share of a period by whose end a remote controller side's reply must have come.
 REPLY_SHARE = 0.9
@@ -75,3 +78,33 @@ def check_memory_output_name(out: PathLike) -> None:
     """A new archive on a memory named like another format is refused here, as the memory would (the name as
     given: the address's parser has already added '.h5')."""
     check_archive_name(Path(str(out).rsplit("/", 1)[-1]))
+
+
+def robot_choice(scenario: Scenario, loop: Loop) -> tuple[Scenario, str | None]:
+    """(the scenario, the driver's name or None) of ``loop.robot``: a simulation becomes the scenario's
+    ``robot.model`` (refused where the scenario names another), a driver is named for :func:`driven_arms`; no
+    ``robot``: the scenario's own simulation. Checked before any work."""
+    if loop.robot is None:
+        if loop.robot_options:
+            raise ParameterError("«robot_options» without «robot»", "name the driver they are for")
+        return scenario, None
+    if not isinstance(loop.robot, str):
+        raise ParameterError(f"«robot» must be a name, not {type(loop.robot).__name__}", "see 'encmc robots'")
+    options = dict(loop.robot_options)
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in options.items()):
+        raise ParameterError("«robot_options» must map names to strings", "give them as KEY=VALUE")
+    if check_choice(loop.robot, options) == "driver":
+        return scenario, loop.robot
+    if scenario.robot.model not in (default("robot.model"), loop.robot):
+        raise ParameterError(f"«robot» {loop.robot} and «set:robot.model» {scenario.robot.model} name two robots",
+                             "give one of them")
+    return scenario.override({"robot.model": loop.robot}), None
+
+
+def driven_arms(stack: contextlib.ExitStack, driver: str, arms: tuple[str, ...], loop: Loop) -> list[Opened]:
+    """The driver's robots for ``arms``, each released (zero current, closed) when ``stack`` closes unless the
+    loop has released it."""
+    opened = open_arms(driver, arms, dict(loop.robot_options))
+    for robot in opened:
+        stack.callback(robot.release)
+    return opened

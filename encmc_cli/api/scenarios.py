@@ -8,9 +8,10 @@ from typing import Any
 
 from encmc_cli.config import SCENARIO_PARAMETERS, TUNABLES, scenario_parameter
 from encmc_cli.errors import ParameterError
+from encmc_cli.robots.registry import catalog
 from encmc_cli.sim.scenarios import SCENARIOS, Scenario, get_scenario
 
-__all__ = ["scenarios", "build_scenario"]
+__all__ = ["scenarios", "build_scenario", "list_robots"]
 
 
 def scenarios() -> dict[str, Any]:
@@ -91,3 +92,24 @@ def build_scenario(name: str = "free", duration: float | None = None, seed: int 
         first = scenario_parameter("trajectory.seed").parse(changes["trajectory.seed"])
         changes["trajectory2.seed"] = (first + 1) % 2**128
     return get_scenario(name).override(changes)
+
+
+def list_robots() -> list[dict[str, Any]]:
+    """The robots ``record`` and ``replay`` can drive (``Loop(robot=NAME)``, ``--robot NAME``): encmc's
+    simulations and the drivers installed packages register (:mod:`encmc_cli.robots.registry`), as ``encmc
+    robots --json`` prints them.
+
+    Returns
+    -------
+    list of dict
+        Per robot: ``name``, ``kind`` ("simulation" or "driver"), ``joints`` (a simulation's joint names; None
+        for a driver, whose joints are known once it is opened), ``about``; for a driver also ``package`` and
+        ``hidden`` (a simulation of the same name wins).
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc
+    >>> [(r["name"], r["joints"]) for r in encmc.list_robots() if r["kind"] == "simulation"][:2]
+    [('builtin', ['yaw']), ('yaw', ['yaw'])]
+    """
+    return catalog()

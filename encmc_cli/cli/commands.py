@@ -18,7 +18,7 @@ COMMANDS = {
     "record": "loops", "inspect": "archives", "scale": "archives", "retime": "archives", "cut": "archives",
     "concat": "archives", "replay": "loops", "export": "archives",
     "serve": "serve", "list": "archives",
-    "scenarios": "scenarios", "study": "study", "demo": "demo",
+    "scenarios": "scenarios", "robots": "scenarios", "study": "study", "demo": "demo",
 }
 
 #: Set by the shell when it asks for completions (Typer's protocol for a program named encmc).

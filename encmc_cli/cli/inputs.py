@@ -18,6 +18,10 @@ PASSPHRASE_HELP = f"File holding the key's passphrase [default: ${PASSPHRASE_ENV
 SIGN_HELP = "Sign this edit with an Ed25519 key from 'encmc signkey' (PREFIX.sign)."
 SPARSE_HELP = "Skip Φ's zero entries (faster; reveals Φ's zero pattern to the controller side)."
 SET_HELP = "Change a scenario parameter, e.g. arm.J=4.5e-5 (see 'encmc scenarios'; repeatable)."
+RobotOption = typer.Option(None, "--robot", help="The arms: builtin, a MuJoCo model (name or .xml) or an installed "
+                           "driver (see 'encmc robots') [default: the scenario's].")
+RobotOptionsOption = typer.Option([], "--robot-option", metavar="KEY=VALUE", help="An option for the driver "
+                                  "--robot names (repeatable).")
 
 KeyOption = typer.Option(..., "--key", help="Secret key PREFIX.key (the plant side's).")
 PassphraseOption = typer.Option(None, "--passphrase-file", help=PASSPHRASE_HELP)
@@ -73,13 +77,23 @@ def passphrase(file: Optional[Path], confirm: bool = False, prompt: str = "passp
 
 def overrides(items: list[str]) -> dict[str, str]:
     """``--set NAME=VALUE`` items as {name: text}; the registry parses and checks each value."""
+    return key_values(items, "--set", "arm.J=4.5e-5", "parameter")
+
+
+def robot_options(items: list[str]) -> dict[str, str]:
+    """``--robot-option KEY=VALUE`` items as {key: text}, for the driver to parse."""
+    return key_values(items, "--robot-option", "port=/dev/ttyUSB0", "option")
+
+
+def key_values(items: list[str], flag: str, example: str, what: str) -> dict[str, str]:
+    """``flag NAME=VALUE`` items as {name: text}, each name once."""
     changes: dict[str, str] = {}
     for item in items:
         name, sep, text = item.partition("=")
         if not sep or not name.strip():
-            raise ParameterError(f"--set {item!r} is not NAME=VALUE", "e.g. --set arm.J=4.5e-5")
+            raise ParameterError(f"{flag} {item!r} is not NAME=VALUE", f"e.g. {flag} {example}")
         if name.strip() in changes and changes[name.strip()] != text:
-            raise ParameterError(f"--set {name.strip()} is given twice ({changes[name.strip()]!r} and {text!r})",
-                                 "give each parameter once")
+            raise ParameterError(f"{flag} {name.strip()} is given twice ({changes[name.strip()]!r} and {text!r})",
+                                 f"give each {what} once")
         changes[name.strip()] = text
     return changes

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Optional
@@ -69,9 +70,12 @@ def record(
     truth: Optional[Path] = typer.Option(None, "--truth", metavar="FILE.npz", help=(
         "Also write the simulation's ground truth (true angles and torques; plaintext, mode 0600, never in the "
         "archive) for 'replay --truth'.")),
+    robot: Optional[str] = inputs.RobotOption,
+    robot_options: list[str] = inputs.RobotOptionsOption,
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:
-    """Record a simulated bilateral session into an encrypted HDF5 archive of Enc(θ_l) and Enc(τ̂e_l)."""
+    """Record a bilateral session (simulated, or on a driver's arms: --robot) into an encrypted HDF5 archive of
+    Enc(θ_l) and Enc(τ̂e_l)."""
     with progress(f"recording {scenario}") as bar, _safe_stop_reported(as_json):
         task = bar.add_task("record", total=None)
         session = api.build_scenario(scenario, duration, seed, inputs.overrides(overrides))
@@ -79,14 +83,16 @@ def record(
             api.KeyFile(key, inputs.passphrase(passphrase_file)), session,
             out=api.Outputs(inputs.archive(out_file) if out_file else None, force, plot, pdf),
             loop=api.Loop(realtime, sparse, separate_plants, max_misses,
-                          on_step=lambda done, total: bar.update(task, completed=done, total=total)),
+                          on_step=lambda done, total: bar.update(task, completed=done, total=total),
+                          robot=robot, robot_options=inputs.robot_options(robot_options)),
             remote=api.Remote(controller, controller_key, memory_key, identity), sign_key=sign_key, truth=truth)
     m = result.metrics
     chosen = result.trace.scenario
     report(m, as_json, f"recorded {m['archive']}", [
         ("scenario", f"{chosen.name}: {chosen.description}"),
         ("steps", f"{m['steps']} x {chosen.Ts * 1e3:g} ms ({m['steps'] * chosen.Ts:g} s)"),
-        ("seed", f"{m['seed']} (of the operator's trajectory; not stored in the archive)"),
+        *([("seed", f"{m['seed']} (of the operator's trajectory; not stored in the archive)")]
+          if m["seed"] is not None else []),
         ("key", f"{m['bits']} bits, fingerprint {m['fingerprint'][:16]}…"),
         ("loop wall time", f"{m['loop_seconds']:.2f} s (real time {chosen.steps * chosen.Ts:.1f} s)"),
         ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),
@@ -125,6 +131,8 @@ def replay(
     follower: str = typer.Option("encrypted", "--follower", metavar="encrypted|plaintext", help=(
         "plaintext: the paper's Remark 2, the archive decrypted on the plant side and the follower's controller "
         "run there unencrypted (to compare with the encrypted replay).")),
+    robot: Optional[str] = inputs.RobotOption,
+    robot_options: list[str] = inputs.RobotOptionsOption,
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
@@ -134,7 +142,8 @@ def replay(
             inputs.archive(file), api.KeyFile(key, inputs.passphrase(passphrase_file)), scenario,
             inputs.overrides(overrides), out=api.Outputs(out_file, force, plot, pdf),
             loop=api.Loop(realtime, sparse, max_misses=max_misses, follower=follower,
-                          on_step=lambda done, total: bar.update(task, completed=done, total=total)),
+                          on_step=lambda done, total: bar.update(task, completed=done, total=total),
+                          robot=robot, robot_options=inputs.robot_options(robot_options)),
             remote=api.Remote(controller, controller_key, memory_key, identity), trust=api.Trust(trust, pin),
             truth=truth)
     m = result.metrics
@@ -163,8 +172,11 @@ def _tracking_lines(m: dict) -> list[tuple[str, str]]:
     return [
         ("max |θl - θf|", f"{m['max_position_error']:.3g} rad"),
         ("RMS |θl - θf|", f"{m['rms_position_error']:.3g} rad"),
-        ("RMS |τ̂e_l + τ̂e_f|", f"{m['rms_force_sum']:.3g} N m (true torques: {m['rms_true_force_sum']:.3g})"),
-        ("RMS observer error", f"{m['rms_observer_error']:.3g} N m"),
+        ("RMS |τ̂e_l + τ̂e_f|", f"{m['rms_force_sum']:.3g} N m" + (
+            f" (true torques: {m['rms_true_force_sum']:.3g})" if math.isfinite(m["rms_true_force_sum"])
+            else " (real arms: no true torques to compare)")),
+        *([("RMS observer error", f"{m['rms_observer_error']:.3g} N m")]
+          if math.isfinite(m["rms_observer_error"]) else []),
         *([("vs plaintext run", f"max |Δθ| {plain:.3g} rad (quantization, and the encoder's counts once the runs "
                                 "differ)")] if plain is not None else []),
     ]

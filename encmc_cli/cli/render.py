@@ -49,7 +49,8 @@ def one_line(text: str) -> str:
 
 
 #: The command line's flag for each API parameter an error names where it is not --NAME-WITH-DASHES.
-FLAGS = {"exponents": "--exponent", "passphrase": "--passphrase-file", "file_format": "--format"}
+FLAGS = {"exponents": "--exponent", "passphrase": "--passphrase-file", "file_format": "--format",
+         "robot_options": "--robot-option"}
 
 
 def flag(parameter: str) -> str:

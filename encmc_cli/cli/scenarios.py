@@ -1,4 +1,5 @@
-"""``encmc scenarios``: the paper's scenarios and every parameter of the registry, with units and ranges."""
+"""``encmc scenarios`` and ``encmc robots``: the paper's scenarios and every parameter of the registry, with units
+and ranges; the robots there are to drive."""
 
 from __future__ import annotations
 
@@ -64,3 +65,26 @@ def scenarios(
     out.print(_parameter_list("parameters (--set NAME=VALUE)", registry["parameters"]), soft_wrap=False)
     out.print(_parameter_list("tunables (fixed per installation; listed for reference)", registry["tunables"]),
               soft_wrap=False)
+
+
+@app.command(short_help="List the robots --robot can name.")
+@reports_errors
+def robots(as_json: bool = typer.Option(False, "--json", help="Print the list as JSON on stdout.")) -> None:
+    """List the robots record and replay can drive (--robot NAME): encmc's simulations, and the drivers installed
+    packages register under the entry-point group encmc.robots (with --robot-option KEY=VALUE for them)."""
+    found = api.list_robots()
+    if as_json:
+        emit_json(found)
+        return
+    lines: list[Any] = [Text("robots (record/replay --robot NAME)", style="bold")]
+    for r in found:
+        joints = ", ".join(r["joints"]) if r["joints"] else "its own (known once opened)"
+        lines.append(Text.assemble((r["name"], "bold"), f"  {r['kind']}: {joints}", overflow="fold"))
+        about = r["about"] + (f" ({r['package']})" if r["kind"] == "driver" else "")
+        if r.get("hidden"):
+            about += "; hidden by the simulation of the same name"
+        lines.append(Padding(Text(about, overflow="fold"), (0, 0, 0, 4), expand=False))
+    if not any(r["kind"] == "driver" for r in found):
+        lines.append(Text("no drivers installed (a package registers one under the entry-point group "
+                          "encmc.robots)"))
+    out.print(Group(*lines), soft_wrap=False)

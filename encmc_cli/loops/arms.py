@@ -431,5 +431,5 @@ def archive_joints(archive: Archive, joints: tuple[Joint, ...], robot: str) -> t
     if stored != [joint.name for joint in joints]:
         raise ParameterError(f"{archive.path} holds the joints {', '.join(stored)}, but the robot "
                              f"'{robot}' has {', '.join(j.name for j in joints)}",
-                             "replay on the robot the motion was recorded on («set:robot.model»)")
+                             "replay on the robot the motion was recorded on («robot», or «set:robot.model»)")
     return joints

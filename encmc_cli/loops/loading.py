@@ -37,6 +37,7 @@ from encmc_cli.memory.format import chunk_size, signal_name, term_key
 from encmc_cli.memory.reader import Archive
 from encmc_cli.results import Replay
 from encmc_cli.robots import Robot
+from encmc_cli.robots.registry import robot_name
 from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, make_encryptor,
                                    require_matching_key, start_pose)
 from encmc_cli.sim import design as d
@@ -123,7 +124,7 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     try:  # from here on the plant sides (and their randomness worker) are closed however this ends
         follower = make_arm(scenario, key, options, FOLLOWER, hints, encryptor, misses, robot)
         joints = archive_joints(archive, follower.robot.joints,
-                                scenario.robot.model if robot is None else type(robot).__name__)
+                                scenario.robot.model if robot is None else robot_name(robot))
         names = [[signal_name(q, joint.name, len(joints)) for q in ("theta", "tau_ext")] for joint in joints]
         # a simulated follower starts at rest where the motion begins (a cut one mid-motion too), as a real one
         # would after homing; a recording's own start is 0
@@ -198,23 +199,26 @@ def replay_archive(
     controllers: ControllerFactory | None = None,
     truth: dict[str, np.ndarray] | None = None,
     plaintext: bool = False,
+    robot: Robot | None = None,
 ) -> Replay:
     """Reproduce the archive's motion on the follower of ``scenario`` and compare it with the target (the archive
     decrypted by the plant side after the loop) and, where ``truth`` holds the saving run's true signals
     (:mod:`encmc_cli.loops.truth`, columns as :func:`~encmc_cli.loops.truth.truth_column`), the follower's true
     contact torque with α_y times the saving run's. ``plaintext``: the follower's controller unencrypted on the
-    plant side (Remark 2; see :func:`loading_steps`). Returns the :class:`~encmc_cli.results.Replay`: the
+    plant side (Remark 2; see :func:`loading_steps`); ``robot``: the follower, any :class:`Robot` (default: the
+    scenario's simulation). Returns the :class:`~encmc_cli.results.Replay`: the
     reproduction metrics of the first joint at the top and, for an arm of several joints, every joint's under
     ``joints``."""
     require_matching_key(archive, secret_key)
-    joints = archive_joints(archive, robot_joints(scenario), scenario.robot.model)
+    on_robot = scenario.robot.model if robot is None else robot_name(robot)
+    joints = archive_joints(archive, robot_joints(scenario) if robot is None else tuple(robot.joints), on_robot)
     n, names = archive.steps, [joint.name for joint in joints]
     theta_f, tau_hat_f, tau_f = (np.zeros((n, len(joints))) for _ in range(3))
     wall = np.zeros(n)
     misses = MissedPeriods(options.max_misses)
     # closed when the loop ends, however it ends: it owns the plant sides' worker, the sessions and the robot
     with contextlib.closing(loading_steps(scenario, secret_key, archive, options, clock, controllers, misses,
-                                          plaintext=plaintext)) as steps:
+                                          robot=robot, plaintext=plaintext)) as steps:
         for k, seconds, follower, psis in steps:
             interrupts.check()
             theta_f[k] = follower.robot.read()[0]
@@ -240,12 +244,12 @@ def replay_archive(
                            "alpha": [alphas[signal_name("theta", name, len(names))],
                                      alphas[signal_name("tau_ext", name, len(names))]]}
     scalings = sum(1 for entry in archive.history if entry.get("operation") == "scale")  # whose Enc(α) it applies
-    metrics = {"archive": str(archive.path), "scenario": scenario.name, "robot": scenario.robot.model,
+    metrics = {"archive": str(archive.path), "scenario": scenario.name, "robot": on_robot,
                "steps": n, "follower": "plaintext" if plaintext else "encrypted", "scalings": scalings,
                **per_joint[names[0]],
                **({"joints": per_joint} if len(names) > 1 else {}),
                **misses.report(), **(clock.report() if clock is not None else {})}
-    on = scenario.name if scenario.robot.builtin else f"{scenario.name} ({scenario.robot.model})"
+    on = scenario.name if robot is None and scenario.robot.builtin else f"{scenario.name} ({on_robot})"
     ax, ay = per_joint[names[0]]["alpha"]
     scaled = f", α = ({ax:g}, {ay:g})" if len(names) == 1 else ""  # a figure per joint names its own (plots)
     return Replay(metrics, Path(archive.path), traces[names[0]],

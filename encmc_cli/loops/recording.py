@@ -29,6 +29,7 @@ from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.writer import write_archive
 from encmc_cli.results import Recording
 from encmc_cli.robots import Joint, Robot
+from encmc_cli.robots.registry import Opened, robot_name
 from encmc_cli.roles.plant import LoopOptions
 from encmc_cli.sim.design import controller_matrix
 from encmc_cli.sim.scenarios import Scenario
@@ -46,14 +47,18 @@ EXTERNAL_ROBOT = "external"
 
 def signal_specs(scenario: Scenario, joints: tuple[Joint, ...] | None = None) -> list[SignalSpec]:
     """The stored signals with their gain γ_ξ and declared bounds (public design data): θ_l and τ̂e_l of every
-    joint (default: of the scenario's robot), in joint order."""
-    bounds = {"theta": scenario.bounds.theta, "tau_ext": scenario.bounds.tau_ext}
+    joint (default: of the scenario's robot), in joint order; θ's bound is the one its plant side enforces,
+    ``bounds.theta`` within the joint's range (SignalBounds.for_joint: the robot's limits are the declared ones)."""
     gain = scenario.gains.xi
     joints = joints or robot_joints(scenario)
-    return [SignalSpec(signal_name(name, joint.name, len(joints)), len(STORED) * j + n, unit,
-                       text if len(joints) == 1 else f"{text}, joint {joint.name}", gain, bounds[name],
-                       float(integer_bound_bits(np.float64(gain), np.float64(bounds[name]))), joint=joint.name)
-            for j, joint in enumerate(joints) for n, (name, unit, text) in enumerate(STORED)]
+    specs = []
+    for j, joint in enumerate(joints):
+        bounds = {"theta": scenario.bounds.for_joint(joint).theta, "tau_ext": scenario.bounds.tau_ext}
+        specs += [SignalSpec(signal_name(name, joint.name, len(joints)), len(STORED) * j + n, unit,
+                             text if len(joints) == 1 else f"{text}, joint {joint.name}", gain, bounds[name],
+                             float(integer_bound_bits(np.float64(gain), np.float64(bounds[name]))), joint=joint.name)
+                  for n, (name, unit, text) in enumerate(STORED)]
+    return specs
 
 
 def robot_identity(scenario: Scenario) -> dict[str, str]:
@@ -138,7 +143,8 @@ def record_session(
                              "scenario": scenario.name})]
     session = session_attributes(scenario, joints)
     if robots is not None:  # arms of one's own: no model a replay could rebuild them from
-        session["robot"] = EXTERNAL_ROBOT
+        # a named driver's (robots.registry) is stored as driver:NAME, so that a replay can say which to name
+        session["robot"] = robot_name(robots[0]) if isinstance(robots[0], Opened) else EXTERNAL_ROBOT
         session.pop("robot_digest", None)
     # the loop owns a randomness worker, controller sessions and the robots: released when the write ends, however
     # it ends (a full disk, Ctrl-C, a memory service gone), not whenever the traceback that holds it is collected
