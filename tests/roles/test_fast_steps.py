@@ -395,3 +395,36 @@ def test_the_fast_steps_follow_the_c_part_and_the_plant_sides_state_as_they_are_
     reference = plant._dec_plus_checked(products, other)
     plant.dec_plus = None  # no Dec+ from hints any more: the one-call receive is not used either
     assert np.array_equal(plant.receive(products, other), reference)
+
+
+def _others(o: CipherArray) -> dict:
+    """What may arrive as ``other`` besides this step's Enc(θ), Enc(τ̂e) of the other arm."""
+    d = o.data
+    wide = np.concatenate([d, np.zeros((*d.shape[:2], 1), d.dtype)], axis=2)
+    return {
+        "one ciphertext": CipherArray.from_limbs(o.group, d[:1].copy(), (1,), o.gain[:1], o.magnitude_bits[:1]),
+        "two, as a 1x2 array": CipherArray.from_limbs(o.group, d.copy(), (1, 2), o.gain.reshape(1, 2),
+                                                      o.magnitude_bits.reshape(1, 2)),
+        "a limb too many": CipherArray.from_limbs(o.group, wide, o.shape, o.gain, o.magnitude_bits),
+        "signed limbs": CipherArray.from_limbs(o.group, d.astype(np.int64), o.shape, o.gain, o.magnitude_bits),
+        "floats": np.array([0.1, 0.2]),
+        "nothing": None,
+    }
+
+
+@pytest.mark.parametrize("what", ["one ciphertext", "two, as a 1x2 array", "a limb too many", "signed limbs",
+                                  "floats", "nothing"])
+def test_an_other_that_is_not_the_usual_pair_is_a_safe_stop_as_the_reference_gives(sk128, what: str) -> None:
+    """The shortcut declines every ``other`` but a 1-d pair of its own kind, and the reference stops the loop
+    for each (its Enc(ξ) unknown, or not fitting Enc(Φ), or not what the products were made of): never an
+    error of another kind, and never a ψ."""
+    plant, _, products, other = _loop_step(sk128)
+    bad = _others(other)[what]
+    assert plant._sent_columns(bad) is None  # the shortcut declines, before the C call sees it
+    kind, text = _reference(plant, products, bad)
+    assert _outcome(lambda: plant.receive(products, bad)) == (kind, text)
+    assert kind == "stop", what
+    expected = {"signed limbs": DEVIATED, "floats": "is not known to the plant side",
+                "nothing": "is not known to the plant side"}.get(what, "does not fit Enc(Φ)")
+    assert expected in text, text
+    assert plant.receive(products, other) is not None  # the step's own pair still passes
