@@ -33,7 +33,7 @@ from encmc_cli.memory.provenance import Signer, seal_entry
 
 #: Suffixes of the other files encmc reads or writes (tables, figures, reports, keys): an archive written under one
 #: of them would be taken for that kind of file by every other program (and by encmc's own checks).
-OTHER_FORMATS = (*TABLE_SUFFIXES, ".npy", ".png", ".pdf", ".svg", ".json", ".txt", *KEY_SUFFIXES)
+OTHER_FORMATS = (*TABLE_SUFFIXES, ".mcap", ".npy", ".png", ".pdf", ".svg", ".json", ".txt", *KEY_SUFFIXES)
 
 
 def check_archive_name(final: str | Path) -> None:

@@ -479,7 +479,7 @@ def test_signals_of_different_lengths_are_refused_and_nothing_is_published(tmp_p
     ("motion.npz", "motion.h5"), ("motion.CSV", "motion.h5"), ("motion.csv ", "motion.h5"), ("m.h5.npz", "m.h5"),
     ("m.hdf5.png", "m.hdf5"), ("lab.key", "lab.h5"), ("lab.zpub", "lab.h5"), ("a.json", "a.h5"), ("a.txt", "a.h5"),
     ("a.npy", "a.h5"), ("a.pdf", "a.h5"), ("a.svg", "a.h5"), ("a.pub", "a.h5"), ("a.sign", "a.h5"),
-    ("a.zkey", "a.h5"),
+    ("a.zkey", "a.h5"), ("motion.mcap", "motion.h5"),
 ])
 def test_an_archive_named_like_another_format_is_refused_with_a_name_to_use(name: str, suggestion: str) -> None:
     from encmc_cli.errors import ParameterError
