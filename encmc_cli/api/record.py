@@ -79,6 +79,9 @@ def record(key: KeyLike, scenario: str | Scenario = "free", out: PathLike | Outp
     """
     chosen = build_scenario(scenario) if isinstance(scenario, str) else scenario
     chosen, driver = robot_choice(chosen, loop)
+    if driver is not None and truth is not None:
+        raise ParameterError("«truth» is a simulation's ground truth, and a driver's arms have none",
+                             "leave out «truth» with «robot» " + driver)
     outputs = out if isinstance(out, Outputs) else Outputs(out)
     to_memory = is_memory(outputs.path)
     if outputs.path is not None and not to_memory and not os.path.lexists(outputs.path):

@@ -123,6 +123,9 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         figure_path = figure_target(outputs.plot, f"{source.stem}-loading", outputs.force, outputs.pdf,
                                     str(opened.session.get("joints", "yaw")).split(","))
         chosen, driver = _scenario(opened, source, scenario, overrides, loop)
+        if driver is not None and truth is not None:
+            raise ParameterError("«truth» judges a simulated follower's true contact torque, and a driver's arm "
+                                 "has none to tell", "leave out «truth» with «robot» " + driver)
         reference = _truth(truth, opened, sk)
         options = loop_options(dataclasses.replace(loop, separate_plants=False), chosen.Ts)  # one plant side
         clock = RealtimeClock(chosen.Ts) if loop.realtime else None

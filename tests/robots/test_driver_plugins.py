@@ -99,12 +99,14 @@ def test_a_driver_that_refuses_is_one_line_and_nothing_is_written(toy: dict, tmp
     (["--robot-option", "a=b"], "--robot-option without --robot"),
     (["--robot", "yaw", "--set", "robot.model=yaw-pitch"], "--robot yaw and --set robot.model yaw-pitch name two"),
     (["--robot", "toy", "--robot-option", "joints"], "--robot-option 'joints' is not NAME=VALUE"),
+    (["--robot", "toy", "--truth", "t.npz"], "--truth is a simulation's ground truth, and a driver's arms have none"),
 ])
 def test_robot_choices_that_cannot_be_are_usage_errors(toy: dict, tmp_path: Path, args: list[str],
                                                        needle: str) -> None:
     proc = _encmc(toy, "record", "--key", toy["key"], *args, "--out", "t.h5", cwd=tmp_path)
     assert proc.returncode == 2
     assert_one_line_error(proc, needle)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_simulation_named_by_robot_is_the_scenarios_model(toy: dict, tmp_path: Path) -> None:
