@@ -265,6 +265,26 @@ def bench_joints(bits: int, duration: float, repeats: int) -> dict:
     return out
 
 
+def bench_six_joints(duration: float, repeats: int) -> dict:
+    """Bilateral steps of the six-joint arm (ur5e-free: both arms, every joint's plant and controller sides, the
+    arm model's feedforward, the physics) at 128 and 2048 bits, dense and sparse, taking turns, ``repeats`` runs
+    each, medians of the runs."""
+    out: dict = {"scenario": "ur5e-free", "repeats": repeats}
+    runs: dict[str, list[tuple[float, float]]] = {}
+    for _ in range(repeats):
+        for bits in (128, 2048):
+            sk = key_for(bits)
+            for config, options in (("dense", LoopOptions()), ("sparse", LoopOptions(sparse=True))):
+                scenario = get_scenario("ur5e-free").override({"duration": duration})
+                wall = list(run_saving(scenario, sk, options=options)[0]["wall"])
+                runs.setdefault(f"{config}_{bits}", []).append((median_ms(wall), p99_ms(wall)))
+    for name, results in runs.items():
+        medians, p99s = zip(*results)
+        out[name] = {"median_ms": statistics.median(medians), "median_ms_range": [min(medians), max(medians)],
+                     "p99_ms": statistics.median(p99s)}
+    return out
+
+
 def bench_realtime(bits: int, Ts: float, seconds: float, runs: int, work: Path, extra: tuple[str, ...] = ()) -> dict:
     """`encmc record --realtime` at ``Ts`` (the whole command, archive written), ``runs`` times: late periods;
     ``extra``: more options (e.g. another robot)."""
@@ -496,6 +516,11 @@ def main() -> None:
         results["realtime_50hz_two_joints"] = bench_realtime(2048, 0.02, 20.0 if quick else 60.0, 1 if quick else 3,
                                                              work, ("--set", "robot.model=yaw-pitch"))
         print(json.dumps(results["realtime_50hz_two_joints"], indent=1), flush=True)
+        results["six_joints"] = bench_six_joints(5.0 if quick else 15.0, 1 if quick else 3)
+        print(json.dumps(results["six_joints"], indent=1), flush=True)
+        results["realtime_50hz_six_joints"] = bench_realtime(2048, 0.02, 20.0 if quick else 60.0, 1 if quick else 2,
+                                                            work, ("--scenario", "ur5e-free"))
+        print(json.dumps(results["realtime_50hz_six_joints"], indent=1), flush=True)
         from network import bench_network
 
         results["network"] = bench_network(quick, work)

@@ -56,6 +56,16 @@ def system_rows(r: dict) -> dict[str, str]:
         rows["50 Hz, 2 joints"] = ", ".join(f"{x['late_percent']:.2f} %" for x in rt2) + " late (latency median " + \
             ", ".join(f"{x['latency_median_ms']:.2f}" for x in rt2) + " ms, p99 " + \
             ", ".join(f"{x['latency_p99_ms']:.2f}" for x in rt2) + " ms)"
+    if "six_joints" in r:
+        six = r["six_joints"]
+        rows["6 joints"] = " / ".join(f"{six[k]['median_ms']:.2f} ms" for k in ("dense_128", "sparse_128", "dense_2048",
+                                                                               "sparse_2048")) + \
+            " (128 bits dense / sparse, 2048 bits dense / sparse; ur5e-free, both arms)"
+    if "realtime_50hz_six_joints" in r:
+        rt6 = r["realtime_50hz_six_joints"]["runs"]
+        rows["50 Hz, 6 joints"] = ", ".join(f"{x['late_percent']:.2f} %" for x in rt6) + \
+            " late at 2048 bits (latency median " + ", ".join(f"{x['latency_median_ms']:.2f}" for x in rt6) + \
+            " ms, p99 " + ", ".join(f"{x['latency_p99_ms']:.2f}" for x in rt6) + " ms)"
     if "realtime_1khz_128" in r:
         kilo = r["realtime_1khz_128"]
         chain = kilo["runs"]

@@ -28,8 +28,8 @@ def scenarios() -> dict[str, Any]:
     --------
     >>> import encmc_cli as encmc
     >>> registry = encmc.scenarios()
-    >>> sorted(n for n in registry["scenarios"] if not n.endswith(("-1khz", "-200hz")))
-    ['arm2-contact', 'arm2-free', 'arm2-scaling', 'contact', 'free', 'scaling-contact', 'scaling-free']
+    >>> sorted(n for n in registry["scenarios"] if not n.endswith(("-1khz", "-200hz")) and "-" in n)
+    ['arm2-contact', 'arm2-free', 'arm2-scaling', 'scaling-contact', 'scaling-free', 'ur5e-contact', 'ur5e-free']
     >>> registry["scenarios"]["contact-1khz"]["steps"]  # free and contact listed at 1 and 0.2 kHz; any by name
     15000
     >>> [p["unit"] for p in registry["parameters"] if p["name"] == "arm.J"]

@@ -1,5 +1,5 @@
-"""The paper's section 4 end to end: key, four experiments recorded, scaled without keys, and replayed; and three
-beyond it: a replay in a changed world, a replay retimed without keys, and an arm of two joints.
+"""The paper's section 4 end to end: key, four experiments recorded, scaled without keys, and replayed; and four
+beyond it: a replay in a changed world, a replay retimed without keys, an arm of two joints and one of six.
 
 Experiments (saving scenario, α): free motion (1, 1), contact (1, 1), free motion (2, 1), contact (1, 2). Each
 writes its archive, its scaled archive and one 8-panel figure, (a)-(d) saving and (e)-(h) loading. At α = (1, 1)
@@ -8,9 +8,10 @@ in the recorded environment a replay copies the saving run exactly (the simulati
 the world differs. "free-retimed" replays the free-motion archive retimed by β = 2 without any key (beyond the
 paper's Remark 1, see memory.retime). "arm2-contact" is the paper's arm with both its axes in MuJoCo (yaw presses
 on the block while pitch moves against gravity), scaled by α = (1, 2) on yaw and (1, 1) on pitch: one row and
-one figure per joint. Every replay is judged against the saving run's true contact torque (its
-trace), and is repeated with the follower's controller unencrypted on the plant side (the paper's Remark 2), to
-show what encryption costs in replay.
+one figure per joint; "ur5e-contact" is a six-joint industrial arm modelled whole (robots/models/ur5e.xml), its
+forearm pressing on the block by the shoulder's pan, scaled by α = (1, 2) on the pan alone. Every replay is
+judged against the saving run's true contact torque (its trace), and is repeated with the follower's controller
+unencrypted on the plant side (the paper's Remark 2), to show what encryption costs in replay.
 """
 
 from __future__ import annotations
@@ -52,6 +53,9 @@ EXPERIMENTS = (
                note="retimed by β = 2 without keys: twice as slow"),
     Experiment("arm2-contact", "arm2-contact", {"yaw": (1.0, 2.0), "pitch": (1.0, 1.0)}, 7.0,
                note="yaw-and-pitch arm in MuJoCo"),
+    Experiment("ur5e-contact", "ur5e-contact", {"shoulder_pan": (1.0, 2.0), **{joint: (1.0, 1.0) for joint in (
+        "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")}}, 12.0,
+        note="six-joint UR5e in MuJoCo, modelled whole"),
 )
 
 

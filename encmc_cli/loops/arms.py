@@ -28,7 +28,7 @@ from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import EncmcError, ParameterError, SafeStop
 from encmc_cli.loops.faults import MissedPeriods
 from encmc_cli.memory.format import JOINT_NAME
-from encmc_cli.robots import Joint, Robot, SimulatedRobot
+from encmc_cli.robots import ArmModel, Joint, Robot, SimulatedRobot
 from encmc_cli.roles.plant import LoopOptions, PlantSide
 from encmc_cli.sim import design as d
 from encmc_cli.sim.network import Faults, Link
@@ -67,31 +67,43 @@ def make_robot(scenario: Scenario, arm: int) -> SimulatedRobot:
     return MujocoRobot(scenario.robot.model, scenario.Ts, scenario.arm.substeps, operator, environment)
 
 
-def joint_controller(scenario: Scenario, joint: Joint) -> d.ControllerParameters:
-    """The controller design of ``joint``: the scenario's gains with the joint's own nominal J̄ and K̄."""
-    return dataclasses.replace(scenario.controller, J_nom=joint.J_nom, K_nom=joint.K_nom)
+def joint_controller(scenario: Scenario, joint: Joint, modelled: bool = False) -> d.ControllerParameters:
+    """The controller design of ``joint``: the scenario's gains with the joint's own nominal J̄ and K̄. A joint of
+    an arm the plant side models whole (``modelled``, :attr:`RobotSide.arm_model`) takes its modelled torques as
+    feedforward (ControllerParameters.feedforward), and its force gain keeps the scenario's force-channel loop
+    gain Kf J̄ (Kf times ``controller.J_nom``): such an arm's inertias span decades (a UR5e's 0.04 to 3.8 kg m²),
+    and one Kf for all would give its wrist a force channel a hundred times weaker than its shoulder's."""
+    if not modelled:
+        return dataclasses.replace(scenario.controller, J_nom=joint.J_nom, K_nom=joint.K_nom)
+    c = scenario.controller
+    return dataclasses.replace(c, J_nom=joint.J_nom, K_nom=joint.K_nom, Kf=c.Kf * c.J_nom / joint.J_nom,
+                               feedforward=True)
 
 
-def joint_bounds(scenario: Scenario, joint: Joint | None = None) -> np.ndarray:
+def joint_bounds(scenario: Scenario, joint: Joint | None = None, modelled: bool = False) -> np.ndarray:
     """The bounds ``joint``'s plant side checks its own signals against (default: the scenario's robot's first
     joint): the declared ones within the joint's limits (SignalBounds.for_joint, DESIGN.md section 6), with the
     joint's own J̄ and K̄."""
     joint = joint or robot_joints(scenario)[0]
-    return scenario.bounds.for_joint(joint).own(joint_controller(scenario, joint))
+    return scenario.bounds.for_joint(joint).own(joint_controller(scenario, joint, modelled))
 
 
-def joint_phis(scenario: Scenario, joints: tuple[Joint, ...] | None = None) -> list[np.ndarray]:
+def joint_phis(scenario: Scenario, joints: tuple[Joint, ...] | None = None,
+               modelled: bool = False) -> list[np.ndarray]:
     """Φ_j of every joint (8x11 each, eq. (7)) of ``joints`` (default: the scenario's robot's), each from the
-    joint's own nominal J̄ and K̄ and the scenario's gains."""
-    return [d.controller_matrix(joint_controller(scenario, joint)) for joint in joints or robot_joints(scenario)]
+    joint's own nominal J̄ and K̄ and the scenario's gains (with feedforward where the arm is ``modelled``)."""
+    return [d.controller_matrix(joint_controller(scenario, joint, modelled))
+            for joint in joints or robot_joints(scenario)]
 
 
 class JointSide:
     """One joint of one arm on the plant side: its sensor, its friction model, its controller state x and τ̂e,
     and its :class:`PlantSide`."""
 
-    def __init__(self, scenario: Scenario, joint: Joint, plant: PlantSide, stream: int) -> None:
+    def __init__(self, scenario: Scenario, joint: Joint, plant: PlantSide, stream: int,
+                 modelled: bool = False) -> None:
         self.joint = joint
+        self.modelled = modelled  # own() is given the arm model's torques, which enter as feedforward
         self.plant = plant
         # what admit() keeps the joint within: its velocity bound and range (SignalBounds.for_joint)
         self.omega_bound = float(plant.own_bounds[d.N_STATE + 1])
@@ -113,21 +125,24 @@ class JointSide:
         self.faults, self.Ts = scenario.faults, scenario.Ts
         # admit()'s model of a period: Δω per A of current and per N m of other torque, Ts K̄ / J̄ and Ts / J̄
         self._per_current, self._per_torque = scenario.Ts * joint.K_nom / joint.J_nom, scenario.Ts / joint.J_nom
-        self.controller = joint_controller(scenario, joint)
+        self.controller = joint_controller(scenario, joint, modelled)
         self.phi: np.ndarray | None = None  # Φ_j in plaintext, for the local fallback (RobotSide.fall_back)
         self.replied = 0.0  # the current the last reply gave
         self.missed = 0  # periods in a row without a reply
 
-    def own(self, theta: float, omega: float) -> np.ndarray:
-        """[x (5), θ̃, ω̂, τ̂e(k-1), f̂(θ̃, ω̂)] of this joint: measured, estimated and modelled on the plant
-        side (once a period)."""
+    def own(self, theta: float, omega: float, arm_torque: float | None = None) -> np.ndarray:
+        """[x (5), θ̃, ω̂, τ̂e(k-1), f̂] of this joint: measured, estimated and modelled on the plant side (once a
+        period). f̂ is the friction model at (θ̃, ω̂) plus the link's weight Ḡ cos θ̃, or, for a joint of an arm
+        modelled whole, plus ``arm_torque``: the arm model's gravity and coupling on this joint."""
         theta, omega = self.sensor.measure(theta, omega)
-        if self.theta is None and self.joint.gravity:
-            self.settle(theta)
+        if self.theta is None and (self.joint.gravity or arm_torque is not None):
+            self.settle(theta, arm_torque)
         self.previous, self.theta = self.theta, theta
         self.omega_hat = omega
         model = self.model.friction(theta, omega)
-        if self.joint.gravity:  # the modelled weight of the link (robots.Joint)
+        if arm_torque is not None:
+            model += arm_torque
+        elif self.joint.gravity:  # the modelled weight of the link (robots.Joint)
             model += self.joint.gravity * math.cos(theta)
         self.signals = [theta, omega, self.tau_hat, model]
         return np.array(self.x.tolist() + self.signals)  # tolist: twice as fast as *
@@ -137,7 +152,7 @@ class JointSide:
         has not moved since own() measured it, and measuring again at the same instant would tell ω̂ it is at rest)."""
         return np.array(self.x.tolist() + self.signals)
 
-    def settle(self, theta: float) -> None:
+    def settle(self, theta: float, arm_torque: float | None = None) -> None:
         """Start the controller state where the joint, at rest at ``theta``, holds its modelled weight Ḡ cos θ:
         the observers' low-pass states at their steady state under a constant input w (DESIGN.md section 3's
         filters, b w / (1 - a)), the DOB's w = K̄ i_prev = Ḡ cos θ and the RFOB's w = K̄ i_prev - f̂(θ, 0) - Ḡ cos θ,
@@ -146,7 +161,17 @@ class JointSide:
         for the pitch joints shipped); from zero, the link sags until the DOB has learnt its weight (0.14 rad in
         0.1 s, pitch). It does not make up for a wrong weight: Ḡ must be identified to about 1 % (the shipped
         model's is 1.3 % low; 10 % low, the sag over 0.2 s is 69 mrad again and the force channel's bias
-        1.6 mN m, the phantom force the operator feels)."""
+        1.6 mN m, the phantom force the operator feels).
+
+        A joint of an arm modelled whole (``arm_torque``: the model's gravity at rest) starts with its current
+        holding the modelled torque f̂ at rest, the feedforward, and both observers at zero: with feedforward
+        their inputs, K̄ i_prev - f̂, are zero at rest."""
+        if arm_torque is not None:
+            held = self.model.friction(theta, 0.0) + arm_torque
+            self.x = np.zeros(d.N_STATE)
+            self.x[d.I_PREV] = held / self.joint.K_nom
+            self.tau_dist, self.acceleration = held, 0.0
+            return
         weight = self.joint.gravity * math.cos(theta)
         a, b, _, _ = d.observer_filter(self.controller.g, self.Ts)
         self.x = np.zeros(d.N_STATE)
@@ -155,6 +180,11 @@ class JointSide:
         self.x[d.Z] = -b * self.model.friction(theta, 0.0) / (1.0 - a)
         self.x[d.I_PREV] = weight / self.joint.K_nom
         self.tau_dist, self.acceleration = weight, 0.0
+
+    def others(self, tau_dist: float) -> float:
+        """Every torque on the joint but its current, as the nominal model J̄ ω̇ = K̄ i - τ̂d takes it, from the DOB's
+        τ̂d: τ̂d itself, or with feedforward (an arm modelled whole) τ̂d plus the modelled f̂ the DOB leaves out."""
+        return tau_dist + self.signals[3] if self.modelled else tau_dist
 
     def _coasting(self, tau_dist: float) -> tuple[float, float]:
         """(θ̃_k, ω_k+1 with zero current) by the plant side's nominal model of the joint, J̄ ω̇ = K̄ i - τ̂d, with
@@ -181,7 +211,7 @@ class JointSide:
         arm only in the period after. The current's own bound is Dec+'s check (:meth:`PlantSide.receive`); a
         current the plant side commands itself goes through :meth:`limit` instead."""
         # this runs every period for every joint of both arms: plain floats and constants made once (__init__)
-        theta, coasting = self._coasting(psi.item(d.TAU_DIST_OUT))
+        theta, coasting = self._coasting(self.others(psi.item(d.TAU_DIST_OUT)))
         current = psi.item(d.CURRENT_OUT)
         omega_next = coasting + self._per_current * current
         bound, (low, high) = self.omega_bound, self.range
@@ -231,7 +261,7 @@ class JointSide:
             self.missed = 0
             self.x = psi[: d.N_STATE]
             self.tau_hat = float(psi[d.TAU_EXT_OUT])
-            self.tau_dist = float(psi[d.TAU_DIST_OUT])
+            self.tau_dist = self.others(float(psi[d.TAU_DIST_OUT]))
             current = self.replied = float(psi[d.CURRENT_OUT])
         self.acceleration = (self.joint.K_nom * current - self.tau_dist) / self.joint.J_nom
         return current
@@ -242,8 +272,9 @@ class RobotSide:
     None where the network is ideal: such a loop is then bit for bit the one without a network)."""
 
     def __init__(self, robot: Robot, joints: list[JointSide], name: str, link: Link | None = None,
-                 faults: Faults = Faults()) -> None:
+                 faults: Faults = Faults(), arm_model: ArmModel | None = None) -> None:
         self.robot, self.faults = robot, faults
+        self.arm_model = arm_model  # the plant side's own model of the whole arm, or None (robots.ArmModel)
         self.joints = joints
         self.name = name
         self.link = link
@@ -260,7 +291,11 @@ class RobotSide:
         if not len(theta) == len(omega) == len(self.joints):
             raise EncmcError(f"the {self.name} robot read {len(theta)} angles and {len(omega)} velocities for its "
                              f"{len(self.joints)} joints", "fix the robot's read() to give one of each per joint")
-        return [side.own(float(t), float(w)) for side, t, w in zip(self.joints, theta, omega)]
+        if self.arm_model is None:
+            return [side.own(float(t), float(w)) for side, t, w in zip(self.joints, theta, omega)]
+        # gravity and the links' coupling at the state read, from the plant side's own model of the arm
+        torques = self.arm_model.torques(np.asarray(theta, dtype=float), np.asarray(omega, dtype=float))
+        return [side.own(float(t), float(w), float(q)) for side, t, w, q in zip(self.joints, theta, omega, torques)]
 
     def advance(self, k: int, psis: list[np.ndarray | None], Ts: float) -> None:
         """Period k with every joint's ψ (None: its controller side missed the period: the faults' current, the
@@ -328,7 +363,8 @@ class RobotSide:
             # the fallback is the plant side's own servo: its current saturates at the bound and at what keeps the
             # joint within its velocity bound and range (JointSide.limit: braking an arm that a refused command
             # left moving fast may take all of it), and the state's i is the current applied
-            psi[d.CURRENT_OUT] = psi[d.I_PREV] = side.limit(psi.item(d.CURRENT_OUT), psi.item(d.TAU_DIST_OUT))
+            psi[d.CURRENT_OUT] = psi[d.I_PREV] = side.limit(psi.item(d.CURRENT_OUT),
+                                                            side.others(psi.item(d.TAU_DIST_OUT)))
             if not np.all(np.abs(psi) <= side.plant.psi_bounds):
                 return False
             currents.append(side.apply(psi))
@@ -392,13 +428,15 @@ def make_arm(scenario: Scenario, secret_key: SecretKey | None, options: LoopOpti
         raise EncmcError(f"the {ARM_NAMES[arm]} robot names two joints alike ({', '.join(names)})",
                          "give every joint a name of its own")
     # each joint's plant side checks its own bounds: the declared ones within the joint's limits (DESIGN.md 6)
-    bounds = [joint_bounds(scenario, joint) for joint in robot.joints]
+    arm_model = getattr(robot, "arm_model", None)  # an arm the plant side models whole (robots.ArmModel)
+    modelled = arm_model is not None
+    bounds = [joint_bounds(scenario, joint, modelled) for joint in robot.joints]
     # streams 2 j + arm: joint 0's are the one-axis arm's leader (0) and follower (1) streams
     joints = [JointSide(scenario, joint, PlantSide(secret_key, scenario.gains.xi, own, options, hints, encryptor),
-                        2 * j + arm) for j, (joint, own) in enumerate(zip(robot.joints, bounds))]
-    for side, phi in zip(joints, joint_phis(scenario, tuple(robot.joints))):
+                        2 * j + arm, modelled) for j, (joint, own) in enumerate(zip(robot.joints, bounds))]
+    for side, phi in zip(joints, joint_phis(scenario, tuple(robot.joints), modelled)):
         side.phi = phi
-    side = RobotSide(robot, joints, ARM_NAMES[arm], faults=scenario.faults)
+    side = RobotSide(robot, joints, ARM_NAMES[arm], faults=scenario.faults, arm_model=arm_model)
     if not scenario.network.ideal:
         side.link = Link(scenario.network, scenario.Ts, scenario.arm.substeps, arm,
                          lambda served: misses.slot(side.name, served, side.period), scenario.faults)

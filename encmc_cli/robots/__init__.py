@@ -89,6 +89,20 @@ class Robot(Protocol):
         ...
 
 
+@runtime_checkable
+class ArmModel(Protocol):
+    """The plant side's own model of a whole arm (optional: a robot offers one as its ``arm_model``): every
+    torque on each joint at a measured state but its motor's, its friction and the external one, that is gravity
+    and the links' coupling (Coriolis and centrifugal), from the arm's inverse dynamics. Its joints then take
+    those torques as feedforward and their J̄ from the model (:func:`encmc_cli.loops.arms.joint_controller`), in
+    place of a per-joint Ḡ cos θ."""
+
+    def torques(self, theta: np.ndarray, omega: np.ndarray) -> np.ndarray:
+        """The modelled torque [N m] on every joint at the angles ``theta`` [rad] and velocities ``omega``
+        [rad/s] (one entry per joint, in ``joints``' order)."""
+        ...
+
+
 class SimulatedRobot:
     """What the simulations share beyond the interface: the operator's intended motion for the sub-steps of the
     coming period (a leader's), and the true external torque per joint (the metrics' ground truth)."""

@@ -1,6 +1,7 @@
 """Arms with several joints, simulated by MuJoCo from the MJCF models shipped in ``robots/models`` (``robot.model``
-``yaw`` or ``yaw-pitch``) or from an MJCF file of one's own (``robot.model=PATH.xml``: hinge joints, one motor
-per joint in the joints' order, and the numerics below for every joint).
+``yaw``, ``yaw-pitch`` or ``ur5e``, a six-joint arm modelled whole) or from an MJCF file of one's own
+(``robot.model=PATH.xml``: hinge joints, one motor per joint in the joints' order, and the numerics below for
+every joint).
 
 MuJoCo integrates the rigid-body dynamics (inertia that changes with the configuration, gravity, Coriolis
 coupling) and solves the contact with the block; what MJCF cannot say is added here, each sub-step, as joint
@@ -38,7 +39,7 @@ from encmc_cli.robots import Joint, SimulatedRobot
 from encmc_cli.sim.arm import Environment, Operator
 
 #: The models shipped with encmc, by name (``robot.model``; it also takes the path of an MJCF file of one's own).
-MODELS = {"yaw": "yaw.xml", "yaw-pitch": "yaw_pitch.xml"}
+MODELS = {"yaw": "yaw.xml", "yaw-pitch": "yaw_pitch.xml", "ur5e": "ur5e.xml"}
 #: Contact torques below this [N m] are the solver's residue, not contact (see MujocoRobot._external).
 CONTACT_RESIDUE = 1e-6
 #: A joint's name: what the archive's signal names and the session's ``joints`` can carry.
@@ -131,8 +132,36 @@ def model_joints(name: str) -> tuple[Joint, ...]:
     return _joints(load_model(name), name)
 
 
+#: The numeric of a model the plant side models whole (``data="1"``; see :class:`MujocoArmModel`).
+ARM_MODEL = "encmc_arm_model"
+
+
+def modelled_whole(model) -> bool:  # noqa: ANN001
+    """Whether the model declares that the plant side models the arm whole (the numeric :data:`ARM_MODEL`)."""
+    try:
+        return bool(np.array(model.numeric(ARM_MODEL).data, dtype=float)[0] == 1)
+    except KeyError:
+        return False
+
+
+def start_inertias(model) -> np.ndarray:  # noqa: ANN001
+    """Each joint's inertia at the model's start pose (qpos0): the diagonal of the joint-space mass matrix
+    M(q0), the links beyond it and the motors' armature included."""
+    mujoco = _mujoco()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    full = np.zeros((model.nv, model.nv))
+    try:
+        mujoco.mj_fullM(model, data, full)  # MuJoCo 3.3 on
+    except TypeError:  # pragma: no cover - MuJoCo 3.2's signature
+        mujoco.mj_fullM(model, full, data.qM)
+    return np.diag(full).copy()
+
+
 def _joints(model, source: str) -> tuple[Joint, ...]:  # noqa: ANN001
-    return tuple(_joint(model, j, source) for j in range(model.njnt))
+    inertias = start_inertias(model) if modelled_whole(model) else None
+    return tuple(_joint(model, j, source, None if inertias is None else float(inertias[j]))
+                 for j in range(model.njnt))
 
 
 def _numeric(model, name: str, source: str = "") -> np.ndarray:  # noqa: ANN001
@@ -143,9 +172,17 @@ def _numeric(model, name: str, source: str = "") -> np.ndarray:  # noqa: ANN001
                          "see encmc_cli/robots/mujoco.py for the numerics of a joint") from None
 
 
-def _joint(model, j: int, source: str) -> Joint:  # noqa: ANN001
+def _joint(model, j: int, source: str, start_inertia: float | None = None) -> Joint:  # noqa: ANN001
+    """Joint ``j`` from its numerics; of an arm the plant side models whole, J̄ is ``start_inertia`` (M(q0)'s) and
+    the weight Ḡ the arm model's, so its numeric's J̄ and Ḡ must be 0."""
     name = model.joint(j).name
     J_nom, K_nom, gravity = _numeric(model, f"nominal_{name}", source)
+    if start_inertia is not None:
+        if J_nom != 0 or gravity != 0:
+            raise EncmcError(f"robot model {source}: nominal_{name} gives J̄ and Ḡ, but the arm is modelled whole "
+                             f"({ARM_MODEL}), which takes them from the model", "give them as 0: nominal_"
+                             f"{name} data=\"0 K̄ 0\"")
+        J_nom = start_inertia
     friction = tuple(float(a) for a in _numeric(model, f"model_{name}", source))
     counts = float(_numeric(model, f"encoder_{name}", source)[0])
     if not (J_nom > 0 and K_nom > 0):
@@ -188,6 +225,26 @@ def _limits(model, j: int, source: str) -> _Limits:  # noqa: ANN001
     return current, velocity, position
 
 
+class MujocoArmModel:
+    """The plant side's own model of the arm ``name`` (:class:`~encmc_cli.robots.ArmModel`): a copy of the MJCF
+    model of its own, apart from the simulation's state, without contacts, whose inverse dynamics at a measured
+    state give every joint's gravity and coupling torques: MuJoCo's bias force ``qfrc_bias`` (gravity, Coriolis
+    and centrifugal, C(q, q̇) q̇ + g(q)) after its position and velocity stages."""
+
+    def __init__(self, name: str) -> None:
+        self._mj = _mujoco()
+        self.model = load_model(name)
+        self.model.opt.disableflags |= self._mj.mjtDisableBit.mjDSBL_CONTACT  # the arm, not the world
+        self.data = self._mj.MjData(self.model)
+
+    def torques(self, theta: np.ndarray, omega: np.ndarray) -> np.ndarray:
+        d = self.data
+        d.qpos[:], d.qvel[:] = theta, omega
+        self._mj.mj_fwdPosition(self.model, d)
+        self._mj.mj_fwdVelocity(self.model, d)
+        return np.array(d.qfrc_bias)
+
+
 class MujocoRobot(SimulatedRobot):
     """One arm of the model ``name``: a leader (``operator``) or a follower (``environment``: the block)."""
 
@@ -201,6 +258,8 @@ class MujocoRobot(SimulatedRobot):
         self.data = mujoco.MjData(self.model)
         self.substeps = substeps
         self.joints = _joints(self.model, name)
+        # the plant side's own model of the arm, where the model says it is modelled whole (ARM_MODEL)
+        self.arm_model = MujocoArmModel(name) if modelled_whole(self.model) else None
         n = len(self.joints)
         self._friction = np.array([_numeric(self.model, f"friction_{j.name}") for j in self.joints]).reshape(n, 5)
         self._operator = operator

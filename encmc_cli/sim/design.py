@@ -46,6 +46,12 @@ class ControllerParameters:
     time; its discrete poles stay inside the unit circle at Ts = 20 ms), Kf = 1.2e4 (N m s^2)^-1 makes the force
     channel's loop gain Kf J̄ ~ 0.5. The paper's printed -0.615 implies Kd = 300 s^-1, which with Kp = 5000 is
     unstable at 20 ms in our simulation: see tests/sim/test_design.py.
+
+    ``feedforward``: the input f is the plant side's model of every torque on the joint but the current and the
+    external one (its friction model and, for an arm modelled whole, gravity and the links' coupling from the
+    arm's inverse dynamics), and enters as feedforward: the DOB estimates what the model leaves out (its input
+    is K̄ i_prev + J̄ g ω - f, as the RFOB's), and the current adds f / K̄. Without it (the paper's Φ), f enters
+    the RFOB only and the DOB absorbs gravity and coupling itself.
     """
 
     J_nom: float = default("controller.J_nom")
@@ -55,6 +61,7 @@ class ControllerParameters:
     Kp: float = default("controller.Kp")
     Kd: float = default("controller.Kd")
     Kf: float = default("controller.Kf")
+    feedforward: bool = False
 
 
 def bilinear(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, Ts: float):
@@ -90,8 +97,9 @@ def controller_matrix(params: ControllerParameters = ControllerParameters()) -> 
     phi[E_DOT, E] = -1.0 / Ts
     phi[E_DOT, [THETA_OTHER, THETA_SELF]] = 1.0 / Ts, -1.0 / Ts
 
-    # Observers: LPF of w = K̄ i_prev + J̄ g ω (- f for the RFOB), output minus J̄ g ω.
-    for state, out, with_friction in ((Q, TAU_DIST_OUT, False), (Z, TAU_EXT_OUT, True)):
+    # Observers: LPF of w = K̄ i_prev + J̄ g ω (- f for the RFOB, and for the DOB with feedforward), output
+    # minus J̄ g ω.
+    for state, out, with_friction in ((Q, TAU_DIST_OUT, params.feedforward), (Z, TAU_EXT_OUT, True)):
         phi[state, state] = a
         phi[state, I_PREV] = b * K
         phi[state, OMEGA_SELF] = b * J * g
@@ -105,6 +113,8 @@ def controller_matrix(params: ControllerParameters = ControllerParameters()) -> 
     # Current from the new e and ė (rows E and E_DOT of ψ), the previous reaction forces and τ̂d.
     row = (J / K) * (0.5 * params.Kp * phi[E] + 0.5 * params.Kd * phi[E_DOT]) + phi[TAU_DIST_OUT] / K
     row[[TAU_EXT_SELF, TAU_EXT_OTHER]] += -(J / K) * 0.5 * params.Kf
+    if params.feedforward:  # the modelled torque itself, which the DOB then leaves out
+        row[FRICTION_SELF] += 1.0 / K
     phi[CURRENT_OUT] = row
     phi[I_PREV] = row  # the state i holds the current just commanded, for the observers' next step
     return phi

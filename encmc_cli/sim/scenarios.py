@@ -91,10 +91,11 @@ class Scenario:
         if self.duration < self.Ts:
             raise ParameterError(f"duration {self.duration:g} s is shorter than one sampling period ({self.Ts:g} s)",
                                  f"choose at least {self.Ts:g} s")
-        if not (self.robot.builtin or self.robot.model in ("yaw", "yaw-pitch")
+        if not (self.robot.builtin or self.robot.model in SHIPPED_MODELS
                 or self.robot.model.lower().endswith(".xml")):
             raise ParameterError(f"unknown robot model '{self.robot.model}'",
-                                 "choose builtin, yaw or yaw-pitch, or give the path of an MJCF file (.xml)")
+                                 f"choose builtin, {', '.join(SHIPPED_MODELS)}, or give the path of an MJCF file "
+                                 "(.xml)")
         if not self.robot.builtin:  # a MuJoCo model carries its own arm: refuse what would be silently ignored
             defaults = Scenario("", "")
             own = [f"{part}.{name}" for part, names in _BUILTIN_ARM.items() for name in names
@@ -113,6 +114,19 @@ _BUILTIN_ARM = {"arm": ("J", "K", "a1", "a2", "a3", "a4", "a5", "encoder_counts"
                         "velocity_limit"),
                 "controller": ("J_nom", "K_nom"), "model": ("a1", "a2", "a3", "a4", "a5"),
                 "environment": ("stiffness", "damping")}
+
+
+#: The MuJoCo models shipped with encmc (robots.mujoco.MODELS, named here so that a scenario is checked without
+#: importing MuJoCo; a test holds the two equal).
+SHIPPED_MODELS = ("yaw", "yaw-pitch", "ur5e")
+
+#: The six-joint arm's changes from the paper's defaults: its own model; position gains for an arm of inertias up
+#: to 4 kg m^2 at its motors' rated torques (the paper's Kp = 2500 s^-2 asks 4500 N m/rad of the shoulder, 30 x
+#: its rated torque per rad; Kp = 200, Kd = 28: ω_n = 14 rad/s, ζ = 1); an operator who can move it (50 N m/rad),
+#: and bounds on the observers' inputs and the external torque in its units.
+UR5E = {"robot.model": "ur5e", "controller.Kp": 100.0, "controller.Kd": 20.0, "controller.g": 10.0,
+        "operator.stiffness": 50.0,
+        "operator.damping": 5.0, "bounds.tau_ext": 200.0, "bounds.friction": 200.0}
 
 
 def _contact(name: str, description: str, contact_time: float) -> Scenario:
@@ -143,6 +157,13 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("arm2-scaling", "yaw-and-pitch arm (MuJoCo), saving phase for scaling per joint, e.g. "
                  "alpha 'yaw=2,1;pitch=1,1'").override({"robot.model": "yaw-pitch", "trajectory.amplitude": 0.4,
                                                         "trajectory.seed": 3}),
+        # a six-joint industrial arm modelled whole (MuJoCo's UR5e, robots/models/ur5e.xml)
+        Scenario("ur5e-free", "six-joint UR5e arm (MuJoCo, modelled whole), free motion of every joint").override(
+            UR5E),
+        # the other joints move a little (0.05 rad) while the pan presses: the forearm stays at the block's height
+        _contact("ur5e-contact", "six-joint UR5e arm (MuJoCo): the forearm presses on the block from about 5 s "
+                 "(shoulder pan) while the other joints move a little", 5.0).override(
+            {**UR5E, "trajectory2.amplitude": 0.05}),
     )
 }
 

@@ -275,9 +275,10 @@ def test_demo_quick_writes_every_figure(tmp_path: Path) -> None:
     result = json.loads(proc.stdout)
     assert [r["experiment"] for r in result["experiments"]] == [
         "free", "contact", "scaling-free", "scaling-contact", "contact-moved", "free-retimed", "arm2-contact-yaw",
-        "arm2-contact-pitch"]
+        "arm2-contact-pitch", *(f"ur5e-contact-{j}" for j in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1",
+                                                               "wrist_2", "wrist_3"))]
     assert all(r["figure_axes"] == 8 for r in result["experiments"])
-    assert len(result["figures"]) == 8
+    assert len(result["figures"]) == 14
     for figure in result["figures"]:
         header = Path(figure).read_bytes()[:24]
         assert header[:8] == b"\x89PNG\r\n\x1a\n"
@@ -301,6 +302,9 @@ def test_demo_quick_writes_every_figure(tmp_path: Path) -> None:
     assert yaw["replay_tau_env_ratio"] == pytest.approx(1.0, abs=0.15)
     assert yaw["replay_rms_reproduction_error"] < 0.01 and pitch["replay_rms_reproduction_error"] < 0.01
     assert yaw["plaintext_follower_max_deviation"] < 2e-3 and pitch["plaintext_follower_max_deviation"] < 2e-3
+    # the six-joint arm, α_y = 2 on the shoulder's pan: its follower presses twice as hard, every joint copies
+    assert rows["ur5e-contact-shoulder_pan"]["replay_tau_env_ratio"] == pytest.approx(1.0, abs=0.15)
+    assert all(r["replay_rms_reproduction_error"] < 0.05 for name, r in rows.items() if name.startswith("ur5e"))
     assert (tmp_path / "d" / "demo.key").stat().st_mode & 0o077 == 0
     again = run_encmc("demo", "--quick", "--bits", "128", "--out", str(tmp_path / "d"))
     assert_one_line_error(again, "already exists", "--force")

@@ -22,7 +22,7 @@ from encmc_cli.robots.simulated import IntegratorRobot
 from encmc_cli.roles.plant import LoopOptions
 from encmc_cli.sim.arm import ArmParameters, Environment, Operator
 from encmc_cli.sim.design import controller_matrix
-from encmc_cli.sim.scenarios import get_scenario
+from encmc_cli.sim.scenarios import SHIPPED_MODELS, get_scenario
 
 #: the stated tolerance between MuJoCo's one-joint model and encmc's integrator: both are semi-implicit Euler on
 #: the same sub-step, so they agree to rounding (seen: 2e-17 rad over 10 s)
@@ -56,7 +56,7 @@ def test_one_joint_mujoco_model_agrees_with_the_integrator(leader: bool) -> None
 
 
 def test_shipped_models_and_the_interface() -> None:
-    assert set(MODELS) == {"yaw", "yaw-pitch"}
+    assert set(MODELS) == {"yaw", "yaw-pitch", "ur5e"} and tuple(MODELS) == SHIPPED_MODELS  # scenarios' own list
     pitch = model_joints("yaw-pitch")
     assert [j.name for j in pitch] == ["yaw", "pitch"]
     assert pitch[1].gravity > 0 and pitch[0].gravity == 0  # gravity loads pitch only
