@@ -82,8 +82,8 @@ def check_memory_output_name(out: PathLike) -> None:
 
 def robot_choice(scenario: Scenario, loop: Loop) -> tuple[Scenario, str | None]:
     """(the scenario, the driver's name or None) of ``loop.robot``: a simulation becomes the scenario's
-    ``robot.model`` (refused where the scenario names another), a driver is named for :func:`driven_arms`; no
-    ``robot``: the scenario's own simulation. Checked before any work."""
+    ``robot.model`` (in place of the one it names), a driver is named for :func:`driven_arms` (its arms replace
+    the scenario's simulation); no ``robot``: the scenario's own simulation. Checked before any work."""
     if loop.robot is None:
         if loop.robot_options:
             raise ParameterError("«robot_options» without «robot»", "name the driver they are for")
@@ -95,9 +95,6 @@ def robot_choice(scenario: Scenario, loop: Loop) -> tuple[Scenario, str | None]:
         raise ParameterError("«robot_options» must map names to strings", "give them as KEY=VALUE")
     if check_choice(loop.robot, options) == "driver":
         return scenario, loop.robot
-    if scenario.robot.model not in (default("robot.model"), loop.robot):
-        raise ParameterError(f"«robot» {loop.robot} and «set:robot.model» {scenario.robot.model} name two robots",
-                             "give one of them")
     return scenario.override({"robot.model": loop.robot}), None
 
 

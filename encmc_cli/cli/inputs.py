@@ -80,8 +80,13 @@ def overrides(items: list[str]) -> dict[str, str]:
     return key_values(items, "--set", "arm.J=4.5e-5", "parameter")
 
 
-def robot_options(items: list[str]) -> dict[str, str]:
-    """``--robot-option KEY=VALUE`` items as {key: text}, for the driver to parse."""
+def robot_options(items: list[str], robot: str | None = None, changes: dict[str, str] | None = None
+                  ) -> dict[str, str]:
+    """``--robot-option KEY=VALUE`` items as {key: text}, for the driver to parse; refused where ``--robot`` and
+    ``--set robot.model`` (in ``changes``) both name the robot."""
+    if robot is not None and "robot.model" in (changes or {}):
+        raise ParameterError(f"--robot {robot} and --set robot.model={changes['robot.model']} both name the robot",
+                             "give one of them")
     return key_values(items, "--robot-option", "port=/dev/ttyUSB0", "option")
 
 

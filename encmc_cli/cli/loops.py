@@ -78,13 +78,15 @@ def record(
     Enc(θ_l) and Enc(τ̂e_l)."""
     with progress(f"recording {scenario}") as bar, _safe_stop_reported(as_json):
         task = bar.add_task("record", total=None)
-        session = api.build_scenario(scenario, duration, seed, inputs.overrides(overrides))
+        changes = inputs.overrides(overrides)
+        options = inputs.robot_options(robot_options, robot, changes)
+        session = api.build_scenario(scenario, duration, seed, changes)
         result = api.record(
             api.KeyFile(key, inputs.passphrase(passphrase_file)), session,
             out=api.Outputs(inputs.archive(out_file) if out_file else None, force, plot, pdf),
             loop=api.Loop(realtime, sparse, separate_plants, max_misses,
                           on_step=lambda done, total: bar.update(task, completed=done, total=total),
-                          robot=robot, robot_options=inputs.robot_options(robot_options)),
+                          robot=robot, robot_options=options),
             remote=api.Remote(controller, controller_key, memory_key, identity), sign_key=sign_key, truth=truth)
     m = result.metrics
     chosen = result.trace.scenario
@@ -138,12 +140,14 @@ def replay(
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
     with progress("replaying") as bar, _safe_stop_reported(as_json):
         task = bar.add_task("replay", total=None)
+        changes = inputs.overrides(overrides)
+        options = inputs.robot_options(robot_options, robot, changes)
         result = api.replay(
             inputs.archive(file), api.KeyFile(key, inputs.passphrase(passphrase_file)), scenario,
-            inputs.overrides(overrides), out=api.Outputs(out_file, force, plot, pdf),
+            changes, out=api.Outputs(out_file, force, plot, pdf),
             loop=api.Loop(realtime, sparse, max_misses=max_misses, follower=follower,
                           on_step=lambda done, total: bar.update(task, completed=done, total=total),
-                          robot=robot, robot_options=inputs.robot_options(robot_options)),
+                          robot=robot, robot_options=options),
             remote=api.Remote(controller, controller_key, memory_key, identity), trust=api.Trust(trust, pin),
             truth=truth)
     m = result.metrics

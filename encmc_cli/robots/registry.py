@@ -24,10 +24,12 @@ A built-in name wins over a driver of the same name (``encmc robots`` marks such
 from __future__ import annotations
 
 import importlib.metadata
+import inspect
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
-from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.errors import EncmcError, EncmcWarning, ParameterError
 from encmc_cli.robots import Joint, Robot
 
 #: The entry-point group drivers are registered under.
@@ -58,7 +60,7 @@ def check_choice(name: str, options: Mapping[str, str]) -> str:
     the scenario's, ``--set``) or an installed driver. Returns "simulation" or "driver"."""
     if is_simulation(name):
         if options:
-            raise ParameterError(f"«robot_options» are a driver's, and '{name}' is one of encmc's simulations",
+            raise ParameterError(f"«robot_options» are for a driver, and '{name}' is one of encmc's simulations",
                                  "leave them out (a simulation's parameters are the scenario's: «set:robot.model»"
                                  " and the other --set names)")
         return "simulation"
@@ -83,21 +85,27 @@ def open_driver(name: str, arm: str, options: Mapping[str, str]) -> Robot:
     except Exception as exc:  # noqa: BLE001 - the package's own code: whatever it raises is told in one line
         raise EncmcError(f"the driver {name} ({entry.value}) cannot be loaded: {_said(exc)}",
                          f"check its package ({_distribution(entry)})") from None
+    try:  # the options the factory takes, judged by its signature (a TypeError from inside it is its own)
+        inspect.signature(factory).bind(arm=arm, **dict(options))
+    except TypeError as exc:
+        raise ParameterError(f"the driver {name} does not take these options for the {arm}: {_said(exc)}",
+                             "give the «robot_options» its documentation lists (KEY=VALUE)") from None
+    except ValueError:  # no signature to read (a builtin): the call below says
+        pass
     try:
         robot = factory(arm=arm, **dict(options))
-    except TypeError as exc:
-        raise ParameterError(f"the driver {name} refused its options for the {arm}: {_said(exc)}",
-                             "give the «robot_options» its documentation lists (KEY=VALUE)") from None
     except Exception as exc:  # noqa: BLE001 - as above: a driver that cannot reach its arm, say
         raise EncmcError(f"the driver {name} could not open the {arm}: {_said(exc)}",
                          "check the arm, its connection and the «robot_options»") from None
+    missing = [call for call in ("read", "command", "hold", "stop", "close") if not callable(getattr(robot, call, None))]
     joints = getattr(robot, "joints", None)
-    if not (isinstance(robot, Robot) and isinstance(joints, tuple) and joints
-            and all(isinstance(joint, Joint) for joint in joints)):
+    if missing or not (isinstance(joints, (tuple, list)) and joints and all(isinstance(j, Joint) for j in joints)):
         _close_quietly(robot)
-        raise EncmcError(f"the driver {name} gave the {arm} a {type(robot).__name__}, not a robot encmc can drive",
-                         "its factory must return a Robot (encmc_cli.robots) whose joints are a non-empty tuple "
-                         "of Joint")
+        lacks = (f"no {', '.join(m + '()' for m in missing)}" if missing
+                 else "no joints (a non-empty tuple or list of encmc_cli.robots.Joint)")
+        raise EncmcError(f"the driver {name} made the {arm} of type {type(robot).__name__}, with {lacks}",
+                         "its factory must return a robot of encmc_cli.robots.Robot: joints, read(), command(), "
+                         "hold(), stop() and close()")
     return robot
 
 
@@ -106,27 +114,51 @@ class Opened:
     which stops and closes the arm unless the loop has closed it already (a command refused after the driver
     was opened, before its loop began, releases the arm all the same; a driver's ``close`` runs once)."""
 
-    def __init__(self, robot: Robot, name: str) -> None:
-        self.robot, self.name = robot, name
+    def __init__(self, robot: Robot, name: str, arm: str = "arm") -> None:
+        self.robot, self.name, self.arm = robot, name, arm
         self.joints: tuple[Joint, ...] = tuple(robot.joints)
         self.closed = False
 
+    def _failed(self, call: str, exc: Exception) -> EncmcError:
+        return EncmcError(f"the driver {self.name} failed in the {self.arm}'s {call}(): {_said(exc)}",
+                          "check the arm and its connection (the run stopped: zero current was commanded, and "
+                          "nothing was stored under the requested name)")
+
     def read(self) -> Any:
-        return self.robot.read()
+        try:
+            return self.robot.read()
+        except Exception as exc:  # noqa: BLE001 - the driver's own errors (a bus timeout is an OSError too)
+            raise self._failed("read", exc) from None
 
     def command(self, current: Any) -> None:
-        self.robot.command(current)
+        try:
+            self.robot.command(current)
+        except Exception as exc:  # noqa: BLE001
+            raise self._failed("command", exc) from None
 
     def hold(self, Ts: float) -> None:
-        self.robot.hold(Ts)
+        try:
+            self.robot.hold(Ts)
+        except Exception as exc:  # noqa: BLE001
+            raise self._failed("hold", exc) from None
 
     def stop(self) -> None:
-        self.robot.stop()
+        """Zero current; a driver that fails to is told as a warning, not an error: the run is over either way
+        (a complete archive is kept), and only the arm's own safety can act on it now."""
+        try:
+            self.robot.stop()
+        except Exception as exc:  # noqa: BLE001
+            warnings.warn(EncmcWarning(f"the driver {self.name} failed to stop the {self.arm} ({_said(exc)}): "
+                                       "check that its current is zero"), stacklevel=2)
 
     def close(self) -> None:
         if not self.closed:
             self.closed = True
-            self.robot.close()
+            try:
+                self.robot.close()
+            except Exception as exc:  # noqa: BLE001 - as stop(): told, and the archive kept
+                warnings.warn(EncmcWarning(f"the driver {self.name} failed to release the {self.arm} "
+                                           f"({_said(exc)})"), stacklevel=2)
 
     def release(self) -> None:
         """Zero current and release the arm, unless that was done."""
@@ -143,7 +175,7 @@ def open_arms(name: str, arms: tuple[str, ...], options: Mapping[str, str]) -> l
     opened: list[Opened] = []
     try:
         for arm in arms:
-            opened.append(Opened(open_driver(name, arm, options), name))
+            opened.append(Opened(open_driver(name, arm, options), name, arm))
     except BaseException:
         for robot in opened:
             robot.release()

@@ -15,7 +15,7 @@ import pytest
 from conftest import assert_one_line_error, run_encmc
 
 from encmc_cli.crypto import keyfiles
-from encmc_cli.errors import EncmcError, ParameterError
+from encmc_cli.errors import EncmcError, EncmcWarning, ParameterError
 from encmc_cli.memory.reader import open_archive
 from encmc_cli.robots.registry import GROUP, open_arms
 
@@ -80,7 +80,7 @@ def test_a_recording_on_the_driver_declares_its_limits_and_replays_on_it(toy: di
 
 
 @pytest.mark.parametrize("option, code, needle", [
-    ("speed=3", 2, "the driver toy refused its options for the leader: TypeError"),
+    ("speed=3", 2, "the driver toy does not take these options for the leader: TypeError"),
     ("joints=9", 1, "the driver toy could not open the leader: ValueError: joints=9: the toy has 1 to 6"),
     ("port=/dev/ttyUSB0", 1, "could not open the leader: ConnectionError: no toy arm at '/dev/ttyUSB0'"),
 ])
@@ -95,9 +95,9 @@ def test_a_driver_that_refuses_is_one_line_and_nothing_is_written(toy: dict, tmp
 
 @pytest.mark.parametrize("args, needle", [
     (["--robot", "nosuch"], "--robot 'nosuch' is neither a simulation nor an installed driver (drivers: toy)"),
-    (["--robot", "yaw", "--robot-option", "a=b"], "--robot-option are a driver's, and 'yaw' is one of encmc's"),
+    (["--robot", "yaw", "--robot-option", "a=b"], "--robot-option are for a driver, and 'yaw' is one of encmc's"),
     (["--robot-option", "a=b"], "--robot-option without --robot"),
-    (["--robot", "yaw", "--set", "robot.model=yaw-pitch"], "--robot yaw and --set robot.model yaw-pitch name two"),
+    (["--robot", "yaw", "--set", "robot.model=yaw-pitch"], "--robot yaw and --set robot.model=yaw-pitch both name"),
     (["--robot", "toy", "--robot-option", "joints"], "--robot-option 'joints' is not NAME=VALUE"),
     (["--robot", "toy", "--truth", "t.npz"], "--truth is a simulation's ground truth, and a driver's arms have none"),
 ])
@@ -131,14 +131,21 @@ def _log(what):  # the log of the test that runs (the module stays imported from
 
 
 class Arm:
-    def __init__(self, arm, fail=""):
+    def __init__(self, arm, fail="", read_fails_after="", close_fails="", inside=""):
         if fail == arm:
             raise OSError(f"the {arm} does not answer")
-        self.arm = arm
-        self.joints = (Joint("j1", 4.1e-5, 0.5, 0, current_limit=0.2, velocity_limit=10.0),)
+        if inside:
+            len(5)  # a bug of the driver's own: a TypeError that is not about its options
+        self.arm, self.reads = arm, 0
+        self.read_fails_after = int(read_fails_after) if read_fails_after else None
+        self.close_fails = close_fails == arm
+        self.joints = [Joint("j1", 4.1e-5, 0.5, 0, current_limit=0.2, velocity_limit=10.0)]  # a list will do
         _log([arm, "open"])
 
     def read(self):
+        self.reads += 1
+        if self.read_fails_after is not None and self.reads > self.read_fails_after:
+            raise TimeoutError("bus timeout")
         return [0.0], [0.0]
 
     def command(self, current):
@@ -152,6 +159,8 @@ class Arm:
 
     def close(self):
         _log([self.arm, "close"])
+        if self.close_fails:
+            raise RuntimeError("close blew up")
 
 
 def not_a_robot(arm):
@@ -199,10 +208,45 @@ def test_a_driver_is_released_once_however_often_it_is_asked(made_driver: Path) 
 
 
 def test_what_is_not_a_robot_or_cannot_be_loaded_is_refused_by_name(made_driver: Path) -> None:
-    with pytest.raises(EncmcError, match="the driver odd gave the leader a object, not a robot encmc can drive"):
+    with pytest.raises(EncmcError, match=r"the driver odd made the leader of type object, with no read\(\), "):
         open_arms("odd", ("leader",), {})
     with pytest.raises(EncmcError, match=r"the driver gone \(made_driver_missing:Arm\) cannot be loaded: "
                                          "ModuleNotFoundError"):
         open_arms("gone", ("leader",), {})
-    with pytest.raises(ParameterError, match="refused its options for the leader: TypeError"):
+    with pytest.raises(ParameterError, match="does not take these options for the leader: TypeError"):
         open_arms("made", ("leader",), {"colour": "red"})
+
+
+def _record_on(driver: str, sk, folder: Path, **options: str):  # noqa: ANN001
+    import encmc_cli as encmc
+
+    scenario = encmc.build_scenario("free", duration=0.4, seed=1)
+    return encmc.record(sk, scenario, out=folder / "d.h5", loop=encmc.Loop(robot=driver, robot_options=options))
+
+
+def test_a_driver_that_fails_mid_run_is_named_its_arm_released_and_nothing_stored(made_driver: Path, sk128,
+                                                                                  tmp_path: Path) -> None:
+    """A bus timeout is an OSError, which must not read as a file error: the driver's failure is told as its own,
+    and both arms are stopped and closed."""
+    with pytest.raises(EncmcError, match=r"the driver made failed in the leader's read\(\): TimeoutError: bus "
+                                         "timeout"):
+        _record_on("made", sk128, tmp_path, read_fails_after="5")
+    assert not (tmp_path / "d.h5").exists()
+    calls = _calls(made_driver)
+    for arm in ("leader", "follower"):
+        assert calls.count([arm, "close"]) == 1 and [arm, "stop"] in calls
+
+
+def test_a_driver_that_fails_to_close_after_a_complete_run_keeps_the_archive(made_driver: Path, sk128,
+                                                                             tmp_path: Path) -> None:
+    with pytest.warns(EncmcWarning, match=r"the driver made failed to release the follower \(RuntimeError: close "
+                                          "blew up\)"):
+        rec = _record_on("made", sk128, tmp_path, close_fails="follower")
+    assert rec.metrics["steps"] == 20 and (tmp_path / "d.h5").exists()
+    assert _calls(made_driver).count(["follower", "close"]) == 1
+
+
+def test_a_type_error_inside_the_factory_is_the_drivers_not_a_usage_error(made_driver: Path) -> None:
+    with pytest.raises(EncmcError, match="the driver made could not open the leader: TypeError") as raised:
+        open_arms("made", ("leader",), {"inside": "yes"})
+    assert not isinstance(raised.value, ParameterError)
