@@ -130,11 +130,13 @@ MUTANTS = [
      '        theta_next = theta + self.Ts * omega_next\n',
      ['tests/robots', 'tests/loops', 'tests/roles']),
     ('J13', 'loops/arms.py',  # the modelled weight no longer starts the controller state
-     '        if self.theta is None and self.joint.gravity:\n            self.settle(theta)\n',
+     '        if self.theta is None and (self.joint.gravity or arm_torque is not None):\n'
+     '            self.settle(theta, arm_torque)\n',
      '',
      ['tests/robots', 'tests/loops']),
     ('J14', 'loops/arms.py',  # the fallback's current no longer brought within the bounds
-     '            psi[d.CURRENT_OUT] = psi[d.I_PREV] = side.limit(psi.item(d.CURRENT_OUT), psi.item(d.TAU_DIST_OUT))\n',
+     '            psi[d.CURRENT_OUT] = psi[d.I_PREV] = side.limit(psi.item(d.CURRENT_OUT),\n'
+     '                                                            side.others(psi.item(d.TAU_DIST_OUT)))\n',
      '',
      ['tests/robots', 'tests/loops']),
     ('J15', 'sim/bounds.py',  # a joint's own limit no longer tightens the declared bound

@@ -170,3 +170,11 @@ def test_inspect_replay_and_export_refuse_a_crafted_archive_in_one_line(recorded
         else:
             assert_one_line_error(proc, CRAFTED[what][1])
     assert not (tmp_path / "m.csv").exists()
+
+
+@pytest.mark.skipif(not Path("/proc/sys/vm/drop_caches").is_file(), reason="a regular file no one can read: Linux's")
+def test_a_file_that_cannot_be_read_is_told_as_such_not_as_damaged() -> None:
+    """/proc/sys/vm/drop_caches is a regular file that even root cannot read (EINVAL): the reader says it cannot
+    be read, where a file HDF5 reads and does not understand is 'not an HDF5 file'."""
+    with pytest.raises(ArchiveError, match="drop_caches cannot be read"):
+        open_archive("/proc/sys/vm/drop_caches")

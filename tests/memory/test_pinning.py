@@ -148,3 +148,12 @@ def test_an_archive_whose_newest_entry_binds_no_metadata_cannot_be_pinned() -> N
         version = archive.version
     with pytest.raises(ArchiveError, match="cannot be pinned: its newest entry has no manifest of the metadata"):
         open_trusted(reference, pin=version)
+
+
+def test_a_long_pin_is_shown_cut_to_80_characters() -> None:
+    from encmc_cli.memory.reader import check_pin
+
+    bad = "0123456789" * 10  # 100 characters, not hex-only at 64
+    with pytest.raises(ParameterError) as refused:
+        check_pin(bad)
+    assert repr(bad[:80]) in refused.value.what and repr(bad[:81]) not in refused.value.what

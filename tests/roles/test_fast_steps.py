@@ -428,3 +428,22 @@ def test_an_other_that_is_not_the_usual_pair_is_a_safe_stop_as_the_reference_giv
                 "nothing": "is not known to the plant side"}.get(what, "does not fit Enc(Φ)")
     assert expected in text, text
     assert plant.receive(products, other) is not None  # the step's own pair still passes
+
+
+def test_entries_whose_codes_do_not_fit_int64_leave_the_step_to_the_reference(sk128) -> None:
+    """Φ encoded with γ_Φ = 2e17: its largest entry's integer (|Φ| = 50) lies between 2^63 and 2^64, which the C
+    check's int64 codes cannot hold; the plant side then keeps no plan for the shortcut (it declines) and receive
+    gives the reference ψ, never an overflow."""
+    leader = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
+    follower = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False), hints=leader.hints)
+    phi = design.controller_matrix()
+    ctrl = ControllerSide(*leader.parameters(phi, 2e17))
+    assert 1 << 63 < 2e17 * np.max(np.abs(phi)) < 1 << 64
+    rng = np.random.default_rng(1)
+    for _ in range(2):
+        own = leader.send(rng.uniform(-0.1, 0.1, 9))
+        other = follower.send(rng.uniform(-0.1, 0.1, 9))[[5, 7]]
+        products = ctrl.products(own, other)
+        psi = leader.receive(products, other)
+        assert _usual(leader, products, other) is None
+        assert _reference(leader, products, other) == ("psi", psi.tobytes())
