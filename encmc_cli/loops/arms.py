@@ -211,7 +211,10 @@ class JointSide:
         arm only in the period after. The current's own bound is Dec+'s check (:meth:`PlantSide.receive`); a
         current the plant side commands itself goes through :meth:`limit` instead."""
         # this runs every period for every joint of both arms: plain floats and constants made once (__init__)
-        theta, coasting = self._coasting(self.others(psi.item(d.TAU_DIST_OUT)))
+        tau_dist = psi.item(d.TAU_DIST_OUT)
+        if self.modelled:  # others(), inline: this is the hot path
+            tau_dist += self.signals[3]
+        theta, coasting = self._coasting(tau_dist)
         current = psi.item(d.CURRENT_OUT)
         omega_next = coasting + self._per_current * current
         bound, (low, high) = self.omega_bound, self.range
