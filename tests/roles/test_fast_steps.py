@@ -447,3 +447,28 @@ def test_entries_whose_codes_do_not_fit_int64_leave_the_step_to_the_reference(sk
         psi = leader.receive(products, other)
         assert _usual(leader, products, other) is None
         assert _reference(leader, products, other) == ("psi", psi.tobytes())
+
+
+def test_an_other_of_another_key_or_beyond_the_headroom_is_a_safe_stop(sk128) -> None:
+    """Ciphertexts of another key (the shortcut's C check declines them) and a pair whose magnitude bounds leave
+    no headroom (signed limbs: the shortcut declines before C) stop the loop as not fitting Enc(Φ)."""
+    from encmc_cli.crypto import secret
+
+    plant, _, products, other = _loop_step(sk128)
+    foreign = elgamal.encrypt(secret.generate(128).public, np.array([0.1, 0.2]), 1e6)
+    beyond = CipherArray.from_limbs(other.group, other.data.astype(np.int64), other.shape, other.gain,
+                                    np.full(other.shape, 126.0))
+    for bad in (foreign, beyond):
+        kind, text = _reference(plant, products, bad)
+        assert _outcome(lambda: plant.receive(products, bad)) == (kind, text)
+        assert kind == "stop" and "does not fit Enc(Φ)" in text, text
+
+
+def test_products_before_any_send_are_a_safe_stop(sk128) -> None:
+    """A plant side that has sent nothing yet has no Enc(ξ) to check products against: a reply then is a safe
+    stop, whatever ``other`` is."""
+    plant, _, products, other = _loop_step(sk128)
+    fresh = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
+    fresh.parameters(design.controller_matrix(), 1e6)
+    kind, text = _outcome(lambda: fresh.receive(products, other))
+    assert kind == "stop" and "is not known to the plant side" in text, text
