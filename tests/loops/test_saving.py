@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from gmpy2 import mpz
 
-from encmc_cli.loops.arms import joint_bounds
+from encmc_cli.loops.arms import joint_bounds, robot_joints
 from encmc_cli.crypto import secret
 from encmc_cli.sim import design, stability
 from encmc_cli.roles.controller import ControllerSide
@@ -34,6 +34,7 @@ from encmc_cli.roles.plant import LoopOptions
 #   contact torques here) and the force channel must make τ̂e_l ≈ -τ̂e_f: RMS of the sum < 5 % of the mean
 #   contact torque while pressing.
 POSITION_MAX, POSITION_RMS = 0.02, 0.005
+POSITION_RMS_SIX_JOINTS = 0.01  # the UR5e at a fifth of the bandwidth: see the test
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,7 @@ def test_scenarios_run_to_the_end_bounded_and_tracking(plain_runs, name: str) ->
     assert len(trace["t"]) == scenario.steps
     for signal in ("theta_l", "theta_f", "tau_hat_l", "tau_hat_f", "current_l", "current_f"):
         assert np.all(np.isfinite(trace[signal]))
-    assert np.max(np.abs(trace["current_l"])) < scenario.arm.current_limit
+    assert np.max(np.abs(trace["current_l"])) < robot_joints(scenario)[0].current_limit  # the robot's own limit
     m = tracking_metrics(trace)
     assert m["motion_range"] > 0.4
     # At impact the block stops the follower within milliseconds while the leader needs about two periods to be
@@ -62,8 +63,11 @@ def test_scenarios_run_to_the_end_bounded_and_tracking(plain_runs, name: str) ->
     # (τ̂e_l + τ̂e_f) / (J̄ Kp / 2) comes on top.
     offset = 0.0
     if scenario.environment.block_angle is not None:
-        offset = m["rms_force_sum"] / (scenario.controller.J_nom * scenario.controller.Kp / 2)
-    assert m["rms_position_error"] < POSITION_RMS * m["motion_range"] + offset, m
+        offset = m["rms_force_sum"] / (robot_joints(scenario)[0].J_nom * scenario.controller.Kp / 2)
+    # the six-joint arm's gains are a fifth of the paper's bandwidth for its inertias (sim/scenarios.py, UR5E):
+    # it tracks within 1 % of its range, the paper's arms within 0.5 %
+    rms = POSITION_RMS_SIX_JOINTS if name.startswith("ur5e") else POSITION_RMS
+    assert m["rms_position_error"] < rms * m["motion_range"] + offset, m
 
 
 def test_free_and_paper_lengths() -> None:

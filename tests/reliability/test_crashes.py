@@ -93,7 +93,9 @@ def _kill_campaign(args: list[str], cwd: Path, check, seed: int) -> dict[str, in
     outcome = {"killed": 0, "finished": 0, "workers": 0}
     for _ in range(KILLS):
         proc = _encmc(*args, cwd=cwd)
-        time.sleep(rng.uniform(0.0, duration))
+        # within the first 80 % of the shorter run: under load a command often ends sooner than its timed runs,
+        # and a kill moment after the end kills nothing
+        time.sleep(rng.uniform(0.0, 0.8 * duration))
         if proc.poll() is None:
             workers = _workers(proc.pid)  # the randomness or scaling worker, if it has started
             os.kill(proc.pid, signal.SIGKILL)
