@@ -21,6 +21,7 @@ import numpy as np
 
 from encmc_cli.errors import EncmcError
 from encmc_cli.infra.atomic import atomic_output
+from encmc_cli.memory.format import signal_name
 
 #: The file type of an MCAP export.
 MCAP_SUFFIX = ".mcap"
@@ -48,11 +49,11 @@ uint32 nanosec
 """
 
 
-def joint_names(signals: dict[str, np.ndarray], joints: list[str]) -> list[tuple[str, str, str]]:
+def joint_columns(signals: dict[str, np.ndarray], joints: list[str]) -> list[tuple[str, str, str]]:
     """(joint, its θ column, its τ̂e column) for each of ``joints``, in order, from the columns of
-    :func:`~encmc_cli.roles.plant.decrypt_signals` (``theta`` and ``tau_ext`` for one joint, ``theta.NAME`` and
-    ``tau_ext.NAME`` for several, :func:`encmc_cli.memory.format.signal_name`)."""
-    columns = [(j, "theta", "tau_ext") if len(joints) == 1 else (j, f"theta.{j}", f"tau_ext.{j}") for j in joints]
+    :func:`~encmc_cli.roles.plant.decrypt_signals`, named as the archive names its signals
+    (:func:`encmc_cli.memory.format.signal_name`)."""
+    columns = [(j, signal_name("theta", j, len(joints)), signal_name("tau_ext", j, len(joints))) for j in joints]
     missing = [c for _, *pair in columns for c in pair if c not in signals]
     if missing:
         raise EncmcError(f"the archive has no signal {missing[0]} for its joint", "the archive is damaged")
@@ -72,11 +73,11 @@ def write_joint_states(out: Path, signals: dict[str, np.ndarray], joints: list[s
     Returns the number of messages written."""
     from mcap_ros2.writer import Writer  # imported here: the other commands do not need it
 
-    columns = joint_names(signals, joints)
+    columns = joint_columns(signals, joints)
     t = np.asarray(signals["t"], dtype=float)
     names = [j for j, _, _ in columns]
-    theta = np.column_stack([signals[c] for _, c, _ in columns]) if len(t) else np.zeros((0, len(names)))
-    tau = np.column_stack([signals[c] for _, _, c in columns]) if len(t) else np.zeros((0, len(names)))
+    theta = np.column_stack([signals[c] for _, c, _ in columns])  # (steps, joints), also for no steps
+    tau = np.column_stack([signals[c] for _, _, c in columns])
     with atomic_output(out, force=force, mode=0o600) as tmp, open(tmp, "wb") as f:
         writer = Writer(f)
         schema = writer.register_msgdef(DATATYPE, MSGDEF)

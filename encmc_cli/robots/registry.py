@@ -64,10 +64,11 @@ def check_choice(name: str, options: Mapping[str, str]) -> str:
                                  "leave them out (a simulation's parameters are the scenario's: «set:robot.model»"
                                  " and the other --set names)")
         return "simulation"
-    if name not in drivers():
-        installed = ", ".join(drivers()) or "none installed"
+    installed = drivers()
+    if name not in installed:
+        listed = ", ".join(installed) or "none installed"
         raise ParameterError(f"«robot» '{name[:60]}' is neither a simulation nor an installed driver (drivers: "
-                             f"{installed})", "see 'encmc robots' for what there is, or install the driver's package")
+                             f"{listed})", "see 'encmc robots' for what there is, or install the driver's package")
     return "driver"
 
 
@@ -77,9 +78,10 @@ def open_driver(name: str, arm: str, options: Mapping[str, str]) -> Robot:
     the driver's package (it cannot be imported, it refuses an option, its arm does not answer) is one
     :class:`EncmcError` naming the driver."""
     entry = drivers().get(name)
-    if entry is None:
-        check_choice(name, options)  # says what there is
-    assert entry is not None
+    if entry is None:  # a simulation's name, or none installed under it: check_choice says which
+        check_choice(name, options)
+        raise ParameterError(f"«robot» '{name[:60]}' is one of encmc's simulations, not a driver",
+                             "give it as the scenario's robot (--robot does so), not to a driver's opening")
     try:
         factory = entry.load()
     except Exception as exc:  # noqa: BLE001 - the package's own code: whatever it raises is told in one line
@@ -97,7 +99,8 @@ def open_driver(name: str, arm: str, options: Mapping[str, str]) -> Robot:
     except Exception as exc:  # noqa: BLE001 - as above: a driver that cannot reach its arm, say
         raise EncmcError(f"the driver {name} could not open the {arm}: {_said(exc)}",
                          "check the arm, its connection and the «robot_options»") from None
-    missing = [call for call in ("read", "command", "hold", "stop", "close") if not callable(getattr(robot, call, None))]
+    missing = [call for call in ("read", "command", "hold", "stop", "close")
+               if not callable(getattr(robot, call, None))]
     joints = getattr(robot, "joints", None)
     if missing or not (isinstance(joints, (tuple, list)) and joints and all(isinstance(j, Joint) for j in joints)):
         _close_quietly(robot)
