@@ -99,6 +99,9 @@ class PlantSide:
         self._sent: CipherArray | None = None
         self._column_index = np.zeros(0, dtype=np.int64)  # each used column of ξ as an index into [own; other]
         self._column_reach = 0  # how many entries [own; other] must have for it (the largest index + 1)
+        # ``other``'s gains and magnitude bounds at the last step the reference accepted: the shortcut's plan is
+        # for the products' metadata, which an ``other`` of other metadata would no longer imply
+        self._other_metadata: tuple | None = None
         # the fast steps, chosen here and in parameters() (None: the reference path only)
         self._fast_send = (OwnEncryption(self._encryptor, self.hints, self._slot, self._group, self._own_gains,
                                          self._own_bits)
@@ -224,7 +227,8 @@ class PlantSide:
             return None
         mine, theirs = sent.data, other.data
         if not (len(other.shape) == 1 and theirs.dtype == mine.dtype and theirs.shape[1:] == mine.shape[1:]
-                and 0 < self._column_reach <= len(mine) + len(theirs)):
+                and 0 < self._column_reach <= len(mine) + len(theirs) and (kept := self._other_metadata) is not None
+                and _metadata(other) == kept):
             return None
         # take() along the rows, not fancy indexing: a third of its time on arrays this small, twice a period
         return np.concatenate((mine, theirs)).take(self._column_index, axis=0)
@@ -252,6 +256,7 @@ class PlantSide:
                 and np.array_equal(expected.gain, products.gain)
                 and np.array_equal(expected.magnitude_bits, products.magnitude_bits)):
             raise SafeStop("products", DEVIATED)
+        self._other_metadata = _metadata(other)
 
     def _dec_plus_checked(self, products: CipherArray, other: object) -> np.ndarray:
         """Dec+ with every check; whatever goes wrong with what came from outside is a SafeStop, never a crash."""
@@ -312,6 +317,14 @@ class PlantSide:
 #: What a safe stop says of products that are not Enc(Φ) ⊗ Enc(ξ) of this step.
 DEVIATED = ("the controller side's products are not Enc(Φ) ⊗ Enc(ξ) of this step (it deviated from the protocol, "
             "or an old reply was replayed)")
+
+
+def _metadata(enc: CipherArray) -> tuple:
+    """An array's gains and magnitude bounds, exactly (types, shapes and bytes), to tell whether two are the same."""
+    gain, bits = enc.gain, enc.magnitude_bits
+    if type(gain) is not np.ndarray or type(bits) is not np.ndarray:
+        return None  # not the loop's kind: the shortcut is for arrays only
+    return gain.dtype.str, gain.shape, gain.tobytes(), bits.dtype.str, bits.shape, bits.tobytes()
 
 
 def _codes(enc: CipherArray, hints: np.ndarray) -> np.ndarray | None:

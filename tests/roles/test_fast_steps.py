@@ -73,9 +73,12 @@ def _reference(plant: PlantSide, products, other) -> tuple[str, object]:
 
 
 def _usual(plant: PlantSide, products, other):
-    """The one-call Dec+ of ``products`` against the columns ``other`` completes (None: it declines)."""
-    return plant.dec_plus.usual_psi(products, plant._secret_key.public.group.log2_q, plant.psi_bounds,
-                                    plant._sent_columns(other))
+    """The one-call Dec+ of ``products`` against the columns ``other`` completes (None: it declines, or the plant
+    side declines before it: no columns)."""
+    columns = plant._sent_columns(other)
+    if columns is None:
+        return None
+    return plant.dec_plus.usual_psi(products, plant._secret_key.public.group.log2_q, plant.psi_bounds, columns)
 
 
 def _same_as_reference(plant: PlantSide, products, other) -> tuple[str, object]:
@@ -472,3 +475,24 @@ def test_products_before_any_send_are_a_safe_stop(sk128) -> None:
     fresh.parameters(design.controller_matrix(), 1e6)
     kind, text = _outcome(lambda: fresh.receive(products, other))
     assert kind == "stop" and "is not known to the plant side" in text, text
+
+
+@given(entry=st.integers(0, 1), field=st.sampled_from(["gain", "bits"]),
+       value=st.sampled_from([0.5, 2.0, 1e3, 30.0, 40.0]))
+def test_an_other_with_other_metadata_than_its_products_gives_what_the_reference_gives(
+        sk128, entry: int, field: str, value: float) -> None:
+    """The products made of ``other`` as it was, then ``other`` handed to the plant side with one gain or
+    magnitude bound changed (its ciphertexts the same): the products are no longer Enc(Φ) ⊗ Enc(ξ) of that ξ,
+    which the reference refuses; the shortcut, which compares ciphertexts, must not take them either because
+    their gains are those of the plan it keeps."""
+    plant, _, products, other = _loop_step(sk128)
+    gain, bits = other.gain.copy(), other.magnitude_bits.copy()
+    if field == "gain":
+        gain[entry] *= value
+    else:
+        bits[entry] = value
+    altered = CipherArray.from_limbs(other.group, other.data, other.shape, gain, bits)
+    kind, text = _same_as_reference(plant, products, altered)
+    # a deviation, or (a bound beyond the key's headroom) an other that does not fit Enc(Φ)
+    assert kind == "stop" and (DEVIATED in text or "does not fit Enc(Φ)" in text), text
+    assert plant.receive(products, other) is not None  # the step's own pair still passes
