@@ -33,6 +33,16 @@ from encmc_cli.sim.scenarios import get_scenario
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def _run(args: list[str]) -> subprocess.CompletedProcess:
+    """A measured command, its output captured; where it fails, the run stops with the command and what it said
+    (a figure from a failed command would be no figure, and its error would otherwise be lost)."""
+    proc = subprocess.run(args, capture_output=True, text=True)
+    if proc.returncode != 0:
+        tail = "\n".join(proc.stderr.strip().splitlines()[-3:])
+        raise SystemExit(f"benchmark command failed ({proc.returncode}): {' '.join(args)}\n{tail}")
+    return proc
+
+
 def median_ms(samples: list[float]) -> float:
     return 1e3 * statistics.median(samples)
 
@@ -190,8 +200,8 @@ def bench_record_and_replay(bits: int, work: Path) -> dict:
     exe = Path(sys.executable).with_name("encmc")
     archive = work / f"free{bits}.h5"
     t = time.perf_counter()
-    proc = subprocess.run([str(exe), "record", "--key", str(work / f"k{bits}.key"), "--out", str(archive),
-                           "--force", "--json"], capture_output=True, text=True, check=True)
+    proc = _run([str(exe), "record", "--key", str(work / f"k{bits}.key"), "--out", str(archive), "--force",
+                 "--json"])
     command_seconds = time.perf_counter() - t
     summary = json.loads(proc.stdout)
     with reader.open_archive(archive) as a:
@@ -293,10 +303,9 @@ def bench_realtime(bits: int, Ts: float, seconds: float, runs: int, work: Path, 
     exe = Path(sys.executable).with_name("encmc")
     out = []
     for _ in range(runs):
-        proc = subprocess.run([str(exe), "record", "--key", str(work / f"rt{bits}.key"), "--out",
-                               str(work / "rt.h5"), "--force", "--json", "--realtime", "--set",
-                               f"controller.Ts={Ts}", "--set", f"duration={seconds}", *extra],
-                              capture_output=True, text=True, check=True)
+        proc = _run([str(exe), "record", "--key", str(work / f"rt{bits}.key"), "--out", str(work / "rt.h5"),
+                     "--force", "--json", "--realtime", "--set", f"controller.Ts={Ts}", "--set",
+                     f"duration={seconds}", *extra])
         r = json.loads(proc.stdout)
         out.append({k: r[k] for k in ("steps", "deadline_misses", "worst_lateness_ms", "latency_median_ms",
                                       "latency_p99_ms")})
@@ -313,13 +322,10 @@ def bench_realtime_chain(bits: int, scenario: str, seconds: float, runs: int, wo
     key, recorded, scaled = str(work / f"chain{bits}.key"), str(work / "chain.h5"), str(work / "chain-scaled.h5")
     out = []
     for _ in range(runs):
-        record = subprocess.run([exe, "record", "--key", key, "--scenario", scenario, "--duration", str(seconds),
-                                 "--out", recorded, "--force", "--json", "--realtime"],
-                                capture_output=True, text=True, check=True)
-        subprocess.run([exe, "scale", recorded, "--alpha", "1,2", "--out", scaled, "--force"], capture_output=True,
-                       text=True, check=True)
-        replay = subprocess.run([exe, "replay", scaled, "--key", key, "--json", "--realtime"],
-                                capture_output=True, text=True, check=True)
+        record = _run([exe, "record", "--key", key, "--scenario", scenario, "--duration", str(seconds),
+                       "--out", recorded, "--force", "--json", "--realtime"])
+        _run([exe, "scale", recorded, "--alpha", "1,2", "--out", scaled, "--force"])
+        replay = _run([exe, "replay", scaled, "--key", key, "--json", "--realtime"])
         run = {}
         for phase, proc in (("record", record), ("replay", replay)):
             r = json.loads(proc.stdout)
@@ -373,8 +379,7 @@ def bench_scale(bits: int, sizes: list[int], work: Path) -> list[dict]:
                          for i in range(0, n, 1024)), force=True)
         runs = {}
         for mode in ("worker", "serial", "retime"):  # the default (a worker on the second core), one process alone
-            proc = subprocess.run([sys.executable, "-c", SCALE_CHILD, str(src), str(work / f"scaled{n}.h5"), mode],
-                                  capture_output=True, text=True, check=True)
+            proc = _run([sys.executable, "-c", SCALE_CHILD, str(src), str(work / f"scaled{n}.h5"), mode])
             runs[mode] = json.loads(proc.stdout)
             runs[mode]["ciphertexts_per_second"] = 2 * runs[mode]["steps"] / runs[mode]["seconds"]
         r = {**runs["worker"], "bits": bits,
@@ -454,7 +459,7 @@ def bench_mont_vs_gmp(work: Path) -> dict:
                                capture_output=True, text=True)
         if built.returncode != 0:
             return {"skipped": "no C compiler or no gmp.h here"}
-        text = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout
+        text = _run([str(exe)]).stdout
         out[label] = {line.split(":")[0].strip(): float(line.split(":")[1].split()[0])
                       for line in text.splitlines() if line.endswith(" us")}
     return out

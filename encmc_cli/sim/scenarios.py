@@ -122,11 +122,14 @@ SHIPPED_MODELS = ("yaw", "yaw-pitch", "ur5e")
 
 #: The six-joint arm's changes from the paper's defaults: its own model; position gains for an arm of inertias up
 #: to 4 kg m^2 at its motors' rated torques (the paper's Kp = 2500 s^-2 asks 4500 N m/rad of the shoulder, 30 x
-#: its rated torque per rad; Kp = 200, Kd = 28: ω_n = 14 rad/s, ζ = 1); an operator who can move it (50 N m/rad),
-#: and bounds on the observers' inputs and the external torque in its units.
+#: its rated torque per rad; Kp = 100, Kd = 20: ω_n = 10 rad/s, ζ = 1; the DOB's g = 10 rad/s, which rang at
+#: 20 once the elbow folded); an operator who can move it (50 N m/rad)
+#: and damps it (20 N m s/rad: ζ = 0.7 on the pan stretched out, 3.8 kg m^2; at 5 the operator and the arm swung
+#: the pan past its 3.14 rad/s rating in 4 of 20 seeded free motions, which the plant side stops), and bounds on
+#: the observers' inputs and the external torque in its units.
 UR5E = {"robot.model": "ur5e", "controller.Kp": 100.0, "controller.Kd": 20.0, "controller.g": 10.0,
         "operator.stiffness": 50.0,
-        "operator.damping": 5.0, "bounds.tau_ext": 200.0, "bounds.friction": 200.0}
+        "operator.damping": 20.0, "bounds.tau_ext": 200.0, "bounds.friction": 200.0}
 
 
 def _contact(name: str, description: str, contact_time: float) -> Scenario:

@@ -63,6 +63,20 @@ def test_a_modelled_joints_controller_takes_its_torques_as_feedforward() -> None
     assert [p.shape for p in joint_phis(scenario, modelled=True)] == [(8, 11)] * 6
 
 
+@pytest.mark.parametrize("seed", [11, 15])
+def test_the_free_motion_runs_to_its_end_whatever_the_seed(seed: int) -> None:
+    """The operator's seeded motion at the scenario's own duration: the operator and the arm together never swing
+    the shoulder's pan toward its velocity rating (with an underdamped operator these two seeds did, and the plant
+    side stopped the loop at 11 and 15 s); plaintext, as the dynamics do not depend on the key."""
+    from encmc_cli.loops.saving import saving_steps
+
+    scenario = encmc.build_scenario("ur5e-free", seed=seed)
+    periods = list(saving_steps(scenario, None))
+    assert len(periods) == scenario.steps
+    rating = robot_joints(scenario)[0].velocity_limit
+    assert max(abs(period[0].omega_l) for period in periods) < 0.7 * rating
+
+
 @pytest.fixture(scope="module")
 def contact(tmp_path_factory, sk128) -> dict:  # noqa: ANN001
     """A recording of the six-joint arm pressing its forearm on the block, its truth, and the archive scaled
@@ -98,3 +112,31 @@ def test_alpha_y_2_on_one_joint_doubles_its_true_contact_torque(contact: dict, s
     for joint in JOINTS[1:]:  # the others keep α = (1, 1) and copy the position
         assert rep.metrics["joints"][joint]["alpha"] == pytest.approx([1.0, 1.0], abs=1e-5)
         assert rep.metrics["joints"][joint]["rms_reproduction_error"] < 0.05
+
+
+def test_the_six_joint_archive_is_cut_retimed_replayed_and_exported(contact: dict, sk128, tmp_path) -> None:
+    """The contact recording cut to 3-5 s and retimed by 1.5 without the key: the replay copies it on every joint
+    (ψ from the interpolating pairs), and its MCAP export holds one JointState of six named joints per step,
+    each position and effort the table export's."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    folder = contact["folder"]
+    encmc.cut(folder / "c.h5", 3.0, 5.0, tmp_path / "cut.h5")
+    encmc.retime(tmp_path / "cut.h5", 1.5, tmp_path / "slow.h5")
+    rep = encmc.replay(tmp_path / "slow.h5", sk128)
+    assert list(rep.metrics["joints"]) == JOINTS
+    for joint, jm in rep.metrics["joints"].items():
+        assert jm["rms_reproduction_error"] < 0.05, (joint, jm)
+    encmc.export(tmp_path / "slow.h5", sk128, tmp_path / "slow.npz")
+    encmc.export(tmp_path / "slow.h5", sk128, tmp_path / "slow.mcap")
+    table = np.load(tmp_path / "slow.npz")
+    with open(tmp_path / "slow.mcap", "rb") as f:
+        states = [decoded for *_, decoded in make_reader(f, decoder_factories=[DecoderFactory()])
+                  .iter_decoded_messages()]
+    # 100 steps cut, retimed: step k at 1.5 k periods of the cut's, up to its last step (99 periods in)
+    assert len(states) == len(table["t"]) == int(99 * 1.5) + 1
+    for k in (0, len(states) // 2, len(states) - 1):
+        assert list(states[k].name) == JOINTS
+        np.testing.assert_allclose(states[k].position, [table[f"theta.{j}"][k] for j in JOINTS], rtol=1e-12)
+        np.testing.assert_allclose(states[k].effort, [table[f"tau_ext.{j}"][k] for j in JOINTS], rtol=1e-12)
