@@ -118,9 +118,9 @@ def bench_controller_step(bits: int, repeat: int, eclib_repeat: int) -> dict:
 
     try:
         from eclib import elgamal as ec
-    except ImportError:
-        result["eclib_ms"] = None
-        return result
+    except ImportError:  # every figure is against the peer measured in the same run: none without it
+        raise SystemExit("ECLib is not installed in this environment: run the benchmarks with bash benchmarks/run.sh, "
+                         "which installs it") from None
     params = ec.PublicParameters()
     params.p, params.q, params.g = int(pk.group.p), int(pk.group.q), int(pk.group.g)
     # ECLib as its users run it: its own key generation (s uniform in [1, q)) over the same group; and, to

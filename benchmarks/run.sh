@@ -13,4 +13,7 @@ else  # the C part as the code is now (an editable install builds it once, at in
       # added since the environment was made (eclib keeps its --no-deps install)
   "$venv/bin/pip" install -q -e .
 fi
+# the peer, wherever it went missing (an environment made by hand, or by an older run.sh): no figure without it
+"$venv/bin/python" -c "import eclib.elgamal" 2>/dev/null ||
+  "$venv/bin/pip" install -q --no-deps --ignore-requires-python eclib==2.0.2
 "$venv/bin/python" benchmarks/bench.py "$@"
