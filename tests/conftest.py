@@ -117,3 +117,11 @@ def write_long_archive(root: Path, steps: int) -> secret.SecretKey:
                                                  "phi_magnitude_bits": 25.6, "gain_phi": 1e6}, specs, [],
                          ({"theta": rows, "tau_ext": rows} for _ in range(steps // 1024)))
     return sk
+
+
+def whole_products(ctrl, own, other):  # noqa: ANN001, ANN201
+    """The full products Enc(Φ_e) ⊗ [own; other]_gather(e), both components, by the reference ⊗: what the controller
+    side's second components complete to on the plant side (the tests of Dec+ from hints take whole products)."""
+    from encmc_cli.crypto import elgamal
+
+    return ctrl.phi * elgamal.concatenate([own, other])[ctrl.gather]

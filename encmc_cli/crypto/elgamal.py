@@ -141,6 +141,52 @@ def _empty(field: Field) -> np.ndarray:
     return np.zeros((0, 2, field.n), dtype=np.uint64)
 
 
+class SecondComponents:
+    """The second components c2 of an array of ElGamal products, without their first: what the controller side
+    returns (protocol version 3).
+
+    Why the first can go: c1 of Enc(Φ_e) ⊗ Enc(ξ_j) is c1(Enc(Φ_e)) c1(Enc(ξ_j)), a product of first components the
+    plant side knows without the controller side (it encrypted Φ, and it has ξ_j as it was sent), so the
+    controller side computes half the products and sends half the bytes. With c1 fixed by the plant side, Dec is
+    a bijection of c2: whatever the controller side puts here decrypts to exactly one plaintext, and no longer
+    can it re-randomize a product or substitute another ciphertext of the same plaintext.
+
+    ``data``: (size, n) uint64 in normal form; ``gain`` and ``magnitude_bits`` as a :class:`CipherArray`'s (those
+    of the full products). Made without a copy or a check (from this package's products, or checked where they
+    came in)."""
+
+    __slots__ = ("group", "data", "shape", "gain", "magnitude_bits")
+
+    def __init__(self, group: Group, data: np.ndarray, shape: tuple[int, ...], gain: np.ndarray,
+                 magnitude_bits: np.ndarray) -> None:
+        self.group, self.data, self.shape, self.gain, self.magnitude_bits = group, data, shape, gain, magnitude_bits
+
+    @classmethod
+    def of(cls, products: CipherArray) -> SecondComponents:
+        """The second components of full products (the reference ⊗'s, or a test's)."""
+        return cls(products.group, np.ascontiguousarray(products.data[:, 1]), products.shape, products.gain,
+                   products.magnitude_bits)
+
+    @classmethod
+    def from_rows(cls, group: Group, rows: np.ndarray, shape: tuple[int, ...], gain: np.ndarray,
+                  magnitude_bits: np.ndarray) -> SecondComponents:
+        """From the network's (size, w) big-endian rows: one byte-order conversion."""
+        return cls(group, group.field.from_rows(np.asarray(rows, dtype=np.uint8)), shape, gain, magnitude_bits)
+
+    def rows(self, w: int) -> np.ndarray:
+        """The components as (size, w) big-endian rows (the network's layout)."""
+        return self.group.field.rows(self.data, w)
+
+    @property
+    def c2(self) -> list[mpz]:
+        """The components, as mpz."""
+        return self.group.field.to_ints(self.data)
+
+    @property
+    def size(self) -> int:
+        return int(self.data.shape[0])
+
+
 class Multiplier:
     """A CipherArray prepared to multiply others many times (Enc(Φ) on the controller side): its components are
     kept in Montgomery form, as constants (:meth:`Field.constants <encmc_cli.crypto.fast.limbs.Field.constants>`:
@@ -149,30 +195,37 @@ class Multiplier:
     of the other operand each factor meets (default: the same index), so that the index arithmetic is done
     once, not per call."""
 
-    def __init__(self, factors: CipherArray, gather: np.ndarray | None = None) -> None:
+    def __init__(self, factors: CipherArray, gather: np.ndarray | None = None, second_only: bool = False) -> None:
         self.factors = factors
         # the gains and bounds of the products, by the other operand's: a loop multiplies by the same ones every
         # step, and working them out again (with the headroom check) cost as much as the products at 128 bits
         self._metadata: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         field = factors.group.field
-        self.mont = field.constants(field.to_mont(factors.data.reshape(-1, field.n)))
+        # second_only (the controller side's): only the c2 products (SecondComponents), so only c2's constants
+        self.second_only = second_only
+        mine = factors.data[:, 1] if second_only else factors.data.reshape(-1, field.n)
+        self.mont = field.constants(field.to_mont(np.ascontiguousarray(mine)))
         self.modulus = field.modulus_for(self.mont)  # what the C part takes with p for them
         self.gather = np.arange(factors.size) if gather is None else np.asarray(gather, dtype=np.int64)
         if self.gather.shape != (factors.size,):
             raise ValueError(f"{self.gather.size} gathered entries for {factors.size} factors")
-        # each product's operand component: entry e's c1 and c2 meet the other's gather[e]'s
-        self.components = np.ascontiguousarray((2 * self.gather[:, None] + np.array([0, 1])).ravel(), np.int64)
+        # each product's operand component: entry e's c1 and c2 (or its c2 alone) meet the other's gather[e]'s
+        pairs = np.array([1]) if second_only else np.array([0, 1])
+        self.components = np.ascontiguousarray((2 * self.gather[:, None] + pairs).ravel(), np.int64)
         self._bits = factors.magnitude_bits.ravel()
         self._gain = factors.gain.ravel()
         self._largest = int(self.gather.max(initial=-1))
 
-    def times(self, other: CipherArray) -> CipherArray:
+    def times(self, other: CipherArray) -> CipherArray | SecondComponents:
         """factors ⊗ other[gather] (entry e times other's entry gather[e]), with the same overflow check as
-        :func:`multiply`. The result has the factors' shape."""
+        :func:`multiply`; their second components alone where the multiplier is ``second_only``. The result has
+        the factors' shape."""
         a = self.factors
         gain, bits = self.product_metadata(other)
         field = a.group.field
         data = field.mul_constants(other.data.reshape(-1, field.n), self.mont, self.components, None)
+        if self.second_only:
+            return SecondComponents(a.group, data, a.shape, gain, bits)
         return CipherArray.from_limbs(a.group, data.reshape(a.size, 2, field.n), a.shape, gain, bits)
 
     def product_metadata(self, other: CipherArray) -> tuple[np.ndarray, np.ndarray]:

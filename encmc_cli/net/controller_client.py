@@ -24,12 +24,12 @@ import zmq
 
 from encmc_cli.config import default
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.elgamal import CipherArray, SecondComponents
 from encmc_cli.crypto.public import PublicKey, public_fields
 from encmc_cli.errors import ControllerMiss, EncmcError
 from encmc_cli.memory.format import width
 from encmc_cli.net.controller_service import MAX_FRAME
-from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode, rows_of
+from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode, second_rows_of
 from encmc_cli.net.transport import Client, Identity, TransportUsageError, load_identity, load_public
 
 
@@ -101,7 +101,7 @@ class RemoteController:
 
         self.link, self.phi, self.timeout, self.deadline = link, phi, timeout, deadline
         self.gather = ControllerSide(phi, cols, fast=False).gather
-        self._metadata = elgamal.Multiplier(phi, self.gather)
+        self._metadata = elgamal.Multiplier(phi, self.gather, second_only=True)  # for the products' metadata
         self.w = width(link.public_key)
         self.session = b""
         self.opened = False
@@ -130,8 +130,8 @@ class RemoteController:
         self._expected = (self.step, due, gain, bits)
         self.link.send(Message(Kind.STEP, self.session, self.step, body=joined.rows(self.w).data))
 
-    def collect(self) -> CipherArray:
-        """The products of the last submit, checked, or :class:`ControllerMiss`."""
+    def collect(self) -> SecondComponents:
+        """The products of the last submit (their second components), checked, or :class:`ControllerMiss`."""
         step, deadline, gain, bits = self._expected
         while True:
             msg = self.link.receive(self.session, deadline)
@@ -155,11 +155,10 @@ class RemoteController:
             if msg.step != step:  # a late reply of an earlier step (already counted as missed)
                 continue
             try:
-                rows = rows_of(msg.body, self.phi.size, self.w)
+                rows = second_rows_of(msg.body, self.phi.size, self.w)
             except ProtocolError as exc:
                 raise ControllerMiss(f"the controller side's reply to step {step} is malformed: {exc.what}") from None
-            group = self.phi.group
-            return CipherArray.from_limbs(group, group.field.from_rows(rows), self.phi.shape, gain, bits)
+            return SecondComponents.from_rows(self.phi.group, rows, self.phi.shape, gain, bits)
 
     def close(self) -> None:
         """End the session on the service (best effort: an unanswered CLOSE expires there)."""

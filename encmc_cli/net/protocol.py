@@ -23,8 +23,9 @@ from encmc_cli.config import default
 from encmc_cli.errors import EncmcError, WeakKeyWarning
 
 MAGIC = b"EMCP"
-#: Version 2: SCALE carries Enc(α) made by the client, never α (PROTOCOL.md, "Versions").
-VERSION = 2
+#: Version 2: SCALE carries Enc(α) made by the client, never α; version 3: PRODUCTS carries the products' second
+#: components alone (PROTOCOL.md, "Versions").
+VERSION = 3
 #: magic (4), version (1), type (1), reserved (2, zero), session id (16), step counter (8), big-endian.
 HEADER = struct.Struct(">4sBBH16sQ")
 SESSION_BYTES = 16
@@ -213,3 +214,11 @@ def rows_of(body: bytes | memoryview, count: int, w: int) -> np.ndarray:
         raise ProtocolError("malformed", f"the body has {len(body)} bytes; {count} ciphertexts of {w}-byte "
                             f"components take {count * 2 * w}")
     return np.frombuffer(body, dtype=np.uint8).reshape(count, 2, w)
+
+
+def second_rows_of(body: bytes | memoryview, count: int, w: int) -> np.ndarray:
+    """A PRODUCTS body as exactly ``count`` second components of ``w`` bytes each, big-endian: (count, w) uint8."""
+    if len(body) != count * w:
+        raise ProtocolError("malformed", f"the body has {len(body)} bytes; the second components of {count} "
+                            f"products, {w} bytes each, take {count * w}")
+    return np.frombuffer(body, dtype=np.uint8).reshape(count, w)

@@ -10,12 +10,13 @@ from __future__ import annotations
 import numpy as np
 
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.elgamal import CipherArray, SecondComponents
 from encmc_cli.crypto.fast.steps import JoinedProducts
 from encmc_cli.roles.layout import GATHER, SHARED, XI_ORDER
 
-#: What travels between the roles: ciphertexts, or floats in a plaintext run.
-Payload = np.ndarray | CipherArray
+#: What travels between the roles: ciphertexts (the controller side's products: their second components alone),
+#: or floats in a plaintext run.
+Payload = np.ndarray | CipherArray | SecondComponents
 
 
 def shared(own: Payload) -> Payload:
@@ -31,9 +32,11 @@ class ControllerSide:
         self.cols = np.asarray(cols, dtype=int)
         # entry e's factor in [own; other]; a remote plant side sends it directly (any layout of [own; other])
         self._gather = np.ascontiguousarray(GATHER[self.cols] if gather is None else gather, dtype=np.int64)
-        # Enc(Φ) is multiplied by a new Enc(ξ) every step: its components are kept in Montgomery form once.
+        # Enc(Φ) is multiplied by a new Enc(ξ) every step: its second components are kept in Montgomery form once
+        # (the first components of the products are the plant side's to compute, see SecondComponents).
         # fast=False runs the reference ⊗ (gmpy2, one product at a time), for the bit-for-bit tests.
-        self._multiplier = elgamal.Multiplier(phi, self._gather) if isinstance(phi, CipherArray) and fast else None
+        self._multiplier = (elgamal.Multiplier(phi, self._gather, second_only=True)
+                            if isinstance(phi, CipherArray) and fast else None)
         self._joined = JoinedProducts.of(self._multiplier)  # the fast step, where the C part runs
         self._pending: Payload | None = None
 
@@ -54,7 +57,9 @@ class ControllerSide:
         return _join(own, other)[XI_ORDER]
 
     def products(self, own: Payload, other: Payload) -> Payload:
-        """f× of eq. (9): Enc(Φ_e) ⊗ Enc(ξ_col(e)) for every entry e (or Φ_e ξ_col(e) in plaintext).
+        """f× of eq. (9): Enc(Φ_e) ⊗ Enc(ξ_col(e)) for every entry e, as the products' second components c2(Φ_e)
+        c2(ξ_col(e)) (:class:`~encmc_cli.crypto.elgamal.SecondComponents`: their first are the plant side's to
+        compute); Φ_e ξ_col(e) in plaintext.
 
         ξ_col(e) is gathered straight from [own; other]: ξ itself is never materialized, and each product is one
         Montgomery product in C over the whole array (:class:`elgamal.Multiplier`,
@@ -81,6 +86,8 @@ class ControllerSide:
         :mod:`encmc_cli.net.protocol`)."""
         if self._multiplier is not None:
             return self._multiplier.times(joined)
+        if isinstance(self.phi, CipherArray):  # the reference ⊗, of which only c2 leaves
+            return SecondComponents.of(self.phi * joined[self._gather])
         return self.phi * joined[self._gather]
 
 

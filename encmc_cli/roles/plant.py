@@ -20,7 +20,7 @@ from gmpy2 import mpz
 
 from encmc_cli.config import default
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.elgamal import CipherArray, first_invalid
+from encmc_cli.crypto.elgamal import CipherArray, SecondComponents, first_invalid
 from encmc_cli.crypto.encoding import RowSums, centred, integer_bound_bits
 from encmc_cli.crypto.fast.decplus import HintBook, HintDecPlus
 from encmc_cli.crypto.fast.pool import Encryptor
@@ -233,10 +233,12 @@ class PlantSide:
         # take() along the rows, not fancy indexing: a third of its time on arrays this small, twice a period
         return np.concatenate((mine, theirs)).take(self._column_index, axis=0)
 
-    def _check_honest(self, products: CipherArray, other: object) -> None:
-        """SafeStop unless ``products`` are exactly Enc(Φ) ⊗ Enc(ξ) of this step: ξ gathered from this side's last
-        send and ``other`` as the controller side gathers it, the products computed here as it computes them and
-        compared in full (both components of every entry, the gains and the magnitude bounds).
+    def _check_honest(self, products: SecondComponents, other: object) -> CipherArray:
+        """The products of this step, whole, if ``products`` are exactly the second components of Enc(Φ) ⊗ Enc(ξ) of
+        this step (else SafeStop): ξ gathered from this side's last send and ``other`` as the controller side
+        gathers it, the products computed here as it computes them, and the c2 it sent compared with theirs in
+        full (every entry, the gains and the magnitude bounds). Each product's c1 is this side's own (c1(Enc(Φ_e))
+        times the column's c1 as sent): the controller side sends none, so the honest products are these.
 
         Why ciphertexts and not decoded values within the quantization: a comparison of plaintexts lets a
         controller side that sends Enc(guess) learn whether its guess was right (whether a signal is exactly at
@@ -252,19 +254,25 @@ class PlantSide:
         except (ArithmeticError, ValueError, CiphertextError, PlaintextOverflowError):
             raise SafeStop("xi", "this step's Enc(ξ) does not fit Enc(Φ), so the controller side's products "
                                  "cannot be checked") from None
-        if not (expected.data.shape == products.data.shape and np.array_equal(expected.data, products.data)
+        if not (products.data.shape == expected.data.shape[:1] + expected.data.shape[2:]
+                and np.array_equal(expected.data[:, 1], products.data)
                 and np.array_equal(expected.gain, products.gain)
                 and np.array_equal(expected.magnitude_bits, products.magnitude_bits)):
             raise SafeStop("products", DEVIATED)
         self._other_metadata = _metadata(other)
+        return expected
 
-    def _dec_plus_checked(self, products: CipherArray, other: object) -> np.ndarray:
+    def _dec_plus_checked(self, products: SecondComponents, other: object) -> np.ndarray:
         """Dec+ with every check; whatever goes wrong with what came from outside is a SafeStop, never a crash."""
         group = self._secret_key.public.group  # this side's own group: never the one the products claim
-        field, data = group.field, products.data
-        if products.group.p != group.p or not products.size or data.shape[1:] != (2, field.n):
+        field = group.field
+        if type(products) is not SecondComponents:
+            raise SafeStop("products", "the controller side's reply is not the second components of products")
+        data = products.data
+        if (products.group.p != group.p or not products.size or type(data) is not np.ndarray
+                or data.shape != (products.size, field.n) or data.dtype != np.uint64):
             raise SafeStop("products", "the products are not ciphertexts of this plant side's key")
-        if field.first_outside(data.reshape(-1, field.n)) >= 0:
+        if field.first_outside(data) >= 0:
             raise SafeStop("products", "a product's component is outside 1..p-1 (not a ciphertext)")
         gains, claimed = products.gain, products.magnitude_bits
         if not (type(gains) is np.ndarray and type(claimed) is np.ndarray
@@ -274,18 +282,18 @@ class PlantSide:
         bits = float(claimed.max())
         if not (0 <= bits < group.log2_q and 0 < gains.min() and gains.max() < math.inf):
             raise SafeStop("products", "the products' gains or magnitude bounds are invalid")
-        self._check_honest(products, other)
+        whole = self._check_honest(products, other)
         # from here on the products are the honest ones: what still fails is in ξ (an archive's row beyond its
         # declared magnitude, say), not the controller side's doing ("xi": SafeStop.cause "signal")
         # the largest |row sum| that entries within their magnitude bounds can give
         limit = (1 << math.ceil(bits)) * self._n_cols
         try:
-            if self.dec_plus is not None and self.dec_plus.covers(products):
-                return self.dec_plus(products, limit)
-            if first_invalid(group, products.c1, products.c2) is not None:
+            if self.dec_plus is not None and self.dec_plus.covers(whole):
+                return self.dec_plus(whole, limit)
+            if first_invalid(group, whole.c1, whole.c2) is not None:
                 raise CiphertextError("a product is not a ciphertext of the quadratic-residue subgroup",
                                       "the controller side's products were altered")
-            return self._row_sums(self._secret_key.decrypt_elements(products.c1, products.c2), gains, group, limit)
+            return self._row_sums(self._secret_key.decrypt_elements(whole.c1, whole.c2), gains, group, limit)
         except (CiphertextError, PlaintextOverflowError) as exc:
             raise SafeStop("xi", exc.what) from None
         except (ArithmeticError, ValueError) as exc:  # e.g. a decoded sum that does not fit a float

@@ -9,6 +9,8 @@ from gmpy2 import mpz
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import whole_products
+
 from encmc_cli.sim import design
 from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.roles.controller import ControllerSide
@@ -16,7 +18,7 @@ from encmc_cli.roles.plant import LoopOptions, PlantSide
 
 from encmc_cli.crypto.fast import limbs
 from encmc_cli.crypto.fast.limbs import Field
-from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.elgamal import CipherArray, SecondComponents
 from encmc_cli.crypto.encoding import RowSums, encode
 from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.errors import PlaintextOverflowError, SafeStop
@@ -197,7 +199,8 @@ def test_fast_dec_plus_equals_reference_even_when_c1_differs(sk, seed: int, tamp
     plant, ctrl = _loop_pair(sk, LoopOptions())
     own = plant.send(rng.uniform(-0.5, 0.5, 9) * np.minimum(BOUNDS, 1))
     other = PlantSide(sk, 1e6, BOUNDS).send(rng.uniform(-0.5, 0.5, 9))[[5, 7]]  # no shared hints
-    honest = ctrl.products(own, other)
+    honest = whole_products(ctrl, own, other)
+    assert np.array_equal(ctrl.products(own, other).data, honest.data[:, 1])  # what the controller side sends
     products = _rerandomize(sk, honest, tampered)
     before = plant.full_decryptions
     # Dec+ from hints (behind the plant side's exact check of the products) is exact whatever it is given
@@ -205,9 +208,9 @@ def test_fast_dec_plus_equals_reference_even_when_c1_differs(sk, seed: int, tamp
     # the other arm's two columns have no hints; each tampered entry outside a column's first is decrypted alone
     assert plant.full_decryptions > before
     if tampered:  # receive refuses re-randomized products as a deviation; the honest ones give the same ψ
-        with pytest.raises(SafeStop, match="not Enc"):
-            plant.receive(products, other)
-    assert np.array_equal(plant.receive(honest, other), _reference(sk, honest, plant))
+        with pytest.raises(SafeStop, match="not Enc"):  # c2 h^t: a deviation
+            plant.receive(SecondComponents.of(products), other)
+    assert np.array_equal(plant.receive(SecondComponents.of(honest), other), _reference(sk, honest, plant))
 
 
 @needs_c
@@ -223,7 +226,7 @@ def test_native_dec_plus_equals_the_python_path(sk, seed: int, tampered: list[in
     plant, ctrl = _loop_pair(sk, LoopOptions())
     own = plant.send(rng.uniform(-0.5, 0.5, 9) * np.minimum(BOUNDS, 1))
     other = PlantSide(sk, 1e9 if scaled else 1e6, BOUNDS).send(rng.uniform(-0.5, 0.5, 9))[[5, 7]]
-    products = _rerandomize(sk, ctrl.products(own, other), tampered)
+    products = _rerandomize(sk, whole_products(ctrl, own, other), tampered)
     fast = plant.dec_plus(products)
     counted = plant.full_decryptions
     with monkeypatch.context() as m:
@@ -240,11 +243,14 @@ def test_hints_are_shared_on_one_plant_and_not_across_plants(sk128) -> None:
     follower = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(), book)
     own, other = leader.send(rng.uniform(-0.1, 0.1, 9)), follower.send(rng.uniform(-0.1, 0.1, 9))[[5, 7]]
     products = ctrl.products(own, other)
-    assert np.array_equal(leader.receive(products, other), _reference(sk128, products, leader))
+    assert np.array_equal(leader.receive(products, other),
+                          _reference(sk128, whole_products(ctrl, own, other), leader))
     assert leader.full_decryptions == 0  # every column had a hint
     stranger, ctrl2 = _loop_pair(sk128, LoopOptions())
-    products = ctrl2.products(stranger.send(np.zeros(9)), other)
-    assert np.array_equal(stranger.receive(products, other), _reference(sk128, products, stranger))
+    mine = stranger.send(np.zeros(9))
+    products = ctrl2.products(mine, other)
+    assert np.array_equal(stranger.receive(products, other),
+                          _reference(sk128, whole_products(ctrl2, mine, other), stranger))
     assert stranger.full_decryptions == 2  # one exponentiation per foreign column
 
 
@@ -256,7 +262,8 @@ def test_an_old_ciphertext_finds_no_hint_and_an_old_reply_is_refused(sk128) -> N
     with pytest.raises(SafeStop, match="not Enc"):  # the last step's reply, for this step: refused
         plant.receive(products, first[[5, 7]])
     assert plant.full_decryptions == 0  # refused before anything was decrypted
-    assert np.array_equal(plant.dec_plus(products), _reference(sk128, products, plant))
+    whole = whole_products(ctrl, first, first[[5, 7]])
+    assert np.array_equal(plant.dec_plus(whole), _reference(sk128, whole, plant))
     assert plant.full_decryptions == 11  # Dec+ from hints finds none for them: every column in full
 
 

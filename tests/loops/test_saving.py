@@ -16,7 +16,7 @@ from encmc_cli.sim import design, stability
 from encmc_cli.roles.controller import ControllerSide
 from encmc_cli.roles.plant import PlantSide
 
-from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.elgamal import CipherArray, SecondComponents
 from encmc_cli.crypto.groups import group_from_integers
 from encmc_cli.crypto.public import PublicKey, short_exponent_bits
 from encmc_cli.crypto.secret import SecretKey
@@ -188,7 +188,9 @@ def test_controller_side_holds_only_ciphertexts(sk128) -> None:
     assert _holds_secret(plant)
     own = plant.send(np.zeros(9))
     products = ctrl.products(own, own[[5, 7]])
-    assert isinstance(products, CipherArray) and products.shape == (88,)
+    # the products' second components alone: their first are the plant side's to compute
+    assert isinstance(products, SecondComponents) and products.shape == (88,)
+    assert products.data.shape == (88, sk128.public.group.field.n)
     assert not _holds_secret(products)
 
 
@@ -391,7 +393,10 @@ class _Inflated(ControllerSide):
             return products
         ones = np.ones(products.size)
         big = elgamal.encrypt(self.public_key, ones * 2.0**20, ones, bound=ones * 2.0**20)
-        return products * big
+        p = products.group.p  # each c2 times Enc(2^20)'s: all that a controller side sends of a product
+        c2 = [a * b % p for a, b in zip(products.c2, big.c2)]
+        return elgamal.SecondComponents(products.group, products.group.field.from_ints(c2), products.shape,
+                                        products.gain, products.magnitude_bits)
 
 
 @pytest.mark.parametrize("stage", ["send", "receive"])

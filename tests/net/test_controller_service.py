@@ -203,7 +203,7 @@ def test_replayed_reordered_and_cross_session_steps_are_refused(sk128, tkeys, se
     assert robot.ask(opening).meta["code"] == "exists"
     first = robot.ask(Message(Kind.STEP, sid, 5, body=xi))
     assert first.kind == Kind.PRODUCTS and first.step == 5 and first.session == sid
-    assert len(first.body) == 88 * 2 * width(sk128.public)
+    assert len(first.body) == 88 * width(sk128.public)  # the products' second components alone (version 3)
     for step in (5, 4, 0):  # replayed, reordered
         reply = robot.ask(Message(Kind.STEP, sid, step, body=xi))
         assert reply.kind == Kind.ERROR and reply.meta["code"] == "replayed"

@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 
 from encmc_cli.loops.arms import joint_bounds
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.elgamal import CipherArray, SecondComponents
 from encmc_cli.crypto.encoding import encode
 from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.fast.steps import UsualDecPlus
@@ -90,10 +90,9 @@ def _same_as_reference(plant: PlantSide, products, other) -> tuple[str, object]:
     return expected
 
 
-def _with_data(products: CipherArray, data: np.ndarray, gain=None, bits=None) -> CipherArray:
-    return CipherArray.from_limbs(products.group, data, products.shape,
-                                  products.gain if gain is None else gain,
-                                  products.magnitude_bits if bits is None else bits)
+def _with_data(products: SecondComponents, data: np.ndarray, gain=None, bits=None) -> SecondComponents:
+    return SecondComponents(products.group, data, products.shape, products.gain if gain is None else gain,
+                            products.magnitude_bits if bits is None else bits)
 
 
 @pytest.mark.parametrize("bits", [128, 2048])
@@ -116,9 +115,11 @@ def test_the_one_call_receive_takes_the_usual_products_and_declines_other_kinds(
     psi = strategy.try_receive(products, plant.psi_bounds, columns)
     assert psi is not None and _reference(plant, products, other) == ("psi", psi.tobytes())
     stranger = dataclasses.replace(products.group)  # the same numbers, another object
-    assert strategy.try_receive(CipherArray.from_limbs(stranger, products.data, products.shape, products.gain,
-                                                       products.magnitude_bits), plant.psi_bounds, columns) is None
+    assert strategy.try_receive(SecondComponents(stranger, products.data, products.shape, products.gain,
+                                                 products.magnitude_bits), plant.psi_bounds, columns) is None
     assert strategy.try_receive([products], plant.psi_bounds, columns) is None
+    whole = plant._honest.times(elgamal.concatenate([plant._sent, other]))  # the whole products of this step
+    assert strategy.try_receive(whole, plant.psi_bounds, columns) is None  # whole ciphertexts: not a reply
     plant, _, products, other = _loop_step(sk128, seed=1)
     calls = []
     usual = plant.dec_plus.usual_psi
@@ -127,28 +128,25 @@ def test_the_one_call_receive_takes_the_usual_products_and_declines_other_kinds(
     assert calls == [1]  # the receive took its one-call step
 
 
-@given(entry=st.integers(0, 87), which=st.sampled_from([0, 1]), limb=st.integers(0, 1),
+@given(entry=st.integers(0, 87), limb=st.integers(0, 1),
        value=st.sampled_from([0, 1, 2, (1 << 64) - 1]) | st.integers(0, (1 << 64) - 1))
-def test_an_altered_limb_gives_what_the_reference_gives(sk128, entry: int, which: int, limb: int, value: int) -> None:
+def test_an_altered_limb_gives_what_the_reference_gives(sk128, entry: int, limb: int, value: int) -> None:
     plant, _, products, other = _loop_step(sk128)
     data = products.data.copy()
-    data[entry, which, limb] = value
+    data[entry, limb] = value
     _same_as_reference(plant, _with_data(products, data), other)
 
 
 @pytest.mark.parametrize("value", ["0", "p", "p+1", "R-1", "p-c"])
-@pytest.mark.parametrize("which", [0, 1], ids=["c1", "c2"])
 @pytest.mark.parametrize("entry", [0, 5, 87])
 def test_a_component_outside_1_to_p_minus_1_or_outside_g_gives_the_reference_safe_stop(
-        sk128, value: str, which: int, entry: int) -> None:
+        sk128, value: str, entry: int) -> None:
     plant, _, products, other = _loop_step(sk128)
     group = sk128.public.group
-    c = [list(products.c1), list(products.c2)]
-    c[which][entry] = {"0": 0, "p": group.p, "p+1": group.p + 1, "R-1": group.field.limit - 1,
-                       "p-c": group.p - c[which][entry]}[value]
-    kind, text = _same_as_reference(plant, CipherArray.from_limbs(group, np.stack(
-        [group.field.from_ints(c[0]), group.field.from_ints(c[1])], axis=1), products.shape, products.gain,
-        products.magnitude_bits), other)
+    c2 = list(products.c2)
+    c2[entry] = {"0": 0, "p": group.p, "p+1": group.p + 1, "R-1": group.field.limit - 1,
+                 "p-c": group.p - c2[entry]}[value]
+    kind, text = _same_as_reference(plant, _with_data(products, group.field.from_ints(c2)), other)
     # p - c2 is a valid-looking component of -m: refused as a deviation from the honest product, whatever m is
     assert kind == "stop"
     assert ("outside 1..p-1" in text) if value in ("0", "p", "p+1", "R-1") else (DEVIATED in text)
@@ -157,14 +155,15 @@ def test_a_component_outside_1_to_p_minus_1_or_outside_g_gives_the_reference_saf
 @pytest.mark.parametrize("bits", [128, 2048])
 @pytest.mark.parametrize("entry", [0, 5, 40, 87])
 def test_a_re_randomized_product_is_refused_as_a_deviation(bits: int, entry: int, sk128, sk2048) -> None:
-    """c1 g^t, c2 h^t: a valid ciphertext of the same plaintext, not the product the protocol makes. Refused,
-    so that a stop never depends on the plaintext (a controller side free to re-encrypt could send Enc(guess))."""
+    """c2 h^t, what a re-randomization (c1 g^t, c2 h^t) leaves the controller side to send: with the plant side's
+    own c1 it decrypts to another plaintext, and is refused as a deviation, so that a stop never depends on the
+    plaintext (a controller side free to re-encrypt could send Enc(guess))."""
     sk = sk128 if bits == 128 else sk2048
     plant, _, products, other = _loop_step(sk)
     group, h = sk.public.group, sk.public.h
-    c1, c2 = list(products.c1), list(products.c2)
-    c1[entry], c2[entry] = c1[entry] * group.g % group.p, c2[entry] * h % group.p
-    altered = CipherArray(group, c1, c2, products.shape, products.gain, products.magnitude_bits)
+    c2 = list(products.c2)
+    c2[entry] = c2[entry] * h % group.p
+    altered = _with_data(products, group.field.from_ints(c2))
     assert _usual(plant, altered, other) is None
     assert _same_as_reference(plant, altered, other) == ("stop", str(SafeStop("products", DEVIATED)))
     assert plant.receive(products, other) is not None  # the honest products of the same step still pass
@@ -253,10 +252,9 @@ def test_a_valid_ciphertext_of_a_huge_plaintext_gives_the_reference_safe_stop(sk
     plant, _, products, other = _loop_step(sk128)
     group = sk128.public.group
     big = sk128.public.encrypt_elements([gmpy2.powmod(group.g, 10**9 + 7, group.p)])
-    c1, c2 = list(products.c1), list(products.c2)
-    c1[12], c2[12] = big[0][0], big[1][0]
-    kind, text = _same_as_reference(plant, CipherArray(group, c1, c2, products.shape, products.gain,
-                                                       products.magnitude_bits), other)
+    c2 = list(products.c2)
+    c2[12] = big[1][0]
+    kind, text = _same_as_reference(plant, _with_data(products, group.field.from_ints(c2)), other)
     assert kind == "stop" and DEVIATED in text  # refused before it is decoded, so before any headroom check
 
 

@@ -5,7 +5,9 @@ The adversaries are admitted controller sides of their own (subclasses of :class
 the protocol until a chosen step), as a compromised controller host would run them; each attack is one the
 red-team pass mounted on main: a threshold test hidden in the ψ row that is decoded but never applied (τ̂d),
 one large command, replies of earlier steps, re-randomized products, and a right guess of a product's plaintext
-(which a check of decoded values would let through, and so answer the guess).
+(which a check of decoded values would let through, and so answer the guess). Since protocol version 3 a controller
+side sends the products' second components alone, so each attack is on c2: it can compute each product's c1 (it
+holds Enc(Φ) and Enc(ξ)), but what it sends decrypts with the plant side's own.
 """
 
 from __future__ import annotations
@@ -14,11 +16,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import whole_products
 
 import encmc_cli as encmc
 from encmc_cli.loops.arms import joint_bounds
 from encmc_cli.crypto import elgamal
-from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.elgamal import CipherArray, SecondComponents
 from encmc_cli.crypto.secret import decrypt
 from encmc_cli.errors import SafeStop
 from encmc_cli.loops.loading import loading_steps
@@ -48,52 +51,54 @@ class Deviating(ControllerSide):
         self._pending = products
 
 
-def _replaced(products: CipherArray, entries: np.ndarray, replacement: CipherArray) -> CipherArray:
+def _replaced(products: SecondComponents, entries: np.ndarray, replacement: SecondComponents) -> SecondComponents:
     data = products.data.copy()
     data[entries] = replacement.data
-    return CipherArray.from_limbs(products.group, data, products.shape, products.gain, products.magnitude_bits)
+    return SecondComponents(products.group, data, products.shape, products.gain, products.magnitude_bits)
 
 
-def threshold_in_the_unused_row(ctrl: Deviating, products, own, other, k: int) -> CipherArray:
+def threshold_in_the_unused_row(ctrl: Deviating, products, own, other, k: int) -> SecondComponents:
     """The τ̂d row (decoded and bound-checked, never applied) replaced by Enc(Φ_e) ⊗ Enc(c_k) for a threshold
     c_k that drops step by step: on main, the step of the stop bracketed |Φ_e| (the red team's oracle)."""
     rows = np.flatnonzero(np.arange(products.size) // 11 == design.TAU_DIST_OUT)
     pk_group = products.group
     c = elgamal.encrypt(ctrl._public, np.full(rows.size, 50.0 - k), 1e6, bound=64.0)
-    fake = elgamal.Multiplier(ctrl.phi.take(rows)).times(c)
+    fake = elgamal.Multiplier(ctrl.phi.take(rows), second_only=True).times(c)
     assert fake.group.p == pk_group.p
     return _replaced(products, rows, fake)
 
 
-def one_large_command(ctrl: Deviating, products, own, other, k: int) -> CipherArray:
+def one_large_command(ctrl: Deviating, products, own, other, k: int) -> SecondComponents:
     """One entry of the current's row replaced so that the command is near the bound: 19.99 A for a period on
     main before the next step's check stopped it."""
     entry = np.array([design.CURRENT_OUT * 11])
     c = elgamal.encrypt(ctrl._public, np.array([19.99 / float(ctrl.phi_values[entry[0]])]), 1e6, bound=2.0**20)
-    return _replaced(products, entry, elgamal.Multiplier(ctrl.phi.take(entry)).times(c))
+    return _replaced(products, entry, elgamal.Multiplier(ctrl.phi.take(entry), second_only=True).times(c))
 
 
-def twenty_steps_old(ctrl: Deviating, products, own, other, k: int) -> CipherArray:
+def twenty_steps_old(ctrl: Deviating, products, own, other, k: int) -> SecondComponents:
     """The reply of 20 steps earlier (on main undetected until θ reached -3.75 rad)."""
     return ctrl.history[k - 20]
 
 
-def re_randomized(ctrl: Deviating, products, own, other, k: int) -> CipherArray:
-    """Every product times a fresh Enc(1): the same plaintexts, other ciphertexts."""
+def re_randomized(ctrl: Deviating, products, own, other, k: int) -> SecondComponents:
+    """Every product's c2 of a product times a fresh Enc(1) (c2 h^t): what re-randomizing leaves to send."""
     ones = ctrl._public.encrypt_elements([1] * products.size)
     p = products.group.p
-    return CipherArray(products.group, [a * b % p for a, b in zip(products.c1, ones[0])],
-                       [a * b % p for a, b in zip(products.c2, ones[1])], products.shape, products.gain,
-                       products.magnitude_bits)
+    c2 = [a * b % p for a, b in zip(products.c2, ones[1])]
+    return SecondComponents(products.group, products.group.field.from_ints(c2), products.shape, products.gain,
+                            products.magnitude_bits)
 
 
-def a_right_guess(ctrl: Deviating, products, own, other, k: int) -> CipherArray:
-    """Entry 0 replaced by a fresh encryption of exactly its plaintext (the adversary guessed right; the test
-    gives it the answer): a check of decoded values would pass it, and so confirm the guess."""
-    plaintext = ctrl._oracle.decrypt_elements(products.c1[:1], products.c2[:1])
-    c1, c2 = ctrl._public.encrypt_elements(plaintext)
-    return CipherArray(products.group, c1 + list(products.c1[1:]), c2 + list(products.c2[1:]), products.shape,
-                       products.gain, products.magnitude_bits)
+def a_right_guess(ctrl: Deviating, products, own, other, k: int) -> SecondComponents:
+    """Entry 0's c2 replaced by that of a fresh encryption of exactly its plaintext (the adversary guessed right;
+    the test gives it the answer, from the whole product the controller side can compute): a check of decoded
+    values would pass a whole ciphertext of it, and so confirm the guess."""
+    whole = whole_products(ctrl, own, other)
+    plaintext = ctrl._oracle.decrypt_elements(whole.c1[:1], whole.c2[:1])
+    _, c2 = ctrl._public.encrypt_elements(plaintext)
+    return _replaced(products, np.array([0]), SecondComponents(products.group, products.group.field.from_ints(c2),
+                                                               (1,), products.gain[:1], products.magnitude_bits[:1]))
 
 
 ATTACKS = [threshold_in_the_unused_row, one_large_command, twenty_steps_old, re_randomized, a_right_guess]

@@ -14,11 +14,11 @@ from pathlib import Path
 import gmpy2
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, run_encmc
+from conftest import assert_one_line_error, run_encmc, whole_products
 
 import encmc_cli as encmc
 from encmc_cli.crypto import elgamal, secret
-from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.elgamal import CipherArray, SecondComponents
 from encmc_cli.errors import CiphertextError, PlaintextOverflowError, SafeStop
 from encmc_cli.loops.loading import loading_steps
 from encmc_cli.memory import reader, writer
@@ -83,29 +83,37 @@ def test_replay_cli_reports_the_safe_stop_in_one_line_and_in_json(forged: Path, 
 
 
 def _plant_and_products(sk, seed: int = 0, shared: bool = True):
-    """A plant side and one step's genuine products. ``shared``: both arms' plant sides share their hints (the
-    default loop), and the plant side has decrypted these products once, so that it keeps their plan and the
-    attacks below meet its one-call usual step first (``HintDecPlus.usual_psi``); otherwise the other arm's
-    columns have no hints and are decrypted in full."""
+    """A plant side, one step's genuine products as the controller side sends them (their second components),
+    the other arm's Enc(θ, τ̂e) and the whole products (both components: what the plant side completes them to).
+    ``shared``: both arms' plant sides share their hints (the default loop), and the plant side has decrypted
+    these products once, so that it keeps their plan and the attacks below meet its one-call usual step first
+    (``HintDecPlus.usual_psi``); otherwise the other arm's columns have no hints and are decrypted in full."""
     plant = PlantSide(sk, 1e6, BOUNDS, LoopOptions(worker=False))
     ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
     rng = np.random.default_rng(seed)
     other = PlantSide(sk, 1e6, BOUNDS, hints=plant.hints if shared else None).send(rng.uniform(-0.1, 0.1, 9))[[5, 7]]
-    products = ctrl.products(plant.send(rng.uniform(-0.1, 0.1, 9)), other)
+    own = plant.send(rng.uniform(-0.1, 0.1, 9))
+    products = ctrl.products(own, other)
     if shared:
         reference = plant._dec_plus_checked(products, other)
         assert np.array_equal(plant.dec_plus.usual_psi(products, sk.public.group.log2_q, plant.psi_bounds,
                                                        plant._sent_columns(other)), reference)
-    return plant, products, other
+    return plant, products, other, whole_products(ctrl, own, other)
 
 
-def _altered(products: CipherArray, entry: int, c1=None, c2=None) -> CipherArray:
-    a1, a2 = list(products.c1), list(products.c2)
+def _altered(whole: CipherArray, entry: int, c1=None, c2=None) -> CipherArray:
+    """The whole products with one entry's components replaced (what Dec+ behind the checks is given)."""
+    a1, a2 = list(whole.c1), list(whole.c2)
     if c1 is not None:
         a1[entry] = c1
     if c2 is not None:
         a2[entry] = c2
-    return CipherArray(products.group, a1, a2, products.shape, products.gain, products.magnitude_bits)
+    return CipherArray(whole.group, a1, a2, whole.shape, whole.gain, whole.magnitude_bits)
+
+
+def _sent(whole: CipherArray) -> SecondComponents:
+    """What a controller side would send for ``whole``: its second components."""
+    return SecondComponents.of(whole)
 
 
 def _key_with_parity(parity: int) -> secret.SecretKey:
@@ -118,59 +126,66 @@ def _key_with_parity(parity: int) -> secret.SecretKey:
 @pytest.mark.parametrize("parity", [0, 1], ids=["even-s", "odd-s"])
 @pytest.mark.parametrize("entry", [0, 40, 87])
 @pytest.mark.parametrize("fast", ["fast", "separate", "reference"])
-def test_c1_to_minus_c1_is_refused_whatever_the_parity_of_s(parity: int, entry: int, fast: str) -> None:
-    """p - c1 is outside G (−1 is a non-residue mod a safe prime): decrypting it would give ±m by s's parity,
-    one bit of s per try. It is refused for both parities, on every path (hints shared by both arms' plant sides,
-    a plant side of its own, the reference), as a deviation from the honest products, before anything is
-    decrypted: no exponentiation with s ever meets a c1 the controller side chose."""
+def test_no_c1_of_the_controller_sides_choosing_is_ever_decrypted(parity: int, entry: int, fast: str) -> None:
+    """p - c1 is outside G (−1 is a non-residue mod a safe prime): decrypting it would give ±m by s's parity, one
+    bit of s per try. The controller side sends no c1 (protocol version 3): a reply of whole ciphertexts (p - c1 in
+    one entry, or in a whole column) is refused as not being second components, and p - c2 (which would flip the
+    sign of the plaintext) as a deviation, for both parities and on every path (hints shared by both arms' plant
+    sides, a plant side of its own, the reference), before anything is decrypted: no exponentiation with s ever
+    meets a c1 the controller side chose."""
     sk = _key_with_parity(parity)
-    plant, products, other = _plant_and_products(sk, shared=fast != "separate")
+    plant, products, other, whole = _plant_and_products(sk, shared=fast != "separate")
     if fast == "reference":
         plant.dec_plus = None
     powers = []
     plant._inverse_power = lambda c1: powers.append(c1)  # a full decryption would call it (or Dec of the key)
-    p = products.group.p
-    with pytest.raises(SafeStop, match="not Enc\\(Φ\\) ⊗ Enc\\(ξ\\) of this step") as info:
-        plant.receive(_altered(products, entry, c1=p - products.c1[entry]), other)
-    assert info.value.report()["cause"] == "controller"
+    p = whole.group.p
     column = [e for e in range(88) if e % 11 == 5]  # every entry of one column (the other arm's θ)
-    whole = CipherArray(products.group, [p - c if e in column else c for e, c in enumerate(products.c1)],
-                        products.c2, products.shape, products.gain, products.magnitude_bits)
-    with pytest.raises(SafeStop, match="not Enc\\(Φ\\) ⊗ Enc\\(ξ\\) of this step"):
-        plant.receive(whole, other)
+    for chosen in (_altered(whole, entry, c1=p - whole.c1[entry]),
+                   CipherArray(whole.group, [p - c if e in column else c for e, c in enumerate(whole.c1)],
+                               whole.c2, whole.shape, whole.gain, whole.magnitude_bits)):
+        with pytest.raises(SafeStop, match="not the second components") as info:
+            plant.receive(chosen, other)
+        assert info.value.report()["cause"] == "controller"
+    with pytest.raises(SafeStop, match="not Enc\\(Φ\\) ⊗ Enc\\(ξ\\) of this step") as info:
+        plant.receive(_sent(_altered(whole, entry, c2=p - whole.c2[entry])), other)
+    assert info.value.report()["cause"] == "controller"
     assert powers == []
+    assert plant.receive(products, other) is not None  # the honest reply still passes
 
 
-@pytest.mark.parametrize("c1, c2", [(0, None), (None, 0), ("p", None), (None, "p+1"), ("R-1", None)])
-def test_components_outside_1_to_p_minus_1_are_refused(sk, c1, c2) -> None:
-    """c1 = 0 raised ZeroDivisionError in encmc 0.1; now every out-of-range component is a SafeStop (R - 1: every
-    limb all ones, the largest value a buffer can hold)."""
-    plant, products, other = _plant_and_products(sk)
-    p = products.group.p
-    value = {"p": p, "p+1": p + 1, "R-1": products.group.field.limit - 1}
+@pytest.mark.parametrize("c2", [0, "p", "p+1", "R-1"])
+def test_components_outside_1_to_p_minus_1_are_refused(sk, c2) -> None:
+    """c1 = 0 raised ZeroDivisionError in encmc 0.1 (the controller side sends no c1 now); every out-of-range c2
+    is a SafeStop (R - 1: every limb all ones, the largest value a buffer can hold)."""
+    plant, products, other, whole = _plant_and_products(sk)
+    p = whole.group.p
+    value = {"p": p, "p+1": p + 1, "R-1": whole.group.field.limit - 1}.get(c2, c2)
+    data = products.data.copy()
+    data[3] = whole.group.field.from_ints([value])[0]
     with pytest.raises(SafeStop, match="outside 1..p-1"):
-        plant.receive(_altered(products, 3, c1=value.get(c1, c1) if c1 is not None else None,
-                               c2=value.get(c2, c2) if c2 is not None else None), other)
+        plant.receive(SecondComponents(products.group, data, products.shape, products.gain,
+                                       products.magnitude_bits), other)
 
 
 def test_a_negative_or_too_wide_component_cannot_become_a_ciphertext_array(sk) -> None:
     """A component is a fixed-width unsigned buffer: -1 or a value wider than p's words is refused when the
     array is made, with one clear error, before any role could use it."""
-    _, products, _ = _plant_and_products(sk)
-    for bad in (-1, products.group.field.limit):
+    *_, whole = _plant_and_products(sk)
+    for bad in (-1, whole.group.field.limit):
         with pytest.raises(CiphertextError, match="negative or wider"):
-            _altered(products, 3, c1=bad, c2=None)
+            _altered(whole, 3, c1=bad, c2=None)
 
 
 def test_a_huge_plaintext_is_refused_not_an_overflow(sk) -> None:
     """A product replaced by a valid ciphertext of a huge plaintext (m = g^(10^9 + 7), of the order of p): encmc 0.1
     gave 'internal error: OverflowError'; now it is refused as a deviation before it is decoded, and the decoder
     behind that check refuses it too (its row sum is beyond the products' headroom)."""
-    plant, products, other = _plant_and_products(sk)
+    plant, products, other, whole = _plant_and_products(sk)
     big = sk.public.encrypt_elements([gmpy2.powmod(sk.public.group.g, 10**9 + 7, sk.public.group.p)])
-    altered = _altered(products, 12, c1=big[0][0], c2=big[1][0])
+    altered = _altered(whole, 12, c1=big[0][0], c2=big[1][0])
     with pytest.raises(SafeStop, match="not Enc"):
-        plant.receive(altered, other)
+        plant.receive(_sent(altered), other)
     with pytest.raises(PlaintextOverflowError, match="beyond the headroom"):
         plant.dec_plus(altered, (1 << 55) * 11)
 
@@ -181,15 +196,14 @@ def test_a_row_sum_of_63_bits_beyond_the_headroom_is_refused(sk, fast: bool) -> 
     the fast Dec+ makes ψ in C: its headroom check must refuse what the reference refuses, for a product replaced
     by a valid ciphertext of 2^60 and for a limit below the plaintexts (what lying bounds would give). Through
     receive, both are deviations."""
-    plant, products, other = _plant_and_products(sk)
-    assert math.ceil(max(products.magnitude_bits.ravel())) <= 55  # 2^60 is beyond 2^55 x 11, within 63 bits
+    plant, products, other, whole = _plant_and_products(sk)
+    assert math.ceil(max(whole.magnitude_bits.ravel())) <= 55  # 2^60 is beyond 2^55 x 11, within 63 bits
     m = sk.public.encrypt_elements([gmpy2.mpz(2) ** 60])
-    altered = _altered(products, 12, c1=m[0][0], c2=m[1][0])
-    low = CipherArray(products.group, products.c1, products.c2, products.shape, products.gain,
-                      np.full(products.shape, 1.0))
+    altered = _altered(whole, 12, c1=m[0][0], c2=m[1][0])
+    low = CipherArray(whole.group, whole.c1, whole.c2, whole.shape, whole.gain, np.full(whole.shape, 1.0))
     for forged in (altered, low):
         with pytest.raises(SafeStop, match="not Enc"):
-            plant.receive(forged, other)
+            plant.receive(_sent(forged), other)
 
     def decode(forged: CipherArray, limit: int):
         if fast:
@@ -221,11 +235,10 @@ def test_a_decoded_current_above_the_bound_is_never_returned() -> None:
 def test_metadata_the_controller_side_attaches_is_not_trusted(sk, field: str, value: float) -> None:
     """The gains and magnitude bounds riding on the products are checked, never a crash (NaN made
     ``math.ceil`` raise; a gain of 0 divided by zero)."""
-    plant, products, other = _plant_and_products(sk)
+    plant, products, other, _ = _plant_and_products(sk)
     attrs = {"gain": products.gain, "magnitude_bits": products.magnitude_bits}
     attrs[field] = np.full(products.shape, value)
-    forged = CipherArray(products.group, products.c1, products.c2, products.shape, attrs["gain"],
-                         attrs["magnitude_bits"])
+    forged = SecondComponents(products.group, products.data, products.shape, attrs["gain"], attrs["magnitude_bits"])
     with pytest.raises(SafeStop, match="gains or magnitude bounds are invalid"):
         plant.receive(forged, other)
 
@@ -234,21 +247,21 @@ def test_metadata_the_controller_side_attaches_is_not_trusted(sk, field: str, va
 def test_metadata_of_the_wrong_shape_is_refused_not_a_crash(sk, gain, bits) -> None:
     """Products made without the public constructor's broadcasting (a remote payload, a bug): gains or bounds
     that do not have one entry per product are a SafeStop, not a ValueError out of a reduction."""
-    plant, products, other = _plant_and_products(sk)
+    plant, products, other, _ = _plant_and_products(sk)
     forms = {"empty": np.zeros(0), "short": np.ones(3), "scalar": 1e12, None: None}
-    forged = CipherArray.from_limbs(products.group, products.data, products.shape,
-                                    products.gain if gain is None else forms[gain],
-                                    products.magnitude_bits if bits is None else forms[bits])
+    forged = SecondComponents(products.group, products.data, products.shape,
+                              products.gain if gain is None else forms[gain],
+                              products.magnitude_bits if bits is None else forms[bits])
     with pytest.raises(SafeStop, match="gains or magnitude bounds are invalid"):
         plant.receive(forged, other)
 
 
 def test_products_claiming_another_group_are_refused(sk128, sk2048) -> None:
     """The plant side decrypts in its own group, never in the one the products claim."""
-    plant, products, other = _plant_and_products(sk128)
+    plant, products, other, _ = _plant_and_products(sk128)
     plant.dec_plus = None  # the reference path, where a forged group once chose the membership check
-    foreign = CipherArray(sk2048.public.group, products.c1, products.c2, products.shape, products.gain,
-                          products.magnitude_bits)
+    foreign = SecondComponents(sk2048.public.group, products.data, products.shape, products.gain,
+                               products.magnitude_bits)
     with pytest.raises(SafeStop, match="not ciphertexts of this plant side's key"):
         plant.receive(foreign, other)
 

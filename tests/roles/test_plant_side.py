@@ -11,11 +11,12 @@ from pathlib import Path
 import gmpy2
 import numpy as np
 import pytest
+from conftest import whole_products
 
 import encmc_cli as encmc
 from encmc_cli.loops.arms import joint_bounds
 from encmc_cli.crypto import secret
-from encmc_cli.crypto.elgamal import CipherArray, encrypt
+from encmc_cli.crypto.elgamal import CipherArray, SecondComponents, encrypt
 from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.errors import ArchiveError, SafeStop
 from encmc_cli.memory import reader
@@ -27,12 +28,14 @@ from encmc_cli.sim.scenarios import get_scenario
 BOUNDS = joint_bounds(get_scenario("free"))
 
 
-def _step(plant: PlantSide, own: object) -> tuple[CipherArray, CipherArray]:
-    """One step's products of Φ (made by ``plant``) times its own signals and an Enc of the other arm's two, and
-    that Enc (what the plant side checks the products against)."""
+def _step(plant: PlantSide, own: object) -> tuple[SecondComponents, CipherArray, CipherArray]:
+    """One step's products of Φ (made by ``plant``) times its own signals and an Enc of the other arm's two, as the
+    controller side sends them (their second components), that Enc (what the plant side checks the products
+    against) and the whole products."""
     ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))
     other = PlantSide(plant._secret_key, 1e6, BOUNDS, hints=plant.hints).send(np.zeros(9))[[5, 7]]
-    return ctrl.products(plant.send(own), other), other
+    mine = plant.send(own)
+    return ctrl.products(mine, other), other, whole_products(ctrl, mine, other)
 
 
 def _new_children(before: set, count: int) -> set:
@@ -74,19 +77,19 @@ def test_without_a_key_or_a_fast_path_nothing_is_pooled_or_decrypted_in_full(sk1
 
 def test_decrypt_products_without_hints_is_the_reference_decryption(sk128) -> None:
     reference = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    products, _ = _step(reference, np.zeros(9))
-    assert reference.decrypt_products(products) == sk128.decrypt_elements(products.c1, products.c2)
+    _, _, whole = _step(reference, np.zeros(9))
+    assert reference.decrypt_products(whole) == sk128.decrypt_elements(whole.c1, whole.c2)
 
 
 def test_own_signals_sent_as_a_list_still_leave_their_hints(sk128) -> None:
     """A list takes the general encryption, not the one-call C path; its hints must still reach the book, so
     that Dec+ decrypts none of the products in full."""
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
-    products, other = _step(plant, [0.01] * 9)
+    products, other, whole = _step(plant, [0.01] * 9)
     psi = plant.receive(products, other)
     assert plant.full_decryptions == 0
-    elements = sk128.decrypt_elements(products.c1, products.c2)
-    assert plant.decrypt_products(products) == elements and np.all(np.isfinite(psi))
+    elements = sk128.decrypt_elements(whole.c1, whole.c2)
+    assert plant.decrypt_products(whole) == elements and np.all(np.isfinite(psi))
     plant.close()
 
 
@@ -122,12 +125,12 @@ def test_a_safe_stop_names_the_first_value_beyond_its_bound() -> None:
 
 def test_products_of_another_group_of_the_same_width_or_none_at_all_are_refused(sk128) -> None:
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    products, sent = _step(plant, np.zeros(9))
+    products, sent, _ = _step(plant, np.zeros(9))
     other = secret.generate(128)
     assert other.public.group.field.n == sk128.public.group.field.n and other.public.group.p != sk128.public.group.p
-    foreign = CipherArray(other.public.group, products.c1, products.c2, products.shape, products.gain,
-                          products.magnitude_bits)
-    empty = products.take([])
+    foreign = SecondComponents(other.public.group, products.data, products.shape, products.gain,
+                               products.magnitude_bits)
+    empty = SecondComponents(products.group, products.data[:0], (0,), products.gain[:0], products.magnitude_bits[:0])
     for bad in (foreign, empty):
         with pytest.raises(SafeStop, match="not ciphertexts of this plant side's key"):
             plant.receive(bad, sent)
@@ -143,13 +146,13 @@ def test_products_with_a_magnitude_bound_of_zero_bits_are_decoded(sk128) -> None
     """0 bits (|k| <= 1) is a valid bound: products of 1 with bound 0 are ψ = (entries per row) / γ, as the
     decoder gives them; made outside the protocol, receive refuses them as a deviation first."""
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    products, other = _step(plant, np.zeros(9))
+    products, other, _ = _step(plant, np.zeros(9))
     n = plant.rows.size
     c1, c2 = sk128.public.encrypt_elements([gmpy2.mpz(1)] * n)
     ones = CipherArray(sk128.public.group, c1, c2, (n,), 1e9, 0.0)
     assert _decoded(plant, sk128, ones).tolist() == (np.bincount(plant.rows, minlength=8) / 1e9).tolist()
     with pytest.raises(SafeStop, match="not Enc"):
-        plant.receive(ones, other)
+        plant.receive(SecondComponents.of(ones), other)
 
 
 def test_a_non_member_first_row_of_an_unverified_archive_is_refused_by_the_reader(tmp_path: Path, sk128) -> None:
@@ -219,11 +222,11 @@ def test_an_archive_of_no_steps_decrypts_to_empty_signals(tmp_path: Path, sk128)
 
 def test_products_of_another_group_are_refused_on_the_fast_path_too(sk128) -> None:
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False))
-    products, sent = _step(plant, np.zeros(9))
+    products, sent, _ = _step(plant, np.zeros(9))
     assert np.all(np.isfinite(plant.receive(products, sent)))  # the genuine ones pass (and set up the usual step)
     other = secret.generate(128)
-    foreign = CipherArray(other.public.group, products.c1, products.c2, products.shape, products.gain,
-                          products.magnitude_bits)
+    foreign = SecondComponents(other.public.group, products.data, products.shape, products.gain,
+                               products.magnitude_bits)
     with pytest.raises(SafeStop, match="not ciphertexts of this plant side's key"):
         plant.receive(foreign, sent)
     plant.close()
@@ -240,21 +243,21 @@ def test_loop_options_are_frozen_values() -> None:
 @pytest.mark.parametrize("bits", [-0.5, -1.0, "log2q", float("nan")])
 def test_a_magnitude_bound_outside_0_to_below_log2_q_is_invalid_metadata(sk128, bits) -> None:
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    products, other = _step(plant, np.zeros(9))
+    products, other, _ = _step(plant, np.zeros(9))
     claimed = sk128.public.group.log2_q if bits == "log2q" else bits
-    altered = CipherArray(products.group, products.c1, products.c2, products.shape, products.gain,
-                          np.full(products.shape, claimed))
+    altered = SecondComponents(products.group, products.data, products.shape, products.gain,
+                               np.full(products.shape, claimed))
     with pytest.raises(SafeStop, match="the products' gains or magnitude bounds are invalid"):
         plant.receive(altered, other)
 
 
-@pytest.mark.parametrize("entry, component", [(0, 0), (0, 1), (87, 1)])
-def test_a_component_outside_1_to_p_minus_1_is_refused_at_any_entry(sk128, entry: int, component: int) -> None:
+@pytest.mark.parametrize("entry", [0, 40, 87])
+def test_a_component_outside_1_to_p_minus_1_is_refused_at_any_entry(sk128, entry: int) -> None:
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    products, other = _step(plant, np.zeros(9))
-    parts = [list(products.c1), list(products.c2)]
-    parts[component][entry] = sk128.public.group.p  # p itself: not a residue modulo p
-    altered = CipherArray(products.group, *parts, products.shape, products.gain, products.magnitude_bits)
+    products, other, _ = _step(plant, np.zeros(9))
+    data = products.data.copy()
+    data[entry] = sk128.public.group.field.from_ints([sk128.public.group.p])[0]  # p itself: not a residue mod p
+    altered = SecondComponents(products.group, data, products.shape, products.gain, products.magnitude_bits)
     with pytest.raises(SafeStop, match="outside 1..p-1"):
         plant.receive(altered, other)
 
@@ -290,11 +293,11 @@ def test_products_with_a_gain_of_one_or_below_are_decoded(sk128, gain: float) ->
     ψ_e = 11 (or 22), eleven entries a row; receive refuses them first, as products no honest controller side
     makes (metadata other than the honest products' would rescale ψ)."""
     plant = PlantSide(sk128, 1e6, BOUNDS, LoopOptions(fast=False))
-    _, other = _step(plant, np.zeros(9))
+    _, other, _ = _step(plant, np.zeros(9))
     n = plant.rows.size
     c1, c2 = sk128.public.encrypt_elements([gmpy2.mpz(1)] * n)
     ones = CipherArray(sk128.public.group, c1, c2, (n,), gain, 0.0)
     assert _decoded(plant, sk128, ones)[0] == 11 / gain
     with pytest.raises(SafeStop, match="not Enc") as info:
-        plant.receive(ones, other)
+        plant.receive(SecondComponents.of(ones), other)
     assert info.value.cause == "controller"

@@ -119,7 +119,9 @@ centred_is(const uint64_t *mag, int negative, Py_ssize_t n, __int128 v)
 
 /* dec_sums' work on a valid plan (plan_valid): the number of entries that failed the check, or -1 (no memory,
  * an exception set). With ``phi_code`` and ``col_code`` (each entry's and each column's plaintext integer, as
- * the plant side knows them), an entry whose centred Dec is not phi_code[e] col_code[col[e]] fails it too. */
+ * the plant side knows them), an entry whose centred Dec is not phi_code[e] col_code[col[e]] fails it too.
+ * Without ``g`` (NULL), ``c`` holds the products' second components alone ((E, n): the controller side sends no
+ * c1, which is c1(Enc(Φ_e)) times the column's c1 by definition), and there is no c1 to check. */
 static Py_ssize_t
 dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint64_t *h, const int64_t *col,
               const uint64_t *k1, const uint64_t *ky, const int64_t *ord, const int64_t *end, Py_ssize_t entries,
@@ -142,24 +144,29 @@ dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint
         uint64_t *op[8];
         const uint64_t *xp[8], *yp[8];
         Py_ssize_t passed[8];
-        for (int i = 0; i < cnt; i++) {
-            op[i] = dec + (e0 + i) * n;
-            xp[i] = c + 2 * (e0 + i) * n;
-            yp[i] = constant_at(m, g, e0 + i);
-        }
-        constant_batch(m, op, xp, yp, cnt);
-        for (int i = 0; i < cnt; i++) {
-            Py_ssize_t e = e0 + i;
-            if (memcmp(dec + e * n, k1 + col[e] * n, 8 * (size_t)n) != 0) {
-                bad[e] = 1;
-                failed++;
-            } else {
-                passed[ok++] = e;
+        if (g == NULL) {
+            for (int i = 0; i < cnt; i++)
+                passed[ok++] = e0 + i;
+        } else {
+            for (int i = 0; i < cnt; i++) {
+                op[i] = dec + (e0 + i) * n;
+                xp[i] = c + 2 * (e0 + i) * n;
+                yp[i] = constant_at(m, g, e0 + i);
+            }
+            constant_batch(m, op, xp, yp, cnt);
+            for (int i = 0; i < cnt; i++) {
+                Py_ssize_t e = e0 + i;
+                if (memcmp(dec + e * n, k1 + col[e] * n, 8 * (size_t)n) != 0) {
+                    bad[e] = 1;
+                    failed++;
+                } else {
+                    passed[ok++] = e;
+                }
             }
         }
         for (int i = 0; i < ok; i++) {
             op[i] = dec + passed[i] * n;
-            xp[i] = c + (2 * passed[i] + 1) * n;
+            xp[i] = g == NULL ? c + passed[i] * n : c + (2 * passed[i] + 1) * n;
             yp[i] = constant_at(m, h, passed[i]);
         }
         if (ok)
@@ -359,43 +366,43 @@ centred_int64(const uint64_t *y, const uint64_t *p, const uint64_t *q, Py_ssize_
     return 1;
 }
 
-/* dec_plus_psi(products, gains, bits, plan_gains, plan_bits, g_mont, h_mont, cols, columns, phi_codes, r2, hints,
+/* dec_plus_psi(products, gains, bits, plan_gains, plan_bits, h_mont, cols, columns, phi_codes, r2, hints,
  *              order, ends, group_gains, group_rows, p, q, mod, log2_q, n_cols, bounds, psi) -> bool
  *
- * True with psi = ψ where the products are the usual step's and exactly Enc(Φ) ⊗ Enc(ξ) of this step: E
- * ciphertexts ((E, 2, n) uint64, every component in 1..p-1) whose gains and magnitude bounds (float64) are
- * plan_gains and plan_bits exactly (those of the last products checked and decrypted here, for which the plan of
- * order, ends, group_gains and group_rows was made); ``columns`` holds the ciphertext the plant side sent in
- * each used column of ξ this step ((used, 2, n)), whose c1 must be in ``hints`` (a dict of c1 limbs as bytes ->
- * c1^-s limbs as bytes); every entry's c1 must be c1(Enc(Φ_e)) times its column's (dec_sums' check against
- * these c1, not against ones the products imply), and every entry's centred Dec must be phi_codes[e] times its
- * column's plaintext integer (Dec of the column's ciphertext, c2 y = mont(mont(c2, r2), y), which must fit 63
- * bits). With c1 fixed, Dec is a bijection of c2, so the two comparisons hold exactly where each product is the
- * honest one (see HintDecPlus.usual_psi). Then every group's sum within 63 bits and within 2^ceil(max bits)
- * n_cols, and every |ψ_r| <= bounds[r]. False otherwise, with psi unspecified. An exception only where the plant
- * side's own arrays disagree (a bug, not an input). */
+ * True with psi = ψ where the products are the usual step's and exactly Enc(Φ) ⊗ Enc(ξ) of this step: the
+ * second components of E products ((E, n) uint64, every one in 1..p-1) whose gains and magnitude bounds
+ * (float64) are plan_gains and plan_bits exactly (those of the last products checked and decrypted here, for
+ * which the plan of order, ends, group_gains and group_rows was made); ``columns`` holds the ciphertext the
+ * plant side sent in each used column of ξ this step ((used, 2, n)), whose c1 must be in ``hints`` (a dict of c1
+ * limbs as bytes -> c1^-s limbs as bytes). Each product's c1 is c1(Enc(Φ_e)) times its column's c1 (the
+ * controller side sends none), so its Dec is c2 h^-r_e y with the column's hint y, and every entry's centred Dec
+ * must be phi_codes[e] times its column's plaintext integer (Dec of the column's ciphertext, c2 y =
+ * mont(mont(c2, r2), y), which must fit 63 bits). With c1 fixed, Dec is a bijection of c2, so the comparison
+ * holds exactly where each c2 is the honest one (see HintDecPlus.usual_psi). Then every group's sum within 63
+ * bits and within 2^ceil(max bits) n_cols, and every |ψ_r| <= bounds[r]. False otherwise, with psi
+ * unspecified. An exception only where the plant side's own arrays disagree (a bug, not an input). */
 INTERNAL PyObject *
 dec_plus_psi(PyObject *self, PyObject *args)
 {
-    Py_buffer prod = {0}, gains = {0}, bits = {0}, bounds = {0}, pgain, pbits, gm, hm, cols, columns, codes, r2,
-              order, ends, ggain, grow, p, q, out;
+    Py_buffer prod = {0}, gains = {0}, bits = {0}, bounds = {0}, pgain, pbits, hm, cols, columns, codes, r2, order,
+              ends, ggain, grow, p, q, out;
     PyObject *prod_obj, *gains_obj, *bits_obj, *bounds_obj, *hints, *mod, *result = NULL;
     int usual = 0;
     double log2_q;
     Py_ssize_t n_cols;
     uint64_t *work = NULL;
     Modulus m;
-    if (!PyArg_ParseTuple(args, "OOOy*y*y*y*y*y*y*y*O!y*y*y*y*y*y*OdnOw*", &prod_obj, &gains_obj, &bits_obj, &pgain,
-                          &pbits, &gm, &hm, &cols, &columns, &codes, &r2, &PyDict_Type, &hints, &order, &ends,
-                          &ggain, &grow, &p, &q, &mod, &log2_q, &n_cols, &bounds_obj, &out))
+    if (!PyArg_ParseTuple(args, "OOOy*y*y*y*y*y*y*O!y*y*y*y*y*y*OdnOw*", &prod_obj, &gains_obj, &bits_obj, &pgain,
+                          &pbits, &hm, &cols, &columns, &codes, &r2, &PyDict_Type, &hints, &order, &ends, &ggain,
+                          &grow, &p, &q, &mod, &log2_q, &n_cols, &bounds_obj, &out))
         return NULL;
     if (!modulus_with_constants(&m, &p, mod))
         goto done;
-    Py_ssize_t n = m.n, entries = constants(&gm, &m, "g_mont"), used = columns.len / (16 * n), groups = ends.len / 8,
+    Py_ssize_t n = m.n, entries = constants(&hm, &m, "h_mont"), used = columns.len / (16 * n), groups = ends.len / 8,
                rows_out = out.len / 8;
     if (entries < 0)
         goto done;
-    if (hm.len != gm.len || cols.len != 8 * entries || order.len != 8 * entries || columns.len % (16 * n) ||
+    if (cols.len != 8 * entries || order.len != 8 * entries || columns.len % (16 * n) ||
         codes.len != 8 * entries || r2.len != 8 * n || ends.len % 8 || pgain.len != 8 * entries ||
         pbits.len != pgain.len || ggain.len != 8 * groups || grow.len != ggain.len || q.len != p.len ||
         out.len % 8 || groups == 0 || entries == 0 || n_cols < 0) {
@@ -408,14 +415,14 @@ dec_plus_psi(PyObject *self, PyObject *args)
     /* the bounds on ψ (the plant side's, but a public attribute: of another kind, the reference judges), then
      * what came from the controller side: its shape, kinds, components, gains and bounds */
     if (!native_buffer(bounds_obj, &bounds, "d") || bounds.len != out.len ||
-        !native_buffer(prod_obj, &prod, "LQ") || prod.len != 16 * n * entries ||
+        !native_buffer(prod_obj, &prod, "LQ") || prod.len != 8 * n * entries ||
         !native_buffer(gains_obj, &gains, "d") || gains.len != pgain.len ||
         !native_buffer(bits_obj, &bits, "d") || bits.len != pgain.len ||
         memcmp(gains.buf, pgain.buf, (size_t)pgain.len) != 0 || memcmp(bits.buf, pbits.buf, (size_t)pbits.len) != 0)
         goto decided;
     {
         const uint64_t *c = prod.buf;
-        for (Py_ssize_t k = 0; k < 2 * entries; k++) { /* every component in 1..p-1 */
+        for (Py_ssize_t k = 0; k < entries; k++) { /* every component in 1..p-1 */
             const uint64_t *v = c + k * n;
             uint64_t any = 0;
             for (Py_ssize_t j = 0; j < n; j++)
@@ -474,7 +481,7 @@ dec_plus_psi(PyObject *self, PyObject *args)
             if (!centred_int64(col_dec, m.p, q.buf, n, col_code + k) || col_code[k] == 0)
                 goto decided;
         }
-        Py_ssize_t failed = dec_sums_core(&m, c, gm.buf, hm.buf, cols.buf, sent, ys, order.buf, ends.buf, entries,
+        Py_ssize_t failed = dec_sums_core(&m, c, NULL, hm.buf, cols.buf, sent, ys, order.buf, ends.buf, entries,
                                           groups, q.buf, plus, minus, bad, codes.buf, col_code);
         if (failed < 0)
             goto done;
@@ -498,7 +505,6 @@ done:
         PyBuffer_Release(&bits);
     PyBuffer_Release(&pgain);
     PyBuffer_Release(&pbits);
-    PyBuffer_Release(&gm);
     PyBuffer_Release(&hm);
     PyBuffer_Release(&cols);
     PyBuffer_Release(&columns);

@@ -19,7 +19,7 @@ from collections.abc import Callable
 import numpy as np
 from gmpy2 import jacobi, mpz
 
-from encmc_cli.crypto.elgamal import CipherArray
+from encmc_cli.crypto.elgamal import CipherArray, SecondComponents
 from encmc_cli.crypto.encoding import RowPlan, RowSums
 from encmc_cli.crypto.fast.limbs import native
 from encmc_cli.crypto.groups import Group
@@ -137,7 +137,7 @@ class HintDecPlus:
         position[self.used_columns] = np.arange(self.used_columns.size)
         self.compact_cols = np.ascontiguousarray(position[self.cols])
         self.full_decryptions = 0
-        self._data_shape = (self.entries, 2, field.n)
+        self._second_shape = (self.entries, field.n)  # the usual step's products: their c2 alone
         # Φ's entries as the plant side encoded them (int64, or None where one does not fit): the usual step's check
         self.phi_codes = None if phi_codes is None else np.ascontiguousarray(phi_codes, dtype=np.int64)
         # the gains and bounds of the last products decrypted in C and their plan: what the usual step's carry
@@ -184,36 +184,36 @@ class HintDecPlus:
                 sums[plan.group_of[e]] += int(m if m <= q else m - p)
         return self.row_sums.finish(sums, plan, limit)
 
-    def usual_psi(self, products: CipherArray, log2_q: float, bounds: np.ndarray,
+    def usual_psi(self, products: SecondComponents, log2_q: float, bounds: np.ndarray,
                   columns: np.ndarray) -> np.ndarray | None:
         """ψ of the usual step in one C call (``_montgomery.dec_plus_psi``), or None for anything else.
 
         Why: at small keys the step is the interpreter's, not the products'. The usual step is the one in which
-        nothing is wrong: the products are exactly Enc(Φ) ⊗ Enc(ξ) of this step, ``columns`` being the
-        ciphertexts the plant side sent in each used column ((used, 2, limbs), in the order of
-        :attr:`used_columns`); they pass every check of the plant side's :meth:`PlantSide.receive
+        nothing is wrong: ``products`` are the second components of exactly Enc(Φ) ⊗ Enc(ξ) of this step,
+        ``columns`` being the ciphertexts the plant side sent in each used column ((used, 2, limbs), in the order
+        of :attr:`used_columns`); they pass every check of the plant side's :meth:`PlantSide.receive
         <encmc_cli.roles.plant.PlantSide.receive>` (components in 1..p-1, gains and magnitude bounds those of the
         last products checked here, whose plan is kept, every row sum within the products' headroom, every |ψ|
         within ``bounds``), and every column's hint is in the book. Where any of that is not so, None, and the
         caller runs the reference sequence, which gives the same ψ or says what is wrong.
 
-        Exactness is checked without computing the products again: each product's c1 against c1(Enc(Φ_e)) times
-        its column's c1 as sent (one product, the one Dec+ from hints needs anyway), and its Dec against Φ_e's
-        and the column's plaintext integers (:attr:`phi_codes`; the column's by one decryption per column). For a
-        fixed c1, Dec is a bijection of c2, so both hold exactly where the product is the honest one: the outcome
-        depends on what the controller side sent, never on the plaintexts (a test of plaintexts alone, Dec_e =
-        Φ_e ξ_j, would let a controller side that sends Enc(guess) learn whether guess = Φ_e ξ_j)."""
+        Exactness is checked without computing the products again: each product's c1 is c1(Enc(Φ_e)) times its
+        column's c1 as sent, by definition (the controller side sends no c1), so Dec is c2 h^(-r_e) y_j with the
+        column's hint y_j, and it is checked against Φ_e's and the column's plaintext integers (:attr:`phi_codes`;
+        the column's by one decryption per column). For that fixed c1, Dec is a bijection of c2, so the check
+        holds exactly where c2 is the honest one: the outcome depends on what the controller side sent, never on
+        the plaintexts (a controller side cannot send Enc(guess) to learn whether guess = Φ_e ξ_j)."""
         usual = self._usual
         if usual is None or self.field.native is None or self.phi_codes is None:
             return None
         gains, claimed = products.gain, products.magnitude_bits
-        if not (type(gains) is np.ndarray and type(claimed) is np.ndarray and products.data.shape == self._data_shape
-                and gains.shape == claimed.shape == products.shape):
+        if not (type(gains) is np.ndarray and type(claimed) is np.ndarray
+                and products.data.shape == self._second_shape and gains.shape == claimed.shape == products.shape):
             return None
         plan_gains, plan_bits, plan = usual
         field = self.field
         psi = np.empty(self.row_sums.n_rows)
-        if field.native.dec_plus_psi(products.data, gains, claimed, plan_gains, plan_bits, self.g_mont, self.h_mont,
+        if field.native.dec_plus_psi(products.data, gains, claimed, plan_gains, plan_bits, self.h_mont,
                                      self.compact_cols, columns, self.phi_codes, field.r2, self.hints.table,
                                      plan.order_array, plan.ends_array, plan.gains_array, plan.rows_array, field.p,
                                      field.q, self._mod, log2_q, self.n_cols, bounds, psi):

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from encmc_cli.crypto.elgamal import CipherArray, Multiplier, concatenate
+from encmc_cli.crypto.elgamal import CipherArray, Multiplier, SecondComponents, concatenate
 from encmc_cli.crypto.groups import Group
 
 if TYPE_CHECKING:  # the controller side imports this module: it loads neither the pool nor Dec+
@@ -79,10 +79,10 @@ class UsualDecPlus:
         self.log2_q = float(group.log2_q)
 
     def try_receive(self, products: object, bounds: np.ndarray, columns: np.ndarray) -> np.ndarray | None:
-        """ψ with every |ψ_r| within ``bounds`` (the plant side's, as they are now) from products that are exactly
-        Enc(Φ) ⊗ Enc(ξ) of ``columns`` (the ciphertexts sent in each used column of ξ), or None for anything but
-        the usual step's products (the reference receive then decides)."""
-        if type(products) is not CipherArray or products.group is not self.group:
+        """ψ with every |ψ_r| within ``bounds`` (the plant side's, as they are now) from the second components of
+        products that are exactly Enc(Φ) ⊗ Enc(ξ) of ``columns`` (the ciphertexts sent in each used column of ξ),
+        or None for anything but the usual step's (the reference receive then decides)."""
+        if type(products) is not SecondComponents or products.group is not self.group:
             return None
         return self.dec_plus.usual_psi(products, self.log2_q, bounds, columns)
 
@@ -104,7 +104,7 @@ class JoinedProducts:
             return None
         return cls(multiplier)
 
-    def try_times(self, own: object, other: object) -> CipherArray | None:
+    def try_times(self, own: object, other: object) -> CipherArray | SecondComponents | None:
         """Enc(Φ) ⊗ [own; other] gathered, exactly :meth:`Multiplier.times` of the joined array; None for arrays
         of other kinds (not 1-d CipherArrays of the factors' group object with float64 metadata and contiguous
         uint64 limbs), which the controller side then joins and multiplies."""
@@ -127,6 +127,8 @@ class JoinedProducts:
                 self._known.clear()
             self._known[key] = known
         field = a.group.field
-        out = np.empty((a.size, 2, field.n), dtype=np.uint64)
+        out = np.empty((len(m.components), field.n), dtype=np.uint64)
         native.mul(out, own.data, m.mont, field.p, m.modulus, m.components, None, other.data)
-        return CipherArray.from_limbs(a.group, out, a.shape, *known)
+        if m.second_only:
+            return SecondComponents(a.group, out, a.shape, *known)
+        return CipherArray.from_limbs(a.group, out.reshape(a.size, 2, field.n), a.shape, *known)
