@@ -227,8 +227,10 @@ class PlantSide:
             return None
         mine, theirs = sent.data, other.data
         if not (len(other.shape) == 1 and theirs.dtype == mine.dtype and theirs.shape[1:] == mine.shape[1:]
-                and 0 < self._column_reach <= len(mine) + len(theirs) and (kept := self._other_metadata) is not None
-                and _metadata(other) == kept):
+                and 0 < self._column_reach <= len(mine) + len(theirs)):
+            return None
+        kept = self._other_metadata
+        if kept is None or _metadata(other) != kept:
             return None
         # take() along the rows, not fancy indexing: a third of its time on arrays this small, twice a period
         return np.concatenate((mine, theirs)).take(self._column_index, axis=0)

@@ -26,7 +26,7 @@ from netkit import LOOPBACK, kept, raw_client, zkey, zpub
 from encmc_cli.crypto import elgamal, keyfiles
 from encmc_cli.crypto.public import public_fields
 from encmc_cli.memory.format import SignalSpec, width
-from encmc_cli.net.protocol import Kind, Message, decode
+from encmc_cli.net.protocol import VERSION, Kind, Message, decode
 from encmc_cli.net.transport import load_public
 
 
@@ -415,7 +415,7 @@ def test_edits_in_time_on_a_memory_address_are_refused_by_name(tmp_path) -> None
     for args in (["retime", address, "--factor", "2", "--out", "r.h5"], ["cut", address, "--out", "c.h5"],
                  ["concat", address, address, "--out", "j.h5"], ["cut", "a.h5", "--out", address]):
         proc = run_encmc(*args, cwd=tmp_path)
-        assert_one_line_error(proc, "on a memory service is not supported by protocol version 2")
+        assert_one_line_error(proc, f"on a memory service is not supported by protocol version {VERSION}")
     assert not list(tmp_path.iterdir())
 
 
