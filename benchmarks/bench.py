@@ -229,19 +229,19 @@ def bench_randomness(bits: int, repeat: int) -> dict:
     from budget import CountingNative
 
     from encmc_cli.crypto.fast import limbs
-    from encmc_cli.crypto.fast.pool import _triples
+    from encmc_cli.crypto.fast.pool import fresh_triples
     from encmc_cli.crypto.fast.tables import fixed_base_tables
 
     pk = key_for(bits).public
     t = time.perf_counter()
     tables = fixed_base_tables(pk)
     tables_seconds = time.perf_counter() - t
-    _triples(pk, tables, 64)
-    per_batch = statistics.median(timed(lambda: _triples(pk, tables, 64), repeat))
+    fresh_triples(pk, tables, 64)
+    per_batch = statistics.median(timed(lambda: fresh_triples(pk, tables, 64), repeat))
     counter = CountingNative(limbs.native)
     limbs.native = counter
     try:
-        _triples(pk, tables, 64)
+        fresh_triples(pk, tables, 64)
     finally:
         limbs.native = counter.native
     per_second = 64 / per_batch
@@ -250,6 +250,28 @@ def bench_randomness(bits: int, repeat: int) -> dict:
             "triple_us": 1e6 / per_second, "triples_per_second_one_core": per_second,
             "products_per_triple": sum(counter.counts.values()) / 64,
             "bilateral_steps_per_second_one_core": per_second / 18}
+
+
+def bench_stored_randomness(bits: int, rate: float, seconds: float, work: Path) -> dict:
+    """Randomness made ahead (``encmc randomness``): the time to make a file for ``seconds`` of a one-joint
+    recording at ``rate`` Hz (one core, as the command makes it), its bytes per second of session, and the time
+    one block of the loop's takes costs (read, zeroed on disk, cursor, fsync: the file's thread does it)."""
+    from encmc_cli.crypto.fast import stored
+    from encmc_cli.crypto.fast.pool import Encryptor
+
+    pk = key_for(bits).public
+    count = int(np.ceil(seconds * stored.encryptions_per_second(rate)))
+    path = work / f"ahead{bits}.rnd"
+    t = time.perf_counter()
+    stored.make(pk, path, count, force=True)
+    make_seconds = time.perf_counter() - t
+    with stored.StoredRandomness(path, pk) as pool:
+        takes = timed(lambda: pool.take(Encryptor.STORED_BLOCK), max(1, min(20, count // Encryptor.STORED_BLOCK)))
+    path.unlink()
+    return {"bits": bits, "rate_hz": rate, "session_seconds": seconds, "triples": count,
+            "make_seconds": make_seconds, "make_seconds_per_session_second": make_seconds / seconds,
+            "mb_per_session_second": count * stored.triple_bytes(pk) / seconds / 2**20,
+            "take_block": Encryptor.STORED_BLOCK, "take_block_ms": median_ms(takes)}
 
 
 def bench_joints(bits: int, duration: float, repeats: int) -> dict:
@@ -475,12 +497,37 @@ def _cpu_model() -> str:
     return "unknown"
 
 
+#: Sections that run on their own (``--only``): each one measures everything it reports, its peer included.
+SECTIONS = {
+    "stored_randomness": lambda quick, work: [bench_stored_randomness(bits, 500.0, 1.0 if quick or bits > 2048
+                                                                      else 2.0, work) for bits in (128, 2048, 3072)],
+    "six_joints": lambda quick, work: bench_six_joints(5.0 if quick else 15.0, 1 if quick else 3),
+}
+
+
+def _run_sections(names: list[str], quick: bool, out: Path) -> None:
+    results = json.loads(out.read_text()) if out.exists() else {}
+    with tempfile.TemporaryDirectory(dir=ROOT / "benchmarks") as tmp:
+        for name in names:
+            results[name] = SECTIONS[name](quick, Path(tmp))
+            results.setdefault("updated", {})[name] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+            print(json.dumps(results[name], indent=1), flush=True)
+    out.write_text(json.dumps(results, indent=1, ensure_ascii=False) + "\n")
+    print(f"wrote {out}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="fewer repeats and smaller archives")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results.json"))
+    parser.add_argument("--only", choices=sorted(SECTIONS), action="append",
+                        help="run this section alone and replace its figures in --out (the others kept, its date "
+                             "under 'updated'); repeatable")
     args = parser.parse_args()
     quick = args.quick
+    if args.only:
+        _run_sections(args.only, quick, Path(args.out))
+        return
     from budget import budget
 
     from encmc_cli.crypto.fast import limbs
@@ -510,6 +557,8 @@ def main() -> None:
         results["scale"] = bench_scale(2048, [10_000, 100_000] if quick else [10_000, 100_000, 1_000_000], work)
         print(json.dumps(results["scale"], indent=1), flush=True)
         results["randomness"] = [bench_randomness(128, 50), bench_randomness(2048, 10 if quick else 30)]
+        results["stored_randomness"] = SECTIONS["stored_randomness"](quick, work)
+        print(json.dumps(results["stored_randomness"], indent=1), flush=True)
         results["budget"] = [budget(128, 5.0, 2 if quick else 3), budget(2048, 5.0, 2 if quick else 3)]
         print(json.dumps(results["randomness"] + results["budget"], indent=1, ensure_ascii=False), flush=True)
         results["mont_vs_gmp"] = bench_mont_vs_gmp(work)

@@ -138,6 +138,23 @@ def headline_table(r: dict) -> list[str]:
             f"{biggest['ciphertexts_per_second'] / 1e3:.0f}k ciphertexts/s |"]
 
 
+def stored_randomness_table(r: dict) -> list[str]:
+    """Randomness made ahead (``encmc randomness``): what a second of session at 500 Hz costs to make and to keep."""
+    rows = r.get("stored_randomness")
+    if not rows:
+        return ["(not measured in this run: `python benchmarks/bench.py --only stored_randomness`)"]
+    out = ["| key | triples per second of session (500 Hz, one joint) | file per second of session | time to make "
+           "it, one core | a take of the loop's (block, zeroed, fsync) |", "| --- | --- | --- | --- | --- |"]
+    for x in rows:
+        out.append(f"| {x['bits']} bits | {x['triples'] / x['session_seconds']:,.0f} | "
+                   f"{x['mb_per_session_second']:.2f} MB | {x['make_seconds_per_session_second']:.2f} s | "
+                   f"{x['take_block_ms']:.2f} ms for {x['take_block']} |")
+    updated = r.get("updated", {}).get("stored_randomness")
+    if updated:
+        out += ["", f"(this table measured {_day(updated)}, on its own)"]
+    return out
+
+
 def write_readme(r: dict, readme: Path) -> None:
     """Replace README's headline table (between its markers) by the one of ``r``."""
     text = readme.read_text(encoding="utf-8")
@@ -173,6 +190,8 @@ def main() -> None:
                   f"{label} {', '.join(f'{x:.2f}' for x in t['montgomery' + key]['runs_ms'])} / "
                   f"{', '.join(f'{x:.2f}' for x in t['tables' + key]['runs_ms'])} ms"
                   for label, key in (("with the worker", ""), ("without", "_no_worker"))))
+    print()
+    print("\n".join(stored_randomness_table(r)))
     print()
     print("\n".join(budget_table(r)))
     print(json.dumps(r.get("mont_vs_gmp"), indent=1))

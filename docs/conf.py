@@ -69,8 +69,8 @@ def _performance_tables() -> str:
     lines = [f"Measured {r.get('date', '?')} on {machine.get('cpu', '?')} ({machine['cpus']} cores), Python "
              f"{machine['python']}, {machine.get('arithmetic', '?')}.", "", "## The controller side's step", "",
              *tables.controller_table(r), "", "## The system", "",
-             *(f"- {k}: {v}" for k, v in tables.system_rows(r).items()), "", "## The 500 Hz budget", "",
-             *tables.budget_table(r)]
+             *(f"- {k}: {v}" for k, v in tables.system_rows(r).items()), "", "## Randomness made ahead", "",
+             *tables.stored_randomness_table(r), "", "## The 500 Hz budget", "", *tables.budget_table(r)]
     return "\n".join(lines) + "\n"
 
 

@@ -7,6 +7,8 @@ import warnings
 from pathlib import Path
 from typing import Any, Union
 
+import numpy as np
+
 from encmc_cli.api.options import KeyFile, Passphrase, PathLike
 from encmc_cli.crypto import keyfiles
 from encmc_cli.crypto.public import SECURE_BITS, PublicKey
@@ -15,7 +17,7 @@ from encmc_cli.errors import ParameterError, WeakKeyWarning
 from encmc_cli.memory.provenance import Signer, load_signer
 
 __all__ = ["KeyLike", "MIN_BITS", "MAX_BITS", "check_bits", "generate_key", "save_key", "load_key",
-           "load_public_key", "seal_key", "unseal_key", "secret_key", "signer", "selfcheck"]
+           "load_public_key", "make_randomness", "seal_key", "unseal_key", "secret_key", "signer", "selfcheck"]
 
 #: A secret key, the path of its file, or its file with the passphrase that unseals it.
 KeyLike = Union[SecretKey, PathLike, KeyFile]
@@ -214,6 +216,46 @@ def load_public_key(path: PathLike) -> PublicKey:
     True
     """
     return keyfiles.load_public_key(keyfiles.resolve_key_file(path, ".pub"))
+
+
+def make_randomness(key: PublicKey | PathLike, out: PathLike, seconds: float, rate: float, joints: int = 1,
+                    force: bool = False) -> dict[str, Any]:
+    """Make the encryption randomness of a session ahead of it: a file of (g^r, h^r, h^-r) triples for ``key``
+    (its public key is enough), as many as a recording of ``joints`` joints uses in ``seconds`` at ``rate`` Hz
+    (9 encryptions per joint, arm and step), for ``Loop(randomness=out)`` (``record --randomness``).
+
+    The file is as secret as the secret key (h^r unmasks the ciphertext made with it): it is written mode 0600,
+    each triple is used at most once, even across a crash or a kill, and zeroed on disk before it is used
+    (:mod:`encmc_cli.crypto.fast.stored`).
+
+    Returns
+    -------
+    dict
+        ``path``, ``triples``, ``bytes`` (the file's size), ``seconds`` (the time it took to make).
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc, tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> key = encmc.generate_key()
+    >>> encmc.make_randomness(key.public, folder / "ahead.rnd", seconds=0.1, rate=50)["triples"]
+    90
+    """
+    import time
+
+    from encmc_cli.crypto.fast import stored
+
+    pk = key if isinstance(key, PublicKey) else load_public_key(key)
+    for name, value in (("seconds", seconds), ("rate", rate)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
+            raise ParameterError(f"«{name}» {value} is out of range", "give a positive number")
+    if isinstance(joints, bool) or not isinstance(joints, int) or not 1 <= joints <= 64:
+        raise ParameterError(f"«joints» {joints} is out of range", "give 1 to 64")
+    count = int(np.ceil(seconds * stored.encryptions_per_second(rate, joints)))
+    started = time.perf_counter()
+    path = stored.make(pk, out, count, force=force)
+    return {"path": str(path), "triples": count, "bytes": path.stat().st_size,
+            "seconds": round(time.perf_counter() - started, 3)}
 
 
 def secret_key(key: KeyLike) -> SecretKey:

@@ -63,7 +63,8 @@ class Loop:
     the controller unencrypted on the plant side); ``on_step(done, total)`` after each step. ``robot``: the arms
     it drives, by the name ``encmc robots`` lists (a simulation, which is the scenario's ``robot.model``, or an
     installed driver, :mod:`encmc_cli.robots.registry`), with ``robot_options`` (KEY: VALUE strings) for a
-    driver [default: the scenario's simulation]."""
+    driver [default: the scenario's simulation]. ``randomness``: a file of encryption randomness made ahead for
+    the key (:func:`encmc_cli.api.keys.make_randomness`), used first and consumed as it is used."""
 
     realtime: bool = False
     sparse: bool = False
@@ -73,6 +74,7 @@ class Loop:
     on_step: Callable[[int, int], None] | None = None
     robot: str | None = None
     robot_options: Mapping[str, str] = field(default_factory=dict)
+    randomness: PathLike | None = None
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ def loop_options(loop: Loop, Ts: float) -> LoopOptions:
                                    or max_misses < 1):
         raise ParameterError(f"«max_misses» {max_misses} is out of range", "give 1 or more")
     options = LoopOptions(sparse=loop.sparse, shared_plant=not loop.separate_plants,
+                          randomness=str(loop.randomness) if loop.randomness is not None else None,
                           **({"max_misses": max_misses} if max_misses is not None else {}))
     return realtime_options(options, Ts) if loop.realtime else options
 

@@ -14,7 +14,7 @@ import os
 #: command -> the module of encmc_cli.cli that registers it, in the order of the workflow (the help's order:
 #: cli/helpstyle.py).
 COMMANDS = {
-    "keygen": "keys", "seal": "keys", "unseal": "keys", "signkey": "keys", "selfcheck": "keys",
+    "keygen": "keys", "seal": "keys", "unseal": "keys", "signkey": "keys", "selfcheck": "keys", "randomness": "keys",
     "record": "loops", "inspect": "archives", "scale": "archives", "retime": "archives", "cut": "archives",
     "concat": "archives", "replay": "loops", "export": "archives",
     "serve": "serve", "list": "archives",

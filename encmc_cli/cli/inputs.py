@@ -23,6 +23,10 @@ RobotOption = typer.Option(None, "--robot", help="The arms: builtin, a MuJoCo mo
 RobotOptionsOption = typer.Option([], "--robot-option", metavar="KEY=VALUE", help="An option for the driver "
                                   "--robot names (repeatable).")
 
+RandomnessOption = typer.Option(None, "--randomness", metavar="FILE", help="Encryption randomness made ahead "
+                                "('encmc randomness'; mode 0600): used first, each triple once, zeroed as it is "
+                                "taken.")
+
 KeyOption = typer.Option(..., "--key", help="Secret key PREFIX.key (the plant side's).")
 PassphraseOption = typer.Option(None, "--passphrase-file", help=PASSPHRASE_HELP)
 JsonOption = typer.Option(False, "--json", help="Print the result as JSON on stdout.")

@@ -1,4 +1,5 @@
-"""``encmc keygen``, ``signkey`` and ``selfcheck``: keys made, written and checked."""
+"""``encmc keygen``, ``signkey``, ``selfcheck`` and ``randomness``: keys made, written and checked, and the
+randomness made with a public key ahead of a session."""
 
 from __future__ import annotations
 
@@ -84,6 +85,31 @@ def keygen(
     out.print(f"secret key  {key_path}  (mode 0600: keep it on the plant side)")
     out.print(f"group       {pk.group.name}, {pk.group.bits} bits, exponents of {pk.exponent_bits} bits")
     out.print(f"fingerprint {pk.fingerprint}")
+
+
+@app.command(short_help="Make a session's encryption randomness ahead of it.")
+@reports_errors
+def randomness(
+    key: Path = typer.Argument(..., metavar="KEY", help="Public key PREFIX.pub (or its secret key file) the "
+                               "randomness is for."),
+    seconds: float = typer.Option(..., "--seconds", help="Seconds of session it is for."),
+    rate: float = typer.Option(50.0, "--rate", help="The session's sampling rate in Hz."),
+    joints: int = typer.Option(1, "--joints", help="Joints of the arms (9 encryptions per joint, arm and step)."),
+    out_file: Path = typer.Option(..., "--out", help="File to write (mode 0600: as secret as the secret key)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing file."),
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Make (g^r, h^r, h^-r) triples for a session ahead of it, for 'record --randomness' and 'replay
+    --randomness': the loop then reads them instead of computing them. Whoever reads the file can unmask the
+    ciphertexts made with it: keep it like the secret key. Each triple is used once, even across a crash."""
+    with err.status("making the randomness…"):
+        result = api.make_randomness(key, out_file, seconds, rate, joints, force)
+    if as_json:
+        emit_json(result)
+        return
+    out.print(f"randomness  {result['path']}  (mode 0600: keep it like the secret key)")
+    out.print(f"triples     {result['triples']} ({seconds:g} s at {rate:g} Hz, {joints} joint"
+              f"{'s' if joints != 1 else ''}), {result['bytes'] / 2**20:.1f} MiB, made in {result['seconds']:.1f} s")
 
 
 def _transport_keys(prefix: str, force: bool, as_json: bool) -> None:

@@ -72,6 +72,7 @@ def record(
         "archive) for 'replay --truth'.")),
     robot: Optional[str] = inputs.RobotOption,
     robot_options: list[str] = inputs.RobotOptionsOption,
+    randomness: Optional[Path] = inputs.RandomnessOption,
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:
     """Record a bilateral session (simulated, or on a driver's arms: --robot) into an encrypted HDF5 archive of
@@ -86,7 +87,7 @@ def record(
             out=api.Outputs(inputs.archive(out_file) if out_file else None, force, plot, pdf),
             loop=api.Loop(realtime, sparse, separate_plants, max_misses,
                           on_step=lambda done, total: bar.update(task, completed=done, total=total),
-                          robot=robot, robot_options=options),
+                          robot=robot, robot_options=options, randomness=randomness),
             remote=api.Remote(controller, controller_key, memory_key, identity), sign_key=sign_key, truth=truth)
     m = result.metrics
     chosen = result.trace.scenario
@@ -135,6 +136,7 @@ def replay(
         "run there unencrypted (to compare with the encrypted replay).")),
     robot: Optional[str] = inputs.RobotOption,
     robot_options: list[str] = inputs.RobotOptionsOption,
+    randomness: Optional[Path] = inputs.RandomnessOption,
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Replay an archive through the follower's encrypted loop and report how well it reproduces the motion."""
@@ -147,7 +149,7 @@ def replay(
             changes, out=api.Outputs(out_file, force, plot, pdf),
             loop=api.Loop(realtime, sparse, max_misses=max_misses, follower=follower,
                           on_step=lambda done, total: bar.update(task, completed=done, total=total),
-                          robot=robot, robot_options=options),
+                          robot=robot, robot_options=options, randomness=randomness),
             remote=api.Remote(controller, controller_key, memory_key, identity), trust=api.Trust(trust, pin),
             truth=truth)
     m = result.metrics

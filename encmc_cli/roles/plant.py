@@ -25,6 +25,7 @@ from encmc_cli.crypto.encoding import RowSums, centred, integer_bound_bits
 from encmc_cli.crypto.fast.decplus import HintBook, HintDecPlus
 from encmc_cli.crypto.fast.pool import Encryptor
 from encmc_cli.crypto.fast.steps import OwnEncryption, UsualDecPlus
+from encmc_cli.crypto.fast.stored import StoredRandomness
 from encmc_cli.crypto.secret import SecretKey, decrypt
 from encmc_cli.errors import CiphertextError, KeyFileError, PlaintextOverflowError, SafeStop
 from encmc_cli.infra import workers
@@ -50,6 +51,8 @@ class LoopOptions:
     - ``pool``: randomness triples to keep ready per plant side (filled in idle time in a real-time loop).
     - ``max_misses``: consecutive periods without a valid reply of a remote controller side (each one with zero
       current) after which the loop stops.
+    - ``randomness``: a file of encryption randomness made ahead (``encmc randomness``,
+      :mod:`encmc_cli.crypto.fast.stored`), taken before any is made here or by the worker.
 
     Plain data: nothing starts until :func:`make_encryptor` is called.
     """
@@ -60,6 +63,7 @@ class LoopOptions:
     worker: bool | None = None
     pool: int = default("loops.pool")
     max_misses: int = default("net.max_misses")
+    randomness: str | None = None
 
 
 def make_encryptor(secret_key: SecretKey | None, options: LoopOptions) -> Encryptor | None:
@@ -68,7 +72,8 @@ def make_encryptor(secret_key: SecretKey | None, options: LoopOptions) -> Encryp
     if secret_key is None or not options.fast:
         return None
     worker = options.worker if options.worker is not None else workers.available_cores() >= 2
-    return Encryptor(secret_key.public, worker=worker)
+    stored = StoredRandomness(options.randomness, secret_key.public) if options.randomness is not None else None
+    return Encryptor(secret_key.public, worker=worker, stored=stored)
 
 
 class PlantSide:

@@ -8,7 +8,10 @@ processes of the plant side.
 from __future__ import annotations
 
 import select
+import threading
+from typing import TYPE_CHECKING
 from collections import deque
+from multiprocessing import BufferTooShort
 from multiprocessing.connection import Connection
 
 import numpy as np
@@ -20,8 +23,11 @@ from encmc_cli.crypto.fast.tables import FixedBaseTable, fixed_base_tables
 from encmc_cli.crypto.public import PublicKey
 from encmc_cli.infra import workers
 
+if TYPE_CHECKING:
+    from encmc_cli.crypto.fast.stored import StoredRandomness
 
-def _triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: int) -> np.ndarray:
+
+def fresh_triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: int) -> np.ndarray:
     """n fresh randomness triples for independent random r, as one (n, 3, limbs) buffer: g^r, h^r R (Montgomery
     form: c2 = mont(m, h^r R) = m h^r is then one product) and h^-r (the decryption hint)."""
     g_table, h_table = tables
@@ -40,7 +46,7 @@ def _produce(pk: PublicKey, window: int | None, conn: Connection, batch: int) ->
     tables = fixed_base_tables(pk, window)
     try:
         while workers.parent_alive():  # the buffer's bytes: nothing to pickle
-            payload = _triples(pk, tables, batch).tobytes()
+            payload = fresh_triples(pk, tables, batch).tobytes()
             while workers.parent_alive():
                 if select.select([], [conn], [], workers.poll())[1]:  # room in the pipe (else check the parent)
                     conn.send_bytes(payload)
@@ -79,7 +85,13 @@ class Encryptor:
     #: are this much already.
     MESSAGE_BYTES = 24 << 10
 
-    def __init__(self, pk: PublicKey, window: int | None = None, worker: bool = False) -> None:
+    #: Triples taken from a randomness file at a time, and how many to keep taken ahead of the loop (at 500 Hz a
+    #: quarter of a second; a run's last ones are lost with it, never used again)
+    STORED_BLOCK = 512
+    STORED_AHEAD = 2048
+
+    def __init__(self, pk: PublicKey, window: int | None = None, worker: bool = False,
+                 stored: StoredRandomness | None = None) -> None:
         self.pk = pk
         self._tables = fixed_base_tables(pk, window)
         self._field = pk.group.field
@@ -95,9 +107,63 @@ class Encryptor:
             _widen(writer)
             self._process = workers.start(_produce, (pk, window, writer, self._batch))
             writer.close()  # the worker's copy is the one that writes
+        # randomness made ahead (a file): taken a block at a time by a thread, so that the loop never waits for the
+        # file's reads, writes and fsync; the worker and this process make what it cannot give
+        self._stored = stored
+        self._stored_ready: deque[np.ndarray] = deque()
+        self._stored_count = 0  # triples in _stored_ready
+        self._stored_lock = threading.Lock()  # the thread appends while the loop takes
+        self._stored_wanted = threading.Event()
+        self._stored_thread: threading.Thread | None = None
+        self._closing = False
+        if stored is not None:  # the first block now, so that the set-up's encryptions (Enc(Φ)) use the file too
+            self._add_stored(stored.take(self.STORED_BLOCK))
+            self._stored_wanted.set()
+            self._stored_thread = threading.Thread(target=self._take_stored, name="encmc-randomness", daemon=True)
+            self._stored_thread.start()
 
+    def _take_stored(self) -> None:
+        """The file's thread: keep STORED_AHEAD triples taken ahead, until the file is used up or the run ends."""
+        stored = self._stored
+        try:
+            while not self._closing:
+                self._stored_wanted.wait(0.05)
+                if self._closing:
+                    break
+                if self._stored_count >= self.STORED_AHEAD:
+                    self._stored_wanted.clear()
+                    continue
+                if not self._add_stored(stored.take(self.STORED_BLOCK)):
+                    break  # used up: the worker and this process make the rest
+        except OSError:  # a file that fails to read or sync gives nothing more; the worker and this process make it
+            pass
+
+    def _add_stored(self, block: np.ndarray) -> bool:
+        if not len(block):
+            return False
+        with self._stored_lock:
+            self._stored_ready.append(block)
+            self._stored_count += len(block)
+        return True
     def close(self) -> None:
-        """Stop the worker process, if any."""
+        """Stop the worker process and the file's thread, if any, and zero every triple still held in memory (they
+        are as secret as the key, and a triple taken from a file is never given back to it)."""
+        self._stop_worker()
+        self._closing = True
+        if self._stored_thread is not None:
+            self._stored_wanted.set()
+            self._stored_thread.join()
+            self._stored_thread = None
+        if self._stored is not None:
+            self._stored.close()
+        for held in (self._pool, self._stored_ready):
+            while held:
+                batch = held.popleft()
+                if batch.flags.writeable:
+                    batch.fill(0)
+        self._pooled = self._stored_count = 0
+
+    def _stop_worker(self) -> None:
         if self._process is not None:
             workers.stop(self._process)
             self._conn.close()
@@ -119,12 +185,13 @@ class Encryptor:
         n = self._field.n
         try:
             while self._pooled < need and conn.poll():
-                raw = conn.recv_bytes()
-                if len(raw) % (24 * n):  # not whole triples: the worker is not what it should be
+                raw = bytearray(24 * n * self._batch)  # writable, so that close() can zero what is left of it
+                size = conn.recv_bytes_into(raw)
+                if size % (24 * n):  # not whole triples: the worker is not what it should be
                     raise OSError("malformed randomness batch")
-                self._put(np.frombuffer(raw, dtype=np.uint64).reshape(-1, 3, n))
-        except (EOFError, OSError):
-            self.close()
+                self._put(np.frombuffer(raw, dtype=np.uint64)[: size // 8].reshape(-1, 3, n))
+        except (EOFError, OSError, BufferTooShort):
+            self._stop_worker()
 
     def _put(self, batch: np.ndarray) -> None:
         if len(batch):
@@ -134,6 +201,17 @@ class Encryptor:
     def _take(self, count: int) -> np.ndarray:
         """``count`` triples from the pool (computed here for whatever it lacks); each is used once."""
         parts, missing = [], count
+        if self._stored_ready:  # randomness made ahead first, taken from its file by the thread
+            with self._stored_lock:
+                while missing and self._stored_ready:
+                    batch = self._stored_ready.popleft()
+                    if len(batch) > missing:
+                        self._stored_ready.appendleft(batch[missing:])
+                        batch = batch[:missing]
+                    parts.append(batch)
+                    missing -= len(batch)
+                    self._stored_count -= len(batch)
+            self._stored_wanted.set()
         while missing and self._pool:
             batch = self._pool.popleft()
             if len(batch) > missing:
@@ -143,7 +221,7 @@ class Encryptor:
             missing -= len(batch)
             self._pooled -= len(batch)
         if missing:  # whole batches of eight: the IFMA kernel computes eight powers in the time of one
-            made = _triples(self.pk, self._tables, -(-missing // 8) * 8)
+            made = fresh_triples(self.pk, self._tables, -(-missing // 8) * 8)
             parts.append(made[:missing])
             self._put(made[missing:])
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
@@ -153,7 +231,7 @@ class Encryptor:
         self._drain(target)
         missing = target - self._pooled
         if missing > 0:
-            self._put(_triples(self.pk, self._tables, missing))
+            self._put(fresh_triples(self.pk, self._tables, missing))
         return self._pooled
 
     def top_up(self, target: int, step: int = default("loops.idle_triples")) -> int:
@@ -180,13 +258,12 @@ class Encryptor:
         triples = self._take(n)
         out = np.empty((n, 2, field.n), dtype=np.uint64)
         native = field.native
-        if native is not None and self._small_codes and native.encode_encrypt(
+        if not (native is not None and self._small_codes and native.encode_encrypt(
                 out, x, gain, triples if triples.flags.c_contiguous else np.ascontiguousarray(triples), field.p,
-                field.mod, MAX_SHIFT):
-            return out, triples[:, 2]
-        out[:, 0] = triples[:, 0]
-        out[:, 1] = field.mul(field.from_ints(encode(x, gain, self.pk.group)), triples[:, 1])
-        return out, triples[:, 2]
+                field.mod, MAX_SHIFT)):
+            out[:, 0] = triples[:, 0]
+            out[:, 1] = field.mul(field.from_ints(encode(x, gain, self.pk.group)), triples[:, 1])
+        return out, _used(triples)[:, 2]
 
     def encrypt_within(self, values: np.ndarray, gains: np.ndarray,
                        bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -206,9 +283,9 @@ class Encryptor:
         if not triples.flags.c_contiguous:
             triples = np.ascontiguousarray(triples)
         out = np.empty((n, 2, field.n), dtype=np.uint64)
-        if native.encode_encrypt(out, values, gains, triples, field.p, field.mod, MAX_SHIFT, bounds):
-            return out, triples
-        return None
+        made = native.encode_encrypt(out, values, gains, triples, field.p, field.mod, MAX_SHIFT, bounds)
+        _used(triples)
+        return (out, triples) if made else None
 
     def encrypt_elements(self, elements: list[mpz]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(c1, c2, hints) as (len, limbs) buffers: c1 = g^r, c2 = m h^r and the hint h^-r = c1^-s for each
@@ -219,4 +296,13 @@ class Encryptor:
         triples = self._take(n)
         field = self._field
         c2 = field.mul(field.from_ints(elements), triples[:, 1])
+        _used(triples)
         return triples[:, 0], c2, triples[:, 2]
+
+
+def _used(triples: np.ndarray) -> np.ndarray:
+    """A triple's h^r R zeroed once its encryption is made: the mask of a plaintext has no use after it, and c1 and
+    the hint h^-r, which the loop still needs, stay."""
+    if triples.flags.writeable:
+        triples[:, 1] = 0
+    return triples

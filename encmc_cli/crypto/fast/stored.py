@@ -1,0 +1,181 @@
+"""Encryption randomness made ahead of a session and kept in a file: (g^r, h^r R, h^-r) triples, each used at most
+once, even across a crash or a kill.
+
+Why: at 2048 bits a triple costs a large part of a millisecond of a core and a step takes 18 (9 per arm), so at
+high rates the worker on the second core cannot make them as fast as the loop uses them; they depend on nothing
+but the public key, so they can be made before the session (``encmc randomness``) and only read during it.
+
+The triples are as secret as the key: whoever holds h^r strips the mask of the ciphertext that used it (c2 / h^r
+= m). Hence:
+
+- the file is the user's own and readable by nobody else (mode 0600, checked when it is opened, like a secret key's
+  file), and its contents never enter an archive, a log or a message;
+- consumption is recorded before use: a block of triples is read, its bytes on disk are overwritten with zeros and
+  the header's cursor moved past it, and only after the fsync is any of it handed out; so a run killed at any
+  moment has used only triples that no later run can read again (a block reserved but not used is lost, never
+  reused). A triple of zeros is never a triple (g^r is not 0): where a crash left zeros before the cursor's write,
+  they are skipped;
+- the file is locked (``flock``) while a block is taken, so that two plant sides, in one process or two, never
+  take the same one;
+- the copies in memory are zeroed when their run ends (:meth:`encmc_cli.crypto.fast.pool.Encryptor.close`).
+
+Format (little-endian): a 64-byte header (magic ``EMCRND01``, the key's fingerprint as 32 bytes, the limbs per
+residue n as u32, the number of triples as u64, the cursor as u64: the first triple not yet taken, 4 bytes of
+zero), then the triples, 3 n u64 limbs each. Why by hand: fixed-width records and a cursor; a container format
+(HDF5, say) would add a library's own metadata writes to every take and nothing a reader needs.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import stat
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from encmc_cli.crypto.fast.pool import fresh_triples
+from encmc_cli.crypto.fast.tables import fixed_base_tables
+from encmc_cli.crypto.public import PublicKey
+from encmc_cli.errors import EncmcError
+from encmc_cli.infra.atomic import atomic_output
+
+MAGIC = b"EMCRND01"
+HEADER = struct.Struct("<8s32sIQQ4x")
+#: The cursor's place in the header (the only field that changes after the file is made).
+_CURSOR = HEADER.size - 12
+#: Triples made per batch while the file is written (a few MB at 2048 bits).
+_MAKE_BATCH = 4096
+
+
+class RandomnessError(EncmcError):
+    """A randomness file that cannot be used as it is."""
+
+
+def encryptions_per_second(rate: float, joints: int = 1, arms: int = 2) -> int:
+    """Encryptions a loop makes per second at ``rate`` Hz: 9 own signals per joint and arm each step (eq. (8))."""
+    return int(np.ceil(rate * 9 * joints * arms))
+
+
+def triple_bytes(pk: PublicKey) -> int:
+    """Bytes of one triple in the file (and in memory): three residues of the key's limbs."""
+    return 3 * 8 * pk.group.field.n
+
+
+def make(pk: PublicKey, path: str | os.PathLike[str], count: int, force: bool = False,
+         progress=None) -> Path:  # noqa: ANN001
+    """Write ``count`` fresh triples for ``pk`` to ``path`` (mode 0600, published whole or not at all);
+    ``progress(done)`` is called after each batch."""
+    if count <= 0:
+        raise RandomnessError(f"a randomness file holds at least one triple, not {count}", "ask for more seconds")
+    tables = fixed_base_tables(pk)
+    final = Path(path)
+    with atomic_output(final, force=force, mode=0o600) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(HEADER.pack(MAGIC, bytes.fromhex(pk.fingerprint), pk.group.field.n, count, 0))
+            done = 0
+            while done < count:
+                k = min(_MAKE_BATCH, count - done)
+                batch = fresh_triples(pk, tables, k)
+                f.write(batch.tobytes())
+                batch.fill(0)
+                done += k
+                if progress is not None:
+                    progress(done)
+            f.flush()
+            os.fsync(f.fileno())
+    return final
+
+
+class StoredRandomness:
+    """A randomness file opened for taking triples (see the module docstring); ``remaining`` is how many are
+    left."""
+
+    def __init__(self, path: str | os.PathLike[str], pk: PublicKey) -> None:
+        self.path = Path(path)
+        self._n = pk.group.field.n
+        self._record = triple_bytes(pk)
+        try:
+            fd = os.open(self.path, os.O_RDWR | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+        except FileNotFoundError:
+            raise RandomnessError(f"randomness file {self.path} does not exist",
+                                  "make one with 'encmc randomness'") from None
+        except OSError as exc:
+            raise RandomnessError(f"cannot open randomness file {self.path}: {exc.strerror}",
+                                  "check the path and its permissions") from None
+        self._fd = fd
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                raise RandomnessError(f"randomness file {self.path} is not a regular file", "pass the file itself")
+            if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
+                raise RandomnessError(f"randomness file {self.path} is owned by another user: it is as secret as a "
+                                      "key", "make your own with 'encmc randomness'")
+            if st.st_mode & 0o077:
+                raise RandomnessError(f"randomness file {self.path} is readable by others (mode "
+                                      f"{stat.S_IMODE(st.st_mode):04o}): it is as secret as a key",
+                                      f"run: chmod 600 {self.path}, or make a new one (others may have read it)")
+            head = os.pread(fd, HEADER.size, 0)
+            if len(head) < HEADER.size or head[:8] != MAGIC:
+                raise RandomnessError(f"{self.path} is not an encmc randomness file", "make one with 'encmc randomness'")
+            _, fingerprint, n, count, _ = HEADER.unpack(head)
+            if fingerprint.hex() != pk.fingerprint:
+                raise RandomnessError(f"randomness file {self.path} was made for another key "
+                                      f"({fingerprint.hex()[:16]}, not {pk.fingerprint[:16]})",
+                                      "make one for this key with 'encmc randomness'")
+            if n != self._n or st.st_size != HEADER.size + count * self._record:
+                raise RandomnessError(f"randomness file {self.path} is damaged (its size does not match its header)",
+                                      "make a new one with 'encmc randomness'")
+            self.count = int(count)
+        except BaseException:
+            os.close(fd)
+            raise
+
+    @property
+    def remaining(self) -> int:
+        """Triples not yet taken (the cursor as it is on disk now)."""
+        return self.count - self._cursor()
+
+    def _cursor(self) -> int:
+        return int(struct.unpack("<Q", os.pread(self._fd, 8, _CURSOR))[0])
+
+    def take(self, count: int) -> np.ndarray:
+        """Up to ``count`` unused triples ((k, 3, n) uint64, a writable copy; k = 0 once the file is used up),
+        recorded as used and zeroed on disk before they are returned."""
+        fd = self._fd
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            cursor = self._cursor()
+            k = max(0, min(count, self.count - cursor))
+            if k == 0:
+                return np.zeros((0, 3, self._n), dtype=np.uint64)
+            at = HEADER.size + cursor * self._record
+            raw = bytearray(k * self._record)
+            got = os.preadv(fd, [raw], at)
+            if got != len(raw):
+                raise RandomnessError(f"randomness file {self.path} is damaged (it ends early)",
+                                      "make a new one with 'encmc randomness'")
+            os.pwrite(fd, bytes(len(raw)), at)  # the block's bytes gone from the disk ...
+            os.pwrite(fd, struct.pack("<Q", cursor + k), _CURSOR)  # ... and the cursor past it ...
+            os.fsync(fd)  # ... both durable before any of it is used
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        triples = np.frombuffer(raw, dtype=np.uint64).reshape(k, 3, self._n)
+        real = np.any(triples[:, 0] != 0, axis=1)  # zeros a crash left are never a triple
+        if real.all():
+            return triples
+        kept = triples[real]
+        triples.fill(0)
+        return kept
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    def __enter__(self) -> StoredRandomness:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

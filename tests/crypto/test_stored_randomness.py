@@ -1,0 +1,181 @@
+"""Randomness made ahead (``encmc randomness``, crypto/fast/stored.py) is handled as a secret: a file of the user's
+own with mode 0600, each triple used at most once, even across a kill, zeroed on disk before it is used, and
+zeroed in memory when the run ends; a file that is not for this key, or not private, is refused in one line."""
+
+from __future__ import annotations
+
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_encmc
+
+import encmc_cli as encmc
+from encmc_cli.crypto import keyfiles, secret
+from encmc_cli.crypto.fast import stored
+from encmc_cli.crypto.fast.pool import Encryptor
+from encmc_cli.errors import ParameterError
+from encmc_cli.memory import reader
+
+
+def _cursor(path: Path) -> int:
+    return struct.unpack("<Q", path.read_bytes()[stored._CURSOR : stored._CURSOR + 8])[0]
+
+
+def _triples(path: Path, pk) -> np.ndarray:  # noqa: ANN001
+    """Every triple of the file as it is on disk now ((count, 3, n) limbs)."""
+    n = pk.group.field.n
+    return np.frombuffer(path.read_bytes()[stored.HEADER.size :], dtype=np.uint64).reshape(-1, 3, n)
+
+
+def _archive_c1(path: Path, pk) -> set[int]:  # noqa: ANN001
+    """Every c1 of the archive's rows, as integers."""
+    found: set[int] = set()
+    with reader.open_archive(path) as archive:
+        for _, block in archive.stream(raw=True):
+            for rows in block.values():
+                found.update(int.from_bytes(bytes(row[0]), "big") for row in np.asarray(rows))
+    return found
+
+
+def _g_r(triples: np.ndarray, pk) -> set[int]:  # noqa: ANN001
+    return {int(x) for x in pk.group.field.to_ints(np.ascontiguousarray(triples[:, 0]))}
+
+
+def test_a_file_is_private_and_each_take_is_zeroed_on_disk_before_it_is_returned(tmp_path: Path, sk128) -> None:
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 100)
+    assert (path.stat().st_mode & 0o777) == 0o600
+    before = _triples(path, sk128.public).copy()
+    assert np.all(np.any(before[:, 0] != 0, axis=1))
+    with stored.StoredRandomness(path, sk128.public) as pool:
+        first = pool.take(30)
+        assert np.array_equal(first, before[:30]) and first.flags.writeable
+        assert _cursor(path) == 30 and pool.remaining == 70
+        assert not _triples(path, sk128.public)[:30].any()  # gone from the disk
+        assert np.array_equal(_triples(path, sk128.public)[30:], before[30:])
+        rest = pool.take(500)
+        assert np.array_equal(rest, before[30:]) and pool.take(1).shape == (0, 3, sk128.public.group.field.n)
+    # a triple made of g^r, h^r R, h^-r: (g^r)^s = h^r, and h^r h^-r = 1
+    field, p = sk128.public.group.field, sk128.public.group.p
+    g_r, h_inv = (field.to_ints(np.ascontiguousarray(before[:3, k])) for k in (0, 2))
+    h_r = [int(x) for x in field.to_ints(field.from_mont(np.ascontiguousarray(before[:3, 1])))]
+    assert h_r == [pow(int(x), int(sk128.s), p) for x in g_r]
+    assert all(a * int(b) % p == 1 for a, b in zip(h_r, h_inv))
+
+
+def test_zeros_a_crash_left_before_the_cursor_moved_are_skipped(tmp_path: Path, sk128) -> None:
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 10)
+    before = _triples(path, sk128.public).copy()
+    with open(path, "r+b") as f:  # the block's zeros written, the cursor not (a kill between the two writes)
+        f.seek(stored.HEADER.size)
+        f.write(bytes(4 * before[0].nbytes))
+    with stored.StoredRandomness(path, sk128.public) as pool:
+        assert np.array_equal(pool.take(10), before[4:])
+
+
+def test_two_plant_sides_on_one_file_never_take_the_same_triple(tmp_path: Path, sk128) -> None:
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 300)
+    a, b = stored.StoredRandomness(path, sk128.public), stored.StoredRandomness(path, sk128.public)
+    taken = [a.take(50), b.take(70), a.take(100), b.take(100)]
+    seen = _g_r(np.concatenate(taken), sk128.public)
+    assert len(seen) == 300 and sum(len(t) for t in taken) == 300
+    a.close(), b.close()
+
+
+def test_what_an_encryptor_holds_is_zeroed_when_it_closes(tmp_path: Path, sk128) -> None:
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 2000)
+    encryptor = Encryptor(sk128.public, stored=stored.StoredRandomness(path, sk128.public))
+    deadline = time.monotonic() + 10
+    while not encryptor._stored_ready and time.monotonic() < deadline:
+        time.sleep(0.01)
+    data, hints = encryptor.encrypt_values(np.zeros(9), np.full(9, 1e6))
+    assert _g_r(_triples(tmp_path / "a.rnd", sk128.public), sk128.public).isdisjoint(
+        {int(x) for x in sk128.public.group.field.to_ints(np.ascontiguousarray(data[:, 0]))})
+    held = list(encryptor._stored_ready)
+    assert held and all(b.any() for b in held)
+    encryptor.close()
+    assert not any(b.any() for b in held)  # zeroed, not only dropped
+
+
+@pytest.mark.parametrize("case", ["mode", "other key", "damaged", "not one", "missing"])
+def test_a_file_that_cannot_be_used_is_one_line(tmp_path: Path, sk128, case: str) -> None:
+    keyfiles.save_key_pair(sk128, tmp_path / "k")
+    path = tmp_path / "a.rnd"
+    other = secret.generate(128)
+    stored.make(other.public if case == "other key" else sk128.public, path, 20)
+    if case == "mode":
+        os.chmod(path, 0o644)
+    elif case == "damaged":
+        with open(path, "r+b") as f:
+            f.truncate(path.stat().st_size - 1)
+    elif case == "not one":
+        path.write_bytes(b"hello" * 40)
+        os.chmod(path, 0o600)
+    elif case == "missing":
+        path.unlink()
+    proc = run_encmc("record", "--key", str(tmp_path / "k.key"), "--duration", "0.2", "--out",
+                     str(tmp_path / "r.h5"), "--randomness", str(path), cwd=tmp_path)
+    needle = {"mode": "readable by others", "other key": "made for another key", "damaged": "is damaged",
+              "not one": "not an encmc randomness file", "missing": "does not exist"}[case]
+    assert_one_line_error(proc, needle)
+    assert not (tmp_path / "r.h5").exists()
+
+
+def test_a_recording_encrypts_with_the_files_triples_and_the_command_makes_it_private(tmp_path: Path,
+                                                                                      sk128) -> None:
+    keyfiles.save_key_pair(sk128, tmp_path / "k")
+    made = run_encmc("randomness", str(tmp_path / "k.pub"), "--seconds", "2", "--rate", "50", "--out",
+                     str(tmp_path / "a.rnd"), "--json", cwd=tmp_path)
+    assert made.returncode == 0, made.stderr
+    path = tmp_path / "a.rnd"
+    assert (path.stat().st_mode & 0o777) == 0o600 and stored.StoredRandomness(path, sk128.public).count == 1800
+    before = _g_r(_triples(path, sk128.public), sk128.public)
+    proc = run_encmc("record", "--key", str(tmp_path / "k.key"), "--duration", "0.5", "--out",
+                     str(tmp_path / "r.h5"), "--randomness", str(path), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    recorded = _archive_c1(tmp_path / "r.h5", sk128.public)
+    assert recorded and recorded <= before  # every ciphertext of the archive made with a triple of the file
+    assert _cursor(path) > 0 and not _triples(path, sk128.public)[: _cursor(path)].any()
+
+
+def test_a_killed_run_uses_no_triple_the_next_run_uses(tmp_path: Path, sk128) -> None:
+    """A recording killed (SIGKILL) mid-session: every triple it took is zeroed on disk and behind the cursor; the
+    next run's ciphertexts are all made with triples from beyond it, none with one the killed run could have used."""
+    keyfiles.save_key_pair(sk128, tmp_path / "k")
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 40_000)
+    snapshot = _triples(path, sk128.public).copy()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    killed = subprocess.Popen([sys.executable, "-m", "encmc_cli", "record", "--key", str(tmp_path / "k.key"),
+                               "--duration", "30", "--realtime", "--out", str(tmp_path / "killed.h5"),
+                               "--randomness", str(path)], cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while _cursor(path) < 3000 and time.monotonic() < deadline:  # a few blocks in: the loop is running
+        time.sleep(0.05)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    used = _cursor(path)
+    assert 3000 <= used < 40_000 and not (tmp_path / "killed.h5").exists()
+    on_disk = _triples(path, sk128.public)
+    assert not on_disk[:used].any() and np.array_equal(on_disk[used:], snapshot[used:])
+    proc = run_encmc("record", "--key", str(tmp_path / "k.key"), "--duration", "0.5", "--out",
+                     str(tmp_path / "next.h5"), "--randomness", str(path), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    recorded = _archive_c1(tmp_path / "next.h5", sk128.public)
+    assert recorded <= _g_r(snapshot[used:], sk128.public)
+    assert recorded.isdisjoint(_g_r(snapshot[:used], sk128.public))
+
+
+def test_the_api_sizes_the_file_by_seconds_rate_and_joints(tmp_path: Path, sk128) -> None:
+    made = encmc.make_randomness(sk128.public, tmp_path / "a.rnd", seconds=0.5, rate=100, joints=2)
+    assert made["triples"] == 0.5 * 100 * 9 * 2 * 2
+    assert made["bytes"] == stored.HEADER.size + made["triples"] * stored.triple_bytes(sk128.public)
+    for bad in ({"seconds": 0}, {"rate": float("nan")}, {"joints": 0}):
+        with pytest.raises(ParameterError, match="out of range"):
+            encmc.make_randomness(sk128.public, tmp_path / "b.rnd", **{"seconds": 1, "rate": 50, **bad})
