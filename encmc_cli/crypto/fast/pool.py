@@ -200,26 +200,17 @@ class Encryptor:
 
     def _take(self, count: int) -> np.ndarray:
         """``count`` triples from the pool (computed here for whatever it lacks); each is used once."""
-        parts, missing = [], count
+        parts: list[np.ndarray] = []
+        missing = count
         if self._stored_ready:  # randomness made ahead first, taken from its file by the thread
             with self._stored_lock:
-                while missing and self._stored_ready:
-                    batch = self._stored_ready.popleft()
-                    if len(batch) > missing:
-                        self._stored_ready.appendleft(batch[missing:])
-                        batch = batch[:missing]
-                    parts.append(batch)
-                    missing -= len(batch)
-                    self._stored_count -= len(batch)
+                taken = _pop(self._stored_ready, missing, parts)
+                self._stored_count -= taken
+            missing -= taken
             self._stored_wanted.set()
-        while missing and self._pool:
-            batch = self._pool.popleft()
-            if len(batch) > missing:
-                self._pool.appendleft(batch[missing:])
-                batch = batch[:missing]
-            parts.append(batch)
-            missing -= len(batch)
-            self._pooled -= len(batch)
+        taken = _pop(self._pool, missing, parts)
+        self._pooled -= taken
+        missing -= taken
         if missing:  # whole batches of eight: the IFMA kernel computes eight powers in the time of one
             made = fresh_triples(self.pk, self._tables, -(-missing // 8) * 8)
             parts.append(made[:missing])
@@ -306,3 +297,17 @@ def _used(triples: np.ndarray) -> np.ndarray:
     if triples.flags.writeable:
         triples[:, 1] = 0
     return triples
+
+
+def _pop(held: deque[np.ndarray], count: int, parts: list[np.ndarray]) -> int:
+    """Up to ``count`` triples from the front of ``held`` into ``parts`` (a batch split where it is larger than
+    what is asked); returns how many."""
+    taken = 0
+    while taken < count and held:
+        batch = held.popleft()
+        if len(batch) > count - taken:
+            held.appendleft(batch[count - taken :])
+            batch = batch[: count - taken]
+        parts.append(batch)
+        taken += len(batch)
+    return taken
