@@ -69,14 +69,18 @@ def test_a_file_is_private_and_each_take_is_zeroed_on_disk_before_it_is_returned
     assert all(a * int(b) % p == 1 for a, b in zip(h_r, h_inv))
 
 
-def test_zeros_a_crash_left_before_the_cursor_moved_are_skipped(tmp_path: Path, sk128) -> None:
-    path = stored.make(sk128.public, tmp_path / "a.rnd", 10)
+@pytest.mark.parametrize("zeroed", [4, 10, 16])
+def test_zeros_a_crash_left_before_the_cursor_moved_are_skipped(tmp_path: Path, sk128, zeroed: int) -> None:
+    """A block's zeros written, the cursor not (a kill between the two writes): a take reads on past them, and
+    still gives as many triples as asked (a block of zeros alone is no end of the file)."""
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 30)
     before = _triples(path, sk128.public).copy()
-    with open(path, "r+b") as f:  # the block's zeros written, the cursor not (a kill between the two writes)
+    with open(path, "r+b") as f:
         f.seek(stored.HEADER.size)
-        f.write(bytes(4 * before[0].nbytes))
+        f.write(bytes(zeroed * before[0].nbytes))
     with stored.StoredRandomness(path, sk128.public) as pool:
-        assert np.array_equal(pool.take(10), before[4:])
+        assert np.array_equal(pool.take(10), before[zeroed : zeroed + 10])
+        assert pool.remaining == 30 - zeroed - 10
 
 
 def test_two_plant_sides_on_one_file_never_take_the_same_triple(tmp_path: Path, sk128) -> None:

@@ -21,10 +21,15 @@ from encmc_cli.config import default
 from encmc_cli.crypto.encoding import MAX_SHIFT, encode
 from encmc_cli.crypto.fast.tables import FixedBaseTable, fixed_base_tables
 from encmc_cli.crypto.public import PublicKey
+from encmc_cli.errors import EncmcError
 from encmc_cli.infra import workers
 
 if TYPE_CHECKING:
     from encmc_cli.crypto.fast.stored import StoredRandomness
+
+
+class RandomnessError(EncmcError):
+    """A randomness file that cannot be used as it is (:mod:`encmc_cli.crypto.fast.stored`)."""
 
 
 def fresh_triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], n: int) -> np.ndarray:
@@ -116,6 +121,7 @@ class Encryptor:
         self._stored_wanted = threading.Event()
         self._stored_thread: threading.Thread | None = None
         self._closing = False
+        self._stored_done = stored is None  # the file used up (or none)
         if stored is not None:  # the first block now, so that the set-up's encryptions (Enc(Φ)) use the file too
             self._add_stored(stored.take(self.STORED_BLOCK))
             self._stored_wanted.set()
@@ -134,9 +140,10 @@ class Encryptor:
                     self._stored_wanted.clear()
                     continue
                 if not self._add_stored(stored.take(self.STORED_BLOCK)):
+                    self._stored_done = True
                     break  # used up: the worker and this process make the rest
-        except OSError:  # a file that fails to read or sync gives nothing more; the worker and this process make it
-            pass
+        except (OSError, RandomnessError):  # a file that fails gives nothing more; the worker and this process make
+            self._stored_done = True     # the rest
 
     def _add_stored(self, block: np.ndarray) -> bool:
         if not len(block):
@@ -208,6 +215,18 @@ class Encryptor:
                 self._stored_count -= taken
             missing -= taken
             self._stored_wanted.set()
+        if missing and self._stored is not None and not self._stored_done:
+            # the thread is behind (a loop faster than the file's takes, off the wall clock): a block now, which
+            # costs less than computing the triples here
+            try:
+                block = self._stored.take(max(missing, self.STORED_BLOCK))
+            except (OSError, RandomnessError):  # a file that fails gives nothing more; the rest is made here
+                block = np.zeros((0, 3, self._field.n), dtype=np.uint64)
+            self._stored_done = len(block) < max(missing, self.STORED_BLOCK)
+            if len(block) > missing:
+                self._add_stored(block[missing:])
+            parts.append(block[:missing])
+            missing -= min(missing, len(block))
         taken = _pop(self._pool, missing, parts)
         self._pooled -= taken
         missing -= taken

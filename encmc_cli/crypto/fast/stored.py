@@ -31,14 +31,14 @@ import fcntl
 import os
 import stat
 import struct
+import threading
 from pathlib import Path
 
 import numpy as np
 
-from encmc_cli.crypto.fast.pool import fresh_triples
+from encmc_cli.crypto.fast.pool import RandomnessError, fresh_triples
 from encmc_cli.crypto.fast.tables import fixed_base_tables
 from encmc_cli.crypto.public import PublicKey
-from encmc_cli.errors import EncmcError
 from encmc_cli.infra.atomic import atomic_output
 
 MAGIC = b"EMCRND01"
@@ -47,10 +47,6 @@ HEADER = struct.Struct("<8s32sIQQ4x")
 _CURSOR = HEADER.size - 12
 #: Triples made per batch while the file is written (a few MB at 2048 bits).
 _MAKE_BATCH = 4096
-
-
-class RandomnessError(EncmcError):
-    """A randomness file that cannot be used as it is."""
 
 
 def encryptions_per_second(rate: float, joints: int = 1, arms: int = 2) -> int:
@@ -96,6 +92,7 @@ class StoredRandomness:
         self.path = Path(path)
         self._n = pk.group.field.n
         self._record = triple_bytes(pk)
+        self._lock = threading.Lock()
         try:
             fd = os.open(self.path, os.O_RDWR | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
         except FileNotFoundError:
@@ -141,33 +138,40 @@ class StoredRandomness:
         return int(struct.unpack("<Q", os.pread(self._fd, 8, _CURSOR))[0])
 
     def take(self, count: int) -> np.ndarray:
-        """Up to ``count`` unused triples ((k, 3, n) uint64, a writable copy; k = 0 once the file is used up),
-        recorded as used and zeroed on disk before they are returned."""
-        fd = self._fd
+        """Up to ``count`` unused triples ((k, 3, n) uint64, a writable copy; k < count only where the file is used
+        up), recorded as used and zeroed on disk before they are returned."""
+        with self._lock:  # flock excludes other open files; threads share this one's lock, so they take turns here
+            return self._take(count)
+
+    def _take(self, count: int) -> np.ndarray:
+        fd, parts, got = self._fd, [], 0
         fcntl.flock(fd, fcntl.LOCK_EX)
         try:
             cursor = self._cursor()
-            k = max(0, min(count, self.count - cursor))
-            if k == 0:
-                return np.zeros((0, 3, self._n), dtype=np.uint64)
-            at = HEADER.size + cursor * self._record
-            raw = bytearray(k * self._record)
-            got = os.preadv(fd, [raw], at)
-            if got != len(raw):
-                raise RandomnessError(f"randomness file {self.path} is damaged (it ends early)",
-                                      "make a new one with 'encmc randomness'")
-            os.pwrite(fd, bytes(len(raw)), at)  # the block's bytes gone from the disk ...
-            os.pwrite(fd, struct.pack("<Q", cursor + k), _CURSOR)  # ... and the cursor past it ...
-            os.fsync(fd)  # ... both durable before any of it is used
+            while got < count and cursor < self.count:  # zeros a crash left are no triples: read on past them
+                k = min(count - got, self.count - cursor)
+                at = HEADER.size + cursor * self._record
+                raw = bytearray(k * self._record)
+                if os.preadv(fd, [raw], at) != len(raw):
+                    raise RandomnessError(f"randomness file {self.path} is damaged (it ends early)",
+                                          "make a new one with 'encmc randomness'")
+                os.pwrite(fd, bytes(len(raw)), at)  # the block's bytes gone from the disk ...
+                cursor += k
+                os.pwrite(fd, struct.pack("<Q", cursor), _CURSOR)  # ... and the cursor past it ...
+                os.fsync(fd)  # ... both durable before any of it is used
+                triples = np.frombuffer(raw, dtype=np.uint64).reshape(k, 3, self._n)
+                real = np.any(triples[:, 0] != 0, axis=1)  # g^r is never 0
+                if not real.all():
+                    kept = triples[real]
+                    triples.fill(0)
+                    triples = kept
+                parts.append(triples)
+                got += len(triples)
         finally:
             fcntl.flock(fd, fcntl.LOCK_UN)
-        triples = np.frombuffer(raw, dtype=np.uint64).reshape(k, 3, self._n)
-        real = np.any(triples[:, 0] != 0, axis=1)  # zeros a crash left are never a triple
-        if real.all():
-            return triples
-        kept = triples[real]
-        triples.fill(0)
-        return kept
+        if not parts:
+            return np.zeros((0, 3, self._n), dtype=np.uint64)
+        return parts[0] if len(parts) == 1 else _joined(parts)
 
     def close(self) -> None:
         if self._fd >= 0:
@@ -179,3 +183,11 @@ class StoredRandomness:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _joined(parts: list[np.ndarray]) -> np.ndarray:
+    """The parts as one array, each part zeroed once copied (no second copy of a triple left behind)."""
+    out = np.concatenate(parts)
+    for part in parts:
+        part.fill(0)
+    return out
