@@ -502,6 +502,11 @@ SECTIONS = {
     "stored_randomness": lambda quick, work: [bench_stored_randomness(bits, 500.0, 1.0 if quick or bits > 2048
                                                                       else 2.0, work) for bits in (128, 2048, 3072)],
     "six_joints": lambda quick, work: bench_six_joints(5.0 if quick else 15.0, 1 if quick else 3),
+    "realtime_500hz": lambda quick, work: bench_realtime(2048, 0.002, 10.0 if quick else 60.0, 1 if quick else 3,
+                                                         work),
+    "realtime_50hz_six_joints": lambda quick, work: bench_realtime(2048, 0.02, 20.0 if quick else 60.0,
+                                                                   1 if quick else 2, work,
+                                                                   ("--scenario", "ur5e-free")),
 }
 
 
@@ -563,7 +568,7 @@ def main() -> None:
         print(json.dumps(results["randomness"] + results["budget"], indent=1, ensure_ascii=False), flush=True)
         results["mont_vs_gmp"] = bench_mont_vs_gmp(work)
         print(json.dumps(results["mont_vs_gmp"], indent=1), flush=True)
-        results["realtime_500hz"] = bench_realtime(2048, 0.002, 10.0 if quick else 60.0, 1 if quick else 3, work)
+        results["realtime_500hz"] = SECTIONS["realtime_500hz"](quick, work)
         print(json.dumps(results["realtime_500hz"], indent=1), flush=True)
         results["realtime_1khz_128"] = bench_realtime_chain(128, "contact-1khz", 15.0, 1 if quick else 3, work)
         print(json.dumps(results["realtime_1khz_128"], indent=1), flush=True)
@@ -572,8 +577,7 @@ def main() -> None:
         print(json.dumps(results["realtime_50hz_two_joints"], indent=1), flush=True)
         results["six_joints"] = bench_six_joints(5.0 if quick else 15.0, 1 if quick else 3)
         print(json.dumps(results["six_joints"], indent=1), flush=True)
-        results["realtime_50hz_six_joints"] = bench_realtime(2048, 0.02, 20.0 if quick else 60.0, 1 if quick else 2,
-                                                            work, ("--scenario", "ur5e-free"))
+        results["realtime_50hz_six_joints"] = SECTIONS["realtime_50hz_six_joints"](quick, work)
         print(json.dumps(results["realtime_50hz_six_joints"], indent=1), flush=True)
         from network import bench_network
 

@@ -67,7 +67,10 @@ def _performance_tables() -> str:
     r = json.loads(results.read_text())
     machine = r["machine"]
     lines = [f"Measured {r.get('date', '?')} on {machine.get('cpu', '?')} ({machine['cpus']} cores), Python "
-             f"{machine['python']}, {machine.get('arithmetic', '?')}.", "", "## The controller side's step", "",
+             f"{machine['python']}, {machine.get('arithmetic', '?')}.",
+             *([""] + [f"Measured again on its own (`bench.py --only {name}`): {name}, {when}."
+                       for name, when in r.get("updated", {}).items()] if r.get("updated") else []),
+             "", "## The controller side's step", "",
              *tables.controller_table(r), "", "## The system", "",
              *(f"- {k}: {v}" for k, v in tables.system_rows(r).items()), "", "## Randomness made ahead", "",
              *tables.stored_randomness_table(r), "", "## The 500 Hz budget", "", *tables.budget_table(r)]
