@@ -228,6 +228,21 @@ def make_randomness(key: PublicKey | PathLike, out: PathLike, seconds: float, ra
     each triple is used at most once, even across a crash or a kill, and zeroed on disk before it is used
     (:mod:`encmc_cli.crypto.fast.stored`).
 
+    Parameters
+    ----------
+    key : PublicKey, str or path
+        The public key (or its key file, or the secret key's file: its public part is read).
+    out : str or path
+        The file to write.
+    seconds : float
+        Seconds of session the randomness is for.
+    rate : float
+        The session's sampling rate in Hz.
+    joints : int
+        Joints of the arms (1 to 64).
+    force : bool
+        Overwrite an existing file.
+
     Returns
     -------
     dict
