@@ -276,14 +276,14 @@ class PlantSide:
         if type(products) is not SecondComponents:
             raise SafeStop("products", "the controller side's reply is not the second components of products")
         data = products.data
-        if (products.group.p != group.p or not products.size or type(data) is not np.ndarray
-                or data.shape != (products.size, field.n) or data.dtype != np.uint64):
+        if (type(data) is not np.ndarray or data.ndim != 2 or not len(data) or data.shape[1] != field.n
+                or data.dtype != np.uint64 or getattr(products.group, "p", None) != group.p):
             raise SafeStop("products", "the products are not ciphertexts of this plant side's key")
         if field.first_outside(data) >= 0:
             raise SafeStop("products", "a product's component is outside 1..p-1 (not a ciphertext)")
         gains, claimed = products.gain, products.magnitude_bits
-        if not (type(gains) is np.ndarray and type(claimed) is np.ndarray
-                and gains.shape == claimed.shape == products.shape and gains.size == products.size):
+        if not (type(gains) is np.ndarray and type(claimed) is np.ndarray and gains.dtype.kind == claimed.dtype.kind
+                == "f" and gains.shape == claimed.shape == products.shape and gains.size == len(data)):
             raise SafeStop("products", "the products' gains or magnitude bounds are invalid")
         # reductions by method, not by np.max's wrapper: this runs every step; NaN fails every comparison
         bits = float(claimed.max())

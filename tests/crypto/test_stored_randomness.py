@@ -183,3 +183,16 @@ def test_the_api_sizes_the_file_by_seconds_rate_and_joints(tmp_path: Path, sk128
     for bad in ({"seconds": 0}, {"rate": float("nan")}, {"joints": 0}):
         with pytest.raises(ParameterError, match="out of range"):
             encmc.make_randomness(sk128.public, tmp_path / "b.rnd", **{"seconds": 1, "rate": 50, **bad})
+
+
+def test_the_command_never_writes_over_a_key_and_refuses_a_size_beyond_its_limit(tmp_path: Path, sk128) -> None:
+    keyfiles.save_key_pair(sk128, tmp_path / "k")
+    key_bytes = (tmp_path / "k.key").read_bytes()
+    proc = run_encmc("randomness", str(tmp_path / "k.pub"), "--seconds", "1", "--out", str(tmp_path / "k.key"),
+                     "--force", cwd=tmp_path)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert (tmp_path / "k.key").read_bytes() == key_bytes
+    proc = run_encmc("randomness", str(tmp_path / "k.pub"), "--seconds", "1e18", "--out", str(tmp_path / "b.rnd"),
+                     cwd=tmp_path)
+    assert_one_line_error(proc, "triples, not")
+    assert not (tmp_path / "b.rnd").exists()

@@ -494,3 +494,25 @@ def test_an_other_with_other_metadata_than_its_products_gives_what_the_reference
     # a deviation, or (a bound beyond the key's headroom) an other that does not fit Enc(Φ)
     assert kind == "stop" and (DEVIATED in text or "does not fit Enc(Φ)" in text), text
     assert plant.receive(products, other) is not None  # the step's own pair still passes
+
+
+@pytest.mark.parametrize("what", ["list data", "0-d data", "no group", "text bounds", "an 8x11 shape",
+                                  "a memoryview"])
+def test_second_components_of_another_make_are_a_safe_stop_as_the_reference_gives(sk128, what: str) -> None:
+    """Replies no service builds (it makes plain arrays from the wire) but an in-process controller side could:
+    each is a safe stop or the reference's ψ, never another error, and the shortcut never takes one the reference
+    refuses."""
+    plant, _, products, other = _loop_step(sk128)
+    p = products
+    bad = {
+        "list data": SecondComponents(p.group, p.data.tolist(), p.shape, p.gain, p.magnitude_bits),
+        "0-d data": SecondComponents(p.group, np.array(1, dtype=np.uint64), p.shape, p.gain, p.magnitude_bits),
+        "no group": SecondComponents(None, p.data, p.shape, p.gain, p.magnitude_bits),
+        "text bounds": SecondComponents(p.group, p.data, p.shape, p.gain, p.magnitude_bits.astype(str)),
+        "an 8x11 shape": SecondComponents(p.group, p.data, (8, 11), p.gain.reshape(8, 11),
+                                          p.magnitude_bits.reshape(8, 11)),
+        "a memoryview": SecondComponents(p.group, memoryview(p.data), p.shape, p.gain, p.magnitude_bits),
+    }[what]
+    kind, _ = _outcome(lambda: plant.receive(bad, other))
+    assert kind == "stop", what
+    assert plant.receive(products, other) is not None

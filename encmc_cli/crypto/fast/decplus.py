@@ -207,8 +207,9 @@ class HintDecPlus:
         if usual is None or self.field.native is None or self.phi_codes is None:
             return None
         gains, claimed = products.gain, products.magnitude_bits
-        if not (type(gains) is np.ndarray and type(claimed) is np.ndarray
-                and products.data.shape == self._second_shape and gains.shape == claimed.shape == products.shape):
+        if not (type(products.data) is np.ndarray and type(gains) is np.ndarray and type(claimed) is np.ndarray
+                and products.data.shape == self._second_shape and products.shape == self._second_shape[:1]
+                and gains.shape == claimed.shape == products.shape):
             return None
         plan_gains, plan_bits, plan = usual
         field = self.field

@@ -218,11 +218,11 @@ class Encryptor:
         if missing and self._stored is not None and not self._stored_done:
             # the thread is behind (a loop faster than the file's takes, off the wall clock): a block now, which
             # costs less than computing the triples here
-            try:
-                block = self._stored.take(max(missing, self.STORED_BLOCK))
+            try:  # never waiting for the thread's own take (its fsync): computed here then, as without a file
+                block = self._stored.take(max(missing, self.STORED_BLOCK), wait=False)
             except (OSError, RandomnessError):  # a file that fails gives nothing more; the rest is made here
                 block = np.zeros((0, 3, self._field.n), dtype=np.uint64)
-            self._stored_done = len(block) < max(missing, self.STORED_BLOCK)
+                self._stored_done = True
             if len(block) > missing:
                 self._add_stored(block[missing:])
             parts.append(block[:missing])
@@ -234,7 +234,13 @@ class Encryptor:
             made = fresh_triples(self.pk, self._tables, -(-missing // 8) * 8)
             parts.append(made[:missing])
             self._put(made[missing:])
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+        if len(parts) == 1:
+            return parts[0]
+        out = np.concatenate(parts)
+        for part in parts:  # the copy is the one used (and zeroed as it is used): no second copy left behind
+            if part.flags.writeable:
+                part.fill(0)
+        return out
 
     def refill(self, target: int) -> int:
         """Fill the pool up to ``target`` triples (call it when there is time to spare); returns the pool size."""

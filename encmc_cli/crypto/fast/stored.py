@@ -10,11 +10,11 @@ The triples are as secret as the key: whoever holds h^r strips the mask of the c
 
 - the file is the user's own and readable by nobody else (mode 0600, checked when it is opened, like a secret key's
   file), and its contents never enter an archive, a log or a message;
-- consumption is recorded before use: a block of triples is read, its bytes on disk are overwritten with zeros and
-  the header's cursor moved past it, and only after the fsync is any of it handed out; so a run killed at any
-  moment has used only triples that no later run can read again (a block reserved but not used is lost, never
-  reused). A triple of zeros is never a triple (g^r is not 0): where a crash left zeros before the cursor's write,
-  they are skipped;
+- consumption is recorded before use: a block of triples is read, the header's cursor moved past it and synced,
+  then its bytes on disk are overwritten with zeros and synced, and only then is any of it handed out; so a run
+  killed at any moment has used only triples that no later run can read again (a block reserved but not used is
+  lost, never reused). A triple of zeros is never a triple (g^r is not 0): zeros are skipped. (Overwriting does not
+  erase the blocks of a copy-on-write file system or an SSD's remapped pages: keep the file where the key is.);
 - the file is locked (``flock``) while a block is taken, so that two plant sides, in one process or two, never
   take the same one;
 - the copies in memory are zeroed when their run ends (:meth:`encmc_cli.crypto.fast.pool.Encryptor.close`).
@@ -39,7 +39,7 @@ import numpy as np
 from encmc_cli.crypto.fast.pool import RandomnessError, fresh_triples
 from encmc_cli.crypto.fast.tables import fixed_base_tables
 from encmc_cli.crypto.public import PublicKey
-from encmc_cli.infra.atomic import atomic_output
+from encmc_cli.infra.atomic import atomic_output, check_writable
 
 MAGIC = b"EMCRND01"
 HEADER = struct.Struct("<8s32sIQQ4x")
@@ -47,6 +47,8 @@ HEADER = struct.Struct("<8s32sIQQ4x")
 _CURSOR = HEADER.size - 12
 #: Triples made per batch while the file is written (a few MB at 2048 bits).
 _MAKE_BATCH = 4096
+#: The most one file holds: 2^32 triples are 3 TiB at 2048 bits, days of a session at 500 Hz.
+MAX_TRIPLES = 1 << 32
 
 
 def encryptions_per_second(rate: float, joints: int = 1, arms: int = 2) -> int:
@@ -63,10 +65,12 @@ def make(pk: PublicKey, path: str | os.PathLike[str], count: int, force: bool = 
          progress=None) -> Path:  # noqa: ANN001
     """Write ``count`` fresh triples for ``pk`` to ``path`` (mode 0600, published whole or not at all);
     ``progress(done)`` is called after each batch."""
-    if count <= 0:
-        raise RandomnessError(f"a randomness file holds at least one triple, not {count}", "ask for more seconds")
+    if not 0 < count <= MAX_TRIPLES:
+        raise RandomnessError(f"a randomness file holds 1 to {MAX_TRIPLES} triples, not {count}",
+                              "ask for fewer seconds (or make several files)")
     tables = fixed_base_tables(pk)
     final = Path(path)
+    check_writable(final, force, protect_keys=True)  # never over a key file, even with --force
     with atomic_output(final, force=force, mode=0o600) as tmp:
         with open(tmp, "wb") as f:
             f.write(HEADER.pack(MAGIC, bytes.fromhex(pk.fingerprint), pk.group.field.n, count, 0))
@@ -74,7 +78,7 @@ def make(pk: PublicKey, path: str | os.PathLike[str], count: int, force: bool = 
             while done < count:
                 k = min(_MAKE_BATCH, count - done)
                 batch = fresh_triples(pk, tables, k)
-                f.write(batch.tobytes())
+                f.write(memoryview(batch).cast("B"))  # no immutable copy of the secrets
                 batch.fill(0)
                 done += k
                 if progress is not None:
@@ -125,6 +129,9 @@ class StoredRandomness:
                 raise RandomnessError(f"randomness file {self.path} is damaged (its size does not match its header)",
                                       "make a new one with 'encmc randomness'")
             self.count = int(count)
+            if self._cursor() > self.count:
+                raise RandomnessError(f"randomness file {self.path} is damaged (its cursor is beyond its end)",
+                                      "make a new one with 'encmc randomness'")
         except BaseException:
             os.close(fd)
             raise
@@ -137,11 +144,17 @@ class StoredRandomness:
     def _cursor(self) -> int:
         return int(struct.unpack("<Q", os.pread(self._fd, 8, _CURSOR))[0])
 
-    def take(self, count: int) -> np.ndarray:
+    def take(self, count: int, wait: bool = True) -> np.ndarray:
         """Up to ``count`` unused triples ((k, 3, n) uint64, a writable copy; k < count only where the file is used
-        up), recorded as used and zeroed on disk before they are returned."""
-        with self._lock:  # flock excludes other open files; threads share this one's lock, so they take turns here
+        up), recorded as used and zeroed on disk before they are returned. ``wait=False``: none (k = 0) where
+        another thread of this process is taking some now, rather than wait for its writes."""
+        # flock excludes other open files; threads share this one's lock, so they take turns here
+        if not self._lock.acquire(blocking=wait):
+            return np.zeros((0, 3, self._n), dtype=np.uint64)
+        try:
             return self._take(count)
+        finally:
+            self._lock.release()
 
     def _take(self, count: int) -> np.ndarray:
         fd, parts, got = self._fd, [], 0
@@ -155,10 +168,13 @@ class StoredRandomness:
                 if os.preadv(fd, [raw], at) != len(raw):
                     raise RandomnessError(f"randomness file {self.path} is damaged (it ends early)",
                                           "make a new one with 'encmc randomness'")
-                os.pwrite(fd, bytes(len(raw)), at)  # the block's bytes gone from the disk ...
+                # the cursor past the block, durable, before anything else: then no later run reads the block,
+                # whatever happens next (a kill in the middle of the zeros' write leaves no part-zeroed triple to use)
                 cursor += k
-                os.pwrite(fd, struct.pack("<Q", cursor), _CURSOR)  # ... and the cursor past it ...
-                os.fsync(fd)  # ... both durable before any of it is used
+                _write(fd, struct.pack("<Q", cursor), _CURSOR, self.path)
+                os.fsync(fd)
+                _write(fd, bytes(len(raw)), at, self.path)  # and the block's bytes overwritten on disk
+                os.fsync(fd)
                 triples = np.frombuffer(raw, dtype=np.uint64).reshape(k, 3, self._n)
                 real = np.any(triples[:, 0] != 0, axis=1)  # g^r is never 0
                 if not real.all():
@@ -191,3 +207,8 @@ def _joined(parts: list[np.ndarray]) -> np.ndarray:
     for part in parts:
         part.fill(0)
     return out
+
+
+def _write(fd: int, data: bytes, at: int, path: Path) -> None:
+    if os.pwrite(fd, data, at) != len(data):
+        raise RandomnessError(f"randomness file {path} could not be written in full", "check the disk")
