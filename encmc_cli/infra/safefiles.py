@@ -17,7 +17,9 @@ from encmc_cli.errors import EncmcError
 MAX_BYTES = 1 << 20
 
 
-def _refuse_unsafe(path: Path, st: os.stat_result, what: str, private: bool, error: type[EncmcError]) -> None:
+def refuse_unsafe(path: Path, st: os.stat_result, what: str, private: bool, error: type[EncmcError]) -> None:
+    """``error`` unless ``st`` (of ``path``, taken on its open descriptor where it is read) is a regular file, and,
+    where ``private``, this user's own and readable by nobody else."""
     if not stat.S_ISREG(st.st_mode):
         raise error(f"cannot read {what} {path}: not a regular file", f"pass the {what} itself")
     if not private:
@@ -40,7 +42,7 @@ def read_checked(path: Path, what: str, private: bool, error: type[EncmcError] =
         raise error(f"{what} {path} does not exist", f"check the path{' or ' + make if make else ''}") from None
     except OSError as exc:
         raise error(f"cannot read {what} {path}: {exc.strerror}", "check the path") from None
-    _refuse_unsafe(path, before, what, private, error)
+    refuse_unsafe(path, before, what, private, error)
     try:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_NONBLOCK", 0))
     except OSError as exc:
@@ -49,7 +51,7 @@ def read_checked(path: Path, what: str, private: bool, error: type[EncmcError] =
         now = os.fstat(f.fileno())
         if (now.st_dev, now.st_ino) != (before.st_dev, before.st_ino):
             raise error(f"{what} {path} changed while it was being opened", "run the command again")
-        _refuse_unsafe(path, now, what, private, error)
+        refuse_unsafe(path, now, what, private, error)
         if now.st_size > MAX_BYTES:
             raise error(f"{path} is too large to be a {what} ({now.st_size} bytes)", f"pass the {what} itself")
         return f.read(MAX_BYTES + 1)

@@ -83,6 +83,20 @@ def test_zeros_a_crash_left_before_the_cursor_moved_are_skipped(tmp_path: Path, 
         assert pool.remaining == 30 - zeroed - 10
 
 
+def test_a_block_a_kill_left_unzeroed_behind_the_cursor_is_zeroed_at_the_next_open(tmp_path: Path, sk128) -> None:
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 2000)
+    before = _triples(path, sk128.public).copy()
+    with open(path, "r+b") as f:  # blocks up to 600 zeroed, then the cursor moved to 1300 and the kill came
+        f.seek(stored.HEADER.size)
+        f.write(bytes(600 * before[0].nbytes))
+        f.seek(stored._CURSOR)
+        f.write(struct.pack("<Q", 1300))
+    with stored.StoredRandomness(path, sk128.public) as pool:
+        on_disk = _triples(path, sk128.public)
+        assert not on_disk[:1300].any() and np.array_equal(on_disk[1300:], before[1300:])
+        assert np.array_equal(pool.take(5), before[1300:1305])
+
+
 def test_two_plant_sides_on_one_file_never_take_the_same_triple(tmp_path: Path, sk128) -> None:
     path = stored.make(sk128.public, tmp_path / "a.rnd", 300)
     a, b = stored.StoredRandomness(path, sk128.public), stored.StoredRandomness(path, sk128.public)
@@ -149,7 +163,8 @@ def test_a_recording_encrypts_with_the_files_triples_and_the_command_makes_it_pr
 
 
 def test_a_killed_run_uses_no_triple_the_next_run_uses(tmp_path: Path, sk128) -> None:
-    """A recording killed (SIGKILL) mid-session: every triple it took is zeroed on disk and behind the cursor; the
+    """A recording killed (SIGKILL) mid-session: every triple it took is behind the cursor, and zeroed on disk by
+    the next open at the latest; the
     next run's ciphertexts are all made with triples from beyond it, none with one the killed run could have used."""
     keyfiles.save_key_pair(sk128, tmp_path / "k")
     path = stored.make(sk128.public, tmp_path / "a.rnd", 40_000)
@@ -166,6 +181,9 @@ def test_a_killed_run_uses_no_triple_the_next_run_uses(tmp_path: Path, sk128) ->
     killed.wait()
     used = _cursor(path)
     assert 3000 <= used < 40_000 and not (tmp_path / "killed.h5").exists()
+    # behind the cursor nothing is left once the file is opened again (a kill between a take's cursor and its
+    # zeros leaves that block for the next open to zero); beyond it, the file as it was made
+    stored.StoredRandomness(path, sk128.public).close()
     on_disk = _triples(path, sk128.public)
     assert not on_disk[:used].any() and np.array_equal(on_disk[used:], snapshot[used:])
     proc = run_encmc("record", "--key", str(tmp_path / "k.key"), "--duration", "0.5", "--out",

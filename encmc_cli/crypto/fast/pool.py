@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import select
 import threading
-from typing import TYPE_CHECKING
 from collections import deque
 from multiprocessing import BufferTooShort
 from multiprocessing.connection import Connection
+from typing import TYPE_CHECKING
 
 import numpy as np
 from gmpy2 import mpz
@@ -152,6 +152,7 @@ class Encryptor:
             self._stored_ready.append(block)
             self._stored_count += len(block)
         return True
+
     def close(self) -> None:
         """Stop the worker process and the file's thread, if any, and zero every triple still held in memory (they
         are as secret as the key, and a triple taken from a file is never given back to it)."""
@@ -225,8 +226,9 @@ class Encryptor:
                 self._stored_done = True
             if len(block) > missing:
                 self._add_stored(block[missing:])
-            parts.append(block[:missing])
-            missing -= min(missing, len(block))
+            if len(block):
+                parts.append(block[:missing])
+                missing -= min(missing, len(block))
         taken = _pop(self._pool, missing, parts)
         self._pooled -= taken
         missing -= taken

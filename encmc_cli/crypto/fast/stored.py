@@ -13,7 +13,8 @@ The triples are as secret as the key: whoever holds h^r strips the mask of the c
 - consumption is recorded before use: a block of triples is read, the header's cursor moved past it and synced,
   then its bytes on disk are overwritten with zeros and synced, and only then is any of it handed out; so a run
   killed at any moment has used only triples that no later run can read again (a block reserved but not used is
-  lost, never reused). A triple of zeros is never a triple (g^r is not 0): zeros are skipped. (Overwriting does not
+  lost, never reused), and a block a kill left unzeroed behind the cursor is zeroed when the file is next opened. A
+  triple of zeros is never a triple (g^r is not 0): zeros are skipped. (Overwriting does not
   erase the blocks of a copy-on-write file system or an SSD's remapped pages: keep the file where the key is.);
 - the file is locked (``flock``) while a block is taken, so that two plant sides, in one process or two, never
   take the same one;
@@ -29,7 +30,6 @@ from __future__ import annotations
 
 import fcntl
 import os
-import stat
 import struct
 import threading
 from pathlib import Path
@@ -40,6 +40,7 @@ from encmc_cli.crypto.fast.pool import RandomnessError, fresh_triples
 from encmc_cli.crypto.fast.tables import fixed_base_tables
 from encmc_cli.crypto.public import PublicKey
 from encmc_cli.infra.atomic import atomic_output, check_writable
+from encmc_cli.infra.safefiles import refuse_unsafe
 
 MAGIC = b"EMCRND01"
 HEADER = struct.Struct("<8s32sIQQ4x")
@@ -61,10 +62,8 @@ def triple_bytes(pk: PublicKey) -> int:
     return 3 * 8 * pk.group.field.n
 
 
-def make(pk: PublicKey, path: str | os.PathLike[str], count: int, force: bool = False,
-         progress=None) -> Path:  # noqa: ANN001
-    """Write ``count`` fresh triples for ``pk`` to ``path`` (mode 0600, published whole or not at all);
-    ``progress(done)`` is called after each batch."""
+def make(pk: PublicKey, path: str | os.PathLike[str], count: int, force: bool = False) -> Path:
+    """Write ``count`` fresh triples for ``pk`` to ``path`` (mode 0600, published whole or not at all)."""
     if not 0 < count <= MAX_TRIPLES:
         raise RandomnessError(f"a randomness file holds 1 to {MAX_TRIPLES} triples, not {count}",
                               "ask for fewer seconds (or make several files)")
@@ -81,8 +80,6 @@ def make(pk: PublicKey, path: str | os.PathLike[str], count: int, force: bool = 
                 f.write(memoryview(batch).cast("B"))  # no immutable copy of the secrets
                 batch.fill(0)
                 done += k
-                if progress is not None:
-                    progress(done)
             f.flush()
             os.fsync(f.fileno())
     return final
@@ -107,16 +104,8 @@ class StoredRandomness:
                                   "check the path and its permissions") from None
         self._fd = fd
         try:
-            st = os.fstat(fd)
-            if not stat.S_ISREG(st.st_mode):
-                raise RandomnessError(f"randomness file {self.path} is not a regular file", "pass the file itself")
-            if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
-                raise RandomnessError(f"randomness file {self.path} is owned by another user: it is as secret as a "
-                                      "key", "make your own with 'encmc randomness'")
-            if st.st_mode & 0o077:
-                raise RandomnessError(f"randomness file {self.path} is readable by others (mode "
-                                      f"{stat.S_IMODE(st.st_mode):04o}): it is as secret as a key",
-                                      f"run: chmod 600 {self.path}, or make a new one (others may have read it)")
+            st = os.fstat(fd)  # the open file's, so that no other file can stand in for it after the checks
+            refuse_unsafe(self.path, st, "randomness file", True, RandomnessError)  # as secret as a key
             head = os.pread(fd, HEADER.size, 0)
             if len(head) < HEADER.size or head[:8] != MAGIC:
                 raise RandomnessError(f"{self.path} is not an encmc randomness file", "make one with 'encmc randomness'")
@@ -132,9 +121,29 @@ class StoredRandomness:
             if self._cursor() > self.count:
                 raise RandomnessError(f"randomness file {self.path} is damaged (its cursor is beyond its end)",
                                       "make a new one with 'encmc randomness'")
+            self._finish_wipe()
         except BaseException:
             os.close(fd)
             raise
+
+    def _finish_wipe(self) -> None:
+        """Zero what a run killed between a take's two writes left behind the cursor (the cursor was durable, the
+        block's zeros not yet): the triples just behind it, back to the first block that is zero already (the
+        zeros are written in order, so that is at most the one block)."""
+        fcntl.flock(self._fd, fcntl.LOCK_EX)
+        try:
+            end, wiped = self._cursor(), False
+            while end > 0:
+                start = max(0, end - 512)
+                at, size = HEADER.size + start * self._record, (end - start) * self._record
+                if not any(os.pread(self._fd, size, at)):
+                    break
+                _write(self._fd, bytes(size), at, self.path)
+                wiped, end = True, start
+            if wiped:
+                os.fsync(self._fd)
+        finally:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
 
     @property
     def remaining(self) -> int:
