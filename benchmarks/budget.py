@@ -26,7 +26,7 @@ KINDS = {("controller", "products"): "⊗ (controller side)", ("elgamal", "times
          ("decplus", "usual_psi"): "Dec+ (plant side)", ("steps", "try_times"): "⊗ (controller side)",
          ("pool", "encrypt_within"): "encryption (m h^r)", ("decplus", "__init__"): "set-up", ("pool", "encrypt_elements"): "encryption (m h^r)",
          ("pool", "encrypt_values"): "encryption (m h^r)",
-         ("pool", "_triples"): "randomness (g^r, h^r, h^-r)", ("tables", "__init__"): "set-up",
+         ("pool", "fresh_triples"): "randomness (g^r, h^r, h^-r)", ("tables", "__init__"): "set-up",
          ("elgamal", "__init__"): "set-up"}
 
 

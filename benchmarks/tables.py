@@ -90,8 +90,7 @@ def budget_table(r: dict) -> list[str]:
         out.append("| kind | products per step | × cost |")
         out.append("| --- | --- | --- |")
         for kind, n in sorted(b["products_per_step"].items(), key=lambda kv: -kv[1]):
-            cost = (b["scalar_product_us"] if kind.endswith("one at a time") else table if kind.endswith("from tables")
-                    else b["product_us"])
+            cost = _product_cost(b, kind)
             out.append(f"| {kind} | {n:.1f} | {n * cost / 1e3:.3f} ms |")
         out.append(f"| **predicted** | {sum(b['products_per_step'].values()):.0f} | **{b['predicted_ms']:.3f} ms** |")
         out.append(f"| **measured CPU per step** (plaintext loop alone: {b['plaintext_cpu_ms_per_step']:.3f} ms) | | "
@@ -99,6 +98,35 @@ def budget_table(r: dict) -> list[str]:
                    + (f"; by run {', '.join(f'{x:.2f}' for x in b['measured_over_predicted_by_run'])}"
                       if "measured_over_predicted_by_run" in b else "") + ") |")
         out.append("")
+    return out
+
+
+#: The kinds of product a step makes on its own path: the randomness is made ahead or by the worker, off it.
+_OFF_THE_PATH = ("randomness", "set-up")
+
+
+def _product_cost(b: dict, kind: str) -> float:
+    """The measured cost (µs) of one product of ``kind`` at the budget's key size."""
+    if kind.endswith("one at a time"):
+        return b["scalar_product_us"]
+    if kind.endswith("from tables"):
+        return b.get("table_product_us", b["product_us"])
+    return b["product_us"]
+
+
+def floor_table(r: dict) -> list[str]:
+    """Per key size: the products a bilateral step needs on its own path (counted by budget.py), what they cost
+    at the measured price of one product, and the step's measured median against that floor."""
+    steps = {b["bits"]: b for b in r["bilateral_step"]}
+    out = ["| key | products a step needs | their cost (the floor) | step, median (dense) | step / floor |",
+           "| --- | --- | --- | --- | --- |"]
+    for b in r["budget"]:
+        on_path = {k: n for k, n in b["products_per_step"].items() if not k.startswith(_OFF_THE_PATH)}
+        floor_ms = sum(n * _product_cost(b, k) for k, n in on_path.items()) / 1e3
+        step = steps.get(b["bits"])
+        median = step["dense"]["median_ms"] if step else float("nan")
+        out.append(f"| {b['bits']} bits | {sum(on_path.values()):.0f} | {floor_ms:.3f} ms | {median:.3f} ms | "
+                   f"{median / floor_ms:.1f}x |")
     return out
 
 

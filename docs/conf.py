@@ -73,7 +73,11 @@ def _performance_tables() -> str:
              "", "## The controller side's step", "",
              *tables.controller_table(r), "", "## The system", "",
              *(f"- {k}: {v}" for k, v in tables.system_rows(r).items()), "", "## Randomness made ahead", "",
-             *tables.stored_randomness_table(r), "", "## The 500 Hz budget", "", *tables.budget_table(r)]
+             *tables.stored_randomness_table(r), "", "## How close each step is to its floor", "",
+             "The products a bilateral step makes on its own path (the controller side's ⊗, the plant side's Dec+ "
+             "and the last product of each encryption; the randomness is made ahead or by the worker, off the "
+             "path), counted, at the measured cost of one product: the step's time cannot fall below that.", "",
+             *tables.floor_table(r), "", "## The 500 Hz budget", "", *tables.budget_table(r)]
     return "\n".join(lines) + "\n"
 
 

@@ -39,7 +39,7 @@ from encmc_cli.results import Replay
 from encmc_cli.robots import Robot
 from encmc_cli.robots.registry import robot_name
 from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, make_encryptor,
-                                   require_matching_key, start_pose)
+                                   randomness_ahead, require_matching_key, start_pose)
 from encmc_cli.sim import design as d
 from encmc_cli.sim.scenarios import Scenario
 
@@ -149,9 +149,13 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         n = len(joints)
         # the joints' plant sides and the names messages give them, looked up once and not in every period
         plants, named = [side.plant for side in follower.joints], [follower.where(j) for j in range(n)]
+        # off the wall clock there is no idle time: the randomness of a period is made before it, outside its timing
+        ahead = randomness_ahead(plants) if clock is None else None
         for k, others in rows:
             if clock is not None:
                 clock.wait(k)
+            elif ahead is not None:
+                ahead()
             started = time.perf_counter()
             where = ""  # the joint a safe stop names
             try:

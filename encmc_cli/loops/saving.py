@@ -26,7 +26,7 @@ from encmc_cli.loops.trace import Step, Trace, collect
 from encmc_cli.robots import Robot, SimulatedRobot
 from encmc_cli.roles.controller import shared
 from encmc_cli.roles.layout import OWN_NAMES, OWN_TAU_EXT, OWN_THETA, SHARED, XI_ORDER
-from encmc_cli.roles.plant import LoopOptions, make_encryptor
+from encmc_cli.roles.plant import LoopOptions, make_encryptor, randomness_ahead
 from encmc_cli.sim import design as d
 from encmc_cli.sim.scenarios import Scenario
 from encmc_cli.sim.trajectory import joint_trajectory
@@ -96,10 +96,14 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
                                                 for call in ("send", "receive"))
     admit_l, admit_f = ([joint.admit for joint in side.joints] for side in arms)
     names = names_l, names_f = [[side.where(j) for j in range(n)] for side in arms]
+    # off the wall clock there is no idle time: the randomness of a period is made before it, outside its timing
+    ahead = randomness_ahead([joint.plant for side in arms for joint in side.joints]) if clock is None else None
     for k in range(scenario.steps):
         interrupts.check()
         if clock is not None:
             clock.wait(k)
+        elif ahead is not None:
+            ahead()
         # the operator's reference over this period, before anything can stop it: a safe stop advances the arms
         window = slice(k * substeps, (k + 1) * substeps + 1)
         if isinstance(leader.robot, SimulatedRobot):  # a real leader has a real operator

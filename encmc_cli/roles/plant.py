@@ -13,6 +13,7 @@ both modes, which is what lets the encrypted run be compared with the plaintext 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,6 +75,26 @@ def make_encryptor(secret_key: SecretKey | None, options: LoopOptions) -> Encryp
     worker = options.worker if options.worker is not None else workers.available_cores() >= 2
     stored = StoredRandomness(options.randomness, secret_key.public) if options.randomness is not None else None
     return Encryptor(secret_key.public, worker=worker, stored=stored)
+
+
+def randomness_ahead(plants: list[PlantSide]) -> Callable[[], None] | None:
+    """What a loop off the wall clock calls before each period: every fast encryptor of ``plants`` given the
+    triples its plant sides' encryptions of one period need (one per own signal, eq. (8)), so that the period's
+    step never makes randomness (a loop on the wall clock makes it in its idle time instead); None where no
+    plant side encrypts on the fast path."""
+    needs: dict[int, list] = {}
+    for plant in plants:
+        if plant._encryptor is not None and plant._secret_key is not None:
+            entry = needs.setdefault(id(plant._encryptor), [plant._encryptor, 0])
+            entry[1] += plant.own_bounds.size
+    if not needs:
+        return None
+    pairs = [(encryptor.prepare, count) for encryptor, count in needs.values()]
+
+    def prepare() -> None:
+        for ready, count in pairs:
+            ready(count)
+    return prepare
 
 
 class PlantSide:
@@ -175,7 +196,7 @@ class PlantSide:
         if hints is not None:
             self.dec_plus = HintDecPlus(enc.group, enc.data[:, 0], hints, self._row_sums, self.cols.tolist(),
                                         n_cols, self.hints, self._secret_key.decrypt_elements, self._inverse_power,
-                                        _codes(enc, hints))
+                                        _codes(enc, hints), enc.data[:, 1])
             self._column_index = np.ascontiguousarray(GATHER[self.dec_plus.used_columns], dtype=np.int64)
             self._column_reach = int(self._column_index.max(initial=-1)) + 1
             if enc.group.field.native is not None:  # the usual step in one C call

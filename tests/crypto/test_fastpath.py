@@ -160,6 +160,30 @@ def test_top_up_adds_a_few_triples_at_a_time_up_to_its_target(sk128) -> None:
     assert [enc.top_up(6) for _ in range(3)] == [4, 6, 6]
 
 
+def test_a_period_prepared_ahead_makes_no_randomness_in_its_step(sk128, monkeypatch) -> None:
+    """Off the wall clock the loop prepares each period's triples before it (randomness_ahead): both arms' plant
+    sides on one encryptor need 18 together, and their sends then make none; a second period needs 18 more."""
+    from encmc_cli.crypto.fast import pool
+    from encmc_cli.roles.plant import randomness_ahead
+
+    enc = Encryptor(sk128.public, worker=False)
+    plants = [PlantSide(sk128, 1e6, BOUNDS, LoopOptions(worker=False), encryptor=enc) for _ in range(2)]
+    made: list[int] = []
+    real = pool.fresh_triples
+    monkeypatch.setattr(pool, "fresh_triples", lambda pk, tables, n: made.append(n) or real(pk, tables, n))
+    ahead = randomness_ahead(plants)
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        ahead()
+        assert enc._pooled >= 18 and sum(made) >= 18
+        before = list(made)
+        for plant in plants:
+            plant.send(rng.uniform(-0.1, 0.1, 9))
+        assert made == before  # the period's encryptions took what was prepared
+    assert randomness_ahead([PlantSide(None, 1e6, BOUNDS)]) is None  # the plaintext loop has nothing to prepare
+    enc.close()
+
+
 def _loop_pair(sk, options: LoopOptions, hints: HintBook | None = None):
     plant = PlantSide(sk, 1e6, BOUNDS, options, hints)
     ctrl = ControllerSide(*plant.parameters(design.controller_matrix(), 1e6))

@@ -162,6 +162,22 @@ def test_a_recording_encrypts_with_the_files_triples_and_the_command_makes_it_pr
     assert _cursor(path) > 0 and not _triples(path, sk128.public)[: _cursor(path)].any()
 
 
+def test_a_file_used_up_mid_run_is_said_once_and_the_run_goes_on(tmp_path: Path, sk128) -> None:
+    """A file smaller than the session: its triples are used first, then the run makes the rest itself and says
+    so in one warning line (never silently: at high rates that can make periods late)."""
+    keyfiles.save_key_pair(sk128, tmp_path / "k")
+    path = stored.make(sk128.public, tmp_path / "small.rnd", 600)
+    before = _g_r(_triples(path, sk128.public), sk128.public)
+    proc = run_encmc("record", "--key", str(tmp_path / "k.key"), "--duration", "0.5", "--out",
+                     str(tmp_path / "r.h5"), "--randomness", str(path), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    said = [line for line in proc.stderr.splitlines() if "is used up" in line]
+    assert len(said) == 1 and said[0].startswith("warning:") and "small.rnd" in said[0], proc.stderr
+    assert _cursor(path) == 600 and not _triples(path, sk128.public).any()
+    recorded = _archive_c1(tmp_path / "r.h5", sk128.public)
+    assert recorded & before and not recorded <= before  # the file's triples first, then the run's own
+
+
 def test_a_killed_run_uses_no_triple_the_next_run_uses(tmp_path: Path, sk128) -> None:
     """A recording killed (SIGKILL) mid-session: every triple it took is behind the cursor, and zeroed on disk by
     the next open at the latest; the

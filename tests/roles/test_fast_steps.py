@@ -95,9 +95,12 @@ def _with_data(products: SecondComponents, data: np.ndarray, gain=None, bits=Non
                             products.magnitude_bits if bits is None else bits)
 
 
-@pytest.mark.parametrize("bits", [128, 2048])
+@pytest.mark.parametrize("bits", [64, 128, 2048])
 def test_the_usual_step_is_taken_and_gives_the_reference_psi(bits: int, sk128, sk2048) -> None:
-    sk = sk128 if bits == 128 else sk2048
+    """At every size, the smallest too (one limb, q near 2^63: Φ_e ξ_j integers nearest to q)."""
+    from encmc_cli.crypto import secret
+
+    sk = {64: None, 128: sk128, 2048: sk2048}[bits] or secret.generate(64)
     plant, _, products, other = _loop_step(sk)
     psi = _usual(plant, products, other)
     assert psi is not None

@@ -102,31 +102,12 @@ centred_magnitude(const uint64_t *y, const uint64_t *p, const uint64_t *q, Py_ss
     return scratch;
 }
 
-/* whether the centred value of the n-limb magnitude ``mag`` (negative where ``negative``) is v exactly */
-static int
-centred_is(const uint64_t *mag, int negative, Py_ssize_t n, __int128 v)
-{
-    u128 want = v < 0 ? (u128)0 - (u128)v : (u128)v;
-    int same = (v < 0) == negative && mag[0] == (uint64_t)want;
-    if (n > 1)
-        same &= mag[1] == (uint64_t)(want >> 64);
-    else
-        same &= (want >> 64) == 0;
-    for (Py_ssize_t t = 2; t < n; t++)
-        same &= mag[t] == 0;
-    return same;
-}
-
 /* dec_sums' work on a valid plan (plan_valid): the number of entries that failed the check, or -1 (no memory,
- * an exception set). With ``phi_code`` and ``col_code`` (each entry's and each column's plaintext integer, as
- * the plant side knows them), an entry whose centred Dec is not phi_code[e] col_code[col[e]] fails it too.
- * Without ``g`` (NULL), ``c`` holds the products' second components alone ((E, n): the controller side sends no
- * c1, which is c1(Enc(Φ_e)) times the column's c1 by definition), and there is no c1 to check. */
+ * an exception set). */
 static Py_ssize_t
 dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint64_t *h, const int64_t *col,
               const uint64_t *k1, const uint64_t *ky, const int64_t *ord, const int64_t *end, Py_ssize_t entries,
-              Py_ssize_t groups, const uint64_t *qq, uint64_t *pl, uint64_t *mi, unsigned char *bad,
-              const int64_t *phi_code, const int64_t *col_code)
+              Py_ssize_t groups, const uint64_t *qq, uint64_t *pl, uint64_t *mi, unsigned char *bad)
 {
     Py_ssize_t n = m->n, visited = 0, failed = 0;
     memset(pl, 0, 8 * (size_t)groups * (size_t)(n + 1));
@@ -144,29 +125,24 @@ dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint
         uint64_t *op[8];
         const uint64_t *xp[8], *yp[8];
         Py_ssize_t passed[8];
-        if (g == NULL) {
-            for (int i = 0; i < cnt; i++)
-                passed[ok++] = e0 + i;
-        } else {
-            for (int i = 0; i < cnt; i++) {
-                op[i] = dec + (e0 + i) * n;
-                xp[i] = c + 2 * (e0 + i) * n;
-                yp[i] = constant_at(m, g, e0 + i);
-            }
-            constant_batch(m, op, xp, yp, cnt);
-            for (int i = 0; i < cnt; i++) {
-                Py_ssize_t e = e0 + i;
-                if (memcmp(dec + e * n, k1 + col[e] * n, 8 * (size_t)n) != 0) {
-                    bad[e] = 1;
-                    failed++;
-                } else {
-                    passed[ok++] = e;
-                }
+        for (int i = 0; i < cnt; i++) {
+            op[i] = dec + (e0 + i) * n;
+            xp[i] = c + 2 * (e0 + i) * n;
+            yp[i] = constant_at(m, g, e0 + i);
+        }
+        constant_batch(m, op, xp, yp, cnt);
+        for (int i = 0; i < cnt; i++) {
+            Py_ssize_t e = e0 + i;
+            if (memcmp(dec + e * n, k1 + col[e] * n, 8 * (size_t)n) != 0) {
+                bad[e] = 1;
+                failed++;
+            } else {
+                passed[ok++] = e;
             }
         }
         for (int i = 0; i < ok; i++) {
             op[i] = dec + passed[i] * n;
-            xp[i] = g == NULL ? c + passed[i] * n : c + (2 * passed[i] + 1) * n;
+            xp[i] = c + (2 * passed[i] + 1) * n;
             yp[i] = constant_at(m, h, passed[i]);
         }
         if (ok)
@@ -188,11 +164,6 @@ dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint
             int negative; /* Dec - p < 0: its magnitude p - Dec goes to the negative side */
             const uint64_t *add = centred_magnitude(dec + e * n, m->p, qq, n, x, &negative);
             uint64_t *acc = negative ? sm : sp;
-            if (phi_code && !centred_is(add, negative, n, (__int128)phi_code[e] * col_code[col[e]])) {
-                bad[e] = 1;
-                failed++;
-                continue;
-            }
             for (Py_ssize_t t = 0; t < n; t++) {
                 u128 s = (u128)acc[t] + add[t] + carry;
                 acc[t] = (uint64_t)s;
@@ -203,6 +174,60 @@ dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint
     }
     PyMem_Free(dec);
     return failed;
+}
+
+/* dec_plus_psi's check and sums: 0 where every entry's c2 is the honest one, c2(Enc(Φ_e)) times its column's c2
+ * as sent (mont(col_c2, phi_c2[e]) with phi_c2[e] = c2(Enc(Φ_e)) R as a constant: one product an entry, against
+ * the two of a decryption), and every phi_code[e] col_code[col[e]] within q (so that it is the centred Dec of that
+ * honest product, exactly); then that integer, Dec, is added to its group (as dec_sums_core adds). 1 where any
+ * entry is otherwise (nothing the caller may use). */
+static int
+honest_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *phi_c2, const int64_t *col,
+                 const uint64_t *col_c2, const int64_t *ord, const int64_t *end, Py_ssize_t entries,
+                 Py_ssize_t groups, const uint64_t *qq, uint64_t *pl, uint64_t *mi, const int64_t *phi_code,
+                 const int64_t *col_code)
+{
+    Py_ssize_t n = m->n, visited = 0;
+    uint64_t honest[8 * MAX_LIMBS];
+    for (Py_ssize_t e0 = 0; e0 < entries; e0 += 8) {
+        int cnt = entries - e0 < 8 ? (int)(entries - e0) : 8;
+        uint64_t *op[8];
+        const uint64_t *xp[8], *yp[8];
+        for (int i = 0; i < cnt; i++) {
+            op[i] = honest + i * n;
+            xp[i] = col_c2 + col[e0 + i] * n;
+            yp[i] = constant_at(m, phi_c2, e0 + i);
+        }
+        constant_batch(m, op, xp, yp, cnt);
+        if (memcmp(honest, c + e0 * n, 8 * (size_t)n * (size_t)cnt) != 0)
+            return 1;
+    }
+    memset(pl, 0, 8 * (size_t)groups * (size_t)(n + 1));
+    memset(mi, 0, 8 * (size_t)groups * (size_t)(n + 1));
+    for (Py_ssize_t gi = 0; gi < groups; gi++) {
+        uint64_t *sp = pl + gi * (n + 1), *sm = mi + gi * (n + 1);
+        for (; visited < end[gi]; visited++) {
+            Py_ssize_t e = ord[visited];
+            __int128 v = (__int128)phi_code[e] * col_code[col[e]];
+            u128 mag = v < 0 ? (u128)0 - (u128)v : (u128)v;
+            uint64_t x[MAX_LIMBS] = {0};
+            x[0] = (uint64_t)mag;
+            if (n > 1)
+                x[1] = (uint64_t)(mag >> 64);
+            else if (mag >> 64)
+                return 1;
+            if (compare(x, qq, n) > 0) /* beyond q, the honest product's centred Dec is not this integer */
+                return 1;
+            uint64_t *acc = v < 0 ? sm : sp, carry = 0;
+            for (Py_ssize_t t = 0; t < n; t++) {
+                u128 s = (u128)acc[t] + x[t] + carry;
+                acc[t] = (uint64_t)s;
+                carry = (uint64_t)(s >> 64);
+            }
+            acc[n] += carry;
+        }
+    }
+    return 0;
 }
 
 /* dec_sums(products, g_mont, h_mont, cols, column_c1, column_y, order, ends, p, q, mod, plus, minus, mismatch)
@@ -243,8 +268,7 @@ dec_sums(PyObject *self, PyObject *args)
         goto done;
     {
         Py_ssize_t failed = dec_sums_core(&m, prod.buf, gm.buf, hm.buf, cols.buf, cc1.buf, cy.buf, order.buf,
-                                          ends.buf, entries, groups, q.buf, plus.buf, minus.buf, mism.buf, NULL,
-                                          NULL);
+                                          ends.buf, entries, groups, q.buf, plus.buf, minus.buf, mism.buf);
         if (failed >= 0)
             result = PyLong_FromSsize_t(failed);
     }
@@ -366,7 +390,7 @@ centred_int64(const uint64_t *y, const uint64_t *p, const uint64_t *q, Py_ssize_
     return 1;
 }
 
-/* dec_plus_psi(products, gains, bits, plan_gains, plan_bits, h_mont, cols, columns, phi_codes, r2, hints,
+/* dec_plus_psi(products, gains, bits, plan_gains, plan_bits, phi_c2, cols, columns, phi_codes, r2, hints,
  *              order, ends, group_gains, group_rows, p, q, mod, log2_q, n_cols, bounds, psi) -> bool
  *
  * True with psi = ψ where the products are the usual step's and exactly Enc(Φ) ⊗ Enc(ξ) of this step: the
@@ -374,17 +398,18 @@ centred_int64(const uint64_t *y, const uint64_t *p, const uint64_t *q, Py_ssize_
  * (float64) are plan_gains and plan_bits exactly (those of the last products checked and decrypted here, for
  * which the plan of order, ends, group_gains and group_rows was made); ``columns`` holds the ciphertext the
  * plant side sent in each used column of ξ this step ((used, 2, n)), whose c1 must be in ``hints`` (a dict of c1
- * limbs as bytes -> c1^-s limbs as bytes). Each product's c1 is c1(Enc(Φ_e)) times its column's c1 (the
- * controller side sends none), so its Dec is c2 h^-r_e y with the column's hint y, and every entry's centred Dec
- * must be phi_codes[e] times its column's plaintext integer (Dec of the column's ciphertext, c2 y =
- * mont(mont(c2, r2), y), which must fit 63 bits). With c1 fixed, Dec is a bijection of c2, so the comparison
- * holds exactly where each c2 is the honest one (see HintDecPlus.usual_psi). Then every group's sum within 63
- * bits and within 2^ceil(max bits) n_cols, and every |ψ_r| <= bounds[r]. False otherwise, with psi
- * unspecified. An exception only where the plant side's own arrays disagree (a bug, not an input). */
+ * limbs as bytes -> c1^-s limbs as bytes). Each product's c1 is c1(Enc(Φ_e)) times its column's c1 as sent (the
+ * controller side sends none), so for that c1 the honest c2 is c2(Enc(Φ_e)) times the column's c2, and each c2
+ * must be that, exactly (phi_c2[e] = c2(Enc(Φ_e)) R, as constants): the outcome depends on what the controller
+ * side sent, never on the plaintexts. The honest product's Dec is then phi_codes[e] times its column's plaintext
+ * integer (Dec of the column's ciphertext, c2 y = mont(mont(c2, r2), y), which must fit 63 bits), within q, or
+ * the reference decides. Then every group's sum within 63 bits and within 2^ceil(max bits) n_cols, and every
+ * |ψ_r| <= bounds[r]. False otherwise, with psi unspecified. An exception only where the plant side's own arrays
+ * disagree (a bug, not an input). */
 INTERNAL PyObject *
 dec_plus_psi(PyObject *self, PyObject *args)
 {
-    Py_buffer prod = {0}, gains = {0}, bits = {0}, bounds = {0}, pgain, pbits, hm, cols, columns, codes, r2, order,
+    Py_buffer prod = {0}, gains = {0}, bits = {0}, bounds = {0}, pgain, pbits, phi2, cols, columns, codes, r2, order,
               ends, ggain, grow, p, q, out;
     PyObject *prod_obj, *gains_obj, *bits_obj, *bounds_obj, *hints, *mod, *result = NULL;
     int usual = 0;
@@ -393,12 +418,12 @@ dec_plus_psi(PyObject *self, PyObject *args)
     uint64_t *work = NULL;
     Modulus m;
     if (!PyArg_ParseTuple(args, "OOOy*y*y*y*y*y*y*O!y*y*y*y*y*y*OdnOw*", &prod_obj, &gains_obj, &bits_obj, &pgain,
-                          &pbits, &hm, &cols, &columns, &codes, &r2, &PyDict_Type, &hints, &order, &ends, &ggain,
+                          &pbits, &phi2, &cols, &columns, &codes, &r2, &PyDict_Type, &hints, &order, &ends, &ggain,
                           &grow, &p, &q, &mod, &log2_q, &n_cols, &bounds_obj, &out))
         return NULL;
     if (!modulus_with_constants(&m, &p, mod))
         goto done;
-    Py_ssize_t n = m.n, entries = constants(&hm, &m, "h_mont"), used = columns.len / (16 * n), groups = ends.len / 8,
+    Py_ssize_t n = m.n, entries = constants(&phi2, &m, "phi_c2"), used = columns.len / (16 * n), groups = ends.len / 8,
                rows_out = out.len / 8;
     if (entries < 0)
         goto done;
@@ -449,16 +474,14 @@ dec_plus_psi(PyObject *self, PyObject *args)
             limit = wide > UINT64_MAX ? UINT64_MAX : (uint64_t)wide;
         }
         size_t w = (size_t)(n + 1);
-        work = PyMem_Malloc(8 * (2 * (size_t)used * (size_t)n + 2 * (size_t)groups * w + (size_t)used + 2 * (size_t)n) +
-                            (size_t)entries + 8);
+        work = PyMem_Malloc(8 * (3 * (size_t)used * (size_t)n + 2 * (size_t)groups * w + (size_t)used + 2 * (size_t)n));
         if (work == NULL) {
             PyErr_NoMemory();
             goto done;
         }
-        uint64_t *sent = work, *ys = sent + used * n, *plus = ys + used * n, *minus = plus + groups * w,
-                 *scratch = minus + groups * w, *col_dec = scratch + n;
+        uint64_t *sent = work, *ys = sent + used * n, *col_c2 = ys + used * n, *plus = col_c2 + used * n,
+                 *minus = plus + groups * w, *scratch = minus + groups * w, *col_dec = scratch + n;
         int64_t *col_code = (int64_t *)(col_dec + n);
-        unsigned char *bad = (unsigned char *)(col_code + used);
         const uint64_t *col_ct = columns.buf;
         for (Py_ssize_t k = 0; k < used; k++) { /* each used column's c1 as sent, its hint c1^-s and its plaintext */
             memcpy(sent + k * n, col_ct + 2 * k * n, 8 * (size_t)n);
@@ -475,16 +498,15 @@ dec_plus_psi(PyObject *self, PyObject *args)
             if (!PyBytes_Check(hint) || PyBytes_GET_SIZE(hint) != 8 * n)
                 goto decided;
             memcpy(ys + k * n, PyBytes_AS_STRING(hint), 8 * (size_t)n);
+            memcpy(col_c2 + k * n, col_ct + (2 * k + 1) * n, 8 * (size_t)n);
             mont_one(&m, scratch, col_ct + (2 * k + 1) * n, r2.buf); /* c2 R */
             mont_one(&m, col_dec, scratch, ys + k * n);            /* c2 c1^-s = Dec */
             /* 0 is never an honest plaintext (nor a hint): with it every product would decrypt to 0 */
             if (!centred_int64(col_dec, m.p, q.buf, n, col_code + k) || col_code[k] == 0)
                 goto decided;
         }
-        Py_ssize_t failed = dec_sums_core(&m, c, NULL, hm.buf, cols.buf, sent, ys, order.buf, ends.buf, entries,
-                                          groups, q.buf, plus, minus, bad, codes.buf, col_code);
-        if (failed < 0)
-            goto done;
+        int failed = honest_sums_core(&m, c, phi2.buf, cols.buf, col_c2, order.buf, ends.buf, entries, groups,
+                                      q.buf, plus, minus, codes.buf, col_code);
         if (failed || sums_core(plus, minus, (Py_ssize_t)w, ggain.buf, grow.buf, groups, limit, out.buf, rows_out))
             goto decided;
         const double *psi = out.buf, *bound = bounds.buf;
@@ -505,7 +527,7 @@ done:
         PyBuffer_Release(&bits);
     PyBuffer_Release(&pgain);
     PyBuffer_Release(&pbits);
-    PyBuffer_Release(&hm);
+    PyBuffer_Release(&phi2);
     PyBuffer_Release(&cols);
     PyBuffer_Release(&columns);
     PyBuffer_Release(&codes);

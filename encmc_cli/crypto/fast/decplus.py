@@ -113,7 +113,7 @@ class HintDecPlus:
 
     def __init__(self, group: Group, phi_c1: np.ndarray, phi_hints: np.ndarray, row_sums: RowSums,
                  cols: list[int], n_cols: int, hints: HintBook, decrypt: Decrypt, inverse_power: InversePower,
-                 phi_codes: np.ndarray | None = None) -> None:
+                 phi_codes: np.ndarray | None = None, phi_c2: np.ndarray | None = None) -> None:
         self.group = group
         field = self.field = group.field
         self.entries = len(phi_c1)
@@ -138,8 +138,10 @@ class HintDecPlus:
         self.compact_cols = np.ascontiguousarray(position[self.cols])
         self.full_decryptions = 0
         self._second_shape = (self.entries, field.n)  # the usual step's products: their c2 alone
-        # Φ's entries as the plant side encoded them (int64, or None where one does not fit): the usual step's check
+        # Φ's entries as the plant side encoded them (int64, or None where one does not fit) and c2(Enc(Φ_e)) R as
+        # constants: the usual step's check (one product an entry) and its sums
         self.phi_codes = None if phi_codes is None else np.ascontiguousarray(phi_codes, dtype=np.int64)
+        self.phi_c2 = None if phi_c2 is None else field.constants(field.to_mont(np.ascontiguousarray(phi_c2)))
         # the gains and bounds of the last products decrypted in C and their plan: what the usual step's carry
         self._usual: tuple[np.ndarray, np.ndarray, RowPlan] | None = None
 
@@ -197,14 +199,15 @@ class HintDecPlus:
         within ``bounds``), and every column's hint is in the book. Where any of that is not so, None, and the
         caller runs the reference sequence, which gives the same ψ or says what is wrong.
 
-        Exactness is checked without computing the products again: each product's c1 is c1(Enc(Φ_e)) times its
-        column's c1 as sent, by definition (the controller side sends no c1), so Dec is c2 h^(-r_e) y_j with the
-        column's hint y_j, and it is checked against Φ_e's and the column's plaintext integers (:attr:`phi_codes`;
-        the column's by one decryption per column). For that fixed c1, Dec is a bijection of c2, so the check
-        holds exactly where c2 is the honest one: the outcome depends on what the controller side sent, never on
-        the plaintexts (a controller side cannot send Enc(guess) to learn whether guess = Φ_e ξ_j)."""
+        Exactness is checked by computing each honest c2 again: each product's c1 is c1(Enc(Φ_e)) times its
+        column's c1 as sent, by definition (the controller side sends no c1), so the one honest c2 for it is
+        c2(Enc(Φ_e)) times the column's c2, one product by a constant (against the two of decrypting it), and
+        each c2 must be that exactly. The outcome depends on what the controller side sent, never on the
+        plaintexts (a controller side cannot send Enc(guess) to learn whether guess = Φ_e ξ_j). The honest
+        product's Dec is Φ_e's plaintext integer (:attr:`phi_codes`) times its column's (one decryption per
+        column), and those are summed, where each is within q (beyond it, the reference's centring decides)."""
         usual = self._usual
-        if usual is None or self.field.native is None or self.phi_codes is None:
+        if usual is None or self.field.native is None or self.phi_codes is None or self.phi_c2 is None:
             return None
         gains, claimed = products.gain, products.magnitude_bits
         if not (type(products.data) is np.ndarray and type(gains) is np.ndarray and type(claimed) is np.ndarray
@@ -214,7 +217,7 @@ class HintDecPlus:
         plan_gains, plan_bits, plan = usual
         field = self.field
         psi = np.empty(self.row_sums.n_rows)
-        if field.native.dec_plus_psi(products.data, gains, claimed, plan_gains, plan_bits, self.h_mont,
+        if field.native.dec_plus_psi(products.data, gains, claimed, plan_gains, plan_bits, self.phi_c2,
                                      self.compact_cols, columns, self.phi_codes, field.r2, self.hints.table,
                                      plan.order_array, plan.ends_array, plan.gains_array, plan.rows_array, field.p,
                                      field.q, self._mod, log2_q, self.n_cols, bounds, psi):

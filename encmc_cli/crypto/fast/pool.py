@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import select
 import threading
+import warnings
 from collections import deque
 from multiprocessing import BufferTooShort
 from multiprocessing.connection import Connection
@@ -21,7 +22,7 @@ from encmc_cli.config import default
 from encmc_cli.crypto.encoding import MAX_SHIFT, encode
 from encmc_cli.crypto.fast.tables import FixedBaseTable, fixed_base_tables
 from encmc_cli.crypto.public import PublicKey
-from encmc_cli.errors import EncmcError
+from encmc_cli.errors import EncmcError, EncmcWarning
 from encmc_cli.infra import workers
 
 if TYPE_CHECKING:
@@ -43,6 +44,10 @@ def fresh_triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], 
     out[:, 0] = field.from_mont(g_table.powers_mont(rs))
     out[:, 1] = h_mont
     out[:, 2] = field.from_mont(field.batch_invert_mont(h_mont))
+    # the working copy of h^r zeroed, the exponents dropped (Python's ints are immutable: they cannot be overwritten,
+    # only released; docs/security.md says what that leaves in memory)
+    h_mont.fill(0)
+    rs.clear()
     return out
 
 
@@ -140,10 +145,20 @@ class Encryptor:
                     self._stored_wanted.clear()
                     continue
                 if not self._add_stored(stored.take(self.STORED_BLOCK)):
-                    self._stored_done = True
-                    break  # used up: the worker and this process make the rest
-        except (OSError, RandomnessError):  # a file that fails gives nothing more; the worker and this process make
-            self._stored_done = True     # the rest
+                    self._stored_ended("is used up")
+                    break  # the worker and this process make the rest
+        except (OSError, RandomnessError) as exc:  # a file that fails gives nothing more; the worker and this
+            self._stored_ended(f"failed ({exc})")   # process make the rest
+
+    def _stored_ended(self, why: str) -> None:
+        """The file gives nothing more: said once (the rest of the run computes its randomness, which at high
+        rates can make periods late), never silently."""
+        with self._stored_lock:
+            said, self._stored_done = self._stored_done, True
+        if not said:
+            warnings.warn(EncmcWarning(f"randomness file {self._stored.path} {why}: the rest of this run makes "
+                                       "its randomness as it goes (slower); make a larger one with "
+                                       "'encmc randomness'"), stacklevel=2)
 
     def _add_stored(self, block: np.ndarray) -> bool:
         if not len(block):
@@ -221,9 +236,9 @@ class Encryptor:
             # costs less than computing the triples here
             try:  # never waiting for the thread's own take (its fsync): computed here then, as without a file
                 block = self._stored.take(max(missing, self.STORED_BLOCK), wait=False)
-            except (OSError, RandomnessError):  # a file that fails gives nothing more; the rest is made here
+            except (OSError, RandomnessError) as exc:  # a file that fails gives nothing more; the rest is made here
                 block = np.zeros((0, 3, self._field.n), dtype=np.uint64)
-                self._stored_done = True
+                self._stored_ended(f"failed ({exc})")
             if len(block) > missing:
                 self._add_stored(block[missing:])
             if len(block):
@@ -251,6 +266,23 @@ class Encryptor:
         if missing > 0:
             self._put(fresh_triples(self.pk, self._tables, missing))
         return self._pooled
+
+    def prepare(self, count: int) -> None:
+        """Make sure the next ``count`` encryptions find their triples ready (the file's, the worker's, or made here
+        now): a loop off the wall clock calls it before each period, as a loop on it tops up in its idle time, so
+        that a period's encryptions take randomness made ahead of it and never make it."""
+        missing = count - self._stored_count - self._pooled
+        if missing > 0 and self._stored is not None and not self._stored_done:
+            try:
+                self._add_stored(self._stored.take(max(missing, self.STORED_BLOCK)))
+            except (OSError, RandomnessError) as exc:
+                self._stored_ended(f"failed ({exc})")
+            missing = count - self._stored_count - self._pooled
+        if missing > 0:
+            self._drain(self._pooled + missing)
+            missing = count - self._stored_count - self._pooled
+        if missing > 0:  # whole batches of eight, as _take makes them
+            self._put(fresh_triples(self.pk, self._tables, -(-missing // 8) * 8))
 
     def top_up(self, target: int, step: int = default("loops.idle_triples")) -> int:
         """Idle-time work on the wall clock: at most ``step`` more triples, never beyond ``target``, so that one

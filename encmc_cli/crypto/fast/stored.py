@@ -18,7 +18,9 @@ The triples are as secret as the key: whoever holds h^r strips the mask of the c
   erase the blocks of a copy-on-write file system or an SSD's remapped pages: keep the file where the key is.);
 - the file is locked (``flock``) while a block is taken, so that two plant sides, in one process or two, never
   take the same one;
-- the copies in memory are zeroed when their run ends (:meth:`encmc_cli.crypto.fast.pool.Encryptor.close`).
+- the copies in memory are zeroed when their run ends (:meth:`encmc_cli.crypto.fast.pool.Encryptor.close`);
+- a ``make`` killed midway leaves its temporary file (0600, beside the final name, swept by the next write to that
+  name): its triples were never published, so no ciphertext was made with them and they unmask nothing.
 
 Format (little-endian): a 64-byte header (magic ``EMCRND01``, the key's fingerprint as 32 bytes, the limbs per
 residue n as u32, the number of triples as u64, the cursor as u64: the first triple not yet taken, 4 bytes of
