@@ -164,8 +164,11 @@ def bench_bilateral(bits: int, duration: float, repeats: int) -> dict:
             runs[name].append((median_ms(wall), p99_ms(wall), time.perf_counter() - t))
     for name, results in runs.items():
         medians, p99s, loops = zip(*results)
+        # the step is timed without its randomness (made before each period, see roles.plant.randomness_ahead);
+        # a period's whole cost, randomness included, is the loop's seconds per step
         out[name] = {"median_ms": statistics.median(medians), "median_ms_range": [min(medians), max(medians)],
-                     "p99_ms": statistics.median(p99s), "loop_seconds": statistics.median(loops)}
+                     "p99_ms": statistics.median(p99s), "loop_seconds": statistics.median(loops),
+                     "period_ms": statistics.median(loops) / scenario.steps * 1e3}
     return out
 
 

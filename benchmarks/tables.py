@@ -34,7 +34,11 @@ def system_rows(r: dict) -> dict[str, str]:
         rows[f"bilateral {b['bits']}"] = (f"{d['median_ms']:.3f} ({d['median_ms_range'][0]:.3f}–"
                                           f"{d['median_ms_range'][1]:.3f}) / {d['p99_ms']:.2f} ms")
         rows[f"sparse {b['bits']}"] = f"{b['sparse']['median_ms']:.3f} ms"
-        rows[f"no worker {b['bits']}"] = f"{b['dense_no_worker']['median_ms']:.3f} ms"
+        if "period_ms" in d:  # a period's whole cost, its randomness made before it included
+            rows[f"period {b['bits']}"] = (f"{d['period_ms']:.3f} ms with the worker, "
+                                           f"{b['dense_no_worker']['period_ms']:.3f} ms without")
+        else:
+            rows[f"no worker {b['bits']}"] = f"{b['dense_no_worker']['median_ms']:.3f} ms"
     rows["scale"] = " / ".join(f"{s['ciphertexts_per_second'] / 1e3:.0f}k" for s in r["scale"]) + " ct/s (alone: " + \
         " / ".join(f"{s['serial_ciphertexts_per_second'] / 1e3:.0f}k" for s in r["scale"]) + "); peak RSS " + \
         " / ".join(f"{s['peak_rss_mb']:.0f}" for s in r["scale"]) + " MB" + \
