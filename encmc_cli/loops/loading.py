@@ -186,6 +186,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
             yield k, wall, follower, psis
             follower.advance(k, psis, scenario.Ts)
     finally:
+        if clock is not None:
+            clock.stop()
         close_all(*ctrls)
         if follower is not None:
             follower.close()

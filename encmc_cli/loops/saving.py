@@ -68,6 +68,8 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
                 ctrls.append(factory(*joint.plant.parameters(phi, scenario.gains.phi, scenario.bounds.phi_bound(phi))))
         yield from _saving_periods(scenario, arms, ctrls, clock, misses, phis)
     finally:
+        if clock is not None:
+            clock.stop()
         close_all(*ctrls)
         for side in arms:
             side.close()

@@ -195,7 +195,7 @@ class PlantSide:
         self._honest = elgamal.Multiplier(enc, GATHER[self.cols])  # the controller side's gather (roles.controller)
         if hints is not None:
             self.dec_plus = HintDecPlus(enc.group, enc.data[:, 0], hints, self._row_sums, self.cols.tolist(),
-                                        n_cols, self.hints, self._secret_key.decrypt_elements, self._inverse_power,
+                                        n_cols, self.hints, self._secret_key.decrypt_elements, _inverse_power(self._secret_key),
                                         _codes(enc, hints), enc.data[:, 1])
             self._column_index = np.ascontiguousarray(GATHER[self.dec_plus.used_columns], dtype=np.int64)
             self._column_reach = int(self._column_index.max(initial=-1)) + 1
@@ -334,10 +334,6 @@ class PlantSide:
             return self.dec_plus.elements(products)
         return self._secret_key.decrypt_elements(products.c1, products.c2)
 
-    def _inverse_power(self, c1: mpz) -> mpz:
-        """c1^(-s) of one ciphertext without a hint."""
-        return self._secret_key.inverse_powers([c1])[0]
-
     def new_hint_slot(self) -> int:
         """A slot of this side's hint book for ciphertexts it did not make (a replay's archive rows)."""
         return self.hints.new_slot()
@@ -353,6 +349,13 @@ class PlantSide:
 #: What a safe stop says of products that are not Enc(Φ) ⊗ Enc(ξ) of this step.
 DEVIATED = ("the controller side's products are not Enc(Φ) ⊗ Enc(ξ) of this step (it deviated from the protocol, "
             "or an old reply was replayed)")
+
+
+def _inverse_power(secret_key: SecretKey) -> Callable[[mpz], mpz]:
+    """c1 -> c1^(-s) of one ciphertext without a hint, holding the key alone: a bound method of the plant side
+    would make a reference cycle of it and its Dec+, which left an unused plant side (and its randomness worker)
+    alive until a garbage collection, rather than gone with its last reference."""
+    return lambda c1: secret_key.inverse_powers([c1])[0]
 
 
 def _metadata(enc: CipherArray) -> tuple:

@@ -245,6 +245,41 @@ def test_real_time_keeps_the_randomness_worker_only_for_short_periods() -> None:
     assert 0.002 < tunable("loops.realtime_worker_below") <= 0.02
 
 
+@pytest.mark.parametrize("ending", ["the end", "closed early"])
+def test_a_loop_on_the_wall_clock_keeps_the_collector_out_of_its_periods_and_gives_it_back(sk128,
+                                                                                         ending: str) -> None:
+    """From the first release on, no automatic collection can run inside a period (a collection of the older
+    generations took 12 ms after 25 000 periods): the collector is off, and what the run keeps is frozen as it
+    goes, so that the young generation idle time collects stays small. However the loop ends, the collector is
+    as it was, with nothing left frozen; and cyclic garbage the loop makes is still collected in idle time."""
+    import gc
+
+    from encmc_cli.loops.clock import RealtimeClock
+
+    scenario = get_scenario("free").override({"controller.Ts": 0.002, "duration": 0.6})
+    clock = RealtimeClock(scenario.Ts)
+    frozen_before = gc.get_freeze_count()
+    seen: list[tuple[bool, int]] = []
+    collected: list[int] = []
+    gc.callbacks.append(callback := lambda phase, info: collected.append(info["generation"]) if phase == "stop" else None)
+    try:
+        steps = saving_steps(scenario, sk128, LoopOptions(worker=False), clock)
+        for k, _ in enumerate(steps):
+            seen.append((gc.isenabled(), gc.get_freeze_count()))
+            for _ in range(1000):  # cycles, as a careless caller's code between periods might make
+                cycle: list = []
+                cycle.append(cycle)
+            if ending == "closed early" and k == 100:
+                steps.close()
+                break
+    finally:
+        gc.callbacks.remove(callback)
+    assert seen and all(not enabled for enabled, _ in seen) and seen[-1][1] > frozen_before
+    # the set-up's garbage once before the first release; then only the young generation, in idle time
+    assert collected[0] == 2 and set(collected[1:]) == {0}
+    assert gc.isenabled() and gc.get_freeze_count() == frozen_before
+
+
 def test_a_tunable_is_read_where_it_is_used_and_can_be_changed_for_a_block() -> None:
     """config.tuned() changes a tunable for a with-block (checked against its range), and the code that uses it
     reads it then, not at import."""
