@@ -13,14 +13,23 @@ Two things h5py does not do on its own:
   :meth:`WriteThrough.check` after each block and at the end, which raises the kept error. The file is a
   temporary one (:mod:`encmc_cli.infra.atomic`) and is deleted, so the bytes in memory are never needed; they stay
   bounded by what HDF5 writes between two checks (one block and the closing metadata).
+
+And one thing for speed, durability unchanged: :class:`WriteThrough` has the disk write the file back as it grows
+(an ``fdatasync`` on a thread, which releases the GIL, every :data:`WRITEBACK_BYTES`), so that the publishing
+fsync of :mod:`encmc_cli.infra.atomic`, which still runs, finds little left to wait for (at the end of ``scale`` of
+10^5 steps at 2048 bits, 100 MB, it was a fifth of the command). Its errors are the writer's like a failed write's.
 """
 
 from __future__ import annotations
 
 import io
 import os
+import threading
 from pathlib import Path
 from typing import Any
+
+#: Bytes written between two background syncs of the file (a few blocks of a 2048-bit archive).
+WRITEBACK_BYTES = 8 << 20
 
 #: Oldest and newest HDF5 object versions written: readable by HDF5 1.10 and newer (archives/README.md).
 LIBVER = ("v108", "v110")
@@ -38,6 +47,8 @@ class WriteThrough(io.RawIOBase):
         #: The first failed write, raised by :meth:`check`.
         self.error: OSError | None = None
         self._held: list[tuple[int, bytes]] = []  # (offset, bytes) written after the failure, newest last
+        self._unsynced = 0  # bytes written since the last background sync began
+        self._syncer: threading.Thread | None = None
 
     # -- the file interface the driver uses -------------------------------------------------------------------
     def readable(self) -> bool:
@@ -74,7 +85,7 @@ class WriteThrough(io.RawIOBase):
     def write(self, buffer: Any) -> int:
         if self.closed:  # a late write must not land on a descriptor number the process has reused
             raise ValueError("write to a closed WriteThrough")
-        data = bytes(buffer)
+        data = memoryview(buffer).cast("B")  # no copy: HDF5's buffer is written as it is
         done = 0
         while self.error is None and done < len(data):
             try:
@@ -82,10 +93,23 @@ class WriteThrough(io.RawIOBase):
             except OSError as exc:
                 self.error = exc
         if done < len(data):
-            self._held.append((self._pos + done, data[done:]))
+            self._held.append((self._pos + done, bytes(data[done:])))
         self._pos += len(data)
         self._size = max(self._size, self._pos)
+        self._unsynced += done
+        if self._unsynced >= WRITEBACK_BYTES and self.error is None and \
+                (self._syncer is None or not self._syncer.is_alive()):
+            self._unsynced = 0
+            self._syncer = threading.Thread(target=self._sync, name="encmc-writeback", daemon=True)
+            self._syncer.start()
         return len(data)
+
+    def _sync(self) -> None:
+        try:
+            os.fdatasync(self._fd)
+        except OSError as exc:  # the error is the write's: a later fsync of another descriptor may not see it
+            if self.error is None:
+                self.error = exc
 
     def truncate(self, size: int | None = None) -> int:
         size = self._pos if size is None else size
@@ -104,12 +128,21 @@ class WriteThrough(io.RawIOBase):
 
     def close(self) -> None:
         if not self.closed:
+            self._settle()  # never close the descriptor under a sync (its number could be another file's by then)
             os.close(self._fd)
             self._held.clear()
         super().close()
 
     # -- for the writer ---------------------------------------------------------------------------------------
-    def check(self) -> None:
-        """Raise the first failed write, if there was one."""
+    def check(self, settle: bool = False) -> None:
+        """Raise the first failed write (or background sync), if there was one; with ``settle``, once the
+        background sync running now has ended (the last check before the file is published)."""
+        if settle:
+            self._settle()
         if self.error is not None:
             raise self.error
+
+    def _settle(self) -> None:
+        if self._syncer is not None:
+            self._syncer.join()
+            self._syncer = None

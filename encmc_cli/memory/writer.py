@@ -187,6 +187,6 @@ def write_archive(
             digest = content_digest(f, digests)
             set_attr(f, "content_digest", digest)
             set_attr(f, "complete", True)  # last: an archive without it was never finished
-        disk.check()  # what HDF5 wrote while closing
+        disk.check(settle=True)  # what HDF5 wrote while closing, and the background sync's outcome
         interrupts.check()  # a signal during the close: the temporary file goes, nothing is published
     return {"path": str(final), "steps": written, "content_digest": digest}

@@ -93,6 +93,28 @@ disk.close()
     assert proc.returncode == 0 and proc.stdout.strip() == "refused", (proc.returncode, proc.stderr)
 
 
+def test_the_background_sync_writes_the_file_back_and_its_failure_is_the_writes(tmp_path: Path) -> None:
+    """Past WRITEBACK_BYTES the file is synced on a thread as it grows; a sync that fails (/dev/null cannot be
+    synced: EINVAL, a real device, no fake) is raised by the last check, as a failed write is, never lost to a
+    thread; closing waits for a sync still running."""
+    from encmc_cli.memory import hdf5io
+
+    block = os.urandom(1 << 20)
+    (tmp_path / "f").touch()
+    with WriteThrough(tmp_path / "f") as disk:
+        for _ in range(hdf5io.WRITEBACK_BYTES // len(block) + 1):
+            disk.write(block)
+        assert disk._syncer is not None  # a sync was started
+        disk.check(settle=True)
+    assert (tmp_path / "f").stat().st_size == (hdf5io.WRITEBACK_BYTES // len(block) + 1) * len(block)
+    with WriteThrough("/dev/null") as disk:
+        for _ in range(hdf5io.WRITEBACK_BYTES // len(block) + 1):
+            disk.write(block)
+        with pytest.raises(OSError) as failed:
+            disk.check(settle=True)
+        assert failed.value.errno == errno.EINVAL
+
+
 def test_an_archive_uses_hdf5_1_8_objects_with_checksums(tmp_path: Path) -> None:
     """Superblock version 2 (HDF5 1.8): checksummed, and readable by HDF5 1.10."""
     path = tmp_path / "x.h5"
