@@ -320,22 +320,31 @@ def bench_six_joints(duration: float, repeats: int) -> dict:
     return out
 
 
-def bench_realtime(bits: int, Ts: float, seconds: float, runs: int, work: Path, extra: tuple[str, ...] = ()) -> dict:
+def bench_realtime(bits: int, Ts: float, seconds: float, runs: int, work: Path, extra: tuple[str, ...] = (),
+                   randomness_joints: int = 0) -> dict:
     """`encmc record --realtime` at ``Ts`` (the whole command, archive written), ``runs`` times: late periods;
-    ``extra``: more options (e.g. another robot)."""
+    ``extra``: more options (e.g. another robot); ``randomness_joints``: with randomness made ahead for an arm of
+    that many joints (`encmc randomness`, a new file before each run, not timed), as a user at high rates runs it."""
     sk = key_for(bits)
     keyfiles.save_key_pair(sk, work / f"rt{bits}", force=True)
     exe = Path(sys.executable).with_name("encmc")
     out = []
     for _ in range(runs):
+        ahead: tuple[str, ...] = ()
+        if randomness_joints:
+            _run([str(exe), "randomness", str(work / f"rt{bits}.pub"), "--seconds", str(seconds + 2), "--rate",
+                  str(1 / Ts), "--joints", str(randomness_joints), "--out", str(work / "rt.rnd"), "--force"])
+            ahead = ("--randomness", str(work / "rt.rnd"))
         proc = _run([str(exe), "record", "--key", str(work / f"rt{bits}.key"), "--out", str(work / "rt.h5"),
                      "--force", "--json", "--realtime", "--set", f"controller.Ts={Ts}", "--set",
-                     f"duration={seconds}", *extra])
+                     f"duration={seconds}", *extra, *ahead])
         r = json.loads(proc.stdout)
         out.append({k: r[k] for k in ("steps", "deadline_misses", "worst_lateness_ms", "latency_median_ms",
                                       "latency_p99_ms")})
         out[-1]["late_percent"] = 100 * r["deadline_misses"] / r["steps"]
-    return {"bits": bits, "Ts": Ts, "seconds": seconds, "options": list(extra), "runs": out}
+        (work / "rt.rnd").unlink(missing_ok=True)
+    return {"bits": bits, "Ts": Ts, "seconds": seconds, "options": list(extra),
+            "randomness_ahead": bool(randomness_joints), "runs": out}
 
 
 def bench_realtime_chain(bits: int, scenario: str, seconds: float, runs: int, work: Path) -> dict:
@@ -510,6 +519,17 @@ SECTIONS = {
     "realtime_50hz_six_joints": lambda quick, work: bench_realtime(2048, 0.02, 20.0 if quick else 60.0,
                                                                    1 if quick else 2, work,
                                                                    ("--scenario", "ur5e-free")),
+    # the same with randomness made ahead (`record --randomness`), and the rates that need it
+    "realtime_500hz_ahead": lambda quick, work: bench_realtime(2048, 0.002, 10.0 if quick else 60.0,
+                                                               1 if quick else 2, work, randomness_joints=1),
+    "realtime_50hz_six_joints_ahead": lambda quick, work: bench_realtime(2048, 0.02, 20.0 if quick else 60.0,
+                                                                         1 if quick else 2, work,
+                                                                         ("--scenario", "ur5e-free"),
+                                                                         randomness_joints=6),
+    "realtime_1khz_2048_ahead": lambda quick, work: bench_realtime(2048, 0.001, 10.0 if quick else 30.0, 1, work,
+                                                                   randomness_joints=1),
+    "realtime_1khz_128_free": lambda quick, work: bench_realtime(128, 0.001, 10.0 if quick else 60.0,
+                                                                 1 if quick else 2, work),
 }
 
 
@@ -580,8 +600,10 @@ def main() -> None:
         print(json.dumps(results["realtime_50hz_two_joints"], indent=1), flush=True)
         results["six_joints"] = bench_six_joints(5.0 if quick else 15.0, 1 if quick else 3)
         print(json.dumps(results["six_joints"], indent=1), flush=True)
-        results["realtime_50hz_six_joints"] = SECTIONS["realtime_50hz_six_joints"](quick, work)
-        print(json.dumps(results["realtime_50hz_six_joints"], indent=1), flush=True)
+        for name in ("realtime_50hz_six_joints", "realtime_500hz_ahead", "realtime_50hz_six_joints_ahead",
+                     "realtime_1khz_2048_ahead", "realtime_1khz_128_free"):
+            results[name] = SECTIONS[name](quick, work)
+            print(json.dumps(results[name], indent=1), flush=True)
         from network import bench_network
 
         results["network"] = bench_network(quick, work)

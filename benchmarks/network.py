@@ -235,7 +235,7 @@ def bench_network(quick: bool, work: Path) -> dict:
         print(json.dumps(results["latency"], indent=1), flush=True)
         results["realtime"] = [
             bench_realtime_remote(2048, 0.02, 10.0 if quick else 30.0, 1 if quick else 2, address, work),
-            bench_realtime_remote(2048, 0.002, 10.0 if quick else 30.0, 1 if quick else 2, address, work)]
+            bench_realtime_remote(2048, 0.002, 10.0 if quick else 60.0, 1 if quick else 2, address, work)]
         print(json.dumps(results["realtime"], indent=1), flush=True)
         results["sessions"] = bench_sessions(2048, address, work, [1, 2, 4, 8], 3.0 if quick else 6.0)
     results["scale"] = bench_scale_remote(2048, 10_000 if quick else 100_000, work)

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -70,6 +71,17 @@ def system_rows(r: dict) -> dict[str, str]:
         rows["50 Hz, 6 joints"] = ", ".join(f"{x['late_percent']:.2f} %" for x in rt6) + \
             " late at 2048 bits (latency median " + ", ".join(f"{x['latency_median_ms']:.2f}" for x in rt6) + \
             " ms, p99 " + ", ".join(f"{x['latency_p99_ms']:.2f}" for x in rt6) + " ms)"
+    for name, label in (("realtime_500hz_ahead", "500 Hz, randomness ahead"),
+                        ("realtime_50hz_six_joints_ahead", "50 Hz, 6 joints, randomness ahead"),
+                        ("realtime_1khz_2048_ahead", "1 kHz, 2048 bits, randomness ahead"),
+                        ("realtime_1khz_128_free", "1 kHz, 128 bits (free)")):
+        if name in r:
+            runs = r[name]["runs"]
+            rows[label] = (", ".join(f"{x['late_percent']:.3f} % ({x['deadline_misses']} of {x['steps']})"
+                                     for x in runs)
+                           + f" late over {r[name]['seconds']:g} s (latency p99 "
+                           + ", ".join(f"{x['latency_p99_ms']:.2f}" for x in runs) + " ms, worst "
+                           + ", ".join(f"{x['worst_lateness_ms']:.1f}" for x in runs) + " ms late)")
     if "realtime_1khz_128" in r:
         kilo = r["realtime_1khz_128"]
         chain = kilo["runs"]
@@ -131,6 +143,26 @@ def floor_table(r: dict) -> list[str]:
         median = step["dense"]["median_ms"] if step else float("nan")
         out.append(f"| {b['bits']} bits | {sum(on_path.values()):.0f} | {floor_ms:.3f} ms | {median:.3f} ms | "
                    f"{median / floor_ms:.1f}x |")
+    return out
+
+
+def beside_table(t: dict) -> list[str]:
+    """benchmarks/turns.json: this tree and another taking turns in one sitting (median over the rounds, the
+    rounds' spread, the ratio of the medians)."""
+    this, other = t["rounds"]["this"], t["rounds"]["other"]
+    commits = t.get("commits", {})
+    out = [f"This tree ({commits.get('this', '?')}) and {commits.get('other', '?')} taking turns, {len(this)} "
+           f"rounds, {t.get('date', '?')} (`bash benchmarks/run.sh --beside {commits.get('other', 'COMMIT')}`): a "
+           "ratio inside both spreads is noise on this machine.", "",
+           f"| figure | {commits.get('this', 'this')} (spread) | {commits.get('other', 'other')} (spread) | ratio |",
+           "| --- | --- | --- | --- |"]
+    for figure in this[0]:
+        cells = []
+        for rounds in (this, other):
+            v = [r[figure] for r in rounds]
+            cells.append(f"{statistics.median(v):.4g} ({min(v):.4g}–{max(v):.4g})")
+        ratio = statistics.median(r[figure] for r in this) / statistics.median(r[figure] for r in other)
+        out.append(f"| {figure} | {cells[0]} | {cells[1]} | {ratio:.2f} |")
     return out
 
 

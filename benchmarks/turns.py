@@ -22,6 +22,7 @@ import json
 import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,8 +84,11 @@ def main() -> None:
             r[figure] for r in rounds["other"])
         print(f"{figure:<26} {cells[0]:>26} {cells[1]:>26} {ratio:>10.3f}")
     if args.out:
-        args.out.write_text(json.dumps({"trees": {k: str(v) for k, v in trees.items()}, "rounds": rounds},
-                                       indent=1) + "\n")
+        commits = {name: subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                        text=True).stdout.strip() for name, tree in trees.items()}
+        args.out.write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                                        "trees": {k: str(v) for k, v in trees.items()}, "commits": commits,
+                                        "rounds": rounds}, indent=1) + "\n")
 
 
 if __name__ == "__main__":
