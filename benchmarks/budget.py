@@ -75,11 +75,12 @@ class CountingNative:
         self.counts[_kind()] += len(g_mont) - failed
         return failed
 
-    def dec_plus_psi(self, products, gains, bits, plan_gains, g_mont, h_mont, cols, first, *args):
-        usual = self.native.dec_plus_psi(products, gains, bits, plan_gains, g_mont, h_mont, cols, first, *args)
-        if usual:  # each used column's c1, then the check and the two products of Dec for every entry
-            self.counts[_kind() + (TABLES if _tables(args[7]) else "")] += len(first) + 2 * len(g_mont)
-            self.counts[_kind()] += len(g_mont)
+    def dec_plus_psi(self, products, gains, bits, plan_gains, plan_bits, phi_c2, cols, columns, *args):
+        usual = self.native.dec_plus_psi(products, gains, bits, plan_gains, plan_bits, phi_c2, cols, columns, *args)
+        if usual:  # the honest c2 of every entry (a product by its constant), and Dec of each used column (two)
+            mod = args[9]  # after phi_codes, r2, hints, order, ends, group_gains, group_rows, p, q
+            self.counts[_kind() + (TABLES if _tables(mod) else "")] += len(plan_gains)
+            self.counts[_kind()] += 2 * len(columns)
         return usual
 
     def encode_encrypt(self, out, values, gains, triples, p, ninv, max_shift, *bounds):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import threading
 import time
 from collections.abc import Callable
 
@@ -23,8 +24,12 @@ def realtime_options(options: LoopOptions, Ts: float) -> LoopOptions:
     return options
 
 
-#: Allocations in the young generation after which idle time collects it (CPython's own first threshold).
+#: Allocations in the young generation after which a wait collects it (CPython's own first threshold).
 _YOUNG = 700
+#: The clocks that hold the collector off now, and whether it was on before the first of them did.
+_HOLDERS: list[RealtimeClock] = []
+_COLLECTOR_WAS = [True]
+_COLLECTOR_LOCK = threading.Lock()
 
 #: Rows a recording on the wall clock writes to its archive at a time (between one period's currents and the
 #: next release): a few rows fit in a 500-Hz period, a whole chunk's write and checksum does not
@@ -41,11 +46,11 @@ class RealtimeClock:
     Python's cyclic garbage collector is kept out of the periods from the first release until :meth:`stop`:
     left to itself it runs inside whichever period allocates its threshold, and a collection of the older
     generations walks every object the run has kept so far (about 12 ms after 25 000 periods of a recording,
-    which at 1 kHz makes some 18 periods late in a row). So automatic collection is off, the objects made before
-    the loop are frozen (never walked again), and in idle time, when half a period is left, the young
-    generation is collected (tens of µs) and what survived it is frozen too: a cycle that becomes garbage after
-    surviving that stays until the run ends (the loop makes almost none: its objects are freed by reference
-    counts). The set-up's garbage is collected once before the first release.
+    which at 1 kHz makes some 18 periods late in a row). So the set-up's garbage is collected once before the
+    first release, automatic collection is off, and at the start of each wait, while half a period is left, the
+    young generation is collected (tens of µs; it walks that generation alone, never the older ones, which only
+    grow until the loop ends and automatic collection resumes). Several clocks of one process share that: the
+    collector resumes when the last of them stops.
     """
 
     def __init__(self, Ts: float, idle: Callable[[], None] | None = None) -> None:
@@ -54,20 +59,19 @@ class RealtimeClock:
         self.t0: float | None = None
         self.release = 0.0
         self.latencies: list[float] = []
-        self._collector_was: bool | None = None  # gc.isenabled() before the loop, while the clock holds it
+        self._holding = False  # whether this clock keeps the collector off now
 
     def wait(self, k: int) -> None:
         if self.t0 is None:
             self._hold_collector()
             self.t0 = time.perf_counter()  # after the collection: it is no period's
         self.release = self.t0 + k * self.Ts
+        # before the idle work, which runs up to the margin: the young generation while half a period is left
+        if self._holding and gc.get_count()[0] >= _YOUNG and time.perf_counter() < self.release - 0.5 * self.Ts:
+            gc.collect(0)
         margin, spin = tunable("loops.idle_margin"), tunable("loops.realtime_spin")  # periods, s
         while self.idle is not None and time.perf_counter() < self.release - margin * self.Ts:
             self.idle()
-        if self._collector_was is not None and gc.get_count()[0] >= _YOUNG and \
-                time.perf_counter() < self.release - 0.5 * self.Ts:
-            gc.collect(0)
-            gc.freeze()
         remaining = self.release - time.perf_counter() - spin
         if remaining > 0:
             time.sleep(remaining)
@@ -78,20 +82,24 @@ class RealtimeClock:
         self.latencies.append(time.perf_counter() - self.release)
 
     def _hold_collector(self) -> None:
-        if self._collector_was is None:
-            self._collector_was = gc.isenabled()
-            gc.disable()
-            gc.collect()  # the garbage of the set-up gone first (a plant side left in a cycle, its worker), then
-            gc.freeze()   # the rest frozen
+        if not self._holding:
+            self._holding = True
+            with _COLLECTOR_LOCK:
+                if not _HOLDERS:
+                    _COLLECTOR_WAS[0] = gc.isenabled()
+                    gc.disable()
+                _HOLDERS.append(self)
+            gc.collect()  # the set-up's garbage (a plant side left in a cycle, say, with its worker)
 
     def stop(self) -> None:
-        """The loop has ended (however it ended): the collector as it was before the first release, every object
-        frozen since given back to it."""
-        if self._collector_was is not None:
-            gc.unfreeze()
-            if self._collector_was:
-                gc.enable()
-            self._collector_was = None
+        """The loop has ended (however it ended): the collector as it was before the first clock held it, once no
+        clock holds it any more."""
+        if self._holding:
+            self._holding = False
+            with _COLLECTOR_LOCK:
+                _HOLDERS.remove(self)
+                if not _HOLDERS and _COLLECTOR_WAS[0]:
+                    gc.enable()
 
     def report(self) -> dict[str, float]:
         lat = np.asarray(self.latencies)

@@ -137,8 +137,10 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
             rows = ((k, [np.array([targets[theta][k], targets[tau][k]]) for theta, tau in names])
                     for k in range(archive.steps))
         elif clock is not None:
+            ready = max(options.pool, sum(side.plant.own_bounds.size for side in follower.joints))  # a period's
+
             def idle() -> None:
-                plant.top_up(options.pool)
+                plant.top_up(ready)
                 rows.prepare_hints(tunable("loops.idle_hints"))  # a few: each call stays short next to a period
             clock.idle = idle
         factory = controllers or in_process(options.fast)

@@ -60,7 +60,9 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
             raise EncmcError(f"the leader's joints ({', '.join(leader)}) are not the follower's "
                              f"({', '.join(follower)})", "copy motion between arms with the same joints")
         if clock is not None and encryptor is not None:
-            clock.idle = lambda: encryptor.top_up(options.pool)
+            # a period's encryptions, every joint's of both arms (108 for six joints), or the pool's size if larger
+            ready = max(options.pool, sum(joint.plant.own_bounds.size for side in arms for joint in side.joints))
+            clock.idle = lambda: encryptor.top_up(ready)
         phis = [joint.phi for joint in arms[0].joints]  # Φ_j as make_arm gave each joint (its fallback's too)
         factory = controllers or in_process(options.fast)
         for side in arms:  # each joint's controller side receives its Enc(Φ_j) at set-up, and never a key

@@ -100,8 +100,12 @@ class WriteThrough(io.RawIOBase):
         if self._unsynced >= WRITEBACK_BYTES and self.error is None and \
                 (self._syncer is None or not self._syncer.is_alive()):
             self._unsynced = 0
-            self._syncer = threading.Thread(target=self._sync, name="encmc-writeback", daemon=True)
-            self._syncer.start()
+            syncer = threading.Thread(target=self._sync, name="encmc-writeback", daemon=True)
+            try:
+                syncer.start()
+                self._syncer = syncer
+            except (RuntimeError, MemoryError):  # no thread now (or the interpreter is ending): the publishing
+                pass                             # fsync makes the file durable all the same; HDF5 never hears of it
         return len(data)
 
     def _sync(self) -> None:

@@ -72,8 +72,10 @@ def make_encryptor(secret_key: SecretKey | None, options: LoopOptions) -> Encryp
     path and the plaintext loop. Whoever makes it closes it."""
     if secret_key is None or not options.fast:
         return None
-    worker = options.worker if options.worker is not None else workers.available_cores() >= 2
+    # with randomness made ahead the worker would only compete with the loop for the cores (and the file's thread):
+    # by default it runs only where there is no file, and a file used up is said (Encryptor)
     stored = StoredRandomness(options.randomness, secret_key.public) if options.randomness is not None else None
+    worker = options.worker if options.worker is not None else stored is None and workers.available_cores() >= 2
     return Encryptor(secret_key.public, worker=worker, stored=stored)
 
 

@@ -249,24 +249,25 @@ def test_real_time_keeps_the_randomness_worker_only_for_short_periods() -> None:
 def test_a_loop_on_the_wall_clock_keeps_the_collector_out_of_its_periods_and_gives_it_back(sk128,
                                                                                          ending: str) -> None:
     """From the first release on, no automatic collection can run inside a period (a collection of the older
-    generations took 12 ms after 25 000 periods): the collector is off, and what the run keeps is frozen as it
-    goes, so that the young generation idle time collects stays small. However the loop ends, the collector is
-    as it was, with nothing left frozen; and cyclic garbage the loop makes is still collected in idle time."""
+    generations took 12 ms after 25 000 periods): the collector is off, the set-up's garbage collected once, and
+    the young generation collected while waiting for a release (the encrypted loop's idle work runs then too).
+    However the loop ends, the collector is as it was; a second clock of the process keeps it off until it stops
+    too."""
     import gc
 
     from encmc_cli.loops.clock import RealtimeClock
 
     scenario = get_scenario("free").override({"controller.Ts": 0.002, "duration": 0.6})
     clock = RealtimeClock(scenario.Ts)
-    frozen_before = gc.get_freeze_count()
-    seen: list[tuple[bool, int]] = []
+    enabled: list[bool] = []
     collected: list[int] = []
     gc.callbacks.append(callback := lambda phase, info: collected.append(info["generation"]) if phase == "stop" else None)
     try:
         steps = saving_steps(scenario, sk128, LoopOptions(worker=False), clock)
         for k, _ in enumerate(steps):
-            seen.append((gc.isenabled(), gc.get_freeze_count()))
-            for _ in range(1000):  # cycles, as a careless caller's code between periods might make
+            assert clock.idle is not None  # the encrypted loop's idle work is set
+            enabled.append(gc.isenabled())
+            for _ in range(1000):  # cycles, as a caller's code between periods might make
                 cycle: list = []
                 cycle.append(cycle)
             if ending == "closed early" and k == 100:
@@ -274,10 +275,16 @@ def test_a_loop_on_the_wall_clock_keeps_the_collector_out_of_its_periods_and_giv
                 break
     finally:
         gc.callbacks.remove(callback)
-    assert seen and all(not enabled for enabled, _ in seen) and seen[-1][1] > frozen_before
-    # the set-up's garbage once before the first release; then only the young generation, in idle time
-    assert collected[0] == 2 and set(collected[1:]) == {0}
-    assert gc.isenabled() and gc.get_freeze_count() == frozen_before
+    assert enabled and not any(enabled)
+    # the set-up's garbage once before the first release; then only the young generation, while waiting
+    assert collected[0] == 2 and len(collected) > 10 and set(collected[1:]) == {0}
+    assert gc.isenabled()
+    first, second = RealtimeClock(0.01), RealtimeClock(0.01)
+    first.wait(0), second.wait(0)
+    first.stop()
+    assert not gc.isenabled()  # the second still runs
+    second.stop()
+    assert gc.isenabled()
 
 
 def test_a_tunable_is_read_where_it_is_used_and_can_be_changed_for_a_block() -> None:

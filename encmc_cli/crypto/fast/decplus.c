@@ -176,6 +176,19 @@ dec_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *g, const uint
     return failed;
 }
 
+/* whether a magnitude of up to 128 bits is at most q (n limbs) */
+static int
+within(u128 mag, const uint64_t *q, Py_ssize_t n)
+{
+    for (Py_ssize_t t = n - 1; t >= 2; t--)
+        if (q[t])
+            return 1; /* q has more than 128 bits */
+    if (n == 1)
+        return (mag >> 64) == 0 && (uint64_t)mag <= q[0];
+    u128 top = ((u128)q[1] << 64) | q[0];
+    return mag <= top;
+}
+
 /* dec_plus_psi's check and sums: 0 where every entry's c2 is the honest one, c2(Enc(Φ_e)) times its column's c2
  * as sent (mont(col_c2, phi_c2[e]) with phi_c2[e] = c2(Enc(Φ_e)) R as a constant: one product an entry, against
  * the two of a decryption), and every phi_code[e] col_code[col[e]] within q (so that it is the centred Dec of that
@@ -210,17 +223,15 @@ honest_sums_core(const Modulus *m, const uint64_t *c, const uint64_t *phi_c2, co
             Py_ssize_t e = ord[visited];
             __int128 v = (__int128)phi_code[e] * col_code[col[e]];
             u128 mag = v < 0 ? (u128)0 - (u128)v : (u128)v;
-            uint64_t x[MAX_LIMBS] = {0};
-            x[0] = (uint64_t)mag;
-            if (n > 1)
-                x[1] = (uint64_t)(mag >> 64);
-            else if (mag >> 64)
+            if (!within(mag, qq, n)) /* beyond q, the honest product's centred Dec is not this integer */
                 return 1;
-            if (compare(x, qq, n) > 0) /* beyond q, the honest product's centred Dec is not this integer */
-                return 1;
+            /* the magnitude's two limbs (one where n is 1: within() held it to 64 bits), then the carry */
             uint64_t *acc = v < 0 ? sm : sp, carry = 0;
             for (Py_ssize_t t = 0; t < n; t++) {
-                u128 s = (u128)acc[t] + x[t] + carry;
+                uint64_t limb = t == 0 ? (uint64_t)mag : t == 1 ? (uint64_t)(mag >> 64) : 0;
+                if (t >= 2 && !carry)
+                    break;
+                u128 s = (u128)acc[t] + limb + carry;
                 acc[t] = (uint64_t)s;
                 carry = (uint64_t)(s >> 64);
             }

@@ -284,6 +284,7 @@ class Field:
         inverse = self.from_ints([gmpy2.invert(total, self.p_int) * self.R % self.p_int])
         out = np.empty_like(x)
         self.native.back_substitute(out, x, prefix, inverse, self.p, self.mod)
+        prefix.fill(0)  # its rows are products of the inputs (the first is x[0] itself): secrets, where x is h^r
         return out
 
 

@@ -127,6 +127,7 @@ class Encryptor:
         self._stored_thread: threading.Thread | None = None
         self._closing = False
         self._stored_done = stored is None  # the file used up (or none)
+        self._unsaid: str | None = None  # the file's end, for the loop's thread to say
         if stored is not None:  # the first block now, so that the set-up's encryptions (Enc(Φ)) use the file too
             self._add_stored(stored.take(self.STORED_BLOCK))
             self._stored_wanted.set()
@@ -152,13 +153,18 @@ class Encryptor:
 
     def _stored_ended(self, why: str) -> None:
         """The file gives nothing more: said once (the rest of the run computes its randomness, which at high
-        rates can make periods late), never silently."""
+        rates can make periods late), never silently; by the loop's thread (:meth:`_say`), not the file's, where a
+        warning made an error by the caller's filters would end the thread instead."""
         with self._stored_lock:
             said, self._stored_done = self._stored_done, True
         if not said:
-            warnings.warn(EncmcWarning(f"randomness file {self._stored.path} {why}: the rest of this run makes "
-                                       "its randomness as it goes (slower); make a larger one with "
-                                       "'encmc randomness'"), stacklevel=2)
+            self._unsaid = (f"randomness file {self._stored.path} {why}: the rest of this run makes its randomness "
+                            "as it goes (slower); make a larger one with 'encmc randomness'")
+
+    def _say(self) -> None:
+        text, self._unsaid = self._unsaid, None
+        if text:
+            warnings.warn(EncmcWarning(text), stacklevel=3)
 
     def _add_stored(self, block: np.ndarray) -> bool:
         if not len(block):
@@ -173,6 +179,8 @@ class Encryptor:
         are as secret as the key, and a triple taken from a file is never given back to it)."""
         self._stop_worker()
         self._closing = True
+        if self._unsaid:  # the file ended after the run's last take
+            self._say()
         if self._stored_thread is not None:
             self._stored_wanted.set()
             self._stored_thread.join()
@@ -223,6 +231,8 @@ class Encryptor:
 
     def _take(self, count: int) -> np.ndarray:
         """``count`` triples from the pool (computed here for whatever it lacks); each is used once."""
+        if self._unsaid:
+            self._say()
         parts: list[np.ndarray] = []
         missing = count
         if self._stored_ready:  # randomness made ahead first, taken from its file by the thread
@@ -274,7 +284,8 @@ class Encryptor:
         missing = count - self._stored_count - self._pooled
         if missing > 0 and self._stored is not None and not self._stored_done:
             try:
-                self._add_stored(self._stored.take(max(missing, self.STORED_BLOCK)))
+                if not self._add_stored(self._stored.take(max(missing, self.STORED_BLOCK))):
+                    self._stored_ended("is used up")
             except (OSError, RandomnessError) as exc:
                 self._stored_ended(f"failed ({exc})")
             missing = count - self._stored_count - self._pooled
