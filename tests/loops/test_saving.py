@@ -261,7 +261,9 @@ def test_a_loop_on_the_wall_clock_keeps_the_collector_out_of_its_periods_and_giv
     clock = RealtimeClock(scenario.Ts)
     enabled: list[bool] = []
     collected: list[int] = []
-    gc.callbacks.append(callback := lambda phase, info: collected.append(info["generation"]) if phase == "stop" else None)
+    # the collections made while the collector is off (automatic ones run before the hold and after it)
+    gc.callbacks.append(callback := lambda phase, info: collected.append(info["generation"])
+                        if phase == "stop" and not gc.isenabled() else None)
     try:
         steps = saving_steps(scenario, sk128, LoopOptions(worker=False), clock)
         for k, _ in enumerate(steps):
