@@ -530,7 +530,15 @@ SECTIONS = {
                                                                    randomness_joints=1),
     "realtime_1khz_128_free": lambda quick, work: bench_realtime(128, 0.001, 10.0 if quick else 60.0,
                                                                  1 if quick else 2, work),
+    "budget": lambda quick, work: _budget(quick),
 }
+
+
+def _budget(quick: bool) -> list[dict]:
+    """The products a step needs, counted, against its CPU time (budget.py), at 128 and 2048 bits."""
+    from budget import budget
+
+    return [budget(128, 5.0, 2 if quick else 3), budget(2048, 5.0, 2 if quick else 3)]
 
 
 def _run_sections(names: list[str], quick: bool, out: Path) -> None:
@@ -556,8 +564,6 @@ def main() -> None:
     if args.only:
         _run_sections(args.only, quick, Path(args.out))
         return
-    from budget import budget
-
     from encmc_cli.crypto.fast import limbs
 
     results: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -587,7 +593,7 @@ def main() -> None:
         results["randomness"] = [bench_randomness(128, 50), bench_randomness(2048, 10 if quick else 30)]
         results["stored_randomness"] = SECTIONS["stored_randomness"](quick, work)
         print(json.dumps(results["stored_randomness"], indent=1), flush=True)
-        results["budget"] = [budget(128, 5.0, 2 if quick else 3), budget(2048, 5.0, 2 if quick else 3)]
+        results["budget"] = SECTIONS["budget"](quick, work)
         print(json.dumps(results["randomness"] + results["budget"], indent=1, ensure_ascii=False), flush=True)
         results["mont_vs_gmp"] = bench_mont_vs_gmp(work)
         print(json.dumps(results["mont_vs_gmp"], indent=1), flush=True)
