@@ -39,7 +39,7 @@ from encmc_cli.results import Replay
 from encmc_cli.robots import Robot
 from encmc_cli.robots.registry import robot_name
 from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, make_encryptor,
-                                   randomness_ahead, require_matching_key, start_pose)
+                                   period_encryptions, randomness_ahead, require_matching_key, start_pose)
 from encmc_cli.sim import design as d
 from encmc_cli.sim.scenarios import Scenario
 
@@ -137,7 +137,7 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
             rows = ((k, [np.array([targets[theta][k], targets[tau][k]]) for theta, tau in names])
                     for k in range(archive.steps))
         elif clock is not None:
-            ready = max(options.pool, sum(side.plant.own_bounds.size for side in follower.joints))  # a period's
+            ready = max(options.pool, period_encryptions([side.plant for side in follower.joints]))  # a period's
 
             def idle() -> None:
                 plant.top_up(ready)

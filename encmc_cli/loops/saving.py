@@ -26,7 +26,7 @@ from encmc_cli.loops.trace import Step, Trace, collect
 from encmc_cli.robots import Robot, SimulatedRobot
 from encmc_cli.roles.controller import shared
 from encmc_cli.roles.layout import OWN_NAMES, OWN_TAU_EXT, OWN_THETA, SHARED, XI_ORDER
-from encmc_cli.roles.plant import LoopOptions, make_encryptor, randomness_ahead
+from encmc_cli.roles.plant import LoopOptions, make_encryptor, period_encryptions, randomness_ahead
 from encmc_cli.sim import design as d
 from encmc_cli.sim.scenarios import Scenario
 from encmc_cli.sim.trajectory import joint_trajectory
@@ -61,7 +61,7 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
                              f"({', '.join(follower)})", "copy motion between arms with the same joints")
         if clock is not None and encryptor is not None:
             # a period's encryptions, every joint's of both arms (108 for six joints), or the pool's size if larger
-            ready = max(options.pool, sum(joint.plant.own_bounds.size for side in arms for joint in side.joints))
+            ready = max(options.pool, period_encryptions([joint.plant for side in arms for joint in side.joints]))
             clock.idle = lambda: encryptor.top_up(ready)
         phis = [joint.phi for joint in arms[0].joints]  # Φ_j as make_arm gave each joint (its fallback's too)
         factory = controllers or in_process(options.fast)

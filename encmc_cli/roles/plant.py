@@ -79,6 +79,11 @@ def make_encryptor(secret_key: SecretKey | None, options: LoopOptions) -> Encryp
     return Encryptor(secret_key.public, worker=worker, stored=stored)
 
 
+def period_encryptions(plants: list[PlantSide]) -> int:
+    """The encryptions ``plants`` make in one period: one per own signal of each (eq. (8))."""
+    return sum(plant.own_bounds.size for plant in plants)
+
+
 def randomness_ahead(plants: list[PlantSide]) -> Callable[[], None] | None:
     """What a loop off the wall clock calls before each period: every fast encryptor of ``plants`` given the
     triples its plant sides' encryptions of one period need (one per own signal, eq. (8)), so that the period's
@@ -88,7 +93,7 @@ def randomness_ahead(plants: list[PlantSide]) -> Callable[[], None] | None:
     for plant in plants:
         if plant._encryptor is not None and plant._secret_key is not None:
             entry = needs.setdefault(id(plant._encryptor), [plant._encryptor, 0])
-            entry[1] += plant.own_bounds.size
+            entry[1] += period_encryptions([plant])
     if not needs:
         return None
     pairs = [(encryptor.prepare, count) for encryptor, count in needs.values()]

@@ -45,7 +45,7 @@ def fresh_triples(pk: PublicKey, tables: tuple[FixedBaseTable, FixedBaseTable], 
     out[:, 1] = h_mont
     out[:, 2] = field.from_mont(field.batch_invert_mont(h_mont))
     # the working copy of h^r zeroed, the exponents dropped (Python's ints are immutable: they cannot be overwritten,
-    # only released; docs/security.md says what that leaves in memory)
+    # only released; docs/guide/security.md says what that leaves in memory)
     h_mont.fill(0)
     rs.clear()
     return out
@@ -179,12 +179,12 @@ class Encryptor:
         are as secret as the key, and a triple taken from a file is never given back to it)."""
         self._stop_worker()
         self._closing = True
-        if self._unsaid:  # the file ended after the run's last take
-            self._say()
         if self._stored_thread is not None:
             self._stored_wanted.set()
             self._stored_thread.join()
             self._stored_thread = None
+        if self._unsaid:  # the file ended after the run's last take (the thread has ended: nothing comes later)
+            self._say()
         if self._stored is not None:
             self._stored.close()
         for held in (self._pool, self._stored_ready):
@@ -289,11 +289,8 @@ class Encryptor:
             except (OSError, RandomnessError) as exc:
                 self._stored_ended(f"failed ({exc})")
             missing = count - self._stored_count - self._pooled
-        if missing > 0:
-            self._drain(self._pooled + missing)
-            missing = count - self._stored_count - self._pooled
-        if missing > 0:  # whole batches of eight, as _take makes them
-            self._put(fresh_triples(self.pk, self._tables, -(-missing // 8) * 8))
+        if missing > 0:  # the worker's, then made here
+            self.refill(self._pooled + missing)
 
     def top_up(self, target: int, step: int = default("loops.idle_triples")) -> int:
         """Idle-time work on the wall clock: at most ``step`` more triples, never beyond ``target``, so that one
