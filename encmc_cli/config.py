@@ -246,7 +246,10 @@ TUNABLES: tuple[Parameter, ...] = (
               "(a short block is read and checked between two periods; a multiple of the pinned blocks)", 64, 1 << 20,
               multiple_of=64),
     Parameter("loops.realtime_worker_below", float, 0.010, "s", "below this period a real-time loop keeps the "
-              "randomness worker; above, idle time prepares the randomness", 0.0, 10.0),
+              "randomness worker; above, idle time prepares the randomness where it can (loops.idle_share)",
+              0.0, 10.0),
+    Parameter("loops.idle_share", float, 0.25, "periods", "the part of a long period that idle time may spend on "
+              "the next period's randomness; a loop needing more starts the worker", 0.0, 1.0),
     Parameter("loops.realtime_spin", float, 0.002, "s", "the last moment before a release is spun, not slept",
               0.0, 1.0),
     Parameter("loops.idle_margin", float, 0.2, "periods", "idle-time work stops this part of a period before the "

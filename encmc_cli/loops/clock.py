@@ -15,12 +15,14 @@ from encmc_cli.roles.plant import LoopOptions
 
 
 def realtime_options(options: LoopOptions, Ts: float) -> LoopOptions:
-    """``options`` for a loop on the wall clock at ``Ts``: the worker off from ``loops.realtime_worker_below`` on
-    unless the caller chose, and left to the machine (a second core) below it. At long periods the idle part of
-    each period prepares the randomness and a worker would only compete with the loop for the cores; at short
-    ones the idle part is too short (benchmarks/README.md, realtime_500hz, measures both)."""
+    """``options`` for a loop on the wall clock at ``Ts``: from ``loops.realtime_worker_below`` on, unless the
+    caller chose, the worker runs only where the idle part of a period cannot make the period's randomness
+    (``period``: :func:`~encmc_cli.roles.plant.make_encryptor` decides); below it, it is left to the machine (a
+    second core). Where idle time prepares the randomness a worker would only compete with the loop for the
+    cores; at short periods, or with many joints, the idle part is too short (benchmarks/README.md,
+    realtime_500hz and realtime_50hz_six_joints, measure both)."""
     if options.worker is None and Ts >= tunable("loops.realtime_worker_below"):
-        return dataclasses.replace(options, worker=False)
+        return dataclasses.replace(options, period=Ts)
     return options
 
 

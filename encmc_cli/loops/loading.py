@@ -39,7 +39,8 @@ from encmc_cli.results import Replay
 from encmc_cli.robots import Robot
 from encmc_cli.robots.registry import robot_name
 from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, make_encryptor,
-                                   period_encryptions, randomness_ahead, require_matching_key, start_pose)
+                                   period_encryptions, randomness_ahead, require_matching_key, start_pose,
+                                   worker_where_needed)
 from encmc_cli.sim import design as d
 from encmc_cli.sim.scenarios import Scenario
 
@@ -131,6 +132,7 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         start_at(follower.robot, start_pose(archive, secret_key, [theta for theta, _ in names],
                                             [joint.encoder_counts for joint in joints], scenario.bounds.theta),
                  joints)
+        worker_where_needed([side.plant for side in follower.joints], options)
         plant = follower.joints[0].plant  # the joints' plant sides share the hints: any of them prepares them
         rows: Any = ArchiveRows(archive, plant, options, clock, names)
         if plaintext:

@@ -26,7 +26,8 @@ from encmc_cli.loops.trace import Step, Trace, collect
 from encmc_cli.robots import Robot, SimulatedRobot
 from encmc_cli.roles.controller import shared
 from encmc_cli.roles.layout import OWN_NAMES, OWN_TAU_EXT, OWN_THETA, SHARED, XI_ORDER
-from encmc_cli.roles.plant import LoopOptions, make_encryptor, period_encryptions, randomness_ahead
+from encmc_cli.roles.plant import (LoopOptions, make_encryptor, period_encryptions, randomness_ahead,
+                                  worker_where_needed)
 from encmc_cli.sim import design as d
 from encmc_cli.sim.scenarios import Scenario
 from encmc_cli.sim.trajectory import joint_trajectory
@@ -59,6 +60,7 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
         if leader != follower:
             raise EncmcError(f"the leader's joints ({', '.join(leader)}) are not the follower's "
                              f"({', '.join(follower)})", "copy motion between arms with the same joints")
+        worker_where_needed([joint.plant for side in arms for joint in side.joints], options)
         if clock is not None and encryptor is not None:
             # a period's encryptions, every joint's of both arms (108 for six joints), or the pool's size if larger
             ready = max(options.pool, period_encryptions([joint.plant for side in arms for joint in side.joints]))

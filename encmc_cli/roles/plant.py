@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from gmpy2 import mpz
 
-from encmc_cli.config import default
+from encmc_cli.config import default, tunable
 from encmc_cli.crypto import elgamal
 from encmc_cli.crypto.elgamal import CipherArray, SecondComponents, first_invalid
 from encmc_cli.crypto.encoding import RowSums, centred, integer_bound_bits
@@ -48,7 +48,11 @@ class LoopOptions:
       learns Φ's zero pattern (the structure of the controller, not its gains). Off by default.
     - ``shared_plant``: both arms' plant sides are one trusted computer (as on a bench with both motors on one
       PC) and share their decryption hints; otherwise each decrypts the other arm's columns in full.
-    - ``worker``: a second process computes encryption randomness ahead (None: when there is a second core).
+    - ``worker``: a second process computes encryption randomness ahead (None: when there is a second core and
+      no file, and, on the wall clock at a ``period``, only where the idle part of a period cannot make the
+      period's randomness: :func:`make_encryptor`).
+    - ``period``: the wall clock's sampling period where idle time prepares the randomness (set by
+      :func:`~encmc_cli.loops.clock.realtime_options`), else None.
     - ``pool``: randomness triples to keep ready per plant side (filled in idle time in a real-time loop).
     - ``max_misses``: consecutive periods without a valid reply of a remote controller side (each one with zero
       current) after which the loop stops.
@@ -62,6 +66,7 @@ class LoopOptions:
     sparse: bool = False
     shared_plant: bool = True
     worker: bool | None = None
+    period: float | None = None
     pool: int = default("loops.pool")
     max_misses: int = default("net.max_misses")
     randomness: str | None = None
@@ -69,14 +74,41 @@ class LoopOptions:
 
 def make_encryptor(secret_key: SecretKey | None, options: LoopOptions) -> Encryptor | None:
     """The fast encryptor of the plant side(s) (starting its worker where asked), or None for the reference
-    path and the plaintext loop. Whoever makes it closes it."""
+    path and the plaintext loop. Whoever makes it closes it.
+
+    By default (``options.worker`` None) the worker runs where there is a second core and no file of randomness
+    made ahead (with a file it would only compete with the loop for the cores, and the file's thread). On the wall
+    clock at a long ``options.period`` it is left to :func:`worker_where_needed`, once the plant sides exist."""
     if secret_key is None or not options.fast:
         return None
-    # with randomness made ahead the worker would only compete with the loop for the cores (and the file's thread):
-    # by default it runs only where there is no file, and a file used up is said (Encryptor)
     stored = StoredRandomness(options.randomness, secret_key.public) if options.randomness is not None else None
-    worker = options.worker if options.worker is not None else stored is None and workers.available_cores() >= 2
+    auto = stored is None and options.period is None and workers.available_cores() >= 2
+    worker = options.worker if options.worker is not None else auto
     return Encryptor(secret_key.public, worker=worker, stored=stored)
+
+
+def _period_needs(plants: list[PlantSide]) -> list[tuple[Encryptor, int]]:
+    """Each fast encryptor of ``plants`` with the encryptions its plant sides make in one period."""
+    needs: dict[int, list] = {}
+    for plant in plants:
+        if plant._encryptor is not None and plant._secret_key is not None:
+            entry = needs.setdefault(id(plant._encryptor), [plant._encryptor, 0])
+            entry[1] += period_encryptions([plant])
+    return [(encryptor, count) for encryptor, count in needs.values()]
+
+
+def worker_where_needed(plants: list[PlantSide], options: LoopOptions) -> None:
+    """On the wall clock at a long period (``options.period``, the worker left to the default): start the worker
+    of each fast encryptor of ``plants`` whose period's randomness would take more than ``loops.idle_share`` of
+    the period to make in idle time, at the cost of a triple measured now. Six joints' 108 encryptions a period
+    at 2048 bits do not fit a 20-ms period's idle share; one joint's 18 do, and a worker would then only compete
+    with the loop for the cores."""
+    if options.worker is not None or options.period is None or options.randomness is not None \
+            or workers.available_cores() < 2:
+        return
+    for encryptor, count in _period_needs(plants):
+        if count * encryptor.triple_seconds() > tunable("loops.idle_share") * options.period:
+            encryptor.start_worker()
 
 
 def period_encryptions(plants: list[PlantSide]) -> int:
@@ -89,14 +121,10 @@ def randomness_ahead(plants: list[PlantSide]) -> Callable[[], None] | None:
     triples its plant sides' encryptions of one period need (one per own signal, eq. (8)), so that the period's
     step never makes randomness (a loop on the wall clock makes it in its idle time instead); None where no
     plant side encrypts on the fast path."""
-    needs: dict[int, list] = {}
-    for plant in plants:
-        if plant._encryptor is not None and plant._secret_key is not None:
-            entry = needs.setdefault(id(plant._encryptor), [plant._encryptor, 0])
-            entry[1] += period_encryptions([plant])
+    needs = _period_needs(plants)
     if not needs:
         return None
-    pairs = [(encryptor.prepare, count) for encryptor, count in needs.values()]
+    pairs = [(encryptor.prepare, count) for encryptor, count in needs]
 
     def prepare() -> None:
         for ready, count in pairs:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from gmpy2 import mpz
 
+from encmc_cli.infra import workers
 from encmc_cli.loops.arms import joint_bounds, robot_joints
 from encmc_cli.crypto import secret
 from encmc_cli.sim import design, stability
@@ -230,19 +231,43 @@ def test_scenarios_are_data() -> None:
 
 
 def test_real_time_keeps_the_randomness_worker_only_for_short_periods() -> None:
-    """On the wall clock a 20-ms period prepares its randomness in idle time (no worker); a 2-ms period has no
-    idle time for it, so the worker runs there, as it does off the clock whenever there is a second core."""
+    """On the wall clock a 20-ms period prepares its randomness in idle time where it can (``period`` set: the
+    plant sides decide once they exist); a 2-ms period has no idle time for it, so the worker runs there, as it
+    does off the clock whenever there is a second core."""
     from encmc_cli.api.options import Loop
     from encmc_cli.api.running import loop_options
     from encmc_cli.config import tunable
     from encmc_cli.loops.clock import realtime_options
 
-    assert realtime_options(LoopOptions(), 0.02).worker is False
-    assert realtime_options(LoopOptions(), 0.002).worker is None
-    assert realtime_options(LoopOptions(worker=True), 0.02).worker is True  # the caller's choice stands
-    assert loop_options(Loop(realtime=True), 0.02).worker is False  # what record and replay use
-    assert loop_options(Loop(), 0.02).worker is None
+    assert realtime_options(LoopOptions(), 0.02) == LoopOptions(period=0.02)
+    assert realtime_options(LoopOptions(), 0.002) == LoopOptions()
+    assert realtime_options(LoopOptions(worker=True), 0.02) == LoopOptions(worker=True)  # the caller's choice stands
+    assert loop_options(Loop(realtime=True), 0.02).period == 0.02  # what record and replay use
+    assert loop_options(Loop(), 0.02) == LoopOptions()
     assert 0.002 < tunable("loops.realtime_worker_below") <= 0.02
+
+
+@pytest.mark.skipif(workers.available_cores() < 2, reason="the worker runs only where there is a second core")
+@pytest.mark.parametrize("share, started", [(1.0, False), (0.0, True)])
+def test_on_a_long_period_the_worker_starts_only_where_idle_time_cannot_make_the_randomness(sk128, share: float,
+                                                                                          started: bool) -> None:
+    """At 20 ms the worker is started once the plant sides exist, only where making a period's randomness (18
+    encryptions for one joint's two arms, at a triple's measured cost) would take more than ``loops.idle_share``
+    of the period: never with the whole period to spare, always with none. Off the clock the worker runs."""
+    import multiprocessing
+
+    from encmc_cli.config import tuned
+    from encmc_cli.loops.clock import RealtimeClock, realtime_options
+
+    scenario = get_scenario("free").override({"controller.Ts": 0.02, "duration": 0.06})
+    options = realtime_options(LoopOptions(), scenario.Ts)
+    before = set(multiprocessing.active_children())
+    with tuned(loops__idle_share=share):
+        steps = saving_steps(scenario, sk128, options, RealtimeClock(scenario.Ts))
+        next(steps)
+        assert len(set(multiprocessing.active_children()) - before) == int(started)
+        steps.close()
+    assert set(multiprocessing.active_children()) <= before  # the worker ends with the loop
 
 
 @pytest.mark.parametrize("ending", ["the end", "closed early"])
@@ -298,8 +323,8 @@ def test_a_tunable_is_read_where_it_is_used_and_can_be_changed_for_a_block() -> 
     below = tunable("loops.realtime_worker_below")
     with tuned(loops__realtime_worker_below=0.001):
         assert tunable("loops.realtime_worker_below") == 0.001
-        assert realtime_options(LoopOptions(), 0.002).worker is False  # 2 ms is now above the threshold
-    assert tunable("loops.realtime_worker_below") == below and realtime_options(LoopOptions(), 0.002).worker is None
+        assert realtime_options(LoopOptions(), 0.002).period == 0.002  # 2 ms is now above the threshold
+    assert tunable("loops.realtime_worker_below") == below and realtime_options(LoopOptions(), 0.002).period is None
     with pytest.raises(ParameterError, match="unknown tunable 'loops.nothing'"):
         with tuned(loops__nothing=1):
             pass

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import select
 import threading
+import time
 import warnings
 from collections import deque
 from multiprocessing import BufferTooShort
@@ -110,13 +111,11 @@ class Encryptor:
         self._batch = max(self.BATCH, self.MESSAGE_BYTES // (24 * self._field.n))  # triples per worker message
         self._pool: deque[np.ndarray] = deque()  # batches of triples, (k, 3, limbs) each
         self._pooled = 0
+        self._window = window
         self._conn: Connection | None = None
         self._process = None
         if worker:
-            self._conn, writer = workers.context().Pipe(duplex=False)
-            _widen(writer)
-            self._process = workers.start(_produce, (pk, window, writer, self._batch))
-            writer.close()  # the worker's copy is the one that writes
+            self.start_worker()
         # randomness made ahead (a file): taken a block at a time by a thread, so that the loop never waits for the
         # file's reads, writes and fsync; the worker and this process make what it cannot give
         self._stored = stored
@@ -133,6 +132,25 @@ class Encryptor:
             self._stored_wanted.set()
             self._stored_thread = threading.Thread(target=self._take_stored, name="encmc-randomness", daemon=True)
             self._stored_thread.start()
+
+    def start_worker(self) -> None:
+        """Start the worker process (the second core) that keeps a pipe full of triples for this encryptor."""
+        if self._process is not None:
+            return
+        self._conn, writer = workers.context().Pipe(duplex=False)
+        _widen(writer)
+        self._process = workers.start(_produce, (self.pk, self._window, writer, self._batch))
+        writer.close()  # the worker's copy is the one that writes
+
+    def triple_seconds(self, sample: int = 8) -> float:
+        """What one triple costs this process now (s), from making ``sample`` of them into the pool (not wasted);
+        the best of two halves, so that one interruption does not count."""
+        costs = []
+        for _ in range(2):
+            started = time.perf_counter()
+            self._put(fresh_triples(self.pk, self._tables, max(1, sample // 2)))
+            costs.append((time.perf_counter() - started) / max(1, sample // 2))
+        return min(costs)
 
     def _take_stored(self) -> None:
         """The file's thread: keep STORED_AHEAD triples taken ahead, until the file is used up or the run ends."""
