@@ -18,6 +18,7 @@ from typing import Any
 
 import h5py
 import numpy as np
+from h5py import h5s
 
 from encmc_cli import __version__
 from encmc_cli.crypto.public import PublicKey, public_fields
@@ -105,15 +106,23 @@ class _SignalStreams:
         for name in self.names:
             parts = self.pending[name]
             block = np.concatenate(parts) if len(parts) > 1 else parts[0]
-            ds = self.datasets[name]
-            ds.resize(self.written + take, axis=0)
-            ds[self.written : self.written + take] = block[:take]
+            _append(self.datasets[name], self.written, np.ascontiguousarray(block[:take]))
             self.pending[name] = [block[take:]] if take < len(block) else []
         self.written += take
 
     def digests(self) -> dict[str, str]:
         """SHA-256 of each stream's rows, by dataset path, in signal then term order."""
         return {self.paths[name]: self.hashers[name].hexdigest() for name in self.names}
+
+
+def _append(ds: h5py.Dataset, start: int, rows: np.ndarray) -> None:
+    """Write ``rows`` at row ``start`` of ``ds``, which grows to end with them: through h5py's low-level calls,
+    whose one extent and one hyperslab cost about a quarter of ``resize`` and a slice assignment (which build a
+    selection in Python each time); a real-time recording writes a few rows between two periods."""
+    ds.id.set_extent((start + len(rows),) + rows.shape[1:])
+    space = ds.id.get_space()
+    space.select_hyperslab((start,) + (0,) * (rows.ndim - 1), rows.shape)
+    ds.id.write(h5s.create_simple(rows.shape), space, rows)
 
 
 def _write_history_entry(group: h5py.Group, entry: HistoryEntry, w: int) -> None:
