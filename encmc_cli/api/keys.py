@@ -1,5 +1,5 @@
-"""Keys: generating, saving and loading the ElGamal key pair (the plant side's), and the self-check of a key and
-of this installation."""
+"""Keys: generating, saving and loading the plant side's key pair (ElGamal, or the lattice scheme's), and the
+self-check of a key and of this installation."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import ParameterError, WeakKeyWarning
 from encmc_cli.memory.provenance import Signer, load_signer
 
-__all__ = ["KeyLike", "MIN_BITS", "MAX_BITS", "check_bits", "generate_key", "save_key", "load_key",
-           "load_public_key", "make_randomness", "seal_key", "unseal_key", "secret_key", "signer", "selfcheck"]
+__all__ = ["KeyLike", "MIN_BITS", "MAX_BITS", "check_bits", "generate_key", "generate_lattice_key", "save_key",
+           "load_key", "load_lattice_key", "load_lattice_public_key", "load_public_key", "make_randomness", "seal_key", "unseal_key", "secret_key", "signer", "selfcheck"]
 
 #: A secret key, the path of its file, or its file with the passphrase that unseals it.
 KeyLike = Union[SecretKey, PathLike, KeyFile]
@@ -78,14 +78,80 @@ def generate_key(bits: int = 2048, group: str | None = None, full_exponents: boo
     return generate(bits, group, short_exponents=not full_exponents)
 
 
-def save_key(key: SecretKey, prefix: PathLike, force: bool = False,
-             passphrase: Passphrase = None) -> tuple[Path, Path]:
-    """Write ``PREFIX.pub`` and ``PREFIX.key`` (mode 0600; s sealed under ``passphrase`` if given).
+def generate_lattice_key(parameters: str = "ckks-8192") -> Any:
+    """Generate a lattice (CKKS) key pair: post-quantum, and additive (nothing is written; see :func:`save_key`).
 
     Parameters
     ----------
-    key : SecretKey
-        The key pair to write.
+    parameters : str
+        The parameter set (:data:`encmc_cli.crypto.lattice.params.PARAMETER_SETS`), 128-bit secure by the
+        Homomorphic Encryption Standard's tables.
+
+    Returns
+    -------
+    LatticeSecretKey
+        The key pair (its public part, with the evaluation keys, is ``.public``).
+
+    Examples
+    --------
+    >>> import encmc_cli as encmc
+    >>> key = encmc.generate_lattice_key()
+    >>> key.public.params.slots
+    4096
+    """
+    from encmc_cli.crypto.lattice.secret import generate
+
+    return generate(parameters)
+
+
+def load_lattice_key(path: PathLike, passphrase: Passphrase = None) -> Any:
+    """Read a lattice secret key file (refused if others can read it); its seed gives the whole key pair. (ElGamal's
+    :func:`load_key` refuses a lattice key in one line, so that no command takes one it cannot use.)
+
+    Parameters
+    ----------
+    path : str or path
+        ``PREFIX.key`` of ``encmc keygen --scheme lattice``, or PREFIX.
+    passphrase : bytes or callable, optional
+        What unseals a sealed seed (a function is called only for a sealed file).
+
+    Returns
+    -------
+    LatticeSecretKey
+        The secret key, with its public key and evaluation keys as ``.public``.
+    """
+    from encmc_cli.crypto.lattice.keyfiles import load_lattice_secret_key
+
+    return load_lattice_secret_key(keyfiles.resolve_key_file(path, ".key"), passphrase)
+
+
+def load_lattice_public_key(path: PathLike) -> Any:
+    """Read a lattice public key file: its parameters checked against the standard, its material against its
+    fingerprint.
+
+    Parameters
+    ----------
+    path : str or path
+        The ``PREFIX.pub`` file, or its prefix.
+
+    Returns
+    -------
+    LatticePublicKey
+        The public key with its evaluation keys.
+    """
+    from encmc_cli.crypto.lattice.keyfiles import load_lattice_public_key as load
+
+    return load(keyfiles.resolve_key_file(path, ".pub"))
+
+
+def save_key(key: Any, prefix: PathLike, force: bool = False,
+             passphrase: Passphrase = None) -> tuple[Path, Path]:
+    """Write ``PREFIX.pub`` and ``PREFIX.key`` (mode 0600; the secret sealed under ``passphrase`` if given).
+
+    Parameters
+    ----------
+    key : SecretKey or LatticeSecretKey
+        The key pair to write (ElGamal's, or the lattice scheme's: its seed, and the public material).
     prefix : str or path
         The files' common name: PREFIX.pub and PREFIX.key.
     force : bool
@@ -107,6 +173,10 @@ def save_key(key: SecretKey, prefix: PathLike, force: bool = False,
     >>> oct(sec.stat().st_mode & 0o777)
     '0o600'
     """
+    if getattr(key, "scheme", "elgamal") != "elgamal":
+        from encmc_cli.crypto.lattice.keyfiles import save_lattice_key_pair
+
+        return save_lattice_key_pair(key, prefix, force=force, passphrase=passphrase)
     return keyfiles.save_key_pair(key, prefix, force=force, passphrase=passphrase)
 
 

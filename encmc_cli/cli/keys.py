@@ -21,7 +21,43 @@ from encmc_cli.errors import ParameterError
 GroupChoice = Enum("GroupChoice", {name: name for name in (*NAMED_GROUPS, "fresh")}, type=str)  # type: ignore[misc]
 
 
-@app.command(short_help="Make an ElGamal key pair (or a CURVE transport pair).")
+class SchemeChoice(str, Enum):
+    elgamal = "elgamal"
+    lattice = "lattice"
+
+
+def _refuse_given(ctx: typer.Context, flags: dict[str, str], what: str) -> None:
+    """A usage error for the first of ``flags`` given on the command line: it has no meaning for ``what``."""
+    for name, flag in flags.items():
+        if ctx.get_parameter_source(name).name in ("COMMANDLINE", "ENVIRONMENT"):
+            raise ParameterError(f"{flag} has no meaning for {what}", f"leave out {flag}")
+
+
+def _lattice_keys(out_prefix: str, force: bool, sealing: bool, passphrase_file: Optional[Path],
+                  as_json: bool) -> None:
+    started = time.perf_counter()
+    with err.status("generating the lattice key…"):
+        sk = api.generate_lattice_key()
+    pub_path, key_path = api.save_key(sk, out_prefix, force=force,
+                                      passphrase=inputs.passphrase(passphrase_file, confirm=True)
+                                      if sealing else None)
+    params = sk.public.params
+    result = {"public_key": str(pub_path), "secret_key": str(key_path), "scheme": "ckks",
+              "parameters": params.name, "poly_degree": params.poly_degree, "slots": params.slots,
+              "modulus_bits": params.log_q, "levels": params.levels, "fingerprint": sk.public.fingerprint,
+              "public_key_bytes": pub_path.stat().st_size, "passphrase_protected": sealing,
+              "seconds": round(time.perf_counter() - started, 3)}
+    if as_json:
+        emit_json(result)
+        return
+    out.print(f"public key  {pub_path}  (with the evaluation keys: {result['public_key_bytes'] / 1e6:.1f} MB)")
+    out.print(f"secret key  {key_path}  (mode 0600: keep it on the plant side)")
+    out.print(f"scheme      CKKS {params.name}: N {params.poly_degree}, {params.log_q}-bit modulus, "
+              f"{params.levels} products; 128-bit (HE Standard)")
+    out.print(f"fingerprint {sk.public.fingerprint}")
+
+
+@app.command(short_help="Make an ElGamal or lattice key pair (or a CURVE transport pair).")
 @reports_errors
 def keygen(
     ctx: typer.Context,
@@ -39,9 +75,17 @@ def keygen(
     passphrase_file: Optional[Path] = inputs.PassphraseOption,
     transport: bool = typer.Option(False, "--transport", help="Write a CURVE transport key pair instead: "
                                    "PREFIX.zpub and PREFIX.zkey (0600), for 'encmc serve' and its clients."),
+    scheme: SchemeChoice = typer.Option(SchemeChoice.elgamal, "--scheme", help="elgamal (the paper's) or lattice "
+                                        "(CKKS over Microsoft SEAL, N = 8192: post-quantum, additive)."),
     as_json: bool = inputs.JsonOption,
 ) -> None:
-    """Generate an ElGamal key pair over a safe-prime group (or, with --transport, a CURVE key pair)."""
+    """Generate an ElGamal key pair over a safe-prime group (or, with --scheme lattice, a CKKS key pair; with
+    --transport, a CURVE key pair)."""
+    if scheme is SchemeChoice.lattice:
+        _refuse_given(ctx, {"bits": "--bits", "group": "--group", "full_exponents": "--full-exponents",
+                            "transport": "--transport"}, "a lattice key (--scheme lattice)")
+        _lattice_keys(out_prefix, force, protect or passphrase_file is not None, passphrase_file, as_json)
+        return
     if transport:
         # a CURVE key pair has no group, no exponents and no passphrase sealing: an option for the scheme's key
         # given with --transport would be silently dropped (a secret written in the clear where one was asked

@@ -19,7 +19,7 @@ from encmc_cli.crypto.public import PublicKey, hex_field, public_fields, public_
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import EncmcError, KeyFileError
 from encmc_cli.infra.atomic import atomic_outputs, key_prefix
-from encmc_cli.infra.safefiles import read_checked
+from encmc_cli.infra.safefiles import MAX_BYTES, read_checked
 
 KEY_FORMAT = "encmc-key"
 KEY_VERSION = 1
@@ -99,16 +99,22 @@ def reseal_secret_key(path: str | os.PathLike[str], passphrase: Passphrase,
     return sk
 
 
+#: A lattice public key carries its evaluation keys (a few MB); any other key file is a few KB.
+MAX_KEY_FILE_BYTES = 32 << 20
+
+
 def _read_key_file(path: Path, private: bool) -> str:
     """The key file's text, its type (and, for a secret key, owner and mode) checked before a byte is read."""
-    raw = read_checked(path, "key file", private, KeyFileError, "run 'encmc keygen'")
+    raw = read_checked(path, "key file", private, KeyFileError, "run 'encmc keygen'",
+                       MAX_KEY_FILE_BYTES if not private else MAX_BYTES)
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError:
         raise KeyFileError(f"{path} is not a JSON key file", "pass a file written by 'encmc keygen'") from None
 
 
-def _read_json(path: Path, private: bool = False) -> dict[str, Any]:
+def read_key_json(path: Path, private: bool = False) -> dict[str, Any]:
+    """A key file's JSON object, its format and version checked (any scheme's)."""
     text = _read_key_file(path, private)
     try:
         data = json.loads(text)
@@ -124,10 +130,19 @@ def _read_json(path: Path, private: bool = False) -> dict[str, Any]:
     return data
 
 
+def _elgamal_only(data: dict[str, Any], path: Path) -> None:
+    """A lattice key where this ElGamal loader was asked: one line naming the key's scheme."""
+    scheme = data.get("scheme", "elgamal")
+    if scheme != "elgamal":
+        raise KeyFileError(f"{path} is a lattice ({scheme}) key; this takes an ElGamal key",
+                           "pass an ElGamal key ('encmc keygen'), or a command that takes lattice keys")
+
+
 def load_public_key(path: str | os.PathLike[str]) -> PublicKey:
     """Read and validate a public key; a secret key file is accepted too (its public part is used)."""
     path = Path(path)
-    data = _read_json(path)
+    data = read_key_json(path)
+    _elgamal_only(data, path)
     if data.get("kind") not in ("public", "secret"):
         raise KeyFileError(f"{path}: field 'kind' must be 'public' or 'secret'", "the file is corrupt")
     return public_key_from_fields(data, path)
@@ -140,7 +155,8 @@ def load_secret_key(path: str | os.PathLike[str], passphrase: Passphrase = None)
     path = Path(path)
     if path.suffix == ".pub":
         raise KeyFileError(f"{path} is a public key; this needs the secret key", "pass the .key file")
-    data = _read_json(path, private=True)
+    data = read_key_json(path, private=True)
+    _elgamal_only(data, path)
     if data.get("kind") == "public":
         raise KeyFileError(f"{path} is a public key; this needs the secret key", "pass the .key file")
     if data.get("kind") != "secret":

@@ -33,9 +33,9 @@ def refuse_unsafe(path: Path, st: os.stat_result, what: str, private: bool, erro
 
 
 def read_checked(path: Path, what: str, private: bool, error: type[EncmcError] = EncmcError,
-                 make: str = "") -> bytes:
+                 make: str = "", max_bytes: int = MAX_BYTES) -> bytes:
     """The bytes of ``path`` after the checks above (``what`` names the file in the one-line errors, ``make``
-    says how to create one)."""
+    says how to create one); nothing larger than ``max_bytes`` is read."""
     try:
         before = os.stat(path)
     except FileNotFoundError:
@@ -52,6 +52,6 @@ def read_checked(path: Path, what: str, private: bool, error: type[EncmcError] =
         if (now.st_dev, now.st_ino) != (before.st_dev, before.st_ino):
             raise error(f"{what} {path} changed while it was being opened", "run the command again")
         refuse_unsafe(path, now, what, private, error)
-        if now.st_size > MAX_BYTES:
+        if now.st_size > max_bytes:
             raise error(f"{path} is too large to be a {what} ({now.st_size} bytes)", f"pass the {what} itself")
-        return f.read(MAX_BYTES + 1)
+        return f.read(max_bytes + 1)

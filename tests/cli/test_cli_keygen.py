@@ -81,3 +81,25 @@ def test_selfcheck_passes_on_a_good_key_and_refuses_a_bad_one(tmp_path: Path) ->
     assert_one_line_error(run_encmc("selfcheck", "--key", str(tmp_path / "bad.key")), "readable by others")
     (tmp_path / "bad.key").chmod(0o600)
     assert_one_line_error(run_encmc("selfcheck", "--key", str(tmp_path / "bad.key")), "not an encmc key file")
+
+
+def test_keygen_lattice_writes_a_ckks_pair_and_refuses_elgamals_options(tmp_path: Path) -> None:
+    """`keygen --scheme lattice`: a CKKS pair whose secret file (0600) holds only the seed, whose public file holds
+    the evaluation keys; ElGamal's options are refused in one line, and ElGamal's commands name the scheme."""
+    from encmc_cli.crypto.lattice.keyfiles import load_lattice_public_key, load_lattice_secret_key
+
+    proc = run_encmc("keygen", "--scheme", "lattice", "--out", str(tmp_path / "lat"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["scheme"] == "ckks" and result["parameters"] == "ckks-8192" and result["modulus_bits"] <= 218
+    sk = load_lattice_secret_key(tmp_path / "lat.key")
+    assert sk.public.fingerprint == result["fingerprint"] == load_lattice_public_key(tmp_path / "lat.pub").fingerprint
+    assert stat.S_IMODE((tmp_path / "lat.key").stat().st_mode) == 0o600
+    assert sk.seed.hex() not in proc.stdout + proc.stderr
+    for flags in (["--bits", "2048"], ["--group", "ffdhe2048"], ["--transport"]):
+        refused = run_encmc("keygen", "--scheme", "lattice", *flags, "--out", str(tmp_path / "x"))
+        assert_one_line_error(refused, f"{flags[0]} has no meaning for a lattice key")
+        assert refused.returncode == 2 and not (tmp_path / "x.key").exists()
+    assert_one_line_error(run_encmc("keygen", "--scheme", "lattice", "--out", str(tmp_path / "lat")), "exists")
+    elgamal = run_encmc("record", "--key", str(tmp_path / "lat.key"), "--out", str(tmp_path / "r.h5"))
+    assert_one_line_error(elgamal, "is a lattice (ckks) key; this takes an ElGamal key")

@@ -24,7 +24,7 @@ MEMORY_MODULES = sorted(f"encmc_cli.memory.{m.name}" for m in pkgutil.iter_modul
 #: Modules that hold, define or read a secret key, by name (the check below also finds them by content).
 SECRET_MODULES = {"encmc_cli.crypto.secret", "encmc_cli.crypto.keyfiles", "encmc_cli.crypto.keyseal",
                   "encmc_cli.roles.plant", "encmc_cli.api", "encmc_cli.loops.saving", "encmc_cli.loops.loading",
-                  "encmc_cli.loops.arms"}
+                  "encmc_cli.loops.arms", "encmc_cli.crypto.lattice.secret", "encmc_cli.crypto.lattice.keyfiles"}
 #: The plant side's own machinery, which the controller side and the memory never load: the fast Dec+, which
 #: decrypts with the secret key's hints. (The fast encryptor's pool is not in it: the memory encrypts with a public
 #: key too, retime's weights.)
@@ -40,9 +40,10 @@ for name, module in sorted(sys.modules.items()):
         continue
     for attr, value in vars(module).items():
         defined_here = getattr(value, "__module__", None) == name
-        if defined_here and inspect.isclass(value) and value.__name__ == "SecretKey":
-            found.append(f"{name} defines SecretKey")
-        if defined_here and inspect.isfunction(value) and value.__name__ == "load_secret_key":
+        if defined_here and inspect.isclass(value) and value.__name__ in ("SecretKey", "LatticeSecretKey"):
+            found.append(f"{name} defines {value.__name__}")
+        if defined_here and inspect.isfunction(value) and value.__name__ in ("load_secret_key",
+                                                                              "load_lattice_secret_key"):
             found.append(f"{name} reads secret key files")
 print(json.dumps({"loaded": sorted(m for m in sys.modules if m.startswith("encmc_cli")), "found": found}))
 """
@@ -55,8 +56,10 @@ def _loaded_after_import(*names: str) -> dict:
 
 @pytest.mark.parametrize("names", [("encmc_cli.roles.controller",), tuple(MEMORY_MODULES), ("encmc_cli.memory",),
                                    ("encmc_cli.net.controller_service",),
-                                   ("encmc_cli.net.memory_service", "encmc_cli.memory.edits")],
-                         ids=["controller", "memory-modules", "memory-package", "controller-service", "memory-service"])
+                                   ("encmc_cli.net.memory_service", "encmc_cli.memory.edits"),
+                                   ("encmc_cli.crypto.lattice.ckks", "encmc_cli.crypto.lattice.params")],
+                         ids=["controller", "memory-modules", "memory-package", "controller-service", "memory-service",
+                              "lattice-public"])
 def test_controller_side_and_memory_load_nothing_that_holds_a_secret_key(names: tuple[str, ...]) -> None:
     seen = _loaded_after_import(*names)
     assert not seen["found"], seen["found"]
@@ -95,6 +98,9 @@ def test_the_probe_would_find_a_secret_key() -> None:
     assert "encmc_cli.crypto.secret defines SecretKey" in seen["found"]
     seen = _loaded_after_import("encmc_cli.crypto.keyfiles")
     assert "encmc_cli.crypto.keyfiles reads secret key files" in seen["found"]
+    seen = _loaded_after_import("encmc_cli.crypto.lattice.keyfiles")
+    assert {"encmc_cli.crypto.lattice.secret defines LatticeSecretKey",
+            "encmc_cli.crypto.lattice.keyfiles reads secret key files"} <= set(seen["found"])
 
 
 def test_memory_covers_every_module_of_the_package() -> None:

@@ -1,0 +1,288 @@
+"""CKKS over Microsoft SEAL (through TenSEAL's ``sealapi``): the public side — parameters, the public key with its
+evaluation keys, encryption of packed real vectors, and the evaluations the roles and the keyless edits need.
+The secret key (a seed) and decryption are in :mod:`encmc_cli.crypto.lattice.secret`, which the controller side
+and the memory never load.
+
+Nothing of the lattice arithmetic is written here: SEAL does it (``tenseal.sealapi`` is SEAL's own API). This
+module holds what encmc adds around it:
+
+- **A secret key is a 64-byte seed.** The key generator runs on a context whose random generator is seeded with
+  it (Blake2xb), so the seed gives back the same secret key, public key and evaluation keys; the key file stores
+  the seed only (a SEAL secret key is 270 KB). Encryptions run on a second context with the system's randomness:
+  the seeded generator never makes an encryption's randomness.
+- **The public key** carries the public encryption key and the evaluation keys (relinearization and the
+  rotations :data:`ROTATIONS`): public material, which the controller side and the memory receive. Its
+  fingerprint is SHA-256 over the parameters, the primes and the encryption key.
+- **Decryption floods** (:meth:`~encmc_cli.crypto.lattice.secret.LatticeSecretKey.decrypt`): a CKKS decryption is the value plus the
+  ciphertext's noise, and decryptions an adversary observes next to their ciphertexts give away the secret key
+  (Li and Micciancio, EUROCRYPT 2021). Every decryption adds Gaussian noise of ``flooding`` (relative to the
+  scale's precision) before the value leaves this module; docs/guide/security.md says what it costs and why the
+  plant side's other rules (it decrypts only ciphertexts it computed itself) matter as much.
+- SEAL's objects serialize to files only (``save(path)``), so bytes go through a private temporary folder in
+  memory (/dev/shm where there is one); a secret key is never serialized at all.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from encmc_cli.crypto.lattice.params import ParameterSet, check_primes
+from encmc_cli.errors import CiphertextError, EncmcError, KeyFileError
+
+SCHEME = "ckks"
+SEED_BYTES = 64
+#: Rotations the evaluation keys allow (slots; SEAL composes others from them): ±1 to ±8, for sums over blocks of
+#: up to 16 slots and filters of up to 17 taps over time.
+ROTATIONS: tuple[int, ...] = (1, 2, 4, 8, -1, -2, -4, -8)
+
+
+def sealapi() -> Any:
+    try:
+        from tenseal import sealapi
+    except ImportError:  # pragma: no cover - the project's dependencies install it
+        raise EncmcError("the lattice scheme needs the package tenseal, which is not installed",
+                         "install encmc with its dependencies (pip install -e .)") from None
+    return sealapi
+
+
+def _scratch() -> str:
+    """A folder for SEAL's file-only serialization: in memory where the machine has /dev/shm."""
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else tempfile.gettempdir()
+
+
+def to_bytes(obj: Any) -> bytes:
+    """A SEAL object's serialization (its own compressed format)."""
+    with tempfile.TemporaryDirectory(dir=_scratch()) as folder:  # mode 0700: nobody else reads it meanwhile
+        path = os.path.join(folder, "o")
+        obj.save(path)
+        return Path(path).read_bytes()
+
+
+def _from_bytes(obj: Any, context: Any, data: bytes, what: str) -> Any:
+    with tempfile.TemporaryDirectory(dir=_scratch()) as folder:
+        path = os.path.join(folder, "o")
+        Path(path).write_bytes(data)
+        try:
+            obj.load(context, path)
+        except (ValueError, RuntimeError, OSError, TypeError) as exc:
+            raise CiphertextError(f"{what} is not valid for this key ({str(exc)[:120]})",
+                                  "check that it was made with this key") from None
+    return obj
+
+
+def galois_element(step: int, degree: int) -> int:
+    """SEAL's Galois element of a rotation by ``step`` slots (GaloisTool::get_elt_from_step)."""
+    half = degree // 2
+    exponent = half - abs(step) if step < 0 else step
+    return pow(3, exponent, 2 * degree)
+
+
+def encryption_parameters(params: ParameterSet, primes: list[int], seed: bytes | None = None) -> Any:
+    sa = sealapi()
+    parms = sa.EncryptionParameters(sa.SCHEME_TYPE.CKKS)
+    parms.set_poly_modulus_degree(params.poly_degree)
+    moduli = [sa.Modulus(p) for p in primes]
+    parms.set_coeff_modulus(moduli)
+    if seed is not None:
+        parms.set_random_generator(sa.Blake2xbPRNGFactory(np.frombuffer(seed, dtype="<u8").tolist()))
+    return parms
+
+
+def seal_context(parms: Any) -> Any:
+    sa = sealapi()
+    context = sa.SEALContext(parms, True, sa.SEC_LEVEL_TYPE.TC128)  # SEAL's own check of the standard's bound
+    if not context.parameters_set():
+        raise KeyFileError(f"SEAL refuses the lattice parameters ({context.parameters_error_message()})",
+                           "make a new key with 'encmc keygen --scheme lattice'")
+    return context
+
+
+def primes_for(params: ParameterSet) -> list[int]:
+    """The chain's primes as SEAL chooses them for the set (the largest of each size ≡ 1 mod 2N)."""
+    sa = sealapi()
+    return [m.value() for m in sa.CoeffModulus.Create(params.poly_degree, list(params.coeff_bits))]
+
+
+class LatticePublicKey:
+    """A CKKS public key: the parameters, the encryption key and the evaluation keys (public material).
+
+    ``encrypt`` packs a real vector of up to ``slots`` values; the evaluations (:meth:`multiply`,
+    :meth:`multiply_plain`, :meth:`add`, :meth:`rotate`, :meth:`block_sums`) need no secret."""
+
+    scheme = SCHEME
+
+    def __init__(self, params: ParameterSet, primes: list[int], public_key: bytes, relin_keys: bytes,
+                 galois_keys: bytes) -> None:
+        params.check()
+        check_primes(params, primes)
+        sa = sealapi()
+        self.params, self.primes = params, list(primes)
+        self.context = seal_context(encryption_parameters(params, primes))
+        self.material = {"public_key": public_key, "relin_keys": relin_keys, "galois_keys": galois_keys}
+        self._public = _from_bytes(sa.PublicKey(), self.context, public_key, "the public key")
+        self._relin = _from_bytes(sa.RelinKeys(), self.context, relin_keys, "the relinearization keys")
+        self._galois = _from_bytes(sa.GaloisKeys(), self.context, galois_keys, "the rotation keys")
+        self.encoder = sa.CKKSEncoder(self.context)
+        self.evaluator = sa.Evaluator(self.context)
+        self._encryptor = sa.Encryptor(self.context, self._public)
+        self.fingerprint = hashlib.sha256(json.dumps({"scheme": SCHEME, "parameters": params.name,
+                                                      "primes": [hex(p) for p in primes]}).encode()
+                                          + hashlib.sha256(public_key).digest()).hexdigest()[:32]
+
+    @property
+    def slots(self) -> int:
+        return self.params.slots
+
+    @property
+    def scale(self) -> float:
+        return float(2 ** self.params.scale_bits)
+
+    # --- encoding and encryption ---------------------------------------------------------------------------
+
+    def encode(self, values: np.ndarray, like: Any | None = None) -> Any:
+        """A plaintext of ``values`` (padded with zeros to the slots) at the scale, at ``like``'s level."""
+        sa = sealapi()
+        x = self._packed(values)
+        plain = sa.Plaintext()
+        if like is None:
+            self.encoder.encode(x.tolist(), self.scale, plain)
+        else:
+            self.encoder.encode(x.tolist(), like.parms_id(), self.scale, plain)
+        return plain
+
+    def _packed(self, values: np.ndarray) -> np.ndarray:
+        x = np.asarray(values, dtype=float).reshape(-1)
+        if len(x) > self.slots:
+            raise ValueError(f"{len(x)} values do not fit a ciphertext's {self.slots} slots")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("a value to encrypt is not finite")
+        if len(x) and float(np.max(np.abs(x))) >= self.params.magnitude_bound:
+            raise ValueError(f"a value of magnitude {float(np.max(np.abs(x))):.3g} does not fit the scheme's "
+                             f"bound {self.params.magnitude_bound:.3g}")
+        out = np.zeros(self.slots)
+        out[: len(x)] = x
+        return out
+
+    def encrypt(self, values: np.ndarray) -> Any:
+        """Enc(values) under the public key, packed from slot 0 (the rest zero)."""
+        sa = sealapi()
+        ct = sa.Ciphertext()
+        self._encryptor.encrypt(self.encode(values), ct)
+        return ct
+
+    # --- the evaluations: no secret --------------------------------------------------------------------------
+
+    def level(self, ct: Any) -> int:
+        """Products left to ``ct`` (0: none; a further product is refused)."""
+        data = self.context.get_context_data(ct.parms_id())
+        if data is None:
+            raise CiphertextError("a ciphertext is not of this key's parameters", "check the key")
+        return int(data.chain_index())
+
+    def _need_level(self, ct: Any, what: str) -> None:
+        if self.level(ct) < 1:
+            raise CiphertextError(f"{what}: the ciphertext has no product left (its modulus chain is used up)",
+                                  "apply fewer products to it, or encrypt it again (the plant side)")
+
+    def _aligned(self, a: Any, b: Any) -> tuple[Any, Any]:
+        """``a`` and ``b`` at the same level (the deeper one's) and the same scale (rescaling by primes that are
+        not exactly the scale leaves them apart by parts in 10^5); neither argument is changed."""
+        la, lb = self.level(a), self.level(b)
+        if la > lb:
+            a = self._switched(a, b.parms_id())
+        elif lb > la:
+            b = self._switched(b, a.parms_id())
+        if b.scale != a.scale:
+            b = self._switched(b, b.parms_id())
+            b.scale = a.scale
+        return a, b
+
+    def _switched(self, ct: Any, parms_id: Any) -> Any:
+        """A copy of ``ct`` at the level ``parms_id`` (its own: a plain copy)."""
+        sa = sealapi()
+        out = sa.Ciphertext()
+        if list(parms_id) == list(ct.parms_id()):
+            self.evaluator.negate(ct, out)
+            self.evaluator.negate_inplace(out)
+        else:
+            self.evaluator.mod_switch_to(ct, parms_id, out)
+        return out
+
+    def add(self, a: Any, b: Any) -> Any:
+        """Enc(x + y) of Enc(x) and Enc(y) (slot by slot)."""
+        sa = sealapi()
+        a, b = self._aligned(a, b)
+        out = sa.Ciphertext()
+        self.evaluator.add(a, b, out)
+        return out
+
+    def multiply(self, a: Any, b: Any) -> Any:
+        """Enc(x · y) slot by slot of two ciphertexts: multiply, relinearize, rescale (one level)."""
+        sa = sealapi()
+        self._need_level(a, "a product of ciphertexts")
+        self._need_level(b, "a product of ciphertexts")
+        a, b = self._aligned(a, b)
+        out = sa.Ciphertext()
+        self.evaluator.multiply(a, b, out)
+        self.evaluator.relinearize_inplace(out, self._relin)
+        self.evaluator.rescale_to_next_inplace(out)
+        out.scale = self.scale  # within parts in 10^5 of it: said exactly, so that sums of such products align
+        return out
+
+    def multiply_plain(self, a: Any, values: np.ndarray) -> Any:
+        """Enc(x · w) slot by slot with public weights ``w``: one level."""
+        sa = sealapi()
+        self._need_level(a, "a product with public weights")
+        out = sa.Ciphertext()
+        weights = self.encode(values, like=a)
+        if weights.is_zero():
+            # SEAL refuses a product that is zero in every slot (it would carry no randomness: a "transparent"
+            # ciphertext); weights that encode to zero are public, so is the product: a fresh Enc(0) at its level
+            self._encryptor.encrypt(self.encode(np.zeros(1)), out)
+            after = self.context.get_context_data(a.parms_id()).next_context_data().parms_id()
+            self.evaluator.mod_switch_to_inplace(out, after)
+        else:
+            self.evaluator.multiply_plain(a, weights, out)
+            self.evaluator.rescale_to_next_inplace(out)
+        out.scale = self.scale
+        return out
+
+    def rotate(self, a: Any, steps: int) -> Any:
+        """Enc(x shifted ``steps`` slots to the left, cyclically)."""
+        sa = sealapi()
+        out = sa.Ciphertext()
+        self.evaluator.rotate_vector(a, int(steps), self._galois, out)
+        return out
+
+    def block_sums(self, a: Any, block: int) -> Any:
+        """Slot ``b·block`` of the result holds the sum of slots ``b·block`` to ``b·block + block - 1``
+        (``block`` a power of two up to 16): log2(block) rotations and additions, no level."""
+        if block < 1 or block & (block - 1) or block > 16:
+            raise ValueError(f"a block of {block} slots is not a power of two up to 16")
+        out, step = a, 1
+        while step < block:
+            out = self.add(out, self.rotate(out, step))
+            step *= 2
+        return out
+
+    # --- serialization --------------------------------------------------------------------------------------
+
+    def ciphertext_bytes(self, ct: Any) -> bytes:
+        return to_bytes(ct)
+
+    def ciphertext_from_bytes(self, data: bytes) -> Any:
+        """A ciphertext of this key's parameters from its bytes (CiphertextError for anything else)."""
+        sa = sealapi()
+        ct = _from_bytes(sa.Ciphertext(), self.context, bytes(data), "a ciphertext")
+        if ct.size() != 2:
+            raise CiphertextError("a ciphertext is not in its relinearized form (two polynomials)",
+                                  "check that it was made with this key")
+        self.level(ct)
+        return ct
