@@ -22,3 +22,15 @@ SHARED = np.array([OWN_THETA, OWN_TAU_EXT])
 #: extra columns of ξ (11 and 12). GATHER maps every column of ξ, those two included, into [own; other].
 THETA_OTHER_B, TAU_EXT_OTHER_B = 11, 12
 GATHER = np.r_[XI_ORDER, 11, 12]
+
+
+#: The lattice scheme's packing (roles/lattice_plant.py, roles/lattice_controller.py): one ciphertext holds every
+#: joint's ξ of both arms, each row of Φ in a block of LATTICE_ROW_SLOTS slots (ξ's 11 columns, padded), rows of
+#: the leader then of the follower, joint after joint; Φ is packed the same way, so that one slot-by-slot product
+#: holds every Φ_rc ξ_c, and each block's sum is one ψ_r.
+LATTICE_ROW_SLOTS = 16
+
+
+def lattice_row_blocks(joints: int, rows: int) -> np.ndarray:
+    """The first slot of each (joint, arm, row) block: shape (joints, 2, rows)."""
+    return (np.arange(joints * 2 * rows).reshape(joints, 2, rows) * LATTICE_ROW_SLOTS).astype(np.int64)

@@ -196,3 +196,15 @@ def test_a_sealed_seed_needs_its_passphrase(sk, tmp_path) -> None:
     zero_led = from_seed(sk.public.params, bytes(8) + sk.seed[8:])  # leading zero bytes survive the sealing
     _, key2 = save_lattice_key_pair(zero_led, tmp_path / "zero", passphrase=b"pw")
     assert load_lattice_secret_key(key2, b"pw").seed == zero_led.seed
+
+
+def test_same_compares_every_coefficient(sk) -> None:
+    pk = sk.public
+    a = pk.encrypt([1.0, 2.0])
+    assert pk.same(a, pk.ciphertext_from_bytes(pk.ciphertext_bytes(a)))
+    assert not pk.same(a, pk.encrypt([1.0, 2.0]))  # fresh randomness
+    assert not pk.same(a, pk.multiply_plain(a, [1.0]))  # another level
+    product = pk.multiply(a, a, relinearize=False)
+    assert pk.same(product, pk.multiply(a, a, relinearize=False))  # deterministic evaluation
+    assert not pk.same(product, pk.multiply(a, a))  # three polynomials against two
+    assert not pk.same(a, None) and not pk.same(a, b"bytes")

@@ -57,9 +57,10 @@ def _loaded_after_import(*names: str) -> dict:
 @pytest.mark.parametrize("names", [("encmc_cli.roles.controller",), tuple(MEMORY_MODULES), ("encmc_cli.memory",),
                                    ("encmc_cli.net.controller_service",),
                                    ("encmc_cli.net.memory_service", "encmc_cli.memory.edits"),
-                                   ("encmc_cli.crypto.lattice.ckks", "encmc_cli.crypto.lattice.params")],
+                                   ("encmc_cli.crypto.lattice.ckks", "encmc_cli.crypto.lattice.params",
+                                    "encmc_cli.roles.lattice_controller")],
                          ids=["controller", "memory-modules", "memory-package", "controller-service", "memory-service",
-                              "lattice-public"])
+                              "lattice-controller"])
 def test_controller_side_and_memory_load_nothing_that_holds_a_secret_key(names: tuple[str, ...]) -> None:
     seen = _loaded_after_import(*names)
     assert not seen["found"], seen["found"]

@@ -223,15 +223,22 @@ class LatticePublicKey:
         self.evaluator.add(a, b, out)
         return out
 
-    def multiply(self, a: Any, b: Any) -> Any:
-        """Enc(x · y) slot by slot of two ciphertexts: multiply, relinearize, rescale (one level)."""
+    def multiply(self, a: Any, b: Any, relinearize: bool = True) -> Any:
+        """Enc(x · y) slot by slot of two ciphertexts: multiply, relinearize, rescale (one level). Without
+        ``relinearize`` the product keeps three polynomials: a quarter of the time (the key switch is most of it),
+        and the secret key still decrypts it, but it takes no further product (the controller's one product of a
+        step, which the plant side decrypts)."""
         sa = sealapi()
         self._need_level(a, "a product of ciphertexts")
         self._need_level(b, "a product of ciphertexts")
+        if a.size() != 2 or b.size() != 2:
+            raise CiphertextError("a product of ciphertexts needs relinearized operands (two polynomials)",
+                                  "relinearize the earlier product")
         a, b = self._aligned(a, b)
         out = sa.Ciphertext()
         self.evaluator.multiply(a, b, out)
-        self.evaluator.relinearize_inplace(out, self._relin)
+        if relinearize:
+            self.evaluator.relinearize_inplace(out, self._relin)
         self.evaluator.rescale_to_next_inplace(out)
         out.scale = self.scale  # within parts in 10^5 of it: said exactly, so that sums of such products align
         return out
@@ -272,17 +279,28 @@ class LatticePublicKey:
             step *= 2
         return out
 
+    def same(self, a: Any, b: Any) -> bool:
+        """Whether ``a`` and ``b`` are the same ciphertext, every coefficient (and level, scale and form): their
+        serializations compared (SEAL's Python binding gives no view of its buffers)."""
+        try:
+            if a.size() != b.size() or list(a.parms_id()) != list(b.parms_id()) or a.scale != b.scale:
+                return False
+            return to_bytes(a) == to_bytes(b)
+        except (AttributeError, TypeError, RuntimeError):  # not a SEAL ciphertext
+            return False
+
     # --- serialization --------------------------------------------------------------------------------------
 
     def ciphertext_bytes(self, ct: Any) -> bytes:
         return to_bytes(ct)
 
-    def ciphertext_from_bytes(self, data: bytes) -> Any:
-        """A ciphertext of this key's parameters from its bytes (CiphertextError for anything else)."""
+    def ciphertext_from_bytes(self, data: bytes, sizes: tuple[int, ...] = (2,)) -> Any:
+        """A ciphertext of this key's parameters from its bytes, of ``sizes`` polynomials (CiphertextError for
+        anything else)."""
         sa = sealapi()
         ct = _from_bytes(sa.Ciphertext(), self.context, bytes(data), "a ciphertext")
-        if ct.size() != 2:
-            raise CiphertextError("a ciphertext is not in its relinearized form (two polynomials)",
-                                  "check that it was made with this key")
+        if ct.size() not in sizes:
+            raise CiphertextError(f"a ciphertext has {ct.size()} polynomials (expected "
+                                  f"{' or '.join(map(str, sizes))})", "check that it was made with this key")
         self.level(ct)
         return ct

@@ -1,0 +1,75 @@
+"""The plant side on the lattice scheme: both arms' plant sides on one computer, every joint in one ciphertext.
+
+Each step it packs ξ (:func:`~encmc_cli.roles.layout.lattice_row_blocks`), encrypts it, and, once the
+controller side's product has come, computes the same product itself from the Enc(Φ) and Enc(ξ) it made and
+compares the two ciphertexts in full: a controller side that deviates, re-randomizes or replays is refused
+(:class:`~encmc_cli.errors.SafeStop`) before anything is decrypted, and what is decrypted is always the
+ciphertext computed here, never one that came from outside (docs/guide/security.md: the lattice scheme). It
+then decrypts the product (flooded) and sums each row's block into ψ, checked against its declared bounds.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from encmc_cli.crypto.lattice.secret import LatticeSecretKey
+from encmc_cli.errors import SafeStop
+from encmc_cli.roles.layout import LATTICE_ROW_SLOTS, lattice_row_blocks
+from encmc_cli.roles.plant import DEVIATED, _check_bounds
+from encmc_cli.sim.design import PSI_NAMES
+
+
+class LatticePlantSide:
+    """Both arms' plant sides of every joint: ``phis[j]`` is joint j's Φ (rows × columns of ξ, columns at most
+    LATTICE_ROW_SLOTS), the same for both arms as in the ElGamal loop; ``psi_bounds[j]`` its ψ's bounds."""
+
+    def __init__(self, secret_key: LatticeSecretKey, phis: list[np.ndarray], psi_bounds: list[np.ndarray]) -> None:
+        self._secret_key = secret_key
+        self.public = secret_key.public
+        self.phis = [np.asarray(phi, dtype=float) for phi in phis]
+        rows, cols = self.phis[0].shape
+        if cols > LATTICE_ROW_SLOTS or any(phi.shape != (rows, cols) for phi in self.phis):
+            raise ValueError(f"every joint's Φ must be {rows} x {cols}, at most {LATTICE_ROW_SLOTS} columns")
+        self.rows, self.cols, self.joints = rows, cols, len(self.phis)
+        self.blocks = lattice_row_blocks(self.joints, rows)
+        if self.blocks.size * LATTICE_ROW_SLOTS > self.public.slots:
+            raise ValueError(f"{self.joints} joints do not fit one ciphertext's {self.public.slots} slots")
+        self.psi_bounds = np.stack([np.asarray(b, dtype=float) for b in psi_bounds])
+        # the column of every slot of the packing, and its block: ξ_c lands in slot block + c
+        self._columns = (self.blocks[..., None] + np.arange(cols)).reshape(-1)
+        self._used = self.blocks.size * LATTICE_ROW_SLOTS
+        packed = np.zeros(self._used)
+        packed[self._columns] = np.stack([np.stack([phi, phi]) for phi in self.phis]).reshape(-1)
+        self.enc_phi = secret_key.encrypt_symmetric(packed)  # sent once to the controller side
+        self._sent: Any = None
+
+    def pack(self, xis: np.ndarray) -> np.ndarray:
+        """ξ of every joint and arm ((joints, 2, cols)) repeated in each row's block."""
+        xi = np.asarray(xis, dtype=float).reshape(self.joints, 2, 1, self.cols)
+        packed = np.zeros(self._used)
+        packed[self._columns] = np.broadcast_to(xi, (self.joints, 2, self.rows, self.cols)).reshape(-1)
+        return packed
+
+    def send(self, xis: np.ndarray) -> Any:
+        """Enc(ξ) of this step, packed; kept to check the reply with."""
+        self._sent = self._secret_key.encrypt_symmetric(self.pack(xis))
+        return self._sent
+
+    def receive(self, reply: Any) -> np.ndarray:
+        """ψ of every joint and arm ((joints, 2, rows)) from the controller side's Enc(Φ ⊙ ξ): refused unless it
+        is the product computed here, in full; then decrypted (the one computed here) and summed row by row."""
+        if self._sent is None:
+            raise SafeStop("xi", "this step's Enc(ξ) is not known to the plant side, so the controller side's "
+                                 "product cannot be checked")
+        honest = self.public.multiply(self.enc_phi, self._sent, relinearize=False)
+        self._sent = None  # one reply a step: a second (replayed) one finds nothing to match
+        if not self.public.same(reply, honest):
+            raise SafeStop("products", DEVIATED)
+        values = self._secret_key.decrypt(honest, self._used)
+        psi = values.reshape(-1, LATTICE_ROW_SLOTS)[:, : self.cols].sum(axis=1).reshape(self.joints, 2, self.rows)
+        for j in range(self.joints):
+            for arm in range(2):
+                _check_bounds(psi[j, arm], self.psi_bounds[j], PSI_NAMES)
+        return psi
