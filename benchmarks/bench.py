@@ -75,21 +75,10 @@ def representative_xi() -> np.ndarray:
     raise AssertionError
 
 
-def bench_controller_step(bits: int, repeat: int, eclib_repeat: int) -> dict:
-    """One 8x11 encrypted controller step: Enc(ξ) (11 values), Enc(Φ) ⊗ Enc(ξ), Dec+; same Φ, ξ, gains."""
-    sk = key_for(bits)
-    pk = sk.public
-    phi = design.controller_matrix()
-    xi = representative_xi()
-    gain = 1e6
-    result: dict = {"bits": bits}
-
-    # encmc, reference path: plain powmod encryption and full decryption of every product
-    enc_phi = elgamal.encrypt(pk, phi, gain, bound=float(np.max(np.abs(phi))))
-    result["encmc_reference_ms"] = median_ms(timed(
-        lambda: secret.dec_plus(sk, enc_phi * elgamal.encrypt(pk, xi, gain, bound=1e3)), repeat))
-
-    # encmc, fast path: fixed-base tables, hint-based Dec+ (both arms on one plant computer)
+def elgamal_fast_step(sk: secret.SecretKey, phi: np.ndarray, xi: np.ndarray, gain: float):
+    """One arm's encrypted controller step on the fast path (fixed-base tables, hint-based Dec+, both arms on one
+    plant computer): Enc of the 11 values of ξ, Enc(Φ) ⊗ Enc(ξ), Dec+; and a function that makes n triples of
+    randomness ahead (``refill(n)``)."""
     book = HintBook()
     bounds = joint_bounds(get_scenario("free"))
     plant = PlantSide(sk, gain, bounds, LoopOptions(worker=False), book)
@@ -108,10 +97,31 @@ def bench_controller_step(bits: int, repeat: int, eclib_repeat: int) -> dict:
         book.put(sibling._slot, theirs.data[:, 0], hints)
         return plant.receive(ctrl.products(mine, theirs), theirs)
 
+    def refill(n: int) -> None:
+        for side in (plant, sibling):
+            side._encryptor.refill(n)
+
+    return fast_step, refill
+
+
+def bench_controller_step(bits: int, repeat: int, eclib_repeat: int) -> dict:
+    """One 8x11 encrypted controller step: Enc(ξ) (11 values), Enc(Φ) ⊗ Enc(ξ), Dec+; same Φ, ξ, gains."""
+    sk = key_for(bits)
+    pk = sk.public
+    phi = design.controller_matrix()
+    xi = representative_xi()
+    gain = 1e6
+    result: dict = {"bits": bits}
+
+    # encmc, reference path: plain powmod encryption and full decryption of every product
+    enc_phi = elgamal.encrypt(pk, phi, gain, bound=float(np.max(np.abs(phi))))
+    result["encmc_reference_ms"] = median_ms(timed(
+        lambda: secret.dec_plus(sk, enc_phi * elgamal.encrypt(pk, xi, gain, bound=1e3)), repeat))
+
+    fast_step, refill = elgamal_fast_step(sk, phi, xi, gain)
     for label, ahead in (("encmc_fast_ms", False), ("encmc_fast_randomness_ahead_ms", True)):
         # ahead: the (g^r, h^r, h^-r) triples made before the step (what the worker does on the second core)
-        for side in (plant, sibling):
-            side._encryptor.refill(11 * (repeat + 2) if ahead else 0)
+        refill(11 * (repeat + 2) if ahead else 0)
         fast_step()
         result[label] = median_ms(timed(fast_step, repeat))
     assert np.allclose(fast_step(), phi @ xi, atol=1e-3)
@@ -531,7 +541,15 @@ SECTIONS = {
     "realtime_1khz_128_free": lambda quick, work: bench_realtime(128, 0.001, 10.0 if quick else 60.0,
                                                                  1 if quick else 2, work),
     "budget": lambda quick, work: _budget(quick),
+    "schemes": lambda quick, work: _schemes(quick),
 }
+
+
+def _schemes(quick: bool) -> dict:
+    """ElGamal and the lattice scheme side by side (schemes.py)."""
+    from schemes import bench_schemes
+
+    return bench_schemes(quick)
 
 
 def _budget(quick: bool) -> list[dict]:
@@ -610,6 +628,8 @@ def main() -> None:
                      "realtime_1khz_2048_ahead", "realtime_1khz_128_free"):
             results[name] = SECTIONS[name](quick, work)
             print(json.dumps(results[name], indent=1), flush=True)
+        results["schemes"] = SECTIONS["schemes"](quick, work)
+        print(json.dumps(results["schemes"], indent=1), flush=True)
         from network import bench_network
 
         results["network"] = bench_network(quick, work)

@@ -219,6 +219,34 @@ def stored_randomness_table(r: dict) -> list[str]:
     return out
 
 
+def schemes_table(r: dict) -> list[str]:
+    """ElGamal and the lattice scheme side by side (``schemes``): keys, and the bilateral step's cryptography."""
+    x = r.get("schemes")
+    if not x:
+        return ["(not measured in this run: `python benchmarks/bench.py --only schemes`)"]
+    lat = x["lattice"]
+    out = ["| scheme | security | key generation | public key file | bilateral exchange, 1 joint | 6 joints |",
+           "| --- | --- | --- | --- | --- | --- |"]
+    for e in x["elgamal"]:
+        one, six = e["bilateral_exchange"]
+        out.append(f"| ElGamal {e['bits']} bits | {e['security_bits']}-bit | {e['keygen_ms']:.0f} ms | "
+                   f"{e['public_key_file_bytes'] / 1e3:.1f} KB | {_ms(one['step_ms'])} | {_ms(six['step_ms'])} |")
+    one, six = lat["bilateral_exchange"]
+    out.append(f"| CKKS {lat['parameters']} (N {lat['poly_degree']}, {lat['modulus_bits']}-bit modulus) | "
+               f"{lat['security_bits']}-bit, post-quantum | {lat['keygen_ms']:.0f} ms | "
+               f"{lat['public_key_file_bytes'] / 1e6:.1f} MB | {_ms(one['step_ms'])} | {_ms(six['step_ms'])} |")
+    out += ["", f"CKKS's step: pack and encrypt ξ {_ms(one['send_ms'])}, the controller side's product "
+            f"{_ms(one['controller_ms'])} (not relinearized; {_ms(lat['product_relinearized_ms'])} with), the "
+            f"plant side's check, decryption and sums {_ms(one['receive_ms'])}; a ciphertext "
+            f"{lat['ciphertext_bytes'] / 1e3:.0f} KB, the product {lat['product_bytes'] / 1e3:.0f} KB. One "
+            "ciphertext holds every joint of both arms, so six joints cost about what one does. ElGamal's figures "
+            "are its fast path with randomness made ahead. Neither includes the arm's simulation."]
+    updated = r.get("updated", {}).get("schemes")
+    if updated:
+        out += ["", f"(this table measured {_day(updated)}, on its own)"]
+    return out
+
+
 def write_readme(r: dict, readme: Path) -> None:
     """Replace README's headline table (between its markers) by the one of ``r``."""
     text = readme.read_text(encoding="utf-8")

@@ -77,7 +77,8 @@ def _performance_tables() -> str:
              "The products a bilateral step makes on its own path (the controller side's ⊗, the plant side's Dec+ "
              "and the last product of each encryption; the randomness is made ahead or by the worker, off the "
              "path), counted, at the measured cost of one product: the step's time cannot fall below that.", "",
-             *tables.floor_table(r), "", "## The 500 Hz budget", "", *tables.budget_table(r)]
+             *tables.floor_table(r), "", "## The 500 Hz budget", "", *tables.budget_table(r), "",
+             "## ElGamal and the lattice scheme", "", *tables.schemes_table(r)]
     turns = ROOT / "benchmarks" / "turns.json"
     if turns.exists():  # the figures a change must not make slower, beside an earlier commit
         lines += ["", "## Beside an earlier commit", "", *tables.beside_table(json.loads(turns.read_text()))]

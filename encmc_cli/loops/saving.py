@@ -17,7 +17,7 @@ import numpy as np
 
 from encmc_cli.crypto.fast.decplus import HintBook
 from encmc_cli.crypto.secret import SecretKey
-from encmc_cli.errors import ControllerLost, EncmcError, SafeStop
+from encmc_cli.errors import ControllerLost, EncmcError, ParameterError, SafeStop
 from encmc_cli.infra import interrupts
 from encmc_cli.loops.arms import FOLLOWER, LEADER, RobotSide, fall_back, make_arm, true_torque
 from encmc_cli.loops.clock import RealtimeClock
@@ -47,6 +47,10 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
     ``options.max_misses``); ``robots``: the (leader, follower) arms, any implementation of :class:`Robot`
     (default: the scenario's simulation); where they are not simulations the true torques are NaN."""
     misses = misses or MissedPeriods(options.max_misses)
+    lattice_key = secret_key if getattr(secret_key, "scheme", "elgamal") != "elgamal" else None
+    if lattice_key is not None:
+        _lattice_supports(options, controllers)
+        secret_key = None  # the arms' plant sides run in plaintext; the exchange holds the lattice key
     # One plant computer for both arms shares its hints and its randomness; two computers share nothing.
     hints = HintBook() if options.shared_plant else None
     encryptor = make_encryptor(secret_key, options) if options.shared_plant else None
@@ -66,6 +70,10 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
             ready = max(options.pool, period_encryptions([joint.plant for side in arms for joint in side.joints]))
             clock.idle = lambda: encryptor.top_up(ready)
         phis = [joint.phi for joint in arms[0].joints]  # Φ_j as make_arm gave each joint (its fallback's too)
+        if lattice_key is not None:
+            yield from _saving_periods(scenario, arms, ctrls, clock, misses, phis,
+                                       _lattice_exchange(lattice_key, phis, arms))
+            return
         factory = controllers or in_process(options.fast)
         for side in arms:  # each joint's controller side receives its Enc(Φ_j) at set-up, and never a key
             for joint, phi in zip(side.joints, phis):
@@ -89,12 +97,14 @@ def _references(scenario: Scenario, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any], clock: RealtimeClock | None,
-                    misses: MissedPeriods, phis: list[np.ndarray]) -> Iterator[list[Step]]:
+                    misses: MissedPeriods, phis: list[np.ndarray],
+                    lattice: LatticeExchange | None = None) -> Iterator[list[Step]]:
     leader, follower = arms
     n = len(leader.joints)
     ctrl_l, ctrl_f = ctrls[:n], ctrls[n:]
     Ts, substeps = scenario.Ts, scenario.arm.substeps
-    encrypted = leader.joints[0].plant.encrypted  # the mode is the plant side's: whether it holds a key
+    # the mode is the plant side's: whether it holds a key (the lattice scheme's is the exchange's)
+    encrypted = leader.joints[0].plant.encrypted or lattice is not None
     theta_ref, omega_ref = _references(scenario, n)
     # each arm's plant sides' send and receive and the names messages give its joints, looked up once and not in
     # every period (the step is timed, and at small keys Python's look-ups are a visible part of it)
@@ -123,27 +133,31 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
         psi_l: list = []
         psi_f: list = []
         try:
-            for send, plain in zip(send_l, plain_l):
-                own_l.append(send(plain))
-            for send, plain in zip(send_f, plain_f):
-                own_f.append(send(plain))
-            # what each controller side receives besides its arm's own: the other arm's θ and τ̂e (its plant side
-            # checks the products against both)
-            other_l, other_f = [shared(o) for o in own_f], [shared(o) for o in own_l]
-            for j in range(n):  # every request leaves before any reply is awaited
-                ctrl_l[j].submit(own_l[j], other_l[j])
-                ctrl_f[j].submit(own_f[j], other_f[j])
-            for j in range(n):  # joint by joint, the leader's reply first (as _stopped_at counts them)
-                products = misses.collect(names_l[j], ctrl_l[j], k)
-                psi_l.append(admit_l[j](receive_l[j](products, other_l[j])) if products is not None else None)
-                products = misses.collect(names_f[j], ctrl_f[j], k)
-                psi_f.append(admit_f[j](receive_f[j](products, other_f[j])) if products is not None else None)
+            if lattice is not None:  # every joint of both arms in one ciphertext (roles/lattice_plant.py)
+                lattice.exchange(plain_l, plain_f, admit_l, admit_f, psi_l, psi_f)
+            else:
+                for send, plain in zip(send_l, plain_l):
+                    own_l.append(send(plain))
+                for send, plain in zip(send_f, plain_f):
+                    own_f.append(send(plain))
+                # what each controller side receives besides its arm's own: the other arm's θ and τ̂e (its plant
+                # side checks the products against both)
+                other_l, other_f = [shared(o) for o in own_f], [shared(o) for o in own_l]
+                for j in range(n):  # every request leaves before any reply is awaited
+                    ctrl_l[j].submit(own_l[j], other_l[j])
+                    ctrl_f[j].submit(own_f[j], other_f[j])
+                for j in range(n):  # joint by joint, the leader's reply first (as _stopped_at counts them)
+                    products = misses.collect(names_l[j], ctrl_l[j], k)
+                    psi_l.append(admit_l[j](receive_l[j](products, other_l[j])) if products is not None else None)
+                    products = misses.collect(names_f[j], ctrl_f[j], k)
+                    psi_f.append(admit_f[j](receive_f[j](products, other_f[j])) if products is not None else None)
         except SafeStop as stop:
             fall_back(arms, Ts)
             for side in arms:
                 side.stop(Ts)
             stop = stop.at(k)
-            raise (stop.of(_stopped_at(names, own_l, own_f, psi_l, psi_f)) if n > 1 else stop) from None
+            raise (stop.of(_stopped_at(names, own_l, own_f, psi_l, psi_f)) if n > 1 and lattice is None else stop) \
+                from None
         except ControllerLost:  # the last missed period, like the others; then the fallback, then zero current
             fall_back(arms, Ts)
             for side in arms:
@@ -165,11 +179,49 @@ def _saving_periods(scenario: Scenario, arms: list[RobotSide], ctrls: list[Any],
                 tau_l=float(tau_l[j]), tau_f=float(tau_f[j]),
                 current_l=output_or(psi_l[j], d.CURRENT_OUT, 0.0), current_f=output_or(psi_f[j], d.CURRENT_OUT, 0.0),
                 theta_ref=float(theta_ref[k * substeps, j]), wall=wall, own_l=plain_l[j], own_f=plain_f[j],
-                enc_theta_l=own_l[j][OWN_THETA] if encrypted else None,
-                enc_tau_l=own_l[j][OWN_TAU_EXT] if encrypted else None))
+                enc_theta_l=own_l[j][OWN_THETA] if encrypted and lattice is None else None,
+                enc_tau_l=own_l[j][OWN_TAU_EXT] if encrypted and lattice is None else None))
         leader.advance(k, psi_l, Ts)
         follower.advance(k, psi_f, Ts)
         yield steps
+
+
+def _lattice_supports(options: LoopOptions, controllers: ControllerFactory | None) -> None:
+    """What the lattice scheme's loop does not do yet, refused in one line before anything starts."""
+    if controllers is not None:
+        raise ParameterError("a lattice key's loop runs its controller side in this process only (so far)",
+                             "leave out «controller», or record with an ElGamal key")
+    if not options.shared_plant or options.sparse or options.randomness is not None:
+        raise ParameterError("a lattice key's loop takes one plant computer for both arms, dense Φ and no "
+                             "randomness file", "leave out «separate_plants», «sparse» and «randomness»")
+
+
+def _lattice_exchange(secret_key: Any, phis: list[np.ndarray], arms: list[RobotSide]) -> LatticeExchange:
+    from encmc_cli.roles.lattice_controller import LatticeControllerSide
+    from encmc_cli.roles.lattice_plant import LatticePlantSide
+
+    plant = LatticePlantSide(secret_key, phis, [joint.plant.psi_bounds for joint in arms[0].joints])
+    return LatticeExchange(plant, LatticeControllerSide(secret_key.public, plant.enc_phi))
+
+
+class LatticeExchange:
+    """A period's encrypted exchange on the lattice scheme: ξ of every joint of both arms from their own signals
+    (each arm's, then the other's θ and τ̂e, in XI_ORDER), one ciphertext to the controller side and its product
+    back, ψ checked and decrypted by :class:`~encmc_cli.roles.lattice_plant.LatticePlantSide` and admitted joint
+    by joint (leader first) as on ElGamal."""
+
+    def __init__(self, plant: Any, controller: Any) -> None:
+        self.plant, self.controller = plant, controller
+
+    def exchange(self, plain_l: list[np.ndarray], plain_f: list[np.ndarray], admit_l: list, admit_f: list,
+                 psi_l: list, psi_f: list) -> None:
+        xis = np.stack([np.stack([np.r_[own, other[SHARED]][XI_ORDER], np.r_[other, own[SHARED]][XI_ORDER]])
+                        for own, other in zip(plain_l, plain_f)])
+        self.controller.submit(self.plant.send(xis))
+        psi = self.plant.receive(self.controller.collect())
+        for j in range(len(plain_l)):
+            psi_l.append(admit_l[j](psi[j, 0]))
+            psi_f.append(admit_f[j](psi[j, 1]))
 
 
 def _stopped_at(names: list[list[str]], own_l: list, own_f: list, psi_l: list, psi_f: list) -> str:

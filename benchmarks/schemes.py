@@ -1,0 +1,117 @@
+"""ElGamal and the lattice scheme (CKKS, ckks-8192) side by side in one run: key generation, the key files'
+sizes, encryption and decryption, the controller step of both arms, and the plant side's whole exchange of a
+bilateral step (pack and encrypt ξ, the controller side's product, the check against the product computed again,
+the decryption and the sums), for one joint and six (`bench.py --only schemes`, or the full run).
+
+The lattice figures are the step's cryptography only, as the ElGamal ones beside them (bench.py's
+``elgamal_fast_step``, once per arm): neither includes the arm's simulation. The loops on the lattice scheme are
+not yet on main, so there is no recorded session to compare.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from encmc_cli.crypto import keyfiles
+from encmc_cli.crypto.lattice.keyfiles import save_lattice_key_pair
+from encmc_cli.crypto.lattice.secret import generate
+from encmc_cli.loops.arms import joint_bounds
+from encmc_cli.roles.lattice_controller import LatticeControllerSide
+from encmc_cli.roles.lattice_plant import LatticePlantSide
+from encmc_cli.roles.layout import XI_ORDER
+from encmc_cli.roles.plant import psi_bounds
+from encmc_cli.sim import design
+from encmc_cli.sim.scenarios import get_scenario
+
+
+def _median_ms(fn, repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        started = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - started)
+    return 1e3 * float(np.median(times))
+
+
+def bench_lattice(repeat: int) -> dict:
+    """The lattice scheme's figures (module docstring)."""
+    started = time.perf_counter()
+    sk = generate()
+    out: dict = {"scheme": "ckks", "parameters": sk.public.params.name, "poly_degree": sk.public.params.poly_degree,
+                 "modulus_bits": sk.public.params.log_q, "security_bits": 128,
+                 "keygen_ms": 1e3 * (time.perf_counter() - started)}
+    pk = sk.public
+    with tempfile.TemporaryDirectory() as folder:
+        pub, key = save_lattice_key_pair(sk, Path(folder) / "lat")
+        out["public_key_file_bytes"], out["secret_key_file_bytes"] = pub.stat().st_size, key.stat().st_size
+    values = np.random.default_rng(0).uniform(-1, 1, pk.slots)
+    ct = pk.encrypt(values)
+    out["encrypt_public_ms"] = _median_ms(lambda: pk.encrypt(values), repeat)
+    out["encrypt_symmetric_ms"] = _median_ms(lambda: sk.encrypt_symmetric(values), repeat)
+    out["decrypt_ms"] = _median_ms(lambda: sk.decrypt(ct), repeat)
+    out["product_relinearized_ms"] = _median_ms(lambda: pk.multiply(ct, ct), repeat)
+    out["product_ms"] = _median_ms(lambda: pk.multiply(ct, ct, relinearize=False), repeat)
+    out["ciphertext_bytes"] = len(pk.ciphertext_bytes(ct))
+    out["product_bytes"] = len(pk.ciphertext_bytes(pk.multiply(ct, ct, relinearize=False)))
+    scenario = get_scenario("free")
+    phi, bounds = design.controller_matrix(scenario.controller), psi_bounds(joint_bounds(scenario))
+    out["bilateral_exchange"] = []
+    for joints in (1, 6):
+        plant = LatticePlantSide(sk, [phi] * joints, [bounds] * joints)
+        controller = LatticeControllerSide(pk, plant.enc_phi)
+        xis = np.random.default_rng(1).uniform(-1e-3, 1e-3, (joints, 2, len(XI_ORDER)))
+        parts: dict[str, list[float]] = {"send_ms": [], "controller_ms": [], "receive_ms": []}
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            xi = plant.send(xis)
+            t1 = time.perf_counter()
+            reply = controller.times(xi)
+            t2 = time.perf_counter()
+            psi = plant.receive(reply)
+            t3 = time.perf_counter()
+            for name, (a, b) in zip(parts, ((t0, t1), (t1, t2), (t2, t3))):
+                parts[name].append(b - a)
+        assert np.allclose(psi, np.einsum("rc,jac->jar", phi, xis), atol=1e-4)
+        figures = {name: 1e3 * float(np.median(v)) for name, v in parts.items()}
+        figures["step_ms"] = sum(figures.values())
+        out["bilateral_exchange"].append({"joints": joints, **figures})
+    return out
+
+
+def bench_elgamal(bits: int, repeat: int) -> dict:
+    """ElGamal's figures beside them: key generation, key files, and the bilateral exchange (both arms' fast
+    controller steps, randomness made ahead, as a loop's idle time or worker makes it) for one joint and six."""
+    from bench import elgamal_fast_step, representative_xi
+
+    from encmc_cli.crypto import secret
+
+    started = time.perf_counter()
+    sk = secret.generate(bits)
+    out: dict = {"scheme": "elgamal", "bits": bits, "security_bits": {2048: 112, 3072: 128}.get(bits),
+                 "keygen_ms": 1e3 * (time.perf_counter() - started)}
+    with tempfile.TemporaryDirectory() as folder:
+        pub, key = keyfiles.save_key_pair(sk, Path(folder) / "k")
+        out["public_key_file_bytes"], out["secret_key_file_bytes"] = pub.stat().st_size, key.stat().st_size
+    phi, xi = design.controller_matrix(), representative_xi()
+    step, refill = elgamal_fast_step(sk, phi, xi, 1e6)
+    out["bilateral_exchange"] = []
+    for joints in (1, 6):
+        refill(11 * 2 * joints * (repeat + 1))  # every arm-joint's controller step, its randomness ready
+
+        def exchange(calls: int = 2 * joints) -> None:
+            for _ in range(calls):
+                step()
+
+        out["bilateral_exchange"].append({"joints": joints, "step_ms": _median_ms(exchange, repeat)})
+    return out
+
+
+def bench_schemes(quick: bool) -> dict:
+    """Both schemes in one run."""
+    repeat = 10 if quick else 40
+    return {"lattice": bench_lattice(repeat),
+            "elgamal": [bench_elgamal(2048, repeat), bench_elgamal(3072, max(5, repeat // 4))]}
