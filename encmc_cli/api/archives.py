@@ -10,7 +10,7 @@ from typing import Any
 
 from encmc_cli.api.keys import KeyLike, secret_key
 from encmc_cli.api.options import Outputs, PathLike, Remote, Trust, trust_parts
-from encmc_cli.errors import ArchiveError, EncmcError
+from encmc_cli.errors import ArchiveError, EncmcError, ParameterError
 from encmc_cli.infra.atomic import check_writable
 from encmc_cli.memory.export import export_format, write_table
 from encmc_cli.memory.joint_states import TOPIC, write_joint_states
@@ -122,6 +122,14 @@ def inspect(archive: PathLike, verify: bool = False, trust: list[PathLike] | tup
 
 
 def _inspect(archive: Path, verify: bool, trusted: list[str]) -> tuple[dict[str, Any], EncmcError | None]:
+    from encmc_cli.memory.packed import is_packed, open_packed_archive, packed_report
+
+    if is_packed(archive):  # the lattice scheme's (memory/packed.py): its own checks and report
+        try:
+            with open_packed_archive(archive) as packed:
+                return packed_report(packed), None
+        except ArchiveError as exc:
+            return {"path": str(archive), "checks": [{"name": "packed", "ok": False, "detail": exc.what}]}, exc
     opened, checks, failure = inspect_archive(archive)
     if opened is None:
         return {"path": None, "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in checks]}, failure
@@ -181,10 +189,12 @@ def export(archive: PathLike, key: KeyLike, out: PathLike | Outputs,
     target = Path(outputs.path)
     kind = export_format(target, file_format)
     check_writable(target, outputs.force, protect_keys=True, inputs=() if is_memory(archive) else (Path(archive),))
-    sk = secret_key(key)
+    sk = secret_key(key, lattice=True)
     keys, pin = trust_parts(trust)
-    with local_copy(archive, remote.memory_key, remote.identity) as local, open_trusted(local, keys, pin=pin) as opened:
-        data = decrypt_signals(opened, sk)
+    with local_copy(archive, remote.memory_key, remote.identity) as local, _opened_for_export(local, sk, keys, pin) \
+            as opened:
+        data = decrypt_signals(opened, sk) if getattr(sk, "scheme", None) != "ckks" else \
+            _decrypt_packed(opened, sk)
         units = {"t": "s", **{name: spec.unit for name, spec in opened.signals.items()}}
         result = {"path": str(target), "format": kind, "steps": opened.steps, "columns": list(data), "units": units}
         if kind != "mcap":
@@ -196,6 +206,25 @@ def export(archive: PathLike, key: KeyLike, out: PathLike | Outputs,
                  "units": "position rad, effort N m (the leader's θ and τ̂e, after the archive's edits)"}
         messages = write_joint_states(target, data, joints, about, outputs.force)
         return {**result, "topic": TOPIC, "messages": messages, "joints": joints}
+
+
+def _opened_for_export(local: Path, sk: Any, keys: list[str], pin: str | None) -> Any:
+    """The archive to decrypt: ElGamal's, trusted as ``keys`` and ``pin`` ask; or, with a lattice key, a packed one
+    (signatures and pins are not yet on that scheme: refused in one line where asked)."""
+    if getattr(sk, "scheme", None) != "ckks":
+        return open_trusted(local, keys, pin=pin)
+    if keys or pin is not None:
+        raise ParameterError("«trust» and «pin» are not yet on the lattice scheme's archives",
+                             "leave them out")
+    from encmc_cli.memory.packed import open_packed_archive
+
+    return open_packed_archive(local)
+
+
+def _decrypt_packed(opened: Any, sk: Any) -> dict[str, Any]:
+    from encmc_cli.roles.lattice_plant import decrypt_packed_signals
+
+    return decrypt_packed_signals(opened, sk)
 
 
 def list_archives(memory: str, remote: Remote = Remote()) -> list[dict[str, Any]]:

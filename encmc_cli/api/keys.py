@@ -343,24 +343,35 @@ def make_randomness(key: PublicKey | PathLike, out: PathLike, seconds: float, ra
             "seconds": round(time.perf_counter() - started, 3)}
 
 
-def secret_key(key: KeyLike) -> SecretKey:
+def secret_key(key: KeyLike, lattice: bool = False) -> Any:
     """``key`` itself, or read from its file (unsealed with its passphrase, where a :class:`KeyFile` gives one).
 
     Parameters
     ----------
-    key : SecretKey, path or KeyFile
+    key : SecretKey, LatticeSecretKey, path or KeyFile
         The key, its file, or its file and passphrase.
+    lattice : bool
+        Whether the caller takes a lattice key too (else such a key is refused in one line, naming its scheme).
 
     Returns
     -------
-    SecretKey
+    SecretKey or LatticeSecretKey
         The key pair.
     """
     if isinstance(key, SecretKey):
         return key
-    if isinstance(key, KeyFile):
-        return load_key(key.path, key.passphrase)
-    return load_key(key)
+    if getattr(key, "scheme", None) == "ckks":
+        if not lattice:
+            raise ParameterError("this takes an ElGamal key, and «key» is a lattice (ckks) key",
+                                 "pass an ElGamal key, or a command that takes lattice keys")
+        return key
+    path, passphrase = (key.path, key.passphrase) if isinstance(key, KeyFile) else (key, None)
+    if lattice:
+        from encmc_cli.crypto.lattice.keyfiles import key_scheme
+
+        if key_scheme(keyfiles.resolve_key_file(path, ".key")) == "ckks":
+            return load_lattice_key(path, passphrase)
+    return load_key(path, passphrase)
 
 
 def signer(sign_key: Signer | PathLike | None) -> Signer | None:

@@ -22,7 +22,8 @@ def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
         rows.append(("format", f"{report['format']} version {report['format_version']}"))
     if "key" in report:
         k = report["key"]
-        rows.append(("key", f"{k['group']}, {k['bits']} bits, fingerprint {k['fingerprint']}"))
+        rows.append(("key", f"CKKS {k['parameters']}, fingerprint {k['fingerprint']}" if k.get("scheme") == "ckks"
+                     else f"{k['group']}, {k['bits']} bits, fingerprint {k['fingerprint']}"))
     if "session" in report:
         sess = report["session"]
         rows.append(("session", f"scenario {sess.get('scenario')}, Ts {sess.get('Ts')} s, {sess.get('steps')} steps"))
@@ -32,6 +33,11 @@ def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
             rows.append(("bounds", f"|i| <= {sess['bounds_current']} A, |ω| <= {sess['bounds_omega']} rad/s, joint "
                                    "by joint"))
     for sig in report.get("signals", []):
+        if "blocks" in sig:  # a packed (lattice) archive's: steps per ciphertext, not gains
+            rows.append((f"signal {sig['name']}", f"[{sig['unit']}] bound {sig['bound']:.4g}, {sig['blocks']} "
+                                                  f"ciphertext(s) of {sig['block_steps']} steps, {sig['bytes']:,} "
+                                                  f"bytes, {sig['levels']} products left"))
+            continue
         rows.append((f"signal {sig['name']}", f"[{sig['unit']}] gain {sig['gain']:.6g}, bound {sig['bound']:.4g}, "
                                               f"headroom {sig['headroom_after_controller_bits']:.1f} bits "
                                               "after the controller's ⊗"))

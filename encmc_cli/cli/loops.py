@@ -96,7 +96,8 @@ def record(
         ("steps", f"{m['steps']} x {chosen.Ts * 1e3:g} ms ({m['steps'] * chosen.Ts:g} s)"),
         *([("seed", f"{m['seed']} (of the operator's trajectory; not stored in the archive)")]
           if m["seed"] is not None else []),
-        ("key", f"{m['bits']} bits, fingerprint {m['fingerprint'][:16]}…"),
+        ("key", (f"{m['bits']} bits" if "bits" in m else f"CKKS {m['parameters']}")
+         + f", fingerprint {m['fingerprint'][:16]}…"),
         ("loop wall time", f"{m['loop_seconds']:.2f} s (real time {chosen.steps * chosen.Ts:.1f} s)"),
         ("step latency", f"median {m['step_median_ms']:.3f} ms, p99 {m['step_p99_ms']:.3f} ms"),
         *_missed(m),

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from encmc_cli import __version__
+from encmc_cli.errors import ParameterError
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.loops.clock import REALTIME_WRITE_ROWS, RealtimeClock
@@ -23,13 +24,14 @@ from encmc_cli.loops.faults import ControllerFactory, MissedPeriods
 from encmc_cli.loops.arms import robot_joints
 from encmc_cli.loops.metrics import tracking_metrics
 from encmc_cli.loops.saving import run_saving, saving_steps
-from encmc_cli.loops.trace import TraceBuilder
+from encmc_cli.loops.trace import Step, TraceBuilder
 from encmc_cli.memory.format import HistoryEntry, Rows, SignalSpec, signal_name, utc_now, width
 from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.writer import write_archive
 from encmc_cli.results import Recording
 from encmc_cli.robots import Joint, Robot
 from encmc_cli.robots.registry import Opened, robot_name
+from encmc_cli.roles.layout import OWN_TAU_EXT, OWN_THETA
 from encmc_cli.roles.plant import LoopOptions
 from encmc_cli.sim.design import controller_matrix
 from encmc_cli.sim.scenarios import Scenario
@@ -98,6 +100,32 @@ def session_attributes(scenario: Scenario, joints: tuple[Joint, ...] | None = No
     }
 
 
+def _write_packed(out: Path, secret_key: Any, session: dict[str, Any], signals: list[SignalSpec],
+                  history: list[HistoryEntry], builders: list[TraceBuilder], loop: Iterator[list[Step]],
+                  on_step: Callable[[int], None] | None, force: bool) -> dict[str, Any]:
+    """The lattice scheme's archive (memory/packed.py): the loop run to its end, each joint's θ̃_l and τ̂e_l kept
+    here (the plant side's own values, in this process's memory only), then encrypted BLOCK_STEPS steps to a
+    ciphertext and written. ``signals``: ElGamal's specs of the same signals (names, units, declared bounds)."""
+    from encmc_cli.memory.packed import BLOCK_STEPS, PackedSignal, write_packed_archive
+
+    values: list[list[tuple[float, float]]] = [[] for _ in builders]
+    for period in loop:
+        for builder, kept, step in zip(builders, values, period):
+            builder.add(step)
+            kept.append((float(step.own_l[OWN_THETA]), float(step.own_l[OWN_TAU_EXT])))
+        if on_step:
+            on_step(period[0].k)
+    specs, blocks = [], {}
+    for spec in signals:  # θ then τ̂e of each joint, in the joints' order
+        series = np.array(values[spec.index // len(STORED)])[:, spec.index % len(STORED)]
+        specs.append(PackedSignal(spec.name, spec.index, spec.unit, spec.description, spec.bound, spec.joint,
+                                  BLOCK_STEPS, secret_key.public.params.levels))
+        blocks[spec.name] = [secret_key.encrypt_symmetric_bytes(series[start:start + BLOCK_STEPS])
+                             for start in range(0, len(series), BLOCK_STEPS)]
+    return write_packed_archive(out, secret_key.public, {**session, "steps": len(values[0])}, specs, history,
+                                blocks, force=force)
+
+
 def record_session(
     scenario: Scenario,
     secret_key: SecretKey,
@@ -124,7 +152,8 @@ def record_session(
     joints = tuple(robots[0].joints) if robots else robot_joints(scenario)
     builders = [TraceBuilder(scenario) for _ in joints]
     misses = MissedPeriods(options.max_misses)
-    w = width(secret_key.public)
+    packed = getattr(secret_key, "scheme", "elgamal") != "elgamal"
+    w = 0 if packed else width(secret_key.public)
     loop = saving_steps(scenario, secret_key, options, clock, controllers, misses, robots)
 
     def blocks() -> Iterator[Rows]:
@@ -146,11 +175,18 @@ def record_session(
         # a named driver's (robots.registry) is stored as driver:NAME, so that a replay can say which to name
         session["robot"] = robot_name(robots[0]) if isinstance(robots[0], Opened) else EXTERNAL_ROBOT
         session.pop("robot_digest", None)
+    if packed and (sign is not None or writer is not write_archive):
+        raise ParameterError("a lattice key's recording is written to a file, unsigned (so far)",
+                             "leave out «sign_key» and the memory address, or record with an ElGamal key")
     # the loop owns a randomness worker, controller sessions and the robots: released when the write ends, however
     # it ends (a full disk, Ctrl-C, a memory service gone), not whenever the traceback that holds it is collected
     with contextlib.closing(loop):
-        written = writer(out, secret_key.public, session, signal_specs(scenario, joints), history, blocks(),
-                         force=force, sign=sign, write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
+        if packed:
+            written = _write_packed(out, secret_key, session, signal_specs(scenario, joints), history, builders,
+                                    loop, on_step, force)
+        else:
+            written = writer(out, secret_key.public, session, signal_specs(scenario, joints), history, blocks(),
+                             force=force, sign=sign, write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
     traces = [builder.finish() for builder in builders]
     # The same session in plaintext (cheap: no crypto) shows what quantization and encryption changed.
     # (not for robots of one's own: a real arm's run cannot be repeated)
@@ -167,7 +203,8 @@ def record_session(
         "scenario": scenario.name,
         "steps": written["steps"],
         "Ts": scenario.Ts,
-        "bits": secret_key.public.group.bits,
+        **({"scheme": "ckks", "parameters": secret_key.public.params.name} if packed
+           else {"bits": secret_key.public.group.bits}),
         "fingerprint": secret_key.public.fingerprint,
         "content_digest": written["content_digest"],
         "recording_id": session["recording_id"],

@@ -28,6 +28,7 @@ from encmc_cli.crypto.public import SECURE_BITS, PublicKey, public_key_from_fiel
 from encmc_cli.errors import ArchiveError, EncmcError, ParameterError, WeakKeyWarning
 from encmc_cli.memory.format import (FORMAT, PIN_ROWS, SCHEME, VERSION, Check, Rows, SignalSpec, chunk_size,
                                      content_digest, from_rows, plain, rows_digest, signal_name, stream_keys, width)
+from encmc_cli.memory.opened import OpenedArchive
 from encmc_cli.memory.provenance import (EntryReport, entry_digest, history_failure, newest_entry_report,
                                          verify_history)
 from encmc_cli.memory.validation import (MAX_HISTORY_ROWS, REQUIRED, REQUIRED_SIGNAL, broken_history_entry,
@@ -50,44 +51,21 @@ def _pin_digests(rows: np.ndarray) -> list[bytes]:
             for i in range(0, len(rows), PIN_ROWS)]
 
 
-class Archive:
+class Archive(OpenedArchive):
     """An open archive: metadata parsed and checked, ciphertexts read on demand in chunks.
 
     Use :func:`open_archive`; ``checks`` lists what was verified, in order.
     """
 
     def __init__(self, path: Path, f: h5py.File) -> None:
-        self.path = path
-        self._f = f
-        self.checks: list[Check] = []
+        super().__init__(path, f)
         self.public_key: PublicKey | None = None
-        self.session: dict[str, Any] = {}
         self.signals: dict[str, SignalSpec] = {}
         self.history: list[dict[str, Any]] = []
         #: After a verified pass over the content: SHA-256 of each signal's data (in signal order), and of each
         #: PIN_ROWS-row block of it, so that later reads can be checked against what was verified.
         self.data_hashes: list[str] | None = None
         self._pins: dict[str, list[bytes]] = {}
-
-    def close(self) -> None:
-        self._f.close()
-
-    def __enter__(self) -> Archive:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    @property
-    def steps(self) -> int:
-        return int(self.session["steps"])
-
-    def _fail(self, check: str, what: str, fix: str) -> None:
-        self.checks.append(Check(check, False, what))
-        raise ArchiveError(f"{self.path}: {what}", fix)
-
-    def _pass(self, check: str, detail: str) -> None:
-        self.checks.append(Check(check, True, detail))
 
     # -- the checks, in the order a reader must run them (archives/README.md, "Validation")
 
@@ -99,6 +77,11 @@ class Archive:
         version = plain(f.attrs.get("format_version"))
         if not isinstance(version, int):
             self._fail("format", "the format version is missing", "the file is damaged")
+        key = f.get("key")
+        if version == 5 and isinstance(key, h5py.Group) and plain(key.attrs.get("scheme")) == "ckks":
+            # memory/packed.py's: the lattice scheme's
+            self._fail("format", "a lattice (CKKS) archive (format version 5): this takes an ElGamal archive",
+                       "use a command that takes lattice archives (inspect, export)")
         if version > VERSION:
             self._fail("format", f"archive format version {version} is newer than this encmc reads ({VERSION})",
                        "upgrade encmc")

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from encmc_cli.crypto.lattice.secret import LatticeSecretKey
-from encmc_cli.errors import SafeStop
+from encmc_cli.errors import KeyFileError, SafeStop
 from encmc_cli.roles.layout import LATTICE_ROW_SLOTS, lattice_row_blocks
 from encmc_cli.roles.plant import DEVIATED, _check_bounds
 from encmc_cli.sim.design import PSI_NAMES
@@ -73,3 +73,17 @@ class LatticePlantSide:
             for arm in range(2):
                 _check_bounds(psi[j, arm], self.psi_bounds[j], PSI_NAMES)
         return psi
+
+
+def decrypt_packed_signals(archive: Any, secret_key: LatticeSecretKey) -> dict[str, np.ndarray]:
+    """{"t": ..., signal: values} of a packed archive (memory/packed.py), every block decrypted (flooded) and cut
+    to the session's steps; refused unless ``secret_key`` is the archive's."""
+    if secret_key.public.fingerprint != archive.fingerprint:
+        raise KeyFileError(f"the key (fingerprint {secret_key.public.fingerprint[:16]}…) is not the archive's "
+                           f"({archive.fingerprint[:16]}…)", "use the secret key the archive was recorded with")
+    out: dict[str, np.ndarray] = {"t": np.arange(archive.steps) * float(archive.session["Ts"])}
+    for name, spec in sorted(archive.signals.items(), key=lambda item: item[1].index):
+        parts = [secret_key.decrypt(secret_key.public.ciphertext_from_bytes(data), spec.block_steps)
+                 for data in archive.block_bytes(name)]
+        out[name] = np.concatenate(parts)[: archive.steps]
+    return out

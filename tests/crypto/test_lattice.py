@@ -147,7 +147,7 @@ def test_key_files_round_trip_and_keep_the_secret_private(sk, tmp_path) -> None:
     data = json.loads(key.read_text())
     assert data["scheme"] == "ckks" and bytes.fromhex(data["seed"]) == sk.seed and len(key.read_bytes()) < 2000
     assert "seed" not in json.loads(pub.read_text())  # the public file has no secret
-    assert key_scheme(pub) == key_scheme(key) == "ckks" and key_scheme(tmp_path / "lab.pub") == "ckks"
+    assert key_scheme(pub) == key_scheme(key) == "ckks"
     assert load_lattice_secret_key(key).public.fingerprint == sk.public.fingerprint
     assert load_lattice_public_key(pub).fingerprint == sk.public.fingerprint
     with pytest.raises(KeyFileError, match="a secret key; a public key is read from PREFIX.pub"):

@@ -67,9 +67,10 @@ def save_lattice_key_pair(sk: LatticeSecretKey, prefix: str | os.PathLike[str], 
 
 
 def key_scheme(path: str | os.PathLike[str]) -> str:
-    """``"elgamal"`` or ``"ckks"``: the scheme of the key file at ``path`` (a public one, or the public fields of
-    a secret one, read with a public file's checks)."""
-    data = read_key_json(Path(path), private=False)
+    """``"elgamal"`` or ``"ckks"``: the scheme of the key file at ``path`` (a secret one, ``.key``, read with a
+    secret file's checks of owner and mode)."""
+    path = Path(path)
+    data = read_key_json(path, private=path.suffix != ".pub")
     scheme = data.get("scheme", "elgamal")
     if scheme not in ("elgamal", SCHEME):
         raise KeyFileError(f"{path}: unknown scheme {scheme!r}", "upgrade encmc or make a new key")

@@ -43,6 +43,11 @@ class LatticeSecretKey:
             values = values + np.random.default_rng(secrets.randbits(128)).normal(0.0, flooding, len(values))
         return values
 
+    def encrypt_symmetric_bytes(self, values: np.ndarray) -> bytes:
+        """Enc(values) under the secret key, serialized in SEAL's seeded form (half of the polynomials are given
+        by a seed): what an archive stores; loaded, it is an ordinary ciphertext."""
+        return to_bytes(self._symmetric.encrypt_symmetric(self.public.encode(values)))
+
     def encrypt_symmetric(self, values: np.ndarray) -> Any:
         """Enc(values) under the secret key: the same ciphertext form as :meth:`LatticePublicKey.encrypt`; the
         plant side's own (an archive's rows)."""

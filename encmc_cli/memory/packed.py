@@ -1,0 +1,242 @@
+"""Archives on the lattice scheme (format version 5): each signal stored packed, many steps per ciphertext.
+
+A CKKS ciphertext holds 4096 values, so an archive stores each signal (θ_l, τ̂e_l of every joint) as blocks of
+:data:`BLOCK_STEPS` consecutive steps, one ciphertext each, the upper half of its slots zero (room for filters
+and shifts over time that do not wrap a block's end onto its start). A 15-s session at 50 Hz is one ciphertext
+per signal. Layout (archives/README.md, "Version 5"):
+
+- root attributes as every version's (``format``, ``format_version`` = 5, ``created_by``, ``complete``,
+  ``content_digest``);
+- ``key``: ``scheme`` = "ckks", ``parameters``, ``primes`` (hex, comma-separated) and ``fingerprint``; not the
+  evaluation keys (megabytes): a keyless edit takes the public key file;
+- ``session``: as every version's;
+- ``signals/NAME``: the signal's attributes (``unit``, ``description``, ``bound``, ``joint``, ``index``,
+  ``block_steps``, ``levels``: the products its ciphertexts still allow) and two datasets, ``ciphertexts`` (the
+  blocks' serializations, one after the other, uint8) and ``offsets`` (int64, blocks + 1), both checksummed;
+- ``history/NNNN``: each edit's attributes.
+
+The guarantees are those of every version: published under its name only when whole (``atomic_output``, the
+``complete`` mark last), the content digest over every object (:func:`~encmc_cli.memory.format.content_digest`),
+nothing of the motion in plaintext. Written by :func:`write_packed_archive`, read by :class:`PackedArchive`.
+"""
+
+from __future__ import annotations
+
+import errno
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from encmc_cli import __version__
+from encmc_cli.errors import ArchiveError
+from encmc_cli.infra import interrupts
+from encmc_cli.infra.atomic import atomic_output
+from encmc_cli.memory.format import FORMAT, JOINT_NAME, HistoryEntry, content_digest, plain, set_attr
+from encmc_cli.memory.hdf5io import LIBVER, WriteThrough
+from encmc_cli.memory.opened import OpenedArchive
+
+PACKED_VERSION = 5
+PACKED_SCHEME = "ckks"
+#: Steps per ciphertext: half of ckks-8192's 4096 slots (the other half zero).
+BLOCK_STEPS = 2048
+#: The largest block a reader takes (a ckks-8192 ciphertext at its top level is about 400 KB).
+MAX_BLOCK_BYTES = 4 << 20
+
+
+@dataclass(frozen=True)
+class PackedSignal:
+    """A stored signal of a packed archive."""
+
+    name: str
+    index: int
+    unit: str
+    description: str
+    bound: float
+    joint: str
+    block_steps: int = BLOCK_STEPS
+    levels: int = 2
+
+
+def write_packed_archive(final: str | Path, public: Any, session: dict[str, Any], signals: list[PackedSignal],
+                         history: list[HistoryEntry], blocks: dict[str, list[bytes]], force: bool = False
+                         ) -> dict[str, Any]:
+    """Write a packed archive atomically: ``blocks[name]`` are the serialized ciphertexts of signal ``name``, in
+    time order, each :attr:`PackedSignal.block_steps` steps (the last one fewer). Returns (path, steps, digest).
+    If anything fails, nothing appears under ``final``."""
+    steps = int(session["steps"])
+    for spec in signals:
+        if not JOINT_NAME.fullmatch(spec.joint):
+            raise ArchiveError(f"signal {spec.name}: joint name {spec.joint[:70]!r} is not 1 to 64 letters, digits, _ "
+                               "or -", "name the robot's joints so")
+        if len(blocks[spec.name]) != -(-steps // spec.block_steps):
+            raise ArchiveError(f"signal {spec.name}: {len(blocks[spec.name])} blocks for {steps} steps",
+                               "a bug: the blocks do not cover the session")
+    with atomic_output(final, force=force) as tmp, WriteThrough(tmp) as disk, interrupts.deferred():
+        with h5py.File(disk, "w", libver=LIBVER) as f:
+            for name, value in (("format", FORMAT), ("format_version", PACKED_VERSION),
+                                ("created_by", f"encmc {__version__}"), ("complete", False)):
+                set_attr(f, name, value)
+            key = f.create_group("key")
+            for name, value in (("scheme", PACKED_SCHEME), ("parameters", public.params.name),
+                                ("primes", ",".join(hex(p) for p in public.primes)),
+                                ("fingerprint", public.fingerprint)):
+                set_attr(key, name, value)
+            sess = f.create_group("session")
+            for name, value in session.items():
+                set_attr(sess, name, value)
+            group = f.create_group("signals")
+            for spec in signals:
+                interrupts.check()
+                disk.check()
+                g = group.create_group(spec.name)
+                for name in ("unit", "description", "bound", "joint", "index", "block_steps", "levels"):
+                    set_attr(g, name, getattr(spec, name))
+                data = b"".join(blocks[spec.name])
+                offsets = np.cumsum([0] + [len(b) for b in blocks[spec.name]], dtype=np.int64)
+                g.create_dataset("ciphertexts", data=np.frombuffer(data, dtype=np.uint8), fletcher32=True,
+                                 chunks=(min(len(data), 1 << 20),))
+                g.create_dataset("offsets", data=offsets, fletcher32=True)
+            hist = f.create_group("history")
+            for n, entry in enumerate(history):
+                h = hist.create_group(f"{n:04d}")
+                for name, value in entry.attrs.items():
+                    set_attr(h, name, value)
+            digest = content_digest(f)
+            set_attr(f, "content_digest", digest)
+            set_attr(f, "complete", True)  # last: an archive without it was never finished
+        disk.check(settle=True)
+        interrupts.check()
+    return {"path": str(final), "steps": steps, "content_digest": digest}
+
+
+def is_packed(path: str | Path) -> bool:
+    """Whether ``path`` is an HDF5 archive of format version 5 (the lattice scheme's); False for anything else
+    (which the reader of that kind then refuses in its own words)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return plain(f.attrs.get("format_version")) == PACKED_VERSION
+    except (OSError, ValueError):
+        return False
+
+
+class PackedArchive(OpenedArchive):
+    """An open packed archive, checked (:func:`open_packed_archive`): ``session``, ``signals``, ``fingerprint``,
+    ``parameters`` and each signal's ciphertext blocks (:meth:`block_bytes`)."""
+
+    def __init__(self, path: Path, f: h5py.File) -> None:
+        super().__init__(path, f)
+        self.signals: dict[str, PackedSignal] = {}
+        self.history: list[dict[str, Any]] = []
+        self.scheme = PACKED_SCHEME
+
+    def verify(self) -> None:
+        """Every check, in order: format, complete mark, structure, key, signals, content digest."""
+        f = self._f
+        if plain(f.attrs.get("format")) != FORMAT or plain(f.attrs.get("format_version")) != PACKED_VERSION:
+            self._fail("format", "not a packed (lattice) archive", "pass a file recorded with a lattice key")
+        self._pass("format", f"{FORMAT} version {PACKED_VERSION}")
+        if not bool(f.attrs.get("complete", False)):
+            self._fail("complete", "the archive is incomplete (its writer never finished)",
+                       "record it again; the original was never stored under this name by encmc")
+        self._pass("complete", "complete mark present")
+        for group in ("key", "session", "signals", "history"):
+            if not isinstance(f.get(group), h5py.Group):
+                self._fail("structure", f"group '{group}' is missing", "the file is damaged or not encmc's")
+        key = {name: plain(f["key"].attrs[name]) for name in f["key"].attrs}
+        if key.get("scheme") != PACKED_SCHEME or not all(isinstance(key.get(n), str) for n in
+                                                           ("parameters", "primes", "fingerprint")):
+            self._fail("key", "the key group does not name a CKKS key", "the file is damaged")
+        self.parameters, self.fingerprint = key["parameters"], key["fingerprint"]
+        self.session = {name: plain(f["session"].attrs[name]) for name in f["session"].attrs}
+        steps = self.session.get("steps")
+        if type(steps) is not int or steps < 1:
+            self._fail("structure", "the session's step count is missing or invalid", "the file is damaged")
+        self._pass("key", f"CKKS {self.parameters}, fingerprint {self.fingerprint}")
+        for name in sorted(f["signals"]):
+            g = f["signals"][name]
+            attrs = {n: plain(g.attrs[n]) for n in g.attrs}
+            try:
+                spec = PackedSignal(name, int(attrs["index"]), str(attrs["unit"]), str(attrs["description"]),
+                                    float(attrs["bound"]), str(attrs["joint"]), int(attrs["block_steps"]),
+                                    int(attrs["levels"]))
+            except (KeyError, TypeError, ValueError):
+                self._fail("signals", f"signal '{name}' lacks its attributes", "the file is damaged")
+            data, offsets = g.get("ciphertexts"), g.get("offsets")
+            blocks = -(-steps // max(spec.block_steps, 1))
+            if not (isinstance(data, h5py.Dataset) and isinstance(offsets, h5py.Dataset) and data.ndim == 1
+                    and data.dtype == np.uint8 and offsets.shape == (blocks + 1,) and offsets.dtype == np.int64):
+                self._fail("signals", f"signal '{name}': its datasets are not {blocks} blocks of ciphertexts",
+                           "the file is damaged")
+            cuts = offsets[()]
+            if not (cuts[0] == 0 and cuts[-1] == data.shape[0] and np.all(np.diff(cuts) > 0)
+                    and np.all(np.diff(cuts) <= MAX_BLOCK_BYTES)):
+                self._fail("signals", f"signal '{name}': its block offsets are inconsistent", "the file is damaged")
+            self.signals[name] = spec
+        if not self.signals:
+            self._fail("signals", "the archive stores no signal", "the file is damaged")
+        self._pass("signals", f"{len(self.signals)} signals of {steps} steps, "
+                              f"{-(-steps // BLOCK_STEPS)} ciphertext(s) each")
+        self.history = [{n: plain(f["history"][e].attrs[n]) for n in f["history"][e].attrs}
+                        for e in sorted(f["history"])]
+        stored = plain(f.attrs.get("content_digest"))
+        try:
+            actual = content_digest(f)
+        except OSError:  # a checksum (fletcher32) failed while reading
+            self._fail("content", "a dataset fails its checksum (the file is damaged)", "restore it from a copy")
+        if stored != actual:
+            self._fail("content", "the content digest does not match (the archive was altered or damaged)",
+                       "restore it from a copy, or record it again")
+        self._pass("content", f"content digest {actual[:16]}… matches")
+
+    def block_bytes(self, name: str) -> list[bytes]:
+        """Signal ``name``'s ciphertext blocks, serialized, in time order."""
+        g = self._f["signals"][name]
+        data, cuts = g["ciphertexts"], g["offsets"][()]
+        return [data[int(a):int(b)].tobytes() for a, b in zip(cuts[:-1], cuts[1:])]
+
+    @property
+    def digest(self) -> str:
+        return str(plain(self._f.attrs.get("content_digest")))
+
+
+def packed_report(archive: PackedArchive) -> dict[str, Any]:
+    """What ``encmc inspect`` shows of a packed archive (its JSON), after its checks."""
+    signals = []
+    for name, spec in sorted(archive.signals.items(), key=lambda item: item[1].index):
+        g = archive._f["signals"][name]
+        signals.append({"name": name, "unit": spec.unit, "description": spec.description, "bound": spec.bound,
+                        "joint": spec.joint, "block_steps": spec.block_steps, "levels": spec.levels,
+                        "blocks": int(g["offsets"].shape[0] - 1), "bytes": int(g["ciphertexts"].shape[0])})
+    return {"path": str(archive.path), "format": FORMAT, "format_version": PACKED_VERSION,
+            "key": {"scheme": PACKED_SCHEME, "parameters": archive.parameters, "fingerprint": archive.fingerprint},
+            "session": archive.session, "signals": signals, "history": archive.history,
+            "size_bytes": archive.path.stat().st_size,
+            "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in archive.checks]}
+
+
+def open_packed_archive(path: str | Path) -> PackedArchive:
+    """Open and verify a packed archive; every problem is an ArchiveError naming the file and what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise ArchiveError(f"archive {path} does not exist or is not a regular file", "check the path")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        if exc.errno == errno.EAGAIN:
+            raise ArchiveError(f"{path} is in use", "wait until it has finished") from None
+        raise ArchiveError(f"{path} is not an HDF5 file (or is damaged)",
+                           "pass an archive recorded with a lattice key") from None
+    archive = PackedArchive(path, f)
+    try:
+        archive.verify()
+    except BaseException:
+        archive.close()
+        raise
+    return archive
+
+
+__all__ = ["BLOCK_STEPS", "PACKED_VERSION", "PackedArchive", "PackedSignal", "is_packed", "open_packed_archive",
+           "packed_report", "write_packed_archive"]

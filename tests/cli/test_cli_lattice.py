@@ -1,0 +1,82 @@
+"""The lattice scheme end to end, as a user runs it: keygen, record (a packed archive, format version 5), inspect,
+export; the archive smaller than ElGamal's of the same session; alterations and the commands that do not take
+such an archive yet refused in one line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_encmc
+
+
+@pytest.fixture(scope="module")
+def lattice_run(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("lattice")
+    assert run_encmc("keygen", "--scheme", "lattice", "--out", str(folder / "lat")).returncode == 0
+    assert run_encmc("keygen", "--scheme", "lattice", "--out", str(folder / "other")).returncode == 0
+    proc = run_encmc("record", "--key", str(folder / "lat.key"), "--scenario", "contact", "--duration", "3",
+                     "--seed", "7", "--out", str(folder / "c.h5"), "--json", "--truth", str(folder / "t.npz"))
+    assert proc.returncode == 0, proc.stderr
+    (folder / "record.json").write_text(proc.stdout)
+    return folder
+
+
+def test_record_writes_a_packed_archive_that_inspect_checks_and_export_decrypts(lattice_run: Path) -> None:
+    folder = lattice_run
+    rec = json.loads((folder / "record.json").read_text())
+    assert rec["scheme"] == "ckks" and rec["steps"] == 150 and rec["max_deviation_from_plaintext"] < 2e-3
+    proc = run_encmc("inspect", str(folder / "c.h5"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert report["format_version"] == 5 and report["key"]["scheme"] == "ckks"
+    assert report["key"]["fingerprint"] == rec["fingerprint"] and all(c["ok"] for c in report["checks"])
+    assert [s["name"] for s in report["signals"]] == ["theta", "tau_ext"] and report["signals"][0]["blocks"] == 1
+    with h5py.File(folder / "c.h5") as f:  # nothing of the motion in plaintext: only ciphertexts and metadata
+        assert set(f["signals/theta"]) == {"ciphertexts", "offsets"}
+    proc = run_encmc("export", str(folder / "c.h5"), "--key", str(folder / "lat.key"), "--out",
+                     str(folder / "c.npz"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    data, truth = np.load(folder / "c.npz"), np.load(folder / "t.npz")
+    assert data["theta"].shape == (150,)
+    # the leader's angle as its encoder read it (the truth's within its resolution) and τ̂e as estimated
+    assert np.max(np.abs(data["theta"] - truth["theta_l"])) < 2e-3
+    assert np.max(np.abs(data["tau_ext"])) < 3.0
+
+
+def test_the_packed_archive_is_smaller_than_elgamals(lattice_run: Path, tmp_path: Path) -> None:
+    """15 s at 50 Hz is one ciphertext per signal (about 160 KB each, seeded); ElGamal's 2048-bit rows are 512
+    bytes a step per signal, with chunk padding."""
+    assert run_encmc("keygen", "--out", str(tmp_path / "eg")).returncode == 0
+    for name, key in (("eg.h5", tmp_path / "eg.key"), ("lat.h5", lattice_run / "lat.key")):
+        proc = run_encmc("record", "--key", str(key), "--scenario", "free", "--out", str(tmp_path / name))
+        assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "lat.h5").stat().st_size < (tmp_path / "eg.h5").stat().st_size
+
+
+def test_an_altered_packed_archive_is_refused(lattice_run: Path, tmp_path: Path) -> None:
+    altered = tmp_path / "altered.h5"
+    altered.write_bytes((lattice_run / "c.h5").read_bytes())
+    with h5py.File(altered, "r+") as f:
+        data = f["signals/theta/ciphertexts"]
+        data[1000] = (int(data[1000]) + 1) % 256  # rewritten through HDF5: its checksum is right, the digest not
+    for command in (["inspect", str(altered)], ["export", str(altered), "--key", str(lattice_run / "lat.key"),
+                                                "--out", str(tmp_path / "x.csv")]):
+        assert_one_line_error(run_encmc(*command), "content digest does not match")
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_the_wrong_key_and_the_commands_that_take_no_packed_archive_are_refused(lattice_run: Path,
+                                                                                  tmp_path: Path) -> None:
+    archive, out = str(lattice_run / "c.h5"), str(tmp_path / "x.h5")
+    assert_one_line_error(run_encmc("export", archive, "--key", str(lattice_run / "other.key"), "--out",
+                                    str(tmp_path / "x.csv")), "is not the archive's")
+    for command in (["scale", archive, "--alpha", "2,1", "--out", out], ["retime", archive, "--factor", "2", "--out",
+                                                                        out]):
+        assert_one_line_error(run_encmc(*command), "a lattice (CKKS) archive (format version 5)")
+    assert_one_line_error(run_encmc("record", "--key", str(lattice_run / "lat.key"), "--controller",
+                                    "tcp://127.0.0.1:9", "--out", out), "runs its controller side in this process")
+    assert not Path(out).exists()
