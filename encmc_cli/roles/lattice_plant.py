@@ -42,7 +42,8 @@ class LatticePlantSide:
         self._used = self.blocks.size * LATTICE_ROW_SLOTS
         packed = np.zeros(self._used)
         packed[self._columns] = np.stack([np.stack([phi, phi]) for phi in self.phis]).reshape(-1)
-        self.enc_phi = secret_key.encrypt_symmetric(packed)  # sent once to the controller side
+        # one product a step: both operands at the lowest level that allows it (a third less of everything)
+        self.enc_phi = secret_key.encrypt_symmetric(packed, level=1)  # sent once to the controller side
         self._sent: Any = None
 
     def pack(self, xis: np.ndarray) -> np.ndarray:
@@ -54,7 +55,7 @@ class LatticePlantSide:
 
     def send(self, xis: np.ndarray) -> Any:
         """Enc(ξ) of this step, packed; kept to check the reply with."""
-        self._sent = self._secret_key.encrypt_symmetric(self.pack(xis))
+        self._sent = self._secret_key.encrypt_symmetric(self.pack(xis), level=1)
         return self._sent
 
     def receive(self, reply: Any) -> np.ndarray:

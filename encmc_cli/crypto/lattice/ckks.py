@@ -146,18 +146,31 @@ class LatticePublicKey:
 
     # --- encoding and encryption ---------------------------------------------------------------------------
 
-    def encode(self, values: np.ndarray, like: Any | None = None) -> Any:
-        """A plaintext of ``values`` (padded with zeros to the slots) at the scale, at ``like``'s level."""
+    def encode(self, values: np.ndarray, like: Any | None = None, level: int | None = None) -> Any:
+        """A plaintext of ``values`` (the slots beyond them zero) at the scale: at ``like``'s level, else at
+        ``level`` (products it allows), else at the top."""
         sa = sealapi()
-        x = self._packed(values)
+        x = self._checked(values).tolist()  # only the values: SEAL pads with zeros (a list of all slots costs more)
         plain = sa.Plaintext()
-        if like is None:
-            self.encoder.encode(x.tolist(), self.scale, plain)
+        if like is not None:
+            self.encoder.encode(x, like.parms_id(), self.scale, plain)
+        elif level is not None:
+            self.encoder.encode(x, self.parms_at(level), self.scale, plain)
         else:
-            self.encoder.encode(x.tolist(), like.parms_id(), self.scale, plain)
+            self.encoder.encode(x, self.scale, plain)
         return plain
 
-    def _packed(self, values: np.ndarray) -> np.ndarray:
+    def parms_at(self, level: int) -> Any:
+        """The parameters' id at ``level`` (0 to the set's levels): a ciphertext there allows ``level`` products,
+        and costs less the lower it is."""
+        data = self.context.first_context_data()
+        while data is not None and data.chain_index() > level:
+            data = data.next_context_data()
+        if data is None or data.chain_index() != level or level < 0:
+            raise ValueError(f"level {level} is not within 0 to {self.params.levels}")
+        return data.parms_id()
+
+    def _checked(self, values: np.ndarray) -> np.ndarray:
         x = np.asarray(values, dtype=float).reshape(-1)
         if len(x) > self.slots:
             raise ValueError(f"{len(x)} values do not fit a ciphertext's {self.slots} slots")
@@ -166,15 +179,14 @@ class LatticePublicKey:
         if len(x) and float(np.max(np.abs(x))) >= self.params.magnitude_bound:
             raise ValueError(f"a value of magnitude {float(np.max(np.abs(x))):.3g} does not fit the scheme's "
                              f"bound {self.params.magnitude_bound:.3g}")
-        out = np.zeros(self.slots)
-        out[: len(x)] = x
-        return out
+        return x
 
-    def encrypt(self, values: np.ndarray) -> Any:
-        """Enc(values) under the public key, packed from slot 0 (the rest zero)."""
+    def encrypt(self, values: np.ndarray, level: int | None = None) -> Any:
+        """Enc(values) under the public key, packed from slot 0 (the rest zero), at ``level`` (default: the top;
+        a lower one is smaller and its products cheaper)."""
         sa = sealapi()
         ct = sa.Ciphertext()
-        self._encryptor.encrypt(self.encode(values), ct)
+        self._encryptor.encrypt(self.encode(values, level=level), ct)
         return ct
 
     # --- the evaluations: no secret --------------------------------------------------------------------------
@@ -252,7 +264,7 @@ class LatticePublicKey:
         if weights.is_zero():
             # SEAL refuses a product that is zero in every slot (it would carry no randomness: a "transparent"
             # ciphertext); weights that encode to zero are public, so is the product: a fresh Enc(0) at its level
-            self._encryptor.encrypt(self.encode(np.zeros(1)), out)
+            self._encryptor.encrypt(self.encode(np.zeros(1), like=a), out)
             after = self.context.get_context_data(a.parms_id()).next_context_data().parms_id()
             self.evaluator.mod_switch_to_inplace(out, after)
         else:

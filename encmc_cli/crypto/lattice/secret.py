@@ -43,17 +43,17 @@ class LatticeSecretKey:
             values = values + np.random.default_rng(secrets.randbits(128)).normal(0.0, flooding, len(values))
         return values
 
-    def encrypt_symmetric_bytes(self, values: np.ndarray) -> bytes:
+    def encrypt_symmetric_bytes(self, values: np.ndarray, level: int | None = None) -> bytes:
         """Enc(values) under the secret key, serialized in SEAL's seeded form (half of the polynomials are given
         by a seed): what an archive stores; loaded, it is an ordinary ciphertext."""
-        return to_bytes(self._symmetric.encrypt_symmetric(self.public.encode(values)))
+        return to_bytes(self._symmetric.encrypt_symmetric(self.public.encode(values, level=level)))
 
-    def encrypt_symmetric(self, values: np.ndarray) -> Any:
-        """Enc(values) under the secret key: the same ciphertext form as :meth:`LatticePublicKey.encrypt`; the
-        plant side's own (an archive's rows)."""
+    def encrypt_symmetric(self, values: np.ndarray, level: int | None = None) -> Any:
+        """Enc(values) under the secret key at ``level`` (default: the top): the same ciphertext form as
+        :meth:`LatticePublicKey.encrypt`; the plant side's own (a step's ξ, an archive's rows)."""
         sa = sealapi()
         ct = sa.Ciphertext()
-        self._symmetric.encrypt_symmetric(self.public.encode(values), ct)
+        self._symmetric.encrypt_symmetric(self.public.encode(values, level=level), ct)
         return ct
 
 
