@@ -139,7 +139,7 @@ def load_lattice_public_key(path: PathLike) -> Any:
     LatticePublicKey
         The public key with its evaluation keys.
     """
-    from encmc_cli.crypto.lattice.keyfiles import load_lattice_public_key as load
+    from encmc_cli.crypto.lattice.publicfile import load_lattice_public_key as load
 
     return load(keyfiles.resolve_key_file(path, ".pub"))
 
@@ -367,7 +367,7 @@ def secret_key(key: KeyLike, lattice: bool = False) -> Any:
         return key
     path, passphrase = (key.path, key.passphrase) if isinstance(key, KeyFile) else (key, None)
     if lattice:
-        from encmc_cli.crypto.lattice.keyfiles import key_scheme
+        from encmc_cli.crypto.lattice.publicfile import key_scheme
 
         if key_scheme(keyfiles.resolve_key_file(path, ".key")) == "ckks":
             return load_lattice_key(path, passphrase)

@@ -19,10 +19,8 @@ from encmc_cli.crypto.public import PublicKey, hex_field, public_fields, public_
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.errors import EncmcError, KeyFileError
 from encmc_cli.infra.atomic import atomic_outputs, key_prefix
-from encmc_cli.infra.safefiles import MAX_BYTES, read_checked
+from encmc_cli.crypto.keyjson import KEY_FORMAT, KEY_VERSION, read_key_json
 
-KEY_FORMAT = "encmc-key"
-KEY_VERSION = 1
 
 
 def key_paths(prefix: str | os.PathLike[str]) -> tuple[Path, Path]:
@@ -97,37 +95,6 @@ def reseal_secret_key(path: str | os.PathLike[str], passphrase: Passphrase,
     except OSError as exc:
         raise KeyFileError(f"cannot write {path}: {exc.strerror}", "check the folder") from None
     return sk
-
-
-#: A lattice public key carries its evaluation keys (a few MB); any other key file is a few KB.
-MAX_KEY_FILE_BYTES = 32 << 20
-
-
-def _read_key_file(path: Path, private: bool) -> str:
-    """The key file's text, its type (and, for a secret key, owner and mode) checked before a byte is read."""
-    raw = read_checked(path, "key file", private, KeyFileError, "run 'encmc keygen'",
-                       MAX_KEY_FILE_BYTES if not private else MAX_BYTES)
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise KeyFileError(f"{path} is not a JSON key file", "pass a file written by 'encmc keygen'") from None
-
-
-def read_key_json(path: Path, private: bool = False) -> dict[str, Any]:
-    """A key file's JSON object, its format and version checked (any scheme's)."""
-    text = _read_key_file(path, private)
-    try:
-        data = json.loads(text)
-    except (ValueError, RecursionError):  # not JSON, or an integer of more digits than Python converts
-        raise KeyFileError(f"{path} is not a JSON key file", "pass a file written by 'encmc keygen'") from None
-    if not isinstance(data, dict) or data.get("format") != KEY_FORMAT:
-        raise KeyFileError(f"{path} is not an encmc key file", "pass a file written by 'encmc keygen'")
-    if type(data.get("version")) is not int or data.get("version") != KEY_VERSION:  # true is not version 1
-        raise KeyFileError(
-            f"{path} has key format version {data.get('version')!r}; this encmc reads version {KEY_VERSION}",
-            "upgrade encmc or regenerate the key",
-        )
-    return data
 
 
 def _elgamal_only(data: dict[str, Any], path: Path) -> None:

@@ -86,7 +86,8 @@ def test_selfcheck_passes_on_a_good_key_and_refuses_a_bad_one(tmp_path: Path) ->
 def test_keygen_lattice_writes_a_ckks_pair_and_refuses_elgamals_options(tmp_path: Path) -> None:
     """`keygen --scheme lattice`: a CKKS pair whose secret file (0600) holds only the seed, whose public file holds
     the evaluation keys; ElGamal's options are refused in one line, and ElGamal's commands name the scheme."""
-    from encmc_cli.crypto.lattice.keyfiles import load_lattice_public_key, load_lattice_secret_key
+    from encmc_cli.crypto.lattice.keyfiles import load_lattice_secret_key
+    from encmc_cli.crypto.lattice.publicfile import load_lattice_public_key
 
     proc = run_encmc("keygen", "--scheme", "lattice", "--out", str(tmp_path / "lat"), "--json")
     assert proc.returncode == 0, proc.stderr
@@ -101,5 +102,6 @@ def test_keygen_lattice_writes_a_ckks_pair_and_refuses_elgamals_options(tmp_path
         assert_one_line_error(refused, f"{flags[0]} has no meaning for a lattice key")
         assert refused.returncode == 2 and not (tmp_path / "x.key").exists()
     assert_one_line_error(run_encmc("keygen", "--scheme", "lattice", "--out", str(tmp_path / "lat")), "exists")
-    elgamal = run_encmc("record", "--key", str(tmp_path / "lat.key"), "--out", str(tmp_path / "r.h5"))
+    elgamal = run_encmc("randomness", str(tmp_path / "lat.pub"), "--seconds", "1", "--out", str(tmp_path / "r.rnd"))
     assert_one_line_error(elgamal, "is a lattice (ckks) key; this takes an ElGamal key")
+    assert_one_line_error(run_encmc("selfcheck", "--key", str(tmp_path / "lat.key")), "lattice (ckks) key")

@@ -16,8 +16,8 @@ from hypothesis import strategies as st
 
 from encmc_cli.crypto import keyfiles
 from encmc_cli.crypto.lattice import ckks
-from encmc_cli.crypto.lattice.keyfiles import (key_scheme, load_lattice_public_key, load_lattice_secret_key,
-                                               save_lattice_key_pair)
+from encmc_cli.crypto.lattice.keyfiles import load_lattice_secret_key, save_lattice_key_pair
+from encmc_cli.crypto.lattice.publicfile import key_scheme, load_lattice_public_key
 from encmc_cli.crypto.lattice.params import HES_MAX_LOG_Q, PARAMETER_SETS, check_primes, parameter_set
 from encmc_cli.crypto.lattice.secret import from_seed, generate
 from encmc_cli.errors import CiphertextError, KeyFileError

@@ -58,7 +58,7 @@ def _loaded_after_import(*names: str) -> dict:
                                    ("encmc_cli.net.controller_service",),
                                    ("encmc_cli.net.memory_service", "encmc_cli.memory.edits"),
                                    ("encmc_cli.crypto.lattice.ckks", "encmc_cli.crypto.lattice.params",
-                                    "encmc_cli.roles.lattice_controller")],
+                                    "encmc_cli.crypto.lattice.publicfile", "encmc_cli.roles.lattice_controller")],
                          ids=["controller", "memory-modules", "memory-package", "controller-service", "memory-service",
                               "lattice-controller"])
 def test_controller_side_and_memory_load_nothing_that_holds_a_secret_key(names: tuple[str, ...]) -> None:

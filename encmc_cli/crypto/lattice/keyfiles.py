@@ -10,22 +10,19 @@ be the one the file names (a seed altered or mistyped is refused, not used).
 from __future__ import annotations
 
 import base64
-import binascii
 import json
 import os
 from pathlib import Path
 from typing import Any
 
 from encmc_cli.crypto import keyseal
-from encmc_cli.crypto.keyfiles import KEY_FORMAT, KEY_VERSION, Passphrase, key_paths, read_key_json
+from encmc_cli.crypto.keyfiles import Passphrase, key_paths
+from encmc_cli.crypto.keyjson import KEY_FORMAT, KEY_VERSION, read_key_json
 from encmc_cli.crypto.lattice.ckks import SCHEME, SEED_BYTES, LatticePublicKey
 from encmc_cli.crypto.lattice.secret import LatticeSecretKey, from_seed
-from encmc_cli.crypto.lattice.params import parameter_set
+from encmc_cli.crypto.lattice.publicfile import MATERIAL, checked_fingerprint, header
 from encmc_cli.errors import EncmcError, KeyFileError
 from encmc_cli.infra.atomic import atomic_outputs
-
-MATERIAL = ("public_key", "relin_keys", "galois_keys")
-
 
 def _fields(pk: LatticePublicKey, kind: str) -> dict[str, Any]:
     return {"format": KEY_FORMAT, "version": KEY_VERSION, "kind": kind, "scheme": SCHEME,
@@ -66,59 +63,6 @@ def save_lattice_key_pair(sk: LatticeSecretKey, prefix: str | os.PathLike[str], 
     return pub_path, key_path
 
 
-def key_scheme(path: str | os.PathLike[str]) -> str:
-    """``"elgamal"`` or ``"ckks"``: the scheme of the key file at ``path`` (a secret one, ``.key``, read with a
-    secret file's checks of owner and mode)."""
-    path = Path(path)
-    data = read_key_json(path, private=path.suffix != ".pub")
-    scheme = data.get("scheme", "elgamal")
-    if scheme not in ("elgamal", SCHEME):
-        raise KeyFileError(f"{path}: unknown scheme {scheme!r}", "upgrade encmc or make a new key")
-    return str(scheme)
-
-
-def _header(data: dict[str, Any], path: Path, kinds: tuple[str, ...]) -> tuple[Any, list[int]]:
-    if data.get("scheme") != SCHEME:
-        raise KeyFileError(f"{path} is not a lattice key", "pass a key made by 'encmc keygen --scheme lattice'")
-    if data.get("kind") not in kinds:
-        raise KeyFileError(f"{path}: field 'kind' must be {' or '.join(map(repr, kinds))}", "the file is corrupt")
-    params = parameter_set(data.get("parameters"))
-    primes = data.get("primes")
-    try:
-        primes = [int(p, 16) for p in primes] if isinstance(primes, list) and all(type(p) is str for p in primes) \
-            else None
-    except ValueError:
-        primes = None
-    if primes is None:
-        raise KeyFileError(f"{path}: field 'primes' must be a list of hex integers", "the file is corrupt")
-    return params, primes
-
-
-def _checked_fingerprint(pk: LatticePublicKey, data: dict[str, Any], path: Path) -> None:
-    if data.get("fingerprint") != pk.fingerprint:
-        raise KeyFileError(f"{path}: its key material does not match its fingerprint", "the file is corrupt")
-
-
-def load_lattice_public_key(path: str | os.PathLike[str]) -> LatticePublicKey:
-    """A lattice public key, its parameters checked against the standard and its material against its
-    fingerprint; a secret key file gives its public key too."""
-    path = Path(path)
-    data = read_key_json(path)
-    if data.get("kind") == "secret":
-        raise KeyFileError(f"{path} is a secret key; a public key is read from PREFIX.pub",
-                           "pass the .pub file (a secret key must not be handed where a public one goes)")
-    params, primes = _header(data, path, ("public",))
-    material = []
-    for name in MATERIAL:
-        try:
-            material.append(base64.b64decode(data[name], validate=True))
-        except (KeyError, TypeError, binascii.Error):
-            raise KeyFileError(f"{path}: field {name!r} must be base64", "the file is corrupt") from None
-    pk = LatticePublicKey(params, primes, *material)
-    _checked_fingerprint(pk, data, path)
-    return pk
-
-
 def load_lattice_secret_key(path: str | os.PathLike[str], passphrase: Passphrase = None) -> LatticeSecretKey:
     """A lattice secret key (owner and mode checked before it is read, as ElGamal's): the key its seed gives,
     which must have the fingerprint the file names."""
@@ -126,7 +70,7 @@ def load_lattice_secret_key(path: str | os.PathLike[str], passphrase: Passphrase
     if path.suffix == ".pub":
         raise KeyFileError(f"{path} is a public key; this needs the secret key", "pass the .key file")
     data = read_key_json(path, private=True)
-    params, primes = _header(data, path, ("secret",))
+    params, primes = header(data, path, ("secret",))
     if "seed_sealed" in data:
         if passphrase is None:
             raise KeyFileError(f"{path} is protected by a passphrase", "give its «passphrase»")
@@ -142,5 +86,5 @@ def load_lattice_secret_key(path: str | os.PathLike[str], passphrase: Passphrase
     if len(seed) != SEED_BYTES:
         raise KeyFileError(f"{path}: field 'seed' must be {SEED_BYTES} bytes in hex", "the file is corrupt")
     sk = from_seed(params, seed, primes)
-    _checked_fingerprint(sk.public, data, path)
+    checked_fingerprint(sk.public, data, path)
     return sk
