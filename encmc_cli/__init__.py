@@ -34,7 +34,7 @@ _API = {
     **{name: "encmc_cli.api" for name in (
         "generate_key", "generate_lattice_key", "save_key", "load_key", "load_lattice_key",
         "load_lattice_public_key", "load_public_key", "seal_key", "unseal_key", "record", "scale",
-        "retime", "cut", "concat", "replay", "open_archive", "export", "inspect", "list_archives", "list_robots",
+        "retime", "cut", "concat", "blend", "smooth", "replay", "open_archive", "export", "inspect", "list_archives", "list_robots",
         "selfcheck", "make_randomness",
         "scenarios", "build_scenario", "study_delay", "study_quantization", "KeyFile", "Remote", "Outputs", "Loop",
         "Trust", "EditOptions")},

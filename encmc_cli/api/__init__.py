@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from encmc_cli.api.archives import export, inspect, list_archives, open_archive, open_trusted
 from encmc_cli.api.edit import Alpha, concat, cut, retime, scale
+from encmc_cli.api.lattice import blend, smooth
 from encmc_cli.api.keys import (MAX_BITS, MIN_BITS, KeyLike, check_bits, generate_key, generate_lattice_key, load_key,
                                 load_lattice_key, load_lattice_public_key, load_public_key, make_randomness, save_key, seal_key, secret_key, selfcheck, unseal_key)
 from encmc_cli.api.options import EditOptions, KeyFile, Loop, Outputs, Passphrase, PathLike, Remote, Trust
@@ -30,8 +31,8 @@ from encmc_cli.api.scenarios import build_scenario, list_robots, scenarios
 from encmc_cli.api.studies import study_delay, study_quantization
 
 __all__ = ["Alpha", "EditOptions", "KeyFile", "KeyLike", "Loop", "MAX_BITS", "MIN_BITS", "Outputs",
-           "Passphrase", "PathLike", "Remote", "Trust", "build_scenario", "check_bits", "concat", "cut",
+           "Passphrase", "PathLike", "Remote", "Trust", "blend", "build_scenario", "check_bits", "concat", "cut",
            "default_archive_path", "export", "generate_key", "generate_lattice_key", "inspect", "list_archives", "list_robots",
            "load_key", "load_lattice_key", "load_lattice_public_key", "load_public_key", "make_randomness", "open_archive", "open_trusted", "record", "replay", "retime",
-           "save_key", "scale", "scenarios", "seal_key", "secret_key", "selfcheck", "study_delay",
+           "save_key", "scale", "scenarios", "smooth", "seal_key", "secret_key", "selfcheck", "study_delay",
            "study_quantization", "unseal_key"]

@@ -14,6 +14,7 @@ from encmc_cli.cli import inputs
 from encmc_cli.cli.app import app
 from encmc_cli.cli.render import described, emit_json, fail, out, print_summary, progress, reports_errors, shown
 from encmc_cli.config import default, number_text
+from encmc_cli.errors import ParameterError
 
 
 def _inspect_rows(file: Path, report: dict) -> list[tuple[str, str | Text]]:
@@ -222,6 +223,48 @@ def retime(
     _edited(f"retimed into {m['path']}", m, [("source", str(file)), ("β", f"{factor:g} ({m['source_steps']} "
                                                                           f"steps → {m['steps']})"),
                                              ("γ_λ", f"{gain:g} (each step holds two terms)")], as_json)
+
+
+def _lattice_edited(result: dict, what: str, as_json: bool) -> None:
+    if as_json:
+        emit_json(result)
+    else:
+        out.print(f"{what} into {result['path']}: {result['steps']} steps, content digest "
+                  f"{result['content_digest'][:16]}…", markup=False)
+
+
+@app.command(short_help="Blend two lattice archives, (1-w)A + wB; no secret key.")
+@reports_errors
+def blend(
+    first: str = typer.Argument(..., metavar="A", help="Packed archive A (recorded with a lattice key)."),
+    second: str = typer.Argument(..., metavar="B", help="Packed archive B, of the same key, Ts and length."),
+    weight: float = typer.Option(..., "--weight", help="w: the result is (1 - w) A + w B, step by step."),
+    key: Path = typer.Option(..., "--key", help="The archives' lattice public key PREFIX.pub (evaluation keys)."),
+    out_file: str = typer.Option(..., "--out", help="Write the blended archive here."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Blend two motions of the lattice scheme without any secret key: one of the ciphertexts' products."""
+    _lattice_edited(api.blend(first, second, weight, key, out_file, force), "blended", as_json)
+
+
+@app.command(short_help="Smooth a lattice archive over time (FIR); no secret key.")
+@reports_errors
+def smooth(
+    file: str = typer.Argument(..., metavar="ARCHIVE", help="Packed archive (recorded with a lattice key)."),
+    taps: str = typer.Option(..., "--taps", help="An odd number of filter taps, centred, e.g. 0.25,0.5,0.25 "
+                             "(np.convolve(x, taps, mode='same'))."),
+    key: Path = typer.Option(..., "--key", help="The archive's lattice public key PREFIX.pub (evaluation keys)."),
+    out_file: str = typer.Option(..., "--out", help="Write the smoothed archive here."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
+    as_json: bool = inputs.JsonOption,
+) -> None:
+    """Filter a motion of the lattice scheme over time without any secret key: one of the ciphertexts' products."""
+    try:
+        values = [float(t) for t in taps.split(",")]
+    except ValueError:
+        raise ParameterError(f"--taps {taps!r} is not a list of numbers", "give e.g. 0.25,0.5,0.25") from None
+    _lattice_edited(api.smooth(file, values, key, out_file, force), "smoothed", as_json)
 
 
 @app.command(short_help="Keep a time window of an archive; no key.")

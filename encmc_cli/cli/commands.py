@@ -16,7 +16,7 @@ import os
 COMMANDS = {
     "keygen": "keys", "seal": "keys", "unseal": "keys", "signkey": "keys", "selfcheck": "keys", "randomness": "keys",
     "record": "loops", "inspect": "archives", "scale": "archives", "retime": "archives", "cut": "archives",
-    "concat": "archives", "replay": "loops", "export": "archives",
+    "concat": "archives", "blend": "archives", "smooth": "archives", "replay": "loops", "export": "archives",
     "serve": "serve", "list": "archives",
     "scenarios": "scenarios", "robots": "scenarios", "study": "study", "demo": "demo",
 }

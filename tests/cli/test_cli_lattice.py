@@ -80,3 +80,35 @@ def test_the_wrong_key_and_the_commands_that_take_no_packed_archive_are_refused(
     assert_one_line_error(run_encmc("record", "--key", str(lattice_run / "lat.key"), "--controller",
                                     "tcp://127.0.0.1:9", "--out", out), "runs its controller side in this process")
     assert not Path(out).exists()
+
+
+def test_blend_and_smooth_from_the_command_line_match_numpy_on_the_decrypted_motions(lattice_run: Path,
+                                                                                      tmp_path: Path) -> None:
+    """No secret key for the edits (the public key file only); export of each result equals NumPy's operation on
+    the exports of the sources; a third product is refused, and nothing is written."""
+    folder, key, pub = lattice_run, str(lattice_run / "lat.key"), str(lattice_run / "lat.pub")
+    second = tmp_path / "d.h5"
+    assert run_encmc("record", "--key", key, "--scenario", "free", "--duration", "3", "--out", str(second)).returncode \
+        == 0
+    blended, smoothed = tmp_path / "b.h5", tmp_path / "s.h5"
+    for command in (["blend", str(folder / "c.h5"), str(second), "--weight", "0.3", "--key", pub, "--out",
+                     str(blended)],
+                    ["smooth", str(blended), "--taps", "0.25,0.5,0.25", "--key", pub, "--out", str(smoothed)]):
+        proc = run_encmc(*command, "--json")
+        assert proc.returncode == 0, proc.stderr
+    plain = {}
+    for name in ("c", "d", "b", "s"):
+        path = folder / "c.h5" if name == "c" else tmp_path / f"{name}.h5"
+        assert run_encmc("export", str(path), "--key", key, "--out", str(tmp_path / f"{name}.npz")).returncode == 0
+        plain[name] = np.load(tmp_path / f"{name}.npz")
+    for signal in ("theta", "tau_ext"):
+        mix = 0.7 * plain["c"][signal] + 0.3 * plain["d"][signal]
+        assert np.allclose(plain["b"][signal], mix, atol=1e-5)
+        assert np.allclose(plain["s"][signal], np.convolve(mix, [0.25, 0.5, 0.25], mode="same"), atol=1e-5)
+    report = json.loads(run_encmc("inspect", str(smoothed), "--json").stdout)
+    assert [e["operation"] for e in report["history"]] == ["record", "blend", "smooth"]
+    assert_one_line_error(run_encmc("smooth", str(smoothed), "--taps", "1", "--key", pub, "--out",
+                                    str(tmp_path / "x.h5")), "none left")
+    assert_one_line_error(run_encmc("smooth", str(blended), "--taps", "1,2", "--key", pub, "--out",
+                                    str(tmp_path / "x.h5")), "odd number of finite taps")
+    assert not (tmp_path / "x.h5").exists()

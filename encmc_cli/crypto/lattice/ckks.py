@@ -39,8 +39,9 @@ from encmc_cli.errors import CiphertextError, EncmcError, KeyFileError
 SCHEME = "ckks"
 SEED_BYTES = 64
 #: Rotations the evaluation keys allow (slots; SEAL composes others from them): ±1 to ±8, for sums over blocks of
-#: up to 16 slots and filters of up to 17 taps over time.
-ROTATIONS: tuple[int, ...] = (1, 2, 4, 8, -1, -2, -4, -8)
+#: up to 16 slots and filters of up to 17 taps over time, and ±2048, a packed archive's block (a filter's reach
+#: into the neighbouring block, memory/packed_edits.py).
+ROTATIONS: tuple[int, ...] = (1, 2, 4, 8, -1, -2, -4, -8, 2048, -2048)
 
 
 def sealapi() -> Any:
@@ -272,6 +273,10 @@ class LatticePublicKey:
             self.evaluator.rescale_to_next_inplace(out)
         out.scale = self.scale
         return out
+
+    def multiply_scalar(self, a: Any, weight: float) -> Any:
+        """Enc(w · x) of a public constant ``w`` (every slot): one level."""
+        return self.multiply_plain(a, np.full(self.slots, float(weight)))
 
     def rotate(self, a: Any, steps: int) -> Any:
         """Enc(x shifted ``steps`` slots to the left, cyclically)."""

@@ -1,0 +1,160 @@
+"""Keyless edits that only a scheme that adds can make: on packed (lattice) archives, with the public key and its
+evaluation keys, never a secret one.
+
+- :func:`blend`: (1 − w)·A + w·B of two archives of the same key, Ts and length, signal by signal (``w`` public).
+- :func:`smooth`: an FIR filter over time, NumPy's ``np.convolve(x, taps, mode="same")`` (the signal taken as
+  zero beyond its ends), across the archive's blocks.
+- :func:`scale_packed`: α·x per signal (public α).
+
+Each costs one of the ciphertexts' levels (a product by public weights, then a rescale); an archive with none left
+is refused in one line. Each decrypts to the same operation on the plaintext within CKKS's error (a few parts in
+10^7 of the values' size; tests/memory/test_packed_edits.py), and leaves a history entry.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from encmc_cli.errors import ArchiveError, ParameterError
+from encmc_cli.memory.format import HistoryEntry, utc_now
+from encmc_cli.memory.packed import PackedArchive, PackedSignal, write_packed_archive
+
+#: The widest filter :func:`smooth` takes: its reach (half its taps) stays within the rotations the evaluation
+#: keys hold (±1 to ±8, composed).
+MAX_TAPS = 17
+
+
+def _check_key(archive: PackedArchive, public: Any) -> None:
+    if public.fingerprint != archive.fingerprint:
+        raise ArchiveError(f"{archive.path}: the public key (fingerprint {public.fingerprint[:16]}…) is not the "
+                           f"archive's ({archive.fingerprint[:16]}…)", "give the archive's PREFIX.pub")
+
+
+def _levels_left(archive: PackedArchive, operation: str) -> None:
+    spent = [name for name, spec in archive.signals.items() if spec.levels < 1]
+    if spent:
+        raise ArchiveError(f"{archive.path}: {operation} needs a product, and signal {spent[0]}'s ciphertexts "
+                           "have none left (their modulus chain is used up)",
+                           "export and record again, or edit an earlier version of the archive")
+
+
+def _history(archive: PackedArchive, attrs: dict[str, Any]) -> list[HistoryEntry]:
+    return [HistoryEntry(entry) for entry in archive.history] + [HistoryEntry({**attrs, "utc": utc_now()})]
+
+
+def _spent(spec: PackedSignal) -> PackedSignal:
+    return PackedSignal(spec.name, spec.index, spec.unit, spec.description, spec.bound, spec.joint,
+                        spec.block_steps, spec.levels - 1)
+
+
+def _write(archive: PackedArchive, public: Any, blocks: dict[str, list[Any]], bounds: dict[str, float],
+           attrs: dict[str, Any], out: Path, force: bool) -> dict[str, Any]:
+    specs = []
+    for name, spec in sorted(archive.signals.items(), key=lambda item: item[1].index):
+        spent = _spent(spec)
+        specs.append(PackedSignal(spent.name, spent.index, spent.unit, spent.description, bounds[name],
+                                  spent.joint, spent.block_steps, spent.levels))
+    serialized = {name: [public.ciphertext_bytes(ct) for ct in cts] for name, cts in blocks.items()}
+    return write_packed_archive(out, public, archive.session, specs, _history(archive, attrs), serialized,
+                                force=force)
+
+
+def _ciphertexts(archive: PackedArchive, public: Any, name: str) -> list[Any]:
+    return [public.ciphertext_from_bytes(data) for data in archive.block_bytes(name)]
+
+
+def scale_packed(archive: PackedArchive, public: Any, alpha: dict[str, float], out: Path,
+                 force: bool = False) -> dict[str, Any]:
+    """α_s · x_s for each signal s (``alpha`` by signal name; a signal not named keeps α = 1, which still spends
+    its level so that every signal of the archive stays at one level)."""
+    _check_key(archive, public)
+    _levels_left(archive, "scaling")
+    unknown = sorted(set(alpha) - set(archive.signals))
+    if unknown:
+        raise ParameterError(f"«alpha» names signal {unknown[0]!r}, which the archive does not store",
+                             f"name one of {', '.join(archive.signals)}")
+    blocks, bounds = {}, {}
+    for name, spec in archive.signals.items():
+        factor = float(alpha.get(name, 1.0))
+        blocks[name] = [public.multiply_scalar(ct, factor) for ct in _ciphertexts(archive, public, name)]
+        bounds[name] = spec.bound * abs(factor)
+    return _write(archive, public, blocks, bounds, {"operation": "scale", **{f"alpha_{k}": float(v)
+                                                                             for k, v in sorted(alpha.items())}},
+                  out, force)
+
+
+def blend(a: PackedArchive, b: PackedArchive, weight: float, public: Any, out: Path,
+          force: bool = False) -> dict[str, Any]:
+    """(1 − w)·A + w·B, signal by signal and step by step: the two archives of one key, one Ts, one length and the
+    same signals."""
+    if not (isinstance(weight, (int, float)) and np.isfinite(weight)):
+        raise ParameterError(f"«weight» {weight!r} is not a number", "give w, e.g. 0.5")
+    for archive in (a, b):
+        _check_key(archive, public)
+        _levels_left(archive, "blending")
+    if float(a.session["Ts"]) != float(b.session["Ts"]) or a.steps != b.steps or set(a.signals) != set(b.signals):
+        raise ArchiveError(f"{b.path} is not {a.path}'s kind: blending takes archives of one Ts, one length and the "
+                           f"same signals ({a.steps} and {b.steps} steps, Ts {a.session['Ts']} and "
+                           f"{b.session['Ts']} s)", "cut or retime one of them first")
+    blocks, bounds = {}, {}
+    for name, spec in a.signals.items():
+        blocks[name] = [public.add(public.multiply_scalar(x, 1.0 - weight), public.multiply_scalar(y, weight))
+                        for x, y in zip(_ciphertexts(a, public, name), _ciphertexts(b, public, name))]
+        bounds[name] = abs(1.0 - weight) * spec.bound + abs(weight) * b.signals[name].bound
+    return _write(a, public, blocks, bounds, {"operation": "blend", "weight": float(weight), "with": b.digest}, out,
+                  force)
+
+
+def smooth(archive: PackedArchive, taps: list[float], public: Any, out: Path, force: bool = False) -> dict[str, Any]:
+    """y = np.convolve(x, taps, mode="same") per signal: y_t = Σ_k taps_k · x_(t + m − k), m = len(taps) // 2,
+    the signal zero beyond its ends. A block's slots beyond its steps are zero, so a shift within the block brings
+    zeros in; the steps a shift needs from a neighbouring block come from that block, shifted by a block's length
+    and masked to them."""
+    taps = [float(t) for t in taps]
+    if not 1 <= len(taps) <= MAX_TAPS or len(taps) % 2 == 0 or not all(np.isfinite(taps)):
+        raise ParameterError(f"«taps»: {len(taps)} values; a filter takes an odd number of finite taps, at most "
+                             f"{MAX_TAPS}", "give e.g. 0.25,0.5,0.25")
+    _check_key(archive, public)
+    _levels_left(archive, "smoothing")
+    m = len(taps) // 2
+    blocks, bounds = {}, {}
+    for name, spec in archive.signals.items():
+        cts = _ciphertexts(archive, public, name)
+        size = spec.block_steps
+        counts = [min(size, archive.steps - b * size) for b in range(len(cts))]
+        out_blocks = []
+        for b, ct in enumerate(cts):
+            terms = []
+            for k, h in enumerate(taps):
+                shift = m - k  # y_t takes x_(t + shift)
+                if h == 0.0:
+                    continue
+                terms.append(public.multiply_plain(public.rotate(ct, shift) if shift else ct,
+                                                   _window(public.slots, 0, counts[b], h, shift, counts[b])))
+                if shift > 0 and b + 1 < len(cts):  # the first steps of the next block, at the end of this one
+                    terms.append(public.multiply_plain(public.rotate(cts[b + 1], shift - size),
+                                                       _window(public.slots, counts[b] - shift, counts[b], h)))
+                if shift < 0 and b > 0:  # the last steps of the previous block, at the start of this one
+                    terms.append(public.multiply_plain(public.rotate(cts[b - 1], shift + size),
+                                                       _window(public.slots, 0, -shift, h)))
+            total = terms[0] if terms else public.multiply_scalar(ct, 0.0)
+            for term in terms[1:]:
+                total = public.add(total, term)
+            out_blocks.append(total)
+        blocks[name] = out_blocks
+        bounds[name] = spec.bound * float(np.sum(np.abs(taps)))
+    return _write(archive, public, blocks, bounds, {"operation": "smooth", "taps": ",".join(map(repr, taps))},
+                  out, force)
+
+
+def _window(slots: int, start: int, stop: int, weight: float, shift: int = 0, count: int | None = None) -> np.ndarray:
+    """Weights ``weight`` on slots [start, stop), zero elsewhere; with ``shift`` (the block's own shifted copy),
+    also zero where the shift brought a step from beyond the block's ``count`` (those come from its neighbour)."""
+    w = np.zeros(slots)
+    w[max(start, 0):max(stop, 0)] = weight
+    if count is not None and shift > 0:
+        w[max(count - shift, 0):count] = 0.0
+    return w
