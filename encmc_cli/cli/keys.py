@@ -52,8 +52,8 @@ def _lattice_keys(out_prefix: str, force: bool, sealing: bool, passphrase_file: 
         return
     out.print(f"public key  {pub_path}  (with the evaluation keys: {result['public_key_bytes'] / 1e6:.1f} MB)")
     out.print(f"secret key  {key_path}  (mode 0600: keep it on the plant side)")
-    out.print(f"scheme      CKKS {params.name}: N {params.poly_degree}, {params.log_q}-bit modulus, "
-              f"{params.levels} products; 128-bit (HE Standard)")
+    out.print(f"scheme      CKKS {params.name} (N {params.poly_degree}, {params.log_q}-bit modulus, "
+              f"{params.levels} products, 128-bit)")
     out.print(f"fingerprint {sk.public.fingerprint}")
 
 

@@ -26,6 +26,9 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert run_encmc("keygen", "--bits", "128", "--out", "lab[v2]", cwd=folder).returncode == 0
     assert run_encmc("record", "--key", "lab[v2].key", "--scenario", "contact", "--duration", "6",
                      "--out", "run[1].h5", cwd=folder).returncode == 0
+    assert run_encmc("keygen", "--scheme", "lattice", "--out", "lat[v2]", cwd=folder).returncode == 0
+    assert run_encmc("record", "--key", "lat[v2].key", "--scenario", "contact", "--duration", "2",
+                     "--out", "lat[1].h5", cwd=folder).returncode == 0
     return folder
 
 
@@ -36,6 +39,10 @@ COMMANDS = {
     "replay": ("replay", "run[1].h5", "--key", "lab[v2].key"),
     "retime": ("retime", "run[1].h5", "--factor", "2", "--out", "slow[1].h5", "--force"),
     "selfcheck": ("selfcheck", "--key", "lab[v2].key", "--trials", "2"),
+    "record-lattice": ("record", "--key", "lat[v2].key", "--duration", "1", "--out", "lat[2].h5", "--force"),
+    "inspect-lattice": ("inspect", "lat[1].h5"),
+    "smooth-lattice": ("smooth", "lat[1].h5", "--taps", "0.25,0.5,0.25", "--key", "lat[v2].pub", "--out",
+                       "soft[1].h5", "--force"),
 }
 
 
