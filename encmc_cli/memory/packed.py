@@ -37,6 +37,7 @@ from encmc_cli.infra.atomic import atomic_output
 from encmc_cli.memory.format import FORMAT, JOINT_NAME, HistoryEntry, content_digest, plain, set_attr
 from encmc_cli.memory.hdf5io import LIBVER, WriteThrough
 from encmc_cli.memory.opened import OpenedArchive
+from encmc_cli.memory.validation import storage_problem
 
 PACKED_VERSION = 5
 PACKED_SCHEME = "ckks"
@@ -155,6 +156,7 @@ class PackedArchive(OpenedArchive):
         if type(steps) is not int or steps < 1:
             self._fail("structure", "the session's step count is missing or invalid", "the file is damaged")
         self._pass("key", f"CKKS {self.parameters}, fingerprint {self.fingerprint}")
+        self._check_storage()
         for name in sorted(f["signals"]):
             g = f["signals"][name]
             attrs = {n: plain(g.attrs[n]) for n in g.attrs}
@@ -164,8 +166,11 @@ class PackedArchive(OpenedArchive):
                                     int(attrs["levels"]))
             except (KeyError, TypeError, ValueError):
                 self._fail("signals", f"signal '{name}' lacks its attributes", "the file is damaged")
+            if not 1 <= spec.block_steps <= BLOCK_STEPS or not 0 <= spec.levels <= 8:
+                self._fail("signals", f"signal '{name}': {spec.block_steps} steps a block and {spec.levels} levels "
+                           f"(at most {BLOCK_STEPS} and 8)", "the file is damaged")
             data, offsets = g.get("ciphertexts"), g.get("offsets")
-            blocks = -(-steps // max(spec.block_steps, 1))
+            blocks = -(-steps // spec.block_steps)
             if not (isinstance(data, h5py.Dataset) and isinstance(offsets, h5py.Dataset) and data.ndim == 1
                     and data.dtype == np.uint8 and offsets.shape == (blocks + 1,) and offsets.dtype == np.int64):
                 self._fail("signals", f"signal '{name}': its datasets are not {blocks} blocks of ciphertexts",
@@ -190,6 +195,25 @@ class PackedArchive(OpenedArchive):
             self._fail("content", "the content digest does not match (the archive was altered or damaged)",
                        "restore it from a copy, or record it again")
         self._pass("content", f"content digest {actual[:16]}… matches")
+
+    def _check_storage(self) -> None:
+        """Every dataset, before a byte of any is read: a signal's two and nothing else, each stored in the file
+        and no larger than it (validation.storage_problem), so that no crafted file can make a reader hang or run
+        out of memory."""
+        f = self._f
+        size = f.id.get_filesize()
+        found: list[tuple[str, h5py.Dataset]] = []
+        f.visititems(lambda path, obj: found.append((path, obj)) if isinstance(obj, h5py.Dataset) else None)
+        for path, ds in found:
+            parts = path.split("/")
+            if not (len(parts) == 3 and parts[0] == "signals" and parts[2] in ("ciphertexts", "offsets")) or \
+                    not isinstance(f.get(path, getlink=True), h5py.HardLink):
+                self._fail("storage", f"/{path} is not a dataset the packed format declares", "the file was not "
+                           "written by encmc")
+            problem = storage_problem(ds, size)
+            if problem is not None:
+                self._fail("storage", f"/{path} {problem}", "the file was not written by encmc")
+        self._pass("storage", f"{len(found)} datasets, all stored in the file")
 
     def block_bytes(self, name: str) -> list[bytes]:
         """Signal ``name``'s ciphertext blocks, serialized, in time order."""

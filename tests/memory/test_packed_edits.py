@@ -98,3 +98,35 @@ def test_levels_run_out_and_mismatches_are_refused(lattice_sk, tmp_path: Path) -
         with pytest.raises(ParameterError, match="does not store"):
             scale_packed(archive, lattice_sk.public, {"omega": 2.0}, tmp_path / "no.h5")
     assert not (tmp_path / "no.h5").exists()
+
+
+def test_a_crafted_packed_archive_cannot_make_the_reader_hang(lattice_sk, tmp_path: Path) -> None:
+    """A dataset that declares more than it stores (unallocated chunks: a read would fill zeros for as long as the
+    shape says), one the format does not declare, and an absurd block size: each refused before it is read."""
+    import h5py
+
+    from encmc_cli.memory.format import set_attr
+
+    def crafted(change) -> Path:
+        path = _archive(lattice_sk, tmp_path / f"{change.__name__}.h5", {"theta": np.zeros(10)})
+        with h5py.File(path, "r+") as f:
+            change(f)
+        return path
+
+    def sparse_offsets(f) -> None:
+        del f["signals/theta/offsets"]
+        f["signals/theta"].create_dataset("offsets", shape=(1 << 40,), dtype=np.int64, chunks=(1 << 16,))
+
+    def extra(f) -> None:
+        f["signals/theta"].create_dataset("plain", data=np.arange(10.0))
+
+    def block_size(f) -> None:
+        set_attr(f["signals/theta"], "block_steps", 0)
+
+    def steps(f) -> None:
+        f["session"].attrs["steps"] = 1 << 40
+
+    for change, refusal in ((sparse_offsets, "declares"), (extra, "not a dataset the packed format declares"),
+                            (block_size, "steps a block"), (steps, "not 536870912 blocks")):
+        with pytest.raises(ArchiveError, match=refusal):
+            open_packed_archive(crafted(change))
