@@ -62,7 +62,7 @@ def bench_lattice(repeat: int) -> dict:
     out["bilateral_exchange"] = []
     for joints in (1, 6):
         plant = LatticePlantSide(sk, [phi] * joints, [bounds] * joints)
-        controller = LatticeControllerSide(pk, plant.enc_phi)
+        controller = LatticeControllerSide(pk, plant.phi_for_controller())
         xis = np.random.default_rng(1).uniform(-1e-3, 1e-3, (joints, 2, len(XI_ORDER)))
         parts: dict[str, list[float]] = {"send_ms": [], "controller_ms": [], "receive_ms": []}
         for _ in range(repeat):

@@ -361,6 +361,8 @@ def secret_key(key: KeyLike, lattice: bool = False) -> Any:
     if isinstance(key, SecretKey):
         return key
     if getattr(key, "scheme", None) == "ckks":
+        if not hasattr(key, "decrypt"):
+            raise ParameterError("«key» is a lattice public key; this needs the secret key", "pass the .key file")
         if not lattice:
             raise ParameterError("this takes an ElGamal key, and «key» is a lattice (ckks) key",
                                  "pass an ElGamal key, or a command that takes lattice keys")

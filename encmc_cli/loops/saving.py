@@ -201,7 +201,7 @@ def _lattice_exchange(secret_key: Any, phis: list[np.ndarray], arms: list[RobotS
     from encmc_cli.roles.lattice_plant import LatticePlantSide
 
     plant = LatticePlantSide(secret_key, phis, [joint.plant.psi_bounds for joint in arms[0].joints])
-    return LatticeExchange(plant, LatticeControllerSide(secret_key.public, plant.enc_phi))
+    return LatticeExchange(plant, LatticeControllerSide(secret_key.public, plant.phi_for_controller()))
 
 
 class LatticeExchange:

@@ -31,7 +31,8 @@ import h5py
 import numpy as np
 
 from encmc_cli import __version__
-from encmc_cli.errors import ArchiveError
+from encmc_cli.crypto.lattice.params import parameter_set
+from encmc_cli.errors import ArchiveError, KeyFileError
 from encmc_cli.infra import interrupts
 from encmc_cli.infra.atomic import atomic_output
 from encmc_cli.memory.format import FORMAT, JOINT_NAME, HistoryEntry, content_digest, plain, set_attr
@@ -151,14 +152,20 @@ class PackedArchive(OpenedArchive):
                                                            ("parameters", "primes", "fingerprint")):
             self._fail("key", "the key group does not name a CKKS key", "the file is damaged")
         self.parameters, self.fingerprint = key["parameters"], key["fingerprint"]
+        try:
+            self.levels = parameter_set(self.parameters).levels
+        except KeyFileError:
+            self._fail("key", f"unknown lattice parameter set {self.parameters!r}", "upgrade encmc")
         self.session = {name: plain(f["session"].attrs[name]) for name in f["session"].attrs}
-        steps = self.session.get("steps")
-        if type(steps) is not int or steps < 1:
-            self._fail("structure", "the session's step count is missing or invalid", "the file is damaged")
+        steps, Ts = self.session.get("steps"), self.session.get("Ts")
+        if type(steps) is not int or steps < 1 or not isinstance(Ts, float) or not 0 < Ts < 3600:
+            self._fail("structure", "the session's step count or Ts is missing or invalid", "the file is damaged")
         self._pass("key", f"CKKS {self.parameters}, fingerprint {self.fingerprint}")
         self._check_storage()
         for name in sorted(f["signals"]):
             g = f["signals"][name]
+            if not isinstance(g, h5py.Group):
+                self._fail("signals", f"signals/{name} is not a signal's group", "the file is damaged")
             attrs = {n: plain(g.attrs[n]) for n in g.attrs}
             try:
                 spec = PackedSignal(name, int(attrs["index"]), str(attrs["unit"]), str(attrs["description"]),
@@ -166,9 +173,11 @@ class PackedArchive(OpenedArchive):
                                     int(attrs["levels"]))
             except (KeyError, TypeError, ValueError):
                 self._fail("signals", f"signal '{name}' lacks its attributes", "the file is damaged")
-            if not 1 <= spec.block_steps <= BLOCK_STEPS or not 0 <= spec.levels <= 8:
-                self._fail("signals", f"signal '{name}': {spec.block_steps} steps a block and {spec.levels} levels "
-                           f"(at most {BLOCK_STEPS} and 8)", "the file is damaged")
+            if spec.block_steps != BLOCK_STEPS or not 0 <= spec.levels <= self.levels or \
+                    not (np.isfinite(spec.bound) and spec.bound >= 0):
+                self._fail("signals", f"signal '{name}': {spec.block_steps} steps a block, {spec.levels} levels and "
+                           f"bound {spec.bound:g} (a block is {BLOCK_STEPS} steps, at most {self.levels} levels, "
+                           "a bound of 0 or more)", "the file is damaged")
             data, offsets = g.get("ciphertexts"), g.get("offsets")
             blocks = -(-steps // spec.block_steps)
             if not (isinstance(data, h5py.Dataset) and isinstance(offsets, h5py.Dataset) and data.ndim == 1

@@ -54,9 +54,13 @@ def _write(archive: PackedArchive, public: Any, blocks: dict[str, list[Any]], bo
            attrs: dict[str, Any], out: Path, force: bool) -> dict[str, Any]:
     specs = []
     for name, spec in sorted(archive.signals.items(), key=lambda item: item[1].index):
+        if not bounds[name] < public.params.magnitude_bound:
+            raise ParameterError(f"the edit would take signal {name}'s bound to {bounds[name]:.4g}, beyond what a "
+                                 f"ciphertext holds ({public.params.magnitude_bound:g})", "use smaller factors")
         spent = _spent(spec)
+        level = min(public.level(ct) for ct in blocks[name])  # the deeper operand's, where two were combined
         specs.append(PackedSignal(spent.name, spent.index, spent.unit, spent.description, bounds[name],
-                                  spent.joint, spent.block_steps, spent.levels))
+                                  spent.joint, spent.block_steps, level))
     serialized = {name: [public.ciphertext_bytes(ct) for ct in cts] for name, cts in blocks.items()}
     return write_packed_archive(out, public, archive.session, specs, _history(archive, attrs), serialized,
                                 force=force)

@@ -15,10 +15,18 @@ from typing import Any
 import numpy as np
 
 from encmc_cli.crypto.lattice.secret import LatticeSecretKey
-from encmc_cli.errors import KeyFileError, SafeStop
+from encmc_cli.errors import ArchiveError, KeyFileError, SafeStop
 from encmc_cli.roles.layout import LATTICE_ROW_SLOTS, lattice_row_blocks
 from encmc_cli.roles.plant import DEVIATED, _check_bounds
 from encmc_cli.sim.design import PSI_NAMES
+
+
+#: The flooding of ψ's decryption: 2^7.6 times the relinearized product's own noise (2^-29.6, measured), and
+#: small enough that the loop stays as close to its plaintext twin as the 128-bit ElGamal loop does (a flooding
+#: of 2^-14 moved the follower by 13 mrad: the controller's state integrates it).
+LOOP_FLOODING = 2.0 ** -22
+#: The flooding of an export's decryption: 2^8 times a fresh archive block's noise (2^-32.3, measured).
+EXPORT_FLOODING = 2.0 ** -24
 
 
 class LatticePlantSide:
@@ -53,10 +61,15 @@ class LatticePlantSide:
         packed[self._columns] = np.broadcast_to(xi, (self.joints, 2, self.rows, self.cols)).reshape(-1)
         return packed
 
+    def phi_for_controller(self) -> Any:
+        """Enc(Φ) as the controller side receives it: a copy, so that nothing it does reaches the one kept here."""
+        return self.public.copy(self.enc_phi)
+
     def send(self, xis: np.ndarray) -> Any:
-        """Enc(ξ) of this step, packed; kept to check the reply with."""
+        """Enc(ξ) of this step, packed, as the controller side receives it: a copy; the original is kept here to
+        check the reply with (a controller side that changed what it was given must not change the check)."""
         self._sent = self._secret_key.encrypt_symmetric(self.pack(xis), level=1)
-        return self._sent
+        return self.public.copy(self._sent)
 
     def receive(self, reply: Any) -> np.ndarray:
         """ψ of every joint and arm ((joints, 2, rows)) from the controller side's Enc(Φ ⊙ ξ): refused unless it
@@ -64,11 +77,11 @@ class LatticePlantSide:
         if self._sent is None:
             raise SafeStop("xi", "this step's Enc(ξ) is not known to the plant side, so the controller side's "
                                  "product cannot be checked")
-        honest = self.public.multiply(self.enc_phi, self._sent, relinearize=False)
+        honest = self.public.multiply(self.enc_phi, self._sent)
         self._sent = None  # one reply a step: a second (replayed) one finds nothing to match
         if not self.public.same(reply, honest):
             raise SafeStop("products", DEVIATED)
-        values = self._secret_key.decrypt(honest, self._used)
+        values = self._secret_key.decrypt(honest, self._used, flooding=LOOP_FLOODING)
         psi = values.reshape(-1, LATTICE_ROW_SLOTS)[:, : self.cols].sum(axis=1).reshape(self.joints, 2, self.rows)
         for j in range(self.joints):
             for arm in range(2):
@@ -84,7 +97,18 @@ def decrypt_packed_signals(archive: Any, secret_key: LatticeSecretKey) -> dict[s
                            f"({archive.fingerprint[:16]}…)", "use the secret key the archive was recorded with")
     out: dict[str, np.ndarray] = {"t": np.arange(archive.steps) * float(archive.session["Ts"])}
     for name, spec in sorted(archive.signals.items(), key=lambda item: item[1].index):
-        parts = [secret_key.decrypt(secret_key.public.ciphertext_from_bytes(data), spec.block_steps)
-                 for data in archive.block_bytes(name)]
-        out[name] = np.concatenate(parts)[: archive.steps]
+        parts = []
+        for data in archive.block_bytes(name):
+            ct = secret_key.public.ciphertext_from_bytes(data)
+            if secret_key.public.level(ct) != spec.levels:
+                raise ArchiveError(f"{archive.path}: signal {name}'s ciphertexts are not at the level the archive "
+                                   f"declares ({spec.levels})", "the archive was altered; restore it from a copy")
+            parts.append(secret_key.decrypt(ct, spec.block_steps, flooding=EXPORT_FLOODING))
+        values = np.concatenate(parts)[: archive.steps]
+        # what a well-made archive decodes to stays within its declared bound; anything else was crafted, and
+        # its decryption is not given out (a crafted ciphertext's decryption can reveal the key)
+        if values.size and not float(np.max(np.abs(values))) <= spec.bound * (1 + 1e-6) + 1e-6:
+            raise ArchiveError(f"{archive.path}: signal {name} decodes beyond its declared bound {spec.bound:g}",
+                               "the archive was altered or made with another key; restore it from a copy")
+        out[name] = values
     return out

@@ -172,6 +172,10 @@ def test_an_altered_key_file_is_refused(sk, tmp_path) -> None:
              (pub, load_lattice_public_key, {"public_key": base64.b64encode(other.material["public_key"]).decode()},
               "does not match its fingerprint"),
              (pub, load_lattice_public_key, {"galois_keys": "not base64!"}, "must be base64"),
+             (pub, load_lattice_public_key, {"galois_keys": base64.b64encode(other.material["galois_keys"]).decode()},
+              "does not match its fingerprint"),  # another key's evaluation keys: another key
+             (pub, load_lattice_public_key, {"relin_keys": base64.b64encode(other.material["relin_keys"]).decode()},
+              "does not match its fingerprint"),
              (pub, load_lattice_public_key, {"parameters": "ckks-9999"}, "unknown lattice parameter set 'ckks-9999'"),
              (pub, load_lattice_public_key, {"primes": ["0x11"]}, "not a ckks-8192 chain")]
     for path, load, change, refusal in cases:

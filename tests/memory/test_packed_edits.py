@@ -43,12 +43,13 @@ def _decrypted(sk, path: Path) -> dict[str, np.ndarray]:
 
 
 @settings(max_examples=4, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), taps=st.lists(st.floats(-1, 1), min_size=1, max_size=4).map(
-    lambda half: half + [0.5] + half[::-1]))
+@given(seed=st.integers(0, 2**32 - 1), taps=st.one_of(
+    st.lists(st.floats(-1, 1), min_size=1, max_size=17).map(lambda t: t if len(t) % 2 else t + [0.3]),
+    st.just([0.1 * k for k in range(17)])))  # asymmetric: a correlation in place of the convolution would fail
 def test_smooth_is_numpys_convolution_across_blocks(lattice_sk, tmp_path_factory, seed: int, taps: list) -> None:
-    """Two blocks and a short one (2500 steps): the filter reaches into the neighbouring block at each boundary."""
+    """Two blocks and a short one (4500 steps): the filter reaches into the neighbouring block at each boundary."""
     folder = tmp_path_factory.mktemp("smooth")
-    x = np.random.default_rng(seed).uniform(-2, 2, 2500)
+    x = np.random.default_rng(seed).uniform(-2, 2, 4500)  # three blocks, two boundaries, a short last block
     source = _archive(lattice_sk, folder / "a.h5", {"theta": x})
     with open_packed_archive(source) as archive:
         smooth(archive, taps, lattice_sk.public, folder / "s.h5")
@@ -130,3 +131,11 @@ def test_a_crafted_packed_archive_cannot_make_the_reader_hang(lattice_sk, tmp_pa
                             (block_size, "steps a block"), (steps, "not 536870912 blocks")):
         with pytest.raises(ArchiveError, match=refusal):
             open_packed_archive(crafted(change))
+
+
+def test_export_refuses_an_archive_that_decodes_beyond_its_bound(lattice_sk, tmp_path: Path) -> None:
+    """A block whose values exceed the signal's declared bound was not made by encmc's recording: its decryption
+    is not given out."""
+    path = _archive(lattice_sk, tmp_path / "big.h5", {"theta": np.full(10, 50.0)})  # the bound is 10
+    with open_packed_archive(path) as archive, pytest.raises(ArchiveError, match="decodes beyond its declared"):
+        decrypt_packed_signals(archive, lattice_sk)

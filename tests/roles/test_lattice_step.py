@@ -44,7 +44,7 @@ def _xis(rng: np.random.Generator, joints: int) -> np.ndarray:
 @given(seed=st.integers(0, 2**32 - 1), joints=st.sampled_from([1, 3, 6]))
 def test_psi_is_phi_times_xi_for_every_joint_and_arm(lattice_sk, seed: int, joints: int) -> None:
     plant = _plant(lattice_sk, joints)
-    controller = LatticeControllerSide(lattice_sk.public, plant.enc_phi)
+    controller = LatticeControllerSide(lattice_sk.public, plant.phi_for_controller())
     xis = _xis(np.random.default_rng(seed), joints)
     controller.submit(plant.send(xis))
     psi = plant.receive(controller.collect())
@@ -59,7 +59,7 @@ def test_a_reply_that_is_not_this_steps_product_is_refused_before_any_decryption
     earlier step, and a second reply to one step: each is a SafeStop that names the deviation."""
     pk = lattice_sk.public
     plant = _plant(lattice_sk, 1)
-    controller = LatticeControllerSide(pk, plant.enc_phi)
+    controller = LatticeControllerSide(pk, plant.phi_for_controller())
     rng = np.random.default_rng(1)
     first = plant.send(_xis(rng, 1))
     earlier = controller.times(first)
@@ -82,8 +82,25 @@ def test_a_reply_that_is_not_this_steps_product_is_refused_before_any_decryption
 
 def test_a_psi_beyond_its_bound_stops_the_loop(lattice_sk) -> None:
     plant = _plant(lattice_sk, 1)
-    controller = LatticeControllerSide(lattice_sk.public, plant.enc_phi)
+    controller = LatticeControllerSide(lattice_sk.public, plant.phi_for_controller())
     xis = np.full((1, 2, len(XI_ORDER)), 50.0)
     controller.submit(plant.send(xis))
     with pytest.raises(SafeStop, match="exceeds its declared bound"):
         plant.receive(controller.collect())
+
+
+def test_a_controller_side_that_changes_what_it_was_given_is_refused(lattice_sk) -> None:
+    """The controller side gets copies of Enc(Φ) and Enc(ξ): adding Enc(δ) to its Enc(ξ) in place, or to its
+    Enc(Φ), and then computing the product honestly does not make the plant side's own product match."""
+    pk = lattice_sk.public
+    plant = _plant(lattice_sk, 1)
+    phi = plant.phi_for_controller()
+    delta = plant.pack(np.full((1, 2, len(XI_ORDER)), 1e-3))
+    xi = plant.send(np.zeros((1, 2, len(XI_ORDER))))
+    pk.evaluator.add_inplace(xi, pk.encrypt(delta, level=1))
+    with pytest.raises(SafeStop, match="not Enc\\(Φ\\) ⊗ Enc\\(ξ\\) of this step"):
+        plant.receive(pk.multiply(phi, xi))
+    xi = plant.send(np.zeros((1, 2, len(XI_ORDER))))
+    pk.evaluator.add_inplace(phi, pk.encrypt(np.ones(len(delta)), level=1))
+    with pytest.raises(SafeStop, match="not Enc\\(Φ\\) ⊗ Enc\\(ξ\\) of this step"):
+        plant.receive(pk.multiply(phi, xi))

@@ -12,7 +12,7 @@ module holds what encmc adds around it:
   the seeded generator never makes an encryption's randomness.
 - **The public key** carries the public encryption key and the evaluation keys (relinearization and the
   rotations :data:`ROTATIONS`): public material, which the controller side and the memory receive. Its
-  fingerprint is SHA-256 over the parameters, the primes and the encryption key.
+  fingerprint is SHA-256 over the parameters, the primes and every part of that material.
 - **Decryption floods** (:meth:`~encmc_cli.crypto.lattice.secret.LatticeSecretKey.decrypt`): a CKKS decryption is the value plus the
   ciphertext's noise, and decryptions an adversary observes next to their ciphertexts give away the secret key
   (Li and Micciancio, EUROCRYPT 2021). Every decryption adds Gaussian noise of ``flooding`` (relative to the
@@ -133,9 +133,12 @@ class LatticePublicKey:
         self.encoder = sa.CKKSEncoder(self.context)
         self.evaluator = sa.Evaluator(self.context)
         self._encryptor = sa.Encryptor(self.context, self._public)
+        # every part of the public material: a public file with another key's evaluation keys is another key
         self.fingerprint = hashlib.sha256(json.dumps({"scheme": SCHEME, "parameters": params.name,
                                                       "primes": [hex(p) for p in primes]}).encode()
-                                          + hashlib.sha256(public_key).digest()).hexdigest()[:32]
+                                          + b"".join(hashlib.sha256(part).digest()
+                                                     for part in (public_key, relin_keys, galois_keys))
+                                          ).hexdigest()[:32]
 
     @property
     def slots(self) -> int:
@@ -227,6 +230,19 @@ class LatticePublicKey:
         else:
             self.evaluator.mod_switch_to(ct, parms_id, out)
         return out
+
+    def relinearize(self, ct: Any) -> Any:
+        """``ct`` with two polynomials (a key switch): the same value, and less noise where its decryption is
+        observed than the three-polynomial product gives (whose rescaling error is multiplied by s²)."""
+        sa = sealapi()
+        out = sa.Ciphertext()
+        self.evaluator.relinearize(ct, self._relin, out)
+        return out
+
+    def copy(self, ct: Any) -> Any:
+        """A ciphertext equal to ``ct`` that shares nothing with it (what crosses a role's boundary: the receiver
+        may change its copy, never the sender's)."""
+        return self._switched(ct, ct.parms_id())
 
     def add(self, a: Any, b: Any) -> Any:
         """Enc(x + y) of Enc(x) and Enc(y) (slot by slot)."""
