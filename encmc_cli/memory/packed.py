@@ -23,6 +23,8 @@ nothing of the motion in plaintext. Written by :func:`write_packed_archive`, rea
 from __future__ import annotations
 
 import errno
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -115,12 +117,15 @@ def write_packed_archive(final: str | Path, public: Any, session: dict[str, Any]
 
 
 def is_packed(path: str | Path) -> bool:
-    """Whether ``path`` is an HDF5 archive of format version 5 (the lattice scheme's); False for anything else
-    (which the reader of that kind then refuses in its own words)."""
+    """Whether ``path`` is an HDF5 archive of format version 5 (the lattice scheme's); False for anything else,
+    which the ElGamal reader then refuses in its own words: a FIFO or a device is never opened (HDF5 would block
+    on it), and a file HDF5 cannot read, or whose root attributes are damaged, is not packed."""
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            return False
         with h5py.File(path, "r") as f:
             return plain(f.attrs.get("format_version")) == PACKED_VERSION
-    except (OSError, ValueError):
+    except (OSError, ValueError, KeyError, RuntimeError, TypeError):
         return False
 
 
@@ -265,6 +270,10 @@ def open_packed_archive(path: str | Path) -> PackedArchive:
     archive = PackedArchive(path, f)
     try:
         archive.verify()
+    except (KeyError, RuntimeError, OSError, ValueError, TypeError) as exc:  # HDF5 could not read a part of it
+        archive.close()
+        raise ArchiveError(f"{path} is damaged: HDF5 cannot read part of it ({str(exc)[:80]})",
+                           "restore it from a copy") from None
     except BaseException:
         archive.close()
         raise

@@ -112,3 +112,20 @@ def test_blend_and_smooth_from_the_command_line_match_numpy_on_the_decrypted_mot
     assert_one_line_error(run_encmc("smooth", str(blended), "--taps", "1,2", "--key", pub, "--out",
                                     str(tmp_path / "x.h5")), "odd number of finite taps")
     assert not (tmp_path / "x.h5").exists()
+
+
+@pytest.mark.parametrize("damage", ["truncated", "overwritten"])
+def test_a_damaged_packed_archive_is_one_line(lattice_run: Path, tmp_path: Path, damage: str) -> None:
+    raw = bytearray((lattice_run / "c.h5").read_bytes())
+    if damage == "truncated":
+        raw = raw[: len(raw) // 2]
+    else:  # the first kilobytes past the superblock: object headers, B-trees
+        raw[512:8192] = bytes(len(raw[512:8192]))
+    damaged = tmp_path / "d.h5"
+    damaged.write_bytes(bytes(raw))
+    for command in (["inspect", str(damaged)], ["export", str(damaged), "--key", str(lattice_run / "lat.key"), "--out",
+                                                str(tmp_path / "x.csv")]):
+        proc = run_encmc(*command)
+        assert_one_line_error(proc)
+        assert "internal error" not in proc.stderr
+    assert not (tmp_path / "x.csv").exists()
