@@ -110,8 +110,44 @@ def bench_elgamal(bits: int, repeat: int) -> dict:
     return out
 
 
+def bench_record(seconds_realtime: float, runs: int) -> list[dict]:
+    """`encmc record` of the 15-s free session as a user runs it (whole command: its time and archive's size) with
+    an ElGamal key of 2048 and 3072 bits and a lattice key, then `record --realtime` at 50 Hz with the lattice
+    key, ``runs`` times: late periods and the step."""
+    import json
+    import subprocess
+    import sys
+
+    exe = str(Path(sys.executable).with_name("encmc"))
+    out = []
+    with tempfile.TemporaryDirectory() as folder:
+        work = Path(folder)
+        for name, keygen in (("elgamal-2048", ["--bits", "2048"]), ("elgamal-3072", ["--bits", "3072"]),
+                             ("ckks-8192", ["--scheme", "lattice"])):
+            subprocess.run([exe, "keygen", *keygen, "--out", str(work / name)], check=True, capture_output=True)
+            started = time.perf_counter()
+            proc = subprocess.run([exe, "record", "--key", str(work / f"{name}.key"), "--out", str(work / f"{name}.h5"),
+                                   "--json"], check=True, capture_output=True, text=True)
+            r = json.loads(proc.stdout)
+            out.append({"key": name, "record_command_seconds": time.perf_counter() - started,
+                        "archive_bytes": (work / f"{name}.h5").stat().st_size,
+                        "step_median_ms": r["step_median_ms"], "step_p99_ms": r["step_p99_ms"],
+                        "max_deviation_from_plaintext": r["max_deviation_from_plaintext"]})
+        for _ in range(runs):
+            proc = subprocess.run([exe, "record", "--key", str(work / "ckks-8192.key"), "--out", str(work / "rt.h5"),
+                                   "--force", "--json", "--realtime", "--set", f"duration={seconds_realtime}"],
+                                  check=True, capture_output=True, text=True)
+            r = json.loads(proc.stdout)
+            out.append({"key": "ckks-8192", "realtime_seconds": seconds_realtime, "Ts": 0.02, "steps": r["steps"],
+                        "deadline_misses": r["deadline_misses"], "worst_lateness_ms": r["worst_lateness_ms"],
+                        "latency_median_ms": r["latency_median_ms"], "latency_p99_ms": r["latency_p99_ms"],
+                        "late_percent": 100 * r["deadline_misses"] / r["steps"]})
+    return out
+
+
 def bench_schemes(quick: bool) -> dict:
     """Both schemes in one run."""
     repeat = 10 if quick else 40
     return {"lattice": bench_lattice(repeat),
-            "elgamal": [bench_elgamal(2048, repeat), bench_elgamal(3072, max(5, repeat // 4))]}
+            "elgamal": [bench_elgamal(2048, repeat), bench_elgamal(3072, max(5, repeat // 4))],
+            "record": bench_record(20.0 if quick else 60.0, 1 if quick else 2)}

@@ -236,11 +236,24 @@ def schemes_table(r: dict) -> list[str]:
                f"{lat['security_bits']}-bit, post-quantum | {lat['keygen_ms']:.0f} ms | "
                f"{lat['public_key_file_bytes'] / 1e6:.1f} MB | {_ms(one['step_ms'])} | {_ms(six['step_ms'])} |")
     out += ["", f"CKKS's step: pack and encrypt ξ {_ms(one['send_ms'])}, the controller side's product "
-            f"{_ms(one['controller_ms'])} (not relinearized; {_ms(lat['product_relinearized_ms'])} with), the "
+            f"{_ms(one['controller_ms'])} (at level 1, relinearized; at the top level "
+            f"{_ms(lat['product_relinearized_ms'])}, or {_ms(lat['product_ms'])} without the key switch), the "
             f"plant side's check, decryption and sums {_ms(one['receive_ms'])}; a ciphertext "
             f"{lat['ciphertext_bytes'] / 1e3:.0f} KB, the product {lat['product_bytes'] / 1e3:.0f} KB. One "
             "ciphertext holds every joint of both arms, so six joints cost about what one does. ElGamal's figures "
             "are its fast path with randomness made ahead. Neither includes the arm's simulation."]
+    records = [e for e in x.get("record", []) if "archive_bytes" in e]
+    if records:
+        out += ["", "| key | `record` of the 15-s session (whole command) | archive | step median, p99 | "
+                "from the plaintext twin |", "| --- | --- | --- | --- | --- |"]
+        out += [f"| {e['key']} | {e['record_command_seconds']:.2f} s | {e['archive_bytes'] / 1e3:,.0f} KB | "
+                f"{_ms(e['step_median_ms'])}, {_ms(e['step_p99_ms'])} | {1e3 * e['max_deviation_from_plaintext']:.2f}"
+                " mrad |" for e in records]
+    late = [e for e in x.get("record", []) if "late_percent" in e]
+    if late:
+        out += ["", "`record --realtime` at 50 Hz with the lattice key, "
+                + ", ".join(f"{e['realtime_seconds']:.0f} s: {e['deadline_misses']} of {e['steps']} late (p99 "
+                            f"{_ms(e['latency_p99_ms'])})" for e in late) + "."]
     updated = r.get("updated", {}).get("schemes")
     if updated:
         out += ["", f"(this table measured {_day(updated)}, on its own)"]
