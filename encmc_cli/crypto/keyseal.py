@@ -39,8 +39,9 @@ def seal(secret: int, passphrase: bytes, fingerprint: str) -> dict[str, Any]:
             "cipher": "aes-256-gcm", "nonce": nonce.hex(), "ciphertext": box.hex()}
 
 
-def unseal(sealed: Any, passphrase: bytes, fingerprint: str, source: str) -> int:
-    """s from its sealed form; a wrong passphrase (or an altered file) is a KeyFileError."""
+def unseal(sealed: Any, passphrase: bytes, fingerprint: str, source: str, field: str = "s_sealed") -> int:
+    """s from its sealed form (the key file's ``field``); a wrong passphrase (or an altered file) is a
+    KeyFileError."""
     try:
         if sealed["kdf"] != "scrypt" or sealed["cipher"] != "aes-256-gcm":
             raise KeyFileError(f"{source}: unknown key protection {sealed['kdf']}/{sealed['cipher']}",
@@ -61,7 +62,7 @@ def unseal(sealed: Any, passphrase: bytes, fingerprint: str, source: str) -> int
         raise KeyFileError(f"{source}: wrong passphrase (or the sealed key was altered)",
                            "give the passphrase the key was written with") from None
     except (KeyError, TypeError, ValueError, AttributeError):
-        raise KeyFileError(f"{source}: field 's_sealed' is malformed", "the file is corrupt") from None
+        raise KeyFileError(f"{source}: field '{field}' is malformed", "the file is corrupt") from None
     except MemoryError:  # scrypt's memory within the bound above, but not available on this machine now
         raise KeyFileError(f"{source}: this machine has not the memory its scrypt parameters need ({128 * n * r >> 20} "
                            "MiB)", "free some memory, or re-seal the key with 'encmc seal' on a larger machine") from None

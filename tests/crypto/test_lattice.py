@@ -197,6 +197,10 @@ def test_a_sealed_seed_needs_its_passphrase(sk, tmp_path) -> None:
     with pytest.raises(KeyFileError):
         load_lattice_secret_key(key, b"wrong")
     assert load_lattice_secret_key(key, b"correct horse").seed == sk.seed
+    data = json.loads(key.read_text())
+    key.write_text(json.dumps({**data, "seed_sealed": {"kdf": "scrypt", "cipher": "aes-256-gcm"}}))
+    with pytest.raises(KeyFileError, match="field 'seed_sealed' is malformed"):
+        load_lattice_secret_key(key, b"correct horse")
     zero_led = from_seed(sk.public.params, bytes(8) + sk.seed[8:])  # leading zero bytes survive the sealing
     _, key2 = save_lattice_key_pair(zero_led, tmp_path / "zero", passphrase=b"pw")
     assert load_lattice_secret_key(key2, b"pw").seed == zero_led.seed

@@ -75,7 +75,7 @@ def load_lattice_secret_key(path: str | os.PathLike[str], passphrase: Passphrase
         if passphrase is None:
             raise KeyFileError(f"{path} is protected by a passphrase", "give its «passphrase»")
         phrase = passphrase() if callable(passphrase) else passphrase
-        raw = keyseal.unseal(data["seed_sealed"], phrase, str(data.get("fingerprint")), str(path))
+        raw = keyseal.unseal(data["seed_sealed"], phrase, str(data.get("fingerprint")), str(path), "seed_sealed")
         seed = raw.to_bytes((raw.bit_length() + 7) // 8, "big")[1:]
     else:
         try:
