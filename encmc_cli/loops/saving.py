@@ -215,7 +215,7 @@ class LatticeExchange:
 
     def exchange(self, plain_l: list[np.ndarray], plain_f: list[np.ndarray], admit_l: list, admit_f: list,
                  psi_l: list, psi_f: list) -> None:
-        xis = np.stack([np.stack([np.r_[own, other[SHARED]][XI_ORDER], np.r_[other, own[SHARED]][XI_ORDER]])
+        xis = np.stack([np.stack([np.r_[own, other][XI_OF_BOTH], np.r_[other, own][XI_OF_BOTH]])
                         for own, other in zip(plain_l, plain_f)])
         self.controller.submit(self.plant.send(xis))
         psi = self.plant.receive(self.controller.collect())

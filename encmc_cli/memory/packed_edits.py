@@ -13,6 +13,7 @@ is refused in one line. Each decrypts to the same operation on the plaintext wit
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,7 @@ import numpy as np
 
 from encmc_cli.errors import ArchiveError, ParameterError
 from encmc_cli.memory.format import HistoryEntry, utc_now
-from encmc_cli.memory.packed import PackedArchive, PackedSignal, write_packed_archive
+from encmc_cli.memory.packed import PackedArchive, write_packed_archive
 
 #: The widest filter :func:`smooth` takes: its reach (half its taps) stays within the rotations the evaluation
 #: keys hold (±1 to ±8, composed).
@@ -45,11 +46,6 @@ def _history(archive: PackedArchive, attrs: dict[str, Any]) -> list[HistoryEntry
     return [HistoryEntry(entry) for entry in archive.history] + [HistoryEntry({**attrs, "utc": utc_now()})]
 
 
-def _spent(spec: PackedSignal) -> PackedSignal:
-    return PackedSignal(spec.name, spec.index, spec.unit, spec.description, spec.bound, spec.joint,
-                        spec.block_steps, spec.levels - 1)
-
-
 def _write(archive: PackedArchive, public: Any, blocks: dict[str, list[Any]], bounds: dict[str, float],
            attrs: dict[str, Any], out: Path, force: bool) -> dict[str, Any]:
     specs = []
@@ -57,10 +53,8 @@ def _write(archive: PackedArchive, public: Any, blocks: dict[str, list[Any]], bo
         if not bounds[name] < public.params.magnitude_bound:
             raise ParameterError(f"the edit would take signal {name}'s bound to {bounds[name]:.4g}, beyond what a "
                                  f"ciphertext holds ({public.params.magnitude_bound:g})", "use smaller factors")
-        spent = _spent(spec)
         level = min(public.level(ct) for ct in blocks[name])  # the deeper operand's, where two were combined
-        specs.append(PackedSignal(spent.name, spent.index, spent.unit, spent.description, bounds[name],
-                                  spent.joint, spent.block_steps, level))
+        specs.append(dataclasses.replace(spec, bound=bounds[name], levels=level))
     serialized = {name: [public.ciphertext_bytes(ct) for ct in cts] for name, cts in blocks.items()}
     return write_packed_archive(out, public, archive.session, specs, _history(archive, attrs), serialized,
                                 force=force)
