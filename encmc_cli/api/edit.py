@@ -19,7 +19,7 @@ from encmc_cli.memory import edits
 from encmc_cli.memory.provenance import Signer, load_trusted
 from encmc_cli.memory.reader import Archive, open_trusted
 from encmc_cli.memory.retime import DEFAULT_GAIN_WEIGHT, retime_archive
-from encmc_cli.memory.splice import concat_archives, cut_archive
+from encmc_cli.memory.splice import concat_archives, cut_archive, cut_steps
 from encmc_cli.net.addresses import is_memory, memory_client
 from encmc_cli.net.protocol import VERSION
 from encmc_cli.results import Edit, Scaling
@@ -33,7 +33,7 @@ Alpha = tuple[float, float] | float | str | dict[str, tuple[float, float]]
 
 def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place: bool = False,
           gain: float = edits.DEFAULT_GAIN_ALPHA, alpha_bound: float | None = None,
-          edit: EditOptions = EditOptions(), remote: Remote = Remote()) -> Scaling:
+          edit: EditOptions = EditOptions(), remote: Remote = Remote(), key: PathLike | None = None) -> Scaling:
     """Scale an archive's motion without any key: Enc(θ_l) ⊗ Enc(α_x), Enc(τ̂e_l) ⊗ Enc(α_y) (paper sec. 3.1).
 
     Only the public key inside the archive is used; Enc(α) is stored in the edit history, never α. Refused:
@@ -59,6 +59,9 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
         ``force``, ``sign_key``, ``trust`` and ``on_block(done, total)``.
     remote : Remote
         With a memory address: the memory's public transport key and this client's identity.
+    key : str or path, optional
+        A packed (lattice) archive's public key file ``PREFIX.pub``, with its evaluation keys (an ElGamal
+        archive holds its own public key).
 
     Returns
     -------
@@ -83,6 +86,9 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
         raise ParameterError("give exactly one of «out» FILE and «in_place»", "e.g. «out» scaled.h5")
     if is_memory(archive) or is_memory(out):
         return _scale_on_memory(archive, factors, out, in_place, gain, alpha_bound, edit, remote)
+    if _packed([archive]):
+        return _scale_packed(archive, factors, out, in_place, alpha_bound, edit, key)
+    _no_key(key)
     source = Path(archive)
     target = source if in_place else Path(out)
     sign = signer(edit.sign_key)
@@ -107,6 +113,44 @@ def _applied(factors: tuple[float, float] | dict[str, tuple[float, float]]) -> l
     if isinstance(factors, dict):
         return {joint: [float(ax), float(ay)] for joint, (ax, ay) in factors.items()}
     return [float(factors[0]), float(factors[1])]
+
+
+def _packed(sources: list[PathLike]) -> bool:
+    """Whether an edit's sources are packed (lattice) archives: the first one decides, and a mix is refused by the
+    packed reader in its own words."""
+    from encmc_cli.memory.packed import is_packed
+
+    return not any(is_memory(p) for p in sources) and is_packed(sources[0])
+
+
+def _no_key(key: PathLike | None) -> None:
+    if key is not None:
+        raise ParameterError("«key» is for lattice archives: an ElGamal archive holds its own public key",
+                             "leave out «key»")
+
+
+def _scale_packed(archive: PathLike, factors: tuple[float, float] | dict[str, tuple[float, float]],
+                  out: PathLike | None, in_place: bool, alpha_bound: float | None, edit: EditOptions,
+                  key: PathLike | None) -> Scaling:
+    """``scale`` of a packed archive: α_x on every θ_l, α_y on every τ̂e_l (or per joint), one level."""
+    from encmc_cli.api.lattice import packed_edit
+    from encmc_cli.memory.packed_edits import scale_packed
+
+    if in_place:
+        raise ParameterError("«in_place» is not yet on the lattice scheme's archives", "give «out» FILE")
+    pairs = list(factors.values()) if isinstance(factors, dict) else [factors]
+    bound = edits.check_factors([a for pair in pairs for a in pair], edits.DEFAULT_GAIN_ALPHA, alpha_bound)
+
+    def run(opened: list[Any], public: Any, target: Path) -> dict[str, Any]:
+        joints = list(dict.fromkeys(spec.joint for spec in opened[0].signals.values()))
+        per_joint = factors if isinstance(factors, dict) else {joint: factors for joint in joints}
+        started = time.perf_counter()
+        result = scale_packed(opened[0], public, per_joint, bound, target, force=edit.force)
+        return {**result, "seconds": time.perf_counter() - started, "Ts": float(opened[0].session["Ts"]),
+                "source": str(archive), "alpha": _applied(factors), "alpha_bound": bound, "scheme": "ckks"}
+
+    done = packed_edit([archive], out, key, edit, "scaling", run)
+    return Scaling(done.metrics, done.archive, None, f"scaled {Path(archive).name} by α = {factors}")
 
 
 def _scale_on_memory(archive: PathLike, factors: tuple[float, float] | dict[str, tuple[float, float]],
@@ -200,7 +244,7 @@ def _with_archive(metrics: dict[str, Any]) -> dict[str, Any]:
 
 
 def retime(archive: PathLike, factor: float, out: PathLike, gain: float = DEFAULT_GAIN_WEIGHT,
-           edit: EditOptions = EditOptions()) -> Edit:
+           edit: EditOptions = EditOptions(), key: PathLike | None = None) -> Edit:
     """Retime an archive's motion by β = ``factor`` without any key and without FHE (beyond the paper's Remark 1).
 
     β = 2 plays it twice as slowly, 0.5 twice as fast. Each output step stores, per signal, Enc(x_k) ⊗ Enc(1 -
@@ -219,6 +263,9 @@ def retime(archive: PathLike, factor: float, out: PathLike, gain: float = DEFAUL
         γ_λ, the encoding gain of the weights.
     edit : EditOptions
         ``force``, ``sign_key``, ``trust`` and ``on_block(done, total)``.
+    key : str or path, optional
+        A packed (lattice) archive's public key file ``PREFIX.pub``: its retiming is one linear map over its slots
+        (:mod:`encmc_cli.memory.packed_maps`), one level, and retimes again as long as levels are left.
 
     Returns
     -------
@@ -233,12 +280,21 @@ def retime(archive: PathLike, factor: float, out: PathLike, gain: float = DEFAUL
     >>> encmc.retime(folder / "c.h5", 2, out=folder / "slow.h5").metrics["steps"]
     19
     """
+    if _packed([archive]):
+        from encmc_cli.api.lattice import packed_edit
+        from encmc_cli.memory.packed_maps import retime_packed
+
+        return packed_edit([archive], out, key, edit, "retiming",
+                           lambda opened, public, target: retime_packed(opened[0], float(factor), public, target,
+                                                                        force=edit.force))
+    _no_key(key)
     return _edit([archive], out, edit, "retiming",
                  lambda opened, target, sign: retime_archive(opened[0], float(factor), target, gain=gain,
                                                              force=edit.force, sign=sign, on_block=edit.on_block))
 
 
-def cut(archive: PathLike, start: float, end: float | None, out: PathLike, edit: EditOptions = EditOptions()) -> Edit:
+def cut(archive: PathLike, start: float, end: float | None, out: PathLike, edit: EditOptions = EditOptions(),
+        key: PathLike | None = None) -> Edit:
     """The part [start, end) seconds of an archive, keyless: an index operation.
 
     Parameters
@@ -253,19 +309,32 @@ def cut(archive: PathLike, start: float, end: float | None, out: PathLike, edit:
         The part's archive.
     edit : EditOptions
         ``force``, ``sign_key``, ``trust`` and ``on_block(done, total)``.
+    key : str or path, optional
+        A packed (lattice) archive's public key file ``PREFIX.pub``: its cut moves slots and masks the rest
+        (:mod:`encmc_cli.memory.packed_maps`), one level.
 
     Returns
     -------
     Edit
         ``.metrics`` (as ``encmc cut --json``) and ``.archive``.
     """
+    if _packed([archive]):
+        from encmc_cli.api.lattice import packed_edit
+        from encmc_cli.memory.packed_maps import cut_packed
+
+        def run(opened: list[Any], public: Any, target: Path) -> dict[str, Any]:
+            first, last = cut_steps(opened[0], float(start), None if end is None else float(end))
+            return cut_packed(opened[0], first, last, public, target, force=edit.force)
+        return packed_edit([archive], out, key, edit, "cut", run)
+    _no_key(key)
     return _edit([archive], out, edit, "cut",
                  lambda opened, target, sign: cut_archive(opened[0], float(start), None if end is None
                                                           else float(end), target, force=edit.force, sign=sign,
                                                           on_block=edit.on_block))
 
 
-def concat(archives: list[PathLike], out: PathLike, edit: EditOptions = EditOptions()) -> Edit:
+def concat(archives: list[PathLike], out: PathLike, edit: EditOptions = EditOptions(),
+           key: PathLike | None = None) -> Edit:
     """Archives of one key, one Ts and identical signal declarations one after another, keyless: an index
     operation; refused with one line otherwise.
 
@@ -277,12 +346,22 @@ def concat(archives: list[PathLike], out: PathLike, edit: EditOptions = EditOpti
         The joined archive.
     edit : EditOptions
         ``force``, ``sign_key``, ``trust`` and ``on_block(done, total)``.
+    key : str or path, optional
+        Packed (lattice) archives' public key file ``PREFIX.pub``: their concatenation moves slots
+        (:mod:`encmc_cli.memory.packed_maps`), one level.
 
     Returns
     -------
     Edit
         ``.metrics`` (as ``encmc concat --json``) and ``.archive``.
     """
+    if archives and _packed(list(archives)):
+        from encmc_cli.api.lattice import packed_edit
+        from encmc_cli.memory.packed_maps import concat_packed
+
+        return packed_edit(list(archives), out, key, edit, "concatenation",
+                           lambda opened, public, target: concat_packed(opened, public, target, force=edit.force))
+    _no_key(key)
     return _edit(list(archives), out, edit, "concatenation",
                  lambda opened, target, sign: concat_archives(opened, target, force=edit.force, sign=sign,
                                                               on_block=edit.on_block))

@@ -1,13 +1,19 @@
-"""The lattice scheme's keyless edits of packed archives: blend and smooth (:mod:`encmc_cli.memory.packed_edits`),
-with the public key file and its evaluation keys, never a secret key."""
+"""The lattice scheme's keyless edits of packed archives, with the public key file and its evaluation keys, never a
+secret key: blend and smooth (:mod:`encmc_cli.memory.packed_edits`), and what ``scale``, ``retime``, ``cut`` and
+``concat`` do when their archive is packed (:mod:`encmc_cli.memory.packed_maps`)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
-from encmc_cli.api.options import PathLike
+import os
+from collections.abc import Callable
+
+from encmc_cli.api.options import EditOptions, PathLike, trust_parts
+from encmc_cli.errors import ParameterError
 from encmc_cli.infra.atomic import check_writable
+from encmc_cli.results import Edit
 
 __all__ = ["blend", "smooth"]
 
@@ -83,3 +89,32 @@ def smooth(archive: PathLike, taps: list[float], key: PathLike, out: PathLike, f
     public = _public(key)
     with open_packed_archive(archive) as opened:
         return {**smooth_archive(opened, list(taps), public, target, force=force), "operation": "smooth"}
+
+
+def packed_edit(sources: list[PathLike], out: PathLike, key: PathLike | None, edit: EditOptions, what: str,
+                run: Callable[[list[Any], Any, Path], dict[str, Any]]) -> Edit:
+    """The frame of ``scale``, ``retime``, ``cut`` and ``concat`` on packed archives: the public key file named
+    (the archive holds its fingerprint, not its megabytes of evaluation keys), no signatures yet, the output checked
+    before any work, the sources opened and verified."""
+    import contextlib
+
+    from encmc_cli.api.running import check_new_archive
+    from encmc_cli.memory.packed import open_packed_archive
+
+    if key is None:
+        raise ParameterError(f"{Path(sources[0])} is a lattice archive, whose {what} needs the public key file "
+                             "with its evaluation keys", "give «key» PREFIX.pub (the key it was recorded with)")
+    if edit.sign_key is not None or any(trust_parts(edit.trust)):
+        raise ParameterError("«sign_key», «trust» and «pin» are not yet on the lattice scheme's archives",
+                             "leave them out (the archive's content digest still catches damage)")
+    target = Path(out)
+    for path in sources:
+        if target.exists() and Path(path).exists() and os.path.samefile(target, path):
+            raise ParameterError("«out» names a source archive", "write the edit to a new file")
+    check_new_archive(target, edit.force)
+    public = _public(key)
+    with contextlib.ExitStack() as stack:
+        opened = [stack.enter_context(open_packed_archive(p)) for p in sources]
+        metrics = run(opened, public, target)
+    metrics["archive"], metrics["scheme"] = metrics["path"], "ckks"
+    return Edit(metrics, target, None, f"{what} of {', '.join(Path(p).name for p in sources)}")

@@ -147,6 +147,8 @@ def scale(
     pin: Optional[str] = inputs.PinOption,
     memory_key: Optional[Path] = inputs.MemoryKeyOption,
     identity: Optional[Path] = inputs.ClientIdentityOption,
+    key: Optional[Path] = typer.Option(None, "--key", help="A lattice archive's public key PREFIX.pub (its "
+                                       "evaluation keys); an ElGamal archive holds its own."),
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Scale an archive's motion homomorphically (Enc(θ)⊗Enc(α_x), Enc(τ̂e)⊗Enc(α_y)), without any secret key."""
@@ -159,10 +161,13 @@ def scale(
         result = api.scale(inputs.archive(file), alpha, out=inputs.archive(out_file) if out_file else None,
                            in_place=in_place, gain=gain, alpha_bound=alpha_bound,
                            edit=api.EditOptions(force, sign_key, api.Trust(trust, pin), advance),
-                           remote=api.Remote(memory_key=memory_key, identity=identity))
+                           remote=api.Remote(memory_key=memory_key, identity=identity), key=key)
     m = result.metrics
     if as_json:
         emit_json(m)
+        return
+    if m.get("scheme") == "ckks":
+        _lattice_edited(m, "scaled (Enc(α), one level)", False)
         return
     applied = m["alpha"]
     said = (", ".join(f"{joint} ({ax:g}, {ay:g})" for joint, (ax, ay) in applied.items()) + "; every other joint (1, 1)"
@@ -211,6 +216,8 @@ def retime(
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
     pin: Optional[str] = inputs.PinOption,
+    key: Optional[Path] = typer.Option(None, "--key", help="A lattice archive's public key PREFIX.pub (its "
+                                       "evaluation keys); an ElGamal archive holds its own."),
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Retime an archive's motion without any key and without FHE: each step stores Enc(x_k)⊗Enc(1-λ) and
@@ -218,11 +225,14 @@ def retime(
     with progress("retiming") as bar:
         task = bar.add_task("retime", total=None)
         result = api.retime(file, factor, out_file, gain=gain, edit=api.EditOptions(
-            force, sign_key, api.Trust(trust, pin), lambda done, total: bar.update(task, completed=done, total=total)))
+            force, sign_key, api.Trust(trust, pin), lambda done, total: bar.update(task, completed=done, total=total)),
+            key=key)
     m = result.metrics
+    how = ("one linear map over the slots, one level" if m.get("scheme") == "ckks"
+           else f"γ_λ {gain:g} (each step holds two terms)")
     _edited(f"retimed into {m['path']}", m, [("source", str(file)), ("β", f"{factor:g} ({m['source_steps']} "
                                                                           f"steps → {m['steps']})"),
-                                             ("γ_λ", f"{gain:g} (each step holds two terms)")], as_json)
+                                             ("how", how)], as_json)
 
 
 def _lattice_edited(result: dict, what: str, as_json: bool) -> None:
@@ -278,13 +288,16 @@ def cut(
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
     pin: Optional[str] = inputs.PinOption,
+    key: Optional[Path] = typer.Option(None, "--key", help="A lattice archive's public key PREFIX.pub (its "
+                                       "evaluation keys); an ElGamal archive holds its own."),
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Keep the part [start, end) of an archive's motion: an index operation on the ciphertexts, keyless."""
     with progress("cutting") as bar:
         task = bar.add_task("cut", total=None)
         result = api.cut(file, start, end, out_file, edit=api.EditOptions(
-            force, sign_key, api.Trust(trust, pin), lambda done, total: bar.update(task, completed=done, total=total)))
+            force, sign_key, api.Trust(trust, pin), lambda done, total: bar.update(task, completed=done, total=total)),
+            key=key)
     m = result.metrics
     _edited(f"cut into {m['path']}", m, [("source", str(file)),
                                          ("steps kept", f"{m['start_step']} to {m['end_step']} (exclusive)")], as_json)
@@ -298,13 +311,15 @@ def concat(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
+    key: Optional[Path] = typer.Option(None, "--key", help="A lattice archive's public key PREFIX.pub (its "
+                                       "evaluation keys); an ElGamal archive holds its own."),
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Join archives of one key, one Ts and identical signal declarations one after another, keyless."""
     with progress("joining") as bar:
         task = bar.add_task("concat", total=None)
         result = api.concat(files, out_file, edit=api.EditOptions(
-            force, sign_key, trust, lambda done, total: bar.update(task, completed=done, total=total)))
+            force, sign_key, trust, lambda done, total: bar.update(task, completed=done, total=total)), key=key)
     m = result.metrics
     _edited(f"joined into {m['path']}", m, [("sources", ", ".join(str(f) for f in files))], as_json)
 

@@ -13,7 +13,8 @@ per signal. Layout (archives/README.md, "Version 5"):
 - ``signals/NAME``: the signal's attributes (``unit``, ``description``, ``bound``, ``joint``, ``index``,
   ``block_steps``, ``levels``: the products its ciphertexts still allow) and two datasets, ``ciphertexts`` (the
   blocks' serializations, one after the other, uint8) and ``offsets`` (int64, blocks + 1), both checksummed;
-- ``history/NNNN``: each edit's attributes.
+- ``history/NNNN``: each edit's attributes, and the ciphertexts it keeps (a scaling's Enc(α) per joint,
+  ``enc_alpha_JOINT``: uint8, checksummed; never α itself).
 
 The guarantees are those of every version: published under its name only when whole (``atomic_output``, the
 ``complete`` mark last), the content digest over every object (:func:`~encmc_cli.memory.format.content_digest`),
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import stat
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +39,7 @@ from encmc_cli.crypto.lattice.params import parameter_set
 from encmc_cli.errors import ArchiveError, KeyFileError
 from encmc_cli.infra import interrupts
 from encmc_cli.infra.atomic import atomic_output
-from encmc_cli.memory.format import FORMAT, JOINT_NAME, HistoryEntry, content_digest, plain, set_attr
+from encmc_cli.memory.format import FORMAT, JOINT_NAME, HistoryEntry, content_digest, plain, set_attr, utc_now
 from encmc_cli.memory.hdf5io import LIBVER, WriteThrough
 from encmc_cli.memory.opened import OpenedArchive
 from encmc_cli.memory.validation import storage_problem
@@ -48,6 +50,8 @@ PACKED_SCHEME = "ckks"
 BLOCK_STEPS = 2048
 #: The largest block a reader takes (a ckks-8192 ciphertext at its top level is about 400 KB).
 MAX_BLOCK_BYTES = 4 << 20
+#: The datasets a history entry may hold: a scaling's Enc(α) of a joint.
+HISTORY_DATA = re.compile(r"enc_alpha_[A-Za-z0-9_-]{1,64}")
 
 
 @dataclass(frozen=True)
@@ -108,12 +112,27 @@ def write_packed_archive(final: str | Path, public: Any, session: dict[str, Any]
                 h = hist.create_group(f"{n:04d}")
                 for name, value in entry.attrs.items():
                     set_attr(h, name, value)
+                for name, data in entry.ciphertexts.items():
+                    if not HISTORY_DATA.fullmatch(name):
+                        raise ArchiveError(f"a history entry's dataset {name[:70]!r} is not one the format declares",
+                                           "a bug: name it enc_alpha_JOINT")
+                    h.create_dataset(name, data=np.frombuffer(bytes(data), dtype=np.uint8), fletcher32=True)
             digest = content_digest(f)
             set_attr(f, "content_digest", digest)
             set_attr(f, "complete", True)  # last: an archive without it was never finished
         disk.check(settle=True)
         interrupts.check()
     return {"path": str(final), "steps": steps, "content_digest": digest}
+
+
+def extended_history(archive: "PackedArchive", attrs: dict[str, Any],
+                     ciphertexts: dict[str, bytes] | None = None) -> list[HistoryEntry]:
+    """``archive``'s history with one entry more (``attrs``, the time and encmc's version added): what an edit
+    writes."""
+    entry = HistoryEntry({"operation": attrs["operation"], "utc": utc_now(), "encmc": __version__,
+                          **{k: v for k, v in attrs.items() if k != "operation"}},
+                         {name: np.frombuffer(data, dtype=np.uint8) for name, data in (ciphertexts or {}).items()})
+    return [*archive.history_entries, entry]
 
 
 def is_packed(path: str | Path) -> bool:
@@ -137,6 +156,8 @@ class PackedArchive(OpenedArchive):
         super().__init__(path, f)
         self.signals: dict[str, PackedSignal] = {}
         self.history: list[dict[str, Any]] = []
+        #: the history as an edit carries it on: every entry's attributes and ciphertexts
+        self.history_entries: list[HistoryEntry] = []
         self.scheme = PACKED_SCHEME
 
     def verify(self) -> None:
@@ -200,6 +221,8 @@ class PackedArchive(OpenedArchive):
                               f"{-(-steps // BLOCK_STEPS)} ciphertext(s) each")
         self.history = [{n: plain(f["history"][e].attrs[n]) for n in f["history"][e].attrs}
                         for e in sorted(f["history"])]
+        self.history_entries = [HistoryEntry(attrs, {name: f["history"][e][name][()] for name in f["history"][e]})
+                                for e, attrs in zip(sorted(f["history"]), self.history)]
         stored = plain(f.attrs.get("content_digest"))
         try:
             actual = content_digest(f)
@@ -220,11 +243,15 @@ class PackedArchive(OpenedArchive):
         f.visititems(lambda path, obj: found.append((path, obj)) if isinstance(obj, h5py.Dataset) else None)
         for path, ds in found:
             parts = path.split("/")
-            if not (len(parts) == 3 and parts[0] == "signals" and parts[2] in ("ciphertexts", "offsets")) or \
-                    not isinstance(f.get(path, getlink=True), h5py.HardLink):
+            declared = len(parts) == 3 and (parts[0] == "signals" and parts[2] in ("ciphertexts", "offsets")
+                                            or parts[0] == "history" and HISTORY_DATA.fullmatch(parts[2]) is not None)
+            if not declared or not isinstance(f.get(path, getlink=True), h5py.HardLink):
                 self._fail("storage", f"/{path} is not a dataset the packed format declares", "the file was not "
                            "written by encmc")
             problem = storage_problem(ds, size)
+            if problem is None and parts[0] == "history" and not (ds.ndim == 1 and ds.dtype == np.uint8
+                                                                  and 0 < ds.shape[0] <= MAX_BLOCK_BYTES):
+                problem = "is not one ciphertext's bytes"
             if problem is not None:
                 self._fail("storage", f"/{path} {problem}", "the file was not written by encmc")
         self._pass("storage", f"{len(found)} datasets, all stored in the file")
@@ -280,5 +307,5 @@ def open_packed_archive(path: str | Path) -> PackedArchive:
     return archive
 
 
-__all__ = ["BLOCK_STEPS", "PACKED_VERSION", "PackedArchive", "PackedSignal", "is_packed", "open_packed_archive",
-           "packed_report", "write_packed_archive"]
+__all__ = ["BLOCK_STEPS", "PACKED_VERSION", "PackedArchive", "PackedSignal", "extended_history", "is_packed",
+           "open_packed_archive", "packed_report", "write_packed_archive"]

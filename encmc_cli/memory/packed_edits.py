@@ -4,7 +4,7 @@ evaluation keys, never a secret one.
 - :func:`blend`: (1 − w)·A + w·B of two archives of the same key, Ts and length, signal by signal (``w`` public).
 - :func:`smooth`: an FIR filter over time, NumPy's ``np.convolve(x, taps, mode="same")`` (the signal taken as
   zero beyond its ends), across the archive's blocks.
-- :func:`scale_packed`: α·x per signal (public α).
+- :func:`scale_packed`: Enc(α)·x per joint's θ_l and τ̂e_l (α encrypted, never stored: paper sec. 3.1).
 
 Each costs one of the ciphertexts' levels (a product by public weights, then a rescale); an archive with none left
 is refused in one line. Each decrypts to the same operation on the plaintext within CKKS's error (a few parts in
@@ -20,21 +20,20 @@ from typing import Any
 import numpy as np
 
 from encmc_cli.errors import ArchiveError, ParameterError
-from encmc_cli.memory.format import HistoryEntry, utc_now
-from encmc_cli.memory.packed import PackedArchive, write_packed_archive
+from encmc_cli.memory.packed import PackedArchive, extended_history, write_packed_archive
 
 #: The widest filter :func:`smooth` takes: its reach (half its taps) stays within the rotations the evaluation
 #: keys hold (±1 to ±8, composed).
 MAX_TAPS = 17
 
 
-def _check_key(archive: PackedArchive, public: Any) -> None:
+def check_key(archive: PackedArchive, public: Any) -> None:
     if public.fingerprint != archive.fingerprint:
         raise ArchiveError(f"{archive.path}: the public key (fingerprint {public.fingerprint[:16]}…) is not the "
                            f"archive's ({archive.fingerprint[:16]}…)", "give the archive's PREFIX.pub")
 
 
-def _levels_left(archive: PackedArchive, operation: str) -> None:
+def levels_left(archive: PackedArchive, operation: str) -> None:
     spent = [name for name, spec in archive.signals.items() if spec.levels < 1]
     if spent:
         raise ArchiveError(f"{archive.path}: {operation} needs a product, and signal {spent[0]}'s ciphertexts "
@@ -42,12 +41,8 @@ def _levels_left(archive: PackedArchive, operation: str) -> None:
                            "export and record again, or edit an earlier version of the archive")
 
 
-def _history(archive: PackedArchive, attrs: dict[str, Any]) -> list[HistoryEntry]:
-    return [HistoryEntry(entry) for entry in archive.history] + [HistoryEntry({**attrs, "utc": utc_now()})]
-
-
 def _write(archive: PackedArchive, public: Any, blocks: dict[str, list[Any]], bounds: dict[str, float],
-           attrs: dict[str, Any], out: Path, force: bool) -> dict[str, Any]:
+           attrs: dict[str, Any], out: Path, force: bool, kept: dict[str, bytes] | None = None) -> dict[str, Any]:
     specs = []
     for name, spec in sorted(archive.signals.items(), key=lambda item: item[1].index):
         if not bounds[name] < public.params.magnitude_bound:
@@ -56,32 +51,42 @@ def _write(archive: PackedArchive, public: Any, blocks: dict[str, list[Any]], bo
         level = min(public.level(ct) for ct in blocks[name])  # the deeper operand's, where two were combined
         specs.append(dataclasses.replace(spec, bound=bounds[name], levels=level))
     serialized = {name: [public.ciphertext_bytes(ct) for ct in cts] for name, cts in blocks.items()}
-    return write_packed_archive(out, public, archive.session, specs, _history(archive, attrs), serialized,
-                                force=force)
+    return write_packed_archive(out, public, archive.session, specs, extended_history(archive, attrs, kept),
+                                serialized, force=force)
 
 
 def _ciphertexts(archive: PackedArchive, public: Any, name: str) -> list[Any]:
     return [public.ciphertext_from_bytes(data) for data in archive.block_bytes(name)]
 
 
-def scale_packed(archive: PackedArchive, public: Any, alpha: dict[str, float], out: Path,
-                 force: bool = False) -> dict[str, Any]:
-    """α_s · x_s for each signal s (``alpha`` by signal name; a signal not named keeps α = 1, which still spends
-    its level so that every signal of the archive stays at one level)."""
-    _check_key(archive, public)
-    _levels_left(archive, "scaling")
-    unknown = sorted(set(alpha) - set(archive.signals))
+def scale_packed(archive: PackedArchive, public: Any, alpha: dict[str, tuple[float, float]], alpha_bound: float,
+                 out: Path, force: bool = False) -> dict[str, Any]:
+    """Enc(θ_l) · Enc(α_x) and Enc(τ̂e_l) · Enc(α_y) of each joint (paper sec. 3.1 on the lattice scheme):
+    ``alpha`` by joint (a joint not named keeps (1, 1), which still spends its level, so that every signal stays
+    at one level). α is encrypted here under the public key, one ciphertext a joint, [α_x] in the block's slots
+    and [α_y] in the upper half (a rotation by a block brings it down for τ̂e); the history keeps Enc(α) and the
+    declared bound ``alpha_bound``, never α: the archive's new bounds are its bounds times ``alpha_bound``."""
+    check_key(archive, public)
+    levels_left(archive, "scaling")
+    joints = {spec.joint: [] for spec in archive.signals.values()}
+    unknown = sorted(set(alpha) - set(joints))
     if unknown:
-        raise ParameterError(f"«alpha» names signal {unknown[0]!r}, which the archive does not store",
-                             f"name one of {', '.join(archive.signals)}")
-    blocks, bounds = {}, {}
-    for name, spec in archive.signals.items():
-        factor = float(alpha.get(name, 1.0))
-        blocks[name] = [public.multiply_scalar(ct, factor) for ct in _ciphertexts(archive, public, name)]
-        bounds[name] = spec.bound * abs(factor)
-    return _write(archive, public, blocks, bounds, {"operation": "scale", **{f"alpha_{k}": float(v)
-                                                                             for k, v in sorted(alpha.items())}},
-                  out, force)
+        raise ParameterError(f"«alpha» names the joint {unknown[0]!r}, which the archive does not store",
+                             f"name one of {', '.join(joints)}")
+    half = public.slots // 2
+    blocks, bounds, kept = {}, {}, {}
+    for joint in joints:
+        ax, ay = alpha.get(joint, (1.0, 1.0))
+        level = min(spec.levels for spec in archive.signals.values() if spec.joint == joint)
+        enc_alpha = public.encrypt(np.r_[np.full(half, float(ax)), np.full(half, float(ay))], level=level)
+        kept[f"enc_alpha_{joint}"] = public.ciphertext_bytes(enc_alpha)
+        factor = {"theta": enc_alpha, "tau_ext": public.rotate(enc_alpha, half)}
+        for name, spec in archive.signals.items():
+            if spec.joint == joint:
+                blocks[name] = [public.multiply(ct, factor[name.split(".")[0]]) for ct in _ciphertexts(archive, public, name)]
+                bounds[name] = spec.bound * alpha_bound
+    return _write(archive, public, blocks, bounds, {"operation": "scale", "alpha_bound": float(alpha_bound),
+                                                    "joints": ",".join(joints)}, out, force, kept)
 
 
 def blend(a: PackedArchive, b: PackedArchive, weight: float, public: Any, out: Path,
@@ -91,8 +96,8 @@ def blend(a: PackedArchive, b: PackedArchive, weight: float, public: Any, out: P
     if not (isinstance(weight, (int, float)) and np.isfinite(weight)):
         raise ParameterError(f"«weight» {weight!r} is not a number", "give w, e.g. 0.5")
     for archive in (a, b):
-        _check_key(archive, public)
-        _levels_left(archive, "blending")
+        check_key(archive, public)
+        levels_left(archive, "blending")
     if float(a.session["Ts"]) != float(b.session["Ts"]) or a.steps != b.steps or set(a.signals) != set(b.signals):
         raise ArchiveError(f"{b.path} is not {a.path}'s kind: blending takes archives of one Ts, one length and the "
                            f"same signals ({a.steps} and {b.steps} steps, Ts {a.session['Ts']} and "
@@ -115,8 +120,8 @@ def smooth(archive: PackedArchive, taps: list[float], public: Any, out: Path, fo
     if not 1 <= len(taps) <= MAX_TAPS or len(taps) % 2 == 0 or not all(np.isfinite(taps)):
         raise ParameterError(f"«taps»: {len(taps)} values; a filter takes an odd number of finite taps, at most "
                              f"{MAX_TAPS}", "give e.g. 0.25,0.5,0.25")
-    _check_key(archive, public)
-    _levels_left(archive, "smoothing")
+    check_key(archive, public)
+    levels_left(archive, "smoothing")
     m = len(taps) // 2
     blocks, bounds = {}, {}
     for name, spec in archive.signals.items():

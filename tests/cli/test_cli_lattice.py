@@ -76,7 +76,7 @@ def test_the_wrong_key_and_the_commands_that_take_no_packed_archive_are_refused(
                                     str(tmp_path / "x.csv")), "is not the archive's")
     for command in (["scale", archive, "--alpha", "2,1", "--out", out], ["retime", archive, "--factor", "2", "--out",
                                                                         out]):
-        assert_one_line_error(run_encmc(*command), "a lattice (CKKS) archive (format version 5)")
+        assert_one_line_error(run_encmc(*command), "needs the public key file with its evaluation keys")
     assert_one_line_error(run_encmc("record", "--key", str(lattice_run / "lat.key"), "--controller",
                                     "tcp://127.0.0.1:9", "--out", out), "runs its controller side in this process")
     assert not Path(out).exists()

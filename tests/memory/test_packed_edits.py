@@ -78,13 +78,13 @@ def test_levels_run_out_and_mismatches_are_refused(lattice_sk, tmp_path: Path) -
     x = np.linspace(-1, 1, 100)
     a = _archive(lattice_sk, tmp_path / "a.h5", {"theta": x})
     with open_packed_archive(a) as archive:
-        scale_packed(archive, lattice_sk.public, {"theta": 2.0}, tmp_path / "x2.h5")
+        scale_packed(archive, lattice_sk.public, {"yaw": (2.0, 1.0)}, 10.0, tmp_path / "x2.h5")
     with open_packed_archive(tmp_path / "x2.h5") as once:
         smooth(once, [0.25, 0.5, 0.25], lattice_sk.public, tmp_path / "x2s.h5")
     assert np.allclose(_decrypted(lattice_sk, tmp_path / "x2s.h5")["theta"],
                        np.convolve(2 * x, [0.25, 0.5, 0.25], mode="same"), atol=1e-4)
     with open_packed_archive(tmp_path / "x2s.h5") as twice, pytest.raises(ArchiveError, match="none left"):
-        scale_packed(twice, lattice_sk.public, {"theta": 2.0}, tmp_path / "no.h5")
+        scale_packed(twice, lattice_sk.public, {"yaw": (2.0, 1.0)}, 10.0, tmp_path / "no.h5")
     other = generate()
     with open_packed_archive(a) as archive, pytest.raises(ArchiveError, match="is not the archive's"):
         smooth(archive, [1.0], other.public, tmp_path / "no.h5")
@@ -97,7 +97,7 @@ def test_levels_run_out_and_mismatches_are_refused(lattice_sk, tmp_path: Path) -
             with pytest.raises(ParameterError, match="odd number of finite taps"):
                 smooth(archive, taps, lattice_sk.public, tmp_path / "no.h5")
         with pytest.raises(ParameterError, match="does not store"):
-            scale_packed(archive, lattice_sk.public, {"omega": 2.0}, tmp_path / "no.h5")
+            scale_packed(archive, lattice_sk.public, {"omega": (2.0, 1.0)}, 10.0, tmp_path / "no.h5")
     assert not (tmp_path / "no.h5").exists()
 
 

@@ -38,10 +38,10 @@ from encmc_cli.errors import CiphertextError, EncmcError, KeyFileError
 
 SCHEME = "ckks"
 SEED_BYTES = 64
-#: Rotations the evaluation keys allow (slots; SEAL composes others from them): ±1 to ±8, for sums over blocks of
-#: up to 16 slots and filters of up to 17 taps over time, and ±2048, a packed archive's block (a filter's reach
-#: into the neighbouring block, memory/packed_edits.py).
-ROTATIONS: tuple[int, ...] = (1, 2, 4, 8, -1, -2, -4, -8, 2048, -2048)
+#: Rotations the evaluation keys hold: every power of two up to half the slots, both ways (SEAL composes any other
+#: rotation from them, as few as its signed binary digits): sums over blocks of up to 16 slots, filters over time,
+#: and the slot-to-slot moves of a packed archive's edits in time (memory/packed_maps.py).
+ROTATIONS: tuple[int, ...] = tuple(sign * (1 << k) for k in range(12) for sign in (1, -1))
 
 
 def sealapi() -> Any:
@@ -231,6 +231,12 @@ class LatticePublicKey:
             self.evaluator.mod_switch_to(ct, parms_id, out)
         return out
 
+    def at_level(self, ct: Any, level: int) -> Any:
+        """A copy of ``ct`` at ``level``, at most its own (a modulus switch: the same value, fewer products left)."""
+        if level > self.level(ct):
+            raise ValueError(f"a ciphertext at level {self.level(ct)} cannot be raised to {level}")
+        return self._switched(ct, self.parms_at(level))
+
     def relinearize(self, ct: Any) -> Any:
         """``ct`` with two polynomials (a key switch): the same value, and less noise where its decryption is
         observed than the three-polynomial product gives (whose rescaling error is multiplied by s²)."""
@@ -289,6 +295,36 @@ class LatticePublicKey:
             self.evaluator.rescale_to_next_inplace(out)
         out.scale = self.scale
         return out
+
+    def multiply_plain_unrescaled(self, a: Any, values: np.ndarray) -> Any:
+        """Enc(x · w) slot by slot with public weights ``w``, not yet rescaled: ``w`` is encoded at the scale of the
+        prime that :meth:`rescale` drops next, so that products of one level and scale can be summed first and
+        rescaled once, back at ``a``'s scale exactly (weights that encode to zero: None, a term that is not)."""
+        sa = sealapi()
+        self._need_level(a, "a product with public weights")
+        data = self.context.get_context_data(a.parms_id())
+        weights = sa.Plaintext()
+        x = self._checked(values).tolist()
+        self.encoder.encode(x, a.parms_id(), float(data.parms().coeff_modulus()[-1].value()), weights)
+        if weights.is_zero():
+            return None
+        out = sa.Ciphertext()
+        self.evaluator.multiply_plain(a, weights, out)
+        return out
+
+    def rescale(self, a: Any, scale: float) -> Any:
+        """``a`` (a sum of :meth:`multiply_plain_unrescaled` products) rescaled to the next level, at ``scale``
+        (its operands' own, which the rescale gives back exactly)."""
+        sa = sealapi()
+        out = sa.Ciphertext()
+        self.evaluator.rescale_to_next(a, out)
+        out.scale = float(scale)  # the exact quotient, said without the division's last bit of rounding
+        return out
+
+    def rotates_any(self) -> bool:
+        """Whether the rotation keys hold every power of two (the first lattice keys, of encmc 0.4.0's first
+        release, hold ±1 to ±8 and ±2048 only, and cannot make a packed archive's edits in time)."""
+        return all(self._galois.has_key(galois_element(step, self.params.poly_degree)) for step in ROTATIONS)
 
     def multiply_scalar(self, a: Any, weight: float) -> Any:
         """Enc(w · x) of a public constant ``w`` (every slot): one level."""
