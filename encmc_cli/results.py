@@ -51,11 +51,16 @@ class Result:
         return list(self.joint_traces) if len(self.joint_traces) > 1 else []
 
     def _stored(self, joint: str | None = None) -> tuple[tuple[list[int], list[int]], tuple[list[int], list[int]],
-                                                         int]:
-        """(c1, c2) of every stored Enc(θ_l) and of every Enc(τ̂e_l) of ``joint`` (default: the first), and p: read
-        from the archive, no key needed."""
+                                                         int, tuple[str, str]]:
+        """(c1, c2) of every stored Enc(θ_l) and of every Enc(τ̂e_l) of ``joint`` (default: the first), p, and the
+        components' names: read from the archive, no key needed. A packed (lattice) archive's: its ciphertexts'
+        two polynomials, a coefficient per step, modulo the first prime."""
+        from encmc_cli.memory.packed import is_packed
         from encmc_cli.memory.reader import open_archive
+        from encmc_cli.plots.panels import ELGAMAL_LABELS
 
+        if is_packed(self.archive):
+            return self._stored_packed(joint)
         with open_archive(self.archive, content=False) as archive:
             chosen = joint or next(iter(archive.signals.values())).joint
             stored = {}
@@ -64,7 +69,31 @@ class Result:
                     blocks = list(archive.chunks(name))
                     stored[spec.quantity] = ([int(c) for _, c1, _ in blocks for c in c1],
                                              [int(c) for _, _, c2 in blocks for c in c2])
-            return stored["theta"], stored["tau_ext"], int(archive.public_key.group.p)
+            return stored["theta"], stored["tau_ext"], int(archive.public_key.group.p), ELGAMAL_LABELS
+
+    def _stored_packed(self, joint: str | None) -> tuple[tuple[list[int], list[int]], tuple[list[int], list[int]],
+                                                         int, tuple[str, str]]:
+        from encmc_cli.crypto.lattice.ckks import ciphertext_coefficients
+        from encmc_cli.crypto.lattice.params import parameter_set
+        from encmc_cli.memory.packed import open_packed_archive
+        from encmc_cli.plots.panels import CKKS_LABELS
+
+        with open_packed_archive(self.archive) as archive:
+            params = parameter_set(archive.parameters)
+            primes = archive.primes
+            chosen = joint or next(iter(archive.signals.values())).joint
+            stored = {}
+            for name, spec in archive.signals.items():
+                if spec.joint == chosen:
+                    c0: list[int] = []
+                    c1: list[int] = []
+                    for b, data in enumerate(archive.block_bytes(name)):
+                        a, c = ciphertext_coefficients(params, primes, data,
+                                                       min(spec.block_steps, archive.steps - b * spec.block_steps))
+                        c0 += a
+                        c1 += c
+                    stored[name.split(".")[0]] = (c0, c1)
+            return stored["theta"], stored["tau_ext"], primes[0], CKKS_LABELS
 
 
 @dataclass
@@ -79,8 +108,9 @@ class _LoopResult(Result):
         from encmc_cli.plots import panels as plots
 
         trace = self.trace if joint is None else self.joint_traces[joint]
-        enc_theta, enc_tau, p = self._stored(joint)
-        return getattr(plots, self.PANELS)(*(trace[name] for name in self.SIGNALS), enc_theta, enc_tau, p)
+        enc_theta, enc_tau, p, labels = self._stored(joint)
+        return getattr(plots, self.PANELS)(*(trace[name] for name in self.SIGNALS), enc_theta, enc_tau, p,
+                                           labels=labels)
 
 
 @dataclass
@@ -98,8 +128,8 @@ class Scaling(Result):
     def panels(self, joint: str | None = None) -> list[Panel]:
         from encmc_cli.plots import panels as plots
 
-        enc_theta, enc_tau, p = self._stored(joint)
-        return plots.stored_panels(self.metrics["Ts"], enc_theta, enc_tau, p)
+        enc_theta, enc_tau, p, labels = self._stored(joint)
+        return plots.stored_panels(self.metrics["Ts"], enc_theta, enc_tau, p, labels=labels)
 
 
 @dataclass

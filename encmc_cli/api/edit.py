@@ -33,7 +33,7 @@ Alpha = tuple[float, float] | float | str | dict[str, tuple[float, float]]
 
 def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place: bool = False,
           gain: float = edits.DEFAULT_GAIN_ALPHA, alpha_bound: float | None = None,
-          edit: EditOptions = EditOptions(), remote: Remote = Remote(), key: PathLike | None = None) -> Scaling:
+          edit: EditOptions = EditOptions(), remote: Remote = Remote(), public_key: PathLike | None = None) -> Scaling:
     """Scale an archive's motion without any key: Enc(θ_l) ⊗ Enc(α_x), Enc(τ̂e_l) ⊗ Enc(α_y) (paper sec. 3.1).
 
     Only the public key inside the archive is used; Enc(α) is stored in the edit history, never α. Refused:
@@ -59,7 +59,7 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
         ``force``, ``sign_key``, ``trust`` and ``on_block(done, total)``.
     remote : Remote
         With a memory address: the memory's public transport key and this client's identity.
-    key : str or path, optional
+    public_key : str or path, optional
         A packed (lattice) archive's public key file ``PREFIX.pub``, with its evaluation keys (an ElGamal
         archive holds its own public key).
 
@@ -87,8 +87,8 @@ def scale(archive: PathLike, alpha: Alpha, out: PathLike | None = None, in_place
     if is_memory(archive) or is_memory(out):
         return _scale_on_memory(archive, factors, out, in_place, gain, alpha_bound, edit, remote)
     if _packed([archive]):
-        return _scale_packed(archive, factors, out, in_place, alpha_bound, edit, key)
-    _no_key(key)
+        return _scale_packed(archive, factors, out, in_place, alpha_bound, edit, public_key)
+    _no_key(public_key)
     source = Path(archive)
     target = source if in_place else Path(out)
     sign = signer(edit.sign_key)
@@ -123,15 +123,15 @@ def _packed(sources: list[PathLike]) -> bool:
     return not any(is_memory(p) for p in sources) and is_packed(sources[0])
 
 
-def _no_key(key: PathLike | None) -> None:
-    if key is not None:
-        raise ParameterError("«key» is for lattice archives: an ElGamal archive holds its own public key",
-                             "leave out «key»")
+def _no_key(public_key: PathLike | None) -> None:
+    if public_key is not None:
+        raise ParameterError("«public_key» is for lattice archives: an ElGamal archive holds its own public key",
+                             "leave out «public_key»")
 
 
 def _scale_packed(archive: PathLike, factors: tuple[float, float] | dict[str, tuple[float, float]],
                   out: PathLike | None, in_place: bool, alpha_bound: float | None, edit: EditOptions,
-                  key: PathLike | None) -> Scaling:
+                  public_key: PathLike | None) -> Scaling:
     """``scale`` of a packed archive: α_x on every θ_l, α_y on every τ̂e_l (or per joint), one level."""
     from encmc_cli.api.lattice import packed_edit
     from encmc_cli.memory.packed_edits import scale_packed
@@ -149,7 +149,7 @@ def _scale_packed(archive: PathLike, factors: tuple[float, float] | dict[str, tu
         return {**result, "seconds": time.perf_counter() - started, "Ts": float(opened[0].session["Ts"]),
                 "source": str(archive), "alpha": _applied(factors), "alpha_bound": bound, "scheme": "ckks"}
 
-    done = packed_edit([archive], out, key, edit, "scaling", run)
+    done = packed_edit([archive], out, public_key, edit, "scaling", run)
     return Scaling(done.metrics, done.archive, None, f"scaled {Path(archive).name} by α = {factors}")
 
 
@@ -244,7 +244,7 @@ def _with_archive(metrics: dict[str, Any]) -> dict[str, Any]:
 
 
 def retime(archive: PathLike, factor: float, out: PathLike, gain: float = DEFAULT_GAIN_WEIGHT,
-           edit: EditOptions = EditOptions(), key: PathLike | None = None) -> Edit:
+           edit: EditOptions = EditOptions(), public_key: PathLike | None = None) -> Edit:
     """Retime an archive's motion by β = ``factor`` without any key and without FHE (beyond the paper's Remark 1).
 
     β = 2 plays it twice as slowly, 0.5 twice as fast. Each output step stores, per signal, Enc(x_k) ⊗ Enc(1 -
@@ -263,7 +263,7 @@ def retime(archive: PathLike, factor: float, out: PathLike, gain: float = DEFAUL
         γ_λ, the encoding gain of the weights.
     edit : EditOptions
         ``force``, ``sign_key``, ``trust`` and ``on_block(done, total)``.
-    key : str or path, optional
+    public_key : str or path, optional
         A packed (lattice) archive's public key file ``PREFIX.pub``: its retiming is one linear map over its slots
         (:mod:`encmc_cli.memory.packed_maps`), one level, and retimes again as long as levels are left.
 
@@ -284,17 +284,17 @@ def retime(archive: PathLike, factor: float, out: PathLike, gain: float = DEFAUL
         from encmc_cli.api.lattice import packed_edit
         from encmc_cli.memory.packed_maps import retime_packed
 
-        return packed_edit([archive], out, key, edit, "retiming",
+        return packed_edit([archive], out, public_key, edit, "retiming",
                            lambda opened, public, target: retime_packed(opened[0], float(factor), public, target,
                                                                         force=edit.force))
-    _no_key(key)
+    _no_key(public_key)
     return _edit([archive], out, edit, "retiming",
                  lambda opened, target, sign: retime_archive(opened[0], float(factor), target, gain=gain,
                                                              force=edit.force, sign=sign, on_block=edit.on_block))
 
 
 def cut(archive: PathLike, start: float, end: float | None, out: PathLike, edit: EditOptions = EditOptions(),
-        key: PathLike | None = None) -> Edit:
+        public_key: PathLike | None = None) -> Edit:
     """The part [start, end) seconds of an archive, keyless: an index operation.
 
     Parameters
@@ -309,7 +309,7 @@ def cut(archive: PathLike, start: float, end: float | None, out: PathLike, edit:
         The part's archive.
     edit : EditOptions
         ``force``, ``sign_key``, ``trust`` and ``on_block(done, total)``.
-    key : str or path, optional
+    public_key : str or path, optional
         A packed (lattice) archive's public key file ``PREFIX.pub``: its cut moves slots and masks the rest
         (:mod:`encmc_cli.memory.packed_maps`), one level.
 
@@ -325,8 +325,8 @@ def cut(archive: PathLike, start: float, end: float | None, out: PathLike, edit:
         def run(opened: list[Any], public: Any, target: Path) -> dict[str, Any]:
             first, last = cut_steps(opened[0], float(start), None if end is None else float(end))
             return cut_packed(opened[0], first, last, public, target, force=edit.force)
-        return packed_edit([archive], out, key, edit, "cut", run)
-    _no_key(key)
+        return packed_edit([archive], out, public_key, edit, "cut", run)
+    _no_key(public_key)
     return _edit([archive], out, edit, "cut",
                  lambda opened, target, sign: cut_archive(opened[0], float(start), None if end is None
                                                           else float(end), target, force=edit.force, sign=sign,
@@ -334,7 +334,7 @@ def cut(archive: PathLike, start: float, end: float | None, out: PathLike, edit:
 
 
 def concat(archives: list[PathLike], out: PathLike, edit: EditOptions = EditOptions(),
-           key: PathLike | None = None) -> Edit:
+           public_key: PathLike | None = None) -> Edit:
     """Archives of one key, one Ts and identical signal declarations one after another, keyless: an index
     operation; refused with one line otherwise.
 
@@ -346,7 +346,7 @@ def concat(archives: list[PathLike], out: PathLike, edit: EditOptions = EditOpti
         The joined archive.
     edit : EditOptions
         ``force``, ``sign_key``, ``trust`` and ``on_block(done, total)``.
-    key : str or path, optional
+    public_key : str or path, optional
         Packed (lattice) archives' public key file ``PREFIX.pub``: their concatenation moves slots
         (:mod:`encmc_cli.memory.packed_maps`), one level.
 
@@ -359,9 +359,9 @@ def concat(archives: list[PathLike], out: PathLike, edit: EditOptions = EditOpti
         from encmc_cli.api.lattice import packed_edit
         from encmc_cli.memory.packed_maps import concat_packed
 
-        return packed_edit(list(archives), out, key, edit, "concatenation",
+        return packed_edit(list(archives), out, public_key, edit, "concatenation",
                            lambda opened, public, target: concat_packed(opened, public, target, force=edit.force))
-    _no_key(key)
+    _no_key(public_key)
     return _edit(list(archives), out, edit, "concatenation",
                  lambda opened, target, sign: concat_archives(opened, target, force=edit.force, sign=sign,
                                                               on_block=edit.on_block))

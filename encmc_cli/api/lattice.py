@@ -25,7 +25,7 @@ def _public(key: PathLike) -> Any:
     return load_lattice_public_key(resolve_key_file(key, ".pub"))
 
 
-def blend(first: PathLike, second: PathLike, weight: float, key: PathLike, out: PathLike,
+def blend(first: PathLike, second: PathLike, weight: float, public_key: PathLike, out: PathLike,
           force: bool = False) -> dict[str, Any]:
     """(1 − w)·A + w·B of two packed archives of one key, Ts and length, keyless (one of their products).
 
@@ -37,7 +37,7 @@ def blend(first: PathLike, second: PathLike, weight: float, key: PathLike, out: 
         Archive B.
     weight : float
         w, public.
-    key : str or path
+    public_key : str or path
         The lattice public key file (``PREFIX.pub``, with its evaluation keys), the archives' own.
     out : str or path
         The blended archive.
@@ -54,12 +54,13 @@ def blend(first: PathLike, second: PathLike, weight: float, key: PathLike, out: 
 
     target = Path(out)
     check_writable(target, force, protect_keys=True, inputs=(Path(first), Path(second)))
-    public = _public(key)
+    public = _public(public_key)
     with open_packed_archive(first) as a, open_packed_archive(second) as b:
         return {**blend_archives(a, b, float(weight), public, target, force=force), "operation": "blend"}
 
 
-def smooth(archive: PathLike, taps: list[float], key: PathLike, out: PathLike, force: bool = False) -> dict[str, Any]:
+def smooth(archive: PathLike, taps: list[float], public_key: PathLike, out: PathLike,
+           force: bool = False) -> dict[str, Any]:
     """An FIR filter over time of a packed archive, keyless (one of its products): NumPy's
     ``np.convolve(x, taps, mode="same")`` of each signal.
 
@@ -69,7 +70,7 @@ def smooth(archive: PathLike, taps: list[float], key: PathLike, out: PathLike, f
         The archive.
     taps : list of float
         An odd number of taps (at most 17), centred on the step.
-    key : str or path
+    public_key : str or path
         The lattice public key file (``PREFIX.pub``, with its evaluation keys), the archive's own.
     out : str or path
         The smoothed archive.
@@ -86,12 +87,12 @@ def smooth(archive: PathLike, taps: list[float], key: PathLike, out: PathLike, f
 
     target = Path(out)
     check_writable(target, force, protect_keys=True, inputs=(Path(archive),))
-    public = _public(key)
+    public = _public(public_key)
     with open_packed_archive(archive) as opened:
         return {**smooth_archive(opened, list(taps), public, target, force=force), "operation": "smooth"}
 
 
-def packed_edit(sources: list[PathLike], out: PathLike, key: PathLike | None, edit: EditOptions, what: str,
+def packed_edit(sources: list[PathLike], out: PathLike, public_key: PathLike | None, edit: EditOptions, what: str,
                 run: Callable[[list[Any], Any, Path], dict[str, Any]]) -> Edit:
     """The frame of ``scale``, ``retime``, ``cut`` and ``concat`` on packed archives: the public key file named
     (the archive holds its fingerprint, not its megabytes of evaluation keys), no signatures yet, the output checked
@@ -101,9 +102,9 @@ def packed_edit(sources: list[PathLike], out: PathLike, key: PathLike | None, ed
     from encmc_cli.api.running import check_new_archive
     from encmc_cli.memory.packed import open_packed_archive
 
-    if key is None:
+    if public_key is None:
         raise ParameterError(f"{Path(sources[0])} is a lattice archive, whose {what} needs the public key file "
-                             "with its evaluation keys", "give «key» PREFIX.pub (the key it was recorded with)")
+                             "with its evaluation keys", "give «public_key» PREFIX.pub (the key it was recorded with)")
     if edit.sign_key is not None or any(trust_parts(edit.trust)):
         raise ParameterError("«sign_key», «trust» and «pin» are not yet on the lattice scheme's archives",
                              "leave them out (the archive's content digest still catches damage)")
@@ -112,7 +113,7 @@ def packed_edit(sources: list[PathLike], out: PathLike, key: PathLike | None, ed
         if target.exists() and Path(path).exists() and os.path.samefile(target, path):
             raise ParameterError("«out» names a source archive", "write the edit to a new file")
     check_new_archive(target, edit.force)
-    public = _public(key)
+    public = _public(public_key)
     with contextlib.ExitStack() as stack:
         opened = [stack.enter_context(open_packed_archive(p)) for p in sources]
         metrics = run(opened, public, target)

@@ -100,7 +100,7 @@ def replay(archive: PathLike, key: KeyLike, scenario: str | None = None, overrid
         raise ParameterError("a plaintext follower runs its controller on the plant side, not on a service",
                              "leave out «controller», or replay with «follower» encrypted")
     outputs = out if isinstance(out, Outputs) else Outputs(out)
-    sk = secret_key(key)
+    sk = secret_key(key, lattice=True)
     if outputs.path is not None:
         check_table_path(Path(outputs.path), "write the result to", "name it .csv or .npz")
         check_writable(Path(outputs.path), outputs.force, protect_keys=True,
@@ -118,7 +118,7 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         raise ParameterError("replay runs for the archive's whole length; 'duration' cannot be set",
                              "leave out «set:duration»=...")
     keys, pin = trust_parts(trust)
-    with open_trusted(source, keys, pin=pin) as opened, contextlib.ExitStack() as stack:
+    with _opened(source, sk, keys, pin, remote) as opened, contextlib.ExitStack() as stack:
         # checked before any work: the figures of an arm of several joints are one per joint
         figure_path = figure_target(outputs.plot, f"{source.stem}-loading", outputs.force, outputs.pdf,
                                     str(opened.session.get("joints", "yaw")).split(","))
@@ -139,6 +139,22 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         _write_result(result, Path(outputs.path), outputs.force)
     write_figures(result, figure_path, outputs.pdf, outputs.force)
     return result
+
+
+def _opened(source: Path, sk: Any, keys: list[Any], pin: str | None, remote: Remote) -> Any:
+    """The archive, verified: ElGamal's as ``trust`` and ``pin`` ask; with a lattice key, a packed one (its own
+    checks; signatures are not yet on the lattice scheme's archives)."""
+    if getattr(sk, "scheme", "elgamal") == "elgamal":
+        return open_trusted(source, keys, pin=pin)
+    from encmc_cli.memory.packed import open_packed_archive
+
+    if keys or pin is not None:
+        raise ParameterError("«trust» and «pin» are not yet on the lattice scheme's archives",
+                             "leave them out (the archive's content digest still catches damage)")
+    if remote.controller is not None:
+        raise ParameterError("a lattice key's replay runs its controller side in this process only (so far)",
+                             "leave out «controller»")
+    return open_packed_archive(source)
 
 
 def _scenario(opened: Archive, source: Path, scenario: str | None, overrides: dict[str, Any] | None,

@@ -147,7 +147,7 @@ def scale(
     pin: Optional[str] = inputs.PinOption,
     memory_key: Optional[Path] = inputs.MemoryKeyOption,
     identity: Optional[Path] = inputs.ClientIdentityOption,
-    key: Optional[Path] = typer.Option(None, "--key", help="A lattice archive's public key PREFIX.pub (its "
+    key: Optional[Path] = typer.Option(None, "--public-key", help="A lattice archive's public key PREFIX.pub (its "
                                        "evaluation keys); an ElGamal archive holds its own."),
     as_json: bool = inputs.JsonOption,
 ) -> None:
@@ -161,7 +161,7 @@ def scale(
         result = api.scale(inputs.archive(file), alpha, out=inputs.archive(out_file) if out_file else None,
                            in_place=in_place, gain=gain, alpha_bound=alpha_bound,
                            edit=api.EditOptions(force, sign_key, api.Trust(trust, pin), advance),
-                           remote=api.Remote(memory_key=memory_key, identity=identity), key=key)
+                           remote=api.Remote(memory_key=memory_key, identity=identity), public_key=key)
     m = result.metrics
     if as_json:
         emit_json(m)
@@ -216,7 +216,7 @@ def retime(
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
     pin: Optional[str] = inputs.PinOption,
-    key: Optional[Path] = typer.Option(None, "--key", help="A lattice archive's public key PREFIX.pub (its "
+    key: Optional[Path] = typer.Option(None, "--public-key", help="A lattice archive's public key PREFIX.pub (its "
                                        "evaluation keys); an ElGamal archive holds its own."),
     as_json: bool = inputs.JsonOption,
 ) -> None:
@@ -226,7 +226,7 @@ def retime(
         task = bar.add_task("retime", total=None)
         result = api.retime(file, factor, out_file, gain=gain, edit=api.EditOptions(
             force, sign_key, api.Trust(trust, pin), lambda done, total: bar.update(task, completed=done, total=total)),
-            key=key)
+            public_key=key)
     m = result.metrics
     how = ("one linear map over the slots, one level" if m.get("scheme") == "ckks"
            else f"γ_λ {gain:g} (each step holds two terms)")
@@ -249,7 +249,7 @@ def blend(
     first: str = typer.Argument(..., metavar="A", help="Packed archive A (recorded with a lattice key)."),
     second: str = typer.Argument(..., metavar="B", help="Packed archive B, of the same key, Ts and length."),
     weight: float = typer.Option(..., "--weight", help="w: the result is (1 - w) A + w B, step by step."),
-    key: Path = typer.Option(..., "--key", help="The archives' lattice public key PREFIX.pub (evaluation keys)."),
+    key: Path = typer.Option(..., "--public-key", help="The archives' lattice public key PREFIX.pub (evaluation keys)."),
     out_file: str = typer.Option(..., "--out", help="Write the blended archive here."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     as_json: bool = inputs.JsonOption,
@@ -264,7 +264,7 @@ def smooth(
     file: str = typer.Argument(..., metavar="ARCHIVE", help="Packed archive (recorded with a lattice key)."),
     taps: str = typer.Option(..., "--taps", help="An odd number of filter taps, centred, e.g. 0.25,0.5,0.25 "
                              "(np.convolve(x, taps, mode='same'))."),
-    key: Path = typer.Option(..., "--key", help="The archive's lattice public key PREFIX.pub (evaluation keys)."),
+    key: Path = typer.Option(..., "--public-key", help="The archive's lattice public key PREFIX.pub (evaluation keys)."),
     out_file: str = typer.Option(..., "--out", help="Write the smoothed archive here."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     as_json: bool = inputs.JsonOption,
@@ -288,7 +288,7 @@ def cut(
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
     pin: Optional[str] = inputs.PinOption,
-    key: Optional[Path] = typer.Option(None, "--key", help="A lattice archive's public key PREFIX.pub (its "
+    key: Optional[Path] = typer.Option(None, "--public-key", help="A lattice archive's public key PREFIX.pub (its "
                                        "evaluation keys); an ElGamal archive holds its own."),
     as_json: bool = inputs.JsonOption,
 ) -> None:
@@ -297,7 +297,7 @@ def cut(
         task = bar.add_task("cut", total=None)
         result = api.cut(file, start, end, out_file, edit=api.EditOptions(
             force, sign_key, api.Trust(trust, pin), lambda done, total: bar.update(task, completed=done, total=total)),
-            key=key)
+            public_key=key)
     m = result.metrics
     _edited(f"cut into {m['path']}", m, [("source", str(file)),
                                          ("steps kept", f"{m['start_step']} to {m['end_step']} (exclusive)")], as_json)
@@ -311,7 +311,7 @@ def concat(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
     trust: list[Path] = inputs.TrustOption,
-    key: Optional[Path] = typer.Option(None, "--key", help="A lattice archive's public key PREFIX.pub (its "
+    key: Optional[Path] = typer.Option(None, "--public-key", help="A lattice archive's public key PREFIX.pub (its "
                                        "evaluation keys); an ElGamal archive holds its own."),
     as_json: bool = inputs.JsonOption,
 ) -> None:
@@ -319,7 +319,7 @@ def concat(
     with progress("joining") as bar:
         task = bar.add_task("concat", total=None)
         result = api.concat(files, out_file, edit=api.EditOptions(
-            force, sign_key, trust, lambda done, total: bar.update(task, completed=done, total=total)), key=key)
+            force, sign_key, trust, lambda done, total: bar.update(task, completed=done, total=total)), public_key=key)
     m = result.metrics
     _edited(f"joined into {m['path']}", m, [("sources", ", ".join(str(f) for f in files))], as_json)
 

@@ -6,6 +6,13 @@ of the leader's live signals, next to the follower plant side's own fresh cipher
 every product with its own gain (γ_Φ γ_ξ for its own columns, γ_Φ γ_ξ γ_α for the archive's) and sums (Dec+).
 Nothing of the motion is decrypted in the loop; the plant side decrypts the archive only afterwards, to report
 how well the motion was reproduced.
+
+On the lattice scheme (a packed archive, memory/packed.py) the follower's plant side decrypts the archive before
+the loop, and each step encrypts the recorded θ_l and τ̂e_l afresh inside its own Enc(ξ): the controller side and
+the network still see nothing but fresh ciphertexts, and the plant side learns nothing it would not learn on
+ElGamal (there it decrypts Φ_ij·θ_l with Φ known). Feeding the archive's ciphertexts themselves would need a step's
+value moved out of its block into the loop's packing, a masked product: a level the controller's own product also
+needs, which a twice-edited archive no longer has (docs/guide/security.md, the lattice scheme).
 """
 
 from __future__ import annotations
@@ -38,9 +45,10 @@ from encmc_cli.memory.reader import Archive
 from encmc_cli.results import Replay
 from encmc_cli.robots import Robot
 from encmc_cli.robots.registry import robot_name
-from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, make_encryptor,
-                                   period_encryptions, randomness_ahead, require_matching_key, start_pose,
-                                   worker_where_needed)
+from encmc_cli.roles.layout import OWN_NAMES, SHARED, XI_OF_BOTH
+from encmc_cli.roles.plant import (LoopOptions, PlantSide, decrypt_scalings, decrypt_signals, encoder_pose,
+                                   make_encryptor, period_encryptions, randomness_ahead, require_matching_key,
+                                   start_pose, worker_where_needed)
 from encmc_cli.sim import design as d
 from encmc_cli.sim.scenarios import Scenario
 
@@ -114,10 +122,16 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     ``plaintext`` is the paper's Remark 2: the plant side decrypts the archive's rows and runs every joint's
     controller unencrypted, beside itself (the loop is the same code without a key; see roles.plant)."""
     check_timing(scenario, archive)
-    if plaintext:
+    lattice = getattr(secret_key, "scheme", "elgamal") != "elgamal"
+    if lattice:  # the plant side opens the packed archive and encrypts it afresh, step by step (module docstring)
+        from encmc_cli.roles.lattice_plant import decrypt_packed_signals
+
+        _lattice_supports(options, controllers, plaintext)
+        targets = decrypt_packed_signals(archive, secret_key)
+    elif plaintext:
         require_matching_key(archive, secret_key)
         targets = decrypt_signals(archive, secret_key)  # Remark 2: the plant side reads the motion itself
-    key = None if plaintext else secret_key
+    key = None if plaintext or lattice else secret_key
     misses = misses or MissedPeriods(options.max_misses)
     hints, encryptor = HintBook(), make_encryptor(key, options)
     follower: RobotSide | None = None
@@ -129,13 +143,16 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         names = [[signal_name(q, joint.name, len(joints)) for q in ("theta", "tau_ext")] for joint in joints]
         # a simulated follower starts at rest where the motion begins (a cut one mid-motion too), as a real one
         # would after homing; a recording's own start is 0
-        start_at(follower.robot, start_pose(archive, secret_key, [theta for theta, _ in names],
-                                            [joint.encoder_counts for joint in joints], scenario.bounds.theta),
+        counts = [joint.encoder_counts for joint in joints]
+        start_at(follower.robot, encoder_pose([targets[theta][0] for theta, _ in names], [t for t, _ in names],
+                                              counts, scenario.bounds.theta) if lattice
+                 else start_pose(archive, secret_key, [theta for theta, _ in names], counts, scenario.bounds.theta),
                  joints)
         worker_where_needed([side.plant for side in follower.joints], options)
         plant = follower.joints[0].plant  # the joints' plant sides share the hints: any of them prepares them
-        rows: Any = ArchiveRows(archive, plant, options, clock, names)
-        if plaintext:
+        rows: Any = None if lattice else ArchiveRows(archive, plant, options, clock, names)
+        exchange = _lattice_exchange(secret_key, follower) if lattice else None
+        if plaintext or lattice:
             rows = ((k, [np.array([targets[theta][k], targets[tau][k]]) for theta, tau in names])
                     for k in range(archive.steps))
         elif clock is not None:
@@ -146,8 +163,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                 rows.prepare_hints(tunable("loops.idle_hints"))  # a few: each call stays short next to a period
             clock.idle = idle
         factory = controllers or in_process(options.fast)
-        for side in follower.joints:  # each joint's Φ_j as make_arm gave it (the one its fallback runs too)
-            ctrls.append(factory(*side.plant.parameters(side.phi, scenario.gains.phi,
+        for side in follower.joints if exchange is None else ():  # each joint's Φ_j as make_arm gave it (the one
+            ctrls.append(factory(*side.plant.parameters(side.phi, scenario.gains.phi,  # its fallback runs too)
                                                         scenario.bounds.phi_bound(side.phi),
                                                         paired=not plaintext and rows.terms == 2)))
         n = len(joints)
@@ -161,25 +178,19 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
             elif ahead is not None:
                 ahead()
             started = time.perf_counter()
-            where = ""  # the joint a safe stop names
+            where = [""]  # the joint a safe stop names
             try:
-                own = []
-                for j, o in enumerate(follower.own(follower.robot.read())):
-                    where = named[j]
-                    own.append(plants[j].send(o))
-                for ctrl, mine, other in zip(ctrls, own, others):
-                    ctrl.submit(mine, other)
-                psis = []
-                for j, ctrl in enumerate(ctrls):
-                    where = named[j]
-                    products = misses.collect(where, ctrl, k)  # checked against the archive's row it was sent
-                    psis.append(follower.joints[j].admit(plants[j].receive(products, others[j]))
-                                if products is not None else None)
+                if exchange is not None:  # every joint in one ciphertext (roles/lattice_plant.py)
+                    psi = exchange.step(np.stack([np.r_[o, _as_own(other)][XI_OF_BOTH] for o, other in
+                                                  zip(follower.own(follower.robot.read()), others)])[:, None])
+                    psis = [follower.joints[j].admit(psi[j, 0]) for j in range(n)]
+                else:
+                    psis = _exchange(follower, plants, ctrls, others, named, misses, k, where)
             except SafeStop as stop:
                 fall_back([follower], scenario.Ts)
                 follower.stop(scenario.Ts)
                 stop = stop.at(k)
-                raise (stop.of(where) if n > 1 else stop) from None
+                raise (stop.of(where[0]) if n > 1 else stop) from None
             except ControllerLost:  # the last missed period, like the others; then the fallback, then zero current
                 fall_back([follower], scenario.Ts)
                 follower.stop(scenario.Ts)
@@ -197,6 +208,54 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
             follower.close()
         if encryptor is not None:
             encryptor.close()
+
+
+def _exchange(follower: RobotSide, plants: list[PlantSide], ctrls: list[Any], others: list[CipherArray],
+              named: list[str], misses: MissedPeriods, k: int, where: list[str]) -> list[np.ndarray | None]:
+    """A period's exchange on ElGamal, joint by joint: each plant side's Enc(ξ) and the archive's row to its
+    controller side, every request before any reply is awaited; ψ_f of each joint, or None where its controller
+    side missed the period. ``where[0]`` is kept at the joint being worked on, for a safe stop to name."""
+    own = []
+    for j, o in enumerate(follower.own(follower.robot.read())):
+        where[0] = named[j]
+        own.append(plants[j].send(o))
+    for ctrl, mine, other in zip(ctrls, own, others):
+        ctrl.submit(mine, other)
+    psis = []
+    for j, ctrl in enumerate(ctrls):
+        where[0] = named[j]
+        products = misses.collect(where[0], ctrl, k)  # checked against the archive's row it was sent
+        psis.append(follower.joints[j].admit(plants[j].receive(products, others[j])) if products is not None
+                    else None)
+    return psis
+
+
+def _as_own(recorded: np.ndarray) -> np.ndarray:
+    """The recorded [θ_l, τ̂e_l] of a step where the leader's own signals would hold them (XI_OF_BOTH's places)."""
+    own = np.zeros(len(OWN_NAMES))
+    own[SHARED] = recorded
+    return own
+
+
+def _lattice_supports(options: LoopOptions, controllers: ControllerFactory | None, plaintext: bool) -> None:
+    """What the lattice scheme's replay does not do yet, refused in one line before anything starts."""
+    if controllers is not None:
+        raise ParameterError("a lattice key's replay runs its controller side in this process only (so far)",
+                             "leave out «controller»")
+    if plaintext or options.sparse or options.randomness is not None:
+        raise ParameterError("a lattice key's replay takes the encrypted follower, dense Φ and no randomness file",
+                             "leave out «follower» plaintext, «sparse» and «randomness»")
+
+
+def _lattice_exchange(secret_key: Any, follower: RobotSide) -> Any:
+    """The follower's loop on the lattice scheme: its plant sides (one arm, every joint) and controller side."""
+    from encmc_cli.loops.saving import LatticeExchange
+    from encmc_cli.roles.lattice_controller import LatticeControllerSide
+    from encmc_cli.roles.lattice_plant import LatticePlantSide
+
+    plant = LatticePlantSide(secret_key, [side.phi for side in follower.joints],
+                             [side.plant.psi_bounds for side in follower.joints], arms=1)
+    return LatticeExchange(plant, LatticeControllerSide(secret_key.public, plant.phi_for_controller()))
 
 
 def replay_archive(
@@ -219,7 +278,11 @@ def replay_archive(
     scenario's simulation). Returns the :class:`~encmc_cli.results.Replay`: the
     reproduction metrics of the first joint at the top and, for an arm of several joints, every joint's under
     ``joints``."""
-    require_matching_key(archive, secret_key)
+    lattice = getattr(secret_key, "scheme", "elgamal") != "elgamal"
+    if lattice:
+        from encmc_cli.roles.lattice_plant import decrypt_packed_scalings, decrypt_packed_signals
+    else:
+        require_matching_key(archive, secret_key)
     on_robot = scenario.robot.model if robot is None else robot_name(robot)
     joints = archive_joints(archive, robot_joints(scenario) if robot is None else tuple(robot.joints), on_robot)
     n, names = archive.steps, [joint.name for joint in joints]
@@ -238,8 +301,9 @@ def replay_archive(
             wall[k] = seconds
             if on_step:
                 on_step(k)
-    targets = decrypt_signals(archive, secret_key)
-    alphas = decrypt_scalings(archive, secret_key)  # the plant side may read α; it is the user's own input
+    # the plant side may read α; it is the user's own input
+    targets = (decrypt_packed_signals if lattice else decrypt_signals)(archive, secret_key)
+    alphas = (decrypt_packed_scalings if lattice else decrypt_scalings)(archive, secret_key)
     traces, per_joint = {}, {}
     for j, name in enumerate(names):
         signals = {"t": targets["t"], "theta_f": theta_f[:, j], "tau_hat_f": tau_hat_f[:, j], "tau_f": tau_f[:, j],
@@ -256,6 +320,7 @@ def replay_archive(
     scalings = sum(1 for entry in archive.history if entry.get("operation") == "scale")  # whose Enc(α) it applies
     metrics = {"archive": str(archive.path), "scenario": scenario.name, "robot": on_robot,
                "steps": n, "follower": "plaintext" if plaintext else "encrypted", "scalings": scalings,
+               **({"scheme": "ckks"} if lattice else {}),
                **per_joint[names[0]],
                **({"joints": per_joint} if len(names) > 1 else {}),
                **misses.report(), **(clock.report() if clock is not None else {})}

@@ -25,7 +25,7 @@ from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, 
 from encmc_cli.loops.trace import Step, Trace, collect
 from encmc_cli.robots import Robot, SimulatedRobot
 from encmc_cli.roles.controller import shared
-from encmc_cli.roles.layout import OWN_NAMES, OWN_TAU_EXT, OWN_THETA, SHARED, XI_ORDER
+from encmc_cli.roles.layout import OWN_NAMES, OWN_TAU_EXT, OWN_THETA, XI_OF_BOTH
 from encmc_cli.roles.plant import (LoopOptions, make_encryptor, period_encryptions, randomness_ahead,
                                   worker_where_needed)
 from encmc_cli.sim import design as d
@@ -213,12 +213,16 @@ class LatticeExchange:
     def __init__(self, plant: Any, controller: Any) -> None:
         self.plant, self.controller = plant, controller
 
+    def step(self, xis: np.ndarray) -> np.ndarray:
+        """ψ ((joints, arms, rows)) of ξ ((joints, arms, columns)): one ciphertext there and its product back."""
+        self.controller.submit(self.plant.send(xis))
+        return self.plant.receive(self.controller.collect())
+
     def exchange(self, plain_l: list[np.ndarray], plain_f: list[np.ndarray], admit_l: list, admit_f: list,
                  psi_l: list, psi_f: list) -> None:
-        xis = np.stack([np.stack([np.r_[own, other][XI_OF_BOTH], np.r_[other, own][XI_OF_BOTH]])
-                        for own, other in zip(plain_l, plain_f)])
-        self.controller.submit(self.plant.send(xis))
-        psi = self.plant.receive(self.controller.collect())
+        """The saving loop's period: both arms' ξ, each ψ admitted (leader's first) into ``psi_l``, ``psi_f``."""
+        psi = self.step(np.stack([np.stack([np.r_[own, other][XI_OF_BOTH], np.r_[other, own][XI_OF_BOTH]])
+                                  for own, other in zip(plain_l, plain_f)]))
         for j in range(len(plain_l)):
             psi_l.append(admit_l[j](psi[j, 0]))
             psi_f.append(admit_f[j](psi[j, 1]))
@@ -235,9 +239,6 @@ def _stopped_at(names: list[list[str]], own_l: list, own_f: list, psi_l: list, p
     return names_l[len(psi_l)] if len(psi_l) == len(psi_f) else names_f[len(psi_f)]
 
 
-#: Each entry of ξ (XI_ORDER of [own; other's θ, τ̂e]) as an index into [own; other], both whole: ξ in one gather
-XI_OF_BOTH = np.array([i if i < len(OWN_NAMES) else len(OWN_NAMES) + int(SHARED[i - len(OWN_NAMES)])
-                       for i in XI_ORDER])
 
 
 def decoding_error(phi: np.ndarray, own_l: np.ndarray, own_f: np.ndarray, psi_l: np.ndarray | None,

@@ -35,7 +35,7 @@ import h5py
 import numpy as np
 
 from encmc_cli import __version__
-from encmc_cli.crypto.lattice.params import parameter_set
+from encmc_cli.crypto.lattice.params import check_primes, parameter_set
 from encmc_cli.errors import ArchiveError, KeyFileError
 from encmc_cli.infra import interrupts
 from encmc_cli.infra.atomic import atomic_output
@@ -159,6 +159,7 @@ class PackedArchive(OpenedArchive):
         #: the history as an edit carries it on: every entry's attributes and ciphertexts
         self.history_entries: list[HistoryEntry] = []
         self.scheme = PACKED_SCHEME
+        self.primes: list[int] = []
 
     def verify(self) -> None:
         """Every check, in order: format, complete mark, structure, key, signals, content digest."""
@@ -179,9 +180,15 @@ class PackedArchive(OpenedArchive):
             self._fail("key", "the key group does not name a CKKS key", "the file is damaged")
         self.parameters, self.fingerprint = key["parameters"], key["fingerprint"]
         try:
-            self.levels = parameter_set(self.parameters).levels
+            params = parameter_set(self.parameters)
+            self.levels = params.levels
         except KeyFileError:
             self._fail("key", f"unknown lattice parameter set {self.parameters!r}", "upgrade encmc")
+        try:
+            self.primes = [int(p, 16) for p in key["primes"].split(",")]
+            check_primes(params, self.primes)
+        except (ValueError, KeyFileError):
+            self._fail("key", "the key group's primes are not the parameter set's", "the file is damaged")
         self.session = {name: plain(f["session"].attrs[name]) for name in f["session"].attrs}
         steps, Ts = self.session.get("steps"), self.session.get("Ts")
         if type(steps) is not int or steps < 1 or not isinstance(Ts, float) or not 0 < Ts < 3600:

@@ -49,10 +49,18 @@ def over_p(components: list[int], p: int) -> np.ndarray:
     return np.array([int(c) / p for c in components])
 
 
-def ciphertext_series(t: np.ndarray, c1: list[int], c2: list[int], p: int) -> tuple[Series, Series]:
+#: The two components of a stored ciphertext as the legend names them: ElGamal's; a packed (lattice) archive's
+#: are CKKS_LABELS.
+ELGAMAL_LABELS = ("c1 = g^r", "c2 = m h^r")
+#: A CKKS ciphertext's two polynomials, a coefficient per step, modulo the first prime q (crypto/lattice/ckks.py).
+CKKS_LABELS = ("c0 coefficients / q", "c1 coefficients / q")
+
+
+def ciphertext_series(t: np.ndarray, c1: list[int], c2: list[int], p: int,
+                      labels: tuple[str, str] = ELGAMAL_LABELS) -> tuple[Series, Series]:
     """c1 / p and c2 / p over time as small dots."""
-    return (Series(t, over_p(c1, p), "c1 = g^r", C1, ".", 1.5),
-            Series(t, over_p(c2, p), "c2 = m h^r", LEADER, ".", 1.5))
+    return (Series(t, over_p(c1, p), labels[0], C1, ".", 1.5),
+            Series(t, over_p(c2, p), labels[1], LEADER, ".", 1.5))
 
 
 def plain_log_ticks(ax: object) -> None:
@@ -106,21 +114,22 @@ MILLI = 1e3
 
 def saving_panels(t: np.ndarray, theta_l: np.ndarray, theta_f: np.ndarray, tau_l: np.ndarray, tau_f: np.ndarray,
                   enc_theta: tuple[list[int], list[int]], enc_tau: tuple[list[int], list[int]],
-                  p: int) -> list[Panel]:
+                  p: int, labels: tuple[str, str] = ELGAMAL_LABELS) -> list[Panel]:
     """Panels (a)-(d): θ_l and θ_f, τ̂e_l and τ̂e_f, Enc(θ_l), Enc(τ̂e_l) (saving phase; ciphertexts as (c1, c2))."""
     return [
         Panel("a", "rotation angle", "angle [rad]",
               (Series(t, theta_l, "leader", LEADER), Series(t, theta_f, "follower", FOLLOWER, "--"))),
         Panel("b", "estimated reaction torque", "torque [mN m]",
               (Series(t, MILLI * tau_l, "leader", LEADER), Series(t, MILLI * tau_f, "follower", FOLLOWER, "--"))),
-        Panel("c", "encrypted angle Enc(θ_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_theta, p)),
-        Panel("d", "encrypted torque Enc(τ̂e_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_tau, p)),
+        Panel("c", "encrypted angle Enc(θ_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_theta, p, labels)),
+        Panel("d", "encrypted torque Enc(τ̂e_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_tau, p, labels)),
     ]
 
 
 def loading_panels(t: np.ndarray, theta_f: np.ndarray, target_theta: np.ndarray, tau_f: np.ndarray,
                    target_tau: np.ndarray, enc_theta: tuple[list[int], list[int]],
-                   enc_tau: tuple[list[int], list[int]], p: int) -> list[Panel]:
+                   enc_tau: tuple[list[int], list[int]], p: int,
+                   labels: tuple[str, str] = ELGAMAL_LABELS) -> list[Panel]:
     """Panels (e)-(h): θ_f with the recorded (scaled) θ_l, τ̂e_f with the recorded τ̂e_l, and the loaded
     ciphertexts Enc(α_x θ_l), Enc(α_y τ̂e_l) as (c1, c2) (loading phase)."""
     return [
@@ -130,16 +139,16 @@ def loading_panels(t: np.ndarray, theta_f: np.ndarray, target_theta: np.ndarray,
         Panel("f", "estimated reaction torque", "torque [mN m]",
               (Series(t, MILLI * target_tau, "recorded leader (scaled)", LEADER),
                Series(t, MILLI * tau_f, "follower", FOLLOWER, "--"))),
-        Panel("g", "loaded Enc(α_x θ_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_theta, p)),
-        Panel("h", "loaded Enc(α_y τ̂e_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_tau, p)),
+        Panel("g", "loaded Enc(α_x θ_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_theta, p, labels)),
+        Panel("h", "loaded Enc(α_y τ̂e_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_tau, p, labels)),
     ]
 
 
 def stored_panels(Ts: float, enc_theta: tuple[list[int], list[int]], enc_tau: tuple[list[int], list[int]],
-                  p: int) -> list[Panel]:
+                  p: int, labels: tuple[str, str] = ELGAMAL_LABELS) -> list[Panel]:
     """What the memory holds: the stored Enc(θ_l) and Enc(τ̂e_l) as (c1, c2) over time (e.g. after a scaling)."""
     t = np.arange(len(enc_theta[0])) * Ts
     return [
-        Panel("g", "stored Enc(α_x θ_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_theta, p)),
-        Panel("h", "stored Enc(α_y τ̂e_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_tau, p)),
+        Panel("g", "stored Enc(α_x θ_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_theta, p, labels)),
+        Panel("h", "stored Enc(α_y τ̂e_l)", CIPHERTEXT_AXIS, ciphertext_series(t, *enc_tau, p, labels)),
     ]

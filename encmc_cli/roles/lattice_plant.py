@@ -30,18 +30,20 @@ EXPORT_FLOODING = 2.0 ** -24
 
 
 class LatticePlantSide:
-    """Both arms' plant sides of every joint: ``phis[j]`` is joint j's Φ (rows × columns of ξ, columns at most
-    LATTICE_ROW_SLOTS), the same for both arms as in the ElGamal loop; ``psi_bounds[j]`` its ψ's bounds."""
+    """The plant sides of every joint of ``arms`` arms (both, in a recording; the follower's, in a replay):
+    ``phis[j]`` is joint j's Φ (rows × columns of ξ, columns at most LATTICE_ROW_SLOTS), the same for every arm as
+    in the ElGamal loop; ``psi_bounds[j]`` its ψ's bounds."""
 
-    def __init__(self, secret_key: LatticeSecretKey, phis: list[np.ndarray], psi_bounds: list[np.ndarray]) -> None:
+    def __init__(self, secret_key: LatticeSecretKey, phis: list[np.ndarray], psi_bounds: list[np.ndarray],
+                 arms: int = 2) -> None:
         self._secret_key = secret_key
         self.public = secret_key.public
         self.phis = [np.asarray(phi, dtype=float) for phi in phis]
         rows, cols = self.phis[0].shape
         if cols > LATTICE_ROW_SLOTS or any(phi.shape != (rows, cols) for phi in self.phis):
             raise ValueError(f"every joint's Φ must be {rows} x {cols}, at most {LATTICE_ROW_SLOTS} columns")
-        self.rows, self.cols, self.joints = rows, cols, len(self.phis)
-        self.blocks = lattice_row_blocks(self.joints, rows)
+        self.rows, self.cols, self.joints, self.arms = rows, cols, len(self.phis), arms
+        self.blocks = lattice_row_blocks(self.joints, rows, arms)
         if self.blocks.size * LATTICE_ROW_SLOTS > self.public.slots:
             raise ValueError(f"{self.joints} joints do not fit one ciphertext's {self.public.slots} slots")
         self.psi_bounds = np.stack([np.asarray(b, dtype=float) for b in psi_bounds])
@@ -49,16 +51,16 @@ class LatticePlantSide:
         self._columns = (self.blocks[..., None] + np.arange(cols)).reshape(-1)
         self._used = self.blocks.size * LATTICE_ROW_SLOTS
         packed = np.zeros(self._used)
-        packed[self._columns] = np.stack([np.stack([phi, phi]) for phi in self.phis]).reshape(-1)
+        packed[self._columns] = np.stack([np.stack([phi] * arms) for phi in self.phis]).reshape(-1)
         # one product a step: both operands at the lowest level that allows it (a third less of everything)
         self.enc_phi = secret_key.encrypt_symmetric(packed, level=1)  # sent once to the controller side
         self._sent: Any = None
 
     def pack(self, xis: np.ndarray) -> np.ndarray:
-        """ξ of every joint and arm ((joints, 2, cols)) repeated in each row's block."""
-        xi = np.asarray(xis, dtype=float).reshape(self.joints, 2, 1, self.cols)
+        """ξ of every joint and arm ((joints, arms, cols)) repeated in each row's block."""
+        xi = np.asarray(xis, dtype=float).reshape(self.joints, self.arms, 1, self.cols)
         packed = np.zeros(self._used)
-        packed[self._columns] = np.broadcast_to(xi, (self.joints, 2, self.rows, self.cols)).reshape(-1)
+        packed[self._columns] = np.broadcast_to(xi, (self.joints, self.arms, self.rows, self.cols)).reshape(-1)
         return packed
 
     def phi_for_controller(self) -> Any:
@@ -72,7 +74,7 @@ class LatticePlantSide:
         return self.public.copy(self._sent)
 
     def receive(self, reply: Any) -> np.ndarray:
-        """ψ of every joint and arm ((joints, 2, rows)) from the controller side's Enc(Φ ⊙ ξ): refused unless it
+        """ψ of every joint and arm ((joints, arms, rows)) from the controller side's Enc(Φ ⊙ ξ): refused unless it
         is the product computed here, in full; then decrypted (the one computed here) and summed row by row."""
         if self._sent is None:
             raise SafeStop("xi", "this step's Enc(ξ) is not known to the plant side, so the controller side's "
@@ -82,9 +84,10 @@ class LatticePlantSide:
         if not self.public.same(reply, honest):
             raise SafeStop("products", DEVIATED)
         values = self._secret_key.decrypt(honest, self._used, flooding=LOOP_FLOODING)
-        psi = values.reshape(-1, LATTICE_ROW_SLOTS)[:, : self.cols].sum(axis=1).reshape(self.joints, 2, self.rows)
+        psi = values.reshape(-1, LATTICE_ROW_SLOTS)[:, : self.cols].sum(axis=1).reshape(self.joints, self.arms,
+                                                                                        self.rows)
         for j in range(self.joints):
-            for arm in range(2):
+            for arm in range(self.arms):
                 _check_bounds(psi[j, arm], self.psi_bounds[j], PSI_NAMES)
         return psi
 
@@ -112,3 +115,28 @@ def decrypt_packed_signals(archive: Any, secret_key: LatticeSecretKey) -> dict[s
                                "the archive was altered or made with another key; restore it from a copy")
         out[name] = values
     return out
+
+
+def decrypt_packed_scalings(archive: Any, secret_key: LatticeSecretKey) -> dict[str, float]:
+    """The total spatial scaling α per signal: the product of every scaling's Enc(α) in the archive's history
+    (memory/packed_edits.scale_packed: per joint, α_x in the lower half of the slots and α_y in the upper),
+    decrypted (the memory stores α encrypted only; the plant side may read it, it is the user's own input)."""
+    if secret_key.public.fingerprint != archive.fingerprint:
+        raise KeyFileError("the key is not the archive's", "use the secret key the archive was recorded with")
+    total = {name: 1.0 for name in archive.signals}
+    half = secret_key.public.slots // 2
+    for entry in archive.history_entries:
+        if entry.attrs.get("operation") != "scale":
+            continue
+        for name, spec in archive.signals.items():
+            data = entry.ciphertexts.get(f"enc_alpha_{spec.joint}")
+            if data is None:
+                raise ArchiveError(f"{archive.path}: a scaling in its history lacks joint {spec.joint}'s Enc(α)",
+                                   "the archive was altered; restore it from a copy")
+            values = secret_key.decrypt(secret_key.public.ciphertext_from_bytes(bytes(data)), flooding=EXPORT_FLOODING)
+            alpha = float(values[0] if name.split(".")[0] == "theta" else values[half])
+            if not abs(alpha) <= float(entry.attrs.get("alpha_bound", 0.0)) * (1 + 1e-6):
+                raise ArchiveError(f"{archive.path}: a scaling's Enc(α) decodes beyond its declared bound",
+                                   "the archive was altered; restore it from a copy")
+            total[name] *= alpha
+    return total

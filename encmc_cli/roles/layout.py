@@ -16,6 +16,9 @@ assert [(OWN_NAMES + ("theta_other", "tau_ext_other"))[i] for i in XI_ORDER][5:]
     "theta_other", "theta", "omega", "tau_ext_other", "tau_ext", "friction"]
 #: The entries of the own signals that the other arm's controller side receives (and the archive stores).
 SHARED = np.array([OWN_THETA, OWN_TAU_EXT])
+#: Each entry of ξ (XI_ORDER of [own; other's θ, τ̂e]) as an index into [own; other], both whole: ξ in one gather
+XI_OF_BOTH = np.array([i if i < len(OWN_NAMES) else len(OWN_NAMES) + int(SHARED[i - len(OWN_NAMES)])
+                       for i in XI_ORDER])
 
 #: A retimed archive (memory.retime) gives each step two terms per signal, [θa, τ̂a, θb, τ̂b]: the second pair
 #: sits after the first in [own; other] and is met by Φ's θ_other and τ̂e_other columns a second time, as two
@@ -31,6 +34,6 @@ GATHER = np.r_[XI_ORDER, 11, 12]
 LATTICE_ROW_SLOTS = 16
 
 
-def lattice_row_blocks(joints: int, rows: int) -> np.ndarray:
-    """The first slot of each (joint, arm, row) block: shape (joints, 2, rows)."""
-    return (np.arange(joints * 2 * rows).reshape(joints, 2, rows) * LATTICE_ROW_SLOTS).astype(np.int64)
+def lattice_row_blocks(joints: int, rows: int, arms: int = 2) -> np.ndarray:
+    """The first slot of each (joint, arm, row) block: shape (joints, arms, rows) (a replay's loop has one arm)."""
+    return (np.arange(joints * arms * rows).reshape(joints, arms, rows) * LATTICE_ROW_SLOTS).astype(np.int64)

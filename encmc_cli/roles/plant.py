@@ -471,7 +471,13 @@ def start_pose(archive: RowSource, secret_key: SecretKey, names: list[str], coun
         for key in streams[name]:
             c1, c2 = block[key]
             pose[n] += float(decrypt(secret_key, archive.cipher_array(name, c1[:1], c2[:1]))[0])
-    # a decoded value, checked against its declared bound (|θ| <= bounds.theta) before anything uses it
+    return encoder_pose(pose, names, counts, bound)
+
+
+def encoder_pose(pose: np.ndarray, names: list[str], counts: list[int], bound: float) -> np.ndarray:
+    """A decrypted first pose, checked against its declared bound (|θ| <= bounds.theta) before anything uses it
+    and rounded to each joint's encoder ``counts`` per revolution (:func:`start_pose`)."""
+    pose = np.asarray(pose, dtype=float)
     _check_bounds(pose, np.full(len(pose), float(bound)), tuple(names))
     steps = np.array([2 * math.pi / c if c > 0 else 0.0 for c in counts])
     return np.where(steps > 0, np.round(pose / np.where(steps > 0, steps, 1)) * steps, pose)

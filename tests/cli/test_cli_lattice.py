@@ -91,9 +91,9 @@ def test_blend_and_smooth_from_the_command_line_match_numpy_on_the_decrypted_mot
     assert run_encmc("record", "--key", key, "--scenario", "free", "--duration", "3", "--out", str(second)).returncode \
         == 0
     blended, smoothed = tmp_path / "b.h5", tmp_path / "s.h5"
-    for command in (["blend", str(folder / "c.h5"), str(second), "--weight", "0.3", "--key", pub, "--out",
+    for command in (["blend", str(folder / "c.h5"), str(second), "--weight", "0.3", "--public-key", pub, "--out",
                      str(blended)],
-                    ["smooth", str(blended), "--taps", "0.25,0.5,0.25", "--key", pub, "--out", str(smoothed)]):
+                    ["smooth", str(blended), "--taps", "0.25,0.5,0.25", "--public-key", pub, "--out", str(smoothed)]):
         proc = run_encmc(*command, "--json")
         assert proc.returncode == 0, proc.stderr
     plain = {}
@@ -107,9 +107,9 @@ def test_blend_and_smooth_from_the_command_line_match_numpy_on_the_decrypted_mot
         assert np.allclose(plain["s"][signal], np.convolve(mix, [0.25, 0.5, 0.25], mode="same"), atol=1e-5)
     report = json.loads(run_encmc("inspect", str(smoothed), "--json").stdout)
     assert [e["operation"] for e in report["history"]] == ["record", "blend", "smooth"]
-    assert_one_line_error(run_encmc("smooth", str(smoothed), "--taps", "1", "--key", pub, "--out",
+    assert_one_line_error(run_encmc("smooth", str(smoothed), "--taps", "1", "--public-key", pub, "--out",
                                     str(tmp_path / "x.h5")), "none left")
-    assert_one_line_error(run_encmc("smooth", str(blended), "--taps", "1,2", "--key", pub, "--out",
+    assert_one_line_error(run_encmc("smooth", str(blended), "--taps", "1,2", "--public-key", pub, "--out",
                                     str(tmp_path / "x.h5")), "odd number of finite taps")
     assert not (tmp_path / "x.h5").exists()
 
@@ -129,3 +129,51 @@ def test_a_damaged_packed_archive_is_one_line(lattice_run: Path, tmp_path: Path,
         assert_one_line_error(proc)
         assert "internal error" not in proc.stderr
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_retime_twice_then_replay_with_figures_and_the_other_edits_in_time(lattice_run: Path, tmp_path: Path) -> None:
+    """As a user: retime by 2 then by 0.5 (back to the source's length), the export equal to NumPy's interpolation
+    of the source's; replay of the result with its figure; scale by α (kept encrypted), cut and concat, each
+    checked against NumPy on the exports; a retime with no level left refused in one line."""
+    from encmc_cli.memory.retime import schedule
+
+    folder, key, pub = lattice_run, str(lattice_run / "lat.key"), str(lattice_run / "lat.pub")
+    source = str(folder / "c.h5")
+    once, twice = tmp_path / "r1.h5", tmp_path / "r2.h5"
+    for command in (["retime", source, "--factor", "2", "--public-key", pub, "--out", str(once)],
+                    ["retime", str(once), "--factor", "0.5", "--public-key", pub, "--out", str(twice)],
+                    ["scale", source, "--alpha", "1.5,0.5", "--public-key", pub, "--out", str(tmp_path / "s.h5")],
+                    ["cut", source, "--start", "1", "--end", "2.5", "--public-key", pub, "--out", str(tmp_path / "k.h5")],
+                    ["concat", source, str(tmp_path / "k.h5"), "--public-key", pub, "--out", str(tmp_path / "j.h5")]):
+        proc = run_encmc(*command, "--json")
+        assert proc.returncode == 0, proc.stderr
+    plain = {}
+    for name, path in (("c", source), ("r2", twice), ("s", tmp_path / "s.h5"), ("k", tmp_path / "k.h5"),
+                       ("j", tmp_path / "j.h5")):
+        assert run_encmc("export", str(path), "--key", key, "--out", str(tmp_path / f"{name}.npz")).returncode == 0
+        plain[name] = np.load(tmp_path / f"{name}.npz")
+
+    def interpolated(x: np.ndarray, factor: float) -> np.ndarray:
+        k, lam = schedule(len(x), factor)
+        return (1 - lam) * x[k] + lam * x[k + 1]
+
+    for signal, alpha in (("theta", 1.5), ("tau_ext", 0.5)):
+        x = plain["c"][signal]
+        assert np.allclose(plain["r2"][signal], interpolated(interpolated(x, 2.0), 0.5), atol=1e-5)
+        assert np.allclose(plain["s"][signal], alpha * x, atol=1e-5)
+        assert np.allclose(plain["k"][signal], x[50:125], atol=1e-5)
+        assert np.allclose(plain["j"][signal], np.r_[x, x[50:125]], atol=1e-5)
+    replayed = run_encmc("replay", str(twice), "--key", key, "--plot", str(tmp_path / "figs"), "--json")
+    assert replayed.returncode == 0, replayed.stderr
+    metrics = json.loads(replayed.stdout)
+    assert metrics["scheme"] == "ckks" and metrics["steps"] == len(plain["r2"]["theta"])
+    assert metrics["rms_reproduction_error"] < 0.01
+    assert (tmp_path / "figs" / "r2-loading.png").stat().st_size > 10_000
+    scaled = json.loads(run_encmc("replay", str(tmp_path / "s.h5"), "--key", key, "--json").stdout)
+    assert np.allclose(scaled["alpha"], [1.5, 0.5], atol=1e-5)  # Enc(α) decrypted by the plant side
+    assert_one_line_error(run_encmc("retime", str(twice), "--factor", "2", "--public-key", pub, "--out",
+                                    str(tmp_path / "x.h5")), "none left")
+    assert_one_line_error(run_encmc("replay", str(twice), "--key", key, "--trust", pub), "not yet on the lattice")
+    assert_one_line_error(run_encmc("retime", source, "--factor", "2", "--public-key", pub, "--out", str(tmp_path / "x.h5"),
+                                    "--sign-key", key), "not yet on the lattice")
+    assert not (tmp_path / "x.h5").exists()

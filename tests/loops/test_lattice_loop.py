@@ -43,3 +43,47 @@ def test_what_the_lattice_loop_does_not_do_yet_is_refused_in_one_line(lattice_sk
             next(saving_steps(scenario, lattice_sk, options))
     with pytest.raises(ParameterError, match="controller side in this process only"):
         next(saving_steps(scenario, lattice_sk, controllers=lambda *a: None))
+
+
+def test_a_lattice_replay_reproduces_the_motion_as_elgamals_does(lattice_sk, sk128, tmp_path) -> None:
+    """Record 9 s of contact with each scheme and replay it: the follower's angle and contact torque follow the
+    recorded leader as closely on the lattice scheme as on 128-bit ElGamal, and the follower moves as a replay
+    of the decrypted targets through the plaintext controller does (the lattice scheme's only difference is
+    CKKS's error)."""
+    from encmc_cli.loops.loading import replay_archive
+    from encmc_cli.loops.recording import record_session
+    from encmc_cli.memory.packed import open_packed_archive
+    from encmc_cli.memory.reader import open_archive
+
+    scenario = get_scenario("contact").override({"duration": 9.0})
+    record_session(scenario, lattice_sk, tmp_path / "l.h5")
+    record_session(scenario, sk128, tmp_path / "e.h5")
+    with open_packed_archive(tmp_path / "l.h5") as archive:
+        mine = replay_archive(scenario, lattice_sk, archive)
+    with open_archive(tmp_path / "e.h5") as archive:
+        theirs = replay_archive(scenario, sk128, archive)
+        remark2 = replay_archive(scenario, sk128, archive, plaintext=True)
+    assert mine.metrics["scheme"] == "ckks" and mine.metrics["steps"] == scenario.steps
+    assert mine.metrics["contact_steps"] > 50 and theirs.metrics["contact_steps"] > 50  # the block was reached
+    # measured: 2.64 and 2.64 mrad, 0.70 and 0.69 mN m, force ratios 0.963 and 0.963
+    assert mine.metrics["rms_reproduction_error"] < 1.05 * theirs.metrics["rms_reproduction_error"] + 1e-5
+    assert mine.metrics["tau_env_rms_error"] < 1.1 * theirs.metrics["tau_env_rms_error"] + 1e-5
+    assert abs(mine.metrics["tau_env_ratio"] - theirs.metrics["tau_env_ratio"]) < 0.01
+    # the lattice follower against the plaintext controller's on the ElGamal archive's targets: both copy one
+    # motion, so they differ by the two recordings' quantization (measured 0.21 mrad)
+    assert float(np.max(np.abs(mine.trace["theta_f"] - remark2.trace["theta_f"]))) < 1e-3
+
+
+def test_a_lattice_replay_refuses_what_it_does_not_do_yet(lattice_sk, tmp_path) -> None:
+    from encmc_cli.loops.loading import loading_steps
+    from encmc_cli.loops.recording import record_session
+    from encmc_cli.memory.packed import open_packed_archive
+
+    scenario = get_scenario("free").override({"duration": 0.2})
+    record_session(scenario, lattice_sk, tmp_path / "l.h5")
+    with open_packed_archive(tmp_path / "l.h5") as archive:
+        for kwargs, refusal in (({"plaintext": True}, "encrypted follower"),
+                                ({"options": LoopOptions(sparse=True)}, "dense Φ"),
+                                ({"controllers": lambda *a: None}, "controller side in this process only")):
+            with pytest.raises(ParameterError, match=refusal):
+                next(loading_steps(scenario, lattice_sk, archive, **kwargs))

@@ -111,6 +111,20 @@ def primes_for(params: ParameterSet) -> list[int]:
     return [m.value() for m in sa.CoeffModulus.Create(params.poly_degree, list(params.coeff_bits))]
 
 
+def ciphertext_coefficients(params: ParameterSet, primes: list[int], data: bytes, count: int
+                            ) -> tuple[list[int], list[int]]:
+    """The first ``count`` coefficients of a serialized ciphertext's two polynomials modulo the chain's first
+    prime (as stored: NTT form), with the parameters only, no key: what the memory holds, to be drawn beside
+    ElGamal's (c1, c2) (results.Result.panels)."""
+    sa = sealapi()
+    ct = _from_bytes(sa.Ciphertext(), seal_context(encryption_parameters(params, primes)), bytes(data),
+                     "a ciphertext")
+    flat = ct.dyn_array()  # polynomial by polynomial, prime by prime, coefficient by coefficient
+    second = ct.coeff_modulus_size() * ct.poly_modulus_degree()  # polynomial 1's first coefficient, first prime
+    count = min(count, ct.poly_modulus_degree())
+    return [int(flat.at(k)) for k in range(count)], [int(flat.at(second + k)) for k in range(count)]
+
+
 class LatticePublicKey:
     """A CKKS public key: the parameters, the encryption key and the evaluation keys (public material).
 
