@@ -4,8 +4,12 @@ bilateral step (pack and encrypt ξ, the controller side's product, the check ag
 the decryption and the sums), for one joint and six (`bench.py --only schemes`, or the full run).
 
 The lattice figures are the step's cryptography only, as the ElGamal ones beside them (bench.py's
-``elgamal_fast_step``, once per arm): neither includes the arm's simulation. The loops on the lattice scheme are
-not yet on main, so there is no recorded session to compare.
+``elgamal_fast_step``, once per arm): neither includes the arm's simulation. Then the whole workflow on the 15-s
+free session, with each key: ``record`` (the command as a user runs it, and its archive's size), the keyless
+edits through the API (scale; retime by 2; cut of 5 s; concat of two; blend and smooth, the lattice scheme's
+only), and replay: its reproduction error, and the replayed follower's distance from the same archive replayed
+through the plaintext controller (the paper's Remark 2: what the encrypted loop's quantization or CKKS error
+changes in the motion).
 """
 
 from __future__ import annotations
@@ -110,6 +114,46 @@ def bench_elgamal(bits: int, repeat: int) -> dict:
     return out
 
 
+def bench_edits(work: Path, name: str) -> dict:
+    """The keyless edits and the replay of ``work/NAME.h5`` (the 15-s free session recorded with ``work/NAME.key``),
+    timed in this process (module docstring)."""
+    import warnings
+
+    import encmc_cli as encmc
+
+    archive, key, pub = work / f"{name}.h5", work / f"{name}.key", work / f"{name}.pub"
+    lattice = name.startswith("ckks")
+    public = {"public_key": pub} if lattice else {}
+    out: dict = {"key": name}
+
+    def timed(label: str, call) -> None:
+        started = time.perf_counter()
+        call()
+        out[f"{label}_seconds"] = time.perf_counter() - started
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the key-size warnings are not what is measured
+        timed("scale", lambda: encmc.scale(archive, (1.5, 0.5), out=work / f"{name}-s.h5", **public))
+        timed("retime", lambda: encmc.retime(archive, 2.0, work / f"{name}-r.h5", **public))
+        timed("cut", lambda: encmc.cut(archive, 5.0, 10.0, work / f"{name}-c.h5", **public))
+        timed("concat", lambda: encmc.concat([archive, work / f"{name}-c.h5"], work / f"{name}-j.h5", **public))
+        if lattice:
+            timed("blend", lambda: encmc.blend(archive, work / f"{name}-s.h5", 0.3, pub, work / f"{name}-b.h5"))
+            timed("smooth", lambda: encmc.smooth(archive, [0.25, 0.5, 0.25], pub, work / f"{name}-f.h5"))
+        for edit in ("s", "r", "c", "j") + (("b", "f") if lattice else ()):
+            out[f"archive_bytes_{edit}"] = (work / f"{name}-{edit}.h5").stat().st_size
+        started = time.perf_counter()
+        replayed = encmc.replay(archive, key)
+        out["replay_seconds"] = time.perf_counter() - started
+        remark2 = encmc.replay(archive, key, loop=encmc.Loop(follower="plaintext"))
+        twice = encmc.replay(work / f"{name}-r.h5", key)
+    out["replay_rms_error"] = replayed.metrics["rms_reproduction_error"]
+    out["replay_step_median_ms"] = replayed.metrics["step_median_ms"]
+    out["replay_from_plaintext_max"] = float(np.max(np.abs(replayed.trace["theta_f"] - remark2.trace["theta_f"])))
+    out["retimed_replay_rms_error"] = twice.metrics["rms_reproduction_error"]
+    return out
+
+
 def bench_record(seconds_realtime: float, runs: int) -> list[dict]:
     """`encmc record` of the 15-s free session as a user runs it (whole command: its time and archive's size) with
     an ElGamal key of 2048 and 3072 bits and a lattice key, then `record --realtime` at 50 Hz with the lattice
@@ -126,13 +170,15 @@ def bench_record(seconds_realtime: float, runs: int) -> list[dict]:
                              ("ckks-8192", ["--scheme", "lattice"])):
             subprocess.run([exe, "keygen", *keygen, "--out", str(work / name)], check=True, capture_output=True)
             started = time.perf_counter()
+            # one seed: every key records the same motion, so that the replays' errors compare
             proc = subprocess.run([exe, "record", "--key", str(work / f"{name}.key"), "--out", str(work / f"{name}.h5"),
-                                   "--json"], check=True, capture_output=True, text=True)
+                                   "--seed", "1", "--json"], check=True, capture_output=True, text=True)
             r = json.loads(proc.stdout)
             out.append({"key": name, "record_command_seconds": time.perf_counter() - started,
                         "archive_bytes": (work / f"{name}.h5").stat().st_size,
                         "step_median_ms": r["step_median_ms"], "step_p99_ms": r["step_p99_ms"],
                         "max_deviation_from_plaintext": r["max_deviation_from_plaintext"]})
+            out.append({"edits": bench_edits(work, name)})
         for _ in range(runs):
             proc = subprocess.run([exe, "record", "--key", str(work / "ckks-8192.key"), "--out", str(work / "rt.h5"),
                                    "--force", "--json", "--realtime", "--set", f"duration={seconds_realtime}"],

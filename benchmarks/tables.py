@@ -249,6 +249,24 @@ def schemes_table(r: dict) -> list[str]:
         out += [f"| {e['key']} | {e['record_command_seconds']:.2f} s | {e['archive_bytes'] / 1e3:,.0f} KB | "
                 f"{_ms(e['step_median_ms'])}, {_ms(e['step_p99_ms'])} | {1e3 * e['max_deviation_from_plaintext']:.2f}"
                 " mrad |" for e in records]
+    edits = [e["edits"] for e in x.get("record", []) if "edits" in e]
+    if edits:
+        out += ["", "The keyless edits of that archive (through the API, in one process) and its replay:", "",
+                "| key | scale | retime by 2 | cut 5 s | concat | blend | smooth | replay (15 s) | replay's RMS "
+                "error | from Remark 2's | retimed archive's replay |",
+                "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for e in edits:
+            cells = [f"{e[f'{op}_seconds']:.2f} s ({e[f'archive_bytes_{k}'] / 1e3:,.0f} KB)"
+                     if f"{op}_seconds" in e else "-" for op, k in (("scale", "s"), ("retime", "r"), ("cut", "c"),
+                                                                    ("concat", "j"), ("blend", "b"), ("smooth", "f"))]
+            out.append(f"| {e['key']} | {' | '.join(cells)} | {e['replay_seconds']:.1f} s | "
+                       f"{1e3 * e['replay_rms_error']:.2f} mrad | {1e3 * e['replay_from_plaintext_max']:.2f} mrad | "
+                       f"{1e3 * e['retimed_replay_rms_error']:.2f} mrad |")
+        out += ["", "Every key records the same motion (one seed). 'From Remark 2's': the largest distance of the "
+                "replayed follower from the same archive replayed through the plaintext controller on the plant side "
+                "(the paper's Remark 2), what the encrypted loop's quantization (ElGamal) or CKKS error changes in the "
+                "motion. ElGamal's retimed archive holds two terms a step; the lattice scheme's edits each spend one "
+                "of its two levels."]
     late = [e for e in x.get("record", []) if "late_percent" in e]
     if late:
         out += ["", "`record --realtime` at 50 Hz with the lattice key, "

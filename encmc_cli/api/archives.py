@@ -10,7 +10,7 @@ from typing import Any
 
 from encmc_cli.api.keys import KeyLike, secret_key
 from encmc_cli.api.options import Outputs, PathLike, Remote, Trust, trust_parts
-from encmc_cli.errors import ArchiveError, EncmcError, ParameterError
+from encmc_cli.errors import ArchiveError, EncmcError
 from encmc_cli.infra.atomic import check_writable
 from encmc_cli.memory.export import export_format, write_table
 from encmc_cli.memory.joint_states import TOPIC, write_joint_states
@@ -127,7 +127,12 @@ def _inspect(archive: Path, verify: bool, trusted: list[str]) -> tuple[dict[str,
     if is_packed(archive):  # the lattice scheme's (memory/packed.py): its own checks and report
         try:
             with open_packed_archive(archive) as packed:
-                return packed_report(packed), None
+                report, failure = packed_report(packed), None
+                if verify:
+                    entries = packed.provenance(trusted)
+                    report["provenance"] = [dataclasses.asdict(e) for e in entries]
+                    failure = history_failure(packed.path, entries, trusted_required=bool(trusted))
+                return report, failure
         except ArchiveError as exc:
             return {"path": str(archive), "checks": [{"name": "packed", "ok": False, "detail": exc.what}]}, exc
     opened, checks, failure = inspect_archive(archive)
@@ -209,16 +214,13 @@ def export(archive: PathLike, key: KeyLike, out: PathLike | Outputs,
 
 
 def _opened_for_export(local: Path, sk: Any, keys: list[str], pin: str | None) -> Any:
-    """The archive to decrypt: ElGamal's, trusted as ``keys`` and ``pin`` ask; or, with a lattice key, a packed one
-    (signatures and pins are not yet on that scheme: refused in one line where asked)."""
+    """The archive to decrypt, trusted as ``keys`` and ``pin`` ask: ElGamal's; or, with a lattice key, a packed
+    one."""
     if getattr(sk, "scheme", None) != "ckks":
         return open_trusted(local, keys, pin=pin)
-    if keys or pin is not None:
-        raise ParameterError("«trust» and «pin» are not yet on the lattice scheme's archives",
-                             "leave them out")
-    from encmc_cli.memory.packed import open_packed_archive
+    from encmc_cli.api.lattice import open_packed
 
-    return open_packed_archive(local)
+    return open_packed(local, keys, pin)
 
 
 def _decrypt_packed(opened: Any, sk: Any) -> dict[str, Any]:

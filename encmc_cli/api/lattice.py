@@ -1,18 +1,21 @@
 """The lattice scheme's keyless edits of packed archives, with the public key file and its evaluation keys, never a
 secret key: blend and smooth (:mod:`encmc_cli.memory.packed_edits`), and what ``scale``, ``retime``, ``cut`` and
-``concat`` do when their archive is packed (:mod:`encmc_cli.memory.packed_maps`)."""
+``concat`` do when their archive is packed (:mod:`encmc_cli.memory.packed_maps`); every one signed and its sources
+verified as ElGamal's edits are (:class:`~encmc_cli.api.options.EditOptions`)."""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import time
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import os
-from collections.abc import Callable
-
+from encmc_cli.api.keys import signer
 from encmc_cli.api.options import EditOptions, PathLike, trust_parts
-from encmc_cli.errors import ParameterError
-from encmc_cli.infra.atomic import check_writable
+from encmc_cli.errors import EncmcWarning, ParameterError
 from encmc_cli.results import Edit
 
 __all__ = ["blend", "smooth"]
@@ -26,7 +29,7 @@ def _public(key: PathLike) -> Any:
 
 
 def blend(first: PathLike, second: PathLike, weight: float, public_key: PathLike, out: PathLike,
-          force: bool = False) -> dict[str, Any]:
+          edit: EditOptions = EditOptions()) -> Edit:
     """(1 − w)·A + w·B of two packed archives of one key, Ts and length, keyless (one of their products).
 
     Parameters
@@ -41,26 +44,23 @@ def blend(first: PathLike, second: PathLike, weight: float, public_key: PathLike
         The lattice public key file (``PREFIX.pub``, with its evaluation keys), the archives' own.
     out : str or path
         The blended archive.
-    force : bool
-        Overwrite an existing ``out``.
+    edit : EditOptions
+        ``force``, ``sign_key`` and ``trust`` (each source verified against it).
 
     Returns
     -------
-    dict
-        ``path``, ``steps``, ``content_digest`` (as ``encmc blend --json``).
+    Edit
+        ``.metrics`` (as ``encmc blend --json``: ``path``, ``steps``, ``content_digest``, ...) and ``.archive``.
     """
-    from encmc_cli.memory.packed import open_packed_archive
     from encmc_cli.memory.packed_edits import blend as blend_archives
 
-    target = Path(out)
-    check_writable(target, force, protect_keys=True, inputs=(Path(first), Path(second)))
-    public = _public(public_key)
-    with open_packed_archive(first) as a, open_packed_archive(second) as b:
-        return {**blend_archives(a, b, float(weight), public, target, force=force), "operation": "blend"}
+    return packed_edit([first, second], out, public_key, edit, "blend", lambda opened, public, target, sign:
+                       blend_archives(opened[0], opened[1], float(weight), public, target, force=edit.force,
+                                      sign=sign))
 
 
 def smooth(archive: PathLike, taps: list[float], public_key: PathLike, out: PathLike,
-           force: bool = False) -> dict[str, Any]:
+           edit: EditOptions = EditOptions()) -> Edit:
     """An FIR filter over time of a packed archive, keyless (one of its products): NumPy's
     ``np.convolve(x, taps, mode="same")`` of each signal.
 
@@ -74,48 +74,59 @@ def smooth(archive: PathLike, taps: list[float], public_key: PathLike, out: Path
         The lattice public key file (``PREFIX.pub``, with its evaluation keys), the archive's own.
     out : str or path
         The smoothed archive.
-    force : bool
-        Overwrite an existing ``out``.
+    edit : EditOptions
+        ``force``, ``sign_key`` and ``trust`` (the source verified against it).
 
     Returns
     -------
-    dict
-        ``path``, ``steps``, ``content_digest`` (as ``encmc smooth --json``).
+    Edit
+        ``.metrics`` (as ``encmc smooth --json``: ``path``, ``steps``, ``content_digest``, ...) and ``.archive``.
     """
-    from encmc_cli.memory.packed import open_packed_archive
     from encmc_cli.memory.packed_edits import smooth as smooth_archive
 
-    target = Path(out)
-    check_writable(target, force, protect_keys=True, inputs=(Path(archive),))
-    public = _public(public_key)
-    with open_packed_archive(archive) as opened:
-        return {**smooth_archive(opened, list(taps), public, target, force=force), "operation": "smooth"}
+    return packed_edit([archive], out, public_key, edit, "smoothing", lambda opened, public, target, sign:
+                       smooth_archive(opened[0], list(taps), public, target, force=edit.force, sign=sign))
+
+
+def open_packed(path: PathLike, trust: list[PathLike], pin: str | None = None) -> Any:
+    """A packed archive opened and verified, with ``trust`` (signers' public key files) and ``pin`` as ElGamal's
+    :func:`~encmc_cli.api.archives.open_trusted` takes them."""
+    from encmc_cli.memory.packed import open_packed_archive
+    from encmc_cli.memory.provenance import load_trusted
+
+    return open_packed_archive(path, [load_trusted(Path(t)) for t in trust], pin)
 
 
 def packed_edit(sources: list[PathLike], out: PathLike, public_key: PathLike | None, edit: EditOptions, what: str,
-                run: Callable[[list[Any], Any, Path], dict[str, Any]]) -> Edit:
-    """The frame of ``scale``, ``retime``, ``cut`` and ``concat`` on packed archives: the public key file named
-    (the archive holds its fingerprint, not its megabytes of evaluation keys), no signatures yet, the output checked
-    before any work, the sources opened and verified."""
-    import contextlib
-
+                run: Callable[[list[Any], Any, Path, Any], dict[str, Any]]) -> Edit:
+    """The frame of every keyless edit of packed archives: the public key file named (the archive holds its
+    fingerprint, not its megabytes of evaluation keys), the output checked before any work, the sources opened
+    and verified (with ``edit.trust``, their newest edits' signatures too), the result signed with
+    ``edit.sign_key`` where given."""
     from encmc_cli.api.running import check_new_archive
-    from encmc_cli.memory.packed import open_packed_archive
 
     if public_key is None:
         raise ParameterError(f"{Path(sources[0])} is a lattice archive, whose {what} needs the public key file "
                              "with its evaluation keys", "give «public_key» PREFIX.pub (the key it was recorded with)")
-    if edit.sign_key is not None or any(trust_parts(edit.trust)):
-        raise ParameterError("«sign_key», «trust» and «pin» are not yet on the lattice scheme's archives",
-                             "leave them out (the archive's content digest still catches damage)")
     target = Path(out)
     for path in sources:
         if target.exists() and Path(path).exists() and os.path.samefile(target, path):
             raise ParameterError("«out» names a source archive", "write the edit to a new file")
     check_new_archive(target, edit.force)
+    sign = signer(edit.sign_key)
+    keys, pin = trust_parts(edit.trust)
+    if sign is not None and not keys:
+        warnings.warn("«sign_key» without «trust»: the edit is signed, but the source it was made from was not "
+                      "verified against a trusted key", EncmcWarning, stacklevel=3)
+    if pin is not None and len(sources) > 1:
+        raise ParameterError("«pin» names one archive's version, and this edit reads several",
+                             "check each source's version with encmc inspect, or pin them one at a time")
     public = _public(public_key)
     with contextlib.ExitStack() as stack:
-        opened = [stack.enter_context(open_packed_archive(p)) for p in sources]
-        metrics = run(opened, public, target)
-    metrics["archive"], metrics["scheme"] = metrics["path"], "ckks"
+        opened = [stack.enter_context(open_packed(p, keys, pin)) for p in sources]
+        started = time.perf_counter()
+        metrics = run(opened, public, target, sign)
+    metrics.setdefault("seconds", time.perf_counter() - started)
+    metrics.setdefault("Ts", float(opened[0].session["Ts"]))
+    metrics["archive"], metrics["scheme"], metrics["operation"] = metrics["path"], "ckks", what
     return Edit(metrics, target, None, f"{what} of {', '.join(Path(p).name for p in sources)}")

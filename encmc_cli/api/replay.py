@@ -142,19 +142,15 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
 
 
 def _opened(source: Path, sk: Any, keys: list[Any], pin: str | None, remote: Remote) -> Any:
-    """The archive, verified: ElGamal's as ``trust`` and ``pin`` ask; with a lattice key, a packed one (its own
-    checks; signatures are not yet on the lattice scheme's archives)."""
+    """The archive, verified as ``trust`` and ``pin`` ask: ElGamal's; with a lattice key, a packed one."""
     if getattr(sk, "scheme", "elgamal") == "elgamal":
         return open_trusted(source, keys, pin=pin)
-    from encmc_cli.memory.packed import open_packed_archive
+    from encmc_cli.api.lattice import open_packed
 
-    if keys or pin is not None:
-        raise ParameterError("«trust» and «pin» are not yet on the lattice scheme's archives",
-                             "leave them out (the archive's content digest still catches damage)")
     if remote.controller is not None:
         raise ParameterError("a lattice key's replay runs its controller side in this process only (so far)",
                              "leave out «controller»")
-    return open_packed_archive(source)
+    return open_packed(source, keys, pin)
 
 
 def _scenario(opened: Archive, source: Path, scenario: str | None, overrides: dict[str, Any] | None,

@@ -252,10 +252,13 @@ def blend(
     key: Path = typer.Option(..., "--public-key", help="The archives' lattice public key PREFIX.pub (evaluation keys)."),
     out_file: str = typer.Option(..., "--out", help="Write the blended archive here."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
+    sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
+    trust: list[Path] = inputs.TrustOption,
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Blend two motions of the lattice scheme without any secret key: one of the ciphertexts' products."""
-    _lattice_edited(api.blend(first, second, weight, key, out_file, force), "blended", as_json)
+    _lattice_edited(api.blend(first, second, weight, key, out_file, api.EditOptions(
+        force, sign_key, api.Trust(trust, None))).metrics, "blended", as_json)
 
 
 @app.command(short_help="Smooth a lattice archive over time (FIR); no secret key.")
@@ -267,6 +270,9 @@ def smooth(
     key: Path = typer.Option(..., "--public-key", help="The archive's lattice public key PREFIX.pub (evaluation keys)."),
     out_file: str = typer.Option(..., "--out", help="Write the smoothed archive here."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out."),
+    sign_key: Optional[Path] = typer.Option(None, "--sign-key", help=inputs.SIGN_HELP),
+    trust: list[Path] = inputs.TrustOption,
+    pin: Optional[str] = inputs.PinOption,
     as_json: bool = inputs.JsonOption,
 ) -> None:
     """Filter a motion of the lattice scheme over time without any secret key: one of the ciphertexts' products."""
@@ -274,7 +280,8 @@ def smooth(
         values = [float(t) for t in taps.split(",")]
     except ValueError:
         raise ParameterError(f"--taps {taps!r} is not a list of numbers", "give e.g. 0.25,0.5,0.25") from None
-    _lattice_edited(api.smooth(file, values, key, out_file, force), "smoothed", as_json)
+    _lattice_edited(api.smooth(file, values, key, out_file, api.EditOptions(
+        force, sign_key, api.Trust(trust, pin))).metrics, "smoothed", as_json)
 
 
 @app.command(short_help="Keep a time window of an archive; no key.")

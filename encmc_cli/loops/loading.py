@@ -126,7 +126,7 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
     if lattice:  # the plant side opens the packed archive and encrypts it afresh, step by step (module docstring)
         from encmc_cli.roles.lattice_plant import decrypt_packed_signals
 
-        _lattice_supports(options, controllers, plaintext)
+        _lattice_supports(options, controllers)
         targets = decrypt_packed_signals(archive, secret_key)
     elif plaintext:
         require_matching_key(archive, secret_key)
@@ -151,7 +151,7 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         worker_where_needed([side.plant for side in follower.joints], options)
         plant = follower.joints[0].plant  # the joints' plant sides share the hints: any of them prepares them
         rows: Any = None if lattice else ArchiveRows(archive, plant, options, clock, names)
-        exchange = _lattice_exchange(secret_key, follower) if lattice else None
+        exchange = _lattice_exchange(secret_key, follower) if lattice and not plaintext else None
         if plaintext or lattice:
             rows = ((k, [np.array([targets[theta][k], targets[tau][k]]) for theta, tau in names])
                     for k in range(archive.steps))
@@ -237,14 +237,14 @@ def _as_own(recorded: np.ndarray) -> np.ndarray:
     return own
 
 
-def _lattice_supports(options: LoopOptions, controllers: ControllerFactory | None, plaintext: bool) -> None:
+def _lattice_supports(options: LoopOptions, controllers: ControllerFactory | None) -> None:
     """What the lattice scheme's replay does not do yet, refused in one line before anything starts."""
     if controllers is not None:
         raise ParameterError("a lattice key's replay runs its controller side in this process only (so far)",
                              "leave out «controller»")
-    if plaintext or options.sparse or options.randomness is not None:
-        raise ParameterError("a lattice key's replay takes the encrypted follower, dense Φ and no randomness file",
-                             "leave out «follower» plaintext, «sparse» and «randomness»")
+    if options.sparse or options.randomness is not None:
+        raise ParameterError("a lattice key's replay takes dense Φ and no randomness file",
+                             "leave out «sparse» and «randomness»")
 
 
 def _lattice_exchange(secret_key: Any, follower: RobotSide) -> Any:

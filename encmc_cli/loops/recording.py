@@ -102,7 +102,7 @@ def session_attributes(scenario: Scenario, joints: tuple[Joint, ...] | None = No
 
 def _write_packed(out: Path, secret_key: Any, session: dict[str, Any], signals: list[SignalSpec],
                   history: list[HistoryEntry], builders: list[TraceBuilder], loop: Iterator[list[Step]],
-                  on_step: Callable[[int], None] | None, force: bool) -> dict[str, Any]:
+                  on_step: Callable[[int], None] | None, force: bool, sign: Signer | None) -> dict[str, Any]:
     """The lattice scheme's archive (memory/packed.py): the loop run to its end, each joint's θ̃_l and τ̂e_l kept
     here (the plant side's own values, in this process's memory only), then encrypted BLOCK_STEPS steps to a
     ciphertext and written. ``signals``: ElGamal's specs of the same signals (names, units, declared bounds)."""
@@ -123,7 +123,7 @@ def _write_packed(out: Path, secret_key: Any, session: dict[str, Any], signals: 
         blocks[spec.name] = [secret_key.encrypt_symmetric_bytes(series[start:start + BLOCK_STEPS])
                              for start in range(0, len(series), BLOCK_STEPS)]
     return write_packed_archive(out, secret_key.public, {**session, "steps": len(values[0])}, specs, history,
-                                blocks, force=force)
+                                blocks, force=force, sign=sign)
 
 
 def record_session(
@@ -175,15 +175,15 @@ def record_session(
         # a named driver's (robots.registry) is stored as driver:NAME, so that a replay can say which to name
         session["robot"] = robot_name(robots[0]) if isinstance(robots[0], Opened) else EXTERNAL_ROBOT
         session.pop("robot_digest", None)
-    if packed and (sign is not None or writer is not write_archive):
-        raise ParameterError("a lattice key's recording is written to a file, unsigned (so far)",
-                             "leave out «sign_key» and the memory address, or record with an ElGamal key")
+    if packed and writer is not write_archive:
+        raise ParameterError("a lattice key's recording is written to a file (so far), not to a memory service",
+                             "record to a file, or with an ElGamal key")
     # the loop owns a randomness worker, controller sessions and the robots: released when the write ends, however
     # it ends (a full disk, Ctrl-C, a memory service gone), not whenever the traceback that holds it is collected
     with contextlib.closing(loop):
         if packed:
             written = _write_packed(out, secret_key, session, signal_specs(scenario, joints), history, builders,
-                                    loop, on_step, force)
+                                    loop, on_step, force, sign)
         else:
             written = writer(out, secret_key.public, session, signal_specs(scenario, joints), history, blocks(),
                              force=force, sign=sign, write_rows=REALTIME_WRITE_ROWS if clock is not None else None)

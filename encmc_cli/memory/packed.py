@@ -24,6 +24,7 @@ nothing of the motion in plaintext. Written by :func:`write_packed_archive`, rea
 from __future__ import annotations
 
 import errno
+import hashlib
 import os
 import re
 import stat
@@ -42,6 +43,8 @@ from encmc_cli.infra.atomic import atomic_output
 from encmc_cli.memory.format import FORMAT, JOINT_NAME, HistoryEntry, content_digest, plain, set_attr, utc_now
 from encmc_cli.memory.hdf5io import LIBVER, WriteThrough
 from encmc_cli.memory.opened import OpenedArchive
+from encmc_cli.memory.provenance import (EntryReport, Signer, check_pin, check_provenance, entry_digest,
+                                         history_failure, newest_entry_report, seal_entry, verify_history)
 from encmc_cli.memory.validation import storage_problem
 
 PACKED_VERSION = 5
@@ -69,11 +72,13 @@ class PackedSignal:
 
 
 def write_packed_archive(final: str | Path, public: Any, session: dict[str, Any], signals: list[PackedSignal],
-                         history: list[HistoryEntry], blocks: dict[str, list[bytes]], force: bool = False
-                         ) -> dict[str, Any]:
+                         history: list[HistoryEntry], blocks: dict[str, list[bytes]], force: bool = False,
+                         sign: Signer | None = None) -> dict[str, Any]:
     """Write a packed archive atomically: ``blocks[name]`` are the serialized ciphertexts of signal ``name``, in
-    time order, each :attr:`PackedSignal.block_steps` steps (the last one fewer). Returns (path, steps, digest).
-    If anything fails, nothing appears under ``final``."""
+    time order, each :attr:`PackedSignal.block_steps` steps (the last one fewer). The newest history entry is
+    chained to the one before it, names the data's digest and the manifest of the metadata, and is signed with
+    ``sign`` where given (memory/provenance.py, as on ElGamal). Returns (path, steps, digest). If anything fails,
+    nothing appears under ``final``."""
     steps = int(session["steps"])
     for spec in signals:
         if not JOINT_NAME.fullmatch(spec.joint):
@@ -117,12 +122,26 @@ def write_packed_archive(final: str | Path, public: Any, session: dict[str, Any]
                         raise ArchiveError(f"a history entry's dataset {name[:70]!r} is not one the format declares",
                                            "a bug: name it enc_alpha_JOINT")
                     h.create_dataset(name, data=np.frombuffer(bytes(data), dtype=np.uint8), fletcher32=True)
+            if history:
+                seal_entry(hist, f"{len(history) - 1:04d}", signal_hashes(f), sign)
             digest = content_digest(f)
             set_attr(f, "content_digest", digest)
             set_attr(f, "complete", True)  # last: an archive without it was never finished
         disk.check(settle=True)
         interrupts.check()
     return {"path": str(final), "steps": steps, "content_digest": digest}
+
+
+def signal_hashes(f: h5py.File) -> list[str]:
+    """Each signal's SHA-256 over its offsets and its ciphertexts' bytes, in name order: what a history entry's
+    data digest covers (memory/provenance.py)."""
+    out = []
+    for name in sorted(f["signals"]):
+        g = f["signals"][name]
+        digest = hashlib.sha256(np.ascontiguousarray(g["offsets"][()]).tobytes())
+        digest.update(np.ascontiguousarray(g["ciphertexts"][()]).tobytes())
+        out.append(digest.hexdigest())
+    return out
 
 
 def extended_history(archive: "PackedArchive", attrs: dict[str, Any],
@@ -273,6 +292,32 @@ class PackedArchive(OpenedArchive):
     def digest(self) -> str:
         return str(plain(self._f.attrs.get("content_digest")))
 
+    # --- provenance: the same chain and signatures as ElGamal's archives (memory/provenance.py) -------------
+
+    @property
+    def signed(self) -> bool:
+        """Whether any history entry carries a signature (which every reader then verifies)."""
+        return any("signature" in self._f["history"][name].attrs for name in self._f["history"])
+
+    @property
+    def version(self) -> str | None:
+        """The newest history entry's digest: what ``inspect`` prints and ``--pin`` takes."""
+        names = sorted(self._f["history"])
+        return entry_digest(self._f["history"][names[-1]]) if names else None
+
+    @property
+    def recording(self) -> str | None:
+        """The first history entry's digest: which recording this archive was edited from."""
+        names = sorted(self._f["history"])
+        return entry_digest(self._f["history"][names[0]]) if names else None
+
+    def newest_entry_failure(self, trusted: list[str]) -> ArchiveError | None:
+        report = newest_entry_report(self._f["history"], trusted)
+        return None if report is None else history_failure(self.path, [report], trusted_required=bool(trusted))
+
+    def provenance(self, trusted: list[str]) -> list[EntryReport]:
+        return verify_history(self._f["history"], signal_hashes(self._f), trusted)
+
 
 def packed_report(archive: PackedArchive) -> dict[str, Any]:
     """What ``encmc inspect`` shows of a packed archive (its JSON), after its checks."""
@@ -285,12 +330,17 @@ def packed_report(archive: PackedArchive) -> dict[str, Any]:
     return {"path": str(archive.path), "format": FORMAT, "format_version": PACKED_VERSION,
             "key": {"scheme": PACKED_SCHEME, "parameters": archive.parameters, "fingerprint": archive.fingerprint},
             "session": archive.session, "signals": signals, "history": archive.history,
+            "version": archive.version, "recording": archive.recording,
             "size_bytes": archive.path.stat().st_size,
             "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in archive.checks]}
 
 
-def open_packed_archive(path: str | Path) -> PackedArchive:
-    """Open and verify a packed archive; every problem is an ArchiveError naming the file and what is wrong."""
+def open_packed_archive(path: str | Path, trusted: list[str] = (), pin: str | None = None) -> PackedArchive:
+    """Open and verify a packed archive; every problem is an ArchiveError naming the file and what is wrong. With
+    ``trusted`` (signers' public keys, hex) the newest edit must be signed by one of them, with ``pin`` the
+    archive must be that version, and a history that carries a signature is verified in any case
+    (:func:`~encmc_cli.memory.provenance.check_provenance`)."""
+    pin = check_pin(pin)
     path = Path(path)
     if not path.is_file():
         raise ArchiveError(f"archive {path} does not exist or is not a regular file", "check the path")
@@ -304,6 +354,7 @@ def open_packed_archive(path: str | Path) -> PackedArchive:
     archive = PackedArchive(path, f)
     try:
         archive.verify()
+        check_provenance(archive, list(trusted), pin)
     except (KeyError, RuntimeError, OSError, ValueError, TypeError) as exc:  # HDF5 could not read a part of it
         archive.close()
         raise ArchiveError(f"{path} is damaged: HDF5 cannot read part of it ({str(exc)[:80]})",

@@ -21,6 +21,7 @@ import numpy as np
 
 from encmc_cli.errors import ArchiveError, ParameterError
 from encmc_cli.memory.packed import PackedArchive, extended_history, write_packed_archive
+from encmc_cli.memory.provenance import Signer
 
 #: The widest filter :func:`smooth` takes: its reach (half its taps) stays within the rotations the evaluation
 #: keys hold (±1 to ±8, composed).
@@ -42,7 +43,8 @@ def levels_left(archive: PackedArchive, operation: str) -> None:
 
 
 def _write(archive: PackedArchive, public: Any, blocks: dict[str, list[Any]], bounds: dict[str, float],
-           attrs: dict[str, Any], out: Path, force: bool, kept: dict[str, bytes] | None = None) -> dict[str, Any]:
+           attrs: dict[str, Any], out: Path, force: bool, sign: Signer | None,
+           kept: dict[str, bytes] | None = None) -> dict[str, Any]:
     specs = []
     for name, spec in sorted(archive.signals.items(), key=lambda item: item[1].index):
         if not bounds[name] < public.params.magnitude_bound:
@@ -52,7 +54,7 @@ def _write(archive: PackedArchive, public: Any, blocks: dict[str, list[Any]], bo
         specs.append(dataclasses.replace(spec, bound=bounds[name], levels=level))
     serialized = {name: [public.ciphertext_bytes(ct) for ct in cts] for name, cts in blocks.items()}
     return write_packed_archive(out, public, archive.session, specs, extended_history(archive, attrs, kept),
-                                serialized, force=force)
+                                serialized, force=force, sign=sign)
 
 
 def _ciphertexts(archive: PackedArchive, public: Any, name: str) -> list[Any]:
@@ -60,7 +62,7 @@ def _ciphertexts(archive: PackedArchive, public: Any, name: str) -> list[Any]:
 
 
 def scale_packed(archive: PackedArchive, public: Any, alpha: dict[str, tuple[float, float]], alpha_bound: float,
-                 out: Path, force: bool = False) -> dict[str, Any]:
+                 out: Path, force: bool = False, sign: Signer | None = None) -> dict[str, Any]:
     """Enc(θ_l) · Enc(α_x) and Enc(τ̂e_l) · Enc(α_y) of each joint (paper sec. 3.1 on the lattice scheme):
     ``alpha`` by joint (a joint not named keeps (1, 1), which still spends its level, so that every signal stays
     at one level). α is encrypted here under the public key, one ciphertext a joint, [α_x] in the block's slots
@@ -86,11 +88,11 @@ def scale_packed(archive: PackedArchive, public: Any, alpha: dict[str, tuple[flo
                 blocks[name] = [public.multiply(ct, factor[name.split(".")[0]]) for ct in _ciphertexts(archive, public, name)]
                 bounds[name] = spec.bound * alpha_bound
     return _write(archive, public, blocks, bounds, {"operation": "scale", "alpha_bound": float(alpha_bound),
-                                                    "joints": ",".join(joints)}, out, force, kept)
+                                                    "joints": ",".join(joints)}, out, force, sign, kept)
 
 
 def blend(a: PackedArchive, b: PackedArchive, weight: float, public: Any, out: Path,
-          force: bool = False) -> dict[str, Any]:
+          force: bool = False, sign: Signer | None = None) -> dict[str, Any]:
     """(1 − w)·A + w·B, signal by signal and step by step: the two archives of one key, one Ts, one length and the
     same signals."""
     if not (isinstance(weight, (int, float)) and np.isfinite(weight)):
@@ -108,10 +110,11 @@ def blend(a: PackedArchive, b: PackedArchive, weight: float, public: Any, out: P
                         for x, y in zip(_ciphertexts(a, public, name), _ciphertexts(b, public, name))]
         bounds[name] = abs(1.0 - weight) * spec.bound + abs(weight) * b.signals[name].bound
     return _write(a, public, blocks, bounds, {"operation": "blend", "weight": float(weight), "with": b.digest}, out,
-                  force)
+                  force, sign)
 
 
-def smooth(archive: PackedArchive, taps: list[float], public: Any, out: Path, force: bool = False) -> dict[str, Any]:
+def smooth(archive: PackedArchive, taps: list[float], public: Any, out: Path, force: bool = False,
+           sign: Signer | None = None) -> dict[str, Any]:
     """y = np.convolve(x, taps, mode="same") per signal: y_t = Σ_k taps_k · x_(t + m − k), m = len(taps) // 2,
     the signal zero beyond its ends. A block's slots beyond its steps are zero, so a shift within the block brings
     zeros in; the steps a shift needs from a neighbouring block come from that block, shifted by a block's length
@@ -150,7 +153,7 @@ def smooth(archive: PackedArchive, taps: list[float], public: Any, out: Path, fo
         blocks[name] = out_blocks
         bounds[name] = spec.bound * float(np.sum(np.abs(taps)))
     return _write(archive, public, blocks, bounds, {"operation": "smooth", "taps": ",".join(map(repr, taps))},
-                  out, force)
+                  out, force, sign)
 
 
 def _window(slots: int, start: int, stop: int, weight: float, shift: int = 0, count: int | None = None) -> np.ndarray:

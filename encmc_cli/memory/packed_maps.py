@@ -41,6 +41,7 @@ import numpy as np
 from encmc_cli.errors import ArchiveError, EncmcError, ParameterError
 from encmc_cli.memory.packed import BLOCK_STEPS, PackedArchive, extended_history, write_packed_archive
 from encmc_cli.memory.packed_edits import check_key, levels_left
+from encmc_cli.memory.provenance import Signer
 from encmc_cli.memory.retime import MAX_FACTOR, output_steps, schedule
 from encmc_cli.memory.splice import new_timeline
 
@@ -116,7 +117,7 @@ def _require_rotations(public: Any) -> None:
 
 
 def _write(sources: list[PackedArchive], public: Any, plan: TimeMap, session: dict[str, Any],
-           attrs: dict[str, Any], out: Path, force: bool) -> dict[str, Any]:
+           attrs: dict[str, Any], out: Path, force: bool, sign: Signer | None) -> dict[str, Any]:
     """Apply ``plan`` to every signal of ``sources`` (their blocks one after another) and write the result."""
     started = time.perf_counter()
     head = sources[0]
@@ -133,7 +134,7 @@ def _write(sources: list[PackedArchive], public: Any, plan: TimeMap, session: di
         blocks[name] = [public.ciphertext_bytes(ct) for ct in result]
     written = write_packed_archive(out, public, {**session, "steps": plan.steps,
                                                  "duration": plan.steps * float(head.session["Ts"])},
-                                   specs, extended_history(head, attrs), blocks, force=force)
+                                   specs, extended_history(head, attrs), blocks, force=force, sign=sign)
     return {**written, "seconds": time.perf_counter() - started, "Ts": float(head.session["Ts"])}
 
 
@@ -152,7 +153,7 @@ def _check(archive: PackedArchive, public: Any, what: str) -> None:
 
 
 def retime_packed(archive: PackedArchive, factor: float, public: Any, out: Path,
-                  force: bool = False) -> dict[str, Any]:
+                  force: bool = False, sign: Signer | None = None) -> dict[str, Any]:
     """The retiming by β = ``factor`` (memory/retime.py's schedule: linear interpolation), as often as the
     ciphertexts have levels."""
     if not (isinstance(factor, (int, float)) and math.isfinite(factor) and 0 < factor <= MAX_FACTOR):
@@ -167,23 +168,25 @@ def retime_packed(archive: PackedArchive, factor: float, public: Any, out: Path,
     j = np.arange(steps)
     plan = TimeMap(np.r_[j, j], np.r_[k, k + 1], np.r_[1.0 - lam, lam], steps)
     result = _write([archive], public, plan, new_timeline(archive.session),
-                    {"operation": "retime", "factor": float(factor), "source_steps": archive.steps}, out, force)
+                    {"operation": "retime", "factor": float(factor), "source_steps": archive.steps}, out, force,
+                    sign)
     return {**result, "source": str(archive.path), "source_steps": archive.steps, "factor": float(factor)}
 
 
 def cut_packed(archive: PackedArchive, first: int, last: int, public: Any, out: Path,
-               force: bool = False) -> dict[str, Any]:
+               force: bool = False, sign: Signer | None = None) -> dict[str, Any]:
     """Steps [first, last) (memory/splice.cut_steps's): nothing of the others stays, even encrypted."""
     _check(archive, public, "cutting")
     t = np.arange(last - first)
     plan = TimeMap(t, first + t, np.ones(len(t)), len(t))
     result = _write([archive], public, plan, new_timeline(archive.session),
                     {"operation": "cut", "start_step": first, "end_step": last, "source_steps": archive.steps},
-                    out, force)
+                    out, force, sign)
     return {**result, "source": str(archive.path), "start_step": first, "end_step": last}
 
 
-def concat_packed(parts: list[PackedArchive], public: Any, out: Path, force: bool = False) -> dict[str, Any]:
+def concat_packed(parts: list[PackedArchive], public: Any, out: Path, force: bool = False,
+                  sign: Signer | None = None) -> dict[str, Any]:
     """``parts`` one after another, of one key, one Ts, one robot and the same signals."""
     if len(parts) < 2:
         raise ParameterError("concat needs at least two archives", "give two or more archives")
@@ -211,9 +214,10 @@ def concat_packed(parts: list[PackedArchive], public: Any, out: Path, force: boo
         first_block += -(-part.steps // BLOCK_STEPS)
     plan = TimeMap(np.concatenate(rows), np.concatenate(cols), np.ones(offset), offset)
     pinned = [{"path": Path(p.path).name, "steps": p.steps, "scenario": p.session.get("scenario"),
-               "content_digest": p.digest} for p in parts]
+               "content_digest": p.digest, "newest_entry_digest": p.version} for p in parts]
     return _write(parts, public, plan, new_timeline(head.session),
-                  {"operation": "concat", "parts": json.dumps(pinned, sort_keys=True), "steps": offset}, out, force)
+                  {"operation": "concat", "parts": json.dumps(pinned, sort_keys=True), "steps": offset}, out, force,
+                  sign)
 
 
 __all__ = ["TimeMap", "apply_map", "concat_packed", "cut_packed", "retime_packed"]

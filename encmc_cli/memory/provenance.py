@@ -20,6 +20,7 @@ import hashlib
 import json
 import os
 from collections.abc import Callable
+from typing import Any
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +30,7 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from encmc_cli.errors import ArchiveError, EncmcError
+from encmc_cli.errors import ArchiveError, EncmcError, ParameterError
 from encmc_cli.infra.atomic import atomic_outputs, key_prefix
 from encmc_cli.infra.safefiles import read_checked
 from encmc_cli.memory.format import attrs_json, plain, set_attr
@@ -250,3 +251,56 @@ def verify_history(history: h5py.Group, signal_hashes: list[str], trusted: list[
         reports.append(EntryReport(n, str(attrs.get("operation", "?")), chained, data, status, signer,
                                    status == "valid" and signer in trusted, metadata))
     return reports
+
+
+# ------------------------------------------------------------------------------------------- trust
+
+
+def check_provenance(opened: Any, trusted: list[str], pin: str | None,
+                     content: Callable[[], None] | None = None) -> None:
+    """The trust checks of an open archive of any version (ElGamal's :class:`Archive`, the lattice scheme's
+    PackedArchive): with ``trusted`` (signers' public keys, hex), with ``pin``, or where the history carries a
+    signature, the newest entry first (before ``content``, the content's own checks, where they remain), then the
+    whole chain; raises the one-line ArchiveError of the first failure."""
+    if pin is not None and opened.version != pin:  # another version: refused on what it is, before any data
+        raise _pin_failure(opened, [], pin)
+    verifying = bool(trusted) or pin is not None or opened.signed
+    if verifying:
+        failure = opened.newest_entry_failure(trusted)
+        if failure is not None:
+            raise failure
+    if content is not None:
+        content()
+    if verifying:
+        entries = opened.provenance(trusted)
+        failure = history_failure(opened.path, entries, trusted_required=bool(trusted))
+        if failure is None and pin is not None:
+            failure = _pin_failure(opened, entries, pin)
+        if failure is not None:
+            raise failure
+
+
+def _pin_failure(archive: Any, entries: list[EntryReport], pin: str) -> ArchiveError | None:
+    """Why ``archive`` is not the pinned version (its version differs, or, its history verified as ``entries``,
+    its newest entry binds no metadata), or None."""
+    version = archive.version or ""
+    if version != pin:
+        return ArchiveError(f"{archive.path} is the version {version[:16]}…, not the pinned {pin[:16]}…",
+                            "find the version you pinned (a copy, or the memory it was stored on), or check this "
+                            "one (encmc inspect --verify) and pin it instead")
+    if not entries or entries[-1].metadata is not True:  # format version 1: the entry does not bind the metadata
+        return ArchiveError(f"{archive.path} cannot be pinned: its newest entry has no manifest of the metadata",
+                            "pin an archive whose newest edit this encmc made (every edit writes the manifest; "
+                            "a scale by α = (1, 1) changes nothing else)")
+    return None
+
+
+def check_pin(pin: str | None) -> str | None:
+    """``pin`` as a version's digest: 64 hex digits (what ``inspect`` prints as the version), case ignored."""
+    if pin is None:
+        return None
+    text = pin.strip().lower()
+    if len(text) != 64 or any(c not in "0123456789abcdef" for c in text):
+        raise ParameterError(f"«pin» {pin[:80]!r} is not a version digest",
+                             "give the 64 hex digits that 'encmc inspect' prints as the archive's version")
+    return text

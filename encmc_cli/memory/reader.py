@@ -25,12 +25,12 @@ from gmpy2 import mpz
 from encmc_cli.crypto.elgamal import CipherArray, first_invalid
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.public import SECURE_BITS, PublicKey, public_key_from_fields
-from encmc_cli.errors import ArchiveError, EncmcError, ParameterError, WeakKeyWarning
+from encmc_cli.errors import ArchiveError, EncmcError, WeakKeyWarning
 from encmc_cli.memory.format import (FORMAT, PIN_ROWS, SCHEME, VERSION, Check, Rows, SignalSpec, chunk_size,
                                      content_digest, from_rows, plain, rows_digest, signal_name, stream_keys, width)
 from encmc_cli.memory.opened import OpenedArchive
-from encmc_cli.memory.provenance import (EntryReport, entry_digest, history_failure, newest_entry_report,
-                                         verify_history)
+from encmc_cli.memory.provenance import (EntryReport, check_pin, check_provenance, entry_digest, history_failure,
+                                         newest_entry_report, verify_history)
 from encmc_cli.memory.validation import (MAX_HISTORY_ROWS, REQUIRED, REQUIRED_SIGNAL, broken_history_entry,
                                          broken_signal_rule, invalid_signal_values, storage_problem,
                                          unknown_content)
@@ -551,53 +551,11 @@ def open_trusted(path: str | Path, trusted: list[str] = (), content: bool = True
     opened = _opened(path, verify=True, content=False, locking=locking)
     warn_if_weak(opened)
     try:
-        failure = None
-        if pin is not None and opened.version != pin:  # another version: refused on what it is, before any data
-            raise _pin_failure(opened, [], pin)
-        verifying = bool(trusted) or pin is not None or opened.signed
-        if verifying:
-            failure = opened.newest_entry_failure(list(trusted))
-            if failure is not None:
-                raise failure
-        if content:
-            opened.verify_content()
-        if verifying:
-            entries = opened.provenance(list(trusted))
-            failure = history_failure(opened.path, entries, trusted_required=bool(trusted))
-            if failure is None and pin is not None:
-                failure = _pin_failure(opened, entries, pin)
-        if failure is not None:
-            raise failure
+        check_provenance(opened, list(trusted), pin, opened.verify_content if content else None)
     except BaseException:
         opened.close()
         raise
     return opened
-
-
-def _pin_failure(archive: Archive, entries: list[EntryReport], pin: str) -> ArchiveError | None:
-    """Why ``archive`` is not the pinned version (its version differs, or, its history verified as ``entries``,
-    its newest entry binds no metadata), or None."""
-    version = archive.version or ""
-    if version != pin:
-        return ArchiveError(f"{archive.path} is the version {version[:16]}…, not the pinned {pin[:16]}…",
-                            "find the version you pinned (a copy, or the memory it was stored on), or check this "
-                            "one (encmc inspect --verify) and pin it instead")
-    if not entries or entries[-1].metadata is not True:  # format version 1: the entry does not bind the metadata
-        return ArchiveError(f"{archive.path} cannot be pinned: its newest entry has no manifest of the metadata",
-                            "pin an archive whose newest edit this encmc made (every edit writes the manifest; "
-                            "a scale by α = (1, 1) changes nothing else)")
-    return None
-
-
-def check_pin(pin: str | None) -> str | None:
-    """``pin`` as a version's digest: 64 hex digits (what ``inspect`` prints as the version), case ignored."""
-    if pin is None:
-        return None
-    text = pin.strip().lower()
-    if len(text) != 64 or any(c not in "0123456789abcdef" for c in text):
-        raise ParameterError(f"«pin» {pin[:80]!r} is not a version digest",
-                             "give the 64 hex digits that 'encmc inspect' prints as the archive's version")
-    return text
 
 
 def _readable(path: Path) -> bool:

@@ -1,6 +1,6 @@
 """The lattice scheme end to end, as a user runs it: keygen, record (a packed archive, format version 5), inspect,
-export; the archive smaller than ElGamal's of the same session; alterations and the commands that do not take
-such an archive yet refused in one line."""
+export, the keyless edits, replay, signatures and --trust; the archive smaller than ElGamal's of the same session;
+alterations and what the scheme does not do yet refused in one line."""
 
 from __future__ import annotations
 
@@ -173,7 +173,50 @@ def test_retime_twice_then_replay_with_figures_and_the_other_edits_in_time(latti
     assert np.allclose(scaled["alpha"], [1.5, 0.5], atol=1e-5)  # Enc(α) decrypted by the plant side
     assert_one_line_error(run_encmc("retime", str(twice), "--factor", "2", "--public-key", pub, "--out",
                                     str(tmp_path / "x.h5")), "none left")
-    assert_one_line_error(run_encmc("replay", str(twice), "--key", key, "--trust", pub), "not yet on the lattice")
-    assert_one_line_error(run_encmc("retime", source, "--factor", "2", "--public-key", pub, "--out", str(tmp_path / "x.h5"),
-                                    "--sign-key", key), "not yet on the lattice")
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_signatures_trust_and_pins_on_lattice_archives(lattice_run: Path, tmp_path: Path) -> None:
+    """A signed recording and a signed edit are trusted; an unsigned edit, one by another signer, a pin of another
+    version and a signed archive whose metadata was altered (its content digest recomputed) are refused in one
+    line, by replay, export and the edits alike, before anything is decrypted or written."""
+    from encmc_cli.memory.format import content_digest, set_attr
+
+    key, pub = str(lattice_run / "lat.key"), str(lattice_run / "lat.pub")
+    for who in ("alice", "mallory"):
+        assert run_encmc("signkey", "--out", str(tmp_path / who)).returncode == 0
+    alice, alice_pub = str(tmp_path / "alice.sign"), str(tmp_path / "alice.sign.pub")
+    signed, edited = tmp_path / "a.h5", tmp_path / "r.h5"
+    proc = run_encmc("record", "--key", key, "--duration", "1", "--sign-key", alice, "--out", str(signed))
+    assert proc.returncode == 0, proc.stderr
+    proc = run_encmc("retime", str(signed), "--factor", "2", "--public-key", pub, "--trust", alice_pub, "--sign-key",
+                     alice, "--out", str(edited))
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(run_encmc("inspect", str(edited), "--verify", "--trust", alice_pub, "--json").stdout)
+    assert [e["signature"] for e in report["provenance"]] == ["valid", "valid"] and report["provenance"][-1]["trusted"]
+    version = report["version"]
+    for command in (["replay", str(edited), "--key", key, "--trust", alice_pub, "--pin", version],
+                    ["export", str(edited), "--key", key, "--trust", alice_pub, "--out", str(tmp_path / "r.csv")]):
+        proc = run_encmc(*command)
+        assert proc.returncode == 0, proc.stderr
+    unsigned, foreign = tmp_path / "u.h5", tmp_path / "m.h5"
+    assert run_encmc("smooth", str(edited), "--taps", "0.5,0.5,0", "--public-key", pub, "--out",
+                     str(unsigned)).returncode == 0
+    assert run_encmc("cut", str(signed), "--end", "0.5", "--public-key", pub, "--sign-key",
+                     str(tmp_path / "mallory.sign"), "--out", str(foreign)).returncode == 0
+    out = str(tmp_path / "x.csv")
+    assert_one_line_error(run_encmc("export", str(unsigned), "--key", key, "--trust", alice_pub, "--out", out),
+                          "not signed")
+    assert_one_line_error(run_encmc("replay", str(foreign), "--key", key, "--trust", alice_pub), "not a trusted key")
+    assert_one_line_error(run_encmc("blend", str(foreign), str(foreign), "--weight", "0.5", "--public-key", pub,
+                                    "--trust", alice_pub, "--out", str(tmp_path / "x.h5")), "not a trusted key")
+    assert_one_line_error(run_encmc("replay", str(signed), "--key", key, "--pin", version), "not the pinned")
+    altered = tmp_path / "altered.h5"
+    altered.write_bytes(edited.read_bytes())
+    with h5py.File(altered, "r+") as f:  # a larger declared bound, and the unkeyed digest recomputed to match
+        set_attr(f["signals/theta"], "bound", 1e4)
+        set_attr(f, "content_digest", content_digest(f))
+    for command in (["export", str(altered), "--key", key, "--out", out], ["inspect", str(altered)],
+                    ["retime", str(altered), "--factor", "2", "--public-key", pub, "--out", str(tmp_path / "x.h5")]):
+        assert_one_line_error(run_encmc(*command), "manifest does not match")
+    assert not Path(out).exists() and not (tmp_path / "x.h5").exists()

@@ -60,6 +60,7 @@ def test_a_lattice_replay_reproduces_the_motion_as_elgamals_does(lattice_sk, sk1
     record_session(scenario, sk128, tmp_path / "e.h5")
     with open_packed_archive(tmp_path / "l.h5") as archive:
         mine = replay_archive(scenario, lattice_sk, archive)
+        mine_remark2 = replay_archive(scenario, lattice_sk, archive, plaintext=True)
     with open_archive(tmp_path / "e.h5") as archive:
         theirs = replay_archive(scenario, sk128, archive)
         remark2 = replay_archive(scenario, sk128, archive, plaintext=True)
@@ -72,6 +73,10 @@ def test_a_lattice_replay_reproduces_the_motion_as_elgamals_does(lattice_sk, sk1
     # the lattice follower against the plaintext controller's on the ElGamal archive's targets: both copy one
     # motion, so they differ by the two recordings' quantization (measured 0.21 mrad)
     assert float(np.max(np.abs(mine.trace["theta_f"] - remark2.trace["theta_f"]))) < 1e-3
+    # Remark 2 on the lattice scheme: the same archive through the plaintext controller; what is left between the
+    # two is the loop's CKKS error (the flooding the controller's state integrates)
+    assert mine_remark2.metrics["follower"] == "plaintext"
+    assert float(np.max(np.abs(mine.trace["theta_f"] - mine_remark2.trace["theta_f"]))) < 1e-3
 
 
 def test_a_lattice_replay_refuses_what_it_does_not_do_yet(lattice_sk, tmp_path) -> None:
@@ -82,8 +87,7 @@ def test_a_lattice_replay_refuses_what_it_does_not_do_yet(lattice_sk, tmp_path) 
     scenario = get_scenario("free").override({"duration": 0.2})
     record_session(scenario, lattice_sk, tmp_path / "l.h5")
     with open_packed_archive(tmp_path / "l.h5") as archive:
-        for kwargs, refusal in (({"plaintext": True}, "encrypted follower"),
-                                ({"options": LoopOptions(sparse=True)}, "dense Φ"),
+        for kwargs, refusal in (({"options": LoopOptions(sparse=True)}, "dense Φ"),
                                 ({"controllers": lambda *a: None}, "controller side in this process only")):
             with pytest.raises(ParameterError, match=refusal):
                 next(loading_steps(scenario, lattice_sk, archive, **kwargs))

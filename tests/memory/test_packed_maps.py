@@ -160,3 +160,18 @@ def test_a_key_without_the_rotations_and_another_key_are_refused(lattice_sk, tmp
     with open_packed_archive(source) as archive, pytest.raises(ArchiveError, match="is not the archive's"):
         cut_packed(archive, 0, 50, lattice_sk.public, tmp_path / "no.h5")
     assert not (tmp_path / "no.h5").exists()
+
+
+def test_the_reference_packed_archive_still_reads() -> None:
+    """tests/data/reference-v5.h5 (tests/data/make_reference_archive.py --lattice): a 1-s recording retimed by 2,
+    read and verified by this encmc, its history chained and bound to its data and metadata."""
+    from encmc_cli.memory.packed import PACKED_VERSION
+
+    reference = Path(__file__).resolve().parents[1] / "data" / f"reference-v{PACKED_VERSION}.h5"
+    with open_packed_archive(reference) as archive:
+        assert archive.steps == 99 and archive.parameters == "ckks-8192" and not archive.signed
+        assert [e["operation"] for e in archive.history] == ["record", "retime"]
+        assert {name: spec.levels for name, spec in archive.signals.items()} == {"theta": 1, "tau_ext": 1}
+        entries = archive.provenance([])
+        assert all(e.chained for e in entries) and entries[-1].data and entries[-1].metadata
+        assert len(archive.block_bytes("theta")) == 1
