@@ -92,10 +92,9 @@ def record(key: KeyLike, scenario: str | Scenario = "free", out: PathLike | Outp
             raise ParameterError("«sign_key» with a memory address is not supported (the signature covers digests "
                                  "the memory computes)", "record to a file, or leave out «sign_key»")
     sk = secret_key(key, lattice=True)
-    if getattr(sk, "scheme", None) == "ckks" and (to_memory or remote.controller is not None):
-        raise ParameterError("a lattice key's recording runs its controller side in this process and writes a "
-                             "file (so far)", "leave out «controller» and the memory address, or record with an "
-                             "ElGamal key")
+    if getattr(sk, "scheme", None) == "ckks" and to_memory:
+        raise ParameterError("a lattice key's recording is written to a file (so far), not to a memory service",
+                             "record to a file, or with an ElGamal key")
     if truth is not None:
         check_truth_path(Path(truth))
         check_writable(Path(truth), outputs.force, protect_keys=True)

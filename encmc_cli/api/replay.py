@@ -118,7 +118,7 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
         raise ParameterError("replay runs for the archive's whole length; 'duration' cannot be set",
                              "leave out «set:duration»=...")
     keys, pin = trust_parts(trust)
-    with _opened(source, sk, keys, pin, remote) as opened, contextlib.ExitStack() as stack:
+    with _opened(source, sk, keys, pin) as opened, contextlib.ExitStack() as stack:
         # checked before any work: the figures of an arm of several joints are one per joint
         figure_path = figure_target(outputs.plot, f"{source.stem}-loading", outputs.force, outputs.pdf,
                                     str(opened.session.get("joints", "yaw")).split(","))
@@ -141,15 +141,12 @@ def _replay(source: Path, sk: SecretKey, scenario: str | None, overrides: dict[s
     return result
 
 
-def _opened(source: Path, sk: Any, keys: list[Any], pin: str | None, remote: Remote) -> Any:
+def _opened(source: Path, sk: Any, keys: list[Any], pin: str | None) -> Any:
     """The archive, verified as ``trust`` and ``pin`` ask: ElGamal's; with a lattice key, a packed one."""
     if getattr(sk, "scheme", "elgamal") == "elgamal":
         return open_trusted(source, keys, pin=pin)
     from encmc_cli.api.lattice import open_packed
 
-    if remote.controller is not None:
-        raise ParameterError("a lattice key's replay runs its controller side in this process only (so far)",
-                             "leave out «controller»")
     return open_packed(source, keys, pin)
 
 

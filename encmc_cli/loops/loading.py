@@ -37,6 +37,7 @@ from encmc_cli.loops.arms import (FOLLOWER, RobotSide, archive_joints, fall_back
                                   true_torque)
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
+from encmc_cli.loops.saving import lattice_exchange
 from encmc_cli.loops.metrics import reproduction_metrics
 from encmc_cli.loops.trace import Trace
 from encmc_cli.loops.truth import truth_column
@@ -151,7 +152,11 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
         worker_where_needed([side.plant for side in follower.joints], options)
         plant = follower.joints[0].plant  # the joints' plant sides share the hints: any of them prepares them
         rows: Any = None if lattice else ArchiveRows(archive, plant, options, clock, names)
-        exchange = _lattice_exchange(secret_key, follower) if lattice and not plaintext else None
+        exchange = lattice_exchange(secret_key, [side.phi for side in follower.joints],
+                                    [side.plant.psi_bounds for side in follower.joints], 1, controllers,
+                                    misses) if lattice and not plaintext else None
+        if exchange is not None:
+            ctrls.append(exchange)  # closed with the others: a session on a service ends
         if plaintext or lattice:
             rows = ((k, [np.array([targets[theta][k], targets[tau][k]]) for theta, tau in names])
                     for k in range(archive.steps))
@@ -182,8 +187,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
             try:
                 if exchange is not None:  # every joint in one ciphertext (roles/lattice_plant.py)
                     psi = exchange.step(np.stack([np.r_[o, _as_own(other)][XI_OF_BOTH] for o, other in
-                                                  zip(follower.own(follower.robot.read()), others)])[:, None])
-                    psis = [follower.joints[j].admit(psi[j, 0]) for j in range(n)]
+                                                  zip(follower.own(follower.robot.read()), others)])[:, None], k)
+                    psis = [None if psi is None else follower.joints[j].admit(psi[j, 0]) for j in range(n)]
                 else:
                     psis = _exchange(follower, plants, ctrls, others, named, misses, k, where)
             except SafeStop as stop:
@@ -239,23 +244,11 @@ def _as_own(recorded: np.ndarray) -> np.ndarray:
 
 def _lattice_supports(options: LoopOptions, controllers: ControllerFactory | None) -> None:
     """What the lattice scheme's replay does not do yet, refused in one line before anything starts."""
-    if controllers is not None:
-        raise ParameterError("a lattice key's replay runs its controller side in this process only (so far)",
-                             "leave out «controller»")
+    if controllers is not None and not hasattr(controllers, "lattice"):
+        raise ParameterError("this controller side takes ElGamal sessions only", "leave out «controller»")
     if options.sparse or options.randomness is not None:
         raise ParameterError("a lattice key's replay takes dense Φ and no randomness file",
                              "leave out «sparse» and «randomness»")
-
-
-def _lattice_exchange(secret_key: Any, follower: RobotSide) -> Any:
-    """The follower's loop on the lattice scheme: its plant sides (one arm, every joint) and controller side."""
-    from encmc_cli.loops.saving import LatticeExchange
-    from encmc_cli.roles.lattice_controller import LatticeControllerSide
-    from encmc_cli.roles.lattice_plant import LatticePlantSide
-
-    plant = LatticePlantSide(secret_key, [side.phi for side in follower.joints],
-                             [side.plant.psi_bounds for side in follower.joints], arms=1)
-    return LatticeExchange(plant, LatticeControllerSide(secret_key.public, plant.phi_for_controller()))
 
 
 def replay_archive(

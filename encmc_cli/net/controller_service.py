@@ -12,6 +12,11 @@ products' arithmetic needs it); a step counter that only grows, so a replayed or
 Subgroup membership of a step's ciphertexts is the plant side's check, on the products, before Dec+: a
 non-member sent here can only corrupt the sender's own products, and a Jacobi symbol per component would cost
 about a third of a millisecond per step at 2048 bits.
+
+On the lattice scheme (an OPEN with ``scheme`` ckks) a session holds the parameters, the relinearization keys and
+Enc(Φ) of every joint of the arms its plant side packs, each loaded by SEAL (which checks it against the
+parameters); a step is one serialized Enc(ξ) and its reply the serialized product (PROTOCOL.md). The plant side
+compares that reply with the product it computes itself, so the service's output is never trusted.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import secrets
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -40,8 +46,18 @@ MAX_ENTRIES, MAX_XI = 4096, 256
 MAX_FRAME = MAX_ENTRIES * 2 * (MAX_KEY_BITS // 8) + (1 << 20)
 
 
+@dataclass(kw_only=True)
+class _Counted:
+    """What every session counts: its last step, steps answered and refused, when it was last seen."""
+
+    last_step: int = 0
+    steps: int = 0
+    refused: int = 0
+    seen: float = 0.0
+
+
 @dataclass
-class Session:
+class Session(_Counted):
     """One plant side's controller: its Enc(Φ), whose transport key opened it, and its step counter."""
 
     owner: bytes
@@ -51,10 +67,28 @@ class Session:
     xi_gain: np.ndarray
     xi_bits: np.ndarray
     w: int
-    last_step: int = 0
-    steps: int = 0
-    refused: int = 0
-    seen: float = 0.0
+
+    def describe(self) -> str:
+        return f"{self.key.group.bits} bits, {self.controller.cols.size} entries"
+
+
+@dataclass
+class LatticeSession(_Counted):
+    """One plant side's controller on the lattice scheme: the evaluator (parameters and relinearization keys
+    only), its Enc(Φ) (every joint of the arms the plant side packs), whose transport key opened it, its step
+    counter."""
+
+    owner: bytes
+    evaluator: Any
+    phi: Any
+
+    def describe(self) -> str:
+        return f"CKKS {self.evaluator.params.name}"
+
+
+#: The largest serialized relinearization keys, and the largest ciphertext, a lattice session takes (ckks-8192's
+#: are about 630 KB and 130 to 400 KB).
+MAX_RELIN_BYTES, MAX_LATTICE_CIPHERTEXT = 8 << 20, 4 << 20
 
 
 class ControllerService(Service):
@@ -84,7 +118,7 @@ class ControllerService(Service):
 
     def answer(self, route: bytes, owner: bytes, msg: Message) -> Message | None:
         if msg.kind == Kind.OPEN:
-            return self._open(owner, msg)
+            return self._open_lattice(owner, msg) if msg.meta.get("scheme") == "ckks" else self._open(owner, msg)
         session = self.sessions.get(msg.session)
         if msg.kind not in (Kind.STEP, Kind.CLOSE):
             raise ProtocolError("unexpected", f"a controller service does not take {msg.kind.name} messages")
@@ -99,6 +133,8 @@ class ControllerService(Service):
         if msg.kind == Kind.CLOSE:
             self._end(msg.session, "closed by the client")
             return Message(Kind.CLOSED, msg.session, msg.step)
+        if isinstance(session, LatticeSession):
+            return self._lattice_step(session, msg)
         try:
             xi = _ciphertexts(session.key, session.w, msg.body, session.xi_entries, session.xi_gain, session.xi_bits)
         except ProtocolError:
@@ -108,12 +144,16 @@ class ControllerService(Service):
         products = session.controller.times(xi)
         return Message(Kind.PRODUCTS, msg.session, msg.step, body=products.rows(session.w).data)
 
-    def _open(self, owner: bytes, msg: Message) -> Message:
+    def _room_for(self, msg: Message) -> None:
+        """A new session's id is not open, and the service holds fewer than its limit."""
         if msg.session in self.sessions:
             raise ProtocolError("exists", "a session with this id is open")
         if len(self.sessions) >= self.max_sessions:
             raise ProtocolError("busy", f"the service holds its {self.max_sessions} sessions",
                                 "close a session or wait for one to expire")
+
+    def _open(self, owner: bytes, msg: Message) -> Message:
+        self._room_for(msg)
         meta = msg.meta
         key = public_key(meta, "the OPEN message", self.fresh_bits)
         entries = need(meta, "entries", int)
@@ -141,11 +181,64 @@ class ControllerService(Service):
                                              seen=time.monotonic())
         return Message(Kind.OPENED, msg.session, 0, {"entries": entries})
 
+    def _open_lattice(self, owner: bytes, msg: Message) -> Message:
+        """A lattice session (PROTOCOL.md, "The lattice scheme"): the parameter set and its primes, checked against
+        the Homomorphic Encryption Standard's bound and the set's chain as a key file's are; the relinearization
+        keys and Enc(Φ), each loaded (and so checked) by SEAL in that context, Enc(Φ) with a product left."""
+        from encmc_cli.crypto.lattice.ckks import LatticeEvaluator
+        from encmc_cli.crypto.lattice.params import parameter_set
+        from encmc_cli.errors import CiphertextError, KeyFileError
+
+        self._room_for(msg)
+        meta = msg.meta
+        name, primes = need(meta, "parameters", str), need(meta, "primes", list)
+        relin_bytes, phi_bytes = need(meta, "relin_bytes", int), need(meta, "phi_bytes", int)
+        if not (0 < relin_bytes <= MAX_RELIN_BYTES and 0 < phi_bytes <= MAX_LATTICE_CIPHERTEXT
+                and relin_bytes + phi_bytes == len(msg.body) and len(primes) <= 16
+                and all(isinstance(q, str) and len(q) <= 20 for q in primes)):
+            raise ProtocolError("malformed", "the lattice OPEN's sizes or primes are not as declared")
+        body = bytes(msg.body)
+        try:
+            chain = [int(q, 16) for q in primes]
+        except ValueError:
+            raise ProtocolError("malformed", "a prime of the lattice OPEN is not hexadecimal") from None
+        try:
+            evaluator = LatticeEvaluator(parameter_set(name), chain, body[:relin_bytes])
+            phi = evaluator.ciphertext_from_bytes(body[relin_bytes:])
+        except (KeyFileError, CiphertextError) as exc:
+            raise ProtocolError("refused", f"the lattice session's parameters, keys or Enc(Φ) are not valid "
+                                f"({exc.what})") from None
+        if evaluator.level(phi) < 1:
+            raise ProtocolError("refused", "Enc(Φ) has no product left")
+        self.sessions[msg.session] = LatticeSession(owner, evaluator, phi, seen=time.monotonic())
+        return Message(Kind.OPENED, msg.session, 0, {"entries": evaluator.slots})
+
+    def _lattice_step(self, session: LatticeSession, msg: Message) -> Message:
+        """Enc(Φ ⊙ ξ) of the step's serialized Enc(ξ): one product, relinearized and rescaled."""
+        from encmc_cli.errors import CiphertextError
+
+        try:
+            if not 0 < len(msg.body) <= MAX_LATTICE_CIPHERTEXT:
+                raise ProtocolError("malformed", f"a {len(msg.body)}-byte step is not one ciphertext")
+            try:
+                xi = session.evaluator.ciphertext_from_bytes(bytes(msg.body))
+            except CiphertextError as exc:
+                raise ProtocolError("refused", f"the step is not a ciphertext of the session's parameters "
+                                    f"({exc.what})") from None
+            if session.evaluator.level(xi) != session.evaluator.level(session.phi):
+                raise ProtocolError("refused", "the step's Enc(ξ) is not at Enc(Φ)'s level")
+        except ProtocolError:
+            session.refused += 1
+            raise
+        session.last_step, session.steps = msg.step, session.steps + 1
+        product = session.evaluator.multiply(session.phi, xi)
+        return Message(Kind.PRODUCTS, msg.session, msg.step, body=session.evaluator.ciphertext_bytes(product))
+
     def _end(self, sid: bytes, why: str) -> None:
         session = self.sessions.pop(sid)
         owner = session.owner.decode(errors="replace")[:8] or "anonymous"
-        self.log(f"session {sid.hex()[:12]}: client {owner}…, {session.key.group.bits} bits, "
-                 f"{session.controller.cols.size} entries, {session.steps} steps, {session.refused} refused; {why}")
+        self.log(f"session {sid.hex()[:12]}: client {owner}…, {session.describe()}, {session.steps} steps, "
+                 f"{session.refused} refused; {why}")
 
 
 def _ciphertexts(key: PublicKey, w: int, body: bytes | memoryview, count: int, gain: np.ndarray,

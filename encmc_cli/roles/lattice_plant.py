@@ -55,6 +55,7 @@ class LatticePlantSide:
         # one product a step: both operands at the lowest level that allows it (a third less of everything)
         self.enc_phi = secret_key.encrypt_symmetric(packed, level=1)  # sent once to the controller side
         self._sent: Any = None
+        self._expected: tuple[Any, bytes] | None = None
 
     def pack(self, xis: np.ndarray) -> np.ndarray:
         """ξ of every joint and arm ((joints, arms, cols)) repeated in each row's block."""
@@ -73,6 +74,35 @@ class LatticePlantSide:
         self._sent = self._secret_key.encrypt_symmetric(self.pack(xis), level=1)
         return self.public.copy(self._sent)
 
+    def send_bytes(self, xis: np.ndarray) -> bytes:
+        """Enc(ξ) of this step as a controller service receives it: SEAL's seeded form (half the bytes). The
+        plant side keeps the ciphertext those bytes load to (the one the service computes with)."""
+        data = self._secret_key.encrypt_symmetric_bytes(self.pack(xis), level=1)
+        self._sent = self.public.ciphertext_from_bytes(data)
+        self._expected = None
+        return data
+
+    def expect(self) -> None:
+        """The product the controller side must return, computed here while a service computes its own in
+        another process (off the step's critical path), serialized for the comparison."""
+        if self._sent is not None:
+            honest = self.public.multiply(self.enc_phi, self._sent)
+            self._expected = (honest, self.public.ciphertext_bytes(honest))
+
+    def receive_bytes(self, reply: bytes) -> np.ndarray:
+        """ψ from a controller service's reply (a serialized ciphertext): refused unless it is, byte for byte, the
+        product computed here (:meth:`expect`); then that one is decrypted, as :meth:`receive` does."""
+        if self._sent is None:
+            raise SafeStop("xi", "this step's Enc(ξ) is not known to the plant side, so the controller side's "
+                                 "product cannot be checked")
+        if self._expected is None:
+            self.expect()
+        honest, data = self._expected
+        self._sent = self._expected = None
+        if not isinstance(reply, (bytes, bytearray, memoryview)) or bytes(reply) != data:
+            raise SafeStop("products", DEVIATED)
+        return self._psi(honest)
+
     def receive(self, reply: Any) -> np.ndarray:
         """ψ of every joint and arm ((joints, arms, rows)) from the controller side's Enc(Φ ⊙ ξ): refused unless it
         is the product computed here, in full; then decrypted (the one computed here) and summed row by row."""
@@ -83,6 +113,10 @@ class LatticePlantSide:
         self._sent = None  # one reply a step: a second (replayed) one finds nothing to match
         if not self.public.same(reply, honest):
             raise SafeStop("products", DEVIATED)
+        return self._psi(honest)
+
+    def _psi(self, honest: Any) -> np.ndarray:
+        """The product computed here, decrypted (flooded), each row's block summed, checked against the bounds."""
         values = self._secret_key.decrypt(honest, self._used, flooding=LOOP_FLOODING)
         psi = values.reshape(-1, LATTICE_ROW_SLOTS)[:, : self.cols].sum(axis=1).reshape(self.joints, self.arms,
                                                                                         self.rows)

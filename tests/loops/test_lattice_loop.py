@@ -41,7 +41,7 @@ def test_what_the_lattice_loop_does_not_do_yet_is_refused_in_one_line(lattice_sk
                              (LoopOptions(randomness="r.rnd"), "no randomness file")):
         with pytest.raises(ParameterError, match=refusal):
             next(saving_steps(scenario, lattice_sk, options))
-    with pytest.raises(ParameterError, match="controller side in this process only"):
+    with pytest.raises(ParameterError, match="takes ElGamal sessions only"):  # a factory without lattice sessions
         next(saving_steps(scenario, lattice_sk, controllers=lambda *a: None))
 
 
@@ -88,6 +88,6 @@ def test_a_lattice_replay_refuses_what_it_does_not_do_yet(lattice_sk, tmp_path) 
     record_session(scenario, lattice_sk, tmp_path / "l.h5")
     with open_packed_archive(tmp_path / "l.h5") as archive:
         for kwargs, refusal in (({"options": LoopOptions(sparse=True)}, "dense Φ"),
-                                ({"controllers": lambda *a: None}, "controller side in this process only")):
+                                ({"controllers": lambda *a: None}, "takes ElGamal sessions only")):
             with pytest.raises(ParameterError, match=refusal):
                 next(loading_steps(scenario, lattice_sk, archive, **kwargs))

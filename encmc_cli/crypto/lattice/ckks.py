@@ -125,34 +125,21 @@ def ciphertext_coefficients(params: ParameterSet, primes: list[int], data: bytes
     return [int(flat.at(k)) for k in range(count)], [int(flat.at(second + k)) for k in range(count)]
 
 
-class LatticePublicKey:
-    """A CKKS public key: the parameters, the encryption key and the evaluation keys (public material).
-
-    ``encrypt`` packs a real vector of up to ``slots`` values; the evaluations (:meth:`multiply`,
-    :meth:`multiply_plain`, :meth:`add`, :meth:`rotate`, :meth:`block_sums`) need no secret."""
+class LatticeEvaluator:
+    """What evaluates CKKS ciphertexts without any secret and without the public encryption key: the parameters
+    and the relinearization keys. The controller service holds only this (a step's one product needs no more);
+    :class:`LatticePublicKey` adds the encryption key and the rotation keys."""
 
     scheme = SCHEME
 
-    def __init__(self, params: ParameterSet, primes: list[int], public_key: bytes, relin_keys: bytes,
-                 galois_keys: bytes) -> None:
+    def __init__(self, params: ParameterSet, primes: list[int], relin_keys: bytes) -> None:
         params.check()
         check_primes(params, primes)
         sa = sealapi()
         self.params, self.primes = params, list(primes)
         self.context = seal_context(encryption_parameters(params, primes))
-        self.material = {"public_key": public_key, "relin_keys": relin_keys, "galois_keys": galois_keys}
-        self._public = _from_bytes(sa.PublicKey(), self.context, public_key, "the public key")
         self._relin = _from_bytes(sa.RelinKeys(), self.context, relin_keys, "the relinearization keys")
-        self._galois = _from_bytes(sa.GaloisKeys(), self.context, galois_keys, "the rotation keys")
-        self.encoder = sa.CKKSEncoder(self.context)
         self.evaluator = sa.Evaluator(self.context)
-        self._encryptor = sa.Encryptor(self.context, self._public)
-        # every part of the public material: a public file with another key's evaluation keys is another key
-        self.fingerprint = hashlib.sha256(json.dumps({"scheme": SCHEME, "parameters": params.name,
-                                                      "primes": [hex(p) for p in primes]}).encode()
-                                          + b"".join(hashlib.sha256(part).digest()
-                                                     for part in (public_key, relin_keys, galois_keys))
-                                          ).hexdigest()[:32]
 
     @property
     def slots(self) -> int:
@@ -161,22 +148,6 @@ class LatticePublicKey:
     @property
     def scale(self) -> float:
         return float(2 ** self.params.scale_bits)
-
-    # --- encoding and encryption ---------------------------------------------------------------------------
-
-    def encode(self, values: np.ndarray, like: Any | None = None, level: int | None = None) -> Any:
-        """A plaintext of ``values`` (the slots beyond them zero) at the scale: at ``like``'s level, else at
-        ``level`` (products it allows), else at the top."""
-        sa = sealapi()
-        x = self._checked(values).tolist()  # only the values: SEAL pads with zeros (a list of all slots costs more)
-        plain = sa.Plaintext()
-        if like is not None:
-            self.encoder.encode(x, like.parms_id(), self.scale, plain)
-        elif level is not None:
-            self.encoder.encode(x, self.parms_at(level), self.scale, plain)
-        else:
-            self.encoder.encode(x, self.scale, plain)
-        return plain
 
     def parms_at(self, level: int) -> Any:
         """The parameters' id at ``level`` (0 to the set's levels): a ciphertext there allows ``level`` products,
@@ -187,25 +158,6 @@ class LatticePublicKey:
         if data is None or data.chain_index() != level or level < 0:
             raise ValueError(f"level {level} is not within 0 to {self.params.levels}")
         return data.parms_id()
-
-    def _checked(self, values: np.ndarray) -> np.ndarray:
-        x = np.asarray(values, dtype=float).reshape(-1)
-        if len(x) > self.slots:
-            raise ValueError(f"{len(x)} values do not fit a ciphertext's {self.slots} slots")
-        if not np.all(np.isfinite(x)):
-            raise ValueError("a value to encrypt is not finite")
-        if len(x) and float(np.max(np.abs(x))) >= self.params.magnitude_bound:
-            raise ValueError(f"a value of magnitude {float(np.max(np.abs(x))):.3g} does not fit the scheme's "
-                             f"bound {self.params.magnitude_bound:.3g}")
-        return x
-
-    def encrypt(self, values: np.ndarray, level: int | None = None) -> Any:
-        """Enc(values) under the public key, packed from slot 0 (the rest zero), at ``level`` (default: the top;
-        a lower one is smaller and its products cheaper)."""
-        sa = sealapi()
-        ct = sa.Ciphertext()
-        self._encryptor.encrypt(self.encode(values, level=level), ct)
-        return ct
 
     # --- the evaluations: no secret --------------------------------------------------------------------------
 
@@ -292,6 +244,101 @@ class LatticePublicKey:
         out.scale = self.scale  # within parts in 10^5 of it: said exactly, so that sums of such products align
         return out
 
+    def rescale(self, a: Any, scale: float) -> Any:
+        """``a`` (a sum of :meth:`multiply_plain_unrescaled` products) rescaled to the next level, at ``scale``
+        (its operands' own, which the rescale gives back exactly)."""
+        sa = sealapi()
+        out = sa.Ciphertext()
+        self.evaluator.rescale_to_next(a, out)
+        out.scale = float(scale)  # the exact quotient, said without the division's last bit of rounding
+        return out
+
+    def same(self, a: Any, b: Any) -> bool:
+        """Whether ``a`` and ``b`` are the same ciphertext, every coefficient (and level, scale and form): their
+        serializations compared (SEAL's Python binding gives no view of its buffers)."""
+        try:
+            if a.size() != b.size() or list(a.parms_id()) != list(b.parms_id()) or a.scale != b.scale:
+                return False
+            return to_bytes(a) == to_bytes(b)
+        except (AttributeError, TypeError, RuntimeError):  # not a SEAL ciphertext
+            return False
+
+    # --- serialization --------------------------------------------------------------------------------------
+
+    def ciphertext_bytes(self, ct: Any) -> bytes:
+        return to_bytes(ct)
+
+    def ciphertext_from_bytes(self, data: bytes, sizes: tuple[int, ...] = (2,)) -> Any:
+        """A ciphertext of this key's parameters from its bytes, of ``sizes`` polynomials (CiphertextError for
+        anything else)."""
+        sa = sealapi()
+        ct = _from_bytes(sa.Ciphertext(), self.context, bytes(data), "a ciphertext")
+        if ct.size() not in sizes:
+            raise CiphertextError(f"a ciphertext has {ct.size()} polynomials (expected "
+                                  f"{' or '.join(map(str, sizes))})", "check that it was made with this key")
+        self.level(ct)
+        return ct
+
+
+class LatticePublicKey(LatticeEvaluator):
+    """A CKKS public key: the parameters, the encryption key and the evaluation keys (public material).
+
+    ``encrypt`` packs a real vector of up to ``slots`` values; the evaluations (:meth:`multiply`,
+    :meth:`multiply_plain`, :meth:`add`, :meth:`rotate`, :meth:`block_sums`) need no secret."""
+
+    def __init__(self, params: ParameterSet, primes: list[int], public_key: bytes, relin_keys: bytes,
+                 galois_keys: bytes) -> None:
+        super().__init__(params, primes, relin_keys)
+        sa = sealapi()
+        self.material = {"public_key": public_key, "relin_keys": relin_keys, "galois_keys": galois_keys}
+        self._public = _from_bytes(sa.PublicKey(), self.context, public_key, "the public key")
+        self._galois = _from_bytes(sa.GaloisKeys(), self.context, galois_keys, "the rotation keys")
+        self.encoder = sa.CKKSEncoder(self.context)
+        self._encryptor = sa.Encryptor(self.context, self._public)
+        # every part of the public material: a public file with another key's evaluation keys is another key
+        self.fingerprint = hashlib.sha256(json.dumps({"scheme": SCHEME, "parameters": params.name,
+                                                      "primes": [hex(p) for p in primes]}).encode()
+                                          + b"".join(hashlib.sha256(part).digest()
+                                                     for part in (public_key, relin_keys, galois_keys))
+                                          ).hexdigest()[:32]
+
+    # --- encoding and encryption ---------------------------------------------------------------------------
+
+    def encode(self, values: np.ndarray, like: Any | None = None, level: int | None = None) -> Any:
+        """A plaintext of ``values`` (the slots beyond them zero) at the scale: at ``like``'s level, else at
+        ``level`` (products it allows), else at the top."""
+        sa = sealapi()
+        x = self._checked(values).tolist()  # only the values: SEAL pads with zeros (a list of all slots costs more)
+        plain = sa.Plaintext()
+        if like is not None:
+            self.encoder.encode(x, like.parms_id(), self.scale, plain)
+        elif level is not None:
+            self.encoder.encode(x, self.parms_at(level), self.scale, plain)
+        else:
+            self.encoder.encode(x, self.scale, plain)
+        return plain
+
+    def _checked(self, values: np.ndarray) -> np.ndarray:
+        x = np.asarray(values, dtype=float).reshape(-1)
+        if len(x) > self.slots:
+            raise ValueError(f"{len(x)} values do not fit a ciphertext's {self.slots} slots")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("a value to encrypt is not finite")
+        if len(x) and float(np.max(np.abs(x))) >= self.params.magnitude_bound:
+            raise ValueError(f"a value of magnitude {float(np.max(np.abs(x))):.3g} does not fit the scheme's "
+                             f"bound {self.params.magnitude_bound:.3g}")
+        return x
+
+    def encrypt(self, values: np.ndarray, level: int | None = None) -> Any:
+        """Enc(values) under the public key, packed from slot 0 (the rest zero), at ``level`` (default: the top;
+        a lower one is smaller and its products cheaper)."""
+        sa = sealapi()
+        ct = sa.Ciphertext()
+        self._encryptor.encrypt(self.encode(values, level=level), ct)
+        return ct
+
+    # --- the evaluations: no secret --------------------------------------------------------------------------
+
     def multiply_plain(self, a: Any, values: np.ndarray) -> Any:
         """Enc(x · w) slot by slot with public weights ``w``: one level."""
         sa = sealapi()
@@ -326,15 +373,6 @@ class LatticePublicKey:
         self.evaluator.multiply_plain(a, weights, out)
         return out
 
-    def rescale(self, a: Any, scale: float) -> Any:
-        """``a`` (a sum of :meth:`multiply_plain_unrescaled` products) rescaled to the next level, at ``scale``
-        (its operands' own, which the rescale gives back exactly)."""
-        sa = sealapi()
-        out = sa.Ciphertext()
-        self.evaluator.rescale_to_next(a, out)
-        out.scale = float(scale)  # the exact quotient, said without the division's last bit of rounding
-        return out
-
     def rotates_any(self) -> bool:
         """Whether the rotation keys hold every power of two (the first lattice keys, of encmc 0.4.0's first
         release, hold ±1 to ±8 and ±2048 only, and cannot make a packed archive's edits in time)."""
@@ -361,29 +399,3 @@ class LatticePublicKey:
             out = self.add(out, self.rotate(out, step))
             step *= 2
         return out
-
-    def same(self, a: Any, b: Any) -> bool:
-        """Whether ``a`` and ``b`` are the same ciphertext, every coefficient (and level, scale and form): their
-        serializations compared (SEAL's Python binding gives no view of its buffers)."""
-        try:
-            if a.size() != b.size() or list(a.parms_id()) != list(b.parms_id()) or a.scale != b.scale:
-                return False
-            return to_bytes(a) == to_bytes(b)
-        except (AttributeError, TypeError, RuntimeError):  # not a SEAL ciphertext
-            return False
-
-    # --- serialization --------------------------------------------------------------------------------------
-
-    def ciphertext_bytes(self, ct: Any) -> bytes:
-        return to_bytes(ct)
-
-    def ciphertext_from_bytes(self, data: bytes, sizes: tuple[int, ...] = (2,)) -> Any:
-        """A ciphertext of this key's parameters from its bytes, of ``sizes`` polynomials (CiphertextError for
-        anything else)."""
-        sa = sealapi()
-        ct = _from_bytes(sa.Ciphertext(), self.context, bytes(data), "a ciphertext")
-        if ct.size() not in sizes:
-            raise CiphertextError(f"a ciphertext has {ct.size()} polynomials (expected "
-                                  f"{' or '.join(map(str, sizes))})", "check that it was made with this key")
-        self.level(ct)
-        return ct
