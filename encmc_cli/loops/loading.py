@@ -37,7 +37,7 @@ from encmc_cli.loops.arms import (FOLLOWER, RobotSide, archive_joints, fall_back
                                   true_torque)
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
-from encmc_cli.loops.saving import lattice_exchange
+from encmc_cli.loops.lattice import lattice_exchange
 from encmc_cli.loops.metrics import reproduction_metrics
 from encmc_cli.loops.trace import Trace
 from encmc_cli.loops.truth import truth_column

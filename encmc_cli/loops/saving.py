@@ -22,6 +22,7 @@ from encmc_cli.infra import interrupts
 from encmc_cli.loops.arms import FOLLOWER, LEADER, RobotSide, fall_back, make_arm, true_torque
 from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.faults import ControllerFactory, MissedPeriods, close_all, in_process
+from encmc_cli.loops.lattice import LatticeExchange, lattice_exchange
 from encmc_cli.loops.trace import Step, Trace, collect
 from encmc_cli.robots import Robot, SimulatedRobot
 from encmc_cli.roles.controller import shared
@@ -196,55 +197,6 @@ def _lattice_supports(options: LoopOptions, controllers: ControllerFactory | Non
     if not options.shared_plant or options.sparse or options.randomness is not None:
         raise ParameterError("a lattice key's loop takes one plant computer for both arms, dense Φ and no "
                              "randomness file", "leave out «separate_plants», «sparse» and «randomness»")
-
-
-def lattice_exchange(secret_key: Any, phis: list[np.ndarray], psi_bounds: list[np.ndarray], arms: int,
-                     controllers: ControllerFactory | None, misses: MissedPeriods) -> LatticeExchange:
-    """The lattice scheme's plant side of ``arms`` arms (2: a recording; 1: a replay) and its controller side: in
-    this process, or a session on the service of ``controllers`` (its ``lattice`` factory)."""
-    from encmc_cli.roles.lattice_controller import LatticeControllerSide
-    from encmc_cli.roles.lattice_plant import LatticePlantSide
-
-    plant = LatticePlantSide(secret_key, phis, psi_bounds, arms)
-    controller = LatticeControllerSide(secret_key.public, plant.phi_for_controller()) if controllers is None \
-        else controllers.lattice(plant)
-    return LatticeExchange(plant, controller, misses)
-
-
-class LatticeExchange:
-    """A period's encrypted exchange on the lattice scheme: ξ of every joint of both arms from their own signals
-    (each arm's, then the other's θ and τ̂e, in XI_ORDER), one ciphertext to the controller side and its product
-    back, ψ checked and decrypted by :class:`~encmc_cli.roles.lattice_plant.LatticePlantSide` and admitted joint
-    by joint (leader first) as on ElGamal. A controller side on a service (``takes_bytes``) gets the seeded
-    serialization, and the plant side computes the product it expects while the service computes its own; a
-    period it misses is counted by ``misses`` and gives every joint the faults' current, as on ElGamal."""
-
-    def __init__(self, plant: Any, controller: Any, misses: MissedPeriods | None = None) -> None:
-        self.plant, self.controller, self.misses = plant, controller, misses
-
-    def step(self, xis: np.ndarray, k: int = 0) -> np.ndarray | None:
-        """ψ ((joints, arms, rows)) of ξ ((joints, arms, columns)): one ciphertext there and its product back;
-        None for a period the controller side missed."""
-        if getattr(self.controller, "takes_bytes", False):
-            self.controller.submit(self.plant.send_bytes(xis))
-            self.plant.expect()
-            reply = self.misses.collect("arm pair", self.controller, k) if self.misses is not None \
-                else self.controller.collect()
-            return None if reply is None else self.plant.receive_bytes(reply)
-        self.controller.submit(self.plant.send(xis))
-        return self.plant.receive(self.controller.collect())
-
-    def exchange(self, plain_l: list[np.ndarray], plain_f: list[np.ndarray], admit_l: list, admit_f: list,
-                 psi_l: list, psi_f: list, k: int = 0) -> None:
-        """The saving loop's period: both arms' ξ, each ψ admitted (leader's first) into ``psi_l``, ``psi_f``."""
-        psi = self.step(np.stack([np.stack([np.r_[own, other][XI_OF_BOTH], np.r_[other, own][XI_OF_BOTH]])
-                                  for own, other in zip(plain_l, plain_f)]), k)
-        for j in range(len(plain_l)):
-            psi_l.append(None if psi is None else admit_l[j](psi[j, 0]))
-            psi_f.append(None if psi is None else admit_f[j](psi[j, 1]))
-
-    def close(self) -> None:
-        close_all(self.controller)
 
 
 def _stopped_at(names: list[list[str]], own_l: list, own_f: list, psi_l: list, psi_f: list) -> str:

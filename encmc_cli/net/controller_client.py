@@ -192,7 +192,7 @@ class RemoteLatticeController(_RemoteSession):
     key and no rotation key: a step's product needs neither); each step the serialized Enc(ξ) there and the
     serialized product back, which the plant side compares with its own, byte for byte, before decrypting."""
 
-    #: The loop's exchange passes serializations (loops/saving.LatticeExchange).
+    #: The loop's exchange passes serializations (loops/lattice.LatticeExchange).
     takes_bytes = True
 
     def __init__(self, link: ControllerLink, plant: Any, timeout: float,

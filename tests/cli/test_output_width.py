@@ -41,7 +41,7 @@ COMMANDS = {
     "selfcheck": ("selfcheck", "--key", "lab[v2].key", "--trials", "2"),
     "record-lattice": ("record", "--key", "lat[v2].key", "--duration", "1", "--out", "lat[2].h5", "--force"),
     "inspect-lattice": ("inspect", "lat[1].h5"),
-    "smooth-lattice": ("smooth", "lat[1].h5", "--taps", "0.25,0.5,0.25", "--key", "lat[v2].pub", "--out",
+    "smooth-lattice": ("smooth", "lat[1].h5", "--taps", "0.25,0.5,0.25", "--public-key", "lat[v2].pub", "--out",
                        "soft[1].h5", "--force"),
 }
 
