@@ -157,6 +157,8 @@ def loading_steps(scenario: Scenario, secret_key: SecretKey, archive: Archive,
                                     misses) if lattice and not plaintext else None
         if exchange is not None:
             ctrls.append(exchange)  # closed with the others: a session on a service ends
+            if clock is not None:
+                clock.idle = exchange.plant.prepare  # the next step's randomness in this period's idle time
         if plaintext or lattice:
             rows = ((k, [np.array([targets[theta][k], targets[tau][k]]) for theta, tau in names])
                     for k in range(archive.steps))

@@ -75,6 +75,8 @@ def saving_steps(scenario: Scenario, secret_key: SecretKey | None = None,
             exchange = lattice_exchange(lattice_key, phis, [joint.plant.psi_bounds for joint in arms[0].joints], 2,
                                         controllers, misses)
             ctrls.append(exchange)  # closed with the others: a session on a service ends
+            if clock is not None:
+                clock.idle = exchange.plant.prepare  # the next step's randomness in this period's idle time
             yield from _saving_periods(scenario, arms, [], clock, misses, phis, exchange)
             return
         factory = controllers or in_process(options.fast)

@@ -56,6 +56,8 @@ class LatticePlantSide:
         self.enc_phi = secret_key.encrypt_symmetric(packed, level=1)  # sent once to the controller side
         self._sent: Any = None
         self._expected: tuple[Any, bytes] | None = None
+        self._ahead: tuple[Any, Any] | None = None  # the next step's Enc(0) and Enc(Φ)·Enc(0) (prepare)
+        self._step: tuple[Any, Any] | None = None  # this step's Enc(Φ)·Enc(0) and the plaintext of its ξ
 
     def pack(self, xis: np.ndarray) -> np.ndarray:
         """ξ of every joint and arm ((joints, arms, cols)) repeated in each row's block."""
@@ -64,6 +66,30 @@ class LatticePlantSide:
         packed[self._columns] = np.broadcast_to(xi, (self.joints, self.arms, self.rows, self.cols)).reshape(-1)
         return packed
 
+    def prepare(self) -> None:
+        """The next step's randomness made ahead (in a period's idle time, on the wall clock): Enc(0) at the loop's
+        level and its product with Enc(Φ), relinearized. A step then only adds its plaintext to the one (its
+        Enc(ξ)) and finishes the other with a product by that plaintext (the product it expects): the same
+        ciphertexts as encrypting and multiplying in the step, coefficient for coefficient
+        (:meth:`~encmc_cli.crypto.lattice.ckks.LatticeEvaluator.finish_product`), in a third of the time. Each
+        Enc(0) is used once; it is as secret as the key (what it adds to ξ is ξ's encryption noise)."""
+        if self._ahead is None:
+            zero = self._secret_key.encrypt_zero(1)
+            self._ahead = (zero, self.public.tensor_relinearized(self.enc_phi, zero))
+
+    def _encrypt(self, xis: np.ndarray) -> Any:
+        """This step's Enc(ξ), from the randomness made ahead (or made now)."""
+        self.prepare()
+        (zero, zero_product), self._ahead = self._ahead, None
+        plain = self.public.encode(self.pack(xis), like=zero)
+        self._sent, self._step, self._expected = self.public.plus_plain(zero, plain), (zero_product, plain), None
+        return self._sent
+
+    def _honest(self) -> Any:
+        """Enc(Φ)·Enc(ξ) of this step, as the controller side must return it, computed here."""
+        zero_product, plain = self._step
+        return self.public.finish_product(zero_product, self.enc_phi, plain)
+
     def phi_for_controller(self) -> Any:
         """Enc(Φ) as the controller side receives it: a copy, so that nothing it does reaches the one kept here."""
         return self.public.copy(self.enc_phi)
@@ -71,22 +97,20 @@ class LatticePlantSide:
     def send(self, xis: np.ndarray) -> Any:
         """Enc(ξ) of this step, packed, as the controller side receives it: a copy; the original is kept here to
         check the reply with (a controller side that changed what it was given must not change the check)."""
-        self._sent = self._secret_key.encrypt_symmetric(self.pack(xis), level=1)
-        return self.public.copy(self._sent)
+        return self.public.copy(self._encrypt(xis))
 
     def send_bytes(self, xis: np.ndarray) -> bytes:
-        """Enc(ξ) of this step as a controller service receives it: SEAL's seeded form (half the bytes). The
-        plant side keeps the ciphertext those bytes load to (the one the service computes with)."""
-        data = self._secret_key.encrypt_symmetric_bytes(self.pack(xis), level=1)
-        self._sent = self.public.ciphertext_from_bytes(data)
-        self._expected = None
-        return data
+        """Enc(ξ) of this step as a controller service receives it, serialized; the plant side keeps the
+        ciphertext itself. Not SEAL's seeded form, which would halve the bytes (115 KB for 235) but cannot be made
+        from randomness made ahead and would cost the step 1.5 ms more on each side (the seed's expansion, and
+        the ciphertext loaded back here, to compute with the same one as the service)."""
+        return self.public.ciphertext_bytes(self._encrypt(xis))
 
     def expect(self) -> None:
         """The product the controller side must return, computed here while a service computes its own in
         another process (off the step's critical path), serialized for the comparison."""
         if self._sent is not None:
-            honest = self.public.multiply(self.enc_phi, self._sent)
+            honest = self._honest()
             self._expected = (honest, self.public.ciphertext_bytes(honest))
 
     def receive_bytes(self, reply: bytes) -> np.ndarray:
@@ -109,7 +133,7 @@ class LatticePlantSide:
         if self._sent is None:
             raise SafeStop("xi", "this step's Enc(ξ) is not known to the plant side, so the controller side's "
                                  "product cannot be checked")
-        honest = self.public.multiply(self.enc_phi, self._sent)
+        honest = self._honest()
         self._sent = None  # one reply a step: a second (replayed) one finds nothing to match
         if not self.public.same(reply, honest):
             raise SafeStop("products", DEVIATED)

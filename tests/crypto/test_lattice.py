@@ -216,3 +216,21 @@ def test_same_compares_every_coefficient(sk) -> None:
     assert pk.same(product, pk.multiply(a, a, relinearize=False))  # deterministic evaluation
     assert not pk.same(product, pk.multiply(a, a))  # three polynomials against two
     assert not pk.same(a, None) and not pk.same(a, b"bytes")
+
+
+@settings(max_examples=5, deadline=None)
+@given(x=st.lists(st.floats(-3, 3), min_size=1, max_size=64), zero=st.booleans())
+def test_a_product_finished_from_randomness_made_ahead_is_the_products_every_coefficient(sk, x: list[float],
+                                                                                            zero: bool) -> None:
+    """Enc(0) made ahead, its product with Enc(Φ) relinearized ahead; then Enc(0) + m and the product finished
+    with m: the same ciphertext, byte for byte, as the controller side's product of Enc(Φ) and Enc(0) + m (what
+    the plant side compares the reply with), m = 0 included (SEAL refuses an all-zero term itself)."""
+    pk = sk.public
+    phi = sk.encrypt_symmetric(np.linspace(-1, 1, 64), level=1)
+    zero_ct = sk.encrypt_zero(1)
+    plain = pk.encode(np.zeros(1) if zero else np.asarray(x), like=zero_ct)
+    xi = pk.plus_plain(zero_ct, plain)
+    finished = pk.finish_product(pk.tensor_relinearized(phi, zero_ct), phi, plain)
+    assert pk.ciphertext_bytes(finished) == pk.ciphertext_bytes(pk.multiply(phi, xi))
+    values = np.zeros(64) if zero else np.r_[x, np.zeros(64 - len(x))]
+    assert np.allclose(sk.decrypt(finished, 64, flooding=0), values * np.linspace(-1, 1, 64), atol=1e-5)

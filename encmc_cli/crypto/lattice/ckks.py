@@ -244,6 +244,39 @@ class LatticeEvaluator:
         out.scale = self.scale  # within parts in 10^5 of it: said exactly, so that sums of such products align
         return out
 
+    def tensor_relinearized(self, a: Any, b: Any) -> Any:
+        """The product of two ciphertexts of one level and scale, relinearized, not yet rescaled: what
+        :meth:`multiply` rescales. The key switch acts on the product's third polynomial alone, a1·b1, so where b is
+        Enc(0) + m this is the one of Enc(0) plus a0·m, a1·m, exactly (:meth:`finish_product`)."""
+        sa = sealapi()
+        self._need_level(a, "a product of ciphertexts")
+        out = sa.Ciphertext()
+        self.evaluator.multiply(a, b, out)
+        self.evaluator.relinearize_inplace(out, self._relin)
+        return out
+
+    def plus_plain(self, ct: Any, plain: Any) -> Any:
+        """``ct`` + m of a plaintext at its level and scale (Enc(0) + m is Enc(m): what encryption does)."""
+        sa = sealapi()
+        out = sa.Ciphertext()
+        self.evaluator.add_plain(ct, plain, out)
+        return out
+
+    def finish_product(self, zero_product: Any, a: Any, plain: Any) -> Any:
+        """``multiply(a, z + m)`` from ``zero_product`` = :meth:`tensor_relinearized` (a, z) and the plaintext m,
+        coefficient for coefficient the same ciphertext (the arithmetic is exact modulo the primes): the product
+        of a step whose Enc(0) was made ahead costs a product with a plaintext and a rescale."""
+        sa = sealapi()
+        out = sa.Ciphertext()
+        if plain.is_zero():  # a0·0, a1·0: SEAL refuses to make the all-zero ("transparent") term itself
+            self.evaluator.rescale_to_next(zero_product, out)
+        else:
+            self.evaluator.multiply_plain(a, plain, out)
+            self.evaluator.add_inplace(out, zero_product)
+            self.evaluator.rescale_to_next_inplace(out)
+        out.scale = self.scale  # as multiply says it
+        return out
+
     def rescale(self, a: Any, scale: float) -> Any:
         """``a`` (a sum of :meth:`multiply_plain_unrescaled` products) rescaled to the next level, at ``scale``
         (its operands' own, which the rescale gives back exactly)."""

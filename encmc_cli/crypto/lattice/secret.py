@@ -48,6 +48,15 @@ class LatticeSecretKey:
         by a seed): what an archive stores; loaded, it is an ordinary ciphertext."""
         return to_bytes(self._symmetric.encrypt_symmetric(self.public.encode(values, level=level)))
 
+    def encrypt_zero(self, level: int) -> Any:
+        """Enc(0) under the secret key at ``level``, at the scale: a step's randomness made ahead (to it the step
+        adds its plaintext, which is what :meth:`encrypt_symmetric` does inside SEAL)."""
+        sa = sealapi()
+        ct = sa.Ciphertext()
+        self._symmetric.encrypt_zero_symmetric(self.public.parms_at(level), ct)
+        ct.scale = self.public.scale
+        return ct
+
     def encrypt_symmetric(self, values: np.ndarray, level: int | None = None) -> Any:
         """Enc(values) under the secret key at ``level`` (default: the top): the same ciphertext form as
         :meth:`LatticePublicKey.encrypt`; the plant side's own (a step's ξ, an archive's rows)."""
