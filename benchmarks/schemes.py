@@ -180,15 +180,38 @@ def bench_record(seconds_realtime: float, runs: int) -> list[dict]:
                         "max_deviation_from_plaintext": r["max_deviation_from_plaintext"]})
             out.append({"edits": bench_edits(work, name)})
         for _ in range(runs):
-            proc = subprocess.run([exe, "record", "--key", str(work / "ckks-8192.key"), "--out", str(work / "rt.h5"),
-                                   "--force", "--json", "--realtime", "--set", f"duration={seconds_realtime}"],
-                                  check=True, capture_output=True, text=True)
-            r = json.loads(proc.stdout)
-            out.append({"key": "ckks-8192", "realtime_seconds": seconds_realtime, "Ts": 0.02, "steps": r["steps"],
-                        "deadline_misses": r["deadline_misses"], "worst_lateness_ms": r["worst_lateness_ms"],
-                        "latency_median_ms": r["latency_median_ms"], "latency_p99_ms": r["latency_p99_ms"],
-                        "late_percent": 100 * r["deadline_misses"] / r["steps"]})
+            out.append(_realtime(exe, work, seconds_realtime, []))
+        # the same over a controller service on loopback (benchmarks/network.py's service), taking turns with it
+        from network import service
+
+        from encmc_cli.net.transport import generate_transport_keys
+
+        for name in ("controller", "robot"):
+            generate_transport_keys(work / name)
+        with service("controller", work) as (address, _):
+            for _ in range(runs):
+                out.append({**_realtime(exe, work, seconds_realtime, [
+                    "--controller", address, "--controller-key", str(work / "controller.zpub"), "--identity",
+                    str(work / "robot.zkey"), "--max-misses", "1000000"]), "over": "controller service"})
     return out
+
+
+def _realtime(exe: str, work: Path, seconds: float, extra: list[str]) -> dict:
+    """`encmc record --realtime` at 50 Hz with the lattice key for ``seconds`` (``extra``: its options)."""
+    import json
+    import subprocess
+
+    proc = subprocess.run([exe, "record", "--key", str(work / "ckks-8192.key"), "--out", str(work / "rt.h5"),
+                           "--force", "--json", "--realtime", "--set", f"duration={seconds}", *extra],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:  # e.g. a safe stop: reported as the run's result, not lost with the section's
+        return {"key": "ckks-8192", "realtime_seconds": seconds, "error": (proc.stderr.strip().splitlines()
+                                                                          or ["no output"])[-1][:300]}
+    r = json.loads(proc.stdout)
+    return {"key": "ckks-8192", "realtime_seconds": seconds, "Ts": 0.02, "steps": r["steps"],
+            "deadline_misses": r["deadline_misses"], "controller_misses": r["controller_misses"],
+            "worst_lateness_ms": r["worst_lateness_ms"], "latency_median_ms": r["latency_median_ms"],
+            "latency_p99_ms": r["latency_p99_ms"], "late_percent": 100 * r["deadline_misses"] / r["steps"]}
 
 
 def bench_schemes(quick: bool) -> dict:

@@ -219,6 +219,15 @@ def stored_randomness_table(r: dict) -> list[str]:
     return out
 
 
+def _realtime_run(e: dict) -> str:
+    """One `record --realtime` run of the schemes section, in words."""
+    if "error" in e:
+        return f"{e['realtime_seconds']:.0f} s: stopped ({e['error']})"
+    return (f"{e['realtime_seconds']:.0f} s: {e['deadline_misses']} of {e['steps']} late (median "
+            f"{_ms(e['latency_median_ms'])}, p99 {_ms(e['latency_p99_ms'])}"
+            + (f"; {e['controller_misses']} replies missed" if e.get("controller_misses") else "") + ")")
+
+
 def schemes_table(r: dict) -> list[str]:
     """ElGamal and the lattice scheme side by side (``schemes``): keys, and the bilateral step's cryptography."""
     x = r.get("schemes")
@@ -267,11 +276,13 @@ def schemes_table(r: dict) -> list[str]:
                 "(the paper's Remark 2), what the encrypted loop's quantization (ElGamal) or CKKS error changes in the "
                 "motion. ElGamal's retimed archive holds two terms a step; the lattice scheme's edits each spend one "
                 "of its two levels."]
-    late = [e for e in x.get("record", []) if "late_percent" in e]
+    late = [e for e in x.get("record", []) if "late_percent" in e or "realtime_seconds" in e]
     if late:
-        out += ["", "`record --realtime` at 50 Hz with the lattice key, "
-                + ", ".join(f"{e['realtime_seconds']:.0f} s: {e['deadline_misses']} of {e['steps']} late (p99 "
-                            f"{_ms(e['latency_p99_ms'])})" for e in late) + "."]
+        for where, runs in (("in one process", [e for e in late if "over" not in e]),
+                            ("over a controller service on loopback", [e for e in late if "over" in e])):
+            if runs:
+                out += ["", f"`record --realtime` at 50 Hz with the lattice key, {where}: "
+                        + ", ".join(_realtime_run(e) for e in runs) + "."]
     updated = r.get("updated", {}).get("schemes")
     if updated:
         out += ["", f"(this table measured {_day(updated)}, on its own)"]

@@ -29,7 +29,7 @@ class LatticeExchange:
     """A period's encrypted exchange on the lattice scheme: ξ of every joint of both arms from their own signals
     (each arm's, then the other's θ and τ̂e, in XI_ORDER), one ciphertext to the controller side and its product
     back, ψ checked and decrypted by :class:`~encmc_cli.roles.lattice_plant.LatticePlantSide` and admitted joint
-    by joint (leader first) as on ElGamal. A controller side on a service (``takes_bytes``) gets the seeded
+    by joint (leader first) as on ElGamal. A controller side on a service (``takes_bytes``) gets the
     serialization, and the plant side computes the product it expects while the service computes its own; a
     period it misses is counted by ``misses`` and gives every joint the faults' current, as on ElGamal."""
 
@@ -41,7 +41,10 @@ class LatticeExchange:
         None for a period the controller side missed."""
         if getattr(self.controller, "takes_bytes", False):
             self.controller.submit(self.plant.send_bytes(xis))
+            # while the service computes: the product expected back, then the next step's randomness (which in
+            # a period's idle time would often not fit before the next release, the reply's wait being most of it)
             self.plant.expect()
+            self.plant.prepare()
             reply = self.misses.collect("arm pair", self.controller, k) if self.misses is not None \
                 else self.controller.collect()
             return None if reply is None else self.plant.receive_bytes(reply)
