@@ -242,7 +242,7 @@ def list_archives(memory: str, remote: Remote = Remote()) -> list[dict[str, Any]
     Returns
     -------
     list of dict
-        Name, steps, Ts, size and complete for each archive.
+        Name, scheme ("elgamal" or "ckks"), steps, Ts, size, complete and owner for each archive.
     """
     with contextlib.ExitStack() as stack:
         _, client = memory_client(stack, memory, remote.memory_key, remote.identity, need_name=False)

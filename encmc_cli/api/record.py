@@ -20,7 +20,7 @@ from encmc_cli.loops.clock import RealtimeClock
 from encmc_cli.loops.recording import record_session
 from encmc_cli.loops.truth import check_truth_path, write_truth
 from encmc_cli.memory.provenance import Signer
-from encmc_cli.memory.writer import check_archive_name, write_archive
+from encmc_cli.memory.writer import check_archive_name
 from encmc_cli.net.addresses import is_memory, memory_client
 from encmc_cli.plots import figure_target, write_figures
 from encmc_cli.results import Recording
@@ -88,13 +88,11 @@ def record(key: KeyLike, scenario: str | Scenario = "free", out: PathLike | Outp
         check_archive_name(Path(outputs.path))  # before the key and its passphrase's prompt (an existing one: below)
     if to_memory:
         check_memory_output_name(outputs.path)
-        if sign_key is not None:  # before the key, and before the memory is asked
-            raise ParameterError("«sign_key» with a memory address is not supported (the signature covers digests "
-                                 "the memory computes)", "record to a file, or leave out «sign_key»")
     sk = secret_key(key, lattice=True)
-    if getattr(sk, "scheme", None) == "ckks" and to_memory:
-        raise ParameterError("a lattice key's recording is written to a file (so far), not to a memory service",
-                             "record to a file, or with an ElGamal key")
+    lattice = getattr(sk, "scheme", None) == "ckks"
+    if to_memory and sign_key is not None and not lattice:  # before the memory is asked
+        raise ParameterError("«sign_key» with a memory address is not supported on an ElGamal key (the signature "
+                             "covers digests the memory computes)", "record to a file, or leave out «sign_key»")
     if truth is not None:
         check_truth_path(Path(truth))
         check_writable(Path(truth), outputs.force, protect_keys=True)
@@ -107,15 +105,17 @@ def record(key: KeyLike, scenario: str | Scenario = "free", out: PathLike | Outp
                 raise ParameterError("«plot» with a memory address is not supported",
                                      "record to a file for the figure, or plot the replay")
             address, client = memory_client(stack, outputs.path, remote.memory_key, remote.identity)
-            from encmc_cli.net.memory_client import remote_writer
+            from encmc_cli.net.memory_client import remote_packed_writer, remote_writer
 
-            target, writer = Path(address.name), remote_writer(client, address.name)
+            # a lattice archive is written and sealed here, then stored whole; ElGamal's rows stream as they come
+            target = Path(address.name)
+            writer = (remote_packed_writer if lattice else remote_writer)(client, address.name)
         else:
             if remote.memory_key is not None:
                 raise ParameterError("«memory_key» without a memory address", "give «out» encmc://HOST:PORT/NAME")
             target = Path(outputs.path) if outputs.path is not None else default_archive_path(chosen.name, stack)
             check_new_archive(target, outputs.force)
-            writer = write_archive
+            writer = None  # the file, in the key's format
         # a driver's arms, opened once the outputs are checked (and released however this ends)
         robots = tuple(driven_arms(stack, driver, ("leader", "follower"), loop)) if driver else None
         joints = [joint.name for joint in (robots[0].joints if robots else robot_joints(chosen))]

@@ -339,7 +339,7 @@ def list_archives(
     identity: Optional[Path] = inputs.ClientIdentityOption,
     as_json: bool = inputs.JsonOption,
 ) -> None:
-    """List the archives a memory service holds (name, steps, Ts, size, complete)."""
+    """List the archives a memory service holds (name, scheme, steps, Ts, size, complete)."""
     entries = api.list_archives(memory, api.Remote(memory_key=memory_key, identity=identity))
     if as_json:
         emit_json({"memory": memory, "archives": entries})
@@ -347,13 +347,14 @@ def list_archives(
     from rich.table import Table
 
     table = Table(title=f"archives on {memory}")
-    for column in ("name", "steps", "Ts", "size", "complete", "owner"):
+    for column in ("name", "scheme", "steps", "Ts", "size", "complete", "owner"):
         table.add_column(column, overflow="fold")  # never cut with "…": names are copied from here
     for e in entries:  # a peer's data: shown escaped, numbers only where they are numbers
         ts, size = e.get("Ts"), e.get("size")
         number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
         table.add_row(*(Text(shown(cell)) for cell in (
-            str(e.get("name")), str(e.get("steps")), f"{ts:g} s" if number(ts) and ts else "-",
+            str(e.get("name")), str(e.get("scheme") or "-"), str(e.get("steps")),
+            f"{ts:g} s" if number(ts) and ts else "-",
             f"{size:,} B" if number(size) else "-",
             "yes" if e.get("complete") is True else "no (arriving)" if size is None else "NO",
             # the owner's transport key, its first 10 characters (the whole key: --json); none: the admins'

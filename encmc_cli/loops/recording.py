@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 
 from encmc_cli import __version__
-from encmc_cli.errors import ParameterError
 from encmc_cli.crypto.encoding import integer_bound_bits
 from encmc_cli.crypto.secret import SecretKey
 from encmc_cli.loops.clock import REALTIME_WRITE_ROWS, RealtimeClock
@@ -102,11 +101,13 @@ def session_attributes(scenario: Scenario, joints: tuple[Joint, ...] | None = No
 
 def _write_packed(out: Path, secret_key: Any, session: dict[str, Any], signals: list[SignalSpec],
                   history: list[HistoryEntry], builders: list[TraceBuilder], loop: Iterator[list[Step]],
-                  on_step: Callable[[int], None] | None, force: bool, sign: Signer | None) -> dict[str, Any]:
+                  on_step: Callable[[int], None] | None, force: bool, sign: Signer | None,
+                  writer: Callable[..., dict[str, Any]]) -> dict[str, Any]:
     """The lattice scheme's archive (memory/packed.py): the loop run to its end, each joint's θ̃_l and τ̂e_l kept
     here (the plant side's own values, in this process's memory only), then encrypted BLOCK_STEPS steps to a
-    ciphertext and written. ``signals``: ElGamal's specs of the same signals (names, units, declared bounds)."""
-    from encmc_cli.memory.packed import BLOCK_STEPS, PackedSignal, write_packed_archive
+    ciphertext and stored by ``writer`` (:func:`~encmc_cli.memory.packed.write_packed_archive`'s signature).
+    ``signals``: ElGamal's specs of the same signals (names, units, declared bounds)."""
+    from encmc_cli.memory.packed import BLOCK_STEPS, PackedSignal
 
     values: list[list[tuple[float, float]]] = [[] for _ in builders]
     for period in loop:
@@ -122,8 +123,8 @@ def _write_packed(out: Path, secret_key: Any, session: dict[str, Any], signals: 
                                   BLOCK_STEPS, secret_key.public.params.levels))
         blocks[spec.name] = [secret_key.encrypt_symmetric_bytes(series[start:start + BLOCK_STEPS])
                              for start in range(0, len(series), BLOCK_STEPS)]
-    return write_packed_archive(out, secret_key.public, {**session, "steps": len(values[0])}, specs, history,
-                                blocks, force=force, sign=sign)
+    return writer(out, secret_key.public, {**session, "steps": len(values[0])}, specs, history, blocks, force=force,
+                  sign=sign)
 
 
 def record_session(
@@ -136,15 +137,16 @@ def record_session(
     clock: RealtimeClock | None = None,
     sign: Signer | None = None,
     controllers: ControllerFactory | None = None,
-    writer: Callable[..., dict[str, Any]] = write_archive,
+    writer: Callable[..., dict[str, Any]] | None = None,
     robots: tuple[Robot, Robot] | None = None,
 ) -> Recording:
     """Run the encrypted saving loop of ``scenario`` and write its archive to ``out`` (atomically).
 
     ``on_step(k)`` is called after each step; ``clock`` runs the loop on the wall clock; ``sign`` signs the
     archive's history entry; ``controllers`` makes the arms' controller sides (default: in this process);
-    ``writer`` stores the archive (default: the file ``out``; a memory service's is
-    :func:`encmc_cli.net.memory_client.remote_writer`); ``robots``: the (leader, follower) arms, any
+    ``writer`` stores the archive (default: the file ``out`` in the key's format; a memory service's are
+    :func:`encmc_cli.net.memory_client.remote_writer` and, for a lattice key,
+    :func:`~encmc_cli.net.memory_client.remote_packed_writer`); ``robots``: the (leader, follower) arms, any
     :class:`~encmc_cli.robots.Robot` (default: the scenario's simulation). Returns the
     :class:`~encmc_cli.results.Recording`
     (metrics, trace, archive).
@@ -175,17 +177,16 @@ def record_session(
         # a named driver's (robots.registry) is stored as driver:NAME, so that a replay can say which to name
         session["robot"] = robot_name(robots[0]) if isinstance(robots[0], Opened) else EXTERNAL_ROBOT
         session.pop("robot_digest", None)
-    if packed and writer is not write_archive:
-        raise ParameterError("a lattice key's recording is written to a file (so far), not to a memory service",
-                             "record to a file, or with an ElGamal key")
     # the loop owns a randomness worker, controller sessions and the robots: released when the write ends, however
     # it ends (a full disk, Ctrl-C, a memory service gone), not whenever the traceback that holds it is collected
     with contextlib.closing(loop):
         if packed:
+            from encmc_cli.memory.packed import write_packed_archive
+
             written = _write_packed(out, secret_key, session, signal_specs(scenario, joints), history, builders,
-                                    loop, on_step, force, sign)
+                                    loop, on_step, force, sign, writer or write_packed_archive)
         else:
-            written = writer(out, secret_key.public, session, signal_specs(scenario, joints), history, blocks(),
+            written = (writer or write_archive)(out, secret_key.public, session, signal_specs(scenario, joints), history, blocks(),
                              force=force, sign=sign, write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
     traces = [builder.finish() for builder in builders]
     # The same session in plaintext (cheap: no crypto) shows what quantization and encryption changed.

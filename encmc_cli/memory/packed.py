@@ -180,8 +180,9 @@ class PackedArchive(OpenedArchive):
         self.scheme = PACKED_SCHEME
         self.primes: list[int] = []
 
-    def verify(self) -> None:
-        """Every check, in order: format, complete mark, structure, key, signals, content digest."""
+    def verify(self, content: bool = True) -> None:
+        """Every check, in order: format, complete mark, structure, key, signals, content digest (``content=False``:
+        all but the digest, which reads every byte: what a memory's listing runs)."""
         f = self._f
         if plain(f.attrs.get("format")) != FORMAT or plain(f.attrs.get("format_version")) != PACKED_VERSION:
             self._fail("format", "not a packed (lattice) archive", "pass a file recorded with a lattice key")
@@ -247,6 +248,8 @@ class PackedArchive(OpenedArchive):
                               f"{-(-steps // BLOCK_STEPS)} ciphertext(s) each")
         self.history = [{n: plain(f["history"][e].attrs[n]) for n in f["history"][e].attrs}
                         for e in sorted(f["history"])]
+        if not content:
+            return
         self.history_entries = [HistoryEntry(attrs, {name: f["history"][e][name][()] for name in f["history"][e]})
                                 for e, attrs in zip(sorted(f["history"]), self.history)]
         stored = plain(f.attrs.get("content_digest"))
@@ -281,6 +284,32 @@ class PackedArchive(OpenedArchive):
             if problem is not None:
                 self._fail("storage", f"/{path} {problem}", "the file was not written by encmc")
         self._pass("storage", f"{len(found)} datasets, all stored in the file")
+
+    def check_ciphertexts(self) -> None:
+        """Every stored ciphertext loaded by SEAL with the archive's parameters alone (no key): each block two
+        polynomials at the level its signal declares, each Enc(α) of the history two at a level the set has, every
+        coefficient below its prime (SEAL's own check at load). What a memory runs on an upload, so that it stores
+        nothing that is not a ciphertext of these parameters (:mod:`encmc_cli.net.memory_service`)."""
+        from encmc_cli.crypto.lattice.ckks import ciphertext_shape, keyless_context
+        from encmc_cli.errors import CiphertextError
+
+        context = keyless_context(parameter_set(self.parameters), self.primes)
+        stored = [(f"signal '{name}' block {n}", data, spec.levels) for name, spec in sorted(self.signals.items())
+                  for n, data in enumerate(self.block_bytes(name))]
+        stored += [(f"history entry {n} {name}", bytes(data), None) for n, entry in enumerate(self.history_entries)
+                   for name, data in entry.ciphertexts.items()]
+        for where, data, level in stored:
+            interrupts.check()
+            try:
+                size, found = ciphertext_shape(context, data)
+            except CiphertextError as exc:
+                self._fail("ciphertexts", f"{where} is not a ciphertext of {self.parameters} ({exc.what})",
+                           "the file was not written by encmc")
+            if size != 2 or (found != level if level is not None else not 0 <= found <= self.levels):
+                self._fail("ciphertexts", f"{where} has {size} polynomials at level {found} (expected 2 at "
+                           f"{'level ' + str(level) if level is not None else 'a level of the set'})",
+                           "the file was not written by encmc")
+        self._pass("ciphertexts", f"{len(stored)} ciphertexts of {self.parameters}, each at its level")
 
     def block_bytes(self, name: str) -> list[bytes]:
         """Signal ``name``'s ciphertext blocks, serialized, in time order."""
@@ -335,11 +364,13 @@ def packed_report(archive: PackedArchive) -> dict[str, Any]:
             "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in archive.checks]}
 
 
-def open_packed_archive(path: str | Path, trusted: list[str] = (), pin: str | None = None) -> PackedArchive:
+def open_packed_archive(path: str | Path, trusted: list[str] = (), pin: str | None = None,
+                        content: bool = True) -> PackedArchive:
     """Open and verify a packed archive; every problem is an ArchiveError naming the file and what is wrong. With
     ``trusted`` (signers' public keys, hex) the newest edit must be signed by one of them, with ``pin`` the
     archive must be that version, and a history that carries a signature is verified in any case
-    (:func:`~encmc_cli.memory.provenance.check_provenance`)."""
+    (:func:`~encmc_cli.memory.provenance.check_provenance`). ``content=False``: the metadata's checks only (no
+    digest, no provenance), for a listing."""
     pin = check_pin(pin)
     path = Path(path)
     if not path.is_file():
@@ -353,8 +384,9 @@ def open_packed_archive(path: str | Path, trusted: list[str] = (), pin: str | No
                            "pass an archive recorded with a lattice key") from None
     archive = PackedArchive(path, f)
     try:
-        archive.verify()
-        check_provenance(archive, list(trusted), pin)
+        archive.verify(content)
+        if content:
+            check_provenance(archive, list(trusted), pin)
     except (KeyError, RuntimeError, OSError, ValueError, TypeError) as exc:  # HDF5 could not read a part of it
         archive.close()
         raise ArchiveError(f"{path} is damaged: HDF5 cannot read part of it ({str(exc)[:80]})",

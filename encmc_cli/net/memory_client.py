@@ -211,6 +211,42 @@ class MemoryClient:
             os.fsync(out.fileno())
         return size
 
+    def put_file(self, name: str, path: Path, force: bool) -> dict[str, Any]:
+        """Store the lattice archive at ``path`` on the memory as ``name``, byte for byte (PROTOCOL.md, "PUT of a
+        lattice archive"): pieces a window ahead of their ACKs, then COMMIT, answered once the memory has checked
+        the whole file (every reader's check, each ciphertext loaded by SEAL) and published it. Returns STORED's
+        fields."""
+        from encmc_cli.memory.packed import PACKED_SCHEME
+        from encmc_cli.net.memory_service import MAX_PIECE
+
+        sid, size = secrets.token_bytes(16), path.stat().st_size
+        window = self.request(Message(Kind.PUT, sid, 0, {"name": name, "force": force, "scheme": PACKED_SCHEME,
+                                                         "size": size})).meta.get("window")
+        if isinstance(window, bool) or not isinstance(window, int) or not 1 <= window <= 1024:
+            raise EncmcError("the memory's reply to the upload is malformed", "check the service's version")
+        seq = acked = offset = 0
+        try:
+            with open(path, "rb") as f:
+                while offset < size:
+                    piece = f.read(MAX_PIECE)
+                    if not piece:
+                        raise EncmcError(f"{path} got shorter while it was being sent", "send it again")
+                    seq += 1
+                    self.send(Message(Kind.ROWS, sid, seq, {"offset": offset}, piece))
+                    offset += len(piece)
+                    while seq - acked >= window:
+                        acked = self.reply(sid).step
+            while acked < seq:
+                acked = self.reply(sid).step
+            stored = self.request(Message(Kind.COMMIT, sid, seq + 1, {"bytes": offset}), timeout=600).meta
+        except BaseException:
+            with contextlib.suppress(Exception):
+                self.socket_send_now(Message(Kind.ABORT, sid, seq + 1))
+            raise
+        if not (isinstance(stored.get("steps"), int) and isinstance(stored.get("content_digest"), str)):
+            raise EncmcError("the memory's reply to the upload is malformed", "check the service's version")
+        return stored
+
     def describe(self, name: str) -> tuple[PublicKey, dict[str, tuple[str, str]]]:
         """The archive ``name``'s public key (validated here, as a key file's) and its signals' (joint, quantity):
         what this client encrypts α under and for."""
@@ -299,6 +335,31 @@ def remote_writer(client: MemoryClient, name: str):  # noqa: ANN201 - write_arch
             raise EncmcError("the memory's reply to the recording is malformed", "check the service's version")
         return {"path": str(MemoryAddress(client.address.host, client.address.port, name_stored)), "steps": steps,
                 "content_digest": digest}
+
+    return write
+
+
+def remote_packed_writer(client: MemoryClient, name: str):  # noqa: ANN201 - write_packed_archive's signature
+    """A :func:`~encmc_cli.memory.packed.write_packed_archive` that stores the lattice archive on the memory as
+    ``name``: written here to a private temporary folder (0700), sealed and signed here as a file's is, then sent
+    whole (:meth:`MemoryClient.put_file`); the memory stores it byte for byte, so its digest must be this one."""
+
+    def write(final: Any, public: Any, session: dict[str, Any], signals: list[Any], history: list[HistoryEntry],
+              blocks: dict[str, list[bytes]], force: bool = False, sign: Any = None) -> dict[str, Any]:
+        from encmc_cli.memory.packed import write_packed_archive
+
+        folder = Path(tempfile.mkdtemp(prefix="encmc-put-"))
+        try:
+            local = folder / archive_name(name)
+            written = write_packed_archive(local, public, session, signals, history, blocks, sign=sign)
+            stored = client.put_file(name, local, force)
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+        if stored.get("content_digest") != written["content_digest"] or stored.get("steps") != written["steps"]:
+            raise EncmcError(f"the memory stored {name} with another digest than the file sent",
+                             "check the memory service; record again")
+        return {"path": str(MemoryAddress(client.address.host, client.address.port, stored.get("name", name))),
+                "steps": written["steps"], "content_digest": written["content_digest"]}
 
     return write
 

@@ -24,12 +24,13 @@ import math
 import os
 import queue
 import re
+import shutil
 import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -47,6 +48,8 @@ from encmc_cli.net.service import Service, stderr_log
 #: Largest ROWS body (rows x signals x 2 x w bytes) and largest file piece a GET returns.
 MAX_BLOCK_BYTES, MAX_PIECE = 16 << 20, 1 << 20
 MAX_FRAME = MAX_BLOCK_BYTES + (1 << 20)
+#: The largest lattice archive an upload announces (about 9 hours of one joint at 50 Hz).
+MAX_PACKED_BYTES = 4 << 30
 #: Blocks of one recording queued for its writer at most (the client waits for ACKs beyond this window).
 WINDOW = 8
 #: Recordings arriving and scalings running at once, at most (each holds a thread, an open file and a queue).
@@ -99,16 +102,22 @@ class Upload:
     seen: float = 0.0
     commit: tuple[bytes, bytes, int] | None = None  # (route, session, step) of the COMMIT being finished
     replaces: bool = False  # an archive of that name was there (it keeps its owner)
+    #: the recording's session, signals and history (a packed upload's are in its file)
+    header: tuple[dict[str, Any], list[SignalSpec], list[HistoryEntry]] | None = None
 
-    def feed(self) -> Iterator[dict[str, np.ndarray]]:
-        """The blocks for the writer, each checked for subgroup membership first (in this thread)."""
+    def arrivals(self) -> Iterator[Any]:
+        """What :meth:`take` made of each ROWS message, in order, until the COMMIT (EncmcError on an ABORT)."""
         while True:
             item = self.blocks.get()
             if item is _END:
                 return
             if item is _ABORT:
                 raise EncmcError("the recording was abandoned")
-            step, rows = item
+            yield item
+
+    def feed(self) -> Iterator[dict[str, np.ndarray]]:
+        """The blocks for the writer, each checked for subgroup membership first (in this thread)."""
+        for step, rows in self.arrivals():
             count = rows.shape[1]
             c1, c2 = from_rows(rows.reshape(-1, 2, self.w))
             bad = first_invalid(self.key.group, c1, c2)
@@ -117,16 +126,70 @@ class Upload:
                                  "not a ciphertext of the key's subgroup")
             yield {name: rows[n] for n, name in enumerate(self.signals)}
 
-    def write(self, final: Path, session: dict[str, Any], specs: list[SignalSpec], history: list[HistoryEntry],
-              force: bool) -> None:
+    #: what ``rows`` counts, and what a COMMIT names it
+    UNIT: ClassVar[str] = "rows"
+
+    def take(self, msg: Message) -> tuple[Any, int]:
+        """A ROWS message's block as the writer takes it, and its rows; ProtocolError for a body of the wrong
+        size."""
+        count = need(msg.meta, "rows", int)
+        nsig = len(self.signals)
+        if not 0 < count or len(msg.body) != count * nsig * 2 * self.w:
+            raise ProtocolError("malformed", f"a block of {count} rows of {nsig} signals takes "
+                                f"{count * nsig * 2 * self.w} bytes, not {len(msg.body)}")
+        return (msg.step, np.frombuffer(msg.body, dtype=np.uint8).reshape(nsig, count, 2, self.w)), count
+
+    def store(self, final: Path, force: bool) -> dict[str, Any]:
+        """Write the archive from the blocks as they come (the writer thread's work)."""
+        session, specs, history = self.header
+        return write_archive(final, self.key, session, specs, history, self.feed(), force=force)
+
+    def write(self, final: Path, force: bool) -> None:
         """The writer thread's body: the archive, or a failure; never an exception out of the thread."""
         try:
-            self.result = write_archive(final, self.key, session, specs, history, self.feed(), force=force)
+            self.result = self.store(final, force)
         except EncmcError as exc:
             self.failure = unrooted(exc, final.parent)  # sent to the client, which names its parameters
         except BaseException as exc:  # noqa: BLE001 - a signal (the service stopping) or a bug: nothing stored
             self.failure = "the memory is stopping" if isinstance(exc, KeyboardInterrupt) else (
                 f"{type(exc).__name__}: {exc}")
+
+
+@dataclass
+class PackedUpload(Upload):
+    """A lattice archive arriving (format version 5): the client's own file, in pieces. The plant side writes
+    and seals it (the memory computes nothing of it), so the memory stores it byte for byte, once the whole file
+    passes every check a reader runs and SEAL loads each of its ciphertexts with the archive's parameters
+    (:meth:`~encmc_cli.memory.packed.PackedArchive.check_ciphertexts`)."""
+
+    size: int = 0
+    UNIT: ClassVar[str] = "bytes"
+
+    def take(self, msg: Message) -> tuple[Any, int]:
+        offset = need(msg.meta, "offset", int)
+        if offset != self.rows or not 0 < len(msg.body) <= MAX_PIECE or offset + len(msg.body) > self.size:
+            raise ProtocolError("malformed", f"a piece of {len(msg.body)} bytes at offset {offset} is not the next "
+                                f"piece of a {self.size}-byte file ({self.rows} bytes arrived, pieces of at most "
+                                f"{MAX_PIECE})")
+        return (msg.step, bytes(msg.body)), len(msg.body)
+
+    def store(self, final: Path, force: bool) -> dict[str, Any]:
+        from encmc_cli.infra.atomic import atomic_output
+        from encmc_cli.memory.packed import open_packed_archive
+
+        with atomic_output(final, force=force) as tmp:
+            with open(tmp, "wb") as out:
+                for _step, piece in self.arrivals():
+                    out.write(piece)
+            if os.path.getsize(tmp) != self.size:
+                raise EncmcError(f"the file has {os.path.getsize(tmp)} bytes, not the {self.size} announced")
+            try:
+                with open_packed_archive(tmp) as archive:
+                    archive.check_ciphertexts()
+                    return {"steps": int(archive.session["steps"]), "content_digest": archive.digest}
+            except EncmcError as exc:  # named as the client names it, not as the memory's temporary file
+                exc.replace_text(str(tmp), final.name)
+                raise
 
 
 @dataclass
@@ -207,6 +270,17 @@ class MemoryService(Service):
             raise ProtocolError("unexpected", f"a memory service does not take {msg.kind.name} messages")
         return handlers[msg.kind](route, owner, msg)
 
+    def _elgamal(self, name: str, what: str) -> Path:
+        """The file of a stored ElGamal archive, for what only ElGamal's are edited with on a memory."""
+        from encmc_cli.memory.packed import is_packed
+
+        path = self._stored(name)
+        if is_packed(path):
+            raise ProtocolError("refused", f"{name} is a lattice archive, which the memory does not {what} (its "
+                                "edits need the public key file's evaluation keys, which a memory does not hold)",
+                                "to edit a lattice motion, record it to a file and edit that file with its public key file")
+        return path
+
     def _stored(self, name: str) -> Path:
         """The file of a stored archive: a regular file directly under the root (a symlink there is not one)."""
         path = self.root / name
@@ -215,6 +289,7 @@ class MemoryService(Service):
         return path
 
     def _list(self, route: bytes, owner: bytes, msg: Message) -> Message:
+        from encmc_cli.memory.packed import is_packed, open_packed_archive
         from encmc_cli.memory.reader import open_archive
 
         entries = []
@@ -227,13 +302,20 @@ class MemoryService(Service):
             except OSError:  # gone meanwhile, or unreadable
                 continue
             try:  # the metadata's checks only: a listing must not read every archive's content
-                with open_archive(path, verify=True, content=False) as archive:
-                    entry.update(steps=archive.steps, Ts=float(archive.session["Ts"]), complete=archive.complete)
+                if is_packed(path):
+                    with open_packed_archive(path, content=False) as packed:
+                        entry.update(steps=int(packed.session["steps"]), Ts=float(packed.session["Ts"]),
+                                     complete=True, scheme=packed.scheme)
+                else:
+                    with open_archive(path, verify=True, content=False) as archive:
+                        entry.update(steps=archive.steps, Ts=float(archive.session["Ts"]), complete=archive.complete,
+                                     scheme="elgamal")
             except (EncmcError, OSError, KeyError, ValueError, TypeError) as exc:
                 entry.update(steps=None, Ts=None, complete=False, problem=str(exc)[:200])
             entries.append(entry)
         for upload in self.uploads.values():
-            entries.append({"name": upload.name, "size": None, "steps": upload.rows, "Ts": None, "complete": False,
+            entries.append({"name": upload.name, "size": None, "complete": False, "Ts": None,
+                            "steps": None if isinstance(upload, PackedUpload) else upload.rows,
                             "owner": upload.owner.decode(errors="replace")})
         return Message(Kind.LISTING, msg.session, msg.step, {"archives": entries})
 
@@ -269,19 +351,41 @@ class MemoryService(Service):
         if exists and not force:
             raise ProtocolError("exists", f"{name} already exists on the memory", "use «force» or another name")
         self._may_change(name, owner, exists)
-        key = public_key(meta, "the PUT message", self.fresh_bits)
-        specs = [_spec(item) for item in need(meta, "signals", list)]
-        if not 0 < len(specs) <= 16 or len({s.name for s in specs}) != len(specs):
-            raise ProtocolError("malformed", "a recording has 1 to 16 signals of distinct names")
-        session = _scalars(need(meta, "session", dict, "an object"), "session")
-        history = [HistoryEntry(_scalars(item, "history")) for item in need(meta, "history", list)]
-        upload = Upload(owner, route, name, key, [s.name for s in specs], width(key), seen=time.monotonic(),
-                        replaces=exists)
-        upload.thread = threading.Thread(target=upload.write, args=(self.root / name, session, specs, history, force),
-                                         name=f"put {name}", daemon=True)
+        if "scheme" in meta:
+            upload = self._packed_upload(route, owner, name, meta, exists)
+        else:
+            key = public_key(meta, "the PUT message", self.fresh_bits)
+            specs = [_spec(item) for item in need(meta, "signals", list)]
+            if not 0 < len(specs) <= 16 or len({s.name for s in specs}) != len(specs):
+                raise ProtocolError("malformed", "a recording has 1 to 16 signals of distinct names")
+            session = _scalars(need(meta, "session", dict, "an object"), "session")
+            history = [HistoryEntry(_scalars(item, "history")) for item in need(meta, "history", list)]
+            upload = Upload(owner, route, name, key, [s.name for s in specs], width(key), seen=time.monotonic(),
+                            replaces=exists, header=(session, specs, history))
+        upload.thread = threading.Thread(target=upload.write, args=(self.root / name, force), name=f"put {name}",
+                                         daemon=True)
         upload.thread.start()
         self.uploads[msg.session] = upload
         return Message(Kind.ACK, msg.session, 0, {"window": WINDOW})
+
+    def _packed_upload(self, route: bytes, owner: bytes, name: str, meta: dict[str, Any], exists: bool
+                       ) -> PackedUpload:
+        """The upload of a lattice archive's file (PROTOCOL.md, "PUT of a lattice archive"): its scheme and size;
+        the rest is in the file."""
+        from encmc_cli.memory.packed import PACKED_SCHEME
+
+        if meta.get("scheme") != PACKED_SCHEME:
+            raise ProtocolError("malformed", f"a PUT's scheme is {PACKED_SCHEME!r} (a lattice archive's file) or not "
+                                f"given (ElGamal rows), not {str(meta.get('scheme'))[:40]!r}")
+        size = need(meta, "size", int)
+        if not 0 < size <= MAX_PACKED_BYTES:
+            raise ProtocolError("refused", f"a lattice archive of {size} bytes (this memory takes 1 byte to "
+                                f"{MAX_PACKED_BYTES >> 20} MiB)")
+        free = shutil.disk_usage(self.root).free
+        if size > free:
+            raise ProtocolError("refused", f"the memory has {free:,} bytes free, not the {size:,} of {name}",
+                                "ask the memory's operator for space")
+        return PackedUpload(owner, route, name, None, [], 0, seen=time.monotonic(), replaces=exists, size=size)
 
     def _upload(self, owner: bytes, msg: Message) -> Upload:
         upload = self.uploads.get(msg.session)
@@ -296,17 +400,12 @@ class MemoryService(Service):
             if msg.step != upload.seq + 1:
                 raise ProtocolError("replayed", f"block {msg.step} is not block {upload.seq + 1} (a block was lost, "
                                     "replayed or reordered)")
-            count = need(msg.meta, "rows", int)
-            nsig = len(upload.signals)
-            if not 0 < count or len(msg.body) != count * nsig * 2 * upload.w:
-                raise ProtocolError("malformed", f"a block of {count} rows of {nsig} signals takes "
-                                    f"{count * nsig * 2 * upload.w} bytes, not {len(msg.body)}")
+            item, count = upload.take(msg)
             if upload.failure is not None or not upload.thread.is_alive():
                 raise ProtocolError("failed", f"the memory could not write {upload.name}: "
                                     f"{upload.failure or 'its writer stopped'}")
-            rows = np.frombuffer(msg.body, dtype=np.uint8).reshape(nsig, count, 2, upload.w)
             try:
-                upload.blocks.put_nowait((msg.step, rows))
+                upload.blocks.put_nowait(item)
             except queue.Full:
                 raise ProtocolError("busy", f"more than {WINDOW} blocks were sent ahead of their ACKs") from None
         except ProtocolError as exc:
@@ -317,11 +416,16 @@ class MemoryService(Service):
 
     def _commit(self, route: bytes, owner: bytes, msg: Message) -> None:
         upload = self._upload(owner, msg)
-        rows = msg.meta.get("rows")
+        unit = upload.UNIT
+        rows = msg.meta.get(unit)
         if rows != upload.rows or isinstance(rows, bool) or msg.step != upload.seq + 1:
             self._abort(msg.session, "a commit that does not match what arrived")
-            raise ProtocolError("refused", f"the client says {rows!r} rows in {msg.step - 1} blocks; the memory got "
+            raise ProtocolError("refused", f"the client says {rows!r} {unit} in {msg.step - 1} blocks; the memory got "
                                 f"{upload.rows} in {upload.seq}: the upload is abandoned, nothing is stored")
+        if isinstance(upload, PackedUpload) and upload.rows != upload.size:
+            self._abort(msg.session, "a commit before the whole file")
+            raise ProtocolError("refused", f"{upload.rows} bytes of the {upload.size} announced arrived: the upload "
+                                "is abandoned, nothing is stored")
         upload.blocks.put(_END)  # room for it: the queue holds a window of blocks and one more
         upload.commit = (route, msg.session, msg.step)  # answered once the writer has published the archive
         return None
@@ -358,7 +462,7 @@ class MemoryService(Service):
                 except queue.Empty:
                     pass
         upload.thread.join()
-        self.log(f"put {upload.name}: {why} after {upload.rows} rows; nothing stored")
+        self.log(f"put {upload.name}: {why} after {upload.rows} {upload.UNIT}; nothing stored")
 
     def _get(self, route: bytes, owner: bytes, msg: Message) -> Message:
         name = archive_name(msg.meta.get("name"))
@@ -385,7 +489,7 @@ class MemoryService(Service):
         from encmc_cli.memory.reader import open_archive
 
         name = archive_name(msg.meta.get("name"))
-        path = self._stored(name)
+        path = self._elgamal(name, "describe for a scaling")
         try:
             with open_archive(path, verify=True, content=False) as archive:
                 signals = stored_signals(archive)
@@ -437,7 +541,7 @@ class MemoryService(Service):
         in_place = need(meta, "in_place", bool)
         out = source if in_place else archive_name(meta.get("out"), new=True)
         force = need(meta, "force", bool)
-        alpha = self._enc_alpha(self._stored(source), meta, msg.body)
+        alpha = self._enc_alpha(self._elgamal(source, "scale"), meta, msg.body)
         if out == source and not in_place:
             raise ProtocolError("refused", "the output names the source archive", "scale it in place instead")
         exists = os.path.lexists(self.root / out)

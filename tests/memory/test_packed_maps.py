@@ -20,7 +20,7 @@ from encmc_cli.memory.packed_edits import scale_packed
 from encmc_cli.memory.packed_maps import concat_packed, cut_packed, retime_packed
 from encmc_cli.memory.retime import output_steps, schedule
 
-from tests.memory.test_packed_edits import _archive, _decrypted
+from test_packed_edits import _archive, _decrypted
 
 #: CKKS's error after one product, relative to the values' size (measured: about 1e-6 after a retime)
 TOL = 1e-5

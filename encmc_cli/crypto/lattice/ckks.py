@@ -117,12 +117,28 @@ def ciphertext_coefficients(params: ParameterSet, primes: list[int], data: bytes
     prime (as stored: NTT form), with the parameters only, no key: what the memory holds, to be drawn beside
     ElGamal's (c1, c2) (results.Result.panels)."""
     sa = sealapi()
-    ct = _from_bytes(sa.Ciphertext(), seal_context(encryption_parameters(params, primes)), bytes(data),
-                     "a ciphertext")
+    ct = _from_bytes(sa.Ciphertext(), keyless_context(params, primes), bytes(data), "a ciphertext")
     flat = ct.dyn_array()  # polynomial by polynomial, prime by prime, coefficient by coefficient
     second = ct.coeff_modulus_size() * ct.poly_modulus_degree()  # polynomial 1's first coefficient, first prime
     count = min(count, ct.poly_modulus_degree())
     return [int(flat.at(k)) for k in range(count)], [int(flat.at(second + k)) for k in range(count)]
+
+
+def keyless_context(params: ParameterSet, primes: list[int]) -> Any:
+    """A SEAL context of the parameters and primes alone (no key of any kind): what reads ciphertexts' shapes."""
+    return seal_context(encryption_parameters(params, primes))
+
+
+def ciphertext_shape(context: Any, data: bytes) -> tuple[int, int]:
+    """(polynomials, level) of a serialized ciphertext under ``context`` (:func:`keyless_context`); CiphertextError
+    for bytes SEAL does not load as a ciphertext of these parameters (SEAL's load checks every coefficient against
+    its prime, and the parameters' id against the context's chain)."""
+    sa = sealapi()
+    ct = _from_bytes(sa.Ciphertext(), context, bytes(data), "a ciphertext")
+    info = context.get_context_data(ct.parms_id())
+    if info is None:  # pragma: no cover - SEAL's load already refuses a parameters' id not in the chain
+        raise CiphertextError("a ciphertext is not of these parameters", "check the key")
+    return int(ct.size()), int(info.chain_index())
 
 
 class LatticeEvaluator:
