@@ -362,8 +362,8 @@ class MemoryService(Service):
             history = [HistoryEntry(_scalars(item, "history")) for item in need(meta, "history", list)]
             upload = Upload(owner, route, name, key, [s.name for s in specs], width(key), seen=time.monotonic(),
                             replaces=exists, header=(session, specs, history))
-        upload.thread = threading.Thread(target=upload.write, args=(self.root / name, force), name=f"put {name}",
-                                         daemon=True)
+        upload.thread = threading.Thread(target=upload.write, args=(self.root / name, force),
+                                         name=f"put {name}", daemon=True)
         upload.thread.start()
         self.uploads[msg.session] = upload
         return Message(Kind.ACK, msg.session, 0, {"window": WINDOW})

@@ -21,6 +21,7 @@ import re
 import socket
 import struct
 import time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -234,6 +235,7 @@ class Client:
             zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
             | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL | zmq.EVENT_DISCONNECTED)
         self.connected = False
+        self._unclosed = weakref.finalize(self, _close_client, self.socket, self.monitor, self.context, 0)
         self.socket.connect(f"tcp://{host if ':' not in host else '[' + host + ']'}:{port}")
 
     def events(self) -> list[int]:
@@ -270,8 +272,15 @@ class Client:
 
     def close(self, linger: float = 0.2) -> None:
         """Close the connection; what is queued (a CLOSE) gets ``linger`` seconds to leave."""
-        if not self.socket.closed:
-            self.socket.disable_monitor()
-            self.monitor.close(linger=0)
-            self.socket.close(linger=int(linger * 1000))
-            self.context.term()
+        if self._unclosed.detach() is not None:
+            _close_client(self.socket, self.monitor, self.context, linger)
+
+
+def _close_client(socket: zmq.Socket, monitor: zmq.Socket, context: zmq.Context, linger: float) -> None:
+    """A client's sockets closed in the order libzmq needs (its monitor first), then its context. A client left to
+    the garbage collector is closed here too (a finalizer), not by pyzmq's own ``Context.__del__``, which closes the
+    sockets in any order without stopping the monitor, and once hung a test run for good in ``term()``."""
+    socket.disable_monitor()
+    monitor.close(linger=0)
+    socket.close(linger=int(linger * 1000))
+    context.term()

@@ -80,7 +80,7 @@ def test_the_wrong_key_and_the_commands_that_take_no_packed_archive_are_refused(
     assert_one_line_error(run_encmc("record", "--key", str(lattice_run / "lat.key"), "--controller",
                                     "tcp://127.0.0.1:9", "--out", out), "needs the service's public transport key")
     assert_one_line_error(run_encmc("record", "--key", str(lattice_run / "lat.key"), "--out",
-                                    "encmc://127.0.0.1:9/x.h5"), "written to a file (so far)")
+                                    "encmc://127.0.0.1:9/x.h5"), "needs the memory service's public transport key")
     assert not Path(out).exists()
 
 

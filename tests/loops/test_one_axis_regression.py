@@ -1,7 +1,11 @@
-"""The built-in one-axis arm through the loops over ``robots.Robot``, held bit for bit to what the one-axis loops
-computed before they were folded into them (tests/data/one-axis-loops.npz, written by
+"""The built-in one-axis arm through the loops over ``robots.Robot``, held to what the one-axis loops computed
+before they were folded into them (tests/data/one-axis-loops.npz, written by
 tests/data/make_one_axis_loops.py): plaintext, encrypted, through the simulated network, replayed, replayed
-unencrypted (Remark 2) and replayed from a cut archive."""
+unencrypted (Remark 2) and replayed from a cut archive.
+
+The arrays were equal bit for bit on the machine that wrote them; on another CPU numpy's vectorised functions
+(the reference's sine among them) may round in the last place, so each array is held to 1e-12 of its own range:
+any change to the loops (a gain, a step, a sign, a missed slot) moves values by many orders more."""
 
 from __future__ import annotations
 
@@ -39,7 +43,8 @@ def test_the_builtin_arm_computes_what_the_one_axis_loops_did(computed: dict[str
             # starts on the block; the follower placed there now tells its true torque from the start
             assert expected[0] == 0.0 and got[0] > 0.0
             expected, got = expected[1:], got[1:]
-        np.testing.assert_array_equal(got, expected, err_msg=name)
+        scale = max(1.0, float(np.max(np.abs(expected)))) if expected.size else 1.0
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * scale, err_msg=name)
 
 
 def test_the_cases_exercise_what_they_are_named_for(computed: dict[str, np.ndarray]) -> None:

@@ -35,7 +35,7 @@ def _cases(lab: Path) -> dict[str, tuple]:
         "cut --start after --end": (lambda: api.cut(source, 2, 1, out=lab / "x.h5"), "do not select a part"),
         "cut --start nan": (lambda: api.cut(source, float("nan"), None, out=lab / "x.h5"), "finite"),
         "cut selecting no whole step": (lambda: api.cut(source, 0.001, 0.002, out=lab / "x.h5"), "no whole step"),
-        "record --sign-key to a memory": (lambda: api.record(lab / "nokey.key", api.build_scenario("free", duration=0.1),
+        "record --sign-key to a memory": (lambda: api.record(key, api.build_scenario("free", duration=0.1),
                                                              out=f"{memory}/x.h5", sign_key=lab / "nosigner.sign"),
                                           "sign_key with a memory address"),
         "a memory without --memory-key": (lambda: api.inspect(f"{memory}/source.h5"), "give memory_key"),
