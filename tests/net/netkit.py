@@ -87,10 +87,16 @@ def zkey(prefix: Path) -> Path:
     return prefix.with_name(prefix.name + ".zkey")
 
 
+#: the raw clients opened, closed when the test's services stop (a test that fails midway leaves them open)
+_RAW_CLIENTS: list[Client] = []
+
+
 def raw_client(address: str, server: Path, identity: Path | None):
     """A bare DEALER socket with CURVE (for the protocol's own tests: frames the real client never sends)."""
-    return Client(address, load_public(zpub(server)), load_identity(zkey(identity)) if identity else None,
-                  1 << 26)
+    client = Client(address, load_public(zpub(server)), load_identity(zkey(identity)) if identity else None,
+                    1 << 26)
+    _RAW_CLIENTS.append(client)
+    return client
 
 
 @pytest.fixture(scope="session")
@@ -116,6 +122,8 @@ def services(tmp_path: Path):
         return service
 
     yield start
+    while _RAW_CLIENTS:
+        _RAW_CLIENTS.pop().close(linger=0)
     # SIGTERM first, as an operator stops a service: it exits through its own shutdown, so what the stop leaves
     # behind is what a user would see (and a measuring run, tools/mutation.py, gets the service's coverage data)
     for service in started:

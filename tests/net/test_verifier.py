@@ -5,16 +5,20 @@ multiprocessing pool of one, real Miller-Rabin)."""
 from __future__ import annotations
 
 import os
+import re
 import select
 import signal
 import time
+from pathlib import Path
 
 import pytest
 from gmpy2 import mpz
 
+import encmc_cli.net as net
 from encmc_cli.crypto import groups
 from encmc_cli.net.protocol import ProtocolError
-from encmc_cli.net.verifier import INLINE_BITS, MAX_PRIMES, MAX_PRIMES_PER_CLIENT, MAX_WAITING, GroupVerifier
+from encmc_cli.net.verifier import (INLINE_BITS, MAX_PRIMES, MAX_PRIMES_PER_CLIENT, MAX_WAITING, GroupVerifier,
+                                    _deadline)
 
 
 def _meta(p: int, group: str = "fresh") -> dict:
@@ -152,3 +156,44 @@ def test_a_ctrl_c_that_reaches_the_worker_neither_ends_it_nor_loses_the_test(ver
     assert _verdicts(verifier, 2) == [("b1", None), ("c1", None)]
     assert _worker_pids(os.getpid()) == {worker}  # the same worker did all three
     assert groups._verdicts[mpz(safe)] is None and "not a safe prime" in groups._verdicts[mpz(mersenne)]
+
+
+def test_the_limits_are_the_ones_the_protocol_documents() -> None:
+    """PROTOCOL.md tells a client how many primes and messages may wait (so it knows when ``busy`` comes): the
+    code's limits are those numbers."""
+    text = " ".join((Path(net.__file__).parent / "PROTOCOL.md").read_text(encoding="utf-8").split())
+    found = re.search(r"at most (\d+) different primes wait for a verdict at once, (\d+) per client key, and "
+                         r"(\d+) messages for one prime", text)
+    assert found, "PROTOCOL.md no longer states the verifier's limits"
+    assert tuple(int(n) for n in found.groups()) == (MAX_PRIMES, MAX_PRIMES_PER_CLIENT, MAX_WAITING)
+
+
+def test_a_primes_deadline_grows_with_the_cube_of_its_size_from_a_minute() -> None:
+    """Miller-Rabin's cost grows with the cube of p's size: the worker gets 0.5 s per 1000 bits cubed, at least a
+    minute (known answers: a 16384-bit p, the largest --max-fresh-bits takes, gets 0.5 * 16.384^3 s)."""
+    assert _deadline(1 << 16383) == pytest.approx(0.5 * 16.384 ** 3, rel=1e-9)  # 2199 s
+    assert _deadline(1 << 9999) == pytest.approx(500.0, rel=1e-9)
+    assert _deadline(1 << 2047) == 60.0 and _deadline((1 << 4000) + 1) == 60.0  # 32 s of the rule: the minute
+
+
+def test_the_log_names_the_client_by_its_keys_first_eight_characters(safe) -> None:
+    """The service's log says which client's key started a test, by the key's first 8 characters (Z85: enough
+    to tell clients apart, not the whole key)."""
+    said: list[str] = []
+    verifier = GroupVerifier(log=said.append)
+    try:
+        verifier.park(b"r", "item", safe, b"ABCDEFGHIJKLMNOP")
+        assert said == [f"testing a fresh {safe.bit_length()}-bit group in the worker process, client ABCDEFGH…"]
+    finally:
+        list(verifier.abandon())
+
+
+def test_the_worker_ends_quietly_when_its_pipe_closes() -> None:
+    """A service that closes the worker's pipe (it stops, or replaces the worker) ends it without a traceback on
+    the service's stderr: the worker returns (exit code 0), it does not die of the closed pipe (exit code 1)."""
+    from encmc_cli.net.verifier import _Worker
+
+    worker = _Worker()
+    worker.conn.close()
+    worker.process.join(30)
+    assert worker.process.exitcode == 0
