@@ -20,7 +20,7 @@ import encmc_cli as encmc
 from encmc_cli.crypto import keyfiles, secret
 from encmc_cli.crypto.fast import stored
 from encmc_cli.crypto.fast.pool import Encryptor
-from encmc_cli.errors import ParameterError
+from encmc_cli.errors import EncmcError, ParameterError
 from encmc_cli.memory import reader
 
 
@@ -230,3 +230,75 @@ def test_the_command_never_writes_over_a_key_and_refuses_a_size_beyond_its_limit
                      cwd=tmp_path)
     assert_one_line_error(proc, "triples, not")
     assert not (tmp_path / "b.rnd").exists()
+
+
+def test_the_header_is_the_documented_layout(tmp_path: Path, sk128) -> None:
+    """The module's format, byte for byte: magic, the key's fingerprint (32 bytes), limbs n (u32), triples (u64),
+    the cursor (u64) at byte 52, 4 zero bytes; then the triples, 3 n limbs each."""
+    pk = sk128.public
+    path = stored.make(pk, tmp_path / "a.rnd", 7)
+    with stored.StoredRandomness(path, pk) as pool:
+        pool.take(3)
+    data = path.read_bytes()
+    assert len(data) == 64 + 7 * 3 * 8 * pk.group.field.n == stored.HEADER.size + 7 * stored.triple_bytes(pk)
+    assert data[:8] == b"EMCRND01" and data[8:40] == bytes.fromhex(pk.fingerprint)
+    assert struct.unpack_from("<IQQ", data, 40) == (pk.group.field.n, 7, 3) and data[60:64] == bytes(4)
+
+
+def test_a_file_of_the_wrong_size_is_damaged_whatever_its_header_says(tmp_path: Path, sk128) -> None:
+    """One byte more than the header's count of triples (the limbs right) is refused as damaged, as one less is:
+    a file's size is checked on its own, not only with n."""
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 5)
+    with open(path, "ab") as f:
+        f.write(b"\x01")
+    with pytest.raises(stored.RandomnessError, match="is damaged .its size does not match its header"):
+        stored.StoredRandomness(path, sk128.public)
+
+
+def test_another_keys_file_names_both_fingerprints_by_16_characters(tmp_path: Path, sk128) -> None:
+    other = secret.generate(128)
+    path = stored.make(other.public, tmp_path / "a.rnd", 5)
+    with pytest.raises(stored.RandomnessError) as caught:
+        stored.StoredRandomness(path, sk128.public)
+    assert f"({other.public.fingerprint[:16]}, not {sk128.public.fingerprint[:16]})" in str(caught.value)
+
+
+def test_the_first_triple_a_kill_left_unzeroed_is_zeroed_too(tmp_path: Path, sk128) -> None:
+    """The cursor moved past triple 0 and the kill came before its zeros: the next open zeroes it (the wipe runs
+    back to the file's first triple, not to the second)."""
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 4)
+    before = _triples(path, sk128.public).copy()
+    with open(path, "r+b") as f:
+        f.seek(stored._CURSOR)
+        f.write(struct.pack("<Q", 1))
+    with stored.StoredRandomness(path, sk128.public) as pool:
+        assert not _triples(path, sk128.public)[0].any()
+        assert np.array_equal(pool.take(3), before[1:])
+
+
+def test_a_take_that_would_wait_for_another_thread_gives_none_at_once(tmp_path: Path, sk128) -> None:
+    """``wait=False`` while another thread takes: an empty (0, 3, n) array, nothing moved on disk."""
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 4)
+    with stored.StoredRandomness(path, sk128.public) as pool:
+        with pool._lock:  # what another thread's take holds
+            got = pool.take(2, wait=False)
+        assert got.shape == (0, 3, sk128.public.group.field.n) and _cursor(path) == 0
+        assert pool.take(2, wait=False).shape == (2, 3, sk128.public.group.field.n)
+
+
+def test_make_refuses_a_count_beyond_two_to_the_32_and_an_existing_file_without_force(tmp_path: Path, sk128) -> None:
+    with pytest.raises(stored.RandomnessError, match="holds 1 to 4294967296 triples, not 4294967297"):
+        stored.make(sk128.public, tmp_path / "a.rnd", (1 << 32) + 1)
+    with pytest.raises(stored.RandomnessError, match="not 0"):
+        stored.make(sk128.public, tmp_path / "a.rnd", 0)
+    first = stored.make(sk128.public, tmp_path / "a.rnd", 3).read_bytes()
+    with pytest.raises(EncmcError, match="a.rnd already exists"):
+        stored.make(sk128.public, tmp_path / "a.rnd", 3)
+    assert (tmp_path / "a.rnd").read_bytes() == first  # nothing already stored is lost
+    assert stored.make(sk128.public, tmp_path / "a.rnd", 3, force=True).read_bytes() != first
+
+
+def test_encryptions_per_second_are_nine_per_joint_and_arm() -> None:
+    """Eq. (8): each arm sends 9 own signals per joint each step; one joint and two arms by default."""
+    assert stored.encryptions_per_second(500) == 9000
+    assert stored.encryptions_per_second(50, joints=6) == 5400 and stored.encryptions_per_second(1000, arms=1) == 9000
