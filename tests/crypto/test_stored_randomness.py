@@ -302,3 +302,13 @@ def test_encryptions_per_second_are_nine_per_joint_and_arm() -> None:
     """Eq. (8): each arm sends 9 own signals per joint each step; one joint and two arms by default."""
     assert stored.encryptions_per_second(500) == 9000
     assert stored.encryptions_per_second(50, joints=6) == 5400 and stored.encryptions_per_second(1000, arms=1) == 9000
+
+
+def test_closing_twice_closes_no_other_descriptor(tmp_path: Path, sk128) -> None:
+    """A second close (a with-block's exit after an explicit close) closes nothing: not descriptor 0, which a
+    closed file's number must never be taken for."""
+    os.fstat(0)  # this process's stdin is open
+    pool = stored.StoredRandomness(stored.make(sk128.public, tmp_path / "a.rnd", 2), sk128.public)
+    pool.close()
+    pool.close()
+    os.fstat(0)  # still open
