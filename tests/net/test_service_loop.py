@@ -24,6 +24,7 @@ from encmc_cli.errors import EncmcError
 from encmc_cli.net.protocol import Kind, Message, ProtocolError, decode
 from encmc_cli.net.service import Service, stderr_log
 from encmc_cli.net.transport import Client, Server, load_identity, load_public
+from encmc_cli.net.verifier import INLINE_BITS
 
 tkeys, services = netkit.tkeys, netkit.services
 
@@ -219,3 +220,23 @@ def test_without_a_stop_condition_the_loop_serves_until_something_ends_it(tkeys)
     finally:
         client.close()
         server.close()
+
+
+@pytest.mark.parametrize("fresh_bits", [INLINE_BITS, INLINE_BITS + 1], ids=["inline only", "above inline"])
+def test_the_verifiers_worker_starts_with_the_service_only_where_a_fresh_group_needs_it(tkeys, fresh_bits) -> None:  # noqa: ANN001
+    """A service that verifies fresh groups above the inline size starts its worker process before its first
+    message (its start-up takes most of a second); one that tests every group it takes inline starts none."""
+    server = Server(f"tcp://{LOOPBACK}:{free_port()}", load_identity(zkey(tkeys["memory"])), None, 1 << 20)
+    service = Failing(server, log=lambda line: None, fresh_bits=fresh_bits)
+    seen: list[bool] = []
+
+    def first_check() -> bool:  # the loop's first question, after its start: is a worker there?
+        seen.append(bool(service.verifier.fds))
+        return True
+
+    try:
+        service.serve(first_check)
+    finally:
+        server.close()
+    assert seen == [fresh_bits > INLINE_BITS]
+    assert service.verifier.fds == []  # and stopped with the service
