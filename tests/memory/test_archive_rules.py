@@ -612,3 +612,42 @@ def test_a_report_of_an_archive_whose_key_failed_keeps_what_was_read(recorded: P
     finally:
         opened.close()
 
+
+
+def test_the_weak_key_warning_names_the_line_that_opened_the_archive(tmp_path: Path) -> None:
+    """A reader of a paper-sized key's archive is told where in its own code it opened it (the warning's
+    stacklevel points past encmc's frames), by every public way of opening one."""
+    import warnings
+
+    from conftest import write_long_archive
+
+    from encmc_cli.errors import WeakKeyWarning
+
+    write_long_archive(tmp_path, 4)
+    for opener in (lambda p: reader.open_archive(p), lambda p: reader.open_trusted(p),
+                   lambda p: reader.inspect_archive(p)[0]):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            opener(tmp_path / "source.h5").close()
+        weak = [w for w in caught if issubclass(w.category, WeakKeyWarning)]
+        assert len(weak) == 1 and "128-bit key" in str(weak[0].message)
+        assert weak[0].filename == __file__, weak[0].filename
+
+
+def test_a_regular_file_that_cannot_be_read_is_said_so(tmp_path: Path) -> None:
+    """A regular file whose read fails (an I/O error, as an unreadable file's would) is one line that says it
+    cannot be read, not an HDF5 complaint and never a traceback."""
+    if not os.path.isfile("/proc/self/mem"):
+        pytest.skip("needs Linux's /proc/self/mem (a regular file whose first byte cannot be read)")
+    with pytest.raises(ArchiveError, match="cannot be read"):
+        reader.open_archive("/proc/self/mem")
+
+
+def test_a_bad_pin_is_shown_by_its_first_80_characters() -> None:
+    from encmc_cli.errors import ParameterError
+    from encmc_cli.memory.provenance import check_pin
+
+    pin = "g" * 79 + "hi" + "j" * 100
+    with pytest.raises(ParameterError) as caught:
+        check_pin(pin)
+    assert repr(pin[:80]) in str(caught.value) and "h" in pin[:80] and repr(pin[:81]) not in str(caught.value)
