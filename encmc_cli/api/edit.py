@@ -136,8 +136,6 @@ def _scale_packed(archive: PathLike, factors: tuple[float, float] | dict[str, tu
     from encmc_cli.api.lattice import packed_edit
     from encmc_cli.memory.packed_edits import scale_packed
 
-    if in_place:
-        raise ParameterError("«in_place» is not yet on the lattice scheme's archives", "give «out» FILE")
     pairs = list(factors.values()) if isinstance(factors, dict) else [factors]
     bound = edits.check_factors([a for pair in pairs for a in pair], edits.DEFAULT_GAIN_ALPHA, alpha_bound)
 
@@ -145,11 +143,11 @@ def _scale_packed(archive: PathLike, factors: tuple[float, float] | dict[str, tu
         joints = list(dict.fromkeys(spec.joint for spec in opened[0].signals.values()))
         per_joint = factors if isinstance(factors, dict) else {joint: factors for joint in joints}
         started = time.perf_counter()
-        result = scale_packed(opened[0], public, per_joint, bound, target, force=edit.force, sign=sign)
+        result = scale_packed(opened[0], public, per_joint, bound, target, force=edit.force or in_place, sign=sign)
         return {**result, "seconds": time.perf_counter() - started, "Ts": float(opened[0].session["Ts"]),
                 "source": str(archive), "alpha": _applied(factors), "alpha_bound": bound, "scheme": "ckks"}
 
-    done = packed_edit([archive], out, public_key, edit, "scaling", run)
+    done = packed_edit([archive], None if in_place else out, public_key, edit, "scaling", run)
     return Scaling(done.metrics, done.archive, None, f"scaled {Path(archive).name} by α = {factors}")
 
 

@@ -16,6 +16,7 @@ from typing import Any
 from encmc_cli.api.keys import signer
 from encmc_cli.api.options import EditOptions, PathLike, trust_parts
 from encmc_cli.errors import EncmcWarning, ParameterError
+from encmc_cli.infra.atomic import check_writable
 from encmc_cli.results import Edit
 
 __all__ = ["blend", "smooth"]
@@ -97,22 +98,27 @@ def open_packed(path: PathLike, trust: list[PathLike], pin: str | None = None) -
     return open_packed_archive(path, [load_trusted(Path(t)) for t in trust], pin)
 
 
-def packed_edit(sources: list[PathLike], out: PathLike, public_key: PathLike | None, edit: EditOptions, what: str,
-                run: Callable[[list[Any], Any, Path, Any], dict[str, Any]]) -> Edit:
+def packed_edit(sources: list[PathLike], out: PathLike | None, public_key: PathLike | None, edit: EditOptions,
+                what: str, run: Callable[[list[Any], Any, Path, Any], dict[str, Any]]) -> Edit:
     """The frame of every keyless edit of packed archives: the public key file named (the archive holds its
     fingerprint, not its megabytes of evaluation keys), the output checked before any work, the sources opened
     and verified (with ``edit.trust``, their newest edits' signatures too), the result signed with
-    ``edit.sign_key`` where given."""
+    ``edit.sign_key`` where given. ``out`` None: the one source replaced by its edit (``in_place``; ``run``
+    writes it beside the source and renames it over it, so a reader sees the old file or the new, whole)."""
     from encmc_cli.api.running import check_new_archive
 
     if public_key is None:
         raise ParameterError(f"{Path(sources[0])} is a lattice archive, whose {what} needs the public key file "
                              "with its evaluation keys", "give «public_key» PREFIX.pub (the key it was recorded with)")
-    target = Path(out)
-    for path in sources:
-        if target.exists() and Path(path).exists() and os.path.samefile(target, path):
-            raise ParameterError("«out» names a source archive", "write the edit to a new file")
-    check_new_archive(target, edit.force)
+    if out is None:
+        target = Path(sources[0])
+        check_writable(target, force=True)
+    else:
+        target = Path(out)
+        for path in sources:
+            if target.exists() and Path(path).exists() and os.path.samefile(target, path):
+                raise ParameterError("«out» names a source archive", "write the edit to a new file")
+        check_new_archive(target, edit.force)
     sign = signer(edit.sign_key)
     keys, pin = trust_parts(edit.trust)
     if sign is not None and not keys:

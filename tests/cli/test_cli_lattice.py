@@ -222,3 +222,36 @@ def test_signatures_trust_and_pins_on_lattice_archives(lattice_run: Path, tmp_pa
                     ["retime", str(altered), "--factor", "2", "--public-key", pub, "--out", str(tmp_path / "x.h5")]):
         assert_one_line_error(run_encmc(*command), "manifest does not match")
     assert not Path(out).exists() and not (tmp_path / "x.h5").exists()
+
+
+def test_scale_in_place_replaces_a_lattice_archive_whole_or_not_at_all(lattice_run: Path, tmp_path: Path) -> None:
+    """``scale --in-place`` on a lattice archive: the same name holds the scaled motion (its export is α times
+    the original's, θ by α_x and τ̂e by α_y), its history the scaling, its version is new; a scaling that fails (the
+    wrong public key file, an α beyond the bound) leaves the file as it was, byte for byte, and no file beside it."""
+    import shutil
+
+    key, pub = str(lattice_run / "lat.key"), str(lattice_run / "lat.pub")
+    archive = tmp_path / "c.h5"
+    shutil.copy(lattice_run / "c.h5", archive)
+    before = archive.read_bytes()
+    assert run_encmc("export", str(archive), "--key", key, "--out", str(tmp_path / "before.csv")).returncode == 0
+    for bad, needle in ((["--alpha", "2,0.5", "--public-key", str(lattice_run / "other.pub")], "not the archive's"),
+                        (["--alpha", "50,1", "--public-key", pub], "bound")):
+        assert_one_line_error(run_encmc("scale", str(archive), *bad, "--in-place"), needle)
+        assert archive.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["before.csv",
+                                                                                                   "c.h5"]
+    proc = run_encmc("scale", str(archive), "--alpha", "2,0.5", "--public-key", pub, "--in-place", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert archive.read_bytes() != before and sorted(p.name for p in tmp_path.iterdir()) == ["before.csv", "c.h5"]
+    assert run_encmc("export", str(archive), "--key", key, "--out", str(tmp_path / "after.csv")).returncode == 0
+    old = np.genfromtxt(tmp_path / "before.csv", delimiter=",", names=True)
+    new = np.genfromtxt(tmp_path / "after.csv", delimiter=",", names=True)
+    thetas = [n for n in old.dtype.names if n.startswith("theta")]
+    taus = [n for n in old.dtype.names if n.startswith("tau")]
+    assert thetas and taus
+    for name in thetas:
+        np.testing.assert_allclose(new[name], 2 * old[name], atol=1e-4)
+    for name in taus:
+        np.testing.assert_allclose(new[name], 0.5 * old[name], atol=1e-4)
+    info = json.loads(run_encmc("inspect", str(archive), "--json").stdout)
+    assert [entry["operation"] for entry in info["history"]][-1] == "scale"
