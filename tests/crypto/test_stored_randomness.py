@@ -312,3 +312,75 @@ def test_closing_twice_closes_no_other_descriptor(tmp_path: Path, sk128) -> None
     pool.close()
     pool.close()
     os.fstat(0)  # still open
+
+
+def test_a_used_up_file_opens_with_none_left_and_a_file_of_one_triple_is_made(tmp_path: Path, sk128) -> None:
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 1)
+    with stored.StoredRandomness(path, sk128.public) as pool:
+        assert pool.take(5).shape[0] == 1
+    with stored.StoredRandomness(path, sk128.public) as pool:  # the cursor at the end is no damage
+        assert pool.remaining == 0 and pool.take(1).shape[0] == 0
+
+
+def test_a_folder_or_a_link_is_not_opened_as_a_randomness_file(tmp_path: Path, sk128) -> None:
+    with pytest.raises(stored.RandomnessError, match="cannot open randomness file"):
+        stored.StoredRandomness(tmp_path, sk128.public)
+    target = stored.make(sk128.public, tmp_path / "a.rnd", 2)
+    (tmp_path / "link.rnd").symlink_to(target)
+    with pytest.raises(stored.RandomnessError, match="cannot open randomness file"):
+        stored.StoredRandomness(tmp_path / "link.rnd", sk128.public)  # O_NOFOLLOW: a link could be swapped
+
+
+def test_the_zeros_of_a_wipe_are_synced_to_disk(tmp_path: Path, sk128, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A block a kill left unzeroed is zeroed at the next open, and the zeros are made durable (fsync) before the
+    file is used: a crash right after must not bring the triples back."""
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 4)
+    with open(path, "r+b") as f:
+        f.seek(stored._CURSOR)
+        f.write(struct.pack("<Q", 2))
+    synced: list[bytes] = []
+    real_fsync = os.fsync
+
+    def fsync(fd: int) -> None:  # the real fsync, and what the file held when it was called
+        synced.append(path.read_bytes())
+        real_fsync(fd)
+
+    monkeypatch.setattr(stored.os, "fsync", fsync)
+    with stored.StoredRandomness(path, sk128.public):
+        pass
+    assert synced and not _triples(path, sk128.public)[:2].any()
+    header = stored.HEADER.size
+    assert not any(synced[-1][header : header + 2 * stored.triple_bytes(sk128.public)])
+
+
+def test_a_take_waits_for_another_threads_by_default(tmp_path: Path, sk128) -> None:
+    import threading
+
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 4)
+    with stored.StoredRandomness(path, sk128.public) as pool:
+        pool._lock.acquire()
+        threading.Timer(0.2, pool._lock.release).start()  # another thread's take ends in 0.2 s
+        assert pool.take(2).shape[0] == 2  # waited for it, then took
+
+
+def test_the_triples_made_are_zeroed_in_memory_once_written(tmp_path: Path, sk128, monkeypatch) -> None:  # noqa: ANN001
+    """``make`` keeps no copy of a secret in memory: each batch the real generator returns is zeroed once it is
+    in the file."""
+    made: list[np.ndarray] = []
+    real = stored.fresh_triples
+
+    def kept(*args):  # noqa: ANN002, ANN202 - the real generator; its batches kept to look at afterwards
+        made.append(real(*args))
+        return made[-1]
+
+    monkeypatch.setattr(stored, "_MAKE_BATCH", 3)
+    monkeypatch.setattr(stored, "fresh_triples", kept)
+    path = stored.make(sk128.public, tmp_path / "a.rnd", 7)
+    assert [len(b) for b in made] == [3, 3, 1] and not any(b.any() for b in made)
+    assert np.all(np.any(_triples(path, sk128.public)[:, 0] != 0, axis=1))  # what was written is no zeros
+
+
+def test_parts_joined_are_zeroed_once_copied() -> None:
+    parts = [np.arange(1, 7, dtype=np.uint64).reshape(1, 3, 2), np.arange(7, 13, dtype=np.uint64).reshape(1, 3, 2)]
+    joined = stored._joined(parts)
+    assert joined.tolist() == np.arange(1, 13).reshape(2, 3, 2).tolist() and not any(p.any() for p in parts)
