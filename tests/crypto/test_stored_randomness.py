@@ -309,7 +309,10 @@ def test_closing_twice_closes_no_other_descriptor(tmp_path: Path, sk128) -> None
     closed file's number must never be taken for."""
     os.fstat(0)  # this process's stdin is open
     pool = stored.StoredRandomness(stored.make(sk128.public, tmp_path / "a.rnd", 2), sk128.public)
+    fd = pool._fd
     pool.close()
+    with pytest.raises(OSError):
+        os.fstat(fd)  # the file's descriptor is closed
     pool.close()
     os.fstat(0)  # still open
 
