@@ -139,11 +139,13 @@ def _scale_packed(archive: PathLike, factors: tuple[float, float] | dict[str, tu
     pairs = list(factors.values()) if isinstance(factors, dict) else [factors]
     bound = edits.check_factors([a for pair in pairs for a in pair], edits.DEFAULT_GAIN_ALPHA, alpha_bound)
 
-    def run(opened: list[Any], public: Any, target: Path, sign: Signer | None) -> dict[str, Any]:
+    def run(opened: list[Any], public: Any, target: Path, sign: Signer | None,
+            like: os.stat_result | None) -> dict[str, Any]:
         joints = list(dict.fromkeys(spec.joint for spec in opened[0].signals.values()))
         per_joint = factors if isinstance(factors, dict) else {joint: factors for joint in joints}
         started = time.perf_counter()
-        result = scale_packed(opened[0], public, per_joint, bound, target, force=edit.force or in_place, sign=sign)
+        result = scale_packed(opened[0], public, per_joint, bound, target, force=edit.force or in_place, sign=sign,
+                              like=like)
         return {**result, "seconds": time.perf_counter() - started, "Ts": float(opened[0].session["Ts"]),
                 "source": str(archive), "alpha": _applied(factors), "alpha_bound": bound, "scheme": "ckks"}
 
@@ -283,8 +285,8 @@ def retime(archive: PathLike, factor: float, out: PathLike, gain: float = DEFAUL
         from encmc_cli.memory.packed_maps import retime_packed
 
         return packed_edit([archive], out, public_key, edit, "retiming",
-                           lambda opened, public, target, sign: retime_packed(opened[0], float(factor), public,
-                                                                              target, force=edit.force, sign=sign))
+                           lambda opened, public, target, sign, _like: retime_packed(
+                               opened[0], float(factor), public, target, force=edit.force, sign=sign))
     _no_key(public_key)
     return _edit([archive], out, edit, "retiming",
                  lambda opened, target, sign: retime_archive(opened[0], float(factor), target, gain=gain,
@@ -320,7 +322,7 @@ def cut(archive: PathLike, start: float, end: float | None, out: PathLike, edit:
         from encmc_cli.api.lattice import packed_edit
         from encmc_cli.memory.packed_maps import cut_packed
 
-        def run(opened: list[Any], public: Any, target: Path, sign: Signer | None) -> dict[str, Any]:
+        def run(opened: list[Any], public: Any, target: Path, sign: Signer | None, _like: None) -> dict[str, Any]:
             first, last = cut_steps(opened[0], float(start), None if end is None else float(end))
             return cut_packed(opened[0], first, last, public, target, force=edit.force, sign=sign)
         return packed_edit([archive], out, public_key, edit, "cut", run)
@@ -358,8 +360,8 @@ def concat(archives: list[PathLike], out: PathLike, edit: EditOptions = EditOpti
         from encmc_cli.memory.packed_maps import concat_packed
 
         return packed_edit(list(archives), out, public_key, edit, "concatenation",
-                           lambda opened, public, target, sign: concat_packed(opened, public, target,
-                                                                              force=edit.force, sign=sign))
+                           lambda opened, public, target, sign, _like: concat_packed(
+                               opened, public, target, force=edit.force, sign=sign))
     _no_key(public_key)
     return _edit(list(archives), out, edit, "concatenation",
                  lambda opened, target, sign: concat_archives(opened, target, force=edit.force, sign=sign,

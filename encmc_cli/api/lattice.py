@@ -16,7 +16,7 @@ from typing import Any
 from encmc_cli.api.keys import signer
 from encmc_cli.api.options import EditOptions, PathLike, trust_parts
 from encmc_cli.errors import EncmcWarning, ParameterError
-from encmc_cli.infra.atomic import check_writable
+from encmc_cli.infra.inplace import locked_for_edit
 from encmc_cli.results import Edit
 
 __all__ = ["blend", "smooth"]
@@ -55,9 +55,9 @@ def blend(first: PathLike, second: PathLike, weight: float, public_key: PathLike
     """
     from encmc_cli.memory.packed_edits import blend as blend_archives
 
-    return packed_edit([first, second], out, public_key, edit, "blend", lambda opened, public, target, sign:
-                       blend_archives(opened[0], opened[1], float(weight), public, target, force=edit.force,
-                                      sign=sign))
+    return packed_edit([first, second], out, public_key, edit, "blend",
+                       lambda opened, public, target, sign, _like: blend_archives(
+                           opened[0], opened[1], float(weight), public, target, force=edit.force, sign=sign))
 
 
 def smooth(archive: PathLike, taps: list[float], public_key: PathLike, out: PathLike,
@@ -85,35 +85,38 @@ def smooth(archive: PathLike, taps: list[float], public_key: PathLike, out: Path
     """
     from encmc_cli.memory.packed_edits import smooth as smooth_archive
 
-    return packed_edit([archive], out, public_key, edit, "smoothing", lambda opened, public, target, sign:
-                       smooth_archive(opened[0], list(taps), public, target, force=edit.force, sign=sign))
+    return packed_edit([archive], out, public_key, edit, "smoothing",
+                       lambda opened, public, target, sign, _like: smooth_archive(
+                           opened[0], list(taps), public, target, force=edit.force, sign=sign))
 
 
-def open_packed(path: PathLike, trust: list[PathLike], pin: str | None = None) -> Any:
+def open_packed(path: PathLike, trust: list[PathLike], pin: str | None = None, locking: bool = True) -> Any:
     """A packed archive opened and verified, with ``trust`` (signers' public key files) and ``pin`` as ElGamal's
-    :func:`~encmc_cli.api.archives.open_trusted` takes them."""
+    :func:`~encmc_cli.api.archives.open_trusted` takes them (``locking=False``: under an edit in place's own
+    lock)."""
     from encmc_cli.memory.packed import open_packed_archive
     from encmc_cli.memory.provenance import load_trusted
 
-    return open_packed_archive(path, [load_trusted(Path(t)) for t in trust], pin)
+    return open_packed_archive(path, [load_trusted(Path(t)) for t in trust], pin, locking=locking)
 
 
 def packed_edit(sources: list[PathLike], out: PathLike | None, public_key: PathLike | None, edit: EditOptions,
-                what: str, run: Callable[[list[Any], Any, Path, Any], dict[str, Any]]) -> Edit:
+                what: str, run: Callable[..., dict[str, Any]]) -> Edit:
     """The frame of every keyless edit of packed archives: the public key file named (the archive holds its
     fingerprint, not its megabytes of evaluation keys), the output checked before any work, the sources opened
     and verified (with ``edit.trust``, their newest edits' signatures too), the result signed with
-    ``edit.sign_key`` where given. ``out`` None: the one source replaced by its edit (``in_place``; ``run``
-    writes it beside the source and renames it over it, so a reader sees the old file or the new, whole)."""
+    ``edit.sign_key`` where given; ``run(opened, public, target, sign, like)`` computes and writes it.
+
+    ``out`` None: the one source replaced by its edit, as ElGamal's edits in place
+    (:func:`~encmc_cli.infra.inplace.locked_for_edit`: the file locked throughout, a symlink's target edited,
+    its mode and owner kept through ``like``; written beside it and renamed over it, so that a reader sees the
+    old file or the new, whole)."""
     from encmc_cli.api.running import check_new_archive
 
     if public_key is None:
         raise ParameterError(f"{Path(sources[0])} is a lattice archive, whose {what} needs the public key file "
                              "with its evaluation keys", "give «public_key» PREFIX.pub (the key it was recorded with)")
-    if out is None:
-        target = Path(sources[0])
-        check_writable(target, force=True)
-    else:
+    if out is not None:
         target = Path(out)
         for path in sources:
             if target.exists() and Path(path).exists() and os.path.samefile(target, path):
@@ -129,9 +132,12 @@ def packed_edit(sources: list[PathLike], out: PathLike | None, public_key: PathL
                              "check each source's version with encmc inspect, or pin them one at a time")
     public = _public(public_key)
     with contextlib.ExitStack() as stack:
-        opened = [stack.enter_context(open_packed(p, keys, pin)) for p in sources]
+        like = None
+        if out is None:  # the lock held from before the source is read until its replacement is published
+            target, like = stack.enter_context(locked_for_edit(sources[0]))
+        opened = [stack.enter_context(open_packed(p, keys, pin, locking=out is not None)) for p in sources]
         started = time.perf_counter()
-        metrics = run(opened, public, target, sign)
+        metrics = run(opened, public, target, sign, like)
     metrics.setdefault("seconds", time.perf_counter() - started)
     metrics.setdefault("Ts", float(opened[0].session["Ts"]))
     metrics["archive"], metrics["scheme"], metrics["operation"] = metrics["path"], "ckks", what

@@ -186,8 +186,9 @@ def record_session(
             written = _write_packed(out, secret_key, session, signal_specs(scenario, joints), history, builders,
                                     loop, on_step, force, sign, writer or write_packed_archive)
         else:
-            written = (writer or write_archive)(out, secret_key.public, session, signal_specs(scenario, joints), history, blocks(),
-                             force=force, sign=sign, write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
+            written = (writer or write_archive)(out, secret_key.public, session, signal_specs(scenario, joints),
+                                                history, blocks(), force=force, sign=sign,
+                                                write_rows=REALTIME_WRITE_ROWS if clock is not None else None)
     traces = [builder.finish() for builder in builders]
     # The same session in plaintext (cheap: no crypto) shows what quantization and encryption changed.
     # (not for robots of one's own: a real arm's run cannot be repeated)

@@ -73,12 +73,13 @@ class PackedSignal:
 
 def write_packed_archive(final: str | Path, public: Any, session: dict[str, Any], signals: list[PackedSignal],
                          history: list[HistoryEntry], blocks: dict[str, list[bytes]], force: bool = False,
-                         sign: Signer | None = None) -> dict[str, Any]:
+                         sign: Signer | None = None, like: os.stat_result | None = None) -> dict[str, Any]:
     """Write a packed archive atomically: ``blocks[name]`` are the serialized ciphertexts of signal ``name``, in
     time order, each :attr:`PackedSignal.block_steps` steps (the last one fewer). The newest history entry is
     chained to the one before it, names the data's digest and the manifest of the metadata, and is signed with
     ``sign`` where given (memory/provenance.py, as on ElGamal). Returns (path, steps, digest). If anything fails,
-    nothing appears under ``final``."""
+    nothing appears under ``final``. ``like``: the file an edit in place replaces (its mode and owner are kept,
+    :func:`~encmc_cli.infra.atomic.atomic_outputs`)."""
     steps = int(session["steps"])
     for spec in signals:
         if not JOINT_NAME.fullmatch(spec.joint):
@@ -87,7 +88,7 @@ def write_packed_archive(final: str | Path, public: Any, session: dict[str, Any]
         if len(blocks[spec.name]) != -(-steps // spec.block_steps):
             raise ArchiveError(f"signal {spec.name}: {len(blocks[spec.name])} blocks for {steps} steps",
                                "a bug: the blocks do not cover the session")
-    with atomic_output(final, force=force) as tmp, WriteThrough(tmp) as disk, interrupts.deferred():
+    with atomic_output(final, force=force, like=like) as tmp, WriteThrough(tmp) as disk, interrupts.deferred():
         with h5py.File(disk, "w", libver=LIBVER) as f:
             for name, value in (("format", FORMAT), ("format_version", PACKED_VERSION),
                                 ("created_by", f"encmc {__version__}"), ("complete", False)):
@@ -157,11 +158,13 @@ def extended_history(archive: "PackedArchive", attrs: dict[str, Any],
 def is_packed(path: str | Path) -> bool:
     """Whether ``path`` is an HDF5 archive of format version 5 (the lattice scheme's); False for anything else,
     which the ElGamal reader then refuses in its own words: a FIFO or a device is never opened (HDF5 would block
-    on it), and a file HDF5 cannot read, or whose root attributes are damaged, is not packed."""
+    on it), and a file HDF5 cannot read, or whose root attributes are damaged, is not packed. Read without HDF5's
+    lock: a file another program holds is still told by its format, and the reader that opens it then says it is
+    in use (not the other scheme's words)."""
     try:
         if not stat.S_ISREG(os.stat(path).st_mode):
             return False
-        with h5py.File(path, "r") as f:
+        with h5py.File(path, "r", locking=False) as f:
             return plain(f.attrs.get("format_version")) == PACKED_VERSION
     except (OSError, ValueError, KeyError, RuntimeError, TypeError):
         return False
@@ -365,18 +368,19 @@ def packed_report(archive: PackedArchive) -> dict[str, Any]:
 
 
 def open_packed_archive(path: str | Path, trusted: list[str] = (), pin: str | None = None,
-                        content: bool = True) -> PackedArchive:
+                        content: bool = True, locking: bool = True) -> PackedArchive:
     """Open and verify a packed archive; every problem is an ArchiveError naming the file and what is wrong. With
     ``trusted`` (signers' public keys, hex) the newest edit must be signed by one of them, with ``pin`` the
     archive must be that version, and a history that carries a signature is verified in any case
     (:func:`~encmc_cli.memory.provenance.check_provenance`). ``content=False``: the metadata's checks only (no
-    digest, no provenance), for a listing."""
+    digest, no provenance), for a listing. ``locking=False``: without HDF5's own lock, for an edit in place
+    that holds the file's lock (:func:`~encmc_cli.infra.inplace.locked_for_edit`)."""
     pin = check_pin(pin)
     path = Path(path)
     if not path.is_file():
         raise ArchiveError(f"archive {path} does not exist or is not a regular file", "check the path")
     try:
-        f = h5py.File(path, "r")
+        f = h5py.File(path, "r", locking=locking)
     except OSError as exc:
         if exc.errno == errno.EAGAIN:
             raise ArchiveError(f"{path} is in use", "wait until it has finished") from None

@@ -14,6 +14,7 @@ is refused in one line. Each decrypts to the same operation on the plaintext wit
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +45,7 @@ def levels_left(archive: PackedArchive, operation: str) -> None:
 
 def _write(archive: PackedArchive, public: Any, blocks: dict[str, list[Any]], bounds: dict[str, float],
            attrs: dict[str, Any], out: Path, force: bool, sign: Signer | None,
-           kept: dict[str, bytes] | None = None) -> dict[str, Any]:
+           kept: dict[str, bytes] | None = None, like: os.stat_result | None = None) -> dict[str, Any]:
     specs = []
     for name, spec in sorted(archive.signals.items(), key=lambda item: item[1].index):
         if not bounds[name] < public.params.magnitude_bound:
@@ -54,7 +55,7 @@ def _write(archive: PackedArchive, public: Any, blocks: dict[str, list[Any]], bo
         specs.append(dataclasses.replace(spec, bound=bounds[name], levels=level))
     serialized = {name: [public.ciphertext_bytes(ct) for ct in cts] for name, cts in blocks.items()}
     return write_packed_archive(out, public, archive.session, specs, extended_history(archive, attrs, kept),
-                                serialized, force=force, sign=sign)
+                                serialized, force=force, sign=sign, like=like)
 
 
 def _ciphertexts(archive: PackedArchive, public: Any, name: str) -> list[Any]:
@@ -62,7 +63,8 @@ def _ciphertexts(archive: PackedArchive, public: Any, name: str) -> list[Any]:
 
 
 def scale_packed(archive: PackedArchive, public: Any, alpha: dict[str, tuple[float, float]], alpha_bound: float,
-                 out: Path, force: bool = False, sign: Signer | None = None) -> dict[str, Any]:
+                 out: Path, force: bool = False, sign: Signer | None = None,
+                 like: os.stat_result | None = None) -> dict[str, Any]:
     """Enc(θ_l) · Enc(α_x) and Enc(τ̂e_l) · Enc(α_y) of each joint (paper sec. 3.1 on the lattice scheme):
     ``alpha`` by joint (a joint not named keeps (1, 1), which still spends its level, so that every signal stays
     at one level). α is encrypted here under the public key, one ciphertext a joint, [α_x] in the block's slots
@@ -88,7 +90,7 @@ def scale_packed(archive: PackedArchive, public: Any, alpha: dict[str, tuple[flo
                 blocks[name] = [public.multiply(ct, factor[name.split(".")[0]]) for ct in _ciphertexts(archive, public, name)]
                 bounds[name] = spec.bound * alpha_bound
     return _write(archive, public, blocks, bounds, {"operation": "scale", "alpha_bound": float(alpha_bound),
-                                                    "joints": ",".join(joints)}, out, force, sign, kept)
+                                                    "joints": ",".join(joints)}, out, force, sign, kept, like)
 
 
 def blend(a: PackedArchive, b: PackedArchive, weight: float, public: Any, out: Path,

@@ -276,11 +276,12 @@ class Client:
             _close_client(self.socket, self.monitor, self.context, linger)
 
 
-def _close_client(socket: zmq.Socket, monitor: zmq.Socket, context: zmq.Context, linger: float) -> None:
-    """A client's sockets closed in the order libzmq needs (its monitor first), then its context. A client left to
-    the garbage collector is closed here too (a finalizer), not by pyzmq's own ``Context.__del__``, which closes the
-    sockets in any order without stopping the monitor, and once hung a test run for good in ``term()``."""
-    socket.disable_monitor()
+def _close_client(dealer: zmq.Socket, monitor: zmq.Socket, context: zmq.Context, linger: float) -> None:
+    """A client's sockets closed, its monitor stopped first, then its context. A client left to the garbage
+    collector is closed here too (a finalizer) rather than by pyzmq's own ``Context.__del__``, which closes the
+    sockets without stopping the monitor: a test run once hung for good in that ``term()``, with an unclosed client
+    collected (the cause inside libzmq was not pinned down)."""
+    dealer.disable_monitor()
     monitor.close(linger=0)
-    socket.close(linger=int(linger * 1000))
+    dealer.close(linger=int(linger * 1000))
     context.term()

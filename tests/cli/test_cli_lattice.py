@@ -255,3 +255,34 @@ def test_scale_in_place_replaces_a_lattice_archive_whole_or_not_at_all(lattice_r
         np.testing.assert_allclose(new[name], 0.5 * old[name], atol=1e-4)
     info = json.loads(run_encmc("inspect", str(archive), "--json").stdout)
     assert [entry["operation"] for entry in info["history"]][-1] == "scale"
+
+
+def test_scale_in_place_of_a_lattice_archive_follows_the_rules_of_an_edit_in_place(lattice_run: Path,
+                                                                                     tmp_path: Path) -> None:
+    """As ElGamal's (infra/inplace.py): through a symlink the target is edited and the link stays a link, the
+    file's mode is kept, a file with another hard link is refused (the link would keep the old version), and one
+    whose lock another program holds is refused as in use; a refusal changes nothing."""
+    import fcntl
+    import os
+    import shutil
+
+    pub = str(lattice_run / "lat.pub")
+    real = tmp_path / "real.h5"
+    shutil.copy(lattice_run / "c.h5", real)
+    os.chmod(real, 0o640)
+    link = tmp_path / "link.h5"
+    link.symlink_to(real)
+    before = real.read_bytes()
+    proc = run_encmc("scale", str(link), "--alpha", "2,1", "--public-key", pub, "--in-place")
+    assert proc.returncode == 0, proc.stderr
+    assert link.is_symlink() and real.read_bytes() != before and (real.stat().st_mode & 0o777) == 0o640
+    scaled = real.read_bytes()
+    os.link(real, tmp_path / "other.h5")
+    assert_one_line_error(run_encmc("scale", str(real), "--alpha", "2,1", "--public-key", pub, "--in-place"),
+                          "other hard link")
+    os.unlink(tmp_path / "other.h5")
+    with open(real, "rb") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        assert_one_line_error(run_encmc("scale", str(real), "--alpha", "2,1", "--public-key", pub, "--in-place"),
+                              "is in use")
+    assert real.read_bytes() == scaled and sorted(p.name for p in tmp_path.iterdir()) == ["link.h5", "real.h5"]
