@@ -528,7 +528,9 @@ def test_a_large_fresh_prime_is_tested_off_the_answering_thread_while_other_clie
         put(hostile[0], mersenne, n)  # one connection's three PUTs wait for one test
     for n, p in enumerate(composites[:3]):
         put(hostile[1 + n], p, 3 + n)  # queued behind it in the worker
-    time.sleep(0.2)
+    parked = time.monotonic() + 10  # the four parked (the service logs each prime it starts), then the fifth
+    while memory.text().count("testing a fresh") < 4 and time.monotonic() < parked:
+        time.sleep(0.05)
     put(hostile[4], composites[3], 6)  # a fifth prime while four are under test or queued for it
     busy = _replies(hostile[4], 1, 2.0)
     assert busy and busy[0][0].meta["code"] == "busy" and "verifying 4 other fresh groups" in \
